@@ -1,0 +1,239 @@
+//! The `edge-depth` binary end to end: real model files, real images and streams, real output
+//! files. Every bad-input case checks the message names the culprit and nothing partial is left.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+
+const BIN: &str = env!("CARGO_BIN_EXE_edge-depth");
+
+fn samples() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../samples")
+}
+
+fn edge_depth(args: &[&str]) -> Output {
+    Command::new(BIN).args(args).stdin(Stdio::null()).output().expect("running edge-depth")
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// Builds the tiny model at a small size once per test (about a second).
+fn tiny_model(dir: &Path) -> PathBuf {
+    let out = dir.join("tiny.onnx");
+    let o = edge_depth(&["models", "build", "--config", "tiny", "--size", "128x64", "--out", out.to_str().unwrap()]);
+    assert!(o.status.success(), "build failed: {}", stderr(&o));
+    out
+}
+
+fn no_temp_files(dir: &Path) {
+    if let Ok(rd) = std::fs::read_dir(dir) {
+        for e in rd {
+            let name = e.unwrap().file_name().to_string_lossy().into_owned();
+            assert!(!name.ends_with(".tmp"), "temporary file left behind in {}: {name}", dir.display());
+        }
+    }
+}
+
+#[test]
+fn run_over_sample_folder_writes_depth_maps_and_summary() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let out = dir.path().join("out");
+    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", samples().to_str().unwrap(), "--output", out.to_str().unwrap(), "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let records: Vec<serde_json::Value> = String::from_utf8_lossy(&o.stdout).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(records.len(), 4, "one record per sample image");
+    for stem in ["astronaut", "chelsea", "coffee", "rocket"] {
+        let depth = image::open(out.join(format!("{stem}.png"))).unwrap();
+        assert!(matches!(depth, image::DynamicImage::ImageLuma16(_)), "{stem}.png is 16-bit grey");
+        assert_eq!((depth.width(), depth.height()), (128, 64));
+        let color = image::open(out.join(format!("{stem}_color.png"))).unwrap();
+        assert_eq!(color.color(), image::ColorType::Rgb8);
+    }
+    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["frames"], 4);
+    assert_eq!(summary["skipped"], 0);
+    assert!(summary["latency"]["p95_ms"].as_f64().unwrap() > 0.0);
+    no_temp_files(&out);
+}
+
+#[test]
+fn resize_to_source_writes_frames_at_their_own_size() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let out = dir.path().join("out");
+    let input = samples().join("coffee.jpg");
+    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", input.to_str().unwrap(), "--output", out.to_str().unwrap(), "--resize-to-source"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let depth = image::open(out.join("coffee.png")).unwrap();
+    assert_eq!((depth.width(), depth.height()), (400, 266));
+}
+
+#[test]
+fn bad_frames_are_skipped_counted_and_fail_the_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let input = dir.path().join("frames");
+    std::fs::create_dir(&input).unwrap();
+    std::fs::copy(samples().join("rocket.jpg"), input.join("a_good.jpg")).unwrap();
+    std::fs::write(input.join("b_broken.jpg"), b"\xff\xd8\xff\xe0 this is not a jpeg").unwrap();
+    std::fs::write(input.join("c_empty.png"), b"").unwrap();
+    let out = dir.path().join("out");
+    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", input.to_str().unwrap(), "--output", out.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(1), "bad frames make the run exit 1: {}", stderr(&o));
+    let err = stderr(&o);
+    assert!(err.contains("b_broken.jpg"), "{err}");
+    assert!(err.contains("c_empty.png"), "{err}");
+    assert!(out.join("a_good.png").exists(), "the good frame is still written");
+    assert!(!out.join("b_broken.png").exists());
+    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["frames"], 1);
+    assert_eq!(summary["skipped"], 2);
+    no_temp_files(&out);
+}
+
+/// A Y4M stream (4:2:0, 64x32) of `frames` grey frames; the last one cut short when `truncate`.
+fn y4m(frames: usize, truncate: bool) -> Vec<u8> {
+    let (w, h) = (64usize, 32usize);
+    let mut v = format!("YUV4MPEG2 W{w} H{h} F25:1 Ip A1:1 C420jpeg\n").into_bytes();
+    for i in 0..frames {
+        v.extend_from_slice(b"FRAME\n");
+        let mut data = vec![(40 + 30 * i) as u8; w * h];
+        data.extend(vec![128u8; w * h / 2]);
+        if truncate && i == frames - 1 {
+            data.truncate(w * h / 3);
+        }
+        v.extend(data);
+    }
+    v
+}
+
+#[test]
+fn y4m_on_stdin_and_truncated_last_frame() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let out = dir.path().join("out");
+    let mut child = Command::new(BIN)
+        .args(["run", "--model", model.to_str().unwrap(), "--input", "-", "--output", out.to_str().unwrap()])
+        .stdin(Stdio::piped())
+        .stderr(Stdio::piped())
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    {
+        use std::io::Write;
+        let mut stdin = child.stdin.take().unwrap();
+        stdin.write_all(&y4m(3, true)).unwrap();
+    }
+    let o = child.wait_with_output().unwrap();
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(out.join("frame_000000.png").exists());
+    assert!(out.join("frame_000001.png").exists());
+    assert!(!out.join("frame_000002.png").exists(), "the truncated frame is not written");
+    let err = stderr(&o);
+    assert!(err.contains("frame 2") || err.contains("frame_000002"), "names the truncated frame: {err}");
+    no_temp_files(&out);
+}
+
+#[test]
+fn corrupt_truncated_and_foreign_model_files_are_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let bytes = std::fs::read(&model).unwrap();
+    let truncated = dir.path().join("truncated.onnx");
+    std::fs::write(&truncated, &bytes[..bytes.len() / 3]).unwrap();
+    let garbage = dir.path().join("garbage.onnx");
+    std::fs::write(&garbage, (0..4096u32).map(|i| (i * 2654435761u32 >> 13) as u8).collect::<Vec<_>>()).unwrap();
+    let empty = dir.path().join("empty.onnx");
+    std::fs::write(&empty, b"").unwrap();
+    let jpeg = samples().join("rocket.jpg");
+    let missing = dir.path().join("missing.onnx");
+    for bad in [&truncated, &garbage, &empty, &jpeg, &missing] {
+        let out = dir.path().join("out");
+        let o = edge_depth(&["run", "--model", bad.to_str().unwrap(), "--input", samples().to_str().unwrap(), "--output", out.to_str().unwrap()]);
+        assert_eq!(o.status.code(), Some(2), "{}: {}", bad.display(), stderr(&o));
+        let err = stderr(&o);
+        let name = bad.file_name().unwrap().to_string_lossy();
+        assert!(err.contains(&*name), "error names {name}: {err}");
+        assert!(!err.contains("panicked"), "{err}");
+        let o = edge_depth(&["info", bad.to_str().unwrap()]);
+        assert_eq!(o.status.code(), Some(2));
+        assert!(stderr(&o).contains(&*name));
+    }
+}
+
+#[test]
+fn model_without_an_image_input_is_rejected() {
+    use edge_depth_models::graph::Graph;
+    let dir = tempfile::tempdir().unwrap();
+    let mut g = Graph::default();
+    let x = g.input("x", &[1, 1, 32, 32]);
+    let y = g.node("Relu", "relu", &[&x.name], vec![], x.shape.clone());
+    g.output(&y);
+    let path = dir.path().join("grey_input.onnx");
+    std::fs::write(&path, prost::Message::encode_to_vec(&g.into_model("grey", vec![]))).unwrap();
+    let out = dir.path().join("out");
+    let o = edge_depth(&["run", "--model", path.to_str().unwrap(), "--input", samples().to_str().unwrap(), "--output", out.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    let err = stderr(&o);
+    assert!(err.contains("grey_input.onnx") && err.contains("1x1x32x32") && err.contains("1x3xHxW"), "{err}");
+}
+
+#[test]
+fn unusable_inputs_are_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let empty_dir = dir.path().join("no_images");
+    std::fs::create_dir(&empty_dir).unwrap();
+    std::fs::write(empty_dir.join("notes.txt"), "not an image").unwrap();
+    let missing = dir.path().join("does_not_exist");
+    let no_match = format!("{}/*.nothing", dir.path().display());
+    for input in [empty_dir.to_str().unwrap(), missing.to_str().unwrap(), no_match.as_str()] {
+        let out = dir.path().join("out");
+        let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", input, "--output", out.to_str().unwrap()]);
+        assert_eq!(o.status.code(), Some(2), "{input}: {}", stderr(&o));
+        let err = stderr(&o);
+        let tail = Path::new(input).file_name().unwrap().to_string_lossy().into_owned();
+        assert!(err.contains(&tail), "error names {tail}: {err}");
+    }
+}
+
+#[test]
+fn info_reports_counts_and_bench_reports_json() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let o = edge_depth(&["info", model.to_str().unwrap(), "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let info: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(info["precision"], "fp32");
+    assert!(info["parameters"].as_u64().unwrap() > 1_000_000);
+    assert!(info["gflops"].as_f64().unwrap() > 0.0);
+    assert!(info["op_histogram"]["Conv"].as_u64().unwrap() > 20);
+    let o = edge_depth(&["info", model.to_str().unwrap()]);
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(text.contains("parameters:") && text.contains("GFLOPs"), "{text}");
+
+    let o = edge_depth(&["bench", "--model", model.to_str().unwrap(), "--iters", "3", "--warmup", "1", "--threads", "2", "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let b: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    for key in ["median_ms", "p95_ms", "peak_rss_mb", "threads", "precision", "model"] {
+        assert!(!b[key].is_null(), "bench JSON lacks {key}: {b}");
+    }
+    assert_eq!(b["threads"], 2);
+    assert!(b["median_ms"].as_f64().unwrap() > 0.0);
+}
+
+#[test]
+fn build_rejects_bad_sizes_and_keeps_previous_output() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let before = std::fs::read(&model).unwrap();
+    let o = edge_depth(&["models", "build", "--config", "tiny", "--size", "100x64", "--out", model.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("multiple of 32"), "{}", stderr(&o));
+    let o = edge_depth(&["models", "build", "--config", "huge", "--out", model.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("huge"));
+    assert_eq!(std::fs::read(&model).unwrap(), before, "a failed build leaves the previous file intact");
+}

@@ -1,0 +1,56 @@
+//! One error type for the runtime. Every variant names the file (or stream) it is about, so the
+//! binary can print a single line that tells the user what to fix.
+
+use std::path::{Path, PathBuf};
+
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// Reading or writing a file failed.
+    #[error("{}: {source}", path.display())]
+    Io { path: PathBuf, source: std::io::Error },
+
+    /// The file is not a usable ONNX model (not protobuf, truncated, no graph, ...).
+    #[error("{}: not a valid ONNX model: {reason}", path.display())]
+    InvalidModel { path: PathBuf, reason: String },
+
+    /// The model loads but does not have the shape edge-depth needs (input 1x3xHxW, one output).
+    #[error("{}: unsupported model: {reason}", path.display())]
+    UnsupportedModel { path: PathBuf, reason: String },
+
+    /// An image file, or a frame inside a stream, could not be decoded.
+    #[error("{source_name}: {reason}")]
+    BadFrame { source_name: String, reason: String },
+
+    /// An input path (file, folder, glob, stream) cannot be used as a frame source.
+    #[error("{source_name}: {reason}")]
+    BadSource { source_name: String, reason: String },
+
+    /// The ONNX-level graph preparation pass could not rewrite or fold the graph.
+    #[error("graph preparation: {0}")]
+    Prepare(String),
+
+    /// tract refused the graph or failed while running it.
+    #[error("{context}: {message}")]
+    Tract { context: String, message: String },
+}
+
+impl Error {
+    pub fn io(path: impl AsRef<Path>, source: std::io::Error) -> Self {
+        Error::Io { path: path.as_ref().to_path_buf(), source }
+    }
+
+    pub fn bad_frame(source_name: impl Into<String>, reason: impl Into<String>) -> Self {
+        Error::BadFrame { source_name: source_name.into(), reason: reason.into() }
+    }
+
+    pub fn bad_source(source_name: impl Into<String>, reason: impl Into<String>) -> Self {
+        Error::BadSource { source_name: source_name.into(), reason: reason.into() }
+    }
+
+    pub fn tract(context: impl Into<String>, err: impl std::fmt::Display) -> Self {
+        // `{:#}` on anyhow-style errors prints the whole cause chain on one line.
+        Error::Tract { context: context.into(), message: format!("{err:#}") }
+    }
+}

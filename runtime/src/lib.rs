@@ -1,0 +1,22 @@
+//! edge-depth runtime: the one-way pipeline
+//! `source -> preprocess -> session -> postprocess -> sink` for monocular depth networks on CPU.
+//!
+//! Calibration and evaluation reuse these pieces; they never copy them.
+
+pub mod atomic;
+pub mod bench;
+pub mod error;
+pub mod frame;
+pub mod inspect;
+pub mod model;
+pub mod pipeline;
+pub mod postprocess;
+pub mod prepare;
+pub mod preprocess;
+pub mod session;
+pub mod sink;
+pub mod source;
+pub mod stats;
+
+pub use error::{Error, Result};
+pub use frame::Frame;

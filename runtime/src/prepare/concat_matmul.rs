@@ -1,0 +1,274 @@
+//! The DPT readout rewrite.
+//!
+//! DPT's "project" readout concatenates every patch token with the (broadcast) class token and
+//! projects the result:
+//! `MatMul(Concat([t, Expand(Unsqueeze(r, 1), shape(t))], axis=-1), W) (+ bias)`.
+//! tract 0.23 fails in its EinSum declutter on this. Since
+//! `concat([a_0, .., a_k], -1) @ W == sum_j a_j @ W[rows_j]`, the concat is replaced by one MatMul
+//! per input against its row block of the constant `W`, summed with broadcasting Adds. An input
+//! that is an `Expand` of something whose last axis already has the right size is used
+//! unexpanded: the broadcasting Add restores the shape (at least one input stays full-sized).
+//! Whatever consumed the MatMul output (the bias Add, ...) now reads the sum, under the same name.
+
+use std::collections::HashMap;
+
+use tract_onnx::pb::{GraphProto, ModelProto, NodeProto, TensorProto};
+
+use super::fold::{attr_i, is_standard};
+use super::tensor::{Data, Tensor};
+use super::{node_label, subgraph_reads, Names};
+use crate::Result;
+
+/// One rewrite: the MatMul at `matmul_index` is replaced by `nodes`, which read `initializers`.
+pub(crate) struct Plan {
+    matmul_index: usize,
+    nodes: Vec<NodeProto>,
+    initializers: Vec<TensorProto>,
+}
+
+type Dims = Vec<Option<i64>>;
+
+/// Shapes of graph values, from what the file declares (inputs, outputs, value_info,
+/// initializers) and, when that is not enough, from tract's own shape analysis of the graph.
+struct Shapes<'a> {
+    model: &'a ModelProto,
+    declared: HashMap<String, Dims>,
+    analysed: Option<HashMap<String, Dims>>,
+}
+
+impl<'a> Shapes<'a> {
+    fn new(model: &'a ModelProto, graph: &GraphProto) -> Shapes<'a> {
+        let mut declared = HashMap::new();
+        for vi in graph.input.iter().chain(&graph.value_info).chain(&graph.output) {
+            if let Some(dims) = value_info_dims(vi) {
+                declared.insert(vi.name.clone(), dims);
+            }
+        }
+        for init in &graph.initializer {
+            declared.insert(init.name.clone(), init.dims.iter().map(|&d| Some(d)).collect());
+        }
+        Shapes { model, declared, analysed: None }
+    }
+
+    fn dims(&mut self, name: &str) -> Option<Dims> {
+        let declared = self.declared.get(name).cloned();
+        if declared.as_ref().is_some_and(|d| d.iter().all(|x| x.is_some())) {
+            return declared;
+        }
+        let model = self.model;
+        let analysed = self.analysed.get_or_insert_with(|| tract_shapes(model));
+        match (declared, analysed.get(name).cloned()) {
+            (Some(d), Some(a)) if d.len() == a.len() => Some(d.iter().zip(&a).map(|(x, y)| x.or(*y)).collect()),
+            (Some(d), _) => Some(d),
+            (None, a) => a,
+        }
+    }
+
+    fn rank(&mut self, name: &str) -> Option<usize> {
+        self.dims(name).map(|d| d.len())
+    }
+
+    fn last_dim(&mut self, name: &str) -> Option<i64> {
+        self.dims(name).and_then(|d| d.last().copied().flatten())
+    }
+}
+
+fn value_info_dims(vi: &tract_onnx::pb::ValueInfoProto) -> Option<Dims> {
+    use tract_onnx::pb::tensor_shape_proto::dimension::Value as DimValue;
+    use tract_onnx::pb::type_proto::Value;
+    let Value::TensorType(t) = vi.r#type.as_ref()?.value.as_ref()?;
+    let shape = t.shape.as_ref()?;
+    Some(
+        shape
+            .dim
+            .iter()
+            .map(|d| match &d.value {
+                Some(DimValue::DimValue(v)) if *v >= 0 => Some(*v),
+                _ => None,
+            })
+            .collect(),
+    )
+}
+
+/// Runs tract's inference-level analysis on the graph (tolerating failures: whatever facts it
+/// reached are used) and collects the shapes of labelled outlets.
+fn tract_shapes(model: &ModelProto) -> HashMap<String, Dims> {
+    use tract_onnx::prelude::*;
+    use tract_onnx::tract_hir::infer::Factoid;
+    let mut out = HashMap::new();
+    let Ok(mut m) = tract_onnx::onnx().model_for_proto_model(model) else {
+        return out;
+    };
+    let _ = m.analyse(true);
+    for node in m.nodes() {
+        for (slot, o) in node.outputs.iter().enumerate() {
+            let Some(label) = m.outlet_label(OutletId::new(node.id, slot)) else { continue };
+            if o.fact.shape.is_open() {
+                continue;
+            }
+            let dims = o.fact.shape.dims().map(|d| d.concretize().and_then(|d| d.to_i64().ok())).collect();
+            out.insert(label.to_string(), dims);
+        }
+    }
+    out
+}
+
+/// Finds every rewritable `Concat -> MatMul` and prepares its replacement.
+pub(crate) fn plan(model: &ModelProto) -> Result<Vec<Plan>> {
+    let Some(graph) = model.graph.as_ref() else { return Ok(vec![]) };
+    let mut producer: HashMap<&str, usize> = HashMap::new();
+    let mut readers: HashMap<String, usize> = HashMap::new();
+    for (i, n) in graph.node.iter().enumerate() {
+        for o in n.output.iter().filter(|o| !o.is_empty()) {
+            producer.insert(o.as_str(), i);
+        }
+        for inp in n.input.iter().filter(|s| !s.is_empty()) {
+            *readers.entry(inp.clone()).or_default() += 1;
+        }
+        let mut nested = Default::default();
+        subgraph_reads(n, &mut nested);
+        for s in nested {
+            *readers.entry(s).or_default() += 1;
+        }
+    }
+    for o in &graph.output {
+        *readers.entry(o.name.clone()).or_default() += 1;
+    }
+    let inits: HashMap<&str, &TensorProto> = graph.initializer.iter().map(|t| (t.name.as_str(), t)).collect();
+    // a MatMul is only worth the (possibly costly) shape analysis if it reads a Concat
+    let candidates: Vec<usize> = graph
+        .node
+        .iter()
+        .enumerate()
+        .filter(|(_, n)| {
+            n.op_type == "MatMul"
+                && is_standard(n)
+                && n.input.len() == 2
+                && n.output.len() == 1
+                && !n.output[0].is_empty()
+                && inits.contains_key(n.input[1].as_str())
+                && producer
+                    .get(n.input[0].as_str())
+                    .is_some_and(|&p| graph.node[p].op_type == "Concat" && is_standard(&graph.node[p]))
+                && readers.get(&n.input[0]).copied() == Some(1)
+        })
+        .map(|(i, _)| i)
+        .collect();
+    if candidates.is_empty() {
+        return Ok(vec![]);
+    }
+    let mut shapes = Shapes::new(model, graph);
+    let mut names = Names::of(graph);
+    let mut plans = vec![];
+    for i in candidates {
+        let mm = &graph.node[i];
+        let Some(&ci) = producer.get(mm.input[0].as_str()) else { continue };
+        let concat = &graph.node[ci];
+        let Some(w) = inits.get(mm.input[1].as_str()).and_then(|p| Tensor::from_proto(p)) else { continue };
+        let Data::F32(wv) = &w.data else { continue };
+        if w.rank() != 2 {
+            continue;
+        }
+        let (k, n) = (w.shape[0], w.shape[1]);
+        let parts: Vec<&String> = concat.input.iter().filter(|s| !s.is_empty()).collect();
+        if parts.len() < 2 || parts.len() != concat.input.len() {
+            continue;
+        }
+        let Some(axis) = attr_i(concat, "axis") else { continue };
+        if axis != -1 {
+            let rank = shapes.rank(&mm.input[0]).or_else(|| parts.iter().find_map(|p| shapes.rank(p)));
+            let Some(rank) = rank else { continue };
+            if rank < 2 || (axis != rank as i64 - 1 && axis != -1) {
+                continue;
+            }
+        }
+        // row block sizes
+        let mut sizes: Vec<Option<i64>> = parts.iter().map(|p| shapes.last_dim(p)).collect();
+        let unknown: Vec<usize> = (0..sizes.len()).filter(|&j| sizes[j].is_none()).collect();
+        if unknown.len() == 1 {
+            let known: i64 = sizes.iter().flatten().sum();
+            sizes[unknown[0]] = Some(k as i64 - known);
+        }
+        let Some(sizes) = sizes.into_iter().map(|s| s.filter(|&s| s > 0).map(|s| s as usize)).collect::<Option<Vec<usize>>>()
+        else {
+            continue;
+        };
+        if sizes.iter().sum::<usize>() != k {
+            continue;
+        }
+        // what each block multiplies: the concat input, or what its Expand broadcasts
+        let mut sources: Vec<(String, bool)> = vec![];
+        for (p, &size) in parts.iter().zip(&sizes) {
+            let pre_expand = producer.get(p.as_str()).map(|&e| &graph.node[e]).filter(|e| {
+                e.op_type == "Expand" && is_standard(e) && e.input.len() == 2 && !e.input[0].is_empty()
+            });
+            let unexpanded = pre_expand.and_then(|e| {
+                let src = &e.input[0];
+                let dims = shapes.dims(src)?;
+                (!dims.is_empty() && dims.last().copied().flatten() == Some(size as i64)).then(|| src.clone())
+            });
+            match unexpanded {
+                Some(src) => sources.push((src, true)),
+                None => sources.push(((*p).clone(), false)),
+            }
+        }
+        if sources.iter().all(|s| s.1) {
+            sources[0] = (parts[0].clone(), false);
+        }
+
+        let base = node_label(mm);
+        let out_name = mm.output[0].clone();
+        let mut nodes = vec![];
+        let mut initializers = vec![];
+        let mut partials = vec![];
+        let mut row = 0;
+        for (j, ((src, _), &size)) in sources.iter().zip(&sizes).enumerate() {
+            let block = Tensor::f32(vec![size, n], wv[row * n..(row + size) * n].to_vec());
+            let wname = names.fresh(&format!("{}_rows{}_{}", mm.input[1], row, row + size));
+            initializers.push(block.to_proto(&wname));
+            row += size;
+            let pname = names.fresh(&format!("{out_name}_part{j}"));
+            nodes.push(NodeProto {
+                name: names.fresh(&format!("{base}_part{j}")),
+                op_type: "MatMul".into(),
+                input: vec![src.clone(), wname],
+                output: vec![pname.clone()],
+                ..Default::default()
+            });
+            partials.push(pname);
+        }
+        let mut acc = partials[0].clone();
+        for (j, p) in partials.iter().enumerate().skip(1) {
+            let last = j == partials.len() - 1;
+            let sum = if last { out_name.clone() } else { names.fresh(&format!("{out_name}_sum{j}")) };
+            nodes.push(NodeProto {
+                name: names.fresh(&format!("{base}_sum{j}")),
+                op_type: "Add".into(),
+                input: vec![acc, p.clone()],
+                output: vec![sum.clone()],
+                ..Default::default()
+            });
+            acc = sum;
+        }
+        plans.push(Plan { matmul_index: i, nodes, initializers });
+    }
+    Ok(plans)
+}
+
+/// Applies the plans; returns how many were applied. The replaced Concat (and Expand) nodes are
+/// left for dead code elimination.
+pub(crate) fn apply(graph: &mut GraphProto, plans: Vec<Plan>) -> usize {
+    let count = plans.len();
+    let mut by_index: HashMap<usize, Plan> = plans.into_iter().map(|p| (p.matmul_index, p)).collect();
+    let old = std::mem::take(&mut graph.node);
+    for (i, node) in old.into_iter().enumerate() {
+        match by_index.remove(&i) {
+            Some(plan) => {
+                graph.node.extend(plan.nodes);
+                graph.initializer.extend(plan.initializers);
+            }
+            None => graph.node.push(node),
+        }
+    }
+    count
+}

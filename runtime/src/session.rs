@@ -1,0 +1,164 @@
+//! A tract session for one model at one input size: preprocess -> run -> inverse depth.
+//!
+//! The input shape is fixed at load so tract can optimise the whole graph statically. Threads go
+//! through tract-linalg's `multithread-mm` executor (tract runs single-threaded by default).
+
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use image::RgbImage;
+use tract_onnx::prelude::*;
+
+use crate::model::{load_model, LoadedModel};
+use crate::postprocess::DepthMap;
+use crate::preprocess::Preprocess;
+use crate::{Error, Result};
+
+#[derive(Debug, Clone)]
+pub struct SessionOptions {
+    /// Worker threads for matrix products; 1 = tract's single-threaded default.
+    pub threads: usize,
+    /// (width, height) for models whose input size is symbolic; must match a fixed one.
+    pub size: Option<(usize, usize)>,
+}
+
+impl Default for SessionOptions {
+    fn default() -> Self {
+        SessionOptions { threads: 1, size: None }
+    }
+}
+
+type Plan = std::sync::Arc<TypedRunnableModel>;
+
+/// Wall time of one node in a profiled run.
+#[derive(Debug, Clone)]
+pub struct NodeTiming {
+    pub op: String,
+    pub node: String,
+    pub time: Duration,
+}
+
+pub struct Session {
+    plan: Plan,
+    /// This session's own executor, so sessions with different thread counts can coexist.
+    executor: tract_linalg::multithread::Executor,
+    pub preprocess: Preprocess,
+    pub width: usize,
+    pub height: usize,
+    pub model_name: String,
+    pub threads: usize,
+    /// How long loading + optimising took.
+    pub load_time: Duration,
+}
+
+/// A tract executor for `threads` (a rayon pool of that size, or tract's single thread).
+pub fn executor_for(threads: usize) -> tract_linalg::multithread::Executor {
+    use tract_linalg::multithread::Executor;
+    if threads > 1 {
+        Executor::multithread_with_name(threads, "edge-depth")
+    } else {
+        Executor::SingleThread
+    }
+}
+
+impl Session {
+    pub fn load(path: &Path, opts: &SessionOptions) -> Result<Self> {
+        let model = load_model(path)?;
+        Self::new(&model, opts)
+    }
+
+    pub fn new(model: &LoadedModel, opts: &SessionOptions) -> Result<Self> {
+        let started = Instant::now();
+        let ctx = model.path.display().to_string();
+        let (height, width) = match (model.fixed_size(), opts.size) {
+            (Some((h, w)), None) => (h, w),
+            (Some((h, w)), Some((sw, sh))) if (sw, sh) == (w, h) => (h, w),
+            (Some((h, w)), Some((sw, sh))) => {
+                return Err(Error::UnsupportedModel {
+                    path: model.path.clone(),
+                    reason: format!("the model's input is fixed at {w}x{h}; --size {sw}x{sh} does not match"),
+                })
+            }
+            (None, Some((w, h))) => (h, w),
+            (None, None) => {
+                return Err(Error::UnsupportedModel {
+                    path: model.path.clone(),
+                    reason: "the input height/width are symbolic: give the size (--size WxH)".into(),
+                })
+            }
+        };
+        if width == 0 || height == 0 {
+            return Err(Error::UnsupportedModel { path: model.path.clone(), reason: "input size is zero".into() });
+        }
+        let executor = executor_for(opts.threads.max(1));
+        let (mean, std) = model.normalisation()?;
+        let inference = tract_onnx::onnx()
+            .model_for_proto_model(&model.proto)
+            .map_err(|e| Error::tract(format!("{ctx}: loading the graph"), e))?;
+        let plan = inference
+            .with_input_fact(0, f32::fact([1, 3, height, width]).into())
+            .and_then(|m| m.into_optimized())
+            .and_then(|m| m.into_runnable())
+            .map_err(|e| Error::tract(format!("{ctx}: optimising the graph for 1x3x{height}x{width}"), e))?;
+        Ok(Session {
+            plan,
+            executor,
+            preprocess: Preprocess { width, height, mean, std },
+            width,
+            height,
+            model_name: model.name(),
+            threads: opts.threads.max(1),
+            load_time: started.elapsed(),
+        })
+    }
+
+    /// Runs one preprocessed 1x3xHxW input and returns the inverse depth at model resolution.
+    pub fn run_nchw(&self, input: Vec<f32>) -> Result<DepthMap> {
+        let (h, w) = (self.height, self.width);
+        if input.len() != 3 * h * w {
+            return Err(Error::bad_frame(&self.model_name, format!("input has {} values, expected 3x{h}x{w}", input.len())));
+        }
+        let tensor = tract_ndarray::Array4::from_shape_vec((1, 3, h, w), input)
+            .map_err(|e| Error::tract("building the input tensor", e))?
+            .into_tensor();
+        let outputs = tract_linalg::multithread::multithread_tract_scope(self.executor.clone(), || self.plan.run(tvec!(tensor.into())))
+            .map_err(|e| Error::tract(format!("{}: inference", self.model_name), e))?;
+        let out = outputs[0].to_plain_array_view::<f32>().map_err(|e| Error::tract(format!("{}: reading the output", self.model_name), e))?;
+        let shape = out.shape().to_vec();
+        let (oh, ow) = match shape[..] {
+            [.., oh, ow] if oh * ow == out.len() => (oh, ow),
+            _ => {
+                return Err(Error::UnsupportedModel {
+                    path: self.model_name.clone().into(),
+                    reason: format!("output shape {shape:?} is not a single HxW map"),
+                })
+            }
+        };
+        Ok(DepthMap { width: ow, height: oh, inverse: out.iter().copied().collect() })
+    }
+
+    /// Runs one input node by node, timing each: (op name, node name, time) in execution order.
+    pub fn profile(&self, input: Vec<f32>) -> Result<Vec<NodeTiming>> {
+        let (h, w) = (self.height, self.width);
+        let tensor = tract_ndarray::Array4::from_shape_vec((1, 3, h, w), input)
+            .map_err(|e| Error::tract("building the input tensor", e))?
+            .into_tensor();
+        let mut timings = Vec::new();
+        let mut state = TypedSimpleState::new(&self.plan).map_err(|e| Error::tract("profiling", e))?;
+        tract_linalg::multithread::multithread_tract_scope(self.executor.clone(), || {
+            state.run_plan_with_eval(tvec!(tensor.into()), |ctx, op_state, node, inputs| {
+                let t = Instant::now();
+                let r = tract_onnx::tract_core::plan::eval(ctx, op_state, node, inputs);
+                timings.push(NodeTiming { op: node.op.name().to_string(), node: node.name.clone(), time: t.elapsed() });
+                r
+            })
+        })
+        .map_err(|e| Error::tract(format!("{}: profiling", self.model_name), e))?;
+        Ok(timings)
+    }
+
+    /// Preprocesses and runs one RGB frame.
+    pub fn infer(&self, rgb: &RgbImage) -> Result<DepthMap> {
+        self.run_nchw(self.preprocess.to_nchw(rgb))
+    }
+}

@@ -1,0 +1,58 @@
+//! Loading weights from a safetensors checkpoint keyed by the official MonoFormer names.
+
+use edge_depth_models::{self as models, weights, Config, Weights};
+
+fn tiny_checkpoint() -> Vec<(String, Vec<usize>, Vec<f32>)> {
+    models::build(&Config::tiny(), Weights::recording(3), "seed:3").unwrap().recorded
+}
+
+#[test]
+fn checkpoint_round_trip_gives_the_same_graph() {
+    let dir = tempfile::tempdir().unwrap();
+    let tensors = tiny_checkpoint();
+    assert!(tensors.iter().any(|(k, _, _)| k == "pretrained.model.blocks.0.attn.qkv.weight"));
+    assert!(tensors.iter().any(|(k, _, _)| k == "DA.layer1.pam.conv_b.weight"));
+    assert!(tensors.iter().any(|(k, _, _)| k == "refinenet.layer1.gct.alpha"));
+    // With the full checkpoint prefix, and without.
+    for prefix in [weights::CHECKPOINT_PREFIX, ""] {
+        let path = dir.path().join(format!("ckpt{}.safetensors", prefix.len()));
+        weights::write_safetensors(&path, &tensors, prefix).unwrap();
+        let from_file = models::build(&Config::tiny(), Weights::from_safetensors(&path).unwrap(), "x").unwrap();
+        let seeded = models::build(&Config::tiny(), Weights::seeded(3), "x").unwrap();
+        assert_eq!(models::encode(&from_file.model), models::encode(&seeded.model), "prefix {prefix:?}");
+    }
+}
+
+#[test]
+fn mismatched_checkpoint_lists_every_bad_key() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut tensors = tiny_checkpoint();
+    tensors.retain(|(k, _, _)| k != "scratch.layer2_rn.weight");
+    for (k, s, v) in tensors.iter_mut() {
+        if k == "pretrained.model.patch_embed.proj.bias" {
+            s[0] += 1;
+            v.push(0.0);
+        }
+    }
+    tensors.push(("some.unknown.weight".into(), vec![2], vec![0.0, 1.0]));
+    // Keys the public checkpoint has but forward() never uses are accepted.
+    tensors.push(("refinenet.layer1.resConfUnit2.conv1.bias".into(), vec![1], vec![0.0]));
+    let path = dir.path().join("bad.safetensors");
+    weights::write_safetensors(&path, &tensors, weights::CHECKPOINT_PREFIX).unwrap();
+    let err = models::build(&Config::tiny(), Weights::from_safetensors(&path).unwrap(), "x").err().expect("mismatch must fail");
+    let msg = err.to_string();
+    assert!(msg.contains("bad.safetensors"), "{msg}");
+    assert!(msg.contains("scratch.layer2_rn.weight"), "missing key not listed: {msg}");
+    assert!(msg.contains("some.unknown.weight"), "unexpected key not listed: {msg}");
+    assert!(msg.contains("pretrained.model.patch_embed.proj.bias"), "mis-shaped key not listed: {msg}");
+    assert!(!msg.contains("resConfUnit2"), "unused-in-forward keys must be accepted: {msg}");
+}
+
+#[test]
+fn garbage_checkpoint_is_a_clear_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("junk.safetensors");
+    std::fs::write(&path, b"definitely not safetensors").unwrap();
+    let err = Weights::from_safetensors(&path).err().expect("must fail");
+    assert!(err.to_string().contains("junk.safetensors"), "{err}");
+}
