@@ -83,3 +83,20 @@ fn hybrid_counts_match_the_public_code() {
     assert!((folded_m - 148.1).abs() / 148.1 < 0.002, "{folded_m}M parameters outside the ResNet, expected 148.1M");
     assert!((total_m - 159.0).abs() / 159.0 < 0.015, "{total_m}M parameters in all, the paper says 159M");
 }
+
+/// The full hybrid graph at 640x192 against ONNX Runtime (relative difference). Several GB and
+/// about a minute: run by `scripts/check-hybrid`, not by default.
+#[test]
+#[ignore]
+fn hybrid_graph_agrees_with_onnx_runtime() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = Config::hybrid();
+    let (path, _) = build_to_file(&cfg, dir.path());
+    let (input, out) = tract_output(&path, &cfg);
+    let Some(py) = parity_python() else { return };
+    let report = onnx_runtime_parity(&py, &path, &input, &out);
+    eprintln!("{} vs ONNX Runtime: {report}", cfg.name);
+    assert_eq!(report["checker"], "ok");
+    let rel = report["max_rel_diff"].as_f64().unwrap();
+    assert!(rel <= 1e-3, "tract vs ONNX Runtime relative diff {rel}: {report}");
+}

@@ -19,8 +19,12 @@ fn position_attention(b: &mut Builder, prefix: &str, x: &Value, alpha_init: f32)
     let attn = b.softmax(&format!("{prefix}.softmax"), &energy);
     let fd = b.conv(&format!("{prefix}.conv_d"), x, c, 1, 1, Pads::sym(0), true);
     let fd = b.reshape(&format!("{prefix}.conv_d.view"), &fd, &[n, c, hw]);
-    let attn_t = b.transpose(&format!("{prefix}.softmax.permute"), &attn, &[0, 2, 1]);
-    let fe = b.matmul(&format!("{prefix}.context"), &fd, &attn_t);
+    // The public code computes D attn^T; we compute (attn D^T)^T, the same product, so the
+    // HW x HW attention is never transposed (tract otherwise moves that transpose in front of
+    // the softmax and runs it over a strided axis: 26 s of a 31 s hybrid run, measured).
+    let fd_t = b.transpose(&format!("{prefix}.conv_d.permute"), &fd, &[0, 2, 1]);
+    let fe_t = b.matmul(&format!("{prefix}.context"), &attn, &fd_t);
+    let fe = b.transpose(&format!("{prefix}.context.permute"), &fe_t, &[0, 2, 1]);
     let fe = b.reshape(&format!("{prefix}.context.view"), &fe, &[n, c, h, w]);
     let alpha = b.scalar_param(&format!("{prefix}.alpha"), alpha_init);
     let scaled = b.mul(&format!("{prefix}.scaled"), &fe, &alpha);
