@@ -32,6 +32,41 @@ enum Command {
     Run(RunArgs),
     /// Measure inference latency and peak memory on a fixed input.
     Bench(BenchArgs),
+    /// Post-training int8 calibration: write a QDQ model and its manifest.
+    Calibrate(CalibrateArgs),
+}
+
+#[derive(Args)]
+struct CalibrateArgs {
+    /// The float (fp32) model.
+    #[arg(long)]
+    model: PathBuf,
+    /// Calibration images: a folder, a glob or a file.
+    #[arg(long)]
+    images: String,
+    /// minmax, percentile, entropy or mse.
+    #[arg(long, default_value = "entropy")]
+    method: String,
+    /// Percentile of |x| for --method percentile.
+    #[arg(long, default_value_t = 99.99)]
+    percentile: f64,
+    /// Use at most this many frames.
+    #[arg(long, default_value_t = 64)]
+    frames: usize,
+    /// Fail with fewer usable frames than this.
+    #[arg(long, default_value_t = 4)]
+    min_frames: usize,
+    /// Keep nodes whose name contains this in float (repeatable).
+    #[arg(long)]
+    exclude: Vec<String>,
+    /// Quantize the final head convolution too.
+    #[arg(long)]
+    quantize_head: bool,
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
+    /// The QDQ model; its manifest goes beside it as <out>.manifest.json.
+    #[arg(long)]
+    out: PathBuf,
 }
 
 #[derive(Subcommand)]
@@ -128,6 +163,7 @@ fn main() -> ExitCode {
         Command::Info(a) => info(a),
         Command::Run(a) => run(a),
         Command::Bench(a) => bench(a),
+        Command::Calibrate(a) => calibrate(a),
     };
     match result {
         Ok(code) => code,
@@ -165,6 +201,15 @@ fn build(a: BuildArgs) -> Result<ExitCode> {
 
 fn info(a: InfoArgs) -> Result<ExitCode> {
     let model = rt::model::load_model(&a.model)?;
+    let manifest_path = edge_depth_calibration::manifest::Manifest::path_for(&a.model);
+    let manifest = if manifest_path.exists() {
+        let m = edge_depth_calibration::manifest::Manifest::read(&manifest_path)?;
+        let bytes = std::fs::read(&a.model).with_context(|| display(&a.model))?;
+        m.verify(&manifest_path, &bytes)?;
+        Some(m)
+    } else {
+        None
+    };
     let info = rt::inspect::inspect(&model, a.size)?;
     if a.json {
         println!("{}", serde_json::to_string_pretty(&info)?);
@@ -201,8 +246,27 @@ fn info(a: InfoArgs) -> Result<ExitCode> {
     if let Some(w) = info.metadata.get(models::meta::WEIGHTS) {
         writeln!(out, "weights:    {w}")?;
     }
+    if let Some(m) = &manifest {
+        writeln!(
+            out,
+            "calibration: {} on {} frames, {} nodes int8, {} float (manifest {})",
+            m.method,
+            m.calibration_frames.len(),
+            m.quantized_nodes.len(),
+            m.excluded_nodes.len(),
+            manifest_path.display()
+        )?;
+    }
     let prep = &model.prepare_report;
-    writeln!(out, "prepared:   {}", serde_json::to_string(prep)?)?;
+    if prep.is_noop() {
+        writeln!(out, "prepared:   nothing to rewrite")?;
+    } else {
+        writeln!(
+            out,
+            "prepared:   folded {} constant nodes ({} training-mode BatchNorms), rewrote {} concat+MatMul readouts, {} -> {} nodes",
+            prep.folded_nodes, prep.folded_batch_norms, prep.rewritten_concat_matmuls, prep.nodes_before, prep.nodes_after
+        )?;
+    }
     writeln!(out, "ops:")?;
     let mut ops: Vec<_> = info.op_histogram.iter().collect();
     ops.sort_by(|a, b| b.1.cmp(a.1).then(a.0.cmp(b.0)));
@@ -322,6 +386,46 @@ fn bench(a: BenchArgs) -> Result<ExitCode> {
             }
         }
     }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn calibrate(a: CalibrateArgs) -> Result<ExitCode> {
+    use edge_depth_calibration as cal;
+    let opts = cal::CalibrationOptions {
+        method: a.method.parse()?,
+        percentile: a.percentile,
+        max_frames: a.frames,
+        min_frames: a.min_frames,
+        threads: a.threads,
+        plan: cal::plan::PlanOptions { exclude: a.exclude.clone(), quantize_head: a.quantize_head },
+    };
+    if !(0.0..=100.0).contains(&a.percentile) {
+        bail!("--percentile {} is not within 0..100", a.percentile);
+    }
+    let pb = progress_bar(None, false);
+    let result = cal::calibrate(&a.model, &a.images, &a.out, &opts, &mut |pass, done, total| {
+        pb.set_message(format!("pass {pass}: frame {done}/{total}"));
+        pb.tick();
+    });
+    pb.finish_and_clear();
+    let calibrated = result?;
+    for s in &calibrated.skipped {
+        eprintln!("edge-depth: warning: skipped {s}");
+    }
+    let manifest_path = cal::manifest::Manifest::path_for(&a.out);
+    // Model first, manifest second: a manifest never describes a file that is not there.
+    rt::atomic::write_atomic(&a.out, &calibrated.model_bytes)?;
+    rt::atomic::write_atomic(&manifest_path, serde_json::to_string_pretty(&calibrated.manifest)?.as_bytes())?;
+    let m = &calibrated.manifest;
+    eprintln!(
+        "wrote {} ({} method, {} frames, {} nodes int8, {} kept float) and {}",
+        a.out.display(),
+        m.method,
+        m.calibration_frames.len(),
+        m.quantized_nodes.len(),
+        m.excluded_nodes.len(),
+        manifest_path.display()
+    );
     Ok(ExitCode::SUCCESS)
 }
 

@@ -112,8 +112,8 @@ impl Session {
         })
     }
 
-    /// Runs one preprocessed 1x3xHxW input and returns the inverse depth at model resolution.
-    pub fn run_nchw(&self, input: Vec<f32>) -> Result<DepthMap> {
+    /// Checks the input's size, wraps it as 1x3xHxW and runs the plan on this session's executor.
+    fn run_plan(&self, input: Vec<f32>) -> Result<TVec<TValue>> {
         let (h, w) = (self.height, self.width);
         if input.len() != 3 * h * w {
             return Err(Error::bad_frame(&self.model_name, format!("input has {} values, expected 3x{h}x{w}", input.len())));
@@ -121,8 +121,13 @@ impl Session {
         let tensor = tract_ndarray::Array4::from_shape_vec((1, 3, h, w), input)
             .map_err(|e| Error::tract("building the input tensor", e))?
             .into_tensor();
-        let outputs = tract_linalg::multithread::multithread_tract_scope(self.executor.clone(), || self.plan.run(tvec!(tensor.into())))
-            .map_err(|e| Error::tract(format!("{}: inference", self.model_name), e))?;
+        tract_linalg::multithread::multithread_tract_scope(self.executor.clone(), || self.plan.run(tvec!(tensor.into())))
+            .map_err(|e| Error::tract(format!("{}: inference", self.model_name), e))
+    }
+
+    /// Runs one preprocessed 1x3xHxW input and returns the inverse depth at model resolution.
+    pub fn run_nchw(&self, input: Vec<f32>) -> Result<DepthMap> {
+        let outputs = self.run_plan(input)?;
         let out = outputs[0].to_plain_array_view::<f32>().map_err(|e| Error::tract(format!("{}: reading the output", self.model_name), e))?;
         let shape = out.shape().to_vec();
         let (oh, ow) = match shape[..] {
@@ -135,6 +140,19 @@ impl Session {
             }
         };
         Ok(DepthMap { width: ow, height: oh, inverse: out.iter().copied().collect() })
+    }
+
+    /// Runs one input and returns every output of the graph, flattened, in graph order. The
+    /// calibrator uses this on a graph whose tapped activations were made outputs.
+    pub fn run_all_outputs(&self, input: Vec<f32>) -> Result<Vec<Vec<f32>>> {
+        self.run_plan(input)?
+            .iter()
+            .map(|o| {
+                o.to_plain_array_view::<f32>()
+                    .map(|v| v.iter().copied().collect())
+                    .map_err(|e| Error::tract(format!("{}: reading an output", self.model_name), e))
+            })
+            .collect()
     }
 
     /// Runs one input node by node, timing each: (op name, node name, time) in execution order.

@@ -1,4 +1,5 @@
 //! Integration tests, one binary (ripgrep style): each module covers one concern.
 
+mod calibration;
 mod checkpoint;
 mod graphs;

@@ -1,0 +1,177 @@
+//! The calibration run: tap -> two passes over the frames -> ranges -> QDQ model + manifest.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use edge_depth_runtime::model::{load_model_bytes, LoadedModel};
+use edge_depth_runtime::session::{Session, SessionOptions};
+use edge_depth_runtime::source::open_source;
+use tract_onnx::pb::ValueInfoProto;
+
+use crate::histogram::{AbsHistogram, TensorStats};
+use crate::manifest::{sha256_file, sha256_hex, FileHash, Manifest, TensorRange, FORMAT};
+use crate::plan::{ensure_float_model, plan, PlanOptions};
+use crate::qdq::insert_qdq;
+use crate::range::{scale_for, threshold, Method};
+use crate::{Error, Result};
+
+#[derive(Debug, Clone)]
+pub struct CalibrationOptions {
+    pub method: Method,
+    /// For `Method::Percentile`.
+    pub percentile: f64,
+    /// Use at most this many frames.
+    pub max_frames: usize,
+    /// Fail when fewer usable frames than this.
+    pub min_frames: usize,
+    pub threads: usize,
+    pub plan: PlanOptions,
+}
+
+impl Default for CalibrationOptions {
+    fn default() -> Self {
+        CalibrationOptions { method: Method::Entropy, percentile: 99.99, max_frames: 64, min_frames: 4, threads: 1, plan: PlanOptions::default() }
+    }
+}
+
+pub struct Calibrated {
+    /// The QDQ model, encoded.
+    pub model_bytes: Vec<u8>,
+    pub manifest: Manifest,
+    /// Calibration frames that failed to decode (skipped).
+    pub skipped: Vec<String>,
+}
+
+/// Progress: (pass 1 or 2, frames done, frames in the pass).
+pub type Progress<'a> = &'a mut dyn FnMut(usize, usize, usize);
+
+/// Calibrates the float model at `model_path` on the images of `images` (a folder, glob or file).
+/// `output_name` is recorded in the manifest as the quantized model's path.
+pub fn calibrate(model_path: &Path, images: &str, output_name: &Path, opts: &CalibrationOptions, progress: Progress<'_>) -> Result<Calibrated> {
+    let source_bytes = std::fs::read(model_path).map_err(|e| Error::Io { path: model_path.into(), source: e })?;
+    let model = load_model_bytes(model_path, &source_bytes)?;
+    ensure_float_model(&model.proto, model_path)?;
+    let the_plan = plan(&model.proto, &opts.plan)?;
+    if the_plan.targets.is_empty() {
+        return Err(Error::Invalid(format!("{}: no Conv or MatMul with a constant weight to quantize", model_path.display())));
+    }
+
+    // Tap: every quantized activation becomes an extra graph output, after the real one.
+    let mut taps: Vec<String> = vec![];
+    for t in &the_plan.targets {
+        if !taps.contains(&t.activation) {
+            taps.push(t.activation.clone());
+        }
+    }
+    let mut tapped = model.proto.clone();
+    if let Some(g) = tapped.graph.as_mut() {
+        for name in &taps {
+            if !g.output.iter().any(|o| &o.name == name) {
+                g.output.push(ValueInfoProto { name: name.clone(), ..Default::default() });
+            }
+        }
+    }
+    let outputs_before = model.proto.graph.as_ref().map(|g| g.output.len()).unwrap_or(1);
+    let tapped_model = LoadedModel { proto: tapped, ..model.clone() };
+    let session = Session::new(&tapped_model, &SessionOptions { threads: opts.threads, size: None })?;
+
+    // Frames: decoded once, kept as preprocessed tensors for both passes.
+    let mut source = open_source(images)?;
+    let mut frames: Vec<(String, Vec<f32>)> = vec![];
+    let mut skipped = vec![];
+    let mut frame_files = vec![];
+    while let Some(next) = source.next_frame() {
+        if frames.len() >= opts.max_frames {
+            break;
+        }
+        match next {
+            Ok(f) => {
+                frames.push((f.name.clone(), session.preprocess.to_nchw(&f.rgb)));
+                frame_files.push(f.name);
+            }
+            Err(e) => skipped.push(e.to_string()),
+        }
+    }
+    if frames.len() < opts.min_frames {
+        return Err(Error::TooFewFrames { source_name: images.into(), found: frames.len(), needed: opts.min_frames });
+    }
+
+    let tap_index = |i: usize| outputs_before + i;
+    let mut stats = vec![TensorStats::new(); taps.len()];
+    let n = frames.len();
+    for (k, (name, x)) in frames.iter().enumerate() {
+        let outs = session.run_all_outputs(x.clone())?;
+        for (i, s) in stats.iter_mut().enumerate() {
+            let values = outs.get(tap_index(i)).ok_or_else(|| Error::Invalid(format!("tap {} missing from the outputs", taps[i])))?;
+            if let Some(bad) = s.update(values) {
+                return Err(Error::NonFinite { tensor: taps[i].clone(), what: bad.to_string(), frame: name.clone() });
+            }
+        }
+        progress(1, k + 1, n);
+    }
+    let mut hists: Option<Vec<AbsHistogram>> = None;
+    if opts.method.needs_histogram() {
+        let mut hs: Vec<AbsHistogram> = stats.iter().map(|s| AbsHistogram::new(s.abs_max())).collect();
+        for (k, (_, x)) in frames.iter().enumerate() {
+            let outs = session.run_all_outputs(x.clone())?;
+            for (i, h) in hs.iter_mut().enumerate() {
+                if let Some(values) = outs.get(tap_index(i)) {
+                    h.update(values);
+                }
+            }
+            progress(2, k + 1, n);
+        }
+        hists = Some(hs);
+    }
+
+    let mut scales = BTreeMap::new();
+    let mut tensors = vec![];
+    for (i, name) in taps.iter().enumerate() {
+        let s = &stats[i];
+        let t = threshold(opts.method, s, hists.as_ref().map(|h| &h[i]), opts.percentile);
+        let scale = scale_for(t);
+        scales.insert(name.clone(), scale);
+        tensors.push(TensorRange { name: name.clone(), min: s.min, max: s.max, abs_max: s.abs_max(), threshold: t, scale, zero_point: 0, count: s.count });
+    }
+
+    let mut quantized = model.proto.clone();
+    insert_qdq(&mut quantized, &the_plan.targets, &scales)?;
+    let model_bytes = prost::Message::encode_to_vec(&quantized);
+
+    // Frame hashes: files when the frames came from files, otherwise the names only.
+    let folder = PathBuf::from(images);
+    let calibration_frames = frame_files
+        .iter()
+        .map(|stem| {
+            let file = find_file(&folder, stem);
+            let sha256 = file.as_deref().map(sha256_file).transpose()?.unwrap_or_default();
+            Ok(FileHash { path: file.map(|p| p.display().to_string()).unwrap_or_else(|| stem.clone()), sha256 })
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let manifest = Manifest {
+        format: FORMAT.into(),
+        producer: format!("edge-depth {}", env!("CARGO_PKG_VERSION")),
+        method: opts.method.name().into(),
+        percentile: (opts.method == Method::Percentile).then_some(opts.percentile),
+        source_model: FileHash { path: model_path.display().to_string(), sha256: sha256_hex(&source_bytes) },
+        quantized_model: FileHash { path: output_name.display().to_string(), sha256: sha256_hex(&model_bytes) },
+        input_size: (session.width, session.height),
+        calibration_frames,
+        activation_scheme: "int8, symmetric (zero point 0), per tensor".into(),
+        weight_scheme: "int8, symmetric, per output channel".into(),
+        quantized_nodes: the_plan.targets.iter().map(|t| t.node.clone()).collect(),
+        excluded_nodes: the_plan.excluded,
+        float_ops: the_plan.float_ops,
+        tensors,
+    };
+    Ok(Calibrated { model_bytes, manifest, skipped })
+}
+
+/// The image file behind a frame name (the runtime names image frames by file stem).
+fn find_file(folder: &Path, stem: &str) -> Option<PathBuf> {
+    if folder.is_file() {
+        return Some(folder.to_path_buf());
+    }
+    let dir = if folder.is_dir() { folder.to_path_buf() } else { folder.parent()?.to_path_buf() };
+    ["png", "jpg", "jpeg", "PNG", "JPG", "JPEG"].iter().map(|ext| dir.join(format!("{stem}.{ext}"))).find(|p| p.is_file())
+}

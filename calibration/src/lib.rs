@@ -1,0 +1,19 @@
+//! edge-depth-calibration: post-training int8 quantization from real images.
+//!
+//! The fp32 graph runs through the runtime's own tract session with every quantizable
+//! activation tapped as an extra output; per-tensor statistics and histograms choose the
+//! activation ranges ([`range`]); weights are quantized per output channel. The result is a
+//! standard QDQ ONNX file (QuantizeLinear/DequantizeLinear around Conv and MatMul) that ONNX
+//! Runtime and tract both load, plus a manifest of what was measured ([`manifest`]).
+
+pub mod calibrate;
+pub mod error;
+pub mod histogram;
+pub mod manifest;
+pub mod plan;
+pub mod qdq;
+pub mod range;
+
+pub use calibrate::{calibrate, CalibrationOptions, Calibrated};
+pub use error::{Error, Result};
+pub use range::Method;

@@ -1,0 +1,90 @@
+//! The calibration manifest: everything needed to know, later, what a quantized model was made
+//! from and how — the source model's hash, the calibration files and their hashes, the method,
+//! every tensor's measured range and chosen scale, and which nodes stayed float.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use sha2::{Digest, Sha256};
+
+use crate::plan::Exclusion;
+use crate::{Error, Result};
+
+pub const FORMAT: &str = "edge-depth-calibration/1";
+
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    let d = Sha256::digest(bytes);
+    d.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+pub fn sha256_file(path: &Path) -> Result<String> {
+    let bytes = std::fs::read(path).map_err(|e| Error::Io { path: path.into(), source: e })?;
+    Ok(sha256_hex(&bytes))
+}
+
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct FileHash {
+    pub path: String,
+    pub sha256: String,
+}
+
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct TensorRange {
+    pub name: String,
+    pub min: f32,
+    pub max: f32,
+    pub abs_max: f32,
+    /// The clipping threshold the method chose: the int8 range is [-threshold, threshold].
+    pub threshold: f32,
+    pub scale: f32,
+    pub zero_point: i8,
+    /// Values seen over all calibration frames.
+    pub count: u64,
+}
+
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct Manifest {
+    pub format: String,
+    pub producer: String,
+    pub method: String,
+    pub percentile: Option<f64>,
+    pub source_model: FileHash,
+    pub quantized_model: FileHash,
+    pub input_size: (usize, usize),
+    pub calibration_frames: Vec<FileHash>,
+    pub activation_scheme: String,
+    pub weight_scheme: String,
+    pub quantized_nodes: Vec<String>,
+    pub excluded_nodes: Vec<Exclusion>,
+    pub float_ops: BTreeMap<String, usize>,
+    pub tensors: Vec<TensorRange>,
+}
+
+impl Manifest {
+    /// Where the manifest of `model` lives: beside it, `<model>.manifest.json`.
+    pub fn path_for(model: &Path) -> PathBuf {
+        let mut s = model.as_os_str().to_owned();
+        s.push(".manifest.json");
+        PathBuf::from(s)
+    }
+
+    pub fn read(path: &Path) -> Result<Self> {
+        let bytes = std::fs::read(path).map_err(|e| Error::Io { path: path.into(), source: e })?;
+        serde_json::from_slice(&bytes).map_err(|e| Error::ManifestMismatch { manifest: path.into(), reason: format!("not a calibration manifest: {e}") })
+    }
+
+    /// Checks that `model_bytes` is the quantized model this manifest describes.
+    pub fn verify(&self, manifest_path: &Path, model_bytes: &[u8]) -> Result<()> {
+        if self.format != FORMAT {
+            return Err(Error::ManifestMismatch { manifest: manifest_path.into(), reason: format!("format {:?}, expected {FORMAT:?}", self.format) });
+        }
+        let h = sha256_hex(model_bytes);
+        if h != self.quantized_model.sha256 {
+            return Err(Error::ManifestMismatch {
+                manifest: manifest_path.into(),
+                reason: format!("the model's sha256 is {h}, the manifest records {} for {}", self.quantized_model.sha256, self.quantized_model.path),
+            });
+        }
+        Ok(())
+    }
+}

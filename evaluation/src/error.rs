@@ -1,0 +1,27 @@
+//! Errors of the evaluation crate. Missing or malformed dataset files are named, with what was
+//! expected, so a user can fix the layout.
+
+use std::path::PathBuf;
+
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error("{}: {source}", path.display())]
+    Io { path: PathBuf, source: std::io::Error },
+
+    /// A file the dataset layout requires is absent.
+    #[error("{}: missing ({what})", path.display())]
+    Missing { path: PathBuf, what: String },
+
+    /// A dataset file exists but its content is not what the format says.
+    #[error("{}: {reason}", path.display())]
+    Malformed { path: PathBuf, reason: String },
+
+    /// Inputs to a computation that cannot be evaluated (sizes differ, no valid pixels, ...).
+    #[error("{0}")]
+    Invalid(String),
+
+    #[error(transparent)]
+    Runtime(#[from] edge_depth_runtime::Error),
+}

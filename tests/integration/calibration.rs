@@ -1,0 +1,189 @@
+//! Calibration end to end on real photos: the QDQ model loads in tract and in ONNX Runtime,
+//! they agree, the manifest records what was measured, and bad input fails clearly.
+
+use std::path::{Path, PathBuf};
+
+use edge_depth_calibration::{self as cal, manifest::Manifest, CalibrationOptions, Method};
+use edge_depth_models::{self as models, Config, Weights};
+use edge_depth_runtime::session::{Session, SessionOptions};
+use edge_depth_tests::{onnx_runtime_parity, parity_python, samples_dir};
+
+/// 16 real calibration images: the four samples, flipped and cropped, written as PNG files.
+fn calibration_folder(dir: &Path) -> PathBuf {
+    let out = dir.join("calib");
+    std::fs::create_dir_all(&out).unwrap();
+    for entry in std::fs::read_dir(samples_dir()).unwrap() {
+        let p = entry.unwrap().path();
+        if p.extension().and_then(|e| e.to_str()) != Some("jpg") {
+            continue;
+        }
+        let img = image::open(&p).unwrap().to_rgb8();
+        let stem = p.file_stem().unwrap().to_string_lossy().into_owned();
+        let (w, h) = img.dimensions();
+        let variants = [
+            img.clone(),
+            image::imageops::flip_horizontal(&img),
+            image::imageops::crop_imm(&img, 0, 0, w * 3 / 4, h * 3 / 4).to_image(),
+            image::imageops::crop_imm(&img, w / 4, h / 4, w * 3 / 4, h * 3 / 4).to_image(),
+        ];
+        for (i, v) in variants.iter().enumerate() {
+            v.save(out.join(format!("{stem}_{i}.png"))).unwrap();
+        }
+    }
+    out
+}
+
+fn tiny_model(dir: &Path) -> PathBuf {
+    let cfg = Config::tiny().with_size(160, 64);
+    let built = models::build(&cfg, Weights::seeded(11), "seed:11").unwrap();
+    let path = dir.join("tiny.onnx");
+    std::fs::write(&path, models::encode(&built.model)).unwrap();
+    path
+}
+
+fn calibrate_to(model: &Path, images: &Path, out: &Path, method: Method) -> cal::Calibrated {
+    let opts = CalibrationOptions { method, ..Default::default() };
+    let c = cal::calibrate(model, images.to_str().unwrap(), out, &opts, &mut |_, _, _| {}).expect("calibrate");
+    std::fs::write(out, &c.model_bytes).unwrap();
+    c
+}
+
+fn run(model: &Path, input: &[f32]) -> Vec<f32> {
+    let s = Session::load(model, &SessionOptions::default()).expect("session on the QDQ model");
+    s.run_nchw(input.to_vec()).expect("run").inverse
+}
+
+/// Share of pixels whose depth ratio to the reference is below 1.25 (delta < 1.25 agreement).
+fn a1(reference: &[f32], other: &[f32]) -> f64 {
+    let depth = |v: f32| 1.0 / v.max(1e-6) as f64;
+    reference.iter().zip(other).filter(|(&r, &o)| (depth(r) / depth(o)).max(depth(o) / depth(r)) < 1.25).count() as f64 / reference.len() as f64
+}
+
+fn abs_rel(reference: &[f32], other: &[f32]) -> f64 {
+    let depth = |v: f32| 1.0 / v.max(1e-6) as f64;
+    reference.iter().zip(other).map(|(&r, &o)| (depth(r) - depth(o)).abs() / depth(r)).sum::<f64>() / reference.len() as f64
+}
+
+#[test]
+fn qdq_model_runs_in_tract_and_agrees_with_onnx_runtime() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let images = calibration_folder(dir.path());
+    let out = dir.path().join("tiny.int8.onnx");
+    let c = calibrate_to(&model, &images, &out, Method::Entropy);
+    let m = &c.manifest;
+    assert_eq!(m.calibration_frames.len(), 16);
+    assert!(m.calibration_frames.iter().all(|f| f.sha256.len() == 64), "every frame hashed");
+    assert!(m.quantized_nodes.len() > 40, "{} nodes quantized", m.quantized_nodes.len());
+    assert!(m.excluded_nodes.iter().any(|e| e.reason.contains("final head")));
+    assert!(m.excluded_nodes.iter().any(|e| e.reason.contains("activation x activation")));
+    assert!(m.float_ops.contains_key("Softmax") && m.float_ops.contains_key("LayerNormalization"));
+    assert!(m.tensors.iter().all(|t| t.scale > 0.0 && t.threshold <= t.abs_max + 1e-6));
+    assert_eq!(m.source_model.sha256, cal::manifest::sha256_file(&model).unwrap());
+    assert!(std::fs::metadata(&out).unwrap().len() * 3 < std::fs::metadata(&model).unwrap().len(), "int8 weights shrink the file");
+
+    // Held-out frame: a sample at a different crop than any calibration image.
+    let img = image::open(samples_dir().join("rocket.jpg")).unwrap().to_rgb8();
+    let held_out = image::imageops::crop_imm(&img, 40, 20, 300, 200).to_image();
+    let pre = edge_depth_runtime::preprocess::Preprocess { width: 160, height: 64, mean: [0.0; 3], std: [1.0; 3] };
+    let x = pre.to_nchw(&held_out);
+    let fp32 = run(&model, &x);
+    let int8 = run(&out, &x);
+    let drift = abs_rel(&fp32, &int8);
+    eprintln!("entropy int8 vs fp32 on a held-out frame: AbsRel {drift:.4}");
+    // Seeded (untrained) weights: a loose sanity bound; trained-model drift goes to BENCHMARKS.md.
+    assert!(drift < 0.15, "int8 drifts {drift} from fp32");
+
+    let Some(py) = parity_python() else { return };
+    let report = onnx_runtime_parity(&py, &out, &x, &int8);
+    eprintln!("QDQ tract vs ONNX Runtime: {report}");
+    assert_eq!(report["checker"], "ok");
+    // Both runtimes quantize the same tensors with the same scales; rounding of values exactly
+    // between two levels may differ, so allow a few steps at the output, not more.
+    let rel = report["max_rel_diff"].as_f64().unwrap();
+    assert!(rel < 0.02, "tract and ONNX Runtime disagree on the QDQ model by {rel}: {report}");
+}
+
+#[test]
+fn every_method_calibrates_and_clips_no_wider_than_minmax() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let images = calibration_folder(dir.path());
+    let minmax = calibrate_to(&model, &images, &dir.path().join("minmax.onnx"), Method::MinMax).manifest;
+    // Drift on a held-out frame, per method (recorded in BENCHMARKS.md; seeded weights).
+    let img = image::open(samples_dir().join("astronaut.jpg")).unwrap().to_rgb8();
+    let held_out = image::imageops::crop_imm(&img, 60, 100, 320, 160).to_image();
+    let x = edge_depth_runtime::preprocess::Preprocess { width: 160, height: 64, mean: [0.0; 3], std: [1.0; 3] }.to_nchw(&held_out);
+    let fp32 = run(&model, &x);
+    let report = |name: &str, path: &Path| {
+        let int8 = run(path, &x);
+        eprintln!("drift {name}: AbsRel {:.5}, delta<1.25 agreement {:.4}", abs_rel(&fp32, &int8), a1(&fp32, &int8));
+    };
+    report("minmax", &dir.path().join("minmax.onnx"));
+    for method in [Method::Percentile, Method::Entropy, Method::Mse] {
+        let path = dir.path().join(format!("{}.onnx", method.name()));
+        let m = calibrate_to(&model, &images, &path, method).manifest;
+        report(method.name(), &path);
+        assert_eq!(m.method, method.name());
+        assert_eq!(m.tensors.len(), minmax.tensors.len());
+        let mut clipped = 0;
+        for (a, b) in minmax.tensors.iter().zip(&m.tensors) {
+            assert_eq!(a.name, b.name);
+            assert!(b.threshold <= a.threshold * 1.0001, "{} {}: {} > minmax {}", method.name(), a.name, b.threshold, a.threshold);
+            clipped += (b.threshold < a.threshold * 0.99) as usize;
+        }
+        eprintln!("{}: {clipped} of {} tensors clipped below their max", method.name(), m.tensors.len());
+        assert!(clipped > 0, "{} never clips", method.name());
+    }
+}
+
+#[test]
+fn bad_calibration_inputs_fail_clearly() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let out = dir.path().join("q.onnx");
+    let opts = CalibrationOptions::default();
+    let empty = dir.path().join("empty");
+    std::fs::create_dir(&empty).unwrap();
+    let err = cal::calibrate(&model, empty.to_str().unwrap(), &out, &opts, &mut |_, _, _| {}).err().unwrap();
+    assert!(err.to_string().contains("empty"), "{err}");
+
+    let few = CalibrationOptions { min_frames: 10, ..Default::default() };
+    let err = cal::calibrate(&model, samples_dir().to_str().unwrap(), &out, &few, &mut |_, _, _| {}).err().unwrap();
+    assert!(err.to_string().contains("too few calibration frames: 4 usable, at least 10"), "{err}");
+
+    let images = calibration_folder(dir.path());
+    let q = calibrate_to(&model, &images, &out, Method::MinMax);
+    let err = cal::calibrate(&out, images.to_str().unwrap(), &dir.path().join("qq.onnx"), &opts, &mut |_, _, _| {}).err().unwrap();
+    assert!(err.to_string().contains("already quantized") && err.to_string().contains("q.onnx"), "{err}");
+
+    // A manifest that does not match the model's bytes.
+    let manifest_path = Manifest::path_for(&out);
+    std::fs::write(&manifest_path, serde_json::to_vec(&q.manifest).unwrap()).unwrap();
+    q.manifest.verify(&manifest_path, &std::fs::read(&out).unwrap()).expect("matches");
+    let err = q.manifest.verify(&manifest_path, b"other bytes").err().unwrap();
+    assert!(err.to_string().contains("manifest.json") && err.to_string().contains("sha256"), "{err}");
+}
+
+#[test]
+fn non_finite_activation_names_the_tensor() {
+    use edge_depth_models::graph::Graph;
+    let dir = tempfile::tempdir().unwrap();
+    let mut g = Graph::default();
+    let x = g.input("image", &[1, 3, 32, 32]);
+    let two = g.scalar("two", 2.0);
+    let shifted = g.node("Sub", "shifted", &[&x.name, &two.name], vec![], x.shape.clone());
+    let root = g.node("Sqrt", "negative_root", &[&shifted.name], vec![], x.shape.clone());
+    let w = g.weight("conv.weight", &[4, 3, 1, 1], vec![0.1; 12]);
+    let y = g.node("Conv", "conv", &[&root.name, &w.name], vec![], vec![1, 4, 32, 32]);
+    // A second, head convolution (kept float) so that `conv` is the one to calibrate.
+    let w2 = g.weight("head.weight", &[1, 4, 1, 1], vec![0.1; 4]);
+    let y = g.node("Conv", "head", &[&y.name, &w2.name], vec![], vec![1, 1, 32, 32]);
+    g.output(&y);
+    let path = dir.path().join("nan.onnx");
+    std::fs::write(&path, models::encode(&g.into_model("nan", vec![]))).unwrap();
+    let err = cal::calibrate(&path, samples_dir().to_str().unwrap(), &dir.path().join("q.onnx"), &CalibrationOptions::default(), &mut |_, _, _| {})
+        .err()
+        .unwrap();
+    assert!(err.to_string().contains("negative_root") && err.to_string().contains("NaN"), "{err}");
+}
