@@ -20,6 +20,20 @@ fn tract_output(path: &std::path::Path, config: &Config) -> (Vec<f32>, Vec<f32>)
     (input, depth.inverse)
 }
 
+/// Builds `cfg`, runs it in tract and ONNX Runtime on the same input, checks the relative
+/// difference of the outputs.
+fn assert_relative_parity(cfg: &Config, tolerance: f64) {
+    let dir = tempfile::tempdir().unwrap();
+    let (path, _) = build_to_file(cfg, dir.path());
+    let (input, out) = tract_output(&path, cfg);
+    let Some(py) = parity_python() else { return };
+    let report = onnx_runtime_parity(&py, &path, &input, &out);
+    eprintln!("{} vs ONNX Runtime: {report}", cfg.name);
+    assert_eq!(report["checker"], "ok");
+    let rel = report["max_rel_diff"].as_f64().unwrap();
+    assert!(rel <= tolerance, "tract vs ONNX Runtime relative diff {rel}: {report}");
+}
+
 #[test]
 fn tiny_graph_agrees_with_onnx_runtime() {
     let dir = tempfile::tempdir().unwrap();
@@ -40,16 +54,7 @@ fn tiny_graph_agrees_with_onnx_runtime() {
 
 #[test]
 fn vit_graph_agrees_with_onnx_runtime_at_small_size() {
-    let dir = tempfile::tempdir().unwrap();
-    let cfg = Config::vit().with_size(256, 96);
-    let (path, _) = build_to_file(&cfg, dir.path());
-    let (input, out) = tract_output(&path, &cfg);
-    let Some(py) = parity_python() else { return };
-    let report = onnx_runtime_parity(&py, &path, &input, &out);
-    eprintln!("{} vs ONNX Runtime: {report}", cfg.name);
-    assert_eq!(report["checker"], "ok");
-    let rel = report["max_rel_diff"].as_f64().unwrap();
-    assert!(rel <= 1e-3, "tract vs ONNX Runtime relative diff {rel}: {report}");
+    assert_relative_parity(&Config::vit().with_size(256, 96), 1e-3);
 }
 
 #[test]
@@ -89,14 +94,5 @@ fn hybrid_counts_match_the_public_code() {
 #[test]
 #[ignore]
 fn hybrid_graph_agrees_with_onnx_runtime() {
-    let dir = tempfile::tempdir().unwrap();
-    let cfg = Config::hybrid();
-    let (path, _) = build_to_file(&cfg, dir.path());
-    let (input, out) = tract_output(&path, &cfg);
-    let Some(py) = parity_python() else { return };
-    let report = onnx_runtime_parity(&py, &path, &input, &out);
-    eprintln!("{} vs ONNX Runtime: {report}", cfg.name);
-    assert_eq!(report["checker"], "ok");
-    let rel = report["max_rel_diff"].as_f64().unwrap();
-    assert!(rel <= 1e-3, "tract vs ONNX Runtime relative diff {rel}: {report}");
+    assert_relative_parity(&Config::hybrid(), 1e-3);
 }
