@@ -1,0 +1,55 @@
+//! `edge-depth models build`: write a MonoFormer graph as ONNX.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Result;
+use clap::Args;
+
+use edge_depth_runtime as rt;
+
+use crate::parse_size;
+use edge_depth_models as models;
+
+#[derive(Args)]
+pub struct BuildArgs {
+    /// hybrid, vit or tiny.
+    #[arg(long, default_value = "tiny")]
+    pub config: String,
+    /// Input size WxH (multiples of 32); defaults to the configuration's.
+    #[arg(long, value_parser = parse_size)]
+    pub size: Option<(usize, usize)>,
+    /// Checkpoint in safetensors, keyed by the official MonoFormer names.
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    /// Seed of the documented initialisation when no --weights is given.
+    #[arg(long, default_value_t = 42)]
+    pub seed: u64,
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+pub fn build(a: BuildArgs) -> Result<ExitCode> {
+    let mut config = models::Config::preset(&a.config)?;
+    if let Some((w, h)) = a.size {
+        config = config.with_size(w, h);
+    }
+    let (weights, label) = match &a.weights {
+        Some(p) => (models::Weights::from_safetensors(p)?, format!("safetensors:{}", p.display())),
+        None => (models::Weights::seeded(a.seed), format!("seed:{}", a.seed)),
+    };
+    let built = models::build(&config, weights, &label)?;
+    let bytes = models::encode(&built.model);
+    rt::atomic::write_atomic(&a.out, &bytes)?;
+    eprintln!(
+        "wrote {} ({} {}x{}, {:.2}M parameters, {:.1} GFLOPs, {:.1} MB)",
+        a.out.display(),
+        config.name,
+        config.width,
+        config.height,
+        built.counts.parameters as f64 / 1e6,
+        built.counts.gflops(),
+        bytes.len() as f64 / 1e6
+    );
+    Ok(ExitCode::SUCCESS)
+}

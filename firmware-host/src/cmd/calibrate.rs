@@ -1,0 +1,84 @@
+//! `edge-depth calibrate`: int8 post-training calibration.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{bail, Result};
+use clap::Args;
+
+use edge_depth_runtime as rt;
+
+use crate::progress_bar;
+
+#[derive(Args)]
+pub struct CalibrateArgs {
+    /// The float (fp32) model.
+    #[arg(long)]
+    pub model: PathBuf,
+    /// Calibration images: a folder, a glob or a file.
+    #[arg(long)]
+    pub images: String,
+    /// minmax, percentile, entropy or mse.
+    #[arg(long, default_value = "entropy")]
+    pub method: String,
+    /// Percentile of |x| for --method percentile.
+    #[arg(long, default_value_t = 99.99)]
+    pub percentile: f64,
+    /// Use at most this many frames.
+    #[arg(long, default_value_t = 64)]
+    pub frames: usize,
+    /// Fail with fewer usable frames than this.
+    #[arg(long, default_value_t = 4)]
+    pub min_frames: usize,
+    /// Keep nodes whose name contains this in float (repeatable).
+    #[arg(long)]
+    pub exclude: Vec<String>,
+    /// Quantize the final head convolution too.
+    #[arg(long)]
+    pub quantize_head: bool,
+    #[arg(long, default_value_t = 1)]
+    pub threads: usize,
+    /// The QDQ model; its manifest goes beside it as <out>.manifest.json.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+pub fn calibrate(a: CalibrateArgs) -> Result<ExitCode> {
+    use edge_depth_calibration as cal;
+    let opts = cal::CalibrationOptions {
+        method: a.method.parse()?,
+        percentile: a.percentile,
+        max_frames: a.frames,
+        min_frames: a.min_frames,
+        threads: a.threads,
+        plan: cal::plan::PlanOptions { exclude: a.exclude.clone(), quantize_head: a.quantize_head },
+    };
+    if !(0.0..=100.0).contains(&a.percentile) {
+        bail!("--percentile {} is not within 0..100", a.percentile);
+    }
+    let pb = progress_bar(None, false);
+    let result = cal::calibrate(&a.model, &a.images, &a.out, &opts, &mut |pass, done, total| {
+        pb.set_message(format!("pass {pass}: frame {done}/{total}"));
+        pb.tick();
+    });
+    pb.finish_and_clear();
+    let calibrated = result?;
+    for s in &calibrated.skipped {
+        eprintln!("edge-depth: warning: skipped {s}");
+    }
+    let manifest_path = cal::manifest::Manifest::path_for(&a.out);
+    // Model first, manifest second: a manifest never describes a file that is not there.
+    rt::atomic::write_atomic(&a.out, &calibrated.model_bytes)?;
+    rt::atomic::write_atomic(&manifest_path, serde_json::to_string_pretty(&calibrated.manifest)?.as_bytes())?;
+    let m = &calibrated.manifest;
+    eprintln!(
+        "wrote {} ({} method, {} frames, {} nodes int8, {} kept float) and {}",
+        a.out.display(),
+        m.method,
+        m.calibration_frames.len(),
+        m.quantized_nodes.len(),
+        m.excluded_nodes.len(),
+        manifest_path.display()
+    );
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,100 @@
+//! `edge-depth info`: describe a model and its calibration manifest.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{Context, Result};
+use clap::Args;
+
+use edge_depth_runtime as rt;
+
+use crate::{display, parse_size};
+use edge_depth_models as models;
+
+#[derive(Args)]
+pub struct InfoArgs {
+    pub model: PathBuf,
+    /// Count compute at this size when the model's input size is symbolic.
+    #[arg(long, value_parser = parse_size)]
+    pub size: Option<(usize, usize)>,
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn info(a: InfoArgs) -> Result<ExitCode> {
+    let model = rt::model::load_model(&a.model)?;
+    let manifest_path = edge_depth_calibration::manifest::Manifest::path_for(&a.model);
+    let manifest = if manifest_path.exists() {
+        let m = edge_depth_calibration::manifest::Manifest::read(&manifest_path)?;
+        let bytes = std::fs::read(&a.model).with_context(|| display(&a.model))?;
+        m.verify(&manifest_path, &bytes)?;
+        Some(m)
+    } else {
+        None
+    };
+    let info = rt::inspect::inspect(&model, a.size)?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&info)?);
+        return Ok(ExitCode::SUCCESS);
+    }
+    let mut out = String::new();
+    use std::fmt::Write as _;
+    writeln!(out, "model:      {} ({:.1} MB)", info.path, info.file_bytes as f64 / 1e6)?;
+    writeln!(out, "precision:  {}", info.precision)?;
+    for i in &info.inputs {
+        writeln!(out, "input:      {} {}", i.name, i.shape)?;
+    }
+    for o in &info.outputs {
+        writeln!(out, "output:     {} {}", o.name, o.shape)?;
+    }
+    writeln!(out, "parameters: {} ({:.2}M)", info.parameters, info.parameters as f64 / 1e6)?;
+    if let Some(resnet) = info.metadata.get(models::meta::RESNET_PARAMETERS).and_then(|v| v.parse::<u64>().ok()).filter(|&r| r > 0) {
+        writeln!(
+            out,
+            "            {:.2}M outside the weight-standardised ResNet ({:.2}M), as a constant-folded export counts",
+            info.parameters.saturating_sub(resnet) as f64 / 1e6,
+            resnet as f64 / 1e6
+        )?;
+    }
+    match (info.gflops, info.analysed_size) {
+        (Some(g), Some((w, h))) => writeln!(out, "compute:    {g:.1} GFLOPs at {w}x{h} (2 per multiply-add)")?,
+        _ => writeln!(out, "compute:    unknown (symbolic input size: pass --size WxH)")?,
+    }
+    if let Some(cfg) = info.metadata.get(models::meta::CONFIG) {
+        if let Ok(c) = serde_json::from_str::<models::Config>(cfg) {
+            writeln!(out, "config:     {}", c.name)?;
+        }
+    }
+    if let Some(w) = info.metadata.get(models::meta::WEIGHTS) {
+        writeln!(out, "weights:    {w}")?;
+    }
+    if let Some(m) = &manifest {
+        writeln!(
+            out,
+            "calibration: {} on {} frames, {} nodes int8, {} float (manifest {})",
+            m.method,
+            m.calibration_frames.len(),
+            m.quantized_nodes.len(),
+            m.excluded_nodes.len(),
+            manifest_path.display()
+        )?;
+    }
+    let prep = &model.prepare_report;
+    if prep.is_noop() {
+        writeln!(out, "prepared:   nothing to rewrite")?;
+    } else {
+        writeln!(
+            out,
+            "prepared:   folded {} constant nodes ({} training-mode BatchNorms), rewrote {} concat+MatMul readouts, {} -> {} nodes",
+            prep.folded_nodes, prep.folded_batch_norms, prep.rewritten_concat_matmuls, prep.nodes_before, prep.nodes_after
+        )?;
+    }
+    writeln!(out, "ops:")?;
+    let mut ops: Vec<_> = info.op_histogram.iter().collect();
+    ops.sort_by(|a, b| b.1.cmp(a.1).then(a.0.cmp(b.0)));
+    for (op, n) in ops {
+        writeln!(out, "  {op:<24} {n}")?;
+    }
+    print!("{out}");
+    Ok(ExitCode::SUCCESS)
+}

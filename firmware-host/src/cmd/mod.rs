@@ -1,0 +1,7 @@
+//! One module per subcommand: its arguments and the call into the library crates.
+
+pub mod bench;
+pub mod build;
+pub mod calibrate;
+pub mod info;
+pub mod run;

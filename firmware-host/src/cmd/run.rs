@@ -1,0 +1,82 @@
+//! `edge-depth run`: depth maps for a file stream.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{bail, Result};
+use clap::Args;
+
+use edge_depth_runtime as rt;
+
+use crate::{parse_size, progress_bar};
+use std::io::Write;
+
+#[derive(Args)]
+pub struct RunArgs {
+    #[arg(long)]
+    pub model: PathBuf,
+    /// Image, folder, glob, .y4m, .mjpeg, or - for Y4M on stdin.
+    #[arg(long)]
+    pub input: String,
+    #[arg(long)]
+    pub output: PathBuf,
+    #[arg(long, default_value_t = 1)]
+    pub threads: usize,
+    /// Input size for models with a symbolic input shape.
+    #[arg(long, value_parser = parse_size)]
+    pub size: Option<(usize, usize)>,
+    /// Write depth maps at the input frame's size instead of the model's.
+    #[arg(long)]
+    pub resize_to_source: bool,
+    /// Print one JSON record per frame on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn run(a: RunArgs) -> Result<ExitCode> {
+    let session = rt::session::Session::load(&a.model, &rt::session::SessionOptions { threads: a.threads, size: a.size })?;
+    let mut source = rt::source::open_source(&a.input)?;
+    let mut sink = rt::sink::DepthDirSink::new(&a.output)?.resize_to_source(a.resize_to_source);
+    let pb = progress_bar(source.len_hint(), false);
+    let stdout = std::io::stdout();
+    let mut json_err: Option<std::io::Error> = None;
+    let summary = rt::pipeline::run(&session, source.as_mut(), &mut sink, |event| match event {
+        rt::pipeline::Event::Done(record, _, _) => {
+            pb.inc(1);
+            pb.set_message(format!("{:.0} ms", record.latency_ms));
+            if a.json {
+                if let Ok(line) = serde_json::to_string(record) {
+                    if let Err(e) = writeln!(stdout.lock(), "{line}") {
+                        json_err.get_or_insert(e);
+                    }
+                }
+            }
+        }
+        rt::pipeline::Event::Skipped(e) => {
+            pb.suspend(|| eprintln!("edge-depth: warning: skipped {e}"));
+        }
+    })?;
+    pb.finish_and_clear();
+    if let Some(e) = json_err {
+        bail!("writing JSON records to stdout: {e}");
+    }
+    let summary_path = a.output.join("summary.json");
+    rt::atomic::write_atomic(&summary_path, serde_json::to_string_pretty(&summary)?.as_bytes())?;
+    let l = &summary.latency;
+    eprintln!(
+        "{} frames ({} skipped) from {} -> {}; latency p50 {:.1} ms, p95 {:.1} ms, p99 {:.1} ms ({} thread{})",
+        summary.frames,
+        summary.skipped,
+        summary.source,
+        a.output.display(),
+        l.p50_ms,
+        l.p95_ms,
+        l.p99_ms,
+        summary.threads,
+        if summary.threads == 1 { "" } else { "s" }
+    );
+    if summary.frames == 0 && summary.skipped == 0 {
+        bail!("{}: no frames", a.input);
+    }
+    Ok(if summary.skipped > 0 { ExitCode::from(1) } else { ExitCode::SUCCESS })
+}
