@@ -11,7 +11,7 @@ pub fn session_for(config: &Config, dir: &Path, threads: usize) -> Session {
     let built = models::build(config, Weights::seeded(42), "seed:42").expect("build");
     let path = dir.join(format!("{}.onnx", config.name));
     std::fs::write(&path, models::encode(&built.model)).expect("write model");
-    Session::load(&path, &SessionOptions { threads, size: None }).expect("session")
+    Session::load(&path, &SessionOptions { threads, ..Default::default() }).expect("session")
 }
 
 pub fn sample_image() -> image::RgbImage {

@@ -73,7 +73,7 @@ pub fn calibrate(model_path: &Path, images: &str, output_name: &Path, opts: &Cal
     }
     let outputs_before = model.proto.graph.as_ref().map(|g| g.output.len()).unwrap_or(1);
     let tapped_model = LoadedModel { proto: tapped, ..model.clone() };
-    let session = Session::new(&tapped_model, &SessionOptions { threads: opts.threads, size: None })?;
+    let session = Session::new(&tapped_model, &SessionOptions { threads: opts.threads, ..Default::default() })?;
 
     // Frames: decoded once, kept as preprocessed tensors for both passes.
     let mut source = open_source(images)?;

@@ -42,6 +42,8 @@ pub fn peak_rss_mb() -> f64 {
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct OpProfile {
     pub op: String,
+    /// Distinct kernels the op's nodes ran on (empty when the op does not say).
+    pub kernels: Vec<String>,
     pub nodes: usize,
     pub ms_per_run: f64,
     pub share: f64,
@@ -49,19 +51,21 @@ pub struct OpProfile {
 
 pub fn profile_by_op(session: &Session, runs: usize) -> Result<Vec<OpProfile>> {
     let input = bench_input(session.width, session.height);
-    let mut by_op: std::collections::BTreeMap<String, (std::collections::BTreeSet<String>, f64)> = Default::default();
+    type Entry = (std::collections::BTreeSet<String>, std::collections::BTreeSet<String>, f64);
+    let mut by_op: std::collections::BTreeMap<String, Entry> = Default::default();
     let runs = runs.max(1);
     for _ in 0..runs {
         for t in session.profile(input.clone())? {
             let e = by_op.entry(t.op).or_default();
             e.0.insert(t.node);
-            e.1 += t.time.as_secs_f64() * 1e3;
+            e.1.extend(t.kernel);
+            e.2 += t.time.as_secs_f64() * 1e3;
         }
     }
-    let total: f64 = by_op.values().map(|(_, ms)| ms).sum();
+    let total: f64 = by_op.values().map(|(_, _, ms)| ms).sum();
     let mut out: Vec<OpProfile> = by_op
         .into_iter()
-        .map(|(op, (nodes, ms))| OpProfile { op, nodes: nodes.len(), ms_per_run: ms / runs as f64, share: if total > 0.0 { ms / total } else { 0.0 } })
+        .map(|(op, (nodes, kernels, ms))| OpProfile { op, kernels: kernels.into_iter().collect(), nodes: nodes.len(), ms_per_run: ms / runs as f64, share: if total > 0.0 { ms / total } else { 0.0 } })
         .collect();
     out.sort_by(|a, b| b.ms_per_run.total_cmp(&a.ms_per_run));
     Ok(out)

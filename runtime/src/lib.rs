@@ -13,6 +13,7 @@ pub mod pipeline;
 pub mod postprocess;
 pub mod prepare;
 pub mod preprocess;
+pub mod quantized;
 pub mod session;
 pub mod sink;
 pub mod source;

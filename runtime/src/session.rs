@@ -12,6 +12,7 @@ use tract_onnx::prelude::*;
 use crate::model::{load_model, LoadedModel};
 use crate::postprocess::DepthMap;
 use crate::preprocess::Preprocess;
+use crate::quantized::{self, Int8Path, Isa, LowerReport};
 use crate::{Error, Result};
 
 #[derive(Debug, Clone)]
@@ -20,11 +21,13 @@ pub struct SessionOptions {
     pub threads: usize,
     /// (width, height) for models whose input size is symbolic; must match a fixed one.
     pub size: Option<(usize, usize)>,
+    /// How quantized (QDQ) layers run: integer kernels or tract's float path.
+    pub int8: Int8Path,
 }
 
 impl Default for SessionOptions {
     fn default() -> Self {
-        SessionOptions { threads: 1, size: None }
+        SessionOptions { threads: 1, size: None, int8: Int8Path::Auto }
     }
 }
 
@@ -35,7 +38,27 @@ type Plan = std::sync::Arc<TypedRunnableModel>;
 pub struct NodeTiming {
     pub op: String,
     pub node: String,
+    /// The compute kernel the node ran on, where the op names one.
+    pub kernel: Option<String>,
     pub time: Duration,
+}
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct KernelUse {
+    pub op: String,
+    pub kernel: String,
+    pub nodes: usize,
+}
+
+/// The kernel an op reports in its info lines: our int8 ops name theirs first, tract's
+/// matrix products say `Mult: ... with [kernel]`.
+fn kernel_of(op: &dyn tract_onnx::tract_core::ops::Op) -> Option<String> {
+    let info = op.info().ok()?;
+    let name = op.name();
+    if name.starts_with("EdgeDepthInt8") {
+        return info.into_iter().next();
+    }
+    info.iter().find_map(|l| l.strip_prefix("Mult: ").and_then(|m| m.split(" with ").nth(1)).map(|k| k.trim_matches(|c| c == '[' || c == ']').to_string()))
 }
 
 pub struct Session {
@@ -49,6 +72,9 @@ pub struct Session {
     pub threads: usize,
     /// How long loading + optimising took.
     pub load_time: Duration,
+    /// The quantized layers that run on the integer kernels, and the kernels' ISA.
+    pub int8: LowerReport,
+    pub int8_isa: Option<Isa>,
 }
 
 /// A tract executor for `threads` (a rayon pool of that size, or tract's single thread).
@@ -92,8 +118,21 @@ impl Session {
         }
         let executor = executor_for(opts.threads.max(1));
         let (mean, std) = model.normalisation()?;
-        let inference = tract_onnx::onnx()
-            .model_for_proto_model(&model.proto)
+        let mut onnx = tract_onnx::onnx();
+        let (lowered, int8, int8_isa) = match opts.int8.isa() {
+            Some(isa) => {
+                let (proto, report) = quantized::lower(&model.proto)?;
+                if report.lowered() > 0 {
+                    quantized::ops::register(&mut onnx, isa);
+                    (Some(proto), report, Some(isa))
+                } else {
+                    (None, report, None)
+                }
+            }
+            None => (None, LowerReport::default(), None),
+        };
+        let inference = onnx
+            .model_for_proto_model(lowered.as_ref().unwrap_or(&model.proto))
             .map_err(|e| Error::tract(format!("{ctx}: loading the graph"), e))?;
         let plan = inference
             .with_input_fact(0, f32::fact([1, 3, height, width]).into())
@@ -109,6 +148,8 @@ impl Session {
             model_name: model.name(),
             threads: opts.threads.max(1),
             load_time: started.elapsed(),
+            int8,
+            int8_isa,
         })
     }
 
@@ -167,12 +208,24 @@ impl Session {
             state.run_plan_with_eval(tvec!(tensor.into()), |ctx, op_state, node, inputs| {
                 let t = Instant::now();
                 let r = tract_onnx::tract_core::plan::eval(ctx, op_state, node, inputs);
-                timings.push(NodeTiming { op: node.op.name().to_string(), node: node.name.clone(), time: t.elapsed() });
+                timings.push(NodeTiming { op: node.op.name().to_string(), node: node.name.clone(), kernel: kernel_of(node.op.as_ref()), time: t.elapsed() });
                 r
             })
         })
         .map_err(|e| Error::tract(format!("{}: profiling", self.model_name), e))?;
         Ok(timings)
+    }
+
+    /// Which kernel each op of the optimised plan runs on: (op, kernel, node count), ops that
+    /// name no kernel left out.
+    pub fn kernels(&self) -> Vec<KernelUse> {
+        let mut by: std::collections::BTreeMap<(String, String), usize> = Default::default();
+        for node in self.plan.model().nodes() {
+            if let Some(k) = kernel_of(node.op.as_ref()) {
+                *by.entry((node.op.name().to_string(), k)).or_default() += 1;
+            }
+        }
+        by.into_iter().map(|((op, kernel), nodes)| KernelUse { op, kernel, nodes }).collect()
     }
 
     /// Preprocesses and runs one RGB frame.

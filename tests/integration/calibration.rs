@@ -5,11 +5,12 @@ use std::path::{Path, PathBuf};
 
 use edge_depth_calibration::{self as cal, manifest::Manifest, CalibrationOptions, Method};
 use edge_depth_models::{self as models, Config, Weights};
+use edge_depth_runtime::quantized::Int8Path;
 use edge_depth_runtime::session::{Session, SessionOptions};
 use edge_depth_tests::{onnx_runtime_parity, parity_python, samples_dir};
 
 /// 16 real calibration images: the four samples, flipped and cropped, written as PNG files.
-fn calibration_folder(dir: &Path) -> PathBuf {
+pub(crate) fn calibration_folder(dir: &Path) -> PathBuf {
     let out = dir.join("calib");
     std::fs::create_dir_all(&out).unwrap();
     for entry in std::fs::read_dir(samples_dir()).unwrap() {
@@ -33,7 +34,7 @@ fn calibration_folder(dir: &Path) -> PathBuf {
     out
 }
 
-fn tiny_model(dir: &Path) -> PathBuf {
+pub(crate) fn tiny_model(dir: &Path) -> PathBuf {
     let cfg = Config::tiny().with_size(160, 64);
     let built = models::build(&cfg, Weights::seeded(11), "seed:11").unwrap();
     let path = dir.join("tiny.onnx");
@@ -41,7 +42,7 @@ fn tiny_model(dir: &Path) -> PathBuf {
     path
 }
 
-fn calibrate_to(model: &Path, images: &Path, out: &Path, method: Method) -> cal::Calibrated {
+pub(crate) fn calibrate_to(model: &Path, images: &Path, out: &Path, method: Method) -> cal::Calibrated {
     let opts = CalibrationOptions { method, ..Default::default() };
     let c = cal::calibrate(model, images.to_str().unwrap(), out, &opts, &mut |_, _, _| {}).expect("calibrate");
     std::fs::write(out, &c.model_bytes).unwrap();
@@ -49,7 +50,11 @@ fn calibrate_to(model: &Path, images: &Path, out: &Path, method: Method) -> cal:
 }
 
 fn run(model: &Path, input: &[f32]) -> Vec<f32> {
-    let s = Session::load(model, &SessionOptions::default()).expect("session on the QDQ model");
+    run_with(model, input, Int8Path::Float)
+}
+
+pub(crate) fn run_with(model: &Path, input: &[f32], int8: Int8Path) -> Vec<f32> {
+    let s = Session::load(model, &SessionOptions { int8, ..Default::default() }).expect("session on the QDQ model");
     s.run_nchw(input.to_vec()).expect("run").inverse
 }
 
@@ -59,7 +64,7 @@ fn a1(reference: &[f32], other: &[f32]) -> f64 {
     reference.iter().zip(other).filter(|(&r, &o)| (depth(r) / depth(o)).max(depth(o) / depth(r)) < 1.25).count() as f64 / reference.len() as f64
 }
 
-fn abs_rel(reference: &[f32], other: &[f32]) -> f64 {
+pub(crate) fn abs_rel(reference: &[f32], other: &[f32]) -> f64 {
     let depth = |v: f32| 1.0 / v.max(1e-6) as f64;
     reference.iter().zip(other).map(|(&r, &o)| (depth(r) - depth(o)).abs() / depth(r)).sum::<f64>() / reference.len() as f64
 }
@@ -102,6 +107,13 @@ fn qdq_model_runs_in_tract_and_agrees_with_onnx_runtime() {
     // between two levels may differ, so allow a few steps at the output, not more.
     let rel = report["max_rel_diff"].as_f64().unwrap();
     assert!(rel < 0.02, "tract and ONNX Runtime disagree on the QDQ model by {rel}: {report}");
+    // The same file on edge-depth's integer kernels (the portable reference where the CPU has no
+    // VNNI) against ONNX Runtime's int8 execution.
+    let integer = run_with(&out, &x, Int8Path::Integer);
+    let report = onnx_runtime_parity(&py, &out, &x, &integer);
+    eprintln!("QDQ on the integer kernels vs ONNX Runtime: {report}");
+    let rel = report["max_rel_diff"].as_f64().unwrap();
+    assert!(rel < 0.02, "integer kernels and ONNX Runtime disagree by {rel}: {report}");
 }
 
 #[test]

@@ -13,7 +13,7 @@ fn build_to_file(config: &Config, dir: &std::path::Path) -> (std::path::PathBuf,
 }
 
 fn tract_output(path: &std::path::Path, config: &Config) -> (Vec<f32>, Vec<f32>) {
-    let s = session::Session::load(path, &session::SessionOptions { threads: 2, size: None }).expect("session");
+    let s = session::Session::load(path, &session::SessionOptions { threads: 2, ..Default::default() }).expect("session");
     let input = sample_input(config.width, config.height);
     let depth = s.run_nchw(input.clone()).expect("run");
     assert_eq!((depth.width, depth.height), (config.width, config.height), "output at full input resolution");

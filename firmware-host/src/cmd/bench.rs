@@ -16,6 +16,9 @@ pub struct BenchArgs {
     pub model: PathBuf,
     #[arg(long, default_value_t = 1)]
     pub threads: usize,
+    /// Quantized layers: auto (integer kernels where the CPU has VNNI), int8, or float (tract's QDQ path).
+    #[arg(long, default_value = "auto")]
+    pub int8: rt::quantized::Int8Path,
     #[arg(long, default_value_t = 10)]
     pub iters: usize,
     #[arg(long, default_value_t = 2)]
@@ -32,12 +35,18 @@ pub struct BenchArgs {
 
 pub fn bench(a: BenchArgs) -> Result<ExitCode> {
     let model = rt::model::load_model(&a.model)?;
-    let precision = rt::inspect::precision_of(&model.proto);
-    let session = rt::session::Session::new(&model, &rt::session::SessionOptions { threads: a.threads, size: a.size })
+    let stored = rt::inspect::precision_of(&model.proto);
+    let session = rt::session::Session::new(&model, &rt::session::SessionOptions { threads: a.threads, size: a.size, int8: a.int8 })
         .with_context(|| format!("loading {}", display(&a.model)))?;
     drop(model);
+    // Say how an int8 file really ran: on the integer kernels, or folded back to f32 by tract.
+    let precision = match (stored, session.int8_isa) {
+        ("int8", Some(isa)) => format!("int8 ({} kernels, {} layers)", isa.name(), session.int8.lowered()),
+        ("int8", None) => "int8 (QDQ in f32)".to_string(),
+        (p, _) => p.to_string(),
+    };
     let pb = progress_bar(Some(a.iters), a.json);
-    let report = rt::bench::bench(&session, precision, a.iters, a.warmup, |i| pb.set_position(i as u64))?;
+    let report = rt::bench::bench(&session, &precision, a.iters, a.warmup, |i| pb.set_position(i as u64))?;
     pb.finish_and_clear();
     let profile = match a.profile {
         Some(runs) => Some(rt::bench::profile_by_op(&session, runs)?),
@@ -66,9 +75,9 @@ pub fn bench(a: BenchArgs) -> Result<ExitCode> {
             report.peak_rss_mb
         );
         if let Some(p) = &profile {
-            println!("{:<28} {:>6} {:>10} {:>7}", "op", "nodes", "ms/run", "share");
+            println!("{:<28} {:>6} {:>10} {:>7}  kernel", "op", "nodes", "ms/run", "share");
             for row in p {
-                println!("{:<28} {:>6} {:>10.2} {:>6.1}%", row.op, row.nodes, row.ms_per_run, 100.0 * row.share);
+                println!("{:<28} {:>6} {:>10.2} {:>6.1}%  {}", row.op, row.nodes, row.ms_per_run, 100.0 * row.share, row.kernels.join(", "));
             }
         }
     }

@@ -19,6 +19,9 @@ pub struct InfoArgs {
     pub size: Option<(usize, usize)>,
     #[arg(long)]
     pub json: bool,
+    /// Quantized layers: auto, int8 or float (see `run --help`).
+    #[arg(long, default_value = "auto")]
+    pub int8: rt::quantized::Int8Path,
 }
 
 pub fn info(a: InfoArgs) -> Result<ExitCode> {
@@ -33,8 +36,19 @@ pub fn info(a: InfoArgs) -> Result<ExitCode> {
         None
     };
     let info = rt::inspect::inspect(&model, a.size)?;
+    // The plan tract would run at this size: which kernels, and which layers are integer.
+    let session = match info.analysed_size {
+        Some(size) => Some(rt::session::Session::new(&model, &rt::session::SessionOptions { size: Some(size), int8: a.int8, ..Default::default() })?),
+        None => None,
+    };
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&info)?);
+        let mut v = serde_json::to_value(&info)?;
+        if let Some(s) = &session {
+            v["kernels"] = serde_json::to_value(s.kernels())?;
+            v["int8_layers"] = serde_json::to_value(&s.int8)?;
+            v["int8_isa"] = serde_json::Value::from(s.int8_isa.map(|i| i.name()));
+        }
+        println!("{}", serde_json::to_string_pretty(&v)?);
         return Ok(ExitCode::SUCCESS);
     }
     let mut out = String::new();
@@ -88,6 +102,27 @@ pub fn info(a: InfoArgs) -> Result<ExitCode> {
             "prepared:   folded {} constant nodes ({} training-mode BatchNorms), rewrote {} concat+MatMul readouts, {} -> {} nodes",
             prep.folded_nodes, prep.folded_batch_norms, prep.rewritten_concat_matmuls, prep.nodes_before, prep.nodes_after
         )?;
+    }
+    if let Some(s) = &session {
+        match s.int8_isa {
+            Some(isa) => writeln!(
+                out,
+                "int8 path:  {} Conv + {} MatMul on integer kernels ({}), {} bias Adds fused",
+                s.int8.convs,
+                s.int8.matmuls,
+                isa.name(),
+                s.int8.fused_bias_adds
+            )?,
+            None if info.precision == "int8" => writeln!(out, "int8 path:  QDQ layers run in f32 through tract (--int8 float, or no VNNI)")?,
+            None => {}
+        }
+        for (node, why) in &s.int8.left_to_tract {
+            writeln!(out, "            left to tract: {node}: {why}")?;
+        }
+        writeln!(out, "kernels:")?;
+        for k in s.kernels() {
+            writeln!(out, "  {:<24} {:>4} x {}", k.op, k.nodes, k.kernel)?;
+        }
     }
     writeln!(out, "ops:")?;
     let mut ops: Vec<_> = info.op_histogram.iter().collect();

@@ -22,6 +22,9 @@ pub struct RunArgs {
     pub output: PathBuf,
     #[arg(long, default_value_t = 1)]
     pub threads: usize,
+    /// Quantized layers: auto (integer kernels where the CPU has VNNI), int8, or float (tract's QDQ path).
+    #[arg(long, default_value = "auto")]
+    pub int8: rt::quantized::Int8Path,
     /// Input size for models with a symbolic input shape.
     #[arg(long, value_parser = parse_size)]
     pub size: Option<(usize, usize)>,
@@ -34,7 +37,7 @@ pub struct RunArgs {
 }
 
 pub fn run(a: RunArgs) -> Result<ExitCode> {
-    let session = rt::session::Session::load(&a.model, &rt::session::SessionOptions { threads: a.threads, size: a.size })?;
+    let session = rt::session::Session::load(&a.model, &rt::session::SessionOptions { threads: a.threads, size: a.size, int8: a.int8 })?;
     let mut source = rt::source::open_source(&a.input)?;
     let mut sink = rt::sink::DepthDirSink::new(&a.output)?.resize_to_source(a.resize_to_source);
     let pb = progress_bar(source.len_hint(), false);

@@ -218,7 +218,7 @@ fn fold_constants(graph: &mut GraphProto, report: &mut PrepareReport) -> Result<
 /// Removes nodes none of whose outputs is read (by a node, a nested graph or a graph output),
 /// then initializers nobody reads (with the graph input entries naming them) and `value_info`
 /// entries of values that no longer exist.
-fn remove_dead(graph: &mut GraphProto, report: &mut PrepareReport) {
+pub(crate) fn remove_dead(graph: &mut GraphProto, report: &mut PrepareReport) {
     let mut used: HashSet<String> = graph.output.iter().map(|o| o.name.clone()).collect();
     let mut live = vec![false; graph.node.len()];
     for (i, node) in graph.node.iter().enumerate().rev() {

@@ -1,0 +1,409 @@
+//! Quantized 2-D convolution (NCHW, batch 1, group 1): u8 activations x int8 weights.
+//!
+//! The input is quantized once into a padded, channel-interleaved layout: for every group of 4
+//! channels a plane of `Hp x Wp` pixels (the padded input), each pixel 4 bytes (one per channel),
+//! padding filled with the zero code. In that layout a 16-pixel run of one tap of one channel
+//! group is one 64-byte load, which is exactly the panel operand of `vpdpbusd`.
+//!
+//! Stride 1 ("direct"): output pixel (y, x) is computed at flat position q = y * Wp + x of the
+//! padded grid, and tap (ky, kx) reads q + ky * Wp + kx: a constant offset, so no im2col at all.
+//! The Wp - Wo columns per row that fall on padding are computed and dropped by a compressing
+//! store. Other strides ("gather"): each tile's panel is packed from 4-byte words first.
+
+use crate::isa::Isa;
+use crate::parallel::{self, SharedMut};
+use crate::quantize::ActivationQuant;
+use crate::{err, Result};
+
+/// Output channels per register block.
+pub const MR: usize = 8;
+/// 16-lane vectors of output pixels per register block.
+pub const NV: usize = 3;
+/// Output pixels per tile.
+pub const TILE: usize = 16 * NV;
+
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Conv2dGeometry {
+    pub in_channels: usize,
+    pub out_channels: usize,
+    /// Input height and width.
+    pub height: usize,
+    pub width: usize,
+    pub kernel: [usize; 2],
+    pub stride: [usize; 2],
+    pub dilation: [usize; 2],
+    /// top, left, bottom, right (ONNX order is top, left, bottom, right too).
+    pub pads: [usize; 4],
+}
+
+impl Conv2dGeometry {
+    pub fn padded(&self) -> (usize, usize) {
+        (self.height + self.pads[0] + self.pads[2], self.width + self.pads[1] + self.pads[3])
+    }
+
+    /// Output (height, width), or an error when the kernel does not fit.
+    pub fn output(&self) -> Result<(usize, usize)> {
+        let (hp, wp) = self.padded();
+        let span = |k: usize, d: usize| (k - 1) * d + 1;
+        if self.kernel.contains(&0) || self.stride.contains(&0) || self.dilation.contains(&0) {
+            return err(format!("{self:?}: kernel, stride and dilation must be non-zero"));
+        }
+        let (eh, ew) = (span(self.kernel[0], self.dilation[0]), span(self.kernel[1], self.dilation[1]));
+        if hp < eh || wp < ew {
+            return err(format!("kernel {}x{} does not fit the padded input {wp}x{hp}", self.kernel[1], self.kernel[0]));
+        }
+        Ok(((hp - eh) / self.stride[0] + 1, (wp - ew) / self.stride[1] + 1))
+    }
+
+    pub fn macs(&self) -> u64 {
+        let (ho, wo) = self.output().unwrap_or((0, 0));
+        (ho * wo * self.out_channels * self.in_channels * self.kernel[0] * self.kernel[1]) as u64
+    }
+}
+
+#[derive(Debug, Clone)]
+enum Panels {
+    /// Stride 1: panels are read in place from the padded input.
+    Direct,
+    /// Other strides: word offset of each output pixel's top-left tap in the padded plane.
+    Gather { pixel_base: Vec<u32> },
+}
+
+/// One quantized convolution with its weights packed for the kernel.
+#[derive(Debug, Clone)]
+pub struct QConv2d {
+    geo: Conv2dGeometry,
+    act: ActivationQuant,
+    isa: Isa,
+    out_hw: (usize, usize),
+    /// [Co][Ci][kh][kw], kept for the reference path.
+    weights: Vec<i8>,
+    /// [co block][k-group][MR][4]: k-group = (channel group, tap).
+    packed: Vec<u8>,
+    /// zero_point x sum of the channel's weights: the zero-point correction.
+    corrections: Vec<i32>,
+    /// activation scale x weight scale, per output channel.
+    scales: Vec<f32>,
+    bias: Vec<f32>,
+    channel_groups: usize,
+    /// Tap offsets in bytes within a channel-group plane.
+    tap_bytes: Vec<usize>,
+    plane_words: usize,
+    panels: Panels,
+    tiles: usize,
+    /// Per tile and vector: the lanes stored and the output offset of the first one.
+    stores: Vec<(u16, u32)>,
+}
+
+impl QConv2d {
+    /// `weights` is [Co][Ci][kh][kw] int8 (symmetric: zero point 0); `weight_scales` has one
+    /// entry per output channel or one for all.
+    pub fn new(
+        geo: Conv2dGeometry,
+        act: ActivationQuant,
+        weights: Vec<i8>,
+        weight_scales: &[f32],
+        bias: Option<&[f32]>,
+        isa: Isa,
+    ) -> Result<Self> {
+        act.check()?;
+        let (co, ci) = (geo.out_channels, geo.in_channels);
+        let [kh, kw] = geo.kernel;
+        if co == 0 || ci == 0 || geo.height == 0 || geo.width == 0 {
+            return err(format!("{geo:?}: empty convolution"));
+        }
+        let (ho, wo) = geo.output()?;
+        if weights.len() != co * ci * kh * kw {
+            return err(format!("weight has {} values, expected {co}x{ci}x{kh}x{kw}", weights.len()));
+        }
+        let scales = expand_scales(weight_scales, co, act.scale, "weight scale")?;
+        let bias = match bias {
+            Some(b) if b.len() == co => b.to_vec(),
+            Some(b) => return err(format!("bias has {} values, expected {co}", b.len())),
+            None => vec![0.0; co],
+        };
+        let taps = kh * kw;
+        let groups = ci.div_ceil(4);
+        let blocks = co.div_ceil(MR);
+        let kgroups = groups * taps;
+        let mut packed = vec![0u8; blocks * kgroups * MR * 4];
+        let mut corrections = vec![0i32; co];
+        for o in 0..co {
+            let (b, m) = (o / MR, o % MR);
+            for c in 0..ci {
+                for t in 0..taps {
+                    let w = weights[(o * ci + c) * taps + t];
+                    corrections[o] += w as i32;
+                    let kg = (c / 4) * taps + t;
+                    packed[((b * kgroups + kg) * MR + m) * 4 + c % 4] = w as u8;
+                }
+            }
+            corrections[o] *= act.zero_point;
+        }
+        let (hp, wp) = geo.padded();
+        let tap_words: Vec<usize> =
+            (0..taps).map(|t| (t / kw) * geo.dilation[0] * wp + (t % kw) * geo.dilation[1]).collect();
+        let max_tap = tap_words.iter().copied().max().unwrap_or(0);
+        let (panels, tiles, plane_words, stores);
+        if geo.stride == [1, 1] {
+            // Flat positions q = y * Wp + x for y < Ho; lanes with x >= Wo are padding columns.
+            let span = ho * wp;
+            tiles = span.div_ceil(TILE);
+            plane_words = (hp * wp).max(tiles * TILE + max_tap);
+            let mut s = Vec::with_capacity(tiles * NV);
+            for v in 0..tiles * NV {
+                let q0 = v * 16;
+                let mut mask = 0u16;
+                let mut first = None;
+                for j in 0..16 {
+                    let q = q0 + j;
+                    if q < span && q % wp < wo {
+                        mask |= 1 << j;
+                        first.get_or_insert((q / wp) * wo + q % wp);
+                    }
+                }
+                s.push((mask, first.unwrap_or(0) as u32));
+            }
+            stores = s;
+            panels = Panels::Direct;
+        } else {
+            let pixels = ho * wo;
+            tiles = pixels.div_ceil(TILE);
+            plane_words = hp * wp;
+            let pixel_base =
+                (0..pixels).map(|p| ((p / wo) * geo.stride[0] * wp + (p % wo) * geo.stride[1]) as u32).collect();
+            stores = (0..tiles * NV)
+                .map(|v| {
+                    let p0 = v * 16;
+                    let valid = pixels.saturating_sub(p0).min(16);
+                    (((1u32 << valid) - 1) as u16, p0 as u32)
+                })
+                .collect();
+            panels = Panels::Gather { pixel_base };
+        }
+        Ok(QConv2d {
+            out_hw: (ho, wo),
+            weights,
+            packed,
+            corrections,
+            scales,
+            bias,
+            channel_groups: groups,
+            tap_bytes: tap_words.iter().map(|w| 4 * w).collect(),
+            plane_words,
+            panels,
+            tiles,
+            stores,
+            geo,
+            act,
+            isa,
+        })
+    }
+
+    pub fn geometry(&self) -> &Conv2dGeometry {
+        &self.geo
+    }
+
+    pub fn output_hw(&self) -> (usize, usize) {
+        self.out_hw
+    }
+
+    pub fn isa(&self) -> Isa {
+        self.isa
+    }
+
+    /// A short description of the code path, for `info` and profiles.
+    pub fn kernel_name(&self) -> String {
+        let path = match self.panels {
+            Panels::Direct => "direct",
+            Panels::Gather { .. } => "gather",
+        };
+        match self.isa {
+            Isa::Avx512Vnni => format!("avx512vnni_i8_conv_{MR}x{TILE}_{path}"),
+            Isa::Portable => "portable_i8_conv".into(),
+        }
+    }
+
+    /// Runs the convolution on a [Ci][H][W] input into a [Co][Ho][Wo] output.
+    pub fn run(&self, input: &[f32], output: &mut [f32], threads: usize) -> Result<()> {
+        let g = &self.geo;
+        let (ho, wo) = self.out_hw;
+        if input.len() != g.in_channels * g.height * g.width {
+            return err(format!(
+                "input has {} values, expected {}x{}x{}",
+                input.len(),
+                g.in_channels,
+                g.height,
+                g.width
+            ));
+        }
+        if output.len() != g.out_channels * ho * wo {
+            return err(format!("output has {} values, expected {}x{ho}x{wo}", output.len(), g.out_channels));
+        }
+        match self.isa {
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512Vnni => {
+                let blocked = self.blocked_input(input);
+                // SAFETY: AVX-512 VNNI was detected when the kernel was built; all offsets were
+                // sized in `new` for this geometry.
+                unsafe { self.run_avx512(&blocked, output, threads) };
+            }
+            _ => self.run_reference(input, output),
+        }
+        Ok(())
+    }
+
+    /// The padded, channel-interleaved u8 input (see the module comment).
+    fn blocked_input(&self, input: &[f32]) -> Vec<u8> {
+        let g = &self.geo;
+        let (_, wp) = g.padded();
+        let plane = g.height * g.width;
+        let mut out = vec![self.act.zero(); self.channel_groups * self.plane_words * 4];
+        for cg in 0..self.channel_groups {
+            for y in 0..g.height {
+                let dst_word = cg * self.plane_words + (y + g.pads[0]) * wp + g.pads[1];
+                let rows: [Option<usize>; 4] = std::array::from_fn(|c| {
+                    let ch = cg * 4 + c;
+                    (ch < g.in_channels).then(|| ch * plane + y * g.width)
+                });
+                #[cfg(target_arch = "x86_64")]
+                if self.isa == Isa::Avx512Vnni {
+                    let ptrs = rows.map(|r| r.map(|o| input[o..].as_ptr()));
+                    // SAFETY: each row has g.width values; dst has room for g.width words.
+                    unsafe {
+                        crate::avx512::quantize_interleave4(&self.act, ptrs, g.width, out[4 * dst_word..].as_mut_ptr())
+                    };
+                    continue;
+                }
+                for x in 0..g.width {
+                    for (c, r) in rows.iter().enumerate() {
+                        if let Some(o) = r {
+                            out[4 * (dst_word + x) + c] = self.act.quantize(input[o + x]);
+                        }
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+    unsafe fn run_avx512(&self, blocked: &[u8], output: &mut [f32], threads: usize) {
+        let chunks = self.tiles.min(threads.max(1) * 8);
+        let per_chunk = self.tiles.div_ceil(chunks.max(1));
+        let out = SharedMut(output.as_mut_ptr());
+        parallel::for_each(chunks, threads, |chunk| {
+            let first = chunk * per_chunk;
+            let last = (first + per_chunk).min(self.tiles);
+            // SAFETY: tiles write disjoint output lanes; see run().
+            unsafe { self.tiles_avx512(blocked, first..last, out) };
+        });
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+    unsafe fn tiles_avx512(&self, blocked: &[u8], tiles: std::ops::Range<usize>, out: SharedMut) {
+        use crate::avx512::{accumulate, dequantize, store_selected};
+        use std::arch::x86_64::*;
+        let co = self.geo.out_channels;
+        let (ho, wo) = self.out_hw;
+        let out_plane = ho * wo;
+        let taps = self.tap_bytes.len();
+        let kgroups = self.channel_groups * taps;
+        let group_bytes = self.plane_words * 4;
+        let mut scratch: Vec<u32> = match self.panels {
+            Panels::Gather { .. } => vec![0; kgroups * TILE],
+            Panels::Direct => Vec::new(),
+        };
+        let words = blocked.as_ptr() as *const u32;
+        let gather_tap_zero = [0usize];
+        for tile in tiles {
+            let (panel, groups, group_stride, tap_list): (*const u8, usize, usize, &[usize]) = match &self.panels {
+                Panels::Direct => (blocked.as_ptr().add(tile * TILE * 4), self.channel_groups, group_bytes, &self.tap_bytes),
+                Panels::Gather { pixel_base } => {
+                    let last = pixel_base.len() - 1;
+                    for cg in 0..self.channel_groups {
+                        let plane = words.add(cg * self.plane_words);
+                        for t in 0..taps {
+                            let tap = self.tap_bytes[t] / 4;
+                            let dst = &mut scratch[(cg * taps + t) * TILE..][..TILE];
+                            for (j, d) in dst.iter_mut().enumerate() {
+                                let p = (tile * TILE + j).min(last);
+                                *d = std::ptr::read_unaligned(plane.add(pixel_base[p] as usize + tap));
+                            }
+                        }
+                    }
+                    (scratch.as_ptr() as *const u8, kgroups, TILE * 4, &gather_tap_zero)
+                }
+            };
+            for block in 0..co.div_ceil(MR) {
+                let weights = self.packed.as_ptr().add(block * kgroups * MR * 4);
+                let rows: [*const u8; MR] = std::array::from_fn(|m| weights.add(4 * m));
+                let acc = accumulate::<MR, NV, true>(groups, group_stride, tap_list, panel, &rows, MR * 4);
+                for (m, acc_row) in acc.iter().enumerate() {
+                    let o = block * MR + m;
+                    if o >= co {
+                        break;
+                    }
+                    let corr = _mm512_set1_epi32(self.corrections[o]);
+                    let scale = _mm512_set1_ps(self.scales[o]);
+                    let bias = _mm512_set1_ps(self.bias[o]);
+                    let dst = out.0.add(o * out_plane);
+                    for (v, &a) in acc_row.iter().enumerate() {
+                        let (mask, off) = self.stores[tile * NV + v];
+                        if mask != 0 {
+                            store_selected(dst.add(off as usize), mask, dequantize(a, corr, scale, bias));
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// Scalar reference: the same integer arithmetic, straight from the definition.
+    pub fn run_reference(&self, input: &[f32], output: &mut [f32]) {
+        let g = &self.geo;
+        let (ho, wo) = self.out_hw;
+        let [kh, kw] = g.kernel;
+        let z = self.act.zero_point;
+        let codes: Vec<i32> = input.iter().map(|&x| self.act.quantize(x) as i32 - z).collect();
+        for o in 0..g.out_channels {
+            for y in 0..ho {
+                for x in 0..wo {
+                    let mut acc = 0i32;
+                    for c in 0..g.in_channels {
+                        for ky in 0..kh {
+                            let iy = (y * g.stride[0] + ky * g.dilation[0]) as isize - g.pads[0] as isize;
+                            if iy < 0 || iy >= g.height as isize {
+                                continue;
+                            }
+                            for kx in 0..kw {
+                                let ix = (x * g.stride[1] + kx * g.dilation[1]) as isize - g.pads[1] as isize;
+                                if ix < 0 || ix >= g.width as isize {
+                                    continue;
+                                }
+                                let w = self.weights[((o * g.in_channels + c) * kh + ky) * kw + kx] as i32;
+                                acc += w * codes[(c * g.height + iy as usize) * g.width + ix as usize];
+                            }
+                        }
+                    }
+                    output[(o * ho + y) * wo + x] = (acc as f32).mul_add(self.scales[o], self.bias[o]);
+                }
+            }
+        }
+    }
+}
+
+/// Per-channel weight scales (or one shared) times the activation scale.
+pub(crate) fn expand_scales(weight_scales: &[f32], channels: usize, act_scale: f32, what: &str) -> Result<Vec<f32>> {
+    let s: Vec<f32> = match weight_scales.len() {
+        1 => vec![weight_scales[0]; channels],
+        n if n == channels => weight_scales.to_vec(),
+        n => return err(format!("{what} has {n} values, expected 1 or {channels}")),
+    };
+    if let Some(bad) = s.iter().find(|v| !(v.is_finite() && **v > 0.0)) {
+        return err(format!("{what} {bad} is not a positive finite number"));
+    }
+    Ok(s.iter().map(|w| w * act_scale).collect())
+}

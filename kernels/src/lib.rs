@@ -1,0 +1,43 @@
+//! Integer kernels for quantized convolutions and matrix products.
+//!
+//! Semantics are those of the standard ONNX QDQ pattern
+//! `DequantizeLinear(QuantizeLinear(x)) (*) DequantizeLinear(W_int8) + bias`:
+//! the activation is quantized per tensor (int8 or uint8, any zero point), the weight is int8
+//! symmetric per output channel. The products accumulate exactly in i32; zero-point correction,
+//! scales and bias are applied in one epilogue, producing f32 again. So a quantized layer costs
+//! one integer product plus O(inputs + outputs) work, with nothing left unfused around it.
+//!
+//! Two implementations share one data layout: AVX-512 VNNI (`vpdpbusd`, u8 x s8 -> i32, 64
+//! multiply-adds per instruction) and a portable scalar reference, which is also the oracle of
+//! the tests.
+
+#[cfg(target_arch = "x86_64")]
+mod avx512;
+pub mod conv;
+pub mod isa;
+pub mod linear;
+mod parallel;
+pub mod quantize;
+
+pub use conv::{Conv2dGeometry, QConv2d};
+pub use isa::Isa;
+pub use linear::QLinear;
+pub use quantize::ActivationQuant;
+
+/// Why a kernel could not be built from the given parameters.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct KernelError(pub String);
+
+impl std::fmt::Display for KernelError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for KernelError {}
+
+pub type Result<T> = std::result::Result<T, KernelError>;
+
+fn err<T>(msg: impl Into<String>) -> Result<T> {
+    Err(KernelError(msg.into()))
+}

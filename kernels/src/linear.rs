@@ -1,0 +1,194 @@
+//! Quantized matrix product with a constant weight: `y[m][n] = x[m][:] . W[:][n] + b[n]`, the
+//! ONNX `MatMul(DQ(Q(x)), DQ(W))` (+ bias) of every transformer projection.
+//!
+//! The activation rows are quantized once per call (u8, K padded to a multiple of 4) and
+//! broadcast 4 bytes at a time; the weight is packed at load into panels of 64 columns, each
+//! k-group of a panel one run of 4 x 64 bytes.
+
+use crate::isa::Isa;
+use crate::parallel::{self, SharedMut};
+use crate::quantize::{quantize_slice, ActivationQuant};
+use crate::{err, Result};
+
+/// Rows per register block.
+pub const MR: usize = 6;
+/// 16-lane vectors of columns per register block.
+pub const NV: usize = 4;
+/// Columns per panel.
+pub const NR: usize = 16 * NV;
+
+#[derive(Debug, Clone)]
+pub struct QLinear {
+    k: usize,
+    n: usize,
+    /// K rounded up to a multiple of 4.
+    kp: usize,
+    act: ActivationQuant,
+    isa: Isa,
+    /// [K][N], kept for the reference path.
+    weights: Vec<i8>,
+    /// [panel][k-group][NR][4]
+    packed: Vec<u8>,
+    /// Per column, padded to whole panels: zero-point corrections, scales, bias.
+    corrections: Vec<i32>,
+    scales: Vec<f32>,
+    bias: Vec<f32>,
+}
+
+impl QLinear {
+    /// `weights` is [K][N] int8 (symmetric); `weight_scales` has N entries or one.
+    pub fn new(
+        k: usize,
+        n: usize,
+        act: ActivationQuant,
+        weights: Vec<i8>,
+        weight_scales: &[f32],
+        bias: Option<&[f32]>,
+        isa: Isa,
+    ) -> Result<Self> {
+        act.check()?;
+        if k == 0 || n == 0 {
+            return err(format!("empty matrix product {k}x{n}"));
+        }
+        if weights.len() != k * n {
+            return err(format!("weight has {} values, expected {k}x{n}", weights.len()));
+        }
+        let kp = k.div_ceil(4) * 4;
+        let panels = n.div_ceil(NR);
+        let mut scales = crate::conv::expand_scales(weight_scales, n, act.scale, "weight scale")?;
+        scales.resize(panels * NR, 0.0);
+        let mut bias = match bias {
+            Some(b) if b.len() == n => b.to_vec(),
+            Some(b) => return err(format!("bias has {} values, expected {n}", b.len())),
+            None => vec![0.0; n],
+        };
+        bias.resize(panels * NR, 0.0);
+        let kgroups = kp / 4;
+        let mut packed = vec![0u8; panels * kgroups * NR * 4];
+        let mut corrections = vec![0i32; panels * NR];
+        for kk in 0..k {
+            for col in 0..n {
+                let w = weights[kk * n + col];
+                corrections[col] += w as i32;
+                let (p, c) = (col / NR, col % NR);
+                packed[((p * kgroups + kk / 4) * NR + c) * 4 + kk % 4] = w as u8;
+            }
+        }
+        for c in corrections.iter_mut() {
+            *c *= act.zero_point;
+        }
+        Ok(QLinear { k, n, kp, act, isa, weights, packed, corrections, scales, bias })
+    }
+
+    pub fn k(&self) -> usize {
+        self.k
+    }
+
+    pub fn n(&self) -> usize {
+        self.n
+    }
+
+    pub fn isa(&self) -> Isa {
+        self.isa
+    }
+
+    pub fn kernel_name(&self) -> String {
+        match self.isa {
+            Isa::Avx512Vnni => format!("avx512vnni_i8_matmul_{MR}x{NR}"),
+            Isa::Portable => "portable_i8_matmul".into(),
+        }
+    }
+
+    /// `x` is [M][K] row-major, `out` [M][N].
+    pub fn run(&self, x: &[f32], m: usize, out: &mut [f32], threads: usize) -> Result<()> {
+        if x.len() != m * self.k {
+            return err(format!("input has {} values, expected {m}x{}", x.len(), self.k));
+        }
+        if out.len() != m * self.n {
+            return err(format!("output has {} values, expected {m}x{}", out.len(), self.n));
+        }
+        if m == 0 {
+            return Ok(());
+        }
+        match self.isa {
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512Vnni => {
+                let mut rows = vec![0u8; m * self.kp];
+                for (src, dst) in x.chunks_exact(self.k).zip(rows.chunks_exact_mut(self.kp)) {
+                    quantize_slice(&self.act, src, &mut dst[..self.k], self.isa);
+                }
+                // SAFETY: ISA detected at build; buffers sized above.
+                unsafe { self.run_avx512(&rows, m, out, threads) };
+            }
+            _ => self.run_reference(x, m, out),
+        }
+        Ok(())
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+    unsafe fn run_avx512(&self, rows: &[u8], m: usize, out: &mut [f32], threads: usize) {
+        let panels = self.n.div_ceil(NR);
+        let blocks = m.div_ceil(MR);
+        // Enough items for every thread to stay busy, each one panel x a run of row blocks.
+        let row_chunks = blocks.min((threads.max(1) * 4).div_ceil(panels)).max(1);
+        let blocks_per_chunk = blocks.div_ceil(row_chunks);
+        let dst = SharedMut(out.as_mut_ptr());
+        parallel::for_each(panels * row_chunks, threads, |item| {
+            let (panel, chunk) = (item / row_chunks, item % row_chunks);
+            let first = chunk * blocks_per_chunk;
+            let last = (first + blocks_per_chunk).min(blocks);
+            // SAFETY: items write disjoint (row block, panel) regions.
+            unsafe { self.panel_avx512(rows, m, panel, first..last, dst) };
+        });
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+    unsafe fn panel_avx512(&self, rows: &[u8], m: usize, panel: usize, blocks: std::ops::Range<usize>, out: SharedMut) {
+        use crate::avx512::{accumulate, dequantize};
+        use std::arch::x86_64::*;
+        let kgroups = self.kp / 4;
+        let weights = self.packed.as_ptr().add(panel * kgroups * NR * 4);
+        let col0 = panel * NR;
+        let mut corr = [_mm512_setzero_si512(); NV];
+        let mut scale = [_mm512_setzero_ps(); NV];
+        let mut bias = [_mm512_setzero_ps(); NV];
+        let mut masks = [0u16; NV];
+        for v in 0..NV {
+            let c = col0 + 16 * v;
+            corr[v] = _mm512_loadu_si512(self.corrections.as_ptr().add(c) as *const _);
+            scale[v] = _mm512_loadu_ps(self.scales.as_ptr().add(c));
+            bias[v] = _mm512_loadu_ps(self.bias.as_ptr().add(c));
+            let valid = self.n.saturating_sub(c).min(16);
+            masks[v] = ((1u32 << valid) - 1) as u16;
+        }
+        for block in blocks {
+            let m0 = block * MR;
+            let valid_rows = (m - m0).min(MR);
+            // Rows past the end re-read the last row; their results are not stored.
+            let row_ptrs: [*const u8; MR] = std::array::from_fn(|r| rows.as_ptr().add((m0 + r.min(valid_rows - 1)) * self.kp));
+            let acc = accumulate::<MR, NV, false>(kgroups, NR * 4, &[0], weights, &row_ptrs, 4);
+            for (r, acc_row) in acc.iter().enumerate().take(valid_rows) {
+                let dst = out.0.add((m0 + r) * self.n + col0);
+                for v in 0..NV {
+                    if masks[v] != 0 {
+                        _mm512_mask_storeu_ps(dst.add(16 * v), masks[v], dequantize(acc_row[v], corr[v], scale[v], bias[v]));
+                    }
+                }
+            }
+        }
+    }
+
+    /// Scalar reference straight from the definition.
+    pub fn run_reference(&self, x: &[f32], m: usize, out: &mut [f32]) {
+        let z = self.act.zero_point;
+        for r in 0..m {
+            let codes: Vec<i32> = x[r * self.k..(r + 1) * self.k].iter().map(|&v| self.act.quantize(v) as i32 - z).collect();
+            for c in 0..self.n {
+                let acc: i32 = codes.iter().enumerate().map(|(kk, &q)| q * self.weights[kk * self.n + c] as i32).sum();
+                out[r * self.n + c] = (acc as f32).mul_add(self.scales[c], self.bias[c]);
+            }
+        }
+    }
+}

@@ -1,0 +1,188 @@
+//! The vector kernels against the scalar reference (bit-exact: both accumulate exactly in i32
+//! and end in one fused multiply-add), and the reference against the float definition of QDQ.
+
+use edge_depth_kernels::{ActivationQuant, Conv2dGeometry, Isa, QConv2d, QLinear};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+fn fast_isa() -> Option<Isa> {
+    let isa = Isa::detect();
+    if isa.is_fast() {
+        Some(isa)
+    } else {
+        eprintln!("no vector int8 kernel on this CPU: only the reference is checked");
+        None
+    }
+}
+
+/// Inputs that exercise saturation on both sides, exact rounding ties and zero.
+fn activations(rng: &mut ChaCha8Rng, n: usize, q: &ActivationQuant) -> Vec<f32> {
+    (0..n)
+        .map(|i| match i % 11 {
+            0 => 0.0,
+            1 => 300.0 * q.scale,                           // saturates high
+            2 => -300.0 * q.scale,                          // saturates low
+            3 => (rng.gen_range(-20..20) as f32 + 0.5) * q.scale, // a tie: rounds to even
+            _ => rng.gen_range(-140.0..140.0) * q.scale,
+        })
+        .collect()
+}
+
+fn weights(rng: &mut ChaCha8Rng, n: usize) -> Vec<i8> {
+    (0..n).map(|i| if i % 13 == 0 { -127 } else if i % 17 == 0 { 127 } else { rng.gen_range(-127..=127) }).collect()
+}
+
+fn pool(threads: usize) -> rayon::ThreadPool {
+    rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap()
+}
+
+/// The float definition: dequantize(quantize(x)) convolved with dequantized weights, in f64.
+fn conv_qdq_f64(geo: &Conv2dGeometry, q: &ActivationQuant, x: &[f32], w: &[i8], ws: &[f32], b: &[f32]) -> Vec<f64> {
+    let (ho, wo) = geo.output().unwrap();
+    let [kh, kw] = geo.kernel;
+    let mut out = vec![0f64; geo.out_channels * ho * wo];
+    for o in 0..geo.out_channels {
+        for y in 0..ho {
+            for xx in 0..wo {
+                let mut acc = b[o] as f64;
+                for c in 0..geo.in_channels {
+                    for ky in 0..kh {
+                        for kx in 0..kw {
+                            let iy = (y * geo.stride[0] + ky * geo.dilation[0]) as isize - geo.pads[0] as isize;
+                            let ix = (xx * geo.stride[1] + kx * geo.dilation[1]) as isize - geo.pads[1] as isize;
+                            if iy < 0 || ix < 0 || iy >= geo.height as isize || ix >= geo.width as isize {
+                                continue;
+                            }
+                            let v = x[(c * geo.height + iy as usize) * geo.width + ix as usize];
+                            let dq = (q.quantize(v) as i32 - q.zero_point) as f64 * q.scale as f64;
+                            acc += dq * w[((o * geo.in_channels + c) * kh + ky) * kw + kx] as f64 * ws[o] as f64;
+                        }
+                    }
+                }
+                out[(o * ho + y) * wo + xx] = acc;
+            }
+        }
+    }
+    out
+}
+
+fn conv_case(rng: &mut ChaCha8Rng, geo: Conv2dGeometry, q: ActivationQuant) {
+    let (ho, wo) = geo.output().unwrap();
+    let [kh, kw] = geo.kernel;
+    let x = activations(rng, geo.in_channels * geo.height * geo.width, &q);
+    let w = weights(rng, geo.out_channels * geo.in_channels * kh * kw);
+    let ws: Vec<f32> = (0..geo.out_channels).map(|i| 0.001 * (1 + i % 5) as f32).collect();
+    let b: Vec<f32> = (0..geo.out_channels).map(|i| i as f32 * 0.25 - 1.0).collect();
+    let reference = QConv2d::new(geo.clone(), q, w.clone(), &ws, Some(&b), Isa::Portable).unwrap();
+    let mut expected = vec![0f32; geo.out_channels * ho * wo];
+    reference.run(&x, &mut expected, 1).unwrap();
+    let exact = conv_qdq_f64(&geo, &q, &x, &w, &ws, &b);
+    for (i, (&e, &d)) in expected.iter().zip(&exact).enumerate() {
+        assert!((e as f64 - d).abs() <= 1e-4 * d.abs().max(1.0), "{geo:?} {q:?}: reference {e} vs definition {d} at {i}");
+    }
+    let Some(isa) = fast_isa() else { return };
+    let kernel = QConv2d::new(geo.clone(), q, w, &ws, Some(&b), isa).unwrap();
+    for threads in [1, 2] {
+        let mut got = vec![f32::NAN; expected.len()];
+        pool(threads).install(|| kernel.run(&x, &mut got, threads)).unwrap();
+        for (i, (&g, &e)) in got.iter().zip(&expected).enumerate() {
+            assert!(g.to_bits() == e.to_bits(), "{} {geo:?} {q:?} threads {threads}: {g} != {e} at {i}", kernel.kernel_name());
+        }
+    }
+}
+
+#[test]
+fn convolutions_match_the_reference() {
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let geo = |ci, co, h, w, k: [usize; 2], s: [usize; 2], d: [usize; 2], pads| Conv2dGeometry {
+        in_channels: ci,
+        out_channels: co,
+        height: h,
+        width: w,
+        kernel: k,
+        stride: s,
+        dilation: d,
+        pads,
+    };
+    let int8 = ActivationQuant::int8(0.05, 0);
+    let shifted = ActivationQuant::int8(0.02, -7);
+    let uint8 = ActivationQuant::uint8(0.03, 131);
+    let cases = [
+        (geo(1, 1, 1, 1, [1, 1], [1, 1], [1, 1], [0; 4]), int8),
+        (geo(3, 8, 9, 13, [3, 3], [1, 1], [1, 1], [1; 4]), int8),
+        (geo(5, 9, 7, 20, [3, 3], [1, 1], [1, 1], [1, 1, 1, 1]), shifted),
+        (geo(17, 20, 6, 5, [1, 1], [1, 1], [1, 1], [0; 4]), uint8),
+        (geo(4, 16, 12, 40, [1, 1], [1, 1], [1, 1], [0; 4]), int8),
+        (geo(3, 7, 23, 31, [7, 7], [2, 2], [1, 1], [3, 3, 3, 3]), shifted),
+        (geo(6, 10, 10, 11, [3, 3], [2, 2], [1, 1], [0, 0, 1, 1]), int8), // TF-"same" style pads
+        (geo(8, 12, 11, 17, [3, 3], [1, 1], [2, 2], [2, 2, 2, 2]), uint8), // dilated
+        (geo(9, 3, 8, 9, [3, 1], [1, 2], [1, 1], [1, 0, 1, 0]), int8),     // rectangular kernel
+        (geo(12, 33, 3, 10, [3, 3], [1, 1], [1, 1], [1; 4]), shifted),     // width < one vector
+    ];
+    for (g, q) in cases {
+        conv_case(&mut rng, g, q);
+    }
+}
+
+#[test]
+fn matrix_products_match_the_reference() {
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let quants = [ActivationQuant::int8(0.04, 0), ActivationQuant::int8(0.01, 5), ActivationQuant::uint8(0.02, 128)];
+    let shapes = [(1, 1, 1), (5, 3, 15), (6, 4, 16), (7, 5, 17), (13, 64, 64), (37, 70, 65), (12, 96, 130)];
+    for (i, &(m, k, n)) in shapes.iter().enumerate() {
+        let q = quants[i % quants.len()];
+        let x = activations(&mut rng, m * k, &q);
+        let w = weights(&mut rng, k * n);
+        let ws: Vec<f32> = (0..n).map(|c| 0.002 * (1 + c % 3) as f32).collect();
+        let b: Vec<f32> = (0..n).map(|c| c as f32 * 0.1).collect();
+        let reference = QLinear::new(k, n, q, w.clone(), &ws, Some(&b), Isa::Portable).unwrap();
+        let mut expected = vec![0f32; m * n];
+        reference.run(&x, m, &mut expected, 1).unwrap();
+        for r in 0..m {
+            for c in 0..n {
+                let d: f64 = (0..k)
+                    .map(|kk| (q.quantize(x[r * k + kk]) as i32 - q.zero_point) as f64 * q.scale as f64 * w[kk * n + c] as f64 * ws[c] as f64)
+                    .sum::<f64>()
+                    + b[c] as f64;
+                let e = expected[r * n + c] as f64;
+                assert!((e - d).abs() <= 1e-4 * d.abs().max(1.0), "{m}x{k}x{n}: reference {e} vs definition {d}");
+            }
+        }
+        let Some(isa) = fast_isa() else { continue };
+        let kernel = QLinear::new(k, n, q, w, &ws, Some(&b), isa).unwrap();
+        for threads in [1, 2] {
+            let mut got = vec![f32::NAN; m * n];
+            pool(threads).install(|| kernel.run(&x, m, &mut got, threads)).unwrap();
+            for (j, (&g, &e)) in got.iter().zip(&expected).enumerate() {
+                assert!(g.to_bits() == e.to_bits(), "{m}x{k}x{n} threads {threads}: {g} != {e} at {j}");
+            }
+        }
+    }
+}
+
+#[test]
+fn bad_parameters_are_errors_not_panics() {
+    let q = ActivationQuant::int8(0.1, 0);
+    let geo = Conv2dGeometry {
+        in_channels: 2,
+        out_channels: 2,
+        height: 2,
+        width: 2,
+        kernel: [3, 3],
+        stride: [1, 1],
+        dilation: [1, 1],
+        pads: [0; 4],
+    };
+    let e = QConv2d::new(geo.clone(), q, vec![0; 36], &[1.0], None, Isa::Portable).unwrap_err();
+    assert!(e.0.contains("does not fit"), "{e}");
+    let ok = Conv2dGeometry { pads: [1; 4], ..geo };
+    assert!(QConv2d::new(ok.clone(), q, vec![0; 35], &[1.0], None, Isa::Portable).unwrap_err().0.contains("weight has 35"));
+    assert!(QConv2d::new(ok.clone(), q, vec![0; 36], &[1.0, 2.0, 3.0], None, Isa::Portable).unwrap_err().0.contains("weight scale has 3"));
+    assert!(QConv2d::new(ok.clone(), ActivationQuant::int8(0.0, 0), vec![0; 36], &[1.0], None, Isa::Portable).is_err());
+    let conv = QConv2d::new(ok, q, vec![0; 36], &[1.0], None, Isa::detect()).unwrap();
+    assert!(conv.run(&[0.0; 7], &mut [0.0; 8], 1).unwrap_err().0.contains("input has 7"));
+    let lin = QLinear::new(4, 3, q, vec![0; 12], &[f32::NAN], None, Isa::Portable);
+    assert!(lin.unwrap_err().0.contains("not a positive finite"));
+    let lin = QLinear::new(4, 3, q, vec![1; 12], &[1.0], None, Isa::detect()).unwrap();
+    assert!(lin.run(&[0.0; 8], 3, &mut [0.0; 9], 1).unwrap_err().0.contains("input has 8"));
+}

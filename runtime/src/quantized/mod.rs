@@ -1,0 +1,47 @@
+//! Integer execution of QDQ models: [`lower`] rewrites the QDQ Conv/MatMul pattern into this
+//! project's int8 ops, [`ops`] makes tract run them on `edge-depth-kernels`.
+//!
+//! tract 0.23 folds a QDQ graph back to f32 (it runs, but as fast as fp32); this path keeps the
+//! int8 weights and runs the products in integers with a fused dequantising epilogue.
+
+pub mod lower;
+pub mod ops;
+
+pub use edge_depth_kernels::Isa;
+pub use lower::{lower, LowerReport};
+
+/// How a session runs the quantized layers of a QDQ model.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
+pub enum Int8Path {
+    /// The integer kernels where the CPU has a fast one (AVX-512 VNNI), else tract's float path.
+    #[default]
+    Auto,
+    /// Always the integer kernels (the portable reference on CPUs without a fast one).
+    Integer,
+    /// tract's own handling: the QDQ graph runs in f32.
+    Float,
+}
+
+impl Int8Path {
+    /// The ISA to lower for, or None to leave the graph to tract.
+    pub fn isa(self) -> Option<Isa> {
+        let isa = Isa::detect();
+        match self {
+            Int8Path::Auto if isa.is_fast() => Some(isa),
+            Int8Path::Auto | Int8Path::Float => None,
+            Int8Path::Integer => Some(isa),
+        }
+    }
+}
+
+impl std::str::FromStr for Int8Path {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "auto" => Ok(Int8Path::Auto),
+            "int8" | "integer" => Ok(Int8Path::Integer),
+            "float" | "tract" => Ok(Int8Path::Float),
+            _ => Err(format!("{s:?}: expected auto, int8 or float")),
+        }
+    }
+}

@@ -1,0 +1,318 @@
+//! The two integer ops as tract sees them: ONNX builders for the lowered nodes, an inference
+//! `Expansion` that fixes the kernel once the input shape is known, and a typed op that runs the
+//! `edge-depth-kernels` code inside tract's plan (on the session's thread pool).
+
+use std::sync::Arc;
+
+use edge_depth_kernels::{ActivationQuant, Conv2dGeometry, Isa, QConv2d, QLinear};
+use tract_hir::internal::*;
+use tract_onnx::model::ParsingContext;
+use tract_onnx::pb::{AttributeProto, NodeProto};
+
+use super::lower::{INT8_CONV, INT8_MATMUL};
+
+/// Adds the integer ops to an ONNX framework instance.
+pub fn register(onnx: &mut tract_onnx::Onnx, isa: Isa) {
+    // Builders are plain fns: the ISA travels through a process-wide setting read at build.
+    ISA.get_or_init(|| isa);
+    onnx.op_register.insert(INT8_CONV, build_conv);
+    onnx.op_register.insert(INT8_MATMUL, build_matmul);
+}
+
+static ISA: std::sync::OnceLock<Isa> = std::sync::OnceLock::new();
+
+fn isa() -> Isa {
+    *ISA.get_or_init(Isa::detect)
+}
+
+fn attr<'n>(n: &'n NodeProto, name: &str) -> TractResult<&'n AttributeProto> {
+    n.attribute.iter().find(|a| a.name == name).with_context(|| format!("{}: no attribute {name}", n.name))
+}
+
+fn tensor_bytes<'n>(n: &'n NodeProto, name: &str) -> TractResult<(&'n [u8], Vec<usize>)> {
+    let t = attr(n, name)?.t.as_ref().with_context(|| format!("{}: attribute {name} holds no tensor", n.name))?;
+    Ok((&t.raw_data, t.dims.iter().map(|&d| d as usize).collect()))
+}
+
+fn tensor_f32(n: &NodeProto, name: &str) -> TractResult<Vec<f32>> {
+    let (raw, _) = tensor_bytes(n, name)?;
+    Ok(raw.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+}
+
+/// What both lowered ops carry.
+#[derive(Debug, Clone)]
+struct Common {
+    weight: Vec<i8>,
+    weight_dims: Vec<usize>,
+    weight_scale: Vec<f32>,
+    bias: Option<Vec<f32>>,
+    act: ActivationQuant,
+}
+
+fn common(n: &NodeProto) -> TractResult<Common> {
+    let (raw, weight_dims) = tensor_bytes(n, "weight")?;
+    let weight: Vec<i8> = raw.iter().map(|&b| b as i8).collect();
+    ensure!(weight.len() == weight_dims.iter().product::<usize>(), "{}: weight size does not match its dims", n.name);
+    let scale = attr(n, "x_scale")?.f;
+    let zp = attr(n, "x_zero_point")?.i;
+    let act = if attr(n, "x_unsigned")?.i != 0 {
+        ActivationQuant::uint8(scale, zp as u8)
+    } else {
+        ActivationQuant::int8(scale, zp as i8)
+    };
+    let bias = if n.attribute.iter().any(|a| a.name == "bias") { Some(tensor_f32(n, "bias")?) } else { None };
+    Ok(Common { weight, weight_dims, weight_scale: tensor_f32(n, "weight_scale")?, bias, act })
+}
+
+fn build_conv(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
+    let ints = |name| attr(node, name).map(|a| a.ints.iter().map(|&v| v as usize).collect::<Vec<_>>());
+    let (strides, dilations, pads) = (ints("strides")?, ints("dilations")?, ints("pads")?);
+    Ok((
+        tract_hir::ops::expandable::expand(ConvSpec {
+            common: Arc::new(common(node)?),
+            strides: [strides[0], strides[1]],
+            dilations: [dilations[0], dilations[1]],
+            pads: [pads[0], pads[1], pads[2], pads[3]],
+        }),
+        vec![],
+    ))
+}
+
+fn build_matmul(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
+    Ok((tract_hir::ops::expandable::expand(MatMulSpec { common: Arc::new(common(node)?) }), vec![]))
+}
+
+#[derive(Debug, Clone)]
+struct ConvSpec {
+    common: Arc<Common>,
+    strides: [usize; 2],
+    dilations: [usize; 2],
+    pads: [usize; 4],
+}
+
+impl ConvSpec {
+    fn geometry(&self, c: usize, h: usize, w: usize) -> Conv2dGeometry {
+        let d = &self.common.weight_dims;
+        Conv2dGeometry {
+            in_channels: c,
+            out_channels: d[0],
+            height: h,
+            width: w,
+            kernel: [d[2], d[3]],
+            stride: self.strides,
+            dilation: self.dilations,
+            pads: self.pads,
+        }
+    }
+}
+
+impl Expansion for ConvSpec {
+    fn name(&self) -> StaticName {
+        INT8_CONV.into()
+    }
+
+    fn rules<'r, 'p: 'r, 's: 'r>(
+        &'s self,
+        s: &mut Solver<'r>,
+        inputs: &'p [TensorProxy],
+        outputs: &'p [TensorProxy],
+    ) -> InferenceResult {
+        check_input_arity(inputs, 1)?;
+        check_output_arity(outputs, 1)?;
+        s.equals(&inputs[0].datum_type, f32::datum_type())?;
+        s.equals(&outputs[0].datum_type, f32::datum_type())?;
+        s.equals(&inputs[0].rank, 4)?;
+        s.equals(&outputs[0].rank, 4)?;
+        s.given(&inputs[0].shape, move |s, shape| {
+            let dims: Option<Vec<usize>> = shape.iter().map(|d| d.to_usize().ok()).collect();
+            let Some(dims) = dims else { return Ok(()) };
+            let (ho, wo) = self.geometry(dims[1], dims[2], dims[3]).output().map_err(|e| format_err!("{e}"))?;
+            s.equals(&outputs[0].shape, ShapeFactoid::from(vec![dims[0].to_dim(), self.common.weight_dims[0].to_dim(), ho.to_dim(), wo.to_dim()]))
+        })
+    }
+
+    fn wire(&self, prefix: &str, model: &mut TypedModel, inputs: &[OutletId]) -> TractResult<TVec<OutletId>> {
+        let shape = model.outlet_fact(inputs[0])?.shape.as_concrete().map(|s| s.to_vec());
+        let shape = shape.with_context(|| format!("{prefix}: the int8 convolution needs a fixed input shape"))?;
+        ensure!(shape.len() == 4 && shape[0] == 1, "{prefix}: input {shape:?} is not 1xCxHxW");
+        ensure!(shape[1] == self.common.weight_dims[1], "{prefix}: input has {} channels, the weight {}", shape[1], self.common.weight_dims[1]);
+        let c = &self.common;
+        let kernel = QConv2d::new(self.geometry(shape[1], shape[2], shape[3]), c.act, c.weight.clone(), &c.weight_scale, c.bias.as_deref(), isa())
+            .map_err(|e| format_err!("{prefix}: {e}"))?;
+        model.wire_node(prefix, Int8Conv { kernel: Arc::new(kernel) }, inputs)
+    }
+}
+
+#[derive(Debug, Clone)]
+struct MatMulSpec {
+    common: Arc<Common>,
+}
+
+impl Expansion for MatMulSpec {
+    fn name(&self) -> StaticName {
+        INT8_MATMUL.into()
+    }
+
+    fn rules<'r, 'p: 'r, 's: 'r>(
+        &'s self,
+        s: &mut Solver<'r>,
+        inputs: &'p [TensorProxy],
+        outputs: &'p [TensorProxy],
+    ) -> InferenceResult {
+        check_input_arity(inputs, 1)?;
+        check_output_arity(outputs, 1)?;
+        s.equals(&inputs[0].datum_type, f32::datum_type())?;
+        s.equals(&outputs[0].datum_type, f32::datum_type())?;
+        s.equals(&inputs[0].rank, &outputs[0].rank)?;
+        s.given(&inputs[0].shape, move |s, shape| {
+            let mut out: Vec<TDim> = shape.to_vec();
+            if let Some(last) = out.last_mut() {
+                *last = self.common.weight_dims[1].to_dim();
+            }
+            s.equals(&outputs[0].shape, ShapeFactoid::from(out))
+        })
+    }
+
+    fn wire(&self, prefix: &str, model: &mut TypedModel, inputs: &[OutletId]) -> TractResult<TVec<OutletId>> {
+        let shape = model.outlet_fact(inputs[0])?.shape.as_concrete().map(|s| s.to_vec());
+        let shape = shape.with_context(|| format!("{prefix}: the int8 matrix product needs a fixed input shape"))?;
+        let c = &self.common;
+        let (k, n) = (c.weight_dims[0], c.weight_dims[1]);
+        ensure!(shape.last() == Some(&k), "{prefix}: input {shape:?} does not end in {k}");
+        let kernel = QLinear::new(k, n, c.act, c.weight.clone(), &c.weight_scale, c.bias.as_deref(), isa())
+            .map_err(|e| format_err!("{prefix}: {e}"))?;
+        model.wire_node(prefix, Int8MatMul { kernel: Arc::new(kernel) }, inputs)
+    }
+}
+
+/// Threads of the executor the plan runs on, and a way to run inside its pool.
+fn on_tract_pool<R: Send>(f: impl FnOnce(usize) -> R + Send) -> R {
+    use tract_linalg::multithread::{current_tract_executor, Executor};
+    match current_tract_executor() {
+        Executor::MultiThread(pool) => {
+            let threads = pool.current_num_threads();
+            pool.install(|| f(threads))
+        }
+        _ => f(1),
+    }
+}
+
+/// The typed op: one quantized convolution on f32 in, f32 out.
+#[derive(Debug, Clone)]
+pub struct Int8Conv {
+    pub kernel: Arc<QConv2d>,
+}
+
+impl PartialEq for Int8Conv {
+    fn eq(&self, other: &Self) -> bool {
+        Arc::ptr_eq(&self.kernel, &other.kernel)
+    }
+}
+impl Eq for Int8Conv {}
+
+impl Op for Int8Conv {
+    fn name(&self) -> StaticName {
+        INT8_CONV.into()
+    }
+
+    fn info(&self) -> TractResult<Vec<String>> {
+        Ok(vec![self.kernel.kernel_name()])
+    }
+
+    op_as_typed_op!();
+}
+
+impl EvalOp for Int8Conv {
+    op_out_of_plan!();
+
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        let input = args_1!(inputs);
+        let g = self.kernel.geometry();
+        let (ho, wo) = self.kernel.output_hw();
+        let mut out = unsafe { Tensor::uninitialized::<f32>(&[1, g.out_channels, ho, wo])? };
+        {
+            let view = input.try_as_plain_ram()?;
+            let x = view.as_slice::<f32>()?;
+            let mut dst = out.try_as_plain_ram_mut()?;
+            let y = dst.as_slice_mut::<f32>()?;
+            on_tract_pool(|threads| self.kernel.run(x, y, threads)).map_err(|e| format_err!("{e}"))?;
+        }
+        Ok(tvec!(out.into_tvalue()))
+    }
+}
+
+impl TypedOp for Int8Conv {
+    fn output_facts(&self, _inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        let g = self.kernel.geometry();
+        let (ho, wo) = self.kernel.output_hw();
+        Ok(tvec!(f32::fact([1, g.out_channels, ho, wo])))
+    }
+
+    fn cost(&self, _inputs: &[&TypedFact]) -> TractResult<TVec<(Cost, TDim)>> {
+        Ok(tvec!((Cost::FMA(i8::datum_type()), (self.kernel.geometry().macs() as usize).to_dim())))
+    }
+
+    as_op!();
+}
+
+/// The typed op: one quantized matrix product (+ bias) on f32 in, f32 out.
+#[derive(Debug, Clone)]
+pub struct Int8MatMul {
+    pub kernel: Arc<QLinear>,
+}
+
+impl PartialEq for Int8MatMul {
+    fn eq(&self, other: &Self) -> bool {
+        Arc::ptr_eq(&self.kernel, &other.kernel)
+    }
+}
+impl Eq for Int8MatMul {}
+
+impl Op for Int8MatMul {
+    fn name(&self) -> StaticName {
+        INT8_MATMUL.into()
+    }
+
+    fn info(&self) -> TractResult<Vec<String>> {
+        Ok(vec![self.kernel.kernel_name()])
+    }
+
+    op_as_typed_op!();
+}
+
+impl EvalOp for Int8MatMul {
+    op_out_of_plan!();
+
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        let input = args_1!(inputs);
+        let mut shape: TVec<usize> = input.shape().into();
+        let k = self.kernel.k();
+        ensure!(shape.last() == Some(&k), "input {shape:?} does not end in {k}");
+        let rows: usize = shape[..shape.len() - 1].iter().product();
+        *shape.last_mut().unwrap() = self.kernel.n();
+        let mut out = unsafe { Tensor::uninitialized::<f32>(&shape)? };
+        {
+            let view = input.try_as_plain_ram()?;
+            let x = view.as_slice::<f32>()?;
+            let mut dst = out.try_as_plain_ram_mut()?;
+            let y = dst.as_slice_mut::<f32>()?;
+            on_tract_pool(|threads| self.kernel.run(x, rows, y, threads)).map_err(|e| format_err!("{e}"))?;
+        }
+        Ok(tvec!(out.into_tvalue()))
+    }
+}
+
+impl TypedOp for Int8MatMul {
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        let mut shape = inputs[0].shape.to_tvec();
+        *shape.last_mut().context("scalar input")? = self.kernel.n().to_dim();
+        Ok(tvec!(f32::fact(shape)))
+    }
+
+    fn cost(&self, inputs: &[&TypedFact]) -> TractResult<TVec<(Cost, TDim)>> {
+        let rows: TDim = inputs[0].shape.iter().rev().skip(1).product();
+        Ok(tvec!((Cost::FMA(i8::datum_type()), rows * (self.kernel.k() * self.kernel.n()))))
+    }
+
+    as_op!();
+}
