@@ -13,11 +13,13 @@
 
 #[cfg(target_arch = "x86_64")]
 mod avx512;
+pub mod attention;
 pub mod conv;
 pub mod isa;
 pub mod linear;
 mod parallel;
 pub mod quantize;
+pub mod resize;
 
 pub use conv::{Conv2dGeometry, QConv2d};
 pub use isa::Isa;

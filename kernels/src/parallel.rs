@@ -16,3 +16,10 @@ pub fn for_each(n: usize, threads: usize, f: impl Fn(usize) + Sync + Send) {
 pub struct SharedMut(pub *mut f32);
 unsafe impl Send for SharedMut {}
 unsafe impl Sync for SharedMut {}
+
+impl SharedMut {
+    /// The pointer (a method, so closures capture the whole Send + Sync wrapper).
+    pub fn ptr(&self) -> *mut f32 {
+        self.0
+    }
+}

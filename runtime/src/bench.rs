@@ -71,6 +71,27 @@ pub fn profile_by_op(session: &Session, runs: usize) -> Result<Vec<OpProfile>> {
     Ok(out)
 }
 
+/// The slowest nodes of one profiled run: (node, op, kernel, ms), slowest first.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct NodeProfile {
+    pub node: String,
+    pub op: String,
+    pub kernel: Option<String>,
+    pub ms: f64,
+}
+
+pub fn slowest_nodes(session: &Session, count: usize) -> Result<Vec<NodeProfile>> {
+    let input = bench_input(session.width, session.height);
+    let mut nodes: Vec<NodeProfile> = session
+        .profile(input)?
+        .into_iter()
+        .map(|t| NodeProfile { node: t.node, op: t.op, kernel: t.kernel, ms: t.time.as_secs_f64() * 1e3 })
+        .collect();
+    nodes.sort_by(|a, b| b.ms.total_cmp(&a.ms));
+    nodes.truncate(count);
+    Ok(nodes)
+}
+
 /// A deterministic input: a smooth colour ramp, so every run sees the same values.
 fn bench_input(w: usize, h: usize) -> Vec<f32> {
     let mut v = Vec::with_capacity(3 * w * h);

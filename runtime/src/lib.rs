@@ -7,6 +7,7 @@ pub mod atomic;
 pub mod bench;
 pub mod error;
 pub mod frame;
+pub mod fused;
 pub mod inspect;
 pub mod model;
 pub mod pipeline;

@@ -12,6 +12,7 @@ use tract_onnx::prelude::*;
 use crate::model::{load_model, LoadedModel};
 use crate::postprocess::DepthMap;
 use crate::preprocess::Preprocess;
+use crate::fused::FuseReport;
 use crate::quantized::{self, Int8Path, Isa, LowerReport};
 use crate::{Error, Result};
 
@@ -23,11 +24,13 @@ pub struct SessionOptions {
     pub size: Option<(usize, usize)>,
     /// How quantized (QDQ) layers run: integer kernels or tract's float path.
     pub int8: Int8Path,
+    /// Run attention and bilinear resize as fused ops (off: tract's own ops, for comparison).
+    pub fuse: bool,
 }
 
 impl Default for SessionOptions {
     fn default() -> Self {
-        SessionOptions { threads: 1, size: None, int8: Int8Path::Auto }
+        SessionOptions { threads: 1, size: None, int8: Int8Path::Auto, fuse: true }
     }
 }
 
@@ -55,7 +58,7 @@ pub struct KernelUse {
 fn kernel_of(op: &dyn tract_onnx::tract_core::ops::Op) -> Option<String> {
     let info = op.info().ok()?;
     let name = op.name();
-    if name.starts_with("EdgeDepthInt8") {
+    if name.starts_with("EdgeDepth") {
         return info.into_iter().next();
     }
     info.iter().find_map(|l| l.strip_prefix("Mult: ").and_then(|m| m.split(" with ").nth(1)).map(|k| k.trim_matches(|c| c == '[' || c == ']').to_string()))
@@ -75,6 +78,8 @@ pub struct Session {
     /// The quantized layers that run on the integer kernels, and the kernels' ISA.
     pub int8: LowerReport,
     pub int8_isa: Option<Isa>,
+    /// Float subgraphs running as fused ops (attention, resize).
+    pub fused: FuseReport,
 }
 
 /// A tract executor for `threads` (a rayon pool of that size, or tract's single thread).
@@ -119,11 +124,12 @@ impl Session {
         let executor = executor_for(opts.threads.max(1));
         let (mean, std) = model.normalisation()?;
         let mut onnx = tract_onnx::onnx();
-        let (lowered, int8, int8_isa) = match opts.int8.isa() {
+        quantized::ops::register(&mut onnx, Isa::detect());
+        crate::fused::ops::register(&mut onnx);
+        let (int8_proto, int8, int8_isa) = match opts.int8.isa() {
             Some(isa) => {
                 let (proto, report) = quantized::lower(&model.proto)?;
                 if report.lowered() > 0 {
-                    quantized::ops::register(&mut onnx, isa);
                     (Some(proto), report, Some(isa))
                 } else {
                     (None, report, None)
@@ -131,14 +137,32 @@ impl Session {
             }
             None => (None, LowerReport::default(), None),
         };
-        let inference = onnx
-            .model_for_proto_model(lowered.as_ref().unwrap_or(&model.proto))
-            .map_err(|e| Error::tract(format!("{ctx}: loading the graph"), e))?;
-        let plan = inference
-            .with_input_fact(0, f32::fact([1, 3, height, width]).into())
-            .and_then(|m| m.into_optimized())
-            .and_then(|m| m.into_runnable())
-            .map_err(|e| Error::tract(format!("{ctx}: optimising the graph for 1x3x{height}x{width}"), e))?;
+        let base = int8_proto.as_ref().unwrap_or(&model.proto);
+        let build = |proto: &tract_onnx::pb::ModelProto| -> TractResult<Plan> {
+            onnx.model_for_proto_model(proto)?
+                .with_input_fact(0, f32::fact([1, 3, height, width]).into())?
+                .into_optimized()?
+                .into_runnable()
+        };
+        let mut fused = FuseReport::default();
+        let fused_proto = if opts.fuse {
+            let (proto, report) = crate::fused::lower(base)?;
+            fused = report;
+            (fused.fused() > 0).then_some(proto)
+        } else {
+            None
+        };
+        // A fused graph that tract refuses (a foreign model with shapes our ops do not take)
+        // falls back to the unfused one; the report keeps the reason.
+        let plan = match fused_proto.map(|p| build(&p)) {
+            Some(Ok(plan)) => plan,
+            other => {
+                if let Some(Err(e)) = other {
+                    fused = FuseReport { fallback: Some(format!("{e:#}")), ..Default::default() };
+                }
+                build(base).map_err(|e| Error::tract(format!("{ctx}: optimising the graph for 1x3x{height}x{width}"), e))?
+            }
+        };
         Ok(Session {
             plan,
             executor,
@@ -150,6 +174,7 @@ impl Session {
             load_time: started.elapsed(),
             int8,
             int8_isa,
+            fused,
         })
     }
 

@@ -19,6 +19,9 @@ pub struct BenchArgs {
     /// Quantized layers: auto (integer kernels where the CPU has VNNI), int8, or float (tract's QDQ path).
     #[arg(long, default_value = "auto")]
     pub int8: rt::quantized::Int8Path,
+    /// Run attention and resize on tract's own ops instead of the fused ones.
+    #[arg(long)]
+    pub no_fuse: bool,
     #[arg(long, default_value_t = 10)]
     pub iters: usize,
     #[arg(long, default_value_t = 2)]
@@ -31,12 +34,15 @@ pub struct BenchArgs {
     /// Also time every node over this many runs and report the time per op type.
     #[arg(long, value_name = "RUNS", num_args = 0..=1, default_missing_value = "1")]
     pub profile: Option<usize>,
+    /// With --profile: also list this many slowest nodes.
+    #[arg(long, default_value_t = 0)]
+    pub slowest: usize,
 }
 
 pub fn bench(a: BenchArgs) -> Result<ExitCode> {
     let model = rt::model::load_model(&a.model)?;
     let stored = rt::inspect::precision_of(&model.proto);
-    let session = rt::session::Session::new(&model, &rt::session::SessionOptions { threads: a.threads, size: a.size, int8: a.int8 })
+    let session = rt::session::Session::new(&model, &rt::session::SessionOptions { threads: a.threads, size: a.size, int8: a.int8, fuse: !a.no_fuse })
         .with_context(|| format!("loading {}", display(&a.model)))?;
     drop(model);
     // Say how an int8 file really ran: on the integer kernels, or folded back to f32 by tract.
@@ -74,6 +80,12 @@ pub fn bench(a: BenchArgs) -> Result<ExitCode> {
             report.load_ms,
             report.peak_rss_mb
         );
+        if a.slowest > 0 {
+            println!("{:<52} {:<22} {:>9}  kernel", "node", "op", "ms");
+            for n in rt::bench::slowest_nodes(&session, a.slowest)? {
+                println!("{:<52} {:<22} {:>9.2}  {}", n.node, n.op, n.ms, n.kernel.unwrap_or_default());
+            }
+        }
         if let Some(p) = &profile {
             println!("{:<28} {:>6} {:>10} {:>7}  kernel", "op", "nodes", "ms/run", "share");
             for row in p {

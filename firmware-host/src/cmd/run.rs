@@ -25,6 +25,9 @@ pub struct RunArgs {
     /// Quantized layers: auto (integer kernels where the CPU has VNNI), int8, or float (tract's QDQ path).
     #[arg(long, default_value = "auto")]
     pub int8: rt::quantized::Int8Path,
+    /// Run attention and resize on tract's own ops instead of the fused ones.
+    #[arg(long)]
+    pub no_fuse: bool,
     /// Input size for models with a symbolic input shape.
     #[arg(long, value_parser = parse_size)]
     pub size: Option<(usize, usize)>,
@@ -37,7 +40,7 @@ pub struct RunArgs {
 }
 
 pub fn run(a: RunArgs) -> Result<ExitCode> {
-    let session = rt::session::Session::load(&a.model, &rt::session::SessionOptions { threads: a.threads, size: a.size, int8: a.int8 })?;
+    let session = rt::session::Session::load(&a.model, &rt::session::SessionOptions { threads: a.threads, size: a.size, int8: a.int8, fuse: !a.no_fuse })?;
     let mut source = rt::source::open_source(&a.input)?;
     let mut sink = rt::sink::DepthDirSink::new(&a.output)?.resize_to_source(a.resize_to_source);
     let pb = progress_bar(source.len_hint(), false);

@@ -185,8 +185,8 @@ impl Expansion for MatMulSpec {
     }
 }
 
-/// Threads of the executor the plan runs on, and a way to run inside its pool.
-fn on_tract_pool<R: Send>(f: impl FnOnce(usize) -> R + Send) -> R {
+/// Runs `f(threads)` inside the rayon pool of the executor the plan runs on.
+pub(crate) fn on_tract_pool<R: Send>(f: impl FnOnce(usize) -> R + Send) -> R {
     use tract_linalg::multithread::{current_tract_executor, Executor};
     match current_tract_executor() {
         Executor::MultiThread(pool) => {

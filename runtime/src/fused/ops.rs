@@ -1,0 +1,219 @@
+//! tract ops for the fused subgraphs, on `edge-depth-kernels`.
+
+use edge_depth_kernels::attention::{attention, AttentionShape};
+use edge_depth_kernels::resize::{Bilinear, CoordinateMode};
+use tract_hir::internal::*;
+use tract_onnx::model::ParsingContext;
+use tract_onnx::pb::NodeProto;
+
+use super::lower::{ATTENTION, RESIZE};
+use crate::quantized::ops::on_tract_pool;
+
+pub fn register(onnx: &mut tract_onnx::Onnx) {
+    onnx.op_register.insert(ATTENTION, build_attention);
+    onnx.op_register.insert(RESIZE, build_resize);
+}
+
+fn build_attention(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
+    let scale = node.attribute.iter().find(|a| a.name == "scale").map(|a| a.f).unwrap_or(1.0);
+    Ok((tract_hir::ops::expandable::expand(AttentionSpec { scale }), vec![]))
+}
+
+fn build_resize(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
+    let get = |n: &str| node.attribute.iter().find(|a| a.name == n);
+    let mode = match get("mode").map(|a| a.s.as_slice()) {
+        Some(b"align_corners") => CoordinateMode::AlignCorners,
+        _ => CoordinateMode::HalfPixel,
+    };
+    let target = match (get("sizes"), get("scales")) {
+        (Some(s), _) => Target::Sizes(s.ints[2] as usize, s.ints[3] as usize),
+        (None, Some(s)) => Target::Scales(s.floats[2], s.floats[3]),
+        _ => bail!("{}: no sizes or scales", node.name),
+    };
+    Ok((tract_hir::ops::expandable::expand(ResizeSpec { mode, target }), vec![]))
+}
+
+#[derive(Debug, Clone)]
+struct AttentionSpec {
+    scale: f32,
+}
+
+/// (batch dims, n, dk, m, dv) when the three shapes form a plain batched attention.
+fn attention_shape(a: &[usize], b: &[usize], v: &[usize]) -> Option<AttentionShape> {
+    let r = a.len();
+    if r < 2 || b.len() != r || v.len() != r || a[..r - 2] != b[..r - 2] || a[..r - 2] != v[..r - 2] {
+        return None;
+    }
+    let (n, dk, m, dv) = (a[r - 2], a[r - 1], b[r - 1], v[r - 1]);
+    (b[r - 2] == dk && v[r - 2] == m).then(|| AttentionShape { batch: a[..r - 2].iter().product(), n, dk, m, dv })
+}
+
+impl Expansion for AttentionSpec {
+    fn name(&self) -> StaticName {
+        ATTENTION.into()
+    }
+
+    fn rules<'r, 'p: 'r, 's: 'r>(&'s self, s: &mut Solver<'r>, inputs: &'p [TensorProxy], outputs: &'p [TensorProxy]) -> InferenceResult {
+        check_input_arity(inputs, 3)?;
+        check_output_arity(outputs, 1)?;
+        for i in inputs {
+            s.equals(&i.datum_type, f32::datum_type())?;
+        }
+        s.equals(&outputs[0].datum_type, f32::datum_type())?;
+        s.given_2(&inputs[0].shape, &inputs[2].shape, move |s, a, v| {
+            let mut out: Vec<TDim> = a.to_vec();
+            if let (Some(last), Some(dv)) = (out.last_mut(), v.last()) {
+                *last = dv.clone();
+            }
+            s.equals(&outputs[0].shape, ShapeFactoid::from(out))
+        })
+    }
+
+    fn wire(&self, prefix: &str, model: &mut TypedModel, inputs: &[OutletId]) -> TractResult<TVec<OutletId>> {
+        let concrete = |m: &TypedModel, o: OutletId| m.outlet_fact(o).ok().and_then(|f| f.shape.as_concrete().map(|s| s.to_vec()));
+        let (a, b, v) = (concrete(model, inputs[0]), concrete(model, inputs[1]), concrete(model, inputs[2]));
+        let (Some(a), Some(b), Some(v)) = (a, b, v) else { bail!("{prefix}: fused attention needs fixed shapes") };
+        let shape = attention_shape(&a, &b, &v).with_context(|| format!("{prefix}: shapes {a:?} {b:?} {v:?} are not a batched attention"))?;
+        let mut out = a.clone();
+        *out.last_mut().unwrap() = shape.dv;
+        model.wire_node(prefix, FusedAttention { shape, scale: self.scale, out_shape: out }, inputs)
+    }
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct FusedAttention {
+    shape: AttentionShape,
+    scale: f32,
+    out_shape: Vec<usize>,
+}
+impl Eq for FusedAttention {}
+
+impl Op for FusedAttention {
+    fn name(&self) -> StaticName {
+        ATTENTION.into()
+    }
+    fn info(&self) -> TractResult<Vec<String>> {
+        let s = &self.shape;
+        Ok(vec![format!("fused_softmax_attention_f32 {}x({}x{} . {}x{}) . {}x{}", s.batch, s.n, s.dk, s.dk, s.m, s.m, s.dv)])
+    }
+    op_as_typed_op!();
+}
+
+impl EvalOp for FusedAttention {
+    op_out_of_plan!();
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        let (a, b, v) = args_3!(inputs);
+        let mut out = unsafe { Tensor::uninitialized::<f32>(&self.out_shape)? };
+        {
+            let (av, bv, vv) = (a.try_as_plain_ram()?, b.try_as_plain_ram()?, v.try_as_plain_ram()?);
+            let (a, b, v) = (av.as_slice::<f32>()?, bv.as_slice::<f32>()?, vv.as_slice::<f32>()?);
+            let mut dst = out.try_as_plain_ram_mut()?;
+            let y = dst.as_slice_mut::<f32>()?;
+            on_tract_pool(|threads| attention(self.shape, self.scale, a, b, v, y, threads)).map_err(|e| format_err!("{e}"))?;
+        }
+        Ok(tvec!(out.into_tvalue()))
+    }
+}
+
+impl TypedOp for FusedAttention {
+    fn output_facts(&self, _inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        Ok(tvec!(f32::fact(&self.out_shape)))
+    }
+    fn cost(&self, _inputs: &[&TypedFact]) -> TractResult<TVec<(Cost, TDim)>> {
+        Ok(tvec!((Cost::FMA(f32::datum_type()), (self.shape.macs() as usize).to_dim())))
+    }
+    as_op!();
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Target {
+    Sizes(usize, usize),
+    Scales(f32, f32),
+}
+
+#[derive(Debug, Clone)]
+struct ResizeSpec {
+    mode: CoordinateMode,
+    target: Target,
+}
+
+impl ResizeSpec {
+    fn output(&self, h: usize, w: usize) -> (usize, usize) {
+        match self.target {
+            Target::Sizes(oh, ow) => (oh, ow),
+            Target::Scales(sh, sw) => ((h as f32 * sh).floor() as usize, (w as f32 * sw).floor() as usize),
+        }
+    }
+}
+
+impl Expansion for ResizeSpec {
+    fn name(&self) -> StaticName {
+        RESIZE.into()
+    }
+
+    fn rules<'r, 'p: 'r, 's: 'r>(&'s self, s: &mut Solver<'r>, inputs: &'p [TensorProxy], outputs: &'p [TensorProxy]) -> InferenceResult {
+        check_input_arity(inputs, 1)?;
+        check_output_arity(outputs, 1)?;
+        s.equals(&inputs[0].datum_type, f32::datum_type())?;
+        s.equals(&outputs[0].datum_type, f32::datum_type())?;
+        s.equals(&inputs[0].rank, 4)?;
+        s.given(&inputs[0].shape, move |s, shape| {
+            let (Ok(h), Ok(w)) = (shape[2].to_usize(), shape[3].to_usize()) else { return Ok(()) };
+            let (oh, ow) = self.output(h, w);
+            s.equals(&outputs[0].shape, ShapeFactoid::from(vec![shape[0].clone(), shape[1].clone(), oh.to_dim(), ow.to_dim()]))
+        })
+    }
+
+    fn wire(&self, prefix: &str, model: &mut TypedModel, inputs: &[OutletId]) -> TractResult<TVec<OutletId>> {
+        let shape = model.outlet_fact(inputs[0])?.shape.as_concrete().map(|s| s.to_vec()).with_context(|| format!("{prefix}: resize needs a fixed shape"))?;
+        let (oh, ow) = self.output(shape[2], shape[3]);
+        let kernel = Bilinear::new(shape[0] * shape[1], (shape[2], shape[3]), (oh, ow), self.mode).map_err(|e| format_err!("{prefix}: {e}"))?;
+        model.wire_node(prefix, FusedResize { kernel: std::sync::Arc::new(kernel), out_shape: vec![shape[0], shape[1], oh, ow] }, inputs)
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct FusedResize {
+    kernel: std::sync::Arc<Bilinear>,
+    out_shape: Vec<usize>,
+}
+
+impl PartialEq for FusedResize {
+    fn eq(&self, other: &Self) -> bool {
+        std::sync::Arc::ptr_eq(&self.kernel, &other.kernel)
+    }
+}
+impl Eq for FusedResize {}
+
+impl Op for FusedResize {
+    fn name(&self) -> StaticName {
+        RESIZE.into()
+    }
+    fn info(&self) -> TractResult<Vec<String>> {
+        Ok(vec!["separable_bilinear_f32".into()])
+    }
+    op_as_typed_op!();
+}
+
+impl EvalOp for FusedResize {
+    op_out_of_plan!();
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        let x = args_1!(inputs);
+        let mut out = unsafe { Tensor::uninitialized::<f32>(&self.out_shape)? };
+        {
+            let xv = x.try_as_plain_ram()?;
+            let mut dst = out.try_as_plain_ram_mut()?;
+            let y = dst.as_slice_mut::<f32>()?;
+            let xs = xv.as_slice::<f32>()?;
+            on_tract_pool(|threads| self.kernel.run(xs, y, threads)).map_err(|e| format_err!("{e}"))?;
+        }
+        Ok(tvec!(out.into_tvalue()))
+    }
+}
+
+impl TypedOp for FusedResize {
+    fn output_facts(&self, _inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        Ok(tvec!(f32::fact(&self.out_shape)))
+    }
+    as_op!();
+}
