@@ -60,13 +60,17 @@ fn exp_nonpositive<F: MulAdd>(x: f32) -> f32 {
     const LN2_HI: f32 = 0.693_145_75;
     const LN2_LO: f32 = 1.428_606_8e-6;
     let x = x.max(-87.0);
-    let n = (x * std::f32::consts::LOG2_E + ROUND) - ROUND;
+    let shifted = x * std::f32::consts::LOG2_E + ROUND;
+    let n = shifted - ROUND;
+    // n as an integer is in the low mantissa bits of `shifted`: no float -> int conversion
+    // (Rust's saturating `as` keeps a loop scalar).
+    let n_bits = shifted.to_bits().wrapping_sub(ROUND.to_bits());
     let r = F::mul_add(-n, LN2_LO, F::mul_add(-n, LN2_HI, x));
     let mut p = 1.0 / 5040.0f32;
     for c in [1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
         p = F::mul_add(p, r, c);
     }
-    f32::from_bits(p.to_bits().wrapping_add(((n as i32) << 23) as u32))
+    f32::from_bits(p.to_bits().wrapping_add(n_bits << 23))
 }
 
 #[inline(always)]
