@@ -24,4 +24,10 @@ pub enum Error {
 
     #[error(transparent)]
     Runtime(#[from] edge_depth_runtime::Error),
+
+    #[error(transparent)]
+    Model(#[from] edge_depth_models::Error),
+
+    #[error(transparent)]
+    Calibration(#[from] edge_depth_calibration::Error),
 }

@@ -6,7 +6,11 @@
 
 pub mod error;
 pub mod kitti;
+pub mod dataset;
+pub mod evaluate;
 pub mod metrics;
+pub mod middlebury;
+pub mod report;
 pub mod shift;
 
 pub use error::{Error, Result};

@@ -31,6 +31,10 @@ enum Command {
     Bench(cmd::bench::BenchArgs),
     /// Post-training int8 calibration: write a QDQ model and its manifest.
     Calibrate(cmd::calibrate::CalibrateArgs),
+    /// Depth metrics against ground truth and drift against the fp32 reference, per texture shift.
+    Eval(cmd::eval::EvalArgs),
+    /// Write a texture-shifted copy (watercolor, pencil sketch, style transfer) of images.
+    Shift(cmd::shift::ShiftArgs),
 }
 
 #[derive(Subcommand)]
@@ -58,6 +62,8 @@ fn main() -> ExitCode {
         Command::Run(a) => cmd::run::run(a),
         Command::Bench(a) => cmd::bench::bench(a),
         Command::Calibrate(a) => cmd::calibrate::calibrate(a),
+        Command::Eval(a) => cmd::eval::eval(a),
+        Command::Shift(a) => cmd::shift::shift(a),
     };
     match result {
         Ok(code) => code,

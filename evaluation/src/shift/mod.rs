@@ -1,7 +1,7 @@
 //! Texture-shifted inputs of the MonoFormer paper's robustness study (appendix): watercolor =
 //! OpenCV `stylization(sigma_s = 60, sigma_r = 0.45)`, pencil sketch = OpenCV
 //! `pencilSketch(sigma_s = 60, sigma_r = 0.07, shade_factor = 0.02)` (grey output), and neural
-//! style transfer (implemented elsewhere; only named here).
+//! style transfer ([`style`], a trained network run through tract). [`set`] writes shifted sets.
 //!
 //! Both OpenCV effects are ported to Rust (no OpenCV at run time) on the domain-transform filter
 //! of Gastal & Oliveira, SIGGRAPH 2011 ([`domain_transform`]). The functions take RGB and give
@@ -10,6 +10,8 @@
 
 pub mod domain_transform;
 mod npr;
+pub mod set;
+pub mod style;
 
 use std::fmt;
 use std::str::FromStr;

@@ -3,5 +3,7 @@
 pub mod bench;
 pub mod build;
 pub mod calibrate;
+pub mod eval;
 pub mod info;
 pub mod run;
+pub mod shift;

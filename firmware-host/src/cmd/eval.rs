@@ -1,0 +1,93 @@
+//! `edge-depth eval`: accuracy against ground truth and drift against the fp32 reference.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{bail, Result};
+use clap::Args;
+
+use edge_depth_eval::dataset::{DatasetSpec, GtSource};
+use edge_depth_eval::evaluate::{evaluate, parse_shifts, EvalConfig};
+use edge_depth_eval::shift::style::StyleChoice;
+
+use crate::{parse_size, progress_bar};
+
+#[derive(Args)]
+pub struct EvalArgs {
+    /// The model to evaluate (e.g. the int8 QDQ model).
+    #[arg(long)]
+    pub model: PathBuf,
+    /// The fp32 model drift is measured against.
+    #[arg(long)]
+    pub reference: Option<PathBuf>,
+    /// kitti, folder or middlebury.
+    #[arg(long)]
+    pub dataset: String,
+    #[arg(long)]
+    pub data_root: PathBuf,
+    /// KITTI split file (Monodepth2's `splits/eigen/test_files.txt`).
+    #[arg(long)]
+    pub split: Option<PathBuf>,
+    /// KITTI ground truth: velodyne, npz:FILE or benchmark.
+    #[arg(long, default_value = "velodyne")]
+    pub gt: String,
+    /// Comma-separated: none, watercolor, pencil, style.
+    #[arg(long, default_value = "none")]
+    pub shift: String,
+    /// Style transfer: `cycle` or a style index 0..25.
+    #[arg(long, default_value = "cycle")]
+    pub style: String,
+    #[arg(long)]
+    pub style_model: Option<PathBuf>,
+    #[arg(long, default_value_t = 1)]
+    pub threads: usize,
+    #[arg(long, value_parser = parse_size)]
+    pub size: Option<(usize, usize)>,
+    /// Evaluate only the first N frames.
+    #[arg(long)]
+    pub frames: Option<usize>,
+    /// Output folder for report.json and report.md.
+    #[arg(long)]
+    pub report: PathBuf,
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+pub fn eval(a: EvalArgs) -> Result<ExitCode> {
+    let dataset = match a.dataset.as_str() {
+        "kitti" => {
+            let Some(split) = a.split.clone() else { bail!("--dataset kitti needs --split FILE (e.g. splits/eigen/test_files.txt)") };
+            DatasetSpec::Kitti { root: a.data_root.clone(), split, gt: GtSource::parse(&a.gt)? }
+        }
+        "folder" => DatasetSpec::Folder { root: a.data_root.clone() },
+        "middlebury" => DatasetSpec::Middlebury { root: a.data_root.clone() },
+        other => bail!("--dataset {other:?}: expected kitti, folder or middlebury"),
+    };
+    let cfg = EvalConfig {
+        model: a.model.clone(),
+        reference: a.reference.clone(),
+        dataset,
+        shifts: parse_shifts(&a.shift)?,
+        threads: a.threads,
+        size: a.size,
+        style_model: a.style_model.clone(),
+        style: StyleChoice::parse(&a.style)?,
+        max_frames: a.frames,
+    };
+    let pb = progress_bar(None, a.quiet);
+    let result = evaluate(&cfg, &mut |done, total| {
+        pb.set_length(total as u64);
+        pb.set_position(done as u64);
+    });
+    pb.finish_and_clear();
+    let report = result?;
+    report.write(&a.report)?;
+    for s in &report.skipped_frames {
+        eprintln!("edge-depth: warning: skipped {}: {}", s.name, s.reason);
+    }
+    if !a.quiet {
+        print!("{}", report.markdown());
+    }
+    eprintln!("wrote {} and {}", a.report.join("report.json").display(), a.report.join("report.md").display());
+    Ok(ExitCode::SUCCESS)
+}
