@@ -1,15 +1,18 @@
 //! edge-depth-eval: measures depth accuracy and quantisation drift.
 //!
 //! Ground truth loaders (KITTI Eigen split), the Monodepth2 metric protocol, and the
-//! texture-shifted inputs of the MonoFormer paper's robustness study. Inference itself is the
+//! texture-shifted inputs of the MonoFormer paper's robustness study, the `eval` report, and the
+//! latency-budget runs that set accuracy drift against latency. Inference itself is the
 //! runtime's; this crate never runs a model its own way.
 
-pub mod error;
-pub mod kitti;
+pub mod budgets;
 pub mod dataset;
+pub mod error;
 pub mod evaluate;
+pub mod kitti;
 pub mod metrics;
 pub mod middlebury;
+pub mod plot;
 pub mod report;
 pub mod shift;
 

@@ -1,9 +1,10 @@
-//! `edge-depth bench`: latency and memory on a fixed input.
+//! `edge-depth bench`: latency and memory on a fixed input, or, with `--budgets`, every target of
+//! a budgets file (latency, memory, drift, within/over budget) into a report folder.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use clap::Args;
 
 use edge_depth_runtime as rt;
@@ -12,8 +13,21 @@ use crate::{display, parse_size, progress_bar};
 
 #[derive(Args)]
 pub struct BenchArgs {
+    /// The model to time (not with --budgets, which builds its own).
+    #[arg(long, required_unless_present = "budgets", conflicts_with = "budgets")]
+    pub model: Option<PathBuf>,
+    /// A budgets file (TOML): run every target in it.
+    #[arg(long, requires_all = ["dataset", "report"])]
+    pub budgets: Option<PathBuf>,
+    /// With --budgets: images (folder, glob or file) for drift and int8 calibration.
     #[arg(long)]
-    pub model: PathBuf,
+    pub dataset: Option<String>,
+    /// With --budgets: output folder for report.json, report.md and drift_vs_latency.png.
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+    /// With --budgets: exit 1 when a target is over its budget (otherwise it is only reported).
+    #[arg(long)]
+    pub enforce: bool,
     #[arg(long, default_value_t = 1)]
     pub threads: usize,
     #[arg(long, default_value_t = 10)]
@@ -31,10 +45,14 @@ pub struct BenchArgs {
 }
 
 pub fn bench(a: BenchArgs) -> Result<ExitCode> {
-    let model = rt::model::load_model(&a.model)?;
+    if let Some(budgets) = &a.budgets {
+        return bench_budgets(budgets, &a);
+    }
+    let Some(model_path) = a.model.clone() else { bail!("give --model FILE or --budgets FILE") };
+    let model = rt::model::load_model(&model_path)?;
     let precision = rt::inspect::precision_of(&model.proto);
     let session = rt::session::Session::new(&model, &rt::session::SessionOptions { threads: a.threads, size: a.size })
-        .with_context(|| format!("loading {}", display(&a.model)))?;
+        .with_context(|| format!("loading {}", display(&model_path)))?;
     drop(model);
     let pb = progress_bar(Some(a.iters), a.json);
     let report = rt::bench::bench(&session, precision, a.iters, a.warmup, |i| pb.set_position(i as u64))?;
@@ -45,7 +63,7 @@ pub fn bench(a: BenchArgs) -> Result<ExitCode> {
     };
     if a.json {
         let mut v = serde_json::to_value(&report)?;
-        v["model"] = serde_json::Value::String(a.model.display().to_string());
+        v["model"] = serde_json::Value::String(model_path.display().to_string());
         if let Some(p) = &profile {
             v["profile"] = serde_json::to_value(p)?;
         }
@@ -53,7 +71,7 @@ pub fn bench(a: BenchArgs) -> Result<ExitCode> {
     } else {
         println!(
             "{}: {}x{} {} {} thread(s): median {:.1} ms, p95 {:.1} ms, p99 {:.1} ms over {} iters; load {:.0} ms; peak RSS {:.0} MB",
-            a.model.display(),
+            model_path.display(),
             report.width,
             report.height,
             report.precision,
@@ -73,4 +91,26 @@ pub fn bench(a: BenchArgs) -> Result<ExitCode> {
         }
     }
     Ok(ExitCode::SUCCESS)
+}
+
+fn bench_budgets(path: &std::path::Path, a: &BenchArgs) -> Result<ExitCode> {
+    use edge_depth_eval::budgets::{self, Budgets};
+    let (Some(dataset), Some(dir)) = (&a.dataset, &a.report) else { bail!("--budgets needs --dataset and --report") };
+    let file = Budgets::read(path)?;
+    let pb = progress_bar(Some(file.targets.len()), a.json);
+    let result = budgets::run(&file, dataset, dir, &mut |name, done, _| {
+        pb.set_message(name.to_string());
+        pb.set_position(done as u64);
+    });
+    pb.finish_and_clear();
+    let report = result?;
+    report.write(dir)?;
+    if a.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        print!("{}", report.markdown());
+    }
+    let misses = report.misses();
+    eprintln!("wrote {} ({} of {} target(s) over budget)", dir.join("report.json").display(), misses, report.rows.len());
+    Ok(if misses > 0 && a.enforce { ExitCode::from(1) } else { ExitCode::SUCCESS })
 }
