@@ -237,3 +237,168 @@ fn build_rejects_bad_sizes_and_keeps_previous_output() {
     assert!(stderr(&o).contains("huge"));
     assert_eq!(std::fs::read(&model).unwrap(), before, "a failed build leaves the previous file intact");
 }
+
+// ------------------------------------------------------------------ eval, shift, budgets
+
+fn report_json(dir: &Path) -> serde_json::Value {
+    serde_json::from_slice(&std::fs::read(dir.join("report.json")).unwrap()).unwrap()
+}
+
+#[test]
+fn eval_report_survives_a_bad_frame_and_a_failed_run_keeps_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let input = dir.path().join("frames");
+    std::fs::create_dir(&input).unwrap();
+    for name in ["chelsea.jpg", "rocket.jpg"] {
+        std::fs::copy(samples().join(name), input.join(name)).unwrap();
+    }
+    std::fs::write(input.join("corrupt.png"), b"\x89PNG\r\n\x1a\ntruncated").unwrap();
+    let report = dir.path().join("report");
+    let (m, r) = (model.to_str().unwrap(), report.to_str().unwrap());
+    let o = edge_depth(&["eval", "--model", m, "--reference", m, "--dataset", "folder", "--data-root", input.to_str().unwrap(), "--shift", "none,pencil", "--report", r, "--quiet"]);
+    assert_eq!(o.status.code(), Some(1), "a skipped frame makes the exit code 1: {}", stderr(&o));
+    assert!(stderr(&o).contains("corrupt.png"), "{}", stderr(&o));
+    let json = report_json(&report);
+    let rows = json["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 2);
+    for row in rows {
+        assert_eq!((row["dataset"].as_str(), row["frames"].as_u64(), row["skipped"].as_u64()), (Some("folder"), Some(2), Some(1)));
+        assert!(row["gt"].is_null(), "a folder has no ground truth");
+        assert_eq!(row["drift"]["abs_rel"].as_f64(), Some(0.0), "fp32 against itself");
+        assert_eq!(row["drift"]["a1"].as_f64(), Some(1.0));
+    }
+    assert_eq!(json["skipped_frames"][0]["name"], "corrupt");
+    let md = std::fs::read_to_string(report.join("report.md")).unwrap();
+    assert!(md.contains("| folder | pencil | fp32 | 2 |") && md.contains("corrupt"), "{md}");
+    no_temp_files(&report);
+
+    // A run that fails (missing model) leaves the previous report as it was.
+    let before = std::fs::read(report.join("report.json")).unwrap();
+    let missing = dir.path().join("nope.onnx");
+    let o = edge_depth(&["eval", "--model", missing.to_str().unwrap(), "--dataset", "folder", "--data-root", input.to_str().unwrap(), "--report", r, "--quiet"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("nope.onnx"), "{}", stderr(&o));
+    assert_eq!(std::fs::read(report.join("report.json")).unwrap(), before);
+    // So does one whose every frame is bad.
+    let bad = dir.path().join("bad");
+    std::fs::create_dir(&bad).unwrap();
+    std::fs::write(bad.join("x.jpg"), b"no").unwrap();
+    let o = edge_depth(&["eval", "--model", m, "--dataset", "folder", "--data-root", bad.to_str().unwrap(), "--report", r, "--quiet"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("no frame") && stderr(&o).contains("x.jpg"), "{}", stderr(&o));
+    assert_eq!(std::fs::read(report.join("report.json")).unwrap(), before);
+}
+
+#[test]
+fn eval_kitti_names_the_missing_file() {
+    use edge_depth_eval::kitti::fixture::{self, DriveSpec};
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let root = dir.path().join("kitti");
+    let drive = fixture::write_drive(&root, &DriveSpec::kitti(2)).unwrap();
+    let split = root.join("test_files.txt");
+    fixture::write_split(&split, &drive.entries).unwrap();
+    let report = dir.path().join("report");
+    let args = |gt: &'static str| {
+        vec![
+            "eval".to_string(), "--model".into(), model.display().to_string(), "--dataset".into(), "kitti".into(),
+            "--data-root".into(), root.display().to_string(), "--split".into(), split.display().to_string(),
+            "--gt".into(), gt.into(), "--report".into(), report.display().to_string(), "--quiet".into(),
+        ]
+    };
+    let run = |gt| Command::new(BIN).args(args(gt)).stdin(Stdio::null()).output().unwrap();
+    let o = run("velodyne");
+    assert!(o.status.success(), "{}", stderr(&o));
+    let json = report_json(&report);
+    assert_eq!(json["rows"][0]["frames"], 2);
+    assert!(json["rows"][0]["gt"]["abs_rel"].as_f64().unwrap() > 0.0);
+    assert!(json["rows"][0]["drift"].is_null(), "no reference, no drift");
+
+    let velo = drive.entries[1].velodyne_path(&root);
+    std::fs::remove_file(&velo).unwrap();
+    let o = run("velodyne");
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains(&velo.display().to_string()) && stderr(&o).contains("missing"), "{}", stderr(&o));
+    let o = edge_depth(&["eval", "--model", model.to_str().unwrap(), "--dataset", "kitti", "--data-root", root.to_str().unwrap(), "--report", report.to_str().unwrap()]);
+    assert!(stderr(&o).contains("--split"), "{}", stderr(&o));
+}
+
+#[test]
+fn shift_command_writes_pngs_and_reuses_the_cache() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("in");
+    std::fs::create_dir(&input).unwrap();
+    let img = image::open(samples().join("coffee.jpg")).unwrap().thumbnail(80, 80);
+    img.save(input.join("coffee.jpg")).unwrap();
+    let out = dir.path().join("out");
+    let (i, o_dir) = (input.to_str().unwrap(), out.to_str().unwrap());
+    let o = edge_depth(&["shift", "--kind", "pencil", "--input", i, "--output", o_dir, "--quiet"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("wrote 1 image(s), reused 0"), "{}", stderr(&o));
+    let sketch = image::open(out.join("coffee.png")).unwrap();
+    assert_eq!(sketch.color(), image::ColorType::L8);
+    let o = edge_depth(&["shift", "--kind", "pencil", "--input", i, "--output", o_dir, "--quiet"]);
+    assert!(stderr(&o).contains("wrote 0 image(s), reused 1"), "{}", stderr(&o));
+    // A single file as input, and a different shift regenerates.
+    let file = input.join("coffee.jpg");
+    let o = edge_depth(&["shift", "--kind", "watercolor", "--input", file.to_str().unwrap(), "--output", o_dir, "--quiet"]);
+    assert!(stderr(&o).contains("wrote 1 image(s), reused 0"), "{}", stderr(&o));
+    assert_eq!(image::open(out.join("coffee.png")).unwrap().color(), image::ColorType::Rgb8);
+    no_temp_files(&out);
+
+    let o = edge_depth(&["shift", "--kind", "sketch", "--input", i, "--output", o_dir]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("sketch"), "{}", stderr(&o));
+    let missing = dir.path().join("no-style.onnx");
+    let o = edge_depth(&["shift", "--kind", "style", "--style-model", missing.to_str().unwrap(), "--input", i, "--output", o_dir]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("scripts/fetch-style-model"), "{}", stderr(&o));
+}
+
+#[test]
+fn bench_budgets_reports_misses_and_fails_only_with_enforce() {
+    let dir = tempfile::tempdir().unwrap();
+    let budgets = dir.path().join("budgets.toml");
+    // One target well within any budget, one whose budget no machine meets.
+    std::fs::write(
+        &budgets,
+        "machine = \"test\"\niters = 3\nwarmup = 1\ndrift_frames = 2\n\n\
+         [[target]]\nname = \"loose\"\nconfig = \"tiny\"\nsize = \"64x32\"\nprecision = \"fp32\"\nthreads = 1\np95_ms = 60000\n\n\
+         [[target]]\nname = \"impossible\"\nconfig = \"tiny\"\nsize = \"64x32\"\nprecision = \"int8\"\nthreads = 1\np95_ms = 0.0001\n",
+    )
+    .unwrap();
+    let report = dir.path().join("report");
+    let samples = samples();
+    let args = ["bench", "--budgets", budgets.to_str().unwrap(), "--dataset", samples.to_str().unwrap(), "--report", report.to_str().unwrap()];
+    let o = edge_depth(&args);
+    assert!(o.status.success(), "a miss is reported, not fatal: {}", stderr(&o));
+    assert!(stderr(&o).contains("1 of 2 target(s) over budget"), "{}", stderr(&o));
+    let json = report_json(&report);
+    let rows = json["rows"].as_array().unwrap();
+    assert_eq!(rows[0]["within_budget"], true);
+    assert_eq!(rows[1]["within_budget"], false);
+    assert_eq!(rows[0]["drift"]["abs_rel"].as_f64(), Some(0.0));
+    let int8_drift = rows[1]["drift"]["abs_rel"].as_f64().unwrap();
+    assert!(int8_drift > 0.0 && int8_drift < 0.2, "{int8_drift}");
+    for r in rows {
+        assert!(r["p50_ms"].as_f64().unwrap() > 0.0 && r["p95_ms"].as_f64() >= r["p50_ms"].as_f64());
+        assert!(r["p99_ms"].as_f64() >= r["p95_ms"].as_f64());
+        assert!(r["peak_rss_mb"].as_f64().unwrap() > 1.0);
+    }
+    assert!(std::fs::read_to_string(report.join("report.md")).unwrap().contains("| impossible | test | tiny | 64x32 | int8 |"));
+    let plot = image::open(report.join("drift_vs_latency.png")).expect("the plot decodes").to_rgb8();
+    assert_eq!(plot.dimensions(), (720, 480));
+    assert!(plot.pixels().any(|p| p.0 == [31, 119, 180]) && plot.pixels().any(|p| p.0 == [255, 127, 14]), "both precisions drawn");
+    no_temp_files(&report);
+
+    let mut enforce = args.to_vec();
+    enforce.push("--enforce");
+    let o = edge_depth(&enforce);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+
+    std::fs::write(&budgets, "[[target]]\nname = \"x\"\n").unwrap();
+    let o = edge_depth(&args);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains(&budgets.display().to_string()), "{}", stderr(&o));
+}

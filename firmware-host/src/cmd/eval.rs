@@ -89,5 +89,6 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
         print!("{}", report.markdown());
     }
     eprintln!("wrote {} and {}", a.report.join("report.json").display(), a.report.join("report.md").display());
-    Ok(ExitCode::SUCCESS)
+    // As `run`: skipped frames are reported and make the exit code 1.
+    Ok(if report.skipped_frames.is_empty() { ExitCode::SUCCESS } else { ExitCode::from(1) })
 }
