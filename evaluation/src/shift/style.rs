@@ -21,8 +21,12 @@ use crate::{Error, Result};
 pub const STYLES: usize = 26;
 const MIN_SIDE: u32 = 32;
 
-/// Where `scripts/fetch-style-model` puts the network, unless `EDGE_DEPTH_MODELS` says otherwise.
+/// `EDGE_DEPTH_STYLE_MODEL` when set, else where `scripts/fetch-style-model` puts the network
+/// (`$EDGE_DEPTH_MODELS` or `~/.cache/edge-depth/models`).
 pub fn default_model_path() -> PathBuf {
+    if let Some(p) = std::env::var_os("EDGE_DEPTH_STYLE_MODEL") {
+        return PathBuf::from(p);
+    }
     let base = std::env::var_os("EDGE_DEPTH_MODELS").map(PathBuf::from).unwrap_or_else(|| {
         let cache = std::env::var_os("XDG_CACHE_HOME")
             .map(PathBuf::from)

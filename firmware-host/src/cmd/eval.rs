@@ -74,7 +74,7 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
         style: StyleChoice::parse(&a.style)?,
         max_frames: a.frames,
     };
-    let pb = progress_bar(None, a.quiet);
+    let pb = progress_bar(Some(0), a.quiet);
     let result = evaluate(&cfg, &mut |done, total| {
         pb.set_length(total as u64);
         pb.set_position(done as u64);
