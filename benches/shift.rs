@@ -1,7 +1,9 @@
 //! Texture shifts (OpenCV stylization / pencilSketch ports) on a KITTI-sized frame, 1242x375,
-//! single thread: the cost of building a shifted evaluation set.
+//! single thread: the cost of building a shifted evaluation set. The style network
+//! (multistyle26.onnx through tract) is timed too when `scripts/fetch-style-model` has fetched it.
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
+use edge_depth_eval::shift::style::{default_model_path, StyleNet};
 use edge_depth_eval::shift::{pencil_sketch, watercolor};
 
 fn shifts(c: &mut Criterion) {
@@ -11,6 +13,13 @@ fn shifts(c: &mut Criterion) {
     group.sample_size(10);
     group.bench_function("watercolor", |b| b.iter(|| watercolor(&img)));
     group.bench_function("pencil", |b| b.iter(|| pencil_sketch(&img)));
+    match StyleNet::load(&default_model_path(), 1) {
+        Ok(net) => {
+            net.stylize(&img, 0).expect("style transfer"); // optimise the plan outside the timing
+            group.bench_function("style", |b| b.iter(|| net.stylize(&img, 0).unwrap()));
+        }
+        Err(e) => eprintln!("style not timed: {e}"),
+    }
     group.finish();
 }
 

@@ -75,10 +75,11 @@ impl Report {
     pub fn markdown(&self) -> String {
         let mut s = String::new();
         let _ = writeln!(s, "# Evaluation: {} ({})\n", self.dataset, self.data_root.display());
-        let _ = writeln!(s, "Model `{}`", self.model.display());
+        let _ = write!(s, "Model `{}`", self.model.display());
         if let Some(r) = &self.reference {
-            let _ = writeln!(s, ", fp32 reference `{}`", r.display());
+            let _ = write!(s, ", fp32 reference `{}`", r.display());
         }
+        s.push('\n');
         let p = &self.protocol;
         let _ = writeln!(
             s,
