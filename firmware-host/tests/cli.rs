@@ -347,6 +347,13 @@ fn shift_command_writes_pngs_and_reuses_the_cache() {
     assert_eq!(image::open(out.join("coffee.png")).unwrap().color(), image::ColorType::Rgb8);
     no_temp_files(&out);
 
+    // A corrupt input is skipped and named; the others are still written; the exit code is 1.
+    std::fs::write(input.join("zz_corrupt.jpg"), b"\xff\xd8 not a jpeg").unwrap();
+    let o = edge_depth(&["shift", "--kind", "pencil", "--input", i, "--output", o_dir, "--quiet"]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(stderr(&o).contains("zz_corrupt.jpg") && stderr(&o).contains("wrote 1 image(s)"), "{}", stderr(&o));
+    assert!(!out.join("zz_corrupt.png").exists());
+
     let o = edge_depth(&["shift", "--kind", "sketch", "--input", i, "--output", o_dir]);
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("sketch"), "{}", stderr(&o));

@@ -54,5 +54,6 @@ pub fn shift(a: ShiftArgs) -> Result<ExitCode> {
         outcome.skipped.len(),
         a.output.display()
     );
-    Ok(if outcome.written.is_empty() && outcome.reused.is_empty() { ExitCode::from(1) } else { ExitCode::SUCCESS })
+    // As `run`: unreadable inputs are skipped, reported and make the exit code 1.
+    Ok(if outcome.skipped.is_empty() { ExitCode::SUCCESS } else { ExitCode::from(1) })
 }
