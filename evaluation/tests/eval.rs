@@ -195,3 +195,28 @@ fn middlebury_motorcycle_real_scene() {
     // A motorcycle in a room a few metres from the rig.
     assert!(near > 0.5 && median > 1.0 && median < 5.0 && far < 10.0, "{near} {median} {far}");
 }
+
+/// `--shift style` in an evaluation: the network from `scripts/fetch-style-model` (found through
+/// EDGE_DEPTH_STYLE_MODEL, which scripts/test sets) changes what the model sees.
+#[test]
+fn style_shift_runs_inside_the_evaluation() {
+    if std::env::var_os("EDGE_DEPTH_STYLE_MODEL").is_none() {
+        assert!(std::env::var_os("CI").is_none(), "EDGE_DEPTH_STYLE_MODEL not set: run through scripts/test");
+        eprintln!("skipping: EDGE_DEPTH_STYLE_MODEL not set");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let scene = middlebury_scene(dir.path());
+    let fp32 = tiny_fp32(dir.path());
+    let int8 = tiny_int8(dir.path(), &fp32);
+    let mut cfg = config(&int8, Some(&fp32), DatasetSpec::Middlebury { root: scene }, "none,style");
+    cfg.style = StyleChoice::Fixed(3);
+    let report = evaluate(&cfg, &mut |_, _| {}).unwrap();
+    assert_eq!(report.shifts["style"]["style"], "3");
+    assert!(report.shifts["style"]["network_bytes"].as_u64().unwrap() > 100_000);
+    let gt = |shift: &str, role: &str| report.rows.iter().find(|r| r.shift == shift && r.role == role).unwrap().gt.unwrap();
+    // The stylized photo is a different input: the fp32 model's prediction (and score) moves.
+    assert_ne!(gt("none", "reference"), gt("style", "reference"));
+    let d = report.rows.iter().find(|r| r.shift == "style" && r.role == "model").unwrap().drift.unwrap().vs_reference;
+    assert!(d.abs_rel > 0.0 && d.abs_rel < 0.2, "{d:?}");
+}
