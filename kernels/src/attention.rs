@@ -145,23 +145,52 @@ unsafe fn block_avx512(shape: &AttentionShape, scale: f32, a: &[f32], b: &[f32],
     let count = rows.len();
     let tail = |left: usize| -> u16 { if left >= 16 { 0xffff } else { ((1u32 << left) - 1) as u16 } };
     let (bp, vp, sp) = (b.as_ptr(), v.as_ptr(), scores.as_mut_ptr());
-    let mut inv = [0f32; ROWS];
-    for (i, r) in rows.clone().enumerate() {
-        let arow = &a[r * dk..(r + 1) * dk];
-        let srow = sp.add(i * m);
-        let mut vmax = _mm512_set1_ps(f32::NEG_INFINITY);
+    // Scores for all rows of the block at once, 16 columns at a time: each 16-wide piece of a
+    // row of B is loaded once per block and used by every query row.
+    let mut scaled = [0f32; ROWS * 64];
+    let kchunk = dk.min(64);
+    let mut vmax = [_mm512_set1_ps(f32::NEG_INFINITY); ROWS];
+    let mut k0 = 0;
+    loop {
+        let kn = (dk - k0).min(kchunk);
+        for (i, r) in rows.clone().enumerate() {
+            for k in 0..kn {
+                scaled[i * 64 + k] = a[r * dk + k0 + k] * scale;
+            }
+        }
+        let last = k0 + kn >= dk;
         let mut j = 0;
         while j < m {
             let mask = tail(m - j);
-            let mut s = _mm512_setzero_ps();
-            for (k, &ak) in arow.iter().enumerate() {
-                s = _mm512_fmadd_ps(_mm512_set1_ps(ak * scale), _mm512_maskz_loadu_ps(mask, bp.add(k * m + j)), s);
+            let mut acc = [_mm512_setzero_ps(); ROWS];
+            if k0 > 0 {
+                for (i, ac) in acc.iter_mut().enumerate().take(count) {
+                    *ac = _mm512_maskz_loadu_ps(mask, sp.add(i * m + j));
+                }
             }
-            _mm512_mask_storeu_ps(srow.add(j), mask, s);
-            vmax = _mm512_mask_max_ps(vmax, mask, vmax, s);
+            for k in 0..kn {
+                let bk = _mm512_maskz_loadu_ps(mask, bp.add((k0 + k) * m + j));
+                for (i, ac) in acc.iter_mut().enumerate().take(count) {
+                    *ac = _mm512_fmadd_ps(_mm512_set1_ps(scaled[i * 64 + k]), bk, *ac);
+                }
+            }
+            for (i, ac) in acc.iter().enumerate().take(count) {
+                _mm512_mask_storeu_ps(sp.add(i * m + j), mask, *ac);
+                if last {
+                    vmax[i] = _mm512_mask_max_ps(vmax[i], mask, vmax[i], *ac);
+                }
+            }
             j += 16;
         }
-        let max = _mm512_reduce_max_ps(vmax);
+        k0 += kn;
+        if last {
+            break;
+        }
+    }
+    let mut inv = [0f32; ROWS];
+    for i in 0..count {
+        let srow = sp.add(i * m);
+        let max = _mm512_reduce_max_ps(vmax[i]);
         let row = std::slice::from_raw_parts_mut(srow, m);
         for x in row.iter_mut() {
             *x = exp_nonpositive::<Fused>(*x - max);
@@ -174,36 +203,32 @@ unsafe fn block_avx512(shape: &AttentionShape, scale: f32, a: &[f32], b: &[f32],
         }
         inv[i] = 1.0 / _mm512_reduce_add_ps(vsum);
     }
-    // Context: 4 rows x 64 columns of accumulators per pass over the keys.
-    let mut r0 = 0;
-    while r0 < count {
-        let nr = (count - r0).min(4);
-        let mut c0 = 0;
-        while c0 < dv {
-            let masks: [u16; 4] = std::array::from_fn(|q| tail(dv.saturating_sub(c0 + 16 * q)));
-            let mut acc4 = [[_mm512_setzero_ps(); 4]; 4];
-            for jj in 0..m {
-                let vrow = vp.add(jj * dv + c0);
-                let vv: [__m512; 4] = std::array::from_fn(|q| if masks[q] != 0 { _mm512_maskz_loadu_ps(masks[q], vrow.add(16 * q)) } else { _mm512_setzero_ps() });
-                for (rr, accr) in acc4.iter_mut().enumerate().take(nr) {
-                    let p = _mm512_set1_ps(*sp.add((r0 + rr) * m + jj));
-                    for q in 0..4 {
-                        accr[q] = _mm512_fmadd_ps(p, vv[q], accr[q]);
-                    }
-                }
+    // Context: 8 rows x 32 columns of accumulators per pass over the keys (16 registers), so
+    // each pass over V serves eight query rows.
+    let mut c0 = 0;
+    while c0 < dv {
+        let masks: [u16; 2] = std::array::from_fn(|q| tail(dv.saturating_sub(c0 + 16 * q)));
+        let mut acc8 = [[_mm512_setzero_ps(); 2]; ROWS];
+        for jj in 0..m {
+            let vrow = vp.add(jj * dv + c0);
+            let v0 = _mm512_maskz_loadu_ps(masks[0], vrow);
+            let v1 = if masks[1] != 0 { _mm512_maskz_loadu_ps(masks[1], vrow.add(16)) } else { _mm512_setzero_ps() };
+            for (rr, accr) in acc8.iter_mut().enumerate().take(count) {
+                let p = _mm512_set1_ps(*sp.add(rr * m + jj));
+                accr[0] = _mm512_fmadd_ps(p, v0, accr[0]);
+                accr[1] = _mm512_fmadd_ps(p, v1, accr[1]);
             }
-            for (rr, accr) in acc4.iter().enumerate().take(nr) {
-                let r = rows.start + r0 + rr;
-                let norm = _mm512_set1_ps(inv[r0 + rr]);
-                for q in 0..4 {
-                    if masks[q] != 0 {
-                        _mm512_mask_storeu_ps(out.add(r * dv + c0 + 16 * q), masks[q], _mm512_mul_ps(accr[q], norm));
-                    }
-                }
-            }
-            c0 += 64;
         }
-        r0 += 4;
+        for (rr, accr) in acc8.iter().enumerate().take(count) {
+            let r = rows.start + rr;
+            let norm = _mm512_set1_ps(inv[rr]);
+            for q in 0..2 {
+                if masks[q] != 0 {
+                    _mm512_mask_storeu_ps(out.add(r * dv + c0 + 16 * q), masks[q], _mm512_mul_ps(accr[q], norm));
+                }
+            }
+        }
+        c0 += 32;
     }
     let _ = acc;
 }

@@ -186,3 +186,61 @@ fn bad_parameters_are_errors_not_panics() {
     let lin = QLinear::new(4, 3, q, vec![1; 12], &[1.0], None, Isa::detect()).unwrap();
     assert!(lin.run(&[0.0; 8], 3, &mut [0.0; 9], 1).unwrap_err().0.contains("input has 8"));
 }
+
+#[test]
+fn fused_attention_matches_the_materialised_softmax() {
+    use edge_depth_kernels::attention::{attention, attention_reference, AttentionShape};
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let shapes = [(1, 1, 1, 1, 1), (2, 17, 8, 33, 64), (1, 40, 64, 23, 70), (3, 9, 70, 16, 130), (1, 100, 3, 257, 8)];
+    for (batch, n, dk, m, dv) in shapes {
+        let s = AttentionShape { batch, n, dk, m, dv };
+        let a: Vec<f32> = (0..batch * n * dk).map(|_| rng.gen_range(-2.0..2.0)).collect();
+        let b: Vec<f32> = (0..batch * dk * m).map(|_| rng.gen_range(-2.0..2.0)).collect();
+        let v: Vec<f32> = (0..batch * m * dv).map(|_| rng.gen_range(-1.0..1.0)).collect();
+        let scale = 0.37;
+        let expected = attention_reference(s, scale, &a, &b, &v);
+        for threads in [1, 2] {
+            let mut got = vec![f32::NAN; expected.len()];
+            pool(threads).install(|| attention(s, scale, &a, &b, &v, &mut got, threads)).unwrap();
+            for (i, (&g, &e)) in got.iter().zip(&expected).enumerate() {
+                assert!((g - e).abs() <= 2e-5 * (1.0 + e.abs()), "{s:?} threads {threads}: {g} vs {e} at {i}");
+            }
+        }
+    }
+    let s = AttentionShape { batch: 1, n: 2, dk: 2, m: 2, dv: 2 };
+    assert!(attention(s, 1.0, &[0.0; 3], &[0.0; 4], &[0.0; 4], &mut [0.0; 4], 1).unwrap_err().0.contains("A has 3"));
+}
+
+#[test]
+fn bilinear_resize_follows_the_onnx_coordinate_modes() {
+    use edge_depth_kernels::resize::{Bilinear, CoordinateMode};
+    let (c, ih, iw) = (3, 5, 7);
+    let x: Vec<f32> = (0..c * ih * iw).map(|i| (i * 13 % 29) as f32).collect();
+    for (mode, oh, ow) in [(CoordinateMode::HalfPixel, 10, 14), (CoordinateMode::AlignCorners, 9, 13), (CoordinateMode::HalfPixel, 3, 4), (CoordinateMode::AlignCorners, 1, 1)] {
+        let r = Bilinear::new(c, (ih, iw), (oh, ow), mode).unwrap();
+        let mut got = vec![0f32; c * oh * ow];
+        r.run(&x, &mut got, 1).unwrap();
+        // The ONNX definition, in f64.
+        let coord = |o: usize, inp: usize, out: usize| -> f64 {
+            match mode {
+                CoordinateMode::HalfPixel => ((o as f64 + 0.5) * inp as f64 / out as f64 - 0.5).clamp(0.0, (inp - 1) as f64),
+                CoordinateMode::AlignCorners if out > 1 => o as f64 * (inp - 1) as f64 / (out - 1) as f64,
+                CoordinateMode::AlignCorners => 0.0,
+            }
+        };
+        for ch in 0..c {
+            for oy in 0..oh {
+                for ox in 0..ow {
+                    let (y, xx) = (coord(oy, ih, oh), coord(ox, iw, ow));
+                    let (y0, x0) = (y.floor() as usize, xx.floor() as usize);
+                    let (y1, x1) = ((y0 + 1).min(ih - 1), (x0 + 1).min(iw - 1));
+                    let (wy, wx) = (y - y0 as f64, xx - x0 as f64);
+                    let p = |yy: usize, xq: usize| x[(ch * ih + yy) * iw + xq] as f64;
+                    let e = (1.0 - wy) * ((1.0 - wx) * p(y0, x0) + wx * p(y0, x1)) + wy * ((1.0 - wx) * p(y1, x0) + wx * p(y1, x1));
+                    let g = got[(ch * oh + oy) * ow + ox] as f64;
+                    assert!((g - e).abs() < 1e-4, "{mode:?} {oh}x{ow} at {ch},{oy},{ox}: {g} vs {e}");
+                }
+            }
+        }
+    }
+}

@@ -3,4 +3,5 @@
 mod calibration;
 mod checkpoint;
 mod graphs;
+mod fused;
 mod int8;
