@@ -2,6 +2,21 @@
 use edge_depth_kernels::attention::{attention, AttentionShape};
 use edge_depth_kernels::resize::{Bilinear, CoordinateMode};
 fn main() {
+    use edge_depth_kernels::{ActivationQuant, Conv2dGeometry, Isa, QConv2d};
+    let geo = Conv2dGeometry { in_channels: 256, out_channels: 256, height: 48, width: 160, kernel: [3, 3], stride: [1, 1], dilation: [1, 1], pads: [1; 4] };
+    let w: Vec<i8> = (0..256 * 256 * 9).map(|i| (i * 31 % 255) as i8).collect();
+    let k = QConv2d::new(geo.clone(), ActivationQuant::int8(0.05, 0), w, &[0.01], None, Isa::detect()).unwrap();
+    let x: Vec<f32> = (0..256 * 48 * 160).map(|i| ((i * 7919 % 255) as f32 - 127.0) * 0.05).collect();
+    let mut y = vec![0f32; 256 * 48 * 160];
+    // The minimum of many runs: robust to the other processes on this shared machine.
+    let mut best = f64::MAX;
+    for _ in 0..20 {
+        let t = std::time::Instant::now();
+        k.run(&x, &mut y, 1).unwrap();
+        best = best.min(t.elapsed().as_secs_f64() * 1e3);
+    }
+    println!("conv {}: min {best:.2} ms, {:.1} GMAC/s", k.kernel_name(), geo.macs() as f64 / best / 1e6);
+    if std::env::args().any(|a| a == "conv") { return; }
     let r = Bilinear::new(64, (48, 160), (96, 320), CoordinateMode::AlignCorners).unwrap();
     let x = vec![0.5f32; 64 * 48 * 160];
     let mut y = vec![0f32; 64 * 96 * 320];
@@ -22,3 +37,6 @@ fn main() {
     }
     }
 }
+
+#[allow(dead_code)]
+fn conv_probe() {}

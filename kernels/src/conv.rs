@@ -243,7 +243,7 @@ impl QConv2d {
         match self.isa {
             #[cfg(target_arch = "x86_64")]
             Isa::Avx512Vnni => {
-                let blocked = self.blocked_input(input);
+                let blocked = self.blocked_input(input, threads);
                 // SAFETY: AVX-512 VNNI was detected when the kernel was built; all offsets were
                 // sized in `new` for this geometry.
                 unsafe { self.run_avx512(&blocked, output, threads) };
@@ -253,15 +253,19 @@ impl QConv2d {
         Ok(())
     }
 
-    /// The padded, channel-interleaved u8 input (see the module comment).
-    fn blocked_input(&self, input: &[f32]) -> Vec<u8> {
+    /// The padded, channel-interleaved u8 input (see the module comment), one channel group
+    /// per task.
+    fn blocked_input(&self, input: &[f32], threads: usize) -> Vec<u8> {
         let g = &self.geo;
         let (_, wp) = g.padded();
         let plane = g.height * g.width;
         let mut out = vec![self.act.zero(); self.channel_groups * self.plane_words * 4];
-        for cg in 0..self.channel_groups {
+        let dst = SharedMut(out.as_mut_ptr());
+        parallel::for_each(self.channel_groups, threads, |cg| {
             for y in 0..g.height {
                 let dst_word = cg * self.plane_words + (y + g.pads[0]) * wp + g.pads[1];
+                // SAFETY: channel group cg owns its plane of `out`; a row holds g.width words.
+                let row_out = unsafe { std::slice::from_raw_parts_mut(dst.ptr().add(4 * dst_word), 4 * g.width) };
                 let rows: [Option<usize>; 4] = std::array::from_fn(|c| {
                     let ch = cg * 4 + c;
                     (ch < g.in_channels).then(|| ch * plane + y * g.width)
@@ -269,21 +273,19 @@ impl QConv2d {
                 #[cfg(target_arch = "x86_64")]
                 if self.isa == Isa::Avx512Vnni {
                     let ptrs = rows.map(|r| r.map(|o| input[o..].as_ptr()));
-                    // SAFETY: each row has g.width values; dst has room for g.width words.
-                    unsafe {
-                        crate::avx512::quantize_interleave4(&self.act, ptrs, g.width, out[4 * dst_word..].as_mut_ptr())
-                    };
+                    // SAFETY: each row has g.width values; the destination row has g.width words.
+                    unsafe { crate::avx512::quantize_interleave4(&self.act, ptrs, g.width, row_out.as_mut_ptr()) };
                     continue;
                 }
                 for x in 0..g.width {
                     for (c, r) in rows.iter().enumerate() {
                         if let Some(o) = r {
-                            out[4 * (dst_word + x) + c] = self.act.quantize(input[o + x]);
+                            row_out[4 * x + c] = self.act.quantize(input[o + x]);
                         }
                     }
                 }
             }
-        }
+        });
         out
     }
 

@@ -12,14 +12,19 @@ pub fn for_each(n: usize, threads: usize, f: impl Fn(usize) + Sync + Send) {
 }
 
 /// A raw output pointer that tasks writing disjoint regions may share.
-#[derive(Clone, Copy)]
-pub struct SharedMut(pub *mut f32);
-unsafe impl Send for SharedMut {}
-unsafe impl Sync for SharedMut {}
+pub struct SharedMut<T = f32>(pub *mut T);
+impl<T> Clone for SharedMut<T> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+impl<T> Copy for SharedMut<T> {}
+unsafe impl<T> Send for SharedMut<T> {}
+unsafe impl<T> Sync for SharedMut<T> {}
 
-impl SharedMut {
+impl<T> SharedMut<T> {
     /// The pointer (a method, so closures capture the whole Send + Sync wrapper).
-    pub fn ptr(&self) -> *mut f32 {
+    pub fn ptr(&self) -> *mut T {
         self.0
     }
 }
