@@ -5,9 +5,11 @@
 //! activation ranges ([`range`]); weights are quantized per output channel. The result is a
 //! standard QDQ ONNX file (QuantizeLinear/DequantizeLinear around Conv and MatMul) that ONNX
 //! Runtime and tract both load, plus a manifest of what was measured ([`manifest`]).
+//! [`fp16`] stores weights as IEEE half for a file half the size.
 
 pub mod calibrate;
 pub mod error;
+pub mod fp16;
 pub mod histogram;
 pub mod manifest;
 pub mod plan;

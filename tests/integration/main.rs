@@ -3,5 +3,6 @@
 mod calibration;
 mod checkpoint;
 mod graphs;
+mod fp16;
 mod fused;
 mod int8;

@@ -25,6 +25,9 @@ pub struct BuildArgs {
     /// Seed of the documented initialisation when no --weights is given.
     #[arg(long, default_value_t = 42)]
     pub seed: u64,
+    /// fp32, or fp16: weights stored as IEEE half behind Cast nodes (half the file; f32 compute).
+    #[arg(long, default_value = "fp32", value_parser = ["fp32", "fp16"])]
+    pub precision: String,
     #[arg(long)]
     pub out: PathBuf,
 }
@@ -39,7 +42,19 @@ pub fn build(a: BuildArgs) -> Result<ExitCode> {
         None => (models::Weights::seeded(a.seed), format!("seed:{}", a.seed)),
     };
     let built = models::build(&config, weights, &label)?;
-    let bytes = models::encode(&built.model);
+    let mut model = built.model;
+    if a.precision == "fp16" {
+        let r = edge_depth_calibration::fp16::to_fp16_storage(&mut model)?;
+        eprintln!(
+            "fp16: {} tensors ({:.2}M values) stored as half, largest relative rounding {:.1e}, {} subnormal, {} saturated",
+            r.converted_tensors,
+            r.converted_values as f64 / 1e6,
+            r.max_relative_error,
+            r.subnormal_values,
+            r.saturated_values
+        );
+    }
+    let bytes = models::encode(&model);
     rt::atomic::write_atomic(&a.out, &bytes)?;
     eprintln!(
         "wrote {} ({} {}x{}, {:.2}M parameters, {:.1} GFLOPs, {:.1} MB)",

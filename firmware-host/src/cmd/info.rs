@@ -119,6 +119,9 @@ pub fn info(a: InfoArgs) -> Result<ExitCode> {
             None if info.precision == "int8" => writeln!(out, "int8 path:  QDQ layers run in f32 through tract (--int8 float, or no VNNI)")?,
             None => {}
         }
+        if info.precision == "fp16" {
+            writeln!(out, "fp16 path:  weights stored as half, widened to f32 at load (f32 kernels; tract's f16 kernels are slow on x86)")?;
+        }
         for (node, why) in &s.int8.left_to_tract {
             writeln!(out, "            left to tract: {node}: {why}")?;
         }

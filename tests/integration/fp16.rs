@@ -1,0 +1,42 @@
+//! fp16 storage: half the file, the same network within f16 weight rounding, loadable by ONNX
+//! Runtime, and run on the f32 kernels (never tract's slow f16 path on x86).
+
+use edge_depth_calibration::fp16::to_fp16_storage;
+use edge_depth_models::{self as models, Config, Weights};
+use edge_depth_runtime::session::{Session, SessionOptions};
+
+#[test]
+fn fp16_storage_halves_the_file_and_keeps_the_network() {
+    let dir = tempfile::tempdir().unwrap();
+    let built = models::build(&Config::tiny().with_size(160, 64), Weights::seeded(5), "seed:5").unwrap();
+    let fp32_path = dir.path().join("tiny.onnx");
+    std::fs::write(&fp32_path, models::encode(&built.model)).unwrap();
+    let mut half = built.model.clone();
+    let report = to_fp16_storage(&mut half).unwrap();
+    assert!(report.converted_tensors > 100 && report.saturated_values == 0, "{report:?}");
+    assert!(report.max_relative_error < 1e-3, "{report:?}");
+    let fp16_path = dir.path().join("tiny.fp16.onnx");
+    std::fs::write(&fp16_path, models::encode(&half)).unwrap();
+    let (a, b) = (std::fs::metadata(&fp32_path).unwrap().len(), std::fs::metadata(&fp16_path).unwrap().len());
+    assert!(b * 10 < a * 6, "fp16 file {b} bytes vs fp32 {a}");
+
+    let model = edge_depth_runtime::model::load_model(&fp16_path).unwrap();
+    assert_eq!(edge_depth_runtime::inspect::precision_of(&model.proto), "fp16");
+    let s16 = Session::new(&model, &SessionOptions::default()).unwrap();
+    // Casts fold at load: the plan holds f32 matrix kernels only.
+    let kernels = s16.kernels();
+    assert!(kernels.iter().all(|k| !k.kernel.contains("f16")), "{kernels:?}");
+    let s32 = Session::load(&fp32_path, &SessionOptions::default()).unwrap();
+    let x = edge_depth_tests::sample_input(160, 64);
+    let y32 = s32.run_nchw(x.clone()).unwrap().inverse;
+    let y16 = s16.run_nchw(x.clone()).unwrap().inverse;
+    let scale = y32.iter().map(|v| v.abs()).fold(0f32, f32::max);
+    let worst = y32.iter().zip(&y16).map(|(p, q)| (p - q).abs()).fold(0f32, f32::max) / scale;
+    eprintln!("fp16 weights vs fp32: max diff {worst:.2e} of the output range");
+    assert!(worst > 0.0 && worst < 0.01, "fp16 drift {worst}");
+    if let Some(py) = edge_depth_tests::parity_python() {
+        let r = edge_depth_tests::onnx_runtime_parity(&py, &fp16_path, &x, &y16);
+        assert_eq!(r["checker"], "ok");
+        assert!(r["max_rel_diff"].as_f64().unwrap() < 1e-4, "{r}");
+    }
+}
