@@ -26,11 +26,14 @@ pub struct CalibrationOptions {
     pub min_frames: usize,
     pub threads: usize,
     pub plan: PlanOptions,
+    /// Mixed precision by measurement: keep the most sensitive layers float until the drift
+    /// against fp32 on held-out frames is at most this (mean depth AbsRel). See [`crate::sensitivity`].
+    pub max_drift: Option<f64>,
 }
 
 impl Default for CalibrationOptions {
     fn default() -> Self {
-        CalibrationOptions { method: Method::Entropy, percentile: 99.99, max_frames: 64, min_frames: 4, threads: 1, plan: PlanOptions::default() }
+        CalibrationOptions { method: Method::Entropy, percentile: 99.99, max_frames: 64, min_frames: 4, threads: 1, plan: PlanOptions::default(), max_drift: None }
     }
 }
 
@@ -92,8 +95,18 @@ pub fn calibrate(model_path: &Path, images: &str, output_name: &Path, opts: &Cal
             Err(e) => skipped.push(e.to_string()),
         }
     }
+    // The sensitivity scan measures drift on frames the ranges never saw: the last quarter.
+    let held_out = match opts.max_drift {
+        Some(_) => {
+            let k = (frames.len() / 4).max(1);
+            frames.split_off(frames.len().saturating_sub(k))
+        }
+        None => vec![],
+    };
     if frames.len() < opts.min_frames {
-        return Err(Error::TooFewFrames { source_name: images.into(), found: frames.len(), needed: opts.min_frames });
+        let found = frames.len() + held_out.len();
+        let needed = opts.min_frames + if held_out.is_empty() { 0 } else { held_out.len() };
+        return Err(Error::TooFewFrames { source_name: images.into(), found, needed });
     }
 
     let tap_index = |i: usize| outputs_before + i;
@@ -134,6 +147,24 @@ pub fn calibrate(model_path: &Path, images: &str, output_name: &Path, opts: &Cal
         tensors.push(TensorRange { name: name.clone(), min: s.min, max: s.max, abs_max: s.abs_max(), threshold: t, scale, zero_point: 0, count: s.count });
     }
 
+    let mut the_plan = the_plan;
+    let mut sensitivity = None;
+    if let Some(max_drift) = opts.max_drift {
+        let reference = held_out.iter().map(|(_, x)| session.run_all_outputs(x.clone()).map(|mut o| o.swap_remove(0))).collect::<std::result::Result<Vec<_>, _>>()?;
+        let scan = crate::sensitivity::Scan { float_model: &model.proto, scales: &scales, held_out: &held_out, reference, threads: opts.threads };
+        let (kept, report) = scan.run(&the_plan.targets, max_drift, &mut |done, total| progress(3, done, total))?;
+        for node in &report.kept_float {
+            let drift = report.per_layer.iter().find(|l| &l.node == node).map(|l| l.drift).unwrap_or(0.0);
+            let op = the_plan.targets.iter().find(|t| &t.node == node).map(|t| t.op.clone()).unwrap_or_default();
+            the_plan.excluded.push(crate::plan::Exclusion {
+                node: node.clone(),
+                op,
+                reason: format!("sensitivity scan: alone it drifts {drift:.5} AbsRel; kept float to meet --max-drift {max_drift}"),
+            });
+        }
+        the_plan.targets = kept;
+        sensitivity = Some(report);
+    }
     let mut quantized = model.proto.clone();
     insert_qdq(&mut quantized, &the_plan.targets, &scales)?;
     let model_bytes = prost::Message::encode_to_vec(&quantized);
@@ -163,6 +194,7 @@ pub fn calibrate(model_path: &Path, images: &str, output_name: &Path, opts: &Cal
         excluded_nodes: the_plan.excluded,
         float_ops: the_plan.float_ops,
         tensors,
+        sensitivity,
     };
     Ok(Calibrated { model_bytes, manifest, skipped })
 }

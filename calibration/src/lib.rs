@@ -15,6 +15,7 @@ pub mod manifest;
 pub mod plan;
 pub mod qdq;
 pub mod range;
+pub mod sensitivity;
 
 pub use calibrate::{calibrate, CalibrationOptions, Calibrated};
 pub use error::{Error, Result};

@@ -58,6 +58,9 @@ pub struct Manifest {
     pub excluded_nodes: Vec<Exclusion>,
     pub float_ops: BTreeMap<String, usize>,
     pub tensors: Vec<TensorRange>,
+    /// The `--max-drift` scan, when one ran.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sensitivity: Option<crate::sensitivity::SensitivityReport>,
 }
 
 impl Manifest {

@@ -38,6 +38,10 @@ pub struct CalibrateArgs {
     pub quantize_head: bool,
     #[arg(long, default_value_t = 1)]
     pub threads: usize,
+    /// Keep the most drift-sensitive layers float until the drift against fp32 on held-out
+    /// frames (the last quarter of the images) is at most this mean depth AbsRel, e.g. 0.01.
+    #[arg(long)]
+    pub max_drift: Option<f64>,
     /// The QDQ model; its manifest goes beside it as <out>.manifest.json.
     #[arg(long)]
     pub out: PathBuf,
@@ -52,13 +56,15 @@ pub fn calibrate(a: CalibrateArgs) -> Result<ExitCode> {
         min_frames: a.min_frames,
         threads: a.threads,
         plan: cal::plan::PlanOptions { exclude: a.exclude.clone(), quantize_head: a.quantize_head },
+        max_drift: a.max_drift,
     };
     if !(0.0..=100.0).contains(&a.percentile) {
         bail!("--percentile {} is not within 0..100", a.percentile);
     }
     let pb = progress_bar(None, false);
     let result = cal::calibrate(&a.model, &a.images, &a.out, &opts, &mut |pass, done, total| {
-        pb.set_message(format!("pass {pass}: frame {done}/{total}"));
+        let what = if pass == 3 { "sensitivity scan: layer" } else { "frame" };
+        pb.set_message(format!("pass {pass}: {what} {done}/{total}"));
         pb.tick();
     });
     pb.finish_and_clear();
@@ -71,6 +77,17 @@ pub fn calibrate(a: CalibrateArgs) -> Result<ExitCode> {
     rt::atomic::write_atomic(&a.out, &calibrated.model_bytes)?;
     rt::atomic::write_atomic(&manifest_path, serde_json::to_string_pretty(&calibrated.manifest)?.as_bytes())?;
     let m = &calibrated.manifest;
+    if let Some(r) = &m.sensitivity {
+        eprintln!(
+            "sensitivity scan on {} held-out frames: all int8 drifts {:.5}, {} layer(s) kept float -> {:.5} ({} --max-drift {})",
+            r.held_out_frames.len(),
+            r.all_int8_drift,
+            r.kept_float.len(),
+            r.final_drift,
+            if r.met { "meets" } else { "misses" },
+            r.max_drift
+        );
+    }
     eprintln!(
         "wrote {} ({} method, {} frames, {} nodes int8, {} kept float) and {}",
         a.out.display(),
