@@ -11,9 +11,13 @@ mod cmd;
 
 #[derive(Parser)]
 #[command(name = "edge-depth", version, about = "MonoFormer monocular depth on edge CPUs")]
+#[command(args_conflicts_with_subcommands = true)]
 struct Cli {
     #[command(subcommand)]
-    command: Command,
+    command: Option<Command>,
+    /// Without a subcommand: the live camera pipeline (`edge-depth --camera /dev/video0 --model F.onnx`).
+    #[command(flatten)]
+    camera: cmd::camera::CameraArgs,
 }
 
 #[derive(Subcommand)]
@@ -29,6 +33,8 @@ enum Command {
     Run(cmd::run::RunArgs),
     /// Measure inference latency and peak memory on a fixed input.
     Bench(cmd::bench::BenchArgs),
+    /// List V4L2 capture devices with their formats, sizes and frame rates.
+    Cameras(cmd::camera::CamerasArgs),
     /// Post-training int8 calibration: write a QDQ model and its manifest.
     Calibrate(cmd::calibrate::CalibrateArgs),
 }
@@ -53,11 +59,8 @@ pub(crate) fn parse_size(s: &str) -> std::result::Result<(usize, usize), String>
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Models { command: ModelsCommand::Build(a) } => cmd::build::build(a),
-        Command::Info(a) => cmd::info::info(a),
-        Command::Run(a) => cmd::run::run(a),
-        Command::Bench(a) => cmd::bench::bench(a),
-        Command::Calibrate(a) => cmd::calibrate::calibrate(a),
+        None => cmd::camera::camera(cli.camera),
+        Some(command) => dispatch(command),
     };
     match result {
         Ok(code) => code,
@@ -65,6 +68,17 @@ fn main() -> ExitCode {
             eprintln!("edge-depth: error: {e:#}");
             ExitCode::from(2)
         }
+    }
+}
+
+fn dispatch(command: Command) -> anyhow::Result<ExitCode> {
+    match command {
+        Command::Cameras(a) => cmd::camera::cameras(a),
+        Command::Models { command: ModelsCommand::Build(a) } => cmd::build::build(a),
+        Command::Info(a) => cmd::info::info(a),
+        Command::Run(a) => cmd::run::run(a),
+        Command::Bench(a) => cmd::bench::bench(a),
+        Command::Calibrate(a) => cmd::calibrate::calibrate(a),
     }
 }
 

@@ -27,6 +27,10 @@ pub enum Error {
     #[error("{source_name}: {reason}")]
     BadSource { source_name: String, reason: String },
 
+    /// A capture device went away (unplugged, reset, driver error). The live loop retries.
+    #[error("{device}: device lost: {reason}")]
+    DeviceLost { device: String, reason: String },
+
     /// The ONNX-level graph preparation pass could not rewrite or fold the graph.
     #[error("graph preparation: {0}")]
     Prepare(String),
@@ -47,6 +51,11 @@ impl Error {
 
     pub fn bad_source(source_name: impl Into<String>, reason: impl Into<String>) -> Self {
         Error::BadSource { source_name: source_name.into(), reason: reason.into() }
+    }
+
+    /// Whether this is a capture device that went away and may come back.
+    pub fn is_device_lost(&self) -> bool {
+        matches!(self, Error::DeviceLost { .. })
     }
 
     pub fn tract(context: impl Into<String>, err: impl std::fmt::Display) -> Self {

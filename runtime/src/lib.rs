@@ -8,6 +8,7 @@ pub mod bench;
 pub mod error;
 pub mod frame;
 pub mod inspect;
+pub mod live;
 pub mod model;
 pub mod pipeline;
 pub mod postprocess;

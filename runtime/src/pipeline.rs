@@ -50,6 +50,26 @@ fn median(values: &mut [f32]) -> f32 {
     values[mid]
 }
 
+/// The per-frame step every loop shares (this one and the live loop): preprocess, infer, and
+/// describe the result. `latency_ms` is preprocess + network.
+pub fn infer_frame(session: &Session, frame: &Frame) -> Result<(FrameRecord, DepthMap, std::time::Duration)> {
+    let started = Instant::now();
+    let depth = session.infer(&frame.rgb).map_err(|e| Error::bad_frame(&frame.name, e.to_string()))?;
+    let elapsed = started.elapsed();
+    let mut depths = depth.depth();
+    let record = FrameRecord {
+        index: frame.index,
+        name: frame.name.clone(),
+        source_width: frame.rgb.width(),
+        source_height: frame.rgb.height(),
+        latency_ms: elapsed.as_secs_f64() * 1e3,
+        inverse_depth_min: depth.inverse.iter().copied().fold(f32::INFINITY, f32::min),
+        inverse_depth_max: depth.inverse.iter().copied().fold(f32::NEG_INFINITY, f32::max),
+        depth_median_m: median(&mut depths),
+    };
+    Ok((record, depth, elapsed))
+}
+
 /// Runs `source` through `session` into `sink`, calling `on_event` after every frame.
 /// Only sink (output) errors abort the run: they mean nothing more can be written.
 pub fn run(
@@ -70,30 +90,16 @@ pub fn run(
                 continue;
             }
         };
-        let started = Instant::now();
-        let depth = match session.infer(&frame.rgb) {
-            Ok(d) => d,
+        let (record, depth, elapsed) = match infer_frame(session, &frame) {
+            Ok(done) => done,
             Err(e) => {
-                let e = Error::bad_frame(&frame.name, e.to_string());
                 on_event(Event::Skipped(&e));
                 skipped_reasons.push(e.to_string());
                 continue;
             }
         };
-        let elapsed = started.elapsed();
         stats.record(elapsed);
         sink.write(&frame, &depth)?;
-        let mut depths = depth.depth();
-        let record = FrameRecord {
-            index: frame.index,
-            name: frame.name.clone(),
-            source_width: frame.rgb.width(),
-            source_height: frame.rgb.height(),
-            latency_ms: elapsed.as_secs_f64() * 1e3,
-            inverse_depth_min: depth.inverse.iter().copied().fold(f32::INFINITY, f32::min),
-            inverse_depth_max: depth.inverse.iter().copied().fold(f32::NEG_INFINITY, f32::max),
-            depth_median_m: median(&mut depths),
-        };
         frames += 1;
         on_event(Event::Done(&record, &frame, &depth));
     }

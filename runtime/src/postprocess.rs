@@ -75,12 +75,7 @@ impl DepthMap {
     /// the 95th percentile of the finite values; values above are saturated. Non-finite values
     /// are black; a constant map is uniformly the darkest colour.
     pub fn colorize(&self) -> RgbImage {
-        let mut finite: Vec<f32> = self.inverse.iter().copied().filter(|v| v.is_finite()).collect();
-        let (vmin, vmax) =
-            match (finite.iter().copied().reduce(f32::min), percentile_unsorted(&mut finite, COLOR_VMAX_PERCENTILE)) {
-                (Some(lo), Some(hi)) => (lo, hi),
-                _ => (0.0, 0.0),
-            };
+        let (vmin, vmax) = self.color_range().unwrap_or((0.0, 0.0));
         let range = vmax - vmin;
         RgbImage::from_fn(self.width as u32, self.height as u32, |x, y| {
             let i = y as usize * self.width + x as usize;
@@ -93,6 +88,16 @@ impl DepthMap {
                 _ => image::Rgb([0, 0, 0]),
             }
         })
+    }
+
+    /// The inverse-depth values [`DepthMap::colorize`] maps to the bottom and the top of the
+    /// colour map (minimum, 95th percentile of the finite values); `None` without finite values.
+    /// A scale bar labels its ends with their depths.
+    pub fn color_range(&self) -> Option<(f32, f32)> {
+        let mut finite: Vec<f32> = self.inverse.iter().copied().filter(|v| v.is_finite()).collect();
+        let lo = finite.iter().copied().reduce(f32::min)?;
+        let hi = percentile_unsorted(&mut finite, COLOR_VMAX_PERCENTILE)?;
+        Some((lo, hi))
     }
 
     /// Bilinear resize (half-pixel centres, as in [`resize_bilinear_f32`]) of the inverse depth,

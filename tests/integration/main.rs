@@ -3,3 +3,4 @@
 mod calibration;
 mod checkpoint;
 mod graphs;
+mod live;

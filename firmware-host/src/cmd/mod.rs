@@ -5,3 +5,5 @@ pub mod build;
 pub mod calibrate;
 pub mod info;
 pub mod run;
+pub mod camera;
+pub mod live;

@@ -8,6 +8,7 @@ use clap::Args;
 
 use edge_depth_runtime as rt;
 
+use super::live::{LiveArgs, LiveRun};
 use crate::{parse_size, progress_bar};
 use std::io::Write;
 
@@ -18,8 +19,9 @@ pub struct RunArgs {
     /// Image, folder, glob, .y4m, .mjpeg, or - for Y4M on stdin.
     #[arg(long)]
     pub input: String,
+    /// Folder for depth PNGs and summary.json (optional when the run is only watched live).
     #[arg(long)]
-    pub output: PathBuf,
+    pub output: Option<PathBuf>,
     #[arg(long, default_value_t = 1)]
     pub threads: usize,
     /// Input size for models with a symbolic input shape.
@@ -31,12 +33,18 @@ pub struct RunArgs {
     /// Print one JSON record per frame on stdout.
     #[arg(long)]
     pub json: bool,
+    #[command(flatten)]
+    pub live: LiveArgs,
 }
 
 pub fn run(a: RunArgs) -> Result<ExitCode> {
+    if a.live.wants_live() {
+        return run_live(a);
+    }
+    let Some(output) = a.output.clone() else { bail!("--output DIR is required (or watch the run with --serve, --display or --snapshot-every)") };
     let session = rt::session::Session::load(&a.model, &rt::session::SessionOptions { threads: a.threads, size: a.size })?;
     let mut source = rt::source::open_source(&a.input)?;
-    let mut sink = rt::sink::DepthDirSink::new(&a.output)?.resize_to_source(a.resize_to_source);
+    let mut sink = rt::sink::DepthDirSink::new(&output)?.resize_to_source(a.resize_to_source);
     let pb = progress_bar(source.len_hint(), false);
     let stdout = std::io::stdout();
     let mut json_err: Option<std::io::Error> = None;
@@ -60,7 +68,7 @@ pub fn run(a: RunArgs) -> Result<ExitCode> {
     if let Some(e) = json_err {
         bail!("writing JSON records to stdout: {e}");
     }
-    let summary_path = a.output.join("summary.json");
+    let summary_path = output.join("summary.json");
     rt::atomic::write_atomic(&summary_path, serde_json::to_string_pretty(&summary)?.as_bytes())?;
     let l = &summary.latency;
     eprintln!(
@@ -68,7 +76,7 @@ pub fn run(a: RunArgs) -> Result<ExitCode> {
         summary.frames,
         summary.skipped,
         summary.source,
-        a.output.display(),
+        output.display(),
         l.p50_ms,
         l.p95_ms,
         l.p99_ms,
@@ -79,4 +87,35 @@ pub fn run(a: RunArgs) -> Result<ExitCode> {
         bail!("{}: no frames", a.input);
     }
     Ok(if summary.skipped > 0 { ExitCode::from(1) } else { ExitCode::SUCCESS })
+}
+
+/// A file stream through the live loop (the camera's code path), without losing frames: the
+/// capture thread waits for inference instead of dropping.
+fn run_live(a: RunArgs) -> Result<ExitCode> {
+    let model = rt::model::load_model(&a.model)?;
+    let precision = rt::inspect::precision_of(&model.proto).to_owned();
+    let session = rt::session::Session::new(&model, &rt::session::SessionOptions { threads: a.threads, size: a.size })?;
+    drop(model);
+    let source = rt::source::open_source(&a.input)?;
+    let mut sinks: Vec<Box<dyn rt::live::LiveSink>> = Vec::new();
+    if let Some(out) = &a.output {
+        let sink = rt::sink::DepthDirSink::new(out)?.resize_to_source(a.resize_to_source);
+        sinks.push(Box::new(rt::live::PlainSink(sink)));
+    }
+    if let Some(b) = a.live.budget_ms {
+        if !(b > 0.0 && b.is_finite()) {
+            bail!("--budget-ms must be a positive number");
+        }
+    }
+    let run = LiveRun {
+        session: &session,
+        source,
+        policy: rt::live::SlotPolicy::Wait,
+        budget: a.live.budget_ms.map(|b| std::time::Duration::from_secs_f64(b / 1e3)),
+        precision,
+        sinks,
+        json: a.json,
+        summary_path: a.output.as_ref().map(|o| o.join("summary.json")),
+    };
+    super::live::run(&a.live, run)
 }

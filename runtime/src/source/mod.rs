@@ -9,6 +9,7 @@
 //! pattern, a Y4M file or `-` (Y4M, or MJPEG, on stdin), or an MJPEG file. Streams are read
 //! incrementally so endless inputs (a camera piped into stdin) run in constant memory.
 
+pub mod camera;
 mod images;
 mod mjpeg;
 mod y4m;
@@ -38,6 +39,11 @@ pub trait FrameSource {
 
     /// One line for logs: what kind of source and which file/stream.
     fn describe(&self) -> String;
+
+    /// After [`Error::DeviceLost`]: try to open the device again. Files cannot come back.
+    fn reconnect(&mut self) -> Result<()> {
+        Err(Error::bad_source(self.describe(), "cannot be reopened"))
+    }
 }
 
 impl<S: FrameSource + ?Sized> FrameSource for Box<S> {
@@ -50,6 +56,9 @@ impl<S: FrameSource + ?Sized> FrameSource for Box<S> {
     fn describe(&self) -> String {
         (**self).describe()
     }
+    fn reconnect(&mut self) -> Result<()> {
+        (**self).reconnect()
+    }
 }
 
 impl<S: FrameSource + ?Sized> FrameSource for &mut S {
@@ -61,6 +70,9 @@ impl<S: FrameSource + ?Sized> FrameSource for &mut S {
     }
     fn describe(&self) -> String {
         (**self).describe()
+    }
+    fn reconnect(&mut self) -> Result<()> {
+        (**self).reconnect()
     }
 }
 
@@ -82,7 +94,7 @@ const IMAGE_EXTENSIONS: [&str; 3] = ["png", "jpg", "jpeg"];
 /// Errors name `spec`: a missing path, an unreadable or image-less folder, a glob matching
 /// nothing, a bad Y4M header. Problems with single images surface per frame instead, so that a
 /// folder run can skip them.
-pub fn open_source(spec: &str) -> Result<Box<dyn FrameSource>> {
+pub fn open_source(spec: &str) -> Result<Box<dyn FrameSource + Send>> {
     if spec == "-" {
         return open_stdin();
     }
@@ -105,13 +117,13 @@ fn is_glob(spec: &str) -> bool {
     spec.contains(['*', '?', '['])
 }
 
-fn open_stdin() -> Result<Box<dyn FrameSource>> {
+fn open_stdin() -> Result<Box<dyn FrameSource + Send>> {
     open_stream(std::io::stdin(), "<stdin>")
 }
 
 /// A stream source for a reader that cannot be reopened or sought (stdin, a pipe): Y4M, or
 /// MJPEG when the stream starts with a JPEG start marker.
-pub fn open_stream(mut reader: impl Read + 'static, name: &str) -> Result<Box<dyn FrameSource>> {
+pub fn open_stream(mut reader: impl Read + Send + 'static, name: &str) -> Result<Box<dyn FrameSource + Send>> {
     // Read the first bytes to tell Y4M from MJPEG, then put them back in front of the stream.
     let mut prefix = Vec::with_capacity(16);
     (&mut reader).take(9).read_to_end(&mut prefix).map_err(|e| Error::bad_source(name, format!("cannot read: {e}")))?;
@@ -123,7 +135,7 @@ pub fn open_stream(mut reader: impl Read + 'static, name: &str) -> Result<Box<dy
     Ok(Box::new(Y4mSource::new(reader, name)?))
 }
 
-fn open_folder(dir: &Path) -> Result<Box<dyn FrameSource>> {
+fn open_folder(dir: &Path) -> Result<Box<dyn FrameSource + Send>> {
     let name = dir.display().to_string();
     let entries = std::fs::read_dir(dir).map_err(|e| Error::bad_source(&name, format!("cannot read folder: {e}")))?;
     let mut paths = Vec::new();
@@ -147,7 +159,7 @@ fn has_image_extension(path: &Path) -> bool {
         .is_some_and(|e| IMAGE_EXTENSIONS.iter().any(|known| e.eq_ignore_ascii_case(known)))
 }
 
-fn open_glob(pattern: &str) -> Result<Box<dyn FrameSource>> {
+fn open_glob(pattern: &str) -> Result<Box<dyn FrameSource + Send>> {
     let matches = glob::glob(pattern).map_err(|e| Error::bad_source(pattern, format!("invalid glob pattern: {e}")))?;
     // Entries glob cannot read (permission denied on a sub-folder) are not images we could use
     // anyway; an empty result below still reports the pattern.
@@ -182,7 +194,7 @@ fn sniff(path: &Path) -> Result<Sniffed> {
     })
 }
 
-fn open_file(path: &Path, size: u64) -> Result<Box<dyn FrameSource>> {
+fn open_file(path: &Path, size: u64) -> Result<Box<dyn FrameSource + Send>> {
     let name = path.display().to_string();
     let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
     let open = |p: &Path| File::open(p).map_err(|e| Error::bad_source(&name, format!("cannot open: {e}")));
@@ -475,11 +487,11 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("x.png");
         std::fs::write(&p, encode(&pattern(4, 4, 1), ImageFormat::Png)).unwrap();
-        // Generic consumers must accept both `&mut S` and `Box<dyn FrameSource>`.
+        // Generic consumers must accept both `&mut S` and `Box<dyn FrameSource + Send>`.
         fn pull(mut src: impl FrameSource) -> (Option<usize>, Option<Result<Frame>>) {
             (src.len_hint(), src.next_frame())
         }
-        let mut boxed: Box<dyn FrameSource> = open_source(p.to_str().unwrap()).unwrap();
+        let mut boxed: Box<dyn FrameSource + Send> = open_source(p.to_str().unwrap()).unwrap();
         let (hint, frame) = pull(&mut boxed);
         assert_eq!(hint, Some(1));
         assert!(frame.unwrap().is_ok());
