@@ -237,3 +237,201 @@ fn build_rejects_bad_sizes_and_keeps_previous_output() {
     assert!(stderr(&o).contains("huge"));
     assert_eq!(std::fs::read(&model).unwrap(), before, "a failed build leaves the previous file intact");
 }
+
+// --- live runs: camera, preview, snapshots, display ------------------------------------------
+
+fn has_video_devices() -> bool {
+    std::fs::read_dir("/dev").map(|rd| rd.filter_map(|e| e.ok()).any(|e| e.file_name().to_string_lossy().starts_with("video"))).unwrap_or(false)
+}
+
+#[test]
+fn cameras_lists_devices_or_says_there_are_none() {
+    let o = edge_depth(&["cameras"]);
+    if has_video_devices() {
+        assert!(o.status.success(), "{}", stderr(&o));
+        assert!(String::from_utf8_lossy(&o.stdout).contains("/dev/video"));
+    } else {
+        assert_eq!(o.status.code(), Some(1));
+        assert!(stderr(&o).contains("no /dev/video* devices"), "{}", stderr(&o));
+    }
+}
+
+#[test]
+fn camera_that_does_not_exist_is_a_clear_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let o = edge_depth(&["--camera", "/dev/video-missing", "--model", model.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    let err = stderr(&o);
+    assert!(err.contains("/dev/video-missing") && err.contains("no such device"), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+
+    let o = edge_depth(&["--camera", "/dev/video0"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("--camera needs --model"), "{}", stderr(&o));
+    let o = edge_depth(&["--camera", "/dev/video0", "--model", model.to_str().unwrap(), "--format", "rgb3"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("mjpeg, yuyv, nv12"), "{}", stderr(&o));
+}
+
+/// On a board with a camera: five live frames from /dev/video0. Elsewhere: skipped, saying so.
+#[test]
+fn real_camera_runs_live_when_present() {
+    if !Path::new("/dev/video0").exists() {
+        eprintln!("skipping the real-camera test: no /dev/video0 on this machine");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let o = edge_depth(&["--camera", "/dev/video0", "--model", model.to_str().unwrap(), "--max-frames", "5", "--budget-ms", "1000"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("5 frames"), "{}", stderr(&o));
+}
+
+#[test]
+fn run_with_snapshots_shares_the_live_loop_and_loses_no_frame() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let out = dir.path().join("out");
+    let snaps = dir.path().join("snaps");
+    let o = edge_depth(&[
+        "run", "--model", model.to_str().unwrap(), "--input", samples().to_str().unwrap(), "--output", out.to_str().unwrap(),
+        "--snapshot-every", "2", "--snapshot-dir", snaps.to_str().unwrap(), "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let mut names: Vec<String> = std::fs::read_dir(&snaps).unwrap().map(|e| e.unwrap().file_name().into_string().unwrap()).collect();
+    names.sort();
+    assert_eq!(names, ["hud_000002.png", "hud_000004.png"]);
+    let hud = image::open(snaps.join("hud_000002.png")).unwrap();
+    assert_eq!(hud.width(), 640, "two 320-pixel panes");
+    for stem in ["astronaut", "chelsea", "coffee", "rocket"] {
+        assert!(out.join(format!("{stem}.png")).is_file(), "{stem}.png");
+    }
+    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!((summary["frames"].as_u64(), summary["dropped"].as_u64()), (Some(4), Some(0)));
+    assert_eq!(String::from_utf8_lossy(&o.stdout).lines().count(), 4, "one JSON record per frame");
+    no_temp_files(&out);
+    no_temp_files(&snaps);
+}
+
+#[test]
+fn display_on_something_that_is_not_a_framebuffer_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let fake = dir.path().join("fb7");
+    std::fs::write(&fake, b"").unwrap();
+    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", samples().to_str().unwrap(), "--display", fake.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("fb7") && stderr(&o).contains("not a framebuffer"), "{}", stderr(&o));
+}
+
+fn sample_jpeg(name: &str) -> Vec<u8> {
+    let img = image::open(samples().join(name)).unwrap().to_rgb8();
+    let img = image::imageops::resize(&img, 160, 120, image::imageops::FilterType::Triangle);
+    let mut jpeg = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 85).encode_image(&img).unwrap();
+    jpeg
+}
+
+/// Reads stderr lines until one contains `needle`; returns it. Keeps draining afterwards so the
+/// child never blocks on a full pipe.
+fn wait_for_line(stderr: std::process::ChildStderr, needle: &'static str) -> (String, std::thread::JoinHandle<String>) {
+    use std::io::BufRead;
+    let (tx, rx) = std::sync::mpsc::channel();
+    let rest = std::thread::spawn(move || {
+        let mut all = String::new();
+        for line in std::io::BufReader::new(stderr).lines().map_while(|l| l.ok()) {
+            if line.contains(needle) {
+                let _ = tx.send(line.clone());
+            }
+            all.push_str(&line);
+            all.push('\n');
+        }
+        all
+    });
+    let line = rx.recv_timeout(std::time::Duration::from_secs(60)).expect("the expected line on stderr");
+    (line, rest)
+}
+
+#[test]
+fn run_serve_streams_the_hud_of_a_live_stdin_stream() {
+    use std::io::Write;
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let out = dir.path().join("out");
+    let mut child = Command::new(BIN)
+        .args(["run", "--model", model.to_str().unwrap(), "--input", "-", "--output", out.to_str().unwrap(), "--serve", "127.0.0.1:0"])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // The source is opened (and the preview started) once the stream's first bytes are there.
+    let mut stdin = child.stdin.take().unwrap();
+    let frames = [sample_jpeg("rocket.jpg"), sample_jpeg("coffee.jpg")];
+    stdin.write_all(&frames[0]).unwrap();
+    let mut sent = 1;
+    let (line, rest) = wait_for_line(child.stderr.take().unwrap(), "preview on http://");
+    let url = line.split("preview on ").nth(1).unwrap().trim().trim_end_matches('/').to_owned();
+
+    let client = std::thread::spawn(move || {
+        let resp = minreq::get(format!("{url}/stream")).with_timeout(30).send_lazy().unwrap();
+        assert!(resp.headers.get("content-type").unwrap().starts_with("multipart/x-mixed-replace"));
+        // One part: headers up to the blank line, then Content-Length bytes of JPEG.
+        let mut bytes = resp.map(|b| b.unwrap().0);
+        let mut head = Vec::new();
+        while !head.ends_with(b"\r\n\r\n") {
+            head.push(bytes.next().unwrap());
+        }
+        let head = String::from_utf8_lossy(&head).to_ascii_lowercase();
+        let len: usize = head.lines().find_map(|l| l.strip_prefix("content-length:")).unwrap().trim().parse().unwrap();
+        let jpeg: Vec<u8> = bytes.take(len).collect();
+        image::load_from_memory(&jpeg).unwrap().to_rgb8()
+    });
+    // Frames arrive like a camera's, until the viewer has one (bounded: at most 200 frames).
+    while !client.is_finished() && sent < 200 {
+        stdin.write_all(&frames[sent % 2]).unwrap();
+        stdin.flush().unwrap();
+        sent += 1;
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    let hud = client.join().unwrap();
+    assert_eq!(hud.dimensions(), (640, 240 + 26), "camera and depth panes with the status bar");
+    drop(stdin);
+    let status = child.wait().unwrap();
+    let err = rest.join().unwrap();
+    assert!(status.success(), "{err}");
+    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["frames"].as_u64(), Some(sent as u64), "file streams lose no frame: {err}");
+}
+
+#[test]
+fn ctrl_c_ends_a_live_run_cleanly_with_final_stats() {
+    use std::io::{BufRead, Write};
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let mut child = Command::new(BIN)
+        .args(["run", "--model", model.to_str().unwrap(), "--input", "-", "--budget-ms", "500", "--json"])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut stdin = child.stdin.take().unwrap();
+    stdin.write_all(&sample_jpeg("rocket.jpg")).unwrap();
+    stdin.write_all(&sample_jpeg("coffee.jpg")).unwrap();
+    stdin.flush().unwrap();
+    // The first frame's record shows the loop is running; the stream stays open like a camera.
+    let mut stdout = std::io::BufReader::new(child.stdout.take().unwrap());
+    let mut first = String::new();
+    stdout.read_line(&mut first).unwrap();
+    let record: serde_json::Value = serde_json::from_str(&first).unwrap();
+    assert_eq!(record["deadline_missed"], false);
+    let kill = Command::new("kill").args(["-INT", &child.id().to_string()]).status().unwrap();
+    assert!(kill.success());
+    let o = child.wait_with_output().unwrap();
+    drop(stdin);
+    let err = stderr(&o);
+    assert!(o.status.success(), "{err}");
+    assert!(err.contains("stopped from") && err.contains("deadline misses"), "{err}");
+}
