@@ -59,6 +59,11 @@ pub(crate) fn parse_size(s: &str) -> std::result::Result<(usize, usize), String>
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
+        None if cli.camera.camera.is_none() => {
+            // Bare `edge-depth` (or only options without --camera): show what it can do.
+            let _ = <Cli as clap::CommandFactory>::command().print_help();
+            return ExitCode::from(2);
+        }
         None => cmd::camera::camera(cli.camera),
         Some(command) => dispatch(command),
     };

@@ -2,10 +2,11 @@
 //!
 //! Cameras and files share it (`--camera`, and `run --input` with `--serve`/`--display`/
 //! `--snapshot-every`); only the slot policy differs (cameras drop stale frames, files wait).
-//! Each frame's latency is measured from the moment the capture thread handed it over to the
-//! moment its depth map exists, and compared with the frame budget. A capture device that
-//! disappears is reopened with exponential backoff while inference idles; the loop ends when
-//! the source ends, after `max_frames`, or when `stop` is set (Ctrl-C).
+//! Each frame's latency is measured from the moment the capture thread handed it over (for
+//! files: the moment inference took it) to the moment its depth map exists, and compared with
+//! the frame budget. A capture device that disappears is reopened with exponential backoff
+//! while inference idles; the loop ends when the source ends, after `max_frames`, or when
+//! `stop` is set (Ctrl-C).
 //!
 //! Memory is bounded for endless runs: the exit percentiles cover the last
 //! [`LATENCY_HISTORY`] frames, and the periodic report only the frames since the last one.
@@ -433,6 +434,9 @@ impl RunState {
                 Take::Empty => continue,
                 Take::Closed => return Ok(()),
             };
+            // A file has no capture clock: the time a frame waited for the one before it
+            // (back-pressure) is not latency. A camera frame's wait in the slot is: it ages.
+            let started = if opts.policy == SlotPolicy::Wait { Instant::now() } else { handed_over };
             let (record, depth, infer) = match infer_frame(session, &frame) {
                 Ok(done) => done,
                 Err(e) => {
@@ -441,7 +445,7 @@ impl RunState {
                     continue;
                 }
             };
-            let latency = handed_over.elapsed();
+            let latency = started.elapsed();
             let missed = opts.budget.is_some_and(|b| latency > b);
             self.frames += 1;
             self.misses += missed as u64;
