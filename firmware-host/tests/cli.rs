@@ -266,6 +266,11 @@ fn camera_that_does_not_exist_is_a_clear_error() {
     assert!(err.contains("/dev/video-missing") && err.contains("no such device"), "{err}");
     assert!(!err.contains("panicked"), "{err}");
 
+    // A device node that is not a camera.
+    let o = edge_depth(&["--camera", "/dev/null", "--model", model.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("/dev/null: not a V4L2 device"), "{}", stderr(&o));
+
     let o = edge_depth(&["--camera", "/dev/video0"]);
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("--camera needs --model"), "{}", stderr(&o));

@@ -106,13 +106,21 @@ impl V4lCapture {
     pub fn open(config: &CameraConfig) -> Result<Self> {
         let dev = Device::with_path(&config.device).map_err(|e| open_error(&config.device, &e))?;
         let name = &config.device;
-        let formats = dev.enum_formats().map_err(|e| Error::bad_source(name, format!("not a capture device: {e}")))?;
+        let caps = dev.query_caps().map_err(|e| Error::bad_source(name, format!("not a V4L2 device ({e})")))?;
+        if !caps.capabilities.contains(v4l::capability::Flags::VIDEO_CAPTURE) {
+            return Err(Error::bad_source(name, format!("{} ({}) is not a video capture node", caps.card, caps.driver)));
+        }
+        let formats = dev.enum_formats().map_err(|e| Error::bad_source(name, format!("cannot list formats: {e}")))?;
         let want = FourCC::new(&config.format.fourcc());
         let offered: Vec<String> = formats.iter().map(|d| fourcc_text(d.fourcc)).collect();
         if !formats.iter().any(|d| d.fourcc == want) {
             return Err(Error::bad_source(
                 name,
-                format!("cannot capture {} (offers {}); pick one with --format", config.format, offered.join(", ")),
+                format!(
+                    "cannot capture {} (offers {}); pick one with --format",
+                    config.format,
+                    if offered.is_empty() { "no formats".to_owned() } else { offered.join(", ") }
+                ),
             ));
         }
         let got = dev
