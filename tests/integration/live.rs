@@ -121,6 +121,7 @@ fn a_slow_model_drops_frames_and_never_queues() {
     let opts = LiveOptions { policy: SlotPolicy::LatestWins, max_frames: Some(15), budget: Some(Duration::from_nanos(1)), ..LiveOptions::default() };
     let (s, _) = live(&session, CameraSource::new(camera(buffers, 1000.0, None)), &mut [], opts, &AtomicBool::new(false));
     let st = &s.stats;
+    eprintln!("1000 fps camera, tiny 128x64: {st:?}");
     assert_eq!(st.frames, 15);
     assert!(st.dropped > 0, "a camera faster than the model must drop: {st:?}");
     // Every captured frame was either inferred, dropped, or is the one left in the slot.
