@@ -168,3 +168,27 @@ pub fn open_camera(config: &CameraConfig) -> Result<Box<dyn FrameSource + Send>>
         Err(Error::bad_source(&config.device, "this build of edge-depth has no camera support (Linux with the `camera` feature)"))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn unplug_errors_are_told_from_bad_buffers() {
+        for errno in [5, 6, 19, 108] {
+            assert!(is_device_gone(&io::Error::from_raw_os_error(errno)), "errno {errno}");
+        }
+        assert!(is_device_gone(&io::ErrorKind::TimedOut.into()));
+        assert!(!is_device_gone(&io::Error::from_raw_os_error(22)), "EINVAL is one bad request");
+        assert!(!is_device_gone(&io::ErrorKind::InvalidData.into()));
+    }
+
+    #[test]
+    fn video_nodes_are_found_by_name() {
+        // Whatever this machine has, every listed path is a /dev/videoN node.
+        for p in video_device_paths() {
+            let n = p.strip_prefix("/dev/video").expect("a /dev/video path");
+            assert!(n.parse::<u32>().is_ok(), "{p}");
+        }
+    }
+}

@@ -43,6 +43,14 @@ fn open_error(device: &str, e: &io::Error) -> Error {
     Error::bad_source(device, reason)
 }
 
+/// An ioctl error during set-up; EBUSY (another program streaming) gets a message of its own.
+fn setup_error(device: &str, what: &str, e: &io::Error) -> Error {
+    if e.raw_os_error() == Some(16) {
+        return Error::bad_source(device, format!("device is busy: another program is capturing from it ({what})"));
+    }
+    Error::bad_source(device, format!("{what}: {e}"))
+}
+
 /// Sizes and rates the device offers for one format, as `WxH @ r1, r2 fps` lines.
 fn sizes_for(dev: &Device, fourcc: FourCC) -> Vec<String> {
     let Ok(sizes) = dev.enum_framesizes(fourcc) else { return Vec::new() };
@@ -125,7 +133,7 @@ impl V4lCapture {
         }
         let got = dev
             .set_format(&Format::new(config.width, config.height, want))
-            .map_err(|e| Error::bad_source(name, format!("setting format {}: {e}", config.format)))?;
+            .map_err(|e| setup_error(name, &format!("setting format {}", config.format), &e))?;
         if got.fourcc != want || (got.width, got.height) != (config.width, config.height) {
             return Err(Error::bad_source(
                 name,
@@ -147,7 +155,7 @@ impl V4lCapture {
             let _ = Capture::set_params(&dev, &v4l::video::capture::Parameters::with_fps(config.fps));
         }
         let mut stream = Stream::with_buffers(&dev, Type::VideoCapture, BUFFERS)
-            .map_err(|e| Error::bad_source(name, format!("starting mmap streaming: {e}")))?;
+            .map_err(|e| setup_error(name, "starting mmap streaming", &e))?;
         stream.set_timeout(CAPTURE_TIMEOUT);
         let stride = (got.stride as usize).max(config.format.min_stride(config.width));
         Ok(V4lCapture { config: config.clone(), stride, open: Some((stream, dev)) })
