@@ -6,3 +6,4 @@ mod graphs;
 mod fp16;
 mod fused;
 mod int8;
+mod live;

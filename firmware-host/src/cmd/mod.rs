@@ -6,4 +6,6 @@ pub mod calibrate;
 pub mod eval;
 pub mod info;
 pub mod run;
+pub mod camera;
+pub mod live;
 pub mod shift;
