@@ -11,6 +11,9 @@
 //! multiply-adds per instruction) and a portable scalar reference, which is also the oracle of
 //! the tests.
 
+// Builds without the x86 vector path leave its plumbing (thread splitting, packed layouts) unused.
+#![cfg_attr(not(target_arch = "x86_64"), allow(dead_code, unused_imports, unused_variables))]
+
 #[cfg(target_arch = "x86_64")]
 mod avx512;
 pub mod attention;

@@ -199,3 +199,42 @@ fn non_finite_activation_names_the_tensor() {
         .unwrap();
     assert!(err.to_string().contains("negative_root") && err.to_string().contains("NaN"), "{err}");
 }
+
+#[test]
+fn max_drift_keeps_the_most_sensitive_layers_float_until_the_target_is_met() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let images = calibration_folder(dir.path());
+    let out = dir.path().join("tiny.mixed.onnx");
+    // First the all-int8 drift on the held-out frames, then ask for a third of it.
+    let probe = CalibrationOptions { method: Method::Percentile, max_drift: Some(f64::INFINITY), ..Default::default() };
+    let c = cal::calibrate(&model, images.to_str().unwrap(), &out, &probe, &mut |_, _, _| {}).expect("calibrate");
+    let r = c.manifest.sensitivity.clone().expect("scan recorded");
+    assert_eq!(r.held_out_frames.len(), 4, "a quarter of the 16 frames held out");
+    assert!(r.kept_float.is_empty() && r.met && r.all_int8_drift > 0.0, "{r:?}");
+    assert_eq!(r.per_layer.len(), c.manifest.quantized_nodes.len());
+    assert!(r.per_layer.windows(2).all(|w| w[0].drift >= w[1].drift), "most sensitive first");
+
+    let target = r.all_int8_drift / 3.0;
+    let opts = CalibrationOptions { method: Method::Percentile, max_drift: Some(target), ..Default::default() };
+    let c = cal::calibrate(&model, images.to_str().unwrap(), &out, &opts, &mut |_, _, _| {}).expect("calibrate");
+    let s = c.manifest.sensitivity.clone().unwrap();
+    eprintln!("all int8 {:.5} -> {:.5} with {} layers float (target {target:.5})", s.all_int8_drift, s.final_drift, s.kept_float.len());
+    assert!(s.met && s.final_drift <= target && !s.kept_float.is_empty(), "{s:?}");
+    // The layers kept float are the scan's most sensitive ones, in order, and the manifest says why.
+    let worst: Vec<&str> = s.per_layer.iter().take(s.kept_float.len()).map(|l| l.node.as_str()).collect();
+    assert_eq!(s.kept_float.iter().map(|n| n.as_str()).collect::<Vec<_>>(), worst);
+    for node in &s.kept_float {
+        assert!(!c.manifest.quantized_nodes.contains(node));
+        assert!(c.manifest.excluded_nodes.iter().any(|e| &e.node == node && e.reason.contains("sensitivity scan")), "{node}");
+    }
+    // The written model measures what the scan said on the held-out frames.
+    std::fs::write(&out, &c.model_bytes).unwrap();
+    let fp32 = Session::load(&model, &SessionOptions::default()).unwrap();
+    let mixed = Session::load(&out, &SessionOptions::default()).unwrap();
+    let held_out = images.join(format!("{}.png", s.held_out_frames[0]));
+    let frame = image::open(&held_out).unwrap().to_rgb8();
+    let a = fp32.infer(&frame).unwrap().inverse;
+    let b = mixed.infer(&frame).unwrap().inverse;
+    assert!(abs_rel(&a, &b) <= 4.0 * target, "held-out drift {} vs target {target}", abs_rel(&a, &b));
+}
