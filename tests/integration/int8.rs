@@ -56,7 +56,7 @@ fn every_quantized_layer_of_a_calibrated_model_runs_on_the_integer_kernels() {
 
 // ---- a hand-written QDQ graph ---------------------------------------------------------------
 
-fn value_info(name: &str, dims: &[i64]) -> ValueInfoProto {
+pub(crate) fn value_info(name: &str, dims: &[i64]) -> ValueInfoProto {
     let dim = dims.iter().map(|&d| tensor_shape_proto::Dimension { value: Some(tensor_shape_proto::dimension::Value::DimValue(d)), ..Default::default() }).collect();
     ValueInfoProto {
         name: name.into(),
@@ -68,7 +68,7 @@ fn value_info(name: &str, dims: &[i64]) -> ValueInfoProto {
     }
 }
 
-fn f32s(name: &str, dims: &[i64], v: &[f32]) -> TensorProto {
+pub(crate) fn f32s(name: &str, dims: &[i64], v: &[f32]) -> TensorProto {
     TensorProto { name: name.into(), dims: dims.to_vec(), data_type: DataType::Float as i32, raw_data: v.iter().flat_map(|x| x.to_le_bytes()).collect(), ..Default::default() }
 }
 
@@ -84,15 +84,15 @@ fn i64s(name: &str, v: &[i64]) -> TensorProto {
     TensorProto { name: name.into(), dims: vec![v.len() as i64], data_type: DataType::Int64 as i32, raw_data: v.iter().flat_map(|x| x.to_le_bytes()).collect(), ..Default::default() }
 }
 
-fn node(op: &str, name: &str, inputs: &[&str], output: &str, attrs: Vec<AttributeProto>) -> NodeProto {
+pub(crate) fn node(op: &str, name: &str, inputs: &[&str], output: &str, attrs: Vec<AttributeProto>) -> NodeProto {
     NodeProto { op_type: op.into(), name: name.into(), input: inputs.iter().map(|s| s.to_string()).collect(), output: vec![output.into()], attribute: attrs, ..Default::default() }
 }
 
-fn ints(name: &str, v: &[i64]) -> AttributeProto {
+pub(crate) fn ints(name: &str, v: &[i64]) -> AttributeProto {
     AttributeProto { name: name.into(), r#type: AttributeType::Ints as i32, ints: v.to_vec(), ..Default::default() }
 }
 
-fn int(name: &str, v: i64) -> AttributeProto {
+pub(crate) fn int(name: &str, v: i64) -> AttributeProto {
     AttributeProto { name: name.into(), r#type: AttributeType::Int as i32, i: v, ..Default::default() }
 }
 
