@@ -93,6 +93,8 @@ pub struct QConv2d {
     tiles: usize,
     /// Per tile and vector: the lanes stored and the output offset of the first one.
     stores: Vec<(u16, u32)>,
+    /// max(0, y) in the epilogue (a fused Relu).
+    relu: bool,
 }
 
 impl QConv2d {
@@ -197,7 +199,14 @@ impl QConv2d {
             geo,
             act,
             isa,
+            relu: false,
         })
+    }
+
+    /// Applies max(0, y) in the epilogue: a Relu that followed the convolution.
+    pub fn with_relu(mut self, relu: bool) -> Self {
+        self.relu = relu;
+        self
     }
 
     pub fn geometry(&self) -> &Conv2dGeometry {
@@ -218,9 +227,10 @@ impl QConv2d {
             Panels::Direct => "direct",
             Panels::Gather { .. } => "gather",
         };
+        let relu = if self.relu { "_relu" } else { "" };
         match self.isa {
-            Isa::Avx512Vnni => format!("avx512vnni_i8_conv_{MR}x{TILE}_{path}"),
-            Isa::Portable => "portable_i8_conv".into(),
+            Isa::Avx512Vnni => format!("avx512vnni_i8_conv_{MR}x{TILE}_{path}{relu}"),
+            Isa::Portable => format!("portable_i8_conv{relu}"),
         }
     }
 
@@ -355,7 +365,9 @@ impl QConv2d {
                     for (v, &a) in acc_row.iter().enumerate() {
                         let (mask, off) = self.stores[tile * NV + v];
                         if mask != 0 {
-                            store_selected(dst.add(off as usize), mask, dequantize(a, corr, scale, bias));
+                            let y = dequantize(a, corr, scale, bias);
+                            let y = if self.relu { _mm512_max_ps(y, _mm512_setzero_ps()) } else { y };
+                            store_selected(dst.add(off as usize), mask, y);
                         }
                     }
                 }
@@ -390,7 +402,8 @@ impl QConv2d {
                             }
                         }
                     }
-                    output[(o * ho + y) * wo + x] = (acc as f32).mul_add(self.scales[o], self.bias[o]);
+                    let v = (acc as f32).mul_add(self.scales[o], self.bias[o]);
+                    output[(o * ho + y) * wo + x] = if self.relu { v.max(0.0) } else { v };
                 }
             }
         }

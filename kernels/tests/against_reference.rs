@@ -73,15 +73,17 @@ fn conv_case(rng: &mut ChaCha8Rng, geo: Conv2dGeometry, q: ActivationQuant) {
     let w = weights(rng, geo.out_channels * geo.in_channels * kh * kw);
     let ws: Vec<f32> = (0..geo.out_channels).map(|i| 0.001 * (1 + i % 5) as f32).collect();
     let b: Vec<f32> = (0..geo.out_channels).map(|i| i as f32 * 0.25 - 1.0).collect();
-    let reference = QConv2d::new(geo.clone(), q, w.clone(), &ws, Some(&b), Isa::Portable).unwrap();
+    let relu = geo.out_channels % 2 == 1;
+    let reference = QConv2d::new(geo.clone(), q, w.clone(), &ws, Some(&b), Isa::Portable).unwrap().with_relu(relu);
     let mut expected = vec![0f32; geo.out_channels * ho * wo];
     reference.run(&x, &mut expected, 1).unwrap();
     let exact = conv_qdq_f64(&geo, &q, &x, &w, &ws, &b);
     for (i, (&e, &d)) in expected.iter().zip(&exact).enumerate() {
+        let d = if relu { d.max(0.0) } else { d };
         assert!((e as f64 - d).abs() <= 1e-4 * d.abs().max(1.0), "{geo:?} {q:?}: reference {e} vs definition {d} at {i}");
     }
     let Some(isa) = fast_isa() else { return };
-    let kernel = QConv2d::new(geo.clone(), q, w, &ws, Some(&b), isa).unwrap();
+    let kernel = QConv2d::new(geo.clone(), q, w, &ws, Some(&b), isa).unwrap().with_relu(relu);
     for threads in [1, 2] {
         let mut got = vec![f32::NAN; expected.len()];
         pool(threads).install(|| kernel.run(&x, &mut got, threads)).unwrap();

@@ -168,7 +168,7 @@ fn the_lowering_covers_pattern_variants_and_leaves_the_rest_to_tract() {
     hand_written_qdq(&path);
     let integer = Session::load(&path, &SessionOptions { int8: Int8Path::Integer, ..Default::default() }).unwrap();
     let r = &integer.int8;
-    assert_eq!((r.convs, r.matmuls, r.fused_bias_adds), (1, 1, 1), "{r:?}");
+    assert_eq!((r.convs, r.matmuls, r.fused_bias_adds, r.fused_relus), (1, 1, 1, 1), "{r:?}");
     assert_eq!(r.left_to_tract.len(), 1, "{:?}", r.left_to_tract);
     assert_eq!(r.left_to_tract[0].0, "conv_zp_weight");
     assert!(r.left_to_tract[0].1.contains("zero point is not 0"), "{:?}", r.left_to_tract);

@@ -110,11 +110,12 @@ pub fn info(a: InfoArgs) -> Result<ExitCode> {
         match s.int8_isa {
             Some(isa) => writeln!(
                 out,
-                "int8 path:  {} Conv + {} MatMul on integer kernels ({}), {} bias Adds fused",
+                "int8 path:  {} Conv + {} MatMul on integer kernels ({}), {} bias Adds and {} Relus fused",
                 s.int8.convs,
                 s.int8.matmuls,
                 isa.name(),
-                s.int8.fused_bias_adds
+                s.int8.fused_bias_adds,
+                s.int8.fused_relus
             )?,
             None if info.precision == "int8" => writeln!(out, "int8 path:  QDQ layers run in f32 through tract (--int8 float, or no VNNI)")?,
             None => {}

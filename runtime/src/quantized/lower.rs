@@ -28,6 +28,9 @@ pub struct LowerReport {
     pub matmuls: usize,
     /// Bias `Add`s folded into a MatMul's epilogue.
     pub fused_bias_adds: usize,
+    /// `Relu`s folded into a convolution's epilogue.
+    #[serde(default)]
+    pub fused_relus: usize,
     /// Quantized-looking nodes left to tract, with the reason.
     pub left_to_tract: Vec<(String, String)>,
 }
@@ -204,7 +207,7 @@ fn common_attrs(a: &Activation, w: &Weight, bias: Option<Vec<f32>>) -> Vec<Attri
     attrs
 }
 
-fn lower_conv(ix: &Index, n: &NodeProto) -> std::result::Result<NodeProto, String> {
+fn lower_conv(ix: &Index, g: &GraphProto, n: &NodeProto) -> std::result::Result<(NodeProto, Option<usize>), String> {
     let a = activation(ix, &n.input[0])?;
     let w = weight(ix, n.input.get(1).ok_or("no weight")?, 0)?;
     if w.dims.len() != 4 {
@@ -245,15 +248,30 @@ fn lower_conv(ix: &Index, n: &NodeProto) -> std::result::Result<NodeProto, Strin
     attrs.push(ints_attr("strides", strides));
     attrs.push(ints_attr("dilations", dilations));
     attrs.push(ints_attr("pads", pads));
-    Ok(NodeProto {
-        name: n.name.clone(),
-        op_type: INT8_CONV.into(),
-        domain: DOMAIN.into(),
-        input: vec![a_x],
-        output: vec![n.output[0].clone()],
-        attribute: attrs,
-        ..Default::default()
-    })
+    // A Relu that is the convolution's only reader becomes a max(0) in the epilogue.
+    let mut output = n.output[0].clone();
+    let mut fused = None;
+    let readers = ix.readers.get(n.output[0].as_str()).cloned().unwrap_or_default();
+    if readers.len() == 1 && !ix.graph_outputs.contains(&n.output[0].as_str()) {
+        let r = &g.node[readers[0]];
+        if r.op_type == "Relu" && (r.domain.is_empty() || r.domain == "ai.onnx") {
+            attrs.push(int_attr("relu", 1));
+            output = r.output[0].clone();
+            fused = Some(readers[0]);
+        }
+    }
+    Ok((
+        NodeProto {
+            name: n.name.clone(),
+            op_type: INT8_CONV.into(),
+            domain: DOMAIN.into(),
+            input: vec![a_x],
+            output: vec![output],
+            attribute: attrs,
+            ..Default::default()
+        },
+        fused,
+    ))
 }
 
 /// Lowers a MatMul; returns the new node and, when a bias Add was fused, that Add's index.
@@ -310,7 +328,7 @@ pub fn lower(model: &ModelProto) -> Result<(ModelProto, LowerReport)> {
             continue;
         }
         let lowered = match n.op_type.as_str() {
-            "Conv" => lower_conv(&ix, n).map(|node| (node, None)),
+            "Conv" => lower_conv(&ix, g, n),
             "MatMul" => lower_matmul(&ix, g, n),
             _ => continue,
         };
@@ -322,7 +340,11 @@ pub fn lower(model: &ModelProto) -> Result<(ModelProto, LowerReport)> {
                     report.matmuls += 1;
                 }
                 if let Some(f) = fused {
-                    report.fused_bias_adds += 1;
+                    if g.node[f].op_type == "Relu" {
+                        report.fused_relus += 1;
+                    } else {
+                        report.fused_bias_adds += 1;
+                    }
                     removed.push(f);
                 }
                 replacement.insert(i, node);

@@ -73,6 +73,7 @@ fn build_conv(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn I
             strides: [strides[0], strides[1]],
             dilations: [dilations[0], dilations[1]],
             pads: [pads[0], pads[1], pads[2], pads[3]],
+            relu: node.attribute.iter().any(|a| a.name == "relu" && a.i != 0),
         }),
         vec![],
     ))
@@ -88,6 +89,7 @@ struct ConvSpec {
     strides: [usize; 2],
     dilations: [usize; 2],
     pads: [usize; 4],
+    relu: bool,
 }
 
 impl ConvSpec {
@@ -138,7 +140,8 @@ impl Expansion for ConvSpec {
         ensure!(shape[1] == self.common.weight_dims[1], "{prefix}: input has {} channels, the weight {}", shape[1], self.common.weight_dims[1]);
         let c = &self.common;
         let kernel = QConv2d::new(self.geometry(shape[1], shape[2], shape[3]), c.act, c.weight.clone(), &c.weight_scale, c.bias.as_deref(), isa())
-            .map_err(|e| format_err!("{prefix}: {e}"))?;
+            .map_err(|e| format_err!("{prefix}: {e}"))?
+            .with_relu(self.relu);
         model.wire_node(prefix, Int8Conv { kernel: Arc::new(kernel) }, inputs)
     }
 }
