@@ -297,7 +297,7 @@ pub(crate) fn read_npy<R: Read>(mut r: R, label: &str) -> std::result::Result<Ve
     let bytes_per_map = h
         .checked_mul(w)
         .and_then(|p| p.checked_mul(elem.size()))
-        .filter(|&b| b <= 1 << 32)
+        .filter(|&b| (b as u64) <= 1u64 << 32)
         .ok_or(format!("maps of {h}x{w} are implausibly large"))?;
     let mut buf = vec![0u8; bytes_per_map];
     let mut out = Vec::with_capacity(n.min(1 << 16));
