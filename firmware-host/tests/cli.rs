@@ -612,3 +612,21 @@ fn ctrl_c_ends_a_live_run_cleanly_with_final_stats() {
     assert!(o.status.success(), "{err}");
     assert!(err.contains("stopped from") && err.contains("deadline misses"), "{err}");
 }
+
+#[test]
+fn int8_switch_is_checked_and_info_says_which_path_runs() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let q = dir.path().join("tiny.int8.onnx");
+    let o = edge_depth(&["calibrate", "--model", model.to_str().unwrap(), "--images", samples().to_str().unwrap(), "--method", "minmax", "--out", q.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = edge_depth(&["info", q.to_str().unwrap(), "--int8", "float"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("QDQ layers run in f32"), "{}", String::from_utf8_lossy(&o.stdout));
+    let o = edge_depth(&["info", q.to_str().unwrap(), "--int8", "int8"]);
+    let text = String::from_utf8_lossy(&o.stdout).into_owned();
+    assert!(text.contains("on integer kernels") && text.contains("EdgeDepthInt8Conv"), "{text}");
+    let o = edge_depth(&["run", "--model", q.to_str().unwrap(), "--input", samples().to_str().unwrap(), "--output", dir.path().join("o").to_str().unwrap(), "--int8", "fast"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("expected auto, int8 or float"), "{}", stderr(&o));
+}

@@ -9,6 +9,7 @@ pub mod error;
 pub mod frame;
 pub mod fused;
 pub mod inspect;
+mod lowering;
 pub mod live;
 pub mod model;
 pub mod pipeline;

@@ -30,12 +30,8 @@ pub struct BenchArgs {
     pub enforce: bool,
     #[arg(long, default_value_t = 1)]
     pub threads: usize,
-    /// Quantized layers: auto (integer kernels where the CPU has VNNI), int8, or float (tract's QDQ path).
-    #[arg(long, default_value = "auto")]
-    pub int8: rt::quantized::Int8Path,
-    /// Run attention and resize on tract's own ops instead of the fused ones.
-    #[arg(long)]
-    pub no_fuse: bool,
+    #[command(flatten)]
+    pub kernels: super::KernelArgs,
     #[arg(long, default_value_t = 10)]
     pub iters: usize,
     #[arg(long, default_value_t = 2)]
@@ -60,7 +56,7 @@ pub fn bench(a: BenchArgs) -> Result<ExitCode> {
     let Some(model_path) = a.model.clone() else { bail!("give --model FILE or --budgets FILE") };
     let model = rt::model::load_model(&model_path)?;
     let stored = rt::inspect::precision_of(&model.proto);
-    let session = rt::session::Session::new(&model, &rt::session::SessionOptions { threads: a.threads, size: a.size, int8: a.int8, fuse: !a.no_fuse })
+    let session = rt::session::Session::new(&model, &rt::session::SessionOptions { threads: a.threads, size: a.size, int8: a.kernels.int8, fuse: !a.kernels.no_fuse })
         .with_context(|| format!("loading {}", display(&model_path)))?;
     drop(model);
     // Say how an int8 file really ran: on the integer kernels, or folded back to f32 by tract.

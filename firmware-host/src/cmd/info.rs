@@ -19,12 +19,8 @@ pub struct InfoArgs {
     pub size: Option<(usize, usize)>,
     #[arg(long)]
     pub json: bool,
-    /// Quantized layers: auto, int8 or float (see `run --help`).
-    #[arg(long, default_value = "auto")]
-    pub int8: rt::quantized::Int8Path,
-    /// Run attention and resize on tract's own ops instead of the fused ones.
-    #[arg(long)]
-    pub no_fuse: bool,
+    #[command(flatten)]
+    pub kernels: super::KernelArgs,
 }
 
 pub fn info(a: InfoArgs) -> Result<ExitCode> {
@@ -41,7 +37,7 @@ pub fn info(a: InfoArgs) -> Result<ExitCode> {
     let info = rt::inspect::inspect(&model, a.size)?;
     // The plan tract would run at this size: which kernels, and which layers are integer.
     let session = match info.analysed_size {
-        Some(size) => Some(rt::session::Session::new(&model, &rt::session::SessionOptions { size: Some(size), int8: a.int8, fuse: !a.no_fuse, ..Default::default() })?),
+        Some(size) => Some(rt::session::Session::new(&model, &rt::session::SessionOptions { size: Some(size), int8: a.kernels.int8, fuse: !a.kernels.no_fuse, ..Default::default() })?),
         None => None,
     };
     if a.json {

@@ -9,3 +9,14 @@ pub mod run;
 pub mod camera;
 pub mod live;
 pub mod shift;
+
+/// How a session runs quantized layers and the fusable float subgraphs (run, bench, info).
+#[derive(clap::Args, Clone, Copy, Debug)]
+pub struct KernelArgs {
+    /// Quantized layers: auto (integer kernels where the CPU has VNNI), int8, or float (tract's QDQ path).
+    #[arg(long, default_value = "auto")]
+    pub int8: edge_depth_runtime::quantized::Int8Path,
+    /// Run attention and resize on tract's own ops instead of the fused ones.
+    #[arg(long)]
+    pub no_fuse: bool,
+}

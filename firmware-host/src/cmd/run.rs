@@ -24,12 +24,8 @@ pub struct RunArgs {
     pub output: Option<PathBuf>,
     #[arg(long, default_value_t = 1)]
     pub threads: usize,
-    /// Quantized layers: auto (integer kernels where the CPU has VNNI), int8, or float (tract's QDQ path).
-    #[arg(long, default_value = "auto")]
-    pub int8: rt::quantized::Int8Path,
-    /// Run attention and resize on tract's own ops instead of the fused ones.
-    #[arg(long)]
-    pub no_fuse: bool,
+    #[command(flatten)]
+    pub kernels: super::KernelArgs,
     /// Input size for models with a symbolic input shape.
     #[arg(long, value_parser = parse_size)]
     pub size: Option<(usize, usize)>,
@@ -48,7 +44,7 @@ pub fn run(a: RunArgs) -> Result<ExitCode> {
         return run_live(a);
     }
     let Some(output) = a.output.clone() else { bail!("--output DIR is required (or watch the run with --serve, --display or --snapshot-every)") };
-    let session = rt::session::Session::load(&a.model, &rt::session::SessionOptions { threads: a.threads, size: a.size, int8: a.int8, fuse: !a.no_fuse })?;
+    let session = rt::session::Session::load(&a.model, &rt::session::SessionOptions { threads: a.threads, size: a.size, int8: a.kernels.int8, fuse: !a.kernels.no_fuse })?;
     let mut source = rt::source::open_source(&a.input)?;
     let mut sink = rt::sink::DepthDirSink::new(&output)?.resize_to_source(a.resize_to_source);
     let pb = progress_bar(source.len_hint(), false);
@@ -100,7 +96,7 @@ pub fn run(a: RunArgs) -> Result<ExitCode> {
 fn run_live(a: RunArgs) -> Result<ExitCode> {
     let model = rt::model::load_model(&a.model)?;
     let precision = rt::inspect::precision_of(&model.proto).to_owned();
-    let session = rt::session::Session::new(&model, &rt::session::SessionOptions { threads: a.threads, size: a.size, int8: a.int8, fuse: !a.no_fuse })?;
+    let session = rt::session::Session::new(&model, &rt::session::SessionOptions { threads: a.threads, size: a.size, int8: a.kernels.int8, fuse: !a.kernels.no_fuse })?;
     drop(model);
     let source = rt::source::open_source(&a.input)?;
     let mut sinks: Vec<Box<dyn rt::live::LiveSink>> = Vec::new();

@@ -6,7 +6,7 @@ use std::collections::HashMap;
 
 use tract_onnx::pb::{attribute_proto::AttributeType, tensor_proto::DataType, AttributeProto, GraphProto, ModelProto, NodeProto, TensorProto};
 
-use crate::prepare::PrepareReport;
+use crate::lowering::{float_values, is_standard, splice, GraphIndex};
 use crate::quantized::lower::DOMAIN;
 use crate::{Error, Result};
 
@@ -32,13 +32,7 @@ fn attr<'n>(n: &'n NodeProto, name: &str) -> Option<&'n AttributeProto> {
 }
 
 fn floats(t: &TensorProto) -> Option<Vec<f32>> {
-    (t.data_type == DataType::Float as i32).then(|| {
-        if t.raw_data.is_empty() {
-            t.float_data.clone()
-        } else {
-            t.raw_data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
-        }
-    })
+    float_values(t)
 }
 
 fn int64s(t: &TensorProto) -> Option<Vec<i64>> {
@@ -46,52 +40,16 @@ fn int64s(t: &TensorProto) -> Option<Vec<i64>> {
         if t.raw_data.is_empty() {
             t.int64_data.clone()
         } else {
-            t.raw_data.chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().unwrap())).collect()
+            t.raw_data.chunks_exact(8).map(|c| i64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]])).collect()
         }
     })
 }
 
 fn standard(n: &NodeProto) -> bool {
-    n.domain.is_empty() || n.domain == "ai.onnx"
+    is_standard(n)
 }
 
-struct Index<'a> {
-    producer: HashMap<&'a str, usize>,
-    readers: HashMap<&'a str, Vec<usize>>,
-    init: HashMap<&'a str, &'a TensorProto>,
-    outputs: Vec<&'a str>,
-}
-
-impl<'a> Index<'a> {
-    fn new(g: &'a GraphProto) -> Self {
-        let mut producer = HashMap::new();
-        let mut readers: HashMap<&str, Vec<usize>> = HashMap::new();
-        for (i, n) in g.node.iter().enumerate() {
-            for o in &n.output {
-                producer.insert(o.as_str(), i);
-            }
-            for x in &n.input {
-                readers.entry(x.as_str()).or_default().push(i);
-            }
-        }
-        Index { producer, readers, init: g.initializer.iter().map(|t| (t.name.as_str(), t)).collect(), outputs: g.output.iter().map(|o| o.name.as_str()).collect() }
-    }
-
-    /// The only node reading `value` (and it is not a graph output).
-    fn sole_reader(&self, value: &str) -> Option<usize> {
-        if self.outputs.contains(&value) {
-            return None;
-        }
-        match self.readers.get(value).map(|r| r.as_slice()) {
-            Some([one]) => Some(*one),
-            _ => None,
-        }
-    }
-
-    fn scalar(&self, value: &str) -> Option<f32> {
-        self.init.get(value).and_then(|t| floats(t)).filter(|v| v.len() == 1).map(|v| v[0])
-    }
-}
+type Index<'a> = GraphIndex<'a>;
 
 /// softmax(scale * MatMul(a, b)) . v ending at `second` (a MatMul): returns (a, b, v, scale,
 /// the nodes replaced).
@@ -187,7 +145,7 @@ pub fn lower(model: &ModelProto) -> Result<(ModelProto, FuseReport)> {
             replacement.insert(
                 i,
                 NodeProto {
-                    name: format!("{}.fused_attention", g.node[*nodes.last().unwrap()].name),
+                    name: format!("{}.fused_attention", nodes.last().map(|&k| g.node[k].name.as_str()).unwrap_or("attention")),
                     op_type: ATTENTION.into(),
                     domain: DOMAIN.into(),
                     input: vec![a, b, v],
@@ -203,20 +161,5 @@ pub fn lower(model: &ModelProto) -> Result<(ModelProto, FuseReport)> {
             report.resizes += 1;
         }
     }
-    let mut out = model.clone();
-    if replacement.is_empty() {
-        return Ok((out, report));
-    }
-    let graph = out.graph.as_mut().expect("checked above");
-    let nodes = std::mem::take(&mut graph.node);
-    for (i, n) in nodes.into_iter().enumerate() {
-        if !removed.contains(&i) {
-            graph.node.push(replacement.remove(&i).unwrap_or(n));
-        }
-    }
-    if !out.opset_import.iter().any(|o| o.domain == DOMAIN) {
-        out.opset_import.push(tract_onnx::pb::OperatorSetIdProto { domain: DOMAIN.into(), version: 1 });
-    }
-    crate::prepare::remove_dead(out.graph.as_mut().expect("checked above"), &mut PrepareReport::default());
-    Ok((out, report))
+    Ok((splice(model, replacement, &removed), report))
 }

@@ -7,7 +7,7 @@ use tract_onnx::model::ParsingContext;
 use tract_onnx::pb::NodeProto;
 
 use super::lower::{ATTENTION, RESIZE};
-use crate::quantized::ops::on_tract_pool;
+use crate::quantized::ops::eval_on_kernel;
 
 pub fn register(onnx: &mut tract_onnx::Onnx) {
     onnx.op_register.insert(ATTENTION, build_attention);
@@ -75,7 +75,9 @@ impl Expansion for AttentionSpec {
         let (Some(a), Some(b), Some(v)) = (a, b, v) else { bail!("{prefix}: fused attention needs fixed shapes") };
         let shape = attention_shape(&a, &b, &v).with_context(|| format!("{prefix}: shapes {a:?} {b:?} {v:?} are not a batched attention"))?;
         let mut out = a.clone();
-        *out.last_mut().unwrap() = shape.dv;
+        if let Some(last) = out.last_mut() {
+            *last = shape.dv;
+        }
         model.wire_node(prefix, FusedAttention { shape, scale: self.scale, out_shape: out }, inputs)
     }
 }
@@ -102,16 +104,8 @@ impl Op for FusedAttention {
 impl EvalOp for FusedAttention {
     op_out_of_plan!();
     fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
-        let (a, b, v) = args_3!(inputs);
-        let mut out = unsafe { Tensor::uninitialized::<f32>(&self.out_shape)? };
-        {
-            let (av, bv, vv) = (a.try_as_plain_ram()?, b.try_as_plain_ram()?, v.try_as_plain_ram()?);
-            let (a, b, v) = (av.as_slice::<f32>()?, bv.as_slice::<f32>()?, vv.as_slice::<f32>()?);
-            let mut dst = out.try_as_plain_ram_mut()?;
-            let y = dst.as_slice_mut::<f32>()?;
-            on_tract_pool(|threads| attention(self.shape, self.scale, a, b, v, y, threads)).map_err(|e| format_err!("{e}"))?;
-        }
-        Ok(tvec!(out.into_tvalue()))
+        ensure!(inputs.len() == 3, "{ATTENTION} takes three inputs, got {}", inputs.len());
+        eval_on_kernel(&inputs, &self.out_shape, |x, y, threads| attention(self.shape, self.scale, x[0], x[1], x[2], y, threads))
     }
 }
 
@@ -198,16 +192,8 @@ impl Op for FusedResize {
 impl EvalOp for FusedResize {
     op_out_of_plan!();
     fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
-        let x = args_1!(inputs);
-        let mut out = unsafe { Tensor::uninitialized::<f32>(&self.out_shape)? };
-        {
-            let xv = x.try_as_plain_ram()?;
-            let mut dst = out.try_as_plain_ram_mut()?;
-            let y = dst.as_slice_mut::<f32>()?;
-            let xs = xv.as_slice::<f32>()?;
-            on_tract_pool(|threads| self.kernel.run(xs, y, threads)).map_err(|e| format_err!("{e}"))?;
-        }
-        Ok(tvec!(out.into_tvalue()))
+        ensure!(inputs.len() == 1, "{RESIZE} takes one input, got {}", inputs.len());
+        eval_on_kernel(&inputs, &self.out_shape, |x, y, threads| self.kernel.run(x[0], y, threads))
     }
 }
 

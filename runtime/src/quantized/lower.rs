@@ -14,7 +14,7 @@ use std::collections::HashMap;
 
 use tract_onnx::pb::{attribute_proto::AttributeType, tensor_proto::DataType, AttributeProto, GraphProto, ModelProto, NodeProto, TensorProto};
 
-use crate::prepare::PrepareReport;
+use crate::lowering::{float_values, splice, GraphIndex};
 use crate::{Error, Result};
 
 pub const DOMAIN: &str = "edge_depth";
@@ -41,44 +41,10 @@ impl LowerReport {
     }
 }
 
-struct Index<'a> {
-    producer: HashMap<&'a str, &'a NodeProto>,
-    init: HashMap<&'a str, &'a TensorProto>,
-    readers: HashMap<&'a str, Vec<usize>>,
-    graph_outputs: Vec<&'a str>,
-}
+type Index<'a> = GraphIndex<'a>;
 
-impl<'a> Index<'a> {
-    fn new(g: &'a GraphProto) -> Self {
-        let mut producer = HashMap::new();
-        let mut readers: HashMap<&str, Vec<usize>> = HashMap::new();
-        for (i, n) in g.node.iter().enumerate() {
-            for o in &n.output {
-                producer.insert(o.as_str(), n);
-            }
-            for inp in &n.input {
-                readers.entry(inp.as_str()).or_default().push(i);
-            }
-        }
-        let init = g.initializer.iter().map(|t| (t.name.as_str(), t)).collect();
-        Index { producer, init, readers, graph_outputs: g.output.iter().map(|o| o.name.as_str()).collect() }
-    }
-
-    fn produced_by(&self, value: &str, op: &str) -> Option<&'a NodeProto> {
-        self.producer.get(value).copied().filter(|n| n.op_type == op && (n.domain.is_empty() || n.domain == "ai.onnx"))
-    }
-}
-
-/// A constant tensor decoded from an initializer.
 fn floats(t: &TensorProto) -> Option<Vec<f32>> {
-    if t.data_type != DataType::Float as i32 {
-        return None;
-    }
-    if !t.raw_data.is_empty() {
-        Some(t.raw_data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
-    } else {
-        Some(t.float_data.clone())
-    }
+    float_values(t)
 }
 
 /// Integer values of an int8/uint8 tensor, with whether it is unsigned.
@@ -252,7 +218,7 @@ fn lower_conv(ix: &Index, g: &GraphProto, n: &NodeProto) -> std::result::Result<
     let mut output = n.output[0].clone();
     let mut fused = None;
     let readers = ix.readers.get(n.output[0].as_str()).cloned().unwrap_or_default();
-    if readers.len() == 1 && !ix.graph_outputs.contains(&n.output[0].as_str()) {
+    if readers.len() == 1 && !ix.outputs.contains(&n.output[0].as_str()) {
         let r = &g.node[readers[0]];
         if r.op_type == "Relu" && (r.domain.is_empty() || r.domain == "ai.onnx") {
             attrs.push(int_attr("relu", 1));
@@ -287,7 +253,7 @@ fn lower_matmul(ix: &Index, g: &GraphProto, n: &NodeProto) -> std::result::Resul
     let mut fused = None;
     let mut output = n.output[0].clone();
     let readers = ix.readers.get(n.output[0].as_str()).cloned().unwrap_or_default();
-    if readers.len() == 1 && !ix.graph_outputs.contains(&n.output[0].as_str()) {
+    if readers.len() == 1 && !ix.outputs.contains(&n.output[0].as_str()) {
         let add = &g.node[readers[0]];
         if add.op_type == "Add" && add.input.len() == 2 {
             let other = if add.input[0] == n.output[0] { &add.input[1] } else { &add.input[0] };
@@ -352,25 +318,6 @@ pub fn lower(model: &ModelProto) -> Result<(ModelProto, LowerReport)> {
             Err(why) => report.left_to_tract.push((n.name.clone(), why)),
         }
     }
-    let mut out = model.clone();
-    if replacement.is_empty() {
-        return Ok((out, report));
-    }
-    let graph = out.graph.as_mut().expect("checked above");
-    let nodes = std::mem::take(&mut graph.node);
-    for (i, n) in nodes.into_iter().enumerate() {
-        if removed.contains(&i) {
-            continue;
-        }
-        graph.node.push(replacement.remove(&i).unwrap_or(n));
-    }
-    // A fused Add sat after its MatMul; the lowered node now writes the Add's output at the
-    // MatMul's place, which is still topological because the Add only read the MatMul and
-    // a constant.
-    if !out.opset_import.iter().any(|o| o.domain == DOMAIN) {
-        out.opset_import.push(tract_onnx::pb::OperatorSetIdProto { domain: DOMAIN.into(), version: 1 });
-    }
-    let mut dead = PrepareReport::default();
-    crate::prepare::remove_dead(out.graph.as_mut().expect("checked above"), &mut dead);
-    Ok((out, report))
+    let removed: std::collections::HashSet<usize> = removed.into_iter().collect();
+    Ok((splice(model, replacement, &removed), report))
 }

@@ -200,6 +200,24 @@ pub(crate) fn on_tract_pool<R: Send>(f: impl FnOnce(usize) -> R + Send) -> R {
     }
 }
 
+/// Runs a kernel on the f32 data of `inputs` into a new f32 tensor of `out_shape`, inside the
+/// plan's thread pool: what every op of ours does in `eval`.
+pub(crate) fn eval_on_kernel(
+    inputs: &[TValue],
+    out_shape: &[usize],
+    kernel: impl FnOnce(&[&[f32]], &mut [f32], usize) -> edge_depth_kernels::Result<()> + Send,
+) -> TractResult<TVec<TValue>> {
+    let mut out = unsafe { Tensor::uninitialized::<f32>(out_shape)? };
+    {
+        let views = inputs.iter().map(|t| t.try_as_plain_ram()).collect::<TractResult<Vec<_>>>()?;
+        let xs = views.iter().map(|v| v.as_slice::<f32>()).collect::<TractResult<Vec<_>>>()?;
+        let mut dst = out.try_as_plain_ram_mut()?;
+        let y = dst.as_slice_mut::<f32>()?;
+        on_tract_pool(|threads| kernel(&xs, y, threads)).map_err(|e| format_err!("{e}"))?;
+    }
+    Ok(tvec!(out.into_tvalue()))
+}
+
 /// The typed op: one quantized convolution on f32 in, f32 out.
 #[derive(Debug, Clone)]
 pub struct Int8Conv {
@@ -229,18 +247,10 @@ impl EvalOp for Int8Conv {
     op_out_of_plan!();
 
     fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
-        let input = args_1!(inputs);
-        let g = self.kernel.geometry();
+        ensure!(inputs.len() == 1, "{INT8_CONV} takes one input, got {}", inputs.len());
         let (ho, wo) = self.kernel.output_hw();
-        let mut out = unsafe { Tensor::uninitialized::<f32>(&[1, g.out_channels, ho, wo])? };
-        {
-            let view = input.try_as_plain_ram()?;
-            let x = view.as_slice::<f32>()?;
-            let mut dst = out.try_as_plain_ram_mut()?;
-            let y = dst.as_slice_mut::<f32>()?;
-            on_tract_pool(|threads| self.kernel.run(x, y, threads)).map_err(|e| format_err!("{e}"))?;
-        }
-        Ok(tvec!(out.into_tvalue()))
+        let shape = [1, self.kernel.geometry().out_channels, ho, wo];
+        eval_on_kernel(&inputs, &shape, |x, y, threads| self.kernel.run(x[0], y, threads))
     }
 }
 
@@ -287,21 +297,14 @@ impl EvalOp for Int8MatMul {
     op_out_of_plan!();
 
     fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
-        let input = args_1!(inputs);
-        let mut shape: TVec<usize> = input.shape().into();
+        ensure!(inputs.len() == 1, "{INT8_MATMUL} takes one input, got {}", inputs.len());
         let k = self.kernel.k();
-        ensure!(shape.last() == Some(&k), "input {shape:?} does not end in {k}");
-        let rows: usize = shape[..shape.len() - 1].iter().product();
-        *shape.last_mut().unwrap() = self.kernel.n();
-        let mut out = unsafe { Tensor::uninitialized::<f32>(&shape)? };
-        {
-            let view = input.try_as_plain_ram()?;
-            let x = view.as_slice::<f32>()?;
-            let mut dst = out.try_as_plain_ram_mut()?;
-            let y = dst.as_slice_mut::<f32>()?;
-            on_tract_pool(|threads| self.kernel.run(x, rows, y, threads)).map_err(|e| format_err!("{e}"))?;
-        }
-        Ok(tvec!(out.into_tvalue()))
+        let mut shape: TVec<usize> = inputs[0].shape().into();
+        let Some((last, leading)) = shape.split_last_mut() else { bail!("{INT8_MATMUL}: scalar input") };
+        ensure!(*last == k, "input {:?} does not end in {k}", inputs[0].shape());
+        let rows: usize = leading.iter().product();
+        *last = self.kernel.n();
+        eval_on_kernel(&inputs, &shape, |x, y, threads| self.kernel.run(x[0], rows, y, threads))
     }
 }
 
