@@ -8,7 +8,8 @@
 //! iters = 20                # timed runs per target (after `warmup`)
 //! warmup = 2
 //! drift_frames = 4          # dataset frames the drift is measured on
-//! seed = 11                 # seeded weights (no trained checkpoint is reachable)
+//! weights = "../models/weights/tiny.safetensors"  # checkpoint, relative to this file
+//! seed = 11                 # seeded weights when no `weights` is given
 //!
 //! [[target]]
 //! name = "tiny-160x64-int8"
@@ -61,6 +62,7 @@ struct FileSpec {
     drift_frames: usize,
     #[serde(default = "default_seed")]
     seed: u64,
+    weights: Option<PathBuf>,
     #[serde(default)]
     target: Vec<TargetSpec>,
 }
@@ -97,6 +99,9 @@ pub struct Budgets {
     pub warmup: usize,
     pub drift_frames: usize,
     pub seed: u64,
+    /// Checkpoint every target is built from (resolved against the budgets file's folder);
+    /// seeded weights when none.
+    pub weights: Option<PathBuf>,
     pub targets: Vec<Target>,
 }
 
@@ -151,7 +156,14 @@ impl Budgets {
                 machine,
             });
         }
+        let weights = spec.weights.map(|w| path.parent().unwrap_or(Path::new("")).join(w));
+        if let Some(w) = &weights {
+            if !w.is_file() {
+                return Err(bad(format!("weights {} is not a file", w.display())));
+            }
+        }
         Ok(Budgets {
+            weights,
             path: path.to_path_buf(),
             iters: spec.iters,
             warmup: spec.warmup,
@@ -304,7 +316,10 @@ pub fn run(budgets: &Budgets, images: &str, dir: &Path, progress: &mut dyn FnMut
         let fp32 = model_dir.join(format!("{stem}.fp32.onnx"));
         if !built.contains_key(&format!("{stem}.fp32")) {
             let config = Config::preset(&t.config)?.with_size(t.width, t.height);
-            let m = models::build(&config, Weights::seeded(budgets.seed), &format!("seed:{}", budgets.seed))?;
+            let m = match &budgets.weights {
+                Some(w) => models::build(&config, Weights::from_safetensors(w)?, &format!("safetensors:{}", w.display()))?,
+                None => models::build(&config, Weights::seeded(budgets.seed), &format!("seed:{}", budgets.seed))?,
+            };
             write_atomic(&fp32, &models::encode(&m.model))?;
             built.insert(format!("{stem}.fp32"), fp32.clone());
         }

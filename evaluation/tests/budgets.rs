@@ -43,6 +43,9 @@ fn shipped_ci_budgets_parse() {
     let b = Budgets::read(&path).unwrap();
     assert!(b.targets.iter().all(|t| t.machine == "ci-2core" && t.config == "tiny"));
     assert!(b.targets.iter().any(|t| t.precision == "int8") && b.targets.iter().any(|t| t.precision == "fp32"));
+    // The CI budgets measure the shipped trained model, resolved against the budgets file.
+    let weights = b.weights.expect("ci budgets name the shipped weights");
+    assert!(weights.ends_with("models/weights/tiny.safetensors") && weights.is_file(), "{}", weights.display());
 }
 
 #[test]
@@ -58,6 +61,7 @@ fn bad_budgets_are_named() {
         (GOOD.replace("config = \"tiny\"\nsize = \"160x64\"", "config = \"huge\"\nsize = \"160x64\""), "huge"),
         (GOOD.replace("machine = \"ci-2core\"\n", ""), "no machine profile"),
         (GOOD.replace("name = \"b\"", "name = \"a\""), "used twice"),
+        (format!("weights = \"missing.safetensors\"\n{GOOD}"), "weights conf/missing.safetensors is not a file"),
         (GOOD.replace("p95_ms = 50.0", "p95_ms = 50.0\nlatency = 3"), "latency"),
         ("machine = \"x\"\n".to_string(), "no [[target]]"),
         ("[[target]\nname = 1".to_string(), "not a valid budgets file"),

@@ -47,6 +47,8 @@ enum Command {
 enum ModelsCommand {
     /// Write MonoFormer (hybrid, vit or tiny) to an ONNX file.
     Build(cmd::build::BuildArgs),
+    /// Print a configuration (preset, optionally resized) as JSON: what `models/train/` mirrors.
+    Config(cmd::build::ConfigArgs),
 }
 
 /// WxH, e.g. 640x192.
@@ -84,6 +86,7 @@ fn dispatch(command: Command) -> anyhow::Result<ExitCode> {
     match command {
         Command::Cameras(a) => cmd::camera::cameras(a),
         Command::Models { command: ModelsCommand::Build(a) } => cmd::build::build(a),
+        Command::Models { command: ModelsCommand::Config(a) } => cmd::build::config(a),
         Command::Info(a) => cmd::info::info(a),
         Command::Run(a) => cmd::run::run(a),
         Command::Bench(a) => cmd::bench::bench(a),

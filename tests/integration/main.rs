@@ -7,3 +7,4 @@ mod fp16;
 mod fused;
 mod int8;
 mod live;
+mod trained;

@@ -32,11 +32,33 @@ pub struct BuildArgs {
     pub out: PathBuf,
 }
 
-pub fn build(a: BuildArgs) -> Result<ExitCode> {
-    let mut config = models::Config::preset(&a.config)?;
-    if let Some((w, h)) = a.size {
+#[derive(Args)]
+pub struct ConfigArgs {
+    /// hybrid, vit or tiny.
+    #[arg(long, default_value = "tiny")]
+    pub config: String,
+    /// Input size WxH (multiples of 32); defaults to the configuration's.
+    #[arg(long, value_parser = parse_size)]
+    pub size: Option<(usize, usize)>,
+}
+
+fn preset(name: &str, size: Option<(usize, usize)>) -> Result<models::Config> {
+    let mut config = models::Config::preset(name)?;
+    if let Some((w, h)) = size {
         config = config.with_size(w, h);
     }
+    config.validate()?;
+    Ok(config)
+}
+
+pub fn config(a: ConfigArgs) -> Result<ExitCode> {
+    let config = preset(&a.config, a.size)?;
+    println!("{}", serde_json::to_string_pretty(&config)?);
+    Ok(ExitCode::SUCCESS)
+}
+
+pub fn build(a: BuildArgs) -> Result<ExitCode> {
+    let config = preset(&a.config, a.size)?;
     let (weights, label) = match &a.weights {
         Some(p) => (models::Weights::from_safetensors(p)?, format!("safetensors:{}", p.display())),
         None => (models::Weights::seeded(a.seed), format!("seed:{}", a.seed)),
