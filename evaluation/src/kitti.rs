@@ -15,6 +15,7 @@ use std::fmt;
 use std::path::{Path, PathBuf};
 
 pub mod fixture;
+pub mod layout;
 mod npz;
 mod pickle;
 

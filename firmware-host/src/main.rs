@@ -41,6 +41,8 @@ enum Command {
     Eval(cmd::eval::EvalArgs),
     /// Write a texture-shifted copy (watercolor, pencil sketch, style transfer) of images.
     Shift(cmd::shift::ShiftArgs),
+    /// Render synthetic street-scene drives with exact depth, in KITTI raw layout.
+    Render(cmd::render::RenderArgs),
 }
 
 #[derive(Subcommand)]
@@ -90,6 +92,7 @@ fn dispatch(command: Command) -> anyhow::Result<ExitCode> {
         Command::Calibrate(a) => cmd::calibrate::calibrate(a),
         Command::Eval(a) => cmd::eval::eval(a),
         Command::Shift(a) => cmd::shift::shift(a),
+        Command::Render(a) => cmd::render::render(a),
     }
 }
 

@@ -324,6 +324,74 @@ fn eval_kitti_names_the_missing_file() {
     assert!(stderr(&o).contains("--split"), "{}", stderr(&o));
 }
 
+// ------------------------------------------------------------------ render
+
+#[test]
+fn render_writes_a_kitti_set_that_eval_scores() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("scenes");
+    let r = root.to_str().unwrap();
+    let o = edge_depth(&[
+        "render", "--out", r, "--sequences", "1", "--frames-per-sequence", "2", "--test-sequences", "1",
+        "--test-frames-per-sequence", "3", "--size", "320x96", "--supersample", "1", "--seed", "4", "--quiet",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("wrote 5 frames") && stderr(&o).contains("frames/s"), "{}", stderr(&o));
+    let drive = root.join("2011_09_26/2011_09_26_drive_9001_sync");
+    for sub in ["image_02/data", "proj_depth/groundtruth/image_02", "velodyne_points/data"] {
+        assert_eq!(std::fs::read_dir(drive.join(sub)).unwrap().count(), 3, "{sub}");
+        no_temp_files(&drive.join(sub));
+    }
+    let img = image::open(drive.join("image_02/data/0000000002.png")).unwrap();
+    assert_eq!((img.width(), img.height()), (320, 96));
+
+    // The project's KITTI evaluation reads the set unchanged, with either ground truth.
+    let model = tiny_model(dir.path());
+    let split = root.join("test_files.txt");
+    for gt in ["benchmark", "velodyne"] {
+        let report = dir.path().join(format!("report-{gt}"));
+        let o = edge_depth(&[
+            "eval", "--model", model.to_str().unwrap(), "--dataset", "kitti", "--data-root", r, "--split",
+            split.to_str().unwrap(), "--gt", gt, "--report", report.to_str().unwrap(), "--quiet",
+        ]);
+        assert!(o.status.success(), "{gt}: {}", stderr(&o));
+        let row = &report_json(&report)["rows"][0];
+        assert_eq!(row["frames"], 3, "{gt}: {row}");
+        for m in ["abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"] {
+            let v = row["gt"][m].as_f64().unwrap_or(f64::NAN);
+            assert!(v.is_finite() && v >= 0.0, "{gt}: {m} = {v}");
+        }
+        assert!(row["gt"]["a1"].as_f64().unwrap() <= 1.0);
+    }
+}
+
+#[test]
+fn render_names_bad_sizes_counts_and_folders() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out");
+    let o_str = out.to_str().unwrap();
+    let o = edge_depth(&["render", "--out", o_str, "--size", "8x8"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("8x8"), "{}", stderr(&o));
+    let o = edge_depth(&["render", "--out", o_str, "--size", "0x96"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("0x96"), "{}", stderr(&o));
+    let o = edge_depth(&["render", "--out", o_str, "--sequences", "0", "--test-sequences", "0"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("nothing to render"), "{}", stderr(&o));
+    let o = edge_depth(&["render", "--out", o_str, "--threads", "0", "--sequences", "1", "--frames-per-sequence", "1"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("--threads 0"), "{}", stderr(&o));
+    assert!(!out.exists(), "nothing written after a refused argument");
+
+    let file = dir.path().join("a-file");
+    std::fs::write(&file, "x").unwrap();
+    let under = file.join("scenes");
+    let o = edge_depth(&["render", "--out", under.to_str().unwrap(), "--sequences", "1", "--frames-per-sequence", "1", "--test-sequences", "0", "--quiet"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains(&under.display().to_string()), "{}", stderr(&o));
+}
+
 #[test]
 fn shift_command_writes_pngs_and_reuses_the_cache() {
     let dir = tempfile::tempdir().unwrap();

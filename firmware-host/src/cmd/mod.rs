@@ -8,6 +8,7 @@ pub mod info;
 pub mod run;
 pub mod camera;
 pub mod live;
+pub mod render;
 pub mod shift;
 
 /// How a session runs quantized layers and the fusable float subgraphs (run, bench, info).
