@@ -37,7 +37,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 sheet.put_pixel((ox + x) as u32, (oy + h + y) as u32, image::Rgb([v, v, v]));
             }
         }
-        eprintln!("sequence {i}: {:?}, {} static primitives, {} velodyne points", seq.district, seq.street.counts().0, cap.velodyne.len());
+        eprintln!(
+            "sequence {i}: {:?}, {} static primitives, {} velodyne points",
+            seq.district,
+            seq.street.counts().0,
+            cap.velodyne.len()
+        );
     }
     eprintln!("{n} frames in {:.2} s", start.elapsed().as_secs_f64());
     sheet.save(out)?;

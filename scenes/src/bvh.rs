@@ -127,7 +127,12 @@ impl Bvh {
         let split = best_split(items, clo, chi);
         let mid = match split {
             // Splitting must beat testing every primitive of this node.
-            Some((_, _, cost)) if items.len() <= 2 * LEAF_SIZE && cost + TRAVERSAL_COST * area(lo, hi) >= items.len() as f32 * area(lo, hi) => 0,
+            Some((_, _, cost))
+                if items.len() <= 2 * LEAF_SIZE
+                    && cost + TRAVERSAL_COST * area(lo, hi) >= items.len() as f32 * area(lo, hi) =>
+            {
+                0
+            }
             Some((axis, at, _)) => partition(items, |it| it.3[axis] < at),
             None => 0,
         };

@@ -9,6 +9,8 @@
 //! <out>/2011_09_26/2011_09_26_drive_%04d_sync/poses.txt   (camera to first camera, 3x4 per frame)
 //! <out>/train_files.txt, test_files.txt, scenes.json
 //! ```
+//! `scenes.json` is written last; while a render runs (or after it failed) the folder holds
+//! `scenes.incomplete` instead.
 //! Train drives are numbered from 0001, test drives from 9001; the two never share a scene.
 
 use std::path::{Path, PathBuf};
@@ -126,7 +128,9 @@ impl DatasetConfig {
         if self.test_sequences > MAX_TEST_SEQUENCES {
             return bad(format!("--test-sequences {}: at most {MAX_TEST_SEQUENCES}", self.test_sequences));
         }
-        if (self.train_sequences > 0 && self.frames_per_sequence == 0) || (self.test_sequences > 0 && self.test_frames_per_sequence == 0) {
+        if (self.train_sequences > 0 && self.frames_per_sequence == 0)
+            || (self.test_sequences > 0 && self.test_frames_per_sequence == 0)
+        {
             return bad("frames per sequence must be at least 1".into());
         }
         if !(1..=8).contains(&self.render.supersample) {
@@ -188,19 +192,30 @@ pub struct Summary {
     pub manifest: PathBuf,
 }
 
+/// Present while a render is under way (or after one failed): the folder is ours to overwrite,
+/// but the set in it is not complete.
+pub const INCOMPLETE: &str = "scenes.incomplete";
+
 /// Checks that `out` can take a dataset: a folder that is new, empty, or an earlier render
-/// (it has a `scenes.json`), which is then overwritten file by file.
+/// (it has a `scenes.json` or a `scenes.incomplete`), which is then overwritten file by file.
 pub fn prepare_output(out: &Path) -> Result<()> {
     if out.exists() && !out.is_dir() {
         return Err(Error::Refused { path: out.to_path_buf(), reason: "exists and is not a folder".into() });
     }
     std::fs::create_dir_all(out).map_err(|e| Error::Io { path: out.to_path_buf(), source: e })?;
     let mut entries = std::fs::read_dir(out).map_err(|e| Error::Io { path: out.to_path_buf(), source: e })?;
-    if entries.next().is_some() && !out.join(manifest::FILE).is_file() {
+    let ours = out.join(manifest::FILE).is_file() || out.join(INCOMPLETE).is_file();
+    if entries.next().is_some() && !ours {
         return Err(Error::Refused {
             path: out.to_path_buf(),
             reason: format!("is not empty and holds no {}: not overwriting it", manifest::FILE),
         });
+    }
+    // From here until the new manifest is written, the folder says it is incomplete.
+    layout::write_bytes(&out.join(INCOMPLETE), b"an edge-depth render is writing or was interrupted here\n")?;
+    let old = out.join(manifest::FILE);
+    if old.is_file() {
+        std::fs::remove_file(&old).map_err(|e| Error::Io { path: old, source: e })?;
     }
     Ok(())
 }
@@ -249,7 +264,15 @@ pub fn write_dataset(cfg: &DatasetConfig, out: &Path, progress: &(dyn Fn(usize, 
     let manifest_path = out.join(manifest::FILE);
     let m = Manifest::new(cfg, &k, train.len(), test.len(), sequences);
     layout::write_bytes(&manifest_path, &m.to_json())?;
-    Ok(Summary { frames: total, seconds: start.elapsed().as_secs_f64(), train_split, test_split, manifest: manifest_path })
+    let marker = out.join(INCOMPLETE);
+    std::fs::remove_file(&marker).map_err(|e| Error::Io { path: marker, source: e })?;
+    Ok(Summary {
+        frames: total,
+        seconds: start.elapsed().as_secs_f64(),
+        train_split,
+        test_split,
+        manifest: manifest_path,
+    })
 }
 
 /// KITTI odometry `poses.txt`: per frame the 3x4 camera-to-first-camera matrix, row-major.
@@ -258,7 +281,12 @@ pub fn poses_text(poses: &[Pose]) -> String {
     let mut s = String::new();
     for p in poses {
         // Columns: this camera's axes and origin expressed in the first camera's frame.
-        let cols = [first.basis.inverse_apply(p.basis.x), first.basis.inverse_apply(p.basis.y), first.basis.inverse_apply(p.basis.z), first.to_camera(p.origin)];
+        let cols = [
+            first.basis.inverse_apply(p.basis.x),
+            first.basis.inverse_apply(p.basis.y),
+            first.basis.inverse_apply(p.basis.z),
+            first.to_camera(p.origin),
+        ];
         let rows: Vec<String> = (0..3).flat_map(|r| cols.iter().map(move |c| format!("{:.6e}", c[r]))).collect();
         s += &rows.join(" ");
         s.push('\n');

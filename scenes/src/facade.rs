@@ -43,7 +43,11 @@ impl Facade {
         }
         // `u` runs along the face from the box corner, `v` is the height.
         let along_z = n.x.abs() > n.z.abs();
-        let (u, span) = if along_z { (p.z - self.min.z, self.max.z - self.min.z) } else { (p.x - self.min.x, self.max.x - self.min.x) };
+        let (u, span) = if along_z {
+            (p.z - self.min.z, self.max.z - self.min.z)
+        } else {
+            (p.x - self.min.x, self.max.x - self.min.x)
+        };
         let v = p.y;
         let face_seed = self.seed ^ if along_z { 0x51 } else { 0xa3 } ^ if n.x + n.z > 0.0 { 0x1000 } else { 0 };
         let height = self.max.y - self.min.y;
@@ -131,7 +135,13 @@ impl Facade {
             return Surface::matte(self.trim);
         }
         let h = unit(hash2(col, row, seed ^ 0x9e37));
-        let inside = if h < 0.15 { v3(0.35, 0.3, 0.22) } else if h < 0.3 { self.trim * 0.6 } else { self.glass };
+        let inside = if h < 0.15 {
+            v3(0.35, 0.3, 0.22)
+        } else if h < 0.3 {
+            self.trim * 0.6
+        } else {
+            self.glass
+        };
         Surface { albedo: inside * (0.8 + 0.4 * unit(hash2(row, col, seed))), gloss: 0.35 }
     }
 
@@ -175,7 +185,13 @@ impl Facade {
 
 /// Shop fascia colours.
 fn palette_sign(h: u32) -> Vec3 {
-    const SIGNS: [Vec3; 6] =
-        [v3(0.5, 0.05, 0.04), v3(0.05, 0.12, 0.4), v3(0.06, 0.3, 0.1), v3(0.6, 0.45, 0.05), v3(0.08, 0.08, 0.08), v3(0.7, 0.7, 0.68)];
+    const SIGNS: [Vec3; 6] = [
+        v3(0.5, 0.05, 0.04),
+        v3(0.05, 0.12, 0.4),
+        v3(0.06, 0.3, 0.1),
+        v3(0.6, 0.45, 0.05),
+        v3(0.08, 0.08, 0.08),
+        v3(0.7, 0.7, 0.68),
+    ];
     SIGNS[(h % SIGNS.len() as u32) as usize]
 }

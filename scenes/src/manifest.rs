@@ -74,7 +74,13 @@ pub struct Conventions {
 }
 
 impl Manifest {
-    pub fn new(cfg: &DatasetConfig, k: &Intrinsics, train_frames: usize, test_frames: usize, sequences: Vec<SequenceEntry>) -> Manifest {
+    pub fn new(
+        cfg: &DatasetConfig,
+        k: &Intrinsics,
+        train_frames: usize,
+        test_frames: usize,
+        sequences: Vec<SequenceEntry>,
+    ) -> Manifest {
         let command = format!(
             "edge-depth render --out DIR --sequences {} --frames-per-sequence {} --test-sequences {} --test-frames-per-sequence {} --seed {} --size {}x{} --supersample {}",
             cfg.train_sequences,

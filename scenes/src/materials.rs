@@ -47,18 +47,39 @@ pub struct Pavement {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Material {
     /// A flat colour with blotches of relative amplitude `grain`.
-    Plain { color: Vec3, grain: f32, seed: u32 },
+    Plain {
+        color: Vec3,
+        grain: f32,
+        seed: u32,
+    },
     Facade(Facade),
     Pavement(Pavement),
     /// A car body; `facing` is +1 for a car pointing along +z, -1 along -z (where its lights go).
-    CarBody { color: Vec3, facing: f32, seed: u32 },
-    Glass { tint: Vec3 },
+    CarBody {
+        color: Vec3,
+        facing: f32,
+        seed: u32,
+    },
+    Glass {
+        tint: Vec3,
+    },
     Tyre,
-    Bark { color: Vec3, seed: u32 },
-    Foliage { color: Vec3, seed: u32 },
-    Metal { color: Vec3 },
+    Bark {
+        color: Vec3,
+        seed: u32,
+    },
+    Foliage {
+        color: Vec3,
+        seed: u32,
+    },
+    Metal {
+        color: Vec3,
+    },
     /// A sign plate facing -z: `face` with a `border`, plain metal behind.
-    Sign { face: Vec3, border: Vec3 },
+    Sign {
+        face: Vec3,
+        border: Vec3,
+    },
 }
 
 impl Material {
@@ -129,7 +150,8 @@ fn pavement(pv: &Pavement, p: Vec3, n: Vec3, footprint: f32) -> Surface {
         LotGround::Paving => {
             let (a, b) = (p.x / 0.3, p.z / 0.3);
             let joint = (a - a.floor()).min(b - b.floor()) < 0.06;
-            pv.lot_color * if joint { 0.65 } else { 0.85 + 0.3 * unit(hash2(a.floor() as i32, b.floor() as i32, pv.seed)) }
+            pv.lot_color
+                * if joint { 0.65 } else { 0.85 + 0.3 * unit(hash2(a.floor() as i32, b.floor() as i32, pv.seed)) }
         }
         LotGround::Dirt => pv.lot_color * (0.7 + 0.3 * fine + 0.3 * fbm2(p.x * 0.6, p.z * 0.6, 2, pv.seed)),
     };

@@ -101,7 +101,8 @@ impl Road {
         // Darker wheel tracks in the driving lanes.
         let lane = self.lane_width;
         let fx = (p.x.abs() / lane).fract();
-        if p.x.abs() < self.lanes_per_direction as f32 * lane && ((fx - 0.25).abs() < 0.07 || (fx - 0.75).abs() < 0.07) {
+        if p.x.abs() < self.lanes_per_direction as f32 * lane && ((fx - 0.25).abs() < 0.07 || (fx - 0.75).abs() < 0.07)
+        {
             c = c * 0.9;
         }
         c
@@ -115,7 +116,11 @@ impl Road {
         let line = |x0: f32| if (p.x - x0).abs() < w * 0.5 { 1.0 } else { 0.0 };
         let dashed = |x0: f32| {
             let period = self.dash.0 + self.dash.1;
-            if p.z.rem_euclid(period) < self.dash.0 { line(x0) } else { 0.0 }
+            if p.z.rem_euclid(period) < self.dash.0 {
+                line(x0)
+            } else {
+                0.0
+            }
         };
         if let Some(c) = self.cross_street_at(p.z) {
             // The crossing street's centre line.

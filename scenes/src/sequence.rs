@@ -43,7 +43,8 @@ impl Motion {
         let tau = std::f32::consts::TAU;
         let sway = self.sway.0 * (tau * f / self.sway.1 + self.phase).sin();
         // The heading follows the sway's slope, as a car drifting in its lane does.
-        let heading = self.sway.0 * tau / self.sway.1 * (tau * f / self.sway.1 + self.phase).cos() / self.speed.max(0.1);
+        let heading =
+            self.sway.0 * tau / self.sway.1 * (tau * f / self.sway.1 + self.phase).cos() / self.speed.max(0.1);
         let bounce = self.bounce.0 * (tau * f / self.bounce.1 + 2.0 * self.phase).sin();
         let origin = v3(self.lane_x + sway, CAMERA_HEIGHT, self.start_z + self.speed * f);
         Pose::new(origin, self.yaw + heading, self.pitch + bounce, self.roll)
@@ -109,7 +110,9 @@ impl Sequence {
         let pose = self.motion.pose(index);
         let z = pose.origin.z;
         let scene = self.street.scene_at(index, (z - 5.0, z + VIEW_AHEAD));
-        let frame_seed = crate::noise::hash32((self.seed as u32) ^ crate::noise::hash32(index).wrapping_add((self.seed >> 32) as u32));
+        let frame_seed = crate::noise::hash32(
+            (self.seed as u32) ^ crate::noise::hash32(index).wrapping_add((self.seed >> 32) as u32),
+        );
         let frame = render(&scene, &self.look, k, &pose, opts, frame_seed);
         let velodyne = lidar::scan(&scene, &pose.offset(VELODYNE_OFFSET), lidar_spec);
         Capture { frame, velodyne }
@@ -127,7 +130,12 @@ fn draw_look(rng: &mut ChaCha8Rng) -> Look {
     let sun_colour = v3(1.0, 0.93 - 0.18 * warm, 0.85 - 0.35 * warm);
     let (sun, ambient, zenith, horizon) = if overcast {
         let grey = rng.gen_range(0.55..0.85);
-        (sun_colour * rng.gen_range(0.05..0.2), rng.gen_range(1.1..1.5), v3(grey, grey, grey * 1.03), v3(grey, grey, grey) * 1.1)
+        (
+            sun_colour * rng.gen_range(0.05..0.2),
+            rng.gen_range(1.1..1.5),
+            v3(grey, grey, grey * 1.03),
+            v3(grey, grey, grey) * 1.1,
+        )
     } else {
         let blue = rng.gen_range(0.0..1.0);
         let zenith = v3(0.12, 0.25, 0.6).lerp(v3(0.3, 0.42, 0.65), blue);
@@ -140,7 +148,13 @@ fn draw_look(rng: &mut ChaCha8Rng) -> Look {
         zenith,
         horizon,
         ambient,
-        clouds: if overcast { 1.0 } else if rng.gen_bool(0.6) { rng.gen_range(0.05..0.6) } else { 0.0 },
+        clouds: if overcast {
+            1.0
+        } else if rng.gen_bool(0.6) {
+            rng.gen_range(0.05..0.6)
+        } else {
+            0.0
+        },
         overcast,
         haze_distance: rng.gen_range(400.0..3000.0),
         exposure: rng.gen_range(0.75..1.35),

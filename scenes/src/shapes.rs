@@ -45,7 +45,9 @@ impl Shape {
         match *self {
             Shape::Box { min, max } => Shape::Box { min: min + d, max: max + d },
             Shape::CylinderY { base, radius, height } => Shape::CylinderY { base: base + d, radius, height },
-            Shape::CylinderX { centre, radius, half_length } => Shape::CylinderX { centre: centre + d, radius, half_length },
+            Shape::CylinderX { centre, radius, half_length } => {
+                Shape::CylinderX { centre: centre + d, radius, half_length }
+            }
             Shape::Ellipsoid { centre, radii } => Shape::Ellipsoid { centre: centre + d, radii },
         }
     }

@@ -70,7 +70,9 @@ fn same_seed_same_bytes_other_seed_other_scenes() {
 fn test_scenes_do_not_depend_on_the_number_of_training_sequences() {
     let few = small(3);
     let many = DatasetConfig { train_sequences: 7, ..small(3) };
-    let test_seeds = |c: &DatasetConfig| c.plans().into_iter().filter(|p| p.split == Split::Test).map(|p| p.seed).collect::<Vec<_>>();
+    let test_seeds = |c: &DatasetConfig| {
+        c.plans().into_iter().filter(|p| p.split == Split::Test).map(|p| p.seed).collect::<Vec<_>>()
+    };
     assert_eq!(test_seeds(&few), test_seeds(&many));
     let train: Vec<u64> = many.plans().iter().filter(|p| p.split == Split::Train).map(|p| p.seed).collect();
     assert!(!train.contains(&test_seeds(&few)[0]), "a test scene is also a training scene");
@@ -112,7 +114,11 @@ fn road_depth_is_analytic_and_sky_is_zero() {
                         let z = -pose.origin.y / d.y;
                         if z <= cfg.render.max_depth {
                             road += 1;
-                            assert!((png.depth[idx] - z).abs() <= 0.5 / 256.0 + 1e-4 * z, "road ({i}, {j}): {} vs {z}", png.depth[idx]);
+                            assert!(
+                                (png.depth[idx] - z).abs() <= 0.5 / 256.0 + 1e-4 * z,
+                                "road ({i}, {j}): {} vs {z}",
+                                png.depth[idx]
+                            );
                         }
                     }
                     _ => assert!(png.depth[idx] > 0.0 || cap.frame.depth[idx] == 0.0),
@@ -186,7 +192,10 @@ fn velodyne_projection_agrees_with_the_dense_depth() {
                 }
                 // The scan point lies within its pixel, so its depth lies within the 3x3
                 // neighbourhood's range (up to the PNG's 1/256 m), except at occlusion edges.
-                let around: Vec<f32> = (-1..=1).flat_map(|dj| (-1..=1).map(move |di| (di, dj))).map(|(di, dj)| at(i + di, j + dj)).collect();
+                let around: Vec<f32> = (-1..=1)
+                    .flat_map(|dj| (-1..=1).map(move |di| (di, dj)))
+                    .map(|(di, dj)| at(i + di, j + dj))
+                    .collect();
                 let lo = around.iter().copied().fold(f32::INFINITY, f32::min);
                 let hi = around.iter().copied().fold(0.0, f32::max);
                 if v >= lo - 1.0 / 256.0 && v <= hi + 1.0 / 256.0 {
@@ -233,7 +242,8 @@ fn split_files_and_manifest_describe_the_set() {
     assert_eq!(seqs.len(), 3);
     assert_eq!(seqs[2]["split"], "test");
     assert_eq!(seqs[2]["seed"], dataset::sequence_seed(2, Split::Test, 0).to_string());
-    let poses = std::fs::read_to_string(dir.path().join(DATE).join(format!("{DATE}_drive_0001_sync/poses.txt"))).unwrap();
+    let poses =
+        std::fs::read_to_string(dir.path().join(DATE).join(format!("{DATE}_drive_0001_sync/poses.txt"))).unwrap();
     let first: Vec<f64> = poses.lines().next().unwrap().split_whitespace().map(|v| v.parse().unwrap()).collect();
     assert_eq!(first.len(), 12);
     let identity = [1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0];
@@ -252,6 +262,16 @@ fn unusable_output_and_parameters_are_named() {
     let err = dataset::write_dataset(&small(1), &file, &|_, _| {}).unwrap_err();
     assert!(err.to_string().contains("plain.txt") && err.to_string().contains("not a folder"), "{err}");
 
+    // An earlier (or interrupted) render may be overwritten; the manifest marks it complete.
+    let again = dir.path().join("again");
+    let cfg = DatasetConfig { train_sequences: 1, frames_per_sequence: 1, test_sequences: 0, ..small(1) };
+    render(&cfg, &again);
+    assert!(again.join("scenes.json").is_file() && !again.join(dataset::INCOMPLETE).exists());
+    std::fs::remove_file(again.join("scenes.json")).unwrap();
+    std::fs::write(again.join(dataset::INCOMPLETE), "interrupted").unwrap();
+    render(&cfg, &again);
+    assert!(again.join("scenes.json").is_file() && !again.join(dataset::INCOMPLETE).exists());
+
     let busy = dir.path().join("busy");
     std::fs::create_dir(&busy).unwrap();
     std::fs::write(busy.join("notes.txt"), "mine").unwrap();
@@ -263,6 +283,8 @@ fn unusable_output_and_parameters_are_named() {
     assert!(err.to_string().contains("8x8"), "{err}");
     let err = DatasetConfig { train_sequences: 0, test_sequences: 0, ..small(1) }.validate().unwrap_err();
     assert!(err.to_string().contains("nothing to render"), "{err}");
-    let err = DatasetConfig { render: RenderOptions { supersample: 0, ..RenderOptions::default() }, ..small(1) }.validate().unwrap_err();
+    let err = DatasetConfig { render: RenderOptions { supersample: 0, ..RenderOptions::default() }, ..small(1) }
+        .validate()
+        .unwrap_err();
     assert!(err.to_string().contains("supersample 0"), "{err}");
 }

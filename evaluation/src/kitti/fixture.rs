@@ -7,9 +7,9 @@
 //! Two calibrations: [`Calib::Kitti`] carries KITTI raw's 2011_09_26 numbers as transcribed here
 //! (no KITTI file is reachable to diff against; treat them as realistic, KITTI-like: rotations
 //! not quite axis-aligned, a 27 cm velodyne-to-camera offset, 1242x375), [`Calib::Ideal`] an exactly
-//! axis-aligned rig with dyadic numbers, so that projected pixels can be worked out by hand:
-//! velodyne `(x, y, z)` lands (zero `velo_offset`) at `u = f (-y) / x + cx`, `v = f (-z) / x + cy` (before KITTI's
-//! `round() - 1`).
+//! axis-aligned rig with dyadic numbers, so that projected pixels can be worked out by hand: with
+//! zero `velo_offset`, velodyne `(x, y, z)` lands at `u = f (-y) / x + cx`, `v = f (-z) / x + cy`
+//! (before KITTI's `round() - 1`).
 
 use std::io::Write;
 use std::path::{Path, PathBuf};

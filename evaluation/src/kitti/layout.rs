@@ -162,7 +162,11 @@ fn encode_png(path: &Path, pixels: &[u8], width: usize, height: usize, color: im
 /// Writes an 8-bit RGB PNG from `width * height * 3` interleaved bytes.
 pub fn write_rgb_png(path: &Path, width: usize, height: usize, rgb: &[u8]) -> Result<()> {
     if rgb.len() != width * height * 3 {
-        return Err(Error::Invalid(format!("{}: {} bytes for a {width}x{height} RGB image", path.display(), rgb.len())));
+        return Err(Error::Invalid(format!(
+            "{}: {} bytes for a {width}x{height} RGB image",
+            path.display(),
+            rgb.len()
+        )));
     }
     encode_png(path, rgb, width, height, image::ExtendedColorType::Rgb8)
 }

@@ -40,7 +40,11 @@ pub fn side<R: Rng>(plan: &Plan, side: usize, rng: &mut R, out: &mut Vec<Primiti
             let near = front + setback;
             let (min, max) = slab_x(s, near, near + depth, z, z + width, height);
             let facade = facade(rng, plan, min, max);
-            out.push(Primitive { shape: Shape::Box { min, max }, material: Material::Facade(facade), kind: Kind::Building });
+            out.push(Primitive {
+                shape: Shape::Box { min, max },
+                material: Material::Facade(facade),
+                kind: Kind::Building,
+            });
             extras(plan, side, rng, (near, depth, z, width, height), facade, out);
             z += width
                 + match st.district {
@@ -118,9 +122,20 @@ fn extras<R: Rng>(
         let mut y = height;
         for _ in 0..steps {
             let h = if steps == 2 { rng.gen_range(0.8..1.4) } else { rng.gen_range(2.5..3.5) };
-            let (min, max) = slab_x(s, near + inset, near + depth - inset, z + inset.min(width * 0.2), z + width - inset.min(width * 0.2), y + h);
+            let (min, max) = slab_x(
+                s,
+                near + inset,
+                near + depth - inset,
+                z + inset.min(width * 0.2),
+                z + width - inset.min(width * 0.2),
+                y + h,
+            );
             let min = v3(min.x, y, min.z);
-            out.push(Primitive { shape: Shape::Box { min, max }, material: Material::Plain { color: roof, grain: 0.2, seed: rng.gen() }, kind: Kind::Building });
+            out.push(Primitive {
+                shape: Shape::Box { min, max },
+                material: Material::Plain { color: roof, grain: 0.2, seed: rng.gen() },
+                kind: Kind::Building,
+            });
             y += h;
             inset += depth * 0.15;
         }
@@ -165,7 +180,11 @@ fn back_row<R: Rng>(plan: &Plan, side: usize, rng: &mut R, (z0, z1): (f32, f32),
         let height = rng.gen_range(st.heights.1 * 0.8..st.heights.1 * 1.8);
         let (min, max) = slab_x(s, near, near + rng.gen_range(15.0..30.0), z, z + width, height);
         let facade = facade(rng, plan, min, max);
-        out.push(Primitive { shape: Shape::Box { min, max }, material: Material::Facade(Facade { shopfront: false, ..facade }), kind: Kind::Building });
+        out.push(Primitive {
+            shape: Shape::Box { min, max },
+            material: Material::Facade(Facade { shopfront: false, ..facade }),
+            kind: Kind::Building,
+        });
         z += width + rng.gen_range(2.0..15.0);
     }
 }

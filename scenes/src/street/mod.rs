@@ -117,7 +117,12 @@ pub struct Street {
 
 impl Street {
     /// Generates a street of `district` over `span`; `place` puts the recording car on the road.
-    pub fn generate<R: Rng>(rng: &mut R, district: District, span: (f32, f32), place: impl FnOnce(&Road) -> Ego) -> Street {
+    pub fn generate<R: Rng>(
+        rng: &mut R,
+        district: District,
+        span: (f32, f32),
+        place: impl FnOnce(&Road) -> Ego,
+    ) -> Street {
         let seed = rng.gen();
         let mut road = style::road(rng, district, seed);
         let ego = place(&road);

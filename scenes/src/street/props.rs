@@ -59,7 +59,8 @@ pub fn street_trees<R: Rng>(plan: &Plan, side: usize, rng: &mut R, strip: &mut S
     let s = Plan::sign(side);
     let sidewalk = plan.style.sides[side].sidewalk;
     let curb = plan.curb(side);
-    let offset = if sidewalk > 2.2 { CURB_WIDTH + sidewalk * rng.gen_range(0.4..0.6) } else { CURB_WIDTH + sidewalk + 0.8 };
+    let offset =
+        if sidewalk > 2.2 { CURB_WIDTH + sidewalk * rng.gen_range(0.4..0.6) } else { CURB_WIDTH + sidewalk + 0.8 };
     let mut z = plan.span.0 + rng.gen_range(0.0..hi);
     while z < plan.span.1 {
         if !plan.crosses(z, z, 4.0) && strip.take(z, 2.0) {
@@ -83,7 +84,12 @@ pub fn tree<R: Rng>(rng: &mut R, base: Vec3, scale: f32, out: &mut Vec<Primitive
         let mut r = rng.gen_range(1.2..1.8) * scale;
         for _ in 0..3 {
             let ry = r * 1.3;
-            push(out, Shape::Ellipsoid { centre: at_height(base, y + ry), radii: v3(r, ry, r) }, leaves, Kind::Vegetation);
+            push(
+                out,
+                Shape::Ellipsoid { centre: at_height(base, y + ry), radii: v3(r, ry, r) },
+                leaves,
+                Kind::Vegetation,
+            );
             y += ry * 1.1;
             r *= 0.7;
         }
@@ -96,7 +102,12 @@ pub fn tree<R: Rng>(rng: &mut R, base: Vec3, scale: f32, out: &mut Vec<Primitive
     for _ in 0..rng.gen_range(0..3) {
         let off = v3(rng.gen_range(-0.6..0.6) * rx, rng.gen_range(0.0..0.6) * ry, rng.gen_range(-0.6..0.6) * rx);
         let r = rng.gen_range(0.5..0.8);
-        push(out, Shape::Ellipsoid { centre: centre + off, radii: v3(rx * r, ry * r, rx * r) }, leaves, Kind::Vegetation);
+        push(
+            out,
+            Shape::Ellipsoid { centre: centre + off, radii: v3(rx * r, ry * r, rx * r) },
+            leaves,
+            Kind::Vegetation,
+        );
     }
 }
 
@@ -110,7 +121,12 @@ pub fn signs<R: Rng>(plan: &Plan, rng: &mut R, strips: &mut [Strip; 2], out: &mu
         if !plan.crosses(z, z, 1.0) && strips[side].take(z, 1.0) {
             let x = s * (plan.curb(side) + CURB_WIDTH + 0.3);
             let h = rng.gen_range(2.1..2.7);
-            push(out, Shape::CylinderY { base: v3(x, 0.0, z), radius: 0.035, height: h }, metal(v3(0.45, 0.45, 0.46)), Kind::Pole);
+            push(
+                out,
+                Shape::CylinderY { base: v3(x, 0.0, z), radius: 0.035, height: h },
+                metal(v3(0.45, 0.45, 0.46)),
+                Kind::Pole,
+            );
             let (w, ph) = if rng.gen_bool(0.7) { (0.6, 0.6) } else { (0.9, 0.5) };
             let (face, border) = pick_sign(rng);
             push(
@@ -152,7 +168,12 @@ pub fn clutter<R: Rng>(plan: &Plan, rng: &mut R, strips: &mut [Strip; 2], out: &
         match rng.gen_range(0..5) {
             0 => {
                 let c = pick(rng, &[v3(0.05, 0.2, 0.08), v3(0.2, 0.2, 0.2), v3(0.05, 0.1, 0.35), v3(0.45, 0.3, 0.05)]);
-                push(out, Shape::Box { min: v3(x - 0.3, 0.0, z - 0.35), max: v3(x + 0.3, 1.05, z + 0.35) }, Material::Plain { color: c, grain: 0.1, seed: rng.gen() }, Kind::Clutter);
+                push(
+                    out,
+                    Shape::Box { min: v3(x - 0.3, 0.0, z - 0.35), max: v3(x + 0.3, 1.05, z + 0.35) },
+                    Material::Plain { color: c, grain: 0.1, seed: rng.gen() },
+                    Kind::Clutter,
+                );
             }
             1 => {
                 let c = pick(rng, &[v3(0.1, 0.1, 0.1), v3(0.3, 0.3, 0.3), v3(0.05, 0.15, 0.08)]);
@@ -162,18 +183,39 @@ pub fn clutter<R: Rng>(plan: &Plan, rng: &mut R, strips: &mut [Strip; 2], out: &
                 let x = s * (plan.curb(side) + CURB_WIDTH + 0.3);
                 for k in 0..rng.gen_range(3..6) {
                     let base = v3(x, 0.0, z + k as f32 * 1.5);
-                    push(out, Shape::CylinderY { base, radius: 0.07, height: 0.9 }, metal(plan.style.pole_color), Kind::Clutter);
+                    push(
+                        out,
+                        Shape::CylinderY { base, radius: 0.07, height: 0.9 },
+                        metal(plan.style.pole_color),
+                        Kind::Clutter,
+                    );
                 }
             }
             3 => {
-                let stone = Material::Plain { color: vary(rng, v3(0.45, 0.44, 0.42), 0.1), grain: 0.2, seed: rng.gen() };
-                push(out, Shape::Box { min: v3(x - 0.5, 0.0, z - 0.6), max: v3(x + 0.5, 0.55, z + 0.6) }, stone, Kind::Clutter);
+                let stone =
+                    Material::Plain { color: vary(rng, v3(0.45, 0.44, 0.42), 0.1), grain: 0.2, seed: rng.gen() };
+                push(
+                    out,
+                    Shape::Box { min: v3(x - 0.5, 0.0, z - 0.6), max: v3(x + 0.5, 0.55, z + 0.6) },
+                    stone,
+                    Kind::Clutter,
+                );
                 let leaves = Material::Foliage { color: pick(rng, &palette::FOLIAGE), seed: rng.gen() };
-                push(out, Shape::Ellipsoid { centre: v3(x, 0.75, z), radii: v3(0.5, 0.4, 0.6) }, leaves, Kind::Vegetation);
+                push(
+                    out,
+                    Shape::Ellipsoid { centre: v3(x, 0.75, z), radii: v3(0.5, 0.4, 0.6) },
+                    leaves,
+                    Kind::Vegetation,
+                );
             }
             _ => {
                 let c = vary(rng, v3(0.4, 0.42, 0.4), 0.15);
-                push(out, Shape::Box { min: v3(x - 0.25, 0.0, z - 0.4), max: v3(x + 0.25, 1.3, z + 0.4) }, metal(c), Kind::Clutter);
+                push(
+                    out,
+                    Shape::Box { min: v3(x - 0.25, 0.0, z - 0.4), max: v3(x + 0.25, 1.3, z + 0.4) },
+                    metal(c),
+                    Kind::Clutter,
+                );
             }
         }
         z += exponential(rng, rate);
@@ -197,7 +239,12 @@ pub fn fence<R: Rng>(rng: &mut R, x: f32, z0: f32, z1: f32, out: &mut Vec<Primit
     let posts = ((z1 - z0) / 2.0).ceil().max(1.0) as i32;
     for k in 0..=posts {
         let z = z0 + (z1 - z0) * k as f32 / posts as f32;
-        push(out, Shape::Box { min: v3(x - 0.05, 0.0, z - 0.05), max: v3(x + 0.05, height, z + 0.05) }, paint, Kind::Clutter);
+        push(
+            out,
+            Shape::Box { min: v3(x - 0.05, 0.0, z - 0.05), max: v3(x + 0.05, height, z + 0.05) },
+            paint,
+            Kind::Clutter,
+        );
     }
     for y in [height * 0.45, height - 0.12] {
         push(out, Shape::Box { min: v3(x - 0.03, y, z0), max: v3(x + 0.03, y + 0.1, z1) }, paint, Kind::Clutter);

@@ -121,7 +121,8 @@ pub fn style<R: Rng>(rng: &mut R, district: District) -> Style {
     let curb_height = rng.gen_range(0.1..0.18);
     let curb_color = vary(rng, v3(0.5, 0.49, 0.47), 0.1);
     let sides = [side(rng, district), side(rng, district)];
-    let pole_color = palette::pick(rng, &[v3(0.35, 0.35, 0.36), v3(0.05, 0.05, 0.05), v3(0.06, 0.14, 0.08), v3(0.55, 0.55, 0.55)]);
+    let pole_color =
+        palette::pick(rng, &[v3(0.35, 0.35, 0.36), v3(0.05, 0.05, 0.05), v3(0.06, 0.14, 0.08), v3(0.55, 0.55, 0.55)]);
     match district {
         District::Urban => Style {
             district,

@@ -16,14 +16,47 @@ pub fn vehicle<R: Rng>(rng: &mut R, x: f32, z: f32, facing: f32) -> (Vec<Primiti
     let paint = palette::pick_varied(rng, &palette::CARS, 0.05);
     let seed = rng.gen();
     let body = Material::CarBody { color: paint, facing, seed };
-    let glass = Material::Glass { tint: pick(rng, &[v3(0.02, 0.025, 0.03), v3(0.04, 0.05, 0.05), v3(0.01, 0.01, 0.015)]) };
+    let glass =
+        Material::Glass { tint: pick(rng, &[v3(0.02, 0.025, 0.03), v3(0.04, 0.05, 0.05), v3(0.01, 0.01, 0.015)]) };
     let kind = rng.gen_range(0..20);
     // length, width, clearance, body height, cabin height, cabin start and end (fractions from the rear)
     let (len, wid, clear, body_h, cabin_h, c0, c1) = match kind {
-        0..=10 => (rng.gen_range(4.0..4.9), rng.gen_range(1.7..1.85), 0.3, rng.gen_range(0.55..0.7), rng.gen_range(0.45..0.55), 0.18, 0.68),
-        11..=14 => (rng.gen_range(3.6..4.2), rng.gen_range(1.65..1.8), 0.3, rng.gen_range(0.55..0.7), rng.gen_range(0.5..0.6), 0.05, 0.68),
-        15..=17 => (rng.gen_range(4.4..4.9), rng.gen_range(1.8..1.95), 0.38, rng.gen_range(0.7..0.85), rng.gen_range(0.55..0.65), 0.05, 0.7),
-        18 => (rng.gen_range(4.8..5.4), rng.gen_range(1.9..2.0), 0.35, rng.gen_range(1.4..1.7), rng.gen_range(0.4..0.5), 0.75, 0.85),
+        0..=10 => (
+            rng.gen_range(4.0..4.9),
+            rng.gen_range(1.7..1.85),
+            0.3,
+            rng.gen_range(0.55..0.7),
+            rng.gen_range(0.45..0.55),
+            0.18,
+            0.68,
+        ),
+        11..=14 => (
+            rng.gen_range(3.6..4.2),
+            rng.gen_range(1.65..1.8),
+            0.3,
+            rng.gen_range(0.55..0.7),
+            rng.gen_range(0.5..0.6),
+            0.05,
+            0.68,
+        ),
+        15..=17 => (
+            rng.gen_range(4.4..4.9),
+            rng.gen_range(1.8..1.95),
+            0.38,
+            rng.gen_range(0.7..0.85),
+            rng.gen_range(0.55..0.65),
+            0.05,
+            0.7,
+        ),
+        18 => (
+            rng.gen_range(4.8..5.4),
+            rng.gen_range(1.9..2.0),
+            0.35,
+            rng.gen_range(1.4..1.7),
+            rng.gen_range(0.4..0.5),
+            0.75,
+            0.85,
+        ),
         _ => (rng.gen_range(6.5..9.0), rng.gen_range(2.3..2.5), 0.45, rng.gen_range(2.2..2.8), 0.0, 0.0, 0.0),
     };
     let mut parts = Vec::new();
@@ -37,17 +70,36 @@ pub fn vehicle<R: Rng>(rng: &mut R, x: f32, z: f32, facing: f32) -> (Vec<Primiti
         let (cz0, cz1) = zspan(along(0.78), along(1.0));
         parts.push(part(Shape::Box { min: v3(x - half, clear, cz0), max: v3(x + half, clear + 1.9, cz1) }, body));
         let (gz0, gz1) = zspan(along(0.9), along(1.0));
-        parts.push(part(Shape::Box { min: v3(x - half + 0.05, clear + 1.1, gz0), max: v3(x + half - 0.05, clear + 1.75, gz1 + 0.01) }, glass));
-        let cargo = Material::Plain { color: palette::pick_varied(rng, &[v3(0.75, 0.75, 0.73), v3(0.6, 0.6, 0.6), v3(0.4, 0.1, 0.05)], 0.05), grain: 0.1, seed };
+        parts.push(part(
+            Shape::Box {
+                min: v3(x - half + 0.05, clear + 1.1, gz0),
+                max: v3(x + half - 0.05, clear + 1.75, gz1 + 0.01),
+            },
+            glass,
+        ));
+        let cargo = Material::Plain {
+            color: palette::pick_varied(rng, &[v3(0.75, 0.75, 0.73), v3(0.6, 0.6, 0.6), v3(0.4, 0.1, 0.05)], 0.05),
+            grain: 0.1,
+            seed,
+        };
         let (bz0, bz1) = zspan(along(0.0), along(0.76));
-        parts.push(part(Shape::Box { min: v3(x - half, clear + 0.1, bz0), max: v3(x + half, clear + body_h + 0.6, bz1) }, cargo));
+        parts.push(part(
+            Shape::Box { min: v3(x - half, clear + 0.1, bz0), max: v3(x + half, clear + body_h + 0.6, bz1) },
+            cargo,
+        ));
     } else {
         let (bz0, bz1) = zspan(rear, front);
         parts.push(part(Shape::Box { min: v3(x - half, clear, bz0), max: v3(x + half, clear + body_h, bz1) }, body));
         let (gz0, gz1) = zspan(along(c0), along(c1));
         let top = clear + body_h + cabin_h;
-        parts.push(part(Shape::Box { min: v3(x - half + 0.08, clear + body_h, gz0), max: v3(x + half - 0.08, top - 0.05, gz1) }, glass));
-        parts.push(part(Shape::Box { min: v3(x - half + 0.1, top - 0.05, gz0 + 0.05), max: v3(x + half - 0.1, top, gz1 - 0.05) }, body));
+        parts.push(part(
+            Shape::Box { min: v3(x - half + 0.08, clear + body_h, gz0), max: v3(x + half - 0.08, top - 0.05, gz1) },
+            glass,
+        ));
+        parts.push(part(
+            Shape::Box { min: v3(x - half + 0.1, top - 0.05, gz0 + 0.05), max: v3(x + half - 0.1, top, gz1 - 0.05) },
+            body,
+        ));
     }
     let radius = clear + 0.02 + if kind == 19 { 0.05 } else { 0.0 };
     let wheel_base = if kind == 19 { (0.12, 0.88) } else { (0.17, 0.83) };
