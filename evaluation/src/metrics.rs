@@ -11,7 +11,7 @@
 //! - without (its other splits, e.g. `eigen_benchmark`): every pixel with `gt > 0`, no crop and no
 //!   upper bound on the ground truth (the prediction is still clamped).
 
-use edge_depth_runtime::postprocess::DepthMap;
+use edge_depth_runtime::postprocess::{DepthMap, MIN_INVERSE};
 use edge_depth_runtime::preprocess::resize_bilinear_f32;
 use serde::{Deserialize, Serialize};
 
@@ -222,12 +222,23 @@ fn scale_and_clamp(truth: &[f32], pred: &mut [f32], opts: &EvalOptions) -> f64 {
     ratio
 }
 
-/// Checks that predicted depths (1 / inverse) at the selected pixels are usable.
+/// Depth of a predicted inverse depth as the runtime reads it (`DepthMap::depth`): zero or a
+/// slightly negative output is "far" (capped at 10^6 m, then clamped to the evaluated range like
+/// any prediction), NaN or infinity stays non-finite and is refused by [`check_pred`].
+fn pred_depth(inverse: f32) -> f32 {
+    if inverse.is_finite() {
+        1.0 / inverse.max(MIN_INVERSE)
+    } else {
+        f32::NAN
+    }
+}
+
+/// Checks that predicted depths at the selected pixels are usable.
 fn check_pred(pred: &[f32], what: &str) -> Result<()> {
     let bad = pred.iter().filter(|p| !(p.is_finite() && **p > 0.0)).count();
     if bad > 0 {
         return Err(Error::Invalid(format!(
-            "{what}: {bad} of {} scored pixels have a non-positive or non-finite inverse depth",
+            "{what}: {bad} of {} scored pixels have a non-finite inverse depth",
             pred.len()
         )));
     }
@@ -249,7 +260,7 @@ pub fn evaluate_image(gt_depth: &GtMap, pred_inverse: &DepthMap, opts: &EvalOpti
         let ok = if opts.garg_crop { g > lo && g < hi } else { g > 0.0 };
         if ok {
             gt.push(g);
-            pred.push(1.0 / inv[i]);
+            pred.push(pred_depth(inv[i]));
         }
     }
     if gt.is_empty() {
@@ -282,8 +293,8 @@ pub fn drift(reference_inverse: &DepthMap, quantized_inverse: &DepthMap, opts: &
     let mut truth = Vec::with_capacity(idx.len());
     let mut pred = Vec::with_capacity(idx.len());
     for &i in &idx {
-        truth.push(1.0 / reference_inverse.inverse[i]);
-        pred.push(1.0 / quantized_inverse.inverse[i]);
+        truth.push(pred_depth(reference_inverse.inverse[i]));
+        pred.push(pred_depth(quantized_inverse.inverse[i]));
     }
     check_pred(&truth, "drift reference")?;
     check_pred(&pred, "drift prediction")?;

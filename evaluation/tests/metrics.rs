@@ -212,10 +212,22 @@ fn bad_inputs_are_errors() {
     let pred = DepthMap::new(3, 3, vec![1.0; 9]).unwrap();
     assert!(evaluate_image(&gt, &pred, &no_crop()).unwrap_err().to_string().contains("short"));
     assert!(GtMap::new("x", 2, 2, vec![0.0; 3]).is_err());
-    // A zero inverse depth (infinite depth) at a scored pixel is refused rather than giving NaN.
-    let gt = GtMap::new("zero", 2, 1, vec![1.0, 1.0]).unwrap();
-    let err = evaluate_image(&gt, &DepthMap::new(2, 1, vec![1.0, 0.0]).unwrap(), &no_crop()).unwrap_err();
-    assert!(err.to_string().contains("zero"), "{err}");
+    // A NaN inverse depth at a scored pixel is refused rather than giving NaN metrics.
+    let gt = GtMap::new("nan", 2, 1, vec![1.0, 1.0]).unwrap();
+    let err = evaluate_image(&gt, &DepthMap::new(2, 1, vec![1.0, f32::NAN]).unwrap(), &no_crop()).unwrap_err();
+    assert!(err.to_string().contains("nan") && err.to_string().contains("non-finite"), "{err}");
+}
+
+#[test]
+fn zero_inverse_depth_is_far_as_the_runtime_reads_it() {
+    // A ReLU head outputs exactly 0 for "no surface": depth 10^6 m, clamped to max_depth (80 m)
+    // like any prediction beyond the range, not an error.
+    let gt = GtMap::new("far", 3, 1, vec![1.0, 1.0, 1.0]).unwrap();
+    let opts = EvalOptions { median_scaling: false, ..no_crop() };
+    let e = evaluate_image(&gt, &DepthMap::new(3, 1, vec![1.0, 1.0, 0.0]).unwrap(), &opts).unwrap();
+    let m = e.metrics;
+    assert!((m.abs_rel - 79.0 / 3.0).abs() < 1e-4, "abs_rel {}", m.abs_rel);
+    assert!((m.a1 - 2.0 / 3.0).abs() < 1e-6, "a1 {}", m.a1);
 }
 
 fn pattern(w: usize, h: usize, seed: u64) -> Vec<f32> {

@@ -60,7 +60,7 @@ def main():
     ap.add_argument("--edge-depth", required=True, help="the edge-depth binary")
     ap.add_argument("--config", default="tiny")
     ap.add_argument("--weights", type=Path, help="safetensors checkpoint (default: random parameters)")
-    ap.add_argument("--image", type=Path, default=Path(__file__).resolve().parents[2] / "samples" / "coffee.jpg")
+    ap.add_argument("--image", type=Path, default=Path(__file__).resolve().parents[2] / "samples" / "street" / "drive9002_0010.png")
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--tol", type=float, default=1e-4)
     ap.add_argument("--out", type=Path, help="keep inputs, PyTorch output and the report here")

@@ -24,6 +24,7 @@ def main():
         sys.exit(f"ship: {src}: tensors overflow half precision: {overflow}")
     tmp = dst.with_suffix(dst.suffix + ".tmp")
     save_file(half, str(tmp), metadata={"source": src.name, "precision": "float16 (rounded from the float32 training result)"})
+    os.chmod(tmp, 0o644)
     os.replace(tmp, dst)
     print(f"wrote {dst} ({dst.stat().st_size / 1e6:.1f} MB, {len(half)} tensors, largest relative rounding {worst:.1e})")
 

@@ -48,6 +48,7 @@ fn trained_tiny_matches_pytorch() {
         // A trained network's output is not a constant: the comparison means something.
         let spread = pytorch.iter().cloned().fold(f32::MIN, f32::max) - pytorch.iter().cloned().fold(f32::MAX, f32::min);
         assert!(spread > 0.01, "{name}: PyTorch output spread {spread} is too flat to compare");
+        eprintln!("{name}: tract vs PyTorch max abs diff {diff:e}");
         assert!(diff <= PARITY_TOL, "{name}: tract vs PyTorch max abs diff {diff:e} > {PARITY_TOL:e}");
     }
 }
@@ -56,10 +57,11 @@ fn trained_tiny_matches_pytorch() {
 fn runtime_preprocessing_is_the_one_training_used() {
     let golden = weights_dir().join("tiny-parity");
     let expected = read_f32(&golden.join("photo_input.f32"));
-    let img = image::open(samples_dir().join("coffee.jpg")).unwrap().to_rgb8();
+    // A PNG: JPEG decoders (PIL's libjpeg, the image crate) differ by a few levels.
+    let img = image::open(samples_dir().join("street/drive9002_0010.png")).unwrap().to_rgb8();
     let cfg = Config::tiny();
     let ours = Preprocess::imagenet(cfg.width, cfg.height).to_nchw(&img);
     // PyTorch's bilinear (half-pixel, no antialias) and ours differ only in float rounding.
     let diff = max_abs_diff(&ours, &expected);
-    assert!(diff <= 1e-4, "preprocessing differs from training's by {diff:e}");
+    assert!(diff <= 1e-5, "preprocessing differs from training's by {diff:e}");
 }
