@@ -33,7 +33,7 @@ pub struct CalibrationOptions {
 
 impl Default for CalibrationOptions {
     fn default() -> Self {
-        CalibrationOptions { method: Method::Entropy, percentile: 99.99, max_frames: 64, min_frames: 4, threads: 1, plan: PlanOptions::default(), max_drift: None }
+        CalibrationOptions { method: Method::Mse, percentile: 99.99, max_frames: 64, min_frames: 4, threads: 1, plan: PlanOptions::default(), max_drift: None }
     }
 }
 

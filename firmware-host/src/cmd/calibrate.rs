@@ -18,8 +18,9 @@ pub struct CalibrateArgs {
     /// Calibration images: a folder, a glob or a file.
     #[arg(long)]
     pub images: String,
-    /// minmax, percentile, entropy or mse.
-    #[arg(long, default_value = "entropy")]
+    /// minmax, percentile, entropy or mse. mse is the default: on the trained tiny model entropy
+    /// (KL) clipped badly (drift AbsRel 0.38 against 0.012, BENCHMARKS.md).
+    #[arg(long, default_value = "mse")]
     pub method: String,
     /// Percentile of |x| for --method percentile.
     #[arg(long, default_value_t = 99.99)]
