@@ -34,6 +34,8 @@ pub(crate) trait MulAdd {
 }
 
 pub(crate) struct Fused;
+// aarch64 always fuses (FMA is baseline there); its unit tests still use the plain form.
+#[cfg_attr(target_arch = "aarch64", allow(dead_code))]
 pub(crate) struct Plain;
 
 impl MulAdd for Fused {

@@ -9,18 +9,34 @@
 //! padded grid, and tap (ky, kx) reads q + ky * Wp + kx: a constant offset, so no im2col at all.
 //! The Wp - Wo columns per row that fall on padding are computed and dropped by a compressing
 //! store. Other strides ("gather"): each tile's panel is packed from 4-byte words first.
+//!
+//! The same layout serves NEON's `sdot`: a 16-byte load is 4 pixels x 4 channels, and the packed
+//! weights of one k-group (8 channels x 4 bytes) are two registers whose lanes broadcast one
+//! channel each. Only the vector width differs (16 lanes vs 4), hence the tile (48 vs 12 pixels).
 
 use crate::isa::Isa;
 use crate::parallel::{self, SharedMut};
 use crate::quantize::ActivationQuant;
 use crate::{err, Result};
 
-/// Output channels per register block.
+/// Output channels per register block (both vector kernels).
 pub const MR: usize = 8;
-/// 16-lane vectors of output pixels per register block.
+/// Vectors of output pixels per register block (both vector kernels).
 pub const NV: usize = 3;
-/// Output pixels per tile.
+/// Output pixels per tile of the AVX-512 kernel (16-lane vectors).
 pub const TILE: usize = 16 * NV;
+/// NEON tiles (12 pixels) run in groups of this many per block of output channels, so that the
+/// block's weights are reused from L1 across 48 pixels, as in one AVX-512 tile.
+#[cfg(target_arch = "aarch64")]
+const NEON_TILE_GROUP: usize = 4;
+
+/// i32 lanes per vector of the kernel that runs for `isa` (the reference uses the AVX-512 plan).
+fn pixel_lanes(isa: Isa) -> usize {
+    match isa {
+        Isa::NeonDotprod => 4,
+        Isa::Avx512Vnni | Isa::Portable => 16,
+    }
+}
 
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Conv2dGeometry {
@@ -80,7 +96,8 @@ pub struct QConv2d {
     weights: Vec<i8>,
     /// [co block][k-group][MR][4]: k-group = (channel group, tap).
     packed: Vec<u8>,
-    /// zero_point x sum of the channel's weights: the zero-point correction.
+    /// zero_point x sum of the channel's weights (zero point in the kernel's code domain): the
+    /// zero-point correction.
     corrections: Vec<i32>,
     /// activation scale x weight scale, per output channel.
     scales: Vec<f32>,
@@ -90,6 +107,8 @@ pub struct QConv2d {
     tap_bytes: Vec<usize>,
     plane_words: usize,
     panels: Panels,
+    /// Output pixels per tile (NV vectors of the kernel's lanes).
+    tile: usize,
     tiles: usize,
     /// Per tile and vector: the lanes stored and the output offset of the first one.
     stores: Vec<(u16, u32)>,
@@ -109,6 +128,9 @@ impl QConv2d {
         isa: Isa,
     ) -> Result<Self> {
         act.check()?;
+        if !isa.is_supported() {
+            return err(format!("the {} kernels do not run on this CPU", isa.name()));
+        }
         let (co, ci) = (geo.out_channels, geo.in_channels);
         let [kh, kw] = geo.kernel;
         if co == 0 || ci == 0 || geo.height == 0 || geo.width == 0 {
@@ -140,24 +162,26 @@ impl QConv2d {
                     packed[((b * kgroups + kg) * MR + m) * 4 + c % 4] = w as u8;
                 }
             }
-            corrections[o] *= act.zero_point;
+            corrections[o] *= act.kernel_zero_point(isa);
         }
         let (hp, wp) = geo.padded();
         let tap_words: Vec<usize> =
             (0..taps).map(|t| (t / kw) * geo.dilation[0] * wp + (t % kw) * geo.dilation[1]).collect();
         let max_tap = tap_words.iter().copied().max().unwrap_or(0);
+        let lanes = pixel_lanes(isa);
+        let tile = lanes * NV;
         let (panels, tiles, plane_words, stores);
         if geo.stride == [1, 1] {
             // Flat positions q = y * Wp + x for y < Ho; lanes with x >= Wo are padding columns.
             let span = ho * wp;
-            tiles = span.div_ceil(TILE);
-            plane_words = (hp * wp).max(tiles * TILE + max_tap);
+            tiles = span.div_ceil(tile);
+            plane_words = (hp * wp).max(tiles * tile + max_tap);
             let mut s = Vec::with_capacity(tiles * NV);
             for v in 0..tiles * NV {
-                let q0 = v * 16;
+                let q0 = v * lanes;
                 let mut mask = 0u16;
                 let mut first = None;
-                for j in 0..16 {
+                for j in 0..lanes {
                     let q = q0 + j;
                     if q < span && q % wp < wo {
                         mask |= 1 << j;
@@ -170,14 +194,14 @@ impl QConv2d {
             panels = Panels::Direct;
         } else {
             let pixels = ho * wo;
-            tiles = pixels.div_ceil(TILE);
+            tiles = pixels.div_ceil(tile);
             plane_words = hp * wp;
             let pixel_base =
                 (0..pixels).map(|p| ((p / wo) * geo.stride[0] * wp + (p % wo) * geo.stride[1]) as u32).collect();
             stores = (0..tiles * NV)
                 .map(|v| {
-                    let p0 = v * 16;
-                    let valid = pixels.saturating_sub(p0).min(16);
+                    let p0 = v * lanes;
+                    let valid = pixels.saturating_sub(p0).min(lanes);
                     (((1u32 << valid) - 1) as u16, p0 as u32)
                 })
                 .collect();
@@ -194,6 +218,7 @@ impl QConv2d {
             tap_bytes: tap_words.iter().map(|w| 4 * w).collect(),
             plane_words,
             panels,
+            tile,
             tiles,
             stores,
             geo,
@@ -229,7 +254,8 @@ impl QConv2d {
         };
         let relu = if self.relu { "_relu" } else { "" };
         match self.isa {
-            Isa::Avx512Vnni => format!("avx512vnni_i8_conv_{MR}x{TILE}_{path}{relu}"),
+            Isa::Avx512Vnni => format!("avx512vnni_i8_conv_{MR}x{}_{path}{relu}", self.tile),
+            Isa::NeonDotprod => format!("neon_dotprod_i8_conv_{MR}x{}_{path}{relu}", self.tile),
             Isa::Portable => format!("portable_i8_conv{relu}"),
         }
     }
@@ -258,18 +284,26 @@ impl QConv2d {
                 // sized in `new` for this geometry.
                 unsafe { self.run_avx512(&blocked, output, threads) };
             }
+            #[cfg(target_arch = "aarch64")]
+            Isa::NeonDotprod => {
+                let blocked = self.blocked_input(input, threads);
+                // SAFETY: dotprod was detected when the kernel was built; offsets sized in `new`.
+                unsafe { self.run_neon(&blocked, output, threads) };
+            }
             _ => self.run_reference(input, output),
         }
         Ok(())
     }
 
-    /// The padded, channel-interleaved u8 input (see the module comment), one channel group
-    /// per task.
+    /// The padded, channel-interleaved input codes (see the module comment) in the kernel's
+    /// operand domain, one channel group per task.
     fn blocked_input(&self, input: &[f32], threads: usize) -> Vec<u8> {
         let g = &self.geo;
         let (_, wp) = g.padded();
         let plane = g.height * g.width;
-        let mut out = vec![self.act.zero(); self.channel_groups * self.plane_words * 4];
+        let zero = self.act.kernel_zero(self.isa);
+        let flip = zero ^ self.act.zero();
+        let mut out = vec![zero; self.channel_groups * self.plane_words * 4];
         let dst = SharedMut(out.as_mut_ptr());
         parallel::for_each(self.channel_groups, threads, |cg| {
             for y in 0..g.height {
@@ -287,10 +321,17 @@ impl QConv2d {
                     unsafe { crate::avx512::quantize_interleave4(&self.act, ptrs, g.width, row_out.as_mut_ptr()) };
                     continue;
                 }
+                #[cfg(target_arch = "aarch64")]
+                if self.isa == Isa::NeonDotprod {
+                    let ptrs = rows.map(|r| r.map(|o| input[o..].as_ptr()));
+                    // SAFETY: as above; NEON is baseline on aarch64.
+                    unsafe { crate::neon::quantize_interleave4_signed(&self.act, ptrs, g.width, row_out.as_mut_ptr()) };
+                    continue;
+                }
                 for x in 0..g.width {
                     for (c, r) in rows.iter().enumerate() {
                         if let Some(o) = r {
-                            row_out[4 * x + c] = self.act.quantize(input[o + x]);
+                            row_out[4 * x + c] = self.act.quantize(input[o + x]) ^ flip;
                         }
                     }
                 }
@@ -328,24 +369,12 @@ impl QConv2d {
             Panels::Gather { .. } => vec![0; kgroups * TILE],
             Panels::Direct => Vec::new(),
         };
-        let words = blocked.as_ptr() as *const u32;
         let gather_tap_zero = [0usize];
         for tile in tiles {
             let (panel, groups, group_stride, tap_list): (*const u8, usize, usize, &[usize]) = match &self.panels {
                 Panels::Direct => (blocked.as_ptr().add(tile * TILE * 4), self.channel_groups, group_bytes, &self.tap_bytes),
                 Panels::Gather { pixel_base } => {
-                    let last = pixel_base.len() - 1;
-                    for cg in 0..self.channel_groups {
-                        let plane = words.add(cg * self.plane_words);
-                        for t in 0..taps {
-                            let tap = self.tap_bytes[t] / 4;
-                            let dst = &mut scratch[(cg * taps + t) * TILE..][..TILE];
-                            for (j, d) in dst.iter_mut().enumerate() {
-                                let p = (tile * TILE + j).min(last);
-                                *d = std::ptr::read_unaligned(plane.add(pixel_base[p] as usize + tap));
-                            }
-                        }
-                    }
+                    self.gather_panel(blocked, pixel_base, tile, &mut scratch);
                     (scratch.as_ptr() as *const u8, kgroups, TILE * 4, &gather_tap_zero)
                 }
             };
@@ -368,6 +397,110 @@ impl QConv2d {
                             let y = dequantize(a, corr, scale, bias);
                             let y = if self.relu { _mm512_max_ps(y, _mm512_setzero_ps()) } else { y };
                             store_selected(dst.add(off as usize), mask, y);
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// Packs one tile's panel for the gather path: for every k-group (channel group, tap), the
+    /// tile's pixels as 4-byte words (pixels past the end repeat the last one; not stored).
+    fn gather_panel(&self, blocked: &[u8], pixel_base: &[u32], tile: usize, dst: &mut [u32]) {
+        let taps = self.tap_bytes.len();
+        let last = pixel_base.len() - 1;
+        let word = |i: usize| {
+            let b = &blocked[4 * i..4 * i + 4];
+            u32::from_ne_bytes([b[0], b[1], b[2], b[3]])
+        };
+        for cg in 0..self.channel_groups {
+            let plane = cg * self.plane_words;
+            for t in 0..taps {
+                let tap = self.tap_bytes[t] / 4;
+                let run = &mut dst[(cg * taps + t) * self.tile..][..self.tile];
+                for (j, d) in run.iter_mut().enumerate() {
+                    let p = (tile * self.tile + j).min(last);
+                    *d = word(plane + pixel_base[p] as usize + tap);
+                }
+            }
+        }
+    }
+
+    #[cfg(target_arch = "aarch64")]
+    #[target_feature(enable = "neon,dotprod")]
+    unsafe fn run_neon(&self, blocked: &[u8], output: &mut [f32], threads: usize) {
+        let chunks = self.tiles.min(threads.max(1) * 8);
+        let per_chunk = self.tiles.div_ceil(chunks.max(1));
+        let out = SharedMut(output.as_mut_ptr());
+        parallel::for_each(chunks, threads, |chunk| {
+            let first = chunk * per_chunk;
+            let last = (first + per_chunk).min(self.tiles);
+            // SAFETY: tiles write disjoint output lanes; see run().
+            unsafe { self.tiles_neon(blocked, first..last, out) };
+        });
+    }
+
+    /// A group of tiles at a time: every block of output channels runs over the whole group
+    /// before the next block, so its weights stay in L1 across the group.
+    #[cfg(target_arch = "aarch64")]
+    #[target_feature(enable = "neon,dotprod")]
+    unsafe fn tiles_neon(&self, blocked: &[u8], tiles: std::ops::Range<usize>, out: SharedMut) {
+        use crate::neon::{conv_accumulate, dequantize, relu, store_selected};
+        use std::arch::aarch64::*;
+        let co = self.geo.out_channels;
+        let (ho, wo) = self.out_hw;
+        let out_plane = ho * wo;
+        let kgroups = self.channel_groups * self.tap_bytes.len();
+        let panel_words = kgroups * self.tile;
+        let mut scratch: Vec<u32> = match self.panels {
+            Panels::Gather { .. } => vec![0; NEON_TILE_GROUP * panel_words],
+            Panels::Direct => Vec::new(),
+        };
+        let gather_tap_zero = [0usize];
+        let mut start = tiles.start;
+        while start < tiles.end {
+            let group = start..(start + NEON_TILE_GROUP).min(tiles.end);
+            start = group.end;
+            if let Panels::Gather { pixel_base } = &self.panels {
+                for (i, tile) in group.clone().enumerate() {
+                    self.gather_panel(blocked, pixel_base, tile, &mut scratch[i * panel_words..][..panel_words]);
+                }
+            }
+            for block in 0..co.div_ceil(MR) {
+                let weights = self.packed.as_ptr().add(block * kgroups * MR * 4);
+                for (i, tile) in group.clone().enumerate() {
+                    let acc = match &self.panels {
+                        Panels::Direct => conv_accumulate(
+                            self.channel_groups,
+                            self.plane_words * 4,
+                            &self.tap_bytes,
+                            blocked.as_ptr().add(tile * self.tile * 4),
+                            weights,
+                        ),
+                        Panels::Gather { .. } => conv_accumulate(
+                            kgroups,
+                            self.tile * 4,
+                            &gather_tap_zero,
+                            scratch.as_ptr().add(i * panel_words) as *const u8,
+                            weights,
+                        ),
+                    };
+                    for (m, acc_row) in acc.iter().enumerate() {
+                        let o = block * MR + m;
+                        if o >= co {
+                            break;
+                        }
+                        let corr = vdupq_n_s32(self.corrections[o]);
+                        let scale = vdupq_n_f32(self.scales[o]);
+                        let bias = vdupq_n_f32(self.bias[o]);
+                        let dst = out.0.add(o * out_plane);
+                        for (v, &a) in acc_row.iter().enumerate() {
+                            let (mask, off) = self.stores[tile * NV + v];
+                            if mask != 0 {
+                                let y = dequantize(a, corr, scale, bias);
+                                let y = if self.relu { relu(y) } else { y };
+                                store_selected(dst.add(off as usize), mask, y);
+                            }
                         }
                     }
                 }

@@ -5,6 +5,8 @@
 pub enum Isa {
     /// AVX-512 F/BW with VNNI: `vpdpbusd` on 512-bit registers.
     Avx512Vnni,
+    /// aarch64 NEON with FEAT_DotProd: `sdot` on 128-bit registers (Cortex-A55/A75 and later).
+    NeonDotprod,
     /// Scalar Rust: exact, slow; the reference and the fallback on other CPUs.
     Portable,
 }
@@ -24,7 +26,32 @@ impl Isa {
                 return Isa::Avx512Vnni;
             }
         }
+        #[cfg(target_arch = "aarch64")]
+        {
+            // NEON is baseline on aarch64; dotprod is optional before ARMv8.4 (no on Cortex-A53/A72).
+            if std::arch::is_aarch64_feature_detected!("dotprod") {
+                return Isa::NeonDotprod;
+            }
+        }
         Isa::Portable
+    }
+
+    /// True when this CPU can run the family (building a kernel for another one is an error,
+    /// not an illegal instruction later).
+    pub fn is_supported(self) -> bool {
+        match self {
+            Isa::Portable => true,
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512Vnni => {
+                std::is_x86_feature_detected!("avx512f")
+                    && std::is_x86_feature_detected!("avx512bw")
+                    && std::is_x86_feature_detected!("avx512vnni")
+            }
+            #[cfg(target_arch = "aarch64")]
+            Isa::NeonDotprod => std::arch::is_aarch64_feature_detected!("dotprod"),
+            #[allow(unreachable_patterns)]
+            _ => false,
+        }
     }
 
     /// True when the integer path is faster than running the QDQ graph in float.
@@ -35,6 +62,7 @@ impl Isa {
     pub fn name(self) -> &'static str {
         match self {
             Isa::Avx512Vnni => "avx512vnni",
+            Isa::NeonDotprod => "neon-dotprod",
             Isa::Portable => "portable",
         }
     }

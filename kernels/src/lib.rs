@@ -7,15 +7,21 @@
 //! scales and bias are applied in one epilogue, producing f32 again. So a quantized layer costs
 //! one integer product plus O(inputs + outputs) work, with nothing left unfused around it.
 //!
-//! Two implementations share one data layout: AVX-512 VNNI (`vpdpbusd`, u8 x s8 -> i32, 64
-//! multiply-adds per instruction) and a portable scalar reference, which is also the oracle of
-//! the tests.
+//! Three implementations share one data layout: AVX-512 VNNI (`vpdpbusd`, u8 x s8 -> i32, 64
+//! multiply-adds per instruction), aarch64 NEON with FEAT_DotProd (`sdot`, s8 x s8 -> i32, 16
+//! per instruction) and a portable scalar reference, which is also the oracle of the tests. All
+//! three produce bit-identical results: the same i32 accumulators, the same fused epilogue.
 
-// Builds without the x86 vector path leave its plumbing (thread splitting, packed layouts) unused.
-#![cfg_attr(not(target_arch = "x86_64"), allow(dead_code, unused_imports, unused_variables))]
+// Builds without a vector path leave its plumbing (thread splitting, packed layouts) unused.
+#![cfg_attr(
+    not(any(target_arch = "x86_64", target_arch = "aarch64")),
+    allow(dead_code, unused_imports, unused_variables)
+)]
 
 #[cfg(target_arch = "x86_64")]
 mod avx512;
+#[cfg(target_arch = "aarch64")]
+mod neon;
 pub mod attention;
 pub mod conv;
 pub mod isa;

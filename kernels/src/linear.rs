@@ -4,30 +4,45 @@
 //! The activation rows are quantized once per call (u8, K padded to a multiple of 4) and
 //! broadcast 4 bytes at a time; the weight is packed at load into panels of 64 columns, each
 //! k-group of a panel one run of 4 x 64 bytes.
+//!
+//! NEON (`sdot`) packs panels of 16 columns (4 registers) and pads K to a multiple of 16, so
+//! that one 16-byte load of an activation row holds 4 k-groups whose lanes `sdot` broadcasts
+//! in turn; the activations are signed codes there (see `quantize`).
 
 use crate::isa::Isa;
 use crate::parallel::{self, SharedMut};
 use crate::quantize::{quantize_slice, ActivationQuant};
 use crate::{err, Result};
 
-/// Rows per register block.
+/// Rows per register block of the AVX-512 kernel.
 pub const MR: usize = 6;
-/// 16-lane vectors of columns per register block.
+/// 16-lane vectors of columns per register block of the AVX-512 kernel.
 pub const NV: usize = 4;
-/// Columns per panel.
+/// Columns per panel of the AVX-512 kernel (and of the unused packing of the reference).
 pub const NR: usize = 16 * NV;
+
+/// (columns per panel, K alignment in bytes) of `isa`'s packed weight.
+fn packing(isa: Isa) -> (usize, usize) {
+    match isa {
+        #[cfg(target_arch = "aarch64")]
+        Isa::NeonDotprod => (crate::neon::LINEAR_NR, crate::neon::LINEAR_K_ALIGN),
+        _ => (NR, 4),
+    }
+}
 
 #[derive(Debug, Clone)]
 pub struct QLinear {
     k: usize,
     n: usize,
-    /// K rounded up to a multiple of 4.
+    /// K rounded up to the kernel's alignment (4 or 16).
     kp: usize,
+    /// Columns per packed panel.
+    nr: usize,
     act: ActivationQuant,
     isa: Isa,
     /// [K][N], kept for the reference path.
     weights: Vec<i8>,
-    /// [panel][k-group][NR][4]
+    /// [panel][k-group][nr][4]
     packed: Vec<u8>,
     /// Per column, padded to whole panels: zero-point corrections, scales, bias.
     corrections: Vec<i32>,
@@ -47,37 +62,42 @@ impl QLinear {
         isa: Isa,
     ) -> Result<Self> {
         act.check()?;
+        if !isa.is_supported() {
+            return err(format!("the {} kernels do not run on this CPU", isa.name()));
+        }
         if k == 0 || n == 0 {
             return err(format!("empty matrix product {k}x{n}"));
         }
         if weights.len() != k * n {
             return err(format!("weight has {} values, expected {k}x{n}", weights.len()));
         }
-        let kp = k.div_ceil(4) * 4;
-        let panels = n.div_ceil(NR);
+        let (nr, k_align) = packing(isa);
+        let kp = k.div_ceil(k_align) * k_align;
+        let panels = n.div_ceil(nr);
         let mut scales = crate::conv::expand_scales(weight_scales, n, act.scale, "weight scale")?;
-        scales.resize(panels * NR, 0.0);
+        scales.resize(panels * nr, 0.0);
         let mut bias = match bias {
             Some(b) if b.len() == n => b.to_vec(),
             Some(b) => return err(format!("bias has {} values, expected {n}", b.len())),
             None => vec![0.0; n],
         };
-        bias.resize(panels * NR, 0.0);
+        bias.resize(panels * nr, 0.0);
         let kgroups = kp / 4;
-        let mut packed = vec![0u8; panels * kgroups * NR * 4];
-        let mut corrections = vec![0i32; panels * NR];
+        let mut packed = vec![0u8; panels * kgroups * nr * 4];
+        let mut corrections = vec![0i32; panels * nr];
         for kk in 0..k {
             for col in 0..n {
                 let w = weights[kk * n + col];
                 corrections[col] += w as i32;
-                let (p, c) = (col / NR, col % NR);
-                packed[((p * kgroups + kk / 4) * NR + c) * 4 + kk % 4] = w as u8;
+                let (p, c) = (col / nr, col % nr);
+                packed[((p * kgroups + kk / 4) * nr + c) * 4 + kk % 4] = w as u8;
             }
         }
+        let zero_point = act.kernel_zero_point(isa);
         for c in corrections.iter_mut() {
-            *c *= act.zero_point;
+            *c *= zero_point;
         }
-        Ok(QLinear { k, n, kp, act, isa, weights, packed, corrections, scales, bias })
+        Ok(QLinear { k, n, kp, nr, act, isa, weights, packed, corrections, scales, bias })
     }
 
     pub fn k(&self) -> usize {
@@ -95,6 +115,7 @@ impl QLinear {
     pub fn kernel_name(&self) -> String {
         match self.isa {
             Isa::Avx512Vnni => format!("avx512vnni_i8_matmul_{MR}x{NR}"),
+            Isa::NeonDotprod => format!("neon_dotprod_i8_matmul_4x{}", self.nr),
             Isa::Portable => "portable_i8_matmul".into(),
         }
     }
@@ -113,34 +134,103 @@ impl QLinear {
         match self.isa {
             #[cfg(target_arch = "x86_64")]
             Isa::Avx512Vnni => {
-                let mut rows = vec![0u8; m * self.kp];
-                for (src, dst) in x.chunks_exact(self.k).zip(rows.chunks_exact_mut(self.kp)) {
-                    quantize_slice(&self.act, src, &mut dst[..self.k], self.isa);
-                }
+                let rows = self.quantized_rows(x, m);
                 // SAFETY: ISA detected at build; buffers sized above.
                 unsafe { self.run_avx512(&rows, m, out, threads) };
+            }
+            #[cfg(target_arch = "aarch64")]
+            Isa::NeonDotprod => {
+                let rows = self.quantized_rows(x, m);
+                // SAFETY: dotprod detected at build; buffers sized above.
+                unsafe { self.run_neon(&rows, m, out, threads) };
             }
             _ => self.run_reference(x, m, out),
         }
         Ok(())
     }
 
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
-    unsafe fn run_avx512(&self, rows: &[u8], m: usize, out: &mut [f32], threads: usize) {
-        let panels = self.n.div_ceil(NR);
-        let blocks = m.div_ceil(MR);
-        // Enough items for every thread to stay busy, each one panel x a run of row blocks.
+    /// The activation rows as codes in the kernel's operand domain, each padded to `kp` bytes
+    /// (the padding meets zero weights).
+    fn quantized_rows(&self, x: &[f32], m: usize) -> Vec<u8> {
+        let mut rows = vec![0u8; m * self.kp];
+        for (src, dst) in x.chunks_exact(self.k).zip(rows.chunks_exact_mut(self.kp)) {
+            quantize_slice(&self.act, src, &mut dst[..self.k], self.isa);
+        }
+        rows
+    }
+
+    /// Calls `f(panel, row blocks)` over the pool: enough items for every thread to stay busy,
+    /// each one panel x a run of blocks of `mr` rows, so items write disjoint regions.
+    fn for_each_item(&self, m: usize, mr: usize, threads: usize, f: impl Fn(usize, std::ops::Range<usize>) + Sync + Send) {
+        let panels = self.n.div_ceil(self.nr);
+        let blocks = m.div_ceil(mr);
         let row_chunks = blocks.min((threads.max(1) * 4).div_ceil(panels)).max(1);
         let blocks_per_chunk = blocks.div_ceil(row_chunks);
-        let dst = SharedMut(out.as_mut_ptr());
         parallel::for_each(panels * row_chunks, threads, |item| {
             let (panel, chunk) = (item / row_chunks, item % row_chunks);
             let first = chunk * blocks_per_chunk;
             let last = (first + blocks_per_chunk).min(blocks);
-            // SAFETY: items write disjoint (row block, panel) regions.
-            unsafe { self.panel_avx512(rows, m, panel, first..last, dst) };
+            f(panel, first..last);
         });
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+    unsafe fn run_avx512(&self, rows: &[u8], m: usize, out: &mut [f32], threads: usize) {
+        let dst = SharedMut(out.as_mut_ptr());
+        self.for_each_item(m, MR, threads, |panel, blocks| {
+            // SAFETY: items write disjoint (row block, panel) regions.
+            unsafe { self.panel_avx512(rows, m, panel, blocks, dst) };
+        });
+    }
+
+    #[cfg(target_arch = "aarch64")]
+    #[target_feature(enable = "neon,dotprod")]
+    unsafe fn run_neon(&self, rows: &[u8], m: usize, out: &mut [f32], threads: usize) {
+        let dst = SharedMut(out.as_mut_ptr());
+        self.for_each_item(m, crate::neon::LINEAR_MR, threads, |panel, blocks| {
+            // SAFETY: items write disjoint (row block, panel) regions.
+            unsafe { self.panel_neon(rows, m, panel, blocks, dst) };
+        });
+    }
+
+    /// One panel of 16 columns over a run of 4-row blocks; the panel's weights (K x 16 bytes)
+    /// stay in cache across the blocks.
+    #[cfg(target_arch = "aarch64")]
+    #[target_feature(enable = "neon,dotprod")]
+    unsafe fn panel_neon(&self, rows: &[u8], m: usize, panel: usize, blocks: std::ops::Range<usize>, out: SharedMut) {
+        use crate::neon::{dequantize, linear_accumulate, store_selected, LANES, LINEAR_MR};
+        use std::arch::aarch64::*;
+        let kgroups = self.kp / 4;
+        let weights = self.packed.as_ptr().add(panel * kgroups * self.nr * 4);
+        let col0 = panel * self.nr;
+        let valid_cols = (self.n - col0).min(self.nr);
+        for block in blocks {
+            let m0 = block * LINEAR_MR;
+            let valid_rows = (m - m0).min(LINEAR_MR);
+            // Rows past the end re-read the last row; their results are not stored.
+            let row_ptrs: [*const u8; LINEAR_MR] =
+                std::array::from_fn(|r| rows.as_ptr().add((m0 + r.min(valid_rows - 1)) * self.kp));
+            let acc = linear_accumulate(kgroups, weights, &row_ptrs);
+            for (r, acc_row) in acc.iter().enumerate().take(valid_rows) {
+                let dst = out.0.add((m0 + r) * self.n + col0);
+                for (v, &a) in acc_row.iter().enumerate() {
+                    let c = LANES * v;
+                    if c >= valid_cols {
+                        break;
+                    }
+                    // Loaded here rather than kept live: the accumulators need the registers.
+                    let y = dequantize(
+                        a,
+                        vld1q_s32(self.corrections.as_ptr().add(col0 + c)),
+                        vld1q_f32(self.scales.as_ptr().add(col0 + c)),
+                        vld1q_f32(self.bias.as_ptr().add(col0 + c)),
+                    );
+                    let lanes = (valid_cols - c).min(LANES);
+                    store_selected(dst.add(c), (1u16 << lanes) - 1, y);
+                }
+            }
+        }
     }
 
     #[cfg(target_arch = "x86_64")]

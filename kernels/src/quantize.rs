@@ -1,8 +1,14 @@
-//! Activation quantization: f32 -> the u8 operand of the kernels.
+//! Activation quantization: f32 -> the 8-bit operand of the kernels.
 //!
 //! `vpdpbusd` multiplies unsigned by signed bytes, so activations always travel as u8: an int8
 //! tensor with zero point z is the same tensor shifted by +128 with zero point z + 128. The
 //! shift is exact and is undone by the zero-point correction.
+//!
+//! `sdot` (aarch64) multiplies signed by signed bytes, so the NEON kernels take the u8 code
+//! minus 128 (one XOR of the top bit) and subtract (z - 128) x sum(w) instead of z x sum(w): the
+//! same i32 accumulator, term for term. The alternative, `udot` with weights offset by +128,
+//! would need a correction that depends on each output pixel's activation sum; this one stays a
+//! per-channel constant folded at load.
 
 /// `q = clamp(round_half_even(x / scale) + zero_point, 0, 255)` in the u8 domain (ONNX
 /// QuantizeLinear, after the shift described above).
@@ -40,9 +46,29 @@ impl ActivationQuant {
     pub fn zero(&self) -> u8 {
         self.zero_point.clamp(0, 255) as u8
     }
+
+    /// The zero point relative to the codes `isa`'s kernels multiply (see the module comment).
+    pub(crate) fn kernel_zero_point(&self, isa: crate::Isa) -> i32 {
+        self.zero_point - code_offset(isa) as i32
+    }
+
+    /// The padding code in `isa`'s operand domain.
+    pub(crate) fn kernel_zero(&self, isa: crate::Isa) -> u8 {
+        self.zero() ^ code_offset(isa)
+    }
 }
 
-/// Quantizes `src` into `dst` (same length), vectorised where the CPU allows.
+/// What the kernels of `isa` subtract from a u8 code (as an XOR of the top bit): 128 for the
+/// signed x signed `sdot`, 0 for `vpdpbusd` and the reference.
+fn code_offset(isa: crate::Isa) -> u8 {
+    match isa {
+        crate::Isa::NeonDotprod => 0x80,
+        _ => 0,
+    }
+}
+
+/// Quantizes `src` into `dst` (same length) in `isa`'s operand domain, vectorised where the CPU
+/// allows.
 pub fn quantize_slice(q: &ActivationQuant, src: &[f32], dst: &mut [u8], isa: crate::Isa) {
     debug_assert_eq!(src.len(), dst.len());
     #[cfg(target_arch = "x86_64")]
@@ -51,8 +77,14 @@ pub fn quantize_slice(q: &ActivationQuant, src: &[f32], dst: &mut [u8], isa: cra
         unsafe { crate::avx512::quantize_slice(q, src, dst) };
         return;
     }
-    let _ = isa;
+    #[cfg(target_arch = "aarch64")]
+    if isa == crate::Isa::NeonDotprod {
+        // SAFETY: NEON is baseline on aarch64.
+        unsafe { crate::neon::quantize_slice_signed(q, src, dst) };
+        return;
+    }
+    let flip = code_offset(isa);
     for (d, &s) in dst.iter_mut().zip(src) {
-        *d = q.quantize(s);
+        *d = q.quantize(s) ^ flip;
     }
 }

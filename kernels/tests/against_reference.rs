@@ -1,5 +1,8 @@
 //! The vector kernels against the scalar reference (bit-exact: both accumulate exactly in i32
 //! and end in one fused multiply-add), and the reference against the float definition of QDQ.
+//! The vector kernel is the one this CPU has: AVX-512 VNNI on x86_64, NEON dotprod on aarch64
+//! (scripts/cross-check runs these tests under qemu with and without dotprod). Set
+//! `EDGE_DEPTH_EXPECT_ISA=<name>` to make a run fail when another kernel would be checked.
 
 use edge_depth_kernels::{ActivationQuant, Conv2dGeometry, Isa, QConv2d, QLinear};
 use rand::{Rng, SeedableRng};
@@ -94,6 +97,44 @@ fn conv_case(rng: &mut ChaCha8Rng, geo: Conv2dGeometry, q: ActivationQuant) {
 }
 
 #[test]
+fn the_detected_kernel_is_the_expected_one() {
+    let isa = Isa::detect();
+    assert!(isa.is_supported(), "{isa:?} detected but not supported");
+    if let Ok(expected) = std::env::var("EDGE_DEPTH_EXPECT_ISA") {
+        assert_eq!(isa.name(), expected, "EDGE_DEPTH_EXPECT_ISA");
+    }
+    #[cfg(target_arch = "aarch64")]
+    if std::env::var_os("EDGE_DEPTH_KERNELS").is_none() {
+        let dotprod = std::arch::is_aarch64_feature_detected!("dotprod");
+        assert_eq!(isa, if dotprod { Isa::NeonDotprod } else { Isa::Portable });
+    }
+}
+
+#[test]
+fn a_kernel_for_an_isa_this_cpu_lacks_is_an_error() {
+    let q = ActivationQuant::int8(0.1, 0);
+    let geo = Conv2dGeometry {
+        in_channels: 4,
+        out_channels: 2,
+        height: 3,
+        width: 3,
+        kernel: [1, 1],
+        stride: [1, 1],
+        dilation: [1, 1],
+        pads: [0; 4],
+    };
+    let missing: Vec<Isa> = [Isa::Avx512Vnni, Isa::NeonDotprod].into_iter().filter(|i| !i.is_supported()).collect();
+    // x86_64 lacks the NEON family and aarch64 the AVX-512 one: something is always missing.
+    assert!(!missing.is_empty());
+    for isa in missing {
+        let e = QConv2d::new(geo.clone(), q, vec![1; 8], &[1.0], None, isa).unwrap_err();
+        assert!(e.0.contains("do not run on this CPU"), "{e}");
+        let e = QLinear::new(4, 2, q, vec![1; 8], &[1.0], None, isa).unwrap_err();
+        assert!(e.0.contains("do not run on this CPU"), "{e}");
+    }
+}
+
+#[test]
 fn convolutions_match_the_reference() {
     let mut rng = ChaCha8Rng::seed_from_u64(7);
     let geo = |ci, co, h, w, k: [usize; 2], s: [usize; 2], d: [usize; 2], pads| Conv2dGeometry {
@@ -120,6 +161,8 @@ fn convolutions_match_the_reference() {
         (geo(8, 12, 11, 17, [3, 3], [1, 1], [2, 2], [2, 2, 2, 2]), uint8), // dilated
         (geo(9, 3, 8, 9, [3, 1], [1, 2], [1, 1], [1, 0, 1, 0]), int8),     // rectangular kernel
         (geo(12, 33, 3, 10, [3, 3], [1, 1], [1, 1], [1; 4]), shifted),     // width < one vector
+        (geo(16, 24, 20, 30, [3, 3], [1, 1], [1, 1], [1; 4]), int8),       // many tiles and blocks
+        (geo(8, 16, 19, 21, [3, 3], [2, 2], [1, 1], [1; 4]), uint8),       // gather over tile groups
     ];
     for (g, q) in cases {
         conv_case(&mut rng, g, q);
@@ -130,7 +173,8 @@ fn convolutions_match_the_reference() {
 fn matrix_products_match_the_reference() {
     let mut rng = ChaCha8Rng::seed_from_u64(11);
     let quants = [ActivationQuant::int8(0.04, 0), ActivationQuant::int8(0.01, 5), ActivationQuant::uint8(0.02, 128)];
-    let shapes = [(1, 1, 1), (5, 3, 15), (6, 4, 16), (7, 5, 17), (13, 64, 64), (37, 70, 65), (12, 96, 130)];
+    // Odd sizes against every blocking: rows (6 / 4), columns (64 / 16), K (4 / 16 bytes).
+    let shapes = [(1, 1, 1), (5, 3, 15), (6, 4, 16), (7, 5, 17), (13, 64, 64), (37, 70, 65), (12, 96, 130), (8, 256, 48), (3, 17, 33)];
     for (i, &(m, k, n)) in shapes.iter().enumerate() {
         let q = quants[i % quants.len()];
         let x = activations(&mut rng, m * k, &q);

@@ -113,7 +113,7 @@ pub fn info(a: InfoArgs) -> Result<ExitCode> {
                 s.int8.fused_bias_adds,
                 s.int8.fused_relus
             )?,
-            None if info.precision == "int8" => writeln!(out, "int8 path:  QDQ layers run in f32 through tract (--int8 float, or no VNNI)")?,
+            None if info.precision == "int8" => writeln!(out, "int8 path:  QDQ layers run in f32 through tract (--int8 float, or no VNNI / dotprod on this CPU)")?,
             None => {}
         }
         if info.precision == "fp16" {

@@ -13,7 +13,8 @@ pub use lower::{lower, LowerReport};
 /// How a session runs the quantized layers of a QDQ model.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
 pub enum Int8Path {
-    /// The integer kernels where the CPU has a fast one (AVX-512 VNNI), else tract's float path.
+    /// The integer kernels where the CPU has a fast one (AVX-512 VNNI on x86_64, NEON dotprod
+    /// on aarch64), else tract's float path.
     #[default]
     Auto,
     /// Always the integer kernels (the portable reference on CPUs without a fast one).
@@ -42,6 +43,25 @@ impl std::str::FromStr for Int8Path {
             "int8" | "integer" => Ok(Int8Path::Integer),
             "float" | "tract" => Ok(Int8Path::Float),
             _ => Err(format!("{s:?}: expected auto, int8 or float")),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn auto_takes_the_integer_path_where_a_vector_kernel_exists() {
+        let detected = Isa::detect();
+        assert_eq!(Int8Path::Float.isa(), None);
+        assert_eq!(Int8Path::Integer.isa(), Some(detected));
+        assert_eq!(Int8Path::Auto.isa(), detected.is_fast().then_some(detected));
+        // On an aarch64 core with dotprod (qemu -cpu cortex-a76 in scripts/cross-check) the
+        // default must be the SDOT kernels, not tract's f32 fallback.
+        #[cfg(target_arch = "aarch64")]
+        if std::arch::is_aarch64_feature_detected!("dotprod") && std::env::var_os("EDGE_DEPTH_KERNELS").is_none() {
+            assert_eq!(Int8Path::Auto.isa(), Some(Isa::NeonDotprod));
         }
     }
 }

@@ -1,0 +1,215 @@
+//! aarch64 NEON + FEAT_DotProd primitives: the register-blocked `sdot` accumulations of the
+//! convolution (8 channels x 12 pixels) and of the matrix product (4 rows x 16 columns), the
+//! fused dequantising epilogue and activation quantization to signed codes. Callers check the
+//! ISA first.
+//!
+//! `sdot vd.4s, vn.16b, vm.4b[l]` adds to i32 lane i of vd the dot product of bytes 4i..4i+3 of
+//! vn with bytes 4l..4l+3 of vm: vn carries four 4-byte groups of one operand, vm[l] broadcasts
+//! one 4-byte group of the other. Its intrinsic (`vdotq_laneq_s32`) is unstable in Rust 1.96
+//! (feature `stdarch_neon_dotprod`), hence one `asm!` instruction that the compiler schedules
+//! and allocates like an intrinsic (pure, no memory).
+
+use std::arch::aarch64::*;
+use std::arch::asm;
+
+use crate::quantize::ActivationQuant;
+
+/// i32 lanes per register.
+pub const LANES: usize = 4;
+
+/// Convolution register block: 8 output channels x 3 vectors of 4 pixels = 24 accumulators,
+/// plus 3 activation and 2 weight registers per k-group (29 of the 32).
+pub const CONV_MR: usize = 8;
+pub const CONV_NV: usize = 3;
+
+/// Matrix-product register block: 4 rows x 4 vectors of 4 columns = 16 accumulators, plus 4
+/// activation registers (4 k-groups of each row) and 4 weight registers.
+pub const LINEAR_MR: usize = 4;
+pub const LINEAR_NV: usize = 4;
+/// Columns per packed weight panel.
+pub const LINEAR_NR: usize = LANES * LINEAR_NV;
+/// K is padded to this many bytes, so that a row's 16-byte load always holds 4 whole k-groups.
+pub const LINEAR_K_ALIGN: usize = 16;
+
+/// `acc + dot4(a's 4-byte group i, b's group L)` in lane i.
+#[inline(always)]
+unsafe fn sdot_lane<const L: i32>(acc: int32x4_t, a: int8x16_t, b: int8x16_t) -> int32x4_t {
+    let mut acc = acc;
+    asm!(
+        "sdot {acc:v}.4s, {a:v}.16b, {b:v}.4b[{lane}]",
+        acc = inout(vreg) acc,
+        a = in(vreg) a,
+        b = in(vreg) b,
+        lane = const L,
+        options(pure, nomem, nostack, preserves_flags)
+    );
+    acc
+}
+
+/// `acc[m][v] += dot4(channel m's weights, pixel vector v)` over every k-group.
+///
+/// k-groups are (group g, tap t) in that order. The activation operand of (g, t) is the three
+/// 16-byte vectors at `panel + g * group_stride + taps[t]` (4 pixels x 4 channels each); the
+/// weights are 32 bytes per k-group (8 channels x 4 bytes), consecutive from `weights`.
+#[inline]
+#[target_feature(enable = "neon,dotprod")]
+pub unsafe fn conv_accumulate(
+    groups: usize,
+    group_stride: usize,
+    taps: &[usize],
+    panel: *const u8,
+    weights: *const u8,
+) -> [[int32x4_t; CONV_NV]; CONV_MR] {
+    let mut acc = [[vdupq_n_s32(0); CONV_NV]; CONV_MR];
+    let mut w = weights as *const i8;
+    for g in 0..groups {
+        let base = panel.add(g * group_stride) as *const i8;
+        for &t in taps {
+            let p = base.add(t);
+            let a = [vld1q_s8(p), vld1q_s8(p.add(16)), vld1q_s8(p.add(32))];
+            let (w0, w1) = (vld1q_s8(w), vld1q_s8(w.add(16)));
+            for v in 0..CONV_NV {
+                acc[0][v] = sdot_lane::<0>(acc[0][v], a[v], w0);
+                acc[1][v] = sdot_lane::<1>(acc[1][v], a[v], w0);
+                acc[2][v] = sdot_lane::<2>(acc[2][v], a[v], w0);
+                acc[3][v] = sdot_lane::<3>(acc[3][v], a[v], w0);
+                acc[4][v] = sdot_lane::<0>(acc[4][v], a[v], w1);
+                acc[5][v] = sdot_lane::<1>(acc[5][v], a[v], w1);
+                acc[6][v] = sdot_lane::<2>(acc[6][v], a[v], w1);
+                acc[7][v] = sdot_lane::<3>(acc[7][v], a[v], w1);
+            }
+            w = w.add(4 * CONV_MR);
+        }
+    }
+    acc
+}
+
+/// `acc[r][v] += dot4(row r's k-group, columns 4v..4v+3)` over `kgroups` k-groups (a multiple
+/// of 4). Each row's 16-byte load holds 4 consecutive k-groups, used lane by lane; the weights
+/// are 64 bytes per k-group (16 columns x 4 bytes), consecutive from `weights`.
+#[inline]
+#[target_feature(enable = "neon,dotprod")]
+pub unsafe fn linear_accumulate(
+    kgroups: usize,
+    weights: *const u8,
+    rows: &[*const u8; LINEAR_MR],
+) -> [[int32x4_t; LINEAR_NV]; LINEAR_MR] {
+    let mut acc = [[vdupq_n_s32(0); LINEAR_NV]; LINEAR_MR];
+    let mut w = weights as *const i8;
+    let step = 4 * LINEAR_NR;
+    for i in 0..kgroups / 4 {
+        let a: [int8x16_t; LINEAR_MR] = std::array::from_fn(|r| vld1q_s8(rows[r].add(16 * i) as *const i8));
+        linear_step::<0>(&mut acc, &a, w);
+        linear_step::<1>(&mut acc, &a, w.add(step));
+        linear_step::<2>(&mut acc, &a, w.add(2 * step));
+        linear_step::<3>(&mut acc, &a, w.add(3 * step));
+        w = w.add(4 * step);
+    }
+    acc
+}
+
+/// One k-group (lane L of the row registers) against the 16 columns at `w`.
+#[inline(always)]
+unsafe fn linear_step<const L: i32>(
+    acc: &mut [[int32x4_t; LINEAR_NV]; LINEAR_MR],
+    a: &[int8x16_t; LINEAR_MR],
+    w: *const i8,
+) {
+    let b: [int8x16_t; LINEAR_NV] = std::array::from_fn(|v| vld1q_s8(w.add(16 * v)));
+    for r in 0..LINEAR_MR {
+        for v in 0..LINEAR_NV {
+            acc[r][v] = sdot_lane::<L>(acc[r][v], b[v], a[r]);
+        }
+    }
+}
+
+/// `(acc - correction) * scale + bias` as f32: the reference's `(acc as f32).mul_add(s, b)`
+/// (round-to-nearest conversion, one fused multiply-add), so the results are bit-identical.
+#[inline(always)]
+pub unsafe fn dequantize(acc: int32x4_t, correction: int32x4_t, scale: float32x4_t, bias: float32x4_t) -> float32x4_t {
+    vfmaq_f32(bias, vcvtq_f32_s32(vsubq_s32(acc, correction)), scale)
+}
+
+/// max(0, y) with the reference's `f32::max` semantics (a NaN gives 0), as `vpmaxps` does on x86.
+#[inline(always)]
+pub unsafe fn relu(y: float32x4_t) -> float32x4_t {
+    vmaxnmq_f32(y, vdupq_n_f32(0.0))
+}
+
+/// Stores the lanes selected by `mask` (bit i = lane i) contiguously at `dst`: one store for a
+/// full vector, lane by lane for the few that straddle padding columns or the end of a row.
+#[inline(always)]
+pub unsafe fn store_selected(dst: *mut f32, mask: u16, v: float32x4_t) {
+    if mask & 0xf == 0xf {
+        vst1q_f32(dst, v);
+        return;
+    }
+    let mut lanes = [0f32; LANES];
+    vst1q_f32(lanes.as_mut_ptr(), v);
+    let mut next = 0;
+    for (i, &x) in lanes.iter().enumerate() {
+        if (mask >> i) & 1 != 0 {
+            *dst.add(next) = x;
+            next += 1;
+        }
+    }
+}
+
+/// 4 floats -> 4 u8 codes in u32 lanes, the reference's steps in the same order: x / scale,
+/// round half to even, + zero point, clamp to 0..=255 (a NaN converts to 0 like `as u8`).
+#[inline(always)]
+unsafe fn quantize4(x: float32x4_t, scale: float32x4_t, zero_point: float32x4_t) -> uint32x4_t {
+    let f = vaddq_f32(vrndnq_f32(vdivq_f32(x, scale)), zero_point);
+    vcvtq_u32_f32(vminq_f32(vmaxq_f32(f, vdupq_n_f32(0.0)), vdupq_n_f32(255.0)))
+}
+
+/// 16 floats at `src` -> 16 signed codes (u8 code - 128, as bytes).
+#[inline(always)]
+unsafe fn quantize16_signed(src: *const f32, scale: float32x4_t, zero_point: float32x4_t) -> uint8x16_t {
+    let q = |i: usize| vmovn_u32(quantize4(vld1q_f32(src.add(4 * i)), scale, zero_point));
+    let low = vmovn_u16(vcombine_u16(q(0), q(1)));
+    let high = vmovn_u16(vcombine_u16(q(2), q(3)));
+    veorq_u8(vcombine_u8(low, high), vdupq_n_u8(0x80))
+}
+
+/// Quantizes `src` into `dst` as signed codes (the `sdot` operand domain).
+#[target_feature(enable = "neon")]
+pub unsafe fn quantize_slice_signed(q: &ActivationQuant, src: &[f32], dst: &mut [u8]) {
+    let n = src.len().min(dst.len());
+    let scale = vdupq_n_f32(q.scale);
+    let zero_point = vdupq_n_f32(q.zero_point as f32);
+    let whole = n - n % 16;
+    for i in (0..whole).step_by(16) {
+        vst1q_u8(dst.as_mut_ptr().add(i), quantize16_signed(src.as_ptr().add(i), scale, zero_point));
+    }
+    for i in whole..n {
+        dst[i] = q.quantize(src[i]) ^ 0x80;
+    }
+}
+
+/// Quantizes up to 4 channel rows of `len` pixels to signed codes and writes them interleaved
+/// (4 bytes per pixel, channel c at byte c) to `dst`. Missing channels (`None`) get the code of
+/// a float 0.
+#[target_feature(enable = "neon")]
+pub unsafe fn quantize_interleave4_signed(q: &ActivationQuant, rows: [Option<*const f32>; 4], len: usize, dst: *mut u8) {
+    let scale = vdupq_n_f32(q.scale);
+    let zero_point = vdupq_n_f32(q.zero_point as f32);
+    let zero_code = q.zero() ^ 0x80;
+    let whole = len - len % 16;
+    for i in (0..whole).step_by(16) {
+        let channel = |c: usize| match rows[c] {
+            Some(p) => quantize16_signed(p.add(i), scale, zero_point),
+            None => vdupq_n_u8(zero_code),
+        };
+        // vst4q interleaves the four registers byte by byte: pixel j's 4 channels are adjacent.
+        vst4q_u8(dst.add(4 * i), uint8x16x4_t(channel(0), channel(1), channel(2), channel(3)));
+    }
+    for x in whole..len {
+        for (c, row) in rows.iter().enumerate() {
+            *dst.add(4 * x + c) = match row {
+                Some(p) => q.quantize(*p.add(x)) ^ 0x80,
+                None => zero_code,
+            };
+        }
+    }
+}
