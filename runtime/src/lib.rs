@@ -8,6 +8,7 @@ pub mod bench;
 pub mod error;
 pub mod frame;
 pub mod fused;
+pub mod half;
 pub mod inspect;
 mod lowering;
 pub mod live;

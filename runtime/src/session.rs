@@ -13,6 +13,7 @@ use crate::model::{load_model, LoadedModel};
 use crate::postprocess::DepthMap;
 use crate::preprocess::Preprocess;
 use crate::fused::FuseReport;
+use crate::half::F16Path;
 use crate::quantized::{self, Int8Path, Isa, LowerReport};
 use crate::{Error, Result};
 
@@ -26,11 +27,13 @@ pub struct SessionOptions {
     pub int8: Int8Path,
     /// Run attention and bilinear resize as fused ops (off: tract's own ops, for comparison).
     pub fuse: bool,
+    /// Whether fp16 files compute in f16 (FEAT_FP16 cores) or f32.
+    pub f16: F16Path,
 }
 
 impl Default for SessionOptions {
     fn default() -> Self {
-        SessionOptions { threads: 1, size: None, int8: Int8Path::Auto, fuse: true }
+        SessionOptions { threads: 1, size: None, int8: Int8Path::Auto, fuse: true, f16: F16Path::Auto }
     }
 }
 
@@ -80,6 +83,10 @@ pub struct Session {
     pub int8_isa: Option<Isa>,
     /// Float subgraphs running as fused ops (attention, resize).
     pub fused: FuseReport,
+    /// The graph computes in f16 (input cast to half, output back to f32).
+    pub f16: bool,
+    /// Why f16 compute was wanted but tract could not build the graph in f16 (f32 then runs).
+    pub f16_fallback: Option<String>,
 }
 
 /// A tract executor for `threads` (a rayon pool of that size, or tract's single thread).
@@ -138,11 +145,28 @@ impl Session {
             None => (None, LowerReport::default(), None),
         };
         let base = int8_proto.as_ref().unwrap_or(&model.proto);
-        let build = |proto: &tract_onnx::pb::ModelProto| -> TractResult<Plan> {
-            onnx.model_for_proto_model(proto)?
-                .with_input_fact(0, f32::fact([1, 3, height, width]).into())?
-                .into_optimized()?
-                .into_runnable()
+        let mut f16 = opts.f16.computes_in_f16(crate::inspect::precision_of(&model.proto));
+        let build_in = |proto: &tract_onnx::pb::ModelProto, f16: bool| -> TractResult<Plan> {
+            let typed = onnx.model_for_proto_model(proto)?.with_input_fact(0, f32::fact([1, 3, height, width]).into())?;
+            if f16 {
+                crate::half::to_f16(typed.into_typed()?.into_decluttered()?)?.into_optimized()?.into_runnable()
+            } else {
+                typed.into_optimized()?.into_runnable()
+            }
+        };
+        // An f16 graph that tract refuses falls back to f32, with the reason kept.
+        let mut f16_fallback = None;
+        let mut build = |proto: &tract_onnx::pb::ModelProto| -> TractResult<Plan> {
+            if f16 {
+                match build_in(proto, true) {
+                    Ok(plan) => return Ok(plan),
+                    Err(e) => {
+                        f16_fallback = Some(format!("{e:#}"));
+                        f16 = false;
+                    }
+                }
+            }
+            build_in(proto, false)
         };
         let mut fused = FuseReport::default();
         let fused_proto = if opts.fuse {
@@ -175,11 +199,13 @@ impl Session {
             int8,
             int8_isa,
             fused,
+            f16,
+            f16_fallback,
         })
     }
 
-    /// Checks the input's size, wraps it as 1x3xHxW and runs the plan on this session's executor.
-    fn run_plan(&self, input: Vec<f32>) -> Result<TVec<TValue>> {
+    /// The 1x3xHxW input tensor in the plan's precision.
+    fn input_tensor(&self, input: Vec<f32>) -> Result<Tensor> {
         let (h, w) = (self.height, self.width);
         if input.len() != 3 * h * w {
             return Err(Error::bad_frame(&self.model_name, format!("input has {} values, expected 3x{h}x{w}", input.len())));
@@ -187,8 +213,28 @@ impl Session {
         let tensor = tract_ndarray::Array4::from_shape_vec((1, 3, h, w), input)
             .map_err(|e| Error::tract("building the input tensor", e))?
             .into_tensor();
-        tract_linalg::multithread::multithread_tract_scope(self.executor.clone(), || self.plan.run(tvec!(tensor.into())))
-            .map_err(|e| Error::tract(format!("{}: inference", self.model_name), e))
+        if self.f16 {
+            return tensor.cast_to::<f16>().map(|t| t.into_owned()).map_err(|e| Error::tract("casting the input to f16", e));
+        }
+        Ok(tensor)
+    }
+
+    /// Checks the input's size, wraps it as 1x3xHxW and runs the plan on this session's executor;
+    /// outputs come back as f32 whatever the plan computes in.
+    fn run_plan(&self, input: Vec<f32>) -> Result<TVec<TValue>> {
+        let tensor = self.input_tensor(input)?;
+        let outputs = tract_linalg::multithread::multithread_tract_scope(self.executor.clone(), || self.plan.run(tvec!(tensor.into())))
+            .map_err(|e| Error::tract(format!("{}: inference", self.model_name), e))?;
+        if !self.f16 {
+            return Ok(outputs);
+        }
+        outputs
+            .into_iter()
+            .map(|o| match o.datum_type() {
+                DatumType::F16 => o.cast_to::<f32>().map(|t| t.into_owned().into_tvalue()).map_err(|e| Error::tract("casting an output to f32", e)),
+                _ => Ok(o),
+            })
+            .collect()
     }
 
     /// Runs one preprocessed 1x3xHxW input and returns the inverse depth at model resolution.
@@ -223,10 +269,7 @@ impl Session {
 
     /// Runs one input node by node, timing each: (op name, node name, time) in execution order.
     pub fn profile(&self, input: Vec<f32>) -> Result<Vec<NodeTiming>> {
-        let (h, w) = (self.height, self.width);
-        let tensor = tract_ndarray::Array4::from_shape_vec((1, 3, h, w), input)
-            .map_err(|e| Error::tract("building the input tensor", e))?
-            .into_tensor();
+        let tensor = self.input_tensor(input)?;
         let mut timings = Vec::new();
         let mut state = TypedSimpleState::new(&self.plan).map_err(|e| Error::tract("profiling", e))?;
         tract_linalg::multithread::multithread_tract_scope(self.executor.clone(), || {

@@ -1,8 +1,10 @@
 //! fp16 storage: half the file, the same network within f16 weight rounding, loadable by ONNX
-//! Runtime, and run on the f32 kernels (never tract's slow f16 path on x86).
+//! Runtime, and run on the f32 kernels (never tract's slow f16 path on x86); f16 compute (the
+//! default on aarch64 cores with FEAT_FP16) close to the f32 run.
 
 use edge_depth_calibration::fp16::to_fp16_storage;
 use edge_depth_models::{self as models, Config, Weights};
+use edge_depth_runtime::half::F16Path;
 use edge_depth_runtime::session::{Session, SessionOptions};
 
 #[test]
@@ -22,7 +24,7 @@ fn fp16_storage_halves_the_file_and_keeps_the_network() {
 
     let model = edge_depth_runtime::model::load_model(&fp16_path).unwrap();
     assert_eq!(edge_depth_runtime::inspect::precision_of(&model.proto), "fp16");
-    let s16 = Session::new(&model, &SessionOptions::default()).unwrap();
+    let s16 = Session::new(&model, &SessionOptions { f16: F16Path::Single, ..Default::default() }).unwrap();
     // Casts fold at load: the plan holds f32 matrix kernels only.
     let kernels = s16.kernels();
     assert!(kernels.iter().all(|k| !k.kernel.contains("f16")), "{kernels:?}");
@@ -39,4 +41,33 @@ fn fp16_storage_halves_the_file_and_keeps_the_network() {
         assert_eq!(r["checker"], "ok");
         assert!(r["max_rel_diff"].as_f64().unwrap() < 1e-4, "{r}");
     }
+}
+
+#[test]
+fn fp16_files_compute_in_f16_close_to_f32() {
+    let dir = tempfile::tempdir().unwrap();
+    let built = models::build(&Config::tiny().with_size(64, 32), Weights::seeded(5), "seed:5").unwrap();
+    let mut half = built.model.clone();
+    to_fp16_storage(&mut half).unwrap();
+    let path = dir.path().join("tiny.fp16.onnx");
+    std::fs::write(&path, models::encode(&half)).unwrap();
+    let model = edge_depth_runtime::model::load_model(&path).unwrap();
+    let single = Session::new(&model, &SessionOptions { f16: F16Path::Single, ..Default::default() }).unwrap();
+    // Forced here: on x86 this runs tract's portable f16 kernels (~1000x slower: a small graph).
+    let half = Session::new(&model, &SessionOptions { f16: F16Path::Half, ..Default::default() }).unwrap();
+    assert!(half.f16 && half.f16_fallback.is_none(), "{:?}", half.f16_fallback);
+    assert!(!single.f16);
+    let kernels = half.kernels();
+    assert!(kernels.iter().any(|k| k.op == "OptMatMul" && k.kernel.contains("f16")), "{kernels:?}");
+    // The fused ops stay f32 inside the f16 graph.
+    assert!(kernels.iter().any(|k| k.op.starts_with("EdgeDepth")), "{kernels:?}");
+    let x = edge_depth_tests::sample_input(64, 32);
+    let y32 = single.run_nchw(x.clone()).unwrap().inverse;
+    let y16 = half.run_nchw(x).unwrap().inverse;
+    assert!(y16.iter().all(|v| v.is_finite()));
+    let scale = y32.iter().map(|v| v.abs()).fold(0f32, f32::max);
+    let worst = y32.iter().zip(&y16).map(|(p, q)| (p - q).abs()).fold(0f32, f32::max) / scale;
+    let mean = y32.iter().zip(&y16).map(|(p, q)| ((p - q) / p).abs()).sum::<f32>() / y32.len() as f32;
+    eprintln!("f16 compute vs f32 compute: max diff {worst:.2e} of the output range, mean relative {mean:.2e}");
+    assert!(worst > 0.0 && worst < 0.02, "f16 compute drift {worst}");
 }

@@ -56,13 +56,15 @@ pub fn bench(a: BenchArgs) -> Result<ExitCode> {
     let Some(model_path) = a.model.clone() else { bail!("give --model FILE or --budgets FILE") };
     let model = rt::model::load_model(&model_path)?;
     let stored = rt::inspect::precision_of(&model.proto);
-    let session = rt::session::Session::new(&model, &rt::session::SessionOptions { threads: a.threads, size: a.size, int8: a.kernels.int8, fuse: !a.kernels.no_fuse })
+    let session = rt::session::Session::new(&model, &rt::session::SessionOptions { threads: a.threads, size: a.size, int8: a.kernels.int8, fuse: !a.kernels.no_fuse, f16: a.kernels.fp16 })
         .with_context(|| format!("loading {}", display(&model_path)))?;
     drop(model);
     // Say how an int8 file really ran: on the integer kernels, or folded back to f32 by tract.
     let precision = match (stored, session.int8_isa) {
         ("int8", Some(isa)) => format!("int8 ({} kernels, {} layers)", isa.name(), session.int8.lowered()),
         ("int8", None) => "int8 (QDQ in f32)".to_string(),
+        ("fp16", _) if session.f16 => "fp16 (f16 compute)".to_string(),
+        ("fp16", _) => "fp16 (f32 compute)".to_string(),
         (p, _) => p.to_string(),
     };
     let pb = progress_bar(Some(a.iters), a.json);

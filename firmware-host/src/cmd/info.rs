@@ -37,7 +37,7 @@ pub fn info(a: InfoArgs) -> Result<ExitCode> {
     let info = rt::inspect::inspect(&model, a.size)?;
     // The plan tract would run at this size: which kernels, and which layers are integer.
     let session = match info.analysed_size {
-        Some(size) => Some(rt::session::Session::new(&model, &rt::session::SessionOptions { size: Some(size), int8: a.kernels.int8, fuse: !a.kernels.no_fuse, ..Default::default() })?),
+        Some(size) => Some(rt::session::Session::new(&model, &rt::session::SessionOptions { size: Some(size), int8: a.kernels.int8, fuse: !a.kernels.no_fuse, f16: a.kernels.fp16, ..Default::default() })?),
         None => None,
     };
     if a.json {
@@ -46,6 +46,7 @@ pub fn info(a: InfoArgs) -> Result<ExitCode> {
             v["kernels"] = serde_json::to_value(s.kernels())?;
             v["int8_layers"] = serde_json::to_value(&s.int8)?;
             v["int8_isa"] = serde_json::Value::from(s.int8_isa.map(|i| i.name()));
+            v["f16_compute"] = serde_json::Value::from(s.f16);
         }
         println!("{}", serde_json::to_string_pretty(&v)?);
         return Ok(ExitCode::SUCCESS);
@@ -116,8 +117,13 @@ pub fn info(a: InfoArgs) -> Result<ExitCode> {
             None if info.precision == "int8" => writeln!(out, "int8 path:  QDQ layers run in f32 through tract (--int8 float, or no VNNI / dotprod on this CPU)")?,
             None => {}
         }
-        if info.precision == "fp16" {
-            writeln!(out, "fp16 path:  weights stored as half, widened to f32 at load (f32 kernels; tract's f16 kernels are slow on x86)")?;
+        if s.f16 {
+            writeln!(out, "fp16 path:  f16 compute on tract's half kernels (kernels: below), fused attention and resize in f32")?;
+        } else if info.precision == "fp16" {
+            writeln!(out, "fp16 path:  weights stored as half, widened to f32 at load (f32 kernels; f16 compute needs an aarch64 core with FEAT_FP16)")?;
+        }
+        if let Some(why) = &s.f16_fallback {
+            writeln!(out, "            f16 compute refused by tract, f32 instead: {why}")?;
         }
         for (node, why) in &s.int8.left_to_tract {
             writeln!(out, "            left to tract: {node}: {why}")?;

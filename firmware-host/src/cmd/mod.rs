@@ -14,10 +14,13 @@ pub mod shift;
 /// How a session runs quantized layers and the fusable float subgraphs (run, bench, info).
 #[derive(clap::Args, Clone, Copy, Debug)]
 pub struct KernelArgs {
-    /// Quantized layers: auto (integer kernels where the CPU has VNNI), int8, or float (tract's QDQ path).
+    /// Quantized layers: auto (integer kernels where the CPU has VNNI or dotprod), int8, or float (tract's QDQ path).
     #[arg(long, default_value = "auto")]
     pub int8: edge_depth_runtime::quantized::Int8Path,
     /// Run attention and resize on tract's own ops instead of the fused ones.
     #[arg(long)]
     pub no_fuse: bool,
+    /// fp16 files: auto (f16 compute on aarch64 cores with FEAT_FP16, else f32), f16, or f32.
+    #[arg(long, default_value = "auto")]
+    pub fp16: edge_depth_runtime::half::F16Path,
 }
