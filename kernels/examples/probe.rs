@@ -2,17 +2,47 @@
 use edge_depth_kernels::attention::{attention, AttentionShape};
 use edge_depth_kernels::resize::{Bilinear, CoordinateMode};
 fn main() {
+    if std::env::args().nth(1).as_deref() == Some("matmul") {
+        // `probe matmul M K N`: one quantized matrix product, best of 20, one thread.
+        use edge_depth_kernels::{ActivationQuant, Isa, QLinear};
+        let a: Vec<usize> = std::env::args().skip(2).map(|v| v.parse().expect("numbers")).collect();
+        let (m, k, n) = (a[0], a[1], a[2]);
+        let w: Vec<i8> = (0..k * n).map(|i| (i * 31 % 255) as i8).collect();
+        let lin = QLinear::new(k, n, ActivationQuant::int8(0.05, 0), w, &[0.01], None, Isa::detect()).unwrap();
+        let x: Vec<f32> = (0..m * k).map(|i| ((i * 7919 % 255) as f32 - 127.0) * 0.05).collect();
+        let mut y = vec![0f32; m * n];
+        let mut best = f64::MAX;
+        for _ in 0..20 {
+            let t = std::time::Instant::now();
+            lin.run(&x, m, &mut y, 1).unwrap();
+            best = best.min(t.elapsed().as_secs_f64() * 1e3);
+        }
+        println!("matmul {}: min {best:.2} ms, {:.1} GMAC/s", lin.kernel_name(), (m * k * n) as f64 / best / 1e6);
+        return;
+    }
     use edge_depth_kernels::{ActivationQuant, Conv2dGeometry, Isa, QConv2d};
-    let geo = Conv2dGeometry { in_channels: 256, out_channels: 256, height: 48, width: 160, kernel: [3, 3], stride: [1, 1], dilation: [1, 1], pads: [1; 4] };
-    let w: Vec<i8> = (0..256 * 256 * 9).map(|i| (i * 31 % 255) as i8).collect();
+    // `probe conv [CI CO H W K STRIDE]` (default: the fusion decoder's 3x3 256 -> 256 at 1/4 scale).
+    let a: Vec<usize> = std::env::args().skip(2).map(|v| v.parse().expect("numbers")).collect();
+    let [ci, co, h, wd, kk, st] = if a.len() == 6 { [a[0], a[1], a[2], a[3], a[4], a[5]] } else { [256, 256, 48, 160, 3, 1] };
+    let geo = Conv2dGeometry { in_channels: ci, out_channels: co, height: h, width: wd, kernel: [kk, kk], stride: [st, st], dilation: [1, 1], pads: [kk / 2; 4] };
+    let w: Vec<i8> = (0..co * ci * kk * kk).map(|i| (i * 31 % 255) as i8).collect();
     let k = QConv2d::new(geo.clone(), ActivationQuant::int8(0.05, 0), w, &[0.01], None, Isa::detect()).unwrap();
-    let x: Vec<f32> = (0..256 * 48 * 160).map(|i| ((i * 7919 % 255) as f32 - 127.0) * 0.05).collect();
-    let mut y = vec![0f32; 256 * 48 * 160];
+    let x: Vec<f32> = (0..ci * h * wd).map(|i| ((i * 7919 % 255) as f32 - 127.0) * 0.05).collect();
+    let (ho, wo) = k.output_hw();
+    let mut y = vec![0f32; co * ho * wo];
     // The minimum of many runs: robust to the other processes on this shared machine.
+    // PROBE_THREADS=2: the global rayon pool (two threads on this machine).
+    let threads: usize = std::env::var("PROBE_THREADS").ok().and_then(|v| v.parse().ok()).unwrap_or(1);
+    // PROBE_COLD=1: evict the caches before each run, as the layers before it do in a model.
+    let cold = std::env::var_os("PROBE_COLD").is_some();
+    let mut flush = vec![0u8; 64 << 20];
     let mut best = f64::MAX;
-    for _ in 0..20 {
+    for round in 0..20 {
+        if cold {
+            flush.iter_mut().for_each(|b| *b = b.wrapping_add(round as u8));
+        }
         let t = std::time::Instant::now();
-        k.run(&x, &mut y, 1).unwrap();
+        k.run(&x, &mut y, threads).unwrap();
         best = best.min(t.elapsed().as_secs_f64() * 1e3);
     }
     println!("conv {}: min {best:.2} ms, {:.1} GMAC/s", k.kernel_name(), geo.macs() as f64 / best / 1e6);

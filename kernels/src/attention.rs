@@ -3,7 +3,8 @@
 //!
 //! MonoFormer's position attention at 1/4 resolution relates 7680 positions to 7680: as
 //! separate ops that is a 236 MB score matrix written, soft-maxed, packed and read again (tract:
-//! ~800 ms of a 2.2 s hybrid run). Here a block of 8 rows of scores (8 x M floats) stays in cache.
+//! ~800 ms of a 2.2 s hybrid run). Here a block of 8 rows of scores (8 x M floats) stays in cache;
+//! the AVX-512 kernel goes further with 32 rows against chunks of 128 keys and an online softmax.
 
 use crate::parallel::{self, SharedMut};
 use crate::{err, Result};
@@ -137,102 +138,151 @@ fn block<F: MulAdd>(shape: &AttentionShape, scale: f32, a: &[f32], b: &[f32], v:
     }
 }
 
-/// The same block with explicit AVX-512: scores 16 columns at a time with the k loop inside
-/// (one store per 16 scores), context 4 rows x 64 columns in 16 registers.
+/// Query rows per block of the AVX-512 kernel.
+#[cfg(target_arch = "x86_64")]
+const WIDE_ROWS: usize = 32;
+/// Keys per chunk of the AVX-512 kernel: the chunk's scores (32 x 128) stay in L1.
+#[cfg(target_arch = "x86_64")]
+const KEY_CHUNK: usize = 128;
+
+/// e^x for x <= 0 on 16 lanes, the same range reduction and polynomial as `exp_nonpositive`.
+#[cfg(target_arch = "x86_64")]
+#[inline]
+#[target_feature(enable = "avx512f")]
+unsafe fn exp16(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
+    use std::arch::x86_64::*;
+    const ROUND: f32 = 12_582_912.0;
+    let x = _mm512_max_ps(x, _mm512_set1_ps(-87.0));
+    let shifted = _mm512_fmadd_ps(x, _mm512_set1_ps(std::f32::consts::LOG2_E), _mm512_set1_ps(ROUND));
+    let n = _mm512_sub_ps(shifted, _mm512_set1_ps(ROUND));
+    let n_bits = _mm512_sub_epi32(_mm512_castps_si512(shifted), _mm512_set1_epi32(ROUND.to_bits() as i32));
+    let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(1.428_606_8e-6), _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693_145_75), x));
+    let mut p = _mm512_set1_ps(1.0 / 5040.0);
+    for c in [1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
+        p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(c));
+    }
+    _mm512_castsi512_ps(_mm512_add_epi32(_mm512_castps_si512(p), _mm512_slli_epi32::<23>(n_bits)))
+}
+
+/// The AVX-512 block: 32 query rows against the keys in chunks of 128 with an online softmax
+/// (running maximum and sum per row, the context rescaled when the maximum grows), so that the
+/// chunk's scores stay in L1 and V is streamed once per 32 rows, not once per 8 rows and
+/// 32 columns as a whole-row softmax needs (at 7680 keys, V is 2 MB: it does not stay in L2).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bw,avx2,fma")]
-unsafe fn block_avx512(shape: &AttentionShape, scale: f32, a: &[f32], b: &[f32], v: &[f32], out: *mut f32, rows: std::ops::Range<usize>, scores: &mut [f32], acc: &mut [f32]) {
+unsafe fn block_avx512(shape: &AttentionShape, scale: f32, a: &[f32], b: &[f32], v: &[f32], out: *mut f32, rows: std::ops::Range<usize>, scores: &mut [f32], acc: &mut [f32], queries: &mut [f32]) {
     use std::arch::x86_64::*;
     let AttentionShape { dk, m, dv, .. } = *shape;
     let count = rows.len();
     let tail = |left: usize| -> u16 { if left >= 16 { 0xffff } else { ((1u32 << left) - 1) as u16 } };
-    let (bp, vp, sp) = (b.as_ptr(), v.as_ptr(), scores.as_mut_ptr());
-    // Scores for all rows of the block at once, 16 columns at a time: each 16-wide piece of a
-    // row of B is loaded once per block and used by every query row.
-    let mut scaled = [0f32; ROWS * 64];
-    let kchunk = dk.min(64);
-    let mut vmax = [_mm512_set1_ps(f32::NEG_INFINITY); ROWS];
-    let mut k0 = 0;
-    loop {
-        let kn = (dk - k0).min(kchunk);
-        for (i, r) in rows.clone().enumerate() {
-            for k in 0..kn {
-                scaled[i * 64 + k] = a[r * dk + k0 + k] * scale;
-            }
-        }
-        let last = k0 + kn >= dk;
-        let mut j = 0;
-        while j < m {
-            let mask = tail(m - j);
-            let mut acc = [_mm512_setzero_ps(); ROWS];
-            if k0 > 0 {
-                for (i, ac) in acc.iter_mut().enumerate().take(count) {
-                    *ac = _mm512_maskz_loadu_ps(mask, sp.add(i * m + j));
-                }
-            }
-            for k in 0..kn {
-                let bk = _mm512_maskz_loadu_ps(mask, bp.add((k0 + k) * m + j));
-                for (i, ac) in acc.iter_mut().enumerate().take(count) {
-                    *ac = _mm512_fmadd_ps(_mm512_set1_ps(scaled[i * 64 + k]), bk, *ac);
-                }
-            }
-            for (i, ac) in acc.iter().enumerate().take(count) {
-                _mm512_mask_storeu_ps(sp.add(i * m + j), mask, *ac);
-                if last {
-                    vmax[i] = _mm512_mask_max_ps(vmax[i], mask, vmax[i], *ac);
-                }
-            }
-            j += 16;
-        }
-        k0 += kn;
-        if last {
-            break;
+    let (bp, vp, sp, ap) = (b.as_ptr(), v.as_ptr(), scores.as_mut_ptr(), acc.as_mut_ptr());
+    for (i, r) in rows.clone().enumerate() {
+        for k in 0..dk {
+            queries[i * dk + k] = a[r * dk + k] * scale;
         }
     }
-    let mut inv = [0f32; ROWS];
-    for i in 0..count {
-        let srow = sp.add(i * m);
-        let max = _mm512_reduce_max_ps(vmax[i]);
-        let row = std::slice::from_raw_parts_mut(srow, m);
-        for x in row.iter_mut() {
-            *x = exp_nonpositive::<Fused>(*x - max);
-        }
-        let mut vsum = _mm512_setzero_ps();
-        let mut j = 0;
-        while j < m {
-            vsum = _mm512_add_ps(vsum, _mm512_maskz_loadu_ps(tail(m - j), srow.add(j)));
-            j += 16;
-        }
-        inv[i] = 1.0 / _mm512_reduce_add_ps(vsum);
-    }
-    // Context: 8 rows x 32 columns of accumulators per pass over the keys (16 registers), so
-    // each pass over V serves eight query rows.
-    let mut c0 = 0;
-    while c0 < dv {
-        let masks: [u16; 2] = std::array::from_fn(|q| tail(dv.saturating_sub(c0 + 16 * q)));
-        let mut acc8 = [[_mm512_setzero_ps(); 2]; ROWS];
-        for jj in 0..m {
-            let vrow = vp.add(jj * dv + c0);
-            let v0 = _mm512_maskz_loadu_ps(masks[0], vrow);
-            let v1 = if masks[1] != 0 { _mm512_maskz_loadu_ps(masks[1], vrow.add(16)) } else { _mm512_setzero_ps() };
-            for (rr, accr) in acc8.iter_mut().enumerate().take(count) {
-                let p = _mm512_set1_ps(*sp.add(rr * m + jj));
-                accr[0] = _mm512_fmadd_ps(p, v0, accr[0]);
-                accr[1] = _mm512_fmadd_ps(p, v1, accr[1]);
-            }
-        }
-        for (rr, accr) in acc8.iter().enumerate().take(count) {
-            let r = rows.start + rr;
-            let norm = _mm512_set1_ps(inv[rr]);
-            for q in 0..2 {
-                if masks[q] != 0 {
-                    _mm512_mask_storeu_ps(out.add(r * dv + c0 + 16 * q), masks[q], _mm512_mul_ps(accr[q], norm));
+    acc[..count * dv].fill(0.0);
+    let mut row_max = [f32::NEG_INFINITY; WIDE_ROWS];
+    let mut row_sum = [0f32; WIDE_ROWS];
+    let mut j0 = 0;
+    while j0 < m {
+        let chunk = (m - j0).min(KEY_CHUNK);
+        // Scores of the chunk, 4 rows x 64 keys per register block (4 loads and 4 broadcasts
+        // per 16 multiply-adds), k innermost; keys past the end read as -inf.
+        for jv in (0..chunk).step_by(64) {
+            let masks: [u16; 4] = std::array::from_fn(|q| tail(chunk.saturating_sub(jv + 16 * q)));
+            for r0 in (0..count).step_by(4) {
+                let rn = (count - r0).min(4);
+                let mut s = [[_mm512_setzero_ps(); 4]; 4];
+                for k in 0..dk {
+                    let brow = bp.add(k * m + j0 + jv);
+                    let bk: [__m512; 4] = std::array::from_fn(|q| _mm512_maskz_loadu_ps(masks[q], brow.add(16 * q)));
+                    for (i, si) in s.iter_mut().enumerate().take(rn) {
+                        let qa = _mm512_set1_ps(queries[(r0 + i) * dk + k]);
+                        for q in 0..4 {
+                            si[q] = _mm512_fmadd_ps(qa, bk[q], si[q]);
+                        }
+                    }
+                }
+                for (i, si) in s.iter().enumerate().take(rn) {
+                    for q in 0..4 {
+                        if masks[q] != 0 {
+                            let v = _mm512_mask_blend_ps(masks[q], _mm512_set1_ps(f32::NEG_INFINITY), si[q]);
+                            _mm512_storeu_ps(sp.add((r0 + i) * KEY_CHUNK + jv + 16 * q), v);
+                        }
+                    }
                 }
             }
         }
-        c0 += 32;
+        // Online softmax: new maximum, rescale what was accumulated, exponentiate the chunk.
+        let vectors = chunk.div_ceil(16);
+        for i in 0..count {
+            let srow = sp.add(i * KEY_CHUNK);
+            let mut vmax = _mm512_set1_ps(f32::NEG_INFINITY);
+            for q in 0..vectors {
+                vmax = _mm512_max_ps(vmax, _mm512_loadu_ps(srow.add(16 * q)));
+            }
+            let max = _mm512_reduce_max_ps(vmax).max(row_max[i]);
+            if max > row_max[i] {
+                let correction = if row_max[i] == f32::NEG_INFINITY { 0.0 } else { exp_nonpositive::<Fused>(row_max[i] - max) };
+                row_sum[i] *= correction;
+                let arow = ap.add(i * dv);
+                let c = _mm512_set1_ps(correction);
+                for c0 in (0..dv).step_by(16) {
+                    let mask = tail(dv - c0);
+                    _mm512_mask_storeu_ps(arow.add(c0), mask, _mm512_mul_ps(c, _mm512_maskz_loadu_ps(mask, arow.add(c0))));
+                }
+                row_max[i] = max;
+            }
+            let vm = _mm512_set1_ps(max);
+            let mut vsum = _mm512_setzero_ps();
+            for q in 0..vectors {
+                let mask = tail(chunk - 16 * q);
+                let p = _mm512_maskz_mov_ps(mask, exp16(_mm512_sub_ps(_mm512_loadu_ps(srow.add(16 * q)), vm)));
+                _mm512_storeu_ps(srow.add(16 * q), p);
+                vsum = _mm512_add_ps(vsum, p);
+            }
+            row_sum[i] += _mm512_reduce_add_ps(vsum);
+        }
+        // Context: 4 rows x 64 columns of accumulators over the chunk's keys.
+        for r0 in (0..count).step_by(4) {
+            let rn = (count - r0).min(4);
+            for c0 in (0..dv).step_by(64) {
+                let masks: [u16; 4] = std::array::from_fn(|q| tail(dv.saturating_sub(c0 + 16 * q)));
+                let mut acc4 = [[_mm512_setzero_ps(); 4]; 4];
+                for (rr, accr) in acc4.iter_mut().enumerate().take(rn) {
+                    let arow = ap.add((r0 + rr) * dv + c0);
+                    for q in 0..4 {
+                        accr[q] = _mm512_maskz_loadu_ps(masks[q], arow.add(16 * q));
+                    }
+                }
+                for jj in 0..chunk {
+                    let vrow = vp.add((j0 + jj) * dv + c0);
+                    let vq: [__m512; 4] = std::array::from_fn(|q| _mm512_maskz_loadu_ps(masks[q], vrow.add(16 * q)));
+                    for (rr, accr) in acc4.iter_mut().enumerate().take(rn) {
+                        let p = _mm512_set1_ps(*sp.add((r0 + rr) * KEY_CHUNK + jj));
+                        for q in 0..4 {
+                            accr[q] = _mm512_fmadd_ps(p, vq[q], accr[q]);
+                        }
+                    }
+                }
+                for (rr, accr) in acc4.iter().enumerate().take(rn) {
+                    let arow = ap.add((r0 + rr) * dv + c0);
+                    for q in 0..4 {
+                        _mm512_mask_storeu_ps(arow.add(16 * q), masks[q], accr[q]);
+                    }
+                }
+            }
+        }
+        j0 += chunk;
     }
-    let _ = acc;
+    for (i, r) in rows.enumerate() {
+        let norm = _mm512_set1_ps(1.0 / row_sum[i]);
+        for c0 in (0..dv).step_by(16) {
+            let mask = tail(dv - c0);
+            _mm512_mask_storeu_ps(out.add(r * dv + c0), mask, _mm512_mul_ps(norm, _mm512_maskz_loadu_ps(mask, ap.add(i * dv + c0))));
+        }
+    }
 }
 
 /// Runs the fused attention; `threads` splits the query blocks over the current rayon pool.
@@ -248,23 +298,31 @@ pub fn attention(shape: AttentionShape, scale: f32, a: &[f32], b: &[f32], v: &[f
     }
     #[cfg(target_arch = "x86_64")]
     let wide = std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("avx512bw") && std::is_x86_feature_detected!("fma");
-    let blocks = n.div_ceil(ROWS);
+    #[cfg(not(target_arch = "x86_64"))]
+    let wide = false;
+    #[cfg(target_arch = "x86_64")]
+    let block_rows = if wide { WIDE_ROWS } else { ROWS };
+    #[cfg(not(target_arch = "x86_64"))]
+    let block_rows = ROWS;
+    let blocks = n.div_ceil(block_rows);
     let dst = SharedMut(out.as_mut_ptr());
     parallel::for_each(batch * blocks, threads, |item| {
         let (bi, blk) = (item / blocks, item % blocks);
-        let rows = blk * ROWS..((blk + 1) * ROWS).min(n);
+        let rows = blk * block_rows..((blk + 1) * block_rows).min(n);
         let (a, b, v) = (&a[bi * n * dk..(bi + 1) * n * dk], &b[bi * dk * m..(bi + 1) * dk * m], &v[bi * m * dv..(bi + 1) * m * dv]);
         // SAFETY: each item writes its own rows of its own batch.
         let out = unsafe { dst.ptr().add(bi * n * dv) };
         SCRATCH.with(|s| {
             let mut s = s.borrow_mut();
-            let (scores, acc) = s.buffers(ROWS * m, ROWS * dv);
             #[cfg(target_arch = "x86_64")]
             if wide {
+                let (scores, acc, queries) = s.buffers(WIDE_ROWS * KEY_CHUNK, WIDE_ROWS * dv, WIDE_ROWS * dk);
                 // SAFETY: features detected above.
-                unsafe { block_avx512(&shape, scale, a, b, v, out, rows, scores, acc) };
+                unsafe { block_avx512(&shape, scale, a, b, v, out, rows, scores, acc, queries) };
                 return;
             }
+            let _ = wide;
+            let (scores, acc, _) = s.buffers(ROWS * m, ROWS * dv, 0);
             #[cfg(target_arch = "aarch64")]
             block::<Fused>(&shape, scale, a, b, v, out, rows, scores, acc);
             #[cfg(not(target_arch = "aarch64"))]
@@ -279,17 +337,17 @@ pub fn attention(shape: AttentionShape, scale: f32, a: &[f32], b: &[f32], v: &[f
 struct Scratch {
     scores: Vec<f32>,
     acc: Vec<f32>,
+    queries: Vec<f32>,
 }
 
 impl Scratch {
-    fn buffers(&mut self, scores: usize, acc: usize) -> (&mut [f32], &mut [f32]) {
-        if self.scores.len() < scores {
-            self.scores.resize(scores, 0.0);
+    fn buffers(&mut self, scores: usize, acc: usize, queries: usize) -> (&mut [f32], &mut [f32], &mut [f32]) {
+        for (buf, len) in [(&mut self.scores, scores), (&mut self.acc, acc), (&mut self.queries, queries)] {
+            if buf.len() < len {
+                buf.resize(len, 0.0);
+            }
         }
-        if self.acc.len() < acc {
-            self.acc.resize(acc, 0.0);
-        }
-        (&mut self.scores[..scores], &mut self.acc[..acc])
+        (&mut self.scores[..scores], &mut self.acc[..acc], &mut self.queries[..queries])
     }
 }
 

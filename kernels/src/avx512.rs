@@ -97,25 +97,95 @@ pub unsafe fn quantize_slice(q: &ActivationQuant, src: &[f32], dst: &mut [u8]) {
 }
 
 /// Quantizes up to 4 channel rows of `len` pixels and writes them interleaved (4 bytes per
-/// pixel, channel c at byte c) to `dst`. Missing channels (`None`) get the zero code.
+/// pixel, channel c at byte c) to `dst`, pixel i at word `i * pixel_words`. Missing channels
+/// (`None`) get the zero code.
 #[target_feature(enable = "avx512f,avx512bw")]
-pub unsafe fn quantize_interleave4(q: &ActivationQuant, rows: [Option<*const f32>; 4], len: usize, dst: *mut u8) {
-    let div = _mm512_set1_ps(q.scale);
-    let zp = _mm512_set1_epi32(q.zero_point);
-    let zero_code = _mm512_set1_epi32(q.zero() as i32);
+pub unsafe fn quantize_interleave4(q: &ActivationQuant, rows: [Option<*const f32>; 4], len: usize, dst: *mut u8, pixel_words: usize) {
+    let scatter = _mm512_mullo_epi32(
+        _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15),
+        _mm512_set1_epi32(pixel_words as i32),
+    );
     let mut i = 0;
     while i < len {
         let left = len - i;
         let mask: u16 = if left >= LANES { 0xffff } else { (1u32 << left) as u16 - 1 };
-        let mut word = _mm512_setzero_si512();
-        for (c, row) in rows.iter().enumerate() {
-            let codes = match row {
-                Some(p) => quantize_lanes(_mm512_maskz_loadu_ps(mask, p.add(i)), div, div, zp, true),
-                None => zero_code,
-            };
-            word = _mm512_or_si512(word, _mm512_sllv_epi32(codes, _mm512_set1_epi32(8 * c as i32)));
+        let word = quantize_word(q, &rows, i, mask);
+        if pixel_words == 1 {
+            _mm512_mask_storeu_epi32(dst.add(4 * i) as *mut _, mask, word);
+        } else {
+            _mm512_mask_i32scatter_epi32::<4>(dst.add(4 * i * pixel_words) as *mut _, mask, scatter, word);
         }
-        _mm512_mask_storeu_epi32(dst.add(4 * i) as *mut _, mask, word);
         i += LANES;
+    }
+}
+
+/// Pixels i..i+16 (lanes in `mask`) of up to 4 channel rows as 16 words, channel c at byte c.
+#[inline]
+#[target_feature(enable = "avx512f,avx512bw")]
+unsafe fn quantize_word(q: &ActivationQuant, rows: &[Option<*const f32>; 4], i: usize, mask: u16) -> __m512i {
+    let div = _mm512_set1_ps(q.scale);
+    let zp = _mm512_set1_epi32(q.zero_point);
+    let mut word = _mm512_setzero_si512();
+    for (c, row) in rows.iter().enumerate() {
+        let codes = match row {
+            Some(p) => quantize_lanes(_mm512_maskz_loadu_ps(mask, p.add(i)), div, div, zp, true),
+            None => _mm512_set1_epi32(q.zero() as i32),
+        };
+        word = _mm512_or_si512(word, _mm512_sllv_epi32(codes, _mm512_set1_epi32(8 * c as i32)));
+    }
+    word
+}
+
+/// Quantizes 16 channel groups (64 channel rows, `None` for missing channels) of `len` pixels
+/// into pixel-major runs: pixel i's 64 bytes (group g at bytes 4g..4g+4) at `dst + 64 i`.
+/// 16 words of 16 pixels are transposed in registers, so every store is one whole line.
+#[target_feature(enable = "avx512f,avx512bw")]
+pub unsafe fn quantize_pixel_major16(q: &ActivationQuant, groups: &[[Option<*const f32>; 4]; 16], len: usize, dst: *mut u8) {
+    let mut i = 0;
+    while i < len {
+        let left = len - i;
+        let mask: u16 = if left >= LANES { 0xffff } else { (1u32 << left) as u16 - 1 };
+        let mut words = [_mm512_setzero_ps(); 16];
+        for (w, rows) in words.iter_mut().zip(groups) {
+            *w = _mm512_castsi512_ps(quantize_word(q, rows, i, mask));
+        }
+        transpose16(&mut words);
+        for (p, w) in words.iter().enumerate().take(left.min(LANES)) {
+            _mm512_storeu_ps(dst.add(64 * (i + p)) as *mut f32, *w);
+        }
+        i += LANES;
+    }
+}
+
+/// Transposes a 16 x 16 block of f32 held as 16 rows.
+#[inline]
+#[target_feature(enable = "avx512f")]
+pub unsafe fn transpose16(r: &mut [__m512; 16]) {
+    // Interleave 32-bit pairs, then 64-bit pairs: s[4k + m], 128-bit lane L, holds column
+    // 4L + m of rows 4k..4k+3.
+    let mut t = [_mm512_setzero_ps(); 16];
+    for k in 0..8 {
+        t[2 * k] = _mm512_unpacklo_ps(r[2 * k], r[2 * k + 1]);
+        t[2 * k + 1] = _mm512_unpackhi_ps(r[2 * k], r[2 * k + 1]);
+    }
+    let pd = _mm512_castps_pd;
+    let ps = _mm512_castpd_ps;
+    let mut s = [_mm512_setzero_ps(); 16];
+    for k in 0..4 {
+        s[4 * k] = ps(_mm512_unpacklo_pd(pd(t[4 * k]), pd(t[4 * k + 2])));
+        s[4 * k + 1] = ps(_mm512_unpackhi_pd(pd(t[4 * k]), pd(t[4 * k + 2])));
+        s[4 * k + 2] = ps(_mm512_unpacklo_pd(pd(t[4 * k + 1]), pd(t[4 * k + 3])));
+        s[4 * k + 3] = ps(_mm512_unpackhi_pd(pd(t[4 * k + 1]), pd(t[4 * k + 3])));
+    }
+    // Gather the four 128-bit lanes of each column.
+    for m in 0..4 {
+        let u0 = _mm512_shuffle_f32x4::<0x44>(s[m], s[4 + m]);
+        let u1 = _mm512_shuffle_f32x4::<0xEE>(s[m], s[4 + m]);
+        let v0 = _mm512_shuffle_f32x4::<0x44>(s[8 + m], s[12 + m]);
+        let v1 = _mm512_shuffle_f32x4::<0xEE>(s[8 + m], s[12 + m]);
+        r[m] = _mm512_shuffle_f32x4::<0x88>(u0, v0);
+        r[4 + m] = _mm512_shuffle_f32x4::<0xDD>(u0, v0);
+        r[8 + m] = _mm512_shuffle_f32x4::<0x88>(u1, v1);
+        r[12 + m] = _mm512_shuffle_f32x4::<0xDD>(u1, v1);
     }
 }

@@ -10,10 +10,17 @@
 //! The Wp - Wo columns per row that fall on padding are computed and dropped by a compressing
 //! store. Other strides ("gather"): each tile's panel is packed from 4-byte words first.
 //!
+//! AMX (`tdpbusd`) takes the activations as the A tile, 16 pixels x 64 bytes, so its blocked
+//! input keeps the 16 channel groups of one k-step together per pixel: [k-step][pixel][64 bytes].
+//! The direct trick is the same (tap = constant pixel offset) and a tile is one contiguous 1 KB
+//! read; C comes out pixel-major and is transposed in the epilogue. Layers narrower than 64
+//! input channels stay on AVX-512.
+//!
 //! The same layout serves NEON's `sdot`: a 16-byte load is 4 pixels x 4 channels, and the packed
 //! weights of one k-group (8 channels x 4 bytes) are two registers whose lanes broadcast one
 //! channel each. Only the vector width differs (16 lanes vs 4), hence the tile (48 vs 12 pixels).
 
+use crate::aligned::Aligned64;
 use crate::isa::Isa;
 use crate::parallel::{self, SharedMut};
 use crate::quantize::ActivationQuant;
@@ -25,6 +32,8 @@ pub const MR: usize = 8;
 pub const NV: usize = 3;
 /// Output pixels per tile of the AVX-512 kernel (16-lane vectors).
 pub const TILE: usize = 16 * NV;
+/// Output pixels (and channels) per block of the AMX kernel: 2 x 2 tiles of 16 x 16.
+pub const AMX_TILE: usize = 32;
 /// NEON tiles (12 pixels) run in groups of this many per block of output channels, so that the
 /// block's weights are reused from L1 across 48 pixels, as in one AVX-512 tile.
 #[cfg(target_arch = "aarch64")]
@@ -34,7 +43,15 @@ const NEON_TILE_GROUP: usize = 4;
 fn pixel_lanes(isa: Isa) -> usize {
     match isa {
         Isa::NeonDotprod => 4,
-        Isa::Avx512Vnni | Isa::Portable => 16,
+        Isa::Amx | Isa::Avx512Vnni | Isa::Portable => 16,
+    }
+}
+
+/// Output pixels per tile of the kernel that runs for `isa`.
+fn tile_pixels(isa: Isa) -> usize {
+    match isa {
+        Isa::Amx => AMX_TILE,
+        _ => pixel_lanes(isa) * NV,
     }
 }
 
@@ -94,8 +111,9 @@ pub struct QConv2d {
     out_hw: (usize, usize),
     /// [Co][Ci][kh][kw], kept for the reference path.
     weights: Vec<i8>,
-    /// [co block][k-group][MR][4]: k-group = (channel group, tap).
-    packed: Vec<u8>,
+    /// [co block][k-group][MR][4]: k-group = (channel group, tap). AMX: [16-channel block][tap]
+    /// [k-step][channel group][16 channels][4], one B tile per (block, tap, k-step).
+    packed: Aligned64,
     /// zero_point x sum of the channel's weights (zero point in the kernel's code domain): the
     /// zero-point correction.
     corrections: Vec<i32>,
@@ -103,6 +121,11 @@ pub struct QConv2d {
     scales: Vec<f32>,
     bias: Vec<f32>,
     channel_groups: usize,
+    /// Channel groups of the blocked input: `channel_groups`, or for AMX rounded up to whole
+    /// k-steps (the extra planes meet zero weights).
+    padded_groups: usize,
+    /// AMX: channel groups per k-step (4-byte columns of an A tile, rows of a B tile).
+    amx_step_groups: usize,
     /// Tap offsets in bytes within a channel-group plane.
     tap_bytes: Vec<usize>,
     plane_words: usize,
@@ -114,6 +137,25 @@ pub struct QConv2d {
     stores: Vec<(u16, u32)>,
     /// max(0, y) in the epilogue (a fused Relu).
     relu: bool,
+    /// The blocked input of the last call, reused by the next one.
+    blocked: ReusedBuffer,
+}
+
+/// A byte buffer an op keeps between calls; clones start empty.
+#[derive(Debug, Default)]
+struct ReusedBuffer(std::sync::Mutex<Aligned64>);
+
+impl Clone for ReusedBuffer {
+    fn clone(&self) -> Self {
+        ReusedBuffer::default()
+    }
+}
+
+impl std::ops::Deref for ReusedBuffer {
+    type Target = std::sync::Mutex<Aligned64>;
+    fn deref(&self) -> &Self::Target {
+        &self.0
+    }
 }
 
 impl QConv2d {
@@ -133,6 +175,12 @@ impl QConv2d {
         }
         let (co, ci) = (geo.out_channels, geo.in_channels);
         let [kh, kw] = geo.kernel;
+        // AMX pays off where the products dominate: whole k-steps (16 channel groups, 64
+        // channels) and more than one tap. Narrower layers run mostly on padding, and 1x1
+        // layers are bound by the activations' memory traffic, where the AVX-512 kernel's
+        // planar quantization streams better (BENCHMARKS.md, per-layer profile).
+        let amx_pays = ci.div_ceil(4) >= crate::amx::TILE_ROWS && geo.kernel[0] * geo.kernel[1] > 1;
+        let isa = if isa == Isa::Amx && !amx_pays { Isa::Avx512Vnni } else { isa };
         if co == 0 || ci == 0 || geo.height == 0 || geo.width == 0 {
             return err(format!("{geo:?}: empty convolution"));
         }
@@ -148,36 +196,66 @@ impl QConv2d {
         };
         let taps = kh * kw;
         let groups = ci.div_ceil(4);
-        let blocks = co.div_ceil(MR);
         let kgroups = groups * taps;
-        let mut packed = vec![0u8; blocks * kgroups * MR * 4];
         let mut corrections = vec![0i32; co];
-        for o in 0..co {
-            let (b, m) = (o / MR, o % MR);
-            for c in 0..ci {
-                for t in 0..taps {
-                    let w = weights[(o * ci + c) * taps + t];
-                    corrections[o] += w as i32;
-                    let kg = (c / 4) * taps + t;
-                    packed[((b * kgroups + kg) * MR + m) * 4 + c % 4] = w as u8;
+        for (o, corr) in corrections.iter_mut().enumerate() {
+            let sum: i32 = weights[o * ci * taps..(o + 1) * ci * taps].iter().map(|&w| w as i32).sum();
+            *corr = sum * act.kernel_zero_point(isa);
+        }
+        let (packed, padded_groups, amx_step_groups) = if isa == Isa::Amx {
+            let step = crate::amx::k_step_groups(groups);
+            let steps = groups.div_ceil(step);
+            let blocks = co.div_ceil(AMX_TILE) * 2;
+            let tile_bytes = 16 * 4 * step;
+            let mut packed = vec![0u8; blocks * taps * steps * tile_bytes];
+            for o in 0..co {
+                for c in 0..ci {
+                    for t in 0..taps {
+                        // B tile (block, tap, k-step): row g = channel group, 16 channels x 4 bytes.
+                        let (g, s) = (c / 4 % step, c / 4 / step);
+                        let at = ((o / 16 * taps + t) * steps + s) * tile_bytes + g * 64 + (o % 16) * 4 + c % 4;
+                        packed[at] = weights[(o * ci + c) * taps + t] as u8;
+                    }
                 }
             }
-            corrections[o] *= act.kernel_zero_point(isa);
+            (packed, steps * step, step)
+        } else {
+            let blocks = co.div_ceil(MR);
+            let mut packed = vec![0u8; blocks * kgroups * MR * 4];
+            for o in 0..co {
+                let (b, m) = (o / MR, o % MR);
+                for c in 0..ci {
+                    for t in 0..taps {
+                        let kg = (c / 4) * taps + t;
+                        packed[((b * kgroups + kg) * MR + m) * 4 + c % 4] = weights[(o * ci + c) * taps + t] as u8;
+                    }
+                }
+            }
+            (packed, groups, 0)
+        };
+        let (mut corrections, mut scales, mut bias) = (corrections, scales, bias);
+        if isa == Isa::Amx {
+            // The epilogue loads 16 channels at a time.
+            let padded = co.div_ceil(AMX_TILE) * AMX_TILE;
+            corrections.resize(padded, 0);
+            scales.resize(padded, 0.0);
+            bias.resize(padded, 0.0);
         }
         let (hp, wp) = geo.padded();
         let tap_words: Vec<usize> =
             (0..taps).map(|t| (t / kw) * geo.dilation[0] * wp + (t % kw) * geo.dilation[1]).collect();
         let max_tap = tap_words.iter().copied().max().unwrap_or(0);
         let lanes = pixel_lanes(isa);
-        let tile = lanes * NV;
+        let tile = tile_pixels(isa);
+        let vectors = tile / lanes;
         let (panels, tiles, plane_words, stores);
         if geo.stride == [1, 1] {
             // Flat positions q = y * Wp + x for y < Ho; lanes with x >= Wo are padding columns.
             let span = ho * wp;
             tiles = span.div_ceil(tile);
             plane_words = (hp * wp).max(tiles * tile + max_tap);
-            let mut s = Vec::with_capacity(tiles * NV);
-            for v in 0..tiles * NV {
+            let mut s = Vec::with_capacity(tiles * vectors);
+            for v in 0..tiles * vectors {
                 let q0 = v * lanes;
                 let mut mask = 0u16;
                 let mut first = None;
@@ -198,7 +276,7 @@ impl QConv2d {
             plane_words = hp * wp;
             let pixel_base =
                 (0..pixels).map(|p| ((p / wo) * geo.stride[0] * wp + (p % wo) * geo.stride[1]) as u32).collect();
-            stores = (0..tiles * NV)
+            stores = (0..tiles * vectors)
                 .map(|v| {
                     let p0 = v * lanes;
                     let valid = pixels.saturating_sub(p0).min(lanes);
@@ -210,11 +288,13 @@ impl QConv2d {
         Ok(QConv2d {
             out_hw: (ho, wo),
             weights,
-            packed,
+            packed: Aligned64::from(&packed[..]),
             corrections,
             scales,
             bias,
             channel_groups: groups,
+            padded_groups,
+            amx_step_groups,
             tap_bytes: tap_words.iter().map(|w| 4 * w).collect(),
             plane_words,
             panels,
@@ -225,6 +305,7 @@ impl QConv2d {
             act,
             isa,
             relu: false,
+            blocked: ReusedBuffer::default(),
         })
     }
 
@@ -254,6 +335,7 @@ impl QConv2d {
         };
         let relu = if self.relu { "_relu" } else { "" };
         match self.isa {
+            Isa::Amx => format!("amx_i8_conv_{AMX_TILE}x{AMX_TILE}_{path}{relu}"),
             Isa::Avx512Vnni => format!("avx512vnni_i8_conv_{MR}x{}_{path}{relu}", self.tile),
             Isa::NeonDotprod => format!("neon_dotprod_i8_conv_{MR}x{}_{path}{relu}", self.tile),
             Isa::Portable => format!("portable_i8_conv{relu}"),
@@ -278,17 +360,42 @@ impl QConv2d {
         }
         match self.isa {
             #[cfg(target_arch = "x86_64")]
+            Isa::Amx => {
+                let mut local = Aligned64::default();
+                let mut cached = self.blocked.try_lock();
+                let reused = match cached.as_deref_mut() {
+                    Ok(buffer) => buffer,
+                    Err(_) => &mut local, // another run of this op holds the cache
+                };
+                let blocked = self.blocked_input(input, threads, reused);
+                // SAFETY: AMX (with AVX-512) was detected and granted when the kernel was built;
+                // all offsets were sized in `new` for this geometry.
+                unsafe { self.run_amx(blocked, output, threads) };
+            }
+            #[cfg(target_arch = "x86_64")]
             Isa::Avx512Vnni => {
-                let blocked = self.blocked_input(input, threads);
+                let mut local = Aligned64::default();
+                let mut cached = self.blocked.try_lock();
+                let reused = match cached.as_deref_mut() {
+                    Ok(buffer) => buffer,
+                    Err(_) => &mut local, // another run of this op holds the cache
+                };
+                let blocked = self.blocked_input(input, threads, reused);
                 // SAFETY: AVX-512 VNNI was detected when the kernel was built; all offsets were
                 // sized in `new` for this geometry.
-                unsafe { self.run_avx512(&blocked, output, threads) };
+                unsafe { self.run_avx512(blocked, output, threads) };
             }
             #[cfg(target_arch = "aarch64")]
             Isa::NeonDotprod => {
-                let blocked = self.blocked_input(input, threads);
+                let mut local = Aligned64::default();
+                let mut cached = self.blocked.try_lock();
+                let reused = match cached.as_deref_mut() {
+                    Ok(buffer) => buffer,
+                    Err(_) => &mut local, // another run of this op holds the cache
+                };
+                let blocked = self.blocked_input(input, threads, reused);
                 // SAFETY: dotprod was detected when the kernel was built; offsets sized in `new`.
-                unsafe { self.run_neon(&blocked, output, threads) };
+                unsafe { self.run_neon(blocked, output, threads) };
             }
             _ => self.run_reference(input, output),
         }
@@ -296,29 +403,64 @@ impl QConv2d {
     }
 
     /// The padded, channel-interleaved input codes (see the module comment) in the kernel's
-    /// operand domain, one channel group per task.
-    fn blocked_input(&self, input: &[f32], threads: usize) -> Vec<u8> {
+    /// operand domain, one channel group per task. AMX keeps the groups of one k-step together
+    /// per pixel instead: [k-step][padded pixel][group][4], so that 16 consecutive pixels of a
+    /// k-step are one contiguous tile.
+    ///
+    /// The buffer is the op's own, kept between calls: its padding holds the zero code from the
+    /// first call on and only the interior is rewritten (no page faults, no fill per call).
+    fn blocked_input<'a>(&self, input: &[f32], threads: usize, reused: &'a mut Aligned64) -> &'a [u8] {
         let g = &self.geo;
         let (_, wp) = g.padded();
         let plane = g.height * g.width;
         let zero = self.act.kernel_zero(self.isa);
         let flip = zero ^ self.act.zero();
-        let mut out = vec![zero; self.channel_groups * self.plane_words * 4];
-        let dst = SharedMut(out.as_mut_ptr());
-        parallel::for_each(self.channel_groups, threads, |cg| {
-            for y in 0..g.height {
-                let dst_word = cg * self.plane_words + (y + g.pads[0]) * wp + g.pads[1];
-                // SAFETY: channel group cg owns its plane of `out`; a row holds g.width words.
-                let row_out = unsafe { std::slice::from_raw_parts_mut(dst.ptr().add(4 * dst_word), 4 * g.width) };
+        let len = self.padded_groups * self.plane_words * 4;
+        if reused.len() != len {
+            *reused = Aligned64::filled(len, zero);
+        }
+        let dst = SharedMut(reused.as_mut_ptr());
+        // One task per (run of groups, input row): AMX fills the groups of one k-step of a row
+        // together, while those pixels' 4 x kc-byte runs are in L1.
+        let (pixel_words, run) = if self.isa == Isa::Amx { (self.amx_step_groups, self.amx_step_groups) } else { (1, 1) };
+        let runs = self.channel_groups.div_ceil(run);
+        parallel::for_each(runs * g.height, threads, |task| {
+            let (r, y) = (task / g.height, task % g.height);
+            #[cfg(target_arch = "x86_64")]
+            if self.isa == Isa::Amx && run == 16 {
+                // A whole k-step of 16 groups: whole 64-byte pixel runs, transposed in registers.
+                let groups: [[Option<*const f32>; 4]; 16] = std::array::from_fn(|gi| {
+                    std::array::from_fn(|c| {
+                        let ch = (r * 16 + gi) * 4 + c;
+                        (ch < g.in_channels).then(|| input[ch * plane + y * g.width..].as_ptr())
+                    })
+                });
+                let dst_word = r * self.plane_words * 16 + ((y + g.pads[0]) * wp + g.pads[1]) * 16;
+                // SAFETY: task (r, y) owns the row's g.width pixel runs of k-step r; each input
+                // row has g.width values.
+                unsafe { crate::avx512::quantize_pixel_major16(&self.act, &groups, g.width, dst.ptr().add(4 * dst_word)) };
+                return;
+            }
+            for cg in r * run..((r + 1) * run).min(self.channel_groups) {
+                let group_base = if self.isa == Isa::Amx {
+                    let kc = self.amx_step_groups;
+                    (cg / kc) * self.plane_words * kc + cg % kc
+                } else {
+                    cg * self.plane_words
+                };
+                let dst_word = group_base + ((y + g.pads[0]) * wp + g.pads[1]) * pixel_words;
+                // SAFETY: channel group cg owns its words of `out`; a row spans g.width pixels.
+                let row_out =
+                    unsafe { std::slice::from_raw_parts_mut(dst.ptr().add(4 * dst_word), 4 * ((g.width - 1) * pixel_words + 1)) };
                 let rows: [Option<usize>; 4] = std::array::from_fn(|c| {
                     let ch = cg * 4 + c;
                     (ch < g.in_channels).then(|| ch * plane + y * g.width)
                 });
                 #[cfg(target_arch = "x86_64")]
-                if self.isa == Isa::Avx512Vnni {
+                if matches!(self.isa, Isa::Avx512Vnni | Isa::Amx) {
                     let ptrs = rows.map(|r| r.map(|o| input[o..].as_ptr()));
                     // SAFETY: each row has g.width values; the destination row has g.width words.
-                    unsafe { crate::avx512::quantize_interleave4(&self.act, ptrs, g.width, row_out.as_mut_ptr()) };
+                    unsafe { crate::avx512::quantize_interleave4(&self.act, ptrs, g.width, row_out.as_mut_ptr(), pixel_words) };
                     continue;
                 }
                 #[cfg(target_arch = "aarch64")]
@@ -331,13 +473,13 @@ impl QConv2d {
                 for x in 0..g.width {
                     for (c, r) in rows.iter().enumerate() {
                         if let Some(o) = r {
-                            row_out[4 * x + c] = self.act.quantize(input[o + x]) ^ flip;
+                            row_out[4 * x * pixel_words + c] = self.act.quantize(input[o + x]) ^ flip;
                         }
                     }
                 }
             }
         });
-        out
+        reused
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -402,6 +544,118 @@ impl QConv2d {
                 }
             }
         }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512bw")]
+    unsafe fn run_amx(&self, blocked: &[u8], output: &mut [f32], threads: usize) {
+        let chunks = self.tiles.min(threads.max(1) * 4);
+        let per_chunk = self.tiles.div_ceil(chunks.max(1));
+        let out = SharedMut(output.as_mut_ptr());
+        parallel::for_each(chunks, threads, |chunk| {
+            let first = chunk * per_chunk;
+            let last = (first + per_chunk).min(self.tiles);
+            // SAFETY: tiles write disjoint output lanes; see run().
+            unsafe { self.tiles_amx(blocked, first..last, out) };
+        });
+    }
+
+    /// 32 pixels x 32 channels at a time: A = 16 pixels x (k-step groups x 4 bytes) of the
+    /// blocked input, read in place in the direct path (one contiguous tile per tap), B = the
+    /// packed weights of 16 channels. C comes out pixel-major and is transposed in the epilogue.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512bw")]
+    unsafe fn tiles_amx(&self, blocked: &[u8], tiles: std::ops::Range<usize>, out: SharedMut) {
+        use crate::amx::{Accumulators, Tiles};
+        use crate::avx512::{dequantize, store_selected, transpose16};
+        use std::arch::x86_64::*;
+        if tiles.is_empty() {
+            return;
+        }
+        let co = self.geo.out_channels;
+        let (ho, wo) = self.out_hw;
+        let out_plane = ho * wo;
+        let taps = self.tap_bytes.len();
+        let kc = self.amx_step_groups;
+        let steps = self.padded_groups / kc;
+        let pixel_bytes = 4 * kc;
+        let b_tile = 16 * pixel_bytes;
+        let step_bytes = self.plane_words * pixel_bytes;
+        let tap_offsets: Vec<usize> = self.tap_bytes.iter().map(|b| b / 4 * pixel_bytes).collect();
+        let mut scratch = match self.panels {
+            Panels::Gather { .. } => Aligned64::filled(taps * steps * AMX_TILE * pixel_bytes, 0),
+            Panels::Direct => Aligned64::default(),
+        };
+        let mut acc = Accumulators::new();
+        let amx = Tiles::configure(kc);
+        for tile in tiles {
+            if let Panels::Gather { pixel_base } = &self.panels {
+                // [tap][k-step][32 pixels][pixel_bytes]; pixels past the end repeat the last one.
+                let last = pixel_base.len() - 1;
+                for p in 0..AMX_TILE {
+                    let base = pixel_base[(tile * AMX_TILE + p).min(last)] as usize * pixel_bytes;
+                    for t in 0..taps {
+                        for s in 0..steps {
+                            let src = base + s * step_bytes + tap_offsets[t];
+                            let dst = ((t * steps + s) * AMX_TILE + p) * pixel_bytes;
+                            if pixel_bytes == 64 {
+                                // One line: a single load and store rather than a memcpy call.
+                                let line = _mm512_loadu_si512(blocked[src..src + 64].as_ptr() as *const _);
+                                _mm512_storeu_si512(scratch[dst..dst + 64].as_mut_ptr() as *mut _, line);
+                            } else {
+                                scratch[dst..dst + pixel_bytes].copy_from_slice(&blocked[src..src + pixel_bytes]);
+                            }
+                        }
+                    }
+                }
+            }
+            // A operand of (tap, k-step): its first pixel's address (rows pixel_bytes apart).
+            let a_at = |t: usize, s: usize| -> *const u8 {
+                match self.panels {
+                    Panels::Direct => blocked.as_ptr().add(tile * AMX_TILE * pixel_bytes + s * step_bytes + tap_offsets[t]),
+                    Panels::Gather { .. } => scratch.as_ptr().add((t * steps + s) * AMX_TILE * pixel_bytes),
+                }
+            };
+            for pair in 0..co.div_ceil(AMX_TILE) {
+                amx.zero();
+                let b_block = [pair * 2, pair * 2 + 1].map(|b| self.packed.as_ptr().add(b * taps * steps * b_tile));
+                for t in 0..taps {
+                    for s in 0..steps {
+                        let a0 = a_at(t, s);
+                        let b_off = (t * steps + s) * b_tile;
+                        amx.step_unsigned_a([a0, a0.add(16 * pixel_bytes)], pixel_bytes, [b_block[0].add(b_off), b_block[1].add(b_off)], 64);
+                    }
+                }
+                amx.store(&mut acc);
+                for j in 0..2 {
+                    let o0 = (pair * 2 + j) * 16;
+                    if o0 >= co {
+                        break;
+                    }
+                    let corr = _mm512_loadu_si512(self.corrections.as_ptr().add(o0) as *const _);
+                    let scale = _mm512_loadu_ps(self.scales.as_ptr().add(o0));
+                    let bias = _mm512_loadu_ps(self.bias.as_ptr().add(o0));
+                    for i in 0..2 {
+                        let (mask, off) = self.stores[tile * 2 + i];
+                        if mask == 0 {
+                            continue;
+                        }
+                        // Row r: pixel r of block i, lanes = 16 channels; transposed to rows of
+                        // one channel's 16 pixels.
+                        let mut rows = [_mm512_setzero_ps(); 16];
+                        for (r, row) in rows.iter_mut().enumerate() {
+                            let y = dequantize(_mm512_loadu_si512(acc.row(i, j, r) as *const _), corr, scale, bias);
+                            *row = if self.relu { _mm512_max_ps(y, _mm512_setzero_ps()) } else { y };
+                        }
+                        transpose16(&mut rows);
+                        for (c, row) in rows.iter().enumerate().take(co - o0) {
+                            store_selected(out.0.add((o0 + c) * out_plane + off as usize), mask, *row);
+                        }
+                    }
+                }
+            }
+        }
+        drop(amx);
     }
 
     /// Packs one tile's panel for the gather path: for every k-group (channel group, tap), the

@@ -3,6 +3,9 @@
 /// The kernel family in use.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Isa {
+    /// Intel AMX-INT8 tile products (`tdpbusd`, 16 x 16 x 64 per instruction), with
+    /// AVX-512 for quantization and the epilogue (Sapphire Rapids and later).
+    Amx,
     /// AVX-512 F/BW with VNNI: `vpdpbusd` on 512-bit registers.
     Avx512Vnni,
     /// aarch64 NEON with FEAT_DotProd: `sdot` on 128-bit registers (Cortex-A55/A75 and later).
@@ -12,13 +15,19 @@ pub enum Isa {
 }
 
 impl Isa {
-    /// The best family this CPU supports. `EDGE_DEPTH_KERNELS=portable` forces the reference.
+    /// The best family this CPU supports. `EDGE_DEPTH_KERNELS=<name>` picks another one this
+    /// CPU supports (`portable` forces the reference; `avx512vnni` compares with AMX).
     pub fn detect() -> Isa {
-        if std::env::var("EDGE_DEPTH_KERNELS").map(|v| v == "portable").unwrap_or(false) {
-            return Isa::Portable;
+        if let Ok(wanted) = std::env::var("EDGE_DEPTH_KERNELS") {
+            if let Some(isa) = Isa::ALL.into_iter().find(|i| i.name() == wanted && i.is_supported()) {
+                return isa;
+            }
         }
         #[cfg(target_arch = "x86_64")]
         {
+            if Isa::Amx.is_supported() {
+                return Isa::Amx;
+            }
             if std::is_x86_feature_detected!("avx512f")
                 && std::is_x86_feature_detected!("avx512bw")
                 && std::is_x86_feature_detected!("avx512vnni")
@@ -36,11 +45,16 @@ impl Isa {
         Isa::Portable
     }
 
+    /// Every family, fastest first.
+    pub const ALL: [Isa; 4] = [Isa::Amx, Isa::Avx512Vnni, Isa::NeonDotprod, Isa::Portable];
+
     /// True when this CPU can run the family (building a kernel for another one is an error,
     /// not an illegal instruction later).
     pub fn is_supported(self) -> bool {
         match self {
             Isa::Portable => true,
+            #[cfg(target_arch = "x86_64")]
+            Isa::Amx => Isa::Avx512Vnni.is_supported() && crate::amx::available(),
             #[cfg(target_arch = "x86_64")]
             Isa::Avx512Vnni => {
                 std::is_x86_feature_detected!("avx512f")
@@ -61,6 +75,7 @@ impl Isa {
 
     pub fn name(self) -> &'static str {
         match self {
+            Isa::Amx => "amx-int8",
             Isa::Avx512Vnni => "avx512vnni",
             Isa::NeonDotprod => "neon-dotprod",
             Isa::Portable => "portable",

@@ -7,6 +7,9 @@
 //! scales and bias are applied in one epilogue, producing f32 again. So a quantized layer costs
 //! one integer product plus O(inputs + outputs) work, with nothing left unfused around it.
 //!
+//! On Intel CPUs with AMX-INT8 the same layouts feed tile products (`tdpbusd`, 16384
+//! multiply-adds per instruction) with the AVX-512 epilogue; see `amx`.
+//!
 //! Three implementations share one data layout: AVX-512 VNNI (`vpdpbusd`, u8 x s8 -> i32, 64
 //! multiply-adds per instruction), aarch64 NEON with FEAT_DotProd (`sdot`, s8 x s8 -> i32, 16
 //! per instruction) and a portable scalar reference, which is also the oracle of the tests. All
@@ -19,9 +22,12 @@
 )]
 
 #[cfg(target_arch = "x86_64")]
+mod amx;
+#[cfg(target_arch = "x86_64")]
 mod avx512;
 #[cfg(target_arch = "aarch64")]
 mod neon;
+mod aligned;
 pub mod attention;
 pub mod conv;
 pub mod isa;

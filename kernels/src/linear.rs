@@ -9,6 +9,7 @@
 //! that one 16-byte load of an activation row holds 4 k-groups whose lanes `sdot` broadcasts
 //! in turn; the activations are signed codes there (see `quantize`).
 
+use crate::aligned::Aligned64;
 use crate::isa::Isa;
 use crate::parallel::{self, SharedMut};
 use crate::quantize::{quantize_slice, ActivationQuant};
@@ -21,11 +22,16 @@ pub const NV: usize = 4;
 /// Columns per panel of the AVX-512 kernel (and of the unused packing of the reference).
 pub const NR: usize = 16 * NV;
 
+/// Rows and columns per register block of the AMX kernel (2 x 2 tiles of 16 x 16).
+pub const AMX_BLOCK: usize = 32;
+
 /// (columns per panel, K alignment in bytes) of `isa`'s packed weight.
 fn packing(isa: Isa) -> (usize, usize) {
     match isa {
         #[cfg(target_arch = "aarch64")]
         Isa::NeonDotprod => (crate::neon::LINEAR_NR, crate::neon::LINEAR_K_ALIGN),
+        // Two 16-column B tiles; K in whole 64-byte tile rows.
+        Isa::Amx => (AMX_BLOCK, crate::amx::ROW_BYTES),
         _ => (NR, 4),
     }
 }
@@ -42,8 +48,9 @@ pub struct QLinear {
     isa: Isa,
     /// [K][N], kept for the reference path.
     weights: Vec<i8>,
-    /// [panel][k-group][nr][4]
-    packed: Vec<u8>,
+    /// [panel][k-group][nr][4]; AMX: [16-column block][k-step][16 k-groups][16][4], one B tile
+    /// per (block, k-step).
+    packed: Aligned64,
     /// Per column, padded to whole panels: zero-point corrections, scales, bias.
     corrections: Vec<i32>,
     scales: Vec<f32>,
@@ -71,6 +78,9 @@ impl QLinear {
         if weights.len() != k * n {
             return err(format!("weight has {} values, expected {k}x{n}", weights.len()));
         }
+        // AMX needs K of at least two tile rows to beat AVX-512 (one k-step leaves the product
+        // dominated by the tile store and epilogue).
+        let isa = if isa == Isa::Amx && k < 2 * crate::amx::ROW_BYTES { Isa::Avx512Vnni } else { isa };
         let (nr, k_align) = packing(isa);
         let kp = k.div_ceil(k_align) * k_align;
         let panels = n.div_ceil(nr);
@@ -89,15 +99,22 @@ impl QLinear {
             for col in 0..n {
                 let w = weights[kk * n + col];
                 corrections[col] += w as i32;
-                let (p, c) = (col / nr, col % nr);
-                packed[((p * kgroups + kk / 4) * nr + c) * 4 + kk % 4] = w as u8;
+                let at = if isa == Isa::Amx {
+                    let ksteps = kp / crate::amx::ROW_BYTES;
+                    let (b, c, s, g) = (col / 16, col % 16, kk / crate::amx::ROW_BYTES, kk % crate::amx::ROW_BYTES / 4);
+                    ((b * ksteps + s) * 16 + g) * 64 + c * 4 + kk % 4
+                } else {
+                    let (p, c) = (col / nr, col % nr);
+                    ((p * kgroups + kk / 4) * nr + c) * 4 + kk % 4
+                };
+                packed[at] = w as u8;
             }
         }
         let zero_point = act.kernel_zero_point(isa);
         for c in corrections.iter_mut() {
             *c *= zero_point;
         }
-        Ok(QLinear { k, n, kp, nr, act, isa, weights, packed, corrections, scales, bias })
+        Ok(QLinear { k, n, kp, nr, act, isa, weights, packed: Aligned64::from(&packed[..]), corrections, scales, bias })
     }
 
     pub fn k(&self) -> usize {
@@ -114,6 +131,7 @@ impl QLinear {
 
     pub fn kernel_name(&self) -> String {
         match self.isa {
+            Isa::Amx => format!("amx_i8_matmul_{AMX_BLOCK}x{AMX_BLOCK}"),
             Isa::Avx512Vnni => format!("avx512vnni_i8_matmul_{MR}x{NR}"),
             Isa::NeonDotprod => format!("neon_dotprod_i8_matmul_4x{}", self.nr),
             Isa::Portable => "portable_i8_matmul".into(),
@@ -133,6 +151,13 @@ impl QLinear {
         }
         match self.isa {
             #[cfg(target_arch = "x86_64")]
+            Isa::Amx => {
+                let rows = self.quantized_rows(x, m);
+                // SAFETY: AMX detected and granted at build; buffers sized above and in
+                // quantized_rows (whole 32-row blocks).
+                unsafe { self.run_amx(&rows, m, out, threads) };
+            }
+            #[cfg(target_arch = "x86_64")]
             Isa::Avx512Vnni => {
                 let rows = self.quantized_rows(x, m);
                 // SAFETY: ISA detected at build; buffers sized above.
@@ -151,8 +176,10 @@ impl QLinear {
 
     /// The activation rows as codes in the kernel's operand domain, each padded to `kp` bytes
     /// (the padding meets zero weights).
-    fn quantized_rows(&self, x: &[f32], m: usize) -> Vec<u8> {
-        let mut rows = vec![0u8; m * self.kp];
+    fn quantized_rows(&self, x: &[f32], m: usize) -> Aligned64 {
+        // AMX loads whole 16-row tiles: the rows past m exist (zero) and are never stored.
+        let allocated = if self.isa == Isa::Amx { m.div_ceil(AMX_BLOCK) * AMX_BLOCK } else { m };
+        let mut rows = Aligned64::filled(allocated * self.kp, 0);
         for (src, dst) in x.chunks_exact(self.k).zip(rows.chunks_exact_mut(self.kp)) {
             quantize_slice(&self.act, src, &mut dst[..self.k], self.isa);
         }
@@ -182,6 +209,72 @@ impl QLinear {
             // SAFETY: items write disjoint (row block, panel) regions.
             unsafe { self.panel_avx512(rows, m, panel, blocks, dst) };
         });
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512bw")]
+    unsafe fn run_amx(&self, rows: &[u8], m: usize, out: &mut [f32], threads: usize) {
+        let dst = SharedMut(out.as_mut_ptr());
+        self.for_each_item(m, AMX_BLOCK, threads, |panel, blocks| {
+            // SAFETY: items write disjoint (row block, panel) regions.
+            unsafe { self.panel_amx(rows, m, panel, blocks, dst) };
+        });
+    }
+
+    /// One panel of 32 columns over a run of 32-row blocks: A = 16 rows x 64 bytes of the
+    /// quantized activations (row stride kp), B = one packed 1 KB weight tile per k-step.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512bw")]
+    unsafe fn panel_amx(&self, rows: &[u8], m: usize, panel: usize, blocks: std::ops::Range<usize>, out: SharedMut) {
+        use crate::amx::{Accumulators, Tiles, ROW_BYTES, TILE_ROWS};
+        use crate::avx512::dequantize;
+        use std::arch::x86_64::*;
+        if blocks.is_empty() {
+            return;
+        }
+        let ksteps = self.kp / ROW_BYTES;
+        let b_tile = TILE_ROWS * ROW_BYTES;
+        let b_block = [panel * 2, panel * 2 + 1].map(|b| self.packed.as_ptr().add(b * ksteps * b_tile));
+        let col0 = panel * AMX_BLOCK;
+        let mut corr = [_mm512_setzero_si512(); 2];
+        let mut scale = [_mm512_setzero_ps(); 2];
+        let mut bias = [_mm512_setzero_ps(); 2];
+        let mut masks = [0u16; 2];
+        for j in 0..2 {
+            let c = col0 + 16 * j;
+            corr[j] = _mm512_loadu_si512(self.corrections.as_ptr().add(c) as *const _);
+            scale[j] = _mm512_loadu_ps(self.scales.as_ptr().add(c));
+            bias[j] = _mm512_loadu_ps(self.bias.as_ptr().add(c));
+            masks[j] = ((1u32 << self.n.saturating_sub(c).min(16)) - 1) as u16;
+        }
+        let mut acc = Accumulators::new();
+        let amx = Tiles::configure(TILE_ROWS);
+        for block in blocks {
+            let m0 = block * AMX_BLOCK;
+            amx.zero();
+            for s in 0..ksteps {
+                let a0 = rows.as_ptr().add(m0 * self.kp + s * ROW_BYTES);
+                let a = [a0, a0.add(TILE_ROWS * self.kp)];
+                amx.step_unsigned_a(a, self.kp, [b_block[0].add(s * b_tile), b_block[1].add(s * b_tile)], ROW_BYTES);
+            }
+            amx.store(&mut acc);
+            for i in 0..2 {
+                for r in 0..TILE_ROWS {
+                    let row = m0 + i * TILE_ROWS + r;
+                    if row >= m {
+                        break;
+                    }
+                    let dst = out.0.add(row * self.n + col0);
+                    for j in 0..2 {
+                        if masks[j] != 0 {
+                            let a = _mm512_loadu_si512(acc.row(i, j, r) as *const _);
+                            _mm512_mask_storeu_ps(dst.add(16 * j), masks[j], dequantize(a, corr[j], scale[j], bias[j]));
+                        }
+                    }
+                }
+            }
+        }
+        drop(amx);
     }
 
     #[cfg(target_arch = "aarch64")]

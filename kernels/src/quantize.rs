@@ -72,7 +72,7 @@ fn code_offset(isa: crate::Isa) -> u8 {
 pub fn quantize_slice(q: &ActivationQuant, src: &[f32], dst: &mut [u8], isa: crate::Isa) {
     debug_assert_eq!(src.len(), dst.len());
     #[cfg(target_arch = "x86_64")]
-    if isa == crate::Isa::Avx512Vnni {
+    if matches!(isa, crate::Isa::Avx512Vnni | crate::Isa::Amx) {
         // SAFETY: the ISA was detected at run time.
         unsafe { crate::avx512::quantize_slice(q, src, dst) };
         return;

@@ -1,21 +1,20 @@
 //! The vector kernels against the scalar reference (bit-exact: both accumulate exactly in i32
 //! and end in one fused multiply-add), and the reference against the float definition of QDQ.
-//! The vector kernel is the one this CPU has: AVX-512 VNNI on x86_64, NEON dotprod on aarch64
-//! (scripts/cross-check runs these tests under qemu with and without dotprod). Set
-//! `EDGE_DEPTH_EXPECT_ISA=<name>` to make a run fail when another kernel would be checked.
+//! Every vector family this CPU has is checked: AMX-INT8 and AVX-512 VNNI on x86_64, NEON
+//! dotprod on aarch64 (scripts/cross-check runs these tests under qemu with and without
+//! dotprod). Set `EDGE_DEPTH_EXPECT_ISA=<name>` to make a run fail when another kernel would be
+//! the detected one.
 
 use edge_depth_kernels::{ActivationQuant, Conv2dGeometry, Isa, QConv2d, QLinear};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-fn fast_isa() -> Option<Isa> {
-    let isa = Isa::detect();
-    if isa.is_fast() {
-        Some(isa)
-    } else {
+fn fast_isas() -> Vec<Isa> {
+    let isas: Vec<Isa> = Isa::ALL.into_iter().filter(|i| i.is_fast() && i.is_supported()).collect();
+    if isas.is_empty() {
         eprintln!("no vector int8 kernel on this CPU: only the reference is checked");
-        None
     }
+    isas
 }
 
 /// Inputs that exercise saturation on both sides, exact rounding ties and zero.
@@ -85,13 +84,14 @@ fn conv_case(rng: &mut ChaCha8Rng, geo: Conv2dGeometry, q: ActivationQuant) {
         let d = if relu { d.max(0.0) } else { d };
         assert!((e as f64 - d).abs() <= 1e-4 * d.abs().max(1.0), "{geo:?} {q:?}: reference {e} vs definition {d} at {i}");
     }
-    let Some(isa) = fast_isa() else { return };
-    let kernel = QConv2d::new(geo.clone(), q, w, &ws, Some(&b), isa).unwrap().with_relu(relu);
-    for threads in [1, 2] {
-        let mut got = vec![f32::NAN; expected.len()];
-        pool(threads).install(|| kernel.run(&x, &mut got, threads)).unwrap();
-        for (i, (&g, &e)) in got.iter().zip(&expected).enumerate() {
-            assert!(g.to_bits() == e.to_bits(), "{} {geo:?} {q:?} threads {threads}: {g} != {e} at {i}", kernel.kernel_name());
+    for isa in fast_isas() {
+        let kernel = QConv2d::new(geo.clone(), q, w.clone(), &ws, Some(&b), isa).unwrap().with_relu(relu);
+        for threads in [1, 2] {
+            let mut got = vec![f32::NAN; expected.len()];
+            pool(threads).install(|| kernel.run(&x, &mut got, threads)).unwrap();
+            for (i, (&g, &e)) in got.iter().zip(&expected).enumerate() {
+                assert!(g.to_bits() == e.to_bits(), "{} {geo:?} {q:?} threads {threads}: {g} != {e} at {i}", kernel.kernel_name());
+            }
         }
     }
 }
@@ -123,7 +123,7 @@ fn a_kernel_for_an_isa_this_cpu_lacks_is_an_error() {
         dilation: [1, 1],
         pads: [0; 4],
     };
-    let missing: Vec<Isa> = [Isa::Avx512Vnni, Isa::NeonDotprod].into_iter().filter(|i| !i.is_supported()).collect();
+    let missing: Vec<Isa> = Isa::ALL.into_iter().filter(|i| !i.is_supported()).collect();
     // x86_64 lacks the NEON family and aarch64 the AVX-512 one: something is always missing.
     assert!(!missing.is_empty());
     for isa in missing {
@@ -163,6 +163,11 @@ fn convolutions_match_the_reference() {
         (geo(12, 33, 3, 10, [3, 3], [1, 1], [1, 1], [1; 4]), shifted),     // width < one vector
         (geo(16, 24, 20, 30, [3, 3], [1, 1], [1, 1], [1; 4]), int8),       // many tiles and blocks
         (geo(8, 16, 19, 21, [3, 3], [2, 2], [1, 1], [1; 4]), uint8),       // gather over tile groups
+        (geo(96, 40, 9, 37, [3, 3], [1, 1], [1, 1], [1; 4]), shifted),     // AMX: 2 k-steps of 12 groups
+        (geo(68, 33, 13, 14, [3, 3], [2, 2], [1, 1], [1; 4]), int8),       // AMX gather: 17 groups -> 2 x 9
+        (geo(256, 64, 6, 20, [1, 3], [1, 1], [1, 1], [0, 1, 0, 1]), uint8), // AMX: 4 full k-steps
+        (geo(62, 20, 7, 19, [3, 3], [1, 1], [1, 1], [1; 4]), int8),       // AMX: 16 groups, the last one partial
+        (geo(64, 17, 9, 23, [3, 3], [2, 2], [1, 1], [1, 0, 1, 0]), shifted), // AMX gather, one full k-step
     ];
     for (g, q) in cases {
         conv_case(&mut rng, g, q);
@@ -174,7 +179,7 @@ fn matrix_products_match_the_reference() {
     let mut rng = ChaCha8Rng::seed_from_u64(11);
     let quants = [ActivationQuant::int8(0.04, 0), ActivationQuant::int8(0.01, 5), ActivationQuant::uint8(0.02, 128)];
     // Odd sizes against every blocking: rows (6 / 4), columns (64 / 16), K (4 / 16 bytes).
-    let shapes = [(1, 1, 1), (5, 3, 15), (6, 4, 16), (7, 5, 17), (13, 64, 64), (37, 70, 65), (12, 96, 130), (8, 256, 48), (3, 17, 33)];
+    let shapes = [(1, 1, 1), (5, 3, 15), (6, 4, 16), (7, 5, 17), (13, 64, 64), (37, 70, 65), (12, 96, 130), (8, 256, 48), (3, 17, 33), (70, 200, 45), (33, 130, 70)];
     for (i, &(m, k, n)) in shapes.iter().enumerate() {
         let q = quants[i % quants.len()];
         let x = activations(&mut rng, m * k, &q);
@@ -194,13 +199,14 @@ fn matrix_products_match_the_reference() {
                 assert!((e - d).abs() <= 1e-4 * d.abs().max(1.0), "{m}x{k}x{n}: reference {e} vs definition {d}");
             }
         }
-        let Some(isa) = fast_isa() else { continue };
-        let kernel = QLinear::new(k, n, q, w, &ws, Some(&b), isa).unwrap();
-        for threads in [1, 2] {
-            let mut got = vec![f32::NAN; m * n];
-            pool(threads).install(|| kernel.run(&x, m, &mut got, threads)).unwrap();
-            for (j, (&g, &e)) in got.iter().zip(&expected).enumerate() {
-                assert!(g.to_bits() == e.to_bits(), "{m}x{k}x{n} threads {threads}: {g} != {e} at {j}");
+        for isa in fast_isas() {
+            let kernel = QLinear::new(k, n, q, w.clone(), &ws, Some(&b), isa).unwrap();
+            for threads in [1, 2] {
+                let mut got = vec![f32::NAN; m * n];
+                pool(threads).install(|| kernel.run(&x, m, &mut got, threads)).unwrap();
+                for (j, (&g, &e)) in got.iter().zip(&expected).enumerate() {
+                    assert!(g.to_bits() == e.to_bits(), "{} {m}x{k}x{n} threads {threads}: {g} != {e} at {j}", kernel.kernel_name());
+                }
             }
         }
     }
@@ -237,7 +243,7 @@ fn bad_parameters_are_errors_not_panics() {
 fn fused_attention_matches_the_materialised_softmax() {
     use edge_depth_kernels::attention::{attention, attention_reference, AttentionShape};
     let mut rng = ChaCha8Rng::seed_from_u64(3);
-    let shapes = [(1, 1, 1, 1, 1), (2, 17, 8, 33, 64), (1, 40, 64, 23, 70), (3, 9, 70, 16, 130), (1, 100, 3, 257, 8)];
+    let shapes = [(1, 1, 1, 1, 1), (2, 17, 8, 33, 64), (1, 40, 64, 23, 70), (3, 9, 70, 16, 130), (1, 100, 3, 257, 8), (1, 70, 16, 700, 40)];
     for (batch, n, dk, m, dv) in shapes {
         let s = AttentionShape { batch, n, dk, m, dv };
         let a: Vec<f32> = (0..batch * n * dk).map(|_| rng.gen_range(-2.0..2.0)).collect();
@@ -289,4 +295,34 @@ fn bilinear_resize_follows_the_onnx_coordinate_modes() {
             }
         }
     }
+}
+
+#[test]
+fn amx_takes_the_wide_layers_and_avx512_the_narrow_ones() {
+    if !Isa::Amx.is_supported() {
+        eprintln!("no AMX-INT8 on this CPU (or the OS refused the tile state): nothing to check");
+        return;
+    }
+    let q = ActivationQuant::int8(0.1, 0);
+    let conv = |ci: usize, k: usize| {
+        let geo = Conv2dGeometry {
+            in_channels: ci,
+            out_channels: 8,
+            height: 4,
+            width: 4,
+            kernel: [k, k],
+            stride: [1, 1],
+            dilation: [1, 1],
+            pads: [k / 2; 4],
+        };
+        QConv2d::new(geo, q, vec![1; 8 * ci * k * k], &[1.0], None, Isa::Amx).unwrap()
+    };
+    assert_eq!(conv(64, 3).isa(), Isa::Amx, "{}", conv(64, 3).kernel_name());
+    assert!(conv(64, 3).kernel_name().starts_with("amx_i8_conv"));
+    assert_eq!(conv(16, 3).isa(), Isa::Avx512Vnni, "{}", conv(16, 3).kernel_name());
+    assert_eq!(conv(256, 1).isa(), Isa::Avx512Vnni, "{}", conv(256, 1).kernel_name());
+    let lin = |k: usize| QLinear::new(k, 8, q, vec![1; 8 * k], &[1.0], None, Isa::Amx).unwrap();
+    assert_eq!(lin(128).isa(), Isa::Amx);
+    assert!(lin(128).kernel_name().starts_with("amx_i8_matmul"));
+    assert_eq!(lin(64).isa(), Isa::Avx512Vnni);
 }

@@ -16,6 +16,8 @@ Augmentation: horizontal flips and photometric jitter (brightness, contrast, sat
 gains, gamma), no geometric change that would move the horizon. Determinism: one seed drives the
 initialisation, batch order and augmentation; the step count, not wall time, ends training.
 
+--init continues from an earlier run's checkpoint (a second stage); the earlier recipe is embedded.
+
 Writes DIR/tiny.safetensors (float32), DIR/recipe.json (arguments, data manifest hash, versions,
 loss curve, held-out metrics), DIR/train-log.jsonl.
 """
@@ -32,7 +34,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-from safetensors.torch import save_file
+from safetensors.torch import load_file, save_file
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from data import load_frames, network_input  # noqa: E402
@@ -126,6 +128,7 @@ def main():
     ap.add_argument("--seed", type=int, default=2026)
     ap.add_argument("--eval-every", type=int, default=250)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--init", type=Path, help="start from this checkpoint (a previous run's DIR/tiny.safetensors) instead of the builder's initialisation")
     a = ap.parse_args()
 
     torch.manual_seed(a.seed)
@@ -150,6 +153,16 @@ def main():
     print(f"data: {len(train_entries)} train / {len(test_entries)} held-out frames {tuple(train_rgb.shape[1:3])} in {time.time() - t0:.0f} s", flush=True)
 
     model = init_like_builder(MonoFormer(cfg)).train()
+    init_recipe = None
+    if a.init:
+        state = {k: v.float() for k, v in load_file(str(a.init)).items()}
+        missing, unexpected = model.load_state_dict(state, strict=False)
+        missing = [k for k in missing if not k.endswith("num_batches_tracked")]
+        if missing or unexpected:
+            sys.exit(f"train: {a.init}: missing {missing[:5]}, unexpected {unexpected[:5]}")
+        previous = a.init.parent / "recipe.json"
+        init_recipe = json.loads(previous.read_text()) if previous.exists() else None
+        print(f"init: {a.init} (recipe {'found' if init_recipe else 'not found'})", flush=True)
     decay, no_decay = [], []
     for name, p in model.named_parameters():
         (decay if p.dim() > 1 and "pos_embed" not in name and "cls_token" not in name else no_decay).append(p)
@@ -222,6 +235,8 @@ def main():
         "held_out": evals,
         "weights_sha256": sha256(weights),
     }
+    if a.init:
+        recipe["init"] = {"weights_sha256": sha256(a.init), "recipe": init_recipe}
     (a.out / "recipe.json").write_text(json.dumps(recipe, indent=2) + "\n")
     print(f"wrote {weights} and {a.out / 'recipe.json'}")
 

@@ -1,0 +1,67 @@
+//! Byte buffers that start on a cache line.
+//!
+//! Large `Vec`s come from `mmap` with a 16-byte allocator header, so every 64-byte row of a
+//! tile or a packed panel would straddle two cache lines: twice the loads for AMX `tileloadd`
+//! and for AVX-512. These buffers over-allocate by 63 bytes and start at the first boundary.
+
+/// A 64-byte aligned `[u8]`.
+#[derive(Debug, Default)]
+pub struct Aligned64 {
+    storage: Vec<u8>,
+    start: usize,
+    len: usize,
+}
+
+impl Aligned64 {
+    pub fn filled(len: usize, value: u8) -> Self {
+        let storage = vec![value; len + 63];
+        let start = storage.as_ptr().align_offset(64);
+        Aligned64 { storage, start, len }
+    }
+}
+
+impl From<&[u8]> for Aligned64 {
+    fn from(bytes: &[u8]) -> Self {
+        let mut out = Aligned64::filled(bytes.len(), 0);
+        out.copy_from_slice(bytes);
+        out
+    }
+}
+
+impl Clone for Aligned64 {
+    /// A clone is a new allocation with its own alignment offset.
+    fn clone(&self) -> Self {
+        Aligned64::from(&self[..])
+    }
+}
+
+impl std::ops::Deref for Aligned64 {
+    type Target = [u8];
+    fn deref(&self) -> &[u8] {
+        &self.storage[self.start..self.start + self.len]
+    }
+}
+
+impl std::ops::DerefMut for Aligned64 {
+    fn deref_mut(&mut self) -> &mut [u8] {
+        &mut self.storage[self.start..self.start + self.len]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn starts_on_a_cache_line_and_clones_keep_it() {
+        for len in [0, 1, 100, 300_000] {
+            let a = Aligned64::filled(len, 7);
+            assert_eq!(a.as_ptr() as usize % 64, 0);
+            assert_eq!(a.len(), len);
+            assert!(a.iter().all(|&b| b == 7));
+            let b = a.clone();
+            assert_eq!(b.as_ptr() as usize % 64, 0);
+            assert_eq!(&b[..], &a[..]);
+        }
+    }
+}
