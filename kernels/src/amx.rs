@@ -12,8 +12,12 @@
 //! rows 0-15 / 16-31, tmm6/tmm7 the B operands of columns 0-15 / 16-31. The registers are not
 //! known to the compiler, so every use is inside this module's `asm!` blocks and a [`Tiles`]
 //! guard brackets them on each thread. Stable Rust has no AMX intrinsics, hence `asm!`.
+//! The tile geometry (and so the packed layouts' arithmetic) is portable; the instructions are
+//! x86_64 only.
 
+#[cfg(target_arch = "x86_64")]
 use std::arch::asm;
+#[cfg(target_arch = "x86_64")]
 use std::sync::OnceLock;
 
 /// Bytes of one tile row and the rows of a full tile.
@@ -21,6 +25,7 @@ pub const ROW_BYTES: usize = 64;
 pub const TILE_ROWS: usize = 16;
 
 /// The tile palette (`ldtilecfg`'s 64-byte operand).
+#[cfg(target_arch = "x86_64")]
 #[repr(C, align(64))]
 struct TileConfig {
     palette: u8,
@@ -33,6 +38,7 @@ struct TileConfig {
 /// True when the CPU has AMX-TILE and AMX-INT8 and Linux lets this process use the tile data
 /// (`arch_prctl(ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA)`: without it the first tile load
 /// faults). Asked once per process; the grant covers every thread.
+#[cfg(target_arch = "x86_64")]
 pub fn available() -> bool {
     static GRANTED: OnceLock<bool> = OnceLock::new();
     *GRANTED.get_or_init(|| {
@@ -42,7 +48,7 @@ pub fn available() -> bool {
     })
 }
 
-#[cfg(target_os = "linux")]
+#[cfg(all(target_arch = "x86_64", target_os = "linux"))]
 fn request_tile_data() -> bool {
     const SYS_ARCH_PRCTL: i64 = 158;
     const ARCH_REQ_XCOMP_PERM: i64 = 0x1023;
@@ -64,7 +70,7 @@ fn request_tile_data() -> bool {
     ret == 0
 }
 
-#[cfg(not(target_os = "linux"))]
+#[cfg(all(target_arch = "x86_64", not(target_os = "linux")))]
 fn request_tile_data() -> bool {
     false
 }
@@ -73,8 +79,10 @@ fn request_tile_data() -> bool {
 /// (16 rows), B operands of `b_rows` rows (64 bytes each), full 16 x 16 i32 accumulators.
 /// Dropping it releases the tile state, so that the thread's later context switches are cheap
 /// again.
+#[cfg(target_arch = "x86_64")]
 pub struct Tiles(());
 
+#[cfg(target_arch = "x86_64")]
 impl Tiles {
     /// # Safety
     /// [`available`] must have returned true. `a_bytes == 4 * b_rows`, `b_rows` in 1..=16.
@@ -142,6 +150,7 @@ impl Tiles {
     }
 }
 
+#[cfg(target_arch = "x86_64")]
 impl Drop for Tiles {
     fn drop(&mut self) {
         // SAFETY: a configuration was loaded by `configure`.
@@ -150,9 +159,11 @@ impl Drop for Tiles {
 }
 
 /// The four 16 x 16 i32 accumulators as stored by [`Tiles::store`].
+#[cfg(target_arch = "x86_64")]
 #[repr(C, align(64))]
 pub struct Accumulators(pub [[[i32; 16]; 16]; 4]);
 
+#[cfg(target_arch = "x86_64")]
 impl Accumulators {
     pub fn new() -> Self {
         Accumulators([[[0; 16]; 16]; 4])

@@ -21,7 +21,6 @@
     allow(dead_code, unused_imports, unused_variables)
 )]
 
-#[cfg(target_arch = "x86_64")]
 mod amx;
 #[cfg(target_arch = "x86_64")]
 mod avx512;
