@@ -16,6 +16,11 @@
 //! read; C comes out pixel-major and is transposed in the epilogue. Layers narrower than 64
 //! input channels stay on AVX-512.
 //!
+//! AVX2 (with AVX-VNNI's `vpdpbusd` on ymm, or its exact emulation) runs the AVX-512 plan on
+//! 8-lane vectors: tiles of 24 pixels, the same packed weights, with each block of 8 output
+//! channels in two halves of 4 (16 ymm registers). It has no compressing store: selections
+//! that span padding columns are stored lane by lane.
+//!
 //! The same layout serves NEON's `sdot`: a 16-byte load is 4 pixels x 4 channels, and the packed
 //! weights of one k-group (8 channels x 4 bytes) are two registers whose lanes broadcast one
 //! channel each. Only the vector width differs (16 lanes vs 4), hence the tile (48 vs 12 pixels).
@@ -26,9 +31,9 @@ use crate::parallel::{self, SharedMut};
 use crate::quantize::ActivationQuant;
 use crate::{err, Result};
 
-/// Output channels per register block (both vector kernels).
+/// Output channels per block of packed weights (all vector kernels but AMX).
 pub const MR: usize = 8;
-/// Vectors of output pixels per register block (both vector kernels).
+/// Vectors of output pixels per register block (all vector kernels but AMX).
 pub const NV: usize = 3;
 /// Output pixels per tile of the AVX-512 kernel (16-lane vectors).
 pub const TILE: usize = 16 * NV;
@@ -38,11 +43,19 @@ pub const AMX_TILE: usize = 32;
 /// block's weights are reused from L1 across 48 pixels, as in one AVX-512 tile.
 #[cfg(target_arch = "aarch64")]
 const NEON_TILE_GROUP: usize = 4;
+/// Output channels per register block of the AVX2 kernels: a packed block of MR channels runs
+/// in halves, since 16 ymm registers hold 4 x NV accumulators and the operands, not 8 x NV.
+/// (The emulation spills some of its split halves at 4 rows, yet 2 rows measured no faster.)
+#[cfg(target_arch = "x86_64")]
+const AVX2_VNNI_ROWS: usize = 4;
+#[cfg(target_arch = "x86_64")]
+const AVX2_EMULATED_ROWS: usize = 4;
 
 /// i32 lanes per vector of the kernel that runs for `isa` (the reference uses the AVX-512 plan).
 fn pixel_lanes(isa: Isa) -> usize {
     match isa {
         Isa::NeonDotprod => 4,
+        Isa::Avx2Vnni | Isa::Avx2 => 8,
         Isa::Amx | Isa::Avx512Vnni | Isa::Portable => 16,
     }
 }
@@ -337,6 +350,8 @@ impl QConv2d {
         match self.isa {
             Isa::Amx => format!("amx_i8_conv_{AMX_TILE}x{AMX_TILE}_{path}{relu}"),
             Isa::Avx512Vnni => format!("avx512vnni_i8_conv_{MR}x{}_{path}{relu}", self.tile),
+            Isa::Avx2Vnni => format!("avx2vnni_i8_conv_{MR}x{}_{path}{relu}", self.tile),
+            Isa::Avx2 => format!("avx2_i8_conv_{MR}x{}_{path}{relu}", self.tile),
             Isa::NeonDotprod => format!("neon_dotprod_i8_conv_{MR}x{}_{path}{relu}", self.tile),
             Isa::Portable => format!("portable_i8_conv{relu}"),
         }
@@ -384,6 +399,19 @@ impl QConv2d {
                 // SAFETY: AVX-512 VNNI was detected when the kernel was built; all offsets were
                 // sized in `new` for this geometry.
                 unsafe { self.run_avx512(blocked, output, threads) };
+            }
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2Vnni | Isa::Avx2 => {
+                let mut local = Aligned64::default();
+                let mut cached = self.blocked.try_lock();
+                let reused = match cached.as_deref_mut() {
+                    Ok(buffer) => buffer,
+                    Err(_) => &mut local, // another run of this op holds the cache
+                };
+                let blocked = self.blocked_input(input, threads, reused);
+                // SAFETY: AVX2 + FMA (and AVX-VNNI for Avx2Vnni) were detected when the kernel
+                // was built; all offsets were sized in `new` for this geometry.
+                unsafe { self.run_avx2(blocked, output, threads) };
             }
             #[cfg(target_arch = "aarch64")]
             Isa::NeonDotprod => {
@@ -463,6 +491,14 @@ impl QConv2d {
                     unsafe { crate::avx512::quantize_interleave4(&self.act, ptrs, g.width, row_out.as_mut_ptr(), pixel_words) };
                     continue;
                 }
+                #[cfg(target_arch = "x86_64")]
+                if matches!(self.isa, Isa::Avx2Vnni | Isa::Avx2) {
+                    let ptrs = rows.map(|r| r.map(|o| input[o..].as_ptr()));
+                    // SAFETY: each row has g.width values; the destination row has g.width words
+                    // (pixel_words is 1 outside AMX).
+                    unsafe { crate::avx2::quantize_interleave4(&self.act, ptrs, g.width, row_out.as_mut_ptr()) };
+                    continue;
+                }
                 #[cfg(target_arch = "aarch64")]
                 if self.isa == Isa::NeonDotprod {
                     let ptrs = rows.map(|r| r.map(|o| input[o..].as_ptr()));
@@ -539,6 +575,98 @@ impl QConv2d {
                             let y = dequantize(a, corr, scale, bias);
                             let y = if self.relu { _mm512_max_ps(y, _mm512_setzero_ps()) } else { y };
                             store_selected(dst.add(off as usize), mask, y);
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    unsafe fn run_avx2(&self, blocked: &[u8], output: &mut [f32], threads: usize) {
+        let chunks = self.tiles.min(threads.max(1) * 8);
+        let per_chunk = self.tiles.div_ceil(chunks.max(1));
+        let out = SharedMut(output.as_mut_ptr());
+        let vnni = self.isa == Isa::Avx2Vnni;
+        parallel::for_each(chunks, threads, |chunk| {
+            let first = chunk * per_chunk;
+            let last = (first + per_chunk).min(self.tiles);
+            // SAFETY: tiles write disjoint output lanes; see run().
+            unsafe {
+                if vnni {
+                    self.tiles_avx2_vnni(blocked, first..last, out)
+                } else {
+                    self.tiles_avx2_emulated(blocked, first..last, out)
+                }
+            };
+        });
+    }
+
+    /// The AVX2 tiles with `vpdpbusd` (AVX-VNNI).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma,avxvnni")]
+    unsafe fn tiles_avx2_vnni(&self, blocked: &[u8], tiles: std::ops::Range<usize>, out: SharedMut) {
+        self.tiles_avx2::<AVX2_VNNI_ROWS, true>(blocked, tiles, out)
+    }
+
+    /// The AVX2 tiles with the emulated dot step; built without `avxvnni` on purpose.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn tiles_avx2_emulated(&self, blocked: &[u8], tiles: std::ops::Range<usize>, out: SharedMut) {
+        self.tiles_avx2::<AVX2_EMULATED_ROWS, false>(blocked, tiles, out)
+    }
+
+    /// As `tiles_avx512` with 8-lane vectors (tiles of 24 pixels) and each block of MR
+    /// channels in parts of ROWS rows.
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    unsafe fn tiles_avx2<const ROWS: usize, const VNNI: bool>(&self, blocked: &[u8], tiles: std::ops::Range<usize>, out: SharedMut) {
+        use crate::avx2::{accumulate, dequantize, store_selected};
+        use std::arch::x86_64::*;
+        let co = self.geo.out_channels;
+        let (ho, wo) = self.out_hw;
+        let out_plane = ho * wo;
+        let taps = self.tap_bytes.len();
+        let kgroups = self.channel_groups * taps;
+        let group_bytes = self.plane_words * 4;
+        let mut scratch: Vec<u32> = match self.panels {
+            Panels::Gather { .. } => vec![0; kgroups * self.tile],
+            Panels::Direct => Vec::new(),
+        };
+        let gather_tap_zero = [0usize];
+        for tile in tiles {
+            let (panel, groups, group_stride, tap_list): (*const u8, usize, usize, &[usize]) = match &self.panels {
+                Panels::Direct => (blocked.as_ptr().add(tile * self.tile * 4), self.channel_groups, group_bytes, &self.tap_bytes),
+                Panels::Gather { pixel_base } => {
+                    self.gather_panel(blocked, pixel_base, tile, &mut scratch);
+                    (scratch.as_ptr() as *const u8, kgroups, self.tile * 4, &gather_tap_zero)
+                }
+            };
+            for block in 0..co.div_ceil(MR) {
+                let weights = self.packed.as_ptr().add(block * kgroups * MR * 4);
+                for part in 0..MR / ROWS {
+                    let o0 = block * MR + part * ROWS;
+                    if o0 >= co {
+                        break;
+                    }
+                    let rows: [*const u8; ROWS] = std::array::from_fn(|m| weights.add(4 * (part * ROWS + m)));
+                    let acc = accumulate::<ROWS, NV, true, VNNI>(groups, group_stride, tap_list, panel, &rows, MR * 4);
+                    for (m, acc_row) in acc.iter().enumerate() {
+                        let o = o0 + m;
+                        if o >= co {
+                            break;
+                        }
+                        let corr = _mm256_set1_epi32(self.corrections[o]);
+                        let scale = _mm256_set1_ps(self.scales[o]);
+                        let bias = _mm256_set1_ps(self.bias[o]);
+                        let dst = out.0.add(o * out_plane);
+                        for (v, &a) in acc_row.iter().enumerate() {
+                            let (mask, off) = self.stores[tile * NV + v];
+                            if mask != 0 {
+                                let y = dequantize(a, corr, scale, bias);
+                                let y = if self.relu { _mm256_max_ps(y, _mm256_setzero_ps()) } else { y };
+                                store_selected(dst.add(off as usize), mask, y);
+                            }
                         }
                     }
                 }

@@ -10,10 +10,12 @@
 //! On Intel CPUs with AMX-INT8 the same layouts feed tile products (`tdpbusd`, 16384
 //! multiply-adds per instruction) with the AVX-512 epilogue; see `amx`.
 //!
-//! Three implementations share one data layout: AVX-512 VNNI (`vpdpbusd`, u8 x s8 -> i32, 64
-//! multiply-adds per instruction), aarch64 NEON with FEAT_DotProd (`sdot`, s8 x s8 -> i32, 16
-//! per instruction) and a portable scalar reference, which is also the oracle of the tests. All
-//! three produce bit-identical results: the same i32 accumulators, the same fused epilogue.
+//! Four implementations share one data layout: AVX-512 VNNI (`vpdpbusd`, u8 x s8 -> i32, 64
+//! multiply-adds per instruction), AVX2 for x86_64 CPUs without AVX-512 (`vpdpbusd` on ymm with
+//! AVX-VNNI, 32 per instruction, else an exact `vpmaddwd` emulation; see `avx2`), aarch64 NEON
+//! with FEAT_DotProd (`sdot`, s8 x s8 -> i32, 16 per instruction) and a portable scalar
+//! reference, which is also the oracle of the tests. All produce bit-identical results: the
+//! same i32 accumulators, the same fused epilogue.
 
 // Builds without a vector path leave its plumbing (thread splitting, packed layouts) unused.
 #![cfg_attr(
@@ -22,6 +24,8 @@
 )]
 
 mod amx;
+#[cfg(target_arch = "x86_64")]
+mod avx2;
 #[cfg(target_arch = "x86_64")]
 mod avx512;
 #[cfg(target_arch = "aarch64")]

@@ -5,6 +5,8 @@
 //! broadcast 4 bytes at a time; the weight is packed at load into panels of 64 columns, each
 //! k-group of a panel one run of 4 x 64 bytes.
 //!
+//! AVX2 packs panels of 32 columns (4 ymm vectors), the same layout at half the width.
+//!
 //! NEON (`sdot`) packs panels of 16 columns (4 registers) and pads K to a multiple of 16, so
 //! that one 16-byte load of an activation row holds 4 k-groups whose lanes `sdot` broadcasts
 //! in turn; the activations are signed codes there (see `quantize`).
@@ -22,6 +24,16 @@ pub const NV: usize = 4;
 /// Columns per panel of the AVX-512 kernel (and of the unused packing of the reference).
 pub const NR: usize = 16 * NV;
 
+/// 8-lane vectors of columns per panel of the AVX2 kernels (32 columns).
+pub const AVX2_NV: usize = 4;
+/// Columns per panel of the AVX2 kernels.
+pub const AVX2_NR: usize = 8 * AVX2_NV;
+/// Rows per register block of the AVX2 kernels: 2 x 4 accumulators, the 4 weight vectors and a
+/// broadcast fit the 16 ymm registers without spilling (3 rows spill, and ran ~35% slower with
+/// VNNI); the emulation holds the weights' split halves instead.
+pub const AVX2_VNNI_MR: usize = 2;
+pub const AVX2_EMULATED_MR: usize = 2;
+
 /// Rows and columns per register block of the AMX kernel (2 x 2 tiles of 16 x 16).
 pub const AMX_BLOCK: usize = 32;
 
@@ -32,6 +44,7 @@ fn packing(isa: Isa) -> (usize, usize) {
         Isa::NeonDotprod => (crate::neon::LINEAR_NR, crate::neon::LINEAR_K_ALIGN),
         // Two 16-column B tiles; K in whole 64-byte tile rows.
         Isa::Amx => (AMX_BLOCK, crate::amx::ROW_BYTES),
+        Isa::Avx2Vnni | Isa::Avx2 => (AVX2_NR, 4),
         _ => (NR, 4),
     }
 }
@@ -133,6 +146,8 @@ impl QLinear {
         match self.isa {
             Isa::Amx => format!("amx_i8_matmul_{AMX_BLOCK}x{AMX_BLOCK}"),
             Isa::Avx512Vnni => format!("avx512vnni_i8_matmul_{MR}x{NR}"),
+            Isa::Avx2Vnni => format!("avx2vnni_i8_matmul_{AVX2_VNNI_MR}x{AVX2_NR}"),
+            Isa::Avx2 => format!("avx2_i8_matmul_{AVX2_EMULATED_MR}x{AVX2_NR}"),
             Isa::NeonDotprod => format!("neon_dotprod_i8_matmul_4x{}", self.nr),
             Isa::Portable => "portable_i8_matmul".into(),
         }
@@ -162,6 +177,25 @@ impl QLinear {
                 let rows = self.quantized_rows(x, m);
                 // SAFETY: ISA detected at build; buffers sized above.
                 unsafe { self.run_avx512(&rows, m, out, threads) };
+            }
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2Vnni => {
+                let rows = self.quantized_rows(x, m);
+                let dst = SharedMut(out.as_mut_ptr());
+                self.for_each_item(m, AVX2_VNNI_MR, threads, |panel, blocks| {
+                    // SAFETY: AVX2, FMA and AVX-VNNI detected at build; items write disjoint
+                    // (row block, panel) regions of the buffers sized above.
+                    unsafe { self.panel_avx2_vnni(&rows, m, panel, blocks, dst) };
+                });
+            }
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => {
+                let rows = self.quantized_rows(x, m);
+                let dst = SharedMut(out.as_mut_ptr());
+                self.for_each_item(m, AVX2_EMULATED_MR, threads, |panel, blocks| {
+                    // SAFETY: AVX2 and FMA detected at build; as above.
+                    unsafe { self.panel_avx2_emulated(&rows, m, panel, blocks, dst) };
+                });
             }
             #[cfg(target_arch = "aarch64")]
             Isa::NeonDotprod => {
@@ -358,6 +392,55 @@ impl QLinear {
                     if masks[v] != 0 {
                         _mm512_mask_storeu_ps(dst.add(16 * v), masks[v], dequantize(acc_row[v], corr[v], scale[v], bias[v]));
                     }
+                }
+            }
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma,avxvnni")]
+    unsafe fn panel_avx2_vnni(&self, rows: &[u8], m: usize, panel: usize, blocks: std::ops::Range<usize>, out: SharedMut) {
+        self.panel_avx2::<AVX2_VNNI_MR, true>(rows, m, panel, blocks, out)
+    }
+
+    /// Built without `avxvnni` on purpose: the emulation must not turn into `vpdpbusd`.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn panel_avx2_emulated(&self, rows: &[u8], m: usize, panel: usize, blocks: std::ops::Range<usize>, out: SharedMut) {
+        self.panel_avx2::<AVX2_EMULATED_MR, false>(rows, m, panel, blocks, out)
+    }
+
+    /// One panel of 32 columns over a run of row blocks, as `panel_avx512` on 8-lane vectors.
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    unsafe fn panel_avx2<const ROWS: usize, const VNNI: bool>(&self, rows: &[u8], m: usize, panel: usize, blocks: std::ops::Range<usize>, out: SharedMut) {
+        use crate::avx2::{accumulate, dequantize, store_prefix, LANES};
+        use std::arch::x86_64::*;
+        let kgroups = self.kp / 4;
+        let weights = self.packed.as_ptr().add(panel * kgroups * AVX2_NR * 4);
+        let col0 = panel * AVX2_NR;
+        let valid_cols = (self.n - col0).min(AVX2_NR);
+        for block in blocks {
+            let m0 = block * ROWS;
+            let valid_rows = (m - m0).min(ROWS);
+            // Rows past the end re-read the last row; their results are not stored.
+            let row_ptrs: [*const u8; ROWS] = std::array::from_fn(|r| rows.as_ptr().add((m0 + r.min(valid_rows - 1)) * self.kp));
+            let acc = accumulate::<ROWS, AVX2_NV, false, VNNI>(kgroups, AVX2_NR * 4, &[0], weights, &row_ptrs, 4);
+            for (r, acc_row) in acc.iter().enumerate().take(valid_rows) {
+                let dst = out.0.add((m0 + r) * self.n + col0);
+                for (v, &a) in acc_row.iter().enumerate() {
+                    let c = LANES * v;
+                    if c >= valid_cols {
+                        break;
+                    }
+                    // Loaded here rather than kept live: the accumulators need the registers.
+                    let y = dequantize(
+                        a,
+                        _mm256_loadu_si256(self.corrections.as_ptr().add(col0 + c) as *const _),
+                        _mm256_loadu_ps(self.scales.as_ptr().add(col0 + c)),
+                        _mm256_loadu_ps(self.bias.as_ptr().add(col0 + c)),
+                    );
+                    store_prefix(dst.add(c), valid_cols - c, y);
                 }
             }
         }

@@ -77,6 +77,12 @@ pub fn quantize_slice(q: &ActivationQuant, src: &[f32], dst: &mut [u8], isa: cra
         unsafe { crate::avx512::quantize_slice(q, src, dst) };
         return;
     }
+    #[cfg(target_arch = "x86_64")]
+    if matches!(isa, crate::Isa::Avx2Vnni | crate::Isa::Avx2) {
+        // SAFETY: the ISA (AVX2 + FMA at least) was detected at run time.
+        unsafe { crate::avx2::quantize_slice(q, src, dst) };
+        return;
+    }
     #[cfg(target_arch = "aarch64")]
     if isa == crate::Isa::NeonDotprod {
         // SAFETY: NEON is baseline on aarch64.

@@ -1,6 +1,7 @@
 //! The vector kernels against the scalar reference (bit-exact: both accumulate exactly in i32
 //! and end in one fused multiply-add), and the reference against the float definition of QDQ.
-//! Every vector family this CPU has is checked: AMX-INT8 and AVX-512 VNNI on x86_64, NEON
+//! Every vector family this CPU has is checked: AMX-INT8, AVX-512 VNNI, AVX2 with AVX-VNNI and
+//! AVX2 with the emulated dot step (both run on a VNNI CPU) on x86_64, NEON
 //! dotprod on aarch64 (scripts/cross-check runs these tests under qemu with and without
 //! dotprod). Set `EDGE_DEPTH_EXPECT_ISA=<name>` to make a run fail when another kernel would be
 //! the detected one.
@@ -107,6 +108,28 @@ fn the_detected_kernel_is_the_expected_one() {
     if std::env::var_os("EDGE_DEPTH_KERNELS").is_none() {
         let dotprod = std::arch::is_aarch64_feature_detected!("dotprod");
         assert_eq!(isa, if dotprod { Isa::NeonDotprod } else { Isa::Portable });
+    }
+}
+
+/// `EDGE_DEPTH_KERNELS=<name>` selects every supported family by its name: this test binary
+/// runs the test above once per family with both variables set.
+#[cfg(target_arch = "x86_64")]
+#[test]
+fn each_supported_kernel_is_selected_by_its_name() {
+    let exe = std::env::current_exe().unwrap();
+    for isa in Isa::ALL.into_iter().filter(|i| i.is_supported()) {
+        let status = std::process::Command::new(&exe)
+            .args(["--exact", "the_detected_kernel_is_the_expected_one", "--quiet"])
+            .env("EDGE_DEPTH_KERNELS", isa.name())
+            .env("EDGE_DEPTH_EXPECT_ISA", isa.name())
+            .stdout(std::process::Stdio::null())
+            .status()
+            .unwrap();
+        assert!(status.success(), "EDGE_DEPTH_KERNELS={} did not select {isa:?}", isa.name());
+    }
+    // Every x86_64 CPU with AVX2 + FMA has one of the AVX2 families, and AVX-VNNI implies both.
+    if Isa::Avx2Vnni.is_supported() {
+        assert!(Isa::Avx2.is_supported());
     }
 }
 

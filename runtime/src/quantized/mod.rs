@@ -13,8 +13,8 @@ pub use lower::{lower, LowerReport};
 /// How a session runs the quantized layers of a QDQ model.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
 pub enum Int8Path {
-    /// The integer kernels where the CPU has a fast one (AVX-512 VNNI on x86_64, NEON dotprod
-    /// on aarch64), else tract's float path.
+    /// The integer kernels where the CPU has a fast one (AMX, AVX-512 VNNI or AVX2 on x86_64,
+    /// NEON dotprod on aarch64), else tract's float path.
     #[default]
     Auto,
     /// Always the integer kernels (the portable reference on CPUs without a fast one).
