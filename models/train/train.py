@@ -1,6 +1,6 @@
 """Supervised training of MonoFormer (monoformer.py) on rendered street scenes (data.py).
 
-    train.py --edge-depth BIN --data ROOT --out DIR [--config tiny] [--phases 192x64:800,320x96:100]
+    train.py --edge-depth BIN --data ROOT --out DIR [--config tiny] [--phases 320x96:2000]
              [--batch B] [--seed S]
 
 The network predicts inverse depth in 1/m, as the runtime reads it (depth = 1 / output). The loss is
@@ -8,9 +8,11 @@ the scale-invariant log error (Eigen et al., lambda 0.85) on pixels with a surfa
 a small pull of the inverse depth towards 0 on sky pixels (no surface: depth beyond any range).
 Predictions are resized to the ground truth's resolution first, as evaluation does.
 
-Phases: most steps run at a reduced input size (a third of the cost on 2 cores), the last ones at
-the configuration's own size, which is what ships; one cosine learning-rate schedule spans them.
-The position embedding is resized to each size's token grid in forward, as the builder does.
+Phases: steps may run at other input sizes first (one cosine learning-rate schedule spans them;
+the position embedding is resized to each size's token grid in forward, as the builder does).
+The shipped recipe trains at the configuration's own size throughout: a first model spent most
+steps at 192x64 and transferred poorly to 320x96, because the channel attention's energies grow
+with the pixel count.
 
 Augmentation: horizontal flips and photometric jitter (brightness, contrast, saturation, channel
 gains, gamma), no geometric change that would move the horizon. Determinism: one seed drives the
@@ -120,7 +122,7 @@ def main():
     ap.add_argument("--data", type=Path, required=True)
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--config", default="tiny")
-    ap.add_argument("--phases", default="192x64:800,320x96:100", help="WxH:steps,... run in order")
+    ap.add_argument("--phases", default="320x96:2000", help="WxH:steps,... run in order")
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--lr", type=float, default=8e-4)
     ap.add_argument("--weight-decay", type=float, default=1e-2)
