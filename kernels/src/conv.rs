@@ -373,61 +373,47 @@ impl QConv2d {
         if output.len() != g.out_channels * ho * wo {
             return err(format!("output has {} values, expected {}x{ho}x{wo}", output.len(), g.out_channels));
         }
+        if !self.isa.is_fast() {
+            self.run_reference(input, output);
+            return Ok(());
+        }
+        let mut local = Aligned64::default();
+        let mut cached = self.blocked.try_lock();
+        let reused = match cached.as_deref_mut() {
+            Ok(buffer) => buffer,
+            Err(_) => &mut local, // another run of this op holds the cache
+        };
+        let blocked = self.blocked_input(input, threads, reused);
+        // SAFETY (every arm): the ISA was detected (for AMX, also granted) when the kernel was
+        // built, all offsets were sized in `new` for this geometry, and tiles write disjoint
+        // output lanes.
         match self.isa {
             #[cfg(target_arch = "x86_64")]
-            Isa::Amx => {
-                let mut local = Aligned64::default();
-                let mut cached = self.blocked.try_lock();
-                let reused = match cached.as_deref_mut() {
-                    Ok(buffer) => buffer,
-                    Err(_) => &mut local, // another run of this op holds the cache
-                };
-                let blocked = self.blocked_input(input, threads, reused);
-                // SAFETY: AMX (with AVX-512) was detected and granted when the kernel was built;
-                // all offsets were sized in `new` for this geometry.
-                unsafe { self.run_amx(blocked, output, threads) };
-            }
+            Isa::Amx => self.split_tiles(output, threads, 4, |t, out| unsafe { self.tiles_amx(blocked, t, out) }),
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx512Vnni => {
-                let mut local = Aligned64::default();
-                let mut cached = self.blocked.try_lock();
-                let reused = match cached.as_deref_mut() {
-                    Ok(buffer) => buffer,
-                    Err(_) => &mut local, // another run of this op holds the cache
-                };
-                let blocked = self.blocked_input(input, threads, reused);
-                // SAFETY: AVX-512 VNNI was detected when the kernel was built; all offsets were
-                // sized in `new` for this geometry.
-                unsafe { self.run_avx512(blocked, output, threads) };
-            }
+            Isa::Avx512Vnni => self.split_tiles(output, threads, 8, |t, out| unsafe { self.tiles_avx512(blocked, t, out) }),
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx2Vnni | Isa::Avx2 => {
-                let mut local = Aligned64::default();
-                let mut cached = self.blocked.try_lock();
-                let reused = match cached.as_deref_mut() {
-                    Ok(buffer) => buffer,
-                    Err(_) => &mut local, // another run of this op holds the cache
-                };
-                let blocked = self.blocked_input(input, threads, reused);
-                // SAFETY: AVX2 + FMA (and AVX-VNNI for Avx2Vnni) were detected when the kernel
-                // was built; all offsets were sized in `new` for this geometry.
-                unsafe { self.run_avx2(blocked, output, threads) };
-            }
+            Isa::Avx2Vnni => self.split_tiles(output, threads, 8, |t, out| unsafe { self.tiles_avx2_vnni(blocked, t, out) }),
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => self.split_tiles(output, threads, 8, |t, out| unsafe { self.tiles_avx2_emulated(blocked, t, out) }),
             #[cfg(target_arch = "aarch64")]
-            Isa::NeonDotprod => {
-                let mut local = Aligned64::default();
-                let mut cached = self.blocked.try_lock();
-                let reused = match cached.as_deref_mut() {
-                    Ok(buffer) => buffer,
-                    Err(_) => &mut local, // another run of this op holds the cache
-                };
-                let blocked = self.blocked_input(input, threads, reused);
-                // SAFETY: dotprod was detected when the kernel was built; offsets sized in `new`.
-                unsafe { self.run_neon(blocked, output, threads) };
-            }
+            Isa::NeonDotprod => self.split_tiles(output, threads, 8, |t, out| unsafe { self.tiles_neon(blocked, t, out) }),
             _ => self.run_reference(input, output),
         }
         Ok(())
+    }
+
+    /// Runs `tiles(range, output)` over the pool: `per_thread` runs of whole tiles per thread,
+    /// enough for the pool to balance uneven tiles.
+    #[cfg_attr(not(any(target_arch = "x86_64", target_arch = "aarch64")), allow(dead_code))]
+    fn split_tiles(&self, output: &mut [f32], threads: usize, per_thread: usize, tiles: impl Fn(std::ops::Range<usize>, SharedMut) + Sync + Send) {
+        let chunks = self.tiles.min(threads.max(1) * per_thread);
+        let per_chunk = self.tiles.div_ceil(chunks.max(1));
+        let out = SharedMut(output.as_mut_ptr());
+        parallel::for_each(chunks, threads, |chunk| {
+            let first = chunk * per_chunk;
+            tiles(first..(first + per_chunk).min(self.tiles), out);
+        });
     }
 
     /// The padded, channel-interleaved input codes (see the module comment) in the kernel's
@@ -520,20 +506,6 @@ impl QConv2d {
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
-    unsafe fn run_avx512(&self, blocked: &[u8], output: &mut [f32], threads: usize) {
-        let chunks = self.tiles.min(threads.max(1) * 8);
-        let per_chunk = self.tiles.div_ceil(chunks.max(1));
-        let out = SharedMut(output.as_mut_ptr());
-        parallel::for_each(chunks, threads, |chunk| {
-            let first = chunk * per_chunk;
-            let last = (first + per_chunk).min(self.tiles);
-            // SAFETY: tiles write disjoint output lanes; see run().
-            unsafe { self.tiles_avx512(blocked, first..last, out) };
-        });
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
     unsafe fn tiles_avx512(&self, blocked: &[u8], tiles: std::ops::Range<usize>, out: SharedMut) {
         use crate::avx512::{accumulate, dequantize, store_selected};
         use std::arch::x86_64::*;
@@ -580,26 +552,6 @@ impl QConv2d {
                 }
             }
         }
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    unsafe fn run_avx2(&self, blocked: &[u8], output: &mut [f32], threads: usize) {
-        let chunks = self.tiles.min(threads.max(1) * 8);
-        let per_chunk = self.tiles.div_ceil(chunks.max(1));
-        let out = SharedMut(output.as_mut_ptr());
-        let vnni = self.isa == Isa::Avx2Vnni;
-        parallel::for_each(chunks, threads, |chunk| {
-            let first = chunk * per_chunk;
-            let last = (first + per_chunk).min(self.tiles);
-            // SAFETY: tiles write disjoint output lanes; see run().
-            unsafe {
-                if vnni {
-                    self.tiles_avx2_vnni(blocked, first..last, out)
-                } else {
-                    self.tiles_avx2_emulated(blocked, first..last, out)
-                }
-            };
-        });
     }
 
     /// The AVX2 tiles with `vpdpbusd` (AVX-VNNI).
@@ -672,20 +624,6 @@ impl QConv2d {
                 }
             }
         }
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f,avx512bw")]
-    unsafe fn run_amx(&self, blocked: &[u8], output: &mut [f32], threads: usize) {
-        let chunks = self.tiles.min(threads.max(1) * 4);
-        let per_chunk = self.tiles.div_ceil(chunks.max(1));
-        let out = SharedMut(output.as_mut_ptr());
-        parallel::for_each(chunks, threads, |chunk| {
-            let first = chunk * per_chunk;
-            let last = (first + per_chunk).min(self.tiles);
-            // SAFETY: tiles write disjoint output lanes; see run().
-            unsafe { self.tiles_amx(blocked, first..last, out) };
-        });
     }
 
     /// 32 pixels x 32 channels at a time: A = 16 pixels x (k-step groups x 4 bytes) of the
@@ -806,20 +744,6 @@ impl QConv2d {
                 }
             }
         }
-    }
-
-    #[cfg(target_arch = "aarch64")]
-    #[target_feature(enable = "neon,dotprod")]
-    unsafe fn run_neon(&self, blocked: &[u8], output: &mut [f32], threads: usize) {
-        let chunks = self.tiles.min(threads.max(1) * 8);
-        let per_chunk = self.tiles.div_ceil(chunks.max(1));
-        let out = SharedMut(output.as_mut_ptr());
-        parallel::for_each(chunks, threads, |chunk| {
-            let first = chunk * per_chunk;
-            let last = (first + per_chunk).min(self.tiles);
-            // SAFETY: tiles write disjoint output lanes; see run().
-            unsafe { self.tiles_neon(blocked, first..last, out) };
-        });
     }
 
     /// A group of tiles at a time: every block of output channels runs over the whole group

@@ -164,44 +164,28 @@ impl QLinear {
         if m == 0 {
             return Ok(());
         }
+        if !self.isa.is_fast() {
+            self.run_reference(x, m, out);
+            return Ok(());
+        }
+        let rows = self.quantized_rows(x, m);
+        let rows = &rows[..];
+        let dst = SharedMut(out.as_mut_ptr());
+        // SAFETY (every arm): the ISA was detected (for AMX, also granted) when the kernel was
+        // built; the buffers were sized above and in quantized_rows (AMX: whole 32-row blocks);
+        // items write disjoint (row block, panel) regions.
         match self.isa {
             #[cfg(target_arch = "x86_64")]
-            Isa::Amx => {
-                let rows = self.quantized_rows(x, m);
-                // SAFETY: AMX detected and granted at build; buffers sized above and in
-                // quantized_rows (whole 32-row blocks).
-                unsafe { self.run_amx(&rows, m, out, threads) };
-            }
+            Isa::Amx => self.for_each_item(m, AMX_BLOCK, threads, |p, b| unsafe { self.panel_amx(rows, m, p, b, dst) }),
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx512Vnni => {
-                let rows = self.quantized_rows(x, m);
-                // SAFETY: ISA detected at build; buffers sized above.
-                unsafe { self.run_avx512(&rows, m, out, threads) };
-            }
+            Isa::Avx512Vnni => self.for_each_item(m, MR, threads, |p, b| unsafe { self.panel_avx512(rows, m, p, b, dst) }),
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx2Vnni => {
-                let rows = self.quantized_rows(x, m);
-                let dst = SharedMut(out.as_mut_ptr());
-                self.for_each_item(m, AVX2_VNNI_MR, threads, |panel, blocks| {
-                    // SAFETY: AVX2, FMA and AVX-VNNI detected at build; items write disjoint
-                    // (row block, panel) regions of the buffers sized above.
-                    unsafe { self.panel_avx2_vnni(&rows, m, panel, blocks, dst) };
-                });
-            }
+            Isa::Avx2Vnni => self.for_each_item(m, AVX2_VNNI_MR, threads, |p, b| unsafe { self.panel_avx2_vnni(rows, m, p, b, dst) }),
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => {
-                let rows = self.quantized_rows(x, m);
-                let dst = SharedMut(out.as_mut_ptr());
-                self.for_each_item(m, AVX2_EMULATED_MR, threads, |panel, blocks| {
-                    // SAFETY: AVX2 and FMA detected at build; as above.
-                    unsafe { self.panel_avx2_emulated(&rows, m, panel, blocks, dst) };
-                });
-            }
+            Isa::Avx2 => self.for_each_item(m, AVX2_EMULATED_MR, threads, |p, b| unsafe { self.panel_avx2_emulated(rows, m, p, b, dst) }),
             #[cfg(target_arch = "aarch64")]
             Isa::NeonDotprod => {
-                let rows = self.quantized_rows(x, m);
-                // SAFETY: dotprod detected at build; buffers sized above.
-                unsafe { self.run_neon(&rows, m, out, threads) };
+                self.for_each_item(m, crate::neon::LINEAR_MR, threads, |p, b| unsafe { self.panel_neon(rows, m, p, b, dst) })
             }
             _ => self.run_reference(x, m, out),
         }
@@ -232,26 +216,6 @@ impl QLinear {
             let first = chunk * blocks_per_chunk;
             let last = (first + blocks_per_chunk).min(blocks);
             f(panel, first..last);
-        });
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
-    unsafe fn run_avx512(&self, rows: &[u8], m: usize, out: &mut [f32], threads: usize) {
-        let dst = SharedMut(out.as_mut_ptr());
-        self.for_each_item(m, MR, threads, |panel, blocks| {
-            // SAFETY: items write disjoint (row block, panel) regions.
-            unsafe { self.panel_avx512(rows, m, panel, blocks, dst) };
-        });
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f,avx512bw")]
-    unsafe fn run_amx(&self, rows: &[u8], m: usize, out: &mut [f32], threads: usize) {
-        let dst = SharedMut(out.as_mut_ptr());
-        self.for_each_item(m, AMX_BLOCK, threads, |panel, blocks| {
-            // SAFETY: items write disjoint (row block, panel) regions.
-            unsafe { self.panel_amx(rows, m, panel, blocks, dst) };
         });
     }
 
@@ -309,16 +273,6 @@ impl QLinear {
             }
         }
         drop(amx);
-    }
-
-    #[cfg(target_arch = "aarch64")]
-    #[target_feature(enable = "neon,dotprod")]
-    unsafe fn run_neon(&self, rows: &[u8], m: usize, out: &mut [f32], threads: usize) {
-        let dst = SharedMut(out.as_mut_ptr());
-        self.for_each_item(m, crate::neon::LINEAR_MR, threads, |panel, blocks| {
-            // SAFETY: items write disjoint (row block, panel) regions.
-            unsafe { self.panel_neon(rows, m, panel, blocks, dst) };
-        });
     }
 
     /// One panel of 16 columns over a run of 4-row blocks; the panel's weights (K x 16 bytes)

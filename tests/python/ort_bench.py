@@ -5,6 +5,7 @@ import json
 import time
 
 import numpy as np
+from latency import measure
 import onnxruntime as ort
 
 
@@ -23,19 +24,11 @@ def main() -> None:
     load_ms = (time.perf_counter() - t0) * 1e3
     inp = sess.get_inputs()[0]
     x = np.random.default_rng(0).random(inp.shape, dtype=np.float32)
-    for _ in range(a.warmup):
-        sess.run(None, {inp.name: x})
-    times = []
-    for _ in range(a.iters):
-        t = time.perf_counter()
-        sess.run(None, {inp.name: x})
-        times.append((time.perf_counter() - t) * 1e3)
+    result = measure(lambda: sess.run(None, {inp.name: x}), a.warmup, a.iters)
     print(json.dumps({
         "runtime": f"onnxruntime {ort.__version__}",
         "threads": a.threads,
-        "iters": a.iters,
-        "median_ms": float(np.median(times)),
-        "p95_ms": float(np.percentile(times, 95)),
+        **result,
         "load_ms": load_ms,
     }))
 

@@ -6,6 +6,7 @@ import json
 import time
 
 import numpy as np
+from latency import measure
 import openvino as ov
 
 
@@ -29,19 +30,11 @@ def main() -> None:
     request = compiled.create_infer_request()
     shape = list(compiled.input(0).shape)
     x = np.random.default_rng(0).random(shape, dtype=np.float32)
-    for _ in range(a.warmup):
-        request.infer({0: x})
-    times = []
-    for _ in range(a.iters):
-        t = time.perf_counter()
-        request.infer({0: x})
-        times.append((time.perf_counter() - t) * 1e3)
+    result = measure(lambda: request.infer({0: x}), a.warmup, a.iters)
     print(json.dumps({
         "runtime": f"openvino {ov.__version__}",
         "threads": a.threads,
-        "iters": a.iters,
-        "median_ms": float(np.median(times)),
-        "p95_ms": float(np.percentile(times, 95)),
+        **result,
         "load_ms": load_ms,
     }))
 
