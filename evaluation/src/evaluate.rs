@@ -5,6 +5,7 @@
 
 use std::path::{Path, PathBuf};
 
+use edge_depth_runtime::fused::AttentionPath;
 use edge_depth_runtime::inspect::precision_of;
 use edge_depth_runtime::model::load_model;
 use edge_depth_runtime::session::{Session, SessionOptions};
@@ -33,6 +34,8 @@ pub struct EvalConfig {
     pub style: StyleChoice,
     /// Evaluate only the first N samples.
     pub max_frames: Option<usize>,
+    /// The model's fused attention arithmetic (the reference always runs its own default: f32).
+    pub attention: edge_depth_runtime::fused::AttentionPath,
 }
 
 /// Parses `none,watercolor,pencil,style`.
@@ -56,10 +59,10 @@ struct Model {
     path: PathBuf,
 }
 
-fn open_model(path: &Path, cfg: &EvalConfig) -> Result<Model> {
+fn open_model(path: &Path, cfg: &EvalConfig, attention: AttentionPath) -> Result<Model> {
     let loaded = load_model(path)?;
     let precision = precision_of(&loaded.proto).to_string();
-    let session = Session::new(&loaded, &SessionOptions { threads: cfg.threads, size: cfg.size, ..Default::default() })?;
+    let session = Session::new(&loaded, &SessionOptions { threads: cfg.threads, size: cfg.size, attention, ..Default::default() })?;
     Ok(Model { session, precision, path: path.to_path_buf() })
 }
 
@@ -86,10 +89,10 @@ pub fn evaluate(cfg: &EvalConfig, progress: &mut dyn FnMut(usize, usize)) -> Res
     if let Some(n) = cfg.max_frames {
         data.samples.truncate(n);
     }
-    let model = open_model(&cfg.model, cfg)?;
+    let model = open_model(&cfg.model, cfg, cfg.attention)?;
     // The model evaluated against itself when it is its own reference (drift must be zero).
     let reference = match &cfg.reference {
-        Some(r) if !same_file(r, &cfg.model) => Some(open_model(r, cfg)?),
+        Some(r) if !same_file(r, &cfg.model) => Some(open_model(r, cfg, AttentionPath::Auto)?),
         _ => None,
     };
     if let Some(r) = &reference {
@@ -202,6 +205,7 @@ pub fn evaluate(cfg: &EvalConfig, progress: &mut dyn FnMut(usize, usize)) -> Res
         dataset: data.name.into(),
         data_root,
         model: cfg.model.clone(),
+        model_arithmetic: model.session.arithmetic(),
         reference: cfg.reference.clone(),
         protocol: data.options,
         shifts,

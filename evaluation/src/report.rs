@@ -50,6 +50,9 @@ pub struct Report {
     pub dataset: String,
     pub data_root: PathBuf,
     pub model: PathBuf,
+    /// How the model's plan computes (`Session::arithmetic`): int8 kernel family, attention precision.
+    #[serde(default)]
+    pub model_arithmetic: String,
     pub reference: Option<PathBuf>,
     pub protocol: EvalOptions,
     /// The parameters of every shift evaluated, by name.
@@ -76,6 +79,9 @@ impl Report {
         let mut s = String::new();
         let _ = writeln!(s, "# Evaluation: {} ({})\n", self.dataset, self.data_root.display());
         let _ = write!(s, "Model `{}`", self.model.display());
+        if !self.model_arithmetic.is_empty() {
+            let _ = write!(s, " ({})", self.model_arithmetic);
+        }
         if let Some(r) = &self.reference {
             let _ = write!(s, ", fp32 reference `{}`", r.display());
         }

@@ -41,6 +41,7 @@ fn config(model: &Path, reference: Option<&Path>, dataset: DatasetSpec, shifts: 
         style_model: None,
         style: StyleChoice::Cycle,
         max_frames: None,
+        attention: Default::default(),
     }
 }
 

@@ -20,6 +20,28 @@ fn main() {
         println!("matmul {}: min {best:.2} ms, {:.1} GMAC/s", lin.kernel_name(), (m * k * n) as f64 / best / 1e6);
         return;
     }
+    if std::env::args().nth(1).as_deref() == Some("attention") {
+        // `probe attention`: MonoFormer's attentions in f32 and in bf16, best of 10 (PROBE_THREADS).
+        use edge_depth_kernels::attention::{attention_in, AttentionPrecision};
+        let threads: usize = std::env::var("PROBE_THREADS").ok().and_then(|v| v.parse().ok()).unwrap_or(1);
+        let shapes = [AttentionShape { batch: 1, n: 7680, dk: 8, m: 7680, dv: 64 }, AttentionShape { batch: 12, n: 481, dk: 64, m: 481, dv: 64 }, AttentionShape { batch: 1, n: 1920, dk: 16, m: 1920, dv: 128 }];
+        for s in shapes {
+            let a: Vec<f32> = (0..s.batch * s.n * s.dk).map(|i| ((i * 7919 % 255) as f32 - 127.0) / 64.0).collect();
+            let b: Vec<f32> = (0..s.batch * s.dk * s.m).map(|i| ((i * 31 % 251) as f32 - 125.0) / 64.0).collect();
+            let v: Vec<f32> = (0..s.batch * s.m * s.dv).map(|i| ((i * 13 % 253) as f32) / 253.0).collect();
+            let mut o = vec![0f32; s.batch * s.n * s.dv];
+            for p in [AttentionPrecision::F32, AttentionPrecision::Bf16] {
+                let mut best = f64::MAX;
+                for _ in 0..10 {
+                    let t = std::time::Instant::now();
+                    attention_in(p, s, 0.125, &a, &b, &v, &mut o, threads).unwrap();
+                    best = best.min(t.elapsed().as_secs_f64() * 1e3);
+                }
+                println!("{}: min {best:.2} ms, {:.1} GMAC/s", p.kernel_name(&s), s.macs() as f64 / best / 1e6);
+            }
+        }
+        return;
+    }
     use edge_depth_kernels::{ActivationQuant, Conv2dGeometry, Isa, QConv2d};
     // `probe conv [CI CO H W K STRIDE]` (default: the fusion decoder's 3x3 256 -> 256 at 1/4 scale).
     let a: Vec<usize> = std::env::args().skip(2).map(|v| v.parse().expect("numbers")).collect();

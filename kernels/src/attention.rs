@@ -285,8 +285,43 @@ unsafe fn block_avx512(shape: &AttentionShape, scale: f32, a: &[f32], b: &[f32],
     }
 }
 
-/// Runs the fused attention; `threads` splits the query blocks over the current rayon pool.
+/// The arithmetic of the two products.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum AttentionPrecision {
+    /// f32 throughout: the reference arithmetic of the fp32 plans.
+    F32,
+    /// Q, K, probabilities and V rounded to bf16, products summed in f32 on AMX-BF16 tiles, the
+    /// softmax in f32 (see `attention_bf16`); only where [`AttentionPrecision::bf16_supported`].
+    Bf16,
+}
+
+impl AttentionPrecision {
+    /// True when this CPU has AMX-BF16 (and AVX512-BF16) and the tile state is granted.
+    pub fn bf16_supported() -> bool {
+        #[cfg(target_arch = "x86_64")]
+        return crate::attention_bf16::supported();
+        #[cfg(not(target_arch = "x86_64"))]
+        false
+    }
+
+    /// The kernel's name as `info` and the profile show it.
+    pub fn kernel_name(self, s: &AttentionShape) -> String {
+        let kernel = match self {
+            AttentionPrecision::F32 => "fused_softmax_attention_f32",
+            AttentionPrecision::Bf16 => "amx_bf16_softmax_attention_16x64",
+        };
+        format!("{kernel} {}x({}x{} . {}x{}) . {}x{}", s.batch, s.n, s.dk, s.dk, s.m, s.m, s.dv)
+    }
+}
+
+/// Runs the fused attention in f32; `threads` splits the query blocks over the current rayon pool.
 pub fn attention(shape: AttentionShape, scale: f32, a: &[f32], b: &[f32], v: &[f32], out: &mut [f32], threads: usize) -> Result<()> {
+    attention_in(AttentionPrecision::F32, shape, scale, a, b, v, out, threads)
+}
+
+/// Runs the fused attention in the given arithmetic (bf16 is an error where the CPU lacks it).
+#[allow(clippy::too_many_arguments)]
+pub fn attention_in(precision: AttentionPrecision, shape: AttentionShape, scale: f32, a: &[f32], b: &[f32], v: &[f32], out: &mut [f32], threads: usize) -> Result<()> {
     let AttentionShape { batch, n, dk, m, dv } = shape;
     for (name, got, want) in [("A", a.len(), batch * n * dk), ("B", b.len(), batch * dk * m), ("V", v.len(), batch * m * dv), ("output", out.len(), batch * n * dv)] {
         if got != want {
@@ -295,6 +330,14 @@ pub fn attention(shape: AttentionShape, scale: f32, a: &[f32], b: &[f32], v: &[f
     }
     if m == 0 {
         return err("attention over zero keys");
+    }
+    if precision == AttentionPrecision::Bf16 {
+        if !AttentionPrecision::bf16_supported() {
+            return err("bf16 attention needs AMX-BF16 and AVX512-BF16, which this CPU lacks");
+        }
+        #[cfg(target_arch = "x86_64")]
+        crate::attention_bf16::attention(shape, scale, a, b, v, out, threads);
+        return Ok(());
     }
     #[cfg(target_arch = "x86_64")]
     let wide = std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("avx512bw") && std::is_x86_feature_detected!("fma");

@@ -32,6 +32,8 @@ mod avx512;
 mod neon;
 mod aligned;
 pub mod attention;
+#[cfg(target_arch = "x86_64")]
+mod attention_bf16;
 pub mod conv;
 pub mod isa;
 pub mod linear;

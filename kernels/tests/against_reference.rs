@@ -286,6 +286,54 @@ fn fused_attention_matches_the_materialised_softmax() {
     assert!(attention(s, 1.0, &[0.0; 3], &[0.0; 4], &[0.0; 4], &mut [0.0; 4], 1).unwrap_err().0.contains("A has 3"));
 }
 
+/// bf16 attention against the f64 reference: rounding Q, K, P and V to 8-bit mantissas moves
+/// each output by a fraction of a percent of max |V|; a wrong layout or softmax moves it by
+/// tens of percent.
+#[test]
+fn bf16_attention_stays_within_bf16_rounding_of_the_reference() {
+    use edge_depth_kernels::attention::{attention_in, attention_reference, AttentionPrecision, AttentionShape};
+    let s = AttentionShape { batch: 1, n: 2, dk: 2, m: 2, dv: 2 };
+    let out = attention_in(AttentionPrecision::Bf16, s, 1.0, &[0.0; 4], &[0.0; 4], &[0.0; 4], &mut [0.0; 4], 1);
+    if !AttentionPrecision::bf16_supported() {
+        assert!(out.unwrap_err().0.contains("AMX-BF16"));
+        eprintln!("no AMX-BF16 on this CPU: only the error path was checked");
+        return;
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    // Odd sizes everywhere: partial query blocks, key chunks, k-steps and column tiles; a head
+    // count; dk 8 as position attention has it, 64 as ViT; 7680 keys in the largest.
+    let shapes = [(1, 1, 1, 1, 1), (2, 17, 8, 33, 64), (1, 40, 64, 23, 70), (3, 9, 70, 16, 130), (1, 100, 3, 257, 8), (12, 50, 64, 481, 64), (1, 33, 8, 7680, 64), (1, 20, 24, 120, 192)];
+    for (batch, n, dk, m, dv) in shapes {
+        let s = AttentionShape { batch, n, dk, m, dv };
+        let a: Vec<f32> = (0..batch * n * dk).map(|_| rng.gen_range(-2.0..2.0)).collect();
+        let b: Vec<f32> = (0..batch * dk * m).map(|_| rng.gen_range(-2.0..2.0)).collect();
+        // Offset values, so that an unnormalised or wrongly normalised softmax shows.
+        let v: Vec<f32> = (0..batch * m * dv).map(|_| rng.gen_range(-1.0..3.0)).collect();
+        let scale = 0.37;
+        let expected = attention_reference(s, scale, &a, &b, &v);
+        for threads in [1, 2] {
+            let mut got = vec![f32::NAN; expected.len()];
+            pool(threads).install(|| attention_in(AttentionPrecision::Bf16, s, scale, &a, &b, &v, &mut got, threads)).unwrap();
+            let worst = got.iter().zip(&expected).map(|(g, e)| (g - e).abs()).fold(0f32, f32::max);
+            eprintln!("{s:?} threads {threads}: worst {worst}");
+            assert!(worst <= 0.03, "{s:?} threads {threads}: worst error {worst} (|V| <= 3)");
+            assert!(got.iter().all(|g| g.is_finite()));
+        }
+    }
+    // Scores growing along the keys (by 1 every 16 keys, up to 249: integers that bf16 holds
+    // exactly): the context is rescaled every 256 keys.
+    let s = AttentionShape { batch: 1, n: 16, dk: 1, m: 4000, dv: 16 };
+    let a = vec![1.0f32; 16];
+    let b: Vec<f32> = (0..4000).map(|j| (j / 16) as f32).collect();
+    let v: Vec<f32> = (0..4000 * 16).map(|i| ((i / 16) % 7) as f32).collect();
+    let expected = attention_reference(s, 1.0, &a, &b, &v);
+    let mut got = vec![0f32; expected.len()];
+    attention_in(AttentionPrecision::Bf16, s, 1.0, &a, &b, &v, &mut got, 1).unwrap();
+    let worst = got.iter().zip(&expected).map(|(g, e)| (g - e).abs()).fold(0f32, f32::max);
+    eprintln!("growing scores: worst {worst}");
+    assert!(worst <= 0.01, "growing scores: worst error {worst}");
+}
+
 #[test]
 fn bilinear_resize_follows_the_onnx_coordinate_modes() {
     use edge_depth_kernels::resize::{Bilinear, CoordinateMode};

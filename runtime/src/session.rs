@@ -29,11 +29,13 @@ pub struct SessionOptions {
     pub fuse: bool,
     /// Whether fp16 files compute in f16 (FEAT_FP16 cores) or f32.
     pub f16: F16Path,
+    /// Fused attention in f32 or bf16 (auto: bf16 in int8 plans on AMX).
+    pub attention: crate::fused::AttentionPath,
 }
 
 impl Default for SessionOptions {
     fn default() -> Self {
-        SessionOptions { threads: 1, size: None, int8: Int8Path::Auto, fuse: true, f16: F16Path::Auto }
+        SessionOptions { threads: 1, size: None, int8: Int8Path::Auto, fuse: true, f16: F16Path::Auto, attention: crate::fused::AttentionPath::Auto }
     }
 }
 
@@ -170,7 +172,8 @@ impl Session {
         };
         let mut fused = FuseReport::default();
         let fused_proto = if opts.fuse {
-            let (proto, report) = crate::fused::lower(base)?;
+            let precision = opts.attention.resolve(int8_isa).map_err(|reason| Error::UnsupportedModel { path: model.path.clone(), reason })?;
+            let (proto, report) = crate::fused::lower(base, precision)?;
             fused = report;
             (fused.fused() > 0).then_some(proto)
         } else {
@@ -294,6 +297,26 @@ impl Session {
             }
         }
         by.into_iter().map(|((op, kernel), nodes)| KernelUse { op, kernel, nodes }).collect()
+    }
+
+    /// The arithmetic this plan runs in, in one line for reports: where the int8 layers run,
+    /// and the fused attentions' precision.
+    pub fn arithmetic(&self) -> String {
+        let mut parts = Vec::new();
+        if let Some(isa) = self.int8_isa {
+            parts.push(format!("int8 layers on {}", isa.name()));
+        }
+        if self.f16 {
+            parts.push("f16 compute".into());
+        }
+        if self.fused.attentions > 0 {
+            parts.push(format!("attention in {}", if self.fused.bf16_attention { "bf16" } else { "f32" }));
+        }
+        if parts.is_empty() {
+            "f32".into()
+        } else {
+            parts.join(", ")
+        }
     }
 
     /// Preprocesses and runs one RGB frame.

@@ -64,3 +64,33 @@ fn a_graph_the_fused_ops_do_not_take_falls_back_to_tract() {
     let x: Vec<f32> = (0..96).map(|i| (i % 11) as f32 * 0.1).collect();
     assert_eq!(fused.run_nchw(x.clone()).unwrap().inverse, plain.run_nchw(x).unwrap().inverse);
 }
+
+/// The fp32 plan keeps f32 attention unless bf16 is asked for; bf16 runs the AMX-BF16 kernel
+/// (a different result, within bf16 rounding of f32), or is refused with a clear error on CPUs
+/// without AMX-BF16.
+#[test]
+fn attention_runs_in_bf16_only_where_asked_and_stays_close_to_f32() {
+    use edge_depth_runtime::fused::{AttentionPath, AttentionPrecision};
+    let dir = tempfile::tempdir().unwrap();
+    let model = crate::calibration::tiny_model(dir.path());
+    let f32_plan = Session::load(&model, &SessionOptions::default()).unwrap();
+    assert!(!f32_plan.fused.bf16_attention && f32_plan.arithmetic().contains("attention in f32"), "{}", f32_plan.arithmetic());
+    let asked = Session::load(&model, &SessionOptions { attention: AttentionPath::Bf16, ..Default::default() });
+    if !AttentionPrecision::bf16_supported() {
+        let e = asked.err().expect("bf16 attention is refused without AMX-BF16").to_string();
+        assert!(e.contains("AMX-BF16"), "{e}");
+        return;
+    }
+    let bf16_plan = asked.unwrap();
+    assert!(bf16_plan.fused.bf16_attention);
+    let names: Vec<String> = bf16_plan.kernels().into_iter().filter(|k| k.op == "EdgeDepthAttention").map(|k| k.kernel).collect();
+    assert!(!names.is_empty() && names.iter().all(|k| k.starts_with("amx_bf16")), "{names:?}");
+    let x = edge_depth_tests::sample_input(160, 64);
+    let a = f32_plan.run_nchw(x.clone()).unwrap().inverse;
+    let b = bf16_plan.run_nchw(x).unwrap().inverse;
+    let scale = a.iter().map(|v| v.abs()).fold(0f32, f32::max);
+    let worst = a.iter().zip(&b).map(|(p, q)| (p - q).abs()).fold(0f32, f32::max) / scale;
+    eprintln!("bf16 vs f32 attention: worst {worst:.2e} of the output range");
+    assert!(a != b, "the bf16 plan computed exactly the f32 result: the bf16 kernel did not run");
+    assert!(worst < 0.02, "bf16 attention moves the output by {worst} of its range");
+}

@@ -36,6 +36,9 @@ fn every_quantized_layer_of_a_calibrated_model_runs_on_the_integer_kernels() {
     let kernels = session.kernels();
     assert!(kernels.iter().any(|k| k.op == "EdgeDepthInt8Conv"), "{kernels:?}");
     assert!(kernels.iter().any(|k| k.op == "EdgeDepthInt8MatMul"), "{kernels:?}");
+    // On AMX the int8 plan's attentions take bf16 products (where the CPU has AMX-BF16).
+    let amx = session.int8_isa == Some(edge_depth_runtime::quantized::Isa::Amx) && edge_depth_runtime::fused::AttentionPrecision::bf16_supported();
+    assert_eq!(session.fused.bf16_attention, amx, "{}", session.arithmetic());
 
     // Float path of tract vs the integer path on a real frame: the same quantized network.
     let x = edge_depth_tests::sample_input(160, 64);

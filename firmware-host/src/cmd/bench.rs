@@ -56,11 +56,12 @@ pub fn bench(a: BenchArgs) -> Result<ExitCode> {
     let Some(model_path) = a.model.clone() else { bail!("give --model FILE or --budgets FILE") };
     let model = rt::model::load_model(&model_path)?;
     let stored = rt::inspect::precision_of(&model.proto);
-    let session = rt::session::Session::new(&model, &rt::session::SessionOptions { threads: a.threads, size: a.size, int8: a.kernels.int8, fuse: !a.kernels.no_fuse, f16: a.kernels.fp16 })
+    let session = rt::session::Session::new(&model, &a.kernels.session_options(a.threads, a.size))
         .with_context(|| format!("loading {}", display(&model_path)))?;
     drop(model);
     // Say how an int8 file really ran: on the integer kernels, or folded back to f32 by tract.
     let precision = match (stored, session.int8_isa) {
+        ("int8", Some(isa)) if session.fused.bf16_attention => format!("int8 ({} kernels, {} layers, bf16 attention)", isa.name(), session.int8.lowered()),
         ("int8", Some(isa)) => format!("int8 ({} kernels, {} layers)", isa.name(), session.int8.lowered()),
         ("int8", None) => "int8 (QDQ in f32)".to_string(),
         ("fp16", _) if session.f16 => "fp16 (f16 compute)".to_string(),

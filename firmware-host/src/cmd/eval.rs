@@ -51,6 +51,9 @@ pub struct EvalArgs {
     pub report: PathBuf,
     #[arg(long)]
     pub quiet: bool,
+    /// The model's fused attention arithmetic: auto (bf16 in int8 plans on AMX), f32 or bf16.
+    #[arg(long, default_value = "auto")]
+    pub attention: edge_depth_runtime::fused::AttentionPath,
 }
 
 pub fn eval(a: EvalArgs) -> Result<ExitCode> {
@@ -73,6 +76,7 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
         style_model: a.style_model.clone(),
         style: StyleChoice::parse(&a.style)?,
         max_frames: a.frames,
+        attention: a.attention,
     };
     let pb = progress_bar(Some(0), a.quiet);
     let result = evaluate(&cfg, &mut |done, total| {

@@ -37,7 +37,7 @@ pub fn info(a: InfoArgs) -> Result<ExitCode> {
     let info = rt::inspect::inspect(&model, a.size)?;
     // The plan tract would run at this size: which kernels, and which layers are integer.
     let session = match info.analysed_size {
-        Some(size) => Some(rt::session::Session::new(&model, &rt::session::SessionOptions { size: Some(size), int8: a.kernels.int8, fuse: !a.kernels.no_fuse, f16: a.kernels.fp16, ..Default::default() })?),
+        Some(size) => Some(rt::session::Session::new(&model, &a.kernels.session_options(1, Some(size)))?),
         None => None,
     };
     if a.json {
@@ -47,6 +47,7 @@ pub fn info(a: InfoArgs) -> Result<ExitCode> {
             v["int8_layers"] = serde_json::to_value(&s.int8)?;
             v["int8_isa"] = serde_json::Value::from(s.int8_isa.map(|i| i.name()));
             v["f16_compute"] = serde_json::Value::from(s.f16);
+            v["arithmetic"] = serde_json::Value::from(s.arithmetic());
         }
         println!("{}", serde_json::to_string_pretty(&v)?);
         return Ok(ExitCode::SUCCESS);
@@ -125,6 +126,7 @@ pub fn info(a: InfoArgs) -> Result<ExitCode> {
         if let Some(why) = &s.f16_fallback {
             writeln!(out, "            f16 compute refused by tract, f32 instead: {why}")?;
         }
+        writeln!(out, "arithmetic: {}", s.arithmetic())?;
         for (node, why) in &s.int8.left_to_tract {
             writeln!(out, "            left to tract: {node}: {why}")?;
         }

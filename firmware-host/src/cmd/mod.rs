@@ -23,4 +23,13 @@ pub struct KernelArgs {
     /// fp16 files: auto (f16 compute on aarch64 cores with FEAT_FP16, else f32), f16, or f32.
     #[arg(long, default_value = "auto")]
     pub fp16: edge_depth_runtime::half::F16Path,
+    /// Fused attention arithmetic: auto (bf16 products on AMX-BF16 in int8 plans running on AMX, else f32), f32, or bf16.
+    #[arg(long, default_value = "auto")]
+    pub attention: edge_depth_runtime::fused::AttentionPath,
+}
+
+impl KernelArgs {
+    pub fn session_options(&self, threads: usize, size: Option<(usize, usize)>) -> edge_depth_runtime::session::SessionOptions {
+        edge_depth_runtime::session::SessionOptions { threads, size, int8: self.int8, fuse: !self.no_fuse, f16: self.fp16, attention: self.attention }
+    }
 }

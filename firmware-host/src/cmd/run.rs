@@ -44,7 +44,7 @@ pub fn run(a: RunArgs) -> Result<ExitCode> {
         return run_live(a);
     }
     let Some(output) = a.output.clone() else { bail!("--output DIR is required (or watch the run with --serve, --display or --snapshot-every)") };
-    let session = rt::session::Session::load(&a.model, &rt::session::SessionOptions { threads: a.threads, size: a.size, int8: a.kernels.int8, fuse: !a.kernels.no_fuse, f16: a.kernels.fp16 })?;
+    let session = rt::session::Session::load(&a.model, &a.kernels.session_options(a.threads, a.size))?;
     let mut source = rt::source::open_source(&a.input)?;
     let mut sink = rt::sink::DepthDirSink::new(&output)?.resize_to_source(a.resize_to_source);
     let pb = progress_bar(source.len_hint(), false);
@@ -96,7 +96,7 @@ pub fn run(a: RunArgs) -> Result<ExitCode> {
 fn run_live(a: RunArgs) -> Result<ExitCode> {
     let model = rt::model::load_model(&a.model)?;
     let precision = rt::inspect::precision_of(&model.proto).to_owned();
-    let session = rt::session::Session::new(&model, &rt::session::SessionOptions { threads: a.threads, size: a.size, int8: a.kernels.int8, fuse: !a.kernels.no_fuse, f16: a.kernels.fp16 })?;
+    let session = rt::session::Session::new(&model, &a.kernels.session_options(a.threads, a.size))?;
     drop(model);
     let source = rt::source::open_source(&a.input)?;
     let mut sinks: Vec<Box<dyn rt::live::LiveSink>> = Vec::new();

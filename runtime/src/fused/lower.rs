@@ -6,6 +6,8 @@ use std::collections::HashMap;
 
 use tract_onnx::pb::{attribute_proto::AttributeType, tensor_proto::DataType, AttributeProto, GraphProto, ModelProto, NodeProto, TensorProto};
 
+use edge_depth_kernels::attention::AttentionPrecision;
+
 use crate::lowering::{float_values, is_standard, splice, GraphIndex};
 use crate::quantized::lower::DOMAIN;
 use crate::{Error, Result};
@@ -17,6 +19,8 @@ pub const RESIZE: &str = "EdgeDepthResizeBilinear";
 pub struct FuseReport {
     pub attentions: usize,
     pub resizes: usize,
+    /// The attentions compute their products in bf16 (AMX-BF16) rather than f32.
+    pub bf16_attention: bool,
     /// Set when the fused graph did not load and the session fell back to the original.
     pub fallback: Option<String>,
 }
@@ -130,11 +134,12 @@ fn resize_node(ix: &Index, n: &NodeProto) -> Option<NodeProto> {
     Some(NodeProto { name: n.name.clone(), op_type: RESIZE.into(), domain: DOMAIN.into(), input: vec![n.input[0].clone()], output: n.output.clone(), attribute: attrs, ..Default::default() })
 }
 
-/// A copy of `model` with the fusable subgraphs replaced.
-pub fn lower(model: &ModelProto) -> Result<(ModelProto, FuseReport)> {
+/// A copy of `model` with the fusable subgraphs replaced; the attentions compute in `attention`.
+pub fn lower(model: &ModelProto, attention: AttentionPrecision) -> Result<(ModelProto, FuseReport)> {
     let g = model.graph.as_ref().ok_or_else(|| Error::Prepare("the model has no graph".into()))?;
     let ix = Index::new(g);
-    let mut report = FuseReport::default();
+    let bf16_attention = attention == AttentionPrecision::Bf16;
+    let mut report = FuseReport { bf16_attention, ..Default::default() };
     let mut replacement: HashMap<usize, NodeProto> = HashMap::new();
     let mut removed = std::collections::HashSet::new();
     for (i, n) in g.node.iter().enumerate() {
@@ -150,7 +155,13 @@ pub fn lower(model: &ModelProto) -> Result<(ModelProto, FuseReport)> {
                     domain: DOMAIN.into(),
                     input: vec![a, b, v],
                     output: vec![n.output[0].clone()],
-                    attribute: vec![AttributeProto { name: "scale".into(), r#type: AttributeType::Float as i32, f: scale, ..Default::default() }],
+                    attribute: [
+                        Some(AttributeProto { name: "scale".into(), r#type: AttributeType::Float as i32, f: scale, ..Default::default() }),
+                        bf16_attention.then(|| AttributeProto { name: "precision".into(), r#type: AttributeType::String as i32, s: b"bf16".to_vec(), ..Default::default() }),
+                    ]
+                    .into_iter()
+                    .flatten()
+                    .collect(),
                     ..Default::default()
                 },
             );

@@ -7,3 +7,44 @@ pub mod lower;
 pub mod ops;
 
 pub use lower::{lower, FuseReport};
+
+pub use edge_depth_kernels::attention::AttentionPrecision;
+use edge_depth_kernels::Isa;
+
+/// The arithmetic of the fused attentions, as asked for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
+pub enum AttentionPath {
+    /// bf16 products on AMX-BF16 in int8 plans that run on AMX (their inputs were quantized to
+    /// 8 bits already; the drift this adds is measured in BENCHMARKS.md), f32 everywhere else.
+    #[default]
+    Auto,
+    /// Always f32.
+    F32,
+    /// bf16 wherever the plan has fused attentions (an error on CPUs without AMX-BF16).
+    Bf16,
+}
+
+impl AttentionPath {
+    /// The precision for a plan whose quantized layers run on `int8_isa` (None: no int8 layers).
+    pub fn resolve(self, int8_isa: Option<Isa>) -> Result<AttentionPrecision, String> {
+        let bf16 = AttentionPrecision::bf16_supported();
+        match self {
+            AttentionPath::Auto if bf16 && int8_isa == Some(Isa::Amx) => Ok(AttentionPrecision::Bf16),
+            AttentionPath::Auto | AttentionPath::F32 => Ok(AttentionPrecision::F32),
+            AttentionPath::Bf16 if bf16 => Ok(AttentionPrecision::Bf16),
+            AttentionPath::Bf16 => Err("--attention bf16 needs AMX-BF16 and AVX512-BF16, which this CPU lacks".into()),
+        }
+    }
+}
+
+impl std::str::FromStr for AttentionPath {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "auto" => Ok(AttentionPath::Auto),
+            "f32" | "fp32" => Ok(AttentionPath::F32),
+            "bf16" => Ok(AttentionPath::Bf16),
+            _ => Err(format!("{s:?}: expected auto, f32 or bf16")),
+        }
+    }
+}

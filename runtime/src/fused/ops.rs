@@ -1,6 +1,6 @@
 //! tract ops for the fused subgraphs, on `edge-depth-kernels`.
 
-use edge_depth_kernels::attention::{attention, AttentionShape};
+use edge_depth_kernels::attention::{attention_in, AttentionPrecision, AttentionShape};
 use edge_depth_kernels::resize::{Bilinear, CoordinateMode};
 use tract_hir::internal::*;
 use tract_onnx::model::ParsingContext;
@@ -16,7 +16,12 @@ pub fn register(onnx: &mut tract_onnx::Onnx) {
 
 fn build_attention(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
     let scale = node.attribute.iter().find(|a| a.name == "scale").map(|a| a.f).unwrap_or(1.0);
-    Ok((tract_hir::ops::expandable::expand(AttentionSpec { scale }), vec![]))
+    let precision = match node.attribute.iter().find(|a| a.name == "precision").map(|a| a.s.as_slice()) {
+        None | Some(b"f32") => AttentionPrecision::F32,
+        Some(b"bf16") => AttentionPrecision::Bf16,
+        Some(other) => bail!("{}: unknown attention precision {:?}", node.name, String::from_utf8_lossy(other)),
+    };
+    Ok((tract_hir::ops::expandable::expand(AttentionSpec { scale, precision }), vec![]))
 }
 
 fn build_resize(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
@@ -36,6 +41,7 @@ fn build_resize(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn
 #[derive(Debug, Clone)]
 struct AttentionSpec {
     scale: f32,
+    precision: AttentionPrecision,
 }
 
 /// (batch dims, n, dk, m, dv) when the three shapes form a plain batched attention.
@@ -78,7 +84,7 @@ impl Expansion for AttentionSpec {
         if let Some(last) = out.last_mut() {
             *last = shape.dv;
         }
-        model.wire_node(prefix, FusedAttention { shape, scale: self.scale, out_shape: out }, inputs)
+        model.wire_node(prefix, FusedAttention { shape, scale: self.scale, precision: self.precision, out_shape: out }, inputs)
     }
 }
 
@@ -86,6 +92,7 @@ impl Expansion for AttentionSpec {
 pub struct FusedAttention {
     shape: AttentionShape,
     scale: f32,
+    precision: AttentionPrecision,
     out_shape: Vec<usize>,
 }
 impl Eq for FusedAttention {}
@@ -95,8 +102,7 @@ impl Op for FusedAttention {
         ATTENTION.into()
     }
     fn info(&self) -> TractResult<Vec<String>> {
-        let s = &self.shape;
-        Ok(vec![format!("fused_softmax_attention_f32 {}x({}x{} . {}x{}) . {}x{}", s.batch, s.n, s.dk, s.dk, s.m, s.m, s.dv)])
+        Ok(vec![self.precision.kernel_name(&self.shape)])
     }
     op_as_typed_op!();
 }
@@ -105,7 +111,7 @@ impl EvalOp for FusedAttention {
     op_out_of_plan!();
     fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
         ensure!(inputs.len() == 3, "{ATTENTION} takes three inputs, got {}", inputs.len());
-        eval_on_kernel(&inputs, &self.out_shape, |x, y, threads| attention(self.shape, self.scale, x[0], x[1], x[2], y, threads))
+        eval_on_kernel(&inputs, &self.out_shape, |x, y, threads| attention_in(self.precision, self.shape, self.scale, x[0], x[1], x[2], y, threads))
     }
 }
 
