@@ -37,6 +37,7 @@ mod attention_bf16;
 pub mod conv;
 pub mod isa;
 pub mod linear;
+pub mod norm;
 mod parallel;
 pub mod quantize;
 pub mod resize;

@@ -334,6 +334,65 @@ fn bf16_attention_stays_within_bf16_rounding_of_the_reference() {
     assert!(worst <= 0.01, "growing scores: worst error {worst}");
 }
 
+/// Group norm and layer norm against their definitions in f64, on activations with a large
+/// mean (where a one-pass E[x^2] - E[x]^2 variance would cancel).
+#[test]
+fn group_and_layer_norm_match_their_definitions() {
+    use edge_depth_kernels::norm::{GroupNorm, LayerNorm};
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    for (batch, channels, spatial, groups, relu) in [(1, 64, 7680, 32, true), (2, 6, 5, 3, false), (1, 32, 1, 32, true), (1, 256, 121, 32, false)] {
+        let x: Vec<f32> = (0..batch * channels * spatial).map(|_| rng.gen_range(-1.0..1.0) * 3.0 + 40.0).collect();
+        let gamma: Vec<f32> = (0..channels).map(|_| rng.gen_range(-2.0..2.0)).collect();
+        let beta: Vec<f32> = (0..channels).map(|_| rng.gen_range(-1.0..1.0)).collect();
+        let p = GroupNorm::new(batch, channels, spatial, groups, 1e-5, gamma.clone(), beta.clone(), relu).unwrap();
+        let per = channels / groups * spatial;
+        let mut expected = vec![0f32; x.len()];
+        for (g, (xg, eg)) in x.chunks(per).zip(expected.chunks_mut(per)).enumerate() {
+            let mean = xg.iter().map(|&v| v as f64).sum::<f64>() / per as f64;
+            let var = xg.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / per as f64;
+            for (i, (&v, e)) in xg.iter().zip(eg.iter_mut()).enumerate() {
+                let c = (g % groups) * (channels / groups) + i / spatial;
+                let y = (v as f64 - mean) / (var + 1e-5).sqrt() * gamma[c] as f64 + beta[c] as f64;
+                *e = if relu { y.max(0.0) } else { y } as f32;
+            }
+        }
+        for threads in [1, 2] {
+            let mut got = vec![f32::NAN; x.len()];
+            pool(threads).install(|| p.run(&x, &mut got, threads)).unwrap();
+            let worst = got.iter().zip(&expected).map(|(g, e)| (g - e).abs()).fold(0f32, f32::max);
+            assert!(worst < 2e-4, "group norm {batch}x{channels}x{spatial}/{groups}: worst {worst}");
+        }
+    }
+    assert!(GroupNorm::new(1, 10, 4, 3, 1e-5, vec![1.0; 10], vec![0.0; 10], false).unwrap_err().0.contains("do not split"));
+    assert!(GroupNorm::new(1, 9, 4, 3, 1e-5, vec![1.0; 8], vec![0.0; 9], false).unwrap_err().0.contains("8 scales"));
+    let p = GroupNorm::new(1, 9, 4, 3, 1e-5, vec![1.0; 9], vec![0.0; 9], false).unwrap();
+    assert!(p.run(&[0.0; 35], &mut [0.0; 36], 1).unwrap_err().0.contains("input has 35"));
+
+    for (rows, cols) in [(481, 768), (3, 5), (1, 1)] {
+        let x: Vec<f32> = (0..rows * cols).map(|_| rng.gen_range(-1.0..1.0) * 2.0 + 10.0).collect();
+        let gamma: Vec<f32> = (0..cols).map(|_| rng.gen_range(-2.0..2.0)).collect();
+        let beta: Vec<f32> = (0..cols).map(|_| rng.gen_range(-1.0..1.0)).collect();
+        let p = LayerNorm::new(cols, 1e-6, gamma.clone(), beta.clone()).unwrap();
+        let mut expected = vec![0f32; x.len()];
+        for (xr, er) in x.chunks(cols).zip(expected.chunks_mut(cols)) {
+            let mean = xr.iter().map(|&v| v as f64).sum::<f64>() / cols as f64;
+            let var = xr.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / cols as f64;
+            for (c, (&v, e)) in xr.iter().zip(er.iter_mut()).enumerate() {
+                *e = ((v as f64 - mean) / (var + 1e-6).sqrt() * gamma[c] as f64 + beta[c] as f64) as f32;
+            }
+        }
+        for threads in [1, 2] {
+            let mut got = vec![f32::NAN; x.len()];
+            pool(threads).install(|| p.run(&x, &mut got, threads)).unwrap();
+            let worst = got.iter().zip(&expected).map(|(g, e)| (g - e).abs()).fold(0f32, f32::max);
+            assert!(worst < 2e-4, "layer norm {rows}x{cols}: worst {worst}");
+        }
+    }
+    assert!(LayerNorm::new(4, 1e-6, vec![1.0; 3], vec![0.0; 4]).unwrap_err().0.contains("3 scales"));
+    let p = LayerNorm::new(4, 1e-6, vec![1.0; 4], vec![0.0; 4]).unwrap();
+    assert!(p.run(&[0.0; 6], &mut [0.0; 6], 1).unwrap_err().0.contains("rows of 4"));
+}
+
 #[test]
 fn bilinear_resize_follows_the_onnx_coordinate_modes() {
     use edge_depth_kernels::resize::{Bilinear, CoordinateMode};

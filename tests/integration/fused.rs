@@ -94,3 +94,51 @@ fn attention_runs_in_bf16_only_where_asked_and_stays_close_to_f32() {
     assert!(a != b, "the bf16 plan computed exactly the f32 result: the bf16 kernel did not run");
     assert!(worst < 0.02, "bf16 attention moves the output by {worst} of its range");
 }
+
+/// GroupNorm (+ReLU) as the builder (and torch) exports it, and LayerNormalization, become the
+/// fused norm ops: same output as tract's own ops and as ONNX Runtime.
+#[test]
+fn fused_group_and_layer_norms_agree_with_tract() {
+    use edge_depth_models::graph::{Attr, Graph};
+    use edge_depth_models::layers::Builder;
+    use edge_depth_models::Weights;
+    let (h, w) = (8, 12);
+    let mut b = Builder { g: Graph::default(), w: Weights::seeded(3) };
+    let x = b.g.input("image", &[1, 3, h, w]);
+    let k: Vec<f32> = (0..64 * 3).map(|i| ((i * 37 % 23) as f32 - 11.0) * 0.1).collect();
+    let kv = b.g.weight("stem.weight", &[64, 3, 1, 1], k);
+    let y = b.g.node("Conv", "stem", &[&x.name, &kv.name], vec![("kernel_shape", Attr::Ints(vec![1, 1]))], vec![1, 64, h, w]);
+    let y = b.group_norm("gn1", &y, 32, true);
+    let y = b.group_norm("gn2", &y, 8, false);
+    let y = b.layer_norm("ln", &y, 1e-6);
+    let y = b.g.node("ReduceMean", "mean", &[&y.name], vec![("axes", Attr::Ints(vec![1])), ("keepdims", Attr::Int(1))], vec![1, 1, h, w]);
+    b.g.output(&y);
+    let mut model = b.g.into_model("norms", vec![]);
+    // Non-trivial affine parameters, so that a channel mix-up shows.
+    for t in &mut model.graph.as_mut().unwrap().initializer {
+        if (t.name.starts_with("gn") || t.name.starts_with("ln.")) && (t.name.ends_with(".weight") || t.name.ends_with(".bias")) {
+            let n = t.raw_data.len() / 4;
+            t.raw_data = (0..n).flat_map(|i| (0.5 + (i * 13 % 7) as f32 * 0.2 - (t.name.ends_with("bias") as u8 as f32)).to_le_bytes()).collect();
+        }
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("norms.onnx");
+    std::fs::write(&path, edge_depth_models::encode(&model)).unwrap();
+    let fused = Session::load(&path, &SessionOptions::default()).unwrap();
+    let plain = Session::load(&path, &SessionOptions { fuse: false, ..Default::default() }).unwrap();
+    let f = &fused.fused;
+    assert!(f.group_norms == 2 && f.layer_norms == 1 && f.fallback.is_none(), "{f:?}");
+    let kernels: Vec<String> = fused.kernels().into_iter().map(|k| k.kernel).collect();
+    assert!(kernels.iter().any(|k| k == "group_norm_relu_f32") && kernels.iter().any(|k| k == "layer_norm_f32"), "{kernels:?}");
+    let input = edge_depth_tests::sample_input(w, h);
+    let a = plain.run_nchw(input.clone()).unwrap().inverse;
+    let c = fused.run_nchw(input.clone()).unwrap().inverse;
+    let scale = a.iter().map(|v| v.abs()).fold(0f32, f32::max);
+    let worst = a.iter().zip(&c).map(|(p, q)| (p - q).abs()).fold(0f32, f32::max) / scale;
+    assert!(scale > 0.0 && worst < 1e-4, "fused norms differ from tract's by {worst} of the output range");
+    if let Some(py) = edge_depth_tests::parity_python() {
+        let report = edge_depth_tests::onnx_runtime_parity(&py, &path, &input, &c);
+        eprintln!("fused norms vs ONNX Runtime: {report}");
+        assert!(report["max_rel_diff"].as_f64().unwrap() < 1e-4, "{report}");
+    }
+}

@@ -14,11 +14,15 @@ use crate::{Error, Result};
 
 pub const ATTENTION: &str = "EdgeDepthAttention";
 pub const RESIZE: &str = "EdgeDepthResizeBilinear";
+pub const GROUP_NORM: &str = "EdgeDepthGroupNorm";
+pub const LAYER_NORM: &str = "EdgeDepthLayerNorm";
 
 #[derive(Debug, Clone, Default, serde::Serialize)]
 pub struct FuseReport {
     pub attentions: usize,
     pub resizes: usize,
+    pub group_norms: usize,
+    pub layer_norms: usize,
     /// The attentions compute their products in bf16 (AMX-BF16) rather than f32.
     pub bf16_attention: bool,
     /// Set when the fused graph did not load and the session fell back to the original.
@@ -27,7 +31,7 @@ pub struct FuseReport {
 
 impl FuseReport {
     pub fn fused(&self) -> usize {
-        self.attentions + self.resizes
+        self.attentions + self.resizes + self.group_norms + self.layer_norms
     }
 }
 
@@ -101,6 +105,116 @@ fn attention_at(g: &GraphProto, ix: &Index, second: usize) -> Option<(String, St
     Some((mm1.input[0].clone(), mm1.input[1].clone(), mm2.input[1].clone(), scale, replaced))
 }
 
+fn float_attr(name: &str, f: f32) -> AttributeProto {
+    AttributeProto { name: name.into(), r#type: AttributeType::Float as i32, f, ..Default::default() }
+}
+
+fn int_attr(name: &str, i: i64) -> AttributeProto {
+    AttributeProto { name: name.into(), r#type: AttributeType::Int as i32, i, ..Default::default() }
+}
+
+/// The only reader of `value` when it is a standard node of type `op`.
+fn sole_reader_of<'a>(g: &'a GraphProto, ix: &Index, value: &str, op: &str) -> Option<(usize, &'a NodeProto)> {
+    let i = ix.sole_reader(value)?;
+    let n = &g.node[i];
+    (n.op_type == op && standard(n)).then_some((i, n))
+}
+
+/// For a binary node reading `value`: its constant float operand.
+fn other_constant(ix: &Index, n: &NodeProto, value: &str) -> Option<(String, Vec<f32>)> {
+    if n.input.len() != 2 {
+        return None;
+    }
+    let other = if n.input[0] == value { &n.input[1] } else if n.input[1] == value { &n.input[0] } else { return None };
+    Some((other.clone(), floats(ix.init.get(other.as_str())?)?))
+}
+
+/// GroupNorm as exported: Reshape [n, G, -1] -> InstanceNormalization (identity affine) ->
+/// Reshape [n, C, H, W] -> Mul gamma -> Add beta [-> Relu], found from its InstanceNormalization
+/// `at`. Returns the fused node and the nodes it replaces, the last one first.
+fn group_norm_at(g: &GraphProto, ix: &Index, at: usize) -> Option<(NodeProto, Vec<usize>)> {
+    let inorm = &g.node[at];
+    if inorm.op_type != "InstanceNormalization" || !standard(inorm) || inorm.input.len() != 3 {
+        return None;
+    }
+    let to_groups_i = *ix.producer.get(inorm.input[0].as_str())?;
+    let to_groups = &g.node[to_groups_i];
+    if to_groups.op_type != "Reshape" || !standard(to_groups) || ix.sole_reader(&inorm.input[0]) != Some(at) {
+        return None;
+    }
+    let group_shape = int64s(ix.init.get(to_groups.input.get(1)?.as_str())?)?;
+    let groups = match group_shape[..] {
+        [_, g, _] if g > 0 => g as usize,
+        _ => return None,
+    };
+    let (scale, bias) = (floats(ix.init.get(inorm.input[1].as_str())?)?, floats(ix.init.get(inorm.input[2].as_str())?)?);
+    if scale.len() != groups || bias.len() != groups || scale.iter().any(|&s| s != 1.0) || bias.iter().any(|&b| b != 0.0) {
+        return None;
+    }
+    let epsilon = attr(inorm, "epsilon").map(|a| a.f).unwrap_or(1e-5);
+    let (back_i, back) = sole_reader_of(g, ix, &inorm.output[0], "Reshape")?;
+    let shape = int64s(ix.init.get(back.input.get(1)?.as_str())?)?;
+    if shape.len() != 4 || shape.iter().any(|&d| d < 1) {
+        return None;
+    }
+    let channels = shape[1] as usize;
+    let (mul_i, mul) = sole_reader_of(g, ix, &back.output[0], "Mul")?;
+    let (gamma, gamma_values) = other_constant(ix, mul, &back.output[0])?;
+    let (add_i, add) = sole_reader_of(g, ix, &mul.output[0], "Add")?;
+    let (beta, beta_values) = other_constant(ix, add, &mul.output[0])?;
+    if gamma_values.len() != channels || beta_values.len() != channels || channels % groups != 0 {
+        return None;
+    }
+    let mut replaced = vec![add_i, mul_i, back_i, at, to_groups_i];
+    let relu = sole_reader_of(g, ix, &add.output[0], "Relu");
+    let output = match relu {
+        Some((relu_i, r)) => {
+            replaced.insert(0, relu_i);
+            r.output[0].clone()
+        }
+        None => add.output[0].clone(),
+    };
+    let node = NodeProto {
+        name: format!("{}.group_norm", inorm.name),
+        op_type: GROUP_NORM.into(),
+        domain: DOMAIN.into(),
+        input: vec![to_groups.input[0].clone(), gamma, beta],
+        output: vec![output],
+        attribute: vec![int_attr("groups", groups as i64), float_attr("epsilon", epsilon), int_attr("relu", relu.is_some() as i64)],
+        ..Default::default()
+    };
+    Some((node, replaced))
+}
+
+/// LayerNormalization over the last axis with constant scale (and bias), only its first output read.
+fn layer_norm_node(ix: &Index, n: &NodeProto) -> Option<NodeProto> {
+    if n.op_type != "LayerNormalization" || !standard(n) || !(2..=3).contains(&n.input.len()) {
+        return None;
+    }
+    if attr(n, "axis").map(|a| a.i).unwrap_or(-1) != -1 || n.output.iter().skip(1).any(|o| !o.is_empty() && ix.readers.contains_key(o.as_str())) {
+        return None;
+    }
+    let scale = floats(ix.init.get(n.input[1].as_str())?)?;
+    let bias = n.input.get(2).filter(|b| !b.is_empty());
+    if let Some(b) = bias {
+        if floats(ix.init.get(b.as_str())?)?.len() != scale.len() {
+            return None;
+        }
+    }
+    let epsilon = attr(n, "epsilon").map(|a| a.f).unwrap_or(1e-5);
+    let mut input = vec![n.input[0].clone(), n.input[1].clone()];
+    input.extend(bias.cloned());
+    Some(NodeProto {
+        name: n.name.clone(),
+        op_type: LAYER_NORM.into(),
+        domain: DOMAIN.into(),
+        input,
+        output: vec![n.output[0].clone()],
+        attribute: vec![float_attr("epsilon", epsilon)],
+        ..Default::default()
+    })
+}
+
 fn resize_node(ix: &Index, n: &NodeProto) -> Option<NodeProto> {
     if n.op_type != "Resize" || !standard(n) {
         return None;
@@ -170,6 +284,17 @@ pub fn lower(model: &ModelProto, attention: AttentionPrecision) -> Result<(Model
         } else if let Some(r) = resize_node(&ix, n) {
             replacement.insert(i, r);
             report.resizes += 1;
+        } else if let Some(r) = layer_norm_node(&ix, n) {
+            replacement.insert(i, r);
+            report.layer_norms += 1;
+        } else if let Some((node, nodes)) = group_norm_at(g, &ix, i) {
+            if nodes.iter().any(|k| removed.contains(k) || replacement.contains_key(k)) {
+                continue;
+            }
+            // The fused node takes the place of the last one; its input is defined before the first.
+            replacement.insert(nodes[0], node);
+            removed.extend(nodes[1..].iter().copied());
+            report.group_norms += 1;
         }
     }
     Ok((splice(model, replacement, &removed), report))

@@ -6,12 +6,32 @@ use tract_hir::internal::*;
 use tract_onnx::model::ParsingContext;
 use tract_onnx::pb::NodeProto;
 
-use super::lower::{ATTENTION, RESIZE};
+use edge_depth_kernels::norm::{GroupNorm, LayerNorm};
+
+use super::lower::{ATTENTION, GROUP_NORM, LAYER_NORM, RESIZE};
 use crate::quantized::ops::eval_on_kernel;
 
 pub fn register(onnx: &mut tract_onnx::Onnx) {
     onnx.op_register.insert(ATTENTION, build_attention);
     onnx.op_register.insert(RESIZE, build_resize);
+    onnx.op_register.insert(GROUP_NORM, build_group_norm);
+    onnx.op_register.insert(LAYER_NORM, build_layer_norm);
+}
+
+fn float_attr(node: &NodeProto, name: &str) -> Option<f32> {
+    node.attribute.iter().find(|a| a.name == name).map(|a| a.f)
+}
+
+fn build_group_norm(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
+    let int = |name: &str| node.attribute.iter().find(|a| a.name == name).map(|a| a.i);
+    let groups = int("groups").filter(|&g| g > 0).with_context(|| format!("{}: no positive groups attribute", node.name))? as usize;
+    let spec = NormSpec { kind: NormKind::Group { groups, relu: int("relu") == Some(1) }, epsilon: float_attr(node, "epsilon").unwrap_or(1e-5) };
+    Ok((tract_hir::ops::expandable::expand(spec), vec![]))
+}
+
+fn build_layer_norm(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
+    let spec = NormSpec { kind: NormKind::Layer, epsilon: float_attr(node, "epsilon").unwrap_or(1e-5) };
+    Ok((tract_hir::ops::expandable::expand(spec), vec![]))
 }
 
 fn build_attention(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
@@ -206,6 +226,125 @@ impl EvalOp for FusedResize {
 impl TypedOp for FusedResize {
     fn output_facts(&self, _inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
         Ok(tvec!(f32::fact(&self.out_shape)))
+    }
+    as_op!();
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum NormKind {
+    Group { groups: usize, relu: bool },
+    Layer,
+}
+
+/// Group norm (+ affine, + ReLU) on NCHW, or layer norm over the last axis; scale and shift are
+/// constant inputs, read once when the op is wired.
+#[derive(Debug, Clone)]
+struct NormSpec {
+    kind: NormKind,
+    epsilon: f32,
+}
+
+impl Expansion for NormSpec {
+    fn name(&self) -> StaticName {
+        match self.kind {
+            NormKind::Group { .. } => GROUP_NORM.into(),
+            NormKind::Layer => LAYER_NORM.into(),
+        }
+    }
+
+    fn rules<'r, 'p: 'r, 's: 'r>(&'s self, s: &mut Solver<'r>, inputs: &'p [TensorProxy], outputs: &'p [TensorProxy]) -> InferenceResult {
+        if inputs.len() < 2 || inputs.len() > 3 {
+            bail!("{} takes 2 or 3 inputs, got {}", self.name(), inputs.len());
+        }
+        check_output_arity(outputs, 1)?;
+        for i in inputs {
+            s.equals(&i.datum_type, f32::datum_type())?;
+        }
+        s.equals(&outputs[0].datum_type, f32::datum_type())?;
+        s.equals(&inputs[0].shape, &outputs[0].shape)
+    }
+
+    fn wire(&self, prefix: &str, model: &mut TypedModel, inputs: &[OutletId]) -> TractResult<TVec<OutletId>> {
+        let shape = model.outlet_fact(inputs[0])?.shape.as_concrete().map(|s| s.to_vec()).with_context(|| format!("{prefix}: normalisation needs a fixed shape"))?;
+        let constant = |i: usize| -> TractResult<Vec<f32>> {
+            let fact = model.outlet_fact(inputs[i])?;
+            let k = fact.konst.as_ref().with_context(|| format!("{prefix}: input {i} is not a constant"))?;
+            let k = k.cast_to::<f32>()?;
+            let view = k.try_as_plain_ram()?;
+            Ok(view.as_slice::<f32>()?.to_vec())
+        };
+        let gamma = constant(1)?;
+        let beta = if inputs.len() == 3 { constant(2)? } else { vec![0.0; gamma.len()] };
+        let kernel = match self.kind {
+            NormKind::Group { groups, relu } => {
+                let [n, c, ref spatial @ ..] = shape[..] else { bail!("{prefix}: group norm input {shape:?} has no channel axis") };
+                let k = GroupNorm::new(n, c, spatial.iter().product(), groups, self.epsilon, gamma, beta, relu).map_err(|e| format_err!("{prefix}: {e}"))?;
+                NormKernel::Group(std::sync::Arc::new(k))
+            }
+            NormKind::Layer => {
+                let cols = *shape.last().with_context(|| format!("{prefix}: layer norm of a scalar"))?;
+                let k = LayerNorm::new(cols, self.epsilon, gamma, beta).map_err(|e| format_err!("{prefix}: {e}"))?;
+                NormKernel::Layer(std::sync::Arc::new(k))
+            }
+        };
+        model.wire_node(prefix, FusedNorm { kernel, shape }, &inputs[..1])
+    }
+}
+
+#[derive(Debug, Clone)]
+enum NormKernel {
+    Group(std::sync::Arc<GroupNorm>),
+    Layer(std::sync::Arc<LayerNorm>),
+}
+
+#[derive(Debug, Clone)]
+pub struct FusedNorm {
+    kernel: NormKernel,
+    shape: Vec<usize>,
+}
+
+impl PartialEq for FusedNorm {
+    fn eq(&self, other: &Self) -> bool {
+        match (&self.kernel, &other.kernel) {
+            (NormKernel::Group(a), NormKernel::Group(b)) => std::sync::Arc::ptr_eq(a, b),
+            (NormKernel::Layer(a), NormKernel::Layer(b)) => std::sync::Arc::ptr_eq(a, b),
+            _ => false,
+        }
+    }
+}
+impl Eq for FusedNorm {}
+
+impl Op for FusedNorm {
+    fn name(&self) -> StaticName {
+        match self.kernel {
+            NormKernel::Group(_) => GROUP_NORM.into(),
+            NormKernel::Layer(_) => LAYER_NORM.into(),
+        }
+    }
+    fn info(&self) -> TractResult<Vec<String>> {
+        Ok(vec![match &self.kernel {
+            NormKernel::Group(k) if k.relu => "group_norm_relu_f32".into(),
+            NormKernel::Group(_) => "group_norm_f32".into(),
+            NormKernel::Layer(_) => "layer_norm_f32".into(),
+        }])
+    }
+    op_as_typed_op!();
+}
+
+impl EvalOp for FusedNorm {
+    op_out_of_plan!();
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        ensure!(inputs.len() == 1, "{} takes one input, got {}", self.name(), inputs.len());
+        eval_on_kernel(&inputs, &self.shape, |x, y, threads| match &self.kernel {
+            NormKernel::Group(k) => k.run(x[0], y, threads),
+            NormKernel::Layer(k) => k.run(x[0], y, threads),
+        })
+    }
+}
+
+impl TypedOp for FusedNorm {
+    fn output_facts(&self, _inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        Ok(tvec!(f32::fact(&self.shape)))
     }
     as_op!();
 }

@@ -1,0 +1,242 @@
+//! Normalisations in f32, each one pass for the statistics and one for the output, with the
+//! affine (and ReLU) applied while writing:
+//! - group norm over [C / G channels x H x W] per group, per-channel scale and shift (GroupNorm,
+//!   exported as Reshape -> InstanceNormalization -> Reshape -> Mul -> Add [-> Relu]);
+//! - layer norm over the last axis (LayerNormalization).
+//!
+//! tract runs the exported group norm as four ops and six passes over a tensor that does not fit
+//! in L2 (8 MB at the hybrid's 1/4 scale); here one group (61 KB there) is read from memory once
+//! for its mean, then from cache for its variance and output.
+
+use crate::parallel::{self, SharedMut};
+use crate::{err, Result};
+
+/// Sum of `x` in 16 independent lanes (a single accumulator is a serial chain the compiler
+/// must not reorder, which would keep the loop scalar).
+#[inline(always)]
+fn sum(x: &[f32]) -> f32 {
+    let mut lanes = [0f32; 16];
+    let mut chunks = x.chunks_exact(16);
+    for c in &mut chunks {
+        for (l, &v) in lanes.iter_mut().zip(c) {
+            *l += v;
+        }
+    }
+    chunks.remainder().iter().sum::<f32>() + lanes.iter().sum::<f32>()
+}
+
+/// Sum of (x - mean)^2 in 16 lanes: the two-pass variance, exact enough where E[x^2] - E[x]^2
+/// would cancel (activations with a large mean).
+#[inline(always)]
+fn squared_deviations(x: &[f32], mean: f32) -> f32 {
+    let mut lanes = [0f32; 16];
+    let mut chunks = x.chunks_exact(16);
+    for c in &mut chunks {
+        for (l, &v) in lanes.iter_mut().zip(c) {
+            *l += (v - mean) * (v - mean);
+        }
+    }
+    chunks.remainder().iter().map(|&v| (v - mean) * (v - mean)).sum::<f32>() + lanes.iter().sum::<f32>()
+}
+
+/// (mean, 1 / sqrt(var + eps)) of `x`.
+#[inline(always)]
+fn moments(x: &[f32], eps: f32) -> (f32, f32) {
+    let n = x.len().max(1) as f32;
+    let mean = sum(x) / n;
+    (mean, 1.0 / (squared_deviations(x, mean) / n + eps).sqrt())
+}
+
+/// y = (x - mean) * a + b, then max(y, 0) when `relu` (subtracting first: folding the mean
+/// into b would cancel catastrophically in a group of near-constant values).
+#[inline(always)]
+fn affine(x: &[f32], y: &mut [f32], mean: f32, a: f32, b: f32, relu: bool) {
+    if relu {
+        for (o, &v) in y.iter_mut().zip(x) {
+            *o = ((v - mean) * a + b).max(0.0);
+        }
+    } else {
+        for (o, &v) in y.iter_mut().zip(x) {
+            *o = (v - mean) * a + b;
+        }
+    }
+}
+
+/// The parameters of one group norm: `x` is [batch][channels][spatial].
+#[derive(Debug, Clone, PartialEq)]
+pub struct GroupNorm {
+    pub batch: usize,
+    pub channels: usize,
+    pub spatial: usize,
+    pub groups: usize,
+    pub epsilon: f32,
+    /// Per-channel scale and shift (`channels` values each).
+    pub gamma: Vec<f32>,
+    pub beta: Vec<f32>,
+    pub relu: bool,
+}
+
+#[inline(always)]
+fn group_norm_group(p: &GroupNorm, x: &[f32], y: &mut [f32], first_channel: usize) {
+    let (mean, inv) = moments(x, p.epsilon);
+    for (c, (xc, yc)) in x.chunks_exact(p.spatial).zip(y.chunks_exact_mut(p.spatial)).enumerate() {
+        affine(xc, yc, mean, inv * p.gamma[first_channel + c], p.beta[first_channel + c], p.relu);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+unsafe fn group_norm_group_avx512(p: &GroupNorm, x: &[f32], y: &mut [f32], first_channel: usize) {
+    group_norm_group(p, x, y, first_channel)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn group_norm_group_avx2(p: &GroupNorm, x: &[f32], y: &mut [f32], first_channel: usize) {
+    group_norm_group(p, x, y, first_channel)
+}
+
+/// Which vector width this CPU gets (the same arithmetic at every width, so results differ
+/// only by summation order).
+#[derive(Clone, Copy)]
+enum Width {
+    #[cfg(target_arch = "x86_64")]
+    Avx512,
+    #[cfg(target_arch = "x86_64")]
+    Avx2,
+    Baseline,
+}
+
+fn width() -> Width {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("fma") {
+            return Width::Avx512;
+        }
+        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            return Width::Avx2;
+        }
+    }
+    Width::Baseline
+}
+
+impl GroupNorm {
+    fn check(&self) -> Result<()> {
+        if self.groups == 0 || self.channels % self.groups != 0 {
+            return err(format!("group norm: {} channels do not split into {} groups", self.channels, self.groups));
+        }
+        if self.gamma.len() != self.channels || self.beta.len() != self.channels {
+            return err(format!("group norm: {} scales and {} shifts for {} channels", self.gamma.len(), self.beta.len(), self.channels));
+        }
+        if !(self.epsilon >= 0.0) {
+            return err(format!("group norm: epsilon {} is not >= 0", self.epsilon));
+        }
+        Ok(())
+    }
+
+    pub fn new(batch: usize, channels: usize, spatial: usize, groups: usize, epsilon: f32, gamma: Vec<f32>, beta: Vec<f32>, relu: bool) -> Result<Self> {
+        let p = GroupNorm { batch, channels, spatial, groups, epsilon, gamma, beta, relu };
+        p.check()?;
+        Ok(p)
+    }
+
+    /// Runs on `x` into `y` (both [batch][channels][spatial]); groups spread over `threads`.
+    pub fn run(&self, x: &[f32], y: &mut [f32], threads: usize) -> Result<()> {
+        let len = self.batch * self.channels * self.spatial;
+        if x.len() != len || y.len() != len {
+            return err(format!("group norm: input has {} values, output {}, expected {len}", x.len(), y.len()));
+        }
+        let per_group = self.channels / self.groups;
+        let group_len = per_group * self.spatial;
+        let dst = SharedMut(y.as_mut_ptr());
+        let w = width();
+        parallel::for_each(self.batch * self.groups, threads, |item| {
+            let at = item * group_len;
+            let first_channel = (item % self.groups) * per_group;
+            let xs = &x[at..at + group_len];
+            // SAFETY: each item writes its own group.
+            let ys = unsafe { std::slice::from_raw_parts_mut(dst.ptr().add(at), group_len) };
+            match w {
+                // SAFETY: features detected by `width`.
+                #[cfg(target_arch = "x86_64")]
+                Width::Avx512 => unsafe { group_norm_group_avx512(self, xs, ys, first_channel) },
+                #[cfg(target_arch = "x86_64")]
+                Width::Avx2 => unsafe { group_norm_group_avx2(self, xs, ys, first_channel) },
+                Width::Baseline => group_norm_group(self, xs, ys, first_channel),
+            }
+        });
+        Ok(())
+    }
+}
+
+/// Layer norm over the last axis of a [rows][cols] tensor, with per-column scale and shift.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LayerNorm {
+    pub cols: usize,
+    pub epsilon: f32,
+    pub gamma: Vec<f32>,
+    pub beta: Vec<f32>,
+}
+
+#[inline(always)]
+fn layer_norm_rows(p: &LayerNorm, x: &[f32], y: &mut [f32]) {
+    for (xr, yr) in x.chunks_exact(p.cols).zip(y.chunks_exact_mut(p.cols)) {
+        let (mean, inv) = moments(xr, p.epsilon);
+        for (((o, &v), &g), &b) in yr.iter_mut().zip(xr).zip(&p.gamma).zip(&p.beta) {
+            *o = (v - mean) * inv * g + b;
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+unsafe fn layer_norm_rows_avx512(p: &LayerNorm, x: &[f32], y: &mut [f32]) {
+    layer_norm_rows(p, x, y)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn layer_norm_rows_avx2(p: &LayerNorm, x: &[f32], y: &mut [f32]) {
+    layer_norm_rows(p, x, y)
+}
+
+/// Rows per task: enough work to be worth a task, few enough to balance two threads.
+const ROWS_PER_TASK: usize = 16;
+
+impl LayerNorm {
+    pub fn new(cols: usize, epsilon: f32, gamma: Vec<f32>, beta: Vec<f32>) -> Result<Self> {
+        if cols == 0 || gamma.len() != cols || beta.len() != cols {
+            return err(format!("layer norm: {} scales and {} shifts for {cols} columns", gamma.len(), beta.len()));
+        }
+        if !(epsilon >= 0.0) {
+            return err(format!("layer norm: epsilon {epsilon} is not >= 0"));
+        }
+        Ok(LayerNorm { cols, epsilon, gamma, beta })
+    }
+
+    /// Runs on `x` into `y` (both a whole number of rows of `cols`).
+    pub fn run(&self, x: &[f32], y: &mut [f32], threads: usize) -> Result<()> {
+        if x.len() != y.len() || x.len() % self.cols != 0 {
+            return err(format!("layer norm: input has {} values, output {}, rows of {}", x.len(), y.len(), self.cols));
+        }
+        let rows = x.len() / self.cols;
+        let tasks = rows.div_ceil(ROWS_PER_TASK);
+        let dst = SharedMut(y.as_mut_ptr());
+        let w = width();
+        parallel::for_each(tasks, threads, |t| {
+            let r = t * ROWS_PER_TASK..((t + 1) * ROWS_PER_TASK).min(rows);
+            let xs = &x[r.start * self.cols..r.end * self.cols];
+            // SAFETY: each task writes its own rows.
+            let ys = unsafe { std::slice::from_raw_parts_mut(dst.ptr().add(r.start * self.cols), r.len() * self.cols) };
+            match w {
+                // SAFETY: features detected by `width`.
+                #[cfg(target_arch = "x86_64")]
+                Width::Avx512 => unsafe { layer_norm_rows_avx512(self, xs, ys) },
+                #[cfg(target_arch = "x86_64")]
+                Width::Avx2 => unsafe { layer_norm_rows_avx2(self, xs, ys) },
+                Width::Baseline => layer_norm_rows(self, xs, ys),
+            }
+        });
+        Ok(())
+    }
+}
