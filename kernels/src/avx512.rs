@@ -139,10 +139,21 @@ unsafe fn quantize_word(q: &ActivationQuant, rows: &[Option<*const f32>; 4], i: 
 /// Quantizes 16 channel groups (64 channel rows, `None` for missing channels) of `len` pixels
 /// into pixel-major runs: pixel i's 64 bytes (group g at bytes 4g..4g+4) at `dst + 64 i`.
 /// 16 words of 16 pixels are transposed in registers, so every store is one whole line.
+/// The 64 rows are 64 read streams, more than the hardware prefetchers follow: each row is
+/// prefetched `PREFETCH` floats ahead (a 128 -> 32 3x3 conv at 640x192 spent 57% of its time
+/// here, reading at 4.5 GB/s).
 #[target_feature(enable = "avx512f,avx512bw")]
 pub unsafe fn quantize_pixel_major16(q: &ActivationQuant, groups: &[[Option<*const f32>; 4]; 16], len: usize, dst: *mut u8) {
+    const PREFETCH: usize = 128;
     let mut i = 0;
     while i < len {
+        if i + PREFETCH < len {
+            for rows in groups {
+                for p in rows.iter().flatten() {
+                    _mm_prefetch::<_MM_HINT_T0>(p.add(i + PREFETCH) as *const i8);
+                }
+            }
+        }
         let left = len - i;
         let mask: u16 = if left >= LANES { 0xffff } else { (1u32 << left) as u16 - 1 };
         let mut words = [_mm512_setzero_ps(); 16];

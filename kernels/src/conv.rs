@@ -37,6 +37,9 @@ pub const MR: usize = 8;
 pub const NV: usize = 3;
 /// Output pixels per tile of the AVX-512 kernel (16-lane vectors).
 pub const TILE: usize = 16 * NV;
+/// Tiles per run of the vector kernels' loop over channel blocks (see `tile_block_order`).
+#[cfg(target_arch = "x86_64")]
+const TILE_RUN: usize = 16;
 /// Output pixels (and channels) per block of the AMX kernel: 2 x 2 tiles of 16 x 16.
 pub const AMX_TILE: usize = 32;
 /// NEON tiles (12 pixels) run in groups of this many per block of output channels, so that the
@@ -520,15 +523,17 @@ impl QConv2d {
             Panels::Direct => Vec::new(),
         };
         let gather_tap_zero = [0usize];
-        for tile in tiles {
+        self.tile_block_order(tiles, co.div_ceil(MR), |tile, block| {
             let (panel, groups, group_stride, tap_list): (*const u8, usize, usize, &[usize]) = match &self.panels {
                 Panels::Direct => (blocked.as_ptr().add(tile * TILE * 4), self.channel_groups, group_bytes, &self.tap_bytes),
                 Panels::Gather { pixel_base } => {
-                    self.gather_panel(blocked, pixel_base, tile, &mut scratch);
+                    if block == 0 {
+                        self.gather_panel(blocked, pixel_base, tile, &mut scratch);
+                    }
                     (scratch.as_ptr() as *const u8, kgroups, TILE * 4, &gather_tap_zero)
                 }
             };
-            for block in 0..co.div_ceil(MR) {
+            {
                 let weights = self.packed.as_ptr().add(block * kgroups * MR * 4);
                 let rows: [*const u8; MR] = std::array::from_fn(|m| weights.add(4 * m));
                 let acc = accumulate::<MR, NV, true>(groups, group_stride, tap_list, panel, &rows, MR * 4);
@@ -549,6 +554,31 @@ impl QConv2d {
                             store_selected(dst.add(off as usize), mask, y);
                         }
                     }
+                }
+            }
+        });
+    }
+
+    /// Calls `f(tile, block)` for every tile of `tiles` and channel block: with panels read in
+    /// place, in runs of TILE_RUN tiles per block, so that a block's output planes are written
+    /// TILE_RUN tiles at a time (a tile at a time over all blocks writes every plane at once:
+    /// that many write streams bound the 1x1 layers, 1.3-1.7x slower in a side-by-side probe);
+    /// the run's operands stay in L2 across the blocks. Gathered panels go a tile at a time,
+    /// block 0 first (it fills the tile's panel).
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    fn tile_block_order(&self, tiles: std::ops::Range<usize>, blocks: usize, mut f: impl FnMut(usize, usize)) {
+        let run = match self.panels {
+            Panels::Direct => TILE_RUN,
+            Panels::Gather { .. } => 1,
+        };
+        let mut start = tiles.start;
+        while start < tiles.end {
+            let group = start..(start + run).min(tiles.end);
+            start = group.end;
+            for block in 0..blocks {
+                for tile in group.clone() {
+                    f(tile, block);
                 }
             }
         }
@@ -586,15 +616,17 @@ impl QConv2d {
             Panels::Direct => Vec::new(),
         };
         let gather_tap_zero = [0usize];
-        for tile in tiles {
+        self.tile_block_order(tiles, co.div_ceil(MR), |tile, block| {
             let (panel, groups, group_stride, tap_list): (*const u8, usize, usize, &[usize]) = match &self.panels {
                 Panels::Direct => (blocked.as_ptr().add(tile * self.tile * 4), self.channel_groups, group_bytes, &self.tap_bytes),
                 Panels::Gather { pixel_base } => {
-                    self.gather_panel(blocked, pixel_base, tile, &mut scratch);
+                    if block == 0 {
+                        self.gather_panel(blocked, pixel_base, tile, &mut scratch);
+                    }
                     (scratch.as_ptr() as *const u8, kgroups, self.tile * 4, &gather_tap_zero)
                 }
             };
-            for block in 0..co.div_ceil(MR) {
+            {
                 let weights = self.packed.as_ptr().add(block * kgroups * MR * 4);
                 for part in 0..MR / ROWS {
                     let o0 = block * MR + part * ROWS;
@@ -623,7 +655,7 @@ impl QConv2d {
                     }
                 }
             }
-        }
+        });
     }
 
     /// 32 pixels x 32 channels at a time: A = 16 pixels x (k-step groups x 4 bytes) of the
@@ -654,8 +686,8 @@ impl QConv2d {
         };
         let mut acc = Accumulators::new();
         let amx = Tiles::configure(kc);
-        for tile in tiles {
-            if let Panels::Gather { pixel_base } = &self.panels {
+        self.tile_block_order(tiles, co.div_ceil(AMX_TILE), |tile, pair| {
+            if let (Panels::Gather { pixel_base }, 0) = (&self.panels, pair) {
                 // [tap][k-step][32 pixels][pixel_bytes]; pixels past the end repeat the last one.
                 let last = pixel_base.len() - 1;
                 for p in 0..AMX_TILE {
@@ -682,7 +714,7 @@ impl QConv2d {
                     Panels::Gather { .. } => scratch.as_ptr().add((t * steps + s) * AMX_TILE * pixel_bytes),
                 }
             };
-            for pair in 0..co.div_ceil(AMX_TILE) {
+            {
                 amx.zero();
                 let b_block = [pair * 2, pair * 2 + 1].map(|b| self.packed.as_ptr().add(b * taps * steps * b_tile));
                 for t in 0..taps {
@@ -720,7 +752,7 @@ impl QConv2d {
                     }
                 }
             }
-        }
+        });
         drop(amx);
     }
 

@@ -191,6 +191,8 @@ fn convolutions_match_the_reference() {
         (geo(256, 64, 6, 20, [1, 3], [1, 1], [1, 1], [0, 1, 0, 1]), uint8), // AMX: 4 full k-steps
         (geo(62, 20, 7, 19, [3, 3], [1, 1], [1, 1], [1; 4]), int8),       // AMX: 16 groups, the last one partial
         (geo(64, 17, 9, 23, [3, 3], [2, 2], [1, 1], [1, 0, 1, 0]), shifted), // AMX gather, one full k-step
+        (geo(70, 20, 7, 29, [1, 1], [1, 1], [1, 1], [0; 4]), uint8),      // 1x1 tiled: rows across tiles, partial group
+        (geo(256, 24, 5, 61, [1, 1], [1, 1], [1, 1], [0; 4]), int8),       // 1x1 tiled, 64 groups
     ];
     for (g, q) in cases {
         conv_case(&mut rng, g, q);

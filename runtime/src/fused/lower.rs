@@ -23,6 +23,8 @@ pub struct FuseReport {
     pub resizes: usize,
     pub group_norms: usize,
     pub layer_norms: usize,
+    /// 1x1 convolutions moved before the bilinear up-sample that fed them.
+    pub pointwise_before_resize: usize,
     /// The attentions compute their products in bf16 (AMX-BF16) rather than f32.
     pub bf16_attention: bool,
     /// Set when the fused graph did not load and the session fell back to the original.
@@ -248,6 +250,34 @@ fn resize_node(ix: &Index, n: &NodeProto) -> Option<NodeProto> {
     Some(NodeProto { name: n.name.clone(), op_type: RESIZE.into(), domain: DOMAIN.into(), input: vec![n.input[0].clone()], output: n.output.clone(), attribute: attrs, ..Default::default() })
 }
 
+/// A 1x1 convolution (stride 1, no padding, no fused activation) that is the only reader of
+/// `value`, float or on the integer kernels: its index.
+///
+/// Such a convolution commutes with a bilinear resize: both are linear, one mixes channels per
+/// pixel, the other pixels per channel, and the interpolation weights sum to 1, which carries the
+/// bias through. DPT's fusion blocks up-sample 2x and then apply a 1x1 conv; the other order
+/// does the conv on a quarter of the pixels. In int8 the input is then quantized before the
+/// interpolation instead of after it (the same scale): at most half a step either way.
+fn pointwise_reader(g: &GraphProto, ix: &Index, value: &str) -> Option<usize> {
+    let i = ix.sole_reader(value)?;
+    let n = &g.node[i];
+    if n.input.first().map(String::as_str) != Some(value) {
+        return None;
+    }
+    let ints = |name: &str| attr(n, name).map(|a| a.ints.clone());
+    let unit_geometry = ints("strides").is_none_or(|s| s.iter().all(|&v| v == 1))
+        && ints("pads").is_none_or(|p| p.iter().all(|&v| v == 0))
+        && attr(n, "group").is_none_or(|a| a.i == 1)
+        && attr(n, "auto_pad").is_none_or(|a| a.s.is_empty() || a.s == b"NOTSET");
+    let one_by_one = |dims: &[i64]| dims.len() == 4 && dims[2] == 1 && dims[3] == 1;
+    let pointwise = if n.op_type == crate::quantized::lower::INT8_CONV && n.domain == DOMAIN {
+        attr(n, "relu").is_none_or(|a| a.i == 0) && attr(n, "weight").and_then(|a| a.t.as_ref()).is_some_and(|t| one_by_one(&t.dims))
+    } else {
+        n.op_type == "Conv" && standard(n) && n.input.get(1).and_then(|w| ix.init.get(w.as_str())).is_some_and(|t| one_by_one(&t.dims))
+    };
+    (pointwise && unit_geometry).then_some(i)
+}
+
 /// A copy of `model` with the fusable subgraphs replaced; the attentions compute in `attention`.
 pub fn lower(model: &ModelProto, attention: AttentionPrecision) -> Result<(ModelProto, FuseReport)> {
     let g = model.graph.as_ref().ok_or_else(|| Error::Prepare("the model has no graph".into()))?;
@@ -281,8 +311,24 @@ pub fn lower(model: &ModelProto, attention: AttentionPrecision) -> Result<(Model
             );
             removed.extend(nodes.into_iter().filter(|&k| k != i));
             report.attentions += 1;
-        } else if let Some(r) = resize_node(&ix, n) {
-            replacement.insert(i, r);
+        } else if let Some(mut r) = resize_node(&ix, n) {
+            match pointwise_reader(g, &ix, &n.output[0]).filter(|j| !replacement.contains_key(j)) {
+                Some(j) => {
+                    // conv(resize(x)) -> resize(conv(x)): the conv takes the resize's place,
+                    // the resize the conv's, writing the conv's output.
+                    let mut conv = g.node[j].clone();
+                    let low = format!("{}.before_resize", conv.output[0]);
+                    conv.input[0] = n.input[0].clone();
+                    r.input[0] = low.clone();
+                    r.output[0] = std::mem::replace(&mut conv.output[0], low);
+                    replacement.insert(i, conv);
+                    replacement.insert(j, r);
+                    report.pointwise_before_resize += 1;
+                }
+                None => {
+                    replacement.insert(i, r);
+                }
+            }
             report.resizes += 1;
         } else if let Some(r) = layer_norm_node(&ix, n) {
             replacement.insert(i, r);
