@@ -40,6 +40,39 @@ fn main() {
                 println!("{}: min {best:.2} ms, {:.1} GMAC/s", p.kernel_name(&s), s.macs() as f64 / best / 1e6);
             }
         }
+        // ViT heads read in place from one QKV buffer, against the dense layout above.
+        use edge_depth_kernels::attention::{attention_strided, AttentionLayout};
+        let s = AttentionShape { batch: 12, n: 481, dk: 64, m: 481, dv: 64 };
+        let qkv: Vec<f32> = (0..481 * 3 * 768).map(|i| ((i * 7919 % 255) as f32 - 127.0) / 64.0).collect();
+        let layout = AttentionLayout::interleaved_heads(&s, 12, 481, 481, [3 * 768; 3], [0, 768, 1536]);
+        let mut o = vec![0f32; 481 * 768];
+        // The same values as dense copies.
+        let (mut a, mut b, mut v) = (Vec::new(), vec![0f32; 12 * 64 * 481], Vec::new());
+        for h in 0..12 {
+            for t in 0..481 {
+                for e in 0..64 {
+                    a.push(qkv[t * 2304 + h * 64 + e]);
+                    b[(h * 64 + e) * 481 + t] = qkv[t * 2304 + 768 + h * 64 + e];
+                    v.push(qkv[t * 2304 + 1536 + h * 64 + e]);
+                }
+            }
+        }
+        for p in [AttentionPrecision::F32, AttentionPrecision::Bf16] {
+            let mut best = f64::MAX;
+            for _ in 0..10 {
+                let t = std::time::Instant::now();
+                attention_in(p, s, 0.125, &a, &b, &v, &mut o, threads).unwrap();
+                best = best.min(t.elapsed().as_secs_f64() * 1e3);
+            }
+            println!("{} same values, dense: min {best:.2} ms", p.kernel_name(&s));
+            let mut best = f64::MAX;
+            for _ in 0..10 {
+                let t = std::time::Instant::now();
+                attention_strided(p, s, &layout, 0.125, &qkv, &qkv, &qkv, &mut o, threads).unwrap();
+                best = best.min(t.elapsed().as_secs_f64() * 1e3);
+            }
+            println!("{} heads in place: min {best:.2} ms", p.kernel_name(&s));
+        }
         return;
     }
     use edge_depth_kernels::{ActivationQuant, Conv2dGeometry, Isa, QConv2d};

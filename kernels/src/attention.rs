@@ -53,11 +53,26 @@ impl MulAdd for Plain {
     }
 }
 
+/// Below this, e^x is taken as 0: e^-80 is 2e-35 of the row's largest term, and products of
+/// anything nearer the f32 limit with V would be subnormal, which x86 multiplies through a
+/// microcode assist (measured 7x slower on a peaked ViT attention).
+pub(crate) const EXP_FLUSH: f32 = -80.0;
+
 /// e^x for x <= 0 (scores minus their row maximum), branch-free so that it vectorises:
 /// x = n ln2 + r with |r| <= ln2 / 2 (Cody-Waite, ln2 in two parts), e^r by a degree-7 Taylor
-/// polynomial, 2^n added to the exponent bits. Relative error below 3e-7.
+/// polynomial, 2^n added to the exponent bits. Relative error below 3e-7; 0 below `EXP_FLUSH`.
 #[inline(always)]
 fn exp_nonpositive<F: MulAdd>(x: f32) -> f32 {
+    let e = exp_nonpositive_unflushed::<F>(x);
+    if x < EXP_FLUSH {
+        0.0
+    } else {
+        e
+    }
+}
+
+#[inline(always)]
+fn exp_nonpositive_unflushed<F: MulAdd>(x: f32) -> f32 {
     // Round to nearest by the 1.5 * 2^23 trick: no libm call, vectorises on any SIMD level.
     const ROUND: f32 = 12_582_912.0;
     const LN2_HI: f32 = 0.693_145_75;
@@ -161,7 +176,8 @@ unsafe fn exp16(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
     for c in [1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
         p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(c));
     }
-    _mm512_castsi512_ps(_mm512_add_epi32(_mm512_castps_si512(p), _mm512_slli_epi32::<23>(n_bits)))
+    let e = _mm512_castsi512_ps(_mm512_add_epi32(_mm512_castps_si512(p), _mm512_slli_epi32::<23>(n_bits)));
+    _mm512_maskz_mov_ps(_mm512_cmp_ps_mask::<_CMP_GE_OQ>(x, _mm512_set1_ps(EXP_FLUSH)), e)
 }
 
 /// The AVX-512 block: 32 query rows against the keys in chunks of 128 with an online softmax
@@ -285,6 +301,136 @@ unsafe fn block_avx512(shape: &AttentionShape, scale: f32, a: &[f32], b: &[f32],
     }
 }
 
+/// Where one operand's elements are: element (batch item b, row r, column c) at
+/// `offset + (b / heads) * batch_stride + (b % heads) * head_stride + r * row_stride + c * col_stride`.
+/// Batch items are (sample, head) pairs, so heads can sit interleaved inside each row, as a
+/// transformer's fused QKV projection writes them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct OperandLayout {
+    pub offset: usize,
+    pub heads: usize,
+    pub batch_stride: usize,
+    pub head_stride: usize,
+    pub row_stride: usize,
+    pub col_stride: usize,
+}
+
+impl OperandLayout {
+    /// A dense [batch][rows][cols] tensor.
+    pub fn dense(rows: usize, cols: usize) -> Self {
+        OperandLayout { offset: 0, heads: 1, batch_stride: rows * cols, head_stride: 0, row_stride: cols, col_stride: 1 }
+    }
+
+    #[inline(always)]
+    fn base(&self, b: usize) -> usize {
+        self.offset + (b / self.heads) * self.batch_stride + (b % self.heads) * self.head_stride
+    }
+
+    #[inline(always)]
+    fn at(&self, b: usize, r: usize, c: usize) -> usize {
+        self.base(b) + r * self.row_stride + c * self.col_stride
+    }
+
+    /// One past the largest offset of a [batch][rows][cols] operand (0 when empty).
+    fn extent(&self, batch: usize, rows: usize, cols: usize) -> usize {
+        if batch == 0 || rows == 0 || cols == 0 || self.heads == 0 {
+            return 0;
+        }
+        self.at(batch - 1, 0, 0).max(self.base(0)) + (rows - 1) * self.row_stride + (cols - 1) * self.col_stride + 1
+    }
+}
+
+/// The layouts of `a` [batch][n][dk], `b` [batch][dk][m], `v` [batch][m][dv] and the output
+/// [batch][n][dv].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct AttentionLayout {
+    pub a: OperandLayout,
+    pub b: OperandLayout,
+    pub v: OperandLayout,
+    pub out: OperandLayout,
+}
+
+impl AttentionLayout {
+    pub fn dense(s: &AttentionShape) -> Self {
+        AttentionLayout { a: OperandLayout::dense(s.n, s.dk), b: OperandLayout::dense(s.dk, s.m), v: OperandLayout::dense(s.m, s.dv), out: OperandLayout::dense(s.n, s.dv) }
+    }
+
+    /// Transformer heads as a fused projection leaves them: q, k and v are column ranges
+    /// starting at `q_offset`, `k_offset`, `v_offset` of [samples][tokens][width] rows, head h
+    /// at columns h * head_dim.. of its range, and the output is [samples][tokens][heads][dv].
+    /// `b` is then K itself, key-major (element (d, j) at key j's row).
+    #[allow(clippy::too_many_arguments)]
+    pub fn interleaved_heads(s: &AttentionShape, heads: usize, tokens_q: usize, tokens_k: usize, widths: [usize; 3], offsets: [usize; 3]) -> Self {
+        let [wq, wk, wv] = widths;
+        let [oq, ok, ov] = offsets;
+        AttentionLayout {
+            a: OperandLayout { offset: oq, heads, batch_stride: tokens_q * wq, head_stride: s.dk, row_stride: wq, col_stride: 1 },
+            b: OperandLayout { offset: ok, heads, batch_stride: tokens_k * wk, head_stride: s.dk, row_stride: 1, col_stride: wk },
+            v: OperandLayout { offset: ov, heads, batch_stride: tokens_k * wv, head_stride: s.dv, row_stride: wv, col_stride: 1 },
+            out: OperandLayout { offset: 0, heads, batch_stride: tokens_q * heads * s.dv, head_stride: s.dv, row_stride: heads * s.dv, col_stride: 1 },
+        }
+    }
+}
+
+/// Copies a strided operand into a dense [batch][rows][cols] one, reading along whichever
+/// axis is contiguous in the source (a key-major K read across its keys misses on every value).
+fn densify(x: &[f32], l: &OperandLayout, batch: usize, rows: usize, cols: usize) -> Vec<f32> {
+    let mut out = vec![0f32; batch * rows * cols];
+    for bi in 0..batch {
+        let dst = &mut out[bi * rows * cols..(bi + 1) * rows * cols];
+        let base = l.base(bi);
+        if l.row_stride == 1 && l.col_stride != 1 {
+            for c in 0..cols {
+                let src = &x[base + c * l.col_stride..];
+                for r in 0..rows {
+                    dst[r * cols + c] = src[r];
+                }
+            }
+        } else {
+            for r in 0..rows {
+                for c in 0..cols {
+                    dst[r * cols + c] = x[base + r * l.row_stride + c * l.col_stride];
+                }
+            }
+        }
+    }
+    out
+}
+
+/// Runs the fused attention on operands in `layout` (any strides; the inputs may be one and
+/// the same buffer). The bf16 kernel reads interleaved heads in place; other cases go through
+/// dense copies.
+#[allow(clippy::too_many_arguments)]
+pub fn attention_strided(precision: AttentionPrecision, shape: AttentionShape, layout: &AttentionLayout, scale: f32, a: &[f32], b: &[f32], v: &[f32], out: &mut [f32], threads: usize) -> Result<()> {
+    let AttentionShape { batch, n, dk, m, dv } = shape;
+    for (name, got, l, rows, cols) in [("A", a.len(), &layout.a, n, dk), ("B", b.len(), &layout.b, dk, m), ("V", v.len(), &layout.v, m, dv), ("output", out.len(), &layout.out, n, dv)] {
+        let need = l.extent(batch, rows, cols);
+        if got < need || l.heads == 0 {
+            return err(format!("attention {shape:?}: {name} has {got} values, its layout {l:?} reaches {need}"));
+        }
+    }
+    if *layout == AttentionLayout::dense(&shape) {
+        return attention_in(precision, shape, scale, a, b, v, out, threads);
+    }
+    #[cfg(target_arch = "x86_64")]
+    if precision == AttentionPrecision::Bf16 && crate::attention_bf16::takes(layout) && AttentionPrecision::bf16_supported() && m > 0 {
+        crate::attention_bf16::attention(shape, layout, scale, a, b, v, out, threads);
+        return Ok(());
+    }
+    let (ad, bd, vd) = (densify(a, &layout.a, batch, n, dk), densify(b, &layout.b, batch, dk, m), densify(v, &layout.v, batch, m, dv));
+    let mut od = vec![0f32; batch * n * dv];
+    attention_in(precision, shape, scale, &ad, &bd, &vd, &mut od, threads)?;
+    for bi in 0..batch {
+        for r in 0..n {
+            let at = layout.out.at(bi, r, 0);
+            for c in 0..dv {
+                out[at + c * layout.out.col_stride] = od[(bi * n + r) * dv + c];
+            }
+        }
+    }
+    Ok(())
+}
+
 /// The arithmetic of the two products.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum AttentionPrecision {
@@ -336,7 +482,7 @@ pub fn attention_in(precision: AttentionPrecision, shape: AttentionShape, scale:
             return err("bf16 attention needs AMX-BF16 and AVX512-BF16, which this CPU lacks");
         }
         #[cfg(target_arch = "x86_64")]
-        crate::attention_bf16::attention(shape, scale, a, b, v, out, threads);
+        crate::attention_bf16::attention(shape, &AttentionLayout::dense(&shape), scale, a, b, v, out, threads);
         return Ok(());
     }
     #[cfg(target_arch = "x86_64")]
@@ -426,12 +572,13 @@ mod tests {
     fn exp_is_accurate_on_its_domain() {
         let mut worst = 0f64;
         for i in 0..=200_000 {
-            let x = -87.0 * i as f32 / 200_000.0;
+            let x = EXP_FLUSH * i as f32 / 200_000.0;
             let rel = ((exp_nonpositive::<Fused>(x) as f64 - (x as f64).exp()) / (x as f64).exp()).abs();
             worst = worst.max(rel);
         }
         assert!(worst < 5e-7, "worst relative error {worst}");
         assert_eq!(exp_nonpositive::<Plain>(0.0), 1.0);
-        assert!(exp_nonpositive::<Plain>(-1000.0) < 1e-37);
+        assert_eq!(exp_nonpositive::<Plain>(-1000.0), 0.0);
+        assert_eq!(exp_nonpositive::<Fused>(EXP_FLUSH - 0.5), 0.0);
     }
 }

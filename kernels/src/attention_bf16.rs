@@ -24,7 +24,7 @@
 use std::arch::asm;
 use std::arch::x86_64::*;
 
-use crate::attention::AttentionShape;
+use crate::attention::{AttentionLayout, AttentionShape};
 use crate::parallel::{self, SharedMut};
 
 /// Query rows per task and keys per chunk (the K dimension of one bf16 tile).
@@ -198,36 +198,73 @@ struct Geometry {
     dv_pad: usize,
 }
 
-#[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
-unsafe fn pack_head(shape: &AttentionShape, g: &Geometry, b: &[f32], v: &[f32], out: &mut Packed) {
+/// True when this kernel reads `layout` in place: rows of A, V and the output contiguous, and B
+/// either as rows over the keys ([dk][m]) or key-major (each key's dk values contiguous: K itself).
+pub(crate) fn takes(layout: &AttentionLayout) -> bool {
+    layout.a.col_stride == 1 && layout.v.col_stride == 1 && layout.out.col_stride == 1 && (layout.b.col_stride == 1 || layout.b.row_stride == 1)
+}
+
+/// Packs batch item `bi`'s K and V (`b`, `v`: the whole operands, read through `layout`).
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512bf16")]
+unsafe fn pack_head(shape: &AttentionShape, g: &Geometry, layout: &AttentionLayout, bi: usize, b: &[f32], v: &[f32], out: &mut Packed) {
     let AttentionShape { dk, m, dv, .. } = *shape;
     out.k.clear();
     out.k.resize(g.dk_pad * g.m_pad, 0);
     out.v.clear();
     out.v.resize(g.m_pad * g.dv_pad, 0);
-    for r in 0..dk.div_ceil(2) {
-        let hi = (2 * r + 1 < dk).then(|| b.as_ptr().add((2 * r + 1) * m));
-        pack_pairs(b.as_ptr().add(2 * r * m), hi, m, out.k.as_mut_ptr().add(r * 2 * g.m_pad));
+    let (lb, lv) = (&layout.b, &layout.v);
+    let b0 = b.as_ptr().add(lb.offset + (bi / lb.heads) * lb.batch_stride + (bi % lb.heads) * lb.head_stride);
+    if lb.col_stride == 1 {
+        // Rows of B over the keys: pair rows 2r and 2r + 1.
+        for r in 0..dk.div_ceil(2) {
+            let hi = (2 * r + 1 < dk).then(|| b0.add((2 * r + 1) * lb.row_stride));
+            pack_pairs(b0.add(2 * r * lb.row_stride), hi, m, out.k.as_mut_ptr().add(r * 2 * g.m_pad));
+        }
+    } else {
+        // Key-major: key j's dk values are contiguous, and each pair of them is one 32-bit word
+        // of pair row d / 2. 16 keys x 16 words are transposed in registers, so that every
+        // store is 16 keys of one pair row (one line), not a word.
+        let words = out.k.as_mut_ptr() as *mut u32;
+        for j0 in (0..m).step_by(16) {
+            let keys = (m - j0).min(16);
+            for d in (0..dk).step_by(32) {
+                let (lo_mask, hi_mask) = (mask(dk - d), mask((dk - d).saturating_sub(16)));
+                let mut block: [__m512; 16] = std::array::from_fn(|k| {
+                    if k >= keys {
+                        return _mm512_setzero_ps();
+                    }
+                    let key = b0.add((j0 + k) * lb.col_stride + d);
+                    let (lo, hi) = (_mm512_maskz_loadu_ps(lo_mask, key), _mm512_maskz_loadu_ps(hi_mask, key.add(16)));
+                    _mm512_castsi512_ps(std::mem::transmute::<__m512bh, __m512i>(_mm512_cvtne2ps_pbh(hi, lo)))
+                });
+                crate::avx512::transpose16(&mut block);
+                for (w, row) in block.iter().enumerate().take((dk - d).div_ceil(2)) {
+                    _mm512_mask_storeu_ps(words.add((d / 2 + w) * g.m_pad + j0) as *mut f32, mask(keys), *row);
+                }
+            }
+        }
     }
+    let v0 = v.as_ptr().add(lv.offset + (bi / lv.heads) * lv.batch_stride + (bi % lv.heads) * lv.head_stride);
     for r in 0..m.div_ceil(2) {
-        let hi = (2 * r + 1 < m).then(|| v.as_ptr().add((2 * r + 1) * dv));
-        pack_pairs(v.as_ptr().add(2 * r * dv), hi, dv, out.v.as_mut_ptr().add(r * 2 * g.dv_pad));
+        let hi = (2 * r + 1 < m).then(|| v0.add((2 * r + 1) * lv.row_stride));
+        pack_pairs(v0.add(2 * r * lv.row_stride), hi, dv, out.v.as_mut_ptr().add(r * 2 * g.dv_pad));
     }
 }
 
 /// 2^t on 16 lanes for finite t: t = n + f with |f| <= 1/2, 2^f by its degree-4 Taylor
-/// polynomial (relative error < 5e-5), times 2^n by `vscalefps` (which flushes to 0 below the
-/// f32 range: no clamp needed).
+/// polynomial (relative error < 5e-5), times 2^n by `vscalefps`; 0 below 2^-100 (results near
+/// the f32 limit would be subnormal, and adding those takes a microcode assist).
 #[inline(always)]
 unsafe fn exp2_16(t: __m512) -> __m512 {
     const LN2: f32 = std::f32::consts::LN_2;
+    let keep = _mm512_cmp_ps_mask::<_CMP_GE_OQ>(t, _mm512_set1_ps(-100.0));
     let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(t);
     let f = _mm512_sub_ps(t, n);
     let mut p = _mm512_set1_ps(LN2 * LN2 * LN2 * LN2 / 24.0);
     for c in [LN2 * LN2 * LN2 / 6.0, LN2 * LN2 / 2.0, LN2, 1.0] {
         p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(c));
     }
-    _mm512_scalef_ps(p, n)
+    _mm512_maskz_mov_ps(keep, _mm512_scalef_ps(p, n))
 }
 
 /// Per-thread buffers of one task (64-byte aligned by their element types' arrays).
@@ -240,10 +277,11 @@ struct TaskScratch {
     context: [f32; ROWS * COLUMNS],
 }
 
-/// The query rows `rows` of one head: `q` is [n][dk] f32 (unscaled), `out` [n][dv].
+/// The query rows `rows` of one head: row r of Q (unscaled f32) at `q + r * q_stride`, of the
+/// output at `out + r * out_stride`.
 #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512bf16,fma")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn rows_task(tiles: &Tiles, shape: &AttentionShape, g: &Geometry, scale: f32, q: &[f32], packed: &Packed, out: *mut f32, rows: std::ops::Range<usize>, queries: &mut Vec<u16>, s: &mut TaskScratch) {
+unsafe fn rows_task(tiles: &Tiles, shape: &AttentionShape, g: &Geometry, scale: f32, q: *const f32, q_stride: usize, packed: &Packed, out: *mut f32, out_stride: usize, rows: std::ops::Range<usize>, queries: &mut Vec<u16>, s: &mut TaskScratch) {
     let AttentionShape { dk, m, dv, .. } = *shape;
     let count = rows.len();
     // Q rows scaled and in bf16, zero-padded to 16 rows x dk_pad.
@@ -252,7 +290,7 @@ unsafe fn rows_task(tiles: &Tiles, shape: &AttentionShape, g: &Geometry, scale: 
     let vscale = _mm512_set1_ps(scale);
     for (i, r) in rows.clone().enumerate() {
         for d in (0..dk).step_by(16) {
-            let x = _mm512_mul_ps(vscale, _mm512_maskz_loadu_ps(mask(dk - d), q.as_ptr().add(r * dk + d)));
+            let x = _mm512_mul_ps(vscale, _mm512_maskz_loadu_ps(mask(dk - d), q.add(r * q_stride + d)));
             let h = std::mem::transmute::<__m256bh, __m256i>(_mm512_cvtneps_pbh(x));
             _mm256_mask_storeu_epi16(queries.as_mut_ptr().add(i * g.dk_pad + d) as *mut i16, mask(dk - d), h);
         }
@@ -329,7 +367,7 @@ unsafe fn rows_task(tiles: &Tiles, shape: &AttentionShape, g: &Geometry, scale: 
         let width = (dv - c0).min(COLUMNS);
         for i in 0..count {
             let norm = _mm512_set1_ps(1.0 / _mm512_reduce_add_ps(sums[i]));
-            let dst = out.add((rows.start + i) * dv + c0);
+            let dst = out.add((rows.start + i) * out_stride + c0);
             for c in (0..width).step_by(16) {
                 let x = _mm512_mul_ps(norm, _mm512_loadu_ps(cp.add(i * COLUMNS + c)));
                 _mm512_mask_storeu_ps(dst.add(c), mask(width - c), x);
@@ -338,9 +376,10 @@ unsafe fn rows_task(tiles: &Tiles, shape: &AttentionShape, g: &Geometry, scale: 
     }
 }
 
-/// Runs the attention with bf16 products. The caller checked the slice lengths and that
-/// [`supported`] is true.
-pub(crate) fn attention(shape: AttentionShape, scale: f32, a: &[f32], b: &[f32], v: &[f32], out: &mut [f32], threads: usize) {
+/// Runs the attention with bf16 products. The caller checked the operands' extents, that
+/// [`takes`] the layout and that [`supported`] is true.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn attention(shape: AttentionShape, layout: &AttentionLayout, scale: f32, a: &[f32], b: &[f32], v: &[f32], out: &mut [f32], threads: usize) {
     let AttentionShape { batch, n, dk, m, dv } = shape;
     let g = Geometry { dk_pad: dk.div_ceil(32) * 32, m_pad: m.div_ceil(KEYS) * KEYS, dv_pad: dv.div_ceil(COLUMNS) * COLUMNS };
     // K and V of every head in pair order, packed in parallel over the heads.
@@ -348,7 +387,7 @@ pub(crate) fn attention(shape: AttentionShape, scale: f32, a: &[f32], b: &[f32],
     let slots = SharedMut(packed.as_mut_ptr());
     parallel::for_each(batch, threads, |bi| {
         // SAFETY: each head writes its own slot; features checked by the caller.
-        unsafe { pack_head(&shape, &g, &b[bi * dk * m..(bi + 1) * dk * m], &v[bi * m * dv..(bi + 1) * m * dv], &mut *slots.ptr().add(bi)) };
+        unsafe { pack_head(&shape, &g, layout, bi, b, v, &mut *slots.ptr().add(bi)) };
     });
     let blocks = n.div_ceil(ROWS);
     let items = batch * blocks;
@@ -366,8 +405,10 @@ pub(crate) fn attention(shape: AttentionShape, scale: f32, a: &[f32], b: &[f32],
             for item in range {
                 let (bi, blk) = (item / blocks, item % blocks);
                 let rows = blk * ROWS..((blk + 1) * ROWS).min(n);
-                let out = dst.ptr().add(bi * n * dv);
-                rows_task(&tiles, &shape, &g, scale, &a[bi * n * dk..(bi + 1) * n * dk], &packed[bi], out, rows, &mut queries, &mut scratch);
+                let (la, lo) = (&layout.a, &layout.out);
+                let q = a.as_ptr().add(la.offset + (bi / la.heads) * la.batch_stride + (bi % la.heads) * la.head_stride);
+                let out = dst.ptr().add(lo.offset + (bi / lo.heads) * lo.batch_stride + (bi % lo.heads) * lo.head_stride);
+                rows_task(&tiles, &shape, &g, scale, q, la.row_stride, &packed[bi], out, lo.row_stride, rows, &mut queries, &mut scratch);
             }
         }
     });

@@ -336,6 +336,59 @@ fn bf16_attention_stays_within_bf16_rounding_of_the_reference() {
     assert!(worst <= 0.01, "growing scores: worst error {worst}");
 }
 
+/// Interleaved heads read in place (one fused QKV buffer, the output [samples][tokens][heads][dv])
+/// give the dense result, in f32 and in bf16.
+#[test]
+fn attention_reads_interleaved_heads_in_place() {
+    use edge_depth_kernels::attention::{attention_reference, attention_strided, AttentionLayout, AttentionPrecision, AttentionShape};
+    let mut rng = ChaCha8Rng::seed_from_u64(13);
+    for (samples, tokens, heads, d) in [(1, 481, 12, 64), (2, 37, 3, 24), (1, 5, 2, 7)] {
+        let c = heads * d;
+        let qkv: Vec<f32> = (0..samples * tokens * 3 * c).map(|_| rng.gen_range(-1.5..1.5)).collect();
+        let s = AttentionShape { batch: samples * heads, n: tokens, dk: d, m: tokens, dv: d };
+        let layout = AttentionLayout::interleaved_heads(&s, heads, tokens, tokens, [3 * c; 3], [0, c, 2 * c]);
+        // The same attention from dense copies: a [b][t][d], b = K^T [b][d][t], v [b][t][d].
+        let at = |n: usize, t: usize, h: usize, part: usize, e: usize| qkv[(n * tokens + t) * 3 * c + part * c + h * d + e];
+        let (mut a, mut b, mut v) = (Vec::new(), vec![0f32; s.batch * d * tokens], Vec::new());
+        for n in 0..samples {
+            for h in 0..heads {
+                let bi = n * heads + h;
+                for t in 0..tokens {
+                    for e in 0..d {
+                        a.push(at(n, t, h, 0, e));
+                        b[(bi * d + e) * tokens + t] = at(n, t, h, 1, e);
+                        v.push(at(n, t, h, 2, e));
+                    }
+                }
+            }
+        }
+        let dense = attention_reference(s, 0.3, &a, &b, &v);
+        let mut precisions = vec![(AttentionPrecision::F32, 2e-5)];
+        if AttentionPrecision::bf16_supported() {
+            precisions.push((AttentionPrecision::Bf16, 0.03));
+        }
+        for (precision, tolerance) in precisions {
+            for threads in [1, 2] {
+                let mut got = vec![f32::NAN; samples * tokens * c];
+                pool(threads).install(|| attention_strided(precision, s, &layout, 0.3, &qkv, &qkv, &qkv, &mut got, threads)).unwrap();
+                for n in 0..samples {
+                    for h in 0..heads {
+                        for t in 0..tokens {
+                            for e in 0..d {
+                                let (g, x) = (got[((n * tokens + t) * heads + h) * d + e], dense[(((n * heads + h) * tokens) + t) * d + e]);
+                                assert!((g - x).abs() <= tolerance * (1.0 + x.abs()), "{precision:?} {s:?} threads {threads}: {g} vs {x}");
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        // An output buffer too short for the layout is an error, not a write past its end.
+        let e = attention_strided(AttentionPrecision::F32, s, &layout, 0.3, &qkv, &qkv, &qkv, &mut vec![0f32; samples * tokens * c - 1], 1).unwrap_err();
+        assert!(e.0.contains("output has"), "{e}");
+    }
+}
+
 /// Group norm and layer norm against their definitions in f64, on activations with a large
 /// mean (where a one-pass E[x^2] - E[x]^2 variance would cancel).
 #[test]

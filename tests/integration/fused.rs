@@ -13,6 +13,8 @@ fn fused_attention_and_resize_agree_with_tract_and_onnx_runtime() {
     assert!(f.attentions >= 8 && f.resizes >= 5 && f.fallback.is_none(), "{f:?}");
     // Each fusion block's up-sample + 1x1 out_conv runs as 1x1 conv + up-sample.
     assert!(f.pointwise_before_resize >= 4, "{f:?}");
+    // The ViT blocks' attentions read their heads from the QKV projection in place.
+    assert!(f.interleaved_attentions >= 4, "{f:?}");
     assert_eq!(plain.fused.fused(), 0);
     assert!(fused.kernels().iter().any(|k| k.op == "EdgeDepthAttention"));
     let x = edge_depth_tests::sample_input(160, 64);

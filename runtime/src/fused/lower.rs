@@ -23,6 +23,8 @@ pub struct FuseReport {
     pub resizes: usize,
     pub group_norms: usize,
     pub layer_norms: usize,
+    /// Attentions reading interleaved heads in place (no head-split transposes and slices).
+    pub interleaved_attentions: usize,
     /// 1x1 convolutions moved before the bilinear up-sample that fed them.
     pub pointwise_before_resize: usize,
     /// The attentions compute their products in bf16 (AMX-BF16) rather than f32.
@@ -217,6 +219,67 @@ fn layer_norm_node(ix: &Index, n: &NodeProto) -> Option<NodeProto> {
     })
 }
 
+/// One head-split operand of an attention: `Transpose(perm)` of `Reshape([n, t, H, D])` of an
+/// optional last-axis `Slice` of X [n, t, W], each the only reader of the one before. Returns
+/// (X, the slice's first column, H, D, the nodes to remove).
+fn head_split(g: &GraphProto, ix: &Index, value: &str, perm: &[i64]) -> Option<(String, i64, i64, i64, Vec<usize>)> {
+    let t_i = *ix.producer.get(value)?;
+    let t = &g.node[t_i];
+    if t.op_type != "Transpose" || !standard(t) || attr(t, "perm").map(|a| a.ints.as_slice()) != Some(perm) || ix.sole_reader(value).is_none() {
+        return None;
+    }
+    let r_i = *ix.producer.get(t.input[0].as_str())?;
+    let r = &g.node[r_i];
+    if r.op_type != "Reshape" || !standard(r) || ix.sole_reader(&t.input[0]) != Some(t_i) {
+        return None;
+    }
+    let (heads, dim) = match int64s(ix.init.get(r.input.get(1)?.as_str())?)?[..] {
+        [n, t, h, d] if n > 0 && t > 0 && h > 0 && d > 0 => (h, d),
+        _ => return None,
+    };
+    let mut removed = vec![t_i, r_i];
+    let (x, offset) = match ix.produced_by(&r.input[0], "Slice") {
+        Some(s) if ix.sole_reader(&r.input[0]) == Some(r_i) => {
+            let konst = |i: usize| s.input.get(i).filter(|n| !n.is_empty()).and_then(|n| ix.init.get(n.as_str())).and_then(|t| int64s(t));
+            let (starts, ends, axes) = (konst(1)?, konst(2)?, konst(3)?);
+            let steps = konst(4).unwrap_or(vec![1]);
+            if starts.len() != 1 || ends.len() != 1 || !(axes == [-1] || axes == [2]) || steps != [1] || starts[0] < 0 || ends[0] - starts[0] != heads * dim {
+                return None;
+            }
+            removed.push(*ix.producer.get(r.input[0].as_str())?);
+            (s.input[0].clone(), starts[0])
+        }
+        Some(_) => return None,
+        None => (r.input[0].clone(), 0),
+    };
+    Some((x, offset, heads, dim, removed))
+}
+
+/// An attention whose operands are the interleaved heads of [n, t, W] tensors (transformer
+/// style: Slice -> Reshape -> Transpose of a fused QKV projection) and whose output is
+/// transposed back to [n, t, H, dv]: the fused op reads and writes the heads in place, and the
+/// four transposes (copies) and three slices (copies) go. Returns the inputs, the attributes,
+/// the output value and the extra nodes replaced.
+fn interleaved_heads(g: &GraphProto, ix: &Index, a: &str, b: &str, v: &str, context: &str) -> Option<([String; 3], Vec<AttributeProto>, String, Vec<usize>)> {
+    let (xq, oq, hq, dq, mut removed) = head_split(g, ix, a, &[0, 2, 1, 3])?;
+    let (xk, ok, hk, dk, rk) = head_split(g, ix, b, &[0, 2, 3, 1])?;
+    let (xv, ov, hv, dv, rv) = head_split(g, ix, v, &[0, 2, 1, 3])?;
+    let (back_i, back) = sole_reader_of(g, ix, context, "Transpose")?;
+    if hq != hk || hq != hv || dq != dk || attr(back, "perm").map(|a| a.ints.as_slice()) != Some(&[0, 2, 1, 3][..]) {
+        return None;
+    }
+    removed.extend(rk);
+    removed.extend(rv);
+    removed.push(back_i);
+    let attrs = vec![
+        int_attr("heads", hq),
+        int_attr("head_dim", dq),
+        int_attr("value_dim", dv),
+        AttributeProto { name: "offsets".into(), r#type: AttributeType::Ints as i32, ints: vec![oq, ok, ov], ..Default::default() },
+    ];
+    Some(([xq, xk, xv], attrs, back.output[0].clone(), removed))
+}
+
 fn resize_node(ix: &Index, n: &NodeProto) -> Option<NodeProto> {
     if n.op_type != "Resize" || !standard(n) {
         return None;
@@ -287,29 +350,31 @@ pub fn lower(model: &ModelProto, attention: AttentionPrecision) -> Result<(Model
     let mut replacement: HashMap<usize, NodeProto> = HashMap::new();
     let mut removed = std::collections::HashSet::new();
     for (i, n) in g.node.iter().enumerate() {
-        if let Some((a, b, v, scale, nodes)) = attention_at(g, &ix, i) {
+        if let Some((a, b, v, scale, mut nodes)) = attention_at(g, &ix, i) {
             if nodes.iter().any(|k| removed.contains(k)) {
                 continue;
             }
-            replacement.insert(
-                i,
-                NodeProto {
-                    name: format!("{}.fused_attention", nodes.last().map(|&k| g.node[k].name.as_str()).unwrap_or("attention")),
-                    op_type: ATTENTION.into(),
-                    domain: DOMAIN.into(),
-                    input: vec![a, b, v],
-                    output: vec![n.output[0].clone()],
-                    attribute: [
-                        Some(AttributeProto { name: "scale".into(), r#type: AttributeType::Float as i32, f: scale, ..Default::default() }),
-                        bf16_attention.then(|| AttributeProto { name: "precision".into(), r#type: AttributeType::String as i32, s: b"bf16".to_vec(), ..Default::default() }),
-                    ]
-                    .into_iter()
-                    .flatten()
-                    .collect(),
-                    ..Default::default()
-                },
-            );
-            removed.extend(nodes.into_iter().filter(|&k| k != i));
+            let mut attribute: Vec<AttributeProto> = [
+                Some(AttributeProto { name: "scale".into(), r#type: AttributeType::Float as i32, f: scale, ..Default::default() }),
+                bf16_attention.then(|| AttributeProto { name: "precision".into(), r#type: AttributeType::String as i32, s: b"bf16".to_vec(), ..Default::default() }),
+            ]
+            .into_iter()
+            .flatten()
+            .collect();
+            let name = format!("{}.fused_attention", nodes.last().map(|&k| g.node[k].name.as_str()).unwrap_or("attention"));
+            let (input, output, at) = match interleaved_heads(g, &ix, &a, &b, &v, &n.output[0]).filter(|(_, _, _, extra)| !extra.iter().any(|k| removed.contains(k) || replacement.contains_key(k))) {
+                Some((inputs, layout, output, extra)) => {
+                    attribute.extend(layout);
+                    // The fused node sits where the output transpose was: after all its inputs.
+                    let at = *extra.last().unwrap_or(&i);
+                    nodes.extend(extra);
+                    report.interleaved_attentions += 1;
+                    (inputs.to_vec(), output, at)
+                }
+                None => (vec![a, b, v], n.output[0].clone(), i),
+            };
+            replacement.insert(at, NodeProto { name, op_type: ATTENTION.into(), domain: DOMAIN.into(), input, output: vec![output], attribute, ..Default::default() });
+            removed.extend(nodes.into_iter().filter(|&k| k != at));
             report.attentions += 1;
         } else if let Some(mut r) = resize_node(&ix, n) {
             match pointwise_reader(g, &ix, &n.output[0]).filter(|j| !replacement.contains_key(j)) {

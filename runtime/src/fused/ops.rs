@@ -1,6 +1,6 @@
 //! tract ops for the fused subgraphs, on `edge-depth-kernels`.
 
-use edge_depth_kernels::attention::{attention_in, AttentionPrecision, AttentionShape};
+use edge_depth_kernels::attention::{attention_strided, AttentionLayout, AttentionPrecision, AttentionShape};
 use edge_depth_kernels::resize::{Bilinear, CoordinateMode};
 use tract_hir::internal::*;
 use tract_onnx::model::ParsingContext;
@@ -41,7 +41,18 @@ fn build_attention(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<
         Some(b"bf16") => AttentionPrecision::Bf16,
         Some(other) => bail!("{}: unknown attention precision {:?}", node.name, String::from_utf8_lossy(other)),
     };
-    Ok((tract_hir::ops::expandable::expand(AttentionSpec { scale, precision }), vec![]))
+    let int = |name: &str| node.attribute.iter().find(|a| a.name == name).map(|a| a.i);
+    let heads = match (int("heads"), int("head_dim"), int("value_dim"), node.attribute.iter().find(|a| a.name == "offsets")) {
+        (Some(h), Some(d), Some(dv), Some(o)) if h > 0 && d > 0 && dv > 0 && o.ints.len() == 3 && o.ints.iter().all(|&x| x >= 0) => Some(Heads {
+            heads: h as usize,
+            head_dim: d as usize,
+            value_dim: dv as usize,
+            offsets: [o.ints[0] as usize, o.ints[1] as usize, o.ints[2] as usize],
+        }),
+        (None, None, None, None) => None,
+        _ => bail!("{}: incomplete interleaved-heads attributes", node.name),
+    };
+    Ok((tract_hir::ops::expandable::expand(AttentionSpec { scale, precision, heads }), vec![]))
 }
 
 fn build_resize(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
@@ -62,6 +73,32 @@ fn build_resize(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn
 struct AttentionSpec {
     scale: f32,
     precision: AttentionPrecision,
+    /// Set when the inputs are [n, t, W] tensors holding the heads side by side.
+    heads: Option<Heads>,
+}
+
+/// Interleaved heads: Q, K and V are columns offsets[i].. of their inputs, H heads of
+/// head_dim (value_dim for V) each; the output is [n, t, H, value_dim].
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Heads {
+    heads: usize,
+    head_dim: usize,
+    value_dim: usize,
+    offsets: [usize; 3],
+}
+
+impl Heads {
+    fn shape_and_layout(&self, q: &[usize], k: &[usize], v: &[usize]) -> Option<(AttentionShape, AttentionLayout, Vec<usize>)> {
+        let ([n, tq, wq], [nk, tk, wk], [nv, tv, wv]) = (q, k, v) else { return None };
+        let (h, d, dv) = (self.heads, self.head_dim, self.value_dim);
+        let [oq, ok, ov] = self.offsets;
+        if n != nk || n != nv || tk != tv || oq + h * d > *wq || ok + h * d > *wk || ov + h * dv > *wv {
+            return None;
+        }
+        let shape = AttentionShape { batch: n * h, n: *tq, dk: d, m: *tk, dv };
+        let layout = AttentionLayout::interleaved_heads(&shape, h, *tq, *tk, [*wq, *wk, *wv], self.offsets);
+        Some((shape, layout, vec![*n, *tq, h, dv]))
+    }
 }
 
 /// (batch dims, n, dk, m, dv) when the three shapes form a plain batched attention.
@@ -86,6 +123,12 @@ impl Expansion for AttentionSpec {
             s.equals(&i.datum_type, f32::datum_type())?;
         }
         s.equals(&outputs[0].datum_type, f32::datum_type())?;
+        if let Some(h) = self.heads {
+            return s.given(&inputs[0].shape, move |s, q| {
+                let out: Vec<TDim> = vec![q[0].clone(), q[1].clone(), h.heads.to_dim(), h.value_dim.to_dim()];
+                s.equals(&outputs[0].shape, ShapeFactoid::from(out))
+            });
+        }
         s.given_2(&inputs[0].shape, &inputs[2].shape, move |s, a, v| {
             let mut out: Vec<TDim> = a.to_vec();
             if let (Some(last), Some(dv)) = (out.last_mut(), v.last()) {
@@ -99,18 +142,25 @@ impl Expansion for AttentionSpec {
         let concrete = |m: &TypedModel, o: OutletId| m.outlet_fact(o).ok().and_then(|f| f.shape.as_concrete().map(|s| s.to_vec()));
         let (a, b, v) = (concrete(model, inputs[0]), concrete(model, inputs[1]), concrete(model, inputs[2]));
         let (Some(a), Some(b), Some(v)) = (a, b, v) else { bail!("{prefix}: fused attention needs fixed shapes") };
-        let shape = attention_shape(&a, &b, &v).with_context(|| format!("{prefix}: shapes {a:?} {b:?} {v:?} are not a batched attention"))?;
-        let mut out = a.clone();
-        if let Some(last) = out.last_mut() {
-            *last = shape.dv;
-        }
-        model.wire_node(prefix, FusedAttention { shape, scale: self.scale, precision: self.precision, out_shape: out }, inputs)
+        let (shape, layout, out) = match self.heads {
+            Some(h) => h.shape_and_layout(&a, &b, &v).with_context(|| format!("{prefix}: shapes {a:?} {b:?} {v:?} do not hold {h:?}"))?,
+            None => {
+                let shape = attention_shape(&a, &b, &v).with_context(|| format!("{prefix}: shapes {a:?} {b:?} {v:?} are not a batched attention"))?;
+                let mut out = a.clone();
+                if let Some(last) = out.last_mut() {
+                    *last = shape.dv;
+                }
+                (shape, AttentionLayout::dense(&shape), out)
+            }
+        };
+        model.wire_node(prefix, FusedAttention { shape, layout, scale: self.scale, precision: self.precision, out_shape: out }, inputs)
     }
 }
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct FusedAttention {
     shape: AttentionShape,
+    layout: AttentionLayout,
     scale: f32,
     precision: AttentionPrecision,
     out_shape: Vec<usize>,
@@ -122,7 +172,8 @@ impl Op for FusedAttention {
         ATTENTION.into()
     }
     fn info(&self) -> TractResult<Vec<String>> {
-        Ok(vec![self.precision.kernel_name(&self.shape)])
+        let interleaved = if self.layout == AttentionLayout::dense(&self.shape) { "" } else { " heads in place" };
+        Ok(vec![format!("{}{interleaved}", self.precision.kernel_name(&self.shape))])
     }
     op_as_typed_op!();
 }
@@ -131,7 +182,7 @@ impl EvalOp for FusedAttention {
     op_out_of_plan!();
     fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
         ensure!(inputs.len() == 3, "{ATTENTION} takes three inputs, got {}", inputs.len());
-        eval_on_kernel(&inputs, &self.out_shape, |x, y, threads| attention_in(self.precision, self.shape, self.scale, x[0], x[1], x[2], y, threads))
+        eval_on_kernel(&inputs, &self.out_shape, |x, y, threads| attention_strided(self.precision, self.shape, &self.layout, self.scale, x[0], x[1], x[2], y, threads))
     }
 }
 
