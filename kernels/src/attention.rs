@@ -164,7 +164,7 @@ const KEY_CHUNK: usize = 128;
 #[cfg(target_arch = "x86_64")]
 #[inline]
 #[target_feature(enable = "avx512f")]
-unsafe fn exp16(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
+pub(crate) unsafe fn exp16(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
     use std::arch::x86_64::*;
     const ROUND: f32 = 12_582_912.0;
     let x = _mm512_max_ps(x, _mm512_set1_ps(-87.0));

@@ -35,6 +35,7 @@ pub mod attention;
 #[cfg(target_arch = "x86_64")]
 mod attention_bf16;
 pub mod conv;
+pub mod gelu;
 pub mod isa;
 pub mod linear;
 pub mod norm;

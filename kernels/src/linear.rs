@@ -68,9 +68,23 @@ pub struct QLinear {
     corrections: Vec<i32>,
     scales: Vec<f32>,
     bias: Vec<f32>,
+    /// GELU after the bias (a transformer MLP's fc1): in the AMX and AVX-512 epilogues, as a
+    /// pass over the output elsewhere.
+    gelu: bool,
 }
 
 impl QLinear {
+    /// Applies the exact GELU to the output: the activation that followed the product.
+    pub fn with_gelu(mut self, gelu: bool) -> Self {
+        self.gelu = gelu;
+        self
+    }
+
+    /// The epilogue applies GELU itself (otherwise `run` makes a pass after the kernel).
+    fn gelu_in_epilogue(&self) -> bool {
+        self.gelu && matches!(self.isa, Isa::Amx | Isa::Avx512Vnni)
+    }
+
     /// `weights` is [K][N] int8 (symmetric); `weight_scales` has N entries or one.
     pub fn new(
         k: usize,
@@ -127,7 +141,7 @@ impl QLinear {
         for c in corrections.iter_mut() {
             *c *= zero_point;
         }
-        Ok(QLinear { k, n, kp, nr, act, isa, weights, packed: Aligned64::from(&packed[..]), corrections, scales, bias })
+        Ok(QLinear { k, n, kp, nr, act, isa, weights, packed: Aligned64::from(&packed[..]), corrections, scales, bias, gelu: false })
     }
 
     pub fn k(&self) -> usize {
@@ -143,6 +157,15 @@ impl QLinear {
     }
 
     pub fn kernel_name(&self) -> String {
+        let name = self.family_kernel_name();
+        if self.gelu {
+            format!("{name}_gelu")
+        } else {
+            name
+        }
+    }
+
+    fn family_kernel_name(&self) -> String {
         match self.isa {
             Isa::Amx => format!("amx_i8_matmul_{AMX_BLOCK}x{AMX_BLOCK}"),
             Isa::Avx512Vnni => format!("avx512vnni_i8_matmul_{MR}x{NR}"),
@@ -187,7 +210,13 @@ impl QLinear {
             Isa::NeonDotprod => {
                 self.for_each_item(m, crate::neon::LINEAR_MR, threads, |p, b| unsafe { self.panel_neon(rows, m, p, b, dst) })
             }
-            _ => self.run_reference(x, m, out),
+            _ => {
+                self.run_reference(x, m, out);
+                return Ok(());
+            }
+        }
+        if self.gelu && !self.gelu_in_epilogue() {
+            crate::gelu::gelu_in_place(out, threads);
         }
         Ok(())
     }
@@ -266,7 +295,9 @@ impl QLinear {
                     for j in 0..2 {
                         if masks[j] != 0 {
                             let a = _mm512_loadu_si512(acc.row(i, j, r) as *const _);
-                            _mm512_mask_storeu_ps(dst.add(16 * j), masks[j], dequantize(a, corr[j], scale[j], bias[j]));
+                            let y = dequantize(a, corr[j], scale[j], bias[j]);
+                            let y = if self.gelu { crate::gelu::gelu16(y) } else { y };
+                            _mm512_mask_storeu_ps(dst.add(16 * j), masks[j], y);
                         }
                     }
                 }
@@ -344,7 +375,9 @@ impl QLinear {
                 let dst = out.0.add((m0 + r) * self.n + col0);
                 for v in 0..NV {
                     if masks[v] != 0 {
-                        _mm512_mask_storeu_ps(dst.add(16 * v), masks[v], dequantize(acc_row[v], corr[v], scale[v], bias[v]));
+                        let y = dequantize(acc_row[v], corr[v], scale[v], bias[v]);
+                        let y = if self.gelu { crate::gelu::gelu16(y) } else { y };
+                        _mm512_mask_storeu_ps(dst.add(16 * v), masks[v], y);
                     }
                 }
             }
@@ -407,7 +440,8 @@ impl QLinear {
             let codes: Vec<i32> = x[r * self.k..(r + 1) * self.k].iter().map(|&v| self.act.quantize(v) as i32 - z).collect();
             for c in 0..self.n {
                 let acc: i32 = codes.iter().enumerate().map(|(kk, &q)| q * self.weights[kk * self.n + c] as i32).sum();
-                out[r * self.n + c] = (acc as f32).mul_add(self.scales[c], self.bias[c]);
+                let y = (acc as f32).mul_add(self.scales[c], self.bias[c]);
+                out[r * self.n + c] = if self.gelu { crate::gelu::gelu(y) } else { y };
             }
         }
     }

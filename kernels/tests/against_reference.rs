@@ -237,6 +237,41 @@ fn matrix_products_match_the_reference() {
     }
 }
 
+/// GELU after the product: every family (fused in the epilogue or as a pass) against the
+/// reference's scalar GELU of the same f32 products.
+#[test]
+fn matrix_products_with_gelu_match_the_reference() {
+    let mut rng = ChaCha8Rng::seed_from_u64(17);
+    let q = ActivationQuant::int8(0.04, 0);
+    for (m, k, n) in [(37, 70, 65), (50, 128, 96), (3, 17, 33)] {
+        let x = activations(&mut rng, m * k, &q);
+        let w = weights(&mut rng, k * n);
+        let ws: Vec<f32> = (0..n).map(|c| 0.002 * (1 + c % 3) as f32).collect();
+        let b: Vec<f32> = (0..n).map(|c| c as f32 * 0.1 - 3.0).collect();
+        let plain = QLinear::new(k, n, q, w.clone(), &ws, Some(&b), Isa::Portable).unwrap();
+        let mut pre = vec![0f32; m * n];
+        plain.run(&x, m, &mut pre, 1).unwrap();
+        let reference = plain.clone().with_gelu(true);
+        let mut expected = vec![0f32; m * n];
+        reference.run(&x, m, &mut expected, 1).unwrap();
+        assert!(pre.iter().any(|&v| v < -1.0) && pre.iter().any(|&v| v > 1.0), "both tails exercised");
+        for (&p, &e) in pre.iter().zip(&expected) {
+            assert!((edge_depth_kernels::gelu::gelu(p) - e).abs() <= 1e-6, "reference GELU");
+        }
+        for isa in fast_isas() {
+            let kernel = QLinear::new(k, n, q, w.clone(), &ws, Some(&b), isa).unwrap().with_gelu(true);
+            assert!(kernel.kernel_name().ends_with("_gelu"));
+            for threads in [1, 2] {
+                let mut got = vec![f32::NAN; m * n];
+                pool(threads).install(|| kernel.run(&x, m, &mut got, threads)).unwrap();
+                for (j, (&g, &e)) in got.iter().zip(&expected).enumerate() {
+                    assert!((g - e).abs() <= 2e-6 * (1.0 + e.abs()), "{} {m}x{k}x{n} threads {threads}: {g} vs {e} at {j}", kernel.kernel_name());
+                }
+            }
+        }
+    }
+}
+
 #[test]
 fn bad_parameters_are_errors_not_panics() {
     let q = ActivationQuant::int8(0.1, 0);

@@ -39,6 +39,9 @@ fn every_quantized_layer_of_a_calibrated_model_runs_on_the_integer_kernels() {
     // On AMX the int8 plan's attentions take bf16 products (where the CPU has AMX-BF16).
     let amx = session.int8_isa == Some(edge_depth_runtime::quantized::Isa::Amx) && edge_depth_runtime::fused::AttentionPrecision::bf16_supported();
     assert_eq!(session.fused.bf16_attention, amx, "{}", session.arithmetic());
+    // The ViT MLPs' GELU runs in fc1's epilogue.
+    assert!(session.fused.gelus_in_matmul >= 4, "{:?}", session.fused);
+    assert!(kernels.iter().any(|k| k.op == "EdgeDepthInt8MatMul" && k.kernel.ends_with("_gelu")), "{kernels:?}");
 
     // Float path of tract vs the integer path on a real frame: the same quantized network.
     let x = edge_depth_tests::sample_input(160, 64);

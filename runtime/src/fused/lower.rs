@@ -25,6 +25,8 @@ pub struct FuseReport {
     pub layer_norms: usize,
     /// Attentions reading interleaved heads in place (no head-split transposes and slices).
     pub interleaved_attentions: usize,
+    /// Exact GELUs applied in the epilogue of the int8 matrix product before them.
+    pub gelus_in_matmul: usize,
     /// 1x1 convolutions moved before the bilinear up-sample that fed them.
     pub pointwise_before_resize: usize,
     /// The attentions compute their products in bf16 (AMX-BF16) rather than f32.
@@ -280,6 +282,45 @@ fn interleaved_heads(g: &GraphProto, ix: &Index, a: &str, b: &str, v: &str, cont
     Some(([xq, xk, xv], attrs, back.output[0].clone(), removed))
 }
 
+/// Exact GELU as exported, `Mul(Mul(x, Add(Erf(Div(x, sqrt 2)), 1)), 0.5)`, found from its Erf
+/// `at`, on the output x of an int8 matrix product that nothing else reads: that product with
+/// GELU in its epilogue, and the five nodes it replaces (the product's index first).
+fn gelu_after_matmul(g: &GraphProto, ix: &Index, at: usize) -> Option<(NodeProto, Vec<usize>)> {
+    let erf = &g.node[at];
+    if erf.op_type != "Erf" || !standard(erf) {
+        return None;
+    }
+    let div_i = *ix.producer.get(erf.input[0].as_str())?;
+    let div = &g.node[div_i];
+    let close = |v: Option<f32>, want: f32| v.is_some_and(|v| (v - want).abs() <= 1e-6 * want);
+    if div.op_type != "Div" || !standard(div) || div.input.len() != 2 || !close(ix.scalar(&div.input[1]), std::f32::consts::SQRT_2) || ix.sole_reader(&erf.input[0]) != Some(at) {
+        return None;
+    }
+    let x = div.input[0].as_str();
+    let mm_i = *ix.producer.get(x)?;
+    let mm = &g.node[mm_i];
+    if mm.op_type != crate::quantized::lower::INT8_MATMUL || mm.domain != DOMAIN || attr(mm, "gelu").is_some() || ix.outputs.contains(&x) {
+        return None;
+    }
+    let (add_i, add) = sole_reader_of(g, ix, &erf.output[0], "Add")?;
+    let (_, one) = other_constant(ix, add, &erf.output[0])?;
+    let (mul_i, mul) = sole_reader_of(g, ix, &add.output[0], "Mul")?;
+    let (half_i, half) = sole_reader_of(g, ix, &mul.output[0], "Mul")?;
+    let (_, halves) = other_constant(ix, half, &mul.output[0])?;
+    let mul_reads_x = mul.input.len() == 2 && mul.input.iter().any(|i| i == x);
+    // x feeds exactly the Div and the first Mul.
+    let readers = ix.readers.get(x).map(|r| { let mut r = r.clone(); r.sort_unstable(); r }).unwrap_or_default();
+    let mut expected = vec![div_i, mul_i];
+    expected.sort_unstable();
+    if one != [1.0] || halves != [0.5] || !mul_reads_x || readers != expected {
+        return None;
+    }
+    let mut node = mm.clone();
+    node.attribute.push(int_attr("gelu", 1));
+    node.output = vec![half.output[0].clone()];
+    Some((node, vec![mm_i, div_i, at, add_i, mul_i, half_i]))
+}
+
 fn resize_node(ix: &Index, n: &NodeProto) -> Option<NodeProto> {
     if n.op_type != "Resize" || !standard(n) {
         return None;
@@ -398,6 +439,15 @@ pub fn lower(model: &ModelProto, attention: AttentionPrecision) -> Result<(Model
         } else if let Some(r) = layer_norm_node(&ix, n) {
             replacement.insert(i, r);
             report.layer_norms += 1;
+        } else if let Some((node, nodes)) = gelu_after_matmul(g, &ix, i) {
+            if nodes.iter().any(|k| removed.contains(k) || replacement.contains_key(k)) {
+                continue;
+            }
+            // The product keeps its place (before its readers); it now writes the GELU's output,
+            // which only later nodes read.
+            replacement.insert(nodes[0], node);
+            removed.extend(nodes[1..].iter().copied());
+            report.gelus_in_matmul += 1;
         } else if let Some((node, nodes)) = group_norm_at(g, &ix, i) {
             if nodes.iter().any(|k| removed.contains(k) || replacement.contains_key(k)) {
                 continue;

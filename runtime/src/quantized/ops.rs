@@ -80,7 +80,8 @@ fn build_conv(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn I
 }
 
 fn build_matmul(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
-    Ok((tract_hir::ops::expandable::expand(MatMulSpec { common: Arc::new(common(node)?) }), vec![]))
+    let gelu = node.attribute.iter().any(|a| a.name == "gelu" && a.i != 0);
+    Ok((tract_hir::ops::expandable::expand(MatMulSpec { common: Arc::new(common(node)?), gelu }), vec![]))
 }
 
 #[derive(Debug, Clone)]
@@ -149,6 +150,8 @@ impl Expansion for ConvSpec {
 #[derive(Debug, Clone)]
 struct MatMulSpec {
     common: Arc<Common>,
+    /// Exact GELU after the bias (fused by `crate::fused::lower`).
+    gelu: bool,
 }
 
 impl Expansion for MatMulSpec {
@@ -183,7 +186,8 @@ impl Expansion for MatMulSpec {
         let (k, n) = (c.weight_dims[0], c.weight_dims[1]);
         ensure!(shape.last() == Some(&k), "{prefix}: input {shape:?} does not end in {k}");
         let kernel = QLinear::new(k, n, c.act, c.weight.clone(), &c.weight_scale, c.bias.as_deref(), isa())
-            .map_err(|e| format_err!("{prefix}: {e}"))?;
+            .map_err(|e| format_err!("{prefix}: {e}"))?
+            .with_gelu(self.gelu);
         model.wire_node(prefix, Int8MatMul { kernel: Arc::new(kernel) }, inputs)
     }
 }

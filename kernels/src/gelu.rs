@@ -1,0 +1,96 @@
+//! Exact (erf) GELU, 0.5 x (1 + erf(x / sqrt 2)), applied in the epilogue of a quantized matrix
+//! product: a transformer MLP's fc1 output goes straight to fc2's quantization, without a
+//! separate pass over the [tokens x 4C] hidden tensor (tract's GeluExact: about 1 ms per block).
+//!
+//! erf by Abramowitz & Stegun 7.1.26 (|error| <= 1.5e-7): 1 - t (a1 + t (a2 + ... + t a5))
+//! e^(-z^2), t = 1 / (1 + p |z|), odd in z.
+
+use crate::parallel::{self, SharedMut};
+
+const P: f32 = 0.327_591_1;
+const A: [f32; 5] = [0.254_829_6, -0.284_496_74, 1.421_413_7, -1.453_152, 1.061_405_4];
+
+/// erf(z) in f32, the scalar form of the vector kernels' formula.
+pub fn erf(z: f32) -> f32 {
+    let a = z.abs();
+    let t = 1.0 / (1.0 + P * a);
+    let poly = t * (A[0] + t * (A[1] + t * (A[2] + t * (A[3] + t * A[4]))));
+    let e = 1.0 - poly * (-a * a).exp();
+    if z < 0.0 {
+        -e
+    } else {
+        e
+    }
+}
+
+pub fn gelu(x: f32) -> f32 {
+    0.5 * x * (1.0 + erf(x * std::f32::consts::FRAC_1_SQRT_2))
+}
+
+/// GELU on 16 lanes.
+#[cfg(target_arch = "x86_64")]
+#[inline]
+#[target_feature(enable = "avx512f")]
+pub unsafe fn gelu16(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
+    use std::arch::x86_64::*;
+    let z = _mm512_mul_ps(x, _mm512_set1_ps(std::f32::consts::FRAC_1_SQRT_2));
+    let a = _mm512_abs_ps(z);
+    let t = _mm512_div_ps(_mm512_set1_ps(1.0), _mm512_fmadd_ps(_mm512_set1_ps(P), a, _mm512_set1_ps(1.0)));
+    let mut poly = _mm512_set1_ps(A[4]);
+    for c in [A[3], A[2], A[1], A[0]] {
+        poly = _mm512_fmadd_ps(poly, t, _mm512_set1_ps(c));
+    }
+    poly = _mm512_mul_ps(poly, t);
+    let e = crate::attention::exp16(_mm512_sub_ps(_mm512_setzero_ps(), _mm512_mul_ps(a, a)));
+    let erf_abs = _mm512_fnmadd_ps(poly, e, _mm512_set1_ps(1.0));
+    // erf(z) has the sign of z: 1 + erf = 1 + erf_abs or 1 - erf_abs.
+    let negative = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(z, _mm512_setzero_ps());
+    let one_plus = _mm512_mask_sub_ps(_mm512_add_ps(_mm512_set1_ps(1.0), erf_abs), negative, _mm512_set1_ps(1.0), erf_abs);
+    _mm512_mul_ps(_mm512_mul_ps(_mm512_set1_ps(0.5), x), one_plus)
+}
+
+/// GELU over `y` in place, spread over `threads` (the families without a fused epilogue).
+pub fn gelu_in_place(y: &mut [f32], threads: usize) {
+    const CHUNK: usize = 1 << 14;
+    let len = y.len();
+    let dst = SharedMut(y.as_mut_ptr());
+    parallel::for_each(len.div_ceil(CHUNK), threads, |c| {
+        let range = c * CHUNK..((c + 1) * CHUNK).min(len);
+        // SAFETY: each chunk is written by one task.
+        let part = unsafe { std::slice::from_raw_parts_mut(dst.ptr().add(range.start), range.len()) };
+        for v in part {
+            *v = gelu(*v);
+        }
+    });
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn erf_and_gelu_are_accurate() {
+        // erf against its Taylor series near 0 and known values further out.
+        for (z, e) in [(0.0f64, 0.0f64), (0.5, 0.520_499_877_813_046_5), (1.0, 0.842_700_792_949_714_9), (2.0, 0.995_322_265_018_952_7), (-1.5, -0.966_105_146_475_310_7), (6.0, 1.0)] {
+            assert!((erf(z as f32) as f64 - e).abs() < 3e-7, "erf({z}) = {} vs {e}", erf(z as f32));
+        }
+        assert_eq!(gelu(0.0), 0.0);
+        assert!((gelu(1.0) - 0.841_344_75).abs() < 1e-6);
+        assert!((gelu(-3.0) - -0.004_049_8).abs() < 1e-6);
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx512f") {
+            let xs: Vec<f32> = (0..160).map(|i| (i as f32 - 80.0) * 0.1).collect();
+            for chunk in xs.chunks(16) {
+                let mut out = [0f32; 16];
+                // SAFETY: avx512f detected above.
+                unsafe {
+                    use std::arch::x86_64::*;
+                    _mm512_storeu_ps(out.as_mut_ptr(), gelu16(_mm512_loadu_ps(chunk.as_ptr())));
+                }
+                for (&x, &g) in chunk.iter().zip(&out) {
+                    assert!((g - gelu(x)).abs() <= 1e-6 * (1.0 + x.abs()), "gelu16({x}) = {g} vs {}", gelu(x));
+                }
+            }
+        }
+    }
+}
