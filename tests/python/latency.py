@@ -13,4 +13,5 @@ def measure(run, warmup: int, iters: int) -> dict:
         t = time.perf_counter()
         run()
         times.append((time.perf_counter() - t) * 1e3)
-    return {"iters": iters, "median_ms": float(np.median(times)), "p95_ms": float(np.percentile(times, 95))}
+    return {"iters": iters, "median_ms": float(np.median(times)), "p95_ms": float(np.percentile(times, 95)),
+            "min_ms": float(np.min(times)), "times_ms": times}

@@ -16,16 +16,18 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--iters", type=int, default=5)
     ap.add_argument("--warmup", type=int, default=1)
+    ap.add_argument("--float-precision", choices=["f32", "default"], default="f32",
+                    help="f32: float layers in f32; default: the plugin's choice (bf16 on AMX CPUs)")
     a = ap.parse_args()
     core = ov.Core()
     t0 = time.perf_counter()
-    # Latency mode, a fixed thread count and f32 inference precision: the plugin would otherwise
-    # pick bf16 on AMX CPUs for float layers, which is not what the other runtimes compute.
-    compiled = core.compile_model(a.model, "CPU", {
-        "PERFORMANCE_HINT": "LATENCY",
-        "INFERENCE_NUM_THREADS": str(a.threads),
-        "INFERENCE_PRECISION_HINT": "f32",
-    })
+    # Latency mode and a fixed thread count. f32 inference precision by default: the plugin
+    # would otherwise pick bf16 on AMX CPUs for the float layers (as edge-depth's int8 plans do
+    # for attention); `--float-precision default` measures that choice too.
+    config = {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_NUM_THREADS": str(a.threads)}
+    if a.float_precision == "f32":
+        config["INFERENCE_PRECISION_HINT"] = "f32"
+    compiled = core.compile_model(a.model, "CPU", config)
     load_ms = (time.perf_counter() - t0) * 1e3
     request = compiled.create_infer_request()
     shape = list(compiled.input(0).shape)
@@ -34,6 +36,7 @@ def main() -> None:
     print(json.dumps({
         "runtime": f"openvino {ov.__version__}",
         "threads": a.threads,
+        "float_precision": a.float_precision,
         **result,
         "load_ms": load_ms,
     }))
