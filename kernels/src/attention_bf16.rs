@@ -13,6 +13,13 @@
 //! 2. p = 2^((s - ref) log2 e) in f32, row sums in f32, p rounded to bf16 as the next A tile;
 //! 3. context += P . V (V in pair order as B).
 //!
+//! The steps are software-pipelined: while AVX-512 exponentiates chunk c, the tiles take chunk
+//! c - 1's products and chunk c + 1's scores (double-buffered in L1).
+//!
+//! K and V are packed once per head; Q, K and V may be read in place from a transformer's fused
+//! QKV projection (`AttentionLayout::interleaved_heads`, K then key-major), and the output
+//! written with its heads interleaved.
+//!
 //! `ref` is a per-row reference that may lag the true maximum by up to `LAG`: the context is
 //! rescaled only when a score exceeds it by more, which after the first chunk is rare. Scaling
 //! by any e^c is exact up to rounding in f32 and bf16, so this is the same softmax.

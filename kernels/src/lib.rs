@@ -10,6 +10,10 @@
 //! On Intel CPUs with AMX-INT8 the same layouts feed tile products (`tdpbusd`, 16384
 //! multiply-adds per instruction) with the AVX-512 epilogue; see `amx`.
 //!
+//! Float kernels for the ops around them: fused attention ([`attention`]; on AMX-BF16 tiles in
+//! `attention_bf16`), bilinear resize, group and layer norm ([`norm`]) and the exact GELU of
+//! an MLP's epilogue ([`gelu`]).
+//!
 //! Four implementations share one data layout: AVX-512 VNNI (`vpdpbusd`, u8 x s8 -> i32, 64
 //! multiply-adds per instruction), AVX2 for x86_64 CPUs without AVX-512 (`vpdpbusd` on ymm with
 //! AVX-VNNI, 32 per instruction, else an exact `vpmaddwd` emulation; see `avx2`), aarch64 NEON

@@ -1,6 +1,12 @@
-//! Finds `MatMul -> [Mul/Div by a constant scalar] -> Softmax(last axis) -> MatMul` chains
-//! whose intermediates have no other reader, and `Resize` in linear mode with constant sizes or
-//! scales, and replaces them by `EdgeDepthAttention` / `EdgeDepthResizeBilinear` nodes.
+//! Finds the float subgraphs our kernels run better than tract and replaces them, each only
+//! where the intermediates have no other reader:
+//! - `MatMul -> [Mul/Div by a constant scalar] -> Softmax(last axis) -> MatMul` attention
+//!   (`EdgeDepthAttention`), reading transformer heads in place when its operands are the
+//!   Slice -> Reshape -> Transpose head splits of a fused projection;
+//! - `Resize` in linear mode with constant sizes or scales (`EdgeDepthResizeBilinear`), with a
+//!   1x1 convolution that it feeds moved before it;
+//! - exported GroupNorm (+ReLU) and LayerNormalization (`EdgeDepthGroupNorm`, `EdgeDepthLayerNorm`);
+//! - in int8 graphs, the exact GELU after an int8 matrix product, into its epilogue.
 
 use std::collections::HashMap;
 

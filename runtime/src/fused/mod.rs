@@ -1,6 +1,7 @@
 //! Float subgraphs that tract runs slowly, replaced by single fused ops on our kernels:
-//! `softmax(scale * A.B).V` attention (never materialising the score matrix) and bilinear
-//! `Resize`. Same proto-level approach as [`crate::quantized`]: [`lower`] rewrites the graph,
+//! `softmax(scale * A.B).V` attention (never materialising the score matrix; bf16 tiles in int8
+//! plans on AMX), bilinear `Resize`, GroupNorm and LayerNorm, and GELU folded into an int8
+//! product. Same proto-level approach as [`crate::quantized`]: [`lower`] rewrites the graph,
 //! [`ops`] registers the ops with tract.
 
 pub mod lower;
