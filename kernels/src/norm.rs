@@ -47,18 +47,15 @@ fn moments(x: &[f32], eps: f32) -> (f32, f32) {
     (mean, 1.0 / (squared_deviations(x, mean) / n + eps).sqrt())
 }
 
-/// y = (x - mean) * a + b, then max(y, 0) when `relu` (subtracting first: folding the mean
-/// into b would cancel catastrophically in a group of near-constant values).
+/// y = (x - mean) * a + b [+ r], then max(y, 0) when `relu` (subtracting first: folding the
+/// mean into b would cancel catastrophically in a group of near-constant values).
 #[inline(always)]
-fn affine(x: &[f32], y: &mut [f32], mean: f32, a: f32, b: f32, relu: bool) {
-    if relu {
-        for (o, &v) in y.iter_mut().zip(x) {
-            *o = ((v - mean) * a + b).max(0.0);
-        }
-    } else {
-        for (o, &v) in y.iter_mut().zip(x) {
-            *o = (v - mean) * a + b;
-        }
+fn affine(x: &[f32], r: Option<&[f32]>, y: &mut [f32], mean: f32, a: f32, b: f32, relu: bool) {
+    match (r, relu) {
+        (None, false) => y.iter_mut().zip(x).for_each(|(o, &v)| *o = (v - mean) * a + b),
+        (None, true) => y.iter_mut().zip(x).for_each(|(o, &v)| *o = ((v - mean) * a + b).max(0.0)),
+        (Some(r), false) => y.iter_mut().zip(x).zip(r).for_each(|((o, &v), &r)| *o = (v - mean) * a + b + r),
+        (Some(r), true) => y.iter_mut().zip(x).zip(r).for_each(|((o, &v), &r)| *o = ((v - mean) * a + b + r).max(0.0)),
     }
 }
 
@@ -73,27 +70,30 @@ pub struct GroupNorm {
     /// Per-channel scale and shift (`channels` values each).
     pub gamma: Vec<f32>,
     pub beta: Vec<f32>,
+    /// max(0, y) last: after the residual when there is one (a ResNet block's
+    /// relu(norm3(conv3) + shortcut)).
     pub relu: bool,
 }
 
 #[inline(always)]
-fn group_norm_group(p: &GroupNorm, x: &[f32], y: &mut [f32], first_channel: usize) {
+fn group_norm_group(p: &GroupNorm, x: &[f32], r: Option<&[f32]>, y: &mut [f32], first_channel: usize) {
     let (mean, inv) = moments(x, p.epsilon);
     for (c, (xc, yc)) in x.chunks_exact(p.spatial).zip(y.chunks_exact_mut(p.spatial)).enumerate() {
-        affine(xc, yc, mean, inv * p.gamma[first_channel + c], p.beta[first_channel + c], p.relu);
+        let rc = r.map(|r| &r[c * p.spatial..(c + 1) * p.spatial]);
+        affine(xc, rc, yc, mean, inv * p.gamma[first_channel + c], p.beta[first_channel + c], p.relu);
     }
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx2,fma")]
-unsafe fn group_norm_group_avx512(p: &GroupNorm, x: &[f32], y: &mut [f32], first_channel: usize) {
-    group_norm_group(p, x, y, first_channel)
+unsafe fn group_norm_group_avx512(p: &GroupNorm, x: &[f32], r: Option<&[f32]>, y: &mut [f32], first_channel: usize) {
+    group_norm_group(p, x, r, y, first_channel)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn group_norm_group_avx2(p: &GroupNorm, x: &[f32], y: &mut [f32], first_channel: usize) {
-    group_norm_group(p, x, y, first_channel)
+unsafe fn group_norm_group_avx2(p: &GroupNorm, x: &[f32], r: Option<&[f32]>, y: &mut [f32], first_channel: usize) {
+    group_norm_group(p, x, r, y, first_channel)
 }
 
 /// Which vector width this CPU gets (the same arithmetic at every width, so results differ
@@ -142,9 +142,14 @@ impl GroupNorm {
 
     /// Runs on `x` into `y` (both [batch][channels][spatial]); groups spread over `threads`.
     pub fn run(&self, x: &[f32], y: &mut [f32], threads: usize) -> Result<()> {
+        self.run_with_residual(x, None, y, threads)
+    }
+
+    /// As `run`, adding `residual` (same shape) after the affine and before the ReLU.
+    pub fn run_with_residual(&self, x: &[f32], residual: Option<&[f32]>, y: &mut [f32], threads: usize) -> Result<()> {
         let len = self.batch * self.channels * self.spatial;
-        if x.len() != len || y.len() != len {
-            return err(format!("group norm: input has {} values, output {}, expected {len}", x.len(), y.len()));
+        if x.len() != len || y.len() != len || residual.is_some_and(|r| r.len() != len) {
+            return err(format!("group norm: input has {} values, output {}, residual {:?}, expected {len}", x.len(), y.len(), residual.map(|r| r.len())));
         }
         let per_group = self.channels / self.groups;
         let group_len = per_group * self.spatial;
@@ -154,15 +159,16 @@ impl GroupNorm {
             let at = item * group_len;
             let first_channel = (item % self.groups) * per_group;
             let xs = &x[at..at + group_len];
+            let rs = residual.map(|r| &r[at..at + group_len]);
             // SAFETY: each item writes its own group.
             let ys = unsafe { std::slice::from_raw_parts_mut(dst.ptr().add(at), group_len) };
             match w {
                 // SAFETY: features detected by `width`.
                 #[cfg(target_arch = "x86_64")]
-                Width::Avx512 => unsafe { group_norm_group_avx512(self, xs, ys, first_channel) },
+                Width::Avx512 => unsafe { group_norm_group_avx512(self, xs, rs, ys, first_channel) },
                 #[cfg(target_arch = "x86_64")]
-                Width::Avx2 => unsafe { group_norm_group_avx2(self, xs, ys, first_channel) },
-                Width::Baseline => group_norm_group(self, xs, ys, first_channel),
+                Width::Avx2 => unsafe { group_norm_group_avx2(self, xs, rs, ys, first_channel) },
+                Width::Baseline => group_norm_group(self, xs, rs, ys, first_channel),
             }
         });
         Ok(())

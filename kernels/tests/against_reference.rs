@@ -453,6 +453,20 @@ fn group_and_layer_norm_match_their_definitions() {
             assert!(worst < 2e-4, "group norm {batch}x{channels}x{spatial}/{groups}: worst {worst}");
         }
     }
+    // With a residual added before the ReLU: relu(norm(x) + r).
+    let (channels, spatial) = (8, 50);
+    let x: Vec<f32> = (0..channels * spatial).map(|_| rng.gen_range(-1.0..1.0)).collect();
+    let r: Vec<f32> = (0..channels * spatial).map(|_| rng.gen_range(-1.0..1.0)).collect();
+    let plain = GroupNorm::new(1, channels, spatial, 4, 1e-5, vec![0.7; channels], vec![0.1; channels], false).unwrap();
+    let mut normed = vec![0f32; x.len()];
+    plain.run(&x, &mut normed, 1).unwrap();
+    let with_relu = GroupNorm { relu: true, ..plain.clone() };
+    let mut got = vec![0f32; x.len()];
+    with_relu.run_with_residual(&x, Some(&r), &mut got, 2).unwrap();
+    for ((g, n), r) in got.iter().zip(&normed).zip(&r) {
+        assert!((g - (n + r).max(0.0)).abs() < 1e-6, "{g} vs relu({n} + {r})");
+    }
+    assert!(with_relu.run_with_residual(&x, Some(&r[1..]), &mut got, 1).unwrap_err().0.contains("residual"));
     assert!(GroupNorm::new(1, 10, 4, 3, 1e-5, vec![1.0; 10], vec![0.0; 10], false).unwrap_err().0.contains("do not split"));
     assert!(GroupNorm::new(1, 9, 4, 3, 1e-5, vec![1.0; 8], vec![0.0; 9], false).unwrap_err().0.contains("8 scales"));
     let p = GroupNorm::new(1, 9, 4, 3, 1e-5, vec![1.0; 9], vec![0.0; 9], false).unwrap();

@@ -112,8 +112,12 @@ fn fused_group_and_layer_norms_agree_with_tract() {
     let k: Vec<f32> = (0..64 * 3).map(|i| ((i * 37 % 23) as f32 - 11.0) * 0.1).collect();
     let kv = b.g.weight("stem.weight", &[64, 3, 1, 1], k);
     let y = b.g.node("Conv", "stem", &[&x.name, &kv.name], vec![("kernel_shape", Attr::Ints(vec![1, 1]))], vec![1, 64, h, w]);
+    let stem = y.clone();
     let y = b.group_norm("gn1", &y, 32, true);
+    // A ResNet block's tail: relu(norm(x) + shortcut).
     let y = b.group_norm("gn2", &y, 8, false);
+    let y = b.add("shortcut", &y, &stem);
+    let y = b.relu("block_out", &y);
     let y = b.layer_norm("ln", &y, 1e-6);
     let y = b.g.node("ReduceMean", "mean", &[&y.name], vec![("axes", Attr::Ints(vec![1])), ("keepdims", Attr::Int(1))], vec![1, 1, h, w]);
     b.g.output(&y);
@@ -134,6 +138,7 @@ fn fused_group_and_layer_norms_agree_with_tract() {
     assert!(f.group_norms == 2 && f.layer_norms == 1 && f.fallback.is_none(), "{f:?}");
     let kernels: Vec<String> = fused.kernels().into_iter().map(|k| k.kernel).collect();
     assert!(kernels.iter().any(|k| k == "group_norm_relu_f32") && kernels.iter().any(|k| k == "layer_norm_f32"), "{kernels:?}");
+    assert!(kernels.iter().any(|k| k == "group_norm_add_relu_f32"), "{kernels:?}");
     let input = edge_depth_tests::sample_input(w, h);
     let a = plain.run_nchw(input.clone()).unwrap().inverse;
     let c = fused.run_nchw(input.clone()).unwrap().inverse;

@@ -5,7 +5,8 @@
 //!   Slice -> Reshape -> Transpose head splits of a fused projection;
 //! - `Resize` in linear mode with constant sizes or scales (`EdgeDepthResizeBilinear`), with a
 //!   1x1 convolution that it feeds moved before it;
-//! - exported GroupNorm (+ReLU) and LayerNormalization (`EdgeDepthGroupNorm`, `EdgeDepthLayerNorm`);
+//! - exported GroupNorm (+ residual Add, + ReLU) and LayerNormalization (`EdgeDepthGroupNorm`,
+//!   `EdgeDepthLayerNorm`);
 //! - in int8 graphs, the exact GELU after an int8 matrix product, into its epilogue.
 
 use std::collections::HashMap;
@@ -144,7 +145,7 @@ fn other_constant(ix: &Index, n: &NodeProto, value: &str) -> Option<(String, Vec
 /// GroupNorm as exported: Reshape [n, G, -1] -> InstanceNormalization (identity affine) ->
 /// Reshape [n, C, H, W] -> Mul gamma -> Add beta [-> Relu], found from its InstanceNormalization
 /// `at`. Returns the fused node and the nodes it replaces, the last one first.
-fn group_norm_at(g: &GraphProto, ix: &Index, at: usize) -> Option<(NodeProto, Vec<usize>)> {
+fn group_norm_at(g: &GraphProto, ix: &Index, at: usize, with_residual: bool) -> Option<(NodeProto, Vec<usize>)> {
     let inorm = &g.node[at];
     if inorm.op_type != "InstanceNormalization" || !standard(inorm) || inorm.input.len() != 3 {
         return None;
@@ -178,19 +179,31 @@ fn group_norm_at(g: &GraphProto, ix: &Index, at: usize) -> Option<(NodeProto, Ve
         return None;
     }
     let mut replaced = vec![add_i, mul_i, back_i, at, to_groups_i];
-    let relu = sole_reader_of(g, ix, &add.output[0], "Relu");
+    // A residual added next (a ResNet block's norm3(conv3) + shortcut): the other operand of an
+    // Add that is not a constant; it is defined before that Add, so before the fused node.
+    let mut tail = add.output[0].clone();
+    let mut residual = None;
+    if let Some((res_i, res)) = sole_reader_of(g, ix, &tail, "Add").filter(|_| with_residual) {
+        let other = if res.input.first() == Some(&tail) { res.input.get(1) } else { res.input.first() };
+        if let Some(other) = other.filter(|o| res.input.len() == 2 && !o.is_empty() && !ix.init.contains_key(o.as_str()) && o.as_str() != tail) {
+            residual = Some(other.clone());
+            replaced.insert(0, res_i);
+            tail = res.output[0].clone();
+        }
+    }
+    let relu = sole_reader_of(g, ix, &tail, "Relu");
     let output = match relu {
         Some((relu_i, r)) => {
             replaced.insert(0, relu_i);
             r.output[0].clone()
         }
-        None => add.output[0].clone(),
+        None => tail,
     };
     let node = NodeProto {
         name: format!("{}.group_norm", inorm.name),
         op_type: GROUP_NORM.into(),
         domain: DOMAIN.into(),
-        input: vec![to_groups.input[0].clone(), gamma, beta],
+        input: [to_groups.input[0].clone(), gamma, beta].into_iter().chain(residual).collect(),
         output: vec![output],
         attribute: vec![int_attr("groups", groups as i64), float_attr("epsilon", epsilon), int_attr("relu", relu.is_some() as i64)],
         ..Default::default()
@@ -454,10 +467,15 @@ pub fn lower(model: &ModelProto, attention: AttentionPrecision) -> Result<(Model
             replacement.insert(nodes[0], node);
             removed.extend(nodes[1..].iter().copied());
             report.gelus_in_matmul += 1;
-        } else if let Some((node, nodes)) = group_norm_at(g, &ix, i) {
-            if nodes.iter().any(|k| removed.contains(k) || replacement.contains_key(k)) {
-                continue;
-            }
+        } else if let Some((node, nodes)) = group_norm_at(g, &ix, i, true) {
+            let taken = |nodes: &[usize]| nodes.iter().any(|k| removed.contains(k) || replacement.contains_key(k));
+            // Two norms meeting in one residual Add (a ResNet downsample block): the first takes
+            // the Add, the second is fused without it.
+            let (node, nodes) = match (taken(&nodes), group_norm_at(g, &ix, i, false)) {
+                (false, _) => (node, nodes),
+                (true, Some((n, ns))) if !taken(&ns) => (n, ns),
+                _ => continue,
+            };
             // The fused node takes the place of the last one; its input is defined before the first.
             replacement.insert(nodes[0], node);
             removed.extend(nodes[1..].iter().copied());

@@ -304,8 +304,9 @@ impl Expansion for NormSpec {
     }
 
     fn rules<'r, 'p: 'r, 's: 'r>(&'s self, s: &mut Solver<'r>, inputs: &'p [TensorProxy], outputs: &'p [TensorProxy]) -> InferenceResult {
-        if inputs.len() < 2 || inputs.len() > 3 {
-            bail!("{} takes 2 or 3 inputs, got {}", self.name(), inputs.len());
+        // x, scale[, shift[, residual (group norm)]].
+        if inputs.len() < 2 || inputs.len() > 4 {
+            bail!("{} takes 2 to 4 inputs, got {}", self.name(), inputs.len());
         }
         check_output_arity(outputs, 1)?;
         for i in inputs {
@@ -325,7 +326,14 @@ impl Expansion for NormSpec {
             Ok(view.as_slice::<f32>()?.to_vec())
         };
         let gamma = constant(1)?;
-        let beta = if inputs.len() == 3 { constant(2)? } else { vec![0.0; gamma.len()] };
+        let beta = if inputs.len() >= 3 { constant(2)? } else { vec![0.0; gamma.len()] };
+        let mut wired: Vec<OutletId> = vec![inputs[0]];
+        if inputs.len() == 4 {
+            ensure!(matches!(self.kind, NormKind::Group { .. }), "{prefix}: only group norm takes a residual");
+            let r = model.outlet_fact(inputs[3])?.shape.as_concrete().map(|s| s.to_vec());
+            ensure!(r.as_deref() == Some(&shape[..]), "{prefix}: residual {r:?} does not match the input {shape:?}");
+            wired.push(inputs[3]);
+        }
         let kernel = match self.kind {
             NormKind::Group { groups, relu } => {
                 let [n, c, ref spatial @ ..] = shape[..] else { bail!("{prefix}: group norm input {shape:?} has no channel axis") };
@@ -338,7 +346,8 @@ impl Expansion for NormSpec {
                 NormKernel::Layer(std::sync::Arc::new(k))
             }
         };
-        model.wire_node(prefix, FusedNorm { kernel, shape }, &inputs[..1])
+        let residual = wired.len() == 2;
+        model.wire_node(prefix, FusedNorm { kernel, shape, residual }, &wired)
     }
 }
 
@@ -352,6 +361,8 @@ enum NormKernel {
 pub struct FusedNorm {
     kernel: NormKernel,
     shape: Vec<usize>,
+    /// A second input is added before the ReLU.
+    residual: bool,
 }
 
 impl PartialEq for FusedNorm {
@@ -374,6 +385,7 @@ impl Op for FusedNorm {
     }
     fn info(&self) -> TractResult<Vec<String>> {
         Ok(vec![match &self.kernel {
+            NormKernel::Group(k) if k.relu && self.residual => "group_norm_add_relu_f32".into(),
             NormKernel::Group(k) if k.relu => "group_norm_relu_f32".into(),
             NormKernel::Group(_) => "group_norm_f32".into(),
             NormKernel::Layer(_) => "layer_norm_f32".into(),
@@ -385,9 +397,9 @@ impl Op for FusedNorm {
 impl EvalOp for FusedNorm {
     op_out_of_plan!();
     fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
-        ensure!(inputs.len() == 1, "{} takes one input, got {}", self.name(), inputs.len());
+        ensure!(!inputs.is_empty() && inputs.len() <= 2, "{} takes one or two inputs, got {}", self.name(), inputs.len());
         eval_on_kernel(&inputs, &self.shape, |x, y, threads| match &self.kernel {
-            NormKernel::Group(k) => k.run(x[0], y, threads),
+            NormKernel::Group(k) => k.run_with_residual(x[0], x.get(1).copied(), y, threads),
             NormKernel::Layer(k) => k.run(x[0], y, threads),
         })
     }
