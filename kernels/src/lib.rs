@@ -11,8 +11,8 @@
 //! multiply-adds per instruction) with the AVX-512 epilogue; see `amx`.
 //!
 //! Float kernels for the ops around them: fused attention ([`attention`]; on AMX-BF16 tiles in
-//! `attention_bf16`), bilinear resize, group and layer norm ([`norm`]) and the exact GELU of
-//! an MLP's epilogue ([`gelu`]).
+//! `attention_bf16`), bilinear resize, group and layer norm ([`norm`]), the exact GELU of an
+//! MLP's epilogue ([`gelu`]) and a few-output 1x1 convolution ([`pointwise`]).
 //!
 //! Four implementations share one data layout: AVX-512 VNNI (`vpdpbusd`, u8 x s8 -> i32, 64
 //! multiply-adds per instruction), AVX2 for x86_64 CPUs without AVX-512 (`vpdpbusd` on ymm with
@@ -43,6 +43,7 @@ pub mod gelu;
 pub mod isa;
 pub mod linear;
 pub mod norm;
+pub mod pointwise;
 mod parallel;
 pub mod quantize;
 pub mod resize;

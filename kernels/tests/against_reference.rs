@@ -424,6 +424,36 @@ fn attention_reads_interleaved_heads_in_place() {
     }
 }
 
+/// The few-output 1x1 conv against its definition, with and without ReLU, over chunk edges.
+#[test]
+fn pointwise_conv_matches_its_definition() {
+    use edge_depth_kernels::pointwise::Pointwise;
+    let mut rng = ChaCha8Rng::seed_from_u64(19);
+    for (batch, ci, co, plane, relu) in [(1, 32, 1, 122_880, true), (2, 5, 4, 4097, false), (1, 1, 2, 3, true)] {
+        let x: Vec<f32> = (0..batch * ci * plane).map(|_| rng.gen_range(-1.0..1.0)).collect();
+        let w: Vec<f32> = (0..co * ci).map(|_| rng.gen_range(-1.0..1.0)).collect();
+        let b: Vec<f32> = (0..co).map(|_| rng.gen_range(-0.5..0.5)).collect();
+        let k = Pointwise::new(ci, co, w.clone(), Some(b.clone()), relu).unwrap();
+        for threads in [1, 2] {
+            let mut got = vec![f32::NAN; batch * co * plane];
+            pool(threads).install(|| k.run(&x, batch, plane, &mut got, threads)).unwrap();
+            for n in 0..batch {
+                for o in 0..co {
+                    for p in (0..plane).step_by(97).chain([plane - 1]) {
+                        let d = b[o] as f64 + (0..ci).map(|c| w[o * ci + c] as f64 * x[(n * ci + c) * plane + p] as f64).sum::<f64>();
+                        let d = if relu { d.max(0.0) } else { d };
+                        let g = got[(n * co + o) * plane + p] as f64;
+                        assert!((g - d).abs() < 1e-4, "{batch}x{ci}->{co} at {p}: {g} vs {d}");
+                    }
+                }
+            }
+        }
+    }
+    assert!(Pointwise::new(4, 5, vec![0.0; 20], None, false).unwrap_err().0.contains("1 to 4 outputs"));
+    let k = Pointwise::new(2, 1, vec![1.0; 2], None, false).unwrap();
+    assert!(k.run(&[0.0; 5], 1, 3, &mut [0.0; 3], 1).unwrap_err().0.contains("input has 5"));
+}
+
 /// Group norm and layer norm against their definitions in f64, on activations with a large
 /// mean (where a one-pass E[x^2] - E[x]^2 variance would cancel).
 #[test]

@@ -7,7 +7,9 @@
 //!   1x1 convolution that it feeds moved before it;
 //! - exported GroupNorm (+ residual Add, + ReLU) and LayerNormalization (`EdgeDepthGroupNorm`,
 //!   `EdgeDepthLayerNorm`);
-//! - in int8 graphs, the exact GELU after an int8 matrix product, into its epilogue.
+//! - in int8 graphs, the exact GELU after an int8 matrix product, into its epilogue;
+//! - a float 1x1 convolution to a few channels (+ Relu), a depth head's last layer
+//!   (`EdgeDepthPointwiseConv`).
 
 use std::collections::HashMap;
 
@@ -23,6 +25,7 @@ pub const ATTENTION: &str = "EdgeDepthAttention";
 pub const RESIZE: &str = "EdgeDepthResizeBilinear";
 pub const GROUP_NORM: &str = "EdgeDepthGroupNorm";
 pub const LAYER_NORM: &str = "EdgeDepthLayerNorm";
+pub const POINTWISE: &str = "EdgeDepthPointwiseConv";
 
 #[derive(Debug, Clone, Default, serde::Serialize)]
 pub struct FuseReport {
@@ -34,6 +37,8 @@ pub struct FuseReport {
     pub interleaved_attentions: usize,
     /// Exact GELUs applied in the epilogue of the int8 matrix product before them.
     pub gelus_in_matmul: usize,
+    /// Float 1x1 convolutions to a few channels (a depth head's last layer) on our kernel.
+    pub pointwise_heads: usize,
     /// 1x1 convolutions moved before the bilinear up-sample that fed them.
     pub pointwise_before_resize: usize,
     /// The attentions compute their products in bf16 (AMX-BF16) rather than f32.
@@ -340,6 +345,52 @@ fn gelu_after_matmul(g: &GraphProto, ix: &Index, at: usize) -> Option<(NodeProto
     Some((node, vec![mm_i, div_i, at, add_i, mul_i, half_i]))
 }
 
+/// A float 1x1 convolution (stride 1, no padding, one group) to at most
+/// `pointwise::MAX_OUTPUTS` channels with constant weights (and bias), and a Relu that is its
+/// only reader: the fused node and the nodes it replaces (the last one first).
+fn pointwise_head_at(g: &GraphProto, ix: &Index, at: usize) -> Option<(NodeProto, Vec<usize>)> {
+    let n = &g.node[at];
+    if n.op_type != "Conv" || !standard(n) || !(2..=3).contains(&n.input.len()) {
+        return None;
+    }
+    let w = ix.init.get(n.input[1].as_str())?;
+    let outputs = *w.dims.first()? as usize;
+    if w.dims.len() != 4 || w.dims[2] != 1 || w.dims[3] != 1 || outputs == 0 || outputs > edge_depth_kernels::pointwise::MAX_OUTPUTS || floats(w).is_none() {
+        return None;
+    }
+    if let Some(b) = n.input.get(2).filter(|b| !b.is_empty()) {
+        if floats(ix.init.get(b.as_str())?)?.len() != outputs {
+            return None;
+        }
+    }
+    let ints = |name: &str| attr(n, name).map(|a| a.ints.clone());
+    let unit = ints("strides").is_none_or(|s| s.iter().all(|&v| v == 1))
+        && ints("pads").is_none_or(|p| p.iter().all(|&v| v == 0))
+        && ints("dilations").is_none_or(|d| d.iter().all(|&v| v == 1))
+        && attr(n, "group").is_none_or(|a| a.i == 1)
+        && attr(n, "auto_pad").is_none_or(|a| a.s.is_empty() || a.s == b"NOTSET");
+    if !unit {
+        return None;
+    }
+    let mut replaced = vec![at];
+    let mut output = n.output[0].clone();
+    let relu = sole_reader_of(g, ix, &n.output[0], "Relu");
+    if let Some((relu_i, r)) = relu {
+        replaced.insert(0, relu_i);
+        output = r.output[0].clone();
+    }
+    let node = NodeProto {
+        name: n.name.clone(),
+        op_type: POINTWISE.into(),
+        domain: DOMAIN.into(),
+        input: n.input.iter().filter(|i| !i.is_empty()).cloned().collect(),
+        output: vec![output],
+        attribute: vec![int_attr("relu", relu.is_some() as i64)],
+        ..Default::default()
+    };
+    Some((node, replaced))
+}
+
 fn resize_node(ix: &Index, n: &NodeProto) -> Option<NodeProto> {
     if n.op_type != "Resize" || !standard(n) {
         return None;
@@ -458,6 +509,13 @@ pub fn lower(model: &ModelProto, attention: AttentionPrecision) -> Result<(Model
         } else if let Some(r) = layer_norm_node(&ix, n) {
             replacement.insert(i, r);
             report.layer_norms += 1;
+        } else if let Some((node, nodes)) = pointwise_head_at(g, &ix, i) {
+            if nodes.iter().any(|k| removed.contains(k) || replacement.contains_key(k)) {
+                continue;
+            }
+            replacement.insert(nodes[0], node);
+            removed.extend(nodes[1..].iter().copied());
+            report.pointwise_heads += 1;
         } else if let Some((node, nodes)) = gelu_after_matmul(g, &ix, i) {
             if nodes.iter().any(|k| removed.contains(k) || replacement.contains_key(k)) {
                 continue;

@@ -8,7 +8,9 @@ use tract_onnx::pb::NodeProto;
 
 use edge_depth_kernels::norm::{GroupNorm, LayerNorm};
 
-use super::lower::{ATTENTION, GROUP_NORM, LAYER_NORM, RESIZE};
+use edge_depth_kernels::pointwise::Pointwise;
+
+use super::lower::{ATTENTION, GROUP_NORM, LAYER_NORM, POINTWISE, RESIZE};
 use crate::quantized::ops::eval_on_kernel;
 
 pub fn register(onnx: &mut tract_onnx::Onnx) {
@@ -16,6 +18,12 @@ pub fn register(onnx: &mut tract_onnx::Onnx) {
     onnx.op_register.insert(RESIZE, build_resize);
     onnx.op_register.insert(GROUP_NORM, build_group_norm);
     onnx.op_register.insert(LAYER_NORM, build_layer_norm);
+    onnx.op_register.insert(POINTWISE, build_pointwise);
+}
+
+fn build_pointwise(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
+    let relu = node.attribute.iter().any(|a| a.name == "relu" && a.i != 0);
+    Ok((tract_hir::ops::expandable::expand(PointwiseSpec { relu }), vec![]))
 }
 
 fn float_attr(node: &NodeProto, name: &str) -> Option<f32> {
@@ -408,6 +416,93 @@ impl EvalOp for FusedNorm {
 impl TypedOp for FusedNorm {
     fn output_facts(&self, _inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
         Ok(tvec!(f32::fact(&self.shape)))
+    }
+    as_op!();
+}
+
+/// A float 1x1 convolution to a few channels: x [n, ci, h, w], constant weights [co, ci, 1, 1]
+/// and bias [co].
+#[derive(Debug, Clone)]
+struct PointwiseSpec {
+    relu: bool,
+}
+
+impl Expansion for PointwiseSpec {
+    fn name(&self) -> StaticName {
+        POINTWISE.into()
+    }
+
+    fn rules<'r, 'p: 'r, 's: 'r>(&'s self, s: &mut Solver<'r>, inputs: &'p [TensorProxy], outputs: &'p [TensorProxy]) -> InferenceResult {
+        if inputs.len() < 2 || inputs.len() > 3 {
+            bail!("{POINTWISE} takes 2 or 3 inputs, got {}", inputs.len());
+        }
+        check_output_arity(outputs, 1)?;
+        for i in inputs {
+            s.equals(&i.datum_type, f32::datum_type())?;
+        }
+        s.equals(&outputs[0].datum_type, f32::datum_type())?;
+        s.equals(&inputs[0].rank, 4)?;
+        s.given_2(&inputs[0].shape, &inputs[1].shape, move |s, x, w| {
+            let out: Vec<TDim> = vec![x[0].clone(), w[0].clone(), x[2].clone(), x[3].clone()];
+            s.equals(&outputs[0].shape, ShapeFactoid::from(out))
+        })
+    }
+
+    fn wire(&self, prefix: &str, model: &mut TypedModel, inputs: &[OutletId]) -> TractResult<TVec<OutletId>> {
+        let shape = model.outlet_fact(inputs[0])?.shape.as_concrete().map(|s| s.to_vec()).with_context(|| format!("{prefix}: pointwise conv needs a fixed shape"))?;
+        let constant = |i: usize| -> TractResult<(Vec<usize>, Vec<f32>)> {
+            let fact = model.outlet_fact(inputs[i])?;
+            let k = fact.konst.as_ref().with_context(|| format!("{prefix}: input {i} is not a constant"))?;
+            let k = k.cast_to::<f32>()?;
+            let view = k.try_as_plain_ram()?;
+            Ok((k.shape().to_vec(), view.as_slice::<f32>()?.to_vec()))
+        };
+        let (wshape, weights) = constant(1)?;
+        let bias = if inputs.len() == 3 { Some(constant(2)?.1) } else { None };
+        let [n, ci, h, w] = shape[..] else { bail!("{prefix}: input {shape:?} is not NCHW") };
+        ensure!(wshape.len() == 4 && wshape[1] == ci, "{prefix}: weights {wshape:?} for {ci} input channels");
+        let kernel = Pointwise::new(ci, wshape[0], weights, bias, self.relu).map_err(|e| format_err!("{prefix}: {e}"))?;
+        let out_shape = vec![n, wshape[0], h, w];
+        model.wire_node(prefix, FusedPointwise { kernel: std::sync::Arc::new(kernel), out_shape }, &inputs[..1])
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct FusedPointwise {
+    kernel: std::sync::Arc<Pointwise>,
+    out_shape: Vec<usize>,
+}
+
+impl PartialEq for FusedPointwise {
+    fn eq(&self, other: &Self) -> bool {
+        std::sync::Arc::ptr_eq(&self.kernel, &other.kernel)
+    }
+}
+impl Eq for FusedPointwise {}
+
+impl Op for FusedPointwise {
+    fn name(&self) -> StaticName {
+        POINTWISE.into()
+    }
+    fn info(&self) -> TractResult<Vec<String>> {
+        let relu = if self.kernel.relu { "_relu" } else { "" };
+        Ok(vec![format!("pointwise_conv_f32_{}x{}{relu}", self.kernel.out_channels, self.kernel.in_channels)])
+    }
+    op_as_typed_op!();
+}
+
+impl EvalOp for FusedPointwise {
+    op_out_of_plan!();
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        ensure!(inputs.len() == 1, "{POINTWISE} takes one input, got {}", inputs.len());
+        let (n, plane) = (self.out_shape[0], self.out_shape[2] * self.out_shape[3]);
+        eval_on_kernel(&inputs, &self.out_shape, |x, y, threads| self.kernel.run(x[0], n, plane, y, threads))
+    }
+}
+
+impl TypedOp for FusedPointwise {
+    fn output_facts(&self, _inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        Ok(tvec!(f32::fact(&self.out_shape)))
     }
     as_op!();
 }
