@@ -35,6 +35,28 @@ struct TileConfig {
     rows: [u8; 16],
 }
 
+/// Loads a palette-1 configuration of tiles tmm0..tmm7 on this thread: tile t has `rows[t]`
+/// rows of `colsb[t]` bytes. Shared by every tile kernel (int8 here, bf16 attention).
+///
+/// # Safety
+/// [`available`] must have returned true; every tile at most 16 rows x 64 bytes.
+#[cfg(target_arch = "x86_64")]
+pub(crate) unsafe fn load_tile_config(rows: [u8; 8], colsb: [u16; 8]) {
+    let mut cfg = TileConfig { palette: 1, start_row: 0, reserved: [0; 14], colsb: [0; 16], rows: [0; 16] };
+    cfg.rows[..8].copy_from_slice(&rows);
+    cfg.colsb[..8].copy_from_slice(&colsb);
+    asm!("ldtilecfg [{}]", in(reg) &cfg, options(nostack, readonly, preserves_flags));
+}
+
+/// Releases this thread's tile state (its later context switches are cheap again).
+///
+/// # Safety
+/// A configuration was loaded by [`load_tile_config`] on this thread.
+#[cfg(target_arch = "x86_64")]
+pub(crate) unsafe fn release_tiles() {
+    asm!("tilerelease", options(nostack, nomem, preserves_flags));
+}
+
 /// True when the CPU has AMX-TILE and AMX-INT8 and Linux lets this process use the tile data
 /// (`arch_prctl(ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA)`: without it the first tile load
 /// faults). Asked once per process; the grant covers every thread.
@@ -88,20 +110,10 @@ impl Tiles {
     /// [`available`] must have returned true. `a_bytes == 4 * b_rows`, `b_rows` in 1..=16.
     pub unsafe fn configure(b_rows: usize) -> Tiles {
         debug_assert!((1..=TILE_ROWS).contains(&b_rows));
-        let mut cfg = TileConfig { palette: 1, start_row: 0, reserved: [0; 14], colsb: [0; 16], rows: [0; 16] };
-        for t in 0..4 {
-            cfg.rows[t] = TILE_ROWS as u8;
-            cfg.colsb[t] = ROW_BYTES as u16;
-        }
-        for t in 4..6 {
-            cfg.rows[t] = TILE_ROWS as u8;
-            cfg.colsb[t] = (4 * b_rows) as u16;
-        }
-        for t in 6..8 {
-            cfg.rows[t] = b_rows as u8;
-            cfg.colsb[t] = ROW_BYTES as u16;
-        }
-        asm!("ldtilecfg [{}]", in(reg) &cfg, options(nostack, readonly, preserves_flags));
+        // tmm0-3 accumulators, tmm4-5 A operands, tmm6-7 B operands.
+        let (full, a, b) = (TILE_ROWS as u8, (4 * b_rows) as u16, b_rows as u8);
+        let row = ROW_BYTES as u16;
+        load_tile_config([full, full, full, full, full, full, b, b], [row, row, row, row, a, a, row, row]);
         Tiles(())
     }
 
@@ -154,7 +166,7 @@ impl Tiles {
 impl Drop for Tiles {
     fn drop(&mut self) {
         // SAFETY: a configuration was loaded by `configure`.
-        unsafe { asm!("tilerelease", options(nostack, nomem, preserves_flags)) };
+        unsafe { release_tiles() };
     }
 }
 

@@ -50,15 +50,6 @@ pub fn supported() -> bool {
     amx_bf16 && std::is_x86_feature_detected!("avx512bf16") && std::is_x86_feature_detected!("avx512bw") && crate::amx::available()
 }
 
-#[repr(C, align(64))]
-struct TileConfig {
-    palette: u8,
-    start_row: u8,
-    reserved: [u8; 14],
-    colsb: [u16; 16],
-    rows: [u8; 16],
-}
-
 /// Every tile 16 rows x 64 bytes; released on drop.
 struct Tiles(());
 
@@ -66,12 +57,7 @@ impl Tiles {
     /// # Safety
     /// [`supported`] returned true.
     unsafe fn configure() -> Tiles {
-        let mut cfg = TileConfig { palette: 1, start_row: 0, reserved: [0; 14], colsb: [0; 16], rows: [0; 16] };
-        for t in 0..8 {
-            cfg.rows[t] = ROWS as u8;
-            cfg.colsb[t] = 64;
-        }
-        asm!("ldtilecfg [{}]", in(reg) &cfg, options(nostack, readonly, preserves_flags));
+        crate::amx::load_tile_config([ROWS as u8; 8], [64; 8]);
         Tiles(())
     }
 
@@ -160,7 +146,7 @@ impl Tiles {
 impl Drop for Tiles {
     fn drop(&mut self) {
         // SAFETY: a configuration was loaded by `configure`.
-        unsafe { asm!("tilerelease", options(nostack, nomem, preserves_flags)) };
+        unsafe { crate::amx::release_tiles() };
     }
 }
 

@@ -26,6 +26,16 @@ fn build_pointwise(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<
     Ok((tract_hir::ops::expandable::expand(PointwiseSpec { relu }), vec![]))
 }
 
+/// Input `i` of a node being wired, which must be a constant (the fused ops' weights): its shape
+/// and values as f32.
+fn constant_input(model: &TypedModel, prefix: &str, inputs: &[OutletId], i: usize) -> TractResult<(Vec<usize>, Vec<f32>)> {
+    let fact = model.outlet_fact(inputs[i])?;
+    let k = fact.konst.as_ref().with_context(|| format!("{prefix}: input {i} is not a constant"))?;
+    let k = k.cast_to::<f32>()?;
+    let view = k.try_as_plain_ram()?;
+    Ok((k.shape().to_vec(), view.as_slice::<f32>()?.to_vec()))
+}
+
 fn float_attr(node: &NodeProto, name: &str) -> Option<f32> {
     node.attribute.iter().find(|a| a.name == name).map(|a| a.f)
 }
@@ -326,15 +336,8 @@ impl Expansion for NormSpec {
 
     fn wire(&self, prefix: &str, model: &mut TypedModel, inputs: &[OutletId]) -> TractResult<TVec<OutletId>> {
         let shape = model.outlet_fact(inputs[0])?.shape.as_concrete().map(|s| s.to_vec()).with_context(|| format!("{prefix}: normalisation needs a fixed shape"))?;
-        let constant = |i: usize| -> TractResult<Vec<f32>> {
-            let fact = model.outlet_fact(inputs[i])?;
-            let k = fact.konst.as_ref().with_context(|| format!("{prefix}: input {i} is not a constant"))?;
-            let k = k.cast_to::<f32>()?;
-            let view = k.try_as_plain_ram()?;
-            Ok(view.as_slice::<f32>()?.to_vec())
-        };
-        let gamma = constant(1)?;
-        let beta = if inputs.len() >= 3 { constant(2)? } else { vec![0.0; gamma.len()] };
+        let gamma = constant_input(model, prefix, inputs, 1)?.1;
+        let beta = if inputs.len() >= 3 { constant_input(model, prefix, inputs, 2)?.1 } else { vec![0.0; gamma.len()] };
         let mut wired: Vec<OutletId> = vec![inputs[0]];
         if inputs.len() == 4 {
             ensure!(matches!(self.kind, NormKind::Group { .. }), "{prefix}: only group norm takes a residual");
@@ -450,15 +453,8 @@ impl Expansion for PointwiseSpec {
 
     fn wire(&self, prefix: &str, model: &mut TypedModel, inputs: &[OutletId]) -> TractResult<TVec<OutletId>> {
         let shape = model.outlet_fact(inputs[0])?.shape.as_concrete().map(|s| s.to_vec()).with_context(|| format!("{prefix}: pointwise conv needs a fixed shape"))?;
-        let constant = |i: usize| -> TractResult<(Vec<usize>, Vec<f32>)> {
-            let fact = model.outlet_fact(inputs[i])?;
-            let k = fact.konst.as_ref().with_context(|| format!("{prefix}: input {i} is not a constant"))?;
-            let k = k.cast_to::<f32>()?;
-            let view = k.try_as_plain_ram()?;
-            Ok((k.shape().to_vec(), view.as_slice::<f32>()?.to_vec()))
-        };
-        let (wshape, weights) = constant(1)?;
-        let bias = if inputs.len() == 3 { Some(constant(2)?.1) } else { None };
+        let (wshape, weights) = constant_input(model, prefix, inputs, 1)?;
+        let bias = if inputs.len() == 3 { Some(constant_input(model, prefix, inputs, 2)?.1) } else { None };
         let [n, ci, h, w] = shape[..] else { bail!("{prefix}: input {shape:?} is not NCHW") };
         ensure!(wshape.len() == 4 && wshape[1] == ci, "{prefix}: weights {wshape:?} for {ci} input channels");
         let kernel = Pointwise::new(ci, wshape[0], weights, bias, self.relu).map_err(|e| format_err!("{prefix}: {e}"))?;
