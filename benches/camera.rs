@@ -17,7 +17,7 @@ fn camera(c: &mut Criterion) {
     let frames = [
         RawFrame { format: PixelFormat::Yuyv, width: 640, height: 480, stride: 1280, data: encode_yuyv(&img, 1280) },
         RawFrame { format: PixelFormat::Nv12, width: 640, height: 480, stride: 704, data: encode_nv12(&img, 704) },
-        RawFrame { format: PixelFormat::Mjpeg, width: 640, height: 480, stride: 0, data: encode_jpeg(&img, 85) },
+        RawFrame { format: PixelFormat::Mjpeg, width: 640, height: 480, stride: 0, data: encode_jpeg(&img, 85).expect("jpeg") },
     ];
     for raw in &frames {
         group.bench_function(format!("{}_to_rgb", raw.format), |b| b.iter(|| to_rgb(raw).expect("decode")));

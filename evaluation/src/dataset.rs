@@ -161,7 +161,7 @@ fn open_kitti(root: &Path, split: &Path, gt: &GtSource) -> Result<Dataset> {
                 require(entry.benchmark_path(root), &format!("benchmark depth PNG of split entry `{entry}`"))?;
                 GtRef::Benchmark { root: root.to_path_buf(), entry: entry.clone() }
             }
-            GtSource::Npz(_) => GtRef::Loaded(map.take().expect("one map per entry, counted above")),
+            GtSource::Npz(_) => GtRef::Loaded(map.take().ok_or_else(|| Error::Invalid(format!("no ground-truth map for split entry `{entry}`")))?),
         };
         samples.push(Sample { name: entry.to_string(), image, gt: gt_ref });
     }

@@ -166,8 +166,11 @@ fn draw_image<D: DrawTarget<Color = Rgb888>>(target: &mut D, img: &RgbImage, x: 
 }
 
 fn blend(a: &RgbImage, b: &RgbImage) -> RgbImage {
-    let data = a.as_raw().iter().zip(b.as_raw()).map(|(&x, &y)| ((x as u16 + y as u16) / 2) as u8).collect();
-    RgbImage::from_raw(a.width(), a.height(), data).expect("both panes have the same size")
+    let mut out = a.clone();
+    for (o, &y) in out.iter_mut().zip(b.as_raw()) {
+        *o = ((*o as u16 + y as u16) / 2) as u8;
+    }
+    out
 }
 
 /// `0.85m`, `12.3m`, `140m`: three significant figures at most, short enough for the scale.

@@ -43,7 +43,7 @@ fn record(format: PixelFormat, img: &RgbImage) -> RawFrame {
     let (stride, data) = match format {
         PixelFormat::Yuyv => (w as usize * 2 + 32, encode_yuyv(img, w as usize * 2 + 32)),
         PixelFormat::Nv12 => (w as usize + 16, encode_nv12(img, w as usize + 16)),
-        PixelFormat::Mjpeg => (0, encode_jpeg(img, 90)),
+        PixelFormat::Mjpeg => (0, encode_jpeg(img, 90).unwrap()),
     };
     RawFrame { format, width: w, height: h, stride, data }
 }

@@ -146,7 +146,7 @@ pub fn yuyv_to_rgb(data: &[u8], w: u32, h: u32, stride: usize) -> Result<RgbImag
             px[3..].copy_from_slice(&yuv_to_rgb(quad[2], quad[1], quad[3]));
         }
     }
-    Ok(RgbImage::from_raw(w, h, out).expect("buffer sized for the image"))
+    RgbImage::from_raw(w, h, out).ok_or_else(|| format!("{w}x{h}: converted buffer does not fit the image"))
 }
 
 pub fn nv12_to_rgb(data: &[u8], w: u32, h: u32, stride: usize) -> Result<RgbImage, String> {
@@ -166,7 +166,7 @@ pub fn nv12_to_rgb(data: &[u8], w: u32, h: u32, stride: usize) -> Result<RgbImag
             px.copy_from_slice(&yuv_to_rgb(luma[x], uv[c], uv[c + 1]));
         }
     }
-    Ok(RgbImage::from_raw(w, h, out).expect("buffer sized for the image"))
+    RgbImage::from_raw(w, h, out).ok_or_else(|| format!("{w}x{h}: converted buffer does not fit the image"))
 }
 
 /// Decodes one MJPEG buffer. A buffer that does not end in the EOI marker is refused: decoders
@@ -232,12 +232,12 @@ pub fn encode_nv12(rgb: &RgbImage, stride: usize) -> Vec<u8> {
 }
 
 /// Encodes `rgb` as one MJPEG buffer.
-pub fn encode_jpeg(rgb: &RgbImage, quality: u8) -> Vec<u8> {
+pub fn encode_jpeg(rgb: &RgbImage, quality: u8) -> Result<Vec<u8>, String> {
     let mut out = Vec::new();
     image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, quality)
         .encode_image(rgb)
-        .expect("JPEG encoding into memory cannot fail for an RGB image");
-    out
+        .map_err(|e| format!("encoding a {}x{} JPEG: {e}", rgb.width(), rgb.height()))?;
+    Ok(out)
 }
 
 #[cfg(test)]
@@ -320,7 +320,7 @@ mod tests {
     #[test]
     fn mjpeg_decodes_and_rejects_truncated_and_wrong_size_frames() {
         let rgb = sample();
-        let mut jpeg = encode_jpeg(&rgb, 90);
+        let mut jpeg = encode_jpeg(&rgb, 90).unwrap();
         let raw = RawFrame { format: PixelFormat::Mjpeg, width: 96, height: 64, stride: 0, data: jpeg.clone() };
         assert!(mean_abs_diff(&rgb, &to_rgb(&raw).unwrap()) < 6.0);
         // Zero padding after EOI, as UVC cameras deliver it, is fine.
