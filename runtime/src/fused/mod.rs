@@ -49,3 +49,27 @@ impl std::str::FromStr for AttentionPath {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn attention_path_parses_and_resolves() {
+        assert_eq!("auto".parse::<AttentionPath>(), Ok(AttentionPath::Auto));
+        assert_eq!("fp32".parse::<AttentionPath>(), Ok(AttentionPath::F32));
+        assert_eq!("bf16".parse::<AttentionPath>(), Ok(AttentionPath::Bf16));
+        assert!("half".parse::<AttentionPath>().unwrap_err().contains("expected auto, f32 or bf16"));
+        // f32 is always available; plans without int8 layers, or int8 off AMX, stay f32 on auto.
+        assert_eq!(AttentionPath::F32.resolve(Some(Isa::Amx)), Ok(AttentionPrecision::F32));
+        assert_eq!(AttentionPath::Auto.resolve(None), Ok(AttentionPrecision::F32));
+        assert_eq!(AttentionPath::Auto.resolve(Some(Isa::Avx512Vnni)), Ok(AttentionPrecision::F32));
+        let bf16 = AttentionPrecision::bf16_supported();
+        let auto_amx = AttentionPath::Auto.resolve(Some(Isa::Amx));
+        assert_eq!(auto_amx, Ok(if bf16 { AttentionPrecision::Bf16 } else { AttentionPrecision::F32 }));
+        match AttentionPath::Bf16.resolve(None) {
+            Ok(p) => assert!(bf16 && p == AttentionPrecision::Bf16),
+            Err(e) => assert!(!bf16 && e.contains("AMX-BF16"), "{e}"),
+        }
+    }
+}
