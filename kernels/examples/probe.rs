@@ -3,7 +3,8 @@ use edge_depth_kernels::attention::{attention, AttentionShape};
 use edge_depth_kernels::resize::{Bilinear, CoordinateMode};
 fn main() {
     if std::env::args().nth(1).as_deref() == Some("matmul") {
-        // `probe matmul M K N`: one quantized matrix product, best of 20, one thread.
+        // `probe matmul M K N`: one quantized matrix product, best of 20 (PROBE_THREADS, default 1).
+        let threads: usize = std::env::var("PROBE_THREADS").ok().and_then(|v| v.parse().ok()).unwrap_or(1);
         use edge_depth_kernels::{ActivationQuant, Isa, QLinear};
         let a: Vec<usize> = std::env::args().skip(2).map(|v| v.parse().expect("numbers")).collect();
         let (m, k, n) = (a[0], a[1], a[2]);
@@ -14,7 +15,7 @@ fn main() {
         let mut best = f64::MAX;
         for _ in 0..20 {
             let t = std::time::Instant::now();
-            lin.run(&x, m, &mut y, 1).unwrap();
+            lin.run(&x, m, &mut y, threads).unwrap();
             best = best.min(t.elapsed().as_secs_f64() * 1e3);
         }
         println!("matmul {}: min {best:.2} ms, {:.1} GMAC/s", lin.kernel_name(), (m * k * n) as f64 / best / 1e6);

@@ -48,6 +48,28 @@ impl std::ops::DerefMut for Aligned64 {
     }
 }
 
+/// A buffer an op keeps between calls (its padding stays filled, its pages stay mapped);
+/// clones start empty.
+#[derive(Debug, Default)]
+pub struct ReusedBuffer(std::sync::Mutex<Aligned64>);
+
+impl Clone for ReusedBuffer {
+    fn clone(&self) -> Self {
+        ReusedBuffer::default()
+    }
+}
+
+impl ReusedBuffer {
+    /// Calls `f` with the kept buffer, or with a fresh one while another call of the same op
+    /// holds it.
+    pub fn with<R>(&self, f: impl FnOnce(&mut Aligned64) -> R) -> R {
+        match self.0.try_lock() {
+            Ok(mut kept) => f(&mut kept),
+            Err(_) => f(&mut Aligned64::default()),
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -69,13 +69,19 @@ pub unsafe fn store_selected(dst: *mut f32, mask: u16, v: __m512) {
     }
 }
 
-/// 16 floats -> 16 u8 codes held in i32 lanes (ONNX QuantizeLinear rounding: half to even).
+/// 16 floats -> 16 u8 codes held in i32 lanes (ONNX QuantizeLinear: x / scale rounded half to
+/// even). The quotient is `x * (1 / scale)` plus one correction step with the exact residual,
+/// which gives the correctly rounded x / scale (Markstein) at the cost of three FMA-port ops:
+/// `vdivps` was 40% of the quantization's time.
 #[inline]
 #[target_feature(enable = "avx512f")]
-unsafe fn quantize_lanes(x: __m512, inv: __m512, divisor: __m512, zp: __m512i, use_div: bool) -> __m512i {
-    let f = if use_div { _mm512_div_ps(x, divisor) } else { _mm512_mul_ps(x, inv) };
-    // Clamp in float first so that huge values and NaN cannot wrap in the conversion.
-    let f = _mm512_min_ps(_mm512_max_ps(f, _mm512_set1_ps(-1024.0)), _mm512_set1_ps(1024.0));
+unsafe fn quantize_lanes(x: __m512, inv: __m512, scale: __m512, zp: __m512i) -> __m512i {
+    // Clamp in float first so that huge values and NaN (max picks the bound) cannot wrap in
+    // the conversion, and so that the residual stays finite.
+    let (lo, hi) = (_mm512_set1_ps(-1024.0), _mm512_set1_ps(1024.0));
+    let y = _mm512_min_ps(_mm512_max_ps(_mm512_mul_ps(x, inv), lo), hi);
+    let residual = _mm512_fnmadd_ps(y, scale, x);
+    let f = _mm512_min_ps(_mm512_max_ps(_mm512_fmadd_ps(residual, inv, y), lo), hi);
     let i = _mm512_add_epi32(_mm512_cvtps_epi32(f), zp);
     _mm512_min_epi32(_mm512_max_epi32(i, _mm512_setzero_si512()), _mm512_set1_epi32(255))
 }
@@ -83,16 +89,20 @@ unsafe fn quantize_lanes(x: __m512, inv: __m512, divisor: __m512, zp: __m512i, u
 #[target_feature(enable = "avx512f,avx512bw")]
 pub unsafe fn quantize_slice(q: &ActivationQuant, src: &[f32], dst: &mut [u8]) {
     let n = src.len().min(dst.len());
-    let div = _mm512_set1_ps(q.scale);
+    let (inv, scale) = (_mm512_set1_ps(q.reciprocal()), _mm512_set1_ps(q.scale));
     let zp = _mm512_set1_epi32(q.zero_point);
     let mut i = 0;
-    while i < n {
-        let left = n - i;
-        let mask: u16 = if left >= LANES { 0xffff } else { (1u32 << left) as u16 - 1 };
-        let x = _mm512_maskz_loadu_ps(mask, src.as_ptr().add(i));
-        let codes = quantize_lanes(x, div, div, zp, true);
-        _mm_mask_storeu_epi8(dst.as_mut_ptr().add(i) as *mut _, mask, _mm512_cvtepi32_epi8(codes));
+    while i + LANES <= n {
+        let codes = quantize_lanes(_mm512_loadu_ps(src.as_ptr().add(i)), inv, scale, zp);
+        // A plain 16-byte store: the masked byte store needs AVX-512VL and, without it enabled
+        // here, was an out-of-line call per vector.
+        _mm_storeu_si128(dst.as_mut_ptr().add(i) as *mut _, _mm512_cvtepi32_epi8(codes));
         i += LANES;
+    }
+    if i < n {
+        let mask = (1u32 << (n - i)) as u16 - 1;
+        let codes = quantize_lanes(_mm512_maskz_loadu_ps(mask, src.as_ptr().add(i)), inv, scale, zp);
+        _mm512_mask_cvtepi32_storeu_epi8(dst.as_mut_ptr().add(i) as *mut _, mask, codes);
     }
 }
 
@@ -123,12 +133,12 @@ pub unsafe fn quantize_interleave4(q: &ActivationQuant, rows: [Option<*const f32
 #[inline]
 #[target_feature(enable = "avx512f,avx512bw")]
 unsafe fn quantize_word(q: &ActivationQuant, rows: &[Option<*const f32>; 4], i: usize, mask: u16) -> __m512i {
-    let div = _mm512_set1_ps(q.scale);
+    let (inv, scale) = (_mm512_set1_ps(q.reciprocal()), _mm512_set1_ps(q.scale));
     let zp = _mm512_set1_epi32(q.zero_point);
     let mut word = _mm512_setzero_si512();
     for (c, row) in rows.iter().enumerate() {
         let codes = match row {
-            Some(p) => quantize_lanes(_mm512_maskz_loadu_ps(mask, p.add(i)), div, div, zp, true),
+            Some(p) => quantize_lanes(_mm512_maskz_loadu_ps(mask, p.add(i)), inv, scale, zp),
             None => _mm512_set1_epi32(q.zero() as i32),
         };
         word = _mm512_or_si512(word, _mm512_sllv_epi32(codes, _mm512_set1_epi32(8 * c as i32)));

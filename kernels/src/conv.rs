@@ -25,7 +25,7 @@
 //! weights of one k-group (8 channels x 4 bytes) are two registers whose lanes broadcast one
 //! channel each. Only the vector width differs (16 lanes vs 4), hence the tile (48 vs 12 pixels).
 
-use crate::aligned::Aligned64;
+use crate::aligned::{Aligned64, ReusedBuffer};
 use crate::isa::Isa;
 use crate::parallel::{self, SharedMut};
 use crate::quantize::ActivationQuant;
@@ -155,23 +155,6 @@ pub struct QConv2d {
     relu: bool,
     /// The blocked input of the last call, reused by the next one.
     blocked: ReusedBuffer,
-}
-
-/// A byte buffer an op keeps between calls; clones start empty.
-#[derive(Debug, Default)]
-struct ReusedBuffer(std::sync::Mutex<Aligned64>);
-
-impl Clone for ReusedBuffer {
-    fn clone(&self) -> Self {
-        ReusedBuffer::default()
-    }
-}
-
-impl std::ops::Deref for ReusedBuffer {
-    type Target = std::sync::Mutex<Aligned64>;
-    fn deref(&self) -> &Self::Target {
-        &self.0
-    }
 }
 
 impl QConv2d {
@@ -380,12 +363,11 @@ impl QConv2d {
             self.run_reference(input, output);
             return Ok(());
         }
-        let mut local = Aligned64::default();
-        let mut cached = self.blocked.try_lock();
-        let reused = match cached.as_deref_mut() {
-            Ok(buffer) => buffer,
-            Err(_) => &mut local, // another run of this op holds the cache
-        };
+        self.blocked.with(|reused| self.run_blocked(input, output, threads, reused));
+        Ok(())
+    }
+
+    fn run_blocked(&self, input: &[f32], output: &mut [f32], threads: usize, reused: &mut Aligned64) {
         let blocked = self.blocked_input(input, threads, reused);
         // SAFETY (every arm): the ISA was detected (for AMX, also granted) when the kernel was
         // built, all offsets were sized in `new` for this geometry, and tiles write disjoint
@@ -403,7 +385,6 @@ impl QConv2d {
             Isa::NeonDotprod => self.split_tiles(output, threads, 8, |t, out| unsafe { self.tiles_neon(blocked, t, out) }),
             _ => self.run_reference(input, output),
         }
-        Ok(())
     }
 
     /// Runs `tiles(range, output)` over the pool: `per_thread` runs of whole tiles per thread,

@@ -11,7 +11,7 @@
 //! that one 16-byte load of an activation row holds 4 k-groups whose lanes `sdot` broadcasts
 //! in turn; the activations are signed codes there (see `quantize`).
 
-use crate::aligned::Aligned64;
+use crate::aligned::{Aligned64, ReusedBuffer};
 use crate::isa::Isa;
 use crate::parallel::{self, SharedMut};
 use crate::quantize::{quantize_slice, ActivationQuant};
@@ -71,6 +71,8 @@ pub struct QLinear {
     /// GELU after the bias (a transformer MLP's fc1): in the AMX and AVX-512 epilogues, as a
     /// pass over the output elsewhere.
     gelu: bool,
+    /// The quantized rows of the last call, reused by the next one.
+    rows: ReusedBuffer,
 }
 
 impl QLinear {
@@ -141,7 +143,7 @@ impl QLinear {
         for c in corrections.iter_mut() {
             *c *= zero_point;
         }
-        Ok(QLinear { k, n, kp, nr, act, isa, weights, packed: Aligned64::from(&packed[..]), corrections, scales, bias, gelu: false })
+        Ok(QLinear { k, n, kp, nr, act, isa, weights, packed: Aligned64::from(&packed[..]), corrections, scales, bias, gelu: false, rows: ReusedBuffer::default() })
     }
 
     pub fn k(&self) -> usize {
@@ -191,8 +193,12 @@ impl QLinear {
             self.run_reference(x, m, out);
             return Ok(());
         }
-        let rows = self.quantized_rows(x, m);
-        let rows = &rows[..];
+        self.rows.with(|reused| self.run_quantized(x, m, out, threads, reused));
+        Ok(())
+    }
+
+    fn run_quantized(&self, x: &[f32], m: usize, out: &mut [f32], threads: usize, reused: &mut Aligned64) {
+        let rows = self.quantized_rows(x, m, threads, reused);
         let dst = SharedMut(out.as_mut_ptr());
         // SAFETY (every arm): the ISA was detected (for AMX, also granted) when the kernel was
         // built; the buffers were sized above and in quantized_rows (AMX: whole 32-row blocks);
@@ -212,25 +218,35 @@ impl QLinear {
             }
             _ => {
                 self.run_reference(x, m, out);
-                return Ok(());
+                return;
             }
         }
         if self.gelu && !self.gelu_in_epilogue() {
             crate::gelu::gelu_in_place(out, threads);
         }
-        Ok(())
     }
 
     /// The activation rows as codes in the kernel's operand domain, each padded to `kp` bytes
-    /// (the padding meets zero weights).
-    fn quantized_rows(&self, x: &[f32], m: usize) -> Aligned64 {
-        // AMX loads whole 16-row tiles: the rows past m exist (zero) and are never stored.
+    /// (the padding meets zero weights), quantized in row runs over the pool: a serial pass
+    /// here took a third of a ViT projection on one thread and more on two.
+    fn quantized_rows<'a>(&self, x: &[f32], m: usize, threads: usize, reused: &'a mut Aligned64) -> &'a [u8] {
+        // AMX loads whole 16-row tiles: the rows past m exist and are never stored. K's padding
+        // is never written, so it keeps the zeros the buffer starts with.
         let allocated = if self.isa == Isa::Amx { m.div_ceil(AMX_BLOCK) * AMX_BLOCK } else { m };
-        let mut rows = Aligned64::filled(allocated * self.kp, 0);
-        for (src, dst) in x.chunks_exact(self.k).zip(rows.chunks_exact_mut(self.kp)) {
-            quantize_slice(&self.act, src, &mut dst[..self.k], self.isa);
+        if reused.len() != allocated * self.kp {
+            *reused = Aligned64::filled(allocated * self.kp, 0);
         }
-        rows
+        // Runs of at least 16 K floats, so that small products do not pay for the pool.
+        let rows_per_task = (16384 / self.k).max(1).max(m.div_ceil(threads.max(1) * 4));
+        let dst = SharedMut(reused.as_mut_ptr());
+        parallel::for_each(m.div_ceil(rows_per_task), threads, |task| {
+            for r in task * rows_per_task..((task + 1) * rows_per_task).min(m) {
+                // SAFETY: row r owns bytes [r kp, r kp + k) of the buffer, sized above.
+                let row = unsafe { std::slice::from_raw_parts_mut(dst.ptr().add(r * self.kp), self.k) };
+                quantize_slice(&self.act, &x[r * self.k..(r + 1) * self.k], row, self.isa);
+            }
+        });
+        reused
     }
 
     /// Calls `f(panel, row blocks)` over the pool: enough items for every thread to stay busy,

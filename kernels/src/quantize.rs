@@ -42,6 +42,12 @@ impl ActivationQuant {
         ((x / self.scale).round_ties_even() + self.zero_point as f32).clamp(0.0, 255.0) as u8
     }
 
+    /// 1 / scale, correctly rounded: the vector kernels' quotient starts from it.
+    #[inline]
+    pub fn reciprocal(&self) -> f32 {
+        1.0 / self.scale
+    }
+
     /// The u8 value that a float 0 (padding) becomes.
     pub fn zero(&self) -> u8 {
         self.zero_point.clamp(0, 255) as u8

@@ -158,6 +158,33 @@ fn a_kernel_for_an_isa_this_cpu_lacks_is_an_error() {
 }
 
 #[test]
+fn vector_quantization_gives_the_codes_of_the_definition() {
+    // The vector paths divide by a corrected product with the reciprocal; the reference
+    // divides. Ties, both saturations, non-finite values and a spread of scales must agree.
+    let mut rng = ChaCha8Rng::seed_from_u64(41);
+    for isa in fast_isas() {
+        for _ in 0..200 {
+            let scale = f32::from_bits(rng.gen_range(0x3a00_0000u32..0x4100_0000));
+            let q = ActivationQuant::int8(scale, rng.gen_range(-20..20));
+            let mut src: Vec<f32> = (0..1000)
+                .map(|i| match i % 7 {
+                    0 => (rng.gen_range(-300..300) as f32 + 0.5) * scale,
+                    1 => f32::from_bits(rng.gen::<u32>()),
+                    _ => rng.gen_range(-200.0..200.0) * scale,
+                })
+                .collect();
+            src.extend([f32::NAN, f32::INFINITY, f32::NEG_INFINITY, f32::MAX, -f32::MAX, 0.0, -0.0, 1e-40]);
+            let mut codes = vec![0u8; src.len()];
+            edge_depth_kernels::quantize::quantize_slice(&q, &src, &mut codes, isa);
+            let flip = if isa == Isa::NeonDotprod { 0x80 } else { 0 };
+            for (x, &c) in src.iter().zip(&codes) {
+                assert_eq!(c ^ flip, q.quantize(*x), "{} codes {x:e} at scale {scale:e}", isa.name());
+            }
+        }
+    }
+}
+
+#[test]
 fn convolutions_match_the_reference() {
     let mut rng = ChaCha8Rng::seed_from_u64(7);
     let geo = |ci, co, h, w, k: [usize; 2], s: [usize; 2], d: [usize; 2], pads| Conv2dGeometry {
