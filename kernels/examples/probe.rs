@@ -83,7 +83,14 @@ fn main() {
     let geo = Conv2dGeometry { in_channels: ci, out_channels: co, height: h, width: wd, kernel: [kk, kk], stride: [st, st], dilation: [1, 1], pads: [kk / 2; 4] };
     let w: Vec<i8> = (0..co * ci * kk * kk).map(|i| (i * 31 % 255) as i8).collect();
     let k = QConv2d::new(geo.clone(), ActivationQuant::int8(0.05, 0), w, &[0.01], None, Isa::detect()).unwrap();
-    let x: Vec<f32> = (0..ci * h * wd).map(|i| ((i * 7919 % 255) as f32 - 127.0) * 0.05).collect();
+    // PROBE_RESIZE=1: the input is a 2x bilinear up-sample (align corners) made inside the conv.
+    let k = if std::env::var_os("PROBE_RESIZE").is_some() {
+        k.with_input_resize(Bilinear::new(ci, (h / 2, wd / 2), (h, wd), CoordinateMode::AlignCorners).unwrap()).unwrap()
+    } else {
+        k
+    };
+    let (ih, iw) = k.input_hw();
+    let x: Vec<f32> = (0..ci * ih * iw).map(|i| ((i * 7919 % 255) as f32 - 127.0) * 0.05).collect();
     let (ho, wo) = k.output_hw();
     let mut y = vec![0f32; co * ho * wo];
     // The minimum of many runs: robust to the other processes on this shared machine.

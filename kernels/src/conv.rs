@@ -29,6 +29,7 @@ use crate::aligned::{Aligned64, ReusedBuffer};
 use crate::isa::Isa;
 use crate::parallel::{self, SharedMut};
 use crate::quantize::ActivationQuant;
+use crate::resize::Bilinear;
 use crate::{err, Result};
 
 /// Output channels per block of packed weights (all vector kernels but AMX).
@@ -155,6 +156,14 @@ pub struct QConv2d {
     relu: bool,
     /// The blocked input of the last call, reused by the next one.
     blocked: ReusedBuffer,
+    /// A bilinear up-sample that produced the input, done row by row while blocking it (the
+    /// up-sampled f32 tensor is never written; `with_input_resize`).
+    input_resize: Option<Bilinear>,
+}
+
+thread_local! {
+    /// Per-thread rows of a resized input on their way into the blocked layout.
+    static RESIZED_ROWS: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
 impl QConv2d {
@@ -305,7 +314,32 @@ impl QConv2d {
             isa,
             relu: false,
             blocked: ReusedBuffer::default(),
+            input_resize: None,
         })
+    }
+
+    /// Takes the input of `resize` instead of its output: the geometry stays that of the
+    /// resized input, and each resized row is made while it is quantized into the blocked
+    /// layout. The f32 up-sample (a 63 MB tensor before MonoFormer's last 3x3 conv) is never
+    /// written or read back.
+    pub fn with_input_resize(mut self, resize: Bilinear) -> Result<Self> {
+        let g = &self.geo;
+        if resize.channels != g.in_channels || resize.output != (g.height, g.width) {
+            return err(format!(
+                "a resize to {} planes of {:?} cannot feed a convolution of {} planes of {}x{}",
+                resize.channels, resize.output, g.in_channels, g.height, g.width
+            ));
+        }
+        self.input_resize = Some(resize);
+        Ok(self)
+    }
+
+    /// The (height, width) of the input `run` takes: the geometry's, or the resize's input.
+    pub fn input_hw(&self) -> (usize, usize) {
+        match &self.input_resize {
+            Some(r) => r.input,
+            None => (self.geo.height, self.geo.width),
+        }
     }
 
     /// Applies max(0, y) in the epilogue: a Relu that followed the convolution.
@@ -332,7 +366,12 @@ impl QConv2d {
             Panels::Direct => "direct",
             Panels::Gather { .. } => "gather",
         };
-        let relu = if self.relu { "_relu" } else { "" };
+        let relu = match (self.relu, &self.input_resize) {
+            (false, None) => "",
+            (true, None) => "_relu",
+            (false, Some(_)) => "_bilinear_input",
+            (true, Some(_)) => "_relu_bilinear_input",
+        };
         match self.isa {
             Isa::Amx => format!("amx_i8_conv_{AMX_TILE}x{AMX_TILE}_{path}{relu}"),
             Isa::Avx512Vnni => format!("avx512vnni_i8_conv_{MR}x{}_{path}{relu}", self.tile),
@@ -343,18 +382,13 @@ impl QConv2d {
         }
     }
 
-    /// Runs the convolution on a [Ci][H][W] input into a [Co][Ho][Wo] output.
+    /// Runs the convolution on a [Ci][H][W] input (H x W: `input_hw`) into a [Co][Ho][Wo] output.
     pub fn run(&self, input: &[f32], output: &mut [f32], threads: usize) -> Result<()> {
         let g = &self.geo;
         let (ho, wo) = self.out_hw;
-        if input.len() != g.in_channels * g.height * g.width {
-            return err(format!(
-                "input has {} values, expected {}x{}x{}",
-                input.len(),
-                g.in_channels,
-                g.height,
-                g.width
-            ));
+        let (h, w) = self.input_hw();
+        if input.len() != g.in_channels * h * w {
+            return err(format!("input has {} values, expected {}x{h}x{w}", input.len(), g.in_channels));
         }
         if output.len() != g.out_channels * ho * wo {
             return err(format!("output has {} values, expected {}x{ho}x{wo}", output.len(), g.out_channels));
@@ -409,10 +443,7 @@ impl QConv2d {
     /// first call on and only the interior is rewritten (no page faults, no fill per call).
     fn blocked_input<'a>(&self, input: &[f32], threads: usize, reused: &'a mut Aligned64) -> &'a [u8] {
         let g = &self.geo;
-        let (_, wp) = g.padded();
-        let plane = g.height * g.width;
         let zero = self.act.kernel_zero(self.isa);
-        let flip = zero ^ self.act.zero();
         let len = self.padded_groups * self.plane_words * 4;
         if reused.len() != len {
             *reused = Aligned64::filled(len, zero);
@@ -423,14 +454,51 @@ impl QConv2d {
         let (pixel_words, run) = if self.isa == Isa::Amx { (self.amx_step_groups, self.amx_step_groups) } else { (1, 1) };
         let runs = self.channel_groups.div_ceil(run);
         parallel::for_each(runs * g.height, threads, |task| {
-            let (r, y) = (task / g.height, task % g.height);
+            RESIZED_ROWS.with(|scratch| self.block_row(input, task / g.height, task % g.height, run, pixel_words, dst, &mut scratch.borrow_mut()));
+        });
+        reused
+    }
+
+    /// Row y of the channel groups of run r, into the blocked input at `dst`. The rows come
+    /// from the input, or for a resized input are made in `scratch` first.
+    #[allow(clippy::too_many_arguments)]
+    fn block_row(&self, input: &[f32], r: usize, y: usize, run: usize, pixel_words: usize, dst: SharedMut<u8>, scratch: &mut Vec<f32>) {
+        let g = &self.geo;
+        let (_, wp) = g.padded();
+        let plane = g.height * g.width;
+        let flip = self.act.kernel_zero(self.isa) ^ self.act.zero();
+        let first_channel = r * run * 4;
+        let channels = first_channel..((r + 1) * run * 4).min(g.in_channels);
+        let rows_base: *const f32 = match &self.input_resize {
+            None => input.as_ptr(),
+            Some(resize) => {
+                let (ih, iw) = resize.input;
+                scratch.resize(iw + channels.len() * g.width, 0.0);
+                let (vertical, rows) = scratch.split_at_mut(iw);
+                for (ch, out) in channels.clone().zip(rows.chunks_exact_mut(g.width)) {
+                    resize.rows_of_plane(&input[ch * ih * iw..(ch + 1) * ih * iw], y..y + 1, vertical, out);
+                }
+                rows.as_ptr()
+            }
+        };
+        // Row y of input channel ch (< in_channels): g.width floats.
+        let row = |ch: usize| -> *const f32 {
+            // SAFETY: in the input, channel ch's row y; in the scratch, its one resized row.
+            unsafe {
+                match self.input_resize {
+                    None => rows_base.add(ch * plane + y * g.width),
+                    Some(_) => rows_base.add((ch - first_channel) * g.width),
+                }
+            }
+        };
+        {
             #[cfg(target_arch = "x86_64")]
             if self.isa == Isa::Amx && run == 16 {
                 // A whole k-step of 16 groups: whole 64-byte pixel runs, transposed in registers.
                 let groups: [[Option<*const f32>; 4]; 16] = std::array::from_fn(|gi| {
                     std::array::from_fn(|c| {
                         let ch = (r * 16 + gi) * 4 + c;
-                        (ch < g.in_channels).then(|| input[ch * plane + y * g.width..].as_ptr())
+                        (ch < g.in_channels).then(|| row(ch))
                     })
                 });
                 let dst_word = r * self.plane_words * 16 + ((y + g.pads[0]) * wp + g.pads[1]) * 16;
@@ -450,20 +518,18 @@ impl QConv2d {
                 // SAFETY: channel group cg owns its words of `out`; a row spans g.width pixels.
                 let row_out =
                     unsafe { std::slice::from_raw_parts_mut(dst.ptr().add(4 * dst_word), 4 * ((g.width - 1) * pixel_words + 1)) };
-                let rows: [Option<usize>; 4] = std::array::from_fn(|c| {
+                let ptrs: [Option<*const f32>; 4] = std::array::from_fn(|c| {
                     let ch = cg * 4 + c;
-                    (ch < g.in_channels).then(|| ch * plane + y * g.width)
+                    (ch < g.in_channels).then(|| row(ch))
                 });
                 #[cfg(target_arch = "x86_64")]
                 if matches!(self.isa, Isa::Avx512Vnni | Isa::Amx) {
-                    let ptrs = rows.map(|r| r.map(|o| input[o..].as_ptr()));
                     // SAFETY: each row has g.width values; the destination row has g.width words.
                     unsafe { crate::avx512::quantize_interleave4(&self.act, ptrs, g.width, row_out.as_mut_ptr(), pixel_words) };
                     continue;
                 }
                 #[cfg(target_arch = "x86_64")]
                 if matches!(self.isa, Isa::Avx2Vnni | Isa::Avx2) {
-                    let ptrs = rows.map(|r| r.map(|o| input[o..].as_ptr()));
                     // SAFETY: each row has g.width values; the destination row has g.width words
                     // (pixel_words is 1 outside AMX).
                     unsafe { crate::avx2::quantize_interleave4(&self.act, ptrs, g.width, row_out.as_mut_ptr()) };
@@ -471,21 +537,21 @@ impl QConv2d {
                 }
                 #[cfg(target_arch = "aarch64")]
                 if self.isa == Isa::NeonDotprod {
-                    let ptrs = rows.map(|r| r.map(|o| input[o..].as_ptr()));
                     // SAFETY: as above; NEON is baseline on aarch64.
                     unsafe { crate::neon::quantize_interleave4_signed(&self.act, ptrs, g.width, row_out.as_mut_ptr()) };
                     continue;
                 }
-                for x in 0..g.width {
-                    for (c, r) in rows.iter().enumerate() {
-                        if let Some(o) = r {
-                            row_out[4 * x * pixel_words + c] = self.act.quantize(input[o + x]) ^ flip;
+                for (c, p) in ptrs.iter().enumerate() {
+                    if let Some(p) = p {
+                        // SAFETY: each row has g.width values.
+                        let src = unsafe { std::slice::from_raw_parts(*p, g.width) };
+                        for (x, &v) in src.iter().enumerate() {
+                            row_out[4 * x * pixel_words + c] = self.act.quantize(v) ^ flip;
                         }
                     }
                 }
             }
-        });
-        reused
+        }
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -829,6 +895,14 @@ impl QConv2d {
 
     /// Scalar reference: the same integer arithmetic, straight from the definition.
     pub fn run_reference(&self, input: &[f32], output: &mut [f32]) {
+        let resized;
+        let input = match &self.input_resize {
+            Some(r) => {
+                resized = r.reference(input);
+                &resized[..]
+            }
+            None => input,
+        };
         let g = &self.geo;
         let (ho, wo) = self.out_hw;
         let [kh, kw] = g.kernel;

@@ -42,49 +42,73 @@ pub struct Bilinear {
     col_w: Vec<f32>,
 }
 
-/// One input row blended horizontally to the output width.
+/// Output row `oy` of one plane: the two input rows it reads blended vertically (contiguous,
+/// vectorises), then the blend taken across at the output columns' taps. Vertical first costs
+/// one gathered blend per output row and keeps no state between rows, so a convolution can
+/// produce its resized input one row at a time (`QConv2d::with_input_resize`).
 #[inline(always)]
-fn blend_columns(row: &[f32], lo: &[u32], hi: &[u32], w: &[f32], out: &mut [f32]) {
-    for (((d, &l), &h), &w) in out.iter_mut().zip(lo).zip(hi).zip(w) {
-        let (a, b) = (row[l as usize], row[h as usize]);
+fn row<const GATHER: bool>(k: &Bilinear, x: &[f32], oy: usize, vertical: &mut [f32], out: &mut [f32]) {
+    let iw = k.input.1;
+    let (y0, y1, wy) = k.rows[oy];
+    let (a, b) = (&x[y0 * iw..(y0 + 1) * iw], &x[y1 * iw..(y1 + 1) * iw]);
+    for ((v, &a), &b) in vertical[..iw].iter_mut().zip(a).zip(b) {
+        *v = a + wy * (b - a);
+    }
+    #[cfg(target_arch = "x86_64")]
+    if GATHER {
+        // SAFETY: GATHER is set only where AVX-512F was detected; every tap indexes the row
+        // (`taps` clamps to iw - 1).
+        return unsafe { blend_columns_avx512(k, vertical, out) };
+    }
+    for (((d, &l), &h), &w) in out.iter_mut().zip(&k.col_lo).zip(&k.col_hi).zip(&k.col_w) {
+        let (a, b) = (vertical[l as usize], vertical[h as usize]);
         *d = a + w * (b - a);
     }
 }
 
-/// One plane: each input row that an output row needs is blended horizontally once (half the
-/// gathers of blending each output row for a 2x up-sample), then output rows are vertical
-/// blends of two such rows, contiguous.
+/// 16 output columns per step with two gathers (the indexed loads above stay scalar: the
+/// compiler keeps their bounds checks). Same operations in the same order as the scalar loop,
+/// no FMA, so both give the same floats.
+#[cfg(target_arch = "x86_64")]
+#[inline]
+#[target_feature(enable = "avx512f")]
+unsafe fn blend_columns_avx512(k: &Bilinear, vertical: &[f32], out: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let n = out.len().min(k.col_w.len());
+    let v = vertical.as_ptr();
+    let mut i = 0;
+    while i + 16 <= n {
+        let lo = _mm512_loadu_si512(k.col_lo.as_ptr().add(i) as *const _);
+        let hi = _mm512_loadu_si512(k.col_hi.as_ptr().add(i) as *const _);
+        let (a, b) = (_mm512_i32gather_ps::<4>(lo, v as *const _), _mm512_i32gather_ps::<4>(hi, v as *const _));
+        let w = _mm512_loadu_ps(k.col_w.as_ptr().add(i));
+        _mm512_storeu_ps(out.as_mut_ptr().add(i), _mm512_add_ps(a, _mm512_mul_ps(w, _mm512_sub_ps(b, a))));
+        i += 16;
+    }
+    for j in i..n {
+        let (a, b) = (vertical[k.col_lo[j] as usize], vertical[k.col_hi[j] as usize]);
+        out[j] = a + k.col_w[j] * (b - a);
+    }
+}
+
 #[inline(always)]
-fn plane(k: &Bilinear, x: &[f32], out: &mut [f32], cache: &mut [Vec<f32>; 2], cached: &mut [usize; 2]) {
-    let ((_, iw), (_, ow)) = (k.input, k.output);
-    *cached = [usize::MAX; 2];
-    for (oy, &(y0, y1, wy)) in k.rows.iter().enumerate() {
-        for y in [y0, y1] {
-            if !cached.contains(&y) {
-                // Replace the cached row that this output row does not use.
-                let slot = if cached[0] == y0 || cached[0] == y1 { 1 } else { 0 };
-                blend_columns(&x[y * iw..(y + 1) * iw], &k.col_lo, &k.col_hi, &k.col_w, &mut cache[slot]);
-                cached[slot] = y;
-            }
-        }
-        let a = &cache[if cached[0] == y0 { 0 } else { 1 }];
-        let b = &cache[if cached[0] == y1 { 0 } else { 1 }];
-        for ((d, &a), &b) in out[oy * ow..(oy + 1) * ow].iter_mut().zip(a).zip(b) {
-            *d = a + wy * (b - a);
-        }
+fn rows<const GATHER: bool>(k: &Bilinear, x: &[f32], oys: std::ops::Range<usize>, vertical: &mut [f32], out: &mut [f32]) {
+    let ow = k.output.1;
+    for (oy, dst) in oys.zip(out.chunks_exact_mut(ow)) {
+        row::<GATHER>(k, x, oy, vertical, dst);
     }
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx2,fma")]
-unsafe fn plane_avx512(k: &Bilinear, x: &[f32], out: &mut [f32], cache: &mut [Vec<f32>; 2], cached: &mut [usize; 2]) {
-    plane(k, x, out, cache, cached)
+unsafe fn rows_avx512(k: &Bilinear, x: &[f32], oys: std::ops::Range<usize>, vertical: &mut [f32], out: &mut [f32]) {
+    rows::<true>(k, x, oys, vertical, out)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn plane_avx2(k: &Bilinear, x: &[f32], out: &mut [f32], cache: &mut [Vec<f32>; 2], cached: &mut [usize; 2]) {
-    plane(k, x, out, cache, cached)
+unsafe fn rows_avx2(k: &Bilinear, x: &[f32], oys: std::ops::Range<usize>, vertical: &mut [f32], out: &mut [f32]) {
+    rows::<false>(k, x, oys, vertical, out)
 }
 
 impl Bilinear {
@@ -114,29 +138,41 @@ impl Bilinear {
             return err(format!("resize {}x{ih}x{iw} -> {oh}x{ow}: got {} in, {} out", self.channels, x.len(), out.len()));
         }
         let dst = SharedMut(out.as_mut_ptr());
-        #[cfg(target_arch = "x86_64")]
-        let (avx512, avx2) = (
-            std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("fma"),
-            std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma"),
-        );
         parallel::for_each(self.channels, threads, |c| {
-            let src = &x[c * ih * iw..(c + 1) * ih * iw];
             // SAFETY: plane c of the output is written by this task only.
             let o = unsafe { std::slice::from_raw_parts_mut(dst.ptr().add(c * oh * ow), oh * ow) };
-            let mut cache = [vec![0f32; ow], vec![0f32; ow]];
-            let mut cached = [usize::MAX; 2];
-            #[cfg(target_arch = "x86_64")]
-            {
-                // SAFETY: features detected above.
-                if avx512 {
-                    return unsafe { plane_avx512(self, src, o, &mut cache, &mut cached) };
-                }
-                if avx2 {
-                    return unsafe { plane_avx2(self, src, o, &mut cache, &mut cached) };
-                }
-            }
-            plane(self, src, o, &mut cache, &mut cached);
+            let mut vertical = vec![0f32; iw];
+            self.rows_of_plane(&x[c * ih * iw..(c + 1) * ih * iw], 0..oh, &mut vertical, o);
         });
         Ok(())
+    }
+
+    /// The whole resize on the scalar path, into a new buffer (for reference paths).
+    pub fn reference(&self, x: &[f32]) -> Vec<f32> {
+        let ((ih, iw), (oh, ow)) = (self.input, self.output);
+        let mut out = vec![0f32; self.channels * oh * ow];
+        let mut vertical = vec![0f32; iw];
+        for (c, o) in out.chunks_exact_mut(oh * ow).enumerate() {
+            rows::<false>(self, &x[c * ih * iw..(c + 1) * ih * iw], 0..oh, &mut vertical, o);
+        }
+        out
+    }
+
+    /// Output rows `oys` of one plane `x` (ih x iw) into `out` (one row of `ow` after another);
+    /// `vertical` holds `iw` floats of scratch.
+    pub fn rows_of_plane(&self, x: &[f32], oys: std::ops::Range<usize>, vertical: &mut [f32], out: &mut [f32]) {
+        assert!(oys.end <= self.output.0 && x.len() >= self.input.0 * self.input.1 && vertical.len() >= self.input.1);
+        assert!(out.len() >= oys.len() * self.output.1);
+        #[cfg(target_arch = "x86_64")]
+        {
+            // SAFETY: the features are detected first.
+            if std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("fma") {
+                return unsafe { rows_avx512(self, x, oys, vertical, out) };
+            }
+            if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+                return unsafe { rows_avx2(self, x, oys, vertical, out) };
+            }
+        }
+        rows::<false>(self, x, oys, vertical, out)
     }
 }

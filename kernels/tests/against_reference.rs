@@ -227,6 +227,59 @@ fn convolutions_match_the_reference() {
 }
 
 #[test]
+fn convolutions_on_a_resized_input_match_resize_then_convolve() {
+    use edge_depth_kernels::resize::{Bilinear, CoordinateMode};
+    let mut rng = ChaCha8Rng::seed_from_u64(23);
+    let q = ActivationQuant::int8(0.04, 3);
+    // (channels, out channels, input hw, resized hw, kernel, mode): AMX direct with whole and
+    // partial k-steps, AVX-512 (narrow), 1x1, an odd down-sample.
+    let cases = [
+        (128, 32, (6, 17), (12, 34), 3, CoordinateMode::AlignCorners),
+        (70, 20, (5, 9), (10, 18), 3, CoordinateMode::HalfPixel),
+        (12, 9, (7, 11), (14, 22), 3, CoordinateMode::AlignCorners),
+        (64, 16, (9, 13), (18, 26), 1, CoordinateMode::HalfPixel),
+        (8, 5, (9, 13), (5, 7), 3, CoordinateMode::HalfPixel),
+    ];
+    for (ci, co, ihw, ohw, k, mode) in cases {
+        let geo = Conv2dGeometry {
+            in_channels: ci,
+            out_channels: co,
+            height: ohw.0,
+            width: ohw.1,
+            kernel: [k, k],
+            stride: [1, 1],
+            dilation: [1, 1],
+            pads: [k / 2; 4],
+        };
+        let resize = Bilinear::new(ci, ihw, ohw, mode).unwrap();
+        let x = activations(&mut rng, ci * ihw.0 * ihw.1, &q);
+        let w = weights(&mut rng, co * ci * k * k);
+        let ws: Vec<f32> = (0..co).map(|i| 0.002 * (1 + i % 3) as f32).collect();
+        let mut resized = vec![0f32; ci * ohw.0 * ohw.1];
+        resize.run(&x, &mut resized, 1).unwrap();
+        assert_eq!(resized, resize.reference(&x), "the resize's vector and scalar rows");
+        let (ho, wo) = geo.output().unwrap();
+        let mut expected = vec![0f32; co * ho * wo];
+        QConv2d::new(geo.clone(), q, w.clone(), &ws, None, Isa::Portable).unwrap().run(&resized, &mut expected, 1).unwrap();
+        for isa in [Isa::Portable].into_iter().chain(fast_isas()) {
+            let kernel = QConv2d::new(geo.clone(), q, w.clone(), &ws, None, isa).unwrap().with_input_resize(resize.clone()).unwrap();
+            assert!(kernel.kernel_name().ends_with("_bilinear_input"), "{}", kernel.kernel_name());
+            assert!(kernel.run(&resized, &mut vec![0f32; expected.len()], 1).is_err(), "the resized size is not the input size");
+            for threads in [1, 2] {
+                let mut got = vec![f32::NAN; expected.len()];
+                pool(threads).install(|| kernel.run(&x, &mut got, threads)).unwrap();
+                for (i, (&g, &e)) in got.iter().zip(&expected).enumerate() {
+                    assert!(g.to_bits() == e.to_bits(), "{} {geo:?} threads {threads}: {g} != {e} at {i}", kernel.kernel_name());
+                }
+            }
+        }
+        let wrong = Bilinear::new(ci, ihw, (ohw.0 + 1, ohw.1), mode).unwrap();
+        let e = QConv2d::new(geo.clone(), q, w.clone(), &ws, None, Isa::Portable).unwrap().with_input_resize(wrong).unwrap_err();
+        assert!(e.to_string().contains("cannot feed a convolution"), "{e}");
+    }
+}
+
+#[test]
 fn matrix_products_match_the_reference() {
     let mut rng = ChaCha8Rng::seed_from_u64(11);
     let quants = [ActivationQuant::int8(0.04, 0), ActivationQuant::int8(0.01, 5), ActivationQuant::uint8(0.02, 128)];

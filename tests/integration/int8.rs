@@ -42,6 +42,10 @@ fn every_quantized_layer_of_a_calibrated_model_runs_on_the_integer_kernels() {
     // The ViT MLPs' GELU runs in fc1's epilogue.
     assert!(session.fused.gelus_in_matmul >= 4, "{:?}", session.fused);
     assert!(kernels.iter().any(|k| k.op == "EdgeDepthInt8MatMul" && k.kernel.ends_with("_gelu")), "{kernels:?}");
+    // The head's up-sample is made inside the int8 3x3 conv after it (checked against tract's
+    // float QDQ below, like every other layer).
+    assert!(session.fused.resizes_into_conv >= 1, "{:?}", session.fused);
+    assert!(kernels.iter().any(|k| k.op == "EdgeDepthInt8Conv" && k.kernel.ends_with("_bilinear_input")), "{kernels:?}");
 
     // Float path of tract vs the integer path on a real frame: the same quantized network.
     let x = edge_depth_tests::sample_input(160, 64);

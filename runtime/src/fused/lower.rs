@@ -4,7 +4,8 @@
 //!   (`EdgeDepthAttention`), reading transformer heads in place when its operands are the
 //!   Slice -> Reshape -> Transpose head splits of a fused projection;
 //! - `Resize` in linear mode with constant sizes or scales (`EdgeDepthResizeBilinear`), with a
-//!   1x1 convolution that it feeds moved before it;
+//!   1x1 convolution that it feeds moved before it, or folded into the int8 convolution it
+//!   feeds otherwise;
 //! - exported GroupNorm (+ residual Add, + ReLU) and LayerNormalization (`EdgeDepthGroupNorm`,
 //!   `EdgeDepthLayerNorm`);
 //! - in int8 graphs, the exact GELU after an int8 matrix product, into its epilogue;
@@ -41,6 +42,8 @@ pub struct FuseReport {
     pub pointwise_heads: usize,
     /// 1x1 convolutions moved before the bilinear up-sample that fed them.
     pub pointwise_before_resize: usize,
+    /// Bilinear up-samples done inside the int8 convolution they fed (never written in f32).
+    pub resizes_into_conv: usize,
     /// The attentions compute their products in bf16 (AMX-BF16) rather than f32.
     pub bf16_attention: bool,
     /// Set when the fused graph did not load and the session fell back to the original.
@@ -452,6 +455,13 @@ fn pointwise_reader(g: &GraphProto, ix: &Index, value: &str) -> Option<usize> {
     (pointwise && unit_geometry).then_some(i)
 }
 
+/// An int8 convolution that is the only reader of `value`, as its data input: its index.
+fn int8_conv_reader(g: &GraphProto, ix: &Index, value: &str) -> Option<usize> {
+    let i = ix.sole_reader(value)?;
+    let n = &g.node[i];
+    (n.op_type == crate::quantized::lower::INT8_CONV && n.domain == DOMAIN && n.input.first().map(String::as_str) == Some(value)).then_some(i)
+}
+
 /// A copy of `model` with the fusable subgraphs replaced; the attentions compute in `attention`.
 pub fn lower(model: &ModelProto, attention: AttentionPrecision) -> Result<(ModelProto, FuseReport)> {
     let g = model.graph.as_ref().ok_or_else(|| Error::Prepare("the model has no graph".into()))?;
@@ -501,9 +511,23 @@ pub fn lower(model: &ModelProto, attention: AttentionPrecision) -> Result<(Model
                     replacement.insert(j, r);
                     report.pointwise_before_resize += 1;
                 }
-                None => {
-                    replacement.insert(i, r);
-                }
+                None => match int8_conv_reader(g, &ix, &n.output[0]).filter(|j| !replacement.contains_key(j)) {
+                    Some(j) => {
+                        // The int8 conv makes its resized input itself, row by row.
+                        let mut conv = g.node[j].clone();
+                        conv.input[0] = n.input[0].clone();
+                        conv.attribute.extend(r.attribute.into_iter().map(|mut a| {
+                            a.name = format!("resize_{}", a.name);
+                            a
+                        }));
+                        replacement.insert(j, conv);
+                        removed.insert(i);
+                        report.resizes_into_conv += 1;
+                    }
+                    None => {
+                        replacement.insert(i, r);
+                    }
+                },
             }
             report.resizes += 1;
         } else if let Some(r) = layer_norm_node(&ix, n) {

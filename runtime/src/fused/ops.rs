@@ -74,17 +74,7 @@ fn build_attention(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<
 }
 
 fn build_resize(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
-    let get = |n: &str| node.attribute.iter().find(|a| a.name == n);
-    let mode = match get("mode").map(|a| a.s.as_slice()) {
-        Some(b"align_corners") => CoordinateMode::AlignCorners,
-        _ => CoordinateMode::HalfPixel,
-    };
-    let target = match (get("sizes"), get("scales")) {
-        (Some(s), _) => Target::Sizes(s.ints[2] as usize, s.ints[3] as usize),
-        (None, Some(s)) => Target::Scales(s.floats[2], s.floats[3]),
-        _ => bail!("{}: no sizes or scales", node.name),
-    };
-    Ok((tract_hir::ops::expandable::expand(ResizeSpec { mode, target }), vec![]))
+    Ok((tract_hir::ops::expandable::expand(ResizeSpec::from_attributes(node, "")?), vec![]))
 }
 
 #[derive(Debug, Clone)]
@@ -220,18 +210,41 @@ enum Target {
     Scales(f32, f32),
 }
 
+/// A bilinear resize as the lowering wrote it: its own node, or folded into the int8
+/// convolution it feeds (attributes `resize_mode`, `resize_sizes` / `resize_scales`).
 #[derive(Debug, Clone)]
-struct ResizeSpec {
+pub(crate) struct ResizeSpec {
     mode: CoordinateMode,
     target: Target,
 }
 
 impl ResizeSpec {
-    fn output(&self, h: usize, w: usize) -> (usize, usize) {
+    /// The resize described by `node`'s attributes whose names start with `prefix`.
+    pub(crate) fn from_attributes(node: &NodeProto, prefix: &str) -> TractResult<Self> {
+        let get = |n: &str| node.attribute.iter().find(|a| a.name == format!("{prefix}{n}"));
+        let mode = match get("mode").map(|a| a.s.as_slice()) {
+            Some(b"align_corners") => CoordinateMode::AlignCorners,
+            _ => CoordinateMode::HalfPixel,
+        };
+        let target = match (get("sizes"), get("scales")) {
+            (Some(s), _) if s.ints.len() == 4 => Target::Sizes(s.ints[2] as usize, s.ints[3] as usize),
+            (None, Some(s)) if s.floats.len() == 4 => Target::Scales(s.floats[2], s.floats[3]),
+            _ => bail!("{}: no 4-d {prefix}sizes or {prefix}scales", node.name),
+        };
+        Ok(ResizeSpec { mode, target })
+    }
+
+    /// Output (height, width) for an input of h x w.
+    pub(crate) fn output(&self, h: usize, w: usize) -> (usize, usize) {
         match self.target {
             Target::Sizes(oh, ow) => (oh, ow),
             Target::Scales(sh, sw) => ((h as f32 * sh).floor() as usize, (w as f32 * sw).floor() as usize),
         }
+    }
+
+    /// The kernel for `planes` planes of h x w.
+    pub(crate) fn kernel(&self, planes: usize, h: usize, w: usize) -> TractResult<Bilinear> {
+        Bilinear::new(planes, (h, w), self.output(h, w), self.mode).map_err(|e| format_err!("{e}"))
     }
 }
 
@@ -256,7 +269,7 @@ impl Expansion for ResizeSpec {
     fn wire(&self, prefix: &str, model: &mut TypedModel, inputs: &[OutletId]) -> TractResult<TVec<OutletId>> {
         let shape = model.outlet_fact(inputs[0])?.shape.as_concrete().map(|s| s.to_vec()).with_context(|| format!("{prefix}: resize needs a fixed shape"))?;
         let (oh, ow) = self.output(shape[2], shape[3]);
-        let kernel = Bilinear::new(shape[0] * shape[1], (shape[2], shape[3]), (oh, ow), self.mode).map_err(|e| format_err!("{prefix}: {e}"))?;
+        let kernel = self.kernel(shape[0] * shape[1], shape[2], shape[3]).with_context(|| prefix.to_string())?;
         model.wire_node(prefix, FusedResize { kernel: std::sync::Arc::new(kernel), out_shape: vec![shape[0], shape[1], oh, ow] }, inputs)
     }
 }

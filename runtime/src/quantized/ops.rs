@@ -74,6 +74,10 @@ fn build_conv(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn I
             dilations: [dilations[0], dilations[1]],
             pads: [pads[0], pads[1], pads[2], pads[3]],
             relu: node.attribute.iter().any(|a| a.name == "relu" && a.i != 0),
+            input_resize: match node.attribute.iter().any(|a| a.name == "resize_mode") {
+                true => Some(crate::fused::ops::ResizeSpec::from_attributes(node, "resize_")?),
+                false => None,
+            },
         }),
         vec![],
     ))
@@ -91,9 +95,19 @@ struct ConvSpec {
     dilations: [usize; 2],
     pads: [usize; 4],
     relu: bool,
+    /// A bilinear resize of the input, done inside the convolution (`crate::fused::lower`).
+    input_resize: Option<crate::fused::ops::ResizeSpec>,
 }
 
 impl ConvSpec {
+    /// The (height, width) the convolution sees for an input of h x w.
+    fn convolved_hw(&self, h: usize, w: usize) -> (usize, usize) {
+        match &self.input_resize {
+            Some(r) => r.output(h, w),
+            None => (h, w),
+        }
+    }
+
     fn geometry(&self, c: usize, h: usize, w: usize) -> Conv2dGeometry {
         let d = &self.common.weight_dims;
         Conv2dGeometry {
@@ -129,7 +143,8 @@ impl Expansion for ConvSpec {
         s.given(&inputs[0].shape, move |s, shape| {
             let dims: Option<Vec<usize>> = shape.iter().map(|d| d.to_usize().ok()).collect();
             let Some(dims) = dims else { return Ok(()) };
-            let (ho, wo) = self.geometry(dims[1], dims[2], dims[3]).output().map_err(|e| format_err!("{e}"))?;
+            let (h, w) = self.convolved_hw(dims[2], dims[3]);
+            let (ho, wo) = self.geometry(dims[1], h, w).output().map_err(|e| format_err!("{e}"))?;
             s.equals(&outputs[0].shape, ShapeFactoid::from(vec![dims[0].to_dim(), self.common.weight_dims[0].to_dim(), ho.to_dim(), wo.to_dim()]))
         })
     }
@@ -140,9 +155,14 @@ impl Expansion for ConvSpec {
         ensure!(shape.len() == 4 && shape[0] == 1, "{prefix}: input {shape:?} is not 1xCxHxW");
         ensure!(shape[1] == self.common.weight_dims[1], "{prefix}: input has {} channels, the weight {}", shape[1], self.common.weight_dims[1]);
         let c = &self.common;
-        let kernel = QConv2d::new(self.geometry(shape[1], shape[2], shape[3]), c.act, c.weight.clone(), &c.weight_scale, c.bias.as_deref(), isa())
+        let (h, w) = self.convolved_hw(shape[2], shape[3]);
+        let mut kernel = QConv2d::new(self.geometry(shape[1], h, w), c.act, c.weight.clone(), &c.weight_scale, c.bias.as_deref(), isa())
             .map_err(|e| format_err!("{prefix}: {e}"))?
             .with_relu(self.relu);
+        if let Some(resize) = &self.input_resize {
+            let bilinear = resize.kernel(shape[1], shape[2], shape[3]).with_context(|| prefix.to_string())?;
+            kernel = kernel.with_input_resize(bilinear).map_err(|e| format_err!("{prefix}: {e}"))?;
+        }
         model.wire_node(prefix, Int8Conv { kernel: Arc::new(kernel) }, inputs)
     }
 }
