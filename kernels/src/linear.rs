@@ -13,7 +13,7 @@
 
 use crate::aligned::{Aligned64, ReusedBuffer};
 use crate::isa::Isa;
-use crate::parallel::{self, SharedMut};
+use crate::parallel::{self, Shared, SharedMut};
 use crate::quantize::{quantize_slice, ActivationQuant};
 use crate::{err, Result};
 
@@ -75,6 +75,15 @@ pub struct QLinear {
     rows: ReusedBuffer,
 }
 
+/// `out += residual` (after the kernel, where the epilogue does not add it).
+fn add_in_place(out: &mut [f32], residual: Option<&[f32]>) {
+    if let Some(r) = residual {
+        for (o, &r) in out.iter_mut().zip(r) {
+            *o += r;
+        }
+    }
+}
+
 impl QLinear {
     /// Applies the exact GELU to the output: the activation that followed the product.
     pub fn with_gelu(mut self, gelu: bool) -> Self {
@@ -82,9 +91,10 @@ impl QLinear {
         self
     }
 
-    /// The epilogue applies GELU itself (otherwise `run` makes a pass after the kernel).
+    /// The epilogue applies GELU and adds the residual itself (otherwise `run` makes a pass
+    /// after the kernel).
     fn gelu_in_epilogue(&self) -> bool {
-        self.gelu && matches!(self.isa, Isa::Amx | Isa::Avx512Vnni)
+        matches!(self.isa, Isa::Amx | Isa::Avx512Vnni)
     }
 
     /// `weights` is [K][N] int8 (symmetric); `weight_scales` has N entries or one.
@@ -180,34 +190,45 @@ impl QLinear {
 
     /// `x` is [M][K] row-major, `out` [M][N].
     pub fn run(&self, x: &[f32], m: usize, out: &mut [f32], threads: usize) -> Result<()> {
+        self.run_adding(x, m, None, out, threads)
+    }
+
+    /// As `run`, plus `residual` ([M][N]) added to the output in the epilogue: a transformer's
+    /// `x + proj(...)` without a separate pass over the three tensors.
+    pub fn run_adding(&self, x: &[f32], m: usize, residual: Option<&[f32]>, out: &mut [f32], threads: usize) -> Result<()> {
         if x.len() != m * self.k {
             return err(format!("input has {} values, expected {m}x{}", x.len(), self.k));
         }
         if out.len() != m * self.n {
             return err(format!("output has {} values, expected {m}x{}", out.len(), self.n));
         }
+        if let Some(r) = residual.filter(|r| r.len() != m * self.n) {
+            return err(format!("residual has {} values, expected {m}x{}", r.len(), self.n));
+        }
         if m == 0 {
             return Ok(());
         }
         if !self.isa.is_fast() {
             self.run_reference(x, m, out);
+            add_in_place(out, residual);
             return Ok(());
         }
-        self.rows.with(|reused| self.run_quantized(x, m, out, threads, reused));
+        self.rows.with(|reused| self.run_quantized(x, m, residual, out, threads, reused));
         Ok(())
     }
 
-    fn run_quantized(&self, x: &[f32], m: usize, out: &mut [f32], threads: usize, reused: &mut Aligned64) {
+    fn run_quantized(&self, x: &[f32], m: usize, residual: Option<&[f32]>, out: &mut [f32], threads: usize, reused: &mut Aligned64) {
         let rows = self.quantized_rows(x, m, threads, reused);
         let dst = SharedMut(out.as_mut_ptr());
+        let res = Shared::of(residual);
         // SAFETY (every arm): the ISA was detected (for AMX, also granted) when the kernel was
         // built; the buffers were sized above and in quantized_rows (AMX: whole 32-row blocks);
         // items write disjoint (row block, panel) regions.
         match self.isa {
             #[cfg(target_arch = "x86_64")]
-            Isa::Amx => self.for_each_item(m, AMX_BLOCK, threads, |p, b| unsafe { self.panel_amx(rows, m, p, b, dst) }),
+            Isa::Amx => self.for_each_item(m, AMX_BLOCK, threads, |p, b| unsafe { self.panel_amx(rows, m, p, b, res, dst) }),
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx512Vnni => self.for_each_item(m, MR, threads, |p, b| unsafe { self.panel_avx512(rows, m, p, b, dst) }),
+            Isa::Avx512Vnni => self.for_each_item(m, MR, threads, |p, b| unsafe { self.panel_avx512(rows, m, p, b, res, dst) }),
             #[cfg(target_arch = "x86_64")]
             Isa::Avx2Vnni => self.for_each_item(m, AVX2_VNNI_MR, threads, |p, b| unsafe { self.panel_avx2_vnni(rows, m, p, b, dst) }),
             #[cfg(target_arch = "x86_64")]
@@ -218,11 +239,16 @@ impl QLinear {
             }
             _ => {
                 self.run_reference(x, m, out);
+                add_in_place(out, residual);
                 return;
             }
         }
-        if self.gelu && !self.gelu_in_epilogue() {
-            crate::gelu::gelu_in_place(out, threads);
+        if !self.gelu_in_epilogue() {
+            if self.gelu {
+                crate::gelu::gelu_in_place(out, threads);
+            }
+            // The AMX and AVX-512 epilogues add the residual themselves.
+            add_in_place(out, residual);
         }
     }
 
@@ -268,7 +294,8 @@ impl QLinear {
     /// quantized activations (row stride kp), B = one packed 1 KB weight tile per k-step.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f,avx512bw")]
-    unsafe fn panel_amx(&self, rows: &[u8], m: usize, panel: usize, blocks: std::ops::Range<usize>, out: SharedMut) {
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn panel_amx(&self, rows: &[u8], m: usize, panel: usize, blocks: std::ops::Range<usize>, residual: Shared, out: SharedMut) {
         use crate::amx::{Accumulators, Tiles, ROW_BYTES, TILE_ROWS};
         use crate::avx512::dequantize;
         use std::arch::x86_64::*;
@@ -313,6 +340,10 @@ impl QLinear {
                             let a = _mm512_loadu_si512(acc.row(i, j, r) as *const _);
                             let y = dequantize(a, corr[j], scale[j], bias[j]);
                             let y = if self.gelu { crate::gelu::gelu16(y) } else { y };
+                            let y = match residual.ptr() {
+                                r if r.is_null() => y,
+                                r => _mm512_add_ps(y, _mm512_maskz_loadu_ps(masks[j], r.add(row * self.n + col0 + 16 * j))),
+                            };
                             _mm512_mask_storeu_ps(dst.add(16 * j), masks[j], y);
                         }
                     }
@@ -363,7 +394,8 @@ impl QLinear {
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
-    unsafe fn panel_avx512(&self, rows: &[u8], m: usize, panel: usize, blocks: std::ops::Range<usize>, out: SharedMut) {
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn panel_avx512(&self, rows: &[u8], m: usize, panel: usize, blocks: std::ops::Range<usize>, residual: Shared, out: SharedMut) {
         use crate::avx512::{accumulate, dequantize};
         use std::arch::x86_64::*;
         let kgroups = self.kp / 4;
@@ -387,12 +419,16 @@ impl QLinear {
             // Rows past the end re-read the last row; their results are not stored.
             let row_ptrs: [*const u8; MR] = std::array::from_fn(|r| rows.as_ptr().add((m0 + r.min(valid_rows - 1)) * self.kp));
             let acc = accumulate::<MR, NV, false>(kgroups, NR * 4, &[0], weights, &row_ptrs, 4);
-            for (r, acc_row) in acc.iter().enumerate().take(valid_rows) {
-                let dst = out.0.add((m0 + r) * self.n + col0);
+            for (row, acc_row) in acc.iter().enumerate().take(valid_rows) {
+                let dst = out.0.add((m0 + row) * self.n + col0);
                 for v in 0..NV {
                     if masks[v] != 0 {
                         let y = dequantize(acc_row[v], corr[v], scale[v], bias[v]);
                         let y = if self.gelu { crate::gelu::gelu16(y) } else { y };
+                        let y = match residual.ptr() {
+                            r if r.is_null() => y,
+                            r => _mm512_add_ps(y, _mm512_maskz_loadu_ps(masks[v], r.add((m0 + row) * self.n + col0 + 16 * v))),
+                        };
                         _mm512_mask_storeu_ps(dst.add(16 * v), masks[v], y);
                     }
                 }

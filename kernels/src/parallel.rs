@@ -28,3 +28,24 @@ impl<T> SharedMut<T> {
         self.0
     }
 }
+
+/// A raw input pointer that tasks may share (read only); null for "no such input".
+pub struct Shared<T = f32>(pub *const T);
+impl<T> Clone for Shared<T> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+impl<T> Copy for Shared<T> {}
+unsafe impl<T> Send for Shared<T> {}
+unsafe impl<T> Sync for Shared<T> {}
+
+impl<T> Shared<T> {
+    pub fn of(input: Option<&[T]>) -> Self {
+        Shared(input.map_or(std::ptr::null(), |s| s.as_ptr()))
+    }
+
+    pub fn ptr(&self) -> *const T {
+        self.0
+    }
+}

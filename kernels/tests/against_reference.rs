@@ -304,7 +304,10 @@ fn matrix_products_match_the_reference() {
                 assert!((e - d).abs() <= 1e-4 * d.abs().max(1.0), "{m}x{k}x{n}: reference {e} vs definition {d}");
             }
         }
-        for isa in fast_isas() {
+        // The residual is added after the bias, in f32: exactly `product + residual`.
+        let residual: Vec<f32> = (0..m * n).map(|i| (i % 23) as f32 * 0.37 - 4.0).collect();
+        let with_residual: Vec<f32> = expected.iter().zip(&residual).map(|(&e, &r)| e + r).collect();
+        for isa in [Isa::Portable].into_iter().chain(fast_isas()) {
             let kernel = QLinear::new(k, n, q, w.clone(), &ws, Some(&b), isa).unwrap();
             for threads in [1, 2] {
                 let mut got = vec![f32::NAN; m * n];
@@ -312,7 +315,14 @@ fn matrix_products_match_the_reference() {
                 for (j, (&g, &e)) in got.iter().zip(&expected).enumerate() {
                     assert!(g.to_bits() == e.to_bits(), "{} {m}x{k}x{n} threads {threads}: {g} != {e} at {j}", kernel.kernel_name());
                 }
+                pool(threads).install(|| kernel.run_adding(&x, m, Some(&residual), &mut got, threads)).unwrap();
+                for (j, (&g, &e)) in got.iter().zip(&with_residual).enumerate() {
+                    assert!(g.to_bits() == e.to_bits(), "{} {m}x{k}x{n} + residual, threads {threads}: {g} != {e} at {j}", kernel.kernel_name());
+                }
             }
+            let short = &residual[..m * n - 1];
+            let e = kernel.run_adding(&x, m, Some(short), &mut vec![0f32; m * n], 1).unwrap_err();
+            assert!(e.to_string().contains("residual has"), "{e}");
         }
     }
 }

@@ -42,6 +42,9 @@ fn every_quantized_layer_of_a_calibrated_model_runs_on_the_integer_kernels() {
     // The ViT MLPs' GELU runs in fc1's epilogue.
     assert!(session.fused.gelus_in_matmul >= 4, "{:?}", session.fused);
     assert!(kernels.iter().any(|k| k.op == "EdgeDepthInt8MatMul" && k.kernel.ends_with("_gelu")), "{kernels:?}");
+    // The ViT blocks' residual Adds happen in the epilogue of the product before them.
+    assert!(session.fused.residuals_in_matmul >= 4, "{:?}", session.fused);
+    assert!(kernels.iter().any(|k| k.op == "EdgeDepthInt8MatMul" && k.kernel.ends_with("_residual")), "{kernels:?}");
     // The head's up-sample is made inside the int8 3x3 conv after it (checked against tract's
     // float QDQ below, like every other layer).
     assert!(session.fused.resizes_into_conv >= 1, "{:?}", session.fused);

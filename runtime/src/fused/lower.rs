@@ -8,7 +8,8 @@
 //!   feeds otherwise;
 //! - exported GroupNorm (+ residual Add, + ReLU) and LayerNormalization (`EdgeDepthGroupNorm`,
 //!   `EdgeDepthLayerNorm`);
-//! - in int8 graphs, the exact GELU after an int8 matrix product, into its epilogue;
+//! - in int8 graphs, the exact GELU after an int8 matrix product and a residual Add of its
+//!   output, into its epilogue;
 //! - a float 1x1 convolution to a few channels (+ Relu), a depth head's last layer
 //!   (`EdgeDepthPointwiseConv`).
 
@@ -44,6 +45,8 @@ pub struct FuseReport {
     pub pointwise_before_resize: usize,
     /// Bilinear up-samples done inside the int8 convolution they fed (never written in f32).
     pub resizes_into_conv: usize,
+    /// Residual Adds done in the epilogue of the int8 matrix product they read.
+    pub residuals_in_matmul: usize,
     /// The attentions compute their products in bf16 (AMX-BF16) rather than f32.
     pub bf16_attention: bool,
     /// Set when the fused graph did not load and the session fell back to the original.
@@ -348,6 +351,35 @@ fn gelu_after_matmul(g: &GraphProto, ix: &Index, at: usize) -> Option<(NodeProto
     Some((node, vec![mm_i, div_i, at, add_i, mul_i, half_i]))
 }
 
+/// `Add(product, r)` (either order) on the output of an int8 matrix product that nothing else
+/// reads: that product adding r in its epilogue, and the two nodes it replaces (the product
+/// first). The fused node must sit at the Add, after r is computed.
+fn residual_after_matmul(g: &GraphProto, ix: &Index, at: usize) -> Option<(NodeProto, Vec<usize>)> {
+    let add = &g.node[at];
+    if add.op_type != "Add" || !standard(add) || add.input.len() != 2 || add.input[0] == add.input[1] {
+        return None;
+    }
+    let product = |i: usize| {
+        let mm_i = *ix.producer.get(add.input[i].as_str())?;
+        let mm = &g.node[mm_i];
+        let fusable = mm.op_type == crate::quantized::lower::INT8_MATMUL && mm.domain == DOMAIN && attr(mm, "residual").is_none();
+        (fusable && ix.sole_reader(&add.input[i]) == Some(at)).then_some(mm_i)
+    };
+    let (mm_i, other) = match (product(0), product(1)) {
+        (Some(mm_i), _) => (mm_i, &add.input[1]),
+        (None, Some(mm_i)) => (mm_i, &add.input[0]),
+        _ => return None,
+    };
+    if ix.init.contains_key(other.as_str()) {
+        return None; // a constant: a bias, which the int8 lowering folds already
+    }
+    let mut node = g.node[mm_i].clone();
+    node.input = vec![node.input[0].clone(), other.clone()];
+    node.output = add.output.clone();
+    node.attribute.push(int_attr("residual", 1));
+    Some((node, vec![mm_i, at]))
+}
+
 /// A float 1x1 convolution (stride 1, no padding, one group) to at most
 /// `pointwise::MAX_OUTPUTS` channels with constant weights (and bias), and a Relu that is its
 /// only reader: the fused node and the nodes it replaces (the last one first).
@@ -549,6 +581,13 @@ pub fn lower(model: &ModelProto, attention: AttentionPrecision) -> Result<(Model
             replacement.insert(nodes[0], node);
             removed.extend(nodes[1..].iter().copied());
             report.gelus_in_matmul += 1;
+        } else if let Some((node, nodes)) = residual_after_matmul(g, &ix, i) {
+            if nodes.iter().any(|k| removed.contains(k) || replacement.contains_key(k)) {
+                continue;
+            }
+            replacement.insert(nodes[1], node);
+            removed.insert(nodes[0]);
+            report.residuals_in_matmul += 1;
         } else if let Some((node, nodes)) = group_norm_at(g, &ix, i, true) {
             let taken = |nodes: &[usize]| nodes.iter().any(|k| removed.contains(k) || replacement.contains_key(k));
             // Two norms meeting in one residual Add (a ResNet downsample block): the first takes

@@ -84,8 +84,9 @@ fn build_conv(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn I
 }
 
 fn build_matmul(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
-    let gelu = node.attribute.iter().any(|a| a.name == "gelu" && a.i != 0);
-    Ok((tract_hir::ops::expandable::expand(MatMulSpec { common: Arc::new(common(node)?), gelu }), vec![]))
+    let flag = |name: &str| node.attribute.iter().any(|a| a.name == name && a.i != 0);
+    let spec = MatMulSpec { common: Arc::new(common(node)?), gelu: flag("gelu"), residual: flag("residual") };
+    Ok((tract_hir::ops::expandable::expand(spec), vec![]))
 }
 
 #[derive(Debug, Clone)]
@@ -172,6 +173,8 @@ struct MatMulSpec {
     common: Arc<Common>,
     /// Exact GELU after the bias (fused by `crate::fused::lower`).
     gelu: bool,
+    /// A second input added to the output (a residual Add fused by `crate::fused::lower`).
+    residual: bool,
 }
 
 impl Expansion for MatMulSpec {
@@ -185,7 +188,7 @@ impl Expansion for MatMulSpec {
         inputs: &'p [TensorProxy],
         outputs: &'p [TensorProxy],
     ) -> InferenceResult {
-        check_input_arity(inputs, 1)?;
+        check_input_arity(inputs, 1 + self.residual as usize)?;
         check_output_arity(outputs, 1)?;
         s.equals(&inputs[0].datum_type, f32::datum_type())?;
         s.equals(&outputs[0].datum_type, f32::datum_type())?;
@@ -208,7 +211,19 @@ impl Expansion for MatMulSpec {
         let kernel = QLinear::new(k, n, c.act, c.weight.clone(), &c.weight_scale, c.bias.as_deref(), isa())
             .map_err(|e| format_err!("{prefix}: {e}"))?
             .with_gelu(self.gelu);
-        model.wire_node(prefix, Int8MatMul { kernel: Arc::new(kernel) }, inputs)
+        let kernel = Arc::new(kernel);
+        if !self.residual {
+            return model.wire_node(prefix, Int8MatMul { kernel, residual: false }, inputs);
+        }
+        let mut out_shape = shape.clone();
+        *out_shape.last_mut().context("scalar input")? = n;
+        let residual_shape = model.outlet_fact(inputs[1])?.shape.as_concrete().map(|s| s.to_vec());
+        if residual_shape.as_deref() == Some(&out_shape[..]) {
+            return model.wire_node(prefix, Int8MatMul { kernel, residual: true }, inputs);
+        }
+        // A broadcasting Add: the product, then tract's Add.
+        let product = model.wire_node(format!("{prefix}.product"), Int8MatMul { kernel, residual: false }, &inputs[..1])?;
+        tract_hir::tract_core::ops::change_axes::wire_with_rank_broadcast(prefix, model, tract_hir::tract_core::ops::math::add(), &[product[0], inputs[1]])
     }
 }
 
@@ -296,6 +311,8 @@ impl TypedOp for Int8Conv {
 #[derive(Debug, Clone)]
 pub struct Int8MatMul {
     pub kernel: Arc<QLinear>,
+    /// A second input, of the output's shape, is added to the output.
+    pub residual: bool,
 }
 
 impl PartialEq for Int8MatMul {
@@ -311,7 +328,7 @@ impl Op for Int8MatMul {
     }
 
     fn info(&self) -> TractResult<Vec<String>> {
-        Ok(vec![self.kernel.kernel_name()])
+        Ok(vec![if self.residual { format!("{}_residual", self.kernel.kernel_name()) } else { self.kernel.kernel_name() }])
     }
 
     op_as_typed_op!();
@@ -321,14 +338,15 @@ impl EvalOp for Int8MatMul {
     op_out_of_plan!();
 
     fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
-        ensure!(inputs.len() == 1, "{INT8_MATMUL} takes one input, got {}", inputs.len());
+        let arity = 1 + self.residual as usize;
+        ensure!(inputs.len() == arity, "{INT8_MATMUL} takes {arity} input(s), got {}", inputs.len());
         let k = self.kernel.k();
         let mut shape: TVec<usize> = inputs[0].shape().into();
         let Some((last, leading)) = shape.split_last_mut() else { bail!("{INT8_MATMUL}: scalar input") };
         ensure!(*last == k, "input {:?} does not end in {k}", inputs[0].shape());
         let rows: usize = leading.iter().product();
         *last = self.kernel.n();
-        eval_on_kernel(&inputs, &shape, |x, y, threads| self.kernel.run(x[0], rows, y, threads))
+        eval_on_kernel(&inputs, &shape, |x, y, threads| self.kernel.run_adding(x[0], rows, x.get(1).copied(), y, threads))
     }
 }
 
