@@ -142,25 +142,25 @@ unsafe fn load_prefix(src: *const f32, n: usize) -> __m256 {
 /// even by `vcvtps2dq` under the default rounding mode), by the corrected product of
 /// `avx512::quantize_lanes`.
 #[inline(always)]
-unsafe fn quantize_lanes(x: __m256, inv: __m256, scale: __m256, zp: __m256i) -> __m256i {
+unsafe fn quantize_lanes(x: __m256, inv: __m256, scale: __m256, zp: __m256i, floor: __m256i) -> __m256i {
     // Clamp in float first so that huge values and NaN (max picks the bound) cannot wrap.
     let (lo, hi) = (_mm256_set1_ps(-1024.0), _mm256_set1_ps(1024.0));
     let y = _mm256_min_ps(_mm256_max_ps(_mm256_mul_ps(x, inv), lo), hi);
     let residual = _mm256_fnmadd_ps(y, scale, x);
     let f = _mm256_min_ps(_mm256_max_ps(_mm256_fmadd_ps(residual, inv, y), lo), hi);
     let i = _mm256_add_epi32(_mm256_cvtps_epi32(f), zp);
-    _mm256_min_epi32(_mm256_max_epi32(i, _mm256_setzero_si256()), _mm256_set1_epi32(255))
+    _mm256_min_epi32(_mm256_max_epi32(i, floor), _mm256_set1_epi32(255))
 }
 
 #[target_feature(enable = "avx2,fma")]
 pub unsafe fn quantize_slice(q: &ActivationQuant, src: &[f32], dst: &mut [u8]) {
     let n = src.len().min(dst.len());
     let (inv, scale) = (_mm256_set1_ps(q.reciprocal()), _mm256_set1_ps(q.scale));
-    let zp = _mm256_set1_epi32(q.zero_point);
+    let (zp, floor) = (_mm256_set1_epi32(q.zero_point), _mm256_set1_epi32(q.floor));
     let mut i = 0;
     while i < n {
         let left = (n - i).min(LANES);
-        let codes = quantize_lanes(load_prefix(src.as_ptr().add(i), left), inv, scale, zp);
+        let codes = quantize_lanes(load_prefix(src.as_ptr().add(i), left), inv, scale, zp, floor);
         // i32 -> u16 -> u8 (no saturation happens: the codes are in 0..=255); the two
         // 128-bit halves are joined before the last pack.
         let words = _mm256_permute4x64_epi64::<0b1000>(_mm256_packus_epi32(codes, codes));
@@ -181,7 +181,7 @@ pub unsafe fn quantize_slice(q: &ActivationQuant, src: &[f32], dst: &mut [u8]) {
 #[target_feature(enable = "avx2,fma")]
 pub unsafe fn quantize_interleave4(q: &ActivationQuant, rows: [Option<*const f32>; 4], len: usize, dst: *mut u8) {
     let (inv, scale) = (_mm256_set1_ps(q.reciprocal()), _mm256_set1_ps(q.scale));
-    let zp = _mm256_set1_epi32(q.zero_point);
+    let (zp, floor) = (_mm256_set1_epi32(q.zero_point), _mm256_set1_epi32(q.floor));
     let zero_code = _mm256_set1_epi32(q.zero() as i32);
     let mut i = 0;
     while i < len {
@@ -189,7 +189,7 @@ pub unsafe fn quantize_interleave4(q: &ActivationQuant, rows: [Option<*const f32
         let mut word = _mm256_setzero_si256();
         for (c, row) in rows.iter().enumerate() {
             let codes = match row {
-                Some(p) => quantize_lanes(load_prefix(p.add(i), left), inv, scale, zp),
+                Some(p) => quantize_lanes(load_prefix(p.add(i), left), inv, scale, zp, floor),
                 None => zero_code,
             };
             word = _mm256_or_si256(word, _mm256_sllv_epi32(codes, _mm256_set1_epi32(8 * c as i32)));

@@ -75,7 +75,7 @@ pub unsafe fn store_selected(dst: *mut f32, mask: u16, v: __m512) {
 /// `vdivps` was 40% of the quantization's time.
 #[inline]
 #[target_feature(enable = "avx512f")]
-unsafe fn quantize_lanes(x: __m512, inv: __m512, scale: __m512, zp: __m512i) -> __m512i {
+unsafe fn quantize_lanes(x: __m512, inv: __m512, scale: __m512, zp: __m512i, floor: __m512i) -> __m512i {
     // Clamp in float first so that huge values and NaN (max picks the bound) cannot wrap in
     // the conversion, and so that the residual stays finite.
     let (lo, hi) = (_mm512_set1_ps(-1024.0), _mm512_set1_ps(1024.0));
@@ -83,17 +83,17 @@ unsafe fn quantize_lanes(x: __m512, inv: __m512, scale: __m512, zp: __m512i) -> 
     let residual = _mm512_fnmadd_ps(y, scale, x);
     let f = _mm512_min_ps(_mm512_max_ps(_mm512_fmadd_ps(residual, inv, y), lo), hi);
     let i = _mm512_add_epi32(_mm512_cvtps_epi32(f), zp);
-    _mm512_min_epi32(_mm512_max_epi32(i, _mm512_setzero_si512()), _mm512_set1_epi32(255))
+    _mm512_min_epi32(_mm512_max_epi32(i, floor), _mm512_set1_epi32(255))
 }
 
 #[target_feature(enable = "avx512f,avx512bw")]
 pub unsafe fn quantize_slice(q: &ActivationQuant, src: &[f32], dst: &mut [u8]) {
     let n = src.len().min(dst.len());
     let (inv, scale) = (_mm512_set1_ps(q.reciprocal()), _mm512_set1_ps(q.scale));
-    let zp = _mm512_set1_epi32(q.zero_point);
+    let (zp, floor) = (_mm512_set1_epi32(q.zero_point), _mm512_set1_epi32(q.floor));
     let mut i = 0;
     while i + LANES <= n {
-        let codes = quantize_lanes(_mm512_loadu_ps(src.as_ptr().add(i)), inv, scale, zp);
+        let codes = quantize_lanes(_mm512_loadu_ps(src.as_ptr().add(i)), inv, scale, zp, floor);
         // A plain 16-byte store: the masked byte store needs AVX-512VL and, without it enabled
         // here, was an out-of-line call per vector.
         _mm_storeu_si128(dst.as_mut_ptr().add(i) as *mut _, _mm512_cvtepi32_epi8(codes));
@@ -101,7 +101,7 @@ pub unsafe fn quantize_slice(q: &ActivationQuant, src: &[f32], dst: &mut [u8]) {
     }
     if i < n {
         let mask = (1u32 << (n - i)) as u16 - 1;
-        let codes = quantize_lanes(_mm512_maskz_loadu_ps(mask, src.as_ptr().add(i)), inv, scale, zp);
+        let codes = quantize_lanes(_mm512_maskz_loadu_ps(mask, src.as_ptr().add(i)), inv, scale, zp, floor);
         _mm512_mask_cvtepi32_storeu_epi8(dst.as_mut_ptr().add(i) as *mut _, mask, codes);
     }
 }
@@ -134,11 +134,11 @@ pub unsafe fn quantize_interleave4(q: &ActivationQuant, rows: [Option<*const f32
 #[target_feature(enable = "avx512f,avx512bw")]
 unsafe fn quantize_word(q: &ActivationQuant, rows: &[Option<*const f32>; 4], i: usize, mask: u16) -> __m512i {
     let (inv, scale) = (_mm512_set1_ps(q.reciprocal()), _mm512_set1_ps(q.scale));
-    let zp = _mm512_set1_epi32(q.zero_point);
+    let (zp, floor) = (_mm512_set1_epi32(q.zero_point), _mm512_set1_epi32(q.floor));
     let mut word = _mm512_setzero_si512();
     for (c, row) in rows.iter().enumerate() {
         let codes = match row {
-            Some(p) => quantize_lanes(_mm512_maskz_loadu_ps(mask, p.add(i)), inv, scale, zp),
+            Some(p) => quantize_lanes(_mm512_maskz_loadu_ps(mask, p.add(i)), inv, scale, zp, floor),
             None => _mm512_set1_epi32(q.zero() as i32),
         };
         word = _mm512_or_si512(word, _mm512_sllv_epi32(codes, _mm512_set1_epi32(8 * c as i32)));

@@ -318,6 +318,15 @@ impl QConv2d {
         })
     }
 
+    /// Applies max(0, x) to the input as it is quantized: a Relu before the convolution (the
+    /// codes are clamped at the zero point, which is exact since quantization is monotone).
+    pub fn with_input_relu(mut self, relu: bool) -> Self {
+        if relu {
+            self.act = self.act.after_relu();
+        }
+        self
+    }
+
     /// Takes the input of `resize` instead of its output: the geometry stays that of the
     /// resized input, and each resized row is made while it is quantized into the blocked
     /// layout. The f32 up-sample (a 63 MB tensor before MonoFormer's last 3x3 conv) is never
@@ -366,19 +375,22 @@ impl QConv2d {
             Panels::Direct => "direct",
             Panels::Gather { .. } => "gather",
         };
-        let relu = match (self.relu, &self.input_resize) {
-            (false, None) => "",
-            (true, None) => "_relu",
-            (false, Some(_)) => "_bilinear_input",
-            (true, Some(_)) => "_relu_bilinear_input",
-        };
+        let suffix = [
+            (self.relu, "_relu"),
+            (self.input_resize.is_some(), "_on_bilinear"),
+            (self.act.floor > 0, "_on_relu"),
+        ]
+        .iter()
+        .filter(|(on, _)| *on)
+        .map(|(_, s)| *s)
+        .collect::<String>();
         match self.isa {
-            Isa::Amx => format!("amx_i8_conv_{AMX_TILE}x{AMX_TILE}_{path}{relu}"),
-            Isa::Avx512Vnni => format!("avx512vnni_i8_conv_{MR}x{}_{path}{relu}", self.tile),
-            Isa::Avx2Vnni => format!("avx2vnni_i8_conv_{MR}x{}_{path}{relu}", self.tile),
-            Isa::Avx2 => format!("avx2_i8_conv_{MR}x{}_{path}{relu}", self.tile),
-            Isa::NeonDotprod => format!("neon_dotprod_i8_conv_{MR}x{}_{path}{relu}", self.tile),
-            Isa::Portable => format!("portable_i8_conv{relu}"),
+            Isa::Amx => format!("amx_i8_conv_{AMX_TILE}x{AMX_TILE}_{path}{suffix}"),
+            Isa::Avx512Vnni => format!("avx512vnni_i8_conv_{MR}x{}_{path}{suffix}", self.tile),
+            Isa::Avx2Vnni => format!("avx2vnni_i8_conv_{MR}x{}_{path}{suffix}", self.tile),
+            Isa::Avx2 => format!("avx2_i8_conv_{MR}x{}_{path}{suffix}", self.tile),
+            Isa::NeonDotprod => format!("neon_dotprod_i8_conv_{MR}x{}_{path}{suffix}", self.tile),
+            Isa::Portable => format!("portable_i8_conv{suffix}"),
         }
     }
 

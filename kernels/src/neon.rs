@@ -156,17 +156,18 @@ pub unsafe fn store_selected(dst: *mut f32, mask: u16, v: float32x4_t) {
 }
 
 /// 4 floats -> 4 u8 codes in u32 lanes, the reference's steps in the same order: x / scale,
-/// round half to even, + zero point, clamp to 0..=255 (a NaN converts to 0 like `as u8`).
+/// round half to even, + zero point, clamp to floor..=255 (`vmaxnm`: a NaN becomes the floor,
+/// as in the reference).
 #[inline(always)]
-unsafe fn quantize4(x: float32x4_t, scale: float32x4_t, zero_point: float32x4_t) -> uint32x4_t {
+unsafe fn quantize4(x: float32x4_t, scale: float32x4_t, zero_point: float32x4_t, floor: float32x4_t) -> uint32x4_t {
     let f = vaddq_f32(vrndnq_f32(vdivq_f32(x, scale)), zero_point);
-    vcvtq_u32_f32(vminq_f32(vmaxq_f32(f, vdupq_n_f32(0.0)), vdupq_n_f32(255.0)))
+    vcvtq_u32_f32(vminq_f32(vmaxnmq_f32(f, floor), vdupq_n_f32(255.0)))
 }
 
 /// 16 floats at `src` -> 16 signed codes (u8 code - 128, as bytes).
 #[inline(always)]
-unsafe fn quantize16_signed(src: *const f32, scale: float32x4_t, zero_point: float32x4_t) -> uint8x16_t {
-    let q = |i: usize| vmovn_u32(quantize4(vld1q_f32(src.add(4 * i)), scale, zero_point));
+unsafe fn quantize16_signed(src: *const f32, scale: float32x4_t, zero_point: float32x4_t, floor: float32x4_t) -> uint8x16_t {
+    let q = |i: usize| vmovn_u32(quantize4(vld1q_f32(src.add(4 * i)), scale, zero_point, floor));
     let low = vmovn_u16(vcombine_u16(q(0), q(1)));
     let high = vmovn_u16(vcombine_u16(q(2), q(3)));
     veorq_u8(vcombine_u8(low, high), vdupq_n_u8(0x80))
@@ -177,10 +178,10 @@ unsafe fn quantize16_signed(src: *const f32, scale: float32x4_t, zero_point: flo
 pub unsafe fn quantize_slice_signed(q: &ActivationQuant, src: &[f32], dst: &mut [u8]) {
     let n = src.len().min(dst.len());
     let scale = vdupq_n_f32(q.scale);
-    let zero_point = vdupq_n_f32(q.zero_point as f32);
+    let (zero_point, floor) = (vdupq_n_f32(q.zero_point as f32), vdupq_n_f32(q.floor as f32));
     let whole = n - n % 16;
     for i in (0..whole).step_by(16) {
-        vst1q_u8(dst.as_mut_ptr().add(i), quantize16_signed(src.as_ptr().add(i), scale, zero_point));
+        vst1q_u8(dst.as_mut_ptr().add(i), quantize16_signed(src.as_ptr().add(i), scale, zero_point, floor));
     }
     for i in whole..n {
         dst[i] = q.quantize(src[i]) ^ 0x80;
@@ -193,12 +194,12 @@ pub unsafe fn quantize_slice_signed(q: &ActivationQuant, src: &[f32], dst: &mut 
 #[target_feature(enable = "neon")]
 pub unsafe fn quantize_interleave4_signed(q: &ActivationQuant, rows: [Option<*const f32>; 4], len: usize, dst: *mut u8) {
     let scale = vdupq_n_f32(q.scale);
-    let zero_point = vdupq_n_f32(q.zero_point as f32);
+    let (zero_point, floor) = (vdupq_n_f32(q.zero_point as f32), vdupq_n_f32(q.floor as f32));
     let zero_code = q.zero() ^ 0x80;
     let whole = len - len % 16;
     for i in (0..whole).step_by(16) {
         let channel = |c: usize| match rows[c] {
-            Some(p) => quantize16_signed(p.add(i), scale, zero_point),
+            Some(p) => quantize16_signed(p.add(i), scale, zero_point, floor),
             None => vdupq_n_u8(zero_code),
         };
         // vst4q interleaves the four registers byte by byte: pixel j's 4 channels are adjacent.

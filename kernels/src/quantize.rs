@@ -17,17 +17,20 @@ pub struct ActivationQuant {
     pub scale: f32,
     /// Zero point in the u8 domain.
     pub zero_point: i32,
+    /// Lowest code: 0, or the zero point for a ReLU before the quantization (monotone, so
+    /// `quantize(max(x, 0)) = max(quantize(x), zero_point)`).
+    pub floor: i32,
 }
 
 impl ActivationQuant {
     /// An ONNX int8 activation (`QuantizeLinear` with an int8 zero point).
     pub fn int8(scale: f32, zero_point: i8) -> Self {
-        ActivationQuant { scale, zero_point: zero_point as i32 + 128 }
+        ActivationQuant { scale, zero_point: zero_point as i32 + 128, floor: 0 }
     }
 
     /// An ONNX uint8 activation.
     pub fn uint8(scale: f32, zero_point: u8) -> Self {
-        ActivationQuant { scale, zero_point: zero_point as i32 }
+        ActivationQuant { scale, zero_point: zero_point as i32, floor: 0 }
     }
 
     pub fn check(&self) -> crate::Result<()> {
@@ -37,9 +40,15 @@ impl ActivationQuant {
         Ok(())
     }
 
+    /// The same quantization of `max(x, 0)`: a ReLU folded into the step after it.
+    pub fn after_relu(self) -> Self {
+        ActivationQuant { floor: self.zero_point.clamp(0, 255), ..self }
+    }
+
+    /// NaN becomes the floor code, as in the vector paths.
     #[inline]
     pub fn quantize(&self, x: f32) -> u8 {
-        ((x / self.scale).round_ties_even() + self.zero_point as f32).clamp(0.0, 255.0) as u8
+        ((x / self.scale).round_ties_even() + self.zero_point as f32).max(self.floor as f32).min(255.0) as u8
     }
 
     /// 1 / scale, correctly rounded: the vector kernels' quotient starts from it.

@@ -85,13 +85,20 @@ fn conv_case(rng: &mut ChaCha8Rng, geo: Conv2dGeometry, q: ActivationQuant) {
         let d = if relu { d.max(0.0) } else { d };
         assert!((e as f64 - d).abs() <= 1e-4 * d.abs().max(1.0), "{geo:?} {q:?}: reference {e} vs definition {d} at {i}");
     }
-    for isa in fast_isas() {
+    // A Relu before the conv, folded into its quantization: the same as the conv of relu(x).
+    let rectified: Vec<f32> = x.iter().map(|&v| v.max(0.0)).collect();
+    let mut expected_after_relu = vec![0f32; expected.len()];
+    reference.run(&rectified, &mut expected_after_relu, 1).unwrap();
+    for isa in [Isa::Portable].into_iter().chain(fast_isas()) {
         let kernel = QConv2d::new(geo.clone(), q, w.clone(), &ws, Some(&b), isa).unwrap().with_relu(relu);
+        let after_relu = kernel.clone().with_input_relu(true);
         for threads in [1, 2] {
-            let mut got = vec![f32::NAN; expected.len()];
-            pool(threads).install(|| kernel.run(&x, &mut got, threads)).unwrap();
-            for (i, (&g, &e)) in got.iter().zip(&expected).enumerate() {
-                assert!(g.to_bits() == e.to_bits(), "{} {geo:?} {q:?} threads {threads}: {g} != {e} at {i}", kernel.kernel_name());
+            for (k, expected) in [(&kernel, &expected), (&after_relu, &expected_after_relu)] {
+                let mut got = vec![f32::NAN; expected.len()];
+                pool(threads).install(|| k.run(&x, &mut got, threads)).unwrap();
+                for (i, (&g, &e)) in got.iter().zip(expected).enumerate() {
+                    assert!(g.to_bits() == e.to_bits(), "{} {geo:?} {q:?} threads {threads}: {g} != {e} at {i}", k.kernel_name());
+                }
             }
         }
     }
@@ -166,6 +173,7 @@ fn vector_quantization_gives_the_codes_of_the_definition() {
         for _ in 0..200 {
             let scale = f32::from_bits(rng.gen_range(0x3a00_0000u32..0x4100_0000));
             let q = ActivationQuant::int8(scale, rng.gen_range(-20..20));
+            let q = if rng.gen_bool(0.5) { q.after_relu() } else { q };
             let mut src: Vec<f32> = (0..1000)
                 .map(|i| match i % 7 {
                     0 => (rng.gen_range(-300..300) as f32 + 0.5) * scale,
@@ -263,7 +271,7 @@ fn convolutions_on_a_resized_input_match_resize_then_convolve() {
         QConv2d::new(geo.clone(), q, w.clone(), &ws, None, Isa::Portable).unwrap().run(&resized, &mut expected, 1).unwrap();
         for isa in [Isa::Portable].into_iter().chain(fast_isas()) {
             let kernel = QConv2d::new(geo.clone(), q, w.clone(), &ws, None, isa).unwrap().with_input_resize(resize.clone()).unwrap();
-            assert!(kernel.kernel_name().ends_with("_bilinear_input"), "{}", kernel.kernel_name());
+            assert!(kernel.kernel_name().ends_with("_on_bilinear"), "{}", kernel.kernel_name());
             assert!(kernel.run(&resized, &mut vec![0f32; expected.len()], 1).is_err(), "the resized size is not the input size");
             for threads in [1, 2] {
                 let mut got = vec![f32::NAN; expected.len()];

@@ -42,13 +42,18 @@ fn every_quantized_layer_of_a_calibrated_model_runs_on_the_integer_kernels() {
     // The ViT MLPs' GELU runs in fc1's epilogue.
     assert!(session.fused.gelus_in_matmul >= 4, "{:?}", session.fused);
     assert!(kernels.iter().any(|k| k.op == "EdgeDepthInt8MatMul" && k.kernel.ends_with("_gelu")), "{kernels:?}");
+    // tract took the fused graph (no fallback to the unfused one).
+    assert!(session.fused.fallback.is_none(), "{:?}", session.fused.fallback);
+    // The fusion blocks' input Relus are clamps in the next int8 conv's quantization.
+    assert!(session.fused.relus_into_conv >= 1, "{:?}", session.fused);
+    assert!(kernels.iter().any(|k| k.op == "EdgeDepthInt8Conv" && k.kernel.ends_with("_on_relu")), "{kernels:?}");
     // The ViT blocks' residual Adds happen in the epilogue of the product before them.
     assert!(session.fused.residuals_in_matmul >= 4, "{:?}", session.fused);
     assert!(kernels.iter().any(|k| k.op == "EdgeDepthInt8MatMul" && k.kernel.ends_with("_residual")), "{kernels:?}");
     // The head's up-sample is made inside the int8 3x3 conv after it (checked against tract's
     // float QDQ below, like every other layer).
     assert!(session.fused.resizes_into_conv >= 1, "{:?}", session.fused);
-    assert!(kernels.iter().any(|k| k.op == "EdgeDepthInt8Conv" && k.kernel.ends_with("_bilinear_input")), "{kernels:?}");
+    assert!(kernels.iter().any(|k| k.op == "EdgeDepthInt8Conv" && k.kernel.ends_with("_on_bilinear")), "{kernels:?}");
 
     // Float path of tract vs the integer path on a real frame: the same quantized network.
     let x = edge_depth_tests::sample_input(160, 64);

@@ -5,7 +5,7 @@
 //!   Slice -> Reshape -> Transpose head splits of a fused projection;
 //! - `Resize` in linear mode with constant sizes or scales (`EdgeDepthResizeBilinear`), with a
 //!   1x1 convolution that it feeds moved before it, or folded into the int8 convolution it
-//!   feeds otherwise;
+//!   feeds otherwise; likewise a Relu before an int8 convolution;
 //! - exported GroupNorm (+ residual Add, + ReLU) and LayerNormalization (`EdgeDepthGroupNorm`,
 //!   `EdgeDepthLayerNorm`);
 //! - in int8 graphs, the exact GELU after an int8 matrix product and a residual Add of its
@@ -45,6 +45,8 @@ pub struct FuseReport {
     pub pointwise_before_resize: usize,
     /// Bilinear up-samples done inside the int8 convolution they fed (never written in f32).
     pub resizes_into_conv: usize,
+    /// Relus whose only reader is an int8 convolution, clamped in its quantization instead.
+    pub relus_into_conv: usize,
     /// Residual Adds done in the epilogue of the int8 matrix product they read.
     pub residuals_in_matmul: usize,
     /// The attentions compute their products in bf16 (AMX-BF16) rather than f32.
@@ -487,6 +489,15 @@ fn pointwise_reader(g: &GraphProto, ix: &Index, value: &str) -> Option<usize> {
     (pointwise && unit_geometry).then_some(i)
 }
 
+/// A Relu whose only reader is an int8 convolution (as its data input): the convolution's
+/// index. The conv clamps its input codes at the zero point instead.
+fn relu_before_int8_conv(g: &GraphProto, ix: &Index, n: &NodeProto) -> Option<usize> {
+    if n.op_type != "Relu" || !standard(n) || n.input.len() != 1 {
+        return None;
+    }
+    int8_conv_reader(g, ix, &n.output[0]).filter(|&j| attr(&g.node[j], "input_relu").is_none())
+}
+
 /// An int8 convolution that is the only reader of `value`, as its data input: its index.
 fn int8_conv_reader(g: &GraphProto, ix: &Index, value: &str) -> Option<usize> {
     let i = ix.sole_reader(value)?;
@@ -581,6 +592,14 @@ pub fn lower(model: &ModelProto, attention: AttentionPrecision) -> Result<(Model
             replacement.insert(nodes[0], node);
             removed.extend(nodes[1..].iter().copied());
             report.gelus_in_matmul += 1;
+        } else if let Some(j) = relu_before_int8_conv(g, &ix, n).filter(|j| !replacement.contains_key(j) && !removed.contains(&i) && !replacement.contains_key(&i)) {
+            // (A Relu that a fused norm took already stays there.)
+            let mut conv = g.node[j].clone();
+            conv.input[0] = n.input[0].clone();
+            conv.attribute.push(int_attr("input_relu", 1));
+            replacement.insert(j, conv);
+            removed.insert(i);
+            report.relus_into_conv += 1;
         } else if let Some((node, nodes)) = residual_after_matmul(g, &ix, i) {
             if nodes.iter().any(|k| removed.contains(k) || replacement.contains_key(k)) {
                 continue;

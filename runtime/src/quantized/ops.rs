@@ -74,6 +74,7 @@ fn build_conv(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn I
             dilations: [dilations[0], dilations[1]],
             pads: [pads[0], pads[1], pads[2], pads[3]],
             relu: node.attribute.iter().any(|a| a.name == "relu" && a.i != 0),
+            input_relu: node.attribute.iter().any(|a| a.name == "input_relu" && a.i != 0),
             input_resize: match node.attribute.iter().any(|a| a.name == "resize_mode") {
                 true => Some(crate::fused::ops::ResizeSpec::from_attributes(node, "resize_")?),
                 false => None,
@@ -96,6 +97,8 @@ struct ConvSpec {
     dilations: [usize; 2],
     pads: [usize; 4],
     relu: bool,
+    /// A Relu on the input, in its quantization (fused by `crate::fused::lower`).
+    input_relu: bool,
     /// A bilinear resize of the input, done inside the convolution (`crate::fused::lower`).
     input_resize: Option<crate::fused::ops::ResizeSpec>,
 }
@@ -159,7 +162,8 @@ impl Expansion for ConvSpec {
         let (h, w) = self.convolved_hw(shape[2], shape[3]);
         let mut kernel = QConv2d::new(self.geometry(shape[1], h, w), c.act, c.weight.clone(), &c.weight_scale, c.bias.as_deref(), isa())
             .map_err(|e| format_err!("{prefix}: {e}"))?
-            .with_relu(self.relu);
+            .with_relu(self.relu)
+            .with_input_relu(self.input_relu);
         if let Some(resize) = &self.input_resize {
             let bilinear = resize.kernel(shape[1], shape[2], shape[3]).with_context(|| prefix.to_string())?;
             kernel = kernel.with_input_resize(bilinear).map_err(|e| format_err!("{prefix}: {e}"))?;
