@@ -291,8 +291,9 @@ fn convolutions_on_a_resized_input_match_resize_then_convolve() {
 fn matrix_products_match_the_reference() {
     let mut rng = ChaCha8Rng::seed_from_u64(11);
     let quants = [ActivationQuant::int8(0.04, 0), ActivationQuant::int8(0.01, 5), ActivationQuant::uint8(0.02, 128)];
-    // Odd sizes against every blocking: rows (6 / 4), columns (64 / 16), K (4 / 16 bytes).
-    let shapes = [(1, 1, 1), (5, 3, 15), (6, 4, 16), (7, 5, 17), (13, 64, 64), (37, 70, 65), (12, 96, 130), (8, 256, 48), (3, 17, 33), (70, 200, 45), (33, 130, 70)];
+    // Odd sizes against every blocking: rows (6 / 4), columns (64 / 16), K (4 / 16 bytes), and
+    // several 32-row AMX blocks with partial last ones.
+    let shapes = [(1, 1, 1), (5, 3, 15), (6, 4, 16), (7, 5, 17), (13, 64, 64), (37, 70, 65), (12, 96, 130), (8, 256, 48), (3, 17, 33), (70, 200, 45), (33, 130, 70), (131, 200, 40), (250, 128, 97)];
     for (i, &(m, k, n)) in shapes.iter().enumerate() {
         let q = quants[i % quants.len()];
         let x = activations(&mut rng, m * k, &q);
