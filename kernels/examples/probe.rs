@@ -10,6 +10,12 @@ fn main() {
         let (m, k, n) = (a[0], a[1], a[2]);
         let w: Vec<i8> = (0..k * n).map(|i| (i * 31 % 255) as i8).collect();
         let lin = QLinear::new(k, n, ActivationQuant::int8(0.05, 0), w, &[0.01], None, Isa::detect()).unwrap();
+        // PROBE_LN=1: a layer norm of the rows inside the product's quantization.
+        let lin = if std::env::var_os("PROBE_LN").is_some() {
+            lin.with_input_layer_norm(edge_depth_kernels::norm::LayerNorm::new(k, 1e-6, vec![1.0; k], vec![0.0; k]).unwrap()).unwrap()
+        } else {
+            lin
+        };
         let x: Vec<f32> = (0..m * k).map(|i| ((i * 7919 % 255) as f32 - 127.0) * 0.05).collect();
         let mut y = vec![0f32; m * n];
         let mut best = f64::MAX;

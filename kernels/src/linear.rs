@@ -14,6 +14,7 @@
 use crate::aligned::{Aligned64, ReusedBuffer};
 use crate::isa::Isa;
 use crate::parallel::{self, Shared, SharedMut};
+use crate::norm::LayerNorm;
 use crate::quantize::{quantize_slice, ActivationQuant};
 use crate::{err, Result};
 
@@ -73,6 +74,9 @@ pub struct QLinear {
     gelu: bool,
     /// The quantized rows of the last call, reused by the next one.
     rows: ReusedBuffer,
+    /// A layer norm of each input row, done while the row is quantized (a transformer's
+    /// `fc1(norm2(x))`: the normalised tensor is never written).
+    input_norm: Option<LayerNorm>,
 }
 
 /// `out += residual` (after the kernel, where the epilogue does not add it).
@@ -89,6 +93,15 @@ impl QLinear {
     pub fn with_gelu(mut self, gelu: bool) -> Self {
         self.gelu = gelu;
         self
+    }
+
+    /// Normalises each input row by `norm` (over K) before quantizing it.
+    pub fn with_input_layer_norm(mut self, norm: LayerNorm) -> Result<Self> {
+        if norm.cols != self.k {
+            return err(format!("a layer norm over {} columns cannot feed a product with K = {}", norm.cols, self.k));
+        }
+        self.input_norm = Some(norm);
+        Ok(self)
     }
 
     /// The epilogue applies GELU and adds the residual itself (otherwise `run` makes a pass
@@ -153,7 +166,7 @@ impl QLinear {
         for c in corrections.iter_mut() {
             *c *= zero_point;
         }
-        Ok(QLinear { k, n, kp, nr, act, isa, weights, packed: Aligned64::from(&packed[..]), corrections, scales, bias, gelu: false, rows: ReusedBuffer::default() })
+        Ok(QLinear { k, n, kp, nr, act, isa, weights, packed: Aligned64::from(&packed[..]), corrections, scales, bias, gelu: false, rows: ReusedBuffer::default(), input_norm: None })
     }
 
     pub fn k(&self) -> usize {
@@ -169,12 +182,9 @@ impl QLinear {
     }
 
     pub fn kernel_name(&self) -> String {
-        let name = self.family_kernel_name();
-        if self.gelu {
-            format!("{name}_gelu")
-        } else {
-            name
-        }
+        let gelu = if self.gelu { "_gelu" } else { "" };
+        let norm = if self.input_norm.is_some() { "_on_layer_norm" } else { "" };
+        format!("{}{gelu}{norm}", self.family_kernel_name())
     }
 
     fn family_kernel_name(&self) -> String {
@@ -266,10 +276,19 @@ impl QLinear {
         let rows_per_task = (16384 / self.k).max(1).max(m.div_ceil(threads.max(1) * 4));
         let dst = SharedMut(reused.as_mut_ptr());
         parallel::for_each(m.div_ceil(rows_per_task), threads, |task| {
+            let mut normalized = vec![0f32; if self.input_norm.is_some() { self.k } else { 0 }];
             for r in task * rows_per_task..((task + 1) * rows_per_task).min(m) {
                 // SAFETY: row r owns bytes [r kp, r kp + k) of the buffer, sized above.
                 let row = unsafe { std::slice::from_raw_parts_mut(dst.ptr().add(r * self.kp), self.k) };
-                quantize_slice(&self.act, &x[r * self.k..(r + 1) * self.k], row, self.isa);
+                let src = &x[r * self.k..(r + 1) * self.k];
+                let src = match &self.input_norm {
+                    Some(norm) => {
+                        norm.normalize_rows(src, &mut normalized);
+                        &normalized[..]
+                    }
+                    None => src,
+                };
+                quantize_slice(&self.act, src, row, self.isa);
             }
         });
         reused
@@ -487,6 +506,16 @@ impl QLinear {
 
     /// Scalar reference straight from the definition.
     pub fn run_reference(&self, x: &[f32], m: usize, out: &mut [f32]) {
+        let normalized;
+        let x = match &self.input_norm {
+            Some(norm) => {
+                let mut y = vec![0f32; x.len()];
+                norm.normalize_rows(x, &mut y);
+                normalized = y;
+                &normalized[..]
+            }
+            None => x,
+        };
         let z = self.act.zero_point;
         for r in 0..m {
             let codes: Vec<i32> = x[r * self.k..(r + 1) * self.k].iter().map(|&v| self.act.quantize(v) as i32 - z).collect();

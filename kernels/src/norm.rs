@@ -220,6 +220,19 @@ impl LayerNorm {
         Ok(LayerNorm { cols, epsilon, gamma, beta })
     }
 
+    /// Normalises whole rows of `x` into `y` on the calling thread (the rows an int8 product
+    /// quantizes right after; the same arithmetic as `run`).
+    pub fn normalize_rows(&self, x: &[f32], y: &mut [f32]) {
+        match width() {
+            // SAFETY: features detected by `width`.
+            #[cfg(target_arch = "x86_64")]
+            Width::Avx512 => unsafe { layer_norm_rows_avx512(self, x, y) },
+            #[cfg(target_arch = "x86_64")]
+            Width::Avx2 => unsafe { layer_norm_rows_avx2(self, x, y) },
+            Width::Baseline => layer_norm_rows(self, x, y),
+        }
+    }
+
     /// Runs on `x` into `y` (both a whole number of rows of `cols`).
     pub fn run(&self, x: &[f32], y: &mut [f32], threads: usize) -> Result<()> {
         if x.len() != y.len() || x.len() % self.cols != 0 {
@@ -228,20 +241,12 @@ impl LayerNorm {
         let rows = x.len() / self.cols;
         let tasks = rows.div_ceil(ROWS_PER_TASK);
         let dst = SharedMut(y.as_mut_ptr());
-        let w = width();
         parallel::for_each(tasks, threads, |t| {
             let r = t * ROWS_PER_TASK..((t + 1) * ROWS_PER_TASK).min(rows);
             let xs = &x[r.start * self.cols..r.end * self.cols];
             // SAFETY: each task writes its own rows.
             let ys = unsafe { std::slice::from_raw_parts_mut(dst.ptr().add(r.start * self.cols), r.len() * self.cols) };
-            match w {
-                // SAFETY: features detected by `width`.
-                #[cfg(target_arch = "x86_64")]
-                Width::Avx512 => unsafe { layer_norm_rows_avx512(self, xs, ys) },
-                #[cfg(target_arch = "x86_64")]
-                Width::Avx2 => unsafe { layer_norm_rows_avx2(self, xs, ys) },
-                Width::Baseline => layer_norm_rows(self, xs, ys),
-            }
+            self.normalize_rows(xs, ys);
         });
         Ok(())
     }

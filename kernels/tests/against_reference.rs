@@ -329,6 +329,24 @@ fn matrix_products_match_the_reference() {
                     assert!(g.to_bits() == e.to_bits(), "{} {m}x{k}x{n} + residual, threads {threads}: {g} != {e} at {j}", kernel.kernel_name());
                 }
             }
+            // A layer norm of the input rows, done while quantizing: the product of the
+            // normalised rows.
+            let norm = edge_depth_kernels::norm::LayerNorm::new(k, 1e-5, (0..k).map(|i| 0.5 + (i % 7) as f32 * 0.1).collect(), (0..k).map(|i| (i % 5) as f32 * 0.2 - 0.4).collect()).unwrap();
+            let mut normalized = vec![0f32; m * k];
+            norm.run(&x, &mut normalized, 1).unwrap();
+            let mut expected_normed = vec![0f32; m * n];
+            kernel.run(&normalized, m, &mut expected_normed, 1).unwrap();
+            let on_norm = kernel.clone().with_input_layer_norm(norm).unwrap();
+            assert!(on_norm.kernel_name().ends_with("_on_layer_norm"), "{}", on_norm.kernel_name());
+            for threads in [1, 2] {
+                let mut got = vec![f32::NAN; m * n];
+                pool(threads).install(|| on_norm.run(&x, m, &mut got, threads)).unwrap();
+                for (j, (&g, &e)) in got.iter().zip(&expected_normed).enumerate() {
+                    assert!(g.to_bits() == e.to_bits(), "{} {m}x{k}x{n} threads {threads}: {g} != {e} at {j}", on_norm.kernel_name());
+                }
+            }
+            let wrong = edge_depth_kernels::norm::LayerNorm::new(k + 1, 1e-5, vec![1.0; k + 1], vec![0.0; k + 1]).unwrap();
+            assert!(kernel.clone().with_input_layer_norm(wrong).is_err());
             let short = &residual[..m * n - 1];
             let e = kernel.run_adding(&x, m, Some(short), &mut vec![0f32; m * n], 1).unwrap_err();
             assert!(e.to_string().contains("residual has"), "{e}");

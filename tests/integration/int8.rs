@@ -41,12 +41,15 @@ fn every_quantized_layer_of_a_calibrated_model_runs_on_the_integer_kernels() {
     assert_eq!(session.fused.bf16_attention, amx, "{}", session.arithmetic());
     // The ViT MLPs' GELU runs in fc1's epilogue.
     assert!(session.fused.gelus_in_matmul >= 4, "{:?}", session.fused);
-    assert!(kernels.iter().any(|k| k.op == "EdgeDepthInt8MatMul" && k.kernel.ends_with("_gelu")), "{kernels:?}");
+    assert!(kernels.iter().any(|k| k.op == "EdgeDepthInt8MatMul" && k.kernel.contains("_gelu")), "{kernels:?}");
     // tract took the fused graph (no fallback to the unfused one).
     assert!(session.fused.fallback.is_none(), "{:?}", session.fused.fallback);
     // The fusion blocks' input Relus are clamps in the next int8 conv's quantization.
     assert!(session.fused.relus_into_conv >= 1, "{:?}", session.fused);
     assert!(kernels.iter().any(|k| k.op == "EdgeDepthInt8Conv" && k.kernel.ends_with("_on_relu")), "{kernels:?}");
+    // The ViT blocks' layer norms are done by the product they feed, row by row.
+    assert!(session.fused.layer_norms_into_matmul >= 4, "{:?}", session.fused);
+    assert!(kernels.iter().any(|k| k.op == "EdgeDepthInt8MatMul" && k.kernel.contains("_on_layer_norm")), "{kernels:?}");
     // The ViT blocks' residual Adds happen in the epilogue of the product before them.
     assert!(session.fused.residuals_in_matmul >= 4, "{:?}", session.fused);
     assert!(kernels.iter().any(|k| k.op == "EdgeDepthInt8MatMul" && k.kernel.ends_with("_residual")), "{kernels:?}");

@@ -9,7 +9,7 @@
 //! - exported GroupNorm (+ residual Add, + ReLU) and LayerNormalization (`EdgeDepthGroupNorm`,
 //!   `EdgeDepthLayerNorm`);
 //! - in int8 graphs, the exact GELU after an int8 matrix product and a residual Add of its
-//!   output, into its epilogue;
+//!   output, into its epilogue, and a layer norm before it, into its quantization;
 //! - a float 1x1 convolution to a few channels (+ Relu), a depth head's last layer
 //!   (`EdgeDepthPointwiseConv`).
 
@@ -45,6 +45,8 @@ pub struct FuseReport {
     pub pointwise_before_resize: usize,
     /// Bilinear up-samples done inside the int8 convolution they fed (never written in f32).
     pub resizes_into_conv: usize,
+    /// Layer norms done by the int8 matrix product they fed, while it quantizes each row.
+    pub layer_norms_into_matmul: usize,
     /// Relus whose only reader is an int8 convolution, clamped in its quantization instead.
     pub relus_into_conv: usize,
     /// Residual Adds done in the epilogue of the int8 matrix product they read.
@@ -622,5 +624,56 @@ pub fn lower(model: &ModelProto, attention: AttentionPrecision) -> Result<(Model
             report.group_norms += 1;
         }
     }
-    Ok((splice(model, replacement, &removed), report))
+    let fused = splice(model, replacement, &removed);
+    let (fused, folded) = fold_layer_norms(fused);
+    report.layer_norms_into_matmul = folded;
+    Ok((fused, report))
+}
+
+/// A second pass over the fused graph: a layer norm whose only reader is an int8 matrix
+/// product (as its data input) is done by that product while it quantizes each row, so the
+/// normalised tensor is never written. A pass of its own, so that the product's other fusions
+/// (GELU, residual) are in place already.
+fn fold_layer_norms(mut model: ModelProto) -> (ModelProto, usize) {
+    let Some(g) = model.graph.as_ref() else { return (model, 0) };
+    let ix = Index::new(g);
+    let mut replacement: HashMap<usize, NodeProto> = HashMap::new();
+    let mut removed = std::collections::HashSet::new();
+    for (i, n) in g.node.iter().enumerate() {
+        if n.op_type != LAYER_NORM || n.domain != DOMAIN {
+            continue;
+        }
+        let Some(j) = ix.sole_reader(&n.output[0]) else { continue };
+        let mm = &g.node[j];
+        if mm.op_type != crate::quantized::lower::INT8_MATMUL || mm.domain != DOMAIN || mm.input.first() != Some(&n.output[0]) || attr(mm, "ln_epsilon").is_some() {
+            continue;
+        }
+        let constant = |k: usize| n.input.get(k).and_then(|v| ix.init.get(v.as_str())).and_then(|t| floats(t));
+        let Some(gamma) = constant(1) else { continue };
+        let beta = match n.input.get(2) {
+            Some(b) if !b.is_empty() => match constant(2) {
+                Some(b) => b,
+                None => continue,
+            },
+            _ => vec![0.0; gamma.len()],
+        };
+        let tensor = |name: &str, v: &[f32]| AttributeProto {
+            name: name.into(),
+            r#type: AttributeType::Tensor as i32,
+            t: Some(TensorProto { dims: vec![v.len() as i64], data_type: DataType::Float as i32, raw_data: v.iter().flat_map(|x| x.to_le_bytes()).collect(), ..Default::default() }),
+            ..Default::default()
+        };
+        let mut folded = mm.clone();
+        folded.input[0] = n.input[0].clone();
+        folded.attribute.push(float_attr("ln_epsilon", attr(n, "epsilon").map(|a| a.f).unwrap_or(1e-5)));
+        folded.attribute.push(tensor("ln_gamma", &gamma));
+        folded.attribute.push(tensor("ln_beta", &beta));
+        replacement.insert(j, folded);
+        removed.insert(i);
+    }
+    let count = removed.len();
+    if count > 0 {
+        model = splice(&model, replacement, &removed);
+    }
+    (model, count)
 }

@@ -4,6 +4,7 @@
 
 use std::sync::Arc;
 
+use edge_depth_kernels::norm::LayerNorm;
 use edge_depth_kernels::{ActivationQuant, Conv2dGeometry, Isa, QConv2d, QLinear};
 use tract_hir::internal::*;
 use tract_onnx::model::ParsingContext;
@@ -86,7 +87,14 @@ fn build_conv(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn I
 
 fn build_matmul(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
     let flag = |name: &str| node.attribute.iter().any(|a| a.name == name && a.i != 0);
-    let spec = MatMulSpec { common: Arc::new(common(node)?), gelu: flag("gelu"), residual: flag("residual") };
+    let input_norm = match node.attribute.iter().find(|a| a.name == "ln_epsilon") {
+        Some(eps) => {
+            let (gamma, beta) = (tensor_f32(node, "ln_gamma")?, tensor_f32(node, "ln_beta")?);
+            Some(Arc::new(LayerNorm::new(gamma.len(), eps.f, gamma, beta).map_err(|e| format_err!("{}: {e}", node.name))?))
+        }
+        None => None,
+    };
+    let spec = MatMulSpec { common: Arc::new(common(node)?), gelu: flag("gelu"), residual: flag("residual"), input_norm };
     Ok((tract_hir::ops::expandable::expand(spec), vec![]))
 }
 
@@ -179,6 +187,8 @@ struct MatMulSpec {
     gelu: bool,
     /// A second input added to the output (a residual Add fused by `crate::fused::lower`).
     residual: bool,
+    /// A layer norm of the input rows, done while quantizing them (`crate::fused::lower`).
+    input_norm: Option<Arc<LayerNorm>>,
 }
 
 impl Expansion for MatMulSpec {
@@ -215,6 +225,10 @@ impl Expansion for MatMulSpec {
         let kernel = QLinear::new(k, n, c.act, c.weight.clone(), &c.weight_scale, c.bias.as_deref(), isa())
             .map_err(|e| format_err!("{prefix}: {e}"))?
             .with_gelu(self.gelu);
+        let kernel = match &self.input_norm {
+            Some(norm) => kernel.with_input_layer_norm((**norm).clone()).map_err(|e| format_err!("{prefix}: {e}"))?,
+            None => kernel,
+        };
         let kernel = Arc::new(kernel);
         if !self.residual {
             return model.wire_node(prefix, Int8MatMul { kernel, residual: false }, inputs);
