@@ -2,7 +2,10 @@
 //! affine (and ReLU) applied while writing:
 //! - group norm over [C / G channels x H x W] per group, per-channel scale and shift (GroupNorm,
 //!   exported as Reshape -> InstanceNormalization -> Reshape -> Mul -> Add [-> Relu]);
-//! - layer norm over the last axis (LayerNormalization).
+//! - layer norm over the last axis (LayerNormalization);
+//! - the gated channel transformation (GCT) of MonoFormer's fusion blocks, one pass for the
+//!   per-channel sums of squares and one for the gated output (exported as 15 nodes, one of
+//!   which writes the whole tensor squared).
 //!
 //! tract runs the exported group norm as four ops and six passes over a tensor that does not fit
 //! in L2 (8 MB at the hybrid's 1/4 scale); here one group (61 KB there) is read from memory once
@@ -247,6 +250,118 @@ impl LayerNorm {
             // SAFETY: each task writes its own rows.
             let ys = unsafe { std::slice::from_raw_parts_mut(dst.ptr().add(r.start * self.cols), r.len() * self.cols) };
             self.normalize_rows(xs, ys);
+        });
+        Ok(())
+    }
+}
+
+/// Gated channel transformation on [batch][channels][spatial], as MonoFormer exports it:
+/// e_c = alpha_c sqrt(sum_hw x^2 + eps), n_c = gamma_c / sqrt(mean_c e^2 + eps_mean),
+/// y = x (1 + tanh(e_c n_c + beta_c)).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Gct {
+    pub batch: usize,
+    pub channels: usize,
+    pub spatial: usize,
+    pub epsilon: f32,
+    pub epsilon_mean: f32,
+    pub alpha: Vec<f32>,
+    pub gamma: Vec<f32>,
+    pub beta: Vec<f32>,
+}
+
+/// Sum of x^2 in 16 lanes (see `sum`).
+#[inline(always)]
+fn sum_of_squares(x: &[f32]) -> f32 {
+    let mut lanes = [0f32; 16];
+    let mut chunks = x.chunks_exact(16);
+    for c in &mut chunks {
+        for (l, &v) in lanes.iter_mut().zip(c) {
+            *l += v * v;
+        }
+    }
+    chunks.remainder().iter().map(|&v| v * v).sum::<f32>() + lanes.iter().sum::<f32>()
+}
+
+#[inline(always)]
+fn scale_plane(x: &[f32], gate: f32, y: &mut [f32]) {
+    y.iter_mut().zip(x).for_each(|(o, &v)| *o = v * gate);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+unsafe fn sum_of_squares_avx512(x: &[f32]) -> f32 {
+    sum_of_squares(x)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+unsafe fn scale_plane_avx512(x: &[f32], gate: f32, y: &mut [f32]) {
+    scale_plane(x, gate, y)
+}
+
+/// `sum_of_squares` at the widest width this CPU has.
+fn plane_sum_of_squares(w: Width, x: &[f32]) -> f32 {
+    match w {
+        // SAFETY: features detected by `width`.
+        #[cfg(target_arch = "x86_64")]
+        Width::Avx512 => unsafe { sum_of_squares_avx512(x) },
+        _ => sum_of_squares(x),
+    }
+}
+
+/// `scale_plane` at the widest width this CPU has.
+fn plane_scaled(w: Width, x: &[f32], gate: f32, y: &mut [f32]) {
+    match w {
+        // SAFETY: features detected by `width`.
+        #[cfg(target_arch = "x86_64")]
+        Width::Avx512 => unsafe { scale_plane_avx512(x, gate, y) },
+        _ => scale_plane(x, gate, y),
+    }
+}
+
+impl Gct {
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(batch: usize, channels: usize, spatial: usize, epsilon: f32, epsilon_mean: f32, alpha: Vec<f32>, gamma: Vec<f32>, beta: Vec<f32>) -> Result<Self> {
+        if channels == 0 || [alpha.len(), gamma.len(), beta.len()] != [channels; 3] {
+            return err(format!("gct: {} / {} / {} parameters for {channels} channels", alpha.len(), gamma.len(), beta.len()));
+        }
+        if !(epsilon >= 0.0 && epsilon_mean >= 0.0) {
+            return err(format!("gct: epsilons {epsilon} and {epsilon_mean} must be >= 0"));
+        }
+        Ok(Gct { batch, channels, spatial, epsilon, epsilon_mean, alpha, gamma, beta })
+    }
+
+    /// Runs on `x` into `y` (both [batch][channels][spatial]); channels spread over `threads`.
+    pub fn run(&self, x: &[f32], y: &mut [f32], threads: usize) -> Result<()> {
+        let len = self.batch * self.channels * self.spatial;
+        if x.len() != len || y.len() != len {
+            return err(format!("gct: input has {} values, output {}, expected {len}", x.len(), y.len()));
+        }
+        let planes = self.batch * self.channels;
+        let w = width();
+        let plane = |i: usize| &x[i * self.spatial..(i + 1) * self.spatial];
+        let mut squares = vec![0f32; planes];
+        let sums = SharedMut(squares.as_mut_ptr());
+        parallel::for_each(planes, threads, |i| {
+            // SAFETY: each plane writes its own sum.
+            unsafe { *sums.ptr().add(i) = plane_sum_of_squares(w, plane(i)) };
+        });
+        // The gates: a few hundred scalars, in the exported order of operations.
+        let mut gates = vec![0f32; planes];
+        for (sq, gate) in squares.chunks_exact(self.channels).zip(gates.chunks_exact_mut(self.channels)) {
+            let embedding: Vec<f32> = sq.iter().zip(&self.alpha).map(|(&s, &a)| (s + self.epsilon).sqrt() * a).collect();
+            let mean = embedding.iter().map(|e| e * e).sum::<f32>() / self.channels as f32;
+            let rms = (mean + self.epsilon_mean).sqrt();
+            for (c, g) in gate.iter_mut().enumerate() {
+                *g = (embedding[c] * (self.gamma[c] / rms) + self.beta[c]).tanh() + 1.0;
+            }
+        }
+        let dst = SharedMut(y.as_mut_ptr());
+        parallel::for_each(planes, threads, |i| {
+            // SAFETY: each plane writes its own output plane.
+            let out = unsafe { std::slice::from_raw_parts_mut(dst.ptr().add(i * self.spatial), self.spatial) };
+            plane_scaled(w, plane(i), gates[i], out);
         });
         Ok(())
     }

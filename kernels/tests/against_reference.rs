@@ -645,6 +645,37 @@ fn group_and_layer_norm_match_their_definitions() {
 }
 
 #[test]
+fn gated_channel_transformation_matches_its_definition() {
+    use edge_depth_kernels::norm::Gct;
+    let mut rng = ChaCha8Rng::seed_from_u64(29);
+    for (batch, channels, spatial) in [(1, 3, 1), (1, 16, 37), (2, 24, 160)] {
+        let x: Vec<f32> = (0..batch * channels * spatial).map(|_| rng.gen_range(-2.0..2.0)).collect();
+        let param = |rng: &mut ChaCha8Rng| (0..channels).map(|_| rng.gen_range(-1.0..1.0)).collect::<Vec<f32>>();
+        let (alpha, gamma, beta) = (param(&mut rng), param(&mut rng), param(&mut rng));
+        let k = Gct::new(batch, channels, spatial, 1e-5, 1e-5, alpha.clone(), gamma.clone(), beta.clone()).unwrap();
+        for threads in [1, 2] {
+            let mut y = vec![f32::NAN; x.len()];
+            pool(threads).install(|| k.run(&x, &mut y, threads)).unwrap();
+            for b in 0..batch {
+                let plane = |c: usize| &x[(b * channels + c) * spatial..(b * channels + c + 1) * spatial];
+                let e: Vec<f64> = (0..channels).map(|c| (plane(c).iter().map(|&v| v as f64 * v as f64).sum::<f64>() + 1e-5).sqrt() * alpha[c] as f64).collect();
+                let rms = (e.iter().map(|v| v * v).sum::<f64>() / channels as f64 + 1e-5).sqrt();
+                for c in 0..channels {
+                    let gate = 1.0 + (e[c] * gamma[c] as f64 / rms + beta[c] as f64).tanh();
+                    for (i, &v) in plane(c).iter().enumerate() {
+                        let (want, got) = (v as f64 * gate, y[(b * channels + c) * spatial + i] as f64);
+                        assert!((want - got).abs() <= 1e-5 * want.abs().max(1.0), "{batch}x{channels}x{spatial} threads {threads}: {got} vs {want}");
+                    }
+                }
+            }
+        }
+    }
+    assert!(Gct::new(1, 4, 8, 1e-5, 1e-5, vec![1.0; 3], vec![1.0; 4], vec![0.0; 4]).is_err());
+    let k = Gct::new(1, 4, 8, 1e-5, 1e-5, vec![1.0; 4], vec![1.0; 4], vec![0.0; 4]).unwrap();
+    assert!(k.run(&[0.0; 31], &mut [0.0; 32], 1).is_err());
+}
+
+#[test]
 fn bilinear_resize_follows_the_onnx_coordinate_modes() {
     use edge_depth_kernels::resize::{Bilinear, CoordinateMode};
     let (c, ih, iw) = (3, 5, 7);

@@ -15,6 +15,9 @@ fn fused_attention_and_resize_agree_with_tract_and_onnx_runtime() {
     assert!(f.pointwise_before_resize >= 4, "{f:?}");
     // The ViT blocks' attentions read their heads from the QKV projection in place.
     assert!(f.interleaved_attentions >= 4, "{f:?}");
+    // The fusion blocks' gated channel transformations run as one op each.
+    assert!(f.gcts >= 1, "{f:?}");
+    assert!(fused.kernels().iter().any(|k| k.op == "EdgeDepthGct"), "{:?}", fused.kernels());
     // The depth head's last 1x1 conv (to one channel) + ReLU runs on the pointwise kernel.
     assert!(f.pointwise_heads >= 1, "{f:?}");
     assert!(fused.kernels().iter().any(|k| k.kernel.starts_with("pointwise_conv_f32_1x")), "{:?}", fused.kernels());

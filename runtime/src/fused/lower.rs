@@ -7,7 +7,7 @@
 //!   1x1 convolution that it feeds moved before it, or folded into the int8 convolution it
 //!   feeds otherwise; likewise a Relu before an int8 convolution;
 //! - exported GroupNorm (+ residual Add, + ReLU) and LayerNormalization (`EdgeDepthGroupNorm`,
-//!   `EdgeDepthLayerNorm`);
+//!   `EdgeDepthLayerNorm`), and the gated channel transformation (`EdgeDepthGct`);
 //! - in int8 graphs, the exact GELU after an int8 matrix product and a residual Add of its
 //!   output, into its epilogue, and a layer norm before it, into its quantization;
 //! - a float 1x1 convolution to a few channels (+ Relu), a depth head's last layer
@@ -28,6 +28,7 @@ pub const RESIZE: &str = "EdgeDepthResizeBilinear";
 pub const GROUP_NORM: &str = "EdgeDepthGroupNorm";
 pub const LAYER_NORM: &str = "EdgeDepthLayerNorm";
 pub const POINTWISE: &str = "EdgeDepthPointwiseConv";
+pub const GCT: &str = "EdgeDepthGct";
 
 #[derive(Debug, Clone, Default, serde::Serialize)]
 pub struct FuseReport {
@@ -35,6 +36,8 @@ pub struct FuseReport {
     pub resizes: usize,
     pub group_norms: usize,
     pub layer_norms: usize,
+    /// Gated channel transformations (15 exported nodes each).
+    pub gcts: usize,
     /// Attentions reading interleaved heads in place (no head-split transposes and slices).
     pub interleaved_attentions: usize,
     /// Exact GELUs applied in the epilogue of the int8 matrix product before them.
@@ -59,7 +62,7 @@ pub struct FuseReport {
 
 impl FuseReport {
     pub fn fused(&self) -> usize {
-        self.attentions + self.resizes + self.group_norms + self.layer_norms
+        self.attentions + self.resizes + self.group_norms + self.layer_norms + self.gcts
     }
 }
 
@@ -155,6 +158,77 @@ fn other_constant(ix: &Index, n: &NodeProto, value: &str) -> Option<(String, Vec
     }
     let other = if n.input[0] == value { &n.input[1] } else if n.input[1] == value { &n.input[0] } else { return None };
     Some((other.clone(), floats(ix.init.get(other.as_str())?)?))
+}
+
+/// The gated channel transformation as MonoFormer exports it, found from its `Mul(x, x)` `at`:
+/// ReduceSum(hw) -> Add eps -> Sqrt -> Mul alpha = e; Mul(e, e) -> ReduceMean(c) -> Add eps ->
+/// Sqrt -> Div(gamma, .) = n; Mul(e, n) -> Add beta -> Tanh -> Add 1 -> Mul(x, .). Every
+/// intermediate read only inside the chain. Returns the fused node (inputs x, alpha, gamma,
+/// beta) and the nodes it replaces, the last one first.
+fn gct_at(g: &GraphProto, ix: &Index, at: usize) -> Option<(NodeProto, Vec<usize>)> {
+    let square = &g.node[at];
+    if square.op_type != "Mul" || !standard(square) || square.input.len() != 2 || square.input[0] != square.input[1] {
+        return None;
+    }
+    let x = square.input[0].as_str();
+    let scalar = |n: &NodeProto, value: &str| other_constant(ix, n, value).filter(|(_, v)| v.len() == 1).map(|(_, v)| v[0]);
+    let axes = |n: &NodeProto| match n.input.get(1).filter(|a| !a.is_empty()) {
+        Some(a) => ix.init.get(a.as_str()).and_then(|t| int64s(t)),
+        None => attr(n, "axes").map(|a| a.ints.clone()),
+    };
+    let keeps_dims = |n: &NodeProto| attr(n, "keepdims").is_none_or(|a| a.i == 1);
+    let (sum_i, sum) = sole_reader_of(g, ix, &square.output[0], "ReduceSum")?;
+    if axes(sum)? != [2, 3] || !keeps_dims(sum) {
+        return None;
+    }
+    let (eps_i, eps) = sole_reader_of(g, ix, &sum.output[0], "Add")?;
+    let epsilon = scalar(eps, &sum.output[0])?;
+    let (l2_i, l2) = sole_reader_of(g, ix, &eps.output[0], "Sqrt")?;
+    let (emb_i, emb) = sole_reader_of(g, ix, &l2.output[0], "Mul")?;
+    let (alpha, _) = other_constant(ix, emb, &l2.output[0])?;
+    let e = emb.output[0].as_str();
+    // e is read by Mul(e, e) and by Mul(e, n), nothing else.
+    let mut readers = ix.readers.get(e)?.clone();
+    readers.sort_unstable();
+    readers.dedup();
+    let [r0, r1] = readers[..] else { return None };
+    let squares_e = |i: usize| g.node[i].op_type == "Mul" && g.node[i].input.iter().all(|v| v == e);
+    let (esq_i, scaled_i) = if squares_e(r0) { (r0, r1) } else if squares_e(r1) { (r1, r0) } else { return None };
+    let esq = &g.node[esq_i];
+    let (mean_i, mean) = sole_reader_of(g, ix, &esq.output[0], "ReduceMean")?;
+    if attr(mean, "axes").map(|a| a.ints.clone()).or_else(|| axes(mean))? != [1] || !keeps_dims(mean) {
+        return None;
+    }
+    let (eps2_i, eps2) = sole_reader_of(g, ix, &mean.output[0], "Add")?;
+    let epsilon_mean = scalar(eps2, &mean.output[0])?;
+    let (rms_i, rms) = sole_reader_of(g, ix, &eps2.output[0], "Sqrt")?;
+    let (div_i, div) = sole_reader_of(g, ix, &rms.output[0], "Div")?;
+    if div.input.len() != 2 || div.input[1] != rms.output[0] || !ix.init.contains_key(div.input[0].as_str()) {
+        return None;
+    }
+    let gamma = div.input[0].clone();
+    let scaled = &g.node[scaled_i];
+    if !standard(scaled) || scaled.op_type != "Mul" || ix.sole_reader(&div.output[0]) != Some(scaled_i) || !scaled.input.iter().any(|v| v == e) {
+        return None;
+    }
+    let (shift_i, shift) = sole_reader_of(g, ix, &scaled.output[0], "Add")?;
+    let (beta, _) = other_constant(ix, shift, &scaled.output[0])?;
+    let (tanh_i, tanh) = sole_reader_of(g, ix, &shift.output[0], "Tanh")?;
+    let (gate_i, gate) = sole_reader_of(g, ix, &tanh.output[0], "Add")?;
+    let (out_i, out) = sole_reader_of(g, ix, &gate.output[0], "Mul")?;
+    if scalar(gate, &tanh.output[0])? != 1.0 || !out.input.iter().any(|v| v == x) {
+        return None;
+    }
+    let node = NodeProto {
+        name: out.name.clone(),
+        op_type: GCT.into(),
+        domain: DOMAIN.into(),
+        input: vec![x.to_string(), alpha, gamma, beta],
+        output: out.output.clone(),
+        attribute: vec![float_attr("epsilon", epsilon), float_attr("epsilon_mean", epsilon_mean)],
+        ..Default::default()
+    };
+    Some((node, vec![out_i, at, sum_i, eps_i, l2_i, emb_i, esq_i, mean_i, eps2_i, rms_i, div_i, scaled_i, shift_i, tanh_i, gate_i]))
 }
 
 /// GroupNorm as exported: Reshape [n, G, -1] -> InstanceNormalization (identity affine) ->
@@ -602,6 +676,13 @@ pub fn lower(model: &ModelProto, attention: AttentionPrecision) -> Result<(Model
             replacement.insert(j, conv);
             removed.insert(i);
             report.relus_into_conv += 1;
+        } else if let Some((node, nodes)) = gct_at(g, &ix, i) {
+            if nodes.iter().any(|k| removed.contains(k) || replacement.contains_key(k)) {
+                continue;
+            }
+            replacement.insert(nodes[0], node);
+            removed.extend(nodes[1..].iter().copied());
+            report.gcts += 1;
         } else if let Some((node, nodes)) = residual_after_matmul(g, &ix, i) {
             if nodes.iter().any(|k| removed.contains(k) || replacement.contains_key(k)) {
                 continue;

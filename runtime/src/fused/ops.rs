@@ -6,11 +6,11 @@ use tract_hir::internal::*;
 use tract_onnx::model::ParsingContext;
 use tract_onnx::pb::NodeProto;
 
-use edge_depth_kernels::norm::{GroupNorm, LayerNorm};
+use edge_depth_kernels::norm::{Gct, GroupNorm, LayerNorm};
 
 use edge_depth_kernels::pointwise::Pointwise;
 
-use super::lower::{ATTENTION, GROUP_NORM, LAYER_NORM, POINTWISE, RESIZE};
+use super::lower::{ATTENTION, GCT, GROUP_NORM, LAYER_NORM, POINTWISE, RESIZE};
 use crate::quantized::ops::eval_on_kernel;
 
 pub fn register(onnx: &mut tract_onnx::Onnx) {
@@ -18,6 +18,7 @@ pub fn register(onnx: &mut tract_onnx::Onnx) {
     onnx.op_register.insert(RESIZE, build_resize);
     onnx.op_register.insert(GROUP_NORM, build_group_norm);
     onnx.op_register.insert(LAYER_NORM, build_layer_norm);
+    onnx.op_register.insert(GCT, build_gct);
     onnx.op_register.insert(POINTWISE, build_pointwise);
 }
 
@@ -49,6 +50,12 @@ fn build_group_norm(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box
 
 fn build_layer_norm(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
     let spec = NormSpec { kind: NormKind::Layer, epsilon: float_attr(node, "epsilon").unwrap_or(1e-5) };
+    Ok((tract_hir::ops::expandable::expand(spec), vec![]))
+}
+
+fn build_gct(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
+    let epsilon_mean = float_attr(node, "epsilon_mean").with_context(|| format!("{}: no epsilon_mean", node.name))?;
+    let spec = NormSpec { kind: NormKind::Gct { epsilon_mean }, epsilon: float_attr(node, "epsilon").unwrap_or(1e-5) };
     Ok((tract_hir::ops::expandable::expand(spec), vec![]))
 }
 
@@ -316,6 +323,8 @@ impl TypedOp for FusedResize {
 enum NormKind {
     Group { groups: usize, relu: bool },
     Layer,
+    /// Inputs x, alpha, gamma, beta.
+    Gct { epsilon_mean: f32 },
 }
 
 /// Group norm (+ affine, + ReLU) on NCHW, or layer norm over the last axis; scale and shift are
@@ -331,6 +340,7 @@ impl Expansion for NormSpec {
         match self.kind {
             NormKind::Group { .. } => GROUP_NORM.into(),
             NormKind::Layer => LAYER_NORM.into(),
+            NormKind::Gct { .. } => GCT.into(),
         }
     }
 
@@ -349,6 +359,13 @@ impl Expansion for NormSpec {
 
     fn wire(&self, prefix: &str, model: &mut TypedModel, inputs: &[OutletId]) -> TractResult<TVec<OutletId>> {
         let shape = model.outlet_fact(inputs[0])?.shape.as_concrete().map(|s| s.to_vec()).with_context(|| format!("{prefix}: normalisation needs a fixed shape"))?;
+        if let NormKind::Gct { epsilon_mean } = self.kind {
+            ensure!(inputs.len() == 4, "{prefix}: gct takes x, alpha, gamma and beta");
+            let [n, c, ref spatial @ ..] = shape[..] else { bail!("{prefix}: gct input {shape:?} has no channel axis") };
+            let param = |i: usize| constant_input(model, prefix, inputs, i).map(|(_, v)| v);
+            let k = Gct::new(n, c, spatial.iter().product(), self.epsilon, epsilon_mean, param(1)?, param(2)?, param(3)?).map_err(|e| format_err!("{prefix}: {e}"))?;
+            return model.wire_node(prefix, FusedNorm { kernel: NormKernel::Gct(std::sync::Arc::new(k)), shape, residual: false }, &inputs[..1]);
+        }
         let gamma = constant_input(model, prefix, inputs, 1)?.1;
         let beta = if inputs.len() >= 3 { constant_input(model, prefix, inputs, 2)?.1 } else { vec![0.0; gamma.len()] };
         let mut wired: Vec<OutletId> = vec![inputs[0]];
@@ -369,6 +386,7 @@ impl Expansion for NormSpec {
                 let k = LayerNorm::new(cols, self.epsilon, gamma, beta).map_err(|e| format_err!("{prefix}: {e}"))?;
                 NormKernel::Layer(std::sync::Arc::new(k))
             }
+            NormKind::Gct { .. } => bail!("{prefix}: gct is wired above"),
         };
         let residual = wired.len() == 2;
         model.wire_node(prefix, FusedNorm { kernel, shape, residual }, &wired)
@@ -379,6 +397,7 @@ impl Expansion for NormSpec {
 enum NormKernel {
     Group(std::sync::Arc<GroupNorm>),
     Layer(std::sync::Arc<LayerNorm>),
+    Gct(std::sync::Arc<Gct>),
 }
 
 #[derive(Debug, Clone)]
@@ -394,6 +413,7 @@ impl PartialEq for FusedNorm {
         match (&self.kernel, &other.kernel) {
             (NormKernel::Group(a), NormKernel::Group(b)) => std::sync::Arc::ptr_eq(a, b),
             (NormKernel::Layer(a), NormKernel::Layer(b)) => std::sync::Arc::ptr_eq(a, b),
+            (NormKernel::Gct(a), NormKernel::Gct(b)) => std::sync::Arc::ptr_eq(a, b),
             _ => false,
         }
     }
@@ -405,6 +425,7 @@ impl Op for FusedNorm {
         match self.kernel {
             NormKernel::Group(_) => GROUP_NORM.into(),
             NormKernel::Layer(_) => LAYER_NORM.into(),
+            NormKernel::Gct(_) => GCT.into(),
         }
     }
     fn info(&self) -> TractResult<Vec<String>> {
@@ -413,6 +434,7 @@ impl Op for FusedNorm {
             NormKernel::Group(k) if k.relu => "group_norm_relu_f32".into(),
             NormKernel::Group(_) => "group_norm_f32".into(),
             NormKernel::Layer(_) => "layer_norm_f32".into(),
+            NormKernel::Gct(_) => "gated_channel_transform_f32".into(),
         }])
     }
     op_as_typed_op!();
@@ -425,6 +447,7 @@ impl EvalOp for FusedNorm {
         eval_on_kernel(&inputs, &self.shape, |x, y, threads| match &self.kernel {
             NormKernel::Group(k) => k.run_with_residual(x[0], x.get(1).copied(), y, threads),
             NormKernel::Layer(k) => k.run(x[0], y, threads),
+            NormKernel::Gct(k) => k.run(x[0], y, threads),
         })
     }
 }
