@@ -44,6 +44,7 @@ pub mod isa;
 pub mod linear;
 pub mod norm;
 pub mod pointwise;
+pub mod pool;
 mod parallel;
 pub mod quantize;
 pub mod resize;

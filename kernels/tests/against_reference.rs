@@ -676,6 +676,43 @@ fn gated_channel_transformation_matches_its_definition() {
 }
 
 #[test]
+fn max_pool_matches_its_definition() {
+    use edge_depth_kernels::pool::MaxPool2d;
+    let mut rng = ChaCha8Rng::seed_from_u64(31);
+    // The ResNet stem's 3x3 / 2 with TF-style pads, symmetric pads, none, a rectangular window.
+    for (planes, h, w, k, s, pads) in [(3, 9, 13, [3, 3], [2, 2], [0, 0, 1, 1]), (2, 8, 8, [3, 3], [2, 2], [1, 1, 1, 1]), (4, 7, 5, [2, 2], [1, 1], [0; 4]), (1, 6, 11, [3, 1], [1, 2], [1, 0, 1, 0])] {
+        let p = MaxPool2d::new(planes, (h, w), k, s, pads).unwrap();
+        let x: Vec<f32> = (0..planes * h * w).map(|_| rng.gen_range(-5.0..5.0)).collect();
+        let (oh, ow) = p.output;
+        assert_eq!((oh, ow), ((h + pads[0] + pads[2] - k[0]) / s[0] + 1, (w + pads[1] + pads[3] - k[1]) / s[1] + 1));
+        for threads in [1, 2] {
+            let mut y = vec![f32::NAN; planes * oh * ow];
+            pool(threads).install(|| p.run(&x, &mut y, threads)).unwrap();
+            for c in 0..planes {
+                for oy in 0..oh {
+                    for ox in 0..ow {
+                        let mut want = f32::NEG_INFINITY;
+                        for ky in 0..k[0] {
+                            for kx in 0..k[1] {
+                                let (iy, ix) = ((oy * s[0] + ky) as isize - pads[0] as isize, (ox * s[1] + kx) as isize - pads[1] as isize);
+                                if iy >= 0 && ix >= 0 && (iy as usize) < h && (ix as usize) < w {
+                                    want = want.max(x[(c * h + iy as usize) * w + ix as usize]);
+                                }
+                            }
+                        }
+                        assert_eq!(y[(c * oh + oy) * ow + ox], want, "{planes}x{h}x{w} k {k:?} s {s:?} pads {pads:?} at {c},{oy},{ox}");
+                    }
+                }
+            }
+        }
+    }
+    assert!(MaxPool2d::new(1, (2, 2), [3, 3], [1, 1], [0; 4]).is_err());
+    assert!(MaxPool2d::new(1, (4, 4), [2, 2], [1, 1], [2, 0, 0, 0]).is_err());
+    let p = MaxPool2d::new(1, (4, 4), [2, 2], [2, 2], [0; 4]).unwrap();
+    assert!(p.run(&[0.0; 15], &mut [0.0; 4], 1).is_err());
+}
+
+#[test]
 fn bilinear_resize_follows_the_onnx_coordinate_modes() {
     use edge_depth_kernels::resize::{Bilinear, CoordinateMode};
     let (c, ih, iw) = (3, 5, 7);

@@ -15,6 +15,8 @@ fn fused_attention_and_resize_agree_with_tract_and_onnx_runtime() {
     assert!(f.pointwise_before_resize >= 4, "{f:?}");
     // The ViT blocks' attentions read their heads from the QKV projection in place.
     assert!(f.interleaved_attentions >= 4, "{f:?}");
+    // The ResNet stem's max pool runs on our kernel.
+    assert!(f.max_pools == 1, "{f:?}");
     // The fusion blocks' gated channel transformations run as one op each.
     assert!(f.gcts >= 1, "{f:?}");
     assert!(fused.kernels().iter().any(|k| k.op == "EdgeDepthGct"), "{:?}", fused.kernels());

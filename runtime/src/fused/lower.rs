@@ -7,7 +7,8 @@
 //!   1x1 convolution that it feeds moved before it, or folded into the int8 convolution it
 //!   feeds otherwise; likewise a Relu before an int8 convolution;
 //! - exported GroupNorm (+ residual Add, + ReLU) and LayerNormalization (`EdgeDepthGroupNorm`,
-//!   `EdgeDepthLayerNorm`), and the gated channel transformation (`EdgeDepthGct`);
+//!   `EdgeDepthLayerNorm`), the gated channel transformation (`EdgeDepthGct`) and `MaxPool`
+//!   (`EdgeDepthMaxPool`);
 //! - in int8 graphs, the exact GELU after an int8 matrix product and a residual Add of its
 //!   output, into its epilogue, and a layer norm before it, into its quantization;
 //! - a float 1x1 convolution to a few channels (+ Relu), a depth head's last layer
@@ -29,6 +30,7 @@ pub const GROUP_NORM: &str = "EdgeDepthGroupNorm";
 pub const LAYER_NORM: &str = "EdgeDepthLayerNorm";
 pub const POINTWISE: &str = "EdgeDepthPointwiseConv";
 pub const GCT: &str = "EdgeDepthGct";
+pub const MAX_POOL: &str = "EdgeDepthMaxPool";
 
 #[derive(Debug, Clone, Default, serde::Serialize)]
 pub struct FuseReport {
@@ -38,6 +40,7 @@ pub struct FuseReport {
     pub layer_norms: usize,
     /// Gated channel transformations (15 exported nodes each).
     pub gcts: usize,
+    pub max_pools: usize,
     /// Attentions reading interleaved heads in place (no head-split transposes and slices).
     pub interleaved_attentions: usize,
     /// Exact GELUs applied in the epilogue of the int8 matrix product before them.
@@ -62,7 +65,7 @@ pub struct FuseReport {
 
 impl FuseReport {
     pub fn fused(&self) -> usize {
-        self.attentions + self.resizes + self.group_norms + self.layer_norms + self.gcts
+        self.attentions + self.resizes + self.group_norms + self.layer_norms + self.gcts + self.max_pools
     }
 }
 
@@ -229,6 +232,34 @@ fn gct_at(g: &GraphProto, ix: &Index, at: usize) -> Option<(NodeProto, Vec<usize
         ..Default::default()
     };
     Some((node, vec![out_i, at, sum_i, eps_i, l2_i, emb_i, esq_i, mean_i, eps2_i, rms_i, div_i, scaled_i, shift_i, tanh_i, gate_i]))
+}
+
+/// A 2-D `MaxPool` without dilation, ceil rounding, auto padding or indices output.
+fn max_pool_node(n: &NodeProto) -> Option<NodeProto> {
+    if n.op_type != "MaxPool" || !standard(n) || n.output.iter().skip(1).any(|o| !o.is_empty()) {
+        return None;
+    }
+    let ints = |name: &str| attr(n, name).map(|a| a.ints.clone());
+    let kernel = ints("kernel_shape").filter(|k| k.len() == 2 && k.iter().all(|&v| v > 0))?;
+    let strides = ints("strides").unwrap_or(vec![1, 1]);
+    let pads = ints("pads").unwrap_or(vec![0; 4]);
+    let plain = attr(n, "ceil_mode").is_none_or(|a| a.i == 0)
+        && attr(n, "storage_order").is_none_or(|a| a.i == 0)
+        && attr(n, "auto_pad").is_none_or(|a| a.s.is_empty() || a.s == b"NOTSET")
+        && ints("dilations").is_none_or(|d| d.iter().all(|&v| v == 1));
+    if !plain || strides.len() != 2 || strides.iter().any(|&v| v < 1) || pads.len() != 4 || pads.iter().any(|&v| v < 0) {
+        return None;
+    }
+    let ints_attr = |name: &str, v: Vec<i64>| AttributeProto { name: name.into(), r#type: AttributeType::Ints as i32, ints: v, ..Default::default() };
+    Some(NodeProto {
+        name: n.name.clone(),
+        op_type: MAX_POOL.into(),
+        domain: DOMAIN.into(),
+        input: vec![n.input[0].clone()],
+        output: vec![n.output[0].clone()],
+        attribute: vec![ints_attr("kernel_shape", kernel), ints_attr("strides", strides), ints_attr("pads", pads)],
+        ..Default::default()
+    })
 }
 
 /// GroupNorm as exported: Reshape [n, G, -1] -> InstanceNormalization (identity affine) ->
@@ -649,6 +680,9 @@ pub fn lower(model: &ModelProto, attention: AttentionPrecision) -> Result<(Model
                 },
             }
             report.resizes += 1;
+        } else if let Some(p) = max_pool_node(n) {
+            replacement.insert(i, p);
+            report.max_pools += 1;
         } else if let Some(r) = layer_norm_node(&ix, n) {
             replacement.insert(i, r);
             report.layer_norms += 1;

@@ -7,10 +7,11 @@ use tract_onnx::model::ParsingContext;
 use tract_onnx::pb::NodeProto;
 
 use edge_depth_kernels::norm::{Gct, GroupNorm, LayerNorm};
+use edge_depth_kernels::pool::MaxPool2d;
 
 use edge_depth_kernels::pointwise::Pointwise;
 
-use super::lower::{ATTENTION, GCT, GROUP_NORM, LAYER_NORM, POINTWISE, RESIZE};
+use super::lower::{ATTENTION, GCT, GROUP_NORM, LAYER_NORM, MAX_POOL, POINTWISE, RESIZE};
 use crate::quantized::ops::eval_on_kernel;
 
 pub fn register(onnx: &mut tract_onnx::Onnx) {
@@ -19,6 +20,7 @@ pub fn register(onnx: &mut tract_onnx::Onnx) {
     onnx.op_register.insert(GROUP_NORM, build_group_norm);
     onnx.op_register.insert(LAYER_NORM, build_layer_norm);
     onnx.op_register.insert(GCT, build_gct);
+    onnx.op_register.insert(MAX_POOL, build_max_pool);
     onnx.op_register.insert(POINTWISE, build_pointwise);
 }
 
@@ -57,6 +59,97 @@ fn build_gct(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn In
     let epsilon_mean = float_attr(node, "epsilon_mean").with_context(|| format!("{}: no epsilon_mean", node.name))?;
     let spec = NormSpec { kind: NormKind::Gct { epsilon_mean }, epsilon: float_attr(node, "epsilon").unwrap_or(1e-5) };
     Ok((tract_hir::ops::expandable::expand(spec), vec![]))
+}
+
+fn build_max_pool(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
+    let ints = |name: &str| -> TractResult<Vec<usize>> {
+        let a = node.attribute.iter().find(|a| a.name == name).with_context(|| format!("{}: no {name}", node.name))?;
+        Ok(a.ints.iter().map(|&v| v as usize).collect())
+    };
+    let (k, s, p) = (ints("kernel_shape")?, ints("strides")?, ints("pads")?);
+    ensure!(k.len() == 2 && s.len() == 2 && p.len() == 4, "{}: a 2-d pool needs 2 kernel dims, 2 strides and 4 pads", node.name);
+    Ok((tract_hir::ops::expandable::expand(MaxPoolSpec { kernel: [k[0], k[1]], stride: [s[0], s[1]], pads: [p[0], p[1], p[2], p[3]] }), vec![]))
+}
+
+/// `MaxPool` on NCHW with constant geometry.
+#[derive(Debug, Clone)]
+struct MaxPoolSpec {
+    kernel: [usize; 2],
+    stride: [usize; 2],
+    pads: [usize; 4],
+}
+
+impl MaxPoolSpec {
+    fn kernel_for(&self, shape: &[usize]) -> TractResult<MaxPool2d> {
+        let [n, c, h, w] = shape[..] else { bail!("max pool input {shape:?} is not NCHW") };
+        MaxPool2d::new(n * c, (h, w), self.kernel, self.stride, self.pads).map_err(|e| format_err!("{e}"))
+    }
+}
+
+impl Expansion for MaxPoolSpec {
+    fn name(&self) -> StaticName {
+        MAX_POOL.into()
+    }
+
+    fn rules<'r, 'p: 'r, 's: 'r>(&'s self, s: &mut Solver<'r>, inputs: &'p [TensorProxy], outputs: &'p [TensorProxy]) -> InferenceResult {
+        check_input_arity(inputs, 1)?;
+        check_output_arity(outputs, 1)?;
+        s.equals(&inputs[0].datum_type, f32::datum_type())?;
+        s.equals(&outputs[0].datum_type, f32::datum_type())?;
+        s.equals(&inputs[0].rank, 4)?;
+        s.given(&inputs[0].shape, move |s, shape| {
+            let dims: Option<Vec<usize>> = shape.iter().map(|d| d.to_usize().ok()).collect();
+            let Some(dims) = dims else { return Ok(()) };
+            let (oh, ow) = self.kernel_for(&dims)?.output;
+            s.equals(&outputs[0].shape, ShapeFactoid::from(vec![dims[0].to_dim(), dims[1].to_dim(), oh.to_dim(), ow.to_dim()]))
+        })
+    }
+
+    fn wire(&self, prefix: &str, model: &mut TypedModel, inputs: &[OutletId]) -> TractResult<TVec<OutletId>> {
+        let shape = model.outlet_fact(inputs[0])?.shape.as_concrete().map(|s| s.to_vec()).with_context(|| format!("{prefix}: max pool needs a fixed shape"))?;
+        let kernel = self.kernel_for(&shape).with_context(|| prefix.to_string())?;
+        let out_shape = vec![shape[0], shape[1], kernel.output.0, kernel.output.1];
+        model.wire_node(prefix, FusedMaxPool { kernel: std::sync::Arc::new(kernel), out_shape }, inputs)
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct FusedMaxPool {
+    kernel: std::sync::Arc<MaxPool2d>,
+    out_shape: Vec<usize>,
+}
+
+impl PartialEq for FusedMaxPool {
+    fn eq(&self, other: &Self) -> bool {
+        std::sync::Arc::ptr_eq(&self.kernel, &other.kernel)
+    }
+}
+impl Eq for FusedMaxPool {}
+
+impl Op for FusedMaxPool {
+    fn name(&self) -> StaticName {
+        MAX_POOL.into()
+    }
+    fn info(&self) -> TractResult<Vec<String>> {
+        let [kh, kw] = self.kernel.kernel;
+        Ok(vec![format!("max_pool_f32_{kh}x{kw}")])
+    }
+    op_as_typed_op!();
+}
+
+impl EvalOp for FusedMaxPool {
+    op_out_of_plan!();
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        ensure!(inputs.len() == 1, "{MAX_POOL} takes one input, got {}", inputs.len());
+        eval_on_kernel(&inputs, &self.out_shape, |x, y, threads| self.kernel.run(x[0], y, threads))
+    }
+}
+
+impl TypedOp for FusedMaxPool {
+    fn output_facts(&self, _inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        Ok(tvec!(f32::fact(&self.out_shape)))
+    }
+    as_op!();
 }
 
 fn build_attention(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {

@@ -1,0 +1,92 @@
+//! Max pooling of NCHW planes (ONNX `MaxPool`, no dilation, floor rounding): for each output
+//! row the input rows under the window are reduced first (contiguous, vectorises), then the
+//! columns of that row at the window's taps. Padding never wins: it is left out, not -inf.
+//!
+//! tract runs the ResNet stem's 3x3 / 2 pool (64 planes of 96 x 320) in 4.4 ms; this is one read
+//! of the input and one write of the output.
+
+use crate::parallel::{self, SharedMut};
+use crate::{err, Result};
+
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct MaxPool2d {
+    pub planes: usize,
+    /// Input (height, width).
+    pub input: (usize, usize),
+    pub kernel: [usize; 2],
+    pub stride: [usize; 2],
+    /// top, left, bottom, right.
+    pub pads: [usize; 4],
+    /// Output (height, width).
+    pub output: (usize, usize),
+}
+
+/// The input indices under window `o` of one axis: [o * stride - pad, + kernel), clipped.
+fn window(o: usize, stride: usize, pad: usize, kernel: usize, len: usize) -> std::ops::Range<usize> {
+    let start = (o * stride).saturating_sub(pad);
+    let end = (o * stride + kernel).saturating_sub(pad).min(len);
+    start..end
+}
+
+#[inline(always)]
+fn plane(p: &MaxPool2d, x: &[f32], y: &mut [f32], rows: &mut [f32]) {
+    let ((h, w), (oh, ow)) = (p.input, p.output);
+    for oy in 0..oh {
+        let ys = window(oy, p.stride[0], p.pads[0], p.kernel[0], h);
+        rows.copy_from_slice(&x[ys.start * w..(ys.start + 1) * w]);
+        for iy in ys.start + 1..ys.end {
+            for (m, &v) in rows.iter_mut().zip(&x[iy * w..(iy + 1) * w]) {
+                *m = m.max(v);
+            }
+        }
+        for (ox, out) in y[oy * ow..(oy + 1) * ow].iter_mut().enumerate() {
+            let xs = window(ox, p.stride[1], p.pads[1], p.kernel[1], w);
+            *out = rows[xs].iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2")]
+unsafe fn plane_avx512(p: &MaxPool2d, x: &[f32], y: &mut [f32], rows: &mut [f32]) {
+    plane(p, x, y, rows)
+}
+
+impl MaxPool2d {
+    pub fn new(planes: usize, input: (usize, usize), kernel: [usize; 2], stride: [usize; 2], pads: [usize; 4]) -> Result<Self> {
+        let (h, w) = input;
+        if planes == 0 || h == 0 || w == 0 || kernel.contains(&0) || stride.contains(&0) {
+            return err(format!("max pool of {planes} planes {h}x{w}, kernel {kernel:?}, stride {stride:?}: empty"));
+        }
+        let (hp, wp) = (h + pads[0] + pads[2], w + pads[1] + pads[3]);
+        if hp < kernel[0] || wp < kernel[1] || pads[0] >= kernel[0] || pads[1] >= kernel[1] || pads[2] >= kernel[0] || pads[3] >= kernel[1] {
+            return err(format!("max pool: kernel {kernel:?} and pads {pads:?} do not fit a {h}x{w} input"));
+        }
+        let output = ((hp - kernel[0]) / stride[0] + 1, (wp - kernel[1]) / stride[1] + 1);
+        Ok(MaxPool2d { planes, input, kernel, stride, pads, output })
+    }
+
+    /// Runs on `x` ([planes][h][w]) into `y` ([planes][oh][ow]); planes spread over `threads`.
+    pub fn run(&self, x: &[f32], y: &mut [f32], threads: usize) -> Result<()> {
+        let ((h, w), (oh, ow)) = (self.input, self.output);
+        if x.len() != self.planes * h * w || y.len() != self.planes * oh * ow {
+            return err(format!("max pool {}x{h}x{w} -> {oh}x{ow}: got {} in, {} out", self.planes, x.len(), y.len()));
+        }
+        #[cfg(target_arch = "x86_64")]
+        let avx512 = std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("avx2");
+        let dst = SharedMut(y.as_mut_ptr());
+        parallel::for_each(self.planes, threads, |c| {
+            // SAFETY: plane c of the output is written by this task only.
+            let out = unsafe { std::slice::from_raw_parts_mut(dst.ptr().add(c * oh * ow), oh * ow) };
+            let src = &x[c * h * w..(c + 1) * h * w];
+            let mut rows = vec![0f32; w];
+            #[cfg(target_arch = "x86_64")]
+            if avx512 {
+                // SAFETY: features detected above.
+                return unsafe { plane_avx512(self, src, out, &mut rows) };
+            }
+            plane(self, src, out, &mut rows);
+        });
+        Ok(())
+    }
+}
