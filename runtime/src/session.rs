@@ -222,12 +222,23 @@ impl Session {
         Ok(tensor)
     }
 
+    /// Runs `f` (a plan run) with this session's executor as tract's, on one of the executor's
+    /// own threads: each op's parallel work then starts from a pool thread, without the two
+    /// cross-thread wake-ups per op that a call from outside the pool takes (about 400 ops a
+    /// frame on the hybrid).
+    fn on_executor<R: Send>(&self, f: impl FnOnce() -> R + Send) -> R {
+        use tract_linalg::multithread::{multithread_tract_scope, Executor};
+        match &self.executor {
+            Executor::MultiThread(pool) => pool.install(|| multithread_tract_scope(self.executor.clone(), f)),
+            _ => multithread_tract_scope(self.executor.clone(), f),
+        }
+    }
+
     /// Checks the input's size, wraps it as 1x3xHxW and runs the plan on this session's executor;
     /// outputs come back as f32 whatever the plan computes in.
     fn run_plan(&self, input: Vec<f32>) -> Result<TVec<TValue>> {
         let tensor = self.input_tensor(input)?;
-        let outputs = tract_linalg::multithread::multithread_tract_scope(self.executor.clone(), || self.plan.run(tvec!(tensor.into())))
-            .map_err(|e| Error::tract(format!("{}: inference", self.model_name), e))?;
+        let outputs = self.on_executor(|| self.plan.run(tvec!(tensor.into()))).map_err(|e| Error::tract(format!("{}: inference", self.model_name), e))?;
         if !self.f16 {
             return Ok(outputs);
         }
@@ -275,7 +286,7 @@ impl Session {
         let tensor = self.input_tensor(input)?;
         let mut timings = Vec::new();
         let mut state = TypedSimpleState::new(&self.plan).map_err(|e| Error::tract("profiling", e))?;
-        tract_linalg::multithread::multithread_tract_scope(self.executor.clone(), || {
+        self.on_executor(|| {
             state.run_plan_with_eval(tvec!(tensor.into()), |ctx, op_state, node, inputs| {
                 let t = Instant::now();
                 let r = tract_onnx::tract_core::plan::eval(ctx, op_state, node, inputs);
