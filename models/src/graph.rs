@@ -21,6 +21,11 @@ pub struct Value {
 }
 
 impl Value {
+    /// The size of the last axis (1 for a scalar, as broadcasting treats it).
+    pub fn last_dim(&self) -> usize {
+        self.shape.last().copied().unwrap_or(1)
+    }
+
     pub fn numel(&self) -> usize {
         self.shape.iter().product()
     }

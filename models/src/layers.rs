@@ -163,7 +163,7 @@ impl Builder {
 
     /// `nn.Linear(in, out)` on the last axis: MatMul with the transposed weight, then Add bias.
     pub fn linear(&mut self, prefix: &str, x: &Value, out: usize) -> Value {
-        let cin = *x.shape.last().expect("linear on a scalar");
+        let cin = x.last_dim();
         let w = self.w.take(&Self::join(prefix, "weight"), &[out, cin], Init::fan_in(cin));
         let b = self.w.take(&Self::join(prefix, "bias"), &[out], Init::fan_in(cin));
         // Stored [in, out] so the MatMul needs no transpose at run time.
@@ -178,14 +178,16 @@ impl Builder {
         let rows: usize = x.shape[..x.shape.len() - 1].iter().product();
         self.g.add_macs(rows * cin * out);
         let mut shape = x.shape.clone();
-        *shape.last_mut().unwrap() = out;
+        if let Some(last) = shape.last_mut() {
+            *last = out;
+        }
         let mm = self.g.node("MatMul", &Self::join(prefix, "matmul"), &[&x.name, &wv.name], vec![], shape.clone());
         self.g.node("Add", prefix, &[&mm.name, &bv.name], vec![], shape)
     }
 
     /// `nn.LayerNorm(C)` over the last axis.
     pub fn layer_norm(&mut self, prefix: &str, x: &Value, eps: f32) -> Value {
-        let c = *x.shape.last().unwrap();
+        let c = x.last_dim();
         let s = self.w.take(&Self::join(prefix, "weight"), &[c], Init::Const(1.0));
         let b = self.w.take(&Self::join(prefix, "bias"), &[c], Init::Const(0.0));
         let sv = self.g.weight(&Self::join(prefix, "weight"), &[c], s);
@@ -277,7 +279,7 @@ impl Builder {
         let r = a.shape.len();
         assert_eq!(a.shape[r - 1], b.shape[b.shape.len() - 2], "matmul {name}: {:?} x {:?}", a.shape, b.shape);
         let mut shape = a.shape.clone();
-        shape[r - 1] = *b.shape.last().unwrap();
+        shape[r - 1] = b.last_dim();
         let batch: usize = a.shape[..r - 2].iter().product();
         self.g.add_macs(batch * a.shape[r - 2] * a.shape[r - 1] * shape[r - 1]);
         self.g.node("MatMul", name, &[&a.name, &b.name], vec![], shape)

@@ -36,14 +36,13 @@ fn encoder_levels(b: &mut Builder, cfg: &Config, image: &Value) -> [Value; 4] {
             (None, None, vit::tokens(b, m, &proj, cfg.pos_grid))
         }
     };
-    let mut hooked = Vec::new();
-    for i in 0..=cfg.hooks[3] {
+    // Every block output up to the deepest hook (names and shapes only).
+    let mut blocks = Vec::new();
+    for i in 0..=cfg.hooks.into_iter().max().unwrap_or(0) {
         x = vit::block(b, &format!("{m}.blocks.{i}"), &x, cfg.vit_heads, cfg.vit_mlp);
-        if cfg.hooks.contains(&i) {
-            hooked.push((i, x.clone()));
-        }
+        blocks.push(x.clone());
     }
-    let tap = |hook: usize| hooked.iter().find(|(i, _)| *i == hook).map(|(_, v)| v.clone()).expect("hook within depth");
+    let tap = |hook: usize| blocks[hook].clone();
     let lw = cfg.level_widths;
     let (l1, l2) = match (level1, level2) {
         (Some(a), Some(c)) => (a, c),
@@ -72,12 +71,12 @@ pub fn build(b: &mut Builder, cfg: &Config) -> Value {
         let act = b.relu(&format!("level{k}.relu"), &sum);
         fused_in.push(b.conv(&format!("conv_layer.layer{k}"), &act, cfg.fusion_widths[i], 1, 1, Pads::sym(0), true));
     }
-    let mut path: Option<Value> = None;
-    for i in (0..4).rev() {
+    // The deepest fusion block has no path from below; each one above takes the one before.
+    let mut path = fusion::fusion_block(b, "refinenet.layer4", None, &fused_in[3], cfg.fusion_out(3), SEEDED_GCT_GAMMA_STD);
+    for i in (0..3).rev() {
         let prefix = format!("refinenet.layer{}", i + 1);
-        path = Some(fusion::fusion_block(b, &prefix, path.as_ref(), &fused_in[i], cfg.fusion_out(i), SEEDED_GCT_GAMMA_STD));
+        path = fusion::fusion_block(b, &prefix, Some(&path), &fused_in[i], cfg.fusion_out(i), SEEDED_GCT_GAMMA_STD);
     }
-    let path = path.expect("four fusion blocks");
     let out = head::head(b, "scratch.output_conv", &path, cfg.head_width);
     // Give the output a stable name.
     let out = b.g.node("Identity", "inv_depth", &[&out.name], vec![], out.shape.clone());
