@@ -4,7 +4,7 @@ use edge_depth_kernels::resize::{Bilinear, CoordinateMode};
 fn main() {
     if std::env::args().nth(1).as_deref() == Some("matmul") {
         // `probe matmul M K N`: one quantized matrix product, best of 20 (PROBE_THREADS, default 1).
-        let threads: usize = std::env::var("PROBE_THREADS").ok().and_then(|v| v.parse().ok()).unwrap_or(1);
+        let threads = probe_threads();
         use edge_depth_kernels::{ActivationQuant, Isa, QLinear};
         let a: Vec<usize> = std::env::args().skip(2).map(|v| v.parse().expect("numbers")).collect();
         let (m, k, n) = (a[0], a[1], a[2]);
@@ -18,19 +18,16 @@ fn main() {
         };
         let x: Vec<f32> = (0..m * k).map(|i| ((i * 7919 % 255) as f32 - 127.0) * 0.05).collect();
         let mut y = vec![0f32; m * n];
-        let mut best = f64::MAX;
-        for _ in 0..20 {
-            let t = std::time::Instant::now();
+        let best = best_ms(20, || {
             lin.run(&x, m, &mut y, threads).unwrap();
-            best = best.min(t.elapsed().as_secs_f64() * 1e3);
-        }
+        });
         println!("matmul {}: min {best:.2} ms, {:.1} GMAC/s", lin.kernel_name(), (m * k * n) as f64 / best / 1e6);
         return;
     }
     if std::env::args().nth(1).as_deref() == Some("attention") {
         // `probe attention`: MonoFormer's attentions in f32 and in bf16, best of 10 (PROBE_THREADS).
         use edge_depth_kernels::attention::{attention_in, AttentionPrecision};
-        let threads: usize = std::env::var("PROBE_THREADS").ok().and_then(|v| v.parse().ok()).unwrap_or(1);
+        let threads = probe_threads();
         let shapes = [AttentionShape { batch: 1, n: 7680, dk: 8, m: 7680, dv: 64 }, AttentionShape { batch: 12, n: 481, dk: 64, m: 481, dv: 64 }, AttentionShape { batch: 1, n: 1920, dk: 16, m: 1920, dv: 128 }];
         for s in shapes {
             let a: Vec<f32> = (0..s.batch * s.n * s.dk).map(|i| ((i * 7919 % 255) as f32 - 127.0) / 64.0).collect();
@@ -38,12 +35,9 @@ fn main() {
             let v: Vec<f32> = (0..s.batch * s.m * s.dv).map(|i| ((i * 13 % 253) as f32) / 253.0).collect();
             let mut o = vec![0f32; s.batch * s.n * s.dv];
             for p in [AttentionPrecision::F32, AttentionPrecision::Bf16] {
-                let mut best = f64::MAX;
-                for _ in 0..10 {
-                    let t = std::time::Instant::now();
+                let best = best_ms(10, || {
                     attention_in(p, s, 0.125, &a, &b, &v, &mut o, threads).unwrap();
-                    best = best.min(t.elapsed().as_secs_f64() * 1e3);
-                }
+                });
                 println!("{}: min {best:.2} ms, {:.1} GMAC/s", p.kernel_name(&s), s.macs() as f64 / best / 1e6);
             }
         }
@@ -65,19 +59,13 @@ fn main() {
             }
         }
         for p in [AttentionPrecision::F32, AttentionPrecision::Bf16] {
-            let mut best = f64::MAX;
-            for _ in 0..10 {
-                let t = std::time::Instant::now();
+            let best = best_ms(10, || {
                 attention_in(p, s, 0.125, &a, &b, &v, &mut o, threads).unwrap();
-                best = best.min(t.elapsed().as_secs_f64() * 1e3);
-            }
+            });
             println!("{} same values, dense: min {best:.2} ms", p.kernel_name(&s));
-            let mut best = f64::MAX;
-            for _ in 0..10 {
-                let t = std::time::Instant::now();
+            let best = best_ms(10, || {
                 attention_strided(p, s, &layout, 0.125, &qkv, &qkv, &qkv, &mut o, threads).unwrap();
-                best = best.min(t.elapsed().as_secs_f64() * 1e3);
-            }
+            });
             println!("{} heads in place: min {best:.2} ms", p.kernel_name(&s));
         }
         return;
@@ -101,7 +89,7 @@ fn main() {
     let mut y = vec![0f32; co * ho * wo];
     // The minimum of many runs: robust to the other processes on this shared machine.
     // PROBE_THREADS=2: the global rayon pool (two threads on this machine).
-    let threads: usize = std::env::var("PROBE_THREADS").ok().and_then(|v| v.parse().ok()).unwrap_or(1);
+    let threads = probe_threads();
     // PROBE_COLD=1: evict the caches before each run, as the layers before it do in a model.
     let cold = std::env::var_os("PROBE_COLD").is_some();
     let mut flush = vec![0u8; 64 << 20];
@@ -139,3 +127,20 @@ fn main() {
 
 #[allow(dead_code)]
 fn conv_probe() {}
+
+/// The fastest of `runs` calls of `f`, in milliseconds (the minimum is robust to the other
+/// processes on this shared machine).
+fn best_ms(runs: usize, mut f: impl FnMut()) -> f64 {
+    (0..runs)
+        .map(|_| {
+            let t = std::time::Instant::now();
+            f();
+            t.elapsed().as_secs_f64() * 1e3
+        })
+        .fold(f64::MAX, f64::min)
+}
+
+/// PROBE_THREADS (default 1): above 1, the global rayon pool runs the kernel.
+fn probe_threads() -> usize {
+    std::env::var("PROBE_THREADS").ok().and_then(|v| v.parse().ok()).unwrap_or(1)
+}

@@ -687,21 +687,15 @@ pub fn lower(model: &ModelProto, attention: AttentionPrecision) -> Result<(Model
             replacement.insert(i, r);
             report.layer_norms += 1;
         } else if let Some((node, nodes)) = pointwise_head_at(g, &ix, i) {
-            if nodes.iter().any(|k| removed.contains(k) || replacement.contains_key(k)) {
-                continue;
+            if claim(&mut replacement, &mut removed, node, nodes[0], &nodes) {
+                report.pointwise_heads += 1;
             }
-            replacement.insert(nodes[0], node);
-            removed.extend(nodes[1..].iter().copied());
-            report.pointwise_heads += 1;
         } else if let Some((node, nodes)) = gelu_after_matmul(g, &ix, i) {
-            if nodes.iter().any(|k| removed.contains(k) || replacement.contains_key(k)) {
-                continue;
-            }
             // The product keeps its place (before its readers); it now writes the GELU's output,
             // which only later nodes read.
-            replacement.insert(nodes[0], node);
-            removed.extend(nodes[1..].iter().copied());
-            report.gelus_in_matmul += 1;
+            if claim(&mut replacement, &mut removed, node, nodes[0], &nodes) {
+                report.gelus_in_matmul += 1;
+            }
         } else if let Some(j) = relu_before_int8_conv(g, &ix, n).filter(|j| !replacement.contains_key(j) && !removed.contains(&i) && !replacement.contains_key(&i)) {
             // (A Relu that a fused norm took already stays there.)
             let mut conv = g.node[j].clone();
@@ -711,19 +705,13 @@ pub fn lower(model: &ModelProto, attention: AttentionPrecision) -> Result<(Model
             removed.insert(i);
             report.relus_into_conv += 1;
         } else if let Some((node, nodes)) = gct_at(g, &ix, i) {
-            if nodes.iter().any(|k| removed.contains(k) || replacement.contains_key(k)) {
-                continue;
+            if claim(&mut replacement, &mut removed, node, nodes[0], &nodes) {
+                report.gcts += 1;
             }
-            replacement.insert(nodes[0], node);
-            removed.extend(nodes[1..].iter().copied());
-            report.gcts += 1;
         } else if let Some((node, nodes)) = residual_after_matmul(g, &ix, i) {
-            if nodes.iter().any(|k| removed.contains(k) || replacement.contains_key(k)) {
-                continue;
+            if claim(&mut replacement, &mut removed, node, nodes[1], &nodes) {
+                report.residuals_in_matmul += 1;
             }
-            replacement.insert(nodes[1], node);
-            removed.insert(nodes[0]);
-            report.residuals_in_matmul += 1;
         } else if let Some((node, nodes)) = group_norm_at(g, &ix, i, true) {
             let taken = |nodes: &[usize]| nodes.iter().any(|k| removed.contains(k) || replacement.contains_key(k));
             // Two norms meeting in one residual Add (a ResNet downsample block): the first takes
@@ -743,6 +731,17 @@ pub fn lower(model: &ModelProto, attention: AttentionPrecision) -> Result<(Model
     let (fused, folded) = fold_layer_norms(fused);
     report.layer_norms_into_matmul = folded;
     Ok((fused, report))
+}
+
+/// Puts `node` at index `at` and drops the other `nodes`, unless another fusion took one of
+/// them first: whether it did so.
+fn claim(replacement: &mut HashMap<usize, NodeProto>, removed: &mut std::collections::HashSet<usize>, node: NodeProto, at: usize, nodes: &[usize]) -> bool {
+    if nodes.iter().any(|k| removed.contains(k) || replacement.contains_key(k)) {
+        return false;
+    }
+    replacement.insert(at, node);
+    removed.extend(nodes.iter().copied().filter(|&k| k != at));
+    true
 }
 
 /// A second pass over the fused graph: a layer norm whose only reader is an int8 matrix

@@ -109,47 +109,8 @@ impl Expansion for MaxPoolSpec {
         let shape = model.outlet_fact(inputs[0])?.shape.as_concrete().map(|s| s.to_vec()).with_context(|| format!("{prefix}: max pool needs a fixed shape"))?;
         let kernel = self.kernel_for(&shape).with_context(|| prefix.to_string())?;
         let out_shape = vec![shape[0], shape[1], kernel.output.0, kernel.output.1];
-        model.wire_node(prefix, FusedMaxPool { kernel: std::sync::Arc::new(kernel), out_shape }, inputs)
+        model.wire_node(prefix, OneInputOp::new(kernel, out_shape), inputs)
     }
-}
-
-#[derive(Debug, Clone)]
-pub struct FusedMaxPool {
-    kernel: std::sync::Arc<MaxPool2d>,
-    out_shape: Vec<usize>,
-}
-
-impl PartialEq for FusedMaxPool {
-    fn eq(&self, other: &Self) -> bool {
-        std::sync::Arc::ptr_eq(&self.kernel, &other.kernel)
-    }
-}
-impl Eq for FusedMaxPool {}
-
-impl Op for FusedMaxPool {
-    fn name(&self) -> StaticName {
-        MAX_POOL.into()
-    }
-    fn info(&self) -> TractResult<Vec<String>> {
-        let [kh, kw] = self.kernel.kernel;
-        Ok(vec![format!("max_pool_f32_{kh}x{kw}")])
-    }
-    op_as_typed_op!();
-}
-
-impl EvalOp for FusedMaxPool {
-    op_out_of_plan!();
-    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
-        ensure!(inputs.len() == 1, "{MAX_POOL} takes one input, got {}", inputs.len());
-        eval_on_kernel(&inputs, &self.out_shape, |x, y, threads| self.kernel.run(x[0], y, threads))
-    }
-}
-
-impl TypedOp for FusedMaxPool {
-    fn output_facts(&self, _inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
-        Ok(tvec!(f32::fact(&self.out_shape)))
-    }
-    as_op!();
 }
 
 fn build_attention(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
@@ -370,46 +331,8 @@ impl Expansion for ResizeSpec {
         let shape = model.outlet_fact(inputs[0])?.shape.as_concrete().map(|s| s.to_vec()).with_context(|| format!("{prefix}: resize needs a fixed shape"))?;
         let (oh, ow) = self.output(shape[2], shape[3]);
         let kernel = self.kernel(shape[0] * shape[1], shape[2], shape[3]).with_context(|| prefix.to_string())?;
-        model.wire_node(prefix, FusedResize { kernel: std::sync::Arc::new(kernel), out_shape: vec![shape[0], shape[1], oh, ow] }, inputs)
+        model.wire_node(prefix, OneInputOp::new(kernel, vec![shape[0], shape[1], oh, ow]), inputs)
     }
-}
-
-#[derive(Debug, Clone)]
-pub struct FusedResize {
-    kernel: std::sync::Arc<Bilinear>,
-    out_shape: Vec<usize>,
-}
-
-impl PartialEq for FusedResize {
-    fn eq(&self, other: &Self) -> bool {
-        std::sync::Arc::ptr_eq(&self.kernel, &other.kernel)
-    }
-}
-impl Eq for FusedResize {}
-
-impl Op for FusedResize {
-    fn name(&self) -> StaticName {
-        RESIZE.into()
-    }
-    fn info(&self) -> TractResult<Vec<String>> {
-        Ok(vec!["separable_bilinear_f32".into()])
-    }
-    op_as_typed_op!();
-}
-
-impl EvalOp for FusedResize {
-    op_out_of_plan!();
-    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
-        ensure!(inputs.len() == 1, "{RESIZE} takes one input, got {}", inputs.len());
-        eval_on_kernel(&inputs, &self.out_shape, |x, y, threads| self.kernel.run(x[0], y, threads))
-    }
-}
-
-impl TypedOp for FusedResize {
-    fn output_facts(&self, _inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
-        Ok(tvec!(f32::fact(&self.out_shape)))
-    }
-    as_op!();
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -588,44 +511,96 @@ impl Expansion for PointwiseSpec {
         ensure!(wshape.len() == 4 && wshape[1] == ci, "{prefix}: weights {wshape:?} for {ci} input channels");
         let kernel = Pointwise::new(ci, wshape[0], weights, bias, self.relu).map_err(|e| format_err!("{prefix}: {e}"))?;
         let out_shape = vec![n, wshape[0], h, w];
-        model.wire_node(prefix, FusedPointwise { kernel: std::sync::Arc::new(kernel), out_shape }, &inputs[..1])
+        model.wire_node(prefix, OneInputOp::new(kernel, out_shape), &inputs[..1])
     }
 }
 
-#[derive(Debug, Clone)]
-pub struct FusedPointwise {
-    kernel: std::sync::Arc<Pointwise>,
+/// A kernel behind one of the fused single-input ops (resize, max pool, pointwise conv): the
+/// op's name, the label `info` and profiles show, and the run on the input's f32 data into an
+/// output of `out_shape`.
+pub trait OneInputKernel: std::fmt::Debug + Send + Sync + 'static {
+    const OP: &'static str;
+    fn label(&self) -> String;
+    fn run_into(&self, x: &[f32], out_shape: &[usize], y: &mut [f32], threads: usize) -> edge_depth_kernels::Result<()>;
+}
+
+impl OneInputKernel for Bilinear {
+    const OP: &'static str = RESIZE;
+    fn label(&self) -> String {
+        "separable_bilinear_f32".into()
+    }
+    fn run_into(&self, x: &[f32], _: &[usize], y: &mut [f32], threads: usize) -> edge_depth_kernels::Result<()> {
+        self.run(x, y, threads)
+    }
+}
+
+impl OneInputKernel for MaxPool2d {
+    const OP: &'static str = MAX_POOL;
+    fn label(&self) -> String {
+        let [kh, kw] = self.kernel;
+        format!("max_pool_f32_{kh}x{kw}")
+    }
+    fn run_into(&self, x: &[f32], _: &[usize], y: &mut [f32], threads: usize) -> edge_depth_kernels::Result<()> {
+        self.run(x, y, threads)
+    }
+}
+
+impl OneInputKernel for Pointwise {
+    const OP: &'static str = POINTWISE;
+    fn label(&self) -> String {
+        let relu = if self.relu { "_relu" } else { "" };
+        format!("pointwise_conv_f32_{}x{}{relu}", self.out_channels, self.in_channels)
+    }
+    fn run_into(&self, x: &[f32], out_shape: &[usize], y: &mut [f32], threads: usize) -> edge_depth_kernels::Result<()> {
+        self.run(x, out_shape[0], out_shape[2] * out_shape[3], y, threads)
+    }
+}
+
+/// The typed op of a [`OneInputKernel`], with the output shape fixed when it was wired.
+#[derive(Debug)]
+pub struct OneInputOp<K> {
+    kernel: std::sync::Arc<K>,
     out_shape: Vec<usize>,
 }
 
-impl PartialEq for FusedPointwise {
+impl<K: OneInputKernel> OneInputOp<K> {
+    fn new(kernel: K, out_shape: Vec<usize>) -> Self {
+        OneInputOp { kernel: std::sync::Arc::new(kernel), out_shape }
+    }
+}
+
+impl<K> Clone for OneInputOp<K> {
+    fn clone(&self) -> Self {
+        OneInputOp { kernel: self.kernel.clone(), out_shape: self.out_shape.clone() }
+    }
+}
+
+impl<K> PartialEq for OneInputOp<K> {
     fn eq(&self, other: &Self) -> bool {
         std::sync::Arc::ptr_eq(&self.kernel, &other.kernel)
     }
 }
-impl Eq for FusedPointwise {}
+impl<K> Eq for OneInputOp<K> {}
 
-impl Op for FusedPointwise {
+impl<K: OneInputKernel> Op for OneInputOp<K> {
     fn name(&self) -> StaticName {
-        POINTWISE.into()
+        K::OP.into()
     }
     fn info(&self) -> TractResult<Vec<String>> {
-        let relu = if self.kernel.relu { "_relu" } else { "" };
-        Ok(vec![format!("pointwise_conv_f32_{}x{}{relu}", self.kernel.out_channels, self.kernel.in_channels)])
+        Ok(vec![self.kernel.label()])
     }
     op_as_typed_op!();
 }
 
-impl EvalOp for FusedPointwise {
+impl<K: OneInputKernel> EvalOp for OneInputOp<K> {
     op_out_of_plan!();
     fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
-        ensure!(inputs.len() == 1, "{POINTWISE} takes one input, got {}", inputs.len());
-        let (n, plane) = (self.out_shape[0], self.out_shape[2] * self.out_shape[3]);
-        eval_on_kernel(&inputs, &self.out_shape, |x, y, threads| self.kernel.run(x[0], n, plane, y, threads))
+        ensure!(inputs.len() == 1, "{} takes one input, got {}", K::OP, inputs.len());
+        eval_on_kernel(&inputs, &self.out_shape, |x, y, threads| self.kernel.run_into(x[0], &self.out_shape, y, threads))
     }
 }
 
-impl TypedOp for FusedPointwise {
+impl<K: OneInputKernel> TypedOp for OneInputOp<K> {
     fn output_facts(&self, _inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
         Ok(tvec!(f32::fact(&self.out_shape)))
     }
