@@ -159,3 +159,44 @@ fn fused_group_and_layer_norms_agree_with_tract() {
         assert!(report["max_rel_diff"].as_f64().unwrap() < 1e-4, "{report}");
     }
 }
+
+/// A lone MaxPool (the ResNet stem's 3x3 / 2, TF-style pads) on our kernel agrees with tract's;
+/// a file carrying our fused pool node without its strides is refused with an error naming it.
+#[test]
+fn fused_max_pool_agrees_with_tract_and_a_malformed_one_is_an_error() {
+    use crate::int8::{ints, node, value_info};
+    use prost::Message;
+    use tract_onnx::pb::{GraphProto, ModelProto, OperatorSetIdProto};
+    let model = |pool: tract_onnx::pb::NodeProto| ModelProto {
+        ir_version: 8,
+        opset_import: vec![
+            OperatorSetIdProto { domain: String::new(), version: 17 },
+            OperatorSetIdProto { domain: "edge_depth".into(), version: 1 },
+        ],
+        graph: Some(GraphProto {
+            name: "pool".into(),
+            node: vec![pool, node("ReduceMean", "mean", &["p"], "inv_depth", vec![ints("axes", &[1]), crate::int8::int("keepdims", 1)])],
+            input: vec![value_info("image", &[1, 3, 12, 20])],
+            output: vec![value_info("inv_depth", &[1, 1, 6, 10])],
+            ..Default::default()
+        }),
+        ..Default::default()
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("pool.onnx");
+    let pool = node("MaxPool", "stem.pool", &["image"], "p", vec![ints("kernel_shape", &[3, 3]), ints("strides", &[2, 2]), ints("pads", &[0, 0, 1, 1])]);
+    std::fs::write(&path, model(pool).encode_to_vec()).unwrap();
+    let fused = Session::load(&path, &SessionOptions::default()).unwrap();
+    assert!(fused.fused.max_pools == 1 && fused.fused.fallback.is_none(), "{:?}", fused.fused);
+    let plain = Session::load(&path, &SessionOptions { fuse: false, ..Default::default() }).unwrap();
+    let x: Vec<f32> = (0..3 * 12 * 20).map(|i| ((i * 37 % 101) as f32 - 50.0) * 0.1).collect();
+    let (a, b) = (plain.run_nchw(x.clone()).unwrap().inverse, fused.run_nchw(x).unwrap().inverse);
+    assert_eq!(a, b, "max pool: tract and our kernel");
+
+    let mut broken = node("EdgeDepthMaxPool", "stem.pool", &["image"], "p", vec![ints("kernel_shape", &[3, 3]), ints("pads", &[0, 0, 1, 1])]);
+    broken.domain = "edge_depth".into();
+    let bad = dir.path().join("broken.onnx");
+    std::fs::write(&bad, model(broken).encode_to_vec()).unwrap();
+    let e = Session::load(&bad, &SessionOptions { fuse: false, ..Default::default() }).map(|_| ()).unwrap_err().to_string();
+    assert!(e.contains("stem.pool") && e.contains("strides"), "{e}");
+}
