@@ -1,28 +1,28 @@
 //! Development aid: times one resize and one attention at MonoFormer shapes.
 use edge_depth_kernels::attention::{attention, AttentionShape};
 use edge_depth_kernels::resize::{Bilinear, CoordinateMode};
-fn main() {
+fn main() -> Result<(), Box<dyn std::error::Error>> {
     if std::env::args().nth(1).as_deref() == Some("matmul") {
         // `probe matmul M K N`: one quantized matrix product, best of 20 (PROBE_THREADS, default 1).
         let threads = probe_threads();
         use edge_depth_kernels::{ActivationQuant, Isa, QLinear};
-        let a: Vec<usize> = std::env::args().skip(2).map(|v| v.parse().expect("numbers")).collect();
-        let (m, k, n) = (a[0], a[1], a[2]);
+        let a = numbers()?;
+        let [m, k, n] = a[..] else { return Err("probe matmul M K N: three numbers".into()) };
         let w: Vec<i8> = (0..k * n).map(|i| (i * 31 % 255) as i8).collect();
-        let lin = QLinear::new(k, n, ActivationQuant::int8(0.05, 0), w, &[0.01], None, Isa::detect()).unwrap();
+        let lin = QLinear::new(k, n, ActivationQuant::int8(0.05, 0), w, &[0.01], None, Isa::detect())?;
         // PROBE_LN=1: a layer norm of the rows inside the product's quantization.
         let lin = if std::env::var_os("PROBE_LN").is_some() {
-            lin.with_input_layer_norm(edge_depth_kernels::norm::LayerNorm::new(k, 1e-6, vec![1.0; k], vec![0.0; k]).unwrap()).unwrap()
+            lin.with_input_layer_norm(edge_depth_kernels::norm::LayerNorm::new(k, 1e-6, vec![1.0; k], vec![0.0; k])?)?
         } else {
             lin
         };
         let x: Vec<f32> = (0..m * k).map(|i| ((i * 7919 % 255) as f32 - 127.0) * 0.05).collect();
         let mut y = vec![0f32; m * n];
         let best = best_ms(20, || {
-            lin.run(&x, m, &mut y, threads).unwrap();
-        });
+            lin.run(&x, m, &mut y, threads)
+        })?;
         println!("matmul {}: min {best:.2} ms, {:.1} GMAC/s", lin.kernel_name(), (m * k * n) as f64 / best / 1e6);
-        return;
+        return Ok(());
     }
     if std::env::args().nth(1).as_deref() == Some("attention") {
         // `probe attention`: MonoFormer's attentions in f32 and in bf16, best of 10 (PROBE_THREADS).
@@ -36,8 +36,8 @@ fn main() {
             let mut o = vec![0f32; s.batch * s.n * s.dv];
             for p in [AttentionPrecision::F32, AttentionPrecision::Bf16] {
                 let best = best_ms(10, || {
-                    attention_in(p, s, 0.125, &a, &b, &v, &mut o, threads).unwrap();
-                });
+                    attention_in(p, s, 0.125, &a, &b, &v, &mut o, threads)
+                })?;
                 println!("{}: min {best:.2} ms, {:.1} GMAC/s", p.kernel_name(&s), s.macs() as f64 / best / 1e6);
             }
         }
@@ -60,26 +60,30 @@ fn main() {
         }
         for p in [AttentionPrecision::F32, AttentionPrecision::Bf16] {
             let best = best_ms(10, || {
-                attention_in(p, s, 0.125, &a, &b, &v, &mut o, threads).unwrap();
-            });
+                attention_in(p, s, 0.125, &a, &b, &v, &mut o, threads)
+            })?;
             println!("{} same values, dense: min {best:.2} ms", p.kernel_name(&s));
             let best = best_ms(10, || {
-                attention_strided(p, s, &layout, 0.125, &qkv, &qkv, &qkv, &mut o, threads).unwrap();
-            });
+                attention_strided(p, s, &layout, 0.125, &qkv, &qkv, &qkv, &mut o, threads)
+            })?;
             println!("{} heads in place: min {best:.2} ms", p.kernel_name(&s));
         }
-        return;
+        return Ok(());
     }
     use edge_depth_kernels::{ActivationQuant, Conv2dGeometry, Isa, QConv2d};
     // `probe conv [CI CO H W K STRIDE]` (default: the fusion decoder's 3x3 256 -> 256 at 1/4 scale).
-    let a: Vec<usize> = std::env::args().skip(2).map(|v| v.parse().expect("numbers")).collect();
-    let [ci, co, h, wd, kk, st] = if a.len() == 6 { [a[0], a[1], a[2], a[3], a[4], a[5]] } else { [256, 256, 48, 160, 3, 1] };
+    let a = numbers()?;
+    let [ci, co, h, wd, kk, st] = match a[..] {
+        [ci, co, h, w, k, s] => [ci, co, h, w, k, s],
+        [] => [256, 256, 48, 160, 3, 1],
+        _ => return Err("probe conv [CI CO H W K STRIDE]: six numbers or none".into()),
+    };
     let geo = Conv2dGeometry { in_channels: ci, out_channels: co, height: h, width: wd, kernel: [kk, kk], stride: [st, st], dilation: [1, 1], pads: [kk / 2; 4] };
     let w: Vec<i8> = (0..co * ci * kk * kk).map(|i| (i * 31 % 255) as i8).collect();
-    let k = QConv2d::new(geo.clone(), ActivationQuant::int8(0.05, 0), w, &[0.01], None, Isa::detect()).unwrap();
+    let k = QConv2d::new(geo.clone(), ActivationQuant::int8(0.05, 0), w, &[0.01], None, Isa::detect())?;
     // PROBE_RESIZE=1: the input is a 2x bilinear up-sample (align corners) made inside the conv.
     let k = if std::env::var_os("PROBE_RESIZE").is_some() {
-        k.with_input_resize(Bilinear::new(ci, (h / 2, wd / 2), (h, wd), CoordinateMode::AlignCorners).unwrap()).unwrap()
+        k.with_input_resize(Bilinear::new(ci, (h / 2, wd / 2), (h, wd), CoordinateMode::AlignCorners)?)?
     } else {
         k
     };
@@ -99,17 +103,19 @@ fn main() {
             flush.iter_mut().for_each(|b| *b = b.wrapping_add(round as u8));
         }
         let t = std::time::Instant::now();
-        k.run(&x, &mut y, threads).unwrap();
+        k.run(&x, &mut y, threads)?;
         best = best.min(t.elapsed().as_secs_f64() * 1e3);
     }
     println!("conv {}: min {best:.2} ms, {:.1} GMAC/s", k.kernel_name(), geo.macs() as f64 / best / 1e6);
-    if std::env::args().any(|a| a == "conv") { return; }
-    let r = Bilinear::new(64, (48, 160), (96, 320), CoordinateMode::AlignCorners).unwrap();
+    if std::env::args().any(|a| a == "conv") {
+        return Ok(());
+    }
+    let r = Bilinear::new(64, (48, 160), (96, 320), CoordinateMode::AlignCorners)?;
     let x = vec![0.5f32; 64 * 48 * 160];
     let mut y = vec![0f32; 64 * 96 * 320];
     for _ in 0..3 {
         let t = std::time::Instant::now();
-        r.run(&x, &mut y, 1).unwrap();
+        r.run(&x, &mut y, 1)?;
         println!("resize 64x48x160 -> 96x320: {:.2} ms", t.elapsed().as_secs_f64() * 1e3);
     }
     for s in [AttentionShape { batch: 1, n: 7680, dk: 8, m: 7680, dv: 64 }, AttentionShape { batch: 12, n: 481, dk: 64, m: 481, dv: 64 }, AttentionShape { batch: 12, n: 481, dk: 64, m: 481, dv: 0 }, AttentionShape { batch: 12, n: 481, dk: 0, m: 481, dv: 64 }] {
@@ -118,11 +124,12 @@ fn main() {
     let mut o = vec![0f32; s.batch * s.n * s.dv];
     for _ in 0..3 {
         let t = std::time::Instant::now();
-        attention(s, 1.0, &a[..s.batch * s.n * s.dk], &a[..s.batch * s.dk * s.m], &v[..s.batch * s.m * s.dv], &mut o, 1).unwrap();
+        attention(s, 1.0, &a[..s.batch * s.n * s.dk], &a[..s.batch * s.dk * s.m], &v[..s.batch * s.m * s.dv], &mut o, 1)?;
         let ms = t.elapsed().as_secs_f64() * 1e3;
         println!("attention {s:?}: {ms:.2} ms, {:.1} GMAC/s", s.macs() as f64 / ms / 1e6);
     }
     }
+    Ok(())
 }
 
 #[allow(dead_code)]
@@ -130,14 +137,19 @@ fn conv_probe() {}
 
 /// The fastest of `runs` calls of `f`, in milliseconds (the minimum is robust to the other
 /// processes on this shared machine).
-fn best_ms(runs: usize, mut f: impl FnMut()) -> f64 {
-    (0..runs)
-        .map(|_| {
-            let t = std::time::Instant::now();
-            f();
-            t.elapsed().as_secs_f64() * 1e3
-        })
-        .fold(f64::MAX, f64::min)
+fn best_ms(runs: usize, mut f: impl FnMut() -> edge_depth_kernels::Result<()>) -> edge_depth_kernels::Result<f64> {
+    let mut best = f64::MAX;
+    for _ in 0..runs {
+        let t = std::time::Instant::now();
+        f()?;
+        best = best.min(t.elapsed().as_secs_f64() * 1e3);
+    }
+    Ok(best)
+}
+
+/// The numbers after the mode on the command line.
+fn numbers() -> Result<Vec<usize>, Box<dyn std::error::Error>> {
+    std::env::args().skip(2).map(|v| v.parse::<usize>().map_err(|e| format!("{v:?}: {e}").into())).collect()
 }
 
 /// PROBE_THREADS (default 1): above 1, the global rayon pool runs the kernel.
