@@ -190,11 +190,15 @@ pub struct BudgetRow {
     pub drift: Metrics,
     pub drift_frames: usize,
     pub within_budget: bool,
+    /// The kernel family this target's ops ran on.
+    pub kernels: String,
 }
 
 #[derive(Debug, Clone, Serialize)]
 pub struct BudgetReport {
     pub budgets: PathBuf,
+    /// The CPU every figure of this report comes from.
+    pub cpu: String,
     pub dataset: String,
     pub iters: usize,
     pub warmup: usize,
@@ -211,22 +215,23 @@ impl BudgetReport {
     pub fn markdown(&self) -> String {
         let mut s = String::new();
         let _ = writeln!(s, "# Latency budgets: {}\n", self.budgets.display());
-        let _ = writeln!(s, "Drift frames from `{}`; {} timed runs after {} warm-up per target.\n", self.dataset, self.iters, self.warmup);
+        let _ = writeln!(s, "Measured on {}. Drift frames from `{}`; {} timed runs after {} warm-up per target.\n", self.cpu, self.dataset, self.iters, self.warmup);
         let _ = writeln!(
             s,
-            "| target | machine | config | size | precision | threads | p50 ms | p95 ms | p99 ms | budget p95 ms | status | peak RSS MB | drift abs_rel | drift a1 |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+            "| target | machine | config | size | precision | kernels | threads | p50 ms | p95 ms | p99 ms | budget p95 ms | status | peak RSS MB | drift abs_rel | drift a1 |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
         );
         for r in &self.rows {
             let t = &r.target;
             let _ = writeln!(
                 s,
-                "| {} | {} | {} | {}x{} | {} | {} | {:.1} | {:.1} | {:.1} | {:.1} | {} | {:.0} | {:.5} | {:.4} |",
+                "| {} | {} | {} | {}x{} | {} | {} | {} | {:.1} | {:.1} | {:.1} | {:.1} | {} | {:.0} | {:.5} | {:.4} |",
                 t.name,
                 t.machine,
                 t.config,
                 t.width,
                 t.height,
                 t.precision,
+                r.kernels,
                 t.threads,
                 r.p50_ms,
                 r.p95_ms,
@@ -370,8 +375,9 @@ pub fn run(budgets: &Budgets, images: &str, dir: &Path, progress: &mut dyn FnMut
             drift: Metrics::mean(&drifts),
             drift_frames: drifts.len(),
             within_budget: b.p95_ms <= t.p95_budget_ms,
+            kernels: b.kernels.clone(),
         });
         progress(&t.name, i + 1, total);
     }
-    Ok(BudgetReport { budgets: budgets.path.clone(), dataset: images.to_string(), iters: budgets.iters, warmup: budgets.warmup, rows })
+    Ok(BudgetReport { budgets: budgets.path.clone(), cpu: edge_depth_runtime::cpu_model(), dataset: images.to_string(), iters: budgets.iters, warmup: budgets.warmup, rows })
 }

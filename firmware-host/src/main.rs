@@ -43,6 +43,8 @@ enum Command {
     Shift(cmd::shift::ShiftArgs),
     /// Render synthetic street-scene drives with exact depth, in KITTI raw layout.
     Render(cmd::render::RenderArgs),
+    /// The CPU model and the kernel families edge-depth runs on it.
+    Cpu(cmd::cpu::CpuArgs),
 }
 
 #[derive(Subcommand)]
@@ -96,6 +98,7 @@ fn dispatch(command: Command) -> anyhow::Result<ExitCode> {
         Command::Eval(a) => cmd::eval::eval(a),
         Command::Shift(a) => cmd::shift::shift(a),
         Command::Render(a) => cmd::render::render(a),
+        Command::Cpu(a) => cmd::cpu::cpu(a),
     }
 }
 

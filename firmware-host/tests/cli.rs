@@ -217,11 +217,50 @@ fn info_reports_counts_and_bench_reports_json() {
     let o = edge_depth(&["bench", "--model", model.to_str().unwrap(), "--iters", "3", "--warmup", "1", "--threads", "2", "--json"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let b: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-    for key in ["median_ms", "p95_ms", "peak_rss_mb", "threads", "precision", "model"] {
+    for key in ["median_ms", "p95_ms", "peak_rss_mb", "threads", "precision", "model", "cpu", "kernels"] {
         assert!(!b[key].is_null(), "bench JSON lacks {key}: {b}");
     }
     assert_eq!(b["threads"], 2);
     assert!(b["median_ms"].as_f64().unwrap() > 0.0);
+}
+
+/// `edge-depth cpu` lists the families this CPU runs; EDGE_DEPTH_KERNELS picks one of them for
+/// every op (info and bench say which), and a name that is not a family, or one this CPU cannot
+/// run, is an error naming the variable, never a silent fallback to another family.
+#[test]
+fn kernel_families_are_listed_picked_by_name_and_bad_names_refused() {
+    let o = edge_depth(&["cpu", "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let cpu: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let families: Vec<String> = cpu["families"].as_array().unwrap().iter().map(|f| f.as_str().unwrap().to_string()).collect();
+    assert_eq!(families.last().map(String::as_str), Some("portable"), "{cpu}");
+    assert_eq!(cpu["selected"].as_str(), families.first().map(String::as_str), "{cpu}");
+    assert!(!cpu["cpu"].as_str().unwrap().is_empty());
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let with = |family: &str, args: &[&str]| Command::new(BIN).args(args).env("EDGE_DEPTH_KERNELS", family).stdin(Stdio::null()).output().unwrap();
+    for family in &families {
+        let o = with(family, &["info", model.to_str().unwrap(), "--json"]);
+        assert!(o.status.success(), "{family}: {}", stderr(&o));
+        let info: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        assert_eq!(info["kernels"].as_str(), Some(family.as_str()), "{info}");
+        let o = with(family, &["cpu", "--json"]);
+        assert_eq!(serde_json::from_slice::<serde_json::Value>(&o.stdout).unwrap()["selected"].as_str(), Some(family.as_str()));
+    }
+    let o = with(&families[0], &["bench", "--model", model.to_str().unwrap(), "--iters", "1", "--warmup", "0", "--json"]);
+    let b: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(b["kernels"].as_str(), Some(families[0].as_str()), "{b}");
+    for (bad, says) in [("avx3", "not a kernel family"), ("AVX2", "not a kernel family")] {
+        let o = with(bad, &["info", model.to_str().unwrap()]);
+        assert_eq!(o.status.code(), Some(2), "EDGE_DEPTH_KERNELS={bad}: {}", stderr(&o));
+        assert!(stderr(&o).contains("EDGE_DEPTH_KERNELS") && stderr(&o).contains(says), "{}", stderr(&o));
+    }
+    // x86_64 has no NEON family and aarch64 no AVX-512 one: one of them is always unsupported.
+    let missing = ["neon-dotprod", "avx512vnni"].into_iter().find(|f| !families.iter().any(|g| g == f)).unwrap();
+    let o = with(missing, &["run", "--model", model.to_str().unwrap(), "--input", samples().to_str().unwrap(), "--output", dir.path().join("out").to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("cannot run"), "{}", stderr(&o));
+    assert!(!dir.path().join("out").join("summary.json").exists());
 }
 
 #[test]

@@ -14,8 +14,15 @@ fn pattern(n: usize, scale: f32) -> Vec<f32> {
     (0..n).map(|i| ((i * 7919 % 255) as f32 - 127.0) * scale).collect()
 }
 
+/// The family under test: EDGE_DEPTH_KERNELS, or the best this CPU runs.
+fn family() -> Isa {
+    let isa = Isa::select().unwrap_or_else(|e| panic!("{e}"));
+    eprintln!("CPU: {}; kernel family: {isa}", edge_depth_kernels::isa::cpu_model());
+    isa
+}
+
 fn conv(c: &mut Criterion, name: &str, geo: Conv2dGeometry) {
-    let isa = Isa::detect();
+    let isa = family();
     let q = ActivationQuant::int8(0.05, 0);
     let [kh, kw] = geo.kernel;
     let w: Vec<i8> = (0..geo.out_channels * geo.in_channels * kh * kw).map(|i| (i * 31 % 255) as i8).collect();
@@ -33,7 +40,7 @@ fn conv(c: &mut Criterion, name: &str, geo: Conv2dGeometry) {
 }
 
 fn linear(c: &mut Criterion, name: &str, m: usize, k: usize, n: usize) {
-    let isa = Isa::detect();
+    let isa = family();
     let q = ActivationQuant::int8(0.05, 0);
     let w: Vec<i8> = (0..k * n).map(|i| (i * 31 % 255) as i8).collect();
     let kernel = QLinear::new(k, n, q, w, &[0.01], None, isa).unwrap();

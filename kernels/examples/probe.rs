@@ -1,18 +1,30 @@
-//! Development aid: times one resize and one attention at MonoFormer shapes.
-use edge_depth_kernels::attention::{attention, AttentionShape};
+//! Development aid: times one kernel at MonoFormer shapes, on the family EDGE_DEPTH_KERNELS
+//! names (or the best this CPU runs).
+use edge_depth_kernels::attention::{Attention, AttentionPrecision, AttentionShape};
 use edge_depth_kernels::resize::{Bilinear, CoordinateMode};
+use edge_depth_kernels::Isa;
 fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let isa = Isa::select()?;
+    eprintln!("CPU: {}; kernel family: {isa}", edge_depth_kernels::isa::cpu_model());
+    #[cfg(target_arch = "x86_64")]
+    if std::env::args().nth(1).as_deref() == Some("peak") {
+        if !Isa::Avx2.is_supported() {
+            return Err("probe peak needs AVX2 + FMA".into());
+        }
+        peak_report();
+        return Ok(());
+    }
     if std::env::args().nth(1).as_deref() == Some("matmul") {
         // `probe matmul M K N`: one quantized matrix product, best of 20 (PROBE_THREADS, default 1).
         let threads = probe_threads();
-        use edge_depth_kernels::{ActivationQuant, Isa, QLinear};
+        use edge_depth_kernels::{ActivationQuant, QLinear};
         let a = numbers()?;
         let [m, k, n] = a[..] else { return Err("probe matmul M K N: three numbers".into()) };
         let w: Vec<i8> = (0..k * n).map(|i| (i * 31 % 255) as i8).collect();
-        let lin = QLinear::new(k, n, ActivationQuant::int8(0.05, 0), w, &[0.01], None, Isa::detect())?;
+        let lin = QLinear::new(k, n, ActivationQuant::int8(0.05, 0), w, &[0.01], None, isa)?;
         // PROBE_LN=1: a layer norm of the rows inside the product's quantization.
         let lin = if std::env::var_os("PROBE_LN").is_some() {
-            lin.with_input_layer_norm(edge_depth_kernels::norm::LayerNorm::new(k, 1e-6, vec![1.0; k], vec![0.0; k])?)?
+            lin.with_input_layer_norm(edge_depth_kernels::norm::LayerNorm::new(k, 1e-6, vec![1.0; k], vec![0.0; k], isa)?)?
         } else {
             lin
         };
@@ -26,23 +38,21 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     }
     if std::env::args().nth(1).as_deref() == Some("attention") {
         // `probe attention`: MonoFormer's attentions in f32 and in bf16, best of 10 (PROBE_THREADS).
-        use edge_depth_kernels::attention::{attention_in, AttentionPrecision};
         let threads = probe_threads();
+        let kernels: Vec<Attention> = [AttentionPrecision::F32, AttentionPrecision::Bf16].into_iter().filter_map(|p| Attention::new(p, isa).ok()).collect();
         let shapes = [AttentionShape { batch: 1, n: 7680, dk: 8, m: 7680, dv: 64 }, AttentionShape { batch: 12, n: 481, dk: 64, m: 481, dv: 64 }, AttentionShape { batch: 1, n: 1920, dk: 16, m: 1920, dv: 128 }];
         for s in shapes {
             let a: Vec<f32> = (0..s.batch * s.n * s.dk).map(|i| ((i * 7919 % 255) as f32 - 127.0) / 64.0).collect();
             let b: Vec<f32> = (0..s.batch * s.dk * s.m).map(|i| ((i * 31 % 251) as f32 - 125.0) / 64.0).collect();
             let v: Vec<f32> = (0..s.batch * s.m * s.dv).map(|i| ((i * 13 % 253) as f32) / 253.0).collect();
             let mut o = vec![0f32; s.batch * s.n * s.dv];
-            for p in [AttentionPrecision::F32, AttentionPrecision::Bf16] {
-                let best = best_ms(10, || {
-                    attention_in(p, s, 0.125, &a, &b, &v, &mut o, threads)
-                })?;
-                println!("{}: min {best:.2} ms, {:.1} GMAC/s", p.kernel_name(&s), s.macs() as f64 / best / 1e6);
+            for k in &kernels {
+                let best = best_ms(10, || k.run(s, 0.125, &a, &b, &v, &mut o, threads))?;
+                println!("{}: min {best:.2} ms, {:.1} GMAC/s", k.kernel_name(&s), s.macs() as f64 / best / 1e6);
             }
         }
         // ViT heads read in place from one QKV buffer, against the dense layout above.
-        use edge_depth_kernels::attention::{attention_strided, AttentionLayout};
+        use edge_depth_kernels::attention::AttentionLayout;
         let s = AttentionShape { batch: 12, n: 481, dk: 64, m: 481, dv: 64 };
         let qkv: Vec<f32> = (0..481 * 3 * 768).map(|i| ((i * 7919 % 255) as f32 - 127.0) / 64.0).collect();
         let layout = AttentionLayout::interleaved_heads(&s, 12, 481, 481, [3 * 768; 3], [0, 768, 1536]);
@@ -58,19 +68,15 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 }
             }
         }
-        for p in [AttentionPrecision::F32, AttentionPrecision::Bf16] {
-            let best = best_ms(10, || {
-                attention_in(p, s, 0.125, &a, &b, &v, &mut o, threads)
-            })?;
-            println!("{} same values, dense: min {best:.2} ms", p.kernel_name(&s));
-            let best = best_ms(10, || {
-                attention_strided(p, s, &layout, 0.125, &qkv, &qkv, &qkv, &mut o, threads)
-            })?;
-            println!("{} heads in place: min {best:.2} ms", p.kernel_name(&s));
+        for k in &kernels {
+            let best = best_ms(10, || k.run(s, 0.125, &a, &b, &v, &mut o, threads))?;
+            println!("{} same values, dense: min {best:.2} ms", k.kernel_name(&s));
+            let best = best_ms(10, || k.run_strided(s, &layout, 0.125, &qkv, &qkv, &qkv, &mut o, threads))?;
+            println!("{} heads in place: min {best:.2} ms", k.kernel_name(&s));
         }
         return Ok(());
     }
-    use edge_depth_kernels::{ActivationQuant, Conv2dGeometry, Isa, QConv2d};
+    use edge_depth_kernels::{ActivationQuant, Conv2dGeometry, QConv2d};
     // `probe conv [CI CO H W K STRIDE]` (default: the fusion decoder's 3x3 256 -> 256 at 1/4 scale).
     let a = numbers()?;
     let [ci, co, h, wd, kk, st] = match a[..] {
@@ -80,10 +86,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     };
     let geo = Conv2dGeometry { in_channels: ci, out_channels: co, height: h, width: wd, kernel: [kk, kk], stride: [st, st], dilation: [1, 1], pads: [kk / 2; 4] };
     let w: Vec<i8> = (0..co * ci * kk * kk).map(|i| (i * 31 % 255) as i8).collect();
-    let k = QConv2d::new(geo.clone(), ActivationQuant::int8(0.05, 0), w, &[0.01], None, Isa::detect())?;
+    let k = QConv2d::new(geo.clone(), ActivationQuant::int8(0.05, 0), w, &[0.01], None, isa)?;
     // PROBE_RESIZE=1: the input is a 2x bilinear up-sample (align corners) made inside the conv.
     let k = if std::env::var_os("PROBE_RESIZE").is_some() {
-        k.with_input_resize(Bilinear::new(ci, (h / 2, wd / 2), (h, wd), CoordinateMode::AlignCorners)?)?
+        k.with_input_resize(Bilinear::new(ci, (h / 2, wd / 2), (h, wd), CoordinateMode::AlignCorners, isa)?)?
     } else {
         k
     };
@@ -110,7 +116,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     if std::env::args().any(|a| a == "conv") {
         return Ok(());
     }
-    let r = Bilinear::new(64, (48, 160), (96, 320), CoordinateMode::AlignCorners)?;
+    let r = Bilinear::new(64, (48, 160), (96, 320), CoordinateMode::AlignCorners, isa)?;
     let x = vec![0.5f32; 64 * 48 * 160];
     let mut y = vec![0f32; 64 * 96 * 320];
     for _ in 0..3 {
@@ -124,7 +130,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut o = vec![0f32; s.batch * s.n * s.dv];
     for _ in 0..3 {
         let t = std::time::Instant::now();
-        attention(s, 1.0, &a[..s.batch * s.n * s.dk], &a[..s.batch * s.dk * s.m], &v[..s.batch * s.m * s.dv], &mut o, 1)?;
+        Attention::f32(isa)?.run(s, 1.0, &a[..s.batch * s.n * s.dk], &a[..s.batch * s.dk * s.m], &v[..s.batch * s.m * s.dv], &mut o, 1)?;
         let ms = t.elapsed().as_secs_f64() * 1e3;
         println!("attention {s:?}: {ms:.2} ms, {:.1} GMAC/s", s.macs() as f64 / ms / 1e6);
     }
@@ -155,4 +161,71 @@ fn numbers() -> Result<Vec<usize>, Box<dyn std::error::Error>> {
 /// PROBE_THREADS (default 1): above 1, the global rayon pool runs the kernel.
 fn probe_threads() -> usize {
     std::env::var("PROBE_THREADS").ok().and_then(|v| v.parse().ok()).unwrap_or(1)
+}
+
+/// `probe peak`: this core's register-only ceilings, one thread: f32 FMA (8 lanes x 2 flops)
+/// and the exact int8 dot step of the AVX2 family (`vpmaddwd` + `vpaddd`, 16 multiply-adds
+/// per `vpmaddwd`), 12 independent chains each so that only throughput counts.
+#[cfg(target_arch = "x86_64")]
+mod peak {
+    use std::arch::x86_64::*;
+
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn fma(iters: usize) -> f32 {
+        let mut acc = [_mm256_set1_ps(0.0); 12];
+        let (a, b) = (_mm256_set1_ps(1.000_001), _mm256_set1_ps(1e-7));
+        // The chains stay in registers for 100 steps; the compiler cannot fold them away since
+        // the operands come through black_box.
+        let (a, b) = (std::hint::black_box(a), std::hint::black_box(b));
+        for _ in 0..iters / 100 {
+            for _ in 0..100 {
+                for x in acc.iter_mut() {
+                    *x = _mm256_fmadd_ps(*x, a, b);
+                }
+            }
+            acc = std::hint::black_box(acc);
+        }
+        let mut out = [0f32; 8];
+        _mm256_storeu_ps(out.as_mut_ptr(), acc.iter().fold(_mm256_setzero_ps(), |s, &x| _mm256_add_ps(s, x)));
+        out[0]
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn madd(iters: usize) -> i32 {
+        let mut acc: [__m256i; 12] = std::array::from_fn(|i| _mm256_set1_epi32(i as i32 + 1));
+        let b = _mm256_set1_epi16(-2);
+        let b = std::hint::black_box(b);
+        for _ in 0..iters / 100 {
+            for _ in 0..100 {
+                for x in acc.iter_mut() {
+                    *x = _mm256_add_epi32(*x, _mm256_madd_epi16(*x, b));
+                }
+            }
+            acc = std::hint::black_box(acc);
+        }
+        _mm256_extract_epi32::<0>(acc.iter().fold(_mm256_setzero_si256(), |s, &x| _mm256_add_epi32(s, x)))
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+pub fn peak_report() {
+    let iters = 20_000_000;
+    let time = |f: &dyn Fn()| {
+        let mut best = f64::MAX;
+        for _ in 0..5 {
+            let t = std::time::Instant::now();
+            f();
+            best = best.min(t.elapsed().as_secs_f64());
+        }
+        best
+    };
+    // SAFETY: probe peak runs only where AVX2 + FMA exist (checked by the caller).
+    let t = time(&|| {
+        std::hint::black_box(unsafe { peak::fma(iters) });
+    });
+    println!("f32 FMA (ymm): {:.1} GMAC/s per core", (iters * 12 * 8) as f64 / t / 1e9);
+    let t = time(&|| {
+        std::hint::black_box(unsafe { peak::madd(iters) });
+    });
+    println!("int8 exact dot step (vpmaddwd + vpaddd, ymm): {:.1} GMAC/s per core", (iters * 12 * 16) as f64 / t / 1e9);
 }

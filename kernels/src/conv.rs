@@ -331,7 +331,8 @@ impl QConv2d {
     /// resized input, and each resized row is made while it is quantized into the blocked
     /// layout. The f32 up-sample (a 63 MB tensor before MonoFormer's last 3x3 conv) is never
     /// written or read back.
-    pub fn with_input_resize(mut self, resize: Bilinear) -> Result<Self> {
+    /// The resize runs on this convolution's kernel family.
+    pub fn with_input_resize(mut self, mut resize: Bilinear) -> Result<Self> {
         let g = &self.geo;
         if resize.channels != g.in_channels || resize.output != (g.height, g.width) {
             return err(format!(
@@ -339,6 +340,7 @@ impl QConv2d {
                 resize.channels, resize.output, g.in_channels, g.height, g.width
             ));
         }
+        resize.isa = self.isa;
         self.input_resize = Some(resize);
         Ok(self)
     }

@@ -1,4 +1,9 @@
-//! Which instruction set the kernels run on, decided once per process.
+//! Which kernel family runs, chosen once per session and passed down to every kernel, the
+//! float ones included: `EDGE_DEPTH_KERNELS=<family>` then governs all of them, so each family
+//! can be tested and timed on any CPU that can run it (the AVX2 path on an AVX-512 machine, the
+//! scalar reference anywhere).
+
+use crate::{err, Result};
 
 /// The kernel family in use.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -20,46 +25,55 @@ pub enum Isa {
     Portable,
 }
 
-impl Isa {
-    /// The best family this CPU supports. `EDGE_DEPTH_KERNELS=<name>` picks another one this
-    /// CPU supports (`portable` forces the reference; `avx512vnni` compares with AMX; `avx2` forces
-    /// the emulated dot step even on a CPU with AVX-VNNI).
-    pub fn detect() -> Isa {
-        if let Ok(wanted) = std::env::var("EDGE_DEPTH_KERNELS") {
-            if let Some(isa) = Isa::ALL.into_iter().find(|i| i.name() == wanted && i.is_supported()) {
-                return isa;
-            }
-        }
-        #[cfg(target_arch = "x86_64")]
-        {
-            if Isa::Amx.is_supported() {
-                return Isa::Amx;
-            }
-            if std::is_x86_feature_detected!("avx512f")
-                && std::is_x86_feature_detected!("avx512bw")
-                && std::is_x86_feature_detected!("avx512vnni")
-            {
-                return Isa::Avx512Vnni;
-            }
-            if Isa::Avx2Vnni.is_supported() {
-                return Isa::Avx2Vnni;
-            }
-            if Isa::Avx2.is_supported() {
-                return Isa::Avx2;
-            }
-        }
-        #[cfg(target_arch = "aarch64")]
-        {
-            // NEON is baseline on aarch64; dotprod is optional before ARMv8.4 (no on Cortex-A53/A72).
-            if std::arch::is_aarch64_feature_detected!("dotprod") {
-                return Isa::NeonDotprod;
-            }
-        }
-        Isa::Portable
-    }
+/// The vector width the float kernels of a family use. The int8 families differ in their dot
+/// step; the float kernels only in their width (the same arithmetic at each, so results differ
+/// only by summation order).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Width {
+    #[cfg(target_arch = "x86_64")]
+    Avx512,
+    #[cfg(target_arch = "x86_64")]
+    Avx2,
+    /// Plain Rust for the target's baseline (SSE2 on x86_64, NEON on aarch64).
+    Baseline,
+}
 
+/// The variable that picks a family other than the best one.
+pub const KERNELS_VAR: &str = "EDGE_DEPTH_KERNELS";
+
+impl Isa {
     /// Every family, fastest first.
     pub const ALL: [Isa; 6] = [Isa::Amx, Isa::Avx512Vnni, Isa::Avx2Vnni, Isa::Avx2, Isa::NeonDotprod, Isa::Portable];
+
+    /// The best family this CPU supports, whatever the environment says.
+    pub fn best() -> Isa {
+        Isa::ALL.into_iter().find(|i| i.is_supported()).unwrap_or(Isa::Portable)
+    }
+
+    /// The family a session runs: `EDGE_DEPTH_KERNELS=<name>` when set, else [`Isa::best`]. A
+    /// name that is not a family, or a family this CPU cannot run, is an error naming the ones
+    /// it can: a run asked to time or test one family must not quietly time another.
+    pub fn select() -> Result<Isa> {
+        match std::env::var(KERNELS_VAR) {
+            Ok(wanted) if !wanted.is_empty() => Isa::by_name(&wanted),
+            _ => Ok(Isa::best()),
+        }
+    }
+
+    /// The family called `name`, if this CPU runs it.
+    pub fn by_name(name: &str) -> Result<Isa> {
+        let runnable = || Isa::supported().iter().map(|i| i.name()).collect::<Vec<_>>().join(", ");
+        match Isa::ALL.into_iter().find(|i| i.name() == name) {
+            Some(isa) if isa.is_supported() => Ok(isa),
+            Some(isa) => err(format!("{KERNELS_VAR}={name}: this CPU cannot run the {} kernels; it runs {}", isa.name(), runnable())),
+            None => err(format!("{KERNELS_VAR}={name:?} is not a kernel family; this CPU runs {}", runnable())),
+        }
+    }
+
+    /// Every family this CPU runs, fastest first (`portable` last, always there).
+    pub fn supported() -> Vec<Isa> {
+        Isa::ALL.into_iter().filter(|i| i.is_supported()).collect()
+    }
 
     /// True when this CPU can run the family (building a kernel for another one is an error,
     /// not an illegal instruction later).
@@ -73,6 +87,7 @@ impl Isa {
                 std::is_x86_feature_detected!("avx512f")
                     && std::is_x86_feature_detected!("avx512bw")
                     && std::is_x86_feature_detected!("avx512vnni")
+                    && Isa::Avx2.is_supported()
             }
             #[cfg(target_arch = "x86_64")]
             Isa::Avx2Vnni => Isa::Avx2.is_supported() && std::is_x86_feature_detected!("avxvnni"),
@@ -90,6 +105,17 @@ impl Isa {
         self != Isa::Portable
     }
 
+    /// The float kernels' vector width in this family.
+    pub(crate) fn width(self) -> Width {
+        match self {
+            #[cfg(target_arch = "x86_64")]
+            Isa::Amx | Isa::Avx512Vnni => Width::Avx512,
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2Vnni | Isa::Avx2 => Width::Avx2,
+            _ => Width::Baseline,
+        }
+    }
+
     pub fn name(self) -> &'static str {
         match self {
             Isa::Amx => "amx-int8",
@@ -99,5 +125,54 @@ impl Isa {
             Isa::NeonDotprod => "neon-dotprod",
             Isa::Portable => "portable",
         }
+    }
+
+    /// An error when this CPU cannot run the family: what every kernel constructor checks.
+    pub(crate) fn check(self) -> Result<()> {
+        if self.is_supported() {
+            Ok(())
+        } else {
+            err(format!("the {} kernels do not run on this CPU", self.name()))
+        }
+    }
+}
+
+impl std::fmt::Display for Isa {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// The CPU's model name as the OS reports it (for benchmark reports and CI logs).
+pub fn cpu_model() -> String {
+    #[cfg(target_os = "linux")]
+    if let Ok(info) = std::fs::read_to_string("/proc/cpuinfo") {
+        // x86: "model name"; aarch64 kernels print no model name, only the part number.
+        for key in ["model name", "Model", "CPU part"] {
+            if let Some(v) = info.lines().find_map(|l| l.split_once(':').filter(|(k, _)| k.trim() == key).map(|(_, v)| v.trim().to_string())) {
+                return v;
+            }
+        }
+    }
+    std::env::consts::ARCH.to_string()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_round_trip_and_bad_names_are_errors() {
+        for isa in Isa::supported() {
+            assert_eq!(Isa::by_name(isa.name()), Ok(isa));
+        }
+        let e = Isa::by_name("avx3").unwrap_err().0;
+        assert!(e.contains("not a kernel family") && e.contains("portable"), "{e}");
+        for isa in Isa::ALL.into_iter().filter(|i| !i.is_supported()) {
+            let e = Isa::by_name(isa.name()).unwrap_err().0;
+            assert!(e.contains("cannot run"), "{e}");
+        }
+        assert_eq!(Isa::supported().last(), Some(&Isa::Portable));
+        assert_eq!(Isa::best(), Isa::supported()[0]);
     }
 }

@@ -95,11 +95,13 @@ impl QLinear {
         self
     }
 
-    /// Normalises each input row by `norm` (over K) before quantizing it.
-    pub fn with_input_layer_norm(mut self, norm: LayerNorm) -> Result<Self> {
+    /// Normalises each input row by `norm` (over K) before quantizing it, on this product's
+    /// kernel family.
+    pub fn with_input_layer_norm(mut self, mut norm: LayerNorm) -> Result<Self> {
         if norm.cols != self.k {
             return err(format!("a layer norm over {} columns cannot feed a product with K = {}", norm.cols, self.k));
         }
+        norm.isa = self.isa;
         self.input_norm = Some(norm);
         Ok(self)
     }

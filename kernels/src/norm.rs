@@ -11,6 +11,7 @@
 //! in L2 (8 MB at the hybrid's 1/4 scale); here one group (61 KB there) is read from memory once
 //! for its mean, then from cache for its variance and output.
 
+use crate::isa::{Isa, Width};
 use crate::parallel::{self, SharedMut};
 use crate::{err, Result};
 
@@ -76,6 +77,7 @@ pub struct GroupNorm {
     /// max(0, y) last: after the residual when there is one (a ResNet block's
     /// relu(norm3(conv3) + shortcut)).
     pub relu: bool,
+    pub isa: Isa,
 }
 
 #[inline(always)]
@@ -99,30 +101,6 @@ unsafe fn group_norm_group_avx2(p: &GroupNorm, x: &[f32], r: Option<&[f32]>, y: 
     group_norm_group(p, x, r, y, first_channel)
 }
 
-/// Which vector width this CPU gets (the same arithmetic at every width, so results differ
-/// only by summation order).
-#[derive(Clone, Copy)]
-enum Width {
-    #[cfg(target_arch = "x86_64")]
-    Avx512,
-    #[cfg(target_arch = "x86_64")]
-    Avx2,
-    Baseline,
-}
-
-fn width() -> Width {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("fma") {
-            return Width::Avx512;
-        }
-        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-            return Width::Avx2;
-        }
-    }
-    Width::Baseline
-}
-
 impl GroupNorm {
     fn check(&self) -> Result<()> {
         if self.groups == 0 || self.channels % self.groups != 0 {
@@ -137,8 +115,10 @@ impl GroupNorm {
         Ok(())
     }
 
-    pub fn new(batch: usize, channels: usize, spatial: usize, groups: usize, epsilon: f32, gamma: Vec<f32>, beta: Vec<f32>, relu: bool) -> Result<Self> {
-        let p = GroupNorm { batch, channels, spatial, groups, epsilon, gamma, beta, relu };
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(batch: usize, channels: usize, spatial: usize, groups: usize, epsilon: f32, gamma: Vec<f32>, beta: Vec<f32>, relu: bool, isa: Isa) -> Result<Self> {
+        isa.check()?;
+        let p = GroupNorm { batch, channels, spatial, groups, epsilon, gamma, beta, relu, isa };
         p.check()?;
         Ok(p)
     }
@@ -157,7 +137,7 @@ impl GroupNorm {
         let per_group = self.channels / self.groups;
         let group_len = per_group * self.spatial;
         let dst = SharedMut(y.as_mut_ptr());
-        let w = width();
+        let w = self.isa.width();
         parallel::for_each(self.batch * self.groups, threads, |item| {
             let at = item * group_len;
             let first_channel = (item % self.groups) * per_group;
@@ -166,7 +146,7 @@ impl GroupNorm {
             // SAFETY: each item writes its own group.
             let ys = unsafe { std::slice::from_raw_parts_mut(dst.ptr().add(at), group_len) };
             match w {
-                // SAFETY: features detected by `width`.
+                // SAFETY: the family was checked at construction.
                 #[cfg(target_arch = "x86_64")]
                 Width::Avx512 => unsafe { group_norm_group_avx512(self, xs, rs, ys, first_channel) },
                 #[cfg(target_arch = "x86_64")]
@@ -185,6 +165,7 @@ pub struct LayerNorm {
     pub epsilon: f32,
     pub gamma: Vec<f32>,
     pub beta: Vec<f32>,
+    pub isa: Isa,
 }
 
 #[inline(always)]
@@ -213,21 +194,22 @@ unsafe fn layer_norm_rows_avx2(p: &LayerNorm, x: &[f32], y: &mut [f32]) {
 const ROWS_PER_TASK: usize = 16;
 
 impl LayerNorm {
-    pub fn new(cols: usize, epsilon: f32, gamma: Vec<f32>, beta: Vec<f32>) -> Result<Self> {
+    pub fn new(cols: usize, epsilon: f32, gamma: Vec<f32>, beta: Vec<f32>, isa: Isa) -> Result<Self> {
+        isa.check()?;
         if cols == 0 || gamma.len() != cols || beta.len() != cols {
             return err(format!("layer norm: {} scales and {} shifts for {cols} columns", gamma.len(), beta.len()));
         }
         if !(epsilon >= 0.0) {
             return err(format!("layer norm: epsilon {epsilon} is not >= 0"));
         }
-        Ok(LayerNorm { cols, epsilon, gamma, beta })
+        Ok(LayerNorm { cols, epsilon, gamma, beta, isa })
     }
 
     /// Normalises whole rows of `x` into `y` on the calling thread (the rows an int8 product
     /// quantizes right after; the same arithmetic as `run`).
     pub fn normalize_rows(&self, x: &[f32], y: &mut [f32]) {
-        match width() {
-            // SAFETY: features detected by `width`.
+        match self.isa.width() {
+            // SAFETY: the family was checked at construction.
             #[cfg(target_arch = "x86_64")]
             Width::Avx512 => unsafe { layer_norm_rows_avx512(self, x, y) },
             #[cfg(target_arch = "x86_64")]
@@ -268,6 +250,7 @@ pub struct Gct {
     pub alpha: Vec<f32>,
     pub gamma: Vec<f32>,
     pub beta: Vec<f32>,
+    pub isa: Isa,
 }
 
 /// Sum of x^2 in 16 lanes (see `sum`).
@@ -300,36 +283,53 @@ unsafe fn scale_plane_avx512(x: &[f32], gate: f32, y: &mut [f32]) {
     scale_plane(x, gate, y)
 }
 
-/// `sum_of_squares` at the widest width this CPU has.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn sum_of_squares_avx2(x: &[f32]) -> f32 {
+    sum_of_squares(x)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn scale_plane_avx2(x: &[f32], gate: f32, y: &mut [f32]) {
+    scale_plane(x, gate, y)
+}
+
+/// `sum_of_squares` at the family's width.
 fn plane_sum_of_squares(w: Width, x: &[f32]) -> f32 {
     match w {
-        // SAFETY: features detected by `width`.
+        // SAFETY (both): the family was checked at construction.
         #[cfg(target_arch = "x86_64")]
         Width::Avx512 => unsafe { sum_of_squares_avx512(x) },
-        _ => sum_of_squares(x),
+        #[cfg(target_arch = "x86_64")]
+        Width::Avx2 => unsafe { sum_of_squares_avx2(x) },
+        Width::Baseline => sum_of_squares(x),
     }
 }
 
-/// `scale_plane` at the widest width this CPU has.
+/// `scale_plane` at the family's width.
 fn plane_scaled(w: Width, x: &[f32], gate: f32, y: &mut [f32]) {
     match w {
-        // SAFETY: features detected by `width`.
+        // SAFETY (both): the family was checked at construction.
         #[cfg(target_arch = "x86_64")]
         Width::Avx512 => unsafe { scale_plane_avx512(x, gate, y) },
-        _ => scale_plane(x, gate, y),
+        #[cfg(target_arch = "x86_64")]
+        Width::Avx2 => unsafe { scale_plane_avx2(x, gate, y) },
+        Width::Baseline => scale_plane(x, gate, y),
     }
 }
 
 impl Gct {
     #[allow(clippy::too_many_arguments)]
-    pub fn new(batch: usize, channels: usize, spatial: usize, epsilon: f32, epsilon_mean: f32, alpha: Vec<f32>, gamma: Vec<f32>, beta: Vec<f32>) -> Result<Self> {
+    pub fn new(batch: usize, channels: usize, spatial: usize, epsilon: f32, epsilon_mean: f32, alpha: Vec<f32>, gamma: Vec<f32>, beta: Vec<f32>, isa: Isa) -> Result<Self> {
+        isa.check()?;
         if channels == 0 || [alpha.len(), gamma.len(), beta.len()] != [channels; 3] {
             return err(format!("gct: {} / {} / {} parameters for {channels} channels", alpha.len(), gamma.len(), beta.len()));
         }
         if !(epsilon >= 0.0 && epsilon_mean >= 0.0) {
             return err(format!("gct: epsilons {epsilon} and {epsilon_mean} must be >= 0"));
         }
-        Ok(Gct { batch, channels, spatial, epsilon, epsilon_mean, alpha, gamma, beta })
+        Ok(Gct { batch, channels, spatial, epsilon, epsilon_mean, alpha, gamma, beta, isa })
     }
 
     /// Runs on `x` into `y` (both [batch][channels][spatial]); channels spread over `threads`.
@@ -339,7 +339,7 @@ impl Gct {
             return err(format!("gct: input has {} values, output {}, expected {len}", x.len(), y.len()));
         }
         let planes = self.batch * self.channels;
-        let w = width();
+        let w = self.isa.width();
         let plane = |i: usize| &x[i * self.spatial..(i + 1) * self.spatial];
         let mut squares = vec![0f32; planes];
         let sums = SharedMut(squares.as_mut_ptr());

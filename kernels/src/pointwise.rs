@@ -4,6 +4,7 @@
 //! tract runs it as a matrix product with N = 1 after packing the whole input (15.7 MB at the
 //! hybrid's 640x192): 6-7 ms for about 4 M multiply-adds.
 
+use crate::isa::{Isa, Width};
 use crate::parallel::{self, SharedMut};
 use crate::{err, Result};
 
@@ -20,6 +21,7 @@ pub struct Pointwise {
     pub weights: Vec<f32>,
     pub bias: Vec<f32>,
     pub relu: bool,
+    pub isa: Isa,
 }
 
 #[inline(always)]
@@ -58,7 +60,8 @@ unsafe fn chunk_avx2(k: &Pointwise, x: &[f32], plane: usize, pixels: std::ops::R
 }
 
 impl Pointwise {
-    pub fn new(in_channels: usize, out_channels: usize, weights: Vec<f32>, bias: Option<Vec<f32>>, relu: bool) -> Result<Self> {
+    pub fn new(in_channels: usize, out_channels: usize, weights: Vec<f32>, bias: Option<Vec<f32>>, relu: bool, isa: Isa) -> Result<Self> {
+        isa.check()?;
         if in_channels == 0 || out_channels == 0 || out_channels > MAX_OUTPUTS {
             return err(format!("pointwise conv {in_channels} -> {out_channels}: 1 to {MAX_OUTPUTS} outputs from at least one input"));
         }
@@ -69,7 +72,7 @@ impl Pointwise {
         if bias.len() != out_channels {
             return err(format!("pointwise conv {in_channels} -> {out_channels}: {} biases", bias.len()));
         }
-        Ok(Pointwise { in_channels, out_channels, weights, bias, relu })
+        Ok(Pointwise { in_channels, out_channels, weights, bias, relu, isa })
     }
 
     /// `x` is [batch][in][plane], `out` [batch][out][plane].
@@ -79,11 +82,7 @@ impl Pointwise {
         }
         let chunks = plane.div_ceil(CHUNK);
         let dst = SharedMut(out.as_mut_ptr());
-        #[cfg(target_arch = "x86_64")]
-        let (avx512, avx2) = (
-            std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("fma"),
-            std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma"),
-        );
+        let width = self.isa.width();
         parallel::for_each(batch * chunks, threads, |item| {
             let (b, c) = (item / chunks, item % chunks);
             let pixels = c * CHUNK..((c + 1) * CHUNK).min(plane);
@@ -91,18 +90,15 @@ impl Pointwise {
             // SAFETY: each item writes only its own pixels of its own batch item's planes.
             let ob = unsafe { dst.ptr().add(b * self.out_channels * plane) };
             let mut acc = [0f32; CHUNK];
-            #[cfg(target_arch = "x86_64")]
-            {
-                // SAFETY: features detected above.
-                if avx512 {
-                    return unsafe { chunk_avx512(self, xb, plane, pixels, ob, &mut acc) };
-                }
-                if avx2 {
-                    return unsafe { chunk_avx2(self, xb, plane, pixels, ob, &mut acc) };
-                }
+            // SAFETY (every arm): the family was checked at construction; `ob` is the item's
+            // output, of which only `pixels` are written.
+            match width {
+                #[cfg(target_arch = "x86_64")]
+                Width::Avx512 => unsafe { chunk_avx512(self, xb, plane, pixels, ob, &mut acc) },
+                #[cfg(target_arch = "x86_64")]
+                Width::Avx2 => unsafe { chunk_avx2(self, xb, plane, pixels, ob, &mut acc) },
+                Width::Baseline => unsafe { chunk(self, xb, plane, pixels, ob, &mut acc) },
             }
-            // SAFETY: as above.
-            unsafe { chunk(self, xb, plane, pixels, ob, &mut acc) };
         });
         Ok(())
     }

@@ -5,6 +5,7 @@
 //! tract runs the ResNet stem's 3x3 / 2 pool (64 planes of 96 x 320) in 4.4 ms; this is one read
 //! of the input and one write of the output.
 
+use crate::isa::{Isa, Width};
 use crate::parallel::{self, SharedMut};
 use crate::{err, Result};
 
@@ -19,6 +20,7 @@ pub struct MaxPool2d {
     pub pads: [usize; 4],
     /// Output (height, width).
     pub output: (usize, usize),
+    pub isa: Isa,
 }
 
 /// The input indices under window `o` of one axis: [o * stride - pad, + kernel), clipped.
@@ -52,8 +54,15 @@ unsafe fn plane_avx512(p: &MaxPool2d, x: &[f32], y: &mut [f32], rows: &mut [f32]
     plane(p, x, y, rows)
 }
 
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn plane_avx2(p: &MaxPool2d, x: &[f32], y: &mut [f32], rows: &mut [f32]) {
+    plane(p, x, y, rows)
+}
+
 impl MaxPool2d {
-    pub fn new(planes: usize, input: (usize, usize), kernel: [usize; 2], stride: [usize; 2], pads: [usize; 4]) -> Result<Self> {
+    pub fn new(planes: usize, input: (usize, usize), kernel: [usize; 2], stride: [usize; 2], pads: [usize; 4], isa: Isa) -> Result<Self> {
+        isa.check()?;
         let (h, w) = input;
         if planes == 0 || h == 0 || w == 0 || kernel.contains(&0) || stride.contains(&0) {
             return err(format!("max pool of {planes} planes {h}x{w}, kernel {kernel:?}, stride {stride:?}: empty"));
@@ -63,7 +72,7 @@ impl MaxPool2d {
             return err(format!("max pool: kernel {kernel:?} and pads {pads:?} do not fit a {h}x{w} input"));
         }
         let output = ((hp - kernel[0]) / stride[0] + 1, (wp - kernel[1]) / stride[1] + 1);
-        Ok(MaxPool2d { planes, input, kernel, stride, pads, output })
+        Ok(MaxPool2d { planes, input, kernel, stride, pads, output, isa })
     }
 
     /// Runs on `x` ([planes][h][w]) into `y` ([planes][oh][ow]); planes spread over `threads`.
@@ -72,20 +81,21 @@ impl MaxPool2d {
         if x.len() != self.planes * h * w || y.len() != self.planes * oh * ow {
             return err(format!("max pool {}x{h}x{w} -> {oh}x{ow}: got {} in, {} out", self.planes, x.len(), y.len()));
         }
-        #[cfg(target_arch = "x86_64")]
-        let avx512 = std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("avx2");
+        let width = self.isa.width();
         let dst = SharedMut(y.as_mut_ptr());
         parallel::for_each(self.planes, threads, |c| {
             // SAFETY: plane c of the output is written by this task only.
             let out = unsafe { std::slice::from_raw_parts_mut(dst.ptr().add(c * oh * ow), oh * ow) };
             let src = &x[c * h * w..(c + 1) * h * w];
             let mut rows = vec![0f32; w];
-            #[cfg(target_arch = "x86_64")]
-            if avx512 {
-                // SAFETY: features detected above.
-                return unsafe { plane_avx512(self, src, out, &mut rows) };
+            match width {
+                // SAFETY (both): the family was checked at construction.
+                #[cfg(target_arch = "x86_64")]
+                Width::Avx512 => unsafe { plane_avx512(self, src, out, &mut rows) },
+                #[cfg(target_arch = "x86_64")]
+                Width::Avx2 => unsafe { plane_avx2(self, src, out, &mut rows) },
+                Width::Baseline => plane(self, src, out, &mut rows),
             }
-            plane(self, src, out, &mut rows);
         });
         Ok(())
     }

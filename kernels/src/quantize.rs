@@ -109,3 +109,46 @@ pub fn quantize_slice(q: &ActivationQuant, src: &[f32], dst: &mut [u8], isa: cra
         *d = q.quantize(s) ^ flip;
     }
 }
+
+/// `DequantizeLinear(QuantizeLinear(x))` with one scale and zero point: every value rounded to
+/// its code and back, `(q - zero_point) * scale`, as the ONNX definition computes it (tract's
+/// float path multiplies by 1 / scale instead of dividing, which moves values near a rounding
+/// boundary to the next code).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FakeQuant {
+    pub quant: ActivationQuant,
+    pub isa: crate::Isa,
+}
+
+impl FakeQuant {
+    pub fn new(quant: ActivationQuant, isa: crate::Isa) -> crate::Result<Self> {
+        quant.check()?;
+        isa.check()?;
+        Ok(FakeQuant { quant, isa })
+    }
+
+    /// Runs on `x` into `y` (same length), chunks spread over `threads`.
+    pub fn run(&self, x: &[f32], y: &mut [f32], threads: usize) -> crate::Result<()> {
+        const CHUNK: usize = 4096;
+        if x.len() != y.len() {
+            return crate::err(format!("quantize-dequantize: input has {} values, output {}", x.len(), y.len()));
+        }
+        // Codes in the reference domain: the vector quantizers of x86 write plain u8 codes, and
+        // the scalar one is used elsewhere (NEON's are offset for sdot).
+        let isa = if self.isa == crate::Isa::NeonDotprod { crate::Isa::Portable } else { self.isa };
+        let (q, n) = (self.quant, x.len());
+        let dst = crate::parallel::SharedMut(y.as_mut_ptr());
+        crate::parallel::for_each(n.div_ceil(CHUNK), threads, |c| {
+            let range = c * CHUNK..((c + 1) * CHUNK).min(n);
+            let mut codes = [0u8; CHUNK];
+            let codes = &mut codes[..range.len()];
+            quantize_slice(&q, &x[range.clone()], codes, isa);
+            // SAFETY: each chunk writes its own range of the output.
+            let out = unsafe { std::slice::from_raw_parts_mut(dst.ptr().add(range.start), range.len()) };
+            for (o, &code) in out.iter_mut().zip(codes.iter()) {
+                *o = (code as i32 - q.zero_point) as f32 * q.scale;
+            }
+        });
+        Ok(())
+    }
+}

@@ -2,6 +2,7 @@
 //! a blend of two input rows (contiguous, vectorises) followed by a horizontal blend with
 //! precomputed taps.
 
+use crate::isa::{Isa, Width};
 use crate::parallel::{self, SharedMut};
 use crate::{err, Result};
 
@@ -40,6 +41,7 @@ pub struct Bilinear {
     col_lo: Vec<u32>,
     col_hi: Vec<u32>,
     col_w: Vec<f32>,
+    pub isa: Isa,
 }
 
 /// Output row `oy` of one plane: the two input rows it reads blended vertically (contiguous,
@@ -56,7 +58,7 @@ fn row<const GATHER: bool>(k: &Bilinear, x: &[f32], oy: usize, vertical: &mut [f
     }
     #[cfg(target_arch = "x86_64")]
     if GATHER {
-        // SAFETY: GATHER is set only where AVX-512F was detected; every tap indexes the row
+        // SAFETY: GATHER is set only in the AVX-512 family (checked at construction); every tap indexes the row
         // (`taps` clamps to iw - 1).
         return unsafe { blend_columns_avx512(k, vertical, out) };
     }
@@ -113,7 +115,8 @@ unsafe fn rows_avx2(k: &Bilinear, x: &[f32], oys: std::ops::Range<usize>, vertic
 
 impl Bilinear {
     /// `input` and `output` are (height, width).
-    pub fn new(channels: usize, input: (usize, usize), output: (usize, usize), mode: CoordinateMode) -> Result<Self> {
+    pub fn new(channels: usize, input: (usize, usize), output: (usize, usize), mode: CoordinateMode, isa: Isa) -> Result<Self> {
+        isa.check()?;
         if channels == 0 || input.0 == 0 || input.1 == 0 || output.0 == 0 || output.1 == 0 {
             return err(format!("resize of {channels} planes {input:?} -> {output:?}: empty"));
         }
@@ -129,6 +132,7 @@ impl Bilinear {
             col_lo: cols.iter().map(|c| c.0 as u32).collect(),
             col_hi: cols.iter().map(|c| c.1 as u32).collect(),
             col_w: cols.iter().map(|c| c.2).collect(),
+            isa,
         })
     }
 
@@ -163,16 +167,13 @@ impl Bilinear {
     pub fn rows_of_plane(&self, x: &[f32], oys: std::ops::Range<usize>, vertical: &mut [f32], out: &mut [f32]) {
         assert!(oys.end <= self.output.0 && x.len() >= self.input.0 * self.input.1 && vertical.len() >= self.input.1);
         assert!(out.len() >= oys.len() * self.output.1);
-        #[cfg(target_arch = "x86_64")]
-        {
-            // SAFETY: the features are detected first.
-            if std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("fma") {
-                return unsafe { rows_avx512(self, x, oys, vertical, out) };
-            }
-            if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-                return unsafe { rows_avx2(self, x, oys, vertical, out) };
-            }
+        match self.isa.width() {
+            // SAFETY (both): the family was checked at construction.
+            #[cfg(target_arch = "x86_64")]
+            Width::Avx512 => unsafe { rows_avx512(self, x, oys, vertical, out) },
+            #[cfg(target_arch = "x86_64")]
+            Width::Avx2 => unsafe { rows_avx2(self, x, oys, vertical, out) },
+            Width::Baseline => rows::<false>(self, x, oys, vertical, out),
         }
-        rows::<false>(self, x, oys, vertical, out)
     }
 }

@@ -106,7 +106,7 @@ fn conv_case(rng: &mut ChaCha8Rng, geo: Conv2dGeometry, q: ActivationQuant) {
 
 #[test]
 fn the_detected_kernel_is_the_expected_one() {
-    let isa = Isa::detect();
+    let isa = Isa::select().unwrap();
     assert!(isa.is_supported(), "{isa:?} detected but not supported");
     if let Ok(expected) = std::env::var("EDGE_DEPTH_EXPECT_ISA") {
         assert_eq!(isa.name(), expected, "EDGE_DEPTH_EXPECT_ISA");
@@ -259,7 +259,7 @@ fn convolutions_on_a_resized_input_match_resize_then_convolve() {
             dilation: [1, 1],
             pads: [k / 2; 4],
         };
-        let resize = Bilinear::new(ci, ihw, ohw, mode).unwrap();
+        let resize = Bilinear::new(ci, ihw, ohw, mode, Isa::Portable).unwrap();
         let x = activations(&mut rng, ci * ihw.0 * ihw.1, &q);
         let w = weights(&mut rng, co * ci * k * k);
         let ws: Vec<f32> = (0..co).map(|i| 0.002 * (1 + i % 3) as f32).collect();
@@ -281,7 +281,7 @@ fn convolutions_on_a_resized_input_match_resize_then_convolve() {
                 }
             }
         }
-        let wrong = Bilinear::new(ci, ihw, (ohw.0 + 1, ohw.1), mode).unwrap();
+        let wrong = Bilinear::new(ci, ihw, (ohw.0 + 1, ohw.1), mode, Isa::Portable).unwrap();
         let e = QConv2d::new(geo.clone(), q, w.clone(), &ws, None, Isa::Portable).unwrap().with_input_resize(wrong).unwrap_err();
         assert!(e.to_string().contains("cannot feed a convolution"), "{e}");
     }
@@ -331,7 +331,7 @@ fn matrix_products_match_the_reference() {
             }
             // A layer norm of the input rows, done while quantizing: the product of the
             // normalised rows.
-            let norm = edge_depth_kernels::norm::LayerNorm::new(k, 1e-5, (0..k).map(|i| 0.5 + (i % 7) as f32 * 0.1).collect(), (0..k).map(|i| (i % 5) as f32 * 0.2 - 0.4).collect()).unwrap();
+            let norm = edge_depth_kernels::norm::LayerNorm::new(k, 1e-5, (0..k).map(|i| 0.5 + (i % 7) as f32 * 0.1).collect(), (0..k).map(|i| (i % 5) as f32 * 0.2 - 0.4).collect(), Isa::Portable).unwrap();
             let mut normalized = vec![0f32; m * k];
             norm.run(&x, &mut normalized, 1).unwrap();
             let mut expected_normed = vec![0f32; m * n];
@@ -345,7 +345,7 @@ fn matrix_products_match_the_reference() {
                     assert!(g.to_bits() == e.to_bits(), "{} {m}x{k}x{n} threads {threads}: {g} != {e} at {j}", on_norm.kernel_name());
                 }
             }
-            let wrong = edge_depth_kernels::norm::LayerNorm::new(k + 1, 1e-5, vec![1.0; k + 1], vec![0.0; k + 1]).unwrap();
+            let wrong = edge_depth_kernels::norm::LayerNorm::new(k + 1, 1e-5, vec![1.0; k + 1], vec![0.0; k + 1], Isa::Portable).unwrap();
             assert!(kernel.clone().with_input_layer_norm(wrong).is_err());
             let short = &residual[..m * n - 1];
             let e = kernel.run_adding(&x, m, Some(short), &mut vec![0f32; m * n], 1).unwrap_err();
@@ -408,17 +408,17 @@ fn bad_parameters_are_errors_not_panics() {
     assert!(QConv2d::new(ok.clone(), q, vec![0; 35], &[1.0], None, Isa::Portable).unwrap_err().0.contains("weight has 35"));
     assert!(QConv2d::new(ok.clone(), q, vec![0; 36], &[1.0, 2.0, 3.0], None, Isa::Portable).unwrap_err().0.contains("weight scale has 3"));
     assert!(QConv2d::new(ok.clone(), ActivationQuant::int8(0.0, 0), vec![0; 36], &[1.0], None, Isa::Portable).is_err());
-    let conv = QConv2d::new(ok, q, vec![0; 36], &[1.0], None, Isa::detect()).unwrap();
+    let conv = QConv2d::new(ok, q, vec![0; 36], &[1.0], None, Isa::best()).unwrap();
     assert!(conv.run(&[0.0; 7], &mut [0.0; 8], 1).unwrap_err().0.contains("input has 7"));
     let lin = QLinear::new(4, 3, q, vec![0; 12], &[f32::NAN], None, Isa::Portable);
     assert!(lin.unwrap_err().0.contains("not a positive finite"));
-    let lin = QLinear::new(4, 3, q, vec![1; 12], &[1.0], None, Isa::detect()).unwrap();
+    let lin = QLinear::new(4, 3, q, vec![1; 12], &[1.0], None, Isa::best()).unwrap();
     assert!(lin.run(&[0.0; 8], 3, &mut [0.0; 9], 1).unwrap_err().0.contains("input has 8"));
 }
 
 #[test]
 fn fused_attention_matches_the_materialised_softmax() {
-    use edge_depth_kernels::attention::{attention, attention_reference, AttentionShape};
+    use edge_depth_kernels::attention::{attention_reference, Attention, AttentionShape};
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     let shapes = [(1, 1, 1, 1, 1), (2, 17, 8, 33, 64), (1, 40, 64, 23, 70), (3, 9, 70, 16, 130), (1, 100, 3, 257, 8), (1, 70, 16, 700, 40)];
     for (batch, n, dk, m, dv) in shapes {
@@ -428,16 +428,24 @@ fn fused_attention_matches_the_materialised_softmax() {
         let v: Vec<f32> = (0..batch * m * dv).map(|_| rng.gen_range(-1.0..1.0)).collect();
         let scale = 0.37;
         let expected = attention_reference(s, scale, &a, &b, &v);
-        for threads in [1, 2] {
-            let mut got = vec![f32::NAN; expected.len()];
-            pool(threads).install(|| attention(s, scale, &a, &b, &v, &mut got, threads)).unwrap();
-            for (i, (&g, &e)) in got.iter().zip(&expected).enumerate() {
-                assert!((g - e).abs() <= 2e-5 * (1.0 + e.abs()), "{s:?} threads {threads}: {g} vs {e} at {i}");
+        for isa in Isa::supported() {
+            let kernel = Attention::f32(isa).unwrap();
+            for threads in [1, 2] {
+                let mut got = vec![f32::NAN; expected.len()];
+                pool(threads).install(|| kernel.run(s, scale, &a, &b, &v, &mut got, threads)).unwrap();
+                for (i, (&g, &e)) in got.iter().zip(&expected).enumerate() {
+                    assert!((g - e).abs() <= 2e-5 * (1.0 + e.abs()), "{} threads {threads}: {g} vs {e} at {i}", kernel.kernel_name(&s));
+                }
             }
         }
     }
     let s = AttentionShape { batch: 1, n: 2, dk: 2, m: 2, dv: 2 };
-    assert!(attention(s, 1.0, &[0.0; 3], &[0.0; 4], &[0.0; 4], &mut [0.0; 4], 1).unwrap_err().0.contains("A has 3"));
+    for isa in Isa::supported() {
+        assert!(Attention::f32(isa).unwrap().run(s, 1.0, &[0.0; 3], &[0.0; 4], &[0.0; 4], &mut [0.0; 4], 1).unwrap_err().0.contains("A has 3"));
+    }
+    for isa in Isa::ALL.into_iter().filter(|i| !i.is_supported()) {
+        assert!(Attention::f32(isa).unwrap_err().0.contains("do not run on this CPU"));
+    }
 }
 
 /// bf16 attention against the f64 reference: rounding Q, K, P and V to 8-bit mantissas moves
@@ -445,14 +453,15 @@ fn fused_attention_matches_the_materialised_softmax() {
 /// tens of percent.
 #[test]
 fn bf16_attention_stays_within_bf16_rounding_of_the_reference() {
-    use edge_depth_kernels::attention::{attention_in, attention_reference, AttentionPrecision, AttentionShape};
-    let s = AttentionShape { batch: 1, n: 2, dk: 2, m: 2, dv: 2 };
-    let out = attention_in(AttentionPrecision::Bf16, s, 1.0, &[0.0; 4], &[0.0; 4], &[0.0; 4], &mut [0.0; 4], 1);
-    if !AttentionPrecision::bf16_supported() {
-        assert!(out.unwrap_err().0.contains("AMX-BF16"));
-        eprintln!("no AMX-BF16 on this CPU: only the error path was checked");
-        return;
-    }
+    use edge_depth_kernels::attention::{attention_reference, Attention, AttentionPrecision, AttentionShape};
+    let kernel = match Attention::new(AttentionPrecision::Bf16, Isa::best()) {
+        Ok(k) => k,
+        Err(e) => {
+            assert!(!AttentionPrecision::bf16_supported() && e.0.contains("AMX-BF16"), "{e}");
+            eprintln!("no AMX-BF16 on this CPU: only the error path was checked");
+            return;
+        }
+    };
     let mut rng = ChaCha8Rng::seed_from_u64(5);
     // Odd sizes everywhere: partial query blocks, key chunks, k-steps and column tiles; a head
     // count; dk 8 as position attention has it, 64 as ViT; 7680 keys in the largest.
@@ -467,7 +476,7 @@ fn bf16_attention_stays_within_bf16_rounding_of_the_reference() {
         let expected = attention_reference(s, scale, &a, &b, &v);
         for threads in [1, 2] {
             let mut got = vec![f32::NAN; expected.len()];
-            pool(threads).install(|| attention_in(AttentionPrecision::Bf16, s, scale, &a, &b, &v, &mut got, threads)).unwrap();
+            pool(threads).install(|| kernel.run(s, scale, &a, &b, &v, &mut got, threads)).unwrap();
             let worst = got.iter().zip(&expected).map(|(g, e)| (g - e).abs()).fold(0f32, f32::max);
             eprintln!("{s:?} threads {threads}: worst {worst}");
             assert!(worst <= 0.03, "{s:?} threads {threads}: worst error {worst} (|V| <= 3)");
@@ -482,7 +491,7 @@ fn bf16_attention_stays_within_bf16_rounding_of_the_reference() {
     let v: Vec<f32> = (0..4000 * 16).map(|i| ((i / 16) % 7) as f32).collect();
     let expected = attention_reference(s, 1.0, &a, &b, &v);
     let mut got = vec![0f32; expected.len()];
-    attention_in(AttentionPrecision::Bf16, s, 1.0, &a, &b, &v, &mut got, 1).unwrap();
+    kernel.run(s, 1.0, &a, &b, &v, &mut got, 1).unwrap();
     let worst = got.iter().zip(&expected).map(|(g, e)| (g - e).abs()).fold(0f32, f32::max);
     eprintln!("growing scores: worst {worst}");
     assert!(worst <= 0.01, "growing scores: worst error {worst}");
@@ -492,7 +501,7 @@ fn bf16_attention_stays_within_bf16_rounding_of_the_reference() {
 /// give the dense result, in f32 and in bf16.
 #[test]
 fn attention_reads_interleaved_heads_in_place() {
-    use edge_depth_kernels::attention::{attention_reference, attention_strided, AttentionLayout, AttentionPrecision, AttentionShape};
+    use edge_depth_kernels::attention::{attention_reference, Attention, AttentionLayout, AttentionPrecision, AttentionShape};
     let mut rng = ChaCha8Rng::seed_from_u64(13);
     for (samples, tokens, heads, d) in [(1, 481, 12, 64), (2, 37, 3, 24), (1, 5, 2, 7)] {
         let c = heads * d;
@@ -515,20 +524,21 @@ fn attention_reads_interleaved_heads_in_place() {
             }
         }
         let dense = attention_reference(s, 0.3, &a, &b, &v);
-        let mut precisions = vec![(AttentionPrecision::F32, 2e-5)];
+        let mut kernels: Vec<(Attention, f32)> = Isa::supported().into_iter().map(|isa| (Attention::f32(isa).unwrap(), 2e-5)).collect();
         if AttentionPrecision::bf16_supported() {
-            precisions.push((AttentionPrecision::Bf16, 0.03));
+            kernels.push((Attention::new(AttentionPrecision::Bf16, Isa::best()).unwrap(), 0.03));
         }
-        for (precision, tolerance) in precisions {
+        for (kernel, tolerance) in kernels {
+            let precision = kernel.kernel_name(&s);
             for threads in [1, 2] {
                 let mut got = vec![f32::NAN; samples * tokens * c];
-                pool(threads).install(|| attention_strided(precision, s, &layout, 0.3, &qkv, &qkv, &qkv, &mut got, threads)).unwrap();
+                pool(threads).install(|| kernel.run_strided(s, &layout, 0.3, &qkv, &qkv, &qkv, &mut got, threads)).unwrap();
                 for n in 0..samples {
                     for h in 0..heads {
                         for t in 0..tokens {
                             for e in 0..d {
                                 let (g, x) = (got[((n * tokens + t) * heads + h) * d + e], dense[(((n * heads + h) * tokens) + t) * d + e]);
-                                assert!((g - x).abs() <= tolerance * (1.0 + x.abs()), "{precision:?} {s:?} threads {threads}: {g} vs {x}");
+                                assert!((g - x).abs() <= tolerance * (1.0 + x.abs()), "{precision} threads {threads}: {g} vs {x}");
                             }
                         }
                     }
@@ -536,7 +546,7 @@ fn attention_reads_interleaved_heads_in_place() {
             }
         }
         // An output buffer too short for the layout is an error, not a write past its end.
-        let e = attention_strided(AttentionPrecision::F32, s, &layout, 0.3, &qkv, &qkv, &qkv, &mut vec![0f32; samples * tokens * c - 1], 1).unwrap_err();
+        let e = Attention::f32(Isa::best()).unwrap().run_strided(s, &layout, 0.3, &qkv, &qkv, &qkv, &mut vec![0f32; samples * tokens * c - 1], 1).unwrap_err();
         assert!(e.0.contains("output has"), "{e}");
     }
 }
@@ -550,8 +560,7 @@ fn pointwise_conv_matches_its_definition() {
         let x: Vec<f32> = (0..batch * ci * plane).map(|_| rng.gen_range(-1.0..1.0)).collect();
         let w: Vec<f32> = (0..co * ci).map(|_| rng.gen_range(-1.0..1.0)).collect();
         let b: Vec<f32> = (0..co).map(|_| rng.gen_range(-0.5..0.5)).collect();
-        let k = Pointwise::new(ci, co, w.clone(), Some(b.clone()), relu).unwrap();
-        for threads in [1, 2] {
+        for (k, threads) in Isa::supported().into_iter().flat_map(|isa| [1, 2].map(|t| (Pointwise::new(ci, co, w.clone(), Some(b.clone()), relu, isa).unwrap(), t))) {
             let mut got = vec![f32::NAN; batch * co * plane];
             pool(threads).install(|| k.run(&x, batch, plane, &mut got, threads)).unwrap();
             for n in 0..batch {
@@ -560,14 +569,14 @@ fn pointwise_conv_matches_its_definition() {
                         let d = b[o] as f64 + (0..ci).map(|c| w[o * ci + c] as f64 * x[(n * ci + c) * plane + p] as f64).sum::<f64>();
                         let d = if relu { d.max(0.0) } else { d };
                         let g = got[(n * co + o) * plane + p] as f64;
-                        assert!((g - d).abs() < 1e-4, "{batch}x{ci}->{co} at {p}: {g} vs {d}");
+                        assert!((g - d).abs() < 1e-4, "{:?} {batch}x{ci}->{co} at {p}: {g} vs {d}", k.isa);
                     }
                 }
             }
         }
     }
-    assert!(Pointwise::new(4, 5, vec![0.0; 20], None, false).unwrap_err().0.contains("1 to 4 outputs"));
-    let k = Pointwise::new(2, 1, vec![1.0; 2], None, false).unwrap();
+    assert!(Pointwise::new(4, 5, vec![0.0; 20], None, false, Isa::Portable).unwrap_err().0.contains("1 to 4 outputs"));
+    let k = Pointwise::new(2, 1, vec![1.0; 2], None, false, Isa::best()).unwrap();
     assert!(k.run(&[0.0; 5], 1, 3, &mut [0.0; 3], 1).unwrap_err().0.contains("input has 5"));
 }
 
@@ -581,7 +590,6 @@ fn group_and_layer_norm_match_their_definitions() {
         let x: Vec<f32> = (0..batch * channels * spatial).map(|_| rng.gen_range(-1.0..1.0) * 3.0 + 40.0).collect();
         let gamma: Vec<f32> = (0..channels).map(|_| rng.gen_range(-2.0..2.0)).collect();
         let beta: Vec<f32> = (0..channels).map(|_| rng.gen_range(-1.0..1.0)).collect();
-        let p = GroupNorm::new(batch, channels, spatial, groups, 1e-5, gamma.clone(), beta.clone(), relu).unwrap();
         let per = channels / groups * spatial;
         let mut expected = vec![0f32; x.len()];
         for (g, (xg, eg)) in x.chunks(per).zip(expected.chunks_mut(per)).enumerate() {
@@ -593,37 +601,41 @@ fn group_and_layer_norm_match_their_definitions() {
                 *e = if relu { y.max(0.0) } else { y } as f32;
             }
         }
-        for threads in [1, 2] {
+        for (isa, threads) in Isa::supported().into_iter().flat_map(|isa| [(isa, 1), (isa, 2)]) {
+            let p = GroupNorm::new(batch, channels, spatial, groups, 1e-5, gamma.clone(), beta.clone(), relu, isa).unwrap();
             let mut got = vec![f32::NAN; x.len()];
             pool(threads).install(|| p.run(&x, &mut got, threads)).unwrap();
             let worst = got.iter().zip(&expected).map(|(g, e)| (g - e).abs()).fold(0f32, f32::max);
-            assert!(worst < 2e-4, "group norm {batch}x{channels}x{spatial}/{groups}: worst {worst}");
+            assert!(worst < 2e-4, "{isa} group norm {batch}x{channels}x{spatial}/{groups}: worst {worst}");
         }
     }
     // With a residual added before the ReLU: relu(norm(x) + r).
     let (channels, spatial) = (8, 50);
     let x: Vec<f32> = (0..channels * spatial).map(|_| rng.gen_range(-1.0..1.0)).collect();
     let r: Vec<f32> = (0..channels * spatial).map(|_| rng.gen_range(-1.0..1.0)).collect();
-    let plain = GroupNorm::new(1, channels, spatial, 4, 1e-5, vec![0.7; channels], vec![0.1; channels], false).unwrap();
-    let mut normed = vec![0f32; x.len()];
-    plain.run(&x, &mut normed, 1).unwrap();
-    let with_relu = GroupNorm { relu: true, ..plain.clone() };
-    let mut got = vec![0f32; x.len()];
-    with_relu.run_with_residual(&x, Some(&r), &mut got, 2).unwrap();
-    for ((g, n), r) in got.iter().zip(&normed).zip(&r) {
-        assert!((g - (n + r).max(0.0)).abs() < 1e-6, "{g} vs relu({n} + {r})");
+    for isa in Isa::supported() {
+        let plain = GroupNorm::new(1, channels, spatial, 4, 1e-5, vec![0.7; channels], vec![0.1; channels], false, isa).unwrap();
+        let mut normed = vec![0f32; x.len()];
+        plain.run(&x, &mut normed, 1).unwrap();
+        let with_relu = GroupNorm { relu: true, ..plain.clone() };
+        let mut got = vec![0f32; x.len()];
+        with_relu.run_with_residual(&x, Some(&r), &mut got, 2).unwrap();
+        for ((g, n), r) in got.iter().zip(&normed).zip(&r) {
+            assert!((g - (n + r).max(0.0)).abs() < 1e-6, "{isa}: {g} vs relu({n} + {r})");
+        }
     }
+    let with_relu = GroupNorm::new(1, channels, spatial, 4, 1e-5, vec![0.7; channels], vec![0.1; channels], true, Isa::best()).unwrap();
+    let mut got = vec![0f32; x.len()];
     assert!(with_relu.run_with_residual(&x, Some(&r[1..]), &mut got, 1).unwrap_err().0.contains("residual"));
-    assert!(GroupNorm::new(1, 10, 4, 3, 1e-5, vec![1.0; 10], vec![0.0; 10], false).unwrap_err().0.contains("do not split"));
-    assert!(GroupNorm::new(1, 9, 4, 3, 1e-5, vec![1.0; 8], vec![0.0; 9], false).unwrap_err().0.contains("8 scales"));
-    let p = GroupNorm::new(1, 9, 4, 3, 1e-5, vec![1.0; 9], vec![0.0; 9], false).unwrap();
+    assert!(GroupNorm::new(1, 10, 4, 3, 1e-5, vec![1.0; 10], vec![0.0; 10], false, Isa::Portable).unwrap_err().0.contains("do not split"));
+    assert!(GroupNorm::new(1, 9, 4, 3, 1e-5, vec![1.0; 8], vec![0.0; 9], false, Isa::Portable).unwrap_err().0.contains("8 scales"));
+    let p = GroupNorm::new(1, 9, 4, 3, 1e-5, vec![1.0; 9], vec![0.0; 9], false, Isa::best()).unwrap();
     assert!(p.run(&[0.0; 35], &mut [0.0; 36], 1).unwrap_err().0.contains("input has 35"));
 
     for (rows, cols) in [(481, 768), (3, 5), (1, 1)] {
         let x: Vec<f32> = (0..rows * cols).map(|_| rng.gen_range(-1.0..1.0) * 2.0 + 10.0).collect();
         let gamma: Vec<f32> = (0..cols).map(|_| rng.gen_range(-2.0..2.0)).collect();
         let beta: Vec<f32> = (0..cols).map(|_| rng.gen_range(-1.0..1.0)).collect();
-        let p = LayerNorm::new(cols, 1e-6, gamma.clone(), beta.clone()).unwrap();
         let mut expected = vec![0f32; x.len()];
         for (xr, er) in x.chunks(cols).zip(expected.chunks_mut(cols)) {
             let mean = xr.iter().map(|&v| v as f64).sum::<f64>() / cols as f64;
@@ -632,15 +644,16 @@ fn group_and_layer_norm_match_their_definitions() {
                 *e = ((v as f64 - mean) / (var + 1e-6).sqrt() * gamma[c] as f64 + beta[c] as f64) as f32;
             }
         }
-        for threads in [1, 2] {
+        for (isa, threads) in Isa::supported().into_iter().flat_map(|isa| [(isa, 1), (isa, 2)]) {
+            let p = LayerNorm::new(cols, 1e-6, gamma.clone(), beta.clone(), isa).unwrap();
             let mut got = vec![f32::NAN; x.len()];
             pool(threads).install(|| p.run(&x, &mut got, threads)).unwrap();
             let worst = got.iter().zip(&expected).map(|(g, e)| (g - e).abs()).fold(0f32, f32::max);
-            assert!(worst < 2e-4, "layer norm {rows}x{cols}: worst {worst}");
+            assert!(worst < 2e-4, "{isa} layer norm {rows}x{cols}: worst {worst}");
         }
     }
-    assert!(LayerNorm::new(4, 1e-6, vec![1.0; 3], vec![0.0; 4]).unwrap_err().0.contains("3 scales"));
-    let p = LayerNorm::new(4, 1e-6, vec![1.0; 4], vec![0.0; 4]).unwrap();
+    assert!(LayerNorm::new(4, 1e-6, vec![1.0; 3], vec![0.0; 4], Isa::Portable).unwrap_err().0.contains("3 scales"));
+    let p = LayerNorm::new(4, 1e-6, vec![1.0; 4], vec![0.0; 4], Isa::best()).unwrap();
     assert!(p.run(&[0.0; 6], &mut [0.0; 6], 1).unwrap_err().0.contains("rows of 4"));
 }
 
@@ -652,8 +665,8 @@ fn gated_channel_transformation_matches_its_definition() {
         let x: Vec<f32> = (0..batch * channels * spatial).map(|_| rng.gen_range(-2.0..2.0)).collect();
         let param = |rng: &mut ChaCha8Rng| (0..channels).map(|_| rng.gen_range(-1.0..1.0)).collect::<Vec<f32>>();
         let (alpha, gamma, beta) = (param(&mut rng), param(&mut rng), param(&mut rng));
-        let k = Gct::new(batch, channels, spatial, 1e-5, 1e-5, alpha.clone(), gamma.clone(), beta.clone()).unwrap();
-        for threads in [1, 2] {
+        for (isa, threads) in Isa::supported().into_iter().flat_map(|isa| [(isa, 1), (isa, 2)]) {
+            let k = Gct::new(batch, channels, spatial, 1e-5, 1e-5, alpha.clone(), gamma.clone(), beta.clone(), isa).unwrap();
             let mut y = vec![f32::NAN; x.len()];
             pool(threads).install(|| k.run(&x, &mut y, threads)).unwrap();
             for b in 0..batch {
@@ -664,14 +677,14 @@ fn gated_channel_transformation_matches_its_definition() {
                     let gate = 1.0 + (e[c] * gamma[c] as f64 / rms + beta[c] as f64).tanh();
                     for (i, &v) in plane(c).iter().enumerate() {
                         let (want, got) = (v as f64 * gate, y[(b * channels + c) * spatial + i] as f64);
-                        assert!((want - got).abs() <= 1e-5 * want.abs().max(1.0), "{batch}x{channels}x{spatial} threads {threads}: {got} vs {want}");
+                        assert!((want - got).abs() <= 1e-5 * want.abs().max(1.0), "{isa} {batch}x{channels}x{spatial} threads {threads}: {got} vs {want}");
                     }
                 }
             }
         }
     }
-    assert!(Gct::new(1, 4, 8, 1e-5, 1e-5, vec![1.0; 3], vec![1.0; 4], vec![0.0; 4]).is_err());
-    let k = Gct::new(1, 4, 8, 1e-5, 1e-5, vec![1.0; 4], vec![1.0; 4], vec![0.0; 4]).unwrap();
+    assert!(Gct::new(1, 4, 8, 1e-5, 1e-5, vec![1.0; 3], vec![1.0; 4], vec![0.0; 4], Isa::Portable).is_err());
+    let k = Gct::new(1, 4, 8, 1e-5, 1e-5, vec![1.0; 4], vec![1.0; 4], vec![0.0; 4], Isa::best()).unwrap();
     assert!(k.run(&[0.0; 31], &mut [0.0; 32], 1).is_err());
 }
 
@@ -681,11 +694,11 @@ fn max_pool_matches_its_definition() {
     let mut rng = ChaCha8Rng::seed_from_u64(31);
     // The ResNet stem's 3x3 / 2 with TF-style pads, symmetric pads, none, a rectangular window.
     for (planes, h, w, k, s, pads) in [(3, 9, 13, [3, 3], [2, 2], [0, 0, 1, 1]), (2, 8, 8, [3, 3], [2, 2], [1, 1, 1, 1]), (4, 7, 5, [2, 2], [1, 1], [0; 4]), (1, 6, 11, [3, 1], [1, 2], [1, 0, 1, 0])] {
-        let p = MaxPool2d::new(planes, (h, w), k, s, pads).unwrap();
         let x: Vec<f32> = (0..planes * h * w).map(|_| rng.gen_range(-5.0..5.0)).collect();
-        let (oh, ow) = p.output;
+        let (oh, ow) = MaxPool2d::new(planes, (h, w), k, s, pads, Isa::Portable).unwrap().output;
         assert_eq!((oh, ow), ((h + pads[0] + pads[2] - k[0]) / s[0] + 1, (w + pads[1] + pads[3] - k[1]) / s[1] + 1));
-        for threads in [1, 2] {
+        for (isa, threads) in Isa::supported().into_iter().flat_map(|isa| [(isa, 1), (isa, 2)]) {
+            let p = MaxPool2d::new(planes, (h, w), k, s, pads, isa).unwrap();
             let mut y = vec![f32::NAN; planes * oh * ow];
             pool(threads).install(|| p.run(&x, &mut y, threads)).unwrap();
             for c in 0..planes {
@@ -700,15 +713,15 @@ fn max_pool_matches_its_definition() {
                                 }
                             }
                         }
-                        assert_eq!(y[(c * oh + oy) * ow + ox], want, "{planes}x{h}x{w} k {k:?} s {s:?} pads {pads:?} at {c},{oy},{ox}");
+                        assert_eq!(y[(c * oh + oy) * ow + ox], want, "{isa} {planes}x{h}x{w} k {k:?} s {s:?} pads {pads:?} at {c},{oy},{ox}");
                     }
                 }
             }
         }
     }
-    assert!(MaxPool2d::new(1, (2, 2), [3, 3], [1, 1], [0; 4]).is_err());
-    assert!(MaxPool2d::new(1, (4, 4), [2, 2], [1, 1], [2, 0, 0, 0]).is_err());
-    let p = MaxPool2d::new(1, (4, 4), [2, 2], [2, 2], [0; 4]).unwrap();
+    assert!(MaxPool2d::new(1, (2, 2), [3, 3], [1, 1], [0; 4], Isa::Portable).is_err());
+    assert!(MaxPool2d::new(1, (4, 4), [2, 2], [1, 1], [2, 0, 0, 0], Isa::Portable).is_err());
+    let p = MaxPool2d::new(1, (4, 4), [2, 2], [2, 2], [0; 4], Isa::best()).unwrap();
     assert!(p.run(&[0.0; 15], &mut [0.0; 4], 1).is_err());
 }
 
@@ -717,8 +730,9 @@ fn bilinear_resize_follows_the_onnx_coordinate_modes() {
     use edge_depth_kernels::resize::{Bilinear, CoordinateMode};
     let (c, ih, iw) = (3, 5, 7);
     let x: Vec<f32> = (0..c * ih * iw).map(|i| (i * 13 % 29) as f32).collect();
-    for (mode, oh, ow) in [(CoordinateMode::HalfPixel, 10, 14), (CoordinateMode::AlignCorners, 9, 13), (CoordinateMode::HalfPixel, 3, 4), (CoordinateMode::AlignCorners, 1, 1)] {
-        let r = Bilinear::new(c, (ih, iw), (oh, ow), mode).unwrap();
+    let cases = [(CoordinateMode::HalfPixel, 10, 14), (CoordinateMode::AlignCorners, 9, 13), (CoordinateMode::HalfPixel, 3, 4), (CoordinateMode::AlignCorners, 1, 1), (CoordinateMode::HalfPixel, 11, 37)];
+    for (isa, (mode, oh, ow)) in Isa::supported().into_iter().flat_map(|isa| cases.map(|c| (isa, c))) {
+        let r = Bilinear::new(c, (ih, iw), (oh, ow), mode, isa).unwrap();
         let mut got = vec![0f32; c * oh * ow];
         r.run(&x, &mut got, 1).unwrap();
         // The ONNX definition, in f64.
@@ -739,7 +753,7 @@ fn bilinear_resize_follows_the_onnx_coordinate_modes() {
                     let p = |yy: usize, xq: usize| x[(ch * ih + yy) * iw + xq] as f64;
                     let e = (1.0 - wy) * ((1.0 - wx) * p(y0, x0) + wx * p(y0, x1)) + wy * ((1.0 - wx) * p(y1, x0) + wx * p(y1, x1));
                     let g = got[(ch * oh + oy) * ow + ox] as f64;
-                    assert!((g - e).abs() < 1e-4, "{mode:?} {oh}x{ow} at {ch},{oy},{ox}: {g} vs {e}");
+                    assert!((g - e).abs() < 1e-4, "{isa} {mode:?} {oh}x{ow} at {ch},{oy},{ox}: {g} vs {e}");
                 }
             }
         }

@@ -11,6 +11,9 @@ use crate::Result;
 pub struct BenchReport {
     pub model: String,
     pub precision: String,
+    /// The CPU the figures come from, and the kernel family every op of ours ran on.
+    pub cpu: String,
+    pub kernels: String,
     pub threads: usize,
     pub width: usize,
     pub height: usize,
@@ -122,6 +125,8 @@ pub fn bench(session: &Session, precision: &str, iters: usize, warmup: usize, mu
     Ok(BenchReport {
         model: session.model_name.clone(),
         precision: precision.into(),
+        cpu: edge_depth_kernels::isa::cpu_model(),
+        kernels: session.isa.name().into(),
         threads: session.threads,
         width: session.width,
         height: session.height,

@@ -35,6 +35,10 @@ pub enum Error {
     #[error("graph preparation: {0}")]
     Prepare(String),
 
+    /// The kernel family asked for (`EDGE_DEPTH_KERNELS`) is unknown or does not run here.
+    #[error("kernel selection: {0}")]
+    Kernels(String),
+
     /// tract refused the graph or failed while running it.
     #[error("{context}: {message}")]
     Tract { context: String, message: String },

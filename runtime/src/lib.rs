@@ -23,5 +23,6 @@ pub mod sink;
 pub mod source;
 pub mod stats;
 
+pub use edge_depth_kernels::isa::cpu_model;
 pub use error::{Error, Result};
 pub use frame::Frame;

@@ -6,8 +6,45 @@ use std::collections::{HashMap, HashSet};
 
 use tract_onnx::pb::{tensor_proto::DataType, GraphProto, ModelProto, NodeProto, TensorProto};
 
+use edge_depth_kernels::Isa;
+use tract_onnx::pb::{attribute_proto::AttributeType, AttributeProto};
+
 use crate::prepare::PrepareReport;
 use crate::quantized::lower::DOMAIN;
+
+/// The attribute of each of our nodes that names the kernel family it runs on.
+pub(crate) const KERNELS_ATTR: &str = "kernels";
+
+/// Names `isa` in every node of our domain: the op builders read it there, so one session's
+/// family cannot leak into another's (tract's op builders are plain functions).
+pub(crate) fn stamp_family(model: &mut ModelProto, isa: Isa) {
+    let Some(g) = model.graph.as_mut() else { return };
+    for n in g.node.iter_mut().filter(|n| n.domain == DOMAIN) {
+        n.attribute.retain(|a| a.name != KERNELS_ATTR);
+        n.attribute.push(AttributeProto { name: KERNELS_ATTR.into(), r#type: AttributeType::String as i32, s: isa.name().as_bytes().to_vec(), ..Default::default() });
+    }
+}
+
+/// `model` with every node of our domain naming `isa`: itself when they all do already (the
+/// lowerings' own copies), a stamped copy otherwise (a file that carries our ops itself).
+pub(crate) fn with_family(model: &ModelProto, isa: Isa) -> std::borrow::Cow<'_, ModelProto> {
+    let named = |n: &NodeProto| n.attribute.iter().any(|a| a.name == KERNELS_ATTR && a.s == isa.name().as_bytes());
+    let nodes = model.graph.iter().flat_map(|g| g.node.iter());
+    if nodes.filter(|n| n.domain == DOMAIN).all(named) {
+        return std::borrow::Cow::Borrowed(model);
+    }
+    let mut copy = model.clone();
+    stamp_family(&mut copy, isa);
+    std::borrow::Cow::Owned(copy)
+}
+
+/// The kernel family `node` names (see [`stamp_family`]).
+pub(crate) fn family(node: &NodeProto) -> tract_onnx::prelude::TractResult<Isa> {
+    let a = node.attribute.iter().find(|a| a.name == KERNELS_ATTR);
+    let name = a.map(|a| String::from_utf8_lossy(&a.s).into_owned());
+    let name = name.ok_or_else(|| tract_hir::internal::format_err!("{}: no {KERNELS_ATTR} attribute naming its kernel family", node.name))?;
+    Isa::by_name(&name).map_err(|e| tract_hir::internal::format_err!("{}: {e}", node.name))
+}
 
 pub(crate) struct GraphIndex<'a> {
     pub graph: &'a GraphProto,

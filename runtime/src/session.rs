@@ -31,11 +31,13 @@ pub struct SessionOptions {
     pub f16: F16Path,
     /// Fused attention in f32 or bf16 (auto: bf16 in int8 plans on AMX).
     pub attention: crate::fused::AttentionPath,
+    /// The kernel family of every op of ours; None: `EDGE_DEPTH_KERNELS`, else the best here.
+    pub kernels: Option<Isa>,
 }
 
 impl Default for SessionOptions {
     fn default() -> Self {
-        SessionOptions { threads: 1, size: None, int8: Int8Path::Auto, fuse: true, f16: F16Path::Auto, attention: crate::fused::AttentionPath::Auto }
+        SessionOptions { threads: 1, size: None, int8: Int8Path::Auto, fuse: true, f16: F16Path::Auto, attention: crate::fused::AttentionPath::Auto, kernels: None }
     }
 }
 
@@ -83,6 +85,8 @@ pub struct Session {
     /// The quantized layers that run on the integer kernels, and the kernels' ISA.
     pub int8: LowerReport,
     pub int8_isa: Option<Isa>,
+    /// The kernel family every op of ours runs on (int8 and float alike).
+    pub isa: Isa,
     /// Float subgraphs running as fused ops (attention, resize).
     pub fused: FuseReport,
     /// The graph computes in f16 (input cast to half, output back to f32).
@@ -132,10 +136,18 @@ impl Session {
         }
         let executor = executor_for(opts.threads.max(1));
         let (mean, std) = model.normalisation()?;
+        // One kernel family for every op of this session (EDGE_DEPTH_KERNELS, or the best).
+        let isa = match opts.kernels {
+            Some(isa) => isa,
+            None => Isa::select().map_err(|e| Error::Kernels(e.to_string()))?,
+        };
+        if !isa.is_supported() {
+            return Err(Error::Kernels(format!("this CPU cannot run the {isa} kernels")));
+        }
         let mut onnx = tract_onnx::onnx();
-        quantized::ops::register(&mut onnx, Isa::detect());
+        quantized::ops::register(&mut onnx);
         crate::fused::ops::register(&mut onnx);
-        let (int8_proto, int8, int8_isa) = match opts.int8.isa() {
+        let (int8_proto, int8, int8_isa) = match opts.int8.isa(isa) {
             Some(isa) => {
                 let (proto, report) = quantized::lower(&model.proto)?;
                 if report.lowered() > 0 {
@@ -146,10 +158,15 @@ impl Session {
             }
             None => (None, LowerReport::default(), None),
         };
+        let int8_proto = int8_proto.map(|mut p| {
+            crate::lowering::stamp_family(&mut p, isa);
+            p
+        });
         let base = int8_proto.as_ref().unwrap_or(&model.proto);
         let mut f16 = opts.f16.computes_in_f16(crate::inspect::precision_of(&model.proto));
         let build_in = |proto: &tract_onnx::pb::ModelProto, f16: bool| -> TractResult<Plan> {
-            let typed = onnx.model_for_proto_model(proto)?.with_input_fact(0, f32::fact([1, 3, height, width]).into())?;
+            let proto = crate::lowering::with_family(proto, isa);
+            let typed = onnx.model_for_proto_model(&proto)?.with_input_fact(0, f32::fact([1, 3, height, width]).into())?;
             if f16 {
                 crate::half::to_f16(typed.into_typed()?.into_decluttered()?)?.into_optimized()?.into_runnable()
             } else {
@@ -173,7 +190,8 @@ impl Session {
         let mut fused = FuseReport::default();
         let fused_proto = if opts.fuse {
             let precision = opts.attention.resolve(int8_isa).map_err(|reason| Error::UnsupportedModel { path: model.path.clone(), reason })?;
-            let (proto, report) = crate::fused::lower(base, precision)?;
+            let (mut proto, report) = crate::fused::lower(base, precision)?;
+            crate::lowering::stamp_family(&mut proto, isa);
             fused = report;
             (fused.fused() > 0).then_some(proto)
         } else {
@@ -201,6 +219,7 @@ impl Session {
             load_time: started.elapsed(),
             int8,
             int8_isa,
+            isa,
             fused,
             f16,
             f16_fallback,

@@ -7,7 +7,7 @@ use edge_depth_calibration::{self as cal, manifest::Manifest, CalibrationOptions
 use edge_depth_models::{self as models, Config, Weights};
 use edge_depth_runtime::quantized::Int8Path;
 use edge_depth_runtime::session::{Session, SessionOptions};
-use edge_depth_tests::{onnx_runtime_parity, parity_python, samples_dir};
+use edge_depth_tests::{onnx_runtime_parity_as, parity_python, samples_dir, Ort};
 
 /// 16 real calibration images: the four samples, flipped and cropped, written as PNG files.
 pub(crate) fn calibration_folder(dir: &Path) -> PathBuf {
@@ -100,18 +100,21 @@ fn qdq_model_runs_in_tract_and_agrees_with_onnx_runtime() {
     assert!(drift < 0.15, "int8 drifts {drift} from fp32");
 
     let Some(py) = parity_python() else { return };
-    let report = onnx_runtime_parity(&py, &out, &x, &int8);
-    eprintln!("QDQ tract vs ONNX Runtime: {report}");
+    // ONNX Runtime runs each Q/DQ node as written: the file's QDQ semantics on every CPU. (Its
+    // default session fuses them into int8 kernels whose u8 x s8 pair sums saturate in 16 bits
+    // on x86 without VNNI, so it is no oracle there; `int8::int8_layers_stay_exact_...` shows it.)
+    let report = onnx_runtime_parity_as(&py, &out, &x, &int8, Ort::AsWritten);
+    eprintln!("QDQ tract vs ONNX Runtime (as written): {report}");
     assert_eq!(report["checker"], "ok");
     // Both runtimes quantize the same tensors with the same scales; rounding of values exactly
     // between two levels may differ, so allow a few steps at the output, not more.
     let rel = report["max_rel_diff"].as_f64().unwrap();
     assert!(rel < 0.02, "tract and ONNX Runtime disagree on the QDQ model by {rel}: {report}");
     // The same file on edge-depth's integer kernels (the portable reference where the CPU has no
-    // VNNI) against ONNX Runtime's int8 execution.
+    // vector family) against the same oracle.
     let integer = run_with(&out, &x, Int8Path::Integer);
-    let report = onnx_runtime_parity(&py, &out, &x, &integer);
-    eprintln!("QDQ on the integer kernels vs ONNX Runtime: {report}");
+    let report = onnx_runtime_parity_as(&py, &out, &x, &integer, Ort::AsWritten);
+    eprintln!("QDQ on the integer kernels vs ONNX Runtime (as written): {report}");
     let rel = report["max_rel_diff"].as_f64().unwrap();
     assert!(rel < 0.02, "integer kernels and ONNX Runtime disagree by {rel}: {report}");
 }

@@ -9,6 +9,9 @@ fn fused_attention_and_resize_agree_with_tract_and_onnx_runtime() {
     let model = crate::calibration::tiny_model(dir.path());
     let fused = Session::load(&model, &SessionOptions::default()).unwrap();
     let plain = Session::load(&model, &SessionOptions { fuse: false, ..Default::default() }).unwrap();
+    // Every op of ours on the family this run asked for (scripts/test runs this module once per
+    // family through EDGE_DEPTH_KERNELS).
+    assert_eq!(fused.isa, edge_depth_runtime::quantized::Isa::select().unwrap());
     let f = &fused.fused;
     assert!(f.attentions >= 8 && f.resizes >= 5 && f.fallback.is_none(), "{f:?}");
     // Each fusion block's up-sample + 1x1 out_conv runs as 1x1 conv + up-sample.

@@ -30,6 +30,7 @@ fn every_quantized_layer_of_a_calibrated_model_runs_on_the_integer_kernels() {
     let c = calibrate_to(&model, &images, &out, Method::Percentile);
     let session = Session::load(&out, &SessionOptions { int8: Int8Path::Integer, ..Default::default() }).unwrap();
     let r = &session.int8;
+    assert_eq!(session.int8_isa, Some(edge_depth_runtime::quantized::Isa::select().unwrap()), "the family this run asked for");
     assert_eq!(r.lowered(), c.manifest.quantized_nodes.len(), "every calibrated node lowered: {r:?}");
     assert!(r.convs > 0 && r.matmuls > 0 && r.fused_bias_adds > 0, "{r:?}");
     assert!(r.left_to_tract.is_empty(), "{:?}", r.left_to_tract);
@@ -129,16 +130,18 @@ fn hand_written_qdq(path: &Path) {
         f32s("s_in", &[], &[0.01]),
         u8s("z_in", 120),
         i8s("w1", &[8, 3, 3, 3], &pattern_i8(216, 1)),
-        f32s("w1_s", &[8], &[0.01, 0.02, 0.005, 0.01, 0.03, 0.01, 0.02, 0.01]),
+        // Scales with no short decimal ratio to the next quantizer's: real-arithmetic ties at
+        // s_mid and s_tok (which any two float implementations may round apart) do not occur.
+        f32s("w1_s", &[8], &[0.0107, 0.0213, 0.0053, 0.0097, 0.0291, 0.0113, 0.0187, 0.0101]),
         i8s("w1_z", &[8], &[0; 8]),
         f32s("b1", &[8], &[0.1, -0.2, 0.0, 0.3, 0.05, -0.1, 0.2, 0.0]),
-        f32s("s_mid", &[], &[0.02]),
+        f32s("s_mid", &[], &[0.0193]),
         TensorProto { name: "z_mid".into(), dims: vec![], data_type: DataType::Int8 as i32, raw_data: vec![(-3i8) as u8], ..Default::default() },
         i8s("w2", &[8, 8, 1, 1], &pattern_i8(64, 2)),
         f32s("w2_s", &[], &[0.01]),
         i8s("w2_z", &[], &[1]),
         i64s("shape_tokens", &[1, 8, 80]),
-        f32s("s_tok", &[], &[0.05]),
+        f32s("s_tok", &[], &[0.0517]),
         i8s("z_tok", &[], &[0]),
         i8s("w3", &[80, 16], &pattern_i8(1280, 3)),
         f32s("w3_s", &[16], &(0..16).map(|i| 0.001 * (1 + i % 4) as f32).collect::<Vec<_>>()),
@@ -196,18 +199,119 @@ fn the_lowering_covers_pattern_variants_and_leaves_the_rest_to_tract() {
     let float = Session::load(&path, &SessionOptions { int8: Int8Path::Float, ..Default::default() }).unwrap();
     let x: Vec<f32> = (0..3 * 16 * 20).map(|i| ((i * 7 % 97) as f32 - 30.0) * 0.013).collect();
     let a = float.run_nchw(x.clone()).unwrap().inverse;
-    let b = integer.run_nchw(x).unwrap().inverse;
+    let b = integer.run_nchw(x.clone()).unwrap().inverse;
     assert_eq!(a.len(), 128);
-    if let Some(py) = edge_depth_tests::parity_python() {
-        let x: Vec<f32> = (0..3 * 16 * 20).map(|i| ((i * 7 % 97) as f32 - 30.0) * 0.013).collect();
-        let ra = edge_depth_tests::onnx_runtime_parity(&py, &path, &x, &a);
-        let rb = edge_depth_tests::onnx_runtime_parity(&py, &path, &x, &b);
-        eprintln!("ORT vs tract float: {ra}\nORT vs integer: {rb}");
-        // Measured: integer kernels 0.37% of the output range from ONNX Runtime, tract's own
-        // float handling of the same file 1.6%.
-        let rel = rb["max_rel_diff"].as_f64().unwrap();
-        assert!(rel < 0.01, "integer kernels and ONNX Runtime differ by {rel}: {rb}");
-    }
     let rel = max_rel(&a, &b);
     assert!(rel < 0.03, "integer and float execution of the same QDQ graph differ by {rel}");
+    // Every family this CPU runs gives the same integers, so the same output bits.
+    for isa in edge_depth_runtime::quantized::Isa::supported() {
+        let s = Session::load(&path, &SessionOptions { int8: Int8Path::Integer, kernels: Some(isa), ..Default::default() }).unwrap();
+        assert_eq!(s.int8_isa, Some(isa));
+        assert_eq!(s.run_nchw(x.clone()).unwrap().inverse, b, "{isa} against {:?}", integer.int8_isa);
+    }
+    if let Some(py) = edge_depth_tests::parity_python() {
+        // The oracle is the file's QDQ semantics in float64 (tests/python/qdq_reference.py),
+        // which no CPU feature can change. ONNX Runtime's default session is not one: on x86
+        // without VNNI its fused u8 x s8 kernels saturate 16-bit pair sums (vpmaddubsw).
+        let reference = edge_depth_tests::qdq_reference(&py, &path, &x);
+        let rel = edge_depth_tests::max_rel_to_range(&reference, &b);
+        eprintln!("integer kernels vs the float64 QDQ reference: max rel {rel:.2e}");
+        // The integer products are exact and the Q/DQ pair before the float conv is ours too
+        // (exact division): what is left is f32 rounding of each layer's output, a few ulps.
+        assert!(rel < 1e-5, "integer kernels and the float64 QDQ reference differ by {rel}");
+        // ONNX Runtime running each Q/DQ node as written (no fused int8 kernel): exact on
+        // every CPU up to float rounding, the same bound.
+        let ort = edge_depth_tests::onnx_runtime_parity_as(&py, &path, &x, &b, edge_depth_tests::Ort::AsWritten);
+        eprintln!("integer kernels vs ONNX Runtime, Q/DQ as written: {ort}");
+        let rel = ort["max_rel_diff"].as_f64().unwrap();
+        assert!(rel < 1e-5, "integer kernels and ONNX Runtime (as written) differ by {rel}: {ort}");
+    }
+}
+
+/// image [1,3,8,12] -> Q(u8, zp 0) -> DQ -> Conv 5x5 pad 2 (4 channels: all +127, all -127,
+/// alternating, a pattern) -> Q(i8) -> DQ -> Reshape [1,1,32,12]. The input codes are 230..255,
+/// so every pair of u8 x s8 products sums to up to 2 x 255 x 127 = 64770, past i16.
+fn saturating_qdq(path: &Path) {
+    let (h, w) = (8i64, 12i64);
+    let weights: Vec<i8> = (0..4 * 3 * 25)
+        .map(|i| match i / 75 {
+            0 => 127,
+            1 => -127,
+            2 => if i % 2 == 0 { 127 } else { -127 },
+            _ => ((i * 37 % 255) as i32 - 127) as i8,
+        })
+        .collect();
+    let init = vec![
+        f32s("s_in", &[], &[0.01]),
+        u8s("z_in", 0),
+        i8s("w", &[4, 3, 5, 5], &weights),
+        f32s("w_s", &[4], &[1e-4, 1e-4, 2e-4, 1.5e-4]),
+        i8s("w_z", &[4], &[0; 4]),
+        f32s("b", &[4], &[0.1, -0.1, 0.05, 0.0]),
+        // No short decimal ratio to the conv's scales: no real-arithmetic ties at the output.
+        f32s("s_out", &[], &[0.0213]),
+        i8s("z_out", &[], &[0]),
+        i64s("shape_out", &[1, 1, 4 * h, w]),
+    ];
+    let nodes = vec![
+        node("QuantizeLinear", "q_in", &["image", "s_in", "z_in"], "xq", vec![]),
+        node("DequantizeLinear", "dq_in", &["xq", "s_in", "z_in"], "xdq", vec![]),
+        node("DequantizeLinear", "dq_w", &["w", "w_s", "w_z"], "wdq", vec![int("axis", 0)]),
+        node("Conv", "conv", &["xdq", "wdq", "b"], "y", vec![ints("pads", &[2, 2, 2, 2]), ints("kernel_shape", &[5, 5])]),
+        node("QuantizeLinear", "q_out", &["y", "s_out", "z_out"], "yq", vec![]),
+        node("DequantizeLinear", "dq_out", &["yq", "s_out", "z_out"], "ydq", vec![]),
+        node("Reshape", "to_map", &["ydq", "shape_out"], "inv_depth", vec![]),
+    ];
+    let model = ModelProto {
+        ir_version: 8,
+        opset_import: vec![OperatorSetIdProto { domain: String::new(), version: 17 }],
+        producer_name: "edge-depth tests".into(),
+        graph: Some(GraphProto {
+            name: "saturating-qdq".into(),
+            node: nodes,
+            initializer: init,
+            input: vec![value_info("image", &[1, 3, h, w])],
+            output: vec![value_info("inv_depth", &[1, 1, 4 * h, w])],
+            ..Default::default()
+        }),
+        ..Default::default()
+    };
+    std::fs::write(path, model.encode_to_vec()).unwrap();
+}
+
+/// Where 16-bit pair sums would saturate, every kernel family still computes the exact QDQ
+/// result (i32 accumulation: `vpmaddwd` on zero/sign-extended halves on AVX2, `vpdpbusd`,
+/// `tdpbusd`, `sdot`): the float64 reference is met on every CPU. What ONNX Runtime's own int8
+/// kernels give is printed, not asserted: exact with VNNI, saturated on AVX2 without it.
+#[test]
+fn int8_layers_stay_exact_where_16_bit_pair_sums_would_saturate() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("saturating.onnx");
+    saturating_qdq(&path);
+    let x: Vec<f32> = (0..3 * 8 * 12).map(|i| 2.30 + (i * 7 % 26) as f32 * 0.01).collect();
+    let mut outputs = Vec::new();
+    for isa in edge_depth_runtime::quantized::Isa::supported() {
+        let s = Session::load(&path, &SessionOptions { int8: Int8Path::Integer, kernels: Some(isa), ..Default::default() }).unwrap();
+        assert_eq!((s.int8.convs, s.int8_isa), (1, Some(isa)), "{:?}", s.int8);
+        assert_eq!(s.int8.quant_dequants, 1, "the output's Q/DQ pair");
+        outputs.push((isa, s.run_nchw(x.clone()).unwrap().inverse));
+    }
+    let Some(py) = edge_depth_tests::parity_python() else { return };
+    let reference = edge_depth_tests::qdq_reference(&py, &path, &x);
+    // The pair sums really do pass i16 here: the largest conv output is 25 x 3 x 255 x 127
+    // x 1e-4 x 0.01 = 2.43 in the all-127 channel, below the output's clip (127 x 0.0213).
+    let top = reference.iter().copied().fold(f64::MIN, f64::max);
+    assert!(top > 2.0, "the test input does not reach the saturating range: max {top}");
+    for (isa, y) in &outputs {
+        let rel = edge_depth_tests::max_rel_to_range(&reference, y);
+        // Exact integer products and an exact output quantizer: f32 rounding only.
+        assert!(rel < 1e-5, "{isa}: the float64 QDQ reference differs by {rel}");
+        eprintln!("{isa}: max rel {rel:.2e} from the float64 QDQ reference");
+    }
+    let ort = edge_depth_tests::onnx_runtime_parity(&py, &path, &x, &outputs[0].1);
+    eprintln!(
+        "ONNX Runtime's default (fused int8) session on {}: max rel {} from ours (exact on VNNI CPUs, saturated on AVX2 without VNNI)",
+        edge_depth_runtime::cpu_model(),
+        ort["max_rel_diff"]
+    );
 }

@@ -19,6 +19,13 @@ def main() -> int:
     ap.add_argument("--input", required=True, help="raw f32 NCHW input")
     ap.add_argument("--tract-output", required=True, help="raw f32 output from tract")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument(
+        "--as-written",
+        action="store_true",
+        help="no graph optimisation: Q/DQ nodes run one by one around float ops (no fused int8 "
+        "kernel, whose u8 x s8 sums saturate on x86 CPUs without VNNI), so the result is the "
+        "file's QDQ semantics on every CPU",
+    )
     args = ap.parse_args()
 
     # Full check includes shape inference, which catches wrong static shapes in the builder.
@@ -26,6 +33,8 @@ def main() -> int:
 
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = args.threads
+    if args.as_written:
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
     sess = ort.InferenceSession(args.model, opts, providers=["CPUExecutionProvider"])
     inp = sess.get_inputs()[0]
     shape = [d if isinstance(d, int) else None for d in inp.shape]
@@ -44,6 +53,7 @@ def main() -> int:
     scale = float(np.max(np.abs(y))) or 1.0
     print(json.dumps({
         "checker": "ok",
+        "optimization": "disabled" if args.as_written else "all",
         "ort_version": ort.__version__,
         "onnx_version": onnx.__version__,
         "shape": list(y.shape),

@@ -84,12 +84,14 @@ pub fn bench(a: BenchArgs) -> Result<ExitCode> {
         println!("{}", serde_json::to_string(&v)?);
     } else {
         println!(
-            "{}: {}x{} {} {} thread(s): median {:.1} ms, p95 {:.1} ms, p99 {:.1} ms over {} iters; load {:.0} ms; peak RSS {:.0} MB",
+            "{}: {}x{} {} {} thread(s), {} kernels on {}: median {:.1} ms, p95 {:.1} ms, p99 {:.1} ms over {} iters; load {:.0} ms; peak RSS {:.0} MB",
             model_path.display(),
             report.width,
             report.height,
             report.precision,
             report.threads,
+            report.kernels,
+            report.cpu,
             report.median_ms,
             report.p95_ms,
             report.p99_ms,

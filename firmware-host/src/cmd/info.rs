@@ -46,6 +46,8 @@ pub fn info(a: InfoArgs) -> Result<ExitCode> {
             v["kernels"] = serde_json::to_value(s.kernels())?;
             v["int8_layers"] = serde_json::to_value(&s.int8)?;
             v["int8_isa"] = serde_json::Value::from(s.int8_isa.map(|i| i.name()));
+            v["kernels"] = serde_json::Value::from(s.isa.name());
+            v["cpu"] = serde_json::Value::from(edge_depth_kernels::isa::cpu_model());
             v["f16_compute"] = serde_json::Value::from(s.f16);
             v["arithmetic"] = serde_json::Value::from(s.arithmetic());
         }
@@ -108,12 +110,13 @@ pub fn info(a: InfoArgs) -> Result<ExitCode> {
         match s.int8_isa {
             Some(isa) => writeln!(
                 out,
-                "int8 path:  {} Conv + {} MatMul on integer kernels ({}), {} bias Adds and {} Relus fused",
+                "int8 path:  {} Conv + {} MatMul on integer kernels ({}), {} bias Adds and {} Relus fused, {} Q/DQ pairs around float ops computed exactly",
                 s.int8.convs,
                 s.int8.matmuls,
                 isa.name(),
                 s.int8.fused_bias_adds,
-                s.int8.fused_relus
+                s.int8.fused_relus,
+                s.int8.quant_dequants
             )?,
             None if info.precision == "int8" => writeln!(out, "int8 path:  QDQ layers run in f32 through tract (--int8 float, or no VNNI / dotprod on this CPU)")?,
             None => {}
@@ -127,6 +130,7 @@ pub fn info(a: InfoArgs) -> Result<ExitCode> {
             writeln!(out, "            f16 compute refused by tract, f32 instead: {why}")?;
         }
         writeln!(out, "arithmetic: {}", s.arithmetic())?;
+        writeln!(out, "cpu:        {}; every op of ours on the {} kernels ({}=<family> picks another: {})", edge_depth_kernels::isa::cpu_model(), s.isa.name(), edge_depth_kernels::isa::KERNELS_VAR, edge_depth_kernels::Isa::supported().iter().map(|i| i.name()).collect::<Vec<_>>().join(", "))?;
         let f = &s.fused;
         match &f.fallback {
             Some(why) => writeln!(out, "fused ops:  none: tract refused the fused graph ({why})")?,

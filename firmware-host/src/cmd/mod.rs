@@ -7,6 +7,7 @@ pub mod eval;
 pub mod info;
 pub mod run;
 pub mod camera;
+pub mod cpu;
 pub mod live;
 pub mod render;
 pub mod shift;
@@ -30,6 +31,6 @@ pub struct KernelArgs {
 
 impl KernelArgs {
     pub fn session_options(&self, threads: usize, size: Option<(usize, usize)>) -> edge_depth_runtime::session::SessionOptions {
-        edge_depth_runtime::session::SessionOptions { threads, size, int8: self.int8, fuse: !self.no_fuse, f16: self.fp16, attention: self.attention }
+        edge_depth_runtime::session::SessionOptions { threads, size, int8: self.int8, fuse: !self.no_fuse, f16: self.fp16, attention: self.attention, kernels: None }
     }
 }

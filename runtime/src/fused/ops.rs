@@ -1,6 +1,7 @@
 //! tract ops for the fused subgraphs, on `edge-depth-kernels`.
 
-use edge_depth_kernels::attention::{attention_strided, AttentionLayout, AttentionPrecision, AttentionShape};
+use edge_depth_kernels::attention::{Attention, AttentionLayout, AttentionPrecision, AttentionShape};
+use edge_depth_kernels::Isa;
 use edge_depth_kernels::resize::{Bilinear, CoordinateMode};
 use tract_hir::internal::*;
 use tract_onnx::model::ParsingContext;
@@ -12,6 +13,7 @@ use edge_depth_kernels::pool::MaxPool2d;
 use edge_depth_kernels::pointwise::Pointwise;
 
 use super::lower::{ATTENTION, GCT, GROUP_NORM, LAYER_NORM, MAX_POOL, POINTWISE, RESIZE};
+use crate::lowering::family;
 use crate::quantized::ops::eval_on_kernel;
 
 pub fn register(onnx: &mut tract_onnx::Onnx) {
@@ -26,7 +28,7 @@ pub fn register(onnx: &mut tract_onnx::Onnx) {
 
 fn build_pointwise(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
     let relu = node.attribute.iter().any(|a| a.name == "relu" && a.i != 0);
-    Ok((tract_hir::ops::expandable::expand(PointwiseSpec { relu }), vec![]))
+    Ok((tract_hir::ops::expandable::expand(PointwiseSpec { relu, isa: family(node)? }), vec![]))
 }
 
 /// Input `i` of a node being wired, which must be a constant (the fused ops' weights): its shape
@@ -46,18 +48,18 @@ fn float_attr(node: &NodeProto, name: &str) -> Option<f32> {
 fn build_group_norm(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
     let int = |name: &str| node.attribute.iter().find(|a| a.name == name).map(|a| a.i);
     let groups = int("groups").filter(|&g| g > 0).with_context(|| format!("{}: no positive groups attribute", node.name))? as usize;
-    let spec = NormSpec { kind: NormKind::Group { groups, relu: int("relu") == Some(1) }, epsilon: float_attr(node, "epsilon").unwrap_or(1e-5) };
+    let spec = NormSpec { kind: NormKind::Group { groups, relu: int("relu") == Some(1) }, epsilon: float_attr(node, "epsilon").unwrap_or(1e-5), isa: family(node)? };
     Ok((tract_hir::ops::expandable::expand(spec), vec![]))
 }
 
 fn build_layer_norm(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
-    let spec = NormSpec { kind: NormKind::Layer, epsilon: float_attr(node, "epsilon").unwrap_or(1e-5) };
+    let spec = NormSpec { kind: NormKind::Layer, epsilon: float_attr(node, "epsilon").unwrap_or(1e-5), isa: family(node)? };
     Ok((tract_hir::ops::expandable::expand(spec), vec![]))
 }
 
 fn build_gct(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
     let epsilon_mean = float_attr(node, "epsilon_mean").with_context(|| format!("{}: no epsilon_mean", node.name))?;
-    let spec = NormSpec { kind: NormKind::Gct { epsilon_mean }, epsilon: float_attr(node, "epsilon").unwrap_or(1e-5) };
+    let spec = NormSpec { kind: NormKind::Gct { epsilon_mean }, epsilon: float_attr(node, "epsilon").unwrap_or(1e-5), isa: family(node)? };
     Ok((tract_hir::ops::expandable::expand(spec), vec![]))
 }
 
@@ -68,7 +70,8 @@ fn build_max_pool(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<d
     };
     let (k, s, p) = (ints("kernel_shape")?, ints("strides")?, ints("pads")?);
     ensure!(k.len() == 2 && s.len() == 2 && p.len() == 4, "{}: a 2-d pool needs 2 kernel dims, 2 strides and 4 pads", node.name);
-    Ok((tract_hir::ops::expandable::expand(MaxPoolSpec { kernel: [k[0], k[1]], stride: [s[0], s[1]], pads: [p[0], p[1], p[2], p[3]] }), vec![]))
+    let spec = MaxPoolSpec { kernel: [k[0], k[1]], stride: [s[0], s[1]], pads: [p[0], p[1], p[2], p[3]], isa: family(node)? };
+    Ok((tract_hir::ops::expandable::expand(spec), vec![]))
 }
 
 /// `MaxPool` on NCHW with constant geometry.
@@ -77,12 +80,13 @@ struct MaxPoolSpec {
     kernel: [usize; 2],
     stride: [usize; 2],
     pads: [usize; 4],
+    isa: Isa,
 }
 
 impl MaxPoolSpec {
     fn kernel_for(&self, shape: &[usize]) -> TractResult<MaxPool2d> {
         let [n, c, h, w] = shape[..] else { bail!("max pool input {shape:?} is not NCHW") };
-        MaxPool2d::new(n * c, (h, w), self.kernel, self.stride, self.pads).map_err(|e| format_err!("{e}"))
+        MaxPool2d::new(n * c, (h, w), self.kernel, self.stride, self.pads, self.isa).map_err(|e| format_err!("{e}"))
     }
 }
 
@@ -131,7 +135,8 @@ fn build_attention(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<
         (None, None, None, None) => None,
         _ => bail!("{}: incomplete interleaved-heads attributes", node.name),
     };
-    Ok((tract_hir::ops::expandable::expand(AttentionSpec { scale, precision, heads }), vec![]))
+    let kernel = Attention::new(precision, family(node)?).map_err(|e| format_err!("{}: {e}", node.name))?;
+    Ok((tract_hir::ops::expandable::expand(AttentionSpec { scale, kernel, heads }), vec![]))
 }
 
 fn build_resize(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
@@ -141,7 +146,7 @@ fn build_resize(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn
 #[derive(Debug, Clone)]
 struct AttentionSpec {
     scale: f32,
-    precision: AttentionPrecision,
+    kernel: Attention,
     /// Set when the inputs are [n, t, W] tensors holding the heads side by side.
     heads: Option<Heads>,
 }
@@ -222,7 +227,7 @@ impl Expansion for AttentionSpec {
                 (shape, AttentionLayout::dense(&shape), out)
             }
         };
-        model.wire_node(prefix, FusedAttention { shape, layout, scale: self.scale, precision: self.precision, out_shape: out }, inputs)
+        model.wire_node(prefix, FusedAttention { shape, layout, scale: self.scale, kernel: self.kernel, out_shape: out }, inputs)
     }
 }
 
@@ -231,7 +236,7 @@ pub struct FusedAttention {
     shape: AttentionShape,
     layout: AttentionLayout,
     scale: f32,
-    precision: AttentionPrecision,
+    kernel: Attention,
     out_shape: Vec<usize>,
 }
 impl Eq for FusedAttention {}
@@ -242,7 +247,7 @@ impl Op for FusedAttention {
     }
     fn info(&self) -> TractResult<Vec<String>> {
         let interleaved = if self.layout == AttentionLayout::dense(&self.shape) { "" } else { " heads in place" };
-        Ok(vec![format!("{}{interleaved}", self.precision.kernel_name(&self.shape))])
+        Ok(vec![format!("{}{interleaved}", self.kernel.kernel_name(&self.shape))])
     }
     op_as_typed_op!();
 }
@@ -251,7 +256,7 @@ impl EvalOp for FusedAttention {
     op_out_of_plan!();
     fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
         ensure!(inputs.len() == 3, "{ATTENTION} takes three inputs, got {}", inputs.len());
-        eval_on_kernel(&inputs, &self.out_shape, |x, y, threads| attention_strided(self.precision, self.shape, &self.layout, self.scale, x[0], x[1], x[2], y, threads))
+        eval_on_kernel(&inputs, &self.out_shape, |x, y, threads| self.kernel.run_strided(self.shape, &self.layout, self.scale, x[0], x[1], x[2], y, threads))
     }
 }
 
@@ -277,6 +282,7 @@ enum Target {
 pub(crate) struct ResizeSpec {
     mode: CoordinateMode,
     target: Target,
+    isa: Isa,
 }
 
 impl ResizeSpec {
@@ -292,7 +298,7 @@ impl ResizeSpec {
             (None, Some(s)) if s.floats.len() == 4 => Target::Scales(s.floats[2], s.floats[3]),
             _ => bail!("{}: no 4-d {prefix}sizes or {prefix}scales", node.name),
         };
-        Ok(ResizeSpec { mode, target })
+        Ok(ResizeSpec { mode, target, isa: family(node)? })
     }
 
     /// Output (height, width) for an input of h x w.
@@ -305,7 +311,7 @@ impl ResizeSpec {
 
     /// The kernel for `planes` planes of h x w.
     pub(crate) fn kernel(&self, planes: usize, h: usize, w: usize) -> TractResult<Bilinear> {
-        Bilinear::new(planes, (h, w), self.output(h, w), self.mode).map_err(|e| format_err!("{e}"))
+        Bilinear::new(planes, (h, w), self.output(h, w), self.mode, self.isa).map_err(|e| format_err!("{e}"))
     }
 }
 
@@ -349,6 +355,7 @@ enum NormKind {
 struct NormSpec {
     kind: NormKind,
     epsilon: f32,
+    isa: Isa,
 }
 
 impl Expansion for NormSpec {
@@ -379,7 +386,7 @@ impl Expansion for NormSpec {
             ensure!(inputs.len() == 4, "{prefix}: gct takes x, alpha, gamma and beta");
             let [n, c, ref spatial @ ..] = shape[..] else { bail!("{prefix}: gct input {shape:?} has no channel axis") };
             let param = |i: usize| constant_input(model, prefix, inputs, i).map(|(_, v)| v);
-            let k = Gct::new(n, c, spatial.iter().product(), self.epsilon, epsilon_mean, param(1)?, param(2)?, param(3)?).map_err(|e| format_err!("{prefix}: {e}"))?;
+            let k = Gct::new(n, c, spatial.iter().product(), self.epsilon, epsilon_mean, param(1)?, param(2)?, param(3)?, self.isa).map_err(|e| format_err!("{prefix}: {e}"))?;
             return model.wire_node(prefix, FusedNorm { kernel: NormKernel::Gct(std::sync::Arc::new(k)), shape, residual: false }, &inputs[..1]);
         }
         let gamma = constant_input(model, prefix, inputs, 1)?.1;
@@ -394,12 +401,12 @@ impl Expansion for NormSpec {
         let kernel = match self.kind {
             NormKind::Group { groups, relu } => {
                 let [n, c, ref spatial @ ..] = shape[..] else { bail!("{prefix}: group norm input {shape:?} has no channel axis") };
-                let k = GroupNorm::new(n, c, spatial.iter().product(), groups, self.epsilon, gamma, beta, relu).map_err(|e| format_err!("{prefix}: {e}"))?;
+                let k = GroupNorm::new(n, c, spatial.iter().product(), groups, self.epsilon, gamma, beta, relu, self.isa).map_err(|e| format_err!("{prefix}: {e}"))?;
                 NormKernel::Group(std::sync::Arc::new(k))
             }
             NormKind::Layer => {
                 let cols = *shape.last().with_context(|| format!("{prefix}: layer norm of a scalar"))?;
-                let k = LayerNorm::new(cols, self.epsilon, gamma, beta).map_err(|e| format_err!("{prefix}: {e}"))?;
+                let k = LayerNorm::new(cols, self.epsilon, gamma, beta, self.isa).map_err(|e| format_err!("{prefix}: {e}"))?;
                 NormKernel::Layer(std::sync::Arc::new(k))
             }
             NormKind::Gct { .. } => bail!("{prefix}: gct is wired above"),
@@ -480,6 +487,7 @@ impl TypedOp for FusedNorm {
 #[derive(Debug, Clone)]
 struct PointwiseSpec {
     relu: bool,
+    isa: Isa,
 }
 
 impl Expansion for PointwiseSpec {
@@ -509,7 +517,7 @@ impl Expansion for PointwiseSpec {
         let bias = if inputs.len() == 3 { Some(constant_input(model, prefix, inputs, 2)?.1) } else { None };
         let [n, ci, h, w] = shape[..] else { bail!("{prefix}: input {shape:?} is not NCHW") };
         ensure!(wshape.len() == 4 && wshape[1] == ci, "{prefix}: weights {wshape:?} for {ci} input channels");
-        let kernel = Pointwise::new(ci, wshape[0], weights, bias, self.relu).map_err(|e| format_err!("{prefix}: {e}"))?;
+        let kernel = Pointwise::new(ci, wshape[0], weights, bias, self.relu, self.isa).map_err(|e| format_err!("{prefix}: {e}"))?;
         let out_shape = vec![n, wshape[0], h, w];
         model.wire_node(prefix, OneInputOp::new(kernel, out_shape), &inputs[..1])
     }
@@ -564,7 +572,7 @@ pub struct OneInputOp<K> {
 }
 
 impl<K: OneInputKernel> OneInputOp<K> {
-    fn new(kernel: K, out_shape: Vec<usize>) -> Self {
+    pub(crate) fn new(kernel: K, out_shape: Vec<usize>) -> Self {
         OneInputOp { kernel: std::sync::Arc::new(kernel), out_shape }
     }
 }

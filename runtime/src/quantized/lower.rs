@@ -20,6 +20,8 @@ use crate::{Error, Result};
 pub const DOMAIN: &str = "edge_depth";
 pub const INT8_CONV: &str = "EdgeDepthInt8Conv";
 pub const INT8_MATMUL: &str = "EdgeDepthInt8MatMul";
+/// A `DequantizeLinear(QuantizeLinear(x))` pair left after the products were lowered.
+pub const QUANT_DEQUANT: &str = "EdgeDepthQuantDequant";
 
 /// What [`lower`] did.
 #[derive(Debug, Clone, Default, serde::Serialize)]
@@ -31,6 +33,10 @@ pub struct LowerReport {
     /// `Relu`s folded into a convolution's epilogue.
     #[serde(default)]
     pub fused_relus: usize,
+    /// Q -> DQ pairs left around float ops (the quantized input of a layer that stays float, a
+    /// quantized output), computed exactly by one op instead of tract's reciprocal product.
+    #[serde(default)]
+    pub quant_dequants: usize,
     /// Quantized-looking nodes left to tract, with the reason.
     pub left_to_tract: Vec<(String, String)>,
 }
@@ -319,5 +325,36 @@ pub fn lower(model: &ModelProto) -> Result<(ModelProto, LowerReport)> {
         }
     }
     let removed: std::collections::HashSet<usize> = removed.into_iter().collect();
-    Ok((splice(model, replacement, &removed), report))
+    let lowered = splice(model, replacement, &removed);
+    let (lowered, pairs) = lower_quant_dequants(lowered);
+    report.quant_dequants = pairs;
+    Ok((lowered, report))
+}
+
+/// Every `DequantizeLinear(QuantizeLinear(x))` with one shared scale and zero point that the
+/// product lowering did not take becomes one [`QUANT_DEQUANT`] node reading x (the
+/// QuantizeLinear goes once no other node reads it). tract rounds `x * (1 / scale)`, which puts
+/// values next to a rounding boundary on the other code; ONNX divides.
+fn lower_quant_dequants(model: ModelProto) -> (ModelProto, usize) {
+    let Some(g) = model.graph.as_ref() else { return (model, 0) };
+    let ix = Index::new(g);
+    let mut replacement: HashMap<usize, NodeProto> = HashMap::new();
+    for (i, n) in g.node.iter().enumerate() {
+        if n.op_type != "DequantizeLinear" || !(n.domain.is_empty() || n.domain == "ai.onnx") {
+            continue;
+        }
+        let Ok(a) = activation(&ix, &n.output[0]) else { continue };
+        let attribute = vec![
+            AttributeProto { name: "x_scale".into(), r#type: AttributeType::Float as i32, f: a.scale, ..Default::default() },
+            int_attr("x_zero_point", a.zero_point as i64),
+            int_attr("x_unsigned", a.unsigned as i64),
+        ];
+        let node = NodeProto { name: n.name.clone(), op_type: QUANT_DEQUANT.into(), domain: DOMAIN.into(), input: vec![a.x], output: vec![n.output[0].clone()], attribute, ..Default::default() };
+        replacement.insert(i, node);
+    }
+    let count = replacement.len();
+    if count == 0 {
+        return (model, 0);
+    }
+    (splice(&model, replacement, &Default::default()), count)
 }

@@ -24,9 +24,9 @@ pub enum Int8Path {
 }
 
 impl Int8Path {
-    /// The ISA to lower for, or None to leave the graph to tract.
-    pub fn isa(self) -> Option<Isa> {
-        let isa = Isa::detect();
+    /// The family to lower for when the session runs on `isa`, or None to leave the graph to
+    /// tract.
+    pub fn isa(self, isa: Isa) -> Option<Isa> {
         match self {
             Int8Path::Auto if isa.is_fast() => Some(isa),
             Int8Path::Auto | Int8Path::Float => None,
@@ -53,15 +53,16 @@ mod tests {
 
     #[test]
     fn auto_takes_the_integer_path_where_a_vector_kernel_exists() {
-        let detected = Isa::detect();
-        assert_eq!(Int8Path::Float.isa(), None);
-        assert_eq!(Int8Path::Integer.isa(), Some(detected));
-        assert_eq!(Int8Path::Auto.isa(), detected.is_fast().then_some(detected));
+        for isa in Isa::supported() {
+            assert_eq!(Int8Path::Float.isa(isa), None);
+            assert_eq!(Int8Path::Integer.isa(isa), Some(isa));
+            assert_eq!(Int8Path::Auto.isa(isa), isa.is_fast().then_some(isa));
+        }
         // On an aarch64 core with dotprod (qemu -cpu cortex-a76 in scripts/cross-check) the
         // default must be the SDOT kernels, not tract's f32 fallback.
         #[cfg(target_arch = "aarch64")]
-        if std::arch::is_aarch64_feature_detected!("dotprod") && std::env::var_os("EDGE_DEPTH_KERNELS").is_none() {
-            assert_eq!(Int8Path::Auto.isa(), Some(Isa::NeonDotprod));
+        if std::arch::is_aarch64_feature_detected!("dotprod") {
+            assert_eq!(Int8Path::Auto.isa(Isa::best()), Some(Isa::NeonDotprod));
         }
     }
 }

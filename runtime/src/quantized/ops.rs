@@ -5,25 +5,74 @@
 use std::sync::Arc;
 
 use edge_depth_kernels::norm::LayerNorm;
+use edge_depth_kernels::quantize::FakeQuant;
 use edge_depth_kernels::{ActivationQuant, Conv2dGeometry, Isa, QConv2d, QLinear};
 use tract_hir::internal::*;
 use tract_onnx::model::ParsingContext;
 use tract_onnx::pb::{AttributeProto, NodeProto};
 
-use super::lower::{INT8_CONV, INT8_MATMUL};
+use super::lower::{INT8_CONV, INT8_MATMUL, QUANT_DEQUANT};
 
-/// Adds the integer ops to an ONNX framework instance.
-pub fn register(onnx: &mut tract_onnx::Onnx, isa: Isa) {
-    // Builders are plain fns: the ISA travels through a process-wide setting read at build.
-    ISA.get_or_init(|| isa);
+/// Adds the integer ops to an ONNX framework instance. The kernel family travels in each node
+/// (`crate::lowering::stamp_family`), not in a process-wide setting.
+pub fn register(onnx: &mut tract_onnx::Onnx) {
     onnx.op_register.insert(INT8_CONV, build_conv);
     onnx.op_register.insert(INT8_MATMUL, build_matmul);
+    onnx.op_register.insert(QUANT_DEQUANT, build_quant_dequant);
 }
 
-static ISA: std::sync::OnceLock<Isa> = std::sync::OnceLock::new();
+fn activation_quant(n: &NodeProto) -> TractResult<ActivationQuant> {
+    let scale = attr(n, "x_scale")?.f;
+    let zp = attr(n, "x_zero_point")?.i;
+    let act = if attr(n, "x_unsigned")?.i != 0 {
+        ensure!((0..=255).contains(&zp), "{}: uint8 zero point {zp}", n.name);
+        ActivationQuant::uint8(scale, zp as u8)
+    } else {
+        ensure!((-128..=127).contains(&zp), "{}: int8 zero point {zp}", n.name);
+        ActivationQuant::int8(scale, zp as i8)
+    };
+    act.check().map_err(|e| format_err!("{}: {e}", n.name))?;
+    Ok(act)
+}
 
-fn isa() -> Isa {
-    *ISA.get_or_init(Isa::detect)
+fn build_quant_dequant(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
+    let kernel = FakeQuant::new(activation_quant(node)?, crate::lowering::family(node)?).map_err(|e| format_err!("{}: {e}", node.name))?;
+    Ok((tract_hir::ops::expandable::expand(QuantDequantSpec { kernel }), vec![]))
+}
+
+#[derive(Debug, Clone)]
+struct QuantDequantSpec {
+    kernel: FakeQuant,
+}
+
+impl Expansion for QuantDequantSpec {
+    fn name(&self) -> StaticName {
+        QUANT_DEQUANT.into()
+    }
+
+    fn rules<'r, 'p: 'r, 's: 'r>(&'s self, s: &mut Solver<'r>, inputs: &'p [TensorProxy], outputs: &'p [TensorProxy]) -> InferenceResult {
+        check_input_arity(inputs, 1)?;
+        check_output_arity(outputs, 1)?;
+        s.equals(&inputs[0].datum_type, f32::datum_type())?;
+        s.equals(&outputs[0].datum_type, f32::datum_type())?;
+        s.equals(&inputs[0].shape, &outputs[0].shape)
+    }
+
+    fn wire(&self, prefix: &str, model: &mut TypedModel, inputs: &[OutletId]) -> TractResult<TVec<OutletId>> {
+        let shape = model.outlet_fact(inputs[0])?.shape.as_concrete().map(|s| s.to_vec());
+        let shape = shape.with_context(|| format!("{prefix}: quantize-dequantize needs a fixed shape"))?;
+        model.wire_node(prefix, crate::fused::ops::OneInputOp::new(self.kernel, shape), inputs)
+    }
+}
+
+impl crate::fused::ops::OneInputKernel for FakeQuant {
+    const OP: &'static str = QUANT_DEQUANT;
+    fn label(&self) -> String {
+        format!("{}_quant_dequant_f32", self.isa.name())
+    }
+    fn run_into(&self, x: &[f32], _: &[usize], y: &mut [f32], threads: usize) -> edge_depth_kernels::Result<()> {
+        self.run(x, y, threads)
+    }
 }
 
 fn attr<'n>(n: &'n NodeProto, name: &str) -> TractResult<&'n AttributeProto> {
@@ -48,21 +97,16 @@ struct Common {
     weight_scale: Vec<f32>,
     bias: Option<Vec<f32>>,
     act: ActivationQuant,
+    isa: Isa,
 }
 
 fn common(n: &NodeProto) -> TractResult<Common> {
     let (raw, weight_dims) = tensor_bytes(n, "weight")?;
     let weight: Vec<i8> = raw.iter().map(|&b| b as i8).collect();
     ensure!(weight.len() == weight_dims.iter().product::<usize>(), "{}: weight size does not match its dims", n.name);
-    let scale = attr(n, "x_scale")?.f;
-    let zp = attr(n, "x_zero_point")?.i;
-    let act = if attr(n, "x_unsigned")?.i != 0 {
-        ActivationQuant::uint8(scale, zp as u8)
-    } else {
-        ActivationQuant::int8(scale, zp as i8)
-    };
+    let act = activation_quant(n)?;
     let bias = if n.attribute.iter().any(|a| a.name == "bias") { Some(tensor_f32(n, "bias")?) } else { None };
-    Ok(Common { weight, weight_dims, weight_scale: tensor_f32(n, "weight_scale")?, bias, act })
+    Ok(Common { weight, weight_dims, weight_scale: tensor_f32(n, "weight_scale")?, bias, act, isa: crate::lowering::family(n)? })
 }
 
 fn build_conv(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
@@ -90,7 +134,7 @@ fn build_matmul(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn
     let input_norm = match node.attribute.iter().find(|a| a.name == "ln_epsilon") {
         Some(eps) => {
             let (gamma, beta) = (tensor_f32(node, "ln_gamma")?, tensor_f32(node, "ln_beta")?);
-            Some(Arc::new(LayerNorm::new(gamma.len(), eps.f, gamma, beta).map_err(|e| format_err!("{}: {e}", node.name))?))
+            Some(Arc::new(LayerNorm::new(gamma.len(), eps.f, gamma, beta, crate::lowering::family(node)?).map_err(|e| format_err!("{}: {e}", node.name))?))
         }
         None => None,
     };
@@ -168,7 +212,7 @@ impl Expansion for ConvSpec {
         ensure!(shape[1] == self.common.weight_dims[1], "{prefix}: input has {} channels, the weight {}", shape[1], self.common.weight_dims[1]);
         let c = &self.common;
         let (h, w) = self.convolved_hw(shape[2], shape[3]);
-        let mut kernel = QConv2d::new(self.geometry(shape[1], h, w), c.act, c.weight.clone(), &c.weight_scale, c.bias.as_deref(), isa())
+        let mut kernel = QConv2d::new(self.geometry(shape[1], h, w), c.act, c.weight.clone(), &c.weight_scale, c.bias.as_deref(), c.isa)
             .map_err(|e| format_err!("{prefix}: {e}"))?
             .with_relu(self.relu)
             .with_input_relu(self.input_relu);
@@ -222,7 +266,7 @@ impl Expansion for MatMulSpec {
         let c = &self.common;
         let (k, n) = (c.weight_dims[0], c.weight_dims[1]);
         ensure!(shape.last() == Some(&k), "{prefix}: input {shape:?} does not end in {k}");
-        let kernel = QLinear::new(k, n, c.act, c.weight.clone(), &c.weight_scale, c.bias.as_deref(), isa())
+        let kernel = QLinear::new(k, n, c.act, c.weight.clone(), &c.weight_scale, c.bias.as_deref(), c.isa)
             .map_err(|e| format_err!("{prefix}: {e}"))?
             .with_gelu(self.gelu);
         let kernel = match &self.input_norm {
