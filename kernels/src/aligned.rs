@@ -20,6 +20,17 @@ impl Aligned64 {
     }
 }
 
+impl Aligned64 {
+    /// `len` bytes of `pattern` repeated from the start (e.g. a 16-bit code, little-endian).
+    pub fn filled_with(len: usize, pattern: &[u8]) -> Self {
+        let mut out = Aligned64::filled(len, 0);
+        for (b, &p) in out.iter_mut().zip(pattern.iter().cycle()) {
+            *b = p;
+        }
+        out
+    }
+}
+
 impl From<&[u8]> for Aligned64 {
     fn from(bytes: &[u8]) -> Self {
         let mut out = Aligned64::filled(bytes.len(), 0);

@@ -7,6 +7,12 @@
 //! lane, exactly (at most 2 x 255 x 128 in magnitude). `vpmaddubsw` would be one instruction
 //! fewer but saturates its i16 pair sums, so it is not used.
 //!
+//! Without VNNI the family does better still by widening once instead of at every step: the
+//! activations are quantized straight to 16-bit codes and the weights packed as 16-bit values,
+//! two channels (or two k) per 32-bit word, so each step is one `vpmaddwd` and one `vpaddd` per
+//! 16 multiply-adds, with no splitting and no spilled halves (`accumulate_words`). The products
+//! are the same integers; only the operand layout differs from the byte families'.
+//!
 //! The generic functions here carry no `target_feature` and are `#[inline(always)]`: they are
 //! compiled into the callers' two entry points, one built with `avx2,fma,avxvnni`, the other
 //! with `avx2,fma` only, so the emulation can never pick up a VNNI instruction from LLVM.
@@ -85,6 +91,41 @@ pub unsafe fn accumulate<const MR: usize, const NV: usize, const PANEL_UNSIGNED:
     acc
 }
 
+/// `acc[m][v] += a . b` over every k-group for operands of two 16-bit values per 32-bit word
+/// (the widened layout of the module comment): the NV panel vectors of k-group (g, t) start at
+/// `panel + g * group_stride + taps[t]`, 32 bytes apart; row m's word of k-group i is at
+/// `rows[m] + i * row_step`. One `vpmaddwd` gives the two products of each word exactly (at
+/// most 2 x 255 x 128 in magnitude).
+#[inline(always)]
+pub unsafe fn accumulate_words<const MR: usize, const NV: usize>(
+    groups: usize,
+    group_stride: usize,
+    taps: &[usize],
+    panel: *const u8,
+    rows: &[*const u8; MR],
+    row_step: usize,
+) -> [[__m256i; NV]; MR] {
+    let mut acc = [[_mm256_setzero_si256(); NV]; MR];
+    // Taps outside, groups inside: the inner loop is two pointers moving by constant strides.
+    let weight_stride = taps.len() * row_step;
+    for (ti, &t) in taps.iter().enumerate() {
+        let mut p = panel.add(t);
+        let mut w = ti * row_step;
+        for _ in 0..groups {
+            let b: [__m256i; NV] = std::array::from_fn(|v| _mm256_loadu_si256(p.add(32 * v) as *const _));
+            for m in 0..MR {
+                let a = _mm256_set1_epi32(std::ptr::read_unaligned(rows[m].add(w) as *const i32));
+                for v in 0..NV {
+                    acc[m][v] = _mm256_add_epi32(acc[m][v], _mm256_madd_epi16(b[v], a));
+                }
+            }
+            p = p.add(group_stride);
+            w += weight_stride;
+        }
+    }
+    acc
+}
+
 /// `(acc - correction) * scale + bias` as f32, one fused multiply-add like the reference.
 #[inline(always)]
 pub unsafe fn dequantize(acc: __m256i, correction: __m256i, scale: __m256, bias: __m256) -> __m256 {
@@ -130,7 +171,7 @@ pub unsafe fn store_prefix(dst: *mut f32, n: usize, v: __m256) {
 
 /// Up to 8 floats from `src` (`n` of them; the others read as 0 and do not fault).
 #[inline(always)]
-unsafe fn load_prefix(src: *const f32, n: usize) -> __m256 {
+pub unsafe fn load_prefix(src: *const f32, n: usize) -> __m256 {
     if n >= LANES {
         _mm256_loadu_ps(src)
     } else {
@@ -172,6 +213,52 @@ pub unsafe fn quantize_slice(q: &ActivationQuant, src: &[f32], dst: &mut [u8]) {
             _mm_storeu_si128(tail.as_mut_ptr() as *mut _, bytes);
             dst[i..i + left].copy_from_slice(&tail[..left]);
         }
+        i += LANES;
+    }
+}
+
+/// Quantizes `src` into 16-bit codes (0..=255, zero-extended) at `dst`, `src.len()` of them:
+/// the widened operand of `accumulate_words`.
+#[target_feature(enable = "avx2,fma")]
+pub unsafe fn quantize_slice_words(q: &ActivationQuant, src: &[f32], dst: *mut u16) {
+    let n = src.len();
+    let (inv, scale) = (_mm256_set1_ps(q.reciprocal()), _mm256_set1_ps(q.scale));
+    let (zp, floor) = (_mm256_set1_epi32(q.zero_point), _mm256_set1_epi32(q.floor));
+    let mut i = 0;
+    while i < n {
+        let left = (n - i).min(LANES);
+        let codes = quantize_lanes(load_prefix(src.as_ptr().add(i), left), inv, scale, zp, floor);
+        // i32 -> u16 (no saturation: the codes are in 0..=255), the two halves joined.
+        let words = _mm256_permute4x64_epi64::<0b1000>(_mm256_packus_epi32(codes, codes));
+        let words = _mm256_castsi256_si128(words);
+        if left == LANES {
+            _mm_storeu_si128(dst.add(i) as *mut _, words);
+        } else {
+            let mut tail = [0u16; LANES];
+            _mm_storeu_si128(tail.as_mut_ptr() as *mut _, words);
+            std::ptr::copy_nonoverlapping(tail.as_ptr(), dst.add(i), left);
+        }
+        i += LANES;
+    }
+}
+
+/// Quantizes 2 channel rows of `len` pixels into 16-bit codes and writes them interleaved, one
+/// 32-bit word per pixel (channel c in half c), to `dst`. A missing channel (`None`) gets the
+/// zero code.
+#[target_feature(enable = "avx2,fma")]
+pub unsafe fn quantize_interleave2_words(q: &ActivationQuant, rows: [Option<*const f32>; 2], len: usize, dst: *mut u8) {
+    let (inv, scale) = (_mm256_set1_ps(q.reciprocal()), _mm256_set1_ps(q.scale));
+    let (zp, floor) = (_mm256_set1_epi32(q.zero_point), _mm256_set1_epi32(q.floor));
+    let zero_code = _mm256_set1_epi32(q.zero() as i32);
+    let mut i = 0;
+    while i < len {
+        let left = (len - i).min(LANES);
+        let [c0, c1] = rows.map(|row| match row {
+            Some(p) => quantize_lanes(load_prefix(p.add(i), left), inv, scale, zp, floor),
+            None => zero_code,
+        });
+        let word = _mm256_or_si256(c0, _mm256_slli_epi32::<16>(c1));
+        store_prefix(dst.add(4 * i) as *mut f32, left, _mm256_castsi256_ps(word));
         i += LANES;
     }
 }

@@ -16,10 +16,12 @@
 //! read; C comes out pixel-major and is transposed in the epilogue. Layers narrower than 64
 //! input channels stay on AVX-512.
 //!
-//! AVX2 (with AVX-VNNI's `vpdpbusd` on ymm, or its exact emulation) runs the AVX-512 plan on
-//! 8-lane vectors: tiles of 24 pixels, the same packed weights, with each block of 8 output
-//! channels in two halves of 4 (16 ymm registers). It has no compressing store: selections
-//! that span padding columns are stored lane by lane.
+//! AVX2 with AVX-VNNI's `vpdpbusd` on ymm runs the AVX-512 plan on 8-lane vectors: tiles of 24
+//! pixels, the same packed weights, each block of 8 output channels in two halves of 4 (16 ymm
+//! registers). AVX2 without VNNI works on 16-bit words instead (see `avx2`): the blocked input
+//! holds two channels per 4-byte word as 16-bit codes, the weights are packed likewise, blocks
+//! are 6 channels and tiles 16 pixels (12 accumulators). Neither has a compressing store:
+//! selections that span padding columns are stored lane by lane.
 //!
 //! The same layout serves NEON's `sdot`: a 16-byte load is 4 pixels x 4 channels, and the packed
 //! weights of one k-group (8 channels x 4 bytes) are two registers whose lanes broadcast one
@@ -52,8 +54,6 @@ const NEON_TILE_GROUP: usize = 4;
 /// (The emulation spills some of its split halves at 4 rows, yet 2 rows measured no faster.)
 #[cfg(target_arch = "x86_64")]
 const AVX2_VNNI_ROWS: usize = 4;
-#[cfg(target_arch = "x86_64")]
-const AVX2_EMULATED_ROWS: usize = 4;
 
 /// i32 lanes per vector of the kernel that runs for `isa` (the reference uses the AVX-512 plan).
 fn pixel_lanes(isa: Isa) -> usize {
@@ -64,11 +64,46 @@ fn pixel_lanes(isa: Isa) -> usize {
     }
 }
 
+/// Input channels per 4-byte word of the blocked input and of the packed weights: four u8 codes,
+/// or in the AVX2 family without VNNI two 16-bit codes (widened once, at quantization and
+/// packing, instead of at every step; see `avx2`).
+fn word_channels(isa: Isa) -> usize {
+    if isa == Isa::Avx2 {
+        2
+    } else {
+        4
+    }
+}
+
+/// The AVX2 kernel on 16-bit words: register blocks of 6 output channels x 2 vectors of 8
+/// pixels, 12 accumulators that leave 16 ymm registers room for the two panel vectors, the
+/// broadcast and the product (4 x 3 spilled one accumulator per step).
+const AVX2_WORDS_BLOCK: usize = 6;
+const AVX2_WORDS_NV: usize = 2;
+
+/// Output channels per block of packed weights for `isa`.
+fn block_channels(isa: Isa) -> usize {
+    if isa == Isa::Avx2 {
+        AVX2_WORDS_BLOCK
+    } else {
+        MR
+    }
+}
+
+/// Vectors of output pixels per tile for `isa` (AMX: its 32-pixel blocks).
+fn tile_vectors(isa: Isa) -> usize {
+    if isa == Isa::Avx2 {
+        AVX2_WORDS_NV
+    } else {
+        NV
+    }
+}
+
 /// Output pixels per tile of the kernel that runs for `isa`.
 fn tile_pixels(isa: Isa) -> usize {
     match isa {
         Isa::Amx => AMX_TILE,
-        _ => pixel_lanes(isa) * NV,
+        _ => pixel_lanes(isa) * tile_vectors(isa),
     }
 }
 
@@ -203,7 +238,8 @@ impl QConv2d {
             None => vec![0.0; co],
         };
         let taps = kh * kw;
-        let groups = ci.div_ceil(4);
+        let wc = word_channels(isa);
+        let groups = ci.div_ceil(wc);
         let kgroups = groups * taps;
         let mut corrections = vec![0i32; co];
         for (o, corr) in corrections.iter_mut().enumerate() {
@@ -228,14 +264,20 @@ impl QConv2d {
             }
             (packed, steps * step, step)
         } else {
-            let blocks = co.div_ceil(MR);
-            let mut packed = vec![0u8; blocks * kgroups * MR * 4];
+            let mr = block_channels(isa);
+            let blocks = co.div_ceil(mr);
+            let mut packed = vec![0u8; blocks * kgroups * mr * 4];
             for o in 0..co {
-                let (b, m) = (o / MR, o % MR);
+                let (b, m) = (o / mr, o % mr);
                 for c in 0..ci {
                     for t in 0..taps {
-                        let kg = (c / 4) * taps + t;
-                        packed[((b * kgroups + kg) * MR + m) * 4 + c % 4] = weights[(o * ci + c) * taps + t] as u8;
+                        let word = ((b * kgroups + (c / wc) * taps + t) * mr + m) * 4;
+                        let w = weights[(o * ci + c) * taps + t];
+                        if wc == 2 {
+                            packed[word + 2 * (c % 2)..][..2].copy_from_slice(&(w as i16).to_le_bytes());
+                        } else {
+                            packed[word + c % 4] = w as u8;
+                        }
                     }
                 }
             }
@@ -390,7 +432,7 @@ impl QConv2d {
             Isa::Amx => format!("amx_i8_conv_{AMX_TILE}x{AMX_TILE}_{path}{suffix}"),
             Isa::Avx512Vnni => format!("avx512vnni_i8_conv_{MR}x{}_{path}{suffix}", self.tile),
             Isa::Avx2Vnni => format!("avx2vnni_i8_conv_{MR}x{}_{path}{suffix}", self.tile),
-            Isa::Avx2 => format!("avx2_i8_conv_{MR}x{}_{path}{suffix}", self.tile),
+            Isa::Avx2 => format!("avx2_i8_conv_{AVX2_WORDS_BLOCK}x{}_{path}{suffix}", self.tile),
             Isa::NeonDotprod => format!("neon_dotprod_i8_conv_{MR}x{}_{path}{suffix}", self.tile),
             Isa::Portable => format!("portable_i8_conv{suffix}"),
         }
@@ -460,7 +502,11 @@ impl QConv2d {
         let zero = self.act.kernel_zero(self.isa);
         let len = self.padded_groups * self.plane_words * 4;
         if reused.len() != len {
-            *reused = Aligned64::filled(len, zero);
+            // Padding is the zero code: bytes, or 16-bit words in the widened layout.
+            *reused = match word_channels(self.isa) {
+                2 => Aligned64::filled_with(len, &[zero, 0]),
+                _ => Aligned64::filled(len, zero),
+            };
         }
         let dst = SharedMut(reused.as_mut_ptr());
         // One task per (run of groups, input row): AMX fills the groups of one k-step of a row
@@ -481,8 +527,9 @@ impl QConv2d {
         let (_, wp) = g.padded();
         let plane = g.height * g.width;
         let flip = self.act.kernel_zero(self.isa) ^ self.act.zero();
-        let first_channel = r * run * 4;
-        let channels = first_channel..((r + 1) * run * 4).min(g.in_channels);
+        let wc = word_channels(self.isa);
+        let first_channel = r * run * wc;
+        let channels = first_channel..((r + 1) * run * wc).min(g.in_channels);
         let rows_base: *const f32 = match &self.input_resize {
             None => input.as_ptr(),
             Some(resize) => {
@@ -532,6 +579,16 @@ impl QConv2d {
                 // SAFETY: channel group cg owns its words of `out`; a row spans g.width pixels.
                 let row_out =
                     unsafe { std::slice::from_raw_parts_mut(dst.ptr().add(4 * dst_word), 4 * ((g.width - 1) * pixel_words + 1)) };
+                #[cfg(target_arch = "x86_64")]
+                if self.isa == Isa::Avx2 {
+                    let pair: [Option<*const f32>; 2] = std::array::from_fn(|c| {
+                        let ch = cg * 2 + c;
+                        (ch < g.in_channels).then(|| row(ch))
+                    });
+                    // SAFETY: each row has g.width values; the destination row has g.width words.
+                    unsafe { crate::avx2::quantize_interleave2_words(&self.act, pair, g.width, row_out.as_mut_ptr()) };
+                    continue;
+                }
                 let ptrs: [Option<*const f32>; 4] = std::array::from_fn(|c| {
                     let ch = cg * 4 + c;
                     (ch < g.in_channels).then(|| row(ch))
@@ -543,7 +600,7 @@ impl QConv2d {
                     continue;
                 }
                 #[cfg(target_arch = "x86_64")]
-                if matches!(self.isa, Isa::Avx2Vnni | Isa::Avx2) {
+                if self.isa == Isa::Avx2Vnni {
                     // SAFETY: each row has g.width values; the destination row has g.width words
                     // (pixel_words is 1 outside AMX).
                     unsafe { crate::avx2::quantize_interleave4(&self.act, ptrs, g.width, row_out.as_mut_ptr()) };
@@ -649,22 +706,22 @@ impl QConv2d {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma,avxvnni")]
     unsafe fn tiles_avx2_vnni(&self, blocked: &[u8], tiles: std::ops::Range<usize>, out: SharedMut) {
-        self.tiles_avx2::<AVX2_VNNI_ROWS, true>(blocked, tiles, out)
+        self.tiles_avx2::<AVX2_VNNI_ROWS, MR, NV, true>(blocked, tiles, out)
     }
 
-    /// The AVX2 tiles with the emulated dot step; built without `avxvnni` on purpose.
+    /// The AVX2 tiles on 16-bit words (`vpmaddwd`); built without `avxvnni` on purpose.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn tiles_avx2_emulated(&self, blocked: &[u8], tiles: std::ops::Range<usize>, out: SharedMut) {
-        self.tiles_avx2::<AVX2_EMULATED_ROWS, false>(blocked, tiles, out)
+        self.tiles_avx2::<AVX2_WORDS_BLOCK, AVX2_WORDS_BLOCK, AVX2_WORDS_NV, false>(blocked, tiles, out)
     }
 
-    /// As `tiles_avx512` with 8-lane vectors (tiles of 24 pixels) and each block of MR
+    /// As `tiles_avx512` with 8-lane vectors: tiles of NVEC vectors, each packed block of BLOCK
     /// channels in parts of ROWS rows.
     #[cfg(target_arch = "x86_64")]
     #[inline(always)]
-    unsafe fn tiles_avx2<const ROWS: usize, const VNNI: bool>(&self, blocked: &[u8], tiles: std::ops::Range<usize>, out: SharedMut) {
-        use crate::avx2::{accumulate, dequantize, store_selected};
+    unsafe fn tiles_avx2<const ROWS: usize, const BLOCK: usize, const NVEC: usize, const VNNI: bool>(&self, blocked: &[u8], tiles: std::ops::Range<usize>, out: SharedMut) {
+        use crate::avx2::{accumulate, accumulate_words, dequantize, store_selected};
         use std::arch::x86_64::*;
         let co = self.geo.out_channels;
         let (ho, wo) = self.out_hw;
@@ -677,7 +734,7 @@ impl QConv2d {
             Panels::Direct => Vec::new(),
         };
         let gather_tap_zero = [0usize];
-        self.tile_block_order(tiles, co.div_ceil(MR), |tile, block| {
+        self.tile_block_order(tiles, co.div_ceil(BLOCK), |tile, block| {
             let (panel, groups, group_stride, tap_list): (*const u8, usize, usize, &[usize]) = match &self.panels {
                 Panels::Direct => (blocked.as_ptr().add(tile * self.tile * 4), self.channel_groups, group_bytes, &self.tap_bytes),
                 Panels::Gather { pixel_base } => {
@@ -688,14 +745,18 @@ impl QConv2d {
                 }
             };
             {
-                let weights = self.packed.as_ptr().add(block * kgroups * MR * 4);
-                for part in 0..MR / ROWS {
-                    let o0 = block * MR + part * ROWS;
+                let weights = self.packed.as_ptr().add(block * kgroups * BLOCK * 4);
+                for part in 0..BLOCK / ROWS {
+                    let o0 = block * BLOCK + part * ROWS;
                     if o0 >= co {
                         break;
                     }
                     let rows: [*const u8; ROWS] = std::array::from_fn(|m| weights.add(4 * (part * ROWS + m)));
-                    let acc = accumulate::<ROWS, NV, true, VNNI>(groups, group_stride, tap_list, panel, &rows, MR * 4);
+                    let acc = if VNNI {
+                        accumulate::<ROWS, NVEC, true, true>(groups, group_stride, tap_list, panel, &rows, BLOCK * 4)
+                    } else {
+                        accumulate_words::<ROWS, NVEC>(groups, group_stride, tap_list, panel, &rows, BLOCK * 4)
+                    };
                     for (m, acc_row) in acc.iter().enumerate() {
                         let o = o0 + m;
                         if o >= co {
@@ -706,7 +767,7 @@ impl QConv2d {
                         let bias = _mm256_set1_ps(self.bias[o]);
                         let dst = out.0.add(o * out_plane);
                         for (v, &a) in acc_row.iter().enumerate() {
-                            let (mask, off) = self.stores[tile * NV + v];
+                            let (mask, off) = self.stores[tile * NVEC + v];
                             if mask != 0 {
                                 let y = dequantize(a, corr, scale, bias);
                                 let y = if self.relu { _mm256_max_ps(y, _mm256_setzero_ps()) } else { y };

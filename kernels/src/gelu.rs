@@ -49,6 +49,28 @@ pub unsafe fn gelu16(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 
     _mm512_mul_ps(_mm512_mul_ps(_mm512_set1_ps(0.5), x), one_plus)
 }
 
+/// GELU on 8 lanes (AVX2 + FMA), the same formula as `gelu16`.
+#[cfg(target_arch = "x86_64")]
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+pub unsafe fn gelu8(x: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256 {
+    use std::arch::x86_64::*;
+    let z = _mm256_mul_ps(x, _mm256_set1_ps(std::f32::consts::FRAC_1_SQRT_2));
+    let a = _mm256_and_ps(z, _mm256_castsi256_ps(_mm256_set1_epi32(0x7fff_ffff)));
+    let t = _mm256_div_ps(_mm256_set1_ps(1.0), _mm256_fmadd_ps(_mm256_set1_ps(P), a, _mm256_set1_ps(1.0)));
+    let mut poly = _mm256_set1_ps(A[4]);
+    for c in [A[3], A[2], A[1], A[0]] {
+        poly = _mm256_fmadd_ps(poly, t, _mm256_set1_ps(c));
+    }
+    poly = _mm256_mul_ps(poly, t);
+    let e = crate::attention::exp8(_mm256_sub_ps(_mm256_setzero_ps(), _mm256_mul_ps(a, a)));
+    let erf_abs = _mm256_fnmadd_ps(poly, e, _mm256_set1_ps(1.0));
+    // erf(z) has the sign of z: 1 + erf = 1 + erf_abs or 1 - erf_abs.
+    let negative = _mm256_cmp_ps::<_CMP_LT_OQ>(z, _mm256_setzero_ps());
+    let one_plus = _mm256_blendv_ps(_mm256_add_ps(_mm256_set1_ps(1.0), erf_abs), _mm256_sub_ps(_mm256_set1_ps(1.0), erf_abs), negative);
+    _mm256_mul_ps(_mm256_mul_ps(_mm256_set1_ps(0.5), x), one_plus)
+}
+
 /// GELU over `y` in place, spread over `threads` (the families without a fused epilogue).
 pub fn gelu_in_place(y: &mut [f32], threads: usize) {
     const CHUNK: usize = 1 << 14;
@@ -77,6 +99,21 @@ mod tests {
         assert_eq!(gelu(0.0), 0.0);
         assert!((gelu(1.0) - 0.841_344_75).abs() < 1e-6);
         assert!((gelu(-3.0) - -0.004_049_8).abs() < 1e-6);
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            let xs: Vec<f32> = (0..160).map(|i| (i as f32 - 80.0) * 0.1).collect();
+            for chunk in xs.chunks(8) {
+                let mut out = [0f32; 8];
+                // SAFETY: avx2 and fma detected above.
+                unsafe {
+                    use std::arch::x86_64::*;
+                    _mm256_storeu_ps(out.as_mut_ptr(), gelu8(_mm256_loadu_ps(chunk.as_ptr())));
+                }
+                for (&x, &g) in chunk.iter().zip(&out) {
+                    assert!((g - gelu(x)).abs() <= 1e-6 * (1.0 + x.abs()), "gelu8({x}) = {g} vs {}", gelu(x));
+                }
+            }
+        }
         #[cfg(target_arch = "x86_64")]
         if std::is_x86_feature_detected!("avx512f") {
             let xs: Vec<f32> = (0..160).map(|i| (i as f32 - 80.0) * 0.1).collect();

@@ -25,28 +25,45 @@ pub const NV: usize = 4;
 /// Columns per panel of the AVX-512 kernel (and of the unused packing of the reference).
 pub const NR: usize = 16 * NV;
 
-/// 8-lane vectors of columns per panel of the AVX2 kernels (32 columns).
+/// 8-lane vectors of columns per panel of the AVX2 + AVX-VNNI kernel (32 columns).
 pub const AVX2_NV: usize = 4;
-/// Columns per panel of the AVX2 kernels.
+/// Columns per panel of the AVX2 + AVX-VNNI kernel.
 pub const AVX2_NR: usize = 8 * AVX2_NV;
-/// Rows per register block of the AVX2 kernels: 2 x 4 accumulators, the 4 weight vectors and a
-/// broadcast fit the 16 ymm registers without spilling (3 rows spill, and ran ~35% slower with
-/// VNNI); the emulation holds the weights' split halves instead.
+/// Rows per register block of the AVX2 + AVX-VNNI kernel: 2 x 4 accumulators, the 4 weight
+/// vectors and a broadcast fit the 16 ymm registers without spilling (3 rows spill, and ran
+/// ~35% slower).
 pub const AVX2_VNNI_MR: usize = 2;
-pub const AVX2_EMULATED_MR: usize = 2;
+/// The AVX2 kernel without VNNI works on 16-bit words (two k per 32-bit word, see `avx2`):
+/// 4 rows x 3 vectors of 8 columns are 12 accumulators, with the 3 weight vectors and the
+/// broadcast 16 ymm registers.
+pub const AVX2_WORDS_MR: usize = 6;
+pub const AVX2_WORDS_NV: usize = 2;
+pub const AVX2_WORDS_NR: usize = 8 * AVX2_WORDS_NV;
 
 /// Rows and columns per register block of the AMX kernel (2 x 2 tiles of 16 x 16).
 pub const AMX_BLOCK: usize = 32;
 
-/// (columns per panel, K alignment in bytes) of `isa`'s packed weight.
+/// (columns per panel, K alignment) of `isa`'s packed weight.
 fn packing(isa: Isa) -> (usize, usize) {
     match isa {
         #[cfg(target_arch = "aarch64")]
         Isa::NeonDotprod => (crate::neon::LINEAR_NR, crate::neon::LINEAR_K_ALIGN),
         // Two 16-column B tiles; K in whole 64-byte tile rows.
         Isa::Amx => (AMX_BLOCK, crate::amx::ROW_BYTES),
-        Isa::Avx2Vnni | Isa::Avx2 => (AVX2_NR, 4),
+        Isa::Avx2Vnni => (AVX2_NR, 4),
+        // Two k per 32-bit word of 16-bit values.
+        Isa::Avx2 => (AVX2_WORDS_NR, 2),
         _ => (NR, 4),
+    }
+}
+
+/// Bytes per activation code and k per 4-byte group: 16-bit codes, two k per word, in the
+/// widened AVX2 family; bytes, four k per word, elsewhere.
+fn code_layout(isa: Isa) -> (usize, usize) {
+    if isa == Isa::Avx2 {
+        (2, 2)
+    } else {
+        (1, 4)
     }
 }
 
@@ -106,10 +123,10 @@ impl QLinear {
         Ok(self)
     }
 
-    /// The epilogue applies GELU and adds the residual itself (otherwise `run` makes a pass
-    /// after the kernel).
+    /// The epilogue applies GELU and adds the residual itself (every x86 family; NEON and the
+    /// reference make a pass after the kernel).
     fn gelu_in_epilogue(&self) -> bool {
-        matches!(self.isa, Isa::Amx | Isa::Avx512Vnni)
+        matches!(self.isa, Isa::Amx | Isa::Avx512Vnni | Isa::Avx2Vnni | Isa::Avx2)
     }
 
     /// `weights` is [K][N] int8 (symmetric); `weight_scales` has N entries or one.
@@ -146,22 +163,26 @@ impl QLinear {
             None => vec![0.0; n],
         };
         bias.resize(panels * nr, 0.0);
-        let kgroups = kp / 4;
+        let (code_bytes, group_k) = code_layout(isa);
+        let kgroups = kp / group_k;
         let mut packed = vec![0u8; panels * kgroups * nr * 4];
         let mut corrections = vec![0i32; panels * nr];
         for kk in 0..k {
             for col in 0..n {
                 let w = weights[kk * n + col];
                 corrections[col] += w as i32;
-                let at = if isa == Isa::Amx {
+                if isa == Isa::Amx {
                     let ksteps = kp / crate::amx::ROW_BYTES;
                     let (b, c, s, g) = (col / 16, col % 16, kk / crate::amx::ROW_BYTES, kk % crate::amx::ROW_BYTES / 4);
-                    ((b * ksteps + s) * 16 + g) * 64 + c * 4 + kk % 4
+                    packed[((b * ksteps + s) * 16 + g) * 64 + c * 4 + kk % 4] = w as u8;
                 } else {
                     let (p, c) = (col / nr, col % nr);
-                    ((p * kgroups + kk / 4) * nr + c) * 4 + kk % 4
-                };
-                packed[at] = w as u8;
+                    let at = ((p * kgroups + kk / group_k) * nr + c) * 4 + (kk % group_k) * code_bytes;
+                    match code_bytes {
+                        2 => packed[at..at + 2].copy_from_slice(&(w as i16).to_le_bytes()),
+                        _ => packed[at] = w as u8,
+                    }
+                }
             }
         }
         let zero_point = act.kernel_zero_point(isa);
@@ -194,7 +215,7 @@ impl QLinear {
             Isa::Amx => format!("amx_i8_matmul_{AMX_BLOCK}x{AMX_BLOCK}"),
             Isa::Avx512Vnni => format!("avx512vnni_i8_matmul_{MR}x{NR}"),
             Isa::Avx2Vnni => format!("avx2vnni_i8_matmul_{AVX2_VNNI_MR}x{AVX2_NR}"),
-            Isa::Avx2 => format!("avx2_i8_matmul_{AVX2_EMULATED_MR}x{AVX2_NR}"),
+            Isa::Avx2 => format!("avx2_i8_matmul_{AVX2_WORDS_MR}x{AVX2_WORDS_NR}"),
             Isa::NeonDotprod => format!("neon_dotprod_i8_matmul_4x{}", self.nr),
             Isa::Portable => "portable_i8_matmul".into(),
         }
@@ -242,9 +263,9 @@ impl QLinear {
             #[cfg(target_arch = "x86_64")]
             Isa::Avx512Vnni => self.for_each_item(m, MR, threads, |p, b| unsafe { self.panel_avx512(rows, m, p, b, res, dst) }),
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx2Vnni => self.for_each_item(m, AVX2_VNNI_MR, threads, |p, b| unsafe { self.panel_avx2_vnni(rows, m, p, b, dst) }),
+            Isa::Avx2Vnni => self.for_each_item(m, AVX2_VNNI_MR, threads, |p, b| unsafe { self.panel_avx2_vnni(rows, m, p, b, res, dst) }),
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => self.for_each_item(m, AVX2_EMULATED_MR, threads, |p, b| unsafe { self.panel_avx2_emulated(rows, m, p, b, dst) }),
+            Isa::Avx2 => self.for_each_item(m, AVX2_WORDS_MR, threads, |p, b| unsafe { self.panel_avx2_words(rows, m, p, b, res, dst) }),
             #[cfg(target_arch = "aarch64")]
             Isa::NeonDotprod => {
                 self.for_each_item(m, crate::neon::LINEAR_MR, threads, |p, b| unsafe { self.panel_neon(rows, m, p, b, dst) })
@@ -271,8 +292,9 @@ impl QLinear {
         // AMX loads whole 16-row tiles: the rows past m exist and are never stored. K's padding
         // is never written, so it keeps the zeros the buffer starts with.
         let allocated = if self.isa == Isa::Amx { m.div_ceil(AMX_BLOCK) * AMX_BLOCK } else { m };
-        if reused.len() != allocated * self.kp {
-            *reused = Aligned64::filled(allocated * self.kp, 0);
+        let row_bytes = self.row_bytes();
+        if reused.len() != allocated * row_bytes {
+            *reused = Aligned64::filled(allocated * row_bytes, 0);
         }
         // Runs of at least 16 K floats, so that small products do not pay for the pool.
         let rows_per_task = (16384 / self.k).max(1).max(m.div_ceil(threads.max(1) * 4));
@@ -280,8 +302,6 @@ impl QLinear {
         parallel::for_each(m.div_ceil(rows_per_task), threads, |task| {
             let mut normalized = vec![0f32; if self.input_norm.is_some() { self.k } else { 0 }];
             for r in task * rows_per_task..((task + 1) * rows_per_task).min(m) {
-                // SAFETY: row r owns bytes [r kp, r kp + k) of the buffer, sized above.
-                let row = unsafe { std::slice::from_raw_parts_mut(dst.ptr().add(r * self.kp), self.k) };
                 let src = &x[r * self.k..(r + 1) * self.k];
                 let src = match &self.input_norm {
                     Some(norm) => {
@@ -290,6 +310,15 @@ impl QLinear {
                     }
                     None => src,
                 };
+                #[cfg(target_arch = "x86_64")]
+                if self.isa == Isa::Avx2 {
+                    // SAFETY: row r owns 16-bit codes [r kp, r kp + k) of the buffer, sized above;
+                    // AVX2 + FMA were checked at construction.
+                    unsafe { crate::avx2::quantize_slice_words(&self.act, src, dst.ptr().add(r * row_bytes) as *mut u16) };
+                    continue;
+                }
+                // SAFETY: row r owns bytes [r kp, r kp + k) of the buffer, sized above.
+                let row = unsafe { std::slice::from_raw_parts_mut(dst.ptr().add(r * row_bytes), self.k) };
                 quantize_slice(&self.act, src, row, self.isa);
             }
         });
@@ -457,37 +486,59 @@ impl QLinear {
         }
     }
 
+    /// Bytes per quantized activation row: K padded, in bytes or 16-bit codes.
+    fn row_bytes(&self) -> usize {
+        self.kp * code_layout(self.isa).0
+    }
+
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma,avxvnni")]
-    unsafe fn panel_avx2_vnni(&self, rows: &[u8], m: usize, panel: usize, blocks: std::ops::Range<usize>, out: SharedMut) {
-        self.panel_avx2::<AVX2_VNNI_MR, true>(rows, m, panel, blocks, out)
+    unsafe fn panel_avx2_vnni(&self, rows: &[u8], m: usize, panel: usize, blocks: std::ops::Range<usize>, residual: Shared, out: SharedMut) {
+        self.panel_avx2::<AVX2_VNNI_MR, AVX2_NV, true>(rows, m, panel, blocks, residual, out)
     }
 
-    /// Built without `avxvnni` on purpose: the emulation must not turn into `vpdpbusd`.
+    /// Built without `avxvnni` on purpose: the word products must not turn into `vpdpbusd`.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn panel_avx2_emulated(&self, rows: &[u8], m: usize, panel: usize, blocks: std::ops::Range<usize>, out: SharedMut) {
-        self.panel_avx2::<AVX2_EMULATED_MR, false>(rows, m, panel, blocks, out)
+    unsafe fn panel_avx2_words(&self, rows: &[u8], m: usize, panel: usize, blocks: std::ops::Range<usize>, residual: Shared, out: SharedMut) {
+        self.panel_avx2::<AVX2_WORDS_MR, AVX2_WORDS_NV, false>(rows, m, panel, blocks, residual, out)
     }
 
-    /// One panel of 32 columns over a run of row blocks, as `panel_avx512` on 8-lane vectors.
+    /// One panel of NV x 8 columns over a run of row blocks, as `panel_avx512` on 8-lane
+    /// vectors: bytes and `vpdpbusd` with VNNI, 16-bit words and `vpmaddwd` without. GELU and
+    /// the residual are applied in the epilogue.
     #[cfg(target_arch = "x86_64")]
     #[inline(always)]
-    unsafe fn panel_avx2<const ROWS: usize, const VNNI: bool>(&self, rows: &[u8], m: usize, panel: usize, blocks: std::ops::Range<usize>, out: SharedMut) {
-        use crate::avx2::{accumulate, dequantize, store_prefix, LANES};
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn panel_avx2<const ROWS: usize, const NVEC: usize, const VNNI: bool>(
+        &self,
+        rows: &[u8],
+        m: usize,
+        panel: usize,
+        blocks: std::ops::Range<usize>,
+        residual: Shared,
+        out: SharedMut,
+    ) {
+        use crate::avx2::{accumulate, accumulate_words, dequantize, store_prefix, LANES};
         use std::arch::x86_64::*;
-        let kgroups = self.kp / 4;
-        let weights = self.packed.as_ptr().add(panel * kgroups * AVX2_NR * 4);
-        let col0 = panel * AVX2_NR;
-        let valid_cols = (self.n - col0).min(AVX2_NR);
+        let nr = NVEC * LANES;
+        let kgroups = self.kp / code_layout(self.isa).1;
+        let weights = self.packed.as_ptr().add(panel * kgroups * nr * 4);
+        let col0 = panel * nr;
+        let valid_cols = (self.n - col0).min(nr);
+        let row_bytes = self.row_bytes();
         for block in blocks {
             let m0 = block * ROWS;
             let valid_rows = (m - m0).min(ROWS);
             // Rows past the end re-read the last row; their results are not stored.
-            let row_ptrs: [*const u8; ROWS] = std::array::from_fn(|r| rows.as_ptr().add((m0 + r.min(valid_rows - 1)) * self.kp));
-            let acc = accumulate::<ROWS, AVX2_NV, false, VNNI>(kgroups, AVX2_NR * 4, &[0], weights, &row_ptrs, 4);
+            let row_ptrs: [*const u8; ROWS] = std::array::from_fn(|r| rows.as_ptr().add((m0 + r.min(valid_rows - 1)) * row_bytes));
+            let acc = if VNNI {
+                accumulate::<ROWS, NVEC, false, true>(kgroups, nr * 4, &[0], weights, &row_ptrs, 4)
+            } else {
+                accumulate_words::<ROWS, NVEC>(kgroups, nr * 4, &[0], weights, &row_ptrs, 4)
+            };
             for (r, acc_row) in acc.iter().enumerate().take(valid_rows) {
-                let dst = out.0.add((m0 + r) * self.n + col0);
+                let at = (m0 + r) * self.n + col0;
                 for (v, &a) in acc_row.iter().enumerate() {
                     let c = LANES * v;
                     if c >= valid_cols {
@@ -500,7 +551,13 @@ impl QLinear {
                         _mm256_loadu_ps(self.scales.as_ptr().add(col0 + c)),
                         _mm256_loadu_ps(self.bias.as_ptr().add(col0 + c)),
                     );
-                    store_prefix(dst.add(c), valid_cols - c, y);
+                    let y = if self.gelu { crate::gelu::gelu8(y) } else { y };
+                    let lanes = valid_cols - c;
+                    let y = match residual.ptr() {
+                        p if p.is_null() => y,
+                        p => _mm256_add_ps(y, crate::avx2::load_prefix(p.add(at + c), lanes)),
+                    };
+                    store_prefix(out.0.add(at + c), lanes, y);
                 }
             }
         }
