@@ -14,7 +14,7 @@ use crate::postprocess::DepthMap;
 use crate::preprocess::Preprocess;
 use crate::fused::FuseReport;
 use crate::half::F16Path;
-use crate::quantized::{self, Int8Path, Isa, LowerReport};
+use crate::quantized::{Int8Path, Isa, LowerReport};
 use crate::{Error, Result};
 
 #[derive(Debug, Clone)]
@@ -145,11 +145,10 @@ impl Session {
             return Err(Error::Kernels(format!("this CPU cannot run the {isa} kernels")));
         }
         let mut onnx = tract_onnx::onnx();
-        quantized::ops::register(&mut onnx);
-        crate::fused::ops::register(&mut onnx);
+        crate::ops::register(&mut onnx);
         let (int8_proto, int8, int8_isa) = match opts.int8.isa(isa) {
             Some(isa) => {
-                let (proto, report) = quantized::lower(&model.proto)?;
+                let (proto, report) = crate::graph::pipeline::lower_int8(&model.proto)?;
                 if report.lowered() > 0 {
                     (Some(proto), report, Some(isa))
                 } else {
@@ -159,13 +158,13 @@ impl Session {
             None => (None, LowerReport::default(), None),
         };
         let int8_proto = int8_proto.map(|mut p| {
-            crate::lowering::stamp_family(&mut p, isa);
+            crate::ops::stamp_family(&mut p, isa);
             p
         });
         let base = int8_proto.as_ref().unwrap_or(&model.proto);
         let mut f16 = opts.f16.computes_in_f16(crate::inspect::precision_of(&model.proto));
         let build_in = |proto: &tract_onnx::pb::ModelProto, f16: bool| -> TractResult<Plan> {
-            let proto = crate::lowering::with_family(proto, isa);
+            let proto = crate::ops::with_family(proto, isa);
             let typed = onnx.model_for_proto_model(&proto)?.with_input_fact(0, f32::fact([1, 3, height, width]).into())?;
             if f16 {
                 crate::half::to_f16(typed.into_typed()?.into_decluttered()?)?.into_optimized()?.into_runnable()
@@ -190,8 +189,8 @@ impl Session {
         let mut fused = FuseReport::default();
         let fused_proto = if opts.fuse {
             let precision = opts.attention.resolve(int8_isa).map_err(|reason| Error::UnsupportedModel { path: model.path.clone(), reason })?;
-            let (mut proto, report) = crate::fused::lower(base, precision)?;
-            crate::lowering::stamp_family(&mut proto, isa);
+            let (mut proto, report) = crate::graph::pipeline::fuse(base, precision)?;
+            crate::ops::stamp_family(&mut proto, isa);
             fused = report;
             (fused.fused() > 0).then_some(proto)
         } else {

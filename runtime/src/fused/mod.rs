@@ -1,13 +1,8 @@
 //! Float subgraphs that tract runs slowly, replaced by single fused ops on our kernels:
 //! `softmax(scale * A.B).V` attention (never materialising the score matrix; bf16 tiles in int8
-//! plans on AMX), bilinear `Resize`, GroupNorm and LayerNorm, and GELU folded into an int8
-//! product. Same proto-level approach as [`crate::quantized`]: [`lower`] rewrites the graph,
-//! [`ops`] registers the ops with tract.
-
-pub mod lower;
-pub mod ops;
-
-pub use lower::{lower, FuseReport};
+//! plans on AMX), bilinear `Resize`, GroupNorm and LayerNorm, and fusions into the int8 ops.
+//! The rules are in `crate::graph::rules`, the ops in `crate::ops`; this module holds what a
+//! user sets (the attention's arithmetic) and what the session reports.
 
 pub use edge_depth_kernels::attention::AttentionPrecision;
 use edge_depth_kernels::Isa;
@@ -71,5 +66,43 @@ mod tests {
             Ok(p) => assert!(bf16 && p == AttentionPrecision::Bf16),
             Err(e) => assert!(!bf16 && e.contains("AMX-BF16"), "{e}"),
         }
+    }
+}
+
+/// What the fusion passes did (`crate::graph::pipeline::fuse`).
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct FuseReport {
+    pub attentions: usize,
+    pub resizes: usize,
+    pub group_norms: usize,
+    pub layer_norms: usize,
+    /// Gated channel transformations (15 exported nodes each).
+    pub gcts: usize,
+    pub max_pools: usize,
+    /// Attentions reading interleaved heads in place (no head-split transposes and slices).
+    pub interleaved_attentions: usize,
+    /// Exact GELUs applied in the epilogue of the int8 matrix product before them.
+    pub gelus_in_matmul: usize,
+    /// Float 1x1 convolutions to a few channels (a depth head's last layer) on our kernel.
+    pub pointwise_heads: usize,
+    /// 1x1 convolutions moved before the bilinear up-sample that fed them.
+    pub pointwise_before_resize: usize,
+    /// Bilinear up-samples done inside the int8 convolution they fed (never written in f32).
+    pub resizes_into_conv: usize,
+    /// Layer norms done by the int8 matrix product they fed, while it quantizes each row.
+    pub layer_norms_into_matmul: usize,
+    /// Relus whose only reader is an int8 convolution, clamped in its quantization instead.
+    pub relus_into_conv: usize,
+    /// Residual Adds done in the epilogue of the int8 matrix product they read.
+    pub residuals_in_matmul: usize,
+    /// The attentions compute their products in bf16 (AMX-BF16) rather than f32.
+    pub bf16_attention: bool,
+    /// Set when the fused graph did not load and the session fell back to the original.
+    pub fallback: Option<String>,
+}
+
+impl FuseReport {
+    pub fn fused(&self) -> usize {
+        self.attentions + self.resizes + self.group_norms + self.layer_norms + self.gcts + self.max_pools
     }
 }

@@ -1,14 +1,34 @@
-//! Integer execution of QDQ models: [`lower`] rewrites the QDQ Conv/MatMul pattern into this
-//! project's int8 ops, [`ops`] makes tract run them on `edge-depth-kernels`.
-//!
-//! tract 0.23 folds a QDQ graph back to f32 (it runs, but as fast as fp32); this path keeps the
-//! int8 weights and runs the products in integers with a fused dequantising epilogue.
-
-pub mod lower;
-pub mod ops;
+//! Integer execution of QDQ models. tract 0.23 folds a QDQ graph back to f32 (it runs, but as
+//! fast as fp32); this path keeps the int8 weights and runs the products in integers with a
+//! fused dequantising epilogue. The rules that lower the QDQ Conv/MatMul pattern are in
+//! `crate::graph::rules`, the ops in `crate::ops`; this module holds what a user sets (which
+//! path) and what the session reports.
 
 pub use edge_depth_kernels::Isa;
-pub use lower::{lower, LowerReport};
+
+/// What the int8 passes did (`crate::graph::pipeline::lower_int8`).
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct LowerReport {
+    pub convs: usize,
+    pub matmuls: usize,
+    /// Bias `Add`s folded into a MatMul's epilogue.
+    pub fused_bias_adds: usize,
+    /// `Relu`s folded into a convolution's epilogue.
+    #[serde(default)]
+    pub fused_relus: usize,
+    /// Q -> DQ pairs left around float ops (the quantized input of a layer that stays float, a
+    /// quantized output), computed exactly by one op instead of tract's reciprocal product.
+    #[serde(default)]
+    pub quant_dequants: usize,
+    /// Quantized-looking nodes left to tract, with the reason.
+    pub left_to_tract: Vec<(String, String)>,
+}
+
+impl LowerReport {
+    pub fn lowered(&self) -> usize {
+        self.convs + self.matmuls
+    }
+}
 
 /// How a session runs the quantized layers of a QDQ model.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]

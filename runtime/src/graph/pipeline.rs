@@ -1,0 +1,57 @@
+//! The passes a session runs over the prepared ONNX graph before tract sees it, in order:
+//! int8 (QDQ products onto the integer kernels) -> exact Q/DQ (the pairs left) -> fuse (float
+//! subgraphs and fusions into the int8 ops) -> fold (what folds into a fused node). Each stage is
+//! one ordered list of rules (`rules`); the reports say what each did.
+
+use edge_depth_kernels::attention::AttentionPrecision;
+use tract_onnx::pb::ModelProto;
+
+use super::rewrite::{run_stage, StageReport};
+use super::rules::{self, *};
+use crate::fused::FuseReport;
+use crate::quantized::LowerReport;
+use crate::Result;
+
+/// The int8 and exact-Q/DQ stages.
+pub(crate) fn lower_int8(model: &ModelProto) -> Result<(ModelProto, LowerReport)> {
+    let (lowered, products) = run_stage(model, rules::INT8)?;
+    let (lowered, pairs) = run_stage(&lowered, rules::EXACT_QDQ)?;
+    let report = LowerReport {
+        convs: products.count(int8_conv::COUNT),
+        matmuls: products.count(int8_matmul::COUNT),
+        fused_bias_adds: products.count(int8_matmul::BIAS),
+        fused_relus: products.count(int8_conv::RELU),
+        quant_dequants: pairs.count(quant_dequant::COUNT),
+        left_to_tract: products.refused,
+    };
+    Ok((lowered, report))
+}
+
+/// The fuse and fold stages, attentions computing in `attention`.
+pub(crate) fn fuse(model: &ModelProto, attention: AttentionPrecision) -> Result<(ModelProto, FuseReport)> {
+    let attention_rule = rules::attention_rule(attention);
+    let (fused, f) = run_stage(model, &rules::fusions(&attention_rule))?;
+    let (fused, folded) = run_stage(&fused, rules::FOLD)?;
+    Ok((fused, fuse_report(&f, &folded, attention)))
+}
+
+fn fuse_report(f: &StageReport, folded: &StageReport, attention: AttentionPrecision) -> FuseReport {
+    FuseReport {
+        attentions: f.count(attention::COUNT),
+        resizes: f.count(bilinear_resize::COUNT),
+        group_norms: f.count(group_norm::COUNT),
+        layer_norms: f.count(layer_norm::COUNT),
+        gcts: f.count(gct::COUNT),
+        max_pools: f.count(max_pool::COUNT),
+        interleaved_attentions: f.count(attention::INTERLEAVED),
+        gelus_in_matmul: f.count(gelu_into_matmul::COUNT),
+        pointwise_heads: f.count(pointwise_head::COUNT),
+        pointwise_before_resize: f.count(pointwise_before_resize::COUNT),
+        resizes_into_conv: f.count(resize_into_int8_conv::COUNT),
+        layer_norms_into_matmul: folded.count(layer_norm_into_matmul::COUNT),
+        relus_into_conv: f.count(relu_into_int8_conv::COUNT),
+        residuals_in_matmul: f.count(residual_into_matmul::COUNT),
+        bf16_attention: attention == AttentionPrecision::Bf16,
+        fallback: None,
+    }
+}

@@ -1,0 +1,59 @@
+//! Every rewrite rule, one per file, and the ordered lists the pipeline's stages run. Order is
+//! the only way overlaps are settled (see `rewrite`): a rule listed earlier claims its nodes
+//! first.
+
+pub(crate) mod attention;
+pub(crate) mod bilinear_resize;
+pub(crate) mod gct;
+pub(crate) mod gelu_into_matmul;
+pub(crate) mod group_norm;
+pub(crate) mod int8_conv;
+pub(crate) mod int8_matmul;
+pub(crate) mod layer_norm;
+pub(crate) mod layer_norm_into_matmul;
+pub(crate) mod max_pool;
+pub(crate) mod pointwise_before_resize;
+pub(crate) mod pointwise_head;
+pub(crate) mod qdq;
+pub(crate) mod quant_dequant;
+pub(crate) mod relu_into_int8_conv;
+pub(crate) mod residual_into_matmul;
+pub(crate) mod resize_into_int8_conv;
+
+use edge_depth_kernels::attention::AttentionPrecision;
+
+use super::rewrite::Rule;
+
+/// The int8 stage: QDQ products onto the integer kernels.
+pub(crate) const INT8: &[&dyn Rule] = &[&int8_conv::Int8Conv, &int8_matmul::Int8MatMul];
+
+/// After the products: the Q/DQ pairs left, exact.
+pub(crate) const EXACT_QDQ: &[&dyn Rule] = &[&quant_dequant::QuantDequant];
+
+/// The fusion stage, in claiming order. A resize goes before a 1x1 conv after it, else into an
+/// int8 conv after it, else becomes our op; a group norm takes its Relu before a following
+/// int8 conv could.
+pub(crate) fn fusions(attention: &attention::Attention) -> Vec<&dyn Rule> {
+    vec![
+        attention,
+        &pointwise_before_resize::PointwiseBeforeResize,
+        &resize_into_int8_conv::ResizeIntoInt8Conv,
+        &bilinear_resize::BilinearResize,
+        &max_pool::MaxPool,
+        &layer_norm::LayerNorm,
+        &pointwise_head::PointwiseHead,
+        &gelu_into_matmul::GeluIntoMatMul,
+        &group_norm::GroupNorm,
+        &relu_into_int8_conv::ReluIntoInt8Conv,
+        &gct::Gct,
+        &residual_into_matmul::ResidualIntoMatMul,
+    ]
+}
+
+/// After the fusions: what folds into a fused node.
+pub(crate) const FOLD: &[&dyn Rule] = &[&layer_norm_into_matmul::LayerNormIntoMatMul];
+
+/// The attention rule for `precision`.
+pub(crate) fn attention_rule(precision: AttentionPrecision) -> attention::Attention {
+    attention::Attention { precision }
+}
