@@ -7,7 +7,7 @@
 
 use std::rc::Rc;
 
-use tract_onnx::pb::{AttributeProto, NodeProto};
+use tract_onnx::pb::NodeProto;
 
 use super::tensor::{
     broadcast_index, broadcast_shapes, numel, strides, Data, Tensor, DT_FLOAT, DT_INT32, DT_INT64,
@@ -47,26 +47,7 @@ pub(crate) fn is_foldable_op(op: &str) -> bool {
     )
 }
 
-/// True for nodes of the default ONNX domain.
-pub(crate) fn is_standard(node: &NodeProto) -> bool {
-    node.domain.is_empty() || node.domain == "ai.onnx"
-}
-
-pub(crate) fn attr<'a>(node: &'a NodeProto, name: &str) -> Option<&'a AttributeProto> {
-    node.attribute.iter().find(|a| a.name == name)
-}
-
-pub(crate) fn attr_i(node: &NodeProto, name: &str) -> Option<i64> {
-    attr(node, name).map(|a| a.i)
-}
-
-fn attr_f(node: &NodeProto, name: &str) -> Option<f32> {
-    attr(node, name).map(|a| a.f)
-}
-
-pub(crate) fn attr_ints(node: &NodeProto, name: &str) -> Option<Vec<i64>> {
-    attr(node, name).map(|a| a.ints.clone())
-}
+pub(crate) use crate::graph::proto::{attr, attr_f, attr_i, attr_ints, is_standard};
 
 /// Normalises a possibly negative axis against `rank`.
 pub(crate) fn norm_axis(axis: i64, rank: usize) -> std::result::Result<usize, String> {
