@@ -6,6 +6,8 @@
 //! ~800 ms of a 2.2 s hybrid run). Here a block of 8 rows of scores (8 x M floats) stays in cache;
 //! the AVX-512 kernel goes further with 32 rows against chunks of 128 keys and an online softmax.
 
+#[cfg(target_arch = "x86_64")]
+use crate::{avx2::attention as avx2, avx512::attention as avx512};
 use crate::isa::{Isa, Width};
 use crate::parallel::{self, SharedMut};
 use crate::{err, Result};
@@ -63,7 +65,7 @@ pub(crate) const EXP_FLUSH: f32 = -80.0;
 /// x = n ln2 + r with |r| <= ln2 / 2 (Cody-Waite, ln2 in two parts), e^r by a degree-7 Taylor
 /// polynomial, 2^n added to the exponent bits. Relative error below 3e-7; 0 below `EXP_FLUSH`.
 #[inline(always)]
-fn exp_nonpositive<F: MulAdd>(x: f32) -> f32 {
+pub(crate) fn exp_nonpositive<F: MulAdd>(x: f32) -> f32 {
     let e = exp_nonpositive_unflushed::<F>(x);
     if x < EXP_FLUSH {
         0.0
@@ -150,363 +152,6 @@ fn block<F: MulAdd>(shape: &AttentionShape, scale: f32, a: &[f32], b: &[f32], v:
         for c in 0..dv {
             // SAFETY: row r of this batch belongs to this block only.
             unsafe { *out.add(r * dv + c) = acc[i * dv + c] * inv[i] };
-        }
-    }
-}
-
-/// Query rows per block of the AVX-512 kernel.
-#[cfg(target_arch = "x86_64")]
-const WIDE_ROWS: usize = 32;
-/// Keys per chunk of the AVX-512 kernel: the chunk's scores (32 x 128) stay in L1.
-#[cfg(target_arch = "x86_64")]
-const KEY_CHUNK: usize = 128;
-
-/// e^x for x <= 0 on 16 lanes, the same range reduction and polynomial as `exp_nonpositive`.
-#[cfg(target_arch = "x86_64")]
-#[inline]
-#[target_feature(enable = "avx512f")]
-pub(crate) unsafe fn exp16(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
-    use std::arch::x86_64::*;
-    const ROUND: f32 = 12_582_912.0;
-    let x = _mm512_max_ps(x, _mm512_set1_ps(-87.0));
-    let shifted = _mm512_fmadd_ps(x, _mm512_set1_ps(std::f32::consts::LOG2_E), _mm512_set1_ps(ROUND));
-    let n = _mm512_sub_ps(shifted, _mm512_set1_ps(ROUND));
-    let n_bits = _mm512_sub_epi32(_mm512_castps_si512(shifted), _mm512_set1_epi32(ROUND.to_bits() as i32));
-    let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(1.428_606_8e-6), _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693_145_75), x));
-    let mut p = _mm512_set1_ps(1.0 / 5040.0);
-    for c in [1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
-        p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(c));
-    }
-    let e = _mm512_castsi512_ps(_mm512_add_epi32(_mm512_castps_si512(p), _mm512_slli_epi32::<23>(n_bits)));
-    _mm512_maskz_mov_ps(_mm512_cmp_ps_mask::<_CMP_GE_OQ>(x, _mm512_set1_ps(EXP_FLUSH)), e)
-}
-
-/// The AVX-512 block: 32 query rows against the keys in chunks of 128 with an online softmax
-/// (running maximum and sum per row, the context rescaled when the maximum grows), so that the
-/// chunk's scores stay in L1 and V is streamed once per 32 rows, not once per 8 rows and
-/// 32 columns as a whole-row softmax needs (at 7680 keys, V is 2 MB: it does not stay in L2).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512bw,avx2,fma")]
-unsafe fn block_avx512(shape: &AttentionShape, scale: f32, a: &[f32], b: &[f32], v: &[f32], out: *mut f32, rows: std::ops::Range<usize>, scores: &mut [f32], acc: &mut [f32], queries: &mut [f32]) {
-    use std::arch::x86_64::*;
-    let AttentionShape { dk, m, dv, .. } = *shape;
-    let count = rows.len();
-    let tail = |left: usize| -> u16 { if left >= 16 { 0xffff } else { ((1u32 << left) - 1) as u16 } };
-    let (bp, vp, sp, ap) = (b.as_ptr(), v.as_ptr(), scores.as_mut_ptr(), acc.as_mut_ptr());
-    for (i, r) in rows.clone().enumerate() {
-        for k in 0..dk {
-            queries[i * dk + k] = a[r * dk + k] * scale;
-        }
-    }
-    acc[..count * dv].fill(0.0);
-    let mut row_max = [f32::NEG_INFINITY; WIDE_ROWS];
-    let mut row_sum = [0f32; WIDE_ROWS];
-    let mut j0 = 0;
-    while j0 < m {
-        let chunk = (m - j0).min(KEY_CHUNK);
-        // Scores of the chunk, 4 rows x 64 keys per register block (4 loads and 4 broadcasts
-        // per 16 multiply-adds), k innermost; keys past the end read as -inf.
-        for jv in (0..chunk).step_by(64) {
-            let masks: [u16; 4] = std::array::from_fn(|q| tail(chunk.saturating_sub(jv + 16 * q)));
-            for r0 in (0..count).step_by(4) {
-                let rn = (count - r0).min(4);
-                let mut s = [[_mm512_setzero_ps(); 4]; 4];
-                for k in 0..dk {
-                    let brow = bp.add(k * m + j0 + jv);
-                    let bk: [__m512; 4] = std::array::from_fn(|q| _mm512_maskz_loadu_ps(masks[q], brow.add(16 * q)));
-                    for (i, si) in s.iter_mut().enumerate().take(rn) {
-                        let qa = _mm512_set1_ps(queries[(r0 + i) * dk + k]);
-                        for q in 0..4 {
-                            si[q] = _mm512_fmadd_ps(qa, bk[q], si[q]);
-                        }
-                    }
-                }
-                for (i, si) in s.iter().enumerate().take(rn) {
-                    for q in 0..4 {
-                        if masks[q] != 0 {
-                            let v = _mm512_mask_blend_ps(masks[q], _mm512_set1_ps(f32::NEG_INFINITY), si[q]);
-                            _mm512_storeu_ps(sp.add((r0 + i) * KEY_CHUNK + jv + 16 * q), v);
-                        }
-                    }
-                }
-            }
-        }
-        // Online softmax: new maximum, rescale what was accumulated, exponentiate the chunk.
-        let vectors = chunk.div_ceil(16);
-        for i in 0..count {
-            let srow = sp.add(i * KEY_CHUNK);
-            let mut vmax = _mm512_set1_ps(f32::NEG_INFINITY);
-            for q in 0..vectors {
-                vmax = _mm512_max_ps(vmax, _mm512_loadu_ps(srow.add(16 * q)));
-            }
-            let max = _mm512_reduce_max_ps(vmax).max(row_max[i]);
-            if max > row_max[i] {
-                let correction = if row_max[i] == f32::NEG_INFINITY { 0.0 } else { exp_nonpositive::<Fused>(row_max[i] - max) };
-                row_sum[i] *= correction;
-                let arow = ap.add(i * dv);
-                let c = _mm512_set1_ps(correction);
-                for c0 in (0..dv).step_by(16) {
-                    let mask = tail(dv - c0);
-                    _mm512_mask_storeu_ps(arow.add(c0), mask, _mm512_mul_ps(c, _mm512_maskz_loadu_ps(mask, arow.add(c0))));
-                }
-                row_max[i] = max;
-            }
-            let vm = _mm512_set1_ps(max);
-            let mut vsum = _mm512_setzero_ps();
-            for q in 0..vectors {
-                let mask = tail(chunk - 16 * q);
-                let p = _mm512_maskz_mov_ps(mask, exp16(_mm512_sub_ps(_mm512_loadu_ps(srow.add(16 * q)), vm)));
-                _mm512_storeu_ps(srow.add(16 * q), p);
-                vsum = _mm512_add_ps(vsum, p);
-            }
-            row_sum[i] += _mm512_reduce_add_ps(vsum);
-        }
-        // Context: 4 rows x 64 columns of accumulators over the chunk's keys.
-        for r0 in (0..count).step_by(4) {
-            let rn = (count - r0).min(4);
-            for c0 in (0..dv).step_by(64) {
-                let masks: [u16; 4] = std::array::from_fn(|q| tail(dv.saturating_sub(c0 + 16 * q)));
-                let mut acc4 = [[_mm512_setzero_ps(); 4]; 4];
-                for (rr, accr) in acc4.iter_mut().enumerate().take(rn) {
-                    let arow = ap.add((r0 + rr) * dv + c0);
-                    for q in 0..4 {
-                        accr[q] = _mm512_maskz_loadu_ps(masks[q], arow.add(16 * q));
-                    }
-                }
-                for jj in 0..chunk {
-                    let vrow = vp.add((j0 + jj) * dv + c0);
-                    let vq: [__m512; 4] = std::array::from_fn(|q| _mm512_maskz_loadu_ps(masks[q], vrow.add(16 * q)));
-                    for (rr, accr) in acc4.iter_mut().enumerate().take(rn) {
-                        let p = _mm512_set1_ps(*sp.add((r0 + rr) * KEY_CHUNK + jj));
-                        for q in 0..4 {
-                            accr[q] = _mm512_fmadd_ps(p, vq[q], accr[q]);
-                        }
-                    }
-                }
-                for (rr, accr) in acc4.iter().enumerate().take(rn) {
-                    let arow = ap.add((r0 + rr) * dv + c0);
-                    for q in 0..4 {
-                        _mm512_mask_storeu_ps(arow.add(16 * q), masks[q], accr[q]);
-                    }
-                }
-            }
-        }
-        j0 += chunk;
-    }
-    for (i, r) in rows.enumerate() {
-        let norm = _mm512_set1_ps(1.0 / row_sum[i]);
-        for c0 in (0..dv).step_by(16) {
-            let mask = tail(dv - c0);
-            _mm512_mask_storeu_ps(out.add(r * dv + c0), mask, _mm512_mul_ps(norm, _mm512_maskz_loadu_ps(mask, ap.add(i * dv + c0))));
-        }
-    }
-}
-
-/// Query rows per block of the AVX2 kernel (four register blocks of `AVX2_RB` rows).
-#[cfg(target_arch = "x86_64")]
-const AVX2_ROWS: usize = 24;
-/// Rows per register block of the AVX2 kernel: 6 rows x 16 columns of accumulators are 12 of
-/// the 16 ymm registers, leaving two for the other operand and one for the broadcast.
-#[cfg(target_arch = "x86_64")]
-const AVX2_RB: usize = 6;
-/// Keys per chunk of the AVX2 kernel: the chunk's scores (24 x 128) stay in L1.
-#[cfg(target_arch = "x86_64")]
-const AVX2_KEY_CHUNK: usize = 128;
-
-/// e^x for x <= 0 on 8 lanes, the same range reduction and polynomial as `exp_nonpositive`.
-#[cfg(target_arch = "x86_64")]
-#[inline]
-#[target_feature(enable = "avx2,fma")]
-pub(crate) unsafe fn exp8(x: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256 {
-    use std::arch::x86_64::*;
-    const ROUND: f32 = 12_582_912.0;
-    let x = _mm256_max_ps(x, _mm256_set1_ps(-87.0));
-    let shifted = _mm256_fmadd_ps(x, _mm256_set1_ps(std::f32::consts::LOG2_E), _mm256_set1_ps(ROUND));
-    let n = _mm256_sub_ps(shifted, _mm256_set1_ps(ROUND));
-    let n_bits = _mm256_sub_epi32(_mm256_castps_si256(shifted), _mm256_set1_epi32(ROUND.to_bits() as i32));
-    let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(1.428_606_8e-6), _mm256_fnmadd_ps(n, _mm256_set1_ps(0.693_145_75), x));
-    let mut p = _mm256_set1_ps(1.0 / 5040.0);
-    for c in [1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
-        p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(c));
-    }
-    let e = _mm256_castsi256_ps(_mm256_add_epi32(_mm256_castps_si256(p), _mm256_slli_epi32::<23>(n_bits)));
-    _mm256_and_ps(e, _mm256_cmp_ps::<_CMP_GE_OQ>(x, _mm256_set1_ps(EXP_FLUSH)))
-}
-
-/// All-ones in the first `n` (<= 8) lanes: the mask of `vmaskmovps`.
-#[cfg(target_arch = "x86_64")]
-#[inline(always)]
-unsafe fn prefix8(n: usize) -> std::arch::x86_64::__m256i {
-    use std::arch::x86_64::*;
-    _mm256_cmpgt_epi32(_mm256_set1_epi32(n.min(8) as i32), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7))
-}
-
-#[cfg(target_arch = "x86_64")]
-#[inline(always)]
-unsafe fn hmax8(v: std::arch::x86_64::__m256) -> f32 {
-    use std::arch::x86_64::*;
-    let m = _mm_max_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps::<1>(v));
-    let m = _mm_max_ps(m, _mm_movehl_ps(m, m));
-    _mm_cvtss_f32(_mm_max_ss(m, _mm_shuffle_ps::<1>(m, m)))
-}
-
-#[cfg(target_arch = "x86_64")]
-#[inline(always)]
-unsafe fn hsum8(v: std::arch::x86_64::__m256) -> f32 {
-    use std::arch::x86_64::*;
-    let s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps::<1>(v));
-    let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
-    _mm_cvtss_f32(_mm_add_ss(s, _mm_shuffle_ps::<1>(s, s)))
-}
-
-/// Scores of RN query rows against 16 keys: `s[i] = sum_k q[i][k] * b[k][j..j + 16]`, k
-/// innermost; keys past `left` read as 0 and are stored as -inf.
-#[cfg(target_arch = "x86_64")]
-#[inline(always)]
-unsafe fn avx2_scores<const RN: usize>(dk: usize, m: usize, queries: *const f32, brow0: *const f32, left: usize, dst: *mut f32) {
-    use std::arch::x86_64::*;
-    let full = left >= 16;
-    let masks = [prefix8(left), prefix8(left.saturating_sub(8))];
-    let mut s = [[_mm256_setzero_ps(); 2]; RN];
-    for k in 0..dk {
-        let brow = brow0.add(k * m);
-        let bk = if full {
-            [_mm256_loadu_ps(brow), _mm256_loadu_ps(brow.add(8))]
-        } else {
-            [_mm256_maskload_ps(brow, masks[0]), _mm256_maskload_ps(brow.add(8), masks[1])]
-        };
-        for (i, si) in s.iter_mut().enumerate() {
-            let q = _mm256_set1_ps(*queries.add(i * dk + k));
-            si[0] = _mm256_fmadd_ps(q, bk[0], si[0]);
-            si[1] = _mm256_fmadd_ps(q, bk[1], si[1]);
-        }
-    }
-    let minus_inf = _mm256_set1_ps(f32::NEG_INFINITY);
-    for (i, si) in s.iter().enumerate() {
-        for h in 0..2 {
-            let v = if full { si[h] } else { _mm256_blendv_ps(minus_inf, si[h], _mm256_castsi256_ps(masks[h])) };
-            _mm256_storeu_ps(dst.add(i * AVX2_KEY_CHUNK + 8 * h), v);
-        }
-    }
-}
-
-/// The context of RN rows over one chunk of keys, 16 columns: `acc[i] += sum_j p[i][j] v[j]`,
-/// the accumulators in registers for the whole chunk. Columns past `cols` are left alone.
-#[cfg(target_arch = "x86_64")]
-#[inline(always)]
-unsafe fn avx2_context<const RN: usize>(chunk: usize, dv: usize, probs: *const f32, v0: *const f32, cols: usize, acc: *mut f32) {
-    use std::arch::x86_64::*;
-    let full = cols >= 16;
-    let masks = [prefix8(cols), prefix8(cols.saturating_sub(8))];
-    let mut c = [[_mm256_setzero_ps(); 2]; RN];
-    for (i, ci) in c.iter_mut().enumerate() {
-        let row = acc.add(i * dv);
-        *ci = if full { [_mm256_loadu_ps(row), _mm256_loadu_ps(row.add(8))] } else { [_mm256_maskload_ps(row, masks[0]), _mm256_maskload_ps(row.add(8), masks[1])] };
-    }
-    for j in 0..chunk {
-        let vrow = v0.add(j * dv);
-        let vj = if full { [_mm256_loadu_ps(vrow), _mm256_loadu_ps(vrow.add(8))] } else { [_mm256_maskload_ps(vrow, masks[0]), _mm256_maskload_ps(vrow.add(8), masks[1])] };
-        for (i, ci) in c.iter_mut().enumerate() {
-            let p = _mm256_set1_ps(*probs.add(i * AVX2_KEY_CHUNK + j));
-            ci[0] = _mm256_fmadd_ps(p, vj[0], ci[0]);
-            ci[1] = _mm256_fmadd_ps(p, vj[1], ci[1]);
-        }
-    }
-    for (i, ci) in c.iter().enumerate() {
-        let row = acc.add(i * dv);
-        if full {
-            _mm256_storeu_ps(row, ci[0]);
-            _mm256_storeu_ps(row.add(8), ci[1]);
-        } else {
-            _mm256_maskstore_ps(row, masks[0], ci[0]);
-            _mm256_maskstore_ps(row.add(8), masks[1], ci[1]);
-        }
-    }
-}
-
-/// Calls `$f::<RN>` for a run-time row count `$rn` of 1..=AVX2_RB, so that every register
-/// block has a constant size (its accumulators then stay in registers).
-#[cfg(target_arch = "x86_64")]
-macro_rules! with_rows {
-    ($rn:expr, $f:ident($($arg:expr),*)) => {
-        match $rn {
-            6 => $f::<6>($($arg),*),
-            5 => $f::<5>($($arg),*),
-            4 => $f::<4>($($arg),*),
-            3 => $f::<3>($($arg),*),
-            2 => $f::<2>($($arg),*),
-            _ => $f::<1>($($arg),*),
-        }
-    };
-}
-
-/// The AVX2 + FMA block: the AVX-512 plan on 8-lane registers. 24 query rows against the keys
-/// in chunks of 128 with an online softmax, register blocks of 6 rows x 16 columns for both
-/// products (12 accumulators of 16 ymm registers), V streamed once per 24 rows.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-#[allow(clippy::too_many_arguments)]
-unsafe fn block_avx2(shape: &AttentionShape, scale: f32, a: &[f32], b: &[f32], v: &[f32], out: *mut f32, rows: std::ops::Range<usize>, scores: &mut [f32], acc: &mut [f32], queries: &mut [f32]) {
-    use std::arch::x86_64::*;
-    let AttentionShape { dk, m, dv, .. } = *shape;
-    let count = rows.len();
-    for (i, r) in rows.clone().enumerate() {
-        for k in 0..dk {
-            queries[i * dk + k] = a[r * dk + k] * scale;
-        }
-    }
-    acc[..count * dv].fill(0.0);
-    let (bp, vp, sp, ap, qp) = (b.as_ptr(), v.as_ptr(), scores.as_mut_ptr(), acc.as_mut_ptr(), queries.as_ptr());
-    let mut row_max = [f32::NEG_INFINITY; AVX2_ROWS];
-    let mut row_sum = [0f32; AVX2_ROWS];
-    let mut j0 = 0;
-    while j0 < m {
-        let chunk = (m - j0).min(AVX2_KEY_CHUNK);
-        for jv in (0..chunk).step_by(16) {
-            for r0 in (0..count).step_by(AVX2_RB) {
-                let rn = (count - r0).min(AVX2_RB);
-                with_rows!(rn, avx2_scores(dk, m, qp.add(r0 * dk), bp.add(j0 + jv), chunk - jv, sp.add(r0 * AVX2_KEY_CHUNK + jv)));
-            }
-        }
-        // Online softmax: new maximum, rescale what was accumulated, exponentiate the chunk
-        // (the -inf past the chunk's end gives 0).
-        let vectors = chunk.div_ceil(8);
-        for i in 0..count {
-            let srow = sp.add(i * AVX2_KEY_CHUNK);
-            let mut vmax = _mm256_set1_ps(f32::NEG_INFINITY);
-            for q in 0..vectors {
-                vmax = _mm256_max_ps(vmax, _mm256_loadu_ps(srow.add(8 * q)));
-            }
-            let max = hmax8(vmax).max(row_max[i]);
-            if max > row_max[i] {
-                let correction = if row_max[i] == f32::NEG_INFINITY { 0.0 } else { exp_nonpositive::<Fused>(row_max[i] - max) };
-                row_sum[i] *= correction;
-                for c in 0..dv {
-                    *ap.add(i * dv + c) *= correction;
-                }
-                row_max[i] = max;
-            }
-            let vm = _mm256_set1_ps(max);
-            let mut vsum = _mm256_setzero_ps();
-            for q in 0..vectors {
-                let p = exp8(_mm256_sub_ps(_mm256_loadu_ps(srow.add(8 * q)), vm));
-                _mm256_storeu_ps(srow.add(8 * q), p);
-                vsum = _mm256_add_ps(vsum, p);
-            }
-            row_sum[i] += hsum8(vsum);
-        }
-        for r0 in (0..count).step_by(AVX2_RB) {
-            let rn = (count - r0).min(AVX2_RB);
-            for c0 in (0..dv).step_by(16) {
-                with_rows!(rn, avx2_context(chunk, dv, sp.add(r0 * AVX2_KEY_CHUNK), vp.add(j0 * dv + c0), dv - c0, ap.add(r0 * dv + c0)));
-            }
-        }
-        j0 += chunk;
-    }
-    for (i, r) in rows.enumerate() {
-        let norm = 1.0 / row_sum[i];
-        for c in 0..dv {
-            *out.add(r * dv + c) = *ap.add(i * dv + c) * norm;
         }
     }
 }
@@ -621,7 +266,7 @@ impl AttentionPrecision {
     /// True when this CPU has AMX-BF16 (and AVX512-BF16) and the tile state is granted.
     pub fn bf16_supported() -> bool {
         #[cfg(target_arch = "x86_64")]
-        return crate::attention_bf16::supported();
+        return crate::amx::attention::supported();
         #[cfg(not(target_arch = "x86_64"))]
         false
     }
@@ -676,15 +321,15 @@ impl Attention {
         }
         if self.precision == AttentionPrecision::Bf16 {
             #[cfg(target_arch = "x86_64")]
-            crate::attention_bf16::attention(shape, &AttentionLayout::dense(&shape), scale, a, b, v, out, threads);
+            crate::amx::attention::attention(shape, &AttentionLayout::dense(&shape), scale, a, b, v, out, threads);
             return Ok(());
         }
         let width = self.isa.width();
         let block_rows = match width {
             #[cfg(target_arch = "x86_64")]
-            Width::Avx512 => WIDE_ROWS,
+            Width::Avx512 => avx512::WIDE_ROWS,
             #[cfg(target_arch = "x86_64")]
-            Width::Avx2 => AVX2_ROWS,
+            Width::Avx2 => avx2::AVX2_ROWS,
             Width::Baseline => ROWS,
         };
         let blocks = n.div_ceil(block_rows);
@@ -700,15 +345,15 @@ impl Attention {
                 match width {
                     #[cfg(target_arch = "x86_64")]
                     Width::Avx512 => {
-                        let (scores, acc, queries) = s.buffers(WIDE_ROWS * KEY_CHUNK, WIDE_ROWS * dv, WIDE_ROWS * dk);
+                        let (scores, acc, queries) = s.buffers(avx512::WIDE_ROWS * avx512::KEY_CHUNK, avx512::WIDE_ROWS * dv, avx512::WIDE_ROWS * dk);
                         // SAFETY: the family was checked at construction.
-                        unsafe { block_avx512(&shape, scale, a, b, v, out, rows, scores, acc, queries) };
+                        unsafe { avx512::block_avx512(&shape, scale, a, b, v, out, rows, scores, acc, queries) };
                     }
                     #[cfg(target_arch = "x86_64")]
                     Width::Avx2 => {
-                        let (scores, acc, queries) = s.buffers(AVX2_ROWS * AVX2_KEY_CHUNK, AVX2_ROWS * dv, AVX2_ROWS * dk);
+                        let (scores, acc, queries) = s.buffers(avx2::AVX2_ROWS * avx2::AVX2_KEY_CHUNK, avx2::AVX2_ROWS * dv, avx2::AVX2_ROWS * dk);
                         // SAFETY: the family was checked at construction.
-                        unsafe { block_avx2(&shape, scale, a, b, v, out, rows, scores, acc, queries) };
+                        unsafe { avx2::block_avx2(&shape, scale, a, b, v, out, rows, scores, acc, queries) };
                     }
                     Width::Baseline => {
                         let (scores, acc, _) = s.buffers(ROWS * m, ROWS * dv, 0);
@@ -739,8 +384,8 @@ impl Attention {
             return self.run(shape, scale, a, b, v, out, threads);
         }
         #[cfg(target_arch = "x86_64")]
-        if self.precision == AttentionPrecision::Bf16 && crate::attention_bf16::takes(layout) && m > 0 {
-            crate::attention_bf16::attention(shape, layout, scale, a, b, v, out, threads);
+        if self.precision == AttentionPrecision::Bf16 && crate::amx::attention::takes(layout) && m > 0 {
+            crate::amx::attention::attention(shape, layout, scale, a, b, v, out, threads);
             return Ok(());
         }
         let (ad, bd, vd) = (densify(a, &layout.a, batch, n, dk), densify(b, &layout.b, batch, dk, m), densify(v, &layout.v, batch, m, dv));

@@ -42,18 +42,18 @@ pub const NV: usize = 3;
 pub const TILE: usize = 16 * NV;
 /// Tiles per run of the vector kernels' loop over channel blocks (see `tile_block_order`).
 #[cfg(target_arch = "x86_64")]
-const TILE_RUN: usize = 16;
+pub(crate) const TILE_RUN: usize = 16;
 /// Output pixels (and channels) per block of the AMX kernel: 2 x 2 tiles of 16 x 16.
 pub const AMX_TILE: usize = 32;
 /// NEON tiles (12 pixels) run in groups of this many per block of output channels, so that the
 /// block's weights are reused from L1 across 48 pixels, as in one AVX-512 tile.
 #[cfg(target_arch = "aarch64")]
-const NEON_TILE_GROUP: usize = 4;
+pub(crate) const NEON_TILE_GROUP: usize = 4;
 /// Output channels per register block of the AVX2 kernels: a packed block of MR channels runs
 /// in halves, since 16 ymm registers hold 4 x NV accumulators and the operands, not 8 x NV.
 /// (The emulation spills some of its split halves at 4 rows, yet 2 rows measured no faster.)
 #[cfg(target_arch = "x86_64")]
-const AVX2_VNNI_ROWS: usize = 4;
+pub(crate) const AVX2_VNNI_ROWS: usize = 4;
 
 /// i32 lanes per vector of the kernel that runs for `isa` (the reference uses the AVX-512 plan).
 fn pixel_lanes(isa: Isa) -> usize {
@@ -78,8 +78,8 @@ fn word_channels(isa: Isa) -> usize {
 /// The AVX2 kernel on 16-bit words: register blocks of 6 output channels x 2 vectors of 8
 /// pixels, 12 accumulators that leave 16 ymm registers room for the two panel vectors, the
 /// broadcast and the product (4 x 3 spilled one accumulator per step).
-const AVX2_WORDS_BLOCK: usize = 6;
-const AVX2_WORDS_NV: usize = 2;
+pub(crate) const AVX2_WORDS_BLOCK: usize = 6;
+pub(crate) const AVX2_WORDS_NV: usize = 2;
 
 /// Output channels per block of packed weights for `isa`.
 fn block_channels(isa: Isa) -> usize {
@@ -147,7 +147,7 @@ impl Conv2dGeometry {
 }
 
 #[derive(Debug, Clone)]
-enum Panels {
+pub(crate) enum Panels {
     /// Stride 1: panels are read in place from the padded input.
     Direct,
     /// Other strides: word offset of each output pixel's top-left tap in the padded plane.
@@ -157,43 +157,43 @@ enum Panels {
 /// One quantized convolution with its weights packed for the kernel.
 #[derive(Debug, Clone)]
 pub struct QConv2d {
-    geo: Conv2dGeometry,
-    act: ActivationQuant,
-    isa: Isa,
-    out_hw: (usize, usize),
+    pub(crate) geo: Conv2dGeometry,
+    pub(crate) act: ActivationQuant,
+    pub(crate) isa: Isa,
+    pub(crate) out_hw: (usize, usize),
     /// [Co][Ci][kh][kw], kept for the reference path.
-    weights: Vec<i8>,
+    pub(crate) weights: Vec<i8>,
     /// [co block][k-group][MR][4]: k-group = (channel group, tap). AMX: [16-channel block][tap]
     /// [k-step][channel group][16 channels][4], one B tile per (block, tap, k-step).
-    packed: Aligned64,
+    pub(crate) packed: Aligned64,
     /// zero_point x sum of the channel's weights (zero point in the kernel's code domain): the
     /// zero-point correction.
-    corrections: Vec<i32>,
+    pub(crate) corrections: Vec<i32>,
     /// activation scale x weight scale, per output channel.
-    scales: Vec<f32>,
-    bias: Vec<f32>,
-    channel_groups: usize,
+    pub(crate) scales: Vec<f32>,
+    pub(crate) bias: Vec<f32>,
+    pub(crate) channel_groups: usize,
     /// Channel groups of the blocked input: `channel_groups`, or for AMX rounded up to whole
     /// k-steps (the extra planes meet zero weights).
-    padded_groups: usize,
+    pub(crate) padded_groups: usize,
     /// AMX: channel groups per k-step (4-byte columns of an A tile, rows of a B tile).
-    amx_step_groups: usize,
+    pub(crate) amx_step_groups: usize,
     /// Tap offsets in bytes within a channel-group plane.
-    tap_bytes: Vec<usize>,
-    plane_words: usize,
-    panels: Panels,
+    pub(crate) tap_bytes: Vec<usize>,
+    pub(crate) plane_words: usize,
+    pub(crate) panels: Panels,
     /// Output pixels per tile (NV vectors of the kernel's lanes).
-    tile: usize,
-    tiles: usize,
+    pub(crate) tile: usize,
+    pub(crate) tiles: usize,
     /// Per tile and vector: the lanes stored and the output offset of the first one.
-    stores: Vec<(u16, u32)>,
+    pub(crate) stores: Vec<(u16, u32)>,
     /// max(0, y) in the epilogue (a fused Relu).
-    relu: bool,
+    pub(crate) relu: bool,
     /// The blocked input of the last call, reused by the next one.
-    blocked: ReusedBuffer,
+    pub(crate) blocked: ReusedBuffer,
     /// A bilinear up-sample that produced the input, done row by row while blocking it (the
     /// up-sampled f32 tensor is never written; `with_input_resize`).
-    input_resize: Option<Bilinear>,
+    pub(crate) input_resize: Option<Bilinear>,
 }
 
 thread_local! {
@@ -213,77 +213,21 @@ impl QConv2d {
         isa: Isa,
     ) -> Result<Self> {
         act.check()?;
-        if !isa.is_supported() {
-            return err(format!("the {} kernels do not run on this CPU", isa.name()));
-        }
-        let (co, ci) = (geo.out_channels, geo.in_channels);
-        let [kh, kw] = geo.kernel;
-        // AMX pays off where the products dominate: whole k-steps (16 channel groups, 64
-        // channels) and more than one tap. Narrower layers run mostly on padding, and 1x1
-        // layers are bound by the activations' memory traffic, where the AVX-512 kernel's
-        // planar quantization streams better (BENCHMARKS.md, per-layer profile).
-        let amx_pays = ci.div_ceil(4) >= crate::amx::TILE_ROWS && geo.kernel[0] * geo.kernel[1] > 1;
-        let isa = if isa == Isa::Amx && !amx_pays { Isa::Avx512Vnni } else { isa };
-        if co == 0 || ci == 0 || geo.height == 0 || geo.width == 0 {
-            return err(format!("{geo:?}: empty convolution"));
-        }
-        let (ho, wo) = geo.output()?;
-        if weights.len() != co * ci * kh * kw {
-            return err(format!("weight has {} values, expected {co}x{ci}x{kh}x{kw}", weights.len()));
-        }
-        let scales = expand_scales(weight_scales, co, act.scale, "weight scale")?;
-        let bias = match bias {
+        isa.check()?;
+        let (ho, wo) = check_geometry(&geo, weights.len())?;
+        let isa = family_for(isa, &geo);
+        let co = geo.out_channels;
+        let mut scales = expand_scales(weight_scales, co, act.scale, "weight scale")?;
+        let mut bias = match bias {
             Some(b) if b.len() == co => b.to_vec(),
             Some(b) => return err(format!("bias has {} values, expected {co}", b.len())),
             None => vec![0.0; co],
         };
-        let taps = kh * kw;
-        let wc = word_channels(isa);
-        let groups = ci.div_ceil(wc);
-        let kgroups = groups * taps;
-        let mut corrections = vec![0i32; co];
-        for (o, corr) in corrections.iter_mut().enumerate() {
-            let sum: i32 = weights[o * ci * taps..(o + 1) * ci * taps].iter().map(|&w| w as i32).sum();
-            *corr = sum * act.kernel_zero_point(isa);
-        }
-        let (packed, padded_groups, amx_step_groups) = if isa == Isa::Amx {
-            let step = crate::amx::k_step_groups(groups);
-            let steps = groups.div_ceil(step);
-            let blocks = co.div_ceil(AMX_TILE) * 2;
-            let tile_bytes = 16 * 4 * step;
-            let mut packed = vec![0u8; blocks * taps * steps * tile_bytes];
-            for o in 0..co {
-                for c in 0..ci {
-                    for t in 0..taps {
-                        // B tile (block, tap, k-step): row g = channel group, 16 channels x 4 bytes.
-                        let (g, s) = (c / 4 % step, c / 4 / step);
-                        let at = ((o / 16 * taps + t) * steps + s) * tile_bytes + g * 64 + (o % 16) * 4 + c % 4;
-                        packed[at] = weights[(o * ci + c) * taps + t] as u8;
-                    }
-                }
-            }
-            (packed, steps * step, step)
-        } else {
-            let mr = block_channels(isa);
-            let blocks = co.div_ceil(mr);
-            let mut packed = vec![0u8; blocks * kgroups * mr * 4];
-            for o in 0..co {
-                let (b, m) = (o / mr, o % mr);
-                for c in 0..ci {
-                    for t in 0..taps {
-                        let word = ((b * kgroups + (c / wc) * taps + t) * mr + m) * 4;
-                        let w = weights[(o * ci + c) * taps + t];
-                        if wc == 2 {
-                            packed[word + 2 * (c % 2)..][..2].copy_from_slice(&(w as i16).to_le_bytes());
-                        } else {
-                            packed[word + c % 4] = w as u8;
-                        }
-                    }
-                }
-            }
-            (packed, groups, 0)
-        };
-        let (mut corrections, mut scales, mut bias) = (corrections, scales, bias);
+        let taps = geo.kernel[0] * geo.kernel[1];
+        let per_channel = geo.in_channels * taps;
+        let mut corrections: Vec<i32> =
+            weights.chunks_exact(per_channel).map(|w| w.iter().map(|&v| v as i32).sum::<i32>() * act.kernel_zero_point(isa)).collect();
+        let packing = pack_weights(&geo, &weights, isa);
         if isa == Isa::Amx {
             // The epilogue loads 16 channels at a time.
             let padded = co.div_ceil(AMX_TILE) * AMX_TILE;
@@ -291,66 +235,23 @@ impl QConv2d {
             scales.resize(padded, 0.0);
             bias.resize(padded, 0.0);
         }
-        let (hp, wp) = geo.padded();
-        let tap_words: Vec<usize> =
-            (0..taps).map(|t| (t / kw) * geo.dilation[0] * wp + (t % kw) * geo.dilation[1]).collect();
-        let max_tap = tap_words.iter().copied().max().unwrap_or(0);
-        let lanes = pixel_lanes(isa);
-        let tile = tile_pixels(isa);
-        let vectors = tile / lanes;
-        let (panels, tiles, plane_words, stores);
-        if geo.stride == [1, 1] {
-            // Flat positions q = y * Wp + x for y < Ho; lanes with x >= Wo are padding columns.
-            let span = ho * wp;
-            tiles = span.div_ceil(tile);
-            plane_words = (hp * wp).max(tiles * tile + max_tap);
-            let mut s = Vec::with_capacity(tiles * vectors);
-            for v in 0..tiles * vectors {
-                let q0 = v * lanes;
-                let mut mask = 0u16;
-                let mut first = None;
-                for j in 0..lanes {
-                    let q = q0 + j;
-                    if q < span && q % wp < wo {
-                        mask |= 1 << j;
-                        first.get_or_insert((q / wp) * wo + q % wp);
-                    }
-                }
-                s.push((mask, first.unwrap_or(0) as u32));
-            }
-            stores = s;
-            panels = Panels::Direct;
-        } else {
-            let pixels = ho * wo;
-            tiles = pixels.div_ceil(tile);
-            plane_words = hp * wp;
-            let pixel_base =
-                (0..pixels).map(|p| ((p / wo) * geo.stride[0] * wp + (p % wo) * geo.stride[1]) as u32).collect();
-            stores = (0..tiles * vectors)
-                .map(|v| {
-                    let p0 = v * lanes;
-                    let valid = pixels.saturating_sub(p0).min(lanes);
-                    (((1u32 << valid) - 1) as u16, p0 as u32)
-                })
-                .collect();
-            panels = Panels::Gather { pixel_base };
-        }
+        let plan = plan_tiles(&geo, (ho, wo), isa);
         Ok(QConv2d {
             out_hw: (ho, wo),
             weights,
-            packed: Aligned64::from(&packed[..]),
+            packed: Aligned64::from(&packing.packed[..]),
             corrections,
             scales,
             bias,
-            channel_groups: groups,
-            padded_groups,
-            amx_step_groups,
-            tap_bytes: tap_words.iter().map(|w| 4 * w).collect(),
-            plane_words,
-            panels,
-            tile,
-            tiles,
-            stores,
+            channel_groups: packing.groups,
+            padded_groups: packing.padded_groups,
+            amx_step_groups: packing.amx_step_groups,
+            tap_bytes: plan.tap_bytes,
+            plane_words: plan.plane_words,
+            panels: plan.panels,
+            tile: plan.tile,
+            tiles: plan.tiles,
+            stores: plan.stores,
             geo,
             act,
             isa,
@@ -625,58 +526,6 @@ impl QConv2d {
         }
     }
 
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
-    unsafe fn tiles_avx512(&self, blocked: &[u8], tiles: std::ops::Range<usize>, out: SharedMut) {
-        use crate::avx512::{accumulate, dequantize, store_selected};
-        use std::arch::x86_64::*;
-        let co = self.geo.out_channels;
-        let (ho, wo) = self.out_hw;
-        let out_plane = ho * wo;
-        let taps = self.tap_bytes.len();
-        let kgroups = self.channel_groups * taps;
-        let group_bytes = self.plane_words * 4;
-        let mut scratch: Vec<u32> = match self.panels {
-            Panels::Gather { .. } => vec![0; kgroups * TILE],
-            Panels::Direct => Vec::new(),
-        };
-        let gather_tap_zero = [0usize];
-        self.tile_block_order(tiles, co.div_ceil(MR), |tile, block| {
-            let (panel, groups, group_stride, tap_list): (*const u8, usize, usize, &[usize]) = match &self.panels {
-                Panels::Direct => (blocked.as_ptr().add(tile * TILE * 4), self.channel_groups, group_bytes, &self.tap_bytes),
-                Panels::Gather { pixel_base } => {
-                    if block == 0 {
-                        self.gather_panel(blocked, pixel_base, tile, &mut scratch);
-                    }
-                    (scratch.as_ptr() as *const u8, kgroups, TILE * 4, &gather_tap_zero)
-                }
-            };
-            {
-                let weights = self.packed.as_ptr().add(block * kgroups * MR * 4);
-                let rows: [*const u8; MR] = std::array::from_fn(|m| weights.add(4 * m));
-                let acc = accumulate::<MR, NV, true>(groups, group_stride, tap_list, panel, &rows, MR * 4);
-                for (m, acc_row) in acc.iter().enumerate() {
-                    let o = block * MR + m;
-                    if o >= co {
-                        break;
-                    }
-                    let corr = _mm512_set1_epi32(self.corrections[o]);
-                    let scale = _mm512_set1_ps(self.scales[o]);
-                    let bias = _mm512_set1_ps(self.bias[o]);
-                    let dst = out.0.add(o * out_plane);
-                    for (v, &a) in acc_row.iter().enumerate() {
-                        let (mask, off) = self.stores[tile * NV + v];
-                        if mask != 0 {
-                            let y = dequantize(a, corr, scale, bias);
-                            let y = if self.relu { _mm512_max_ps(y, _mm512_setzero_ps()) } else { y };
-                            store_selected(dst.add(off as usize), mask, y);
-                        }
-                    }
-                }
-            }
-        });
-    }
-
     /// Calls `f(tile, block)` for every tile of `tiles` and channel block: with panels read in
     /// place, in runs of TILE_RUN tiles per block, so that a block's output planes are written
     /// TILE_RUN tiles at a time (a tile at a time over all blocks writes every plane at once:
@@ -685,7 +534,7 @@ impl QConv2d {
     /// block 0 first (it fills the tile's panel).
     #[cfg(target_arch = "x86_64")]
     #[inline(always)]
-    fn tile_block_order(&self, tiles: std::ops::Range<usize>, blocks: usize, mut f: impl FnMut(usize, usize)) {
+    pub(crate) fn tile_block_order(&self, tiles: std::ops::Range<usize>, blocks: usize, mut f: impl FnMut(usize, usize)) {
         let run = match self.panels {
             Panels::Direct => TILE_RUN,
             Panels::Gather { .. } => 1,
@@ -702,185 +551,9 @@ impl QConv2d {
         }
     }
 
-    /// The AVX2 tiles with `vpdpbusd` (AVX-VNNI).
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma,avxvnni")]
-    unsafe fn tiles_avx2_vnni(&self, blocked: &[u8], tiles: std::ops::Range<usize>, out: SharedMut) {
-        self.tiles_avx2::<AVX2_VNNI_ROWS, MR, NV, true>(blocked, tiles, out)
-    }
-
-    /// The AVX2 tiles on 16-bit words (`vpmaddwd`); built without `avxvnni` on purpose.
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn tiles_avx2_emulated(&self, blocked: &[u8], tiles: std::ops::Range<usize>, out: SharedMut) {
-        self.tiles_avx2::<AVX2_WORDS_BLOCK, AVX2_WORDS_BLOCK, AVX2_WORDS_NV, false>(blocked, tiles, out)
-    }
-
-    /// As `tiles_avx512` with 8-lane vectors: tiles of NVEC vectors, each packed block of BLOCK
-    /// channels in parts of ROWS rows.
-    #[cfg(target_arch = "x86_64")]
-    #[inline(always)]
-    unsafe fn tiles_avx2<const ROWS: usize, const BLOCK: usize, const NVEC: usize, const VNNI: bool>(&self, blocked: &[u8], tiles: std::ops::Range<usize>, out: SharedMut) {
-        use crate::avx2::{accumulate, accumulate_words, dequantize, store_selected};
-        use std::arch::x86_64::*;
-        let co = self.geo.out_channels;
-        let (ho, wo) = self.out_hw;
-        let out_plane = ho * wo;
-        let taps = self.tap_bytes.len();
-        let kgroups = self.channel_groups * taps;
-        let group_bytes = self.plane_words * 4;
-        let mut scratch: Vec<u32> = match self.panels {
-            Panels::Gather { .. } => vec![0; kgroups * self.tile],
-            Panels::Direct => Vec::new(),
-        };
-        let gather_tap_zero = [0usize];
-        self.tile_block_order(tiles, co.div_ceil(BLOCK), |tile, block| {
-            let (panel, groups, group_stride, tap_list): (*const u8, usize, usize, &[usize]) = match &self.panels {
-                Panels::Direct => (blocked.as_ptr().add(tile * self.tile * 4), self.channel_groups, group_bytes, &self.tap_bytes),
-                Panels::Gather { pixel_base } => {
-                    if block == 0 {
-                        self.gather_panel(blocked, pixel_base, tile, &mut scratch);
-                    }
-                    (scratch.as_ptr() as *const u8, kgroups, self.tile * 4, &gather_tap_zero)
-                }
-            };
-            {
-                let weights = self.packed.as_ptr().add(block * kgroups * BLOCK * 4);
-                for part in 0..BLOCK / ROWS {
-                    let o0 = block * BLOCK + part * ROWS;
-                    if o0 >= co {
-                        break;
-                    }
-                    let rows: [*const u8; ROWS] = std::array::from_fn(|m| weights.add(4 * (part * ROWS + m)));
-                    let acc = if VNNI {
-                        accumulate::<ROWS, NVEC, true, true>(groups, group_stride, tap_list, panel, &rows, BLOCK * 4)
-                    } else {
-                        accumulate_words::<ROWS, NVEC>(groups, group_stride, tap_list, panel, &rows, BLOCK * 4)
-                    };
-                    for (m, acc_row) in acc.iter().enumerate() {
-                        let o = o0 + m;
-                        if o >= co {
-                            break;
-                        }
-                        let corr = _mm256_set1_epi32(self.corrections[o]);
-                        let scale = _mm256_set1_ps(self.scales[o]);
-                        let bias = _mm256_set1_ps(self.bias[o]);
-                        let dst = out.0.add(o * out_plane);
-                        for (v, &a) in acc_row.iter().enumerate() {
-                            let (mask, off) = self.stores[tile * NVEC + v];
-                            if mask != 0 {
-                                let y = dequantize(a, corr, scale, bias);
-                                let y = if self.relu { _mm256_max_ps(y, _mm256_setzero_ps()) } else { y };
-                                store_selected(dst.add(off as usize), mask, y);
-                            }
-                        }
-                    }
-                }
-            }
-        });
-    }
-
-    /// 32 pixels x 32 channels at a time: A = 16 pixels x (k-step groups x 4 bytes) of the
-    /// blocked input, read in place in the direct path (one contiguous tile per tap), B = the
-    /// packed weights of 16 channels. C comes out pixel-major and is transposed in the epilogue.
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f,avx512bw")]
-    unsafe fn tiles_amx(&self, blocked: &[u8], tiles: std::ops::Range<usize>, out: SharedMut) {
-        use crate::amx::{Accumulators, Tiles};
-        use crate::avx512::{dequantize, store_selected, transpose16};
-        use std::arch::x86_64::*;
-        if tiles.is_empty() {
-            return;
-        }
-        let co = self.geo.out_channels;
-        let (ho, wo) = self.out_hw;
-        let out_plane = ho * wo;
-        let taps = self.tap_bytes.len();
-        let kc = self.amx_step_groups;
-        let steps = self.padded_groups / kc;
-        let pixel_bytes = 4 * kc;
-        let b_tile = 16 * pixel_bytes;
-        let step_bytes = self.plane_words * pixel_bytes;
-        let tap_offsets: Vec<usize> = self.tap_bytes.iter().map(|b| b / 4 * pixel_bytes).collect();
-        let mut scratch = match self.panels {
-            Panels::Gather { .. } => Aligned64::filled(taps * steps * AMX_TILE * pixel_bytes, 0),
-            Panels::Direct => Aligned64::default(),
-        };
-        let mut acc = Accumulators::new();
-        let amx = Tiles::configure(kc);
-        self.tile_block_order(tiles, co.div_ceil(AMX_TILE), |tile, pair| {
-            if let (Panels::Gather { pixel_base }, 0) = (&self.panels, pair) {
-                // [tap][k-step][32 pixels][pixel_bytes]; pixels past the end repeat the last one.
-                let last = pixel_base.len() - 1;
-                for p in 0..AMX_TILE {
-                    let base = pixel_base[(tile * AMX_TILE + p).min(last)] as usize * pixel_bytes;
-                    for t in 0..taps {
-                        for s in 0..steps {
-                            let src = base + s * step_bytes + tap_offsets[t];
-                            let dst = ((t * steps + s) * AMX_TILE + p) * pixel_bytes;
-                            if pixel_bytes == 64 {
-                                // One line: a single load and store rather than a memcpy call.
-                                let line = _mm512_loadu_si512(blocked[src..src + 64].as_ptr() as *const _);
-                                _mm512_storeu_si512(scratch[dst..dst + 64].as_mut_ptr() as *mut _, line);
-                            } else {
-                                scratch[dst..dst + pixel_bytes].copy_from_slice(&blocked[src..src + pixel_bytes]);
-                            }
-                        }
-                    }
-                }
-            }
-            // A operand of (tap, k-step): its first pixel's address (rows pixel_bytes apart).
-            let a_at = |t: usize, s: usize| -> *const u8 {
-                match self.panels {
-                    Panels::Direct => blocked.as_ptr().add(tile * AMX_TILE * pixel_bytes + s * step_bytes + tap_offsets[t]),
-                    Panels::Gather { .. } => scratch.as_ptr().add((t * steps + s) * AMX_TILE * pixel_bytes),
-                }
-            };
-            {
-                amx.zero();
-                let b_block = [pair * 2, pair * 2 + 1].map(|b| self.packed.as_ptr().add(b * taps * steps * b_tile));
-                for t in 0..taps {
-                    for s in 0..steps {
-                        let a0 = a_at(t, s);
-                        let b_off = (t * steps + s) * b_tile;
-                        amx.step_unsigned_a([a0, a0.add(16 * pixel_bytes)], pixel_bytes, [b_block[0].add(b_off), b_block[1].add(b_off)], 64);
-                    }
-                }
-                amx.store(&mut acc);
-                for j in 0..2 {
-                    let o0 = (pair * 2 + j) * 16;
-                    if o0 >= co {
-                        break;
-                    }
-                    let corr = _mm512_loadu_si512(self.corrections.as_ptr().add(o0) as *const _);
-                    let scale = _mm512_loadu_ps(self.scales.as_ptr().add(o0));
-                    let bias = _mm512_loadu_ps(self.bias.as_ptr().add(o0));
-                    for i in 0..2 {
-                        let (mask, off) = self.stores[tile * 2 + i];
-                        if mask == 0 {
-                            continue;
-                        }
-                        // Row r: pixel r of block i, lanes = 16 channels; transposed to rows of
-                        // one channel's 16 pixels.
-                        let mut rows = [_mm512_setzero_ps(); 16];
-                        for (r, row) in rows.iter_mut().enumerate() {
-                            let y = dequantize(_mm512_loadu_si512(acc.row(i, j, r) as *const _), corr, scale, bias);
-                            *row = if self.relu { _mm512_max_ps(y, _mm512_setzero_ps()) } else { y };
-                        }
-                        transpose16(&mut rows);
-                        for (c, row) in rows.iter().enumerate().take(co - o0) {
-                            store_selected(out.0.add((o0 + c) * out_plane + off as usize), mask, *row);
-                        }
-                    }
-                }
-            }
-        });
-        drop(amx);
-    }
-
     /// Packs one tile's panel for the gather path: for every k-group (channel group, tap), the
     /// tile's pixels as 4-byte words (pixels past the end repeat the last one; not stored).
-    fn gather_panel(&self, blocked: &[u8], pixel_base: &[u32], tile: usize, dst: &mut [u32]) {
+    pub(crate) fn gather_panel(&self, blocked: &[u8], pixel_base: &[u32], tile: usize, dst: &mut [u32]) {
         let taps = self.tap_bytes.len();
         let last = pixel_base.len() - 1;
         let word = |i: usize| {
@@ -900,115 +573,147 @@ impl QConv2d {
         }
     }
 
-    /// A group of tiles at a time: every block of output channels runs over the whole group
-    /// before the next block, so its weights stay in L1 across the group.
-    #[cfg(target_arch = "aarch64")]
-    #[target_feature(enable = "neon,dotprod")]
-    unsafe fn tiles_neon(&self, blocked: &[u8], tiles: std::ops::Range<usize>, out: SharedMut) {
-        use crate::neon::{conv_accumulate, dequantize, relu, store_selected};
-        use std::arch::aarch64::*;
-        let co = self.geo.out_channels;
-        let (ho, wo) = self.out_hw;
-        let out_plane = ho * wo;
-        let kgroups = self.channel_groups * self.tap_bytes.len();
-        let panel_words = kgroups * self.tile;
-        let mut scratch: Vec<u32> = match self.panels {
-            Panels::Gather { .. } => vec![0; NEON_TILE_GROUP * panel_words],
-            Panels::Direct => Vec::new(),
-        };
-        let gather_tap_zero = [0usize];
-        let mut start = tiles.start;
-        while start < tiles.end {
-            let group = start..(start + NEON_TILE_GROUP).min(tiles.end);
-            start = group.end;
-            if let Panels::Gather { pixel_base } = &self.panels {
-                for (i, tile) in group.clone().enumerate() {
-                    self.gather_panel(blocked, pixel_base, tile, &mut scratch[i * panel_words..][..panel_words]);
-                }
-            }
-            for block in 0..co.div_ceil(MR) {
-                let weights = self.packed.as_ptr().add(block * kgroups * MR * 4);
-                for (i, tile) in group.clone().enumerate() {
-                    let acc = match &self.panels {
-                        Panels::Direct => conv_accumulate(
-                            self.channel_groups,
-                            self.plane_words * 4,
-                            &self.tap_bytes,
-                            blocked.as_ptr().add(tile * self.tile * 4),
-                            weights,
-                        ),
-                        Panels::Gather { .. } => conv_accumulate(
-                            kgroups,
-                            self.tile * 4,
-                            &gather_tap_zero,
-                            scratch.as_ptr().add(i * panel_words) as *const u8,
-                            weights,
-                        ),
-                    };
-                    for (m, acc_row) in acc.iter().enumerate() {
-                        let o = block * MR + m;
-                        if o >= co {
-                            break;
-                        }
-                        let corr = vdupq_n_s32(self.corrections[o]);
-                        let scale = vdupq_n_f32(self.scales[o]);
-                        let bias = vdupq_n_f32(self.bias[o]);
-                        let dst = out.0.add(o * out_plane);
-                        for (v, &a) in acc_row.iter().enumerate() {
-                            let (mask, off) = self.stores[tile * NV + v];
-                            if mask != 0 {
-                                let y = dequantize(a, corr, scale, bias);
-                                let y = if self.relu { relu(y) } else { y };
-                                store_selected(dst.add(off as usize), mask, y);
-                            }
-                        }
-                    }
-                }
-            }
-        }
-    }
+}
 
-    /// Scalar reference: the same integer arithmetic, straight from the definition.
-    pub fn run_reference(&self, input: &[f32], output: &mut [f32]) {
-        let resized;
-        let input = match &self.input_resize {
-            Some(r) => {
-                resized = r.reference(input);
-                &resized[..]
+/// The output size of a non-empty convolution whose weight has `weight_len` values.
+fn check_geometry(geo: &Conv2dGeometry, weight_len: usize) -> Result<(usize, usize)> {
+    let (co, ci) = (geo.out_channels, geo.in_channels);
+    let [kh, kw] = geo.kernel;
+    if co == 0 || ci == 0 || geo.height == 0 || geo.width == 0 {
+        return err(format!("{geo:?}: empty convolution"));
+    }
+    let out = geo.output()?;
+    if weight_len != co * ci * kh * kw {
+        return err(format!("weight has {weight_len} values, expected {co}x{ci}x{kh}x{kw}"));
+    }
+    Ok(out)
+}
+
+/// The family a layer runs on when `isa` is asked for. AMX pays off where the products
+/// dominate: whole k-steps (16 channel groups, 64 channels) and more than one tap. Narrower
+/// layers run mostly on padding, and 1x1 layers are bound by the activations' memory traffic,
+/// where the AVX-512 kernel's planar quantization streams better (BENCHMARKS.md, per-layer
+/// profile).
+fn family_for(isa: Isa, geo: &Conv2dGeometry) -> Isa {
+    let amx_pays = geo.in_channels.div_ceil(4) >= crate::amx::TILE_ROWS && geo.kernel[0] * geo.kernel[1] > 1;
+    if isa == Isa::Amx && !amx_pays {
+        Isa::Avx512Vnni
+    } else {
+        isa
+    }
+}
+
+/// The packed weight of one layer and the channel grouping it implies.
+struct Packing {
+    packed: Vec<u8>,
+    /// Channel groups (of `word_channels`).
+    groups: usize,
+    /// `groups`, or for AMX rounded up to whole k-steps.
+    padded_groups: usize,
+    /// AMX: channel groups per k-step.
+    amx_step_groups: usize,
+}
+
+/// The weight in `isa`'s layout: AMX B tiles [16-channel block][tap][k-step][group][16][4]; the
+/// vector families [channel block][k-group][block channels][one word], a word of four bytes or
+/// (AVX2 without VNNI) two 16-bit values.
+fn pack_weights(geo: &Conv2dGeometry, weights: &[i8], isa: Isa) -> Packing {
+    let (co, ci) = (geo.out_channels, geo.in_channels);
+    let taps = geo.kernel[0] * geo.kernel[1];
+    let wc = word_channels(isa);
+    let groups = ci.div_ceil(wc);
+    let weight = |o: usize, c: usize, t: usize| weights[(o * ci + c) * taps + t];
+    if isa == Isa::Amx {
+        let step = crate::amx::k_step_groups(groups);
+        let steps = groups.div_ceil(step);
+        let blocks = co.div_ceil(AMX_TILE) * 2;
+        let tile_bytes = 16 * 4 * step;
+        let mut packed = vec![0u8; blocks * taps * steps * tile_bytes];
+        for o in 0..co {
+            for c in 0..ci {
+                for t in 0..taps {
+                    // B tile (block, tap, k-step): row g = channel group, 16 channels x 4 bytes.
+                    let (g, s) = (c / 4 % step, c / 4 / step);
+                    packed[((o / 16 * taps + t) * steps + s) * tile_bytes + g * 64 + (o % 16) * 4 + c % 4] = weight(o, c, t) as u8;
+                }
             }
-            None => input,
-        };
-        let g = &self.geo;
-        let (ho, wo) = self.out_hw;
-        let [kh, kw] = g.kernel;
-        let z = self.act.zero_point;
-        let codes: Vec<i32> = input.iter().map(|&x| self.act.quantize(x) as i32 - z).collect();
-        for o in 0..g.out_channels {
-            for y in 0..ho {
-                for x in 0..wo {
-                    let mut acc = 0i32;
-                    for c in 0..g.in_channels {
-                        for ky in 0..kh {
-                            let iy = (y * g.stride[0] + ky * g.dilation[0]) as isize - g.pads[0] as isize;
-                            if iy < 0 || iy >= g.height as isize {
-                                continue;
-                            }
-                            for kx in 0..kw {
-                                let ix = (x * g.stride[1] + kx * g.dilation[1]) as isize - g.pads[1] as isize;
-                                if ix < 0 || ix >= g.width as isize {
-                                    continue;
-                                }
-                                let w = self.weights[((o * g.in_channels + c) * kh + ky) * kw + kx] as i32;
-                                acc += w * codes[(c * g.height + iy as usize) * g.width + ix as usize];
-                            }
-                        }
-                    }
-                    let v = (acc as f32).mul_add(self.scales[o], self.bias[o]);
-                    output[(o * ho + y) * wo + x] = if self.relu { v.max(0.0) } else { v };
+        }
+        return Packing { packed, groups, padded_groups: steps * step, amx_step_groups: step };
+    }
+    let kgroups = groups * taps;
+    let mr = block_channels(isa);
+    let mut packed = vec![0u8; co.div_ceil(mr) * kgroups * mr * 4];
+    for o in 0..co {
+        let (b, m) = (o / mr, o % mr);
+        for c in 0..ci {
+            for t in 0..taps {
+                let word = ((b * kgroups + (c / wc) * taps + t) * mr + m) * 4;
+                let w = weight(o, c, t);
+                if wc == 2 {
+                    packed[word + 2 * (c % 2)..][..2].copy_from_slice(&(w as i16).to_le_bytes());
+                } else {
+                    packed[word + c % 4] = w as u8;
                 }
             }
         }
     }
+    Packing { packed, groups, padded_groups: groups, amx_step_groups: 0 }
+}
+
+/// Where a layer's tiles read and write.
+struct TilePlan {
+    tap_bytes: Vec<usize>,
+    plane_words: usize,
+    panels: Panels,
+    tile: usize,
+    tiles: usize,
+    stores: Vec<(u16, u32)>,
+}
+
+/// The tiles of a layer with output `(ho, wo)` on `isa`: the tap offsets in a channel-group
+/// plane, and for every vector of every tile the lanes it stores and the output offset of the
+/// first. Stride 1 computes flat positions q = y * Wp + x of the padded grid (the lanes with
+/// x >= Wo fall on padding and are not stored); other strides gather each output pixel's taps.
+fn plan_tiles(geo: &Conv2dGeometry, (ho, wo): (usize, usize), isa: Isa) -> TilePlan {
+    let kw = geo.kernel[1];
+    let taps = geo.kernel[0] * kw;
+    let (hp, wp) = geo.padded();
+    let tap_words: Vec<usize> = (0..taps).map(|t| (t / kw) * geo.dilation[0] * wp + (t % kw) * geo.dilation[1]).collect();
+    let max_tap = tap_words.iter().copied().max().unwrap_or(0);
+    let (lanes, tile) = (pixel_lanes(isa), tile_pixels(isa));
+    let vectors = tile / lanes;
+    let tap_bytes = tap_words.iter().map(|w| 4 * w).collect();
+    if geo.stride == [1, 1] {
+        let span = ho * wp;
+        let tiles = span.div_ceil(tile);
+        let stores = (0..tiles * vectors)
+            .map(|v| {
+                let q0 = v * lanes;
+                let mut mask = 0u16;
+                let mut first = None;
+                for j in 0..lanes {
+                    let q = q0 + j;
+                    if q < span && q % wp < wo {
+                        mask |= 1 << j;
+                        first.get_or_insert((q / wp) * wo + q % wp);
+                    }
+                }
+                (mask, first.unwrap_or(0) as u32)
+            })
+            .collect();
+        return TilePlan { tap_bytes, plane_words: (hp * wp).max(tiles * tile + max_tap), panels: Panels::Direct, tile, tiles, stores };
+    }
+    let pixels = ho * wo;
+    let tiles = pixels.div_ceil(tile);
+    let pixel_base = (0..pixels).map(|p| ((p / wo) * geo.stride[0] * wp + (p % wo) * geo.stride[1]) as u32).collect();
+    let stores = (0..tiles * vectors)
+        .map(|v| {
+            let p0 = v * lanes;
+            let valid = pixels.saturating_sub(p0).min(lanes);
+            (((1u32 << valid) - 1) as u16, p0 as u32)
+        })
+        .collect();
+    TilePlan { tap_bytes, plane_words: hp * wp, panels: Panels::Gather { pixel_base }, tile, tiles, stores }
 }
 
 /// Per-channel weight scales (or one shared) times the activation scale.

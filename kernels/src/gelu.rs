@@ -41,7 +41,7 @@ pub unsafe fn gelu16(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 
         poly = _mm512_fmadd_ps(poly, t, _mm512_set1_ps(c));
     }
     poly = _mm512_mul_ps(poly, t);
-    let e = crate::attention::exp16(_mm512_sub_ps(_mm512_setzero_ps(), _mm512_mul_ps(a, a)));
+    let e = crate::avx512::attention::exp16(_mm512_sub_ps(_mm512_setzero_ps(), _mm512_mul_ps(a, a)));
     let erf_abs = _mm512_fnmadd_ps(poly, e, _mm512_set1_ps(1.0));
     // erf(z) has the sign of z: 1 + erf = 1 + erf_abs or 1 - erf_abs.
     let negative = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(z, _mm512_setzero_ps());
@@ -63,7 +63,7 @@ pub unsafe fn gelu8(x: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256 {
         poly = _mm256_fmadd_ps(poly, t, _mm256_set1_ps(c));
     }
     poly = _mm256_mul_ps(poly, t);
-    let e = crate::attention::exp8(_mm256_sub_ps(_mm256_setzero_ps(), _mm256_mul_ps(a, a)));
+    let e = crate::avx2::attention::exp8(_mm256_sub_ps(_mm256_setzero_ps(), _mm256_mul_ps(a, a)));
     let erf_abs = _mm256_fnmadd_ps(poly, e, _mm256_set1_ps(1.0));
     // erf(z) has the sign of z: 1 + erf = 1 + erf_abs or 1 - erf_abs.
     let negative = _mm256_cmp_ps::<_CMP_LT_OQ>(z, _mm256_setzero_ps());

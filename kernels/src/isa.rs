@@ -38,6 +38,17 @@ pub(crate) enum Width {
     Baseline,
 }
 
+/// What a family's matrix-product epilogue applies itself (bias and dequantization always);
+/// what it does not is a pass over the output after the kernel. Each family states its own
+/// (`MATMUL_EPILOGUE` in its folder). Every convolution epilogue applies bias and Relu.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Epilogue {
+    /// The exact GELU after the bias.
+    pub gelu: bool,
+    /// A residual input added last.
+    pub residual: bool,
+}
+
 /// The variable that picks a family other than the best one.
 pub const KERNELS_VAR: &str = "EDGE_DEPTH_KERNELS";
 
@@ -113,6 +124,21 @@ impl Isa {
             #[cfg(target_arch = "x86_64")]
             Isa::Avx2Vnni | Isa::Avx2 => Width::Avx2,
             _ => Width::Baseline,
+        }
+    }
+
+    /// What this family's matrix-product epilogue fuses.
+    pub fn matmul_epilogue(self) -> Epilogue {
+        match self {
+            #[cfg(target_arch = "x86_64")]
+            Isa::Amx => crate::amx::MATMUL_EPILOGUE,
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512Vnni => crate::avx512::MATMUL_EPILOGUE,
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2Vnni | Isa::Avx2 => crate::avx2::MATMUL_EPILOGUE,
+            #[cfg(target_arch = "aarch64")]
+            Isa::NeonDotprod => crate::neon::MATMUL_EPILOGUE,
+            _ => crate::portable::MATMUL_EPILOGUE,
         }
     }
 

@@ -11,15 +11,18 @@
 //! multiply-adds per instruction) with the AVX-512 epilogue; see `amx`.
 //!
 //! Float kernels for the ops around them: fused attention ([`attention`]; on AMX-BF16 tiles in
-//! `attention_bf16`), bilinear resize, group and layer norm ([`norm`]), the exact GELU of an
+//! `amx::attention`), bilinear resize, group and layer norm ([`norm`]), the exact GELU of an
 //! MLP's epilogue ([`gelu`]) and a few-output 1x1 convolution ([`pointwise`]).
 //!
-//! Four implementations share one data layout: AVX-512 VNNI (`vpdpbusd`, u8 x s8 -> i32, 64
-//! multiply-adds per instruction), AVX2 for x86_64 CPUs without AVX-512 (`vpdpbusd` on ymm with
-//! AVX-VNNI, 32 per instruction, else an exact `vpmaddwd` emulation; see `avx2`), aarch64 NEON
-//! with FEAT_DotProd (`sdot`, s8 x s8 -> i32, 16 per instruction) and a portable scalar
-//! reference, which is also the oracle of the tests. All produce bit-identical results: the
-//! same i32 accumulators, the same fused epilogue.
+//! Five families share one data layout plan, each in its own folder with its primitives, its
+//! convolution tiles, its matrix-product panels and its attention block: `amx` (`tdpbusd`),
+//! `avx512` (`vpdpbusd`, u8 x s8 -> i32, 64 multiply-adds per instruction), `avx2` (`vpdpbusd`
+//! on ymm with AVX-VNNI; without it 16-bit words and `vpmaddwd`, exact), `neon` (FEAT_DotProd
+//! `sdot`, s8 x s8 -> i32) and `portable` (scalar, the oracle of the tests). The blocking,
+//! packing and epilogue plans they share are written once in [`conv`] and [`linear`]; what each
+//! family's epilogue fuses is data ([`isa::Epilogue`]). All produce bit-identical results: the
+//! same i32 accumulators, the same fused epilogue. The family is chosen once per session
+//! ([`Isa::select`]) and passed to every kernel.
 
 // Builds without a vector path leave its plumbing (thread splitting, packed layouts) unused.
 #![cfg_attr(
@@ -27,6 +30,9 @@
     allow(dead_code, unused_imports, unused_variables)
 )]
 
+// One folder per kernel family, each holding its primitives and its convolution tiles, matrix
+// product panels and attention block; the blocking, packing and epilogue plans they share are
+// in `conv`, `linear` and `attention` above them.
 mod amx;
 #[cfg(target_arch = "x86_64")]
 mod avx2;
@@ -34,10 +40,9 @@ mod avx2;
 mod avx512;
 #[cfg(target_arch = "aarch64")]
 mod neon;
+mod portable;
 mod aligned;
 pub mod attention;
-#[cfg(target_arch = "x86_64")]
-mod attention_bf16;
 pub mod conv;
 pub mod gelu;
 pub mod isa;

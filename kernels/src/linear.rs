@@ -13,7 +13,9 @@
 
 use crate::aligned::{Aligned64, ReusedBuffer};
 use crate::isa::Isa;
-use crate::parallel::{self, Shared, SharedMut};
+#[cfg(target_arch = "x86_64")]
+use crate::parallel::Shared;
+use crate::parallel::{self, SharedMut};
 use crate::norm::LayerNorm;
 use crate::quantize::{quantize_slice, ActivationQuant};
 use crate::{err, Result};
@@ -59,7 +61,7 @@ fn packing(isa: Isa) -> (usize, usize) {
 
 /// Bytes per activation code and k per 4-byte group: 16-bit codes, two k per word, in the
 /// widened AVX2 family; bytes, four k per word, elsewhere.
-fn code_layout(isa: Isa) -> (usize, usize) {
+pub(crate) fn code_layout(isa: Isa) -> (usize, usize) {
     if isa == Isa::Avx2 {
         (2, 2)
     } else {
@@ -69,31 +71,31 @@ fn code_layout(isa: Isa) -> (usize, usize) {
 
 #[derive(Debug, Clone)]
 pub struct QLinear {
-    k: usize,
-    n: usize,
+    pub(crate) k: usize,
+    pub(crate) n: usize,
     /// K rounded up to the kernel's alignment (4 or 16).
-    kp: usize,
+    pub(crate) kp: usize,
     /// Columns per packed panel.
-    nr: usize,
-    act: ActivationQuant,
-    isa: Isa,
+    pub(crate) nr: usize,
+    pub(crate) act: ActivationQuant,
+    pub(crate) isa: Isa,
     /// [K][N], kept for the reference path.
-    weights: Vec<i8>,
+    pub(crate) weights: Vec<i8>,
     /// [panel][k-group][nr][4]; AMX: [16-column block][k-step][16 k-groups][16][4], one B tile
     /// per (block, k-step).
-    packed: Aligned64,
+    pub(crate) packed: Aligned64,
     /// Per column, padded to whole panels: zero-point corrections, scales, bias.
-    corrections: Vec<i32>,
-    scales: Vec<f32>,
-    bias: Vec<f32>,
+    pub(crate) corrections: Vec<i32>,
+    pub(crate) scales: Vec<f32>,
+    pub(crate) bias: Vec<f32>,
     /// GELU after the bias (a transformer MLP's fc1): in the AMX and AVX-512 epilogues, as a
     /// pass over the output elsewhere.
-    gelu: bool,
+    pub(crate) gelu: bool,
     /// The quantized rows of the last call, reused by the next one.
-    rows: ReusedBuffer,
+    pub(crate) rows: ReusedBuffer,
     /// A layer norm of each input row, done while the row is quantized (a transformer's
     /// `fc1(norm2(x))`: the normalised tensor is never written).
-    input_norm: Option<LayerNorm>,
+    pub(crate) input_norm: Option<LayerNorm>,
 }
 
 /// `out += residual` (after the kernel, where the epilogue does not add it).
@@ -123,10 +125,9 @@ impl QLinear {
         Ok(self)
     }
 
-    /// The epilogue applies GELU and adds the residual itself (every x86 family; NEON and the
-    /// reference make a pass after the kernel).
-    fn gelu_in_epilogue(&self) -> bool {
-        matches!(self.isa, Isa::Amx | Isa::Avx512Vnni | Isa::Avx2Vnni | Isa::Avx2)
+    /// What this product's family fuses into its epilogue (see `Isa::matmul_epilogue`).
+    pub fn epilogue(&self) -> crate::isa::Epilogue {
+        self.isa.matmul_epilogue()
     }
 
     /// `weights` is [K][N] int8 (symmetric); `weight_scales` has N entries or one.
@@ -204,8 +205,13 @@ impl QLinear {
         self.isa
     }
 
+    /// The family's kernel, then what it fuses: `_gelu` in the epilogue, `_then_gelu` as a pass.
     pub fn kernel_name(&self) -> String {
-        let gelu = if self.gelu { "_gelu" } else { "" };
+        let gelu = match (self.gelu, self.epilogue().gelu) {
+            (false, _) => "",
+            (true, true) => "_gelu",
+            (true, false) => "_then_gelu",
+        };
         let norm = if self.input_norm.is_some() { "_on_layer_norm" } else { "" };
         format!("{}{gelu}{norm}", self.family_kernel_name())
     }
@@ -253,6 +259,7 @@ impl QLinear {
     fn run_quantized(&self, x: &[f32], m: usize, residual: Option<&[f32]>, out: &mut [f32], threads: usize, reused: &mut Aligned64) {
         let rows = self.quantized_rows(x, m, threads, reused);
         let dst = SharedMut(out.as_mut_ptr());
+        #[cfg(target_arch = "x86_64")]
         let res = Shared::of(residual);
         // SAFETY (every arm): the ISA was detected (for AMX, also granted) when the kernel was
         // built; the buffers were sized above and in quantized_rows (AMX: whole 32-row blocks);
@@ -276,11 +283,11 @@ impl QLinear {
                 return;
             }
         }
-        if !self.gelu_in_epilogue() {
-            if self.gelu {
-                crate::gelu::gelu_in_place(out, threads);
-            }
-            // The AMX and AVX-512 epilogues add the residual themselves.
+        let fused = self.epilogue();
+        if self.gelu && !fused.gelu {
+            crate::gelu::gelu_in_place(out, threads);
+        }
+        if !fused.residual {
             add_in_place(out, residual);
         }
     }
@@ -327,7 +334,7 @@ impl QLinear {
 
     /// Calls `f(panel, row blocks)` over the pool: enough items for every thread to stay busy,
     /// each one panel x a run of blocks of `mr` rows, so items write disjoint regions.
-    fn for_each_item(&self, m: usize, mr: usize, threads: usize, f: impl Fn(usize, std::ops::Range<usize>) + Sync + Send) {
+    pub(crate) fn for_each_item(&self, m: usize, mr: usize, threads: usize, f: impl Fn(usize, std::ops::Range<usize>) + Sync + Send) {
         let panels = self.n.div_ceil(self.nr);
         let blocks = m.div_ceil(mr);
         let row_chunks = blocks.min((threads.max(1) * 4).div_ceil(panels)).max(1);
@@ -340,249 +347,9 @@ impl QLinear {
         });
     }
 
-    /// One panel of 32 columns over a run of 32-row blocks: A = 16 rows x 64 bytes of the
-    /// quantized activations (row stride kp), B = one packed 1 KB weight tile per k-step.
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f,avx512bw")]
-    #[allow(clippy::too_many_arguments)]
-    unsafe fn panel_amx(&self, rows: &[u8], m: usize, panel: usize, blocks: std::ops::Range<usize>, residual: Shared, out: SharedMut) {
-        use crate::amx::{Accumulators, Tiles, ROW_BYTES, TILE_ROWS};
-        use crate::avx512::dequantize;
-        use std::arch::x86_64::*;
-        if blocks.is_empty() {
-            return;
-        }
-        let ksteps = self.kp / ROW_BYTES;
-        let b_tile = TILE_ROWS * ROW_BYTES;
-        let b_block = [panel * 2, panel * 2 + 1].map(|b| self.packed.as_ptr().add(b * ksteps * b_tile));
-        let col0 = panel * AMX_BLOCK;
-        let mut corr = [_mm512_setzero_si512(); 2];
-        let mut scale = [_mm512_setzero_ps(); 2];
-        let mut bias = [_mm512_setzero_ps(); 2];
-        let mut masks = [0u16; 2];
-        for j in 0..2 {
-            let c = col0 + 16 * j;
-            corr[j] = _mm512_loadu_si512(self.corrections.as_ptr().add(c) as *const _);
-            scale[j] = _mm512_loadu_ps(self.scales.as_ptr().add(c));
-            bias[j] = _mm512_loadu_ps(self.bias.as_ptr().add(c));
-            masks[j] = ((1u32 << self.n.saturating_sub(c).min(16)) - 1) as u16;
-        }
-        let mut acc = Accumulators::new();
-        let amx = Tiles::configure(TILE_ROWS);
-        for block in blocks {
-            let m0 = block * AMX_BLOCK;
-            amx.zero();
-            for s in 0..ksteps {
-                let a0 = rows.as_ptr().add(m0 * self.kp + s * ROW_BYTES);
-                let a = [a0, a0.add(TILE_ROWS * self.kp)];
-                amx.step_unsigned_a(a, self.kp, [b_block[0].add(s * b_tile), b_block[1].add(s * b_tile)], ROW_BYTES);
-            }
-            amx.store(&mut acc);
-            for i in 0..2 {
-                for r in 0..TILE_ROWS {
-                    let row = m0 + i * TILE_ROWS + r;
-                    if row >= m {
-                        break;
-                    }
-                    let dst = out.0.add(row * self.n + col0);
-                    for j in 0..2 {
-                        if masks[j] != 0 {
-                            let a = _mm512_loadu_si512(acc.row(i, j, r) as *const _);
-                            let y = dequantize(a, corr[j], scale[j], bias[j]);
-                            let y = if self.gelu { crate::gelu::gelu16(y) } else { y };
-                            let y = match residual.ptr() {
-                                r if r.is_null() => y,
-                                r => _mm512_add_ps(y, _mm512_maskz_loadu_ps(masks[j], r.add(row * self.n + col0 + 16 * j))),
-                            };
-                            _mm512_mask_storeu_ps(dst.add(16 * j), masks[j], y);
-                        }
-                    }
-                }
-            }
-        }
-        drop(amx);
-    }
-
-    /// One panel of 16 columns over a run of 4-row blocks; the panel's weights (K x 16 bytes)
-    /// stay in cache across the blocks.
-    #[cfg(target_arch = "aarch64")]
-    #[target_feature(enable = "neon,dotprod")]
-    unsafe fn panel_neon(&self, rows: &[u8], m: usize, panel: usize, blocks: std::ops::Range<usize>, out: SharedMut) {
-        use crate::neon::{dequantize, linear_accumulate, store_selected, LANES, LINEAR_MR};
-        use std::arch::aarch64::*;
-        let kgroups = self.kp / 4;
-        let weights = self.packed.as_ptr().add(panel * kgroups * self.nr * 4);
-        let col0 = panel * self.nr;
-        let valid_cols = (self.n - col0).min(self.nr);
-        for block in blocks {
-            let m0 = block * LINEAR_MR;
-            let valid_rows = (m - m0).min(LINEAR_MR);
-            // Rows past the end re-read the last row; their results are not stored.
-            let row_ptrs: [*const u8; LINEAR_MR] =
-                std::array::from_fn(|r| rows.as_ptr().add((m0 + r.min(valid_rows - 1)) * self.kp));
-            let acc = linear_accumulate(kgroups, weights, &row_ptrs);
-            for (r, acc_row) in acc.iter().enumerate().take(valid_rows) {
-                let dst = out.0.add((m0 + r) * self.n + col0);
-                for (v, &a) in acc_row.iter().enumerate() {
-                    let c = LANES * v;
-                    if c >= valid_cols {
-                        break;
-                    }
-                    // Loaded here rather than kept live: the accumulators need the registers.
-                    let y = dequantize(
-                        a,
-                        vld1q_s32(self.corrections.as_ptr().add(col0 + c)),
-                        vld1q_f32(self.scales.as_ptr().add(col0 + c)),
-                        vld1q_f32(self.bias.as_ptr().add(col0 + c)),
-                    );
-                    let lanes = (valid_cols - c).min(LANES);
-                    store_selected(dst.add(c), (1u16 << lanes) - 1, y);
-                }
-            }
-        }
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
-    #[allow(clippy::too_many_arguments)]
-    unsafe fn panel_avx512(&self, rows: &[u8], m: usize, panel: usize, blocks: std::ops::Range<usize>, residual: Shared, out: SharedMut) {
-        use crate::avx512::{accumulate, dequantize};
-        use std::arch::x86_64::*;
-        let kgroups = self.kp / 4;
-        let weights = self.packed.as_ptr().add(panel * kgroups * NR * 4);
-        let col0 = panel * NR;
-        let mut corr = [_mm512_setzero_si512(); NV];
-        let mut scale = [_mm512_setzero_ps(); NV];
-        let mut bias = [_mm512_setzero_ps(); NV];
-        let mut masks = [0u16; NV];
-        for v in 0..NV {
-            let c = col0 + 16 * v;
-            corr[v] = _mm512_loadu_si512(self.corrections.as_ptr().add(c) as *const _);
-            scale[v] = _mm512_loadu_ps(self.scales.as_ptr().add(c));
-            bias[v] = _mm512_loadu_ps(self.bias.as_ptr().add(c));
-            let valid = self.n.saturating_sub(c).min(16);
-            masks[v] = ((1u32 << valid) - 1) as u16;
-        }
-        for block in blocks {
-            let m0 = block * MR;
-            let valid_rows = (m - m0).min(MR);
-            // Rows past the end re-read the last row; their results are not stored.
-            let row_ptrs: [*const u8; MR] = std::array::from_fn(|r| rows.as_ptr().add((m0 + r.min(valid_rows - 1)) * self.kp));
-            let acc = accumulate::<MR, NV, false>(kgroups, NR * 4, &[0], weights, &row_ptrs, 4);
-            for (row, acc_row) in acc.iter().enumerate().take(valid_rows) {
-                let dst = out.0.add((m0 + row) * self.n + col0);
-                for v in 0..NV {
-                    if masks[v] != 0 {
-                        let y = dequantize(acc_row[v], corr[v], scale[v], bias[v]);
-                        let y = if self.gelu { crate::gelu::gelu16(y) } else { y };
-                        let y = match residual.ptr() {
-                            r if r.is_null() => y,
-                            r => _mm512_add_ps(y, _mm512_maskz_loadu_ps(masks[v], r.add((m0 + row) * self.n + col0 + 16 * v))),
-                        };
-                        _mm512_mask_storeu_ps(dst.add(16 * v), masks[v], y);
-                    }
-                }
-            }
-        }
-    }
-
     /// Bytes per quantized activation row: K padded, in bytes or 16-bit codes.
-    fn row_bytes(&self) -> usize {
+    pub(crate) fn row_bytes(&self) -> usize {
         self.kp * code_layout(self.isa).0
     }
 
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma,avxvnni")]
-    unsafe fn panel_avx2_vnni(&self, rows: &[u8], m: usize, panel: usize, blocks: std::ops::Range<usize>, residual: Shared, out: SharedMut) {
-        self.panel_avx2::<AVX2_VNNI_MR, AVX2_NV, true>(rows, m, panel, blocks, residual, out)
-    }
-
-    /// Built without `avxvnni` on purpose: the word products must not turn into `vpdpbusd`.
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn panel_avx2_words(&self, rows: &[u8], m: usize, panel: usize, blocks: std::ops::Range<usize>, residual: Shared, out: SharedMut) {
-        self.panel_avx2::<AVX2_WORDS_MR, AVX2_WORDS_NV, false>(rows, m, panel, blocks, residual, out)
-    }
-
-    /// One panel of NV x 8 columns over a run of row blocks, as `panel_avx512` on 8-lane
-    /// vectors: bytes and `vpdpbusd` with VNNI, 16-bit words and `vpmaddwd` without. GELU and
-    /// the residual are applied in the epilogue.
-    #[cfg(target_arch = "x86_64")]
-    #[inline(always)]
-    #[allow(clippy::too_many_arguments)]
-    unsafe fn panel_avx2<const ROWS: usize, const NVEC: usize, const VNNI: bool>(
-        &self,
-        rows: &[u8],
-        m: usize,
-        panel: usize,
-        blocks: std::ops::Range<usize>,
-        residual: Shared,
-        out: SharedMut,
-    ) {
-        use crate::avx2::{accumulate, accumulate_words, dequantize, store_prefix, LANES};
-        use std::arch::x86_64::*;
-        let nr = NVEC * LANES;
-        let kgroups = self.kp / code_layout(self.isa).1;
-        let weights = self.packed.as_ptr().add(panel * kgroups * nr * 4);
-        let col0 = panel * nr;
-        let valid_cols = (self.n - col0).min(nr);
-        let row_bytes = self.row_bytes();
-        for block in blocks {
-            let m0 = block * ROWS;
-            let valid_rows = (m - m0).min(ROWS);
-            // Rows past the end re-read the last row; their results are not stored.
-            let row_ptrs: [*const u8; ROWS] = std::array::from_fn(|r| rows.as_ptr().add((m0 + r.min(valid_rows - 1)) * row_bytes));
-            let acc = if VNNI {
-                accumulate::<ROWS, NVEC, false, true>(kgroups, nr * 4, &[0], weights, &row_ptrs, 4)
-            } else {
-                accumulate_words::<ROWS, NVEC>(kgroups, nr * 4, &[0], weights, &row_ptrs, 4)
-            };
-            for (r, acc_row) in acc.iter().enumerate().take(valid_rows) {
-                let at = (m0 + r) * self.n + col0;
-                for (v, &a) in acc_row.iter().enumerate() {
-                    let c = LANES * v;
-                    if c >= valid_cols {
-                        break;
-                    }
-                    // Loaded here rather than kept live: the accumulators need the registers.
-                    let y = dequantize(
-                        a,
-                        _mm256_loadu_si256(self.corrections.as_ptr().add(col0 + c) as *const _),
-                        _mm256_loadu_ps(self.scales.as_ptr().add(col0 + c)),
-                        _mm256_loadu_ps(self.bias.as_ptr().add(col0 + c)),
-                    );
-                    let y = if self.gelu { crate::gelu::gelu8(y) } else { y };
-                    let lanes = valid_cols - c;
-                    let y = match residual.ptr() {
-                        p if p.is_null() => y,
-                        p => _mm256_add_ps(y, crate::avx2::load_prefix(p.add(at + c), lanes)),
-                    };
-                    store_prefix(out.0.add(at + c), lanes, y);
-                }
-            }
-        }
-    }
-
-    /// Scalar reference straight from the definition.
-    pub fn run_reference(&self, x: &[f32], m: usize, out: &mut [f32]) {
-        let normalized;
-        let x = match &self.input_norm {
-            Some(norm) => {
-                let mut y = vec![0f32; x.len()];
-                norm.normalize_rows(x, &mut y);
-                normalized = y;
-                &normalized[..]
-            }
-            None => x,
-        };
-        let z = self.act.zero_point;
-        for r in 0..m {
-            let codes: Vec<i32> = x[r * self.k..(r + 1) * self.k].iter().map(|&v| self.act.quantize(v) as i32 - z).collect();
-            for c in 0..self.n {
-                let acc: i32 = codes.iter().enumerate().map(|(kk, &q)| q * self.weights[kk * self.n + c] as i32).sum();
-                let y = (acc as f32).mul_add(self.scales[c], self.bias[c]);
-                out[r * self.n + c] = if self.gelu { crate::gelu::gelu(y) } else { y };
-            }
-        }
-    }
 }

@@ -29,7 +29,9 @@ impl<T> SharedMut<T> {
     }
 }
 
-/// A raw input pointer that tasks may share (read only); null for "no such input".
+/// A raw input pointer that tasks may share (read only); null for "no such input". (Only the
+/// x86 epilogues read one: NEON adds the residual in a pass.)
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 pub struct Shared<T = f32>(pub *const T);
 impl<T> Clone for Shared<T> {
     fn clone(&self) -> Self {
@@ -40,6 +42,7 @@ impl<T> Copy for Shared<T> {}
 unsafe impl<T> Send for Shared<T> {}
 unsafe impl<T> Sync for Shared<T> {}
 
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 impl<T> Shared<T> {
     pub fn of(input: Option<&[T]>) -> Self {
         Shared(input.map_or(std::ptr::null(), |s| s.as_ptr()))

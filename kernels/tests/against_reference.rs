@@ -377,7 +377,7 @@ fn matrix_products_with_gelu_match_the_reference() {
         }
         for isa in fast_isas() {
             let kernel = QLinear::new(k, n, q, w.clone(), &ws, Some(&b), isa).unwrap().with_gelu(true);
-            assert!(kernel.kernel_name().ends_with("_gelu"));
+            assert!(kernel.kernel_name().ends_with("_gelu"), "{}", kernel.kernel_name());
             for threads in [1, 2] {
                 let mut got = vec![f32::NAN; m * n];
                 pool(threads).install(|| kernel.run(&x, m, &mut got, threads)).unwrap();
@@ -385,6 +385,38 @@ fn matrix_products_with_gelu_match_the_reference() {
                     assert!((g - e).abs() <= 2e-6 * (1.0 + e.abs()), "{} {m}x{k}x{n} threads {threads}: {g} vs {e} at {j}", kernel.kernel_name());
                 }
             }
+        }
+    }
+}
+
+/// Which fusions each family's matrix-product epilogue does itself is stated as data, shown in
+/// the kernel's name (`_gelu` in the epilogue, `_then_gelu` as a pass), and the same result
+/// either way: GELU and the residual, fused or not, against the reference's passes.
+#[test]
+fn each_familys_epilogue_is_stated_named_and_gives_the_reference() {
+    use edge_depth_kernels::isa::Epilogue;
+    let expected = |isa: Isa| match isa {
+        Isa::Amx | Isa::Avx512Vnni | Isa::Avx2Vnni | Isa::Avx2 => Epilogue { gelu: true, residual: true },
+        Isa::NeonDotprod | Isa::Portable => Epilogue { gelu: false, residual: false },
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(41);
+    let q = ActivationQuant::uint8(0.03, 100);
+    let (m, k, n) = (13, 40, 35);
+    let x = activations(&mut rng, m * k, &q);
+    let w = weights(&mut rng, k * n);
+    let residual: Vec<f32> = (0..m * n).map(|i| (i % 17) as f32 * 0.25 - 2.0).collect();
+    let reference = QLinear::new(k, n, q, w.clone(), &[0.004], None, Isa::Portable).unwrap().with_gelu(true);
+    let mut want = vec![0f32; m * n];
+    reference.run_adding(&x, m, Some(&residual), &mut want, 1).unwrap();
+    for isa in Isa::supported() {
+        assert_eq!(isa.matmul_epilogue(), expected(isa), "{isa}");
+        let kernel = QLinear::new(k, n, q, w.clone(), &[0.004], None, isa).unwrap().with_gelu(true);
+        let suffix = if kernel.epilogue().gelu { "_gelu" } else { "_then_gelu" };
+        assert!(kernel.kernel_name().ends_with(suffix), "{isa}: {}", kernel.kernel_name());
+        let mut got = vec![f32::NAN; m * n];
+        kernel.run_adding(&x, m, Some(&residual), &mut got, 2).unwrap();
+        for (j, (&g, &e)) in got.iter().zip(&want).enumerate() {
+            assert!((g - e).abs() <= 2e-6 * (1.0 + e.abs()), "{}: {g} vs {e} at {j}", kernel.kernel_name());
         }
     }
 }

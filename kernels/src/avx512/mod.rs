@@ -1,6 +1,13 @@
 //! AVX-512 VNNI primitives: the register-blocked `vpdpbusd` accumulation, the fused
 //! dequantising epilogue and activation quantization. Callers check the ISA first.
 
+/// The matrix-product epilogue: GELU (`crate::gelu::gelu16`) and the residual in the 16-lane epilogue.
+pub(crate) const MATMUL_EPILOGUE: crate::isa::Epilogue = crate::isa::Epilogue { gelu: true, residual: true };
+
+pub(crate) mod attention;
+mod conv;
+mod linear;
+
 use std::arch::x86_64::*;
 
 use crate::quantize::ActivationQuant;

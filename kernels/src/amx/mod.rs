@@ -15,6 +15,17 @@
 //! The tile geometry (and so the packed layouts' arithmetic) is portable; the instructions are
 //! x86_64 only.
 
+/// The matrix-product epilogue: the AVX-512 epilogue after the tile store: GELU and the residual there.
+#[cfg(target_arch = "x86_64")]
+pub(crate) const MATMUL_EPILOGUE: crate::isa::Epilogue = crate::isa::Epilogue { gelu: true, residual: true };
+
+#[cfg(target_arch = "x86_64")]
+pub(crate) mod attention;
+#[cfg(target_arch = "x86_64")]
+mod conv;
+#[cfg(target_arch = "x86_64")]
+mod linear;
+
 #[cfg(target_arch = "x86_64")]
 use std::arch::asm;
 #[cfg(target_arch = "x86_64")]

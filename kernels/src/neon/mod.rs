@@ -9,6 +9,12 @@
 //! (feature `stdarch_neon_dotprod`), hence one `asm!` instruction that the compiler schedules
 //! and allocates like an intrinsic (pure, no memory).
 
+/// The matrix-product epilogue: the accumulators hold the 16 registers the epilogue would need: GELU and the residual are passes.
+pub(crate) const MATMUL_EPILOGUE: crate::isa::Epilogue = crate::isa::Epilogue { gelu: false, residual: false };
+
+mod conv;
+mod linear;
+
 use std::arch::aarch64::*;
 use std::arch::asm;
 

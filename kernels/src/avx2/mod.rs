@@ -17,6 +17,13 @@
 //! compiled into the callers' two entry points, one built with `avx2,fma,avxvnni`, the other
 //! with `avx2,fma` only, so the emulation can never pick up a VNNI instruction from LLVM.
 
+/// The matrix-product epilogue: GELU (`crate::gelu::gelu8`) and the residual in the 8-lane epilogue, both dot steps.
+pub(crate) const MATMUL_EPILOGUE: crate::isa::Epilogue = crate::isa::Epilogue { gelu: true, residual: true };
+
+pub(crate) mod attention;
+mod conv;
+mod linear;
+
 use std::arch::x86_64::*;
 
 use crate::quantize::ActivationQuant;

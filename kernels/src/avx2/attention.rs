@@ -1,0 +1,202 @@
+//! The AVX2 + FMA attention block (f32): 24 query rows, register blocks of 6 rows x 16
+//! columns, and the 8-lane exponential the GELU epilogue shares.
+
+use crate::attention::{exp_nonpositive, AttentionShape, Fused, EXP_FLUSH};
+
+/// Query rows per block of the AVX2 kernel (four register blocks of `AVX2_RB` rows).
+pub(crate) const AVX2_ROWS: usize = 24;
+/// Rows per register block of the AVX2 kernel: 6 rows x 16 columns of accumulators are 12 of
+/// the 16 ymm registers, leaving two for the other operand and one for the broadcast.
+const AVX2_RB: usize = 6;
+/// Keys per chunk of the AVX2 kernel: the chunk's scores (24 x 128) stay in L1.
+pub(crate) const AVX2_KEY_CHUNK: usize = 128;
+
+/// e^x for x <= 0 on 8 lanes, the same range reduction and polynomial as `exp_nonpositive`.
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+pub(crate) unsafe fn exp8(x: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256 {
+    use std::arch::x86_64::*;
+    const ROUND: f32 = 12_582_912.0;
+    let x = _mm256_max_ps(x, _mm256_set1_ps(-87.0));
+    let shifted = _mm256_fmadd_ps(x, _mm256_set1_ps(std::f32::consts::LOG2_E), _mm256_set1_ps(ROUND));
+    let n = _mm256_sub_ps(shifted, _mm256_set1_ps(ROUND));
+    let n_bits = _mm256_sub_epi32(_mm256_castps_si256(shifted), _mm256_set1_epi32(ROUND.to_bits() as i32));
+    let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(1.428_606_8e-6), _mm256_fnmadd_ps(n, _mm256_set1_ps(0.693_145_75), x));
+    let mut p = _mm256_set1_ps(1.0 / 5040.0);
+    for c in [1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
+        p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(c));
+    }
+    let e = _mm256_castsi256_ps(_mm256_add_epi32(_mm256_castps_si256(p), _mm256_slli_epi32::<23>(n_bits)));
+    _mm256_and_ps(e, _mm256_cmp_ps::<_CMP_GE_OQ>(x, _mm256_set1_ps(EXP_FLUSH)))
+}
+
+/// All-ones in the first `n` (<= 8) lanes: the mask of `vmaskmovps`.
+#[inline(always)]
+unsafe fn prefix8(n: usize) -> std::arch::x86_64::__m256i {
+    use std::arch::x86_64::*;
+    _mm256_cmpgt_epi32(_mm256_set1_epi32(n.min(8) as i32), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7))
+}
+
+#[inline(always)]
+unsafe fn hmax8(v: std::arch::x86_64::__m256) -> f32 {
+    use std::arch::x86_64::*;
+    let m = _mm_max_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps::<1>(v));
+    let m = _mm_max_ps(m, _mm_movehl_ps(m, m));
+    _mm_cvtss_f32(_mm_max_ss(m, _mm_shuffle_ps::<1>(m, m)))
+}
+
+#[inline(always)]
+unsafe fn hsum8(v: std::arch::x86_64::__m256) -> f32 {
+    use std::arch::x86_64::*;
+    let s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps::<1>(v));
+    let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+    _mm_cvtss_f32(_mm_add_ss(s, _mm_shuffle_ps::<1>(s, s)))
+}
+
+/// Scores of RN query rows against 16 keys: `s[i] = sum_k q[i][k] * b[k][j..j + 16]`, k
+/// innermost; keys past `left` read as 0 and are stored as -inf.
+#[inline(always)]
+unsafe fn avx2_scores<const RN: usize>(dk: usize, m: usize, queries: *const f32, brow0: *const f32, left: usize, dst: *mut f32) {
+    use std::arch::x86_64::*;
+    let full = left >= 16;
+    let masks = [prefix8(left), prefix8(left.saturating_sub(8))];
+    let mut s = [[_mm256_setzero_ps(); 2]; RN];
+    for k in 0..dk {
+        let brow = brow0.add(k * m);
+        let bk = if full {
+            [_mm256_loadu_ps(brow), _mm256_loadu_ps(brow.add(8))]
+        } else {
+            [_mm256_maskload_ps(brow, masks[0]), _mm256_maskload_ps(brow.add(8), masks[1])]
+        };
+        for (i, si) in s.iter_mut().enumerate() {
+            let q = _mm256_set1_ps(*queries.add(i * dk + k));
+            si[0] = _mm256_fmadd_ps(q, bk[0], si[0]);
+            si[1] = _mm256_fmadd_ps(q, bk[1], si[1]);
+        }
+    }
+    let minus_inf = _mm256_set1_ps(f32::NEG_INFINITY);
+    for (i, si) in s.iter().enumerate() {
+        for h in 0..2 {
+            let v = if full { si[h] } else { _mm256_blendv_ps(minus_inf, si[h], _mm256_castsi256_ps(masks[h])) };
+            _mm256_storeu_ps(dst.add(i * AVX2_KEY_CHUNK + 8 * h), v);
+        }
+    }
+}
+
+/// The context of RN rows over one chunk of keys, 16 columns: `acc[i] += sum_j p[i][j] v[j]`,
+/// the accumulators in registers for the whole chunk. Columns past `cols` are left alone.
+#[inline(always)]
+unsafe fn avx2_context<const RN: usize>(chunk: usize, dv: usize, probs: *const f32, v0: *const f32, cols: usize, acc: *mut f32) {
+    use std::arch::x86_64::*;
+    let full = cols >= 16;
+    let masks = [prefix8(cols), prefix8(cols.saturating_sub(8))];
+    let mut c = [[_mm256_setzero_ps(); 2]; RN];
+    for (i, ci) in c.iter_mut().enumerate() {
+        let row = acc.add(i * dv);
+        *ci = if full { [_mm256_loadu_ps(row), _mm256_loadu_ps(row.add(8))] } else { [_mm256_maskload_ps(row, masks[0]), _mm256_maskload_ps(row.add(8), masks[1])] };
+    }
+    for j in 0..chunk {
+        let vrow = v0.add(j * dv);
+        let vj = if full { [_mm256_loadu_ps(vrow), _mm256_loadu_ps(vrow.add(8))] } else { [_mm256_maskload_ps(vrow, masks[0]), _mm256_maskload_ps(vrow.add(8), masks[1])] };
+        for (i, ci) in c.iter_mut().enumerate() {
+            let p = _mm256_set1_ps(*probs.add(i * AVX2_KEY_CHUNK + j));
+            ci[0] = _mm256_fmadd_ps(p, vj[0], ci[0]);
+            ci[1] = _mm256_fmadd_ps(p, vj[1], ci[1]);
+        }
+    }
+    for (i, ci) in c.iter().enumerate() {
+        let row = acc.add(i * dv);
+        if full {
+            _mm256_storeu_ps(row, ci[0]);
+            _mm256_storeu_ps(row.add(8), ci[1]);
+        } else {
+            _mm256_maskstore_ps(row, masks[0], ci[0]);
+            _mm256_maskstore_ps(row.add(8), masks[1], ci[1]);
+        }
+    }
+}
+
+/// Calls `$f::<RN>` for a run-time row count `$rn` of 1..=AVX2_RB, so that every register
+/// block has a constant size (its accumulators then stay in registers).
+macro_rules! with_rows {
+    ($rn:expr, $f:ident($($arg:expr),*)) => {
+        match $rn {
+            6 => $f::<6>($($arg),*),
+            5 => $f::<5>($($arg),*),
+            4 => $f::<4>($($arg),*),
+            3 => $f::<3>($($arg),*),
+            2 => $f::<2>($($arg),*),
+            _ => $f::<1>($($arg),*),
+        }
+    };
+}
+
+/// The AVX2 + FMA block: the AVX-512 plan on 8-lane registers. 24 query rows against the keys
+/// in chunks of 128 with an online softmax, register blocks of 6 rows x 16 columns for both
+/// products (12 accumulators of 16 ymm registers), V streamed once per 24 rows.
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn block_avx2(shape: &AttentionShape, scale: f32, a: &[f32], b: &[f32], v: &[f32], out: *mut f32, rows: std::ops::Range<usize>, scores: &mut [f32], acc: &mut [f32], queries: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let AttentionShape { dk, m, dv, .. } = *shape;
+    let count = rows.len();
+    for (i, r) in rows.clone().enumerate() {
+        for k in 0..dk {
+            queries[i * dk + k] = a[r * dk + k] * scale;
+        }
+    }
+    acc[..count * dv].fill(0.0);
+    let (bp, vp, sp, ap, qp) = (b.as_ptr(), v.as_ptr(), scores.as_mut_ptr(), acc.as_mut_ptr(), queries.as_ptr());
+    let mut row_max = [f32::NEG_INFINITY; AVX2_ROWS];
+    let mut row_sum = [0f32; AVX2_ROWS];
+    let mut j0 = 0;
+    while j0 < m {
+        let chunk = (m - j0).min(AVX2_KEY_CHUNK);
+        for jv in (0..chunk).step_by(16) {
+            for r0 in (0..count).step_by(AVX2_RB) {
+                let rn = (count - r0).min(AVX2_RB);
+                with_rows!(rn, avx2_scores(dk, m, qp.add(r0 * dk), bp.add(j0 + jv), chunk - jv, sp.add(r0 * AVX2_KEY_CHUNK + jv)));
+            }
+        }
+        // Online softmax: new maximum, rescale what was accumulated, exponentiate the chunk
+        // (the -inf past the chunk's end gives 0).
+        let vectors = chunk.div_ceil(8);
+        for i in 0..count {
+            let srow = sp.add(i * AVX2_KEY_CHUNK);
+            let mut vmax = _mm256_set1_ps(f32::NEG_INFINITY);
+            for q in 0..vectors {
+                vmax = _mm256_max_ps(vmax, _mm256_loadu_ps(srow.add(8 * q)));
+            }
+            let max = hmax8(vmax).max(row_max[i]);
+            if max > row_max[i] {
+                let correction = if row_max[i] == f32::NEG_INFINITY { 0.0 } else { exp_nonpositive::<Fused>(row_max[i] - max) };
+                row_sum[i] *= correction;
+                for c in 0..dv {
+                    *ap.add(i * dv + c) *= correction;
+                }
+                row_max[i] = max;
+            }
+            let vm = _mm256_set1_ps(max);
+            let mut vsum = _mm256_setzero_ps();
+            for q in 0..vectors {
+                let p = exp8(_mm256_sub_ps(_mm256_loadu_ps(srow.add(8 * q)), vm));
+                _mm256_storeu_ps(srow.add(8 * q), p);
+                vsum = _mm256_add_ps(vsum, p);
+            }
+            row_sum[i] += hsum8(vsum);
+        }
+        for r0 in (0..count).step_by(AVX2_RB) {
+            let rn = (count - r0).min(AVX2_RB);
+            for c0 in (0..dv).step_by(16) {
+                with_rows!(rn, avx2_context(chunk, dv, sp.add(r0 * AVX2_KEY_CHUNK), vp.add(j0 * dv + c0), dv - c0, ap.add(r0 * dv + c0)));
+            }
+        }
+        j0 += chunk;
+    }
+    for (i, r) in rows.enumerate() {
+        let norm = 1.0 / row_sum[i];
+        for c in 0..dv {
+            *out.add(r * dv + c) = *ap.add(i * dv + c) * norm;
+        }
+    }
+}

@@ -1,0 +1,75 @@
+//! The NEON dotprod convolution tiles: 8 channels x 12 pixels, `sdot` on signed codes, tiles
+//! in groups of 4 per block of weights.
+
+use crate::conv::{Panels, QConv2d, MR, NEON_TILE_GROUP, NV};
+use crate::parallel::SharedMut;
+
+impl QConv2d {
+    /// A group of tiles at a time: every block of output channels runs over the whole group
+    /// before the next block, so its weights stay in L1 across the group.
+    #[cfg(target_arch = "aarch64")]
+    #[target_feature(enable = "neon,dotprod")]
+    pub(crate) unsafe fn tiles_neon(&self, blocked: &[u8], tiles: std::ops::Range<usize>, out: SharedMut) {
+        use crate::neon::{conv_accumulate, dequantize, relu, store_selected};
+        use std::arch::aarch64::*;
+        let co = self.geo.out_channels;
+        let (ho, wo) = self.out_hw;
+        let out_plane = ho * wo;
+        let kgroups = self.channel_groups * self.tap_bytes.len();
+        let panel_words = kgroups * self.tile;
+        let mut scratch: Vec<u32> = match self.panels {
+            Panels::Gather { .. } => vec![0; NEON_TILE_GROUP * panel_words],
+            Panels::Direct => Vec::new(),
+        };
+        let gather_tap_zero = [0usize];
+        let mut start = tiles.start;
+        while start < tiles.end {
+            let group = start..(start + NEON_TILE_GROUP).min(tiles.end);
+            start = group.end;
+            if let Panels::Gather { pixel_base } = &self.panels {
+                for (i, tile) in group.clone().enumerate() {
+                    self.gather_panel(blocked, pixel_base, tile, &mut scratch[i * panel_words..][..panel_words]);
+                }
+            }
+            for block in 0..co.div_ceil(MR) {
+                let weights = self.packed.as_ptr().add(block * kgroups * MR * 4);
+                for (i, tile) in group.clone().enumerate() {
+                    let acc = match &self.panels {
+                        Panels::Direct => conv_accumulate(
+                            self.channel_groups,
+                            self.plane_words * 4,
+                            &self.tap_bytes,
+                            blocked.as_ptr().add(tile * self.tile * 4),
+                            weights,
+                        ),
+                        Panels::Gather { .. } => conv_accumulate(
+                            kgroups,
+                            self.tile * 4,
+                            &gather_tap_zero,
+                            scratch.as_ptr().add(i * panel_words) as *const u8,
+                            weights,
+                        ),
+                    };
+                    for (m, acc_row) in acc.iter().enumerate() {
+                        let o = block * MR + m;
+                        if o >= co {
+                            break;
+                        }
+                        let corr = vdupq_n_s32(self.corrections[o]);
+                        let scale = vdupq_n_f32(self.scales[o]);
+                        let bias = vdupq_n_f32(self.bias[o]);
+                        let dst = out.0.add(o * out_plane);
+                        for (v, &a) in acc_row.iter().enumerate() {
+                            let (mask, off) = self.stores[tile * NV + v];
+                            if mask != 0 {
+                                let y = dequantize(a, corr, scale, bias);
+                                let y = if self.relu { relu(y) } else { y };
+                                store_selected(dst.add(off as usize), mask, y);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,45 @@
+//! The NEON dotprod matrix-product panels: 4 rows x 16 columns.
+
+use crate::linear::QLinear;
+use crate::parallel::SharedMut;
+
+impl QLinear {
+    /// One panel of 16 columns over a run of 4-row blocks; the panel's weights (K x 16 bytes)
+    /// stay in cache across the blocks.
+    #[cfg(target_arch = "aarch64")]
+    #[target_feature(enable = "neon,dotprod")]
+    pub(crate) unsafe fn panel_neon(&self, rows: &[u8], m: usize, panel: usize, blocks: std::ops::Range<usize>, out: SharedMut) {
+        use crate::neon::{dequantize, linear_accumulate, store_selected, LANES, LINEAR_MR};
+        use std::arch::aarch64::*;
+        let kgroups = self.kp / 4;
+        let weights = self.packed.as_ptr().add(panel * kgroups * self.nr * 4);
+        let col0 = panel * self.nr;
+        let valid_cols = (self.n - col0).min(self.nr);
+        for block in blocks {
+            let m0 = block * LINEAR_MR;
+            let valid_rows = (m - m0).min(LINEAR_MR);
+            // Rows past the end re-read the last row; their results are not stored.
+            let row_ptrs: [*const u8; LINEAR_MR] =
+                std::array::from_fn(|r| rows.as_ptr().add((m0 + r.min(valid_rows - 1)) * self.kp));
+            let acc = linear_accumulate(kgroups, weights, &row_ptrs);
+            for (r, acc_row) in acc.iter().enumerate().take(valid_rows) {
+                let dst = out.0.add((m0 + r) * self.n + col0);
+                for (v, &a) in acc_row.iter().enumerate() {
+                    let c = LANES * v;
+                    if c >= valid_cols {
+                        break;
+                    }
+                    // Loaded here rather than kept live: the accumulators need the registers.
+                    let y = dequantize(
+                        a,
+                        vld1q_s32(self.corrections.as_ptr().add(col0 + c)),
+                        vld1q_f32(self.scales.as_ptr().add(col0 + c)),
+                        vld1q_f32(self.bias.as_ptr().add(col0 + c)),
+                    );
+                    let lanes = (valid_cols - c).min(LANES);
+                    store_selected(dst.add(c), (1u16 << lanes) - 1, y);
+                }
+            }
+        }
+    }
+}
