@@ -59,6 +59,16 @@ fn packing(isa: Isa) -> (usize, usize) {
     }
 }
 
+/// Bytes of packed weight per (k-group, column): four bytes, or in the AVX2 family without
+/// VNNI a pair (two k), sign-extended to 16 bits as the kernel loads it.
+pub(crate) fn weight_word_bytes(isa: Isa) -> usize {
+    if isa == Isa::Avx2 {
+        2
+    } else {
+        4
+    }
+}
+
 /// Bytes per activation code and k per 4-byte group: 16-bit codes, two k per word, in the
 /// widened AVX2 family; bytes, four k per word, elsewhere.
 pub(crate) fn code_layout(isa: Isa) -> (usize, usize) {
@@ -164,9 +174,10 @@ impl QLinear {
             None => vec![0.0; n],
         };
         bias.resize(panels * nr, 0.0);
-        let (code_bytes, group_k) = code_layout(isa);
+        let group_k = code_layout(isa).1;
         let kgroups = kp / group_k;
-        let mut packed = vec![0u8; panels * kgroups * nr * 4];
+        let word_bytes = weight_word_bytes(isa);
+        let mut packed = vec![0u8; panels * kgroups * nr * word_bytes];
         let mut corrections = vec![0i32; panels * nr];
         for kk in 0..k {
             for col in 0..n {
@@ -178,11 +189,7 @@ impl QLinear {
                     packed[((b * ksteps + s) * 16 + g) * 64 + c * 4 + kk % 4] = w as u8;
                 } else {
                     let (p, c) = (col / nr, col % nr);
-                    let at = ((p * kgroups + kk / group_k) * nr + c) * 4 + (kk % group_k) * code_bytes;
-                    match code_bytes {
-                        2 => packed[at..at + 2].copy_from_slice(&(w as i16).to_le_bytes()),
-                        _ => packed[at] = w as u8,
-                    }
+                    packed[((p * kgroups + kk / group_k) * nr + c) * word_bytes + kk % group_k] = w as u8;
                 }
             }
         }

@@ -58,7 +58,7 @@ impl QConv2d {
                     let acc = if VNNI {
                         accumulate::<ROWS, NVEC, true, true>(groups, group_stride, tap_list, panel, &rows, BLOCK * 4)
                     } else {
-                        accumulate_words::<ROWS, NVEC>(groups, group_stride, tap_list, panel, &rows, BLOCK * 4)
+                        accumulate_words::<ROWS, NVEC, false>(groups, group_stride, tap_list, panel, &rows, BLOCK * 4)
                     };
                     for (m, acc_row) in acc.iter().enumerate() {
                         let o = o0 + m;

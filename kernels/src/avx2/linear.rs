@@ -38,7 +38,7 @@ impl QLinear {
         use std::arch::x86_64::*;
         let nr = NVEC * LANES;
         let kgroups = self.kp / code_layout(self.isa).1;
-        let weights = self.packed.as_ptr().add(panel * kgroups * nr * 4);
+        let weights = self.packed.as_ptr().add(panel * kgroups * nr * crate::linear::weight_word_bytes(self.isa));
         let col0 = panel * nr;
         let valid_cols = (self.n - col0).min(nr);
         let row_bytes = self.row_bytes();
@@ -50,7 +50,7 @@ impl QLinear {
             let acc = if VNNI {
                 accumulate::<ROWS, NVEC, false, true>(kgroups, nr * 4, &[0], weights, &row_ptrs, 4)
             } else {
-                accumulate_words::<ROWS, NVEC>(kgroups, nr * 4, &[0], weights, &row_ptrs, 4)
+                accumulate_words::<ROWS, NVEC, true>(kgroups, nr * 2, &[0], weights, &row_ptrs, 4)
             };
             for (r, acc_row) in acc.iter().enumerate().take(valid_rows) {
                 let at = (m0 + r) * self.n + col0;

@@ -7,11 +7,12 @@
 //! lane, exactly (at most 2 x 255 x 128 in magnitude). `vpmaddubsw` would be one instruction
 //! fewer but saturates its i16 pair sums, so it is not used.
 //!
-//! Without VNNI the family does better still by widening once instead of at every step: the
-//! activations are quantized straight to 16-bit codes and the weights packed as 16-bit values,
-//! two channels (or two k) per 32-bit word, so each step is one `vpmaddwd` and one `vpaddd` per
-//! 16 multiply-adds, with no splitting and no spilled halves (`accumulate_words`). The products
-//! are the same integers; only the operand layout differs from the byte families'.
+//! Without VNNI the family does better still by widening once instead of splitting at every
+//! step: the activations are quantized straight to 16-bit codes, two channels (or two k) per
+//! 32-bit word, and the weights are 16-bit too (the convolution's, packed so) or sign-extended
+//! from bytes as they are loaded (the matrix product's), so each step is one `vpmaddwd` and one `vpaddd` per 16 multiply-adds with no
+//! splitting and no spilled halves (`accumulate_words`). The products are the same integers;
+//! only the operand layout differs from the byte families'.
 //!
 //! The generic functions here carry no `target_feature` and are `#[inline(always)]`: they are
 //! compiled into the callers' two entry points, one built with `avx2,fma,avxvnni`, the other
@@ -100,11 +101,17 @@ pub unsafe fn accumulate<const MR: usize, const NV: usize, const PANEL_UNSIGNED:
 
 /// `acc[m][v] += a . b` over every k-group for operands of two 16-bit values per 32-bit word
 /// (the widened layout of the module comment): the NV panel vectors of k-group (g, t) start at
-/// `panel + g * group_stride + taps[t]`, 32 bytes apart; row m's word of k-group i is at
-/// `rows[m] + i * row_step`. One `vpmaddwd` gives the two products of each word exactly (at
-/// most 2 x 255 x 128 in magnitude).
+/// `panel + g * group_stride + taps[t]`; row m's word of k-group i is at `rows[m] + i *
+/// row_step`. One `vpmaddwd` gives the two products of each word exactly (at most 2 x 255 x 128
+/// in magnitude).
+///
+/// With `WEIGHT_PANEL` the panel holds the weights (the matrix product), kept as bytes in
+/// memory (half the footprint of 16-bit values) and sign-extended as they are loaded (16 bytes
+/// per vector of 8 words, `vpmovsxbw`: measured as fast as 16-bit weights). Otherwise the rows
+/// hold them (the convolution), as 16-bit pairs: widening a broadcast byte pair on every step
+/// measured 1.3-1.5x slower there. The activations are 16-bit codes either way.
 #[inline(always)]
-pub unsafe fn accumulate_words<const MR: usize, const NV: usize>(
+pub unsafe fn accumulate_words<const MR: usize, const NV: usize, const WEIGHT_PANEL: bool>(
     groups: usize,
     group_stride: usize,
     taps: &[usize],
@@ -119,7 +126,13 @@ pub unsafe fn accumulate_words<const MR: usize, const NV: usize>(
         let mut p = panel.add(t);
         let mut w = ti * row_step;
         for _ in 0..groups {
-            let b: [__m256i; NV] = std::array::from_fn(|v| _mm256_loadu_si256(p.add(32 * v) as *const _));
+            let b: [__m256i; NV] = std::array::from_fn(|v| {
+                if WEIGHT_PANEL {
+                    _mm256_cvtepi8_epi16(_mm_loadu_si128(p.add(16 * v) as *const _))
+                } else {
+                    _mm256_loadu_si256(p.add(32 * v) as *const _)
+                }
+            });
             for m in 0..MR {
                 let a = _mm256_set1_epi32(std::ptr::read_unaligned(rows[m].add(w) as *const i32));
                 for v in 0..NV {
