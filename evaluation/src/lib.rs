@@ -6,6 +6,7 @@
 //! runtime's; this crate never runs a model its own way.
 
 pub mod budgets;
+pub mod compare;
 pub mod dataset;
 pub mod error;
 pub mod evaluate;

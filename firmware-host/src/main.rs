@@ -45,6 +45,8 @@ enum Command {
     Render(cmd::render::RenderArgs),
     /// The CPU model and the kernel families edge-depth runs on it.
     Cpu(cmd::cpu::CpuArgs),
+    /// Two runs of one model on one frame, within tolerances (statistics and depth PNG).
+    Compare(cmd::compare::CompareArgs),
 }
 
 #[derive(Subcommand)]
@@ -99,6 +101,7 @@ fn dispatch(command: Command) -> anyhow::Result<ExitCode> {
         Command::Shift(a) => cmd::shift::shift(a),
         Command::Render(a) => cmd::render::render(a),
         Command::Cpu(a) => cmd::cpu::cpu(a),
+        Command::Compare(a) => cmd::compare::compare(a),
     }
 }
 

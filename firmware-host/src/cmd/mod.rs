@@ -7,6 +7,7 @@ pub mod eval;
 pub mod info;
 pub mod run;
 pub mod camera;
+pub mod compare;
 pub mod cpu;
 pub mod live;
 pub mod render;
