@@ -157,6 +157,10 @@ pub struct Y4mSource<R> {
     /// Total stream length when it is a file, for [`FrameSource::len_hint`].
     stream_size: Option<u64>,
     consumed: u64,
+    /// Resynchronising after garbage consumed the next frame's `FRAME` line already.
+    frame_line_read: bool,
+    /// Bytes of garbage skipped between frames, over the whole stream.
+    pub skipped_bytes: u64,
 }
 
 impl<R: BufRead> Y4mSource<R> {
@@ -183,7 +187,7 @@ impl<R: BufRead> Y4mSource<R> {
         }
         line.pop();
         let header = Y4mHeader::parse(&line).map_err(|reason| Error::bad_source(&name, reason))?;
-        Ok(Y4mSource { reader, name, header, next_index: 0, done: false, buf: Vec::new(), stream_size: None, consumed })
+        Ok(Y4mSource { reader, name, header, next_index: 0, done: false, buf: Vec::new(), stream_size: None, consumed, frame_line_read: false, skipped_bytes: 0 })
     }
 
     /// Tells the source the stream's total length (a file's size) so it can estimate how many
@@ -202,9 +206,75 @@ impl<R: BufRead> Y4mSource<R> {
         Some(Err(Error::bad_frame(&self.name, format!("frame {index} (frame_{index:06}): {reason}"))))
     }
 
+    /// After bytes that are not a `FRAME` line: skips to just past the next `FRAME` marker's
+    /// line, looking first in `line` (the bytes already read) and then in the stream. Returns the
+    /// bytes skipped, or `None` when the stream ends first. Constant memory, however long the
+    /// garbage: the MJPEG reader resynchronises on SOI the same way.
+    fn resync(&mut self, line: &[u8]) -> std::io::Result<Option<u64>> {
+        const MARKER: &[u8] = b"FRAME";
+        // `matched` bytes of MARKER seen; then the byte after it must be ' ' or '\n'.
+        let mut matched = 0usize;
+        let mut examined = 0u64;
+        let mut step = |b: u8| -> bool {
+            examined += 1;
+            if matched == MARKER.len() {
+                if b == b' ' || b == b'\n' {
+                    return true;
+                }
+                matched = 0;
+            }
+            if b == MARKER[matched] {
+                matched += 1;
+            } else {
+                matched = usize::from(b == MARKER[0]);
+            }
+            false
+        };
+        // Bytes before the marker: all examined but the marker and the byte after it.
+        let before_marker = |examined: u64| examined - MARKER.len() as u64 - 1;
+        for &b in line {
+            if step(b) {
+                // The rest of `line` is this FRAME line's parameters, up to its end; a line cut at
+                // FRAME_LINE_MAX continues in the stream.
+                if b == b' ' && line.last() != Some(&b'\n') {
+                    let mut rest = Vec::new();
+                    let n = (&mut self.reader).take(FRAME_LINE_MAX).read_until(b'\n', &mut rest)?;
+                    self.consumed += n as u64;
+                }
+                return Ok(Some(before_marker(examined)));
+            }
+        }
+        loop {
+            let buf = self.reader.fill_buf()?;
+            if buf.is_empty() {
+                return Ok(None);
+            }
+            let n = buf.len();
+            let found = buf.iter().position(|&b| step(b));
+            let Some(i) = found else {
+                self.reader.consume(n);
+                self.consumed += n as u64;
+                continue;
+            };
+            let after = buf[i];
+            self.reader.consume(i + 1);
+            self.consumed += i as u64 + 1;
+            if after == b' ' {
+                // Frame parameters up to the line's end.
+                let mut rest = Vec::new();
+                let n = (&mut self.reader).take(FRAME_LINE_MAX).read_until(b'\n', &mut rest)?;
+                self.consumed += n as u64;
+            }
+            return Ok(Some(before_marker(examined)));
+        }
+    }
+
     fn read_frame(&mut self) -> Option<Result<Frame>> {
         let index = self.next_index;
         let need = self.header.frame_bytes();
+        if std::mem::take(&mut self.frame_line_read) {
+            return self.read_frame_data(index, need);
+        }
 
         let mut line = Vec::new();
         match (&mut self.reader).take(FRAME_LINE_MAX).read_until(b'\n', &mut line) {
@@ -216,7 +286,9 @@ impl<R: BufRead> Y4mSource<R> {
             Ok(n) => self.consumed += n as u64,
             Err(e) => return self.fail(index, format!("read error: {e}")),
         }
-        if line.last() != Some(&b'\n') {
+        let is_frame_line = line.starts_with(b"FRAME") && matches!(line.get(5), Some(b' ' | b'\n'));
+        // A long run of garbage is cut at FRAME_LINE_MAX: resynchronised on below, not fatal.
+        if line.last() != Some(&b'\n') && (is_frame_line || (line.len() as u64) < FRAME_LINE_MAX) {
             if line.len() as u64 >= FRAME_LINE_MAX {
                 return self.fail(index, format!("FRAME line longer than {FRAME_LINE_MAX} bytes"));
             }
@@ -226,11 +298,27 @@ impl<R: BufRead> Y4mSource<R> {
                 format!("truncated: stream ends inside the FRAME header, at least {missing} bytes missing"),
             );
         }
-        if !(line.starts_with(b"FRAME") && matches!(line.get(5), Some(b' ' | b'\n'))) {
-            // Without a FRAME marker where one must be, frame boundaries are lost for good.
+        if !is_frame_line {
             let shown: String = String::from_utf8_lossy(&line[..line.len().min(16)]).escape_debug().collect();
-            return self.fail(index, format!("expected a 'FRAME' header, found \"{shown}\""));
+            return match self.resync(&line) {
+                Ok(Some(skipped)) => {
+                    // Garbage between frames (a glitching pipe): one bad frame, then the next
+                    // FRAME marker's frame as usual.
+                    self.skipped_bytes += skipped;
+                    self.frame_line_read = true;
+                    Some(Err(Error::bad_frame(
+                        &self.name,
+                        format!("before frame {index} (frame_{index:06}): expected a 'FRAME' header, found \"{shown}\"; skipped {skipped} bytes to the next FRAME marker"),
+                    )))
+                }
+                Ok(None) => self.fail(index, format!("expected a 'FRAME' header, found \"{shown}\", and no FRAME marker follows")),
+                Err(e) => self.fail(index, format!("read error: {e}")),
+            };
         }
+        self.read_frame_data(index, need)
+    }
+
+    fn read_frame_data(&mut self, index: usize, need: usize) -> Option<Result<Frame>> {
 
         // Read through `take` rather than into a pre-sized buffer: the buffer then only grows as
         // data arrives, so an absurd header on a short stream cannot allocate gigabytes.
@@ -544,6 +632,34 @@ mod tests {
         assert_eq!(frames.len(), 2, "lost sync: error once then None");
         let msg = frames[1].as_ref().unwrap_err().to_string();
         assert!(msg.contains("pipe") && msg.contains("expected a 'FRAME' header"), "{msg}");
+    }
+
+    /// Row 19: garbage between frames ended the stream; later good frames were lost.
+    #[test]
+    fn row_19_garbage_between_frames_is_skipped_and_counted() {
+        let frame = |v: u8| [b"FRAME\n".to_vec(), vec![v; 12]].concat();
+        let mut bytes = b"YUV4MPEG2 W2 H2 C444\n".to_vec();
+        bytes.extend(frame(10));
+        bytes.extend(b"noise without a newline, then FRA FRAMEX ");
+        bytes.extend(frame(20));
+        bytes.extend(vec![0xAB; 100_000]);
+        bytes.extend(b"FRAME Ixyz\n");
+        bytes.extend([30u8; 12]);
+        bytes.extend(frame(40));
+        // A tiny buffer, so markers straddle reads.
+        let mut src = Y4mSource::new(std::io::BufReader::with_capacity(7, Cursor::new(bytes)), "pipe").unwrap();
+        let mut got = Vec::new();
+        while let Some(f) = src.next_frame() {
+            got.push(f.map(|f| (f.name, f.rgb.get_pixel(0, 0).0[0])).map_err(|e| e.to_string()));
+        }
+        assert_eq!(got.len(), 6, "{got:?}");
+        let ok: Vec<&str> = got.iter().filter_map(|f| f.as_ref().ok()).map(|(n, _)| n.as_str()).collect();
+        assert_eq!(ok, ["frame_000000", "frame_000001", "frame_000002", "frame_000003"]);
+        let errs: Vec<&String> = got.iter().filter_map(|f| f.as_ref().err()).collect();
+        assert_eq!(errs.len(), 2);
+        assert!(errs[0].contains("pipe") && errs[0].contains("before frame 1") && errs[0].contains("skipped 41 bytes"), "{}", errs[0]);
+        assert!(errs[1].contains("skipped 100000 bytes"), "{}", errs[1]);
+        assert_eq!(src.skipped_bytes, 100_041);
     }
 
     #[test]
