@@ -125,12 +125,17 @@ impl Hud {
                 .draw(target)?;
         }
         let style = MonoTextStyle::new(&FONT_6X10, TEXT);
-        let label = |inv: f32| format_metres(1.0 / inv.max(MIN_INVERSE));
-        let near = label(hi);
-        let far = label(lo);
+        let near = scale_label(hi);
+        let far = scale_label(lo);
         let right = |s: &str| at.x - 2 - 6 * s.len() as i32;
-        Text::with_baseline(&near, Point::new(right(&near), at.y), style, Baseline::Top).draw(target)?;
-        Text::with_baseline(&far, Point::new(right(&far), at.y + height as i32), style, Baseline::Bottom).draw(target)?;
+        // On a dark backing: the labels sit over the depth image, whose near end is nearly white.
+        for (text, y, baseline) in [(&near, at.y, Baseline::Top), (&far, at.y + height as i32, Baseline::Bottom)] {
+            let top = if baseline == Baseline::Top { y } else { y - 10 };
+            Rectangle::new(Point::new(right(text) - 1, top), Size::new(6 * text.len() as u32 + 2, 10))
+                .into_styled(PrimitiveStyle::with_fill(BAR_BG))
+                .draw(target)?;
+            Text::with_baseline(text, Point::new(right(text), y), style, baseline).draw(target)?;
+        }
         Ok(())
     }
 
@@ -173,6 +178,23 @@ fn blend(a: &RgbImage, b: &RgbImage) -> RgbImage {
     out
 }
 
+/// Depths past this are labelled `>1km`: an inverse depth of 0 (sky) would otherwise read as
+/// "1000000m", a number no model measured.
+const FAR_LABEL_METRES: f32 = 1000.0;
+
+/// The scale bar's label for an inverse depth.
+fn scale_label(inverse: f32) -> String {
+    if inverse.is_nan() {
+        return "-".into();
+    }
+    let metres = 1.0 / inverse.max(MIN_INVERSE);
+    if metres > FAR_LABEL_METRES {
+        ">1km".into()
+    } else {
+        format_metres(metres)
+    }
+}
+
 /// `0.85m`, `12.3m`, `140m`: three significant figures at most, short enough for the scale.
 fn format_metres(m: f32) -> String {
     if !m.is_finite() {
@@ -183,5 +205,47 @@ fn format_metres(m: f32) -> String {
         format!("{m:.1}m")
     } else {
         format!("{m:.0}m")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn pixel(c: Rgb888) -> [u8; 3] {
+        [c.r(), c.g(), c.b()]
+    }
+
+    /// Row 21: an inverse depth of 0 was labelled "1000000m", white on the colour map's light end.
+    #[test]
+    fn row_21_far_label_is_honest_and_readable() {
+        assert_eq!(scale_label(0.0), ">1km");
+        assert_eq!(scale_label(-0.5), ">1km");
+        assert_eq!(scale_label(0.5), "2.00m");
+        assert_eq!(scale_label(f32::NAN), "-");
+        // A map whose far end is the sky (0) and whose near end is bright over the label's spot.
+        let (w, h) = (80usize, 48usize);
+        let inverse: Vec<f32> = (0..w * h).map(|i| if i % w < 8 { 0.0 } else { 2.0 }).collect();
+        let depth = DepthMap::new(w, h, inverse).unwrap();
+        let camera = RgbImage::from_pixel(160, 120, image::Rgb([255, 255, 255]));
+        let status = FrameStatus { latency_ms: 1.0, infer_ms: 1.0, budget_ms: None, missed: false, fps: 1.0, frames: 1, dropped: 0, misses: 0 };
+        let mut hud = Hud::new(HudInfo { model: "m".into(), precision: "fp32".into() }, Layout::SideBySide);
+        hud.pane_width = 160;
+        let img = hud.render(&camera, &depth, &status);
+        // The far label's box: 4 characters left of the bar, at the bar's bottom.
+        let (pw, ph) = (160i32, 120i32);
+        let bar_x = pw + pw - SCALE_WIDTH as i32 - 4;
+        let bottom = 4 + ph - 8;
+        let (x0, x1) = (bar_x - 2 - 24, bar_x - 2);
+        let allowed = [pixel(BAR_BG), pixel(TEXT)];
+        let mut text = 0;
+        for y in bottom - 10..bottom {
+            for x in x0..x1 {
+                let p = img.get_pixel(x as u32, y as u32).0;
+                assert!(allowed.contains(&p), "({x}, {y}) is {p:?}: the label is not on its backing");
+                text += usize::from(p == pixel(TEXT));
+            }
+        }
+        assert!(text > 20, "the label is drawn ({text} text pixels)");
     }
 }
