@@ -96,6 +96,18 @@ impl StyleNet {
             path: path.to_path_buf(),
             reason: format!("not a loadable ONNX model: {e:#}"),
         })?;
+        // The network takes the image and the style weights. Fixing input facts a graph does
+        // not have panics inside tract (a depth model has one input), so check first.
+        let inputs = graph.input_outlets().map(|o| o.len()).unwrap_or(0);
+        let outputs = graph.output_outlets().map(|o| o.len()).unwrap_or(0);
+        if inputs != 2 || outputs == 0 {
+            return Err(Error::Malformed {
+                path: path.to_path_buf(),
+                reason: format!(
+                    "not a style-transfer network: it has {inputs} input(s) and {outputs} output(s), expected 2 inputs (image [1, 3, h, w], style_weights [{STYLES}]) and an image output"
+                ),
+            });
+        }
         Ok(StyleNet {
             path: path.to_path_buf(),
             graph,
