@@ -63,15 +63,24 @@ pub(crate) fn parse_size(s: &str) -> std::result::Result<(usize, usize), String>
     if w == 0 || h == 0 {
         return Err(format!("{s:?}: size must be non-zero"));
     }
+    if edge_depth_runtime::limits::tensor_elements(&[3, w, h]).is_none() {
+        return Err(format!("{s:?}: larger than the 8192x8192 pixels (3x8192x8192 input values) accepted"));
+    }
     Ok((w, h))
 }
 
 fn main() -> ExitCode {
+    cmd::signals::report_file_size_limit();
     let cli = Cli::parse();
     let result = match cli.command {
         None if cli.camera.camera.is_none() => {
-            // Bare `edge-depth` (or only options without --camera): show what it can do.
-            let _ = <Cli as clap::CommandFactory>::command().print_help();
+            // Bare `edge-depth`: show what it can do. Options without --camera are a mistake
+            // worth naming (`edge-depth --model X` meant `run` or forgot the camera).
+            if std::env::args_os().len() > 1 {
+                eprintln!("edge-depth: error: live options need --camera DEV (or name a subcommand, e.g. `edge-depth run --model M --input IN --output DIR`)");
+            } else {
+                let _ = <Cli as clap::CommandFactory>::command().print_help();
+            }
             return ExitCode::from(2);
         }
         None => cmd::camera::camera(cli.camera),
@@ -80,7 +89,7 @@ fn main() -> ExitCode {
     match result {
         Ok(code) => code,
         Err(e) => {
-            eprintln!("edge-depth: error: {e:#}");
+            eprintln!("edge-depth: error: {}", edge_depth_runtime::limits::clip_line(&format!("{e:#}")));
             ExitCode::from(2)
         }
     }

@@ -737,3 +737,247 @@ fn int8_switch_is_checked_and_info_says_which_path_runs() {
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("expected auto, int8 or float"), "{}", stderr(&o));
 }
+
+// ---- Issue 18: no panic, no unbounded memory, no lost or overwritten data ----
+
+/// Every file below `dir` with its bytes, for "nothing was touched" checks.
+fn snapshot(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
+    let mut v: Vec<(PathBuf, Vec<u8>)> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()).filter(|p| p.is_file()).map(|p| (p.clone(), std::fs::read(&p).unwrap())).collect();
+    v.sort();
+    v
+}
+
+fn photos(dir: &Path) -> PathBuf {
+    let d = dir.join("photos");
+    std::fs::create_dir_all(&d).unwrap();
+    std::fs::copy(samples().join("rocket.jpg"), d.join("rocket.jpg")).unwrap();
+    std::fs::copy(samples().join("coffee.jpg"), d.join("coffee.jpg")).unwrap();
+    // A PNG whose depth map would be written under its own name.
+    image::open(samples().join("chelsea.jpg")).unwrap().to_rgb8().save(d.join("cat.png")).unwrap();
+    d
+}
+
+#[test]
+fn row_05_output_folder_that_is_the_input_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let input = photos(dir.path());
+    let before = snapshot(&input);
+    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", input.to_str().unwrap(), "--output", input.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("is the input folder"), "{}", stderr(&o));
+    // The same folder spelled another way.
+    let dotted = format!("{}/../photos/.", input.display());
+    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", input.to_str().unwrap(), "--output", &dotted]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    // One image whose depth map would be written over it.
+    let cat = input.join("cat.png");
+    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", cat.to_str().unwrap(), "--output", input.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("is the input") && stderr(&o).contains("cat.png"), "{}", stderr(&o));
+    let o = edge_depth(&["shift", "--kind", "pencil", "--input", input.to_str().unwrap(), "--output", input.to_str().unwrap(), "--quiet"]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("input folder"), "{}", stderr(&o));
+    assert_eq!(snapshot(&input), before, "no input was touched");
+}
+
+#[test]
+fn row_06_calibrate_out_that_is_the_model_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let before = std::fs::read(&model).unwrap();
+    let link = dir.path().join("same.onnx");
+    std::os::unix::fs::symlink(&model, &link).unwrap();
+    for out in [&model, &link] {
+        let o = edge_depth(&["calibrate", "--model", model.to_str().unwrap(), "--images", samples().to_str().unwrap(), "--out", out.to_str().unwrap()]);
+        assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+        let err = stderr(&o);
+        assert!(err.contains("is the model") && err.contains("tiny.onnx"), "{err}");
+    }
+    assert_eq!(std::fs::read(&model).unwrap(), before);
+}
+
+#[test]
+fn row_08_outputs_naming_a_fifo_or_device_are_refused() {
+    use std::os::unix::fs::FileTypeExt;
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let fifo = dir.path().join("pipe");
+    assert!(Command::new("mkfifo").arg(&fifo).status().unwrap().success());
+    // A character device of our own (as root); /dev/null itself is never put at risk.
+    let dev = dir.path().join("nulldev");
+    let have_dev = Command::new("mknod").arg(&dev).args(["c", "1", "3"]).status().is_ok_and(|s| s.success());
+    let mut targets = vec![(fifo.clone(), "FIFO")];
+    if have_dev {
+        targets.push((dev.clone(), "character device"));
+    }
+    for (target, kind) in &targets {
+        let t = target.to_str().unwrap();
+        for args in [
+            vec!["models", "build", "--config", "tiny", "--size", "64x32", "--out", t],
+            vec!["calibrate", "--model", model.to_str().unwrap(), "--images", samples().to_str().unwrap(), "--out", t],
+            vec!["run", "--model", model.to_str().unwrap(), "--input", samples().to_str().unwrap(), "--output", t],
+        ] {
+            let o = edge_depth(&args);
+            assert_eq!(o.status.code(), Some(2), "{args:?}: {}", stderr(&o));
+            assert!(stderr(&o).contains(kind) && stderr(&o).contains(t), "{args:?}: {}", stderr(&o));
+        }
+    }
+    assert!(std::fs::metadata(&fifo).unwrap().file_type().is_fifo(), "the FIFO is still a FIFO");
+    if have_dev {
+        assert!(std::fs::metadata(&dev).unwrap().file_type().is_char_device());
+    }
+}
+
+#[test]
+fn row_09_a_second_run_into_the_same_folder_is_refused() {
+    use std::io::Write;
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let out = dir.path().join("out");
+    // The first run reads a stream that stays open, so it is still writing when the second starts.
+    let mut first = Command::new(BIN)
+        .args(["run", "--model", model.to_str().unwrap(), "--input", "-", "--output", out.to_str().unwrap()])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut stdin = first.stdin.take().unwrap();
+    stdin.write_all(&y4m(1, false)).unwrap();
+    stdin.flush().unwrap();
+    let lock = out.join(".edge-depth.lock");
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+    while !out.join("frame_000000.png").exists() && std::time::Instant::now() < deadline {
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    assert!(lock.exists(), "the running run holds the folder's lock");
+    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", samples().to_str().unwrap(), "--output", out.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    let err = stderr(&o);
+    assert!(err.contains("another edge-depth run") && err.contains(&format!("pid {}", first.id())) && err.contains("out"), "{err}");
+    assert!(!out.join("rocket.png").exists(), "the second run wrote nothing");
+    drop(stdin);
+    let o = first.wait_with_output().unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(!lock.exists(), "the lock goes with the run");
+    // Now the folder is free again.
+    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", samples().join("rocket.jpg").to_str().unwrap(), "--output", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+}
+
+#[test]
+fn row_07_inputs_whose_outputs_collide_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let rocket = std::fs::read(samples().join("rocket.jpg")).unwrap();
+    for (case, files) in [("same_stem", ["a.jpg", "a.png"]), ("color_suffix", ["b.jpg", "b_color.jpg"])] {
+        let input = dir.path().join(case);
+        std::fs::create_dir(&input).unwrap();
+        for f in files {
+            if f.ends_with(".png") {
+                image::load_from_memory(&rocket).unwrap().save(input.join(f)).unwrap();
+            } else {
+                std::fs::write(input.join(f), &rocket).unwrap();
+            }
+        }
+        let out = dir.path().join(format!("{case}_out"));
+        let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", input.to_str().unwrap(), "--output", out.to_str().unwrap()]);
+        assert_eq!(o.status.code(), Some(2), "{case}: {}", stderr(&o));
+        let err = stderr(&o);
+        assert!(err.contains(files[0]) && err.contains(files[1]) && err.contains("would both write"), "{case}: {err}");
+        assert!(std::fs::read_dir(&out).map(|d| d.count()).unwrap_or(0) == 0, "{case}: nothing written");
+    }
+}
+
+#[test]
+fn row_10_odd_file_names_are_ordinary_frames() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let input = dir.path().join("odd");
+    std::fs::create_dir(&input).unwrap();
+    for name in ["a.jpg", "we\"ird\\q.jpg", "z.jpg"] {
+        std::fs::copy(samples().join("rocket.jpg"), input.join(name)).unwrap();
+    }
+    let out = dir.path().join("out");
+    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", input.to_str().unwrap(), "--output", out.to_str().unwrap(), "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(out.join("we\"ird\\q.png").exists());
+    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["frames"], 3);
+    let names: Vec<String> = String::from_utf8_lossy(&o.stdout).lines().map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["name"].as_str().unwrap().to_owned()).collect();
+    assert_eq!(names, ["a", "we\"ird\\q", "z"]);
+}
+
+#[test]
+fn row_13_temporaries_of_a_killed_run_are_removed_and_file_size_limits_are_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let out = dir.path().join("out");
+    std::fs::create_dir(&out).unwrap();
+    // What SIGKILL leaves: a temporary of a process that is gone (no pid is this high).
+    std::fs::write(out.join(".edge-depth-99999999-4.tmp"), b"half a png").unwrap();
+    let input = samples().join("rocket.jpg");
+    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", input.to_str().unwrap(), "--output", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("removed 1 temporary file"), "{}", stderr(&o));
+    no_temp_files(&out);
+
+    // `ulimit -f`: the write fails with a message instead of SIGXFSZ killing the process.
+    let limited = dir.path().join("limited");
+    let script = format!("ulimit -f 1; exec {BIN} run --model {} --input {} --output {} --resize-to-source", model.display(), input.display(), limited.display());
+    let o = Command::new("bash").args(["-c", &script]).output().unwrap();
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("File too large") && stderr(&o).contains("rocket"), "{}", stderr(&o));
+    no_temp_files(&limited);
+}
+
+/// A folder of `n` small PNG frames (fast to decode, so a run over it takes a few seconds).
+fn many_frames(dir: &Path, n: usize) -> PathBuf {
+    let d = dir.join("many");
+    std::fs::create_dir_all(&d).unwrap();
+    let img = image::imageops::resize(&image::open(samples().join("rocket.jpg")).unwrap().to_rgb8(), 128, 64, image::imageops::FilterType::Triangle);
+    let mut png = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut png, image::ImageFormat::Png).unwrap();
+    for i in 0..n {
+        std::fs::write(d.join(format!("{i:05}.png")), png.get_ref()).unwrap();
+    }
+    d
+}
+
+#[test]
+fn row_14_sigint_and_sigterm_end_a_file_run_with_a_stopped_summary() {
+    use std::io::BufRead;
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let input = many_frames(dir.path(), 2000);
+    for (signal, code) in [("INT", 130), ("TERM", 143)] {
+        let out = dir.path().join(format!("out_{signal}"));
+        let mut child = Command::new(BIN)
+            .args(["run", "--model", model.to_str().unwrap(), "--input", input.to_str().unwrap(), "--output", out.to_str().unwrap(), "--json"])
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let mut stdout = std::io::BufReader::new(child.stdout.take().unwrap());
+        let mut first = String::new();
+        stdout.read_line(&mut first).unwrap();
+        assert!(first.contains("\"name\""), "a first record: {first}");
+        assert!(Command::new("kill").args([&format!("-{signal}"), &child.id().to_string()]).status().unwrap().success());
+        let mut rest = String::new();
+        std::io::Read::read_to_string(&mut stdout, &mut rest).unwrap();
+        let o = child.wait_with_output().unwrap();
+        assert_eq!(o.status.code(), Some(code), "SIG{signal}: {}", stderr(&o));
+        let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+        assert_eq!(summary["stopped"], format!("SIG{signal}"));
+        let frames = summary["frames"].as_u64().unwrap() as usize;
+        assert!(frames >= 1 && frames < 2000, "stopped early: {frames}");
+        // Every frame counted is whole on disk; none after it was started.
+        let pngs = std::fs::read_dir(&out).unwrap().filter(|e| e.as_ref().unwrap().file_name().to_string_lossy().ends_with("_color.png")).count();
+        assert_eq!(pngs, frames);
+        assert_eq!(1 + rest.lines().count(), frames, "one record per written frame");
+        assert!(stderr(&o).contains(&format!("stopped by SIG{signal}")), "{}", stderr(&o));
+        no_temp_files(&out);
+    }
+}

@@ -10,6 +10,7 @@ use std::path::{Path, PathBuf};
 use prost::Message;
 use tract_onnx::pb::{tensor_shape_proto::dimension, type_proto, ModelProto, ValueInfoProto};
 
+use crate::limits::{tensor_elements, MAX_TENSOR_ELEMENTS};
 use crate::prepare::{self, PrepareReport};
 use crate::{Error, Result};
 
@@ -51,7 +52,8 @@ fn dims_of(v: &ValueInfoProto) -> Option<Vec<Dim>> {
             .dim
             .iter()
             .map(|d| match &d.value {
-                Some(dimension::Value::DimValue(v)) if *v > 0 => Dim::Fixed(*v as usize),
+                // A zero or negative size is fixed (and refused by the caller), not "symbolic".
+                Some(dimension::Value::DimValue(v)) => Dim::Fixed(usize::try_from(*v).unwrap_or(0)),
                 Some(dimension::Value::DimParam(p)) => Dim::Symbolic(p.clone()),
                 _ => Dim::Symbolic(String::new()),
             })
@@ -88,12 +90,29 @@ pub fn load_model_bytes(path: &Path, bytes: &[u8]) -> Result<LoadedModel> {
         return Err(unsupported(format!("expected one image input, found {}", inputs.len())));
     };
     let input_dims = dims_of(input).ok_or_else(|| unsupported(format!("input {:?} has no tensor shape", input.name)))?;
-    let shape_text = || input_dims.iter().map(|d| d.to_string()).collect::<Vec<_>>().join("x");
+    // At most a few dimensions in messages: a hostile file can declare a million.
+    let shape_text = || {
+        let shown: Vec<String> = input_dims.iter().take(6).map(|d| d.to_string()).collect();
+        let more = input_dims.len().saturating_sub(shown.len());
+        if more > 0 { format!("{}x... ({} dimensions)", shown.join("x"), input_dims.len()) } else { shown.join("x") }
+    };
     if input_dims.len() != 4 {
         return Err(unsupported(format!("input {:?} is {}, expected 1x3xHxW", input.name, shape_text())));
     }
     if matches!(input_dims[0], Dim::Fixed(n) if n != 1) || input_dims[1] != Dim::Fixed(3) {
         return Err(unsupported(format!("input {:?} is {}, expected 1x3xHxW", input.name, shape_text())));
+    }
+    if input_dims.contains(&Dim::Fixed(0)) {
+        return Err(unsupported(format!("input {:?} is {}: a dimension is zero (or negative)", input.name, shape_text())));
+    }
+    if let (Dim::Fixed(h), Dim::Fixed(w)) = (&input_dims[2], &input_dims[3]) {
+        if tensor_elements(&[3, *h, *w]).is_none() {
+            return Err(unsupported(format!(
+                "input {:?} is {}: more than the {MAX_TENSOR_ELEMENTS} values accepted for one image tensor (3x8192x8192)",
+                input.name,
+                shape_text()
+            )));
+        }
     }
     let Some(output) = graph.output.first() else {
         return Err(invalid("the graph has no output".into()));

@@ -2,8 +2,11 @@
 //! and does not care whether it lands in files, in an evaluator's accumulator or nowhere (for
 //! benchmarks), so new outputs need no change to the loop that runs the model.
 
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
+use crate::atomic::Protected;
+use crate::outdir::OutputDir;
 use crate::postprocess::{save_png16, save_rgb_png, DepthMap};
 use crate::{Error, Frame, Result};
 
@@ -49,17 +52,21 @@ pub struct DepthDirSink {
     dir: PathBuf,
     resize_to_source: bool,
     written: usize,
+    /// This run's claim on the folder: no second writer while the sink lives.
+    claim: OutputDir,
+    protected: Protected,
+    /// Output file names written in this run, with the frame that wrote each: a second frame
+    /// with the same output name would replace the first one's map.
+    outputs: HashMap<String, String>,
 }
 
 impl DepthDirSink {
-    /// Creates `dir` (and its parents) if needed.
+    /// Creates `dir` (and its parents) if needed and claims it ([`OutputDir`]): a second run
+    /// into the same folder is refused while this sink lives.
     pub fn new(dir: impl AsRef<Path>) -> Result<Self> {
         let dir = dir.as_ref();
-        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-        if !dir.is_dir() {
-            return Err(Error::io(dir, std::io::Error::other("output path exists and is not a folder")));
-        }
-        Ok(DepthDirSink { dir: dir.to_path_buf(), resize_to_source: false, written: 0 })
+        let claim = OutputDir::claim(dir)?;
+        Ok(DepthDirSink { dir: dir.to_path_buf(), resize_to_source: false, written: 0, claim, protected: Protected::default(), outputs: HashMap::new() })
     }
 
     /// Resize depth maps to each frame's size before writing (default: model resolution).
@@ -68,8 +75,20 @@ impl DepthDirSink {
         self
     }
 
+    /// Paths no output may replace (the inputs, the model): a frame whose output would is an
+    /// error naming both.
+    pub fn protect(mut self, protected: Protected) -> Self {
+        self.protected = protected;
+        self
+    }
+
     pub fn dir(&self) -> &Path {
         &self.dir
+    }
+
+    /// Temporaries of a killed earlier run that claiming the folder removed.
+    pub fn stale_temps_removed(&self) -> usize {
+        self.claim.stale_temps_removed
     }
 
     /// Frames written so far.
@@ -81,6 +100,33 @@ impl DepthDirSink {
     pub fn paths_for(&self, name: &str) -> (PathBuf, PathBuf) {
         (self.dir.join(format!("{name}.png")), self.dir.join(format!("{name}_color.png")))
     }
+
+    /// Before a run over image files: an error when two of them would write the same output
+    /// (`a.jpg` and `a.png`; `b.jpg` and `b_color.jpg`) or one would replace a protected path.
+    pub fn check_inputs(&self, files: &[PathBuf]) -> Result<()> {
+        let mut owners: HashMap<PathBuf, &Path> = HashMap::new();
+        for file in files {
+            let stem = file.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+            let (depth, color) = self.paths_for(&stem);
+            for out in [depth, color] {
+                self.protected.check(&out)?;
+                if let Some(first) = owners.insert(out.clone(), file) {
+                    return Err(Error::bad_source(
+                        file.display().to_string(),
+                        format!("{} and {} would both write {}; rename one of them", first.display(), file.display(), out.display()),
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Whether a frame name can be an output file name: nothing that leaves the folder or is empty.
+fn usable_name(name: &str) -> bool {
+    // A backslash is an ordinary character in Unix file names (`we"ird\q.jpg`).
+    let separators: &[char] = if cfg!(windows) { &['/', '\\'] } else { &['/'] };
+    !(name.is_empty() || name.contains(separators) || name.contains('\0') || name == "." || name == "..")
 }
 
 impl FrameSink for DepthDirSink {
@@ -88,7 +134,7 @@ impl FrameSink for DepthDirSink {
         // Names come from file stems or frame numbers; refuse anything that would write outside
         // the folder or produce a hidden/empty file name.
         let name = frame.name.as_str();
-        if name.is_empty() || name.contains(['/', '\\']) || name == "." || name == ".." {
+        if !usable_name(name) {
             return Err(Error::bad_frame(
                 name,
                 format!("frame {} has a name that cannot be used as an output file name", frame.index),
@@ -104,8 +150,19 @@ impl FrameSink for DepthDirSink {
             depth
         };
         let (depth_path, color_path) = self.paths_for(name);
+        for out in [&depth_path, &color_path] {
+            self.protected.check(out)?;
+            let key = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            if let Some(first) = self.outputs.get(&key).filter(|first| **first != frame.name) {
+                return Err(Error::bad_frame(name, format!("{} was already written for frame {first} in this run; refusing to replace it", out.display())));
+            }
+        }
         save_png16(&depth_path, &map.to_kitti_png16())?;
         save_rgb_png(&color_path, &map.colorize())?;
+        for out in [&depth_path, &color_path] {
+            let key = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            self.outputs.insert(key, frame.name.clone());
+        }
         self.written += 1;
         Ok(())
     }
@@ -146,6 +203,7 @@ mod tests {
         sink.write(&frame("0000000005", 8, 6), &map()).unwrap();
         sink.finish().unwrap();
         assert_eq!(sink.written(), 1);
+        drop(sink);
         let depth = image::open(out.join("0000000005.png")).unwrap().into_luma16();
         assert_eq!(depth.dimensions(), (2, 2));
         assert_eq!(depth.as_raw(), &[256, 512, 1024, 2048]);

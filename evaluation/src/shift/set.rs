@@ -136,7 +136,18 @@ fn read_manifest(path: &Path) -> Option<ShiftManifest> {
 /// atomically, and lists only images that are on disk.
 pub fn shift_set(shifter: &Shifter, input: &Path, out_dir: &Path, progress: &mut dyn FnMut(usize, usize)) -> Result<ShiftOutcome> {
     let inputs = list_inputs(input)?;
-    std::fs::create_dir_all(out_dir).map_err(|e| Error::Io { path: out_dir.to_path_buf(), source: e })?;
+    if input.canonicalize().ok().is_some_and(|i| out_dir.canonicalize().ok() == Some(i)) {
+        return Err(Error::Invalid(format!(
+            "{}: the output folder is the input folder; the shifted copies would replace the images. Choose another folder",
+            out_dir.display()
+        )));
+    }
+    // One writer per folder (a second `shift` into it is refused while this one runs).
+    let _claim = edge_depth_runtime::outdir::OutputDir::claim(out_dir)?;
+    let mut protected = edge_depth_runtime::atomic::Protected::default();
+    for p in &inputs {
+        protected.add("input", p);
+    }
     let manifest_path = out_dir.join(MANIFEST);
     let params = shifter.params();
     let previous = read_manifest(&manifest_path).filter(|m| m.params == params);
@@ -157,6 +168,7 @@ pub fn shift_set(shifter: &Shifter, input: &Path, out_dir: &Path, progress: &mut
         let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
         let output = format!("{stem}.png");
         let out_path = out_dir.join(&output);
+        protected.check(&out_path)?;
         let (source_bytes, source_mtime_ns) = stamp(path);
         let entry = ManifestEntry { source: path.clone(), source_bytes, source_mtime_ns, output };
         let cached = previous.as_ref().is_some_and(|m| m.images.contains(&entry)) && out_path.is_file();

@@ -62,6 +62,15 @@ pub fn calibrate(a: CalibrateArgs) -> Result<ExitCode> {
     if !(0.0..=100.0).contains(&a.percentile) {
         bail!("--percentile {} is not within 0..100", a.percentile);
     }
+    // Before the minutes of calibration: the output must not replace the model it reads, an
+    // input image or a device node.
+    let mut protected = rt::atomic::Protected::default().with("model", &a.model);
+    protected.add("calibration images", std::path::Path::new(&a.images));
+    let manifest_path = cal::manifest::Manifest::path_for(&a.out);
+    for out in [&a.out, &manifest_path] {
+        protected.check(out)?;
+        rt::atomic::refuse_special(out)?;
+    }
     let pb = progress_bar(None, false);
     let result = cal::calibrate(&a.model, &a.images, &a.out, &opts, &mut |pass, done, total| {
         let what = if pass == 3 { "sensitivity scan: layer" } else { "frame" };
@@ -73,7 +82,6 @@ pub fn calibrate(a: CalibrateArgs) -> Result<ExitCode> {
     for s in &calibrated.skipped {
         eprintln!("edge-depth: warning: skipped {s}");
     }
-    let manifest_path = cal::manifest::Manifest::path_for(&a.out);
     // Model first, manifest second: a manifest never describes a file that is not there.
     rt::atomic::write_atomic(&a.out, &calibrated.model_bytes)?;
     rt::atomic::write_atomic(&manifest_path, serde_json::to_string_pretty(&calibrated.manifest)?.as_bytes())?;

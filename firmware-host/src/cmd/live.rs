@@ -132,6 +132,7 @@ pub fn run(a: &LiveArgs, mut r: LiveRun<'_>) -> Result<ExitCode> {
     let stop = stop_on_signals()?;
     let stdout = std::io::stdout();
     let mut json_err: Option<std::io::Error> = None;
+    let mut skipped_told = 0usize;
     let summary = rt::live::run_live(r.session, r.source, &mut r.sinks, &opts, &stop, |event| match event {
         LiveEvent::Frame(record, status) => {
             if r.json {
@@ -143,7 +144,15 @@ pub fn run(a: &LiveArgs, mut r: LiveRun<'_>) -> Result<ExitCode> {
                 }
             }
         }
-        LiveEvent::Skipped(m) => eprintln!("edge-depth: warning: skipped {m}"),
+        LiveEvent::Skipped(m) => {
+            // Garbage streams skip thousands of frames: the first ones are told, all are counted.
+            skipped_told += 1;
+            if skipped_told <= rt::limits::MAX_SKIPPED_REASONS {
+                eprintln!("edge-depth: warning: skipped {}", rt::limits::clip_line(m));
+            } else if skipped_told == rt::limits::MAX_SKIPPED_REASONS + 1 {
+                eprintln!("edge-depth: warning: further skipped frames are counted, not listed");
+            }
+        }
         LiveEvent::DeviceLost(m) => eprintln!("edge-depth: warning: {m}; reconnecting"),
         LiveEvent::Reconnected { source, after } => eprintln!("edge-depth: {source} is back after {:.1} s", after.as_secs_f64()),
         LiveEvent::Stats(s) => eprintln!("edge-depth: {}", summary_line(s)),

@@ -11,6 +11,7 @@ pub mod cpu;
 pub mod live;
 pub mod render;
 pub mod shift;
+pub mod signals;
 
 /// How a session runs quantized layers and the fusable float subgraphs (run, bench, info).
 #[derive(clap::Args, Clone, Copy, Debug)]

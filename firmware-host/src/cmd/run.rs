@@ -1,6 +1,6 @@
 //! `edge-depth run`: depth maps for a file stream.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::{bail, Result};
@@ -9,6 +9,7 @@ use clap::Args;
 use edge_depth_runtime as rt;
 
 use super::live::{LiveArgs, LiveRun};
+use super::signals;
 use crate::{parse_size, progress_bar};
 use std::io::Write;
 
@@ -39,6 +40,33 @@ pub struct RunArgs {
     pub live: LiveArgs,
 }
 
+/// What outputs must never replace: the model, the input path itself and every listed image.
+fn protected_inputs(a: &RunArgs, source: &dyn rt::source::FrameSource) -> rt::atomic::Protected {
+    let mut protected = rt::atomic::Protected::default().with("model", &a.model);
+    if a.input != "-" {
+        protected.add("input", Path::new(&a.input));
+    }
+    for file in source.files() {
+        protected.add("input", file);
+    }
+    protected
+}
+
+/// The depth PNG folder of a run, refused when it is the input folder or when an output would
+/// replace an input, the model or another frame's output.
+fn depth_sink(a: &RunArgs, output: &Path, source: &dyn rt::source::FrameSource) -> Result<rt::sink::DepthDirSink> {
+    let input = Path::new(&a.input);
+    if input.is_dir() && input.canonicalize().ok().is_some_and(|i| output.canonicalize().ok() == Some(i)) {
+        bail!("--output {} is the input folder: depth maps would be written among (and over) the images; choose another folder", output.display());
+    }
+    let sink = rt::sink::DepthDirSink::new(output)?.resize_to_source(a.resize_to_source).protect(protected_inputs(a, source));
+    sink.check_inputs(source.files())?;
+    if sink.stale_temps_removed() > 0 {
+        eprintln!("edge-depth: removed {} temporary file(s) a killed run left in {}", sink.stale_temps_removed(), output.display());
+    }
+    Ok(sink)
+}
+
 pub fn run(a: RunArgs) -> Result<ExitCode> {
     if a.live.wants_live() {
         return run_live(a);
@@ -46,11 +74,12 @@ pub fn run(a: RunArgs) -> Result<ExitCode> {
     let Some(output) = a.output.clone() else { bail!("--output DIR is required (or watch the run with --serve, --display or --snapshot-every)") };
     let session = rt::session::Session::load(&a.model, &a.kernels.session_options(a.threads, a.size))?;
     let mut source = rt::source::open_source(&a.input)?;
-    let mut sink = rt::sink::DepthDirSink::new(&output)?.resize_to_source(a.resize_to_source);
+    let mut sink = depth_sink(&a, &output, source.as_ref())?;
+    let stop = signals::Stop::install()?;
     let pb = progress_bar(source.len_hint(), false);
     let stdout = std::io::stdout();
     let mut json_err: Option<std::io::Error> = None;
-    let summary = rt::pipeline::run(&session, source.as_mut(), &mut sink, |event| match event {
+    let mut summary = rt::pipeline::run_until(&session, source.as_mut(), &mut sink, &stop.flag, |event| match event {
         rt::pipeline::Event::Done(record, _, _) => {
             pb.inc(1);
             pb.set_message(format!("{:.0} ms", record.latency_ms));
@@ -63,18 +92,26 @@ pub fn run(a: RunArgs) -> Result<ExitCode> {
             }
         }
         rt::pipeline::Event::Skipped(e) => {
-            pb.suspend(|| eprintln!("edge-depth: warning: skipped {e}"));
+            pb.suspend(|| eprintln!("edge-depth: warning: skipped {}", rt::limits::clip_line(&e.to_string())));
         }
     })?;
     pb.finish_and_clear();
-    if let Some(e) = json_err {
-        bail!("writing JSON records to stdout: {e}");
+    summary.stopped = stop.name().map(str::to_owned);
+    if summary.skipped > summary.skipped_reasons.len() {
+        eprintln!(
+            "edge-depth: warning: {} more skipped frame(s) not listed (summary.json keeps the first {})",
+            summary.skipped - summary.skipped_reasons.len(),
+            summary.skipped_reasons.len()
+        );
     }
     let summary_path = output.join("summary.json");
     rt::atomic::write_atomic(&summary_path, serde_json::to_string_pretty(&summary)?.as_bytes())?;
+    if let Some(e) = json_err {
+        bail!("writing JSON records to stdout: {e}");
+    }
     let l = &summary.latency;
     eprintln!(
-        "{} frames ({} skipped) from {} -> {}; latency p50 {:.1} ms, p95 {:.1} ms, p99 {:.1} ms ({} thread{})",
+        "{} frames ({} skipped) from {} -> {}; latency p50 {:.1} ms, p95 {:.1} ms, p99 {:.1} ms ({} thread{}){}",
         summary.frames,
         summary.skipped,
         summary.source,
@@ -83,8 +120,12 @@ pub fn run(a: RunArgs) -> Result<ExitCode> {
         l.p95_ms,
         l.p99_ms,
         summary.threads,
-        if summary.threads == 1 { "" } else { "s" }
+        if summary.threads == 1 { "" } else { "s" },
+        summary.stopped.as_deref().map(|s| format!("; stopped by {s}")).unwrap_or_default()
     );
+    if let Some(code) = stop.exit_code() {
+        return Ok(ExitCode::from(code));
+    }
     if summary.frames == 0 && summary.skipped == 0 {
         bail!("{}: no frames", a.input);
     }
@@ -101,8 +142,7 @@ fn run_live(a: RunArgs) -> Result<ExitCode> {
     let source = rt::source::open_source(&a.input)?;
     let mut sinks: Vec<Box<dyn rt::live::LiveSink>> = Vec::new();
     if let Some(out) = &a.output {
-        let sink = rt::sink::DepthDirSink::new(out)?.resize_to_source(a.resize_to_source);
-        sinks.push(Box::new(rt::live::PlainSink(sink)));
+        sinks.push(Box::new(rt::live::PlainSink(depth_sink(&a, out, source.as_ref())?)));
     }
     if let Some(b) = a.live.budget_ms {
         if !(b > 0.0 && b.is_finite()) {

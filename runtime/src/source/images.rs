@@ -7,8 +7,12 @@ use std::path::{Path, PathBuf};
 
 use image::{ImageFormat, RgbImage};
 
+use super::mjpeg::{JpegSplitter, SplitError};
 use super::FrameSource;
+use crate::atomic::file_kind;
+use crate::limits::MAX_IMAGE_FILE_BYTES;
 use crate::{Error, Frame, Result};
+use std::io::Read;
 
 /// Decodes the listed files in order; each frame is named after its file's stem.
 #[derive(Debug)]
@@ -40,18 +44,44 @@ impl FrameSource for ImageListSource {
     fn describe(&self) -> String {
         format!("{} ({} images)", self.description, self.paths.len())
     }
+
+    fn files(&self) -> &[PathBuf] {
+        &self.paths
+    }
 }
 
 fn file_stem(path: &Path) -> String {
     path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default()
 }
 
-/// Reads and decodes one PNG or JPEG file, recognised by its content.
+/// Reads and decodes one PNG or JPEG file, recognised by its content. Files above
+/// [`MAX_IMAGE_FILE_BYTES`] and anything that is not a regular file (`/dev/zero`) are refused
+/// before they are read; a JPEG that ends before its end-of-image marker is a bad frame, not a
+/// half-grey picture.
 pub(crate) fn decode_file(path: &Path) -> Result<RgbImage> {
     let name = path.display().to_string();
-    let bytes = std::fs::read(path).map_err(|e| Error::bad_frame(&name, format!("cannot read: {e}")))?;
+    let meta = std::fs::metadata(path).map_err(|e| Error::bad_frame(&name, format!("cannot read: {e}")))?;
+    if !meta.is_file() {
+        return Err(Error::bad_frame(name, format!("is {}, not an image file", file_kind(&meta))));
+    }
+    if meta.len() > MAX_IMAGE_FILE_BYTES {
+        return Err(Error::bad_frame(name, format!("{} bytes, larger than the {} MiB accepted for one image", meta.len(), MAX_IMAGE_FILE_BYTES >> 20)));
+    }
+    let mut bytes = Vec::new();
+    // take(): the file may grow between the size check and the read.
+    std::fs::File::open(path)
+        .and_then(|f| f.take(MAX_IMAGE_FILE_BYTES + 1).read_to_end(&mut bytes))
+        .map_err(|e| Error::bad_frame(&name, format!("cannot read: {e}")))?;
+    if bytes.len() as u64 > MAX_IMAGE_FILE_BYTES {
+        return Err(Error::bad_frame(name, format!("larger than the {} MiB accepted for one image", MAX_IMAGE_FILE_BYTES >> 20)));
+    }
     if bytes.is_empty() {
         return Err(Error::bad_frame(name, "empty file (0 bytes), not an image"));
+    }
+    if bytes.starts_with(&[0xFF, 0xD8]) {
+        if let Some(Err(e @ SplitError::Truncated { .. })) = JpegSplitter::new(std::io::Cursor::new(&bytes)).next_jpeg() {
+            return Err(Error::bad_frame(name, format!("JPEG {e}")));
+        }
     }
     decode_bytes(&bytes).map_err(|reason| Error::bad_frame(name, reason))
 }

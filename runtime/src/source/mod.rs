@@ -40,6 +40,12 @@ pub trait FrameSource {
     /// One line for logs: what kind of source and which file/stream.
     fn describe(&self) -> String;
 
+    /// The image files a listing source reads, in order (empty for streams): what outputs must
+    /// not replace, and whose names must not collide.
+    fn files(&self) -> &[PathBuf] {
+        &[]
+    }
+
     /// After [`Error::DeviceLost`]: try to open the device again. Files cannot come back.
     fn reconnect(&mut self) -> Result<()> {
         Err(Error::bad_source(self.describe(), "cannot be reopened"))
@@ -56,6 +62,9 @@ impl<S: FrameSource + ?Sized> FrameSource for Box<S> {
     fn describe(&self) -> String {
         (**self).describe()
     }
+    fn files(&self) -> &[PathBuf] {
+        (**self).files()
+    }
     fn reconnect(&mut self) -> Result<()> {
         (**self).reconnect()
     }
@@ -70,6 +79,9 @@ impl<S: FrameSource + ?Sized> FrameSource for &mut S {
     }
     fn describe(&self) -> String {
         (**self).describe()
+    }
+    fn files(&self) -> &[PathBuf] {
+        (**self).files()
     }
     fn reconnect(&mut self) -> Result<()> {
         (**self).reconnect()
@@ -110,7 +122,29 @@ pub fn open_source(spec: &str) -> Result<Box<dyn FrameSource + Send>> {
     if meta.is_dir() {
         return open_folder(path);
     }
+    if is_fifo(&meta) {
+        // A named pipe is a stream like stdin (ffmpeg writing into a mkfifo).
+        let file = File::open(path).map_err(|e| Error::bad_source(spec, format!("cannot open: {e}")))?;
+        return open_stream(file, spec);
+    }
+    if !meta.is_file() {
+        // /dev/zero would be read as one endless "image".
+        return Err(Error::bad_source(
+            spec,
+            format!("is {}, not an image, video file or folder (cameras are --camera DEV; pipes are `-` or a FIFO)", crate::atomic::file_kind(&meta)),
+        ));
+    }
     open_file(path, meta.len())
+}
+
+#[cfg(unix)]
+fn is_fifo(meta: &std::fs::Metadata) -> bool {
+    std::os::unix::fs::FileTypeExt::is_fifo(&meta.file_type())
+}
+
+#[cfg(not(unix))]
+fn is_fifo(_: &std::fs::Metadata) -> bool {
+    false
 }
 
 fn is_glob(spec: &str) -> bool {
@@ -480,6 +514,45 @@ mod tests {
         // Short input: fewer bytes than the sniffing prefix.
         let err = open_stream(Cursor::new(b"YUV".to_vec()), "<stdin>").err().unwrap();
         assert!(err.to_string().starts_with("<stdin>: "), "{err}");
+    }
+
+    /// Row 4: `/dev/zero` was decoded as one endless image (2 GB in 2 s).
+    #[cfg(unix)]
+    #[test]
+    fn row_04_device_nodes_are_refused_fifos_are_streams() {
+        let err = open_source("/dev/zero").err().unwrap().to_string();
+        assert!(err.contains("/dev/zero") && err.contains("character device"), "{err}");
+        let dir = tempfile::tempdir().unwrap();
+        let fifo = dir.path().join("pipe");
+        assert!(std::process::Command::new("mkfifo").arg(&fifo).status().unwrap().success());
+        let writer = {
+            let fifo = fifo.clone();
+            std::thread::spawn(move || {
+                let mut y4m = b"YUV4MPEG2 W2 H2 C444\nFRAME\n".to_vec();
+                y4m.extend([128u8; 12]);
+                std::fs::write(fifo, y4m).unwrap();
+            })
+        };
+        let src = open_source(fifo.to_str().unwrap()).unwrap();
+        assert_eq!(names(&collect(src)), ["frame_000000"]);
+        writer.join().unwrap();
+    }
+
+    /// Row 18: a JPEG cut in half decoded "fine", its lower half grey.
+    #[test]
+    fn row_18_truncated_jpeg_is_a_bad_frame() {
+        let dir = tempfile::tempdir().unwrap();
+        let whole = jpeg(&pattern(64, 48, 4));
+        let p = dir.path().join("half.jpg");
+        std::fs::write(&p, &whole[..whole.len() / 2]).unwrap();
+        let frames = collect(open_source(p.to_str().unwrap()).unwrap());
+        let err = frames[0].as_ref().unwrap_err().to_string();
+        assert!(err.contains("half.jpg") && err.contains("truncated"), "{err}");
+        // Bytes after the end-of-image marker (camera trailers) do not count as truncation.
+        let mut padded = whole.clone();
+        padded.extend_from_slice(b"trailer");
+        std::fs::write(&p, &padded).unwrap();
+        assert!(collect(open_source(p.to_str().unwrap()).unwrap())[0].is_ok());
     }
 
     #[test]
