@@ -56,7 +56,9 @@ pub fn calibrate(model_path: &Path, images: &str, output_name: &Path, opts: &Cal
     ensure_float_model(&model.proto, model_path)?;
     let the_plan = plan(&model.proto, &opts.plan)?;
     if the_plan.targets.is_empty() {
-        return Err(Error::Invalid(format!("{}: no Conv or MatMul with a constant weight to quantize", model_path.display())));
+        let head_only = the_plan.excluded.iter().any(|e| e.reason == "final head convolution");
+        let hint = if head_only { " (the final head convolution is kept float by default: add --quantize-head to quantize it)" } else { "" };
+        return Err(Error::Invalid(format!("{}: no Conv or MatMul with a constant weight to quantize{hint}", model_path.display())));
     }
 
     // Tap: every quantized activation becomes an extra graph output, after the real one.

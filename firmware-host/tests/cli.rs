@@ -981,3 +981,289 @@ fn row_14_sigint_and_sigterm_end_a_file_run_with_a_stopped_summary() {
         no_temp_files(&out);
     }
 }
+
+/// A foreign model: `x` [1, 3, H, W] -> a 1x1 conv averaging the channels -> `tail` ops -> output.
+fn averaging_model(dir: &Path, name: &str, input: &[usize], tail: &[&str]) -> PathBuf {
+    use edge_depth_models::graph::{Attr, Graph};
+    let mut g = Graph::default();
+    let x = g.input("x", input);
+    let w = g.weight("w", &[1, 3, 1, 1], vec![1.0 / 3.0; 3]);
+    let mut shape = input.to_vec();
+    if shape.len() > 1 {
+        shape[1] = 1;
+    }
+    let mut y = g.node("Conv", "head", &[&x.name, &w.name], vec![("kernel_shape", Attr::Ints(vec![1, 1]))], shape.clone());
+    for op in tail {
+        y = match *op {
+            "Zero" => {
+                let zero = g.scalar("zero", 0.0);
+                g.node("Mul", "times_zero", &[&y.name, &zero.name], vec![], shape.clone())
+            }
+            op => g.node(op, &op.to_lowercase(), &[&y.name], vec![], shape.clone()),
+        };
+    }
+    g.output(&y);
+    let path = dir.join(name);
+    std::fs::write(&path, prost::Message::encode_to_vec(&g.into_model(name, vec![]))).unwrap();
+    path
+}
+
+#[test]
+fn row_01_a_style_model_that_is_not_one_is_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let out = dir.path().join("styled");
+    let o = edge_depth(&["shift", "--kind", "style", "--style-model", model.to_str().unwrap(), "--input", samples().join("rocket.jpg").to_str().unwrap(), "--output", out.to_str().unwrap(), "--quiet"]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    let err = stderr(&o);
+    assert!(err.contains("tiny.onnx") && err.contains("not a style-transfer network") && !err.contains("panicked"), "{err}");
+}
+
+#[test]
+fn row_03_huge_inputs_are_refused_before_any_allocation() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out");
+    let rocket = samples().join("rocket.jpg");
+    for (name, dims) in [("wide.onnx", [1, 3, 100_000, 100_000]), ("wrapping.onnx", [1, 3, 1 << 40, 1 << 40])] {
+        let model = averaging_model(dir.path(), name, &dims, &[]);
+        for args in [vec!["info", model.to_str().unwrap()], vec!["run", "--model", model.to_str().unwrap(), "--input", rocket.to_str().unwrap(), "--output", out.to_str().unwrap()], vec!["bench", "--model", model.to_str().unwrap()]] {
+            let o = edge_depth(&args);
+            assert_eq!(o.status.code(), Some(2), "{args:?}: {}", stderr(&o));
+            let err = stderr(&o);
+            assert!(err.contains(name) && err.contains("more than the") && !err.contains("memory allocation"), "{args:?}: {err}");
+        }
+    }
+    let model = tiny_model(dir.path());
+    for size in ["100000x100000", "1099511627776x1099511627776"] {
+        let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--size", size, "--input", rocket.to_str().unwrap(), "--output", out.to_str().unwrap()]);
+        assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+        assert!(stderr(&o).contains("larger than"), "{}", stderr(&o));
+    }
+}
+
+#[test]
+fn row_04_a_device_as_input_is_refused_at_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let out = dir.path().join("out");
+    let started = std::time::Instant::now();
+    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", "/dev/zero", "--output", out.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("/dev/zero") && stderr(&o).contains("character device"), "{}", stderr(&o));
+    assert!(started.elapsed() < std::time::Duration::from_secs(60));
+}
+
+#[test]
+fn row_17_a_stream_of_markers_and_a_million_dimensions_stay_short() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let markers = dir.path().join("markers.mjpeg");
+    std::fs::write(&markers, [0xFFu8, 0xD8].repeat(10_000)).unwrap();
+    let out = dir.path().join("out");
+    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", markers.to_str().unwrap(), "--output", out.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    let lines = stderr(&o).lines().count();
+    assert!(lines < 110, "{lines} stderr lines");
+    let json = std::fs::read(out.join("summary.json")).unwrap();
+    assert!(json.len() < 64 * 1024, "summary.json is {} bytes", json.len());
+    let summary: serde_json::Value = serde_json::from_slice(&json).unwrap();
+    assert_eq!(summary["skipped"], 10_000);
+    assert_eq!(summary["skipped_reasons"].as_array().unwrap().len(), 100);
+
+    let many = averaging_model(dir.path(), "many_dims.onnx", &vec![1; 1_000_000], &[]);
+    let o = edge_depth(&["info", many.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    let err = stderr(&o);
+    assert!(err.len() < 4096 && err.contains("many_dims.onnx") && err.contains("1000000 dimensions"), "{} bytes: {}", err.len(), &err[..err.len().min(300)]);
+}
+
+#[test]
+fn row_18_nan_infinite_and_negative_model_outputs_are_reported() {
+    let dir = tempfile::tempdir().unwrap();
+    let rocket = samples().join("rocket.jpg");
+    for (name, tail, what) in [("nan.onnx", &["Neg", "Sqrt"][..], "NaN"), ("inf.onnx", &["Zero", "Reciprocal"][..], "infinite"), ("negative.onnx", &["Neg"][..], "negative")] {
+        let model = averaging_model(dir.path(), name, &[1, 3, 32, 32], tail);
+        let out = dir.path().join(format!("out_{name}"));
+        let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", rocket.to_str().unwrap(), "--output", out.to_str().unwrap(), "--json"]);
+        assert_eq!(o.status.code(), Some(1), "{name}: {}", stderr(&o));
+        let err = stderr(&o);
+        assert!(err.contains("not an inverse-depth map") && err.contains(what) && err.contains("rocket"), "{name}: {err}");
+        assert!(!out.join("rocket.png").exists() && o.stdout.is_empty(), "{name}: nothing is claimed for the frame");
+        let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+        assert_eq!((summary["frames"].as_u64(), summary["skipped"].as_u64()), (Some(0), Some(1)), "{name}");
+    }
+    // A valid map whose median pixel is infinitely far (inverse depth 0): no made-up 1000000 m.
+    let model = averaging_model(dir.path(), "sky.onnx", &[1, 3, 32, 32], &["Zero"]);
+    let out = dir.path().join("out_sky");
+    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", rocket.to_str().unwrap(), "--output", out.to_str().unwrap(), "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let record: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert!(record["depth_median_m"].is_null(), "{record}");
+}
+
+#[test]
+fn row_20_errors_say_what_is_wrong() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let afile = dir.path().join("afile");
+    std::fs::write(&afile, b"x").unwrap();
+    let rocket = samples().join("rocket.jpg");
+    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", rocket.to_str().unwrap(), "--output", afile.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    let err = stderr(&o);
+    assert!(err.contains("afile: output path exists and is a regular file, not a folder") && !err.contains("os error"), "{err}");
+
+    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", rocket.to_str().unwrap(), "--serve", "18080"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("HOST:PORT"), "{}", stderr(&o));
+
+    let flat = averaging_model(dir.path(), "zero_height.onnx", &[1, 3, 0, 32], &[]);
+    let o = edge_depth(&["info", flat.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("zero_height.onnx") && stderr(&o).contains("1x3x0x32") && stderr(&o).contains("zero"), "{}", stderr(&o));
+
+    let o = edge_depth(&["--model", model.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("error:") && stderr(&o).contains("--camera"), "{}", stderr(&o));
+
+    // A model whose only conv is the depth head: the message names the switch that quantizes it.
+    let head = averaging_model(dir.path(), "head_only.onnx", &[1, 3, 32, 32], &["Relu"]);
+    let o = edge_depth(&["calibrate", "--model", head.to_str().unwrap(), "--images", samples().to_str().unwrap(), "--out", dir.path().join("q.onnx").to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("--quantize-head"), "{}", stderr(&o));
+}
+
+/// A live `run` reading JPEGs from stdin with the preview on; returns (child, stdin, URL host:port,
+/// the stderr collector). The stream stays open until the caller drops stdin.
+fn serving_run(model: &Path) -> (std::process::Child, std::process::ChildStdin, String, std::thread::JoinHandle<String>) {
+    use std::io::Write;
+    let mut child = Command::new(BIN)
+        .args(["run", "--model", model.to_str().unwrap(), "--input", "-", "--serve", "127.0.0.1:0", "--budget-ms", "1000"])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut stdin = child.stdin.take().unwrap();
+    stdin.write_all(&sample_jpeg("rocket.jpg")).unwrap();
+    stdin.flush().unwrap();
+    let (line, rest) = wait_for_line(child.stderr.take().unwrap(), "preview on http://");
+    let addr = line.split("preview on http://").nth(1).unwrap().trim().trim_end_matches('/').to_owned();
+    (child, stdin, addr, rest)
+}
+
+fn proc_status(pid: u32, field: &str) -> u64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    status.lines().find_map(|l| l.strip_prefix(field)).unwrap().split_whitespace().next().unwrap().parse().unwrap()
+}
+
+fn open_fds(pid: u32) -> usize {
+    std::fs::read_dir(format!("/proc/{pid}/fd")).unwrap().count()
+}
+
+#[test]
+fn row_02_an_endless_header_line_does_not_grow_the_preview() {
+    use std::io::{Read, Write};
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let (mut child, stdin, addr, rest) = serving_run(&model);
+    let rss_before = proc_status(child.id(), "VmRSS:");
+    let mut sock = std::net::TcpStream::connect(&addr).unwrap();
+    sock.set_write_timeout(Some(std::time::Duration::from_secs(10))).unwrap();
+    sock.set_read_timeout(Some(std::time::Duration::from_secs(10))).unwrap();
+    sock.write_all(b"GET / HTTP/1.1\r\nX-Long: ").unwrap();
+    // Up to 256 MiB of one header line; the server must stop reading long before.
+    let chunk = vec![b'a'; 1 << 20];
+    let mut sent = 0usize;
+    while sent < 256 << 20 {
+        match sock.write(&chunk) {
+            Ok(n) => sent += n,
+            Err(_) => break,
+        }
+    }
+    assert!(sent < 64 << 20, "the server kept reading: {sent} bytes");
+    let mut answer = Vec::new();
+    let _ = sock.read_to_end(&mut answer);
+    let answer = String::from_utf8_lossy(&answer);
+    assert!(answer.is_empty() || answer.starts_with("HTTP/1.1 431"), "{answer}");
+    let rss_after = proc_status(child.id(), "VmRSS:");
+    assert!(rss_after < rss_before + 32 * 1024, "RSS {rss_before} kB -> {rss_after} kB");
+    // Still serving.
+    let page = minreq::get(format!("http://{addr}/")).with_timeout(20).send().unwrap();
+    assert_eq!(page.status_code, 200);
+    drop(stdin);
+    let _ = child.wait();
+    let _ = rest.join();
+}
+
+#[test]
+fn row_15_slowloris_keeps_threads_and_descriptors_bounded() {
+    use std::io::Write;
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let (mut child, stdin, addr, rest) = serving_run(&model);
+    let pid = child.id();
+    let (threads_before, fds_before) = (proc_status(pid, "Threads:"), open_fds(pid));
+    // 300 connections, each trickling a byte every 500 ms for 4 s.
+    let mut socks: Vec<std::net::TcpStream> = (0..300).filter_map(|_| std::net::TcpStream::connect(&addr).ok()).collect();
+    let (mut max_threads, mut max_fds) = (0, 0);
+    for round in 0..8 {
+        for s in &mut socks {
+            let _ = s.write_all(&[b"GET / HTTP/1.1\r\n"[round % 16]]);
+        }
+        max_threads = max_threads.max(proc_status(pid, "Threads:"));
+        max_fds = max_fds.max(open_fds(pid));
+        std::thread::sleep(std::time::Duration::from_millis(500));
+    }
+    assert!(max_threads <= threads_before + 1, "threads {threads_before} -> {max_threads}");
+    // The listener's queue and the pool's connections, nothing per attacker.
+    assert!(max_fds <= fds_before + 16 + 8 + 4, "descriptors {fds_before} -> {max_fds}");
+    // Every trickling connection was answered (503, 408) or closed by the deadline.
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(20);
+    for s in &mut socks {
+        s.set_read_timeout(Some(deadline.saturating_duration_since(std::time::Instant::now()).max(std::time::Duration::from_millis(10)))).unwrap();
+        let mut buf = Vec::new();
+        let r = std::io::Read::read_to_end(s, &mut buf);
+        assert!(r.is_ok() || r.as_ref().is_err_and(|e| e.kind() == std::io::ErrorKind::ConnectionReset), "a connection still open after the deadline: {r:?}");
+    }
+    drop(socks);
+    let page = minreq::get(format!("http://{addr}/")).with_timeout(20).send().unwrap();
+    assert_eq!(page.status_code, 200);
+    drop(stdin);
+    let _ = child.wait();
+    let _ = rest.join();
+}
+
+#[test]
+fn row_11_a_model_with_external_data_loads_and_runs_like_the_inline_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let inline = averaging_model(dir.path(), "inline.onnx", &[1, 3, 32, 32], &["Relu"]);
+    // The same graph with its weight in `weights.bin`, as onnx.save(..., save_as_external_data=True) writes it.
+    let mut proto: tract_onnx::pb::ModelProto = prost::Message::decode(std::fs::read(&inline).unwrap().as_slice()).unwrap();
+    let graph = proto.graph.as_mut().unwrap();
+    let w = graph.initializer.iter_mut().find(|t| t.name == "w").unwrap();
+    let bytes = std::mem::take(&mut w.raw_data);
+    std::fs::write(dir.path().join("weights.bin"), [vec![7u8; 16], bytes.clone()].concat()).unwrap();
+    w.data_location = Some(tract_onnx::pb::tensor_proto::DataLocation::External as i32);
+    for (key, value) in [("location", "weights.bin".to_string()), ("offset", "16".into()), ("length", bytes.len().to_string())] {
+        w.external_data.push(tract_onnx::pb::StringStringEntryProto { key: key.into(), value });
+    }
+    let external = dir.path().join("external.onnx");
+    std::fs::write(&external, prost::Message::encode_to_vec(&proto)).unwrap();
+    let rocket = samples().join("rocket.jpg");
+    let mut depth = Vec::new();
+    for model in [&inline, &external] {
+        let out = dir.path().join(format!("out_{}", model.file_stem().unwrap().to_string_lossy()));
+        let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", rocket.to_str().unwrap(), "--output", out.to_str().unwrap()]);
+        assert!(o.status.success(), "{}: {}", model.display(), stderr(&o));
+        depth.push(std::fs::read(out.join("rocket.png")).unwrap());
+        assert!(edge_depth(&["info", model.to_str().unwrap()]).status.success());
+    }
+    assert_eq!(depth[0], depth[1], "the same weights give the same depth map");
+    // The data file gone: the error names the model, the tensor and the file.
+    std::fs::remove_file(dir.path().join("weights.bin")).unwrap();
+    let o = edge_depth(&["info", external.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    let err = stderr(&o);
+    assert!(err.contains("external.onnx") && err.contains("\"w\"") && err.contains("weights.bin"), "{err}");
+}

@@ -9,7 +9,7 @@
 mod canvas;
 mod framebuffer;
 mod hud;
-mod preview;
+pub mod preview;
 mod snapshot;
 
 pub use canvas::RgbCanvas;

@@ -216,3 +216,95 @@ fn preview_on_a_taken_address_names_it() {
     let err = PreviewServer::bind(&addr).err().unwrap().to_string();
     assert!(err.contains(&addr) && err.contains("cannot listen"), "{err}");
 }
+
+/// One raw HTTP exchange: sends `request`, reads until the server closes (bounded: 10 s).
+/// Returns (status line, header block lower-cased, body).
+fn raw_http(addr: std::net::SocketAddr, request: &str) -> (String, String, Vec<u8>) {
+    use std::io::{Read, Write};
+    let mut s = std::net::TcpStream::connect(addr).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    s.write_all(request.as_bytes()).unwrap();
+    let mut all = Vec::new();
+    let _ = s.read_to_end(&mut all);
+    let split = all.windows(4).position(|w| w == b"\r\n\r\n").map_or(all.len(), |p| p + 4);
+    let head = String::from_utf8_lossy(&all[..split]).into_owned();
+    let status = head.lines().next().unwrap_or("").to_owned();
+    (status, head.to_ascii_lowercase(), all[split.min(all.len())..].to_vec())
+}
+
+/// Reads a response's status line and headers only (for streams, which do not end).
+fn stream_status(s: &mut std::net::TcpStream) -> String {
+    use std::io::Read;
+    s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    let mut head = Vec::new();
+    let mut byte = [0u8];
+    while !head.ends_with(b"\r\n\r\n") && head.len() < 4096 {
+        match s.read(&mut byte) {
+            Ok(1) => head.push(byte[0]),
+            _ => break,
+        }
+    }
+    String::from_utf8_lossy(&head).lines().next().unwrap_or("").to_owned()
+}
+
+/// Row 16: the stream cap answered every path with 503; other methods got 200 and the page;
+/// HEAD got a body; `/stream?x=1` was a 404.
+#[test]
+fn row_16_status_codes_methods_head_queries_and_the_stream_cap() {
+    use std::io::Write;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let server = std::sync::Arc::new(std::sync::Mutex::new(PreviewServer::bind("127.0.0.1:0").unwrap()));
+    let addr = server.lock().unwrap().local_addr();
+    let publishing = std::sync::Arc::new(AtomicBool::new(true));
+    let publisher = {
+        let (server, publishing) = (server.clone(), publishing.clone());
+        std::thread::spawn(move || {
+            let img = hud(Layout::SideBySide).render(&camera(), &depth(), &status(false));
+            let mut jpeg = Vec::new();
+            image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 80).encode_image(&img).unwrap();
+            while publishing.load(Ordering::Relaxed) {
+                server.lock().unwrap().publish_jpeg(jpeg.clone());
+                std::thread::sleep(Duration::from_millis(50));
+            }
+        })
+    };
+    for method in ["POST", "PUT", "DELETE", "TRACE", "PATCH"] {
+        let (status, head, body) = raw_http(addr, &format!("{method} / HTTP/1.1\r\nHost: x\r\nContent-Length: 0\r\n\r\n"));
+        assert!(status.starts_with("HTTP/1.1 405"), "{method}: {status}");
+        assert!(head.contains("allow: get, head") && body.is_empty(), "{method}: {head}");
+    }
+    let (status, head, body) = raw_http(addr, "HEAD / HTTP/1.1\r\nHost: x\r\n\r\n");
+    assert!(status.starts_with("HTTP/1.1 200") && head.contains("content-type: text/html") && body.is_empty(), "{status} {head} {} bytes", body.len());
+    // GET waits for the publisher's first frame; HEAD then describes it.
+    assert_eq!(minreq::get(format!("http://{addr}/frame.jpg")).with_timeout(10).send().unwrap().status_code, 200);
+    let (status, head, body) = raw_http(addr, "HEAD /frame.jpg?t=1 HTTP/1.1\r\n\r\n");
+    assert!(status.starts_with("HTTP/1.1 200") && head.contains("image/jpeg") && body.is_empty(), "{status}");
+    let (status, _, body) = raw_http(addr, "GET /index.html?from=bookmark HTTP/1.0\r\n\r\n");
+    assert!(status.starts_with("HTTP/1.1 200") && String::from_utf8_lossy(&body).contains("/stream"), "{status}");
+    let (status, _, _) = raw_http(addr, "GET /nope?x HTTP/1.1\r\n\r\n");
+    assert!(status.starts_with("HTTP/1.1 404"), "{status}");
+    let (status, _, _) = raw_http(addr, "GET / HTTP/3\r\n\r\n");
+    assert!(status.starts_with("HTTP/1.1 505"), "{status}");
+    let (status, _, _) = raw_http(addr, "nonsense\r\n\r\n");
+    assert!(status.starts_with("HTTP/1.1 400"), "{status}");
+
+    // 50 stream clients: MAX_STREAMS play, the rest get 503; the page and single frames still work.
+    let mut streams = Vec::new();
+    for _ in 0..50 {
+        let mut s = std::net::TcpStream::connect(addr).unwrap();
+        s.write_all(b"GET /stream?x=1 HTTP/1.1\r\nHost: x\r\n\r\n").unwrap();
+        streams.push(s);
+    }
+    let statuses: Vec<String> = streams.iter_mut().map(stream_status).collect();
+    let playing = statuses.iter().filter(|s| s.starts_with("HTTP/1.1 200")).count();
+    let refused = statuses.iter().filter(|s| s.starts_with("HTTP/1.1 503")).count();
+    assert_eq!((playing, refused), (edge_depth_hud::preview::MAX_STREAMS, 50 - edge_depth_hud::preview::MAX_STREAMS), "{statuses:?}");
+    let page = minreq::get(format!("http://{addr}/")).with_timeout(10).send().unwrap();
+    assert_eq!(page.status_code, 200);
+    let frame = minreq::get(format!("http://{addr}/frame.jpg")).with_timeout(10).send().unwrap();
+    assert_eq!(frame.status_code, 200);
+    assert!(image::load_from_memory(frame.as_bytes()).is_ok());
+    drop(streams);
+    publishing.store(false, Ordering::Relaxed);
+    publisher.join().unwrap();
+}
