@@ -200,20 +200,51 @@ fn resident_bytes() -> u64 {
     pages * 4096
 }
 
-/// Samples resident memory every 1000 frames.
-struct MemoryProbe(Arc<Mutex<Vec<u64>>>);
+/// Threads of this process whose name starts with `prefix` (the live loop's capture thread, the
+/// preview's pool): other tests of this binary run beside the soak and start threads of their own.
+fn threads_named(prefix: &str) -> usize {
+    std::fs::read_dir("/proc/self/task")
+        .map(|tasks| tasks.filter_map(|t| std::fs::read_to_string(t.ok()?.path().join("comm")).ok()).filter(|c| c.starts_with(prefix)).count())
+        .unwrap_or(0)
+}
+
+/// Samples resident memory and edge-depth's threads every `.1` frames.
+struct MemoryProbe(Arc<Mutex<Vec<(u64, usize)>>>, u64);
 
 impl LiveSink for MemoryProbe {
     fn show(&mut self, _: &Frame, _: &DepthMap, status: &FrameStatus) -> Result<()> {
-        if status.frames % 1000 == 0 {
-            self.0.lock().unwrap().push(resident_bytes());
+        if status.frames % self.1 == 0 {
+            self.0.lock().unwrap().push((resident_bytes(), threads_named("edge-depth")));
         }
         Ok(())
     }
 }
 
-#[test]
-fn soak_ten_thousand_frames_in_flat_memory() {
+/// A preview viewer on a slow link: reads `/stream` 512 bytes every 20 ms until `stop`; returns
+/// the bytes it got.
+fn slow_viewer(addr: std::net::SocketAddr, stop: Arc<AtomicBool>) -> std::thread::JoinHandle<usize> {
+    std::thread::spawn(move || {
+        use std::io::{Read, Write};
+        let Ok(mut s) = std::net::TcpStream::connect(addr) else { return 0 };
+        let _ = s.set_read_timeout(Some(Duration::from_secs(5)));
+        let _ = s.write_all(b"GET /stream HTTP/1.1\r\nHost: soak\r\n\r\n");
+        let (mut got, mut buf) = (0, [0u8; 512]);
+        while !stop.load(Ordering::Relaxed) {
+            match s.read(&mut buf) {
+                Ok(0) | Err(_) => break,
+                Ok(n) => got += n,
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        got
+    })
+}
+
+/// `total` camera buffers (YUYV and MJPEG from the sample photos) at 1000 fps through the camera
+/// policy (the newest frame wins), the HUD and a preview with a slow viewer attached, the
+/// camera vanishing for 50 ms every 2,500 buffers. Memory and thread count stay flat, and every
+/// buffer is accounted for: inferred, dropped for a newer one, or bad.
+fn soak_with_faults(total: usize, sample_every: u64) {
     let dir = tempfile::tempdir().unwrap();
     let session = tiny_session(dir.path(), 64, 32);
     let images = camera_images(64, 32);
@@ -223,16 +254,55 @@ fn soak_ten_thousand_frames_in_flat_memory() {
     let mut hud = edge_depth_hud::Hud::new(info, edge_depth_hud::Layout::SideBySide);
     hud.pane_width = 64;
     let snapshots = edge_depth_hud::SnapshotOutput::new(dir.path().join("snap"), 5000).unwrap();
+    let preview = edge_depth_hud::PreviewServer::bind("127.0.0.1:0").unwrap();
+    let viewer_stop = Arc::new(AtomicBool::new(false));
+    let viewer = slow_viewer(preview.local_addr(), viewer_stop.clone());
     let mut sinks: Vec<Box<dyn LiveSink>> =
-        vec![Box::new(edge_depth_hud::HudSink::new(hud, vec![Box::new(snapshots)])), Box::new(MemoryProbe(samples.clone()))];
-    let opts = LiveOptions { policy: SlotPolicy::Wait, ..LiveOptions::default() };
-    let (s, _) = live(&session, CameraSource::new(camera(buffers, 0.0, Some(10_000))), &mut sinks, opts, &AtomicBool::new(false));
-    assert_eq!((s.stats.frames, s.stats.bad_frames), (10_000, 0));
+        vec![Box::new(edge_depth_hud::HudSink::new(hud, vec![Box::new(snapshots), Box::new(preview)])), Box::new(MemoryProbe(samples.clone(), sample_every))];
+    let every = 2_500;
+    let camera = camera(buffers, 1000.0, Some(total)).with_repeating_outage(every, Duration::from_millis(50));
+    let opts = LiveOptions {
+        budget: Some(Duration::from_millis(5)),
+        backoff_initial: Duration::from_millis(10),
+        backoff_max: Duration::from_millis(40),
+        ..LiveOptions::default()
+    };
+    let (s, ev) = live(&session, CameraSource::new(camera), &mut sinks, opts, &AtomicBool::new(false));
+    drop(sinks);
+    viewer_stop.store(true, Ordering::Relaxed);
+    let viewed = viewer.join().unwrap();
+    let st = &s.stats;
+    eprintln!(
+        "soak of {total} buffers: {} inferred, {} dropped, {} bad, {} deadline misses, {} outages ({} reconnects), {:.1} s; the slow viewer read {viewed} bytes",
+        st.frames, st.dropped, st.bad_frames, st.deadline_misses, st.disconnects, st.reconnects, st.elapsed_s
+    );
+    assert_eq!(st.captured + st.bad_frames, total as u64, "every buffer the camera delivered was taken");
+    assert_eq!(st.frames + st.dropped, st.captured, "every captured frame was inferred or dropped for a newer one");
+    assert_eq!(st.bad_frames, 0);
+    assert!(st.deadline_misses <= st.frames);
+    let outages = (total / every) as u64;
+    assert_eq!((st.disconnects, st.reconnects, ev.lost as u64), (outages, outages, outages), "the camera vanished and came back every {every} buffers");
+    assert!(viewed > 0, "the slow viewer was served");
     let samples = samples.lock().unwrap();
-    assert_eq!(samples.len(), 10);
-    // After the first thousand frames (allocator and tract warm), memory must not grow.
-    let (first, peak) = (samples[0], *samples.iter().max().unwrap());
-    eprintln!("resident memory every 1000 frames (MiB): {:?}", samples.iter().map(|b| b / (1 << 20)).collect::<Vec<_>>());
-    assert!(peak - first < 4 << 20, "resident memory grew from {first} to {peak} bytes over 10,000 frames");
-    assert_eq!(std::fs::read_dir(dir.path().join("snap")).unwrap().count(), 2, "a snapshot every 5000 frames");
+    assert!(samples.len() as u64 == st.frames / sample_every && samples.len() >= 3, "{} samples of {} frames", samples.len(), st.frames);
+    // After the first sample (allocator and tract warm), memory must not grow.
+    let first = samples[0].0;
+    let peak = samples.iter().map(|s| s.0).max().unwrap();
+    eprintln!("resident memory every {sample_every} frames (MiB): {:?}", samples.iter().map(|s| s.0 / (1 << 20)).collect::<Vec<_>>());
+    assert!(peak - first < 4 << 20, "resident memory grew from {first} to {peak} bytes over {total} buffers");
+    let threads: Vec<usize> = samples.iter().map(|s| s.1).collect();
+    assert!(threads.iter().all(|&t| t == threads[0]), "edge-depth threads changed during the run: {threads:?}");
+    assert_eq!(std::fs::read_dir(dir.path().join("snap")).unwrap().count() as u64, st.frames / 5000, "a snapshot every 5000 frames");
+}
+
+#[test]
+fn soak_ten_thousand_frames_with_outages_and_a_slow_viewer_in_flat_memory() {
+    soak_with_faults(10_000, 200);
+}
+
+/// The long soak (about two minutes): `scripts/soak` runs it.
+#[test]
+#[ignore]
+fn soak_hundred_thousand_frames_with_outages_and_a_slow_viewer_in_flat_memory() {
+    soak_with_faults(100_000, 1000);
 }

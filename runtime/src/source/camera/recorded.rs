@@ -24,6 +24,9 @@ pub struct RecordedCapture {
     delivered: usize,
     next_due: Option<Instant>,
     outage: Option<Outage>,
+    /// With [`RecordedCapture::with_repeating_outage`]: buffers between the end of one outage
+    /// and the next.
+    outage_every: Option<usize>,
     /// Set while the device is gone: when it comes back.
     gone_until: Option<Instant>,
 }
@@ -33,11 +36,18 @@ impl RecordedCapture {
     pub fn new(name: impl Into<String>, buffers: Vec<RawFrame>, fps: f64, total: Option<usize>) -> Self {
         assert!(!buffers.is_empty(), "a recording needs at least one buffer");
         let interval = if fps > 0.0 { Duration::from_secs_f64(1.0 / fps) } else { Duration::ZERO };
-        RecordedCapture { name: name.into(), buffers, total, interval, delivered: 0, next_due: None, outage: None, gone_until: None }
+        RecordedCapture { name: name.into(), buffers, total, interval, delivered: 0, next_due: None, outage: None, outage_every: None, gone_until: None }
     }
 
     pub fn with_outage(mut self, outage: Outage) -> Self {
         self.outage = Some(outage);
+        self
+    }
+
+    /// The device vanishes every `every` buffers, for `duration` each time (a loose cable).
+    pub fn with_repeating_outage(mut self, every: usize, duration: Duration) -> Self {
+        self.outage = Some(Outage { after_frames: every, duration });
+        self.outage_every = Some(every);
         self
     }
 
@@ -58,7 +68,7 @@ impl RawCapture for RecordedCapture {
         }
         if let Some(o) = self.outage {
             if self.delivered == o.after_frames {
-                self.outage = None;
+                self.outage = self.outage_every.map(|every| Outage { after_frames: self.delivered + every, duration: o.duration });
                 self.gone_until = Some(Instant::now() + o.duration);
                 return Err(Self::gone());
             }
