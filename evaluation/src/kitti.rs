@@ -16,8 +16,8 @@ use std::path::{Path, PathBuf};
 
 pub mod fixture;
 pub mod layout;
-mod npz;
-mod pickle;
+pub(crate) mod npz;
+pub(crate) mod pickle;
 
 pub use crate::metrics::GtMap;
 pub use npz::read_gt_npz;
@@ -328,7 +328,11 @@ impl Projection {
 
 /// Reads a velodyne scan: little-endian float32 `x, y, z, reflectance` records.
 pub fn read_velodyne(path: &Path) -> Result<Vec<[f32; 4]>> {
-    let bytes = read_bytes(path, "velodyne scan")?;
+    parse_velodyne(&read_bytes(path, "velodyne scan")?, path)
+}
+
+/// [`read_velodyne`] on the file's bytes; `path` names it in errors.
+pub(crate) fn parse_velodyne(bytes: &[u8], path: &Path) -> Result<Vec<[f32; 4]>> {
     if bytes.len() % 16 != 0 {
         return Err(Error::Malformed {
             path: path.to_path_buf(),

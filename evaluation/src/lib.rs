@@ -9,6 +9,8 @@ pub mod budgets;
 pub mod dataset;
 pub mod error;
 pub mod evaluate;
+#[doc(hidden)]
+pub mod fuzzing;
 pub mod kitti;
 pub mod metrics;
 pub mod middlebury;

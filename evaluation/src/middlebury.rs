@@ -18,7 +18,7 @@ pub fn read_pfm(path: &Path) -> Result<(usize, usize, Vec<f32>)> {
     parse_pfm(&bytes).map_err(|reason| Error::Malformed { path: path.to_path_buf(), reason })
 }
 
-fn parse_pfm(bytes: &[u8]) -> std::result::Result<(usize, usize, Vec<f32>), String> {
+pub(crate) fn parse_pfm(bytes: &[u8]) -> std::result::Result<(usize, usize, Vec<f32>), String> {
     // The header is three whitespace-separated tokens lines: magic, "w h", scale.
     let mut pos = 0;
     let mut token = || -> std::result::Result<String, String> {

@@ -16,10 +16,14 @@ use crate::{Error, Result};
 /// Reads the `data` array of a `gt_depths.npz` into one map per element.
 pub fn read_gt_npz(path: impl AsRef<Path>) -> Result<Vec<GtMap>> {
     let path = path.as_ref();
-    let bad = |reason: String| Error::Malformed { path: path.to_path_buf(), reason };
     let file = std::fs::File::open(path).map_err(|e| io_error(path, "ground-truth .npz", e))?;
-    let mut archive =
-        zip::ZipArchive::new(BufReader::new(file)).map_err(|e| bad(format!("not a readable .npz (zip) archive: {e}")))?;
+    read_gt_npz_from(BufReader::new(file), path)
+}
+
+/// [`read_gt_npz`] on an open archive; `path` names it in errors.
+pub(crate) fn read_gt_npz_from(reader: impl Read + std::io::Seek, path: &Path) -> Result<Vec<GtMap>> {
+    let bad = |reason: String| Error::Malformed { path: path.to_path_buf(), reason };
+    let mut archive = zip::ZipArchive::new(reader).map_err(|e| bad(format!("not a readable .npz (zip) archive: {e}")))?;
     let names: Vec<String> = archive.file_names().map(str::to_string).collect();
     let entry = match archive.by_name("data.npy") {
         Ok(e) => e,
