@@ -47,7 +47,8 @@ pub(crate) fn parse_pfm(bytes: &[u8]) -> std::result::Result<(usize, usize, Vec<
         return Err(format!("bad PFM header: {w}x{h}, scale {scale}"));
     }
     pos += 1; // exactly one whitespace byte ends the header
-    let need = w * h * 4;
+    // Checked: a header of 3888888888888 x 2 must be refused, not wrapped (found by fuzzing).
+    let need = w.checked_mul(h).and_then(|n| n.checked_mul(4)).ok_or_else(|| format!("bad PFM header: {w}x{h} is too large"))?;
     let data = bytes.get(pos..).unwrap_or(&[]);
     if data.len() < need {
         return Err(format!("{w}x{h} PFM needs {need} bytes of data, has {}", data.len()));
@@ -163,6 +164,13 @@ pub fn scenes(root: &Path) -> Result<Vec<Scene>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Found by fuzzing (fuzz/regressions/pfm/): width x height x 4 overflowed.
+    #[test]
+    fn pfm_sizes_whose_byte_count_overflows_are_refused() {
+        let err = parse_pfm(b"Pf\n3888888888888\r88188883  3  2\n10\0\x0c").unwrap_err();
+        assert!(err.contains("too large"), "{err}");
+    }
 
     #[test]
     fn pfm_rows_are_flipped_and_endianness_follows_the_scale() {

@@ -75,8 +75,10 @@ pub(crate) struct Tensor {
     pub(crate) data: Data,
 }
 
+/// Elements of `shape`, saturating: a hostile shape's product overflows, and a saturated count
+/// then fails every size comparison instead of wrapping into a small number (found by fuzzing).
 pub(crate) fn numel(shape: &[usize]) -> usize {
-    shape.iter().product()
+    shape.iter().fold(1usize, |acc, &d| acc.saturating_mul(d))
 }
 
 /// Row-major strides of `shape`.
@@ -141,12 +143,13 @@ impl Tensor {
             }
             shape.push(usize::try_from(d).ok()?);
         }
-        let n = numel(&shape);
+        // A constant's elements must be countable (its data is in memory).
+        let n = shape.iter().try_fold(1usize, |acc, &d| acc.checked_mul(d))?;
         let raw = &p.raw_data;
         let data = match p.data_type {
             DT_FLOAT => {
                 if !raw.is_empty() {
-                    if raw.len() != n * 4 {
+                    if Some(raw.len()) != n.checked_mul(4) {
                         return None;
                     }
                     Data::F32(
@@ -160,7 +163,7 @@ impl Tensor {
             }
             DT_INT64 => {
                 if !raw.is_empty() {
-                    if raw.len() != n * 8 {
+                    if Some(raw.len()) != n.checked_mul(8) {
                         return None;
                     }
                     Data::I64(
@@ -174,7 +177,7 @@ impl Tensor {
             }
             DT_INT32 => {
                 if !raw.is_empty() {
-                    if raw.len() != n * 4 {
+                    if Some(raw.len()) != n.checked_mul(4) {
                         return None;
                     }
                     Data::I32(
@@ -264,4 +267,21 @@ pub(crate) fn broadcast_index(input: &[usize], out: &[usize]) -> Vec<usize> {
         }
     }
     idx
+}
+
+#[cfg(test)]
+mod overflow_tests {
+    use super::*;
+
+    /// Found by fuzzing (fuzz/regressions/onnx/): a constant of dims 2^40 x 2^40 x 0 overflowed
+    /// the element count while its (empty) data was checked.
+    #[test]
+    fn shapes_whose_element_count_overflows_are_not_constants() {
+        assert_eq!(numel(&[1 << 40, 1 << 40]), usize::MAX);
+        assert_eq!(numel(&[2, 3, 4]), 24);
+        let p = TensorProto { dims: vec![1 << 40, 1 << 40, 0], data_type: DT_FLOAT, ..Default::default() };
+        assert!(Tensor::from_proto(&p).is_none());
+        let p = TensorProto { dims: vec![1 << 62], data_type: DT_FLOAT, raw_data: vec![0; 4], ..Default::default() };
+        assert!(Tensor::from_proto(&p).is_none());
+    }
 }
