@@ -10,6 +10,8 @@ pub mod compare;
 pub mod dataset;
 pub mod error;
 pub mod evaluate;
+#[doc(hidden)]
+pub mod fuzzing;
 pub mod kitti;
 pub mod metrics;
 pub mod middlebury;

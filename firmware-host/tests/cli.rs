@@ -263,6 +263,20 @@ fn kernel_families_are_listed_picked_by_name_and_bad_names_refused() {
     assert!(!dir.path().join("out").join("summary.json").exists());
 }
 
+/// A reader that goes away (`edge-depth cpu --families | head -n 1` in a script) ends the command
+/// quietly with success, not with a "failed printing to stdout" panic (CI once failed on that).
+#[test]
+fn a_closed_stdout_pipe_ends_a_report_quietly() {
+    for args in [&["cpu", "--families"][..], &["cpu"][..], &["models", "config", "--config", "hybrid"][..]] {
+        let mut child = Command::new(BIN).args(args).stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+        // Closed before the child has started up, so its first write meets a broken pipe.
+        drop(child.stdout.take());
+        let o = child.wait_with_output().unwrap();
+        assert!(o.status.success(), "{args:?}: {:?} {}", o.status, stderr(&o));
+        assert!(!stderr(&o).contains("panicked"), "{args:?}: {}", stderr(&o));
+    }
+}
+
 #[test]
 fn build_rejects_bad_sizes_and_keeps_previous_output() {
     let dir = tempfile::tempdir().unwrap();
@@ -736,4 +750,534 @@ fn int8_switch_is_checked_and_info_says_which_path_runs() {
     let o = edge_depth(&["run", "--model", q.to_str().unwrap(), "--input", samples().to_str().unwrap(), "--output", dir.path().join("o").to_str().unwrap(), "--int8", "fast"]);
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("expected auto, int8 or float"), "{}", stderr(&o));
+}
+
+// ---- Issue 18: no panic, no unbounded memory, no lost or overwritten data ----
+
+/// Every file below `dir` with its bytes, for "nothing was touched" checks.
+fn snapshot(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
+    let mut v: Vec<(PathBuf, Vec<u8>)> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()).filter(|p| p.is_file()).map(|p| (p.clone(), std::fs::read(&p).unwrap())).collect();
+    v.sort();
+    v
+}
+
+fn photos(dir: &Path) -> PathBuf {
+    let d = dir.join("photos");
+    std::fs::create_dir_all(&d).unwrap();
+    std::fs::copy(samples().join("rocket.jpg"), d.join("rocket.jpg")).unwrap();
+    std::fs::copy(samples().join("coffee.jpg"), d.join("coffee.jpg")).unwrap();
+    // A PNG whose depth map would be written under its own name.
+    image::open(samples().join("chelsea.jpg")).unwrap().to_rgb8().save(d.join("cat.png")).unwrap();
+    d
+}
+
+#[test]
+fn row_05_output_folder_that_is_the_input_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let input = photos(dir.path());
+    let before = snapshot(&input);
+    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", input.to_str().unwrap(), "--output", input.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("is the input folder"), "{}", stderr(&o));
+    // The same folder spelled another way.
+    let dotted = format!("{}/../photos/.", input.display());
+    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", input.to_str().unwrap(), "--output", &dotted]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    // One image whose depth map would be written over it.
+    let cat = input.join("cat.png");
+    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", cat.to_str().unwrap(), "--output", input.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("is the input") && stderr(&o).contains("cat.png"), "{}", stderr(&o));
+    let o = edge_depth(&["shift", "--kind", "pencil", "--input", input.to_str().unwrap(), "--output", input.to_str().unwrap(), "--quiet"]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("input folder"), "{}", stderr(&o));
+    assert_eq!(snapshot(&input), before, "no input was touched");
+}
+
+#[test]
+fn row_06_calibrate_out_that_is_the_model_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let before = std::fs::read(&model).unwrap();
+    let link = dir.path().join("same.onnx");
+    std::os::unix::fs::symlink(&model, &link).unwrap();
+    for out in [&model, &link] {
+        let o = edge_depth(&["calibrate", "--model", model.to_str().unwrap(), "--images", samples().to_str().unwrap(), "--out", out.to_str().unwrap()]);
+        assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+        let err = stderr(&o);
+        assert!(err.contains("is the model") && err.contains("tiny.onnx"), "{err}");
+    }
+    assert_eq!(std::fs::read(&model).unwrap(), before);
+}
+
+#[test]
+fn row_08_outputs_naming_a_fifo_or_device_are_refused() {
+    use std::os::unix::fs::FileTypeExt;
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let fifo = dir.path().join("pipe");
+    assert!(Command::new("mkfifo").arg(&fifo).status().unwrap().success());
+    // A character device of our own (as root); /dev/null itself is never put at risk.
+    let dev = dir.path().join("nulldev");
+    let have_dev = Command::new("mknod").arg(&dev).args(["c", "1", "3"]).status().is_ok_and(|s| s.success());
+    let mut targets = vec![(fifo.clone(), "FIFO")];
+    if have_dev {
+        targets.push((dev.clone(), "character device"));
+    }
+    for (target, kind) in &targets {
+        let t = target.to_str().unwrap();
+        for args in [
+            vec!["models", "build", "--config", "tiny", "--size", "64x32", "--out", t],
+            vec!["calibrate", "--model", model.to_str().unwrap(), "--images", samples().to_str().unwrap(), "--out", t],
+            vec!["run", "--model", model.to_str().unwrap(), "--input", samples().to_str().unwrap(), "--output", t],
+        ] {
+            let o = edge_depth(&args);
+            assert_eq!(o.status.code(), Some(2), "{args:?}: {}", stderr(&o));
+            assert!(stderr(&o).contains(kind) && stderr(&o).contains(t), "{args:?}: {}", stderr(&o));
+        }
+    }
+    assert!(std::fs::metadata(&fifo).unwrap().file_type().is_fifo(), "the FIFO is still a FIFO");
+    if have_dev {
+        assert!(std::fs::metadata(&dev).unwrap().file_type().is_char_device());
+    }
+}
+
+#[test]
+fn row_09_a_second_run_into_the_same_folder_is_refused() {
+    use std::io::Write;
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let out = dir.path().join("out");
+    // The first run reads a stream that stays open, so it is still writing when the second starts.
+    let mut first = Command::new(BIN)
+        .args(["run", "--model", model.to_str().unwrap(), "--input", "-", "--output", out.to_str().unwrap()])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut stdin = first.stdin.take().unwrap();
+    stdin.write_all(&y4m(1, false)).unwrap();
+    stdin.flush().unwrap();
+    let lock = out.join(".edge-depth.lock");
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+    while !out.join("frame_000000.png").exists() && std::time::Instant::now() < deadline {
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    assert!(lock.exists(), "the running run holds the folder's lock");
+    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", samples().to_str().unwrap(), "--output", out.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    let err = stderr(&o);
+    assert!(err.contains("another edge-depth run") && err.contains(&format!("pid {}", first.id())) && err.contains("out"), "{err}");
+    assert!(!out.join("rocket.png").exists(), "the second run wrote nothing");
+    drop(stdin);
+    let o = first.wait_with_output().unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(!lock.exists(), "the lock goes with the run");
+    // Now the folder is free again.
+    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", samples().join("rocket.jpg").to_str().unwrap(), "--output", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+}
+
+#[test]
+fn row_07_inputs_whose_outputs_collide_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let rocket = std::fs::read(samples().join("rocket.jpg")).unwrap();
+    for (case, files) in [("same_stem", ["a.jpg", "a.png"]), ("color_suffix", ["b.jpg", "b_color.jpg"])] {
+        let input = dir.path().join(case);
+        std::fs::create_dir(&input).unwrap();
+        for f in files {
+            if f.ends_with(".png") {
+                image::load_from_memory(&rocket).unwrap().save(input.join(f)).unwrap();
+            } else {
+                std::fs::write(input.join(f), &rocket).unwrap();
+            }
+        }
+        let out = dir.path().join(format!("{case}_out"));
+        let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", input.to_str().unwrap(), "--output", out.to_str().unwrap()]);
+        assert_eq!(o.status.code(), Some(2), "{case}: {}", stderr(&o));
+        let err = stderr(&o);
+        assert!(err.contains(files[0]) && err.contains(files[1]) && err.contains("would both write"), "{case}: {err}");
+        assert!(std::fs::read_dir(&out).map(|d| d.count()).unwrap_or(0) == 0, "{case}: nothing written");
+    }
+}
+
+#[test]
+fn row_10_odd_file_names_are_ordinary_frames() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let input = dir.path().join("odd");
+    std::fs::create_dir(&input).unwrap();
+    for name in ["a.jpg", "we\"ird\\q.jpg", "z.jpg"] {
+        std::fs::copy(samples().join("rocket.jpg"), input.join(name)).unwrap();
+    }
+    let out = dir.path().join("out");
+    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", input.to_str().unwrap(), "--output", out.to_str().unwrap(), "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(out.join("we\"ird\\q.png").exists());
+    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["frames"], 3);
+    let names: Vec<String> = String::from_utf8_lossy(&o.stdout).lines().map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["name"].as_str().unwrap().to_owned()).collect();
+    assert_eq!(names, ["a", "we\"ird\\q", "z"]);
+}
+
+#[test]
+fn row_13_temporaries_of_a_killed_run_are_removed_and_file_size_limits_are_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let out = dir.path().join("out");
+    std::fs::create_dir(&out).unwrap();
+    // What SIGKILL leaves: a temporary of a process that is gone (no pid is this high).
+    std::fs::write(out.join(".edge-depth-99999999-4.tmp"), b"half a png").unwrap();
+    let input = samples().join("rocket.jpg");
+    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", input.to_str().unwrap(), "--output", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("removed 1 temporary file"), "{}", stderr(&o));
+    no_temp_files(&out);
+
+    // `ulimit -f`: the write fails with a message instead of SIGXFSZ killing the process.
+    let limited = dir.path().join("limited");
+    let script = format!("ulimit -f 1; exec {BIN} run --model {} --input {} --output {} --resize-to-source", model.display(), input.display(), limited.display());
+    let o = Command::new("bash").args(["-c", &script]).output().unwrap();
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("File too large") && stderr(&o).contains("rocket"), "{}", stderr(&o));
+    no_temp_files(&limited);
+}
+
+/// A folder of `n` small PNG frames (fast to decode, so a run over it takes a few seconds).
+fn many_frames(dir: &Path, n: usize) -> PathBuf {
+    let d = dir.join("many");
+    std::fs::create_dir_all(&d).unwrap();
+    let img = image::imageops::resize(&image::open(samples().join("rocket.jpg")).unwrap().to_rgb8(), 128, 64, image::imageops::FilterType::Triangle);
+    let mut png = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut png, image::ImageFormat::Png).unwrap();
+    for i in 0..n {
+        std::fs::write(d.join(format!("{i:05}.png")), png.get_ref()).unwrap();
+    }
+    d
+}
+
+#[test]
+fn row_14_sigint_and_sigterm_end_a_file_run_with_a_stopped_summary() {
+    use std::io::BufRead;
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let input = many_frames(dir.path(), 2000);
+    for (signal, code) in [("INT", 130), ("TERM", 143)] {
+        let out = dir.path().join(format!("out_{signal}"));
+        let mut child = Command::new(BIN)
+            .args(["run", "--model", model.to_str().unwrap(), "--input", input.to_str().unwrap(), "--output", out.to_str().unwrap(), "--json"])
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let mut stdout = std::io::BufReader::new(child.stdout.take().unwrap());
+        let mut first = String::new();
+        stdout.read_line(&mut first).unwrap();
+        assert!(first.contains("\"name\""), "a first record: {first}");
+        assert!(Command::new("kill").args([&format!("-{signal}"), &child.id().to_string()]).status().unwrap().success());
+        let mut rest = String::new();
+        std::io::Read::read_to_string(&mut stdout, &mut rest).unwrap();
+        let o = child.wait_with_output().unwrap();
+        assert_eq!(o.status.code(), Some(code), "SIG{signal}: {}", stderr(&o));
+        let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+        assert_eq!(summary["stopped"], format!("SIG{signal}"));
+        let frames = summary["frames"].as_u64().unwrap() as usize;
+        assert!(frames >= 1 && frames < 2000, "stopped early: {frames}");
+        // Every frame counted is whole on disk; none after it was started.
+        let pngs = std::fs::read_dir(&out).unwrap().filter(|e| e.as_ref().unwrap().file_name().to_string_lossy().ends_with("_color.png")).count();
+        assert_eq!(pngs, frames);
+        assert_eq!(1 + rest.lines().count(), frames, "one record per written frame");
+        assert!(stderr(&o).contains(&format!("stopped by SIG{signal}")), "{}", stderr(&o));
+        no_temp_files(&out);
+    }
+}
+
+/// A foreign model: `x` [1, 3, H, W] -> a 1x1 conv averaging the channels -> `tail` ops -> output.
+fn averaging_model(dir: &Path, name: &str, input: &[usize], tail: &[&str]) -> PathBuf {
+    use edge_depth_models::graph::{Attr, Graph};
+    let mut g = Graph::default();
+    let x = g.input("x", input);
+    let w = g.weight("w", &[1, 3, 1, 1], vec![1.0 / 3.0; 3]);
+    let mut shape = input.to_vec();
+    if shape.len() > 1 {
+        shape[1] = 1;
+    }
+    let mut y = g.node("Conv", "head", &[&x.name, &w.name], vec![("kernel_shape", Attr::Ints(vec![1, 1]))], shape.clone());
+    for op in tail {
+        y = match *op {
+            "Zero" => {
+                let zero = g.scalar("zero", 0.0);
+                g.node("Mul", "times_zero", &[&y.name, &zero.name], vec![], shape.clone())
+            }
+            op => g.node(op, &op.to_lowercase(), &[&y.name], vec![], shape.clone()),
+        };
+    }
+    g.output(&y);
+    let path = dir.join(name);
+    std::fs::write(&path, prost::Message::encode_to_vec(&g.into_model(name, vec![]))).unwrap();
+    path
+}
+
+#[test]
+fn row_01_a_style_model_that_is_not_one_is_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let out = dir.path().join("styled");
+    let o = edge_depth(&["shift", "--kind", "style", "--style-model", model.to_str().unwrap(), "--input", samples().join("rocket.jpg").to_str().unwrap(), "--output", out.to_str().unwrap(), "--quiet"]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    let err = stderr(&o);
+    assert!(err.contains("tiny.onnx") && err.contains("not a style-transfer network") && !err.contains("panicked"), "{err}");
+}
+
+#[test]
+fn row_03_huge_inputs_are_refused_before_any_allocation() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out");
+    let rocket = samples().join("rocket.jpg");
+    for (name, dims) in [("wide.onnx", [1, 3, 100_000, 100_000]), ("wrapping.onnx", [1, 3, 1 << 40, 1 << 40])] {
+        let model = averaging_model(dir.path(), name, &dims, &[]);
+        for args in [vec!["info", model.to_str().unwrap()], vec!["run", "--model", model.to_str().unwrap(), "--input", rocket.to_str().unwrap(), "--output", out.to_str().unwrap()], vec!["bench", "--model", model.to_str().unwrap()]] {
+            let o = edge_depth(&args);
+            assert_eq!(o.status.code(), Some(2), "{args:?}: {}", stderr(&o));
+            let err = stderr(&o);
+            assert!(err.contains(name) && err.contains("more than the") && !err.contains("memory allocation"), "{args:?}: {err}");
+        }
+    }
+    let model = tiny_model(dir.path());
+    for size in ["100000x100000", "1099511627776x1099511627776"] {
+        let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--size", size, "--input", rocket.to_str().unwrap(), "--output", out.to_str().unwrap()]);
+        assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+        assert!(stderr(&o).contains("larger than"), "{}", stderr(&o));
+    }
+}
+
+#[test]
+fn row_04_a_device_as_input_is_refused_at_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let out = dir.path().join("out");
+    let started = std::time::Instant::now();
+    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", "/dev/zero", "--output", out.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("/dev/zero") && stderr(&o).contains("character device"), "{}", stderr(&o));
+    assert!(started.elapsed() < std::time::Duration::from_secs(60));
+}
+
+#[test]
+fn row_17_a_stream_of_markers_and_a_million_dimensions_stay_short() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let markers = dir.path().join("markers.mjpeg");
+    std::fs::write(&markers, [0xFFu8, 0xD8].repeat(10_000)).unwrap();
+    let out = dir.path().join("out");
+    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", markers.to_str().unwrap(), "--output", out.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    let lines = stderr(&o).lines().count();
+    assert!(lines < 110, "{lines} stderr lines");
+    let json = std::fs::read(out.join("summary.json")).unwrap();
+    assert!(json.len() < 64 * 1024, "summary.json is {} bytes", json.len());
+    let summary: serde_json::Value = serde_json::from_slice(&json).unwrap();
+    assert_eq!(summary["skipped"], 10_000);
+    assert_eq!(summary["skipped_reasons"].as_array().unwrap().len(), 100);
+
+    let many = averaging_model(dir.path(), "many_dims.onnx", &vec![1; 1_000_000], &[]);
+    let o = edge_depth(&["info", many.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    let err = stderr(&o);
+    assert!(err.len() < 4096 && err.contains("many_dims.onnx") && err.contains("1000000 dimensions"), "{} bytes: {}", err.len(), &err[..err.len().min(300)]);
+}
+
+#[test]
+fn row_18_nan_infinite_and_negative_model_outputs_are_reported() {
+    let dir = tempfile::tempdir().unwrap();
+    let rocket = samples().join("rocket.jpg");
+    for (name, tail, what) in [("nan.onnx", &["Neg", "Sqrt"][..], "NaN"), ("inf.onnx", &["Zero", "Reciprocal"][..], "infinite"), ("negative.onnx", &["Neg"][..], "negative")] {
+        let model = averaging_model(dir.path(), name, &[1, 3, 32, 32], tail);
+        let out = dir.path().join(format!("out_{name}"));
+        let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", rocket.to_str().unwrap(), "--output", out.to_str().unwrap(), "--json"]);
+        assert_eq!(o.status.code(), Some(1), "{name}: {}", stderr(&o));
+        let err = stderr(&o);
+        assert!(err.contains("not an inverse-depth map") && err.contains(what) && err.contains("rocket"), "{name}: {err}");
+        assert!(!out.join("rocket.png").exists() && o.stdout.is_empty(), "{name}: nothing is claimed for the frame");
+        let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+        assert_eq!((summary["frames"].as_u64(), summary["skipped"].as_u64()), (Some(0), Some(1)), "{name}");
+    }
+    // A valid map whose median pixel is infinitely far (inverse depth 0): no made-up 1000000 m.
+    let model = averaging_model(dir.path(), "sky.onnx", &[1, 3, 32, 32], &["Zero"]);
+    let out = dir.path().join("out_sky");
+    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", rocket.to_str().unwrap(), "--output", out.to_str().unwrap(), "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let record: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert!(record["depth_median_m"].is_null(), "{record}");
+}
+
+#[test]
+fn row_20_errors_say_what_is_wrong() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let afile = dir.path().join("afile");
+    std::fs::write(&afile, b"x").unwrap();
+    let rocket = samples().join("rocket.jpg");
+    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", rocket.to_str().unwrap(), "--output", afile.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    let err = stderr(&o);
+    assert!(err.contains("afile: output path exists and is a regular file, not a folder") && !err.contains("os error"), "{err}");
+
+    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", rocket.to_str().unwrap(), "--serve", "18080"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("HOST:PORT"), "{}", stderr(&o));
+
+    let flat = averaging_model(dir.path(), "zero_height.onnx", &[1, 3, 0, 32], &[]);
+    let o = edge_depth(&["info", flat.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("zero_height.onnx") && stderr(&o).contains("1x3x0x32") && stderr(&o).contains("zero"), "{}", stderr(&o));
+
+    let o = edge_depth(&["--model", model.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("error:") && stderr(&o).contains("--camera"), "{}", stderr(&o));
+
+    // A model whose only conv is the depth head: the message names the switch that quantizes it.
+    let head = averaging_model(dir.path(), "head_only.onnx", &[1, 3, 32, 32], &["Relu"]);
+    let o = edge_depth(&["calibrate", "--model", head.to_str().unwrap(), "--images", samples().to_str().unwrap(), "--out", dir.path().join("q.onnx").to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("--quantize-head"), "{}", stderr(&o));
+}
+
+/// A live `run` reading JPEGs from stdin with the preview on; returns (child, stdin, URL host:port,
+/// the stderr collector). The stream stays open until the caller drops stdin.
+fn serving_run(model: &Path) -> (std::process::Child, std::process::ChildStdin, String, std::thread::JoinHandle<String>) {
+    use std::io::Write;
+    let mut child = Command::new(BIN)
+        .args(["run", "--model", model.to_str().unwrap(), "--input", "-", "--serve", "127.0.0.1:0", "--budget-ms", "1000"])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut stdin = child.stdin.take().unwrap();
+    stdin.write_all(&sample_jpeg("rocket.jpg")).unwrap();
+    stdin.flush().unwrap();
+    let (line, rest) = wait_for_line(child.stderr.take().unwrap(), "preview on http://");
+    let addr = line.split("preview on http://").nth(1).unwrap().trim().trim_end_matches('/').to_owned();
+    (child, stdin, addr, rest)
+}
+
+fn proc_status(pid: u32, field: &str) -> u64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    status.lines().find_map(|l| l.strip_prefix(field)).unwrap().split_whitespace().next().unwrap().parse().unwrap()
+}
+
+fn open_fds(pid: u32) -> usize {
+    std::fs::read_dir(format!("/proc/{pid}/fd")).unwrap().count()
+}
+
+#[test]
+fn row_02_an_endless_header_line_does_not_grow_the_preview() {
+    use std::io::{Read, Write};
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let (mut child, stdin, addr, rest) = serving_run(&model);
+    let rss_before = proc_status(child.id(), "VmRSS:");
+    let mut sock = std::net::TcpStream::connect(&addr).unwrap();
+    sock.set_write_timeout(Some(std::time::Duration::from_secs(10))).unwrap();
+    sock.set_read_timeout(Some(std::time::Duration::from_secs(10))).unwrap();
+    sock.write_all(b"GET / HTTP/1.1\r\nX-Long: ").unwrap();
+    // Up to 256 MiB of one header line; the server must stop reading long before.
+    let chunk = vec![b'a'; 1 << 20];
+    let mut sent = 0usize;
+    while sent < 256 << 20 {
+        match sock.write(&chunk) {
+            Ok(n) => sent += n,
+            Err(_) => break,
+        }
+    }
+    assert!(sent < 64 << 20, "the server kept reading: {sent} bytes");
+    let mut answer = Vec::new();
+    let _ = sock.read_to_end(&mut answer);
+    let answer = String::from_utf8_lossy(&answer);
+    assert!(answer.is_empty() || answer.starts_with("HTTP/1.1 431"), "{answer}");
+    let rss_after = proc_status(child.id(), "VmRSS:");
+    assert!(rss_after < rss_before + 32 * 1024, "RSS {rss_before} kB -> {rss_after} kB");
+    // Still serving.
+    let page = minreq::get(format!("http://{addr}/")).with_timeout(20).send().unwrap();
+    assert_eq!(page.status_code, 200);
+    drop(stdin);
+    let _ = child.wait();
+    let _ = rest.join();
+}
+
+#[test]
+fn row_15_slowloris_keeps_threads_and_descriptors_bounded() {
+    use std::io::Write;
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let (mut child, stdin, addr, rest) = serving_run(&model);
+    let pid = child.id();
+    let (threads_before, fds_before) = (proc_status(pid, "Threads:"), open_fds(pid));
+    // 300 connections, each trickling a byte every 500 ms for 4 s.
+    let mut socks: Vec<std::net::TcpStream> = (0..300).filter_map(|_| std::net::TcpStream::connect(&addr).ok()).collect();
+    let (mut max_threads, mut max_fds) = (0, 0);
+    for round in 0..8 {
+        for s in &mut socks {
+            let _ = s.write_all(&[b"GET / HTTP/1.1\r\n"[round % 16]]);
+        }
+        max_threads = max_threads.max(proc_status(pid, "Threads:"));
+        max_fds = max_fds.max(open_fds(pid));
+        std::thread::sleep(std::time::Duration::from_millis(500));
+    }
+    assert!(max_threads <= threads_before + 1, "threads {threads_before} -> {max_threads}");
+    // The listener's queue and the pool's connections, nothing per attacker.
+    assert!(max_fds <= fds_before + 16 + 8 + 4, "descriptors {fds_before} -> {max_fds}");
+    // Every trickling connection was answered (503, 408) or closed by the deadline.
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(20);
+    for s in &mut socks {
+        s.set_read_timeout(Some(deadline.saturating_duration_since(std::time::Instant::now()).max(std::time::Duration::from_millis(10)))).unwrap();
+        let mut buf = Vec::new();
+        let r = std::io::Read::read_to_end(s, &mut buf);
+        assert!(r.is_ok() || r.as_ref().is_err_and(|e| e.kind() == std::io::ErrorKind::ConnectionReset), "a connection still open after the deadline: {r:?}");
+    }
+    drop(socks);
+    let page = minreq::get(format!("http://{addr}/")).with_timeout(20).send().unwrap();
+    assert_eq!(page.status_code, 200);
+    drop(stdin);
+    let _ = child.wait();
+    let _ = rest.join();
+}
+
+#[test]
+fn row_11_a_model_with_external_data_loads_and_runs_like_the_inline_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let inline = averaging_model(dir.path(), "inline.onnx", &[1, 3, 32, 32], &["Relu"]);
+    // The same graph with its weight in `weights.bin`, as onnx.save(..., save_as_external_data=True) writes it.
+    let mut proto: tract_onnx::pb::ModelProto = prost::Message::decode(std::fs::read(&inline).unwrap().as_slice()).unwrap();
+    let graph = proto.graph.as_mut().unwrap();
+    let w = graph.initializer.iter_mut().find(|t| t.name == "w").unwrap();
+    let bytes = std::mem::take(&mut w.raw_data);
+    std::fs::write(dir.path().join("weights.bin"), [vec![7u8; 16], bytes.clone()].concat()).unwrap();
+    w.data_location = Some(tract_onnx::pb::tensor_proto::DataLocation::External as i32);
+    for (key, value) in [("location", "weights.bin".to_string()), ("offset", "16".into()), ("length", bytes.len().to_string())] {
+        w.external_data.push(tract_onnx::pb::StringStringEntryProto { key: key.into(), value });
+    }
+    let external = dir.path().join("external.onnx");
+    std::fs::write(&external, prost::Message::encode_to_vec(&proto)).unwrap();
+    let rocket = samples().join("rocket.jpg");
+    let mut depth = Vec::new();
+    for model in [&inline, &external] {
+        let out = dir.path().join(format!("out_{}", model.file_stem().unwrap().to_string_lossy()));
+        let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", rocket.to_str().unwrap(), "--output", out.to_str().unwrap()]);
+        assert!(o.status.success(), "{}: {}", model.display(), stderr(&o));
+        depth.push(std::fs::read(out.join("rocket.png")).unwrap());
+        assert!(edge_depth(&["info", model.to_str().unwrap()]).status.success());
+    }
+    assert_eq!(depth[0], depth[1], "the same weights give the same depth map");
+    // The data file gone: the error names the model, the tensor and the file.
+    std::fs::remove_file(dir.path().join("weights.bin")).unwrap();
+    let o = edge_depth(&["info", external.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    let err = stderr(&o);
+    assert!(err.contains("external.onnx") && err.contains("\"w\"") && err.contains("weights.bin"), "{err}");
 }

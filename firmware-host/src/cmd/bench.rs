@@ -81,9 +81,9 @@ pub fn bench(a: BenchArgs) -> Result<ExitCode> {
         if let Some(p) = &profile {
             v["profile"] = serde_json::to_value(p)?;
         }
-        println!("{}", serde_json::to_string(&v)?);
+        out!("{}", serde_json::to_string(&v)?);
     } else {
-        println!(
+        out!(
             "{}: {}x{} {} {} thread(s), {} kernels on {}: median {:.1} ms, p95 {:.1} ms, p99 {:.1} ms over {} iters; load {:.0} ms; peak RSS {:.0} MB",
             model_path.display(),
             report.width,
@@ -100,15 +100,15 @@ pub fn bench(a: BenchArgs) -> Result<ExitCode> {
             report.peak_rss_mb
         );
         if a.slowest > 0 {
-            println!("{:<52} {:<22} {:>9}  kernel", "node", "op", "ms");
+            out!("{:<52} {:<22} {:>9}  kernel", "node", "op", "ms");
             for n in rt::bench::slowest_nodes(&session, a.slowest)? {
-                println!("{:<52} {:<22} {:>9.2}  {}", n.node, n.op, n.ms, n.kernel.unwrap_or_default());
+                out!("{:<52} {:<22} {:>9.2}  {}", n.node, n.op, n.ms, n.kernel.unwrap_or_default());
             }
         }
         if let Some(p) = &profile {
-            println!("{:<28} {:>6} {:>10} {:>7}  kernel", "op", "nodes", "ms/run", "share");
+            out!("{:<28} {:>6} {:>10} {:>7}  kernel", "op", "nodes", "ms/run", "share");
             for row in p {
-                println!("{:<28} {:>6} {:>10.2} {:>6.1}%  {}", row.op, row.nodes, row.ms_per_run, 100.0 * row.share, row.kernels.join(", "));
+                out!("{:<28} {:>6} {:>10.2} {:>6.1}%  {}", row.op, row.nodes, row.ms_per_run, 100.0 * row.share, row.kernels.join(", "));
             }
         }
     }
@@ -128,9 +128,9 @@ fn bench_budgets(path: &std::path::Path, a: &BenchArgs) -> Result<ExitCode> {
     let report = result?;
     report.write(dir)?;
     if a.json {
-        println!("{}", serde_json::to_string(&report)?);
+        out!("{}", serde_json::to_string(&report)?);
     } else {
-        print!("{}", report.markdown());
+        crate::write_stdout(&report.markdown());
     }
     let misses = report.misses();
     eprintln!("wrote {} ({} of {} target(s) over budget)", dir.join("report.json").display(), misses, report.rows.len());

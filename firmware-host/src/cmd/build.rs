@@ -53,7 +53,7 @@ fn preset(name: &str, size: Option<(usize, usize)>) -> Result<models::Config> {
 
 pub fn config(a: ConfigArgs) -> Result<ExitCode> {
     let config = preset(&a.config, a.size)?;
-    println!("{}", serde_json::to_string_pretty(&config)?);
+    out!("{}", serde_json::to_string_pretty(&config)?);
     Ok(ExitCode::SUCCESS)
 }
 

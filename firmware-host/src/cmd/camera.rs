@@ -79,19 +79,19 @@ pub fn cameras(a: CamerasArgs) -> Result<ExitCode> {
     }
     let devices = rt::source::camera::list_devices()?;
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&devices)?);
+        out!("{}", serde_json::to_string_pretty(&devices)?);
         return Ok(ExitCode::SUCCESS);
     }
     for d in &devices {
-        println!("{}: {} ({})", d.path, if d.card.is_empty() { "?" } else { &d.card }, d.driver);
+        out!("{}: {} ({})", d.path, if d.card.is_empty() { "?" } else { &d.card }, d.driver);
         if d.formats.is_empty() {
-            println!("  no capture formats (a metadata or output node)");
+            out!("  no capture formats (a metadata or output node)");
         }
         for f in &d.formats {
             let note = if f.supported { "" } else { " (not supported by edge-depth)" };
-            println!("  {} {}{}", f.fourcc, f.description, note);
+            out!("  {} {}{}", f.fourcc, f.description, note);
             for s in &f.sizes {
-                println!("    {s}");
+                out!("    {s}");
             }
         }
     }

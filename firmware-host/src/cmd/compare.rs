@@ -28,7 +28,7 @@ pub struct CompareArgs {
 pub fn compare(a: CompareArgs) -> Result<ExitCode> {
     let c = edge_depth_eval::compare::compare(&a.stats_a, &a.depth_a, &a.stats_b, &a.depth_b, a.rel_tol, a.px_tol)?;
     for line in &c.lines {
-        println!("  {line}");
+        out!("  {line}");
     }
     Ok(if c.within { ExitCode::SUCCESS } else { ExitCode::from(1) })
 }

@@ -25,15 +25,15 @@ pub fn cpu(a: CpuArgs) -> Result<ExitCode> {
     let selected = Isa::select()?;
     if a.families {
         for f in &families {
-            println!("{f}");
+            out!("{f}");
         }
     } else if a.json {
         let v = serde_json::json!({ "cpu": cpu_model(), "arch": std::env::consts::ARCH, "families": families, "selected": selected.name() });
-        println!("{v}");
+        out!("{v}");
     } else {
-        println!("CPU: {} ({})", cpu_model(), std::env::consts::ARCH);
-        println!("kernel families: {} (fastest first)", families.join(", "));
-        println!("selected: {} ({KERNELS_VAR}=<family> picks another)", selected.name());
+        out!("CPU: {} ({})", cpu_model(), std::env::consts::ARCH);
+        out!("kernel families: {} (fastest first)", families.join(", "));
+        out!("selected: {} ({KERNELS_VAR}=<family> picks another)", selected.name());
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -90,7 +90,7 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
         eprintln!("edge-depth: warning: skipped {}: {}", s.name, s.reason);
     }
     if !a.quiet {
-        print!("{}", report.markdown());
+        crate::write_stdout(&report.markdown());
     }
     eprintln!("wrote {} and {}", a.report.join("report.json").display(), a.report.join("report.md").display());
     // As `run`: skipped frames are reported and make the exit code 1.

@@ -51,7 +51,7 @@ pub fn info(a: InfoArgs) -> Result<ExitCode> {
             v["f16_compute"] = serde_json::Value::from(s.f16);
             v["arithmetic"] = serde_json::Value::from(s.arithmetic());
         }
-        println!("{}", serde_json::to_string_pretty(&v)?);
+        out!("{}", serde_json::to_string_pretty(&v)?);
         return Ok(ExitCode::SUCCESS);
     }
     let mut out = String::new();
@@ -154,6 +154,6 @@ pub fn info(a: InfoArgs) -> Result<ExitCode> {
     for (op, n) in ops {
         writeln!(out, "  {op:<24} {n}")?;
     }
-    print!("{out}");
+    crate::write_stdout(&out);
     Ok(ExitCode::SUCCESS)
 }
