@@ -31,3 +31,16 @@ pub enum Error {
     #[error(transparent)]
     Calibration(#[from] edge_depth_calibration::Error),
 }
+
+/// A dataset file's error is the same error here: the file and what is missing or wrong in it.
+impl From<edge_depth_formats::Error> for Error {
+    fn from(e: edge_depth_formats::Error) -> Self {
+        use edge_depth_formats::Error as F;
+        match e {
+            F::Io { path, source } => Error::Io { path, source },
+            F::Missing { path, what } => Error::Missing { path, what },
+            F::Malformed { path, reason } => Error::Malformed { path, reason },
+            F::Invalid(reason) => Error::Invalid(reason),
+        }
+    }
+}

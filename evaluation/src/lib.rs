@@ -12,7 +12,8 @@ pub mod error;
 pub mod evaluate;
 #[doc(hidden)]
 pub mod fuzzing;
-pub mod kitti;
+/// The KITTI raw layout and `gt_depths.npz`: the formats crate's, here where the evaluation uses them.
+pub use edge_depth_formats::kitti;
 pub mod metrics;
 pub mod middlebury;
 pub mod plot;

@@ -15,6 +15,8 @@ use edge_depth_runtime::postprocess::{DepthMap, MIN_INVERSE};
 use edge_depth_runtime::preprocess::resize_bilinear_f32;
 use serde::{Deserialize, Serialize};
 
+pub use edge_depth_formats::GtMap;
+
 use crate::{Error, Result};
 
 /// The seven Monodepth2 error and accuracy figures.
@@ -121,44 +123,6 @@ pub struct EvalOptions {
 impl Default for EvalOptions {
     fn default() -> Self {
         EvalOptions { min_depth: 1e-3, max_depth: 80.0, garg_crop: true, median_scaling: true }
-    }
-}
-
-/// A ground-truth depth map: metres, row-major `height x width`, 0 = no measurement.
-#[derive(Debug, Clone, PartialEq)]
-pub struct GtMap {
-    pub width: usize,
-    pub height: usize,
-    pub depth: Vec<f32>,
-    /// Where the map came from (a file, `gt_depths.npz[12]`, ...), for error messages.
-    pub name: String,
-}
-
-impl GtMap {
-    /// Checks that `depth` holds `width * height` values.
-    pub fn new(name: impl Into<String>, width: usize, height: usize, depth: Vec<f32>) -> Result<GtMap> {
-        let map = GtMap { width, height, depth, name: name.into() };
-        map.check()?;
-        Ok(map)
-    }
-
-    /// Fails when the buffer length does not match the dimensions.
-    pub fn check(&self) -> Result<()> {
-        if self.depth.len() != self.width * self.height {
-            return Err(Error::Invalid(format!(
-                "ground truth {}: {} values for {}x{}",
-                self.name,
-                self.depth.len(),
-                self.width,
-                self.height
-            )));
-        }
-        Ok(())
-    }
-
-    /// Number of pixels with a measurement (`> 0`).
-    pub fn measured(&self) -> usize {
-        self.depth.iter().filter(|&&d| d > 0.0).count()
     }
 }
 

@@ -126,7 +126,7 @@ impl Scene {
         let disp_path = self.dir.join("disp0.pfm");
         let (w, h, disp) = read_pfm(&disp_path)?;
         let depth = disp.into_iter().map(|d| calib.depth_m(d)).collect();
-        GtMap::new(disp_path.display().to_string(), w, h, depth)
+        Ok(GtMap::new(disp_path.display().to_string(), w, h, depth)?)
     }
 }
 

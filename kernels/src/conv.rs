@@ -161,7 +161,8 @@ pub struct QConv2d {
     pub(crate) act: ActivationQuant,
     pub(crate) isa: Isa,
     pub(crate) out_hw: (usize, usize),
-    /// [Co][Ci][kh][kw], kept for the reference path.
+    /// [Co][Ci][kh][kw] for the reference path (the portable family); empty for the vector
+    /// families.
     pub(crate) weights: Vec<i8>,
     /// [co block][k-group][MR][4]: k-group = (channel group, tap). AMX: [16-channel block][tap]
     /// [k-step][channel group][16 channels][4], one B tile per (block, tap, k-step).
@@ -236,10 +237,13 @@ impl QConv2d {
             bias.resize(padded, 0.0);
         }
         let plan = plan_tiles(&geo, (ho, wo), isa);
+        // One copy of the weights stays: packed for a vector family, plain for the reference.
+        let (weights, packed) =
+            if isa.is_fast() { (Vec::new(), Aligned64::from(&packing.packed[..])) } else { (weights, Aligned64::default()) };
         Ok(QConv2d {
             out_hw: (ho, wo),
             weights,
-            packed: Aligned64::from(&packing.packed[..]),
+            packed,
             corrections,
             scales,
             bias,

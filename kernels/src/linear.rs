@@ -89,7 +89,7 @@ pub struct QLinear {
     pub(crate) nr: usize,
     pub(crate) act: ActivationQuant,
     pub(crate) isa: Isa,
-    /// [K][N], kept for the reference path.
+    /// [K][N] for the reference path (the portable family); empty for the vector families.
     pub(crate) weights: Vec<i8>,
     /// [panel][k-group][nr][4]; AMX: [16-column block][k-step][16 k-groups][16][4], one B tile
     /// per (block, k-step).
@@ -197,7 +197,10 @@ impl QLinear {
         for c in corrections.iter_mut() {
             *c *= zero_point;
         }
-        Ok(QLinear { k, n, kp, nr, act, isa, weights, packed: Aligned64::from(&packed[..]), corrections, scales, bias, gelu: false, rows: ReusedBuffer::default(), input_norm: None })
+        // One copy of the weights stays: the packed panels for a vector family, the plain
+        // matrix for the reference (a hybrid's linear layers hold ~85 MB of int8 weights).
+        let (weights, packed) = if isa.is_fast() { (Vec::new(), Aligned64::from(&packed[..])) } else { (weights, Aligned64::default()) };
+        Ok(QLinear { k, n, kp, nr, act, isa, weights, packed, corrections, scales, bias, gelu: false, rows: ReusedBuffer::default(), input_norm: None })
     }
 
     pub fn k(&self) -> usize {

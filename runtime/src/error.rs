@@ -11,6 +11,10 @@ pub enum Error {
     #[error("{}: {source}", path.display())]
     Io { path: PathBuf, source: std::io::Error },
 
+    /// A file format below the model (outputs written atomically, ...).
+    #[error(transparent)]
+    Format(#[from] edge_depth_formats::Error),
+
     /// The file is not a usable ONNX model (not protobuf, truncated, no graph, ...).
     #[error("{}: not a valid ONNX model: {reason}", path.display())]
     InvalidModel { path: PathBuf, reason: String },

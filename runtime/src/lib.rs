@@ -3,7 +3,8 @@
 //!
 //! Calibration and evaluation reuse these pieces; they never copy them.
 
-pub mod atomic;
+/// Output files through a temporary and a rename: the formats crate's, shared with the dataset writers.
+pub use edge_depth_formats::atomic;
 pub mod bench;
 pub mod error;
 pub mod frame;

@@ -186,13 +186,13 @@ where
 /// Writes a 16-bit greyscale PNG (e.g. [`DepthMap::to_kitti_png16`]) atomically.
 pub fn save_png16(path: impl AsRef<Path>, img: &DepthPng16) -> Result<()> {
     let path = path.as_ref();
-    write_atomic(path, &encode_png(path, img)?)
+    Ok(write_atomic(path, &encode_png(path, img)?)?)
 }
 
 /// Writes an 8-bit RGB PNG (e.g. [`DepthMap::colorize`]) atomically.
 pub fn save_rgb_png(path: impl AsRef<Path>, img: &RgbImage) -> Result<()> {
     let path = path.as_ref();
-    write_atomic(path, &encode_png(path, img)?)
+    Ok(write_atomic(path, &encode_png(path, img)?)?)
 }
 
 #[cfg(test)]

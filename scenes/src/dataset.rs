@@ -21,9 +21,9 @@ use rand::{RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
-use edge_depth_eval::kitti::layout::{self, Calib};
-use edge_depth_eval::kitti::{Side, SplitEntry};
-use edge_depth_eval::metrics::GtMap;
+use edge_depth_formats::kitti::layout::{self, Calib};
+use edge_depth_formats::kitti::{Side, SplitEntry};
+use edge_depth_formats::GtMap;
 
 use crate::camera::{Intrinsics, Pose};
 use crate::lidar::LidarSpec;

@@ -19,5 +19,5 @@ pub enum Error {
 
     /// Writing the KITTI layout failed.
     #[error(transparent)]
-    Layout(#[from] edge_depth_eval::Error),
+    Layout(#[from] edge_depth_formats::Error),
 }

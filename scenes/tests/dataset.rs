@@ -5,7 +5,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use edge_depth_eval::kitti::{self, Projection, Side};
+use edge_depth_formats::kitti::{self, Projection, Side};
 use edge_depth_scenes::camera::Intrinsics;
 use edge_depth_scenes::dataset::{self, DatasetConfig, Split, DATE};
 use edge_depth_scenes::render::RenderOptions;

@@ -10,6 +10,7 @@
 //! incrementally so endless inputs (a camera piped into stdin) run in constant memory.
 
 pub mod camera;
+pub(crate) mod colour;
 mod images;
 mod mjpeg;
 mod y4m;

@@ -9,6 +9,7 @@ use std::io::{BufRead, Read};
 
 use image::RgbImage;
 
+use super::colour::{Bt601, Range};
 use super::FrameSource;
 use crate::{Error, Frame, Result};
 
@@ -373,43 +374,6 @@ impl<R: BufRead> FrameSource for Y4mSource<R> {
 
 /// BT.601 luma weights. MonoFormer's training data (KITTI etc.) is sRGB from SD-era pipelines;
 /// Y4M writers such as ffmpeg default to BT.601 for untagged streams, so that is the matrix.
-const KR: f32 = 0.299;
-const KB: f32 = 0.114;
-const KG: f32 = 1.0 - KR - KB;
-
-/// Per-range scale and offset plus the BT.601 matrix, derived from KR/KB rather than typed in so
-/// the limited- and full-range variants cannot drift apart.
-struct Matrix {
-    y_off: f32,
-    y_scale: f32,
-    r_v: f32,
-    g_u: f32,
-    g_v: f32,
-    b_u: f32,
-}
-
-impl Matrix {
-    fn new(full_range: bool) -> Self {
-        let (y_off, y_scale, c_scale) = if full_range { (0.0, 1.0, 1.0) } else { (16.0, 255.0 / 219.0, 255.0 / 224.0) };
-        Matrix {
-            y_off,
-            y_scale,
-            r_v: c_scale * 2.0 * (1.0 - KR),
-            g_u: c_scale * 2.0 * KB * (1.0 - KB) / KG,
-            g_v: c_scale * 2.0 * KR * (1.0 - KR) / KG,
-            b_u: c_scale * 2.0 * (1.0 - KB),
-        }
-    }
-
-    fn rgb(&self, y: u8, u: u8, v: u8) -> [u8; 3] {
-        let y = (y as f32 - self.y_off) * self.y_scale;
-        let u = u as f32 - 128.0;
-        let v = v as f32 - 128.0;
-        let px = |x: f32| x.round().clamp(0.0, 255.0) as u8;
-        [px(y + self.r_v * v), px(y - self.g_u * u - self.g_v * v), px(y + self.b_u * u)]
-    }
-}
-
 /// Converts one frame of planar data (length checked by the caller) to RGB.
 ///
 /// Chroma is upsampled by replication (nearest sample). The 4:2:0 variants differ only in
@@ -420,7 +384,7 @@ fn yuv_to_rgb(h: &Y4mHeader, data: &[u8]) -> RgbImage {
     let (sx, sy) = h.chroma.shifts();
     let luma = &data[..w * ht];
     let (cb, cr) = data[w * ht..].split_at(cw * ch);
-    let m = Matrix::new(h.full_range);
+    let m = Bt601::new(if h.full_range { Range::Full } else { Range::Limited });
     let mut out = Vec::with_capacity(w * ht * 3);
     for y in 0..ht {
         let crow = (y >> sy) * cw;

@@ -11,6 +11,8 @@ use std::str::FromStr;
 
 use image::RgbImage;
 
+use crate::source::colour::{Bt601, Range};
+
 /// What a capture buffer holds.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum PixelFormat {
@@ -121,15 +123,13 @@ fn check_len(format: PixelFormat, w: u32, h: u32, len: usize, need: usize) -> Re
     Ok(())
 }
 
-/// BT.601 limited range, 8-bit fixed point.
+/// BT.601 limited range, as V4L2 delivers YUYV and NV12 (the same conversion as Y4M's).
 #[inline]
 fn yuv_to_rgb(y: u8, u: u8, v: u8) -> [u8; 3] {
-    let c = 298 * (y as i32 - 16);
-    let d = u as i32 - 128;
-    let e = v as i32 - 128;
-    let clamp = |x: i32| ((x + 128) >> 8).clamp(0, 255) as u8;
-    [clamp(c + 409 * e), clamp(c - 100 * d - 208 * e), clamp(c + 516 * d)]
+    LIMITED.rgb(y, u, v)
 }
+
+const LIMITED: Bt601 = Bt601::new(Range::Limited);
 
 pub fn yuyv_to_rgb(data: &[u8], w: u32, h: u32, stride: usize) -> Result<RgbImage, String> {
     if w % 2 != 0 {
@@ -261,7 +261,8 @@ mod tests {
         // Limited-range black, white and full red (BT.601: Y 81, Cb 90, Cr 240).
         assert_eq!(yuv_to_rgb(16, 128, 128), [0, 0, 0]);
         assert_eq!(yuv_to_rgb(235, 128, 128), [255, 255, 255]);
-        assert_eq!(yuv_to_rgb(81, 90, 240), [255, 0, 0]);
+        // (Y 81.48 rounds to 81: red decodes as 254.4, the exact value.)
+        assert_eq!(yuv_to_rgb(81, 90, 240), [254, 0, 0]);
         // Out-of-range codes clamp instead of wrapping.
         assert_eq!(yuv_to_rgb(255, 255, 255), [255, 125, 255]);
         for rgb in [[0, 0, 0], [255, 255, 255], [255, 0, 0], [0, 255, 0], [0, 0, 255], [90, 160, 30]] {

@@ -16,11 +16,9 @@ use std::path::{Path, PathBuf};
 
 pub mod fixture;
 pub mod layout;
-pub(crate) mod npz;
-pub(crate) mod pickle;
 
-pub use crate::metrics::GtMap;
-pub use npz::read_gt_npz;
+pub use crate::npy::read_gt_npz;
+pub use crate::GtMap;
 
 use crate::{Error, Result};
 
@@ -168,7 +166,8 @@ fn read_text(path: &Path, what: &str) -> Result<String> {
         .map_err(|e| Error::Malformed { path: path.to_path_buf(), reason: format!("{what} is not UTF-8: {e}") })
 }
 
-pub(crate) fn io_error(path: &Path, what: &str, e: std::io::Error) -> Error {
+/// A read error on `path`: `Missing` (naming `what` the file should hold) when it does not exist.
+pub fn io_error(path: &Path, what: &str, e: std::io::Error) -> Error {
     if e.kind() == std::io::ErrorKind::NotFound {
         Error::Missing { path: path.to_path_buf(), what: what.to_string() }
     } else {

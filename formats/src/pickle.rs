@@ -9,6 +9,53 @@ use std::cell::RefCell;
 use std::io::Read;
 use std::rc::Rc;
 
+/// The opcodes read, under the names Python's `pickletools` gives them.
+mod op {
+    pub const PROTO: u8 = 0x80;
+    pub const FRAME: u8 = 0x95;
+    pub const STOP: u8 = b'.';
+    pub const MARK: u8 = b'(';
+    pub const POP: u8 = b'0';
+    pub const POP_MARK: u8 = b'1';
+    pub const DUP: u8 = b'2';
+    pub const NONE: u8 = b'N';
+    pub const NEWTRUE: u8 = 0x88;
+    pub const NEWFALSE: u8 = 0x89;
+    pub const BININT: u8 = b'J';
+    pub const BININT1: u8 = b'K';
+    pub const BININT2: u8 = b'M';
+    pub const LONG1: u8 = 0x8a;
+    pub const BINUNICODE: u8 = b'X';
+    pub const SHORT_BINUNICODE: u8 = 0x8c;
+    pub const BINUNICODE8: u8 = 0x8d;
+    pub const BINBYTES: u8 = b'B';
+    pub const SHORT_BINBYTES: u8 = b'C';
+    pub const BINBYTES8: u8 = 0x8e;
+    pub const BYTEARRAY8: u8 = 0x96;
+    pub const BINSTRING: u8 = b'T';
+    pub const SHORT_BINSTRING: u8 = b'U';
+    pub const GLOBAL: u8 = b'c';
+    pub const STACK_GLOBAL: u8 = 0x93;
+    pub const REDUCE: u8 = b'R';
+    pub const BUILD: u8 = b'b';
+    pub const TUPLE: u8 = b't';
+    pub const EMPTY_TUPLE: u8 = b')';
+    pub const TUPLE1: u8 = 0x85;
+    pub const TUPLE2: u8 = 0x86;
+    pub const TUPLE3: u8 = 0x87;
+    pub const EMPTY_LIST: u8 = b']';
+    pub const LIST: u8 = b'l';
+    pub const APPEND: u8 = b'a';
+    pub const APPENDS: u8 = b'e';
+    pub const BINPUT: u8 = b'q';
+    pub const LONG_BINPUT: u8 = b'r';
+    pub const MEMOIZE: u8 = 0x94;
+    pub const BINGET: u8 = b'h';
+    pub const LONG_BINGET: u8 = b'j';
+    pub const NEXT_BUFFER: u8 = 0x97;
+    pub const READONLY_BUFFER: u8 = 0x98;
+}
+
 /// A numpy dtype as pickled: `numpy.dtype('f4', False, True)` then `BUILD (3, '<', ...)`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Dtype {
@@ -345,43 +392,43 @@ impl<R: Read> Machine<R> {
         loop {
             let op = self.byte()?;
             match op {
-                0x80 => {
+                op::PROTO => {
                     let proto = self.byte()?;
                     if !(2..=5).contains(&proto) {
                         return self.err(format!("pickle protocol {proto} (2 to 5 are read)"));
                     }
                 }
-                0x95 => {
+                op::FRAME => {
                     self.le::<8>()?; // FRAME: a length hint only
                 }
-                b'.' => return self.pop(),
-                b'(' => self.marks.push(self.stack.len()),
-                b'0' => {
+                op::STOP => return self.pop(),
+                op::MARK => self.marks.push(self.stack.len()),
+                op::POP => {
                     self.pop()?;
                 }
-                b'1' => {
+                op::POP_MARK => {
                     self.pop_mark()?;
                 }
-                b'2' => {
+                op::DUP => {
                     let v = self.top()?.clone();
                     self.stack.push(v);
                 }
-                b'N' => self.stack.push(Value::None),
-                0x88 => self.stack.push(Value::Bool(true)),
-                0x89 => self.stack.push(Value::Bool(false)),
-                b'J' => {
+                op::NONE => self.stack.push(Value::None),
+                op::NEWTRUE => self.stack.push(Value::Bool(true)),
+                op::NEWFALSE => self.stack.push(Value::Bool(false)),
+                op::BININT => {
                     let v = i32::from_le_bytes(self.le()?);
                     self.stack.push(Value::Int(v as i64));
                 }
-                b'K' => {
+                op::BININT1 => {
                     let v = self.byte()?;
                     self.stack.push(Value::Int(v as i64));
                 }
-                b'M' => {
+                op::BININT2 => {
                     let v = u16::from_le_bytes(self.le()?);
                     self.stack.push(Value::Int(v as i64));
                 }
-                0x8a => {
+                op::LONG1 => {
                     // LONG1: little-endian two's complement of n bytes
                     let n = self.byte()? as usize;
                     if n > 8 {
@@ -397,21 +444,21 @@ impl<R: Read> Machine<R> {
                     }
                     self.stack.push(Value::Int(v));
                 }
-                b'X' | 0x8c | 0x8d => {
+                op::BINUNICODE | op::SHORT_BINUNICODE | op::BINUNICODE8 => {
                     let n = match op {
-                        b'X' => u32::from_le_bytes(self.le()?) as u64,
-                        0x8c => self.byte()? as u64,
+                        op::BINUNICODE => u32::from_le_bytes(self.le()?) as u64,
+                        op::SHORT_BINUNICODE => self.byte()? as u64,
                         _ => u64::from_le_bytes(self.le()?),
                     };
                     let b = self.bytes(n)?;
                     let Ok(s) = String::from_utf8(b) else { return self.err("unicode string is not UTF-8") };
                     self.stack.push(Value::Str(Rc::from(s)));
                 }
-                b'B' | b'C' | 0x8e | 0x96 | b'T' | b'U' => {
+                op::BINBYTES | op::SHORT_BINBYTES | op::BINBYTES8 | op::BYTEARRAY8 | op::BINSTRING | op::SHORT_BINSTRING => {
                     let n = match op {
-                        b'B' => u32::from_le_bytes(self.le()?) as u64,
-                        b'C' | b'U' => self.byte()? as u64,
-                        b'T' => {
+                        op::BINBYTES => u32::from_le_bytes(self.le()?) as u64,
+                        op::SHORT_BINBYTES | op::SHORT_BINSTRING => self.byte()? as u64,
+                        op::BINSTRING => {
                             let n = i32::from_le_bytes(self.le()?);
                             if n < 0 {
                                 return self.err("negative BINSTRING length");
@@ -423,13 +470,13 @@ impl<R: Read> Machine<R> {
                     let b = self.bytes(n)?;
                     self.stack.push(Value::Bytes(Rc::new(b)));
                 }
-                b'c' => {
+                op::GLOBAL => {
                     let module = self.line()?;
                     let name = self.line()?;
                     let g = self.global(&module, &name)?;
                     self.stack.push(Value::Global(g));
                 }
-                0x93 => {
+                op::STACK_GLOBAL => {
                     let name = self.pop()?;
                     let module = self.pop()?;
                     let (Value::Str(m), Value::Str(n)) = (&module, &name) else {
@@ -438,65 +485,65 @@ impl<R: Read> Machine<R> {
                     let g = self.global(m, n)?;
                     self.stack.push(Value::Global(g));
                 }
-                b'R' => {
+                op::REDUCE => {
                     let args = self.pop()?;
                     let f = self.pop()?;
                     let v = self.reduce(f, args)?;
                     self.stack.push(v);
                 }
-                b'b' => {
+                op::BUILD => {
                     let state = self.pop()?;
                     self.build(state)?;
                 }
-                b't' => {
+                op::TUPLE => {
                     let items = self.pop_mark()?;
                     self.stack.push(Value::Tuple(Rc::new(items)));
                 }
-                b')' => self.stack.push(Value::Tuple(Rc::new(Vec::new()))),
-                0x85..=0x87 => {
-                    let n = (op - 0x84) as usize;
+                op::EMPTY_TUPLE => self.stack.push(Value::Tuple(Rc::new(Vec::new()))),
+                op::TUPLE1 | op::TUPLE2 | op::TUPLE3 => {
+                    let n = (op - op::TUPLE1 + 1) as usize;
                     if self.stack.len() < n {
                         return self.err("stack underflow");
                     }
                     let items = self.stack.split_off(self.stack.len() - n);
                     self.stack.push(Value::Tuple(Rc::new(items)));
                 }
-                b']' => self.stack.push(Value::List(Rc::new(RefCell::new(Vec::new())))),
-                b'l' => {
+                op::EMPTY_LIST => self.stack.push(Value::List(Rc::new(RefCell::new(Vec::new())))),
+                op::LIST => {
                     let items = self.pop_mark()?;
                     self.stack.push(Value::List(Rc::new(RefCell::new(items))));
                 }
-                b'a' => {
+                op::APPEND => {
                     let v = self.pop()?;
                     let Value::List(l) = self.top()? else { return self.err("APPEND to a non-list") };
                     l.borrow_mut().push(v);
                 }
-                b'e' => {
+                op::APPENDS => {
                     let items = self.pop_mark()?;
                     let Value::List(l) = self.top()? else { return self.err("APPENDS to a non-list") };
                     l.borrow_mut().extend(items);
                 }
-                b'q' => {
+                op::BINPUT => {
                     let i = self.byte()? as usize;
                     self.put(i)?;
                 }
-                b'r' => {
+                op::LONG_BINPUT => {
                     let i = u32::from_le_bytes(self.le()?) as usize;
                     self.put(i)?;
                 }
-                0x94 => {
+                op::MEMOIZE => {
                     let i = self.memo.len();
                     self.put(i)?;
                 }
-                b'h' => {
+                op::BINGET => {
                     let i = self.byte()? as usize;
                     self.get(i)?;
                 }
-                b'j' => {
+                op::LONG_BINGET => {
                     let i = u32::from_le_bytes(self.le()?) as usize;
                     self.get(i)?;
                 }
-                0x97 | 0x98 => return self.err("out-of-band pickle buffers are not supported"),
+                op::NEXT_BUFFER | op::READONLY_BUFFER => return self.err("out-of-band pickle buffers are not supported"),
                 _ => {
                     self.pos -= 1;
                     return self.err(format!("unsupported opcode 0x{op:02x}"));

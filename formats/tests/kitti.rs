@@ -3,11 +3,11 @@
 
 use std::path::Path;
 
-use edge_depth_eval::kitti::fixture::{self, Calib, DriveSpec, FrameSpec, Scene};
-use edge_depth_eval::kitti::{
+use edge_depth_formats::kitti::fixture::{self, Calib, DriveSpec, FrameSpec, Scene};
+use edge_depth_formats::kitti::{
     benchmark_gt, check_count, image_path, parse_split, read_split, velodyne_gt, CalibFile, GtMap, Projection, Side, SplitEntry,
 };
-use edge_depth_eval::Error;
+use edge_depth_formats::Error;
 
 fn entry(frame: u32, side: Side) -> SplitEntry {
     SplitEntry { folder: format!("{}/{}", fixture::DATE, fixture::DRIVE), frame, side }
@@ -349,7 +349,7 @@ fn benchmark_png_round_trip_and_errors() {
     fixture::write_depth_png(&p, &map).unwrap();
     let img = image::open(&p).unwrap().into_luma16();
     assert_eq!(img.into_raw(), vec![0, 256, 20608]);
-    let back = edge_depth_eval::kitti::read_depth_png(&p).unwrap();
+    let back = edge_depth_formats::kitti::read_depth_png(&p).unwrap();
     assert_eq!(back.depth, vec![0.0, 1.0, 80.5]);
 
     let missing = SplitEntry { frame: 1234, ..drive.entries[0].clone() };

@@ -9,9 +9,9 @@
 use std::io::{BufReader, Read};
 use std::path::Path;
 
-use super::pickle::{self, ArrayData, Value};
-use super::{io_error, GtMap};
-use crate::{Error, Result};
+use crate::kitti::io_error;
+use crate::pickle::{self, ArrayData, Value};
+use crate::{Error, GtMap, Result};
 
 /// Reads the `data` array of a `gt_depths.npz` into one map per element.
 pub fn read_gt_npz(path: impl AsRef<Path>) -> Result<Vec<GtMap>> {

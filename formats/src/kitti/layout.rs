@@ -6,7 +6,7 @@
 use std::io::Write;
 use std::path::Path;
 
-use edge_depth_runtime::atomic::write_atomic_with;
+use crate::atomic::write_atomic_with;
 
 use super::{GtMap, SplitEntry};
 use crate::{Error, Result};
@@ -118,10 +118,7 @@ fn write_file(path: &Path, fill: impl FnOnce(&mut dyn Write) -> std::io::Result<
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).map_err(|e| Error::Io { path: dir.to_path_buf(), source: e })?;
     }
-    write_atomic_with(path, |w| fill(w)).map_err(|e| match e {
-        edge_depth_runtime::Error::Io { path, source } => Error::Io { path, source },
-        other => Error::Runtime(other),
-    })?;
+    write_atomic_with(path, |w| fill(w))?;
     // The temporary file was private (0600); a dataset is meant to be read by others.
     #[cfg(unix)]
     {

@@ -5,9 +5,9 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use edge_depth_eval::kitti::fixture;
-use edge_depth_eval::kitti::{read_gt_npz, GtMap};
-use edge_depth_eval::Error;
+use edge_depth_formats::kitti::fixture;
+use edge_depth_formats::kitti::{read_gt_npz, GtMap};
+use edge_depth_formats::Error;
 
 fn map(name: &str, w: usize, h: usize, seed: usize) -> GtMap {
     GtMap::new(name, w, h, (0..w * h).map(|i| ((i + seed) % 997) as f32 * 0.25).collect()).unwrap()
