@@ -7,7 +7,12 @@ use edge_depth_eval::shift::style::{default_model_path, StyleNet};
 use edge_depth_eval::shift::{pencil_sketch, watercolor};
 
 fn shifts(c: &mut Criterion) {
-    let img = image::imageops::resize(&edge_depth_benches::sample_image(), 1242, 375, image::imageops::FilterType::Triangle);
+    let img = image::imageops::resize(
+        &edge_depth_benches::sample_image(),
+        1242,
+        375,
+        image::imageops::FilterType::Triangle,
+    );
     let mut group = c.benchmark_group("shift_1242x375");
     group.throughput(Throughput::Elements(1));
     group.sample_size(10);

@@ -13,7 +13,9 @@ fn tiny(c: &mut Criterion) {
     group.sample_size(20);
     for threads in [1, 2] {
         let session = session_for(&Config::tiny(), dir.path(), threads);
-        group.bench_function(format!("fp32_{threads}thread"), |b| b.iter(|| session.infer(&img).expect("infer")));
+        group.bench_function(format!("fp32_{threads}thread"), |b| {
+            b.iter(|| session.infer(&img).expect("infer"))
+        });
     }
     group.finish();
 }

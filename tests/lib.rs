@@ -22,7 +22,9 @@ pub fn parity_python() -> Option<PathBuf> {
             panic!("EDGE_DEPTH_PYTHON is not set: run the tests through scripts/test, which sets up onnx + onnxruntime")
         }
         None => {
-            eprintln!("skipping the ONNX Runtime check: EDGE_DEPTH_PYTHON not set (scripts/test sets it)");
+            eprintln!(
+                "skipping the ONNX Runtime check: EDGE_DEPTH_PYTHON not set (scripts/test sets it)"
+            );
             None
         }
     }
@@ -47,12 +49,23 @@ pub enum Ort {
 
 /// Runs `tests/python/onnx_parity.py` on `model` with `input` and tract's `output`; returns its
 /// JSON report. For float files (see [`Ort`]).
-pub fn onnx_runtime_parity(python: &Path, model: &Path, input: &[f32], tract_output: &[f32]) -> serde_json::Value {
+pub fn onnx_runtime_parity(
+    python: &Path,
+    model: &Path,
+    input: &[f32],
+    tract_output: &[f32],
+) -> serde_json::Value {
     onnx_runtime_parity_as(python, model, input, tract_output, Ort::Optimized)
 }
 
 /// [`onnx_runtime_parity`] with ONNX Runtime run as `mode` says.
-pub fn onnx_runtime_parity_as(python: &Path, model: &Path, input: &[f32], tract_output: &[f32], mode: Ort) -> serde_json::Value {
+pub fn onnx_runtime_parity_as(
+    python: &Path,
+    model: &Path,
+    input: &[f32],
+    tract_output: &[f32],
+    mode: Ort,
+) -> serde_json::Value {
     let dir = tempfile::tempdir().expect("tempdir");
     let inp = dir.path().join("input.f32");
     let out = dir.path().join("tract.f32");
@@ -71,8 +84,14 @@ pub fn onnx_runtime_parity_as(python: &Path, model: &Path, input: &[f32], tract_
         .output()
         .expect("running the parity script");
     let stdout = String::from_utf8_lossy(&res.stdout);
-    assert!(res.status.success(), "parity script failed on {}:\n{stdout}\n{}", model.display(), String::from_utf8_lossy(&res.stderr));
-    serde_json::from_str(stdout.trim()).unwrap_or_else(|e| panic!("parity output is not JSON ({e}): {stdout}"))
+    assert!(
+        res.status.success(),
+        "parity script failed on {}:\n{stdout}\n{}",
+        model.display(),
+        String::from_utf8_lossy(&res.stderr)
+    );
+    serde_json::from_str(stdout.trim())
+        .unwrap_or_else(|e| panic!("parity output is not JSON ({e}): {stdout}"))
 }
 
 /// The float64 QDQ semantics of a small graph (`tests/python/qdq_reference.py`): an oracle
@@ -83,10 +102,22 @@ pub fn qdq_reference(python: &Path, model: &Path, input: &[f32]) -> Vec<f64> {
     write_f32(&inp, input);
     let res = Command::new(python)
         .arg(repo_root().join("tests/python/qdq_reference.py"))
-        .args(["--model".as_ref(), model.as_os_str(), "--input".as_ref(), inp.as_os_str(), "--output".as_ref(), out.as_os_str()])
+        .args([
+            "--model".as_ref(),
+            model.as_os_str(),
+            "--input".as_ref(),
+            inp.as_os_str(),
+            "--output".as_ref(),
+            out.as_os_str(),
+        ])
         .output()
         .expect("running the QDQ reference");
-    assert!(res.status.success(), "QDQ reference failed on {}:\n{}", model.display(), String::from_utf8_lossy(&res.stderr));
+    assert!(
+        res.status.success(),
+        "QDQ reference failed on {}:\n{}",
+        model.display(),
+        String::from_utf8_lossy(&res.stderr)
+    );
     let bytes = std::fs::read(&out).expect("reading the reference output");
     bytes.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes"))).collect()
 }
@@ -101,5 +132,6 @@ pub fn max_rel_to_range(want: &[f64], got: &[f32]) -> f64 {
 /// A deterministic, non-trivial NCHW input: a real sample photo, preprocessed as the runtime does.
 pub fn sample_input(width: usize, height: usize) -> Vec<f32> {
     let img = image::open(samples_dir().join("coffee.jpg")).expect("samples/coffee.jpg").to_rgb8();
-    edge_depth_runtime::preprocess::Preprocess { width, height, mean: [0.0; 3], std: [1.0; 3] }.to_nchw(&img)
+    edge_depth_runtime::preprocess::Preprocess { width, height, mean: [0.0; 3], std: [1.0; 3] }
+        .to_nchw(&img)
 }

@@ -33,7 +33,15 @@ pub struct CalibrationOptions {
 
 impl Default for CalibrationOptions {
     fn default() -> Self {
-        CalibrationOptions { method: Method::Mse, percentile: 99.99, max_frames: 64, min_frames: 4, threads: 1, plan: PlanOptions::default(), max_drift: None }
+        CalibrationOptions {
+            method: Method::Mse,
+            percentile: 99.99,
+            max_frames: 64,
+            min_frames: 4,
+            threads: 1,
+            plan: PlanOptions::default(),
+            max_drift: None,
+        }
     }
 }
 
@@ -50,15 +58,29 @@ pub type Progress<'a> = &'a mut dyn FnMut(usize, usize, usize);
 
 /// Calibrates the float model at `model_path` on the images of `images` (a folder, glob or file).
 /// `output_name` is recorded in the manifest as the quantized model's path.
-pub fn calibrate(model_path: &Path, images: &str, output_name: &Path, opts: &CalibrationOptions, progress: Progress<'_>) -> Result<Calibrated> {
-    let source_bytes = std::fs::read(model_path).map_err(|e| Error::Io { path: model_path.into(), source: e })?;
+pub fn calibrate(
+    model_path: &Path,
+    images: &str,
+    output_name: &Path,
+    opts: &CalibrationOptions,
+    progress: Progress<'_>,
+) -> Result<Calibrated> {
+    let source_bytes =
+        std::fs::read(model_path).map_err(|e| Error::Io { path: model_path.into(), source: e })?;
     let model = load_model_bytes(model_path, &source_bytes)?;
     ensure_float_model(&model.proto, model_path)?;
     let the_plan = plan(&model.proto, &opts.plan)?;
     if the_plan.targets.is_empty() {
         let head_only = the_plan.excluded.iter().any(|e| e.reason == "final head convolution");
-        let hint = if head_only { " (the final head convolution is kept float by default: add --quantize-head to quantize it)" } else { "" };
-        return Err(Error::Invalid(format!("{}: no Conv or MatMul with a constant weight to quantize{hint}", model_path.display())));
+        let hint = if head_only {
+            " (the final head convolution is kept float by default: add --quantize-head to quantize it)"
+        } else {
+            ""
+        };
+        return Err(Error::Invalid(format!(
+            "{}: no Conv or MatMul with a constant weight to quantize{hint}",
+            model_path.display()
+        )));
     }
 
     // Tap: every quantized activation becomes an extra graph output, after the real one.
@@ -78,7 +100,10 @@ pub fn calibrate(model_path: &Path, images: &str, output_name: &Path, opts: &Cal
     }
     let outputs_before = model.proto.graph.as_ref().map(|g| g.output.len()).unwrap_or(1);
     let tapped_model = LoadedModel { proto: tapped, ..model.clone() };
-    let session = Session::new(&tapped_model, &SessionOptions { threads: opts.threads, ..Default::default() })?;
+    let session = Session::new(
+        &tapped_model,
+        &SessionOptions { threads: opts.threads, ..Default::default() },
+    )?;
 
     // Frames: decoded once, kept as preprocessed tensors for both passes.
     let mut source = open_source(images)?;
@@ -117,16 +142,23 @@ pub fn calibrate(model_path: &Path, images: &str, output_name: &Path, opts: &Cal
     for (k, (name, x)) in frames.iter().enumerate() {
         let outs = session.run_all_outputs(x.clone())?;
         for (i, s) in stats.iter_mut().enumerate() {
-            let values = outs.get(tap_index(i)).ok_or_else(|| Error::Invalid(format!("tap {} missing from the outputs", taps[i])))?;
+            let values = outs.get(tap_index(i)).ok_or_else(|| {
+                Error::Invalid(format!("tap {} missing from the outputs", taps[i]))
+            })?;
             if let Some(bad) = s.update(values) {
-                return Err(Error::NonFinite { tensor: taps[i].clone(), what: bad.to_string(), frame: name.clone() });
+                return Err(Error::NonFinite {
+                    tensor: taps[i].clone(),
+                    what: bad.to_string(),
+                    frame: name.clone(),
+                });
             }
         }
         progress(1, k + 1, n);
     }
     let mut hists: Option<Vec<AbsHistogram>> = None;
     if opts.method.needs_histogram() {
-        let mut hs: Vec<AbsHistogram> = stats.iter().map(|s| AbsHistogram::new(s.abs_max())).collect();
+        let mut hs: Vec<AbsHistogram> =
+            stats.iter().map(|s| AbsHistogram::new(s.abs_max())).collect();
         for (k, (_, x)) in frames.iter().enumerate() {
             let outs = session.run_all_outputs(x.clone())?;
             for (i, h) in hs.iter_mut().enumerate() {
@@ -146,18 +178,43 @@ pub fn calibrate(model_path: &Path, images: &str, output_name: &Path, opts: &Cal
         let t = threshold(opts.method, s, hists.as_ref().map(|h| &h[i]), opts.percentile);
         let scale = scale_for(t);
         scales.insert(name.clone(), scale);
-        tensors.push(TensorRange { name: name.clone(), min: s.min, max: s.max, abs_max: s.abs_max(), threshold: t, scale, zero_point: 0, count: s.count });
+        tensors.push(TensorRange {
+            name: name.clone(),
+            min: s.min,
+            max: s.max,
+            abs_max: s.abs_max(),
+            threshold: t,
+            scale,
+            zero_point: 0,
+            count: s.count,
+        });
     }
 
     let mut the_plan = the_plan;
     let mut sensitivity = None;
     if let Some(max_drift) = opts.max_drift {
-        let reference = held_out.iter().map(|(_, x)| session.run_all_outputs(x.clone()).map(|mut o| o.swap_remove(0))).collect::<std::result::Result<Vec<_>, _>>()?;
-        let scan = crate::sensitivity::Scan { float_model: &model.proto, scales: &scales, held_out: &held_out, reference, threads: opts.threads };
-        let (kept, report) = scan.run(&the_plan.targets, max_drift, &mut |done, total| progress(3, done, total))?;
+        let reference = held_out
+            .iter()
+            .map(|(_, x)| session.run_all_outputs(x.clone()).map(|mut o| o.swap_remove(0)))
+            .collect::<std::result::Result<Vec<_>, _>>()?;
+        let scan = crate::sensitivity::Scan {
+            float_model: &model.proto,
+            scales: &scales,
+            held_out: &held_out,
+            reference,
+            threads: opts.threads,
+        };
+        let (kept, report) =
+            scan.run(&the_plan.targets, max_drift, &mut |done, total| progress(3, done, total))?;
         for node in &report.kept_float {
-            let drift = report.per_layer.iter().find(|l| &l.node == node).map(|l| l.drift).unwrap_or(0.0);
-            let op = the_plan.targets.iter().find(|t| &t.node == node).map(|t| t.op.clone()).unwrap_or_default();
+            let drift =
+                report.per_layer.iter().find(|l| &l.node == node).map(|l| l.drift).unwrap_or(0.0);
+            let op = the_plan
+                .targets
+                .iter()
+                .find(|t| &t.node == node)
+                .map(|t| t.op.clone())
+                .unwrap_or_default();
             the_plan.excluded.push(crate::plan::Exclusion {
                 node: node.clone(),
                 op,
@@ -178,7 +235,10 @@ pub fn calibrate(model_path: &Path, images: &str, output_name: &Path, opts: &Cal
         .map(|stem| {
             let file = find_file(&folder, stem);
             let sha256 = file.as_deref().map(sha256_file).transpose()?.unwrap_or_default();
-            Ok(FileHash { path: file.map(|p| p.display().to_string()).unwrap_or_else(|| stem.clone()), sha256 })
+            Ok(FileHash {
+                path: file.map(|p| p.display().to_string()).unwrap_or_else(|| stem.clone()),
+                sha256,
+            })
         })
         .collect::<Result<Vec<_>>>()?;
     let manifest = Manifest {
@@ -186,8 +246,14 @@ pub fn calibrate(model_path: &Path, images: &str, output_name: &Path, opts: &Cal
         producer: format!("edge-depth {}", env!("CARGO_PKG_VERSION")),
         method: opts.method.name().into(),
         percentile: (opts.method == Method::Percentile).then_some(opts.percentile),
-        source_model: FileHash { path: model_path.display().to_string(), sha256: sha256_hex(&source_bytes) },
-        quantized_model: FileHash { path: output_name.display().to_string(), sha256: sha256_hex(&model_bytes) },
+        source_model: FileHash {
+            path: model_path.display().to_string(),
+            sha256: sha256_hex(&source_bytes),
+        },
+        quantized_model: FileHash {
+            path: output_name.display().to_string(),
+            sha256: sha256_hex(&model_bytes),
+        },
         input_size: (session.width, session.height),
         calibration_frames,
         activation_scheme: "int8, symmetric (zero point 0), per tensor".into(),
@@ -207,5 +273,8 @@ fn find_file(folder: &Path, stem: &str) -> Option<PathBuf> {
         return Some(folder.to_path_buf());
     }
     let dir = if folder.is_dir() { folder.to_path_buf() } else { folder.parent()?.to_path_buf() };
-    ["png", "jpg", "jpeg", "PNG", "JPG", "JPEG"].iter().map(|ext| dir.join(format!("{stem}.{ext}"))).find(|p| p.is_file())
+    ["png", "jpg", "jpeg", "PNG", "JPG", "JPEG"]
+        .iter()
+        .map(|ext| dir.join(format!("{stem}.{ext}")))
+        .find(|p| p.is_file())
 }

@@ -9,7 +9,10 @@ pub enum Error {
     #[error("{}: {source}", path.display())]
     Io { path: PathBuf, source: std::io::Error },
 
-    #[error("{}: too few calibration frames: {found} usable, at least {needed} needed", source_name)]
+    #[error(
+        "{}: too few calibration frames: {found} usable, at least {needed} needed",
+        source_name
+    )]
     TooFewFrames { source_name: String, found: usize, needed: usize },
 
     #[error("{}: already quantized ({op} node {node:?}); calibrate the float model", path.display())]

@@ -7,7 +7,10 @@
 //! 11 significant bits, which the drift figures measure.
 
 use half::f16;
-use tract_onnx::pb::{attribute_proto::AttributeType, tensor_proto::DataType, AttributeProto, ModelProto, NodeProto, TensorProto};
+use tract_onnx::pb::{
+    attribute_proto::AttributeType, tensor_proto::DataType, AttributeProto, ModelProto, NodeProto,
+    TensorProto,
+};
 
 use crate::{Error, Result};
 
@@ -53,11 +56,16 @@ pub fn to_fp16_storage(model: &mut ModelProto) -> Result<Fp16Report> {
             if v.is_finite() && h.is_infinite() {
                 report.saturated_values += 1;
             }
-            let h = if h.is_infinite() && v.is_finite() { f16::from_f32(65504.0f32.copysign(v)) } else { h };
+            let h = if h.is_infinite() && v.is_finite() {
+                f16::from_f32(65504.0f32.copysign(v))
+            } else {
+                h
+            };
             if v != 0.0 && v.abs() < 6.1e-5 {
                 report.subnormal_values += 1;
             } else if v != 0.0 && v.is_finite() {
-                report.max_relative_error = report.max_relative_error.max(((h.to_f32() - v) / v).abs());
+                report.max_relative_error =
+                    report.max_relative_error.max(((h.to_f32() - v) / v).abs());
             }
             raw.extend_from_slice(&h.to_le_bytes());
         }
@@ -73,12 +81,18 @@ pub fn to_fp16_storage(model: &mut ModelProto) -> Result<Fp16Report> {
             op_type: "Cast".into(),
             input: vec![t.name.clone()],
             output: vec![original],
-            attribute: vec![AttributeProto { name: "to".into(), r#type: AttributeType::Int as i32, i: DataType::Float as i64, ..Default::default() }],
+            attribute: vec![AttributeProto {
+                name: "to".into(),
+                r#type: AttributeType::Int as i32,
+                i: DataType::Float as i64,
+                ..Default::default()
+            }],
             ..Default::default()
         });
     }
     // Graph inputs that named a converted initializer (old IR style) would now dangle.
-    let renamed: std::collections::HashSet<String> = casts.iter().map(|c| c.output[0].clone()).collect();
+    let renamed: std::collections::HashSet<String> =
+        casts.iter().map(|c| c.output[0].clone()).collect();
     g.input.retain(|i| !renamed.contains(&i.name));
     casts.append(&mut g.node);
     g.node = casts;

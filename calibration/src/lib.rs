@@ -17,6 +17,6 @@ pub mod qdq;
 pub mod range;
 pub mod sensitivity;
 
-pub use calibrate::{calibrate, CalibrationOptions, Calibrated};
+pub use calibrate::{calibrate, Calibrated, CalibrationOptions};
 pub use error::{Error, Result};
 pub use range::Method;

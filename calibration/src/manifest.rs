@@ -73,19 +73,28 @@ impl Manifest {
 
     pub fn read(path: &Path) -> Result<Self> {
         let bytes = std::fs::read(path).map_err(|e| Error::Io { path: path.into(), source: e })?;
-        serde_json::from_slice(&bytes).map_err(|e| Error::ManifestMismatch { manifest: path.into(), reason: format!("not a calibration manifest: {e}") })
+        serde_json::from_slice(&bytes).map_err(|e| Error::ManifestMismatch {
+            manifest: path.into(),
+            reason: format!("not a calibration manifest: {e}"),
+        })
     }
 
     /// Checks that `model_bytes` is the quantized model this manifest describes.
     pub fn verify(&self, manifest_path: &Path, model_bytes: &[u8]) -> Result<()> {
         if self.format != FORMAT {
-            return Err(Error::ManifestMismatch { manifest: manifest_path.into(), reason: format!("format {:?}, expected {FORMAT:?}", self.format) });
+            return Err(Error::ManifestMismatch {
+                manifest: manifest_path.into(),
+                reason: format!("format {:?}, expected {FORMAT:?}", self.format),
+            });
         }
         let h = sha256_hex(model_bytes);
         if h != self.quantized_model.sha256 {
             return Err(Error::ManifestMismatch {
                 manifest: manifest_path.into(),
-                reason: format!("the model's sha256 is {h}, the manifest records {} for {}", self.quantized_model.sha256, self.quantized_model.path),
+                reason: format!(
+                    "the model's sha256 is {h}, the manifest records {} for {}",
+                    self.quantized_model.sha256, self.quantized_model.path
+                ),
             });
         }
         Ok(())

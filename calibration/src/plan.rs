@@ -9,7 +9,14 @@ use tract_onnx::pb::ModelProto;
 
 use crate::{Error, Result};
 
-const QUANTIZED_OPS: [&str; 6] = ["QuantizeLinear", "DequantizeLinear", "QLinearConv", "QLinearMatMul", "ConvInteger", "MatMulInteger"];
+const QUANTIZED_OPS: [&str; 6] = [
+    "QuantizeLinear",
+    "DequantizeLinear",
+    "QLinearConv",
+    "QLinearMatMul",
+    "ConvInteger",
+    "MatMulInteger",
+];
 
 /// One node to quantize: its activation input and its constant weight.
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
@@ -46,9 +53,16 @@ pub struct Plan {
 }
 
 pub fn ensure_float_model(model: &ModelProto, path: &std::path::Path) -> Result<()> {
-    let g = model.graph.as_ref().ok_or_else(|| Error::Invalid(format!("{}: no graph", path.display())))?;
+    let g = model
+        .graph
+        .as_ref()
+        .ok_or_else(|| Error::Invalid(format!("{}: no graph", path.display())))?;
     if let Some(n) = g.node.iter().find(|n| QUANTIZED_OPS.contains(&n.op_type.as_str())) {
-        return Err(Error::AlreadyQuantized { path: path.into(), op: n.op_type.clone(), node: n.name.clone() });
+        return Err(Error::AlreadyQuantized {
+            path: path.into(),
+            op: n.op_type.clone(),
+            node: n.name.clone(),
+        });
     }
     Ok(())
 }
@@ -56,7 +70,8 @@ pub fn ensure_float_model(model: &ModelProto, path: &std::path::Path) -> Result<
 /// Names of nodes whose output reaches a graph output through element-wise tail ops only.
 fn head_convs(model: &ModelProto) -> HashSet<String> {
     let Some(g) = &model.graph else { return HashSet::new() };
-    let producer: HashMap<&str, &tract_onnx::pb::NodeProto> = g.node.iter().flat_map(|n| n.output.iter().map(move |o| (o.as_str(), n))).collect();
+    let producer: HashMap<&str, &tract_onnx::pb::NodeProto> =
+        g.node.iter().flat_map(|n| n.output.iter().map(move |o| (o.as_str(), n))).collect();
     let mut heads = HashSet::new();
     for out in &g.output {
         let mut name = out.name.as_str();
@@ -65,7 +80,8 @@ fn head_convs(model: &ModelProto) -> HashSet<String> {
                 heads.insert(n.name.clone());
                 break;
             }
-            if !["Relu", "Identity", "Sigmoid", "Squeeze", "Reshape"].contains(&n.op_type.as_str()) {
+            if !["Relu", "Identity", "Sigmoid", "Squeeze", "Reshape"].contains(&n.op_type.as_str())
+            {
                 break;
             }
             match n.input.first() {
@@ -79,7 +95,8 @@ fn head_convs(model: &ModelProto) -> HashSet<String> {
 
 pub fn plan(model: &ModelProto, opts: &PlanOptions) -> Result<Plan> {
     let g = model.graph.as_ref().ok_or_else(|| Error::Invalid("model has no graph".into()))?;
-    let init: HashMap<&str, &tract_onnx::pb::TensorProto> = g.initializer.iter().map(|t| (t.name.as_str(), t)).collect();
+    let init: HashMap<&str, &tract_onnx::pb::TensorProto> =
+        g.initializer.iter().map(|t| (t.name.as_str(), t)).collect();
     let heads = if opts.quantize_head { HashSet::new() } else { head_convs(model) };
     let mut targets = vec![];
     let mut excluded = vec![];
@@ -90,7 +107,8 @@ pub fn plan(model: &ModelProto, opts: &PlanOptions) -> Result<Plan> {
             *float_ops.entry(op.to_string()).or_insert(0) += 1;
             continue;
         }
-        let exclude = |reason: &str| Exclusion { node: n.name.clone(), op: op.into(), reason: reason.into() };
+        let exclude =
+            |reason: &str| Exclusion { node: n.name.clone(), op: op.into(), reason: reason.into() };
         let (Some(a), Some(w)) = (n.input.first(), n.input.get(1)) else { continue };
         let Some(wt) = init.get(w.as_str()) else {
             excluded.push(exclude("activation x activation product (attention energy or context)"));
@@ -116,7 +134,13 @@ pub fn plan(model: &ModelProto, opts: &PlanOptions) -> Result<Plan> {
                 continue;
             }
         };
-        targets.push(Target { node: n.name.clone(), op: op.into(), activation: a.clone(), weight: w.clone(), weight_axis });
+        targets.push(Target {
+            node: n.name.clone(),
+            op: op.into(),
+            activation: a.clone(),
+            weight: w.clone(),
+            weight_axis,
+        });
     }
     Ok(Plan { targets, excluded, float_ops })
 }

@@ -5,18 +5,32 @@
 
 use std::collections::{BTreeMap, HashMap, HashSet};
 
-use tract_onnx::pb::{attribute_proto::AttributeType, tensor_proto::DataType, AttributeProto, ModelProto, NodeProto, TensorProto};
+use tract_onnx::pb::{
+    attribute_proto::AttributeType, tensor_proto::DataType, AttributeProto, ModelProto, NodeProto,
+    TensorProto,
+};
 
 use crate::plan::Target;
 use crate::range::LEVELS;
 use crate::{Error, Result};
 
 fn scalar_f32(name: String, v: f32) -> TensorProto {
-    TensorProto { name, data_type: DataType::Float as i32, raw_data: v.to_le_bytes().to_vec(), ..Default::default() }
+    TensorProto {
+        name,
+        data_type: DataType::Float as i32,
+        raw_data: v.to_le_bytes().to_vec(),
+        ..Default::default()
+    }
 }
 
 fn int8_tensor(name: String, dims: Vec<i64>, v: &[i8]) -> TensorProto {
-    TensorProto { name, dims, data_type: DataType::Int8 as i32, raw_data: v.iter().map(|&x| x as u8).collect(), ..Default::default() }
+    TensorProto {
+        name,
+        dims,
+        data_type: DataType::Int8 as i32,
+        raw_data: v.iter().map(|&x| x as u8).collect(),
+        ..Default::default()
+    }
 }
 
 fn f32_values(t: &TensorProto) -> Result<Vec<f32>> {
@@ -24,7 +38,10 @@ fn f32_values(t: &TensorProto) -> Result<Vec<f32>> {
         return Err(Error::Invalid(format!("weight {} is not float32", t.name)));
     }
     if !t.raw_data.is_empty() {
-        Ok(t.raw_data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+        Ok(t.raw_data
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect())
     } else {
         Ok(t.float_data.clone())
     }
@@ -41,27 +58,55 @@ pub fn quantize_weight(values: &[f32], dims: &[i64], axis: usize) -> (Vec<i8>, V
         let c = channel_of(i);
         absmax[c] = absmax[c].max(v.abs());
     }
-    let scales: Vec<f32> = absmax.iter().map(|&m| if m > 0.0 { m / LEVELS as f32 } else { 1.0 }).collect();
+    let scales: Vec<f32> =
+        absmax.iter().map(|&m| if m > 0.0 { m / LEVELS as f32 } else { 1.0 }).collect();
     let q = values
         .iter()
         .enumerate()
-        .map(|(i, &v)| (v / scales[channel_of(i)]).round().clamp(-(LEVELS as f32), LEVELS as f32) as i8)
+        .map(|(i, &v)| {
+            (v / scales[channel_of(i)]).round().clamp(-(LEVELS as f32), LEVELS as f32) as i8
+        })
         .collect();
     (q, scales)
 }
 
-fn node(op: &str, name: String, inputs: Vec<String>, output: String, axis: Option<i64>) -> NodeProto {
+fn node(
+    op: &str,
+    name: String,
+    inputs: Vec<String>,
+    output: String,
+    axis: Option<i64>,
+) -> NodeProto {
     let attribute = axis
-        .map(|a| vec![AttributeProto { name: "axis".into(), r#type: AttributeType::Int as i32, i: a, ..Default::default() }])
+        .map(|a| {
+            vec![AttributeProto {
+                name: "axis".into(),
+                r#type: AttributeType::Int as i32,
+                i: a,
+                ..Default::default()
+            }]
+        })
         .unwrap_or_default();
-    NodeProto { input: inputs, output: vec![output], name, op_type: op.into(), attribute, ..Default::default() }
+    NodeProto {
+        input: inputs,
+        output: vec![output],
+        name,
+        op_type: op.into(),
+        attribute,
+        ..Default::default()
+    }
 }
 
 /// Rewrites `model` in place: `scales` maps activation names to their int8 scale.
-pub fn insert_qdq(model: &mut ModelProto, targets: &[Target], scales: &BTreeMap<String, f32>) -> Result<()> {
+pub fn insert_qdq(
+    model: &mut ModelProto,
+    targets: &[Target],
+    scales: &BTreeMap<String, f32>,
+) -> Result<()> {
     let g = model.graph.as_mut().ok_or_else(|| Error::Invalid("model has no graph".into()))?;
     let by_node: HashMap<&str, &Target> = targets.iter().map(|t| (t.node.as_str(), t)).collect();
-    let weights: HashMap<String, TensorProto> = g.initializer.iter().map(|t| (t.name.clone(), t.clone())).collect();
+    let weights: HashMap<String, TensorProto> =
+        g.initializer.iter().map(|t| (t.name.clone(), t.clone())).collect();
     let mut new_nodes = Vec::with_capacity(g.node.len() + 4 * targets.len());
     let mut new_inits = Vec::new();
     let mut done_acts: HashMap<String, String> = HashMap::new();
@@ -71,14 +116,29 @@ pub fn insert_qdq(model: &mut ModelProto, targets: &[Target], scales: &BTreeMap<
             let act_dq = match done_acts.get(&t.activation) {
                 Some(dq) => dq.clone(),
                 None => {
-                    let s = *scales.get(&t.activation).ok_or_else(|| Error::Invalid(format!("no range for activation {}", t.activation)))?;
-                    let (sn, zn) = (format!("{}_scale", t.activation), format!("{}_zero_point", t.activation));
+                    let s = *scales.get(&t.activation).ok_or_else(|| {
+                        Error::Invalid(format!("no range for activation {}", t.activation))
+                    })?;
+                    let (sn, zn) =
+                        (format!("{}_scale", t.activation), format!("{}_zero_point", t.activation));
                     new_inits.push(scalar_f32(sn.clone(), s));
                     new_inits.push(int8_tensor(zn.clone(), vec![], &[0]));
                     let q = format!("{}_quantized", t.activation);
                     let dq = format!("{}_dequantized", t.activation);
-                    new_nodes.push(node("QuantizeLinear", format!("{}_QuantizeLinear", t.activation), vec![t.activation.clone(), sn.clone(), zn.clone()], q.clone(), None));
-                    new_nodes.push(node("DequantizeLinear", format!("{}_DequantizeLinear", t.activation), vec![q, sn, zn], dq.clone(), None));
+                    new_nodes.push(node(
+                        "QuantizeLinear",
+                        format!("{}_QuantizeLinear", t.activation),
+                        vec![t.activation.clone(), sn.clone(), zn.clone()],
+                        q.clone(),
+                        None,
+                    ));
+                    new_nodes.push(node(
+                        "DequantizeLinear",
+                        format!("{}_DequantizeLinear", t.activation),
+                        vec![q, sn, zn],
+                        dq.clone(),
+                        None,
+                    ));
                     done_acts.insert(t.activation.clone(), dq.clone());
                     dq
                 }
@@ -86,10 +146,16 @@ pub fn insert_qdq(model: &mut ModelProto, targets: &[Target], scales: &BTreeMap<
             let w_dq = match done_weights.get(&t.weight) {
                 Some(dq) => dq.clone(),
                 None => {
-                    let w = weights.get(&t.weight).ok_or_else(|| Error::Invalid(format!("weight {} is not an initializer", t.weight)))?;
+                    let w = weights.get(&t.weight).ok_or_else(|| {
+                        Error::Invalid(format!("weight {} is not an initializer", t.weight))
+                    })?;
                     let (q, s) = quantize_weight(&f32_values(w)?, &w.dims, t.weight_axis);
                     let c = s.len() as i64;
-                    let (qn, sn, zn) = (format!("{}_quantized", t.weight), format!("{}_scale", t.weight), format!("{}_zero_point", t.weight));
+                    let (qn, sn, zn) = (
+                        format!("{}_quantized", t.weight),
+                        format!("{}_scale", t.weight),
+                        format!("{}_zero_point", t.weight),
+                    );
                     new_inits.push(int8_tensor(qn.clone(), w.dims.clone(), &q));
                     new_inits.push(TensorProto {
                         name: sn.clone(),
@@ -100,7 +166,13 @@ pub fn insert_qdq(model: &mut ModelProto, targets: &[Target], scales: &BTreeMap<
                     });
                     new_inits.push(int8_tensor(zn.clone(), vec![c], &vec![0; c as usize]));
                     let dq = format!("{}_dequantized", t.weight);
-                    new_nodes.push(node("DequantizeLinear", format!("{}_DequantizeLinear", t.weight), vec![qn, sn, zn], dq.clone(), Some(t.weight_axis as i64)));
+                    new_nodes.push(node(
+                        "DequantizeLinear",
+                        format!("{}_DequantizeLinear", t.weight),
+                        vec![qn, sn, zn],
+                        dq.clone(),
+                        Some(t.weight_axis as i64),
+                    ));
                     done_weights.insert(t.weight.clone(), dq.clone());
                     dq
                 }
@@ -112,8 +184,12 @@ pub fn insert_qdq(model: &mut ModelProto, targets: &[Target], scales: &BTreeMap<
     }
     g.node = new_nodes;
     // Float weights nobody reads any more are dropped: the file shrinks to int8 weights.
-    let used: HashSet<&str> = g.node.iter().flat_map(|n| n.input.iter().map(|s| s.as_str())).collect();
-    let keep: Vec<TensorProto> = std::mem::take(&mut g.initializer).into_iter().filter(|t| used.contains(t.name.as_str())).collect();
+    let used: HashSet<&str> =
+        g.node.iter().flat_map(|n| n.input.iter().map(|s| s.as_str())).collect();
+    let keep: Vec<TensorProto> = std::mem::take(&mut g.initializer)
+        .into_iter()
+        .filter(|t| used.contains(t.name.as_str()))
+        .collect();
     g.initializer = keep;
     g.initializer.extend(new_inits);
     Ok(())

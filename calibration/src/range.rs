@@ -30,7 +30,9 @@ impl std::str::FromStr for Method {
             "percentile" => Ok(Method::Percentile),
             "entropy" => Ok(Method::Entropy),
             "mse" => Ok(Method::Mse),
-            other => Err(Error::Invalid(format!("unknown calibration method {other:?} (minmax, percentile, entropy, mse)"))),
+            other => Err(Error::Invalid(format!(
+                "unknown calibration method {other:?} (minmax, percentile, entropy, mse)"
+            ))),
         }
     }
 }
@@ -51,7 +53,12 @@ impl Method {
 }
 
 /// The clipping threshold t for one tensor.
-pub fn threshold(method: Method, stats: &TensorStats, hist: Option<&AbsHistogram>, percentile: f64) -> f32 {
+pub fn threshold(
+    method: Method,
+    stats: &TensorStats,
+    hist: Option<&AbsHistogram>,
+    percentile: f64,
+) -> f32 {
     let abs_max = stats.abs_max();
     let Some(h) = hist else { return abs_max };
     if h.total() == 0 || abs_max == 0.0 {

@@ -41,7 +41,8 @@ pub struct SensitivityReport {
 pub fn depth_abs_rel(reference: &[f32], other: &[f32]) -> f64 {
     let depth = |v: f32| 1.0 / (v.max(1e-6) as f64);
     let n = reference.len().max(1) as f64;
-    reference.iter().zip(other).map(|(&r, &o)| (depth(r) - depth(o)).abs() / depth(r)).sum::<f64>() / n
+    reference.iter().zip(other).map(|(&r, &o)| (depth(r) - depth(o)).abs() / depth(r)).sum::<f64>()
+        / n
 }
 
 pub(crate) struct Scan<'a> {
@@ -63,7 +64,8 @@ impl Scan<'_> {
         insert_qdq(&mut m, targets, self.scales)?;
         let bytes = prost::Message::encode_to_vec(&m);
         let loaded = load_model_bytes(std::path::Path::new("<sensitivity candidate>"), &bytes)?;
-        let session = Session::new(&loaded, &SessionOptions { threads: self.threads, ..Default::default() })?;
+        let session =
+            Session::new(&loaded, &SessionOptions { threads: self.threads, ..Default::default() })?;
         let mut total = 0.0;
         for ((_, x), r) in self.held_out.iter().zip(&self.reference) {
             let out = session.run_nchw(x.clone())?.inverse;
@@ -73,11 +75,19 @@ impl Scan<'_> {
     }
 
     /// Runs the scan; returns the targets to quantize and the report.
-    pub fn run(&self, targets: &[Target], max_drift: f64, progress: &mut dyn FnMut(usize, usize)) -> Result<(Vec<Target>, SensitivityReport)> {
+    pub fn run(
+        &self,
+        targets: &[Target],
+        max_drift: f64,
+        progress: &mut dyn FnMut(usize, usize),
+    ) -> Result<(Vec<Target>, SensitivityReport)> {
         let total_steps = targets.len();
         let mut per_layer = Vec::with_capacity(targets.len());
         for (i, t) in targets.iter().enumerate() {
-            per_layer.push(LayerDrift { node: t.node.clone(), drift: self.drift(std::slice::from_ref(t))? });
+            per_layer.push(LayerDrift {
+                node: t.node.clone(),
+                drift: self.drift(std::slice::from_ref(t))?,
+            });
             progress(i + 1, total_steps);
         }
         per_layer.sort_by(|a, b| b.drift.total_cmp(&a.drift).then(a.node.cmp(&b.node)));

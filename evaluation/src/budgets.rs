@@ -112,14 +112,16 @@ fn parse_size(s: &str) -> Option<(usize, usize)> {
 
 impl Budgets {
     pub fn read(path: &Path) -> Result<Budgets> {
-        let text = std::fs::read_to_string(path).map_err(|e| crate::kitti::io_error(path, "budgets file", e))?;
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| crate::kitti::io_error(path, "budgets file", e))?;
         Budgets::parse(&text, path)
     }
 
     /// Parses and checks a budgets file; every error names `path` (and the target).
     pub fn parse(text: &str, path: &Path) -> Result<Budgets> {
         let bad = |reason: String| Error::Malformed { path: path.to_path_buf(), reason };
-        let spec: FileSpec = toml::from_str(text).map_err(|e| bad(format!("not a valid budgets file: {}", e.to_string().trim_end())))?;
+        let spec: FileSpec = toml::from_str(text)
+            .map_err(|e| bad(format!("not a valid budgets file: {}", e.to_string().trim_end())))?;
         if spec.target.is_empty() {
             return Err(bad("no [[target]] table".into()));
         }
@@ -129,8 +131,11 @@ impl Budgets {
         let mut targets = Vec::new();
         for t in spec.target {
             let bad_t = |why: String| bad(format!("target `{}`: {why}", t.name));
-            let (width, height) = parse_size(&t.size).ok_or_else(|| bad_t(format!("size {:?} is not WIDTHxHEIGHT", t.size)))?;
-            let config = Config::preset(&t.config).map_err(|e| bad_t(e.to_string()))?.with_size(width, height);
+            let (width, height) = parse_size(&t.size)
+                .ok_or_else(|| bad_t(format!("size {:?} is not WIDTHxHEIGHT", t.size)))?;
+            let config = Config::preset(&t.config)
+                .map_err(|e| bad_t(e.to_string()))?
+                .with_size(width, height);
             config.validate().map_err(|e| bad_t(e.to_string()))?;
             if !["fp32", "int8"].contains(&t.precision.as_str()) {
                 return Err(bad_t(format!("precision {:?} is neither fp32 nor int8", t.precision)));
@@ -141,7 +146,11 @@ impl Budgets {
             if !(t.p95_ms.is_finite() && t.p95_ms > 0.0) {
                 return Err(bad_t(format!("p95_ms {} is not a positive budget", t.p95_ms)));
             }
-            let machine = t.machine.clone().or(spec.machine.clone()).ok_or_else(|| bad_t("no machine profile (set `machine`)".into()))?;
+            let machine = t
+                .machine
+                .clone()
+                .or(spec.machine.clone())
+                .ok_or_else(|| bad_t("no machine profile (set `machine`)".into()))?;
             if targets.iter().any(|o: &Target| o.name == t.name) {
                 return Err(bad_t("the name is used twice".into()));
             }
@@ -215,7 +224,11 @@ impl BudgetReport {
     pub fn markdown(&self) -> String {
         let mut s = String::new();
         let _ = writeln!(s, "# Latency budgets: {}\n", self.budgets.display());
-        let _ = writeln!(s, "Measured on {}. Drift frames from `{}`; {} timed runs after {} warm-up per target.\n", self.cpu, self.dataset, self.iters, self.warmup);
+        let _ = writeln!(
+            s,
+            "Measured on {}. Drift frames from `{}`; {} timed runs after {} warm-up per target.\n",
+            self.cpu, self.dataset, self.iters, self.warmup
+        );
         let _ = writeln!(
             s,
             "| target | machine | config | size | precision | kernels | threads | p50 ms | p95 ms | p99 ms | budget p95 ms | status | peak RSS MB | drift abs_rel | drift a1 |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
@@ -252,8 +265,10 @@ impl BudgetReport {
 
     /// Writes report.json, report.md and the plot into `dir`, each atomically.
     pub fn write(&self, dir: &Path) -> Result<()> {
-        std::fs::create_dir_all(dir).map_err(|e| Error::Io { path: dir.to_path_buf(), source: e })?;
-        let json = serde_json::to_vec_pretty(self).map_err(|e| Error::Invalid(format!("report: {e}")))?;
+        std::fs::create_dir_all(dir)
+            .map_err(|e| Error::Io { path: dir.to_path_buf(), source: e })?;
+        let json =
+            serde_json::to_vec_pretty(self).map_err(|e| Error::Invalid(format!("report: {e}")))?;
         write_atomic(&dir.join(crate::report::JSON), &json)?;
         write_atomic(&dir.join(crate::report::MARKDOWN), self.markdown().as_bytes())?;
         let mut sizes: Vec<(usize, usize)> = Vec::new();
@@ -277,7 +292,8 @@ impl BudgetReport {
         budgets.dedup();
         let img = plot::drift_vs_latency(&points, &budgets);
         let mut png = std::io::Cursor::new(Vec::new());
-        img.write_to(&mut png, image::ImageFormat::Png).map_err(|e| Error::Invalid(format!("encoding the plot: {e}")))?;
+        img.write_to(&mut png, image::ImageFormat::Png)
+            .map_err(|e| Error::Invalid(format!("encoding the plot: {e}")))?;
         write_atomic(&dir.join(PLOT), png.get_ref())?;
         Ok(())
     }
@@ -307,9 +323,15 @@ fn drift_frames(images: &str, n: usize) -> Result<Vec<RgbImage>> {
 
 /// Runs every target. Models go to `dir/models/`; `images` (a folder, glob or file) gives the
 /// drift frames and the int8 calibration frames. `progress(target name, done, total)`.
-pub fn run(budgets: &Budgets, images: &str, dir: &Path, progress: &mut dyn FnMut(&str, usize, usize)) -> Result<BudgetReport> {
+pub fn run(
+    budgets: &Budgets,
+    images: &str,
+    dir: &Path,
+    progress: &mut dyn FnMut(&str, usize, usize),
+) -> Result<BudgetReport> {
     let model_dir = dir.join("models");
-    std::fs::create_dir_all(&model_dir).map_err(|e| Error::Io { path: model_dir.clone(), source: e })?;
+    std::fs::create_dir_all(&model_dir)
+        .map_err(|e| Error::Io { path: model_dir.clone(), source: e })?;
     let frames = drift_frames(images, budgets.drift_frames.max(1))?;
     let mut built: HashMap<String, PathBuf> = HashMap::new();
     let mut rows = Vec::new();
@@ -322,8 +344,16 @@ pub fn run(budgets: &Budgets, images: &str, dir: &Path, progress: &mut dyn FnMut
         if !built.contains_key(&format!("{stem}.fp32")) {
             let config = Config::preset(&t.config)?.with_size(t.width, t.height);
             let m = match &budgets.weights {
-                Some(w) => models::build(&config, Weights::from_safetensors(w)?, &format!("safetensors:{}", w.display()))?,
-                None => models::build(&config, Weights::seeded(budgets.seed), &format!("seed:{}", budgets.seed))?,
+                Some(w) => models::build(
+                    &config,
+                    Weights::from_safetensors(w)?,
+                    &format!("safetensors:{}", w.display()),
+                )?,
+                None => models::build(
+                    &config,
+                    Weights::seeded(budgets.seed),
+                    &format!("seed:{}", budgets.seed),
+                )?,
             };
             write_atomic(&fp32, &models::encode(&m.model))?;
             built.insert(format!("{stem}.fp32"), fp32.clone());
@@ -337,7 +367,8 @@ pub fn run(budgets: &Budgets, images: &str, dir: &Path, progress: &mut dyn FnMut
                     let opts = cal::CalibrationOptions { threads: t.threads, ..Default::default() };
                     let c = cal::calibrate(&fp32, images, &out, &opts, &mut |_, _, _| {})?;
                     write_atomic(&out, &c.model_bytes)?;
-                    let manifest = serde_json::to_vec_pretty(&c.manifest).map_err(|e| Error::Invalid(e.to_string()))?;
+                    let manifest = serde_json::to_vec_pretty(&c.manifest)
+                        .map_err(|e| Error::Invalid(e.to_string()))?;
                     write_atomic(&cal::manifest::Manifest::path_for(&out), &manifest)?;
                     built.insert(key, out.clone());
                     out
@@ -379,5 +410,12 @@ pub fn run(budgets: &Budgets, images: &str, dir: &Path, progress: &mut dyn FnMut
         });
         progress(&t.name, i + 1, total);
     }
-    Ok(BudgetReport { budgets: budgets.path.clone(), cpu: edge_depth_runtime::cpu_model(), dataset: images.to_string(), iters: budgets.iters, warmup: budgets.warmup, rows })
+    Ok(BudgetReport {
+        budgets: budgets.path.clone(),
+        cpu: edge_depth_runtime::cpu_model(),
+        dataset: images.to_string(),
+        iters: budgets.iters,
+        warmup: budgets.warmup,
+        rows,
+    })
 }

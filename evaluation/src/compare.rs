@@ -32,24 +32,39 @@ pub struct PixelDiff {
 }
 
 fn records(path: &Path) -> Result<Vec<serde_json::Value>> {
-    let text = std::fs::read_to_string(path).map_err(|e| Error::Io { path: path.to_path_buf(), source: e })?;
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| Error::Io { path: path.to_path_buf(), source: e })?;
     text.lines()
         .filter(|l| !l.trim().is_empty())
         .enumerate()
-        .map(|(i, l)| serde_json::from_str(l).map_err(|e| Error::Invalid(format!("{}: line {}: {e}", path.display(), i + 1))))
+        .map(|(i, l)| {
+            serde_json::from_str(l)
+                .map_err(|e| Error::Invalid(format!("{}: line {}: {e}", path.display(), i + 1)))
+        })
         .collect()
 }
 
 fn depth_png(path: &Path) -> Result<image::ImageBuffer<image::Luma<u16>, Vec<u16>>> {
     match image::open(path) {
         Ok(image::DynamicImage::ImageLuma16(img)) => Ok(img),
-        Ok(other) => Err(Error::Invalid(format!("{}: {:?}, not a 16-bit grey depth PNG", path.display(), other.color()))),
+        Ok(other) => Err(Error::Invalid(format!(
+            "{}: {:?}, not a 16-bit grey depth PNG",
+            path.display(),
+            other.color()
+        ))),
         Err(e) => Err(Error::Invalid(format!("{}: {e}", path.display()))),
     }
 }
 
 /// Compares run A (`stats_a`: `run --json` lines, `png_a`: one depth PNG) with run B.
-pub fn compare(stats_a: &Path, png_a: &Path, stats_b: &Path, png_b: &Path, rel_tol: f64, px_tol: u16) -> Result<Comparison> {
+pub fn compare(
+    stats_a: &Path,
+    png_a: &Path,
+    stats_b: &Path,
+    png_b: &Path,
+    rel_tol: f64,
+    px_tol: u16,
+) -> Result<Comparison> {
     let (ra, rb) = (records(stats_a)?, records(stats_b)?);
     let mut lines = Vec::new();
     let mut within = ra.len() == rb.len();
@@ -66,21 +81,36 @@ pub fn compare(stats_a: &Path, png_a: &Path, stats_b: &Path, png_b: &Path, rel_t
             };
             let d = (x - y).abs() / x.abs().max(1e-30);
             worst = worst.max(d);
-            lines.push(format!("{} {key}: {x:.7} against {y:.7}, relative difference {d:.2e}", a["name"].as_str().unwrap_or("?")));
+            lines.push(format!(
+                "{} {key}: {x:.7} against {y:.7}, relative difference {d:.2e}",
+                a["name"].as_str().unwrap_or("?")
+            ));
         }
     }
-    lines.push(format!("statistics: largest relative difference {worst:.2e} (tolerance {rel_tol:e})"));
+    lines.push(format!(
+        "statistics: largest relative difference {worst:.2e} (tolerance {rel_tol:e})"
+    ));
     within &= worst <= rel_tol;
-    let bytes = |p: &Path| std::fs::read(p).map_err(|e| Error::Io { path: p.to_path_buf(), source: e });
+    let bytes =
+        |p: &Path| std::fs::read(p).map_err(|e| Error::Io { path: p.to_path_buf(), source: e });
     let pixels = if bytes(png_a)? == bytes(png_b)? {
         lines.push("depth png: byte-identical".into());
         None
     } else {
         let (a, b) = (depth_png(png_a)?, depth_png(png_b)?);
         if a.dimensions() != b.dimensions() {
-            return Err(Error::Invalid(format!("depth PNGs of {:?} and {:?} pixels", a.dimensions(), b.dimensions())));
+            return Err(Error::Invalid(format!(
+                "depth PNGs of {:?} and {:?} pixels",
+                a.dimensions(),
+                b.dimensions()
+            )));
         }
-        let mut d = PixelDiff { differing: 0, total: a.as_raw().len(), max_diff: 0, validity_mismatches: 0 };
+        let mut d = PixelDiff {
+            differing: 0,
+            total: a.as_raw().len(),
+            max_diff: 0,
+            validity_mismatches: 0,
+        };
         for (&u, &v) in a.as_raw().iter().zip(b.as_raw()) {
             if (u == 0) != (v == 0) {
                 d.validity_mismatches += 1;
@@ -104,12 +134,20 @@ pub fn compare(stats_a: &Path, png_a: &Path, stats_b: &Path, png_b: &Path, rel_t
 mod tests {
     use super::*;
 
-    fn write(dir: &Path, name: &str, stats: &[f64; 3], pixels: &[u16]) -> (std::path::PathBuf, std::path::PathBuf) {
+    fn write(
+        dir: &Path,
+        name: &str,
+        stats: &[f64; 3],
+        pixels: &[u16],
+    ) -> (std::path::PathBuf, std::path::PathBuf) {
         let json = dir.join(format!("{name}.jsonl"));
         let line = serde_json::json!({ "name": "frame", STATS[0]: stats[0], STATS[1]: stats[1], STATS[2]: stats[2] });
         std::fs::write(&json, format!("{line}\n")).unwrap();
         let png = dir.join(format!("{name}.png"));
-        image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(3, 2, pixels.to_vec()).unwrap().save(&png).unwrap();
+        image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(3, 2, pixels.to_vec())
+            .unwrap()
+            .save(&png)
+            .unwrap();
         (json, png)
     }
 

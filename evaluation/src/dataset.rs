@@ -30,7 +30,9 @@ impl GtSource {
             "benchmark" => Ok(GtSource::Benchmark),
             _ => match s.strip_prefix("npz:") {
                 Some(f) if !f.is_empty() => Ok(GtSource::Npz(PathBuf::from(f))),
-                _ => Err(Error::Invalid(format!("ground truth {s:?}: expected velodyne, benchmark or npz:FILE"))),
+                _ => Err(Error::Invalid(format!(
+                    "ground truth {s:?}: expected velodyne, benchmark or npz:FILE"
+                ))),
             },
         }
     }
@@ -115,7 +117,11 @@ pub fn open(spec: &DatasetSpec) -> Result<Dataset> {
         DatasetSpec::Middlebury { root } => {
             let samples = middlebury::scenes(root)?
                 .into_iter()
-                .map(|s| Sample { name: s.name.clone(), image: s.image.clone(), gt: GtRef::Middlebury(s) })
+                .map(|s| Sample {
+                    name: s.name.clone(),
+                    image: s.image.clone(),
+                    gt: GtRef::Middlebury(s),
+                })
                 .collect();
             // Indoor scenes at a few metres: every measured pixel, no KITTI crop.
             let options = EvalOptions { garg_crop: false, ..EvalOptions::default() };
@@ -131,7 +137,10 @@ fn stem(p: &Path) -> String {
 fn open_kitti(root: &Path, split: &Path, gt: &GtSource) -> Result<Dataset> {
     let entries = kitti::read_split(split)?;
     if entries.is_empty() {
-        return Err(Error::Malformed { path: split.to_path_buf(), reason: "the split file has no entries".into() });
+        return Err(Error::Malformed {
+            path: split.to_path_buf(),
+            reason: "the split file has no entries".into(),
+        });
     }
     let dates: BTreeSet<&str> = entries.iter().map(|e| e.date()).collect();
     if *gt == GtSource::Velodyne {
@@ -154,14 +163,22 @@ fn open_kitti(root: &Path, split: &Path, gt: &GtSource) -> Result<Dataset> {
         let image = kitti::image_path(root, &entry)?;
         let gt_ref = match gt {
             GtSource::Velodyne => {
-                require(entry.velodyne_path(root), &format!("velodyne scan of split entry `{entry}`"))?;
+                require(
+                    entry.velodyne_path(root),
+                    &format!("velodyne scan of split entry `{entry}`"),
+                )?;
                 GtRef::Velodyne { root: root.to_path_buf(), entry: entry.clone() }
             }
             GtSource::Benchmark => {
-                require(entry.benchmark_path(root), &format!("benchmark depth PNG of split entry `{entry}`"))?;
+                require(
+                    entry.benchmark_path(root),
+                    &format!("benchmark depth PNG of split entry `{entry}`"),
+                )?;
                 GtRef::Benchmark { root: root.to_path_buf(), entry: entry.clone() }
             }
-            GtSource::Npz(_) => GtRef::Loaded(map.take().ok_or_else(|| Error::Invalid(format!("no ground-truth map for split entry `{entry}`")))?),
+            GtSource::Npz(_) => GtRef::Loaded(map.take().ok_or_else(|| {
+                Error::Invalid(format!("no ground-truth map for split entry `{entry}`"))
+            })?),
         };
         samples.push(Sample { name: entry.to_string(), image, gt: gt_ref });
     }

@@ -48,7 +48,9 @@ pub fn parse_shifts(s: &str) -> Result<Vec<Option<ShiftKind>>> {
         }
     }
     if out.is_empty() {
-        return Err(Error::Invalid(format!("--shift {s:?} names no shift (none, watercolor, pencil, style)")));
+        return Err(Error::Invalid(format!(
+            "--shift {s:?} names no shift (none, watercolor, pencil, style)"
+        )));
     }
     Ok(out)
 }
@@ -62,7 +64,10 @@ struct Model {
 fn open_model(path: &Path, cfg: &EvalConfig, attention: AttentionPath) -> Result<Model> {
     let loaded = load_model(path)?;
     let precision = precision_of(&loaded.proto).to_string();
-    let session = Session::new(&loaded, &SessionOptions { threads: cfg.threads, size: cfg.size, attention, ..Default::default() })?;
+    let session = Session::new(
+        &loaded,
+        &SessionOptions { threads: cfg.threads, size: cfg.size, attention, ..Default::default() },
+    )?;
     Ok(Model { session, precision, path: path.to_path_buf() })
 }
 
@@ -111,12 +116,16 @@ pub fn evaluate(cfg: &EvalConfig, progress: &mut dyn FnMut(usize, usize)) -> Res
     let shifters: Vec<Option<Shifter>> = cfg
         .shifts
         .iter()
-        .map(|k| k.map(|k| Shifter::new(k, cfg.style_model.as_deref(), cfg.style, cfg.threads)).transpose())
+        .map(|k| {
+            k.map(|k| Shifter::new(k, cfg.style_model.as_deref(), cfg.style, cfg.threads))
+                .transpose()
+        })
         .collect::<Result<_>>()?;
     let mut tallies: Vec<Tally> = shifters.iter().map(|_| Tally::default()).collect();
     let mut skipped = Vec::new();
     let total = data.samples.len();
-    let mut source = ImageListSource::new(data.samples.iter().map(|s| s.image.clone()).collect(), data.name);
+    let mut source =
+        ImageListSource::new(data.samples.iter().map(|s| s.image.clone()).collect(), data.name);
     for (i, sample) in data.samples.iter().enumerate() {
         let frame = match source.next_frame() {
             Some(Ok(f)) => f,
@@ -157,7 +166,10 @@ pub fn evaluate(cfg: &EvalConfig, progress: &mut dyn FnMut(usize, usize)) -> Res
             "no frame of the {} dataset could be evaluated ({} skipped; first: {})",
             data.name,
             skipped.len(),
-            skipped.first().map(|s| format!("{}: {}", s.name, s.reason)).unwrap_or_else(|| "none".into())
+            skipped
+                .first()
+                .map(|s| format!("{}: {}", s.name, s.reason))
+                .unwrap_or_else(|| "none".into())
         )));
     }
 
@@ -165,7 +177,10 @@ pub fn evaluate(cfg: &EvalConfig, progress: &mut dyn FnMut(usize, usize)) -> Res
     let mut shifts = serde_json::Map::new();
     for ((kind, shifter), t) in cfg.shifts.iter().zip(&shifters).zip(&tallies) {
         let shift = kind.map(|k| k.name()).unwrap_or("none").to_string();
-        shifts.insert(shift.clone(), shifter.as_ref().map(Shifter::params).unwrap_or(serde_json::json!({"shift": "none"})));
+        shifts.insert(
+            shift.clone(),
+            shifter.as_ref().map(Shifter::params).unwrap_or(serde_json::json!({"shift": "none"})),
+        );
         let mean = |v: &[Metrics]| (data.has_gt && !v.is_empty()).then(|| Metrics::mean(v));
         let model_gt = mean(&t.model_gt);
         if let Some(r) = &reference {
@@ -199,7 +214,9 @@ pub fn evaluate(cfg: &EvalConfig, progress: &mut dyn FnMut(usize, usize)) -> Res
         });
     }
     let data_root = match &cfg.dataset {
-        DatasetSpec::Kitti { root, .. } | DatasetSpec::Folder { root } | DatasetSpec::Middlebury { root } => root.clone(),
+        DatasetSpec::Kitti { root, .. }
+        | DatasetSpec::Folder { root }
+        | DatasetSpec::Middlebury { root } => root.clone(),
     };
     Ok(Report {
         dataset: data.name.into(),

@@ -16,7 +16,9 @@ pub fn pfm(data: &[u8]) {
 
 /// A Middlebury `calib.txt`, then the depth of a few disparities through it.
 pub fn middlebury_calib(data: &[u8]) {
-    if let Ok(calib) = crate::middlebury::StereoCalib::parse(&String::from_utf8_lossy(data), Path::new(NAME)) {
+    if let Ok(calib) =
+        crate::middlebury::StereoCalib::parse(&String::from_utf8_lossy(data), Path::new(NAME))
+    {
         for d in [0.0, 1.0, -1.0, f32::NAN, 1e30] {
             let _ = calib.depth_m(d);
         }

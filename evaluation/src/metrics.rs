@@ -45,7 +45,15 @@ impl Metrics {
     }
 
     fn from_array(v: [f64; 7]) -> Metrics {
-        Metrics { abs_rel: v[0], sq_rel: v[1], rmse: v[2], rmse_log: v[3], a1: v[4], a2: v[5], a3: v[6] }
+        Metrics {
+            abs_rel: v[0],
+            sq_rel: v[1],
+            rmse: v[2],
+            rmse_log: v[3],
+            a1: v[4],
+            a2: v[5],
+            a3: v[6],
+        }
     }
 
     /// Field-wise average over images (Monodepth2 averages the per-image metrics, each image
@@ -71,7 +79,13 @@ impl Metrics {
 /// # Panics
 /// If the slices differ in length: the caller paired them wrongly.
 pub fn compute(gt: &[f32], pred: &[f32]) -> Metrics {
-    assert_eq!(gt.len(), pred.len(), "metrics::compute: {} ground-truth values, {} predictions", gt.len(), pred.len());
+    assert_eq!(
+        gt.len(),
+        pred.len(),
+        "metrics::compute: {} ground-truth values, {} predictions",
+        gt.len(),
+        pred.len()
+    );
     if gt.is_empty() {
         return Metrics::from_array([f64::NAN; 7]);
     }
@@ -211,11 +225,22 @@ fn check_pred(pred: &[f32], what: &str) -> Result<()> {
 
 /// Scores one prediction against its ground truth with Monodepth2's protocol (see the module
 /// documentation).
-pub fn evaluate_image(gt_depth: &GtMap, pred_inverse: &DepthMap, opts: &EvalOptions) -> Result<ImageEval> {
+pub fn evaluate_image(
+    gt_depth: &GtMap,
+    pred_inverse: &DepthMap,
+    opts: &EvalOptions,
+) -> Result<ImageEval> {
     gt_depth.check()?;
     pred_inverse.check()?;
     let (w, h) = (gt_depth.width, gt_depth.height);
-    let inv = resize_bilinear_f32(&pred_inverse.inverse, pred_inverse.width, pred_inverse.height, 1, w, h);
+    let inv = resize_bilinear_f32(
+        &pred_inverse.inverse,
+        pred_inverse.width,
+        pred_inverse.height,
+        1,
+        w,
+        h,
+    );
     let (lo, hi) = (opts.min_depth, opts.max_depth);
     let mut gt = Vec::new();
     let mut pred = Vec::new();
@@ -228,7 +253,10 @@ pub fn evaluate_image(gt_depth: &GtMap, pred_inverse: &DepthMap, opts: &EvalOpti
         }
     }
     if gt.is_empty() {
-        return Err(Error::Invalid(format!("ground truth {}: no valid pixel ({w}x{h})", gt_depth.name)));
+        return Err(Error::Invalid(format!(
+            "ground truth {}: no valid pixel ({w}x{h})",
+            gt_depth.name
+        )));
     }
     check_pred(&pred, &format!("prediction for {}", gt_depth.name))?;
     let ratio = scale_and_clamp(&gt, &mut pred, opts);
@@ -240,7 +268,11 @@ pub fn evaluate_image(gt_depth: &GtMap, pred_inverse: &DepthMap, opts: &EvalOpti
 /// map) is valid, the reference depth clamped to `[min_depth, max_depth]`; the quantized depth is
 /// median-scaled against the reference (when asked) and clamped as for ground truth. Identical
 /// maps give zero errors and accuracies of one. The maps must have the same size.
-pub fn drift(reference_inverse: &DepthMap, quantized_inverse: &DepthMap, opts: &EvalOptions) -> Result<Metrics> {
+pub fn drift(
+    reference_inverse: &DepthMap,
+    quantized_inverse: &DepthMap,
+    opts: &EvalOptions,
+) -> Result<Metrics> {
     reference_inverse.check()?;
     quantized_inverse.check()?;
     let (w, h) = (reference_inverse.width, reference_inverse.height);
@@ -252,7 +284,9 @@ pub fn drift(reference_inverse: &DepthMap, quantized_inverse: &DepthMap, opts: &
     }
     let idx = region(w, h, opts.garg_crop);
     if idx.is_empty() {
-        return Err(Error::Invalid(format!("drift: a {w}x{h} map has no pixel in the evaluated region")));
+        return Err(Error::Invalid(format!(
+            "drift: a {w}x{h} map has no pixel in the evaluated region"
+        )));
     }
     let mut truth = Vec::with_capacity(idx.len());
     let mut pred = Vec::with_capacity(idx.len());

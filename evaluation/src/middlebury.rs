@@ -47,8 +47,11 @@ pub(crate) fn parse_pfm(bytes: &[u8]) -> std::result::Result<(usize, usize, Vec<
         return Err(format!("bad PFM header: {w}x{h}, scale {scale}"));
     }
     pos += 1; // exactly one whitespace byte ends the header
-    // Checked: a header of 3888888888888 x 2 must be refused, not wrapped (found by fuzzing).
-    let need = w.checked_mul(h).and_then(|n| n.checked_mul(4)).ok_or_else(|| format!("bad PFM header: {w}x{h} is too large"))?;
+              // Checked: a header of 3888888888888 x 2 must be refused, not wrapped (found by fuzzing).
+    let need = w
+        .checked_mul(h)
+        .and_then(|n| n.checked_mul(4))
+        .ok_or_else(|| format!("bad PFM header: {w}x{h} is too large"))?;
     let data = bytes.get(pos..).unwrap_or(&[]);
     if data.len() < need {
         return Err(format!("{w}x{h} PFM needs {need} bytes of data, has {}", data.len()));
@@ -79,9 +82,12 @@ impl StereoCalib {
     pub fn parse(text: &str, path: &Path) -> Result<StereoCalib> {
         let bad = |reason: String| Error::Malformed { path: path.to_path_buf(), reason };
         let value = |key: &str| -> Option<&str> {
-            text.lines().find_map(|l| l.split_once('=').filter(|(k, _)| k.trim() == key).map(|(_, v)| v.trim()))
+            text.lines().find_map(|l| {
+                l.split_once('=').filter(|(k, _)| k.trim() == key).map(|(_, v)| v.trim())
+            })
         };
-        let cam0 = value("cam0").ok_or_else(|| bad("no `cam0=[f 0 cx; 0 f cy; 0 0 1]` line".into()))?;
+        let cam0 =
+            value("cam0").ok_or_else(|| bad("no `cam0=[f 0 cx; 0 f cy; 0 0 1]` line".into()))?;
         let focal_px: f64 = cam0
             .trim_start_matches('[')
             .split_whitespace()
@@ -121,7 +127,8 @@ impl Scene {
     /// The ground-truth depth of the left view, in metres (0 = unknown).
     pub fn ground_truth(&self) -> Result<GtMap> {
         let calib_path = self.dir.join("calib.txt");
-        let text = std::fs::read_to_string(&calib_path).map_err(|e| io_error(&calib_path, "Middlebury calib.txt", e))?;
+        let text = std::fs::read_to_string(&calib_path)
+            .map_err(|e| io_error(&calib_path, "Middlebury calib.txt", e))?;
         let calib = StereoCalib::parse(&text, &calib_path)?;
         let disp_path = self.dir.join("disp0.pfm");
         let (w, h, disp) = read_pfm(&disp_path)?;
@@ -136,26 +143,36 @@ pub fn scenes(root: &Path) -> Result<Vec<Scene>> {
     let dirs = if root.join("calib.txt").is_file() {
         vec![root.to_path_buf()]
     } else {
-        let entries = std::fs::read_dir(root).map_err(|e| io_error(root, "Middlebury data folder", e))?;
-        let mut dirs: Vec<PathBuf> =
-            entries.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.join("calib.txt").is_file()).collect();
+        let entries =
+            std::fs::read_dir(root).map_err(|e| io_error(root, "Middlebury data folder", e))?;
+        let mut dirs: Vec<PathBuf> = entries
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.join("calib.txt").is_file())
+            .collect();
         dirs.sort();
         dirs
     };
     if dirs.is_empty() {
         return Err(Error::Missing {
             path: root.join("calib.txt"),
-            what: "a Middlebury scene (im0.png, disp0.pfm, calib.txt) here or in a sub-folder".into(),
+            what: "a Middlebury scene (im0.png, disp0.pfm, calib.txt) here or in a sub-folder"
+                .into(),
         });
     }
     let mut out = Vec::new();
     for dir in dirs {
         for file in ["im0.png", "disp0.pfm"] {
             if !dir.join(file).is_file() {
-                return Err(Error::Missing { path: dir.join(file), what: "Middlebury scene file".into() });
+                return Err(Error::Missing {
+                    path: dir.join(file),
+                    what: "Middlebury scene file".into(),
+                });
             }
         }
-        let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "scene".into());
+        let name = dir
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "scene".into());
         out.push(Scene { name, image: dir.join("im0.png"), dir });
     }
     Ok(out)
@@ -190,13 +207,15 @@ mod tests {
 
     #[test]
     fn motorcycle_calibration_gives_metres() {
-        let text = "cam0=[994.978 0 311.193; 0 994.978 254.877; 0 0 1]\ndoffs=31.086\nbaseline=193.001\n";
+        let text =
+            "cam0=[994.978 0 311.193; 0 994.978 254.877; 0 0 1]\ndoffs=31.086\nbaseline=193.001\n";
         let c = StereoCalib::parse(text, Path::new("calib.txt")).unwrap();
         // Z = 193.001 * 994.978 / (d + 31.086) mm; d = 60 -> 2108.26 mm.
         assert!((c.depth_m(60.0) - 2.108_26).abs() < 1e-4, "{}", c.depth_m(60.0));
         assert_eq!(c.depth_m(f32::INFINITY), 0.0);
         assert_eq!(c.depth_m(0.0), 0.0);
-        let err = StereoCalib::parse("doffs=1\n", Path::new("x/calib.txt")).unwrap_err().to_string();
+        let err =
+            StereoCalib::parse("doffs=1\n", Path::new("x/calib.txt")).unwrap_err().to_string();
         assert!(err.contains("x/calib.txt") && err.contains("cam0"), "{err}");
     }
 }

@@ -76,7 +76,12 @@ fn text(img: &mut RgbImage, x: i64, y: i64, s: &str, c: Rgb<u8>) {
                 if bits & (4 >> col) != 0 {
                     for dy in 0..SCALE {
                         for dx in 0..SCALE {
-                            put(img, x + (i as i64 * 4 + col) * SCALE + dx, y + r as i64 * SCALE + dy, c);
+                            put(
+                                img,
+                                x + (i as i64 * 4 + col) * SCALE + dx,
+                                y + r as i64 * SCALE + dy,
+                                c,
+                            );
                         }
                     }
                 }
@@ -120,7 +125,11 @@ fn marker(img: &mut RgbImage, cx: i64, cy: i64, shape: usize, c: Rgb<u8>) {
 fn ticks(max: f64) -> (Vec<f64>, f64) {
     let raw = max / 4.0;
     let mag = 10f64.powf(raw.log10().floor());
-    let step = [1.0, 2.0, 2.5, 5.0, 10.0].iter().map(|m| m * mag).find(|s| *s >= raw).unwrap_or(10.0 * mag);
+    let step = [1.0, 2.0, 2.5, 5.0, 10.0]
+        .iter()
+        .map(|m| m * mag)
+        .find(|s| *s >= raw)
+        .unwrap_or(10.0 * mag);
     let n = (max / step).ceil() as usize;
     ((0..=n).map(|i| i as f64 * step).collect(), n as f64 * step)
 }
@@ -140,7 +149,11 @@ fn label(v: f64) -> String {
 pub fn drift_vs_latency(points: &[Point], budgets_ms: &[f64]) -> RgbImage {
     let mut img = RgbImage::from_pixel(WIDTH, HEIGHT, Rgb([255, 255, 255]));
     let finite = |v: f64| if v.is_finite() { v } else { 0.0 };
-    let x_max = points.iter().map(|p| finite(p.p95_ms)).chain(budgets_ms.iter().copied().map(finite)).fold(0.0, f64::max);
+    let x_max = points
+        .iter()
+        .map(|p| finite(p.p95_ms))
+        .chain(budgets_ms.iter().copied().map(finite))
+        .fold(0.0, f64::max);
     let y_max = points.iter().map(|p| finite(p.drift)).fold(0.0, f64::max);
     let (xt, x_end) = ticks(if x_max > 0.0 { x_max * 1.05 } else { 1.0 });
     let (yt, y_end) = ticks(if y_max > 0.0 { y_max * 1.1 } else { 1e-3 });
@@ -163,7 +176,13 @@ pub fn drift_vs_latency(points: &[Point], budgets_ms: &[f64]) -> RgbImage {
         vline(&mut img, px(b), y1, y0, BUDGET, true);
     }
     for p in points {
-        marker(&mut img, px(finite(p.p95_ms)), py(finite(p.drift)), p.size_index, colour_of(&p.precision));
+        marker(
+            &mut img,
+            px(finite(p.p95_ms)),
+            py(finite(p.drift)),
+            p.size_index,
+            colour_of(&p.precision),
+        );
     }
     img
 }

@@ -94,12 +94,28 @@ impl Report {
         );
         let _ = writeln!(s, "## Against ground truth\n\n| dataset | shift | precision | frames |{HEAD}\n|---|---|---|---|{RULE}");
         for r in &self.rows {
-            let _ = writeln!(s, "| {} | {} | {} | {} |{}", r.dataset, r.shift, r.precision, r.frames, cells(&r.gt));
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} | {} |{}",
+                r.dataset,
+                r.shift,
+                r.precision,
+                r.frames,
+                cells(&r.gt)
+            );
         }
         let _ = writeln!(s, "\n## Drift against the fp32 reference\n\n| dataset | shift | precision | frames |{HEAD}\n|---|---|---|---|{RULE}");
         for r in self.rows.iter().filter(|r| r.drift.is_some()) {
             let d = r.drift.map(|d| d.vs_reference);
-            let _ = writeln!(s, "| {} | {} | {} | {} |{}", r.dataset, r.shift, r.precision, r.frames, cells(&d));
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} | {} |{}",
+                r.dataset,
+                r.shift,
+                r.precision,
+                r.frames,
+                cells(&d)
+            );
         }
         let _ = writeln!(s, "\n## Change of each ground-truth metric (model minus reference)\n\n| dataset | shift | precision |{HEAD}\n|---|---|---|{RULE}");
         for r in self.rows.iter().filter(|r| r.drift.is_some()) {
@@ -117,8 +133,10 @@ impl Report {
 
     /// Writes `report.json` and `report.md` into `dir` (created if needed), each atomically.
     pub fn write(&self, dir: &Path) -> Result<()> {
-        std::fs::create_dir_all(dir).map_err(|e| Error::Io { path: dir.to_path_buf(), source: e })?;
-        let json = serde_json::to_vec_pretty(self).map_err(|e| Error::Invalid(format!("report: {e}")))?;
+        std::fs::create_dir_all(dir)
+            .map_err(|e| Error::Io { path: dir.to_path_buf(), source: e })?;
+        let json =
+            serde_json::to_vec_pretty(self).map_err(|e| Error::Invalid(format!("report: {e}")))?;
         write_atomic(&dir.join(JSON), &json)?;
         write_atomic(&dir.join(MARKDOWN), self.markdown().as_bytes())?;
         Ok(())

@@ -33,7 +33,10 @@ fn budgets_file_parses_with_defaults() {
     assert_eq!(b.warmup, 2);
     assert_eq!(b.targets.len(), 2);
     let (a, t) = (&b.targets[0], &b.targets[1]);
-    assert_eq!((a.width, a.height, a.precision.as_str(), a.machine.as_str()), (160, 64, "int8", "ci-2core"));
+    assert_eq!(
+        (a.width, a.height, a.precision.as_str(), a.machine.as_str()),
+        (160, 64, "int8", "ci-2core")
+    );
     assert_eq!((t.p95_budget_ms, t.machine.as_str(), t.threads), (80.0, "rpi4", 1));
 }
 
@@ -42,10 +45,17 @@ fn shipped_ci_budgets_parse() {
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../budgets/ci-2core.toml");
     let b = Budgets::read(&path).unwrap();
     assert!(b.targets.iter().all(|t| t.machine == "ci-2core" && t.config == "tiny"));
-    assert!(b.targets.iter().any(|t| t.precision == "int8") && b.targets.iter().any(|t| t.precision == "fp32"));
+    assert!(
+        b.targets.iter().any(|t| t.precision == "int8")
+            && b.targets.iter().any(|t| t.precision == "fp32")
+    );
     // The CI budgets measure the shipped trained model, resolved against the budgets file.
     let weights = b.weights.expect("ci budgets name the shipped weights");
-    assert!(weights.ends_with("models/weights/tiny.safetensors") && weights.is_file(), "{}", weights.display());
+    assert!(
+        weights.ends_with("models/weights/tiny.safetensors") && weights.is_file(),
+        "{}",
+        weights.display()
+    );
 }
 
 #[test]
@@ -53,15 +63,27 @@ fn bad_budgets_are_named() {
     let path = Path::new("conf/budgets.toml");
     let err = |text: &str| Budgets::parse(text, path).err().expect("must fail").to_string();
     let cases = [
-        (GOOD.replace("precision = \"int8\"", "precision = \"int4\""), "target `a`: precision \"int4\""),
+        (
+            GOOD.replace("precision = \"int8\"", "precision = \"int4\""),
+            "target `a`: precision \"int4\"",
+        ),
         (GOOD.replace("160x64", "150x64"), "target `a`"),
         (GOOD.replace("160x64", "wide"), "size \"wide\""),
         (GOOD.replace("p95_ms = 50.0", "p95_ms = -1.0"), "not a positive budget"),
         (GOOD.replace("threads = 2", "threads = 0"), "threads must be at least 1"),
-        (GOOD.replace("config = \"tiny\"\nsize = \"160x64\"", "config = \"huge\"\nsize = \"160x64\""), "huge"),
+        (
+            GOOD.replace(
+                "config = \"tiny\"\nsize = \"160x64\"",
+                "config = \"huge\"\nsize = \"160x64\"",
+            ),
+            "huge",
+        ),
         (GOOD.replace("machine = \"ci-2core\"\n", ""), "no machine profile"),
         (GOOD.replace("name = \"b\"", "name = \"a\""), "used twice"),
-        (format!("weights = \"missing.safetensors\"\n{GOOD}"), "weights conf/missing.safetensors is not a file"),
+        (
+            format!("weights = \"missing.safetensors\"\n{GOOD}"),
+            "weights conf/missing.safetensors is not a file",
+        ),
         (GOOD.replace("p95_ms = 50.0", "p95_ms = 50.0\nlatency = 3"), "latency"),
         ("machine = \"x\"\n".to_string(), "no [[target]]"),
         ("[[target]\nname = 1".to_string(), "not a valid budgets file"),

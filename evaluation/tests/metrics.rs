@@ -1,6 +1,8 @@
 //! Golden tests of the Monodepth2 metric protocol on inputs small enough to work out by hand.
 
-use edge_depth_eval::metrics::{compute, drift, evaluate_image, garg_crop, metric_delta, EvalOptions, GtMap, Metrics};
+use edge_depth_eval::metrics::{
+    compute, drift, evaluate_image, garg_crop, metric_delta, EvalOptions, GtMap, Metrics,
+};
 use edge_depth_eval::Error;
 use edge_depth_runtime::postprocess::DepthMap;
 
@@ -10,7 +12,8 @@ fn close(a: f64, b: f64, tol: f64) -> bool {
 
 fn assert_metrics(got: &Metrics, want: &Metrics, tol: f64) {
     let (g, w) = (got.to_array(), want.to_array());
-    for (i, name) in ["abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"].iter().enumerate() {
+    for (i, name) in ["abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"].iter().enumerate()
+    {
         assert!(close(g[i], w[i], tol), "{name}: got {}, want {} (all: {got:?})", g[i], w[i]);
     }
 }
@@ -46,9 +49,9 @@ fn compute_by_hand() {
         sq_rel: (1.0 + 0.0 + 1.0 + 1.0 / 3.0 + 0.2) / 5.0,
         rmse: (7.0f64 / 5.0).sqrt(),
         rmse_log: ((2.0 * l2 * l2 + 1.5f64.ln().powi(2) + 1.25f64.ln().powi(2)) / 5.0).sqrt(),
-        a1: 1.0 / 5.0,          // only 1
-        a2: 3.0 / 5.0,          // 1, 1.5, 1.25 < 1.5625
-        a3: 3.0 / 5.0,          // 2 is not < 1.953125
+        a1: 1.0 / 5.0, // only 1
+        a2: 3.0 / 5.0, // 1, 1.5, 1.25 < 1.5625
+        a3: 3.0 / 5.0, // 2 is not < 1.953125
     };
     assert_metrics(&compute(&gt, &pred), &want, 1e-12);
 
@@ -67,12 +70,38 @@ fn compute_is_symmetric_in_thresholds_and_empty_is_nan() {
 
 #[test]
 fn mean_and_delta() {
-    let a = Metrics { abs_rel: 0.1, sq_rel: 1.0, rmse: 4.0, rmse_log: 0.2, a1: 0.9, a2: 0.95, a3: 1.0 };
-    let b = Metrics { abs_rel: 0.3, sq_rel: 2.0, rmse: 6.0, rmse_log: 0.4, a1: 0.7, a2: 0.85, a3: 0.9 };
+    let a =
+        Metrics { abs_rel: 0.1, sq_rel: 1.0, rmse: 4.0, rmse_log: 0.2, a1: 0.9, a2: 0.95, a3: 1.0 };
+    let b =
+        Metrics { abs_rel: 0.3, sq_rel: 2.0, rmse: 6.0, rmse_log: 0.4, a1: 0.7, a2: 0.85, a3: 0.9 };
     let m = Metrics::mean(&[a, b]);
-    assert_metrics(&m, &Metrics { abs_rel: 0.2, sq_rel: 1.5, rmse: 5.0, rmse_log: 0.3, a1: 0.8, a2: 0.9, a3: 0.95 }, 1e-15);
+    assert_metrics(
+        &m,
+        &Metrics {
+            abs_rel: 0.2,
+            sq_rel: 1.5,
+            rmse: 5.0,
+            rmse_log: 0.3,
+            a1: 0.8,
+            a2: 0.9,
+            a3: 0.95,
+        },
+        1e-15,
+    );
     let d = metric_delta(&a, &b);
-    assert_metrics(&d, &Metrics { abs_rel: 0.2, sq_rel: 1.0, rmse: 2.0, rmse_log: 0.2, a1: -0.2, a2: -0.1, a3: -0.1 }, 1e-15);
+    assert_metrics(
+        &d,
+        &Metrics {
+            abs_rel: 0.2,
+            sq_rel: 1.0,
+            rmse: 2.0,
+            rmse_log: 0.2,
+            a1: -0.2,
+            a2: -0.1,
+            a3: -0.1,
+        },
+        1e-15,
+    );
     assert!(Metrics::mean(&[]).rmse.is_nan());
     // Averaging is per image, not per pixel: the same as a plain field mean whatever the counts.
     assert_eq!(Metrics::mean(&[a]), a);
@@ -80,7 +109,8 @@ fn mean_and_delta() {
 
 #[test]
 fn serde_field_names() {
-    let a = Metrics { abs_rel: 0.1, sq_rel: 1.0, rmse: 4.0, rmse_log: 0.2, a1: 0.9, a2: 0.95, a3: 1.0 };
+    let a =
+        Metrics { abs_rel: 0.1, sq_rel: 1.0, rmse: 4.0, rmse_log: 0.2, a1: 0.9, a2: 0.95, a3: 1.0 };
     let v = serde_json::to_value(a).unwrap();
     let mut keys: Vec<_> = v.as_object().unwrap().keys().cloned().collect();
     keys.sort();
@@ -103,7 +133,16 @@ fn crop_boundaries_on_kitti_size() {
     let (w, h) = (1242usize, 375usize);
     let mut depth = vec![0.0f32; w * h];
     // Just outside and just inside each edge of the crop.
-    let probes = [(152, 600, false), (153, 600, true), (370, 600, true), (371, 600, false), (200, 43, false), (200, 44, true), (200, 1196, true), (200, 1197, false)];
+    let probes = [
+        (152, 600, false),
+        (153, 600, true),
+        (370, 600, true),
+        (371, 600, false),
+        (200, 43, false),
+        (200, 44, true),
+        (200, 1196, true),
+        (200, 1197, false),
+    ];
     for &(r, c, _) in &probes {
         depth[r * w + c] = 10.0;
     }
@@ -159,7 +198,8 @@ fn median_scaling_by_hand() {
     assert!(close(e.metrics.rmse, 1.0, 1e-12));
 
     // Without median scaling the ratio is 1 and the error shows.
-    let e = evaluate_image(&gt, &pred, &EvalOptions { median_scaling: false, ..no_crop() }).unwrap();
+    let e =
+        evaluate_image(&gt, &pred, &EvalOptions { median_scaling: false, ..no_crop() }).unwrap();
     assert_eq!(e.ratio, 1.0);
     // pred 1, 1: abs_rel = (0 + 2/3) / 2 = 1/3
     assert!(close(e.metrics.abs_rel, 1.0 / 3.0, 1e-12));
@@ -171,7 +211,11 @@ fn clamping() {
     // predicted 10 km clamps to 80 against gt 40: abs_rel = 40/40 = 1, rmse = 40.
     let gt = GtMap::new("far", 1, 1, vec![40.0]).unwrap();
     let e = evaluate_image(&gt, &DepthMap::new(1, 1, vec![1e-4]).unwrap(), &opts).unwrap();
-    assert!(close(e.metrics.abs_rel, 1.0, 1e-6) && close(e.metrics.rmse, 40.0, 1e-4), "{:?}", e.metrics);
+    assert!(
+        close(e.metrics.abs_rel, 1.0, 1e-6) && close(e.metrics.rmse, 40.0, 1e-4),
+        "{:?}",
+        e.metrics
+    );
     // predicted 10 um clamps to 1 mm against gt 1 m: abs_rel = 0.999.
     let gt = GtMap::new("near", 1, 1, vec![1.0]).unwrap();
     let e = evaluate_image(&gt, &DepthMap::new(1, 1, vec![1e5]).unwrap(), &opts).unwrap();
@@ -190,9 +234,11 @@ fn prediction_is_resized_bilinearly_to_gt_size() {
     // 2x1 inverse [0.5, 0.25] to 4x1, half-pixel centres: src x = (d + 0.5) / 2 - 0.5
     // = -0.25 (clamped 0), 0.25, 0.75, 1.25 (clamped 1) -> 0.5, 0.4375, 0.3125, 0.25.
     let want_inv = [0.5f64, 0.4375, 0.3125, 0.25];
-    let gt = GtMap::new("resize", 4, 1, want_inv.iter().map(|i| (1.0 / i) as f32).collect()).unwrap();
+    let gt =
+        GtMap::new("resize", 4, 1, want_inv.iter().map(|i| (1.0 / i) as f32).collect()).unwrap();
     let pred = DepthMap::new(2, 1, vec![0.5, 0.25]).unwrap();
-    let e = evaluate_image(&gt, &pred, &EvalOptions { median_scaling: false, ..no_crop() }).unwrap();
+    let e =
+        evaluate_image(&gt, &pred, &EvalOptions { median_scaling: false, ..no_crop() }).unwrap();
     assert_eq!(e.valid, 4);
     assert!(e.metrics.abs_rel < 1e-6 && e.metrics.rmse < 1e-5, "{:?}", e.metrics);
 }
@@ -214,7 +260,8 @@ fn bad_inputs_are_errors() {
     assert!(GtMap::new("x", 2, 2, vec![0.0; 3]).is_err());
     // A NaN inverse depth at a scored pixel is refused rather than giving NaN metrics.
     let gt = GtMap::new("nan", 2, 1, vec![1.0, 1.0]).unwrap();
-    let err = evaluate_image(&gt, &DepthMap::new(2, 1, vec![1.0, f32::NAN]).unwrap(), &no_crop()).unwrap_err();
+    let err = evaluate_image(&gt, &DepthMap::new(2, 1, vec![1.0, f32::NAN]).unwrap(), &no_crop())
+        .unwrap_err();
     assert!(err.to_string().contains("nan") && err.to_string().contains("non-finite"), "{err}");
 }
 
@@ -242,7 +289,9 @@ fn drift_of_identical_maps_is_exact() {
     let a = DepthMap::new(w, h, pattern(w, h, 1)).unwrap();
     exact_zero(&drift(&a, &a, &EvalOptions::default()).unwrap());
     exact_zero(&drift(&a, &a, &no_crop()).unwrap());
-    exact_zero(&drift(&a, &a, &EvalOptions { median_scaling: false, ..EvalOptions::default() }).unwrap());
+    exact_zero(
+        &drift(&a, &a, &EvalOptions { median_scaling: false, ..EvalOptions::default() }).unwrap(),
+    );
 }
 
 #[test]
@@ -253,7 +302,8 @@ fn drift_median_scaling_removes_a_global_scale() {
     // Doubling inverse depth halves depth exactly (powers of two), so the ratio is exactly 2.
     let b = DepthMap::new(w, h, inv.iter().map(|v| v * 2.0).collect()).unwrap();
     exact_zero(&drift(&a, &b, &EvalOptions::default()).unwrap());
-    let m = drift(&a, &b, &EvalOptions { median_scaling: false, ..EvalOptions::default() }).unwrap();
+    let m =
+        drift(&a, &b, &EvalOptions { median_scaling: false, ..EvalOptions::default() }).unwrap();
     assert!(close(m.abs_rel, 0.5, 1e-12), "{m:?}");
     assert_eq!(m.a1, 0.0); // ratio 2 everywhere
     assert_eq!(m.a3, 0.0); // 2 > 1.953125
@@ -283,7 +333,17 @@ fn drift_needs_equal_sizes() {
 fn split_mean_is_per_image() {
     // Image A: 1 pixel abs_rel 1; image B: 3 pixels abs_rel 0. Per-image mean = 0.5, not 0.25.
     let opts = EvalOptions { median_scaling: false, ..no_crop() };
-    let a = evaluate_image(&GtMap::new("a", 1, 1, vec![1.0]).unwrap(), &DepthMap::new(1, 1, vec![0.5]).unwrap(), &opts).unwrap();
-    let b = evaluate_image(&GtMap::new("b", 3, 1, vec![1.0; 3]).unwrap(), &DepthMap::new(3, 1, vec![1.0; 3]).unwrap(), &opts).unwrap();
+    let a = evaluate_image(
+        &GtMap::new("a", 1, 1, vec![1.0]).unwrap(),
+        &DepthMap::new(1, 1, vec![0.5]).unwrap(),
+        &opts,
+    )
+    .unwrap();
+    let b = evaluate_image(
+        &GtMap::new("b", 3, 1, vec![1.0; 3]).unwrap(),
+        &DepthMap::new(3, 1, vec![1.0; 3]).unwrap(),
+        &opts,
+    )
+    .unwrap();
     assert!(close(Metrics::mean(&[a.metrics, b.metrics]).abs_rel, 0.5, 1e-12));
 }

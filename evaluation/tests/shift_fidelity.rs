@@ -15,10 +15,7 @@ use edge_depth_eval::shift::{pencil_sketch, watercolor};
 const MIN_PSNR_DB: f64 = 35.0;
 
 fn workspace_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .parent()
-        .unwrap()
-        .to_path_buf()
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
 }
 
 fn samples() -> Vec<PathBuf> {
@@ -35,11 +32,7 @@ fn samples() -> Vec<PathBuf> {
 
 fn psnr(a: &[u8], b: &[u8]) -> f64 {
     assert_eq!(a.len(), b.len());
-    let se: f64 = a
-        .iter()
-        .zip(b)
-        .map(|(x, y)| (*x as f64 - *y as f64).powi(2))
-        .sum();
+    let se: f64 = a.iter().zip(b).map(|(x, y)| (*x as f64 - *y as f64).powi(2)).sum();
     let mse = se / a.len() as f64;
     if mse == 0.0 {
         f64::INFINITY
@@ -78,12 +71,7 @@ fn rust_ports_match_opencv_on_real_photos() {
         std::fs::create_dir_all(&dir).unwrap();
         let input = dir.join("input.png");
         img.save(&input).unwrap();
-        let out = Command::new(python)
-            .arg(&script)
-            .arg(&input)
-            .arg(&dir)
-            .output()
-            .unwrap();
+        let out = Command::new(python).arg(&script).arg(&input).arg(&dir).output().unwrap();
         assert!(
             out.status.success(),
             "{} failed: {}{}",

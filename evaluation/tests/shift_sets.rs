@@ -66,7 +66,11 @@ fn shift_set_writes_pngs_and_reuses_them_until_the_parameters_change() {
     assert_eq!((p.written.len(), p.reused.len()), (2, 0));
     assert_eq!(image::open(out.join("chelsea.png")).unwrap().color(), image::ColorType::L8);
     assert_eq!(manifest(&out).params["shift"], "pencil");
-    let leftovers: Vec<_> = std::fs::read_dir(&out).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).filter(|n| n.ends_with(".tmp")).collect();
+    let leftovers: Vec<_> = std::fs::read_dir(&out)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.ends_with(".tmp"))
+        .collect();
     assert!(leftovers.is_empty(), "{leftovers:?}");
 }
 
@@ -74,22 +78,36 @@ fn shift_set_writes_pngs_and_reuses_them_until_the_parameters_change() {
 fn missing_style_network_names_the_setup_script() {
     let dir = tempfile::tempdir().unwrap();
     let missing = dir.path().join("multistyle26.onnx");
-    let err = Shifter::new(ShiftKind::Style, Some(&missing), StyleChoice::Cycle, 1).err().unwrap().to_string();
-    assert!(err.contains(&missing.display().to_string()) && err.contains("scripts/fetch-style-model"), "{err}");
+    let err = Shifter::new(ShiftKind::Style, Some(&missing), StyleChoice::Cycle, 1)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        err.contains(&missing.display().to_string()) && err.contains("scripts/fetch-style-model"),
+        "{err}"
+    );
 }
 
 /// The style network from `scripts/fetch-style-model` (EDGE_DEPTH_STYLE_MODEL, set by
 /// scripts/test), run through tract and compared with ONNX Runtime on a real photo.
 #[test]
 fn style_network_in_tract_agrees_with_onnx_runtime() {
-    let (Some(model), Some(python)) = (std::env::var_os("EDGE_DEPTH_STYLE_MODEL"), std::env::var_os("EDGE_DEPTH_PYTHON")) else {
-        assert!(std::env::var_os("CI").is_none(), "EDGE_DEPTH_STYLE_MODEL / EDGE_DEPTH_PYTHON not set: run through scripts/test");
+    let (Some(model), Some(python)) =
+        (std::env::var_os("EDGE_DEPTH_STYLE_MODEL"), std::env::var_os("EDGE_DEPTH_PYTHON"))
+    else {
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "EDGE_DEPTH_STYLE_MODEL / EDGE_DEPTH_PYTHON not set: run through scripts/test"
+        );
         eprintln!("skipping: EDGE_DEPTH_STYLE_MODEL or EDGE_DEPTH_PYTHON not set (scripts/test sets them); default {}", default_model_path().display());
         return;
     };
     let dir = tempfile::tempdir().unwrap();
     // 150x99: not a multiple of 4 either way, so the reflect padding and crop are exercised.
-    let img = image::open(samples().join("chelsea.jpg")).unwrap().resize_exact(150, 99, image::imageops::FilterType::Triangle).to_rgb8();
+    let img = image::open(samples().join("chelsea.jpg"))
+        .unwrap()
+        .resize_exact(150, 99, image::imageops::FilterType::Triangle)
+        .to_rgb8();
     let input = dir.path().join("in.png");
     img.save(&input).unwrap();
     let net = StyleNet::load(Path::new(&model), 1).unwrap();
@@ -98,12 +116,25 @@ fn style_network_in_tract_agrees_with_onnx_runtime() {
     let ours_path = dir.path().join("tract.png");
     ours.save(&ours_path).unwrap();
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/style_reference.py");
-    let out = Command::new(python).arg(&script).arg(&model).arg(&input).arg("7").arg(&ours_path).output().unwrap();
+    let out = Command::new(python)
+        .arg(&script)
+        .arg(&model)
+        .arg(&input)
+        .arg("7")
+        .arg(&ours_path)
+        .output()
+        .unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
     let psnr: f64 = stdout.trim().parse().unwrap();
     assert!(psnr >= 40.0, "tract vs ONNX Runtime PSNR {psnr} dB");
     // And it is a real texture change: far from the photo.
-    let diff: f64 = img.as_raw().iter().zip(ours.as_raw()).map(|(a, b)| (*a as f64 - *b as f64).abs()).sum::<f64>() / img.as_raw().len() as f64;
+    let diff: f64 = img
+        .as_raw()
+        .iter()
+        .zip(ours.as_raw())
+        .map(|(a, b)| (*a as f64 - *b as f64).abs())
+        .sum::<f64>()
+        / img.as_raw().len() as f64;
     assert!(diff > 20.0, "mean |stylized - photo| = {diff}");
 }

@@ -87,7 +87,9 @@ pub(crate) fn parse_size(s: &str) -> std::result::Result<(usize, usize), String>
         return Err(format!("{s:?}: size must be non-zero"));
     }
     if edge_depth_runtime::limits::tensor_elements(&[3, w, h]).is_none() {
-        return Err(format!("{s:?}: larger than the 8192x8192 pixels (3x8192x8192 input values) accepted"));
+        return Err(format!(
+            "{s:?}: larger than the 8192x8192 pixels (3x8192x8192 input values) accepted"
+        ));
     }
     Ok((w, h))
 }
@@ -112,7 +114,10 @@ fn main() -> ExitCode {
     match result {
         Ok(code) => code,
         Err(e) => {
-            eprintln!("edge-depth: error: {}", edge_depth_runtime::limits::clip_line(&format!("{e:#}")));
+            eprintln!(
+                "edge-depth: error: {}",
+                edge_depth_runtime::limits::clip_line(&format!("{e:#}"))
+            );
             ExitCode::from(2)
         }
     }

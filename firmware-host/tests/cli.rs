@@ -21,7 +21,16 @@ fn stderr(o: &Output) -> String {
 /// Builds the tiny model at a small size once per test (about a second).
 fn tiny_model(dir: &Path) -> PathBuf {
     let out = dir.join("tiny.onnx");
-    let o = edge_depth(&["models", "build", "--config", "tiny", "--size", "128x64", "--out", out.to_str().unwrap()]);
+    let o = edge_depth(&[
+        "models",
+        "build",
+        "--config",
+        "tiny",
+        "--size",
+        "128x64",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     assert!(o.status.success(), "build failed: {}", stderr(&o));
     out
 }
@@ -30,7 +39,11 @@ fn no_temp_files(dir: &Path) {
     if let Ok(rd) = std::fs::read_dir(dir) {
         for e in rd {
             let name = e.unwrap().file_name().to_string_lossy().into_owned();
-            assert!(!name.ends_with(".tmp"), "temporary file left behind in {}: {name}", dir.display());
+            assert!(
+                !name.ends_with(".tmp"),
+                "temporary file left behind in {}: {name}",
+                dir.display()
+            );
         }
     }
 }
@@ -40,9 +53,21 @@ fn run_over_sample_folder_writes_depth_maps_and_summary() {
     let dir = tempfile::tempdir().unwrap();
     let model = tiny_model(dir.path());
     let out = dir.path().join("out");
-    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", samples().to_str().unwrap(), "--output", out.to_str().unwrap(), "--json"]);
+    let o = edge_depth(&[
+        "run",
+        "--model",
+        model.to_str().unwrap(),
+        "--input",
+        samples().to_str().unwrap(),
+        "--output",
+        out.to_str().unwrap(),
+        "--json",
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
-    let records: Vec<serde_json::Value> = String::from_utf8_lossy(&o.stdout).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let records: Vec<serde_json::Value> = String::from_utf8_lossy(&o.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
     assert_eq!(records.len(), 4, "one record per sample image");
     for stem in ["astronaut", "chelsea", "coffee", "rocket"] {
         let depth = image::open(out.join(format!("{stem}.png"))).unwrap();
@@ -51,7 +76,8 @@ fn run_over_sample_folder_writes_depth_maps_and_summary() {
         let color = image::open(out.join(format!("{stem}_color.png"))).unwrap();
         assert_eq!(color.color(), image::ColorType::Rgb8);
     }
-    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["frames"], 4);
     assert_eq!(summary["skipped"], 0);
     assert!(summary["latency"]["p95_ms"].as_f64().unwrap() > 0.0);
@@ -64,7 +90,16 @@ fn resize_to_source_writes_frames_at_their_own_size() {
     let model = tiny_model(dir.path());
     let out = dir.path().join("out");
     let input = samples().join("coffee.jpg");
-    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", input.to_str().unwrap(), "--output", out.to_str().unwrap(), "--resize-to-source"]);
+    let o = edge_depth(&[
+        "run",
+        "--model",
+        model.to_str().unwrap(),
+        "--input",
+        input.to_str().unwrap(),
+        "--output",
+        out.to_str().unwrap(),
+        "--resize-to-source",
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let depth = image::open(out.join("coffee.png")).unwrap();
     assert_eq!((depth.width(), depth.height()), (400, 266));
@@ -80,14 +115,23 @@ fn bad_frames_are_skipped_counted_and_fail_the_run() {
     std::fs::write(input.join("b_broken.jpg"), b"\xff\xd8\xff\xe0 this is not a jpeg").unwrap();
     std::fs::write(input.join("c_empty.png"), b"").unwrap();
     let out = dir.path().join("out");
-    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", input.to_str().unwrap(), "--output", out.to_str().unwrap()]);
+    let o = edge_depth(&[
+        "run",
+        "--model",
+        model.to_str().unwrap(),
+        "--input",
+        input.to_str().unwrap(),
+        "--output",
+        out.to_str().unwrap(),
+    ]);
     assert_eq!(o.status.code(), Some(1), "bad frames make the run exit 1: {}", stderr(&o));
     let err = stderr(&o);
     assert!(err.contains("b_broken.jpg"), "{err}");
     assert!(err.contains("c_empty.png"), "{err}");
     assert!(out.join("a_good.png").exists(), "the good frame is still written");
     assert!(!out.join("b_broken.png").exists());
-    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["frames"], 1);
     assert_eq!(summary["skipped"], 2);
     no_temp_files(&out);
@@ -115,7 +159,15 @@ fn y4m_on_stdin_and_truncated_last_frame() {
     let model = tiny_model(dir.path());
     let out = dir.path().join("out");
     let mut child = Command::new(BIN)
-        .args(["run", "--model", model.to_str().unwrap(), "--input", "-", "--output", out.to_str().unwrap()])
+        .args([
+            "run",
+            "--model",
+            model.to_str().unwrap(),
+            "--input",
+            "-",
+            "--output",
+            out.to_str().unwrap(),
+        ])
         .stdin(Stdio::piped())
         .stderr(Stdio::piped())
         .stdout(Stdio::piped())
@@ -132,7 +184,10 @@ fn y4m_on_stdin_and_truncated_last_frame() {
     assert!(out.join("frame_000001.png").exists());
     assert!(!out.join("frame_000002.png").exists(), "the truncated frame is not written");
     let err = stderr(&o);
-    assert!(err.contains("frame 2") || err.contains("frame_000002"), "names the truncated frame: {err}");
+    assert!(
+        err.contains("frame 2") || err.contains("frame_000002"),
+        "names the truncated frame: {err}"
+    );
     no_temp_files(&out);
 }
 
@@ -144,14 +199,26 @@ fn corrupt_truncated_and_foreign_model_files_are_named() {
     let truncated = dir.path().join("truncated.onnx");
     std::fs::write(&truncated, &bytes[..bytes.len() / 3]).unwrap();
     let garbage = dir.path().join("garbage.onnx");
-    std::fs::write(&garbage, (0..4096u32).map(|i| (i * 2654435761u32 >> 13) as u8).collect::<Vec<_>>()).unwrap();
+    std::fs::write(
+        &garbage,
+        (0..4096u32).map(|i| (i * 2654435761u32 >> 13) as u8).collect::<Vec<_>>(),
+    )
+    .unwrap();
     let empty = dir.path().join("empty.onnx");
     std::fs::write(&empty, b"").unwrap();
     let jpeg = samples().join("rocket.jpg");
     let missing = dir.path().join("missing.onnx");
     for bad in [&truncated, &garbage, &empty, &jpeg, &missing] {
         let out = dir.path().join("out");
-        let o = edge_depth(&["run", "--model", bad.to_str().unwrap(), "--input", samples().to_str().unwrap(), "--output", out.to_str().unwrap()]);
+        let o = edge_depth(&[
+            "run",
+            "--model",
+            bad.to_str().unwrap(),
+            "--input",
+            samples().to_str().unwrap(),
+            "--output",
+            out.to_str().unwrap(),
+        ]);
         assert_eq!(o.status.code(), Some(2), "{}: {}", bad.display(), stderr(&o));
         let err = stderr(&o);
         let name = bad.file_name().unwrap().to_string_lossy();
@@ -174,10 +241,21 @@ fn model_without_an_image_input_is_rejected() {
     let path = dir.path().join("grey_input.onnx");
     std::fs::write(&path, prost::Message::encode_to_vec(&g.into_model("grey", vec![]))).unwrap();
     let out = dir.path().join("out");
-    let o = edge_depth(&["run", "--model", path.to_str().unwrap(), "--input", samples().to_str().unwrap(), "--output", out.to_str().unwrap()]);
+    let o = edge_depth(&[
+        "run",
+        "--model",
+        path.to_str().unwrap(),
+        "--input",
+        samples().to_str().unwrap(),
+        "--output",
+        out.to_str().unwrap(),
+    ]);
     assert_eq!(o.status.code(), Some(2));
     let err = stderr(&o);
-    assert!(err.contains("grey_input.onnx") && err.contains("1x1x32x32") && err.contains("1x3xHxW"), "{err}");
+    assert!(
+        err.contains("grey_input.onnx") && err.contains("1x1x32x32") && err.contains("1x3xHxW"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -191,7 +269,15 @@ fn unusable_inputs_are_named() {
     let no_match = format!("{}/*.nothing", dir.path().display());
     for input in [empty_dir.to_str().unwrap(), missing.to_str().unwrap(), no_match.as_str()] {
         let out = dir.path().join("out");
-        let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", input, "--output", out.to_str().unwrap()]);
+        let o = edge_depth(&[
+            "run",
+            "--model",
+            model.to_str().unwrap(),
+            "--input",
+            input,
+            "--output",
+            out.to_str().unwrap(),
+        ]);
         assert_eq!(o.status.code(), Some(2), "{input}: {}", stderr(&o));
         let err = stderr(&o);
         let tail = Path::new(input).file_name().unwrap().to_string_lossy().into_owned();
@@ -214,10 +300,23 @@ fn info_reports_counts_and_bench_reports_json() {
     let text = String::from_utf8_lossy(&o.stdout);
     assert!(text.contains("parameters:") && text.contains("GFLOPs"), "{text}");
 
-    let o = edge_depth(&["bench", "--model", model.to_str().unwrap(), "--iters", "3", "--warmup", "1", "--threads", "2", "--json"]);
+    let o = edge_depth(&[
+        "bench",
+        "--model",
+        model.to_str().unwrap(),
+        "--iters",
+        "3",
+        "--warmup",
+        "1",
+        "--threads",
+        "2",
+        "--json",
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let b: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-    for key in ["median_ms", "p95_ms", "peak_rss_mb", "threads", "precision", "model", "cpu", "kernels"] {
+    for key in
+        ["median_ms", "p95_ms", "peak_rss_mb", "threads", "precision", "model", "cpu", "kernels"]
+    {
         assert!(!b[key].is_null(), "bench JSON lacks {key}: {b}");
     }
     assert_eq!(b["threads"], 2);
@@ -232,32 +331,68 @@ fn kernel_families_are_listed_picked_by_name_and_bad_names_refused() {
     let o = edge_depth(&["cpu", "--json"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let cpu: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-    let families: Vec<String> = cpu["families"].as_array().unwrap().iter().map(|f| f.as_str().unwrap().to_string()).collect();
+    let families: Vec<String> = cpu["families"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| f.as_str().unwrap().to_string())
+        .collect();
     assert_eq!(families.last().map(String::as_str), Some("portable"), "{cpu}");
     assert_eq!(cpu["selected"].as_str(), families.first().map(String::as_str), "{cpu}");
     assert!(!cpu["cpu"].as_str().unwrap().is_empty());
     let dir = tempfile::tempdir().unwrap();
     let model = tiny_model(dir.path());
-    let with = |family: &str, args: &[&str]| Command::new(BIN).args(args).env("EDGE_DEPTH_KERNELS", family).stdin(Stdio::null()).output().unwrap();
+    let with = |family: &str, args: &[&str]| {
+        Command::new(BIN)
+            .args(args)
+            .env("EDGE_DEPTH_KERNELS", family)
+            .stdin(Stdio::null())
+            .output()
+            .unwrap()
+    };
     for family in &families {
         let o = with(family, &["info", model.to_str().unwrap(), "--json"]);
         assert!(o.status.success(), "{family}: {}", stderr(&o));
         let info: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
         assert_eq!(info["kernels"].as_str(), Some(family.as_str()), "{info}");
         let o = with(family, &["cpu", "--json"]);
-        assert_eq!(serde_json::from_slice::<serde_json::Value>(&o.stdout).unwrap()["selected"].as_str(), Some(family.as_str()));
+        assert_eq!(
+            serde_json::from_slice::<serde_json::Value>(&o.stdout).unwrap()["selected"].as_str(),
+            Some(family.as_str())
+        );
     }
-    let o = with(&families[0], &["bench", "--model", model.to_str().unwrap(), "--iters", "1", "--warmup", "0", "--json"]);
+    let o = with(
+        &families[0],
+        &["bench", "--model", model.to_str().unwrap(), "--iters", "1", "--warmup", "0", "--json"],
+    );
     let b: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(b["kernels"].as_str(), Some(families[0].as_str()), "{b}");
     for (bad, says) in [("avx3", "not a kernel family"), ("AVX2", "not a kernel family")] {
         let o = with(bad, &["info", model.to_str().unwrap()]);
         assert_eq!(o.status.code(), Some(2), "EDGE_DEPTH_KERNELS={bad}: {}", stderr(&o));
-        assert!(stderr(&o).contains("EDGE_DEPTH_KERNELS") && stderr(&o).contains(says), "{}", stderr(&o));
+        assert!(
+            stderr(&o).contains("EDGE_DEPTH_KERNELS") && stderr(&o).contains(says),
+            "{}",
+            stderr(&o)
+        );
     }
     // x86_64 has no NEON family and aarch64 no AVX-512 one: one of them is always unsupported.
-    let missing = ["neon-dotprod", "avx512vnni"].into_iter().find(|f| !families.iter().any(|g| g == f)).unwrap();
-    let o = with(missing, &["run", "--model", model.to_str().unwrap(), "--input", samples().to_str().unwrap(), "--output", dir.path().join("out").to_str().unwrap()]);
+    let missing = ["neon-dotprod", "avx512vnni"]
+        .into_iter()
+        .find(|f| !families.iter().any(|g| g == f))
+        .unwrap();
+    let o = with(
+        missing,
+        &[
+            "run",
+            "--model",
+            model.to_str().unwrap(),
+            "--input",
+            samples().to_str().unwrap(),
+            "--output",
+            dir.path().join("out").to_str().unwrap(),
+        ],
+    );
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     assert!(stderr(&o).contains("cannot run"), "{}", stderr(&o));
     assert!(!dir.path().join("out").join("summary.json").exists());
@@ -267,8 +402,16 @@ fn kernel_families_are_listed_picked_by_name_and_bad_names_refused() {
 /// quietly with success, not with a "failed printing to stdout" panic (CI once failed on that).
 #[test]
 fn a_closed_stdout_pipe_ends_a_report_quietly() {
-    for args in [&["cpu", "--families"][..], &["cpu"][..], &["models", "config", "--config", "hybrid"][..]] {
-        let mut child = Command::new(BIN).args(args).stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    for args in
+        [&["cpu", "--families"][..], &["cpu"][..], &["models", "config", "--config", "hybrid"][..]]
+    {
+        let mut child = Command::new(BIN)
+            .args(args)
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
         // Closed before the child has started up, so its first write meets a broken pipe.
         drop(child.stdout.take());
         let o = child.wait_with_output().unwrap();
@@ -282,13 +425,26 @@ fn build_rejects_bad_sizes_and_keeps_previous_output() {
     let dir = tempfile::tempdir().unwrap();
     let model = tiny_model(dir.path());
     let before = std::fs::read(&model).unwrap();
-    let o = edge_depth(&["models", "build", "--config", "tiny", "--size", "100x64", "--out", model.to_str().unwrap()]);
+    let o = edge_depth(&[
+        "models",
+        "build",
+        "--config",
+        "tiny",
+        "--size",
+        "100x64",
+        "--out",
+        model.to_str().unwrap(),
+    ]);
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("multiple of 32"), "{}", stderr(&o));
     let o = edge_depth(&["models", "build", "--config", "huge", "--out", model.to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("huge"));
-    assert_eq!(std::fs::read(&model).unwrap(), before, "a failed build leaves the previous file intact");
+    assert_eq!(
+        std::fs::read(&model).unwrap(),
+        before,
+        "a failed build leaves the previous file intact"
+    );
 }
 
 // ------------------------------------------------------------------ eval, shift, budgets
@@ -309,14 +465,32 @@ fn eval_report_survives_a_bad_frame_and_a_failed_run_keeps_it() {
     std::fs::write(input.join("corrupt.png"), b"\x89PNG\r\n\x1a\ntruncated").unwrap();
     let report = dir.path().join("report");
     let (m, r) = (model.to_str().unwrap(), report.to_str().unwrap());
-    let o = edge_depth(&["eval", "--model", m, "--reference", m, "--dataset", "folder", "--data-root", input.to_str().unwrap(), "--shift", "none,pencil", "--report", r, "--quiet"]);
+    let o = edge_depth(&[
+        "eval",
+        "--model",
+        m,
+        "--reference",
+        m,
+        "--dataset",
+        "folder",
+        "--data-root",
+        input.to_str().unwrap(),
+        "--shift",
+        "none,pencil",
+        "--report",
+        r,
+        "--quiet",
+    ]);
     assert_eq!(o.status.code(), Some(1), "a skipped frame makes the exit code 1: {}", stderr(&o));
     assert!(stderr(&o).contains("corrupt.png"), "{}", stderr(&o));
     let json = report_json(&report);
     let rows = json["rows"].as_array().unwrap();
     assert_eq!(rows.len(), 2);
     for row in rows {
-        assert_eq!((row["dataset"].as_str(), row["frames"].as_u64(), row["skipped"].as_u64()), (Some("folder"), Some(2), Some(1)));
+        assert_eq!(
+            (row["dataset"].as_str(), row["frames"].as_u64(), row["skipped"].as_u64()),
+            (Some("folder"), Some(2), Some(1))
+        );
         assert!(row["gt"].is_null(), "a folder has no ground truth");
         assert_eq!(row["drift"]["abs_rel"].as_f64(), Some(0.0), "fp32 against itself");
         assert_eq!(row["drift"]["a1"].as_f64(), Some(1.0));
@@ -329,7 +503,18 @@ fn eval_report_survives_a_bad_frame_and_a_failed_run_keeps_it() {
     // A run that fails (missing model) leaves the previous report as it was.
     let before = std::fs::read(report.join("report.json")).unwrap();
     let missing = dir.path().join("nope.onnx");
-    let o = edge_depth(&["eval", "--model", missing.to_str().unwrap(), "--dataset", "folder", "--data-root", input.to_str().unwrap(), "--report", r, "--quiet"]);
+    let o = edge_depth(&[
+        "eval",
+        "--model",
+        missing.to_str().unwrap(),
+        "--dataset",
+        "folder",
+        "--data-root",
+        input.to_str().unwrap(),
+        "--report",
+        r,
+        "--quiet",
+    ]);
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("nope.onnx"), "{}", stderr(&o));
     assert_eq!(std::fs::read(report.join("report.json")).unwrap(), before);
@@ -337,7 +522,18 @@ fn eval_report_survives_a_bad_frame_and_a_failed_run_keeps_it() {
     let bad = dir.path().join("bad");
     std::fs::create_dir(&bad).unwrap();
     std::fs::write(bad.join("x.jpg"), b"no").unwrap();
-    let o = edge_depth(&["eval", "--model", m, "--dataset", "folder", "--data-root", bad.to_str().unwrap(), "--report", r, "--quiet"]);
+    let o = edge_depth(&[
+        "eval",
+        "--model",
+        m,
+        "--dataset",
+        "folder",
+        "--data-root",
+        bad.to_str().unwrap(),
+        "--report",
+        r,
+        "--quiet",
+    ]);
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("no frame") && stderr(&o).contains("x.jpg"), "{}", stderr(&o));
     assert_eq!(std::fs::read(report.join("report.json")).unwrap(), before);
@@ -355,9 +551,20 @@ fn eval_kitti_names_the_missing_file() {
     let report = dir.path().join("report");
     let args = |gt: &'static str| {
         vec![
-            "eval".to_string(), "--model".into(), model.display().to_string(), "--dataset".into(), "kitti".into(),
-            "--data-root".into(), root.display().to_string(), "--split".into(), split.display().to_string(),
-            "--gt".into(), gt.into(), "--report".into(), report.display().to_string(), "--quiet".into(),
+            "eval".to_string(),
+            "--model".into(),
+            model.display().to_string(),
+            "--dataset".into(),
+            "kitti".into(),
+            "--data-root".into(),
+            root.display().to_string(),
+            "--split".into(),
+            split.display().to_string(),
+            "--gt".into(),
+            gt.into(),
+            "--report".into(),
+            report.display().to_string(),
+            "--quiet".into(),
         ]
     };
     let run = |gt| Command::new(BIN).args(args(gt)).stdin(Stdio::null()).output().unwrap();
@@ -372,8 +579,22 @@ fn eval_kitti_names_the_missing_file() {
     std::fs::remove_file(&velo).unwrap();
     let o = run("velodyne");
     assert_eq!(o.status.code(), Some(2));
-    assert!(stderr(&o).contains(&velo.display().to_string()) && stderr(&o).contains("missing"), "{}", stderr(&o));
-    let o = edge_depth(&["eval", "--model", model.to_str().unwrap(), "--dataset", "kitti", "--data-root", root.to_str().unwrap(), "--report", report.to_str().unwrap()]);
+    assert!(
+        stderr(&o).contains(&velo.display().to_string()) && stderr(&o).contains("missing"),
+        "{}",
+        stderr(&o)
+    );
+    let o = edge_depth(&[
+        "eval",
+        "--model",
+        model.to_str().unwrap(),
+        "--dataset",
+        "kitti",
+        "--data-root",
+        root.to_str().unwrap(),
+        "--report",
+        report.to_str().unwrap(),
+    ]);
     assert!(stderr(&o).contains("--split"), "{}", stderr(&o));
 }
 
@@ -385,11 +606,31 @@ fn render_writes_a_kitti_set_that_eval_scores() {
     let root = dir.path().join("scenes");
     let r = root.to_str().unwrap();
     let o = edge_depth(&[
-        "render", "--out", r, "--sequences", "1", "--frames-per-sequence", "2", "--test-sequences", "1",
-        "--test-frames-per-sequence", "3", "--size", "320x96", "--supersample", "1", "--seed", "4", "--quiet",
+        "render",
+        "--out",
+        r,
+        "--sequences",
+        "1",
+        "--frames-per-sequence",
+        "2",
+        "--test-sequences",
+        "1",
+        "--test-frames-per-sequence",
+        "3",
+        "--size",
+        "320x96",
+        "--supersample",
+        "1",
+        "--seed",
+        "4",
+        "--quiet",
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
-    assert!(stderr(&o).contains("wrote 5 frames") && stderr(&o).contains("frames/s"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("wrote 5 frames") && stderr(&o).contains("frames/s"),
+        "{}",
+        stderr(&o)
+    );
     let drive = root.join("2011_09_26/2011_09_26_drive_9001_sync");
     for sub in ["image_02/data", "proj_depth/groundtruth/image_02", "velodyne_points/data"] {
         assert_eq!(std::fs::read_dir(drive.join(sub)).unwrap().count(), 3, "{sub}");
@@ -404,8 +645,20 @@ fn render_writes_a_kitti_set_that_eval_scores() {
     for gt in ["benchmark", "velodyne"] {
         let report = dir.path().join(format!("report-{gt}"));
         let o = edge_depth(&[
-            "eval", "--model", model.to_str().unwrap(), "--dataset", "kitti", "--data-root", r, "--split",
-            split.to_str().unwrap(), "--gt", gt, "--report", report.to_str().unwrap(), "--quiet",
+            "eval",
+            "--model",
+            model.to_str().unwrap(),
+            "--dataset",
+            "kitti",
+            "--data-root",
+            r,
+            "--split",
+            split.to_str().unwrap(),
+            "--gt",
+            gt,
+            "--report",
+            report.to_str().unwrap(),
+            "--quiet",
         ]);
         assert!(o.status.success(), "{gt}: {}", stderr(&o));
         let row = &report_json(&report)["rows"][0];
@@ -432,7 +685,17 @@ fn render_names_bad_sizes_counts_and_folders() {
     let o = edge_depth(&["render", "--out", o_str, "--sequences", "0", "--test-sequences", "0"]);
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("nothing to render"), "{}", stderr(&o));
-    let o = edge_depth(&["render", "--out", o_str, "--threads", "0", "--sequences", "1", "--frames-per-sequence", "1"]);
+    let o = edge_depth(&[
+        "render",
+        "--out",
+        o_str,
+        "--threads",
+        "0",
+        "--sequences",
+        "1",
+        "--frames-per-sequence",
+        "1",
+    ]);
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("--threads 0"), "{}", stderr(&o));
     assert!(!out.exists(), "nothing written after a refused argument");
@@ -440,7 +703,18 @@ fn render_names_bad_sizes_counts_and_folders() {
     let file = dir.path().join("a-file");
     std::fs::write(&file, "x").unwrap();
     let under = file.join("scenes");
-    let o = edge_depth(&["render", "--out", under.to_str().unwrap(), "--sequences", "1", "--frames-per-sequence", "1", "--test-sequences", "0", "--quiet"]);
+    let o = edge_depth(&[
+        "render",
+        "--out",
+        under.to_str().unwrap(),
+        "--sequences",
+        "1",
+        "--frames-per-sequence",
+        "1",
+        "--test-sequences",
+        "0",
+        "--quiet",
+    ]);
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains(&under.display().to_string()), "{}", stderr(&o));
 }
@@ -463,7 +737,16 @@ fn shift_command_writes_pngs_and_reuses_the_cache() {
     assert!(stderr(&o).contains("wrote 0 image(s), reused 1"), "{}", stderr(&o));
     // A single file as input, and a different shift regenerates.
     let file = input.join("coffee.jpg");
-    let o = edge_depth(&["shift", "--kind", "watercolor", "--input", file.to_str().unwrap(), "--output", o_dir, "--quiet"]);
+    let o = edge_depth(&[
+        "shift",
+        "--kind",
+        "watercolor",
+        "--input",
+        file.to_str().unwrap(),
+        "--output",
+        o_dir,
+        "--quiet",
+    ]);
     assert!(stderr(&o).contains("wrote 1 image(s), reused 0"), "{}", stderr(&o));
     assert_eq!(image::open(out.join("coffee.png")).unwrap().color(), image::ColorType::Rgb8);
     no_temp_files(&out);
@@ -472,14 +755,28 @@ fn shift_command_writes_pngs_and_reuses_the_cache() {
     std::fs::write(input.join("zz_corrupt.jpg"), b"\xff\xd8 not a jpeg").unwrap();
     let o = edge_depth(&["shift", "--kind", "pencil", "--input", i, "--output", o_dir, "--quiet"]);
     assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
-    assert!(stderr(&o).contains("zz_corrupt.jpg") && stderr(&o).contains("wrote 1 image(s)"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("zz_corrupt.jpg") && stderr(&o).contains("wrote 1 image(s)"),
+        "{}",
+        stderr(&o)
+    );
     assert!(!out.join("zz_corrupt.png").exists());
 
     let o = edge_depth(&["shift", "--kind", "sketch", "--input", i, "--output", o_dir]);
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("sketch"), "{}", stderr(&o));
     let missing = dir.path().join("no-style.onnx");
-    let o = edge_depth(&["shift", "--kind", "style", "--style-model", missing.to_str().unwrap(), "--input", i, "--output", o_dir]);
+    let o = edge_depth(&[
+        "shift",
+        "--kind",
+        "style",
+        "--style-model",
+        missing.to_str().unwrap(),
+        "--input",
+        i,
+        "--output",
+        o_dir,
+    ]);
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("scripts/fetch-style-model"), "{}", stderr(&o));
 }
@@ -498,7 +795,15 @@ fn bench_budgets_reports_misses_and_fails_only_with_enforce() {
     .unwrap();
     let report = dir.path().join("report");
     let samples = samples();
-    let args = ["bench", "--budgets", budgets.to_str().unwrap(), "--dataset", samples.to_str().unwrap(), "--report", report.to_str().unwrap()];
+    let args = [
+        "bench",
+        "--budgets",
+        budgets.to_str().unwrap(),
+        "--dataset",
+        samples.to_str().unwrap(),
+        "--report",
+        report.to_str().unwrap(),
+    ];
     let o = edge_depth(&args);
     assert!(o.status.success(), "a miss is reported, not fatal: {}", stderr(&o));
     assert!(stderr(&o).contains("1 of 2 target(s) over budget"), "{}", stderr(&o));
@@ -510,14 +815,23 @@ fn bench_budgets_reports_misses_and_fails_only_with_enforce() {
     let int8_drift = rows[1]["drift"]["abs_rel"].as_f64().unwrap();
     assert!(int8_drift > 0.0 && int8_drift < 0.2, "{int8_drift}");
     for r in rows {
-        assert!(r["p50_ms"].as_f64().unwrap() > 0.0 && r["p95_ms"].as_f64() >= r["p50_ms"].as_f64());
+        assert!(
+            r["p50_ms"].as_f64().unwrap() > 0.0 && r["p95_ms"].as_f64() >= r["p50_ms"].as_f64()
+        );
         assert!(r["p99_ms"].as_f64() >= r["p95_ms"].as_f64());
         assert!(r["peak_rss_mb"].as_f64().unwrap() > 1.0);
     }
-    assert!(std::fs::read_to_string(report.join("report.md")).unwrap().contains("| impossible | test | tiny | 64x32 | int8 |"));
-    let plot = image::open(report.join("drift_vs_latency.png")).expect("the plot decodes").to_rgb8();
+    assert!(std::fs::read_to_string(report.join("report.md"))
+        .unwrap()
+        .contains("| impossible | test | tiny | 64x32 | int8 |"));
+    let plot =
+        image::open(report.join("drift_vs_latency.png")).expect("the plot decodes").to_rgb8();
     assert_eq!(plot.dimensions(), (720, 480));
-    assert!(plot.pixels().any(|p| p.0 == [31, 119, 180]) && plot.pixels().any(|p| p.0 == [255, 127, 14]), "both precisions drawn");
+    assert!(
+        plot.pixels().any(|p| p.0 == [31, 119, 180])
+            && plot.pixels().any(|p| p.0 == [255, 127, 14]),
+        "both precisions drawn"
+    );
     no_temp_files(&report);
 
     let mut enforce = args.to_vec();
@@ -534,7 +848,11 @@ fn bench_budgets_reports_misses_and_fails_only_with_enforce() {
 // --- live runs: camera, preview, snapshots, display ------------------------------------------
 
 fn has_video_devices() -> bool {
-    std::fs::read_dir("/dev").map(|rd| rd.filter_map(|e| e.ok()).any(|e| e.file_name().to_string_lossy().starts_with("video"))).unwrap_or(false)
+    std::fs::read_dir("/dev")
+        .map(|rd| {
+            rd.filter_map(|e| e.ok()).any(|e| e.file_name().to_string_lossy().starts_with("video"))
+        })
+        .unwrap_or(false)
 }
 
 #[test]
@@ -567,7 +885,14 @@ fn camera_that_does_not_exist_is_a_clear_error() {
     let o = edge_depth(&["--camera", "/dev/video0"]);
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("--camera needs --model"), "{}", stderr(&o));
-    let o = edge_depth(&["--camera", "/dev/video0", "--model", model.to_str().unwrap(), "--format", "rgb3"]);
+    let o = edge_depth(&[
+        "--camera",
+        "/dev/video0",
+        "--model",
+        model.to_str().unwrap(),
+        "--format",
+        "rgb3",
+    ]);
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("mjpeg, yuyv, nv12"), "{}", stderr(&o));
 }
@@ -581,7 +906,16 @@ fn real_camera_runs_live_when_present() {
     }
     let dir = tempfile::tempdir().unwrap();
     let model = tiny_model(dir.path());
-    let o = edge_depth(&["--camera", "/dev/video0", "--model", model.to_str().unwrap(), "--max-frames", "5", "--budget-ms", "1000"]);
+    let o = edge_depth(&[
+        "--camera",
+        "/dev/video0",
+        "--model",
+        model.to_str().unwrap(),
+        "--max-frames",
+        "5",
+        "--budget-ms",
+        "1000",
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(stderr(&o).contains("5 frames"), "{}", stderr(&o));
 }
@@ -593,11 +927,24 @@ fn run_with_snapshots_shares_the_live_loop_and_loses_no_frame() {
     let out = dir.path().join("out");
     let snaps = dir.path().join("snaps");
     let o = edge_depth(&[
-        "run", "--model", model.to_str().unwrap(), "--input", samples().to_str().unwrap(), "--output", out.to_str().unwrap(),
-        "--snapshot-every", "2", "--snapshot-dir", snaps.to_str().unwrap(), "--json",
+        "run",
+        "--model",
+        model.to_str().unwrap(),
+        "--input",
+        samples().to_str().unwrap(),
+        "--output",
+        out.to_str().unwrap(),
+        "--snapshot-every",
+        "2",
+        "--snapshot-dir",
+        snaps.to_str().unwrap(),
+        "--json",
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
-    let mut names: Vec<String> = std::fs::read_dir(&snaps).unwrap().map(|e| e.unwrap().file_name().into_string().unwrap()).collect();
+    let mut names: Vec<String> = std::fs::read_dir(&snaps)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
     names.sort();
     assert_eq!(names, ["hud_000002.png", "hud_000004.png"]);
     let hud = image::open(snaps.join("hud_000002.png")).unwrap();
@@ -605,7 +952,8 @@ fn run_with_snapshots_shares_the_live_loop_and_loses_no_frame() {
     for stem in ["astronaut", "chelsea", "coffee", "rocket"] {
         assert!(out.join(format!("{stem}.png")).is_file(), "{stem}.png");
     }
-    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!((summary["frames"].as_u64(), summary["dropped"].as_u64()), (Some(4), Some(0)));
     assert_eq!(String::from_utf8_lossy(&o.stdout).lines().count(), 4, "one JSON record per frame");
     no_temp_files(&out);
@@ -618,9 +966,21 @@ fn display_on_something_that_is_not_a_framebuffer_is_refused() {
     let model = tiny_model(dir.path());
     let fake = dir.path().join("fb7");
     std::fs::write(&fake, b"").unwrap();
-    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", samples().to_str().unwrap(), "--display", fake.to_str().unwrap()]);
+    let o = edge_depth(&[
+        "run",
+        "--model",
+        model.to_str().unwrap(),
+        "--input",
+        samples().to_str().unwrap(),
+        "--display",
+        fake.to_str().unwrap(),
+    ]);
     assert_eq!(o.status.code(), Some(2));
-    assert!(stderr(&o).contains("fb7") && stderr(&o).contains("not a framebuffer"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("fb7") && stderr(&o).contains("not a framebuffer"),
+        "{}",
+        stderr(&o)
+    );
 }
 
 fn sample_jpeg(name: &str) -> Vec<u8> {
@@ -633,7 +993,10 @@ fn sample_jpeg(name: &str) -> Vec<u8> {
 
 /// Reads stderr lines until one contains `needle`; returns it. Keeps draining afterwards so the
 /// child never blocks on a full pipe.
-fn wait_for_line(stderr: std::process::ChildStderr, needle: &'static str) -> (String, std::thread::JoinHandle<String>) {
+fn wait_for_line(
+    stderr: std::process::ChildStderr,
+    needle: &'static str,
+) -> (String, std::thread::JoinHandle<String>) {
     use std::io::BufRead;
     let (tx, rx) = std::sync::mpsc::channel();
     let rest = std::thread::spawn(move || {
@@ -647,7 +1010,8 @@ fn wait_for_line(stderr: std::process::ChildStderr, needle: &'static str) -> (St
         }
         all
     });
-    let line = rx.recv_timeout(std::time::Duration::from_secs(60)).expect("the expected line on stderr");
+    let line =
+        rx.recv_timeout(std::time::Duration::from_secs(60)).expect("the expected line on stderr");
     (line, rest)
 }
 
@@ -658,7 +1022,17 @@ fn run_serve_streams_the_hud_of_a_live_stdin_stream() {
     let model = tiny_model(dir.path());
     let out = dir.path().join("out");
     let mut child = Command::new(BIN)
-        .args(["run", "--model", model.to_str().unwrap(), "--input", "-", "--output", out.to_str().unwrap(), "--serve", "127.0.0.1:0"])
+        .args([
+            "run",
+            "--model",
+            model.to_str().unwrap(),
+            "--input",
+            "-",
+            "--output",
+            out.to_str().unwrap(),
+            "--serve",
+            "127.0.0.1:0",
+        ])
         .stdin(Stdio::piped())
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
@@ -682,7 +1056,13 @@ fn run_serve_streams_the_hud_of_a_live_stdin_stream() {
             head.push(bytes.next().unwrap());
         }
         let head = String::from_utf8_lossy(&head).to_ascii_lowercase();
-        let len: usize = head.lines().find_map(|l| l.strip_prefix("content-length:")).unwrap().trim().parse().unwrap();
+        let len: usize = head
+            .lines()
+            .find_map(|l| l.strip_prefix("content-length:"))
+            .unwrap()
+            .trim()
+            .parse()
+            .unwrap();
         let jpeg: Vec<u8> = bytes.take(len).collect();
         image::load_from_memory(&jpeg).unwrap().to_rgb8()
     });
@@ -699,7 +1079,8 @@ fn run_serve_streams_the_hud_of_a_live_stdin_stream() {
     let status = child.wait().unwrap();
     let err = rest.join().unwrap();
     assert!(status.success(), "{err}");
-    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["frames"].as_u64(), Some(sent as u64), "file streams lose no frame: {err}");
 }
 
@@ -709,7 +1090,16 @@ fn ctrl_c_ends_a_live_run_cleanly_with_final_stats() {
     let dir = tempfile::tempdir().unwrap();
     let model = tiny_model(dir.path());
     let mut child = Command::new(BIN)
-        .args(["run", "--model", model.to_str().unwrap(), "--input", "-", "--budget-ms", "500", "--json"])
+        .args([
+            "run",
+            "--model",
+            model.to_str().unwrap(),
+            "--input",
+            "-",
+            "--budget-ms",
+            "500",
+            "--json",
+        ])
         .stdin(Stdio::piped())
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
@@ -739,15 +1129,39 @@ fn int8_switch_is_checked_and_info_says_which_path_runs() {
     let dir = tempfile::tempdir().unwrap();
     let model = tiny_model(dir.path());
     let q = dir.path().join("tiny.int8.onnx");
-    let o = edge_depth(&["calibrate", "--model", model.to_str().unwrap(), "--images", samples().to_str().unwrap(), "--method", "minmax", "--out", q.to_str().unwrap()]);
+    let o = edge_depth(&[
+        "calibrate",
+        "--model",
+        model.to_str().unwrap(),
+        "--images",
+        samples().to_str().unwrap(),
+        "--method",
+        "minmax",
+        "--out",
+        q.to_str().unwrap(),
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let o = edge_depth(&["info", q.to_str().unwrap(), "--int8", "float"]);
     assert!(o.status.success(), "{}", stderr(&o));
-    assert!(String::from_utf8_lossy(&o.stdout).contains("QDQ layers run in f32"), "{}", String::from_utf8_lossy(&o.stdout));
+    assert!(
+        String::from_utf8_lossy(&o.stdout).contains("QDQ layers run in f32"),
+        "{}",
+        String::from_utf8_lossy(&o.stdout)
+    );
     let o = edge_depth(&["info", q.to_str().unwrap(), "--int8", "int8"]);
     let text = String::from_utf8_lossy(&o.stdout).into_owned();
     assert!(text.contains("on integer kernels") && text.contains("EdgeDepthInt8Conv"), "{text}");
-    let o = edge_depth(&["run", "--model", q.to_str().unwrap(), "--input", samples().to_str().unwrap(), "--output", dir.path().join("o").to_str().unwrap(), "--int8", "fast"]);
+    let o = edge_depth(&[
+        "run",
+        "--model",
+        q.to_str().unwrap(),
+        "--input",
+        samples().to_str().unwrap(),
+        "--output",
+        dir.path().join("o").to_str().unwrap(),
+        "--int8",
+        "fast",
+    ]);
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("expected auto, int8 or float"), "{}", stderr(&o));
 }
@@ -756,7 +1170,12 @@ fn int8_switch_is_checked_and_info_says_which_path_runs() {
 
 /// Every file below `dir` with its bytes, for "nothing was touched" checks.
 fn snapshot(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
-    let mut v: Vec<(PathBuf, Vec<u8>)> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()).filter(|p| p.is_file()).map(|p| (p.clone(), std::fs::read(&p).unwrap())).collect();
+    let mut v: Vec<(PathBuf, Vec<u8>)> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.is_file())
+        .map(|p| (p.clone(), std::fs::read(&p).unwrap()))
+        .collect();
     v.sort();
     v
 }
@@ -777,19 +1196,56 @@ fn row_05_output_folder_that_is_the_input_is_refused() {
     let model = tiny_model(dir.path());
     let input = photos(dir.path());
     let before = snapshot(&input);
-    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", input.to_str().unwrap(), "--output", input.to_str().unwrap()]);
+    let o = edge_depth(&[
+        "run",
+        "--model",
+        model.to_str().unwrap(),
+        "--input",
+        input.to_str().unwrap(),
+        "--output",
+        input.to_str().unwrap(),
+    ]);
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     assert!(stderr(&o).contains("is the input folder"), "{}", stderr(&o));
     // The same folder spelled another way.
     let dotted = format!("{}/../photos/.", input.display());
-    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", input.to_str().unwrap(), "--output", &dotted]);
+    let o = edge_depth(&[
+        "run",
+        "--model",
+        model.to_str().unwrap(),
+        "--input",
+        input.to_str().unwrap(),
+        "--output",
+        &dotted,
+    ]);
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     // One image whose depth map would be written over it.
     let cat = input.join("cat.png");
-    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", cat.to_str().unwrap(), "--output", input.to_str().unwrap()]);
+    let o = edge_depth(&[
+        "run",
+        "--model",
+        model.to_str().unwrap(),
+        "--input",
+        cat.to_str().unwrap(),
+        "--output",
+        input.to_str().unwrap(),
+    ]);
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
-    assert!(stderr(&o).contains("is the input") && stderr(&o).contains("cat.png"), "{}", stderr(&o));
-    let o = edge_depth(&["shift", "--kind", "pencil", "--input", input.to_str().unwrap(), "--output", input.to_str().unwrap(), "--quiet"]);
+    assert!(
+        stderr(&o).contains("is the input") && stderr(&o).contains("cat.png"),
+        "{}",
+        stderr(&o)
+    );
+    let o = edge_depth(&[
+        "shift",
+        "--kind",
+        "pencil",
+        "--input",
+        input.to_str().unwrap(),
+        "--output",
+        input.to_str().unwrap(),
+        "--quiet",
+    ]);
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     assert!(stderr(&o).contains("input folder"), "{}", stderr(&o));
     assert_eq!(snapshot(&input), before, "no input was touched");
@@ -803,7 +1259,15 @@ fn row_06_calibrate_out_that_is_the_model_is_refused() {
     let link = dir.path().join("same.onnx");
     std::os::unix::fs::symlink(&model, &link).unwrap();
     for out in [&model, &link] {
-        let o = edge_depth(&["calibrate", "--model", model.to_str().unwrap(), "--images", samples().to_str().unwrap(), "--out", out.to_str().unwrap()]);
+        let o = edge_depth(&[
+            "calibrate",
+            "--model",
+            model.to_str().unwrap(),
+            "--images",
+            samples().to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ]);
         assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
         let err = stderr(&o);
         assert!(err.contains("is the model") && err.contains("tiny.onnx"), "{err}");
@@ -820,7 +1284,8 @@ fn row_08_outputs_naming_a_fifo_or_device_are_refused() {
     assert!(Command::new("mkfifo").arg(&fifo).status().unwrap().success());
     // A character device of our own (as root); /dev/null itself is never put at risk.
     let dev = dir.path().join("nulldev");
-    let have_dev = Command::new("mknod").arg(&dev).args(["c", "1", "3"]).status().is_ok_and(|s| s.success());
+    let have_dev =
+        Command::new("mknod").arg(&dev).args(["c", "1", "3"]).status().is_ok_and(|s| s.success());
     let mut targets = vec![(fifo.clone(), "FIFO")];
     if have_dev {
         targets.push((dev.clone(), "character device"));
@@ -829,12 +1294,32 @@ fn row_08_outputs_naming_a_fifo_or_device_are_refused() {
         let t = target.to_str().unwrap();
         for args in [
             vec!["models", "build", "--config", "tiny", "--size", "64x32", "--out", t],
-            vec!["calibrate", "--model", model.to_str().unwrap(), "--images", samples().to_str().unwrap(), "--out", t],
-            vec!["run", "--model", model.to_str().unwrap(), "--input", samples().to_str().unwrap(), "--output", t],
+            vec![
+                "calibrate",
+                "--model",
+                model.to_str().unwrap(),
+                "--images",
+                samples().to_str().unwrap(),
+                "--out",
+                t,
+            ],
+            vec![
+                "run",
+                "--model",
+                model.to_str().unwrap(),
+                "--input",
+                samples().to_str().unwrap(),
+                "--output",
+                t,
+            ],
         ] {
             let o = edge_depth(&args);
             assert_eq!(o.status.code(), Some(2), "{args:?}: {}", stderr(&o));
-            assert!(stderr(&o).contains(kind) && stderr(&o).contains(t), "{args:?}: {}", stderr(&o));
+            assert!(
+                stderr(&o).contains(kind) && stderr(&o).contains(t),
+                "{args:?}: {}",
+                stderr(&o)
+            );
         }
     }
     assert!(std::fs::metadata(&fifo).unwrap().file_type().is_fifo(), "the FIFO is still a FIFO");
@@ -851,7 +1336,15 @@ fn row_09_a_second_run_into_the_same_folder_is_refused() {
     let out = dir.path().join("out");
     // The first run reads a stream that stays open, so it is still writing when the second starts.
     let mut first = Command::new(BIN)
-        .args(["run", "--model", model.to_str().unwrap(), "--input", "-", "--output", out.to_str().unwrap()])
+        .args([
+            "run",
+            "--model",
+            model.to_str().unwrap(),
+            "--input",
+            "-",
+            "--output",
+            out.to_str().unwrap(),
+        ])
         .stdin(Stdio::piped())
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
@@ -866,17 +1359,38 @@ fn row_09_a_second_run_into_the_same_folder_is_refused() {
         std::thread::sleep(std::time::Duration::from_millis(20));
     }
     assert!(lock.exists(), "the running run holds the folder's lock");
-    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", samples().to_str().unwrap(), "--output", out.to_str().unwrap()]);
+    let o = edge_depth(&[
+        "run",
+        "--model",
+        model.to_str().unwrap(),
+        "--input",
+        samples().to_str().unwrap(),
+        "--output",
+        out.to_str().unwrap(),
+    ]);
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     let err = stderr(&o);
-    assert!(err.contains("another edge-depth run") && err.contains(&format!("pid {}", first.id())) && err.contains("out"), "{err}");
+    assert!(
+        err.contains("another edge-depth run")
+            && err.contains(&format!("pid {}", first.id()))
+            && err.contains("out"),
+        "{err}"
+    );
     assert!(!out.join("rocket.png").exists(), "the second run wrote nothing");
     drop(stdin);
     let o = first.wait_with_output().unwrap();
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(!lock.exists(), "the lock goes with the run");
     // Now the folder is free again.
-    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", samples().join("rocket.jpg").to_str().unwrap(), "--output", out.to_str().unwrap()]);
+    let o = edge_depth(&[
+        "run",
+        "--model",
+        model.to_str().unwrap(),
+        "--input",
+        samples().join("rocket.jpg").to_str().unwrap(),
+        "--output",
+        out.to_str().unwrap(),
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
 }
 
@@ -885,7 +1399,9 @@ fn row_07_inputs_whose_outputs_collide_are_refused() {
     let dir = tempfile::tempdir().unwrap();
     let model = tiny_model(dir.path());
     let rocket = std::fs::read(samples().join("rocket.jpg")).unwrap();
-    for (case, files) in [("same_stem", ["a.jpg", "a.png"]), ("color_suffix", ["b.jpg", "b_color.jpg"])] {
+    for (case, files) in
+        [("same_stem", ["a.jpg", "a.png"]), ("color_suffix", ["b.jpg", "b_color.jpg"])]
+    {
         let input = dir.path().join(case);
         std::fs::create_dir(&input).unwrap();
         for f in files {
@@ -896,11 +1412,25 @@ fn row_07_inputs_whose_outputs_collide_are_refused() {
             }
         }
         let out = dir.path().join(format!("{case}_out"));
-        let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", input.to_str().unwrap(), "--output", out.to_str().unwrap()]);
+        let o = edge_depth(&[
+            "run",
+            "--model",
+            model.to_str().unwrap(),
+            "--input",
+            input.to_str().unwrap(),
+            "--output",
+            out.to_str().unwrap(),
+        ]);
         assert_eq!(o.status.code(), Some(2), "{case}: {}", stderr(&o));
         let err = stderr(&o);
-        assert!(err.contains(files[0]) && err.contains(files[1]) && err.contains("would both write"), "{case}: {err}");
-        assert!(std::fs::read_dir(&out).map(|d| d.count()).unwrap_or(0) == 0, "{case}: nothing written");
+        assert!(
+            err.contains(files[0]) && err.contains(files[1]) && err.contains("would both write"),
+            "{case}: {err}"
+        );
+        assert!(
+            std::fs::read_dir(&out).map(|d| d.count()).unwrap_or(0) == 0,
+            "{case}: nothing written"
+        );
     }
 }
 
@@ -914,12 +1444,30 @@ fn row_10_odd_file_names_are_ordinary_frames() {
         std::fs::copy(samples().join("rocket.jpg"), input.join(name)).unwrap();
     }
     let out = dir.path().join("out");
-    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", input.to_str().unwrap(), "--output", out.to_str().unwrap(), "--json"]);
+    let o = edge_depth(&[
+        "run",
+        "--model",
+        model.to_str().unwrap(),
+        "--input",
+        input.to_str().unwrap(),
+        "--output",
+        out.to_str().unwrap(),
+        "--json",
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(out.join("we\"ird\\q.png").exists());
-    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["frames"], 3);
-    let names: Vec<String> = String::from_utf8_lossy(&o.stdout).lines().map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["name"].as_str().unwrap().to_owned()).collect();
+    let names: Vec<String> = String::from_utf8_lossy(&o.stdout)
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap()["name"]
+                .as_str()
+                .unwrap()
+                .to_owned()
+        })
+        .collect();
     assert_eq!(names, ["a", "we\"ird\\q", "z"]);
 }
 
@@ -932,17 +1480,34 @@ fn row_13_temporaries_of_a_killed_run_are_removed_and_file_size_limits_are_named
     // What SIGKILL leaves: a temporary of a process that is gone (no pid is this high).
     std::fs::write(out.join(".edge-depth-99999999-4.tmp"), b"half a png").unwrap();
     let input = samples().join("rocket.jpg");
-    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", input.to_str().unwrap(), "--output", out.to_str().unwrap()]);
+    let o = edge_depth(&[
+        "run",
+        "--model",
+        model.to_str().unwrap(),
+        "--input",
+        input.to_str().unwrap(),
+        "--output",
+        out.to_str().unwrap(),
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(stderr(&o).contains("removed 1 temporary file"), "{}", stderr(&o));
     no_temp_files(&out);
 
     // `ulimit -f`: the write fails with a message instead of SIGXFSZ killing the process.
     let limited = dir.path().join("limited");
-    let script = format!("ulimit -f 1; exec {BIN} run --model {} --input {} --output {} --resize-to-source", model.display(), input.display(), limited.display());
+    let script = format!(
+        "ulimit -f 1; exec {BIN} run --model {} --input {} --output {} --resize-to-source",
+        model.display(),
+        input.display(),
+        limited.display()
+    );
     let o = Command::new("bash").args(["-c", &script]).output().unwrap();
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
-    assert!(stderr(&o).contains("File too large") && stderr(&o).contains("rocket"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("File too large") && stderr(&o).contains("rocket"),
+        "{}",
+        stderr(&o)
+    );
     no_temp_files(&limited);
 }
 
@@ -950,7 +1515,12 @@ fn row_13_temporaries_of_a_killed_run_are_removed_and_file_size_limits_are_named
 fn many_frames(dir: &Path, n: usize) -> PathBuf {
     let d = dir.join("many");
     std::fs::create_dir_all(&d).unwrap();
-    let img = image::imageops::resize(&image::open(samples().join("rocket.jpg")).unwrap().to_rgb8(), 128, 64, image::imageops::FilterType::Triangle);
+    let img = image::imageops::resize(
+        &image::open(samples().join("rocket.jpg")).unwrap().to_rgb8(),
+        128,
+        64,
+        image::imageops::FilterType::Triangle,
+    );
     let mut png = std::io::Cursor::new(Vec::new());
     img.write_to(&mut png, image::ImageFormat::Png).unwrap();
     for i in 0..n {
@@ -968,7 +1538,16 @@ fn row_14_sigint_and_sigterm_end_a_file_run_with_a_stopped_summary() {
     for (signal, code) in [("INT", 130), ("TERM", 143)] {
         let out = dir.path().join(format!("out_{signal}"));
         let mut child = Command::new(BIN)
-            .args(["run", "--model", model.to_str().unwrap(), "--input", input.to_str().unwrap(), "--output", out.to_str().unwrap(), "--json"])
+            .args([
+                "run",
+                "--model",
+                model.to_str().unwrap(),
+                "--input",
+                input.to_str().unwrap(),
+                "--output",
+                out.to_str().unwrap(),
+                "--json",
+            ])
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
@@ -978,17 +1557,25 @@ fn row_14_sigint_and_sigterm_end_a_file_run_with_a_stopped_summary() {
         let mut first = String::new();
         stdout.read_line(&mut first).unwrap();
         assert!(first.contains("\"name\""), "a first record: {first}");
-        assert!(Command::new("kill").args([&format!("-{signal}"), &child.id().to_string()]).status().unwrap().success());
+        assert!(Command::new("kill")
+            .args([&format!("-{signal}"), &child.id().to_string()])
+            .status()
+            .unwrap()
+            .success());
         let mut rest = String::new();
         std::io::Read::read_to_string(&mut stdout, &mut rest).unwrap();
         let o = child.wait_with_output().unwrap();
         assert_eq!(o.status.code(), Some(code), "SIG{signal}: {}", stderr(&o));
-        let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+        let summary: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
         assert_eq!(summary["stopped"], format!("SIG{signal}"));
         let frames = summary["frames"].as_u64().unwrap() as usize;
         assert!(frames >= 1 && frames < 2000, "stopped early: {frames}");
         // Every frame counted is whole on disk; none after it was started.
-        let pngs = std::fs::read_dir(&out).unwrap().filter(|e| e.as_ref().unwrap().file_name().to_string_lossy().ends_with("_color.png")).count();
+        let pngs = std::fs::read_dir(&out)
+            .unwrap()
+            .filter(|e| e.as_ref().unwrap().file_name().to_string_lossy().ends_with("_color.png"))
+            .count();
         assert_eq!(pngs, frames);
         assert_eq!(1 + rest.lines().count(), frames, "one record per written frame");
         assert!(stderr(&o).contains(&format!("stopped by SIG{signal}")), "{}", stderr(&o));
@@ -1006,7 +1593,13 @@ fn averaging_model(dir: &Path, name: &str, input: &[usize], tail: &[&str]) -> Pa
     if shape.len() > 1 {
         shape[1] = 1;
     }
-    let mut y = g.node("Conv", "head", &[&x.name, &w.name], vec![("kernel_shape", Attr::Ints(vec![1, 1]))], shape.clone());
+    let mut y = g.node(
+        "Conv",
+        "head",
+        &[&x.name, &w.name],
+        vec![("kernel_shape", Attr::Ints(vec![1, 1]))],
+        shape.clone(),
+    );
     for op in tail {
         y = match *op {
             "Zero" => {
@@ -1027,10 +1620,26 @@ fn row_01_a_style_model_that_is_not_one_is_named() {
     let dir = tempfile::tempdir().unwrap();
     let model = tiny_model(dir.path());
     let out = dir.path().join("styled");
-    let o = edge_depth(&["shift", "--kind", "style", "--style-model", model.to_str().unwrap(), "--input", samples().join("rocket.jpg").to_str().unwrap(), "--output", out.to_str().unwrap(), "--quiet"]);
+    let o = edge_depth(&[
+        "shift",
+        "--kind",
+        "style",
+        "--style-model",
+        model.to_str().unwrap(),
+        "--input",
+        samples().join("rocket.jpg").to_str().unwrap(),
+        "--output",
+        out.to_str().unwrap(),
+        "--quiet",
+    ]);
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     let err = stderr(&o);
-    assert!(err.contains("tiny.onnx") && err.contains("not a style-transfer network") && !err.contains("panicked"), "{err}");
+    assert!(
+        err.contains("tiny.onnx")
+            && err.contains("not a style-transfer network")
+            && !err.contains("panicked"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -1038,18 +1647,47 @@ fn row_03_huge_inputs_are_refused_before_any_allocation() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("out");
     let rocket = samples().join("rocket.jpg");
-    for (name, dims) in [("wide.onnx", [1, 3, 100_000, 100_000]), ("wrapping.onnx", [1, 3, 1 << 40, 1 << 40])] {
+    for (name, dims) in
+        [("wide.onnx", [1, 3, 100_000, 100_000]), ("wrapping.onnx", [1, 3, 1 << 40, 1 << 40])]
+    {
         let model = averaging_model(dir.path(), name, &dims, &[]);
-        for args in [vec!["info", model.to_str().unwrap()], vec!["run", "--model", model.to_str().unwrap(), "--input", rocket.to_str().unwrap(), "--output", out.to_str().unwrap()], vec!["bench", "--model", model.to_str().unwrap()]] {
+        for args in [
+            vec!["info", model.to_str().unwrap()],
+            vec![
+                "run",
+                "--model",
+                model.to_str().unwrap(),
+                "--input",
+                rocket.to_str().unwrap(),
+                "--output",
+                out.to_str().unwrap(),
+            ],
+            vec!["bench", "--model", model.to_str().unwrap()],
+        ] {
             let o = edge_depth(&args);
             assert_eq!(o.status.code(), Some(2), "{args:?}: {}", stderr(&o));
             let err = stderr(&o);
-            assert!(err.contains(name) && err.contains("more than the") && !err.contains("memory allocation"), "{args:?}: {err}");
+            assert!(
+                err.contains(name)
+                    && err.contains("more than the")
+                    && !err.contains("memory allocation"),
+                "{args:?}: {err}"
+            );
         }
     }
     let model = tiny_model(dir.path());
     for size in ["100000x100000", "1099511627776x1099511627776"] {
-        let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--size", size, "--input", rocket.to_str().unwrap(), "--output", out.to_str().unwrap()]);
+        let o = edge_depth(&[
+            "run",
+            "--model",
+            model.to_str().unwrap(),
+            "--size",
+            size,
+            "--input",
+            rocket.to_str().unwrap(),
+            "--output",
+            out.to_str().unwrap(),
+        ]);
         assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
         assert!(stderr(&o).contains("larger than"), "{}", stderr(&o));
     }
@@ -1061,9 +1699,21 @@ fn row_04_a_device_as_input_is_refused_at_once() {
     let model = tiny_model(dir.path());
     let out = dir.path().join("out");
     let started = std::time::Instant::now();
-    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", "/dev/zero", "--output", out.to_str().unwrap()]);
+    let o = edge_depth(&[
+        "run",
+        "--model",
+        model.to_str().unwrap(),
+        "--input",
+        "/dev/zero",
+        "--output",
+        out.to_str().unwrap(),
+    ]);
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
-    assert!(stderr(&o).contains("/dev/zero") && stderr(&o).contains("character device"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("/dev/zero") && stderr(&o).contains("character device"),
+        "{}",
+        stderr(&o)
+    );
     assert!(started.elapsed() < std::time::Duration::from_secs(60));
 }
 
@@ -1074,7 +1724,15 @@ fn row_17_a_stream_of_markers_and_a_million_dimensions_stay_short() {
     let markers = dir.path().join("markers.mjpeg");
     std::fs::write(&markers, [0xFFu8, 0xD8].repeat(10_000)).unwrap();
     let out = dir.path().join("out");
-    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", markers.to_str().unwrap(), "--output", out.to_str().unwrap()]);
+    let o = edge_depth(&[
+        "run",
+        "--model",
+        model.to_str().unwrap(),
+        "--input",
+        markers.to_str().unwrap(),
+        "--output",
+        out.to_str().unwrap(),
+    ]);
     assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
     let lines = stderr(&o).lines().count();
     assert!(lines < 110, "{lines} stderr lines");
@@ -1088,28 +1746,68 @@ fn row_17_a_stream_of_markers_and_a_million_dimensions_stay_short() {
     let o = edge_depth(&["info", many.to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(2));
     let err = stderr(&o);
-    assert!(err.len() < 4096 && err.contains("many_dims.onnx") && err.contains("1000000 dimensions"), "{} bytes: {}", err.len(), &err[..err.len().min(300)]);
+    assert!(
+        err.len() < 4096 && err.contains("many_dims.onnx") && err.contains("1000000 dimensions"),
+        "{} bytes: {}",
+        err.len(),
+        &err[..err.len().min(300)]
+    );
 }
 
 #[test]
 fn row_18_nan_infinite_and_negative_model_outputs_are_reported() {
     let dir = tempfile::tempdir().unwrap();
     let rocket = samples().join("rocket.jpg");
-    for (name, tail, what) in [("nan.onnx", &["Neg", "Sqrt"][..], "NaN"), ("inf.onnx", &["Zero", "Reciprocal"][..], "infinite"), ("negative.onnx", &["Neg"][..], "negative")] {
+    for (name, tail, what) in [
+        ("nan.onnx", &["Neg", "Sqrt"][..], "NaN"),
+        ("inf.onnx", &["Zero", "Reciprocal"][..], "infinite"),
+        ("negative.onnx", &["Neg"][..], "negative"),
+    ] {
         let model = averaging_model(dir.path(), name, &[1, 3, 32, 32], tail);
         let out = dir.path().join(format!("out_{name}"));
-        let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", rocket.to_str().unwrap(), "--output", out.to_str().unwrap(), "--json"]);
+        let o = edge_depth(&[
+            "run",
+            "--model",
+            model.to_str().unwrap(),
+            "--input",
+            rocket.to_str().unwrap(),
+            "--output",
+            out.to_str().unwrap(),
+            "--json",
+        ]);
         assert_eq!(o.status.code(), Some(1), "{name}: {}", stderr(&o));
         let err = stderr(&o);
-        assert!(err.contains("not an inverse-depth map") && err.contains(what) && err.contains("rocket"), "{name}: {err}");
-        assert!(!out.join("rocket.png").exists() && o.stdout.is_empty(), "{name}: nothing is claimed for the frame");
-        let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
-        assert_eq!((summary["frames"].as_u64(), summary["skipped"].as_u64()), (Some(0), Some(1)), "{name}");
+        assert!(
+            err.contains("not an inverse-depth map")
+                && err.contains(what)
+                && err.contains("rocket"),
+            "{name}: {err}"
+        );
+        assert!(
+            !out.join("rocket.png").exists() && o.stdout.is_empty(),
+            "{name}: nothing is claimed for the frame"
+        );
+        let summary: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+        assert_eq!(
+            (summary["frames"].as_u64(), summary["skipped"].as_u64()),
+            (Some(0), Some(1)),
+            "{name}"
+        );
     }
     // A valid map whose median pixel is infinitely far (inverse depth 0): no made-up 1000000 m.
     let model = averaging_model(dir.path(), "sky.onnx", &[1, 3, 32, 32], &["Zero"]);
     let out = dir.path().join("out_sky");
-    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", rocket.to_str().unwrap(), "--output", out.to_str().unwrap(), "--json"]);
+    let o = edge_depth(&[
+        "run",
+        "--model",
+        model.to_str().unwrap(),
+        "--input",
+        rocket.to_str().unwrap(),
+        "--output",
+        out.to_str().unwrap(),
+        "--json",
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let record: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert!(record["depth_median_m"].is_null(), "{record}");
@@ -1122,19 +1820,45 @@ fn row_20_errors_say_what_is_wrong() {
     let afile = dir.path().join("afile");
     std::fs::write(&afile, b"x").unwrap();
     let rocket = samples().join("rocket.jpg");
-    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", rocket.to_str().unwrap(), "--output", afile.to_str().unwrap()]);
+    let o = edge_depth(&[
+        "run",
+        "--model",
+        model.to_str().unwrap(),
+        "--input",
+        rocket.to_str().unwrap(),
+        "--output",
+        afile.to_str().unwrap(),
+    ]);
     assert_eq!(o.status.code(), Some(2));
     let err = stderr(&o);
-    assert!(err.contains("afile: output path exists and is a regular file, not a folder") && !err.contains("os error"), "{err}");
+    assert!(
+        err.contains("afile: output path exists and is a regular file, not a folder")
+            && !err.contains("os error"),
+        "{err}"
+    );
 
-    let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", rocket.to_str().unwrap(), "--serve", "18080"]);
+    let o = edge_depth(&[
+        "run",
+        "--model",
+        model.to_str().unwrap(),
+        "--input",
+        rocket.to_str().unwrap(),
+        "--serve",
+        "18080",
+    ]);
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("HOST:PORT"), "{}", stderr(&o));
 
     let flat = averaging_model(dir.path(), "zero_height.onnx", &[1, 3, 0, 32], &[]);
     let o = edge_depth(&["info", flat.to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(2));
-    assert!(stderr(&o).contains("zero_height.onnx") && stderr(&o).contains("1x3x0x32") && stderr(&o).contains("zero"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("zero_height.onnx")
+            && stderr(&o).contains("1x3x0x32")
+            && stderr(&o).contains("zero"),
+        "{}",
+        stderr(&o)
+    );
 
     let o = edge_depth(&["--model", model.to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(2));
@@ -1142,17 +1866,37 @@ fn row_20_errors_say_what_is_wrong() {
 
     // A model whose only conv is the depth head: the message names the switch that quantizes it.
     let head = averaging_model(dir.path(), "head_only.onnx", &[1, 3, 32, 32], &["Relu"]);
-    let o = edge_depth(&["calibrate", "--model", head.to_str().unwrap(), "--images", samples().to_str().unwrap(), "--out", dir.path().join("q.onnx").to_str().unwrap()]);
+    let o = edge_depth(&[
+        "calibrate",
+        "--model",
+        head.to_str().unwrap(),
+        "--images",
+        samples().to_str().unwrap(),
+        "--out",
+        dir.path().join("q.onnx").to_str().unwrap(),
+    ]);
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("--quantize-head"), "{}", stderr(&o));
 }
 
 /// A live `run` reading JPEGs from stdin with the preview on; returns (child, stdin, URL host:port,
 /// the stderr collector). The stream stays open until the caller drops stdin.
-fn serving_run(model: &Path) -> (std::process::Child, std::process::ChildStdin, String, std::thread::JoinHandle<String>) {
+fn serving_run(
+    model: &Path,
+) -> (std::process::Child, std::process::ChildStdin, String, std::thread::JoinHandle<String>) {
     use std::io::Write;
     let mut child = Command::new(BIN)
-        .args(["run", "--model", model.to_str().unwrap(), "--input", "-", "--serve", "127.0.0.1:0", "--budget-ms", "1000"])
+        .args([
+            "run",
+            "--model",
+            model.to_str().unwrap(),
+            "--input",
+            "-",
+            "--serve",
+            "127.0.0.1:0",
+            "--budget-ms",
+            "1000",
+        ])
         .stdin(Stdio::piped())
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
@@ -1162,13 +1906,22 @@ fn serving_run(model: &Path) -> (std::process::Child, std::process::ChildStdin, 
     stdin.write_all(&sample_jpeg("rocket.jpg")).unwrap();
     stdin.flush().unwrap();
     let (line, rest) = wait_for_line(child.stderr.take().unwrap(), "preview on http://");
-    let addr = line.split("preview on http://").nth(1).unwrap().trim().trim_end_matches('/').to_owned();
+    let addr =
+        line.split("preview on http://").nth(1).unwrap().trim().trim_end_matches('/').to_owned();
     (child, stdin, addr, rest)
 }
 
 fn proc_status(pid: u32, field: &str) -> u64 {
     let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
-    status.lines().find_map(|l| l.strip_prefix(field)).unwrap().split_whitespace().next().unwrap().parse().unwrap()
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix(field))
+        .unwrap()
+        .split_whitespace()
+        .next()
+        .unwrap()
+        .parse()
+        .unwrap()
 }
 
 fn open_fds(pid: u32) -> usize {
@@ -1219,7 +1972,8 @@ fn row_15_slowloris_keeps_threads_and_descriptors_bounded() {
     let pid = child.id();
     let (threads_before, fds_before) = (proc_status(pid, "Threads:"), open_fds(pid));
     // 300 connections, each trickling a byte every 500 ms for 4 s.
-    let mut socks: Vec<std::net::TcpStream> = (0..300).filter_map(|_| std::net::TcpStream::connect(&addr).ok()).collect();
+    let mut socks: Vec<std::net::TcpStream> =
+        (0..300).filter_map(|_| std::net::TcpStream::connect(&addr).ok()).collect();
     let (mut max_threads, mut max_fds) = (0, 0);
     for round in 0..8 {
         for s in &mut socks {
@@ -1235,10 +1989,18 @@ fn row_15_slowloris_keeps_threads_and_descriptors_bounded() {
     // Every trickling connection was answered (503, 408) or closed by the deadline.
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(20);
     for s in &mut socks {
-        s.set_read_timeout(Some(deadline.saturating_duration_since(std::time::Instant::now()).max(std::time::Duration::from_millis(10)))).unwrap();
+        s.set_read_timeout(Some(
+            deadline
+                .saturating_duration_since(std::time::Instant::now())
+                .max(std::time::Duration::from_millis(10)),
+        ))
+        .unwrap();
         let mut buf = Vec::new();
         let r = std::io::Read::read_to_end(s, &mut buf);
-        assert!(r.is_ok() || r.as_ref().is_err_and(|e| e.kind() == std::io::ErrorKind::ConnectionReset), "a connection still open after the deadline: {r:?}");
+        assert!(
+            r.is_ok() || r.as_ref().is_err_and(|e| e.kind() == std::io::ErrorKind::ConnectionReset),
+            "a connection still open after the deadline: {r:?}"
+        );
     }
     drop(socks);
     let page = minreq::get(format!("http://{addr}/")).with_timeout(20).send().unwrap();
@@ -1253,13 +2015,19 @@ fn row_11_a_model_with_external_data_loads_and_runs_like_the_inline_one() {
     let dir = tempfile::tempdir().unwrap();
     let inline = averaging_model(dir.path(), "inline.onnx", &[1, 3, 32, 32], &["Relu"]);
     // The same graph with its weight in `weights.bin`, as onnx.save(..., save_as_external_data=True) writes it.
-    let mut proto: tract_onnx::pb::ModelProto = prost::Message::decode(std::fs::read(&inline).unwrap().as_slice()).unwrap();
+    let mut proto: tract_onnx::pb::ModelProto =
+        prost::Message::decode(std::fs::read(&inline).unwrap().as_slice()).unwrap();
     let graph = proto.graph.as_mut().unwrap();
     let w = graph.initializer.iter_mut().find(|t| t.name == "w").unwrap();
     let bytes = std::mem::take(&mut w.raw_data);
-    std::fs::write(dir.path().join("weights.bin"), [vec![7u8; 16], bytes.clone()].concat()).unwrap();
+    std::fs::write(dir.path().join("weights.bin"), [vec![7u8; 16], bytes.clone()].concat())
+        .unwrap();
     w.data_location = Some(tract_onnx::pb::tensor_proto::DataLocation::External as i32);
-    for (key, value) in [("location", "weights.bin".to_string()), ("offset", "16".into()), ("length", bytes.len().to_string())] {
+    for (key, value) in [
+        ("location", "weights.bin".to_string()),
+        ("offset", "16".into()),
+        ("length", bytes.len().to_string()),
+    ] {
         w.external_data.push(tract_onnx::pb::StringStringEntryProto { key: key.into(), value });
     }
     let external = dir.path().join("external.onnx");
@@ -1268,7 +2036,15 @@ fn row_11_a_model_with_external_data_loads_and_runs_like_the_inline_one() {
     let mut depth = Vec::new();
     for model in [&inline, &external] {
         let out = dir.path().join(format!("out_{}", model.file_stem().unwrap().to_string_lossy()));
-        let o = edge_depth(&["run", "--model", model.to_str().unwrap(), "--input", rocket.to_str().unwrap(), "--output", out.to_str().unwrap()]);
+        let o = edge_depth(&[
+            "run",
+            "--model",
+            model.to_str().unwrap(),
+            "--input",
+            rocket.to_str().unwrap(),
+            "--output",
+            out.to_str().unwrap(),
+        ]);
         assert!(o.status.success(), "{}: {}", model.display(), stderr(&o));
         depth.push(std::fs::read(out.join("rocket.png")).unwrap());
         assert!(edge_depth(&["info", model.to_str().unwrap()]).status.success());
@@ -1279,5 +2055,8 @@ fn row_11_a_model_with_external_data_loads_and_runs_like_the_inline_one() {
     let o = edge_depth(&["info", external.to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(2));
     let err = stderr(&o);
-    assert!(err.contains("external.onnx") && err.contains("\"w\"") && err.contains("weights.bin"), "{err}");
+    assert!(
+        err.contains("external.onnx") && err.contains("\"w\"") && err.contains("weights.bin"),
+        "{err}"
+    );
 }

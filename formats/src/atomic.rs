@@ -53,7 +53,10 @@ pub fn refuse_special(path: &Path) -> Result<()> {
     match std::fs::metadata(path) {
         Ok(meta) if !meta.is_file() => Err(Error::io(
             path,
-            std::io::Error::other(format!("is {}, not a regular file; refusing to replace it with an output", file_kind(&meta))),
+            std::io::Error::other(format!(
+                "is {}, not a regular file; refusing to replace it with an output",
+                file_kind(&meta)
+            )),
         )),
         _ => Ok(()),
     }
@@ -120,8 +123,13 @@ fn create_temp(dir: &Path) -> Result<(std::fs::File, TempPath)> {
 /// Whether the process that created temporary file `name` is gone. Names without a process id
 /// (older versions) count as stale; so does everything where processes cannot be looked up.
 fn temp_is_stale(name: &str) -> bool {
-    let Some(rest) = name.strip_prefix(TEMP_PREFIX).and_then(|r| r.strip_suffix(TEMP_SUFFIX)) else { return false };
-    let Some(pid) = rest.split_once('-').and_then(|(pid, _)| pid.parse::<u32>().ok()) else { return true };
+    let Some(rest) = name.strip_prefix(TEMP_PREFIX).and_then(|r| r.strip_suffix(TEMP_SUFFIX))
+    else {
+        return false;
+    };
+    let Some(pid) = rest.split_once('-').and_then(|(pid, _)| pid.parse::<u32>().ok()) else {
+        return true;
+    };
     if pid == std::process::id() {
         return false;
     }
@@ -192,7 +200,10 @@ impl Protected {
         let entry = resolve_entry(output);
         for (p, label) in &self.paths {
             if *p == out || entry.as_ref() == Some(p) {
-                return Err(Error::io(output, std::io::Error::other(format!("is the {label}; refusing to overwrite it"))));
+                return Err(Error::io(
+                    output,
+                    std::io::Error::other(format!("is the {label}; refusing to overwrite it")),
+                ));
             }
         }
         Ok(())
@@ -215,7 +226,10 @@ mod tests {
     use super::*;
 
     fn names(dir: &Path) -> Vec<String> {
-        let mut v: Vec<String> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+        let mut v: Vec<String> = std::fs::read_dir(dir)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
         v.sort();
         v
     }
@@ -262,7 +276,11 @@ mod tests {
         let mut targets = vec![(fifo.clone(), "FIFO"), (dir.path().to_path_buf(), "folder")];
         // A null device of our own (root can make one); the real /dev/null is never put at risk.
         let dev = dir.path().join("nulldev");
-        let have_dev = std::process::Command::new("mknod").arg(&dev).args(["c", "1", "3"]).status().is_ok_and(|s| s.success());
+        let have_dev = std::process::Command::new("mknod")
+            .arg(&dev)
+            .args(["c", "1", "3"])
+            .status()
+            .is_ok_and(|s| s.success());
         if have_dev {
             targets.push((dev.clone(), "character device"));
         }
@@ -274,7 +292,8 @@ mod tests {
         if have_dev {
             assert!(std::fs::metadata(&dev).unwrap().file_type().is_char_device());
         }
-        let left: Vec<String> = names(dir.path()).into_iter().filter(|n| n.ends_with(TEMP_SUFFIX)).collect();
+        let left: Vec<String> =
+            names(dir.path()).into_iter().filter(|n| n.ends_with(TEMP_SUFFIX)).collect();
         assert!(left.is_empty(), "{left:?}");
     }
 
@@ -286,10 +305,17 @@ mod tests {
         // A pid above the kernel's pid_max (4194304) never runs.
         std::fs::write(d.join(".edge-depth-99999999-0.tmp"), b"half").unwrap();
         std::fs::write(d.join(".edge-depth-a1B2c3.tmp"), b"older version").unwrap();
-        std::fs::write(d.join(format!(".edge-depth-{}-7.tmp", std::process::id())), b"ours, in flight").unwrap();
+        std::fs::write(
+            d.join(format!(".edge-depth-{}-7.tmp", std::process::id())),
+            b"ours, in flight",
+        )
+        .unwrap();
         std::fs::write(d.join("keep.png"), b"result").unwrap();
         assert_eq!(remove_stale_temps(d).unwrap(), 2);
-        assert_eq!(names(d), [format!(".edge-depth-{}-7.tmp", std::process::id()), "keep.png".into()]);
+        assert_eq!(
+            names(d),
+            [format!(".edge-depth-{}-7.tmp", std::process::id()), "keep.png".into()]
+        );
     }
 
     #[test]
@@ -298,7 +324,9 @@ mod tests {
         let d = dir.path();
         std::fs::create_dir(d.join("sub")).unwrap();
         std::fs::write(d.join("model.onnx"), b"m").unwrap();
-        let guard = Protected::default().with("model", &d.join("model.onnx")).with("input", &d.join("missing.png"));
+        let guard = Protected::default()
+            .with("model", &d.join("model.onnx"))
+            .with("input", &d.join("missing.png"));
         let err = guard.check(&d.join("sub/../model.onnx")).unwrap_err().to_string();
         assert!(err.contains("model") && err.contains("model.onnx"), "{err}");
         #[cfg(unix)]

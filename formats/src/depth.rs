@@ -14,7 +14,12 @@ pub struct GtMap {
 
 impl GtMap {
     /// Checks that `depth` holds `width * height` values.
-    pub fn new(name: impl Into<String>, width: usize, height: usize, depth: Vec<f32>) -> Result<GtMap> {
+    pub fn new(
+        name: impl Into<String>,
+        width: usize,
+        height: usize,
+        depth: Vec<f32>,
+    ) -> Result<GtMap> {
         let map = GtMap { width, height, depth, name: name.into() };
         map.check()?;
         Ok(map)

@@ -37,7 +37,11 @@ pub fn kitti_calib(data: &[u8]) {
         if let Ok(p) = Projection::from_calib(&cam, &velo, side) {
             // Bounded: a hostile S_rect asks for a huge map; only small ones are drawn.
             if p.width.saturating_mul(p.height) <= 1 << 16 {
-                let _ = p.depth_map(&[[5.0, 0.0, 0.0, 1.0], [f32::NAN, 1.0, 1.0, 1.0], [1e30, -1e30, 3.0, 0.0]]);
+                let _ = p.depth_map(&[
+                    [5.0, 0.0, 0.0, 1.0],
+                    [f32::NAN, 1.0, 1.0, 1.0],
+                    [1e30, -1e30, 3.0, 0.0],
+                ]);
             }
         }
     }

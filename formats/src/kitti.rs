@@ -79,11 +79,17 @@ impl SplitEntry {
 
     /// The image path with the given extension (`png` or `jpg`).
     pub fn image_path_with(&self, root: &Path, ext: &str) -> PathBuf {
-        root.join(&self.folder).join(self.side.image_dir()).join("data").join(format!("{}.{ext}", self.frame_name()))
+        root.join(&self.folder)
+            .join(self.side.image_dir())
+            .join("data")
+            .join(format!("{}.{ext}", self.frame_name()))
     }
 
     pub fn velodyne_path(&self, root: &Path) -> PathBuf {
-        root.join(&self.folder).join("velodyne_points").join("data").join(format!("{}.bin", self.frame_name()))
+        root.join(&self.folder)
+            .join("velodyne_points")
+            .join("data")
+            .join(format!("{}.bin", self.frame_name()))
     }
 
     /// The improved ground truth of the KITTI depth benchmark (`proj_depth/groundtruth`), for the
@@ -114,7 +120,10 @@ pub fn parse_split(text: &str, path: &Path) -> Result<Vec<SplitEntry>> {
         }
         let bad = |why: String| Error::Malformed {
             path: path.to_path_buf(),
-            reason: format!("line {}: {why} (expected `<date>/<drive> <frame> <l|r>`, got `{line}`)", i + 1),
+            reason: format!(
+                "line {}: {why} (expected `<date>/<drive> <frame> <l|r>`, got `{line}`)",
+                i + 1
+            ),
         };
         let fields: Vec<&str> = line.split_whitespace().collect();
         if fields.len() != 3 {
@@ -124,7 +133,8 @@ pub fn parse_split(text: &str, path: &Path) -> Result<Vec<SplitEntry>> {
         if folder.is_empty() || !folder.contains('/') {
             return Err(bad(format!("folder `{}` is not `<date>/<drive>`", fields[0])));
         }
-        let frame = fields[1].parse::<u32>().map_err(|e| bad(format!("frame `{}`: {e}", fields[1])))?;
+        let frame =
+            fields[1].parse::<u32>().map_err(|e| bad(format!("frame `{}`: {e}", fields[1])))?;
         let side = match fields[2] {
             "l" => Side::Left,
             "r" => Side::Right,
@@ -153,7 +163,10 @@ pub fn image_path(root: impl AsRef<Path>, entry: &SplitEntry) -> Result<PathBuf>
     if jpg.is_file() {
         return Ok(jpg);
     }
-    Err(Error::Missing { path: png, what: format!("image of split entry `{entry}` (no .jpg either)") })
+    Err(Error::Missing {
+        path: png,
+        what: format!("image of split entry `{entry}` (no .jpg either)"),
+    })
 }
 
 fn read_bytes(path: &Path, what: &str) -> Result<Vec<u8>> {
@@ -162,8 +175,10 @@ fn read_bytes(path: &Path, what: &str) -> Result<Vec<u8>> {
 
 fn read_text(path: &Path, what: &str) -> Result<String> {
     let bytes = read_bytes(path, what)?;
-    String::from_utf8(bytes)
-        .map_err(|e| Error::Malformed { path: path.to_path_buf(), reason: format!("{what} is not UTF-8: {e}") })
+    String::from_utf8(bytes).map_err(|e| Error::Malformed {
+        path: path.to_path_buf(),
+        reason: format!("{what} is not UTF-8: {e}"),
+    })
 }
 
 /// A read error on `path`: `Missing` (naming `what` the file should hold) when it does not exist.
@@ -188,7 +203,8 @@ impl CalibFile {
         let mut values = HashMap::new();
         for line in text.lines() {
             let Some((key, rest)) = line.split_once(':') else { continue };
-            let parsed: std::result::Result<Vec<f64>, _> = rest.split_whitespace().map(str::parse::<f64>).collect();
+            let parsed: std::result::Result<Vec<f64>, _> =
+                rest.split_whitespace().map(str::parse::<f64>).collect();
             if let Ok(v) = parsed {
                 values.insert(key.trim().to_string(), v);
             }
@@ -204,7 +220,10 @@ impl CalibFile {
     /// The values of `key`, which must number `n`.
     pub fn get(&self, key: &str, n: usize) -> Result<&[f64]> {
         match self.values.get(key) {
-            None => Err(Error::Malformed { path: self.path.clone(), reason: format!("no numeric `{key}:` line") }),
+            None => Err(Error::Malformed {
+                path: self.path.clone(),
+                reason: format!("no numeric `{key}:` line"),
+            }),
             Some(v) if v.len() != n => Err(Error::Malformed {
                 path: self.path.clone(),
                 reason: format!("`{key}` has {} values, expected {n}", v.len()),
@@ -238,7 +257,11 @@ pub struct Projection {
 
 impl Projection {
     /// Builds the projection of `side`'s camera from the two calibration files of a date folder.
-    pub fn from_calib(cam_to_cam: &CalibFile, velo_to_cam: &CalibFile, side: Side) -> Result<Projection> {
+    pub fn from_calib(
+        cam_to_cam: &CalibFile,
+        velo_to_cam: &CalibFile,
+        side: Side,
+    ) -> Result<Projection> {
         let r = velo_to_cam.get("R", 9)?;
         let t = velo_to_cam.get("T", 3)?;
         let mut velo2cam: Mat4 = [[0.0; 4]; 4];
@@ -256,7 +279,10 @@ impl Projection {
             if v.is_finite() && v >= 1.0 && v < 1e6 {
                 Ok(v as usize)
             } else {
-                Err(Error::Malformed { path: cam_to_cam.path.clone(), reason: format!("S_rect_02 {what} {v} is not a size") })
+                Err(Error::Malformed {
+                    path: cam_to_cam.path.clone(),
+                    reason: format!("S_rect_02 {what} {v} is not a size"),
+                })
             }
         };
         let (width, height) = (dim(size[0], "width")?, dim(size[1], "height")?);
@@ -335,12 +361,19 @@ pub(crate) fn parse_velodyne(bytes: &[u8], path: &Path) -> Result<Vec<[f32; 4]>>
     if bytes.len() % 16 != 0 {
         return Err(Error::Malformed {
             path: path.to_path_buf(),
-            reason: format!("{} bytes is not a whole number of 16-byte (4 x float32) points", bytes.len()),
+            reason: format!(
+                "{} bytes is not a whole number of 16-byte (4 x float32) points",
+                bytes.len()
+            ),
         });
     }
     Ok(bytes
         .chunks_exact(16)
-        .map(|c| std::array::from_fn(|k| f32::from_le_bytes([c[4 * k], c[4 * k + 1], c[4 * k + 2], c[4 * k + 3]])))
+        .map(|c| {
+            std::array::from_fn(|k| {
+                f32::from_le_bytes([c[4 * k], c[4 * k + 1], c[4 * k + 2], c[4 * k + 3]])
+            })
+        })
         .collect())
 }
 
@@ -358,8 +391,13 @@ pub fn velodyne_gt(root: impl AsRef<Path>, entry: &SplitEntry) -> Result<GtMap> 
 /// Decodes a KITTI depth PNG (16-bit grayscale, value / 256 = metres, 0 = none).
 pub fn read_depth_png(path: &Path) -> Result<GtMap> {
     let bytes = read_bytes(path, "16-bit depth PNG")?;
-    let img = image::load_from_memory_with_format(&bytes, image::ImageFormat::Png)
-        .map_err(|e| Error::Malformed { path: path.to_path_buf(), reason: format!("not a readable PNG: {e}") })?;
+    let img =
+        image::load_from_memory_with_format(&bytes, image::ImageFormat::Png).map_err(|e| {
+            Error::Malformed {
+                path: path.to_path_buf(),
+                reason: format!("not a readable PNG: {e}"),
+            }
+        })?;
     let image::DynamicImage::ImageLuma16(buf) = img else {
         return Err(Error::Malformed {
             path: path.to_path_buf(),
@@ -383,7 +421,11 @@ pub fn check_count(entries: &[SplitEntry], gts: &[GtMap], source: impl AsRef<Pat
     if entries.len() != gts.len() {
         return Err(Error::Malformed {
             path: source.as_ref().to_path_buf(),
-            reason: format!("holds {} ground-truth maps but the split has {} entries", gts.len(), entries.len()),
+            reason: format!(
+                "holds {} ground-truth maps but the split has {} entries",
+                gts.len(),
+                entries.len()
+            ),
         });
     }
     Ok(())

@@ -21,20 +21,26 @@ pub fn read_gt_npz(path: impl AsRef<Path>) -> Result<Vec<GtMap>> {
 }
 
 /// [`read_gt_npz`] on an open archive; `path` names it in errors.
-pub(crate) fn read_gt_npz_from(reader: impl Read + std::io::Seek, path: &Path) -> Result<Vec<GtMap>> {
+pub(crate) fn read_gt_npz_from(
+    reader: impl Read + std::io::Seek,
+    path: &Path,
+) -> Result<Vec<GtMap>> {
     let bad = |reason: String| Error::Malformed { path: path.to_path_buf(), reason };
-    let mut archive = zip::ZipArchive::new(reader).map_err(|e| bad(format!("not a readable .npz (zip) archive: {e}")))?;
+    let mut archive = zip::ZipArchive::new(reader)
+        .map_err(|e| bad(format!("not a readable .npz (zip) archive: {e}")))?;
     let names: Vec<String> = archive.file_names().map(str::to_string).collect();
     let entry = match archive.by_name("data.npy") {
         Ok(e) => e,
         Err(zip::result::ZipError::FileNotFound) => {
-            let keys: Vec<&str> = names.iter().map(|n| n.strip_suffix(".npy").unwrap_or(n)).collect();
+            let keys: Vec<&str> =
+                names.iter().map(|n| n.strip_suffix(".npy").unwrap_or(n)).collect();
             return Err(bad(format!("no array `data` (holds: {})", keys.join(", "))));
         }
         Err(e) => return Err(bad(format!("data.npy: {e}"))),
     };
     let label = path.display().to_string();
-    read_npy(BufReader::with_capacity(1 << 20, entry), &label).map_err(|e| bad(format!("data.npy: {e}")))
+    read_npy(BufReader::with_capacity(1 << 20, entry), &label)
+        .map_err(|e| bad(format!("data.npy: {e}")))
 }
 
 /// The parsed `.npy` header.
@@ -175,7 +181,9 @@ impl LitParser<'_> {
             }
             Some(_) => {
                 let start = self.i;
-                while self.i < self.s.len() && (self.s[self.i].is_ascii_alphanumeric() || self.s[self.i] == b'-') {
+                while self.i < self.s.len()
+                    && (self.s[self.i].is_ascii_alphanumeric() || self.s[self.i] == b'-')
+                {
                     self.i += 1;
                 }
                 let word = String::from_utf8_lossy(&self.s[start..self.i]).into_owned();
@@ -198,7 +206,11 @@ pub(crate) fn parse_header(text: &str) -> std::result::Result<Header, String> {
     let mut p = LitParser { s: text.as_bytes(), i: 0 };
     let Lit::Dict(items) = p.value()? else { return Err("header is not a dict".into()) };
     let field = |name: &str| {
-        items.iter().find(|(k, _)| *k == Lit::Str(name.into())).map(|(_, v)| v).ok_or(format!("header has no `{name}`"))
+        items
+            .iter()
+            .find(|(k, _)| *k == Lit::Str(name.into()))
+            .map(|(_, v)| v)
+            .ok_or(format!("header has no `{name}`"))
     };
     let descr = match field("descr")? {
         Lit::Str(s) => s.clone(),
@@ -317,12 +329,21 @@ pub(crate) fn read_npy<R: Read>(mut r: R, label: &str) -> std::result::Result<Ve
     Ok(out)
 }
 
-fn object_maps(value: Value, header: &Header, label: &str) -> std::result::Result<Vec<GtMap>, String> {
-    let Value::Array(outer) = value else { return Err("the pickle does not hold an ndarray".into()) };
+fn object_maps(
+    value: Value,
+    header: &Header,
+    label: &str,
+) -> std::result::Result<Vec<GtMap>, String> {
+    let Value::Array(outer) = value else {
+        return Err("the pickle does not hold an ndarray".into());
+    };
     let items = {
         let mut outer = outer.borrow_mut();
         if !matches!(outer.dtype.as_ref(), Some(d) if d.code.starts_with('O')) {
-            return Err(format!("the pickled array is not an object array (dtype {:?})", outer.dtype));
+            return Err(format!(
+                "the pickled array is not an object array (dtype {:?})",
+                outer.dtype
+            ));
         }
         let ArrayData::Objects(items) = std::mem::take(&mut outer.data) else {
             return Err("the pickled object array has no element list".into());
@@ -345,11 +366,14 @@ fn object_maps(value: Value, header: &Header, label: &str) -> std::result::Resul
         let shared = std::rc::Rc::strong_count(&rc) > 1;
         let mut a = rc.borrow_mut();
         let Some(dtype) = a.dtype.clone() else { return Err(format!("element {i} has no dtype")) };
-        let (elem, big) = numeric(dtype.order, &dtype.code).map_err(|e| format!("element {i}: {e}"))?;
+        let (elem, big) =
+            numeric(dtype.order, &dtype.code).map_err(|e| format!("element {i}: {e}"))?;
         let [h, w] = a.shape[..] else {
             return Err(format!("element {i} has shape {:?}, not a 2-D depth map", a.shape));
         };
-        let ArrayData::Bytes(bytes) = &a.data else { return Err(format!("element {i} has no raw data")) };
+        let ArrayData::Bytes(bytes) = &a.data else {
+            return Err(format!("element {i} has no raw data"));
+        };
         let bytes = bytes.clone();
         if !shared {
             // Free each element's payload once converted: peak memory stays near the output's.
@@ -357,7 +381,11 @@ fn object_maps(value: Value, header: &Header, label: &str) -> std::result::Resul
         }
         let want = h.checked_mul(w).and_then(|p| p.checked_mul(elem.size()));
         if want != Some(bytes.len()) {
-            return Err(format!("element {i} ({h}x{w} {}) has {} bytes of data", dtype.code, bytes.len()));
+            return Err(format!(
+                "element {i} ({h}x{w} {}) has {} bytes of data",
+                dtype.code,
+                bytes.len()
+            ));
         }
         let mut depth = Vec::with_capacity(h * w);
         convert(&bytes, elem, big, &mut depth);
@@ -375,14 +403,16 @@ mod tests {
 
     #[test]
     fn header_literals() {
-        let h = parse_header("{'descr': '<f4', 'fortran_order': False, 'shape': (2, 3, 4), }").unwrap();
+        let h =
+            parse_header("{'descr': '<f4', 'fortran_order': False, 'shape': (2, 3, 4), }").unwrap();
         assert_eq!(h, Header { descr: "<f4".into(), fortran: false, shape: vec![2, 3, 4] });
         let h = parse_header("{'descr': '|O', 'fortran_order': True, 'shape': (697L,)}").unwrap();
         assert_eq!(h.shape, vec![697]);
         assert!(h.fortran);
         let h = parse_header("{'descr': '<f8', 'fortran_order': False, 'shape': (), }").unwrap();
         assert!(h.shape.is_empty());
-        assert!(parse_header("{'descr': [('a', '<f4')], 'fortran_order': False, 'shape': (1,)}").is_err());
+        assert!(parse_header("{'descr': [('a', '<f4')], 'fortran_order': False, 'shape': (1,)}")
+            .is_err());
         assert!(parse_header("{'descr': '<f4', 'shape': (1,)}").is_err());
         assert!(parse_header("{'descr': '<f4'").is_err());
     }
@@ -390,6 +420,9 @@ mod tests {
     #[test]
     fn fortran_transpose() {
         // 2x3 column-major [[1,2,3],[4,5,6]] is stored 1,4,2,5,3,6
-        assert_eq!(transpose_fortran(vec![1., 4., 2., 5., 3., 6.], 2, 3), vec![1., 2., 3., 4., 5., 6.]);
+        assert_eq!(
+            transpose_fortran(vec![1., 4., 2., 5., 3., 6.], 2, 3),
+            vec![1., 2., 3., 4., 5., 6.]
+        );
     }
 }

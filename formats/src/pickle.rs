@@ -199,7 +199,10 @@ impl<R: Read> Machine<R> {
             return self.err(format!("length {n} is implausible"));
         }
         let mut out = Vec::new();
-        let got = (&mut self.src).take(n).read_to_end(&mut out).map_err(|e| format!("pickle read error: {e}"))?;
+        let got = (&mut self.src)
+            .take(n)
+            .read_to_end(&mut out)
+            .map_err(|e| format!("pickle read error: {e}"))?;
         self.pos += got as u64;
         if (got as u64) < n {
             return self.err(format!("truncated: {n} bytes announced, {got} present"));
@@ -266,26 +269,35 @@ impl<R: Read> Machine<R> {
                 self.stack.push(v);
                 Ok(())
             }
-            Some(Memo::Elided) => self.err(format!("memo entry {idx} refers back to an array payload (not supported)")),
+            Some(Memo::Elided) => self
+                .err(format!("memo entry {idx} refers back to an array payload (not supported)")),
             _ => self.err(format!("memo entry {idx} was never stored")),
         }
     }
 
     fn global(&self, module: &str, name: &str) -> PResult<Global> {
-        let numpy_core = |m: &str, sub: &str| m == format!("numpy.core.{sub}") || m == format!("numpy._core.{sub}");
+        let numpy_core = |m: &str, sub: &str| {
+            m == format!("numpy.core.{sub}") || m == format!("numpy._core.{sub}")
+        };
         Ok(match (module, name) {
             (m, "_reconstruct") if numpy_core(m, "multiarray") => Global::Reconstruct,
             (m, "_frombuffer") if numpy_core(m, "numeric") => Global::FromBuffer,
             ("numpy", "ndarray") => Global::NdArray,
             ("numpy", "dtype") => Global::Dtype,
             ("_codecs", "encode") => Global::CodecsEncode,
-            _ => return self.err(format!("unsupported global {module}.{name} (only numpy arrays are read)")),
+            _ => {
+                return self.err(format!(
+                    "unsupported global {module}.{name} (only numpy arrays are read)"
+                ))
+            }
         })
     }
 
     fn reduce(&mut self, f: Value, args: Value) -> PResult<Value> {
         let Value::Global(g) = f else { return self.err(format!("REDUCE on a {}", f.kind())) };
-        let Value::Tuple(args) = args else { return self.err(format!("REDUCE arguments are a {}", args.kind())) };
+        let Value::Tuple(args) = args else {
+            return self.err(format!("REDUCE arguments are a {}", args.kind()));
+        };
         match g {
             Global::Reconstruct => {
                 match args.first() {
@@ -302,7 +314,8 @@ impl<R: Read> Machine<R> {
                 Ok(Value::Dtype(Rc::new(RefCell::new(Dtype { code, order }))))
             }
             Global::CodecsEncode => {
-                let (Some(Value::Str(s)), enc) = (args.first(), args.get(1).and_then(Value::text)) else {
+                let (Some(Value::Str(s)), enc) = (args.first(), args.get(1).and_then(Value::text))
+                else {
                     return self.err("_codecs.encode without a str");
                 };
                 if enc.as_deref().is_some_and(|e| e != "latin1" && e != "latin-1") {
@@ -310,7 +323,9 @@ impl<R: Read> Machine<R> {
                 }
                 let mut out = Vec::with_capacity(s.len());
                 for c in s.chars() {
-                    let Ok(b) = u8::try_from(c as u32) else { return self.err("latin1 text with a character above U+00FF") };
+                    let Ok(b) = u8::try_from(c as u32) else {
+                        return self.err("latin1 text with a character above U+00FF");
+                    };
                     out.push(b);
                 }
                 Ok(Value::Bytes(Rc::new(out)))
@@ -349,7 +364,9 @@ impl<R: Read> Machine<R> {
 
     fn build(&mut self, state: Value) -> PResult<()> {
         let obj = self.top()?.clone();
-        let Value::Tuple(state) = state else { return self.err(format!("BUILD state is a {}", state.kind())) };
+        let Value::Tuple(state) = state else {
+            return self.err(format!("BUILD state is a {}", state.kind()));
+        };
         match obj {
             Value::Dtype(d) => {
                 // (version, byteorder, subarray, names, fields, elsize, alignment, flags)
@@ -370,8 +387,12 @@ impl<R: Read> Machine<R> {
                     n => return self.err(format!("ndarray state has {n} items")),
                 };
                 let shape = self.shape(&s[0])?;
-                let Value::Dtype(d) = &s[1] else { return self.err("ndarray state without a dtype") };
-                let Some(fortran) = s[2].truth() else { return self.err("ndarray is_fortran is not a bool") };
+                let Value::Dtype(d) = &s[1] else {
+                    return self.err("ndarray state without a dtype");
+                };
+                let Some(fortran) = s[2].truth() else {
+                    return self.err("ndarray is_fortran is not a bool");
+                };
                 let data = match &s[3] {
                     Value::Bytes(b) => ArrayData::Bytes(b.clone()),
                     Value::List(l) => ArrayData::Objects(l.borrow().clone()),
@@ -451,10 +472,17 @@ impl<R: Read> Machine<R> {
                         _ => u64::from_le_bytes(self.le()?),
                     };
                     let b = self.bytes(n)?;
-                    let Ok(s) = String::from_utf8(b) else { return self.err("unicode string is not UTF-8") };
+                    let Ok(s) = String::from_utf8(b) else {
+                        return self.err("unicode string is not UTF-8");
+                    };
                     self.stack.push(Value::Str(Rc::from(s)));
                 }
-                op::BINBYTES | op::SHORT_BINBYTES | op::BINBYTES8 | op::BYTEARRAY8 | op::BINSTRING | op::SHORT_BINSTRING => {
+                op::BINBYTES
+                | op::SHORT_BINBYTES
+                | op::BINBYTES8
+                | op::BYTEARRAY8
+                | op::BINSTRING
+                | op::SHORT_BINSTRING => {
                     let n = match op {
                         op::BINBYTES => u32::from_le_bytes(self.le()?) as u64,
                         op::SHORT_BINBYTES | op::SHORT_BINSTRING => self.byte()? as u64,
@@ -515,12 +543,16 @@ impl<R: Read> Machine<R> {
                 }
                 op::APPEND => {
                     let v = self.pop()?;
-                    let Value::List(l) = self.top()? else { return self.err("APPEND to a non-list") };
+                    let Value::List(l) = self.top()? else {
+                        return self.err("APPEND to a non-list");
+                    };
                     l.borrow_mut().push(v);
                 }
                 op::APPENDS => {
                     let items = self.pop_mark()?;
-                    let Value::List(l) = self.top()? else { return self.err("APPENDS to a non-list") };
+                    let Value::List(l) = self.top()? else {
+                        return self.err("APPENDS to a non-list");
+                    };
                     l.borrow_mut().extend(items);
                 }
                 op::BINPUT => {
@@ -543,7 +575,9 @@ impl<R: Read> Machine<R> {
                     let i = u32::from_le_bytes(self.le()?) as usize;
                     self.get(i)?;
                 }
-                op::NEXT_BUFFER | op::READONLY_BUFFER => return self.err("out-of-band pickle buffers are not supported"),
+                op::NEXT_BUFFER | op::READONLY_BUFFER => {
+                    return self.err("out-of-band pickle buffers are not supported")
+                }
                 _ => {
                     self.pos -= 1;
                     return self.err(format!("unsupported opcode 0x{op:02x}"));

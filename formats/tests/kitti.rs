@@ -5,7 +5,8 @@ use std::path::Path;
 
 use edge_depth_formats::kitti::fixture::{self, Calib, DriveSpec, FrameSpec, Scene};
 use edge_depth_formats::kitti::{
-    benchmark_gt, check_count, image_path, parse_split, read_split, velodyne_gt, CalibFile, GtMap, Projection, Side, SplitEntry,
+    benchmark_gt, check_count, image_path, parse_split, read_split, velodyne_gt, CalibFile, GtMap,
+    Projection, Side, SplitEntry,
 };
 use edge_depth_formats::Error;
 
@@ -42,7 +43,14 @@ fn split_lines_as_monodepth2_writes_them() {
     .unwrap();
     let e = read_split(&p).unwrap();
     assert_eq!(e.len(), 3);
-    assert_eq!(e[0], SplitEntry { folder: "2011_09_26/2011_09_26_drive_0002_sync".into(), frame: 69, side: Side::Left });
+    assert_eq!(
+        e[0],
+        SplitEntry {
+            folder: "2011_09_26/2011_09_26_drive_0002_sync".into(),
+            frame: 69,
+            side: Side::Left
+        }
+    );
     assert_eq!(e[1].side, Side::Right);
     assert_eq!(e[2].date(), "2011_10_03");
     assert_eq!(e[2].frame, 791);
@@ -58,7 +66,9 @@ fn split_lines_as_monodepth2_writes_them() {
     );
     assert_eq!(
         e[0].velodyne_path(root),
-        Path::new("/data/kitti/2011_09_26/2011_09_26_drive_0002_sync/velodyne_points/data/0000000069.bin")
+        Path::new(
+            "/data/kitti/2011_09_26/2011_09_26_drive_0002_sync/velodyne_points/data/0000000069.bin"
+        )
     );
     assert_eq!(
         e[0].benchmark_path(root),
@@ -81,17 +91,25 @@ fn split_errors_name_file_and_line() {
         let err = parse_split(&text, p).unwrap_err();
         let msg = err.to_string();
         assert!(matches!(err, Error::Malformed { .. }), "{msg}");
-        assert!(msg.contains("test_files.txt") && msg.contains("line 3") && msg.contains(why), "{msg}");
+        assert!(
+            msg.contains("test_files.txt") && msg.contains("line 3") && msg.contains(why),
+            "{msg}"
+        );
     }
     let err = read_split("/nonexistent/test_files.txt").unwrap_err();
-    assert!(matches!(err, Error::Missing { .. }) && err.to_string().contains("/nonexistent/test_files.txt"), "{err}");
+    assert!(
+        matches!(err, Error::Missing { .. })
+            && err.to_string().contains("/nonexistent/test_files.txt"),
+        "{err}"
+    );
 }
 
 #[test]
 fn split_file_round_trip() {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("s.txt");
-    let entries = vec![entry(69, Side::Left), entry(0, Side::Right), entry(4_000_000_000, Side::Left)];
+    let entries =
+        vec![entry(69, Side::Left), entry(0, Side::Right), entry(4_000_000_000, Side::Left)];
     fixture::write_split(&p, &entries).unwrap();
     assert_eq!(read_split(&p).unwrap(), entries);
 }
@@ -124,24 +142,26 @@ fn ideal_rig_pixels_by_hand() {
     //   u = 32 (-y) / x + 32.5, v = 32 (-z) / x + 16.5, pixel = round_half_even(.) - 1.
     let dir = tempfile::tempdir().unwrap();
     let pts = vec![
-        [8.0, 5.5, 0.0, 0.3],    // u = -22 + 32.5 = 10.5 -> 10 (even) -> col 9; v = 16.5 -> 16 -> row 15
+        [8.0, 5.5, 0.0, 0.3], // u = -22 + 32.5 = 10.5 -> 10 (even) -> col 9; v = 16.5 -> 16 -> row 15
         [8.0, 5.25, -0.25, 0.3], // u = 11.5 -> 12 -> col 11; v = 17.5 -> 18 -> row 17
-        [8.0, 4.0, 2.0, 0.3],    // u = 16.5 -> 16 -> col 15; v = 8.5 -> 8 -> row 7
+        [8.0, 4.0, 2.0, 0.3], // u = 16.5 -> 16 -> col 15; v = 8.5 -> 8 -> row 7
         [16.0, -15.5, 0.0, 0.3], // u = 31 + 32.5 = 63.5 -> 64 -> col 63 (last column, kept)
         [16.0, -16.0, 0.0, 0.3], // u = 64.5 -> 64 -> col 63 too, farther than nothing: depth 16
         [16.0, -16.5, 0.0, 0.3], // u = 65.5 -> 66 -> col 65: outside, dropped
-        [8.0, 8.0, 0.0, 0.3],    // u = 0.5 -> 0 -> col -1: dropped
-        [8.0, 7.75, 0.0, 0.3],   // u = 1.5 -> 2 -> col 1
-        [8.0, 0.0, -4.0, 0.3],   // v = 32.5 -> 32 -> row 31 (last row, kept), u = 32.5 -> 32 -> col 31
-        [8.0, 0.0, -4.25, 0.3],  // v = 33.5 -> 34 -> row 33: dropped
-        [-8.0, -5.5, 0.0, 0.3],  // behind (x < 0): would land on col 9 row 15 too, must be dropped
-        [0.0, 1.0, 1.0, 0.3],    // x = 0: kept by x >= 0 but projects to infinity: dropped, no panic
+        [8.0, 8.0, 0.0, 0.3], // u = 0.5 -> 0 -> col -1: dropped
+        [8.0, 7.75, 0.0, 0.3], // u = 1.5 -> 2 -> col 1
+        [8.0, 0.0, -4.0, 0.3], // v = 32.5 -> 32 -> row 31 (last row, kept), u = 32.5 -> 32 -> col 31
+        [8.0, 0.0, -4.25, 0.3], // v = 33.5 -> 34 -> row 33: dropped
+        [-8.0, -5.5, 0.0, 0.3], // behind (x < 0): would land on col 9 row 15 too, must be dropped
+        [0.0, 1.0, 1.0, 0.3],  // x = 0: kept by x >= 0 but projects to infinity: dropped, no panic
     ];
     let e = ideal_drive(dir.path(), Calib::ideal_small(), pts, Side::Left);
     let gt = velodyne_gt(dir.path(), &e).unwrap();
     assert_eq!((gt.width, gt.height), (64, 32));
     let mut want = vec![0.0f32; 64 * 32];
-    for (c, r, d) in [(9, 15, 8.0), (11, 17, 8.0), (15, 7, 8.0), (63, 16 - 1, 16.0), (1, 15, 8.0), (31, 31, 8.0)] {
+    for (c, r, d) in
+        [(9, 15, 8.0), (11, 17, 8.0), (15, 7, 8.0), (63, 16 - 1, 16.0), (1, 15, 8.0), (31, 31, 8.0)]
+    {
         want[r * 64 + c] = d;
     }
     for (i, (g, w)) in gt.depth.iter().zip(&want).enumerate() {
@@ -187,12 +207,19 @@ fn kitti_pixel(p: [f64; 3]) -> (f64, f64) {
     let v2c = CalibFile::parse(fixture::KITTI_VELO_TO_CAM, Path::new("v2c"));
     let r = v2c.get("R", 9).unwrap();
     let t = v2c.get("T", 3).unwrap();
-    let cam: Vec<f64> = (0..3).map(|i| r[3 * i] * p[0] + r[3 * i + 1] * p[1] + r[3 * i + 2] * p[2] + t[i]).collect();
+    let cam: Vec<f64> = (0..3)
+        .map(|i| r[3 * i] * p[0] + r[3 * i + 1] * p[1] + r[3 * i + 2] * p[2] + t[i])
+        .collect();
     let rr = c2c.get("R_rect_00", 9).unwrap();
-    let rect: Vec<f64> = (0..3).map(|i| rr[3 * i] * cam[0] + rr[3 * i + 1] * cam[1] + rr[3 * i + 2] * cam[2]).collect();
+    let rect: Vec<f64> = (0..3)
+        .map(|i| rr[3 * i] * cam[0] + rr[3 * i + 1] * cam[1] + rr[3 * i + 2] * cam[2])
+        .collect();
     let pp = c2c.get("P_rect_02", 12).unwrap();
-    let img: Vec<f64> =
-        (0..3).map(|i| pp[4 * i] * rect[0] + pp[4 * i + 1] * rect[1] + pp[4 * i + 2] * rect[2] + pp[4 * i + 3]).collect();
+    let img: Vec<f64> = (0..3)
+        .map(|i| {
+            pp[4 * i] * rect[0] + pp[4 * i + 1] * rect[1] + pp[4 * i + 2] * rect[2] + pp[4 * i + 3]
+        })
+        .collect();
     (img[0] / img[2], img[1] / img[2])
 }
 
@@ -222,7 +249,10 @@ fn kitti_calibration_wall_lands_where_the_geometry_says() {
             .points
             .iter()
             .filter(|p| p[0] == d)
-            .min_by(|a, b| ((a[1] - y).abs() + (a[2] - z).abs()).total_cmp(&((b[1] - y).abs() + (b[2] - z).abs())))
+            .min_by(|a, b| {
+                ((a[1] - y).abs() + (a[2] - z).abs())
+                    .total_cmp(&((b[1] - y).abs() + (b[2] - z).abs()))
+            })
             .copied()
             .unwrap()
     };
@@ -238,13 +268,20 @@ fn kitti_calibration_wall_lands_where_the_geometry_says() {
     // The wall spans |y| <= 8 m: about 721.5 * 16 / 19.7 = 586 columns around the sensor row.
     let (_, v0) = kitti_pixel([d as f64, 0.0, 0.0]);
     let row = v0.round() as usize - 1;
-    let cols: Vec<usize> = (0..gt.width).filter(|&c| (row - 3..=row + 3).any(|r| at(&gt, c, r) == d)).collect();
+    let cols: Vec<usize> =
+        (0..gt.width).filter(|&c| (row - 3..=row + 3).any(|r| at(&gt, c, r) == d)).collect();
     let span = cols.last().unwrap() - cols.first().unwrap() + 1;
     assert!((575..=600).contains(&span), "wall span {span} columns");
     // The road is below the wall's foot and nearer.
     let (_, v_foot) = kitti_pixel([d as f64, 0.0, -fixture::VELO_HEIGHT as f64]);
     let below = (v_foot.round() as usize + 3).min(gt.height - 1);
-    assert!((0..gt.width).any(|c| { let x = at(&gt, c, below); x > 0.0 && x < d }), "road under row {below}");
+    assert!(
+        (0..gt.width).any(|c| {
+            let x = at(&gt, c, below);
+            x > 0.0 && x < d
+        }),
+        "road under row {below}"
+    );
     // Nothing from behind the car.
     assert!(gt.depth.iter().all(|&v| v >= 0.0));
 }
@@ -258,7 +295,10 @@ fn reflectance_is_ignored() {
     }
     let gt = |s: Scene| {
         let dir = tempfile::tempdir().unwrap();
-        let spec = DriveSpec { frames: vec![FrameSpec { frame: 1, side: Side::Left, scene: s }], ..DriveSpec::kitti(0) };
+        let spec = DriveSpec {
+            frames: vec![FrameSpec { frame: 1, side: Side::Left, scene: s }],
+            ..DriveSpec::kitti(0)
+        };
         fixture::write_drive(dir.path(), &spec).unwrap().gt.remove(0).depth
     };
     let (a, b) = (gt(scene), gt(other));
@@ -277,7 +317,10 @@ fn projection_matrix_of_the_ideal_rig() {
     .unwrap();
     assert_eq!((p.width, p.height), (64, 32));
     // rows: [0, -f, cx, 0], [0, 0, -f, cy]... in velodyne (x, y, z, 1) order.
-    assert_eq!(p.p_velo2im, [[32.5, -32.0, 0.0, 0.0], [16.5, 0.0, -32.0, 0.0], [1.0, 0.0, 0.0, 0.0]]);
+    assert_eq!(
+        p.p_velo2im,
+        [[32.5, -32.0, 0.0, 0.0], [16.5, 0.0, -32.0, 0.0], [1.0, 0.0, 0.0, 0.0]]
+    );
 }
 
 // ---------------------------------------------------------------- errors on files
@@ -292,12 +335,19 @@ fn missing_and_malformed_files_are_named() {
     // Missing .bin
     let other = SplitEntry { frame: 6, ..e.clone() };
     let err = velodyne_gt(root, &other).unwrap_err();
-    assert!(matches!(err, Error::Missing { .. }) && err.to_string().contains("velodyne_points/data/0000000006.bin"), "{err}");
+    assert!(
+        matches!(err, Error::Missing { .. })
+            && err.to_string().contains("velodyne_points/data/0000000006.bin"),
+        "{err}"
+    );
 
     // Truncated .bin
     std::fs::write(e.velodyne_path(root), [0u8; 15]).unwrap();
     let err = velodyne_gt(root, &e).unwrap_err();
-    assert!(matches!(err, Error::Malformed { .. }) && err.to_string().contains("0000000005.bin"), "{err}");
+    assert!(
+        matches!(err, Error::Malformed { .. }) && err.to_string().contains("0000000005.bin"),
+        "{err}"
+    );
 
     // Missing calibration files, each named.
     let c2c = root.join(fixture::DATE).join("calib_cam_to_cam.txt");
@@ -305,13 +355,20 @@ fn missing_and_malformed_files_are_named() {
     let text = std::fs::read_to_string(&c2c).unwrap();
     std::fs::remove_file(&c2c).unwrap();
     let err = velodyne_gt(root, &e).unwrap_err();
-    assert!(matches!(err, Error::Missing { .. }) && err.to_string().contains("calib_cam_to_cam.txt"), "{err}");
+    assert!(
+        matches!(err, Error::Missing { .. }) && err.to_string().contains("calib_cam_to_cam.txt"),
+        "{err}"
+    );
     // A calibration file without the right camera's matrix.
-    let no_p3: String = text.lines().filter(|l| !l.starts_with("P_rect_03")).map(|l| format!("{l}\n")).collect();
+    let no_p3: String =
+        text.lines().filter(|l| !l.starts_with("P_rect_03")).map(|l| format!("{l}\n")).collect();
     std::fs::write(&c2c, no_p3).unwrap();
     let right = SplitEntry { side: Side::Right, ..e.clone() };
     let err = velodyne_gt(root, &right).unwrap_err();
-    assert!(err.to_string().contains("calib_cam_to_cam.txt") && err.to_string().contains("P_rect_03"), "{err}");
+    assert!(
+        err.to_string().contains("calib_cam_to_cam.txt") && err.to_string().contains("P_rect_03"),
+        "{err}"
+    );
     // A short S_rect_02.
     std::fs::write(&c2c, text.replace("S_rect_02: 64 32", "S_rect_02: 64")).unwrap();
     let err = velodyne_gt(root, &e).unwrap_err();
@@ -319,12 +376,18 @@ fn missing_and_malformed_files_are_named() {
     std::fs::write(&c2c, &text).unwrap();
     std::fs::remove_file(&v2c).unwrap();
     let err = velodyne_gt(root, &e).unwrap_err();
-    assert!(matches!(err, Error::Missing { .. }) && err.to_string().contains("calib_velo_to_cam.txt"), "{err}");
+    assert!(
+        matches!(err, Error::Missing { .. }) && err.to_string().contains("calib_velo_to_cam.txt"),
+        "{err}"
+    );
 }
 
 #[test]
 fn calib_lines_that_are_not_numbers_are_skipped() {
-    let c = CalibFile::parse("calib_time: 09-Jan-2012 13:57:47\nS_rect_02: 1.242000e+03 3.750000e+02\nnot a line\n", Path::new("x"));
+    let c = CalibFile::parse(
+        "calib_time: 09-Jan-2012 13:57:47\nS_rect_02: 1.242000e+03 3.750000e+02\nnot a line\n",
+        Path::new("x"),
+    );
     assert_eq!(c.get("S_rect_02", 2).unwrap(), &[1242.0, 375.0]);
     assert!(c.get("calib_time", 2).is_err());
 }
@@ -341,7 +404,9 @@ fn benchmark_png_round_trip_and_errors() {
         for (g, w) in got.depth.iter().zip(&want.depth) {
             assert_eq!(*g, (w * 256.0).round() / 256.0);
         }
-        assert!(image_path(dir.path(), e).unwrap().ends_with(format!("image_02/data/{}.png", e.frame_name())));
+        assert!(image_path(dir.path(), e)
+            .unwrap()
+            .ends_with(format!("image_02/data/{}.png", e.frame_name())));
     }
     // 1/256 m units by hand.
     let map = GtMap::new("hand", 3, 1, vec![0.0, 1.0, 80.5]).unwrap();

@@ -89,13 +89,26 @@ fn dense_float64_big_endian_and_fortran() {
     let p = dir.path().join("d.npz");
     // (2, 2, 3) big-endian float64: values 0..12 / 2
     let payload: Vec<u8> = (0..12).flat_map(|i| (i as f64 / 2.0).to_be_bytes()).collect();
-    zip_with(&p, &[("data.npy", &npy("{'descr': '>f8', 'fortran_order': False, 'shape': (2, 2, 3), }", &payload))]);
+    zip_with(
+        &p,
+        &[(
+            "data.npy",
+            &npy("{'descr': '>f8', 'fortran_order': False, 'shape': (2, 2, 3), }", &payload),
+        )],
+    );
     let back = read_gt_npz(&p).unwrap();
     assert_eq!((back[1].width, back[1].height), (3, 2));
     assert_eq!(back[1].depth, vec![3.0, 3.5, 4.0, 4.5, 5.0, 5.5]);
     // (2, 3) Fortran order float32: [[1,2,3],[4,5,6]] stored column by column.
-    let payload: Vec<u8> = [1f32, 4., 2., 5., 3., 6.].iter().flat_map(|v| v.to_le_bytes()).collect();
-    zip_with(&p, &[("data.npy", &npy("{'descr': '<f4', 'fortran_order': True, 'shape': (2, 3), }", &payload))]);
+    let payload: Vec<u8> =
+        [1f32, 4., 2., 5., 3., 6.].iter().flat_map(|v| v.to_le_bytes()).collect();
+    zip_with(
+        &p,
+        &[(
+            "data.npy",
+            &npy("{'descr': '<f4', 'fortran_order': True, 'shape': (2, 3), }", &payload),
+        )],
+    );
     assert_eq!(read_gt_npz(&p).unwrap()[0].depth, vec![1., 2., 3., 4., 5., 6.]);
 }
 
@@ -130,20 +143,44 @@ fn malformed_archives_are_named() {
     assert!(err_of(&p).contains("truncated"));
 
     let p = d.join("dtype.npz");
-    zip_with(&p, &[("data.npy", &npy("{'descr': '<i8', 'fortran_order': False, 'shape': (1, 1, 1), }", &[0; 8]))]);
+    zip_with(
+        &p,
+        &[(
+            "data.npy",
+            &npy("{'descr': '<i8', 'fortran_order': False, 'shape': (1, 1, 1), }", &[0; 8]),
+        )],
+    );
     assert!(err_of(&p).contains("<i8"));
 
     let p = d.join("struct.npz");
-    zip_with(&p, &[("data.npy", &npy("{'descr': [('a', '<f4')], 'fortran_order': False, 'shape': (1,), }", &[0; 4]))]);
+    zip_with(
+        &p,
+        &[(
+            "data.npy",
+            &npy("{'descr': [('a', '<f4')], 'fortran_order': False, 'shape': (1,), }", &[0; 4]),
+        )],
+    );
     assert!(err_of(&p).contains("structured"));
 
     let p = d.join("shortdata.npz");
-    zip_with(&p, &[("data.npy", &npy("{'descr': '<f4', 'fortran_order': False, 'shape': (2, 2, 2), }", &[0; 20]))]);
+    zip_with(
+        &p,
+        &[(
+            "data.npy",
+            &npy("{'descr': '<f4', 'fortran_order': False, 'shape': (2, 2, 2), }", &[0; 20]),
+        )],
+    );
     let m = err_of(&p);
     assert!(m.contains("truncated") && m.contains("map 1"), "{m}");
 
     let p = d.join("shape.npz");
-    zip_with(&p, &[("data.npy", &npy("{'descr': '<f4', 'fortran_order': False, 'shape': (8,), }", &[0; 32]))]);
+    zip_with(
+        &p,
+        &[(
+            "data.npy",
+            &npy("{'descr': '<f4', 'fortran_order': False, 'shape': (8,), }", &[0; 32]),
+        )],
+    );
     assert!(err_of(&p).contains("shape"));
 }
 
@@ -327,7 +364,9 @@ fn numpy_reads_the_fixture_writer() {
     let maps: Vec<GtMap> = [(3, 5), (2, 2), (375, 1242)]
         .iter()
         .enumerate()
-        .map(|(k, &(h, w))| GtMap::new("x", w, h, (0..w * h).map(|i| expected(k, i)).collect()).unwrap())
+        .map(|(k, &(h, w))| {
+            GtMap::new("x", w, h, (0..w * h).map(|i| expected(k, i)).collect()).unwrap()
+        })
         .collect();
     fixture::write_gt_npz(&p, &maps, true).unwrap();
     run_python(&py, CHECKER, &[&p]);

@@ -7,7 +7,9 @@ use image::{Rgb, RgbImage};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let dir = std::env::args().nth(1).ok_or("usage: seed_mjpeg DIR")?;
-    let frame = |w: u32, h: u32, seed: u8| RgbImage::from_fn(w, h, |x, y| Rgb([(x * 30) as u8 ^ seed, (y * 40) as u8, seed]));
+    let frame = |w: u32, h: u32, seed: u8| {
+        RgbImage::from_fn(w, h, |x, y| Rgb([(x * 30) as u8 ^ seed, (y * 40) as u8, seed]))
+    };
     let a = encode_jpeg(&frame(16, 8, 1), 50)?;
     let b = encode_jpeg(&frame(8, 8, 90), 50)?;
     let thumb = encode_jpeg(&frame(4, 4, 200), 30)?;

@@ -8,7 +8,13 @@ fn foreign(tail: &str) -> Vec<u8> {
     let mut g = Graph::default();
     let x = g.input("image", &[1, 3, 32, 32]);
     let w = g.weight("w", &[1, 3, 1, 1], vec![0.3, 0.3, 0.4]);
-    let y = g.node("Conv", "conv", &[&x.name, &w.name], vec![("kernel_shape", Attr::Ints(vec![1, 1]))], vec![1, 1, 32, 32]);
+    let y = g.node(
+        "Conv",
+        "conv",
+        &[&x.name, &w.name],
+        vec![("kernel_shape", Attr::Ints(vec![1, 1]))],
+        vec![1, 1, 32, 32],
+    );
     let y = g.node(tail, "act", &[&y.name], vec![], vec![1, 1, 32, 32]);
     g.output(&y);
     edge_depth_models::encode(&g.into_model("foreign", vec![]))
@@ -20,7 +26,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     if first == "--real" {
         let dir = args.next().ok_or("usage: seed_onnx --real DIR")?;
         std::fs::create_dir_all(&dir)?;
-        std::fs::write(format!("{dir}/micro_monoformer_32x32.onnx"), edge_depth_fuzz::micro_monoformer()?)?;
+        std::fs::write(
+            format!("{dir}/micro_monoformer_32x32.onnx"),
+            edge_depth_fuzz::micro_monoformer()?,
+        )?;
         return Ok(());
     }
     std::fs::create_dir_all(&first)?;

@@ -53,7 +53,8 @@ pub fn camera(data: &[u8]) {
 /// through the byte caps.
 pub fn http(data: &[u8]) {
     let _ = edge_depth_hud::preview::parse_request(data);
-    let _ = edge_depth_hud::preview::read_request(&mut BufReader::with_capacity(32, Cursor::new(data)));
+    let _ =
+        edge_depth_hud::preview::read_request(&mut BufReader::with_capacity(32, Cursor::new(data)));
 }
 
 /// An ONNX file: protobuf decoding, validation, external-data references (refused or bounded),
@@ -61,7 +62,11 @@ pub fn http(data: &[u8]) {
 /// milliseconds per input: the libFuzzer target sets it, the in-suite mutations do not).
 pub fn onnx_with(data: &[u8], lower: bool) {
     // A path in a folder without data files: external references must fail cleanly.
-    let Ok(model) = edge_depth_runtime::model::load_model_bytes(Path::new("/nonexistent/fuzz.onnx"), data) else { return };
+    let Ok(model) =
+        edge_depth_runtime::model::load_model_bytes(Path::new("/nonexistent/fuzz.onnx"), data)
+    else {
+        return;
+    };
     if lower {
         // Symbolic inputs get a small size; fixed ones keep theirs (capped by the loader).
         let size = model.fixed_size().is_none().then_some((32, 32));
@@ -81,7 +86,12 @@ pub fn micro_monoformer() -> Result<Vec<u8>, edge_depth_models::Error> {
     use edge_depth_models::{Config, Encoder, Weights};
     let mut micro = Config::tiny().with_size(32, 32);
     micro.name = "micro".into();
-    micro.encoder = Encoder::Hybrid { stem_width: 8, stage_widths: [32, 32, 32], stage_depths: [1, 1, 1], group_norm_groups: 8 };
+    micro.encoder = Encoder::Hybrid {
+        stem_width: 8,
+        stage_widths: [32, 32, 32],
+        stage_depths: [1, 1, 1],
+        group_norm_groups: 8,
+    };
     micro.vit_width = 16;
     micro.vit_depth = 2;
     micro.vit_heads = 2;

@@ -10,7 +10,11 @@ use rand_chacha::ChaCha8Rng;
 fn files(kind: &str, target: &str) -> Vec<(PathBuf, Vec<u8>)> {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join(kind).join(target);
     let Ok(entries) = std::fs::read_dir(&dir) else { return Vec::new() };
-    let mut out: Vec<(PathBuf, Vec<u8>)> = entries.map(|e| e.unwrap().path()).filter(|p| p.is_file()).map(|p| (p.clone(), std::fs::read(&p).unwrap())).collect();
+    let mut out: Vec<(PathBuf, Vec<u8>)> = entries
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.is_file())
+        .map(|p| (p.clone(), std::fs::read(&p).unwrap()))
+        .collect();
     out.sort();
     out
 }
@@ -21,7 +25,9 @@ fn mutate(rng: &mut ChaCha8Rng, seed: &[u8], seeds: &[(PathBuf, Vec<u8>)]) -> Ve
         let at = if v.is_empty() { 0 } else { rng.gen_range(0..v.len()) };
         match rng.gen_range(0..6) {
             0 if !v.is_empty() => v[at] ^= 1 << rng.gen_range(0..8),
-            1 if !v.is_empty() => v[at] = [0x00, 0xFF, 0x7F, 0x80, b'\n', b' ', b'9'][rng.gen_range(0..7)],
+            1 if !v.is_empty() => {
+                v[at] = [0x00, 0xFF, 0x7F, 0x80, b'\n', b' ', b'9'][rng.gen_range(0..7)]
+            }
             2 => v.truncate(at),
             3 => {
                 let (_, other) = &seeds[rng.gen_range(0..seeds.len())];
@@ -46,7 +52,12 @@ fn every_target_has_seeds() {
     for (name, _) in edge_depth_fuzz::TARGETS {
         assert!(!files("corpus", name).is_empty(), "corpus/{name}/ has no seed");
         for (path, bytes) in files("corpus", name) {
-            assert!(bytes.len() < 100 * 1024, "{}: seeds stay small ({} bytes)", path.display(), bytes.len());
+            assert!(
+                bytes.len() < 100 * 1024,
+                "{}: seeds stay small ({} bytes)",
+                path.display(),
+                bytes.len()
+            );
         }
     }
 }
@@ -66,7 +77,8 @@ fn seeded_mutations_run_without_panic() {
     for (name, run) in edge_depth_fuzz::TARGETS {
         let seeds = files("corpus", name);
         // Lowering builds a tract plan (milliseconds): the mutations stop at preparation.
-        let run: &dyn Fn(&[u8]) = if *name == "onnx" { &|d: &[u8]| edge_depth_fuzz::onnx_with(d, false) } else { run };
+        let run: &dyn Fn(&[u8]) =
+            if *name == "onnx" { &|d: &[u8]| edge_depth_fuzz::onnx_with(d, false) } else { run };
         let rounds = if *name == "onnx" { 60 } else { 300 };
         let mut rng = ChaCha8Rng::seed_from_u64(18);
         for _ in 0..rounds {
@@ -82,9 +94,11 @@ fn seeded_mutations_run_without_panic() {
 fn mutated_real_model_is_prepared_or_refused() {
     let model = edge_depth_fuzz::micro_monoformer().unwrap();
     // The unmutated model goes all the way through lowering into a tract plan and runs.
-    let loaded = edge_depth_runtime::model::load_model_bytes(Path::new("micro.onnx"), &model).unwrap();
+    let loaded =
+        edge_depth_runtime::model::load_model_bytes(Path::new("micro.onnx"), &model).unwrap();
     let session = edge_depth_runtime::session::Session::new(&loaded, &Default::default()).unwrap();
-    let depth = session.infer(&image::RgbImage::from_pixel(40, 30, image::Rgb([90, 120, 200]))).unwrap();
+    let depth =
+        session.infer(&image::RgbImage::from_pixel(40, 30, image::Rgb([90, 120, 200]))).unwrap();
     assert_eq!((depth.width, depth.height), (32, 32));
     edge_depth_fuzz::onnx(&model);
     let seeds = vec![(PathBuf::from("micro"), model.clone())];

@@ -26,7 +26,10 @@ impl DrawTarget for RgbCanvas<'_> {
     type Color = Rgb888;
     type Error = core::convert::Infallible;
 
-    fn draw_iter<I: IntoIterator<Item = Pixel<Rgb888>>>(&mut self, pixels: I) -> Result<(), Self::Error> {
+    fn draw_iter<I: IntoIterator<Item = Pixel<Rgb888>>>(
+        &mut self,
+        pixels: I,
+    ) -> Result<(), Self::Error> {
         let (w, h) = self.image.dimensions();
         for Pixel(p, c) in pixels {
             // Drawing outside the image is clipped, as display drivers do.
@@ -39,7 +42,11 @@ impl DrawTarget for RgbCanvas<'_> {
 
     /// Images arrive as one contiguous block: write rows straight into the buffer instead of
     /// going pixel by pixel through `draw_iter` (several times faster for a camera pane).
-    fn fill_contiguous<I: IntoIterator<Item = Rgb888>>(&mut self, area: &Rectangle, colors: I) -> Result<(), Self::Error> {
+    fn fill_contiguous<I: IntoIterator<Item = Rgb888>>(
+        &mut self,
+        area: &Rectangle,
+        colors: I,
+    ) -> Result<(), Self::Error> {
         let (w, h) = (self.image.width() as i32, self.image.height() as i32);
         let (x0, y0) = (area.top_left.x, area.top_left.y);
         let (aw, ah) = (area.size.width as i32, area.size.height as i32);

@@ -36,11 +36,16 @@ impl FbGeometry {
     pub fn from_sysfs_dir(device: &Path, dir: &Path) -> Result<Self> {
         let dev = device.display().to_string();
         let read = |file: &str| -> Result<String> {
-            std::fs::read_to_string(dir.join(file))
-                .map(|s| s.trim().to_owned())
-                .map_err(|e| Error::bad_source(&dev, format!("not a framebuffer? cannot read {}: {e}", dir.join(file).display())))
+            std::fs::read_to_string(dir.join(file)).map(|s| s.trim().to_owned()).map_err(|e| {
+                Error::bad_source(
+                    &dev,
+                    format!("not a framebuffer? cannot read {}: {e}", dir.join(file).display()),
+                )
+            })
         };
-        let bad = |what: &str, v: &str| Error::bad_source(&dev, format!("unreadable framebuffer {what} {v:?}"));
+        let bad = |what: &str, v: &str| {
+            Error::bad_source(&dev, format!("unreadable framebuffer {what} {v:?}"))
+        };
         let size = read("virtual_size")?;
         let (w, h) = size.split_once(',').ok_or_else(|| bad("size", &size))?;
         let bpp = read("bits_per_pixel")?;

@@ -95,7 +95,10 @@ impl Hud {
     ) -> Result<(), D::Error> {
         let (pw, ph) = self.pane_size(camera.width(), camera.height());
         let cam = image::imageops::resize(camera, pw, ph, FilterType::Triangle);
-        let colour = depth.resized(pw as usize, ph as usize).map(|d| d.colorize()).unwrap_or_else(|_| RgbImage::new(pw, ph));
+        let colour = depth
+            .resized(pw as usize, ph as usize)
+            .map(|d| d.colorize())
+            .unwrap_or_else(|_| RgbImage::new(pw, ph));
         let depth_x = match self.layout {
             Layout::SideBySide => {
                 draw_image(target, &cam, 0)?;
@@ -107,12 +110,23 @@ impl Hud {
                 0
             }
         };
-        self.draw_scale(target, depth, Point::new(depth_x + pw as i32 - SCALE_WIDTH as i32 - 4, 4), ph.saturating_sub(8))?;
+        self.draw_scale(
+            target,
+            depth,
+            Point::new(depth_x + pw as i32 - SCALE_WIDTH as i32 - 4, 4),
+            ph.saturating_sub(8),
+        )?;
         self.draw_status(target, status, ph)
     }
 
     /// A vertical magma gradient, near (bright) at the top, with the depths of both ends.
-    fn draw_scale<D: DrawTarget<Color = Rgb888>>(&self, target: &mut D, depth: &DepthMap, at: Point, height: u32) -> Result<(), D::Error> {
+    fn draw_scale<D: DrawTarget<Color = Rgb888>>(
+        &self,
+        target: &mut D,
+        depth: &DepthMap,
+        at: Point,
+        height: u32,
+    ) -> Result<(), D::Error> {
         let Some((lo, hi)) = depth.color_range() else { return Ok(()) };
         if height < 24 {
             return Ok(());
@@ -129,42 +143,72 @@ impl Hud {
         let far = scale_label(lo);
         let right = |s: &str| at.x - 2 - 6 * s.len() as i32;
         // On a dark backing: the labels sit over the depth image, whose near end is nearly white.
-        for (text, y, baseline) in [(&near, at.y, Baseline::Top), (&far, at.y + height as i32, Baseline::Bottom)] {
+        for (text, y, baseline) in
+            [(&near, at.y, Baseline::Top), (&far, at.y + height as i32, Baseline::Bottom)]
+        {
             let top = if baseline == Baseline::Top { y } else { y - 10 };
-            Rectangle::new(Point::new(right(text) - 1, top), Size::new(6 * text.len() as u32 + 2, 10))
-                .into_styled(PrimitiveStyle::with_fill(BAR_BG))
-                .draw(target)?;
+            Rectangle::new(
+                Point::new(right(text) - 1, top),
+                Size::new(6 * text.len() as u32 + 2, 10),
+            )
+            .into_styled(PrimitiveStyle::with_fill(BAR_BG))
+            .draw(target)?;
             Text::with_baseline(text, Point::new(right(text), y), style, baseline).draw(target)?;
         }
         Ok(())
     }
 
-    fn draw_status<D: DrawTarget<Color = Rgb888>>(&self, target: &mut D, status: &FrameStatus, top: u32) -> Result<(), D::Error> {
+    fn draw_status<D: DrawTarget<Color = Rgb888>>(
+        &self,
+        target: &mut D,
+        status: &FrameStatus,
+        top: u32,
+    ) -> Result<(), D::Error> {
         let width = target.bounding_box().size.width;
-        Rectangle::new(Point::new(0, top as i32), Size::new(width, BAR_HEIGHT)).into_styled(PrimitiveStyle::with_fill(BAR_BG)).draw(target)?;
+        Rectangle::new(Point::new(0, top as i32), Size::new(width, BAR_HEIGHT))
+            .into_styled(PrimitiveStyle::with_fill(BAR_BG))
+            .draw(target)?;
         let text = MonoTextStyle::new(&FONT_6X10, TEXT);
         let line1 = Point::new(4, top as i32 + 3);
         let line2 = Point::new(4, top as i32 + 14);
         // A single pane (overlay) has room for about 26 characters a line: drop the words.
         let narrow = width < 40 * 6;
-        let fps = if narrow { format!("{:.1} fps ", status.fps) } else { format!("{:5.1} fps  latency ", status.fps) };
+        let fps = if narrow {
+            format!("{:.1} fps ", status.fps)
+        } else {
+            format!("{:5.1} fps  latency ", status.fps)
+        };
         let next = Text::with_baseline(&fps, line1, text, Baseline::Top).draw(target)?;
         let (latency, colour) = match status.budget_ms {
-            Some(b) => (format!("{:.1} / {:.1} ms", status.latency_ms, b), if status.missed { MISS } else { OK }),
+            Some(b) => (
+                format!("{:.1} / {:.1} ms", status.latency_ms, b),
+                if status.missed { MISS } else { OK },
+            ),
             None => (format!("{:.1} ms", status.latency_ms), TEXT),
         };
-        Text::with_baseline(&latency, next, MonoTextStyle::new(&FONT_6X10, colour), Baseline::Top).draw(target)?;
+        Text::with_baseline(&latency, next, MonoTextStyle::new(&FONT_6X10, colour), Baseline::Top)
+            .draw(target)?;
         let info = if narrow {
-            format!("{} {} d{} m{}", self.info.model, self.info.precision, status.dropped, status.misses)
+            format!(
+                "{} {} d{} m{}",
+                self.info.model, self.info.precision, status.dropped, status.misses
+            )
         } else {
-            format!("{} {}  drop {}  miss {}", self.info.model, self.info.precision, status.dropped, status.misses)
+            format!(
+                "{} {}  drop {}  miss {}",
+                self.info.model, self.info.precision, status.dropped, status.misses
+            )
         };
         Text::with_baseline(&info, line2, text, Baseline::Top).draw(target)?;
         Ok(())
     }
 }
 
-fn draw_image<D: DrawTarget<Color = Rgb888>>(target: &mut D, img: &RgbImage, x: i32) -> Result<(), D::Error> {
+fn draw_image<D: DrawTarget<Color = Rgb888>>(
+    target: &mut D,
+    img: &RgbImage,
+    x: i32,
+) -> Result<(), D::Error> {
     // `ImageRaw<Rgb888>` reads 3 bytes per pixel, R G B, which is `RgbImage`'s layout.
     let raw = ImageRaw::<Rgb888>::new(img.as_raw(), img.width());
     Image::new(&raw, Point::new(x, 0)).draw(target)
@@ -228,8 +272,18 @@ mod tests {
         let inverse: Vec<f32> = (0..w * h).map(|i| if i % w < 8 { 0.0 } else { 2.0 }).collect();
         let depth = DepthMap::new(w, h, inverse).unwrap();
         let camera = RgbImage::from_pixel(160, 120, image::Rgb([255, 255, 255]));
-        let status = FrameStatus { latency_ms: 1.0, infer_ms: 1.0, budget_ms: None, missed: false, fps: 1.0, frames: 1, dropped: 0, misses: 0 };
-        let mut hud = Hud::new(HudInfo { model: "m".into(), precision: "fp32".into() }, Layout::SideBySide);
+        let status = FrameStatus {
+            latency_ms: 1.0,
+            infer_ms: 1.0,
+            budget_ms: None,
+            missed: false,
+            fps: 1.0,
+            frames: 1,
+            dropped: 0,
+            misses: 0,
+        };
+        let mut hud =
+            Hud::new(HudInfo { model: "m".into(), precision: "fp32".into() }, Layout::SideBySide);
         hud.pane_width = 160;
         let img = hud.render(&camera, &depth, &status);
         // The far label's box: 4 characters left of the bar, at the bar's bottom.
@@ -242,7 +296,10 @@ mod tests {
         for y in bottom - 10..bottom {
             for x in x0..x1 {
                 let p = img.get_pixel(x as u32, y as u32).0;
-                assert!(allowed.contains(&p), "({x}, {y}) is {p:?}: the label is not on its backing");
+                assert!(
+                    allowed.contains(&p),
+                    "({x}, {y}) is {p:?}: the label is not on its backing"
+                );
                 text += usize::from(p == pixel(TEXT));
             }
         }

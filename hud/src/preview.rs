@@ -90,7 +90,11 @@ impl Shared {
             if until.is_some_and(|u| Instant::now() >= u) {
                 return None;
             }
-            latest = self.changed.wait_timeout(latest, Duration::from_millis(200)).unwrap_or_else(|p| p.into_inner()).0;
+            latest = self
+                .changed
+                .wait_timeout(latest, Duration::from_millis(200))
+                .unwrap_or_else(|p| p.into_inner())
+                .0;
         }
     }
 
@@ -108,8 +112,14 @@ pub struct PreviewServer {
 impl PreviewServer {
     /// Listens on `addr` (`127.0.0.1:8080`; port 0 picks a free one) and starts the pool.
     pub fn bind(addr: &str) -> Result<Self> {
-        let hint = if addr.contains(':') { "" } else { " (ADDR is HOST:PORT, e.g. 127.0.0.1:8080, or 0.0.0.0:8080 for every interface)" };
-        let listener = TcpListener::bind(addr).map_err(|e| Error::bad_source(format!("--serve {addr}"), format!("cannot listen: {e}{hint}")))?;
+        let hint = if addr.contains(':') {
+            ""
+        } else {
+            " (ADDR is HOST:PORT, e.g. 127.0.0.1:8080, or 0.0.0.0:8080 for every interface)"
+        };
+        let listener = TcpListener::bind(addr).map_err(|e| {
+            Error::bad_source(format!("--serve {addr}"), format!("cannot listen: {e}{hint}"))
+        })?;
         let local = listener.local_addr().map_err(|e| Error::bad_source(addr, e.to_string()))?;
         // Non-blocking accept, polled, so dropping the server can stop the thread.
         listener.set_nonblocking(true).map_err(|e| Error::bad_source(addr, e.to_string()))?;
@@ -117,18 +127,23 @@ impl PreviewServer {
         let (queue, pending) = sync_channel::<TcpStream>(MAX_PENDING);
         let pending = Arc::new(Mutex::new(pending));
         let spawn = |name: &str, f: Box<dyn FnOnce() + Send>| {
-            std::thread::Builder::new()
-                .name(name.into())
-                .spawn(f)
-                .map_err(|e| Error::bad_source(addr, format!("cannot start the preview threads: {e}")))
+            std::thread::Builder::new().name(name.into()).spawn(f).map_err(|e| {
+                Error::bad_source(addr, format!("cannot start the preview threads: {e}"))
+            })
         };
         let mut threads = Vec::with_capacity(POOL_THREADS + 1);
         for _ in 0..POOL_THREADS {
             let (shared, pending) = (shared.clone(), pending.clone());
-            threads.push(spawn("edge-depth-preview-client", Box::new(move || worker(&pending, &shared)))?);
+            threads.push(spawn(
+                "edge-depth-preview-client",
+                Box::new(move || worker(&pending, &shared)),
+            )?);
         }
         let acceptor_shared = shared.clone();
-        threads.push(spawn("edge-depth-preview", Box::new(move || accept_loop(listener, queue, acceptor_shared)))?);
+        threads.push(spawn(
+            "edge-depth-preview",
+            Box::new(move || accept_loop(listener, queue, acceptor_shared)),
+        )?);
         Ok(PreviewServer { addr: local, shared, threads })
     }
 
@@ -188,7 +203,9 @@ fn accept_loop(listener: TcpListener, queue: SyncSender<TcpStream>, shared: Arc<
                     let _ = stream.write_all(&status_response(503, "Service Unavailable", ""));
                 }
             },
-            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => std::thread::sleep(Duration::from_millis(25)),
+            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
+                std::thread::sleep(Duration::from_millis(25))
+            }
             Err(_) => std::thread::sleep(Duration::from_millis(100)),
         }
     }
@@ -208,7 +225,8 @@ fn worker(pending: &Mutex<Receiver<TcpStream>>, shared: &Shared) {
                 let _ = serve_client(stream, shared);
                 shared.clients.fetch_sub(1, Ordering::Relaxed);
             }
-            Err(std::sync::mpsc::RecvTimeoutError::Timeout) if !shared.stop.load(Ordering::Relaxed) => {}
+            Err(std::sync::mpsc::RecvTimeoutError::Timeout)
+                if !shared.stop.load(Ordering::Relaxed) => {}
             Err(_) => return,
         }
     }
@@ -253,16 +271,26 @@ pub fn parse_request(line: &[u8]) -> std::result::Result<Request, Refusal> {
     if line.len() > MAX_REQUEST_LINE {
         return Err(Refusal::UriTooLong);
     }
-    let line = std::str::from_utf8(line).map_err(|_| Refusal::BadRequest)?.trim_end_matches(['\r', '\n']);
+    let line =
+        std::str::from_utf8(line).map_err(|_| Refusal::BadRequest)?.trim_end_matches(['\r', '\n']);
     let mut parts = line.split(' ');
-    let (Some(method), Some(target), Some(version), None) = (parts.next(), parts.next(), parts.next(), parts.next()) else {
+    let (Some(method), Some(target), Some(version), None) =
+        (parts.next(), parts.next(), parts.next(), parts.next())
+    else {
         return Err(Refusal::BadRequest);
     };
-    if method.is_empty() || !method.bytes().all(|b| b.is_ascii_uppercase()) || !target.starts_with('/') {
+    if method.is_empty()
+        || !method.bytes().all(|b| b.is_ascii_uppercase())
+        || !target.starts_with('/')
+    {
         return Err(Refusal::BadRequest);
     }
     let Some(minor) = version.strip_prefix("HTTP/1.") else {
-        return Err(if version.starts_with("HTTP/") { Refusal::VersionNotSupported } else { Refusal::BadRequest });
+        return Err(if version.starts_with("HTTP/") {
+            Refusal::VersionNotSupported
+        } else {
+            Refusal::BadRequest
+        });
     };
     if minor.len() != 1 || !minor.bytes().all(|b| b.is_ascii_digit()) {
         return Err(Refusal::BadRequest);
@@ -301,7 +329,10 @@ pub fn read_request(reader: &mut impl BufRead) -> std::result::Result<Request, R
         _ => Refusal::BadRequest,
     };
     let mut line = Vec::new();
-    let n = reader.take(MAX_REQUEST_LINE as u64 + 1).read_until(b'\n', &mut line).map_err(io_refusal)?;
+    let n = reader
+        .take(MAX_REQUEST_LINE as u64 + 1)
+        .read_until(b'\n', &mut line)
+        .map_err(io_refusal)?;
     if !line.ends_with(b"\n") {
         return Err(if n > MAX_REQUEST_LINE { Refusal::UriTooLong } else { Refusal::BadRequest });
     }
@@ -327,12 +358,20 @@ pub fn read_request(reader: &mut impl BufRead) -> std::result::Result<Request, R
 }
 
 fn status_response(code: u16, reason: &str, extra_headers: &str) -> Vec<u8> {
-    format!("HTTP/1.1 {code} {reason}\r\n{extra_headers}Connection: close\r\nContent-Length: 0\r\n\r\n").into_bytes()
+    format!(
+        "HTTP/1.1 {code} {reason}\r\n{extra_headers}Connection: close\r\nContent-Length: 0\r\n\r\n"
+    )
+    .into_bytes()
 }
 
 /// Writes all of `bytes` before `deadline`, or fails with `TimedOut`; gives up early when the
 /// server stops, so dropping it never waits for a stalled client's deadline.
-fn write_before(out: &mut TcpStream, bytes: &[u8], deadline: Instant, stop: &AtomicBool) -> std::io::Result<()> {
+fn write_before(
+    out: &mut TcpStream,
+    bytes: &[u8],
+    deadline: Instant,
+    stop: &AtomicBool,
+) -> std::io::Result<()> {
     let mut rest = bytes;
     while !rest.is_empty() {
         let left = deadline.saturating_duration_since(Instant::now());
@@ -343,7 +382,13 @@ fn write_before(out: &mut TcpStream, bytes: &[u8], deadline: Instant, stop: &Ato
         match out.write(rest) {
             Ok(0) => return Err(std::io::ErrorKind::WriteZero.into()),
             Ok(n) => rest = &rest[n..],
-            Err(e) if matches!(e.kind(), std::io::ErrorKind::Interrupted | std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {}
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::Interrupted
+                        | std::io::ErrorKind::WouldBlock
+                        | std::io::ErrorKind::TimedOut
+                ) => {}
             Err(e) => return Err(e),
         }
     }
@@ -365,7 +410,8 @@ fn serve_client(mut stream: TcpStream, shared: &Shared) -> std::io::Result<()> {
     stream.set_nonblocking(false)?;
     let request = {
         let deadline = Instant::now() + REQUEST_DEADLINE;
-        let mut reader = BufReader::with_capacity(1024, DeadlineReader { stream: &stream, deadline });
+        let mut reader =
+            BufReader::with_capacity(1024, DeadlineReader { stream: &stream, deadline });
         read_request(&mut reader)
     };
     let reply_deadline = || Instant::now() + FRAME_WRITE_DEADLINE;
@@ -373,31 +419,65 @@ fn serve_client(mut stream: TcpStream, shared: &Shared) -> std::io::Result<()> {
         Ok(r) => r,
         Err(refusal) => {
             let (code, reason) = refusal.status();
-            let allow = if refusal == Refusal::MethodNotAllowed { "Allow: GET, HEAD\r\n" } else { "" };
-            return write_before(&mut stream, &status_response(code, reason, allow), reply_deadline(), &shared.stop);
+            let allow =
+                if refusal == Refusal::MethodNotAllowed { "Allow: GET, HEAD\r\n" } else { "" };
+            return write_before(
+                &mut stream,
+                &status_response(code, reason, allow),
+                reply_deadline(),
+                &shared.stop,
+            );
         }
     };
     let head_only = request.head_only;
     fn body(head_only: bool, bytes: &[u8]) -> &[u8] {
-        if head_only { &[] } else { bytes }
+        if head_only {
+            &[]
+        } else {
+            bytes
+        }
     }
     match request.path.as_str() {
         "/" | "/index.html" => {
             let head = format!("HTTP/1.1 200 OK\r\nContent-Type: text/html\r\nContent-Length: {}\r\nConnection: close\r\n\r\n", PAGE.len());
-            write_before(&mut stream, &[head.as_bytes(), body(head_only, PAGE.as_bytes())].concat(), reply_deadline(), &shared.stop)
+            write_before(
+                &mut stream,
+                &[head.as_bytes(), body(head_only, PAGE.as_bytes())].concat(),
+                reply_deadline(),
+                &shared.stop,
+            )
         }
         "/frame.jpg" => {
-            let jpeg = if request.head_only { shared.current() } else { shared.wait_newer(0, Some(Instant::now() + FIRST_FRAME_WAIT)).map(|(_, j)| j) };
+            let jpeg = if request.head_only {
+                shared.current()
+            } else {
+                shared.wait_newer(0, Some(Instant::now() + FIRST_FRAME_WAIT)).map(|(_, j)| j)
+            };
             let Some(jpeg) = jpeg else {
-                return write_before(&mut stream, &status_response(503, "Service Unavailable", "Retry-After: 1\r\n"), reply_deadline(), &shared.stop);
+                return write_before(
+                    &mut stream,
+                    &status_response(503, "Service Unavailable", "Retry-After: 1\r\n"),
+                    reply_deadline(),
+                    &shared.stop,
+                );
             };
             let head = format!("HTTP/1.1 200 OK\r\nContent-Type: image/jpeg\r\nContent-Length: {}\r\nConnection: close\r\n\r\n", jpeg.len());
-            write_before(&mut stream, &[head.as_bytes(), body(head_only, &jpeg)].concat(), reply_deadline(), &shared.stop)
+            write_before(
+                &mut stream,
+                &[head.as_bytes(), body(head_only, &jpeg)].concat(),
+                reply_deadline(),
+                &shared.stop,
+            )
         }
         "/stream" => {
             if shared.streams.fetch_add(1, Ordering::Relaxed) >= MAX_STREAMS {
                 shared.streams.fetch_sub(1, Ordering::Relaxed);
-                return write_before(&mut stream, &status_response(503, "Service Unavailable", "Retry-After: 5\r\n"), reply_deadline(), &shared.stop);
+                return write_before(
+                    &mut stream,
+                    &status_response(503, "Service Unavailable", "Retry-After: 5\r\n"),
+                    reply_deadline(),
+                    &shared.stop,
+                );
             }
             let _guard = StreamGuard(shared);
             let head = format!(
@@ -410,12 +490,25 @@ fn serve_client(mut stream: TcpStream, shared: &Shared) -> std::io::Result<()> {
             let mut seen = 0;
             while let Some((seq, jpeg)) = shared.wait_newer(seen, None) {
                 seen = seq;
-                let part = format!("--{BOUNDARY}\r\nContent-Type: image/jpeg\r\nContent-Length: {}\r\n\r\n", jpeg.len());
-                write_before(&mut stream, &[part.as_bytes(), &jpeg, b"\r\n"].concat(), reply_deadline(), &shared.stop)?;
+                let part = format!(
+                    "--{BOUNDARY}\r\nContent-Type: image/jpeg\r\nContent-Length: {}\r\n\r\n",
+                    jpeg.len()
+                );
+                write_before(
+                    &mut stream,
+                    &[part.as_bytes(), &jpeg, b"\r\n"].concat(),
+                    reply_deadline(),
+                    &shared.stop,
+                )?;
             }
             Ok(())
         }
-        _ => write_before(&mut stream, &status_response(404, "Not Found", ""), reply_deadline(), &shared.stop),
+        _ => write_before(
+            &mut stream,
+            &status_response(404, "Not Found", ""),
+            reply_deadline(),
+            &shared.stop,
+        ),
     }
 }
 
@@ -425,14 +518,39 @@ mod tests {
 
     #[test]
     fn request_lines_parse_and_refuse() {
-        assert_eq!(parse_request(b"GET /stream?x=1 HTTP/1.1\r\n"), Ok(Request { head_only: false, path: "/stream".into() }));
-        assert_eq!(parse_request(b"HEAD /frame.jpg#top HTTP/1.0\n"), Ok(Request { head_only: true, path: "/frame.jpg".into() }));
+        assert_eq!(
+            parse_request(b"GET /stream?x=1 HTTP/1.1\r\n"),
+            Ok(Request { head_only: false, path: "/stream".into() })
+        );
+        assert_eq!(
+            parse_request(b"HEAD /frame.jpg#top HTTP/1.0\n"),
+            Ok(Request { head_only: true, path: "/frame.jpg".into() })
+        );
         for method in ["POST", "PUT", "DELETE", "TRACE", "OPTIONS"] {
-            assert_eq!(parse_request(format!("{method} / HTTP/1.1").as_bytes()), Err(Refusal::MethodNotAllowed), "{method}");
+            assert_eq!(
+                parse_request(format!("{method} / HTTP/1.1").as_bytes()),
+                Err(Refusal::MethodNotAllowed),
+                "{method}"
+            );
         }
         assert_eq!(parse_request(b"GET / HTTP/2.0"), Err(Refusal::VersionNotSupported));
-        for bad in [&b""[..], b"GET", b"GET /", b"GET  / HTTP/1.1", b"get / HTTP/1.1", b"GET x HTTP/1.1", b"GET / HTTP/1.1 extra", b"GET / FTP/1.1", b"\xff / HTTP/1.1"] {
-            assert_eq!(parse_request(bad), Err(Refusal::BadRequest), "{:?}", String::from_utf8_lossy(bad));
+        for bad in [
+            &b""[..],
+            b"GET",
+            b"GET /",
+            b"GET  / HTTP/1.1",
+            b"get / HTTP/1.1",
+            b"GET x HTTP/1.1",
+            b"GET / HTTP/1.1 extra",
+            b"GET / FTP/1.1",
+            b"\xff / HTTP/1.1",
+        ] {
+            assert_eq!(
+                parse_request(bad),
+                Err(Refusal::BadRequest),
+                "{:?}",
+                String::from_utf8_lossy(bad)
+            );
         }
         let long = format!("GET /{} HTTP/1.1", "a".repeat(MAX_REQUEST_LINE));
         assert_eq!(parse_request(long.as_bytes()), Err(Refusal::UriTooLong));
@@ -442,14 +560,24 @@ mod tests {
     fn row_02_request_reading_is_bounded() {
         use std::io::Cursor;
         // A header line with no newline: refused at the cap, not buffered on.
-        let mut endless = Cursor::new([b"GET / HTTP/1.1\r\nX: ".to_vec(), vec![b'a'; 10 * MAX_HEADER_BYTES]].concat());
+        let mut endless = Cursor::new(
+            [b"GET / HTTP/1.1\r\nX: ".to_vec(), vec![b'a'; 10 * MAX_HEADER_BYTES]].concat(),
+        );
         assert_eq!(read_request(&mut endless), Err(Refusal::HeadersTooLarge));
-        assert!(endless.position() as usize <= 16 + 2 * MAX_HEADER_BYTES, "read {} bytes", endless.position());
+        assert!(
+            endless.position() as usize <= 16 + 2 * MAX_HEADER_BYTES,
+            "read {} bytes",
+            endless.position()
+        );
         let mut long_line = Cursor::new(vec![b'G'; 10 * MAX_REQUEST_LINE]);
         assert_eq!(read_request(&mut long_line), Err(Refusal::UriTooLong));
         assert!(long_line.position() as usize <= MAX_REQUEST_LINE + 1);
-        let mut ok = Cursor::new(b"GET /frame.jpg HTTP/1.1\r\nHost: x\r\nAccept: */*\r\n\r\n".to_vec());
-        assert_eq!(read_request(&mut ok), Ok(Request { head_only: false, path: "/frame.jpg".into() }));
+        let mut ok =
+            Cursor::new(b"GET /frame.jpg HTTP/1.1\r\nHost: x\r\nAccept: */*\r\n\r\n".to_vec());
+        assert_eq!(
+            read_request(&mut ok),
+            Ok(Request { head_only: false, path: "/frame.jpg".into() })
+        );
         let mut cut = Cursor::new(b"GET / HTTP/1.1\r\nHost: x".to_vec());
         assert_eq!(read_request(&mut cut), Err(Refusal::BadRequest));
     }

@@ -20,7 +20,10 @@ impl SnapshotOutput {
     pub fn new(dir: impl AsRef<Path>, every: u64) -> Result<Self> {
         let dir = dir.as_ref();
         if every == 0 {
-            return Err(Error::bad_source(dir.display().to_string(), "--snapshot-every must be at least 1"));
+            return Err(Error::bad_source(
+                dir.display().to_string(),
+                "--snapshot-every must be at least 1",
+            ));
         }
         std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
         Ok(SnapshotOutput { dir: dir.to_path_buf(), every, written: 0 })

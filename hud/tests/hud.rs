@@ -6,7 +6,9 @@
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use edge_depth_hud::{FbGeometry, FramebufferOutput, Hud, HudInfo, HudOutput, Layout, PreviewServer, SnapshotOutput};
+use edge_depth_hud::{
+    FbGeometry, FramebufferOutput, Hud, HudInfo, HudOutput, Layout, PreviewServer, SnapshotOutput,
+};
 use edge_depth_runtime::live::FrameStatus;
 use edge_depth_runtime::postprocess::DepthMap;
 use image::RgbImage;
@@ -39,7 +41,16 @@ fn depth() -> DepthMap {
 }
 
 fn status(missed: bool) -> FrameStatus {
-    FrameStatus { latency_ms: if missed { 48.5 } else { 21.3 }, infer_ms: 18.0, budget_ms: Some(33.3), missed, fps: 29.7, frames: 120, dropped: 7, misses: 2 }
+    FrameStatus {
+        latency_ms: if missed { 48.5 } else { 21.3 },
+        infer_ms: 18.0,
+        budget_ms: Some(33.3),
+        missed,
+        fps: 29.7,
+        frames: 120,
+        dropped: 7,
+        misses: 2,
+    }
 }
 
 fn hud(layout: Layout) -> Hud {
@@ -57,13 +68,24 @@ fn assert_golden(name: &str, img: &RgbImage) {
         eprintln!("wrote {}", path.display());
         return;
     }
-    let golden = image::open(&path).unwrap_or_else(|e| panic!("{}: {e} (EDGE_DEPTH_BLESS=1 writes it)", path.display())).to_rgb8();
+    let golden = image::open(&path)
+        .unwrap_or_else(|e| panic!("{}: {e} (EDGE_DEPTH_BLESS=1 writes it)", path.display()))
+        .to_rgb8();
     assert_eq!(golden.dimensions(), img.dimensions(), "{name}: size");
-    let worst = golden.as_raw().iter().zip(img.as_raw()).map(|(a, b)| (*a as i32 - *b as i32).abs()).max().unwrap();
+    let worst = golden
+        .as_raw()
+        .iter()
+        .zip(img.as_raw())
+        .map(|(a, b)| (*a as i32 - *b as i32).abs())
+        .max()
+        .unwrap();
     if worst > 2 {
         let out = std::env::temp_dir().join(format!("actual_{name}"));
         img.save(&out).unwrap();
-        panic!("{name} differs from the golden by up to {worst} levels; actual image in {}", out.display());
+        panic!(
+            "{name} differs from the golden by up to {worst} levels; actual image in {}",
+            out.display()
+        );
     }
 }
 
@@ -128,9 +150,21 @@ fn framebuffer_of_another_depth_or_bad_geometry_is_a_clear_error() {
     let dir = tempfile::tempdir().unwrap();
     let fb = dir.path().join("fb0");
     std::fs::write(&fb, vec![0u8; 64 * 64]).unwrap();
-    let err = FramebufferOutput::with_geometry(&fb, FbGeometry { width: 64, height: 64, bits_per_pixel: 8, stride: 64 }).err().unwrap().to_string();
+    let err = FramebufferOutput::with_geometry(
+        &fb,
+        FbGeometry { width: 64, height: 64, bits_per_pixel: 8, stride: 64 },
+    )
+    .err()
+    .unwrap()
+    .to_string();
     assert!(err.contains("fb0") && err.contains("8 bits per pixel"), "{err}");
-    let err = FramebufferOutput::with_geometry(&fb, FbGeometry { width: 64, height: 64, bits_per_pixel: 32, stride: 64 }).err().unwrap().to_string();
+    let err = FramebufferOutput::with_geometry(
+        &fb,
+        FbGeometry { width: 64, height: 64, bits_per_pixel: 32, stride: 64 },
+    )
+    .err()
+    .unwrap()
+    .to_string();
     assert!(err.contains("stride") && err.contains("256"), "{err}");
 
     // Geometry from a sysfs-style folder, and a device without one.
@@ -153,7 +187,10 @@ fn snapshots_every_n_frames_are_written_atomically() {
     for frames in 1..=7 {
         out.show(&img, &FrameStatus { frames, ..status(false) }).unwrap();
     }
-    let mut names: Vec<String> = std::fs::read_dir(dir.path().join("snaps")).unwrap().map(|e| e.unwrap().file_name().into_string().unwrap()).collect();
+    let mut names: Vec<String> = std::fs::read_dir(dir.path().join("snaps"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
     names.sort();
     assert_eq!(names, ["hud_000003.png", "hud_000006.png"]);
     assert!(SnapshotOutput::new(dir.path(), 0).is_err());
@@ -163,11 +200,22 @@ fn snapshots_every_n_frames_are_written_atomically() {
 fn next_part(body: &mut impl Iterator<Item = Result<(u8, usize), minreq::Error>>) -> Vec<u8> {
     let mut head = Vec::new();
     while !head.ends_with(b"\r\n\r\n") {
-        head.push(body.next().expect("stream ended in part headers").expect("reading the stream").0);
+        head.push(
+            body.next().expect("stream ended in part headers").expect("reading the stream").0,
+        );
     }
     let head = String::from_utf8_lossy(&head).to_ascii_lowercase();
-    assert!(head.contains("--edge-depth-frame") && head.contains("content-type: image/jpeg"), "{head}");
-    let len: usize = head.lines().find_map(|l| l.strip_prefix("content-length:")).expect("content-length").trim().parse().unwrap();
+    assert!(
+        head.contains("--edge-depth-frame") && head.contains("content-type: image/jpeg"),
+        "{head}"
+    );
+    let len: usize = head
+        .lines()
+        .find_map(|l| l.strip_prefix("content-length:"))
+        .expect("content-length")
+        .trim()
+        .parse()
+        .unwrap();
     (0..len).map(|_| body.next().unwrap().unwrap().0).collect()
 }
 
@@ -180,7 +228,8 @@ fn preview_streams_hud_frames_as_mjpeg_over_http() {
     let client = {
         let url = url.clone();
         std::thread::spawn(move || {
-            let mut resp = minreq::get(format!("{url}/stream")).with_timeout(20).send_lazy().unwrap();
+            let mut resp =
+                minreq::get(format!("{url}/stream")).with_timeout(20).send_lazy().unwrap();
             assert_eq!(resp.status_code, 200);
             let ctype = resp.headers.get("content-type").cloned().unwrap_or_default();
             assert!(ctype.starts_with("multipart/x-mixed-replace"), "{ctype}");
@@ -197,7 +246,8 @@ fn preview_streams_hud_frames_as_mjpeg_over_http() {
     }
     let (first, second) = client.join().unwrap();
     for jpeg in [first, second] {
-        let decoded = image::load_from_memory_with_format(&jpeg, image::ImageFormat::Jpeg).unwrap().to_rgb8();
+        let decoded =
+            image::load_from_memory_with_format(&jpeg, image::ImageFormat::Jpeg).unwrap().to_rgb8();
         assert_eq!(decoded.dimensions(), img.dimensions());
     }
 
@@ -206,7 +256,10 @@ fn preview_streams_hud_frames_as_mjpeg_over_http() {
     let single = minreq::get(format!("{url}/frame.jpg")).with_timeout(10).send().unwrap();
     assert_eq!(single.headers.get("content-type").map(String::as_str), Some("image/jpeg"));
     assert_eq!(image::load_from_memory(single.as_bytes()).unwrap().width(), 320);
-    assert_eq!(minreq::get(format!("{url}/nope")).with_timeout(10).send().unwrap().status_code, 404);
+    assert_eq!(
+        minreq::get(format!("{url}/nope")).with_timeout(10).send().unwrap().status_code,
+        404
+    );
 }
 
 #[test]
@@ -253,7 +306,8 @@ fn stream_status(s: &mut std::net::TcpStream) -> String {
 fn row_16_status_codes_methods_head_queries_and_the_stream_cap() {
     use std::io::Write;
     use std::sync::atomic::{AtomicBool, Ordering};
-    let server = std::sync::Arc::new(std::sync::Mutex::new(PreviewServer::bind("127.0.0.1:0").unwrap()));
+    let server =
+        std::sync::Arc::new(std::sync::Mutex::new(PreviewServer::bind("127.0.0.1:0").unwrap()));
     let addr = server.lock().unwrap().local_addr();
     let publishing = std::sync::Arc::new(AtomicBool::new(true));
     let publisher = {
@@ -261,7 +315,9 @@ fn row_16_status_codes_methods_head_queries_and_the_stream_cap() {
         std::thread::spawn(move || {
             let img = hud(Layout::SideBySide).render(&camera(), &depth(), &status(false));
             let mut jpeg = Vec::new();
-            image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 80).encode_image(&img).unwrap();
+            image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 80)
+                .encode_image(&img)
+                .unwrap();
             while publishing.load(Ordering::Relaxed) {
                 server.lock().unwrap().publish_jpeg(jpeg.clone());
                 std::thread::sleep(Duration::from_millis(50));
@@ -269,18 +325,38 @@ fn row_16_status_codes_methods_head_queries_and_the_stream_cap() {
         })
     };
     for method in ["POST", "PUT", "DELETE", "TRACE", "PATCH"] {
-        let (status, head, body) = raw_http(addr, &format!("{method} / HTTP/1.1\r\nHost: x\r\nContent-Length: 0\r\n\r\n"));
+        let (status, head, body) =
+            raw_http(addr, &format!("{method} / HTTP/1.1\r\nHost: x\r\nContent-Length: 0\r\n\r\n"));
         assert!(status.starts_with("HTTP/1.1 405"), "{method}: {status}");
         assert!(head.contains("allow: get, head") && body.is_empty(), "{method}: {head}");
     }
     let (status, head, body) = raw_http(addr, "HEAD / HTTP/1.1\r\nHost: x\r\n\r\n");
-    assert!(status.starts_with("HTTP/1.1 200") && head.contains("content-type: text/html") && body.is_empty(), "{status} {head} {} bytes", body.len());
+    assert!(
+        status.starts_with("HTTP/1.1 200")
+            && head.contains("content-type: text/html")
+            && body.is_empty(),
+        "{status} {head} {} bytes",
+        body.len()
+    );
     // GET waits for the publisher's first frame; HEAD then describes it.
-    assert_eq!(minreq::get(format!("http://{addr}/frame.jpg")).with_timeout(10).send().unwrap().status_code, 200);
+    assert_eq!(
+        minreq::get(format!("http://{addr}/frame.jpg"))
+            .with_timeout(10)
+            .send()
+            .unwrap()
+            .status_code,
+        200
+    );
     let (status, head, body) = raw_http(addr, "HEAD /frame.jpg?t=1 HTTP/1.1\r\n\r\n");
-    assert!(status.starts_with("HTTP/1.1 200") && head.contains("image/jpeg") && body.is_empty(), "{status}");
+    assert!(
+        status.starts_with("HTTP/1.1 200") && head.contains("image/jpeg") && body.is_empty(),
+        "{status}"
+    );
     let (status, _, body) = raw_http(addr, "GET /index.html?from=bookmark HTTP/1.0\r\n\r\n");
-    assert!(status.starts_with("HTTP/1.1 200") && String::from_utf8_lossy(&body).contains("/stream"), "{status}");
+    assert!(
+        status.starts_with("HTTP/1.1 200") && String::from_utf8_lossy(&body).contains("/stream"),
+        "{status}"
+    );
     let (status, _, _) = raw_http(addr, "GET /nope?x HTTP/1.1\r\n\r\n");
     assert!(status.starts_with("HTTP/1.1 404"), "{status}");
     let (status, _, _) = raw_http(addr, "GET / HTTP/3\r\n\r\n");
@@ -298,7 +374,11 @@ fn row_16_status_codes_methods_head_queries_and_the_stream_cap() {
     let statuses: Vec<String> = streams.iter_mut().map(stream_status).collect();
     let playing = statuses.iter().filter(|s| s.starts_with("HTTP/1.1 200")).count();
     let refused = statuses.iter().filter(|s| s.starts_with("HTTP/1.1 503")).count();
-    assert_eq!((playing, refused), (edge_depth_hud::preview::MAX_STREAMS, 50 - edge_depth_hud::preview::MAX_STREAMS), "{statuses:?}");
+    assert_eq!(
+        (playing, refused),
+        (edge_depth_hud::preview::MAX_STREAMS, 50 - edge_depth_hud::preview::MAX_STREAMS),
+        "{statuses:?}"
+    );
     let page = minreq::get(format!("http://{addr}/")).with_timeout(10).send().unwrap();
     assert_eq!(page.status_code, 200);
     let frame = minreq::get(format!("http://{addr}/frame.jpg")).with_timeout(10).send().unwrap();

@@ -25,7 +25,8 @@ fn conv(c: &mut Criterion, name: &str, geo: Conv2dGeometry) {
     let isa = family();
     let q = ActivationQuant::int8(0.05, 0);
     let [kh, kw] = geo.kernel;
-    let w: Vec<i8> = (0..geo.out_channels * geo.in_channels * kh * kw).map(|i| (i * 31 % 255) as i8).collect();
+    let w: Vec<i8> =
+        (0..geo.out_channels * geo.in_channels * kh * kw).map(|i| (i * 31 % 255) as i8).collect();
     let kernel = QConv2d::new(geo.clone(), q, w, &[0.01], None, isa).unwrap();
     let (ho, wo) = kernel.output_hw();
     let x = pattern(geo.in_channels * geo.height * geo.width, 0.05);
@@ -34,7 +35,9 @@ fn conv(c: &mut Criterion, name: &str, geo: Conv2dGeometry) {
     group.sample_size(20).throughput(Throughput::Elements(geo.macs()));
     for threads in [1, 2] {
         let p = pool(threads);
-        group.bench_function(format!("{threads}t"), |b| b.iter(|| p.install(|| kernel.run(&x, &mut out, threads)).unwrap()));
+        group.bench_function(format!("{threads}t"), |b| {
+            b.iter(|| p.install(|| kernel.run(&x, &mut out, threads)).unwrap())
+        });
     }
     group.finish();
 }
@@ -50,7 +53,9 @@ fn linear(c: &mut Criterion, name: &str, m: usize, k: usize, n: usize) {
     group.sample_size(20).throughput(Throughput::Elements((m * k * n) as u64));
     for threads in [1, 2] {
         let p = pool(threads);
-        group.bench_function(format!("{threads}t"), |b| b.iter(|| p.install(|| kernel.run(&x, m, &mut out, threads)).unwrap()));
+        group.bench_function(format!("{threads}t"), |b| {
+            b.iter(|| p.install(|| kernel.run(&x, m, &mut out, threads)).unwrap())
+        });
     }
     group.finish();
 }

@@ -24,38 +24,63 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let lin = QLinear::new(k, n, ActivationQuant::int8(0.05, 0), w, &[0.01], None, isa)?;
         // PROBE_LN=1: a layer norm of the rows inside the product's quantization.
         let lin = if std::env::var_os("PROBE_LN").is_some() {
-            lin.with_input_layer_norm(edge_depth_kernels::norm::LayerNorm::new(k, 1e-6, vec![1.0; k], vec![0.0; k], isa)?)?
+            lin.with_input_layer_norm(edge_depth_kernels::norm::LayerNorm::new(
+                k,
+                1e-6,
+                vec![1.0; k],
+                vec![0.0; k],
+                isa,
+            )?)?
         } else {
             lin
         };
         let x: Vec<f32> = (0..m * k).map(|i| ((i * 7919 % 255) as f32 - 127.0) * 0.05).collect();
         let mut y = vec![0f32; m * n];
-        let best = best_ms(20, || {
-            lin.run(&x, m, &mut y, threads)
-        })?;
-        println!("matmul {}: min {best:.2} ms, {:.1} GMAC/s", lin.kernel_name(), (m * k * n) as f64 / best / 1e6);
+        let best = best_ms(20, || lin.run(&x, m, &mut y, threads))?;
+        println!(
+            "matmul {}: min {best:.2} ms, {:.1} GMAC/s",
+            lin.kernel_name(),
+            (m * k * n) as f64 / best / 1e6
+        );
         return Ok(());
     }
     if std::env::args().nth(1).as_deref() == Some("attention") {
         // `probe attention`: MonoFormer's attentions in f32 and in bf16, best of 10 (PROBE_THREADS).
         let threads = probe_threads();
-        let kernels: Vec<Attention> = [AttentionPrecision::F32, AttentionPrecision::Bf16].into_iter().filter_map(|p| Attention::new(p, isa).ok()).collect();
-        let shapes = [AttentionShape { batch: 1, n: 7680, dk: 8, m: 7680, dv: 64 }, AttentionShape { batch: 12, n: 481, dk: 64, m: 481, dv: 64 }, AttentionShape { batch: 1, n: 1920, dk: 16, m: 1920, dv: 128 }];
+        let kernels: Vec<Attention> = [AttentionPrecision::F32, AttentionPrecision::Bf16]
+            .into_iter()
+            .filter_map(|p| Attention::new(p, isa).ok())
+            .collect();
+        let shapes = [
+            AttentionShape { batch: 1, n: 7680, dk: 8, m: 7680, dv: 64 },
+            AttentionShape { batch: 12, n: 481, dk: 64, m: 481, dv: 64 },
+            AttentionShape { batch: 1, n: 1920, dk: 16, m: 1920, dv: 128 },
+        ];
         for s in shapes {
-            let a: Vec<f32> = (0..s.batch * s.n * s.dk).map(|i| ((i * 7919 % 255) as f32 - 127.0) / 64.0).collect();
-            let b: Vec<f32> = (0..s.batch * s.dk * s.m).map(|i| ((i * 31 % 251) as f32 - 125.0) / 64.0).collect();
-            let v: Vec<f32> = (0..s.batch * s.m * s.dv).map(|i| ((i * 13 % 253) as f32) / 253.0).collect();
+            let a: Vec<f32> = (0..s.batch * s.n * s.dk)
+                .map(|i| ((i * 7919 % 255) as f32 - 127.0) / 64.0)
+                .collect();
+            let b: Vec<f32> =
+                (0..s.batch * s.dk * s.m).map(|i| ((i * 31 % 251) as f32 - 125.0) / 64.0).collect();
+            let v: Vec<f32> =
+                (0..s.batch * s.m * s.dv).map(|i| ((i * 13 % 253) as f32) / 253.0).collect();
             let mut o = vec![0f32; s.batch * s.n * s.dv];
             for k in &kernels {
                 let best = best_ms(10, || k.run(s, 0.125, &a, &b, &v, &mut o, threads))?;
-                println!("{}: min {best:.2} ms, {:.1} GMAC/s", k.kernel_name(&s), s.macs() as f64 / best / 1e6);
+                println!(
+                    "{}: min {best:.2} ms, {:.1} GMAC/s",
+                    k.kernel_name(&s),
+                    s.macs() as f64 / best / 1e6
+                );
             }
         }
         // ViT heads read in place from one QKV buffer, against the dense layout above.
         use edge_depth_kernels::attention::AttentionLayout;
         let s = AttentionShape { batch: 12, n: 481, dk: 64, m: 481, dv: 64 };
-        let qkv: Vec<f32> = (0..481 * 3 * 768).map(|i| ((i * 7919 % 255) as f32 - 127.0) / 64.0).collect();
-        let layout = AttentionLayout::interleaved_heads(&s, 12, 481, 481, [3 * 768; 3], [0, 768, 1536]);
+        let qkv: Vec<f32> =
+            (0..481 * 3 * 768).map(|i| ((i * 7919 % 255) as f32 - 127.0) / 64.0).collect();
+        let layout =
+            AttentionLayout::interleaved_heads(&s, 12, 481, 481, [3 * 768; 3], [0, 768, 1536]);
         let mut o = vec![0f32; 481 * 768];
         // The same values as dense copies.
         let (mut a, mut b, mut v) = (Vec::new(), vec![0f32; 12 * 64 * 481], Vec::new());
@@ -71,7 +96,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         for k in &kernels {
             let best = best_ms(10, || k.run(s, 0.125, &a, &b, &v, &mut o, threads))?;
             println!("{} same values, dense: min {best:.2} ms", k.kernel_name(&s));
-            let best = best_ms(10, || k.run_strided(s, &layout, 0.125, &qkv, &qkv, &qkv, &mut o, threads))?;
+            let best = best_ms(10, || {
+                k.run_strided(s, &layout, 0.125, &qkv, &qkv, &qkv, &mut o, threads)
+            })?;
             println!("{} heads in place: min {best:.2} ms", k.kernel_name(&s));
         }
         return Ok(());
@@ -84,12 +111,27 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         [] => [256, 256, 48, 160, 3, 1],
         _ => return Err("probe conv [CI CO H W K STRIDE]: six numbers or none".into()),
     };
-    let geo = Conv2dGeometry { in_channels: ci, out_channels: co, height: h, width: wd, kernel: [kk, kk], stride: [st, st], dilation: [1, 1], pads: [kk / 2; 4] };
+    let geo = Conv2dGeometry {
+        in_channels: ci,
+        out_channels: co,
+        height: h,
+        width: wd,
+        kernel: [kk, kk],
+        stride: [st, st],
+        dilation: [1, 1],
+        pads: [kk / 2; 4],
+    };
     let w: Vec<i8> = (0..co * ci * kk * kk).map(|i| (i * 31 % 255) as i8).collect();
     let k = QConv2d::new(geo.clone(), ActivationQuant::int8(0.05, 0), w, &[0.01], None, isa)?;
     // PROBE_RESIZE=1: the input is a 2x bilinear up-sample (align corners) made inside the conv.
     let k = if std::env::var_os("PROBE_RESIZE").is_some() {
-        k.with_input_resize(Bilinear::new(ci, (h / 2, wd / 2), (h, wd), CoordinateMode::AlignCorners, isa)?)?
+        k.with_input_resize(Bilinear::new(
+            ci,
+            (h / 2, wd / 2),
+            (h, wd),
+            CoordinateMode::AlignCorners,
+            isa,
+        )?)?
     } else {
         k
     };
@@ -112,7 +154,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         k.run(&x, &mut y, threads)?;
         best = best.min(t.elapsed().as_secs_f64() * 1e3);
     }
-    println!("conv {}: min {best:.2} ms, {:.1} GMAC/s", k.kernel_name(), geo.macs() as f64 / best / 1e6);
+    println!(
+        "conv {}: min {best:.2} ms, {:.1} GMAC/s",
+        k.kernel_name(),
+        geo.macs() as f64 / best / 1e6
+    );
     if std::env::args().any(|a| a == "conv") {
         return Ok(());
     }
@@ -124,16 +170,29 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         r.run(&x, &mut y, 1)?;
         println!("resize 64x48x160 -> 96x320: {:.2} ms", t.elapsed().as_secs_f64() * 1e3);
     }
-    for s in [AttentionShape { batch: 1, n: 7680, dk: 8, m: 7680, dv: 64 }, AttentionShape { batch: 12, n: 481, dk: 64, m: 481, dv: 64 }, AttentionShape { batch: 12, n: 481, dk: 64, m: 481, dv: 0 }, AttentionShape { batch: 12, n: 481, dk: 0, m: 481, dv: 64 }] {
-    let a = vec![0.01f32; s.batch * s.n * s.dk.max(s.dv)];
-    let v = vec![0.5f32; s.batch * s.m * s.dv.max(s.dk)];
-    let mut o = vec![0f32; s.batch * s.n * s.dv];
-    for _ in 0..3 {
-        let t = std::time::Instant::now();
-        Attention::f32(isa)?.run(s, 1.0, &a[..s.batch * s.n * s.dk], &a[..s.batch * s.dk * s.m], &v[..s.batch * s.m * s.dv], &mut o, 1)?;
-        let ms = t.elapsed().as_secs_f64() * 1e3;
-        println!("attention {s:?}: {ms:.2} ms, {:.1} GMAC/s", s.macs() as f64 / ms / 1e6);
-    }
+    for s in [
+        AttentionShape { batch: 1, n: 7680, dk: 8, m: 7680, dv: 64 },
+        AttentionShape { batch: 12, n: 481, dk: 64, m: 481, dv: 64 },
+        AttentionShape { batch: 12, n: 481, dk: 64, m: 481, dv: 0 },
+        AttentionShape { batch: 12, n: 481, dk: 0, m: 481, dv: 64 },
+    ] {
+        let a = vec![0.01f32; s.batch * s.n * s.dk.max(s.dv)];
+        let v = vec![0.5f32; s.batch * s.m * s.dv.max(s.dk)];
+        let mut o = vec![0f32; s.batch * s.n * s.dv];
+        for _ in 0..3 {
+            let t = std::time::Instant::now();
+            Attention::f32(isa)?.run(
+                s,
+                1.0,
+                &a[..s.batch * s.n * s.dk],
+                &a[..s.batch * s.dk * s.m],
+                &v[..s.batch * s.m * s.dv],
+                &mut o,
+                1,
+            )?;
+            let ms = t.elapsed().as_secs_f64() * 1e3;
+            println!("attention {s:?}: {ms:.2} ms, {:.1} GMAC/s", s.macs() as f64 / ms / 1e6);
+        }
     }
     Ok(())
 }
@@ -143,7 +202,10 @@ fn conv_probe() {}
 
 /// The fastest of `runs` calls of `f`, in milliseconds (the minimum is robust to the other
 /// processes on this shared machine).
-fn best_ms(runs: usize, mut f: impl FnMut() -> edge_depth_kernels::Result<()>) -> edge_depth_kernels::Result<f64> {
+fn best_ms(
+    runs: usize,
+    mut f: impl FnMut() -> edge_depth_kernels::Result<()>,
+) -> edge_depth_kernels::Result<f64> {
     let mut best = f64::MAX;
     for _ in 0..runs {
         let t = std::time::Instant::now();
@@ -155,7 +217,10 @@ fn best_ms(runs: usize, mut f: impl FnMut() -> edge_depth_kernels::Result<()>) -
 
 /// The numbers after the mode on the command line.
 fn numbers() -> Result<Vec<usize>, Box<dyn std::error::Error>> {
-    std::env::args().skip(2).map(|v| v.parse::<usize>().map_err(|e| format!("{v:?}: {e}").into())).collect()
+    std::env::args()
+        .skip(2)
+        .map(|v| v.parse::<usize>().map_err(|e| format!("{v:?}: {e}").into()))
+        .collect()
 }
 
 /// PROBE_THREADS (default 1): above 1, the global rayon pool runs the kernel.
@@ -186,7 +251,10 @@ mod peak {
             acc = std::hint::black_box(acc);
         }
         let mut out = [0f32; 8];
-        _mm256_storeu_ps(out.as_mut_ptr(), acc.iter().fold(_mm256_setzero_ps(), |s, &x| _mm256_add_ps(s, x)));
+        _mm256_storeu_ps(
+            out.as_mut_ptr(),
+            acc.iter().fold(_mm256_setzero_ps(), |s, &x| _mm256_add_ps(s, x)),
+        );
         out[0]
     }
 
@@ -203,7 +271,9 @@ mod peak {
             }
             acc = std::hint::black_box(acc);
         }
-        _mm256_extract_epi32::<0>(acc.iter().fold(_mm256_setzero_si256(), |s, &x| _mm256_add_epi32(s, x)))
+        _mm256_extract_epi32::<0>(
+            acc.iter().fold(_mm256_setzero_si256(), |s, &x| _mm256_add_epi32(s, x)),
+        )
     }
 }
 
@@ -227,5 +297,8 @@ pub fn peak_report() {
     let t = time(&|| {
         std::hint::black_box(unsafe { peak::madd(iters) });
     });
-    println!("int8 exact dot step (vpmaddwd + vpaddd, ymm): {:.1} GMAC/s per core", (iters * 12 * 16) as f64 / t / 1e9);
+    println!(
+        "int8 exact dot step (vpmaddwd + vpaddd, ymm): {:.1} GMAC/s per core",
+        (iters * 12 * 16) as f64 / t / 1e9
+    );
 }

@@ -6,10 +6,10 @@
 //! ~800 ms of a 2.2 s hybrid run). Here a block of 8 rows of scores (8 x M floats) stays in cache;
 //! the AVX-512 kernel goes further with 32 rows against chunks of 128 keys and an online softmax.
 
-#[cfg(target_arch = "x86_64")]
-use crate::{avx2::attention as avx2, avx512::attention as avx512};
 use crate::isa::{Isa, Width};
 use crate::parallel::{self, SharedMut};
+#[cfg(target_arch = "x86_64")]
+use crate::{avx2::attention as avx2, avx512::attention as avx512};
 use crate::{err, Result};
 
 /// Query rows per block.
@@ -95,7 +95,17 @@ fn exp_nonpositive_unflushed<F: MulAdd>(x: f32) -> f32 {
 }
 
 #[inline(always)]
-fn block<F: MulAdd>(shape: &AttentionShape, scale: f32, a: &[f32], b: &[f32], v: &[f32], out: *mut f32, rows: std::ops::Range<usize>, scores: &mut [f32], acc: &mut [f32]) {
+fn block<F: MulAdd>(
+    shape: &AttentionShape,
+    scale: f32,
+    a: &[f32],
+    b: &[f32],
+    v: &[f32],
+    out: *mut f32,
+    rows: std::ops::Range<usize>,
+    scores: &mut [f32],
+    acc: &mut [f32],
+) {
     let AttentionShape { dk, m, dv, .. } = *shape;
     let count = rows.len();
     // Scores: for each row, sum_k a[r][k] * b[k][:] (rows of b are contiguous).
@@ -123,7 +133,12 @@ fn block<F: MulAdd>(shape: &AttentionShape, scale: f32, a: &[f32], b: &[f32], v:
                 *l = if x > *l { x } else { *l };
             }
         }
-        let max = chunks.remainder().iter().chain(lanes.iter()).copied().fold(f32::NEG_INFINITY, f32::max);
+        let max = chunks
+            .remainder()
+            .iter()
+            .chain(lanes.iter())
+            .copied()
+            .fold(f32::NEG_INFINITY, f32::max);
         for x in row.iter_mut() {
             *x = exp_nonpositive::<F>(*x - max);
         }
@@ -173,7 +188,14 @@ pub struct OperandLayout {
 impl OperandLayout {
     /// A dense [batch][rows][cols] tensor.
     pub fn dense(rows: usize, cols: usize) -> Self {
-        OperandLayout { offset: 0, heads: 1, batch_stride: rows * cols, head_stride: 0, row_stride: cols, col_stride: 1 }
+        OperandLayout {
+            offset: 0,
+            heads: 1,
+            batch_stride: rows * cols,
+            head_stride: 0,
+            row_stride: cols,
+            col_stride: 1,
+        }
     }
 
     #[inline(always)]
@@ -191,7 +213,10 @@ impl OperandLayout {
         if batch == 0 || rows == 0 || cols == 0 || self.heads == 0 {
             return 0;
         }
-        self.at(batch - 1, 0, 0).max(self.base(0)) + (rows - 1) * self.row_stride + (cols - 1) * self.col_stride + 1
+        self.at(batch - 1, 0, 0).max(self.base(0))
+            + (rows - 1) * self.row_stride
+            + (cols - 1) * self.col_stride
+            + 1
     }
 }
 
@@ -207,7 +232,12 @@ pub struct AttentionLayout {
 
 impl AttentionLayout {
     pub fn dense(s: &AttentionShape) -> Self {
-        AttentionLayout { a: OperandLayout::dense(s.n, s.dk), b: OperandLayout::dense(s.dk, s.m), v: OperandLayout::dense(s.m, s.dv), out: OperandLayout::dense(s.n, s.dv) }
+        AttentionLayout {
+            a: OperandLayout::dense(s.n, s.dk),
+            b: OperandLayout::dense(s.dk, s.m),
+            v: OperandLayout::dense(s.m, s.dv),
+            out: OperandLayout::dense(s.n, s.dv),
+        }
     }
 
     /// Transformer heads as a fused projection leaves them: q, k and v are column ranges
@@ -215,14 +245,49 @@ impl AttentionLayout {
     /// at columns h * head_dim.. of its range, and the output is [samples][tokens][heads][dv].
     /// `b` is then K itself, key-major (element (d, j) at key j's row).
     #[allow(clippy::too_many_arguments)]
-    pub fn interleaved_heads(s: &AttentionShape, heads: usize, tokens_q: usize, tokens_k: usize, widths: [usize; 3], offsets: [usize; 3]) -> Self {
+    pub fn interleaved_heads(
+        s: &AttentionShape,
+        heads: usize,
+        tokens_q: usize,
+        tokens_k: usize,
+        widths: [usize; 3],
+        offsets: [usize; 3],
+    ) -> Self {
         let [wq, wk, wv] = widths;
         let [oq, ok, ov] = offsets;
         AttentionLayout {
-            a: OperandLayout { offset: oq, heads, batch_stride: tokens_q * wq, head_stride: s.dk, row_stride: wq, col_stride: 1 },
-            b: OperandLayout { offset: ok, heads, batch_stride: tokens_k * wk, head_stride: s.dk, row_stride: 1, col_stride: wk },
-            v: OperandLayout { offset: ov, heads, batch_stride: tokens_k * wv, head_stride: s.dv, row_stride: wv, col_stride: 1 },
-            out: OperandLayout { offset: 0, heads, batch_stride: tokens_q * heads * s.dv, head_stride: s.dv, row_stride: heads * s.dv, col_stride: 1 },
+            a: OperandLayout {
+                offset: oq,
+                heads,
+                batch_stride: tokens_q * wq,
+                head_stride: s.dk,
+                row_stride: wq,
+                col_stride: 1,
+            },
+            b: OperandLayout {
+                offset: ok,
+                heads,
+                batch_stride: tokens_k * wk,
+                head_stride: s.dk,
+                row_stride: 1,
+                col_stride: wk,
+            },
+            v: OperandLayout {
+                offset: ov,
+                heads,
+                batch_stride: tokens_k * wv,
+                head_stride: s.dv,
+                row_stride: wv,
+                col_stride: 1,
+            },
+            out: OperandLayout {
+                offset: 0,
+                heads,
+                batch_stride: tokens_q * heads * s.dv,
+                head_stride: s.dv,
+                row_stride: heads * s.dv,
+                col_stride: 1,
+            },
         }
     }
 }
@@ -309,11 +374,27 @@ impl Attention {
 
     /// Runs on dense operands; `threads` splits the query blocks over the current rayon pool.
     #[allow(clippy::too_many_arguments)]
-    pub fn run(&self, shape: AttentionShape, scale: f32, a: &[f32], b: &[f32], v: &[f32], out: &mut [f32], threads: usize) -> Result<()> {
+    pub fn run(
+        &self,
+        shape: AttentionShape,
+        scale: f32,
+        a: &[f32],
+        b: &[f32],
+        v: &[f32],
+        out: &mut [f32],
+        threads: usize,
+    ) -> Result<()> {
         let AttentionShape { batch, n, dk, m, dv } = shape;
-        for (name, got, want) in [("A", a.len(), batch * n * dk), ("B", b.len(), batch * dk * m), ("V", v.len(), batch * m * dv), ("output", out.len(), batch * n * dv)] {
+        for (name, got, want) in [
+            ("A", a.len(), batch * n * dk),
+            ("B", b.len(), batch * dk * m),
+            ("V", v.len(), batch * m * dv),
+            ("output", out.len(), batch * n * dv),
+        ] {
             if got != want {
-                return err(format!("attention {shape:?}: {name} has {got} values, expected {want}"));
+                return err(format!(
+                    "attention {shape:?}: {name} has {got} values, expected {want}"
+                ));
             }
         }
         if m == 0 {
@@ -321,7 +402,16 @@ impl Attention {
         }
         if self.precision == AttentionPrecision::Bf16 {
             #[cfg(target_arch = "x86_64")]
-            crate::amx::attention::attention(shape, &AttentionLayout::dense(&shape), scale, a, b, v, out, threads);
+            crate::amx::attention::attention(
+                shape,
+                &AttentionLayout::dense(&shape),
+                scale,
+                a,
+                b,
+                v,
+                out,
+                threads,
+            );
             return Ok(());
         }
         let width = self.isa.width();
@@ -337,7 +427,11 @@ impl Attention {
         parallel::for_each(batch * blocks, threads, |item| {
             let (bi, blk) = (item / blocks, item % blocks);
             let rows = blk * block_rows..((blk + 1) * block_rows).min(n);
-            let (a, b, v) = (&a[bi * n * dk..(bi + 1) * n * dk], &b[bi * dk * m..(bi + 1) * dk * m], &v[bi * m * dv..(bi + 1) * m * dv]);
+            let (a, b, v) = (
+                &a[bi * n * dk..(bi + 1) * n * dk],
+                &b[bi * dk * m..(bi + 1) * dk * m],
+                &v[bi * m * dv..(bi + 1) * m * dv],
+            );
             // SAFETY: each item writes its own rows of its own batch.
             let out = unsafe { dst.ptr().add(bi * n * dv) };
             SCRATCH.with(|s| {
@@ -345,15 +439,31 @@ impl Attention {
                 match width {
                     #[cfg(target_arch = "x86_64")]
                     Width::Avx512 => {
-                        let (scores, acc, queries) = s.buffers(avx512::WIDE_ROWS * avx512::KEY_CHUNK, avx512::WIDE_ROWS * dv, avx512::WIDE_ROWS * dk);
+                        let (scores, acc, queries) = s.buffers(
+                            avx512::WIDE_ROWS * avx512::KEY_CHUNK,
+                            avx512::WIDE_ROWS * dv,
+                            avx512::WIDE_ROWS * dk,
+                        );
                         // SAFETY: the family was checked at construction.
-                        unsafe { avx512::block_avx512(&shape, scale, a, b, v, out, rows, scores, acc, queries) };
+                        unsafe {
+                            avx512::block_avx512(
+                                &shape, scale, a, b, v, out, rows, scores, acc, queries,
+                            )
+                        };
                     }
                     #[cfg(target_arch = "x86_64")]
                     Width::Avx2 => {
-                        let (scores, acc, queries) = s.buffers(avx2::AVX2_ROWS * avx2::AVX2_KEY_CHUNK, avx2::AVX2_ROWS * dv, avx2::AVX2_ROWS * dk);
+                        let (scores, acc, queries) = s.buffers(
+                            avx2::AVX2_ROWS * avx2::AVX2_KEY_CHUNK,
+                            avx2::AVX2_ROWS * dv,
+                            avx2::AVX2_ROWS * dk,
+                        );
                         // SAFETY: the family was checked at construction.
-                        unsafe { avx2::block_avx2(&shape, scale, a, b, v, out, rows, scores, acc, queries) };
+                        unsafe {
+                            avx2::block_avx2(
+                                &shape, scale, a, b, v, out, rows, scores, acc, queries,
+                            )
+                        };
                     }
                     Width::Baseline => {
                         let (scores, acc, _) = s.buffers(ROWS * m, ROWS * dv, 0);
@@ -372,23 +482,47 @@ impl Attention {
     /// the same buffer). The bf16 kernel reads interleaved heads in place; other cases go through
     /// dense copies.
     #[allow(clippy::too_many_arguments)]
-    pub fn run_strided(&self, shape: AttentionShape, layout: &AttentionLayout, scale: f32, a: &[f32], b: &[f32], v: &[f32], out: &mut [f32], threads: usize) -> Result<()> {
+    pub fn run_strided(
+        &self,
+        shape: AttentionShape,
+        layout: &AttentionLayout,
+        scale: f32,
+        a: &[f32],
+        b: &[f32],
+        v: &[f32],
+        out: &mut [f32],
+        threads: usize,
+    ) -> Result<()> {
         let AttentionShape { batch, n, dk, m, dv } = shape;
-        for (name, got, l, rows, cols) in [("A", a.len(), &layout.a, n, dk), ("B", b.len(), &layout.b, dk, m), ("V", v.len(), &layout.v, m, dv), ("output", out.len(), &layout.out, n, dv)] {
+        for (name, got, l, rows, cols) in [
+            ("A", a.len(), &layout.a, n, dk),
+            ("B", b.len(), &layout.b, dk, m),
+            ("V", v.len(), &layout.v, m, dv),
+            ("output", out.len(), &layout.out, n, dv),
+        ] {
             let need = l.extent(batch, rows, cols);
             if got < need || l.heads == 0 {
-                return err(format!("attention {shape:?}: {name} has {got} values, its layout {l:?} reaches {need}"));
+                return err(format!(
+                    "attention {shape:?}: {name} has {got} values, its layout {l:?} reaches {need}"
+                ));
             }
         }
         if *layout == AttentionLayout::dense(&shape) {
             return self.run(shape, scale, a, b, v, out, threads);
         }
         #[cfg(target_arch = "x86_64")]
-        if self.precision == AttentionPrecision::Bf16 && crate::amx::attention::takes(layout) && m > 0 {
+        if self.precision == AttentionPrecision::Bf16
+            && crate::amx::attention::takes(layout)
+            && m > 0
+        {
             crate::amx::attention::attention(shape, layout, scale, a, b, v, out, threads);
             return Ok(());
         }
-        let (ad, bd, vd) = (densify(a, &layout.a, batch, n, dk), densify(b, &layout.b, batch, dk, m), densify(v, &layout.v, batch, m, dv));
+        let (ad, bd, vd) = (
+            densify(a, &layout.a, batch, n, dk),
+            densify(b, &layout.b, batch, dk, m),
+            densify(v, &layout.v, batch, m, dv),
+        );
         let mut od = vec![0f32; batch * n * dv];
         self.run(shape, scale, &ad, &bd, &vd, &mut od, threads)?;
         for bi in 0..batch {
@@ -412,8 +546,15 @@ struct Scratch {
 }
 
 impl Scratch {
-    fn buffers(&mut self, scores: usize, acc: usize, queries: usize) -> (&mut [f32], &mut [f32], &mut [f32]) {
-        for (buf, len) in [(&mut self.scores, scores), (&mut self.acc, acc), (&mut self.queries, queries)] {
+    fn buffers(
+        &mut self,
+        scores: usize,
+        acc: usize,
+        queries: usize,
+    ) -> (&mut [f32], &mut [f32], &mut [f32]) {
+        for (buf, len) in
+            [(&mut self.scores, scores), (&mut self.acc, acc), (&mut self.queries, queries)]
+        {
             if buf.len() < len {
                 buf.resize(len, 0.0);
             }
@@ -427,19 +568,35 @@ thread_local! {
 }
 
 /// Straightforward reference: materialised scores, libm exp.
-pub fn attention_reference(shape: AttentionShape, scale: f32, a: &[f32], b: &[f32], v: &[f32]) -> Vec<f32> {
+pub fn attention_reference(
+    shape: AttentionShape,
+    scale: f32,
+    a: &[f32],
+    b: &[f32],
+    v: &[f32],
+) -> Vec<f32> {
     let AttentionShape { batch, n, dk, m, dv } = shape;
     let mut out = vec![0f32; batch * n * dv];
     for bi in 0..batch {
         for r in 0..n {
             let s: Vec<f64> = (0..m)
-                .map(|j| (0..dk).map(|k| a[(bi * n + r) * dk + k] as f64 * b[(bi * dk + k) * m + j] as f64).sum::<f64>() * scale as f64)
+                .map(|j| {
+                    (0..dk)
+                        .map(|k| a[(bi * n + r) * dk + k] as f64 * b[(bi * dk + k) * m + j] as f64)
+                        .sum::<f64>()
+                        * scale as f64
+                })
                 .collect();
             let max = s.iter().copied().fold(f64::NEG_INFINITY, f64::max);
             let e: Vec<f64> = s.iter().map(|x| (x - max).exp()).collect();
             let sum: f64 = e.iter().sum();
             for c in 0..dv {
-                out[(bi * n + r) * dv + c] = (e.iter().enumerate().map(|(j, p)| p * v[(bi * m + j) * dv + c] as f64).sum::<f64>() / sum) as f32;
+                out[(bi * n + r) * dv + c] = (e
+                    .iter()
+                    .enumerate()
+                    .map(|(j, p)| p * v[(bi * m + j) * dv + c] as f64)
+                    .sum::<f64>()
+                    / sum) as f32;
             }
         }
     }
@@ -455,7 +612,8 @@ mod tests {
         let mut worst = 0f64;
         for i in 0..=200_000 {
             let x = EXP_FLUSH * i as f32 / 200_000.0;
-            let rel = ((exp_nonpositive::<Fused>(x) as f64 - (x as f64).exp()) / (x as f64).exp()).abs();
+            let rel =
+                ((exp_nonpositive::<Fused>(x) as f64 - (x as f64).exp()) / (x as f64).exp()).abs();
             worst = worst.max(rel);
         }
         assert!(worst < 5e-7, "worst relative error {worst}");

@@ -133,9 +133,13 @@ impl Conv2dGeometry {
         if self.kernel.contains(&0) || self.stride.contains(&0) || self.dilation.contains(&0) {
             return err(format!("{self:?}: kernel, stride and dilation must be non-zero"));
         }
-        let (eh, ew) = (span(self.kernel[0], self.dilation[0]), span(self.kernel[1], self.dilation[1]));
+        let (eh, ew) =
+            (span(self.kernel[0], self.dilation[0]), span(self.kernel[1], self.dilation[1]));
         if hp < eh || wp < ew {
-            return err(format!("kernel {}x{} does not fit the padded input {wp}x{hp}", self.kernel[1], self.kernel[0]));
+            return err(format!(
+                "kernel {}x{} does not fit the padded input {wp}x{hp}",
+                self.kernel[1], self.kernel[0]
+            ));
         }
         Ok(((hp - eh) / self.stride[0] + 1, (wp - ew) / self.stride[1] + 1))
     }
@@ -226,8 +230,10 @@ impl QConv2d {
         };
         let taps = geo.kernel[0] * geo.kernel[1];
         let per_channel = geo.in_channels * taps;
-        let mut corrections: Vec<i32> =
-            weights.chunks_exact(per_channel).map(|w| w.iter().map(|&v| v as i32).sum::<i32>() * act.kernel_zero_point(isa)).collect();
+        let mut corrections: Vec<i32> = weights
+            .chunks_exact(per_channel)
+            .map(|w| w.iter().map(|&v| v as i32).sum::<i32>() * act.kernel_zero_point(isa))
+            .collect();
         let packing = pack_weights(&geo, &weights, isa);
         if isa == Isa::Amx {
             // The epilogue loads 16 channels at a time.
@@ -238,8 +244,11 @@ impl QConv2d {
         }
         let plan = plan_tiles(&geo, (ho, wo), isa);
         // One copy of the weights stays: packed for a vector family, plain for the reference.
-        let (weights, packed) =
-            if isa.is_fast() { (Vec::new(), Aligned64::from(&packing.packed[..])) } else { (weights, Aligned64::default()) };
+        let (weights, packed) = if isa.is_fast() {
+            (Vec::new(), Aligned64::from(&packing.packed[..]))
+        } else {
+            (weights, Aligned64::default())
+        };
         Ok(QConv2d {
             out_hw: (ho, wo),
             weights,
@@ -349,10 +358,18 @@ impl QConv2d {
         let (ho, wo) = self.out_hw;
         let (h, w) = self.input_hw();
         if input.len() != g.in_channels * h * w {
-            return err(format!("input has {} values, expected {}x{h}x{w}", input.len(), g.in_channels));
+            return err(format!(
+                "input has {} values, expected {}x{h}x{w}",
+                input.len(),
+                g.in_channels
+            ));
         }
         if output.len() != g.out_channels * ho * wo {
-            return err(format!("output has {} values, expected {}x{ho}x{wo}", output.len(), g.out_channels));
+            return err(format!(
+                "output has {} values, expected {}x{ho}x{wo}",
+                output.len(),
+                g.out_channels
+            ));
         }
         if !self.isa.is_fast() {
             self.run_reference(input, output);
@@ -362,22 +379,38 @@ impl QConv2d {
         Ok(())
     }
 
-    fn run_blocked(&self, input: &[f32], output: &mut [f32], threads: usize, reused: &mut Aligned64) {
+    fn run_blocked(
+        &self,
+        input: &[f32],
+        output: &mut [f32],
+        threads: usize,
+        reused: &mut Aligned64,
+    ) {
         let blocked = self.blocked_input(input, threads, reused);
         // SAFETY (every arm): the ISA was detected (for AMX, also granted) when the kernel was
         // built, all offsets were sized in `new` for this geometry, and tiles write disjoint
         // output lanes.
         match self.isa {
             #[cfg(target_arch = "x86_64")]
-            Isa::Amx => self.split_tiles(output, threads, 4, |t, out| unsafe { self.tiles_amx(blocked, t, out) }),
+            Isa::Amx => self.split_tiles(output, threads, 4, |t, out| unsafe {
+                self.tiles_amx(blocked, t, out)
+            }),
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx512Vnni => self.split_tiles(output, threads, 8, |t, out| unsafe { self.tiles_avx512(blocked, t, out) }),
+            Isa::Avx512Vnni => self.split_tiles(output, threads, 8, |t, out| unsafe {
+                self.tiles_avx512(blocked, t, out)
+            }),
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx2Vnni => self.split_tiles(output, threads, 8, |t, out| unsafe { self.tiles_avx2_vnni(blocked, t, out) }),
+            Isa::Avx2Vnni => self.split_tiles(output, threads, 8, |t, out| unsafe {
+                self.tiles_avx2_vnni(blocked, t, out)
+            }),
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => self.split_tiles(output, threads, 8, |t, out| unsafe { self.tiles_avx2_emulated(blocked, t, out) }),
+            Isa::Avx2 => self.split_tiles(output, threads, 8, |t, out| unsafe {
+                self.tiles_avx2_emulated(blocked, t, out)
+            }),
             #[cfg(target_arch = "aarch64")]
-            Isa::NeonDotprod => self.split_tiles(output, threads, 8, |t, out| unsafe { self.tiles_neon(blocked, t, out) }),
+            Isa::NeonDotprod => self.split_tiles(output, threads, 8, |t, out| unsafe {
+                self.tiles_neon(blocked, t, out)
+            }),
             _ => self.run_reference(input, output),
         }
     }
@@ -385,7 +418,13 @@ impl QConv2d {
     /// Runs `tiles(range, output)` over the pool: `per_thread` runs of whole tiles per thread,
     /// enough for the pool to balance uneven tiles.
     #[cfg_attr(not(any(target_arch = "x86_64", target_arch = "aarch64")), allow(dead_code))]
-    fn split_tiles(&self, output: &mut [f32], threads: usize, per_thread: usize, tiles: impl Fn(std::ops::Range<usize>, SharedMut) + Sync + Send) {
+    fn split_tiles(
+        &self,
+        output: &mut [f32],
+        threads: usize,
+        per_thread: usize,
+        tiles: impl Fn(std::ops::Range<usize>, SharedMut) + Sync + Send,
+    ) {
         let chunks = self.tiles.min(threads.max(1) * per_thread);
         let per_chunk = self.tiles.div_ceil(chunks.max(1));
         let out = SharedMut(output.as_mut_ptr());
@@ -402,7 +441,12 @@ impl QConv2d {
     ///
     /// The buffer is the op's own, kept between calls: its padding holds the zero code from the
     /// first call on and only the interior is rewritten (no page faults, no fill per call).
-    fn blocked_input<'a>(&self, input: &[f32], threads: usize, reused: &'a mut Aligned64) -> &'a [u8] {
+    fn blocked_input<'a>(
+        &self,
+        input: &[f32],
+        threads: usize,
+        reused: &'a mut Aligned64,
+    ) -> &'a [u8] {
         let g = &self.geo;
         let zero = self.act.kernel_zero(self.isa);
         let len = self.padded_groups * self.plane_words * 4;
@@ -416,10 +460,24 @@ impl QConv2d {
         let dst = SharedMut(reused.as_mut_ptr());
         // One task per (run of groups, input row): AMX fills the groups of one k-step of a row
         // together, while those pixels' 4 x kc-byte runs are in L1.
-        let (pixel_words, run) = if self.isa == Isa::Amx { (self.amx_step_groups, self.amx_step_groups) } else { (1, 1) };
+        let (pixel_words, run) = if self.isa == Isa::Amx {
+            (self.amx_step_groups, self.amx_step_groups)
+        } else {
+            (1, 1)
+        };
         let runs = self.channel_groups.div_ceil(run);
         parallel::for_each(runs * g.height, threads, |task| {
-            RESIZED_ROWS.with(|scratch| self.block_row(input, task / g.height, task % g.height, run, pixel_words, dst, &mut scratch.borrow_mut()));
+            RESIZED_ROWS.with(|scratch| {
+                self.block_row(
+                    input,
+                    task / g.height,
+                    task % g.height,
+                    run,
+                    pixel_words,
+                    dst,
+                    &mut scratch.borrow_mut(),
+                )
+            });
         });
         reused
     }
@@ -427,7 +485,16 @@ impl QConv2d {
     /// Row y of the channel groups of run r, into the blocked input at `dst`. The rows come
     /// from the input, or for a resized input are made in `scratch` first.
     #[allow(clippy::too_many_arguments)]
-    fn block_row(&self, input: &[f32], r: usize, y: usize, run: usize, pixel_words: usize, dst: SharedMut<u8>, scratch: &mut Vec<f32>) {
+    fn block_row(
+        &self,
+        input: &[f32],
+        r: usize,
+        y: usize,
+        run: usize,
+        pixel_words: usize,
+        dst: SharedMut<u8>,
+        scratch: &mut Vec<f32>,
+    ) {
         let g = &self.geo;
         let (_, wp) = g.padded();
         let plane = g.height * g.width;
@@ -442,7 +509,12 @@ impl QConv2d {
                 scratch.resize(iw + channels.len() * g.width, 0.0);
                 let (vertical, rows) = scratch.split_at_mut(iw);
                 for (ch, out) in channels.clone().zip(rows.chunks_exact_mut(g.width)) {
-                    resize.rows_of_plane(&input[ch * ih * iw..(ch + 1) * ih * iw], y..y + 1, vertical, out);
+                    resize.rows_of_plane(
+                        &input[ch * ih * iw..(ch + 1) * ih * iw],
+                        y..y + 1,
+                        vertical,
+                        out,
+                    );
                 }
                 rows.as_ptr()
             }
@@ -470,7 +542,14 @@ impl QConv2d {
                 let dst_word = r * self.plane_words * 16 + ((y + g.pads[0]) * wp + g.pads[1]) * 16;
                 // SAFETY: task (r, y) owns the row's g.width pixel runs of k-step r; each input
                 // row has g.width values.
-                unsafe { crate::avx512::quantize_pixel_major16(&self.act, &groups, g.width, dst.ptr().add(4 * dst_word)) };
+                unsafe {
+                    crate::avx512::quantize_pixel_major16(
+                        &self.act,
+                        &groups,
+                        g.width,
+                        dst.ptr().add(4 * dst_word),
+                    )
+                };
                 return;
             }
             for cg in r * run..((r + 1) * run).min(self.channel_groups) {
@@ -482,8 +561,12 @@ impl QConv2d {
                 };
                 let dst_word = group_base + ((y + g.pads[0]) * wp + g.pads[1]) * pixel_words;
                 // SAFETY: channel group cg owns its words of `out`; a row spans g.width pixels.
-                let row_out =
-                    unsafe { std::slice::from_raw_parts_mut(dst.ptr().add(4 * dst_word), 4 * ((g.width - 1) * pixel_words + 1)) };
+                let row_out = unsafe {
+                    std::slice::from_raw_parts_mut(
+                        dst.ptr().add(4 * dst_word),
+                        4 * ((g.width - 1) * pixel_words + 1),
+                    )
+                };
                 #[cfg(target_arch = "x86_64")]
                 if self.isa == Isa::Avx2 {
                     let pair: [Option<*const f32>; 2] = std::array::from_fn(|c| {
@@ -491,7 +574,14 @@ impl QConv2d {
                         (ch < g.in_channels).then(|| row(ch))
                     });
                     // SAFETY: each row has g.width values; the destination row has g.width words.
-                    unsafe { crate::avx2::quantize_interleave2_words(&self.act, pair, g.width, row_out.as_mut_ptr()) };
+                    unsafe {
+                        crate::avx2::quantize_interleave2_words(
+                            &self.act,
+                            pair,
+                            g.width,
+                            row_out.as_mut_ptr(),
+                        )
+                    };
                     continue;
                 }
                 let ptrs: [Option<*const f32>; 4] = std::array::from_fn(|c| {
@@ -501,20 +591,42 @@ impl QConv2d {
                 #[cfg(target_arch = "x86_64")]
                 if matches!(self.isa, Isa::Avx512Vnni | Isa::Amx) {
                     // SAFETY: each row has g.width values; the destination row has g.width words.
-                    unsafe { crate::avx512::quantize_interleave4(&self.act, ptrs, g.width, row_out.as_mut_ptr(), pixel_words) };
+                    unsafe {
+                        crate::avx512::quantize_interleave4(
+                            &self.act,
+                            ptrs,
+                            g.width,
+                            row_out.as_mut_ptr(),
+                            pixel_words,
+                        )
+                    };
                     continue;
                 }
                 #[cfg(target_arch = "x86_64")]
                 if self.isa == Isa::Avx2Vnni {
                     // SAFETY: each row has g.width values; the destination row has g.width words
                     // (pixel_words is 1 outside AMX).
-                    unsafe { crate::avx2::quantize_interleave4(&self.act, ptrs, g.width, row_out.as_mut_ptr()) };
+                    unsafe {
+                        crate::avx2::quantize_interleave4(
+                            &self.act,
+                            ptrs,
+                            g.width,
+                            row_out.as_mut_ptr(),
+                        )
+                    };
                     continue;
                 }
                 #[cfg(target_arch = "aarch64")]
                 if self.isa == Isa::NeonDotprod {
                     // SAFETY: as above; NEON is baseline on aarch64.
-                    unsafe { crate::neon::quantize_interleave4_signed(&self.act, ptrs, g.width, row_out.as_mut_ptr()) };
+                    unsafe {
+                        crate::neon::quantize_interleave4_signed(
+                            &self.act,
+                            ptrs,
+                            g.width,
+                            row_out.as_mut_ptr(),
+                        )
+                    };
                     continue;
                 }
                 for (c, p) in ptrs.iter().enumerate() {
@@ -538,7 +650,12 @@ impl QConv2d {
     /// block 0 first (it fills the tile's panel).
     #[cfg(target_arch = "x86_64")]
     #[inline(always)]
-    pub(crate) fn tile_block_order(&self, tiles: std::ops::Range<usize>, blocks: usize, mut f: impl FnMut(usize, usize)) {
+    pub(crate) fn tile_block_order(
+        &self,
+        tiles: std::ops::Range<usize>,
+        blocks: usize,
+        mut f: impl FnMut(usize, usize),
+    ) {
         let run = match self.panels {
             Panels::Direct => TILE_RUN,
             Panels::Gather { .. } => 1,
@@ -557,7 +674,13 @@ impl QConv2d {
 
     /// Packs one tile's panel for the gather path: for every k-group (channel group, tap), the
     /// tile's pixels as 4-byte words (pixels past the end repeat the last one; not stored).
-    pub(crate) fn gather_panel(&self, blocked: &[u8], pixel_base: &[u32], tile: usize, dst: &mut [u32]) {
+    pub(crate) fn gather_panel(
+        &self,
+        blocked: &[u8],
+        pixel_base: &[u32],
+        tile: usize,
+        dst: &mut [u32],
+    ) {
         let taps = self.tap_bytes.len();
         let last = pixel_base.len() - 1;
         let word = |i: usize| {
@@ -576,7 +699,6 @@ impl QConv2d {
             }
         }
     }
-
 }
 
 /// The output size of a non-empty convolution whose weight has `weight_len` values.
@@ -599,7 +721,8 @@ fn check_geometry(geo: &Conv2dGeometry, weight_len: usize) -> Result<(usize, usi
 /// where the AVX-512 kernel's planar quantization streams better (BENCHMARKS.md, per-layer
 /// profile).
 fn family_for(isa: Isa, geo: &Conv2dGeometry) -> Isa {
-    let amx_pays = geo.in_channels.div_ceil(4) >= crate::amx::TILE_ROWS && geo.kernel[0] * geo.kernel[1] > 1;
+    let amx_pays =
+        geo.in_channels.div_ceil(4) >= crate::amx::TILE_ROWS && geo.kernel[0] * geo.kernel[1] > 1;
     if isa == Isa::Amx && !amx_pays {
         Isa::Avx512Vnni
     } else {
@@ -638,7 +761,10 @@ fn pack_weights(geo: &Conv2dGeometry, weights: &[i8], isa: Isa) -> Packing {
                 for t in 0..taps {
                     // B tile (block, tap, k-step): row g = channel group, 16 channels x 4 bytes.
                     let (g, s) = (c / 4 % step, c / 4 / step);
-                    packed[((o / 16 * taps + t) * steps + s) * tile_bytes + g * 64 + (o % 16) * 4 + c % 4] = weight(o, c, t) as u8;
+                    packed[((o / 16 * taps + t) * steps + s) * tile_bytes
+                        + g * 64
+                        + (o % 16) * 4
+                        + c % 4] = weight(o, c, t) as u8;
                 }
             }
         }
@@ -682,7 +808,8 @@ fn plan_tiles(geo: &Conv2dGeometry, (ho, wo): (usize, usize), isa: Isa) -> TileP
     let kw = geo.kernel[1];
     let taps = geo.kernel[0] * kw;
     let (hp, wp) = geo.padded();
-    let tap_words: Vec<usize> = (0..taps).map(|t| (t / kw) * geo.dilation[0] * wp + (t % kw) * geo.dilation[1]).collect();
+    let tap_words: Vec<usize> =
+        (0..taps).map(|t| (t / kw) * geo.dilation[0] * wp + (t % kw) * geo.dilation[1]).collect();
     let max_tap = tap_words.iter().copied().max().unwrap_or(0);
     let (lanes, tile) = (pixel_lanes(isa), tile_pixels(isa));
     let vectors = tile / lanes;
@@ -705,11 +832,20 @@ fn plan_tiles(geo: &Conv2dGeometry, (ho, wo): (usize, usize), isa: Isa) -> TileP
                 (mask, first.unwrap_or(0) as u32)
             })
             .collect();
-        return TilePlan { tap_bytes, plane_words: (hp * wp).max(tiles * tile + max_tap), panels: Panels::Direct, tile, tiles, stores };
+        return TilePlan {
+            tap_bytes,
+            plane_words: (hp * wp).max(tiles * tile + max_tap),
+            panels: Panels::Direct,
+            tile,
+            tiles,
+            stores,
+        };
     }
     let pixels = ho * wo;
     let tiles = pixels.div_ceil(tile);
-    let pixel_base = (0..pixels).map(|p| ((p / wo) * geo.stride[0] * wp + (p % wo) * geo.stride[1]) as u32).collect();
+    let pixel_base = (0..pixels)
+        .map(|p| ((p / wo) * geo.stride[0] * wp + (p % wo) * geo.stride[1]) as u32)
+        .collect();
     let stores = (0..tiles * vectors)
         .map(|v| {
             let p0 = v * lanes;
@@ -717,11 +853,23 @@ fn plan_tiles(geo: &Conv2dGeometry, (ho, wo): (usize, usize), isa: Isa) -> TileP
             (((1u32 << valid) - 1) as u16, p0 as u32)
         })
         .collect();
-    TilePlan { tap_bytes, plane_words: hp * wp, panels: Panels::Gather { pixel_base }, tile, tiles, stores }
+    TilePlan {
+        tap_bytes,
+        plane_words: hp * wp,
+        panels: Panels::Gather { pixel_base },
+        tile,
+        tiles,
+        stores,
+    }
 }
 
 /// Per-channel weight scales (or one shared) times the activation scale.
-pub(crate) fn expand_scales(weight_scales: &[f32], channels: usize, act_scale: f32, what: &str) -> Result<Vec<f32>> {
+pub(crate) fn expand_scales(
+    weight_scales: &[f32],
+    channels: usize,
+    act_scale: f32,
+    what: &str,
+) -> Result<Vec<f32>> {
     let s: Vec<f32> = match weight_scales.len() {
         1 => vec![weight_scales[0]; channels],
         n if n == channels => weight_scales.to_vec(),

@@ -35,17 +35,26 @@ pub unsafe fn gelu16(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 
     use std::arch::x86_64::*;
     let z = _mm512_mul_ps(x, _mm512_set1_ps(std::f32::consts::FRAC_1_SQRT_2));
     let a = _mm512_abs_ps(z);
-    let t = _mm512_div_ps(_mm512_set1_ps(1.0), _mm512_fmadd_ps(_mm512_set1_ps(P), a, _mm512_set1_ps(1.0)));
+    let t = _mm512_div_ps(
+        _mm512_set1_ps(1.0),
+        _mm512_fmadd_ps(_mm512_set1_ps(P), a, _mm512_set1_ps(1.0)),
+    );
     let mut poly = _mm512_set1_ps(A[4]);
     for c in [A[3], A[2], A[1], A[0]] {
         poly = _mm512_fmadd_ps(poly, t, _mm512_set1_ps(c));
     }
     poly = _mm512_mul_ps(poly, t);
-    let e = crate::avx512::attention::exp16(_mm512_sub_ps(_mm512_setzero_ps(), _mm512_mul_ps(a, a)));
+    let e =
+        crate::avx512::attention::exp16(_mm512_sub_ps(_mm512_setzero_ps(), _mm512_mul_ps(a, a)));
     let erf_abs = _mm512_fnmadd_ps(poly, e, _mm512_set1_ps(1.0));
     // erf(z) has the sign of z: 1 + erf = 1 + erf_abs or 1 - erf_abs.
     let negative = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(z, _mm512_setzero_ps());
-    let one_plus = _mm512_mask_sub_ps(_mm512_add_ps(_mm512_set1_ps(1.0), erf_abs), negative, _mm512_set1_ps(1.0), erf_abs);
+    let one_plus = _mm512_mask_sub_ps(
+        _mm512_add_ps(_mm512_set1_ps(1.0), erf_abs),
+        negative,
+        _mm512_set1_ps(1.0),
+        erf_abs,
+    );
     _mm512_mul_ps(_mm512_mul_ps(_mm512_set1_ps(0.5), x), one_plus)
 }
 
@@ -57,7 +66,10 @@ pub unsafe fn gelu8(x: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256 {
     use std::arch::x86_64::*;
     let z = _mm256_mul_ps(x, _mm256_set1_ps(std::f32::consts::FRAC_1_SQRT_2));
     let a = _mm256_and_ps(z, _mm256_castsi256_ps(_mm256_set1_epi32(0x7fff_ffff)));
-    let t = _mm256_div_ps(_mm256_set1_ps(1.0), _mm256_fmadd_ps(_mm256_set1_ps(P), a, _mm256_set1_ps(1.0)));
+    let t = _mm256_div_ps(
+        _mm256_set1_ps(1.0),
+        _mm256_fmadd_ps(_mm256_set1_ps(P), a, _mm256_set1_ps(1.0)),
+    );
     let mut poly = _mm256_set1_ps(A[4]);
     for c in [A[3], A[2], A[1], A[0]] {
         poly = _mm256_fmadd_ps(poly, t, _mm256_set1_ps(c));
@@ -67,7 +79,11 @@ pub unsafe fn gelu8(x: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256 {
     let erf_abs = _mm256_fnmadd_ps(poly, e, _mm256_set1_ps(1.0));
     // erf(z) has the sign of z: 1 + erf = 1 + erf_abs or 1 - erf_abs.
     let negative = _mm256_cmp_ps::<_CMP_LT_OQ>(z, _mm256_setzero_ps());
-    let one_plus = _mm256_blendv_ps(_mm256_add_ps(_mm256_set1_ps(1.0), erf_abs), _mm256_sub_ps(_mm256_set1_ps(1.0), erf_abs), negative);
+    let one_plus = _mm256_blendv_ps(
+        _mm256_add_ps(_mm256_set1_ps(1.0), erf_abs),
+        _mm256_sub_ps(_mm256_set1_ps(1.0), erf_abs),
+        negative,
+    );
     _mm256_mul_ps(_mm256_mul_ps(_mm256_set1_ps(0.5), x), one_plus)
 }
 
@@ -79,7 +95,8 @@ pub fn gelu_in_place(y: &mut [f32], threads: usize) {
     parallel::for_each(len.div_ceil(CHUNK), threads, |c| {
         let range = c * CHUNK..((c + 1) * CHUNK).min(len);
         // SAFETY: each chunk is written by one task.
-        let part = unsafe { std::slice::from_raw_parts_mut(dst.ptr().add(range.start), range.len()) };
+        let part =
+            unsafe { std::slice::from_raw_parts_mut(dst.ptr().add(range.start), range.len()) };
         for v in part {
             *v = gelu(*v);
         }
@@ -93,7 +110,14 @@ mod tests {
     #[test]
     fn erf_and_gelu_are_accurate() {
         // erf against its Taylor series near 0 and known values further out.
-        for (z, e) in [(0.0f64, 0.0f64), (0.5, 0.520_499_877_813_046_5), (1.0, 0.842_700_792_949_714_9), (2.0, 0.995_322_265_018_952_7), (-1.5, -0.966_105_146_475_310_7), (6.0, 1.0)] {
+        for (z, e) in [
+            (0.0f64, 0.0f64),
+            (0.5, 0.520_499_877_813_046_5),
+            (1.0, 0.842_700_792_949_714_9),
+            (2.0, 0.995_322_265_018_952_7),
+            (-1.5, -0.966_105_146_475_310_7),
+            (6.0, 1.0),
+        ] {
             assert!((erf(z as f32) as f64 - e).abs() < 3e-7, "erf({z}) = {} vs {e}", erf(z as f32));
         }
         assert_eq!(gelu(0.0), 0.0);
@@ -110,7 +134,11 @@ mod tests {
                     _mm256_storeu_ps(out.as_mut_ptr(), gelu8(_mm256_loadu_ps(chunk.as_ptr())));
                 }
                 for (&x, &g) in chunk.iter().zip(&out) {
-                    assert!((g - gelu(x)).abs() <= 1e-6 * (1.0 + x.abs()), "gelu8({x}) = {g} vs {}", gelu(x));
+                    assert!(
+                        (g - gelu(x)).abs() <= 1e-6 * (1.0 + x.abs()),
+                        "gelu8({x}) = {g} vs {}",
+                        gelu(x)
+                    );
                 }
             }
         }
@@ -125,7 +153,11 @@ mod tests {
                     _mm512_storeu_ps(out.as_mut_ptr(), gelu16(_mm512_loadu_ps(chunk.as_ptr())));
                 }
                 for (&x, &g) in chunk.iter().zip(&out) {
-                    assert!((g - gelu(x)).abs() <= 1e-6 * (1.0 + x.abs()), "gelu16({x}) = {g} vs {}", gelu(x));
+                    assert!(
+                        (g - gelu(x)).abs() <= 1e-6 * (1.0 + x.abs()),
+                        "gelu16({x}) = {g} vs {}",
+                        gelu(x)
+                    );
                 }
             }
         }

@@ -54,7 +54,8 @@ pub const KERNELS_VAR: &str = "EDGE_DEPTH_KERNELS";
 
 impl Isa {
     /// Every family, fastest first.
-    pub const ALL: [Isa; 6] = [Isa::Amx, Isa::Avx512Vnni, Isa::Avx2Vnni, Isa::Avx2, Isa::NeonDotprod, Isa::Portable];
+    pub const ALL: [Isa; 6] =
+        [Isa::Amx, Isa::Avx512Vnni, Isa::Avx2Vnni, Isa::Avx2, Isa::NeonDotprod, Isa::Portable];
 
     /// The best family this CPU supports, whatever the environment says.
     pub fn best() -> Isa {
@@ -76,8 +77,15 @@ impl Isa {
         let runnable = || Isa::supported().iter().map(|i| i.name()).collect::<Vec<_>>().join(", ");
         match Isa::ALL.into_iter().find(|i| i.name() == name) {
             Some(isa) if isa.is_supported() => Ok(isa),
-            Some(isa) => err(format!("{KERNELS_VAR}={name}: this CPU cannot run the {} kernels; it runs {}", isa.name(), runnable())),
-            None => err(format!("{KERNELS_VAR}={name:?} is not a kernel family; this CPU runs {}", runnable())),
+            Some(isa) => err(format!(
+                "{KERNELS_VAR}={name}: this CPU cannot run the {} kernels; it runs {}",
+                isa.name(),
+                runnable()
+            )),
+            None => err(format!(
+                "{KERNELS_VAR}={name:?} is not a kernel family; this CPU runs {}",
+                runnable()
+            )),
         }
     }
 
@@ -103,7 +111,9 @@ impl Isa {
             #[cfg(target_arch = "x86_64")]
             Isa::Avx2Vnni => Isa::Avx2.is_supported() && std::is_x86_feature_detected!("avxvnni"),
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma"),
+            Isa::Avx2 => {
+                std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
+            }
             #[cfg(target_arch = "aarch64")]
             Isa::NeonDotprod => std::arch::is_aarch64_feature_detected!("dotprod"),
             #[allow(unreachable_patterns)]
@@ -175,7 +185,11 @@ pub fn cpu_model() -> String {
     if let Ok(info) = std::fs::read_to_string("/proc/cpuinfo") {
         // x86: "model name"; aarch64 kernels print no model name, only the part number.
         for key in ["model name", "Model", "CPU part"] {
-            if let Some(v) = info.lines().find_map(|l| l.split_once(':').filter(|(k, _)| k.trim() == key).map(|(_, v)| v.trim().to_string())) {
+            if let Some(v) = info.lines().find_map(|l| {
+                l.split_once(':')
+                    .filter(|(k, _)| k.trim() == key)
+                    .map(|(_, v)| v.trim().to_string())
+            }) {
                 return v;
             }
         }

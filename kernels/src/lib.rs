@@ -33,24 +33,24 @@
 // One folder per kernel family, each holding its primitives and its convolution tiles, matrix
 // product panels and attention block; the blocking, packing and epilogue plans they share are
 // in `conv`, `linear` and `attention` above them.
+mod aligned;
 mod amx;
+pub mod attention;
 #[cfg(target_arch = "x86_64")]
 mod avx2;
 #[cfg(target_arch = "x86_64")]
 mod avx512;
-#[cfg(target_arch = "aarch64")]
-mod neon;
-mod portable;
-mod aligned;
-pub mod attention;
 pub mod conv;
 pub mod gelu;
 pub mod isa;
 pub mod linear;
+#[cfg(target_arch = "aarch64")]
+mod neon;
 pub mod norm;
+mod parallel;
 pub mod pointwise;
 pub mod pool;
-mod parallel;
+mod portable;
 pub mod quantize;
 pub mod resize;
 

@@ -13,10 +13,10 @@
 
 use crate::aligned::{Aligned64, ReusedBuffer};
 use crate::isa::Isa;
+use crate::norm::LayerNorm;
 #[cfg(target_arch = "x86_64")]
 use crate::parallel::Shared;
 use crate::parallel::{self, SharedMut};
-use crate::norm::LayerNorm;
 use crate::quantize::{quantize_slice, ActivationQuant};
 use crate::{err, Result};
 
@@ -128,7 +128,10 @@ impl QLinear {
     /// kernel family.
     pub fn with_input_layer_norm(mut self, mut norm: LayerNorm) -> Result<Self> {
         if norm.cols != self.k {
-            return err(format!("a layer norm over {} columns cannot feed a product with K = {}", norm.cols, self.k));
+            return err(format!(
+                "a layer norm over {} columns cannot feed a product with K = {}",
+                norm.cols, self.k
+            ));
         }
         norm.isa = self.isa;
         self.input_norm = Some(norm);
@@ -162,7 +165,8 @@ impl QLinear {
         }
         // AMX needs K of at least two tile rows to beat AVX-512 (one k-step leaves the product
         // dominated by the tile store and epilogue).
-        let isa = if isa == Isa::Amx && k < 2 * crate::amx::ROW_BYTES { Isa::Avx512Vnni } else { isa };
+        let isa =
+            if isa == Isa::Amx && k < 2 * crate::amx::ROW_BYTES { Isa::Avx512Vnni } else { isa };
         let (nr, k_align) = packing(isa);
         let kp = k.div_ceil(k_align) * k_align;
         let panels = n.div_ceil(nr);
@@ -185,11 +189,17 @@ impl QLinear {
                 corrections[col] += w as i32;
                 if isa == Isa::Amx {
                     let ksteps = kp / crate::amx::ROW_BYTES;
-                    let (b, c, s, g) = (col / 16, col % 16, kk / crate::amx::ROW_BYTES, kk % crate::amx::ROW_BYTES / 4);
+                    let (b, c, s, g) = (
+                        col / 16,
+                        col % 16,
+                        kk / crate::amx::ROW_BYTES,
+                        kk % crate::amx::ROW_BYTES / 4,
+                    );
                     packed[((b * ksteps + s) * 16 + g) * 64 + c * 4 + kk % 4] = w as u8;
                 } else {
                     let (p, c) = (col / nr, col % nr);
-                    packed[((p * kgroups + kk / group_k) * nr + c) * word_bytes + kk % group_k] = w as u8;
+                    packed[((p * kgroups + kk / group_k) * nr + c) * word_bytes + kk % group_k] =
+                        w as u8;
                 }
             }
         }
@@ -199,8 +209,27 @@ impl QLinear {
         }
         // One copy of the weights stays: the packed panels for a vector family, the plain
         // matrix for the reference (a hybrid's linear layers hold ~85 MB of int8 weights).
-        let (weights, packed) = if isa.is_fast() { (Vec::new(), Aligned64::from(&packed[..])) } else { (weights, Aligned64::default()) };
-        Ok(QLinear { k, n, kp, nr, act, isa, weights, packed, corrections, scales, bias, gelu: false, rows: ReusedBuffer::default(), input_norm: None })
+        let (weights, packed) = if isa.is_fast() {
+            (Vec::new(), Aligned64::from(&packed[..]))
+        } else {
+            (weights, Aligned64::default())
+        };
+        Ok(QLinear {
+            k,
+            n,
+            kp,
+            nr,
+            act,
+            isa,
+            weights,
+            packed,
+            corrections,
+            scales,
+            bias,
+            gelu: false,
+            rows: ReusedBuffer::default(),
+            input_norm: None,
+        })
     }
 
     pub fn k(&self) -> usize {
@@ -244,7 +273,14 @@ impl QLinear {
 
     /// As `run`, plus `residual` ([M][N]) added to the output in the epilogue: a transformer's
     /// `x + proj(...)` without a separate pass over the three tensors.
-    pub fn run_adding(&self, x: &[f32], m: usize, residual: Option<&[f32]>, out: &mut [f32], threads: usize) -> Result<()> {
+    pub fn run_adding(
+        &self,
+        x: &[f32],
+        m: usize,
+        residual: Option<&[f32]>,
+        out: &mut [f32],
+        threads: usize,
+    ) -> Result<()> {
         if x.len() != m * self.k {
             return err(format!("input has {} values, expected {m}x{}", x.len(), self.k));
         }
@@ -266,7 +302,15 @@ impl QLinear {
         Ok(())
     }
 
-    fn run_quantized(&self, x: &[f32], m: usize, residual: Option<&[f32]>, out: &mut [f32], threads: usize, reused: &mut Aligned64) {
+    fn run_quantized(
+        &self,
+        x: &[f32],
+        m: usize,
+        residual: Option<&[f32]>,
+        out: &mut [f32],
+        threads: usize,
+        reused: &mut Aligned64,
+    ) {
         let rows = self.quantized_rows(x, m, threads, reused);
         let dst = SharedMut(out.as_mut_ptr());
         #[cfg(target_arch = "x86_64")]
@@ -276,16 +320,26 @@ impl QLinear {
         // items write disjoint (row block, panel) regions.
         match self.isa {
             #[cfg(target_arch = "x86_64")]
-            Isa::Amx => self.for_each_item(m, AMX_BLOCK, threads, |p, b| unsafe { self.panel_amx(rows, m, p, b, res, dst) }),
+            Isa::Amx => self.for_each_item(m, AMX_BLOCK, threads, |p, b| unsafe {
+                self.panel_amx(rows, m, p, b, res, dst)
+            }),
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx512Vnni => self.for_each_item(m, MR, threads, |p, b| unsafe { self.panel_avx512(rows, m, p, b, res, dst) }),
+            Isa::Avx512Vnni => self.for_each_item(m, MR, threads, |p, b| unsafe {
+                self.panel_avx512(rows, m, p, b, res, dst)
+            }),
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx2Vnni => self.for_each_item(m, AVX2_VNNI_MR, threads, |p, b| unsafe { self.panel_avx2_vnni(rows, m, p, b, res, dst) }),
+            Isa::Avx2Vnni => self.for_each_item(m, AVX2_VNNI_MR, threads, |p, b| unsafe {
+                self.panel_avx2_vnni(rows, m, p, b, res, dst)
+            }),
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => self.for_each_item(m, AVX2_WORDS_MR, threads, |p, b| unsafe { self.panel_avx2_words(rows, m, p, b, res, dst) }),
+            Isa::Avx2 => self.for_each_item(m, AVX2_WORDS_MR, threads, |p, b| unsafe {
+                self.panel_avx2_words(rows, m, p, b, res, dst)
+            }),
             #[cfg(target_arch = "aarch64")]
             Isa::NeonDotprod => {
-                self.for_each_item(m, crate::neon::LINEAR_MR, threads, |p, b| unsafe { self.panel_neon(rows, m, p, b, dst) })
+                self.for_each_item(m, crate::neon::LINEAR_MR, threads, |p, b| unsafe {
+                    self.panel_neon(rows, m, p, b, dst)
+                })
             }
             _ => {
                 self.run_reference(x, m, out);
@@ -305,7 +359,13 @@ impl QLinear {
     /// The activation rows as codes in the kernel's operand domain, each padded to `kp` bytes
     /// (the padding meets zero weights), quantized in row runs over the pool: a serial pass
     /// here took a third of a ViT projection on one thread and more on two.
-    fn quantized_rows<'a>(&self, x: &[f32], m: usize, threads: usize, reused: &'a mut Aligned64) -> &'a [u8] {
+    fn quantized_rows<'a>(
+        &self,
+        x: &[f32],
+        m: usize,
+        threads: usize,
+        reused: &'a mut Aligned64,
+    ) -> &'a [u8] {
         // AMX loads whole 16-row tiles: the rows past m exist and are never stored. K's padding
         // is never written, so it keeps the zeros the buffer starts with.
         let allocated = if self.isa == Isa::Amx { m.div_ceil(AMX_BLOCK) * AMX_BLOCK } else { m };
@@ -331,11 +391,18 @@ impl QLinear {
                 if self.isa == Isa::Avx2 {
                     // SAFETY: row r owns 16-bit codes [r kp, r kp + k) of the buffer, sized above;
                     // AVX2 + FMA were checked at construction.
-                    unsafe { crate::avx2::quantize_slice_words(&self.act, src, dst.ptr().add(r * row_bytes) as *mut u16) };
+                    unsafe {
+                        crate::avx2::quantize_slice_words(
+                            &self.act,
+                            src,
+                            dst.ptr().add(r * row_bytes) as *mut u16,
+                        )
+                    };
                     continue;
                 }
                 // SAFETY: row r owns bytes [r kp, r kp + k) of the buffer, sized above.
-                let row = unsafe { std::slice::from_raw_parts_mut(dst.ptr().add(r * row_bytes), self.k) };
+                let row =
+                    unsafe { std::slice::from_raw_parts_mut(dst.ptr().add(r * row_bytes), self.k) };
                 quantize_slice(&self.act, src, row, self.isa);
             }
         });
@@ -344,7 +411,13 @@ impl QLinear {
 
     /// Calls `f(panel, row blocks)` over the pool: enough items for every thread to stay busy,
     /// each one panel x a run of blocks of `mr` rows, so items write disjoint regions.
-    pub(crate) fn for_each_item(&self, m: usize, mr: usize, threads: usize, f: impl Fn(usize, std::ops::Range<usize>) + Sync + Send) {
+    pub(crate) fn for_each_item(
+        &self,
+        m: usize,
+        mr: usize,
+        threads: usize,
+        f: impl Fn(usize, std::ops::Range<usize>) + Sync + Send,
+    ) {
         let panels = self.n.div_ceil(self.nr);
         let blocks = m.div_ceil(mr);
         let row_chunks = blocks.min((threads.max(1) * 4).div_ceil(panels)).max(1);
@@ -361,5 +434,4 @@ impl QLinear {
     pub(crate) fn row_bytes(&self) -> usize {
         self.kp * code_layout(self.isa).0
     }
-
 }

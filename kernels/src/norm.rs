@@ -40,7 +40,8 @@ fn squared_deviations(x: &[f32], mean: f32) -> f32 {
             *l += (v - mean) * (v - mean);
         }
     }
-    chunks.remainder().iter().map(|&v| (v - mean) * (v - mean)).sum::<f32>() + lanes.iter().sum::<f32>()
+    chunks.remainder().iter().map(|&v| (v - mean) * (v - mean)).sum::<f32>()
+        + lanes.iter().sum::<f32>()
 }
 
 /// (mean, 1 / sqrt(var + eps)) of `x`.
@@ -58,8 +59,14 @@ fn affine(x: &[f32], r: Option<&[f32]>, y: &mut [f32], mean: f32, a: f32, b: f32
     match (r, relu) {
         (None, false) => y.iter_mut().zip(x).for_each(|(o, &v)| *o = (v - mean) * a + b),
         (None, true) => y.iter_mut().zip(x).for_each(|(o, &v)| *o = ((v - mean) * a + b).max(0.0)),
-        (Some(r), false) => y.iter_mut().zip(x).zip(r).for_each(|((o, &v), &r)| *o = (v - mean) * a + b + r),
-        (Some(r), true) => y.iter_mut().zip(x).zip(r).for_each(|((o, &v), &r)| *o = ((v - mean) * a + b + r).max(0.0)),
+        (Some(r), false) => {
+            y.iter_mut().zip(x).zip(r).for_each(|((o, &v), &r)| *o = (v - mean) * a + b + r)
+        }
+        (Some(r), true) => y
+            .iter_mut()
+            .zip(x)
+            .zip(r)
+            .for_each(|((o, &v), &r)| *o = ((v - mean) * a + b + r).max(0.0)),
     }
 }
 
@@ -81,33 +88,67 @@ pub struct GroupNorm {
 }
 
 #[inline(always)]
-fn group_norm_group(p: &GroupNorm, x: &[f32], r: Option<&[f32]>, y: &mut [f32], first_channel: usize) {
+fn group_norm_group(
+    p: &GroupNorm,
+    x: &[f32],
+    r: Option<&[f32]>,
+    y: &mut [f32],
+    first_channel: usize,
+) {
     let (mean, inv) = moments(x, p.epsilon);
     for (c, (xc, yc)) in x.chunks_exact(p.spatial).zip(y.chunks_exact_mut(p.spatial)).enumerate() {
         let rc = r.map(|r| &r[c * p.spatial..(c + 1) * p.spatial]);
-        affine(xc, rc, yc, mean, inv * p.gamma[first_channel + c], p.beta[first_channel + c], p.relu);
+        affine(
+            xc,
+            rc,
+            yc,
+            mean,
+            inv * p.gamma[first_channel + c],
+            p.beta[first_channel + c],
+            p.relu,
+        );
     }
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx2,fma")]
-unsafe fn group_norm_group_avx512(p: &GroupNorm, x: &[f32], r: Option<&[f32]>, y: &mut [f32], first_channel: usize) {
+unsafe fn group_norm_group_avx512(
+    p: &GroupNorm,
+    x: &[f32],
+    r: Option<&[f32]>,
+    y: &mut [f32],
+    first_channel: usize,
+) {
     group_norm_group(p, x, r, y, first_channel)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn group_norm_group_avx2(p: &GroupNorm, x: &[f32], r: Option<&[f32]>, y: &mut [f32], first_channel: usize) {
+unsafe fn group_norm_group_avx2(
+    p: &GroupNorm,
+    x: &[f32],
+    r: Option<&[f32]>,
+    y: &mut [f32],
+    first_channel: usize,
+) {
     group_norm_group(p, x, r, y, first_channel)
 }
 
 impl GroupNorm {
     fn check(&self) -> Result<()> {
         if self.groups == 0 || self.channels % self.groups != 0 {
-            return err(format!("group norm: {} channels do not split into {} groups", self.channels, self.groups));
+            return err(format!(
+                "group norm: {} channels do not split into {} groups",
+                self.channels, self.groups
+            ));
         }
         if self.gamma.len() != self.channels || self.beta.len() != self.channels {
-            return err(format!("group norm: {} scales and {} shifts for {} channels", self.gamma.len(), self.beta.len(), self.channels));
+            return err(format!(
+                "group norm: {} scales and {} shifts for {} channels",
+                self.gamma.len(),
+                self.beta.len(),
+                self.channels
+            ));
         }
         if !(self.epsilon >= 0.0) {
             return err(format!("group norm: epsilon {} is not >= 0", self.epsilon));
@@ -116,7 +157,17 @@ impl GroupNorm {
     }
 
     #[allow(clippy::too_many_arguments)]
-    pub fn new(batch: usize, channels: usize, spatial: usize, groups: usize, epsilon: f32, gamma: Vec<f32>, beta: Vec<f32>, relu: bool, isa: Isa) -> Result<Self> {
+    pub fn new(
+        batch: usize,
+        channels: usize,
+        spatial: usize,
+        groups: usize,
+        epsilon: f32,
+        gamma: Vec<f32>,
+        beta: Vec<f32>,
+        relu: bool,
+        isa: Isa,
+    ) -> Result<Self> {
         isa.check()?;
         let p = GroupNorm { batch, channels, spatial, groups, epsilon, gamma, beta, relu, isa };
         p.check()?;
@@ -129,10 +180,21 @@ impl GroupNorm {
     }
 
     /// As `run`, adding `residual` (same shape) after the affine and before the ReLU.
-    pub fn run_with_residual(&self, x: &[f32], residual: Option<&[f32]>, y: &mut [f32], threads: usize) -> Result<()> {
+    pub fn run_with_residual(
+        &self,
+        x: &[f32],
+        residual: Option<&[f32]>,
+        y: &mut [f32],
+        threads: usize,
+    ) -> Result<()> {
         let len = self.batch * self.channels * self.spatial;
         if x.len() != len || y.len() != len || residual.is_some_and(|r| r.len() != len) {
-            return err(format!("group norm: input has {} values, output {}, residual {:?}, expected {len}", x.len(), y.len(), residual.map(|r| r.len())));
+            return err(format!(
+                "group norm: input has {} values, output {}, residual {:?}, expected {len}",
+                x.len(),
+                y.len(),
+                residual.map(|r| r.len())
+            ));
         }
         let per_group = self.channels / self.groups;
         let group_len = per_group * self.spatial;
@@ -148,7 +210,9 @@ impl GroupNorm {
             match w {
                 // SAFETY: the family was checked at construction.
                 #[cfg(target_arch = "x86_64")]
-                Width::Avx512 => unsafe { group_norm_group_avx512(self, xs, rs, ys, first_channel) },
+                Width::Avx512 => unsafe {
+                    group_norm_group_avx512(self, xs, rs, ys, first_channel)
+                },
                 #[cfg(target_arch = "x86_64")]
                 Width::Avx2 => unsafe { group_norm_group_avx2(self, xs, rs, ys, first_channel) },
                 Width::Baseline => group_norm_group(self, xs, rs, ys, first_channel),
@@ -194,10 +258,20 @@ unsafe fn layer_norm_rows_avx2(p: &LayerNorm, x: &[f32], y: &mut [f32]) {
 const ROWS_PER_TASK: usize = 16;
 
 impl LayerNorm {
-    pub fn new(cols: usize, epsilon: f32, gamma: Vec<f32>, beta: Vec<f32>, isa: Isa) -> Result<Self> {
+    pub fn new(
+        cols: usize,
+        epsilon: f32,
+        gamma: Vec<f32>,
+        beta: Vec<f32>,
+        isa: Isa,
+    ) -> Result<Self> {
         isa.check()?;
         if cols == 0 || gamma.len() != cols || beta.len() != cols {
-            return err(format!("layer norm: {} scales and {} shifts for {cols} columns", gamma.len(), beta.len()));
+            return err(format!(
+                "layer norm: {} scales and {} shifts for {cols} columns",
+                gamma.len(),
+                beta.len()
+            ));
         }
         if !(epsilon >= 0.0) {
             return err(format!("layer norm: epsilon {epsilon} is not >= 0"));
@@ -221,7 +295,12 @@ impl LayerNorm {
     /// Runs on `x` into `y` (both a whole number of rows of `cols`).
     pub fn run(&self, x: &[f32], y: &mut [f32], threads: usize) -> Result<()> {
         if x.len() != y.len() || x.len() % self.cols != 0 {
-            return err(format!("layer norm: input has {} values, output {}, rows of {}", x.len(), y.len(), self.cols));
+            return err(format!(
+                "layer norm: input has {} values, output {}, rows of {}",
+                x.len(),
+                y.len(),
+                self.cols
+            ));
         }
         let rows = x.len() / self.cols;
         let tasks = rows.div_ceil(ROWS_PER_TASK);
@@ -230,7 +309,12 @@ impl LayerNorm {
             let r = t * ROWS_PER_TASK..((t + 1) * ROWS_PER_TASK).min(rows);
             let xs = &x[r.start * self.cols..r.end * self.cols];
             // SAFETY: each task writes its own rows.
-            let ys = unsafe { std::slice::from_raw_parts_mut(dst.ptr().add(r.start * self.cols), r.len() * self.cols) };
+            let ys = unsafe {
+                std::slice::from_raw_parts_mut(
+                    dst.ptr().add(r.start * self.cols),
+                    r.len() * self.cols,
+                )
+            };
             self.normalize_rows(xs, ys);
         });
         Ok(())
@@ -321,10 +405,25 @@ fn plane_scaled(w: Width, x: &[f32], gate: f32, y: &mut [f32]) {
 
 impl Gct {
     #[allow(clippy::too_many_arguments)]
-    pub fn new(batch: usize, channels: usize, spatial: usize, epsilon: f32, epsilon_mean: f32, alpha: Vec<f32>, gamma: Vec<f32>, beta: Vec<f32>, isa: Isa) -> Result<Self> {
+    pub fn new(
+        batch: usize,
+        channels: usize,
+        spatial: usize,
+        epsilon: f32,
+        epsilon_mean: f32,
+        alpha: Vec<f32>,
+        gamma: Vec<f32>,
+        beta: Vec<f32>,
+        isa: Isa,
+    ) -> Result<Self> {
         isa.check()?;
         if channels == 0 || [alpha.len(), gamma.len(), beta.len()] != [channels; 3] {
-            return err(format!("gct: {} / {} / {} parameters for {channels} channels", alpha.len(), gamma.len(), beta.len()));
+            return err(format!(
+                "gct: {} / {} / {} parameters for {channels} channels",
+                alpha.len(),
+                gamma.len(),
+                beta.len()
+            ));
         }
         if !(epsilon >= 0.0 && epsilon_mean >= 0.0) {
             return err(format!("gct: epsilons {epsilon} and {epsilon_mean} must be >= 0"));
@@ -336,7 +435,11 @@ impl Gct {
     pub fn run(&self, x: &[f32], y: &mut [f32], threads: usize) -> Result<()> {
         let len = self.batch * self.channels * self.spatial;
         if x.len() != len || y.len() != len {
-            return err(format!("gct: input has {} values, output {}, expected {len}", x.len(), y.len()));
+            return err(format!(
+                "gct: input has {} values, output {}, expected {len}",
+                x.len(),
+                y.len()
+            ));
         }
         let planes = self.batch * self.channels;
         let w = self.isa.width();
@@ -349,8 +452,11 @@ impl Gct {
         });
         // The gates: a few hundred scalars, in the exported order of operations.
         let mut gates = vec![0f32; planes];
-        for (sq, gate) in squares.chunks_exact(self.channels).zip(gates.chunks_exact_mut(self.channels)) {
-            let embedding: Vec<f32> = sq.iter().zip(&self.alpha).map(|(&s, &a)| (s + self.epsilon).sqrt() * a).collect();
+        for (sq, gate) in
+            squares.chunks_exact(self.channels).zip(gates.chunks_exact_mut(self.channels))
+        {
+            let embedding: Vec<f32> =
+                sq.iter().zip(&self.alpha).map(|(&s, &a)| (s + self.epsilon).sqrt() * a).collect();
             let mean = embedding.iter().map(|e| e * e).sum::<f32>() / self.channels as f32;
             let rms = (mean + self.epsilon_mean).sqrt();
             for (c, g) in gate.iter_mut().enumerate() {
@@ -360,7 +466,9 @@ impl Gct {
         let dst = SharedMut(y.as_mut_ptr());
         parallel::for_each(planes, threads, |i| {
             // SAFETY: each plane writes its own output plane.
-            let out = unsafe { std::slice::from_raw_parts_mut(dst.ptr().add(i * self.spatial), self.spatial) };
+            let out = unsafe {
+                std::slice::from_raw_parts_mut(dst.ptr().add(i * self.spatial), self.spatial)
+            };
             plane_scaled(w, plane(i), gates[i], out);
         });
         Ok(())

@@ -27,14 +27,22 @@ pub struct Pointwise {
 #[inline(always)]
 /// # Safety
 /// `out` points at the batch item's [out][plane] output; only `pixels` of each plane is written.
-unsafe fn chunk(k: &Pointwise, x: &[f32], plane: usize, pixels: std::ops::Range<usize>, out: *mut f32, acc: &mut [f32; CHUNK]) {
+unsafe fn chunk(
+    k: &Pointwise,
+    x: &[f32],
+    plane: usize,
+    pixels: std::ops::Range<usize>,
+    out: *mut f32,
+    acc: &mut [f32; CHUNK],
+) {
     let n = pixels.len();
     for o in 0..k.out_channels {
         let acc = &mut acc[..n];
         acc.fill(k.bias[o]);
         for c in 0..k.in_channels {
             let w = k.weights[o * k.in_channels + c];
-            for (a, &v) in acc.iter_mut().zip(&x[c * plane + pixels.start..c * plane + pixels.end]) {
+            for (a, &v) in acc.iter_mut().zip(&x[c * plane + pixels.start..c * plane + pixels.end])
+            {
                 *a += w * v;
             }
         }
@@ -49,36 +57,76 @@ unsafe fn chunk(k: &Pointwise, x: &[f32], plane: usize, pixels: std::ops::Range<
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx2,fma")]
-unsafe fn chunk_avx512(k: &Pointwise, x: &[f32], plane: usize, pixels: std::ops::Range<usize>, out: *mut f32, acc: &mut [f32; CHUNK]) {
+unsafe fn chunk_avx512(
+    k: &Pointwise,
+    x: &[f32],
+    plane: usize,
+    pixels: std::ops::Range<usize>,
+    out: *mut f32,
+    acc: &mut [f32; CHUNK],
+) {
     chunk(k, x, plane, pixels, out, acc)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn chunk_avx2(k: &Pointwise, x: &[f32], plane: usize, pixels: std::ops::Range<usize>, out: *mut f32, acc: &mut [f32; CHUNK]) {
+unsafe fn chunk_avx2(
+    k: &Pointwise,
+    x: &[f32],
+    plane: usize,
+    pixels: std::ops::Range<usize>,
+    out: *mut f32,
+    acc: &mut [f32; CHUNK],
+) {
     chunk(k, x, plane, pixels, out, acc)
 }
 
 impl Pointwise {
-    pub fn new(in_channels: usize, out_channels: usize, weights: Vec<f32>, bias: Option<Vec<f32>>, relu: bool, isa: Isa) -> Result<Self> {
+    pub fn new(
+        in_channels: usize,
+        out_channels: usize,
+        weights: Vec<f32>,
+        bias: Option<Vec<f32>>,
+        relu: bool,
+        isa: Isa,
+    ) -> Result<Self> {
         isa.check()?;
         if in_channels == 0 || out_channels == 0 || out_channels > MAX_OUTPUTS {
             return err(format!("pointwise conv {in_channels} -> {out_channels}: 1 to {MAX_OUTPUTS} outputs from at least one input"));
         }
         if weights.len() != in_channels * out_channels {
-            return err(format!("pointwise conv {in_channels} -> {out_channels}: {} weights", weights.len()));
+            return err(format!(
+                "pointwise conv {in_channels} -> {out_channels}: {} weights",
+                weights.len()
+            ));
         }
         let bias = bias.unwrap_or_else(|| vec![0.0; out_channels]);
         if bias.len() != out_channels {
-            return err(format!("pointwise conv {in_channels} -> {out_channels}: {} biases", bias.len()));
+            return err(format!(
+                "pointwise conv {in_channels} -> {out_channels}: {} biases",
+                bias.len()
+            ));
         }
         Ok(Pointwise { in_channels, out_channels, weights, bias, relu, isa })
     }
 
     /// `x` is [batch][in][plane], `out` [batch][out][plane].
-    pub fn run(&self, x: &[f32], batch: usize, plane: usize, out: &mut [f32], threads: usize) -> Result<()> {
-        if x.len() != batch * self.in_channels * plane || out.len() != batch * self.out_channels * plane {
-            return err(format!("pointwise conv: input has {} values, output {}, for {batch} x {plane} pixels", x.len(), out.len()));
+    pub fn run(
+        &self,
+        x: &[f32],
+        batch: usize,
+        plane: usize,
+        out: &mut [f32],
+        threads: usize,
+    ) -> Result<()> {
+        if x.len() != batch * self.in_channels * plane
+            || out.len() != batch * self.out_channels * plane
+        {
+            return err(format!(
+                "pointwise conv: input has {} values, output {}, for {batch} x {plane} pixels",
+                x.len(),
+                out.len()
+            ));
         }
         let chunks = plane.div_ceil(CHUNK);
         let dst = SharedMut(out.as_mut_ptr());

@@ -24,7 +24,13 @@ pub struct MaxPool2d {
 }
 
 /// The input indices under window `o` of one axis: [o * stride - pad, + kernel), clipped.
-fn window(o: usize, stride: usize, pad: usize, kernel: usize, len: usize) -> std::ops::Range<usize> {
+fn window(
+    o: usize,
+    stride: usize,
+    pad: usize,
+    kernel: usize,
+    len: usize,
+) -> std::ops::Range<usize> {
     let start = (o * stride).saturating_sub(pad);
     let end = (o * stride + kernel).saturating_sub(pad).min(len);
     start..end
@@ -61,15 +67,32 @@ unsafe fn plane_avx2(p: &MaxPool2d, x: &[f32], y: &mut [f32], rows: &mut [f32]) 
 }
 
 impl MaxPool2d {
-    pub fn new(planes: usize, input: (usize, usize), kernel: [usize; 2], stride: [usize; 2], pads: [usize; 4], isa: Isa) -> Result<Self> {
+    pub fn new(
+        planes: usize,
+        input: (usize, usize),
+        kernel: [usize; 2],
+        stride: [usize; 2],
+        pads: [usize; 4],
+        isa: Isa,
+    ) -> Result<Self> {
         isa.check()?;
         let (h, w) = input;
         if planes == 0 || h == 0 || w == 0 || kernel.contains(&0) || stride.contains(&0) {
-            return err(format!("max pool of {planes} planes {h}x{w}, kernel {kernel:?}, stride {stride:?}: empty"));
+            return err(format!(
+                "max pool of {planes} planes {h}x{w}, kernel {kernel:?}, stride {stride:?}: empty"
+            ));
         }
         let (hp, wp) = (h + pads[0] + pads[2], w + pads[1] + pads[3]);
-        if hp < kernel[0] || wp < kernel[1] || pads[0] >= kernel[0] || pads[1] >= kernel[1] || pads[2] >= kernel[0] || pads[3] >= kernel[1] {
-            return err(format!("max pool: kernel {kernel:?} and pads {pads:?} do not fit a {h}x{w} input"));
+        if hp < kernel[0]
+            || wp < kernel[1]
+            || pads[0] >= kernel[0]
+            || pads[1] >= kernel[1]
+            || pads[2] >= kernel[0]
+            || pads[3] >= kernel[1]
+        {
+            return err(format!(
+                "max pool: kernel {kernel:?} and pads {pads:?} do not fit a {h}x{w} input"
+            ));
         }
         let output = ((hp - kernel[0]) / stride[0] + 1, (wp - kernel[1]) / stride[1] + 1);
         Ok(MaxPool2d { planes, input, kernel, stride, pads, output, isa })
@@ -79,13 +102,19 @@ impl MaxPool2d {
     pub fn run(&self, x: &[f32], y: &mut [f32], threads: usize) -> Result<()> {
         let ((h, w), (oh, ow)) = (self.input, self.output);
         if x.len() != self.planes * h * w || y.len() != self.planes * oh * ow {
-            return err(format!("max pool {}x{h}x{w} -> {oh}x{ow}: got {} in, {} out", self.planes, x.len(), y.len()));
+            return err(format!(
+                "max pool {}x{h}x{w} -> {oh}x{ow}: got {} in, {} out",
+                self.planes,
+                x.len(),
+                y.len()
+            ));
         }
         let width = self.isa.width();
         let dst = SharedMut(y.as_mut_ptr());
         parallel::for_each(self.planes, threads, |c| {
             // SAFETY: plane c of the output is written by this task only.
-            let out = unsafe { std::slice::from_raw_parts_mut(dst.ptr().add(c * oh * ow), oh * ow) };
+            let out =
+                unsafe { std::slice::from_raw_parts_mut(dst.ptr().add(c * oh * ow), oh * ow) };
             let src = &x[c * h * w..(c + 1) * h * w];
             let mut rows = vec![0f32; w];
             match width {

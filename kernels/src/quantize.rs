@@ -35,7 +35,10 @@ impl ActivationQuant {
 
     pub fn check(&self) -> crate::Result<()> {
         if !(self.scale.is_finite() && self.scale > 0.0) {
-            return crate::err(format!("activation scale {} is not a positive finite number", self.scale));
+            return crate::err(format!(
+                "activation scale {} is not a positive finite number",
+                self.scale
+            ));
         }
         Ok(())
     }
@@ -48,7 +51,9 @@ impl ActivationQuant {
     /// NaN becomes the floor code, as in the vector paths.
     #[inline]
     pub fn quantize(&self, x: f32) -> u8 {
-        ((x / self.scale).round_ties_even() + self.zero_point as f32).max(self.floor as f32).min(255.0) as u8
+        ((x / self.scale).round_ties_even() + self.zero_point as f32)
+            .max(self.floor as f32)
+            .min(255.0) as u8
     }
 
     /// 1 / scale, correctly rounded: the vector kernels' quotient starts from it.
@@ -131,7 +136,11 @@ impl FakeQuant {
     pub fn run(&self, x: &[f32], y: &mut [f32], threads: usize) -> crate::Result<()> {
         const CHUNK: usize = 4096;
         if x.len() != y.len() {
-            return crate::err(format!("quantize-dequantize: input has {} values, output {}", x.len(), y.len()));
+            return crate::err(format!(
+                "quantize-dequantize: input has {} values, output {}",
+                x.len(),
+                y.len()
+            ));
         }
         // Codes in the reference domain: the vector quantizers of x86 write plain u8 codes, and
         // the scalar one is used elsewhere (NEON's are offset for sdot).
@@ -144,7 +153,8 @@ impl FakeQuant {
             let codes = &mut codes[..range.len()];
             quantize_slice(&q, &x[range.clone()], codes, isa);
             // SAFETY: each chunk writes its own range of the output.
-            let out = unsafe { std::slice::from_raw_parts_mut(dst.ptr().add(range.start), range.len()) };
+            let out =
+                unsafe { std::slice::from_raw_parts_mut(dst.ptr().add(range.start), range.len()) };
             for (o, &code) in out.iter_mut().zip(codes.iter()) {
                 *o = (code as i32 - q.zero_point) as f32 * q.scale;
             }

@@ -20,8 +20,12 @@ fn taps(input: usize, output: usize, mode: CoordinateMode) -> Vec<(usize, usize,
     (0..output)
         .map(|o| {
             let x = match mode {
-                CoordinateMode::HalfPixel => ((o as f32 + 0.5) * input as f32 / output as f32 - 0.5).max(0.0),
-                CoordinateMode::AlignCorners if output > 1 => o as f32 * (input - 1) as f32 / (output - 1) as f32,
+                CoordinateMode::HalfPixel => {
+                    ((o as f32 + 0.5) * input as f32 / output as f32 - 0.5).max(0.0)
+                }
+                CoordinateMode::AlignCorners if output > 1 => {
+                    o as f32 * (input - 1) as f32 / (output - 1) as f32
+                }
                 CoordinateMode::AlignCorners => 0.0,
             };
             let lo = (x.floor() as usize).min(input - 1);
@@ -49,7 +53,13 @@ pub struct Bilinear {
 /// one gathered blend per output row and keeps no state between rows, so a convolution can
 /// produce its resized input one row at a time (`QConv2d::with_input_resize`).
 #[inline(always)]
-fn row<const GATHER: bool>(k: &Bilinear, x: &[f32], oy: usize, vertical: &mut [f32], out: &mut [f32]) {
+fn row<const GATHER: bool>(
+    k: &Bilinear,
+    x: &[f32],
+    oy: usize,
+    vertical: &mut [f32],
+    out: &mut [f32],
+) {
     let iw = k.input.1;
     let (y0, y1, wy) = k.rows[oy];
     let (a, b) = (&x[y0 * iw..(y0 + 1) * iw], &x[y1 * iw..(y1 + 1) * iw]);
@@ -82,9 +92,15 @@ unsafe fn blend_columns_avx512(k: &Bilinear, vertical: &[f32], out: &mut [f32]) 
     while i + 16 <= n {
         let lo = _mm512_loadu_si512(k.col_lo.as_ptr().add(i) as *const _);
         let hi = _mm512_loadu_si512(k.col_hi.as_ptr().add(i) as *const _);
-        let (a, b) = (_mm512_i32gather_ps::<4>(lo, v as *const _), _mm512_i32gather_ps::<4>(hi, v as *const _));
+        let (a, b) = (
+            _mm512_i32gather_ps::<4>(lo, v as *const _),
+            _mm512_i32gather_ps::<4>(hi, v as *const _),
+        );
         let w = _mm512_loadu_ps(k.col_w.as_ptr().add(i));
-        _mm512_storeu_ps(out.as_mut_ptr().add(i), _mm512_add_ps(a, _mm512_mul_ps(w, _mm512_sub_ps(b, a))));
+        _mm512_storeu_ps(
+            out.as_mut_ptr().add(i),
+            _mm512_add_ps(a, _mm512_mul_ps(w, _mm512_sub_ps(b, a))),
+        );
         i += 16;
     }
     for j in i..n {
@@ -94,7 +110,13 @@ unsafe fn blend_columns_avx512(k: &Bilinear, vertical: &[f32], out: &mut [f32]) 
 }
 
 #[inline(always)]
-fn rows<const GATHER: bool>(k: &Bilinear, x: &[f32], oys: std::ops::Range<usize>, vertical: &mut [f32], out: &mut [f32]) {
+fn rows<const GATHER: bool>(
+    k: &Bilinear,
+    x: &[f32],
+    oys: std::ops::Range<usize>,
+    vertical: &mut [f32],
+    out: &mut [f32],
+) {
     let ow = k.output.1;
     for (oy, dst) in oys.zip(out.chunks_exact_mut(ow)) {
         row::<GATHER>(k, x, oy, vertical, dst);
@@ -103,19 +125,37 @@ fn rows<const GATHER: bool>(k: &Bilinear, x: &[f32], oys: std::ops::Range<usize>
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx2,fma")]
-unsafe fn rows_avx512(k: &Bilinear, x: &[f32], oys: std::ops::Range<usize>, vertical: &mut [f32], out: &mut [f32]) {
+unsafe fn rows_avx512(
+    k: &Bilinear,
+    x: &[f32],
+    oys: std::ops::Range<usize>,
+    vertical: &mut [f32],
+    out: &mut [f32],
+) {
     rows::<true>(k, x, oys, vertical, out)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn rows_avx2(k: &Bilinear, x: &[f32], oys: std::ops::Range<usize>, vertical: &mut [f32], out: &mut [f32]) {
+unsafe fn rows_avx2(
+    k: &Bilinear,
+    x: &[f32],
+    oys: std::ops::Range<usize>,
+    vertical: &mut [f32],
+    out: &mut [f32],
+) {
     rows::<false>(k, x, oys, vertical, out)
 }
 
 impl Bilinear {
     /// `input` and `output` are (height, width).
-    pub fn new(channels: usize, input: (usize, usize), output: (usize, usize), mode: CoordinateMode, isa: Isa) -> Result<Self> {
+    pub fn new(
+        channels: usize,
+        input: (usize, usize),
+        output: (usize, usize),
+        mode: CoordinateMode,
+        isa: Isa,
+    ) -> Result<Self> {
         isa.check()?;
         if channels == 0 || input.0 == 0 || input.1 == 0 || output.0 == 0 || output.1 == 0 {
             return err(format!("resize of {channels} planes {input:?} -> {output:?}: empty"));
@@ -139,7 +179,12 @@ impl Bilinear {
     pub fn run(&self, x: &[f32], out: &mut [f32], threads: usize) -> Result<()> {
         let ((ih, iw), (oh, ow)) = (self.input, self.output);
         if x.len() != self.channels * ih * iw || out.len() != self.channels * oh * ow {
-            return err(format!("resize {}x{ih}x{iw} -> {oh}x{ow}: got {} in, {} out", self.channels, x.len(), out.len()));
+            return err(format!(
+                "resize {}x{ih}x{iw} -> {oh}x{ow}: got {} in, {} out",
+                self.channels,
+                x.len(),
+                out.len()
+            ));
         }
         let dst = SharedMut(out.as_mut_ptr());
         parallel::for_each(self.channels, threads, |c| {
@@ -164,8 +209,18 @@ impl Bilinear {
 
     /// Output rows `oys` of one plane `x` (ih x iw) into `out` (one row of `ow` after another);
     /// `vertical` holds `iw` floats of scratch.
-    pub fn rows_of_plane(&self, x: &[f32], oys: std::ops::Range<usize>, vertical: &mut [f32], out: &mut [f32]) {
-        assert!(oys.end <= self.output.0 && x.len() >= self.input.0 * self.input.1 && vertical.len() >= self.input.1);
+    pub fn rows_of_plane(
+        &self,
+        x: &[f32],
+        oys: std::ops::Range<usize>,
+        vertical: &mut [f32],
+        out: &mut [f32],
+    ) {
+        assert!(
+            oys.end <= self.output.0
+                && x.len() >= self.input.0 * self.input.1
+                && vertical.len() >= self.input.1
+        );
         assert!(out.len() >= oys.len() * self.output.1);
         match self.isa.width() {
             // SAFETY (both): the family was checked at construction.

@@ -23,8 +23,8 @@ fn activations(rng: &mut ChaCha8Rng, n: usize, q: &ActivationQuant) -> Vec<f32> 
     (0..n)
         .map(|i| match i % 11 {
             0 => 0.0,
-            1 => 300.0 * q.scale,                           // saturates high
-            2 => -300.0 * q.scale,                          // saturates low
+            1 => 300.0 * q.scale,  // saturates high
+            2 => -300.0 * q.scale, // saturates low
             3 => (rng.gen_range(-20..20) as f32 + 0.5) * q.scale, // a tie: rounds to even
             _ => rng.gen_range(-140.0..140.0) * q.scale,
         })
@@ -32,7 +32,17 @@ fn activations(rng: &mut ChaCha8Rng, n: usize, q: &ActivationQuant) -> Vec<f32> 
 }
 
 fn weights(rng: &mut ChaCha8Rng, n: usize) -> Vec<i8> {
-    (0..n).map(|i| if i % 13 == 0 { -127 } else if i % 17 == 0 { 127 } else { rng.gen_range(-127..=127) }).collect()
+    (0..n)
+        .map(|i| {
+            if i % 13 == 0 {
+                -127
+            } else if i % 17 == 0 {
+                127
+            } else {
+                rng.gen_range(-127..=127)
+            }
+        })
+        .collect()
 }
 
 fn pool(threads: usize) -> rayon::ThreadPool {
@@ -40,7 +50,14 @@ fn pool(threads: usize) -> rayon::ThreadPool {
 }
 
 /// The float definition: dequantize(quantize(x)) convolved with dequantized weights, in f64.
-fn conv_qdq_f64(geo: &Conv2dGeometry, q: &ActivationQuant, x: &[f32], w: &[i8], ws: &[f32], b: &[f32]) -> Vec<f64> {
+fn conv_qdq_f64(
+    geo: &Conv2dGeometry,
+    q: &ActivationQuant,
+    x: &[f32],
+    w: &[i8],
+    ws: &[f32],
+    b: &[f32],
+) -> Vec<f64> {
     let (ho, wo) = geo.output().unwrap();
     let [kh, kw] = geo.kernel;
     let mut out = vec![0f64; geo.out_channels * ho * wo];
@@ -51,14 +68,22 @@ fn conv_qdq_f64(geo: &Conv2dGeometry, q: &ActivationQuant, x: &[f32], w: &[i8], 
                 for c in 0..geo.in_channels {
                     for ky in 0..kh {
                         for kx in 0..kw {
-                            let iy = (y * geo.stride[0] + ky * geo.dilation[0]) as isize - geo.pads[0] as isize;
-                            let ix = (xx * geo.stride[1] + kx * geo.dilation[1]) as isize - geo.pads[1] as isize;
-                            if iy < 0 || ix < 0 || iy >= geo.height as isize || ix >= geo.width as isize {
+                            let iy = (y * geo.stride[0] + ky * geo.dilation[0]) as isize
+                                - geo.pads[0] as isize;
+                            let ix = (xx * geo.stride[1] + kx * geo.dilation[1]) as isize
+                                - geo.pads[1] as isize;
+                            if iy < 0
+                                || ix < 0
+                                || iy >= geo.height as isize
+                                || ix >= geo.width as isize
+                            {
                                 continue;
                             }
                             let v = x[(c * geo.height + iy as usize) * geo.width + ix as usize];
                             let dq = (q.quantize(v) as i32 - q.zero_point) as f64 * q.scale as f64;
-                            acc += dq * w[((o * geo.in_channels + c) * kh + ky) * kw + kx] as f64 * ws[o] as f64;
+                            acc += dq
+                                * w[((o * geo.in_channels + c) * kh + ky) * kw + kx] as f64
+                                * ws[o] as f64;
                         }
                     }
                 }
@@ -77,27 +102,37 @@ fn conv_case(rng: &mut ChaCha8Rng, geo: Conv2dGeometry, q: ActivationQuant) {
     let ws: Vec<f32> = (0..geo.out_channels).map(|i| 0.001 * (1 + i % 5) as f32).collect();
     let b: Vec<f32> = (0..geo.out_channels).map(|i| i as f32 * 0.25 - 1.0).collect();
     let relu = geo.out_channels % 2 == 1;
-    let reference = QConv2d::new(geo.clone(), q, w.clone(), &ws, Some(&b), Isa::Portable).unwrap().with_relu(relu);
+    let reference = QConv2d::new(geo.clone(), q, w.clone(), &ws, Some(&b), Isa::Portable)
+        .unwrap()
+        .with_relu(relu);
     let mut expected = vec![0f32; geo.out_channels * ho * wo];
     reference.run(&x, &mut expected, 1).unwrap();
     let exact = conv_qdq_f64(&geo, &q, &x, &w, &ws, &b);
     for (i, (&e, &d)) in expected.iter().zip(&exact).enumerate() {
         let d = if relu { d.max(0.0) } else { d };
-        assert!((e as f64 - d).abs() <= 1e-4 * d.abs().max(1.0), "{geo:?} {q:?}: reference {e} vs definition {d} at {i}");
+        assert!(
+            (e as f64 - d).abs() <= 1e-4 * d.abs().max(1.0),
+            "{geo:?} {q:?}: reference {e} vs definition {d} at {i}"
+        );
     }
     // A Relu before the conv, folded into its quantization: the same as the conv of relu(x).
     let rectified: Vec<f32> = x.iter().map(|&v| v.max(0.0)).collect();
     let mut expected_after_relu = vec![0f32; expected.len()];
     reference.run(&rectified, &mut expected_after_relu, 1).unwrap();
     for isa in [Isa::Portable].into_iter().chain(fast_isas()) {
-        let kernel = QConv2d::new(geo.clone(), q, w.clone(), &ws, Some(&b), isa).unwrap().with_relu(relu);
+        let kernel =
+            QConv2d::new(geo.clone(), q, w.clone(), &ws, Some(&b), isa).unwrap().with_relu(relu);
         let after_relu = kernel.clone().with_input_relu(true);
         for threads in [1, 2] {
             for (k, expected) in [(&kernel, &expected), (&after_relu, &expected_after_relu)] {
                 let mut got = vec![f32::NAN; expected.len()];
                 pool(threads).install(|| k.run(&x, &mut got, threads)).unwrap();
                 for (i, (&g, &e)) in got.iter().zip(expected).enumerate() {
-                    assert!(g.to_bits() == e.to_bits(), "{} {geo:?} {q:?} threads {threads}: {g} != {e} at {i}", k.kernel_name());
+                    assert!(
+                        g.to_bits() == e.to_bits(),
+                        "{} {geo:?} {q:?} threads {threads}: {g} != {e} at {i}",
+                        k.kernel_name()
+                    );
                 }
             }
         }
@@ -181,12 +216,26 @@ fn vector_quantization_gives_the_codes_of_the_definition() {
                     _ => rng.gen_range(-200.0..200.0) * scale,
                 })
                 .collect();
-            src.extend([f32::NAN, f32::INFINITY, f32::NEG_INFINITY, f32::MAX, -f32::MAX, 0.0, -0.0, 1e-40]);
+            src.extend([
+                f32::NAN,
+                f32::INFINITY,
+                f32::NEG_INFINITY,
+                f32::MAX,
+                -f32::MAX,
+                0.0,
+                -0.0,
+                1e-40,
+            ]);
             let mut codes = vec![0u8; src.len()];
             edge_depth_kernels::quantize::quantize_slice(&q, &src, &mut codes, isa);
             let flip = if isa == Isa::NeonDotprod { 0x80 } else { 0 };
             for (x, &c) in src.iter().zip(&codes) {
-                assert_eq!(c ^ flip, q.quantize(*x), "{} codes {x:e} at scale {scale:e}", isa.name());
+                assert_eq!(
+                    c ^ flip,
+                    q.quantize(*x),
+                    "{} codes {x:e} at scale {scale:e}",
+                    isa.name()
+                );
             }
         }
     }
@@ -217,17 +266,17 @@ fn convolutions_match_the_reference() {
         (geo(3, 7, 23, 31, [7, 7], [2, 2], [1, 1], [3, 3, 3, 3]), shifted),
         (geo(6, 10, 10, 11, [3, 3], [2, 2], [1, 1], [0, 0, 1, 1]), int8), // TF-"same" style pads
         (geo(8, 12, 11, 17, [3, 3], [1, 1], [2, 2], [2, 2, 2, 2]), uint8), // dilated
-        (geo(9, 3, 8, 9, [3, 1], [1, 2], [1, 1], [1, 0, 1, 0]), int8),     // rectangular kernel
-        (geo(12, 33, 3, 10, [3, 3], [1, 1], [1, 1], [1; 4]), shifted),     // width < one vector
-        (geo(16, 24, 20, 30, [3, 3], [1, 1], [1, 1], [1; 4]), int8),       // many tiles and blocks
-        (geo(8, 16, 19, 21, [3, 3], [2, 2], [1, 1], [1; 4]), uint8),       // gather over tile groups
-        (geo(96, 40, 9, 37, [3, 3], [1, 1], [1, 1], [1; 4]), shifted),     // AMX: 2 k-steps of 12 groups
-        (geo(68, 33, 13, 14, [3, 3], [2, 2], [1, 1], [1; 4]), int8),       // AMX gather: 17 groups -> 2 x 9
+        (geo(9, 3, 8, 9, [3, 1], [1, 2], [1, 1], [1, 0, 1, 0]), int8),    // rectangular kernel
+        (geo(12, 33, 3, 10, [3, 3], [1, 1], [1, 1], [1; 4]), shifted),    // width < one vector
+        (geo(16, 24, 20, 30, [3, 3], [1, 1], [1, 1], [1; 4]), int8),      // many tiles and blocks
+        (geo(8, 16, 19, 21, [3, 3], [2, 2], [1, 1], [1; 4]), uint8),      // gather over tile groups
+        (geo(96, 40, 9, 37, [3, 3], [1, 1], [1, 1], [1; 4]), shifted), // AMX: 2 k-steps of 12 groups
+        (geo(68, 33, 13, 14, [3, 3], [2, 2], [1, 1], [1; 4]), int8), // AMX gather: 17 groups -> 2 x 9
         (geo(256, 64, 6, 20, [1, 3], [1, 1], [1, 1], [0, 1, 0, 1]), uint8), // AMX: 4 full k-steps
-        (geo(62, 20, 7, 19, [3, 3], [1, 1], [1, 1], [1; 4]), int8),       // AMX: 16 groups, the last one partial
+        (geo(62, 20, 7, 19, [3, 3], [1, 1], [1, 1], [1; 4]), int8), // AMX: 16 groups, the last one partial
         (geo(64, 17, 9, 23, [3, 3], [2, 2], [1, 1], [1, 0, 1, 0]), shifted), // AMX gather, one full k-step
-        (geo(70, 20, 7, 29, [1, 1], [1, 1], [1, 1], [0; 4]), uint8),      // 1x1 tiled: rows across tiles, partial group
-        (geo(256, 24, 5, 61, [1, 1], [1, 1], [1, 1], [0; 4]), int8),       // 1x1 tiled, 64 groups
+        (geo(70, 20, 7, 29, [1, 1], [1, 1], [1, 1], [0; 4]), uint8), // 1x1 tiled: rows across tiles, partial group
+        (geo(256, 24, 5, 61, [1, 1], [1, 1], [1, 1], [0; 4]), int8), // 1x1 tiled, 64 groups
     ];
     for (g, q) in cases {
         conv_case(&mut rng, g, q);
@@ -268,21 +317,37 @@ fn convolutions_on_a_resized_input_match_resize_then_convolve() {
         assert_eq!(resized, resize.reference(&x), "the resize's vector and scalar rows");
         let (ho, wo) = geo.output().unwrap();
         let mut expected = vec![0f32; co * ho * wo];
-        QConv2d::new(geo.clone(), q, w.clone(), &ws, None, Isa::Portable).unwrap().run(&resized, &mut expected, 1).unwrap();
+        QConv2d::new(geo.clone(), q, w.clone(), &ws, None, Isa::Portable)
+            .unwrap()
+            .run(&resized, &mut expected, 1)
+            .unwrap();
         for isa in [Isa::Portable].into_iter().chain(fast_isas()) {
-            let kernel = QConv2d::new(geo.clone(), q, w.clone(), &ws, None, isa).unwrap().with_input_resize(resize.clone()).unwrap();
+            let kernel = QConv2d::new(geo.clone(), q, w.clone(), &ws, None, isa)
+                .unwrap()
+                .with_input_resize(resize.clone())
+                .unwrap();
             assert!(kernel.kernel_name().ends_with("_on_bilinear"), "{}", kernel.kernel_name());
-            assert!(kernel.run(&resized, &mut vec![0f32; expected.len()], 1).is_err(), "the resized size is not the input size");
+            assert!(
+                kernel.run(&resized, &mut vec![0f32; expected.len()], 1).is_err(),
+                "the resized size is not the input size"
+            );
             for threads in [1, 2] {
                 let mut got = vec![f32::NAN; expected.len()];
                 pool(threads).install(|| kernel.run(&x, &mut got, threads)).unwrap();
                 for (i, (&g, &e)) in got.iter().zip(&expected).enumerate() {
-                    assert!(g.to_bits() == e.to_bits(), "{} {geo:?} threads {threads}: {g} != {e} at {i}", kernel.kernel_name());
+                    assert!(
+                        g.to_bits() == e.to_bits(),
+                        "{} {geo:?} threads {threads}: {g} != {e} at {i}",
+                        kernel.kernel_name()
+                    );
                 }
             }
         }
         let wrong = Bilinear::new(ci, ihw, (ohw.0 + 1, ohw.1), mode, Isa::Portable).unwrap();
-        let e = QConv2d::new(geo.clone(), q, w.clone(), &ws, None, Isa::Portable).unwrap().with_input_resize(wrong).unwrap_err();
+        let e = QConv2d::new(geo.clone(), q, w.clone(), &ws, None, Isa::Portable)
+            .unwrap()
+            .with_input_resize(wrong)
+            .unwrap_err();
         assert!(e.to_string().contains("cannot feed a convolution"), "{e}");
     }
 }
@@ -290,10 +355,28 @@ fn convolutions_on_a_resized_input_match_resize_then_convolve() {
 #[test]
 fn matrix_products_match_the_reference() {
     let mut rng = ChaCha8Rng::seed_from_u64(11);
-    let quants = [ActivationQuant::int8(0.04, 0), ActivationQuant::int8(0.01, 5), ActivationQuant::uint8(0.02, 128)];
+    let quants = [
+        ActivationQuant::int8(0.04, 0),
+        ActivationQuant::int8(0.01, 5),
+        ActivationQuant::uint8(0.02, 128),
+    ];
     // Odd sizes against every blocking: rows (6 / 4), columns (64 / 16), K (4 / 16 bytes), and
     // several 32-row AMX blocks with partial last ones.
-    let shapes = [(1, 1, 1), (5, 3, 15), (6, 4, 16), (7, 5, 17), (13, 64, 64), (37, 70, 65), (12, 96, 130), (8, 256, 48), (3, 17, 33), (70, 200, 45), (33, 130, 70), (131, 200, 40), (250, 128, 97)];
+    let shapes = [
+        (1, 1, 1),
+        (5, 3, 15),
+        (6, 4, 16),
+        (7, 5, 17),
+        (13, 64, 64),
+        (37, 70, 65),
+        (12, 96, 130),
+        (8, 256, 48),
+        (3, 17, 33),
+        (70, 200, 45),
+        (33, 130, 70),
+        (131, 200, 40),
+        (250, 128, 97),
+    ];
     for (i, &(m, k, n)) in shapes.iter().enumerate() {
         let q = quants[i % quants.len()];
         let x = activations(&mut rng, m * k, &q);
@@ -306,32 +389,58 @@ fn matrix_products_match_the_reference() {
         for r in 0..m {
             for c in 0..n {
                 let d: f64 = (0..k)
-                    .map(|kk| (q.quantize(x[r * k + kk]) as i32 - q.zero_point) as f64 * q.scale as f64 * w[kk * n + c] as f64 * ws[c] as f64)
+                    .map(|kk| {
+                        (q.quantize(x[r * k + kk]) as i32 - q.zero_point) as f64
+                            * q.scale as f64
+                            * w[kk * n + c] as f64
+                            * ws[c] as f64
+                    })
                     .sum::<f64>()
                     + b[c] as f64;
                 let e = expected[r * n + c] as f64;
-                assert!((e - d).abs() <= 1e-4 * d.abs().max(1.0), "{m}x{k}x{n}: reference {e} vs definition {d}");
+                assert!(
+                    (e - d).abs() <= 1e-4 * d.abs().max(1.0),
+                    "{m}x{k}x{n}: reference {e} vs definition {d}"
+                );
             }
         }
         // The residual is added after the bias, in f32: exactly `product + residual`.
         let residual: Vec<f32> = (0..m * n).map(|i| (i % 23) as f32 * 0.37 - 4.0).collect();
-        let with_residual: Vec<f32> = expected.iter().zip(&residual).map(|(&e, &r)| e + r).collect();
+        let with_residual: Vec<f32> =
+            expected.iter().zip(&residual).map(|(&e, &r)| e + r).collect();
         for isa in [Isa::Portable].into_iter().chain(fast_isas()) {
             let kernel = QLinear::new(k, n, q, w.clone(), &ws, Some(&b), isa).unwrap();
             for threads in [1, 2] {
                 let mut got = vec![f32::NAN; m * n];
                 pool(threads).install(|| kernel.run(&x, m, &mut got, threads)).unwrap();
                 for (j, (&g, &e)) in got.iter().zip(&expected).enumerate() {
-                    assert!(g.to_bits() == e.to_bits(), "{} {m}x{k}x{n} threads {threads}: {g} != {e} at {j}", kernel.kernel_name());
+                    assert!(
+                        g.to_bits() == e.to_bits(),
+                        "{} {m}x{k}x{n} threads {threads}: {g} != {e} at {j}",
+                        kernel.kernel_name()
+                    );
                 }
-                pool(threads).install(|| kernel.run_adding(&x, m, Some(&residual), &mut got, threads)).unwrap();
+                pool(threads)
+                    .install(|| kernel.run_adding(&x, m, Some(&residual), &mut got, threads))
+                    .unwrap();
                 for (j, (&g, &e)) in got.iter().zip(&with_residual).enumerate() {
-                    assert!(g.to_bits() == e.to_bits(), "{} {m}x{k}x{n} + residual, threads {threads}: {g} != {e} at {j}", kernel.kernel_name());
+                    assert!(
+                        g.to_bits() == e.to_bits(),
+                        "{} {m}x{k}x{n} + residual, threads {threads}: {g} != {e} at {j}",
+                        kernel.kernel_name()
+                    );
                 }
             }
             // A layer norm of the input rows, done while quantizing: the product of the
             // normalised rows.
-            let norm = edge_depth_kernels::norm::LayerNorm::new(k, 1e-5, (0..k).map(|i| 0.5 + (i % 7) as f32 * 0.1).collect(), (0..k).map(|i| (i % 5) as f32 * 0.2 - 0.4).collect(), Isa::Portable).unwrap();
+            let norm = edge_depth_kernels::norm::LayerNorm::new(
+                k,
+                1e-5,
+                (0..k).map(|i| 0.5 + (i % 7) as f32 * 0.1).collect(),
+                (0..k).map(|i| (i % 5) as f32 * 0.2 - 0.4).collect(),
+                Isa::Portable,
+            )
+            .unwrap();
             let mut normalized = vec![0f32; m * k];
             norm.run(&x, &mut normalized, 1).unwrap();
             let mut expected_normed = vec![0f32; m * n];
@@ -342,10 +451,21 @@ fn matrix_products_match_the_reference() {
                 let mut got = vec![f32::NAN; m * n];
                 pool(threads).install(|| on_norm.run(&x, m, &mut got, threads)).unwrap();
                 for (j, (&g, &e)) in got.iter().zip(&expected_normed).enumerate() {
-                    assert!(g.to_bits() == e.to_bits(), "{} {m}x{k}x{n} threads {threads}: {g} != {e} at {j}", on_norm.kernel_name());
+                    assert!(
+                        g.to_bits() == e.to_bits(),
+                        "{} {m}x{k}x{n} threads {threads}: {g} != {e} at {j}",
+                        on_norm.kernel_name()
+                    );
                 }
             }
-            let wrong = edge_depth_kernels::norm::LayerNorm::new(k + 1, 1e-5, vec![1.0; k + 1], vec![0.0; k + 1], Isa::Portable).unwrap();
+            let wrong = edge_depth_kernels::norm::LayerNorm::new(
+                k + 1,
+                1e-5,
+                vec![1.0; k + 1],
+                vec![0.0; k + 1],
+                Isa::Portable,
+            )
+            .unwrap();
             assert!(kernel.clone().with_input_layer_norm(wrong).is_err());
             let short = &residual[..m * n - 1];
             let e = kernel.run_adding(&x, m, Some(short), &mut vec![0f32; m * n], 1).unwrap_err();
@@ -371,18 +491,26 @@ fn matrix_products_with_gelu_match_the_reference() {
         let reference = plain.clone().with_gelu(true);
         let mut expected = vec![0f32; m * n];
         reference.run(&x, m, &mut expected, 1).unwrap();
-        assert!(pre.iter().any(|&v| v < -1.0) && pre.iter().any(|&v| v > 1.0), "both tails exercised");
+        assert!(
+            pre.iter().any(|&v| v < -1.0) && pre.iter().any(|&v| v > 1.0),
+            "both tails exercised"
+        );
         for (&p, &e) in pre.iter().zip(&expected) {
             assert!((edge_depth_kernels::gelu::gelu(p) - e).abs() <= 1e-6, "reference GELU");
         }
         for isa in fast_isas() {
-            let kernel = QLinear::new(k, n, q, w.clone(), &ws, Some(&b), isa).unwrap().with_gelu(true);
+            let kernel =
+                QLinear::new(k, n, q, w.clone(), &ws, Some(&b), isa).unwrap().with_gelu(true);
             assert!(kernel.kernel_name().ends_with("_gelu"), "{}", kernel.kernel_name());
             for threads in [1, 2] {
                 let mut got = vec![f32::NAN; m * n];
                 pool(threads).install(|| kernel.run(&x, m, &mut got, threads)).unwrap();
                 for (j, (&g, &e)) in got.iter().zip(&expected).enumerate() {
-                    assert!((g - e).abs() <= 2e-6 * (1.0 + e.abs()), "{} {m}x{k}x{n} threads {threads}: {g} vs {e} at {j}", kernel.kernel_name());
+                    assert!(
+                        (g - e).abs() <= 2e-6 * (1.0 + e.abs()),
+                        "{} {m}x{k}x{n} threads {threads}: {g} vs {e} at {j}",
+                        kernel.kernel_name()
+                    );
                 }
             }
         }
@@ -396,7 +524,9 @@ fn matrix_products_with_gelu_match_the_reference() {
 fn each_familys_epilogue_is_stated_named_and_gives_the_reference() {
     use edge_depth_kernels::isa::Epilogue;
     let expected = |isa: Isa| match isa {
-        Isa::Amx | Isa::Avx512Vnni | Isa::Avx2Vnni | Isa::Avx2 => Epilogue { gelu: true, residual: true },
+        Isa::Amx | Isa::Avx512Vnni | Isa::Avx2Vnni | Isa::Avx2 => {
+            Epilogue { gelu: true, residual: true }
+        }
         Isa::NeonDotprod | Isa::Portable => Epilogue { gelu: false, residual: false },
     };
     let mut rng = ChaCha8Rng::seed_from_u64(41);
@@ -405,7 +535,8 @@ fn each_familys_epilogue_is_stated_named_and_gives_the_reference() {
     let x = activations(&mut rng, m * k, &q);
     let w = weights(&mut rng, k * n);
     let residual: Vec<f32> = (0..m * n).map(|i| (i % 17) as f32 * 0.25 - 2.0).collect();
-    let reference = QLinear::new(k, n, q, w.clone(), &[0.004], None, Isa::Portable).unwrap().with_gelu(true);
+    let reference =
+        QLinear::new(k, n, q, w.clone(), &[0.004], None, Isa::Portable).unwrap().with_gelu(true);
     let mut want = vec![0f32; m * n];
     reference.run_adding(&x, m, Some(&residual), &mut want, 1).unwrap();
     for isa in Isa::supported() {
@@ -416,7 +547,11 @@ fn each_familys_epilogue_is_stated_named_and_gives_the_reference() {
         let mut got = vec![f32::NAN; m * n];
         kernel.run_adding(&x, m, Some(&residual), &mut got, 2).unwrap();
         for (j, (&g, &e)) in got.iter().zip(&want).enumerate() {
-            assert!((g - e).abs() <= 2e-6 * (1.0 + e.abs()), "{}: {g} vs {e} at {j}", kernel.kernel_name());
+            assert!(
+                (g - e).abs() <= 2e-6 * (1.0 + e.abs()),
+                "{}: {g} vs {e} at {j}",
+                kernel.kernel_name()
+            );
         }
     }
 }
@@ -437,9 +572,23 @@ fn bad_parameters_are_errors_not_panics() {
     let e = QConv2d::new(geo.clone(), q, vec![0; 36], &[1.0], None, Isa::Portable).unwrap_err();
     assert!(e.0.contains("does not fit"), "{e}");
     let ok = Conv2dGeometry { pads: [1; 4], ..geo };
-    assert!(QConv2d::new(ok.clone(), q, vec![0; 35], &[1.0], None, Isa::Portable).unwrap_err().0.contains("weight has 35"));
-    assert!(QConv2d::new(ok.clone(), q, vec![0; 36], &[1.0, 2.0, 3.0], None, Isa::Portable).unwrap_err().0.contains("weight scale has 3"));
-    assert!(QConv2d::new(ok.clone(), ActivationQuant::int8(0.0, 0), vec![0; 36], &[1.0], None, Isa::Portable).is_err());
+    assert!(QConv2d::new(ok.clone(), q, vec![0; 35], &[1.0], None, Isa::Portable)
+        .unwrap_err()
+        .0
+        .contains("weight has 35"));
+    assert!(QConv2d::new(ok.clone(), q, vec![0; 36], &[1.0, 2.0, 3.0], None, Isa::Portable)
+        .unwrap_err()
+        .0
+        .contains("weight scale has 3"));
+    assert!(QConv2d::new(
+        ok.clone(),
+        ActivationQuant::int8(0.0, 0),
+        vec![0; 36],
+        &[1.0],
+        None,
+        Isa::Portable
+    )
+    .is_err());
     let conv = QConv2d::new(ok, q, vec![0; 36], &[1.0], None, Isa::best()).unwrap();
     assert!(conv.run(&[0.0; 7], &mut [0.0; 8], 1).unwrap_err().0.contains("input has 7"));
     let lin = QLinear::new(4, 3, q, vec![0; 12], &[f32::NAN], None, Isa::Portable);
@@ -452,7 +601,14 @@ fn bad_parameters_are_errors_not_panics() {
 fn fused_attention_matches_the_materialised_softmax() {
     use edge_depth_kernels::attention::{attention_reference, Attention, AttentionShape};
     let mut rng = ChaCha8Rng::seed_from_u64(3);
-    let shapes = [(1, 1, 1, 1, 1), (2, 17, 8, 33, 64), (1, 40, 64, 23, 70), (3, 9, 70, 16, 130), (1, 100, 3, 257, 8), (1, 70, 16, 700, 40)];
+    let shapes = [
+        (1, 1, 1, 1, 1),
+        (2, 17, 8, 33, 64),
+        (1, 40, 64, 23, 70),
+        (3, 9, 70, 16, 130),
+        (1, 100, 3, 257, 8),
+        (1, 70, 16, 700, 40),
+    ];
     for (batch, n, dk, m, dv) in shapes {
         let s = AttentionShape { batch, n, dk, m, dv };
         let a: Vec<f32> = (0..batch * n * dk).map(|_| rng.gen_range(-2.0..2.0)).collect();
@@ -464,16 +620,27 @@ fn fused_attention_matches_the_materialised_softmax() {
             let kernel = Attention::f32(isa).unwrap();
             for threads in [1, 2] {
                 let mut got = vec![f32::NAN; expected.len()];
-                pool(threads).install(|| kernel.run(s, scale, &a, &b, &v, &mut got, threads)).unwrap();
+                pool(threads)
+                    .install(|| kernel.run(s, scale, &a, &b, &v, &mut got, threads))
+                    .unwrap();
                 for (i, (&g, &e)) in got.iter().zip(&expected).enumerate() {
-                    assert!((g - e).abs() <= 2e-5 * (1.0 + e.abs()), "{} threads {threads}: {g} vs {e} at {i}", kernel.kernel_name(&s));
+                    assert!(
+                        (g - e).abs() <= 2e-5 * (1.0 + e.abs()),
+                        "{} threads {threads}: {g} vs {e} at {i}",
+                        kernel.kernel_name(&s)
+                    );
                 }
             }
         }
     }
     let s = AttentionShape { batch: 1, n: 2, dk: 2, m: 2, dv: 2 };
     for isa in Isa::supported() {
-        assert!(Attention::f32(isa).unwrap().run(s, 1.0, &[0.0; 3], &[0.0; 4], &[0.0; 4], &mut [0.0; 4], 1).unwrap_err().0.contains("A has 3"));
+        assert!(Attention::f32(isa)
+            .unwrap()
+            .run(s, 1.0, &[0.0; 3], &[0.0; 4], &[0.0; 4], &mut [0.0; 4], 1)
+            .unwrap_err()
+            .0
+            .contains("A has 3"));
     }
     for isa in Isa::ALL.into_iter().filter(|i| !i.is_supported()) {
         assert!(Attention::f32(isa).unwrap_err().0.contains("do not run on this CPU"));
@@ -485,7 +652,9 @@ fn fused_attention_matches_the_materialised_softmax() {
 /// tens of percent.
 #[test]
 fn bf16_attention_stays_within_bf16_rounding_of_the_reference() {
-    use edge_depth_kernels::attention::{attention_reference, Attention, AttentionPrecision, AttentionShape};
+    use edge_depth_kernels::attention::{
+        attention_reference, Attention, AttentionPrecision, AttentionShape,
+    };
     let kernel = match Attention::new(AttentionPrecision::Bf16, Isa::best()) {
         Ok(k) => k,
         Err(e) => {
@@ -497,7 +666,16 @@ fn bf16_attention_stays_within_bf16_rounding_of_the_reference() {
     let mut rng = ChaCha8Rng::seed_from_u64(5);
     // Odd sizes everywhere: partial query blocks, key chunks, k-steps and column tiles; a head
     // count; dk 8 as position attention has it, 64 as ViT; 7680 keys in the largest.
-    let shapes = [(1, 1, 1, 1, 1), (2, 17, 8, 33, 64), (1, 40, 64, 23, 70), (3, 9, 70, 16, 130), (1, 100, 3, 257, 8), (12, 50, 64, 481, 64), (1, 33, 8, 7680, 64), (1, 20, 24, 120, 192)];
+    let shapes = [
+        (1, 1, 1, 1, 1),
+        (2, 17, 8, 33, 64),
+        (1, 40, 64, 23, 70),
+        (3, 9, 70, 16, 130),
+        (1, 100, 3, 257, 8),
+        (12, 50, 64, 481, 64),
+        (1, 33, 8, 7680, 64),
+        (1, 20, 24, 120, 192),
+    ];
     for (batch, n, dk, m, dv) in shapes {
         let s = AttentionShape { batch, n, dk, m, dv };
         let a: Vec<f32> = (0..batch * n * dk).map(|_| rng.gen_range(-2.0..2.0)).collect();
@@ -533,15 +711,27 @@ fn bf16_attention_stays_within_bf16_rounding_of_the_reference() {
 /// give the dense result, in f32 and in bf16.
 #[test]
 fn attention_reads_interleaved_heads_in_place() {
-    use edge_depth_kernels::attention::{attention_reference, Attention, AttentionLayout, AttentionPrecision, AttentionShape};
+    use edge_depth_kernels::attention::{
+        attention_reference, Attention, AttentionLayout, AttentionPrecision, AttentionShape,
+    };
     let mut rng = ChaCha8Rng::seed_from_u64(13);
     for (samples, tokens, heads, d) in [(1, 481, 12, 64), (2, 37, 3, 24), (1, 5, 2, 7)] {
         let c = heads * d;
-        let qkv: Vec<f32> = (0..samples * tokens * 3 * c).map(|_| rng.gen_range(-1.5..1.5)).collect();
+        let qkv: Vec<f32> =
+            (0..samples * tokens * 3 * c).map(|_| rng.gen_range(-1.5..1.5)).collect();
         let s = AttentionShape { batch: samples * heads, n: tokens, dk: d, m: tokens, dv: d };
-        let layout = AttentionLayout::interleaved_heads(&s, heads, tokens, tokens, [3 * c; 3], [0, c, 2 * c]);
+        let layout = AttentionLayout::interleaved_heads(
+            &s,
+            heads,
+            tokens,
+            tokens,
+            [3 * c; 3],
+            [0, c, 2 * c],
+        );
         // The same attention from dense copies: a [b][t][d], b = K^T [b][d][t], v [b][t][d].
-        let at = |n: usize, t: usize, h: usize, part: usize, e: usize| qkv[(n * tokens + t) * 3 * c + part * c + h * d + e];
+        let at = |n: usize, t: usize, h: usize, part: usize, e: usize| {
+            qkv[(n * tokens + t) * 3 * c + part * c + h * d + e]
+        };
         let (mut a, mut b, mut v) = (Vec::new(), vec![0f32; s.batch * d * tokens], Vec::new());
         for n in 0..samples {
             for h in 0..heads {
@@ -556,7 +746,8 @@ fn attention_reads_interleaved_heads_in_place() {
             }
         }
         let dense = attention_reference(s, 0.3, &a, &b, &v);
-        let mut kernels: Vec<(Attention, f32)> = Isa::supported().into_iter().map(|isa| (Attention::f32(isa).unwrap(), 2e-5)).collect();
+        let mut kernels: Vec<(Attention, f32)> =
+            Isa::supported().into_iter().map(|isa| (Attention::f32(isa).unwrap(), 2e-5)).collect();
         if AttentionPrecision::bf16_supported() {
             kernels.push((Attention::new(AttentionPrecision::Bf16, Isa::best()).unwrap(), 0.03));
         }
@@ -564,13 +755,23 @@ fn attention_reads_interleaved_heads_in_place() {
             let precision = kernel.kernel_name(&s);
             for threads in [1, 2] {
                 let mut got = vec![f32::NAN; samples * tokens * c];
-                pool(threads).install(|| kernel.run_strided(s, &layout, 0.3, &qkv, &qkv, &qkv, &mut got, threads)).unwrap();
+                pool(threads)
+                    .install(|| {
+                        kernel.run_strided(s, &layout, 0.3, &qkv, &qkv, &qkv, &mut got, threads)
+                    })
+                    .unwrap();
                 for n in 0..samples {
                     for h in 0..heads {
                         for t in 0..tokens {
                             for e in 0..d {
-                                let (g, x) = (got[((n * tokens + t) * heads + h) * d + e], dense[(((n * heads + h) * tokens) + t) * d + e]);
-                                assert!((g - x).abs() <= tolerance * (1.0 + x.abs()), "{precision} threads {threads}: {g} vs {x}");
+                                let (g, x) = (
+                                    got[((n * tokens + t) * heads + h) * d + e],
+                                    dense[(((n * heads + h) * tokens) + t) * d + e],
+                                );
+                                assert!(
+                                    (g - x).abs() <= tolerance * (1.0 + x.abs()),
+                                    "{precision} threads {threads}: {g} vs {x}"
+                                );
                             }
                         }
                     }
@@ -578,7 +779,19 @@ fn attention_reads_interleaved_heads_in_place() {
             }
         }
         // An output buffer too short for the layout is an error, not a write past its end.
-        let e = Attention::f32(Isa::best()).unwrap().run_strided(s, &layout, 0.3, &qkv, &qkv, &qkv, &mut vec![0f32; samples * tokens * c - 1], 1).unwrap_err();
+        let e = Attention::f32(Isa::best())
+            .unwrap()
+            .run_strided(
+                s,
+                &layout,
+                0.3,
+                &qkv,
+                &qkv,
+                &qkv,
+                &mut vec![0f32; samples * tokens * c - 1],
+                1,
+            )
+            .unwrap_err();
         assert!(e.0.contains("output has"), "{e}");
     }
 }
@@ -588,26 +801,42 @@ fn attention_reads_interleaved_heads_in_place() {
 fn pointwise_conv_matches_its_definition() {
     use edge_depth_kernels::pointwise::Pointwise;
     let mut rng = ChaCha8Rng::seed_from_u64(19);
-    for (batch, ci, co, plane, relu) in [(1, 32, 1, 122_880, true), (2, 5, 4, 4097, false), (1, 1, 2, 3, true)] {
+    for (batch, ci, co, plane, relu) in
+        [(1, 32, 1, 122_880, true), (2, 5, 4, 4097, false), (1, 1, 2, 3, true)]
+    {
         let x: Vec<f32> = (0..batch * ci * plane).map(|_| rng.gen_range(-1.0..1.0)).collect();
         let w: Vec<f32> = (0..co * ci).map(|_| rng.gen_range(-1.0..1.0)).collect();
         let b: Vec<f32> = (0..co).map(|_| rng.gen_range(-0.5..0.5)).collect();
-        for (k, threads) in Isa::supported().into_iter().flat_map(|isa| [1, 2].map(|t| (Pointwise::new(ci, co, w.clone(), Some(b.clone()), relu, isa).unwrap(), t))) {
+        for (k, threads) in Isa::supported().into_iter().flat_map(|isa| {
+            [1, 2].map(|t| {
+                (Pointwise::new(ci, co, w.clone(), Some(b.clone()), relu, isa).unwrap(), t)
+            })
+        }) {
             let mut got = vec![f32::NAN; batch * co * plane];
             pool(threads).install(|| k.run(&x, batch, plane, &mut got, threads)).unwrap();
             for n in 0..batch {
                 for o in 0..co {
                     for p in (0..plane).step_by(97).chain([plane - 1]) {
-                        let d = b[o] as f64 + (0..ci).map(|c| w[o * ci + c] as f64 * x[(n * ci + c) * plane + p] as f64).sum::<f64>();
+                        let d = b[o] as f64
+                            + (0..ci)
+                                .map(|c| w[o * ci + c] as f64 * x[(n * ci + c) * plane + p] as f64)
+                                .sum::<f64>();
                         let d = if relu { d.max(0.0) } else { d };
                         let g = got[(n * co + o) * plane + p] as f64;
-                        assert!((g - d).abs() < 1e-4, "{:?} {batch}x{ci}->{co} at {p}: {g} vs {d}", k.isa);
+                        assert!(
+                            (g - d).abs() < 1e-4,
+                            "{:?} {batch}x{ci}->{co} at {p}: {g} vs {d}",
+                            k.isa
+                        );
                     }
                 }
             }
         }
     }
-    assert!(Pointwise::new(4, 5, vec![0.0; 20], None, false, Isa::Portable).unwrap_err().0.contains("1 to 4 outputs"));
+    assert!(Pointwise::new(4, 5, vec![0.0; 20], None, false, Isa::Portable)
+        .unwrap_err()
+        .0
+        .contains("1 to 4 outputs"));
     let k = Pointwise::new(2, 1, vec![1.0; 2], None, false, Isa::best()).unwrap();
     assert!(k.run(&[0.0; 5], 1, 3, &mut [0.0; 3], 1).unwrap_err().0.contains("input has 5"));
 }
@@ -618,8 +847,15 @@ fn pointwise_conv_matches_its_definition() {
 fn group_and_layer_norm_match_their_definitions() {
     use edge_depth_kernels::norm::{GroupNorm, LayerNorm};
     let mut rng = ChaCha8Rng::seed_from_u64(9);
-    for (batch, channels, spatial, groups, relu) in [(1, 64, 7680, 32, true), (2, 6, 5, 3, false), (1, 32, 1, 32, true), (1, 256, 121, 32, false)] {
-        let x: Vec<f32> = (0..batch * channels * spatial).map(|_| rng.gen_range(-1.0..1.0) * 3.0 + 40.0).collect();
+    for (batch, channels, spatial, groups, relu) in [
+        (1, 64, 7680, 32, true),
+        (2, 6, 5, 3, false),
+        (1, 32, 1, 32, true),
+        (1, 256, 121, 32, false),
+    ] {
+        let x: Vec<f32> = (0..batch * channels * spatial)
+            .map(|_| rng.gen_range(-1.0..1.0) * 3.0 + 40.0)
+            .collect();
         let gamma: Vec<f32> = (0..channels).map(|_| rng.gen_range(-2.0..2.0)).collect();
         let beta: Vec<f32> = (0..channels).map(|_| rng.gen_range(-1.0..1.0)).collect();
         let per = channels / groups * spatial;
@@ -634,11 +870,25 @@ fn group_and_layer_norm_match_their_definitions() {
             }
         }
         for (isa, threads) in Isa::supported().into_iter().flat_map(|isa| [(isa, 1), (isa, 2)]) {
-            let p = GroupNorm::new(batch, channels, spatial, groups, 1e-5, gamma.clone(), beta.clone(), relu, isa).unwrap();
+            let p = GroupNorm::new(
+                batch,
+                channels,
+                spatial,
+                groups,
+                1e-5,
+                gamma.clone(),
+                beta.clone(),
+                relu,
+                isa,
+            )
+            .unwrap();
             let mut got = vec![f32::NAN; x.len()];
             pool(threads).install(|| p.run(&x, &mut got, threads)).unwrap();
             let worst = got.iter().zip(&expected).map(|(g, e)| (g - e).abs()).fold(0f32, f32::max);
-            assert!(worst < 2e-4, "{isa} group norm {batch}x{channels}x{spatial}/{groups}: worst {worst}");
+            assert!(
+                worst < 2e-4,
+                "{isa} group norm {batch}x{channels}x{spatial}/{groups}: worst {worst}"
+            );
         }
     }
     // With a residual added before the ReLU: relu(norm(x) + r).
@@ -646,7 +896,18 @@ fn group_and_layer_norm_match_their_definitions() {
     let x: Vec<f32> = (0..channels * spatial).map(|_| rng.gen_range(-1.0..1.0)).collect();
     let r: Vec<f32> = (0..channels * spatial).map(|_| rng.gen_range(-1.0..1.0)).collect();
     for isa in Isa::supported() {
-        let plain = GroupNorm::new(1, channels, spatial, 4, 1e-5, vec![0.7; channels], vec![0.1; channels], false, isa).unwrap();
+        let plain = GroupNorm::new(
+            1,
+            channels,
+            spatial,
+            4,
+            1e-5,
+            vec![0.7; channels],
+            vec![0.1; channels],
+            false,
+            isa,
+        )
+        .unwrap();
         let mut normed = vec![0f32; x.len()];
         plain.run(&x, &mut normed, 1).unwrap();
         let with_relu = GroupNorm { relu: true, ..plain.clone() };
@@ -656,12 +917,34 @@ fn group_and_layer_norm_match_their_definitions() {
             assert!((g - (n + r).max(0.0)).abs() < 1e-6, "{isa}: {g} vs relu({n} + {r})");
         }
     }
-    let with_relu = GroupNorm::new(1, channels, spatial, 4, 1e-5, vec![0.7; channels], vec![0.1; channels], true, Isa::best()).unwrap();
+    let with_relu = GroupNorm::new(
+        1,
+        channels,
+        spatial,
+        4,
+        1e-5,
+        vec![0.7; channels],
+        vec![0.1; channels],
+        true,
+        Isa::best(),
+    )
+    .unwrap();
     let mut got = vec![0f32; x.len()];
-    assert!(with_relu.run_with_residual(&x, Some(&r[1..]), &mut got, 1).unwrap_err().0.contains("residual"));
-    assert!(GroupNorm::new(1, 10, 4, 3, 1e-5, vec![1.0; 10], vec![0.0; 10], false, Isa::Portable).unwrap_err().0.contains("do not split"));
-    assert!(GroupNorm::new(1, 9, 4, 3, 1e-5, vec![1.0; 8], vec![0.0; 9], false, Isa::Portable).unwrap_err().0.contains("8 scales"));
-    let p = GroupNorm::new(1, 9, 4, 3, 1e-5, vec![1.0; 9], vec![0.0; 9], false, Isa::best()).unwrap();
+    assert!(with_relu
+        .run_with_residual(&x, Some(&r[1..]), &mut got, 1)
+        .unwrap_err()
+        .0
+        .contains("residual"));
+    assert!(GroupNorm::new(1, 10, 4, 3, 1e-5, vec![1.0; 10], vec![0.0; 10], false, Isa::Portable)
+        .unwrap_err()
+        .0
+        .contains("do not split"));
+    assert!(GroupNorm::new(1, 9, 4, 3, 1e-5, vec![1.0; 8], vec![0.0; 9], false, Isa::Portable)
+        .unwrap_err()
+        .0
+        .contains("8 scales"));
+    let p =
+        GroupNorm::new(1, 9, 4, 3, 1e-5, vec![1.0; 9], vec![0.0; 9], false, Isa::best()).unwrap();
     assert!(p.run(&[0.0; 35], &mut [0.0; 36], 1).unwrap_err().0.contains("input has 35"));
 
     for (rows, cols) in [(481, 768), (3, 5), (1, 1)] {
@@ -673,7 +956,8 @@ fn group_and_layer_norm_match_their_definitions() {
             let mean = xr.iter().map(|&v| v as f64).sum::<f64>() / cols as f64;
             let var = xr.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / cols as f64;
             for (c, (&v, e)) in xr.iter().zip(er.iter_mut()).enumerate() {
-                *e = ((v as f64 - mean) / (var + 1e-6).sqrt() * gamma[c] as f64 + beta[c] as f64) as f32;
+                *e = ((v as f64 - mean) / (var + 1e-6).sqrt() * gamma[c] as f64 + beta[c] as f64)
+                    as f32;
             }
         }
         for (isa, threads) in Isa::supported().into_iter().flat_map(|isa| [(isa, 1), (isa, 2)]) {
@@ -684,7 +968,10 @@ fn group_and_layer_norm_match_their_definitions() {
             assert!(worst < 2e-4, "{isa} layer norm {rows}x{cols}: worst {worst}");
         }
     }
-    assert!(LayerNorm::new(4, 1e-6, vec![1.0; 3], vec![0.0; 4], Isa::Portable).unwrap_err().0.contains("3 scales"));
+    assert!(LayerNorm::new(4, 1e-6, vec![1.0; 3], vec![0.0; 4], Isa::Portable)
+        .unwrap_err()
+        .0
+        .contains("3 scales"));
     let p = LayerNorm::new(4, 1e-6, vec![1.0; 4], vec![0.0; 4], Isa::best()).unwrap();
     assert!(p.run(&[0.0; 6], &mut [0.0; 6], 1).unwrap_err().0.contains("rows of 4"));
 }
@@ -694,29 +981,55 @@ fn gated_channel_transformation_matches_its_definition() {
     use edge_depth_kernels::norm::Gct;
     let mut rng = ChaCha8Rng::seed_from_u64(29);
     for (batch, channels, spatial) in [(1, 3, 1), (1, 16, 37), (2, 24, 160)] {
-        let x: Vec<f32> = (0..batch * channels * spatial).map(|_| rng.gen_range(-2.0..2.0)).collect();
-        let param = |rng: &mut ChaCha8Rng| (0..channels).map(|_| rng.gen_range(-1.0..1.0)).collect::<Vec<f32>>();
+        let x: Vec<f32> =
+            (0..batch * channels * spatial).map(|_| rng.gen_range(-2.0..2.0)).collect();
+        let param = |rng: &mut ChaCha8Rng| {
+            (0..channels).map(|_| rng.gen_range(-1.0..1.0)).collect::<Vec<f32>>()
+        };
         let (alpha, gamma, beta) = (param(&mut rng), param(&mut rng), param(&mut rng));
         for (isa, threads) in Isa::supported().into_iter().flat_map(|isa| [(isa, 1), (isa, 2)]) {
-            let k = Gct::new(batch, channels, spatial, 1e-5, 1e-5, alpha.clone(), gamma.clone(), beta.clone(), isa).unwrap();
+            let k = Gct::new(
+                batch,
+                channels,
+                spatial,
+                1e-5,
+                1e-5,
+                alpha.clone(),
+                gamma.clone(),
+                beta.clone(),
+                isa,
+            )
+            .unwrap();
             let mut y = vec![f32::NAN; x.len()];
             pool(threads).install(|| k.run(&x, &mut y, threads)).unwrap();
             for b in 0..batch {
-                let plane = |c: usize| &x[(b * channels + c) * spatial..(b * channels + c + 1) * spatial];
-                let e: Vec<f64> = (0..channels).map(|c| (plane(c).iter().map(|&v| v as f64 * v as f64).sum::<f64>() + 1e-5).sqrt() * alpha[c] as f64).collect();
+                let plane =
+                    |c: usize| &x[(b * channels + c) * spatial..(b * channels + c + 1) * spatial];
+                let e: Vec<f64> = (0..channels)
+                    .map(|c| {
+                        (plane(c).iter().map(|&v| v as f64 * v as f64).sum::<f64>() + 1e-5).sqrt()
+                            * alpha[c] as f64
+                    })
+                    .collect();
                 let rms = (e.iter().map(|v| v * v).sum::<f64>() / channels as f64 + 1e-5).sqrt();
                 for c in 0..channels {
                     let gate = 1.0 + (e[c] * gamma[c] as f64 / rms + beta[c] as f64).tanh();
                     for (i, &v) in plane(c).iter().enumerate() {
-                        let (want, got) = (v as f64 * gate, y[(b * channels + c) * spatial + i] as f64);
-                        assert!((want - got).abs() <= 1e-5 * want.abs().max(1.0), "{isa} {batch}x{channels}x{spatial} threads {threads}: {got} vs {want}");
+                        let (want, got) =
+                            (v as f64 * gate, y[(b * channels + c) * spatial + i] as f64);
+                        assert!(
+                            (want - got).abs() <= 1e-5 * want.abs().max(1.0),
+                            "{isa} {batch}x{channels}x{spatial} threads {threads}: {got} vs {want}"
+                        );
                     }
                 }
             }
         }
     }
-    assert!(Gct::new(1, 4, 8, 1e-5, 1e-5, vec![1.0; 3], vec![1.0; 4], vec![0.0; 4], Isa::Portable).is_err());
-    let k = Gct::new(1, 4, 8, 1e-5, 1e-5, vec![1.0; 4], vec![1.0; 4], vec![0.0; 4], Isa::best()).unwrap();
+    assert!(Gct::new(1, 4, 8, 1e-5, 1e-5, vec![1.0; 3], vec![1.0; 4], vec![0.0; 4], Isa::Portable)
+        .is_err());
+    let k = Gct::new(1, 4, 8, 1e-5, 1e-5, vec![1.0; 4], vec![1.0; 4], vec![0.0; 4], Isa::best())
+        .unwrap();
     assert!(k.run(&[0.0; 31], &mut [0.0; 32], 1).is_err());
 }
 
@@ -725,10 +1038,18 @@ fn max_pool_matches_its_definition() {
     use edge_depth_kernels::pool::MaxPool2d;
     let mut rng = ChaCha8Rng::seed_from_u64(31);
     // The ResNet stem's 3x3 / 2 with TF-style pads, symmetric pads, none, a rectangular window.
-    for (planes, h, w, k, s, pads) in [(3, 9, 13, [3, 3], [2, 2], [0, 0, 1, 1]), (2, 8, 8, [3, 3], [2, 2], [1, 1, 1, 1]), (4, 7, 5, [2, 2], [1, 1], [0; 4]), (1, 6, 11, [3, 1], [1, 2], [1, 0, 1, 0])] {
+    for (planes, h, w, k, s, pads) in [
+        (3, 9, 13, [3, 3], [2, 2], [0, 0, 1, 1]),
+        (2, 8, 8, [3, 3], [2, 2], [1, 1, 1, 1]),
+        (4, 7, 5, [2, 2], [1, 1], [0; 4]),
+        (1, 6, 11, [3, 1], [1, 2], [1, 0, 1, 0]),
+    ] {
         let x: Vec<f32> = (0..planes * h * w).map(|_| rng.gen_range(-5.0..5.0)).collect();
         let (oh, ow) = MaxPool2d::new(planes, (h, w), k, s, pads, Isa::Portable).unwrap().output;
-        assert_eq!((oh, ow), ((h + pads[0] + pads[2] - k[0]) / s[0] + 1, (w + pads[1] + pads[3] - k[1]) / s[1] + 1));
+        assert_eq!(
+            (oh, ow),
+            ((h + pads[0] + pads[2] - k[0]) / s[0] + 1, (w + pads[1] + pads[3] - k[1]) / s[1] + 1)
+        );
         for (isa, threads) in Isa::supported().into_iter().flat_map(|isa| [(isa, 1), (isa, 2)]) {
             let p = MaxPool2d::new(planes, (h, w), k, s, pads, isa).unwrap();
             let mut y = vec![f32::NAN; planes * oh * ow];
@@ -739,13 +1060,20 @@ fn max_pool_matches_its_definition() {
                         let mut want = f32::NEG_INFINITY;
                         for ky in 0..k[0] {
                             for kx in 0..k[1] {
-                                let (iy, ix) = ((oy * s[0] + ky) as isize - pads[0] as isize, (ox * s[1] + kx) as isize - pads[1] as isize);
+                                let (iy, ix) = (
+                                    (oy * s[0] + ky) as isize - pads[0] as isize,
+                                    (ox * s[1] + kx) as isize - pads[1] as isize,
+                                );
                                 if iy >= 0 && ix >= 0 && (iy as usize) < h && (ix as usize) < w {
                                     want = want.max(x[(c * h + iy as usize) * w + ix as usize]);
                                 }
                             }
                         }
-                        assert_eq!(y[(c * oh + oy) * ow + ox], want, "{isa} {planes}x{h}x{w} k {k:?} s {s:?} pads {pads:?} at {c},{oy},{ox}");
+                        assert_eq!(
+                            y[(c * oh + oy) * ow + ox],
+                            want,
+                            "{isa} {planes}x{h}x{w} k {k:?} s {s:?} pads {pads:?} at {c},{oy},{ox}"
+                        );
                     }
                 }
             }
@@ -762,16 +1090,28 @@ fn bilinear_resize_follows_the_onnx_coordinate_modes() {
     use edge_depth_kernels::resize::{Bilinear, CoordinateMode};
     let (c, ih, iw) = (3, 5, 7);
     let x: Vec<f32> = (0..c * ih * iw).map(|i| (i * 13 % 29) as f32).collect();
-    let cases = [(CoordinateMode::HalfPixel, 10, 14), (CoordinateMode::AlignCorners, 9, 13), (CoordinateMode::HalfPixel, 3, 4), (CoordinateMode::AlignCorners, 1, 1), (CoordinateMode::HalfPixel, 11, 37)];
-    for (isa, (mode, oh, ow)) in Isa::supported().into_iter().flat_map(|isa| cases.map(|c| (isa, c))) {
+    let cases = [
+        (CoordinateMode::HalfPixel, 10, 14),
+        (CoordinateMode::AlignCorners, 9, 13),
+        (CoordinateMode::HalfPixel, 3, 4),
+        (CoordinateMode::AlignCorners, 1, 1),
+        (CoordinateMode::HalfPixel, 11, 37),
+    ];
+    for (isa, (mode, oh, ow)) in
+        Isa::supported().into_iter().flat_map(|isa| cases.map(|c| (isa, c)))
+    {
         let r = Bilinear::new(c, (ih, iw), (oh, ow), mode, isa).unwrap();
         let mut got = vec![0f32; c * oh * ow];
         r.run(&x, &mut got, 1).unwrap();
         // The ONNX definition, in f64.
         let coord = |o: usize, inp: usize, out: usize| -> f64 {
             match mode {
-                CoordinateMode::HalfPixel => ((o as f64 + 0.5) * inp as f64 / out as f64 - 0.5).clamp(0.0, (inp - 1) as f64),
-                CoordinateMode::AlignCorners if out > 1 => o as f64 * (inp - 1) as f64 / (out - 1) as f64,
+                CoordinateMode::HalfPixel => {
+                    ((o as f64 + 0.5) * inp as f64 / out as f64 - 0.5).clamp(0.0, (inp - 1) as f64)
+                }
+                CoordinateMode::AlignCorners if out > 1 => {
+                    o as f64 * (inp - 1) as f64 / (out - 1) as f64
+                }
                 CoordinateMode::AlignCorners => 0.0,
             }
         };
@@ -783,9 +1123,13 @@ fn bilinear_resize_follows_the_onnx_coordinate_modes() {
                     let (y1, x1) = ((y0 + 1).min(ih - 1), (x0 + 1).min(iw - 1));
                     let (wy, wx) = (y - y0 as f64, xx - x0 as f64);
                     let p = |yy: usize, xq: usize| x[(ch * ih + yy) * iw + xq] as f64;
-                    let e = (1.0 - wy) * ((1.0 - wx) * p(y0, x0) + wx * p(y0, x1)) + wy * ((1.0 - wx) * p(y1, x0) + wx * p(y1, x1));
+                    let e = (1.0 - wy) * ((1.0 - wx) * p(y0, x0) + wx * p(y0, x1))
+                        + wy * ((1.0 - wx) * p(y1, x0) + wx * p(y1, x1));
                     let g = got[(ch * oh + oy) * ow + ox] as f64;
-                    assert!((g - e).abs() < 1e-4, "{isa} {mode:?} {oh}x{ow} at {ch},{oy},{ox}: {g} vs {e}");
+                    assert!(
+                        (g - e).abs() < 1e-4,
+                        "{isa} {mode:?} {oh}x{ow} at {ch},{oy},{ox}: {g} vs {e}"
+                    );
                 }
             }
         }

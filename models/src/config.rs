@@ -114,7 +114,9 @@ impl Config {
             "hybrid" => Ok(Self::hybrid()),
             "vit" => Ok(Self::vit()),
             "tiny" => Ok(Self::tiny()),
-            other => Err(Error::Config(format!("unknown configuration {other:?} (known: hybrid, vit, tiny)"))),
+            other => Err(Error::Config(format!(
+                "unknown configuration {other:?} (known: hybrid, vit, tiny)"
+            ))),
         }
     }
 
@@ -134,7 +136,10 @@ impl Config {
             ));
         }
         if self.vit_width % self.vit_heads != 0 {
-            return bad(format!("vit_width {} not divisible by {} heads", self.vit_width, self.vit_heads));
+            return bad(format!(
+                "vit_width {} not divisible by {} heads",
+                self.vit_width, self.vit_heads
+            ));
         }
         if self.hooks.iter().any(|&h| h >= self.vit_depth) {
             return bad(format!("hooks {:?} beyond {} ViT blocks", self.hooks, self.vit_depth));
@@ -142,7 +147,10 @@ impl Config {
         for (i, &c) in self.level_widths.iter().enumerate() {
             // ACM works at C/4 channels and the position attention at (C/4)/8.
             if c % 32 != 0 {
-                return bad(format!("level {} width {c} must be a multiple of 32 (ACM uses C/4 and C/32)", i + 1));
+                return bad(format!(
+                    "level {} width {c} must be a multiple of 32 (ACM uses C/4 and C/32)",
+                    i + 1
+                ));
             }
         }
         for level in 1..4 {
@@ -163,7 +171,10 @@ impl Config {
                 }
             }
             if self.level_widths[0] != stage_widths[0] || self.level_widths[1] != stage_widths[1] {
-                return bad("hybrid levels 1-2 are ResNet stages 0-1: level_widths must match stage_widths".into());
+                return bad(
+                    "hybrid levels 1-2 are ResNet stages 0-1: level_widths must match stage_widths"
+                        .into(),
+                );
             }
         }
         Ok(())

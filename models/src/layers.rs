@@ -60,15 +60,33 @@ impl Builder {
     }
 
     /// Reads a PyTorch Conv2d's weight [out, in, k, k] and, if `bias`, its bias.
-    pub fn conv_weights(&mut self, prefix: &str, cin: usize, cout: usize, k: usize, bias: bool) -> ConvWeights {
+    pub fn conv_weights(
+        &mut self,
+        prefix: &str,
+        cin: usize,
+        cout: usize,
+        k: usize,
+        bias: bool,
+    ) -> ConvWeights {
         let fan_in = cin * k * k;
-        let weight = self.w.take(&Self::join(prefix, "weight"), &[cout, cin, k, k], Init::fan_in(fan_in));
-        let bias = bias.then(|| self.w.take(&Self::join(prefix, "bias"), &[cout], Init::fan_in(fan_in)));
+        let weight =
+            self.w.take(&Self::join(prefix, "weight"), &[cout, cin, k, k], Init::fan_in(fan_in));
+        let bias =
+            bias.then(|| self.w.take(&Self::join(prefix, "bias"), &[cout], Init::fan_in(fan_in)));
         ConvWeights { weight, bias }
     }
 
     /// Emits a Conv node from already-read weights. `name` is the node's dotted path.
-    pub fn conv_node(&mut self, name: &str, x: &Value, cw: ConvWeights, cout: usize, k: usize, stride: usize, pads: Pads) -> Value {
+    pub fn conv_node(
+        &mut self,
+        name: &str,
+        x: &Value,
+        cw: ConvWeights,
+        cout: usize,
+        k: usize,
+        stride: usize,
+        pads: Pads,
+    ) -> Value {
         let [n, cin, h, w] = x.shape[..] else { panic!("conv input {} is not 4-D", x.name) };
         let oh = conv_out(h, k, stride, pads.top, pads.bottom);
         let ow = conv_out(w, k, stride, pads.left, pads.right);
@@ -88,21 +106,45 @@ impl Builder {
             vec![
                 ("kernel_shape", Attr::Ints(vec![k as i64, k as i64])),
                 ("strides", Attr::Ints(vec![stride as i64, stride as i64])),
-                ("pads", Attr::Ints(vec![pads.top as i64, pads.left as i64, pads.bottom as i64, pads.right as i64])),
+                (
+                    "pads",
+                    Attr::Ints(vec![
+                        pads.top as i64,
+                        pads.left as i64,
+                        pads.bottom as i64,
+                        pads.right as i64,
+                    ]),
+                ),
             ],
             vec![n, cout, oh, ow],
         )
     }
 
     /// `nn.Conv2d(cin, cout, k, stride, padding)` read from `prefix`.
-    pub fn conv(&mut self, prefix: &str, x: &Value, cout: usize, k: usize, stride: usize, pads: Pads, bias: bool) -> Value {
+    pub fn conv(
+        &mut self,
+        prefix: &str,
+        x: &Value,
+        cout: usize,
+        k: usize,
+        stride: usize,
+        pads: Pads,
+        bias: bool,
+    ) -> Value {
         let cw = self.conv_weights(prefix, x.shape[1], cout, k, bias);
         self.conv_node(prefix, x, cw, cout, k, stride, pads)
     }
 
     /// timm's StdConv2dSame (eps 1e-8): the weight is standardised per output channel, a constant
     /// transform that we fold here instead of exporting the training-mode BatchNorm it uses.
-    pub fn std_conv_same(&mut self, prefix: &str, x: &Value, cout: usize, k: usize, stride: usize) -> Value {
+    pub fn std_conv_same(
+        &mut self,
+        prefix: &str,
+        x: &Value,
+        cout: usize,
+        k: usize,
+        stride: usize,
+    ) -> Value {
         let cin = x.shape[1];
         let mut cw = self.conv_weights(prefix, cin, cout, k, false);
         let per = cin * k * k;
@@ -120,7 +162,15 @@ impl Builder {
 
     /// `Conv2d(bias=False)` followed by an inference-mode `BatchNorm2d` (eps 1e-5), folded into
     /// one convolution with bias.
-    pub fn conv_bn(&mut self, conv_prefix: &str, bn_prefix: &str, x: &Value, cout: usize, k: usize, pads: Pads) -> Value {
+    pub fn conv_bn(
+        &mut self,
+        conv_prefix: &str,
+        bn_prefix: &str,
+        x: &Value,
+        cout: usize,
+        k: usize,
+        pads: Pads,
+    ) -> Value {
         let mut cw = self.conv_weights(conv_prefix, x.shape[1], cout, k, false);
         let gamma = self.w.take(&Self::join(bn_prefix, "weight"), &[cout], Init::Const(1.0));
         let beta = self.w.take(&Self::join(bn_prefix, "bias"), &[cout], Init::Const(0.0));
@@ -144,7 +194,8 @@ impl Builder {
         let [n, cin, h, w] = x.shape[..] else { panic!("deconv input {} is not 4-D", x.name) };
         // PyTorch computes fan_in of a transposed conv from weight.size(1) * k * k.
         let fan_in = cout * k * k;
-        let wt = self.w.take(&Self::join(prefix, "weight"), &[cin, cout, k, k], Init::fan_in(fan_in));
+        let wt =
+            self.w.take(&Self::join(prefix, "weight"), &[cin, cout, k, k], Init::fan_in(fan_in));
         let b = self.w.take(&Self::join(prefix, "bias"), &[cout], Init::fan_in(fan_in));
         let wv = self.g.weight(&Self::join(prefix, "weight"), &[cin, cout, k, k], wt);
         let bv = self.g.weight(&Self::join(prefix, "bias"), &[cout], b);
@@ -181,7 +232,13 @@ impl Builder {
         if let Some(last) = shape.last_mut() {
             *last = out;
         }
-        let mm = self.g.node("MatMul", &Self::join(prefix, "matmul"), &[&x.name, &wv.name], vec![], shape.clone());
+        let mm = self.g.node(
+            "MatMul",
+            &Self::join(prefix, "matmul"),
+            &[&x.name, &wv.name],
+            vec![],
+            shape.clone(),
+        );
         self.g.node("Add", prefix, &[&mm.name, &bv.name], vec![], shape)
     }
 
@@ -207,8 +264,15 @@ impl Builder {
         let [n, c, h, w] = x.shape[..] else { panic!("group norm input {} is not 4-D", x.name) };
         let gamma = self.w.take(&Self::join(prefix, "weight"), &[c], Init::Const(1.0));
         let beta = self.w.take(&Self::join(prefix, "bias"), &[c], Init::Const(0.0));
-        let shape_g = self.g.ints(&Self::join(prefix, "group_shape"), &[n as i64, groups as i64, -1]);
-        let xg = self.g.node("Reshape", &Self::join(prefix, "to_groups"), &[&x.name, &shape_g.name], vec![], vec![n, groups, c / groups * h * w]);
+        let shape_g =
+            self.g.ints(&Self::join(prefix, "group_shape"), &[n as i64, groups as i64, -1]);
+        let xg = self.g.node(
+            "Reshape",
+            &Self::join(prefix, "to_groups"),
+            &[&x.name, &shape_g.name],
+            vec![],
+            vec![n, groups, c / groups * h * w],
+        );
         // InstanceNormalization's own scale/bias stay at identity; the learned affine is per channel.
         let ones = self.g.weight(&Self::join(prefix, "unit_scale"), &[groups], vec![1.0; groups]);
         let zeros = self.g.weight(&Self::join(prefix, "unit_bias"), &[groups], vec![0.0; groups]);
@@ -219,12 +283,31 @@ impl Builder {
             vec![("epsilon", Attr::Float(1e-5))],
             xg.shape.clone(),
         );
-        let shape_back = self.g.ints(&Self::join(prefix, "shape"), &[n as i64, c as i64, h as i64, w as i64]);
-        let y = self.g.node("Reshape", &Self::join(prefix, "from_groups"), &[&normed.name, &shape_back.name], vec![], x.shape.clone());
+        let shape_back =
+            self.g.ints(&Self::join(prefix, "shape"), &[n as i64, c as i64, h as i64, w as i64]);
+        let y = self.g.node(
+            "Reshape",
+            &Self::join(prefix, "from_groups"),
+            &[&normed.name, &shape_back.name],
+            vec![],
+            x.shape.clone(),
+        );
         let gv = self.g.weight(&Self::join(prefix, "weight"), &[c, 1, 1], gamma);
         let bv = self.g.weight(&Self::join(prefix, "bias"), &[c, 1, 1], beta);
-        let y = self.g.node("Mul", &Self::join(prefix, "scale"), &[&y.name, &gv.name], vec![], x.shape.clone());
-        let y = self.g.node("Add", &Self::join(prefix, "shift"), &[&y.name, &bv.name], vec![], x.shape.clone());
+        let y = self.g.node(
+            "Mul",
+            &Self::join(prefix, "scale"),
+            &[&y.name, &gv.name],
+            vec![],
+            x.shape.clone(),
+        );
+        let y = self.g.node(
+            "Add",
+            &Self::join(prefix, "shift"),
+            &[&y.name, &bv.name],
+            vec![],
+            x.shape.clone(),
+        );
         if relu {
             self.relu(&Self::join(prefix, "act"), &y)
         } else {
@@ -255,7 +338,13 @@ impl Builder {
         let sqrt2 = self.g.scalar(&format!("{name}.sqrt2"), std::f32::consts::SQRT_2);
         let one = self.g.scalar(&format!("{name}.one"), 1.0);
         let half = self.g.scalar(&format!("{name}.half"), 0.5);
-        let d = self.g.node("Div", &format!("{name}.div"), &[&x.name, &sqrt2.name], vec![], x.shape.clone());
+        let d = self.g.node(
+            "Div",
+            &format!("{name}.div"),
+            &[&x.name, &sqrt2.name],
+            vec![],
+            x.shape.clone(),
+        );
         let e = self.unary("Erf", &format!("{name}.erf"), &d);
         let e1 = self.add(&format!("{name}.add"), &e, &one);
         let xm = self.mul(&format!("{name}.mul"), x, &e1);
@@ -271,13 +360,25 @@ impl Builder {
 
     pub fn transpose(&mut self, name: &str, x: &Value, perm: &[usize]) -> Value {
         let shape = perm.iter().map(|&p| x.shape[p]).collect();
-        self.g.node("Transpose", name, &[&x.name], vec![("perm", Attr::Ints(perm.iter().map(|&p| p as i64).collect()))], shape)
+        self.g.node(
+            "Transpose",
+            name,
+            &[&x.name],
+            vec![("perm", Attr::Ints(perm.iter().map(|&p| p as i64).collect()))],
+            shape,
+        )
     }
 
     /// Batched matrix product of two activations (counted as multiply-adds).
     pub fn matmul(&mut self, name: &str, a: &Value, b: &Value) -> Value {
         let r = a.shape.len();
-        assert_eq!(a.shape[r - 1], b.shape[b.shape.len() - 2], "matmul {name}: {:?} x {:?}", a.shape, b.shape);
+        assert_eq!(
+            a.shape[r - 1],
+            b.shape[b.shape.len() - 2],
+            "matmul {name}: {:?} x {:?}",
+            a.shape,
+            b.shape
+        );
         let mut shape = a.shape.clone();
         shape[r - 1] = b.last_dim();
         let batch: usize = a.shape[..r - 2].iter().product();
@@ -290,14 +391,27 @@ impl Builder {
     }
 
     /// Bilinear resize of an NCHW map to (oh, ow); `align_corners` as in PyTorch's interpolate.
-    pub fn resize_bilinear(&mut self, name: &str, x: &Value, oh: usize, ow: usize, align_corners: bool) -> Value {
-        let sizes = self.g.ints(&format!("{name}.sizes"), &[x.shape[0] as i64, x.shape[1] as i64, oh as i64, ow as i64]);
+    pub fn resize_bilinear(
+        &mut self,
+        name: &str,
+        x: &Value,
+        oh: usize,
+        ow: usize,
+        align_corners: bool,
+    ) -> Value {
+        let sizes = self.g.ints(
+            &format!("{name}.sizes"),
+            &[x.shape[0] as i64, x.shape[1] as i64, oh as i64, ow as i64],
+        );
         let mode = if align_corners { "align_corners" } else { "half_pixel" };
         self.g.node(
             "Resize",
             name,
             &[&x.name, "", "", &sizes.name],
-            vec![("mode", Attr::Str("linear")), ("coordinate_transformation_mode", Attr::Str(mode))],
+            vec![
+                ("mode", Attr::Str("linear")),
+                ("coordinate_transformation_mode", Attr::Str(mode)),
+            ],
             vec![x.shape[0], x.shape[1], oh, ow],
         )
     }

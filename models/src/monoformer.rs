@@ -2,8 +2,8 @@
 //! encoder -> four levels -> per level `x_rn = ReLU(layerN_rn(x) + x + ACM(x))` -> 1x1
 //! `conv_layer` -> fusion decoder from deep to shallow -> head.
 
-use crate::blocks::{acm, fusion, head, reassemble, resnet, vit};
 use crate::blocks::reassemble::Resample;
+use crate::blocks::{acm, fusion, head, reassemble, resnet, vit};
 use crate::config::{Config, Encoder};
 use crate::graph::Value;
 use crate::layers::{Builder, Pads};
@@ -23,16 +23,56 @@ fn encoder_levels(b: &mut Builder, cfg: &Config, image: &Value) -> [Value; 4] {
             let g = *group_norm_groups;
             let before = b.g.counts.parameters;
             let y = resnet::stem(b, &format!("{bb}.stem"), image, *stem_width, g);
-            let s0 = resnet::stage(b, &format!("{bb}.stages.0"), &y, stage_widths[0], stage_depths[0], 1, g);
-            let s1 = resnet::stage(b, &format!("{bb}.stages.1"), &s0, stage_widths[1], stage_depths[1], 2, g);
-            let s2 = resnet::stage(b, &format!("{bb}.stages.2"), &s1, stage_widths[2], stage_depths[2], 2, g);
+            let s0 = resnet::stage(
+                b,
+                &format!("{bb}.stages.0"),
+                &y,
+                stage_widths[0],
+                stage_depths[0],
+                1,
+                g,
+            );
+            let s1 = resnet::stage(
+                b,
+                &format!("{bb}.stages.1"),
+                &s0,
+                stage_widths[1],
+                stage_depths[1],
+                2,
+                g,
+            );
+            let s2 = resnet::stage(
+                b,
+                &format!("{bb}.stages.2"),
+                &s1,
+                stage_widths[2],
+                stage_depths[2],
+                2,
+                g,
+            );
             b.g.counts.resnet_parameters = b.g.counts.parameters - before;
-            let proj = b.conv(&format!("{m}.patch_embed.proj"), &s2, cfg.vit_width, 1, 1, Pads::sym(0), true);
+            let proj = b.conv(
+                &format!("{m}.patch_embed.proj"),
+                &s2,
+                cfg.vit_width,
+                1,
+                1,
+                Pads::sym(0),
+                true,
+            );
             let tokens = vit::tokens(b, m, &proj, cfg.pos_grid);
             (Some(s0), Some(s1), tokens)
         }
         Encoder::Vit { patch } => {
-            let proj = b.conv(&format!("{m}.patch_embed.proj"), image, cfg.vit_width, *patch, *patch, Pads::sym(0), true);
+            let proj = b.conv(
+                &format!("{m}.patch_embed.proj"),
+                image,
+                cfg.vit_width,
+                *patch,
+                *patch,
+                Pads::sym(0),
+                true,
+            );
             (None, None, vit::tokens(b, m, &proj, cfg.pos_grid))
         }
     };
@@ -47,12 +87,44 @@ fn encoder_levels(b: &mut Builder, cfg: &Config, image: &Value) -> [Value; 4] {
     let (l1, l2) = match (level1, level2) {
         (Some(a), Some(c)) => (a, c),
         _ => (
-            reassemble::reassemble(b, &format!("{p}.act_postprocess1"), &tap(cfg.hooks[0]), gh, gw, lw[0], Resample::Up(4)),
-            reassemble::reassemble(b, &format!("{p}.act_postprocess2"), &tap(cfg.hooks[1]), gh, gw, lw[1], Resample::Up(2)),
+            reassemble::reassemble(
+                b,
+                &format!("{p}.act_postprocess1"),
+                &tap(cfg.hooks[0]),
+                gh,
+                gw,
+                lw[0],
+                Resample::Up(4),
+            ),
+            reassemble::reassemble(
+                b,
+                &format!("{p}.act_postprocess2"),
+                &tap(cfg.hooks[1]),
+                gh,
+                gw,
+                lw[1],
+                Resample::Up(2),
+            ),
         ),
     };
-    let l3 = reassemble::reassemble(b, &format!("{p}.act_postprocess3"), &tap(cfg.hooks[2]), gh, gw, lw[2], Resample::Keep);
-    let l4 = reassemble::reassemble(b, &format!("{p}.act_postprocess4"), &tap(cfg.hooks[3]), gh, gw, lw[3], Resample::Down);
+    let l3 = reassemble::reassemble(
+        b,
+        &format!("{p}.act_postprocess3"),
+        &tap(cfg.hooks[2]),
+        gh,
+        gw,
+        lw[2],
+        Resample::Keep,
+    );
+    let l4 = reassemble::reassemble(
+        b,
+        &format!("{p}.act_postprocess4"),
+        &tap(cfg.hooks[3]),
+        gh,
+        gw,
+        lw[3],
+        Resample::Down,
+    );
     [l1, l2, l3, l4]
 }
 
@@ -69,13 +141,35 @@ pub fn build(b: &mut Builder, cfg: &Config) -> Value {
         let sum = b.add(&format!("level{k}.residual"), &rn, x);
         let sum = b.add(&format!("level{k}.attention"), &sum, &da);
         let act = b.relu(&format!("level{k}.relu"), &sum);
-        fused_in.push(b.conv(&format!("conv_layer.layer{k}"), &act, cfg.fusion_widths[i], 1, 1, Pads::sym(0), true));
+        fused_in.push(b.conv(
+            &format!("conv_layer.layer{k}"),
+            &act,
+            cfg.fusion_widths[i],
+            1,
+            1,
+            Pads::sym(0),
+            true,
+        ));
     }
     // The deepest fusion block has no path from below; each one above takes the one before.
-    let mut path = fusion::fusion_block(b, "refinenet.layer4", None, &fused_in[3], cfg.fusion_out(3), SEEDED_GCT_GAMMA_STD);
+    let mut path = fusion::fusion_block(
+        b,
+        "refinenet.layer4",
+        None,
+        &fused_in[3],
+        cfg.fusion_out(3),
+        SEEDED_GCT_GAMMA_STD,
+    );
     for i in (0..3).rev() {
         let prefix = format!("refinenet.layer{}", i + 1);
-        path = fusion::fusion_block(b, &prefix, Some(&path), &fused_in[i], cfg.fusion_out(i), SEEDED_GCT_GAMMA_STD);
+        path = fusion::fusion_block(
+            b,
+            &prefix,
+            Some(&path),
+            &fused_in[i],
+            cfg.fusion_out(i),
+            SEEDED_GCT_GAMMA_STD,
+        );
     }
     let out = head::head(b, "scratch.output_conv", &path, cfg.head_width);
     // Give the output a stable name.

@@ -39,8 +39,14 @@ impl Init {
 enum Source {
     Seeded(u64),
     /// Seeded, and every tensor handed out is kept (to export a checkpoint).
-    Recording { seed: u64, tensors: Vec<(String, Vec<usize>, Vec<f32>)> },
-    Checkpoint { path: PathBuf, tensors: BTreeMap<String, (Vec<usize>, Vec<f32>)> },
+    Recording {
+        seed: u64,
+        tensors: Vec<(String, Vec<usize>, Vec<f32>)>,
+    },
+    Checkpoint {
+        path: PathBuf,
+        tensors: BTreeMap<String, (Vec<usize>, Vec<f32>)>,
+    },
 }
 
 /// Hands out weights by checkpoint key and checks, at the end, that the checkpoint and the graph
@@ -81,10 +87,16 @@ fn seeded(seed: u64, key: &str, n: usize, init: Init) -> Vec<f32> {
 }
 
 /// Writes tensors to a safetensors file (f32), each key prefixed with `prefix`.
-pub fn write_safetensors(path: &Path, tensors: &[(String, Vec<usize>, Vec<f32>)], prefix: &str) -> Result<()> {
+pub fn write_safetensors(
+    path: &Path,
+    tensors: &[(String, Vec<usize>, Vec<f32>)],
+    prefix: &str,
+) -> Result<()> {
     let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
         .iter()
-        .map(|(k, s, v)| (format!("{prefix}{k}"), s.clone(), v.iter().flat_map(|x| x.to_le_bytes()).collect()))
+        .map(|(k, s, v)| {
+            (format!("{prefix}{k}"), s.clone(), v.iter().flat_map(|x| x.to_le_bytes()).collect())
+        })
         .collect();
     let views = bytes
         .iter()
@@ -128,7 +140,10 @@ impl Weights {
             let data = view.data();
             use safetensors::Dtype;
             let values: Vec<f32> = match view.dtype() {
-                Dtype::F32 => data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
+                Dtype::F32 => data
+                    .chunks_exact(4)
+                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                    .collect(),
                 Dtype::F16 => data
                     .chunks_exact(2)
                     .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())
@@ -139,11 +154,17 @@ impl Weights {
                     .collect(),
                 Dtype::F64 => data
                     .chunks_exact(8)
-                    .map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]) as f32)
+                    .map(|c| {
+                        f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]) as f32
+                    })
                     .collect(),
                 // Integer bookkeeping tensors (num_batches_tracked) carry no weights.
                 _ if name.ends_with("num_batches_tracked") => continue,
-                other => return Err(bad(format!("tensor {name} has dtype {other:?}, expected a float type"))),
+                other => {
+                    return Err(bad(format!(
+                        "tensor {name} has dtype {other:?}, expected a float type"
+                    )))
+                }
             };
             let key = name.strip_prefix(CHECKPOINT_PREFIX).unwrap_or(&name).to_string();
             tensors.insert(key, (view.shape().to_vec(), values));
@@ -199,7 +220,8 @@ impl Weights {
                     // A 1-element tensor may be stored as a scalar or with any all-ones shape.
                     let same = got == shape || (got.iter().product::<usize>() == n && n == 1);
                     if !same {
-                        self.misshaped.push(format!("{key}: checkpoint {got:?}, graph needs {shape:?}"));
+                        self.misshaped
+                            .push(format!("{key}: checkpoint {got:?}, graph needs {shape:?}"));
                         vec![0.0; n]
                     } else {
                         values
@@ -213,10 +235,8 @@ impl Weights {
     pub fn finish(&mut self, config: &str) -> Result<()> {
         let Source::Checkpoint { path, tensors } = &mut self.source else { return Ok(()) };
         let path = path.clone();
-        let unexpected: Vec<String> = std::mem::take(tensors)
-            .into_keys()
-            .filter(|k| !unused_in_forward(k))
-            .collect();
+        let unexpected: Vec<String> =
+            std::mem::take(tensors).into_keys().filter(|k| !unused_in_forward(k)).collect();
         if self.missing.is_empty() && self.misshaped.is_empty() && unexpected.is_empty() {
             return Ok(());
         }
@@ -235,6 +255,10 @@ impl Weights {
         section("missing keys", &self.missing);
         section("unexpected keys", &unexpected);
         section("mis-shaped keys", &self.misshaped);
-        Err(Error::WeightMismatch { path, config: config.into(), details: details.trim_end().into() })
+        Err(Error::WeightMismatch {
+            path,
+            config: config.into(),
+            details: details.trim_end().into(),
+        })
     }
 }

@@ -68,7 +68,13 @@ pub fn profile_by_op(session: &Session, runs: usize) -> Result<Vec<OpProfile>> {
     let total: f64 = by_op.values().map(|(_, _, ms)| ms).sum();
     let mut out: Vec<OpProfile> = by_op
         .into_iter()
-        .map(|(op, (nodes, kernels, ms))| OpProfile { op, kernels: kernels.into_iter().collect(), nodes: nodes.len(), ms_per_run: ms / runs as f64, share: if total > 0.0 { ms / total } else { 0.0 } })
+        .map(|(op, (nodes, kernels, ms))| OpProfile {
+            op,
+            kernels: kernels.into_iter().collect(),
+            nodes: nodes.len(),
+            ms_per_run: ms / runs as f64,
+            share: if total > 0.0 { ms / total } else { 0.0 },
+        })
         .collect();
     out.sort_by(|a, b| b.ms_per_run.total_cmp(&a.ms_per_run));
     Ok(out)
@@ -88,7 +94,12 @@ pub fn slowest_nodes(session: &Session, count: usize) -> Result<Vec<NodeProfile>
     let mut nodes: Vec<NodeProfile> = session
         .profile(input)?
         .into_iter()
-        .map(|t| NodeProfile { node: t.node, op: t.op, kernel: t.kernel, ms: t.time.as_secs_f64() * 1e3 })
+        .map(|t| NodeProfile {
+            node: t.node,
+            op: t.op,
+            kernel: t.kernel,
+            ms: t.time.as_secs_f64() * 1e3,
+        })
         .collect();
     nodes.sort_by(|a, b| b.ms.total_cmp(&a.ms));
     nodes.truncate(count);
@@ -108,7 +119,13 @@ fn bench_input(w: usize, h: usize) -> Vec<f32> {
     v
 }
 
-pub fn bench(session: &Session, precision: &str, iters: usize, warmup: usize, mut progress: impl FnMut(usize)) -> Result<BenchReport> {
+pub fn bench(
+    session: &Session,
+    precision: &str,
+    iters: usize,
+    warmup: usize,
+    mut progress: impl FnMut(usize),
+) -> Result<BenchReport> {
     let input = bench_input(session.width, session.height);
     for _ in 0..warmup {
         session.run_nchw(input.clone())?;

@@ -71,7 +71,10 @@ fn keeps_f32(node: &TypedNode) -> bool {
 
 /// Translates a typed, decluttered model to f16 (its input and output become f16 too).
 pub fn to_f16(model: TypedModel) -> TractResult<TypedModel> {
-    FloatPrecisionTranslator::with_filter(f32::datum_type(), f16::datum_type(), |node| !keeps_f32(node)).transform_into(model)
+    FloatPrecisionTranslator::with_filter(f32::datum_type(), f16::datum_type(), |node| {
+        !keeps_f32(node)
+    })
+    .transform_into(model)
 }
 
 #[cfg(test)]

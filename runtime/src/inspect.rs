@@ -35,7 +35,8 @@ pub struct ModelInfo {
 
 fn shape_text(v: &tract_onnx::pb::ValueInfoProto) -> String {
     use tract_onnx::pb::{tensor_shape_proto::dimension, type_proto};
-    let Some(type_proto::Value::TensorType(t)) = v.r#type.as_ref().and_then(|t| t.value.as_ref()) else {
+    let Some(type_proto::Value::TensorType(t)) = v.r#type.as_ref().and_then(|t| t.value.as_ref())
+    else {
         return "?".into();
     };
     let Some(shape) = &t.shape else { return "?".into() };
@@ -55,7 +56,14 @@ fn shape_text(v: &tract_onnx::pb::ValueInfoProto) -> String {
 /// when most weight values are half floats, fp32 otherwise.
 pub fn precision_of(proto: &tract_onnx::pb::ModelProto) -> &'static str {
     let Some(g) = &proto.graph else { return "unknown" };
-    let int8_ops = ["QuantizeLinear", "DequantizeLinear", "QLinearConv", "QLinearMatMul", "ConvInteger", "MatMulInteger"];
+    let int8_ops = [
+        "QuantizeLinear",
+        "DequantizeLinear",
+        "QLinearConv",
+        "QLinearMatMul",
+        "ConvInteger",
+        "MatMulInteger",
+    ];
     if g.node.iter().any(|n| int8_ops.contains(&n.op_type.as_str())) {
         return "int8";
     }
@@ -77,13 +85,24 @@ pub fn precision_of(proto: &tract_onnx::pb::ModelProto) -> &'static str {
 
 /// Inspects a loaded model; compute is counted at the model's fixed size or at `size` (w, h).
 pub fn inspect(model: &LoadedModel, size: Option<(usize, usize)>) -> Result<ModelInfo> {
-    let g = model.proto.graph.as_ref().ok_or_else(|| Error::InvalidModel { path: model.path.clone(), reason: "no graph".into() })?;
-    let init_names: std::collections::HashSet<&str> = g.initializer.iter().map(|t| t.name.as_str()).collect();
+    let g = model.proto.graph.as_ref().ok_or_else(|| Error::InvalidModel {
+        path: model.path.clone(),
+        reason: "no graph".into(),
+    })?;
+    let init_names: std::collections::HashSet<&str> =
+        g.initializer.iter().map(|t| t.name.as_str()).collect();
     let mut parameters = 0u64;
     for t in &g.initializer {
-        let is_weight = [DataType::Float, DataType::Float16, DataType::Bfloat16, DataType::Double, DataType::Int8, DataType::Uint8]
-            .iter()
-            .any(|d| *d as i32 == t.data_type);
+        let is_weight = [
+            DataType::Float,
+            DataType::Float16,
+            DataType::Bfloat16,
+            DataType::Double,
+            DataType::Int8,
+            DataType::Uint8,
+        ]
+        .iter()
+        .any(|d| *d as i32 == t.data_type);
         if is_weight && !t.dims.is_empty() {
             parameters += t.dims.iter().product::<i64>().max(0) as u64;
         }
@@ -104,8 +123,17 @@ pub fn inspect(model: &LoadedModel, size: Option<(usize, usize)>) -> Result<Mode
     Ok(ModelInfo {
         path: model.path.display().to_string(),
         file_bytes: model.file_bytes,
-        inputs: g.input.iter().filter(|i| !init_names.contains(i.name.as_str())).map(|i| TensorInfo { name: i.name.clone(), shape: shape_text(i) }).collect(),
-        outputs: g.output.iter().map(|o| TensorInfo { name: o.name.clone(), shape: shape_text(o) }).collect(),
+        inputs: g
+            .input
+            .iter()
+            .filter(|i| !init_names.contains(i.name.as_str()))
+            .map(|i| TensorInfo { name: i.name.clone(), shape: shape_text(i) })
+            .collect(),
+        outputs: g
+            .output
+            .iter()
+            .map(|o| TensorInfo { name: o.name.clone(), shape: shape_text(o) })
+            .collect(),
         parameters,
         macs,
         gflops: macs.map(|m| 2.0 * m as f64 / 1e9),
@@ -135,12 +163,19 @@ fn count_macs(model: &LoadedModel, w: usize, h: usize) -> Result<u64> {
             .map(|i| typed.outlet_fact(*i))
             .collect::<TractResult<_>>()
             .map_err(|e| Error::tract(&ctx, e))?;
-        let costs = node.op.cost(&inputs).map_err(|e| Error::tract(format!("{ctx}: cost of {}", node.name), e))?;
+        let costs = node
+            .op
+            .cost(&inputs)
+            .map_err(|e| Error::tract(format!("{ctx}: cost of {}", node.name), e))?;
         let op_name = node.op.name();
-        let is_product = ["Conv", "Deconv", "EinSum", "MatMul", "Gemm"].iter().any(|k| op_name.contains(k));
+        let is_product =
+            ["Conv", "Deconv", "EinSum", "MatMul", "Gemm"].iter().any(|k| op_name.contains(k));
         for (cost, n) in costs {
             if let (true, tract_onnx::tract_core::ops::Cost::FMA(_)) = (is_product, cost) {
-                total += n.to_i64().map_err(|e| Error::tract(format!("{ctx}: cost of {}", node.name), e))?.max(0) as u64;
+                total += n
+                    .to_i64()
+                    .map_err(|e| Error::tract(format!("{ctx}: cost of {}", node.name), e))?
+                    .max(0) as u64;
             }
         }
     }

@@ -10,7 +10,9 @@ use std::path::{Component, Path, PathBuf};
 
 use prost::Message;
 use tract_onnx::pb::tensor_proto::DataLocation;
-use tract_onnx::pb::{tensor_shape_proto::dimension, type_proto, ModelProto, TensorProto, ValueInfoProto};
+use tract_onnx::pb::{
+    tensor_shape_proto::dimension, type_proto, ModelProto, TensorProto, ValueInfoProto,
+};
 
 use crate::limits::{tensor_elements, MAX_TENSOR_ELEMENTS};
 use crate::prepare::{self, PrepareReport};
@@ -47,7 +49,9 @@ pub struct LoadedModel {
 }
 
 fn dims_of(v: &ValueInfoProto) -> Option<Vec<Dim>> {
-    let Some(type_proto::Value::TensorType(t)) = v.r#type.as_ref()?.value.as_ref() else { return None };
+    let Some(type_proto::Value::TensorType(t)) = v.r#type.as_ref()?.value.as_ref() else {
+        return None;
+    };
     let shape = t.shape.as_ref()?;
     Some(
         shape
@@ -77,22 +81,44 @@ pub const MAX_EXTERNAL_DATA_BYTES: u64 = 4 << 30;
 
 /// `tensor`'s external data, read from `model_dir` (ONNX keys `location`, `offset`, `length`).
 /// The location must be a relative path that stays inside the model's folder once resolved.
-fn read_external(model_path: &Path, model_dir: &Path, tensor: &TensorProto, budget: &mut u64) -> Result<Vec<u8>> {
-    let bad = |reason: String| Error::InvalidModel { path: model_path.to_path_buf(), reason: format!("tensor {:?} (external data): {reason}", tensor.name) };
-    let entry = |key: &str| tensor.external_data.iter().find(|e| e.key == key).map(|e| e.value.as_str());
+fn read_external(
+    model_path: &Path,
+    model_dir: &Path,
+    tensor: &TensorProto,
+    budget: &mut u64,
+) -> Result<Vec<u8>> {
+    let bad = |reason: String| Error::InvalidModel {
+        path: model_path.to_path_buf(),
+        reason: format!("tensor {:?} (external data): {reason}", tensor.name),
+    };
+    let entry =
+        |key: &str| tensor.external_data.iter().find(|e| e.key == key).map(|e| e.value.as_str());
     let location = entry("location").ok_or_else(|| bad("no `location` entry".into()))?;
     let relative = Path::new(location);
-    if location.is_empty() || relative.components().any(|c| !matches!(c, Component::Normal(_) | Component::CurDir)) {
-        return Err(bad(format!("location {location:?} is not a relative path inside the model's folder")));
+    if location.is_empty()
+        || relative.components().any(|c| !matches!(c, Component::Normal(_) | Component::CurDir))
+    {
+        return Err(bad(format!(
+            "location {location:?} is not a relative path inside the model's folder"
+        )));
     }
     let dir = model_dir.canonicalize().map_err(|e| Error::io(model_dir, e))?;
     let file_path = dir.join(relative);
-    let resolved = file_path.canonicalize().map_err(|e| bad(format!("{}: {e}", file_path.display())))?;
+    let resolved =
+        file_path.canonicalize().map_err(|e| bad(format!("{}: {e}", file_path.display())))?;
     if !resolved.starts_with(&dir) {
-        return Err(bad(format!("{} resolves outside the model's folder {}", file_path.display(), dir.display())));
+        return Err(bad(format!(
+            "{} resolves outside the model's folder {}",
+            file_path.display(),
+            dir.display()
+        )));
     }
     let number = |key: &str| -> Result<Option<u64>> {
-        entry(key).map(|v| v.trim().parse::<u64>().map_err(|_| bad(format!("{key} {v:?} is not a byte count")))).transpose()
+        entry(key)
+            .map(|v| {
+                v.trim().parse::<u64>().map_err(|_| bad(format!("{key} {v:?} is not a byte count")))
+            })
+            .transpose()
     };
     let offset = number("offset")?.unwrap_or(0);
     let mut file = std::fs::File::open(&resolved).map_err(|e| Error::io(&resolved, e))?;
@@ -102,10 +128,15 @@ fn read_external(model_path: &Path, model_dir: &Path, tensor: &TensorProto, budg
         None => size.saturating_sub(offset),
     };
     let end = offset.checked_add(length).filter(|&end| end <= size).ok_or_else(|| {
-        bad(format!("bytes {offset}..{offset}+{length} are past the end of {} ({size} bytes)", resolved.display()))
+        bad(format!(
+            "bytes {offset}..{offset}+{length} are past the end of {} ({size} bytes)",
+            resolved.display()
+        ))
     })?;
     if length > *budget {
-        return Err(bad(format!("more than the {MAX_EXTERNAL_DATA_BYTES} bytes of external data accepted for one model")));
+        return Err(bad(format!(
+            "more than the {MAX_EXTERNAL_DATA_BYTES} bytes of external data accepted for one model"
+        )));
     }
     *budget -= length;
     let mut data = Vec::new();
@@ -126,7 +157,11 @@ fn inline_external_data(proto: &mut ModelProto, model_path: &Path) -> Result<usi
     };
     let mut budget = MAX_EXTERNAL_DATA_BYTES;
     let mut inlined = 0;
-    let attribute_tensors = graph.node.iter_mut().flat_map(|n| n.attribute.iter_mut()).flat_map(|a| a.t.iter_mut().chain(a.tensors.iter_mut()));
+    let attribute_tensors = graph
+        .node
+        .iter_mut()
+        .flat_map(|n| n.attribute.iter_mut())
+        .flat_map(|a| a.t.iter_mut().chain(a.tensors.iter_mut()));
     for tensor in graph.initializer.iter_mut().chain(attribute_tensors) {
         if tensor.data_location != Some(external) {
             continue;
@@ -144,8 +179,9 @@ pub fn load_model_bytes(path: &Path, bytes: &[u8]) -> Result<LoadedModel> {
     if bytes.is_empty() {
         return Err(invalid("the file is empty".into()));
     }
-    let mut proto = ModelProto::decode(bytes)
-        .map_err(|e| invalid(format!("protobuf decoding failed ({e}); the file is truncated or not ONNX")))?;
+    let mut proto = ModelProto::decode(bytes).map_err(|e| {
+        invalid(format!("protobuf decoding failed ({e}); the file is truncated or not ONNX"))
+    })?;
     inline_external_data(&mut proto, path)?;
     let Some(graph) = proto.graph.as_ref() else {
         return Err(invalid("no graph in the model (is this an ONNX file?)".into()));
@@ -157,26 +193,45 @@ pub fn load_model_bytes(path: &Path, bytes: &[u8]) -> Result<LoadedModel> {
         return Err(invalid("no opset_import: the file is truncated or not ONNX".into()));
     }
     let unsupported = |reason: String| Error::UnsupportedModel { path: path.to_path_buf(), reason };
-    let initializers: std::collections::HashSet<&str> = graph.initializer.iter().map(|t| t.name.as_str()).collect();
-    let inputs: Vec<&ValueInfoProto> = graph.input.iter().filter(|i| !initializers.contains(i.name.as_str())).collect();
+    let initializers: std::collections::HashSet<&str> =
+        graph.initializer.iter().map(|t| t.name.as_str()).collect();
+    let inputs: Vec<&ValueInfoProto> =
+        graph.input.iter().filter(|i| !initializers.contains(i.name.as_str())).collect();
     let [input] = inputs[..] else {
         return Err(unsupported(format!("expected one image input, found {}", inputs.len())));
     };
-    let input_dims = dims_of(input).ok_or_else(|| unsupported(format!("input {:?} has no tensor shape", input.name)))?;
+    let input_dims = dims_of(input)
+        .ok_or_else(|| unsupported(format!("input {:?} has no tensor shape", input.name)))?;
     // At most a few dimensions in messages: a hostile file can declare a million.
     let shape_text = || {
         let shown: Vec<String> = input_dims.iter().take(6).map(|d| d.to_string()).collect();
         let more = input_dims.len().saturating_sub(shown.len());
-        if more > 0 { format!("{}x... ({} dimensions)", shown.join("x"), input_dims.len()) } else { shown.join("x") }
+        if more > 0 {
+            format!("{}x... ({} dimensions)", shown.join("x"), input_dims.len())
+        } else {
+            shown.join("x")
+        }
     };
     if input_dims.len() != 4 {
-        return Err(unsupported(format!("input {:?} is {}, expected 1x3xHxW", input.name, shape_text())));
+        return Err(unsupported(format!(
+            "input {:?} is {}, expected 1x3xHxW",
+            input.name,
+            shape_text()
+        )));
     }
     if matches!(input_dims[0], Dim::Fixed(n) if n != 1) || input_dims[1] != Dim::Fixed(3) {
-        return Err(unsupported(format!("input {:?} is {}, expected 1x3xHxW", input.name, shape_text())));
+        return Err(unsupported(format!(
+            "input {:?} is {}, expected 1x3xHxW",
+            input.name,
+            shape_text()
+        )));
     }
     if input_dims.contains(&Dim::Fixed(0)) {
-        return Err(unsupported(format!("input {:?} is {}: a dimension is zero (or negative)", input.name, shape_text())));
+        return Err(unsupported(format!(
+            "input {:?} is {}: a dimension is zero (or negative)",
+            input.name,
+            shape_text()
+        )));
     }
     if let (Dim::Fixed(h), Dim::Fixed(w)) = (&input_dims[2], &input_dims[3]) {
         if tensor_elements(&[3, *h, *w]).is_none() {
@@ -211,9 +266,14 @@ impl LoadedModel {
     pub fn normalisation(&self) -> Result<([f32; 3], [f32; 3])> {
         let parse = |key: &str, default: [f32; 3]| -> Result<[f32; 3]> {
             let Some(text) = self.metadata.get(key) else { return Ok(default) };
-            let vals: Vec<f32> = text.split(',').map(|s| s.trim().parse::<f32>()).collect::<std::result::Result<_, _>>().map_err(|_| {
-                Error::InvalidModel { path: self.path.clone(), reason: format!("metadata {key}={text:?} is not three numbers") }
-            })?;
+            let vals: Vec<f32> = text
+                .split(',')
+                .map(|s| s.trim().parse::<f32>())
+                .collect::<std::result::Result<_, _>>()
+                .map_err(|_| Error::InvalidModel {
+                    path: self.path.clone(),
+                    reason: format!("metadata {key}={text:?} is not three numbers"),
+                })?;
             <[f32; 3]>::try_from(vals).map_err(|_| Error::InvalidModel {
                 path: self.path.clone(),
                 reason: format!("metadata {key}={text:?} is not three numbers"),
@@ -222,7 +282,10 @@ impl LoadedModel {
         let mean = parse("edge_depth.mean", [0.0; 3])?;
         let std = parse("edge_depth.std", [1.0; 3])?;
         if std.iter().any(|&s| s == 0.0 || !s.is_finite()) {
-            return Err(Error::InvalidModel { path: self.path.clone(), reason: format!("metadata std {std:?} has a zero") });
+            return Err(Error::InvalidModel {
+                path: self.path.clone(),
+                reason: format!("metadata std {std:?} has a zero"),
+            });
         }
         Ok((mean, std))
     }
@@ -237,7 +300,10 @@ impl LoadedModel {
 
     /// The name shown in logs and HUDs: the file stem.
     pub fn name(&self) -> String {
-        self.path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "model".into())
+        self.path
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "model".into())
     }
 }
 
@@ -247,11 +313,26 @@ mod tests {
     use tract_onnx::pb::{GraphProto, StringStringEntryProto};
 
     fn external(location: &str, offset: Option<u64>, length: Option<u64>) -> ModelProto {
-        let mut entries = vec![StringStringEntryProto { key: "location".into(), value: location.into() }];
-        entries.extend(offset.map(|o| StringStringEntryProto { key: "offset".into(), value: o.to_string() }));
-        entries.extend(length.map(|l| StringStringEntryProto { key: "length".into(), value: l.to_string() }));
-        let w = TensorProto { name: "w".into(), dims: vec![2], data_type: 1, data_location: Some(DataLocation::External as i32), external_data: entries, ..Default::default() };
-        ModelProto { graph: Some(GraphProto { initializer: vec![w], ..Default::default() }), ..Default::default() }
+        let mut entries =
+            vec![StringStringEntryProto { key: "location".into(), value: location.into() }];
+        entries.extend(
+            offset.map(|o| StringStringEntryProto { key: "offset".into(), value: o.to_string() }),
+        );
+        entries.extend(
+            length.map(|l| StringStringEntryProto { key: "length".into(), value: l.to_string() }),
+        );
+        let w = TensorProto {
+            name: "w".into(),
+            dims: vec![2],
+            data_type: 1,
+            data_location: Some(DataLocation::External as i32),
+            external_data: entries,
+            ..Default::default()
+        };
+        ModelProto {
+            graph: Some(GraphProto { initializer: vec![w], ..Default::default() }),
+            ..Default::default()
+        }
     }
 
     /// Row 11: external tensors are read from beside the model, bounded, inside its folder only.
@@ -270,7 +351,10 @@ mod tests {
         let mut proto = external("m.data", Some(4), Some(8));
         assert_eq!(inline_external_data(&mut proto, &model).unwrap(), 1);
         let w = &proto.graph.as_ref().unwrap().initializer[0];
-        assert_eq!((w.raw_data.as_slice(), w.data_location, w.external_data.len()), (data.as_slice(), Some(0), 0));
+        assert_eq!(
+            (w.raw_data.as_slice(), w.data_location, w.external_data.len()),
+            (data.as_slice(), Some(0), 0)
+        );
         // Without a length: to the end of the file.
         let mut proto = external("./m.data", Some(4), None);
         inline_external_data(&mut proto, &model).unwrap();
@@ -285,8 +369,13 @@ mod tests {
             ("m.data", Some(u64::MAX), Some(2), "past the end"),
             ("link.bin", None, None, "outside the model's folder"),
         ] {
-            let err = inline_external_data(&mut external(location, offset, length), &model).unwrap_err().to_string();
-            assert!(err.contains("m.onnx") && err.contains("\"w\"") && err.contains(why), "{location}: {err}");
+            let err = inline_external_data(&mut external(location, offset, length), &model)
+                .unwrap_err()
+                .to_string();
+            assert!(
+                err.contains("m.onnx") && err.contains("\"w\"") && err.contains(why),
+                "{location}: {err}"
+            );
         }
     }
 }

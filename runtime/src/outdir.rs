@@ -28,7 +28,13 @@ pub struct OutputDir {
 pub fn create_folder(dir: &Path) -> Result<()> {
     match std::fs::metadata(dir) {
         Ok(meta) if meta.is_dir() => Ok(()),
-        Ok(meta) => Err(Error::io(dir, std::io::Error::other(format!("output path exists and is {}, not a folder", file_kind(&meta))))),
+        Ok(meta) => Err(Error::io(
+            dir,
+            std::io::Error::other(format!(
+                "output path exists and is {}, not a folder",
+                file_kind(&meta)
+            )),
+        )),
         Err(_) => std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e)),
     }
 }
@@ -53,7 +59,11 @@ impl OutputDir {
                     let mut holder = String::new();
                     let _ = lock.read_to_string(&mut holder);
                     let holder = holder.trim();
-                    let who = if holder.is_empty() { "another edge-depth run".to_string() } else { format!("another edge-depth run (pid {holder})") };
+                    let who = if holder.is_empty() {
+                        "another edge-depth run".to_string()
+                    } else {
+                        format!("another edge-depth run (pid {holder})")
+                    };
                     return Err(Error::io(
                         dir,
                         std::io::Error::other(format!("{who} is writing into this folder (lock {LOCK_FILE}); wait for it or choose another output folder")),
@@ -64,11 +74,17 @@ impl OutputDir {
             if !same_file(&lock, &lock_path) {
                 continue;
             }
-            lock.set_len(0).and_then(|_| lock.rewind()).and_then(|_| writeln!(lock, "{}", std::process::id())).map_err(|e| Error::io(&lock_path, e))?;
+            lock.set_len(0)
+                .and_then(|_| lock.rewind())
+                .and_then(|_| writeln!(lock, "{}", std::process::id()))
+                .map_err(|e| Error::io(&lock_path, e))?;
             let stale_temps_removed = remove_stale_temps(dir)?;
             return Ok(OutputDir { dir: dir.to_path_buf(), lock, lock_path, stale_temps_removed });
         }
-        Err(Error::io(&lock_path, std::io::Error::other("the lock file keeps being replaced by another process")))
+        Err(Error::io(
+            &lock_path,
+            std::io::Error::other("the lock file keeps being replaced by another process"),
+        ))
     }
 
     pub fn path(&self) -> &Path {
@@ -110,7 +126,11 @@ mod tests {
         let first = OutputDir::claim(&out).unwrap();
         assert!(out.join(LOCK_FILE).exists());
         let err = OutputDir::claim(&out).unwrap_err().to_string();
-        assert!(err.contains(&out.display().to_string()) && err.contains(&format!("pid {}", std::process::id())), "{err}");
+        assert!(
+            err.contains(&out.display().to_string())
+                && err.contains(&format!("pid {}", std::process::id())),
+            "{err}"
+        );
         drop(first);
         assert!(!out.join(LOCK_FILE).exists(), "the lock file goes with the run");
         let again = OutputDir::claim(&out).unwrap();
@@ -123,7 +143,10 @@ mod tests {
         let file = dir.path().join("afile");
         std::fs::write(&file, b"x").unwrap();
         let err = OutputDir::claim(&file).unwrap_err().to_string();
-        assert_eq!(err, format!("{}: output path exists and is a regular file, not a folder", file.display()));
+        assert_eq!(
+            err,
+            format!("{}: output path exists and is a regular file, not a folder", file.display())
+        );
     }
 
     #[test]

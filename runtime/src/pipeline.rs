@@ -95,9 +95,13 @@ fn check_output_values(inverse: &[f32]) -> std::result::Result<(), String> {
 
 /// The per-frame step every loop shares (this one and the live loop): preprocess, infer, and
 /// describe the result. `latency_ms` is preprocess + network.
-pub fn infer_frame(session: &Session, frame: &Frame) -> Result<(FrameRecord, DepthMap, std::time::Duration)> {
+pub fn infer_frame(
+    session: &Session,
+    frame: &Frame,
+) -> Result<(FrameRecord, DepthMap, std::time::Duration)> {
     let started = Instant::now();
-    let depth = session.infer(&frame.rgb).map_err(|e| Error::bad_frame(&frame.name, e.to_string()))?;
+    let depth =
+        session.infer(&frame.rgb).map_err(|e| Error::bad_frame(&frame.name, e.to_string()))?;
     let elapsed = started.elapsed();
     check_output_values(&depth.inverse).map_err(|reason| Error::bad_frame(&frame.name, reason))?;
     let mut inverse = depth.inverse.clone();
@@ -185,7 +189,10 @@ mod tests {
     fn row_17_skipped_reasons_are_capped_and_all_counted() {
         let mut log = SkipLog::default();
         let printed = (0..10_000).filter(|i| log.push(&format!("frame {i}: broken"))).count();
-        assert_eq!((log.count, log.reasons.len(), printed), (10_000, MAX_SKIPPED_REASONS, MAX_SKIPPED_REASONS));
+        assert_eq!(
+            (log.count, log.reasons.len(), printed),
+            (10_000, MAX_SKIPPED_REASONS, MAX_SKIPPED_REASONS)
+        );
         assert_eq!(log.reasons[0], "frame 0: broken");
     }
 }

@@ -133,7 +133,8 @@ fn percentile_unsorted(values: &mut [f32], q: f64) -> Option<f32> {
     let lo = rank.floor() as usize;
     let frac = (rank - lo as f64) as f32;
     let (_, &mut lo_v, above) = values.select_nth_unstable_by(lo, f32::total_cmp);
-    let hi_v = if frac > 0.0 { above.iter().copied().reduce(f32::min).unwrap_or(lo_v) } else { lo_v };
+    let hi_v =
+        if frac > 0.0 { above.iter().copied().reduce(f32::min).unwrap_or(lo_v) } else { lo_v };
     Some(lo_v + (hi_v - lo_v) * frac)
 }
 

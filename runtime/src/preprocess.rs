@@ -92,7 +92,14 @@ fn taps(len: usize, out: usize) -> Vec<Tap> {
 ///
 /// # Panics
 /// If `src.len() != sw * sh * channels`: the caller passed the wrong dimensions.
-pub fn resize_bilinear_f32(src: &[f32], sw: usize, sh: usize, channels: usize, dw: usize, dh: usize) -> Vec<f32> {
+pub fn resize_bilinear_f32(
+    src: &[f32],
+    sw: usize,
+    sh: usize,
+    channels: usize,
+    dw: usize,
+    dh: usize,
+) -> Vec<f32> {
     assert_eq!(
         src.len(),
         sw * sh * channels,
@@ -139,7 +146,10 @@ mod tests {
     fn assert_all_close(got: &[f32], want: &[f32], tol: f32) {
         assert_eq!(got.len(), want.len(), "length");
         for (i, (g, w)) in got.iter().zip(want).enumerate() {
-            assert!((g - w).abs() <= tol, "index {i}: got {g}, want {w}\n got: {got:?}\nwant: {want:?}");
+            assert!(
+                (g - w).abs() <= tol,
+                "index {i}: got {g}, want {w}\n got: {got:?}\nwant: {want:?}"
+            );
         }
     }
 
@@ -162,11 +172,23 @@ mod tests {
     #[test]
     fn preprocess_resize_downscale_and_fractional_scale() {
         // 4 -> 2: samples at 0.5 and 2.5, the mean of each pair (no antialiasing beyond that).
-        assert_all_close(&resize_bilinear_f32(&[0.0, 1.0, 2.0, 3.0], 4, 1, 1, 2, 1), &[0.5, 2.5], 1e-6);
+        assert_all_close(
+            &resize_bilinear_f32(&[0.0, 1.0, 2.0, 3.0], 4, 1, 1, 2, 1),
+            &[0.5, 2.5],
+            1e-6,
+        );
         // 3 -> 2: scale 1.5, samples at 0.25 and 1.75.
-        assert_all_close(&resize_bilinear_f32(&[0.0, 10.0, 20.0], 3, 1, 1, 2, 1), &[2.5, 17.5], 1e-5);
+        assert_all_close(
+            &resize_bilinear_f32(&[0.0, 10.0, 20.0], 3, 1, 1, 2, 1),
+            &[2.5, 17.5],
+            1e-5,
+        );
         // 1 -> 3 vertically: a single row is replicated.
-        assert_all_close(&resize_bilinear_f32(&[7.0, 8.0], 2, 1, 1, 2, 3), &[7.0, 8.0, 7.0, 8.0, 7.0, 8.0], 0.0);
+        assert_all_close(
+            &resize_bilinear_f32(&[7.0, 8.0], 2, 1, 1, 2, 3),
+            &[7.0, 8.0, 7.0, 8.0, 7.0, 8.0],
+            0.0,
+        );
     }
 
     #[test]
@@ -203,7 +225,12 @@ mod tests {
 
     #[test]
     fn preprocess_nchw_layout_mean_std() {
-        let img = RgbImage::from_fn(2, 1, |x, _| if x == 0 { Rgb([255, 0, 51]) } else { Rgb([0, 255, 102]) });
+        let img =
+            RgbImage::from_fn(
+                2,
+                1,
+                |x, _| if x == 0 { Rgb([255, 0, 51]) } else { Rgb([0, 255, 102]) },
+            );
         let p = Preprocess { width: 2, height: 1, mean: [0.5, 0.5, 0.0], std: [0.5, 0.5, 0.2] };
         assert_eq!(p.input_shape(), [1, 3, 1, 2]);
         // R plane, G plane, B plane; B: 51/255 = 0.2 -> 1.0, 102/255 = 0.4 -> 2.0.
@@ -224,7 +251,9 @@ mod tests {
         let img = RgbImage::from_fn(2, 2, |x, y| Rgb([((x + 2 * y) * 51) as u8, 0, 255]));
         let p = Preprocess { width: 4, height: 4, mean: [0.1, 0.0, 0.0], std: [0.5, 1.0, 1.0] };
         let t = p.to_nchw(&img);
-        let grid = [0.0, 0.25, 0.75, 1.0, 0.5, 0.75, 1.25, 1.5, 1.5, 1.75, 2.25, 2.5, 2.0, 2.25, 2.75, 3.0];
+        let grid = [
+            0.0, 0.25, 0.75, 1.0, 0.5, 0.75, 1.25, 1.5, 1.5, 1.75, 2.25, 2.5, 2.0, 2.25, 2.75, 3.0,
+        ];
         let want_r: Vec<f32> = grid.iter().map(|g| (g * 0.2 - 0.1) / 0.5).collect();
         assert_all_close(&t[..16], &want_r, 1e-5);
         assert_all_close(&t[16..32], &[0.0; 16], 0.0);

@@ -9,11 +9,11 @@ use std::time::{Duration, Instant};
 use image::RgbImage;
 use tract_onnx::prelude::*;
 
+use crate::fused::FuseReport;
+use crate::half::F16Path;
 use crate::model::{load_model, LoadedModel};
 use crate::postprocess::DepthMap;
 use crate::preprocess::Preprocess;
-use crate::fused::FuseReport;
-use crate::half::F16Path;
 use crate::quantized::{Int8Path, Isa, LowerReport};
 use crate::{Error, Result};
 
@@ -37,7 +37,15 @@ pub struct SessionOptions {
 
 impl Default for SessionOptions {
     fn default() -> Self {
-        SessionOptions { threads: 1, size: None, int8: Int8Path::Auto, fuse: true, f16: F16Path::Auto, attention: crate::fused::AttentionPath::Auto, kernels: None }
+        SessionOptions {
+            threads: 1,
+            size: None,
+            int8: Int8Path::Auto,
+            fuse: true,
+            f16: F16Path::Auto,
+            attention: crate::fused::AttentionPath::Auto,
+            kernels: None,
+        }
     }
 }
 
@@ -68,7 +76,11 @@ fn kernel_of(op: &dyn tract_onnx::tract_core::ops::Op) -> Option<String> {
     if name.starts_with("EdgeDepth") {
         return info.into_iter().next();
     }
-    info.iter().find_map(|l| l.strip_prefix("Mult: ").and_then(|m| m.split(" with ").nth(1)).map(|k| k.trim_matches(|c| c == '[' || c == ']').to_string()))
+    info.iter().find_map(|l| {
+        l.strip_prefix("Mult: ")
+            .and_then(|m| m.split(" with ").nth(1))
+            .map(|k| k.trim_matches(|c| c == '[' || c == ']').to_string())
+    })
 }
 
 pub struct Session {
@@ -120,19 +132,25 @@ impl Session {
             (Some((h, w)), Some((sw, sh))) => {
                 return Err(Error::UnsupportedModel {
                     path: model.path.clone(),
-                    reason: format!("the model's input is fixed at {w}x{h}; --size {sw}x{sh} does not match"),
+                    reason: format!(
+                        "the model's input is fixed at {w}x{h}; --size {sw}x{sh} does not match"
+                    ),
                 })
             }
             (None, Some((w, h))) => (h, w),
             (None, None) => {
                 return Err(Error::UnsupportedModel {
                     path: model.path.clone(),
-                    reason: "the input height/width are symbolic: give the size (--size WxH)".into(),
+                    reason: "the input height/width are symbolic: give the size (--size WxH)"
+                        .into(),
                 })
             }
         };
         if width == 0 || height == 0 {
-            return Err(Error::UnsupportedModel { path: model.path.clone(), reason: "input size is zero".into() });
+            return Err(Error::UnsupportedModel {
+                path: model.path.clone(),
+                reason: "input size is zero".into(),
+            });
         }
         let executor = executor_for(opts.threads.max(1));
         let (mean, std) = model.normalisation()?;
@@ -165,9 +183,13 @@ impl Session {
         let mut f16 = opts.f16.computes_in_f16(crate::inspect::precision_of(&model.proto));
         let build_in = |proto: &tract_onnx::pb::ModelProto, f16: bool| -> TractResult<Plan> {
             let proto = crate::ops::with_family(proto, isa);
-            let typed = onnx.model_for_proto_model(&proto)?.with_input_fact(0, f32::fact([1, 3, height, width]).into())?;
+            let typed = onnx
+                .model_for_proto_model(&proto)?
+                .with_input_fact(0, f32::fact([1, 3, height, width]).into())?;
             if f16 {
-                crate::half::to_f16(typed.into_typed()?.into_decluttered()?)?.into_optimized()?.into_runnable()
+                crate::half::to_f16(typed.into_typed()?.into_decluttered()?)?
+                    .into_optimized()?
+                    .into_runnable()
             } else {
                 typed.into_optimized()?.into_runnable()
             }
@@ -188,7 +210,10 @@ impl Session {
         };
         let mut fused = FuseReport::default();
         let fused_proto = if opts.fuse {
-            let precision = opts.attention.resolve(int8_isa).map_err(|reason| Error::UnsupportedModel { path: model.path.clone(), reason })?;
+            let precision = opts
+                .attention
+                .resolve(int8_isa)
+                .map_err(|reason| Error::UnsupportedModel { path: model.path.clone(), reason })?;
             let (mut proto, report) = crate::graph::pipeline::fuse(base, precision)?;
             crate::ops::stamp_family(&mut proto, isa);
             fused = report;
@@ -204,7 +229,9 @@ impl Session {
                 if let Some(Err(e)) = other {
                     fused = FuseReport { fallback: Some(format!("{e:#}")), ..Default::default() };
                 }
-                build(base).map_err(|e| Error::tract(format!("{ctx}: optimising the graph for 1x3x{height}x{width}"), e))?
+                build(base).map_err(|e| {
+                    Error::tract(format!("{ctx}: optimising the graph for 1x3x{height}x{width}"), e)
+                })?
             }
         };
         Ok(Session {
@@ -229,13 +256,19 @@ impl Session {
     fn input_tensor(&self, input: Vec<f32>) -> Result<Tensor> {
         let (h, w) = (self.height, self.width);
         if input.len() != 3 * h * w {
-            return Err(Error::bad_frame(&self.model_name, format!("input has {} values, expected 3x{h}x{w}", input.len())));
+            return Err(Error::bad_frame(
+                &self.model_name,
+                format!("input has {} values, expected 3x{h}x{w}", input.len()),
+            ));
         }
         let tensor = tract_ndarray::Array4::from_shape_vec((1, 3, h, w), input)
             .map_err(|e| Error::tract("building the input tensor", e))?
             .into_tensor();
         if self.f16 {
-            return tensor.cast_to::<f16>().map(|t| t.into_owned()).map_err(|e| Error::tract("casting the input to f16", e));
+            return tensor
+                .cast_to::<f16>()
+                .map(|t| t.into_owned())
+                .map_err(|e| Error::tract("casting the input to f16", e));
         }
         Ok(tensor)
     }
@@ -247,7 +280,9 @@ impl Session {
     fn on_executor<R: Send>(&self, f: impl FnOnce() -> R + Send) -> R {
         use tract_linalg::multithread::{multithread_tract_scope, Executor};
         match &self.executor {
-            Executor::MultiThread(pool) => pool.install(|| multithread_tract_scope(self.executor.clone(), f)),
+            Executor::MultiThread(pool) => {
+                pool.install(|| multithread_tract_scope(self.executor.clone(), f))
+            }
             _ => multithread_tract_scope(self.executor.clone(), f),
         }
     }
@@ -256,14 +291,19 @@ impl Session {
     /// outputs come back as f32 whatever the plan computes in.
     fn run_plan(&self, input: Vec<f32>) -> Result<TVec<TValue>> {
         let tensor = self.input_tensor(input)?;
-        let outputs = self.on_executor(|| self.plan.run(tvec!(tensor.into()))).map_err(|e| Error::tract(format!("{}: inference", self.model_name), e))?;
+        let outputs = self
+            .on_executor(|| self.plan.run(tvec!(tensor.into())))
+            .map_err(|e| Error::tract(format!("{}: inference", self.model_name), e))?;
         if !self.f16 {
             return Ok(outputs);
         }
         outputs
             .into_iter()
             .map(|o| match o.datum_type() {
-                DatumType::F16 => o.cast_to::<f32>().map(|t| t.into_owned().into_tvalue()).map_err(|e| Error::tract("casting an output to f32", e)),
+                DatumType::F16 => o
+                    .cast_to::<f32>()
+                    .map(|t| t.into_owned().into_tvalue())
+                    .map_err(|e| Error::tract("casting an output to f32", e)),
                 _ => Ok(o),
             })
             .collect()
@@ -272,7 +312,9 @@ impl Session {
     /// Runs one preprocessed 1x3xHxW input and returns the inverse depth at model resolution.
     pub fn run_nchw(&self, input: Vec<f32>) -> Result<DepthMap> {
         let outputs = self.run_plan(input)?;
-        let out = outputs[0].to_plain_array_view::<f32>().map_err(|e| Error::tract(format!("{}: reading the output", self.model_name), e))?;
+        let out = outputs[0]
+            .to_plain_array_view::<f32>()
+            .map_err(|e| Error::tract(format!("{}: reading the output", self.model_name), e))?;
         let shape = out.shape().to_vec();
         let (oh, ow) = match shape[..] {
             [.., oh, ow] if oh * ow == out.len() => (oh, ow),
@@ -303,12 +345,18 @@ impl Session {
     pub fn profile(&self, input: Vec<f32>) -> Result<Vec<NodeTiming>> {
         let tensor = self.input_tensor(input)?;
         let mut timings = Vec::new();
-        let mut state = TypedSimpleState::new(&self.plan).map_err(|e| Error::tract("profiling", e))?;
+        let mut state =
+            TypedSimpleState::new(&self.plan).map_err(|e| Error::tract("profiling", e))?;
         self.on_executor(|| {
             state.run_plan_with_eval(tvec!(tensor.into()), |ctx, op_state, node, inputs| {
                 let t = Instant::now();
                 let r = tract_onnx::tract_core::plan::eval(ctx, op_state, node, inputs);
-                timings.push(NodeTiming { op: node.op.name().to_string(), node: node.name.clone(), kernel: kernel_of(node.op.as_ref()), time: t.elapsed() });
+                timings.push(NodeTiming {
+                    op: node.op.name().to_string(),
+                    node: node.name.clone(),
+                    kernel: kernel_of(node.op.as_ref()),
+                    time: t.elapsed(),
+                });
                 r
             })
         })
@@ -339,7 +387,10 @@ impl Session {
             parts.push("f16 compute".into());
         }
         if self.fused.attentions > 0 {
-            parts.push(format!("attention in {}", if self.fused.bf16_attention { "bf16" } else { "f32" }));
+            parts.push(format!(
+                "attention in {}",
+                if self.fused.bf16_attention { "bf16" } else { "f32" }
+            ));
         }
         if parts.is_empty() {
             "f32".into()

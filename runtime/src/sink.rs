@@ -66,7 +66,14 @@ impl DepthDirSink {
     pub fn new(dir: impl AsRef<Path>) -> Result<Self> {
         let dir = dir.as_ref();
         let claim = OutputDir::claim(dir)?;
-        Ok(DepthDirSink { dir: dir.to_path_buf(), resize_to_source: false, written: 0, claim, protected: Protected::default(), outputs: HashMap::new() })
+        Ok(DepthDirSink {
+            dir: dir.to_path_buf(),
+            resize_to_source: false,
+            written: 0,
+            claim,
+            protected: Protected::default(),
+            outputs: HashMap::new(),
+        })
     }
 
     /// Resize depth maps to each frame's size before writing (default: model resolution).
@@ -106,14 +113,20 @@ impl DepthDirSink {
     pub fn check_inputs(&self, files: &[PathBuf]) -> Result<()> {
         let mut owners: HashMap<PathBuf, &Path> = HashMap::new();
         for file in files {
-            let stem = file.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+            let stem =
+                file.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
             let (depth, color) = self.paths_for(&stem);
             for out in [depth, color] {
                 self.protected.check(&out)?;
                 if let Some(first) = owners.insert(out.clone(), file) {
                     return Err(Error::bad_source(
                         file.display().to_string(),
-                        format!("{} and {} would both write {}; rename one of them", first.display(), file.display(), out.display()),
+                        format!(
+                            "{} and {} would both write {}; rename one of them",
+                            first.display(),
+                            file.display(),
+                            out.display()
+                        ),
                     ));
                 }
             }
@@ -126,7 +139,11 @@ impl DepthDirSink {
 fn usable_name(name: &str) -> bool {
     // A backslash is an ordinary character in Unix file names (`we"ird\q.jpg`).
     let separators: &[char] = if cfg!(windows) { &['/', '\\'] } else { &['/'] };
-    !(name.is_empty() || name.contains(separators) || name.contains('\0') || name == "." || name == "..")
+    !(name.is_empty()
+        || name.contains(separators)
+        || name.contains('\0')
+        || name == "."
+        || name == "..")
 }
 
 impl FrameSink for DepthDirSink {
@@ -137,7 +154,10 @@ impl FrameSink for DepthDirSink {
         if !usable_name(name) {
             return Err(Error::bad_frame(
                 name,
-                format!("frame {} has a name that cannot be used as an output file name", frame.index),
+                format!(
+                    "frame {} has a name that cannot be used as an output file name",
+                    frame.index
+                ),
             ));
         }
         depth.check()?;
@@ -209,8 +229,10 @@ mod tests {
         assert_eq!(depth.as_raw(), &[256, 512, 1024, 2048]);
         let color = image::open(out.join("0000000005_color.png")).unwrap().into_rgb8();
         assert_eq!(color, map().colorize());
-        let mut names: Vec<String> =
-            std::fs::read_dir(&out).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+        let mut names: Vec<String> = std::fs::read_dir(&out)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
         names.sort();
         assert_eq!(names, ["0000000005.png", "0000000005_color.png"], "no temporary files left");
     }

@@ -135,9 +135,14 @@ mod tests {
         let stats: LatencyStats = (1..=10).rev().map(|v| ms(v as f64)).collect();
         let s = stats.summary();
         assert_eq!(s.count, 10);
-        for (got, want) in
-            [(s.mean_ms, 5.5), (s.min_ms, 1.0), (s.max_ms, 10.0), (s.p50_ms, 5.5), (s.p95_ms, 9.55), (s.p99_ms, 9.91)]
-        {
+        for (got, want) in [
+            (s.mean_ms, 5.5),
+            (s.min_ms, 1.0),
+            (s.max_ms, 10.0),
+            (s.p50_ms, 5.5),
+            (s.p95_ms, 9.55),
+            (s.p99_ms, 9.91),
+        ] {
             assert!(close(got, want), "got {got}, want {want}: {s:?}");
         }
         assert_eq!(stats.min(), Some(ms(1.0)));
@@ -149,13 +154,20 @@ mod tests {
     fn stats_golden_numpy_examples() {
         // numpy.percentile([15, 20, 35, 40, 50], q) for q = 0, 5, 30, 40, 50, 100
         let stats: LatencyStats = [35.0, 15.0, 50.0, 20.0, 40.0].into_iter().map(ms).collect();
-        for (q, want) in [(0.0, 15.0), (5.0, 16.0), (30.0, 23.0), (40.0, 29.0), (50.0, 35.0), (100.0, 50.0)] {
+        for (q, want) in
+            [(0.0, 15.0), (5.0, 16.0), (30.0, 23.0), (40.0, 29.0), (50.0, 35.0), (100.0, 50.0)]
+        {
             let got = stats.percentile(q).unwrap().as_secs_f64() * 1e3;
             assert!((got - want).abs() < 1e-6, "q={q}: got {got}, want {want}");
         }
         // [1, 2, 3, 4]: p95 = 3.85, p99 = 3.97
         let s = LatencyStats::from_iter([1.0, 2.0, 3.0, 4.0].map(ms)).summary();
-        assert!(close(s.p50_ms, 2.5) && (s.p95_ms - 3.85).abs() < 1e-9 && (s.p99_ms - 3.97).abs() < 1e-9, "{s:?}");
+        assert!(
+            close(s.p50_ms, 2.5)
+                && (s.p95_ms - 3.85).abs() < 1e-9
+                && (s.p99_ms - 3.97).abs() < 1e-9,
+            "{s:?}"
+        );
     }
 
     #[test]
@@ -165,12 +177,25 @@ mod tests {
         let s = stats.summary();
         assert_eq!(
             s,
-            LatencySummary { count: 0, mean_ms: 0.0, min_ms: 0.0, max_ms: 0.0, p50_ms: 0.0, p95_ms: 0.0, p99_ms: 0.0 }
+            LatencySummary {
+                count: 0,
+                mean_ms: 0.0,
+                min_ms: 0.0,
+                max_ms: 0.0,
+                p50_ms: 0.0,
+                p95_ms: 0.0,
+                p99_ms: 0.0
+            }
         );
         stats.record(Duration::from_micros(2500));
         let s = stats.summary();
         assert_eq!(s.count, 1);
-        assert!([s.mean_ms, s.min_ms, s.max_ms, s.p50_ms, s.p95_ms, s.p99_ms].iter().all(|&v| close(v, 2.5)), "{s:?}");
+        assert!(
+            [s.mean_ms, s.min_ms, s.max_ms, s.p50_ms, s.p95_ms, s.p99_ms]
+                .iter()
+                .all(|&v| close(v, 2.5)),
+            "{s:?}"
+        );
     }
 
     #[test]

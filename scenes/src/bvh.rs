@@ -28,7 +28,8 @@ fn best_split(items: &[Item], clo: Vec3, chi: Vec3) -> Option<(usize, f32, f32)>
         }
         let scale = BINS as f32 / (hi - lo);
         let bin_of = |c: f32| (((c - lo) * scale) as usize).min(BINS - 1);
-        let mut bounds = [(Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY), 0usize); BINS];
+        let mut bounds =
+            [(Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY), 0usize); BINS];
         for it in items {
             let b = &mut bounds[bin_of(it.3[axis])];
             b.0 = b.0.min(it.1);
@@ -37,14 +38,16 @@ fn best_split(items: &[Item], clo: Vec3, chi: Vec3) -> Option<(usize, f32, f32)>
         }
         // Sweep from the right to get the right-hand side of every boundary, then from the left.
         let mut right = [(0.0f32, 0usize); BINS];
-        let (mut rlo, mut rhi, mut rn) = (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY), 0);
+        let (mut rlo, mut rhi, mut rn) =
+            (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY), 0);
         for k in (1..BINS).rev() {
             rlo = rlo.min(bounds[k].0);
             rhi = rhi.max(bounds[k].1);
             rn += bounds[k].2;
             right[k] = (if rn > 0 { area(rlo, rhi) } else { 0.0 }, rn);
         }
-        let (mut llo, mut lhi, mut ln) = (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY), 0);
+        let (mut llo, mut lhi, mut ln) =
+            (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY), 0);
         for k in 1..BINS {
             llo = llo.min(bounds[k - 1].0);
             lhi = lhi.max(bounds[k - 1].1);
@@ -92,7 +95,8 @@ impl Bvh {
                 (i as u32, lo, hi, (lo + hi) * 0.5)
             })
             .collect();
-        let mut bvh = Bvh { nodes: Vec::with_capacity(2 * shapes.len() / LEAF_SIZE + 1), order: Vec::new() };
+        let mut bvh =
+            Bvh { nodes: Vec::with_capacity(2 * shapes.len() / LEAF_SIZE + 1), order: Vec::new() };
         if !items.is_empty() {
             bvh.build_node(&mut items, 0);
         }
@@ -129,7 +133,8 @@ impl Bvh {
             // Splitting must beat testing every primitive of this node.
             Some((_, _, cost))
                 if items.len() <= 2 * LEAF_SIZE
-                    && cost + TRAVERSAL_COST * area(lo, hi) >= items.len() as f32 * area(lo, hi) =>
+                    && cost + TRAVERSAL_COST * area(lo, hi)
+                        >= items.len() as f32 * area(lo, hi) =>
             {
                 0
             }
@@ -264,7 +269,10 @@ mod tests {
         let bvh = Bvh::build(&shapes);
         for k in 0..500 {
             let f = k as f32;
-            let ray = Ray::new(v3(0.0, 1.5, -5.0), v3((f * 0.37).sin() * 0.4, (f * 0.11).cos() * 0.1, 1.0));
+            let ray = Ray::new(
+                v3(0.0, 1.5, -5.0),
+                v3((f * 0.37).sin() * 0.4, (f * 0.11).cos() * 0.1, 1.0),
+            );
             let brute = shapes
                 .iter()
                 .enumerate()

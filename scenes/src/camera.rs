@@ -31,7 +31,14 @@ impl Intrinsics {
     pub fn kitti_scaled(width: usize, height: usize) -> Intrinsics {
         let sx = width as f64 / KITTI_SIZE.0;
         let sy = height as f64 / KITTI_SIZE.1;
-        Intrinsics { width, height, fx: KITTI_F * sx, fy: KITTI_F * sx, cx: KITTI_CX * sx, cy: KITTI_CY * sy }
+        Intrinsics {
+            width,
+            height,
+            fx: KITTI_F * sx,
+            fy: KITTI_F * sx,
+            cx: KITTI_CX * sx,
+            cy: KITTI_CY * sy,
+        }
     }
 
     /// Direction in camera coordinates (x right, y down, z forward, z = 1) through the point

@@ -117,16 +117,25 @@ impl DatasetConfig {
     pub fn validate(&self) -> Result<()> {
         let bad = |m: String| Err(Error::Invalid(m));
         if self.width < 16 || self.height < 16 || self.width > 8192 || self.height > 8192 {
-            return bad(format!("size {}x{}: width and height must be 16..8192", self.width, self.height));
+            return bad(format!(
+                "size {}x{}: width and height must be 16..8192",
+                self.width, self.height
+            ));
         }
         if self.train_sequences + self.test_sequences == 0 {
             return bad("nothing to render: 0 train and 0 test sequences".into());
         }
         if self.train_sequences > MAX_TRAIN_SEQUENCES {
-            return bad(format!("--sequences {}: at most {MAX_TRAIN_SEQUENCES}", self.train_sequences));
+            return bad(format!(
+                "--sequences {}: at most {MAX_TRAIN_SEQUENCES}",
+                self.train_sequences
+            ));
         }
         if self.test_sequences > MAX_TEST_SEQUENCES {
-            return bad(format!("--test-sequences {}: at most {MAX_TEST_SEQUENCES}", self.test_sequences));
+            return bad(format!(
+                "--test-sequences {}: at most {MAX_TEST_SEQUENCES}",
+                self.test_sequences
+            ));
         }
         if (self.train_sequences > 0 && self.frames_per_sequence == 0)
             || (self.test_sequences > 0 && self.test_frames_per_sequence == 0)
@@ -137,7 +146,10 @@ impl DatasetConfig {
             return bad(format!("supersample {}: expected 1..8", self.render.supersample));
         }
         if !(self.render.max_depth > 0.0 && self.render.max_depth <= 255.0) {
-            return bad(format!("max depth {} m: the 16-bit PNGs hold 0..255 m", self.render.max_depth));
+            return bad(format!(
+                "max depth {} m: the 16-bit PNGs hold 0..255 m",
+                self.render.max_depth
+            ));
         }
         Ok(())
     }
@@ -200,10 +212,14 @@ pub const INCOMPLETE: &str = "scenes.incomplete";
 /// (it has a `scenes.json` or a `scenes.incomplete`), which is then overwritten file by file.
 pub fn prepare_output(out: &Path) -> Result<()> {
     if out.exists() && !out.is_dir() {
-        return Err(Error::Refused { path: out.to_path_buf(), reason: "exists and is not a folder".into() });
+        return Err(Error::Refused {
+            path: out.to_path_buf(),
+            reason: "exists and is not a folder".into(),
+        });
     }
     std::fs::create_dir_all(out).map_err(|e| Error::Io { path: out.to_path_buf(), source: e })?;
-    let mut entries = std::fs::read_dir(out).map_err(|e| Error::Io { path: out.to_path_buf(), source: e })?;
+    let mut entries =
+        std::fs::read_dir(out).map_err(|e| Error::Io { path: out.to_path_buf(), source: e })?;
     let ours = out.join(manifest::FILE).is_file() || out.join(INCOMPLETE).is_file();
     if entries.next().is_some() && !ours {
         return Err(Error::Refused {
@@ -212,7 +228,10 @@ pub fn prepare_output(out: &Path) -> Result<()> {
         });
     }
     // From here until the new manifest is written, the folder says it is incomplete.
-    layout::write_bytes(&out.join(INCOMPLETE), b"an edge-depth render is writing or was interrupted here\n")?;
+    layout::write_bytes(
+        &out.join(INCOMPLETE),
+        b"an edge-depth render is writing or was interrupted here\n",
+    )?;
     let old = out.join(manifest::FILE);
     if old.is_file() {
         std::fs::remove_file(&old).map_err(|e| Error::Io { path: old, source: e })?;
@@ -222,7 +241,11 @@ pub fn prepare_output(out: &Path) -> Result<()> {
 
 /// Renders the dataset into `out`; `progress(done, total)` is called after each frame (from
 /// the worker threads).
-pub fn write_dataset(cfg: &DatasetConfig, out: &Path, progress: &(dyn Fn(usize, usize) + Sync)) -> Result<Summary> {
+pub fn write_dataset(
+    cfg: &DatasetConfig,
+    out: &Path,
+    progress: &(dyn Fn(usize, usize) + Sync),
+) -> Result<Summary> {
     cfg.validate()?;
     prepare_output(out)?;
     let start = Instant::now();
@@ -236,13 +259,19 @@ pub fn write_dataset(cfg: &DatasetConfig, out: &Path, progress: &(dyn Fn(usize, 
     for plan in &plans {
         let seq = Sequence::generate(plan.seed, plan.frames);
         let drive = out.join(plan.folder());
-        let entries: Vec<SplitEntry> =
-            (0..plan.frames).map(|f| SplitEntry { folder: plan.folder(), frame: f, side: Side::Left }).collect();
+        let entries: Vec<SplitEntry> = (0..plan.frames)
+            .map(|f| SplitEntry { folder: plan.folder(), frame: f, side: Side::Left })
+            .collect();
         entries.par_iter().try_for_each(|entry| -> Result<()> {
             let cap = seq.capture(entry.frame, &k, &cfg.render, &cfg.lidar);
             let f = &cap.frame;
             layout::write_rgb_png(&entry.image_path_with(out, "png"), f.width, f.height, &f.rgb)?;
-            let gt = GtMap { width: f.width, height: f.height, depth: f.depth.clone(), name: entry.to_string() };
+            let gt = GtMap {
+                width: f.width,
+                height: f.height,
+                depth: f.depth.clone(),
+                name: entry.to_string(),
+            };
             layout::write_depth_png(&entry.benchmark_path(out), &gt)?;
             layout::write_velodyne(&entry.velodyne_path(out), &cap.velodyne)?;
             progress(done.fetch_add(1, Ordering::Relaxed) + 1, total);
@@ -287,7 +316,8 @@ pub fn poses_text(poses: &[Pose]) -> String {
             first.basis.inverse_apply(p.basis.z),
             first.to_camera(p.origin),
         ];
-        let rows: Vec<String> = (0..3).flat_map(|r| cols.iter().map(move |c| format!("{:.6e}", c[r]))).collect();
+        let rows: Vec<String> =
+            (0..3).flat_map(|r| cols.iter().map(move |c| format!("{:.6e}", c[r]))).collect();
         s += &rows.join(" ");
         s.push('\n');
     }

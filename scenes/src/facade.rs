@@ -49,7 +49,9 @@ impl Facade {
             (p.x - self.min.x, self.max.x - self.min.x)
         };
         let v = p.y;
-        let face_seed = self.seed ^ if along_z { 0x51 } else { 0xa3 } ^ if n.x + n.z > 0.0 { 0x1000 } else { 0 };
+        let face_seed = self.seed
+            ^ if along_z { 0x51 } else { 0xa3 }
+            ^ if n.x + n.z > 0.0 { 0x1000 } else { 0 };
         let height = self.max.y - self.min.y;
 
         if self.bands && (v - (height - 0.35)).abs() < 0.35 {
@@ -59,7 +61,10 @@ impl Facade {
             return s;
         }
         // A string course at every floor line.
-        if self.bands && v >= self.ground_floor && (v - self.ground_floor).rem_euclid(self.floor_height) < 0.18 {
+        if self.bands
+            && v >= self.ground_floor
+            && (v - self.ground_floor).rem_euclid(self.floor_height) < 0.18
+        {
             return Surface::matte(self.trim);
         }
         Surface::matte(self.finish_colour(u, v, face_seed, footprint))
@@ -92,13 +97,19 @@ impl Facade {
         let fu = u - start - b * self.bay;
         let x0 = (self.bay - ww) * 0.5;
         if self.finish == WallFinish::CurtainWall {
-            return Some(self.pane(b as i32, floor as i32, seed, fu.min(self.bay - fu) < 0.05 || fv < 0.08));
+            return Some(self.pane(
+                b as i32,
+                floor as i32,
+                seed,
+                fu.min(self.bay - fu) < 0.05 || fv < 0.08,
+            ));
         }
         if !(x0..x0 + ww).contains(&fu) || !(sill..sill + wh).contains(&fv) {
             return None;
         }
         let frame = 0.06;
-        let on_frame = fu - x0 < frame || x0 + ww - fu < frame || fv - sill < frame || sill + wh - fv < frame;
+        let on_frame =
+            fu - x0 < frame || x0 + ww - fu < frame || fv - sill < frame || sill + wh - fv < frame;
         // A mullion across the middle of tall windows.
         let mullion = (fu - (x0 + ww * 0.5)).abs() < 0.03 && ww > 1.0;
         Some(self.pane(b as i32, floor as i32, seed, on_frame || mullion))
@@ -124,7 +135,11 @@ impl Facade {
         let door_cell = (unit(hash32(seed ^ 0x77)) * (span / unit_w).max(1.0)).floor();
         if cell == door_cell && v < 2.2 && (fu - unit_w * 0.5).abs() < 0.55 {
             let frame = (fu - unit_w * 0.5).abs() > 0.48 || v > 2.14;
-            return Some(Surface::matte(if frame { self.trim } else { self.trim * 0.35 + v3(0.02, 0.015, 0.01) }));
+            return Some(Surface::matte(if frame {
+                self.trim
+            } else {
+                self.trim * 0.35 + v3(0.02, 0.015, 0.01)
+            }));
         }
         None
     }
@@ -147,7 +162,8 @@ impl Facade {
 
     fn finish_colour(&self, u: f32, v: f32, seed: u32, footprint: f32) -> Vec3 {
         let stain = 0.85 + 0.3 * fbm2(u * 0.15, v * 0.3, 3, seed ^ 0x5a);
-        let grain = 1.0 + 0.1 * (value2(u * 9.0, v * 9.0, seed ^ 0x3c) - 0.5) * detail(0.1, footprint);
+        let grain =
+            1.0 + 0.1 * (value2(u * 9.0, v * 9.0, seed ^ 0x3c) - 0.5) * detail(0.1, footprint);
         let base = self.wall * (stain * grain);
         match self.finish {
             WallFinish::Plaster | WallFinish::CurtainWall => base,

@@ -22,7 +22,13 @@ pub struct LidarSpec {
 
 impl Default for LidarSpec {
     fn default() -> Self {
-        LidarSpec { beams: 64, elevation: (2.0, -24.9), half_azimuth: 45.0, azimuth_step: 0.16, max_range: 120.0 }
+        LidarSpec {
+            beams: 64,
+            elevation: (2.0, -24.9),
+            half_azimuth: 45.0,
+            azimuth_step: 0.16,
+            max_range: 120.0,
+        }
     }
 }
 

@@ -44,8 +44,13 @@ impl Look {
             // Clouds on a plane far above: their texture shrinks towards the horizon.
             let (u, w) = (dir.x / dir.y, dir.z / dir.y);
             let n = fbm2(u * 0.6 + 13.0, w * 0.6, 5, self.seed ^ 0xc10d);
-            let cover = smoothstep(1.0 - self.clouds, 1.0 - self.clouds + 0.25, n) * smoothstep(0.01, 0.12, dir.y);
-            let lit = if self.overcast { self.horizon * 0.95 } else { self.horizon * 1.15 + self.sun * 0.08 };
+            let cover = smoothstep(1.0 - self.clouds, 1.0 - self.clouds + 0.25, n)
+                * smoothstep(0.01, 0.12, dir.y);
+            let lit = if self.overcast {
+                self.horizon * 0.95
+            } else {
+                self.horizon * 1.15 + self.sun * 0.08
+            };
             let shade = 0.8 + 0.4 * fbm2(u * 2.0, w * 2.0, 3, self.seed ^ 0x5eed);
             c = c.lerp(lit * shade, cover);
         }
@@ -63,13 +68,22 @@ impl Look {
     /// brighter towards the sun (no clouds: haze sits below them).
     pub fn haze(&self, c: Vec3, t: f32, dir: Vec3) -> Vec3 {
         let amount = 1.0 - (-t / self.haze_distance).exp();
-        let towards_sun = if self.overcast { 0.0 } else { dir.dot(self.sun_dir).max(0.0).powi(8) * 0.3 };
+        let towards_sun =
+            if self.overcast { 0.0 } else { dir.dot(self.sun_dir).max(0.0).powi(8) * 0.3 };
         c.lerp(self.horizon + self.sun * towards_sun, amount)
     }
 
     /// Camera response for pixel (i, j) of a `w x h` image: vignetting, exposure, white
     /// balance, a filmic shoulder, gamma, and noise seeded by `frame_seed`.
-    pub fn develop(&self, c: Vec3, i: usize, j: usize, w: usize, h: usize, frame_seed: u32) -> [u8; 3] {
+    pub fn develop(
+        &self,
+        c: Vec3,
+        i: usize,
+        j: usize,
+        w: usize,
+        h: usize,
+        frame_seed: u32,
+    ) -> [u8; 3] {
         let (dx, dy) = ((i as f32 + 0.5) / w as f32 - 0.5, (j as f32 + 0.5) / h as f32 - 0.5);
         let vig = 1.0 - self.vignette * (dx * dx + dy * dy * 0.5);
         let e = c.mul_elem(self.white_balance) * (self.exposure * vig);

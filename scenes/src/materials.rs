@@ -88,7 +88,9 @@ impl Material {
         match *self {
             Material::Plain { color, grain, seed } => {
                 let (a, b) = face_coords(p, n);
-                Surface::matte(color * (1.0 - grain + 2.0 * grain * fbm2(a * 0.7, b * 0.7, 3, seed)))
+                Surface::matte(
+                    color * (1.0 - grain + 2.0 * grain * fbm2(a * 0.7, b * 0.7, 3, seed)),
+                )
             }
             Material::Facade(f) => f.surface(p, n, footprint),
             Material::Pavement(pv) => pavement(&pv, p, n, footprint),
@@ -100,10 +102,16 @@ impl Material {
                 Surface::matte(color * (0.7 + 0.5 * streak))
             }
             Material::Foliage { color, seed } => {
-                let leaves = (value3(p.x * 7.0, p.y * 7.0, p.z * 7.0, seed) - 0.5) * detail(0.15, footprint) + 0.5;
+                let leaves = (value3(p.x * 7.0, p.y * 7.0, p.z * 7.0, seed) - 0.5)
+                    * detail(0.15, footprint)
+                    + 0.5;
                 let clumps = fbm3(p.x * 0.9, p.y * 0.9, p.z * 0.9, 3, seed ^ 0x77);
                 let shade = 0.45 + 0.5 * clumps + 0.35 * leaves;
-                Surface::matte(v3(color.x * shade, color.y * (shade + 0.1 * leaves), color.z * shade))
+                Surface::matte(v3(
+                    color.x * shade,
+                    color.y * (shade + 0.1 * leaves),
+                    color.z * shade,
+                ))
             }
             Material::Metal { color } => Surface { albedo: color, gloss: 0.08 },
             Material::Sign { face, border } => sign(shape, face, border, p, n),
@@ -134,7 +142,8 @@ fn pavement(pv: &Pavement, p: Vec3, n: Vec3, footprint: f32) -> Surface {
         let (fa, fb) = (a - a.floor(), b - b.floor());
         let joint = fa.min(1.0 - fa).min(fb.min(1.0 - fb)) * pv.slab < 0.012 && footprint < 0.03;
         let tone = 0.88 + 0.24 * unit(hash2(a.floor() as i32, b.floor() as i32, pv.seed));
-        let grit = 1.0 + 0.16 * (value2(p.x * 20.0, p.z * 20.0, pv.seed ^ 9) - 0.5) * detail(0.05, footprint);
+        let grit = 1.0
+            + 0.16 * (value2(p.x * 20.0, p.z * 20.0, pv.seed ^ 9) - 0.5) * detail(0.05, footprint);
         let c = if joint { pv.color * 0.6 } else { pv.color * (tone * grit) };
         return Surface::matte(c * stain);
     }
@@ -145,21 +154,32 @@ fn pavement(pv: &Pavement, p: Vec3, n: Vec3, footprint: f32) -> Surface {
             pv.lot_color.lerp(v3(0.2, 0.17, 0.08), 0.4 * patch) * (0.75 + 0.5 * fine)
         }
         LotGround::Gravel => {
-            pv.lot_color * (1.0 + 0.6 * (value2(p.x * 30.0, p.z * 30.0, pv.seed ^ 4) - 0.5) * detail(0.03, footprint))
+            pv.lot_color
+                * (1.0
+                    + 0.6
+                        * (value2(p.x * 30.0, p.z * 30.0, pv.seed ^ 4) - 0.5)
+                        * detail(0.03, footprint))
         }
         LotGround::Paving => {
             let (a, b) = (p.x / 0.3, p.z / 0.3);
             let joint = (a - a.floor()).min(b - b.floor()) < 0.06;
             pv.lot_color
-                * if joint { 0.65 } else { 0.85 + 0.3 * unit(hash2(a.floor() as i32, b.floor() as i32, pv.seed)) }
+                * if joint {
+                    0.65
+                } else {
+                    0.85 + 0.3 * unit(hash2(a.floor() as i32, b.floor() as i32, pv.seed))
+                }
         }
-        LotGround::Dirt => pv.lot_color * (0.7 + 0.3 * fine + 0.3 * fbm2(p.x * 0.6, p.z * 0.6, 2, pv.seed)),
+        LotGround::Dirt => {
+            pv.lot_color * (0.7 + 0.3 * fine + 0.3 * fbm2(p.x * 0.6, p.z * 0.6, 2, pv.seed))
+        }
     };
     Surface::matte(c * stain)
 }
 
 fn car_body(shape: &Shape, color: Vec3, facing: f32, seed: u32, p: Vec3, n: Vec3) -> Surface {
-    let paint = Surface { albedo: color * (0.92 + 0.08 * value2(p.x * 2.0, p.z * 2.0, seed)), gloss: 0.12 };
+    let paint =
+        Surface { albedo: color * (0.92 + 0.08 * value2(p.x * 2.0, p.z * 2.0, seed)), gloss: 0.12 };
     let Shape::Box { min, max } = *shape else { return paint };
     if n.z.abs() < 0.5 {
         return paint;
@@ -189,7 +209,10 @@ fn tyre(shape: &Shape, p: Vec3, n: Vec3) -> Surface {
     let r = ((p.y - centre.y).powi(2) + (p.z - centre.z).powi(2)).sqrt() / radius;
     if r < 0.62 {
         let spokes = ((p.z - centre.z).atan2(p.y - centre.y) * 5.0).sin() > 0.3 || r < 0.2;
-        Surface { albedo: if spokes { v3(0.45, 0.45, 0.47) } else { v3(0.08, 0.08, 0.09) }, gloss: 0.1 }
+        Surface {
+            albedo: if spokes { v3(0.45, 0.45, 0.47) } else { v3(0.08, 0.08, 0.09) },
+            gloss: 0.1,
+        }
     } else {
         rubber
     }

@@ -13,7 +13,9 @@ pub fn hash32(mut x: u32) -> u32 {
 
 /// Hash of a 2D lattice point and a seed.
 pub fn hash2(x: i32, y: i32, seed: u32) -> u32 {
-    hash32((x as u32).wrapping_mul(0x8da6_b343) ^ hash32((y as u32).wrapping_mul(0xd816_3841) ^ seed))
+    hash32(
+        (x as u32).wrapping_mul(0x8da6_b343) ^ hash32((y as u32).wrapping_mul(0xd816_3841) ^ seed),
+    )
 }
 
 /// Hash of a 3D lattice point and a seed.
@@ -55,7 +57,8 @@ pub fn value3(x: f32, y: f32, z: f32, seed: u32) -> f32 {
     let (tx, ty, tz) = (fade(x - fx), fade(y - fy), fade(z - fz));
     let c = |dx: i32, dy: i32, dz: i32| unit(hash3(ix + dx, iy + dy, iz + dz, seed));
     let lerp = |a: f32, b: f32, t: f32| a + (b - a) * t;
-    let plane = |dz: i32| lerp(lerp(c(0, 0, dz), c(1, 0, dz), tx), lerp(c(0, 1, dz), c(1, 1, dz), tx), ty);
+    let plane =
+        |dz: i32| lerp(lerp(c(0, 0, dz), c(1, 0, dz), tx), lerp(c(0, 1, dz), c(1, 1, dz), tx), ty);
     lerp(plane(0), plane(1), tz)
 }
 

@@ -36,7 +36,14 @@ pub struct Frame {
     pub kinds: Vec<Kind>,
 }
 
-pub fn render(scene: &Scene, look: &Look, k: &Intrinsics, pose: &Pose, opts: &RenderOptions, frame_seed: u32) -> Frame {
+pub fn render(
+    scene: &Scene,
+    look: &Look,
+    k: &Intrinsics,
+    pose: &Pose,
+    opts: &RenderOptions,
+    frame_seed: u32,
+) -> Frame {
     let (w, h) = (k.width, k.height);
     let mut rgb = vec![0u8; w * h * 3];
     let mut depth = vec![0f32; w * h];
@@ -47,8 +54,11 @@ pub fn render(scene: &Scene, look: &Look, k: &Intrinsics, pose: &Pose, opts: &Re
     // Metres per pixel at unit depth, for texture filtering.
     let pixel_angle = (1.0 / k.fx) as f32;
 
-    rgb.par_chunks_mut(w * 3).zip(depth.par_chunks_mut(w)).zip(kinds.par_chunks_mut(w)).enumerate().for_each(
-        |(j, ((rgb_row, depth_row), kind_row))| {
+    rgb.par_chunks_mut(w * 3)
+        .zip(depth.par_chunks_mut(w))
+        .zip(kinds.par_chunks_mut(w))
+        .enumerate()
+        .for_each(|(j, ((rgb_row, depth_row), kind_row))| {
             for i in 0..w {
                 let centre = k.direction(i, j, 0.0, 0.0);
                 let ray = pose.ray(centre);
@@ -78,7 +88,6 @@ pub fn render(scene: &Scene, look: &Look, k: &Intrinsics, pose: &Pose, opts: &Re
                 let px = look.develop(c * inv_samples, i, j, w, h, frame_seed);
                 rgb_row[i * 3..i * 3 + 3].copy_from_slice(&px);
             }
-        },
-    );
+        });
     Frame { width: w, height: h, rgb, depth, kinds }
 }

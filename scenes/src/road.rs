@@ -82,7 +82,8 @@ impl Road {
         let aggregate = (value2(p.x * 28.0, p.z * 28.0, s) - 0.5) * detail(0.035, footprint);
         let mid = (value2(p.x * 2.0, p.z * 2.0, s ^ 1) - 0.5) * detail(0.5, footprint);
         let blotch = fbm2(p.x * 0.12, p.z * 0.12, 3, s ^ 2) - 0.5;
-        let mut c = self.asphalt * (1.0 + self.grain * (0.9 * aggregate + 0.35 * mid + 0.8 * blotch));
+        let mut c =
+            self.asphalt * (1.0 + self.grain * (0.9 * aggregate + 0.35 * mid + 0.8 * blotch));
         // Repair patches: rectangles of newer (darker) or older (lighter) tar in some 6 m cells.
         let (cx, cz) = ((p.x / 6.0).floor() as i32, (p.z / 6.0).floor() as i32);
         let h = hash2(cx, cz, s ^ 3);
@@ -101,7 +102,8 @@ impl Road {
         // Darker wheel tracks in the driving lanes.
         let lane = self.lane_width;
         let fx = (p.x.abs() / lane).fract();
-        if p.x.abs() < self.lanes_per_direction as f32 * lane && ((fx - 0.25).abs() < 0.07 || (fx - 0.75).abs() < 0.07)
+        if p.x.abs() < self.lanes_per_direction as f32 * lane
+            && ((fx - 0.25).abs() < 0.07 || (fx - 0.75).abs() < 0.07)
         {
             c = c * 0.9;
         }
@@ -126,7 +128,11 @@ impl Road {
             // The crossing street's centre line.
             let mid = (c.z0 + c.z1) * 0.5;
             let along = p.x.rem_euclid(self.dash.0 + self.dash.1) < self.dash.0;
-            return if (p.z - mid).abs() < w * 0.5 && along && p.x.abs() > edge.min(3.0) { 1.0 } else { 0.0 };
+            return if (p.z - mid).abs() < w * 0.5 && along && p.x.abs() > edge.min(3.0) {
+                1.0
+            } else {
+                0.0
+            };
         }
         if p.x.abs() > edge {
             return 0.0;
@@ -136,7 +142,8 @@ impl Road {
                 return if (p.x + 0.25).rem_euclid(1.0) < 0.5 { 1.0 } else { 0.0 };
             }
             // Stop line across our half just before the crossing.
-            if self.cross_streets.iter().any(|c| p.z > c.z0 - 6.0 && p.z < c.z0 - 5.5) && p.x > 0.0 {
+            if self.cross_streets.iter().any(|c| p.z > c.z0 - 6.0 && p.z < c.z0 - 5.5) && p.x > 0.0
+            {
                 return 1.0;
             }
         }
@@ -161,7 +168,9 @@ impl Road {
     /// Paint colour at `p`: yellow for the yellow centre-line styles, `paint` elsewhere.
     fn paint_at(&self, p: Vec3) -> Vec3 {
         match self.centre {
-            CentreLine::DoubleYellow | CentreLine::DashedYellow if p.x.abs() < 0.5 => v3(0.75, 0.55, 0.1),
+            CentreLine::DoubleYellow | CentreLine::DashedYellow if p.x.abs() < 0.5 => {
+                v3(0.75, 0.55, 0.1)
+            }
             _ => self.paint,
         }
     }

@@ -68,7 +68,8 @@ impl Scene {
             let t = -ray.origin.y / ray.dir.y;
             if t > EPS && t < limit {
                 limit = t;
-                best = Some(Hit { t, point: ray.at(t), normal: v3(0.0, 1.0, 0.0), primitive: None });
+                best =
+                    Some(Hit { t, point: ray.at(t), normal: v3(0.0, 1.0, 0.0), primitive: None });
             }
         }
         if let Some((i, h)) = self.bvh.nearest(&self.shapes, ray, limit) {

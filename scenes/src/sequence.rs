@@ -43,8 +43,8 @@ impl Motion {
         let tau = std::f32::consts::TAU;
         let sway = self.sway.0 * (tau * f / self.sway.1 + self.phase).sin();
         // The heading follows the sway's slope, as a car drifting in its lane does.
-        let heading =
-            self.sway.0 * tau / self.sway.1 * (tau * f / self.sway.1 + self.phase).cos() / self.speed.max(0.1);
+        let heading = self.sway.0 * tau / self.sway.1 * (tau * f / self.sway.1 + self.phase).cos()
+            / self.speed.max(0.1);
         let bounce = self.bounce.0 * (tau * f / self.bounce.1 + 2.0 * self.phase).sin();
         let origin = v3(self.lane_x + sway, CAMERA_HEIGHT, self.start_z + self.speed * f);
         Pose::new(origin, self.yaw + heading, self.pitch + bounce, self.roll)
@@ -106,7 +106,13 @@ impl Sequence {
     }
 
     /// Renders frame `index` (0-based) with its velodyne scan.
-    pub fn capture(&self, index: u32, k: &Intrinsics, opts: &RenderOptions, lidar_spec: &LidarSpec) -> Capture {
+    pub fn capture(
+        &self,
+        index: u32,
+        k: &Intrinsics,
+        opts: &RenderOptions,
+        lidar_spec: &LidarSpec,
+    ) -> Capture {
         let pose = self.motion.pose(index);
         let z = pose.origin.z;
         let scene = self.street.scene_at(index, (z - 5.0, z + VIEW_AHEAD));
@@ -124,7 +130,8 @@ fn draw_look(rng: &mut ChaCha8Rng) -> Look {
     let overcast = rng.gen_bool(0.25);
     let elevation = rng.gen_range(10.0_f32..65.0).to_radians();
     let azimuth = rng.gen_range(0.0..std::f32::consts::TAU);
-    let sun_dir = v3(elevation.cos() * azimuth.sin(), elevation.sin(), elevation.cos() * azimuth.cos());
+    let sun_dir =
+        v3(elevation.cos() * azimuth.sin(), elevation.sin(), elevation.cos() * azimuth.cos());
     // Low sun is warmer and weaker.
     let warm = 1.0 - (elevation / 65f32.to_radians()).min(1.0);
     let sun_colour = v3(1.0, 0.93 - 0.18 * warm, 0.85 - 0.35 * warm);

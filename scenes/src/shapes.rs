@@ -44,7 +44,9 @@ impl Shape {
     pub fn translated(&self, d: Vec3) -> Shape {
         match *self {
             Shape::Box { min, max } => Shape::Box { min: min + d, max: max + d },
-            Shape::CylinderY { base, radius, height } => Shape::CylinderY { base: base + d, radius, height },
+            Shape::CylinderY { base, radius, height } => {
+                Shape::CylinderY { base: base + d, radius, height }
+            }
             Shape::CylinderX { centre, radius, half_length } => {
                 Shape::CylinderX { centre: centre + d, radius, half_length }
             }
@@ -55,7 +57,9 @@ impl Shape {
     pub fn intersect(&self, ray: &Ray, t_max: f32) -> Option<ShapeHit> {
         match *self {
             Shape::Box { min, max } => hit_box(ray, min, max, t_max),
-            Shape::CylinderY { base, radius, height } => hit_cylinder(ray, base, radius, height, t_max, Axis::Y),
+            Shape::CylinderY { base, radius, height } => {
+                hit_cylinder(ray, base, radius, height, t_max, Axis::Y)
+            }
             Shape::CylinderX { centre, radius, half_length } => {
                 let base = centre - v3(half_length, 0.0, 0.0);
                 hit_cylinder(ray, base, radius, 2.0 * half_length, t_max, Axis::X)
@@ -100,7 +104,14 @@ enum Axis {
 }
 
 /// A capped cylinder from `base` along `axis` for `length`.
-fn hit_cylinder(ray: &Ray, base: Vec3, radius: f32, length: f32, t_max: f32, axis: Axis) -> Option<ShapeHit> {
+fn hit_cylinder(
+    ray: &Ray,
+    base: Vec3,
+    radius: f32,
+    length: f32,
+    t_max: f32,
+    axis: Axis,
+) -> Option<ShapeHit> {
     // Work in (along, a, b) coordinates: `along` is the axis, (a, b) the cross-section plane.
     let split = |v: Vec3| match axis {
         Axis::Y => (v.y, v.x, v.z),
@@ -175,8 +186,14 @@ mod tests {
         let b = Shape::Box { min: v3(-1.0, 0.0, 10.0), max: v3(1.0, 2.0, 12.0) };
         let h = b.intersect(&ray(v3(0.0, 1.0, 0.0), v3(0.0, 0.0, 1.0)), 100.0).unwrap();
         assert!((h.t - 10.0).abs() < 1e-5 && h.normal == v3(0.0, 0.0, -1.0), "{h:?}");
-        assert!(b.intersect(&ray(v3(0.0, 1.0, 0.0), v3(0.0, 0.0, 1.0)), 9.0).is_none(), "beyond t_max");
-        assert!(b.intersect(&ray(v3(0.0, 3.0, 0.0), v3(0.0, 0.0, 1.0)), 100.0).is_none(), "above the box");
+        assert!(
+            b.intersect(&ray(v3(0.0, 1.0, 0.0), v3(0.0, 0.0, 1.0)), 9.0).is_none(),
+            "beyond t_max"
+        );
+        assert!(
+            b.intersect(&ray(v3(0.0, 3.0, 0.0), v3(0.0, 0.0, 1.0)), 100.0).is_none(),
+            "above the box"
+        );
         let side = b.intersect(&ray(v3(5.0, 1.0, 11.0), v3(-1.0, 0.0, 0.0)), 100.0).unwrap();
         assert!((side.t - 4.0).abs() < 1e-5 && side.normal == v3(1.0, 0.0, 0.0));
     }
@@ -185,7 +202,10 @@ mod tests {
     fn cylinders_hit_side_and_caps() {
         let pole = Shape::CylinderY { base: v3(0.0, 0.0, 10.0), radius: 0.5, height: 3.0 };
         let h = pole.intersect(&ray(v3(0.0, 1.0, 0.0), v3(0.0, 0.0, 1.0)), 100.0).unwrap();
-        assert!((h.t - 9.5).abs() < 1e-5 && (h.normal - v3(0.0, 0.0, -1.0)).length() < 1e-5, "{h:?}");
+        assert!(
+            (h.t - 9.5).abs() < 1e-5 && (h.normal - v3(0.0, 0.0, -1.0)).length() < 1e-5,
+            "{h:?}"
+        );
         let top = pole.intersect(&ray(v3(0.1, 10.0, 10.0), v3(0.0, -1.0, 0.0)), 100.0).unwrap();
         assert!((top.t - 7.0).abs() < 1e-5 && top.normal == v3(0.0, 1.0, 0.0), "{top:?}");
         let wheel = Shape::CylinderX { centre: v3(0.0, 0.3, 5.0), radius: 0.3, half_length: 0.1 };
@@ -197,7 +217,10 @@ mod tests {
     fn ellipsoid_hit_and_normal() {
         let e = Shape::Ellipsoid { centre: v3(0.0, 5.0, 20.0), radii: v3(2.0, 1.0, 4.0) };
         let h = e.intersect(&ray(v3(0.0, 5.0, 0.0), v3(0.0, 0.0, 1.0)), 100.0).unwrap();
-        assert!((h.t - 16.0).abs() < 1e-4 && (h.normal - v3(0.0, 0.0, -1.0)).length() < 1e-5, "{h:?}");
+        assert!(
+            (h.t - 16.0).abs() < 1e-4 && (h.normal - v3(0.0, 0.0, -1.0)).length() < 1e-5,
+            "{h:?}"
+        );
         let up = e.intersect(&ray(v3(0.0, 0.0, 20.0), v3(0.0, 1.0, 0.0)), 100.0).unwrap();
         assert!((up.t - 4.0).abs() < 1e-4);
     }

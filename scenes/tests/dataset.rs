@@ -60,9 +60,11 @@ fn same_seed_same_bytes_other_seed_other_scenes() {
     // 3 drives x 2 frames x (image, depth, velodyne) + 3 poses + 2 calib + 2 splits + manifest.
     assert_eq!(fa.len(), 3 * 2 * 3 + 3 + 2 + 2 + 1, "{:?}", fa.keys().collect::<Vec<_>>());
     assert!(fa == fb, "the same seed rendered different files");
-    let image = PathBuf::from(format!("{DATE}/{DATE}_drive_0001_sync/image_02/data/0000000000.png"));
+    let image =
+        PathBuf::from(format!("{DATE}/{DATE}_drive_0001_sync/image_02/data/0000000000.png"));
     assert!(fa[&image] != fc[&image], "another seed rendered the same first frame");
-    let test_image = PathBuf::from(format!("{DATE}/{DATE}_drive_9001_sync/image_02/data/0000000001.png"));
+    let test_image =
+        PathBuf::from(format!("{DATE}/{DATE}_drive_9001_sync/image_02/data/0000000001.png"));
     assert!(fa.contains_key(&test_image));
 }
 
@@ -74,7 +76,8 @@ fn test_scenes_do_not_depend_on_the_number_of_training_sequences() {
         c.plans().into_iter().filter(|p| p.split == Split::Test).map(|p| p.seed).collect::<Vec<_>>()
     };
     assert_eq!(test_seeds(&few), test_seeds(&many));
-    let train: Vec<u64> = many.plans().iter().filter(|p| p.split == Split::Train).map(|p| p.seed).collect();
+    let train: Vec<u64> =
+        many.plans().iter().filter(|p| p.split == Split::Train).map(|p| p.seed).collect();
     assert!(!train.contains(&test_seeds(&few)[0]), "a test scene is also a training scene");
     let mut unique = train.clone();
     unique.dedup();
@@ -165,7 +168,9 @@ fn velodyne_projection_agrees_with_the_dense_depth() {
     // The calibration the evaluation reads back is the renderer's camera.
     let proj = Projection::read(dir.path(), DATE, Side::Left).unwrap();
     assert_eq!((proj.width, proj.height), (k.width, k.height));
-    assert!((proj.p_velo2im[0][1] + k.fx).abs() < 1e-9 && (proj.p_velo2im[0][0] - k.cx).abs() < 1e-9);
+    assert!(
+        (proj.p_velo2im[0][1] + k.fx).abs() < 1e-9 && (proj.p_velo2im[0][0] - k.cx).abs() < 1e-9
+    );
     assert!((proj.p_velo2im[1][0] - k.cy).abs() < 1e-9);
 
     let entries = kitti::read_split(dir.path().join("train_files.txt")).unwrap();
@@ -187,7 +192,9 @@ fn velodyne_projection_agrees_with_the_dense_depth() {
                 }
                 n += 1;
                 rel.push((v - d).abs() / d);
-                for (slot, (di, dj)) in [(0, 0), (1, 0), (-1, 0), (0, 1), (0, -1)].into_iter().enumerate() {
+                for (slot, (di, dj)) in
+                    [(0, 0), (1, 0), (-1, 0), (0, 1), (0, -1)].into_iter().enumerate()
+                {
                     err_sum[slot] += (v - at(i + di, j + dj)).abs() as f64;
                 }
                 // The scan point lies within its pixel, so its depth lies within the 3x3
@@ -213,7 +220,10 @@ fn velodyne_projection_agrees_with_the_dense_depth() {
     // What is left is the point's offset from its pixel centre (at most half a pixel) and the
     // 8 cm mount: well under 1% in the median.
     assert!(median < 0.01, "median relative difference {median}");
-    assert!(bracketed as f64 > 0.97 * n as f64, "{bracketed} of {n} scan depths inside their pixel's neighbourhood");
+    assert!(
+        bracketed as f64 > 0.97 * n as f64,
+        "{bracketed} of {n} scan depths inside their pixel's neighbourhood"
+    );
     // A pixel off in either direction would match worse than the one the projection picks.
     for (slot, name) in [(1, "right"), (2, "left"), (3, "below"), (4, "above")] {
         assert!(err_sum[0] < err_sum[slot], "the pixel {name} matches better: {err_sum:?}");
@@ -233,7 +243,8 @@ fn split_files_and_manifest_describe_the_set() {
     for e in train.iter().chain(&test) {
         assert!(kitti::image_path(dir.path(), e).is_ok(), "{e}");
     }
-    let m: serde_json::Value = serde_json::from_slice(&std::fs::read(&s.manifest).unwrap()).unwrap();
+    let m: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&s.manifest).unwrap()).unwrap();
     assert_eq!(m["generator"], "edge-depth-scenes");
     assert_eq!(m["seed"], "2");
     assert_eq!(m["counts"]["train_frames"], 4);
@@ -242,14 +253,21 @@ fn split_files_and_manifest_describe_the_set() {
     assert_eq!(seqs.len(), 3);
     assert_eq!(seqs[2]["split"], "test");
     assert_eq!(seqs[2]["seed"], dataset::sequence_seed(2, Split::Test, 0).to_string());
-    let poses =
-        std::fs::read_to_string(dir.path().join(DATE).join(format!("{DATE}_drive_0001_sync/poses.txt"))).unwrap();
-    let first: Vec<f64> = poses.lines().next().unwrap().split_whitespace().map(|v| v.parse().unwrap()).collect();
+    let poses = std::fs::read_to_string(
+        dir.path().join(DATE).join(format!("{DATE}_drive_0001_sync/poses.txt")),
+    )
+    .unwrap();
+    let first: Vec<f64> =
+        poses.lines().next().unwrap().split_whitespace().map(|v| v.parse().unwrap()).collect();
     assert_eq!(first.len(), 12);
     let identity = [1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0];
     assert!(first.iter().zip(identity).all(|(a, b)| (a - b).abs() < 1e-5), "{first:?}");
-    let second: Vec<f64> = poses.lines().nth(1).unwrap().split_whitespace().map(|v| v.parse().unwrap()).collect();
-    assert!(second[11] > 0.4 && second[11] < 1.6, "the car moves forward 0.5-1.5 m per frame: {second:?}");
+    let second: Vec<f64> =
+        poses.lines().nth(1).unwrap().split_whitespace().map(|v| v.parse().unwrap()).collect();
+    assert!(
+        second[11] > 0.4 && second[11] < 1.6,
+        "the car moves forward 0.5-1.5 m per frame: {second:?}"
+    );
 }
 
 #[test]
@@ -260,11 +278,15 @@ fn unusable_output_and_parameters_are_named() {
     let err = dataset::write_dataset(&small(1), &file.join("sub"), &|_, _| {}).unwrap_err();
     assert!(matches!(err, Error::Io { .. }) && err.to_string().contains("plain.txt/sub"), "{err}");
     let err = dataset::write_dataset(&small(1), &file, &|_, _| {}).unwrap_err();
-    assert!(err.to_string().contains("plain.txt") && err.to_string().contains("not a folder"), "{err}");
+    assert!(
+        err.to_string().contains("plain.txt") && err.to_string().contains("not a folder"),
+        "{err}"
+    );
 
     // An earlier (or interrupted) render may be overwritten; the manifest marks it complete.
     let again = dir.path().join("again");
-    let cfg = DatasetConfig { train_sequences: 1, frames_per_sequence: 1, test_sequences: 0, ..small(1) };
+    let cfg =
+        DatasetConfig { train_sequences: 1, frames_per_sequence: 1, test_sequences: 0, ..small(1) };
     render(&cfg, &again);
     assert!(again.join("scenes.json").is_file() && !again.join(dataset::INCOMPLETE).exists());
     std::fs::remove_file(again.join("scenes.json")).unwrap();
@@ -277,14 +299,22 @@ fn unusable_output_and_parameters_are_named() {
     std::fs::write(busy.join("notes.txt"), "mine").unwrap();
     let err = dataset::write_dataset(&small(1), &busy, &|_, _| {}).unwrap_err();
     assert!(err.to_string().contains("busy") && err.to_string().contains("scenes.json"), "{err}");
-    assert_eq!(std::fs::read_dir(&busy).unwrap().count(), 1, "nothing written into a foreign folder");
+    assert_eq!(
+        std::fs::read_dir(&busy).unwrap().count(),
+        1,
+        "nothing written into a foreign folder"
+    );
 
     let err = DatasetConfig { width: 8, height: 8, ..small(1) }.validate().unwrap_err();
     assert!(err.to_string().contains("8x8"), "{err}");
-    let err = DatasetConfig { train_sequences: 0, test_sequences: 0, ..small(1) }.validate().unwrap_err();
+    let err =
+        DatasetConfig { train_sequences: 0, test_sequences: 0, ..small(1) }.validate().unwrap_err();
     assert!(err.to_string().contains("nothing to render"), "{err}");
-    let err = DatasetConfig { render: RenderOptions { supersample: 0, ..RenderOptions::default() }, ..small(1) }
-        .validate()
-        .unwrap_err();
+    let err = DatasetConfig {
+        render: RenderOptions { supersample: 0, ..RenderOptions::default() },
+        ..small(1)
+    }
+    .validate()
+    .unwrap_err();
     assert!(err.to_string().contains("supersample 0"), "{err}");
 }

@@ -42,9 +42,15 @@ pub(crate) fn tiny_model(dir: &Path) -> PathBuf {
     path
 }
 
-pub(crate) fn calibrate_to(model: &Path, images: &Path, out: &Path, method: Method) -> cal::Calibrated {
+pub(crate) fn calibrate_to(
+    model: &Path,
+    images: &Path,
+    out: &Path,
+    method: Method,
+) -> cal::Calibrated {
     let opts = CalibrationOptions { method, ..Default::default() };
-    let c = cal::calibrate(model, images.to_str().unwrap(), out, &opts, &mut |_, _, _| {}).expect("calibrate");
+    let c = cal::calibrate(model, images.to_str().unwrap(), out, &opts, &mut |_, _, _| {})
+        .expect("calibrate");
     std::fs::write(out, &c.model_bytes).unwrap();
     c
 }
@@ -54,19 +60,26 @@ fn run(model: &Path, input: &[f32]) -> Vec<f32> {
 }
 
 pub(crate) fn run_with(model: &Path, input: &[f32], int8: Int8Path) -> Vec<f32> {
-    let s = Session::load(model, &SessionOptions { int8, ..Default::default() }).expect("session on the QDQ model");
+    let s = Session::load(model, &SessionOptions { int8, ..Default::default() })
+        .expect("session on the QDQ model");
     s.run_nchw(input.to_vec()).expect("run").inverse
 }
 
 /// Share of pixels whose depth ratio to the reference is below 1.25 (delta < 1.25 agreement).
 fn a1(reference: &[f32], other: &[f32]) -> f64 {
     let depth = |v: f32| 1.0 / v.max(1e-6) as f64;
-    reference.iter().zip(other).filter(|(&r, &o)| (depth(r) / depth(o)).max(depth(o) / depth(r)) < 1.25).count() as f64 / reference.len() as f64
+    reference
+        .iter()
+        .zip(other)
+        .filter(|(&r, &o)| (depth(r) / depth(o)).max(depth(o) / depth(r)) < 1.25)
+        .count() as f64
+        / reference.len() as f64
 }
 
 pub(crate) fn abs_rel(reference: &[f32], other: &[f32]) -> f64 {
     let depth = |v: f32| 1.0 / v.max(1e-6) as f64;
-    reference.iter().zip(other).map(|(&r, &o)| (depth(r) - depth(o)).abs() / depth(r)).sum::<f64>() / reference.len() as f64
+    reference.iter().zip(other).map(|(&r, &o)| (depth(r) - depth(o)).abs() / depth(r)).sum::<f64>()
+        / reference.len() as f64
 }
 
 #[test]
@@ -85,12 +98,20 @@ fn qdq_model_runs_in_tract_and_agrees_with_onnx_runtime() {
     assert!(m.float_ops.contains_key("Softmax") && m.float_ops.contains_key("LayerNormalization"));
     assert!(m.tensors.iter().all(|t| t.scale > 0.0 && t.threshold <= t.abs_max + 1e-6));
     assert_eq!(m.source_model.sha256, cal::manifest::sha256_file(&model).unwrap());
-    assert!(std::fs::metadata(&out).unwrap().len() * 3 < std::fs::metadata(&model).unwrap().len(), "int8 weights shrink the file");
+    assert!(
+        std::fs::metadata(&out).unwrap().len() * 3 < std::fs::metadata(&model).unwrap().len(),
+        "int8 weights shrink the file"
+    );
 
     // Held-out frame: a sample at a different crop than any calibration image.
     let img = image::open(samples_dir().join("rocket.jpg")).unwrap().to_rgb8();
     let held_out = image::imageops::crop_imm(&img, 40, 20, 300, 200).to_image();
-    let pre = edge_depth_runtime::preprocess::Preprocess { width: 160, height: 64, mean: [0.0; 3], std: [1.0; 3] };
+    let pre = edge_depth_runtime::preprocess::Preprocess {
+        width: 160,
+        height: 64,
+        mean: [0.0; 3],
+        std: [1.0; 3],
+    };
     let x = pre.to_nchw(&held_out);
     let fp32 = run(&model, &x);
     let int8 = run(&out, &x);
@@ -124,15 +145,26 @@ fn every_method_calibrates_and_clips_no_wider_than_minmax() {
     let dir = tempfile::tempdir().unwrap();
     let model = tiny_model(dir.path());
     let images = calibration_folder(dir.path());
-    let minmax = calibrate_to(&model, &images, &dir.path().join("minmax.onnx"), Method::MinMax).manifest;
+    let minmax =
+        calibrate_to(&model, &images, &dir.path().join("minmax.onnx"), Method::MinMax).manifest;
     // Drift on a held-out frame, per method (recorded in BENCHMARKS.md; seeded weights).
     let img = image::open(samples_dir().join("astronaut.jpg")).unwrap().to_rgb8();
     let held_out = image::imageops::crop_imm(&img, 60, 100, 320, 160).to_image();
-    let x = edge_depth_runtime::preprocess::Preprocess { width: 160, height: 64, mean: [0.0; 3], std: [1.0; 3] }.to_nchw(&held_out);
+    let x = edge_depth_runtime::preprocess::Preprocess {
+        width: 160,
+        height: 64,
+        mean: [0.0; 3],
+        std: [1.0; 3],
+    }
+    .to_nchw(&held_out);
     let fp32 = run(&model, &x);
     let report = |name: &str, path: &Path| {
         let int8 = run(path, &x);
-        eprintln!("drift {name}: AbsRel {:.5}, delta<1.25 agreement {:.4}", abs_rel(&fp32, &int8), a1(&fp32, &int8));
+        eprintln!(
+            "drift {name}: AbsRel {:.5}, delta<1.25 agreement {:.4}",
+            abs_rel(&fp32, &int8),
+            a1(&fp32, &int8)
+        );
     };
     report("minmax", &dir.path().join("minmax.onnx"));
     for method in [Method::Percentile, Method::Entropy, Method::Mse] {
@@ -144,10 +176,21 @@ fn every_method_calibrates_and_clips_no_wider_than_minmax() {
         let mut clipped = 0;
         for (a, b) in minmax.tensors.iter().zip(&m.tensors) {
             assert_eq!(a.name, b.name);
-            assert!(b.threshold <= a.threshold * 1.0001, "{} {}: {} > minmax {}", method.name(), a.name, b.threshold, a.threshold);
+            assert!(
+                b.threshold <= a.threshold * 1.0001,
+                "{} {}: {} > minmax {}",
+                method.name(),
+                a.name,
+                b.threshold,
+                a.threshold
+            );
             clipped += (b.threshold < a.threshold * 0.99) as usize;
         }
-        eprintln!("{}: {clipped} of {} tensors clipped below their max", method.name(), m.tensors.len());
+        eprintln!(
+            "{}: {clipped} of {} tensors clipped below their max",
+            method.name(),
+            m.tensors.len()
+        );
         assert!(clipped > 0, "{} never clips", method.name());
     }
 }
@@ -160,24 +203,43 @@ fn bad_calibration_inputs_fail_clearly() {
     let opts = CalibrationOptions::default();
     let empty = dir.path().join("empty");
     std::fs::create_dir(&empty).unwrap();
-    let err = cal::calibrate(&model, empty.to_str().unwrap(), &out, &opts, &mut |_, _, _| {}).err().unwrap();
+    let err = cal::calibrate(&model, empty.to_str().unwrap(), &out, &opts, &mut |_, _, _| {})
+        .err()
+        .unwrap();
     assert!(err.to_string().contains("empty"), "{err}");
 
     let few = CalibrationOptions { min_frames: 10, ..Default::default() };
-    let err = cal::calibrate(&model, samples_dir().to_str().unwrap(), &out, &few, &mut |_, _, _| {}).err().unwrap();
+    let err =
+        cal::calibrate(&model, samples_dir().to_str().unwrap(), &out, &few, &mut |_, _, _| {})
+            .err()
+            .unwrap();
     assert!(err.to_string().contains("too few calibration frames: 4 usable, at least 10"), "{err}");
 
     let images = calibration_folder(dir.path());
     let q = calibrate_to(&model, &images, &out, Method::MinMax);
-    let err = cal::calibrate(&out, images.to_str().unwrap(), &dir.path().join("qq.onnx"), &opts, &mut |_, _, _| {}).err().unwrap();
-    assert!(err.to_string().contains("already quantized") && err.to_string().contains("q.onnx"), "{err}");
+    let err = cal::calibrate(
+        &out,
+        images.to_str().unwrap(),
+        &dir.path().join("qq.onnx"),
+        &opts,
+        &mut |_, _, _| {},
+    )
+    .err()
+    .unwrap();
+    assert!(
+        err.to_string().contains("already quantized") && err.to_string().contains("q.onnx"),
+        "{err}"
+    );
 
     // A manifest that does not match the model's bytes.
     let manifest_path = Manifest::path_for(&out);
     std::fs::write(&manifest_path, serde_json::to_vec(&q.manifest).unwrap()).unwrap();
     q.manifest.verify(&manifest_path, &std::fs::read(&out).unwrap()).expect("matches");
     let err = q.manifest.verify(&manifest_path, b"other bytes").err().unwrap();
-    assert!(err.to_string().contains("manifest.json") && err.to_string().contains("sha256"), "{err}");
+    assert!(
+        err.to_string().contains("manifest.json") && err.to_string().contains("sha256"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -197,9 +259,15 @@ fn non_finite_activation_names_the_tensor() {
     g.output(&y);
     let path = dir.path().join("nan.onnx");
     std::fs::write(&path, models::encode(&g.into_model("nan", vec![]))).unwrap();
-    let err = cal::calibrate(&path, samples_dir().to_str().unwrap(), &dir.path().join("q.onnx"), &CalibrationOptions::default(), &mut |_, _, _| {})
-        .err()
-        .unwrap();
+    let err = cal::calibrate(
+        &path,
+        samples_dir().to_str().unwrap(),
+        &dir.path().join("q.onnx"),
+        &CalibrationOptions::default(),
+        &mut |_, _, _| {},
+    )
+    .err()
+    .unwrap();
     assert!(err.to_string().contains("negative_root") && err.to_string().contains("NaN"), "{err}");
 }
 
@@ -210,8 +278,13 @@ fn max_drift_keeps_the_most_sensitive_layers_float_until_the_target_is_met() {
     let images = calibration_folder(dir.path());
     let out = dir.path().join("tiny.mixed.onnx");
     // First the all-int8 drift on the held-out frames, then ask for a third of it.
-    let probe = CalibrationOptions { method: Method::Percentile, max_drift: Some(f64::INFINITY), ..Default::default() };
-    let c = cal::calibrate(&model, images.to_str().unwrap(), &out, &probe, &mut |_, _, _| {}).expect("calibrate");
+    let probe = CalibrationOptions {
+        method: Method::Percentile,
+        max_drift: Some(f64::INFINITY),
+        ..Default::default()
+    };
+    let c = cal::calibrate(&model, images.to_str().unwrap(), &out, &probe, &mut |_, _, _| {})
+        .expect("calibrate");
     let r = c.manifest.sensitivity.clone().expect("scan recorded");
     assert_eq!(r.held_out_frames.len(), 4, "a quarter of the 16 frames held out");
     assert!(r.kept_float.is_empty() && r.met && r.all_int8_drift > 0.0, "{r:?}");
@@ -219,17 +292,34 @@ fn max_drift_keeps_the_most_sensitive_layers_float_until_the_target_is_met() {
     assert!(r.per_layer.windows(2).all(|w| w[0].drift >= w[1].drift), "most sensitive first");
 
     let target = r.all_int8_drift / 3.0;
-    let opts = CalibrationOptions { method: Method::Percentile, max_drift: Some(target), ..Default::default() };
-    let c = cal::calibrate(&model, images.to_str().unwrap(), &out, &opts, &mut |_, _, _| {}).expect("calibrate");
+    let opts = CalibrationOptions {
+        method: Method::Percentile,
+        max_drift: Some(target),
+        ..Default::default()
+    };
+    let c = cal::calibrate(&model, images.to_str().unwrap(), &out, &opts, &mut |_, _, _| {})
+        .expect("calibrate");
     let s = c.manifest.sensitivity.clone().unwrap();
-    eprintln!("all int8 {:.5} -> {:.5} with {} layers float (target {target:.5})", s.all_int8_drift, s.final_drift, s.kept_float.len());
+    eprintln!(
+        "all int8 {:.5} -> {:.5} with {} layers float (target {target:.5})",
+        s.all_int8_drift,
+        s.final_drift,
+        s.kept_float.len()
+    );
     assert!(s.met && s.final_drift <= target && !s.kept_float.is_empty(), "{s:?}");
     // The layers kept float are the scan's most sensitive ones, in order, and the manifest says why.
-    let worst: Vec<&str> = s.per_layer.iter().take(s.kept_float.len()).map(|l| l.node.as_str()).collect();
+    let worst: Vec<&str> =
+        s.per_layer.iter().take(s.kept_float.len()).map(|l| l.node.as_str()).collect();
     assert_eq!(s.kept_float.iter().map(|n| n.as_str()).collect::<Vec<_>>(), worst);
     for node in &s.kept_float {
         assert!(!c.manifest.quantized_nodes.contains(node));
-        assert!(c.manifest.excluded_nodes.iter().any(|e| &e.node == node && e.reason.contains("sensitivity scan")), "{node}");
+        assert!(
+            c.manifest
+                .excluded_nodes
+                .iter()
+                .any(|e| &e.node == node && e.reason.contains("sensitivity scan")),
+            "{node}"
+        );
     }
     // The written model measures what the scan said on the held-out frames.
     std::fs::write(&out, &c.model_bytes).unwrap();
@@ -239,5 +329,9 @@ fn max_drift_keeps_the_most_sensitive_layers_float_until_the_target_is_met() {
     let frame = image::open(&held_out).unwrap().to_rgb8();
     let a = fp32.infer(&frame).unwrap().inverse;
     let b = mixed.infer(&frame).unwrap().inverse;
-    assert!(abs_rel(&a, &b) <= 4.0 * target, "held-out drift {} vs target {target}", abs_rel(&a, &b));
+    assert!(
+        abs_rel(&a, &b) <= 4.0 * target,
+        "held-out drift {} vs target {target}",
+        abs_rel(&a, &b)
+    );
 }

@@ -17,9 +17,14 @@ fn checkpoint_round_trip_gives_the_same_graph() {
     for prefix in [weights::CHECKPOINT_PREFIX, ""] {
         let path = dir.path().join(format!("ckpt{}.safetensors", prefix.len()));
         weights::write_safetensors(&path, &tensors, prefix).unwrap();
-        let from_file = models::build(&Config::tiny(), Weights::from_safetensors(&path).unwrap(), "x").unwrap();
+        let from_file =
+            models::build(&Config::tiny(), Weights::from_safetensors(&path).unwrap(), "x").unwrap();
         let seeded = models::build(&Config::tiny(), Weights::seeded(3), "x").unwrap();
-        assert_eq!(models::encode(&from_file.model), models::encode(&seeded.model), "prefix {prefix:?}");
+        assert_eq!(
+            models::encode(&from_file.model),
+            models::encode(&seeded.model),
+            "prefix {prefix:?}"
+        );
     }
 }
 
@@ -39,12 +44,17 @@ fn mismatched_checkpoint_lists_every_bad_key() {
     tensors.push(("refinenet.layer1.resConfUnit2.conv1.bias".into(), vec![1], vec![0.0]));
     let path = dir.path().join("bad.safetensors");
     weights::write_safetensors(&path, &tensors, weights::CHECKPOINT_PREFIX).unwrap();
-    let err = models::build(&Config::tiny(), Weights::from_safetensors(&path).unwrap(), "x").err().expect("mismatch must fail");
+    let err = models::build(&Config::tiny(), Weights::from_safetensors(&path).unwrap(), "x")
+        .err()
+        .expect("mismatch must fail");
     let msg = err.to_string();
     assert!(msg.contains("bad.safetensors"), "{msg}");
     assert!(msg.contains("scratch.layer2_rn.weight"), "missing key not listed: {msg}");
     assert!(msg.contains("some.unknown.weight"), "unexpected key not listed: {msg}");
-    assert!(msg.contains("pretrained.model.patch_embed.proj.bias"), "mis-shaped key not listed: {msg}");
+    assert!(
+        msg.contains("pretrained.model.patch_embed.proj.bias"),
+        "mis-shaped key not listed: {msg}"
+    );
     assert!(!msg.contains("resConfUnit2"), "unused-in-forward keys must be accepted: {msg}");
 }
 

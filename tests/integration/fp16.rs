@@ -10,7 +10,8 @@ use edge_depth_runtime::session::{Session, SessionOptions};
 #[test]
 fn fp16_storage_halves_the_file_and_keeps_the_network() {
     let dir = tempfile::tempdir().unwrap();
-    let built = models::build(&Config::tiny().with_size(160, 64), Weights::seeded(5), "seed:5").unwrap();
+    let built =
+        models::build(&Config::tiny().with_size(160, 64), Weights::seeded(5), "seed:5").unwrap();
     let fp32_path = dir.path().join("tiny.onnx");
     std::fs::write(&fp32_path, models::encode(&built.model)).unwrap();
     let mut half = built.model.clone();
@@ -19,12 +20,16 @@ fn fp16_storage_halves_the_file_and_keeps_the_network() {
     assert!(report.max_relative_error < 1e-3, "{report:?}");
     let fp16_path = dir.path().join("tiny.fp16.onnx");
     std::fs::write(&fp16_path, models::encode(&half)).unwrap();
-    let (a, b) = (std::fs::metadata(&fp32_path).unwrap().len(), std::fs::metadata(&fp16_path).unwrap().len());
+    let (a, b) = (
+        std::fs::metadata(&fp32_path).unwrap().len(),
+        std::fs::metadata(&fp16_path).unwrap().len(),
+    );
     assert!(b * 10 < a * 6, "fp16 file {b} bytes vs fp32 {a}");
 
     let model = edge_depth_runtime::model::load_model(&fp16_path).unwrap();
     assert_eq!(edge_depth_runtime::inspect::precision_of(&model.proto), "fp16");
-    let s16 = Session::new(&model, &SessionOptions { f16: F16Path::Single, ..Default::default() }).unwrap();
+    let s16 = Session::new(&model, &SessionOptions { f16: F16Path::Single, ..Default::default() })
+        .unwrap();
     // Casts fold at load: the plan holds f32 matrix kernels only.
     let kernels = s16.kernels();
     assert!(kernels.iter().all(|k| !k.kernel.contains("f16")), "{kernels:?}");
@@ -46,15 +51,19 @@ fn fp16_storage_halves_the_file_and_keeps_the_network() {
 #[test]
 fn fp16_files_compute_in_f16_close_to_f32() {
     let dir = tempfile::tempdir().unwrap();
-    let built = models::build(&Config::tiny().with_size(64, 32), Weights::seeded(5), "seed:5").unwrap();
+    let built =
+        models::build(&Config::tiny().with_size(64, 32), Weights::seeded(5), "seed:5").unwrap();
     let mut half = built.model.clone();
     to_fp16_storage(&mut half).unwrap();
     let path = dir.path().join("tiny.fp16.onnx");
     std::fs::write(&path, models::encode(&half)).unwrap();
     let model = edge_depth_runtime::model::load_model(&path).unwrap();
-    let single = Session::new(&model, &SessionOptions { f16: F16Path::Single, ..Default::default() }).unwrap();
+    let single =
+        Session::new(&model, &SessionOptions { f16: F16Path::Single, ..Default::default() })
+            .unwrap();
     // Forced here: on x86 this runs tract's portable f16 kernels (~1000x slower: a small graph).
-    let half = Session::new(&model, &SessionOptions { f16: F16Path::Half, ..Default::default() }).unwrap();
+    let half =
+        Session::new(&model, &SessionOptions { f16: F16Path::Half, ..Default::default() }).unwrap();
     assert!(half.f16 && half.f16_fallback.is_none(), "{:?}", half.f16_fallback);
     assert!(!single.f16);
     let kernels = half.kernels();
@@ -67,7 +76,8 @@ fn fp16_files_compute_in_f16_close_to_f32() {
     assert!(y16.iter().all(|v| v.is_finite()));
     let scale = y32.iter().map(|v| v.abs()).fold(0f32, f32::max);
     let worst = y32.iter().zip(&y16).map(|(p, q)| (p - q).abs()).fold(0f32, f32::max) / scale;
-    let mean = y32.iter().zip(&y16).map(|(p, q)| ((p - q) / p).abs()).sum::<f32>() / y32.len() as f32;
+    let mean =
+        y32.iter().zip(&y16).map(|(p, q)| ((p - q) / p).abs()).sum::<f32>() / y32.len() as f32;
     eprintln!("f16 compute vs f32 compute: max diff {worst:.2e} of the output range, mean relative {mean:.2e}");
     assert!(worst > 0.0 && worst < 0.02, "f16 compute drift {worst}");
 }

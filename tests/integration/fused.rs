@@ -8,7 +8,8 @@ fn fused_attention_and_resize_agree_with_tract_and_onnx_runtime() {
     let dir = tempfile::tempdir().unwrap();
     let model = crate::calibration::tiny_model(dir.path());
     let fused = Session::load(&model, &SessionOptions::default()).unwrap();
-    let plain = Session::load(&model, &SessionOptions { fuse: false, ..Default::default() }).unwrap();
+    let plain =
+        Session::load(&model, &SessionOptions { fuse: false, ..Default::default() }).unwrap();
     // Every op of ours on the family this run asked for (scripts/test runs this module once per
     // family through EDGE_DEPTH_KERNELS).
     assert_eq!(fused.isa, edge_depth_runtime::quantized::Isa::select().unwrap());
@@ -25,7 +26,11 @@ fn fused_attention_and_resize_agree_with_tract_and_onnx_runtime() {
     assert!(fused.kernels().iter().any(|k| k.op == "EdgeDepthGct"), "{:?}", fused.kernels());
     // The depth head's last 1x1 conv (to one channel) + ReLU runs on the pointwise kernel.
     assert!(f.pointwise_heads >= 1, "{f:?}");
-    assert!(fused.kernels().iter().any(|k| k.kernel.starts_with("pointwise_conv_f32_1x")), "{:?}", fused.kernels());
+    assert!(
+        fused.kernels().iter().any(|k| k.kernel.starts_with("pointwise_conv_f32_1x")),
+        "{:?}",
+        fused.kernels()
+    );
     assert_eq!(plain.fused.fused(), 0);
     assert!(fused.kernels().iter().any(|k| k.op == "EdgeDepthAttention"));
     let x = edge_depth_tests::sample_input(160, 64);
@@ -60,7 +65,13 @@ fn a_graph_the_fused_ops_do_not_take_falls_back_to_tract() {
                 node("MatMul", "energy", &["image", "keys"], "e", vec![]),
                 node("Softmax", "softmax", &["e"], "p", vec![int("axis", -1)]),
                 node("MatMul", "context", &["p", "values"], "c", vec![]),
-                node("ReduceMean", "mean", &["c"], "inv_depth", vec![crate::int8::ints("axes", &[1]), int("keepdims", 1)]),
+                node(
+                    "ReduceMean",
+                    "mean",
+                    &["c"],
+                    "inv_depth",
+                    vec![crate::int8::ints("axes", &[1]), int("keepdims", 1)],
+                ),
             ],
             initializer: vec![f32s("keys", &[1, 1, 8, 4], &b), f32s("values", &[1, 1, 4, 8], &v)],
             input: vec![value_info("image", &[1, 3, 4, 8])],
@@ -73,9 +84,14 @@ fn a_graph_the_fused_ops_do_not_take_falls_back_to_tract() {
     let path = dir.path().join("broadcast.onnx");
     std::fs::write(&path, model.encode_to_vec()).unwrap();
     let fused = Session::load(&path, &SessionOptions::default()).unwrap();
-    let reason = fused.fused.fallback.clone().expect("the fused graph is refused and the session falls back");
+    let reason = fused
+        .fused
+        .fallback
+        .clone()
+        .expect("the fused graph is refused and the session falls back");
     assert!(reason.contains("not a batched attention"), "{reason}");
-    let plain = Session::load(&path, &SessionOptions { fuse: false, ..Default::default() }).unwrap();
+    let plain =
+        Session::load(&path, &SessionOptions { fuse: false, ..Default::default() }).unwrap();
     let x: Vec<f32> = (0..96).map(|i| (i % 11) as f32 * 0.1).collect();
     assert_eq!(fused.run_nchw(x.clone()).unwrap().inverse, plain.run_nchw(x).unwrap().inverse);
 }
@@ -89,8 +105,15 @@ fn attention_runs_in_bf16_only_where_asked_and_stays_close_to_f32() {
     let dir = tempfile::tempdir().unwrap();
     let model = crate::calibration::tiny_model(dir.path());
     let f32_plan = Session::load(&model, &SessionOptions::default()).unwrap();
-    assert!(!f32_plan.fused.bf16_attention && f32_plan.arithmetic().contains("attention in f32"), "{}", f32_plan.arithmetic());
-    let asked = Session::load(&model, &SessionOptions { attention: AttentionPath::Bf16, ..Default::default() });
+    assert!(
+        !f32_plan.fused.bf16_attention && f32_plan.arithmetic().contains("attention in f32"),
+        "{}",
+        f32_plan.arithmetic()
+    );
+    let asked = Session::load(
+        &model,
+        &SessionOptions { attention: AttentionPath::Bf16, ..Default::default() },
+    );
     if !AttentionPrecision::bf16_supported() {
         let e = asked.err().expect("bf16 attention is refused without AMX-BF16").to_string();
         assert!(e.contains("AMX-BF16"), "{e}");
@@ -98,7 +121,12 @@ fn attention_runs_in_bf16_only_where_asked_and_stays_close_to_f32() {
     }
     let bf16_plan = asked.unwrap();
     assert!(bf16_plan.fused.bf16_attention);
-    let names: Vec<String> = bf16_plan.kernels().into_iter().filter(|k| k.op == "EdgeDepthAttention").map(|k| k.kernel).collect();
+    let names: Vec<String> = bf16_plan
+        .kernels()
+        .into_iter()
+        .filter(|k| k.op == "EdgeDepthAttention")
+        .map(|k| k.kernel)
+        .collect();
     assert!(!names.is_empty() && names.iter().all(|k| k.starts_with("amx_bf16")), "{names:?}");
     let x = edge_depth_tests::sample_input(160, 64);
     let a = f32_plan.run_nchw(x.clone()).unwrap().inverse;
@@ -122,7 +150,13 @@ fn fused_group_and_layer_norms_agree_with_tract() {
     let x = b.g.input("image", &[1, 3, h, w]);
     let k: Vec<f32> = (0..64 * 3).map(|i| ((i * 37 % 23) as f32 - 11.0) * 0.1).collect();
     let kv = b.g.weight("stem.weight", &[64, 3, 1, 1], k);
-    let y = b.g.node("Conv", "stem", &[&x.name, &kv.name], vec![("kernel_shape", Attr::Ints(vec![1, 1]))], vec![1, 64, h, w]);
+    let y = b.g.node(
+        "Conv",
+        "stem",
+        &[&x.name, &kv.name],
+        vec![("kernel_shape", Attr::Ints(vec![1, 1]))],
+        vec![1, 64, h, w],
+    );
     let stem = y.clone();
     let y = b.group_norm("gn1", &y, 32, true);
     // A ResNet block's tail: relu(norm(x) + shortcut).
@@ -130,32 +164,53 @@ fn fused_group_and_layer_norms_agree_with_tract() {
     let y = b.add("shortcut", &y, &stem);
     let y = b.relu("block_out", &y);
     let y = b.layer_norm("ln", &y, 1e-6);
-    let y = b.g.node("ReduceMean", "mean", &[&y.name], vec![("axes", Attr::Ints(vec![1])), ("keepdims", Attr::Int(1))], vec![1, 1, h, w]);
+    let y = b.g.node(
+        "ReduceMean",
+        "mean",
+        &[&y.name],
+        vec![("axes", Attr::Ints(vec![1])), ("keepdims", Attr::Int(1))],
+        vec![1, 1, h, w],
+    );
     b.g.output(&y);
     let mut model = b.g.into_model("norms", vec![]);
     // Non-trivial affine parameters, so that a channel mix-up shows.
     for t in &mut model.graph.as_mut().unwrap().initializer {
-        if (t.name.starts_with("gn") || t.name.starts_with("ln.")) && (t.name.ends_with(".weight") || t.name.ends_with(".bias")) {
+        if (t.name.starts_with("gn") || t.name.starts_with("ln."))
+            && (t.name.ends_with(".weight") || t.name.ends_with(".bias"))
+        {
             let n = t.raw_data.len() / 4;
-            t.raw_data = (0..n).flat_map(|i| (0.5 + (i * 13 % 7) as f32 * 0.2 - (t.name.ends_with("bias") as u8 as f32)).to_le_bytes()).collect();
+            t.raw_data = (0..n)
+                .flat_map(|i| {
+                    (0.5 + (i * 13 % 7) as f32 * 0.2 - (t.name.ends_with("bias") as u8 as f32))
+                        .to_le_bytes()
+                })
+                .collect();
         }
     }
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("norms.onnx");
     std::fs::write(&path, edge_depth_models::encode(&model)).unwrap();
     let fused = Session::load(&path, &SessionOptions::default()).unwrap();
-    let plain = Session::load(&path, &SessionOptions { fuse: false, ..Default::default() }).unwrap();
+    let plain =
+        Session::load(&path, &SessionOptions { fuse: false, ..Default::default() }).unwrap();
     let f = &fused.fused;
     assert!(f.group_norms == 2 && f.layer_norms == 1 && f.fallback.is_none(), "{f:?}");
     let kernels: Vec<String> = fused.kernels().into_iter().map(|k| k.kernel).collect();
-    assert!(kernels.iter().any(|k| k == "group_norm_relu_f32") && kernels.iter().any(|k| k == "layer_norm_f32"), "{kernels:?}");
+    assert!(
+        kernels.iter().any(|k| k == "group_norm_relu_f32")
+            && kernels.iter().any(|k| k == "layer_norm_f32"),
+        "{kernels:?}"
+    );
     assert!(kernels.iter().any(|k| k == "group_norm_add_relu_f32"), "{kernels:?}");
     let input = edge_depth_tests::sample_input(w, h);
     let a = plain.run_nchw(input.clone()).unwrap().inverse;
     let c = fused.run_nchw(input.clone()).unwrap().inverse;
     let scale = a.iter().map(|v| v.abs()).fold(0f32, f32::max);
     let worst = a.iter().zip(&c).map(|(p, q)| (p - q).abs()).fold(0f32, f32::max) / scale;
-    assert!(scale > 0.0 && worst < 1e-4, "fused norms differ from tract's by {worst} of the output range");
+    assert!(
+        scale > 0.0 && worst < 1e-4,
+        "fused norms differ from tract's by {worst} of the output range"
+    );
     if let Some(py) = edge_depth_tests::parity_python() {
         let report = edge_depth_tests::onnx_runtime_parity(&py, &path, &input, &c);
         eprintln!("fused norms vs ONNX Runtime: {report}");
@@ -178,7 +233,16 @@ fn fused_max_pool_agrees_with_tract_and_a_malformed_one_is_an_error() {
         ],
         graph: Some(GraphProto {
             name: "pool".into(),
-            node: vec![pool, node("ReduceMean", "mean", &["p"], "inv_depth", vec![ints("axes", &[1]), crate::int8::int("keepdims", 1)])],
+            node: vec![
+                pool,
+                node(
+                    "ReduceMean",
+                    "mean",
+                    &["p"],
+                    "inv_depth",
+                    vec![ints("axes", &[1]), crate::int8::int("keepdims", 1)],
+                ),
+            ],
             input: vec![value_info("image", &[1, 3, 12, 20])],
             output: vec![value_info("inv_depth", &[1, 1, 6, 10])],
             ..Default::default()
@@ -187,19 +251,35 @@ fn fused_max_pool_agrees_with_tract_and_a_malformed_one_is_an_error() {
     };
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("pool.onnx");
-    let pool = node("MaxPool", "stem.pool", &["image"], "p", vec![ints("kernel_shape", &[3, 3]), ints("strides", &[2, 2]), ints("pads", &[0, 0, 1, 1])]);
+    let pool = node(
+        "MaxPool",
+        "stem.pool",
+        &["image"],
+        "p",
+        vec![ints("kernel_shape", &[3, 3]), ints("strides", &[2, 2]), ints("pads", &[0, 0, 1, 1])],
+    );
     std::fs::write(&path, model(pool).encode_to_vec()).unwrap();
     let fused = Session::load(&path, &SessionOptions::default()).unwrap();
     assert!(fused.fused.max_pools == 1 && fused.fused.fallback.is_none(), "{:?}", fused.fused);
-    let plain = Session::load(&path, &SessionOptions { fuse: false, ..Default::default() }).unwrap();
+    let plain =
+        Session::load(&path, &SessionOptions { fuse: false, ..Default::default() }).unwrap();
     let x: Vec<f32> = (0..3 * 12 * 20).map(|i| ((i * 37 % 101) as f32 - 50.0) * 0.1).collect();
     let (a, b) = (plain.run_nchw(x.clone()).unwrap().inverse, fused.run_nchw(x).unwrap().inverse);
     assert_eq!(a, b, "max pool: tract and our kernel");
 
-    let mut broken = node("EdgeDepthMaxPool", "stem.pool", &["image"], "p", vec![ints("kernel_shape", &[3, 3]), ints("pads", &[0, 0, 1, 1])]);
+    let mut broken = node(
+        "EdgeDepthMaxPool",
+        "stem.pool",
+        &["image"],
+        "p",
+        vec![ints("kernel_shape", &[3, 3]), ints("pads", &[0, 0, 1, 1])],
+    );
     broken.domain = "edge_depth".into();
     let bad = dir.path().join("broken.onnx");
     std::fs::write(&bad, model(broken).encode_to_vec()).unwrap();
-    let e = Session::load(&bad, &SessionOptions { fuse: false, ..Default::default() }).map(|_| ()).unwrap_err().to_string();
+    let e = Session::load(&bad, &SessionOptions { fuse: false, ..Default::default() })
+        .map(|_| ())
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("stem.pool") && e.contains("strides"), "{e}");
 }

@@ -5,7 +5,10 @@ use edge_depth_models::{self as models, Config, Weights};
 use edge_depth_runtime::{inspect, model, session};
 use edge_depth_tests::{onnx_runtime_parity, parity_python, sample_input};
 
-fn build_to_file(config: &Config, dir: &std::path::Path) -> (std::path::PathBuf, models::BuiltModel) {
+fn build_to_file(
+    config: &Config,
+    dir: &std::path::Path,
+) -> (std::path::PathBuf, models::BuiltModel) {
     let built = models::build(config, Weights::seeded(7), "seed:7").expect("build");
     let path = dir.join(format!("{}.onnx", config.name));
     std::fs::write(&path, models::encode(&built.model)).expect("write onnx");
@@ -13,10 +16,16 @@ fn build_to_file(config: &Config, dir: &std::path::Path) -> (std::path::PathBuf,
 }
 
 fn tract_output(path: &std::path::Path, config: &Config) -> (Vec<f32>, Vec<f32>) {
-    let s = session::Session::load(path, &session::SessionOptions { threads: 2, ..Default::default() }).expect("session");
+    let s =
+        session::Session::load(path, &session::SessionOptions { threads: 2, ..Default::default() })
+            .expect("session");
     let input = sample_input(config.width, config.height);
     let depth = s.run_nchw(input.clone()).expect("run");
-    assert_eq!((depth.width, depth.height), (config.width, config.height), "output at full input resolution");
+    assert_eq!(
+        (depth.width, depth.height),
+        (config.width, config.height),
+        "output at full input resolution"
+    );
     (input, depth.inverse)
 }
 
@@ -41,7 +50,10 @@ fn tiny_graph_agrees_with_onnx_runtime() {
     let (path, built) = build_to_file(&cfg, dir.path());
     assert!(built.counts.parameters < 5_000_000, "tiny has {} parameters", built.counts.parameters);
     let (input, out) = tract_output(&path, &cfg);
-    assert!(out.iter().all(|v| v.is_finite() && *v >= 0.0), "inverse depth is finite and non-negative");
+    assert!(
+        out.iter().all(|v| v.is_finite() && *v >= 0.0),
+        "inverse depth is finite and non-negative"
+    );
     let Some(py) = parity_python() else { return };
     let report = onnx_runtime_parity(&py, &path, &input, &out);
     eprintln!("{} vs ONNX Runtime: {report}", cfg.name);
@@ -67,7 +79,10 @@ fn tiny_counts_agree_between_builder_and_tract() {
     assert_eq!(info.parameters, built.counts.parameters);
     let tract_macs = info.macs.unwrap() as f64;
     let ours = built.counts.macs as f64;
-    assert!((tract_macs / ours - 1.0).abs() < 0.01, "tract counts {tract_macs} MACs, the builder {ours}");
+    assert!(
+        (tract_macs / ours - 1.0).abs() < 0.01,
+        "tract counts {tract_macs} MACs, the builder {ours}"
+    );
     assert_eq!(info.precision, "fp32");
     assert_eq!(info.inputs[0].shape, format!("1x3x{}x{}", cfg.height, cfg.width));
 }
@@ -85,8 +100,14 @@ fn hybrid_counts_match_the_public_code() {
     let gflops = c.gflops();
     eprintln!("hybrid 640x192: {total_m:.2}M parameters ({folded_m:.2}M outside the ResNet), {gflops:.2} GFLOPs");
     assert!((gflops - 259.2).abs() / 259.2 < 0.002, "{gflops} GFLOPs, expected 259.2");
-    assert!((folded_m - 148.1).abs() / 148.1 < 0.002, "{folded_m}M parameters outside the ResNet, expected 148.1M");
-    assert!((total_m - 159.0).abs() / 159.0 < 0.015, "{total_m}M parameters in all, the paper says 159M");
+    assert!(
+        (folded_m - 148.1).abs() / 148.1 < 0.002,
+        "{folded_m}M parameters outside the ResNet, expected 148.1M"
+    );
+    assert!(
+        (total_m - 159.0).abs() / 159.0 < 0.015,
+        "{total_m}M parameters in all, the paper says 159M"
+    );
 }
 
 /// The full hybrid graph at 640x192 against ONNX Runtime (relative difference). Several GB and

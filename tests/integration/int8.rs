@@ -10,8 +10,9 @@ use edge_depth_runtime::quantized::Int8Path;
 use edge_depth_runtime::session::{Session, SessionOptions};
 use prost::Message;
 use tract_onnx::pb::{
-    attribute_proto::AttributeType, tensor_proto::DataType, tensor_shape_proto, type_proto, AttributeProto, GraphProto, ModelProto,
-    NodeProto, OperatorSetIdProto, TensorProto, TensorShapeProto, TypeProto, ValueInfoProto,
+    attribute_proto::AttributeType, tensor_proto::DataType, tensor_shape_proto, type_proto,
+    AttributeProto, GraphProto, ModelProto, NodeProto, OperatorSetIdProto, TensorProto,
+    TensorShapeProto, TypeProto, ValueInfoProto,
 };
 
 use crate::calibration::{abs_rel, calibrate_to, calibration_folder, run_with, tiny_model};
@@ -28,50 +29,83 @@ fn every_quantized_layer_of_a_calibrated_model_runs_on_the_integer_kernels() {
     let images = calibration_folder(dir.path());
     let out = dir.path().join("tiny.int8.onnx");
     let c = calibrate_to(&model, &images, &out, Method::Percentile);
-    let session = Session::load(&out, &SessionOptions { int8: Int8Path::Integer, ..Default::default() }).unwrap();
+    let session =
+        Session::load(&out, &SessionOptions { int8: Int8Path::Integer, ..Default::default() })
+            .unwrap();
     let r = &session.int8;
-    assert_eq!(session.int8_isa, Some(edge_depth_runtime::quantized::Isa::select().unwrap()), "the family this run asked for");
-    assert_eq!(r.lowered(), c.manifest.quantized_nodes.len(), "every calibrated node lowered: {r:?}");
+    assert_eq!(
+        session.int8_isa,
+        Some(edge_depth_runtime::quantized::Isa::select().unwrap()),
+        "the family this run asked for"
+    );
+    assert_eq!(
+        r.lowered(),
+        c.manifest.quantized_nodes.len(),
+        "every calibrated node lowered: {r:?}"
+    );
     assert!(r.convs > 0 && r.matmuls > 0 && r.fused_bias_adds > 0, "{r:?}");
     assert!(r.left_to_tract.is_empty(), "{:?}", r.left_to_tract);
     let kernels = session.kernels();
     assert!(kernels.iter().any(|k| k.op == "EdgeDepthInt8Conv"), "{kernels:?}");
     assert!(kernels.iter().any(|k| k.op == "EdgeDepthInt8MatMul"), "{kernels:?}");
     // On AMX the int8 plan's attentions take bf16 products (where the CPU has AMX-BF16).
-    let amx = session.int8_isa == Some(edge_depth_runtime::quantized::Isa::Amx) && edge_depth_runtime::fused::AttentionPrecision::bf16_supported();
+    let amx = session.int8_isa == Some(edge_depth_runtime::quantized::Isa::Amx)
+        && edge_depth_runtime::fused::AttentionPrecision::bf16_supported();
     assert_eq!(session.fused.bf16_attention, amx, "{}", session.arithmetic());
     // The ViT MLPs' GELU runs in fc1's epilogue.
     assert!(session.fused.gelus_in_matmul >= 4, "{:?}", session.fused);
-    assert!(kernels.iter().any(|k| k.op == "EdgeDepthInt8MatMul" && k.kernel.contains("_gelu")), "{kernels:?}");
+    assert!(
+        kernels.iter().any(|k| k.op == "EdgeDepthInt8MatMul" && k.kernel.contains("_gelu")),
+        "{kernels:?}"
+    );
     // tract took the fused graph (no fallback to the unfused one).
     assert!(session.fused.fallback.is_none(), "{:?}", session.fused.fallback);
     // The fusion blocks' input Relus are clamps in the next int8 conv's quantization.
     assert!(session.fused.relus_into_conv >= 1, "{:?}", session.fused);
-    assert!(kernels.iter().any(|k| k.op == "EdgeDepthInt8Conv" && k.kernel.ends_with("_on_relu")), "{kernels:?}");
+    assert!(
+        kernels.iter().any(|k| k.op == "EdgeDepthInt8Conv" && k.kernel.ends_with("_on_relu")),
+        "{kernels:?}"
+    );
     // The ViT blocks' layer norms are done by the product they feed, row by row.
     assert!(session.fused.layer_norms_into_matmul >= 4, "{:?}", session.fused);
-    assert!(kernels.iter().any(|k| k.op == "EdgeDepthInt8MatMul" && k.kernel.contains("_on_layer_norm")), "{kernels:?}");
+    assert!(
+        kernels
+            .iter()
+            .any(|k| k.op == "EdgeDepthInt8MatMul" && k.kernel.contains("_on_layer_norm")),
+        "{kernels:?}"
+    );
     // The ViT blocks' residual Adds happen in the epilogue of the product before them.
     assert!(session.fused.residuals_in_matmul >= 4, "{:?}", session.fused);
-    assert!(kernels.iter().any(|k| k.op == "EdgeDepthInt8MatMul" && k.kernel.ends_with("_residual")), "{kernels:?}");
+    assert!(
+        kernels.iter().any(|k| k.op == "EdgeDepthInt8MatMul" && k.kernel.ends_with("_residual")),
+        "{kernels:?}"
+    );
     // The head's up-sample is made inside the int8 3x3 conv after it (checked against tract's
     // float QDQ below, like every other layer).
     assert!(session.fused.resizes_into_conv >= 1, "{:?}", session.fused);
-    assert!(kernels.iter().any(|k| k.op == "EdgeDepthInt8Conv" && k.kernel.ends_with("_on_bilinear")), "{kernels:?}");
+    assert!(
+        kernels.iter().any(|k| k.op == "EdgeDepthInt8Conv" && k.kernel.ends_with("_on_bilinear")),
+        "{kernels:?}"
+    );
 
     // Float path of tract vs the integer path on a real frame: the same quantized network.
     let x = edge_depth_tests::sample_input(160, 64);
     let float = run_with(&out, &x, Int8Path::Float);
     let integer = run_with(&out, &x, Int8Path::Integer);
     let fp32 = run_with(&model, &x, Int8Path::Float);
-    let (rel, drift_int, drift_float) = (max_rel(&float, &integer), abs_rel(&fp32, &integer), abs_rel(&fp32, &float));
+    let (rel, drift_int, drift_float) =
+        (max_rel(&float, &integer), abs_rel(&fp32, &integer), abs_rel(&fp32, &float));
     eprintln!("integer vs float QDQ: max rel {rel:.2e}; drift vs fp32: integer {drift_int:.4}, float {drift_float:.4}");
     // Rounding ties may flip a code here and there; anything structural would be far larger.
     assert!(rel < 0.02, "integer kernels differ from tract's QDQ by {rel}");
-    assert!((drift_int - drift_float).abs() < 0.1 * drift_float.max(1e-3), "{drift_int} vs {drift_float}");
+    assert!(
+        (drift_int - drift_float).abs() < 0.1 * drift_float.max(1e-3),
+        "{drift_int} vs {drift_float}"
+    );
 
     // Forcing the float path keeps tract's handling (nothing lowered).
-    let s = Session::load(&out, &SessionOptions { int8: Int8Path::Float, ..Default::default() }).unwrap();
+    let s = Session::load(&out, &SessionOptions { int8: Int8Path::Float, ..Default::default() })
+        .unwrap();
     assert_eq!(s.int8.lowered(), 0);
     assert!(s.int8_isa.is_none());
 }
@@ -79,11 +113,20 @@ fn every_quantized_layer_of_a_calibrated_model_runs_on_the_integer_kernels() {
 // ---- a hand-written QDQ graph ---------------------------------------------------------------
 
 pub(crate) fn value_info(name: &str, dims: &[i64]) -> ValueInfoProto {
-    let dim = dims.iter().map(|&d| tensor_shape_proto::Dimension { value: Some(tensor_shape_proto::dimension::Value::DimValue(d)), ..Default::default() }).collect();
+    let dim = dims
+        .iter()
+        .map(|&d| tensor_shape_proto::Dimension {
+            value: Some(tensor_shape_proto::dimension::Value::DimValue(d)),
+            ..Default::default()
+        })
+        .collect();
     ValueInfoProto {
         name: name.into(),
         r#type: Some(TypeProto {
-            value: Some(type_proto::Value::TensorType(type_proto::Tensor { elem_type: DataType::Float as i32, shape: Some(TensorShapeProto { dim }) })),
+            value: Some(type_proto::Value::TensorType(type_proto::Tensor {
+                elem_type: DataType::Float as i32,
+                shape: Some(TensorShapeProto { dim }),
+            })),
             ..Default::default()
         }),
         ..Default::default()
@@ -91,31 +134,78 @@ pub(crate) fn value_info(name: &str, dims: &[i64]) -> ValueInfoProto {
 }
 
 pub(crate) fn f32s(name: &str, dims: &[i64], v: &[f32]) -> TensorProto {
-    TensorProto { name: name.into(), dims: dims.to_vec(), data_type: DataType::Float as i32, raw_data: v.iter().flat_map(|x| x.to_le_bytes()).collect(), ..Default::default() }
+    TensorProto {
+        name: name.into(),
+        dims: dims.to_vec(),
+        data_type: DataType::Float as i32,
+        raw_data: v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+        ..Default::default()
+    }
 }
 
 fn i8s(name: &str, dims: &[i64], v: &[i8]) -> TensorProto {
-    TensorProto { name: name.into(), dims: dims.to_vec(), data_type: DataType::Int8 as i32, raw_data: v.iter().map(|&x| x as u8).collect(), ..Default::default() }
+    TensorProto {
+        name: name.into(),
+        dims: dims.to_vec(),
+        data_type: DataType::Int8 as i32,
+        raw_data: v.iter().map(|&x| x as u8).collect(),
+        ..Default::default()
+    }
 }
 
 fn u8s(name: &str, v: u8) -> TensorProto {
-    TensorProto { name: name.into(), dims: vec![], data_type: DataType::Uint8 as i32, raw_data: vec![v], ..Default::default() }
+    TensorProto {
+        name: name.into(),
+        dims: vec![],
+        data_type: DataType::Uint8 as i32,
+        raw_data: vec![v],
+        ..Default::default()
+    }
 }
 
 fn i64s(name: &str, v: &[i64]) -> TensorProto {
-    TensorProto { name: name.into(), dims: vec![v.len() as i64], data_type: DataType::Int64 as i32, raw_data: v.iter().flat_map(|x| x.to_le_bytes()).collect(), ..Default::default() }
+    TensorProto {
+        name: name.into(),
+        dims: vec![v.len() as i64],
+        data_type: DataType::Int64 as i32,
+        raw_data: v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+        ..Default::default()
+    }
 }
 
-pub(crate) fn node(op: &str, name: &str, inputs: &[&str], output: &str, attrs: Vec<AttributeProto>) -> NodeProto {
-    NodeProto { op_type: op.into(), name: name.into(), input: inputs.iter().map(|s| s.to_string()).collect(), output: vec![output.into()], attribute: attrs, ..Default::default() }
+pub(crate) fn node(
+    op: &str,
+    name: &str,
+    inputs: &[&str],
+    output: &str,
+    attrs: Vec<AttributeProto>,
+) -> NodeProto {
+    NodeProto {
+        op_type: op.into(),
+        name: name.into(),
+        input: inputs.iter().map(|s| s.to_string()).collect(),
+        output: vec![output.into()],
+        attribute: attrs,
+        ..Default::default()
+    }
 }
 
 pub(crate) fn ints(name: &str, v: &[i64]) -> AttributeProto {
-    AttributeProto { name: name.into(), r#type: AttributeType::Ints as i32, ints: v.to_vec(), ..Default::default() }
+    AttributeProto {
+        name: name.into(),
+        r#type: AttributeType::Ints as i32,
+        ints: v.to_vec(),
+        ..Default::default()
+    }
 }
 
 pub(crate) fn int(name: &str, v: i64) -> AttributeProto {
-    AttributeProto { name: name.into(), r#type: AttributeType::Int as i32, i: v, ..Default::default() }
+    AttributeProto {
+        name: name.into(),
+        r#type: AttributeType::Int as i32,
+        i: v,
+        ..Default::default()
+    }
 }
 
 fn pattern_i8(n: usize, seed: usize) -> Vec<i8> {
@@ -136,7 +226,13 @@ fn hand_written_qdq(path: &Path) {
         i8s("w1_z", &[8], &[0; 8]),
         f32s("b1", &[8], &[0.1, -0.2, 0.0, 0.3, 0.05, -0.1, 0.2, 0.0]),
         f32s("s_mid", &[], &[0.0193]),
-        TensorProto { name: "z_mid".into(), dims: vec![], data_type: DataType::Int8 as i32, raw_data: vec![(-3i8) as u8], ..Default::default() },
+        TensorProto {
+            name: "z_mid".into(),
+            dims: vec![],
+            data_type: DataType::Int8 as i32,
+            raw_data: vec![(-3i8) as u8],
+            ..Default::default()
+        },
         i8s("w2", &[8, 8, 1, 1], &pattern_i8(64, 2)),
         f32s("w2_s", &[], &[0.01]),
         i8s("w2_z", &[], &[1]),
@@ -153,7 +249,17 @@ fn hand_written_qdq(path: &Path) {
         node("QuantizeLinear", "q_in", &["image", "s_in", "z_in"], "image_q", vec![]),
         node("DequantizeLinear", "dq_in", &["image_q", "s_in", "z_in"], "image_dq", vec![]),
         node("DequantizeLinear", "dq_w1", &["w1", "w1_s", "w1_z"], "w1_dq", vec![int("axis", 0)]),
-        node("Conv", "conv_s2", &["image_dq", "w1_dq", "b1"], "c1", vec![ints("strides", &[2, 2]), ints("pads", &[0, 1, 1, 0]), ints("kernel_shape", &[3, 3])]),
+        node(
+            "Conv",
+            "conv_s2",
+            &["image_dq", "w1_dq", "b1"],
+            "c1",
+            vec![
+                ints("strides", &[2, 2]),
+                ints("pads", &[0, 1, 1, 0]),
+                ints("kernel_shape", &[3, 3]),
+            ],
+        ),
         node("Relu", "relu", &["c1"], "r1", vec![]),
         node("QuantizeLinear", "q_mid", &["r1", "s_mid", "z_mid"], "r1_q", vec![]),
         node("DequantizeLinear", "dq_mid", &["r1_q", "s_mid", "z_mid"], "r1_dq", vec![]),
@@ -190,13 +296,17 @@ fn the_lowering_covers_pattern_variants_and_leaves_the_rest_to_tract() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("qdq.onnx");
     hand_written_qdq(&path);
-    let integer = Session::load(&path, &SessionOptions { int8: Int8Path::Integer, ..Default::default() }).unwrap();
+    let integer =
+        Session::load(&path, &SessionOptions { int8: Int8Path::Integer, ..Default::default() })
+            .unwrap();
     let r = &integer.int8;
     assert_eq!((r.convs, r.matmuls, r.fused_bias_adds, r.fused_relus), (1, 1, 1, 1), "{r:?}");
     assert_eq!(r.left_to_tract.len(), 1, "{:?}", r.left_to_tract);
     assert_eq!(r.left_to_tract[0].0, "conv_zp_weight");
     assert!(r.left_to_tract[0].1.contains("zero point is not 0"), "{:?}", r.left_to_tract);
-    let float = Session::load(&path, &SessionOptions { int8: Int8Path::Float, ..Default::default() }).unwrap();
+    let float =
+        Session::load(&path, &SessionOptions { int8: Int8Path::Float, ..Default::default() })
+            .unwrap();
     let x: Vec<f32> = (0..3 * 16 * 20).map(|i| ((i * 7 % 97) as f32 - 30.0) * 0.013).collect();
     let a = float.run_nchw(x.clone()).unwrap().inverse;
     let b = integer.run_nchw(x.clone()).unwrap().inverse;
@@ -205,9 +315,18 @@ fn the_lowering_covers_pattern_variants_and_leaves_the_rest_to_tract() {
     assert!(rel < 0.03, "integer and float execution of the same QDQ graph differ by {rel}");
     // Every family this CPU runs gives the same integers, so the same output bits.
     for isa in edge_depth_runtime::quantized::Isa::supported() {
-        let s = Session::load(&path, &SessionOptions { int8: Int8Path::Integer, kernels: Some(isa), ..Default::default() }).unwrap();
+        let s = Session::load(
+            &path,
+            &SessionOptions { int8: Int8Path::Integer, kernels: Some(isa), ..Default::default() },
+        )
+        .unwrap();
         assert_eq!(s.int8_isa, Some(isa));
-        assert_eq!(s.run_nchw(x.clone()).unwrap().inverse, b, "{isa} against {:?}", integer.int8_isa);
+        assert_eq!(
+            s.run_nchw(x.clone()).unwrap().inverse,
+            b,
+            "{isa} against {:?}",
+            integer.int8_isa
+        );
     }
     if let Some(py) = edge_depth_tests::parity_python() {
         // The oracle is the file's QDQ semantics in float64 (tests/python/qdq_reference.py),
@@ -221,7 +340,13 @@ fn the_lowering_covers_pattern_variants_and_leaves_the_rest_to_tract() {
         assert!(rel < 1e-5, "integer kernels and the float64 QDQ reference differ by {rel}");
         // ONNX Runtime running each Q/DQ node as written (no fused int8 kernel): exact on
         // every CPU up to float rounding, the same bound.
-        let ort = edge_depth_tests::onnx_runtime_parity_as(&py, &path, &x, &b, edge_depth_tests::Ort::AsWritten);
+        let ort = edge_depth_tests::onnx_runtime_parity_as(
+            &py,
+            &path,
+            &x,
+            &b,
+            edge_depth_tests::Ort::AsWritten,
+        );
         eprintln!("integer kernels vs ONNX Runtime, Q/DQ as written: {ort}");
         let rel = ort["max_rel_diff"].as_f64().unwrap();
         assert!(rel < 1e-5, "integer kernels and ONNX Runtime (as written) differ by {rel}: {ort}");
@@ -237,7 +362,13 @@ fn saturating_qdq(path: &Path) {
         .map(|i| match i / 75 {
             0 => 127,
             1 => -127,
-            2 => if i % 2 == 0 { 127 } else { -127 },
+            2 => {
+                if i % 2 == 0 {
+                    127
+                } else {
+                    -127
+                }
+            }
             _ => ((i * 37 % 255) as i32 - 127) as i8,
         })
         .collect();
@@ -257,7 +388,13 @@ fn saturating_qdq(path: &Path) {
         node("QuantizeLinear", "q_in", &["image", "s_in", "z_in"], "xq", vec![]),
         node("DequantizeLinear", "dq_in", &["xq", "s_in", "z_in"], "xdq", vec![]),
         node("DequantizeLinear", "dq_w", &["w", "w_s", "w_z"], "wdq", vec![int("axis", 0)]),
-        node("Conv", "conv", &["xdq", "wdq", "b"], "y", vec![ints("pads", &[2, 2, 2, 2]), ints("kernel_shape", &[5, 5])]),
+        node(
+            "Conv",
+            "conv",
+            &["xdq", "wdq", "b"],
+            "y",
+            vec![ints("pads", &[2, 2, 2, 2]), ints("kernel_shape", &[5, 5])],
+        ),
         node("QuantizeLinear", "q_out", &["y", "s_out", "z_out"], "yq", vec![]),
         node("DequantizeLinear", "dq_out", &["yq", "s_out", "z_out"], "ydq", vec![]),
         node("Reshape", "to_map", &["ydq", "shape_out"], "inv_depth", vec![]),
@@ -291,7 +428,11 @@ fn int8_layers_stay_exact_where_16_bit_pair_sums_would_saturate() {
     let x: Vec<f32> = (0..3 * 8 * 12).map(|i| 2.30 + (i * 7 % 26) as f32 * 0.01).collect();
     let mut outputs = Vec::new();
     for isa in edge_depth_runtime::quantized::Isa::supported() {
-        let s = Session::load(&path, &SessionOptions { int8: Int8Path::Integer, kernels: Some(isa), ..Default::default() }).unwrap();
+        let s = Session::load(
+            &path,
+            &SessionOptions { int8: Int8Path::Integer, kernels: Some(isa), ..Default::default() },
+        )
+        .unwrap();
         assert_eq!((s.int8.convs, s.int8_isa), (1, Some(isa)), "{:?}", s.int8);
         assert_eq!(s.int8.quant_dequants, 1, "the output's Q/DQ pair");
         outputs.push((isa, s.run_nchw(x.clone()).unwrap().inverse));

@@ -8,10 +8,15 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use edge_depth_models::{self as models, Config, Weights};
-use edge_depth_runtime::live::{run_live, FrameStatus, LiveEvent, LiveOptions, LiveSink, LiveSummary, SlotPolicy};
+use edge_depth_runtime::live::{
+    run_live, FrameStatus, LiveEvent, LiveOptions, LiveSink, LiveSummary, SlotPolicy,
+};
 use edge_depth_runtime::postprocess::DepthMap;
 use edge_depth_runtime::session::{Session, SessionOptions};
-use edge_depth_runtime::source::camera::{encode_jpeg, encode_nv12, encode_yuyv, CameraSource, Outage, PixelFormat, RawFrame, RecordedCapture};
+use edge_depth_runtime::source::camera::{
+    encode_jpeg, encode_nv12, encode_yuyv, CameraSource, Outage, PixelFormat, RawFrame,
+    RecordedCapture,
+};
 use edge_depth_runtime::source::FrameSource;
 use edge_depth_runtime::{Frame, Result};
 use edge_depth_tests::samples_dir;
@@ -71,7 +76,13 @@ struct Events {
     stats: usize,
 }
 
-fn live(session: &Session, source: impl FrameSource + Send + 'static, sinks: &mut [Box<dyn LiveSink>], opts: LiveOptions, stop: &AtomicBool) -> (LiveSummary, Events) {
+fn live(
+    session: &Session,
+    source: impl FrameSource + Send + 'static,
+    sinks: &mut [Box<dyn LiveSink>],
+    opts: LiveOptions,
+    stop: &AtomicBool,
+) -> (LiveSummary, Events) {
     let mut ev = Events::default();
     let summary = run_live(session, Box::new(source), sinks, &opts, stop, |e| match e {
         LiveEvent::DeviceLost(_) => ev.lost += 1,
@@ -85,7 +96,12 @@ fn live(session: &Session, source: impl FrameSource + Send + 'static, sinks: &mu
 }
 
 fn mean_abs_diff(a: &RgbImage, b: &RgbImage) -> f64 {
-    let sum: u64 = a.as_raw().iter().zip(b.as_raw()).map(|(x, y)| (*x as i32 - *y as i32).unsigned_abs() as u64).sum();
+    let sum: u64 = a
+        .as_raw()
+        .iter()
+        .zip(b.as_raw())
+        .map(|(x, y)| (*x as i32 - *y as i32).unsigned_abs() as u64)
+        .sum();
     sum as f64 / a.as_raw().len() as f64
 }
 
@@ -99,8 +115,19 @@ fn every_camera_format_is_decoded_and_inferred() {
         let seen = Collect::default();
         let mut sinks: Vec<Box<dyn LiveSink>> = vec![Box::new(seen.clone())];
         let opts = LiveOptions { policy: SlotPolicy::Wait, ..LiveOptions::default() };
-        let (s, ev) = live(&session, CameraSource::new(camera(buffers, 200.0, Some(8))), &mut sinks, opts, &AtomicBool::new(false));
-        assert_eq!((s.stats.frames, s.stats.captured, s.stats.bad_frames, s.stats.dropped), (8, 8, 0, 0), "{format}: {:?}", ev.skipped);
+        let (s, ev) = live(
+            &session,
+            CameraSource::new(camera(buffers, 200.0, Some(8))),
+            &mut sinks,
+            opts,
+            &AtomicBool::new(false),
+        );
+        assert_eq!(
+            (s.stats.frames, s.stats.captured, s.stats.bad_frames, s.stats.dropped),
+            (8, 8, 0, 0),
+            "{format}: {:?}",
+            ev.skipped
+        );
         let seen = seen.0.lock().unwrap();
         for (i, (frame, _)) in seen.iter().enumerate() {
             assert_eq!(frame.name, format!("frame_{i:06}"));
@@ -118,8 +145,19 @@ fn a_slow_model_drops_frames_and_never_queues() {
     let session = tiny_session(dir.path(), 128, 64);
     let buffers = camera_images(96, 64).iter().map(|i| record(PixelFormat::Yuyv, i)).collect();
     // A 1000 fps camera: any real inference is slower than one frame interval.
-    let opts = LiveOptions { policy: SlotPolicy::LatestWins, max_frames: Some(15), budget: Some(Duration::from_nanos(1)), ..LiveOptions::default() };
-    let (s, _) = live(&session, CameraSource::new(camera(buffers, 1000.0, None)), &mut [], opts, &AtomicBool::new(false));
+    let opts = LiveOptions {
+        policy: SlotPolicy::LatestWins,
+        max_frames: Some(15),
+        budget: Some(Duration::from_nanos(1)),
+        ..LiveOptions::default()
+    };
+    let (s, _) = live(
+        &session,
+        CameraSource::new(camera(buffers, 1000.0, None)),
+        &mut [],
+        opts,
+        &AtomicBool::new(false),
+    );
     let st = &s.stats;
     eprintln!("1000 fps camera, tiny 128x64: {st:?}");
     assert_eq!(st.frames, 15);
@@ -137,14 +175,23 @@ fn an_unplugged_camera_is_reconnected_and_resumes() {
     let buffers = camera_images(96, 64).iter().map(|i| record(PixelFormat::Mjpeg, i)).collect();
     let outage = Outage { after_frames: 5, duration: Duration::from_millis(300) };
     let source = CameraSource::new(camera(buffers, 100.0, Some(20)).with_outage(outage));
-    let opts = LiveOptions { policy: SlotPolicy::Wait, backoff_initial: Duration::from_millis(20), backoff_max: Duration::from_millis(80), ..LiveOptions::default() };
+    let opts = LiveOptions {
+        policy: SlotPolicy::Wait,
+        backoff_initial: Duration::from_millis(20),
+        backoff_max: Duration::from_millis(80),
+        ..LiveOptions::default()
+    };
     let seen = Collect::default();
     let mut sinks: Vec<Box<dyn LiveSink>> = vec![Box::new(seen.clone())];
     let (s, ev) = live(&session, source, &mut sinks, opts, &AtomicBool::new(false));
     assert_eq!((s.stats.disconnects, s.stats.reconnects), (1, 1));
     assert_eq!(ev.lost, 1);
     assert_eq!(ev.back.len(), 1);
-    assert!(ev.back[0] >= Duration::from_millis(300), "reopened before the device was back: {:?}", ev.back);
+    assert!(
+        ev.back[0] >= Duration::from_millis(300),
+        "reopened before the device was back: {:?}",
+        ev.back
+    );
     assert_eq!(s.stats.frames, 20, "all frames before and after the outage were processed");
     assert!(!s.interrupted);
     assert_eq!(seen.0.lock().unwrap().last().unwrap().0.name, "frame_000019");
@@ -161,15 +208,32 @@ fn truncated_and_wrong_size_buffers_are_skipped_and_counted() {
     let wrong_size = RawFrame { width: 640, height: 480, ..good.clone() };
     let mut short_yuyv = record(PixelFormat::Yuyv, &images[1]);
     short_yuyv.data.truncate(1000);
-    let buffers = vec![good.clone(), truncated, record(PixelFormat::Nv12, &images[2]), wrong_size, short_yuyv, good];
+    let buffers = vec![
+        good.clone(),
+        truncated,
+        record(PixelFormat::Nv12, &images[2]),
+        wrong_size,
+        short_yuyv,
+        good,
+    ];
     let opts = LiveOptions { policy: SlotPolicy::Wait, ..LiveOptions::default() };
-    let (s, ev) = live(&session, CameraSource::new(camera(buffers, 200.0, Some(6))), &mut [], opts, &AtomicBool::new(false));
+    let (s, ev) = live(
+        &session,
+        CameraSource::new(camera(buffers, 200.0, Some(6))),
+        &mut [],
+        opts,
+        &AtomicBool::new(false),
+    );
     assert_eq!((s.stats.frames, s.stats.bad_frames), (3, 3), "{:?}", ev.skipped);
     assert_eq!(ev.skipped.len(), 3);
     assert!(ev.skipped[0].contains("truncated JPEG"), "{}", ev.skipped[0]);
     assert!(ev.skipped[1].contains("640x480"), "{}", ev.skipped[1]);
     assert!(ev.skipped[2].contains("truncated frame"), "{}", ev.skipped[2]);
-    assert!(ev.skipped.iter().all(|m| m.contains("test-camera")), "messages name the device: {:?}", ev.skipped);
+    assert!(
+        ev.skipped.iter().all(|m| m.contains("test-camera")),
+        "messages name the device: {:?}",
+        ev.skipped
+    );
 }
 
 #[test]
@@ -186,7 +250,8 @@ fn stop_flag_ends_an_endless_camera_with_final_stats() {
         })
     };
     let opts = LiveOptions { stats_every: Duration::from_millis(100), ..LiveOptions::default() };
-    let (s, ev) = live(&session, CameraSource::new(camera(buffers, 60.0, None)), &mut [], opts, &stop);
+    let (s, ev) =
+        live(&session, CameraSource::new(camera(buffers, 60.0, None)), &mut [], opts, &stop);
     stopper.join().unwrap();
     assert!(s.interrupted);
     assert!(s.stats.frames > 0 && s.stats.captured >= s.stats.frames);
@@ -204,7 +269,12 @@ fn resident_bytes() -> u64 {
 /// preview's pool): other tests of this binary run beside the soak and start threads of their own.
 fn threads_named(prefix: &str) -> usize {
     std::fs::read_dir("/proc/self/task")
-        .map(|tasks| tasks.filter_map(|t| std::fs::read_to_string(t.ok()?.path().join("comm")).ok()).filter(|c| c.starts_with(prefix)).count())
+        .map(|tasks| {
+            tasks
+                .filter_map(|t| std::fs::read_to_string(t.ok()?.path().join("comm")).ok())
+                .filter(|c| c.starts_with(prefix))
+                .count()
+        })
         .unwrap_or(0)
 }
 
@@ -222,7 +292,10 @@ impl LiveSink for MemoryProbe {
 
 /// A preview viewer on a slow link: reads `/stream` 512 bytes every 20 ms until `stop`; returns
 /// the bytes it got.
-fn slow_viewer(addr: std::net::SocketAddr, stop: Arc<AtomicBool>) -> std::thread::JoinHandle<usize> {
+fn slow_viewer(
+    addr: std::net::SocketAddr,
+    stop: Arc<AtomicBool>,
+) -> std::thread::JoinHandle<usize> {
     std::thread::spawn(move || {
         use std::io::{Read, Write};
         let Ok(mut s) = std::net::TcpStream::connect(addr) else { return 0 };
@@ -248,7 +321,11 @@ fn soak_with_faults(total: usize, sample_every: u64) {
     let dir = tempfile::tempdir().unwrap();
     let session = tiny_session(dir.path(), 64, 32);
     let images = camera_images(64, 32);
-    let buffers = images.iter().map(|i| record(PixelFormat::Yuyv, i)).chain(images.iter().map(|i| record(PixelFormat::Mjpeg, i))).collect();
+    let buffers = images
+        .iter()
+        .map(|i| record(PixelFormat::Yuyv, i))
+        .chain(images.iter().map(|i| record(PixelFormat::Mjpeg, i)))
+        .collect();
     let samples = Arc::new(Mutex::new(Vec::new()));
     let info = edge_depth_hud::HudInfo { model: "tiny.onnx".into(), precision: "fp32".into() };
     let mut hud = edge_depth_hud::Hud::new(info, edge_depth_hud::Layout::SideBySide);
@@ -257,17 +334,21 @@ fn soak_with_faults(total: usize, sample_every: u64) {
     let preview = edge_depth_hud::PreviewServer::bind("127.0.0.1:0").unwrap();
     let viewer_stop = Arc::new(AtomicBool::new(false));
     let viewer = slow_viewer(preview.local_addr(), viewer_stop.clone());
-    let mut sinks: Vec<Box<dyn LiveSink>> =
-        vec![Box::new(edge_depth_hud::HudSink::new(hud, vec![Box::new(snapshots), Box::new(preview)])), Box::new(MemoryProbe(samples.clone(), sample_every))];
+    let mut sinks: Vec<Box<dyn LiveSink>> = vec![
+        Box::new(edge_depth_hud::HudSink::new(hud, vec![Box::new(snapshots), Box::new(preview)])),
+        Box::new(MemoryProbe(samples.clone(), sample_every)),
+    ];
     let every = 2_500;
-    let camera = camera(buffers, 1000.0, Some(total)).with_repeating_outage(every, Duration::from_millis(50));
+    let camera = camera(buffers, 1000.0, Some(total))
+        .with_repeating_outage(every, Duration::from_millis(50));
     let opts = LiveOptions {
         budget: Some(Duration::from_millis(5)),
         backoff_initial: Duration::from_millis(10),
         backoff_max: Duration::from_millis(40),
         ..LiveOptions::default()
     };
-    let (s, ev) = live(&session, CameraSource::new(camera), &mut sinks, opts, &AtomicBool::new(false));
+    let (s, ev) =
+        live(&session, CameraSource::new(camera), &mut sinks, opts, &AtomicBool::new(false));
     drop(sinks);
     viewer_stop.store(true, Ordering::Relaxed);
     let viewed = viewer.join().unwrap();
@@ -276,23 +357,53 @@ fn soak_with_faults(total: usize, sample_every: u64) {
         "soak of {total} buffers: {} inferred, {} dropped, {} bad, {} deadline misses, {} outages ({} reconnects), {:.1} s; the slow viewer read {viewed} bytes",
         st.frames, st.dropped, st.bad_frames, st.deadline_misses, st.disconnects, st.reconnects, st.elapsed_s
     );
-    assert_eq!(st.captured + st.bad_frames, total as u64, "every buffer the camera delivered was taken");
-    assert_eq!(st.frames + st.dropped, st.captured, "every captured frame was inferred or dropped for a newer one");
+    assert_eq!(
+        st.captured + st.bad_frames,
+        total as u64,
+        "every buffer the camera delivered was taken"
+    );
+    assert_eq!(
+        st.frames + st.dropped,
+        st.captured,
+        "every captured frame was inferred or dropped for a newer one"
+    );
     assert_eq!(st.bad_frames, 0);
     assert!(st.deadline_misses <= st.frames);
     let outages = (total / every) as u64;
-    assert_eq!((st.disconnects, st.reconnects, ev.lost as u64), (outages, outages, outages), "the camera vanished and came back every {every} buffers");
+    assert_eq!(
+        (st.disconnects, st.reconnects, ev.lost as u64),
+        (outages, outages, outages),
+        "the camera vanished and came back every {every} buffers"
+    );
     assert!(viewed > 0, "the slow viewer was served");
     let samples = samples.lock().unwrap();
-    assert!(samples.len() as u64 == st.frames / sample_every && samples.len() >= 3, "{} samples of {} frames", samples.len(), st.frames);
+    assert!(
+        samples.len() as u64 == st.frames / sample_every && samples.len() >= 3,
+        "{} samples of {} frames",
+        samples.len(),
+        st.frames
+    );
     // After the first sample (allocator and tract warm), memory must not grow.
     let first = samples[0].0;
     let peak = samples.iter().map(|s| s.0).max().unwrap();
-    eprintln!("resident memory every {sample_every} frames (MiB): {:?}", samples.iter().map(|s| s.0 / (1 << 20)).collect::<Vec<_>>());
-    assert!(peak - first < 4 << 20, "resident memory grew from {first} to {peak} bytes over {total} buffers");
+    eprintln!(
+        "resident memory every {sample_every} frames (MiB): {:?}",
+        samples.iter().map(|s| s.0 / (1 << 20)).collect::<Vec<_>>()
+    );
+    assert!(
+        peak - first < 4 << 20,
+        "resident memory grew from {first} to {peak} bytes over {total} buffers"
+    );
     let threads: Vec<usize> = samples.iter().map(|s| s.1).collect();
-    assert!(threads.iter().all(|&t| t == threads[0]), "edge-depth threads changed during the run: {threads:?}");
-    assert_eq!(std::fs::read_dir(dir.path().join("snap")).unwrap().count() as u64, st.frames / 5000, "a snapshot every 5000 frames");
+    assert!(
+        threads.iter().all(|&t| t == threads[0]),
+        "edge-depth threads changed during the run: {threads:?}"
+    );
+    assert_eq!(
+        std::fs::read_dir(dir.path().join("snap")).unwrap().count() as u64,
+        st.frames / 5000,
+        "a snapshot every 5000 frames"
+    );
 }
 
 #[test]

@@ -2,9 +2,9 @@
 
 mod calibration;
 mod checkpoint;
-mod graphs;
 mod fp16;
 mod fused;
+mod graphs;
 mod int8;
 mod live;
 mod trained;

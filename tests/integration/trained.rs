@@ -28,8 +28,11 @@ fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
 }
 
 fn trained_tiny_onnx(dir: &Path) -> PathBuf {
-    let weights = Weights::from_safetensors(&weights_dir().join("tiny.safetensors")).expect("shipped weights load");
-    let built = models::build(&Config::tiny(), weights, "safetensors:models/weights/tiny.safetensors").expect("builder accepts every key");
+    let weights = Weights::from_safetensors(&weights_dir().join("tiny.safetensors"))
+        .expect("shipped weights load");
+    let built =
+        models::build(&Config::tiny(), weights, "safetensors:models/weights/tiny.safetensors")
+            .expect("builder accepts every key");
     let path = dir.join("tiny-trained.onnx");
     std::fs::write(&path, models::encode(&built.model)).unwrap();
     path
@@ -38,7 +41,11 @@ fn trained_tiny_onnx(dir: &Path) -> PathBuf {
 #[test]
 fn trained_tiny_matches_pytorch() {
     let dir = tempfile::tempdir().unwrap();
-    let session = Session::load(&trained_tiny_onnx(dir.path()), &SessionOptions { threads: 1, ..Default::default() }).unwrap();
+    let session = Session::load(
+        &trained_tiny_onnx(dir.path()),
+        &SessionOptions { threads: 1, ..Default::default() },
+    )
+    .unwrap();
     let golden = weights_dir().join("tiny-parity");
     for name in ["photo", "noise"] {
         let input = read_f32(&golden.join(format!("{name}_input.f32")));
@@ -46,10 +53,14 @@ fn trained_tiny_matches_pytorch() {
         let ours = session.run_nchw(input).unwrap().inverse;
         let diff = max_abs_diff(&ours, &pytorch);
         // A trained network's output is not a constant: the comparison means something.
-        let spread = pytorch.iter().cloned().fold(f32::MIN, f32::max) - pytorch.iter().cloned().fold(f32::MAX, f32::min);
+        let spread = pytorch.iter().cloned().fold(f32::MIN, f32::max)
+            - pytorch.iter().cloned().fold(f32::MAX, f32::min);
         assert!(spread > 0.01, "{name}: PyTorch output spread {spread} is too flat to compare");
         eprintln!("{name}: tract vs PyTorch max abs diff {diff:e}");
-        assert!(diff <= PARITY_TOL, "{name}: tract vs PyTorch max abs diff {diff:e} > {PARITY_TOL:e}");
+        assert!(
+            diff <= PARITY_TOL,
+            "{name}: tract vs PyTorch max abs diff {diff:e} > {PARITY_TOL:e}"
+        );
     }
 }
 

@@ -42,11 +42,7 @@ impl Image3 {
                 data.len()
             )));
         }
-        Ok(Self {
-            width,
-            height,
-            data,
-        })
+        Ok(Self { width, height, data })
     }
 
     /// RGB u8 pixels to BGR f32 in [0, 1] (`u8 * (1/255)`, as OpenCV's `convertTo`).
@@ -57,11 +53,7 @@ impl Image3 {
             let [r, g, b] = p.0;
             data.extend_from_slice(&[b as f32 * scale, g as f32 * scale, r as f32 * scale]);
         }
-        Self {
-            width: img.width() as usize,
-            height: img.height() as usize,
-            data,
-        }
+        Self { width: img.width() as usize, height: img.height() as usize, data }
     }
 
     pub fn width(&self) -> usize {
@@ -93,11 +85,7 @@ impl Image3 {
                 data[d..d + 3].copy_from_slice(&self.data[s..s + 3]);
             }
         }
-        Self {
-            width: h,
-            height: w,
-            data,
-        }
+        Self { width: h, height: w, data }
     }
 }
 
@@ -149,11 +137,7 @@ impl DomainTransform {
         for y in 0..h {
             let mut acc = 0.0f32;
             for x in 0..w {
-                let dist = if x == 0 {
-                    0.0
-                } else {
-                    l1(px(x, y), px(x - 1, y))
-                };
+                let dist = if x == 0 { 0.0 } else { l1(px(x, y), px(x - 1, y)) };
                 acc += 1.0 + ratio * dist;
                 ct_h[y * w + x] = acc;
             }
@@ -162,21 +146,12 @@ impl DomainTransform {
         for x in 0..w {
             let mut acc = 0.0f32;
             for y in 0..h {
-                let dist = if y == 0 {
-                    0.0
-                } else {
-                    l1(px(x, y), px(x, y - 1))
-                };
+                let dist = if y == 0 { 0.0 } else { l1(px(x, y), px(x, y - 1)) };
                 acc += 1.0 + ratio * dist;
                 ct_v_t[x * h + y] = acc;
             }
         }
-        Self {
-            width: w,
-            height: h,
-            ct_h,
-            ct_v_t,
-        }
+        Self { width: w, height: h, ct_h, ct_v_t }
     }
 
     pub fn width(&self) -> usize {
@@ -362,10 +337,7 @@ mod tests {
             nc_pass_rows(&mut out, |_| &ct[..], r);
             let want = brute_box(&x, &ct, r);
             for (j, w) in want.iter().enumerate() {
-                assert!(
-                    (out.get(j, 0, 0) - w).abs() < 1e-4,
-                    "box mean, trial {trial}, j {j}"
-                );
+                assert!((out.get(j, 0, 0) - w).abs() < 1e-4, "box mean, trial {trial}, j {j}");
             }
         }
     }

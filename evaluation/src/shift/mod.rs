@@ -38,12 +38,7 @@ pub fn watercolor(img: &RgbImage) -> RgbImage {
 
 /// Pencil-sketch shift: the grey output of OpenCV `pencilSketch(img, 60, 0.07, 0.02)`.
 pub fn pencil_sketch(img: &RgbImage) -> GrayImage {
-    npr::sketch(
-        img,
-        PENCIL_SIGMA_S as f32,
-        PENCIL_SIGMA_R as f32,
-        PENCIL_SHADE as f32,
-    )
+    npr::sketch(img, PENCIL_SIGMA_S as f32, PENCIL_SIGMA_R as f32, PENCIL_SHADE as f32)
 }
 
 fn check_sigmas(sigma_s: f32, sigma_r: f32) -> Result<()> {
@@ -134,14 +129,9 @@ impl FromStr for ShiftKind {
     type Err = Error;
 
     fn from_str(s: &str) -> Result<Self> {
-        ShiftKind::ALL
-            .into_iter()
-            .find(|k| k.name() == s)
-            .ok_or_else(|| {
-                Error::Invalid(format!(
-                    "unknown shift {s:?} (expected watercolor, pencil or style)"
-                ))
-            })
+        ShiftKind::ALL.into_iter().find(|k| k.name() == s).ok_or_else(|| {
+            Error::Invalid(format!("unknown shift {s:?} (expected watercolor, pencil or style)"))
+        })
     }
 }
 
@@ -177,19 +167,20 @@ mod tests {
             assert!(out.get_pixel(w / 2, y).0[0] < 100);
         }
         // The pencil draws a thin line (short windows across it), white away from it.
-        let line = RgbImage::from_fn(w, h, |x, _| {
-            if x == 40 || x == 41 {
-                Rgb([230; 3])
-            } else {
-                Rgb([20; 3])
-            }
-        });
+        let line =
+            RgbImage::from_fn(
+                w,
+                h,
+                |x, _| {
+                    if x == 40 || x == 41 {
+                        Rgb([230; 3])
+                    } else {
+                        Rgb([20; 3])
+                    }
+                },
+            );
         let p = pencil_sketch(&line);
-        assert!(
-            p.get_pixel(40, h / 2).0[0] < 200,
-            "{}",
-            p.get_pixel(40, h / 2).0[0]
-        );
+        assert!(p.get_pixel(40, h / 2).0[0] < 200, "{}", p.get_pixel(40, h / 2).0[0]);
         assert_eq!(p.get_pixel(2, h / 2).0[0], 255);
     }
 
@@ -200,10 +191,7 @@ mod tests {
             Rgb([v, v, v])
         });
         let p = pencil_sketch(&img);
-        assert!(
-            p.pixels().all(|q| q.0[0] < 128),
-            "checkerboard texture should draw dark"
-        );
+        assert!(p.pixels().all(|q| q.0[0] < 128), "checkerboard texture should draw dark");
     }
 
     #[test]
@@ -213,14 +201,8 @@ mod tests {
             assert_eq!(k.params()["shift"], k.name());
         }
         assert!("sketch".parse::<ShiftKind>().is_err());
-        assert_eq!(
-            ShiftKind::Pencil.params()["shade_factor"].as_f64(),
-            Some(0.02)
-        );
-        assert_eq!(
-            ShiftKind::Watercolor.params()["sigma_r"].to_string(),
-            "0.45"
-        );
+        assert_eq!(ShiftKind::Pencil.params()["shade_factor"].as_f64(), Some(0.02));
+        assert_eq!(ShiftKind::Watercolor.params()["sigma_r"].to_string(), "0.45");
     }
 
     #[test]
@@ -230,11 +212,6 @@ mod tests {
         assert!(stylization(&img, 60.0, f32::NAN).is_err());
         assert!(pencil_sketch_with(&img, 60.0, 0.07, -1.0).is_err());
         assert!(pencil_sketch_with(&img, 60.0, 0.07, 0.02).is_ok());
-        assert_eq!(
-            stylization(&RgbImage::new(0, 0), 60.0, 0.45)
-                .unwrap()
-                .dimensions(),
-            (0, 0)
-        );
+        assert_eq!(stylization(&RgbImage::new(0, 0), 60.0, 0.45).unwrap().dimensions(), (0, 0));
     }
 }

@@ -44,17 +44,9 @@ fn edge_attenuation(img: &Image3) -> Vec<f32> {
     let (w, h) = (img.width(), img.height());
     let mut mag = vec![0.0f32; w * h];
     for y in 0..h {
-        let ys = [
-            reflect101(y as isize - 1, h),
-            y,
-            reflect101(y as isize + 1, h),
-        ];
+        let ys = [reflect101(y as isize - 1, h), y, reflect101(y as isize + 1, h)];
         for x in 0..w {
-            let xs = [
-                reflect101(x as isize - 1, w),
-                x,
-                reflect101(x as isize + 1, w),
-            ];
+            let xs = [reflect101(x as isize - 1, w), x, reflect101(x as isize + 1, w)];
             let mut sum = 0.0f32;
             for c in 0..3 {
                 let p = |i: usize, j: usize| img.get(xs[i], ys[j], c);
@@ -115,8 +107,6 @@ mod tests {
     #[test]
     fn flat_image_has_no_edges() {
         let img = Image3::new(5, 4, [0.3f32, 0.6, 0.9].repeat(20)).unwrap();
-        assert!(edge_attenuation(&img)
-            .iter()
-            .all(|m| (*m - 1.0).abs() < 1e-6));
+        assert!(edge_attenuation(&img).iter().all(|m| (*m - 1.0).abs() < 1e-6));
     }
 }

@@ -26,12 +26,19 @@ pub enum Shifter {
 impl Shifter {
     /// The shift of `kind`; the style network is loaded from `style_model` (default: where the
     /// set-up script puts it) only for `Style`.
-    pub fn new(kind: ShiftKind, style_model: Option<&Path>, choice: StyleChoice, threads: usize) -> Result<Shifter> {
+    pub fn new(
+        kind: ShiftKind,
+        style_model: Option<&Path>,
+        choice: StyleChoice,
+        threads: usize,
+    ) -> Result<Shifter> {
         Ok(match kind {
             ShiftKind::Watercolor => Shifter::Watercolor,
             ShiftKind::Pencil => Shifter::Pencil,
             ShiftKind::Style => {
-                let path = style_model.map(Path::to_path_buf).unwrap_or_else(super::style::default_model_path);
+                let path = style_model
+                    .map(Path::to_path_buf)
+                    .unwrap_or_else(super::style::default_model_path);
                 Shifter::Style { net: Box::new(StyleNet::load(&path, threads)?), choice }
             }
         })
@@ -63,7 +70,9 @@ impl Shifter {
         Ok(match self {
             Shifter::Watercolor => DynamicImage::ImageRgb8(watercolor(img)),
             Shifter::Pencil => DynamicImage::ImageLuma8(pencil_sketch(img)),
-            Shifter::Style { net, choice } => DynamicImage::ImageRgb8(net.stylize(img, choice.index_for(index))?),
+            Shifter::Style { net, choice } => {
+                DynamicImage::ImageRgb8(net.stylize(img, choice.index_for(index))?)
+            }
         })
     }
 
@@ -100,7 +109,11 @@ pub struct ShiftOutcome {
 fn stamp(path: &Path) -> (u64, u128) {
     match std::fs::metadata(path) {
         Ok(m) => {
-            let t = m.modified().ok().and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok()).map(|d| d.as_nanos());
+            let t = m
+                .modified()
+                .ok()
+                .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+                .map(|d| d.as_nanos());
             (m.len(), t.unwrap_or(0))
         }
         Err(_) => (0, 0),
@@ -112,16 +125,22 @@ pub fn list_inputs(input: &Path) -> Result<Vec<PathBuf>> {
     if input.is_file() {
         return Ok(vec![input.to_path_buf()]);
     }
-    let entries = std::fs::read_dir(input).map_err(|e| crate::kitti::io_error(input, "input image or folder", e))?;
+    let entries = std::fs::read_dir(input)
+        .map_err(|e| crate::kitti::io_error(input, "input image or folder", e))?;
     let mut paths: Vec<PathBuf> = entries
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| {
             p.is_file()
-                && p.extension().and_then(|e| e.to_str()).is_some_and(|e| ["png", "jpg", "jpeg"].contains(&e.to_ascii_lowercase().as_str()))
+                && p.extension().and_then(|e| e.to_str()).is_some_and(|e| {
+                    ["png", "jpg", "jpeg"].contains(&e.to_ascii_lowercase().as_str())
+                })
         })
         .collect();
     if paths.is_empty() {
-        return Err(Error::Missing { path: input.to_path_buf(), what: "PNG or JPEG images to shift".into() });
+        return Err(Error::Missing {
+            path: input.to_path_buf(),
+            what: "PNG or JPEG images to shift".into(),
+        });
     }
     paths.sort();
     Ok(paths)
@@ -134,7 +153,12 @@ fn read_manifest(path: &Path) -> Option<ShiftManifest> {
 /// Writes the shifted set of `input` into `out_dir` (see the module docs); `progress(done, total)`
 /// after each image. Unreadable inputs are skipped and reported; the manifest is written last,
 /// atomically, and lists only images that are on disk.
-pub fn shift_set(shifter: &Shifter, input: &Path, out_dir: &Path, progress: &mut dyn FnMut(usize, usize)) -> Result<ShiftOutcome> {
+pub fn shift_set(
+    shifter: &Shifter,
+    input: &Path,
+    out_dir: &Path,
+    progress: &mut dyn FnMut(usize, usize),
+) -> Result<ShiftOutcome> {
     let inputs = list_inputs(input)?;
     if input.canonicalize().ok().is_some_and(|i| out_dir.canonicalize().ok() == Some(i)) {
         return Err(Error::Invalid(format!(
@@ -171,17 +195,21 @@ pub fn shift_set(shifter: &Shifter, input: &Path, out_dir: &Path, progress: &mut
         protected.check(&out_path)?;
         let (source_bytes, source_mtime_ns) = stamp(path);
         let entry = ManifestEntry { source: path.clone(), source_bytes, source_mtime_ns, output };
-        let cached = previous.as_ref().is_some_and(|m| m.images.contains(&entry)) && out_path.is_file();
+        let cached =
+            previous.as_ref().is_some_and(|m| m.images.contains(&entry)) && out_path.is_file();
         if cached {
             outcome.reused.push(out_path);
             entries.push(entry);
         } else {
             // The runtime's decoder, so a corrupt file is a bad frame as in `edge-depth run`.
-            match ImageListSource::new(vec![path.clone()], path.display().to_string()).next_frame() {
+            match ImageListSource::new(vec![path.clone()], path.display().to_string()).next_frame()
+            {
                 Some(Ok(frame)) => {
                     let shifted = shifter.apply(&frame.rgb, i)?;
                     let mut png = std::io::Cursor::new(Vec::new());
-                    shifted.write_to(&mut png, image::ImageFormat::Png).map_err(|e| Error::Invalid(format!("encoding {}: {e}", out_path.display())))?;
+                    shifted.write_to(&mut png, image::ImageFormat::Png).map_err(|e| {
+                        Error::Invalid(format!("encoding {}: {e}", out_path.display()))
+                    })?;
                     write_atomic(&out_path, png.get_ref())?;
                     outcome.written.push(out_path);
                     entries.push(entry);
@@ -193,7 +221,8 @@ pub fn shift_set(shifter: &Shifter, input: &Path, out_dir: &Path, progress: &mut
         progress(i + 1, total);
     }
     let manifest = ShiftManifest { params, images: entries };
-    let json = serde_json::to_vec_pretty(&manifest).map_err(|e| Error::Invalid(format!("manifest: {e}")))?;
+    let json = serde_json::to_vec_pretty(&manifest)
+        .map_err(|e| Error::Invalid(format!("manifest: {e}")))?;
     write_atomic(&manifest_path, &json)?;
     Ok(outcome)
 }

@@ -54,7 +54,10 @@ impl StyleChoice {
         }
         match s.parse::<usize>() {
             Ok(i) if i < STYLES => Ok(StyleChoice::Fixed(i)),
-            _ => Err(Error::Invalid(format!("style {s:?}: expected `cycle` or an index 0..{}", STYLES - 1))),
+            _ => Err(Error::Invalid(format!(
+                "style {s:?}: expected `cycle` or an index 0..{}",
+                STYLES - 1
+            ))),
         }
     }
 
@@ -145,7 +148,9 @@ impl StyleNet {
     pub fn stylize(&self, img: &RgbImage, style: usize) -> Result<RgbImage> {
         let (w, h) = img.dimensions();
         if w < MIN_SIDE || h < MIN_SIDE {
-            return Err(Error::Invalid(format!("style transfer needs both sides >= {MIN_SIDE} px, got {w}x{h}")));
+            return Err(Error::Invalid(format!(
+                "style transfer needs both sides >= {MIN_SIDE} px, got {w}x{h}"
+            )));
         }
         if style >= STYLES {
             return Err(Error::Invalid(format!("style index {style} is not in 0..{}", STYLES - 1)));
@@ -172,7 +177,10 @@ impl StyleNet {
         let out = tract_linalg::multithread::multithread_tract_scope(self.executor.clone(), || {
             plan.run(tvec!(image.into(), weights.into()))
         })
-        .map_err(|e| Error::Malformed { path: self.path.clone(), reason: format!("running the style network: {e:#}") })?;
+        .map_err(|e| Error::Malformed {
+            path: self.path.clone(),
+            reason: format!("running the style network: {e:#}"),
+        })?;
         let view = out[0].to_plain_array_view::<f32>().map_err(|e| Error::Malformed {
             path: self.path.clone(),
             reason: format!("reading the stylized output: {e:#}"),

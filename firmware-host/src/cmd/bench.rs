@@ -61,15 +61,22 @@ pub fn bench(a: BenchArgs) -> Result<ExitCode> {
     drop(model);
     // Say how an int8 file really ran: on the integer kernels, or folded back to f32 by tract.
     let precision = match (stored, session.int8_isa) {
-        ("int8", Some(isa)) if session.fused.bf16_attention => format!("int8 ({} kernels, {} layers, bf16 attention)", isa.name(), session.int8.lowered()),
-        ("int8", Some(isa)) => format!("int8 ({} kernels, {} layers)", isa.name(), session.int8.lowered()),
+        ("int8", Some(isa)) if session.fused.bf16_attention => format!(
+            "int8 ({} kernels, {} layers, bf16 attention)",
+            isa.name(),
+            session.int8.lowered()
+        ),
+        ("int8", Some(isa)) => {
+            format!("int8 ({} kernels, {} layers)", isa.name(), session.int8.lowered())
+        }
         ("int8", None) => "int8 (QDQ in f32)".to_string(),
         ("fp16", _) if session.f16 => "fp16 (f16 compute)".to_string(),
         ("fp16", _) => "fp16 (f32 compute)".to_string(),
         (p, _) => p.to_string(),
     };
     let pb = progress_bar(Some(a.iters), a.json);
-    let report = rt::bench::bench(&session, &precision, a.iters, a.warmup, |i| pb.set_position(i as u64))?;
+    let report =
+        rt::bench::bench(&session, &precision, a.iters, a.warmup, |i| pb.set_position(i as u64))?;
     pb.finish_and_clear();
     let profile = match a.profile {
         Some(runs) => Some(rt::bench::profile_by_op(&session, runs)?),
@@ -108,7 +115,14 @@ pub fn bench(a: BenchArgs) -> Result<ExitCode> {
         if let Some(p) = &profile {
             out!("{:<28} {:>6} {:>10} {:>7}  kernel", "op", "nodes", "ms/run", "share");
             for row in p {
-                out!("{:<28} {:>6} {:>10.2} {:>6.1}%  {}", row.op, row.nodes, row.ms_per_run, 100.0 * row.share, row.kernels.join(", "));
+                out!(
+                    "{:<28} {:>6} {:>10.2} {:>6.1}%  {}",
+                    row.op,
+                    row.nodes,
+                    row.ms_per_run,
+                    100.0 * row.share,
+                    row.kernels.join(", ")
+                );
             }
         }
     }
@@ -117,7 +131,9 @@ pub fn bench(a: BenchArgs) -> Result<ExitCode> {
 
 fn bench_budgets(path: &std::path::Path, a: &BenchArgs) -> Result<ExitCode> {
     use edge_depth_eval::budgets::{self, Budgets};
-    let (Some(dataset), Some(dir)) = (&a.dataset, &a.report) else { bail!("--budgets needs --dataset and --report") };
+    let (Some(dataset), Some(dir)) = (&a.dataset, &a.report) else {
+        bail!("--budgets needs --dataset and --report")
+    };
     let file = Budgets::read(path)?;
     let pb = progress_bar(Some(file.targets.len()), a.json);
     let result = budgets::run(&file, dataset, dir, &mut |name, done, _| {
@@ -133,6 +149,11 @@ fn bench_budgets(path: &std::path::Path, a: &BenchArgs) -> Result<ExitCode> {
         crate::write_stdout(&report.markdown());
     }
     let misses = report.misses();
-    eprintln!("wrote {} ({} of {} target(s) over budget)", dir.join("report.json").display(), misses, report.rows.len());
+    eprintln!(
+        "wrote {} ({} of {} target(s) over budget)",
+        dir.join("report.json").display(),
+        misses,
+        report.rows.len()
+    );
     Ok(if misses > 0 && a.enforce { ExitCode::from(1) } else { ExitCode::SUCCESS })
 }

@@ -84,7 +84,10 @@ pub fn calibrate(a: CalibrateArgs) -> Result<ExitCode> {
     }
     // Model first, manifest second: a manifest never describes a file that is not there.
     rt::atomic::write_atomic(&a.out, &calibrated.model_bytes)?;
-    rt::atomic::write_atomic(&manifest_path, serde_json::to_string_pretty(&calibrated.manifest)?.as_bytes())?;
+    rt::atomic::write_atomic(
+        &manifest_path,
+        serde_json::to_string_pretty(&calibrated.manifest)?.as_bytes(),
+    )?;
     let m = &calibrated.manifest;
     if let Some(r) = &m.sensitivity {
         eprintln!(

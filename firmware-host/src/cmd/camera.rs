@@ -40,13 +40,24 @@ pub struct CameraArgs {
 }
 
 pub fn camera(a: CameraArgs) -> Result<ExitCode> {
-    let Some(device) = a.camera.clone() else { bail!("nothing to do: give a subcommand, or --camera DEVICE --model FILE (see --help)") };
+    let Some(device) = a.camera.clone() else {
+        bail!("nothing to do: give a subcommand, or --camera DEVICE --model FILE (see --help)")
+    };
     let Some(model_path) = a.model.clone() else { bail!("--camera needs --model FILE.onnx") };
     let model = rt::model::load_model(&model_path)?;
     let precision = rt::inspect::precision_of(&model.proto).to_owned();
-    let session = rt::session::Session::new(&model, &rt::session::SessionOptions { threads: a.threads, ..Default::default() })?;
+    let session = rt::session::Session::new(
+        &model,
+        &rt::session::SessionOptions { threads: a.threads, ..Default::default() },
+    )?;
     drop(model);
-    let config = CameraConfig { device, format: a.format, width: a.size.0 as u32, height: a.size.1 as u32, fps: a.fps };
+    let config = CameraConfig {
+        device,
+        format: a.format,
+        width: a.size.0 as u32,
+        height: a.size.1 as u32,
+        fps: a.fps,
+    };
     let source = rt::source::camera::open_camera(&config)?;
     let budget_ms = a.live.budget_ms.unwrap_or(if a.fps > 0 { 1000.0 / a.fps as f64 } else { 0.0 });
     if !(budget_ms > 0.0 && budget_ms.is_finite()) {

@@ -26,7 +26,9 @@ pub struct CompareArgs {
 }
 
 pub fn compare(a: CompareArgs) -> Result<ExitCode> {
-    let c = edge_depth_eval::compare::compare(&a.stats_a, &a.depth_a, &a.stats_b, &a.depth_b, a.rel_tol, a.px_tol)?;
+    let c = edge_depth_eval::compare::compare(
+        &a.stats_a, &a.depth_a, &a.stats_b, &a.depth_b, a.rel_tol, a.px_tol,
+    )?;
     for line in &c.lines {
         out!("  {line}");
     }

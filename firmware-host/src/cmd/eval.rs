@@ -59,7 +59,9 @@ pub struct EvalArgs {
 pub fn eval(a: EvalArgs) -> Result<ExitCode> {
     let dataset = match a.dataset.as_str() {
         "kitti" => {
-            let Some(split) = a.split.clone() else { bail!("--dataset kitti needs --split FILE (e.g. splits/eigen/test_files.txt)") };
+            let Some(split) = a.split.clone() else {
+                bail!("--dataset kitti needs --split FILE (e.g. splits/eigen/test_files.txt)")
+            };
             DatasetSpec::Kitti { root: a.data_root.clone(), split, gt: GtSource::parse(&a.gt)? }
         }
         "folder" => DatasetSpec::Folder { root: a.data_root.clone() },
@@ -92,7 +94,11 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
     if !a.quiet {
         crate::write_stdout(&report.markdown());
     }
-    eprintln!("wrote {} and {}", a.report.join("report.json").display(), a.report.join("report.md").display());
+    eprintln!(
+        "wrote {} and {}",
+        a.report.join("report.json").display(),
+        a.report.join("report.md").display()
+    );
     // As `run`: skipped frames are reported and make the exit code 1.
     Ok(if report.skipped_frames.is_empty() { ExitCode::SUCCESS } else { ExitCode::from(1) })
 }

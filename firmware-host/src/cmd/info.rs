@@ -37,7 +37,9 @@ pub fn info(a: InfoArgs) -> Result<ExitCode> {
     let info = rt::inspect::inspect(&model, a.size)?;
     // The plan tract would run at this size: which kernels, and which layers are integer.
     let session = match info.analysed_size {
-        Some(size) => Some(rt::session::Session::new(&model, &a.kernels.session_options(1, Some(size)))?),
+        Some(size) => {
+            Some(rt::session::Session::new(&model, &a.kernels.session_options(1, Some(size)))?)
+        }
         None => None,
     };
     if a.json {
@@ -65,7 +67,12 @@ pub fn info(a: InfoArgs) -> Result<ExitCode> {
         writeln!(out, "output:     {} {}", o.name, o.shape)?;
     }
     writeln!(out, "parameters: {} ({:.2}M)", info.parameters, info.parameters as f64 / 1e6)?;
-    if let Some(resnet) = info.metadata.get(models::meta::RESNET_PARAMETERS).and_then(|v| v.parse::<u64>().ok()).filter(|&r| r > 0) {
+    if let Some(resnet) = info
+        .metadata
+        .get(models::meta::RESNET_PARAMETERS)
+        .and_then(|v| v.parse::<u64>().ok())
+        .filter(|&r| r > 0)
+    {
         writeln!(
             out,
             "            {:.2}M outside the weight-standardised ResNet ({:.2}M), as a constant-folded export counts",
@@ -74,7 +81,9 @@ pub fn info(a: InfoArgs) -> Result<ExitCode> {
         )?;
     }
     match (info.gflops, info.analysed_size) {
-        (Some(g), Some((w, h))) => writeln!(out, "compute:    {g:.1} GFLOPs at {w}x{h} (2 per multiply-add)")?,
+        (Some(g), Some((w, h))) => {
+            writeln!(out, "compute:    {g:.1} GFLOPs at {w}x{h} (2 per multiply-add)")?
+        }
         _ => writeln!(out, "compute:    unknown (symbolic input size: pass --size WxH)")?,
     }
     if let Some(cfg) = info.metadata.get(models::meta::CONFIG) {
@@ -130,7 +139,18 @@ pub fn info(a: InfoArgs) -> Result<ExitCode> {
             writeln!(out, "            f16 compute refused by tract, f32 instead: {why}")?;
         }
         writeln!(out, "arithmetic: {}", s.arithmetic())?;
-        writeln!(out, "cpu:        {}; every op of ours on the {} kernels ({}=<family> picks another: {})", edge_depth_kernels::isa::cpu_model(), s.isa.name(), edge_depth_kernels::isa::KERNELS_VAR, edge_depth_kernels::Isa::supported().iter().map(|i| i.name()).collect::<Vec<_>>().join(", "))?;
+        writeln!(
+            out,
+            "cpu:        {}; every op of ours on the {} kernels ({}=<family> picks another: {})",
+            edge_depth_kernels::isa::cpu_model(),
+            s.isa.name(),
+            edge_depth_kernels::isa::KERNELS_VAR,
+            edge_depth_kernels::Isa::supported()
+                .iter()
+                .map(|i| i.name())
+                .collect::<Vec<_>>()
+                .join(", ")
+        )?;
         let f = &s.fused;
         match &f.fallback {
             Some(why) => writeln!(out, "fused ops:  none: tract refused the fused graph ({why})")?,

@@ -54,7 +54,11 @@ pub enum HudLayout {
 impl LiveArgs {
     /// Whether any option asks for the live loop rather than a plain file run.
     pub fn wants_live(&self) -> bool {
-        self.budget_ms.is_some() || self.serve.is_some() || self.display.is_some() || self.snapshot_every.is_some() || self.max_frames.is_some()
+        self.budget_ms.is_some()
+            || self.serve.is_some()
+            || self.display.is_some()
+            || self.snapshot_every.is_some()
+            || self.max_frames.is_some()
     }
 }
 
@@ -62,7 +66,8 @@ impl LiveArgs {
 fn stop_on_signals() -> Result<Arc<AtomicBool>> {
     let stop = Arc::new(AtomicBool::new(false));
     for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-        signal_hook::flag::register(signal, stop.clone()).context("installing the Ctrl-C handler")?;
+        signal_hook::flag::register(signal, stop.clone())
+            .context("installing the Ctrl-C handler")?;
     }
     Ok(stop)
 }
@@ -78,7 +83,13 @@ fn hud_sink(a: &LiveArgs, info: hud::HudInfo) -> Result<Option<hud::HudSink>> {
     if let Some(fb) = &a.display {
         let out = hud::FramebufferOutput::open(fb)?;
         let g = out.geometry();
-        eprintln!("edge-depth: display {} ({}x{}, {} bpp)", fb.display(), g.width, g.height, g.bits_per_pixel);
+        eprintln!(
+            "edge-depth: display {} ({}x{}, {} bpp)",
+            fb.display(),
+            g.width,
+            g.height,
+            g.bits_per_pixel
+        );
         outputs.push(Box::new(out));
     }
     if let Some(n) = a.snapshot_every {
@@ -116,7 +127,9 @@ pub struct LiveRun<'a> {
 
 pub fn run(a: &LiveArgs, mut r: LiveRun<'_>) -> Result<ExitCode> {
     let model = r.session.model_name.clone();
-    if let Some(hud) = hud_sink(a, hud::HudInfo { model: model.clone(), precision: r.precision.clone() })? {
+    if let Some(hud) =
+        hud_sink(a, hud::HudInfo { model: model.clone(), precision: r.precision.clone() })?
+    {
         r.sinks.push(Box::new(hud));
     }
     if !(a.stats_every > 0.0 && a.stats_every.is_finite()) {
@@ -133,31 +146,36 @@ pub fn run(a: &LiveArgs, mut r: LiveRun<'_>) -> Result<ExitCode> {
     let stdout = std::io::stdout();
     let mut json_err: Option<std::io::Error> = None;
     let mut skipped_told = 0usize;
-    let summary = rt::live::run_live(r.session, r.source, &mut r.sinks, &opts, &stop, |event| match event {
-        LiveEvent::Frame(record, status) => {
-            if r.json {
-                let mut v = serde_json::to_value(record).unwrap_or_default();
-                v["capture_latency_ms"] = status.latency_ms.into();
-                v["deadline_missed"] = status.missed.into();
-                if let Err(e) = writeln!(stdout.lock(), "{v}") {
-                    json_err.get_or_insert(e);
+    let summary =
+        rt::live::run_live(r.session, r.source, &mut r.sinks, &opts, &stop, |event| match event {
+            LiveEvent::Frame(record, status) => {
+                if r.json {
+                    let mut v = serde_json::to_value(record).unwrap_or_default();
+                    v["capture_latency_ms"] = status.latency_ms.into();
+                    v["deadline_missed"] = status.missed.into();
+                    if let Err(e) = writeln!(stdout.lock(), "{v}") {
+                        json_err.get_or_insert(e);
+                    }
                 }
             }
-        }
-        LiveEvent::Skipped(m) => {
-            // Garbage streams skip thousands of frames: the first ones are told, all are counted.
-            skipped_told += 1;
-            if skipped_told <= rt::limits::MAX_SKIPPED_REASONS {
-                eprintln!("edge-depth: warning: skipped {}", rt::limits::clip_line(m));
-            } else if skipped_told == rt::limits::MAX_SKIPPED_REASONS + 1 {
-                eprintln!("edge-depth: warning: further skipped frames are counted, not listed");
+            LiveEvent::Skipped(m) => {
+                // Garbage streams skip thousands of frames: the first ones are told, all are counted.
+                skipped_told += 1;
+                if skipped_told <= rt::limits::MAX_SKIPPED_REASONS {
+                    eprintln!("edge-depth: warning: skipped {}", rt::limits::clip_line(m));
+                } else if skipped_told == rt::limits::MAX_SKIPPED_REASONS + 1 {
+                    eprintln!(
+                        "edge-depth: warning: further skipped frames are counted, not listed"
+                    );
+                }
             }
-        }
-        LiveEvent::DeviceLost(m) => eprintln!("edge-depth: warning: {m}; reconnecting"),
-        LiveEvent::Reconnected { source, after } => eprintln!("edge-depth: {source} is back after {:.1} s", after.as_secs_f64()),
-        LiveEvent::Stats(s) => eprintln!("edge-depth: {}", summary_line(s)),
-    })
-    .with_context(|| format!("live run of {model}"))?;
+            LiveEvent::DeviceLost(m) => eprintln!("edge-depth: warning: {m}; reconnecting"),
+            LiveEvent::Reconnected { source, after } => {
+                eprintln!("edge-depth: {source} is back after {:.1} s", after.as_secs_f64())
+            }
+            LiveEvent::Stats(s) => eprintln!("edge-depth: {}", summary_line(s)),
+        })
+        .with_context(|| format!("live run of {model}"))?;
     if let Some(e) = json_err {
         bail!("writing JSON records to stdout: {e}");
     }

@@ -3,14 +3,14 @@
 pub mod bench;
 pub mod build;
 pub mod calibrate;
-pub mod eval;
-pub mod info;
-pub mod run;
 pub mod camera;
 pub mod compare;
 pub mod cpu;
+pub mod eval;
+pub mod info;
 pub mod live;
 pub mod render;
+pub mod run;
 pub mod shift;
 pub mod signals;
 
@@ -32,7 +32,19 @@ pub struct KernelArgs {
 }
 
 impl KernelArgs {
-    pub fn session_options(&self, threads: usize, size: Option<(usize, usize)>) -> edge_depth_runtime::session::SessionOptions {
-        edge_depth_runtime::session::SessionOptions { threads, size, int8: self.int8, fuse: !self.no_fuse, f16: self.fp16, attention: self.attention, kernels: None }
+    pub fn session_options(
+        &self,
+        threads: usize,
+        size: Option<(usize, usize)>,
+    ) -> edge_depth_runtime::session::SessionOptions {
+        edge_depth_runtime::session::SessionOptions {
+            threads,
+            size,
+            int8: self.int8,
+            fuse: !self.no_fuse,
+            f16: self.fp16,
+            attention: self.attention,
+            kernels: None,
+        }
     }
 }

@@ -54,15 +54,27 @@ fn protected_inputs(a: &RunArgs, source: &dyn rt::source::FrameSource) -> rt::at
 
 /// The depth PNG folder of a run, refused when it is the input folder or when an output would
 /// replace an input, the model or another frame's output.
-fn depth_sink(a: &RunArgs, output: &Path, source: &dyn rt::source::FrameSource) -> Result<rt::sink::DepthDirSink> {
+fn depth_sink(
+    a: &RunArgs,
+    output: &Path,
+    source: &dyn rt::source::FrameSource,
+) -> Result<rt::sink::DepthDirSink> {
     let input = Path::new(&a.input);
-    if input.is_dir() && input.canonicalize().ok().is_some_and(|i| output.canonicalize().ok() == Some(i)) {
+    if input.is_dir()
+        && input.canonicalize().ok().is_some_and(|i| output.canonicalize().ok() == Some(i))
+    {
         bail!("--output {} is the input folder: depth maps would be written among (and over) the images; choose another folder", output.display());
     }
-    let sink = rt::sink::DepthDirSink::new(output)?.resize_to_source(a.resize_to_source).protect(protected_inputs(a, source));
+    let sink = rt::sink::DepthDirSink::new(output)?
+        .resize_to_source(a.resize_to_source)
+        .protect(protected_inputs(a, source));
     sink.check_inputs(source.files())?;
     if sink.stale_temps_removed() > 0 {
-        eprintln!("edge-depth: removed {} temporary file(s) a killed run left in {}", sink.stale_temps_removed(), output.display());
+        eprintln!(
+            "edge-depth: removed {} temporary file(s) a killed run left in {}",
+            sink.stale_temps_removed(),
+            output.display()
+        );
     }
     Ok(sink)
 }
@@ -71,30 +83,41 @@ pub fn run(a: RunArgs) -> Result<ExitCode> {
     if a.live.wants_live() {
         return run_live(a);
     }
-    let Some(output) = a.output.clone() else { bail!("--output DIR is required (or watch the run with --serve, --display or --snapshot-every)") };
-    let session = rt::session::Session::load(&a.model, &a.kernels.session_options(a.threads, a.size))?;
+    let Some(output) = a.output.clone() else {
+        bail!("--output DIR is required (or watch the run with --serve, --display or --snapshot-every)")
+    };
+    let session =
+        rt::session::Session::load(&a.model, &a.kernels.session_options(a.threads, a.size))?;
     let mut source = rt::source::open_source(&a.input)?;
     let mut sink = depth_sink(&a, &output, source.as_ref())?;
     let stop = signals::Stop::install()?;
     let pb = progress_bar(source.len_hint(), false);
     let stdout = std::io::stdout();
     let mut json_err: Option<std::io::Error> = None;
-    let mut summary = rt::pipeline::run_until(&session, source.as_mut(), &mut sink, &stop.flag, |event| match event {
-        rt::pipeline::Event::Done(record, _, _) => {
-            pb.inc(1);
-            pb.set_message(format!("{:.0} ms", record.latency_ms));
-            if a.json {
-                if let Ok(line) = serde_json::to_string(record) {
-                    if let Err(e) = writeln!(stdout.lock(), "{line}") {
-                        json_err.get_or_insert(e);
+    let mut summary =
+        rt::pipeline::run_until(&session, source.as_mut(), &mut sink, &stop.flag, |event| {
+            match event {
+                rt::pipeline::Event::Done(record, _, _) => {
+                    pb.inc(1);
+                    pb.set_message(format!("{:.0} ms", record.latency_ms));
+                    if a.json {
+                        if let Ok(line) = serde_json::to_string(record) {
+                            if let Err(e) = writeln!(stdout.lock(), "{line}") {
+                                json_err.get_or_insert(e);
+                            }
+                        }
                     }
                 }
+                rt::pipeline::Event::Skipped(e) => {
+                    pb.suspend(|| {
+                        eprintln!(
+                            "edge-depth: warning: skipped {}",
+                            rt::limits::clip_line(&e.to_string())
+                        )
+                    });
+                }
             }
-        }
-        rt::pipeline::Event::Skipped(e) => {
-            pb.suspend(|| eprintln!("edge-depth: warning: skipped {}", rt::limits::clip_line(&e.to_string())));
-        }
-    })?;
+        })?;
     pb.finish_and_clear();
     summary.stopped = stop.name().map(str::to_owned);
     if summary.skipped > summary.skipped_reasons.len() {

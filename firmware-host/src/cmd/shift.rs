@@ -36,7 +36,8 @@ pub struct ShiftArgs {
 
 pub fn shift(a: ShiftArgs) -> Result<ExitCode> {
     let kind = a.kind.parse()?;
-    let shifter = Shifter::new(kind, a.style_model.as_deref(), StyleChoice::parse(&a.style)?, a.threads)?;
+    let shifter =
+        Shifter::new(kind, a.style_model.as_deref(), StyleChoice::parse(&a.style)?, a.threads)?;
     let pb = progress_bar(Some(0), a.quiet);
     let result = shift_set(&shifter, &a.input, &a.output, &mut |done, total| {
         pb.set_length(total as u64);

@@ -21,9 +21,12 @@ impl Stop {
         let signal = Arc::new(AtomicUsize::new(0));
         for sig in [SIGINT, SIGTERM] {
             // Registered first, so it sees the flag from the previous signal: the second one exits.
-            signal_hook::flag::register_conditional_shutdown(sig, 128 + sig, flag.clone()).context("installing the signal handlers")?;
-            signal_hook::flag::register_usize(sig, signal.clone(), sig as usize).context("installing the signal handlers")?;
-            signal_hook::flag::register(sig, flag.clone()).context("installing the signal handlers")?;
+            signal_hook::flag::register_conditional_shutdown(sig, 128 + sig, flag.clone())
+                .context("installing the signal handlers")?;
+            signal_hook::flag::register_usize(sig, signal.clone(), sig as usize)
+                .context("installing the signal handlers")?;
+            signal_hook::flag::register(sig, flag.clone())
+                .context("installing the signal handlers")?;
         }
         Ok(Stop { flag, signal })
     }
@@ -49,6 +52,9 @@ impl Stop {
 pub fn report_file_size_limit() {
     #[cfg(unix)]
     {
-        let _ = signal_hook::flag::register(signal_hook::consts::SIGXFSZ, Arc::new(AtomicBool::new(false)));
+        let _ = signal_hook::flag::register(
+            signal_hook::consts::SIGXFSZ,
+            Arc::new(AtomicBool::new(false)),
+        );
     }
 }

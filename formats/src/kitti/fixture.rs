@@ -15,7 +15,8 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 
 pub use super::layout::{
-    write_calib, write_depth_png, write_split, write_velodyne, Calib, KITTI_CAM_TO_CAM, KITTI_VELO_TO_CAM,
+    write_calib, write_depth_png, write_split, write_velodyne, Calib, KITTI_CAM_TO_CAM,
+    KITTI_VELO_TO_CAM,
 };
 use super::{GtMap, Side, SplitEntry};
 use crate::{Error, Result};
@@ -118,10 +119,15 @@ fn io(path: &Path, e: impl std::fmt::Display) -> Error {
 /// Writes a `width x height` RGB test image (a smooth gradient); the format follows the extension.
 pub fn write_image(path: &Path, width: u32, height: u32) -> Result<()> {
     let img = image::RgbImage::from_fn(width, height, |x, y| {
-        image::Rgb([(x * 255 / width.max(1)) as u8, (y * 255 / height.max(1)) as u8, ((x + y) % 256) as u8])
+        image::Rgb([
+            (x * 255 / width.max(1)) as u8,
+            (y * 255 / height.max(1)) as u8,
+            ((x + y) % 256) as u8,
+        ])
     });
     if let Some(dir) = path.parent() {
-        std::fs::create_dir_all(dir).map_err(|e| Error::Io { path: dir.to_path_buf(), source: e })?;
+        std::fs::create_dir_all(dir)
+            .map_err(|e| Error::Io { path: dir.to_path_buf(), source: e })?;
     }
     img.save(path).map_err(|e| io(path, e))
 }
@@ -278,12 +284,16 @@ pub fn write_gt_npz(path: &Path, maps: &[GtMap], object: bool) -> Result<()> {
     } else {
         let (w, h) = maps.first().map_or((0, 0), |m| (m.width, m.height));
         if maps.iter().any(|m| (m.width, m.height) != (w, h)) {
-            return Err(Error::Invalid("write_gt_npz: maps of different sizes need an object array".into()));
+            return Err(Error::Invalid(
+                "write_gt_npz: maps of different sizes need an object array".into(),
+            ));
         }
-        let data: Vec<u8> = maps.iter().flat_map(|m| m.depth.iter().flat_map(|v| v.to_le_bytes())).collect();
+        let data: Vec<u8> =
+            maps.iter().flat_map(|m| m.depth.iter().flat_map(|v| v.to_le_bytes())).collect();
         ("<f4", format!("({}, {h}, {w})", maps.len()), data)
     };
-    let mut header = format!("{{'descr': '{header_descr}', 'fortran_order': False, 'shape': {shape}, }}");
+    let mut header =
+        format!("{{'descr': '{header_descr}', 'fortran_order': False, 'shape': {shape}, }}");
     // Pad so that magic + version + length + header + '\n' is a multiple of 64, as numpy does.
     while (10 + header.len() + 1) % 64 != 0 {
         header.push(' ');
@@ -296,9 +306,11 @@ pub fn write_gt_npz(path: &Path, maps: &[GtMap], object: bool) -> Result<()> {
     npy.extend_from_slice(&payload);
 
     if let Some(dir) = path.parent() {
-        std::fs::create_dir_all(dir).map_err(|e| Error::Io { path: dir.to_path_buf(), source: e })?;
+        std::fs::create_dir_all(dir)
+            .map_err(|e| Error::Io { path: dir.to_path_buf(), source: e })?;
     }
-    let file = std::fs::File::create(path).map_err(|e| Error::Io { path: path.to_path_buf(), source: e })?;
+    let file = std::fs::File::create(path)
+        .map_err(|e| Error::Io { path: path.to_path_buf(), source: e })?;
     let mut zw = zip::ZipWriter::new(file);
     let opts = zip::write::SimpleFileOptions::default()
         .compression_method(zip::CompressionMethod::Deflated)

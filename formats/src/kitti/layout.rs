@@ -19,13 +19,29 @@ pub enum Calib {
     /// Axis-aligned rig: identity rectification, focal `f`, principal point `(cx, cy)`, camera 3
     /// `baseline` metres to the right of camera 2, the velodyne's origin at `velo_offset` in
     /// camera coordinates (x right, y down, z forward; zero for the small test rig).
-    Ideal { width: u32, height: u32, f: f64, cx: f64, cy: f64, baseline: f64, velo_offset: [f64; 3] },
+    Ideal {
+        width: u32,
+        height: u32,
+        f: f64,
+        cx: f64,
+        cy: f64,
+        baseline: f64,
+        velo_offset: [f64; 3],
+    },
 }
 
 impl Calib {
     /// A small ideal rig whose numbers are exact in binary.
     pub fn ideal_small() -> Calib {
-        Calib::Ideal { width: 64, height: 32, f: 32.0, cx: 32.5, cy: 16.5, baseline: 0.5, velo_offset: [0.0; 3] }
+        Calib::Ideal {
+            width: 64,
+            height: 32,
+            f: 32.0,
+            cx: 32.5,
+            cy: 16.5,
+            baseline: 0.5,
+            velo_offset: [0.0; 3],
+        }
     }
 
     /// Image size `(width, height)`.
@@ -42,13 +58,16 @@ impl Calib {
             Calib::Kitti => KITTI_CAM_TO_CAM.to_string(),
             Calib::Ideal { width, height, f, cx, cy, baseline, .. } => {
                 let ident = "1 0 0 0 1 0 0 0 1";
-                let mut s = String::from("calib_time: 01-Jan-2012 00:00:00\ncorner_dist: 9.950000e-02\n");
+                let mut s =
+                    String::from("calib_time: 01-Jan-2012 00:00:00\ncorner_dist: 9.950000e-02\n");
                 for cam in 0..4 {
                     let tx = match cam {
                         1 | 3 => -f * baseline,
                         _ => 0.0,
                     };
-                    s += &format!("S_{cam:02}: {width} {height}\nR_{cam:02}: {ident}\nT_{cam:02}: 0 0 0\n");
+                    s += &format!(
+                        "S_{cam:02}: {width} {height}\nR_{cam:02}: {ident}\nT_{cam:02}: 0 0 0\n"
+                    );
                     s += &format!("S_rect_{cam:02}: {width} {height}\nR_rect_{cam:02}: {ident}\n");
                     s += &format!("P_rect_{cam:02}: {f} 0 {cx} {tx} 0 {f} {cy} 0 0 0 1 0\n");
                 }
@@ -116,7 +135,8 @@ delta_c: 0.000000e+00 0.000000e+00
 
 fn write_file(path: &Path, fill: impl FnOnce(&mut dyn Write) -> std::io::Result<()>) -> Result<()> {
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(|e| Error::Io { path: dir.to_path_buf(), source: e })?;
+        std::fs::create_dir_all(dir)
+            .map_err(|e| Error::Io { path: dir.to_path_buf(), source: e })?;
     }
     write_atomic_with(path, |w| fill(w))?;
     // The temporary file was private (0600); a dataset is meant to be read by others.
@@ -143,11 +163,18 @@ pub fn write_calib(root: &Path, date: &str, calib: &Calib) -> Result<()> {
 
 /// Writes a velodyne scan (little-endian float32 `x, y, z, reflectance` records).
 pub fn write_velodyne(path: &Path, points: &[[f32; 4]]) -> Result<()> {
-    let bytes: Vec<u8> = points.iter().flat_map(|p| p.iter().flat_map(|v| v.to_le_bytes())).collect();
+    let bytes: Vec<u8> =
+        points.iter().flat_map(|p| p.iter().flat_map(|v| v.to_le_bytes())).collect();
     write_bytes(path, &bytes)
 }
 
-fn encode_png(path: &Path, pixels: &[u8], width: usize, height: usize, color: image::ExtendedColorType) -> Result<()> {
+fn encode_png(
+    path: &Path,
+    pixels: &[u8],
+    width: usize,
+    height: usize,
+    color: image::ExtendedColorType,
+) -> Result<()> {
     use image::ImageEncoder;
     write_file(path, |w| {
         image::codecs::png::PngEncoder::new(w)
@@ -172,8 +199,11 @@ pub fn write_rgb_png(path: &Path, width: usize, height: usize, rgb: &[u8]) -> Re
 pub fn write_depth_png(path: &Path, map: &GtMap) -> Result<()> {
     map.check()?;
     // The encoder takes 16-bit samples in native byte order (and writes PNG's big-endian).
-    let bytes: Vec<u8> =
-        map.depth.iter().flat_map(|&d| ((d * 256.0).round().clamp(0.0, 65535.0) as u16).to_ne_bytes()).collect();
+    let bytes: Vec<u8> = map
+        .depth
+        .iter()
+        .flat_map(|&d| ((d * 256.0).round().clamp(0.0, 65535.0) as u16).to_ne_bytes())
+        .collect();
     encode_png(path, &bytes, map.width, map.height, image::ExtendedColorType::L16)
 }
 

@@ -47,7 +47,10 @@ const LAG: f32 = 16.0;
 pub fn supported() -> bool {
     let leaf7 = std::arch::x86_64::__cpuid_count(7, 0);
     let amx_bf16 = leaf7.edx & (1 << 22) != 0;
-    amx_bf16 && std::is_x86_feature_detected!("avx512bf16") && std::is_x86_feature_detected!("avx512bw") && crate::amx::available()
+    amx_bf16
+        && std::is_x86_feature_detected!("avx512bf16")
+        && std::is_x86_feature_detected!("avx512bw")
+        && crate::amx::available()
 }
 
 /// Every tile 16 rows x 64 bytes; released on drop.
@@ -63,12 +66,26 @@ impl Tiles {
 
     #[inline(always)]
     unsafe fn zero_context(&self) {
-        asm!("tilezero tmm0", "tilezero tmm1", "tilezero tmm2", "tilezero tmm3", options(nostack, nomem, preserves_flags));
+        asm!(
+            "tilezero tmm0",
+            "tilezero tmm1",
+            "tilezero tmm2",
+            "tilezero tmm3",
+            options(nostack, nomem, preserves_flags)
+        );
     }
 
     /// Scores of 32 keys: tmm4 (keys 0-15) and tmm7 (16-31) over `steps` k-steps of 32 dk.
     #[inline(always)]
-    unsafe fn scores(&self, q: *const u16, q_stride: usize, k: *const u16, k_stride: usize, steps: usize, out: *mut f32) {
+    unsafe fn scores(
+        &self,
+        q: *const u16,
+        q_stride: usize,
+        k: *const u16,
+        k_stride: usize,
+        steps: usize,
+        out: *mut f32,
+    ) {
         asm!("tilezero tmm4", "tilezero tmm7", options(nostack, nomem, preserves_flags));
         for s in 0..steps {
             let (qs, ks) = (q.add(s * 32), (k as *const u8).add(s * ROWS * k_stride));
@@ -164,7 +181,8 @@ fn mask(left: usize) -> u16 {
 unsafe fn pack_pairs(lo: *const f32, hi: Option<*const f32>, len: usize, dst: *mut u16) {
     // vpermw index: word 2j from lo's j, word 2j + 1 from hi's j (hi sits in words 16-31).
     let idx = _mm512_set_epi16(
-        31, 15, 30, 14, 29, 13, 28, 12, 27, 11, 26, 10, 25, 9, 24, 8, 23, 7, 22, 6, 21, 5, 20, 4, 19, 3, 18, 2, 17, 1, 16, 0,
+        31, 15, 30, 14, 29, 13, 28, 12, 27, 11, 26, 10, 25, 9, 24, 8, 23, 7, 22, 6, 21, 5, 20, 4,
+        19, 3, 18, 2, 17, 1, 16, 0,
     );
     for j in (0..len).step_by(16) {
         let m = mask(len - j);
@@ -173,7 +191,10 @@ unsafe fn pack_pairs(lo: *const f32, hi: Option<*const f32>, len: usize, dst: *m
             Some(hi) => _mm512_maskz_loadu_ps(m, hi.add(j)),
             None => _mm512_setzero_ps(),
         };
-        let words = _mm512_permutexvar_epi16(idx, std::mem::transmute::<__m512bh, __m512i>(_mm512_cvtne2ps_pbh(h, l)));
+        let words = _mm512_permutexvar_epi16(
+            idx,
+            std::mem::transmute::<__m512bh, __m512i>(_mm512_cvtne2ps_pbh(h, l)),
+        );
         let pairs = if len - j >= 16 { u32::MAX } else { (1u32 << (2 * (len - j))) - 1 };
         _mm512_mask_storeu_epi16(dst.add(2 * j) as *mut i16, pairs, words);
     }
@@ -194,24 +215,42 @@ struct Geometry {
 /// True when this kernel reads `layout` in place: rows of A, V and the output contiguous, and B
 /// either as rows over the keys ([dk][m]) or key-major (each key's dk values contiguous: K itself).
 pub(crate) fn takes(layout: &AttentionLayout) -> bool {
-    layout.a.col_stride == 1 && layout.v.col_stride == 1 && layout.out.col_stride == 1 && (layout.b.col_stride == 1 || layout.b.row_stride == 1)
+    layout.a.col_stride == 1
+        && layout.v.col_stride == 1
+        && layout.out.col_stride == 1
+        && (layout.b.col_stride == 1 || layout.b.row_stride == 1)
 }
 
 /// Packs batch item `bi`'s K and V (`b`, `v`: the whole operands, read through `layout`).
 #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512bf16")]
-unsafe fn pack_head(shape: &AttentionShape, g: &Geometry, layout: &AttentionLayout, bi: usize, b: &[f32], v: &[f32], out: &mut Packed) {
+unsafe fn pack_head(
+    shape: &AttentionShape,
+    g: &Geometry,
+    layout: &AttentionLayout,
+    bi: usize,
+    b: &[f32],
+    v: &[f32],
+    out: &mut Packed,
+) {
     let AttentionShape { dk, m, dv, .. } = *shape;
     out.k.clear();
     out.k.resize(g.dk_pad * g.m_pad, 0);
     out.v.clear();
     out.v.resize(g.m_pad * g.dv_pad, 0);
     let (lb, lv) = (&layout.b, &layout.v);
-    let b0 = b.as_ptr().add(lb.offset + (bi / lb.heads) * lb.batch_stride + (bi % lb.heads) * lb.head_stride);
+    let b0 = b
+        .as_ptr()
+        .add(lb.offset + (bi / lb.heads) * lb.batch_stride + (bi % lb.heads) * lb.head_stride);
     if lb.col_stride == 1 {
         // Rows of B over the keys: pair rows 2r and 2r + 1.
         for r in 0..dk.div_ceil(2) {
             let hi = (2 * r + 1 < dk).then(|| b0.add((2 * r + 1) * lb.row_stride));
-            pack_pairs(b0.add(2 * r * lb.row_stride), hi, m, out.k.as_mut_ptr().add(r * 2 * g.m_pad));
+            pack_pairs(
+                b0.add(2 * r * lb.row_stride),
+                hi,
+                m,
+                out.k.as_mut_ptr().add(r * 2 * g.m_pad),
+            );
         }
     } else {
         // Key-major: key j's dk values are contiguous, and each pair of them is one 32-bit word
@@ -227,17 +266,28 @@ unsafe fn pack_head(shape: &AttentionShape, g: &Geometry, layout: &AttentionLayo
                         return _mm512_setzero_ps();
                     }
                     let key = b0.add((j0 + k) * lb.col_stride + d);
-                    let (lo, hi) = (_mm512_maskz_loadu_ps(lo_mask, key), _mm512_maskz_loadu_ps(hi_mask, key.add(16)));
-                    _mm512_castsi512_ps(std::mem::transmute::<__m512bh, __m512i>(_mm512_cvtne2ps_pbh(hi, lo)))
+                    let (lo, hi) = (
+                        _mm512_maskz_loadu_ps(lo_mask, key),
+                        _mm512_maskz_loadu_ps(hi_mask, key.add(16)),
+                    );
+                    _mm512_castsi512_ps(std::mem::transmute::<__m512bh, __m512i>(
+                        _mm512_cvtne2ps_pbh(hi, lo),
+                    ))
                 });
                 crate::avx512::transpose16(&mut block);
                 for (w, row) in block.iter().enumerate().take((dk - d).div_ceil(2)) {
-                    _mm512_mask_storeu_ps(words.add((d / 2 + w) * g.m_pad + j0) as *mut f32, mask(keys), *row);
+                    _mm512_mask_storeu_ps(
+                        words.add((d / 2 + w) * g.m_pad + j0) as *mut f32,
+                        mask(keys),
+                        *row,
+                    );
                 }
             }
         }
     }
-    let v0 = v.as_ptr().add(lv.offset + (bi / lv.heads) * lv.batch_stride + (bi % lv.heads) * lv.head_stride);
+    let v0 = v
+        .as_ptr()
+        .add(lv.offset + (bi / lv.heads) * lv.batch_stride + (bi % lv.heads) * lv.head_stride);
     for r in 0..m.div_ceil(2) {
         let hi = (2 * r + 1 < m).then(|| v0.add((2 * r + 1) * lv.row_stride));
         pack_pairs(v0.add(2 * r * lv.row_stride), hi, dv, out.v.as_mut_ptr().add(r * 2 * g.dv_pad));
@@ -274,7 +324,20 @@ struct TaskScratch {
 /// output at `out + r * out_stride`.
 #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512bf16,fma")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn rows_task(tiles: &Tiles, shape: &AttentionShape, g: &Geometry, scale: f32, q: *const f32, q_stride: usize, packed: &Packed, out: *mut f32, out_stride: usize, rows: std::ops::Range<usize>, queries: &mut Vec<u16>, s: &mut TaskScratch) {
+unsafe fn rows_task(
+    tiles: &Tiles,
+    shape: &AttentionShape,
+    g: &Geometry,
+    scale: f32,
+    q: *const f32,
+    q_stride: usize,
+    packed: &Packed,
+    out: *mut f32,
+    out_stride: usize,
+    rows: std::ops::Range<usize>,
+    queries: &mut Vec<u16>,
+    s: &mut TaskScratch,
+) {
     let AttentionShape { dk, m, dv, .. } = *shape;
     let count = rows.len();
     // Q rows scaled and in bf16, zero-padded to 16 rows x dk_pad.
@@ -283,16 +346,30 @@ unsafe fn rows_task(tiles: &Tiles, shape: &AttentionShape, g: &Geometry, scale: 
     let vscale = _mm512_set1_ps(scale);
     for (i, r) in rows.clone().enumerate() {
         for d in (0..dk).step_by(16) {
-            let x = _mm512_mul_ps(vscale, _mm512_maskz_loadu_ps(mask(dk - d), q.add(r * q_stride + d)));
+            let x =
+                _mm512_mul_ps(vscale, _mm512_maskz_loadu_ps(mask(dk - d), q.add(r * q_stride + d)));
             let h = std::mem::transmute::<__m256bh, __m256i>(_mm512_cvtneps_pbh(x));
-            _mm256_mask_storeu_epi16(queries.as_mut_ptr().add(i * g.dk_pad + d) as *mut i16, mask(dk - d), h);
+            _mm256_mask_storeu_epi16(
+                queries.as_mut_ptr().add(i * g.dk_pad + d) as *mut i16,
+                mask(dk - d),
+                h,
+            );
         }
     }
     let log2e = _mm512_set1_ps(std::f32::consts::LOG2_E);
     let steps = g.dk_pad / 32;
     let cp = s.context.as_mut_ptr();
     let chunks = m.div_ceil(KEYS);
-    let scores_of = |c: usize, s: &mut TaskScratch| tiles.scores(queries.as_ptr(), g.dk_pad * 2, packed.k.as_ptr().add(2 * c * KEYS), g.m_pad * 4, steps, s.scores[c % 2].as_mut_ptr());
+    let scores_of = |c: usize, s: &mut TaskScratch| {
+        tiles.scores(
+            queries.as_ptr(),
+            g.dk_pad * 2,
+            packed.k.as_ptr().add(2 * c * KEYS),
+            g.m_pad * 4,
+            steps,
+            s.scores[c % 2].as_mut_ptr(),
+        )
+    };
     for c0 in (0..g.dv_pad).step_by(COLUMNS) {
         tiles.zero_context();
         let mut reference = [f32::NEG_INFINITY; ROWS];
@@ -303,7 +380,11 @@ unsafe fn rows_task(tiles: &Tiles, shape: &AttentionShape, g: &Geometry, scale: 
         for c in 0..chunks {
             let j0 = c * KEYS;
             if c > 0 {
-                tiles.accumulate(s.probabilities[(c - 1) % 2].as_ptr(), packed.v.as_ptr().add((j0 - KEYS) * g.dv_pad + 2 * c0), g.dv_pad * 4);
+                tiles.accumulate(
+                    s.probabilities[(c - 1) % 2].as_ptr(),
+                    packed.v.as_ptr().add((j0 - KEYS) * g.dv_pad + 2 * c0),
+                    g.dv_pad * 4,
+                );
             }
             if c + 1 < chunks {
                 scores_of(c + 1, s);
@@ -324,7 +405,10 @@ unsafe fn rows_task(tiles: &Tiles, shape: &AttentionShape, g: &Geometry, scale: 
                 }
                 let limit = _mm512_set1_ps(reference[i] + LAG);
                 // The first chunk sets every reference (from -inf: every finite score is above it).
-                if _mm512_cmp_ps_mask::<_CMP_GT_OQ>(lo, limit) | _mm512_cmp_ps_mask::<_CMP_GT_OQ>(hi, limit) != 0 {
+                if _mm512_cmp_ps_mask::<_CMP_GT_OQ>(lo, limit)
+                    | _mm512_cmp_ps_mask::<_CMP_GT_OQ>(hi, limit)
+                    != 0
+                {
                     let max = _mm512_reduce_max_ps(_mm512_max_ps(lo, hi));
                     if reference[i] != f32::NEG_INFINITY {
                         if !spilled {
@@ -355,7 +439,11 @@ unsafe fn rows_task(tiles: &Tiles, shape: &AttentionShape, g: &Geometry, scale: 
                 tiles.load_context(cp);
             }
         }
-        tiles.accumulate(s.probabilities[(chunks - 1) % 2].as_ptr(), packed.v.as_ptr().add((chunks - 1) * KEYS * g.dv_pad + 2 * c0), g.dv_pad * 4);
+        tiles.accumulate(
+            s.probabilities[(chunks - 1) % 2].as_ptr(),
+            packed.v.as_ptr().add((chunks - 1) * KEYS * g.dv_pad + 2 * c0),
+            g.dv_pad * 4,
+        );
         tiles.store_context(cp);
         let width = (dv - c0).min(COLUMNS);
         for i in 0..count {
@@ -372,11 +460,25 @@ unsafe fn rows_task(tiles: &Tiles, shape: &AttentionShape, g: &Geometry, scale: 
 /// Runs the attention with bf16 products. The caller checked the operands' extents, that
 /// [`takes`] the layout and that [`supported`] is true.
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn attention(shape: AttentionShape, layout: &AttentionLayout, scale: f32, a: &[f32], b: &[f32], v: &[f32], out: &mut [f32], threads: usize) {
+pub(crate) fn attention(
+    shape: AttentionShape,
+    layout: &AttentionLayout,
+    scale: f32,
+    a: &[f32],
+    b: &[f32],
+    v: &[f32],
+    out: &mut [f32],
+    threads: usize,
+) {
     let AttentionShape { batch, n, dk, m, dv } = shape;
-    let g = Geometry { dk_pad: dk.div_ceil(32) * 32, m_pad: m.div_ceil(KEYS) * KEYS, dv_pad: dv.div_ceil(COLUMNS) * COLUMNS };
+    let g = Geometry {
+        dk_pad: dk.div_ceil(32) * 32,
+        m_pad: m.div_ceil(KEYS) * KEYS,
+        dv_pad: dv.div_ceil(COLUMNS) * COLUMNS,
+    };
     // K and V of every head in pair order, packed in parallel over the heads.
-    let mut packed: Vec<Packed> = (0..batch).map(|_| Packed { k: Vec::new(), v: Vec::new() }).collect();
+    let mut packed: Vec<Packed> =
+        (0..batch).map(|_| Packed { k: Vec::new(), v: Vec::new() }).collect();
     let slots = SharedMut(packed.as_mut_ptr());
     parallel::for_each(batch, threads, |bi| {
         // SAFETY: each head writes its own slot; features checked by the caller.
@@ -391,7 +493,11 @@ pub(crate) fn attention(shape: AttentionShape, layout: &AttentionLayout, scale: 
     parallel::for_each(tasks, threads, |t| {
         let range = t * items / tasks..(t + 1) * items / tasks;
         let mut queries = Vec::new();
-        let mut scratch = Box::new(TaskScratch { scores: [[0.0; ROWS * KEYS]; 2], probabilities: [[0; ROWS * KEYS]; 2], context: [0.0; ROWS * COLUMNS] });
+        let mut scratch = Box::new(TaskScratch {
+            scores: [[0.0; ROWS * KEYS]; 2],
+            probabilities: [[0; ROWS * KEYS]; 2],
+            context: [0.0; ROWS * COLUMNS],
+        });
         // SAFETY: `supported` was checked by the caller; each item writes its own rows.
         unsafe {
             let tiles = Tiles::configure();
@@ -399,9 +505,30 @@ pub(crate) fn attention(shape: AttentionShape, layout: &AttentionLayout, scale: 
                 let (bi, blk) = (item / blocks, item % blocks);
                 let rows = blk * ROWS..((blk + 1) * ROWS).min(n);
                 let (la, lo) = (&layout.a, &layout.out);
-                let q = a.as_ptr().add(la.offset + (bi / la.heads) * la.batch_stride + (bi % la.heads) * la.head_stride);
-                let out = dst.ptr().add(lo.offset + (bi / lo.heads) * lo.batch_stride + (bi % lo.heads) * lo.head_stride);
-                rows_task(&tiles, &shape, &g, scale, q, la.row_stride, &packed[bi], out, lo.row_stride, rows, &mut queries, &mut scratch);
+                let q = a.as_ptr().add(
+                    la.offset
+                        + (bi / la.heads) * la.batch_stride
+                        + (bi % la.heads) * la.head_stride,
+                );
+                let out = dst.ptr().add(
+                    lo.offset
+                        + (bi / lo.heads) * lo.batch_stride
+                        + (bi % lo.heads) * lo.head_stride,
+                );
+                rows_task(
+                    &tiles,
+                    &shape,
+                    &g,
+                    scale,
+                    q,
+                    la.row_stride,
+                    &packed[bi],
+                    out,
+                    lo.row_stride,
+                    rows,
+                    &mut queries,
+                    &mut scratch,
+                );
             }
         }
     });

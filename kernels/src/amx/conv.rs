@@ -11,7 +11,12 @@ impl QConv2d {
     /// packed weights of 16 channels. C comes out pixel-major and is transposed in the epilogue.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f,avx512bw")]
-    pub(crate) unsafe fn tiles_amx(&self, blocked: &[u8], tiles: std::ops::Range<usize>, out: SharedMut) {
+    pub(crate) unsafe fn tiles_amx(
+        &self,
+        blocked: &[u8],
+        tiles: std::ops::Range<usize>,
+        out: SharedMut,
+    ) {
         use crate::amx::{Accumulators, Tiles};
         use crate::avx512::{dequantize, store_selected, transpose16};
         use std::arch::x86_64::*;
@@ -46,10 +51,15 @@ impl QConv2d {
                             let dst = ((t * steps + s) * AMX_TILE + p) * pixel_bytes;
                             if pixel_bytes == 64 {
                                 // One line: a single load and store rather than a memcpy call.
-                                let line = _mm512_loadu_si512(blocked[src..src + 64].as_ptr() as *const _);
-                                _mm512_storeu_si512(scratch[dst..dst + 64].as_mut_ptr() as *mut _, line);
+                                let line =
+                                    _mm512_loadu_si512(blocked[src..src + 64].as_ptr() as *const _);
+                                _mm512_storeu_si512(
+                                    scratch[dst..dst + 64].as_mut_ptr() as *mut _,
+                                    line,
+                                );
                             } else {
-                                scratch[dst..dst + pixel_bytes].copy_from_slice(&blocked[src..src + pixel_bytes]);
+                                scratch[dst..dst + pixel_bytes]
+                                    .copy_from_slice(&blocked[src..src + pixel_bytes]);
                             }
                         }
                     }
@@ -58,18 +68,28 @@ impl QConv2d {
             // A operand of (tap, k-step): its first pixel's address (rows pixel_bytes apart).
             let a_at = |t: usize, s: usize| -> *const u8 {
                 match self.panels {
-                    Panels::Direct => blocked.as_ptr().add(tile * AMX_TILE * pixel_bytes + s * step_bytes + tap_offsets[t]),
-                    Panels::Gather { .. } => scratch.as_ptr().add((t * steps + s) * AMX_TILE * pixel_bytes),
+                    Panels::Direct => blocked
+                        .as_ptr()
+                        .add(tile * AMX_TILE * pixel_bytes + s * step_bytes + tap_offsets[t]),
+                    Panels::Gather { .. } => {
+                        scratch.as_ptr().add((t * steps + s) * AMX_TILE * pixel_bytes)
+                    }
                 }
             };
             {
                 amx.zero();
-                let b_block = [pair * 2, pair * 2 + 1].map(|b| self.packed.as_ptr().add(b * taps * steps * b_tile));
+                let b_block = [pair * 2, pair * 2 + 1]
+                    .map(|b| self.packed.as_ptr().add(b * taps * steps * b_tile));
                 for t in 0..taps {
                     for s in 0..steps {
                         let a0 = a_at(t, s);
                         let b_off = (t * steps + s) * b_tile;
-                        amx.step_unsigned_a([a0, a0.add(16 * pixel_bytes)], pixel_bytes, [b_block[0].add(b_off), b_block[1].add(b_off)], 64);
+                        amx.step_unsigned_a(
+                            [a0, a0.add(16 * pixel_bytes)],
+                            pixel_bytes,
+                            [b_block[0].add(b_off), b_block[1].add(b_off)],
+                            64,
+                        );
                     }
                 }
                 amx.store(&mut acc);
@@ -90,12 +110,22 @@ impl QConv2d {
                         // one channel's 16 pixels.
                         let mut rows = [_mm512_setzero_ps(); 16];
                         for (r, row) in rows.iter_mut().enumerate() {
-                            let y = dequantize(_mm512_loadu_si512(acc.row(i, j, r) as *const _), corr, scale, bias);
-                            *row = if self.relu { _mm512_max_ps(y, _mm512_setzero_ps()) } else { y };
+                            let y = dequantize(
+                                _mm512_loadu_si512(acc.row(i, j, r) as *const _),
+                                corr,
+                                scale,
+                                bias,
+                            );
+                            *row =
+                                if self.relu { _mm512_max_ps(y, _mm512_setzero_ps()) } else { y };
                         }
                         transpose16(&mut rows);
                         for (c, row) in rows.iter().enumerate().take(co - o0) {
-                            store_selected(out.0.add((o0 + c) * out_plane + off as usize), mask, *row);
+                            store_selected(
+                                out.0.add((o0 + c) * out_plane + off as usize),
+                                mask,
+                                *row,
+                            );
                         }
                     }
                 }

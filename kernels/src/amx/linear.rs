@@ -9,7 +9,15 @@ impl QLinear {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f,avx512bw")]
     #[allow(clippy::too_many_arguments)]
-    pub(crate) unsafe fn panel_amx(&self, rows: &[u8], m: usize, panel: usize, blocks: std::ops::Range<usize>, residual: Shared, out: SharedMut) {
+    pub(crate) unsafe fn panel_amx(
+        &self,
+        rows: &[u8],
+        m: usize,
+        panel: usize,
+        blocks: std::ops::Range<usize>,
+        residual: Shared,
+        out: SharedMut,
+    ) {
         use crate::amx::{Accumulators, Tiles, ROW_BYTES, TILE_ROWS};
         use crate::avx512::dequantize;
         use std::arch::x86_64::*;
@@ -18,7 +26,8 @@ impl QLinear {
         }
         let ksteps = self.kp / ROW_BYTES;
         let b_tile = TILE_ROWS * ROW_BYTES;
-        let b_block = [panel * 2, panel * 2 + 1].map(|b| self.packed.as_ptr().add(b * ksteps * b_tile));
+        let b_block =
+            [panel * 2, panel * 2 + 1].map(|b| self.packed.as_ptr().add(b * ksteps * b_tile));
         let col0 = panel * AMX_BLOCK;
         let mut corr = [_mm512_setzero_si512(); 2];
         let mut scale = [_mm512_setzero_ps(); 2];
@@ -39,7 +48,12 @@ impl QLinear {
             for s in 0..ksteps {
                 let a0 = rows.as_ptr().add(m0 * self.kp + s * ROW_BYTES);
                 let a = [a0, a0.add(TILE_ROWS * self.kp)];
-                amx.step_unsigned_a(a, self.kp, [b_block[0].add(s * b_tile), b_block[1].add(s * b_tile)], ROW_BYTES);
+                amx.step_unsigned_a(
+                    a,
+                    self.kp,
+                    [b_block[0].add(s * b_tile), b_block[1].add(s * b_tile)],
+                    ROW_BYTES,
+                );
             }
             amx.store(&mut acc);
             for i in 0..2 {
@@ -56,7 +70,13 @@ impl QLinear {
                             let y = if self.gelu { crate::gelu::gelu16(y) } else { y };
                             let y = match residual.ptr() {
                                 r if r.is_null() => y,
-                                r => _mm512_add_ps(y, _mm512_maskz_loadu_ps(masks[j], r.add(row * self.n + col0 + 16 * j))),
+                                r => _mm512_add_ps(
+                                    y,
+                                    _mm512_maskz_loadu_ps(
+                                        masks[j],
+                                        r.add(row * self.n + col0 + 16 * j),
+                                    ),
+                                ),
                             };
                             _mm512_mask_storeu_ps(dst.add(16 * j), masks[j], y);
                         }

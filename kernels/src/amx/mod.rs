@@ -17,7 +17,8 @@
 
 /// The matrix-product epilogue: the AVX-512 epilogue after the tile store: GELU and the residual there.
 #[cfg(target_arch = "x86_64")]
-pub(crate) const MATMUL_EPILOGUE: crate::isa::Epilogue = crate::isa::Epilogue { gelu: true, residual: true };
+pub(crate) const MATMUL_EPILOGUE: crate::isa::Epilogue =
+    crate::isa::Epilogue { gelu: true, residual: true };
 
 #[cfg(target_arch = "x86_64")]
 pub(crate) mod attention;
@@ -53,7 +54,8 @@ struct TileConfig {
 /// [`available`] must have returned true; every tile at most 16 rows x 64 bytes.
 #[cfg(target_arch = "x86_64")]
 pub(crate) unsafe fn load_tile_config(rows: [u8; 8], colsb: [u16; 8]) {
-    let mut cfg = TileConfig { palette: 1, start_row: 0, reserved: [0; 14], colsb: [0; 16], rows: [0; 16] };
+    let mut cfg =
+        TileConfig { palette: 1, start_row: 0, reserved: [0; 14], colsb: [0; 16], rows: [0; 16] };
     cfg.rows[..8].copy_from_slice(&rows);
     cfg.colsb[..8].copy_from_slice(&colsb);
     asm!("ldtilecfg [{}]", in(reg) &cfg, options(nostack, readonly, preserves_flags));
@@ -124,20 +126,35 @@ impl Tiles {
         // tmm0-3 accumulators, tmm4-5 A operands, tmm6-7 B operands.
         let (full, a, b) = (TILE_ROWS as u8, (4 * b_rows) as u16, b_rows as u8);
         let row = ROW_BYTES as u16;
-        load_tile_config([full, full, full, full, full, full, b, b], [row, row, row, row, a, a, row, row]);
+        load_tile_config(
+            [full, full, full, full, full, full, b, b],
+            [row, row, row, row, a, a, row, row],
+        );
         Tiles(())
     }
 
     /// Zeroes the four accumulators.
     #[inline(always)]
     pub unsafe fn zero(&self) {
-        asm!("tilezero tmm0", "tilezero tmm1", "tilezero tmm2", "tilezero tmm3", options(nostack, nomem, preserves_flags));
+        asm!(
+            "tilezero tmm0",
+            "tilezero tmm1",
+            "tilezero tmm2",
+            "tilezero tmm3",
+            options(nostack, nomem, preserves_flags)
+        );
     }
 
     /// One k-step of the 2 x 2 block with unsigned A (activations) and signed B (weights):
     /// `C[i][j] += A_i . B_j`. Operand rows are `a_stride` / `b_stride` bytes apart.
     #[inline(always)]
-    pub unsafe fn step_unsigned_a(&self, a: [*const u8; 2], a_stride: usize, b: [*const u8; 2], b_stride: usize) {
+    pub unsafe fn step_unsigned_a(
+        &self,
+        a: [*const u8; 2],
+        a_stride: usize,
+        b: [*const u8; 2],
+        b_stride: usize,
+    ) {
         asm!(
             "tileloadd tmm4, [{a0} + {as_}*1]",
             "tileloadd tmm6, [{b0} + {bs}*1]",

@@ -18,15 +18,24 @@ pub(crate) unsafe fn exp8(x: std::arch::x86_64::__m256) -> std::arch::x86_64::__
     use std::arch::x86_64::*;
     const ROUND: f32 = 12_582_912.0;
     let x = _mm256_max_ps(x, _mm256_set1_ps(-87.0));
-    let shifted = _mm256_fmadd_ps(x, _mm256_set1_ps(std::f32::consts::LOG2_E), _mm256_set1_ps(ROUND));
+    let shifted =
+        _mm256_fmadd_ps(x, _mm256_set1_ps(std::f32::consts::LOG2_E), _mm256_set1_ps(ROUND));
     let n = _mm256_sub_ps(shifted, _mm256_set1_ps(ROUND));
-    let n_bits = _mm256_sub_epi32(_mm256_castps_si256(shifted), _mm256_set1_epi32(ROUND.to_bits() as i32));
-    let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(1.428_606_8e-6), _mm256_fnmadd_ps(n, _mm256_set1_ps(0.693_145_75), x));
+    let n_bits =
+        _mm256_sub_epi32(_mm256_castps_si256(shifted), _mm256_set1_epi32(ROUND.to_bits() as i32));
+    let r = _mm256_fnmadd_ps(
+        n,
+        _mm256_set1_ps(1.428_606_8e-6),
+        _mm256_fnmadd_ps(n, _mm256_set1_ps(0.693_145_75), x),
+    );
     let mut p = _mm256_set1_ps(1.0 / 5040.0);
     for c in [1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
         p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(c));
     }
-    let e = _mm256_castsi256_ps(_mm256_add_epi32(_mm256_castps_si256(p), _mm256_slli_epi32::<23>(n_bits)));
+    let e = _mm256_castsi256_ps(_mm256_add_epi32(
+        _mm256_castps_si256(p),
+        _mm256_slli_epi32::<23>(n_bits),
+    ));
     _mm256_and_ps(e, _mm256_cmp_ps::<_CMP_GE_OQ>(x, _mm256_set1_ps(EXP_FLUSH)))
 }
 
@@ -34,7 +43,10 @@ pub(crate) unsafe fn exp8(x: std::arch::x86_64::__m256) -> std::arch::x86_64::__
 #[inline(always)]
 unsafe fn prefix8(n: usize) -> std::arch::x86_64::__m256i {
     use std::arch::x86_64::*;
-    _mm256_cmpgt_epi32(_mm256_set1_epi32(n.min(8) as i32), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7))
+    _mm256_cmpgt_epi32(
+        _mm256_set1_epi32(n.min(8) as i32),
+        _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
+    )
 }
 
 #[inline(always)]
@@ -56,7 +68,14 @@ unsafe fn hsum8(v: std::arch::x86_64::__m256) -> f32 {
 /// Scores of RN query rows against 16 keys: `s[i] = sum_k q[i][k] * b[k][j..j + 16]`, k
 /// innermost; keys past `left` read as 0 and are stored as -inf.
 #[inline(always)]
-unsafe fn avx2_scores<const RN: usize>(dk: usize, m: usize, queries: *const f32, brow0: *const f32, left: usize, dst: *mut f32) {
+unsafe fn avx2_scores<const RN: usize>(
+    dk: usize,
+    m: usize,
+    queries: *const f32,
+    brow0: *const f32,
+    left: usize,
+    dst: *mut f32,
+) {
     use std::arch::x86_64::*;
     let full = left >= 16;
     let masks = [prefix8(left), prefix8(left.saturating_sub(8))];
@@ -77,7 +96,11 @@ unsafe fn avx2_scores<const RN: usize>(dk: usize, m: usize, queries: *const f32,
     let minus_inf = _mm256_set1_ps(f32::NEG_INFINITY);
     for (i, si) in s.iter().enumerate() {
         for h in 0..2 {
-            let v = if full { si[h] } else { _mm256_blendv_ps(minus_inf, si[h], _mm256_castsi256_ps(masks[h])) };
+            let v = if full {
+                si[h]
+            } else {
+                _mm256_blendv_ps(minus_inf, si[h], _mm256_castsi256_ps(masks[h]))
+            };
             _mm256_storeu_ps(dst.add(i * AVX2_KEY_CHUNK + 8 * h), v);
         }
     }
@@ -86,18 +109,33 @@ unsafe fn avx2_scores<const RN: usize>(dk: usize, m: usize, queries: *const f32,
 /// The context of RN rows over one chunk of keys, 16 columns: `acc[i] += sum_j p[i][j] v[j]`,
 /// the accumulators in registers for the whole chunk. Columns past `cols` are left alone.
 #[inline(always)]
-unsafe fn avx2_context<const RN: usize>(chunk: usize, dv: usize, probs: *const f32, v0: *const f32, cols: usize, acc: *mut f32) {
+unsafe fn avx2_context<const RN: usize>(
+    chunk: usize,
+    dv: usize,
+    probs: *const f32,
+    v0: *const f32,
+    cols: usize,
+    acc: *mut f32,
+) {
     use std::arch::x86_64::*;
     let full = cols >= 16;
     let masks = [prefix8(cols), prefix8(cols.saturating_sub(8))];
     let mut c = [[_mm256_setzero_ps(); 2]; RN];
     for (i, ci) in c.iter_mut().enumerate() {
         let row = acc.add(i * dv);
-        *ci = if full { [_mm256_loadu_ps(row), _mm256_loadu_ps(row.add(8))] } else { [_mm256_maskload_ps(row, masks[0]), _mm256_maskload_ps(row.add(8), masks[1])] };
+        *ci = if full {
+            [_mm256_loadu_ps(row), _mm256_loadu_ps(row.add(8))]
+        } else {
+            [_mm256_maskload_ps(row, masks[0]), _mm256_maskload_ps(row.add(8), masks[1])]
+        };
     }
     for j in 0..chunk {
         let vrow = v0.add(j * dv);
-        let vj = if full { [_mm256_loadu_ps(vrow), _mm256_loadu_ps(vrow.add(8))] } else { [_mm256_maskload_ps(vrow, masks[0]), _mm256_maskload_ps(vrow.add(8), masks[1])] };
+        let vj = if full {
+            [_mm256_loadu_ps(vrow), _mm256_loadu_ps(vrow.add(8))]
+        } else {
+            [_mm256_maskload_ps(vrow, masks[0]), _mm256_maskload_ps(vrow.add(8), masks[1])]
+        };
         for (i, ci) in c.iter_mut().enumerate() {
             let p = _mm256_set1_ps(*probs.add(i * AVX2_KEY_CHUNK + j));
             ci[0] = _mm256_fmadd_ps(p, vj[0], ci[0]);
@@ -136,7 +174,18 @@ macro_rules! with_rows {
 /// products (12 accumulators of 16 ymm registers), V streamed once per 24 rows.
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)]
-pub(crate) unsafe fn block_avx2(shape: &AttentionShape, scale: f32, a: &[f32], b: &[f32], v: &[f32], out: *mut f32, rows: std::ops::Range<usize>, scores: &mut [f32], acc: &mut [f32], queries: &mut [f32]) {
+pub(crate) unsafe fn block_avx2(
+    shape: &AttentionShape,
+    scale: f32,
+    a: &[f32],
+    b: &[f32],
+    v: &[f32],
+    out: *mut f32,
+    rows: std::ops::Range<usize>,
+    scores: &mut [f32],
+    acc: &mut [f32],
+    queries: &mut [f32],
+) {
     use std::arch::x86_64::*;
     let AttentionShape { dk, m, dv, .. } = *shape;
     let count = rows.len();
@@ -146,7 +195,8 @@ pub(crate) unsafe fn block_avx2(shape: &AttentionShape, scale: f32, a: &[f32], b
         }
     }
     acc[..count * dv].fill(0.0);
-    let (bp, vp, sp, ap, qp) = (b.as_ptr(), v.as_ptr(), scores.as_mut_ptr(), acc.as_mut_ptr(), queries.as_ptr());
+    let (bp, vp, sp, ap, qp) =
+        (b.as_ptr(), v.as_ptr(), scores.as_mut_ptr(), acc.as_mut_ptr(), queries.as_ptr());
     let mut row_max = [f32::NEG_INFINITY; AVX2_ROWS];
     let mut row_sum = [0f32; AVX2_ROWS];
     let mut j0 = 0;
@@ -155,7 +205,17 @@ pub(crate) unsafe fn block_avx2(shape: &AttentionShape, scale: f32, a: &[f32], b
         for jv in (0..chunk).step_by(16) {
             for r0 in (0..count).step_by(AVX2_RB) {
                 let rn = (count - r0).min(AVX2_RB);
-                with_rows!(rn, avx2_scores(dk, m, qp.add(r0 * dk), bp.add(j0 + jv), chunk - jv, sp.add(r0 * AVX2_KEY_CHUNK + jv)));
+                with_rows!(
+                    rn,
+                    avx2_scores(
+                        dk,
+                        m,
+                        qp.add(r0 * dk),
+                        bp.add(j0 + jv),
+                        chunk - jv,
+                        sp.add(r0 * AVX2_KEY_CHUNK + jv)
+                    )
+                );
             }
         }
         // Online softmax: new maximum, rescale what was accumulated, exponentiate the chunk
@@ -169,7 +229,11 @@ pub(crate) unsafe fn block_avx2(shape: &AttentionShape, scale: f32, a: &[f32], b
             }
             let max = hmax8(vmax).max(row_max[i]);
             if max > row_max[i] {
-                let correction = if row_max[i] == f32::NEG_INFINITY { 0.0 } else { exp_nonpositive::<Fused>(row_max[i] - max) };
+                let correction = if row_max[i] == f32::NEG_INFINITY {
+                    0.0
+                } else {
+                    exp_nonpositive::<Fused>(row_max[i] - max)
+                };
                 row_sum[i] *= correction;
                 for c in 0..dv {
                     *ap.add(i * dv + c) *= correction;
@@ -188,7 +252,17 @@ pub(crate) unsafe fn block_avx2(shape: &AttentionShape, scale: f32, a: &[f32], b
         for r0 in (0..count).step_by(AVX2_RB) {
             let rn = (count - r0).min(AVX2_RB);
             for c0 in (0..dv).step_by(16) {
-                with_rows!(rn, avx2_context(chunk, dv, sp.add(r0 * AVX2_KEY_CHUNK), vp.add(j0 * dv + c0), dv - c0, ap.add(r0 * dv + c0)));
+                with_rows!(
+                    rn,
+                    avx2_context(
+                        chunk,
+                        dv,
+                        sp.add(r0 * AVX2_KEY_CHUNK),
+                        vp.add(j0 * dv + c0),
+                        dv - c0,
+                        ap.add(r0 * dv + c0)
+                    )
+                );
             }
         }
         j0 += chunk;

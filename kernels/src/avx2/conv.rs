@@ -8,22 +8,44 @@ impl QConv2d {
     /// The AVX2 tiles with `vpdpbusd` (AVX-VNNI).
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma,avxvnni")]
-    pub(crate) unsafe fn tiles_avx2_vnni(&self, blocked: &[u8], tiles: std::ops::Range<usize>, out: SharedMut) {
+    pub(crate) unsafe fn tiles_avx2_vnni(
+        &self,
+        blocked: &[u8],
+        tiles: std::ops::Range<usize>,
+        out: SharedMut,
+    ) {
         self.tiles_avx2::<AVX2_VNNI_ROWS, MR, NV, true>(blocked, tiles, out)
     }
 
     /// The AVX2 tiles on 16-bit words (`vpmaddwd`); built without `avxvnni` on purpose.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    pub(crate) unsafe fn tiles_avx2_emulated(&self, blocked: &[u8], tiles: std::ops::Range<usize>, out: SharedMut) {
-        self.tiles_avx2::<AVX2_WORDS_BLOCK, AVX2_WORDS_BLOCK, AVX2_WORDS_NV, false>(blocked, tiles, out)
+    pub(crate) unsafe fn tiles_avx2_emulated(
+        &self,
+        blocked: &[u8],
+        tiles: std::ops::Range<usize>,
+        out: SharedMut,
+    ) {
+        self.tiles_avx2::<AVX2_WORDS_BLOCK, AVX2_WORDS_BLOCK, AVX2_WORDS_NV, false>(
+            blocked, tiles, out,
+        )
     }
 
     /// As `tiles_avx512` with 8-lane vectors: tiles of NVEC vectors, each packed block of BLOCK
     /// channels in parts of ROWS rows.
     #[cfg(target_arch = "x86_64")]
     #[inline(always)]
-    unsafe fn tiles_avx2<const ROWS: usize, const BLOCK: usize, const NVEC: usize, const VNNI: bool>(&self, blocked: &[u8], tiles: std::ops::Range<usize>, out: SharedMut) {
+    unsafe fn tiles_avx2<
+        const ROWS: usize,
+        const BLOCK: usize,
+        const NVEC: usize,
+        const VNNI: bool,
+    >(
+        &self,
+        blocked: &[u8],
+        tiles: std::ops::Range<usize>,
+        out: SharedMut,
+    ) {
         use crate::avx2::{accumulate, accumulate_words, dequantize, store_selected};
         use std::arch::x86_64::*;
         let co = self.geo.out_channels;
@@ -38,15 +60,21 @@ impl QConv2d {
         };
         let gather_tap_zero = [0usize];
         self.tile_block_order(tiles, co.div_ceil(BLOCK), |tile, block| {
-            let (panel, groups, group_stride, tap_list): (*const u8, usize, usize, &[usize]) = match &self.panels {
-                Panels::Direct => (blocked.as_ptr().add(tile * self.tile * 4), self.channel_groups, group_bytes, &self.tap_bytes),
-                Panels::Gather { pixel_base } => {
-                    if block == 0 {
-                        self.gather_panel(blocked, pixel_base, tile, &mut scratch);
+            let (panel, groups, group_stride, tap_list): (*const u8, usize, usize, &[usize]) =
+                match &self.panels {
+                    Panels::Direct => (
+                        blocked.as_ptr().add(tile * self.tile * 4),
+                        self.channel_groups,
+                        group_bytes,
+                        &self.tap_bytes,
+                    ),
+                    Panels::Gather { pixel_base } => {
+                        if block == 0 {
+                            self.gather_panel(blocked, pixel_base, tile, &mut scratch);
+                        }
+                        (scratch.as_ptr() as *const u8, kgroups, self.tile * 4, &gather_tap_zero)
                     }
-                    (scratch.as_ptr() as *const u8, kgroups, self.tile * 4, &gather_tap_zero)
-                }
-            };
+                };
             {
                 let weights = self.packed.as_ptr().add(block * kgroups * BLOCK * 4);
                 for part in 0..BLOCK / ROWS {
@@ -54,11 +82,26 @@ impl QConv2d {
                     if o0 >= co {
                         break;
                     }
-                    let rows: [*const u8; ROWS] = std::array::from_fn(|m| weights.add(4 * (part * ROWS + m)));
+                    let rows: [*const u8; ROWS] =
+                        std::array::from_fn(|m| weights.add(4 * (part * ROWS + m)));
                     let acc = if VNNI {
-                        accumulate::<ROWS, NVEC, true, true>(groups, group_stride, tap_list, panel, &rows, BLOCK * 4)
+                        accumulate::<ROWS, NVEC, true, true>(
+                            groups,
+                            group_stride,
+                            tap_list,
+                            panel,
+                            &rows,
+                            BLOCK * 4,
+                        )
                     } else {
-                        accumulate_words::<ROWS, NVEC, false>(groups, group_stride, tap_list, panel, &rows, BLOCK * 4)
+                        accumulate_words::<ROWS, NVEC, false>(
+                            groups,
+                            group_stride,
+                            tap_list,
+                            panel,
+                            &rows,
+                            BLOCK * 4,
+                        )
                     };
                     for (m, acc_row) in acc.iter().enumerate() {
                         let o = o0 + m;
@@ -73,7 +116,11 @@ impl QConv2d {
                             let (mask, off) = self.stores[tile * NVEC + v];
                             if mask != 0 {
                                 let y = dequantize(a, corr, scale, bias);
-                                let y = if self.relu { _mm256_max_ps(y, _mm256_setzero_ps()) } else { y };
+                                let y = if self.relu {
+                                    _mm256_max_ps(y, _mm256_setzero_ps())
+                                } else {
+                                    y
+                                };
                                 store_selected(dst.add(off as usize), mask, y);
                             }
                         }

@@ -8,15 +8,33 @@ use crate::parallel::{Shared, SharedMut};
 impl QLinear {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma,avxvnni")]
-    pub(crate) unsafe fn panel_avx2_vnni(&self, rows: &[u8], m: usize, panel: usize, blocks: std::ops::Range<usize>, residual: Shared, out: SharedMut) {
+    pub(crate) unsafe fn panel_avx2_vnni(
+        &self,
+        rows: &[u8],
+        m: usize,
+        panel: usize,
+        blocks: std::ops::Range<usize>,
+        residual: Shared,
+        out: SharedMut,
+    ) {
         self.panel_avx2::<AVX2_VNNI_MR, AVX2_NV, true>(rows, m, panel, blocks, residual, out)
     }
 
     /// Built without `avxvnni` on purpose: the word products must not turn into `vpdpbusd`.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    pub(crate) unsafe fn panel_avx2_words(&self, rows: &[u8], m: usize, panel: usize, blocks: std::ops::Range<usize>, residual: Shared, out: SharedMut) {
-        self.panel_avx2::<AVX2_WORDS_MR, AVX2_WORDS_NV, false>(rows, m, panel, blocks, residual, out)
+    pub(crate) unsafe fn panel_avx2_words(
+        &self,
+        rows: &[u8],
+        m: usize,
+        panel: usize,
+        blocks: std::ops::Range<usize>,
+        residual: Shared,
+        out: SharedMut,
+    ) {
+        self.panel_avx2::<AVX2_WORDS_MR, AVX2_WORDS_NV, false>(
+            rows, m, panel, blocks, residual, out,
+        )
     }
 
     /// One panel of NV x 8 columns over a run of row blocks, as `panel_avx512` on 8-lane
@@ -38,7 +56,10 @@ impl QLinear {
         use std::arch::x86_64::*;
         let nr = NVEC * LANES;
         let kgroups = self.kp / code_layout(self.isa).1;
-        let weights = self.packed.as_ptr().add(panel * kgroups * nr * crate::linear::weight_word_bytes(self.isa));
+        let weights = self
+            .packed
+            .as_ptr()
+            .add(panel * kgroups * nr * crate::linear::weight_word_bytes(self.isa));
         let col0 = panel * nr;
         let valid_cols = (self.n - col0).min(nr);
         let row_bytes = self.row_bytes();
@@ -46,7 +67,9 @@ impl QLinear {
             let m0 = block * ROWS;
             let valid_rows = (m - m0).min(ROWS);
             // Rows past the end re-read the last row; their results are not stored.
-            let row_ptrs: [*const u8; ROWS] = std::array::from_fn(|r| rows.as_ptr().add((m0 + r.min(valid_rows - 1)) * row_bytes));
+            let row_ptrs: [*const u8; ROWS] = std::array::from_fn(|r| {
+                rows.as_ptr().add((m0 + r.min(valid_rows - 1)) * row_bytes)
+            });
             let acc = if VNNI {
                 accumulate::<ROWS, NVEC, false, true>(kgroups, nr * 4, &[0], weights, &row_ptrs, 4)
             } else {

@@ -19,7 +19,8 @@
 //! with `avx2,fma` only, so the emulation can never pick up a VNNI instruction from LLVM.
 
 /// The matrix-product epilogue: GELU (`crate::gelu::gelu8`) and the residual in the 8-lane epilogue, both dot steps.
-pub(crate) const MATMUL_EPILOGUE: crate::isa::Epilogue = crate::isa::Epilogue { gelu: true, residual: true };
+pub(crate) const MATMUL_EPILOGUE: crate::isa::Epilogue =
+    crate::isa::Epilogue { gelu: true, residual: true };
 
 pub(crate) mod attention;
 mod conv;
@@ -49,7 +50,12 @@ unsafe fn split_signed(x: __m256i) -> [__m256i; 2] {
 /// `panel + g * group_stride + taps[t]`, 32 bytes apart; row m's 4 bytes of k-group i are at
 /// `rows[m] + i * row_step`. `PANEL_UNSIGNED` says which operand holds the u8 activations.
 #[inline(always)]
-pub unsafe fn accumulate<const MR: usize, const NV: usize, const PANEL_UNSIGNED: bool, const VNNI: bool>(
+pub unsafe fn accumulate<
+    const MR: usize,
+    const NV: usize,
+    const PANEL_UNSIGNED: bool,
+    const VNNI: bool,
+>(
     groups: usize,
     group_stride: usize,
     taps: &[usize],
@@ -69,7 +75,9 @@ pub unsafe fn accumulate<const MR: usize, const NV: usize, const PANEL_UNSIGNED:
                     *bv = _mm256_loadu_si256(p.add(32 * v) as *const _);
                 }
                 for m in 0..MR {
-                    let a = _mm256_set1_epi32(std::ptr::read_unaligned(rows[m].add(row_off) as *const i32));
+                    let a = _mm256_set1_epi32(std::ptr::read_unaligned(
+                        rows[m].add(row_off) as *const i32
+                    ));
                     for v in 0..NV {
                         acc[m][v] = if PANEL_UNSIGNED {
                             _mm256_dpbusd_avx_epi32(acc[m][v], b[v], a)
@@ -85,10 +93,16 @@ pub unsafe fn accumulate<const MR: usize, const NV: usize, const PANEL_UNSIGNED:
                     *bv = if PANEL_UNSIGNED { split_unsigned(x) } else { split_signed(x) };
                 }
                 for m in 0..MR {
-                    let a = _mm256_set1_epi32(std::ptr::read_unaligned(rows[m].add(row_off) as *const i32));
-                    let [even, odd] = if PANEL_UNSIGNED { split_signed(a) } else { split_unsigned(a) };
+                    let a = _mm256_set1_epi32(std::ptr::read_unaligned(
+                        rows[m].add(row_off) as *const i32
+                    ));
+                    let [even, odd] =
+                        if PANEL_UNSIGNED { split_signed(a) } else { split_unsigned(a) };
                     for v in 0..NV {
-                        let sum = _mm256_add_epi32(_mm256_madd_epi16(b[v][0], even), _mm256_madd_epi16(b[v][1], odd));
+                        let sum = _mm256_add_epi32(
+                            _mm256_madd_epi16(b[v][0], even),
+                            _mm256_madd_epi16(b[v][1], odd),
+                        );
                         acc[m][v] = _mm256_add_epi32(acc[m][v], sum);
                     }
                 }
@@ -203,7 +217,13 @@ pub unsafe fn load_prefix(src: *const f32, n: usize) -> __m256 {
 /// even by `vcvtps2dq` under the default rounding mode), by the corrected product of
 /// `avx512::quantize_lanes`.
 #[inline(always)]
-unsafe fn quantize_lanes(x: __m256, inv: __m256, scale: __m256, zp: __m256i, floor: __m256i) -> __m256i {
+unsafe fn quantize_lanes(
+    x: __m256,
+    inv: __m256,
+    scale: __m256,
+    zp: __m256i,
+    floor: __m256i,
+) -> __m256i {
     // Clamp in float first so that huge values and NaN (max picks the bound) cannot wrap.
     let (lo, hi) = (_mm256_set1_ps(-1024.0), _mm256_set1_ps(1024.0));
     let y = _mm256_min_ps(_mm256_max_ps(_mm256_mul_ps(x, inv), lo), hi);
@@ -266,7 +286,12 @@ pub unsafe fn quantize_slice_words(q: &ActivationQuant, src: &[f32], dst: *mut u
 /// 32-bit word per pixel (channel c in half c), to `dst`. A missing channel (`None`) gets the
 /// zero code.
 #[target_feature(enable = "avx2,fma")]
-pub unsafe fn quantize_interleave2_words(q: &ActivationQuant, rows: [Option<*const f32>; 2], len: usize, dst: *mut u8) {
+pub unsafe fn quantize_interleave2_words(
+    q: &ActivationQuant,
+    rows: [Option<*const f32>; 2],
+    len: usize,
+    dst: *mut u8,
+) {
     let (inv, scale) = (_mm256_set1_ps(q.reciprocal()), _mm256_set1_ps(q.scale));
     let (zp, floor) = (_mm256_set1_epi32(q.zero_point), _mm256_set1_epi32(q.floor));
     let zero_code = _mm256_set1_epi32(q.zero() as i32);
@@ -286,7 +311,12 @@ pub unsafe fn quantize_interleave2_words(q: &ActivationQuant, rows: [Option<*con
 /// Quantizes up to 4 channel rows of `len` pixels and writes them interleaved, 4 bytes per
 /// pixel (channel c at byte c), to `dst`. Missing channels (`None`) get the zero code.
 #[target_feature(enable = "avx2,fma")]
-pub unsafe fn quantize_interleave4(q: &ActivationQuant, rows: [Option<*const f32>; 4], len: usize, dst: *mut u8) {
+pub unsafe fn quantize_interleave4(
+    q: &ActivationQuant,
+    rows: [Option<*const f32>; 4],
+    len: usize,
+    dst: *mut u8,
+) {
     let (inv, scale) = (_mm256_set1_ps(q.reciprocal()), _mm256_set1_ps(q.scale));
     let (zp, floor) = (_mm256_set1_epi32(q.zero_point), _mm256_set1_epi32(q.floor));
     let zero_code = _mm256_set1_epi32(q.zero() as i32);

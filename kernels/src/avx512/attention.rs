@@ -15,15 +15,24 @@ pub(crate) unsafe fn exp16(x: std::arch::x86_64::__m512) -> std::arch::x86_64::_
     use std::arch::x86_64::*;
     const ROUND: f32 = 12_582_912.0;
     let x = _mm512_max_ps(x, _mm512_set1_ps(-87.0));
-    let shifted = _mm512_fmadd_ps(x, _mm512_set1_ps(std::f32::consts::LOG2_E), _mm512_set1_ps(ROUND));
+    let shifted =
+        _mm512_fmadd_ps(x, _mm512_set1_ps(std::f32::consts::LOG2_E), _mm512_set1_ps(ROUND));
     let n = _mm512_sub_ps(shifted, _mm512_set1_ps(ROUND));
-    let n_bits = _mm512_sub_epi32(_mm512_castps_si512(shifted), _mm512_set1_epi32(ROUND.to_bits() as i32));
-    let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(1.428_606_8e-6), _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693_145_75), x));
+    let n_bits =
+        _mm512_sub_epi32(_mm512_castps_si512(shifted), _mm512_set1_epi32(ROUND.to_bits() as i32));
+    let r = _mm512_fnmadd_ps(
+        n,
+        _mm512_set1_ps(1.428_606_8e-6),
+        _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693_145_75), x),
+    );
     let mut p = _mm512_set1_ps(1.0 / 5040.0);
     for c in [1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
         p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(c));
     }
-    let e = _mm512_castsi512_ps(_mm512_add_epi32(_mm512_castps_si512(p), _mm512_slli_epi32::<23>(n_bits)));
+    let e = _mm512_castsi512_ps(_mm512_add_epi32(
+        _mm512_castps_si512(p),
+        _mm512_slli_epi32::<23>(n_bits),
+    ));
     _mm512_maskz_mov_ps(_mm512_cmp_ps_mask::<_CMP_GE_OQ>(x, _mm512_set1_ps(EXP_FLUSH)), e)
 }
 
@@ -32,11 +41,28 @@ pub(crate) unsafe fn exp16(x: std::arch::x86_64::__m512) -> std::arch::x86_64::_
 /// chunk's scores stay in L1 and V is streamed once per 32 rows, not once per 8 rows and
 /// 32 columns as a whole-row softmax needs (at 7680 keys, V is 2 MB: it does not stay in L2).
 #[target_feature(enable = "avx512f,avx512bw,avx2,fma")]
-pub(crate) unsafe fn block_avx512(shape: &AttentionShape, scale: f32, a: &[f32], b: &[f32], v: &[f32], out: *mut f32, rows: std::ops::Range<usize>, scores: &mut [f32], acc: &mut [f32], queries: &mut [f32]) {
+pub(crate) unsafe fn block_avx512(
+    shape: &AttentionShape,
+    scale: f32,
+    a: &[f32],
+    b: &[f32],
+    v: &[f32],
+    out: *mut f32,
+    rows: std::ops::Range<usize>,
+    scores: &mut [f32],
+    acc: &mut [f32],
+    queries: &mut [f32],
+) {
     use std::arch::x86_64::*;
     let AttentionShape { dk, m, dv, .. } = *shape;
     let count = rows.len();
-    let tail = |left: usize| -> u16 { if left >= 16 { 0xffff } else { ((1u32 << left) - 1) as u16 } };
+    let tail = |left: usize| -> u16 {
+        if left >= 16 {
+            0xffff
+        } else {
+            ((1u32 << left) - 1) as u16
+        }
+    };
     let (bp, vp, sp, ap) = (b.as_ptr(), v.as_ptr(), scores.as_mut_ptr(), acc.as_mut_ptr());
     for (i, r) in rows.clone().enumerate() {
         for k in 0..dk {
@@ -58,7 +84,8 @@ pub(crate) unsafe fn block_avx512(shape: &AttentionShape, scale: f32, a: &[f32],
                 let mut s = [[_mm512_setzero_ps(); 4]; 4];
                 for k in 0..dk {
                     let brow = bp.add(k * m + j0 + jv);
-                    let bk: [__m512; 4] = std::array::from_fn(|q| _mm512_maskz_loadu_ps(masks[q], brow.add(16 * q)));
+                    let bk: [__m512; 4] =
+                        std::array::from_fn(|q| _mm512_maskz_loadu_ps(masks[q], brow.add(16 * q)));
                     for (i, si) in s.iter_mut().enumerate().take(rn) {
                         let qa = _mm512_set1_ps(queries[(r0 + i) * dk + k]);
                         for q in 0..4 {
@@ -69,7 +96,11 @@ pub(crate) unsafe fn block_avx512(shape: &AttentionShape, scale: f32, a: &[f32],
                 for (i, si) in s.iter().enumerate().take(rn) {
                     for q in 0..4 {
                         if masks[q] != 0 {
-                            let v = _mm512_mask_blend_ps(masks[q], _mm512_set1_ps(f32::NEG_INFINITY), si[q]);
+                            let v = _mm512_mask_blend_ps(
+                                masks[q],
+                                _mm512_set1_ps(f32::NEG_INFINITY),
+                                si[q],
+                            );
                             _mm512_storeu_ps(sp.add((r0 + i) * KEY_CHUNK + jv + 16 * q), v);
                         }
                     }
@@ -86,13 +117,21 @@ pub(crate) unsafe fn block_avx512(shape: &AttentionShape, scale: f32, a: &[f32],
             }
             let max = _mm512_reduce_max_ps(vmax).max(row_max[i]);
             if max > row_max[i] {
-                let correction = if row_max[i] == f32::NEG_INFINITY { 0.0 } else { exp_nonpositive::<Fused>(row_max[i] - max) };
+                let correction = if row_max[i] == f32::NEG_INFINITY {
+                    0.0
+                } else {
+                    exp_nonpositive::<Fused>(row_max[i] - max)
+                };
                 row_sum[i] *= correction;
                 let arow = ap.add(i * dv);
                 let c = _mm512_set1_ps(correction);
                 for c0 in (0..dv).step_by(16) {
                     let mask = tail(dv - c0);
-                    _mm512_mask_storeu_ps(arow.add(c0), mask, _mm512_mul_ps(c, _mm512_maskz_loadu_ps(mask, arow.add(c0))));
+                    _mm512_mask_storeu_ps(
+                        arow.add(c0),
+                        mask,
+                        _mm512_mul_ps(c, _mm512_maskz_loadu_ps(mask, arow.add(c0))),
+                    );
                 }
                 row_max[i] = max;
             }
@@ -100,7 +139,10 @@ pub(crate) unsafe fn block_avx512(shape: &AttentionShape, scale: f32, a: &[f32],
             let mut vsum = _mm512_setzero_ps();
             for q in 0..vectors {
                 let mask = tail(chunk - 16 * q);
-                let p = _mm512_maskz_mov_ps(mask, exp16(_mm512_sub_ps(_mm512_loadu_ps(srow.add(16 * q)), vm)));
+                let p = _mm512_maskz_mov_ps(
+                    mask,
+                    exp16(_mm512_sub_ps(_mm512_loadu_ps(srow.add(16 * q)), vm)),
+                );
                 _mm512_storeu_ps(srow.add(16 * q), p);
                 vsum = _mm512_add_ps(vsum, p);
             }
@@ -120,7 +162,8 @@ pub(crate) unsafe fn block_avx512(shape: &AttentionShape, scale: f32, a: &[f32],
                 }
                 for jj in 0..chunk {
                     let vrow = vp.add((j0 + jj) * dv + c0);
-                    let vq: [__m512; 4] = std::array::from_fn(|q| _mm512_maskz_loadu_ps(masks[q], vrow.add(16 * q)));
+                    let vq: [__m512; 4] =
+                        std::array::from_fn(|q| _mm512_maskz_loadu_ps(masks[q], vrow.add(16 * q)));
                     for (rr, accr) in acc4.iter_mut().enumerate().take(rn) {
                         let p = _mm512_set1_ps(*sp.add((r0 + rr) * KEY_CHUNK + jj));
                         for q in 0..4 {
@@ -142,7 +185,11 @@ pub(crate) unsafe fn block_avx512(shape: &AttentionShape, scale: f32, a: &[f32],
         let norm = _mm512_set1_ps(1.0 / row_sum[i]);
         for c0 in (0..dv).step_by(16) {
             let mask = tail(dv - c0);
-            _mm512_mask_storeu_ps(out.add(r * dv + c0), mask, _mm512_mul_ps(norm, _mm512_maskz_loadu_ps(mask, ap.add(i * dv + c0))));
+            _mm512_mask_storeu_ps(
+                out.add(r * dv + c0),
+                mask,
+                _mm512_mul_ps(norm, _mm512_maskz_loadu_ps(mask, ap.add(i * dv + c0))),
+            );
         }
     }
 }

@@ -7,7 +7,12 @@ use crate::parallel::SharedMut;
 impl QConv2d {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
-    pub(crate) unsafe fn tiles_avx512(&self, blocked: &[u8], tiles: std::ops::Range<usize>, out: SharedMut) {
+    pub(crate) unsafe fn tiles_avx512(
+        &self,
+        blocked: &[u8],
+        tiles: std::ops::Range<usize>,
+        out: SharedMut,
+    ) {
         use crate::avx512::{accumulate, dequantize, store_selected};
         use std::arch::x86_64::*;
         let co = self.geo.out_channels;
@@ -22,19 +27,32 @@ impl QConv2d {
         };
         let gather_tap_zero = [0usize];
         self.tile_block_order(tiles, co.div_ceil(MR), |tile, block| {
-            let (panel, groups, group_stride, tap_list): (*const u8, usize, usize, &[usize]) = match &self.panels {
-                Panels::Direct => (blocked.as_ptr().add(tile * TILE * 4), self.channel_groups, group_bytes, &self.tap_bytes),
-                Panels::Gather { pixel_base } => {
-                    if block == 0 {
-                        self.gather_panel(blocked, pixel_base, tile, &mut scratch);
+            let (panel, groups, group_stride, tap_list): (*const u8, usize, usize, &[usize]) =
+                match &self.panels {
+                    Panels::Direct => (
+                        blocked.as_ptr().add(tile * TILE * 4),
+                        self.channel_groups,
+                        group_bytes,
+                        &self.tap_bytes,
+                    ),
+                    Panels::Gather { pixel_base } => {
+                        if block == 0 {
+                            self.gather_panel(blocked, pixel_base, tile, &mut scratch);
+                        }
+                        (scratch.as_ptr() as *const u8, kgroups, TILE * 4, &gather_tap_zero)
                     }
-                    (scratch.as_ptr() as *const u8, kgroups, TILE * 4, &gather_tap_zero)
-                }
-            };
+                };
             {
                 let weights = self.packed.as_ptr().add(block * kgroups * MR * 4);
                 let rows: [*const u8; MR] = std::array::from_fn(|m| weights.add(4 * m));
-                let acc = accumulate::<MR, NV, true>(groups, group_stride, tap_list, panel, &rows, MR * 4);
+                let acc = accumulate::<MR, NV, true>(
+                    groups,
+                    group_stride,
+                    tap_list,
+                    panel,
+                    &rows,
+                    MR * 4,
+                );
                 for (m, acc_row) in acc.iter().enumerate() {
                     let o = block * MR + m;
                     if o >= co {
@@ -48,7 +66,8 @@ impl QConv2d {
                         let (mask, off) = self.stores[tile * NV + v];
                         if mask != 0 {
                             let y = dequantize(a, corr, scale, bias);
-                            let y = if self.relu { _mm512_max_ps(y, _mm512_setzero_ps()) } else { y };
+                            let y =
+                                if self.relu { _mm512_max_ps(y, _mm512_setzero_ps()) } else { y };
                             store_selected(dst.add(off as usize), mask, y);
                         }
                     }

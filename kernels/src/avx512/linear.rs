@@ -8,7 +8,15 @@ impl QLinear {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
     #[allow(clippy::too_many_arguments)]
-    pub(crate) unsafe fn panel_avx512(&self, rows: &[u8], m: usize, panel: usize, blocks: std::ops::Range<usize>, residual: Shared, out: SharedMut) {
+    pub(crate) unsafe fn panel_avx512(
+        &self,
+        rows: &[u8],
+        m: usize,
+        panel: usize,
+        blocks: std::ops::Range<usize>,
+        residual: Shared,
+        out: SharedMut,
+    ) {
         use crate::avx512::{accumulate, dequantize};
         use std::arch::x86_64::*;
         let kgroups = self.kp / 4;
@@ -30,7 +38,8 @@ impl QLinear {
             let m0 = block * MR;
             let valid_rows = (m - m0).min(MR);
             // Rows past the end re-read the last row; their results are not stored.
-            let row_ptrs: [*const u8; MR] = std::array::from_fn(|r| rows.as_ptr().add((m0 + r.min(valid_rows - 1)) * self.kp));
+            let row_ptrs: [*const u8; MR] =
+                std::array::from_fn(|r| rows.as_ptr().add((m0 + r.min(valid_rows - 1)) * self.kp));
             let acc = accumulate::<MR, NV, false>(kgroups, NR * 4, &[0], weights, &row_ptrs, 4);
             for (row, acc_row) in acc.iter().enumerate().take(valid_rows) {
                 let dst = out.0.add((m0 + row) * self.n + col0);
@@ -40,7 +49,13 @@ impl QLinear {
                         let y = if self.gelu { crate::gelu::gelu16(y) } else { y };
                         let y = match residual.ptr() {
                             r if r.is_null() => y,
-                            r => _mm512_add_ps(y, _mm512_maskz_loadu_ps(masks[v], r.add((m0 + row) * self.n + col0 + 16 * v))),
+                            r => _mm512_add_ps(
+                                y,
+                                _mm512_maskz_loadu_ps(
+                                    masks[v],
+                                    r.add((m0 + row) * self.n + col0 + 16 * v),
+                                ),
+                            ),
                         };
                         _mm512_mask_storeu_ps(dst.add(16 * v), masks[v], y);
                     }

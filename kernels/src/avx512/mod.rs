@@ -2,7 +2,8 @@
 //! dequantising epilogue and activation quantization. Callers check the ISA first.
 
 /// The matrix-product epilogue: GELU (`crate::gelu::gelu16`) and the residual in the 16-lane epilogue.
-pub(crate) const MATMUL_EPILOGUE: crate::isa::Epilogue = crate::isa::Epilogue { gelu: true, residual: true };
+pub(crate) const MATMUL_EPILOGUE: crate::isa::Epilogue =
+    crate::isa::Epilogue { gelu: true, residual: true };
 
 pub(crate) mod attention;
 mod conv;
@@ -42,7 +43,8 @@ pub unsafe fn accumulate<const MR: usize, const NV: usize, const PANEL_UNSIGNED:
                 *bv = _mm512_loadu_si512(p.add(64 * v) as *const _);
             }
             for m in 0..MR {
-                let a = _mm512_set1_epi32(std::ptr::read_unaligned(rows[m].add(row_off) as *const i32));
+                let a =
+                    _mm512_set1_epi32(std::ptr::read_unaligned(rows[m].add(row_off) as *const i32));
                 for v in 0..NV {
                     acc[m][v] = if PANEL_UNSIGNED {
                         _mm512_dpbusd_epi32(acc[m][v], b[v], a)
@@ -82,7 +84,13 @@ pub unsafe fn store_selected(dst: *mut f32, mask: u16, v: __m512) {
 /// `vdivps` was 40% of the quantization's time.
 #[inline]
 #[target_feature(enable = "avx512f")]
-unsafe fn quantize_lanes(x: __m512, inv: __m512, scale: __m512, zp: __m512i, floor: __m512i) -> __m512i {
+unsafe fn quantize_lanes(
+    x: __m512,
+    inv: __m512,
+    scale: __m512,
+    zp: __m512i,
+    floor: __m512i,
+) -> __m512i {
     // Clamp in float first so that huge values and NaN (max picks the bound) cannot wrap in
     // the conversion, and so that the residual stays finite.
     let (lo, hi) = (_mm512_set1_ps(-1024.0), _mm512_set1_ps(1024.0));
@@ -108,7 +116,8 @@ pub unsafe fn quantize_slice(q: &ActivationQuant, src: &[f32], dst: &mut [u8]) {
     }
     if i < n {
         let mask = (1u32 << (n - i)) as u16 - 1;
-        let codes = quantize_lanes(_mm512_maskz_loadu_ps(mask, src.as_ptr().add(i)), inv, scale, zp, floor);
+        let codes =
+            quantize_lanes(_mm512_maskz_loadu_ps(mask, src.as_ptr().add(i)), inv, scale, zp, floor);
         _mm512_mask_cvtepi32_storeu_epi8(dst.as_mut_ptr().add(i) as *mut _, mask, codes);
     }
 }
@@ -117,7 +126,13 @@ pub unsafe fn quantize_slice(q: &ActivationQuant, src: &[f32], dst: &mut [u8]) {
 /// pixel, channel c at byte c) to `dst`, pixel i at word `i * pixel_words`. Missing channels
 /// (`None`) get the zero code.
 #[target_feature(enable = "avx512f,avx512bw")]
-pub unsafe fn quantize_interleave4(q: &ActivationQuant, rows: [Option<*const f32>; 4], len: usize, dst: *mut u8, pixel_words: usize) {
+pub unsafe fn quantize_interleave4(
+    q: &ActivationQuant,
+    rows: [Option<*const f32>; 4],
+    len: usize,
+    dst: *mut u8,
+    pixel_words: usize,
+) {
     let scatter = _mm512_mullo_epi32(
         _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15),
         _mm512_set1_epi32(pixel_words as i32),
@@ -130,7 +145,12 @@ pub unsafe fn quantize_interleave4(q: &ActivationQuant, rows: [Option<*const f32
         if pixel_words == 1 {
             _mm512_mask_storeu_epi32(dst.add(4 * i) as *mut _, mask, word);
         } else {
-            _mm512_mask_i32scatter_epi32::<4>(dst.add(4 * i * pixel_words) as *mut _, mask, scatter, word);
+            _mm512_mask_i32scatter_epi32::<4>(
+                dst.add(4 * i * pixel_words) as *mut _,
+                mask,
+                scatter,
+                word,
+            );
         }
         i += LANES;
     }
@@ -139,7 +159,12 @@ pub unsafe fn quantize_interleave4(q: &ActivationQuant, rows: [Option<*const f32
 /// Pixels i..i+16 (lanes in `mask`) of up to 4 channel rows as 16 words, channel c at byte c.
 #[inline]
 #[target_feature(enable = "avx512f,avx512bw")]
-unsafe fn quantize_word(q: &ActivationQuant, rows: &[Option<*const f32>; 4], i: usize, mask: u16) -> __m512i {
+unsafe fn quantize_word(
+    q: &ActivationQuant,
+    rows: &[Option<*const f32>; 4],
+    i: usize,
+    mask: u16,
+) -> __m512i {
     let (inv, scale) = (_mm512_set1_ps(q.reciprocal()), _mm512_set1_ps(q.scale));
     let (zp, floor) = (_mm512_set1_epi32(q.zero_point), _mm512_set1_epi32(q.floor));
     let mut word = _mm512_setzero_si512();
@@ -160,7 +185,12 @@ unsafe fn quantize_word(q: &ActivationQuant, rows: &[Option<*const f32>; 4], i: 
 /// prefetched `PREFETCH` floats ahead (a 128 -> 32 3x3 conv at 640x192 spent 57% of its time
 /// here, reading at 4.5 GB/s).
 #[target_feature(enable = "avx512f,avx512bw")]
-pub unsafe fn quantize_pixel_major16(q: &ActivationQuant, groups: &[[Option<*const f32>; 4]; 16], len: usize, dst: *mut u8) {
+pub unsafe fn quantize_pixel_major16(
+    q: &ActivationQuant,
+    groups: &[[Option<*const f32>; 4]; 16],
+    len: usize,
+    dst: *mut u8,
+) {
     const PREFETCH: usize = 128;
     let mut i = 0;
     while i < len {

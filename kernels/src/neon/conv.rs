@@ -9,7 +9,12 @@ impl QConv2d {
     /// before the next block, so its weights stay in L1 across the group.
     #[cfg(target_arch = "aarch64")]
     #[target_feature(enable = "neon,dotprod")]
-    pub(crate) unsafe fn tiles_neon(&self, blocked: &[u8], tiles: std::ops::Range<usize>, out: SharedMut) {
+    pub(crate) unsafe fn tiles_neon(
+        &self,
+        blocked: &[u8],
+        tiles: std::ops::Range<usize>,
+        out: SharedMut,
+    ) {
         use crate::neon::{conv_accumulate, dequantize, relu, store_selected};
         use std::arch::aarch64::*;
         let co = self.geo.out_channels;
@@ -28,7 +33,12 @@ impl QConv2d {
             start = group.end;
             if let Panels::Gather { pixel_base } = &self.panels {
                 for (i, tile) in group.clone().enumerate() {
-                    self.gather_panel(blocked, pixel_base, tile, &mut scratch[i * panel_words..][..panel_words]);
+                    self.gather_panel(
+                        blocked,
+                        pixel_base,
+                        tile,
+                        &mut scratch[i * panel_words..][..panel_words],
+                    );
                 }
             }
             for block in 0..co.div_ceil(MR) {

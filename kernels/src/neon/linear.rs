@@ -8,7 +8,14 @@ impl QLinear {
     /// stay in cache across the blocks.
     #[cfg(target_arch = "aarch64")]
     #[target_feature(enable = "neon,dotprod")]
-    pub(crate) unsafe fn panel_neon(&self, rows: &[u8], m: usize, panel: usize, blocks: std::ops::Range<usize>, out: SharedMut) {
+    pub(crate) unsafe fn panel_neon(
+        &self,
+        rows: &[u8],
+        m: usize,
+        panel: usize,
+        blocks: std::ops::Range<usize>,
+        out: SharedMut,
+    ) {
         use crate::neon::{dequantize, linear_accumulate, store_selected, LANES, LINEAR_MR};
         use std::arch::aarch64::*;
         let kgroups = self.kp / 4;

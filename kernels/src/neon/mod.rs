@@ -10,7 +10,8 @@
 //! and allocates like an intrinsic (pure, no memory).
 
 /// The matrix-product epilogue: the accumulators hold the 16 registers the epilogue would need: GELU and the residual are passes.
-pub(crate) const MATMUL_EPILOGUE: crate::isa::Epilogue = crate::isa::Epilogue { gelu: false, residual: false };
+pub(crate) const MATMUL_EPILOGUE: crate::isa::Epilogue =
+    crate::isa::Epilogue { gelu: false, residual: false };
 
 mod conv;
 mod linear;
@@ -104,7 +105,8 @@ pub unsafe fn linear_accumulate(
     let mut w = weights as *const i8;
     let step = 4 * LINEAR_NR;
     for i in 0..kgroups / 4 {
-        let a: [int8x16_t; LINEAR_MR] = std::array::from_fn(|r| vld1q_s8(rows[r].add(16 * i) as *const i8));
+        let a: [int8x16_t; LINEAR_MR] =
+            std::array::from_fn(|r| vld1q_s8(rows[r].add(16 * i) as *const i8));
         linear_step::<0>(&mut acc, &a, w);
         linear_step::<1>(&mut acc, &a, w.add(step));
         linear_step::<2>(&mut acc, &a, w.add(2 * step));
@@ -132,7 +134,12 @@ unsafe fn linear_step<const L: i32>(
 /// `(acc - correction) * scale + bias` as f32: the reference's `(acc as f32).mul_add(s, b)`
 /// (round-to-nearest conversion, one fused multiply-add), so the results are bit-identical.
 #[inline(always)]
-pub unsafe fn dequantize(acc: int32x4_t, correction: int32x4_t, scale: float32x4_t, bias: float32x4_t) -> float32x4_t {
+pub unsafe fn dequantize(
+    acc: int32x4_t,
+    correction: int32x4_t,
+    scale: float32x4_t,
+    bias: float32x4_t,
+) -> float32x4_t {
     vfmaq_f32(bias, vcvtq_f32_s32(vsubq_s32(acc, correction)), scale)
 }
 
@@ -165,14 +172,24 @@ pub unsafe fn store_selected(dst: *mut f32, mask: u16, v: float32x4_t) {
 /// round half to even, + zero point, clamp to floor..=255 (`vmaxnm`: a NaN becomes the floor,
 /// as in the reference).
 #[inline(always)]
-unsafe fn quantize4(x: float32x4_t, scale: float32x4_t, zero_point: float32x4_t, floor: float32x4_t) -> uint32x4_t {
+unsafe fn quantize4(
+    x: float32x4_t,
+    scale: float32x4_t,
+    zero_point: float32x4_t,
+    floor: float32x4_t,
+) -> uint32x4_t {
     let f = vaddq_f32(vrndnq_f32(vdivq_f32(x, scale)), zero_point);
     vcvtq_u32_f32(vminq_f32(vmaxnmq_f32(f, floor), vdupq_n_f32(255.0)))
 }
 
 /// 16 floats at `src` -> 16 signed codes (u8 code - 128, as bytes).
 #[inline(always)]
-unsafe fn quantize16_signed(src: *const f32, scale: float32x4_t, zero_point: float32x4_t, floor: float32x4_t) -> uint8x16_t {
+unsafe fn quantize16_signed(
+    src: *const f32,
+    scale: float32x4_t,
+    zero_point: float32x4_t,
+    floor: float32x4_t,
+) -> uint8x16_t {
     let q = |i: usize| vmovn_u32(quantize4(vld1q_f32(src.add(4 * i)), scale, zero_point, floor));
     let low = vmovn_u16(vcombine_u16(q(0), q(1)));
     let high = vmovn_u16(vcombine_u16(q(2), q(3)));
@@ -187,7 +204,10 @@ pub unsafe fn quantize_slice_signed(q: &ActivationQuant, src: &[f32], dst: &mut 
     let (zero_point, floor) = (vdupq_n_f32(q.zero_point as f32), vdupq_n_f32(q.floor as f32));
     let whole = n - n % 16;
     for i in (0..whole).step_by(16) {
-        vst1q_u8(dst.as_mut_ptr().add(i), quantize16_signed(src.as_ptr().add(i), scale, zero_point, floor));
+        vst1q_u8(
+            dst.as_mut_ptr().add(i),
+            quantize16_signed(src.as_ptr().add(i), scale, zero_point, floor),
+        );
     }
     for i in whole..n {
         dst[i] = q.quantize(src[i]) ^ 0x80;
@@ -198,7 +218,12 @@ pub unsafe fn quantize_slice_signed(q: &ActivationQuant, src: &[f32], dst: &mut 
 /// (4 bytes per pixel, channel c at byte c) to `dst`. Missing channels (`None`) get the code of
 /// a float 0.
 #[target_feature(enable = "neon")]
-pub unsafe fn quantize_interleave4_signed(q: &ActivationQuant, rows: [Option<*const f32>; 4], len: usize, dst: *mut u8) {
+pub unsafe fn quantize_interleave4_signed(
+    q: &ActivationQuant,
+    rows: [Option<*const f32>; 4],
+    len: usize,
+    dst: *mut u8,
+) {
     let scale = vdupq_n_f32(q.scale);
     let (zero_point, floor) = (vdupq_n_f32(q.zero_point as f32), vdupq_n_f32(q.floor as f32));
     let zero_code = q.zero() ^ 0x80;

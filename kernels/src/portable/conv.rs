@@ -25,17 +25,21 @@ impl QConv2d {
                     let mut acc = 0i32;
                     for c in 0..g.in_channels {
                         for ky in 0..kh {
-                            let iy = (y * g.stride[0] + ky * g.dilation[0]) as isize - g.pads[0] as isize;
+                            let iy = (y * g.stride[0] + ky * g.dilation[0]) as isize
+                                - g.pads[0] as isize;
                             if iy < 0 || iy >= g.height as isize {
                                 continue;
                             }
                             for kx in 0..kw {
-                                let ix = (x * g.stride[1] + kx * g.dilation[1]) as isize - g.pads[1] as isize;
+                                let ix = (x * g.stride[1] + kx * g.dilation[1]) as isize
+                                    - g.pads[1] as isize;
                                 if ix < 0 || ix >= g.width as isize {
                                     continue;
                                 }
-                                let w = self.weights[((o * g.in_channels + c) * kh + ky) * kw + kx] as i32;
-                                acc += w * codes[(c * g.height + iy as usize) * g.width + ix as usize];
+                                let w = self.weights[((o * g.in_channels + c) * kh + ky) * kw + kx]
+                                    as i32;
+                                acc +=
+                                    w * codes[(c * g.height + iy as usize) * g.width + ix as usize];
                             }
                         }
                     }

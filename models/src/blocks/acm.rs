@@ -44,7 +44,13 @@ fn channel_attention(b: &mut Builder, prefix: &str, x: &Value, beta_init: f32) -
         vec![("axes", Attr::Ints(vec![-1])), ("keepdims", Attr::Int(1))],
         vec![n, c, 1],
     );
-    let shifted = b.g.node("Sub", &format!("{prefix}.energy_new"), &[&max.name, &energy.name], vec![], vec![n, c, c]);
+    let shifted = b.g.node(
+        "Sub",
+        &format!("{prefix}.energy_new"),
+        &[&max.name, &energy.name],
+        vec![],
+        vec![n, c, c],
+    );
     let attn = b.softmax(&format!("{prefix}.softmax"), &shifted);
     let fe = b.matmul(&format!("{prefix}.context"), &attn, &fa);
     let fe = b.reshape(&format!("{prefix}.context.view"), &fe, &[n, c, h, w]);
@@ -62,16 +68,37 @@ pub fn dual_attention(b: &mut Builder, prefix: &str, x: &Value, gate_init: f32) 
     let c = x.shape[1];
     let inter = c / 4;
     let branch = |b: &mut Builder, tag: &str, x: &Value| {
-        let y = b.conv_bn(&format!("{prefix}.conv_{tag}1.0"), &format!("{prefix}.conv_{tag}1.1"), x, inter, 3, Pads::sym(1));
+        let y = b.conv_bn(
+            &format!("{prefix}.conv_{tag}1.0"),
+            &format!("{prefix}.conv_{tag}1.1"),
+            x,
+            inter,
+            3,
+            Pads::sym(1),
+        );
         b.relu(&format!("{prefix}.conv_{tag}1.2"), &y)
     };
     let p = branch(b, "p", x);
     let p = position_attention(b, &format!("{prefix}.pam"), &p, gate_init);
-    let p = b.conv_bn(&format!("{prefix}.conv_p2.0"), &format!("{prefix}.conv_p2.1"), &p, inter, 3, Pads::sym(1));
+    let p = b.conv_bn(
+        &format!("{prefix}.conv_p2.0"),
+        &format!("{prefix}.conv_p2.1"),
+        &p,
+        inter,
+        3,
+        Pads::sym(1),
+    );
     let p = b.relu(&format!("{prefix}.conv_p2.2"), &p);
     let ch = branch(b, "c", x);
     let ch = channel_attention(b, &format!("{prefix}.cam"), &ch, gate_init);
-    let ch = b.conv_bn(&format!("{prefix}.conv_c2.0"), &format!("{prefix}.conv_c2.1"), &ch, inter, 3, Pads::sym(1));
+    let ch = b.conv_bn(
+        &format!("{prefix}.conv_c2.0"),
+        &format!("{prefix}.conv_c2.1"),
+        &ch,
+        inter,
+        3,
+        Pads::sym(1),
+    );
     let ch = b.relu(&format!("{prefix}.conv_c2.2"), &ch);
     let fused = b.add(&format!("{prefix}.fusion"), &p, &ch);
     b.conv(&format!("{prefix}.out"), &fused, c, 1, 1, Pads::sym(0), true)

@@ -36,7 +36,13 @@ pub fn gct(b: &mut Builder, prefix: &str, x: &Value, gamma_std: f32) -> Value {
 
     let sq = b.mul(&format!("{prefix}.square"), x, x);
     let axes = b.g.ints(&format!("{prefix}.spatial_axes"), &[2, 3]);
-    let sum = b.g.node("ReduceSum", &format!("{prefix}.sum_hw"), &[&sq.name, &axes.name], vec![("keepdims", Attr::Int(1))], vec![n, c, 1, 1]);
+    let sum = b.g.node(
+        "ReduceSum",
+        &format!("{prefix}.sum_hw"),
+        &[&sq.name, &axes.name],
+        vec![("keepdims", Attr::Int(1))],
+        vec![n, c, 1, 1],
+    );
     let sum = b.add(&format!("{prefix}.sum_eps"), &sum, &eps);
     let l2 = b.unary("Sqrt", &format!("{prefix}.l2"), &sum);
     let emb = b.mul(&format!("{prefix}.embedding"), &l2, &alpha);
@@ -50,7 +56,13 @@ pub fn gct(b: &mut Builder, prefix: &str, x: &Value, gamma_std: f32) -> Value {
     );
     let mean = b.add(&format!("{prefix}.mean_eps"), &mean, &eps);
     let denom = b.unary("Sqrt", &format!("{prefix}.rms"), &mean);
-    let norm = b.g.node("Div", &format!("{prefix}.norm"), &[&gamma.name, &denom.name], vec![], vec![n, c, 1, 1]);
+    let norm = b.g.node(
+        "Div",
+        &format!("{prefix}.norm"),
+        &[&gamma.name, &denom.name],
+        vec![],
+        vec![n, c, 1, 1],
+    );
     let z = b.mul(&format!("{prefix}.scaled"), &emb, &norm);
     let z = b.add(&format!("{prefix}.shifted"), &z, &beta);
     let t = b.unary("Tanh", &format!("{prefix}.tanh"), &z);
@@ -59,7 +71,14 @@ pub fn gct(b: &mut Builder, prefix: &str, x: &Value, gamma_std: f32) -> Value {
 }
 
 /// One fusion block. `skip` is the level's map; `previous` the deeper block's output, if any.
-pub fn fusion_block(b: &mut Builder, prefix: &str, previous: Option<&Value>, skip: &Value, out: usize, gamma_std: f32) -> Value {
+pub fn fusion_block(
+    b: &mut Builder,
+    prefix: &str,
+    previous: Option<&Value>,
+    skip: &Value,
+    out: usize,
+    gamma_std: f32,
+) -> Value {
     let x = match previous {
         // The deepest block has one input and applies no RCU to it.
         None => skip.clone(),

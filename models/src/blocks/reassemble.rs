@@ -29,7 +29,13 @@ pub fn project_readout(b: &mut Builder, prefix: &str, x: &Value) -> Value {
         let s = b.g.ints(&format!("{prefix}.{tag}.starts"), &[start]);
         let e = b.g.ints(&format!("{prefix}.{tag}.ends"), &[end]);
         let a = b.g.ints(&format!("{prefix}.{tag}.axes"), &[1]);
-        b.g.node("Slice", &format!("{prefix}.{tag}"), &[&x.name, &s.name, &e.name, &a.name], vec![], vec![n, len, c])
+        b.g.node(
+            "Slice",
+            &format!("{prefix}.{tag}"),
+            &[&x.name, &s.name, &e.name, &a.name],
+            vec![],
+            vec![n, len, c],
+        )
     };
     let tokens = slice(b, "tokens", 1, t as i64, t - 1);
     let readout = slice(b, "readout", 0, 1, 1);
@@ -37,8 +43,20 @@ pub fn project_readout(b: &mut Builder, prefix: &str, x: &Value) -> Value {
     let wr = b.g.weight(&format!("{key}.weight_readout"), &[c, c], w_readout);
     let bv = b.g.weight(&format!("{key}.bias"), &[c], bias);
     b.g.add_macs(n * (t - 1) * c * c + n * c * c);
-    let pt = b.g.node("MatMul", &format!("{key}.tokens"), &[&tokens.name, &wt.name], vec![], vec![n, t - 1, c]);
-    let pr = b.g.node("MatMul", &format!("{key}.readout"), &[&readout.name, &wr.name], vec![], vec![n, 1, c]);
+    let pt = b.g.node(
+        "MatMul",
+        &format!("{key}.tokens"),
+        &[&tokens.name, &wt.name],
+        vec![],
+        vec![n, t - 1, c],
+    );
+    let pr = b.g.node(
+        "MatMul",
+        &format!("{key}.readout"),
+        &[&readout.name, &wr.name],
+        vec![],
+        vec![n, 1, c],
+    );
     let pr = b.add(&format!("{key}.readout_bias"), &pr, &bv);
     let sum = b.add(&format!("{key}"), &pt, &pr);
     b.gelu(&format!("{prefix}.project.1"), &sum)
@@ -64,7 +82,15 @@ pub enum Resample {
 }
 
 /// readout -> map -> 1x1 conv to `out` channels -> resample.
-pub fn reassemble(b: &mut Builder, prefix: &str, x: &Value, h: usize, w: usize, out: usize, resample: Resample) -> Value {
+pub fn reassemble(
+    b: &mut Builder,
+    prefix: &str,
+    x: &Value,
+    h: usize,
+    w: usize,
+    out: usize,
+    resample: Resample,
+) -> Value {
     let y = project_readout(b, &format!("{prefix}.0"), x);
     let y = tokens_to_map(b, prefix, &y, h, w);
     let y = b.conv(&format!("{prefix}.3"), &y, out, 1, 1, Pads::sym(0), true);
@@ -74,4 +100,3 @@ pub fn reassemble(b: &mut Builder, prefix: &str, x: &Value, h: usize, w: usize, 
         Resample::Down => b.conv(&format!("{prefix}.4"), &y, out, 3, 2, Pads::sym(1), true),
     }
 }
-

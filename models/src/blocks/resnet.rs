@@ -19,7 +19,10 @@ pub fn stem(b: &mut Builder, prefix: &str, x: &Value, width: usize, groups: usiz
         vec![
             ("kernel_shape", Attr::Ints(vec![3, 3])),
             ("strides", Attr::Ints(vec![2, 2])),
-            ("pads", Attr::Ints(vec![p.top as i64, p.left as i64, p.bottom as i64, p.right as i64])),
+            (
+                "pads",
+                Attr::Ints(vec![p.top as i64, p.left as i64, p.bottom as i64, p.right as i64]),
+            ),
         ],
         vec![n, c, h.div_ceil(2), w.div_ceil(2)],
     )
@@ -27,7 +30,15 @@ pub fn stem(b: &mut Builder, prefix: &str, x: &Value, width: usize, groups: usiz
 
 /// One bottleneck: 1x1 -> 3x3 (stride here) -> 1x1 at a quarter of the output width, plus a
 /// projected shortcut on the first block of a stage.
-pub fn bottleneck(b: &mut Builder, prefix: &str, x: &Value, out: usize, stride: usize, project: bool, groups: usize) -> Value {
+pub fn bottleneck(
+    b: &mut Builder,
+    prefix: &str,
+    x: &Value,
+    out: usize,
+    stride: usize,
+    project: bool,
+    groups: usize,
+) -> Value {
     let mid = out / 4;
     let shortcut = if project {
         let s = b.std_conv_same(&format!("{prefix}.downsample.conv"), x, out, 1, stride);
@@ -46,11 +57,27 @@ pub fn bottleneck(b: &mut Builder, prefix: &str, x: &Value, out: usize, stride: 
 }
 
 /// A stage of `depth` bottlenecks; the first one strides and projects.
-pub fn stage(b: &mut Builder, prefix: &str, x: &Value, out: usize, depth: usize, stride: usize, groups: usize) -> Value {
+pub fn stage(
+    b: &mut Builder,
+    prefix: &str,
+    x: &Value,
+    out: usize,
+    depth: usize,
+    stride: usize,
+    groups: usize,
+) -> Value {
     let mut y = x.clone();
     for i in 0..depth {
         let first = i == 0;
-        y = bottleneck(b, &format!("{prefix}.blocks.{i}"), &y, out, if first { stride } else { 1 }, first, groups);
+        y = bottleneck(
+            b,
+            &format!("{prefix}.blocks.{i}"),
+            &y,
+            out,
+            if first { stride } else { 1 },
+            first,
+            groups,
+        );
     }
     y
 }

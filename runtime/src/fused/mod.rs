@@ -25,10 +25,14 @@ impl AttentionPath {
     pub fn resolve(self, int8_isa: Option<Isa>) -> Result<AttentionPrecision, String> {
         let bf16 = AttentionPrecision::bf16_supported();
         match self {
-            AttentionPath::Auto if bf16 && int8_isa == Some(Isa::Amx) => Ok(AttentionPrecision::Bf16),
+            AttentionPath::Auto if bf16 && int8_isa == Some(Isa::Amx) => {
+                Ok(AttentionPrecision::Bf16)
+            }
             AttentionPath::Auto | AttentionPath::F32 => Ok(AttentionPrecision::F32),
             AttentionPath::Bf16 if bf16 => Ok(AttentionPrecision::Bf16),
-            AttentionPath::Bf16 => Err("--attention bf16 needs AMX-BF16 and AVX512-BF16, which this CPU lacks".into()),
+            AttentionPath::Bf16 => {
+                Err("--attention bf16 needs AMX-BF16 and AVX512-BF16, which this CPU lacks".into())
+            }
         }
     }
 }
@@ -54,14 +58,20 @@ mod tests {
         assert_eq!("auto".parse::<AttentionPath>(), Ok(AttentionPath::Auto));
         assert_eq!("fp32".parse::<AttentionPath>(), Ok(AttentionPath::F32));
         assert_eq!("bf16".parse::<AttentionPath>(), Ok(AttentionPath::Bf16));
-        assert!("half".parse::<AttentionPath>().unwrap_err().contains("expected auto, f32 or bf16"));
+        assert!("half"
+            .parse::<AttentionPath>()
+            .unwrap_err()
+            .contains("expected auto, f32 or bf16"));
         // f32 is always available; plans without int8 layers, or int8 off AMX, stay f32 on auto.
         assert_eq!(AttentionPath::F32.resolve(Some(Isa::Amx)), Ok(AttentionPrecision::F32));
         assert_eq!(AttentionPath::Auto.resolve(None), Ok(AttentionPrecision::F32));
         assert_eq!(AttentionPath::Auto.resolve(Some(Isa::Avx512Vnni)), Ok(AttentionPrecision::F32));
         let bf16 = AttentionPrecision::bf16_supported();
         let auto_amx = AttentionPath::Auto.resolve(Some(Isa::Amx));
-        assert_eq!(auto_amx, Ok(if bf16 { AttentionPrecision::Bf16 } else { AttentionPrecision::F32 }));
+        assert_eq!(
+            auto_amx,
+            Ok(if bf16 { AttentionPrecision::Bf16 } else { AttentionPrecision::F32 })
+        );
         match AttentionPath::Bf16.resolve(None) {
             Ok(p) => assert!(bf16 && p == AttentionPrecision::Bf16),
             Err(e) => assert!(!bf16 && e.contains("AMX-BF16"), "{e}"),
@@ -103,6 +113,11 @@ pub struct FuseReport {
 
 impl FuseReport {
     pub fn fused(&self) -> usize {
-        self.attentions + self.resizes + self.group_norms + self.layer_norms + self.gcts + self.max_pools
+        self.attentions
+            + self.resizes
+            + self.group_norms
+            + self.layer_norms
+            + self.gcts
+            + self.max_pools
     }
 }

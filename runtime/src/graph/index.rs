@@ -79,7 +79,10 @@ impl<'a> GraphIndex<'a> {
     pub fn sole_reader_ours(&self, value: &str, op: &str) -> Option<usize> {
         let i = self.sole_reader(value)?;
         let n = self.node(i);
-        (n.op_type == op && n.domain == DOMAIN && n.input.first().map(String::as_str) == Some(value)).then_some(i)
+        (n.op_type == op
+            && n.domain == DOMAIN
+            && n.input.first().map(String::as_str) == Some(value))
+        .then_some(i)
     }
 
     /// A constant f32 tensor's values.
@@ -113,7 +116,11 @@ impl<'a> GraphIndex<'a> {
 /// dropped, this project's domain is imported and whatever no longer has a reader is removed.
 /// Replacements sit at the place of the node they replace, which keeps the order topological
 /// as long as their inputs were defined before that node.
-pub(crate) fn splice(model: &ModelProto, mut replacement: HashMap<usize, NodeProto>, removed: &HashSet<usize>) -> ModelProto {
+pub(crate) fn splice(
+    model: &ModelProto,
+    mut replacement: HashMap<usize, NodeProto>,
+    removed: &HashSet<usize>,
+) -> ModelProto {
     let mut out = model.clone();
     if replacement.is_empty() && removed.is_empty() {
         return out;
@@ -128,7 +135,8 @@ pub(crate) fn splice(model: &ModelProto, mut replacement: HashMap<usize, NodePro
         crate::prepare::remove_dead(graph, &mut PrepareReport::default());
     }
     if !out.opset_import.iter().any(|o| o.domain == DOMAIN) {
-        out.opset_import.push(tract_onnx::pb::OperatorSetIdProto { domain: DOMAIN.into(), version: 1 });
+        out.opset_import
+            .push(tract_onnx::pb::OperatorSetIdProto { domain: DOMAIN.into(), version: 1 });
     }
     out
 }

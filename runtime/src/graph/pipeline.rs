@@ -28,7 +28,10 @@ pub(crate) fn lower_int8(model: &ModelProto) -> Result<(ModelProto, LowerReport)
 }
 
 /// The fuse and fold stages, attentions computing in `attention`.
-pub(crate) fn fuse(model: &ModelProto, attention: AttentionPrecision) -> Result<(ModelProto, FuseReport)> {
+pub(crate) fn fuse(
+    model: &ModelProto,
+    attention: AttentionPrecision,
+) -> Result<(ModelProto, FuseReport)> {
     let attention_rule = rules::attention_rule(attention);
     let (fused, f) = run_stage(model, &rules::fusions(&attention_rule))?;
     let (fused, folded) = run_stage(&fused, rules::FOLD)?;

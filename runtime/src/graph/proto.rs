@@ -1,7 +1,9 @@
 //! ONNX protobuf helpers every graph pass shares: attributes read by name, constant tensors
 //! decoded, attributes and tensors built. One copy for the whole runtime.
 
-use tract_onnx::pb::{attribute_proto::AttributeType, tensor_proto::DataType, AttributeProto, NodeProto, TensorProto};
+use tract_onnx::pb::{
+    attribute_proto::AttributeType, tensor_proto::DataType, AttributeProto, NodeProto, TensorProto,
+};
 
 /// A node of the standard ONNX domain.
 pub(crate) fn is_standard(n: &NodeProto) -> bool {
@@ -46,7 +48,12 @@ pub(crate) fn float_values(t: &TensorProto) -> Option<Vec<f32>> {
     if t.raw_data.is_empty() {
         Some(t.float_data.clone())
     } else {
-        Some(t.raw_data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+        Some(
+            t.raw_data
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect(),
+        )
     }
 }
 
@@ -58,7 +65,12 @@ pub(crate) fn int64_values(t: &TensorProto) -> Option<Vec<i64>> {
     if t.raw_data.is_empty() {
         Some(t.int64_data.clone())
     } else {
-        Some(t.raw_data.chunks_exact(8).map(|c| i64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]])).collect())
+        Some(
+            t.raw_data
+                .chunks_exact(8)
+                .map(|c| i64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]))
+                .collect(),
+        )
     }
 }
 
@@ -82,31 +94,66 @@ pub(crate) fn int_attr(name: &str, i: i64) -> AttributeProto {
 }
 
 pub(crate) fn float_attr(name: &str, f: f32) -> AttributeProto {
-    AttributeProto { name: name.into(), r#type: AttributeType::Float as i32, f, ..Default::default() }
+    AttributeProto {
+        name: name.into(),
+        r#type: AttributeType::Float as i32,
+        f,
+        ..Default::default()
+    }
 }
 
 pub(crate) fn ints_attr(name: &str, ints: Vec<i64>) -> AttributeProto {
-    AttributeProto { name: name.into(), r#type: AttributeType::Ints as i32, ints, ..Default::default() }
+    AttributeProto {
+        name: name.into(),
+        r#type: AttributeType::Ints as i32,
+        ints,
+        ..Default::default()
+    }
 }
 
 pub(crate) fn floats_attr(name: &str, floats: Vec<f32>) -> AttributeProto {
-    AttributeProto { name: name.into(), r#type: AttributeType::Floats as i32, floats, ..Default::default() }
+    AttributeProto {
+        name: name.into(),
+        r#type: AttributeType::Floats as i32,
+        floats,
+        ..Default::default()
+    }
 }
 
 pub(crate) fn string_attr(name: &str, s: &[u8]) -> AttributeProto {
-    AttributeProto { name: name.into(), r#type: AttributeType::String as i32, s: s.to_vec(), ..Default::default() }
+    AttributeProto {
+        name: name.into(),
+        r#type: AttributeType::String as i32,
+        s: s.to_vec(),
+        ..Default::default()
+    }
 }
 
 pub(crate) fn tensor_attr(name: &str, t: TensorProto) -> AttributeProto {
-    AttributeProto { name: name.into(), r#type: AttributeType::Tensor as i32, t: Some(t), ..Default::default() }
+    AttributeProto {
+        name: name.into(),
+        r#type: AttributeType::Tensor as i32,
+        t: Some(t),
+        ..Default::default()
+    }
 }
 
 pub(crate) fn f32_tensor(dims: Vec<i64>, v: &[f32]) -> TensorProto {
-    TensorProto { dims, data_type: DataType::Float as i32, raw_data: v.iter().flat_map(|x| x.to_le_bytes()).collect(), ..Default::default() }
+    TensorProto {
+        dims,
+        data_type: DataType::Float as i32,
+        raw_data: v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+        ..Default::default()
+    }
 }
 
 pub(crate) fn i8_tensor(dims: Vec<i64>, v: &[i8]) -> TensorProto {
-    TensorProto { dims, data_type: DataType::Int8 as i32, raw_data: v.iter().map(|&x| x as u8).collect(), ..Default::default() }
+    TensorProto {
+        dims,
+        data_type: DataType::Int8 as i32,
+        raw_data: v.iter().map(|&x| x as u8).collect(),
+        ..Default::default()
+    }
 }
 
 /// The f32 values of a tensor attribute.

@@ -88,7 +88,10 @@ impl StageReport {
 }
 
 /// Runs `rules` over `model` (see the module documentation) and splices the result.
-pub(crate) fn run_stage(model: &ModelProto, rules: &[&dyn Rule]) -> Result<(ModelProto, StageReport)> {
+pub(crate) fn run_stage(
+    model: &ModelProto,
+    rules: &[&dyn Rule],
+) -> Result<(ModelProto, StageReport)> {
     let g = model.graph.as_ref().ok_or_else(|| Error::Prepare("the model has no graph".into()))?;
     let ix = GraphIndex::new(g);
     let mut claims = Claims::default();
@@ -102,7 +105,9 @@ pub(crate) fn run_stage(model: &ModelProto, rules: &[&dyn Rule]) -> Result<(Mode
             let rw = match rule.apply(g, &ix, at, &claims) {
                 Outcome::No => continue,
                 Outcome::Refused(why) => {
-                    report.refused.push((g.node[at].name.clone(), format!("{}: {why}", rule.name())));
+                    report
+                        .refused
+                        .push((g.node[at].name.clone(), format!("{}: {why}", rule.name())));
                     continue;
                 }
                 Outcome::Rewrite(rw) => rw,
@@ -119,6 +124,7 @@ pub(crate) fn run_stage(model: &ModelProto, rules: &[&dyn Rule]) -> Result<(Mode
             }
         }
     }
-    let removed: HashSet<usize> = claims.0.iter().copied().filter(|i| !replacement.contains_key(i)).collect();
+    let removed: HashSet<usize> =
+        claims.0.iter().copied().filter(|i| !replacement.contains_key(i)).collect();
     Ok((splice(model, replacement, &removed), report))
 }

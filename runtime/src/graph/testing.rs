@@ -3,17 +3,33 @@
 
 use prost::Message;
 use tract_onnx::pb::{
-    tensor_proto::DataType, tensor_shape_proto, type_proto, AttributeProto, GraphProto, ModelProto, NodeProto, OperatorSetIdProto, TensorProto, TensorShapeProto, TypeProto,
-    ValueInfoProto,
+    tensor_proto::DataType, tensor_shape_proto, type_proto, AttributeProto, GraphProto, ModelProto,
+    NodeProto, OperatorSetIdProto, TensorProto, TensorShapeProto, TypeProto, ValueInfoProto,
 };
 
 use super::proto::{f32_tensor, i8_tensor, int_attr, ints_attr};
 use super::rewrite::{run_stage, Rule, StageReport};
 
 fn value_info(name: &str, dims: &[i64]) -> ValueInfoProto {
-    let dim = dims.iter().map(|&d| tensor_shape_proto::Dimension { value: Some(tensor_shape_proto::dimension::Value::DimValue(d)), ..Default::default() }).collect();
-    let tensor = type_proto::Tensor { elem_type: DataType::Float as i32, shape: Some(TensorShapeProto { dim }) };
-    ValueInfoProto { name: name.into(), r#type: Some(TypeProto { value: Some(type_proto::Value::TensorType(tensor)), ..Default::default() }), ..Default::default() }
+    let dim = dims
+        .iter()
+        .map(|&d| tensor_shape_proto::Dimension {
+            value: Some(tensor_shape_proto::dimension::Value::DimValue(d)),
+            ..Default::default()
+        })
+        .collect();
+    let tensor = type_proto::Tensor {
+        elem_type: DataType::Float as i32,
+        shape: Some(TensorShapeProto { dim }),
+    };
+    ValueInfoProto {
+        name: name.into(),
+        r#type: Some(TypeProto {
+            value: Some(type_proto::Value::TensorType(tensor)),
+            ..Default::default()
+        }),
+        ..Default::default()
+    }
 }
 
 /// A graph being built: input `image`, values `v1`, `v2`, ... in order.
@@ -24,7 +40,14 @@ pub(crate) struct Net {
 
 impl Net {
     pub fn new(input_dims: &[i64]) -> Net {
-        Net { g: GraphProto { name: "test".into(), input: vec![value_info("image", input_dims)], ..Default::default() }, next: 0 }
+        Net {
+            g: GraphProto {
+                name: "test".into(),
+                input: vec![value_info("image", input_dims)],
+                ..Default::default()
+            },
+            next: 0,
+        }
     }
 
     fn fresh(&mut self) -> String {
@@ -43,15 +66,32 @@ impl Net {
     }
 
     pub fn i64_const(&mut self, name: &str, values: &[i64]) -> String {
-        let t = TensorProto { dims: vec![values.len() as i64], data_type: DataType::Int64 as i32, raw_data: values.iter().flat_map(|v| v.to_le_bytes()).collect(), ..Default::default() };
+        let t = TensorProto {
+            dims: vec![values.len() as i64],
+            data_type: DataType::Int64 as i32,
+            raw_data: values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+            ..Default::default()
+        };
         self.init(t, name)
     }
 
     /// A node with attributes; returns its output.
-    pub fn node_attrs(&mut self, op: &str, inputs: &[&str], attribute: Vec<AttributeProto>) -> String {
+    pub fn node_attrs(
+        &mut self,
+        op: &str,
+        inputs: &[&str],
+        attribute: Vec<AttributeProto>,
+    ) -> String {
         let out = self.fresh();
         let name = format!("{}_{}", op.to_lowercase(), self.next);
-        self.g.node.push(NodeProto { op_type: op.into(), name, input: inputs.iter().map(|s| s.to_string()).collect(), output: vec![out.clone()], attribute, ..Default::default() });
+        self.g.node.push(NodeProto {
+            op_type: op.into(),
+            name,
+            input: inputs.iter().map(|s| s.to_string()).collect(),
+            output: vec![out.clone()],
+            attribute,
+            ..Default::default()
+        });
         out
     }
 
@@ -71,7 +111,14 @@ impl Net {
     pub fn quantized(&mut self, x: &str) -> String {
         let k = self.next;
         let s = self.f32_const(&format!("s{k}"), &[], &[0.02]);
-        let z = self.init(TensorProto { data_type: DataType::Uint8 as i32, raw_data: vec![128], ..Default::default() }, &format!("z{k}"));
+        let z = self.init(
+            TensorProto {
+                data_type: DataType::Uint8 as i32,
+                raw_data: vec![128],
+                ..Default::default()
+            },
+            &format!("z{k}"),
+        );
         let q = self.node("QuantizeLinear", &[x, &s, &z], &[]);
         self.node("DequantizeLinear", &[&q, &s, &z], &[])
     }
@@ -89,21 +136,33 @@ impl Net {
     /// A 2x linear `Resize` of `x` with the given coordinate mode.
     pub fn upsample(&mut self, x: &str, mode: &[u8]) -> String {
         let scales = self.f32_const(&format!("scales_{x}"), &[4], &[1.0, 1.0, 2.0, 2.0]);
-        let attrs = vec![super::proto::string_attr("mode", b"linear"), super::proto::string_attr("coordinate_transformation_mode", mode)];
+        let attrs = vec![
+            super::proto::string_attr("mode", b"linear"),
+            super::proto::string_attr("coordinate_transformation_mode", mode),
+        ];
         self.node_attrs("Resize", &[x, "", &scales], attrs)
     }
 
     /// A float convolution of `x` with a constant weight of `dims`.
     pub fn f32_conv(&mut self, x: &str, name: &str, dims: &[i64]) -> String {
         let count: i64 = dims.iter().product();
-        let w = self.f32_const(name, dims, &(0..count).map(|i| (i % 7) as f32 * 0.1 - 0.3).collect::<Vec<_>>());
+        let w = self.f32_const(
+            name,
+            dims,
+            &(0..count).map(|i| (i % 7) as f32 * 0.1 - 0.3).collect::<Vec<_>>(),
+        );
         self.node("Conv", &[x, &w], &[])
     }
 
     /// The model with `output` as its graph output.
     pub fn finish(mut self, output: &str) -> Built {
         self.g.output = vec![value_info(output, &[])];
-        Built(ModelProto { ir_version: 8, opset_import: vec![OperatorSetIdProto { domain: String::new(), version: 17 }], graph: Some(self.g), ..Default::default() })
+        Built(ModelProto {
+            ir_version: 8,
+            opset_import: vec![OperatorSetIdProto { domain: String::new(), version: 17 }],
+            graph: Some(self.g),
+            ..Default::default()
+        })
     }
 
     /// The op types of a model's nodes, in order.

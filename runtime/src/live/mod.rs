@@ -142,7 +142,10 @@ pub enum LiveEvent<'a> {
     Frame(&'a FrameRecord, &'a FrameStatus),
     Skipped(&'a str),
     DeviceLost(&'a str),
-    Reconnected { source: &'a str, after: Duration },
+    Reconnected {
+        source: &'a str,
+        after: Duration,
+    },
     /// The periodic report: counts since the previous one.
     Stats(&'a LiveStats),
 }
@@ -261,7 +264,10 @@ impl Capture {
             match source.reconnect() {
                 Ok(()) => {
                     bump(&self.counters.reconnects);
-                    notify(&self.notices, Notice::Reconnected(source.describe(), lost_at.elapsed()));
+                    notify(
+                        &self.notices,
+                        Notice::Reconnected(source.describe(), lost_at.elapsed()),
+                    );
                     return true;
                 }
                 Err(e) if e.is_device_lost() => wait = (wait * 2).min(max),
@@ -301,7 +307,13 @@ struct Period {
     inference: LatencyStats,
 }
 
-fn stats_between(a: Snapshot, b: Snapshot, elapsed: Duration, latency: LatencySummary, inference: LatencySummary) -> LiveStats {
+fn stats_between(
+    a: Snapshot,
+    b: Snapshot,
+    elapsed: Duration,
+    latency: LatencySummary,
+    inference: LatencySummary,
+) -> LiveStats {
     let secs = elapsed.as_secs_f64();
     let frames = b.frames - a.frames;
     LiveStats {
@@ -344,19 +356,36 @@ pub fn run_live(
     let capture_thread = std::thread::Builder::new()
         .name("edge-depth-capture".into())
         .spawn(move || capture.run(source))
-        .map_err(|e| Error::bad_source(&source_name, format!("cannot start the capture thread: {e}")))?;
+        .map_err(|e| {
+            Error::bad_source(&source_name, format!("cannot start the capture thread: {e}"))
+        })?;
 
     let started = Instant::now();
     let mut run = RunState {
         history: History { cap: LATENCY_HISTORY, samples: VecDeque::new() },
         inference: History { cap: LATENCY_HISTORY, samples: VecDeque::new() },
-        period: Period { started, at_start: Snapshot::default(), latency: LatencyStats::new(), inference: LatencyStats::new() },
+        period: Period {
+            started,
+            at_start: Snapshot::default(),
+            latency: LatencyStats::new(),
+            inference: LatencyStats::new(),
+        },
         frames: 0,
         misses: 0,
         fps: 0.0,
         last_output: None,
     };
-    let result = run.drive(session, &slot, &counters, &notices, sinks, opts, stop, &source_name, &mut on_event);
+    let result = run.drive(
+        session,
+        &slot,
+        &counters,
+        &notices,
+        sinks,
+        opts,
+        stop,
+        &source_name,
+        &mut on_event,
+    );
 
     // Stop capture whatever happened, so no thread outlives the run holding the device. A source
     // blocked in a read that never returns (a silent pipe) is left behind after a grace period
@@ -378,7 +407,13 @@ pub fn run_live(
     let mut end = counters.read();
     end.frames = run.frames;
     end.misses = run.misses;
-    let stats = stats_between(Snapshot::default(), end, started.elapsed(), run.history.summary(), run.inference.summary());
+    let stats = stats_between(
+        Snapshot::default(),
+        end,
+        started.elapsed(),
+        run.history.summary(),
+        run.inference.summary(),
+    );
     Ok(LiveSummary {
         model: session.model_name.clone(),
         source: source_name,
@@ -426,7 +461,9 @@ impl RunState {
         loop {
             drain(notices, on_event);
             self.maybe_report(counters, opts, on_event);
-            if stop.load(Ordering::Relaxed) || opts.max_frames.is_some_and(|m| self.frames >= m as u64) {
+            if stop.load(Ordering::Relaxed)
+                || opts.max_frames.is_some_and(|m| self.frames >= m as u64)
+            {
                 return Ok(());
             }
             let (frame, handed_over) = match slot.take(Duration::from_millis(100)) {
@@ -436,7 +473,8 @@ impl RunState {
             };
             // A file has no capture clock: the time a frame waited for the one before it
             // (back-pressure) is not latency. A camera frame's wait in the slot is: it ages.
-            let started = if opts.policy == SlotPolicy::Wait { Instant::now() } else { handed_over };
+            let started =
+                if opts.policy == SlotPolicy::Wait { Instant::now() } else { handed_over };
             let (record, depth, infer) = match infer_frame(session, &frame) {
                 Ok(done) => done,
                 Err(e) => {
@@ -476,7 +514,12 @@ impl RunState {
         }
     }
 
-    fn maybe_report(&mut self, counters: &Counters, opts: &LiveOptions, on_event: &mut impl FnMut(LiveEvent<'_>)) {
+    fn maybe_report(
+        &mut self,
+        counters: &Counters,
+        opts: &LiveOptions,
+        on_event: &mut impl FnMut(LiveEvent<'_>),
+    ) {
         let elapsed = self.period.started.elapsed();
         if elapsed < opts.stats_every {
             return;
@@ -484,8 +527,19 @@ impl RunState {
         let mut now = counters.read();
         now.frames = self.frames;
         now.misses = self.misses;
-        let stats = stats_between(self.period.at_start, now, elapsed, self.period.latency.summary(), self.period.inference.summary());
+        let stats = stats_between(
+            self.period.at_start,
+            now,
+            elapsed,
+            self.period.latency.summary(),
+            self.period.inference.summary(),
+        );
         on_event(LiveEvent::Stats(&stats));
-        self.period = Period { started: Instant::now(), at_start: now, latency: LatencyStats::new(), inference: LatencyStats::new() };
+        self.period = Period {
+            started: Instant::now(),
+            at_start: now,
+            latency: LatencyStats::new(),
+            inference: LatencyStats::new(),
+        };
     }
 }

@@ -48,7 +48,11 @@ pub struct Slot<T> {
 
 impl<T> Slot<T> {
     pub fn new(policy: SlotPolicy) -> Self {
-        Slot { policy, state: Mutex::new(State { item: None, producer_done: false, consumer_gone: false }), changed: Condvar::new() }
+        Slot {
+            policy,
+            state: Mutex::new(State { item: None, producer_done: false, consumer_gone: false }),
+            changed: Condvar::new(),
+        }
     }
 
     fn lock(&self) -> std::sync::MutexGuard<'_, State<T>> {

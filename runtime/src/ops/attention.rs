@@ -1,14 +1,18 @@
 //! `EdgeDepthAttention`: `softmax(scale * A . B) . V` over the last axis as one op, on dense
 //! batched operands or on transformer heads read in place from [n, t, W] projections.
 
-use edge_depth_kernels::attention::{Attention, AttentionLayout, AttentionPrecision, AttentionShape};
+use edge_depth_kernels::attention::{
+    Attention, AttentionLayout, AttentionPrecision, AttentionShape,
+};
 use tract_hir::internal::*;
 use tract_onnx::model::ParsingContext;
 use tract_onnx::pb::NodeProto;
 
 use super::common::eval_on_kernel;
 use super::{bad_node, family, ATTENTION};
-use crate::graph::proto::{attr, attr_f, attr_i, attr_s, float_attr, int_attr, ints_attr, string_attr};
+use crate::graph::proto::{
+    attr, attr_f, attr_i, attr_s, float_attr, int_attr, ints_attr, string_attr,
+};
 
 pub(crate) fn register(onnx: &mut tract_onnx::Onnx) {
     onnx.op_register.insert(ATTENTION, build);
@@ -51,15 +55,33 @@ impl AttentionAttrs {
         let precision = match attr_s(n, "precision") {
             None | Some(b"f32") => AttentionPrecision::F32,
             Some(b"bf16") => AttentionPrecision::Bf16,
-            Some(other) => return Err(format!("unknown attention precision {:?}", String::from_utf8_lossy(other))),
+            Some(other) => {
+                return Err(format!(
+                    "unknown attention precision {:?}",
+                    String::from_utf8_lossy(other)
+                ))
+            }
         };
-        let heads = match (attr_i(n, "heads"), attr_i(n, "head_dim"), attr_i(n, "value_dim"), attr(n, "offsets")) {
-            (Some(h), Some(d), Some(dv), Some(o)) if h > 0 && d > 0 && dv > 0 && o.ints.len() == 3 && o.ints.iter().all(|&x| x >= 0) => Some(Heads {
-                heads: h as usize,
-                head_dim: d as usize,
-                value_dim: dv as usize,
-                offsets: [o.ints[0] as usize, o.ints[1] as usize, o.ints[2] as usize],
-            }),
+        let heads = match (
+            attr_i(n, "heads"),
+            attr_i(n, "head_dim"),
+            attr_i(n, "value_dim"),
+            attr(n, "offsets"),
+        ) {
+            (Some(h), Some(d), Some(dv), Some(o))
+                if h > 0
+                    && d > 0
+                    && dv > 0
+                    && o.ints.len() == 3
+                    && o.ints.iter().all(|&x| x >= 0) =>
+            {
+                Some(Heads {
+                    heads: h as usize,
+                    head_dim: d as usize,
+                    value_dim: dv as usize,
+                    offsets: [o.ints[0] as usize, o.ints[1] as usize, o.ints[2] as usize],
+                })
+            }
             (None, None, None, None) => None,
             _ => return Err("incomplete interleaved-heads attributes".into()),
         };
@@ -67,10 +89,20 @@ impl AttentionAttrs {
     }
 }
 
-fn build(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
+fn build(
+    _ctx: &ParsingContext,
+    node: &NodeProto,
+) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
     let attrs = AttentionAttrs::from_node(node).map_err(|e| bad_node(node, e))?;
     let kernel = Attention::new(attrs.precision, family(node)?).map_err(|e| bad_node(node, e))?;
-    Ok((tract_hir::ops::expandable::expand(AttentionSpec { scale: attrs.scale, kernel, heads: attrs.heads }), vec![]))
+    Ok((
+        tract_hir::ops::expandable::expand(AttentionSpec {
+            scale: attrs.scale,
+            kernel,
+            heads: attrs.heads,
+        }),
+        vec![],
+    ))
 }
 
 #[derive(Debug, Clone)]
@@ -82,15 +114,27 @@ struct AttentionSpec {
 }
 
 impl Heads {
-    fn shape_and_layout(&self, q: &[usize], k: &[usize], v: &[usize]) -> Option<(AttentionShape, AttentionLayout, Vec<usize>)> {
+    fn shape_and_layout(
+        &self,
+        q: &[usize],
+        k: &[usize],
+        v: &[usize],
+    ) -> Option<(AttentionShape, AttentionLayout, Vec<usize>)> {
         let ([n, tq, wq], [nk, tk, wk], [nv, tv, wv]) = (q, k, v) else { return None };
         let (h, d, dv) = (self.heads, self.head_dim, self.value_dim);
         let [oq, ok, ov] = self.offsets;
-        if n != nk || n != nv || tk != tv || oq + h * d > *wq || ok + h * d > *wk || ov + h * dv > *wv {
+        if n != nk
+            || n != nv
+            || tk != tv
+            || oq + h * d > *wq
+            || ok + h * d > *wk
+            || ov + h * dv > *wv
+        {
             return None;
         }
         let shape = AttentionShape { batch: n * h, n: *tq, dk: d, m: *tk, dv };
-        let layout = AttentionLayout::interleaved_heads(&shape, h, *tq, *tk, [*wq, *wk, *wv], self.offsets);
+        let layout =
+            AttentionLayout::interleaved_heads(&shape, h, *tq, *tk, [*wq, *wk, *wv], self.offsets);
         Some((shape, layout, vec![*n, *tq, h, dv]))
     }
 }
@@ -98,11 +142,18 @@ impl Heads {
 /// (batch dims, n, dk, m, dv) when the three shapes form a plain batched attention.
 fn attention_shape(a: &[usize], b: &[usize], v: &[usize]) -> Option<AttentionShape> {
     let r = a.len();
-    if r < 2 || b.len() != r || v.len() != r || a[..r - 2] != b[..r - 2] || a[..r - 2] != v[..r - 2] {
+    if r < 2 || b.len() != r || v.len() != r || a[..r - 2] != b[..r - 2] || a[..r - 2] != v[..r - 2]
+    {
         return None;
     }
     let (n, dk, m, dv) = (a[r - 2], a[r - 1], b[r - 1], v[r - 1]);
-    (b[r - 2] == dk && v[r - 2] == m).then(|| AttentionShape { batch: a[..r - 2].iter().product(), n, dk, m, dv })
+    (b[r - 2] == dk && v[r - 2] == m).then(|| AttentionShape {
+        batch: a[..r - 2].iter().product(),
+        n,
+        dk,
+        m,
+        dv,
+    })
 }
 
 impl Expansion for AttentionSpec {
@@ -110,7 +161,12 @@ impl Expansion for AttentionSpec {
         ATTENTION.into()
     }
 
-    fn rules<'r, 'p: 'r, 's: 'r>(&'s self, s: &mut Solver<'r>, inputs: &'p [TensorProxy], outputs: &'p [TensorProxy]) -> InferenceResult {
+    fn rules<'r, 'p: 'r, 's: 'r>(
+        &'s self,
+        s: &mut Solver<'r>,
+        inputs: &'p [TensorProxy],
+        outputs: &'p [TensorProxy],
+    ) -> InferenceResult {
         check_input_arity(inputs, 3)?;
         check_output_arity(outputs, 1)?;
         for i in inputs {
@@ -119,7 +175,8 @@ impl Expansion for AttentionSpec {
         s.equals(&outputs[0].datum_type, f32::datum_type())?;
         if let Some(h) = self.heads {
             return s.given(&inputs[0].shape, move |s, q| {
-                let out: Vec<TDim> = vec![q[0].clone(), q[1].clone(), h.heads.to_dim(), h.value_dim.to_dim()];
+                let out: Vec<TDim> =
+                    vec![q[0].clone(), q[1].clone(), h.heads.to_dim(), h.value_dim.to_dim()];
                 s.equals(&outputs[0].shape, ShapeFactoid::from(out))
             });
         }
@@ -132,14 +189,28 @@ impl Expansion for AttentionSpec {
         })
     }
 
-    fn wire(&self, prefix: &str, model: &mut TypedModel, inputs: &[OutletId]) -> TractResult<TVec<OutletId>> {
-        let concrete = |m: &TypedModel, o: OutletId| m.outlet_fact(o).ok().and_then(|f| f.shape.as_concrete().map(|s| s.to_vec()));
-        let (a, b, v) = (concrete(model, inputs[0]), concrete(model, inputs[1]), concrete(model, inputs[2]));
-        let (Some(a), Some(b), Some(v)) = (a, b, v) else { bail!("{prefix}: fused attention needs fixed shapes") };
+    fn wire(
+        &self,
+        prefix: &str,
+        model: &mut TypedModel,
+        inputs: &[OutletId],
+    ) -> TractResult<TVec<OutletId>> {
+        let concrete = |m: &TypedModel, o: OutletId| {
+            m.outlet_fact(o).ok().and_then(|f| f.shape.as_concrete().map(|s| s.to_vec()))
+        };
+        let (a, b, v) =
+            (concrete(model, inputs[0]), concrete(model, inputs[1]), concrete(model, inputs[2]));
+        let (Some(a), Some(b), Some(v)) = (a, b, v) else {
+            bail!("{prefix}: fused attention needs fixed shapes")
+        };
         let (shape, layout, out) = match self.heads {
-            Some(h) => h.shape_and_layout(&a, &b, &v).with_context(|| format!("{prefix}: shapes {a:?} {b:?} {v:?} do not hold {h:?}"))?,
+            Some(h) => h
+                .shape_and_layout(&a, &b, &v)
+                .with_context(|| format!("{prefix}: shapes {a:?} {b:?} {v:?} do not hold {h:?}"))?,
             None => {
-                let shape = attention_shape(&a, &b, &v).with_context(|| format!("{prefix}: shapes {a:?} {b:?} {v:?} are not a batched attention"))?;
+                let shape = attention_shape(&a, &b, &v).with_context(|| {
+                    format!("{prefix}: shapes {a:?} {b:?} {v:?} are not a batched attention")
+                })?;
                 let mut out = a.clone();
                 if let Some(last) = out.last_mut() {
                     *last = shape.dv;
@@ -147,7 +218,17 @@ impl Expansion for AttentionSpec {
                 (shape, AttentionLayout::dense(&shape), out)
             }
         };
-        model.wire_node(prefix, FusedAttention { shape, layout, scale: self.scale, kernel: self.kernel, out_shape: out }, inputs)
+        model.wire_node(
+            prefix,
+            FusedAttention {
+                shape,
+                layout,
+                scale: self.scale,
+                kernel: self.kernel,
+                out_shape: out,
+            },
+            inputs,
+        )
     }
 }
 
@@ -166,7 +247,8 @@ impl Op for FusedAttention {
         ATTENTION.into()
     }
     fn info(&self) -> TractResult<Vec<String>> {
-        let interleaved = if self.layout == AttentionLayout::dense(&self.shape) { "" } else { " heads in place" };
+        let interleaved =
+            if self.layout == AttentionLayout::dense(&self.shape) { "" } else { " heads in place" };
         Ok(vec![format!("{}{interleaved}", self.kernel.kernel_name(&self.shape))])
     }
     op_as_typed_op!();
@@ -176,7 +258,18 @@ impl EvalOp for FusedAttention {
     op_out_of_plan!();
     fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
         ensure!(inputs.len() == 3, "{ATTENTION} takes three inputs, got {}", inputs.len());
-        eval_on_kernel(&inputs, &self.out_shape, |x, y, threads| self.kernel.run_strided(self.shape, &self.layout, self.scale, x[0], x[1], x[2], y, threads))
+        eval_on_kernel(&inputs, &self.out_shape, |x, y, threads| {
+            self.kernel.run_strided(
+                self.shape,
+                &self.layout,
+                self.scale,
+                x[0],
+                x[1],
+                x[2],
+                y,
+                threads,
+            )
+        })
     }
 }
 

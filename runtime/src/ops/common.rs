@@ -35,17 +35,33 @@ pub(crate) fn eval_on_kernel(
 
 /// Input `i` of a node being wired, which must be a constant (the fused ops' weights): its shape
 /// and values as f32.
-pub(crate) fn constant_input(model: &TypedModel, prefix: &str, inputs: &[OutletId], i: usize) -> TractResult<(Vec<usize>, Vec<f32>)> {
+pub(crate) fn constant_input(
+    model: &TypedModel,
+    prefix: &str,
+    inputs: &[OutletId],
+    i: usize,
+) -> TractResult<(Vec<usize>, Vec<f32>)> {
     let fact = model.outlet_fact(inputs[i])?;
-    let k = fact.konst.as_ref().with_context(|| format!("{prefix}: input {i} is not a constant"))?;
+    let k =
+        fact.konst.as_ref().with_context(|| format!("{prefix}: input {i} is not a constant"))?;
     let k = k.cast_to::<f32>()?;
     let view = k.try_as_plain_ram()?;
     Ok((k.shape().to_vec(), view.as_slice::<f32>()?.to_vec()))
 }
 
 /// The concrete shape of an input being wired.
-pub(crate) fn fixed_shape(model: &TypedModel, prefix: &str, outlet: OutletId, what: &str) -> TractResult<Vec<usize>> {
-    model.outlet_fact(outlet)?.shape.as_concrete().map(|s| s.to_vec()).with_context(|| format!("{prefix}: {what} needs a fixed shape"))
+pub(crate) fn fixed_shape(
+    model: &TypedModel,
+    prefix: &str,
+    outlet: OutletId,
+    what: &str,
+) -> TractResult<Vec<usize>> {
+    model
+        .outlet_fact(outlet)?
+        .shape
+        .as_concrete()
+        .map(|s| s.to_vec())
+        .with_context(|| format!("{prefix}: {what} needs a fixed shape"))
 }
 
 /// A kernel behind one of the single-input ops (resize, max pool, pointwise conv, exact
@@ -54,7 +70,13 @@ pub(crate) fn fixed_shape(model: &TypedModel, prefix: &str, outlet: OutletId, wh
 pub trait OneInputKernel: std::fmt::Debug + Send + Sync + 'static {
     const OP: &'static str;
     fn label(&self) -> String;
-    fn run_into(&self, x: &[f32], out_shape: &[usize], y: &mut [f32], threads: usize) -> edge_depth_kernels::Result<()>;
+    fn run_into(
+        &self,
+        x: &[f32],
+        out_shape: &[usize],
+        y: &mut [f32],
+        threads: usize,
+    ) -> edge_depth_kernels::Result<()>;
 }
 
 /// The typed op of a [`OneInputKernel`], with the output shape fixed when it was wired.
@@ -97,7 +119,9 @@ impl<K: OneInputKernel> EvalOp for OneInputOp<K> {
     op_out_of_plan!();
     fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
         ensure!(inputs.len() == 1, "{} takes one input, got {}", K::OP, inputs.len());
-        eval_on_kernel(&inputs, &self.out_shape, |x, y, threads| self.kernel.run_into(x[0], &self.out_shape, y, threads))
+        eval_on_kernel(&inputs, &self.out_shape, |x, y, threads| {
+            self.kernel.run_into(x[0], &self.out_shape, y, threads)
+        })
     }
 }
 

@@ -15,7 +15,10 @@ use tract_onnx::pb::{AttributeProto, NodeProto};
 use super::common::{eval_on_kernel, fixed_shape, OneInputKernel, OneInputOp};
 use super::resize::ResizeAttrs;
 use super::{bad_node, family, INT8_CONV, INT8_MATMUL, QUANT_DEQUANT};
-use crate::graph::proto::{attr, attr_f, attr_i, attr_ints, f32_tensor, float_attr, i8_tensor, int_attr, ints_attr, tensor_attr, tensor_attr_f32};
+use crate::graph::proto::{
+    attr, attr_f, attr_i, attr_ints, f32_tensor, float_attr, i8_tensor, int_attr, ints_attr,
+    tensor_attr, tensor_attr_f32,
+};
 
 pub(crate) fn register(onnx: &mut tract_onnx::Onnx) {
     onnx.op_register.insert(INT8_CONV, build_conv);
@@ -51,7 +54,11 @@ impl ActivationAttrs {
 
     /// The kernels' quantizer (checked: a positive finite scale).
     pub fn quant(&self) -> Result<ActivationQuant, String> {
-        let q = if self.unsigned { ActivationQuant::uint8(self.scale, self.zero_point as u8) } else { ActivationQuant::int8(self.scale, self.zero_point as i8) };
+        let q = if self.unsigned {
+            ActivationQuant::uint8(self.scale, self.zero_point as u8)
+        } else {
+            ActivationQuant::int8(self.scale, self.zero_point as i8)
+        };
         q.check().map_err(|e| e.to_string())?;
         Ok(q)
     }
@@ -68,8 +75,14 @@ pub(crate) struct WeightAttrs {
 
 impl WeightAttrs {
     fn push(&self, attrs: &mut Vec<AttributeProto>) {
-        attrs.push(tensor_attr("weight", i8_tensor(self.dims.iter().map(|&d| d as i64).collect(), &self.values)));
-        attrs.push(tensor_attr("weight_scale", f32_tensor(vec![self.scales.len() as i64], &self.scales)));
+        attrs.push(tensor_attr(
+            "weight",
+            i8_tensor(self.dims.iter().map(|&d| d as i64).collect(), &self.values),
+        ));
+        attrs.push(tensor_attr(
+            "weight_scale",
+            f32_tensor(vec![self.scales.len() as i64], &self.scales),
+        ));
         if let Some(b) = &self.bias {
             attrs.push(tensor_attr("bias", f32_tensor(vec![b.len() as i64], b)));
         }
@@ -77,7 +90,11 @@ impl WeightAttrs {
 
     fn read(n: &NodeProto) -> Result<Self, String> {
         let t = attr(n, "weight").and_then(|a| a.t.as_ref()).ok_or("no weight tensor")?;
-        let dims: Vec<usize> = t.dims.iter().map(|&d| usize::try_from(d).map_err(|_| format!("weight dim {d}"))).collect::<Result<_, _>>()?;
+        let dims: Vec<usize> = t
+            .dims
+            .iter()
+            .map(|&d| usize::try_from(d).map_err(|_| format!("weight dim {d}")))
+            .collect::<Result<_, _>>()?;
         let values: Vec<i8> = t.raw_data.iter().map(|&b| b as i8).collect();
         if dims.iter().try_fold(1usize, |a, &d| a.checked_mul(d)) != Some(values.len()) {
             return Err("weight size does not match its dims".into());
@@ -115,7 +132,11 @@ impl Int8ConvAttrs {
         self.weight.push(&mut attrs);
         self.act.push(&mut attrs);
         let v = |x: &[usize]| x.iter().map(|&d| d as i64).collect();
-        attrs.extend([ints_attr("strides", v(&self.strides)), ints_attr("dilations", v(&self.dilations)), ints_attr("pads", v(&self.pads))]);
+        attrs.extend([
+            ints_attr("strides", v(&self.strides)),
+            ints_attr("dilations", v(&self.dilations)),
+            ints_attr("pads", v(&self.pads)),
+        ]);
         for (flag, on) in [("relu", self.relu), ("input_relu", self.input_relu)] {
             if on {
                 attrs.push(int_attr(flag, 1));
@@ -175,9 +196,17 @@ impl Int8ConvAttrs {
     /// A 1x1 convolution with unit geometry and no fused output activation: one that commutes
     /// with a bilinear resize.
     pub fn is_plain_pointwise(n: &NodeProto) -> bool {
-        let weight_1x1 = attr(n, "weight").and_then(|a| a.t.as_ref()).is_some_and(|t| t.dims.len() == 4 && t.dims[2] == 1 && t.dims[3] == 1);
-        let all = |name: &str, v: i64| attr_ints(n, name).is_some_and(|x| x.iter().all(|&d| d == v));
-        weight_1x1 && attr(n, "relu").is_none() && all("strides", 1) && all("pads", 0) && all("dilations", 1) && attr(n, &format!("{RESIZE_PREFIX}mode")).is_none()
+        let weight_1x1 = attr(n, "weight")
+            .and_then(|a| a.t.as_ref())
+            .is_some_and(|t| t.dims.len() == 4 && t.dims[2] == 1 && t.dims[3] == 1);
+        let all =
+            |name: &str, v: i64| attr_ints(n, name).is_some_and(|x| x.iter().all(|&d| d == v));
+        weight_1x1
+            && attr(n, "relu").is_none()
+            && all("strides", 1)
+            && all("pads", 0)
+            && all("dilations", 1)
+            && attr(n, &format!("{RESIZE_PREFIX}mode")).is_none()
     }
 }
 
@@ -231,7 +260,13 @@ impl Int8MatMulAttrs {
             None => None,
         };
         let flag = |name: &str| attr_i(n, name).is_some_and(|v| v != 0);
-        Ok(Int8MatMulAttrs { act: ActivationAttrs::read(n)?, weight, gelu: flag("gelu"), residual: flag("residual"), input_norm })
+        Ok(Int8MatMulAttrs {
+            act: ActivationAttrs::read(n)?,
+            weight,
+            gelu: flag("gelu"),
+            residual: flag("residual"),
+            input_norm,
+        })
     }
 
     /// `n` (an int8 product node) with GELU in its epilogue, writing `output`.
@@ -308,26 +343,55 @@ struct Common {
     isa: Isa,
 }
 
-fn build_conv(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
+fn build_conv(
+    _ctx: &ParsingContext,
+    node: &NodeProto,
+) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
     let attrs = Int8ConvAttrs::from_node(node).map_err(|e| bad_node(node, e))?;
-    let common = Arc::new(Common { act: attrs.act.quant().map_err(|e| bad_node(node, e))?, weight: attrs.weight.clone(), isa: family(node)? });
+    let common = Arc::new(Common {
+        act: attrs.act.quant().map_err(|e| bad_node(node, e))?,
+        weight: attrs.weight.clone(),
+        isa: family(node)?,
+    });
     Ok((tract_hir::ops::expandable::expand(ConvSpec { common, attrs: Arc::new(attrs) }), vec![]))
 }
 
-fn build_matmul(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
+fn build_matmul(
+    _ctx: &ParsingContext,
+    node: &NodeProto,
+) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
     let attrs = Int8MatMulAttrs::from_node(node).map_err(|e| bad_node(node, e))?;
     let isa = family(node)?;
     let input_norm = match &attrs.input_norm {
-        Some(ln) => Some(Arc::new(LayerNorm::new(ln.gamma.len(), ln.epsilon, ln.gamma.clone(), ln.beta.clone(), isa).map_err(|e| bad_node(node, e))?)),
+        Some(ln) => Some(Arc::new(
+            LayerNorm::new(ln.gamma.len(), ln.epsilon, ln.gamma.clone(), ln.beta.clone(), isa)
+                .map_err(|e| bad_node(node, e))?,
+        )),
         None => None,
     };
-    let common = Arc::new(Common { act: attrs.act.quant().map_err(|e| bad_node(node, e))?, weight: attrs.weight.clone(), isa });
-    Ok((tract_hir::ops::expandable::expand(MatMulSpec { common, gelu: attrs.gelu, residual: attrs.residual, input_norm }), vec![]))
+    let common = Arc::new(Common {
+        act: attrs.act.quant().map_err(|e| bad_node(node, e))?,
+        weight: attrs.weight.clone(),
+        isa,
+    });
+    Ok((
+        tract_hir::ops::expandable::expand(MatMulSpec {
+            common,
+            gelu: attrs.gelu,
+            residual: attrs.residual,
+            input_norm,
+        }),
+        vec![],
+    ))
 }
 
-fn build_quant_dequant(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
+fn build_quant_dequant(
+    _ctx: &ParsingContext,
+    node: &NodeProto,
+) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
     let attrs = QuantDequantAttrs::from_node(node).map_err(|e| bad_node(node, e))?;
-    let kernel = FakeQuant::new(attrs.act.quant().map_err(|e| bad_node(node, e))?, family(node)?).map_err(|e| bad_node(node, e))?;
+    let kernel = FakeQuant::new(attrs.act.quant().map_err(|e| bad_node(node, e))?, family(node)?)
+        .map_err(|e| bad_node(node, e))?;
     Ok((tract_hir::ops::expandable::expand(QuantDequantSpec { kernel }), vec![]))
 }
 
@@ -349,7 +413,16 @@ impl ConvSpec {
     fn geometry(&self, c: usize, h: usize, w: usize) -> Conv2dGeometry {
         let d = &self.common.weight.dims;
         let a = &self.attrs;
-        Conv2dGeometry { in_channels: c, out_channels: d[0], height: h, width: w, kernel: [d[2], d[3]], stride: a.strides, dilation: a.dilations, pads: a.pads }
+        Conv2dGeometry {
+            in_channels: c,
+            out_channels: d[0],
+            height: h,
+            width: w,
+            kernel: [d[2], d[3]],
+            stride: a.strides,
+            dilation: a.dilations,
+            pads: a.pads,
+        }
     }
 }
 
@@ -358,7 +431,12 @@ impl Expansion for ConvSpec {
         INT8_CONV.into()
     }
 
-    fn rules<'r, 'p: 'r, 's: 'r>(&'s self, s: &mut Solver<'r>, inputs: &'p [TensorProxy], outputs: &'p [TensorProxy]) -> InferenceResult {
+    fn rules<'r, 'p: 'r, 's: 'r>(
+        &'s self,
+        s: &mut Solver<'r>,
+        inputs: &'p [TensorProxy],
+        outputs: &'p [TensorProxy],
+    ) -> InferenceResult {
         check_input_arity(inputs, 1)?;
         check_output_arity(outputs, 1)?;
         s.equals(&inputs[0].datum_type, f32::datum_type())?;
@@ -370,23 +448,51 @@ impl Expansion for ConvSpec {
             let Some(dims) = dims else { return Ok(()) };
             let (h, w) = self.convolved_hw(dims[2], dims[3]);
             let (ho, wo) = self.geometry(dims[1], h, w).output().map_err(|e| format_err!("{e}"))?;
-            s.equals(&outputs[0].shape, ShapeFactoid::from(vec![dims[0].to_dim(), self.common.weight.dims[0].to_dim(), ho.to_dim(), wo.to_dim()]))
+            s.equals(
+                &outputs[0].shape,
+                ShapeFactoid::from(vec![
+                    dims[0].to_dim(),
+                    self.common.weight.dims[0].to_dim(),
+                    ho.to_dim(),
+                    wo.to_dim(),
+                ]),
+            )
         })
     }
 
-    fn wire(&self, prefix: &str, model: &mut TypedModel, inputs: &[OutletId]) -> TractResult<TVec<OutletId>> {
+    fn wire(
+        &self,
+        prefix: &str,
+        model: &mut TypedModel,
+        inputs: &[OutletId],
+    ) -> TractResult<TVec<OutletId>> {
         let shape = fixed_shape(model, prefix, inputs[0], "the int8 convolution")?;
         ensure!(shape.len() == 4 && shape[0] == 1, "{prefix}: input {shape:?} is not 1xCxHxW");
         let c = &self.common;
-        ensure!(shape[1] == c.weight.dims[1], "{prefix}: input has {} channels, the weight {}", shape[1], c.weight.dims[1]);
+        ensure!(
+            shape[1] == c.weight.dims[1],
+            "{prefix}: input has {} channels, the weight {}",
+            shape[1],
+            c.weight.dims[1]
+        );
         let (h, w) = self.convolved_hw(shape[2], shape[3]);
-        let mut kernel = QConv2d::new(self.geometry(shape[1], h, w), c.act, c.weight.values.clone(), &c.weight.scales, c.weight.bias.as_deref(), c.isa)
-            .map_err(|e| format_err!("{prefix}: {e}"))?
-            .with_relu(self.attrs.relu)
-            .with_input_relu(self.attrs.input_relu);
+        let mut kernel = QConv2d::new(
+            self.geometry(shape[1], h, w),
+            c.act,
+            c.weight.values.clone(),
+            &c.weight.scales,
+            c.weight.bias.as_deref(),
+            c.isa,
+        )
+        .map_err(|e| format_err!("{prefix}: {e}"))?
+        .with_relu(self.attrs.relu)
+        .with_input_relu(self.attrs.input_relu);
         if let Some(resize) = &self.attrs.input_resize {
-            let bilinear = resize.kernel(shape[1], shape[2], shape[3], c.isa).with_context(|| prefix.to_string())?;
-            kernel = kernel.with_input_resize(bilinear).map_err(|e| format_err!("{prefix}: {e}"))?;
+            let bilinear = resize
+                .kernel(shape[1], shape[2], shape[3], c.isa)
+                .with_context(|| prefix.to_string())?;
+            kernel =
+                kernel.with_input_resize(bilinear).map_err(|e| format_err!("{prefix}: {e}"))?;
         }
         model.wire_node(prefix, Int8Conv { kernel: Arc::new(kernel) }, inputs)
     }
@@ -405,7 +511,12 @@ impl Expansion for MatMulSpec {
         INT8_MATMUL.into()
     }
 
-    fn rules<'r, 'p: 'r, 's: 'r>(&'s self, s: &mut Solver<'r>, inputs: &'p [TensorProxy], outputs: &'p [TensorProxy]) -> InferenceResult {
+    fn rules<'r, 'p: 'r, 's: 'r>(
+        &'s self,
+        s: &mut Solver<'r>,
+        inputs: &'p [TensorProxy],
+        outputs: &'p [TensorProxy],
+    ) -> InferenceResult {
         check_input_arity(inputs, 1 + self.residual as usize)?;
         check_output_arity(outputs, 1)?;
         s.equals(&inputs[0].datum_type, f32::datum_type())?;
@@ -420,16 +531,31 @@ impl Expansion for MatMulSpec {
         })
     }
 
-    fn wire(&self, prefix: &str, model: &mut TypedModel, inputs: &[OutletId]) -> TractResult<TVec<OutletId>> {
+    fn wire(
+        &self,
+        prefix: &str,
+        model: &mut TypedModel,
+        inputs: &[OutletId],
+    ) -> TractResult<TVec<OutletId>> {
         let shape = fixed_shape(model, prefix, inputs[0], "the int8 matrix product")?;
         let c = &self.common;
         let (k, n) = (c.weight.dims[0], c.weight.dims[1]);
         ensure!(shape.last() == Some(&k), "{prefix}: input {shape:?} does not end in {k}");
-        let kernel = QLinear::new(k, n, c.act, c.weight.values.clone(), &c.weight.scales, c.weight.bias.as_deref(), c.isa)
-            .map_err(|e| format_err!("{prefix}: {e}"))?
-            .with_gelu(self.gelu);
+        let kernel = QLinear::new(
+            k,
+            n,
+            c.act,
+            c.weight.values.clone(),
+            &c.weight.scales,
+            c.weight.bias.as_deref(),
+            c.isa,
+        )
+        .map_err(|e| format_err!("{prefix}: {e}"))?
+        .with_gelu(self.gelu);
         let kernel = match &self.input_norm {
-            Some(norm) => kernel.with_input_layer_norm((**norm).clone()).map_err(|e| format_err!("{prefix}: {e}"))?,
+            Some(norm) => kernel
+                .with_input_layer_norm((**norm).clone())
+                .map_err(|e| format_err!("{prefix}: {e}"))?,
             None => kernel,
         };
         let kernel = Arc::new(kernel);
@@ -443,8 +569,17 @@ impl Expansion for MatMulSpec {
             return model.wire_node(prefix, Int8MatMul { kernel, residual: true }, inputs);
         }
         // A broadcasting Add: the product, then tract's Add.
-        let product = model.wire_node(format!("{prefix}.product"), Int8MatMul { kernel, residual: false }, &inputs[..1])?;
-        tract_hir::tract_core::ops::change_axes::wire_with_rank_broadcast(prefix, model, tract_hir::tract_core::ops::math::add(), &[product[0], inputs[1]])
+        let product = model.wire_node(
+            format!("{prefix}.product"),
+            Int8MatMul { kernel, residual: false },
+            &inputs[..1],
+        )?;
+        tract_hir::tract_core::ops::change_axes::wire_with_rank_broadcast(
+            prefix,
+            model,
+            tract_hir::tract_core::ops::math::add(),
+            &[product[0], inputs[1]],
+        )
     }
 }
 
@@ -458,7 +593,12 @@ impl Expansion for QuantDequantSpec {
         QUANT_DEQUANT.into()
     }
 
-    fn rules<'r, 'p: 'r, 's: 'r>(&'s self, s: &mut Solver<'r>, inputs: &'p [TensorProxy], outputs: &'p [TensorProxy]) -> InferenceResult {
+    fn rules<'r, 'p: 'r, 's: 'r>(
+        &'s self,
+        s: &mut Solver<'r>,
+        inputs: &'p [TensorProxy],
+        outputs: &'p [TensorProxy],
+    ) -> InferenceResult {
         check_input_arity(inputs, 1)?;
         check_output_arity(outputs, 1)?;
         s.equals(&inputs[0].datum_type, f32::datum_type())?;
@@ -466,7 +606,12 @@ impl Expansion for QuantDequantSpec {
         s.equals(&inputs[0].shape, &outputs[0].shape)
     }
 
-    fn wire(&self, prefix: &str, model: &mut TypedModel, inputs: &[OutletId]) -> TractResult<TVec<OutletId>> {
+    fn wire(
+        &self,
+        prefix: &str,
+        model: &mut TypedModel,
+        inputs: &[OutletId],
+    ) -> TractResult<TVec<OutletId>> {
         let shape = fixed_shape(model, prefix, inputs[0], "quantize-dequantize")?;
         model.wire_node(prefix, OneInputOp::new(self.kernel, shape), inputs)
     }
@@ -477,7 +622,13 @@ impl OneInputKernel for FakeQuant {
     fn label(&self) -> String {
         format!("{}_quant_dequant_f32", self.isa.name())
     }
-    fn run_into(&self, x: &[f32], _: &[usize], y: &mut [f32], threads: usize) -> edge_depth_kernels::Result<()> {
+    fn run_into(
+        &self,
+        x: &[f32],
+        _: &[usize],
+        y: &mut [f32],
+        threads: usize,
+    ) -> edge_depth_kernels::Result<()> {
         self.run(x, y, threads)
     }
 }
@@ -553,7 +704,11 @@ impl Op for Int8MatMul {
     }
 
     fn info(&self) -> TractResult<Vec<String>> {
-        Ok(vec![if self.residual { format!("{}_residual", self.kernel.kernel_name()) } else { self.kernel.kernel_name() }])
+        Ok(vec![if self.residual {
+            format!("{}_residual", self.kernel.kernel_name())
+        } else {
+            self.kernel.kernel_name()
+        }])
     }
 
     op_as_typed_op!();
@@ -564,14 +719,22 @@ impl EvalOp for Int8MatMul {
 
     fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
         let arity = 1 + self.residual as usize;
-        ensure!(inputs.len() == arity, "{INT8_MATMUL} takes {arity} input(s), got {}", inputs.len());
+        ensure!(
+            inputs.len() == arity,
+            "{INT8_MATMUL} takes {arity} input(s), got {}",
+            inputs.len()
+        );
         let k = self.kernel.k();
         let mut shape: TVec<usize> = inputs[0].shape().into();
-        let Some((last, leading)) = shape.split_last_mut() else { bail!("{INT8_MATMUL}: scalar input") };
+        let Some((last, leading)) = shape.split_last_mut() else {
+            bail!("{INT8_MATMUL}: scalar input")
+        };
         ensure!(*last == k, "input {:?} does not end in {k}", inputs[0].shape());
         let rows: usize = leading.iter().product();
         *last = self.kernel.n();
-        eval_on_kernel(&inputs, &shape, |x, y, threads| self.kernel.run_adding(x[0], rows, x.get(1).copied(), y, threads))
+        eval_on_kernel(&inputs, &shape, |x, y, threads| {
+            self.kernel.run_adding(x[0], rows, x.get(1).copied(), y, threads)
+        })
     }
 }
 

@@ -19,7 +19,9 @@ use tract_onnx::pb::{ModelProto, NodeProto};
 use crate::graph::proto::string_attr;
 
 pub(crate) use attention::{AttentionAttrs, Heads};
-pub(crate) use int8::{ActivationAttrs, Int8ConvAttrs, Int8MatMulAttrs, QuantDequantAttrs, WeightAttrs};
+pub(crate) use int8::{
+    ActivationAttrs, Int8ConvAttrs, Int8MatMulAttrs, QuantDequantAttrs, WeightAttrs,
+};
 pub(crate) use norm::{GctAttrs, GroupNormAttrs, LayerNormAttrs};
 pub(crate) use pointwise::PointwiseAttrs;
 pub(crate) use pool::MaxPoolAttrs;
@@ -56,8 +58,22 @@ pub(crate) fn is_ours(n: &NodeProto, op: &str) -> bool {
 }
 
 /// A node of ours named `name`, of type `op`.
-pub(crate) fn node(op: &str, name: &str, input: Vec<String>, output: String, attribute: Vec<tract_onnx::pb::AttributeProto>) -> NodeProto {
-    NodeProto { name: name.into(), op_type: op.into(), domain: DOMAIN.into(), input, output: vec![output], attribute, ..Default::default() }
+pub(crate) fn node(
+    op: &str,
+    name: &str,
+    input: Vec<String>,
+    output: String,
+    attribute: Vec<tract_onnx::pb::AttributeProto>,
+) -> NodeProto {
+    NodeProto {
+        name: name.into(),
+        op_type: op.into(),
+        domain: DOMAIN.into(),
+        input,
+        output: vec![output],
+        attribute,
+        ..Default::default()
+    }
 }
 
 /// The attribute of each of our nodes that names the kernel family it runs on.
@@ -76,7 +92,9 @@ pub(crate) fn stamp_family(model: &mut ModelProto, isa: Isa) {
 /// `model` with every node of our domain naming `isa`: itself when they all do already (the
 /// passes' own copies), a stamped copy otherwise (a file that carries our ops itself).
 pub(crate) fn with_family(model: &ModelProto, isa: Isa) -> std::borrow::Cow<'_, ModelProto> {
-    let named = |n: &NodeProto| n.attribute.iter().any(|a| a.name == KERNELS_ATTR && a.s == isa.name().as_bytes());
+    let named = |n: &NodeProto| {
+        n.attribute.iter().any(|a| a.name == KERNELS_ATTR && a.s == isa.name().as_bytes())
+    };
     let nodes = model.graph.iter().flat_map(|g| g.node.iter());
     if nodes.filter(|n| n.domain == DOMAIN).all(named) {
         return std::borrow::Cow::Borrowed(model);
@@ -90,7 +108,9 @@ pub(crate) fn with_family(model: &ModelProto, isa: Isa) -> std::borrow::Cow<'_, 
 pub(crate) fn family(node: &NodeProto) -> TractResult<Isa> {
     let a = node.attribute.iter().find(|a| a.name == KERNELS_ATTR);
     let name = a.map(|a| String::from_utf8_lossy(&a.s).into_owned());
-    let name = name.ok_or_else(|| format_err!("{}: no {KERNELS_ATTR} attribute naming its kernel family", node.name))?;
+    let name = name.ok_or_else(|| {
+        format_err!("{}: no {KERNELS_ATTR} attribute naming its kernel family", node.name)
+    })?;
     Isa::by_name(&name).map_err(|e| format_err!("{}: {e}", node.name))
 }
 

@@ -29,13 +29,22 @@ pub(crate) struct GroupNormAttrs {
 
 impl GroupNormAttrs {
     pub fn to_node(&self, name: &str, inputs: Vec<String>, output: String) -> NodeProto {
-        let attrs = vec![int_attr("groups", self.groups as i64), float_attr("epsilon", self.epsilon), int_attr("relu", self.relu as i64)];
+        let attrs = vec![
+            int_attr("groups", self.groups as i64),
+            float_attr("epsilon", self.epsilon),
+            int_attr("relu", self.relu as i64),
+        ];
         super::node(GROUP_NORM, name, inputs, output, attrs)
     }
 
     pub fn from_node(n: &NodeProto) -> Result<Self, String> {
-        let groups = attr_i(n, "groups").filter(|&g| g > 0).ok_or("no positive groups attribute")? as usize;
-        Ok(GroupNormAttrs { groups, epsilon: attr_f(n, "epsilon").unwrap_or(1e-5), relu: attr_i(n, "relu") == Some(1) })
+        let groups =
+            attr_i(n, "groups").filter(|&g| g > 0).ok_or("no positive groups attribute")? as usize;
+        Ok(GroupNormAttrs {
+            groups,
+            epsilon: attr_f(n, "epsilon").unwrap_or(1e-5),
+            relu: attr_i(n, "relu") == Some(1),
+        })
     }
 }
 
@@ -64,7 +73,16 @@ pub(crate) struct GctAttrs {
 
 impl GctAttrs {
     pub fn to_node(&self, name: &str, inputs: Vec<String>, output: String) -> NodeProto {
-        super::node(GCT, name, inputs, output, vec![float_attr("epsilon", self.epsilon), float_attr("epsilon_mean", self.epsilon_mean)])
+        super::node(
+            GCT,
+            name,
+            inputs,
+            output,
+            vec![
+                float_attr("epsilon", self.epsilon),
+                float_attr("epsilon_mean", self.epsilon_mean),
+            ],
+        )
     }
 
     pub fn from_node(n: &NodeProto) -> Result<Self, String> {
@@ -73,18 +91,45 @@ impl GctAttrs {
     }
 }
 
-fn build_group_norm(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
+fn build_group_norm(
+    _ctx: &ParsingContext,
+    node: &NodeProto,
+) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
     let attrs = GroupNormAttrs::from_node(node).map_err(|e| bad_node(node, e))?;
-    Ok((tract_hir::ops::expandable::expand(NormSpec { kind: NormKind::Group(attrs), isa: family(node)? }), vec![]))
+    Ok((
+        tract_hir::ops::expandable::expand(NormSpec {
+            kind: NormKind::Group(attrs),
+            isa: family(node)?,
+        }),
+        vec![],
+    ))
 }
 
-fn build_layer_norm(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
-    Ok((tract_hir::ops::expandable::expand(NormSpec { kind: NormKind::Layer(LayerNormAttrs::from_node(node)), isa: family(node)? }), vec![]))
+fn build_layer_norm(
+    _ctx: &ParsingContext,
+    node: &NodeProto,
+) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
+    Ok((
+        tract_hir::ops::expandable::expand(NormSpec {
+            kind: NormKind::Layer(LayerNormAttrs::from_node(node)),
+            isa: family(node)?,
+        }),
+        vec![],
+    ))
 }
 
-fn build_gct(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
+fn build_gct(
+    _ctx: &ParsingContext,
+    node: &NodeProto,
+) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
     let attrs = GctAttrs::from_node(node).map_err(|e| bad_node(node, e))?;
-    Ok((tract_hir::ops::expandable::expand(NormSpec { kind: NormKind::Gct(attrs), isa: family(node)? }), vec![]))
+    Ok((
+        tract_hir::ops::expandable::expand(NormSpec {
+            kind: NormKind::Gct(attrs),
+            isa: family(node)?,
+        }),
+        vec![],
+    ))
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -109,7 +154,12 @@ impl Expansion for NormSpec {
         }
     }
 
-    fn rules<'r, 'p: 'r, 's: 'r>(&'s self, s: &mut Solver<'r>, inputs: &'p [TensorProxy], outputs: &'p [TensorProxy]) -> InferenceResult {
+    fn rules<'r, 'p: 'r, 's: 'r>(
+        &'s self,
+        s: &mut Solver<'r>,
+        inputs: &'p [TensorProxy],
+        outputs: &'p [TensorProxy],
+    ) -> InferenceResult {
         // x, scale[, shift[, residual (group norm)]]; gct: x, alpha, gamma, beta.
         if inputs.len() < 2 || inputs.len() > 4 {
             bail!("{} takes 2 to 4 inputs, got {}", self.name(), inputs.len());
@@ -122,33 +172,87 @@ impl Expansion for NormSpec {
         s.equals(&inputs[0].shape, &outputs[0].shape)
     }
 
-    fn wire(&self, prefix: &str, model: &mut TypedModel, inputs: &[OutletId]) -> TractResult<TVec<OutletId>> {
+    fn wire(
+        &self,
+        prefix: &str,
+        model: &mut TypedModel,
+        inputs: &[OutletId],
+    ) -> TractResult<TVec<OutletId>> {
         let shape = fixed_shape(model, prefix, inputs[0], "normalisation")?;
         let e = |e: edge_depth_kernels::KernelError| format_err!("{prefix}: {e}");
         if let NormKind::Gct(a) = self.kind {
             ensure!(inputs.len() == 4, "{prefix}: gct takes x, alpha, gamma and beta");
-            let [n, c, ref spatial @ ..] = shape[..] else { bail!("{prefix}: gct input {shape:?} has no channel axis") };
+            let [n, c, ref spatial @ ..] = shape[..] else {
+                bail!("{prefix}: gct input {shape:?} has no channel axis")
+            };
             let param = |i: usize| constant_input(model, prefix, inputs, i).map(|(_, v)| v);
-            let k = Gct::new(n, c, spatial.iter().product(), a.epsilon, a.epsilon_mean, param(1)?, param(2)?, param(3)?, self.isa).map_err(e)?;
-            return model.wire_node(prefix, FusedNorm { kernel: NormKernel::Gct(std::sync::Arc::new(k)), shape, residual: false }, &inputs[..1]);
+            let k = Gct::new(
+                n,
+                c,
+                spatial.iter().product(),
+                a.epsilon,
+                a.epsilon_mean,
+                param(1)?,
+                param(2)?,
+                param(3)?,
+                self.isa,
+            )
+            .map_err(e)?;
+            return model.wire_node(
+                prefix,
+                FusedNorm {
+                    kernel: NormKernel::Gct(std::sync::Arc::new(k)),
+                    shape,
+                    residual: false,
+                },
+                &inputs[..1],
+            );
         }
         let gamma = constant_input(model, prefix, inputs, 1)?.1;
-        let beta = if inputs.len() >= 3 { constant_input(model, prefix, inputs, 2)?.1 } else { vec![0.0; gamma.len()] };
+        let beta = if inputs.len() >= 3 {
+            constant_input(model, prefix, inputs, 2)?.1
+        } else {
+            vec![0.0; gamma.len()]
+        };
         let mut wired: Vec<OutletId> = vec![inputs[0]];
         if inputs.len() == 4 {
-            ensure!(matches!(self.kind, NormKind::Group(_)), "{prefix}: only group norm takes a residual");
+            ensure!(
+                matches!(self.kind, NormKind::Group(_)),
+                "{prefix}: only group norm takes a residual"
+            );
             let r = model.outlet_fact(inputs[3])?.shape.as_concrete().map(|s| s.to_vec());
-            ensure!(r.as_deref() == Some(&shape[..]), "{prefix}: residual {r:?} does not match the input {shape:?}");
+            ensure!(
+                r.as_deref() == Some(&shape[..]),
+                "{prefix}: residual {r:?} does not match the input {shape:?}"
+            );
             wired.push(inputs[3]);
         }
         let kernel = match self.kind {
             NormKind::Group(a) => {
-                let [n, c, ref spatial @ ..] = shape[..] else { bail!("{prefix}: group norm input {shape:?} has no channel axis") };
-                NormKernel::Group(std::sync::Arc::new(GroupNorm::new(n, c, spatial.iter().product(), a.groups, a.epsilon, gamma, beta, a.relu, self.isa).map_err(e)?))
+                let [n, c, ref spatial @ ..] = shape[..] else {
+                    bail!("{prefix}: group norm input {shape:?} has no channel axis")
+                };
+                NormKernel::Group(std::sync::Arc::new(
+                    GroupNorm::new(
+                        n,
+                        c,
+                        spatial.iter().product(),
+                        a.groups,
+                        a.epsilon,
+                        gamma,
+                        beta,
+                        a.relu,
+                        self.isa,
+                    )
+                    .map_err(e)?,
+                ))
             }
             NormKind::Layer(a) => {
-                let cols = *shape.last().with_context(|| format!("{prefix}: layer norm of a scalar"))?;
-                NormKernel::Layer(std::sync::Arc::new(LayerNorm::new(cols, a.epsilon, gamma, beta, self.isa).map_err(e)?))
+                let cols =
+                    *shape.last().with_context(|| format!("{prefix}: layer norm of a scalar"))?;
+                NormKernel::Layer(std::sync::Arc::new(
+                    LayerNorm::new(cols, a.epsilon, gamma, beta, self.isa).map_err(e)?,
+                ))
             }
             NormKind::Gct(_) => bail!("{prefix}: gct is wired above"),
         };
@@ -207,7 +311,12 @@ impl Op for FusedNorm {
 impl EvalOp for FusedNorm {
     op_out_of_plan!();
     fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
-        ensure!(!inputs.is_empty() && inputs.len() <= 2, "{} takes one or two inputs, got {}", self.name(), inputs.len());
+        ensure!(
+            !inputs.is_empty() && inputs.len() <= 2,
+            "{} takes one or two inputs, got {}",
+            self.name(),
+            inputs.len()
+        );
         eval_on_kernel(&inputs, &self.shape, |x, y, threads| match &self.kernel {
             NormKernel::Group(k) => k.run_with_residual(x[0], x.get(1).copied(), y, threads),
             NormKernel::Layer(k) => k.run(x[0], y, threads),

@@ -31,8 +31,17 @@ impl PointwiseAttrs {
     }
 }
 
-fn build(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
-    Ok((tract_hir::ops::expandable::expand(PointwiseSpec { attrs: PointwiseAttrs::from_node(node), isa: family(node)? }), vec![]))
+fn build(
+    _ctx: &ParsingContext,
+    node: &NodeProto,
+) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
+    Ok((
+        tract_hir::ops::expandable::expand(PointwiseSpec {
+            attrs: PointwiseAttrs::from_node(node),
+            isa: family(node)?,
+        }),
+        vec![],
+    ))
 }
 
 #[derive(Debug, Clone)]
@@ -46,7 +55,12 @@ impl Expansion for PointwiseSpec {
         POINTWISE.into()
     }
 
-    fn rules<'r, 'p: 'r, 's: 'r>(&'s self, s: &mut Solver<'r>, inputs: &'p [TensorProxy], outputs: &'p [TensorProxy]) -> InferenceResult {
+    fn rules<'r, 'p: 'r, 's: 'r>(
+        &'s self,
+        s: &mut Solver<'r>,
+        inputs: &'p [TensorProxy],
+        outputs: &'p [TensorProxy],
+    ) -> InferenceResult {
         if inputs.len() < 2 || inputs.len() > 3 {
             bail!("{POINTWISE} takes 2 or 3 inputs, got {}", inputs.len());
         }
@@ -62,13 +76,26 @@ impl Expansion for PointwiseSpec {
         })
     }
 
-    fn wire(&self, prefix: &str, model: &mut TypedModel, inputs: &[OutletId]) -> TractResult<TVec<OutletId>> {
+    fn wire(
+        &self,
+        prefix: &str,
+        model: &mut TypedModel,
+        inputs: &[OutletId],
+    ) -> TractResult<TVec<OutletId>> {
         let shape = fixed_shape(model, prefix, inputs[0], "pointwise conv")?;
         let (wshape, weights) = constant_input(model, prefix, inputs, 1)?;
-        let bias = if inputs.len() == 3 { Some(constant_input(model, prefix, inputs, 2)?.1) } else { None };
+        let bias = if inputs.len() == 3 {
+            Some(constant_input(model, prefix, inputs, 2)?.1)
+        } else {
+            None
+        };
         let [n, ci, h, w] = shape[..] else { bail!("{prefix}: input {shape:?} is not NCHW") };
-        ensure!(wshape.len() == 4 && wshape[1] == ci, "{prefix}: weights {wshape:?} for {ci} input channels");
-        let kernel = Pointwise::new(ci, wshape[0], weights, bias, self.attrs.relu, self.isa).map_err(|e| format_err!("{prefix}: {e}"))?;
+        ensure!(
+            wshape.len() == 4 && wshape[1] == ci,
+            "{prefix}: weights {wshape:?} for {ci} input channels"
+        );
+        let kernel = Pointwise::new(ci, wshape[0], weights, bias, self.attrs.relu, self.isa)
+            .map_err(|e| format_err!("{prefix}: {e}"))?;
         let out_shape = vec![n, wshape[0], h, w];
         model.wire_node(prefix, OneInputOp::new(kernel, out_shape), &inputs[..1])
     }
@@ -80,7 +107,13 @@ impl OneInputKernel for Pointwise {
         let relu = if self.relu { "_relu" } else { "" };
         format!("pointwise_conv_f32_{}x{}{relu}", self.out_channels, self.in_channels)
     }
-    fn run_into(&self, x: &[f32], out_shape: &[usize], y: &mut [f32], threads: usize) -> edge_depth_kernels::Result<()> {
+    fn run_into(
+        &self,
+        x: &[f32],
+        out_shape: &[usize],
+        y: &mut [f32],
+        threads: usize,
+    ) -> edge_depth_kernels::Result<()> {
         self.run(x, out_shape[0], out_shape[2] * out_shape[3], y, threads)
     }
 }

@@ -44,8 +44,12 @@ impl ResizeAttrs {
             CoordinateMode::AlignCorners => b"align_corners",
         };
         let target = match self.target {
-            ResizeTarget::Sizes(h, w) => ints_attr(&format!("{prefix}sizes"), vec![1, 1, h as i64, w as i64]),
-            ResizeTarget::Scales(h, w) => floats_attr(&format!("{prefix}scales"), vec![1.0, 1.0, h, w]),
+            ResizeTarget::Sizes(h, w) => {
+                ints_attr(&format!("{prefix}sizes"), vec![1, 1, h as i64, w as i64])
+            }
+            ResizeTarget::Scales(h, w) => {
+                floats_attr(&format!("{prefix}scales"), vec![1.0, 1.0, h, w])
+            }
         };
         vec![string_attr(&format!("{prefix}mode"), mode), target]
     }
@@ -57,11 +61,17 @@ impl ResizeAttrs {
         let mode = match mode.s.as_slice() {
             b"align_corners" => CoordinateMode::AlignCorners,
             b"half_pixel" => CoordinateMode::HalfPixel,
-            other => return Err(format!("unknown {prefix}mode {:?}", String::from_utf8_lossy(other))),
+            other => {
+                return Err(format!("unknown {prefix}mode {:?}", String::from_utf8_lossy(other)))
+            }
         };
         let target = match (get("sizes"), get("scales")) {
-            (Some(s), _) if s.ints.len() == 4 && s.ints.iter().all(|&d| d > 0) => ResizeTarget::Sizes(s.ints[2] as usize, s.ints[3] as usize),
-            (None, Some(s)) if s.floats.len() == 4 && s.floats[2] > 0.0 && s.floats[3] > 0.0 => ResizeTarget::Scales(s.floats[2], s.floats[3]),
+            (Some(s), _) if s.ints.len() == 4 && s.ints.iter().all(|&d| d > 0) => {
+                ResizeTarget::Sizes(s.ints[2] as usize, s.ints[3] as usize)
+            }
+            (None, Some(s)) if s.floats.len() == 4 && s.floats[2] > 0.0 && s.floats[3] > 0.0 => {
+                ResizeTarget::Scales(s.floats[2], s.floats[3])
+            }
             _ => return Err(format!("no 4-d positive {prefix}sizes or {prefix}scales")),
         };
         Ok(Some(ResizeAttrs { mode, target }))
@@ -71,18 +81,26 @@ impl ResizeAttrs {
     pub fn output(&self, h: usize, w: usize) -> (usize, usize) {
         match self.target {
             ResizeTarget::Sizes(oh, ow) => (oh, ow),
-            ResizeTarget::Scales(sh, sw) => ((h as f32 * sh).floor() as usize, (w as f32 * sw).floor() as usize),
+            ResizeTarget::Scales(sh, sw) => {
+                ((h as f32 * sh).floor() as usize, (w as f32 * sw).floor() as usize)
+            }
         }
     }
 
     /// The kernel for `planes` planes of h x w on `isa`.
     pub fn kernel(&self, planes: usize, h: usize, w: usize, isa: Isa) -> TractResult<Bilinear> {
-        Bilinear::new(planes, (h, w), self.output(h, w), self.mode, isa).map_err(|e| format_err!("{e}"))
+        Bilinear::new(planes, (h, w), self.output(h, w), self.mode, isa)
+            .map_err(|e| format_err!("{e}"))
     }
 }
 
-fn build(_ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
-    let attrs = ResizeAttrs::from_attributes(node, "").map_err(|e| bad_node(node, e))?.ok_or_else(|| bad_node(node, "no mode attribute"))?;
+fn build(
+    _ctx: &ParsingContext,
+    node: &NodeProto,
+) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
+    let attrs = ResizeAttrs::from_attributes(node, "")
+        .map_err(|e| bad_node(node, e))?
+        .ok_or_else(|| bad_node(node, "no mode attribute"))?;
     Ok((tract_hir::ops::expandable::expand(ResizeSpec { attrs, isa: family(node)? }), vec![]))
 }
 
@@ -97,7 +115,12 @@ impl Expansion for ResizeSpec {
         RESIZE.into()
     }
 
-    fn rules<'r, 'p: 'r, 's: 'r>(&'s self, s: &mut Solver<'r>, inputs: &'p [TensorProxy], outputs: &'p [TensorProxy]) -> InferenceResult {
+    fn rules<'r, 'p: 'r, 's: 'r>(
+        &'s self,
+        s: &mut Solver<'r>,
+        inputs: &'p [TensorProxy],
+        outputs: &'p [TensorProxy],
+    ) -> InferenceResult {
         check_input_arity(inputs, 1)?;
         check_output_arity(outputs, 1)?;
         s.equals(&inputs[0].datum_type, f32::datum_type())?;
@@ -106,14 +129,30 @@ impl Expansion for ResizeSpec {
         s.given(&inputs[0].shape, move |s, shape| {
             let (Ok(h), Ok(w)) = (shape[2].to_usize(), shape[3].to_usize()) else { return Ok(()) };
             let (oh, ow) = self.attrs.output(h, w);
-            s.equals(&outputs[0].shape, ShapeFactoid::from(vec![shape[0].clone(), shape[1].clone(), oh.to_dim(), ow.to_dim()]))
+            s.equals(
+                &outputs[0].shape,
+                ShapeFactoid::from(vec![
+                    shape[0].clone(),
+                    shape[1].clone(),
+                    oh.to_dim(),
+                    ow.to_dim(),
+                ]),
+            )
         })
     }
 
-    fn wire(&self, prefix: &str, model: &mut TypedModel, inputs: &[OutletId]) -> TractResult<TVec<OutletId>> {
+    fn wire(
+        &self,
+        prefix: &str,
+        model: &mut TypedModel,
+        inputs: &[OutletId],
+    ) -> TractResult<TVec<OutletId>> {
         let shape = fixed_shape(model, prefix, inputs[0], "resize")?;
         let (oh, ow) = self.attrs.output(shape[2], shape[3]);
-        let kernel = self.attrs.kernel(shape[0] * shape[1], shape[2], shape[3], self.isa).with_context(|| prefix.to_string())?;
+        let kernel = self
+            .attrs
+            .kernel(shape[0] * shape[1], shape[2], shape[3], self.isa)
+            .with_context(|| prefix.to_string())?;
         model.wire_node(prefix, OneInputOp::new(kernel, vec![shape[0], shape[1], oh, ow]), inputs)
     }
 }
@@ -123,7 +162,13 @@ impl OneInputKernel for Bilinear {
     fn label(&self) -> String {
         "separable_bilinear_f32".into()
     }
-    fn run_into(&self, x: &[f32], _: &[usize], y: &mut [f32], threads: usize) -> edge_depth_kernels::Result<()> {
+    fn run_into(
+        &self,
+        x: &[f32],
+        _: &[usize],
+        y: &mut [f32],
+        threads: usize,
+    ) -> edge_depth_kernels::Result<()> {
         self.run(x, y, threads)
     }
 }

@@ -58,7 +58,9 @@ impl<'a> Shapes<'a> {
         let model = self.model;
         let analysed = self.analysed.get_or_insert_with(|| tract_shapes(model));
         match (declared, analysed.get(name).cloned()) {
-            (Some(d), Some(a)) if d.len() == a.len() => Some(d.iter().zip(&a).map(|(x, y)| x.or(*y)).collect()),
+            (Some(d), Some(a)) if d.len() == a.len() => {
+                Some(d.iter().zip(&a).map(|(x, y)| x.or(*y)).collect())
+            }
             (Some(d), _) => Some(d),
             (None, a) => a,
         }
@@ -106,7 +108,8 @@ fn tract_shapes(model: &ModelProto) -> HashMap<String, Dims> {
             if o.fact.shape.is_open() {
                 continue;
             }
-            let dims = o.fact.shape.dims().map(|d| d.concretize().and_then(|d| d.to_i64().ok())).collect();
+            let dims =
+                o.fact.shape.dims().map(|d| d.concretize().and_then(|d| d.to_i64().ok())).collect();
             out.insert(label.to_string(), dims);
         }
     }
@@ -134,7 +137,8 @@ pub(crate) fn plan(model: &ModelProto) -> Result<Vec<Plan>> {
     for o in &graph.output {
         *readers.entry(o.name.clone()).or_default() += 1;
     }
-    let inits: HashMap<&str, &TensorProto> = graph.initializer.iter().map(|t| (t.name.as_str(), t)).collect();
+    let inits: HashMap<&str, &TensorProto> =
+        graph.initializer.iter().map(|t| (t.name.as_str(), t)).collect();
     // a MatMul is only worth the (possibly costly) shape analysis if it reads a Concat
     let candidates: Vec<usize> = graph
         .node
@@ -147,9 +151,9 @@ pub(crate) fn plan(model: &ModelProto) -> Result<Vec<Plan>> {
                 && n.output.len() == 1
                 && !n.output[0].is_empty()
                 && inits.contains_key(n.input[1].as_str())
-                && producer
-                    .get(n.input[0].as_str())
-                    .is_some_and(|&p| graph.node[p].op_type == "Concat" && is_standard(&graph.node[p]))
+                && producer.get(n.input[0].as_str()).is_some_and(|&p| {
+                    graph.node[p].op_type == "Concat" && is_standard(&graph.node[p])
+                })
                 && readers.get(&n.input[0]).copied() == Some(1)
         })
         .map(|(i, _)| i)
@@ -164,7 +168,9 @@ pub(crate) fn plan(model: &ModelProto) -> Result<Vec<Plan>> {
         let mm = &graph.node[i];
         let Some(&ci) = producer.get(mm.input[0].as_str()) else { continue };
         let concat = &graph.node[ci];
-        let Some(w) = inits.get(mm.input[1].as_str()).and_then(|p| Tensor::from_proto(p)) else { continue };
+        let Some(w) = inits.get(mm.input[1].as_str()).and_then(|p| Tensor::from_proto(p)) else {
+            continue;
+        };
         let Data::F32(wv) = &w.data else { continue };
         if w.rank() != 2 {
             continue;
@@ -176,7 +182,8 @@ pub(crate) fn plan(model: &ModelProto) -> Result<Vec<Plan>> {
         }
         let Some(axis) = attr_i(concat, "axis") else { continue };
         if axis != -1 {
-            let rank = shapes.rank(&mm.input[0]).or_else(|| parts.iter().find_map(|p| shapes.rank(p)));
+            let rank =
+                shapes.rank(&mm.input[0]).or_else(|| parts.iter().find_map(|p| shapes.rank(p)));
             let Some(rank) = rank else { continue };
             if rank < 2 || (axis != rank as i64 - 1 && axis != -1) {
                 continue;
@@ -189,7 +196,10 @@ pub(crate) fn plan(model: &ModelProto) -> Result<Vec<Plan>> {
             let known: i64 = sizes.iter().flatten().sum();
             sizes[unknown[0]] = Some(k as i64 - known);
         }
-        let Some(sizes) = sizes.into_iter().map(|s| s.filter(|&s| s > 0).map(|s| s as usize)).collect::<Option<Vec<usize>>>()
+        let Some(sizes) = sizes
+            .into_iter()
+            .map(|s| s.filter(|&s| s > 0).map(|s| s as usize))
+            .collect::<Option<Vec<usize>>>()
         else {
             continue;
         };
@@ -200,12 +210,16 @@ pub(crate) fn plan(model: &ModelProto) -> Result<Vec<Plan>> {
         let mut sources: Vec<(String, bool)> = vec![];
         for (p, &size) in parts.iter().zip(&sizes) {
             let pre_expand = producer.get(p.as_str()).map(|&e| &graph.node[e]).filter(|e| {
-                e.op_type == "Expand" && is_standard(e) && e.input.len() == 2 && !e.input[0].is_empty()
+                e.op_type == "Expand"
+                    && is_standard(e)
+                    && e.input.len() == 2
+                    && !e.input[0].is_empty()
             });
             let unexpanded = pre_expand.and_then(|e| {
                 let src = &e.input[0];
                 let dims = shapes.dims(src)?;
-                (!dims.is_empty() && dims.last().copied().flatten() == Some(size as i64)).then(|| src.clone())
+                (!dims.is_empty() && dims.last().copied().flatten() == Some(size as i64))
+                    .then(|| src.clone())
             });
             match unexpanded {
                 Some(src) => sources.push((src, true)),
@@ -240,7 +254,8 @@ pub(crate) fn plan(model: &ModelProto) -> Result<Vec<Plan>> {
         let mut acc = partials[0].clone();
         for (j, p) in partials.iter().enumerate().skip(1) {
             let last = j == partials.len() - 1;
-            let sum = if last { out_name.clone() } else { names.fresh(&format!("{out_name}_sum{j}")) };
+            let sum =
+                if last { out_name.clone() } else { names.fresh(&format!("{out_name}_sum{j}")) };
             nodes.push(NodeProto {
                 name: names.fresh(&format!("{base}_sum{j}")),
                 op_type: "Add".into(),
@@ -259,7 +274,8 @@ pub(crate) fn plan(model: &ModelProto) -> Result<Vec<Plan>> {
 /// left for dead code elimination.
 pub(crate) fn apply(graph: &mut GraphProto, plans: Vec<Plan>) -> usize {
     let count = plans.len();
-    let mut by_index: HashMap<usize, Plan> = plans.into_iter().map(|p| (p.matmul_index, p)).collect();
+    let mut by_index: HashMap<usize, Plan> =
+        plans.into_iter().map(|p| (p.matmul_index, p)).collect();
     let old = std::mem::take(&mut graph.node);
     for (i, node) in old.into_iter().enumerate() {
         match by_index.remove(&i) {

@@ -68,7 +68,8 @@ fn req<'a>(inputs: &'a [Option<Rc<Tensor>>], i: usize) -> std::result::Result<&'
 }
 
 fn ints_of(t: &Tensor, what: &str) -> std::result::Result<Vec<i64>, String> {
-    t.as_i64s().ok_or_else(|| format!("{what} must be an integer tensor, got {}", t.data.type_name()))
+    t.as_i64s()
+        .ok_or_else(|| format!("{what} must be an integer tensor, got {}", t.data.type_name()))
 }
 
 fn one(t: Tensor) -> Eval {
@@ -88,7 +89,9 @@ pub(crate) fn eval(node: &NodeProto, inputs: &[Option<Rc<Tensor>>]) -> Eval {
         "Slice" => slice(node, inputs),
         "Cast" => cast(node, inputs),
         "Transpose" => transpose(node, inputs),
-        "Add" | "Sub" | "Mul" | "Div" | "Pow" => binary(&node.op_type, req(inputs, 0)?, req(inputs, 1)?),
+        "Add" | "Sub" | "Mul" | "Div" | "Pow" => {
+            binary(&node.op_type, req(inputs, 0)?, req(inputs, 1)?)
+        }
         "Sqrt" => sqrt(req(inputs, 0)?),
         "Neg" => neg(req(inputs, 0)?),
         "ConstantOfShape" => constant_of_shape(node, inputs),
@@ -145,7 +148,10 @@ pub(crate) fn resolve_reshape(
             out.push(1);
         } else if d == 0 && !allowzero {
             let Some(&copied) = input.get(i) else {
-                return Err(format!("shape {spec:?}: 0 at position {i} but the input {input:?} has rank {}", input.len()));
+                return Err(format!(
+                    "shape {spec:?}: 0 at position {i} but the input {input:?} has rank {}",
+                    input.len()
+                ));
             };
             out.push(copied);
         } else if d < 0 {
@@ -155,7 +161,8 @@ pub(crate) fn resolve_reshape(
         }
     }
     if let Some(i) = infer {
-        let known: usize = out.iter().enumerate().filter(|(j, _)| *j != i).map(|(_, d)| *d).product();
+        let known: usize =
+            out.iter().enumerate().filter(|(j, _)| *j != i).map(|(_, d)| *d).product();
         if known == 0 || n % known != 0 {
             return Err(format!("cannot reshape {input:?} ({n} elements) to {spec:?}"));
         }
@@ -176,8 +183,11 @@ fn shape(node: &NodeProto, inputs: &[Option<Rc<Tensor>>]) -> Eval {
     };
     let start = clamp(attr_i(node, "start").unwrap_or(0));
     let end = clamp(attr_i(node, "end").unwrap_or(r));
-    let dims: Vec<i64> =
-        if start < end { data.shape[start..end].iter().map(|&d| d as i64).collect() } else { vec![] };
+    let dims: Vec<i64> = if start < end {
+        data.shape[start..end].iter().map(|&d| d as i64).collect()
+    } else {
+        vec![]
+    };
     one(Tensor::i64(vec![dims.len()], dims))
 }
 
@@ -210,7 +220,10 @@ fn gather(node: &NodeProto, inputs: &[Option<Rc<Tensor>>]) -> Eval {
     one(Tensor::new(shape, data.data.take(&idx)))
 }
 
-fn axes_of(node: &NodeProto, inputs: &[Option<Rc<Tensor>>]) -> std::result::Result<Option<Vec<i64>>, String> {
+fn axes_of(
+    node: &NodeProto,
+    inputs: &[Option<Rc<Tensor>>],
+) -> std::result::Result<Option<Vec<i64>>, String> {
     if let Some(t) = input(inputs, 1) {
         return Ok(Some(ints_of(t, "axes")?));
     }
@@ -259,7 +272,8 @@ fn squeeze(node: &NodeProto, inputs: &[Option<Rc<Tensor>>]) -> Eval {
         }
         None => (0..data.rank()).filter(|&i| data.shape[i] == 1).collect(),
     };
-    let shape = data.shape.iter().enumerate().filter(|(i, _)| !axes.contains(i)).map(|(_, &d)| d).collect();
+    let shape =
+        data.shape.iter().enumerate().filter(|(i, _)| !axes.contains(i)).map(|(_, &d)| d).collect();
     one(Tensor::new(shape, data.data.clone()))
 }
 
@@ -277,7 +291,10 @@ fn concat(node: &NodeProto, inputs: &[Option<Rc<Tensor>>]) -> Eval {
     for p in &parts {
         let same = p.rank() == rank && (0..rank).all(|i| i == axis || p.shape[i] == first.shape[i]);
         if !same {
-            return Err(format!("cannot concatenate {:?} with {:?} along axis {axis}", first.shape, p.shape));
+            return Err(format!(
+                "cannot concatenate {:?} with {:?} along axis {axis}",
+                first.shape, p.shape
+            ));
         }
         if p.data.dtype() != first.data.dtype() {
             return Err("inputs of different element types".into());
@@ -324,7 +341,8 @@ fn slice(node: &NodeProto, inputs: &[Option<Rc<Tensor>>]) -> Eval {
         };
         (starts, ends, axes, steps)
     } else {
-        let (Some(starts), Some(ends)) = (attr_ints(node, "starts"), attr_ints(node, "ends")) else {
+        let (Some(starts), Some(ends)) = (attr_ints(node, "starts"), attr_ints(node, "ends"))
+        else {
             return Err("Slice without starts/ends".into());
         };
         let axes = attr_ints(node, "axes").unwrap_or_else(|| (0..starts.len() as i64).collect());
@@ -360,12 +378,20 @@ fn slice(node: &NodeProto, inputs: &[Option<Rc<Tensor>>]) -> Eval {
             let s = s.clamp(0, dim);
             let e = e.clamp(0, dim);
             plan[ax] = (s, step, 0);
-            if e > s { (e - s + step - 1) / step } else { 0 }
+            if e > s {
+                (e - s + step - 1) / step
+            } else {
+                0
+            }
         } else {
             let s = s.clamp(0, dim - 1);
             let e = e.clamp(-1, dim - 1);
             plan[ax] = (s, step, 0);
-            if s > e { (s - e + (-step) - 1) / (-step) } else { 0 }
+            if s > e {
+                (s - e + (-step) - 1) / (-step)
+            } else {
+                0
+            }
         };
         plan[ax].2 = count as usize;
     }
@@ -482,10 +508,12 @@ fn binary(op: &str, a: &Tensor, b: &Tensor) -> Eval {
             let y = b.as_f64s();
             Data::F32(ia.iter().zip(&ib).map(|(&i, &j)| x[i].powf(y[j] as f32)).collect())
         }
-        (Data::I64(x), Data::I64(y)) => match int_binary(op, ia.iter().zip(&ib).map(|(&i, &j)| (x[i], y[j]))) {
-            Some(v) => Data::I64(v),
-            None => return Ok(None),
-        },
+        (Data::I64(x), Data::I64(y)) => {
+            match int_binary(op, ia.iter().zip(&ib).map(|(&i, &j)| (x[i], y[j]))) {
+                Some(v) => Data::I64(v),
+                None => return Ok(None),
+            }
+        }
         (Data::I32(x), Data::I32(y)) => {
             match int_binary(op, ia.iter().zip(&ib).map(|(&i, &j)| (x[i] as i64, y[j] as i64))) {
                 Some(v) if v.iter().all(|&e| i32::try_from(e).is_ok()) => {
@@ -664,7 +692,11 @@ fn batch_norm(node: &NodeProto, inputs: &[Option<Rc<Tensor>>]) -> Eval {
     if training && node.output.len() > 1 {
         let (Some(im), Some(iv)) = (in_mean, in_var) else { return Ok(None) };
         let run = |input: &[f64], cur: &[f64]| -> Vec<f32> {
-            input.iter().zip(cur).map(|(&i, &c)| (i * momentum + c * (1.0 - momentum)) as f32).collect()
+            input
+                .iter()
+                .zip(cur)
+                .map(|(&i, &c)| (i * momentum + c * (1.0 - momentum)) as f32)
+                .collect()
         };
         outs.push(Tensor::f32(vec![c], run(&im, &mean)));
         outs.push(Tensor::f32(vec![c], run(&iv, &var)));

@@ -66,10 +66,8 @@ impl PrepareReport {
 /// Prepares `model` in place for tract. See the module documentation.
 pub fn prepare(model: &mut ModelProto) -> Result<PrepareReport> {
     let mut report = PrepareReport::default();
-    let graph = model
-        .graph
-        .as_mut()
-        .ok_or_else(|| Error::Prepare("the model has no graph".to_string()))?;
+    let graph =
+        model.graph.as_mut().ok_or_else(|| Error::Prepare("the model has no graph".to_string()))?;
     report.nodes_before = graph.node.len();
 
     fold_constants(graph, &mut report)?;
@@ -83,10 +81,8 @@ pub fn prepare(model: &mut ModelProto) -> Result<PrepareReport> {
         report.rewritten_concat_matmuls = concat_matmul::apply(graph, plans);
     }
 
-    let graph = model
-        .graph
-        .as_mut()
-        .ok_or_else(|| Error::Prepare("the model has no graph".to_string()))?;
+    let graph =
+        model.graph.as_mut().ok_or_else(|| Error::Prepare("the model has no graph".to_string()))?;
     remove_dead(graph, &mut report);
     report.nodes_after = graph.node.len();
     Ok(report)
@@ -147,7 +143,8 @@ fn fold_constants(graph: &mut GraphProto, report: &mut PrepareReport) -> Result<
             consts.insert(init.name.clone(), Rc::new(t));
         }
     }
-    let initializer_names: HashSet<String> = graph.initializer.iter().map(|i| i.name.clone()).collect();
+    let initializer_names: HashSet<String> =
+        graph.initializer.iter().map(|i| i.name.clone()).collect();
     let mut folded_order: Vec<String> = vec![];
     let mut kept = Vec::with_capacity(graph.node.len());
     for node in std::mem::take(&mut graph.node) {
@@ -168,8 +165,11 @@ fn fold_constants(graph: &mut GraphProto, report: &mut PrepareReport) -> Result<
             kept.push(node);
             continue;
         }
-        let inputs: Vec<Option<Rc<tensor::Tensor>>> =
-            node.input.iter().map(|i| if i.is_empty() { None } else { consts.get(i).cloned() }).collect();
+        let inputs: Vec<Option<Rc<tensor::Tensor>>> = node
+            .input
+            .iter()
+            .map(|i| if i.is_empty() { None } else { consts.get(i).cloned() })
+            .collect();
         let outputs = fold::eval(&node, &inputs).map_err(|reason| {
             Error::Prepare(format!("node '{}' ({}): {reason}", node_label(&node), node.op_type))
         })?;

@@ -168,7 +168,9 @@ impl Tensor {
                     }
                     Data::I64(
                         raw.chunks_exact(8)
-                            .map(|c| i64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]))
+                            .map(|c| {
+                                i64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]])
+                            })
                             .collect(),
                     )
                 } else {
@@ -279,9 +281,18 @@ mod overflow_tests {
     fn shapes_whose_element_count_overflows_are_not_constants() {
         assert_eq!(numel(&[1 << 40, 1 << 40]), usize::MAX);
         assert_eq!(numel(&[2, 3, 4]), 24);
-        let p = TensorProto { dims: vec![1 << 40, 1 << 40, 0], data_type: DT_FLOAT, ..Default::default() };
+        let p = TensorProto {
+            dims: vec![1 << 40, 1 << 40, 0],
+            data_type: DT_FLOAT,
+            ..Default::default()
+        };
         assert!(Tensor::from_proto(&p).is_none());
-        let p = TensorProto { dims: vec![1 << 62], data_type: DT_FLOAT, raw_data: vec![0; 4], ..Default::default() };
+        let p = TensorProto {
+            dims: vec![1 << 62],
+            data_type: DT_FLOAT,
+            raw_data: vec![0; 4],
+            ..Default::default()
+        };
         assert!(Tensor::from_proto(&p).is_none());
     }
 }

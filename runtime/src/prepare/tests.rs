@@ -41,18 +41,39 @@ fn a_int(name: &str, i: i64) -> AttributeProto {
 }
 
 fn a_float(name: &str, f: f32) -> AttributeProto {
-    AttributeProto { name: name.into(), r#type: AttributeType::Float as i32, f, ..Default::default() }
+    AttributeProto {
+        name: name.into(),
+        r#type: AttributeType::Float as i32,
+        f,
+        ..Default::default()
+    }
 }
 
 fn a_ints(name: &str, ints: &[i64]) -> AttributeProto {
-    AttributeProto { name: name.into(), r#type: AttributeType::Ints as i32, ints: ints.to_vec(), ..Default::default() }
+    AttributeProto {
+        name: name.into(),
+        r#type: AttributeType::Ints as i32,
+        ints: ints.to_vec(),
+        ..Default::default()
+    }
 }
 
 fn a_tensor(name: &str, t: TensorProto) -> AttributeProto {
-    AttributeProto { name: name.into(), r#type: AttributeType::Tensor as i32, t: Some(t), ..Default::default() }
+    AttributeProto {
+        name: name.into(),
+        r#type: AttributeType::Tensor as i32,
+        t: Some(t),
+        ..Default::default()
+    }
 }
 
-fn node(op: &str, name: &str, inputs: &[&str], outputs: &[&str], attrs: Vec<AttributeProto>) -> NodeProto {
+fn node(
+    op: &str,
+    name: &str,
+    inputs: &[&str],
+    outputs: &[&str],
+    attrs: Vec<AttributeProto>,
+) -> NodeProto {
     NodeProto {
         op_type: op.into(),
         name: name.into(),
@@ -83,7 +104,10 @@ fn value_info(name: &str, dims: &[i64]) -> ValueInfoProto {
                 shape: Some(TensorShapeProto {
                     dim: dims
                         .iter()
-                        .map(|&d| Dimension { value: Some(dimension::Value::DimValue(d)), ..Default::default() })
+                        .map(|&d| Dimension {
+                            value: Some(dimension::Value::DimValue(d)),
+                            ..Default::default()
+                        })
                         .collect(),
                 }),
             })),
@@ -111,8 +135,13 @@ fn uniform(rng: &mut StdRng, n: usize, scale: f32) -> Vec<f32> {
 // ---------------------------------------------------------------- tract helpers
 
 /// Loads, optimises and makes runnable; the error text of the first failing stage otherwise.
-fn tract_load(bytes: &[u8], input_shape: &[usize]) -> std::result::Result<Arc<TypedRunnableModel>, String> {
-    let model = tract_onnx::onnx().model_for_read(&mut &bytes[..]).map_err(|e| format!("model_for_read: {e:#}"))?;
+fn tract_load(
+    bytes: &[u8],
+    input_shape: &[usize],
+) -> std::result::Result<Arc<TypedRunnableModel>, String> {
+    let model = tract_onnx::onnx()
+        .model_for_read(&mut &bytes[..])
+        .map_err(|e| format!("model_for_read: {e:#}"))?;
     let model = model
         .with_input_fact(0, f32::fact(input_shape.to_vec()).into())
         .map_err(|e| format!("with_input_fact: {e:#}"))?;
@@ -163,9 +192,21 @@ fn stdconv_fixture(w: &[f32]) -> ModelProto {
     let nodes = vec![
         node("Shape", &n("Shape"), &[wname], &[&o("Shape")], vec![]),
         const_i64(&n("Constant"), &[], &[0]),
-        node("Gather", &n("Gather"), &[&o("Shape"), &o("Constant")], &[&o("Gather")], vec![a_int("axis", 0)]),
+        node(
+            "Gather",
+            &n("Gather"),
+            &[&o("Shape"), &o("Constant")],
+            &[&o("Gather")],
+            vec![a_int("axis", 0)],
+        ),
         const_i64(&n("Constant_1"), &[1], &[0]),
-        node("Unsqueeze", &n("Unsqueeze"), &[&o("Gather"), &o("Constant_1")], &[&o("Unsqueeze")], vec![]),
+        node(
+            "Unsqueeze",
+            &n("Unsqueeze"),
+            &[&o("Gather"), &o("Constant_1")],
+            &[&o("Unsqueeze")],
+            vec![],
+        ),
         const_i64(&n("Constant_2"), &[1], &[1]),
         const_i64(&n("Constant_3"), &[1], &[-1]),
         node(
@@ -175,7 +216,13 @@ fn stdconv_fixture(w: &[f32]) -> ModelProto {
             &[&o("Concat")],
             vec![a_int("axis", 0)],
         ),
-        node("Reshape", &n("Reshape"), &[wname, &o("Concat")], &[&o("Reshape")], vec![a_int("allowzero", 0)]),
+        node(
+            "Reshape",
+            &n("Reshape"),
+            &[wname, &o("Concat")],
+            &[&o("Reshape")],
+            vec![a_int("allowzero", 0)],
+        ),
         const_f32(&n("Constant_4"), &[SC_OUT as i64], &ones),
         const_f32(&n("Constant_5"), &[SC_OUT as i64], &zeros),
         const_f32(&n("Constant_6"), &[SC_OUT as i64], &zeros),
@@ -183,8 +230,18 @@ fn stdconv_fixture(w: &[f32]) -> ModelProto {
         node(
             "BatchNormalization",
             &n("BatchNormalization"),
-            &[&o("Reshape"), &o("Constant_4"), &o("Constant_5"), &o("Constant_6"), &o("Constant_7")],
-            &[&o("BatchNormalization"), &format!("{s}/BatchNormalization_output_1"), &format!("{s}/BatchNormalization_output_2")],
+            &[
+                &o("Reshape"),
+                &o("Constant_4"),
+                &o("Constant_5"),
+                &o("Constant_6"),
+                &o("Constant_7"),
+            ],
+            &[
+                &o("BatchNormalization"),
+                &format!("{s}/BatchNormalization_output_1"),
+                &format!("{s}/BatchNormalization_output_2"),
+            ],
             vec![a_float("epsilon", 1e-8), a_float("momentum", 1.0), a_int("training_mode", 1)],
         ),
         node("Shape", &n("Shape_1"), &[wname], &[&o("Shape_1")], vec![]),
@@ -212,7 +269,11 @@ fn stdconv_fixture(w: &[f32]) -> ModelProto {
     let graph = GraphProto {
         name: "main_graph".into(),
         node: nodes,
-        initializer: vec![raw_f32(wname, &[SC_OUT as i64, SC_IN as i64, SC_K as i64, SC_K as i64], w)],
+        initializer: vec![raw_f32(
+            wname,
+            &[SC_OUT as i64, SC_IN as i64, SC_K as i64, SC_K as i64],
+            w,
+        )],
         input: vec![value_info("input", &[1, SC_IN as i64, SC_HW as i64, SC_HW as i64])],
         output: vec![value_info("output", &[1, SC_OUT as i64, SC_HW as i64, SC_HW as i64])],
         ..Default::default()
@@ -246,7 +307,8 @@ fn stdconv_reference(x: &[f32], w: &[f32]) -> Vec<f64> {
                                 continue;
                             }
                             let xv = x[(i * SC_HW + yr as usize) * SC_HW + yc as usize] as f64;
-                            let wv = ws[((o * SC_IN + i) * SC_K + kr as usize) * SC_K + kc as usize];
+                            let wv =
+                                ws[((o * SC_IN + i) * SC_K + kr as usize) * SC_K + kc as usize];
                             acc += xv * wv;
                         }
                     }
@@ -279,7 +341,10 @@ fn stdconv_fixture_fails_raw_and_runs_prepared() {
     assert_eq!(graph.node.len(), 1, "only the Conv is left");
     assert_eq!(graph.node[0].op_type, "Conv");
     assert_eq!(graph.node[0].name, "/stem/conv/Conv");
-    assert_eq!(graph.node[0].input[1], "/stem/conv/Reshape_1_output_0", "folded value keeps its name");
+    assert_eq!(
+        graph.node[0].input[1], "/stem/conv/Reshape_1_output_0",
+        "folded value keeps its name"
+    );
     assert_eq!(graph.initializer.len(), 1, "the raw weight is gone, the standardised one is in");
     assert_eq!(prepared.opset_import, stdconv_fixture(&w).opset_import);
 
@@ -321,7 +386,13 @@ fn readout_fixture(kind: Readout, w: &[f32], b: &[f32]) -> ModelProto {
     let readout = match kind {
         Readout::GatherShapeExpand => {
             nodes.push(const_i64(&n("Constant_4"), &[], &[0]));
-            nodes.push(node("Gather", &n("Gather"), &["tokens", &o("Constant_4")], &[&o("Gather")], vec![a_int("axis", 1)]));
+            nodes.push(node(
+                "Gather",
+                &n("Gather"),
+                &["tokens", &o("Constant_4")],
+                &[&o("Gather")],
+                vec![a_int("axis", 1)],
+            ));
             o("Gather")
         }
         Readout::SliceConstExpandSwapped => {
@@ -337,12 +408,24 @@ fn readout_fixture(kind: Readout, w: &[f32], b: &[f32]) -> ModelProto {
                 vec![],
             ));
             nodes.push(const_i64(&n("Constant_8"), &[1], &[1]));
-            nodes.push(node("Squeeze", &n("Squeeze"), &[&o("Slice_1"), &o("Constant_8")], &[&o("Squeeze")], vec![]));
+            nodes.push(node(
+                "Squeeze",
+                &n("Squeeze"),
+                &[&o("Slice_1"), &o("Constant_8")],
+                &[&o("Squeeze")],
+                vec![],
+            ));
             o("Squeeze")
         }
     };
     nodes.push(const_i64(&n("Constant_9"), &[1], &[1]));
-    nodes.push(node("Unsqueeze", &n("Unsqueeze"), &[&readout, &o("Constant_9")], &[&o("Unsqueeze")], vec![]));
+    nodes.push(node(
+        "Unsqueeze",
+        &n("Unsqueeze"),
+        &[&readout, &o("Constant_9")],
+        &[&o("Unsqueeze")],
+        vec![],
+    ));
     let shape_name = match kind {
         Readout::GatherShapeExpand => {
             nodes.push(node("Shape", &n("Shape"), &[&o("Slice")], &[&o("Shape")], vec![]));
@@ -353,20 +436,44 @@ fn readout_fixture(kind: Readout, w: &[f32], b: &[f32]) -> ModelProto {
             o("Constant_10")
         }
     };
-    nodes.push(node("Expand", &n("Expand"), &[&o("Unsqueeze"), &shape_name], &[&o("Expand")], vec![]));
+    nodes.push(node(
+        "Expand",
+        &n("Expand"),
+        &[&o("Unsqueeze"), &shape_name],
+        &[&o("Expand")],
+        vec![],
+    ));
     let (cat_inputs, axis) = match kind {
         Readout::GatherShapeExpand => ([o("Slice"), o("Expand")], -1),
         Readout::SliceConstExpandSwapped => ([o("Expand"), o("Slice")], 2),
     };
-    nodes.push(node("Concat", &n("Concat"), &[&cat_inputs[0], &cat_inputs[1]], &[&o("Concat")], vec![a_int("axis", axis)]));
+    nodes.push(node(
+        "Concat",
+        &n("Concat"),
+        &[&cat_inputs[0], &cat_inputs[1]],
+        &[&o("Concat")],
+        vec![a_int("axis", axis)],
+    ));
     let wname = "onnx::MatMul_1234";
     let bname = "scratch.act_postprocess1.readout_oper.project.0.bias";
-    nodes.push(node("MatMul", &format!("{s}/project/project.0/MatMul"), &[&o("Concat"), wname], &["/mm_out"], vec![]));
+    nodes.push(node(
+        "MatMul",
+        &format!("{s}/project/project.0/MatMul"),
+        &[&o("Concat"), wname],
+        &["/mm_out"],
+        vec![],
+    ));
     let add_inputs = match kind {
         Readout::GatherShapeExpand => [bname, "/mm_out"],
         Readout::SliceConstExpandSwapped => ["/mm_out", bname],
     };
-    nodes.push(node("Add", &format!("{s}/project/project.0/Add"), &add_inputs, &["/lin_out"], vec![]));
+    nodes.push(node(
+        "Add",
+        &format!("{s}/project/project.0/Add"),
+        &add_inputs,
+        &["/lin_out"],
+        vec![],
+    ));
     // F.gelu (exact) at opset 17: x * 0.5 * (1 + erf(x / sqrt(2)))
     let g = |k: &str| format!("{s}/project/project.1/{k}");
     let go = |k: &str| format!("{s}/project/project.1/{k}_output_0");
@@ -471,7 +578,10 @@ fn readout_case(kind: Readout, seed: u64) {
     let graph = prepared.graph.as_ref().expect("graph");
     assert!(!graph.node.iter().any(|n| n.op_type == "Concat" || n.op_type == "Expand"));
     assert_eq!(graph.node.iter().filter(|n| n.op_type == "MatMul").count(), 2);
-    assert!(graph.node.iter().any(|n| n.output.iter().any(|o| o == "/mm_out")), "MatMul output name kept");
+    assert!(
+        graph.node.iter().any(|n| n.output.iter().any(|o| o == "/mm_out")),
+        "MatMul output name kept"
+    );
     assert!(graph.node.iter().any(|n| n.name.ends_with("project.0/Add")), "bias Add kept");
     assert_eq!(graph.output[0].name, "features");
 
@@ -533,7 +643,8 @@ fn plain_graph_passes_through_unchanged() {
     assert_eq!(bytes, raw);
     let x = uniform(&mut rng, 48, 1.0);
     let a = tract_run(&tract_load(&raw, &[1, 3, 4, 4]).expect("raw loads"), &[1, 3, 4, 4], &x);
-    let b = tract_run(&tract_load(&bytes, &[1, 3, 4, 4]).expect("prepared loads"), &[1, 3, 4, 4], &x);
+    let b =
+        tract_run(&tract_load(&bytes, &[1, 3, 4, 4]).expect("prepared loads"), &[1, 3, 4, 4], &x);
     assert_eq!(a, b);
 }
 
@@ -548,7 +659,9 @@ fn prepare_is_idempotent() {
 
     let w = uniform(&mut rng, 2 * RO_C * RO_C, 0.05);
     let b = uniform(&mut rng, RO_C, 0.1);
-    let (once, _) = prepare_to_bytes(&readout_fixture(Readout::GatherShapeExpand, &w, &b).encode_to_vec()).expect("first");
+    let (once, _) =
+        prepare_to_bytes(&readout_fixture(Readout::GatherShapeExpand, &w, &b).encode_to_vec())
+            .expect("first");
     let (twice, report) = prepare_to_bytes(&once).expect("second");
     assert!(report.is_noop(), "{report:?}");
     assert_eq!(once, twice);
@@ -663,48 +776,111 @@ fn eval1(n: &NodeProto, inputs: &[Option<Rc<tensor::Tensor>>]) -> tensor::Tensor
 fn folder_semantics() {
     let x: Vec<f32> = (0..24).map(|i| i as f32).collect();
     // Reshape with 0 and -1
-    let r = eval1(&node("Reshape", "r", &["a", "b"], &["o"], vec![]), &[t_f32(&[2, 3, 4], &x), t_i64(&[2], &[0, -1])]);
+    let r = eval1(
+        &node("Reshape", "r", &["a", "b"], &["o"], vec![]),
+        &[t_f32(&[2, 3, 4], &x), t_i64(&[2], &[0, -1])],
+    );
     assert_eq!(r.shape, [2, 12]);
     // Slice with negative step and clamped ends
     let s = eval1(
         &node("Slice", "s", &["a", "b", "c", "d", "e"], &["o"], vec![]),
-        &[t_f32(&[2, 3, 4], &x), t_i64(&[1], &[-1]), t_i64(&[1], &[i64::MIN]), t_i64(&[1], &[2]), t_i64(&[1], &[-2])],
+        &[
+            t_f32(&[2, 3, 4], &x),
+            t_i64(&[1], &[-1]),
+            t_i64(&[1], &[i64::MIN]),
+            t_i64(&[1], &[2]),
+            t_i64(&[1], &[-2]),
+        ],
     );
     assert_eq!(s.shape, [2, 3, 2]);
-    assert_eq!(s.data, tensor::Data::F32(vec![3., 1., 7., 5., 11., 9., 15., 13., 19., 17., 23., 21.]));
+    assert_eq!(
+        s.data,
+        tensor::Data::F32(vec![3., 1., 7., 5., 11., 9., 15., 13., 19., 17., 23., 21.])
+    );
     // Transpose
-    let t = eval1(&node("Transpose", "t", &["a"], &["o"], vec![a_ints("perm", &[2, 0, 1])]), &[t_f32(&[2, 3, 4], &x)]);
+    let t = eval1(
+        &node("Transpose", "t", &["a"], &["o"], vec![a_ints("perm", &[2, 0, 1])]),
+        &[t_f32(&[2, 3, 4], &x)],
+    );
     assert_eq!(t.shape, [4, 2, 3]);
     assert_eq!(&t.as_f64s()[..4], &[0., 4., 8., 12.]);
     // Broadcasting Sub
-    let b = eval1(&node("Sub", "b", &["a", "b"], &["o"], vec![]), &[t_f32(&[2, 1], &[10., 20.]), t_f32(&[3], &[1., 2., 3.])]);
+    let b = eval1(
+        &node("Sub", "b", &["a", "b"], &["o"], vec![]),
+        &[t_f32(&[2, 1], &[10., 20.]), t_f32(&[3], &[1., 2., 3.])],
+    );
     assert_eq!(b.shape, [2, 3]);
     assert_eq!(b.data, tensor::Data::F32(vec![9., 8., 7., 19., 18., 17.]));
     // Gather with a negative index on axis 1
-    let g = eval1(&node("Gather", "g", &["a", "b"], &["o"], vec![a_int("axis", 1)]), &[t_f32(&[2, 3, 4], &x), t_i64(&[], &[-1])]);
+    let g = eval1(
+        &node("Gather", "g", &["a", "b"], &["o"], vec![a_int("axis", 1)]),
+        &[t_f32(&[2, 3, 4], &x), t_i64(&[], &[-1])],
+    );
     assert_eq!(g.shape, [2, 4]);
     assert_eq!(g.as_f64s(), [8., 9., 10., 11., 20., 21., 22., 23.]);
     // Unsqueeze, attribute form (opset < 13)
-    let u = eval1(&node("Unsqueeze", "u", &["a"], &["o"], vec![a_ints("axes", &[0, -1])]), &[t_f32(&[3], &[1., 2., 3.])]);
+    let u = eval1(
+        &node("Unsqueeze", "u", &["a"], &["o"], vec![a_ints("axes", &[0, -1])]),
+        &[t_f32(&[3], &[1., 2., 3.])],
+    );
     assert_eq!(u.shape, [1, 3, 1]);
     // Range, ConstantOfShape, Expand
-    let rg = eval1(&node("Range", "r", &["a", "b", "c"], &["o"], vec![]), &[t_i64(&[], &[10]), t_i64(&[], &[0]), t_i64(&[], &[-3])]);
+    let rg = eval1(
+        &node("Range", "r", &["a", "b", "c"], &["o"], vec![]),
+        &[t_i64(&[], &[10]), t_i64(&[], &[0]), t_i64(&[], &[-3])],
+    );
     assert_eq!(rg.data, tensor::Data::I64(vec![10, 7, 4, 1]));
-    let c = eval1(&node("ConstantOfShape", "c", &["a"], &["o"], vec![a_tensor("value", raw_i64("", &[1], &[7]))]), &[t_i64(&[1], &[2])]);
+    let c = eval1(
+        &node(
+            "ConstantOfShape",
+            "c",
+            &["a"],
+            &["o"],
+            vec![a_tensor("value", raw_i64("", &[1], &[7]))],
+        ),
+        &[t_i64(&[1], &[2])],
+    );
     assert_eq!(c.data, tensor::Data::I64(vec![7, 7]));
-    let e = eval1(&node("Expand", "e", &["a", "b"], &["o"], vec![]), &[t_f32(&[3, 1], &[1., 2., 3.]), t_i64(&[2], &[1, 2])]);
+    let e = eval1(
+        &node("Expand", "e", &["a", "b"], &["o"], vec![]),
+        &[t_f32(&[3, 1], &[1., 2., 3.]), t_i64(&[2], &[1, 2])],
+    );
     assert_eq!(e.shape, [3, 2]);
     assert_eq!(e.data, tensor::Data::F32(vec![1., 1., 2., 2., 3., 3.]));
     // inference-mode BatchNormalization
     let bn = eval1(
-        &node("BatchNormalization", "bn", &["x", "s", "b", "m", "v"], &["o"], vec![a_float("epsilon", 0.0)]),
-        &[t_f32(&[1, 2, 2], &[1., 2., 3., 4.]), t_f32(&[2], &[2., 1.]), t_f32(&[2], &[0., 1.]), t_f32(&[2], &[1., 3.]), t_f32(&[2], &[4., 1.])],
+        &node(
+            "BatchNormalization",
+            "bn",
+            &["x", "s", "b", "m", "v"],
+            &["o"],
+            vec![a_float("epsilon", 0.0)],
+        ),
+        &[
+            t_f32(&[1, 2, 2], &[1., 2., 3., 4.]),
+            t_f32(&[2], &[2., 1.]),
+            t_f32(&[2], &[0., 1.]),
+            t_f32(&[2], &[1., 3.]),
+            t_f32(&[2], &[4., 1.]),
+        ],
     );
     assert_eq!(bn.data, tensor::Data::F32(vec![0., 1., 1., 2.]));
     // training-mode BatchNormalization running outputs
     let outs = fold::eval(
-        &node("BatchNormalization", "bn", &["x", "s", "b", "m", "v"], &["y", "rm", "rv"], vec![a_float("epsilon", 0.0), a_float("momentum", 0.5), a_int("training_mode", 1)]),
-        &[t_f32(&[2, 1], &[1., 3.]), t_f32(&[1], &[1.]), t_f32(&[1], &[0.]), t_f32(&[1], &[0.]), t_f32(&[1], &[1.])],
+        &node(
+            "BatchNormalization",
+            "bn",
+            &["x", "s", "b", "m", "v"],
+            &["y", "rm", "rv"],
+            vec![a_float("epsilon", 0.0), a_float("momentum", 0.5), a_int("training_mode", 1)],
+        ),
+        &[
+            t_f32(&[2, 1], &[1., 3.]),
+            t_f32(&[1], &[1.]),
+            t_f32(&[1], &[0.]),
+            t_f32(&[1], &[0.]),
+            t_f32(&[1], &[1.]),
+        ],
     )
     .expect("valid")
     .expect("handled");
@@ -712,6 +888,10 @@ fn folder_semantics() {
     assert_eq!(outs[1].data, tensor::Data::F32(vec![1.]));
     assert_eq!(outs[2].data, tensor::Data::F32(vec![1.]));
     // errors
-    assert!(fold::eval(&node("Gather", "g", &["a", "b"], &["o"], vec![]), &[t_f32(&[2], &[1., 2.]), t_i64(&[], &[2])]).is_err());
+    assert!(fold::eval(
+        &node("Gather", "g", &["a", "b"], &["o"], vec![]),
+        &[t_f32(&[2], &[1., 2.]), t_i64(&[], &[2])]
+    )
+    .is_err());
     assert!(fold::resolve_reshape(&[2, 3], &[-1, -1], false).is_err());
 }

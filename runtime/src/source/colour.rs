@@ -105,7 +105,10 @@ mod tests {
             // codes, so a result may miss the exact one by 0.5 + 0.003 (rounding the other way
             // only where the exact value sits that close to a half).
             assert!(worst < 0.5 + 0.004, "{range:?}: worst {worst}");
-            assert!(off < 256 * 256 * 256 / 1000, "{range:?}: {off} channels rounded the other way");
+            assert!(
+                off < 256 * 256 * 256 / 1000,
+                "{range:?}: {off} channels rounded the other way"
+            );
         }
     }
 

@@ -60,12 +60,20 @@ fn file_stem(path: &Path) -> String {
 /// half-grey picture.
 pub(crate) fn decode_file(path: &Path) -> Result<RgbImage> {
     let name = path.display().to_string();
-    let meta = std::fs::metadata(path).map_err(|e| Error::bad_frame(&name, format!("cannot read: {e}")))?;
+    let meta = std::fs::metadata(path)
+        .map_err(|e| Error::bad_frame(&name, format!("cannot read: {e}")))?;
     if !meta.is_file() {
         return Err(Error::bad_frame(name, format!("is {}, not an image file", file_kind(&meta))));
     }
     if meta.len() > MAX_IMAGE_FILE_BYTES {
-        return Err(Error::bad_frame(name, format!("{} bytes, larger than the {} MiB accepted for one image", meta.len(), MAX_IMAGE_FILE_BYTES >> 20)));
+        return Err(Error::bad_frame(
+            name,
+            format!(
+                "{} bytes, larger than the {} MiB accepted for one image",
+                meta.len(),
+                MAX_IMAGE_FILE_BYTES >> 20
+            ),
+        ));
     }
     let mut bytes = Vec::new();
     // take(): the file may grow between the size check and the read.
@@ -73,13 +81,18 @@ pub(crate) fn decode_file(path: &Path) -> Result<RgbImage> {
         .and_then(|f| f.take(MAX_IMAGE_FILE_BYTES + 1).read_to_end(&mut bytes))
         .map_err(|e| Error::bad_frame(&name, format!("cannot read: {e}")))?;
     if bytes.len() as u64 > MAX_IMAGE_FILE_BYTES {
-        return Err(Error::bad_frame(name, format!("larger than the {} MiB accepted for one image", MAX_IMAGE_FILE_BYTES >> 20)));
+        return Err(Error::bad_frame(
+            name,
+            format!("larger than the {} MiB accepted for one image", MAX_IMAGE_FILE_BYTES >> 20),
+        ));
     }
     if bytes.is_empty() {
         return Err(Error::bad_frame(name, "empty file (0 bytes), not an image"));
     }
     if bytes.starts_with(&[0xFF, 0xD8]) {
-        if let Some(Err(e @ SplitError::Truncated { .. })) = JpegSplitter::new(std::io::Cursor::new(&bytes)).next_jpeg() {
+        if let Some(Err(e @ SplitError::Truncated { .. })) =
+            JpegSplitter::new(std::io::Cursor::new(&bytes)).next_jpeg()
+        {
             return Err(Error::bad_frame(name, format!("JPEG {e}")));
         }
     }
@@ -90,7 +103,9 @@ pub(crate) fn decode_file(path: &Path) -> Result<RgbImage> {
 pub(crate) fn decode_bytes(bytes: &[u8]) -> std::result::Result<RgbImage, String> {
     let format = match image::guess_format(bytes) {
         Ok(f @ (ImageFormat::Png | ImageFormat::Jpeg)) => f,
-        Ok(other) => return Err(format!("not a PNG or JPEG image ({other:?} files are not supported)")),
+        Ok(other) => {
+            return Err(format!("not a PNG or JPEG image ({other:?} files are not supported)"))
+        }
         Err(_) => {
             let head: Vec<String> = bytes.iter().take(4).map(|b| format!("{b:02X}")).collect();
             return Err(format!("not a PNG or JPEG image (starts with {})", head.join(" ")));

@@ -40,7 +40,9 @@ impl std::fmt::Display for SplitError {
             SplitError::Truncated { bytes } => {
                 write!(f, "truncated: the stream ends {bytes} bytes into the image, before its end-of-image marker")
             }
-            SplitError::Corrupt { at, reason } => write!(f, "corrupt JPEG at byte {at} of the image: {reason}"),
+            SplitError::Corrupt { at, reason } => {
+                write!(f, "corrupt JPEG at byte {at} of the image: {reason}")
+            }
             SplitError::Io(e) => write!(f, "read error: {e}"),
         }
     }
@@ -255,7 +257,12 @@ pub struct MjpegSource<R> {
 impl<R: BufRead> MjpegSource<R> {
     /// `name` (file path or `<stdin>`) is used in every error.
     pub fn new(reader: R, name: impl Into<String>) -> Self {
-        MjpegSource { splitter: JpegSplitter::new(reader), name: name.into(), next_index: 0, done: false }
+        MjpegSource {
+            splitter: JpegSplitter::new(reader),
+            name: name.into(),
+            next_index: 0,
+            done: false,
+        }
     }
 }
 
@@ -265,20 +272,25 @@ impl<R: BufRead> FrameSource for MjpegSource<R> {
             return None;
         }
         let index = self.next_index;
-        let bad = |reason: String| Error::bad_frame(&self.name, format!("frame {index} (frame_{index:06}): {reason}"));
+        let bad = |reason: String| {
+            Error::bad_frame(&self.name, format!("frame {index} (frame_{index:06}): {reason}"))
+        };
         let Some(split) = self.splitter.next_jpeg() else {
             self.done = true;
             if index == 0 {
                 // Say so once rather than end silently: a stream with no image is a wrong input.
-                return Some(Err(Error::bad_frame(&self.name, "no JPEG image (FF D8 start marker) in the stream")));
+                return Some(Err(Error::bad_frame(
+                    &self.name,
+                    "no JPEG image (FF D8 start marker) in the stream",
+                )));
             }
             return None;
         };
         self.next_index += 1;
         Some(match split {
-            Ok(bytes) => {
-                decode_bytes(&bytes).map(|rgb| Frame { index, name: format!("frame_{index:06}"), rgb }).map_err(bad)
-            }
+            Ok(bytes) => decode_bytes(&bytes)
+                .map(|rgb| Frame { index, name: format!("frame_{index:06}"), rgb })
+                .map_err(bad),
             Err(e) => {
                 if matches!(e, SplitError::Io(_)) {
                     self.done = true;
@@ -317,7 +329,8 @@ mod tests {
         assert!(first_ffd9 < b.len() - 2);
 
         let stream = [a.clone(), b.clone(), c.clone()].concat();
-        let mut splitter = JpegSplitter::new(BufReader::with_capacity(7, Cursor::new(stream.clone())));
+        let mut splitter =
+            JpegSplitter::new(BufReader::with_capacity(7, Cursor::new(stream.clone())));
         assert_eq!(splitter.next_jpeg().unwrap().unwrap(), a);
         assert_eq!(splitter.next_jpeg().unwrap().unwrap(), b);
         assert_eq!(splitter.next_jpeg().unwrap().unwrap(), c);
@@ -341,7 +354,10 @@ mod tests {
         let err = frames[4].as_ref().unwrap_err();
         assert!(matches!(err, Error::BadFrame { .. }));
         let msg = err.to_string();
-        assert!(msg.contains("cam.mjpeg") && msg.contains("frame 4") && msg.contains("truncated"), "{msg}");
+        assert!(
+            msg.contains("cam.mjpeg") && msg.contains("frame 4") && msg.contains("truncated"),
+            "{msg}"
+        );
     }
 
     #[test]
@@ -353,14 +369,28 @@ mod tests {
         let cut_mid = good[..good.len() - 40].to_vec();
         // Structurally whole (SOI, APP0, EOI) but not decodable: no frame header, no scan.
         let empty = vec![0xFF, 0xD8, 0xFF, 0xE0, 0x00, 0x04, 0x00, 0x00, 0xFF, 0xD9];
-        let stream =
-            [good.clone(), broken, good.clone(), cut_mid, good.clone(), empty, b"junk".to_vec(), good].concat();
+        let stream = [
+            good.clone(),
+            broken,
+            good.clone(),
+            cut_mid,
+            good.clone(),
+            empty,
+            b"junk".to_vec(),
+            good,
+        ]
+        .concat();
         let frames = collect(MjpegSource::new(BufReader::new(Cursor::new(stream)), "s.mjpg"));
         let ok: Vec<bool> = frames.iter().map(|f| f.is_ok()).collect();
         assert_eq!(ok, [true, false, true, false, true, false, true]);
-        let msgs: Vec<String> = frames.iter().filter_map(|f| f.as_ref().err()).map(|e| e.to_string()).collect();
+        let msgs: Vec<String> =
+            frames.iter().filter_map(|f| f.as_ref().err()).map(|e| e.to_string()).collect();
         assert!(msgs[0].contains("frame 1") && msgs[0].contains("corrupt"), "{}", msgs[0]);
-        assert!(msgs[1].contains("frame 3") && msgs[1].contains("before this one ended"), "{}", msgs[1]);
+        assert!(
+            msgs[1].contains("frame 3") && msgs[1].contains("before this one ended"),
+            "{}",
+            msgs[1]
+        );
         assert!(msgs[2].contains("frame 5") && msgs[2].contains("cannot decode"), "{}", msgs[2]);
         assert!(msgs.iter().all(|m| m.starts_with("s.mjpg: ")), "{msgs:?}");
         // Bad frames keep their numbers.

@@ -125,7 +125,8 @@ pub fn open_source(spec: &str) -> Result<Box<dyn FrameSource + Send>> {
     }
     if is_fifo(&meta) {
         // A named pipe is a stream like stdin (ffmpeg writing into a mkfifo).
-        let file = File::open(path).map_err(|e| Error::bad_source(spec, format!("cannot open: {e}")))?;
+        let file =
+            File::open(path).map_err(|e| Error::bad_source(spec, format!("cannot open: {e}")))?;
         return open_stream(file, spec);
     }
     if !meta.is_file() {
@@ -158,10 +159,16 @@ fn open_stdin() -> Result<Box<dyn FrameSource + Send>> {
 
 /// A stream source for a reader that cannot be reopened or sought (stdin, a pipe): Y4M, or
 /// MJPEG when the stream starts with a JPEG start marker.
-pub fn open_stream(mut reader: impl Read + Send + 'static, name: &str) -> Result<Box<dyn FrameSource + Send>> {
+pub fn open_stream(
+    mut reader: impl Read + Send + 'static,
+    name: &str,
+) -> Result<Box<dyn FrameSource + Send>> {
     // Read the first bytes to tell Y4M from MJPEG, then put them back in front of the stream.
     let mut prefix = Vec::with_capacity(16);
-    (&mut reader).take(9).read_to_end(&mut prefix).map_err(|e| Error::bad_source(name, format!("cannot read: {e}")))?;
+    (&mut reader)
+        .take(9)
+        .read_to_end(&mut prefix)
+        .map_err(|e| Error::bad_source(name, format!("cannot read: {e}")))?;
     let is_jpeg = prefix.starts_with(&[0xFF, 0xD8]);
     let reader = BufReader::new(std::io::Cursor::new(prefix).chain(reader));
     if is_jpeg {
@@ -172,17 +179,22 @@ pub fn open_stream(mut reader: impl Read + Send + 'static, name: &str) -> Result
 
 fn open_folder(dir: &Path) -> Result<Box<dyn FrameSource + Send>> {
     let name = dir.display().to_string();
-    let entries = std::fs::read_dir(dir).map_err(|e| Error::bad_source(&name, format!("cannot read folder: {e}")))?;
+    let entries = std::fs::read_dir(dir)
+        .map_err(|e| Error::bad_source(&name, format!("cannot read folder: {e}")))?;
     let mut paths = Vec::new();
     for entry in entries {
-        let entry = entry.map_err(|e| Error::bad_source(&name, format!("cannot read folder: {e}")))?;
+        let entry =
+            entry.map_err(|e| Error::bad_source(&name, format!("cannot read folder: {e}")))?;
         let path = entry.path();
         if has_image_extension(&path) && path.is_file() {
             paths.push(path);
         }
     }
     if paths.is_empty() {
-        return Err(Error::bad_source(name, "folder has no PNG or JPEG images (.png, .jpg, .jpeg)"));
+        return Err(Error::bad_source(
+            name,
+            "folder has no PNG or JPEG images (.png, .jpg, .jpeg)",
+        ));
     }
     paths.sort();
     Ok(Box::new(ImageListSource::new(paths, format!("folder {name}"))))
@@ -195,7 +207,8 @@ fn has_image_extension(path: &Path) -> bool {
 }
 
 fn open_glob(pattern: &str) -> Result<Box<dyn FrameSource + Send>> {
-    let matches = glob::glob(pattern).map_err(|e| Error::bad_source(pattern, format!("invalid glob pattern: {e}")))?;
+    let matches = glob::glob(pattern)
+        .map_err(|e| Error::bad_source(pattern, format!("invalid glob pattern: {e}")))?;
     // Entries glob cannot read (permission denied on a sub-folder) are not images we could use
     // anyway; an empty result below still reports the pattern.
     let mut paths: Vec<PathBuf> = matches.filter_map(|m| m.ok()).filter(|p| p.is_file()).collect();
@@ -232,16 +245,21 @@ fn sniff(path: &Path) -> Result<Sniffed> {
 fn open_file(path: &Path, size: u64) -> Result<Box<dyn FrameSource + Send>> {
     let name = path.display().to_string();
     let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
-    let open = |p: &Path| File::open(p).map_err(|e| Error::bad_source(&name, format!("cannot open: {e}")));
+    let open =
+        |p: &Path| File::open(p).map_err(|e| Error::bad_source(&name, format!("cannot open: {e}")));
 
     if ext == "y4m" {
-        return Ok(Box::new(Y4mSource::new(BufReader::new(open(path)?), &name)?.with_stream_size(size)));
+        return Ok(Box::new(
+            Y4mSource::new(BufReader::new(open(path)?), &name)?.with_stream_size(size),
+        ));
     }
     if ext == "mjpeg" || ext == "mjpg" {
         return Ok(Box::new(MjpegSource::new(BufReader::new(open(path)?), &name)));
     }
     match sniff(path)? {
-        Sniffed::Y4m => Ok(Box::new(Y4mSource::new(BufReader::new(open(path)?), &name)?.with_stream_size(size))),
+        Sniffed::Y4m => {
+            Ok(Box::new(Y4mSource::new(BufReader::new(open(path)?), &name)?.with_stream_size(size)))
+        }
         // A JPEG file is an MJPEG stream when a second image follows the first one's EOI. The
         // marker walk skips embedded EXIF thumbnails, so a photo with a thumbnail stays a photo.
         Sniffed::Jpeg if mjpeg::holds_several_jpegs(BufReader::new(open(path)?)) => {
@@ -314,7 +332,10 @@ mod tests {
     }
 
     fn names(frames: &[Result<Frame>]) -> Vec<String> {
-        frames.iter().map(|f| f.as_ref().map(|f| f.name.clone()).unwrap_or_else(|e| format!("ERR {e}"))).collect()
+        frames
+            .iter()
+            .map(|f| f.as_ref().map(|f| f.name.clone()).unwrap_or_else(|e| format!("ERR {e}")))
+            .collect()
     }
 
     #[test]
@@ -356,7 +377,11 @@ mod tests {
         for (file, bytes, what) in [
             ("empty.png", Vec::new(), "empty"),
             ("notes.png", b"definitely not an image".to_vec(), "not a PNG or JPEG"),
-            ("cut.png", encode(&pattern(30, 30, 5), ImageFormat::Png)[..60].to_vec(), "cannot decode"),
+            (
+                "cut.png",
+                encode(&pattern(30, 30, 5), ImageFormat::Png)[..60].to_vec(),
+                "cannot decode",
+            ),
         ] {
             let p = dir.path().join(file);
             std::fs::write(&p, bytes).unwrap();

@@ -70,7 +70,8 @@ impl Y4mHeader {
         if tokens.next() != Some("YUV4MPEG2") {
             return Err("not a Y4M stream: header does not start with 'YUV4MPEG2'".into());
         }
-        let (mut width, mut height, mut chroma, mut full_range, mut frame_rate) = (None, None, None, false, None);
+        let (mut width, mut height, mut chroma, mut full_range, mut frame_rate) =
+            (None, None, None, false, None);
         for token in tokens {
             let (tag, value) = token.split_at(1);
             match tag {
@@ -91,7 +92,13 @@ impl Y4mHeader {
         }
         let width = width.ok_or("header has no W (width) parameter")?;
         let height = height.ok_or("header has no H (height) parameter")?;
-        Ok(Y4mHeader { width, height, chroma: chroma.unwrap_or(Y4mChroma::C420), full_range, frame_rate })
+        Ok(Y4mHeader {
+            width,
+            height,
+            chroma: chroma.unwrap_or(Y4mChroma::C420),
+            full_range,
+            frame_rate,
+        })
     }
 
     /// Chroma plane size (width, height); (0, 0) for mono.
@@ -139,7 +146,9 @@ fn parse_chroma(value: &str) -> std::result::Result<Y4mChroma, String> {
     let deep = value.split_once('p').is_some_and(|(_, bits)| bits.parse::<u32>().is_ok())
         || value.strip_prefix("mono").is_some_and(|bits| bits.parse::<u32>().is_ok());
     if deep {
-        return Err(format!("colour space C{value} has more than 8 bits per sample; only 8-bit Y4M is supported"));
+        return Err(format!(
+            "colour space C{value} has more than 8 bits per sample; only 8-bit Y4M is supported"
+        ));
     }
     Err(format!(
         "unsupported colour space C{value} (supported: C420jpeg, C420paldv, C420mpeg2, C420, C422, C444, Cmono)"
@@ -188,7 +197,18 @@ impl<R: BufRead> Y4mSource<R> {
         }
         line.pop();
         let header = Y4mHeader::parse(&line).map_err(|reason| Error::bad_source(&name, reason))?;
-        Ok(Y4mSource { reader, name, header, next_index: 0, done: false, buf: Vec::new(), stream_size: None, consumed, frame_line_read: false, skipped_bytes: 0 })
+        Ok(Y4mSource {
+            reader,
+            name,
+            header,
+            next_index: 0,
+            done: false,
+            buf: Vec::new(),
+            stream_size: None,
+            consumed,
+            frame_line_read: false,
+            skipped_bytes: 0,
+        })
     }
 
     /// Tells the source the stream's total length (a file's size) so it can estimate how many
@@ -204,7 +224,10 @@ impl<R: BufRead> Y4mSource<R> {
 
     fn fail(&mut self, index: usize, reason: String) -> Option<Result<Frame>> {
         self.done = true;
-        Some(Err(Error::bad_frame(&self.name, format!("frame {index} (frame_{index:06}): {reason}"))))
+        Some(Err(Error::bad_frame(
+            &self.name,
+            format!("frame {index} (frame_{index:06}): {reason}"),
+        )))
     }
 
     /// After bytes that are not a `FRAME` line: skips to just past the next `FRAME` marker's
@@ -300,7 +323,8 @@ impl<R: BufRead> Y4mSource<R> {
             );
         }
         if !is_frame_line {
-            let shown: String = String::from_utf8_lossy(&line[..line.len().min(16)]).escape_debug().collect();
+            let shown: String =
+                String::from_utf8_lossy(&line[..line.len().min(16)]).escape_debug().collect();
             return match self.resync(&line) {
                 Ok(Some(skipped)) => {
                     // Garbage between frames (a glitching pipe): one bad frame, then the next
@@ -312,7 +336,12 @@ impl<R: BufRead> Y4mSource<R> {
                         format!("before frame {index} (frame_{index:06}): expected a 'FRAME' header, found \"{shown}\"; skipped {skipped} bytes to the next FRAME marker"),
                     )))
                 }
-                Ok(None) => self.fail(index, format!("expected a 'FRAME' header, found \"{shown}\", and no FRAME marker follows")),
+                Ok(None) => self.fail(
+                    index,
+                    format!(
+                        "expected a 'FRAME' header, found \"{shown}\", and no FRAME marker follows"
+                    ),
+                ),
                 Err(e) => self.fail(index, format!("read error: {e}")),
             };
         }
@@ -320,7 +349,6 @@ impl<R: BufRead> Y4mSource<R> {
     }
 
     fn read_frame_data(&mut self, index: usize, need: usize) -> Option<Result<Frame>> {
-
         // Read through `take` rather than into a pre-sized buffer: the buffer then only grows as
         // data arrives, so an absurd header on a short stream cannot allocate gigabytes.
         self.buf.clear();
@@ -332,7 +360,10 @@ impl<R: BufRead> Y4mSource<R> {
         if got < need {
             return self.fail(
                 index,
-                format!("truncated: got {got} of {need} bytes of frame data, {} bytes missing", need - got),
+                format!(
+                    "truncated: got {got} of {need} bytes of frame data, {} bytes missing",
+                    need - got
+                ),
             );
         }
         self.next_index += 1;
@@ -399,7 +430,8 @@ fn yuv_to_rgb(h: &Y4mHeader, data: &[u8]) -> RgbImage {
         }
     }
     // The buffer has exactly w*h*3 bytes, so from_raw cannot fail; fall back to black anyway.
-    RgbImage::from_raw(w as u32, ht as u32, out).unwrap_or_else(|| RgbImage::new(w as u32, ht as u32))
+    RgbImage::from_raw(w as u32, ht as u32, out)
+        .unwrap_or_else(|| RgbImage::new(w as u32, ht as u32))
 }
 
 #[cfg(test)]
@@ -527,10 +559,17 @@ mod tests {
     fn source_y4m_odd_size_420_and_mono() {
         // Odd sizes round the chroma planes up.
         let img = blocky(7, 5);
-        let hdr = Y4mHeader { width: 7, height: 5, chroma: Y4mChroma::C420, full_range: false, frame_rate: None };
+        let hdr = Y4mHeader {
+            width: 7,
+            height: 5,
+            chroma: Y4mChroma::C420,
+            full_range: false,
+            frame_rate: None,
+        };
         assert_eq!(hdr.chroma_size(), (4, 3));
         assert_eq!(hdr.frame_bytes(), 35 + 2 * 12);
-        let bytes = stream("YUV4MPEG2 W7 H5 C420jpeg", &[encode_frame(&img, Y4mChroma::C420, false)]);
+        let bytes =
+            stream("YUV4MPEG2 W7 H5 C420jpeg", &[encode_frame(&img, Y4mChroma::C420, false)]);
         let frames = collect(Y4mSource::new(Cursor::new(bytes), "odd").unwrap());
         assert_close(&frames[0].as_ref().unwrap().rgb, &img, 3);
 
@@ -547,7 +586,10 @@ mod tests {
     #[test]
     fn source_y4m_limited_range_endpoints() {
         // Studio black/white (16/235) map to 0/255; values beyond are clipped, not wrapped.
-        let bytes = stream("YUV4MPEG2 W4 H1 C444", &[vec![16, 235, 0, 255, 128, 128, 128, 128, 128, 128, 128, 128]]);
+        let bytes = stream(
+            "YUV4MPEG2 W4 H1 C444",
+            &[vec![16, 235, 0, 255, 128, 128, 128, 128, 128, 128, 128, 128]],
+        );
         let frames = collect(Y4mSource::new(Cursor::new(bytes), "s").unwrap());
         let rgb = &frames[0].as_ref().unwrap().rgb;
         let px: Vec<[u8; 3]> = rgb.pixels().map(|p| p.0).collect();
@@ -587,7 +629,10 @@ mod tests {
         let frames = collect(Y4mSource::new(Cursor::new(bytes), "pipe").unwrap());
         assert_eq!(frames.len(), 2);
         let msg = frames[1].as_ref().unwrap_err().to_string();
-        assert!(msg.contains("pipe") && msg.contains("frame 1") && msg.contains("15 bytes missing"), "{msg}");
+        assert!(
+            msg.contains("pipe") && msg.contains("frame 1") && msg.contains("15 bytes missing"),
+            "{msg}"
+        );
 
         let mut bytes = stream("YUV4MPEG2 W2 H2 C444", &[vec![0; 12]]);
         bytes.extend_from_slice(b"GARBAGE\n");
@@ -611,17 +656,26 @@ mod tests {
         bytes.extend([30u8; 12]);
         bytes.extend(frame(40));
         // A tiny buffer, so markers straddle reads.
-        let mut src = Y4mSource::new(std::io::BufReader::with_capacity(7, Cursor::new(bytes)), "pipe").unwrap();
+        let mut src =
+            Y4mSource::new(std::io::BufReader::with_capacity(7, Cursor::new(bytes)), "pipe")
+                .unwrap();
         let mut got = Vec::new();
         while let Some(f) = src.next_frame() {
             got.push(f.map(|f| (f.name, f.rgb.get_pixel(0, 0).0[0])).map_err(|e| e.to_string()));
         }
         assert_eq!(got.len(), 6, "{got:?}");
-        let ok: Vec<&str> = got.iter().filter_map(|f| f.as_ref().ok()).map(|(n, _)| n.as_str()).collect();
+        let ok: Vec<&str> =
+            got.iter().filter_map(|f| f.as_ref().ok()).map(|(n, _)| n.as_str()).collect();
         assert_eq!(ok, ["frame_000000", "frame_000001", "frame_000002", "frame_000003"]);
         let errs: Vec<&String> = got.iter().filter_map(|f| f.as_ref().err()).collect();
         assert_eq!(errs.len(), 2);
-        assert!(errs[0].contains("pipe") && errs[0].contains("before frame 1") && errs[0].contains("skipped 41 bytes"), "{}", errs[0]);
+        assert!(
+            errs[0].contains("pipe")
+                && errs[0].contains("before frame 1")
+                && errs[0].contains("skipped 41 bytes"),
+            "{}",
+            errs[0]
+        );
         assert!(errs[1].contains("skipped 100000 bytes"), "{}", errs[1]);
         assert_eq!(src.skipped_bytes, 100_041);
     }
@@ -667,7 +721,8 @@ mod tests {
         let header = "YUV4MPEG2 W4 H4 C444";
         let bytes = stream(header, &[vec![50; 48], vec![60; 48]]);
         let limit = (header.len() + 1 + 6 + 48) as u64;
-        let reader = std::io::BufReader::with_capacity(8, Limited { data: Cursor::new(bytes), limit });
+        let reader =
+            std::io::BufReader::with_capacity(8, Limited { data: Cursor::new(bytes), limit });
         let mut src = Y4mSource::new(reader, "<stdin>").unwrap();
         assert!(src.next_frame().unwrap().is_ok());
         let err = src.next_frame().unwrap().unwrap_err().to_string();

@@ -94,9 +94,14 @@ fn facade<R: Rng>(rng: &mut R, plan: &Plan, min: Vec3, max: Vec3) -> Facade {
         min,
         max,
         floor_height,
-        ground_floor: floor_height * if shopfront { rng.gen_range(1.2..1.5) } else { rng.gen_range(0.9..1.2) },
+        ground_floor: floor_height
+            * if shopfront { rng.gen_range(1.2..1.5) } else { rng.gen_range(0.9..1.2) },
         bay: if curtain { rng.gen_range(1.2..2.0) } else { rng.gen_range(1.8..3.8) },
-        window: if curtain { (1.0, 1.0) } else { (rng.gen_range(0.3..0.7), rng.gen_range(0.38..0.65)) },
+        window: if curtain {
+            (1.0, 1.0)
+        } else {
+            (rng.gen_range(0.3..0.7), rng.gen_range(0.38..0.65))
+        },
         shopfront,
         bands: rng.gen_bool(0.4),
         seed: rng.gen(),
@@ -117,7 +122,11 @@ fn extras<R: Rng>(
     if rng.gen_bool(0.3) && width > 8.0 {
         // A set-back top storey or a pitched-roof stand-in (two narrowing steps).
         let steps = if st.district == District::Residential { 2 } else { 1 };
-        let roof = palette::pick_varied(rng, &[v3(0.25, 0.1, 0.07), v3(0.15, 0.15, 0.16), facade.wall * 0.8], 0.1);
+        let roof = palette::pick_varied(
+            rng,
+            &[v3(0.25, 0.1, 0.07), v3(0.15, 0.15, 0.16), facade.wall * 0.8],
+            0.1,
+        );
         let mut inset = rng.gen_range(1.0..3.0_f32).min(depth * 0.3);
         let mut y = height;
         for _ in 0..steps {
@@ -142,8 +151,12 @@ fn extras<R: Rng>(
     }
     if facade.shopfront && rng.gen_bool(0.4) {
         let y0 = facade.ground_floor - 0.8;
-        let (min, max) = slab_x(s, near - rng.gen_range(0.8..1.6), near, z + 0.5, z + width - 0.5, y0 + 0.25);
-        let colour = pick(rng, &[v3(0.5, 0.08, 0.05), v3(0.08, 0.25, 0.1), v3(0.1, 0.1, 0.3), v3(0.6, 0.55, 0.45)]);
+        let (min, max) =
+            slab_x(s, near - rng.gen_range(0.8..1.6), near, z + 0.5, z + width - 0.5, y0 + 0.25);
+        let colour = pick(
+            rng,
+            &[v3(0.5, 0.08, 0.05), v3(0.08, 0.25, 0.1), v3(0.1, 0.1, 0.3), v3(0.6, 0.55, 0.45)],
+        );
         out.push(Primitive {
             shape: Shape::Box { min: v3(min.x, y0, min.z), max },
             material: Material::Plain { color: colour, grain: 0.1, seed: rng.gen() },
@@ -159,7 +172,11 @@ fn extras<R: Rng>(
             props::fence(rng, s * (front + 0.15), z, z + width, out);
         }
         if yard > 3.0 && rng.gen_bool(st.yard_trees as f64) {
-            let base = v3(s * (front + yard * rng.gen_range(0.4..0.6)), 0.0, z + rng.gen_range(1.0..width - 1.0));
+            let base = v3(
+                s * (front + yard * rng.gen_range(0.4..0.6)),
+                0.0,
+                z + rng.gen_range(1.0..width - 1.0),
+            );
             let scale = rng.gen_range(0.7..1.2_f32).min(yard / 4.0).max(0.5);
             props::tree(rng, base, scale, out);
         }
@@ -167,7 +184,13 @@ fn extras<R: Rng>(
 }
 
 /// Taller buildings 25-45 m behind the street front, seen above and between the front row.
-fn back_row<R: Rng>(plan: &Plan, side: usize, rng: &mut R, (z0, z1): (f32, f32), out: &mut Vec<Primitive>) {
+fn back_row<R: Rng>(
+    plan: &Plan,
+    side: usize,
+    rng: &mut R,
+    (z0, z1): (f32, f32),
+    out: &mut Vec<Primitive>,
+) {
     let st = plan.style;
     let s = Plan::sign(side);
     let mut z = z0 - rng.gen_range(0.0..10.0);

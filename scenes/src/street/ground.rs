@@ -33,7 +33,11 @@ pub fn sidewalks<R: Rng>(plan: &Plan, rng: &mut R, out: &mut Vec<Primitive>) {
             let cx = span_x(curb, curb + CURB_WIDTH);
             out.push(Primitive {
                 shape: Shape::Box { min: v3(cx.start, 0.0, z0), max: v3(cx.end, h, z1) },
-                material: Material::Plain { color: plan.style.curb_color, grain: 0.15, seed: curb_seed },
+                material: Material::Plain {
+                    color: plan.style.curb_color,
+                    grain: 0.15,
+                    seed: curb_seed,
+                },
                 kind: Kind::Sidewalk,
             });
             let gx = span_x(curb + CURB_WIDTH, curb + GROUND_REACH);

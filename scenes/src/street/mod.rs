@@ -159,14 +159,24 @@ impl Street {
         let mut prims: Vec<Primitive> = self.statics.iter().filter(|p| keep(p)).copied().collect();
         for m in &self.movers {
             let d = v3(0.0, 0.0, m.speed * frame as f32);
-            prims.extend(m.parts.iter().map(|p| Primitive { shape: p.shape.translated(d), ..*p }).filter(keep));
+            prims.extend(
+                m.parts
+                    .iter()
+                    .map(|p| Primitive { shape: p.shape.translated(d), ..*p })
+                    .filter(keep),
+            );
         }
         Scene::new(self.road.clone(), prims)
     }
 }
 
 /// Cross streets at random along the street, none in the first 30 m ahead of the start.
-fn cross_streets<R: Rng>(rng: &mut R, style: &Style, span: (f32, f32), start_z: f32) -> Vec<CrossStreet> {
+fn cross_streets<R: Rng>(
+    rng: &mut R,
+    style: &Style,
+    span: (f32, f32),
+    start_z: f32,
+) -> Vec<CrossStreet> {
     let mut out = Vec::new();
     let mut z = start_z + 30.0;
     let rate = style.cross_street_per_100m.max(1e-3) / 100.0;

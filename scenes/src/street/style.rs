@@ -65,7 +65,8 @@ pub struct Style {
 
 /// Draws a road cross-section.
 pub fn road<R: Rng>(rng: &mut R, district: District, seed: u32) -> Road {
-    let lanes = if rng.gen_bool(if district == District::Urban { 0.45 } else { 0.2 }) { 2 } else { 1 };
+    let lanes =
+        if rng.gen_bool(if district == District::Urban { 0.45 } else { 0.2 }) { 2 } else { 1 };
     let lane_width = rng.gen_range(2.9..3.6);
     let parking_chance = match district {
         District::Urban => 0.75,
@@ -113,7 +114,13 @@ fn side<R: Rng>(rng: &mut R, district: District) -> SideStyle {
         District::Residential => rng.gen_range(1.5..3.0),
         District::Suburban => rng.gen_range(1.2..2.5),
     };
-    SideStyle { sidewalk, slab: rng.gen_range(0.4..1.2), paving: vary(rng, v3(0.42, 0.41, 0.39), 0.18), lot, lot_color }
+    SideStyle {
+        sidewalk,
+        slab: rng.gen_range(0.4..1.2),
+        paving: vary(rng, v3(0.42, 0.41, 0.39), 0.18),
+        lot,
+        lot_color,
+    }
 }
 
 /// Draws the street style of a sequence.
@@ -121,8 +128,10 @@ pub fn style<R: Rng>(rng: &mut R, district: District) -> Style {
     let curb_height = rng.gen_range(0.1..0.18);
     let curb_color = vary(rng, v3(0.5, 0.49, 0.47), 0.1);
     let sides = [side(rng, district), side(rng, district)];
-    let pole_color =
-        palette::pick(rng, &[v3(0.35, 0.35, 0.36), v3(0.05, 0.05, 0.05), v3(0.06, 0.14, 0.08), v3(0.55, 0.55, 0.55)]);
+    let pole_color = palette::pick(
+        rng,
+        &[v3(0.35, 0.35, 0.36), v3(0.05, 0.05, 0.05), v3(0.06, 0.14, 0.08), v3(0.55, 0.55, 0.55)],
+    );
     match district {
         District::Urban => Style {
             district,

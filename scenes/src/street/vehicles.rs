@@ -16,8 +16,9 @@ pub fn vehicle<R: Rng>(rng: &mut R, x: f32, z: f32, facing: f32) -> (Vec<Primiti
     let paint = palette::pick_varied(rng, &palette::CARS, 0.05);
     let seed = rng.gen();
     let body = Material::CarBody { color: paint, facing, seed };
-    let glass =
-        Material::Glass { tint: pick(rng, &[v3(0.02, 0.025, 0.03), v3(0.04, 0.05, 0.05), v3(0.01, 0.01, 0.015)]) };
+    let glass = Material::Glass {
+        tint: pick(rng, &[v3(0.02, 0.025, 0.03), v3(0.04, 0.05, 0.05), v3(0.01, 0.01, 0.015)]),
+    };
     let kind = rng.gen_range(0..20);
     // length, width, clearance, body height, cabin height, cabin start and end (fractions from the rear)
     let (len, wid, clear, body_h, cabin_h, c0, c1) = match kind {
@@ -57,7 +58,15 @@ pub fn vehicle<R: Rng>(rng: &mut R, x: f32, z: f32, facing: f32) -> (Vec<Primiti
             0.75,
             0.85,
         ),
-        _ => (rng.gen_range(6.5..9.0), rng.gen_range(2.3..2.5), 0.45, rng.gen_range(2.2..2.8), 0.0, 0.0, 0.0),
+        _ => (
+            rng.gen_range(6.5..9.0),
+            rng.gen_range(2.3..2.5),
+            0.45,
+            rng.gen_range(2.2..2.8),
+            0.0,
+            0.0,
+            0.0,
+        ),
     };
     let mut parts = Vec::new();
     let (rear, front) = (z - facing * len * 0.5, z + facing * len * 0.5);
@@ -68,7 +77,10 @@ pub fn vehicle<R: Rng>(rng: &mut R, x: f32, z: f32, facing: f32) -> (Vec<Primiti
     if kind == 19 {
         // A box truck: a cab at the front and a tall cargo box behind it.
         let (cz0, cz1) = zspan(along(0.78), along(1.0));
-        parts.push(part(Shape::Box { min: v3(x - half, clear, cz0), max: v3(x + half, clear + 1.9, cz1) }, body));
+        parts.push(part(
+            Shape::Box { min: v3(x - half, clear, cz0), max: v3(x + half, clear + 1.9, cz1) },
+            body,
+        ));
         let (gz0, gz1) = zspan(along(0.9), along(1.0));
         parts.push(part(
             Shape::Box {
@@ -78,26 +90,42 @@ pub fn vehicle<R: Rng>(rng: &mut R, x: f32, z: f32, facing: f32) -> (Vec<Primiti
             glass,
         ));
         let cargo = Material::Plain {
-            color: palette::pick_varied(rng, &[v3(0.75, 0.75, 0.73), v3(0.6, 0.6, 0.6), v3(0.4, 0.1, 0.05)], 0.05),
+            color: palette::pick_varied(
+                rng,
+                &[v3(0.75, 0.75, 0.73), v3(0.6, 0.6, 0.6), v3(0.4, 0.1, 0.05)],
+                0.05,
+            ),
             grain: 0.1,
             seed,
         };
         let (bz0, bz1) = zspan(along(0.0), along(0.76));
         parts.push(part(
-            Shape::Box { min: v3(x - half, clear + 0.1, bz0), max: v3(x + half, clear + body_h + 0.6, bz1) },
+            Shape::Box {
+                min: v3(x - half, clear + 0.1, bz0),
+                max: v3(x + half, clear + body_h + 0.6, bz1),
+            },
             cargo,
         ));
     } else {
         let (bz0, bz1) = zspan(rear, front);
-        parts.push(part(Shape::Box { min: v3(x - half, clear, bz0), max: v3(x + half, clear + body_h, bz1) }, body));
+        parts.push(part(
+            Shape::Box { min: v3(x - half, clear, bz0), max: v3(x + half, clear + body_h, bz1) },
+            body,
+        ));
         let (gz0, gz1) = zspan(along(c0), along(c1));
         let top = clear + body_h + cabin_h;
         parts.push(part(
-            Shape::Box { min: v3(x - half + 0.08, clear + body_h, gz0), max: v3(x + half - 0.08, top - 0.05, gz1) },
+            Shape::Box {
+                min: v3(x - half + 0.08, clear + body_h, gz0),
+                max: v3(x + half - 0.08, top - 0.05, gz1),
+            },
             glass,
         ));
         parts.push(part(
-            Shape::Box { min: v3(x - half + 0.1, top - 0.05, gz0 + 0.05), max: v3(x + half - 0.1, top, gz1 - 0.05) },
+            Shape::Box {
+                min: v3(x - half + 0.1, top - 0.05, gz0 + 0.05),
+                max: v3(x + half - 0.1, top, gz1 - 0.05),
+            },
             body,
         ));
     }
@@ -106,7 +134,8 @@ pub fn vehicle<R: Rng>(rng: &mut R, x: f32, z: f32, facing: f32) -> (Vec<Primiti
     for f in [wheel_base.0, wheel_base.1] {
         for side in [-1.0, 1.0] {
             let centre = v3(x + side * (half - 0.1), radius, along(f));
-            parts.push(part(Shape::CylinderX { centre, radius, half_length: 0.12 }, Material::Tyre));
+            parts
+                .push(part(Shape::CylinderX { centre, radius, half_length: 0.12 }, Material::Tyre));
         }
     }
     (parts, len)

@@ -21,14 +21,21 @@ pub(crate) const INTERLEAVED: &str = "attention reading heads in place";
 
 /// softmax(scale * MatMul(a, b)) . v ending at `second` (a MatMul): (a, b, v, scale, the nodes
 /// taken, the first MatMul last).
-fn chain(g: &GraphProto, ix: &GraphIndex, second: usize) -> Option<(String, String, String, f32, Vec<usize>)> {
+fn chain(
+    g: &GraphProto,
+    ix: &GraphIndex,
+    second: usize,
+) -> Option<(String, String, String, f32, Vec<usize>)> {
     let mm2 = &g.node[second];
     if !is_op(mm2, "MatMul") || mm2.input.len() != 2 {
         return None;
     }
     let sm_i = ix.producer_of(&mm2.input[0])?;
     let sm = &g.node[sm_i];
-    if !is_op(sm, "Softmax") || attr_i(sm, "axis").unwrap_or(-1) != -1 || ix.sole_reader(&sm.output[0]) != Some(second) {
+    if !is_op(sm, "Softmax")
+        || attr_i(sm, "axis").unwrap_or(-1) != -1
+        || ix.sole_reader(&sm.output[0]) != Some(second)
+    {
         return None;
     }
     let mut taken = vec![sm_i, second];
@@ -67,10 +74,18 @@ fn chain(g: &GraphProto, ix: &GraphIndex, second: usize) -> Option<(String, Stri
 /// One head-split operand: `Transpose(perm)` of `Reshape([n, t, H, D])` of an optional
 /// last-axis `Slice` of X [n, t, W], each the only reader of the one before. Returns (X, the
 /// slice's first column, H, D, the nodes to remove).
-fn head_split(g: &GraphProto, ix: &GraphIndex, value: &str, perm: &[i64]) -> Option<(String, i64, i64, i64, Vec<usize>)> {
+fn head_split(
+    g: &GraphProto,
+    ix: &GraphIndex,
+    value: &str,
+    perm: &[i64],
+) -> Option<(String, i64, i64, i64, Vec<usize>)> {
     let t_i = ix.producer_of(value)?;
     let t = &g.node[t_i];
-    if !is_op(t, "Transpose") || attr_ints(t, "perm").as_deref() != Some(perm) || ix.sole_reader(value).is_none() {
+    if !is_op(t, "Transpose")
+        || attr_ints(t, "perm").as_deref() != Some(perm)
+        || ix.sole_reader(value).is_none()
+    {
         return None;
     }
     let r_i = ix.producer_of(&t.input[0])?;
@@ -85,10 +100,22 @@ fn head_split(g: &GraphProto, ix: &GraphIndex, value: &str, perm: &[i64]) -> Opt
     let mut removed = vec![t_i, r_i];
     let (x, offset) = match ix.produced_by(&r.input[0], "Slice") {
         Some(s) if ix.sole_reader(&r.input[0]) == Some(r_i) => {
-            let konst = |i: usize| s.input.get(i).filter(|n| !n.is_empty()).and_then(|n| ix.init.get(n.as_str())).and_then(|t| int64_values(t));
+            let konst = |i: usize| {
+                s.input
+                    .get(i)
+                    .filter(|n| !n.is_empty())
+                    .and_then(|n| ix.init.get(n.as_str()))
+                    .and_then(|t| int64_values(t))
+            };
             let (starts, ends, axes) = (konst(1)?, konst(2)?, konst(3)?);
             let steps = konst(4).unwrap_or(vec![1]);
-            if starts.len() != 1 || ends.len() != 1 || !(axes == [-1] || axes == [2]) || steps != [1] || starts[0] < 0 || ends[0] - starts[0] != heads * dim {
+            if starts.len() != 1
+                || ends.len() != 1
+                || !(axes == [-1] || axes == [2])
+                || steps != [1]
+                || starts[0] < 0
+                || ends[0] - starts[0] != heads * dim
+            {
                 return None;
             }
             removed.push(ix.producer_of(&r.input[0])?);
@@ -102,18 +129,34 @@ fn head_split(g: &GraphProto, ix: &GraphIndex, value: &str, perm: &[i64]) -> Opt
 
 /// The interleaved-heads form around an attention whose context is `context`: the inputs, the
 /// heads, the output and the extra nodes taken (the output transpose last).
-fn interleaved_heads(g: &GraphProto, ix: &GraphIndex, a: &str, b: &str, v: &str, context: &str) -> Option<([String; 3], Heads, String, Vec<usize>)> {
+fn interleaved_heads(
+    g: &GraphProto,
+    ix: &GraphIndex,
+    a: &str,
+    b: &str,
+    v: &str,
+    context: &str,
+) -> Option<([String; 3], Heads, String, Vec<usize>)> {
     let (xq, oq, hq, dq, mut removed) = head_split(g, ix, a, &[0, 2, 1, 3])?;
     let (xk, ok, hk, dk, rk) = head_split(g, ix, b, &[0, 2, 3, 1])?;
     let (xv, ov, hv, dv, rv) = head_split(g, ix, v, &[0, 2, 1, 3])?;
     let (back_i, back) = ix.sole_reader_of(context, "Transpose")?;
-    if hq != hk || hq != hv || dq != dk || attr_ints(back, "perm").as_deref() != Some(&[0, 2, 1, 3][..]) {
+    if hq != hk
+        || hq != hv
+        || dq != dk
+        || attr_ints(back, "perm").as_deref() != Some(&[0, 2, 1, 3][..])
+    {
         return None;
     }
     removed.extend(rk);
     removed.extend(rv);
     removed.push(back_i);
-    let heads = Heads { heads: hq as usize, head_dim: dq as usize, value_dim: dv as usize, offsets: [oq as usize, ok as usize, ov as usize] };
+    let heads = Heads {
+        heads: hq as usize,
+        head_dim: dq as usize,
+        value_dim: dv as usize,
+        offsets: [oq as usize, ok as usize, ov as usize],
+    };
     Some(([xq, xk, xv], heads, back.output[0].clone(), removed))
 }
 
@@ -127,13 +170,23 @@ impl Rule for Attention {
         let name = format!("{}.fused_attention", g.node[*taken.last().unwrap_or(&at)].name);
         let context = &g.node[at].output[0];
         let attrs = |heads| AttentionAttrs { scale, precision: self.precision, heads };
-        if let Some((inputs, heads, output, extra)) = interleaved_heads(g, ix, &a, &b, &v, context).filter(|(_, _, _, extra)| claims.free(extra)) {
+        if let Some((inputs, heads, output, extra)) = interleaved_heads(g, ix, &a, &b, &v, context)
+            .filter(|(_, _, _, extra)| claims.free(extra))
+        {
             // The op sits where the output transpose was: after all its inputs.
             let place = *extra.last().unwrap_or(&at);
             let node = attrs(Some(heads)).to_node(&name, inputs.to_vec(), output);
-            return Outcome::Rewrite(Rewrite::one(node, place, taken.into_iter().chain(extra).collect(), COUNT).counting(INTERLEAVED));
+            return Outcome::Rewrite(
+                Rewrite::one(node, place, taken.into_iter().chain(extra).collect(), COUNT)
+                    .counting(INTERLEAVED),
+            );
         }
-        Outcome::Rewrite(Rewrite::one(attrs(None).to_node(&name, vec![a, b, v], context.clone()), at, taken, COUNT))
+        Outcome::Rewrite(Rewrite::one(
+            attrs(None).to_node(&name, vec![a, b, v], context.clone()),
+            at,
+            taken,
+            COUNT,
+        ))
     }
 }
 
@@ -181,7 +234,11 @@ mod tests {
         let mut net = Net::new(&[1, 5, 12]);
         let shape = net.i64_const("heads", &[1, 5, 2, 2]);
         let split = |net: &mut Net, start: i64, perm: Vec<i64>| {
-            let (s, e, a) = (net.i64_const(&format!("s{start}"), &[start]), net.i64_const(&format!("e{start}"), &[start + 4]), net.i64_const(&format!("a{start}"), &[-1]));
+            let (s, e, a) = (
+                net.i64_const(&format!("s{start}"), &[start]),
+                net.i64_const(&format!("e{start}"), &[start + 4]),
+                net.i64_const(&format!("a{start}"), &[-1]),
+            );
             let sl = net.node("Slice", &["image", &s, &e, &a], &[]);
             let r = net.node("Reshape", &[&sl, &shape], &[]);
             net.node("Transpose", &[&r], &[("perm", perm)])
@@ -196,7 +253,10 @@ mod tests {
         let (model, report) = net.finish(&back).run(&[&rule()]);
         assert_eq!((report.count(COUNT), report.count(INTERLEAVED)), (1, 1), "{report:?}");
         assert_eq!(Net::ops(&model), ["EdgeDepthAttention"]);
-        let heads = AttentionAttrs::from_node(&model.graph.as_ref().unwrap().node[0]).unwrap().heads.unwrap();
+        let heads = AttentionAttrs::from_node(&model.graph.as_ref().unwrap().node[0])
+            .unwrap()
+            .heads
+            .unwrap();
         assert_eq!(heads, Heads { heads: 2, head_dim: 2, value_dim: 2, offsets: [0, 4, 8] });
     }
 }

@@ -17,7 +17,10 @@ pub(crate) const COUNT: &str = "bilinear resize";
 
 /// A `Resize` node our kernel takes: its attributes.
 pub(crate) fn resize_attrs(ix: &GraphIndex, n: &NodeProto) -> Option<ResizeAttrs> {
-    if !is_op(n, "Resize") || attr_s(n, "mode") != Some(b"linear") || attr_i(n, "antialias").unwrap_or(0) != 0 {
+    if !is_op(n, "Resize")
+        || attr_s(n, "mode") != Some(b"linear")
+        || attr_i(n, "antialias").unwrap_or(0) != 0
+    {
         return None;
     }
     let mode = match attr_s(n, "coordinate_transformation_mode").unwrap_or(b"half_pixel") {
@@ -25,10 +28,13 @@ pub(crate) fn resize_attrs(ix: &GraphIndex, n: &NodeProto) -> Option<ResizeAttrs
         b"align_corners" => CoordinateMode::AlignCorners,
         _ => return None,
     };
-    let konst = |i: usize| n.input.get(i).filter(|s| !s.is_empty()).and_then(|s| ix.init.get(s.as_str()));
+    let konst =
+        |i: usize| n.input.get(i).filter(|s| !s.is_empty()).and_then(|s| ix.init.get(s.as_str()));
     let target = if let Some(sizes) = konst(3) {
         match int64_values(sizes)?[..] {
-            [b, c, h, w] if [b, c, h, w].iter().all(|&d| d >= 1) => ResizeTarget::Sizes(h as usize, w as usize),
+            [b, c, h, w] if [b, c, h, w].iter().all(|&d| d >= 1) => {
+                ResizeTarget::Sizes(h as usize, w as usize)
+            }
             _ => return None,
         }
     } else {
@@ -48,7 +54,12 @@ impl Rule for BilinearResize {
     fn apply(&self, g: &GraphProto, ix: &GraphIndex, at: usize, _: &Claims) -> Outcome {
         let n = &g.node[at];
         let Some(attrs) = resize_attrs(ix, n) else { return Outcome::No };
-        Outcome::Rewrite(Rewrite::one(attrs.to_node(&n.name, n.input[0].clone(), n.output[0].clone()), at, vec![at], COUNT))
+        Outcome::Rewrite(Rewrite::one(
+            attrs.to_node(&n.name, n.input[0].clone(), n.output[0].clone()),
+            at,
+            vec![at],
+            COUNT,
+        ))
     }
 }
 
@@ -66,11 +77,15 @@ mod tests {
         assert_eq!(report.count(COUNT), 1);
         let node = &model.graph.as_ref().unwrap().node[0];
         let attrs = ResizeAttrs::from_attributes(node, "").unwrap().unwrap();
-        assert_eq!((attrs.mode, attrs.target), (CoordinateMode::AlignCorners, ResizeTarget::Scales(2.0, 2.0)));
+        assert_eq!(
+            (attrs.mode, attrs.target),
+            (CoordinateMode::AlignCorners, ResizeTarget::Scales(2.0, 2.0))
+        );
 
         let mut net = Net::new(&[1, 3, 4, 4]);
         let scales = net.f32_const("scales", &[4], &[1.0, 1.0, 2.0, 2.0]);
-        let y = net.node_attrs("Resize", &["image", "", &scales], vec![string_attr("mode", b"cubic")]);
+        let y =
+            net.node_attrs("Resize", &["image", "", &scales], vec![string_attr("mode", b"cubic")]);
         let (model, report) = net.finish(&y).run(&[&BilinearResize]);
         assert_eq!(report.count(COUNT), 0);
         assert_eq!(Net::ops(&model), ["Resize"]);

@@ -31,7 +31,9 @@ fn matched(g: &GraphProto, ix: &GraphIndex, at: usize) -> Option<Rewrite> {
         return None;
     }
     let x = square.input[0].as_str();
-    let scalar = |n: &NodeProto, value: &str| ix.other_constant(n, value).filter(|(_, v)| v.len() == 1).map(|(_, v)| v[0]);
+    let scalar = |n: &NodeProto, value: &str| {
+        ix.other_constant(n, value).filter(|(_, v)| v.len() == 1).map(|(_, v)| v[0])
+    };
     let axes = |n: &NodeProto| match n.input.get(1).filter(|a| !a.is_empty()) {
         Some(a) => ix.init.get(a.as_str()).and_then(|t| int64_values(t)),
         None => attr_ints(n, "axes"),
@@ -69,12 +71,18 @@ fn matched(g: &GraphProto, ix: &GraphIndex, at: usize) -> Option<Rewrite> {
     let epsilon_mean = scalar(eps2, &mean.output[0])?;
     let (rms_i, rms) = ix.sole_reader_of(&eps2.output[0], "Sqrt")?;
     let (div_i, div) = ix.sole_reader_of(&rms.output[0], "Div")?;
-    if div.input.len() != 2 || div.input[1] != rms.output[0] || !ix.init.contains_key(div.input[0].as_str()) {
+    if div.input.len() != 2
+        || div.input[1] != rms.output[0]
+        || !ix.init.contains_key(div.input[0].as_str())
+    {
         return None;
     }
     let gamma = div.input[0].clone();
     let scaled = &g.node[scaled_i];
-    if !is_op(scaled, "Mul") || ix.sole_reader(&div.output[0]) != Some(scaled_i) || !scaled.input.iter().any(|v| v == e) {
+    if !is_op(scaled, "Mul")
+        || ix.sole_reader(&div.output[0]) != Some(scaled_i)
+        || !scaled.input.iter().any(|v| v == e)
+    {
         return None;
     }
     let (shift_i, shift) = ix.sole_reader_of(&scaled.output[0], "Add")?;
@@ -85,8 +93,15 @@ fn matched(g: &GraphProto, ix: &GraphIndex, at: usize) -> Option<Rewrite> {
     if scalar(gate, &tanh.output[0])? != 1.0 || !out.input.iter().any(|v| v == x) {
         return None;
     }
-    let node = GctAttrs { epsilon, epsilon_mean }.to_node(&out.name, vec![x.to_string(), alpha, gamma, beta], out.output[0].clone());
-    let taken = vec![out_i, at, sum_i, eps_i, l2_i, emb_i, esq_i, mean_i, eps2_i, rms_i, div_i, scaled_i, shift_i, tanh_i, gate_i];
+    let node = GctAttrs { epsilon, epsilon_mean }.to_node(
+        &out.name,
+        vec![x.to_string(), alpha, gamma, beta],
+        out.output[0].clone(),
+    );
+    let taken = vec![
+        out_i, at, sum_i, eps_i, l2_i, emb_i, esq_i, mean_i, eps2_i, rms_i, div_i, scaled_i,
+        shift_i, tanh_i, gate_i,
+    ];
     Some(Rewrite::one(node, out_i, taken, COUNT))
 }
 
@@ -100,15 +115,30 @@ mod tests {
         let mut net = Net::new(&[1, 3, 4, 4]);
         let c = |net: &mut Net, name: &str, v: f32| net.f32_const(name, &[], &[v]);
         let (eps, one) = (c(&mut net, "eps", 1e-5), c(&mut net, "one", 1.0));
-        let (alpha, gamma, beta) = (net.f32_const("alpha", &[1, 3, 1, 1], &[1.0; 3]), net.f32_const("gamma", &[1, 3, 1, 1], &[0.5; 3]), net.f32_const("beta", &[1, 3, 1, 1], &[0.0; 3]));
+        let (alpha, gamma, beta) = (
+            net.f32_const("alpha", &[1, 3, 1, 1], &[1.0; 3]),
+            net.f32_const("gamma", &[1, 3, 1, 1], &[0.5; 3]),
+            net.f32_const("beta", &[1, 3, 1, 1], &[0.0; 3]),
+        );
         let sq = net.node("Mul", &["image", "image"], &[]);
         let hw = net.i64_const("hw", &[2, 3]);
-        let s = net.node_attrs("ReduceSum", &[&sq, &hw], vec![crate::graph::proto::int_attr("keepdims", 1)]);
+        let s = net.node_attrs(
+            "ReduceSum",
+            &[&sq, &hw],
+            vec![crate::graph::proto::int_attr("keepdims", 1)],
+        );
         let s = net.node("Add", &[&s, &eps], &[]);
         let l2 = net.node("Sqrt", &[&s], &[]);
         let e = net.node("Mul", &[&l2, &alpha], &[]);
         let esq = net.node("Mul", &[&e, &e], &[]);
-        let m = net.node_attrs("ReduceMean", &[&esq], vec![crate::graph::proto::ints_attr("axes", vec![1]), crate::graph::proto::int_attr("keepdims", 1)]);
+        let m = net.node_attrs(
+            "ReduceMean",
+            &[&esq],
+            vec![
+                crate::graph::proto::ints_attr("axes", vec![1]),
+                crate::graph::proto::int_attr("keepdims", 1),
+            ],
+        );
         let m = net.node("Add", &[&m, &eps], &[]);
         let rms = net.node("Sqrt", &[&m], &[]);
         let n = net.node("Div", &[&gamma, &rms], &[]);
@@ -126,7 +156,10 @@ mod tests {
         let (model, report) = exported_gct(false).run(&[&Gct]);
         assert_eq!(report.count(COUNT), 1);
         assert_eq!(Net::ops(&model), ["EdgeDepthGct"]);
-        assert_eq!(model.graph.as_ref().unwrap().node[0].input, ["image", "alpha", "gamma", "beta"]);
+        assert_eq!(
+            model.graph.as_ref().unwrap().node[0].input,
+            ["image", "alpha", "gamma", "beta"]
+        );
     }
 
     #[test]

@@ -31,7 +31,11 @@ fn matched(g: &GraphProto, ix: &GraphIndex, at: usize) -> Option<Rewrite> {
     let div_i = ix.producer_of(&erf.input[0])?;
     let div = &g.node[div_i];
     let close = |v: Option<f32>, want: f32| v.is_some_and(|v| (v - want).abs() <= 1e-6 * want);
-    if !is_op(div, "Div") || div.input.len() != 2 || !close(ix.scalar(&div.input[1]), std::f32::consts::SQRT_2) || ix.sole_reader(&erf.input[0]) != Some(at) {
+    if !is_op(div, "Div")
+        || div.input.len() != 2
+        || !close(ix.scalar(&div.input[1]), std::f32::consts::SQRT_2)
+        || ix.sole_reader(&erf.input[0]) != Some(at)
+    {
         return None;
     }
     let x = div.input[0].as_str();
@@ -71,7 +75,11 @@ mod tests {
         let x = net.quantized("image");
         let w = net.int8_weight("w", &[16, 8], 1);
         let y = net.node("MatMul", &[&x, &w], &[]);
-        let (sqrt2, one, half) = (net.f32_const("sqrt2", &[], &[std::f32::consts::SQRT_2]), net.f32_const("one", &[], &[1.0]), net.f32_const("half", &[], &[0.5]));
+        let (sqrt2, one, half) = (
+            net.f32_const("sqrt2", &[], &[std::f32::consts::SQRT_2]),
+            net.f32_const("one", &[], &[1.0]),
+            net.f32_const("half", &[], &[0.5]),
+        );
         let d = net.node("Div", &[&y, &sqrt2], &[]);
         let e = net.node("Erf", &[&d], &[]);
         let a = net.node("Add", &[&e, &one], &[]);

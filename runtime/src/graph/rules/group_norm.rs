@@ -17,7 +17,12 @@ pub(crate) struct GroupNorm;
 pub(crate) const COUNT: &str = "group norm";
 
 /// The fused node and the nodes it takes, the last one first (the fused node's place).
-fn matched(g: &GraphProto, ix: &GraphIndex, at: usize, with_residual: bool) -> Option<(NodeProto, Vec<usize>)> {
+fn matched(
+    g: &GraphProto,
+    ix: &GraphIndex,
+    at: usize,
+    with_residual: bool,
+) -> Option<(NodeProto, Vec<usize>)> {
     let inorm = &g.node[at];
     if !is_op(inorm, "InstanceNormalization") || inorm.input.len() != 3 {
         return None;
@@ -32,7 +37,11 @@ fn matched(g: &GraphProto, ix: &GraphIndex, at: usize, with_residual: bool) -> O
         _ => return None,
     };
     let (scale, bias) = (ix.floats(&inorm.input[1])?, ix.floats(&inorm.input[2])?);
-    if scale.len() != groups || bias.len() != groups || scale.iter().any(|&s| s != 1.0) || bias.iter().any(|&b| b != 0.0) {
+    if scale.len() != groups
+        || bias.len() != groups
+        || scale.iter().any(|&s| s != 1.0)
+        || bias.iter().any(|&b| b != 0.0)
+    {
         return None;
     }
     let (back_i, back) = ix.sole_reader_of(&inorm.output[0], "Reshape")?;
@@ -54,8 +63,14 @@ fn matched(g: &GraphProto, ix: &GraphIndex, at: usize, with_residual: bool) -> O
     let mut tail = add.output[0].clone();
     let mut residual = None;
     if let Some((res_i, res)) = ix.sole_reader_of(&tail, "Add").filter(|_| with_residual) {
-        let other = if res.input.first() == Some(&tail) { res.input.get(1) } else { res.input.first() };
-        if let Some(other) = other.filter(|o| res.input.len() == 2 && !o.is_empty() && !ix.init.contains_key(o.as_str()) && o.as_str() != tail) {
+        let other =
+            if res.input.first() == Some(&tail) { res.input.get(1) } else { res.input.first() };
+        if let Some(other) = other.filter(|o| {
+            res.input.len() == 2
+                && !o.is_empty()
+                && !ix.init.contains_key(o.as_str())
+                && o.as_str() != tail
+        }) {
             residual = Some(other.clone());
             taken.insert(0, res_i);
             tail = res.output[0].clone();
@@ -69,7 +84,11 @@ fn matched(g: &GraphProto, ix: &GraphIndex, at: usize, with_residual: bool) -> O
         }
         None => tail,
     };
-    let attrs = GroupNormAttrs { groups, epsilon: attr_f(inorm, "epsilon").unwrap_or(1e-5), relu: relu.is_some() };
+    let attrs = GroupNormAttrs {
+        groups,
+        epsilon: attr_f(inorm, "epsilon").unwrap_or(1e-5),
+        relu: relu.is_some(),
+    };
     let inputs = [to_groups.input[0].clone(), gamma, beta].into_iter().chain(residual).collect();
     Some((attrs.to_node(&format!("{}.group_norm", inorm.name), inputs, output), taken))
 }
@@ -99,8 +118,14 @@ mod tests {
     fn exported_group_norm(net: &mut Net, x: &str, k: usize) -> (String, String) {
         let to_groups = net.i64_const(&format!("g{k}"), &[1, 2, -1]);
         let back = net.i64_const(&format!("b{k}"), &[1, 4, 3, 3]);
-        let (ones, zeros) = (net.f32_const(&format!("one{k}"), &[2], &[1.0; 2]), net.f32_const(&format!("zero{k}"), &[2], &[0.0; 2]));
-        let (gamma, beta) = (net.f32_const(&format!("gamma{k}"), &[1, 4, 1, 1], &[0.5; 4]), net.f32_const(&format!("beta{k}"), &[1, 4, 1, 1], &[0.1; 4]));
+        let (ones, zeros) = (
+            net.f32_const(&format!("one{k}"), &[2], &[1.0; 2]),
+            net.f32_const(&format!("zero{k}"), &[2], &[0.0; 2]),
+        );
+        let (gamma, beta) = (
+            net.f32_const(&format!("gamma{k}"), &[1, 4, 1, 1], &[0.5; 4]),
+            net.f32_const(&format!("beta{k}"), &[1, 4, 1, 1], &[0.1; 4]),
+        );
         let r = net.node("Reshape", &[x, &to_groups], &[]);
         let n = net.node("InstanceNormalization", &[&r, &ones, &zeros], &[]);
         let b = net.node("Reshape", &[&n, &back], &[]);
@@ -120,7 +145,10 @@ mod tests {
         assert_eq!(Net::ops(&model), ["EdgeDepthGroupNorm"]);
         let node = &model.graph.as_ref().unwrap().node[0];
         assert_eq!(node.input.len(), 4, "x, gamma, beta, residual");
-        assert_eq!(GroupNormAttrs::from_node(node).unwrap(), GroupNormAttrs { groups: 2, epsilon: 1e-5, relu: true });
+        assert_eq!(
+            GroupNormAttrs::from_node(node).unwrap(),
+            GroupNormAttrs { groups: 2, epsilon: 1e-5, relu: true }
+        );
     }
 
     #[test]

@@ -53,7 +53,12 @@ fn lower(g: &GraphProto, ix: &GraphIndex, at: usize) -> Result<Rewrite, String> 
     }
     let get = |name: &str, default: Vec<i64>| attr_ints(n, name).unwrap_or(default);
     let (kh, kw) = (w.dims[2] as i64, w.dims[3] as i64);
-    let (kernel, strides, dilations, pads) = (get("kernel_shape", vec![kh, kw]), get("strides", vec![1, 1]), get("dilations", vec![1, 1]), get("pads", vec![0; 4]));
+    let (kernel, strides, dilations, pads) = (
+        get("kernel_shape", vec![kh, kw]),
+        get("strides", vec![1, 1]),
+        get("dilations", vec![1, 1]),
+        get("pads", vec![0; 4]),
+    );
     if kernel != [kh, kw] || strides.len() != 2 || dilations.len() != 2 || pads.len() != 4 {
         return Err("unsupported kernel_shape / strides / dilations / pads".into());
     }
@@ -65,7 +70,16 @@ fn lower(g: &GraphProto, ix: &GraphIndex, at: usize) -> Result<Rewrite, String> 
     // A Relu that is the convolution's only reader becomes a max(0) in the epilogue.
     let relu = ix.sole_reader_of(&n.output[0], "Relu");
     let output = relu.map_or(n.output[0].clone(), |(_, r)| r.output[0].clone());
-    let attrs = Int8ConvAttrs { act, weight: w, strides: [s[0], s[1]], dilations: [d[0], d[1]], pads: [p[0], p[1], p[2], p[3]], relu: relu.is_some(), input_relu: false, input_resize: None };
+    let attrs = Int8ConvAttrs {
+        act,
+        weight: w,
+        strides: [s[0], s[1]],
+        dilations: [d[0], d[1]],
+        pads: [p[0], p[1], p[2], p[3]],
+        relu: relu.is_some(),
+        input_relu: false,
+        input_resize: None,
+    };
     let node = attrs.to_node(&n.name, x, output);
     Ok(match relu {
         // At the Relu's place: after everything the conv reads.

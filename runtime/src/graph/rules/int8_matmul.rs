@@ -43,7 +43,8 @@ fn lower(g: &GraphProto, ix: &GraphIndex, at: usize) -> Result<Rewrite, String> 
     let bias = ix.sole_reader_of(&n.output[0], "Add").and_then(|(ai, add)| {
         let (name, b) = ix.other_constant(add, &n.output[0])?;
         let t = ix.init.get(name.as_str())?;
-        (b.len() == cols && t.dims.iter().rev().skip(1).all(|&d| d == 1)).then(|| (ai, add.output[0].clone(), b))
+        (b.len() == cols && t.dims.iter().rev().skip(1).all(|&d| d == 1))
+            .then(|| (ai, add.output[0].clone(), b))
     });
     let output = bias.as_ref().map_or(n.output[0].clone(), |(_, o, _)| o.clone());
     let add_at = bias.as_ref().map(|(ai, _, _)| *ai);

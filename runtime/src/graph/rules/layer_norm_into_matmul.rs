@@ -24,7 +24,12 @@ impl Rule for LayerNormIntoMatMul {
         if !is_ours(n, LAYER_NORM) {
             return Outcome::No;
         }
-        let Some(j) = ix.sole_reader_ours(&n.output[0], INT8_MATMUL).filter(|&j| !Int8MatMulAttrs::has_input_norm(&g.node[j])) else { return Outcome::No };
+        let Some(j) = ix
+            .sole_reader_ours(&n.output[0], INT8_MATMUL)
+            .filter(|&j| !Int8MatMulAttrs::has_input_norm(&g.node[j]))
+        else {
+            return Outcome::No;
+        };
         let Some(gamma) = n.input.get(1).and_then(|v| ix.floats(v)) else { return Outcome::No };
         let beta = match n.input.get(2).filter(|b| !b.is_empty()) {
             Some(b) => match ix.floats(b) {
@@ -52,7 +57,8 @@ mod tests {
         let x = net.quantized(&ln);
         let w = net.int8_weight("w", &[16, 8], 1);
         let y = net.node("MatMul", &[&x, &w], &[]);
-        let out = if tap { net.node("ReduceMean", &[&ln], &[("axes", vec![2])]) } else { y.clone() };
+        let out =
+            if tap { net.node("ReduceMean", &[&ln], &[("axes", vec![2])]) } else { y.clone() };
         let out = if tap { net.node("Add", &[&y, &out], &[]) } else { out };
         let built = net.finish(&out);
         let (m, _) = built.run(&[&Int8MatMul]);
@@ -66,13 +72,19 @@ mod tests {
         assert_eq!(Net::ops(&model), ["EdgeDepthInt8MatMul"]);
         let node = &model.graph.as_ref().unwrap().node[0];
         assert_eq!(node.input, ["image"]);
-        assert_eq!(Int8MatMulAttrs::from_node(node).unwrap().input_norm.map(|n| n.gamma.len()), Some(16));
+        assert_eq!(
+            Int8MatMulAttrs::from_node(node).unwrap().input_norm.map(|n| n.gamma.len()),
+            Some(16)
+        );
     }
 
     #[test]
     fn a_norm_read_elsewhere_stays() {
         let (model, report) = norm_then_product(true).run(&[&LayerNormIntoMatMul]);
         assert_eq!(report.count(COUNT), 0);
-        assert_eq!(Net::ops(&model), ["EdgeDepthLayerNorm", "EdgeDepthInt8MatMul", "ReduceMean", "Add"]);
+        assert_eq!(
+            Net::ops(&model),
+            ["EdgeDepthLayerNorm", "EdgeDepthInt8MatMul", "ReduceMean", "Add"]
+        );
     }
 }

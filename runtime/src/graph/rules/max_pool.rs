@@ -22,19 +22,37 @@ impl Rule for MaxPool {
         if !is_op(n, "MaxPool") || n.output.iter().skip(1).any(|o| !o.is_empty()) {
             return Outcome::No;
         }
-        let Some(kernel) = attr_ints(n, "kernel_shape").filter(|k| k.len() == 2 && k.iter().all(|&v| v > 0)) else { return Outcome::No };
+        let Some(kernel) =
+            attr_ints(n, "kernel_shape").filter(|k| k.len() == 2 && k.iter().all(|&v| v > 0))
+        else {
+            return Outcome::No;
+        };
         let strides = attr_ints(n, "strides").unwrap_or(vec![1, 1]);
         let pads = attr_ints(n, "pads").unwrap_or(vec![0; 4]);
         let plain = attr_i(n, "ceil_mode").is_none_or(|c| c == 0)
             && attr_i(n, "storage_order").is_none_or(|s| s == 0)
             && explicit_pads(n)
             && attr_ints(n, "dilations").is_none_or(|d| d.iter().all(|&v| v == 1));
-        if !plain || strides.len() != 2 || strides.iter().any(|&v| v < 1) || pads.len() != 4 || pads.iter().any(|&v| v < 0) {
+        if !plain
+            || strides.len() != 2
+            || strides.iter().any(|&v| v < 1)
+            || pads.len() != 4
+            || pads.iter().any(|&v| v < 0)
+        {
             return Outcome::No;
         }
         let u = |v: i64| v as usize;
-        let attrs = MaxPoolAttrs { kernel: [u(kernel[0]), u(kernel[1])], strides: [u(strides[0]), u(strides[1])], pads: [u(pads[0]), u(pads[1]), u(pads[2]), u(pads[3])] };
-        Outcome::Rewrite(Rewrite::one(attrs.to_node(&n.name, n.input[0].clone(), n.output[0].clone()), at, vec![at], COUNT))
+        let attrs = MaxPoolAttrs {
+            kernel: [u(kernel[0]), u(kernel[1])],
+            strides: [u(strides[0]), u(strides[1])],
+            pads: [u(pads[0]), u(pads[1]), u(pads[2]), u(pads[3])],
+        };
+        Outcome::Rewrite(Rewrite::one(
+            attrs.to_node(&n.name, n.input[0].clone(), n.output[0].clone()),
+            at,
+            vec![at],
+            COUNT,
+        ))
     }
 }
 
@@ -46,7 +64,11 @@ mod tests {
     #[test]
     fn a_plain_max_pool_becomes_ours_and_a_ceil_mode_one_stays() {
         let mut net = Net::new(&[1, 2, 9, 9]);
-        let y = net.node("MaxPool", &["image"], &[("kernel_shape", vec![3, 3]), ("strides", vec![2, 2]), ("pads", vec![0, 0, 1, 1])]);
+        let y = net.node(
+            "MaxPool",
+            &["image"],
+            &[("kernel_shape", vec![3, 3]), ("strides", vec![2, 2]), ("pads", vec![0, 0, 1, 1])],
+        );
         let (model, report) = net.finish(&y).run(&[&MaxPool]);
         assert_eq!(report.count(COUNT), 1);
         let attrs = MaxPoolAttrs::from_node(&model.graph.as_ref().unwrap().node[0]).unwrap();

@@ -28,9 +28,18 @@ fn commutes(ix: &GraphIndex, i: usize, value: &str) -> bool {
     if is_ours(n, INT8_CONV) {
         return Int8ConvAttrs::is_plain_pointwise(n);
     }
-    let one_by_one = n.input.get(1).and_then(|w| ix.init.get(w.as_str())).is_some_and(|t| t.dims.len() == 4 && t.dims[2] == 1 && t.dims[3] == 1);
+    let one_by_one = n
+        .input
+        .get(1)
+        .and_then(|w| ix.init.get(w.as_str()))
+        .is_some_and(|t| t.dims.len() == 4 && t.dims[2] == 1 && t.dims[3] == 1);
     let all = |name: &str, v: i64| attr_ints(n, name).is_none_or(|x| x.iter().all(|&d| d == v));
-    is_op(n, "Conv") && one_by_one && all("strides", 1) && all("pads", 0) && attr_i(n, "group").is_none_or(|g| g == 1) && explicit_pads(n)
+    is_op(n, "Conv")
+        && one_by_one
+        && all("strides", 1)
+        && all("pads", 0)
+        && attr_i(n, "group").is_none_or(|g| g == 1)
+        && explicit_pads(n)
 }
 
 impl Rule for PointwiseBeforeResize {
@@ -41,7 +50,10 @@ impl Rule for PointwiseBeforeResize {
     fn apply(&self, g: &GraphProto, ix: &GraphIndex, at: usize, _: &Claims) -> Outcome {
         let n = &g.node[at];
         let Some(attrs) = resize_attrs(ix, n) else { return Outcome::No };
-        let Some(j) = ix.sole_reader(&n.output[0]).filter(|&j| commutes(ix, j, &n.output[0])) else { return Outcome::No };
+        let Some(j) = ix.sole_reader(&n.output[0]).filter(|&j| commutes(ix, j, &n.output[0]))
+        else {
+            return Outcome::No;
+        };
         // The conv takes the resize's place reading its input, the resize the conv's, writing
         // the conv's output.
         let mut conv = g.node[j].clone();
@@ -49,7 +61,11 @@ impl Rule for PointwiseBeforeResize {
         conv.input[0] = n.input[0].clone();
         let out = std::mem::replace(&mut conv.output[0], low.clone());
         let resize = attrs.to_node(&n.name, low, out);
-        Outcome::Rewrite(Rewrite { taken: vec![at, j], placed: vec![(at, conv), (j, resize)], counts: vec![RESIZES, COUNT] })
+        Outcome::Rewrite(Rewrite {
+            taken: vec![at, j],
+            placed: vec![(at, conv), (j, resize)],
+            counts: vec![RESIZES, COUNT],
+        })
     }
 }
 
@@ -67,7 +83,10 @@ mod tests {
         assert_eq!((report.count(COUNT), report.count(RESIZES)), (1, 1), "{report:?}");
         assert_eq!(Net::ops(&model), ["Conv", "EdgeDepthResizeBilinear"]);
         let g = model.graph.as_ref().unwrap();
-        assert_eq!((g.node[0].input[0].as_str(), g.node[1].output[0].as_str()), ("image", y.as_str()));
+        assert_eq!(
+            (g.node[0].input[0].as_str(), g.node[1].output[0].as_str()),
+            ("image", y.as_str())
+        );
     }
 
     #[test]

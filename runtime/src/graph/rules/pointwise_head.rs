@@ -26,19 +26,38 @@ impl Rule for PointwiseHead {
         }
         let Some(w) = ix.init.get(n.input[1].as_str()) else { return Outcome::No };
         let outputs = w.dims.first().copied().unwrap_or(0) as usize;
-        if w.dims.len() != 4 || w.dims[2] != 1 || w.dims[3] != 1 || outputs == 0 || outputs > edge_depth_kernels::pointwise::MAX_OUTPUTS || ix.floats(&n.input[1]).is_none() {
+        if w.dims.len() != 4
+            || w.dims[2] != 1
+            || w.dims[3] != 1
+            || outputs == 0
+            || outputs > edge_depth_kernels::pointwise::MAX_OUTPUTS
+            || ix.floats(&n.input[1]).is_none()
+        {
             return Outcome::No;
         }
-        if n.input.get(2).filter(|b| !b.is_empty()).is_some_and(|b| ix.floats(b).map(|v| v.len()) != Some(outputs)) {
+        if n.input
+            .get(2)
+            .filter(|b| !b.is_empty())
+            .is_some_and(|b| ix.floats(b).map(|v| v.len()) != Some(outputs))
+        {
             return Outcome::No;
         }
         let all = |name: &str, v: i64| attr_ints(n, name).is_none_or(|x| x.iter().all(|&d| d == v));
-        if !(all("strides", 1) && all("pads", 0) && all("dilations", 1) && attr_i(n, "group").is_none_or(|g| g == 1) && explicit_pads(n)) {
+        if !(all("strides", 1)
+            && all("pads", 0)
+            && all("dilations", 1)
+            && attr_i(n, "group").is_none_or(|g| g == 1)
+            && explicit_pads(n))
+        {
             return Outcome::No;
         }
         let relu = ix.sole_reader_of(&n.output[0], "Relu");
         let output = relu.map_or(n.output[0].clone(), |(_, r)| r.output[0].clone());
-        let node = PointwiseAttrs { relu: relu.is_some() }.to_node(&n.name, n.input.iter().filter(|i| !i.is_empty()).cloned().collect(), output);
+        let node = PointwiseAttrs { relu: relu.is_some() }.to_node(
+            &n.name,
+            n.input.iter().filter(|i| !i.is_empty()).cloned().collect(),
+            output,
+        );
         Outcome::Rewrite(match relu {
             Some((ri, _)) => Rewrite::one(node, ri, vec![at, ri], COUNT),
             None => Rewrite::one(node, at, vec![at], COUNT),

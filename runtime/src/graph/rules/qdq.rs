@@ -7,16 +7,28 @@ use crate::ops::{ActivationAttrs, WeightAttrs};
 
 /// The activation side, `DQ(Q(x))` ending in `value`, with one scalar scale and zero point
 /// shared by both: (x, its quantization).
-pub(crate) fn activation(ix: &GraphIndex, value: &str) -> Result<(String, ActivationAttrs), String> {
+pub(crate) fn activation(
+    ix: &GraphIndex,
+    value: &str,
+) -> Result<(String, ActivationAttrs), String> {
     let dq = ix.produced_by(value, "DequantizeLinear").ok_or("input is not dequantized")?;
-    let q = ix.produced_by(&dq.input[0], "QuantizeLinear").ok_or("input is dequantized from a non-QuantizeLinear")?;
+    let q = ix
+        .produced_by(&dq.input[0], "QuantizeLinear")
+        .ok_or("input is dequantized from a non-QuantizeLinear")?;
     let params = |n: &tract_onnx::pb::NodeProto| -> Result<(f32, i32, bool), String> {
-        let s = n.input.get(1).and_then(|s| ix.floats(s)).ok_or("activation scale is not a constant")?;
+        let s = n
+            .input
+            .get(1)
+            .and_then(|s| ix.floats(s))
+            .ok_or("activation scale is not a constant")?;
         if s.len() != 1 {
             return Err("activation scale is not per tensor".into());
         }
         let (z, unsigned) = match n.input.get(2).filter(|s| !s.is_empty()) {
-            Some(name) => byte_values(ix.init.get(name.as_str()).ok_or("activation zero point is not a constant")?).ok_or("activation zero point is not int8/uint8")?,
+            Some(name) => byte_values(
+                ix.init.get(name.as_str()).ok_or("activation zero point is not a constant")?,
+            )
+            .ok_or("activation zero point is not int8/uint8")?,
             None => (vec![0], true),
         };
         if z.len() != 1 {
@@ -36,16 +48,27 @@ pub(crate) fn activation(ix: &GraphIndex, value: &str) -> Result<(String, Activa
 
 /// The weight side, `DQ(W_int8)` ending in `value`: symmetric, scales per tensor or along
 /// `channel_axis` (the output channels). The bias is left unset.
-pub(crate) fn weight(ix: &GraphIndex, value: &str, channel_axis: usize) -> Result<WeightAttrs, String> {
+pub(crate) fn weight(
+    ix: &GraphIndex,
+    value: &str,
+    channel_axis: usize,
+) -> Result<WeightAttrs, String> {
     let dq = ix.produced_by(value, "DequantizeLinear").ok_or("weight is not dequantized")?;
     let w = ix.init.get(dq.input[0].as_str()).ok_or("weight is not a constant")?;
     let (values, unsigned) = byte_values(w).ok_or("weight is not int8")?;
     if unsigned {
-        return Err("weight is uint8 (only symmetric int8 weights run on the integer kernels)".into());
+        return Err(
+            "weight is uint8 (only symmetric int8 weights run on the integer kernels)".into()
+        );
     }
-    let scales = dq.input.get(1).and_then(|s| ix.floats(s)).ok_or("weight scale is not a float constant")?;
+    let scales =
+        dq.input.get(1).and_then(|s| ix.floats(s)).ok_or("weight scale is not a float constant")?;
     if let Some(zn) = dq.input.get(2).filter(|s| !s.is_empty()) {
-        let (z, _) = ix.init.get(zn.as_str()).and_then(|t| byte_values(t)).ok_or("weight zero point is not a constant")?;
+        let (z, _) = ix
+            .init
+            .get(zn.as_str())
+            .and_then(|t| byte_values(t))
+            .ok_or("weight zero point is not a constant")?;
         if z.iter().any(|&v| v != 0) {
             return Err("weight zero point is not 0".into());
         }
@@ -61,11 +84,20 @@ pub(crate) fn weight(ix: &GraphIndex, value: &str, channel_axis: usize) -> Resul
             return Err("weight scale count does not match the output channels".into());
         }
     }
-    let dims = w.dims.iter().map(|&d| usize::try_from(d).map_err(|_| format!("weight dim {d}"))).collect::<Result<Vec<_>, _>>()?;
+    let dims = w
+        .dims
+        .iter()
+        .map(|&d| usize::try_from(d).map_err(|_| format!("weight dim {d}")))
+        .collect::<Result<Vec<_>, _>>()?;
     if dims.iter().product::<usize>() != values.len() {
         return Err("weight size does not match its dims".into());
     }
-    Ok(WeightAttrs { dims, values: values.into_iter().map(|v| v as i8).collect(), scales, bias: None })
+    Ok(WeightAttrs {
+        dims,
+        values: values.into_iter().map(|v| v as i8).collect(),
+        scales,
+        bias: None,
+    })
 }
 
 /// True when node `n`'s first input is dequantized: the start of a QDQ product.

@@ -28,7 +28,12 @@ impl Rule for QuantDequant {
             return Outcome::No;
         }
         let Ok((x, act)) = activation(ix, &n.output[0]) else { return Outcome::No };
-        Outcome::Rewrite(Rewrite::one(QuantDequantAttrs { act }.to_node(&n.name, x, n.output[0].clone()), at, vec![at], COUNT))
+        Outcome::Rewrite(Rewrite::one(
+            QuantDequantAttrs { act }.to_node(&n.name, x, n.output[0].clone()),
+            at,
+            vec![at],
+            COUNT,
+        ))
     }
 }
 

@@ -23,7 +23,12 @@ impl Rule for ReluIntoInt8Conv {
         if !is_op(n, "Relu") || n.input.len() != 1 {
             return Outcome::No;
         }
-        let Some(j) = ix.sole_reader_ours(&n.output[0], INT8_CONV).filter(|&j| !Int8ConvAttrs::has_input_relu(&g.node[j])) else { return Outcome::No };
+        let Some(j) = ix
+            .sole_reader_ours(&n.output[0], INT8_CONV)
+            .filter(|&j| !Int8ConvAttrs::has_input_relu(&g.node[j]))
+        else {
+            return Outcome::No;
+        };
         let conv = Int8ConvAttrs::fuse_input_relu(&g.node[j], n.input[0].clone());
         Outcome::Rewrite(Rewrite::one(conv, j, vec![at, j], COUNT))
     }

@@ -26,7 +26,10 @@ impl Rule for ResidualIntoMatMul {
         let product = |i: usize| {
             let mm_i = ix.producer_of(&add.input[i])?;
             let mm = &g.node[mm_i];
-            (is_ours(mm, INT8_MATMUL) && !Int8MatMulAttrs::has_residual(mm) && ix.sole_reader(&add.input[i]) == Some(at)).then_some(mm_i)
+            (is_ours(mm, INT8_MATMUL)
+                && !Int8MatMulAttrs::has_residual(mm)
+                && ix.sole_reader(&add.input[i]) == Some(at))
+            .then_some(mm_i)
         };
         let (mm_i, other) = match (product(0), product(1)) {
             (Some(mm_i), _) => (mm_i, &add.input[1]),
@@ -37,7 +40,8 @@ impl Rule for ResidualIntoMatMul {
             return Outcome::No; // a constant: a bias, which the int8 rule folds already
         }
         // At the Add's place: after r is computed.
-        let node = Int8MatMulAttrs::fuse_residual(&g.node[mm_i], other.clone(), add.output[0].clone());
+        let node =
+            Int8MatMulAttrs::fuse_residual(&g.node[mm_i], other.clone(), add.output[0].clone());
         Outcome::Rewrite(Rewrite::one(node, at, vec![mm_i, at], COUNT))
     }
 }

@@ -101,7 +101,11 @@ pub fn to_rgb(raw: &RawFrame) -> Result<RgbImage, String> {
         PixelFormat::Mjpeg => {
             let img = decode_jpeg(&raw.data)?;
             if img.dimensions() != (w, h) {
-                return Err(format!("JPEG is {}x{}, the stream was negotiated at {w}x{h}", img.width(), img.height()));
+                return Err(format!(
+                    "JPEG is {}x{}, the stream was negotiated at {w}x{h}",
+                    img.width(),
+                    img.height()
+                ));
             }
             Ok(img)
         }
@@ -111,14 +115,18 @@ pub fn to_rgb(raw: &RawFrame) -> Result<RgbImage, String> {
 fn check_stride(format: PixelFormat, w: u32, stride: usize) -> Result<(), String> {
     let min = format.min_stride(w);
     if stride < min {
-        return Err(format!("{format} line stride {stride} is shorter than {min} bytes for width {w}"));
+        return Err(format!(
+            "{format} line stride {stride} is shorter than {min} bytes for width {w}"
+        ));
     }
     Ok(())
 }
 
 fn check_len(format: PixelFormat, w: u32, h: u32, len: usize, need: usize) -> Result<(), String> {
     if len < need {
-        return Err(format!("{format} buffer has {len} bytes, a {w}x{h} frame needs {need} (truncated frame?)"));
+        return Err(format!(
+            "{format} buffer has {len} bytes, a {w}x{h} frame needs {need} (truncated frame?)"
+        ));
     }
     Ok(())
 }
@@ -146,7 +154,8 @@ pub fn yuyv_to_rgb(data: &[u8], w: u32, h: u32, stride: usize) -> Result<RgbImag
             px[3..].copy_from_slice(&yuv_to_rgb(quad[2], quad[1], quad[3]));
         }
     }
-    RgbImage::from_raw(w, h, out).ok_or_else(|| format!("{w}x{h}: converted buffer does not fit the image"))
+    RgbImage::from_raw(w, h, out)
+        .ok_or_else(|| format!("{w}x{h}: converted buffer does not fit the image"))
 }
 
 pub fn nv12_to_rgb(data: &[u8], w: u32, h: u32, stride: usize) -> Result<RgbImage, String> {
@@ -166,7 +175,8 @@ pub fn nv12_to_rgb(data: &[u8], w: u32, h: u32, stride: usize) -> Result<RgbImag
             px.copy_from_slice(&yuv_to_rgb(luma[x], uv[c], uv[c + 1]));
         }
     }
-    RgbImage::from_raw(w, h, out).ok_or_else(|| format!("{w}x{h}: converted buffer does not fit the image"))
+    RgbImage::from_raw(w, h, out)
+        .ok_or_else(|| format!("{w}x{h}: converted buffer does not fit the image"))
 }
 
 /// Decodes one MJPEG buffer. A buffer that does not end in the EOI marker is refused: decoders
@@ -252,7 +262,12 @@ mod tests {
 
     fn mean_abs_diff(a: &RgbImage, b: &RgbImage) -> f64 {
         assert_eq!(a.dimensions(), b.dimensions());
-        let sum: u64 = a.as_raw().iter().zip(b.as_raw()).map(|(x, y)| (*x as i32 - *y as i32).unsigned_abs() as u64).sum();
+        let sum: u64 = a
+            .as_raw()
+            .iter()
+            .zip(b.as_raw())
+            .map(|(x, y)| (*x as i32 - *y as i32).unsigned_abs() as u64)
+            .sum();
         sum as f64 / a.as_raw().len() as f64
     }
 
@@ -265,9 +280,17 @@ mod tests {
         assert_eq!(yuv_to_rgb(81, 90, 240), [254, 0, 0]);
         // Out-of-range codes clamp instead of wrapping.
         assert_eq!(yuv_to_rgb(255, 255, 255), [255, 125, 255]);
-        for rgb in [[0, 0, 0], [255, 255, 255], [255, 0, 0], [0, 255, 0], [0, 0, 255], [90, 160, 30]] {
-            let back = { let [y, u, v] = rgb_to_yuv(rgb); yuv_to_rgb(y, u, v) };
-            assert!(rgb.iter().zip(back).all(|(a, b)| (*a as i32 - b as i32).abs() <= 3), "{rgb:?} -> {back:?}");
+        for rgb in
+            [[0, 0, 0], [255, 255, 255], [255, 0, 0], [0, 255, 0], [0, 0, 255], [90, 160, 30]]
+        {
+            let back = {
+                let [y, u, v] = rgb_to_yuv(rgb);
+                yuv_to_rgb(y, u, v)
+            };
+            assert!(
+                rgb.iter().zip(back).all(|(a, b)| (*a as i32 - b as i32).abs() <= 3),
+                "{rgb:?} -> {back:?}"
+            );
         }
     }
 
@@ -275,7 +298,13 @@ mod tests {
     fn yuyv_with_padded_stride_round_trips_a_real_image() {
         let rgb = sample();
         for stride in [96 * 2, 96 * 2 + 64] {
-            let raw = RawFrame { format: PixelFormat::Yuyv, width: 96, height: 64, stride, data: encode_yuyv(&rgb, stride) };
+            let raw = RawFrame {
+                format: PixelFormat::Yuyv,
+                width: 96,
+                height: 64,
+                stride,
+                data: encode_yuyv(&rgb, stride),
+            };
             let back = to_rgb(&raw).unwrap();
             // 4:2:2 chroma subsampling of a photo loses a little colour detail, no more.
             let err = mean_abs_diff(&rgb, &back);
@@ -287,7 +316,13 @@ mod tests {
     fn nv12_with_padded_stride_round_trips_a_real_image() {
         let rgb = sample();
         for stride in [96, 128] {
-            let raw = RawFrame { format: PixelFormat::Nv12, width: 96, height: 64, stride, data: encode_nv12(&rgb, stride) };
+            let raw = RawFrame {
+                format: PixelFormat::Nv12,
+                width: 96,
+                height: 64,
+                stride,
+                data: encode_nv12(&rgb, stride),
+            };
             let back = to_rgb(&raw).unwrap();
             let err = mean_abs_diff(&rgb, &back);
             assert!(err < 6.0, "stride {stride}: mean error {err}");
@@ -308,7 +343,14 @@ mod tests {
         let rgb = sample();
         let mut data = encode_yuyv(&rgb, 192);
         data.truncate(data.len() - 1);
-        let err = to_rgb(&RawFrame { format: PixelFormat::Yuyv, width: 96, height: 64, stride: 192, data }).unwrap_err();
+        let err = to_rgb(&RawFrame {
+            format: PixelFormat::Yuyv,
+            width: 96,
+            height: 64,
+            stride: 192,
+            data,
+        })
+        .unwrap_err();
         assert!(err.contains("truncated"), "{err}");
         let err = yuyv_to_rgb(&[0; 64], 3, 2, 6).unwrap_err();
         assert!(err.contains("even width"), "{err}");
@@ -322,7 +364,13 @@ mod tests {
     fn mjpeg_decodes_and_rejects_truncated_and_wrong_size_frames() {
         let rgb = sample();
         let mut jpeg = encode_jpeg(&rgb, 90).unwrap();
-        let raw = RawFrame { format: PixelFormat::Mjpeg, width: 96, height: 64, stride: 0, data: jpeg.clone() };
+        let raw = RawFrame {
+            format: PixelFormat::Mjpeg,
+            width: 96,
+            height: 64,
+            stride: 0,
+            data: jpeg.clone(),
+        };
         assert!(mean_abs_diff(&rgb, &to_rgb(&raw).unwrap()) < 6.0);
         // Zero padding after EOI, as UVC cameras deliver it, is fine.
         jpeg.extend_from_slice(&[0; 100]);

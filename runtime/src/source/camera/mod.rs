@@ -15,7 +15,10 @@ mod v4l_device;
 use std::io;
 use std::time::Instant;
 
-pub use convert::{decode_jpeg, encode_jpeg, encode_nv12, encode_yuyv, nv12_to_rgb, to_rgb, yuyv_to_rgb, PixelFormat, RawFrame};
+pub use convert::{
+    decode_jpeg, encode_jpeg, encode_nv12, encode_yuyv, nv12_to_rgb, to_rgb, yuyv_to_rgb,
+    PixelFormat, RawFrame,
+};
 pub use recorded::{Outage, RecordedCapture};
 #[cfg(all(feature = "camera", target_os = "linux"))]
 pub use v4l_device::V4lCapture;
@@ -35,7 +38,13 @@ pub struct CameraConfig {
 
 impl Default for CameraConfig {
     fn default() -> Self {
-        CameraConfig { device: "/dev/video0".into(), format: PixelFormat::Mjpeg, width: 640, height: 480, fps: 30 }
+        CameraConfig {
+            device: "/dev/video0".into(),
+            format: PixelFormat::Mjpeg,
+            width: 640,
+            height: 480,
+            fps: 30,
+        }
     }
 }
 
@@ -59,7 +68,10 @@ pub fn is_device_gone(e: &io::Error) -> bool {
     const ENODEV: i32 = 19;
     const ESHUTDOWN: i32 = 108;
     matches!(e.raw_os_error(), Some(EIO | ENXIO | ENODEV | ESHUTDOWN))
-        || matches!(e.kind(), io::ErrorKind::NotFound | io::ErrorKind::TimedOut | io::ErrorKind::BrokenPipe)
+        || matches!(
+            e.kind(),
+            io::ErrorKind::NotFound | io::ErrorKind::TimedOut | io::ErrorKind::BrokenPipe
+        )
 }
 
 /// Frames from a [`RawCapture`], named `frame_%06d` in capture order.
@@ -85,7 +97,9 @@ impl<C: RawCapture> FrameSource for CameraSource<C> {
         let device = self.capture.describe();
         let raw = match self.capture.capture() {
             Ok(raw) => raw,
-            Err(e) if is_device_gone(&e) => return Some(Err(Error::DeviceLost { device, reason: e.to_string() })),
+            Err(e) if is_device_gone(&e) => {
+                return Some(Err(Error::DeviceLost { device, reason: e.to_string() }))
+            }
             // A recording that has played out ends the stream like the end of a file.
             Err(e) if e.kind() == io::ErrorKind::UnexpectedEof => return None,
             Err(e) => return Some(Err(Error::bad_frame(device, format!("capture failed: {e}")))),
@@ -105,7 +119,10 @@ impl<C: RawCapture> FrameSource for CameraSource<C> {
     }
 
     fn reconnect(&mut self) -> Result<()> {
-        self.capture.reopen().map_err(|e| Error::DeviceLost { device: self.capture.describe(), reason: e.to_string() })
+        self.capture.reopen().map_err(|e| Error::DeviceLost {
+            device: self.capture.describe(),
+            reason: e.to_string(),
+        })
     }
 }
 
@@ -135,7 +152,11 @@ pub fn video_device_paths() -> Vec<String> {
         .map(|rd| {
             rd.filter_map(|e| e.ok())
                 .map(|e| e.file_name().to_string_lossy().into_owned())
-                .filter(|n| n.strip_prefix("video").is_some_and(|rest| !rest.is_empty() && rest.chars().all(|c| c.is_ascii_digit())))
+                .filter(|n| {
+                    n.strip_prefix("video").is_some_and(|rest| {
+                        !rest.is_empty() && rest.chars().all(|c| c.is_ascii_digit())
+                    })
+                })
                 .map(|n| format!("/dev/{n}"))
                 .collect()
         })
@@ -153,7 +174,10 @@ pub fn list_devices() -> Result<Vec<DeviceInfo>> {
     }
     #[cfg(not(all(feature = "camera", target_os = "linux")))]
     {
-        Err(Error::bad_source("cameras", "this build of edge-depth has no camera support (Linux with the `camera` feature)"))
+        Err(Error::bad_source(
+            "cameras",
+            "this build of edge-depth has no camera support (Linux with the `camera` feature)",
+        ))
     }
 }
 
@@ -165,7 +189,10 @@ pub fn open_camera(config: &CameraConfig) -> Result<Box<dyn FrameSource + Send>>
     }
     #[cfg(not(all(feature = "camera", target_os = "linux")))]
     {
-        Err(Error::bad_source(&config.device, "this build of edge-depth has no camera support (Linux with the `camera` feature)"))
+        Err(Error::bad_source(
+            &config.device,
+            "this build of edge-depth has no camera support (Linux with the `camera` feature)",
+        ))
     }
 }
 

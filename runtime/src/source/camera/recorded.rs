@@ -33,10 +33,25 @@ pub struct RecordedCapture {
 
 impl RecordedCapture {
     /// Cycles through `buffers` at `fps`, `total` buffers in all (`None` for an endless camera).
-    pub fn new(name: impl Into<String>, buffers: Vec<RawFrame>, fps: f64, total: Option<usize>) -> Self {
+    pub fn new(
+        name: impl Into<String>,
+        buffers: Vec<RawFrame>,
+        fps: f64,
+        total: Option<usize>,
+    ) -> Self {
         assert!(!buffers.is_empty(), "a recording needs at least one buffer");
         let interval = if fps > 0.0 { Duration::from_secs_f64(1.0 / fps) } else { Duration::ZERO };
-        RecordedCapture { name: name.into(), buffers, total, interval, delivered: 0, next_due: None, outage: None, outage_every: None, gone_until: None }
+        RecordedCapture {
+            name: name.into(),
+            buffers,
+            total,
+            interval,
+            delivered: 0,
+            next_due: None,
+            outage: None,
+            outage_every: None,
+            gone_until: None,
+        }
     }
 
     pub fn with_outage(mut self, outage: Outage) -> Self {
@@ -68,7 +83,10 @@ impl RawCapture for RecordedCapture {
         }
         if let Some(o) = self.outage {
             if self.delivered == o.after_frames {
-                self.outage = self.outage_every.map(|every| Outage { after_frames: self.delivered + every, duration: o.duration });
+                self.outage = self.outage_every.map(|every| Outage {
+                    after_frames: self.delivered + every,
+                    duration: o.duration,
+                });
                 self.gone_until = Some(Instant::now() + o.duration);
                 return Err(Self::gone());
             }

@@ -35,7 +35,8 @@ fn fourcc_text(f: FourCC) -> String {
 
 fn open_error(device: &str, e: &io::Error) -> Error {
     let reason = match e.raw_os_error() {
-        Some(2) => "no such device (is the camera plugged in? `edge-depth cameras` lists devices)".to_owned(),
+        Some(2) => "no such device (is the camera plugged in? `edge-depth cameras` lists devices)"
+            .to_owned(),
         Some(13) => format!("permission denied ({e}); add the user to the `video` group"),
         Some(16) => "device is busy: another program is capturing from it".to_owned(),
         _ => format!("cannot open: {e}"),
@@ -46,7 +47,10 @@ fn open_error(device: &str, e: &io::Error) -> Error {
 /// An ioctl error during set-up; EBUSY (another program streaming) gets a message of its own.
 fn setup_error(device: &str, what: &str, e: &io::Error) -> Error {
     if e.raw_os_error() == Some(16) {
-        return Error::bad_source(device, format!("device is busy: another program is capturing from it ({what})"));
+        return Error::bad_source(
+            device,
+            format!("device is busy: another program is capturing from it ({what})"),
+        );
     }
     Error::bad_source(device, format!("{what}: {e}"))
 }
@@ -63,17 +67,27 @@ fn sizes_for(dev: &Device, fourcc: FourCC) -> Vec<String> {
                     .unwrap_or_default()
                     .into_iter()
                     .filter_map(|i| match i.interval {
-                        FrameIntervalEnum::Discrete(f) if f.numerator > 0 => Some(format!("{:.4}", f.denominator as f64 / f.numerator as f64)),
-                        FrameIntervalEnum::Stepwise(s) if s.min.numerator > 0 && s.max.numerator > 0 => Some(format!(
-                            "{:.1}-{:.1}",
-                            s.max.denominator as f64 / s.max.numerator as f64,
-                            s.min.denominator as f64 / s.min.numerator as f64
-                        )),
+                        FrameIntervalEnum::Discrete(f) if f.numerator > 0 => {
+                            Some(format!("{:.4}", f.denominator as f64 / f.numerator as f64))
+                        }
+                        FrameIntervalEnum::Stepwise(s)
+                            if s.min.numerator > 0 && s.max.numerator > 0 =>
+                        {
+                            Some(format!(
+                                "{:.1}-{:.1}",
+                                s.max.denominator as f64 / s.max.numerator as f64,
+                                s.min.denominator as f64 / s.min.numerator as f64
+                            ))
+                        }
                         _ => None,
                     })
                     .map(|r| r.trim_end_matches('0').trim_end_matches('.').to_owned())
                     .collect();
-                out.push(if rates.is_empty() { format!("{}x{}", d.width, d.height) } else { format!("{}x{} @ {} fps", d.width, d.height, rates.join(", ")) });
+                out.push(if rates.is_empty() {
+                    format!("{}x{}", d.width, d.height)
+                } else {
+                    format!("{}x{} @ {} fps", d.width, d.height, rates.join(", "))
+                });
             }
             FrameSizeEnum::Stepwise(s) => out.push(format!(
                 "{}x{} to {}x{} (steps {}x{})",
@@ -85,7 +99,12 @@ fn sizes_for(dev: &Device, fourcc: FourCC) -> Vec<String> {
 }
 
 pub(super) fn describe_device(path: &str) -> DeviceInfo {
-    let mut info = DeviceInfo { path: path.into(), card: String::new(), driver: String::new(), formats: Vec::new() };
+    let mut info = DeviceInfo {
+        path: path.into(),
+        card: String::new(),
+        driver: String::new(),
+        formats: Vec::new(),
+    };
     let dev = match Device::with_path(path) {
         Ok(d) => d,
         Err(e) => {
@@ -114,11 +133,18 @@ impl V4lCapture {
     pub fn open(config: &CameraConfig) -> Result<Self> {
         let dev = Device::with_path(&config.device).map_err(|e| open_error(&config.device, &e))?;
         let name = &config.device;
-        let caps = dev.query_caps().map_err(|e| Error::bad_source(name, format!("not a V4L2 device ({e})")))?;
+        let caps = dev
+            .query_caps()
+            .map_err(|e| Error::bad_source(name, format!("not a V4L2 device ({e})")))?;
         if !caps.capabilities.contains(v4l::capability::Flags::VIDEO_CAPTURE) {
-            return Err(Error::bad_source(name, format!("{} ({}) is not a video capture node", caps.card, caps.driver)));
+            return Err(Error::bad_source(
+                name,
+                format!("{} ({}) is not a video capture node", caps.card, caps.driver),
+            ));
         }
-        let formats = dev.enum_formats().map_err(|e| Error::bad_source(name, format!("cannot list formats: {e}")))?;
+        let formats = dev
+            .enum_formats()
+            .map_err(|e| Error::bad_source(name, format!("cannot list formats: {e}")))?;
         let want = FourCC::new(&config.format.fourcc());
         let offered: Vec<String> = formats.iter().map(|d| fourcc_text(d.fourcc)).collect();
         if !formats.iter().any(|d| d.fourcc == want) {
@@ -152,7 +178,8 @@ impl V4lCapture {
         }
         if config.fps > 0 {
             // Drivers round to the nearest rate they support; the live loop measures the real one.
-            let _ = Capture::set_params(&dev, &v4l::video::capture::Parameters::with_fps(config.fps));
+            let _ =
+                Capture::set_params(&dev, &v4l::video::capture::Parameters::with_fps(config.fps));
         }
         let mut stream = Stream::with_buffers(&dev, Type::VideoCapture, BUFFERS)
             .map_err(|e| setup_error(name, "starting mmap streaming", &e))?;
@@ -164,11 +191,14 @@ impl V4lCapture {
 
 impl RawCapture for V4lCapture {
     fn capture(&mut self) -> io::Result<RawFrame> {
-        let Some((stream, _)) = self.open.as_mut() else { return Err(io::Error::from_raw_os_error(19)) };
+        let Some((stream, _)) = self.open.as_mut() else {
+            return Err(io::Error::from_raw_os_error(19));
+        };
         let (buf, meta) = CaptureStream::next(stream)?;
         let used = (meta.bytesused as usize).min(buf.len());
         // For raw formats some drivers report 0 bytes used; the whole buffer is the frame then.
-        let used = if used == 0 && self.config.format != PixelFormat::Mjpeg { buf.len() } else { used };
+        let used =
+            if used == 0 && self.config.format != PixelFormat::Mjpeg { buf.len() } else { used };
         Ok(RawFrame {
             format: self.config.format,
             width: self.config.width,
@@ -181,12 +211,16 @@ impl RawCapture for V4lCapture {
     fn reopen(&mut self) -> io::Result<()> {
         // Close first: a driver refuses a second streaming open of the same node (EBUSY).
         self.open = None;
-        let fresh = V4lCapture::open(&self.config).map_err(|e| io::Error::new(io::ErrorKind::NotFound, e.to_string()))?;
+        let fresh = V4lCapture::open(&self.config)
+            .map_err(|e| io::Error::new(io::ErrorKind::NotFound, e.to_string()))?;
         *self = fresh;
         Ok(())
     }
 
     fn describe(&self) -> String {
-        format!("{} ({} {}x{})", self.config.device, self.config.format, self.config.width, self.config.height)
+        format!(
+            "{} ({} {}x{})",
+            self.config.device, self.config.format, self.config.width, self.config.height
+        )
     }
 }
