@@ -69,7 +69,7 @@ pub fn to_fp16_storage(model: &mut ModelProto) -> Result<Fp16Report> {
             }
             raw.extend_from_slice(&h.to_le_bytes());
         }
-        let original = std::mem::replace(&mut t.name, String::new());
+        let original = std::mem::take(&mut t.name);
         t.name = format!("{original}_fp16");
         t.data_type = DataType::Float16 as i32;
         t.raw_data = raw;

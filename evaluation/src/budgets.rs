@@ -341,7 +341,7 @@ pub fn run(
         progress(&t.name, i, total);
         let stem = format!("{}-{}x{}", t.config, t.width, t.height);
         let fp32 = model_dir.join(format!("{stem}.fp32.onnx"));
-        if !built.contains_key(&format!("{stem}.fp32")) {
+        if let std::collections::hash_map::Entry::Vacant(e) = built.entry(format!("{stem}.fp32")) {
             let config = Config::preset(&t.config)?.with_size(t.width, t.height);
             let m = match &budgets.weights {
                 Some(w) => models::build(
@@ -356,7 +356,7 @@ pub fn run(
                 )?,
             };
             write_atomic(&fp32, &models::encode(&m.model))?;
-            built.insert(format!("{stem}.fp32"), fp32.clone());
+            e.insert(fp32.clone());
         }
         let model = if t.precision == "int8" {
             let key = format!("{stem}.int8");

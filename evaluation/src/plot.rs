@@ -110,7 +110,7 @@ fn marker(img: &mut RgbImage, cx: i64, cy: i64, shape: usize, c: Rgb<u8>) {
         for dx in -r..=r {
             let inside = match shape % 4 {
                 0 => dx * dx + dy * dy <= r * r,
-                1 => dx.abs() <= r - 1 && dy.abs() <= r - 1,
+                1 => dx.abs() < r && dy.abs() < r,
                 2 => dx.abs() + dy.abs() <= r,
                 _ => dy >= -r && dx.abs() * 2 <= dy + r,
             };

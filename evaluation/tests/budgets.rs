@@ -61,7 +61,7 @@ fn shipped_ci_budgets_parse() {
 #[test]
 fn bad_budgets_are_named() {
     let path = Path::new("conf/budgets.toml");
-    let err = |text: &str| Budgets::parse(text, path).err().expect("must fail").to_string();
+    let err = |text: &str| Budgets::parse(text, path).expect_err("must fail").to_string();
     let cases = [
         (
             GOOD.replace("precision = \"int8\"", "precision = \"int4\""),

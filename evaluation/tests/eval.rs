@@ -176,8 +176,7 @@ fn missing_kitti_files_are_named() {
             ),
             &mut |_, _| {},
         )
-        .err()
-        .expect("must fail")
+        .expect_err("must fail")
         .to_string()
     };
     let velo = drive.entries[1].velodyne_path(&root);

@@ -201,7 +201,7 @@ fn corrupt_truncated_and_foreign_model_files_are_named() {
     let garbage = dir.path().join("garbage.onnx");
     std::fs::write(
         &garbage,
-        (0..4096u32).map(|i| (i * 2654435761u32 >> 13) as u8).collect::<Vec<_>>(),
+        (0..4096u32).map(|i| ((i * 2654435761u32) >> 13) as u8).collect::<Vec<_>>(),
     )
     .unwrap();
     let empty = dir.path().join("empty.onnx");
@@ -1570,7 +1570,7 @@ fn row_14_sigint_and_sigterm_end_a_file_run_with_a_stopped_summary() {
             serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
         assert_eq!(summary["stopped"], format!("SIG{signal}"));
         let frames = summary["frames"].as_u64().unwrap() as usize;
-        assert!(frames >= 1 && frames < 2000, "stopped early: {frames}");
+        assert!((1..2000).contains(&frames), "stopped early: {frames}");
         // Every frame counted is whole on disk; none after it was started.
         let pngs = std::fs::read_dir(&out)
             .unwrap()

@@ -276,7 +276,7 @@ impl Projection {
         let size = cam_to_cam.get("S_rect_02", 2)?;
         // numpy's astype(int32) truncates; sizes are written as e.g. 1.242000e+03.
         let dim = |v: f64, what: &str| -> Result<usize> {
-            if v.is_finite() && v >= 1.0 && v < 1e6 {
+            if v.is_finite() && (1.0..1e6).contains(&v) {
                 Ok(v as usize)
             } else {
                 Err(Error::Malformed {
@@ -325,7 +325,7 @@ impl Projection {
         let mut depth = vec![f32::INFINITY; w * h];
         let p = &self.p_velo2im;
         for pt in points {
-            if !(pt[0] >= 0.0) {
+            if pt[0].is_nan() || pt[0] < 0.0 {
                 continue;
             }
             let v = [pt[0] as f64, pt[1] as f64, pt[2] as f64, 1.0];
@@ -358,7 +358,7 @@ pub fn read_velodyne(path: &Path) -> Result<Vec<[f32; 4]>> {
 
 /// [`read_velodyne`] on the file's bytes; `path` names it in errors.
 pub(crate) fn parse_velodyne(bytes: &[u8], path: &Path) -> Result<Vec<[f32; 4]>> {
-    if bytes.len() % 16 != 0 {
+    if !bytes.len().is_multiple_of(16) {
         return Err(Error::Malformed {
             path: path.to_path_buf(),
             reason: format!(

@@ -26,7 +26,7 @@ fn zip_with(path: &Path, entries: &[(&str, &[u8])]) {
 
 fn npy(header: &str, payload: &[u8]) -> Vec<u8> {
     let mut h = header.to_string();
-    while (10 + h.len() + 1) % 64 != 0 {
+    while !(10 + h.len() + 1).is_multiple_of(64) {
         h.push(' ');
     }
     h.push('\n');

@@ -105,8 +105,11 @@ pub fn micro_monoformer() -> Result<Vec<u8>, edge_depth_models::Error> {
     Ok(edge_depth_models::encode(&built.model))
 }
 
+/// One fuzz target: arbitrary bytes in, no panic out.
+pub type Target = fn(&[u8]);
+
 /// Every target by name, as scripts/fuzz and the replay tests name them (`corpus/<name>/`).
-pub const TARGETS: &[(&str, fn(&[u8]))] = &[
+pub const TARGETS: &[(&str, Target)] = &[
     ("y4m", y4m),
     ("mjpeg", mjpeg),
     ("camera", camera),

@@ -36,7 +36,7 @@ impl SnapshotOutput {
 
 impl HudOutput for SnapshotOutput {
     fn show(&mut self, hud: &RgbImage, status: &FrameStatus) -> Result<()> {
-        if status.frames % self.every != 0 {
+        if !status.frames.is_multiple_of(self.every) {
             return Ok(());
         }
         save_rgb_png(self.dir.join(format!("hud_{:06}.png", status.frames)), hud)?;

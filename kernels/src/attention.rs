@@ -94,6 +94,9 @@ fn exp_nonpositive_unflushed<F: MulAdd>(x: f32) -> f32 {
     f32::from_bits(p.to_bits().wrapping_add(n_bits << 23))
 }
 
+// The block's shape, its four operands, its row range and its scratch: one call per block of
+// rows, inlined, so the arguments cost nothing and a struct would only rename them.
+#[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn block<F: MulAdd>(
     shape: &AttentionShape,

@@ -28,6 +28,9 @@ pub fn gelu(x: f32) -> f32 {
 }
 
 /// GELU on 16 lanes.
+///
+/// # Safety
+/// The CPU must have AVX-512F (the caller's kernel family says so).
 #[cfg(target_arch = "x86_64")]
 #[inline]
 #[target_feature(enable = "avx512f")]
@@ -59,6 +62,9 @@ pub unsafe fn gelu16(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 
 }
 
 /// GELU on 8 lanes (AVX2 + FMA), the same formula as `gelu16`.
+///
+/// # Safety
+/// The CPU must have AVX2 and FMA (the caller's kernel family says so).
 #[cfg(target_arch = "x86_64")]
 #[inline]
 #[target_feature(enable = "avx2,fma")]
@@ -121,7 +127,7 @@ mod tests {
             assert!((erf(z as f32) as f64 - e).abs() < 3e-7, "erf({z}) = {} vs {e}", erf(z as f32));
         }
         assert_eq!(gelu(0.0), 0.0);
-        assert!((gelu(1.0) - 0.841_344_75).abs() < 1e-6);
+        assert!((gelu(1.0) - 0.841_344_8).abs() < 1e-6);
         assert!((gelu(-3.0) - -0.004_049_8).abs() < 1e-6);
         #[cfg(target_arch = "x86_64")]
         if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {

@@ -136,7 +136,7 @@ unsafe fn group_norm_group_avx2(
 
 impl GroupNorm {
     fn check(&self) -> Result<()> {
-        if self.groups == 0 || self.channels % self.groups != 0 {
+        if self.groups == 0 || !self.channels.is_multiple_of(self.groups) {
             return err(format!(
                 "group norm: {} channels do not split into {} groups",
                 self.channels, self.groups
@@ -150,7 +150,7 @@ impl GroupNorm {
                 self.channels
             ));
         }
-        if !(self.epsilon >= 0.0) {
+        if self.epsilon.is_nan() || self.epsilon < 0.0 {
             return err(format!("group norm: epsilon {} is not >= 0", self.epsilon));
         }
         Ok(())
@@ -273,7 +273,7 @@ impl LayerNorm {
                 beta.len()
             ));
         }
-        if !(epsilon >= 0.0) {
+        if epsilon.is_nan() || epsilon < 0.0 {
             return err(format!("layer norm: epsilon {epsilon} is not >= 0"));
         }
         Ok(LayerNorm { cols, epsilon, gamma, beta, isa })
@@ -294,7 +294,7 @@ impl LayerNorm {
 
     /// Runs on `x` into `y` (both a whole number of rows of `cols`).
     pub fn run(&self, x: &[f32], y: &mut [f32], threads: usize) -> Result<()> {
-        if x.len() != y.len() || x.len() % self.cols != 0 {
+        if x.len() != y.len() || !x.len().is_multiple_of(self.cols) {
             return err(format!(
                 "layer norm: input has {} values, output {}, rows of {}",
                 x.len(),

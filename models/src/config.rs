@@ -129,13 +129,17 @@ impl Config {
     /// Checks the invariants the graph relies on.
     pub fn validate(&self) -> Result<()> {
         let bad = |m: String| Err(Error::Config(m));
-        if self.width == 0 || self.height == 0 || self.width % 32 != 0 || self.height % 32 != 0 {
+        if self.width == 0
+            || self.height == 0
+            || !self.width.is_multiple_of(32)
+            || !self.height.is_multiple_of(32)
+        {
             return bad(format!(
                 "input size {}x{} must be a non-zero multiple of 32 in both axes (level 4 is 1/32)",
                 self.width, self.height
             ));
         }
-        if self.vit_width % self.vit_heads != 0 {
+        if !self.vit_width.is_multiple_of(self.vit_heads) {
             return bad(format!(
                 "vit_width {} not divisible by {} heads",
                 self.vit_width, self.vit_heads

@@ -77,6 +77,7 @@ impl Builder {
     }
 
     /// Emits a Conv node from already-read weights. `name` is the node's dotted path.
+    #[allow(clippy::too_many_arguments)] // nn.Conv2d's own arguments, in its order
     pub fn conv_node(
         &mut self,
         name: &str,
@@ -121,6 +122,7 @@ impl Builder {
     }
 
     /// `nn.Conv2d(cin, cout, k, stride, padding)` read from `prefix`.
+    #[allow(clippy::too_many_arguments)] // nn.Conv2d's own arguments, in its order
     pub fn conv(
         &mut self,
         prefix: &str,

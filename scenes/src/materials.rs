@@ -188,7 +188,7 @@ fn car_body(shape: &Shape, color: Vec3, facing: f32, seed: u32, p: Vec3, n: Vec3
     let front = n.z * facing > 0.0;
     let (w, h) = (max.x - min.x, max.y - min.y);
     let (a, b) = ((p.x - min.x) / w, (p.y - min.y) / h);
-    let lamp = (a < 0.22 || a > 0.78) && (0.5..0.85).contains(&b) && (0.03..0.97).contains(&a);
+    let lamp = !(0.22..=0.78).contains(&a) && (0.5..0.85).contains(&b) && (0.03..0.97).contains(&a);
     if lamp {
         let c = if front { v3(0.85, 0.85, 0.8) } else { v3(0.6, 0.04, 0.03) };
         return Surface { albedo: c, gloss: 0.3 };

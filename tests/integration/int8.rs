@@ -369,7 +369,7 @@ fn saturating_qdq(path: &Path) {
                     -127
                 }
             }
-            _ => ((i * 37 % 255) as i32 - 127) as i8,
+            _ => ((i * 37 % 255) - 127) as i8,
         })
         .collect();
     let init = vec![

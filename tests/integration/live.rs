@@ -283,7 +283,7 @@ struct MemoryProbe(Arc<Mutex<Vec<(u64, usize)>>>, u64);
 
 impl LiveSink for MemoryProbe {
     fn show(&mut self, _: &Frame, _: &DepthMap, status: &FrameStatus) -> Result<()> {
-        if status.frames % self.1 == 0 {
+        if status.frames.is_multiple_of(self.1) {
             self.0.lock().unwrap().push((resident_bytes(), threads_named("edge-depth")));
         }
         Ok(())

@@ -446,6 +446,7 @@ unsafe fn rows_task(
         );
         tiles.store_context(cp);
         let width = (dv - c0).min(COLUMNS);
+        #[allow(clippy::needless_range_loop)] // `i` also indexes the tile rows below
         for i in 0..count {
             let norm = _mm512_set1_ps(1.0 / _mm512_reduce_add_ps(sums[i]));
             let dst = out.add((rows.start + i) * out_stride + c0);

@@ -45,6 +45,7 @@ impl QConv2d {
                 let last = pixel_base.len() - 1;
                 for p in 0..AMX_TILE {
                     let base = pixel_base[(tile * AMX_TILE + p).min(last)] as usize * pixel_bytes;
+                    #[allow(clippy::needless_range_loop)] // `t` also places the tap in the tile
                     for t in 0..taps {
                         for s in 0..steps {
                             let src = base + s * step_bytes + tap_offsets[t];

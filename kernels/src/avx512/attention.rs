@@ -40,6 +40,7 @@ pub(crate) unsafe fn exp16(x: std::arch::x86_64::__m512) -> std::arch::x86_64::_
 /// (running maximum and sum per row, the context rescaled when the maximum grows), so that the
 /// chunk's scores stay in L1 and V is streamed once per 32 rows, not once per 8 rows and
 /// 32 columns as a whole-row softmax needs (at 7680 keys, V is 2 MB: it does not stay in L2).
+#[allow(clippy::too_many_arguments)] // the portable `block`'s arguments, one per operand
 #[target_feature(enable = "avx512f,avx512bw,avx2,fma")]
 pub(crate) unsafe fn block_avx512(
     shape: &AttentionShape,

@@ -58,7 +58,7 @@ pub fn project_readout(b: &mut Builder, prefix: &str, x: &Value) -> Value {
         vec![n, 1, c],
     );
     let pr = b.add(&format!("{key}.readout_bias"), &pr, &bv);
-    let sum = b.add(&format!("{key}"), &pt, &pr);
+    let sum = b.add(&key.to_string(), &pt, &pr);
     b.gelu(&format!("{prefix}.project.1"), &sum)
 }
 

@@ -37,7 +37,7 @@ pub(crate) struct AttentionAttrs {
 }
 
 impl AttentionAttrs {
-    pub fn to_node(&self, name: &str, inputs: Vec<String>, output: String) -> NodeProto {
+    pub fn to_node(self, name: &str, inputs: Vec<String>, output: String) -> NodeProto {
         let mut attrs = vec![float_attr("scale", self.scale)];
         if self.precision == AttentionPrecision::Bf16 {
             attrs.push(string_attr("precision", b"bf16"));

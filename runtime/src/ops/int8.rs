@@ -322,7 +322,7 @@ pub(crate) struct QuantDequantAttrs {
 }
 
 impl QuantDequantAttrs {
-    pub fn to_node(&self, name: &str, input: String, output: String) -> NodeProto {
+    pub fn to_node(self, name: &str, input: String, output: String) -> NodeProto {
         let mut attrs = Vec::new();
         self.act.push(&mut attrs);
         super::node(QUANT_DEQUANT, name, vec![input], output, attrs)

@@ -28,7 +28,7 @@ pub(crate) struct GroupNormAttrs {
 }
 
 impl GroupNormAttrs {
-    pub fn to_node(&self, name: &str, inputs: Vec<String>, output: String) -> NodeProto {
+    pub fn to_node(self, name: &str, inputs: Vec<String>, output: String) -> NodeProto {
         let attrs = vec![
             int_attr("groups", self.groups as i64),
             float_attr("epsilon", self.epsilon),
@@ -55,7 +55,7 @@ pub(crate) struct LayerNormAttrs {
 }
 
 impl LayerNormAttrs {
-    pub fn to_node(&self, name: &str, inputs: Vec<String>, output: String) -> NodeProto {
+    pub fn to_node(self, name: &str, inputs: Vec<String>, output: String) -> NodeProto {
         super::node(LAYER_NORM, name, inputs, output, vec![float_attr("epsilon", self.epsilon)])
     }
 
@@ -72,7 +72,7 @@ pub(crate) struct GctAttrs {
 }
 
 impl GctAttrs {
-    pub fn to_node(&self, name: &str, inputs: Vec<String>, output: String) -> NodeProto {
+    pub fn to_node(self, name: &str, inputs: Vec<String>, output: String) -> NodeProto {
         super::node(
             GCT,
             name,

@@ -22,7 +22,7 @@ pub(crate) struct PointwiseAttrs {
 
 impl PointwiseAttrs {
     /// Inputs x, weight[, bias].
-    pub fn to_node(&self, name: &str, inputs: Vec<String>, output: String) -> NodeProto {
+    pub fn to_node(self, name: &str, inputs: Vec<String>, output: String) -> NodeProto {
         super::node(POINTWISE, name, inputs, output, vec![int_attr("relu", self.relu as i64)])
     }
 

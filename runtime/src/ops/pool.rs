@@ -23,7 +23,7 @@ pub(crate) struct MaxPoolAttrs {
 }
 
 impl MaxPoolAttrs {
-    pub fn to_node(&self, name: &str, input: String, output: String) -> NodeProto {
+    pub fn to_node(self, name: &str, input: String, output: String) -> NodeProto {
         let v = |x: &[usize]| x.iter().map(|&d| d as i64).collect();
         let attrs = vec![
             ints_attr("kernel_shape", v(&self.kernel)),

@@ -33,12 +33,12 @@ pub(crate) struct ResizeAttrs {
 }
 
 impl ResizeAttrs {
-    pub fn to_node(&self, name: &str, input: String, output: String) -> NodeProto {
+    pub fn to_node(self, name: &str, input: String, output: String) -> NodeProto {
         super::node(RESIZE, name, vec![input], output, self.to_attributes(""))
     }
 
     /// The attributes, each name prefixed by `prefix` (empty on the resize's own node).
-    pub fn to_attributes(&self, prefix: &str) -> Vec<AttributeProto> {
+    pub fn to_attributes(self, prefix: &str) -> Vec<AttributeProto> {
         let mode: &[u8] = match self.mode {
             CoordinateMode::HalfPixel => b"half_pixel",
             CoordinateMode::AlignCorners => b"align_corners",

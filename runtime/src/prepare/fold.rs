@@ -59,11 +59,11 @@ pub(crate) fn norm_axis(axis: i64, rank: usize) -> std::result::Result<usize, St
     Ok(a as usize)
 }
 
-fn input<'a>(inputs: &'a [Option<Rc<Tensor>>], i: usize) -> Option<&'a Tensor> {
+fn input(inputs: &[Option<Rc<Tensor>>], i: usize) -> Option<&Tensor> {
     inputs.get(i).and_then(|t| t.as_deref())
 }
 
-fn req<'a>(inputs: &'a [Option<Rc<Tensor>>], i: usize) -> std::result::Result<&'a Tensor, String> {
+fn req(inputs: &[Option<Rc<Tensor>>], i: usize) -> std::result::Result<&Tensor, String> {
     input(inputs, i).ok_or_else(|| format!("missing input #{i}"))
 }
 
@@ -163,7 +163,7 @@ pub(crate) fn resolve_reshape(
     if let Some(i) = infer {
         let known: usize =
             out.iter().enumerate().filter(|(j, _)| *j != i).map(|(_, d)| *d).product();
-        if known == 0 || n % known != 0 {
+        if known == 0 || !n.is_multiple_of(known) {
             return Err(format!("cannot reshape {input:?} ({n} elements) to {spec:?}"));
         }
         out[i] = n / known;

@@ -54,7 +54,10 @@ fn matched(
     let (gamma, gamma_values) = ix.other_constant(mul, &back.output[0])?;
     let (add_i, add) = ix.sole_reader_of(&mul.output[0], "Add")?;
     let (beta, beta_values) = ix.other_constant(add, &mul.output[0])?;
-    if gamma_values.len() != channels || beta_values.len() != channels || channels % groups != 0 {
+    if gamma_values.len() != channels
+        || beta_values.len() != channels
+        || !channels.is_multiple_of(groups)
+    {
         return None;
     }
     let mut taken = vec![add_i, mul_i, back_i, at, to_groups_i];

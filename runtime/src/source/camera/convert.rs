@@ -140,7 +140,7 @@ fn yuv_to_rgb(y: u8, u: u8, v: u8) -> [u8; 3] {
 const LIMITED: Bt601 = Bt601::new(Range::Limited);
 
 pub fn yuyv_to_rgb(data: &[u8], w: u32, h: u32, stride: usize) -> Result<RgbImage, String> {
-    if w % 2 != 0 {
+    if !w.is_multiple_of(2) {
         return Err(format!("yuyv frames need an even width, got {w}"));
     }
     check_stride(PixelFormat::Yuyv, w, stride)?;
@@ -159,7 +159,7 @@ pub fn yuyv_to_rgb(data: &[u8], w: u32, h: u32, stride: usize) -> Result<RgbImag
 }
 
 pub fn nv12_to_rgb(data: &[u8], w: u32, h: u32, stride: usize) -> Result<RgbImage, String> {
-    if w % 2 != 0 || h % 2 != 0 {
+    if !w.is_multiple_of(2) || !h.is_multiple_of(2) {
         return Err(format!("nv12 frames need an even width and height, got {w}x{h}"));
     }
     check_stride(PixelFormat::Nv12, w, stride)?;
@@ -356,7 +356,7 @@ mod tests {
         assert!(err.contains("even width"), "{err}");
         let err = nv12_to_rgb(&[0; 64], 4, 4, 2).unwrap_err();
         assert!(err.contains("stride 2"), "{err}");
-        let err = nv12_to_rgb(&vec![0; 95], 8, 8, 8).unwrap_err();
+        let err = nv12_to_rgb(&[0; 95], 8, 8, 8).unwrap_err();
         assert!(err.contains("needs 96"), "{err}");
     }
 
