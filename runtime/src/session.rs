@@ -164,22 +164,20 @@ impl Session {
         }
         let mut onnx = tract_onnx::onnx();
         crate::ops::register(&mut onnx);
-        let (int8_proto, int8, int8_isa) = match opts.int8.isa(isa) {
+        // The int8 graph: a copy of the model's with the QDQ layers lowered (None: nothing was).
+        let lower = || -> Result<(Option<tract_onnx::pb::ModelProto>, LowerReport)> {
+            let (mut proto, report) = crate::graph::pipeline::lower_int8(&model.proto)?;
+            crate::ops::stamp_family(&mut proto, isa);
+            Ok(((report.lowered() > 0).then_some(proto), report))
+        };
+        let (mut int8_proto, int8, int8_isa) = match opts.int8.isa(isa) {
             Some(isa) => {
-                let (proto, report) = crate::graph::pipeline::lower_int8(&model.proto)?;
-                if report.lowered() > 0 {
-                    (Some(proto), report, Some(isa))
-                } else {
-                    (None, report, None)
-                }
+                let (proto, report) = lower()?;
+                let isa = proto.is_some().then_some(isa);
+                (proto, report, isa)
             }
             None => (None, LowerReport::default(), None),
         };
-        let int8_proto = int8_proto.map(|mut p| {
-            crate::ops::stamp_family(&mut p, isa);
-            p
-        });
-        let base = int8_proto.as_ref().unwrap_or(&model.proto);
         let mut f16 = opts.f16.computes_in_f16(crate::inspect::precision_of(&model.proto));
         let build_in = |proto: &tract_onnx::pb::ModelProto, f16: bool| -> TractResult<Plan> {
             let proto = crate::ops::with_family(proto, isa);
@@ -214,6 +212,7 @@ impl Session {
                 .attention
                 .resolve(int8_isa)
                 .map_err(|reason| Error::UnsupportedModel { path: model.path.clone(), reason })?;
+            let base = int8_proto.as_ref().unwrap_or(&model.proto);
             let (mut proto, report) = crate::graph::pipeline::fuse(base, precision)?;
             crate::ops::stamp_family(&mut proto, isa);
             fused = report;
@@ -221,6 +220,11 @@ impl Session {
         } else {
             None
         };
+        // While tract builds the fused graph, the unfused int8 copy is not kept beside it (a
+        // hybrid's is 163 MB): the rare fallback lowers the model again.
+        if fused_proto.is_some() {
+            int8_proto = None;
+        }
         // A fused graph that tract refuses (a foreign model with shapes our ops do not take)
         // falls back to the unfused one; the report keeps the reason.
         let plan = match fused_proto.map(|p| build(&p)) {
@@ -229,6 +233,10 @@ impl Session {
                 if let Some(Err(e)) = other {
                     fused = FuseReport { fallback: Some(format!("{e:#}")), ..Default::default() };
                 }
+                if int8_isa.is_some() && int8_proto.is_none() {
+                    int8_proto = lower()?.0;
+                }
+                let base = int8_proto.as_ref().unwrap_or(&model.proto);
                 build(base).map_err(|e| {
                     Error::tract(format!("{ctx}: optimising the graph for 1x3x{height}x{width}"), e)
                 })?
