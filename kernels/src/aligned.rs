@@ -20,17 +20,6 @@ impl Aligned64 {
     }
 }
 
-impl Aligned64 {
-    /// `len` bytes of `pattern` repeated from the start (e.g. a 16-bit code, little-endian).
-    pub fn filled_with(len: usize, pattern: &[u8]) -> Self {
-        let mut out = Aligned64::filled(len, 0);
-        for (b, &p) in out.iter_mut().zip(pattern.iter().cycle()) {
-            *b = p;
-        }
-        out
-    }
-}
-
 impl From<&[u8]> for Aligned64 {
     fn from(bytes: &[u8]) -> Self {
         let mut out = Aligned64::filled(bytes.len(), 0);
@@ -59,25 +48,70 @@ impl std::ops::DerefMut for Aligned64 {
     }
 }
 
-/// A buffer an op keeps between calls (its padding stays filled, its pages stay mapped);
-/// clones start empty.
-#[derive(Debug, Default)]
-pub struct ReusedBuffer(std::sync::Mutex<Aligned64>);
-
-impl Clone for ReusedBuffer {
-    fn clone(&self) -> Self {
-        ReusedBuffer::default()
+impl Aligned64 {
+    /// Makes this `len` bytes of the 4-byte `pattern`, in the allocation it has when that is
+    /// large enough (a shared scratch grows to its largest user and stays there).
+    pub fn refill(&mut self, len: usize, pattern: [u8; 4]) {
+        if self.storage.len() < len + 63 {
+            *self = Aligned64::filled(len, 0);
+        }
+        self.len = len;
+        let mut words = self.chunks_exact_mut(4);
+        for w in &mut words {
+            w.copy_from_slice(&pattern);
+        }
+        let tail = words.into_remainder();
+        let n = tail.len();
+        tail.copy_from_slice(&pattern[..n]);
     }
 }
 
-impl ReusedBuffer {
-    /// Calls `f` with the kept buffer, or with a fresh one while another call of the same op
-    /// holds it.
-    pub fn with<R>(&self, f: impl FnOnce(&mut Aligned64) -> R) -> R {
-        match self.0.try_lock() {
-            Ok(mut kept) => f(&mut kept),
-            Err(_) => f(&mut Aligned64::default()),
-        }
+thread_local! {
+    /// The scratch every [`SharedScratch`] on this thread uses, and which of them filled it last.
+    static SCRATCH: std::cell::RefCell<(u64, Aligned64)> = std::cell::RefCell::new((0, Aligned64::default()));
+}
+
+/// An op's claim on its thread's one scratch buffer (the blocked input of a convolution, the
+/// quantized rows of a matrix product). Ops run one after another, so one buffer per thread,
+/// as large as the largest op's, replaces one per op (~300 MB over a hybrid's layers). What an
+/// op wrote stays for its next call unless another op used the buffer in between; then it is
+/// filled with the op's pattern again (a memset: ~1 ms for the largest layer). Clones are new
+/// claims.
+#[derive(Debug)]
+pub struct SharedScratch(u64);
+
+impl Default for SharedScratch {
+    fn default() -> Self {
+        static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
+        SharedScratch(NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed))
+    }
+}
+
+impl Clone for SharedScratch {
+    fn clone(&self) -> Self {
+        SharedScratch::default()
+    }
+}
+
+impl SharedScratch {
+    /// Calls `f` with `len` bytes that are `pattern` repeated wherever this op has not written
+    /// since it last filled them. Re-entered on one thread, the inner call gets a fresh buffer.
+    pub fn with<R>(&self, len: usize, pattern: [u8; 4], f: impl FnOnce(&mut Aligned64) -> R) -> R {
+        SCRATCH.with(|cell| match cell.try_borrow_mut() {
+            Ok(mut held) => {
+                let (owner, buf) = &mut *held;
+                if *owner != self.0 || buf.len() != len {
+                    buf.refill(len, pattern);
+                    *owner = self.0;
+                }
+                f(buf)
+            }
+            Err(_) => {
+                let mut fresh = Aligned64::default();
+                fresh.refill(len, pattern);
+                f(&mut fresh)
+            }
+        })
     }
 }
 
@@ -96,5 +130,26 @@ mod tests {
             assert_eq!(b.as_ptr() as usize % 64, 0);
             assert_eq!(&b[..], &a[..]);
         }
+    }
+
+    #[test]
+    fn a_shared_scratch_keeps_its_writes_until_another_op_fills_it() {
+        let (a, b) = (SharedScratch::default(), SharedScratch::default());
+        let first = a.with(10, [1, 2, 3, 4], |buf| {
+            assert_eq!(&buf[..], &[1, 2, 3, 4, 1, 2, 3, 4, 1, 2]);
+            assert_eq!(buf.as_ptr() as usize % 64, 0);
+            buf[0] = 9;
+            buf.as_ptr()
+        });
+        a.with(10, [1, 2, 3, 4], |buf| assert_eq!(buf[0], 9, "the op's own write stays"));
+        b.with(6, [0; 4], |buf| {
+            assert_eq!(&buf[..], &[0; 6]);
+            assert_eq!(buf.as_ptr(), first, "a smaller user reuses the allocation");
+        });
+        a.with(10, [1, 2, 3, 4], |buf| assert_eq!(buf[0], 1, "refilled after another op"));
+        a.with(3, [1, 2, 3, 4], |outer| {
+            b.with(4, [5; 4], |inner| assert_eq!(&inner[..], &[5; 4]));
+            assert_eq!(&outer[..], &[1, 2, 3]);
+        });
     }
 }

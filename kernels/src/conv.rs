@@ -27,7 +27,7 @@
 //! weights of one k-group (8 channels x 4 bytes) are two registers whose lanes broadcast one
 //! channel each. Only the vector width differs (16 lanes vs 4), hence the tile (48 vs 12 pixels).
 
-use crate::aligned::{Aligned64, ReusedBuffer};
+use crate::aligned::{Aligned64, SharedScratch};
 use crate::isa::Isa;
 use crate::parallel::{self, SharedMut};
 use crate::quantize::ActivationQuant;
@@ -195,7 +195,7 @@ pub struct QConv2d {
     /// max(0, y) in the epilogue (a fused Relu).
     pub(crate) relu: bool,
     /// The blocked input of the last call, reused by the next one.
-    pub(crate) blocked: ReusedBuffer,
+    pub(crate) blocked: SharedScratch,
     /// A bilinear up-sample that produced the input, done row by row while blocking it (the
     /// up-sampled f32 tensor is never written; `with_input_resize`).
     pub(crate) input_resize: Option<Bilinear>,
@@ -269,7 +269,7 @@ impl QConv2d {
             act,
             isa,
             relu: false,
-            blocked: ReusedBuffer::default(),
+            blocked: SharedScratch::default(),
             input_resize: None,
         })
     }
@@ -375,7 +375,14 @@ impl QConv2d {
             self.run_reference(input, output);
             return Ok(());
         }
-        self.blocked.with(|reused| self.run_blocked(input, output, threads, reused));
+        let len = self.padded_groups * self.plane_words * 4;
+        // Padding is the zero code: bytes, or 16-bit words in the widened layout.
+        let zero = self.act.kernel_zero(self.isa);
+        let pattern = match word_channels(self.isa) {
+            2 => [zero, 0, zero, 0],
+            _ => [zero; 4],
+        };
+        self.blocked.with(len, pattern, |reused| self.run_blocked(input, output, threads, reused));
         Ok(())
     }
 
@@ -448,15 +455,7 @@ impl QConv2d {
         reused: &'a mut Aligned64,
     ) -> &'a [u8] {
         let g = &self.geo;
-        let zero = self.act.kernel_zero(self.isa);
-        let len = self.padded_groups * self.plane_words * 4;
-        if reused.len() != len {
-            // Padding is the zero code: bytes, or 16-bit words in the widened layout.
-            *reused = match word_channels(self.isa) {
-                2 => Aligned64::filled_with(len, &[zero, 0]),
-                _ => Aligned64::filled(len, zero),
-            };
-        }
+        debug_assert_eq!(reused.len(), self.padded_groups * self.plane_words * 4);
         let dst = SharedMut(reused.as_mut_ptr());
         // One task per (run of groups, input row): AMX fills the groups of one k-step of a row
         // together, while those pixels' 4 x kc-byte runs are in L1.

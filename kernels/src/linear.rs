@@ -11,7 +11,7 @@
 //! that one 16-byte load of an activation row holds 4 k-groups whose lanes `sdot` broadcasts
 //! in turn; the activations are signed codes there (see `quantize`).
 
-use crate::aligned::{Aligned64, ReusedBuffer};
+use crate::aligned::{Aligned64, SharedScratch};
 use crate::isa::Isa;
 use crate::norm::LayerNorm;
 #[cfg(target_arch = "x86_64")]
@@ -102,7 +102,7 @@ pub struct QLinear {
     /// pass over the output elsewhere.
     pub(crate) gelu: bool,
     /// The quantized rows of the last call, reused by the next one.
-    pub(crate) rows: ReusedBuffer,
+    pub(crate) rows: SharedScratch,
     /// A layer norm of each input row, done while the row is quantized (a transformer's
     /// `fc1(norm2(x))`: the normalised tensor is never written).
     pub(crate) input_norm: Option<LayerNorm>,
@@ -227,7 +227,7 @@ impl QLinear {
             scales,
             bias,
             gelu: false,
-            rows: ReusedBuffer::default(),
+            rows: SharedScratch::default(),
             input_norm: None,
         })
     }
@@ -298,7 +298,12 @@ impl QLinear {
             add_in_place(out, residual);
             return Ok(());
         }
-        self.rows.with(|reused| self.run_quantized(x, m, residual, out, threads, reused));
+        // AMX loads whole 16-row tiles: the rows past m exist and are never stored. K's padding
+        // is never written, so it keeps the zeros the buffer is filled with.
+        let allocated = if self.isa == Isa::Amx { m.div_ceil(AMX_BLOCK) * AMX_BLOCK } else { m };
+        let len = allocated * self.row_bytes();
+        self.rows
+            .with(len, [0; 4], |reused| self.run_quantized(x, m, residual, out, threads, reused));
         Ok(())
     }
 
@@ -366,13 +371,8 @@ impl QLinear {
         threads: usize,
         reused: &'a mut Aligned64,
     ) -> &'a [u8] {
-        // AMX loads whole 16-row tiles: the rows past m exist and are never stored. K's padding
-        // is never written, so it keeps the zeros the buffer starts with.
-        let allocated = if self.isa == Isa::Amx { m.div_ceil(AMX_BLOCK) * AMX_BLOCK } else { m };
         let row_bytes = self.row_bytes();
-        if reused.len() != allocated * row_bytes {
-            *reused = Aligned64::filled(allocated * row_bytes, 0);
-        }
+        debug_assert_eq!(reused.len() % row_bytes, 0);
         // Runs of at least 16 K floats, so that small products do not pay for the pool.
         let rows_per_task = (16384 / self.k).max(1).max(m.div_ceil(threads.max(1) * 4));
         let dst = SharedMut(reused.as_mut_ptr());
