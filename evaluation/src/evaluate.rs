@@ -36,6 +36,9 @@ pub struct EvalConfig {
     pub max_frames: Option<usize>,
     /// The model's fused attention arithmetic (the reference always runs its own default: f32).
     pub attention: edge_depth_runtime::fused::AttentionPath,
+    /// With a reference: drift pictures (input | reference | model | difference) of the first N
+    /// frames of each shift, as `<folder>/<shift>/<frame>.png`.
+    pub pictures: Option<(PathBuf, usize)>,
 }
 
 /// Parses `none,watercolor,pencil,style`.
@@ -137,7 +140,7 @@ pub fn evaluate(cfg: &EvalConfig, progress: &mut dyn FnMut(usize, usize)) -> Res
             None => break,
         };
         let gt = sample.ground_truth()?;
-        for (shifter, tally) in shifters.iter().zip(tallies.iter_mut()) {
+        for ((kind, shifter), tally) in cfg.shifts.iter().zip(&shifters).zip(tallies.iter_mut()) {
             let rgb = match shifter {
                 Some(s) => s.apply_rgb(&frame.rgb, i)?,
                 None => frame.rgb.clone(),
@@ -156,6 +159,19 @@ pub fn evaluate(cfg: &EvalConfig, progress: &mut dyn FnMut(usize, usize)) -> Res
             }
             if let Some(map) = &reference_map {
                 tally.drift.push(drift(map, &model_map, &data.options)?);
+                if let Some((dir, _)) = cfg.pictures.as_ref().filter(|(_, n)| tally.frames < *n) {
+                    let shift = kind.map_or("none", |k| k.name());
+                    let file: String = sample
+                        .name
+                        .chars()
+                        .map(|c| if c == '/' || c == '\\' { '_' } else { c })
+                        .collect();
+                    let path = dir.join(shift).join(format!("{file}.png"));
+                    std::fs::create_dir_all(path.parent().unwrap_or(dir))
+                        .map_err(|e| Error::Io { path: dir.clone(), source: e })?;
+                    let picture = crate::pictures::drift_picture(&rgb, map, &model_map)?;
+                    edge_depth_runtime::postprocess::save_rgb_png(&path, &picture)?;
+                }
             }
             tally.frames += 1;
         }

@@ -16,6 +16,7 @@ pub mod fuzzing;
 pub use edge_depth_formats::kitti;
 pub mod metrics;
 pub mod middlebury;
+pub mod pictures;
 pub mod plot;
 pub mod report;
 pub mod shift;

@@ -55,6 +55,7 @@ fn config(
         style: StyleChoice::Cycle,
         max_frames: None,
         attention: Default::default(),
+        pictures: None,
     }
 }
 
@@ -92,10 +93,19 @@ fn kitti_fixture_fp32_has_no_drift_from_itself_and_int8_drifts_a_little() {
     assert!(d.gt_change.unwrap().to_array().iter().all(|v| *v == 0.0));
 
     let mut progress = Vec::new();
-    let q = evaluate(&config(&int8, Some(&fp32), spec, "none,pencil"), &mut |done, total| {
-        progress.push((done, total))
-    })
-    .unwrap();
+    let pictures = dir.path().join("pictures");
+    let cfg = EvalConfig {
+        pictures: Some((pictures.clone(), 1)),
+        ..config(&int8, Some(&fp32), spec, "none,pencil")
+    };
+    let q = evaluate(&cfg, &mut |done, total| progress.push((done, total))).unwrap();
+    // One drift picture per shift (the first frame): four panels side by side.
+    for shift in ["none", "pencil"] {
+        let files: Vec<_> = std::fs::read_dir(pictures.join(shift)).unwrap().collect();
+        assert_eq!(files.len(), 1, "{shift}");
+        let pic = image::open(files[0].as_ref().unwrap().path()).unwrap();
+        assert!(pic.width() > 4 * pic.height(), "{}x{}", pic.width(), pic.height());
+    }
     assert_eq!(progress.last(), Some(&(2, 2)));
     let names: Vec<_> =
         q.rows.iter().map(|r| (r.shift.as_str(), r.precision.as_str(), r.role.as_str())).collect();

@@ -54,6 +54,11 @@ pub struct EvalArgs {
     /// The model's fused attention arithmetic: auto (bf16 in int8 plans on AMX), f32 or bf16.
     #[arg(long, default_value = "auto")]
     pub attention: edge_depth_runtime::fused::AttentionPath,
+    /// With --reference: write drift pictures (input | reference depth | model depth |
+    /// difference, 10% of the depth range at full scale) of the first N frames of each shift to
+    /// REPORT/pictures/<shift>/.
+    #[arg(long, default_value_t = 0)]
+    pub pictures: usize,
 }
 
 pub fn eval(a: EvalArgs) -> Result<ExitCode> {
@@ -79,6 +84,7 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
         style: StyleChoice::parse(&a.style)?,
         max_frames: a.frames,
         attention: a.attention,
+        pictures: (a.pictures > 0).then(|| (a.report.join("pictures"), a.pictures)),
     };
     let pb = progress_bar(Some(0), a.quiet);
     let result = evaluate(&cfg, &mut |done, total| {
