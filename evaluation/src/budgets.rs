@@ -285,6 +285,8 @@ impl BudgetReport {
                     drift: r.drift.abs_rel,
                     precision: r.target.precision.clone(),
                     size_index: sizes.iter().position(|s| *s == size).unwrap_or(0),
+                    label: r.target.name.clone(),
+                    size: format!("{}x{}", size.0, size.1),
                 }
             })
             .collect();

@@ -1,7 +1,9 @@
-//! The drift-vs-latency scatter plot of a budgets run, drawn straight into an RGB image: no font
-//! or plotting library is needed on the board or in CI. Tick labels use a built-in 3x5 digit
-//! font; the axes are x = p95 latency (ms), y = drift abs_rel against fp32, and every budget is a
-//! dashed vertical line. Colour is precision (fp32 blue, int8 orange), marker shape is input size.
+//! The drift-vs-latency scatter plot of a budgets run, drawn straight into an RGB image: no
+//! system font or plotting library is needed on the board or in CI. Tick labels use a built-in
+//! 3x5 digit font, words embedded-graphics' built-in 6x10 font. The axes are x = p95 latency
+//! (ms), y = drift abs_rel against fp32, each with its title; every budget is a dashed vertical
+//! line labelled with its value; colour is precision (fp32 blue, int8 orange), marker shape is
+//! input size, both explained in a legend; every point is labelled with its target's name.
 
 use image::{Rgb, RgbImage};
 
@@ -26,6 +28,41 @@ pub struct Point {
     pub drift: f64,
     pub precision: String,
     pub size_index: usize,
+    /// The target's name, written beside the point.
+    pub label: String,
+    /// The input size (`320x96`), for the legend of marker shapes.
+    pub size: String,
+}
+
+/// Words in embedded-graphics' 6x10 font, top-left at (x, y).
+fn words(img: &mut RgbImage, x: i64, y: i64, s: &str, c: Rgb<u8>) {
+    use embedded_graphics::mono_font::{ascii::FONT_6X10, MonoTextStyle};
+    use embedded_graphics::pixelcolor::Rgb888;
+    use embedded_graphics::prelude::*;
+    use embedded_graphics::text::{Baseline, Text};
+    let style = MonoTextStyle::new(&FONT_6X10, Rgb888::new(c[0], c[1], c[2]));
+    let mut canvas = edge_depth_hud::RgbCanvas::new(img);
+    let origin = Point::new(x as i32, y as i32);
+    let _ = Text::with_baseline(s, origin, style, Baseline::Top).draw(&mut canvas);
+}
+
+/// The pixel width of `s` in [`words`]' font.
+fn words_width(s: &str) -> i64 {
+    6 * s.chars().count() as i64
+}
+
+/// Words turned a quarter anticlockwise (the y axis title), centred on (x, cy).
+fn words_up(img: &mut RgbImage, x: i64, cy: i64, s: &str, c: Rgb<u8>) {
+    let w = words_width(s) as u32;
+    let mut strip = RgbImage::from_pixel(w.max(1), 10, Rgb([255, 255, 255]));
+    words(&mut strip, 0, 0, s, c);
+    let up = image::imageops::rotate270(&strip);
+    let top = cy - w as i64 / 2;
+    for (px, py, p) in up.enumerate_pixels() {
+        if *p != Rgb([255, 255, 255]) {
+            put(img, x + px as i64, top + py as i64, *p);
+        }
+    }
 }
 
 pub fn colour_of(precision: &str) -> Rgb<u8> {
@@ -175,16 +212,47 @@ pub fn drift_vs_latency(points: &[Point], budgets_ms: &[f64]) -> RgbImage {
     for &b in budgets_ms.iter().filter(|b| b.is_finite() && **b > 0.0) {
         vline(&mut img, px(b), y1, y0, BUDGET, true);
     }
-    for p in points {
-        marker(
-            &mut img,
-            px(finite(p.p95_ms)),
-            py(finite(p.drift)),
-            p.size_index,
-            colour_of(&p.precision),
-        );
+    for &b in budgets_ms.iter().filter(|b| b.is_finite() && **b > 0.0) {
+        let l = format!("budget {}ms", label(b));
+        words(&mut img, px(b) - words_width(&l) - 3, y1 + 2, &l, BUDGET);
     }
+    for p in points {
+        let (x, y) = (px(finite(p.p95_ms)), py(finite(p.drift)));
+        marker(&mut img, x, y, p.size_index, colour_of(&p.precision));
+        words(&mut img, x + 7, y - 11, &p.label, AXIS);
+    }
+    let title = "p95 latency per frame (ms)";
+    words(&mut img, (x0 + x1) / 2 - words_width(title) / 2, y0 + 24, title, AXIS);
+    words_up(&mut img, 8, (y0 + y1) / 2, "drift abs_rel vs fp32", AXIS);
+    legend(&mut img, points, x1);
     img
+}
+
+/// Colour = precision, shape = input size: one line each, top right.
+fn legend(img: &mut RgbImage, points: &[Point], right: i64) {
+    let mut precisions: Vec<&str> = points.iter().map(|p| p.precision.as_str()).collect();
+    precisions.dedup();
+    precisions.sort_unstable();
+    precisions.dedup();
+    let mut sizes: Vec<(usize, &str)> =
+        points.iter().map(|p| (p.size_index, p.size.as_str())).collect();
+    sizes.sort_unstable();
+    sizes.dedup_by_key(|s| s.0);
+    let rows = precisions.len() + sizes.len();
+    let (w, x, mut y) = (150, right - 150 - 8, TOP + 8);
+    for yy in y - 4..y + 14 * rows as i64 + 2 {
+        hline(img, x - 6, x + w, yy, Rgb([250, 250, 250]));
+    }
+    for p in precisions {
+        marker(img, x, y + 4, 0, colour_of(p));
+        words(img, x + 10, y, p, AXIS);
+        y += 14;
+    }
+    for (s, size) in sizes {
+        marker(img, x, y + 4, s, AXIS);
+        words(img, x + 10, y, &format!("input {size}"), AXIS);
+        y += 14;
+    }
 }
 
 #[cfg(test)]
@@ -203,8 +271,22 @@ mod tests {
     #[test]
     fn points_land_where_their_values_say() {
         let pts = [
-            Point { p95_ms: 10.0, drift: 0.0, precision: "fp32".into(), size_index: 0 },
-            Point { p95_ms: 5.0, drift: 0.02, precision: "int8".into(), size_index: 1 },
+            Point {
+                p95_ms: 10.0,
+                drift: 0.0,
+                precision: "fp32".into(),
+                size_index: 0,
+                label: "tiny-fp32".into(),
+                size: "320x96".into(),
+            },
+            Point {
+                p95_ms: 5.0,
+                drift: 0.02,
+                precision: "int8".into(),
+                size_index: 1,
+                label: "tiny-int8".into(),
+                size: "160x64".into(),
+            },
         ];
         let img = drift_vs_latency(&pts, &[20.0]);
         // The x axis runs to 30 (the 20 ms budget plus 5 %, rounded up to a tick of 10): the
@@ -213,5 +295,23 @@ mod tests {
         assert_eq!(*img.get_pixel(x_fp32 as u32, (HEIGHT as i64 - BOTTOM - 2) as u32), FP32_COLOUR);
         assert!(img.pixels().any(|p| *p == INT8_COLOUR));
         assert!(img.pixels().any(|p| *p == BUDGET));
+        // Words: the axis titles, the legend and the point labels add dark pixels beyond the
+        // digits, the axes and the markers.
+        let without_words = {
+            let mut i = RgbImage::from_pixel(WIDTH, HEIGHT, Rgb([255, 255, 255]));
+            words(&mut i, 0, 0, "", AXIS);
+            i
+        };
+        assert!(without_words.pixels().all(|p| *p == Rgb([255, 255, 255])));
+        let below_axis = (0..WIDTH)
+            .flat_map(|x| (HEIGHT - BOTTOM as u32 + 20..HEIGHT).map(move |y| (x, y)))
+            .filter(|&(x, y)| *img.get_pixel(x, y) == AXIS)
+            .count();
+        assert!(below_axis > 50, "the x axis title is drawn ({below_axis} pixels)");
+        let left_of_axis = (0..20)
+            .flat_map(|x| (0..HEIGHT).map(move |y| (x, y)))
+            .filter(|&(x, y)| *img.get_pixel(x, y) == AXIS)
+            .count();
+        assert!(left_of_axis > 50, "the y axis title is drawn ({left_of_axis} pixels)");
     }
 }
