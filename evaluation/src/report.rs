@@ -64,6 +64,11 @@ pub struct Report {
 pub const JSON: &str = "report.json";
 pub const MARKDOWN: &str = "report.md";
 
+/// One table line: the row's dataset, shift, precision and frame count, then `metrics`.
+fn row_cells(r: &Row, metrics: &Option<Metrics>) -> String {
+    format!("| {} | {} | {} | {} |{}", r.dataset, r.shift, r.precision, r.frames, cells(metrics))
+}
+
 fn cells(m: &Option<Metrics>) -> String {
     match m {
         Some(m) => m.to_array().iter().map(|v| format!(" {v:.4} |")).collect(),
@@ -94,28 +99,12 @@ impl Report {
         );
         let _ = writeln!(s, "## Against ground truth\n\n| dataset | shift | precision | frames |{HEAD}\n|---|---|---|---|{RULE}");
         for r in &self.rows {
-            let _ = writeln!(
-                s,
-                "| {} | {} | {} | {} |{}",
-                r.dataset,
-                r.shift,
-                r.precision,
-                r.frames,
-                cells(&r.gt)
-            );
+            let _ = writeln!(s, "{}", row_cells(r, &r.gt));
         }
         let _ = writeln!(s, "\n## Drift against the fp32 reference\n\n| dataset | shift | precision | frames |{HEAD}\n|---|---|---|---|{RULE}");
         for r in self.rows.iter().filter(|r| r.drift.is_some()) {
             let d = r.drift.map(|d| d.vs_reference);
-            let _ = writeln!(
-                s,
-                "| {} | {} | {} | {} |{}",
-                r.dataset,
-                r.shift,
-                r.precision,
-                r.frames,
-                cells(&d)
-            );
+            let _ = writeln!(s, "{}", row_cells(r, &d));
         }
         let _ = writeln!(s, "\n## Change of each ground-truth metric (model minus reference)\n\n| dataset | shift | precision |{HEAD}\n|---|---|---|{RULE}");
         for r in self.rows.iter().filter(|r| r.drift.is_some()) {
