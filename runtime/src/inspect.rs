@@ -153,8 +153,14 @@ fn count_macs(model: &LoadedModel, w: usize, h: usize) -> Result<u64> {
         .model_for_proto_model(&model.proto)
         .and_then(|m| m.with_input_fact(0, f32::fact([1, 3, h, w]).into()))
         .and_then(|m| m.into_typed())
-        .and_then(|m| m.into_decluttered())
         .map_err(|e| Error::tract(format!("{ctx}: analysing the graph"), e))?;
+    // Decluttered, the products are tract's canonical ops. Some files tract analyses but cannot
+    // declutter as written (ONNX Runtime's Q/DQ inside an exported GroupNorm), though the
+    // session's rewrites make them run: count on the typed graph as it is then.
+    let typed = match typed.clone().into_decluttered() {
+        Ok(decluttered) => decluttered,
+        Err(_) => typed,
+    };
     let mut total = 0u64;
     for node in typed.nodes() {
         let inputs: Vec<&TypedFact> = node

@@ -33,6 +33,9 @@ pub struct SessionOptions {
     pub attention: crate::fused::AttentionPath,
     /// The kernel family of every op of ours; None: `EDGE_DEPTH_KERNELS`, else the best here.
     pub kernels: Option<Isa>,
+    /// Write the graph handed to tract (prepared, lowered, fused) here as ONNX, for a look at
+    /// what the rewrites made of a file (`edge-depth info --write-graph`).
+    pub write_graph: Option<std::path::PathBuf>,
 }
 
 impl Default for SessionOptions {
@@ -45,6 +48,7 @@ impl Default for SessionOptions {
             f16: F16Path::Auto,
             attention: crate::fused::AttentionPath::Auto,
             kernels: None,
+            write_graph: None,
         }
     }
 }
@@ -220,6 +224,11 @@ impl Session {
         } else {
             None
         };
+        if let Some(out) = &opts.write_graph {
+            use prost::Message;
+            let handed = fused_proto.as_ref().or(int8_proto.as_ref()).unwrap_or(&model.proto);
+            crate::atomic::write_atomic(out, &handed.encode_to_vec())?;
+        }
         // While tract builds the fused graph, the unfused int8 copy is not kept beside it (a
         // hybrid's is 163 MB): the rare fallback lowers the model again.
         if fused_proto.is_some() {

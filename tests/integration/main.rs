@@ -2,6 +2,7 @@
 
 mod calibration;
 mod checkpoint;
+mod foreign;
 mod fp16;
 mod fused;
 mod graphs;

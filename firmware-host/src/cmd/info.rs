@@ -19,6 +19,10 @@ pub struct InfoArgs {
     pub size: Option<(usize, usize)>,
     #[arg(long)]
     pub json: bool,
+    /// Write the graph tract runs (after preparation, int8 lowering and fusions) to this ONNX
+    /// file.
+    #[arg(long, value_name = "PATH")]
+    pub write_graph: Option<PathBuf>,
     #[command(flatten)]
     pub kernels: super::KernelArgs,
 }
@@ -38,7 +42,11 @@ pub fn info(a: InfoArgs) -> Result<ExitCode> {
     // The plan tract would run at this size: which kernels, and which layers are integer.
     let session = match info.analysed_size {
         Some(size) => {
-            Some(rt::session::Session::new(&model, &a.kernels.session_options(1, Some(size)))?)
+            let opts = rt::session::SessionOptions {
+                write_graph: a.write_graph.clone(),
+                ..a.kernels.session_options(1, Some(size))
+            };
+            Some(rt::session::Session::new(&model, &opts)?)
         }
         None => None,
     };
@@ -111,8 +119,8 @@ pub fn info(a: InfoArgs) -> Result<ExitCode> {
     } else {
         writeln!(
             out,
-            "prepared:   folded {} constant nodes ({} training-mode BatchNorms), rewrote {} concat+MatMul readouts, {} -> {} nodes",
-            prep.folded_nodes, prep.folded_batch_norms, prep.rewritten_concat_matmuls, prep.nodes_before, prep.nodes_after
+            "prepared:   folded {} constant nodes ({} BatchNorms), rewrote {} Gemms as MatMul and {} concat+MatMul readouts, {} -> {} nodes",
+            prep.folded_nodes, prep.folded_batch_norms, prep.rewritten_gemms, prep.rewritten_concat_matmuls, prep.nodes_before, prep.nodes_after
         )?;
     }
     if let Some(s) = &session {

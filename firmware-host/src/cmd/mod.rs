@@ -45,6 +45,7 @@ impl KernelArgs {
             f16: self.fp16,
             attention: self.attention,
             kernels: None,
+            write_graph: None,
         }
     }
 }

@@ -113,19 +113,22 @@ impl<'a> GraphIndex<'a> {
 }
 
 /// A copy of `model` where node i is replaced by `replacement[i]`, the `removed` nodes are
-/// dropped, this project's domain is imported and whatever no longer has a reader is removed.
+/// dropped, `initializers` are added, this project's domain is imported and whatever no longer
+/// has a reader is removed.
 /// Replacements sit at the place of the node they replace, which keeps the order topological
 /// as long as their inputs were defined before that node.
 pub(crate) fn splice(
     model: &ModelProto,
     mut replacement: HashMap<usize, NodeProto>,
     removed: &HashSet<usize>,
+    initializers: Vec<TensorProto>,
 ) -> ModelProto {
     let mut out = model.clone();
     if replacement.is_empty() && removed.is_empty() {
         return out;
     }
     if let Some(graph) = out.graph.as_mut() {
+        graph.initializer.extend(initializers);
         let nodes = std::mem::take(&mut graph.node);
         for (i, n) in nodes.into_iter().enumerate() {
             if !removed.contains(&i) {

@@ -14,7 +14,8 @@ use crate::Result;
 
 /// The int8 and exact-Q/DQ stages.
 pub(crate) fn lower_int8(model: &ModelProto) -> Result<(ModelProto, LowerReport)> {
-    let (lowered, products) = run_stage(model, rules::INT8)?;
+    let (lowered, constants) = run_stage(model, rules::CONSTANTS)?;
+    let (lowered, products) = run_stage(&lowered, rules::INT8)?;
     let (lowered, pairs) = run_stage(&lowered, rules::EXACT_QDQ)?;
     let report = LowerReport {
         convs: products.count(int8_conv::COUNT),
@@ -22,6 +23,7 @@ pub(crate) fn lower_int8(model: &ModelProto) -> Result<(ModelProto, LowerReport)
         fused_bias_adds: products.count(int8_matmul::BIAS),
         fused_relus: products.count(int8_conv::RELU),
         quant_dequants: pairs.count(quant_dequant::COUNT),
+        dequantized_constants: constants.count(constant_dequantize::COUNT),
         left_to_tract: products.refused,
     };
     Ok((lowered, report))

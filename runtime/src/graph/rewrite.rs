@@ -7,7 +7,7 @@
 
 use std::collections::{BTreeMap, HashMap, HashSet};
 
-use tract_onnx::pb::{GraphProto, ModelProto, NodeProto};
+use tract_onnx::pb::{GraphProto, ModelProto, NodeProto, TensorProto};
 
 use super::index::{splice, GraphIndex};
 use crate::{Error, Result};
@@ -22,17 +22,25 @@ pub(crate) struct Rewrite {
     pub placed: Vec<(usize, NodeProto)>,
     /// What to count in the stage's report (a rule may count several things).
     pub counts: Vec<&'static str>,
+    /// Constants the new nodes read that the graph does not have yet (a norm's unit scale
+    /// where the export dropped a multiplication by one). Names must be fresh.
+    pub initializers: Vec<TensorProto>,
 }
 
 impl Rewrite {
     /// `node` in the place of `at`, the other `taken` nodes removed; counted as `count`.
     pub fn one(node: NodeProto, at: usize, taken: Vec<usize>, count: &'static str) -> Rewrite {
         debug_assert!(taken.contains(&at));
-        Rewrite { taken, placed: vec![(at, node)], counts: vec![count] }
+        Rewrite { taken, placed: vec![(at, node)], counts: vec![count], initializers: vec![] }
     }
 
     pub fn counting(mut self, count: &'static str) -> Rewrite {
         self.counts.push(count);
+        self
+    }
+
+    pub fn with_initializers(mut self, initializers: Vec<TensorProto>) -> Rewrite {
+        self.initializers.extend(initializers);
         self
     }
 }
@@ -97,6 +105,7 @@ pub(crate) fn run_stage(
     let mut claims = Claims::default();
     let mut replacement: HashMap<usize, NodeProto> = HashMap::new();
     let mut report = StageReport::default();
+    let mut initializers = vec![];
     for rule in rules {
         for at in 0..g.node.len() {
             if claims.0.contains(&at) {
@@ -116,6 +125,7 @@ pub(crate) fn run_stage(
                 continue;
             }
             claims.0.extend(rw.taken.iter().copied());
+            initializers.extend(rw.initializers);
             for (i, node) in rw.placed {
                 replacement.insert(i, node);
             }
@@ -126,5 +136,5 @@ pub(crate) fn run_stage(
     }
     let removed: HashSet<usize> =
         claims.0.iter().copied().filter(|i| !replacement.contains_key(i)).collect();
-    Ok((splice(model, replacement, &removed), report))
+    Ok((splice(model, replacement, &removed, initializers), report))
 }

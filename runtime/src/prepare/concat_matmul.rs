@@ -15,6 +15,7 @@ use std::collections::HashMap;
 use tract_onnx::pb::{GraphProto, ModelProto, NodeProto, TensorProto};
 
 use super::fold::{attr_i, is_standard};
+use super::shapes::Shapes;
 use super::tensor::{Data, Tensor};
 use super::{node_label, subgraph_reads, Names};
 use crate::Result;
@@ -24,96 +25,6 @@ pub(crate) struct Plan {
     matmul_index: usize,
     nodes: Vec<NodeProto>,
     initializers: Vec<TensorProto>,
-}
-
-type Dims = Vec<Option<i64>>;
-
-/// Shapes of graph values, from what the file declares (inputs, outputs, value_info,
-/// initializers) and, when that is not enough, from tract's own shape analysis of the graph.
-struct Shapes<'a> {
-    model: &'a ModelProto,
-    declared: HashMap<String, Dims>,
-    analysed: Option<HashMap<String, Dims>>,
-}
-
-impl<'a> Shapes<'a> {
-    fn new(model: &'a ModelProto, graph: &GraphProto) -> Shapes<'a> {
-        let mut declared = HashMap::new();
-        for vi in graph.input.iter().chain(&graph.value_info).chain(&graph.output) {
-            if let Some(dims) = value_info_dims(vi) {
-                declared.insert(vi.name.clone(), dims);
-            }
-        }
-        for init in &graph.initializer {
-            declared.insert(init.name.clone(), init.dims.iter().map(|&d| Some(d)).collect());
-        }
-        Shapes { model, declared, analysed: None }
-    }
-
-    fn dims(&mut self, name: &str) -> Option<Dims> {
-        let declared = self.declared.get(name).cloned();
-        if declared.as_ref().is_some_and(|d| d.iter().all(|x| x.is_some())) {
-            return declared;
-        }
-        let model = self.model;
-        let analysed = self.analysed.get_or_insert_with(|| tract_shapes(model));
-        match (declared, analysed.get(name).cloned()) {
-            (Some(d), Some(a)) if d.len() == a.len() => {
-                Some(d.iter().zip(&a).map(|(x, y)| x.or(*y)).collect())
-            }
-            (Some(d), _) => Some(d),
-            (None, a) => a,
-        }
-    }
-
-    fn rank(&mut self, name: &str) -> Option<usize> {
-        self.dims(name).map(|d| d.len())
-    }
-
-    fn last_dim(&mut self, name: &str) -> Option<i64> {
-        self.dims(name).and_then(|d| d.last().copied().flatten())
-    }
-}
-
-fn value_info_dims(vi: &tract_onnx::pb::ValueInfoProto) -> Option<Dims> {
-    use tract_onnx::pb::tensor_shape_proto::dimension::Value as DimValue;
-    use tract_onnx::pb::type_proto::Value;
-    let Value::TensorType(t) = vi.r#type.as_ref()?.value.as_ref()?;
-    let shape = t.shape.as_ref()?;
-    Some(
-        shape
-            .dim
-            .iter()
-            .map(|d| match &d.value {
-                Some(DimValue::DimValue(v)) if *v >= 0 => Some(*v),
-                _ => None,
-            })
-            .collect(),
-    )
-}
-
-/// Runs tract's inference-level analysis on the graph (tolerating failures: whatever facts it
-/// reached are used) and collects the shapes of labelled outlets.
-fn tract_shapes(model: &ModelProto) -> HashMap<String, Dims> {
-    use tract_onnx::prelude::*;
-    use tract_onnx::tract_hir::infer::Factoid;
-    let mut out = HashMap::new();
-    let Ok(mut m) = tract_onnx::onnx().model_for_proto_model(model) else {
-        return out;
-    };
-    let _ = m.analyse(true);
-    for node in m.nodes() {
-        for (slot, o) in node.outputs.iter().enumerate() {
-            let Some(label) = m.outlet_label(OutletId::new(node.id, slot)) else { continue };
-            if o.fact.shape.is_open() {
-                continue;
-            }
-            let dims =
-                o.fact.shape.dims().map(|d| d.concretize().and_then(|d| d.to_i64().ok())).collect();
-            out.insert(label.to_string(), dims);
-        }
-    }
-    out
 }
 
 /// Finds every rewritable `Concat -> MatMul` and prepares its replacement.
@@ -151,10 +62,7 @@ pub(crate) fn plan(model: &ModelProto) -> Result<Vec<Plan>> {
                 && n.output.len() == 1
                 && !n.output[0].is_empty()
                 && inits.contains_key(n.input[1].as_str())
-                && producer.get(n.input[0].as_str()).is_some_and(|&p| {
-                    graph.node[p].op_type == "Concat" && is_standard(&graph.node[p])
-                })
-                && readers.get(&n.input[0]).copied() == Some(1)
+                && concat_of(graph, &producer, &readers, &inits, &n.input[0]).is_some()
         })
         .map(|(i, _)| i)
         .collect();
@@ -166,8 +74,12 @@ pub(crate) fn plan(model: &ModelProto) -> Result<Vec<Plan>> {
     let mut plans = vec![];
     for i in candidates {
         let mm = &graph.node[i];
-        let Some(&ci) = producer.get(mm.input[0].as_str()) else { continue };
+        let Some((ci, flattened)) = concat_of(graph, &producer, &readers, &inits, &mm.input[0])
+        else {
+            continue;
+        };
         let concat = &graph.node[ci];
+        let concat_out = &concat.output[0];
         let Some(w) = inits.get(mm.input[1].as_str()).and_then(|p| Tensor::from_proto(p)) else {
             continue;
         };
@@ -183,7 +95,7 @@ pub(crate) fn plan(model: &ModelProto) -> Result<Vec<Plan>> {
         let Some(axis) = attr_i(concat, "axis") else { continue };
         if axis != -1 {
             let rank =
-                shapes.rank(&mm.input[0]).or_else(|| parts.iter().find_map(|p| shapes.rank(p)));
+                shapes.rank(concat_out).or_else(|| parts.iter().find_map(|p| shapes.rank(p)));
             let Some(rank) = rank else { continue };
             if rank < 2 || (axis != rank as i64 - 1 && axis != -1) {
                 continue;
@@ -230,8 +142,17 @@ pub(crate) fn plan(model: &ModelProto) -> Result<Vec<Plan>> {
             sources[0] = (parts[0].clone(), false);
         }
 
+        // flattened to [.., K] first (onnxsim's `Reshape -> Gemm`): the sum is flattened to
+        // [.., N] the same way, which keeps the last axis, so it is the same reshape
+        if flattened.as_ref().is_some_and(|shape| shape.last() != Some(&(k as i64))) {
+            continue;
+        }
         let base = node_label(mm);
-        let out_name = mm.output[0].clone();
+        let out_name = if flattened.is_some() {
+            names.fresh(&format!("{}_unflattened", mm.output[0]))
+        } else {
+            mm.output[0].clone()
+        };
         let mut nodes = vec![];
         let mut initializers = vec![];
         let mut partials = vec![];
@@ -265,9 +186,55 @@ pub(crate) fn plan(model: &ModelProto) -> Result<Vec<Plan>> {
             });
             acc = sum;
         }
+        if let Some(mut shape) = flattened {
+            if let Some(last) = shape.last_mut() {
+                *last = n as i64;
+            }
+            let shape_name = names.fresh(&format!("{base}_shape"));
+            initializers.push(Tensor::i64(vec![shape.len()], shape).to_proto(&shape_name));
+            nodes.push(NodeProto {
+                name: names.fresh(&format!("{base}_flatten")),
+                op_type: "Reshape".into(),
+                input: vec![out_name, shape_name],
+                output: vec![mm.output[0].clone()],
+                ..Default::default()
+            });
+        }
         plans.push(Plan { matmul_index: i, nodes, initializers });
     }
     Ok(plans)
+}
+
+/// The Concat a MatMul's input comes from, read by nothing else: directly, or through a
+/// `Reshape` to a constant shape (then also that shape). A shape with a 0 (copy a dimension)
+/// is not taken: copying from an input of another rank is not what the rewrite can repeat.
+fn concat_of(
+    graph: &GraphProto,
+    producer: &HashMap<&str, usize>,
+    readers: &HashMap<String, usize>,
+    inits: &HashMap<&str, &TensorProto>,
+    value: &str,
+) -> Option<(usize, Option<Vec<i64>>)> {
+    let sole = |v: &str| readers.get(v).copied() == Some(1);
+    let p = *producer.get(value)?;
+    let node = &graph.node[p];
+    if !is_standard(node) || !sole(value) {
+        return None;
+    }
+    match node.op_type.as_str() {
+        "Concat" => Some((p, None)),
+        "Reshape" if node.input.len() == 2 => {
+            let shape = Tensor::from_proto(inits.get(node.input[1].as_str())?)?.as_i64s()?;
+            if shape.is_empty() || shape.contains(&0) || attr_i(node, "allowzero") == Some(1) {
+                return None;
+            }
+            let c = *producer.get(node.input[0].as_str())?;
+            let concat = &graph.node[c];
+            (concat.op_type == "Concat" && is_standard(concat) && sole(&node.input[0]))
+                .then_some((c, Some(shape)))
+        }
+        _ => None,
+    }
 }
 
 /// Applies the plans; returns how many were applied. The replaced Concat (and Expand) nodes are

@@ -44,6 +44,7 @@ pub(crate) fn is_foldable_op(op: &str) -> bool {
             | "Range"
             | "Expand"
             | "BatchNormalization"
+            | "ReduceMean"
     )
 }
 
@@ -98,6 +99,7 @@ pub(crate) fn eval(node: &NodeProto, inputs: &[Option<Rc<Tensor>>]) -> Eval {
         "Range" => range(inputs),
         "Expand" => expand(inputs),
         "BatchNormalization" => batch_norm(node, inputs),
+        "ReduceMean" => reduce_mean(node, inputs),
         _ => Ok(None),
     }
 }
@@ -175,20 +177,21 @@ pub(crate) fn resolve_reshape(
 }
 
 fn shape(node: &NodeProto, inputs: &[Option<Rc<Tensor>>]) -> Eval {
-    let data = req(inputs, 0)?;
-    let r = data.rank() as i64;
+    one(shape_value(node, &req(inputs, 0)?.shape))
+}
+
+/// What `Shape` (with its `start` / `end`) gives for an input of `dims`.
+pub(crate) fn shape_value(node: &NodeProto, dims: &[usize]) -> Tensor {
+    let r = dims.len() as i64;
     let clamp = |v: i64| -> usize {
         let v = if v < 0 { v + r } else { v };
         v.clamp(0, r) as usize
     };
     let start = clamp(attr_i(node, "start").unwrap_or(0));
     let end = clamp(attr_i(node, "end").unwrap_or(r));
-    let dims: Vec<i64> = if start < end {
-        data.shape[start..end].iter().map(|&d| d as i64).collect()
-    } else {
-        vec![]
-    };
-    one(Tensor::i64(vec![dims.len()], dims))
+    let dims: Vec<i64> =
+        if start < end { dims[start..end].iter().map(|&d| d as i64).collect() } else { vec![] };
+    Tensor::i64(vec![dims.len()], dims)
 }
 
 fn gather(node: &NodeProto, inputs: &[Option<Rc<Tensor>>]) -> Eval {
@@ -539,6 +542,52 @@ fn int_binary(op: &str, pairs: impl Iterator<Item = (i64, i64)>) -> Option<Vec<i
             _ => None,
         })
         .collect()
+}
+
+/// `ReduceMean` of a float constant (axes as attribute up to opset 17, as input from 18): the
+/// statistics timm's weight-standardised convolutions take of their constant weights.
+fn reduce_mean(node: &NodeProto, inputs: &[Option<Rc<Tensor>>]) -> Eval {
+    let x = req(inputs, 0)?;
+    let Data::F32(v) = &x.data else { return Ok(None) };
+    let rank = x.rank();
+    let axes = match axes_of(node, inputs)? {
+        Some(a) if !a.is_empty() => a,
+        // no axes: all of them, unless noop_with_empty_axes says to pass the input through
+        _ if attr_i(node, "noop_with_empty_axes").unwrap_or(0) != 0 => return one(x.clone()),
+        _ => (0..rank as i64).collect(),
+    };
+    let mut reduced = vec![false; rank];
+    for &a in &axes {
+        reduced[norm_axis(a, rank)?] = true;
+    }
+    let keep = attr_i(node, "keepdims").unwrap_or(1) != 0;
+    let out_dims: Vec<usize> =
+        x.shape.iter().zip(&reduced).map(|(&d, &r)| if r { 1 } else { d }).collect();
+    let count: usize = x.shape.iter().zip(&reduced).filter(|(_, &r)| r).map(|(&d, _)| d).product();
+    let mut sums = vec![0f64; numel(&out_dims)];
+    // row-major walk over the input, the output index dropping the reduced coordinates
+    let mut coord = vec![0usize; rank];
+    for &value in v {
+        let mut o = 0usize;
+        for k in 0..rank {
+            o = o * out_dims[k] + if reduced[k] { 0 } else { coord[k] };
+        }
+        sums[o] += value as f64;
+        for k in (0..rank).rev() {
+            coord[k] += 1;
+            if coord[k] < x.shape[k] {
+                break;
+            }
+            coord[k] = 0;
+        }
+    }
+    let means = sums.iter().map(|s| (s / count.max(1) as f64) as f32).collect();
+    let shape = if keep {
+        out_dims
+    } else {
+        x.shape.iter().zip(&reduced).filter(|(_, &r)| !r).map(|(&d, _)| d).collect()
+    };
+    one(Tensor::f32(shape, means))
 }
 
 fn sqrt(a: &Tensor) -> Eval {

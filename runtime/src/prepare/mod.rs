@@ -1,14 +1,19 @@
 //! ONNX-level graph preparation: rewrites the patterns `torch.onnx.export` emits for MonoFormer
 //! (timm hybrid ViT + DPT decoder) that tract 0.23 cannot load, before the graph reaches tract.
 //!
-//! Three steps, in order:
+//! Four steps, in order:
 //! 1. constant folding: every node whose inputs are all constants (initializers, `Constant`
 //!    nodes, values folded earlier) and whose op the folder knows is evaluated and its consumed
 //!    outputs become initializers. This removes the training-mode `BatchNormalization` timm's
-//!    weight-standardised convolutions apply to constant weights;
-//! 2. the DPT readout rewrite: `MatMul(Concat([a, Expand(b)], -1), W)` becomes
+//!    weight-standardised convolutions apply to constant weights. Then the shape arithmetic
+//!    of exporters (`Shape -> Gather -> Unsqueeze -> Concat -> Reshape`): a `Shape` of a value
+//!    whose dimensions tract's analysis knows (the input size is fixed) becomes a constant, and
+//!    folding runs again, a few rounds until nothing changes;
+//! 2. `Gemm` with a constant weight becomes `MatMul` (+ `Add`), the one form of a product every
+//!    later pass knows (see [`gemm`]);
+//! 3. the DPT readout rewrite: `MatMul(Concat([a, Expand(b)], -1), W)` becomes
 //!    `MatMul(a, W[rows of a]) + MatMul(b, W[rows of b])` (see [`concat_matmul`]);
-//! 3. dead code elimination: unconsumed nodes and initializers disappear (graph outputs stay).
+//! 4. dead code elimination: unconsumed nodes and initializers disappear (graph outputs stay).
 //!
 //! Names of surviving nodes, values and initializers are unchanged; new ones are unique. The node
 //! order stays topological. A graph without these patterns comes out unchanged, and the pass is
@@ -16,6 +21,8 @@
 
 mod concat_matmul;
 mod fold;
+mod gemm;
+mod shapes;
 mod tensor;
 
 #[cfg(test)]
@@ -36,11 +43,15 @@ pub struct PrepareReport {
     pub folded_nodes: usize,
     /// Of those, `BatchNormalization` nodes (training-mode ones are the StdConv pattern).
     pub folded_batch_norms: usize,
+    /// Of those, `Shape` nodes of activations whose dimensions are known.
+    pub folded_shapes: usize,
     /// Initializers created for folded values still consumed by the graph.
     pub added_initializers: usize,
     /// Nodes with only constant inputs that the folder left for tract (op, type or size not
     /// handled), by node name.
     pub unfolded_constant_nodes: Vec<String>,
+    /// `Gemm` nodes with a constant weight rewritten as `MatMul` (+ `Add`).
+    pub rewritten_gemms: usize,
     /// `Concat -> MatMul` readout patterns rewritten into a sum of MatMuls.
     pub rewritten_concat_matmuls: usize,
     /// Nodes removed because nothing consumed them any more (after folding and rewriting).
@@ -56,6 +67,7 @@ impl PrepareReport {
     /// True if the pass changed nothing.
     pub fn is_noop(&self) -> bool {
         self.folded_nodes == 0
+            && self.rewritten_gemms == 0
             && self.rewritten_concat_matmuls == 0
             && self.removed_nodes == 0
             && self.removed_initializers == 0
@@ -71,6 +83,10 @@ pub fn prepare(model: &mut ModelProto) -> Result<PrepareReport> {
     report.nodes_before = graph.node.len();
 
     fold_constants(graph, &mut report)?;
+    fold_shapes(model, &mut report)?;
+    let graph =
+        model.graph.as_mut().ok_or_else(|| Error::Prepare("the model has no graph".to_string()))?;
+    report.rewritten_gemms = gemm::rewrite(graph);
 
     let plans = concat_matmul::plan(model)?;
     if !plans.is_empty() {
@@ -213,6 +229,62 @@ fn fold_constants(graph: &mut GraphProto, report: &mut PrepareReport) -> Result<
         }
     }
     Ok(())
+}
+
+/// Rounds of shape folding: each analyses the graph once (the costly part), so a few at most;
+/// one is usually enough, since folding follows every chain from a known shape to its end.
+const SHAPE_ROUNDS: usize = 3;
+
+/// `Shape` nodes of values with known dimensions become `Constant`s, then constants fold again.
+fn fold_shapes(model: &mut ModelProto, report: &mut PrepareReport) -> Result<()> {
+    for _ in 0..SHAPE_ROUNDS {
+        let has_shape = |m: &ModelProto| {
+            m.graph.as_ref().is_some_and(|g| g.node.iter().any(is_shape_node))
+        };
+        if !has_shape(model) {
+            break;
+        }
+        let known = shapes::tract_shapes(model);
+        let graph = model
+            .graph
+            .as_mut()
+            .ok_or_else(|| Error::Prepare("the model has no graph".to_string()))?;
+        let mut replaced = 0;
+        for node in graph.node.iter_mut().filter(|n| is_shape_node(n)) {
+            let Some(dims) = known.get(&node.input[0]) else { continue };
+            let Some(dims) = dims
+                .iter()
+                .map(|d| d.and_then(|d| usize::try_from(d).ok()))
+                .collect::<Option<Vec<usize>>>()
+            else {
+                continue;
+            };
+            let value = fold::shape_value(node, &dims).to_proto("");
+            *node = NodeProto {
+                name: node.name.clone(),
+                op_type: "Constant".into(),
+                output: node.output.clone(),
+                attribute: vec![tract_onnx::pb::AttributeProto {
+                    name: "value".into(),
+                    r#type: tract_onnx::pb::attribute_proto::AttributeType::Tensor as i32,
+                    t: Some(value),
+                    ..Default::default()
+                }],
+                ..Default::default()
+            };
+            replaced += 1;
+        }
+        if replaced == 0 {
+            break;
+        }
+        report.folded_shapes += replaced;
+        fold_constants(graph, report)?;
+    }
+    Ok(())
+}
+
+fn is_shape_node(n: &NodeProto) -> bool {
+    n.op_type == "Shape" && fold::is_standard(n) && n.input.len() == 1 && n.output.len() == 1
 }
 
 /// Removes nodes none of whose outputs is read (by a node, a nested graph or a graph output),

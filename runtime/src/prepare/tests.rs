@@ -895,3 +895,108 @@ fn folder_semantics() {
     .is_err());
     assert!(fold::resolve_reshape(&[2, 3], &[-1, -1], false).is_err());
 }
+
+#[test]
+fn reduce_mean_folds_with_axes_as_attribute_or_input() {
+    let x: Vec<f32> = (0..12).map(|i| i as f32).collect();
+    // opset 13-17: axes attribute; keepdims 0
+    let r = eval1(
+        &node(
+            "ReduceMean",
+            "m",
+            &["a"],
+            &["o"],
+            vec![a_ints("axes", &[0, 2]), a_int("keepdims", 0)],
+        ),
+        &[t_f32(&[2, 3, 2], &x)],
+    );
+    assert_eq!(r.shape, [3]);
+    // mean over [i, :, k] of 0..12 laid out [2, 3, 2]: channel 0 = (0 + 1 + 6 + 7) / 4
+    assert_eq!(r.data, tensor::Data::F32(vec![3.5, 5.5, 7.5]));
+    // opset 18: axes input, keepdims by default, a negative axis
+    let r = eval1(
+        &node("ReduceMean", "m", &["a", "axes"], &["o"], vec![]),
+        &[t_f32(&[2, 3, 2], &x), t_i64(&[1], &[-1])],
+    );
+    assert_eq!(r.shape, [2, 3, 1]);
+    assert_eq!(r.data, tensor::Data::F32(vec![0.5, 2.5, 4.5, 6.5, 8.5, 10.5]));
+    // no axes: every axis
+    let r = eval1(&node("ReduceMean", "m", &["a"], &["o"], vec![]), &[t_f32(&[2, 3, 2], &x)]);
+    assert_eq!((r.shape.clone(), r.data), (vec![1, 1, 1], tensor::Data::F32(vec![5.5])));
+}
+
+/// `Gemm(x, W^T, C; alpha, beta, transB = 1)` as onnxsim leaves `nn.Linear`: prepared, it is
+/// a MatMul with the transposed, scaled weight and an Add, and tract computes the same values.
+#[test]
+fn a_gemm_with_a_constant_weight_becomes_matmul_and_add() {
+    let (m, k, n) = (4usize, 6usize, 5usize);
+    let mut rng = StdRng::seed_from_u64(11);
+    let w = uniform(&mut rng, n * k, 1.0);
+    let c = uniform(&mut rng, n, 1.0);
+    let x = uniform(&mut rng, m * k, 1.0);
+    let (alpha, beta) = (0.5f32, 2.0f32);
+    let graph = GraphProto {
+        name: "gemm".into(),
+        node: vec![node(
+            "Gemm",
+            "fc",
+            &["x", "w", "c"],
+            &["y"],
+            vec![a_float("alpha", alpha), a_float("beta", beta), a_int("transB", 1)],
+        )],
+        initializer: vec![raw_f32("w", &[n as i64, k as i64], &w), raw_f32("c", &[n as i64], &c)],
+        input: vec![value_info("x", &[m as i64, k as i64])],
+        output: vec![value_info("y", &[m as i64, n as i64])],
+        ..Default::default()
+    };
+    let (bytes, report) = prepared_bytes(&model_of(graph).encode_to_vec());
+    assert_eq!(report.rewritten_gemms, 1, "{report:?}");
+    let prepared = ModelProto::decode(&bytes[..]).unwrap();
+    let ops: Vec<&str> =
+        prepared.graph.as_ref().unwrap().node.iter().map(|n| n.op_type.as_str()).collect();
+    assert_eq!(ops, ["MatMul", "Add"]);
+    let want: Vec<f64> = (0..m * n)
+        .map(|i| {
+            let (r, j) = (i / n, i % n);
+            let dot: f64 = (0..k).map(|t| x[r * k + t] as f64 * w[j * k + t] as f64).sum();
+            alpha as f64 * dot + beta as f64 * c[j] as f64
+        })
+        .collect();
+    let plan = tract_load(&bytes, &[m, k]).expect("prepared Gemm loads");
+    assert_close(&tract_run(&plan, &[m, k], &x), &want, 1e-5);
+}
+
+/// The TorchScript exporter's shape arithmetic on an activation: `Reshape(x, Concat(Gather(
+/// Shape(x), 0), [-1]))`. With the input size fixed, the Shape becomes a constant, the chain
+/// folds, and the Reshape reads a constant shape (which the fusion rules need).
+#[test]
+fn shapes_of_activations_fold_when_the_input_size_is_fixed() {
+    let graph = GraphProto {
+        name: "shapes".into(),
+        node: vec![
+            node("Relu", "act", &["x"], &["a"], vec![]),
+            node("Shape", "shape", &["a"], &["s"], vec![]),
+            const_i64("/c0", &[], &[0]),
+            node("Gather", "batch", &["s", "/c0_output_0"], &["b"], vec![a_int("axis", 0)]),
+            const_i64("/axes", &[1], &[0]),
+            node("Unsqueeze", "unsq", &["b", "/axes_output_0"], &["b1"], vec![]),
+            const_i64("/rest", &[1], &[-1]),
+            node("Concat", "cat", &["b1", "/rest_output_0"], &["target"], vec![a_int("axis", 0)]),
+            node("Reshape", "flat", &["a", "target"], &["y"], vec![]),
+        ],
+        input: vec![value_info("x", &[1, 3, 4, 4])],
+        output: vec![value_info("y", &[1, 48])],
+        ..Default::default()
+    };
+    let (bytes, report) = prepared_bytes(&model_of(graph).encode_to_vec());
+    assert_eq!(report.folded_shapes, 1, "{report:?}");
+    let prepared = ModelProto::decode(&bytes[..]).unwrap();
+    let g = prepared.graph.as_ref().unwrap();
+    let ops: Vec<&str> = g.node.iter().map(|n| n.op_type.as_str()).collect();
+    assert_eq!(ops, ["Relu", "Reshape"], "the shape chain folded away");
+    assert!(g.initializer.iter().any(|i| i.name == g.node[1].input[1]), "a constant shape");
+    let x: Vec<f32> = (0..48).map(|i| i as f32 - 20.0).collect();
+    let plan = tract_load(&bytes, &[1, 3, 4, 4]).expect("loads");
+    let want: Vec<f64> = x.iter().map(|&v| v.max(0.0) as f64).collect();
+    assert_close(&tract_run(&plan, &[1, 3, 4, 4], &x), &want, 0.0);
+}

@@ -20,6 +20,9 @@ pub struct LowerReport {
     /// quantized output), computed exactly by one op instead of tract's reciprocal product.
     #[serde(default)]
     pub quant_dequants: usize,
+    /// Constants stored as integer codes (a bias, a norm's scale) dequantized once at load.
+    #[serde(default)]
+    pub dequantized_constants: usize,
     /// Quantized-looking nodes left to tract, with the reason.
     pub left_to_tract: Vec<(String, String)>,
 }

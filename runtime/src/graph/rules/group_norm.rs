@@ -5,10 +5,10 @@
 //! residual Add (a ResNet downsample block): the first takes the Add, the second is fused
 //! without it.
 
-use tract_onnx::pb::{GraphProto, NodeProto};
+use tract_onnx::pb::{GraphProto, NodeProto, TensorProto};
 
 use crate::graph::index::GraphIndex;
-use crate::graph::proto::{attr_f, int64_values, is_op};
+use crate::graph::proto::{attr_f, f32_tensor, int64_values, is_op};
 use crate::graph::rewrite::{Claims, Outcome, Rewrite, Rule};
 use crate::ops::GroupNormAttrs;
 
@@ -22,7 +22,7 @@ fn matched(
     ix: &GraphIndex,
     at: usize,
     with_residual: bool,
-) -> Option<(NodeProto, Vec<usize>)> {
+) -> Option<(NodeProto, Vec<usize>, Vec<TensorProto>)> {
     let inorm = &g.node[at];
     if !is_op(inorm, "InstanceNormalization") || inorm.input.len() != 3 {
         return None;
@@ -50,20 +50,35 @@ fn matched(
         return None;
     }
     let channels = shape[1] as usize;
-    let (mul_i, mul) = ix.sole_reader_of(&back.output[0], "Mul")?;
-    let (gamma, gamma_values) = ix.other_constant(mul, &back.output[0])?;
-    let (add_i, add) = ix.sole_reader_of(&mul.output[0], "Add")?;
-    let (beta, beta_values) = ix.other_constant(add, &mul.output[0])?;
-    if gamma_values.len() != channels
-        || beta_values.len() != channels
-        || !channels.is_multiple_of(groups)
-    {
+    if !channels.is_multiple_of(groups) {
         return None;
     }
-    let mut taken = vec![add_i, mul_i, back_i, at, to_groups_i];
+    // The affine Mul and Add; an export of an untrained norm may have dropped either (a scale
+    // of ones, a shift of zeros), and then the fused op gets that constant.
+    let affine = |value: &str, op: &str| {
+        let (i, n) = ix.sole_reader_of(value, op)?;
+        let (name, values) = ix.other_constant(n, value)?;
+        (values.len() == channels).then(|| (i, n.output[0].clone(), name))
+    };
+    let mul = affine(&back.output[0], "Mul");
+    let scaled = mul.as_ref().map_or(back.output[0].clone(), |m| m.1.clone());
+    let add = affine(&scaled, "Add");
+    let shifted = add.as_ref().map_or(scaled.clone(), |a| a.1.clone());
+    let mut initializers = vec![];
+    let mut constant = |what: &str, value: f32| {
+        let name = format!("{}.group_norm.{what}", inorm.name);
+        let mut t = f32_tensor(vec![channels as i64], &vec![value; channels]);
+        t.name = name.clone();
+        initializers.push(t);
+        name
+    };
+    let gamma = mul.as_ref().map_or_else(|| constant("unit_scale", 1.0), |m| m.2.clone());
+    let beta = add.as_ref().map_or_else(|| constant("zero_shift", 0.0), |a| a.2.clone());
+    let mut taken: Vec<usize> =
+        add.iter().chain(&mul).map(|a| a.0).chain([back_i, at, to_groups_i]).collect();
     // A residual added next (a ResNet block's norm3(conv3) + shortcut): the other operand of an
     // Add that is not a constant; it is defined before that Add, so before the fused node.
-    let mut tail = add.output[0].clone();
+    let mut tail = shifted;
     let mut residual = None;
     if let Some((res_i, res)) = ix.sole_reader_of(&tail, "Add").filter(|_| with_residual) {
         let other =
@@ -93,7 +108,11 @@ fn matched(
         relu: relu.is_some(),
     };
     let inputs = [to_groups.input[0].clone(), gamma, beta].into_iter().chain(residual).collect();
-    Some((attrs.to_node(&format!("{}.group_norm", inorm.name), inputs, output), taken))
+    Some((
+        attrs.to_node(&format!("{}.group_norm", inorm.name), inputs, output),
+        taken,
+        initializers,
+    ))
 }
 
 impl Rule for GroupNorm {
@@ -103,17 +122,22 @@ impl Rule for GroupNorm {
 
     fn apply(&self, g: &GraphProto, ix: &GraphIndex, at: usize, claims: &Claims) -> Outcome {
         let found = match matched(g, ix, at, true) {
-            Some((node, taken)) if claims.free(&taken) => Some((node, taken)),
-            Some(_) => matched(g, ix, at, false).filter(|(_, taken)| claims.free(taken)),
+            Some((node, taken, inits)) if claims.free(&taken) => Some((node, taken, inits)),
+            Some(_) => matched(g, ix, at, false).filter(|(_, taken, _)| claims.free(taken)),
             None => None,
         };
-        found.map(|(node, taken)| Rewrite::one(node, taken[0], taken, COUNT)).into()
+        found
+            .map(|(node, taken, inits)| {
+                Rewrite::one(node, taken[0], taken, COUNT).with_initializers(inits)
+            })
+            .into()
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::graph::proto::float_values;
     use crate::graph::testing::Net;
 
     /// GroupNorm (2 groups of 2 channels) as exported on `x`: the Mul gamma's and the Add
@@ -155,6 +179,29 @@ mod tests {
     }
 
     #[test]
+    fn a_norm_exported_without_its_affine_ops_gets_unit_scale_and_zero_shift() {
+        // onnxsim drops a Mul by ones and an Add of zeros: Reshape -> InstanceNorm -> Reshape
+        let mut net = Net::new(&[1, 4, 3, 3]);
+        let to_groups = net.i64_const("g", &[1, 2, -1]);
+        let back = net.i64_const("b", &[1, 4, 3, 3]);
+        let ones = net.f32_const("one", &[2], &[1.0; 2]);
+        let zeros = net.f32_const("zero", &[2], &[0.0; 2]);
+        let r = net.node("Reshape", &["image", &to_groups], &[]);
+        let n = net.node("InstanceNormalization", &[&r, &ones, &zeros], &[]);
+        let b = net.node("Reshape", &[&n, &back], &[]);
+        let relu = net.node("Relu", &[&b], &[]);
+        let (model, report) = net.finish(&relu).run(&[&GroupNorm]);
+        assert_eq!(report.count(COUNT), 1, "{report:?}");
+        assert_eq!(Net::ops(&model), ["EdgeDepthGroupNorm"]);
+        let g = model.graph.as_ref().unwrap();
+        let values = |name: &str| {
+            float_values(g.initializer.iter().find(|i| i.name == name).expect("initializer"))
+        };
+        assert_eq!(values(&g.node[0].input[1]), Some(vec![1.0; 4]));
+        assert_eq!(values(&g.node[0].input[2]), Some(vec![0.0; 4]));
+    }
+
+    #[test]
     fn two_norms_meeting_in_one_add_and_a_mul_read_twice() {
         let mut net = Net::new(&[1, 4, 3, 3]);
         let (_, a) = exported_group_norm(&mut net, "image", 0);
@@ -167,7 +214,11 @@ mod tests {
         let mut net = Net::new(&[1, 4, 3, 3]);
         let (m, a) = exported_group_norm(&mut net, "image", 0);
         let s = net.node("Add", &[&a, &m], &[]);
-        let (_, report) = net.finish(&s).run(&[&GroupNorm]);
-        assert_eq!(report.count(COUNT), 0, "the Mul's output has a second reader");
+        let (model, report) = net.finish(&s).run(&[&GroupNorm]);
+        // the Mul's output has a second reader: the norm is fused up to the Mul, whose value
+        // both Adds still read
+        assert_eq!(report.count(COUNT), 1, "{report:?}");
+        assert_eq!(Net::ops(&model), ["EdgeDepthGroupNorm", "Add", "Add"]);
+        assert_eq!(model.graph.as_ref().unwrap().node[0].output[0], m);
     }
 }

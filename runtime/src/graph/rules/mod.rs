@@ -4,6 +4,7 @@
 
 pub(crate) mod attention;
 pub(crate) mod bilinear_resize;
+pub(crate) mod constant_dequantize;
 pub(crate) mod gct;
 pub(crate) mod gelu_into_matmul;
 pub(crate) mod group_norm;
@@ -23,6 +24,9 @@ pub(crate) mod resize_into_int8_conv;
 use edge_depth_kernels::attention::AttentionPrecision;
 
 use super::rewrite::Rule;
+
+/// Before the products: constants stored as codes that no product reads as its weight.
+pub(crate) const CONSTANTS: &[&dyn Rule] = &[&constant_dequantize::ConstantDequantize];
 
 /// The int8 stage: QDQ products onto the integer kernels.
 pub(crate) const INT8: &[&dyn Rule] = &[&int8_conv::Int8Conv, &int8_matmul::Int8MatMul];

@@ -65,6 +65,7 @@ impl Rule for PointwiseBeforeResize {
             taken: vec![at, j],
             placed: vec![(at, conv), (j, resize)],
             counts: vec![RESIZES, COUNT],
+            initializers: vec![],
         })
     }
 }

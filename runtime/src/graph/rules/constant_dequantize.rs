@@ -1,0 +1,158 @@
+//! `DequantizeLinear` of a constant that no integer product reads as its weight becomes the
+//! float constant it stands for. ONNX Runtime's `quantize_static` stores a convolution's bias
+//! as int32 codes (scale = input scale x weight scale) and a norm's scale and shift, a gate, a
+//! Mul's or Add's constant operand as int8 codes; the product rules and the fusions read float
+//! constants there. `(q - zero_point) * scale` per tensor or along `axis` is what the node
+//! computes, so the result is the same. A weight (input 1 of Conv, ConvTranspose, MatMul, Gemm)
+//! stays quantized for the int8 rules.
+
+use tract_onnx::pb::{tensor_proto::DataType, GraphProto, TensorProto};
+
+use crate::graph::index::GraphIndex;
+use crate::graph::proto::{attr_i, byte_values, f32_tensor, is_op};
+use crate::graph::rewrite::{Claims, Outcome, Rewrite, Rule};
+
+pub(crate) struct ConstantDequantize;
+
+pub(crate) const COUNT: &str = "constant dequantized";
+
+/// Largest constant dequantized here (a bias or a norm's parameters are small; a weight-sized
+/// constant that no product reads is left for tract to fold).
+const MAX_ELEMENTS: usize = 1 << 22;
+
+fn int32_values(t: &TensorProto) -> Option<Vec<i32>> {
+    if t.data_type != DataType::Int32 as i32 {
+        return None;
+    }
+    if t.raw_data.is_empty() {
+        Some(t.int32_data.clone())
+    } else {
+        Some(
+            t.raw_data
+                .chunks_exact(4)
+                .map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect(),
+        )
+    }
+}
+
+fn codes(t: &TensorProto) -> Option<Vec<i32>> {
+    byte_values(t).map(|(v, _)| v).or_else(|| int32_values(t))
+}
+
+/// The dequantized values of `DQ(codes, scale, zero_point)` with `axis`, all constants.
+pub(crate) fn dequantize(
+    codes: &[i32],
+    dims: &[usize],
+    scales: &[f32],
+    zero_points: &[i32],
+    axis: usize,
+) -> Option<Vec<f32>> {
+    let per_axis = scales.len() > 1;
+    if zero_points.len() != scales.len() && zero_points.len() != 1 {
+        return None;
+    }
+    let (channels, inner) = if per_axis {
+        (*dims.get(axis)?, dims.get(axis + 1..)?.iter().product::<usize>())
+    } else {
+        (1, 1)
+    };
+    if per_axis && channels != scales.len() {
+        return None;
+    }
+    Some(
+        codes
+            .iter()
+            .enumerate()
+            .map(|(i, &q)| {
+                let c = if per_axis { (i / inner) % channels } else { 0 };
+                let z = zero_points.get(c).or(zero_points.first()).copied().unwrap_or(0);
+                (q - z) as f32 * scales[c]
+            })
+            .collect(),
+    )
+}
+
+impl Rule for ConstantDequantize {
+    fn name(&self) -> &'static str {
+        "constant_dequantize"
+    }
+
+    fn apply(&self, g: &GraphProto, ix: &GraphIndex, at: usize, _: &Claims) -> Outcome {
+        let n = &g.node[at];
+        if !is_op(n, "DequantizeLinear") || n.output.len() != 1 || n.input.len() < 2 {
+            return Outcome::No;
+        }
+        let out = &n.output[0];
+        if ix.outputs.contains(&out.as_str()) {
+            return Outcome::No;
+        }
+        let weight_of_a_product = ix.readers.get(out.as_str()).is_some_and(|rs| {
+            rs.iter().any(|&r| {
+                let reader = ix.node(r);
+                ["Conv", "ConvTranspose", "MatMul", "Gemm"].iter().any(|op| is_op(reader, op))
+                    && reader.input.get(1) == Some(out)
+            })
+        });
+        if weight_of_a_product {
+            return Outcome::No;
+        }
+        let Some(t) = ix.init.get(n.input[0].as_str()) else { return Outcome::No };
+        let Some(values) = codes(t) else { return Outcome::No };
+        let Some(scales) = ix.floats(&n.input[1]) else { return Outcome::No };
+        let zero_points = match n.input.get(2).filter(|z| !z.is_empty()) {
+            Some(z) => match ix.init.get(z.as_str()).and_then(|t| codes(t)) {
+                Some(z) => z,
+                None => return Outcome::No,
+            },
+            None => vec![0],
+        };
+        let Ok(dims) = t.dims.iter().map(|&d| usize::try_from(d)).collect::<Result<Vec<_>, _>>()
+        else {
+            return Outcome::No;
+        };
+        if values.len() > MAX_ELEMENTS || dims.iter().product::<usize>() != values.len() {
+            return Outcome::No;
+        }
+        let rank = dims.len() as i64;
+        let axis = attr_i(n, "axis").unwrap_or(1);
+        let axis = if axis < 0 { axis + rank } else { axis };
+        let Some(floats) = usize::try_from(axis)
+            .ok()
+            .and_then(|axis| dequantize(&values, &dims, &scales, &zero_points, axis))
+        else {
+            return Outcome::No;
+        };
+        let mut constant = f32_tensor(t.dims.clone(), &floats);
+        constant.name = out.clone();
+        Outcome::Rewrite(Rewrite {
+            taken: vec![at],
+            placed: vec![],
+            counts: vec![COUNT],
+            initializers: vec![constant],
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn codes_dequantize_per_tensor_and_along_an_axis() {
+        // int32 bias codes, one scale
+        assert_eq!(dequantize(&[-2, 0, 6], &[3], &[0.5], &[0], 0), Some(vec![-1.0, 0.0, 3.0]));
+        // [2, 2] along axis 0 with zero points
+        assert_eq!(
+            dequantize(&[1, 2, 3, 4], &[2, 2], &[1.0, 10.0], &[1, 3], 0),
+            Some(vec![0.0, 1.0, 0.0, 10.0])
+        );
+        // along axis 1 of [1, 2, 2]
+        assert_eq!(
+            dequantize(&[1, 1, 1, 1], &[1, 2, 2], &[2.0, 3.0], &[0], 1),
+            Some(vec![2.0, 2.0, 3.0, 3.0])
+        );
+        // scale count does not match the axis
+        assert_eq!(dequantize(&[1, 1], &[2], &[1.0, 2.0, 3.0], &[0], 0), None);
+    }
+}
