@@ -238,9 +238,8 @@ const SHAPE_ROUNDS: usize = 3;
 /// `Shape` nodes of values with known dimensions become `Constant`s, then constants fold again.
 fn fold_shapes(model: &mut ModelProto, report: &mut PrepareReport) -> Result<()> {
     for _ in 0..SHAPE_ROUNDS {
-        let has_shape = |m: &ModelProto| {
-            m.graph.as_ref().is_some_and(|g| g.node.iter().any(is_shape_node))
-        };
+        let has_shape =
+            |m: &ModelProto| m.graph.as_ref().is_some_and(|g| g.node.iter().any(is_shape_node));
         if !has_shape(model) {
             break;
         }
