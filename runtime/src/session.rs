@@ -172,12 +172,16 @@ impl Session {
         let lower = || -> Result<(Option<tract_onnx::pb::ModelProto>, LowerReport)> {
             let (mut proto, report) = crate::graph::pipeline::lower_int8(&model.proto)?;
             crate::ops::stamp_family(&mut proto, isa);
-            Ok(((report.lowered() > 0).then_some(proto), report))
+            // A file whose products all stay float may still have pairs and coded constants
+            // to run exactly (tract's own float QDQ path cannot load some such files).
+            let changed =
+                report.lowered() + report.quant_dequants + report.dequantized_constants > 0;
+            Ok((changed.then_some(proto), report))
         };
         let (mut int8_proto, int8, int8_isa) = match opts.int8.isa(isa) {
             Some(isa) => {
                 let (proto, report) = lower()?;
-                let isa = proto.is_some().then_some(isa);
+                let isa = (report.lowered() > 0).then_some(isa);
                 (proto, report, isa)
             }
             None => (None, LowerReport::default(), None),
@@ -242,7 +246,7 @@ impl Session {
                 if let Some(Err(e)) = other {
                     fused = FuseReport { fallback: Some(format!("{e:#}")), ..Default::default() };
                 }
-                if int8_isa.is_some() && int8_proto.is_none() {
+                if opts.int8.isa(isa).is_some() && int8_proto.is_none() {
                     int8_proto = lower()?.0;
                 }
                 let base = int8_proto.as_ref().unwrap_or(&model.proto);

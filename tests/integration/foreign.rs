@@ -125,35 +125,116 @@ fn calibrated_torch_exports_lower_as_our_own_graph() {
     }
 }
 
-/// ONNX Runtime's `quantize_static` (QDQ, per-channel, QUInt8 activations; committed, made by
-/// `models/foreign/quantize.py ort` from the onnxsim'd TorchScript export on samples/street):
-/// int32 biases and int8 norm parameters are dequantized at load, Gemm weights transposed as
-/// codes, and the output follows ONNX Runtime's with every Q/DQ node run as written. Not yet to
-/// the last code: on AMD Zen 3 (avx2 kernels) the largest difference is 3.0% of the output
-/// range and the mean 0.65% of the mean, the same with the fusions off (tract's own float QDQ
-/// path cannot load this file, so it gives no second opinion); our own QDQ files match to 1e-6.
+/// Peer-quantized files, committed, made by `models/foreign/quantize.py` from the onnxsim'd
+/// TorchScript export on samples/street: ONNX Runtime's `quantize_static` (QDQ, per-channel,
+/// QUInt8 activations) and NNCF's `nncf.quantize`. Int32 biases and int8 norm parameters are
+/// dequantized at load, Gemm weights transposed as codes, the readout split as codes, and the
+/// output follows ONNX Runtime's with every Q/DQ node run as written. Not to the last code:
+/// these files quantize the outputs of float InstanceNorms, so a float difference of 1e-5 in
+/// a norm (tract and ONNX Runtime sum in different orders) flips a code at a rounding boundary,
+/// and that code travels (probed on the ORT file: every value up to the first such norm is
+/// identical, 0.0 difference). On AMD Zen 3 (avx2): ORT file 3.0% of range at most, 0.65% of
+/// the mean on average.
 #[test]
-fn onnx_runtime_quantized_export_runs_on_the_integer_kernels() {
-    let path = repo_root().join("tests/fixtures/foreign/micro.torchscript.sim.ort.onnx");
-    let s = session::Session::load(&path, &session::SessionOptions::default()).unwrap();
-    let info = &s;
-    // the ResNet's 13 weight-standardised convolutions are Q(constant) in this file: uint8
-    // per-tensor weights, which the symmetric int8 kernels do not take
-    assert!(info.int8.convs >= 57, "{:?}", info.int8);
-    assert!(info.int8.matmuls >= 10, "{:?}", info.int8);
-    assert!(info.int8.dequantized_constants > 0, "{:?}", info.int8);
-    let input = sample_input(128, 64);
-    let depth = s.run_nchw(input.clone()).unwrap();
+fn peer_quantized_exports_run_on_the_integer_kernels() {
+    // (file, Conv on the int8 kernels, MatMul on the int8 kernels): the ResNet's 13
+    // weight-standardised convolutions are quantized as activations (uint8 per tensor) by
+    // both tools, which the symmetric int8 kernels do not take; NNCF quantizes the ViT's
+    // products before their Reshape, so only the readouts' are read directly
+    let files =
+        [("micro.torchscript.sim.ort.onnx", 57, 10), ("micro.torchscript.sim.nncf.onnx", 55, 2)];
+    for (file, convs, matmuls) in files {
+        let path = repo_root().join("tests/fixtures/foreign").join(file);
+        let s = session::Session::load(&path, &session::SessionOptions::default())
+            .unwrap_or_else(|e| panic!("{file}: {e}"));
+        assert!(s.int8.convs >= convs, "{file}: {:?}", s.int8);
+        assert!(s.int8.matmuls >= matmuls, "{file}: {:?}", s.int8);
+        let input = sample_input(128, 64);
+        let depth = s.run_nchw(input.clone()).unwrap();
+        let Some(py) = parity_python() else { continue };
+        let report = edge_depth_tests::onnx_runtime_parity_as(
+            &py,
+            &path,
+            &input,
+            &depth.inverse,
+            edge_depth_tests::Ort::AsWritten,
+        );
+        eprintln!("{file} vs ONNX Runtime as written: {report}");
+        let rel = report["max_rel_diff"].as_f64().unwrap();
+        let mean = report["mean_abs_diff"].as_f64().unwrap() / report["ort_mean"].as_f64().unwrap();
+        assert!(rel <= 0.05 && mean <= 0.01, "{file}: relative diff {rel}, mean {mean}: {report}");
+    }
+}
+
+/// A QDQ file none of whose products the int8 rules take (a float weight, as ONNX Runtime
+/// leaves the folded StdConv weights) still goes through our Q/DQ stages: its int32 bias is
+/// dequantized at load and its pair computed exactly, so it matches the float64 QDQ semantics
+/// (tract's own float QDQ path cannot load some such files).
+#[test]
+fn a_qdq_file_with_no_integer_product_still_runs_its_pairs_exactly() {
+    use super::int8::{f32s, node, value_info};
+    use prost::Message;
+    use tract_onnx::pb::TensorProto;
+    use tract_onnx::pb::{tensor_proto::DataType, GraphProto, ModelProto, OperatorSetIdProto};
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("float-products.onnx");
+    let weights: Vec<f32> = (0..4 * 3 * 9).map(|i| ((i * 37 % 19) as f32 - 9.0) * 0.013).collect();
+    let init = vec![
+        f32s("s_in", &[], &[0.0173]),
+        TensorProto {
+            name: "z_in".into(),
+            data_type: DataType::Uint8 as i32,
+            raw_data: vec![121],
+            ..Default::default()
+        },
+        f32s("w", &[4, 3, 3, 3], &weights),
+        TensorProto {
+            name: "b_codes".into(),
+            dims: vec![4],
+            data_type: DataType::Int32 as i32,
+            raw_data: [-700i32, 15, 0, 1203].iter().flat_map(|v| v.to_le_bytes()).collect(),
+            ..Default::default()
+        },
+        f32s("b_s", &[], &[0.00021]),
+    ];
+    let nodes = vec![
+        node("QuantizeLinear", "q", &["image", "s_in", "z_in"], "image_q", vec![]),
+        node("DequantizeLinear", "dq", &["image_q", "s_in", "z_in"], "image_dq", vec![]),
+        node("DequantizeLinear", "dq_b", &["b_codes", "b_s"], "b", vec![]),
+        node(
+            "Conv",
+            "conv",
+            &["image_dq", "w", "b"],
+            "inv_depth",
+            vec![super::int8::ints("pads", &[1, 1, 1, 1])],
+        ),
+    ];
+    let model = ModelProto {
+        ir_version: 8,
+        opset_import: vec![OperatorSetIdProto { domain: String::new(), version: 17 }],
+        graph: Some(GraphProto {
+            name: "float-products".into(),
+            node: nodes,
+            initializer: init,
+            input: vec![value_info("image", &[1, 3, 8, 10])],
+            output: vec![value_info("inv_depth", &[1, 4, 8, 10])],
+            ..Default::default()
+        }),
+        ..Default::default()
+    };
+    std::fs::write(&path, model.encode_to_vec()).unwrap();
+    let handed = dir.path().join("handed.onnx");
+    let opts = session::SessionOptions { write_graph: Some(handed.clone()), ..Default::default() };
+    let s = session::Session::load(&path, &opts).unwrap();
+    assert_eq!(s.int8.lowered(), 0, "{:?}", s.int8);
+    let graph = ModelProto::decode(&std::fs::read(&handed).unwrap()[..]).unwrap().graph.unwrap();
+    let ops: Vec<&str> = graph.node.iter().map(|n| n.op_type.as_str()).collect();
+    assert_eq!(ops, ["EdgeDepthQuantDequant", "Conv"], "the graph tract runs");
+    assert_eq!((s.int8.quant_dequants, s.int8.dequantized_constants), (1, 1), "{:?}", s.int8);
+    let input = sample_input(10, 8);
+    let got = s.run_all_outputs(input.clone()).unwrap().remove(0);
     let Some(py) = parity_python() else { return };
-    let report = edge_depth_tests::onnx_runtime_parity_as(
-        &py,
-        &path,
-        &input,
-        &depth.inverse,
-        edge_depth_tests::Ort::AsWritten,
-    );
-    eprintln!("ORT-quantized export vs ONNX Runtime as written: {report}");
-    let rel = report["max_rel_diff"].as_f64().unwrap();
-    let mean = report["mean_abs_diff"].as_f64().unwrap() / report["ort_mean"].as_f64().unwrap();
-    assert!(rel <= 0.05 && mean <= 0.01, "relative diff {rel}, mean {mean}: {report}");
+    let want = edge_depth_tests::qdq_reference(&py, &path, &input);
+    let err = edge_depth_tests::max_rel_to_range(&want, &got);
+    assert!(err <= 1e-5, "max relative to range {err}");
 }

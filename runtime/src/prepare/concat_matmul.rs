@@ -61,7 +61,7 @@ pub(crate) fn plan(model: &ModelProto) -> Result<Vec<Plan>> {
                 && n.input.len() == 2
                 && n.output.len() == 1
                 && !n.output[0].is_empty()
-                && inits.contains_key(n.input[1].as_str())
+                && weight_of(graph, &producer, &inits, &n.input[1]).is_some()
                 && concat_of(graph, &producer, &readers, &inits, &n.input[0]).is_some()
         })
         .map(|(i, _)| i)
@@ -80,14 +80,9 @@ pub(crate) fn plan(model: &ModelProto) -> Result<Vec<Plan>> {
         };
         let concat = &graph.node[ci];
         let concat_out = &concat.output[0];
-        let Some(w) = inits.get(mm.input[1].as_str()).and_then(|p| Tensor::from_proto(p)) else {
+        let Some((k, n, weight)) = weight_of(graph, &producer, &inits, &mm.input[1]) else {
             continue;
         };
-        let Data::F32(wv) = &w.data else { continue };
-        if w.rank() != 2 {
-            continue;
-        }
-        let (k, n) = (w.shape[0], w.shape[1]);
         let parts: Vec<&String> = concat.input.iter().filter(|s| !s.is_empty()).collect();
         if parts.len() < 2 || parts.len() != concat.input.len() {
             continue;
@@ -158,9 +153,34 @@ pub(crate) fn plan(model: &ModelProto) -> Result<Vec<Plan>> {
         let mut partials = vec![];
         let mut row = 0;
         for (j, ((src, _), &size)) in sources.iter().zip(&sizes).enumerate() {
-            let block = Tensor::f32(vec![size, n], wv[row * n..(row + size) * n].to_vec());
             let wname = names.fresh(&format!("{}_rows{}_{}", mm.input[1], row, row + size));
-            initializers.push(block.to_proto(&wname));
+            match &weight {
+                Weight::Float(wv) => {
+                    let block = Tensor::f32(vec![size, n], wv[row * n..(row + size) * n].to_vec());
+                    initializers.push(block.to_proto(&wname));
+                }
+                Weight::Codes { codes, dequantize } => {
+                    // the row block's codes, dequantized as the whole was (scales per column)
+                    let codes_name = names.fresh(&format!("{wname}_codes"));
+                    initializers.push(TensorProto {
+                        name: codes_name.clone(),
+                        dims: vec![size as i64, n as i64],
+                        data_type: codes.data_type,
+                        raw_data: codes.raw_data[row * n..(row + size) * n].to_vec(),
+                        ..Default::default()
+                    });
+                    let mut input = dequantize.input.clone();
+                    input[0] = codes_name;
+                    nodes.push(NodeProto {
+                        name: names.fresh(&format!("{base}_rows{j}_dequantize")),
+                        op_type: "DequantizeLinear".into(),
+                        input,
+                        output: vec![wname.clone()],
+                        attribute: dequantize.attribute.clone(),
+                        ..Default::default()
+                    });
+                }
+            }
             row += size;
             let pname = names.fresh(&format!("{out_name}_part{j}"));
             nodes.push(NodeProto {
@@ -203,6 +223,49 @@ pub(crate) fn plan(model: &ModelProto) -> Result<Vec<Plan>> {
         plans.push(Plan { matmul_index: i, nodes, initializers });
     }
     Ok(plans)
+}
+
+/// A MatMul's constant weight: float values, or int8 / uint8 codes and the DequantizeLinear
+/// that reads them (NNCF and ONNX Runtime quantize the readout's weight).
+enum Weight {
+    Float(Vec<f32>),
+    Codes { codes: Box<TensorProto>, dequantize: Box<NodeProto> },
+}
+
+/// The [K, N] weight `value` of a MatMul: a float initializer, or `DequantizeLinear` of rank-2
+/// byte codes with inline data whose scales are per tensor or per column (axis 1), so that
+/// a block of rows dequantizes with the same scale and zero point inputs.
+fn weight_of(
+    graph: &GraphProto,
+    producer: &HashMap<&str, usize>,
+    inits: &HashMap<&str, &TensorProto>,
+    value: &str,
+) -> Option<(usize, usize, Weight)> {
+    if let Some(t) = inits.get(value) {
+        let w = Tensor::from_proto(t)?;
+        let Data::F32(v) = w.data else { return None };
+        return (w.shape.len() == 2).then(|| (w.shape[0], w.shape[1], Weight::Float(v)));
+    }
+    let dq = &graph.node[*producer.get(value)?];
+    if dq.op_type != "DequantizeLinear" || !is_standard(dq) || dq.input.len() < 2 {
+        return None;
+    }
+    let codes = *inits.get(dq.input[0].as_str())?;
+    let byte_codes = codes.data_type == 2 || codes.data_type == 3;
+    let (k, n) = match codes.dims[..] {
+        [k, n] if k > 0 && n > 0 => (k as usize, n as usize),
+        _ => return None,
+    };
+    if !byte_codes || codes.raw_data.len() != k * n {
+        return None;
+    }
+    let scales = inits.get(dq.input[1].as_str())?;
+    let per_tensor = scales.dims.iter().product::<i64>() == 1;
+    let axis = attr_i(dq, "axis").unwrap_or(1);
+    if !per_tensor && axis != 1 && axis != -1 {
+        return None;
+    }
+    Some((k, n, Weight::Codes { codes: Box::new(codes.clone()), dequantize: Box::new(dq.clone()) }))
 }
 
 /// The Concat a MatMul's input comes from, read by nothing else: directly, or through a
