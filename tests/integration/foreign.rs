@@ -66,6 +66,10 @@ fn torch_exports_load_and_agree_with_onnx_runtime_in_fp32() {
         .unwrap_or_else(|e| panic!("{}: {e}", name(&path)));
         let (w, h) = input_size(&path);
         let input = sample_input(w, h);
+        // the comparison below then covers the fused ops: the ViT's attentions and the four
+        // position attentions (DANet's value-first form)
+        let vit_depth = sizes(&path)["vit_depth"].as_u64().unwrap() as usize;
+        assert_eq!(s.fused.attentions, vit_depth + 4, "{}: {:?}", name(&path), s.fused);
         let depth = s.run_nchw(input.clone()).unwrap();
         assert_eq!((depth.width, depth.height), (w, h));
         let Some(py) = parity_python() else { continue };
@@ -82,8 +86,8 @@ fn torch_exports_load_and_agree_with_onnx_runtime_in_fp32() {
 }
 
 /// `edge-depth calibrate`'s lowering of each export: every convolution but the head's (kept
-/// float by default) and every product with a constant weight on the integer kernels, the
-/// ResNet's group norms, the ViT's attention and layer norms fused.
+/// float by default) and every product with a constant weight on the integer kernels; every
+/// group norm of the ResNet, every attention and layer norm fused.
 #[test]
 fn calibrated_torch_exports_lower_as_our_own_graph() {
     use edge_depth_calibration::{self as cal, CalibrationOptions};
@@ -112,13 +116,12 @@ fn calibrated_torch_exports_lower_as_our_own_graph() {
             name(&path),
             int8.left_to_tract
         );
-        assert_eq!(fused.attentions, depth_of_vit, "{}: {fused:?}", name(&path));
+        // the ViT's blocks and the four position attentions (DANet's value-first form)
+        assert_eq!(fused.attentions, depth_of_vit + 4, "{}: {fused:?}", name(&path));
         assert_eq!(fused.layer_norms, 2 * depth_of_vit, "{}: {fused:?}", name(&path));
-        assert!(
-            fused.group_norms >= ops("InstanceNormalization") - 2,
-            "{}: {fused:?}",
-            name(&path)
-        );
+        // GELU (Erf form or the opset-20 op) in fc1's epilogue
+        assert_eq!(fused.gelus_in_matmul, depth_of_vit, "{}: {fused:?}", name(&path));
+        assert_eq!(fused.group_norms, ops("InstanceNormalization"), "{}: {fused:?}", name(&path));
         let (w, h) = input_size(&path);
         let depth = s.run_nchw(sample_input(w, h)).unwrap();
         assert!(depth.inverse.iter().all(|v| v.is_finite()));
@@ -129,14 +132,19 @@ fn calibrated_torch_exports_lower_as_our_own_graph() {
 /// TorchScript export on samples/street: ONNX Runtime's `quantize_static` (QDQ, per-channel,
 /// QUInt8 activations) and NNCF's `nncf.quantize`. Int32 biases and int8 norm parameters are
 /// dequantized at load, Gemm weights transposed as codes, the readout split as codes, and the
-/// output follows ONNX Runtime's with every Q/DQ node run as written. Not to the last code:
-/// these files quantize the outputs of float InstanceNorms, so a float difference of 1e-5 in
-/// a norm (tract and ONNX Runtime sum in different orders) flips a code at a rounding boundary,
-/// and that code travels (probed on the ORT file: every value up to the first such norm is
-/// identical, 0.0 difference). On AMD Zen 3 (avx2): ORT file 3.0% of range at most, 0.65% of
-/// the mean on average.
+/// group norms fused with the Q/DQ pairs these tools put inside them computed in f32. So the
+/// result is not ONNX Runtime's as written, but it is at least as close to the float model:
+/// both are compared with the fp32 export on the same frame.
 #[test]
-fn peer_quantized_exports_run_on_the_integer_kernels() {
+fn peer_quantized_exports_run_on_the_integer_kernels_at_least_as_close_to_fp32() {
+    let dir = repo_root().join("tests/fixtures/foreign");
+    let float = dir.join("micro.torchscript.sim.onnx");
+    let input = sample_input(128, 64);
+    let fp32 = session::Session::load(&float, &session::SessionOptions::default())
+        .unwrap()
+        .run_nchw(input.clone())
+        .unwrap()
+        .inverse;
     // (file, Conv on the int8 kernels, MatMul on the int8 kernels): the ResNet's 13
     // weight-standardised convolutions are quantized as activations (uint8 per tensor) by
     // both tools, which the symmetric int8 kernels do not take; NNCF quantizes the ViT's
@@ -144,25 +152,34 @@ fn peer_quantized_exports_run_on_the_integer_kernels() {
     let files =
         [("micro.torchscript.sim.ort.onnx", 57, 10), ("micro.torchscript.sim.nncf.onnx", 55, 2)];
     for (file, convs, matmuls) in files {
-        let path = repo_root().join("tests/fixtures/foreign").join(file);
+        let path = dir.join(file);
         let s = session::Session::load(&path, &session::SessionOptions::default())
             .unwrap_or_else(|e| panic!("{file}: {e}"));
         assert!(s.int8.convs >= convs, "{file}: {:?}", s.int8);
         assert!(s.int8.matmuls >= matmuls, "{file}: {:?}", s.int8);
-        let input = sample_input(128, 64);
-        let depth = s.run_nchw(input.clone()).unwrap();
+        assert_eq!(s.fused.group_norms, 13, "{file}: {:?}", s.fused);
+        assert!(s.fused.absorbed_quant_dequants > 0, "{file}: {:?}", s.fused);
+        let ours = s.run_nchw(input.clone()).unwrap().inverse;
         let Some(py) = parity_python() else { continue };
-        let report = edge_depth_tests::onnx_runtime_parity_as(
+        // ours against fp32 (ONNX Runtime on the float export)
+        let drift = onnx_runtime_parity(&py, &float, &input, &ours);
+        // ONNX Runtime's run of the file as written against fp32 (ours, 6e-7 from its own)
+        let theirs = edge_depth_tests::onnx_runtime_parity_as(
             &py,
             &path,
             &input,
-            &depth.inverse,
+            &fp32,
             edge_depth_tests::Ort::AsWritten,
         );
-        eprintln!("{file} vs ONNX Runtime as written: {report}");
-        let rel = report["max_rel_diff"].as_f64().unwrap();
-        let mean = report["mean_abs_diff"].as_f64().unwrap() / report["ort_mean"].as_f64().unwrap();
-        assert!(rel <= 0.05 && mean <= 0.01, "{file}: relative diff {rel}, mean {mean}: {report}");
+        let mean = |r: &serde_json::Value| r["mean_abs_diff"].as_f64().unwrap();
+        eprintln!(
+            "{file}: drift from fp32, ours {} (max {}), ONNX Runtime as written {} (max {})",
+            mean(&drift),
+            drift["max_abs_diff"],
+            mean(&theirs),
+            theirs["max_abs_diff"]
+        );
+        assert!(mean(&drift) <= mean(&theirs), "{file}: ours {drift}, theirs {theirs}");
     }
 }
 

@@ -168,6 +168,13 @@ pub fn info(a: InfoArgs) -> Result<ExitCode> {
                 f.attentions, f.resizes, f.resizes_into_conv, f.group_norms, f.layer_norms, f.layer_norms_into_matmul, f.gcts, f.max_pools, f.gelus_in_matmul, f.residuals_in_matmul, f.relus_into_conv
             )?,
         }
+        if f.absorbed_quant_dequants > 0 {
+            writeln!(
+                out,
+                "            {} Q/DQ pairs of the file sit inside fused norms, which compute in f32 without their rounding",
+                f.absorbed_quant_dequants
+            )?;
+        }
         for (node, why) in &s.int8.left_to_tract {
             writeln!(out, "            left to tract: {node}: {why}")?;
         }

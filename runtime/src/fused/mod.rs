@@ -105,6 +105,9 @@ pub struct FuseReport {
     pub relus_into_conv: usize,
     /// Residual Adds done in the epilogue of the int8 matrix product they read.
     pub residuals_in_matmul: usize,
+    /// A peer tool's quantize-dequantize pairs inside a fused float op, which computes without
+    /// their rounding.
+    pub absorbed_quant_dequants: usize,
     /// The attentions compute their products in bf16 (AMX-BF16) rather than f32.
     pub bf16_attention: bool,
     /// Set when the fused graph did not load and the session fell back to the original.

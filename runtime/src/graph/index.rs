@@ -85,6 +85,34 @@ impl<'a> GraphIndex<'a> {
         .then_some(i)
     }
 
+    /// From `value` forward through exact quantize-dequantize nodes, each the only reader of
+    /// the value before: the value reached and the nodes passed. A fused float op that takes
+    /// them computes without their rounding (a peer tool's pairs inside a norm).
+    pub fn past_quant_dequants(&self, value: &str) -> (String, Vec<usize>) {
+        let (mut v, mut passed) = (value.to_string(), vec![]);
+        while let Some(i) = self.sole_reader_ours(&v, crate::ops::QUANT_DEQUANT) {
+            passed.push(i);
+            v = self.node(i).output[0].clone();
+        }
+        (v, passed)
+    }
+
+    /// From `value` back through exact quantize-dequantize nodes whose output only the next
+    /// node reads: the value reached and the nodes passed.
+    pub fn before_quant_dequants(&self, value: &str) -> (String, Vec<usize>) {
+        let (mut v, mut passed) = (value.to_string(), vec![]);
+        while let Some(i) = self.producer_of(&v) {
+            let n = self.node(i);
+            let ours = n.op_type == crate::ops::QUANT_DEQUANT && n.domain == DOMAIN;
+            if !ours || self.readers.get(v.as_str()).map_or(0, |r| r.len()) != 1 {
+                break;
+            }
+            passed.push(i);
+            v = n.input[0].clone();
+        }
+        (v, passed)
+    }
+
     /// A constant f32 tensor's values.
     pub fn floats(&self, value: &str) -> Option<Vec<f32>> {
         self.init.get(value).and_then(|t| float_values(t))
@@ -112,14 +140,14 @@ impl<'a> GraphIndex<'a> {
     }
 }
 
-/// A copy of `model` where node i is replaced by `replacement[i]`, the `removed` nodes are
+/// A copy of `model` where node i is replaced by the nodes `replacement[i]`, the `removed` nodes are
 /// dropped, `initializers` are added, this project's domain is imported and whatever no longer
 /// has a reader is removed.
 /// Replacements sit at the place of the node they replace, which keeps the order topological
 /// as long as their inputs were defined before that node.
 pub(crate) fn splice(
     model: &ModelProto,
-    mut replacement: HashMap<usize, NodeProto>,
+    mut replacement: HashMap<usize, Vec<NodeProto>>,
     removed: &HashSet<usize>,
     initializers: Vec<TensorProto>,
 ) -> ModelProto {
@@ -132,7 +160,10 @@ pub(crate) fn splice(
         let nodes = std::mem::take(&mut graph.node);
         for (i, n) in nodes.into_iter().enumerate() {
             if !removed.contains(&i) {
-                graph.node.push(replacement.remove(&i).unwrap_or(n));
+                match replacement.remove(&i) {
+                    Some(placed) => graph.node.extend(placed),
+                    None => graph.node.push(n),
+                }
             }
         }
         crate::prepare::remove_dead(graph, &mut PrepareReport::default());

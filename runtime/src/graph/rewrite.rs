@@ -17,8 +17,9 @@ use crate::{Error, Result};
 pub(crate) struct Rewrite {
     /// Every node taken: replaced or removed.
     pub taken: Vec<usize>,
-    /// New nodes and the index (one of `taken`) each takes the place of. A node placed at the
-    /// last taken node's place sees every input the taken nodes saw.
+    /// New nodes and the index (one of `taken`) each takes the place of; several at one index
+    /// go there in this order. A node placed at the last taken node's place sees every input
+    /// the taken nodes saw.
     pub placed: Vec<(usize, NodeProto)>,
     /// What to count in the stage's report (a rule may count several things).
     pub counts: Vec<&'static str>,
@@ -103,7 +104,7 @@ pub(crate) fn run_stage(
     let g = model.graph.as_ref().ok_or_else(|| Error::Prepare("the model has no graph".into()))?;
     let ix = GraphIndex::new(g);
     let mut claims = Claims::default();
-    let mut replacement: HashMap<usize, NodeProto> = HashMap::new();
+    let mut replacement: HashMap<usize, Vec<NodeProto>> = HashMap::new();
     let mut report = StageReport::default();
     let mut initializers = vec![];
     for rule in rules {
@@ -127,7 +128,7 @@ pub(crate) fn run_stage(
             claims.0.extend(rw.taken.iter().copied());
             initializers.extend(rw.initializers);
             for (i, node) in rw.placed {
-                replacement.insert(i, node);
+                replacement.entry(i).or_default().push(node);
             }
             for c in rw.counts {
                 *report.counts.entry(c).or_default() += 1;

@@ -1,13 +1,15 @@
 //! `MatMul(a, b) -> [Mul/Div by a constant scalar] -> Softmax(last axis) -> MatMul(., v)` to
-//! `EdgeDepthAttention`, each intermediate read only inside the chain. When a, b and v are the
+//! `EdgeDepthAttention`, each intermediate read only inside the chain. DANet's position
+//! attention as the public code writes it, `v' @ softmax(..)^T` (`torch.bmm(value,
+//! attention.permute(0, 2, 1))`), is the same product transposed: `(attn @ v'^T)^T`. When a, b and v are the
 //! Slice -> Reshape -> Transpose head splits of [n, t, W] projections and the context is
 //! transposed back, the op reads and writes the heads in place and those nodes go too.
 
 use edge_depth_kernels::attention::AttentionPrecision;
-use tract_onnx::pb::GraphProto;
+use tract_onnx::pb::{GraphProto, NodeProto};
 
 use crate::graph::index::GraphIndex;
-use crate::graph::proto::{attr_i, attr_ints, int64_values, is_op};
+use crate::graph::proto::{attr_i, attr_ints, int64_values, ints_attr, is_op};
 use crate::graph::rewrite::{Claims, Outcome, Rewrite, Rule};
 use crate::ops::{AttentionAttrs, Heads};
 
@@ -19,26 +21,47 @@ pub(crate) struct Attention {
 pub(crate) const COUNT: &str = "attention";
 pub(crate) const INTERLEAVED: &str = "attention reading heads in place";
 
+/// How the second product reads the probabilities.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Form {
+    /// `MatMul(p, v)`.
+    Plain,
+    /// `MatMul(v', Transpose(p, [0, 2, 1]))`, v' = v^T (rank 3).
+    ValueFirst,
+}
+
 /// softmax(scale * MatMul(a, b)) . v ending at `second` (a MatMul): (a, b, v, scale, the nodes
-/// taken, the first MatMul last).
+/// taken, the first MatMul last, the form).
 fn chain(
     g: &GraphProto,
     ix: &GraphIndex,
     second: usize,
-) -> Option<(String, String, String, f32, Vec<usize>)> {
+) -> Option<(String, String, String, f32, Vec<usize>, Form)> {
     let mm2 = &g.node[second];
     if !is_op(mm2, "MatMul") || mm2.input.len() != 2 {
         return None;
     }
-    let sm_i = ix.producer_of(&mm2.input[0])?;
+    let value_first = ix.produced_by(&mm2.input[1], "Transpose").filter(|t| {
+        attr_ints(t, "perm").as_deref() == Some(&[0, 2, 1][..])
+            && ix.sole_reader(&mm2.input[1]) == Some(second)
+            && ix.produced_by(&t.input[0], "Softmax").is_some()
+    });
+    let (form, probabilities, reader, mut taken) = match value_first {
+        Some(t) => {
+            let t_i = ix.producer_of(&mm2.input[1])?;
+            (Form::ValueFirst, t.input[0].clone(), t_i, vec![t_i, second])
+        }
+        None => (Form::Plain, mm2.input[0].clone(), second, vec![second]),
+    };
+    let sm_i = ix.producer_of(&probabilities)?;
     let sm = &g.node[sm_i];
     if !is_op(sm, "Softmax")
         || attr_i(sm, "axis").unwrap_or(-1) != -1
-        || ix.sole_reader(&sm.output[0]) != Some(second)
+        || ix.sole_reader(&sm.output[0]) != Some(reader)
     {
         return None;
     }
-    let mut taken = vec![sm_i, second];
+    taken.insert(0, sm_i);
     let mut scale = 1.0f32;
     let mut cur = ix.producer_of(&sm.input[0])?;
     let scaler = &g.node[cur];
@@ -68,7 +91,8 @@ fn chain(
         return None;
     }
     taken.push(cur);
-    Some((mm1.input[0].clone(), mm1.input[1].clone(), mm2.input[1].clone(), scale, taken))
+    let v = if form == Form::Plain { &mm2.input[1] } else { &mm2.input[0] };
+    Some((mm1.input[0].clone(), mm1.input[1].clone(), v.clone(), scale, taken, form))
 }
 
 /// One head-split operand: `Transpose(perm)` of `Reshape([n, t, H, D])` of an optional
@@ -166,10 +190,33 @@ impl Rule for Attention {
     }
 
     fn apply(&self, g: &GraphProto, ix: &GraphIndex, at: usize, claims: &Claims) -> Outcome {
-        let Some((a, b, v, scale, taken)) = chain(g, ix, at) else { return Outcome::No };
+        let Some((a, b, v, scale, taken, form)) = chain(g, ix, at) else { return Outcome::No };
         let name = format!("{}.fused_attention", g.node[*taken.last().unwrap_or(&at)].name);
         let context = &g.node[at].output[0];
         let attrs = |heads| AttentionAttrs { scale, precision: self.precision, heads };
+        if form == Form::ValueFirst {
+            // v'^T in, the context transposed back: all three where the second product was
+            let transpose = |input: &str, output: &str, what: &str| NodeProto {
+                name: format!("{name}.{what}"),
+                op_type: "Transpose".into(),
+                input: vec![input.to_string()],
+                output: vec![output.to_string()],
+                attribute: vec![ints_attr("perm", vec![0, 2, 1])],
+                ..Default::default()
+            };
+            let (value_t, context_t) = (format!("{name}.value_t"), format!("{name}.context_t"));
+            let op = attrs(None).to_node(&name, vec![a, b, value_t.clone()], context_t.clone());
+            return Outcome::Rewrite(Rewrite {
+                taken,
+                placed: vec![
+                    (at, transpose(&v, &value_t, "value_permute")),
+                    (at, op),
+                    (at, transpose(&context_t, context, "context_permute")),
+                ],
+                counts: vec![COUNT],
+                initializers: vec![],
+            });
+        }
         if let Some((inputs, heads, output, extra)) = interleaved_heads(g, ix, &a, &b, &v, context)
             .filter(|(_, _, _, extra)| claims.free(extra))
         {
@@ -219,6 +266,24 @@ mod tests {
         assert_eq!(Net::ops(&model), ["Transpose", "EdgeDepthAttention"]);
         let node = &model.graph.as_ref().unwrap().node[1];
         assert_eq!(AttentionAttrs::from_node(node).unwrap().scale, 0.5);
+    }
+
+    #[test]
+    fn the_value_first_position_attention_becomes_one_op_between_transposes() {
+        // DANet: energy = q @ k, attn = softmax(energy), out = v' @ attn^T with v' [1, 4, 6]
+        let mut net = Net::new(&[1, 6, 4]);
+        let kt = net.node("Transpose", &["image"], &[("perm", vec![0, 2, 1])]);
+        let e = net.node("MatMul", &["image", &kt], &[]);
+        let p = net.node_with_ints("Softmax", &[&e], &[("axis", -1)]);
+        let pt = net.node("Transpose", &[&p], &[("perm", vec![0, 2, 1])]);
+        let c = net.node("MatMul", &[&kt, &pt], &[]);
+        let (model, report) = net.finish(&c).run(&[&rule()]);
+        assert_eq!(report.count(COUNT), 1, "{report:?}");
+        assert_eq!(Net::ops(&model), ["Transpose", "Transpose", "EdgeDepthAttention", "Transpose"]);
+        let g = model.graph.as_ref().unwrap();
+        assert_eq!(g.node[1].input[0], kt, "v' transposed");
+        assert_eq!(g.node[2].input, ["image".to_string(), kt.clone(), g.node[1].output[0].clone()]);
+        assert_eq!(g.node[3].output[0], c, "the context transposed back, under its name");
     }
 
     #[test]

@@ -9,7 +9,7 @@
 use tract_onnx::pb::{tensor_proto::DataType, GraphProto, TensorProto};
 
 use crate::graph::index::GraphIndex;
-use crate::graph::proto::{attr_i, byte_values, f32_tensor, is_op};
+use crate::graph::proto::{attr_i, byte_values, f32_tensor, float_values, is_op};
 use crate::graph::rewrite::{Claims, Outcome, Rewrite, Rule};
 
 pub(crate) struct ConstantDequantize;
@@ -73,6 +73,32 @@ pub(crate) fn dequantize(
     )
 }
 
+/// `QuantizeLinear(c, scale, zero point)` of a float constant, per tensor: its codes
+/// (`round_ties_even(c / scale) + zero point`, saturated to the zero point's type, uint8 when
+/// there is none) and dims.
+fn quantized_constant(ix: &GraphIndex, value: &str) -> Option<(Vec<i32>, Vec<i64>)> {
+    let q = ix.produced_by(value, "QuantizeLinear")?;
+    let c = ix.init.get(q.input.first()?.as_str())?;
+    let values = float_values(c)?;
+    let scale = ix.scalar(q.input.get(1)?)?;
+    let (zero, unsigned) = match q.input.get(2).filter(|z| !z.is_empty()) {
+        Some(z) => {
+            let (v, unsigned) = byte_values(ix.init.get(z.as_str())?)?;
+            (*v.first().filter(|_| v.len() == 1)?, unsigned)
+        }
+        None => (0, true),
+    };
+    if !(scale.is_finite() && scale > 0.0) || values.len() > MAX_ELEMENTS {
+        return None;
+    }
+    let (lo, hi) = if unsigned { (0, 255) } else { (-128, 127) };
+    let codes = values
+        .iter()
+        .map(|&x| ((x / scale).round_ties_even() as i64 + zero as i64).clamp(lo, hi) as i32)
+        .collect();
+    Some((codes, c.dims.clone()))
+}
+
 impl Rule for ConstantDequantize {
     fn name(&self) -> &'static str {
         "constant_dequantize"
@@ -97,8 +123,17 @@ impl Rule for ConstantDequantize {
         if weight_of_a_product {
             return Outcome::No;
         }
-        let Some(t) = ix.init.get(n.input[0].as_str()) else { return Outcome::No };
-        let Some(values) = codes(t) else { return Outcome::No };
+        let (values, dims_of) = match ix.init.get(n.input[0].as_str()) {
+            Some(t) => match codes(t) {
+                Some(v) => (v, t.dims.clone()),
+                None => return Outcome::No,
+            },
+            // a constant that a peer tool quantized as if it were an activation
+            None => match quantized_constant(ix, &n.input[0]) {
+                Some(found) => found,
+                None => return Outcome::No,
+            },
+        };
         let Some(scales) = ix.floats(&n.input[1]) else { return Outcome::No };
         let zero_points = match n.input.get(2).filter(|z| !z.is_empty()) {
             Some(z) => match ix.init.get(z.as_str()).and_then(|t| codes(t)) {
@@ -107,7 +142,7 @@ impl Rule for ConstantDequantize {
             },
             None => vec![0],
         };
-        let Ok(dims) = t.dims.iter().map(|&d| usize::try_from(d)).collect::<Result<Vec<_>, _>>()
+        let Ok(dims) = dims_of.iter().map(|&d| usize::try_from(d)).collect::<Result<Vec<_>, _>>()
         else {
             return Outcome::No;
         };
@@ -123,7 +158,7 @@ impl Rule for ConstantDequantize {
         else {
             return Outcome::No;
         };
-        let mut constant = f32_tensor(t.dims.clone(), &floats);
+        let mut constant = f32_tensor(dims_of, &floats);
         constant.name = out.clone();
         Outcome::Rewrite(Rewrite {
             taken: vec![at],

@@ -1,11 +1,12 @@
-//! The exact GELU as exported, `Mul(Mul(x, Add(Erf(Div(x, sqrt 2)), 1)), 0.5)`, on the output x
-//! of an int8 matrix product that nothing else reads: GELU in that product's epilogue (a
+//! The exact GELU as exported, `Mul(Mul(x, Add(Erf(Div(x, sqrt 2)), 1)), 0.5)` (TorchScript) or
+//! the opset-20 `Gelu` op without approximation (the dynamo exporter), on the output x of an
+//! int8 matrix product that nothing else reads: GELU in that product's epilogue (a
 //! transformer MLP's fc1 output goes straight to fc2's quantization).
 
 use tract_onnx::pb::GraphProto;
 
 use crate::graph::index::GraphIndex;
-use crate::graph::proto::is_op;
+use crate::graph::proto::{attr_s, is_op};
 use crate::graph::rewrite::{Claims, Outcome, Rewrite, Rule};
 use crate::ops::{is_ours, Int8MatMulAttrs, INT8_MATMUL};
 
@@ -24,6 +25,9 @@ impl Rule for GeluIntoMatMul {
 }
 
 fn matched(g: &GraphProto, ix: &GraphIndex, at: usize) -> Option<Rewrite> {
+    if is_op(&g.node[at], "Gelu") {
+        return gelu_op(g, ix, at);
+    }
     let erf = &g.node[at];
     if !is_op(erf, "Erf") {
         return None;
@@ -63,9 +67,30 @@ fn matched(g: &GraphProto, ix: &GraphIndex, at: usize) -> Option<Rewrite> {
     Some(Rewrite::one(node, mm_i, vec![mm_i, div_i, at, add_i, mul_i, half_i], COUNT))
 }
 
+/// `Gelu(x)` (opset 20), exact unless `approximate = "tanh"`.
+fn gelu_op(g: &GraphProto, ix: &GraphIndex, at: usize) -> Option<Rewrite> {
+    let gelu = &g.node[at];
+    if attr_s(gelu, "approximate").is_some_and(|a| a != b"none") || gelu.input.len() != 1 {
+        return None;
+    }
+    let x = gelu.input[0].as_str();
+    let mm_i = ix.producer_of(x)?;
+    let mm = &g.node[mm_i];
+    if !is_ours(mm, INT8_MATMUL)
+        || Int8MatMulAttrs::has_gelu(mm)
+        || ix.outputs.contains(&x)
+        || ix.sole_reader(x) != Some(at)
+    {
+        return None;
+    }
+    let node = Int8MatMulAttrs::fuse_gelu(mm, gelu.output[0].clone());
+    Some(Rewrite::one(node, mm_i, vec![mm_i, at], COUNT))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::graph::proto::string_attr;
     use crate::graph::rules::int8_matmul::Int8MatMul;
     use crate::graph::testing::{Built, Net};
 
@@ -95,6 +120,28 @@ mod tests {
         assert_eq!(report.count(COUNT), 1);
         assert_eq!(Net::ops(&model), ["EdgeDepthInt8MatMul"]);
         assert!(Int8MatMulAttrs::from_node(&model.graph.as_ref().unwrap().node[0]).unwrap().gelu);
+    }
+
+    #[test]
+    fn the_opset_20_gelu_op_goes_into_the_epilogue_and_its_tanh_form_does_not() {
+        for (approximate, fused) in [(None, true), (Some("none"), true), (Some("tanh"), false)] {
+            let mut net = Net::new(&[1, 5, 16]);
+            let x = net.quantized("image");
+            let w = net.int8_weight("w", &[16, 8], 1);
+            let y = net.node("MatMul", &[&x, &w], &[]);
+            let out = match approximate {
+                Some(a) => {
+                    net.node_attrs("Gelu", &[&y], vec![string_attr("approximate", a.as_bytes())])
+                }
+                None => net.node("Gelu", &[&y], &[]),
+            };
+            let lowered = Built(net.finish(&out).run(&[&Int8MatMul]).0);
+            let (model, report) = lowered.run(&[&GeluIntoMatMul]);
+            assert_eq!(report.count(COUNT), fused as usize, "{approximate:?}");
+            let want: &[&str] =
+                if fused { &["EdgeDepthInt8MatMul"] } else { &["EdgeDepthInt8MatMul", "Gelu"] };
+            assert_eq!(Net::ops(&model), want);
+        }
     }
 
     #[test]

@@ -10,11 +10,13 @@ use tract_onnx::pb::{GraphProto, NodeProto, TensorProto};
 use crate::graph::index::GraphIndex;
 use crate::graph::proto::{attr_f, f32_tensor, int64_values, is_op};
 use crate::graph::rewrite::{Claims, Outcome, Rewrite, Rule};
-use crate::ops::GroupNormAttrs;
+use crate::ops::{is_ours, GroupNormAttrs};
 
 pub(crate) struct GroupNorm;
 
 pub(crate) const COUNT: &str = "group norm";
+/// Quantize-dequantize pairs inside a norm, computed in f32 by the fused op.
+pub(crate) const ABSORBED: &str = "quantize-dequantize inside a fused norm";
 
 /// The fused node and the nodes it takes, the last one first (the fused node's place).
 fn matched(
@@ -27,9 +29,14 @@ fn matched(
     if !is_op(inorm, "InstanceNormalization") || inorm.input.len() != 3 {
         return None;
     }
-    let to_groups_i = ix.producer_of(&inorm.input[0])?;
+    // A peer tool's Q/DQ pairs inside the chain (ONNX Runtime quantizes every op's output)
+    // are passed over and taken: the fused op computes the norm in f32 without them.
+    let (grouped, mut absorbed) = ix.before_quant_dequants(&inorm.input[0]);
+    let to_groups_i = ix.producer_of(&grouped)?;
     let to_groups = &g.node[to_groups_i];
-    if !is_op(to_groups, "Reshape") || ix.sole_reader(&inorm.input[0]) != Some(at) {
+    if !is_op(to_groups, "Reshape")
+        || ix.sole_reader(&grouped) != Some(absorbed.last().copied().unwrap_or(at))
+    {
         return None;
     }
     let groups = match int64_values(ix.init.get(to_groups.input.get(1)?.as_str())?)?[..] {
@@ -37,16 +44,16 @@ fn matched(
         _ => return None,
     };
     let (scale, bias) = (ix.floats(&inorm.input[1])?, ix.floats(&inorm.input[2])?);
-    if scale.len() != groups
-        || bias.len() != groups
-        || scale.iter().any(|&s| s != 1.0)
-        || bias.iter().any(|&b| b != 0.0)
-    {
+    if scale.len() != groups || bias.len() != groups {
         return None;
     }
-    let (back_i, back) = ix.sole_reader_of(&inorm.output[0], "Reshape")?;
+    let (normalized, passed) = ix.past_quant_dequants(&inorm.output[0]);
+    absorbed.extend(passed);
+    let (back_i, back) = ix.sole_reader_of(&normalized, "Reshape")?;
     let shape = int64_values(ix.init.get(back.input.get(1)?.as_str())?)?;
-    if shape.len() != 4 || shape.iter().any(|&d| d < 1) {
+    // the batch may be given as -1 or 0 (onnxsim writes [-1, C, H, W]): the op reads the
+    // shape from its input, only the channels matter here
+    if shape.len() != 4 || shape[0] < -1 || shape[1..].iter().any(|&d| d < 1) {
         return None;
     }
     let channels = shape[1] as usize;
@@ -57,25 +64,55 @@ fn matched(
     // of ones, a shift of zeros), and then the fused op gets that constant.
     let affine = |value: &str, op: &str| {
         let (i, n) = ix.sole_reader_of(value, op)?;
-        let (name, values) = ix.other_constant(n, value)?;
-        (values.len() == channels).then(|| (i, n.output[0].clone(), name))
+        let (_, values) = ix.other_constant(n, value)?;
+        (values.len() == channels).then(|| (i, n.output[0].clone(), values))
     };
-    let mul = affine(&back.output[0], "Mul");
-    let scaled = mul.as_ref().map_or(back.output[0].clone(), |m| m.1.clone());
+    let (reshaped, passed) = ix.past_quant_dequants(&back.output[0]);
+    let mul = affine(&reshaped, "Mul");
+    let (scaled, passed_mul) = match &mul {
+        Some(m) => {
+            absorbed.extend(passed);
+            ix.past_quant_dequants(&m.1)
+        }
+        None => (back.output[0].clone(), vec![]),
+    };
     let add = affine(&scaled, "Add");
-    let shifted = add.as_ref().map_or(scaled.clone(), |a| a.1.clone());
+    if add.is_some() {
+        absorbed.extend(passed_mul);
+    }
+    let shifted = match (&add, &mul) {
+        (Some(a), _) => a.1.clone(),
+        (None, Some(m)) => m.1.clone(),
+        (None, None) => back.output[0].clone(),
+    };
+    // y = gamma_c (s_g xhat + b_g) + beta_c: the InstanceNorm's own affine (ones and zeros as
+    // exported; not quite when a peer tool rounded it) goes into the per-channel constants
+    let per_group = channels / groups;
+    let gamma: Vec<f32> = (0..channels)
+        .map(|c| mul.as_ref().map_or(1.0, |m| m.2[c]) * scale[c / per_group])
+        .collect();
+    let beta: Vec<f32> = (0..channels)
+        .map(|c| {
+            mul.as_ref().map_or(1.0, |m| m.2[c]) * bias[c / per_group]
+                + add.as_ref().map_or(0.0, |a| a.2[c])
+        })
+        .collect();
     let mut initializers = vec![];
-    let mut constant = |what: &str, value: f32| {
+    let mut constant = |what: &str, values: Vec<f32>| {
         let name = format!("{}.group_norm.{what}", inorm.name);
-        let mut t = f32_tensor(vec![channels as i64], &vec![value; channels]);
+        let mut t = f32_tensor(vec![channels as i64], &values);
         t.name = name.clone();
         initializers.push(t);
         name
     };
-    let gamma = mul.as_ref().map_or_else(|| constant("unit_scale", 1.0), |m| m.2.clone());
-    let beta = add.as_ref().map_or_else(|| constant("zero_shift", 0.0), |a| a.2.clone());
-    let mut taken: Vec<usize> =
-        add.iter().chain(&mul).map(|a| a.0).chain([back_i, at, to_groups_i]).collect();
+    let (gamma, beta) = (constant("scale", gamma), constant("shift", beta));
+    let mut taken: Vec<usize> = add
+        .iter()
+        .map(|a| a.0)
+        .chain(mul.iter().map(|m| m.0))
+        .chain([back_i, at, to_groups_i])
+        .chain(absorbed.iter().copied())
+        .collect();
     // A residual added next (a ResNet block's norm3(conv3) + shortcut): the other operand of an
     // Add that is not a constant; it is defined before that Add, so before the fused node.
     let mut tail = shifted;
@@ -128,7 +165,15 @@ impl Rule for GroupNorm {
         };
         found
             .map(|(node, taken, inits)| {
-                Rewrite::one(node, taken[0], taken, COUNT).with_initializers(inits)
+                let absorbed = taken
+                    .iter()
+                    .filter(|&&i| is_ours(&g.node[i], crate::ops::QUANT_DEQUANT))
+                    .count();
+                // the fused node goes where the last node it takes was
+                let place = taken.iter().copied().max().unwrap_or(at);
+                let mut rw = Rewrite::one(node, place, taken, COUNT).with_initializers(inits);
+                rw.counts.extend(std::iter::repeat_n(ABSORBED, absorbed));
+                rw
             })
             .into()
     }
@@ -138,7 +183,8 @@ impl Rule for GroupNorm {
 mod tests {
     use super::*;
     use crate::graph::proto::float_values;
-    use crate::graph::testing::Net;
+    use crate::graph::rules::quant_dequant::QuantDequant;
+    use crate::graph::testing::{Built, Net};
 
     /// GroupNorm (2 groups of 2 channels) as exported on `x`: the Mul gamma's and the Add
     /// beta's outputs.
@@ -199,6 +245,43 @@ mod tests {
         };
         assert_eq!(values(&g.node[0].input[1]), Some(vec![1.0; 4]));
         assert_eq!(values(&g.node[0].input[2]), Some(vec![0.0; 4]));
+    }
+
+    #[test]
+    fn pairs_inside_the_chain_are_computed_in_f32_by_the_fused_op() {
+        // ONNX Runtime's quantize_static: a pair after every op of the exported chain
+        let mut net = Net::new(&[1, 4, 3, 3]);
+        let to_groups = net.i64_const("g", &[1, 2, -1]);
+        let back = net.i64_const("b", &[1, 4, 3, 3]);
+        let scale = net.f32_const("s", &[2], &[0.99, 1.01]);
+        let bias = net.f32_const("z", &[2], &[0.0, 0.02]);
+        let gamma = net.f32_const("gamma", &[1, 4, 1, 1], &[0.5, 1.0, 2.0, -1.0]);
+        let beta = net.f32_const("beta", &[1, 4, 1, 1], &[0.1; 4]);
+        let r = net.node("Reshape", &["image", &to_groups], &[]);
+        let rq = net.quantized(&r);
+        let n = net.node("InstanceNormalization", &[&rq, &scale, &bias], &[]);
+        let nq = net.quantized(&n);
+        let b = net.node("Reshape", &[&nq, &back], &[]);
+        let bq = net.quantized(&b);
+        let m = net.node("Mul", &[&bq, &gamma], &[]);
+        let mq = net.quantized(&m);
+        let a = net.node("Add", &[&mq, &beta], &[]);
+        // the norm's output quantization (what the next layer reads) stays
+        let aq = net.quantized(&a);
+        let (model, _) = net.finish(&aq).run(&[&QuantDequant]);
+        let (model, report) = Built(model).run(&[&GroupNorm]);
+        assert_eq!((report.count(COUNT), report.count(ABSORBED)), (1, 4), "{report:?}");
+        assert_eq!(Net::ops(&model), ["EdgeDepthGroupNorm", "EdgeDepthQuantDequant"]);
+        // the InstanceNorm's own affine went into the per-channel constants
+        let g = model.graph.as_ref().unwrap();
+        let values = |name: &str| {
+            float_values(g.initializer.iter().find(|i| i.name == name).expect("initializer"))
+                .unwrap()
+        };
+        let close =
+            |got: Vec<f32>, want: [f32; 4]| got.iter().zip(want).all(|(g, w)| (g - w).abs() < 1e-6);
+        assert!(close(values(&g.node[0].input[1]), [0.495, 0.99, 2.02, -1.01]));
+        assert!(close(values(&g.node[0].input[2]), [0.1, 0.1, 0.14, 0.08]));
     }
 
     #[test]
