@@ -132,7 +132,8 @@ fn calibrated_torch_exports_lower_as_our_own_graph() {
 /// TorchScript export on samples/street: ONNX Runtime's `quantize_static` (QDQ, per-channel,
 /// QUInt8 activations) and NNCF's `nncf.quantize`. Int32 biases and int8 norm parameters are
 /// dequantized at load, Gemm weights transposed as codes, the readout split as codes, and the
-/// group norms fused with the Q/DQ pairs these tools put inside them computed in f32. So the
+/// group norms and attentions fused with the Q/DQ pairs these tools put inside them computed
+/// in f32. So the
 /// result is not ONNX Runtime's as written, but it is at least as close to the float model:
 /// both are compared with the fp32 export on the same frame.
 #[test]
@@ -157,7 +158,7 @@ fn peer_quantized_exports_run_on_the_integer_kernels_at_least_as_close_to_fp32()
             .unwrap_or_else(|e| panic!("{file}: {e}"));
         assert!(s.int8.convs >= convs, "{file}: {:?}", s.int8);
         assert!(s.int8.matmuls >= matmuls, "{file}: {:?}", s.int8);
-        assert_eq!(s.fused.group_norms, 13, "{file}: {:?}", s.fused);
+        assert_eq!((s.fused.group_norms, s.fused.attentions), (13, 6), "{file}: {:?}", s.fused);
         assert!(s.fused.absorbed_quant_dequants > 0, "{file}: {:?}", s.fused);
         let ours = s.run_nchw(input.clone()).unwrap().inverse;
         let Some(py) = parity_python() else { continue };

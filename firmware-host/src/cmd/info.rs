@@ -171,7 +171,7 @@ pub fn info(a: InfoArgs) -> Result<ExitCode> {
         if f.absorbed_quant_dequants > 0 {
             writeln!(
                 out,
-                "            {} Q/DQ pairs of the file sit inside fused norms, which compute in f32 without their rounding",
+                "            {} Q/DQ pairs of the file sit inside fused norms and attentions, which compute in f32 without their rounding",
                 f.absorbed_quant_dequants
             )?;
         }

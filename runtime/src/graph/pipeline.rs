@@ -56,7 +56,7 @@ fn fuse_report(f: &StageReport, folded: &StageReport, attention: AttentionPrecis
         layer_norms_into_matmul: folded.count(layer_norm_into_matmul::COUNT),
         relus_into_conv: f.count(relu_into_int8_conv::COUNT),
         residuals_in_matmul: f.count(residual_into_matmul::COUNT),
-        absorbed_quant_dequants: f.count(group_norm::ABSORBED),
+        absorbed_quant_dequants: f.count(rules::ABSORBED),
         bf16_attention: attention == AttentionPrecision::Bf16,
         fallback: None,
     }

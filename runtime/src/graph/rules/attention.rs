@@ -41,18 +41,28 @@ fn chain(
     if !is_op(mm2, "MatMul") || mm2.input.len() != 2 {
         return None;
     }
-    let value_first = ix.produced_by(&mm2.input[1], "Transpose").filter(|t| {
-        attr_ints(t, "perm").as_deref() == Some(&[0, 2, 1][..])
-            && ix.sole_reader(&mm2.input[1]) == Some(second)
-            && ix.produced_by(&t.input[0], "Softmax").is_some()
-    });
-    let (form, probabilities, reader, mut taken) = match value_first {
-        Some(t) => {
-            let t_i = ix.producer_of(&mm2.input[1])?;
-            (Form::ValueFirst, t.input[0].clone(), t_i, vec![t_i, second])
-        }
-        None => (Form::Plain, mm2.input[0].clone(), second, vec![second]),
+    // A peer tool's Q/DQ pairs between the products, the scale and the softmax are passed
+    // over and taken (counted as absorbed): the fused op computes them in f32.
+    let softmax_before = |v: &str| {
+        let (p, _) = ix.before_quant_dequants(v);
+        ix.produced_by(&p, "Softmax").is_some()
     };
+    let (transposed, before_second) = ix.before_quant_dequants(&mm2.input[1]);
+    let value_first = ix.produced_by(&transposed, "Transpose").filter(|t| {
+        attr_ints(t, "perm").as_deref() == Some(&[0, 2, 1][..])
+            && ix.sole_reader(&transposed) == Some(before_second.last().copied().unwrap_or(second))
+            && softmax_before(&t.input[0])
+    });
+    let (form, read, reader, mut taken, mut absorbed) = match value_first {
+        Some(t) => {
+            let t_i = ix.producer_of(&transposed)?;
+            (Form::ValueFirst, t.input[0].clone(), t_i, vec![t_i, second], before_second)
+        }
+        None => (Form::Plain, mm2.input[0].clone(), second, vec![second], vec![]),
+    };
+    let (probabilities, passed) = ix.before_quant_dequants(&read);
+    absorbed.extend(passed.iter().copied());
+    let reader = passed.last().copied().unwrap_or(reader);
     let sm_i = ix.producer_of(&probabilities)?;
     let sm = &g.node[sm_i];
     if !is_op(sm, "Softmax")
@@ -63,10 +73,13 @@ fn chain(
     }
     taken.insert(0, sm_i);
     let mut scale = 1.0f32;
-    let mut cur = ix.producer_of(&sm.input[0])?;
+    let (scores, passed) = ix.before_quant_dequants(&sm.input[0]);
+    let scores_reader = passed.last().copied().unwrap_or(sm_i);
+    absorbed.extend(passed);
+    let mut cur = ix.producer_of(&scores)?;
     let scaler = &g.node[cur];
     if (is_op(scaler, "Mul") || is_op(scaler, "Div")) && scaler.input.len() == 2 {
-        if ix.sole_reader(&scaler.output[0]) != Some(sm_i) {
+        if ix.sole_reader(&scaler.output[0]) != Some(scores_reader) {
             return None;
         }
         let (value, konst) = match (ix.scalar(&scaler.input[1]), ix.scalar(&scaler.input[0])) {
@@ -79,13 +92,17 @@ fn chain(
             return None;
         }
         taken.push(cur);
-        if ix.sole_reader(value) != Some(cur) {
+        let (energy, passed) = ix.before_quant_dequants(value);
+        if ix.sole_reader(&energy) != Some(passed.last().copied().unwrap_or(cur)) {
             return None;
         }
-        cur = ix.producer_of(value)?;
-    } else if ix.sole_reader(&sm.input[0]) != Some(sm_i) {
+        absorbed.extend(passed);
+        cur = ix.producer_of(&energy)?;
+    } else if ix.sole_reader(&scores) != Some(scores_reader) {
         return None;
     }
+    // absorbed pairs first: the first product stays last (it names the fused op)
+    taken.splice(0..0, absorbed);
     let mm1 = &g.node[cur];
     if !is_op(mm1, "MatMul") || mm1.input.len() != 2 {
         return None;
@@ -191,6 +208,14 @@ impl Rule for Attention {
 
     fn apply(&self, g: &GraphProto, ix: &GraphIndex, at: usize, claims: &Claims) -> Outcome {
         let Some((a, b, v, scale, taken, form)) = chain(g, ix, at) else { return Outcome::No };
+        let absorbed = taken
+            .iter()
+            .filter(|&&i| crate::ops::is_ours(&g.node[i], crate::ops::QUANT_DEQUANT))
+            .count();
+        let counted = |mut rw: Rewrite| {
+            rw.counts.extend(std::iter::repeat_n(super::ABSORBED, absorbed));
+            Outcome::Rewrite(rw)
+        };
         let name = format!("{}.fused_attention", g.node[*taken.last().unwrap_or(&at)].name);
         let context = &g.node[at].output[0];
         let attrs = |heads| AttentionAttrs { scale, precision: self.precision, heads };
@@ -206,7 +231,7 @@ impl Rule for Attention {
             };
             let (value_t, context_t) = (format!("{name}.value_t"), format!("{name}.context_t"));
             let op = attrs(None).to_node(&name, vec![a, b, value_t.clone()], context_t.clone());
-            return Outcome::Rewrite(Rewrite {
+            return counted(Rewrite {
                 taken,
                 placed: vec![
                     (at, transpose(&v, &value_t, "value_permute")),
@@ -223,12 +248,12 @@ impl Rule for Attention {
             // The op sits where the output transpose was: after all its inputs.
             let place = *extra.last().unwrap_or(&at);
             let node = attrs(Some(heads)).to_node(&name, inputs.to_vec(), output);
-            return Outcome::Rewrite(
+            return counted(
                 Rewrite::one(node, place, taken.into_iter().chain(extra).collect(), COUNT)
                     .counting(INTERLEAVED),
             );
         }
-        Outcome::Rewrite(Rewrite::one(
+        counted(Rewrite::one(
             attrs(None).to_node(&name, vec![a, b, v], context.clone()),
             at,
             taken,
@@ -284,6 +309,25 @@ mod tests {
         assert_eq!(g.node[1].input[0], kt, "v' transposed");
         assert_eq!(g.node[2].input, ["image".to_string(), kt.clone(), g.node[1].output[0].clone()]);
         assert_eq!(g.node[3].output[0], c, "the context transposed back, under its name");
+    }
+
+    #[test]
+    fn pairs_between_the_products_and_the_softmax_are_computed_in_f32() {
+        // ONNX Runtime: the energy, the scaled energy and the probabilities each quantized
+        let mut net = Net::new(&[1, 6, 4]);
+        let kt = net.node("Transpose", &["image"], &[("perm", vec![0, 2, 1])]);
+        let e = net.node("MatMul", &["image", &kt], &[]);
+        let eq = net.quantized(&e);
+        let s = net.f32_const("scale", &[], &[0.5]);
+        let scaled = net.node("Mul", &[&eq, &s], &[]);
+        let sq = net.quantized(&scaled);
+        let p = net.node_with_ints("Softmax", &[&sq], &[("axis", -1)]);
+        let pq = net.quantized(&p);
+        let c = net.node("MatMul", &[&pq, "image"], &[]);
+        let (model, _) = net.finish(&c).run(&[&crate::graph::rules::quant_dequant::QuantDequant]);
+        let (model, report) = crate::graph::testing::Built(model).run(&[&rule()]);
+        assert_eq!((report.count(COUNT), report.count(super::super::ABSORBED)), (1, 3));
+        assert_eq!(Net::ops(&model), ["Transpose", "EdgeDepthAttention"]);
     }
 
     #[test]

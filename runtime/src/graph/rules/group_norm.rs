@@ -15,8 +15,7 @@ use crate::ops::{is_ours, GroupNormAttrs};
 pub(crate) struct GroupNorm;
 
 pub(crate) const COUNT: &str = "group norm";
-/// Quantize-dequantize pairs inside a norm, computed in f32 by the fused op.
-pub(crate) const ABSORBED: &str = "quantize-dequantize inside a fused norm";
+pub(crate) use super::ABSORBED;
 
 /// The fused node and the nodes it takes, the last one first (the fused node's place).
 fn matched(

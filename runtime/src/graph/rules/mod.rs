@@ -25,6 +25,10 @@ use edge_depth_kernels::attention::AttentionPrecision;
 
 use super::rewrite::Rule;
 
+/// Counted by the fusions that take a peer tool's quantize-dequantize pairs inside the float
+/// subgraph they replace (computed in f32 by the fused op).
+pub(crate) const ABSORBED: &str = "quantize-dequantize inside a fused float op";
+
 /// Before the products: constants stored as codes that no product reads as its weight.
 pub(crate) const CONSTANTS: &[&dyn Rule] = &[&constant_dequantize::ConstantDequantize];
 
