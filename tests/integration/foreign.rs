@@ -149,9 +149,9 @@ fn peer_quantized_exports_run_on_the_integer_kernels_at_least_as_close_to_fp32()
     // (file, Conv on the int8 kernels, MatMul on the int8 kernels): the ResNet's 13
     // weight-standardised convolutions are quantized as activations (uint8 per tensor) by
     // both tools, which the symmetric int8 kernels do not take; NNCF quantizes the ViT's
-    // products before their Reshape, so only the readouts' are read directly
+    // products before their flattening Reshape (moved after it), not the readouts' halves
     let files =
-        [("micro.torchscript.sim.ort.onnx", 57, 10), ("micro.torchscript.sim.nncf.onnx", 55, 2)];
+        [("micro.torchscript.sim.ort.onnx", 57, 10), ("micro.torchscript.sim.nncf.onnx", 55, 6)];
     for (file, convs, matmuls) in files {
         let path = dir.join(file);
         let s = session::Session::load(&path, &session::SessionOptions::default())

@@ -16,6 +16,7 @@ pub(crate) mod max_pool;
 pub(crate) mod pointwise_before_resize;
 pub(crate) mod pointwise_head;
 pub(crate) mod qdq;
+pub(crate) mod qdq_before_reshape;
 pub(crate) mod quant_dequant;
 pub(crate) mod relu_into_int8_conv;
 pub(crate) mod residual_into_matmul;
@@ -30,7 +31,9 @@ use super::rewrite::Rule;
 pub(crate) const ABSORBED: &str = "quantize-dequantize inside a fused float op";
 
 /// Before the products: constants stored as codes that no product reads as its weight.
-pub(crate) const CONSTANTS: &[&dyn Rule] = &[&constant_dequantize::ConstantDequantize];
+/// And a pair before a product's flattening Reshape moved after it.
+pub(crate) const CONSTANTS: &[&dyn Rule] =
+    &[&constant_dequantize::ConstantDequantize, &qdq_before_reshape::QdqBeforeReshape];
 
 /// The int8 stage: QDQ products onto the integer kernels.
 pub(crate) const INT8: &[&dyn Rule] = &[&int8_conv::Int8Conv, &int8_matmul::Int8MatMul];
