@@ -55,7 +55,11 @@ fn torch_exports_load_and_agree_with_onnx_runtime_in_fp32() {
         let prep = &loaded.prepare_report;
         if name(&path).contains("torchscript.onnx") {
             // timm's StdConv2dSame: one training-mode BatchNorm per convolution of the ResNet
-            assert_eq!(prep.folded_batch_norms, 13, "{}: {prep:?}", name(&path));
+            // (the stem, three per bottleneck, one projection per stage: 13 at micro and tiny
+            // sizes, 52 in vit_base_r50_s16_384)
+            let depths = sizes(&path)["depths"].as_array().unwrap().clone();
+            let convs: u64 = 1 + depths.iter().map(|d| 3 * d.as_u64().unwrap() + 1).sum::<u64>();
+            assert_eq!(prep.folded_batch_norms as u64, convs, "{}: {prep:?}", name(&path));
             assert!(prep.folded_shapes > 0, "{}: {prep:?}", name(&path));
         }
         assert_eq!(prep.rewritten_concat_matmuls, 2, "{}: the two readouts, {prep:?}", name(&path));
