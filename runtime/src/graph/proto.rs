@@ -74,6 +74,23 @@ pub(crate) fn int64_values(t: &TensorProto) -> Option<Vec<i64>> {
     }
 }
 
+/// The values of an int32 tensor (ONNX Runtime's quantized biases), or None for another type.
+pub(crate) fn int32_values(t: &TensorProto) -> Option<Vec<i32>> {
+    if t.data_type != DataType::Int32 as i32 {
+        return None;
+    }
+    if t.raw_data.is_empty() {
+        Some(t.int32_data.clone())
+    } else {
+        Some(
+            t.raw_data
+                .chunks_exact(4)
+                .map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect(),
+        )
+    }
+}
+
 /// The integer values of an int8 or uint8 tensor, with whether it is unsigned.
 pub(crate) fn byte_values(t: &TensorProto) -> Option<(Vec<i32>, bool)> {
     let unsigned = match t.data_type {

@@ -6,10 +6,10 @@
 //! computes, so the result is the same. A weight (input 1 of Conv, ConvTranspose, MatMul, Gemm)
 //! stays quantized for the int8 rules.
 
-use tract_onnx::pb::{tensor_proto::DataType, GraphProto, TensorProto};
+use tract_onnx::pb::{GraphProto, TensorProto};
 
 use crate::graph::index::GraphIndex;
-use crate::graph::proto::{attr_i, byte_values, f32_tensor, float_values, is_op};
+use crate::graph::proto::{attr_i, byte_values, f32_tensor, float_values, int32_values, is_op};
 use crate::graph::rewrite::{Claims, Outcome, Rewrite, Rule};
 
 pub(crate) struct ConstantDequantize;
@@ -19,22 +19,6 @@ pub(crate) const COUNT: &str = "constant dequantized";
 /// Largest constant dequantized here (a bias or a norm's parameters are small; a weight-sized
 /// constant that no product reads is left for tract to fold).
 const MAX_ELEMENTS: usize = 1 << 22;
-
-fn int32_values(t: &TensorProto) -> Option<Vec<i32>> {
-    if t.data_type != DataType::Int32 as i32 {
-        return None;
-    }
-    if t.raw_data.is_empty() {
-        Some(t.int32_data.clone())
-    } else {
-        Some(
-            t.raw_data
-                .chunks_exact(4)
-                .map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                .collect(),
-        )
-    }
-}
 
 fn codes(t: &TensorProto) -> Option<Vec<i32>> {
     byte_values(t).map(|(v, _)| v).or_else(|| int32_values(t))
