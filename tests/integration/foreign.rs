@@ -29,6 +29,15 @@ fn exports() -> Vec<PathBuf> {
     files
 }
 
+/// The integer path on whichever kernel family runs (`EDGE_DEPTH_KERNELS`, every family in
+/// `scripts/test`): `Auto` takes tract's float path for the portable kernels.
+fn integer() -> session::SessionOptions {
+    session::SessionOptions {
+        int8: edge_depth_runtime::quantized::Int8Path::Integer,
+        ..Default::default()
+    }
+}
+
 fn name(p: &std::path::Path) -> String {
     p.file_name().unwrap().to_string_lossy().into_owned()
 }
@@ -103,7 +112,7 @@ fn calibrated_torch_exports_lower_as_our_own_graph() {
         let c = cal::calibrate(&path, street.to_str().unwrap(), &out, &opts, &mut |_, _, _| {})
             .unwrap_or_else(|e| panic!("{}: {e}", name(&path)));
         std::fs::write(&out, &c.model_bytes).unwrap();
-        let s = session::Session::load(&out, &session::SessionOptions::default())
+        let s = session::Session::load(&out, &integer())
             .unwrap_or_else(|e| panic!("{}: {e}", name(&path)));
         let (int8, fused) = (&s.int8, &s.fused);
         let float = model::load_model(&path).unwrap();
@@ -158,8 +167,7 @@ fn peer_quantized_exports_run_on_the_integer_kernels_at_least_as_close_to_fp32()
         [("micro.torchscript.sim.ort.onnx", 57, 10), ("micro.torchscript.sim.nncf.onnx", 55, 6)];
     for (file, convs, matmuls) in files {
         let path = dir.join(file);
-        let s = session::Session::load(&path, &session::SessionOptions::default())
-            .unwrap_or_else(|e| panic!("{file}: {e}"));
+        let s = session::Session::load(&path, &integer()).unwrap_or_else(|e| panic!("{file}: {e}"));
         assert!(s.int8.convs >= convs, "{file}: {:?}", s.int8);
         assert!(s.int8.matmuls >= matmuls, "{file}: {:?}", s.int8);
         assert_eq!((s.fused.group_norms, s.fused.attentions), (13, 6), "{file}: {:?}", s.fused);
@@ -246,7 +254,7 @@ fn a_qdq_file_with_no_integer_product_still_runs_its_pairs_exactly() {
     };
     std::fs::write(&path, model.encode_to_vec()).unwrap();
     let handed = dir.path().join("handed.onnx");
-    let opts = session::SessionOptions { write_graph: Some(handed.clone()), ..Default::default() };
+    let opts = session::SessionOptions { write_graph: Some(handed.clone()), ..integer() };
     let s = session::Session::load(&path, &opts).unwrap();
     assert_eq!(s.int8.lowered(), 0, "{:?}", s.int8);
     let graph = ModelProto::decode(&std::fs::read(&handed).unwrap()[..]).unwrap().graph.unwrap();
@@ -259,4 +267,23 @@ fn a_qdq_file_with_no_integer_product_still_runs_its_pairs_exactly() {
     let want = edge_depth_tests::qdq_reference(&py, &path, &input);
     let err = edge_depth_tests::max_rel_to_range(&want, &got);
     assert!(err <= 1e-5, "max relative to range {err}");
+}
+
+/// `edge-depth info` on ONNX Runtime's file: tract cannot declutter it as written (its own
+/// GroupNorm fusion fails on the Q/DQ pair inside the exported norm), so the multiply-adds are
+/// counted on the typed graph instead of failing the command.
+#[test]
+fn info_counts_a_file_tract_cannot_declutter_as_written() {
+    let path = repo_root().join("tests/fixtures/foreign/micro.torchscript.sim.ort.onnx");
+    let info = edge_depth_runtime::inspect::inspect(&model::load_model(&path).unwrap(), None)
+        .expect("inspect");
+    let float = repo_root().join("tests/fixtures/foreign/micro.torchscript.sim.onnx");
+    let want = edge_depth_runtime::inspect::inspect(&model::load_model(&float).unwrap(), None)
+        .unwrap()
+        .macs
+        .unwrap();
+    // the same products as the float export, within the typed graph's way of counting them
+    // (31.31M against 31.25M: the undecluttered readout Concat -> MatMul counts whole)
+    let got = info.macs.expect("counted") as f64;
+    assert!((got / want as f64 - 1.0).abs() < 0.01, "{got} against {want}");
 }
