@@ -107,3 +107,26 @@ fn mutated_real_model_is_prepared_or_refused() {
         edge_depth_fuzz::onnx_with(&mutate(&mut rng, &model, &seeds), false);
     }
 }
+
+/// The foreign exports and peer-quantized files (tests/fixtures/foreign: timm's hybrid through
+/// the TorchScript exporter and onnxsim, ONNX Runtime's and NNCF's QDQ files), with protobuf
+/// bytes flipped, cut and spliced: the preparation passes they exercise (ReduceMean and shape
+/// folding, Gemm and readout rewrites with int8-coded weights) and, for some, the int8 stages
+/// (constants stored as codes, pairs moved and absorbed) must refuse or accept, never panic.
+#[test]
+fn mutated_foreign_files_are_prepared_or_refused() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/foreign");
+    let names = [
+        "micro.torchscript.onnx",
+        "micro.torchscript.sim.ort.onnx",
+        "micro.torchscript.sim.nncf.onnx",
+    ];
+    let seeds: Vec<(PathBuf, Vec<u8>)> =
+        names.iter().map(|n| (dir.join(n), std::fs::read(dir.join(n)).unwrap())).collect();
+    let mut rng = ChaCha8Rng::seed_from_u64(17);
+    for round in 0..30 {
+        let (_, seed) = &seeds[round % seeds.len()];
+        // every fifth input goes on through the int8 stages into a tract plan
+        edge_depth_fuzz::onnx_with(&mutate(&mut rng, seed, &seeds), round % 5 == 0);
+    }
+}
