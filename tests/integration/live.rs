@@ -394,12 +394,14 @@ fn soak_with_faults(total: usize, sample_every: u64) {
         peak - first < 4 << 20,
         "resident memory grew from {first} to {peak} bytes over {total} buffers"
     );
-    // No thread may be left behind: the count ends where it started and never climbs. One more
-    // at a single sampling instant (seen once in CI: 10, 10, 11, 10, ...) is a short-lived
-    // thread caught alive, not a leak; a leak stays and grows with every outage.
+    // No thread may be left behind: the count ends at its lowest and never climbs. One more at
+    // a single sampling instant, the first included (seen in CI: 10, 10, 11, 10, ... and 11,
+    // 10, 10, ...), is a short-lived thread caught alive, not a leak; a leak stays and grows
+    // with every outage.
     let threads: Vec<usize> = samples.iter().map(|s| s.1).collect();
+    let least = threads.iter().copied().min().unwrap_or(0);
     assert!(
-        threads.last() == threads.first() && threads.iter().all(|&t| t <= threads[0] + 1),
+        threads.last() == Some(&least) && threads.iter().all(|&t| t <= least + 1),
         "edge-depth threads changed during the run: {threads:?}"
     );
     assert_eq!(
