@@ -12,12 +12,14 @@ use crate::histogram::{AbsHistogram, TensorStats};
 use crate::manifest::{sha256_file, sha256_hex, FileHash, Manifest, TensorRange, FORMAT};
 use crate::plan::{ensure_float_model, plan, PlanOptions};
 use crate::qdq::insert_qdq;
-use crate::range::{scale_for, threshold, Method};
+use crate::range::{choose, ActivationScheme, Method};
 use crate::{Error, Result};
 
 #[derive(Debug, Clone)]
 pub struct CalibrationOptions {
     pub method: Method,
+    /// int8 everywhere, or uint8 for the mostly non-negative tensors.
+    pub activations: ActivationScheme,
     /// For `Method::Percentile`.
     pub percentile: f64,
     /// Use at most this many frames.
@@ -35,6 +37,7 @@ impl Default for CalibrationOptions {
     fn default() -> Self {
         CalibrationOptions {
             method: Method::Mse,
+            activations: ActivationScheme::Auto,
             percentile: 99.99,
             max_frames: 64,
             min_frames: 4,
@@ -171,21 +174,24 @@ pub fn calibrate(
         hists = Some(hs);
     }
 
-    let mut scales = BTreeMap::new();
+    let mut quantizers = BTreeMap::new();
     let mut tensors = vec![];
     for (i, name) in taps.iter().enumerate() {
         let s = &stats[i];
-        let t = threshold(opts.method, s, hists.as_ref().map(|h| &h[i]), opts.percentile);
-        let scale = scale_for(t);
-        scales.insert(name.clone(), scale);
+        let hist = hists.as_ref().map(|h| &h[i]);
+        let q = choose(opts.method, opts.activations, s, hist, opts.percentile);
+        quantizers.insert(name.clone(), q);
         tensors.push(TensorRange {
             name: name.clone(),
             min: s.min,
             max: s.max,
             abs_max: s.abs_max(),
-            threshold: t,
-            scale,
-            zero_point: 0,
+            threshold: q.high,
+            dtype: q.dtype().into(),
+            low: Some(q.low),
+            scale: q.scale,
+            zero_point: q.zero_point,
+            note: q.note.map(String::from),
             count: s.count,
         });
     }
@@ -195,11 +201,11 @@ pub fn calibrate(
     if let Some(max_drift) = opts.max_drift {
         let reference = held_out
             .iter()
-            .map(|(_, x)| session.run_all_outputs(x.clone()).map(|mut o| o.swap_remove(0)))
+            .map(|(_, x)| session.run_nchw(x.clone()))
             .collect::<std::result::Result<Vec<_>, _>>()?;
         let scan = crate::sensitivity::Scan {
             float_model: &model.proto,
-            scales: &scales,
+            quantizers: &quantizers,
             held_out: &held_out,
             reference,
             threads: opts.threads,
@@ -207,8 +213,7 @@ pub fn calibrate(
         let (kept, report) =
             scan.run(&the_plan.targets, max_drift, &mut |done, total| progress(3, done, total))?;
         for node in &report.kept_float {
-            let drift =
-                report.per_layer.iter().find(|l| &l.node == node).map(|l| l.drift).unwrap_or(0.0);
+            let Some(layer) = report.per_layer.iter().find(|l| &l.node == node) else { continue };
             let op = the_plan
                 .targets
                 .iter()
@@ -218,14 +223,21 @@ pub fn calibrate(
             the_plan.excluded.push(crate::plan::Exclusion {
                 node: node.clone(),
                 op,
-                reason: format!("sensitivity scan: alone it drifts {drift:.5} AbsRel; kept float to meet --max-drift {max_drift}"),
+                reason: format!(
+                    "sensitivity scan: alone it drifts {:.5} AbsRel, float costs {:+.3} ms here \
+                     ({:.3} int8 -> {:.3} fp32); kept float to meet --max-drift {max_drift}",
+                    layer.drift,
+                    layer.float_ms - layer.int8_ms,
+                    layer.int8_ms,
+                    layer.float_ms
+                ),
             });
         }
         the_plan.targets = kept;
         sensitivity = Some(report);
     }
     let mut quantized = model.proto.clone();
-    insert_qdq(&mut quantized, &the_plan.targets, &scales)?;
+    insert_qdq(&mut quantized, &the_plan.targets, &quantizers)?;
     let model_bytes = prost::Message::encode_to_vec(&quantized);
 
     // Frame hashes: files when the frames came from files, otherwise the names only.
@@ -256,7 +268,15 @@ pub fn calibrate(
         },
         input_size: (session.width, session.height),
         calibration_frames,
-        activation_scheme: "int8, symmetric (zero point 0), per tensor".into(),
+        activation_scheme: match opts.activations {
+            ActivationScheme::Symmetric => "int8, symmetric (zero point 0), per tensor".into(),
+            ActivationScheme::Auto => format!(
+                "per tensor: uint8 over [min, threshold] where -min <= {} x max ({} tensors), int8 symmetric otherwise ({})",
+                crate::range::SKEW,
+                tensors.iter().filter(|t| t.dtype == "uint8").count(),
+                tensors.iter().filter(|t| t.dtype == "int8").count()
+            ),
+        },
         weight_scheme: "int8, symmetric, per output channel".into(),
         quantized_nodes: the_plan.targets.iter().map(|t| t.node.clone()).collect(),
         excluded_nodes: the_plan.excluded,

@@ -39,11 +39,14 @@ impl TensorStats {
 pub struct AbsHistogram {
     pub range: f32,
     pub counts: Vec<u64>,
+    /// Values exactly 0.0 (counted in bin 0 too): a ReLU's output is half zeros, and zero is a
+    /// code of every quantizer, so the entropy search leaves them out.
+    pub zeros: u64,
 }
 
 impl AbsHistogram {
     pub fn new(range: f32) -> Self {
-        AbsHistogram { range: range.max(f32::MIN_POSITIVE), counts: vec![0; BINS] }
+        AbsHistogram { range: range.max(f32::MIN_POSITIVE), counts: vec![0; BINS], zeros: 0 }
     }
 
     pub fn bin_width(&self) -> f32 {
@@ -55,6 +58,7 @@ impl AbsHistogram {
         for &v in values {
             let b = ((v.abs() * scale) as usize).min(BINS - 1);
             self.counts[b] += 1;
+            self.zeros += (v == 0.0) as u64;
         }
     }
 
@@ -76,7 +80,7 @@ mod tests {
         let mut h = AbsHistogram::new(3.0);
         h.update(&[-3.0, 0.0, 1.5, 2.999]);
         assert_eq!(h.total(), 4);
-        assert_eq!(h.counts[0], 1);
+        assert_eq!((h.counts[0], h.zeros), (1, 1));
         assert_eq!(h.counts[BINS - 1], 2, "the range end falls in the last bin");
         assert_eq!(h.counts[BINS / 2], 1);
     }

@@ -28,16 +28,29 @@ pub struct FileHash {
     pub sha256: String,
 }
 
+fn int8_name() -> String {
+    "int8".into()
+}
+
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct TensorRange {
     pub name: String,
     pub min: f32,
     pub max: f32,
     pub abs_max: f32,
-    /// The clipping threshold the method chose: the int8 range is [-threshold, threshold].
+    /// The clipping threshold the method chose for the positive side.
     pub threshold: f32,
+    /// "int8" (range [-threshold, threshold], zero point 0) or "uint8" (range [low, threshold]).
+    #[serde(default = "int8_name")]
+    pub dtype: String,
+    /// The lowest value the codes reach (-threshold for int8).
+    #[serde(default)]
+    pub low: Option<f32>,
     pub scale: f32,
-    pub zero_point: i8,
+    pub zero_point: i32,
+    /// Why the range was not chosen by the manifest's method, when it was not.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub note: Option<String>,
     /// Values seen over all calibration frames.
     pub count: u64,
 }

@@ -1,5 +1,5 @@
 //! Writes the standard QDQ form: `QuantizeLinear -> DequantizeLinear` on each quantized node's
-//! activation (int8, symmetric, per tensor) and an int8 weight behind `DequantizeLinear` (per
+//! activation (per tensor: int8 symmetric, or uint8 with a zero point; see `range`) and an int8 weight behind `DequantizeLinear` (per
 //! output channel). Any QDQ-aware runtime (ONNX Runtime, tract) can load it; integer kernels
 //! recognise the pattern.
 
@@ -11,7 +11,7 @@ use tract_onnx::pb::{
 };
 
 use crate::plan::Target;
-use crate::range::LEVELS;
+use crate::range::{ActivationQuantizer, LEVELS};
 use crate::{Error, Result};
 
 fn scalar_f32(name: String, v: f32) -> TensorProto {
@@ -44,6 +44,15 @@ fn f32_values(t: &TensorProto) -> Result<Vec<f32>> {
             .collect())
     } else {
         Ok(t.float_data.clone())
+    }
+}
+
+fn zero_point_tensor(name: String, q: &ActivationQuantizer) -> TensorProto {
+    TensorProto {
+        name,
+        data_type: if q.unsigned { DataType::Uint8 } else { DataType::Int8 } as i32,
+        raw_data: vec![if q.unsigned { q.zero_point as u8 } else { q.zero_point as i8 as u8 }],
+        ..Default::default()
     }
 }
 
@@ -97,11 +106,11 @@ fn node(
     }
 }
 
-/// Rewrites `model` in place: `scales` maps activation names to their int8 scale.
+/// Rewrites `model` in place: `quantizers` maps activation names to their quantization.
 pub fn insert_qdq(
     model: &mut ModelProto,
     targets: &[Target],
-    scales: &BTreeMap<String, f32>,
+    quantizers: &BTreeMap<String, ActivationQuantizer>,
 ) -> Result<()> {
     let g = model.graph.as_mut().ok_or_else(|| Error::Invalid("model has no graph".into()))?;
     let by_node: HashMap<&str, &Target> = targets.iter().map(|t| (t.node.as_str(), t)).collect();
@@ -116,13 +125,13 @@ pub fn insert_qdq(
             let act_dq = match done_acts.get(&t.activation) {
                 Some(dq) => dq.clone(),
                 None => {
-                    let s = *scales.get(&t.activation).ok_or_else(|| {
+                    let aq = quantizers.get(&t.activation).ok_or_else(|| {
                         Error::Invalid(format!("no range for activation {}", t.activation))
                     })?;
                     let (sn, zn) =
                         (format!("{}_scale", t.activation), format!("{}_zero_point", t.activation));
-                    new_inits.push(scalar_f32(sn.clone(), s));
-                    new_inits.push(int8_tensor(zn.clone(), vec![], &[0]));
+                    new_inits.push(scalar_f32(sn.clone(), aq.scale));
+                    new_inits.push(zero_point_tensor(zn.clone(), aq));
                     let q = format!("{}_quantized", t.activation);
                     let dq = format!("{}_dequantized", t.activation);
                     new_nodes.push(node(

@@ -1,11 +1,21 @@
 //! Mixed precision by measurement (`--max-drift`): each quantizable layer is quantized alone and
-//! its drift against fp32 measured on held-out frames; then, starting from everything int8, the
-//! most sensitive layers go back to float one at a time until the whole model's drift is at most
-//! the target. The scan runs the quantized candidates on the same integer path the session uses.
+//! its drift against fp32 measured on held-out frames, and each layer's time is measured on this
+//! CPU in the all-int8 and the fp32 plan. Then, starting from everything int8, the most sensitive
+//! layers go back to float one at a time until the whole model's drift is at most the target;
+//! drifts do not add up, so that overshoots, and a second pass puts layers back to int8, the
+//! costliest in float first, while the bound holds. The scan runs the candidates on the same
+//! integer path the session uses, and scores drift as `eval` does.
+//!
+//! Ordering the first pass by drift per millisecond instead was measured worse (tiny 320x96,
+//! Zen 3: 1.20x the default int8 latency against 1.13x): a layer timed alone misses what going
+//! float costs around it (a layer norm, GELU or residual no longer fused into its product), and
+//! the sub-0.1 ms layers it favours are timed within noise.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 
+use edge_depth_metrics::{drift, EvalOptions};
 use edge_depth_runtime::model::load_model_bytes;
+use edge_depth_runtime::postprocess::DepthMap;
 use edge_depth_runtime::session::{Session, SessionOptions};
 use tract_onnx::pb::ModelProto;
 
@@ -13,11 +23,23 @@ use crate::plan::Target;
 use crate::qdq::insert_qdq;
 use crate::Result;
 
+/// Profiled runs per plan; each node's median is its time.
+const PROFILE_RUNS: usize = 5;
+
+/// A layer whose float plan is not at least this much slower stays float in the second pass.
+const MIN_COST_MS: f64 = 0.01;
+
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct LayerDrift {
     pub node: String,
-    /// Mean depth AbsRel against fp32 with only this layer quantized.
+    /// Drift AbsRel against fp32 (as `eval` scores it) with only this layer quantized.
     pub drift: f64,
+    /// The layer's time in the all-int8 plan on this CPU (ms, median of the profiled runs).
+    #[serde(default)]
+    pub int8_ms: f64,
+    /// The layer's time in the fp32 plan on this CPU.
+    #[serde(default)]
+    pub float_ms: f64,
 }
 
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
@@ -31,45 +53,87 @@ pub struct SensitivityReport {
     pub all_int8_drift: f64,
     /// Layers the scan kept in float, in the order it removed them.
     pub kept_float: Vec<String>,
+    /// Layers the first pass sent to float that went back to int8 with the bound still met
+    /// (the costliest first).
+    #[serde(default)]
+    pub restored_int8: Vec<String>,
     /// Drift of the model as written.
     pub final_drift: f64,
     /// False when even the last step stayed above the target (then every layer is float).
     pub met: bool,
 }
 
-/// Mean AbsRel of depth (1 / inverse depth) of `other` against `reference`.
-pub fn depth_abs_rel(reference: &[f32], other: &[f32]) -> f64 {
-    let depth = |v: f32| 1.0 / (v.max(1e-6) as f64);
-    let n = reference.len().max(1) as f64;
-    reference.iter().zip(other).map(|(&r, &o)| (depth(r) - depth(o)).abs() / depth(r)).sum::<f64>()
-        / n
+/// The drift measure of the scan: `eval`'s (the reference depth as truth, median scaling, depths
+/// clamped to [1e-3, 80] m), on the whole frame, as the latency budgets score photos. Unclamped,
+/// a pixel the fp32 head puts at zero inverse depth (sky: 10^6 m) outweighs the whole frame.
+pub fn scan_options() -> EvalOptions {
+    EvalOptions { garg_crop: false, ..EvalOptions::default() }
 }
 
 pub(crate) struct Scan<'a> {
     pub float_model: &'a ModelProto,
-    pub scales: &'a BTreeMap<String, f32>,
+    pub quantizers: &'a BTreeMap<String, crate::range::ActivationQuantizer>,
     pub held_out: &'a [(String, Vec<f32>)],
-    /// fp32 outputs on the held-out frames.
-    pub reference: Vec<Vec<f32>>,
+    /// fp32 depth on the held-out frames.
+    pub reference: Vec<DepthMap>,
     pub threads: usize,
 }
 
 impl Scan<'_> {
+    /// A session of the model with exactly `targets` quantized.
+    fn candidate(&self, targets: &[Target]) -> Result<Session> {
+        let mut m = self.float_model.clone();
+        insert_qdq(&mut m, targets, self.quantizers)?;
+        let bytes = prost::Message::encode_to_vec(&m);
+        let loaded = load_model_bytes(std::path::Path::new("<sensitivity candidate>"), &bytes)?;
+        Ok(Session::new(&loaded, &SessionOptions { threads: self.threads, ..Default::default() })?)
+    }
+
+    /// Each target's time in `session` (ms): tract's pieces of one ONNX node (`name.*`) count
+    /// under the longest target name they extend.
+    fn layer_times(&self, session: &Session, targets: &[Target]) -> Result<HashMap<String, f64>> {
+        let Some((_, x)) = self.held_out.first() else { return Ok(HashMap::new()) };
+        let mut samples: HashMap<String, Vec<f64>> = HashMap::new();
+        for _ in 0..PROFILE_RUNS {
+            let mut run: HashMap<String, f64> = HashMap::new();
+            for t in session.profile(x.clone())? {
+                let owner = targets
+                    .iter()
+                    .map(|t| t.node.as_str())
+                    .filter(|name| {
+                        t.node == *name
+                            || t.node.strip_prefix(name).is_some_and(|rest| rest.starts_with('.'))
+                    })
+                    .max_by_key(|name| name.len());
+                if let Some(name) = owner {
+                    *run.entry(name.to_string()).or_default() += t.time.as_secs_f64() * 1e3;
+                }
+            }
+            for (name, ms) in run {
+                samples.entry(name).or_default().push(ms);
+            }
+        }
+        Ok(samples
+            .into_iter()
+            .map(|(name, mut v)| {
+                v.sort_by(f64::total_cmp);
+                (name, v[v.len() / 2])
+            })
+            .collect())
+    }
+
     /// Drift of the model with exactly `targets` quantized.
     fn drift(&self, targets: &[Target]) -> Result<f64> {
         if targets.is_empty() {
             return Ok(0.0);
         }
-        let mut m = self.float_model.clone();
-        insert_qdq(&mut m, targets, self.scales)?;
-        let bytes = prost::Message::encode_to_vec(&m);
-        let loaded = load_model_bytes(std::path::Path::new("<sensitivity candidate>"), &bytes)?;
-        let session =
-            Session::new(&loaded, &SessionOptions { threads: self.threads, ..Default::default() })?;
+        let session = self.candidate(targets)?;
         let mut total = 0.0;
         for ((_, x), r) in self.held_out.iter().zip(&self.reference) {
-            let out = session.run_nchw(x.clone())?.inverse;
-            total += depth_abs_rel(r, &out);
+            let out = session.run_nchw(x.clone())?;
+            total += drift(r, &out, &scan_options())
+                .map_err(|e| crate::Error::Invalid(format!("sensitivity scan: {e}")))?
+                .abs_rel;
         }
         Ok(total / self.held_out.len().max(1) as f64)
     }
@@ -81,14 +145,17 @@ impl Scan<'_> {
         max_drift: f64,
         progress: &mut dyn FnMut(usize, usize),
     ) -> Result<(Vec<Target>, SensitivityReport)> {
-        let total_steps = targets.len();
+        let total_steps = targets.len() + 1;
+        let float_times = self.layer_times(&self.candidate(&[])?, targets)?;
+        let int8_times = self.layer_times(&self.candidate(targets)?, targets)?;
+        progress(1, total_steps);
         let mut per_layer = Vec::with_capacity(targets.len());
         for (i, t) in targets.iter().enumerate() {
-            per_layer.push(LayerDrift {
-                node: t.node.clone(),
-                drift: self.drift(std::slice::from_ref(t))?,
-            });
-            progress(i + 1, total_steps);
+            let drift = self.drift(std::slice::from_ref(t))?;
+            let int8_ms = int8_times.get(&t.node).copied().unwrap_or(0.0);
+            let float_ms = float_times.get(&t.node).copied().unwrap_or(0.0);
+            per_layer.push(LayerDrift { node: t.node.clone(), drift, int8_ms, float_ms });
+            progress(i + 2, total_steps);
         }
         per_layer.sort_by(|a, b| b.drift.total_cmp(&a.drift).then(a.node.cmp(&b.node)));
         let all_int8_drift = self.drift(targets)?;
@@ -103,12 +170,36 @@ impl Scan<'_> {
             kept_float.push(layer.node.clone());
             drift = self.drift(&kept)?;
         }
+        // Drifts do not add up, so the first pass overshoots: each layer it sent to float is
+        // tried back in int8, the costliest in float first, and stays int8 while the bound holds.
+        let mut restored = vec![];
+        if drift <= max_drift {
+            let cost = |l: &LayerDrift| l.float_ms - l.int8_ms;
+            let mut by_cost: Vec<&LayerDrift> = per_layer
+                .iter()
+                .filter(|l| kept_float.contains(&l.node) && cost(l) > MIN_COST_MS)
+                .collect();
+            by_cost.sort_by(|a, b| cost(b).total_cmp(&cost(a)).then(a.node.cmp(&b.node)));
+            for layer in by_cost {
+                let Some(t) = targets.iter().find(|t| t.node == layer.node) else { continue };
+                let mut trial = kept.clone();
+                trial.push(t.clone());
+                let d = self.drift(&trial)?;
+                if d <= max_drift {
+                    kept = trial;
+                    kept_float.retain(|n| n != &layer.node);
+                    restored.push(layer.node.clone());
+                    drift = d;
+                }
+            }
+        }
         let report = SensitivityReport {
             max_drift,
             held_out_frames: self.held_out.iter().map(|(n, _)| n.clone()).collect(),
             per_layer,
             all_int8_drift,
             kept_float,
+            restored_int8: restored,
             final_drift: drift,
             met: drift <= max_drift,
         };

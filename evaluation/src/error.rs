@@ -32,6 +32,17 @@ pub enum Error {
     Calibration(#[from] edge_depth_calibration::Error),
 }
 
+/// A metric's refusal is an invalid input here too.
+impl From<edge_depth_metrics::Error> for Error {
+    fn from(e: edge_depth_metrics::Error) -> Self {
+        match e {
+            edge_depth_metrics::Error::Invalid(reason) => Error::Invalid(reason),
+            edge_depth_metrics::Error::Runtime(e) => Error::Runtime(e),
+            edge_depth_metrics::Error::Format(e) => e.into(),
+        }
+    }
+}
+
 /// A dataset file's error is the same error here: the file and what is missing or wrong in it.
 impl From<edge_depth_formats::Error> for Error {
     fn from(e: edge_depth_formats::Error) -> Self {

@@ -14,7 +14,8 @@ pub mod evaluate;
 pub mod fuzzing;
 /// The KITTI raw layout and `gt_depths.npz`: the formats crate's, here where the evaluation uses them.
 pub use edge_depth_formats::kitti;
-pub mod metrics;
+/// The metric protocol: its own crate, which calibration's sensitivity scan shares.
+pub use edge_depth_metrics as metrics;
 pub mod middlebury;
 pub mod pictures;
 pub mod plot;

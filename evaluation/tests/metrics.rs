@@ -1,9 +1,9 @@
 //! Golden tests of the Monodepth2 metric protocol on inputs small enough to work out by hand.
 
+use edge_depth_eval::metrics::Error;
 use edge_depth_eval::metrics::{
     compute, drift, evaluate_image, garg_crop, metric_delta, EvalOptions, GtMap, Metrics,
 };
-use edge_depth_eval::Error;
 use edge_depth_runtime::postprocess::DepthMap;
 
 fn close(a: f64, b: f64, tol: f64) -> bool {

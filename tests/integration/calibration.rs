@@ -290,6 +290,9 @@ fn max_drift_keeps_the_most_sensitive_layers_float_until_the_target_is_met() {
     assert!(r.kept_float.is_empty() && r.met && r.all_int8_drift > 0.0, "{r:?}");
     assert_eq!(r.per_layer.len(), c.manifest.quantized_nodes.len());
     assert!(r.per_layer.windows(2).all(|w| w[0].drift >= w[1].drift), "most sensitive first");
+    // Every layer was timed in both plans on this CPU; the convolutions take measurable time.
+    assert!(r.per_layer.iter().all(|l| l.int8_ms >= 0.0 && l.float_ms >= 0.0));
+    assert!(r.per_layer.iter().filter(|l| l.int8_ms > 0.0 && l.float_ms > 0.0).count() > 40);
 
     let target = r.all_int8_drift / 3.0;
     let opts = CalibrationOptions {
@@ -307,31 +310,47 @@ fn max_drift_keeps_the_most_sensitive_layers_float_until_the_target_is_met() {
         s.kept_float.len()
     );
     assert!(s.met && s.final_drift <= target && !s.kept_float.is_empty(), "{s:?}");
-    // The layers kept float are the scan's most sensitive ones, in order, and the manifest says why.
-    let worst: Vec<&str> =
-        s.per_layer.iter().take(s.kept_float.len()).map(|l| l.node.as_str()).collect();
-    assert_eq!(s.kept_float.iter().map(|n| n.as_str()).collect::<Vec<_>>(), worst);
+    // The first pass sends the most sensitive layers to float; those still float, with those the
+    // second pass put back to int8, are the scan's most sensitive ones.
+    let first_pass: Vec<&str> = s
+        .per_layer
+        .iter()
+        .take(s.kept_float.len() + s.restored_int8.len())
+        .map(|l| l.node.as_str())
+        .collect();
+    let mut sent: Vec<&str> =
+        s.kept_float.iter().chain(&s.restored_int8).map(|n| n.as_str()).collect();
+    sent.sort();
+    let mut want = first_pass.clone();
+    want.sort();
+    assert_eq!(sent, want);
+    for node in &s.restored_int8 {
+        assert!(c.manifest.quantized_nodes.contains(node), "{node}");
+    }
     for node in &s.kept_float {
         assert!(!c.manifest.quantized_nodes.contains(node));
         assert!(
-            c.manifest
-                .excluded_nodes
-                .iter()
-                .any(|e| &e.node == node && e.reason.contains("sensitivity scan")),
+            c.manifest.excluded_nodes.iter().any(|e| &e.node == node
+                && e.reason.contains("sensitivity scan")
+                && e.reason.contains(" ms ")),
             "{node}"
         );
     }
-    // The written model measures what the scan said on the held-out frames.
+    // The written model measures what the scan said on the held-out frames, by the same metric.
     std::fs::write(&out, &c.model_bytes).unwrap();
     let fp32 = Session::load(&model, &SessionOptions::default()).unwrap();
     let mixed = Session::load(&out, &SessionOptions::default()).unwrap();
-    let held_out = images.join(format!("{}.png", s.held_out_frames[0]));
-    let frame = image::open(&held_out).unwrap().to_rgb8();
-    let a = fp32.infer(&frame).unwrap().inverse;
-    let b = mixed.infer(&frame).unwrap().inverse;
+    let mut total = 0.0;
+    for name in &s.held_out_frames {
+        let frame = image::open(images.join(format!("{name}.png"))).unwrap().to_rgb8();
+        let (a, b) = (fp32.infer(&frame).unwrap(), mixed.infer(&frame).unwrap());
+        total +=
+            edge_depth_metrics::drift(&a, &b, &cal::sensitivity::scan_options()).unwrap().abs_rel;
+    }
+    let measured = total / s.held_out_frames.len() as f64;
     assert!(
-        abs_rel(&a, &b) <= 4.0 * target,
-        "held-out drift {} vs target {target}",
-        abs_rel(&a, &b)
+        (measured - s.final_drift).abs() <= 1e-9 + 1e-6 * s.final_drift,
+        "held-out drift {measured} vs the scan's {}",
+        s.final_drift
     );
 }

@@ -60,12 +60,14 @@ fn every_quantized_layer_of_a_calibrated_model_runs_on_the_integer_kernels() {
     );
     // tract took the fused graph (no fallback to the unfused one).
     assert!(session.fused.fallback.is_none(), "{:?}", session.fused.fallback);
-    // The fusion blocks' input Relus are clamps in the next int8 conv's quantization.
+    // The fusion blocks' input Relus are clamps in the next int8 conv's quantization: a floor
+    // at the zero point for int8 codes (`_on_relu`), none at all for the uint8 codes with zero
+    // point 0 that a ReLU'd tensor gets by default (the lowest code is the clamp).
     assert!(session.fused.relus_into_conv >= 1, "{:?}", session.fused);
-    assert!(
-        kernels.iter().any(|k| k.op == "EdgeDepthInt8Conv" && k.kernel.ends_with("_on_relu")),
-        "{kernels:?}"
-    );
+    let floors =
+        kernels.iter().any(|k| k.op == "EdgeDepthInt8Conv" && k.kernel.ends_with("_on_relu"));
+    let zero_floor = c.manifest.tensors.iter().any(|t| t.dtype == "uint8" && t.zero_point == 0);
+    assert!(floors || zero_floor, "{kernels:?}");
     // The ViT blocks' layer norms are done by the product they feed, row by row.
     assert!(session.fused.layer_norms_into_matmul >= 4, "{:?}", session.fused);
     assert!(

@@ -22,6 +22,10 @@ pub struct CalibrateArgs {
     /// (KL) clipped badly (drift AbsRel 0.38 against 0.012, BENCHMARKS.md).
     #[arg(long, default_value = "mse")]
     pub method: String,
+    /// Activation codes: auto (uint8 with a zero point for mostly non-negative tensors, such as
+    /// ReLU and GELU outputs; int8 symmetric for the others) or symmetric (int8 everywhere).
+    #[arg(long, default_value = "auto")]
+    pub activations: String,
     /// Percentile of |x| for --method percentile.
     #[arg(long, default_value_t = 99.99)]
     pub percentile: f64,
@@ -52,6 +56,7 @@ pub fn calibrate(a: CalibrateArgs) -> Result<ExitCode> {
     use edge_depth_calibration as cal;
     let opts = cal::CalibrationOptions {
         method: a.method.parse()?,
+        activations: a.activations.parse()?,
         percentile: a.percentile,
         max_frames: a.frames,
         min_frames: a.min_frames,

@@ -17,7 +17,18 @@ use serde::{Deserialize, Serialize};
 
 pub use edge_depth_formats::GtMap;
 
-use crate::{Error, Result};
+/// Inputs a metric cannot score (sizes differ, no valid pixel, non-finite predictions).
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error("{0}")]
+    Invalid(String),
+    #[error(transparent)]
+    Runtime(#[from] edge_depth_runtime::Error),
+    #[error(transparent)]
+    Format(#[from] edge_depth_formats::Error),
+}
+
+pub type Result<T, E = Error> = std::result::Result<T, E>;
 
 /// The seven Monodepth2 error and accuracy figures.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]

@@ -1,0 +1,112 @@
+//! Int8 fidelity of the shipped trained model under the default calibration, by the protocol of
+//! the fidelity issue in small: street scenes rendered in KITTI layout, `calibrate` on the
+//! training drives, drift against fp32 on the held-out drives as `eval` scores it.
+
+use std::path::{Path, PathBuf};
+
+use edge_depth_calibration::{self as cal, range::ActivationScheme, Method};
+use edge_depth_eval::dataset::{DatasetSpec, GtSource};
+use edge_depth_eval::evaluate::{evaluate, parse_shifts, EvalConfig};
+use edge_depth_eval::metrics::Metrics;
+use edge_depth_eval::shift::style::StyleChoice;
+use edge_depth_models::{self as models, Config, Weights};
+use edge_depth_scenes::dataset::{write_dataset, DatasetConfig};
+
+fn trained_tiny(dir: &Path) -> PathBuf {
+    let weights = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/weights/tiny.safetensors");
+    let built =
+        models::build(&Config::tiny(), Weights::from_safetensors(&weights).unwrap(), "x").unwrap();
+    let path = dir.join("tiny-trained.onnx");
+    std::fs::write(&path, models::encode(&built.model)).unwrap();
+    path
+}
+
+fn calibrate(
+    fp32: &Path,
+    images: &str,
+    out: &Path,
+    scheme: ActivationScheme,
+    method: Method,
+) -> cal::Calibrated {
+    let opts =
+        cal::CalibrationOptions { activations: scheme, method, threads: 2, ..Default::default() };
+    let c = cal::calibrate(fp32, images, out, &opts, &mut |_, _, _| {}).unwrap();
+    std::fs::write(out, &c.model_bytes).unwrap();
+    c
+}
+
+/// Drift of `model` against `fp32` on the held-out drives (no texture shift).
+fn drift(model: &Path, fp32: &Path, root: &Path) -> Metrics {
+    let cfg = EvalConfig {
+        model: model.to_path_buf(),
+        reference: Some(fp32.to_path_buf()),
+        dataset: DatasetSpec::Kitti {
+            root: root.to_path_buf(),
+            split: root.join("test_files.txt"),
+            gt: GtSource::Velodyne,
+        },
+        shifts: parse_shifts("none").unwrap(),
+        threads: 2,
+        size: None,
+        style_model: None,
+        style: StyleChoice::Cycle,
+        max_frames: None,
+        attention: Default::default(),
+        pictures: None,
+    };
+    let report = evaluate(&cfg, &mut |_, _| {}).unwrap();
+    let row = report.rows.iter().find(|r| r.precision == "int8").expect("an int8 row");
+    row.drift.as_ref().unwrap().vs_reference
+}
+
+#[test]
+fn unsigned_codes_for_non_negative_tensors_cut_the_trained_models_drift() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("scenes");
+    let scenes = DatasetConfig {
+        train_sequences: 4,
+        frames_per_sequence: 4,
+        test_sequences: 2,
+        test_frames_per_sequence: 8,
+        seed: 7,
+        ..Default::default()
+    };
+    write_dataset(&scenes, &root, &|_, _| {}).unwrap();
+    let fp32 = trained_tiny(dir.path());
+    let images = format!("{}/*/*_drive_0*_sync/image_02/data/*.png", root.display());
+
+    let sym = dir.path().join("symmetric.onnx");
+    let auto = dir.path().join("auto.onnx");
+    let s = calibrate(&fp32, &images, &sym, ActivationScheme::Symmetric, Method::Mse).manifest;
+    let a = calibrate(&fp32, &images, &auto, ActivationScheme::Auto, Method::Mse).manifest;
+    assert!(s.tensors.iter().all(|t| t.dtype == "int8" && t.zero_point == 0));
+    // ReLU outputs (and the image, in [0, 1]) go unsigned with zero point 0, GELU outputs
+    // (min -0.17) with a small one; LayerNorm outputs stay symmetric int8.
+    let unsigned: Vec<_> = a.tensors.iter().filter(|t| t.dtype == "uint8").collect();
+    assert!(unsigned.len() >= 30, "{} of {} tensors uint8", unsigned.len(), a.tensors.len());
+    assert!(unsigned.iter().all(|t| -t.min <= 0.5 * t.max && (0..=255).contains(&t.zero_point)));
+    assert!(unsigned.iter().any(|t| t.min == 0.0 && t.zero_point == 0));
+    assert!(unsigned.iter().any(|t| t.min < 0.0 && t.zero_point > 0));
+    assert!(a.tensors.iter().any(|t| t.dtype == "int8" && t.name.contains("norm1")));
+    assert!(a.activation_scheme.contains("uint8"), "{}", a.activation_scheme);
+
+    let (ds, da) = (drift(&sym, &fp32, &root), drift(&auto, &fp32, &root));
+    eprintln!("drift abs_rel: symmetric {:.5}, auto {:.5}", ds.abs_rel, da.abs_rel);
+    assert!(da.abs_rel < 0.95 * ds.abs_rel, "auto {:?} vs symmetric {:?}", da, ds);
+    assert!(da.a1 >= 0.99, "{da:?}");
+
+    // Entropy (KL) calibration: it drifted 0.39-0.52 abs_rel here, clipping ReLU outputs to a
+    // tenth of their range because of their zeros and the input image because its histogram is
+    // a comb of 8-bit values. The zeros are left out of the search now, and the image falls back
+    // to mse, which the manifest says.
+    let entropy = dir.path().join("entropy.onnx");
+    let e = calibrate(&fp32, &images, &entropy, ActivationScheme::Auto, Method::Entropy).manifest;
+    let image = e.tensors.iter().find(|t| t.name == "image").unwrap();
+    assert!(image.note.as_deref().is_some_and(|n| n.contains("comb")), "{image:?}");
+    assert!(image.threshold > 0.9 * image.max, "{image:?}");
+    let relu = e.tensors.iter().find(|t| t.name == "level1.relu").unwrap();
+    assert!(relu.note.is_none() && relu.threshold > 0.5 * relu.max, "{relu:?}");
+    let de = drift(&entropy, &fp32, &root);
+    eprintln!("drift abs_rel: entropy {:.5}", de.abs_rel);
+    assert!(de.abs_rel < 3.0 * da.abs_rel && de.a1 >= 0.99, "{de:?}");
+}
