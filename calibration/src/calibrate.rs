@@ -28,6 +28,9 @@ pub struct CalibrationOptions {
     pub min_frames: usize,
     pub threads: usize,
     pub plan: PlanOptions,
+    /// Take each quantized convolution's mean output error on the calibration frames out of its
+    /// bias (see [`crate::bias`]): one more pass over the frames.
+    pub bias_correction: bool,
     /// Mixed precision by measurement: keep the most sensitive layers float until the drift
     /// against fp32 on held-out frames is at most this (mean depth AbsRel). See [`crate::sensitivity`].
     pub max_drift: Option<f64>,
@@ -44,6 +47,7 @@ impl Default for CalibrationOptions {
             threads: 1,
             plan: PlanOptions::default(),
             max_drift: None,
+            bias_correction: true,
         }
     }
 }
@@ -196,6 +200,30 @@ pub fn calibrate(
         });
     }
 
+    // Pass 3: per input channel, the mean of each corrected convolution's input and of its
+    // quantization error, now that the quantizers are known.
+    let mut bias_corrections = BTreeMap::new();
+    if opts.bias_correction {
+        let convs = crate::bias::conv_targets(&model.proto, &the_plan.targets);
+        let mut means: BTreeMap<String, crate::bias::ChannelMeans> = BTreeMap::new();
+        for (t, channels) in &convs {
+            means
+                .entry(t.activation.clone())
+                .or_insert_with(|| crate::bias::ChannelMeans::new(*channels));
+        }
+        for (k, (_, x)) in frames.iter().enumerate() {
+            let outs = session.run_all_outputs(x.clone())?;
+            for (i, name) in taps.iter().enumerate() {
+                let (Some(m), Some(values)) = (means.get_mut(name), outs.get(tap_index(i))) else {
+                    continue;
+                };
+                m.update(name, values, &quantizers[name])?;
+            }
+            progress(4, k + 1, n);
+        }
+        bias_corrections = crate::bias::corrections(&model.proto, &convs, &means)?;
+    }
+
     let mut the_plan = the_plan;
     let mut sensitivity = None;
     if let Some(max_drift) = opts.max_drift {
@@ -206,6 +234,7 @@ pub fn calibrate(
         let scan = crate::sensitivity::Scan {
             float_model: &model.proto,
             quantizers: &quantizers,
+            bias_corrections: &bias_corrections,
             held_out: &held_out,
             reference,
             threads: opts.threads,
@@ -237,7 +266,7 @@ pub fn calibrate(
         sensitivity = Some(report);
     }
     let mut quantized = model.proto.clone();
-    insert_qdq(&mut quantized, &the_plan.targets, &quantizers)?;
+    insert_qdq(&mut quantized, &the_plan.targets, &quantizers, &bias_corrections)?;
     let model_bytes = prost::Message::encode_to_vec(&quantized);
 
     // Frame hashes: files when the frames came from files, otherwise the names only.
@@ -278,6 +307,12 @@ pub fn calibrate(
             ),
         },
         weight_scheme: "int8, symmetric, per output channel".into(),
+        bias_corrected_nodes: the_plan
+            .targets
+            .iter()
+            .filter(|t| bias_corrections.contains_key(&t.node))
+            .map(|t| t.node.clone())
+            .collect(),
         quantized_nodes: the_plan.targets.iter().map(|t| t.node.clone()).collect(),
         excluded_nodes: the_plan.excluded,
         float_ops: the_plan.float_ops,

@@ -7,6 +7,7 @@
 //! Runtime and tract both load, plus a manifest of what was measured ([`manifest`]).
 //! [`fp16`] stores weights as IEEE half for a file half the size.
 
+pub mod bias;
 pub mod calibrate;
 pub mod error;
 pub mod fp16;

@@ -67,6 +67,9 @@ pub struct Manifest {
     pub calibration_frames: Vec<FileHash>,
     pub activation_scheme: String,
     pub weight_scheme: String,
+    /// Convolutions whose bias absorbed their mean quantization error (see `bias`).
+    #[serde(default)]
+    pub bias_corrected_nodes: Vec<String>,
     pub quantized_nodes: Vec<String>,
     pub excluded_nodes: Vec<Exclusion>,
     pub float_ops: BTreeMap<String, usize>,

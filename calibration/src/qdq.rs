@@ -33,7 +33,7 @@ fn int8_tensor(name: String, dims: Vec<i64>, v: &[i8]) -> TensorProto {
     }
 }
 
-fn f32_values(t: &TensorProto) -> Result<Vec<f32>> {
+pub(crate) fn f32_values(t: &TensorProto) -> Result<Vec<f32>> {
     if t.data_type != DataType::Float as i32 {
         return Err(Error::Invalid(format!("weight {} is not float32", t.name)));
     }
@@ -106,11 +106,13 @@ fn node(
     }
 }
 
-/// Rewrites `model` in place: `quantizers` maps activation names to their quantization.
+/// Rewrites `model` in place: `quantizers` maps activation names to their quantization,
+/// `bias_corrections` Conv nodes to the amount taken off each output channel's bias (see `bias`).
 pub fn insert_qdq(
     model: &mut ModelProto,
     targets: &[Target],
     quantizers: &BTreeMap<String, ActivationQuantizer>,
+    bias_corrections: &BTreeMap<String, Vec<f32>>,
 ) -> Result<()> {
     let g = model.graph.as_mut().ok_or_else(|| Error::Invalid("model has no graph".into()))?;
     let by_node: HashMap<&str, &Target> = targets.iter().map(|t| (t.node.as_str(), t)).collect();
@@ -188,6 +190,33 @@ pub fn insert_qdq(
             };
             n.input[0] = act_dq;
             n.input[1] = w_dq;
+            if let Some(corr) = bias_corrections.get(&n.name) {
+                let bias = match n.input.get(2).filter(|b| !b.is_empty()) {
+                    Some(b) => f32_values(weights.get(b).ok_or_else(|| {
+                        Error::Invalid(format!("bias {b} of {} is not an initializer", n.name))
+                    })?)?,
+                    None => vec![0.0; corr.len()],
+                };
+                if bias.len() != corr.len() {
+                    return Err(Error::Invalid(format!(
+                        "bias of {} has {} values for {} output channels",
+                        n.name,
+                        bias.len(),
+                        corr.len()
+                    )));
+                }
+                let name = format!("{}_bias_corrected", n.name);
+                let values: Vec<f32> = bias.iter().zip(corr).map(|(b, c)| b - c).collect();
+                new_inits.push(TensorProto {
+                    name: name.clone(),
+                    dims: vec![values.len() as i64],
+                    data_type: DataType::Float as i32,
+                    raw_data: values.iter().flat_map(|x| x.to_le_bytes()).collect(),
+                    ..Default::default()
+                });
+                n.input.resize(3, String::new());
+                n.input[2] = name;
+            }
         }
         new_nodes.push(n);
     }

@@ -73,6 +73,7 @@ pub fn scan_options() -> EvalOptions {
 pub(crate) struct Scan<'a> {
     pub float_model: &'a ModelProto,
     pub quantizers: &'a BTreeMap<String, crate::range::ActivationQuantizer>,
+    pub bias_corrections: &'a BTreeMap<String, Vec<f32>>,
     pub held_out: &'a [(String, Vec<f32>)],
     /// fp32 depth on the held-out frames.
     pub reference: Vec<DepthMap>,
@@ -83,7 +84,7 @@ impl Scan<'_> {
     /// A session of the model with exactly `targets` quantized.
     fn candidate(&self, targets: &[Target]) -> Result<Session> {
         let mut m = self.float_model.clone();
-        insert_qdq(&mut m, targets, self.quantizers)?;
+        insert_qdq(&mut m, targets, self.quantizers, self.bias_corrections)?;
         let bytes = prost::Message::encode_to_vec(&m);
         let loaded = load_model_bytes(std::path::Path::new("<sensitivity candidate>"), &bytes)?;
         Ok(Session::new(&loaded, &SessionOptions { threads: self.threads, ..Default::default() })?)

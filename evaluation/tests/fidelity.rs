@@ -89,6 +89,9 @@ fn unsigned_codes_for_non_negative_tensors_cut_the_trained_models_drift() {
     assert!(unsigned.iter().any(|t| t.min < 0.0 && t.zero_point > 0));
     assert!(a.tensors.iter().any(|t| t.dtype == "int8" && t.name.contains("norm1")));
     assert!(a.activation_scheme.contains("uint8"), "{}", a.activation_scheme);
+    // Every plain convolution's bias absorbed its mean quantization error.
+    assert!(a.bias_corrected_nodes.len() >= 60, "{}", a.bias_corrected_nodes.len());
+    assert!(a.bias_corrected_nodes.iter().all(|n| a.quantized_nodes.contains(n)));
 
     let (ds, da) = (drift(&sym, &fp32, &root), drift(&auto, &fp32, &root));
     eprintln!("drift abs_rel: symmetric {:.5}, auto {:.5}", ds.abs_rel, da.abs_rel);

@@ -26,6 +26,10 @@ pub struct CalibrateArgs {
     /// ReLU and GELU outputs; int8 symmetric for the others) or symmetric (int8 everywhere).
     #[arg(long, default_value = "auto")]
     pub activations: String,
+    /// Leave the convolutions' biases as they are (by default each absorbs its mean
+    /// quantization error on the calibration frames).
+    #[arg(long)]
+    pub no_bias_correction: bool,
     /// Percentile of |x| for --method percentile.
     #[arg(long, default_value_t = 99.99)]
     pub percentile: f64,
@@ -63,6 +67,7 @@ pub fn calibrate(a: CalibrateArgs) -> Result<ExitCode> {
         threads: a.threads,
         plan: cal::plan::PlanOptions { exclude: a.exclude.clone(), quantize_head: a.quantize_head },
         max_drift: a.max_drift,
+        bias_correction: !a.no_bias_correction,
     };
     if !(0.0..=100.0).contains(&a.percentile) {
         bail!("--percentile {} is not within 0..100", a.percentile);
@@ -78,7 +83,11 @@ pub fn calibrate(a: CalibrateArgs) -> Result<ExitCode> {
     }
     let pb = progress_bar(None, false);
     let result = cal::calibrate(&a.model, &a.images, &a.out, &opts, &mut |pass, done, total| {
-        let what = if pass == 3 { "sensitivity scan: layer" } else { "frame" };
+        let what = match pass {
+            3 => "sensitivity scan: layer",
+            4 => "bias correction: frame",
+            _ => "frame",
+        };
         pb.set_message(format!("pass {pass}: {what} {done}/{total}"));
         pb.tick();
     });
