@@ -22,6 +22,8 @@ use crate::{Error, Result};
 #[derive(Debug, Clone)]
 pub struct EvalConfig {
     pub model: PathBuf,
+    /// Score only ground truth below the maximum depth on uncropped sets too (`EvalOptions`).
+    pub gt_below_max: bool,
     /// The fp32 model drift is measured against; without it there is no drift.
     pub reference: Option<PathBuf>,
     pub dataset: DatasetSpec,
@@ -94,6 +96,7 @@ fn same_file(a: &Path, b: &Path) -> bool {
 /// on a missing dataset file or model; a frame that cannot be decoded is skipped and listed.
 pub fn evaluate(cfg: &EvalConfig, progress: &mut dyn FnMut(usize, usize)) -> Result<Report> {
     let mut data = dataset::open(&cfg.dataset)?;
+    data.options.gt_below_max |= cfg.gt_below_max;
     if let Some(n) = cfg.max_frames {
         data.samples.truncate(n);
     }

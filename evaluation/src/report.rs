@@ -94,8 +94,16 @@ impl Report {
         let p = &self.protocol;
         let _ = writeln!(
             s,
-            "\nProtocol: depth {}..{} m, Garg crop {}, median scaling {}.\n",
-            p.min_depth, p.max_depth, p.garg_crop, p.median_scaling
+            "\nProtocol: depth {}..{} m, Garg crop {}, median scaling {}{}.\n",
+            p.min_depth,
+            p.max_depth,
+            p.garg_crop,
+            p.median_scaling,
+            if p.gt_below_max && !p.garg_crop {
+                ", ground truth below the maximum only"
+            } else {
+                ""
+            }
         );
         let _ = writeln!(s, "## Against ground truth\n\n| dataset | shift | precision | frames |{HEAD}\n|---|---|---|---|{RULE}");
         for r in &self.rows {

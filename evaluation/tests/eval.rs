@@ -45,6 +45,7 @@ fn config(
     shifts: &str,
 ) -> EvalConfig {
     EvalConfig {
+        gt_below_max: false,
         model: model.to_path_buf(),
         reference: reference.map(Path::to_path_buf),
         dataset,

@@ -35,15 +35,15 @@ fn calibrate(
     c
 }
 
-/// Drift of `model` against `fp32` on the held-out drives (no texture shift).
-fn drift(model: &Path, fp32: &Path, root: &Path) -> Metrics {
-    let cfg = EvalConfig {
+fn config(model: &Path, root: &Path, gt: GtSource, gt_below_max: bool) -> EvalConfig {
+    EvalConfig {
+        gt_below_max,
         model: model.to_path_buf(),
-        reference: Some(fp32.to_path_buf()),
+        reference: None,
         dataset: DatasetSpec::Kitti {
             root: root.to_path_buf(),
             split: root.join("test_files.txt"),
-            gt: GtSource::Velodyne,
+            gt,
         },
         shifts: parse_shifts("none").unwrap(),
         threads: 2,
@@ -53,6 +53,14 @@ fn drift(model: &Path, fp32: &Path, root: &Path) -> Metrics {
         max_frames: None,
         attention: Default::default(),
         pictures: None,
+    }
+}
+
+/// Drift of `model` against `fp32` on the held-out drives (no texture shift).
+fn drift(model: &Path, fp32: &Path, root: &Path) -> Metrics {
+    let cfg = EvalConfig {
+        reference: Some(fp32.to_path_buf()),
+        ..config(model, root, GtSource::Velodyne, false)
     };
     let report = evaluate(&cfg, &mut |_, _| {}).unwrap();
     let row = report.rows.iter().find(|r| r.precision == "int8").expect("an int8 row");
@@ -73,6 +81,20 @@ fn unsigned_codes_for_non_negative_tensors_cut_the_trained_models_drift() {
     };
     write_dataset(&scenes, &root, &|_, _| {}).unwrap();
     let fp32 = trained_tiny(dir.path());
+    // The dense maps scored by Monodepth2's uncropped protocol and by the training script's rule
+    // (ground truth below 80 m only): PyTorch's 0.156 on the full held-out set is the second
+    // (BENCHMARKS.md), and both come from one set of depth maps here.
+    let score = |below: bool| {
+        let r =
+            evaluate(&config(&fp32, &root, GtSource::Benchmark, below), &mut |_, _| {}).unwrap();
+        r.rows[0].gt.unwrap()
+    };
+    let (all, below) = (score(false), score(true));
+    eprintln!(
+        "fp32 dense abs_rel: every gt > 0 {:.4}, gt below 80 m {:.4}",
+        all.abs_rel, below.abs_rel
+    );
+    assert!(below.abs_rel < all.abs_rel && below.abs_rel > 0.5 * all.abs_rel, "{below:?} {all:?}");
     let images = format!("{}/*/*_drive_0*_sync/image_02/data/*.png", root.display());
 
     let sym = dir.path().join("symmetric.onnx");

@@ -347,3 +347,21 @@ fn split_mean_is_per_image() {
     .unwrap();
     assert!(close(Metrics::mean(&[a.metrics, b.metrics]).abs_rel, 0.5, 1e-12));
 }
+
+#[test]
+fn ground_truth_beyond_the_maximum_counts_in_monodepth2s_uncropped_protocol_only() {
+    // The same maps scored two ways: Monodepth2's uncropped splits keep every gt > 0 (the far
+    // pixels score against a prediction clamped to 80 m); the training script's held-out metric
+    // (`models/train/train.py`) keeps 1e-3 < gt < 80 only.
+    let gt = GtMap::new("far", 4, 1, vec![10.0, 20.0, 90.0, 100.0]).unwrap();
+    let pred = DepthMap::new(4, 1, vec![0.1, 0.05, 1.0 / 80.0, 1.0 / 80.0]).unwrap();
+    let plain = EvalOptions { median_scaling: false, ..no_crop() };
+    let all = evaluate_image(&gt, &pred, &plain).unwrap();
+    let below = evaluate_image(&gt, &pred, &EvalOptions { gt_below_max: true, ..plain }).unwrap();
+    assert_eq!((all.valid, below.valid), (4, 2));
+    assert!(close(all.metrics.abs_rel, (10.0 / 90.0 + 20.0 / 100.0) / 4.0, 1e-6), "{:?}", all);
+    assert!(below.metrics.abs_rel < 1e-6, "{below:?}");
+    // With the crop the bound applies anyway.
+    let cropped = EvalOptions { median_scaling: false, ..EvalOptions::default() };
+    assert_eq!(cropped, EvalOptions { gt_below_max: false, ..cropped });
+}

@@ -143,11 +143,22 @@ pub struct EvalOptions {
     pub garg_crop: bool,
     /// Per-image median scaling (monocular models); when false the ratio is 1.
     pub median_scaling: bool,
+    /// Without the crop, score only `min < gt < max` too (the rule of `models/train/train.py`,
+    /// whose held-out figures therefore leave out ground truth at 80 m and beyond); Monodepth2's
+    /// uncropped splits keep every `gt > 0`. No effect with `garg_crop`, which bounds anyway.
+    #[serde(default)]
+    pub gt_below_max: bool,
 }
 
 impl Default for EvalOptions {
     fn default() -> Self {
-        EvalOptions { min_depth: 1e-3, max_depth: 80.0, garg_crop: true, median_scaling: true }
+        EvalOptions {
+            min_depth: 1e-3,
+            max_depth: 80.0,
+            garg_crop: true,
+            median_scaling: true,
+            gt_below_max: false,
+        }
     }
 }
 
@@ -257,7 +268,7 @@ pub fn evaluate_image(
     let mut pred = Vec::new();
     for i in region(w, h, opts.garg_crop) {
         let g = gt_depth.depth[i];
-        let ok = if opts.garg_crop { g > lo && g < hi } else { g > 0.0 };
+        let ok = if opts.garg_crop || opts.gt_below_max { g > lo && g < hi } else { g > 0.0 };
         if ok {
             gt.push(g);
             pred.push(pred_depth(inv[i]));

@@ -16,7 +16,7 @@ pub mod weights;
 pub use config::{Config, Encoder};
 pub use error::{Error, Result};
 pub use graph::Counts;
-pub use weights::Weights;
+pub use weights::{InputNormalisation, Weights};
 
 use tract_onnx::pb::ModelProto;
 
@@ -44,6 +44,7 @@ pub struct BuiltModel {
 /// Builds `config` with `weights`; `weights_label` goes into the metadata (e.g. `seed:42`).
 pub fn build(config: &Config, weights: Weights, weights_label: &str) -> Result<BuiltModel> {
     config.validate()?;
+    let input = weights.input.clone();
     let mut b = layers::Builder { g: graph::Graph::default(), w: weights };
     monoformer::build(&mut b, config);
     let layers::Builder { g, w: mut weights } = b;
@@ -53,9 +54,10 @@ pub fn build(config: &Config, weights: Weights, weights_label: &str) -> Result<B
     let config_json = serde_json::to_string(config).map_err(|e| Error::Config(e.to_string()))?;
     let metadata = vec![
         (meta::CONFIG.to_string(), config_json),
-        // MonoFormer's inference takes RGB in [0, 1] without normalisation.
-        (meta::MEAN.to_string(), "0,0,0".to_string()),
-        (meta::STD.to_string(), "1,1,1".to_string()),
+        // MonoFormer's inference takes RGB in [0, 1] without normalisation; weights trained
+        // otherwise say so (`Weights::input`).
+        (meta::MEAN.to_string(), triple(&input.mean)),
+        (meta::STD.to_string(), triple(&input.std)),
         (meta::WEIGHTS.to_string(), weights_label.to_string()),
         (meta::PARAMETERS.to_string(), counts.parameters.to_string()),
         (meta::MACS.to_string(), counts.macs.to_string()),
@@ -64,6 +66,10 @@ pub fn build(config: &Config, weights: Weights, weights_label: &str) -> Result<B
     ];
     let model = g.into_model(&format!("monoformer_{}", config.name), metadata);
     Ok(BuiltModel { model, counts, config: config.clone(), recorded })
+}
+
+fn triple(v: &[f32; 3]) -> String {
+    v.iter().map(|x| x.to_string()).collect::<Vec<_>>().join(",")
 }
 
 /// Encodes a model to ONNX protobuf bytes.

@@ -49,9 +49,95 @@ enum Source {
     },
 }
 
+/// How the network's input was prepared in training: `(rgb / 255 - mean) / std` per channel.
+/// It belongs to the weights (a network trained on ImageNet-normalised input sees a shifted
+/// distribution without it), so it travels with them into the built model's metadata.
+#[derive(Debug, Clone, PartialEq)]
+pub struct InputNormalisation {
+    pub mean: [f32; 3],
+    pub std: [f32; 3],
+    /// Where it was read from, for messages and the model's metadata.
+    pub source: String,
+}
+
+impl Default for InputNormalisation {
+    /// MonoFormer's own inference: RGB in [0, 1], no normalisation.
+    fn default() -> Self {
+        InputNormalisation { mean: [0.0; 3], std: [1.0; 3], source: "default".into() }
+    }
+}
+
+/// Metadata keys of a safetensors file (and fields of its recipe) that carry the normalisation.
+pub const MEAN_KEY: &str = "edge_depth.mean";
+pub const STD_KEY: &str = "edge_depth.std";
+
+fn parse_triple(text: &str) -> Option<[f32; 3]> {
+    let v: Vec<f32> = text.split(',').map(|t| t.trim().parse().ok()).collect::<Option<_>>()?;
+    <[f32; 3]>::try_from(v).ok().filter(|a| a.iter().all(|x| x.is_finite()))
+}
+
+/// The normalisation of a checkpoint: its own metadata (`edge_depth.mean` / `edge_depth.std`),
+/// else its training recipe beside it (`<stem>.recipe.json`, field `input`), else the default.
+fn normalisation_of(
+    path: &Path,
+    metadata: Option<&std::collections::HashMap<String, String>>,
+) -> Result<InputNormalisation> {
+    let bad = |where_: &Path, reason: String| Error::Safetensors { path: where_.into(), reason };
+    if let Some(m) = metadata {
+        match (m.get(MEAN_KEY), m.get(STD_KEY)) {
+            (None, None) => {}
+            (Some(mean), Some(std)) => {
+                let (Some(mean), Some(std)) = (parse_triple(mean), parse_triple(std)) else {
+                    return Err(bad(
+                        path,
+                        format!("metadata {MEAN_KEY}/{STD_KEY} are not three numbers each"),
+                    ));
+                };
+                return checked(
+                    InputNormalisation { mean, std, source: "safetensors metadata".into() },
+                    path,
+                );
+            }
+            _ => {
+                return Err(bad(path, format!("metadata has only one of {MEAN_KEY} and {STD_KEY}")))
+            }
+        }
+    }
+    let recipe = path.with_extension("recipe.json");
+    if !recipe.is_file() {
+        return Ok(InputNormalisation::default());
+    }
+    let text = std::fs::read_to_string(&recipe)
+        .map_err(|e| Error::Io { path: recipe.clone(), source: e })?;
+    let v: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| bad(&recipe, format!("not JSON: {e}")))?;
+    let Some(input) = v.get("input") else { return Ok(InputNormalisation::default()) };
+    let triple = |key: &str| -> Option<[f32; 3]> {
+        let a = input.get(key)?.as_array()?;
+        let v: Vec<f32> = a.iter().map(|x| x.as_f64().map(|f| f as f32)).collect::<Option<_>>()?;
+        <[f32; 3]>::try_from(v).ok()
+    };
+    let (Some(mean), Some(std)) = (triple("mean"), triple("std")) else {
+        return Err(bad(&recipe, "field input needs mean and std, three numbers each".into()));
+    };
+    checked(InputNormalisation { mean, std, source: format!("{}", recipe.display()) }, &recipe)
+}
+
+fn checked(n: InputNormalisation, path: &Path) -> Result<InputNormalisation> {
+    if n.std.iter().any(|&s| !(s.is_finite() && s > 0.0)) || n.mean.iter().any(|m| !m.is_finite()) {
+        return Err(Error::Safetensors {
+            path: path.into(),
+            reason: format!("input normalisation mean {:?} std {:?} is not usable", n.mean, n.std),
+        });
+    }
+    Ok(n)
+}
+
 /// Hands out weights by checkpoint key and checks, at the end, that the checkpoint and the graph
 /// agree exactly.
 pub struct Weights {
+    /// How inputs were prepared when these weights were trained.
+    pub input: InputNormalisation,
     source: Source,
     requested: BTreeSet<String>,
     missing: Vec<String>,
@@ -92,6 +178,16 @@ pub fn write_safetensors(
     tensors: &[(String, Vec<usize>, Vec<f32>)],
     prefix: &str,
 ) -> Result<()> {
+    write_safetensors_with_metadata(path, tensors, prefix, None)
+}
+
+/// [`write_safetensors`] with header metadata (e.g. [`MEAN_KEY`] / [`STD_KEY`]).
+pub fn write_safetensors_with_metadata(
+    path: &Path,
+    tensors: &[(String, Vec<usize>, Vec<f32>)],
+    prefix: &str,
+    metadata: Option<std::collections::HashMap<String, String>>,
+) -> Result<()> {
     let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
         .iter()
         .map(|(k, s, v)| {
@@ -106,7 +202,7 @@ pub fn write_safetensors(
                 .map_err(|e| Error::Safetensors { path: path.into(), reason: e.to_string() })
         })
         .collect::<Result<Vec<_>>>()?;
-    let data = safetensors::tensor::serialize(views, &None)
+    let data = safetensors::tensor::serialize(views, &metadata)
         .map_err(|e| Error::Safetensors { path: path.into(), reason: e.to_string() })?;
     std::fs::write(path, data).map_err(|e| Error::Io { path: path.into(), source: e })
 }
@@ -123,6 +219,7 @@ fn fnv1a(s: &str) -> u64 {
 impl Weights {
     pub fn seeded(seed: u64) -> Self {
         Weights {
+            input: InputNormalisation::default(),
             source: Source::Seeded(seed),
             requested: BTreeSet::new(),
             missing: vec![],
@@ -135,6 +232,9 @@ impl Weights {
         let bytes = std::fs::read(path).map_err(|e| Error::Io { path: path.into(), source: e })?;
         let bad = |reason: String| Error::Safetensors { path: path.into(), reason };
         let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| bad(e.to_string()))?;
+        let (_, header) =
+            safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| bad(e.to_string()))?;
+        let input = normalisation_of(path, header.metadata().as_ref())?;
         let mut tensors = BTreeMap::new();
         for (name, view) in st.tensors() {
             let data = view.data();
@@ -170,6 +270,7 @@ impl Weights {
             tensors.insert(key, (view.shape().to_vec(), values));
         }
         Ok(Weights {
+            input,
             source: Source::Checkpoint { path: path.into(), tensors },
             requested: BTreeSet::new(),
             missing: vec![],
@@ -180,6 +281,7 @@ impl Weights {
     /// Seeded weights that are also kept, so the builder's exact checkpoint can be written out.
     pub fn recording(seed: u64) -> Self {
         Weights {
+            input: InputNormalisation::default(),
             source: Source::Recording { seed, tensors: vec![] },
             requested: BTreeSet::new(),
             missing: vec![],

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import torch
+from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
 
@@ -23,7 +24,9 @@ def main():
     if overflow:
         sys.exit(f"ship: {src}: tensors overflow half precision: {overflow}")
     tmp = dst.with_suffix(dst.suffix + ".tmp")
-    save_file(half, str(tmp), metadata={"source": src.name, "precision": "float16 (rounded from the float32 training result)"})
+    with safe_open(str(src), framework="pt") as f:
+        carried = {k: v for k, v in (f.metadata() or {}).items() if k.startswith("edge_depth.")}
+    save_file(half, str(tmp), metadata={"source": src.name, "precision": "float16 (rounded from the float32 training result)", **carried})
     os.chmod(tmp, 0o644)
     os.replace(tmp, dst)
     print(f"wrote {dst} ({dst.stat().st_size / 1e6:.1f} MB, {len(half)} tensors, largest relative rounding {worst:.1e})")

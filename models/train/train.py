@@ -39,11 +39,14 @@ import torch.nn.functional as F
 from safetensors.torch import load_file, save_file
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from data import load_frames, network_input  # noqa: E402
+from data import IMAGENET_MEAN, IMAGENET_STD, load_frames, network_input  # noqa: E402
 from monoformer import MonoFormer, checkpoint_tensors, init_like_builder, parameter_count  # noqa: E402
 
 SILOG_LAMBDA = 0.85
 SKY_WEIGHT = 0.5
+# The input normalisation of every frame (data.network_input), in the checkpoint's metadata:
+# `edge-depth models build` writes it into the model, and the runtime prepares frames with it.
+INPUT_METADATA = {"edge_depth.mean": ",".join(map(str, IMAGENET_MEAN)), "edge_depth.std": ",".join(map(str, IMAGENET_STD))}
 MIN_INVERSE = 1e-3  # 1 km: the depth a zero output is clamped to inside the loss
 
 
@@ -214,16 +217,17 @@ def main():
             print(f"held-out: abs_rel {m['abs_rel']:.4f} rmse {m['rmse']:.3f} a1 {m['a1']:.4f}", flush=True)
             log.write(json.dumps({"eval": m}) + "\n")
             log.flush()
-            save_file(checkpoint_tensors(model.eval()), str(a.out / f"{a.config}.safetensors"))
+            save_file(checkpoint_tensors(model.eval()), str(a.out / f"{a.config}.safetensors"), metadata=INPUT_METADATA)
             model.train()
 
     model.eval()
     weights = a.out / f"{a.config}.safetensors"
-    save_file(checkpoint_tensors(model), str(weights))
+    save_file(checkpoint_tensors(model), str(weights), metadata=INPUT_METADATA)
     manifest = a.data / "scenes.json"
     recipe = {
         "config": cfg,
         "arguments": {k: str(v) if isinstance(v, Path) else v for k, v in vars(a).items()},
+        "input": {"mean": list(IMAGENET_MEAN), "std": list(IMAGENET_STD), "note": "(rgb / 255 - mean) / std, as data.network_input prepared every training frame"},
         "loss": {"silog_lambda": SILOG_LAMBDA, "sky_weight": SKY_WEIGHT, "min_inverse": MIN_INVERSE},
         "data": {
             "root": str(a.data),

@@ -66,3 +66,60 @@ fn garbage_checkpoint_is_a_clear_error() {
     let err = Weights::from_safetensors(&path).err().expect("must fail");
     assert!(err.to_string().contains("junk.safetensors"), "{err}");
 }
+
+#[test]
+fn the_input_normalisation_travels_from_the_weights_into_the_model_and_the_session() {
+    use edge_depth_runtime::session::{Session, SessionOptions};
+    let dir = tempfile::tempdir().unwrap();
+    let tensors = tiny_checkpoint();
+    let meta = |m: &models::BuiltModel, key: &str| {
+        m.model.metadata_props.iter().find(|p| p.key == key).map(|p| p.value.clone()).unwrap()
+    };
+    let build = |path: &std::path::Path| {
+        Weights::from_safetensors(path).map(|w| models::build(&Config::tiny(), w, "x").unwrap())
+    };
+    // In the file's own metadata (what models/train/train.py writes).
+    let with_meta = dir.path().join("trained.safetensors");
+    let imagenet = std::collections::HashMap::from([
+        (weights::MEAN_KEY.to_string(), "0.485,0.456,0.406".to_string()),
+        (weights::STD_KEY.to_string(), "0.229, 0.224, 0.225".to_string()),
+    ]);
+    weights::write_safetensors_with_metadata(&with_meta, &tensors, "", Some(imagenet)).unwrap();
+    let built = build(&with_meta).unwrap();
+    assert_eq!(meta(&built, "edge_depth.mean"), "0.485,0.456,0.406");
+    assert_eq!(meta(&built, "edge_depth.std"), "0.229,0.224,0.225");
+    let onnx = dir.path().join("trained.onnx");
+    std::fs::write(&onnx, models::encode(&built.model)).unwrap();
+    let session = Session::load(&onnx, &SessionOptions::default()).unwrap();
+    assert_eq!(session.preprocess.mean, [0.485, 0.456, 0.406]);
+    assert_eq!(session.preprocess.std, [0.229, 0.224, 0.225]);
+
+    // In the training recipe beside the file (the shipped model: models/weights/tiny.recipe.json).
+    let plain = dir.path().join("plain.safetensors");
+    weights::write_safetensors(&plain, &tensors, "").unwrap();
+    assert_eq!(
+        meta(&build(&plain).unwrap(), "edge_depth.mean"),
+        "0,0,0",
+        "MonoFormer's own default"
+    );
+    let recipe = dir.path().join("plain.recipe.json");
+    std::fs::write(&recipe, r#"{"input": {"mean": [0.5, 0.5, 0.5], "std": [0.25, 0.5, 1.0]}}"#)
+        .unwrap();
+    let built = build(&plain).unwrap();
+    assert_eq!(meta(&built, "edge_depth.mean"), "0.5,0.5,0.5");
+    assert_eq!(meta(&built, "edge_depth.std"), "0.25,0.5,1");
+
+    // Broken descriptions are errors naming the file, never a silent default.
+    std::fs::write(&recipe, r#"{"input": {"mean": [0.5, 0.5]}}"#).unwrap();
+    let err = build(&plain).err().unwrap().to_string();
+    assert!(err.contains("plain.recipe.json") && err.contains("mean and std"), "{err}");
+    std::fs::write(&recipe, r#"{"input": {"mean": [0, 0, 0], "std": [1, 0, 1]}}"#).unwrap();
+    let err = build(&plain).err().unwrap().to_string();
+    assert!(err.contains("plain.recipe.json") && err.contains("not usable"), "{err}");
+    let half = dir.path().join("half.safetensors");
+    let only_mean =
+        std::collections::HashMap::from([(weights::MEAN_KEY.to_string(), "0,0,0".to_string())]);
+    weights::write_safetensors_with_metadata(&half, &tensors, "", Some(only_mean)).unwrap();
+    let err = build(&half).err().unwrap().to_string();
+    assert!(err.contains("half.safetensors") && err.contains("only one of"), "{err}");
+}

@@ -70,9 +70,17 @@ fn runtime_preprocessing_is_the_one_training_used() {
     let expected = read_f32(&golden.join("photo_input.f32"));
     // A PNG: JPEG decoders (PIL's libjpeg, the image crate) differ by a few levels.
     let img = image::open(samples_dir().join("street/drive9002_0010.png")).unwrap().to_rgb8();
-    let cfg = Config::tiny();
-    let ours = Preprocess::imagenet(cfg.width, cfg.height).to_nchw(&img);
+    // The session of the model built from the shipped weights, as every command makes it: its
+    // ImageNet normalisation comes from the weights' recipe. (Models built with no normalisation
+    // fed the trained network unnormalised frames: 0.184 abs_rel on the held-out scenes where
+    // PyTorch measured 0.156.)
+    let dir = tempfile::tempdir().unwrap();
+    let session =
+        Session::load(&trained_tiny_onnx(dir.path()), &SessionOptions::default()).unwrap();
+    let ours = session.preprocess.to_nchw(&img);
     // PyTorch's bilinear (half-pixel, no antialias) and ours differ only in float rounding.
     let diff = max_abs_diff(&ours, &expected);
     assert!(diff <= 1e-5, "preprocessing differs from training's by {diff:e}");
+    let explicit = Preprocess::imagenet(Config::tiny().width, Config::tiny().height).to_nchw(&img);
+    assert_eq!(ours, explicit);
 }

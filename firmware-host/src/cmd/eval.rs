@@ -34,6 +34,10 @@ pub struct EvalArgs {
     /// Comma-separated: none, watercolor, pencil, style.
     #[arg(long, default_value = "none")]
     pub shift: String,
+    /// With --gt benchmark (no crop): score only ground truth below 80 m, as the training
+    /// script's held-out figures do (Monodepth2's uncropped splits keep every depth > 0).
+    #[arg(long)]
+    pub gt_below_max: bool,
     /// Style transfer: `cycle` or a style index 0..25.
     #[arg(long, default_value = "cycle")]
     pub style: String,
@@ -74,6 +78,7 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
         other => bail!("--dataset {other:?}: expected kitti, folder or middlebury"),
     };
     let cfg = EvalConfig {
+        gt_below_max: a.gt_below_max,
         model: a.model.clone(),
         reference: a.reference.clone(),
         dataset,
