@@ -29,7 +29,8 @@ pub struct CalibrationOptions {
     pub threads: usize,
     pub plan: PlanOptions,
     /// Take each quantized convolution's mean output error on the calibration frames out of its
-    /// bias (see [`crate::bias`]): one more pass over the frames.
+    /// bias (see [`crate::bias`]): one more pass over the frames. Off by default: on the trained
+    /// tiny model it moved drift by -0.0002..+0.0007 abs_rel (BENCHMARKS.md), no consistent gain.
     pub bias_correction: bool,
     /// Mixed precision by measurement: keep the most sensitive layers float until the drift
     /// against fp32 on held-out frames is at most this (mean depth AbsRel). See [`crate::sensitivity`].
@@ -47,7 +48,7 @@ impl Default for CalibrationOptions {
             threads: 1,
             plan: PlanOptions::default(),
             max_drift: None,
-            bias_correction: true,
+            bias_correction: false,
         }
     }
 }

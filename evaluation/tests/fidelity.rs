@@ -30,7 +30,16 @@ fn calibrate(
 ) -> cal::Calibrated {
     let opts =
         cal::CalibrationOptions { activations: scheme, method, threads: 2, ..Default::default() };
-    let c = cal::calibrate(fp32, images, out, &opts, &mut |_, _, _| {}).unwrap();
+    calibrate_with(fp32, images, out, &opts)
+}
+
+fn calibrate_with(
+    fp32: &Path,
+    images: &str,
+    out: &Path,
+    opts: &cal::CalibrationOptions,
+) -> cal::Calibrated {
+    let c = cal::calibrate(fp32, images, out, opts, &mut |_, _, _| {}).unwrap();
     std::fs::write(out, &c.model_bytes).unwrap();
     c
 }
@@ -111,14 +120,35 @@ fn unsigned_codes_for_non_negative_tensors_cut_the_trained_models_drift() {
     assert!(unsigned.iter().any(|t| t.min < 0.0 && t.zero_point > 0));
     assert!(a.tensors.iter().any(|t| t.dtype == "int8" && t.name.contains("norm1")));
     assert!(a.activation_scheme.contains("uint8"), "{}", a.activation_scheme);
-    // Every plain convolution's bias absorbed its mean quantization error.
-    assert!(a.bias_corrected_nodes.len() >= 60, "{}", a.bias_corrected_nodes.len());
-    assert!(a.bias_corrected_nodes.iter().all(|n| a.quantized_nodes.contains(n)));
+    assert!(a.bias_corrected_nodes.is_empty(), "bias correction is opt-in");
 
     let (ds, da) = (drift(&sym, &fp32, &root), drift(&auto, &fp32, &root));
     eprintln!("drift abs_rel: symmetric {:.5}, auto {:.5}", ds.abs_rel, da.abs_rel);
     assert!(da.abs_rel < 0.95 * ds.abs_rel, "auto {:?} vs symmetric {:?}", da, ds);
     assert!(da.a1 >= 0.99, "{da:?}");
+
+    // Bias correction (opt-in): every plain convolution's bias absorbs its mean error, written
+    // as a new initializer the Conv reads; the file runs and drifts about as much.
+    let corrected = dir.path().join("corrected.onnx");
+    let opts = cal::CalibrationOptions { bias_correction: true, threads: 2, ..Default::default() };
+    let c = calibrate_with(&fp32, &images, &corrected, &opts);
+    let b = &c.manifest;
+    assert!(b.bias_corrected_nodes.len() >= 60, "{}", b.bias_corrected_nodes.len());
+    assert!(b.bias_corrected_nodes.iter().all(|n| b.quantized_nodes.contains(n)));
+    let proto: tract_onnx::pb::ModelProto = prost::Message::decode(&c.model_bytes[..]).unwrap();
+    let reads = proto
+        .graph
+        .unwrap()
+        .node
+        .iter()
+        .filter(|n| {
+            n.op_type == "Conv" && n.input.get(2).is_some_and(|b| b.ends_with("_bias_corrected"))
+        })
+        .count();
+    assert_eq!(reads, b.bias_corrected_nodes.len());
+    let db = drift(&corrected, &fp32, &root);
+    eprintln!("drift abs_rel: bias-corrected {:.5}", db.abs_rel);
+    assert!(db.abs_rel < 1.25 * da.abs_rel && db.a1 >= 0.99, "{db:?} vs {da:?}");
 
     // Entropy (KL) calibration: it drifted 0.39-0.52 abs_rel here, clipping ReLU outputs to a
     // tenth of their range because of their zeros and the input image because its histogram is

@@ -26,10 +26,10 @@ pub struct CalibrateArgs {
     /// ReLU and GELU outputs; int8 symmetric for the others) or symmetric (int8 everywhere).
     #[arg(long, default_value = "auto")]
     pub activations: String,
-    /// Leave the convolutions' biases as they are (by default each absorbs its mean
-    /// quantization error on the calibration frames).
+    /// Let each quantized convolution's bias absorb its mean quantization error on the
+    /// calibration frames (one more pass; measured no consistent gain on the trained model).
     #[arg(long)]
-    pub no_bias_correction: bool,
+    pub bias_correction: bool,
     /// Percentile of |x| for --method percentile.
     #[arg(long, default_value_t = 99.99)]
     pub percentile: f64,
@@ -67,7 +67,7 @@ pub fn calibrate(a: CalibrateArgs) -> Result<ExitCode> {
         threads: a.threads,
         plan: cal::plan::PlanOptions { exclude: a.exclude.clone(), quantize_head: a.quantize_head },
         max_drift: a.max_drift,
-        bias_correction: !a.no_bias_correction,
+        bias_correction: a.bias_correction,
     };
     if !(0.0..=100.0).contains(&a.percentile) {
         bail!("--percentile {} is not within 0..100", a.percentile);
