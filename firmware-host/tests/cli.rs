@@ -296,9 +296,28 @@ fn info_reports_counts_and_bench_reports_json() {
     assert!(info["parameters"].as_u64().unwrap() > 1_000_000);
     assert!(info["gflops"].as_f64().unwrap() > 0.0);
     assert!(info["op_histogram"]["Conv"].as_u64().unwrap() > 20);
+    assert_eq!(info["normalisation"]["mean"], serde_json::json!([0.0, 0.0, 0.0]));
     let o = edge_depth(&["info", model.to_str().unwrap()]);
     let text = String::from_utf8_lossy(&o.stdout);
     assert!(text.contains("parameters:") && text.contains("GFLOPs"), "{text}");
+    assert!(text.contains("frames:     RGB / 255, not normalised"), "{text}");
+    // The shipped weights were trained on ImageNet-normalised frames: the built model says so.
+    let weights = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/weights/tiny.safetensors");
+    let trained = dir.path().join("trained.onnx");
+    let o = edge_depth(&[
+        "models",
+        "build",
+        "--config",
+        "tiny",
+        "--weights",
+        weights.to_str().unwrap(),
+        "--out",
+        trained.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = edge_depth(&["info", trained.to_str().unwrap()]);
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(text.contains("mean [0.485, 0.456, 0.406]) / std [0.229, 0.224, 0.225]"), "{text}");
 
     let o = edge_depth(&[
         "bench",

@@ -52,6 +52,8 @@ pub fn info(a: InfoArgs) -> Result<ExitCode> {
     };
     if a.json {
         let mut v = serde_json::to_value(&info)?;
+        let (mean, std) = model.normalisation()?;
+        v["normalisation"] = serde_json::json!({ "mean": mean, "std": std });
         if let Some(s) = &session {
             v["kernels"] = serde_json::to_value(s.kernels())?;
             v["int8_layers"] = serde_json::to_value(&s.int8)?;
@@ -70,6 +72,12 @@ pub fn info(a: InfoArgs) -> Result<ExitCode> {
     writeln!(out, "precision:  {}", info.precision)?;
     for i in &info.inputs {
         writeln!(out, "input:      {} {}", i.name, i.shape)?;
+    }
+    let (mean, std) = model.normalisation()?;
+    if mean == [0.0; 3] && std == [1.0; 3] {
+        writeln!(out, "frames:     RGB / 255, not normalised")?;
+    } else {
+        writeln!(out, "frames:     (RGB / 255 - mean {mean:?}) / std {std:?}")?;
     }
     for o in &info.outputs {
         writeln!(out, "output:     {} {}", o.name, o.shape)?;
