@@ -105,6 +105,19 @@ pub fn micro_monoformer() -> Result<Vec<u8>, edge_depth_models::Error> {
     Ok(edge_depth_models::encode(&built.model))
 }
 
+/// A weights file: the safetensors header and tensors, and the input normalisation in its
+/// metadata (no recipe beside the name used here).
+pub fn safetensors(data: &[u8]) {
+    let path = std::path::Path::new("fuzz-input.safetensors");
+    let _ = edge_depth_models::Weights::from_safetensors_bytes(path, data);
+}
+
+/// A training recipe's `input` field.
+pub fn recipe(data: &[u8]) {
+    let path = std::path::Path::new("fuzz-input.recipe.json");
+    let _ = edge_depth_models::weights::recipe_normalisation(path, data);
+}
+
 /// One fuzz target: arbitrary bytes in, no panic out.
 pub type Target = fn(&[u8]);
 
@@ -124,6 +137,8 @@ pub const TARGETS: &[(&str, Target)] = &[
     ("velodyne", eval::velodyne),
     ("split", eval::split),
     ("budgets", eval::budgets),
+    ("safetensors", safetensors),
+    ("recipe", recipe),
 ];
 
 /// The target called `name`.

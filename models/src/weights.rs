@@ -107,20 +107,36 @@ fn normalisation_of(
     if !recipe.is_file() {
         return Ok(InputNormalisation::default());
     }
-    let text = std::fs::read_to_string(&recipe)
-        .map_err(|e| Error::Io { path: recipe.clone(), source: e })?;
+    let size = std::fs::metadata(&recipe)
+        .map_err(|e| Error::Io { path: recipe.clone(), source: e })?
+        .len();
+    if size > MAX_RECIPE_BYTES {
+        return Err(bad(&recipe, format!("{size} bytes: a recipe is at most {MAX_RECIPE_BYTES}")));
+    }
+    let text = std::fs::read(&recipe).map_err(|e| Error::Io { path: recipe.clone(), source: e })?;
+    Ok(recipe_normalisation(&recipe, &text)?.unwrap_or_default())
+}
+
+/// A training recipe is a small JSON file; anything larger is refused before it is read.
+pub const MAX_RECIPE_BYTES: u64 = 1 << 20;
+
+/// The `input` field of a training recipe (`{"input": {"mean": [..3], "std": [..3]}}`), if it
+/// has one; `recipe` names the file in errors.
+pub fn recipe_normalisation(recipe: &Path, text: &[u8]) -> Result<Option<InputNormalisation>> {
+    let bad = |reason: String| Error::Safetensors { path: recipe.into(), reason };
     let v: serde_json::Value =
-        serde_json::from_str(&text).map_err(|e| bad(&recipe, format!("not JSON: {e}")))?;
-    let Some(input) = v.get("input") else { return Ok(InputNormalisation::default()) };
+        serde_json::from_slice(text).map_err(|e| bad(format!("not JSON: {e}")))?;
+    let Some(input) = v.get("input") else { return Ok(None) };
     let triple = |key: &str| -> Option<[f32; 3]> {
         let a = input.get(key)?.as_array()?;
         let v: Vec<f32> = a.iter().map(|x| x.as_f64().map(|f| f as f32)).collect::<Option<_>>()?;
         <[f32; 3]>::try_from(v).ok()
     };
     let (Some(mean), Some(std)) = (triple("mean"), triple("std")) else {
-        return Err(bad(&recipe, "field input needs mean and std, three numbers each".into()));
+        return Err(bad("field input needs mean and std, three numbers each".into()));
     };
-    checked(InputNormalisation { mean, std, source: format!("{}", recipe.display()) }, &recipe)
+    checked(InputNormalisation { mean, std, source: format!("{}", recipe.display()) }, recipe)
+        .map(Some)
 }
 
 fn checked(n: InputNormalisation, path: &Path) -> Result<InputNormalisation> {
@@ -230,10 +246,16 @@ impl Weights {
     /// Reads every tensor of a safetensors file as f32 (f32, f16, bf16 and f64 are accepted).
     pub fn from_safetensors(path: &Path) -> Result<Self> {
         let bytes = std::fs::read(path).map_err(|e| Error::Io { path: path.into(), source: e })?;
+        Self::from_safetensors_bytes(path, &bytes)
+    }
+
+    /// [`Weights::from_safetensors`] on the file's bytes; `path` names it in errors and locates
+    /// its recipe.
+    pub fn from_safetensors_bytes(path: &Path, bytes: &[u8]) -> Result<Self> {
         let bad = |reason: String| Error::Safetensors { path: path.into(), reason };
-        let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| bad(e.to_string()))?;
+        let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| bad(e.to_string()))?;
         let (_, header) =
-            safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| bad(e.to_string()))?;
+            safetensors::SafeTensors::read_metadata(bytes).map_err(|e| bad(e.to_string()))?;
         let input = normalisation_of(path, header.metadata().as_ref())?;
         let mut tensors = BTreeMap::new();
         for (name, view) in st.tensors() {

@@ -116,6 +116,13 @@ fn the_input_normalisation_travels_from_the_weights_into_the_model_and_the_sessi
     std::fs::write(&recipe, r#"{"input": {"mean": [0, 0, 0], "std": [1, 0, 1]}}"#).unwrap();
     let err = build(&plain).err().unwrap().to_string();
     assert!(err.contains("plain.recipe.json") && err.contains("not usable"), "{err}");
+    let big = format!(
+        "{{\"input\": {{\"mean\": [0, 0, 0], \"std\": [1, 1, 1]}}, \"pad\": \"{}\"}}",
+        "x".repeat(1 << 20)
+    );
+    std::fs::write(&recipe, big).unwrap();
+    let err = build(&plain).err().unwrap().to_string();
+    assert!(err.contains("plain.recipe.json") && err.contains("a recipe is at most"), "{err}");
     let half = dir.path().join("half.safetensors");
     let only_mean =
         std::collections::HashMap::from([(weights::MEAN_KEY.to_string(), "0,0,0".to_string())]);
