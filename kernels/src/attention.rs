@@ -7,6 +7,8 @@
 //! the AVX-512 kernel goes further with 32 rows against chunks of 128 keys and an online softmax.
 
 use crate::isa::{Isa, Width};
+#[cfg(target_arch = "aarch64")]
+use crate::neon::attention as neon;
 use crate::parallel::{self, SharedMut};
 #[cfg(target_arch = "x86_64")]
 use crate::{avx2::attention as avx2, avx512::attention as avx512};
@@ -370,6 +372,10 @@ impl Attention {
             (AttentionPrecision::F32, Width::Avx512) => "avx512_softmax_attention_f32",
             #[cfg(target_arch = "x86_64")]
             (AttentionPrecision::F32, Width::Avx2) => "avx2_softmax_attention_f32",
+            #[cfg(target_arch = "aarch64")]
+            (AttentionPrecision::F32, Width::Baseline) if neon::takes(s) => {
+                "neon_softmax_attention_f32"
+            }
             (AttentionPrecision::F32, Width::Baseline) => "fused_softmax_attention_f32",
         };
         format!("{kernel} {}x({}x{} . {}x{}) . {}x{}", s.batch, s.n, s.dk, s.dk, s.m, s.m, s.dv)
@@ -423,6 +429,8 @@ impl Attention {
             Width::Avx512 => avx512::WIDE_ROWS,
             #[cfg(target_arch = "x86_64")]
             Width::Avx2 => avx2::AVX2_ROWS,
+            #[cfg(target_arch = "aarch64")]
+            Width::Baseline if neon::takes(&shape) => neon::NEON_ROWS,
             Width::Baseline => ROWS,
         };
         let blocks = n.div_ceil(block_rows);
@@ -464,6 +472,20 @@ impl Attention {
                         // SAFETY: the family was checked at construction.
                         unsafe {
                             avx2::block_avx2(
+                                &shape, scale, a, b, v, out, rows, scores, acc, queries,
+                            )
+                        };
+                    }
+                    #[cfg(target_arch = "aarch64")]
+                    Width::Baseline if neon::takes(&shape) => {
+                        let (scores, acc, queries) = s.buffers(
+                            neon::NEON_ROWS * neon::NEON_KEY_CHUNK,
+                            neon::NEON_ROWS * dv,
+                            neon::NEON_ROWS * dk,
+                        );
+                        // SAFETY: NEON is baseline on aarch64; `takes` holds.
+                        unsafe {
+                            neon::block_neon(
                                 &shape, scale, a, b, v, out, rows, scores, acc, queries,
                             )
                         };

@@ -681,20 +681,30 @@ impl QConv2d {
         dst: &mut [u32],
     ) {
         let taps = self.tap_bytes.len();
-        let last = pixel_base.len() - 1;
-        let word = |i: usize| {
-            let b = &blocked[4 * i..4 * i + 4];
-            u32::from_ne_bytes([b[0], b[1], b[2], b[3]])
-        };
+        let first = tile * self.tile;
+        let inside =
+            &pixel_base[first.min(pixel_base.len())..(first + self.tile).min(pixel_base.len())];
+        let last = *pixel_base.last().expect("a convolution has pixels") as usize;
+        // One bounds check for the whole panel instead of one per word: the largest word read
+        // is the last channel group's plane, the last pixel (bases grow with the pixel) and
+        // the largest tap.
+        let max_tap = self.tap_bytes.iter().max().map_or(0, |&b| b / 4);
+        let max_word = (self.channel_groups - 1) * self.plane_words + last + max_tap;
+        assert!(4 * (max_word + 1) <= blocked.len(), "gather panel past the blocked input");
+        assert!(dst.len() >= self.channel_groups * taps * self.tile);
+        // SAFETY: every index below is at most `max_word`, checked above.
+        let word =
+            |i: usize| unsafe { (blocked.as_ptr().add(4 * i) as *const u32).read_unaligned() };
         for cg in 0..self.channel_groups {
             let plane = cg * self.plane_words;
             for t in 0..taps {
-                let tap = self.tap_bytes[t] / 4;
+                let offset = plane + self.tap_bytes[t] / 4;
                 let run = &mut dst[(cg * taps + t) * self.tile..][..self.tile];
-                for (j, d) in run.iter_mut().enumerate() {
-                    let p = (tile * self.tile + j).min(last);
-                    *d = word(plane + pixel_base[p] as usize + tap);
+                let (run_inside, run_past) = run.split_at_mut(inside.len());
+                for (d, &base) in run_inside.iter_mut().zip(inside) {
+                    *d = word(offset + base as usize);
                 }
+                run_past.fill(word(offset + last));
             }
         }
     }

@@ -45,7 +45,43 @@ pub struct Bilinear {
     col_lo: Vec<u32>,
     col_hi: Vec<u32>,
     col_w: Vec<f32>,
+    /// `Some((w_even, w_odd))` when the columns double (ow = 2 iw, as every upsampling in
+    /// MonoFormer's decoder does): inside the row, output 2i blends inputs i-1 and i by w_even
+    /// and 2i+1 blends i and i+1 by w_odd, a pattern that vectorises where the gather does not.
+    doubled: Option<(f32, f32)>,
     pub isa: Isa,
+}
+
+/// The doubling pattern of `Bilinear::doubled`, read off the column taps themselves (so the
+/// fast path computes exactly what the taps say), or None.
+fn doubling(iw: usize, lo: &[u32], hi: &[u32], w: &[f32]) -> Option<(f32, f32)> {
+    if iw < 3 || lo.len() != 2 * iw {
+        return None;
+    }
+    let (we, wo) = (w[2], w[3]);
+    (1..iw - 1)
+        .all(|i| {
+            let (e, o) = (2 * i, 2 * i + 1);
+            (lo[e], hi[e], w[e]) == ((i - 1) as u32, i as u32, we)
+                && (lo[o], hi[o], w[o]) == (i as u32, (i + 1) as u32, wo)
+        })
+        .then_some((we, wo))
+}
+
+/// The column blend of a doubling resize: the interior pairs from three shifted views of the
+/// row (contiguous loads, interleaved stores), the four edge columns from their taps.
+#[inline(always)]
+fn blend_doubled(k: &Bilinear, vertical: &[f32], out: &mut [f32], we: f32, wo: f32) {
+    let iw = k.input.1;
+    let (a, b, c) = (&vertical[..iw - 2], &vertical[1..iw - 1], &vertical[2..iw]);
+    for (((o, &a), &b), &c) in out[2..2 * iw - 2].chunks_exact_mut(2).zip(a).zip(b).zip(c) {
+        o[0] = a + we * (b - a);
+        o[1] = b + wo * (c - b);
+    }
+    for j in [0, 1, 2 * iw - 2, 2 * iw - 1] {
+        let (a, b) = (vertical[k.col_lo[j] as usize], vertical[k.col_hi[j] as usize]);
+        out[j] = a + k.col_w[j] * (b - a);
+    }
 }
 
 /// Output row `oy` of one plane: the two input rows it reads blended vertically (contiguous,
@@ -65,6 +101,9 @@ fn row<const GATHER: bool>(
     let (a, b) = (&x[y0 * iw..(y0 + 1) * iw], &x[y1 * iw..(y1 + 1) * iw]);
     for ((v, &a), &b) in vertical[..iw].iter_mut().zip(a).zip(b) {
         *v = a + wy * (b - a);
+    }
+    if let Some((we, wo)) = k.doubled {
+        return blend_doubled(k, vertical, out, we, wo);
     }
     #[cfg(target_arch = "x86_64")]
     if GATHER {
@@ -164,14 +203,18 @@ impl Bilinear {
             return err(format!("resize: input width {} too large", input.1));
         }
         let cols = taps(input.1, output.1, mode);
+        let col_lo: Vec<u32> = cols.iter().map(|c| c.0 as u32).collect();
+        let col_hi: Vec<u32> = cols.iter().map(|c| c.1 as u32).collect();
+        let col_w: Vec<f32> = cols.iter().map(|c| c.2).collect();
         Ok(Bilinear {
             channels,
             input,
             output,
             rows: taps(input.0, output.0, mode),
-            col_lo: cols.iter().map(|c| c.0 as u32).collect(),
-            col_hi: cols.iter().map(|c| c.1 as u32).collect(),
-            col_w: cols.iter().map(|c| c.2).collect(),
+            doubled: doubling(input.1, &col_lo, &col_hi, &col_w),
+            col_lo,
+            col_hi,
+            col_w,
             isa,
         })
     }
@@ -229,6 +272,36 @@ impl Bilinear {
             #[cfg(target_arch = "x86_64")]
             Width::Avx2 => unsafe { rows_avx2(self, x, oys, vertical, out) },
             Width::Baseline => rows::<false>(self, x, oys, vertical, out),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The doubling path gives the gather's results to the bit, and is taken exactly where the
+    /// columns double.
+    #[test]
+    fn doubling_columns_match_the_taps_bit_for_bit() {
+        for (iw, mode, doubles) in [
+            (3, CoordinateMode::HalfPixel, true),
+            (4, CoordinateMode::HalfPixel, true),
+            (17, CoordinateMode::HalfPixel, true),
+            (160, CoordinateMode::HalfPixel, true),
+            (2, CoordinateMode::HalfPixel, false),
+            (17, CoordinateMode::AlignCorners, false),
+        ] {
+            let (c, ih) = (2, 5);
+            let fast = Bilinear::new(c, (ih, iw), (2 * ih, 2 * iw), mode, Isa::Portable).unwrap();
+            assert_eq!(fast.doubled.is_some(), doubles, "width {iw} {mode:?}");
+            let gather = Bilinear { doubled: None, ..fast.clone() };
+            let x: Vec<f32> =
+                (0..c * ih * iw).map(|i| ((i * 7919) % 101) as f32 * 0.37 - 9.0).collect();
+            let (mut a, mut b) = (vec![0f32; c * 4 * ih * iw], vec![0f32; c * 4 * ih * iw]);
+            fast.run(&x, &mut a, 1).unwrap();
+            gather.run(&x, &mut b, 1).unwrap();
+            assert!(a.iter().zip(&b).all(|(p, q)| p.to_bits() == q.to_bits()), "width {iw}");
         }
     }
 }

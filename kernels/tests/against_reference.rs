@@ -608,6 +608,9 @@ fn fused_attention_matches_the_materialised_softmax() {
         (3, 9, 70, 16, 130),
         (1, 100, 3, 257, 8),
         (1, 70, 16, 700, 40),
+        // Position attention's dk 1; 3 and 5 vectors of 4 columns; key and row remainders.
+        (1, 25, 1, 130, 12),
+        (1, 7, 5, 6, 20),
     ];
     for (batch, n, dk, m, dv) in shapes {
         let s = AttentionShape { batch, n, dk, m, dv };
@@ -644,6 +647,15 @@ fn fused_attention_matches_the_materialised_softmax() {
     }
     for isa in Isa::ALL.into_iter().filter(|i| !i.is_supported()) {
         assert!(Attention::f32(isa).unwrap_err().0.contains("do not run on this CPU"));
+    }
+    // On aarch64 every family's f32 attention is the NEON block where V's columns make whole
+    // vectors, and the plain one elsewhere (both checked above).
+    #[cfg(target_arch = "aarch64")]
+    for isa in Isa::supported() {
+        let k = Attention::f32(isa).unwrap();
+        let shape = |dv| AttentionShape { batch: 1, n: 4, dk: 2, m: 4, dv };
+        assert!(k.kernel_name(&shape(8)).starts_with("neon_softmax_attention_f32"), "{isa}");
+        assert!(k.kernel_name(&shape(70)).starts_with("fused_softmax_attention_f32"), "{isa}");
     }
 }
 

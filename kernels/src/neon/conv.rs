@@ -27,6 +27,8 @@ impl QConv2d {
             Panels::Direct => Vec::new(),
         };
         let gather_tap_zero = [0usize];
+        let (corrections, scales, biases) =
+            (&self.corrections[..co], &self.scales[..co], &self.bias[..co]);
         let mut start = tiles.start;
         while start < tiles.end {
             let group = start..(start + NEON_TILE_GROUP).min(tiles.end);
@@ -60,17 +62,18 @@ impl QConv2d {
                             weights,
                         ),
                     };
+                    // Sliced once per tile: the loops below then carry no bounds checks.
+                    let stores = &self.stores[tile * NV..][..NV];
                     for (m, acc_row) in acc.iter().enumerate() {
                         let o = block * MR + m;
                         if o >= co {
                             break;
                         }
-                        let corr = vdupq_n_s32(self.corrections[o]);
-                        let scale = vdupq_n_f32(self.scales[o]);
-                        let bias = vdupq_n_f32(self.bias[o]);
+                        let corr = vdupq_n_s32(corrections[o]);
+                        let scale = vdupq_n_f32(scales[o]);
+                        let bias = vdupq_n_f32(biases[o]);
                         let dst = out.0.add(o * out_plane);
-                        for (v, &a) in acc_row.iter().enumerate() {
-                            let (mask, off) = self.stores[tile * NV + v];
+                        for (&a, &(mask, off)) in acc_row.iter().zip(stores) {
                             if mask != 0 {
                                 let y = dequantize(a, corr, scale, bias);
                                 let y = if self.relu { relu(y) } else { y };

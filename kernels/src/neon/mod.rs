@@ -13,6 +13,7 @@
 pub(crate) const MATMUL_EPILOGUE: crate::isa::Epilogue =
     crate::isa::Epilogue { gelu: false, residual: false };
 
+pub(crate) mod attention;
 mod conv;
 mod linear;
 

@@ -1,0 +1,321 @@
+//! The NEON attention block (f32): the AVX2 plan on 4-lane registers. 24 query rows against
+//! the keys in chunks of 128 with an online softmax; register blocks of 4 rows x 16 columns for
+//! both products, the context taking 4 keys per step with by-lane `fmla` (4 probability
+//! registers, one per row, hold 4 keys each), V streamed once per 24 rows.
+//!
+//! NEON is baseline on aarch64, so this is the float attention of every aarch64 family.
+
+use std::arch::aarch64::*;
+
+use crate::attention::{exp_nonpositive, AttentionShape, Fused, EXP_FLUSH};
+
+/// Query rows per block (six register blocks of `NEON_RB` rows).
+pub(crate) const NEON_ROWS: usize = 24;
+/// Rows per register block: 4 rows x 4 vectors of accumulators are 16 of the 32 registers,
+/// leaving 4 for a key's V row (or K row) and 4 for the rows' probabilities (or queries).
+const NEON_RB: usize = 4;
+/// Keys per chunk: the chunk's scores (24 x 128 floats, 12 KiB) stay in L1.
+pub(crate) const NEON_KEY_CHUNK: usize = 128;
+
+/// True when the block takes this shape: whole 4-lane vectors across V's columns.
+pub(crate) fn takes(shape: &AttentionShape) -> bool {
+    shape.dv.is_multiple_of(4)
+}
+
+/// The exponential's constants, made once per block. Each passes through an empty `asm!` so
+/// the compiler cannot see its value: otherwise it rebuilds every constant with a `dup` inside
+/// the loop (measured: 39 instructions per 4 exponentials, 15 of them `dup`s).
+struct ExpConstants {
+    lower: float32x4_t,
+    flush: float32x4_t,
+    round: float32x4_t,
+    round_bits: int32x4_t,
+    log2_e: float32x4_t,
+    ln2_hi: float32x4_t,
+    ln2_lo: float32x4_t,
+    poly: [float32x4_t; 8],
+}
+
+#[inline(always)]
+unsafe fn opaque(x: float32x4_t) -> float32x4_t {
+    let mut x = x;
+    std::arch::asm!("/* {x:v} */", x = inout(vreg) x, options(pure, nomem, nostack, preserves_flags));
+    x
+}
+
+impl ExpConstants {
+    #[inline(always)]
+    unsafe fn new() -> Self {
+        const ROUND: f32 = 12_582_912.0;
+        let c = |x: f32| opaque(vdupq_n_f32(x));
+        ExpConstants {
+            lower: c(-87.0),
+            flush: c(EXP_FLUSH),
+            round: c(ROUND),
+            round_bits: vreinterpretq_s32_f32(c(ROUND)),
+            log2_e: c(std::f32::consts::LOG2_E),
+            ln2_hi: c(0.693_145_75),
+            ln2_lo: c(1.428_606_8e-6),
+            poly: [
+                c(1.0 / 5040.0),
+                c(1.0 / 720.0),
+                c(1.0 / 120.0),
+                c(1.0 / 24.0),
+                c(1.0 / 6.0),
+                c(0.5),
+                c(1.0),
+                c(1.0),
+            ],
+        }
+    }
+}
+
+/// e^x for x <= 0 on 4 lanes, the range reduction and polynomial of `exp_nonpositive`.
+#[inline(always)]
+unsafe fn exp4(x: float32x4_t, k: &ExpConstants) -> float32x4_t {
+    let x = vmaxq_f32(x, k.lower);
+    let shifted = vfmaq_f32(k.round, x, k.log2_e);
+    let n = vsubq_f32(shifted, k.round);
+    let n_bits = vsubq_s32(vreinterpretq_s32_f32(shifted), k.round_bits);
+    // vfmsq_f32(a, b, c) = a - b * c.
+    let r = vfmsq_f32(vfmsq_f32(x, n, k.ln2_hi), n, k.ln2_lo);
+    let mut p = k.poly[0];
+    for &c in &k.poly[1..] {
+        p = vfmaq_f32(c, p, r);
+    }
+    let e = vreinterpretq_f32_s32(vaddq_s32(vreinterpretq_s32_f32(p), vshlq_n_s32::<23>(n_bits)));
+    // Below the flush bound (and for a NaN) the result is 0, as in the scalar form.
+    vreinterpretq_f32_u32(vandq_u32(vreinterpretq_u32_f32(e), vcgeq_f32(x, k.flush)))
+}
+
+/// 16 floats from `src`, of which only the first `left` are read (the rest are 0).
+#[inline(always)]
+unsafe fn load16(src: *const f32, left: usize) -> [float32x4_t; 4] {
+    if left >= 16 {
+        return std::array::from_fn(|q| vld1q_f32(src.add(4 * q)));
+    }
+    let mut padded = [0f32; 16];
+    std::ptr::copy_nonoverlapping(src, padded.as_mut_ptr(), left);
+    std::array::from_fn(|q| vld1q_f32(padded.as_ptr().add(4 * q)))
+}
+
+/// Scores of RN query rows against 16 keys: `s[i] = sum_k q[i][k] * b[k][j..j + 16]`, k
+/// innermost; keys past `left` are stored as -inf (their exponential is then 0).
+#[inline(always)]
+unsafe fn scores<const RN: usize>(
+    dk: usize,
+    m: usize,
+    queries: *const f32,
+    brow0: *const f32,
+    left: usize,
+    dst: *mut f32,
+) {
+    let mut s = [[vdupq_n_f32(0.0); 4]; RN];
+    for k in 0..dk {
+        let bk = load16(brow0.add(k * m), left);
+        for (i, si) in s.iter_mut().enumerate() {
+            let q = *queries.add(i * dk + k);
+            for (sq, &b) in si.iter_mut().zip(&bk) {
+                *sq = vfmaq_n_f32(*sq, b, q);
+            }
+        }
+    }
+    for (i, si) in s.iter().enumerate() {
+        let row = dst.add(i * NEON_KEY_CHUNK);
+        for (q, &v) in si.iter().enumerate() {
+            vst1q_f32(row.add(4 * q), v);
+        }
+        for j in left.min(16)..16 {
+            *row.add(j) = f32::NEG_INFINITY;
+        }
+    }
+}
+
+/// The context of RN rows over one chunk of keys, NV vectors of 4 columns:
+/// `acc[i] += sum_j p[i][j] v[j]`, the accumulators in registers for the whole chunk.
+#[inline(always)]
+unsafe fn context<const RN: usize, const NV: usize>(
+    chunk: usize,
+    dv: usize,
+    probs: *const f32,
+    v0: *const f32,
+    acc: *mut f32,
+) {
+    let mut c = [[vdupq_n_f32(0.0); NV]; RN];
+    for (i, ci) in c.iter_mut().enumerate() {
+        for (q, cq) in ci.iter_mut().enumerate() {
+            *cq = vld1q_f32(acc.add(i * dv + 4 * q));
+        }
+    }
+    let step = |c: &mut [[float32x4_t; NV]; RN], j: usize, p: &[float32x4_t; RN]| {
+        // Key j + L of every row: lane L of its probability register.
+        macro_rules! key {
+            ($l:literal) => {{
+                let vrow = v0.add((j + $l) * dv);
+                let vj: [float32x4_t; NV] = std::array::from_fn(|q| vld1q_f32(vrow.add(4 * q)));
+                for (ci, &pi) in c.iter_mut().zip(p) {
+                    for (cq, &vq) in ci.iter_mut().zip(&vj) {
+                        *cq = vfmaq_laneq_f32::<$l>(*cq, vq, pi);
+                    }
+                }
+            }};
+        }
+        key!(0);
+        key!(1);
+        key!(2);
+        key!(3);
+    };
+    let whole = chunk - chunk % 4;
+    for j in (0..whole).step_by(4) {
+        let p: [float32x4_t; RN] =
+            std::array::from_fn(|i| vld1q_f32(probs.add(i * NEON_KEY_CHUNK + j)));
+        step(&mut c, j, &p);
+    }
+    for j in whole..chunk {
+        let vrow = v0.add(j * dv);
+        let vj: [float32x4_t; NV] = std::array::from_fn(|q| vld1q_f32(vrow.add(4 * q)));
+        for (i, ci) in c.iter_mut().enumerate() {
+            let p = *probs.add(i * NEON_KEY_CHUNK + j);
+            for (cq, &vq) in ci.iter_mut().zip(&vj) {
+                *cq = vfmaq_n_f32(*cq, vq, p);
+            }
+        }
+    }
+    for (i, ci) in c.iter().enumerate() {
+        for (q, &cq) in ci.iter().enumerate() {
+            vst1q_f32(acc.add(i * dv + 4 * q), cq);
+        }
+    }
+}
+
+/// Calls `$f::<RN>` (or `$f::<RN, NV>`) for run-time counts, so that every register block has a
+/// constant size and its accumulators stay in registers.
+macro_rules! with_rows {
+    ($rn:expr, $f:ident::<_ $(, $nv:literal)?>($($arg:expr),*)) => {
+        match $rn {
+            4 => $f::<4 $(, $nv)?>($($arg),*),
+            3 => $f::<3 $(, $nv)?>($($arg),*),
+            2 => $f::<2 $(, $nv)?>($($arg),*),
+            _ => $f::<1 $(, $nv)?>($($arg),*),
+        }
+    };
+}
+
+/// One row's chunk of scores (`vectors` x 4, -inf past the keys) -> softmax numerators in
+/// place, against the running maximum and sum, the row's context so far rescaled when the
+/// maximum grows. Not inlined: alone, its 16 constants and temporaries fit in registers (inlined
+/// into the block they were spilled, 36 instructions per 4 exponentials).
+#[inline(never)]
+unsafe fn softmax_chunk(
+    srow: *mut f32,
+    vectors: usize,
+    row_max: &mut f32,
+    row_sum: &mut f32,
+    acc_row: *mut f32,
+    dv: usize,
+) {
+    let mut vmax = vdupq_n_f32(f32::NEG_INFINITY);
+    for q in 0..vectors {
+        vmax = vmaxq_f32(vmax, vld1q_f32(srow.add(4 * q)));
+    }
+    let max = vmaxvq_f32(vmax).max(*row_max);
+    if max > *row_max {
+        let correction = if *row_max == f32::NEG_INFINITY {
+            0.0
+        } else {
+            exp_nonpositive::<Fused>(*row_max - max)
+        };
+        *row_sum *= correction;
+        for c in 0..dv {
+            *acc_row.add(c) *= correction;
+        }
+        *row_max = max;
+    }
+    let k = ExpConstants::new();
+    let vm = vdupq_n_f32(max);
+    let mut vsum = vdupq_n_f32(0.0);
+    for q in 0..vectors {
+        let p = exp4(vsubq_f32(vld1q_f32(srow.add(4 * q)), vm), &k);
+        vst1q_f32(srow.add(4 * q), p);
+        vsum = vaddq_f32(vsum, p);
+    }
+    *row_sum += vaddvq_f32(vsum);
+}
+
+/// One block of up to `NEON_ROWS` query rows. `dv` must be a multiple of 4 ([`takes`]).
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn block_neon(
+    shape: &AttentionShape,
+    scale: f32,
+    a: &[f32],
+    b: &[f32],
+    v: &[f32],
+    out: *mut f32,
+    rows: std::ops::Range<usize>,
+    scores_buf: &mut [f32],
+    acc: &mut [f32],
+    queries: &mut [f32],
+) {
+    let AttentionShape { dk, m, dv, .. } = *shape;
+    debug_assert!(takes(shape));
+    let count = rows.len();
+    for (i, r) in rows.clone().enumerate() {
+        for k in 0..dk {
+            queries[i * dk + k] = a[r * dk + k] * scale;
+        }
+    }
+    acc[..count * dv].fill(0.0);
+    let (bp, vp, sp, ap, qp) =
+        (b.as_ptr(), v.as_ptr(), scores_buf.as_mut_ptr(), acc.as_mut_ptr(), queries.as_ptr());
+    let mut row_max = [f32::NEG_INFINITY; NEON_ROWS];
+    let mut row_sum = [0f32; NEON_ROWS];
+    let mut j0 = 0;
+    while j0 < m {
+        let chunk = (m - j0).min(NEON_KEY_CHUNK);
+        for jv in (0..chunk).step_by(16) {
+            for r0 in (0..count).step_by(NEON_RB) {
+                let rn = (count - r0).min(NEON_RB);
+                with_rows!(
+                    rn,
+                    scores::<_>(
+                        dk,
+                        m,
+                        qp.add(r0 * dk),
+                        bp.add(j0 + jv),
+                        chunk - jv,
+                        sp.add(r0 * NEON_KEY_CHUNK + jv)
+                    )
+                );
+            }
+        }
+        // Online softmax: the new maximum, what was accumulated rescaled to it, the chunk
+        // exponentiated (the -inf past its end gives 0).
+        let vectors = chunk.div_ceil(4);
+        for i in 0..count {
+            let (max, sum) = (&mut row_max[i], &mut row_sum[i]);
+            softmax_chunk(sp.add(i * NEON_KEY_CHUNK), vectors, max, sum, ap.add(i * dv), dv);
+        }
+        for r0 in (0..count).step_by(NEON_RB) {
+            let rn = (count - r0).min(NEON_RB);
+            let mut c0 = 0;
+            while c0 < dv {
+                let (probs, vs, accs) =
+                    (sp.add(r0 * NEON_KEY_CHUNK), vp.add(j0 * dv + c0), ap.add(r0 * dv + c0));
+                match (dv - c0) / 4 {
+                    1 => with_rows!(rn, context::<_, 1>(chunk, dv, probs, vs, accs)),
+                    2 => with_rows!(rn, context::<_, 2>(chunk, dv, probs, vs, accs)),
+                    3 => with_rows!(rn, context::<_, 3>(chunk, dv, probs, vs, accs)),
+                    _ => with_rows!(rn, context::<_, 4>(chunk, dv, probs, vs, accs)),
+                }
+                c0 += 16;
+            }
+        }
+        j0 += chunk;
+    }
+    for (i, r) in rows.enumerate() {
+        let norm = 1.0 / row_sum[i];
+        for c in 0..dv {
+            *out.add(r * dv + c) = *ap.add(i * dv + c) * norm;
+        }
+    }
+}
