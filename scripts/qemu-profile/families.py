@@ -1,9 +1,9 @@
 """Per-frame aarch64 instructions by op family, from two by_symbol.c reports.
 
-    python3 families.py ONE THREE MODEL PLAN CPU [--functions N]
+    python3 families.py ONE THREE MODEL PLAN CPU [--functions N] [--frames F]
 
 ONE and THREE are the plugin's output for `bench --iters 1` and `--iters 3`; per frame is their
-difference halved, symbol by symbol. Prints markdown table rows (model, plan, CPU, family,
+difference halved, symbol by symbol (`--frames F`: the second run did F more frames, default 2). Prints markdown table rows (model, plan, CPU, family,
 instructions, share, SDOT, FMLA); with --functions N, the N costliest functions after them.
 """
 import collections
@@ -54,15 +54,17 @@ def demangle(names):
 
 def main():
     args = sys.argv[1:]
-    functions = 0
-    if "--functions" in args:
-        i = args.index("--functions")
-        functions = int(args[i + 1])
-        del args[i:i + 2]
+    options = {"--functions": 0, "--frames": 2}
+    for flag in options:
+        if flag in args:
+            i = args.index(flag)
+            options[flag] = int(args[i + 1])
+            del args[i:i + 2]
+    functions, frames = options["--functions"], options["--frames"]
     one, three, model, plan, cpu = args
     a, b = load(one), load(three)
     names = sorted(set(a) | set(b))
-    per = {n: [(b[n][i] - a[n][i]) / 2 for i in range(3)] for n in names}
+    per = {n: [(b[n][i] - a[n][i]) / frames for i in range(3)] for n in names}
     readable = demangle(names)
     total = sum(v[0] for v in per.values()) or 1
     families = collections.OrderedDict((f, [0, 0, 0]) for f, _ in FAMILIES)

@@ -1,6 +1,6 @@
 //! The NEON attention block (f32): the AVX2 plan on 4-lane registers. 24 query rows against
 //! the keys in chunks of 128 with an online softmax; register blocks of 4 rows x 16 columns for
-//! both products, the context taking 4 keys per step with by-lane `fmla` (4 probability
+//! both products (8 rows x 8 columns for a V of at most 8 columns), the context taking 4 keys per step with by-lane `fmla` (4 probability
 //! registers, one per row, hold 4 keys each), V streamed once per 24 rows.
 //!
 //! NEON is baseline on aarch64, so this is the float attention of every aarch64 family.
@@ -193,6 +193,10 @@ unsafe fn context<const RN: usize, const NV: usize>(
 macro_rules! with_rows {
     ($rn:expr, $f:ident::<_ $(, $nv:literal)?>($($arg:expr),*)) => {
         match $rn {
+            8 => $f::<8 $(, $nv)?>($($arg),*),
+            7 => $f::<7 $(, $nv)?>($($arg),*),
+            6 => $f::<6 $(, $nv)?>($($arg),*),
+            5 => $f::<5 $(, $nv)?>($($arg),*),
             4 => $f::<4 $(, $nv)?>($($arg),*),
             3 => $f::<3 $(, $nv)?>($($arg),*),
             2 => $f::<2 $(, $nv)?>($($arg),*),
@@ -295,8 +299,10 @@ pub(crate) unsafe fn block_neon(
             let (max, sum) = (&mut row_max[i], &mut row_sum[i]);
             softmax_chunk(sp.add(i * NEON_KEY_CHUNK), vectors, max, sum, ap.add(i * dv), dv);
         }
-        for r0 in (0..count).step_by(NEON_RB) {
-            let rn = (count - r0).min(NEON_RB);
+        // Up to 8 columns (position attention's V): blocks of 8 rows, 16 accumulators again.
+        let rb = if dv <= 8 { 2 * NEON_RB } else { NEON_RB };
+        for r0 in (0..count).step_by(rb) {
+            let rn = (count - r0).min(rb);
             let mut c0 = 0;
             while c0 < dv {
                 let (probs, vs, accs) =
