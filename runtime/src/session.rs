@@ -3,6 +3,7 @@
 //! The input shape is fixed at load so tract can optimise the whole graph statically. Threads go
 //! through tract-linalg's `multithread-mm` executor (tract runs single-threaded by default).
 
+use std::borrow::Cow;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
@@ -187,24 +188,35 @@ impl Session {
             None => (None, LowerReport::default(), None),
         };
         let mut f16 = opts.f16.computes_in_f16(crate::inspect::precision_of(&model.proto));
-        let build_in = |proto: &tract_onnx::pb::ModelProto, f16: bool| -> TractResult<Plan> {
-            let proto = crate::ops::with_family(proto, isa);
-            let typed = onnx
-                .model_for_proto_model(&proto)?
-                .with_input_fact(0, f32::fact([1, 3, height, width]).into())?;
-            if f16 {
-                crate::half::to_f16(typed.into_typed()?.into_decluttered()?)?
-                    .into_optimized()?
-                    .into_runnable()
-            } else {
-                typed.into_optimized()?.into_runnable()
-            }
-        };
+        // Takes the graph by value where it can: an owned proto (the fused copy, 163 MB on the
+        // hybrid) is dropped as soon as tract has its own tensors, before optimisation packs
+        // the weights a second time, which is where loading peaks.
+        let build_in =
+            |proto: Cow<'_, tract_onnx::pb::ModelProto>, f16: bool| -> TractResult<Plan> {
+                let proto = match proto {
+                    Cow::Borrowed(p) => crate::ops::with_family(p, isa),
+                    Cow::Owned(mut p) => {
+                        crate::ops::stamp_family(&mut p, isa);
+                        Cow::Owned(p)
+                    }
+                };
+                let typed = onnx.model_for_proto_model(&proto)?;
+                drop(proto);
+                let typed = typed.with_input_fact(0, f32::fact([1, 3, height, width]).into())?;
+                if f16 {
+                    crate::half::to_f16(typed.into_typed()?.into_decluttered()?)?
+                        .into_optimized()?
+                        .into_runnable()
+                } else {
+                    typed.into_optimized()?.into_runnable()
+                }
+            };
         // An f16 graph that tract refuses falls back to f32, with the reason kept.
         let mut f16_fallback = None;
-        let mut build = |proto: &tract_onnx::pb::ModelProto| -> TractResult<Plan> {
+        let mut build = |proto: Cow<'_, tract_onnx::pb::ModelProto>| -> TractResult<Plan> {
             if f16 {
-                match build_in(proto, true) {
+                // Borrowed: an f32 retry needs the graph again.
+                match build_in(Cow::Borrowed(&proto), true) {
                     Ok(plan) => return Ok(plan),
                     Err(e) => {
                         f16_fallback = Some(format!("{e:#}"));
@@ -240,7 +252,7 @@ impl Session {
         }
         // A fused graph that tract refuses (a foreign model with shapes our ops do not take)
         // falls back to the unfused one; the report keeps the reason.
-        let plan = match fused_proto.map(|p| build(&p)) {
+        let plan = match fused_proto.map(|p| build(Cow::Owned(p))) {
             Some(Ok(plan)) => plan,
             other => {
                 if let Some(Err(e)) = other {
@@ -249,7 +261,10 @@ impl Session {
                 if opts.int8.isa(isa).is_some() && int8_proto.is_none() {
                     int8_proto = lower()?.0;
                 }
-                let base = int8_proto.as_ref().unwrap_or(&model.proto);
+                let base = match int8_proto.take() {
+                    Some(p) => Cow::Owned(p),
+                    None => Cow::Borrowed(&model.proto),
+                };
                 build(base).map_err(|e| {
                     Error::tract(format!("{ctx}: optimising the graph for 1x3x{height}x{width}"), e)
                 })?
