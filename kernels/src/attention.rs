@@ -96,6 +96,55 @@ fn exp_nonpositive_unflushed<F: MulAdd>(x: f32) -> f32 {
     f32::from_bits(p.to_bits().wrapping_add(n_bits << 23))
 }
 
+/// The start of a vector block (AVX-512, AVX2, NEON): the block's query rows times `scale`
+/// into `queries` ([rows][dk]), its context accumulators ([rows][dv]) zeroed.
+pub(crate) fn start_block(
+    a: &[f32],
+    shape: &AttentionShape,
+    scale: f32,
+    rows: std::ops::Range<usize>,
+    queries: &mut [f32],
+    acc: &mut [f32],
+) {
+    let AttentionShape { dk, dv, .. } = *shape;
+    acc[..rows.len() * dv].fill(0.0);
+    for (i, r) in rows.enumerate() {
+        for (q, &x) in queries[i * dk..(i + 1) * dk].iter_mut().zip(&a[r * dk..(r + 1) * dk]) {
+            *q = x * scale;
+        }
+    }
+}
+
+/// The online softmax's rescale when a row's running maximum rises from `old` to `new`: the
+/// factor for its sum and context so far (0 before its first keys, when both are still 0).
+#[inline(always)]
+pub(crate) fn max_rescale(old: f32, new: f32) -> f32 {
+    if old == f32::NEG_INFINITY {
+        0.0
+    } else {
+        exp_nonpositive::<Fused>(old - new)
+    }
+}
+
+/// The end of a vector block on 1-wide code (AVX2, NEON): output row r = context row i / sum i.
+///
+/// # Safety
+/// `out` holds the batch's [n][dv] output, rows `rows` of which belong to this block only.
+pub(crate) unsafe fn finish_block(
+    out: *mut f32,
+    acc: &[f32],
+    row_sum: &[f32],
+    rows: std::ops::Range<usize>,
+    dv: usize,
+) {
+    for (i, r) in rows.enumerate() {
+        let norm = 1.0 / row_sum[i];
+        for (c, &x) in acc[i * dv..(i + 1) * dv].iter().enumerate() {
+            *out.add(r * dv + c) = x * norm;
+        }
+    }
+}
+
 // The block's shape, its four operands, its row range and its scratch: one call per block of
 // rows, inlined, so the arguments cost nothing and a struct would only rename them.
 #[allow(clippy::too_many_arguments)]

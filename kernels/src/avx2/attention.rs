@@ -1,7 +1,7 @@
 //! The AVX2 + FMA attention block (f32): 24 query rows, register blocks of 6 rows x 16
 //! columns, and the 8-lane exponential the GELU epilogue shares.
 
-use crate::attention::{exp_nonpositive, AttentionShape, Fused, EXP_FLUSH};
+use crate::attention::{finish_block, max_rescale, start_block, AttentionShape, EXP_FLUSH};
 
 /// Query rows per block of the AVX2 kernel (four register blocks of `AVX2_RB` rows).
 pub(crate) const AVX2_ROWS: usize = 24;
@@ -189,12 +189,7 @@ pub(crate) unsafe fn block_avx2(
     use std::arch::x86_64::*;
     let AttentionShape { dk, m, dv, .. } = *shape;
     let count = rows.len();
-    for (i, r) in rows.clone().enumerate() {
-        for k in 0..dk {
-            queries[i * dk + k] = a[r * dk + k] * scale;
-        }
-    }
-    acc[..count * dv].fill(0.0);
+    start_block(a, shape, scale, rows.clone(), queries, acc);
     let (bp, vp, sp, ap, qp) =
         (b.as_ptr(), v.as_ptr(), scores.as_mut_ptr(), acc.as_mut_ptr(), queries.as_ptr());
     let mut row_max = [f32::NEG_INFINITY; AVX2_ROWS];
@@ -229,11 +224,7 @@ pub(crate) unsafe fn block_avx2(
             }
             let max = hmax8(vmax).max(row_max[i]);
             if max > row_max[i] {
-                let correction = if row_max[i] == f32::NEG_INFINITY {
-                    0.0
-                } else {
-                    exp_nonpositive::<Fused>(row_max[i] - max)
-                };
+                let correction = max_rescale(row_max[i], max);
                 row_sum[i] *= correction;
                 for c in 0..dv {
                     *ap.add(i * dv + c) *= correction;
@@ -267,10 +258,5 @@ pub(crate) unsafe fn block_avx2(
         }
         j0 += chunk;
     }
-    for (i, r) in rows.enumerate() {
-        let norm = 1.0 / row_sum[i];
-        for c in 0..dv {
-            *out.add(r * dv + c) = *ap.add(i * dv + c) * norm;
-        }
-    }
+    finish_block(out, acc, &row_sum, rows, dv);
 }

@@ -1,7 +1,7 @@
 //! The AVX-512 attention block (f32): 32 query rows against the keys in chunks of 128 with an
 //! online softmax, and the 16-lane exponential the GELU epilogue shares.
 
-use crate::attention::{exp_nonpositive, AttentionShape, Fused, EXP_FLUSH};
+use crate::attention::{max_rescale, start_block, AttentionShape, EXP_FLUSH};
 
 /// Query rows per block of the AVX-512 kernel.
 pub(crate) const WIDE_ROWS: usize = 32;
@@ -65,12 +65,7 @@ pub(crate) unsafe fn block_avx512(
         }
     };
     let (bp, vp, sp, ap) = (b.as_ptr(), v.as_ptr(), scores.as_mut_ptr(), acc.as_mut_ptr());
-    for (i, r) in rows.clone().enumerate() {
-        for k in 0..dk {
-            queries[i * dk + k] = a[r * dk + k] * scale;
-        }
-    }
-    acc[..count * dv].fill(0.0);
+    start_block(a, shape, scale, rows.clone(), queries, acc);
     let mut row_max = [f32::NEG_INFINITY; WIDE_ROWS];
     let mut row_sum = [0f32; WIDE_ROWS];
     let mut j0 = 0;
@@ -118,11 +113,7 @@ pub(crate) unsafe fn block_avx512(
             }
             let max = _mm512_reduce_max_ps(vmax).max(row_max[i]);
             if max > row_max[i] {
-                let correction = if row_max[i] == f32::NEG_INFINITY {
-                    0.0
-                } else {
-                    exp_nonpositive::<Fused>(row_max[i] - max)
-                };
+                let correction = max_rescale(row_max[i], max);
                 row_sum[i] *= correction;
                 let arow = ap.add(i * dv);
                 let c = _mm512_set1_ps(correction);

@@ -7,7 +7,7 @@
 
 use std::arch::aarch64::*;
 
-use crate::attention::{exp_nonpositive, AttentionShape, Fused, EXP_FLUSH};
+use crate::attention::{finish_block, max_rescale, start_block, AttentionShape, EXP_FLUSH};
 
 /// Query rows per block (six register blocks of `NEON_RB` rows).
 pub(crate) const NEON_ROWS: usize = 24;
@@ -224,11 +224,7 @@ unsafe fn softmax_chunk(
     }
     let max = vmaxvq_f32(vmax).max(*row_max);
     if max > *row_max {
-        let correction = if *row_max == f32::NEG_INFINITY {
-            0.0
-        } else {
-            exp_nonpositive::<Fused>(*row_max - max)
-        };
+        let correction = max_rescale(*row_max, max);
         *row_sum *= correction;
         for c in 0..dv {
             *acc_row.add(c) *= correction;
@@ -263,12 +259,7 @@ pub(crate) unsafe fn block_neon(
     let AttentionShape { dk, m, dv, .. } = *shape;
     debug_assert!(takes(shape));
     let count = rows.len();
-    for (i, r) in rows.clone().enumerate() {
-        for k in 0..dk {
-            queries[i * dk + k] = a[r * dk + k] * scale;
-        }
-    }
-    acc[..count * dv].fill(0.0);
+    start_block(a, shape, scale, rows.clone(), queries, acc);
     let (bp, vp, sp, ap, qp) =
         (b.as_ptr(), v.as_ptr(), scores_buf.as_mut_ptr(), acc.as_mut_ptr(), queries.as_ptr());
     let mut row_max = [f32::NEG_INFINITY; NEON_ROWS];
@@ -318,10 +309,5 @@ pub(crate) unsafe fn block_neon(
         }
         j0 += chunk;
     }
-    for (i, r) in rows.enumerate() {
-        let norm = 1.0 / row_sum[i];
-        for c in 0..dv {
-            *out.add(r * dv + c) = *ap.add(i * dv + c) * norm;
-        }
-    }
+    finish_block(out, acc, &row_sum, rows, dv);
 }
