@@ -8,6 +8,7 @@ use edge_depth_runtime::session::{Session, SessionOptions};
 use edge_depth_runtime::source::open_source;
 use tract_onnx::pb::ValueInfoProto;
 
+use crate::equalize;
 use crate::histogram::{AbsHistogram, TensorStats};
 use crate::manifest::{sha256_file, sha256_hex, FileHash, Manifest, TensorRange, FORMAT};
 use crate::plan::{ensure_float_model, plan, PlanOptions};
@@ -32,6 +33,10 @@ pub struct CalibrationOptions {
     /// bias (see [`crate::bias`]): one more pass over the frames. Off by default: on the trained
     /// tiny model it moved drift by -0.0002..+0.0007 abs_rel (BENCHMARKS.md), no consistent gain.
     pub bias_correction: bool,
+    /// Equalise the channel ranges of each convolution fed by another through resizes only
+    /// (see [`crate::equalize`]): one more pass over the frames. On by default: -0.0003 to
+    /// -0.0010 abs_rel drift on the trained tiny model's two render sets, no run-time cost.
+    pub equalize: bool,
     /// Mixed precision by measurement: keep the most sensitive layers float until the drift
     /// against fp32 on held-out frames is at most this (mean depth AbsRel). See [`crate::sensitivity`].
     pub max_drift: Option<f64>,
@@ -49,6 +54,7 @@ impl Default for CalibrationOptions {
             plan: PlanOptions::default(),
             max_drift: None,
             bias_correction: false,
+            equalize: true,
         }
     }
 }
@@ -98,26 +104,18 @@ pub fn calibrate(
             taps.push(t.activation.clone());
         }
     }
-    let mut tapped = model.proto.clone();
-    if let Some(g) = tapped.graph.as_mut() {
-        for name in &taps {
-            if !g.output.iter().any(|o| &o.name == name) {
-                g.output.push(ValueInfoProto { name: name.clone(), ..Default::default() });
-            }
-        }
-    }
     let outputs_before = model.proto.graph.as_ref().map(|g| g.output.len()).unwrap_or(1);
-    let tapped_model = LoadedModel { proto: tapped, ..model.clone() };
-    let session = Session::new(
-        &tapped_model,
-        &SessionOptions { threads: opts.threads, ..Default::default() },
-    )?;
+    let session_options = SessionOptions { threads: opts.threads, ..Default::default() };
+    let mut model = model;
+    let mut session = Session::new(&with_taps(&model, &taps), &session_options)?;
 
     // Frames: decoded once, kept as preprocessed tensors for both passes.
     let mut source = open_source(images)?;
     let mut frames: Vec<(String, Vec<f32>)> = vec![];
     let mut skipped = vec![];
-    let mut frame_files = vec![];
+    // What the manifest records per frame: its file when the source lists files (a folder, a
+    // glob over several folders), else its name in the stream.
+    let mut frame_files: Vec<(String, Option<PathBuf>)> = vec![];
     while let Some(next) = source.next_frame() {
         if frames.len() >= opts.max_frames {
             break;
@@ -125,7 +123,7 @@ pub fn calibrate(
         match next {
             Ok(f) => {
                 frames.push((f.name.clone(), session.preprocess.to_nchw(&f.rgb)));
-                frame_files.push(f.name);
+                frame_files.push((f.name, source.files().get(f.index).cloned()));
             }
             Err(e) => skipped.push(e.to_string()),
         }
@@ -145,8 +143,46 @@ pub fn calibrate(
     }
 
     let tap_index = |i: usize| outputs_before + i;
-    let mut stats = vec![TensorStats::new(); taps.len()];
     let n = frames.len();
+
+    // The scan's reference: the fp32 model as given (before equalisation), as `eval` scores.
+    let mut reference = match opts.max_drift {
+        Some(_) => held_out
+            .iter()
+            .map(|(_, x)| session.run_nchw(x.clone()))
+            .collect::<std::result::Result<Vec<_>, _>>()?,
+        None => vec![],
+    };
+
+    // Pass 0: per-channel ranges of the equalised pairs' tensors, then the rewrite; the other
+    // passes measure the rewritten model.
+    let mut equalized = vec![];
+    let pairs =
+        if opts.equalize { equalize::find_pairs(&model.proto, &the_plan.targets) } else { vec![] };
+    if !pairs.is_empty() {
+        let mut absmax: Vec<_> =
+            pairs.iter().map(|p| equalize::ChannelAbsMax::new(p.channels)).collect();
+        let tap_of = |p: &equalize::Pair| taps.iter().position(|t| *t == p.tensor);
+        for (k, (_, x)) in frames.iter().enumerate() {
+            let outs = session.run_all_outputs(x.clone())?;
+            for (p, m) in pairs.iter().zip(absmax.iter_mut()) {
+                let values = tap_of(p).and_then(|i| outs.get(tap_index(i))).ok_or_else(|| {
+                    Error::Invalid(format!("tap {} missing from the outputs", p.tensor))
+                })?;
+                m.update(&p.tensor, values)?;
+            }
+            progress(0, k + 1, n);
+        }
+        for (p, m) in pairs.iter().zip(&absmax) {
+            let s = equalize::scales(&m.max);
+            equalize::apply(&mut model.proto, p, &s)?;
+            equalized.push(equalize::record(p, &m.max, &s));
+        }
+        drop(session);
+        session = Session::new(&with_taps(&model, &taps), &session_options)?;
+    }
+
+    let mut stats = vec![TensorStats::new(); taps.len()];
     for (k, (name, x)) in frames.iter().enumerate() {
         let outs = session.run_all_outputs(x.clone())?;
         for (i, s) in stats.iter_mut().enumerate() {
@@ -228,10 +264,7 @@ pub fn calibrate(
     let mut the_plan = the_plan;
     let mut sensitivity = None;
     if let Some(max_drift) = opts.max_drift {
-        let reference = held_out
-            .iter()
-            .map(|(_, x)| session.run_nchw(x.clone()))
-            .collect::<std::result::Result<Vec<_>, _>>()?;
+        let reference = std::mem::take(&mut reference);
         let scan = crate::sensitivity::Scan {
             float_model: &model.proto,
             quantizers: &quantizers,
@@ -271,14 +304,15 @@ pub fn calibrate(
     let model_bytes = prost::Message::encode_to_vec(&quantized);
 
     // Frame hashes: files when the frames came from files, otherwise the names only.
-    let folder = PathBuf::from(images);
     let calibration_frames = frame_files
         .iter()
-        .map(|stem| {
-            let file = find_file(&folder, stem);
+        .map(|(name, file)| {
             let sha256 = file.as_deref().map(sha256_file).transpose()?.unwrap_or_default();
             Ok(FileHash {
-                path: file.map(|p| p.display().to_string()).unwrap_or_else(|| stem.clone()),
+                path: file
+                    .as_ref()
+                    .map(|p| p.display().to_string())
+                    .unwrap_or_else(|| name.clone()),
                 sha256,
             })
         })
@@ -314,6 +348,7 @@ pub fn calibrate(
             .filter(|t| bias_corrections.contains_key(&t.node))
             .map(|t| t.node.clone())
             .collect(),
+        equalized,
         quantized_nodes: the_plan.targets.iter().map(|t| t.node.clone()).collect(),
         excluded_nodes: the_plan.excluded,
         float_ops: the_plan.float_ops,
@@ -323,14 +358,15 @@ pub fn calibrate(
     Ok(Calibrated { model_bytes, manifest, skipped })
 }
 
-/// The image file behind a frame name (the runtime names image frames by file stem).
-fn find_file(folder: &Path, stem: &str) -> Option<PathBuf> {
-    if folder.is_file() {
-        return Some(folder.to_path_buf());
+/// `model` with each of `taps` an extra graph output, after the real ones.
+fn with_taps(model: &LoadedModel, taps: &[String]) -> LoadedModel {
+    let mut tapped = model.proto.clone();
+    if let Some(g) = tapped.graph.as_mut() {
+        for name in taps {
+            if !g.output.iter().any(|o| &o.name == name) {
+                g.output.push(ValueInfoProto { name: name.clone(), ..Default::default() });
+            }
+        }
     }
-    let dir = if folder.is_dir() { folder.to_path_buf() } else { folder.parent()?.to_path_buf() };
-    ["png", "jpg", "jpeg", "PNG", "JPG", "JPEG"]
-        .iter()
-        .map(|ext| dir.join(format!("{stem}.{ext}")))
-        .find(|p| p.is_file())
+    LoadedModel { proto: tapped, ..model.clone() }
 }

@@ -9,6 +9,7 @@
 
 pub mod bias;
 pub mod calibrate;
+pub mod equalize;
 pub mod error;
 pub mod fp16;
 pub mod histogram;

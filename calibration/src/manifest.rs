@@ -70,6 +70,10 @@ pub struct Manifest {
     /// Convolutions whose bias absorbed their mean quantization error (see `bias`).
     #[serde(default)]
     pub bias_corrected_nodes: Vec<String>,
+    /// Convolution pairs whose channel ranges were equalised before the ranges were measured
+    /// (see `equalize`): the quantized file's weights are the rewritten ones.
+    #[serde(default)]
+    pub equalized: Vec<crate::equalize::Equalized>,
     pub quantized_nodes: Vec<String>,
     pub excluded_nodes: Vec<Exclusion>,
     pub float_ops: BTreeMap<String, usize>,

@@ -121,11 +121,32 @@ fn unsigned_codes_for_non_negative_tensors_cut_the_trained_models_drift() {
     assert!(a.tensors.iter().any(|t| t.dtype == "int8" && t.name.contains("norm1")));
     assert!(a.activation_scheme.contains("uint8"), "{}", a.activation_scheme);
     assert!(a.bias_corrected_nodes.is_empty(), "bias correction is opt-in");
+    // A glob over several drives, whose file stems repeat: every frame is recorded by its own
+    // file and hash.
+    let files: std::collections::HashSet<&str> =
+        a.calibration_frames.iter().map(|f| f.path.as_str()).collect();
+    assert_eq!(files.len(), a.calibration_frames.len(), "{:?}", a.calibration_frames);
+    assert!(
+        a.calibration_frames.iter().all(|f| Path::new(&f.path).is_file() && f.sha256.len() == 64),
+        "{:?}",
+        a.calibration_frames
+    );
+    assert_eq!(a.equalized.len(), 3, "{:?}", a.equalized);
 
     let (ds, da) = (drift(&sym, &fp32, &root), drift(&auto, &fp32, &root));
     eprintln!("drift abs_rel: symmetric {:.5}, auto {:.5}", ds.abs_rel, da.abs_rel);
     assert!(da.abs_rel < 0.95 * ds.abs_rel, "auto {:?} vs symmetric {:?}", da, ds);
     assert!(da.a1 >= 0.99, "{da:?}");
+
+    // Range equalisation (the default) against none: 10-20% less drift on the two render
+    // sets, `scripts/eval-trained`'s held-out set and Middlebury (BENCHMARKS.md); on this small
+    // set the two are within 1-2% of each other, so the test asks for no loss beyond that.
+    let plain = dir.path().join("not-equalised.onnx");
+    let opts = cal::CalibrationOptions { equalize: false, threads: 2, ..Default::default() };
+    calibrate_with(&fp32, &images, &plain, &opts);
+    let dp = drift(&plain, &fp32, &root);
+    eprintln!("drift abs_rel: not equalised {:.5}", dp.abs_rel);
+    assert!(da.abs_rel < 1.05 * dp.abs_rel, "equalised {da:?} vs not {dp:?}");
 
     // Bias correction (opt-in): every plain convolution's bias absorbs its mean error, written
     // as a new initializer the Conv reads; the file runs and drifts about as much.

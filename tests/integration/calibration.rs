@@ -354,3 +354,80 @@ fn max_drift_keeps_the_most_sensitive_layers_float_until_the_target_is_met() {
         s.final_drift
     );
 }
+
+/// Cross-layer range equalisation rewrites two convolutions' weights and leaves the float
+/// network's function alone: the pairs found on the tiny graph are its ReLU-free conv -> conv
+/// and conv -> Resize -> conv chains, the rewritten graph (arbitrary scales, from 1/5 to 5)
+/// computes what the original does in tract, and calibration records what it equalised.
+#[test]
+fn equalised_convolution_pairs_keep_the_float_function() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let bytes = std::fs::read(&model).unwrap();
+    let loaded = edge_depth_runtime::model::load_model_bytes(&model, &bytes).unwrap();
+    let plan = cal::plan::plan(&loaded.proto, &Default::default()).unwrap();
+    let pairs = cal::equalize::find_pairs(&loaded.proto, &plan.targets);
+    let found: Vec<(&str, &str, Vec<String>)> = pairs
+        .iter()
+        .map(|p| (p.producer.as_str(), p.consumer.as_str(), p.through.clone()))
+        .collect();
+    let resize = vec!["Resize".to_string()];
+    assert!(
+        found.contains(&("scratch.output_conv.0", "scratch.output_conv.2", resize)),
+        "{found:?}"
+    );
+    assert!(found.contains(&("refinenet.layer1.out_conv", "scratch.output_conv.0", vec![])));
+    // Through a ReLU (the residual units' conv1 -> conv2) the rewrite would be exact but gained
+    // nothing; the final head convolution stays float, so its input is not equalised.
+    assert!(pairs
+        .iter()
+        .all(|p| !p.consumer.ends_with("conv2") && p.consumer != "scratch.output_conv.4"));
+
+    let mut rewritten = loaded.proto.clone();
+    for p in &pairs {
+        let scales: Vec<f32> = (0..p.channels).map(|c| [0.2, 1.0, 5.0, 0.5, 2.0][c % 5]).collect();
+        cal::equalize::apply(&mut rewritten, p, &scales).unwrap();
+    }
+    assert_ne!(rewritten, loaded.proto);
+    let path = dir.path().join("equalised.onnx");
+    std::fs::write(&path, prost::Message::encode_to_vec(&rewritten)).unwrap();
+    let img = image::open(samples_dir().join("rocket.jpg")).unwrap().to_rgb8();
+    let pre = edge_depth_runtime::preprocess::Preprocess {
+        width: 160,
+        height: 64,
+        mean: [0.0; 3],
+        std: [1.0; 3],
+    };
+    let x = pre.to_nchw(&img);
+    let (a, b) = (run(&model, &x), run(&path, &x));
+    let range =
+        a.iter().cloned().fold(f32::MIN, f32::max) - a.iter().cloned().fold(f32::MAX, f32::min);
+    let diff = a.iter().zip(&b).map(|(p, q)| (p - q).abs()).fold(0.0, f32::max);
+    eprintln!("equalised float model vs original: max diff {diff:e} of a range {range}");
+    assert!(range > 0.0 && diff <= 1e-4 * range, "max diff {diff} of {range}");
+
+    let images = calibration_folder(dir.path());
+    let out = dir.path().join("tiny.int8.onnx");
+    let m = calibrate_to(&model, &images, &out, Method::Mse).manifest;
+    let recorded: Vec<_> =
+        m.equalized.iter().map(|e| (e.producer.as_str(), e.consumer.as_str())).collect();
+    assert_eq!(
+        recorded,
+        pairs.iter().map(|p| (p.producer.as_str(), p.consumer.as_str())).collect::<Vec<_>>()
+    );
+    let bound = cal::equalize::MAX_SCALE;
+    assert!(
+        m.equalized.iter().all(|e| e.range_spread >= 1.0
+            && 1.0 / bound <= e.min_scale
+            && e.min_scale <= 1.0
+            && 1.0 <= e.max_scale
+            && e.max_scale <= bound),
+        "{:?}",
+        m.equalized
+    );
+    let opts = CalibrationOptions { equalize: false, ..Default::default() };
+    let plain =
+        cal::calibrate(&model, images.to_str().unwrap(), &out, &opts, &mut |_, _, _| {}).unwrap();
+    assert!(plain.manifest.equalized.is_empty());
+    assert_ne!(plain.model_bytes, std::fs::read(&out).unwrap(), "the weights were rewritten");
+}

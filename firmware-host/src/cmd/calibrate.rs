@@ -30,6 +30,11 @@ pub struct CalibrateArgs {
     /// calibration frames (one more pass; measured no consistent gain on the trained model).
     #[arg(long)]
     pub bias_correction: bool,
+    /// Leave the channel ranges as they are: by default each convolution fed by another through
+    /// resizes only gets its input channels' ranges equalised first (a rewrite of both weights
+    /// that keeps the float function; one more pass over the frames).
+    #[arg(long)]
+    pub no_equalize: bool,
     /// Percentile of |x| for --method percentile.
     #[arg(long, default_value_t = 99.99)]
     pub percentile: f64,
@@ -68,6 +73,7 @@ pub fn calibrate(a: CalibrateArgs) -> Result<ExitCode> {
         plan: cal::plan::PlanOptions { exclude: a.exclude.clone(), quantize_head: a.quantize_head },
         max_drift: a.max_drift,
         bias_correction: a.bias_correction,
+        equalize: !a.no_equalize,
     };
     if !(0.0..=100.0).contains(&a.percentile) {
         bail!("--percentile {} is not within 0..100", a.percentile);
@@ -85,6 +91,7 @@ pub fn calibrate(a: CalibrateArgs) -> Result<ExitCode> {
     let result = cal::calibrate(&a.model, &a.images, &a.out, &opts, &mut |pass, done, total| {
         let what = match pass {
             3 => "sensitivity scan: layer",
+            0 => "range equalisation: frame",
             4 => "bias correction: frame",
             _ => "frame",
         };
@@ -115,12 +122,13 @@ pub fn calibrate(a: CalibrateArgs) -> Result<ExitCode> {
         );
     }
     eprintln!(
-        "wrote {} ({} method, {} frames, {} nodes int8, {} kept float) and {}",
+        "wrote {} ({} method, {} frames, {} nodes int8, {} kept float, {} convolution pairs equalised) and {}",
         a.out.display(),
         m.method,
         m.calibration_frames.len(),
         m.quantized_nodes.len(),
         m.excluded_nodes.len(),
+        m.equalized.len(),
         manifest_path.display()
     );
     Ok(ExitCode::SUCCESS)
