@@ -55,6 +55,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             AttentionShape { batch: 1, n: 7680, dk: 8, m: 7680, dv: 64 },
             AttentionShape { batch: 12, n: 481, dk: 64, m: 481, dv: 64 },
             AttentionShape { batch: 1, n: 1920, dk: 16, m: 1920, dv: 128 },
+            // The tiny model's level-1 position attention (V of 8 columns).
+            AttentionShape { batch: 1, n: 1920, dk: 1, m: 1920, dv: 8 },
         ];
         for s in shapes {
             let a: Vec<f32> = (0..s.batch * s.n * s.dk)

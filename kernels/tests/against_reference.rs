@@ -611,6 +611,9 @@ fn fused_attention_matches_the_materialised_softmax() {
         // Position attention's dk 1; 3 and 5 vectors of 4 columns; key and row remainders.
         (1, 25, 1, 130, 12),
         (1, 7, 5, 6, 20),
+        // V narrower than one AVX2 vector (the tiny model's position attention has 8 columns).
+        (1, 31, 1, 200, 5),
+        (2, 13, 1, 129, 8),
     ];
     for (batch, n, dk, m, dv) in shapes {
         let s = AttentionShape { batch, n, dk, m, dv };

@@ -154,6 +154,42 @@ unsafe fn avx2_context<const RN: usize>(
     }
 }
 
+/// `avx2_context` for at most 8 columns (V of 8 columns: the tiny model's level-1 position
+/// attention): one vector per row, so no FMA on a masked-off half. (Measured slower: 12-row
+/// blocks, and even/odd keys in separate accumulators.)
+#[inline(always)]
+unsafe fn avx2_context_narrow<const RN: usize>(
+    chunk: usize,
+    dv: usize,
+    probs: *const f32,
+    v0: *const f32,
+    cols: usize,
+    acc: *mut f32,
+) {
+    use std::arch::x86_64::*;
+    let full = cols >= 8;
+    let mask = prefix8(cols);
+    let load = |p: *const f32| if full { _mm256_loadu_ps(p) } else { _mm256_maskload_ps(p, mask) };
+    let mut c = [_mm256_setzero_ps(); RN];
+    for (i, ci) in c.iter_mut().enumerate() {
+        *ci = load(acc.add(i * dv));
+    }
+    for j in 0..chunk {
+        let vj = load(v0.add(j * dv));
+        for (i, ci) in c.iter_mut().enumerate() {
+            let p = _mm256_set1_ps(*probs.add(i * AVX2_KEY_CHUNK + j));
+            *ci = _mm256_fmadd_ps(p, vj, *ci);
+        }
+    }
+    for (i, ci) in c.iter().enumerate() {
+        if full {
+            _mm256_storeu_ps(acc.add(i * dv), *ci);
+        } else {
+            _mm256_maskstore_ps(acc.add(i * dv), mask, *ci);
+        }
+    }
+}
+
 /// Calls `$f::<RN>` for a run-time row count `$rn` of 1..=AVX2_RB, so that every register
 /// block has a constant size (its accumulators then stay in registers).
 macro_rules! with_rows {
@@ -243,17 +279,13 @@ pub(crate) unsafe fn block_avx2(
         for r0 in (0..count).step_by(AVX2_RB) {
             let rn = (count - r0).min(AVX2_RB);
             for c0 in (0..dv).step_by(16) {
-                with_rows!(
-                    rn,
-                    avx2_context(
-                        chunk,
-                        dv,
-                        sp.add(r0 * AVX2_KEY_CHUNK),
-                        vp.add(j0 * dv + c0),
-                        dv - c0,
-                        ap.add(r0 * dv + c0)
-                    )
-                );
+                let (probs, v0, acc0) =
+                    (sp.add(r0 * AVX2_KEY_CHUNK), vp.add(j0 * dv + c0), ap.add(r0 * dv + c0));
+                if dv - c0 <= 8 {
+                    with_rows!(rn, avx2_context_narrow(chunk, dv, probs, v0, dv - c0, acc0));
+                } else {
+                    with_rows!(rn, avx2_context(chunk, dv, probs, v0, dv - c0, acc0));
+                }
             }
         }
         j0 += chunk;
