@@ -94,7 +94,24 @@ pub(crate) fn parse_size(s: &str) -> std::result::Result<(usize, usize), String>
     Ok((w, h))
 }
 
+/// One malloc arena for the whole process (glibc), unless MALLOC_ARENA_MAX says otherwise.
+/// glibc gives threads that allocate their own arenas, and what one frees the others do not
+/// reuse: loading and running the int8 hybrid on 2 threads peaked at 805-810 MB RSS with the
+/// default and 705-748 MB with one arena, the tiny int8 model at 54 and 44 MB, at the same
+/// latency (BENCHMARKS.md). The threads allocate little once a model is loaded, so the one
+/// arena's lock is not contended.
+fn one_malloc_arena() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    if std::env::var_os("MALLOC_ARENA_MAX").is_none() {
+        // SAFETY: mallopt only tunes the allocator; no other thread exists yet.
+        unsafe {
+            libc::mallopt(libc::M_ARENA_MAX, 1);
+        }
+    }
+}
+
 fn main() -> ExitCode {
+    one_malloc_arena();
     cmd::signals::report_file_size_limit();
     let cli = Cli::parse();
     let result = match cli.command {
