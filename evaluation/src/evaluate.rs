@@ -69,8 +69,8 @@ struct Model {
 fn open_model(path: &Path, cfg: &EvalConfig, attention: AttentionPath) -> Result<Model> {
     let loaded = load_model(path)?;
     let precision = precision_of(&loaded.proto).to_string();
-    let session = Session::new(
-        &loaded,
+    let session = Session::from_model(
+        loaded,
         &SessionOptions { threads: cfg.threads, size: cfg.size, attention, ..Default::default() },
     )?;
     Ok(Model { session, precision, path: path.to_path_buf() })

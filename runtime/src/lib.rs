@@ -14,6 +14,7 @@ pub mod half;
 pub mod inspect;
 pub mod limits;
 pub mod live;
+pub mod memory;
 pub mod model;
 pub(crate) mod ops;
 pub mod outdir;

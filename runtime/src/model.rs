@@ -72,7 +72,16 @@ fn dims_of(v: &ValueInfoProto) -> Option<Vec<Dim>> {
 /// beside the model and inlined, so everything after loading sees one self-contained graph.
 pub fn load_model(path: &Path) -> Result<LoadedModel> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    load_model_bytes(path, &bytes)
+    crate::memory::trace("file read");
+    // The file's bytes go as soon as they are decoded, before preparation adds its tensors.
+    let proto = decode_model(path, &bytes)?;
+    let file_bytes = bytes.len() as u64;
+    drop(bytes);
+    crate::memory::trace("decoded");
+    let model = from_decoded(path, proto, file_bytes);
+    crate::memory::release_freed();
+    crate::memory::trace("prepared");
+    model
 }
 
 /// The most bytes of external tensor data one model may pull in: above the largest MonoFormer
@@ -175,13 +184,24 @@ fn inline_external_data(proto: &mut ModelProto, model_path: &Path) -> Result<usi
 }
 
 pub fn load_model_bytes(path: &Path, bytes: &[u8]) -> Result<LoadedModel> {
+    let proto = decode_model(path, bytes)?;
+    from_decoded(path, proto, bytes.len() as u64)
+}
+
+/// The protobuf of a model file's bytes.
+fn decode_model(path: &Path, bytes: &[u8]) -> Result<ModelProto> {
     let invalid = |reason: String| Error::InvalidModel { path: path.to_path_buf(), reason };
     if bytes.is_empty() {
         return Err(invalid("the file is empty".into()));
     }
-    let mut proto = ModelProto::decode(bytes).map_err(|e| {
+    ModelProto::decode(bytes).map_err(|e| {
         invalid(format!("protobuf decoding failed ({e}); the file is truncated or not ONNX"))
-    })?;
+    })
+}
+
+/// Validates a decoded model (external data inlined) and prepares its graph for tract.
+fn from_decoded(path: &Path, mut proto: ModelProto, file_bytes: u64) -> Result<LoadedModel> {
+    let invalid = |reason: String| Error::InvalidModel { path: path.to_path_buf(), reason };
     inline_external_data(&mut proto, path)?;
     let Some(graph) = proto.graph.as_ref() else {
         return Err(invalid("no graph in the model (is this an ONNX file?)".into()));
@@ -257,7 +277,7 @@ pub fn load_model_bytes(path: &Path, bytes: &[u8]) -> Result<LoadedModel> {
         output_name,
         metadata,
         prepare_report,
-        file_bytes: bytes.len() as u64,
+        file_bytes,
     })
 }
 

@@ -8,6 +8,7 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 use image::RgbImage;
+use tract_onnx::pb::ModelProto;
 use tract_onnx::prelude::*;
 
 use crate::fused::FuseReport;
@@ -122,14 +123,73 @@ pub fn executor_for(threads: usize) -> tract_linalg::multithread::Executor {
     }
 }
 
-impl Session {
-    pub fn load(path: &Path, opts: &SessionOptions) -> Result<Self> {
-        let model = load_model(path)?;
-        Self::new(&model, opts)
+/// The graph a session is built from: the caller's (copied by the first rewrite), or its own
+/// (rewritten in place, then gone; read from the file again if a fallback needs it).
+enum Graph<'a> {
+    Borrowed(&'a ModelProto),
+    Owned { proto: Option<Box<ModelProto>>, path: std::path::PathBuf },
+}
+
+impl<'a> Graph<'a> {
+    fn peek(&self) -> Result<&ModelProto> {
+        match self {
+            Graph::Borrowed(p) => Ok(p),
+            Graph::Owned { proto: Some(p), .. } => Ok(&**p),
+            Graph::Owned { proto: None, path } => Err(Error::InvalidModel {
+                path: path.clone(),
+                reason: "internal: the graph was handed on already".into(),
+            }),
+        }
     }
 
+    /// The graph for a rewrite that returns a new one: borrowed, or taken (reloaded when it
+    /// was taken before).
+    fn take(&mut self) -> Result<Cow<'a, ModelProto>> {
+        match self {
+            Graph::Borrowed(p) => Ok(Cow::Borrowed(*p)),
+            Graph::Owned { proto, path } => match proto.take() {
+                Some(p) => Ok(Cow::Owned(*p)),
+                None => Ok(Cow::Owned(load_model(path)?.proto)),
+            },
+        }
+    }
+
+    /// A rewrite that changed nothing returns the graph.
+    fn give_back(&mut self, graph: ModelProto) {
+        if let Graph::Owned { proto, .. } = self {
+            *proto = Some(Box::new(graph));
+        }
+    }
+}
+
+impl Session {
+    /// Loads the file and builds its session. The model's graph goes to the rewrites by value
+    /// (they rewrite it in place) and is gone once tract has its tensors: on the fp32 hybrid
+    /// (641 MB) loading peaked at 2.46 GB with a copy per stage, 1.85 GB with the copies gone,
+    /// and lower still with this graph not kept beside the rewritten one (BENCHMARKS.md). The
+    /// rare fallback to the unfused graph reads the file again.
+    pub fn load(path: &Path, opts: &SessionOptions) -> Result<Self> {
+        Self::from_model(load_model(path)?, opts)
+    }
+
+    /// [`Session::load`] on a model already loaded from its file (`load_model`), consumed: the
+    /// model must be the file at `model.path`, unchanged, since a fallback reads it again.
+    pub fn from_model(mut model: LoadedModel, opts: &SessionOptions) -> Result<Self> {
+        let proto = std::mem::take(&mut model.proto);
+        let graph = Graph::Owned { proto: Some(Box::new(proto)), path: model.path.clone() };
+        Self::build(&model, graph, opts)
+    }
+
+    /// Builds a session on `model`, which stays as it is (its graph is copied once).
     pub fn new(model: &LoadedModel, opts: &SessionOptions) -> Result<Self> {
+        Self::build(model, Graph::Borrowed(&model.proto), opts)
+    }
+
+    /// `model` gives the metadata (path, size, normalisation); `graph` the ONNX graph.
+    fn build(model: &LoadedModel, mut graph: Graph<'_>, opts: &SessionOptions) -> Result<Self> {
         let started = Instant::now();
+        let path = model.path.clone();
+        let precision = crate::inspect::precision_of(graph.peek()?);
         let ctx = model.path.display().to_string();
         let (height, width) = match (model.fixed_size(), opts.size) {
             (Some((h, w)), None) => (h, w),
@@ -169,25 +229,36 @@ impl Session {
         }
         let mut onnx = tract_onnx::onnx();
         crate::ops::register(&mut onnx);
-        // The int8 graph: a copy of the model's with the QDQ layers lowered (None: nothing was).
-        let lower = || -> Result<(Option<tract_onnx::pb::ModelProto>, LowerReport)> {
-            let (mut proto, report) = crate::graph::pipeline::lower_int8(&model.proto)?;
-            crate::ops::stamp_family(&mut proto, isa);
+        // The int8 graph: the model's with the QDQ layers lowered (None: nothing was, and the
+        // graph goes back where it came from).
+        let lower = |graph: &mut Graph<'_>| -> Result<(Option<ModelProto>, LowerReport)> {
+            let (mut proto, report) = crate::graph::pipeline::lower_int8(graph.take()?)?;
             // A file whose products all stay float may still have pairs and coded constants
             // to run exactly (tract's own float QDQ path cannot load some such files).
             let changed =
                 report.lowered() + report.quant_dequants + report.dequantized_constants > 0;
-            Ok((changed.then_some(proto), report))
+            if !changed {
+                graph.give_back(proto);
+                return Ok((None, report));
+            }
+            crate::ops::stamp_family(&mut proto, isa);
+            Ok((Some(proto), report))
         };
+        // A float graph has nothing to lower: no copy of it is made.
+        let has_quantization = graph.peek()?.graph.as_ref().is_some_and(|g| {
+            g.node
+                .iter()
+                .any(|n| ["Quant", "QLinear", "Integer"].iter().any(|k| n.op_type.contains(k)))
+        });
         let (mut int8_proto, int8, int8_isa) = match opts.int8.isa(isa) {
-            Some(isa) => {
-                let (proto, report) = lower()?;
+            Some(isa) if has_quantization => {
+                let (proto, report) = lower(&mut graph)?;
                 let isa = (report.lowered() > 0).then_some(isa);
                 (proto, report, isa)
             }
-            None => (None, LowerReport::default(), None),
+            _ => (None, LowerReport::default(), None),
         };
-        let mut f16 = opts.f16.computes_in_f16(crate::inspect::precision_of(&model.proto));
+        let mut f16 = opts.f16.computes_in_f16(precision);
         // Takes the graph by value where it can: an owned proto (the fused copy, 163 MB on the
         // hybrid) is dropped as soon as tract has its own tensors, before optimisation packs
         // the weights a second time, which is where loading peaks.
@@ -201,14 +272,19 @@ impl Session {
                     }
                 };
                 let typed = onnx.model_for_proto_model(&proto)?;
+                crate::memory::trace("parsed by tract");
                 drop(proto);
+                crate::memory::release_freed();
+                crate::memory::trace("graph dropped");
                 let typed = typed.with_input_fact(0, f32::fact([1, 3, height, width]).into())?;
                 if f16 {
                     crate::half::to_f16(typed.into_typed()?.into_decluttered()?)?
                         .into_optimized()?
                         .into_runnable()
                 } else {
-                    typed.into_optimized()?.into_runnable()
+                    let optimized = typed.into_optimized()?;
+                    crate::memory::trace("optimised by tract");
+                    optimized.into_runnable()
                 }
             };
         // An f16 graph that tract refuses falls back to f32, with the reason kept.
@@ -231,19 +307,38 @@ impl Session {
             let precision = opts
                 .attention
                 .resolve(int8_isa)
-                .map_err(|reason| Error::UnsupportedModel { path: model.path.clone(), reason })?;
-            let base = int8_proto.as_ref().unwrap_or(&model.proto);
+                .map_err(|reason| Error::UnsupportedModel { path: path.clone(), reason })?;
+            // The int8 copy goes in by value (rewritten in place, not copied again); it comes
+            // back as the int8 graph when nothing fused.
+            let from_int8 = int8_proto.is_some();
+            let base = match int8_proto.take() {
+                Some(p) => Cow::Owned(p),
+                None => graph.take()?,
+            };
             let (mut proto, report) = crate::graph::pipeline::fuse(base, precision)?;
-            crate::ops::stamp_family(&mut proto, isa);
+            crate::memory::trace("fused");
             fused = report;
-            (fused.fused() > 0).then_some(proto)
+            if fused.fused() > 0 {
+                crate::ops::stamp_family(&mut proto, isa);
+                Some(proto)
+            } else {
+                if from_int8 {
+                    int8_proto = Some(proto);
+                } else {
+                    graph.give_back(proto);
+                }
+                None
+            }
         } else {
             None
         };
         if let Some(out) = &opts.write_graph {
             use prost::Message;
-            let handed = fused_proto.as_ref().or(int8_proto.as_ref()).unwrap_or(&model.proto);
-            crate::atomic::write_atomic(out, &handed.encode_to_vec())?;
+            let bytes = match fused_proto.as_ref().or(int8_proto.as_ref()) {
+                Some(p) => p.encode_to_vec(),
+                None => graph.peek()?.encode_to_vec(),
+            };
+            crate::atomic::write_atomic(out, &bytes)?;
         }
         // While tract builds the fused graph, the unfused int8 copy is not kept beside it (a
         // hybrid's is 163 MB): the rare fallback lowers the model again.
@@ -258,12 +353,12 @@ impl Session {
                 if let Some(Err(e)) = other {
                     fused = FuseReport { fallback: Some(format!("{e:#}")), ..Default::default() };
                 }
-                if opts.int8.isa(isa).is_some() && int8_proto.is_none() {
-                    int8_proto = lower()?.0;
+                if opts.int8.isa(isa).is_some() && has_quantization && int8_proto.is_none() {
+                    int8_proto = lower(&mut graph)?.0;
                 }
                 let base = match int8_proto.take() {
                     Some(p) => Cow::Owned(p),
-                    None => Cow::Borrowed(&model.proto),
+                    None => graph.take()?,
                 };
                 build(base).map_err(|e| {
                     Error::tract(format!("{ctx}: optimising the graph for 1x3x{height}x{width}"), e)

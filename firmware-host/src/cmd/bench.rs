@@ -56,9 +56,9 @@ pub fn bench(a: BenchArgs) -> Result<ExitCode> {
     let Some(model_path) = a.model.clone() else { bail!("give --model FILE or --budgets FILE") };
     let model = rt::model::load_model(&model_path)?;
     let stored = rt::inspect::precision_of(&model.proto);
-    let session = rt::session::Session::new(&model, &a.kernels.session_options(a.threads, a.size))
-        .with_context(|| format!("loading {}", display(&model_path)))?;
-    drop(model);
+    let session =
+        rt::session::Session::from_model(model, &a.kernels.session_options(a.threads, a.size))
+            .with_context(|| format!("loading {}", display(&model_path)))?;
     // Say how an int8 file really ran: on the integer kernels, or folded back to f32 by tract.
     let precision = match (stored, session.int8_isa) {
         ("int8", Some(isa)) if session.fused.bf16_attention => format!(

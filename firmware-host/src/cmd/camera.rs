@@ -46,11 +46,10 @@ pub fn camera(a: CameraArgs) -> Result<ExitCode> {
     let Some(model_path) = a.model.clone() else { bail!("--camera needs --model FILE.onnx") };
     let model = rt::model::load_model(&model_path)?;
     let precision = rt::inspect::precision_of(&model.proto).to_owned();
-    let session = rt::session::Session::new(
-        &model,
+    let session = rt::session::Session::from_model(
+        model,
         &rt::session::SessionOptions { threads: a.threads, ..Default::default() },
     )?;
-    drop(model);
     let config = CameraConfig {
         device,
         format: a.format,

@@ -160,8 +160,8 @@ pub fn run(a: RunArgs) -> Result<ExitCode> {
 fn run_live(a: RunArgs) -> Result<ExitCode> {
     let model = rt::model::load_model(&a.model)?;
     let precision = rt::inspect::precision_of(&model.proto).to_owned();
-    let session = rt::session::Session::new(&model, &a.kernels.session_options(a.threads, a.size))?;
-    drop(model);
+    let session =
+        rt::session::Session::from_model(model, &a.kernels.session_options(a.threads, a.size))?;
     let source = rt::source::open_source(&a.input)?;
     let mut sinks: Vec<Box<dyn rt::live::LiveSink>> = Vec::new();
     if let Some(out) = &a.output {

@@ -140,18 +140,18 @@ impl<'a> GraphIndex<'a> {
     }
 }
 
-/// A copy of `model` where node i is replaced by the nodes `replacement[i]`, the `removed` nodes are
-/// dropped, `initializers` are added, this project's domain is imported and whatever no longer
-/// has a reader is removed.
+/// `model` with node i replaced by the nodes `replacement[i]`, the `removed` nodes dropped,
+/// `initializers` added, this project's domain imported and whatever no longer has a reader
+/// removed. Takes the model by value: a hybrid's graph is 160-640 MB, and a copy per stage was
+/// where loading peaked.
 /// Replacements sit at the place of the node they replace, which keeps the order topological
 /// as long as their inputs were defined before that node.
 pub(crate) fn splice(
-    model: &ModelProto,
+    mut out: ModelProto,
     mut replacement: HashMap<usize, Vec<NodeProto>>,
     removed: &HashSet<usize>,
     initializers: Vec<TensorProto>,
 ) -> ModelProto {
-    let mut out = model.clone();
     if replacement.is_empty() && removed.is_empty() {
         return out;
     }

@@ -3,6 +3,8 @@
 //! subgraphs and fusions into the int8 ops) -> fold (what folds into a fused node). Each stage is
 //! one ordered list of rules (`rules`); the reports say what each did.
 
+use std::borrow::Cow;
+
 use edge_depth_kernels::attention::AttentionPrecision;
 use tract_onnx::pb::ModelProto;
 
@@ -12,11 +14,12 @@ use crate::fused::FuseReport;
 use crate::quantized::LowerReport;
 use crate::Result;
 
-/// The int8 and exact-Q/DQ stages.
-pub(crate) fn lower_int8(model: &ModelProto) -> Result<(ModelProto, LowerReport)> {
+/// The int8 and exact-Q/DQ stages (an owned model is rewritten in place, a borrowed one copied
+/// once).
+pub(crate) fn lower_int8(model: Cow<'_, ModelProto>) -> Result<(ModelProto, LowerReport)> {
     let (lowered, constants) = run_stage(model, rules::CONSTANTS)?;
-    let (lowered, products) = run_stage(&lowered, rules::INT8)?;
-    let (lowered, pairs) = run_stage(&lowered, rules::EXACT_QDQ)?;
+    let (lowered, products) = run_stage(Cow::Owned(lowered), rules::INT8)?;
+    let (lowered, pairs) = run_stage(Cow::Owned(lowered), rules::EXACT_QDQ)?;
     let report = LowerReport {
         convs: products.count(int8_conv::COUNT),
         matmuls: products.count(int8_matmul::COUNT),
@@ -29,14 +32,15 @@ pub(crate) fn lower_int8(model: &ModelProto) -> Result<(ModelProto, LowerReport)
     Ok((lowered, report))
 }
 
-/// The fuse and fold stages, attentions computing in `attention`.
+/// The fuse and fold stages, attentions computing in `attention` (an owned model is rewritten
+/// in place, a borrowed one copied once).
 pub(crate) fn fuse(
-    model: &ModelProto,
+    model: Cow<'_, ModelProto>,
     attention: AttentionPrecision,
 ) -> Result<(ModelProto, FuseReport)> {
     let attention_rule = rules::attention_rule(attention);
     let (fused, f) = run_stage(model, &rules::fusions(&attention_rule))?;
-    let (fused, folded) = run_stage(&fused, rules::FOLD)?;
+    let (fused, folded) = run_stage(Cow::Owned(fused), rules::FOLD)?;
     Ok((fused, fuse_report(&f, &folded, attention)))
 }
 

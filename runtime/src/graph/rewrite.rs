@@ -5,6 +5,7 @@
 //! then node order. A rule that has a fallback for a taken node (a norm that can also be fused
 //! without the residual Add another norm took) checks [`Claims`] itself.
 
+use std::borrow::Cow;
 use std::collections::{BTreeMap, HashMap, HashSet};
 
 use tract_onnx::pb::{GraphProto, ModelProto, NodeProto, TensorProto};
@@ -96,9 +97,10 @@ impl StageReport {
     }
 }
 
-/// Runs `rules` over `model` (see the module documentation) and splices the result.
+/// Runs `rules` over `model` (see the module documentation) and splices the result: in place
+/// when the model is owned, into a copy when it is borrowed.
 pub(crate) fn run_stage(
-    model: &ModelProto,
+    model: Cow<'_, ModelProto>,
     rules: &[&dyn Rule],
 ) -> Result<(ModelProto, StageReport)> {
     let g = model.graph.as_ref().ok_or_else(|| Error::Prepare("the model has no graph".into()))?;
@@ -137,5 +139,6 @@ pub(crate) fn run_stage(
     }
     let removed: HashSet<usize> =
         claims.0.iter().copied().filter(|i| !replacement.contains_key(i)).collect();
-    Ok((splice(model, replacement, &removed, initializers), report))
+    drop(ix);
+    Ok((splice(model.into_owned(), replacement, &removed, initializers), report))
 }

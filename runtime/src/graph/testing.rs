@@ -176,7 +176,8 @@ pub(crate) struct Built(pub ModelProto);
 impl Built {
     /// `rules` as one stage.
     pub fn run(&self, rules: &[&dyn Rule]) -> (ModelProto, StageReport) {
-        let (model, report) = run_stage(&self.0, rules).expect("the stage runs");
+        let (model, report) =
+            run_stage(std::borrow::Cow::Borrowed(&self.0), rules).expect("the stage runs");
         // What a rule writes must encode (a test would not catch a malformed node otherwise).
         assert!(!model.encode_to_vec().is_empty());
         (model, report)
