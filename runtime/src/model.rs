@@ -79,7 +79,6 @@ pub fn load_model(path: &Path) -> Result<LoadedModel> {
     drop(bytes);
     crate::memory::trace("decoded");
     let model = from_decoded(path, proto, file_bytes);
-    crate::memory::release_freed();
     crate::memory::trace("prepared");
     model
 }

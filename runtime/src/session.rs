@@ -165,9 +165,9 @@ impl<'a> Graph<'a> {
 impl Session {
     /// Loads the file and builds its session. The model's graph goes to the rewrites by value
     /// (they rewrite it in place) and is gone once tract has its tensors: on the fp32 hybrid
-    /// (641 MB) loading peaked at 2.46 GB with a copy per stage, 1.85 GB with the copies gone,
-    /// and lower still with this graph not kept beside the rewritten one (BENCHMARKS.md). The
-    /// rare fallback to the unfused graph reads the file again.
+    /// (641 MB) loading peaked at 2.46 GB with a copy per rewrite stage, 1.86 GB with those
+    /// gone but the caller's graph kept ([`Session::new`]), 1.27 GB this way (BENCHMARKS.md).
+    /// The rare fallback to the unfused graph reads the file again.
     pub fn load(path: &Path, opts: &SessionOptions) -> Result<Self> {
         Self::from_model(load_model(path)?, opts)
     }
@@ -274,7 +274,6 @@ impl Session {
                 let typed = onnx.model_for_proto_model(&proto)?;
                 crate::memory::trace("parsed by tract");
                 drop(proto);
-                crate::memory::release_freed();
                 crate::memory::trace("graph dropped");
                 let typed = typed.with_input_fact(0, f32::fact([1, 3, height, width]).into())?;
                 if f16 {
