@@ -164,10 +164,10 @@ impl<'a> Graph<'a> {
 
 impl Session {
     /// Loads the file and builds its session. The model's graph goes to the rewrites by value
-    /// (they rewrite it in place) and is gone once tract has its tensors: on the fp32 hybrid
+    /// (they rewrite it in place) and is gone once tract has built its plan: on the fp32 hybrid
     /// (641 MB) loading peaked at 2.46 GB with a copy per rewrite stage, 1.86 GB with those
-    /// gone but the caller's graph kept ([`Session::new`]), 1.27 GB this way (BENCHMARKS.md).
-    /// The rare fallback to the unfused graph reads the file again.
+    /// gone but the caller's graph kept ([`Session::new`]), 1.6 GB this way; the int8 hybrid
+    /// at 0.50 GB (BENCHMARKS.md). The rare fallback to the unfused graph reads the file again.
     pub fn load(path: &Path, opts: &SessionOptions) -> Result<Self> {
         Self::from_model(load_model(path)?, opts)
     }
@@ -259,33 +259,41 @@ impl Session {
             _ => (None, LowerReport::default(), None),
         };
         let mut f16 = opts.f16.computes_in_f16(precision);
-        // Takes the graph by value where it can: an owned proto (the fused copy, 163 MB on the
-        // hybrid) is dropped as soon as tract has its own tensors, before optimisation packs
-        // the weights a second time, which is where loading peaks.
-        let build_in =
-            |proto: Cow<'_, tract_onnx::pb::ModelProto>, f16: bool| -> TractResult<Plan> {
-                let proto = match proto {
-                    Cow::Borrowed(p) => crate::ops::with_family(p, isa),
-                    Cow::Owned(mut p) => {
-                        crate::ops::stamp_family(&mut p, isa);
-                        Cow::Owned(p)
-                    }
-                };
-                let typed = onnx.model_for_proto_model(&proto)?;
-                crate::memory::trace("parsed by tract");
-                drop(proto);
-                crate::memory::trace("graph dropped");
-                let typed = typed.with_input_fact(0, f32::fact([1, 3, height, width]).into())?;
-                if f16 {
-                    crate::half::to_f16(typed.into_typed()?.into_decluttered()?)?
-                        .into_optimized()?
-                        .into_runnable()
-                } else {
-                    let optimized = typed.into_optimized()?;
-                    crate::memory::trace("optimised by tract");
-                    optimized.into_runnable()
+        // Takes the graph by value where it can. An int8 plan drops it as soon as tract has its
+        // own tensors, before optimisation packs the weights again (int8 hybrid peak 646 ->
+        // 501 MB). A float plan keeps it until tract has optimised: released earlier, tract's
+        // packed f32 weights land in the freed memory and the fp32 hybrid ran 3.5% slower (four
+        // alternating rounds, for a reason not found; peak 1.27 GB that way, 1.6 GB this way).
+        let release_before_optimising = int8_isa.is_some();
+        let build_in = |proto: Cow<'_, tract_onnx::pb::ModelProto>,
+                        f16: bool|
+         -> TractResult<Plan> {
+            let proto = match proto {
+                Cow::Borrowed(p) => crate::ops::with_family(p, isa),
+                Cow::Owned(mut p) => {
+                    crate::ops::stamp_family(&mut p, isa);
+                    Cow::Owned(p)
                 }
             };
+            let typed = onnx.model_for_proto_model(&proto)?;
+            crate::memory::trace("parsed by tract");
+            let kept = if release_before_optimising {
+                drop(proto);
+                crate::memory::trace("graph dropped");
+                None
+            } else {
+                Some(proto)
+            };
+            let typed = typed.with_input_fact(0, f32::fact([1, 3, height, width]).into())?;
+            let optimized = if f16 {
+                crate::half::to_f16(typed.into_typed()?.into_decluttered()?)?.into_optimized()?
+            } else {
+                typed.into_optimized()?
+            };
+            crate::memory::trace("optimised by tract");
+            drop(kept);
+            optimized.into_runnable()
+        };
         // An f16 graph that tract refuses falls back to f32, with the reason kept.
         let mut f16_fallback = None;
         let mut build = |proto: Cow<'_, tract_onnx::pb::ModelProto>| -> TractResult<Plan> {
