@@ -55,6 +55,16 @@ pub(crate) fn calibrate_to(
     c
 }
 
+/// The seeded tiny model's input: 160x64, no normalisation.
+fn tiny_input() -> edge_depth_runtime::preprocess::Preprocess {
+    edge_depth_runtime::preprocess::Preprocess {
+        width: 160,
+        height: 64,
+        mean: [0.0; 3],
+        std: [1.0; 3],
+    }
+}
+
 fn run(model: &Path, input: &[f32]) -> Vec<f32> {
     run_with(model, input, Int8Path::Float)
 }
@@ -106,12 +116,7 @@ fn qdq_model_runs_in_tract_and_agrees_with_onnx_runtime() {
     // Held-out frame: a sample at a different crop than any calibration image.
     let img = image::open(samples_dir().join("rocket.jpg")).unwrap().to_rgb8();
     let held_out = image::imageops::crop_imm(&img, 40, 20, 300, 200).to_image();
-    let pre = edge_depth_runtime::preprocess::Preprocess {
-        width: 160,
-        height: 64,
-        mean: [0.0; 3],
-        std: [1.0; 3],
-    };
+    let pre = tiny_input();
     let x = pre.to_nchw(&held_out);
     let fp32 = run(&model, &x);
     let int8 = run(&out, &x);
@@ -392,12 +397,7 @@ fn equalised_convolution_pairs_keep_the_float_function() {
     let path = dir.path().join("equalised.onnx");
     std::fs::write(&path, prost::Message::encode_to_vec(&rewritten)).unwrap();
     let img = image::open(samples_dir().join("rocket.jpg")).unwrap().to_rgb8();
-    let pre = edge_depth_runtime::preprocess::Preprocess {
-        width: 160,
-        height: 64,
-        mean: [0.0; 3],
-        std: [1.0; 3],
-    };
+    let pre = tiny_input();
     let x = pre.to_nchw(&img);
     let (a, b) = (run(&model, &x), run(&path, &x));
     let range =
