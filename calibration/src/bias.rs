@@ -60,7 +60,7 @@ impl ChannelMeans {
 
 /// ONNX QuantizeLinear then DequantizeLinear of one value.
 pub fn fake_quantize(x: f32, q: &ActivationQuantizer) -> f32 {
-    let (lo, hi) = if q.unsigned { (0.0, 255.0) } else { (-128.0, 127.0) };
+    let (lo, hi) = q.code_range();
     let code = ((x / q.scale).round_ties_even() + q.zero_point as f32).clamp(lo, hi);
     (code - q.zero_point as f32) * q.scale
 }

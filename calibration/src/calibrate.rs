@@ -13,7 +13,7 @@ use crate::histogram::{AbsHistogram, TensorStats};
 use crate::manifest::{sha256_file, sha256_hex, FileHash, Manifest, TensorRange, FORMAT};
 use crate::plan::{ensure_float_model, plan, PlanOptions};
 use crate::qdq::insert_qdq;
-use crate::range::{choose, ActivationScheme, Method};
+use crate::range::{choose, ActivationQuantizer, ActivationScheme, Method};
 use crate::{Error, Result};
 
 #[derive(Debug, Clone)]
@@ -37,6 +37,9 @@ pub struct CalibrationOptions {
     /// (see [`crate::equalize`]): one more pass over the frames. On by default: -0.0003 to
     /// -0.0010 abs_rel drift on the trained tiny model's two render sets, no run-time cost.
     pub equalize: bool,
+    /// 16-bit activations for the convolutions at the network's two ends (see [`crate::wide`]):
+    /// free on AVX2's kernel. On by default.
+    pub wide_ends: bool,
     /// Mixed precision by measurement: keep the most sensitive layers float until the drift
     /// against fp32 on held-out frames is at most this (mean depth AbsRel). See [`crate::sensitivity`].
     pub max_drift: Option<f64>,
@@ -55,6 +58,7 @@ impl Default for CalibrationOptions {
             max_drift: None,
             bias_correction: false,
             equalize: true,
+            wide_ends: true,
         }
     }
 }
@@ -215,12 +219,18 @@ pub fn calibrate(
         hists = Some(hs);
     }
 
+    let wide =
+        if opts.wide_ends { crate::wide::choose(&model.proto, &the_plan.targets) } else { vec![] };
     let mut quantizers = BTreeMap::new();
     let mut tensors = vec![];
     for (i, name) in taps.iter().enumerate() {
         let s = &stats[i];
         let hist = hists.as_ref().map(|h| &h[i]);
-        let q = choose(opts.method, opts.activations, s, hist, opts.percentile);
+        let q = if wide.iter().any(|(t, _)| t == name) {
+            ActivationQuantizer::wide(s.abs_max())
+        } else {
+            choose(opts.method, opts.activations, s, hist, opts.percentile)
+        };
         quantizers.insert(name.clone(), q);
         tensors.push(TensorRange {
             name: name.clone(),
@@ -332,15 +342,27 @@ pub fn calibrate(
         },
         input_size: (session.width, session.height),
         calibration_frames,
-        activation_scheme: match opts.activations {
-            ActivationScheme::Symmetric => "int8, symmetric (zero point 0), per tensor".into(),
-            ActivationScheme::Auto => format!(
-                "per tensor: uint8 over [min, threshold] where -min <= {} x max ({} tensors), int8 symmetric otherwise ({})",
-                crate::range::SKEW,
-                tensors.iter().filter(|t| t.dtype == "uint8").count(),
-                tensors.iter().filter(|t| t.dtype == "int8").count()
-            ),
+        activation_scheme: {
+            let eight = match opts.activations {
+                ActivationScheme::Symmetric => "int8, symmetric (zero point 0), per tensor".into(),
+                ActivationScheme::Auto => format!(
+                    "per tensor: uint8 over [min, threshold] where -min <= {} x max ({} tensors), int8 symmetric otherwise ({})",
+                    crate::range::SKEW,
+                    tensors.iter().filter(|t| t.dtype == "uint8").count(),
+                    tensors.iter().filter(|t| t.dtype == "int8").count()
+                ),
+            };
+            match tensors.iter().filter(|t| t.dtype == "int16").count() {
+                0 => eight,
+                n => format!(
+                    "{eight}; int16 symmetric over the whole range ({n} tensors: the inputs of the convolutions at the network's ends, `wide_activations`)"
+                ),
+            }
         },
+        wide_activations: wide
+            .into_iter()
+            .map(|(tensor, nodes)| crate::manifest::WideActivation { tensor, nodes })
+            .collect(),
         weight_scheme: "int8, symmetric, per output channel".into(),
         bias_corrected_nodes: the_plan
             .targets

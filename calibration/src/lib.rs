@@ -5,6 +5,7 @@
 //! activation ranges ([`range`]); weights are quantized per output channel. The result is a
 //! standard QDQ ONNX file (QuantizeLinear/DequantizeLinear around Conv and MatMul) that ONNX
 //! Runtime and tract both load, plus a manifest of what was measured ([`manifest`]).
+//! [`wide`] picks the few activations (the network's two ends) that get 16-bit codes.
 //! [`fp16`] stores weights as IEEE half for a file half the size.
 
 pub mod bias;
@@ -18,6 +19,7 @@ pub mod plan;
 pub mod qdq;
 pub mod range;
 pub mod sensitivity;
+pub mod wide;
 
 pub use calibrate::{calibrate, Calibrated, CalibrationOptions};
 pub use error::{Error, Result};

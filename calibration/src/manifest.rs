@@ -55,6 +55,13 @@ pub struct TensorRange {
     pub count: u64,
 }
 
+/// One activation tensor quantized to 16-bit codes.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct WideActivation {
+    pub tensor: String,
+    pub nodes: Vec<String>,
+}
+
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct Manifest {
     pub format: String,
@@ -74,6 +81,9 @@ pub struct Manifest {
     /// (see `equalize`): the quantized file's weights are the rewritten ones.
     #[serde(default)]
     pub equalized: Vec<crate::equalize::Equalized>,
+    /// Activations with 16-bit codes and the quantized nodes reading them (`crate::wide`).
+    #[serde(default)]
+    pub wide_activations: Vec<WideActivation>,
     pub quantized_nodes: Vec<String>,
     pub excluded_nodes: Vec<Exclusion>,
     pub float_ops: BTreeMap<String, usize>,

@@ -1,13 +1,14 @@
 //! Writes the standard QDQ form: `QuantizeLinear -> DequantizeLinear` on each quantized node's
-//! activation (per tensor: int8 symmetric, or uint8 with a zero point; see `range`) and an int8 weight behind `DequantizeLinear` (per
-//! output channel). Any QDQ-aware runtime (ONNX Runtime, tract) can load it; integer kernels
-//! recognise the pattern.
+//! activation (per tensor: int8 symmetric, or uint8 with a zero point; see `range`) and an int8
+//! weight behind `DequantizeLinear` (per output channel). Any QDQ-aware runtime (ONNX Runtime,
+//! tract) can load it; integer kernels recognise the pattern. The 16-bit activations of
+//! `crate::wide` use ONNX Runtime's contrib-domain pair, as its own quantizer does.
 
 use std::collections::{BTreeMap, HashMap, HashSet};
 
 use tract_onnx::pb::{
     attribute_proto::AttributeType, tensor_proto::DataType, AttributeProto, ModelProto, NodeProto,
-    TensorProto,
+    OperatorSetIdProto, TensorProto,
 };
 
 use crate::plan::Target;
@@ -48,13 +49,18 @@ pub(crate) fn f32_values(t: &TensorProto) -> Result<Vec<f32>> {
 }
 
 fn zero_point_tensor(name: String, q: &ActivationQuantizer) -> TensorProto {
-    TensorProto {
-        name,
-        data_type: if q.unsigned { DataType::Uint8 } else { DataType::Int8 } as i32,
-        raw_data: vec![if q.unsigned { q.zero_point as u8 } else { q.zero_point as i8 as u8 }],
-        ..Default::default()
-    }
+    let (data_type, raw_data) = match (q.bits, q.unsigned) {
+        (16, _) => (DataType::Int16, (q.zero_point as i16).to_le_bytes().to_vec()),
+        (_, true) => (DataType::Uint8, vec![q.zero_point as u8]),
+        _ => (DataType::Int8, vec![q.zero_point as i8 as u8]),
+    };
+    TensorProto { name, data_type: data_type as i32, raw_data, ..Default::default() }
 }
+
+/// ONNX Runtime's contrib domain: 16-bit `QuantizeLinear`/`DequantizeLinear` in a graph below
+/// opset 21, as its own quantizer writes them (the standard ops take 16 bits from opset 21 on,
+/// which would change the meaning of other ops in an opset-17 export).
+pub const CONTRIB_DOMAIN: &str = "com.microsoft";
 
 /// Symmetric per-channel int8 quantization of a weight along `axis`: (values, scales).
 pub fn quantize_weight(values: &[f32], dims: &[i64], axis: usize) -> (Vec<i8>, Vec<f32>) {
@@ -122,6 +128,7 @@ pub fn insert_qdq(
     let mut new_inits = Vec::new();
     let mut done_acts: HashMap<String, String> = HashMap::new();
     let mut done_weights: HashMap<String, String> = HashMap::new();
+    let mut wide = false;
     for mut n in std::mem::take(&mut g.node) {
         if let Some(t) = by_node.get(n.name.as_str()) {
             let act_dq = match done_acts.get(&t.activation) {
@@ -136,20 +143,28 @@ pub fn insert_qdq(
                     new_inits.push(zero_point_tensor(zn.clone(), aq));
                     let q = format!("{}_quantized", t.activation);
                     let dq = format!("{}_dequantized", t.activation);
-                    new_nodes.push(node(
-                        "QuantizeLinear",
-                        format!("{}_QuantizeLinear", t.activation),
-                        vec![t.activation.clone(), sn.clone(), zn.clone()],
-                        q.clone(),
-                        None,
-                    ));
-                    new_nodes.push(node(
-                        "DequantizeLinear",
-                        format!("{}_DequantizeLinear", t.activation),
-                        vec![q, sn, zn],
-                        dq.clone(),
-                        None,
-                    ));
+                    let domain = if aq.bits == 16 { CONTRIB_DOMAIN } else { "" };
+                    wide |= aq.bits == 16;
+                    new_nodes.push(NodeProto {
+                        domain: domain.into(),
+                        ..node(
+                            "QuantizeLinear",
+                            format!("{}_QuantizeLinear", t.activation),
+                            vec![t.activation.clone(), sn.clone(), zn.clone()],
+                            q.clone(),
+                            None,
+                        )
+                    });
+                    new_nodes.push(NodeProto {
+                        domain: domain.into(),
+                        ..node(
+                            "DequantizeLinear",
+                            format!("{}_DequantizeLinear", t.activation),
+                            vec![q, sn, zn],
+                            dq.clone(),
+                            None,
+                        )
+                    });
                     done_acts.insert(t.activation.clone(), dq.clone());
                     dq
                 }
@@ -230,6 +245,9 @@ pub fn insert_qdq(
         .collect();
     g.initializer = keep;
     g.initializer.extend(new_inits);
+    if wide && !model.opset_import.iter().any(|o| o.domain == CONTRIB_DOMAIN) {
+        model.opset_import.push(OperatorSetIdProto { domain: CONTRIB_DOMAIN.into(), version: 1 });
+    }
     Ok(())
 }
 

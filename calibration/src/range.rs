@@ -242,9 +242,11 @@ pub const SKEW: f32 = 0.5;
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ActivationQuantizer {
     pub scale: f32,
-    /// int8 (-128..=127) or uint8 (0..=255) by `unsigned`.
+    /// int8 (-128..=127) or uint8 (0..=255) by `unsigned`; int16 for 16-bit codes.
     pub zero_point: i32,
     pub unsigned: bool,
+    /// 8, or 16 for the few tensors that `crate::wide` picks.
+    pub bits: u8,
     /// The real range the codes cover: [low, high].
     pub low: f32,
     pub high: f32,
@@ -255,7 +257,31 @@ pub struct ActivationQuantizer {
 impl ActivationQuantizer {
     pub fn symmetric(t: f32) -> Self {
         let scale = scale_for(t);
-        ActivationQuantizer { scale, zero_point: 0, unsigned: false, low: -t, high: t, note: None }
+        ActivationQuantizer {
+            scale,
+            zero_point: 0,
+            unsigned: false,
+            bits: 8,
+            low: -t,
+            high: t,
+            note: None,
+        }
+    }
+
+    /// int16, symmetric over the whole range seen: at 16 bits a step is 1/256 of int8's, so
+    /// nothing is gained by clipping outliers.
+    pub fn wide(abs_max: f32) -> Self {
+        let t = abs_max.max(f32::MIN_POSITIVE);
+        let scale = (t / i16::MAX as f32).max(f32::MIN_POSITIVE);
+        ActivationQuantizer {
+            scale,
+            zero_point: 0,
+            unsigned: false,
+            bits: 16,
+            low: -t,
+            high: t,
+            note: None,
+        }
     }
 
     /// uint8 over [low, high], low <= 0 < high: the zero point is the code of 0.0 (exact zero,
@@ -264,14 +290,23 @@ impl ActivationQuantizer {
         let low = low.min(0.0);
         let scale = ((high - low) / UNSIGNED_LEVELS as f32).max(f32::MIN_POSITIVE);
         let zero_point = ((-low / scale).round() as i32).clamp(0, UNSIGNED_LEVELS as i32);
-        ActivationQuantizer { scale, zero_point, unsigned: true, low, high, note: None }
+        ActivationQuantizer { scale, zero_point, unsigned: true, bits: 8, low, high, note: None }
     }
 
     pub fn dtype(&self) -> &'static str {
-        if self.unsigned {
-            "uint8"
-        } else {
-            "int8"
+        match (self.bits, self.unsigned) {
+            (16, _) => "int16",
+            (_, true) => "uint8",
+            _ => "int8",
+        }
+    }
+
+    /// The code range: (lowest, highest).
+    pub fn code_range(&self) -> (f32, f32) {
+        match (self.bits, self.unsigned) {
+            (16, _) => (i16::MIN as f32, i16::MAX as f32),
+            (_, true) => (0.0, 255.0),
+            _ => (-128.0, 127.0),
         }
     }
 }

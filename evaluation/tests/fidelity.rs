@@ -28,8 +28,14 @@ fn calibrate(
     scheme: ActivationScheme,
     method: Method,
 ) -> cal::Calibrated {
-    let opts =
-        cal::CalibrationOptions { activations: scheme, method, threads: 2, ..Default::default() };
+    // The 8-bit schemes, compared without the 16-bit ends (the last check adds them).
+    let opts = cal::CalibrationOptions {
+        activations: scheme,
+        method,
+        threads: 2,
+        wide_ends: false,
+        ..Default::default()
+    };
     calibrate_with(fp32, images, out, &opts)
 }
 
@@ -142,7 +148,12 @@ fn unsigned_codes_for_non_negative_tensors_cut_the_trained_models_drift() {
     // sets, `scripts/eval-trained`'s held-out set and Middlebury (BENCHMARKS.md); on this small
     // set the two are within 1-2% of each other, so the test asks for no loss beyond that.
     let plain = dir.path().join("not-equalised.onnx");
-    let opts = cal::CalibrationOptions { equalize: false, threads: 2, ..Default::default() };
+    let opts = cal::CalibrationOptions {
+        equalize: false,
+        wide_ends: false,
+        threads: 2,
+        ..Default::default()
+    };
     calibrate_with(&fp32, &images, &plain, &opts);
     let dp = drift(&plain, &fp32, &root);
     eprintln!("drift abs_rel: not equalised {:.5}", dp.abs_rel);
@@ -151,7 +162,12 @@ fn unsigned_codes_for_non_negative_tensors_cut_the_trained_models_drift() {
     // Bias correction (opt-in): every plain convolution's bias absorbs its mean error, written
     // as a new initializer the Conv reads; the file runs and drifts about as much.
     let corrected = dir.path().join("corrected.onnx");
-    let opts = cal::CalibrationOptions { bias_correction: true, threads: 2, ..Default::default() };
+    let opts = cal::CalibrationOptions {
+        bias_correction: true,
+        wide_ends: false,
+        threads: 2,
+        ..Default::default()
+    };
     let c = calibrate_with(&fp32, &images, &corrected, &opts);
     let b = &c.manifest;
     assert!(b.bias_corrected_nodes.len() >= 60, "{}", b.bias_corrected_nodes.len());
@@ -185,4 +201,15 @@ fn unsigned_codes_for_non_negative_tensors_cut_the_trained_models_drift() {
     let de = drift(&entropy, &fp32, &root);
     eprintln!("drift abs_rel: entropy {:.5}", de.abs_rel);
     assert!(de.abs_rel < 3.0 * da.abs_rel && de.a1 >= 0.99, "{de:?}");
+
+    // The default: the convolutions at the two ends on 16-bit activations. On the sets
+    // they cut drift by 20-35% (BENCHMARKS.md); on this small set 0.00543 -> 0.00460 (Zen 3),
+    // and the test asks for more than 8%.
+    let wide = dir.path().join("wide-ends.onnx");
+    let opts = cal::CalibrationOptions { threads: 2, ..Default::default() };
+    let w = calibrate_with(&fp32, &images, &wide, &opts).manifest;
+    assert_eq!(w.wide_activations.len(), 4, "{:?}", w.wide_activations);
+    let dw = drift(&wide, &fp32, &root);
+    eprintln!("drift abs_rel: 16-bit ends {:.5}", dw.abs_rel);
+    assert!(dw.abs_rel < 0.92 * da.abs_rel && dw.a1 >= 0.99, "{dw:?} vs {da:?}");
 }

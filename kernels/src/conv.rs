@@ -220,7 +220,10 @@ impl QConv2d {
         act.check()?;
         isa.check()?;
         let (ho, wo) = check_geometry(&geo, weights.len())?;
-        let isa = family_for(isa, &geo);
+        if act.is_wide() {
+            check_wide_sum(&geo, &act)?;
+        }
+        let isa = family_for(isa, &geo, &act);
         let co = geo.out_channels;
         let mut scales = expand_scales(weight_scales, co, act.scale, "weight scale")?;
         let mut bias = match bias {
@@ -334,9 +337,10 @@ impl QConv2d {
             Panels::Gather { .. } => "gather",
         };
         let suffix = [
+            (self.act.is_wide(), "_a16"),
             (self.relu, "_relu"),
             (self.input_resize.is_some(), "_on_bilinear"),
-            (self.act.floor > 0, "_on_relu"),
+            (self.act.floor > self.act.lowest(), "_on_relu"),
         ]
         .iter()
         .filter(|(on, _)| *on)
@@ -377,10 +381,12 @@ impl QConv2d {
         }
         let len = self.padded_groups * self.plane_words * 4;
         // Padding is the zero code: bytes, or 16-bit words in the widened layout.
-        let zero = self.act.kernel_zero(self.isa);
         let pattern = match word_channels(self.isa) {
-            2 => [zero, 0, zero, 0],
-            _ => [zero; 4],
+            2 => {
+                let [lo, hi] = (self.act.zero_code() as i16).to_le_bytes();
+                [lo, hi, lo, hi]
+            }
+            _ => [self.act.kernel_zero(self.isa); 4],
         };
         self.blocked.with(len, pattern, |reused| self.run_blocked(input, output, threads, reused));
         Ok(())
@@ -729,7 +735,16 @@ fn check_geometry(geo: &Conv2dGeometry, weight_len: usize) -> Result<(usize, usi
 /// layers run mostly on padding, and 1x1 layers are bound by the activations' memory traffic,
 /// where the AVX-512 kernel's planar quantization streams better (BENCHMARKS.md, per-layer
 /// profile).
-fn family_for(isa: Isa, geo: &Conv2dGeometry) -> Isa {
+fn family_for(isa: Isa, geo: &Conv2dGeometry, act: &ActivationQuant) -> Isa {
+    if act.is_wide() {
+        // 16-bit codes: the word kernel of AVX2 (present on every x86 family) multiplies them
+        // as it does widened bytes; elsewhere the reference.
+        return if isa.is_fast() && cfg!(target_arch = "x86_64") && Isa::Avx2.is_supported() {
+            Isa::Avx2
+        } else {
+            Isa::Portable
+        };
+    }
     let amx_pays =
         geo.in_channels.div_ceil(4) >= crate::amx::TILE_ROWS && geo.kernel[0] * geo.kernel[1] > 1;
     if isa == Isa::Amx && !amx_pays {
@@ -748,6 +763,28 @@ struct Packing {
     padded_groups: usize,
     /// AMX: channel groups per k-step.
     amx_step_groups: usize,
+}
+
+/// Most products per output that 16-bit activations can sum in i32 without overflow: each is at
+/// most 2^15 x 2^7 in magnitude (an int8 weight of -128 included), so 511 of them stay below
+/// 2^31. With a zero point other than 0, code minus zero point spans 17 bits: half as many.
+pub fn wide_max_products(zero_point: i32) -> usize {
+    let code_bits = if zero_point == 0 { 15 } else { 16 };
+    (1 << (31 - code_bits - 7)) - 1
+}
+
+/// A convolution with 16-bit activations must sum at most `wide_max_products` products.
+fn check_wide_sum(geo: &Conv2dGeometry, act: &ActivationQuant) -> Result<()> {
+    let k = geo.in_channels * geo.kernel[0] * geo.kernel[1];
+    let most = wide_max_products(act.zero_point);
+    if k > most {
+        return err(format!(
+            "16-bit activations: {k} products per output could overflow the i32 sum (at most \
+             {most} with zero point {})",
+            act.zero_point
+        ));
+    }
+    Ok(())
 }
 
 /// The weight in `isa`'s layout: AMX B tiles [16-channel block][tap][k-step][group][16][4]; the

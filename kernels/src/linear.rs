@@ -154,6 +154,9 @@ impl QLinear {
         isa: Isa,
     ) -> Result<Self> {
         act.check()?;
+        if act.is_wide() {
+            return err("16-bit activations run on convolutions only, not matrix products");
+        }
         if !isa.is_supported() {
             return err(format!("the {} kernels do not run on this CPU", isa.name()));
         }

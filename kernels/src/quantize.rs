@@ -1,4 +1,4 @@
-//! Activation quantization: f32 -> the 8-bit operand of the kernels.
+//! Activation quantization: f32 -> the 8-bit (or 16-bit) operand of the kernels.
 //!
 //! `vpdpbusd` multiplies unsigned by signed bytes, so activations always travel as u8: an int8
 //! tensor with zero point z is the same tensor shifted by +128 with zero point z + 128. The
@@ -9,28 +9,57 @@
 //! same i32 accumulator, term for term. The alternative, `udot` with weights offset by +128,
 //! would need a correction that depends on each output pixel's activation sum; this one stays a
 //! per-channel constant folded at load.
+//!
+//! 16-bit activations (ONNX int16 QuantizeLinear, for the few layers whose 8-bit activation
+//! costs most accuracy) keep their signed codes as they are: only AVX2's 16-bit word kernel and
+//! the reference multiply them (see `conv`).
 
-/// `q = clamp(round_half_even(x / scale) + zero_point, 0, 255)` in the u8 domain (ONNX
-/// QuantizeLinear, after the shift described above).
+/// `q = clamp(round_half_even(x / scale) + zero_point, floor, ceiling)`: for 8-bit codes in the
+/// u8 domain, 0..=255 (ONNX QuantizeLinear, after the shift described above); for 16-bit codes
+/// the int16 range.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ActivationQuant {
     pub scale: f32,
-    /// Zero point in the u8 domain.
+    /// Zero point in the code domain (u8 for 8-bit codes).
     pub zero_point: i32,
-    /// Lowest code: 0, or the zero point for a ReLU before the quantization (monotone, so
-    /// `quantize(max(x, 0)) = max(quantize(x), zero_point)`).
+    /// Lowest code: the domain's lowest, or the zero point for a ReLU before the quantization
+    /// (monotone, so `quantize(max(x, 0)) = max(quantize(x), zero_point)`).
     pub floor: i32,
+    /// Highest code: 255, or 32767 for 16-bit codes.
+    pub ceiling: i32,
 }
+
+/// The int16 code range.
+const WIDE: (i32, i32) = (i16::MIN as i32, i16::MAX as i32);
 
 impl ActivationQuant {
     /// An ONNX int8 activation (`QuantizeLinear` with an int8 zero point).
     pub fn int8(scale: f32, zero_point: i8) -> Self {
-        ActivationQuant { scale, zero_point: zero_point as i32 + 128, floor: 0 }
+        ActivationQuant { scale, zero_point: zero_point as i32 + 128, floor: 0, ceiling: 255 }
     }
 
     /// An ONNX uint8 activation.
     pub fn uint8(scale: f32, zero_point: u8) -> Self {
-        ActivationQuant { scale, zero_point: zero_point as i32, floor: 0 }
+        ActivationQuant { scale, zero_point: zero_point as i32, floor: 0, ceiling: 255 }
+    }
+
+    /// An ONNX int16 activation: signed 16-bit codes, unshifted.
+    pub fn int16(scale: f32, zero_point: i16) -> Self {
+        ActivationQuant { scale, zero_point: zero_point as i32, floor: WIDE.0, ceiling: WIDE.1 }
+    }
+
+    /// True for 16-bit codes.
+    pub fn is_wide(&self) -> bool {
+        self.ceiling > 255
+    }
+
+    /// The lowest code of the domain (before any ReLU floor).
+    pub fn lowest(&self) -> i32 {
+        if self.is_wide() {
+            WIDE.0
+        } else {
+            0
+        }
     }
 
     pub fn check(&self) -> crate::Result<()> {
@@ -45,15 +74,22 @@ impl ActivationQuant {
 
     /// The same quantization of `max(x, 0)`: a ReLU folded into the step after it.
     pub fn after_relu(self) -> Self {
-        ActivationQuant { floor: self.zero_point.clamp(0, 255), ..self }
+        ActivationQuant { floor: self.zero_point.clamp(self.lowest(), self.ceiling), ..self }
     }
 
-    /// NaN becomes the floor code, as in the vector paths.
+    /// The 8-bit code of `x`. NaN becomes the floor code, as in the vector paths.
     #[inline]
     pub fn quantize(&self, x: f32) -> u8 {
+        debug_assert!(!self.is_wide(), "8-bit quantization of a 16-bit activation");
+        self.code(x) as u8
+    }
+
+    /// The code of `x` in the quantization's own range (8 or 16 bits).
+    #[inline]
+    pub fn code(&self, x: f32) -> i32 {
         ((x / self.scale).round_ties_even() + self.zero_point as f32)
             .max(self.floor as f32)
-            .min(255.0) as u8
+            .min(self.ceiling as f32) as i32
     }
 
     /// 1 / scale, correctly rounded: the vector kernels' quotient starts from it.
@@ -65,6 +101,11 @@ impl ActivationQuant {
     /// The u8 value that a float 0 (padding) becomes.
     pub fn zero(&self) -> u8 {
         self.zero_point.clamp(0, 255) as u8
+    }
+
+    /// The code that a float 0 (padding) becomes, in the quantization's own range.
+    pub fn zero_code(&self) -> i32 {
+        self.zero_point.clamp(self.lowest(), self.ceiling)
     }
 
     /// The zero point relative to the codes `isa`'s kernels multiply (see the module comment).
@@ -147,6 +188,21 @@ impl FakeQuant {
         let isa = if self.isa == crate::Isa::NeonDotprod { crate::Isa::Portable } else { self.isa };
         let (q, n) = (self.quant, x.len());
         let dst = crate::parallel::SharedMut(y.as_mut_ptr());
+        if q.is_wide() {
+            // 16-bit pairs stay only before float layers (products read them directly): plain
+            // scalar code, which the compiler vectorises.
+            crate::parallel::for_each(n.div_ceil(CHUNK), threads, |c| {
+                let range = c * CHUNK..((c + 1) * CHUNK).min(n);
+                // SAFETY: each chunk writes its own range of the output.
+                let out = unsafe {
+                    std::slice::from_raw_parts_mut(dst.ptr().add(range.start), range.len())
+                };
+                for (o, &v) in out.iter_mut().zip(&x[range]) {
+                    *o = (q.code(v) - q.zero_point) as f32 * q.scale;
+                }
+            });
+            return Ok(());
+        }
         crate::parallel::for_each(n.div_ceil(CHUNK), threads, |c| {
             let range = c * CHUNK..((c + 1) * CHUNK).min(n);
             let mut codes = [0u8; CHUNK];

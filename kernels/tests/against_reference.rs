@@ -20,6 +20,18 @@ fn fast_isas() -> Vec<Isa> {
 
 /// Inputs that exercise saturation on both sides, exact rounding ties and zero.
 fn activations(rng: &mut ChaCha8Rng, n: usize, q: &ActivationQuant) -> Vec<f32> {
+    if q.is_wide() {
+        let edge = (q.ceiling - q.zero_point + 40) as f32;
+        return (0..n)
+            .map(|i| match i % 11 {
+                0 => 0.0,
+                1 => edge * q.scale,
+                2 => -edge * q.scale,
+                3 => (rng.gen_range(-2000..2000) as f32 + 0.5) * q.scale,
+                _ => rng.gen_range(-36000.0..36000.0) * q.scale,
+            })
+            .collect();
+    }
     (0..n)
         .map(|i| match i % 11 {
             0 => 0.0,
@@ -80,7 +92,7 @@ fn conv_qdq_f64(
                                 continue;
                             }
                             let v = x[(c * geo.height + iy as usize) * geo.width + ix as usize];
-                            let dq = (q.quantize(v) as i32 - q.zero_point) as f64 * q.scale as f64;
+                            let dq = (q.code(v) - q.zero_point) as f64 * q.scale as f64;
                             acc += dq
                                 * w[((o * geo.in_channels + c) * kh + ky) * kw + kx] as f64
                                 * ws[o] as f64;
@@ -283,21 +295,74 @@ fn convolutions_match_the_reference() {
     }
 }
 
+/// 16-bit activations (the few layers calibration keeps wider): the same exact integers on the
+/// reference and on AVX2's word kernel, which every x86 family runs them on.
+#[test]
+fn sixteen_bit_convolutions_match_the_reference() {
+    let mut rng = ChaCha8Rng::seed_from_u64(16);
+    let geo = |ci, co, h, w, k: [usize; 2], s: [usize; 2], pads| Conv2dGeometry {
+        in_channels: ci,
+        out_channels: co,
+        height: h,
+        width: w,
+        kernel: k,
+        stride: s,
+        dilation: [1, 1],
+        pads,
+    };
+    let symmetric = ActivationQuant::int16(0.0004, 0);
+    let shifted = ActivationQuant::int16(0.0003, -1200);
+    let cases = [
+        (geo(3, 8, 9, 13, [3, 3], [1, 1], [1; 4]), symmetric),
+        (geo(3, 16, 23, 31, [7, 7], [2, 2], [3; 4]), symmetric), // the stem: gather, K 147
+        (geo(16, 8, 12, 40, [3, 3], [1, 1], [1; 4]), shifted),   // the head's last 3x3, K 144
+        (geo(32, 16, 10, 21, [3, 3], [1, 1], [1; 4]), symmetric), // K 288
+        (geo(56, 7, 6, 11, [3, 3], [1, 1], [1; 4]), symmetric),  // K 504: near the bound
+        (geo(28, 9, 6, 11, [3, 3], [1, 1], [1; 4]), shifted),    // K 252 with a zero point
+        (geo(32, 33, 5, 19, [1, 1], [1, 1], [0; 4]), symmetric),
+    ];
+    for (g, q) in cases {
+        conv_case(&mut rng, g.clone(), q);
+        let n = g.out_channels * g.in_channels * g.kernel[0] * g.kernel[1];
+        for isa in fast_isas() {
+            let conv = QConv2d::new(g.clone(), q, vec![1; n], &[0.1], None, isa).unwrap();
+            let name = conv.kernel_name();
+            // x86: AVX2's word kernel under every family; elsewhere the reference.
+            let family = if cfg!(target_arch = "x86_64") { "avx2_i8_conv" } else { "portable" };
+            assert!(name.starts_with(family) && name.contains("_a16"), "{isa:?}: {name}");
+        }
+    }
+    // Past the bound the i32 sum could overflow: an error, with or without a zero point.
+    for (g, q) in [
+        (geo(57, 4, 5, 5, [3, 3], [1, 1], [1; 4]), symmetric),
+        (geo(29, 4, 5, 5, [3, 3], [1, 1], [1; 4]), shifted),
+    ] {
+        let n = g.out_channels * g.in_channels * 9;
+        let e = QConv2d::new(g, q, vec![0; n], &[0.1], None, Isa::Portable).unwrap_err();
+        assert!(e.to_string().contains("could overflow"), "{e}");
+    }
+    let e = QLinear::new(8, 4, symmetric, vec![0; 32], &[0.1], None, Isa::Portable).unwrap_err();
+    assert!(e.to_string().contains("convolutions only"), "{e}");
+}
+
 #[test]
 fn convolutions_on_a_resized_input_match_resize_then_convolve() {
     use edge_depth_kernels::resize::{Bilinear, CoordinateMode};
     let mut rng = ChaCha8Rng::seed_from_u64(23);
-    let q = ActivationQuant::int8(0.04, 3);
-    // (channels, out channels, input hw, resized hw, kernel, mode): AMX direct with whole and
-    // partial k-steps, AVX-512 (narrow), 1x1, an odd down-sample.
+    let int8 = ActivationQuant::int8(0.04, 3);
+    let wide = ActivationQuant::int16(0.0002, 0);
+    // (channels, out channels, input hw, resized hw, kernel, mode, quantization): AMX direct
+    // with whole and partial k-steps, AVX-512 (narrow), 1x1, an odd down-sample, the head's
+    // 16-bit 3x3 after its up-sample.
     let cases = [
-        (128, 32, (6, 17), (12, 34), 3, CoordinateMode::AlignCorners),
-        (70, 20, (5, 9), (10, 18), 3, CoordinateMode::HalfPixel),
-        (12, 9, (7, 11), (14, 22), 3, CoordinateMode::AlignCorners),
-        (64, 16, (9, 13), (18, 26), 1, CoordinateMode::HalfPixel),
-        (8, 5, (9, 13), (5, 7), 3, CoordinateMode::HalfPixel),
+        (128, 32, (6, 17), (12, 34), 3, CoordinateMode::AlignCorners, int8),
+        (70, 20, (5, 9), (10, 18), 3, CoordinateMode::HalfPixel, int8),
+        (12, 9, (7, 11), (14, 22), 3, CoordinateMode::AlignCorners, int8),
+        (64, 16, (9, 13), (18, 26), 1, CoordinateMode::HalfPixel, int8),
+        (8, 5, (9, 13), (5, 7), 3, CoordinateMode::HalfPixel, int8),
+        (16, 8, (7, 11), (14, 22), 3, CoordinateMode::AlignCorners, wide),
     ];
-    for (ci, co, ihw, ohw, k, mode) in cases {
+    for (ci, co, ihw, ohw, k, mode, q) in cases {
         let geo = Conv2dGeometry {
             in_channels: ci,
             out_channels: co,
@@ -326,7 +391,7 @@ fn convolutions_on_a_resized_input_match_resize_then_convolve() {
                 .unwrap()
                 .with_input_resize(resize.clone())
                 .unwrap();
-            assert!(kernel.kernel_name().ends_with("_on_bilinear"), "{}", kernel.kernel_name());
+            assert!(kernel.kernel_name().contains("_on_bilinear"), "{}", kernel.kernel_name());
             assert!(
                 kernel.run(&resized, &mut vec![0f32; expected.len()], 1).is_err(),
                 "the resized size is not the input size"

@@ -149,8 +149,15 @@ pub fn inspect(model: &LoadedModel, size: Option<(usize, usize)>) -> Result<Mode
 /// paper-style GFLOPs count multiply-adds of Conv, ConvTranspose and MatMul only.
 fn count_macs(model: &LoadedModel, w: usize, h: usize) -> Result<u64> {
     let ctx = model.path.display().to_string();
-    let typed = tract_onnx::onnx()
-        .model_for_proto_model(&model.proto)
+    // 16-bit quantize-dequantize pairs, which tract cannot read, become our exact op first.
+    let mut onnx = tract_onnx::onnx();
+    crate::ops::register(&mut onnx);
+    let wide = crate::graph::pipeline::lower_wide_pairs(&model.proto)?.map(|(mut p, _)| {
+        crate::ops::stamp_family(&mut p, edge_depth_kernels::Isa::Portable);
+        p
+    });
+    let typed = onnx
+        .model_for_proto_model(wide.as_ref().unwrap_or(&model.proto))
         .and_then(|m| m.with_input_fact(0, f32::fact([1, 3, h, w]).into()))
         .and_then(|m| m.into_typed())
         .map_err(|e| Error::tract(format!("{ctx}: analysing the graph"), e))?;

@@ -232,7 +232,11 @@ impl Session {
         // The int8 graph: the model's with the QDQ layers lowered (None: nothing was, and the
         // graph goes back where it came from).
         let lower = |graph: &mut Graph<'_>| -> Result<(Option<ModelProto>, LowerReport)> {
-            let (mut proto, report) = crate::graph::pipeline::lower_int8(graph.take()?)?;
+            // 16-bit convolutions run on x86's word kernel (every x86 family has AVX2) or the
+            // reference; on NEON only the reference would take them, and tract's float
+            // convolution is the faster of the two there.
+            let wide = isa != Isa::NeonDotprod;
+            let (mut proto, report) = crate::graph::pipeline::lower_int8(graph.take()?, wide)?;
             // A file whose products all stay float may still have pairs and coded constants
             // to run exactly (tract's own float QDQ path cannot load some such files).
             let changed =
@@ -255,6 +259,17 @@ impl Session {
                 let (proto, report) = lower(&mut graph)?;
                 let isa = (report.lowered() > 0).then_some(isa);
                 (proto, report, isa)
+            }
+            // tract's float path, but the 16-bit pairs it cannot read run exactly.
+            _ if has_quantization => {
+                match crate::graph::pipeline::lower_wide_pairs(graph.peek()?)? {
+                    Some((mut proto, pairs)) => {
+                        crate::ops::stamp_family(&mut proto, isa);
+                        let report = LowerReport { quant_dequants: pairs, ..Default::default() };
+                        (Some(proto), report, None)
+                    }
+                    None => (None, LowerReport::default(), None),
+                }
             }
             _ => (None, LowerReport::default(), None),
         };

@@ -431,3 +431,63 @@ fn equalised_convolution_pairs_keep_the_float_function() {
     assert!(plain.manifest.equalized.is_empty());
     assert_ne!(plain.model_bytes, std::fs::read(&out).unwrap(), "the weights were rewritten");
 }
+
+#[test]
+fn the_networks_ends_take_16_bit_activations_on_the_word_kernel() {
+    use tract_onnx::pb::tensor_proto::DataType;
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let images = calibration_folder(dir.path());
+    let out = dir.path().join("tiny.int8.onnx");
+    let m = calibrate_to(&model, &images, &out, Method::Mse).manifest;
+    // The convolution on the image and the output tail (the last one stays float).
+    let mut wide: Vec<&str> =
+        m.wide_activations.iter().flat_map(|w| w.nodes.iter().map(|n| n.as_str())).collect();
+    wide.sort();
+    assert_eq!(
+        wide,
+        [
+            "pretrained.model.patch_embed.backbone.stem.conv",
+            "refinenet.layer1.out_conv",
+            "scratch.output_conv.0",
+            "scratch.output_conv.2"
+        ]
+    );
+    let int16 = m.tensors.iter().filter(|t| t.dtype == "int16").count();
+    assert_eq!(int16, m.wide_activations.len(), "{:?}", m.tensors);
+    assert!(m.activation_scheme.contains("int16"), "{}", m.activation_scheme);
+
+    // In the file: ONNX Runtime's contrib-domain pair with an int16 zero point, declared.
+    let bytes = std::fs::read(&out).unwrap();
+    let file: tract_onnx::pb::ModelProto = prost::Message::decode(&bytes[..]).unwrap();
+    let g = file.graph.as_ref().unwrap();
+    let contrib: Vec<_> = g.node.iter().filter(|n| n.domain == "com.microsoft").collect();
+    assert_eq!(contrib.len(), 2 * m.wide_activations.len());
+    assert!(contrib.iter().all(|n| {
+        let z = g.initializer.iter().find(|t| t.name == n.input[2]).unwrap();
+        z.data_type == DataType::Int16 as i32
+    }));
+    assert!(file.opset_import.iter().any(|o| o.domain == "com.microsoft"));
+
+    // On the integer kernels: every convolution lowered, the 16-bit ones on the word kernel
+    // (x86 with AVX2) or the reference.
+    let s = Session::load(&out, &SessionOptions { int8: Int8Path::Integer, ..Default::default() })
+        .unwrap();
+    let a16: usize =
+        s.kernels().iter().filter(|k| k.kernel.contains("_a16")).map(|k| k.nodes).sum();
+    // (On NEON they are tract's float convolutions instead: only the reference would take them.)
+    let expected = if s.int8_isa == Some(edge_depth_runtime::quantized::Isa::NeonDotprod) {
+        0
+    } else {
+        wide.len()
+    };
+    assert_eq!(a16, expected, "{:?}", s.kernels());
+
+    // Without them: all 8-bit, and a different file.
+    let opts = CalibrationOptions { wide_ends: false, ..Default::default() };
+    let plain =
+        cal::calibrate(&model, images.to_str().unwrap(), &out, &opts, &mut |_, _, _| {}).unwrap();
+    assert!(plain.manifest.wide_activations.is_empty());
+    assert!(plain.manifest.tensors.iter().all(|t| t.dtype != "int16"));
+    assert_ne!(plain.model_bytes, bytes);
+}

@@ -38,13 +38,23 @@ fn every_quantized_layer_of_a_calibrated_model_runs_on_the_integer_kernels() {
         Some(edge_depth_runtime::quantized::Isa::select().unwrap()),
         "the family this run asked for"
     );
+    // The 16-bit convolutions at the two ends run on x86's word kernel; on NEON, where only the
+    // reference would take them, they are left to tract's float convolution.
+    let wide: usize = c.manifest.wide_activations.iter().map(|w| w.nodes.len()).sum();
+    assert_eq!(wide, 4, "{:?}", c.manifest.wide_activations);
+    let on_tract = if session.int8_isa == Some(edge_depth_runtime::quantized::Isa::NeonDotprod) {
+        wide
+    } else {
+        0
+    };
     assert_eq!(
-        r.lowered(),
+        r.lowered() + on_tract,
         c.manifest.quantized_nodes.len(),
         "every calibrated node lowered: {r:?}"
     );
     assert!(r.convs > 0 && r.matmuls > 0 && r.fused_bias_adds > 0, "{r:?}");
-    assert!(r.left_to_tract.is_empty(), "{:?}", r.left_to_tract);
+    assert_eq!(r.left_to_tract.len(), on_tract, "{:?}", r.left_to_tract);
+    assert!(r.left_to_tract.iter().all(|(_, why)| why.contains("16-bit")), "{:?}", r.left_to_tract);
     let kernels = session.kernels();
     assert!(kernels.iter().any(|k| k.op == "EdgeDepthInt8Conv"), "{kernels:?}");
     assert!(kernels.iter().any(|k| k.op == "EdgeDepthInt8MatMul"), "{kernels:?}");

@@ -35,6 +35,11 @@ pub struct CalibrateArgs {
     /// that keeps the float function; one more pass over the frames).
     #[arg(long)]
     pub no_equalize: bool,
+    /// Keep every activation 8-bit. By default the convolutions at the network's two ends (the
+    /// one reading the image, the output tail) take 16-bit activations: most of int8's drift,
+    /// at no cost on AVX2's kernel (on other CPUs those layers run as float convolutions).
+    #[arg(long)]
+    pub no_wide_ends: bool,
     /// Percentile of |x| for --method percentile.
     #[arg(long, default_value_t = 99.99)]
     pub percentile: f64,
@@ -74,6 +79,7 @@ pub fn calibrate(a: CalibrateArgs) -> Result<ExitCode> {
         max_drift: a.max_drift,
         bias_correction: a.bias_correction,
         equalize: !a.no_equalize,
+        wide_ends: !a.no_wide_ends,
     };
     if !(0.0..=100.0).contains(&a.percentile) {
         bail!("--percentile {} is not within 0..100", a.percentile);

@@ -213,31 +213,38 @@ pub unsafe fn load_prefix(src: *const f32, n: usize) -> __m256 {
     }
 }
 
-/// 8 floats -> 8 u8 codes held in i32 lanes (ONNX QuantizeLinear: x / scale, rounded half to
-/// even by `vcvtps2dq` under the default rounding mode), by the corrected product of
-/// `avx512::quantize_lanes`.
+/// 8 floats -> 8 codes in `floor..=ceiling` held in i32 lanes (ONNX QuantizeLinear: x / scale,
+/// rounded half to even by `vcvtps2dq` under the default rounding mode), by the corrected
+/// product of `avx512::quantize_lanes`.
 #[inline(always)]
 unsafe fn quantize_lanes(
     x: __m256,
     inv: __m256,
     scale: __m256,
     zp: __m256i,
-    floor: __m256i,
+    (floor, ceiling): (__m256i, __m256i),
 ) -> __m256i {
-    // Clamp in float first so that huge values and NaN (max picks the bound) cannot wrap.
-    let (lo, hi) = (_mm256_set1_ps(-1024.0), _mm256_set1_ps(1024.0));
+    // Clamp in float first so that huge values and NaN (max picks the bound) cannot wrap; the
+    // bound is past every code range (16-bit codes included).
+    let (lo, hi) = (_mm256_set1_ps(-131072.0), _mm256_set1_ps(131072.0));
     let y = _mm256_min_ps(_mm256_max_ps(_mm256_mul_ps(x, inv), lo), hi);
     let residual = _mm256_fnmadd_ps(y, scale, x);
     let f = _mm256_min_ps(_mm256_max_ps(_mm256_fmadd_ps(residual, inv, y), lo), hi);
     let i = _mm256_add_epi32(_mm256_cvtps_epi32(f), zp);
-    _mm256_min_epi32(_mm256_max_epi32(i, floor), _mm256_set1_epi32(255))
+    _mm256_min_epi32(_mm256_max_epi32(i, floor), ceiling)
+}
+
+/// The clamp bounds of `q`'s codes, broadcast.
+#[inline(always)]
+unsafe fn bounds(q: &ActivationQuant) -> (__m256i, __m256i) {
+    (_mm256_set1_epi32(q.floor), _mm256_set1_epi32(q.ceiling))
 }
 
 #[target_feature(enable = "avx2,fma")]
 pub unsafe fn quantize_slice(q: &ActivationQuant, src: &[f32], dst: &mut [u8]) {
     let n = src.len().min(dst.len());
     let (inv, scale) = (_mm256_set1_ps(q.reciprocal()), _mm256_set1_ps(q.scale));
-    let (zp, floor) = (_mm256_set1_epi32(q.zero_point), _mm256_set1_epi32(q.floor));
+    let (zp, floor) = (_mm256_set1_epi32(q.zero_point), bounds(q));
     let mut i = 0;
     while i < n {
         let left = (n - i).min(LANES);
@@ -263,7 +270,7 @@ pub unsafe fn quantize_slice(q: &ActivationQuant, src: &[f32], dst: &mut [u8]) {
 pub unsafe fn quantize_slice_words(q: &ActivationQuant, src: &[f32], dst: *mut u16) {
     let n = src.len();
     let (inv, scale) = (_mm256_set1_ps(q.reciprocal()), _mm256_set1_ps(q.scale));
-    let (zp, floor) = (_mm256_set1_epi32(q.zero_point), _mm256_set1_epi32(q.floor));
+    let (zp, floor) = (_mm256_set1_epi32(q.zero_point), bounds(q));
     let mut i = 0;
     while i < n {
         let left = (n - i).min(LANES);
@@ -282,9 +289,9 @@ pub unsafe fn quantize_slice_words(q: &ActivationQuant, src: &[f32], dst: *mut u
     }
 }
 
-/// Quantizes 2 channel rows of `len` pixels into 16-bit codes and writes them interleaved, one
-/// 32-bit word per pixel (channel c in half c), to `dst`. A missing channel (`None`) gets the
-/// zero code.
+/// Quantizes 2 channel rows of `len` pixels into 16-bit codes (8-bit codes zero-extended, or
+/// signed 16-bit ones) and writes them interleaved, one 32-bit word per pixel (channel c in half
+/// c), to `dst`. A missing channel (`None`) gets the zero code.
 #[target_feature(enable = "avx2,fma")]
 pub unsafe fn quantize_interleave2_words(
     q: &ActivationQuant,
@@ -293,8 +300,9 @@ pub unsafe fn quantize_interleave2_words(
     dst: *mut u8,
 ) {
     let (inv, scale) = (_mm256_set1_ps(q.reciprocal()), _mm256_set1_ps(q.scale));
-    let (zp, floor) = (_mm256_set1_epi32(q.zero_point), _mm256_set1_epi32(q.floor));
-    let zero_code = _mm256_set1_epi32(q.zero() as i32);
+    let (zp, floor) = (_mm256_set1_epi32(q.zero_point), bounds(q));
+    let zero_code = _mm256_set1_epi32(q.zero_code());
+    let low_half = _mm256_set1_epi32(0xffff);
     let mut i = 0;
     while i < len {
         let left = (len - i).min(LANES);
@@ -302,7 +310,8 @@ pub unsafe fn quantize_interleave2_words(
             Some(p) => quantize_lanes(load_prefix(p.add(i), left), inv, scale, zp, floor),
             None => zero_code,
         });
-        let word = _mm256_or_si256(c0, _mm256_slli_epi32::<16>(c1));
+        // A negative 16-bit code fills its lane's upper half with sign bits: masked off.
+        let word = _mm256_or_si256(_mm256_and_si256(c0, low_half), _mm256_slli_epi32::<16>(c1));
         store_prefix(dst.add(4 * i) as *mut f32, left, _mm256_castsi256_ps(word));
         i += LANES;
     }
@@ -318,7 +327,7 @@ pub unsafe fn quantize_interleave4(
     dst: *mut u8,
 ) {
     let (inv, scale) = (_mm256_set1_ps(q.reciprocal()), _mm256_set1_ps(q.scale));
-    let (zp, floor) = (_mm256_set1_epi32(q.zero_point), _mm256_set1_epi32(q.floor));
+    let (zp, floor) = (_mm256_set1_epi32(q.zero_point), bounds(q));
     let zero_code = _mm256_set1_epi32(q.zero() as i32);
     let mut i = 0;
     while i < len {

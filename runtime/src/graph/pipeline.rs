@@ -15,10 +15,14 @@ use crate::quantized::LowerReport;
 use crate::Result;
 
 /// The int8 and exact-Q/DQ stages (an owned model is rewritten in place, a borrowed one copied
-/// once).
-pub(crate) fn lower_int8(model: Cow<'_, ModelProto>) -> Result<(ModelProto, LowerReport)> {
+/// once); `wide` lowers the convolutions with 16-bit activations too.
+pub(crate) fn lower_int8(
+    model: Cow<'_, ModelProto>,
+    wide: bool,
+) -> Result<(ModelProto, LowerReport)> {
     let (lowered, constants) = run_stage(model, rules::CONSTANTS)?;
-    let (lowered, products) = run_stage(Cow::Owned(lowered), rules::INT8)?;
+    let products_stage = if wide { rules::INT8 } else { rules::INT8_NARROW };
+    let (lowered, products) = run_stage(Cow::Owned(lowered), products_stage)?;
     let (lowered, pairs) = run_stage(Cow::Owned(lowered), rules::EXACT_QDQ)?;
     let report = LowerReport {
         convs: products.count(int8_conv::COUNT),
@@ -30,6 +34,24 @@ pub(crate) fn lower_int8(model: Cow<'_, ModelProto>) -> Result<(ModelProto, Lowe
         left_to_tract: products.refused,
     };
     Ok((lowered, report))
+}
+
+/// Tract's float path for a QDQ file: only its 16-bit pairs become exact ops, since tract reads
+/// 8-bit codes only. None when there are none.
+pub(crate) fn lower_wide_pairs(model: &ModelProto) -> Result<Option<(ModelProto, usize)>> {
+    let Some(g) = model.graph.as_ref() else { return Ok(None) };
+    let int16 = tract_onnx::pb::tensor_proto::DataType::Int16 as i32;
+    let wide = g.node.iter().any(|n| {
+        crate::graph::proto::is_qdq_op(n, "QuantizeLinear")
+            && n.input
+                .get(2)
+                .is_some_and(|z| g.initializer.iter().any(|t| &t.name == z && t.data_type == int16))
+    });
+    if !wide {
+        return Ok(None);
+    }
+    let (lowered, pairs) = run_stage(Cow::Borrowed(model), rules::WIDE_QDQ)?;
+    Ok(Some((lowered, pairs.count(quant_dequant::COUNT))))
 }
 
 /// The fuse and fold stages, attentions computing in `attention` (an owned model is rewritten

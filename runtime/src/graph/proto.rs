@@ -15,6 +15,15 @@ pub(crate) fn is_op(n: &NodeProto, op: &str) -> bool {
     n.op_type == op && is_standard(n)
 }
 
+/// ONNX Runtime's contrib domain, where its quantizer writes 16-bit `QuantizeLinear` and
+/// `DequantizeLinear` into graphs older than opset 21 (whose standard ops take 8 bits only).
+pub(crate) const CONTRIB_DOMAIN: &str = "com.microsoft";
+
+/// A `QuantizeLinear` or `DequantizeLinear` (`op`) of the standard domain or the contrib one.
+pub(crate) fn is_qdq_op(n: &NodeProto, op: &str) -> bool {
+    n.op_type == op && (is_standard(n) || n.domain == CONTRIB_DOMAIN)
+}
+
 pub(crate) fn attr<'n>(n: &'n NodeProto, name: &str) -> Option<&'n AttributeProto> {
     n.attribute.iter().find(|a| a.name == name)
 }
@@ -89,6 +98,20 @@ pub(crate) fn int32_values(t: &TensorProto) -> Option<Vec<i32>> {
                 .collect(),
         )
     }
+}
+
+/// The values of an int16 tensor (raw little-endian, or widened into `int32_data`).
+pub(crate) fn int16_values(t: &TensorProto) -> Option<Vec<i32>> {
+    if t.data_type != DataType::Int16 as i32 {
+        return None;
+    }
+    if t.raw_data.is_empty() {
+        return Some(t.int32_data.clone());
+    }
+    if !t.raw_data.len().is_multiple_of(2) {
+        return None;
+    }
+    Some(t.raw_data.chunks_exact(2).map(|c| i16::from_le_bytes([c[0], c[1]]) as i32).collect())
 }
 
 /// The integer values of an int8 or uint8 tensor, with whether it is unsigned.

@@ -123,6 +123,28 @@ impl Net {
         self.node("DequantizeLinear", &[&q, &s, &z], &[])
     }
 
+    /// `DQ(Q(x))` with 16-bit codes (scale 0.0001, int16 zero point 0) in ONNX Runtime's contrib
+    /// domain, as calibration writes them.
+    pub fn quantized16(&mut self, x: &str) -> String {
+        let k = self.next;
+        let s = self.f32_const(&format!("s{k}"), &[], &[0.0001]);
+        let z = self.init(
+            TensorProto {
+                data_type: DataType::Int16 as i32,
+                raw_data: vec![0, 0],
+                ..Default::default()
+            },
+            &format!("z{k}"),
+        );
+        let q = self.node("QuantizeLinear", &[x, &s, &z], &[]);
+        let dq = self.node("DequantizeLinear", &[&q, &s, &z], &[]);
+        let n = self.g.node.len();
+        for node in &mut self.g.node[n - 2..] {
+            node.domain = super::proto::CONTRIB_DOMAIN.into();
+        }
+        dq
+    }
+
     /// `DQ(W)` of an int8 weight with one scale per output channel (axis `axis`).
     pub fn int8_weight(&mut self, name: &str, dims: &[i64], axis: i64) -> String {
         let count: i64 = dims.iter().product();

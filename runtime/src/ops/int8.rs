@@ -26,12 +26,14 @@ pub(crate) fn register(onnx: &mut tract_onnx::Onnx) {
     onnx.op_register.insert(QUANT_DEQUANT, build_quant_dequant);
 }
 
-/// An activation's quantization as the file states it: one scale and zero point.
+/// An activation's quantization as the file states it: one scale and zero point, codes of 8
+/// bits (signed or not) or signed 16 bits.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) struct ActivationAttrs {
     pub scale: f32,
     pub zero_point: i32,
     pub unsigned: bool,
+    pub bits: u8,
 }
 
 impl ActivationAttrs {
@@ -39,22 +41,33 @@ impl ActivationAttrs {
         attrs.push(float_attr("x_scale", self.scale));
         attrs.push(int_attr("x_zero_point", self.zero_point as i64));
         attrs.push(int_attr("x_unsigned", self.unsigned as i64));
+        if self.bits != 8 {
+            attrs.push(int_attr("x_bits", self.bits as i64));
+        }
     }
 
     fn read(n: &NodeProto) -> Result<Self, String> {
         let scale = attr_f(n, "x_scale").ok_or("no x_scale")?;
         let zero_point = attr_i(n, "x_zero_point").ok_or("no x_zero_point")?;
         let unsigned = attr_i(n, "x_unsigned").ok_or("no x_unsigned")? != 0;
-        let range = if unsigned { 0..=255 } else { -128..=127 };
+        let bits = attr_i(n, "x_bits").unwrap_or(8);
+        let range = match (bits, unsigned) {
+            (8, true) => 0..=255,
+            (8, false) => -128..=127,
+            (16, false) => -32768..=32767,
+            _ => return Err(format!("{bits}-bit activations (unsigned: {unsigned}) unsupported")),
+        };
         if !range.contains(&zero_point) {
             return Err(format!("zero point {zero_point} out of range"));
         }
-        Ok(ActivationAttrs { scale, zero_point: zero_point as i32, unsigned })
+        Ok(ActivationAttrs { scale, zero_point: zero_point as i32, unsigned, bits: bits as u8 })
     }
 
     /// The kernels' quantizer (checked: a positive finite scale).
     pub fn quant(&self) -> Result<ActivationQuant, String> {
-        let q = if self.unsigned {
+        let q = if self.bits == 16 {
+            ActivationQuant::int16(self.scale, self.zero_point as i16)
+        } else if self.unsigned {
             ActivationQuant::uint8(self.scale, self.zero_point as u8)
         } else {
             ActivationQuant::int8(self.scale, self.zero_point as i8)

@@ -324,7 +324,9 @@ mod tests {
         let p = net.node_with_ints("Softmax", &[&sq], &[("axis", -1)]);
         let pq = net.quantized(&p);
         let c = net.node("MatMul", &[&pq, "image"], &[]);
-        let (model, _) = net.finish(&c).run(&[&crate::graph::rules::quant_dequant::QuantDequant]);
+        let (model, _) = net
+            .finish(&c)
+            .run(&[&crate::graph::rules::quant_dequant::QuantDequant { only_wide: false }]);
         let (model, report) = crate::graph::testing::Built(model).run(&[&rule()]);
         assert_eq!((report.count(COUNT), report.count(super::super::ABSORBED)), (1, 3));
         assert_eq!(Net::ops(&model), ["Transpose", "EdgeDepthAttention"]);

@@ -267,7 +267,7 @@ mod tests {
         let a = net.node("Add", &[&mq, &beta], &[]);
         // the norm's output quantization (what the next layer reads) stays
         let aq = net.quantized(&a);
-        let (model, _) = net.finish(&aq).run(&[&QuantDequant]);
+        let (model, _) = net.finish(&aq).run(&[&QuantDequant { only_wide: false }]);
         let (model, report) = Built(model).run(&[&GroupNorm]);
         assert_eq!((report.count(COUNT), report.count(ABSORBED)), (1, 4), "{report:?}");
         assert_eq!(Net::ops(&model), ["EdgeDepthGroupNorm", "EdgeDepthQuantDequant"]);

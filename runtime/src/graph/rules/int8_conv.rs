@@ -1,6 +1,7 @@
 //! `Conv(DQ(Q(x)), DQ(W_int8)[, bias]) [-> Relu]` to `EdgeDepthInt8Conv` on x: the activation
 //! quantized once by the kernel, the product in integers, the Relu in the epilogue.
 
+use edge_depth_kernels::conv::wide_max_products;
 use tract_onnx::pb::GraphProto;
 
 use super::qdq::{activation, reads_dequantized, weight};
@@ -9,7 +10,15 @@ use crate::graph::proto::{attr_i, attr_ints, explicit_pads, is_op};
 use crate::graph::rewrite::{Claims, Outcome, Rewrite, Rule};
 use crate::ops::Int8ConvAttrs;
 
-pub(crate) struct Int8Conv;
+pub(crate) struct Int8Conv {
+    /// Lower convolutions with 16-bit activations too (x86's word kernel, or the reference).
+    /// Where they would only have the reference on a vector family (aarch64), they stay a pair
+    /// before tract's float convolution instead.
+    pub wide: bool,
+}
+
+/// Every convolution, the 16-bit ones included.
+pub(crate) const ALL: Int8Conv = Int8Conv { wide: true };
 
 pub(crate) const COUNT: &str = "int8 conv";
 pub(crate) const RELU: &str = "relu into int8 conv epilogue";
@@ -24,16 +33,19 @@ impl Rule for Int8Conv {
         if !is_op(n, "Conv") || !reads_dequantized(ix, n) {
             return Outcome::No;
         }
-        match lower(g, ix, at) {
+        match lower(g, ix, at, self.wide) {
             Ok(rw) => Outcome::Rewrite(rw),
             Err(why) => Outcome::Refused(why),
         }
     }
 }
 
-fn lower(g: &GraphProto, ix: &GraphIndex, at: usize) -> Result<Rewrite, String> {
+fn lower(g: &GraphProto, ix: &GraphIndex, at: usize, wide: bool) -> Result<Rewrite, String> {
     let n = &g.node[at];
     let (x, act) = activation(ix, &n.input[0])?;
+    if act.bits == 16 && !wide {
+        return Err("16-bit activations: tract's float convolution on this CPU".into());
+    }
     let mut w = weight(ix, n.input.get(1).ok_or("no weight")?, 0)?;
     if w.dims.len() != 4 {
         return Err("not a 2-D convolution".into());
@@ -50,6 +62,14 @@ fn lower(g: &GraphProto, ix: &GraphIndex, at: usize) -> Result<Rewrite, String> 
             return Err("bias length does not match the output channels".into());
         }
         w.bias = Some(v);
+    }
+    let products = w.dims[1] * w.dims[2] * w.dims[3];
+    if act.bits == 16 && products > wide_max_products(act.zero_point) {
+        // Left as a quantize-dequantize pair before a float convolution.
+        return Err(format!(
+            "16-bit activations with {products} products per output (the i32 sum holds {})",
+            wide_max_products(act.zero_point)
+        ));
     }
     let get = |name: &str, default: Vec<i64>| attr_ints(n, name).unwrap_or(default);
     let (kh, kw) = (w.dims[2] as i64, w.dims[3] as i64);
@@ -100,7 +120,7 @@ mod tests {
         let w = net.int8_weight("w", &[4, 3, 3, 3], 0);
         let y = net.node("Conv", &[&x, &w], &[("pads", vec![1, 1, 1, 1])]);
         let r = net.node("Relu", &[&y], &[]);
-        let (model, report) = net.finish(&r).run(&[&Int8Conv]);
+        let (model, report) = net.finish(&r).run(&[&ALL]);
         assert_eq!((report.count(COUNT), report.count(RELU)), (1, 1), "{report:?}");
         assert_eq!(Net::ops(&model), ["EdgeDepthInt8Conv"], "the Q/DQ nodes and the Relu are gone");
     }
@@ -113,7 +133,7 @@ mod tests {
         let y = net.node("Conv", &[&x, &w], &[]);
         let r = net.node("Relu", &[&y], &[]);
         let z = net.node("Add", &[&r, &y], &[]);
-        let (model, report) = net.finish(&z).run(&[&Int8Conv]);
+        let (model, report) = net.finish(&z).run(&[&ALL]);
         assert_eq!((report.count(COUNT), report.count(RELU)), (1, 0), "{report:?}");
         assert_eq!(Net::ops(&model), ["EdgeDepthInt8Conv", "Relu", "Add"]);
 
@@ -121,8 +141,35 @@ mod tests {
         let x = net.quantized("image");
         let w = net.int8_weight("w", &[4, 2, 1, 1], 0);
         let y = net.node_with_ints("Conv", &[&x, &w], &[("group", 2)]);
-        let (_, report) = net.finish(&y).run(&[&Int8Conv]);
+        let (_, report) = net.finish(&y).run(&[&ALL]);
         assert_eq!(report.count(COUNT), 0);
         assert!(report.refused.iter().any(|(_, why)| why.contains("grouped")), "{report:?}");
+    }
+
+    #[test]
+    fn a_16_bit_conv_lowers_while_its_sum_fits_i32_and_stays_a_pair_past_that() {
+        use crate::graph::rules::quant_dequant::{self, QuantDequant};
+        let mut net = Net::new(&[1, 56, 8, 8]);
+        let x = net.quantized16("image");
+        let w = net.int8_weight("w", &[4, 56, 3, 3], 0); // 504 products per output
+        let y = net.node("Conv", &[&x, &w], &[("pads", vec![1, 1, 1, 1])]);
+        let net = net.finish(&y);
+        let (_, narrow) = net.run(&[&Int8Conv { wide: false }]);
+        assert_eq!(narrow.count(COUNT), 0, "NEON leaves it to tract: {narrow:?}");
+        let (model, report) = net.run(&[&ALL]);
+        assert_eq!(report.count(COUNT), 1, "{report:?}");
+        let g = model.graph.unwrap();
+        assert_eq!(g.node.len(), 1);
+        assert!(g.node[0].attribute.iter().any(|a| a.name == "x_bits" && a.i == 16));
+
+        let mut net = Net::new(&[1, 57, 8, 8]);
+        let x = net.quantized16("image");
+        let w = net.int8_weight("w", &[4, 57, 3, 3], 0); // 513
+        let y = net.node("Conv", &[&x, &w], &[("pads", vec![1, 1, 1, 1])]);
+        let rules: [&dyn Rule; 2] = [&ALL, &QuantDequant { only_wide: true }];
+        let (model, report) = net.finish(&y).run(&rules);
+        assert_eq!((report.count(COUNT), report.count(quant_dequant::COUNT)), (0, 1));
+        assert!(report.refused.iter().any(|(_, why)| why.contains("16-bit")), "{report:?}");
+        assert_eq!(Net::ops(&model), ["EdgeDepthQuantDequant", "DequantizeLinear", "Conv"]);
     }
 }

@@ -34,6 +34,9 @@ impl Rule for Int8MatMul {
 fn lower(g: &GraphProto, ix: &GraphIndex, at: usize) -> Result<Rewrite, String> {
     let n = &g.node[at];
     let (x, act) = activation(ix, &n.input[0])?;
+    if act.bits != 8 {
+        return Err(format!("{}-bit activations (the int8 products take 8)", act.bits));
+    }
     let mut w = weight(ix, n.input.get(1).ok_or("no weight")?, 1)?;
     if w.dims.len() != 2 {
         return Err("weight is not a matrix".into());

@@ -36,10 +36,17 @@ pub(crate) const CONSTANTS: &[&dyn Rule] =
     &[&constant_dequantize::ConstantDequantize, &qdq_before_reshape::QdqBeforeReshape];
 
 /// The int8 stage: QDQ products onto the integer kernels.
-pub(crate) const INT8: &[&dyn Rule] = &[&int8_conv::Int8Conv, &int8_matmul::Int8MatMul];
+pub(crate) const INT8: &[&dyn Rule] = &[&int8_conv::ALL, &int8_matmul::Int8MatMul];
+
+/// The same without the 16-bit convolutions (left to tract's float convolution).
+pub(crate) const INT8_NARROW: &[&dyn Rule] =
+    &[&int8_conv::Int8Conv { wide: false }, &int8_matmul::Int8MatMul];
 
 /// After the products: the Q/DQ pairs left, exact.
-pub(crate) const EXACT_QDQ: &[&dyn Rule] = &[&quant_dequant::QuantDequant];
+pub(crate) const EXACT_QDQ: &[&dyn Rule] = &[&quant_dequant::QuantDequant { only_wide: false }];
+
+/// For tract's float path: only the 16-bit pairs, which tract cannot run.
+pub(crate) const WIDE_QDQ: &[&dyn Rule] = &[&quant_dequant::QuantDequant { only_wide: true }];
 
 /// The fusion stage, in claiming order. A resize goes before a 1x1 conv after it, else into an
 /// int8 conv after it, else becomes our op; a group norm takes its Relu before a following

@@ -2,20 +2,26 @@
 //! `DQ(W_int8)` on the weight. Not a rule: the rules that lower products and pairs share it.
 
 use crate::graph::index::GraphIndex;
-use crate::graph::proto::{attr_i, byte_values};
+use crate::graph::proto::{attr_i, byte_values, int16_values, is_qdq_op};
 use crate::ops::{ActivationAttrs, WeightAttrs};
+use tract_onnx::pb::NodeProto;
+
+/// The node making `value` if it is a `QuantizeLinear` or `DequantizeLinear` (`op`) of the
+/// standard or the contrib domain.
+fn qdq_producer<'a>(ix: &GraphIndex<'a>, value: &str, op: &str) -> Option<&'a NodeProto> {
+    ix.producer_of(value).map(|i| ix.node(i)).filter(|n| is_qdq_op(n, op))
+}
 
 /// The activation side, `DQ(Q(x))` ending in `value`, with one scalar scale and zero point
-/// shared by both: (x, its quantization).
+/// shared by both: (x, its quantization). Codes of 8 bits, or 16 (int16 zero point).
 pub(crate) fn activation(
     ix: &GraphIndex,
     value: &str,
 ) -> Result<(String, ActivationAttrs), String> {
-    let dq = ix.produced_by(value, "DequantizeLinear").ok_or("input is not dequantized")?;
-    let q = ix
-        .produced_by(&dq.input[0], "QuantizeLinear")
+    let dq = qdq_producer(ix, value, "DequantizeLinear").ok_or("input is not dequantized")?;
+    let q = qdq_producer(ix, &dq.input[0], "QuantizeLinear")
         .ok_or("input is dequantized from a non-QuantizeLinear")?;
-    let params = |n: &tract_onnx::pb::NodeProto| -> Result<(f32, i32, bool), String> {
+    let params = |n: &NodeProto| -> Result<(f32, i32, bool, u8), String> {
         let s = n
             .input
             .get(1)
@@ -24,26 +30,31 @@ pub(crate) fn activation(
         if s.len() != 1 {
             return Err("activation scale is not per tensor".into());
         }
-        let (z, unsigned) = match n.input.get(2).filter(|s| !s.is_empty()) {
-            Some(name) => byte_values(
-                ix.init.get(name.as_str()).ok_or("activation zero point is not a constant")?,
-            )
-            .ok_or("activation zero point is not int8/uint8")?,
-            None => (vec![0], true),
+        let (z, unsigned, bits) = match n.input.get(2).filter(|s| !s.is_empty()) {
+            Some(name) => {
+                let t =
+                    ix.init.get(name.as_str()).ok_or("activation zero point is not a constant")?;
+                match (byte_values(t), int16_values(t)) {
+                    (Some((z, unsigned)), _) => (z, unsigned, 8),
+                    (None, Some(z)) => (z, false, 16),
+                    _ => return Err("activation zero point is not int8, uint8 or int16".into()),
+                }
+            }
+            None => (vec![0], true, 8),
         };
         if z.len() != 1 {
             return Err("activation zero point is not per tensor".into());
         }
-        Ok((s[0], z[0], unsigned))
+        Ok((s[0], z[0], unsigned, bits))
     };
-    let (s, z, u) = params(q)?;
-    if (s, z, u) != params(dq)? {
+    let (s, z, u, bits) = params(q)?;
+    if (s, z, u, bits) != params(dq)? {
         return Err("QuantizeLinear and DequantizeLinear disagree on scale or zero point".into());
     }
     if !(s.is_finite() && s > 0.0) {
         return Err(format!("activation scale {s} is not positive"));
     }
-    Ok((q.input[0].clone(), ActivationAttrs { scale: s, zero_point: z, unsigned: u }))
+    Ok((q.input[0].clone(), ActivationAttrs { scale: s, zero_point: z, unsigned: u, bits }))
 }
 
 /// The weight side, `DQ(W_int8)` ending in `value`: symmetric, scales per tensor or along
@@ -101,6 +112,6 @@ pub(crate) fn weight(
 }
 
 /// True when node `n`'s first input is dequantized: the start of a QDQ product.
-pub(crate) fn reads_dequantized(ix: &GraphIndex, n: &tract_onnx::pb::NodeProto) -> bool {
-    n.input.first().is_some_and(|x| ix.produced_by(x, "DequantizeLinear").is_some())
+pub(crate) fn reads_dequantized(ix: &GraphIndex, n: &NodeProto) -> bool {
+    n.input.first().is_some_and(|x| qdq_producer(ix, x, "DequantizeLinear").is_some())
 }

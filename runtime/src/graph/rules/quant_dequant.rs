@@ -9,11 +9,14 @@ use tract_onnx::pb::GraphProto;
 
 use super::qdq::activation;
 use crate::graph::index::GraphIndex;
-use crate::graph::proto::is_op;
+use crate::graph::proto::is_qdq_op;
 use crate::graph::rewrite::{Claims, Outcome, Rewrite, Rule};
 use crate::ops::QuantDequantAttrs;
 
-pub(crate) struct QuantDequant;
+pub(crate) struct QuantDequant {
+    /// Only the 16-bit pairs: what tract's float path cannot run (it reads 8-bit codes only).
+    pub only_wide: bool,
+}
 
 pub(crate) const COUNT: &str = "exact quantize-dequantize";
 
@@ -24,10 +27,13 @@ impl Rule for QuantDequant {
 
     fn apply(&self, g: &GraphProto, ix: &GraphIndex, at: usize, _: &Claims) -> Outcome {
         let n = &g.node[at];
-        if !is_op(n, "DequantizeLinear") {
+        if !is_qdq_op(n, "DequantizeLinear") {
             return Outcome::No;
         }
         let Ok((x, act)) = activation(ix, &n.output[0]) else { return Outcome::No };
+        if self.only_wide && act.bits == 8 {
+            return Outcome::No;
+        }
         Outcome::Rewrite(Rewrite::one(
             QuantDequantAttrs { act }.to_node(&n.name, x, n.output[0].clone()),
             at,
@@ -47,14 +53,14 @@ mod tests {
         let mut net = Net::new(&[1, 3, 4, 4]);
         let x = net.quantized("image");
         let y = net.node("Relu", &[&x], &[]);
-        let (model, report) = net.finish(&y).run(&[&QuantDequant]);
+        let (model, report) = net.finish(&y).run(&[&QuantDequant { only_wide: false }]);
         assert_eq!(report.count(COUNT), 1, "{report:?}");
         assert_eq!(Net::ops(&model), ["EdgeDepthQuantDequant", "Relu"]);
 
         let mut net = Net::new(&[1, 16]);
         let w = net.int8_weight("w", &[16, 8], 1);
         let y = net.node("MatMul", &["image", &w], &[]);
-        let (model, report) = net.finish(&y).run(&[&QuantDequant]);
+        let (model, report) = net.finish(&y).run(&[&QuantDequant { only_wide: false }]);
         assert_eq!(report.count(COUNT), 0);
         assert_eq!(Net::ops(&model), ["DequantizeLinear", "MatMul"]);
     }
@@ -67,7 +73,7 @@ mod tests {
         let q = net.node("QuantizeLinear", &["image", "s0", "z0"], &[]);
         let cast = net.node_with_ints("Cast", &[&q], &[("to", 1)]);
         let sum = net.node("Add", &[&x, &cast], &[]);
-        let (model, report) = net.finish(&sum).run(&[&QuantDequant]);
+        let (model, report) = net.finish(&sum).run(&[&QuantDequant { only_wide: false }]);
         assert_eq!(report.count(COUNT), 1, "{report:?}");
         assert_eq!(Net::ops(&model), ["EdgeDepthQuantDequant", "QuantizeLinear", "Cast", "Add"]);
     }

@@ -37,7 +37,7 @@ impl Rule for ReluIntoInt8Conv {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::graph::rules::int8_conv::Int8Conv;
+    use crate::graph::rules::int8_conv::ALL as Int8Conv;
     use crate::graph::testing::{Built, Net};
 
     fn relu_then_int8_conv(tap: bool) -> Built {

@@ -30,7 +30,7 @@ impl Rule for ResizeIntoInt8Conv {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::graph::rules::int8_conv::Int8Conv;
+    use crate::graph::rules::int8_conv::ALL as Int8Conv;
     use crate::graph::testing::Net;
 
     fn up_then_int8_conv(second_reader: bool) -> crate::graph::testing::Built {
