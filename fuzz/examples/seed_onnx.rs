@@ -1,8 +1,9 @@
 //! Writes ONNX seeds: `seed_onnx DIR` the small graphs kept in git (a foreign model: one conv
-//! and an activation), `seed_onnx --real DIR` the micro MonoFormer (700 KB, scripts/fuzz puts it
+//! and an activation; a QDQ conv with 16-bit activations in ONNX Runtime's contrib domain), `seed_onnx --real DIR` the micro MonoFormer (700 KB, scripts/fuzz puts it
 //! in its working corpus beside `edge-depth models build --config tiny`).
 
 use edge_depth_models::graph::{Attr, Graph};
+use prost::Message;
 
 fn foreign(tail: &str) -> Vec<u8> {
     let mut g = Graph::default();
@@ -20,6 +21,50 @@ fn foreign(tail: &str) -> Vec<u8> {
     edge_depth_models::encode(&g.into_model("foreign", vec![]))
 }
 
+/// `Conv(DQ(Q(x)), DQ(W))` with int16 activation codes (contrib-domain pair) and int8 weights.
+fn qdq16() -> Vec<u8> {
+    use tract_onnx::pb::{tensor_proto::DataType, NodeProto, OperatorSetIdProto, TensorProto};
+    let mut model = tract_onnx::pb::ModelProto::decode(&foreign("Relu")[..]).unwrap();
+    let g = model.graph.as_mut().unwrap();
+    let tensor = |name: &str, data_type: DataType, dims: Vec<i64>, raw_data: Vec<u8>| TensorProto {
+        name: name.into(),
+        data_type: data_type as i32,
+        dims,
+        raw_data,
+        ..Default::default()
+    };
+    g.initializer.retain(|t| t.name != "w");
+    g.initializer.extend([
+        tensor("x_scale", DataType::Float, vec![], (1.0f32 / 4096.0).to_le_bytes().to_vec()),
+        tensor("x_zero", DataType::Int16, vec![], 0i16.to_le_bytes().to_vec()),
+        tensor("w_q", DataType::Int8, vec![1, 3, 1, 1], vec![40, 40, 53]),
+        tensor("w_scale", DataType::Float, vec![1], (0.4f32 / 53.0).to_le_bytes().to_vec()),
+    ]);
+    let node = |op: &str, inputs: &[&str], output: &str, domain: &str| NodeProto {
+        op_type: op.into(),
+        name: output.into(),
+        input: inputs.iter().map(|s| s.to_string()).collect(),
+        output: vec![output.into()],
+        domain: domain.into(),
+        ..Default::default()
+    };
+    let pairs = [
+        node("QuantizeLinear", &["image", "x_scale", "x_zero"], "x_q", "com.microsoft"),
+        node("DequantizeLinear", &["x_q", "x_scale", "x_zero"], "x_dq", "com.microsoft"),
+        node("DequantizeLinear", &["w_q", "w_scale"], "w", ""),
+    ];
+    for n in &mut g.node {
+        for i in &mut n.input {
+            if i == "image" {
+                *i = "x_dq".into();
+            }
+        }
+    }
+    g.node.splice(0..0, pairs);
+    model.opset_import.push(OperatorSetIdProto { domain: "com.microsoft".into(), version: 1 });
+    prost::Message::encode_to_vec(&model)
+}
+
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut args = std::env::args().skip(1);
     let first = args.next().ok_or("usage: seed_onnx [--real] DIR")?;
@@ -35,5 +80,6 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     std::fs::create_dir_all(&first)?;
     std::fs::write(format!("{first}/foreign_conv_relu.onnx"), foreign("Relu"))?;
     std::fs::write(format!("{first}/foreign_conv_sigmoid.onnx"), foreign("Sigmoid"))?;
+    std::fs::write(format!("{first}/qdq16_conv_relu.onnx"), qdq16())?;
     Ok(())
 }

@@ -1,11 +1,13 @@
 """Quantizes an ONNX model the way other tools' users do, for edge-depth's foreign-file tests.
 
   python quantize.py ort MODEL.onnx FRAMES_DIR OUT.onnx [--method minmax|percentile|entropy]
+                                                     [--activations uint8|int16]
   python quantize.py nncf MODEL.onnx FRAMES_DIR OUT.onnx
 
 `ort` is ONNX Runtime's `quantize_static` with its defaults (QDQ format, per-channel weights,
-QUInt8 activations, QInt8 weights); `nncf` is `nncf.quantize` on the ONNX model with its
-defaults. Frames are read with OpenCV, resized bilinearly to the model's input size and normalised
+QUInt8 activations, QInt8 weights); `--activations int16` asks it for QInt16 activations, which
+it writes as contrib-domain (`com.microsoft`) Q/DQ pairs, as its documentation says for 16-bit
+types; `nncf` is `nncf.quantize` on the ONNX model with its defaults. Frames are read with OpenCV, resized bilinearly to the model's input size and normalised
 with the ImageNet mean and deviation, as edge-depth's preprocessing does.
 """
 
@@ -42,8 +44,8 @@ def frames(folder, height, width):
         yield x.transpose(2, 0, 1)[None].copy()
 
 
-def quantize_ort(src, data, dst, method):
-    from onnxruntime.quantization import CalibrationDataReader, CalibrationMethod, QuantFormat, quantize_static
+def quantize_ort(src, data, dst, method, activations):
+    from onnxruntime.quantization import CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType, quantize_static
 
     name, h, w = input_shape(onnx.load(src, load_external_data=False))
 
@@ -56,7 +58,10 @@ def quantize_ort(src, data, dst, method):
             return None if x is None else {name: x}
 
     methods = {"minmax": CalibrationMethod.MinMax, "percentile": CalibrationMethod.Percentile, "entropy": CalibrationMethod.Entropy}
-    quantize_static(src, dst, Reader(), quant_format=QuantFormat.QDQ, per_channel=True, calibrate_method=methods[method])
+    extra = {}
+    if activations == "int16":
+        extra = {"activation_type": QuantType.QInt16, "extra_options": {"UseQDQContribOps": True}}
+    quantize_static(src, dst, Reader(), quant_format=QuantFormat.QDQ, per_channel=True, calibrate_method=methods[method], **extra)
 
 
 def quantize_nncf(src, data, dst):
@@ -75,9 +80,10 @@ def main():
     ap.add_argument("frames")
     ap.add_argument("out")
     ap.add_argument("--method", default="minmax", choices=["minmax", "percentile", "entropy"])
+    ap.add_argument("--activations", default="uint8", choices=["uint8", "int16"])
     a = ap.parse_args()
     if a.tool == "ort":
-        quantize_ort(a.model, a.frames, a.out, a.method)
+        quantize_ort(a.model, a.frames, a.out, a.method, a.activations)
     else:
         quantize_nncf(a.model, a.frames, a.out)
 

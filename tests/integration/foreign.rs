@@ -21,6 +21,7 @@ fn exports() -> Vec<PathBuf> {
             p.extension().is_some_and(|x| x == "onnx")
                 && !p.to_string_lossy().contains(".int8.")
                 && !p.to_string_lossy().contains(".ort.")
+                && !p.to_string_lossy().contains(".ort16.")
                 && !p.to_string_lossy().contains(".nncf.")
         })
         .collect();
@@ -143,7 +144,7 @@ fn calibrated_torch_exports_lower_as_our_own_graph() {
 
 /// Peer-quantized files, committed, made by `models/foreign/quantize.py` from the onnxsim'd
 /// TorchScript export on samples/street: ONNX Runtime's `quantize_static` (QDQ, per-channel,
-/// QUInt8 activations) and NNCF's `nncf.quantize`. Int32 biases and int8 norm parameters are
+/// QUInt8 activations; and again with QInt16 activations) and NNCF's `nncf.quantize`. Int32 biases and int8 norm parameters are
 /// dequantized at load, Gemm weights transposed as codes, the readout split as codes, and the
 /// group norms and attentions fused with the Q/DQ pairs these tools put inside them computed
 /// in f32. So the
@@ -162,9 +163,15 @@ fn peer_quantized_exports_run_on_the_integer_kernels_at_least_as_close_to_fp32()
     // (file, Conv on the int8 kernels, MatMul on the int8 kernels): the ResNet's 13
     // weight-standardised convolutions are quantized as activations (uint8 per tensor) by
     // both tools, which the symmetric int8 kernels do not take; NNCF quantizes the ViT's
-    // products before their flattening Reshape (moved after it), not the readouts' halves
-    let files =
-        [("micro.torchscript.sim.ort.onnx", 57, 10), ("micro.torchscript.sim.nncf.onnx", 55, 6)];
+    // products before their flattening Reshape (moved after it), not the readouts' halves.
+    // ONNX Runtime's QInt16 file (contrib-domain pairs, int16 zero points not 0): the
+    // convolutions that sum at most 255 products per output run on the 16-bit word kernel (or
+    // the reference), the others and the products as tract's float ops on the exact pairs.
+    let files = [
+        ("micro.torchscript.sim.ort.onnx", 57, 10),
+        ("micro.torchscript.sim.nncf.onnx", 55, 6),
+        ("micro.torchscript.sim.ort16.onnx", 40, 0),
+    ];
     for (file, convs, matmuls) in files {
         let path = dir.join(file);
         let s = session::Session::load(&path, &integer()).unwrap_or_else(|e| panic!("{file}: {e}"));
@@ -173,6 +180,18 @@ fn peer_quantized_exports_run_on_the_integer_kernels_at_least_as_close_to_fp32()
         assert_eq!((s.fused.group_norms, s.fused.attentions), (13, 6), "{file}: {:?}", s.fused);
         assert!(s.fused.absorbed_quant_dequants > 0, "{file}: {:?}", s.fused);
         let ours = s.run_nchw(input.clone()).unwrap().inverse;
+        if file.contains(".ort16.") {
+            // tract's float path reads no 16-bit codes: its pairs and constants are ours there.
+            let float_path = session::SessionOptions {
+                int8: edge_depth_runtime::quantized::Int8Path::Float,
+                ..Default::default()
+            };
+            let f = session::Session::load(&path, &float_path).unwrap_or_else(|e| panic!("{e}"));
+            assert!(f.int8.quant_dequants > 0, "{:?}", f.int8);
+            let out = f.run_nchw(input.clone()).unwrap().inverse;
+            let diff = out.iter().zip(&ours).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+            assert!(diff < 1e-3, "{file}: float path vs integer kernels differ by {diff}");
+        }
         let Some(py) = parity_python() else { continue };
         // ours against fp32 (ONNX Runtime on the float export)
         let drift = onnx_runtime_parity(&py, &float, &input, &ours);
@@ -192,7 +211,10 @@ fn peer_quantized_exports_run_on_the_integer_kernels_at_least_as_close_to_fp32()
             mean(&theirs),
             theirs["max_abs_diff"]
         );
-        assert!(mean(&drift) <= mean(&theirs), "{file}: ours {drift}, theirs {theirs}");
+        // With 16-bit pairs both runs are the float model within rounding (ours 0.000461 and
+        // ONNX Runtime's 0.000461 on Zen 3): the same within 2% there.
+        let slack = if file.contains(".ort16.") { 1.02 } else { 1.0 };
+        assert!(mean(&drift) <= slack * mean(&theirs), "{file}: ours {drift}, theirs {theirs}");
     }
 }
 

@@ -93,12 +93,19 @@ fn every_quantized_layer_of_a_calibrated_model_runs_on_the_integer_kernels() {
         "{kernels:?}"
     );
     // The head's up-sample is made inside the int8 3x3 conv after it (checked against tract's
-    // float QDQ below, like every other layer).
-    assert!(session.fused.resizes_into_conv >= 1, "{:?}", session.fused);
-    assert!(
-        kernels.iter().any(|k| k.op == "EdgeDepthInt8Conv" && k.kernel.ends_with("_on_bilinear")),
-        "{kernels:?}"
-    );
+    // float QDQ below, like every other layer). That conv reads 16-bit activations: on NEON it
+    // is tract's float convolution, and the up-sample our resize op before it.
+    if on_tract == 0 {
+        assert!(session.fused.resizes_into_conv >= 1, "{:?}", session.fused);
+        assert!(
+            kernels
+                .iter()
+                .any(|k| k.op == "EdgeDepthInt8Conv" && k.kernel.ends_with("_on_bilinear")),
+            "{kernels:?}"
+        );
+    } else {
+        assert_eq!(session.fused.resizes_into_conv, 0, "{:?}", session.fused);
+    }
 
     // Float path of tract vs the integer path on a real frame: the same quantized network.
     let x = edge_depth_tests::sample_input(160, 64);

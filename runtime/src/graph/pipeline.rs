@@ -36,22 +36,24 @@ pub(crate) fn lower_int8(
     Ok((lowered, report))
 }
 
-/// Tract's float path for a QDQ file: only its 16-bit pairs become exact ops, since tract reads
-/// 8-bit codes only. None when there are none.
+/// Tract's float path for a QDQ file: only its 16-bit pairs become exact ops and its 16-bit
+/// constants floats, since tract reads 8-bit codes only. None when there are none. (The count:
+/// pairs and constants.)
 pub(crate) fn lower_wide_pairs(model: &ModelProto) -> Result<Option<(ModelProto, usize)>> {
     let Some(g) = model.graph.as_ref() else { return Ok(None) };
     let int16 = tract_onnx::pb::tensor_proto::DataType::Int16 as i32;
+    // A 16-bit pair (its zero point) or constant (its codes) anywhere.
+    let int16_names: std::collections::HashSet<&str> =
+        g.initializer.iter().filter(|t| t.data_type == int16).map(|t| t.name.as_str()).collect();
     let wide = g.node.iter().any(|n| {
-        crate::graph::proto::is_qdq_op(n, "QuantizeLinear")
-            && n.input
-                .get(2)
-                .is_some_and(|z| g.initializer.iter().any(|t| &t.name == z && t.data_type == int16))
+        crate::graph::proto::is_qdq_op(n, "DequantizeLinear")
+            && n.input.iter().any(|i| int16_names.contains(i.as_str()))
     });
     if !wide {
         return Ok(None);
     }
-    let (lowered, pairs) = run_stage(Cow::Borrowed(model), rules::WIDE_QDQ)?;
-    Ok(Some((lowered, pairs.count(quant_dequant::COUNT))))
+    let (lowered, done) = run_stage(Cow::Borrowed(model), rules::WIDE_QDQ)?;
+    Ok(Some((lowered, done.count(quant_dequant::COUNT) + done.count(constant_dequantize::COUNT))))
 }
 
 /// The fuse and fold stages, attentions computing in `attention` (an owned model is rewritten

@@ -3,16 +3,22 @@
 //! as int32 codes (scale = input scale x weight scale) and a norm's scale and shift, a gate, a
 //! Mul's or Add's constant operand as int8 codes; the product rules and the fusions read float
 //! constants there. `(q - zero_point) * scale` per tensor or along `axis` is what the node
-//! computes, so the result is the same. A weight (input 1 of Conv, ConvTranspose, MatMul, Gemm)
-//! stays quantized for the int8 rules.
+//! computes, so the result is the same. An int8 weight (input 1 of Conv, ConvTranspose, MatMul,
+//! Gemm) stays quantized for the int8 rules; 16-bit codes (ONNX Runtime's `QInt16`, contrib
+//! domain) always become float constants: no integer rule and no tract op reads them.
 
 use tract_onnx::pb::{GraphProto, TensorProto};
 
 use crate::graph::index::GraphIndex;
-use crate::graph::proto::{attr_i, byte_values, f32_tensor, float_values, int32_values, is_op};
+use crate::graph::proto::{
+    attr_i, byte_values, f32_tensor, float_values, int16_values, int32_values, is_op, is_qdq_op,
+};
 use crate::graph::rewrite::{Claims, Outcome, Rewrite, Rule};
 
-pub(crate) struct ConstantDequantize;
+pub(crate) struct ConstantDequantize {
+    /// Only constants with 16-bit codes (tract's float path: the rest is tract's).
+    pub only_wide: bool,
+}
 
 pub(crate) const COUNT: &str = "constant dequantized";
 
@@ -21,7 +27,12 @@ pub(crate) const COUNT: &str = "constant dequantized";
 const MAX_ELEMENTS: usize = 1 << 22;
 
 fn codes(t: &TensorProto) -> Option<Vec<i32>> {
-    byte_values(t).map(|(v, _)| v).or_else(|| int32_values(t))
+    byte_values(t).map(|(v, _)| v).or_else(|| int32_values(t)).or_else(|| int16_values(t))
+}
+
+/// True for int16 codes.
+fn is_wide(t: &TensorProto) -> bool {
+    int16_values(t).is_some()
 }
 
 /// The dequantized values of `DQ(codes, scale, zero_point)` with `axis`, all constants.
@@ -60,27 +71,33 @@ pub(crate) fn dequantize(
 /// `QuantizeLinear(c, scale, zero point)` of a float constant, per tensor: its codes
 /// (`round_ties_even(c / scale) + zero point`, saturated to the zero point's type, uint8 when
 /// there is none) and dims.
-fn quantized_constant(ix: &GraphIndex, value: &str) -> Option<(Vec<i32>, Vec<i64>)> {
-    let q = ix.produced_by(value, "QuantizeLinear")?;
+fn quantized_constant(ix: &GraphIndex, value: &str) -> Option<(Vec<i32>, Vec<i64>, bool)> {
+    let q = ix.producer_of(value).map(|i| ix.node(i)).filter(|n| is_qdq_op(n, "QuantizeLinear"))?;
     let c = ix.init.get(q.input.first()?.as_str())?;
     let values = float_values(c)?;
     let scale = ix.scalar(q.input.get(1)?)?;
-    let (zero, unsigned) = match q.input.get(2).filter(|z| !z.is_empty()) {
+    let (zero, (lo, hi), wide) = match q.input.get(2).filter(|z| !z.is_empty()) {
         Some(z) => {
-            let (v, unsigned) = byte_values(ix.init.get(z.as_str())?)?;
-            (*v.first().filter(|_| v.len() == 1)?, unsigned)
+            let t = ix.init.get(z.as_str())?;
+            match (byte_values(t), int16_values(t)) {
+                (Some((v, unsigned)), _) => {
+                    let range = if unsigned { (0, 255) } else { (-128, 127) };
+                    (*v.first().filter(|_| v.len() == 1)?, range, false)
+                }
+                (None, Some(v)) => (*v.first().filter(|_| v.len() == 1)?, (-32768, 32767), true),
+                _ => return None,
+            }
         }
-        None => (0, true),
+        None => (0, (0, 255), false),
     };
     if !(scale.is_finite() && scale > 0.0) || values.len() > MAX_ELEMENTS {
         return None;
     }
-    let (lo, hi) = if unsigned { (0, 255) } else { (-128, 127) };
     let codes = values
         .iter()
         .map(|&x| ((x / scale).round_ties_even() as i64 + zero as i64).clamp(lo, hi) as i32)
         .collect();
-    Some((codes, c.dims.clone()))
+    Some((codes, c.dims.clone(), wide))
 }
 
 impl Rule for ConstantDequantize {
@@ -90,7 +107,7 @@ impl Rule for ConstantDequantize {
 
     fn apply(&self, g: &GraphProto, ix: &GraphIndex, at: usize, _: &Claims) -> Outcome {
         let n = &g.node[at];
-        if !is_op(n, "DequantizeLinear") || n.output.len() != 1 || n.input.len() < 2 {
+        if !is_qdq_op(n, "DequantizeLinear") || n.output.len() != 1 || n.input.len() < 2 {
             return Outcome::No;
         }
         let out = &n.output[0];
@@ -104,12 +121,9 @@ impl Rule for ConstantDequantize {
                     && reader.input.get(1) == Some(out)
             })
         });
-        if weight_of_a_product {
-            return Outcome::No;
-        }
-        let (values, dims_of) = match ix.init.get(n.input[0].as_str()) {
+        let (values, dims_of, wide) = match ix.init.get(n.input[0].as_str()) {
             Some(t) => match codes(t) {
-                Some(v) => (v, t.dims.clone()),
+                Some(v) => (v, t.dims.clone(), is_wide(t)),
                 None => return Outcome::No,
             },
             // a constant that a peer tool quantized as if it were an activation
@@ -118,6 +132,9 @@ impl Rule for ConstantDequantize {
                 None => return Outcome::No,
             },
         };
+        if !wide && (weight_of_a_product || self.only_wide) {
+            return Outcome::No;
+        }
         let Some(scales) = ix.floats(&n.input[1]) else { return Outcome::No };
         let zero_points = match n.input.get(2).filter(|z| !z.is_empty()) {
             Some(z) => match ix.init.get(z.as_str()).and_then(|t| codes(t)) {

@@ -32,8 +32,10 @@ pub(crate) const ABSORBED: &str = "quantize-dequantize inside a fused float op";
 
 /// Before the products: constants stored as codes that no product reads as its weight.
 /// And a pair before a product's flattening Reshape moved after it.
-pub(crate) const CONSTANTS: &[&dyn Rule] =
-    &[&constant_dequantize::ConstantDequantize, &qdq_before_reshape::QdqBeforeReshape];
+pub(crate) const CONSTANTS: &[&dyn Rule] = &[
+    &constant_dequantize::ConstantDequantize { only_wide: false },
+    &qdq_before_reshape::QdqBeforeReshape,
+];
 
 /// The int8 stage: QDQ products onto the integer kernels.
 pub(crate) const INT8: &[&dyn Rule] = &[&int8_conv::ALL, &int8_matmul::Int8MatMul];
@@ -45,8 +47,11 @@ pub(crate) const INT8_NARROW: &[&dyn Rule] =
 /// After the products: the Q/DQ pairs left, exact.
 pub(crate) const EXACT_QDQ: &[&dyn Rule] = &[&quant_dequant::QuantDequant { only_wide: false }];
 
-/// For tract's float path: only the 16-bit pairs, which tract cannot run.
-pub(crate) const WIDE_QDQ: &[&dyn Rule] = &[&quant_dequant::QuantDequant { only_wide: true }];
+/// For tract's float path: only the 16-bit constants and pairs, which tract cannot read.
+pub(crate) const WIDE_QDQ: &[&dyn Rule] = &[
+    &constant_dequantize::ConstantDequantize { only_wide: true },
+    &quant_dequant::QuantDequant { only_wide: true },
+];
 
 /// The fusion stage, in claiming order. A resize goes before a 1x1 conv after it, else into an
 /// int8 conv after it, else becomes our op; a group norm takes its Relu before a following

@@ -64,7 +64,7 @@ pub(crate) fn weight(
     value: &str,
     channel_axis: usize,
 ) -> Result<WeightAttrs, String> {
-    let dq = ix.produced_by(value, "DequantizeLinear").ok_or("weight is not dequantized")?;
+    let dq = qdq_producer(ix, value, "DequantizeLinear").ok_or("weight is not dequantized")?;
     let w = ix.init.get(dq.input[0].as_str()).ok_or("weight is not a constant")?;
     let (values, unsigned) = byte_values(w).ok_or("weight is not int8")?;
     if unsigned {
