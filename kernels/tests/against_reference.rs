@@ -253,19 +253,33 @@ fn vector_quantization_gives_the_codes_of_the_definition() {
     }
 }
 
-#[test]
-fn convolutions_match_the_reference() {
-    let mut rng = ChaCha8Rng::seed_from_u64(7);
-    let geo = |ci, co, h, w, k: [usize; 2], s: [usize; 2], d: [usize; 2], pads| Conv2dGeometry {
+/// (in channels, out channels, height, width, kernel, stride, dilation, pads).
+#[allow(clippy::too_many_arguments)]
+fn geo(
+    ci: usize,
+    co: usize,
+    h: usize,
+    w: usize,
+    kernel: [usize; 2],
+    stride: [usize; 2],
+    dilation: [usize; 2],
+    pads: [usize; 4],
+) -> Conv2dGeometry {
+    Conv2dGeometry {
         in_channels: ci,
         out_channels: co,
         height: h,
         width: w,
-        kernel: k,
-        stride: s,
-        dilation: d,
+        kernel,
+        stride,
+        dilation,
         pads,
-    };
+    }
+}
+
+#[test]
+fn convolutions_match_the_reference() {
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
     let int8 = ActivationQuant::int8(0.05, 0);
     let shifted = ActivationQuant::int8(0.02, -7);
     let uint8 = ActivationQuant::uint8(0.03, 131);
@@ -300,16 +314,7 @@ fn convolutions_match_the_reference() {
 #[test]
 fn sixteen_bit_convolutions_match_the_reference() {
     let mut rng = ChaCha8Rng::seed_from_u64(16);
-    let geo = |ci, co, h, w, k: [usize; 2], s: [usize; 2], pads| Conv2dGeometry {
-        in_channels: ci,
-        out_channels: co,
-        height: h,
-        width: w,
-        kernel: k,
-        stride: s,
-        dilation: [1, 1],
-        pads,
-    };
+    let geo = |ci, co, h, w, k, s, pads| geo(ci, co, h, w, k, s, [1, 1], pads);
     let symmetric = ActivationQuant::int16(0.0004, 0);
     let shifted = ActivationQuant::int16(0.0003, -1200);
     let cases = [
