@@ -109,38 +109,36 @@ impl Net {
 
     /// `DQ(Q(x))` with scale 0.02 and a uint8 zero point of 128.
     pub fn quantized(&mut self, x: &str) -> String {
-        let k = self.next;
-        let s = self.f32_const(&format!("s{k}"), &[], &[0.02]);
-        let z = self.init(
-            TensorProto {
-                data_type: DataType::Uint8 as i32,
-                raw_data: vec![128],
-                ..Default::default()
-            },
-            &format!("z{k}"),
-        );
-        let q = self.node("QuantizeLinear", &[x, &s, &z], &[]);
-        self.node("DequantizeLinear", &[&q, &s, &z], &[])
+        self.quantized_as(x, 0.02, DataType::Uint8, vec![128], "")
     }
 
     /// `DQ(Q(x))` with 16-bit codes (scale 0.0001, int16 zero point 0) in ONNX Runtime's contrib
     /// domain, as calibration writes them.
     pub fn quantized16(&mut self, x: &str) -> String {
+        self.quantized_as(x, 0.0001, DataType::Int16, vec![0, 0], super::proto::CONTRIB_DOMAIN)
+    }
+
+    /// `DQ(Q(x))` with one scale and a zero point of `zero_type` (`zero_bytes`, little-endian),
+    /// both nodes in `domain`.
+    fn quantized_as(
+        &mut self,
+        x: &str,
+        scale: f32,
+        zero_type: DataType,
+        zero_bytes: Vec<u8>,
+        domain: &str,
+    ) -> String {
         let k = self.next;
-        let s = self.f32_const(&format!("s{k}"), &[], &[0.0001]);
+        let s = self.f32_const(&format!("s{k}"), &[], &[scale]);
         let z = self.init(
-            TensorProto {
-                data_type: DataType::Int16 as i32,
-                raw_data: vec![0, 0],
-                ..Default::default()
-            },
+            TensorProto { data_type: zero_type as i32, raw_data: zero_bytes, ..Default::default() },
             &format!("z{k}"),
         );
         let q = self.node("QuantizeLinear", &[x, &s, &z], &[]);
         let dq = self.node("DequantizeLinear", &[&q, &s, &z], &[]);
         let n = self.g.node.len();
         for node in &mut self.g.node[n - 2..] {
-            node.domain = super::proto::CONTRIB_DOMAIN.into();
+            node.domain = domain.into();
         }
         dq
     }
