@@ -405,23 +405,23 @@ impl QConv2d {
         // output lanes.
         match self.isa {
             #[cfg(target_arch = "x86_64")]
-            Isa::Amx => self.split_tiles(output, threads, 4, |t, out| unsafe {
+            Isa::Amx => self.split_tiles(output, threads, (4, 1), |t, out| unsafe {
                 self.tiles_amx(blocked, t, out)
             }),
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx512Vnni => self.split_tiles(output, threads, 8, |t, out| unsafe {
+            Isa::Avx512Vnni => self.split_tiles(output, threads, (8, 1), |t, out| unsafe {
                 self.tiles_avx512(blocked, t, out)
             }),
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx2Vnni => self.split_tiles(output, threads, 8, |t, out| unsafe {
+            Isa::Avx2Vnni => self.split_tiles(output, threads, (8, 1), |t, out| unsafe {
                 self.tiles_avx2_vnni(blocked, t, out)
             }),
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => self.split_tiles(output, threads, 8, |t, out| unsafe {
+            Isa::Avx2 => self.split_tiles(output, threads, (8, TILE_RUN / 2), |t, out| unsafe {
                 self.tiles_avx2_emulated(blocked, t, out)
             }),
             #[cfg(target_arch = "aarch64")]
-            Isa::NeonDotprod => self.split_tiles(output, threads, 8, |t, out| unsafe {
+            Isa::NeonDotprod => self.split_tiles(output, threads, (8, 1), |t, out| unsafe {
                 self.tiles_neon(blocked, t, out)
             }),
             _ => self.run_reference(input, output),
@@ -429,16 +429,21 @@ impl QConv2d {
     }
 
     /// Runs `tiles(range, output)` over the pool: `per_thread` runs of whole tiles per thread,
-    /// enough for the pool to balance uneven tiles.
+    /// enough for the pool to balance uneven tiles, but no fewer than `min_run` tiles per run.
     #[cfg_attr(not(any(target_arch = "x86_64", target_arch = "aarch64")), allow(dead_code))]
     fn split_tiles(
         &self,
         output: &mut [f32],
         threads: usize,
-        per_thread: usize,
+        (per_thread, min_run): (usize, usize),
         tiles: impl Fn(std::ops::Range<usize>, SharedMut) + Sync + Send,
     ) {
-        let chunks = self.tiles.min(threads.max(1) * per_thread);
+        let threads = threads.max(1);
+        // Every chunk reads all the weights: at least `min_run` tiles each where the layer
+        // has tiles enough (a 3x3 1024 -> 1024 layer on 12x40 pixels has 32: 2 threads x 8
+        // chunks of 2 tiles were 1.3x slower than 4 of 8 on Zen 3).
+        let by_reuse = (self.tiles / min_run.max(1)).max(threads);
+        let chunks = self.tiles.min(threads * per_thread).min(by_reuse);
         let per_chunk = self.tiles.div_ceil(chunks.max(1));
         let out = SharedMut(output.as_mut_ptr());
         parallel::for_each(chunks, threads, |chunk| {
@@ -661,6 +666,22 @@ impl QConv2d {
         blocks: usize,
         mut f: impl FnMut(usize, usize),
     ) {
+        self.tile_block_chunk_order(tiles, blocks, 1, |tile, _, block, _| f(tile, block))
+    }
+
+    /// As `tile_block_order`, with each block's reduction cut into `chunks` parts taken in
+    /// turn over the whole run: `f(tile, slot, block, chunk)`, where `slot` is the tile's place
+    /// in its run (where its partial sums wait for the next chunk). A chunk's weights are read
+    /// from L1 by every tile of the run instead of from L2 by each.
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    pub(crate) fn tile_block_chunk_order(
+        &self,
+        tiles: std::ops::Range<usize>,
+        blocks: usize,
+        chunks: usize,
+        mut f: impl FnMut(usize, usize, usize, usize),
+    ) {
         let run = match self.panels {
             Panels::Direct => TILE_RUN,
             Panels::Gather { .. } => 1,
@@ -670,8 +691,10 @@ impl QConv2d {
             let group = start..(start + run).min(tiles.end);
             start = group.end;
             for block in 0..blocks {
-                for tile in group.clone() {
-                    f(tile, block);
+                for chunk in 0..chunks {
+                    for (slot, tile) in group.clone().enumerate() {
+                        f(tile, slot, block, chunk);
+                    }
                 }
             }
         }

@@ -1,8 +1,16 @@
 //! The AVX2 convolution tiles: bytes and `vpdpbusd` with AVX-VNNI (8 channels x 24 pixels in
 //! halves of 4 rows), 16-bit words and `vpmaddwd` without (6 channels x 16 pixels).
 
-use crate::conv::{Panels, QConv2d, AVX2_VNNI_ROWS, AVX2_WORDS_BLOCK, AVX2_WORDS_NV, MR, NV};
+use crate::conv::{
+    Panels, QConv2d, AVX2_VNNI_ROWS, AVX2_WORDS_BLOCK, AVX2_WORDS_NV, MR, NV, TILE_RUN,
+};
 use crate::parallel::SharedMut;
+
+/// Weight bytes per reduction chunk of the words path with several taps: a fifth of a 32 KiB
+/// L1, so that the chunk's weights and its panel lines (re-read by every tap) both stay there
+/// across the run's tiles. 2-8 KiB measured alike on Zen 3 (1.2-1.45x over one chunk for 3x3
+/// layers of 128-1024 channels); 1x1 layers gain nothing and are left whole.
+const L1_WEIGHT_BYTES: usize = 6144;
 
 impl QConv2d {
     /// The AVX2 tiles with `vpdpbusd` (AVX-VNNI).
@@ -46,7 +54,7 @@ impl QConv2d {
         tiles: std::ops::Range<usize>,
         out: SharedMut,
     ) {
-        use crate::avx2::{accumulate, accumulate_words, dequantize, store_selected};
+        use crate::avx2::{accumulate, accumulate_words_onto, dequantize, store_selected};
         use std::arch::x86_64::*;
         let co = self.geo.out_channels;
         let (ho, wo) = self.out_hw;
@@ -59,24 +67,48 @@ impl QConv2d {
             Panels::Direct => Vec::new(),
         };
         let gather_tap_zero = [0usize];
-        self.tile_block_order(tiles, co.div_ceil(BLOCK), |tile, block| {
-            let (panel, groups, group_stride, tap_list): (*const u8, usize, usize, &[usize]) =
-                match &self.panels {
-                    Panels::Direct => (
-                        blocked.as_ptr().add(tile * self.tile * 4),
-                        self.channel_groups,
-                        group_bytes,
-                        &self.tap_bytes,
-                    ),
-                    Panels::Gather { pixel_base } => {
-                        if block == 0 {
-                            self.gather_panel(blocked, pixel_base, tile, &mut scratch);
+        // Deep reductions in chunks of channel groups whose weights fit in L1 (words path,
+        // panels in place; one part per block there, so one partial sum per tile of the run).
+        let chunk_groups = match self.panels {
+            Panels::Direct if !VNNI && BLOCK == ROWS && taps > 1 => {
+                (L1_WEIGHT_BYTES / (taps * BLOCK * 4)).clamp(1, self.channel_groups)
+            }
+            _ => self.channel_groups,
+        };
+        let chunks = self.channel_groups.div_ceil(chunk_groups);
+        let zero = [[_mm256_setzero_si256(); NVEC]; ROWS];
+        let mut partial = vec![zero; if chunks > 1 { TILE_RUN } else { 0 }];
+        self.tile_block_chunk_order(
+            tiles,
+            co.div_ceil(BLOCK),
+            chunks,
+            |tile, slot, block, chunk| {
+                let (panel, groups, group_stride, tap_list): (*const u8, usize, usize, &[usize]) =
+                    match &self.panels {
+                        Panels::Direct => (
+                            blocked.as_ptr().add(tile * self.tile * 4),
+                            self.channel_groups,
+                            group_bytes,
+                            &self.tap_bytes,
+                        ),
+                        Panels::Gather { pixel_base } => {
+                            if block == 0 {
+                                self.gather_panel(blocked, pixel_base, tile, &mut scratch);
+                            }
+                            (
+                                scratch.as_ptr() as *const u8,
+                                kgroups,
+                                self.tile * 4,
+                                &gather_tap_zero,
+                            )
                         }
-                        (scratch.as_ptr() as *const u8, kgroups, self.tile * 4, &gather_tap_zero)
-                    }
-                };
-            {
-                let weights = self.packed.as_ptr().add(block * kgroups * BLOCK * 4);
+                    };
+                // This chunk's channel groups (all of them when there is one chunk).
+                let first = chunk * chunk_groups;
+                let groups = if chunks > 1 { chunk_groups.min(groups - first) } else { groups };
+                let panel = panel.add(first * group_stride);
+                let weights =
+                    self.packed.as_ptr().add((block * kgroups + first * taps) * BLOCK * 4);
                 for part in 0..BLOCK / ROWS {
                     let o0 = block * BLOCK + part * ROWS;
                     if o0 >= co {
@@ -94,7 +126,9 @@ impl QConv2d {
                             BLOCK * 4,
                         )
                     } else {
-                        accumulate_words::<ROWS, NVEC, false>(
+                        let start = if chunk == 0 { zero } else { partial[slot] };
+                        accumulate_words_onto::<ROWS, NVEC, false>(
+                            start,
                             groups,
                             group_stride,
                             tap_list,
@@ -103,6 +137,10 @@ impl QConv2d {
                             BLOCK * 4,
                         )
                     };
+                    if chunk + 1 < chunks {
+                        partial[slot] = acc;
+                        continue;
+                    }
                     for (m, acc_row) in acc.iter().enumerate() {
                         let o = o0 + m;
                         if o >= co {
@@ -126,7 +164,7 @@ impl QConv2d {
                         }
                     }
                 }
-            }
-        });
+            },
+        );
     }
 }

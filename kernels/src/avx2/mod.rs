@@ -133,7 +133,29 @@ pub unsafe fn accumulate_words<const MR: usize, const NV: usize, const WEIGHT_PA
     rows: &[*const u8; MR],
     row_step: usize,
 ) -> [[__m256i; NV]; MR] {
-    let mut acc = [[_mm256_setzero_si256(); NV]; MR];
+    let zero = [[_mm256_setzero_si256(); NV]; MR];
+    accumulate_words_onto::<MR, NV, WEIGHT_PANEL>(
+        zero,
+        groups,
+        group_stride,
+        taps,
+        panel,
+        rows,
+        row_step,
+    )
+}
+
+/// `accumulate_words` added to the partial sums `acc` (a reduction taken in chunks).
+#[inline(always)]
+pub unsafe fn accumulate_words_onto<const MR: usize, const NV: usize, const WEIGHT_PANEL: bool>(
+    mut acc: [[__m256i; NV]; MR],
+    groups: usize,
+    group_stride: usize,
+    taps: &[usize],
+    panel: *const u8,
+    rows: &[*const u8; MR],
+    row_step: usize,
+) -> [[__m256i; NV]; MR] {
     // Taps outside, groups inside: the inner loop is two pointers moving by constant strides.
     let weight_stride = taps.len() * row_step;
     for (ti, &t) in taps.iter().enumerate() {
