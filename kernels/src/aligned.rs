@@ -49,20 +49,26 @@ impl std::ops::DerefMut for Aligned64 {
 }
 
 impl Aligned64 {
-    /// Makes this `len` bytes of the 4-byte `pattern`, in the allocation it has when that is
-    /// large enough (a shared scratch grows to its largest user and stays there).
-    pub fn refill(&mut self, len: usize, pattern: [u8; 4]) {
+    /// Makes this `len` bytes cut into `patterns.len()` equal parts, part i the 4-byte
+    /// `patterns[i]` repeated (one part, or the two byte planes of a 16-bit input on NEON), in
+    /// the allocation it has when that is large enough (a shared scratch grows to its largest
+    /// user and stays there).
+    pub fn refill(&mut self, len: usize, patterns: &[[u8; 4]]) {
         if self.storage.len() < len + 63 {
             *self = Aligned64::filled(len, 0);
         }
         self.len = len;
-        let mut words = self.chunks_exact_mut(4);
-        for w in &mut words {
-            w.copy_from_slice(&pattern);
+        let part = len / patterns.len().max(1);
+        for (i, pattern) in patterns.iter().enumerate() {
+            let end = if i + 1 == patterns.len() { len } else { (i + 1) * part };
+            let mut words = self[i * part..end].chunks_exact_mut(4);
+            for w in &mut words {
+                w.copy_from_slice(pattern);
+            }
+            let tail = words.into_remainder();
+            let n = tail.len();
+            tail.copy_from_slice(&pattern[..n]);
         }
-        let tail = words.into_remainder();
-        let n = tail.len();
-        tail.copy_from_slice(&pattern[..n]);
     }
 }
 
@@ -94,21 +100,26 @@ impl Clone for SharedScratch {
 }
 
 impl SharedScratch {
-    /// Calls `f` with `len` bytes that are `pattern` repeated wherever this op has not written
+    /// Calls `f` with `len` bytes that are `patterns` repeated (one per equal part) wherever this op has not written
     /// since it last filled them. Re-entered on one thread, the inner call gets a fresh buffer.
-    pub fn with<R>(&self, len: usize, pattern: [u8; 4], f: impl FnOnce(&mut Aligned64) -> R) -> R {
+    pub fn with<R>(
+        &self,
+        len: usize,
+        patterns: &[[u8; 4]],
+        f: impl FnOnce(&mut Aligned64) -> R,
+    ) -> R {
         SCRATCH.with(|cell| match cell.try_borrow_mut() {
             Ok(mut held) => {
                 let (owner, buf) = &mut *held;
                 if *owner != self.0 || buf.len() != len {
-                    buf.refill(len, pattern);
+                    buf.refill(len, patterns);
                     *owner = self.0;
                 }
                 f(buf)
             }
             Err(_) => {
                 let mut fresh = Aligned64::default();
-                fresh.refill(len, pattern);
+                fresh.refill(len, patterns);
                 f(&mut fresh)
             }
         })
@@ -135,21 +146,25 @@ mod tests {
     #[test]
     fn a_shared_scratch_keeps_its_writes_until_another_op_fills_it() {
         let (a, b) = (SharedScratch::default(), SharedScratch::default());
-        let first = a.with(10, [1, 2, 3, 4], |buf| {
+        let first = a.with(10, &[[1, 2, 3, 4]], |buf| {
             assert_eq!(&buf[..], &[1, 2, 3, 4, 1, 2, 3, 4, 1, 2]);
             assert_eq!(buf.as_ptr() as usize % 64, 0);
             buf[0] = 9;
             buf.as_ptr()
         });
-        a.with(10, [1, 2, 3, 4], |buf| assert_eq!(buf[0], 9, "the op's own write stays"));
-        b.with(6, [0; 4], |buf| {
+        a.with(10, &[[1, 2, 3, 4]], |buf| assert_eq!(buf[0], 9, "the op's own write stays"));
+        b.with(6, &[[0; 4]], |buf| {
             assert_eq!(&buf[..], &[0; 6]);
             assert_eq!(buf.as_ptr(), first, "a smaller user reuses the allocation");
         });
-        a.with(10, [1, 2, 3, 4], |buf| assert_eq!(buf[0], 1, "refilled after another op"));
-        a.with(3, [1, 2, 3, 4], |outer| {
-            b.with(4, [5; 4], |inner| assert_eq!(&inner[..], &[5; 4]));
+        a.with(10, &[[1, 2, 3, 4]], |buf| assert_eq!(buf[0], 1, "refilled after another op"));
+        a.with(3, &[[1, 2, 3, 4]], |outer| {
+            b.with(4, &[[5; 4]], |inner| assert_eq!(&inner[..], &[5; 4]));
             assert_eq!(&outer[..], &[1, 2, 3]);
+        });
+        // Two planes, each its own pattern (the last part takes the remainder).
+        b.with(10, &[[1; 4], [2, 3, 2, 3]], |buf| {
+            assert_eq!(&buf[..], &[1, 1, 1, 1, 1, 2, 3, 2, 3, 2]);
         });
     }
 }

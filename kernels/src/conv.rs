@@ -379,17 +379,36 @@ impl QConv2d {
             self.run_reference(input, output);
             return Ok(());
         }
-        let len = self.padded_groups * self.plane_words * 4;
-        // Padding is the zero code: bytes, or 16-bit words in the widened layout.
-        let pattern = match word_channels(self.isa) {
-            2 => {
-                let [lo, hi] = (self.act.zero_code() as i16).to_le_bytes();
-                [lo, hi, lo, hi]
-            }
-            _ => [self.act.kernel_zero(self.isa); 4],
+        let len = self.byte_planes() * self.plane_bytes();
+        // Padding is the zero code: bytes, 16-bit words in the widened layout, or a 16-bit
+        // code's high and low byte planes.
+        let zero = self.act.zero_code() as i16;
+        let [lo, hi] = zero.to_le_bytes();
+        let patterns = match word_channels(self.isa) {
+            2 => vec![[lo, hi, lo, hi]],
+            _ if self.byte_planes() == 2 => vec![[hi; 4], [lo ^ 0x80; 4]],
+            _ => vec![[self.act.kernel_zero(self.isa); 4]],
         };
-        self.blocked.with(len, pattern, |reused| self.run_blocked(input, output, threads, reused));
+        self.blocked
+            .with(len, &patterns, |reused| self.run_blocked(input, output, threads, reused));
         Ok(())
+    }
+
+    /// Bytes of one plane of the blocked input.
+    fn plane_bytes(&self) -> usize {
+        self.padded_groups * self.plane_words * 4
+    }
+
+    /// Planes of the blocked input: on NEON a 16-bit code c = 256 h + l goes in two, its high
+    /// bytes h (signed) and then its low bytes l - 128, each multiplied by `sdot` as an 8-bit
+    /// code (the sums combine as 256 x high + low; the 128 x weight sum is in the correction,
+    /// as for 8-bit codes). One plane otherwise.
+    pub(crate) fn byte_planes(&self) -> usize {
+        if self.isa == Isa::NeonDotprod && self.act.is_wide() {
+            2
+        } else {
+            1
+        }
     }
 
     fn run_blocked(
@@ -466,7 +485,7 @@ impl QConv2d {
         reused: &'a mut Aligned64,
     ) -> &'a [u8] {
         let g = &self.geo;
-        debug_assert_eq!(reused.len(), self.padded_groups * self.plane_words * 4);
+        debug_assert_eq!(reused.len(), self.byte_planes() * self.plane_bytes());
         let dst = SharedMut(reused.as_mut_ptr());
         // One task per (run of groups, input row): AMX fills the groups of one k-step of a row
         // together, while those pixels' 4 x kc-byte runs are in L1.
@@ -627,6 +646,19 @@ impl QConv2d {
                     continue;
                 }
                 #[cfg(target_arch = "aarch64")]
+                if self.isa == Isa::NeonDotprod && self.act.is_wide() {
+                    // SAFETY: as above, in both planes (the low one `plane_bytes` further).
+                    unsafe {
+                        crate::neon::quantize_interleave4_planes(
+                            &self.act,
+                            ptrs,
+                            g.width,
+                            [row_out.as_mut_ptr(), row_out.as_mut_ptr().add(self.plane_bytes())],
+                        )
+                    };
+                    continue;
+                }
+                #[cfg(target_arch = "aarch64")]
                 if self.isa == Isa::NeonDotprod {
                     // SAFETY: as above; NEON is baseline on aarch64.
                     unsafe {
@@ -761,9 +793,11 @@ fn check_geometry(geo: &Conv2dGeometry, weight_len: usize) -> Result<(usize, usi
 fn family_for(isa: Isa, geo: &Conv2dGeometry, act: &ActivationQuant) -> Isa {
     if act.is_wide() {
         // 16-bit codes: the word kernel of AVX2 (present on every x86 family) multiplies them
-        // as it does widened bytes; elsewhere the reference.
+        // as it does widened bytes; NEON dotprod as two byte planes; elsewhere the reference.
         return if isa.is_fast() && cfg!(target_arch = "x86_64") && Isa::Avx2.is_supported() {
             Isa::Avx2
+        } else if isa == Isa::NeonDotprod {
+            isa
         } else {
             Isa::Portable
         };

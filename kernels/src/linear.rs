@@ -305,8 +305,9 @@ impl QLinear {
         // is never written, so it keeps the zeros the buffer is filled with.
         let allocated = if self.isa == Isa::Amx { m.div_ceil(AMX_BLOCK) * AMX_BLOCK } else { m };
         let len = allocated * self.row_bytes();
-        self.rows
-            .with(len, [0; 4], |reused| self.run_quantized(x, m, residual, out, threads, reused));
+        self.rows.with(len, &[[0; 4]], |reused| {
+            self.run_quantized(x, m, residual, out, threads, reused)
+        });
         Ok(())
     }
 

@@ -333,8 +333,8 @@ fn sixteen_bit_convolutions_match_the_reference() {
         for isa in fast_isas() {
             let conv = QConv2d::new(g.clone(), q, vec![1; n], &[0.1], None, isa).unwrap();
             let name = conv.kernel_name();
-            // x86: AVX2's word kernel under every family; elsewhere the reference.
-            let family = if cfg!(target_arch = "x86_64") { "avx2_i8_conv" } else { "portable" };
+            // x86: AVX2's word kernel under every family; aarch64: NEON's byte planes.
+            let family = if cfg!(target_arch = "x86_64") { "avx2_i8_conv" } else { "neon_dotprod" };
             assert!(name.starts_with(family) && name.contains("_a16"), "{isa:?}: {name}");
         }
     }

@@ -232,11 +232,7 @@ impl Session {
         // The int8 graph: the model's with the QDQ layers lowered (None: nothing was, and the
         // graph goes back where it came from).
         let lower = |graph: &mut Graph<'_>| -> Result<(Option<ModelProto>, LowerReport)> {
-            // 16-bit convolutions run on x86's word kernel (every x86 family has AVX2) or the
-            // reference; on NEON only the reference would take them, and tract's float
-            // convolution is the faster of the two there.
-            let wide = isa != Isa::NeonDotprod;
-            let (mut proto, report) = crate::graph::pipeline::lower_int8(graph.take()?, wide)?;
+            let (mut proto, report) = crate::graph::pipeline::lower_int8(graph.take()?)?;
             // A file whose products all stay float may still have pairs and coded constants
             // to run exactly (tract's own float QDQ path cannot load some such files).
             let changed =

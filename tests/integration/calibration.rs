@@ -470,18 +470,12 @@ fn the_networks_ends_take_16_bit_activations_on_the_word_kernel() {
     assert!(file.opset_import.iter().any(|o| o.domain == "com.microsoft"));
 
     // On the integer kernels: every convolution lowered, the 16-bit ones on the word kernel
-    // (x86 with AVX2) or the reference.
+    // (x86 with AVX2) or NEON's two byte planes.
     let s = Session::load(&out, &SessionOptions { int8: Int8Path::Integer, ..Default::default() })
         .unwrap();
     let a16: usize =
         s.kernels().iter().filter(|k| k.kernel.contains("_a16")).map(|k| k.nodes).sum();
-    // (On NEON they are tract's float convolutions instead: only the reference would take them.)
-    let expected = if s.int8_isa == Some(edge_depth_runtime::quantized::Isa::NeonDotprod) {
-        0
-    } else {
-        wide.len()
-    };
-    assert_eq!(a16, expected, "{:?}", s.kernels());
+    assert_eq!(a16, wide.len(), "{:?}", s.kernels());
 
     // Without them: all 8-bit, and a different file.
     let opts = CalibrationOptions { wide_ends: false, ..Default::default() };

@@ -38,24 +38,19 @@ fn every_quantized_layer_of_a_calibrated_model_runs_on_the_integer_kernels() {
         Some(edge_depth_runtime::quantized::Isa::select().unwrap()),
         "the family this run asked for"
     );
-    // The 16-bit convolutions at the two ends run on x86's word kernel; on NEON, where only the
-    // reference would take them, they are left to tract's float convolution.
+    // The 16-bit convolutions at the two ends lower too (x86's word kernel, NEON's byte planes).
     let wide: usize = c.manifest.wide_activations.iter().map(|w| w.nodes.len()).sum();
     assert_eq!(wide, 4, "{:?}", c.manifest.wide_activations);
-    let on_tract = if session.int8_isa == Some(edge_depth_runtime::quantized::Isa::NeonDotprod) {
-        wide
-    } else {
-        0
-    };
     assert_eq!(
-        r.lowered() + on_tract,
+        r.lowered(),
         c.manifest.quantized_nodes.len(),
         "every calibrated node lowered: {r:?}"
     );
     assert!(r.convs > 0 && r.matmuls > 0 && r.fused_bias_adds > 0, "{r:?}");
-    assert_eq!(r.left_to_tract.len(), on_tract, "{:?}", r.left_to_tract);
-    assert!(r.left_to_tract.iter().all(|(_, why)| why.contains("16-bit")), "{:?}", r.left_to_tract);
+    assert!(r.left_to_tract.is_empty(), "{:?}", r.left_to_tract);
     let kernels = session.kernels();
+    let a16: usize = kernels.iter().filter(|k| k.kernel.contains("_a16")).map(|k| k.nodes).sum();
+    assert_eq!(a16, wide, "{kernels:?}");
     assert!(kernels.iter().any(|k| k.op == "EdgeDepthInt8Conv"), "{kernels:?}");
     assert!(kernels.iter().any(|k| k.op == "EdgeDepthInt8MatMul"), "{kernels:?}");
     // On AMX the int8 plan's attentions take bf16 products (where the CPU has AMX-BF16).
@@ -93,19 +88,12 @@ fn every_quantized_layer_of_a_calibrated_model_runs_on_the_integer_kernels() {
         "{kernels:?}"
     );
     // The head's up-sample is made inside the int8 3x3 conv after it (checked against tract's
-    // float QDQ below, like every other layer). That conv reads 16-bit activations: on NEON it
-    // is tract's float convolution, and the up-sample our resize op before it.
-    if on_tract == 0 {
-        assert!(session.fused.resizes_into_conv >= 1, "{:?}", session.fused);
-        assert!(
-            kernels
-                .iter()
-                .any(|k| k.op == "EdgeDepthInt8Conv" && k.kernel.ends_with("_on_bilinear")),
-            "{kernels:?}"
-        );
-    } else {
-        assert_eq!(session.fused.resizes_into_conv, 0, "{:?}", session.fused);
-    }
+    // float QDQ below, like every other layer); that conv reads 16-bit activations.
+    assert!(session.fused.resizes_into_conv >= 1, "{:?}", session.fused);
+    assert!(
+        kernels.iter().any(|k| k.op == "EdgeDepthInt8Conv" && k.kernel.ends_with("_on_bilinear")),
+        "{kernels:?}"
+    );
 
     // Float path of tract vs the integer path on a real frame: the same quantized network.
     let x = edge_depth_tests::sample_input(160, 64);

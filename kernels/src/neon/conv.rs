@@ -15,17 +15,23 @@ impl QConv2d {
         tiles: std::ops::Range<usize>,
         out: SharedMut,
     ) {
-        use crate::neon::{conv_accumulate, dequantize, relu, store_selected};
+        use crate::neon::{
+            conv_accumulate, conv_accumulate_planes, dequantize, relu, store_selected,
+        };
         use std::arch::aarch64::*;
         let co = self.geo.out_channels;
         let (ho, wo) = self.out_hw;
         let out_plane = ho * wo;
         let kgroups = self.channel_groups * self.tap_bytes.len();
         let panel_words = kgroups * self.tile;
+        // 16-bit codes come in two byte planes (`byte_planes`), each read as an 8-bit input.
+        let planes = self.byte_planes();
+        let plane_bytes = blocked.len() / planes;
         let mut scratch: Vec<u32> = match self.panels {
-            Panels::Gather { .. } => vec![0; NEON_TILE_GROUP * panel_words],
+            Panels::Gather { .. } => vec![0; planes * NEON_TILE_GROUP * panel_words],
             Panels::Direct => Vec::new(),
         };
+        let gathered = NEON_TILE_GROUP * panel_words;
         let gather_tap_zero = [0usize];
         let (corrections, scales, biases) =
             (&self.corrections[..co], &self.scales[..co], &self.bias[..co]);
@@ -34,33 +40,43 @@ impl QConv2d {
             let group = start..(start + NEON_TILE_GROUP).min(tiles.end);
             start = group.end;
             if let Panels::Gather { pixel_base } = &self.panels {
-                for (i, tile) in group.clone().enumerate() {
-                    self.gather_panel(
-                        blocked,
-                        pixel_base,
-                        tile,
-                        &mut scratch[i * panel_words..][..panel_words],
-                    );
+                for plane in 0..planes {
+                    let source = &blocked[plane * plane_bytes..][..plane_bytes];
+                    for (i, tile) in group.clone().enumerate() {
+                        self.gather_panel(
+                            source,
+                            pixel_base,
+                            tile,
+                            &mut scratch[plane * gathered + i * panel_words..][..panel_words],
+                        );
+                    }
                 }
             }
             for block in 0..co.div_ceil(MR) {
                 let weights = self.packed.as_ptr().add(block * kgroups * MR * 4);
                 for (i, tile) in group.clone().enumerate() {
-                    let acc = match &self.panels {
-                        Panels::Direct => conv_accumulate(
+                    // (groups, group stride, taps, the panel in plane 0, plane 1 that far on)
+                    let (groups, stride, taps, panel, next_plane) = match &self.panels {
+                        Panels::Direct => (
                             self.channel_groups,
                             self.plane_words * 4,
-                            &self.tap_bytes,
+                            &self.tap_bytes[..],
                             blocked.as_ptr().add(tile * self.tile * 4),
-                            weights,
+                            plane_bytes,
                         ),
-                        Panels::Gather { .. } => conv_accumulate(
+                        Panels::Gather { .. } => (
                             kgroups,
                             self.tile * 4,
-                            &gather_tap_zero,
+                            &gather_tap_zero[..],
                             scratch.as_ptr().add(i * panel_words) as *const u8,
-                            weights,
+                            4 * gathered,
                         ),
+                    };
+                    let acc = if planes == 2 {
+                        let both = [panel, panel.add(next_plane)];
+                        conv_accumulate_planes(groups, stride, taps, both, weights)
+                    } else {
+                        conv_accumulate(groups, stride, taps, panel, weights)
                     };
                     // Sliced once per tile: the loops below then carry no bounds checks.
                     let stores = &self.stores[tile * NV..][..NV];

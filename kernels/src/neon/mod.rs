@@ -68,7 +68,41 @@ pub unsafe fn conv_accumulate(
     panel: *const u8,
     weights: *const u8,
 ) -> [[int32x4_t; CONV_NV]; CONV_MR] {
-    let mut acc = [[vdupq_n_s32(0); CONV_NV]; CONV_MR];
+    let zero = [[vdupq_n_s32(0); CONV_NV]; CONV_MR];
+    conv_accumulate_onto(zero, groups, group_stride, taps, panel, weights)
+}
+
+/// A 16-bit input's two byte planes (see `QConv2d::byte_planes`): 256 x the sums over the high
+/// bytes plus those over the low bytes, in wrapping i32 arithmetic (exact once the correction
+/// is subtracted: the true sum is within the bound checked at construction).
+#[inline]
+#[target_feature(enable = "neon,dotprod")]
+pub unsafe fn conv_accumulate_planes(
+    groups: usize,
+    group_stride: usize,
+    taps: &[usize],
+    [high, low]: [*const u8; 2],
+    weights: *const u8,
+) -> [[int32x4_t; CONV_NV]; CONV_MR] {
+    let mut acc = conv_accumulate(groups, group_stride, taps, high, weights);
+    for row in acc.iter_mut() {
+        for a in row.iter_mut() {
+            *a = vshlq_n_s32::<8>(*a);
+        }
+    }
+    conv_accumulate_onto(acc, groups, group_stride, taps, low, weights)
+}
+
+/// `conv_accumulate` added to the sums `acc`.
+#[inline(always)]
+unsafe fn conv_accumulate_onto(
+    mut acc: [[int32x4_t; CONV_NV]; CONV_MR],
+    groups: usize,
+    group_stride: usize,
+    taps: &[usize],
+    panel: *const u8,
+    weights: *const u8,
+) -> [[int32x4_t; CONV_NV]; CONV_MR] {
     let mut w = weights as *const i8;
     for g in 0..groups {
         let base = panel.add(g * group_stride) as *const i8;
@@ -195,6 +229,58 @@ unsafe fn quantize16_signed(
     let low = vmovn_u16(vcombine_u16(q(0), q(1)));
     let high = vmovn_u16(vcombine_u16(q(2), q(3)));
     veorq_u8(vcombine_u8(low, high), vdupq_n_u8(0x80))
+}
+
+/// Quantizes 4 channel rows of `len` pixels into 16-bit codes and writes them as two byte
+/// planes, 4 bytes per pixel (channel c at byte c) in each: the codes' high bytes (signed) at
+/// `dst[0]`, their low bytes minus 128 at `dst[1]`. Missing channels get the zero code.
+#[target_feature(enable = "neon")]
+pub unsafe fn quantize_interleave4_planes(
+    q: &ActivationQuant,
+    rows: [Option<*const f32>; 4],
+    len: usize,
+    dst: [*mut u8; 2],
+) {
+    let scale = vdupq_n_f32(q.scale);
+    let zero_point = vdupq_n_f32(q.zero_point as f32);
+    let (floor, ceiling) = (vdupq_n_f32(q.floor as f32), vdupq_n_f32(q.ceiling as f32));
+    let zero = q.zero_code();
+    let split = |code: i32| [(code >> 8) as u8, code as u8 ^ 0x80];
+    let zero_bytes = split(zero);
+    // 8 floats -> 8 codes as i16 lanes, the reference's steps in its order (`code`).
+    let codes8 = |p: *const f32| {
+        let code4 = |p: *const f32| {
+            let f = vaddq_f32(vrndnq_f32(vdivq_f32(vld1q_f32(p), scale)), zero_point);
+            vmovn_s32(vcvtq_s32_f32(vminq_f32(vmaxnmq_f32(f, floor), ceiling)))
+        };
+        vcombine_s16(code4(p), code4(p.add(4)))
+    };
+    let whole = len - len % 16;
+    for i in (0..whole).step_by(16) {
+        let planes = |c: usize| match rows[c] {
+            Some(p) => {
+                let (a, b) = (codes8(p.add(i)), codes8(p.add(i + 8)));
+                let high = vcombine_s8(vshrn_n_s16::<8>(a), vshrn_n_s16::<8>(b));
+                let low = vcombine_s8(vmovn_s16(a), vmovn_s16(b));
+                [vreinterpretq_u8_s8(high), veorq_u8(vreinterpretq_u8_s8(low), vdupq_n_u8(0x80))]
+            }
+            None => zero_bytes.map(|b| vdupq_n_u8(b)),
+        };
+        let [c0, c1, c2, c3] = [planes(0), planes(1), planes(2), planes(3)];
+        for (k, d) in dst.iter().enumerate() {
+            vst4q_u8(d.add(4 * i), uint8x16x4_t(c0[k], c1[k], c2[k], c3[k]));
+        }
+    }
+    for x in whole..len {
+        for (c, row) in rows.iter().enumerate() {
+            let bytes = match row {
+                Some(p) => split(q.code(*p.add(x))),
+                None => zero_bytes,
+            };
+            *dst[0].add(4 * x + c) = bytes[0];
+            *dst[1].add(4 * x + c) = bytes[1];
+        }
+    }
 }
 
 /// Quantizes `src` into `dst` as signed codes (the `sdot` operand domain).

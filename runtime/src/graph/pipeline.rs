@@ -15,14 +15,10 @@ use crate::quantized::LowerReport;
 use crate::Result;
 
 /// The int8 and exact-Q/DQ stages (an owned model is rewritten in place, a borrowed one copied
-/// once); `wide` lowers the convolutions with 16-bit activations too.
-pub(crate) fn lower_int8(
-    model: Cow<'_, ModelProto>,
-    wide: bool,
-) -> Result<(ModelProto, LowerReport)> {
+/// once).
+pub(crate) fn lower_int8(model: Cow<'_, ModelProto>) -> Result<(ModelProto, LowerReport)> {
     let (lowered, constants) = run_stage(model, rules::CONSTANTS)?;
-    let products_stage = if wide { rules::INT8 } else { rules::INT8_NARROW };
-    let (lowered, products) = run_stage(Cow::Owned(lowered), products_stage)?;
+    let (lowered, products) = run_stage(Cow::Owned(lowered), rules::INT8)?;
     let (lowered, pairs) = run_stage(Cow::Owned(lowered), rules::EXACT_QDQ)?;
     let report = LowerReport {
         convs: products.count(int8_conv::COUNT),

@@ -10,15 +10,12 @@ use crate::graph::proto::{attr_i, attr_ints, explicit_pads, is_op};
 use crate::graph::rewrite::{Claims, Outcome, Rewrite, Rule};
 use crate::ops::Int8ConvAttrs;
 
-pub(crate) struct Int8Conv {
-    /// Lower convolutions with 16-bit activations too (x86's word kernel, or the reference).
-    /// Where they would only have the reference on a vector family (aarch64), they stay a pair
-    /// before tract's float convolution instead.
-    pub wide: bool,
-}
+/// Every convolution, those with 16-bit activations included (x86's word kernel, NEON's two
+/// byte planes, or the reference) while their i32 sums cannot overflow.
+pub(crate) struct Int8Conv;
 
-/// Every convolution, the 16-bit ones included.
-pub(crate) const ALL: Int8Conv = Int8Conv { wide: true };
+/// The rule (kept under the name its tests and neighbours use).
+pub(crate) const ALL: Int8Conv = Int8Conv;
 
 pub(crate) const COUNT: &str = "int8 conv";
 pub(crate) const RELU: &str = "relu into int8 conv epilogue";
@@ -33,19 +30,16 @@ impl Rule for Int8Conv {
         if !is_op(n, "Conv") || !reads_dequantized(ix, n) {
             return Outcome::No;
         }
-        match lower(g, ix, at, self.wide) {
+        match lower(g, ix, at) {
             Ok(rw) => Outcome::Rewrite(rw),
             Err(why) => Outcome::Refused(why),
         }
     }
 }
 
-fn lower(g: &GraphProto, ix: &GraphIndex, at: usize, wide: bool) -> Result<Rewrite, String> {
+fn lower(g: &GraphProto, ix: &GraphIndex, at: usize) -> Result<Rewrite, String> {
     let n = &g.node[at];
     let (x, act) = activation(ix, &n.input[0])?;
-    if act.bits == 16 && !wide {
-        return Err("16-bit activations: tract's float convolution on this CPU".into());
-    }
     let mut w = weight(ix, n.input.get(1).ok_or("no weight")?, 0)?;
     if w.dims.len() != 4 {
         return Err("not a 2-D convolution".into());
@@ -153,10 +147,7 @@ mod tests {
         let x = net.quantized16("image");
         let w = net.int8_weight("w", &[4, 56, 3, 3], 0); // 504 products per output
         let y = net.node("Conv", &[&x, &w], &[("pads", vec![1, 1, 1, 1])]);
-        let net = net.finish(&y);
-        let (_, narrow) = net.run(&[&Int8Conv { wide: false }]);
-        assert_eq!(narrow.count(COUNT), 0, "NEON leaves it to tract: {narrow:?}");
-        let (model, report) = net.run(&[&ALL]);
+        let (model, report) = net.finish(&y).run(&[&ALL]);
         assert_eq!(report.count(COUNT), 1, "{report:?}");
         let g = model.graph.unwrap();
         assert_eq!(g.node.len(), 1);

@@ -40,10 +40,6 @@ pub(crate) const CONSTANTS: &[&dyn Rule] = &[
 /// The int8 stage: QDQ products onto the integer kernels.
 pub(crate) const INT8: &[&dyn Rule] = &[&int8_conv::ALL, &int8_matmul::Int8MatMul];
 
-/// The same without the 16-bit convolutions (left to tract's float convolution).
-pub(crate) const INT8_NARROW: &[&dyn Rule] =
-    &[&int8_conv::Int8Conv { wide: false }, &int8_matmul::Int8MatMul];
-
 /// After the products: the Q/DQ pairs left, exact.
 pub(crate) const EXACT_QDQ: &[&dyn Rule] = &[&quant_dequant::QuantDequant { only_wide: false }];
 
