@@ -82,12 +82,26 @@ pub(crate) const AVX2_WORDS_BLOCK: usize = 6;
 pub(crate) const AVX2_WORDS_NV: usize = 2;
 
 /// Output channels per block of packed weights for `isa`.
-fn block_channels(isa: Isa) -> usize {
-    if isa == Isa::Avx2 {
-        AVX2_WORDS_BLOCK
-    } else {
-        MR
+fn block_channels(isa: Isa, geo: &Conv2dGeometry) -> usize {
+    match isa {
+        Isa::Avx2 if avx2_narrow(geo) => AVX2_NARROW_BLOCK,
+        Isa::Avx2 => AVX2_WORDS_BLOCK,
+        _ => MR,
     }
+}
+
+/// AVX2 words kernel, 8, 16, 24 or 32 output channels and several taps: blocks of 8 channels
+/// in two parts of 4 rows (8 accumulators each) instead of 6-channel blocks, whose last block
+/// wastes a third of its rows at 8 channels. Measured on Zen 3 (`probe conv`, 1 thread): 3x3
+/// 16 -> 8 on 96x320 1.31x faster, 32 -> 16 and 32 -> 32 1.05x, 64 channels and more the same
+/// or 3% slower, 1x1 layers up to 1.3x slower (each part re-reads the panel).
+pub(crate) const AVX2_NARROW_BLOCK: usize = 8;
+#[cfg(target_arch = "x86_64")]
+pub(crate) const AVX2_NARROW_ROWS: usize = 4;
+
+pub(crate) fn avx2_narrow(geo: &Conv2dGeometry) -> bool {
+    let co = geo.out_channels;
+    co % AVX2_NARROW_BLOCK == 0 && co <= 32 && geo.kernel[0] * geo.kernel[1] > 1
 }
 
 /// Vectors of output pixels per tile for `isa` (AMX: its 32-pixel blocks).
@@ -350,7 +364,11 @@ impl QConv2d {
             Isa::Amx => format!("amx_i8_conv_{AMX_TILE}x{AMX_TILE}_{path}{suffix}"),
             Isa::Avx512Vnni => format!("avx512vnni_i8_conv_{MR}x{}_{path}{suffix}", self.tile),
             Isa::Avx2Vnni => format!("avx2vnni_i8_conv_{MR}x{}_{path}{suffix}", self.tile),
-            Isa::Avx2 => format!("avx2_i8_conv_{AVX2_WORDS_BLOCK}x{}_{path}{suffix}", self.tile),
+            Isa::Avx2 => format!(
+                "avx2_i8_conv_{}x{}_{path}{suffix}",
+                block_channels(self.isa, &self.geo),
+                self.tile
+            ),
             Isa::NeonDotprod => format!("neon_dotprod_i8_conv_{MR}x{}_{path}{suffix}", self.tile),
             Isa::Portable => format!("portable_i8_conv{suffix}"),
         }
@@ -874,7 +892,7 @@ fn pack_weights(geo: &Conv2dGeometry, weights: &[i8], isa: Isa) -> Packing {
         return Packing { packed, groups, padded_groups: steps * step, amx_step_groups: step };
     }
     let kgroups = groups * taps;
-    let mr = block_channels(isa);
+    let mr = block_channels(isa, geo);
     let mut packed = vec![0u8; co.div_ceil(mr) * kgroups * mr * 4];
     for o in 0..co {
         let (b, m) = (o / mr, o % mr);

@@ -304,6 +304,8 @@ fn convolutions_match_the_reference() {
         (geo(70, 20, 7, 29, [1, 1], [1, 1], [1, 1], [0; 4]), uint8), // 1x1 tiled: rows across tiles, partial group
         (geo(256, 24, 5, 61, [1, 1], [1, 1], [1, 1], [0; 4]), int8), // 1x1 tiled, 64 groups
         (geo(80, 13, 20, 30, [3, 3], [1, 1], [1, 1], [1; 4]), uint8), // AVX2: 2 reduction chunks, 3 runs of tiles
+        (geo(80, 24, 20, 30, [3, 3], [1, 1], [1, 1], [1; 4]), shifted), // AVX2 8-channel blocks in 2 parts, 2 chunks
+        (geo(5, 8, 9, 33, [3, 3], [2, 2], [1, 1], [1; 4]), int8), // AVX2 8-channel blocks, gathered
     ];
     for (g, q) in cases {
         conv_case(&mut rng, g, q);

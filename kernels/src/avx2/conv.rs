@@ -1,8 +1,10 @@
 //! The AVX2 convolution tiles: bytes and `vpdpbusd` with AVX-VNNI (8 channels x 24 pixels in
-//! halves of 4 rows), 16-bit words and `vpmaddwd` without (6 channels x 16 pixels).
+//! halves of 4 rows), 16-bit words and `vpmaddwd` without (6 channels x 16 pixels; for 8-32
+//! channels 8 in halves of 4, see `avx2_narrow`).
 
 use crate::conv::{
-    Panels, QConv2d, AVX2_VNNI_ROWS, AVX2_WORDS_BLOCK, AVX2_WORDS_NV, MR, NV, TILE_RUN,
+    avx2_narrow, Panels, QConv2d, AVX2_NARROW_BLOCK, AVX2_NARROW_ROWS, AVX2_VNNI_ROWS,
+    AVX2_WORDS_BLOCK, AVX2_WORDS_NV, MR, NV, TILE_RUN,
 };
 use crate::parallel::SharedMut;
 
@@ -34,9 +36,15 @@ impl QConv2d {
         tiles: std::ops::Range<usize>,
         out: SharedMut,
     ) {
-        self.tiles_avx2::<AVX2_WORDS_BLOCK, AVX2_WORDS_BLOCK, AVX2_WORDS_NV, false>(
-            blocked, tiles, out,
-        )
+        if avx2_narrow(&self.geo) {
+            self.tiles_avx2::<AVX2_NARROW_ROWS, AVX2_NARROW_BLOCK, AVX2_WORDS_NV, false>(
+                blocked, tiles, out,
+            )
+        } else {
+            self.tiles_avx2::<AVX2_WORDS_BLOCK, AVX2_WORDS_BLOCK, AVX2_WORDS_NV, false>(
+                blocked, tiles, out,
+            )
+        }
     }
 
     /// As `tiles_avx512` with 8-lane vectors: tiles of NVEC vectors, each packed block of BLOCK
@@ -68,16 +76,17 @@ impl QConv2d {
         };
         let gather_tap_zero = [0usize];
         // Deep reductions in chunks of channel groups whose weights fit in L1 (words path,
-        // panels in place; one part per block there, so one partial sum per tile of the run).
+        // panels in place; one partial sum per tile of the run and part of the block).
+        let parts = BLOCK / ROWS;
         let chunk_groups = match self.panels {
-            Panels::Direct if !VNNI && BLOCK == ROWS && taps > 1 => {
+            Panels::Direct if !VNNI && taps > 1 => {
                 (L1_WEIGHT_BYTES / (taps * BLOCK * 4)).clamp(1, self.channel_groups)
             }
             _ => self.channel_groups,
         };
         let chunks = self.channel_groups.div_ceil(chunk_groups);
         let zero = [[_mm256_setzero_si256(); NVEC]; ROWS];
-        let mut partial = vec![zero; if chunks > 1 { TILE_RUN } else { 0 }];
+        let mut partial = vec![zero; if chunks > 1 { TILE_RUN * parts } else { 0 }];
         self.tile_block_chunk_order(
             tiles,
             co.div_ceil(BLOCK),
@@ -109,7 +118,7 @@ impl QConv2d {
                 let panel = panel.add(first * group_stride);
                 let weights =
                     self.packed.as_ptr().add((block * kgroups + first * taps) * BLOCK * 4);
-                for part in 0..BLOCK / ROWS {
+                for part in 0..parts {
                     let o0 = block * BLOCK + part * ROWS;
                     if o0 >= co {
                         break;
@@ -126,7 +135,7 @@ impl QConv2d {
                             BLOCK * 4,
                         )
                     } else {
-                        let start = if chunk == 0 { zero } else { partial[slot] };
+                        let start = if chunk == 0 { zero } else { partial[slot * parts + part] };
                         accumulate_words_onto::<ROWS, NVEC, false>(
                             start,
                             groups,
@@ -138,7 +147,7 @@ impl QConv2d {
                         )
                     };
                     if chunk + 1 < chunks {
-                        partial[slot] = acc;
+                        partial[slot * parts + part] = acc;
                         continue;
                     }
                     for (m, acc_row) in acc.iter().enumerate() {
