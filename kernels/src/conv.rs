@@ -101,7 +101,7 @@ pub(crate) const AVX2_NARROW_ROWS: usize = 4;
 
 pub(crate) fn avx2_narrow(geo: &Conv2dGeometry) -> bool {
     let co = geo.out_channels;
-    co % AVX2_NARROW_BLOCK == 0 && co <= 32 && geo.kernel[0] * geo.kernel[1] > 1
+    co.is_multiple_of(AVX2_NARROW_BLOCK) && co <= 32 && geo.kernel[0] * geo.kernel[1] > 1
 }
 
 /// Vectors of output pixels per tile for `isa` (AMX: its 32-pixel blocks).
