@@ -1666,8 +1666,11 @@ fn row_03_huge_inputs_are_refused_before_any_allocation() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("out");
     let rocket = samples().join("rocket.jpg");
+    // 2^40 per side on 64-bit targets, 2^24 on 32-bit ones (armv7): either way the element
+    // count wraps the platform's usize.
+    let huge = 1usize << (usize::BITS / 2 + 8);
     for (name, dims) in
-        [("wide.onnx", [1, 3, 100_000, 100_000]), ("wrapping.onnx", [1, 3, 1 << 40, 1 << 40])]
+        [("wide.onnx", [1, 3, 100_000, 100_000]), ("wrapping.onnx", [1, 3, huge, huge])]
     {
         let model = averaging_model(dir.path(), name, &dims, &[]);
         for args in [
