@@ -44,8 +44,10 @@ mod tests {
     fn row_03_tensor_sizes_overflow_and_cap() {
         assert_eq!(tensor_elements(&[1, 3, 64, 32]), Some(6144));
         assert_eq!(tensor_elements(&[1, 3, 100_000, 100_000]), None);
-        // 3 * 2^40 * 2^40 wraps a u64: must be caught, not wrapped into a small number.
-        assert_eq!(tensor_elements(&[1, 3, 1 << 40, 1 << 40]), None);
+        // 3 * 2^40 * 2^40 wraps a u64 (2^24 per side on 32-bit targets wraps their usize):
+        // must be caught, not wrapped into a small number.
+        let huge = 1usize << (usize::BITS / 2 + 8);
+        assert_eq!(tensor_elements(&[1, 3, huge, huge]), None);
         assert_eq!(tensor_elements(&[3, 8192, 8192]), Some(MAX_TENSOR_ELEMENTS));
     }
 

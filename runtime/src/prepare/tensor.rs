@@ -279,7 +279,9 @@ mod overflow_tests {
     /// the element count while its (empty) data was checked.
     #[test]
     fn shapes_whose_element_count_overflows_are_not_constants() {
-        assert_eq!(numel(&[1 << 40, 1 << 40]), usize::MAX);
+        // 2^40 per side (2^24 on 32-bit targets): the product wraps usize.
+        let huge = 1usize << (usize::BITS / 2 + 8);
+        assert_eq!(numel(&[huge, huge]), usize::MAX);
         assert_eq!(numel(&[2, 3, 4]), 24);
         let p = TensorProto {
             dims: vec![1 << 40, 1 << 40, 0],
