@@ -40,8 +40,14 @@ pub(crate) fn parse_pfm(bytes: &[u8]) -> std::result::Result<(usize, usize, Vec<
         "PF" => return Err("colour PFM (PF); a disparity map is greyscale (Pf)".into()),
         m => return Err(format!("not a PFM file (magic {m:?})")),
     }
-    let w: usize = token()?.parse().map_err(|_| "bad PFM width".to_string())?;
-    let h: usize = token()?.parse().map_err(|_| "bad PFM height".to_string())?;
+    // Read as u64 first: a size past this platform's usize (32-bit boards) is "too large",
+    // like one whose byte count overflows, not a malformed number.
+    let mut size = |what: &str| -> Result<usize, String> {
+        let v: u64 = token()?.parse().map_err(|_| format!("bad PFM {what}"))?;
+        usize::try_from(v).map_err(|_| format!("bad PFM header: {what} {v} is too large"))
+    };
+    let w = size("width")?;
+    let h = size("height")?;
     let scale: f32 = token()?.parse().map_err(|_| "bad PFM scale".to_string())?;
     if w == 0 || h == 0 || scale == 0.0 || !scale.is_finite() {
         return Err(format!("bad PFM header: {w}x{h}, scale {scale}"));
