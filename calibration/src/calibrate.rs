@@ -111,7 +111,15 @@ pub fn calibrate(
     let outputs_before = model.proto.graph.as_ref().map(|g| g.output.len()).unwrap_or(1);
     let session_options = SessionOptions { threads: opts.threads, ..Default::default() };
     let mut model = model;
-    let mut session = Session::new(&with_taps(&model, &taps), &session_options)?;
+    // The scan's reference runs on the model as given, without taps: graph outputs in the middle
+    // stop some of the rewrites (fusions), and the tapped plan's depth differs from what `eval`
+    // and a loaded session compute in the last bits, which moves a small drift by ~1e-5 of
+    // itself. Built and dropped before the tapped session, so the two are never held at once.
+    let first = match opts.max_drift {
+        Some(_) => Session::new(&model, &session_options)?,
+        None => Session::new(&with_taps(&model, &taps), &session_options)?,
+    };
+    let preprocess = first.preprocess.clone();
 
     // Frames: decoded once, kept as preprocessed tensors for both passes.
     let mut source = open_source(images)?;
@@ -126,7 +134,7 @@ pub fn calibrate(
         }
         match next {
             Ok(f) => {
-                frames.push((f.name.clone(), session.preprocess.to_nchw(&f.rgb)));
+                frames.push((f.name.clone(), preprocess.to_nchw(&f.rgb)));
                 frame_files.push((f.name, source.files().get(f.index).cloned()));
             }
             Err(e) => skipped.push(e.to_string()),
@@ -150,12 +158,16 @@ pub fn calibrate(
     let n = frames.len();
 
     // The scan's reference: the fp32 model as given (before equalisation), as `eval` scores.
-    let mut reference = match opts.max_drift {
-        Some(_) => held_out
-            .iter()
-            .map(|(_, x)| session.run_nchw(x.clone()))
-            .collect::<std::result::Result<Vec<_>, _>>()?,
-        None => vec![],
+    let (mut reference, mut session) = match opts.max_drift {
+        Some(_) => {
+            let reference = held_out
+                .iter()
+                .map(|(_, x)| first.run_nchw(x.clone()))
+                .collect::<std::result::Result<Vec<_>, _>>()?;
+            drop(first);
+            (reference, Session::new(&with_taps(&model, &taps), &session_options)?)
+        }
+        None => (vec![], first),
     };
 
     // Pass 0: per-channel ranges of the equalised pairs' tensors, then the rewrite; the other

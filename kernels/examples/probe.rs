@@ -57,8 +57,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             AttentionShape { batch: 1, n: 1920, dk: 16, m: 1920, dv: 128 },
             // The tiny model's level-1 position attention (V of 8 columns).
             AttentionShape { batch: 1, n: 1920, dk: 1, m: 1920, dv: 8 },
+            // The tiny model's ViT heads and its level-2 position attention.
+            AttentionShape { batch: 4, n: 121, dk: 32, m: 121, dv: 32 },
+            AttentionShape { batch: 1, n: 480, dk: 2, m: 480, dv: 16 },
         ];
-        for s in shapes {
+        // PROBE_DK=d: only the shapes with d key dimensions (and not the in-place heads).
+        let only_dk = std::env::var("PROBE_DK").ok().and_then(|d| d.parse::<usize>().ok());
+        for s in shapes.into_iter().filter(|s| only_dk.is_none_or(|d| s.dk == d)) {
             let a: Vec<f32> = (0..s.batch * s.n * s.dk)
                 .map(|i| ((i * 7919 % 255) as f32 - 127.0) / 64.0)
                 .collect();
@@ -75,6 +80,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                     s.macs() as f64 / best / 1e6
                 );
             }
+        }
+        if only_dk.is_some() {
+            return Ok(());
         }
         // ViT heads read in place from one QKV buffer, against the dense layout above.
         use edge_depth_kernels::attention::AttentionLayout;

@@ -96,6 +96,51 @@ fn exp_nonpositive_unflushed<F: MulAdd>(x: f32) -> f32 {
     f32::from_bits(p.to_bits().wrapping_add(n_bits << 23))
 }
 
+/// Query-lane blocks (AVX2, NEON) take attentions with at most this many key dimensions.
+pub(crate) const QUERY_LANE_MAX_DK: usize = 4;
+/// ... and a V of at most this many columns: one accumulator register per column.
+pub(crate) const QUERY_LANE_MAX_DV: usize = 8;
+
+/// True for the shapes the query-lane blocks take: few key dimensions and a narrow V, as the
+/// tiny model's position attention (dk 1, dv 8; 1920 x 1920 at 320x96). Keys-in-lanes blocks
+/// spend most of such a frame storing, reloading and broadcasting scores and probabilities one
+/// by one; with query rows in the lanes each key costs one broadcast per key dimension and V
+/// column and nothing is stored.
+pub(crate) fn takes_query_lanes(shape: &AttentionShape) -> bool {
+    (1..=QUERY_LANE_MAX_DK).contains(&shape.dk) && (1..=QUERY_LANE_MAX_DV).contains(&shape.dv)
+}
+
+/// 2^r on |r| <= 1/2 as 1 + r (c1 + r (c2 + ...)): degree 5, fitted to the relative error
+/// (at most 1.7e-7 in f32 with fused steps; exactly 1 at r = 0). The query-lane blocks take
+/// scores in log2 units (log2 e folded into the queries), so this is their whole exponential
+/// after the split t = n + r.
+// c1 is the fit's, 0.693147003... (ln 2 is 0.693147181...): its shortest f32 form only looks like
+// a rounded ln 2.
+#[allow(clippy::approx_constant)]
+pub(crate) const EXP2_POLY: [f32; 6] =
+    [1.0, 0.693_147, 0.240_222_42, 0.055_507_343, 0.009_671_505, 0.001_326_455_2];
+/// Below this (in log2 units) 2^t is taken as 0: `EXP_FLUSH` in log2 units.
+pub(crate) const EXP2_FLUSH: f32 = EXP_FLUSH * std::f32::consts::LOG2_E;
+
+/// The query rows of a query-lane block in log2 units, lane-major: `lanes[k][i]` = row i's key
+/// dimension k times `scale`, times log2 e (rows past the block's end stay 0).
+pub(crate) fn query_lanes<const L: usize>(
+    a: &[f32],
+    dk: usize,
+    scale: f32,
+    rows: std::ops::Range<usize>,
+) -> [[f32; L]; QUERY_LANE_MAX_DK] {
+    let mut lanes = [[0f32; L]; QUERY_LANE_MAX_DK];
+    for (i, r) in rows.enumerate() {
+        for (k, lane) in lanes.iter_mut().enumerate().take(dk) {
+            // The scaled query first, as the other blocks round it, then log2 e: a graph that
+            // folds the scale into A (scale 1 here) gives the same bits as one that does not.
+            lane[i] = (a[r * dk + k] * scale) * std::f32::consts::LOG2_E;
+        }
+    }
+    lanes
+}
+
 /// The start of a vector block (AVX-512, AVX2, NEON): the block's query rows times `scale`
 /// into `queries` ([rows][dk]), its context accumulators ([rows][dv]) zeroed.
 pub(crate) fn start_block(
@@ -420,7 +465,15 @@ impl Attention {
             #[cfg(target_arch = "x86_64")]
             (AttentionPrecision::F32, Width::Avx512) => "avx512_softmax_attention_f32",
             #[cfg(target_arch = "x86_64")]
+            (AttentionPrecision::F32, Width::Avx2) if takes_query_lanes(s) => {
+                "avx2_softmax_attention_f32_query_lanes"
+            }
+            #[cfg(target_arch = "x86_64")]
             (AttentionPrecision::F32, Width::Avx2) => "avx2_softmax_attention_f32",
+            #[cfg(target_arch = "aarch64")]
+            (AttentionPrecision::F32, Width::Baseline) if takes_query_lanes(s) => {
+                "neon_softmax_attention_f32_query_lanes"
+            }
             #[cfg(target_arch = "aarch64")]
             (AttentionPrecision::F32, Width::Baseline) if neon::takes(s) => {
                 "neon_softmax_attention_f32"
@@ -477,7 +530,11 @@ impl Attention {
             #[cfg(target_arch = "x86_64")]
             Width::Avx512 => avx512::WIDE_ROWS,
             #[cfg(target_arch = "x86_64")]
+            Width::Avx2 if takes_query_lanes(&shape) => avx2::QUERY_LANE_ROWS,
+            #[cfg(target_arch = "x86_64")]
             Width::Avx2 => avx2::AVX2_ROWS,
+            #[cfg(target_arch = "aarch64")]
+            Width::Baseline if takes_query_lanes(&shape) => neon::QUERY_LANE_ROWS,
             #[cfg(target_arch = "aarch64")]
             Width::Baseline if neon::takes(&shape) => neon::NEON_ROWS,
             Width::Baseline => ROWS,
@@ -512,6 +569,12 @@ impl Attention {
                         };
                     }
                     #[cfg(target_arch = "x86_64")]
+                    Width::Avx2 if takes_query_lanes(&shape) => {
+                        // SAFETY: the family was checked at construction; the block has at
+                        // most QUERY_LANE_ROWS rows.
+                        unsafe { avx2::block_query_lanes_avx2(&shape, scale, a, b, v, out, rows) };
+                    }
+                    #[cfg(target_arch = "x86_64")]
                     Width::Avx2 => {
                         let (scores, acc, queries) = s.buffers(
                             avx2::AVX2_ROWS * avx2::AVX2_KEY_CHUNK,
@@ -524,6 +587,12 @@ impl Attention {
                                 &shape, scale, a, b, v, out, rows, scores, acc, queries,
                             )
                         };
+                    }
+                    #[cfg(target_arch = "aarch64")]
+                    Width::Baseline if takes_query_lanes(&shape) => {
+                        // SAFETY: NEON is baseline on aarch64; the block has at most
+                        // QUERY_LANE_ROWS rows.
+                        unsafe { neon::block_query_lanes_neon(&shape, scale, a, b, v, out, rows) };
                     }
                     #[cfg(target_arch = "aarch64")]
                     Width::Baseline if neon::takes(&shape) => {

@@ -687,16 +687,32 @@ fn fused_attention_matches_the_materialised_softmax() {
         // V narrower than one AVX2 vector (the tiny model's position attention has 8 columns).
         (1, 31, 1, 200, 5),
         (2, 13, 1, 129, 8),
+        // Query-lane blocks (dk <= 4, dv <= 8): row remainders, every dk, V of 1..8 columns.
+        (1, 61, 1, 300, 8),
+        (2, 19, 2, 77, 3),
+        (1, 9, 3, 40, 7),
+        (1, 33, 4, 129, 1),
+        (3, 8, 4, 8, 6),
+        (1, 5, 1, 3, 2),
     ];
-    for (batch, n, dk, m, dv) in shapes {
+    // A large scale as well: most exponentials fall below the flush bound.
+    let cases = shapes
+        .iter()
+        .map(|&s| (s, 0.37f32))
+        .chain([((1, 40, 1, 90, 8), 60.0), ((1, 17, 3, 50, 4), 25.0)]);
+    for ((batch, n, dk, m, dv), scale) in cases {
         let s = AttentionShape { batch, n, dk, m, dv };
         let a: Vec<f32> = (0..batch * n * dk).map(|_| rng.gen_range(-2.0..2.0)).collect();
         let b: Vec<f32> = (0..batch * dk * m).map(|_| rng.gen_range(-2.0..2.0)).collect();
         let v: Vec<f32> = (0..batch * m * dv).map(|_| rng.gen_range(-1.0..1.0)).collect();
-        let scale = 0.37;
         let expected = attention_reference(s, scale, &a, &b, &v);
         for isa in Isa::supported() {
             let kernel = Attention::f32(isa).unwrap();
+            #[cfg(target_arch = "x86_64")]
+            if matches!(isa, Isa::Avx2 | Isa::Avx2Vnni) {
+                let lanes = dk <= 4 && dv <= 8;
+                assert_eq!(kernel.kernel_name(&s).contains("query_lanes"), lanes, "{s:?}");
+            }
             for threads in [1, 2] {
                 let mut got = vec![f32::NAN; expected.len()];
                 pool(threads)
@@ -731,6 +747,9 @@ fn fused_attention_matches_the_materialised_softmax() {
         let k = Attention::f32(isa).unwrap();
         let shape = |dv| AttentionShape { batch: 1, n: 4, dk: 2, m: 4, dv };
         assert!(k.kernel_name(&shape(8)).starts_with("neon_softmax_attention_f32"), "{isa}");
+        let lanes = |dk, dv| k.kernel_name(&AttentionShape { batch: 1, n: 4, dk, m: 4, dv });
+        assert!(lanes(1, 8).starts_with("neon_softmax_attention_f32_query_lanes"), "{isa}");
+        assert!(!lanes(5, 8).contains("query_lanes") && !lanes(1, 12).contains("query_lanes"));
         assert!(k.kernel_name(&shape(70)).starts_with("fused_softmax_attention_f32"), "{isa}");
     }
 }

@@ -1,7 +1,11 @@
-//! The AVX2 + FMA attention block (f32): 24 query rows, register blocks of 6 rows x 16
-//! columns, and the 8-lane exponential the GELU epilogue shares.
+//! The AVX2 + FMA attention blocks (f32): 24 query rows with keys in the lanes, register
+//! blocks of 6 rows x 16 columns, and the 8-lane exponential the GELU epilogue shares; and for
+//! few key dimensions and a narrow V, 8 query rows in the lanes (`block_query_lanes_avx2`).
 
-use crate::attention::{finish_block, max_rescale, start_block, AttentionShape, EXP_FLUSH};
+use crate::attention::{
+    finish_block, max_rescale, query_lanes, start_block, takes_query_lanes, AttentionShape,
+    EXP2_FLUSH, EXP2_POLY, EXP_FLUSH,
+};
 
 /// Query rows per block of the AVX2 kernel (four register blocks of `AVX2_RB` rows).
 pub(crate) const AVX2_ROWS: usize = 24;
@@ -55,6 +59,14 @@ unsafe fn hmax8(v: std::arch::x86_64::__m256) -> f32 {
     let m = _mm_max_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps::<1>(v));
     let m = _mm_max_ps(m, _mm_movehl_ps(m, m));
     _mm_cvtss_f32(_mm_max_ss(m, _mm_shuffle_ps::<1>(m, m)))
+}
+
+#[inline(always)]
+unsafe fn hmin8(v: std::arch::x86_64::__m256) -> f32 {
+    use std::arch::x86_64::*;
+    let m = _mm_min_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps::<1>(v));
+    let m = _mm_min_ps(m, _mm_movehl_ps(m, m));
+    _mm_cvtss_f32(_mm_min_ss(m, _mm_shuffle_ps::<1>(m, m)))
 }
 
 #[inline(always)]
@@ -291,4 +303,218 @@ pub(crate) unsafe fn block_avx2(
         j0 += chunk;
     }
     finish_block(out, acc, &row_sum, rows, dv);
+}
+
+/// Query rows per query-lane block: one per lane.
+pub(crate) const QUERY_LANE_ROWS: usize = 8;
+
+/// 2^t for t <= 1/2 on 8 lanes: t = n + r with n = round(t), 2^r by `EXP2_POLY` in Estrin's
+/// order (12 cycles of dependent FMAs instead of Horner's 20: the query-lane loop is bound by
+/// how many keys' chains the out-of-order window holds), 2^n into the exponent bits. 0 below
+/// `EXP2_FLUSH` (and for a NaN). No clamp first: the lanes whose 2^n would not be a normal
+/// float are all below the flush bound, and the mask clears them.
+#[inline(always)]
+unsafe fn exp2_nonpositive8(t: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256 {
+    use std::arch::x86_64::*;
+    let n = _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(t);
+    let r = _mm256_sub_ps(t, n);
+    let c = |i: usize| _mm256_set1_ps(EXP2_POLY[i]);
+    let r2 = _mm256_mul_ps(r, r);
+    let low = _mm256_fmadd_ps(c(1), r, c(0));
+    let mid = _mm256_fmadd_ps(c(3), r, c(2));
+    let high = _mm256_fmadd_ps(c(5), r, c(4));
+    let p = _mm256_fmadd_ps(_mm256_fmadd_ps(high, r2, mid), r2, low);
+    let e = _mm256_castsi256_ps(_mm256_add_epi32(
+        _mm256_castps_si256(p),
+        _mm256_slli_epi32::<23>(_mm256_cvtps_epi32(n)),
+    ));
+    _mm256_and_ps(e, _mm256_cmp_ps::<_CMP_GE_OQ>(t, _mm256_set1_ps(EXP2_FLUSH)))
+}
+
+/// The 8 rows' scores against key j, in log2 units: sum_k q[k] b[k][j], the same rounding in
+/// both passes (for dk 1 the maximum comes from K's extremes instead: see `minus_max`).
+#[inline(always)]
+unsafe fn lane_scores<const DK: usize>(
+    q: &[std::arch::x86_64::__m256; DK],
+    b: *const f32,
+    m: usize,
+    j: usize,
+) -> std::arch::x86_64::__m256 {
+    use std::arch::x86_64::*;
+    let mut s = _mm256_mul_ps(q[0], _mm256_broadcast_ss(&*b.add(j)));
+    for (k, &qk) in q.iter().enumerate().skip(1) {
+        s = _mm256_fmadd_ps(qk, _mm256_broadcast_ss(&*b.add(k * m + j)), s);
+    }
+    s
+}
+
+/// The 8 rows' scores against key j minus their maximum: for dk 1 in one rounding (q b - max
+/// fused; at the maximum's key that leaves only the product's rounding error, a few ulps of
+/// either sign, which the exponential takes as it is).
+#[inline(always)]
+unsafe fn minus_max<const DK: usize>(
+    q: &[std::arch::x86_64::__m256; DK],
+    b: *const f32,
+    m: usize,
+    j: usize,
+    max: std::arch::x86_64::__m256,
+) -> std::arch::x86_64::__m256 {
+    use std::arch::x86_64::*;
+    if DK == 1 {
+        _mm256_fmsub_ps(q[0], _mm256_broadcast_ss(&*b.add(j)), max)
+    } else {
+        _mm256_sub_ps(lane_scores::<DK>(q, b, m, j), max)
+    }
+}
+
+/// One block of up to 8 query rows, row i in lane i, against all m keys: the rows' maximum
+/// score first (for dk 1 from K's extremes: q * k is monotone in k), then per key its scores,
+/// their exponentials, the sum and DV context accumulators, nothing stored until the end.
+#[target_feature(enable = "avx2,fma")]
+unsafe fn query_lane_block<const DK: usize, const DV: usize>(
+    shape: &AttentionShape,
+    scale: f32,
+    a: &[f32],
+    b: &[f32],
+    v: &[f32],
+    out: *mut f32,
+    rows: std::ops::Range<usize>,
+) {
+    use std::arch::x86_64::*;
+    let m = shape.m;
+    let lanes = query_lanes::<QUERY_LANE_ROWS>(a, DK, scale, rows.clone());
+    let q: [__m256; DK] = std::array::from_fn(|k| _mm256_loadu_ps(lanes[k].as_ptr()));
+    let (bp, vp) = (b.as_ptr(), v.as_ptr());
+    let max = if DK == 1 {
+        let (mut hi, mut lo) = (_mm256_set1_ps(f32::NEG_INFINITY), _mm256_set1_ps(f32::INFINITY));
+        let whole = m - m % 8;
+        for j in (0..whole).step_by(8) {
+            let x = _mm256_loadu_ps(bp.add(j));
+            (hi, lo) = (_mm256_max_ps(hi, x), _mm256_min_ps(lo, x));
+        }
+        let (mut hi, mut lo) = (hmax8(hi), hmin8(lo));
+        for &x in &b[whole..m] {
+            (hi, lo) = (hi.max(x), lo.min(x));
+        }
+        _mm256_max_ps(
+            _mm256_mul_ps(q[0], _mm256_set1_ps(hi)),
+            _mm256_mul_ps(q[0], _mm256_set1_ps(lo)),
+        )
+    } else {
+        let mut max = _mm256_set1_ps(f32::NEG_INFINITY);
+        for j in 0..m {
+            max = _mm256_max_ps(max, lane_scores::<DK>(&q, bp, m, j));
+        }
+        max
+    };
+    let mut sum = _mm256_setzero_ps();
+    let mut acc = [_mm256_setzero_ps(); DV];
+    let key = |j: usize, sum: &mut __m256, acc: &mut [__m256; DV], e: __m256| {
+        *sum = _mm256_add_ps(*sum, e);
+        let vrow = vp.add(j * DV);
+        for (d, c) in acc.iter_mut().enumerate() {
+            *c = _mm256_fmadd_ps(e, _mm256_broadcast_ss(&*vrow.add(d)), *c);
+        }
+    };
+    // Four keys per step, their exponentials written out one after another: each is a chain
+    // of ~30 cycles, and in this order the scheduler finds independent work without waiting
+    // for the window to reach the next key (1, 2, 3, 4, 6, 8 keys: 2.0, 1.8, 1.75, 1.65, 1.65,
+    // 1.65 ms on the tiny model's 1920 x 1920).
+    const UNROLL: usize = 4;
+    let whole = m - m % UNROLL;
+    for j in (0..whole).step_by(UNROLL) {
+        let e: [__m256; UNROLL] =
+            std::array::from_fn(|u| exp2_nonpositive8(minus_max::<DK>(&q, bp, m, j + u, max)));
+        for (u, &eu) in e.iter().enumerate() {
+            key(j + u, &mut sum, &mut acc, eu);
+        }
+    }
+    for j in whole..m {
+        let e = exp2_nonpositive8(minus_max::<DK>(&q, bp, m, j, max));
+        key(j, &mut sum, &mut acc, e);
+    }
+    let mut norm = [0f32; QUERY_LANE_ROWS];
+    _mm256_storeu_ps(norm.as_mut_ptr(), _mm256_div_ps(_mm256_set1_ps(1.0), sum));
+    let mut context = [[0f32; QUERY_LANE_ROWS]; DV];
+    for (c, lane) in acc.iter().zip(context.iter_mut()) {
+        _mm256_storeu_ps(lane.as_mut_ptr(), _mm256_mul_ps(*c, _mm256_loadu_ps(norm.as_ptr())));
+    }
+    for (i, r) in rows.enumerate() {
+        for (d, lane) in context.iter().enumerate() {
+            *out.add(r * DV + d) = lane[i];
+        }
+    }
+}
+
+/// The query-lane block for a shape `takes_query_lanes` accepts: DK and DV as constants, so
+/// that the scores, exponentials and every accumulator stay in registers.
+///
+/// # Safety
+/// AVX2 and FMA are available; `out` holds the batch's [n][dv] output, rows `rows` of which
+/// (at most `QUERY_LANE_ROWS`) belong to this block only.
+pub(crate) unsafe fn block_query_lanes_avx2(
+    shape: &AttentionShape,
+    scale: f32,
+    a: &[f32],
+    b: &[f32],
+    v: &[f32],
+    out: *mut f32,
+    rows: std::ops::Range<usize>,
+) {
+    debug_assert!(takes_query_lanes(shape) && rows.len() <= QUERY_LANE_ROWS);
+    macro_rules! by_dv {
+        ($dk:literal) => {
+            match shape.dv {
+                1 => query_lane_block::<$dk, 1>(shape, scale, a, b, v, out, rows),
+                2 => query_lane_block::<$dk, 2>(shape, scale, a, b, v, out, rows),
+                3 => query_lane_block::<$dk, 3>(shape, scale, a, b, v, out, rows),
+                4 => query_lane_block::<$dk, 4>(shape, scale, a, b, v, out, rows),
+                5 => query_lane_block::<$dk, 5>(shape, scale, a, b, v, out, rows),
+                6 => query_lane_block::<$dk, 6>(shape, scale, a, b, v, out, rows),
+                7 => query_lane_block::<$dk, 7>(shape, scale, a, b, v, out, rows),
+                _ => query_lane_block::<$dk, 8>(shape, scale, a, b, v, out, rows),
+            }
+        };
+    }
+    match shape.dk {
+        1 => by_dv!(1),
+        2 => by_dv!(2),
+        3 => by_dv!(3),
+        _ => by_dv!(4),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exp2_is_accurate_on_its_domain() {
+        use std::arch::x86_64::*;
+        if !(is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma")) {
+            return;
+        }
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn exp2(t: f32) -> f32 {
+            _mm256_cvtss_f32(exp2_nonpositive8(_mm256_set1_ps(t)))
+        }
+        let mut worst = 0f64;
+        for i in 0..=400_000 {
+            let t = EXP2_FLUSH * i as f32 / 400_000.0;
+            let want = (t as f64).exp2();
+            worst = worst.max(((unsafe { exp2(t) }) as f64 - want).abs() / want);
+        }
+        assert!(worst < 3e-7, "worst relative error {worst}");
+        unsafe {
+            assert_eq!(exp2(0.0), 1.0);
+            assert_eq!(exp2(EXP2_FLUSH - 0.5), 0.0);
+            for t in [-126.5, -127.0, -150.0, -200.0, -1e6, -1e30, f32::NEG_INFINITY] {
+                assert_eq!(exp2(t), 0.0, "2^{t}");
+            }
+            assert_eq!(exp2(f32::NAN), 0.0);
+            // Just above the flush bound the result is the normal float 2^t, not garbage bits.
+            let t = EXP2_FLUSH + 0.25;
+            assert!((exp2(t) as f64 / (t as f64).exp2() - 1.0).abs() < 3e-7);
+        }
+    }
 }

@@ -7,7 +7,10 @@
 
 use std::arch::aarch64::*;
 
-use crate::attention::{finish_block, max_rescale, start_block, AttentionShape, EXP_FLUSH};
+use crate::attention::{
+    finish_block, max_rescale, query_lanes, start_block, takes_query_lanes, AttentionShape,
+    EXP2_FLUSH, EXP2_POLY, EXP_FLUSH,
+};
 
 /// Query rows per block (six register blocks of `NEON_RB` rows).
 pub(crate) const NEON_ROWS: usize = 24;
@@ -310,4 +313,205 @@ pub(crate) unsafe fn block_neon(
         j0 += chunk;
     }
     finish_block(out, acc, &row_sum, rows, dv);
+}
+
+/// Query rows per query-lane block: one per lane.
+pub(crate) const QUERY_LANE_ROWS: usize = 4;
+
+/// The constants of `exp2_nonpositive4`, hidden from the optimiser as in `ExpConstants`.
+struct Exp2Constants {
+    flush: float32x4_t,
+    poly: [float32x4_t; 6],
+}
+
+impl Exp2Constants {
+    #[inline(always)]
+    unsafe fn new() -> Self {
+        let c = |x: f32| opaque(vdupq_n_f32(x));
+        Exp2Constants { flush: c(EXP2_FLUSH), poly: EXP2_POLY.map(c) }
+    }
+}
+
+/// 2^t for t <= 1/2 on 4 lanes, the split and polynomial of the AVX2 query-lane block: n =
+/// round(t), 2^(t - n) in Estrin's order, 2^n into the exponent bits; 0 below `EXP2_FLUSH`
+/// (and for a NaN). No clamp: lanes whose 2^n is not a normal float are below the flush bound.
+#[inline(always)]
+unsafe fn exp2_nonpositive4(t: float32x4_t, k: &Exp2Constants) -> float32x4_t {
+    let n = vrndnq_f32(t);
+    let r = vsubq_f32(t, n);
+    let r2 = vmulq_f32(r, r);
+    let low = vfmaq_f32(k.poly[0], k.poly[1], r);
+    let mid = vfmaq_f32(k.poly[2], k.poly[3], r);
+    let high = vfmaq_f32(k.poly[4], k.poly[5], r);
+    let p = vfmaq_f32(low, vfmaq_f32(mid, high, r2), r2);
+    let e = vaddq_s32(vreinterpretq_s32_f32(p), vshlq_n_s32::<23>(vcvtnq_s32_f32(t)));
+    vreinterpretq_f32_u32(vandq_u32(vreinterpretq_u32_s32(e), vcgeq_f32(t, k.flush)))
+}
+
+/// The 4 rows' scores against key j: sum_k q[k] b[k][j], the same rounding in both passes.
+#[inline(always)]
+unsafe fn lane_scores<const DK: usize>(
+    q: &[float32x4_t; DK],
+    b: *const f32,
+    m: usize,
+    j: usize,
+) -> float32x4_t {
+    let mut s = vmulq_n_f32(q[0], *b.add(j));
+    for (k, &qk) in q.iter().enumerate().skip(1) {
+        s = vfmaq_n_f32(s, qk, *b.add(k * m + j));
+    }
+    s
+}
+
+/// One block of up to 4 query rows, row i in lane i, against all m keys: the AVX2 query-lane
+/// block on 4 lanes (the rows' maximum first, for dk 1 from K's extremes; then per key its
+/// scores, exponentials, sum and DV context accumulators, by-lane `fmla` against V's row).
+/// Scores minus the maximum in two roundings (product, difference), so never above 0.
+#[inline(always)]
+unsafe fn query_lane_block<const DK: usize, const DV: usize>(
+    shape: &AttentionShape,
+    scale: f32,
+    a: &[f32],
+    b: &[f32],
+    v: &[f32],
+    out: *mut f32,
+    rows: std::ops::Range<usize>,
+) {
+    let m = shape.m;
+    let lanes = query_lanes::<QUERY_LANE_ROWS>(a, DK, scale, rows.clone());
+    let q: [float32x4_t; DK] = std::array::from_fn(|k| vld1q_f32(lanes[k].as_ptr()));
+    let (bp, vp) = (b.as_ptr(), v.as_ptr());
+    let max = if DK == 1 {
+        let (mut hi, mut lo) = (vdupq_n_f32(f32::NEG_INFINITY), vdupq_n_f32(f32::INFINITY));
+        let whole = m - m % 4;
+        for j in (0..whole).step_by(4) {
+            let x = vld1q_f32(bp.add(j));
+            (hi, lo) = (vmaxq_f32(hi, x), vminq_f32(lo, x));
+        }
+        let (mut hi, mut lo) = (vmaxvq_f32(hi), vminvq_f32(lo));
+        for &x in &b[whole..m] {
+            (hi, lo) = (hi.max(x), lo.min(x));
+        }
+        vmaxq_f32(vmulq_n_f32(q[0], hi), vmulq_n_f32(q[0], lo))
+    } else {
+        let mut max = vdupq_n_f32(f32::NEG_INFINITY);
+        for j in 0..m {
+            max = vmaxq_f32(max, lane_scores::<DK>(&q, bp, m, j));
+        }
+        max
+    };
+    let consts = Exp2Constants::new();
+    let mut sum = vdupq_n_f32(0.0);
+    let mut acc = [vdupq_n_f32(0.0); DV];
+    // One key's probabilities into the sum and the context: V's row in whole vectors, each
+    // column by-lane `fmla`.
+    let context = |sum: &mut float32x4_t, acc: &mut [float32x4_t; DV], e, j: usize| {
+        *sum = vaddq_f32(*sum, e);
+        let vrow = vp.add(j * DV);
+        for g in 0..DV / 4 {
+            let vg = vld1q_f32(vrow.add(4 * g));
+            acc[4 * g] = vfmaq_laneq_f32::<0>(acc[4 * g], e, vg);
+            acc[4 * g + 1] = vfmaq_laneq_f32::<1>(acc[4 * g + 1], e, vg);
+            acc[4 * g + 2] = vfmaq_laneq_f32::<2>(acc[4 * g + 2], e, vg);
+            acc[4 * g + 3] = vfmaq_laneq_f32::<3>(acc[4 * g + 3], e, vg);
+        }
+        for (d, c) in acc.iter_mut().enumerate().skip(DV / 4 * 4) {
+            *c = vfmaq_n_f32(*c, e, *vrow.add(d));
+        }
+    };
+    // Four keys per step: K's values for them in one register per key dimension, each key's
+    // scores by-lane (the same products as `lane_scores`).
+    let whole = m - m % 4;
+    for j in (0..whole).step_by(4) {
+        let bk: [float32x4_t; DK] = std::array::from_fn(|k| vld1q_f32(bp.add(k * m + j)));
+        macro_rules! key {
+            ($l:literal) => {{
+                let mut s = vmulq_laneq_f32::<$l>(q[0], bk[0]);
+                for (&qk, &bk) in q.iter().zip(&bk).skip(1) {
+                    s = vfmaq_laneq_f32::<$l>(s, qk, bk);
+                }
+                let e = exp2_nonpositive4(vsubq_f32(s, max), &consts);
+                context(&mut sum, &mut acc, e, j + $l);
+            }};
+        }
+        key!(0);
+        key!(1);
+        key!(2);
+        key!(3);
+    }
+    for j in whole..m {
+        let e = exp2_nonpositive4(vsubq_f32(lane_scores::<DK>(&q, bp, m, j), max), &consts);
+        context(&mut sum, &mut acc, e, j);
+    }
+    let norm = vdivq_f32(vdupq_n_f32(1.0), sum);
+    let mut context = [[0f32; QUERY_LANE_ROWS]; DV];
+    for (c, lane) in acc.iter().zip(context.iter_mut()) {
+        vst1q_f32(lane.as_mut_ptr(), vmulq_f32(*c, norm));
+    }
+    for (i, r) in rows.enumerate() {
+        for (d, lane) in context.iter().enumerate() {
+            *out.add(r * DV + d) = lane[i];
+        }
+    }
+}
+
+/// The query-lane block for a shape `takes_query_lanes` accepts, DK and DV as constants.
+///
+/// # Safety
+/// `out` holds the batch's [n][dv] output, rows `rows` of which (at most `QUERY_LANE_ROWS`)
+/// belong to this block only.
+pub(crate) unsafe fn block_query_lanes_neon(
+    shape: &AttentionShape,
+    scale: f32,
+    a: &[f32],
+    b: &[f32],
+    v: &[f32],
+    out: *mut f32,
+    rows: std::ops::Range<usize>,
+) {
+    debug_assert!(takes_query_lanes(shape) && rows.len() <= QUERY_LANE_ROWS);
+    macro_rules! by_dv {
+        ($dk:literal) => {
+            match shape.dv {
+                1 => query_lane_block::<$dk, 1>(shape, scale, a, b, v, out, rows),
+                2 => query_lane_block::<$dk, 2>(shape, scale, a, b, v, out, rows),
+                3 => query_lane_block::<$dk, 3>(shape, scale, a, b, v, out, rows),
+                4 => query_lane_block::<$dk, 4>(shape, scale, a, b, v, out, rows),
+                5 => query_lane_block::<$dk, 5>(shape, scale, a, b, v, out, rows),
+                6 => query_lane_block::<$dk, 6>(shape, scale, a, b, v, out, rows),
+                7 => query_lane_block::<$dk, 7>(shape, scale, a, b, v, out, rows),
+                _ => query_lane_block::<$dk, 8>(shape, scale, a, b, v, out, rows),
+            }
+        };
+    }
+    match shape.dk {
+        1 => by_dv!(1),
+        2 => by_dv!(2),
+        3 => by_dv!(3),
+        _ => by_dv!(4),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exp2_is_accurate_on_its_domain() {
+        let k = unsafe { Exp2Constants::new() };
+        let exp2 = |t: f32| unsafe { vgetq_lane_f32::<0>(exp2_nonpositive4(vdupq_n_f32(t), &k)) };
+        let mut worst = 0f64;
+        for i in 0..=400_000 {
+            let t = EXP2_FLUSH * i as f32 / 400_000.0;
+            let want = (t as f64).exp2();
+            worst = worst.max((exp2(t) as f64 - want).abs() / want);
+        }
+        assert!(worst < 3e-7, "worst relative error {worst}");
+        assert_eq!(exp2(0.0), 1.0);
+        assert_eq!(exp2(EXP2_FLUSH - 0.5), 0.0);
+        assert_eq!(exp2(f32::NAN), 0.0);
+        for t in [-126.5, -127.0, -150.0, -200.0, -1e6, -1e30, f32::NEG_INFINITY] {
+            assert_eq!(exp2(t), 0.0, "2^{t}");
+        }
+    }
 }
