@@ -391,18 +391,35 @@ impl AttentionLayout {
     }
 }
 
-/// Copies a strided operand into a dense [batch][rows][cols] one, reading along whichever
-/// axis is contiguous in the source (a key-major K read across its keys misses on every value).
-fn densify(x: &[f32], l: &OperandLayout, batch: usize, rows: usize, cols: usize) -> Vec<f32> {
-    let mut out = vec![0f32; batch * rows * cols];
-    for bi in 0..batch {
-        let dst = &mut out[bi * rows * cols..(bi + 1) * rows * cols];
+/// Copies a strided operand into `dst`, a dense [batch][rows][cols] one, the batch items split
+/// over `threads`: rows by slice where the columns are contiguous, else reading along whichever
+/// axis is (a key-major K read across its keys misses on every value).
+fn densify_into(
+    x: &[f32],
+    l: &OperandLayout,
+    (batch, rows, cols): (usize, usize, usize),
+    dst: &mut [f32],
+    threads: usize,
+) {
+    let size = rows * cols;
+    if size == 0 {
+        return;
+    }
+    let out = SharedMut(dst[..batch * size].as_mut_ptr());
+    parallel::for_each(batch, threads, |bi| {
+        // SAFETY: item bi writes its own [rows][cols] block of dst, which holds batch of them.
+        let dst = unsafe { std::slice::from_raw_parts_mut(out.ptr().add(bi * size), size) };
         let base = l.base(bi);
-        if l.row_stride == 1 && l.col_stride != 1 {
+        if l.col_stride == 1 {
+            for (r, d) in dst.chunks_exact_mut(cols).enumerate() {
+                let at = base + r * l.row_stride;
+                d.copy_from_slice(&x[at..at + cols]);
+            }
+        } else if l.row_stride == 1 {
             for c in 0..cols {
-                let src = &x[base + c * l.col_stride..];
-                for r in 0..rows {
-                    dst[r * cols + c] = src[r];
+                let at = base + c * l.col_stride;
+                for (r, &v) in x[at..at + rows].iter().enumerate() {
+                    dst[r * cols + c] = v;
                 }
             }
         } else {
@@ -412,8 +429,22 @@ fn densify(x: &[f32], l: &OperandLayout, batch: usize, rows: usize, cols: usize)
                 }
             }
         }
-    }
-    out
+    });
+}
+
+/// The dense copies of a strided attention's operands and output, kept per calling thread:
+/// fresh ones cost a page fault per 4 KiB every call (a ViT block's 12 heads of 481 tokens:
+/// ~6 MB, measured 4.3 ms of 15 on one thread with the copies).
+#[derive(Default)]
+struct DenseCopies {
+    a: Vec<f32>,
+    b: Vec<f32>,
+    v: Vec<f32>,
+    out: Vec<f32>,
+}
+
+thread_local! {
+    static DENSE: std::cell::RefCell<DenseCopies> = std::cell::RefCell::new(DenseCopies::default());
 }
 
 /// The arithmetic of the two products.
@@ -661,22 +692,42 @@ impl Attention {
             crate::amx::attention::attention(shape, layout, scale, a, b, v, out, threads);
             return Ok(());
         }
-        let (ad, bd, vd) = (
-            densify(a, &layout.a, batch, n, dk),
-            densify(b, &layout.b, batch, dk, m),
-            densify(v, &layout.v, batch, m, dv),
-        );
-        let mut od = vec![0f32; batch * n * dv];
-        self.run(shape, scale, &ad, &bd, &vd, &mut od, threads)?;
-        for bi in 0..batch {
-            for r in 0..n {
-                let at = layout.out.at(bi, r, 0);
-                for c in 0..dv {
-                    out[at + c * layout.out.col_stride] = od[(bi * n + r) * dv + c];
+        // A thread already inside a strided attention (rayon can run another one while this
+        // one waits for its tasks) takes fresh buffers.
+        DENSE.with(|cell| {
+            let mut fresh = DenseCopies::default();
+            let mut kept = cell.try_borrow_mut();
+            let copies = match kept.as_deref_mut() {
+                Ok(c) => c,
+                Err(_) => &mut fresh,
+            };
+            let DenseCopies { a: ad, b: bd, v: vd, out: od } = copies;
+            for (buf, len) in [(&mut *ad, batch * n * dk), (&mut *bd, batch * dk * m)]
+                .into_iter()
+                .chain([(&mut *vd, batch * m * dv), (&mut *od, batch * n * dv)])
+            {
+                buf.resize(len, 0.0);
+            }
+            densify_into(a, &layout.a, (batch, n, dk), ad, threads);
+            densify_into(b, &layout.b, (batch, dk, m), bd, threads);
+            densify_into(v, &layout.v, (batch, m, dv), vd, threads);
+            self.run(shape, scale, ad, bd, vd, od, threads)?;
+            let lo = &layout.out;
+            for bi in 0..batch {
+                for r in 0..n {
+                    let at = lo.at(bi, r, 0);
+                    let row = &od[(bi * n + r) * dv..(bi * n + r + 1) * dv];
+                    if lo.col_stride == 1 {
+                        out[at..at + dv].copy_from_slice(row);
+                    } else {
+                        for (c, &x) in row.iter().enumerate() {
+                            out[at + c * lo.col_stride] = x;
+                        }
+                    }
                 }
             }
-        }
-        Ok(())
+            Ok(())
+        })
     }
 }
 
