@@ -97,8 +97,10 @@ fn exp_nonpositive_unflushed<F: MulAdd>(x: f32) -> f32 {
 }
 
 /// Query-lane blocks (AVX2, NEON) take attentions with at most this many key dimensions.
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 pub(crate) const QUERY_LANE_MAX_DK: usize = 4;
 /// ... and a V of at most this many columns: one accumulator register per column.
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 pub(crate) const QUERY_LANE_MAX_DV: usize = 8;
 
 /// True for the shapes the query-lane blocks take: few key dimensions and a narrow V, as the
@@ -106,6 +108,7 @@ pub(crate) const QUERY_LANE_MAX_DV: usize = 8;
 /// spend most of such a frame storing, reloading and broadcasting scores and probabilities one
 /// by one; with query rows in the lanes each key costs one broadcast per key dimension and V
 /// column and nothing is stored.
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 pub(crate) fn takes_query_lanes(shape: &AttentionShape) -> bool {
     (1..=QUERY_LANE_MAX_DK).contains(&shape.dk) && (1..=QUERY_LANE_MAX_DV).contains(&shape.dv)
 }
@@ -117,13 +120,16 @@ pub(crate) fn takes_query_lanes(shape: &AttentionShape) -> bool {
 // c1 is the fit's, 0.693147003... (ln 2 is 0.693147181...): its shortest f32 form only looks like
 // a rounded ln 2.
 #[allow(clippy::approx_constant)]
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 pub(crate) const EXP2_POLY: [f32; 6] =
     [1.0, 0.693_147, 0.240_222_42, 0.055_507_343, 0.009_671_505, 0.001_326_455_2];
 /// Below this (in log2 units) 2^t is taken as 0: `EXP_FLUSH` in log2 units.
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 pub(crate) const EXP2_FLUSH: f32 = EXP_FLUSH * std::f32::consts::LOG2_E;
 
 /// The query rows of a query-lane block in log2 units, lane-major: `lanes[k][i]` = row i's key
 /// dimension k times `scale`, times log2 e (rows past the block's end stay 0).
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 pub(crate) fn query_lanes<const L: usize>(
     a: &[f32],
     dk: usize,

@@ -356,6 +356,11 @@ impl QLinear {
                 return;
             }
         }
+        // (Unreachable on targets with no integer family: armv7 has only the arm above.)
+        #[cfg_attr(
+            not(any(target_arch = "x86_64", target_arch = "aarch64")),
+            allow(unreachable_code)
+        )]
         let fused = self.epilogue();
         if self.gelu && !fused.gelu {
             crate::gelu::gelu_in_place(out, threads);
