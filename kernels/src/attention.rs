@@ -99,18 +99,16 @@ fn exp_nonpositive_unflushed<F: MulAdd>(x: f32) -> f32 {
 /// Query-lane blocks (AVX2, NEON) take attentions with at most this many key dimensions.
 #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 pub(crate) const QUERY_LANE_MAX_DK: usize = 4;
-/// ... and a V of at most this many columns: one accumulator register per column.
-#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
-pub(crate) const QUERY_LANE_MAX_DV: usize = 8;
 
-/// True for the shapes the query-lane blocks take: few key dimensions and a narrow V, as the
-/// tiny model's position attention (dk 1, dv 8; 1920 x 1920 at 320x96). Keys-in-lanes blocks
-/// spend most of such a frame storing, reloading and broadcasting scores and probabilities one
-/// by one; with query rows in the lanes each key costs one broadcast per key dimension and V
-/// column and nothing is stored.
+/// True for shapes a query-lane block can take: few key dimensions and a V of at most `max_dv`
+/// columns (one accumulator register per column: 8 of AVX2's 16, 16 of NEON's 32), as the tiny
+/// model's position attentions (dk 1, dv 8: 1920 x 1920 at 320x96; dk 2, dv 16: 480 x 480).
+/// Keys-in-lanes blocks spend most of such a frame storing, reloading and broadcasting scores
+/// and probabilities one by one; with query rows in the lanes each key costs one broadcast per
+/// key dimension and V column and nothing is stored.
 #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
-pub(crate) fn takes_query_lanes(shape: &AttentionShape) -> bool {
-    (1..=QUERY_LANE_MAX_DK).contains(&shape.dk) && (1..=QUERY_LANE_MAX_DV).contains(&shape.dv)
+pub(crate) fn takes_query_lanes(shape: &AttentionShape, max_dv: usize) -> bool {
+    (1..=QUERY_LANE_MAX_DK).contains(&shape.dk) && (1..=max_dv).contains(&shape.dv)
 }
 
 /// 2^r on |r| <= 1/2 as 1 + r (c1 + r (c2 + ...)): degree 5, fitted to the relative error
@@ -502,13 +500,13 @@ impl Attention {
             #[cfg(target_arch = "x86_64")]
             (AttentionPrecision::F32, Width::Avx512) => "avx512_softmax_attention_f32",
             #[cfg(target_arch = "x86_64")]
-            (AttentionPrecision::F32, Width::Avx2) if takes_query_lanes(s) => {
+            (AttentionPrecision::F32, Width::Avx2) if avx2::takes_query_lanes(s) => {
                 "avx2_softmax_attention_f32_query_lanes"
             }
             #[cfg(target_arch = "x86_64")]
             (AttentionPrecision::F32, Width::Avx2) => "avx2_softmax_attention_f32",
             #[cfg(target_arch = "aarch64")]
-            (AttentionPrecision::F32, Width::Baseline) if takes_query_lanes(s) => {
+            (AttentionPrecision::F32, Width::Baseline) if neon::takes_query_lanes(s) => {
                 "neon_softmax_attention_f32_query_lanes"
             }
             #[cfg(target_arch = "aarch64")]
@@ -567,11 +565,11 @@ impl Attention {
             #[cfg(target_arch = "x86_64")]
             Width::Avx512 => avx512::WIDE_ROWS,
             #[cfg(target_arch = "x86_64")]
-            Width::Avx2 if takes_query_lanes(&shape) => avx2::QUERY_LANE_ROWS,
+            Width::Avx2 if avx2::takes_query_lanes(&shape) => avx2::QUERY_LANE_ROWS,
             #[cfg(target_arch = "x86_64")]
             Width::Avx2 => avx2::AVX2_ROWS,
             #[cfg(target_arch = "aarch64")]
-            Width::Baseline if takes_query_lanes(&shape) => neon::QUERY_LANE_ROWS,
+            Width::Baseline if neon::takes_query_lanes(&shape) => neon::QUERY_LANE_ROWS,
             #[cfg(target_arch = "aarch64")]
             Width::Baseline if neon::takes(&shape) => neon::NEON_ROWS,
             Width::Baseline => ROWS,
@@ -606,7 +604,7 @@ impl Attention {
                         };
                     }
                     #[cfg(target_arch = "x86_64")]
-                    Width::Avx2 if takes_query_lanes(&shape) => {
+                    Width::Avx2 if avx2::takes_query_lanes(&shape) => {
                         // SAFETY: the family was checked at construction; the block has at
                         // most QUERY_LANE_ROWS rows.
                         unsafe { avx2::block_query_lanes_avx2(&shape, scale, a, b, v, out, rows) };
@@ -626,7 +624,7 @@ impl Attention {
                         };
                     }
                     #[cfg(target_arch = "aarch64")]
-                    Width::Baseline if takes_query_lanes(&shape) => {
+                    Width::Baseline if neon::takes_query_lanes(&shape) => {
                         // SAFETY: NEON is baseline on aarch64; the block has at most
                         // QUERY_LANE_ROWS rows.
                         unsafe { neon::block_query_lanes_neon(&shape, scale, a, b, v, out, rows) };

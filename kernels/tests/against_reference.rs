@@ -694,6 +694,9 @@ fn fused_attention_matches_the_materialised_softmax() {
         (1, 33, 4, 129, 1),
         (3, 8, 4, 8, 6),
         (1, 5, 1, 3, 2),
+        // 12 and 16 columns: query lanes on NEON (the level-2 position attention: dk 2, dv 16).
+        (1, 43, 2, 97, 16),
+        (2, 6, 3, 21, 12),
     ];
     // A large scale as well: most exponentials fall below the flush bound.
     let cases = shapes
@@ -749,7 +752,9 @@ fn fused_attention_matches_the_materialised_softmax() {
         assert!(k.kernel_name(&shape(8)).starts_with("neon_softmax_attention_f32"), "{isa}");
         let lanes = |dk, dv| k.kernel_name(&AttentionShape { batch: 1, n: 4, dk, m: 4, dv });
         assert!(lanes(1, 8).starts_with("neon_softmax_attention_f32_query_lanes"), "{isa}");
-        assert!(!lanes(5, 8).contains("query_lanes") && !lanes(1, 12).contains("query_lanes"));
+        assert!(lanes(2, 16).contains("query_lanes") && lanes(1, 12).contains("query_lanes"));
+        assert!(!lanes(5, 8).contains("query_lanes") && !lanes(1, 10).contains("query_lanes"));
+        assert!(!lanes(1, 20).contains("query_lanes"), "{isa}");
         assert!(k.kernel_name(&shape(70)).starts_with("fused_softmax_attention_f32"), "{isa}");
     }
 }

@@ -3,8 +3,8 @@
 //! few key dimensions and a narrow V, 8 query rows in the lanes (`block_query_lanes_avx2`).
 
 use crate::attention::{
-    finish_block, max_rescale, query_lanes, start_block, takes_query_lanes, AttentionShape,
-    EXP2_FLUSH, EXP2_POLY, EXP_FLUSH,
+    finish_block, max_rescale, query_lanes, start_block, AttentionShape, EXP2_FLUSH, EXP2_POLY,
+    EXP_FLUSH,
 };
 
 /// Query rows per block of the AVX2 kernel (four register blocks of `AVX2_RB` rows).
@@ -307,6 +307,12 @@ pub(crate) unsafe fn block_avx2(
 
 /// Query rows per query-lane block: one per lane.
 pub(crate) const QUERY_LANE_ROWS: usize = 8;
+
+/// The shapes of the query-lane block: dk 1..=4, V of at most 8 columns (8 accumulators; the
+/// exponentials of four keys and the constants take the other 8 registers).
+pub(crate) fn takes_query_lanes(shape: &AttentionShape) -> bool {
+    crate::attention::takes_query_lanes(shape, 8)
+}
 
 /// 2^t for t <= 1/2 on 8 lanes: t = n + r with n = round(t), 2^r by `EXP2_POLY` in Estrin's
 /// order (12 cycles of dependent FMAs instead of Horner's 20: the query-lane loop is bound by

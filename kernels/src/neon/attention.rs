@@ -8,8 +8,8 @@
 use std::arch::aarch64::*;
 
 use crate::attention::{
-    finish_block, max_rescale, query_lanes, start_block, takes_query_lanes, AttentionShape,
-    EXP2_FLUSH, EXP2_POLY, EXP_FLUSH,
+    finish_block, max_rescale, query_lanes, start_block, AttentionShape, EXP2_FLUSH, EXP2_POLY,
+    EXP_FLUSH,
 };
 
 /// Query rows per block (six register blocks of `NEON_RB` rows).
@@ -318,6 +318,13 @@ pub(crate) unsafe fn block_neon(
 /// Query rows per query-lane block: one per lane.
 pub(crate) const QUERY_LANE_ROWS: usize = 4;
 
+/// The shapes of the query-lane block: dk 1..=4, V of up to 8 columns or of 12 or 16 (whole
+/// vectors: 16 accumulators of the 32 registers; the tiny model's level-2 position attention
+/// has 16).
+pub(crate) fn takes_query_lanes(shape: &AttentionShape) -> bool {
+    crate::attention::takes_query_lanes(shape, 16) && (shape.dv <= 8 || shape.dv % 4 == 0)
+}
+
 /// The constants of `exp2_nonpositive4`, hidden from the optimiser as in `ExpConstants`.
 struct Exp2Constants {
     flush: float32x4_t,
@@ -480,7 +487,9 @@ pub(crate) unsafe fn block_query_lanes_neon(
                 5 => query_lane_block::<$dk, 5>(shape, scale, a, b, v, out, rows),
                 6 => query_lane_block::<$dk, 6>(shape, scale, a, b, v, out, rows),
                 7 => query_lane_block::<$dk, 7>(shape, scale, a, b, v, out, rows),
-                _ => query_lane_block::<$dk, 8>(shape, scale, a, b, v, out, rows),
+                8 => query_lane_block::<$dk, 8>(shape, scale, a, b, v, out, rows),
+                12 => query_lane_block::<$dk, 12>(shape, scale, a, b, v, out, rows),
+                _ => query_lane_block::<$dk, 16>(shape, scale, a, b, v, out, rows),
             }
         };
     }
