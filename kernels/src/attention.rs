@@ -111,6 +111,48 @@ pub(crate) fn takes_query_lanes(shape: &AttentionShape, max_dv: usize) -> bool {
     (1..=QUERY_LANE_MAX_DK).contains(&shape.dk) && (1..=max_dv).contains(&shape.dv)
 }
 
+/// Calls `$block::<DK, DV> $args` for `$shape`'s dk (1..=4) and dv (one of the listed, or the
+/// last for any other): every query-lane block takes both as constants, so that its scores and
+/// accumulators stay in registers.
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+macro_rules! query_lane_dispatch {
+    ($block:ident $args:tt, $shape:expr, [$($dv:literal),*] else $last:literal) => {
+        match $shape.dk {
+            1 => $crate::attention::query_lane_dispatch!(@dv 1, $block $args, $shape, [$($dv),*] else $last),
+            2 => $crate::attention::query_lane_dispatch!(@dv 2, $block $args, $shape, [$($dv),*] else $last),
+            3 => $crate::attention::query_lane_dispatch!(@dv 3, $block $args, $shape, [$($dv),*] else $last),
+            _ => $crate::attention::query_lane_dispatch!(@dv 4, $block $args, $shape, [$($dv),*] else $last),
+        }
+    };
+    (@dv $dk:literal, $block:ident $args:tt, $shape:expr, [$($dv:literal),*] else $last:literal) => {
+        match $shape.dv {
+            $($dv => $block::<$dk, $dv> $args,)*
+            _ => $block::<$dk, $last> $args,
+        }
+    };
+}
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+pub(crate) use query_lane_dispatch;
+
+/// Writes a query-lane block's context, lane-major (`context[d][i]`: row i's column d), to its
+/// rows of the batch's [n][DV] output.
+///
+/// # Safety
+/// `out` holds the batch's output, rows `rows` (at most L) of which belong to the block only.
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+#[inline(always)]
+pub(crate) unsafe fn write_lane_rows<const L: usize, const DV: usize>(
+    context: &[[f32; L]; DV],
+    rows: std::ops::Range<usize>,
+    out: *mut f32,
+) {
+    for (i, r) in rows.enumerate() {
+        for (d, lane) in context.iter().enumerate() {
+            *out.add(r * DV + d) = lane[i];
+        }
+    }
+}
+
 /// 2^r on |r| <= 1/2 as 1 + r (c1 + r (c2 + ...)): degree 5, fitted to the relative error
 /// (at most 1.7e-7 in f32 with fused steps; exactly 1 at r = 0). The query-lane blocks take
 /// scores in log2 units (log2 e folded into the queries), so this is their whole exponential

@@ -8,8 +8,8 @@
 use std::arch::aarch64::*;
 
 use crate::attention::{
-    finish_block, max_rescale, query_lanes, start_block, AttentionShape, EXP2_FLUSH, EXP2_POLY,
-    EXP_FLUSH,
+    finish_block, max_rescale, query_lane_dispatch, query_lanes, start_block, write_lane_rows,
+    AttentionShape, EXP2_FLUSH, EXP2_POLY, EXP_FLUSH,
 };
 
 /// Query rows per block (six register blocks of `NEON_RB` rows).
@@ -455,11 +455,7 @@ unsafe fn query_lane_block<const DK: usize, const DV: usize>(
     for (c, lane) in acc.iter().zip(context.iter_mut()) {
         vst1q_f32(lane.as_mut_ptr(), vmulq_f32(*c, norm));
     }
-    for (i, r) in rows.enumerate() {
-        for (d, lane) in context.iter().enumerate() {
-            *out.add(r * DV + d) = lane[i];
-        }
-    }
+    write_lane_rows(&context, rows, out);
 }
 
 /// The query-lane block for a shape `takes_query_lanes` accepts, DK and DV as constants.
@@ -477,28 +473,11 @@ pub(crate) unsafe fn block_query_lanes_neon(
     rows: std::ops::Range<usize>,
 ) {
     debug_assert!(takes_query_lanes(shape) && rows.len() <= QUERY_LANE_ROWS);
-    macro_rules! by_dv {
-        ($dk:literal) => {
-            match shape.dv {
-                1 => query_lane_block::<$dk, 1>(shape, scale, a, b, v, out, rows),
-                2 => query_lane_block::<$dk, 2>(shape, scale, a, b, v, out, rows),
-                3 => query_lane_block::<$dk, 3>(shape, scale, a, b, v, out, rows),
-                4 => query_lane_block::<$dk, 4>(shape, scale, a, b, v, out, rows),
-                5 => query_lane_block::<$dk, 5>(shape, scale, a, b, v, out, rows),
-                6 => query_lane_block::<$dk, 6>(shape, scale, a, b, v, out, rows),
-                7 => query_lane_block::<$dk, 7>(shape, scale, a, b, v, out, rows),
-                8 => query_lane_block::<$dk, 8>(shape, scale, a, b, v, out, rows),
-                12 => query_lane_block::<$dk, 12>(shape, scale, a, b, v, out, rows),
-                _ => query_lane_block::<$dk, 16>(shape, scale, a, b, v, out, rows),
-            }
-        };
-    }
-    match shape.dk {
-        1 => by_dv!(1),
-        2 => by_dv!(2),
-        3 => by_dv!(3),
-        _ => by_dv!(4),
-    }
+    query_lane_dispatch!(
+        query_lane_block(shape, scale, a, b, v, out, rows),
+        shape,
+        [1, 2, 3, 4, 5, 6, 7, 8, 12] else 16
+    )
 }
 
 #[cfg(test)]
