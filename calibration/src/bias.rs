@@ -164,6 +164,7 @@ mod tests {
             activation: "x".into(),
             weight: "w".into(),
             weight_axis: 0,
+            weight_bits: 8,
         };
         let targets = [target];
         let convs = conv_targets(&model, &targets);

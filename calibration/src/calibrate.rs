@@ -375,7 +375,20 @@ pub fn calibrate(
             .into_iter()
             .map(|(tensor, nodes)| crate::manifest::WideActivation { tensor, nodes })
             .collect(),
-        weight_scheme: "int8, symmetric, per output channel".into(),
+        weight_scheme: match the_plan.targets.iter().filter(|t| t.weight_bits == 16).count() {
+            0 => "int8, symmetric, per output channel".into(),
+            n => format!(
+                "int8, symmetric, per output channel; int16 symmetric per output channel over \
+                 +-{} for {n} convolutions (`wide_weight_nodes`: --wide-weights, or the --max-drift scan)",
+                crate::qdq::WEIGHT16_LEVELS
+            ),
+        },
+        wide_weight_nodes: the_plan
+            .targets
+            .iter()
+            .filter(|t| t.weight_bits == 16)
+            .map(|t| t.node.clone())
+            .collect(),
         bias_corrected_nodes: the_plan
             .targets
             .iter()

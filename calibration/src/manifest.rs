@@ -84,6 +84,9 @@ pub struct Manifest {
     /// Activations with 16-bit codes and the quantized nodes reading them (`crate::wide`).
     #[serde(default)]
     pub wide_activations: Vec<WideActivation>,
+    /// Convolutions with 16-bit weights (two int8 planes on the kernels; `--max-drift`).
+    #[serde(default)]
+    pub wide_weight_nodes: Vec<String>,
     pub quantized_nodes: Vec<String>,
     pub excluded_nodes: Vec<Exclusion>,
     pub float_ops: BTreeMap<String, usize>,

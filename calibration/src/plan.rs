@@ -27,6 +27,20 @@ pub struct Target {
     pub weight: String,
     /// Axis of the weight's output channels (0 for Conv [O, I, kh, kw], 1 for MatMul [in, out]).
     pub weight_axis: usize,
+    /// 8, or 16 for a Conv that `--max-drift` lifted (int16 codes, run as two int8 planes).
+    #[serde(default = "eight_bits")]
+    pub weight_bits: u8,
+}
+
+fn eight_bits() -> u8 {
+    8
+}
+
+impl Target {
+    /// True for a Conv, which can take 16-bit weights.
+    pub fn can_widen(&self) -> bool {
+        self.op == "Conv" && self.weight_bits == 8
+    }
 }
 
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
@@ -42,6 +56,8 @@ pub struct PlanOptions {
     pub exclude: Vec<String>,
     /// Quantize the head's last convolution too (off by default).
     pub quantize_head: bool,
+    /// Node-name substrings of convolutions to give 16-bit weights.
+    pub wide_weights: Vec<String>,
 }
 
 #[derive(Debug, Clone)]
@@ -140,7 +156,23 @@ pub fn plan(model: &ModelProto, opts: &PlanOptions) -> Result<Plan> {
             activation: a.clone(),
             weight: w.clone(),
             weight_axis,
+            weight_bits: if op == "Conv"
+                && opts.wide_weights.iter().any(|w| n.name.contains(w.as_str()))
+            {
+                16
+            } else {
+                8
+            },
         });
+    }
+    if let Some(w) = opts
+        .wide_weights
+        .iter()
+        .find(|w| !targets.iter().any(|t| t.weight_bits == 16 && t.node.contains(w.as_str())))
+    {
+        return Err(Error::Invalid(format!(
+            "--wide-weights {w}: no quantized convolution's name contains it (16-bit weights are for Conv nodes)"
+        )));
     }
     Ok(Plan { targets, excluded, float_ops })
 }

@@ -2,7 +2,8 @@
 //! activation (per tensor: int8 symmetric, or uint8 with a zero point; see `range`) and an int8
 //! weight behind `DequantizeLinear` (per output channel). Any QDQ-aware runtime (ONNX Runtime,
 //! tract) can load it; integer kernels recognise the pattern. The 16-bit activations of
-//! `crate::wide` use ONNX Runtime's contrib-domain pair, as its own quantizer does.
+//! `crate::wide` and the 16-bit weights of the layers `--max-drift` lifts use ONNX Runtime's
+//! contrib-domain ops, as its own quantizer writes `QInt16`.
 
 use std::collections::{BTreeMap, HashMap, HashSet};
 
@@ -48,6 +49,16 @@ pub(crate) fn f32_values(t: &TensorProto) -> Result<Vec<f32>> {
     }
 }
 
+fn int16_tensor(name: String, dims: Vec<i64>, v: &[i16]) -> TensorProto {
+    TensorProto {
+        name,
+        dims,
+        data_type: DataType::Int16 as i32,
+        raw_data: v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+        ..Default::default()
+    }
+}
+
 fn zero_point_tensor(name: String, q: &ActivationQuantizer) -> TensorProto {
     let (data_type, raw_data) = match (q.bits, q.unsigned) {
         (16, _) => (DataType::Int16, (q.zero_point as i16).to_le_bytes().to_vec()),
@@ -64,6 +75,27 @@ pub const CONTRIB_DOMAIN: &str = "com.microsoft";
 
 /// Symmetric per-channel int8 quantization of a weight along `axis`: (values, scales).
 pub fn quantize_weight(values: &[f32], dims: &[i64], axis: usize) -> (Vec<i8>, Vec<f32>) {
+    let (q, s) = quantize_weight_levels(values, dims, axis, LEVELS as f32);
+    (q.into_iter().map(|v| v as i8).collect(), s)
+}
+
+/// Codes of 16-bit weights: symmetric over +-32639, the largest code that splits into two int8
+/// planes without the kernels' extra channel of ones (`edge_depth_kernels::conv_w16`).
+pub const WEIGHT16_LEVELS: i16 = edge_depth_kernels::conv_w16::BALANCED_MAX;
+
+/// Symmetric per-channel 16-bit quantization of a weight along `axis`: (values, scales).
+pub fn quantize_weight16(values: &[f32], dims: &[i64], axis: usize) -> (Vec<i16>, Vec<f32>) {
+    let (q, s) = quantize_weight_levels(values, dims, axis, WEIGHT16_LEVELS as f32);
+    (q.into_iter().map(|v| v as i16).collect(), s)
+}
+
+/// Per-channel codes in [-levels, levels] (scale: the channel's absolute maximum / levels).
+fn quantize_weight_levels(
+    values: &[f32],
+    dims: &[i64],
+    axis: usize,
+    levels: f32,
+) -> (Vec<i32>, Vec<f32>) {
     let dims: Vec<usize> = dims.iter().map(|&d| d as usize).collect();
     let channels = dims[axis];
     let inner: usize = dims[axis + 1..].iter().product();
@@ -73,14 +105,11 @@ pub fn quantize_weight(values: &[f32], dims: &[i64], axis: usize) -> (Vec<i8>, V
         let c = channel_of(i);
         absmax[c] = absmax[c].max(v.abs());
     }
-    let scales: Vec<f32> =
-        absmax.iter().map(|&m| if m > 0.0 { m / LEVELS as f32 } else { 1.0 }).collect();
+    let scales: Vec<f32> = absmax.iter().map(|&m| if m > 0.0 { m / levels } else { 1.0 }).collect();
     let q = values
         .iter()
         .enumerate()
-        .map(|(i, &v)| {
-            (v / scales[channel_of(i)]).round().clamp(-(LEVELS as f32), LEVELS as f32) as i8
-        })
+        .map(|(i, &v)| (v / scales[channel_of(i)]).round().clamp(-levels, levels) as i32)
         .collect();
     (q, scales)
 }
@@ -127,7 +156,7 @@ pub fn insert_qdq(
     let mut new_nodes = Vec::with_capacity(g.node.len() + 4 * targets.len());
     let mut new_inits = Vec::new();
     let mut done_acts: HashMap<String, String> = HashMap::new();
-    let mut done_weights: HashMap<String, String> = HashMap::new();
+    let mut done_weights: HashMap<(String, u8), String> = HashMap::new();
     let mut wide = false;
     for mut n in std::mem::take(&mut g.node) {
         if let Some(t) = by_node.get(n.name.as_str()) {
@@ -169,20 +198,30 @@ pub fn insert_qdq(
                     dq
                 }
             };
-            let w_dq = match done_weights.get(&t.weight) {
+            let wide_weight = t.weight_bits == 16;
+            let w_dq = match done_weights.get(&(t.weight.clone(), t.weight_bits)) {
                 Some(dq) => dq.clone(),
                 None => {
                     let w = weights.get(&t.weight).ok_or_else(|| {
                         Error::Invalid(format!("weight {} is not an initializer", t.weight))
                     })?;
-                    let (q, s) = quantize_weight(&f32_values(w)?, &w.dims, t.weight_axis);
-                    let c = s.len() as i64;
+                    let suffix = if wide_weight { "_16" } else { "" };
                     let (qn, sn, zn) = (
-                        format!("{}_quantized", t.weight),
-                        format!("{}_scale", t.weight),
-                        format!("{}_zero_point", t.weight),
+                        format!("{}_quantized{suffix}", t.weight),
+                        format!("{}_scale{suffix}", t.weight),
+                        format!("{}_zero_point{suffix}", t.weight),
                     );
-                    new_inits.push(int8_tensor(qn.clone(), w.dims.clone(), &q));
+                    let values = f32_values(w)?;
+                    let s = if wide_weight {
+                        let (q, s) = quantize_weight16(&values, &w.dims, t.weight_axis);
+                        new_inits.push(int16_tensor(qn.clone(), w.dims.clone(), &q));
+                        s
+                    } else {
+                        let (q, s) = quantize_weight(&values, &w.dims, t.weight_axis);
+                        new_inits.push(int8_tensor(qn.clone(), w.dims.clone(), &q));
+                        s
+                    };
+                    let c = s.len() as i64;
                     new_inits.push(TensorProto {
                         name: sn.clone(),
                         dims: vec![c],
@@ -190,22 +229,31 @@ pub fn insert_qdq(
                         raw_data: s.iter().flat_map(|x| x.to_le_bytes()).collect(),
                         ..Default::default()
                     });
-                    new_inits.push(int8_tensor(zn.clone(), vec![c], &vec![0; c as usize]));
-                    let dq = format!("{}_dequantized", t.weight);
-                    new_nodes.push(node(
-                        "DequantizeLinear",
-                        format!("{}_DequantizeLinear", t.weight),
-                        vec![qn, sn, zn],
-                        dq.clone(),
-                        Some(t.weight_axis as i64),
-                    ));
-                    done_weights.insert(t.weight.clone(), dq.clone());
+                    new_inits.push(if wide_weight {
+                        int16_tensor(zn.clone(), vec![c], &vec![0; c as usize])
+                    } else {
+                        int8_tensor(zn.clone(), vec![c], &vec![0; c as usize])
+                    });
+                    wide |= wide_weight;
+                    let dq = format!("{}_dequantized{suffix}", t.weight);
+                    new_nodes.push(NodeProto {
+                        domain: if wide_weight { CONTRIB_DOMAIN.into() } else { String::new() },
+                        ..node(
+                            "DequantizeLinear",
+                            format!("{}_DequantizeLinear{suffix}", t.weight),
+                            vec![qn, sn, zn],
+                            dq.clone(),
+                            Some(t.weight_axis as i64),
+                        )
+                    });
+                    done_weights.insert((t.weight.clone(), t.weight_bits), dq.clone());
                     dq
                 }
             };
             n.input[0] = act_dq;
             n.input[1] = w_dq;
-            if let Some(corr) = bias_corrections.get(&n.name) {
+            // (Bias corrections are measured for 8-bit weights: a lifted layer keeps its bias.)
+            if let Some(corr) = bias_corrections.get(&n.name).filter(|_| !wide_weight) {
                 let bias = match n.input.get(2).filter(|b| !b.is_empty()) {
                     Some(b) => f32_values(weights.get(b).ok_or_else(|| {
                         Error::Invalid(format!("bias {b} of {} is not an initializer", n.name))

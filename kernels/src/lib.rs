@@ -41,6 +41,7 @@ mod avx2;
 #[cfg(target_arch = "x86_64")]
 mod avx512;
 pub mod conv;
+pub mod conv_w16;
 pub mod gelu;
 pub mod isa;
 pub mod linear;
@@ -55,6 +56,7 @@ pub mod quantize;
 pub mod resize;
 
 pub use conv::{Conv2dGeometry, QConv2d};
+pub use conv_w16::QConv2dW16;
 pub use isa::Isa;
 pub use linear::QLinear;
 pub use quantize::ActivationQuant;

@@ -70,6 +70,19 @@ fn conv_qdq_f64(
     ws: &[f32],
     b: &[f32],
 ) -> Vec<f64> {
+    let w: Vec<i32> = w.iter().map(|&v| v as i32).collect();
+    conv_codes_f64(geo, q, x, &w, ws, b)
+}
+
+/// As `conv_qdq_f64`, for weight codes of any width.
+fn conv_codes_f64(
+    geo: &Conv2dGeometry,
+    q: &ActivationQuant,
+    x: &[f32],
+    w: &[i32],
+    ws: &[f32],
+    b: &[f32],
+) -> Vec<f64> {
     let (ho, wo) = geo.output().unwrap();
     let [kh, kw] = geo.kernel;
     let mut out = vec![0f64; geo.out_channels * ho * wo];
@@ -351,6 +364,108 @@ fn sixteen_bit_convolutions_match_the_reference() {
     }
     let e = QLinear::new(8, 4, symmetric, vec![0; 32], &[0.1], None, Isa::Portable).unwrap_err();
     assert!(e.to_string().contains("convolutions only"), "{e}");
+}
+
+/// 16-bit weights as two int8 planes: the definition within f32 rounding on every family, and
+/// the same bits on every family (the same i32 planes, the same combination).
+#[test]
+fn sixteen_bit_weights_match_the_definition() {
+    use edge_depth_kernels::conv_w16::{QConv2dW16, BALANCED_MAX};
+    use edge_depth_kernels::resize::{Bilinear, CoordinateMode};
+    let mut rng = ChaCha8Rng::seed_from_u64(1616);
+    let g = |ci, co, h, w, k: usize, s| geo(ci, co, h, w, [k, k], [s, s], [1, 1], [k / 2; 4]);
+    let wide = ActivationQuant::int16(0.0003, -900);
+    let uint8 = ActivationQuant::uint8(0.03, 17);
+    // (geometry, activations, codes up to, an up-sample before it): the head's 16-bit 3x3 after
+    // its up-sample, an 8-bit layer, a strided one, codes past the balanced split (the channel
+    // of ones), many blocks.
+    let cases = [
+        (g(16, 32, 14, 22, 3, 1), wide, BALANCED_MAX, Some((7, 11))),
+        (g(16, 32, 14, 22, 3, 1), wide, i16::MAX, Some((7, 11))),
+        (g(12, 9, 9, 30, 3, 1), uint8, BALANCED_MAX, None),
+        (g(7, 5, 13, 17, 3, 2), uint8, i16::MAX, None),
+        (g(40, 24, 6, 20, 1, 1), wide, i16::MAX, None),
+    ];
+    for (geo, q, top, resized_from) in cases {
+        let (co, ci) = (geo.out_channels, geo.in_channels);
+        let taps = geo.kernel[0] * geo.kernel[1];
+        let w: Vec<i16> = (0..co * ci * taps)
+            .map(|i| match i % 13 {
+                0 => top,
+                1 => i16::MIN,
+                2 => -top,
+                3 => rng.gen_range(-300..300),
+                _ => rng.gen_range(-top..=top),
+            })
+            .collect();
+        let ws: Vec<f32> = (0..co).map(|i| 1e-5 * (1 + i % 4) as f32).collect();
+        let b: Vec<f32> = (0..co).map(|i| i as f32 * 0.125 - 1.0).collect();
+        let relu = co % 2 == 1;
+        let resize = resized_from.map(|ihw| {
+            Bilinear::new(
+                ci,
+                ihw,
+                (geo.height, geo.width),
+                CoordinateMode::HalfPixel,
+                Isa::Portable,
+            )
+            .unwrap()
+        });
+        let (ih, iw) = resized_from.unwrap_or((geo.height, geo.width));
+        let x = activations(&mut rng, ci * ih * iw, &q);
+        let seen = match &resize {
+            Some(r) => r.reference(&x),
+            None => x.clone(),
+        };
+        let w32: Vec<i32> = w.iter().map(|&v| v as i32).collect();
+        let exact = conv_codes_f64(&geo, &q, &seen, &w32, &ws, &b);
+        // The f32 combination rounds each plane's sum once: bound by the terms' magnitude.
+        let magnitude = {
+            let abs: Vec<i32> = w32.iter().map(|v| v.abs()).collect();
+            let zero = vec![0.0; co];
+            let mut qa = q;
+            qa.zero_point = 0;
+            let xa: Vec<f32> =
+                seen.iter().map(|&v| q.scale * (q.code(v) - q.zero_point).abs() as f32).collect();
+            conv_codes_f64(&geo, &qa, &xa, &abs, &ws, &zero)
+        };
+        let mut first: Option<Vec<f32>> = None;
+        for isa in [Isa::Portable].into_iter().chain(fast_isas()) {
+            let mut kernel =
+                QConv2dW16::new(geo.clone(), q, &w, &ws, Some(&b), isa).unwrap().with_relu(relu);
+            if let Some(r) = &resize {
+                kernel = kernel.with_input_resize(r.clone()).unwrap();
+            }
+            let name = kernel.kernel_name();
+            assert!(name.contains("_w16"), "{name}");
+            assert_eq!(name.contains("_ones"), top > BALANCED_MAX, "{name}");
+            for threads in [1, 2] {
+                let mut got = vec![f32::NAN; exact.len()];
+                pool(threads).install(|| kernel.run(&x, &mut got, threads)).unwrap();
+                for (i, ((&y, &e), &m)) in got.iter().zip(&exact).zip(&magnitude).enumerate() {
+                    let e = if relu { e.max(0.0) } else { e };
+                    assert!(
+                        (y as f64 - e).abs() <= 2e-6 * (m + e.abs()) + 1e-6,
+                        "{name} {geo:?} threads {threads}: {y} vs definition {e} at {i}"
+                    );
+                }
+                match &first {
+                    None => first = Some(got),
+                    Some(f) => assert!(
+                        f.iter().zip(&got).all(|(a, b)| a.to_bits() == b.to_bits()),
+                        "{name} threads {threads}: not the reference's bits"
+                    ),
+                }
+            }
+        }
+    }
+    // Bad shapes are errors.
+    let geo = g(4, 2, 5, 5, 3, 1);
+    let e = QConv2dW16::new(geo.clone(), uint8, &[0; 71], &[0.1], None, Isa::Portable).unwrap_err();
+    assert!(e.to_string().contains("16-bit weight has 71 values"), "{e}");
+    let e =
+        QConv2dW16::new(geo, uint8, &[0; 72], &[0.1, 0.2, 0.3], None, Isa::Portable).unwrap_err();
+    assert!(e.to_string().contains("weight scale has 3 values"), "{e}");
 }
 
 #[test]

@@ -1,13 +1,13 @@
 """Quantizes an ONNX model the way other tools' users do, for edge-depth's foreign-file tests.
 
   python quantize.py ort MODEL.onnx FRAMES_DIR OUT.onnx [--method minmax|percentile|entropy]
-                                                     [--activations uint8|int16]
+                                                     [--activations uint8|int16] [--weights int8|int16]
   python quantize.py nncf MODEL.onnx FRAMES_DIR OUT.onnx
 
 `ort` is ONNX Runtime's `quantize_static` with its defaults (QDQ format, per-channel weights,
 QUInt8 activations, QInt8 weights); `--activations int16` asks it for QInt16 activations, which
 it writes as contrib-domain (`com.microsoft`) Q/DQ pairs, as its documentation says for 16-bit
-types; `nncf` is `nncf.quantize` on the ONNX model with its defaults. Frames are read with OpenCV, resized bilinearly to the model's input size and normalised
+types, and `--weights int16` QInt16 weights (contrib-domain DequantizeLinear of int16 codes); `nncf` is `nncf.quantize` on the ONNX model with its defaults. Frames are read with OpenCV, resized bilinearly to the model's input size and normalised
 with the ImageNet mean and deviation, as edge-depth's preprocessing does.
 """
 
@@ -44,7 +44,7 @@ def frames(folder, height, width):
         yield x.transpose(2, 0, 1)[None].copy()
 
 
-def quantize_ort(src, data, dst, method, activations):
+def quantize_ort(src, data, dst, method, activations, weights="int8"):
     from onnxruntime.quantization import CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType, quantize_static
 
     name, h, w = input_shape(onnx.load(src, load_external_data=False))
@@ -60,7 +60,11 @@ def quantize_ort(src, data, dst, method, activations):
     methods = {"minmax": CalibrationMethod.MinMax, "percentile": CalibrationMethod.Percentile, "entropy": CalibrationMethod.Entropy}
     extra = {}
     if activations == "int16":
-        extra = {"activation_type": QuantType.QInt16, "extra_options": {"UseQDQContribOps": True}}
+        extra["activation_type"] = QuantType.QInt16
+    if weights == "int16":
+        extra["weight_type"] = QuantType.QInt16
+    if extra:
+        extra["extra_options"] = {"UseQDQContribOps": True}
     quantize_static(src, dst, Reader(), quant_format=QuantFormat.QDQ, per_channel=True, calibrate_method=methods[method], **extra)
 
 
@@ -81,9 +85,10 @@ def main():
     ap.add_argument("out")
     ap.add_argument("--method", default="minmax", choices=["minmax", "percentile", "entropy"])
     ap.add_argument("--activations", default="uint8", choices=["uint8", "int16"])
+    ap.add_argument("--weights", default="int8", choices=["int8", "int16"])
     a = ap.parse_args()
     if a.tool == "ort":
-        quantize_ort(a.model, a.frames, a.out, a.method, a.activations)
+        quantize_ort(a.model, a.frames, a.out, a.method, a.activations, a.weights)
     else:
         quantize_nncf(a.model, a.frames, a.out)
 

@@ -371,8 +371,17 @@ impl Session {
                 if let Some(Err(e)) = other {
                     fused = FuseReport { fallback: Some(format!("{e:#}")), ..Default::default() };
                 }
-                if opts.int8.isa(isa).is_some() && has_quantization && int8_proto.is_none() {
-                    int8_proto = lower(&mut graph)?.0;
+                if has_quantization && int8_proto.is_none() {
+                    int8_proto = match opts.int8.isa(isa) {
+                        Some(_) => lower(&mut graph)?.0,
+                        // tract's float path: its 16-bit pairs and constants again.
+                        None => crate::graph::pipeline::lower_wide_pairs(graph.peek()?)?.map(
+                            |(mut proto, _)| {
+                                crate::ops::stamp_family(&mut proto, isa);
+                                proto
+                            },
+                        ),
+                    };
                 }
                 let base = match int8_proto.take() {
                     Some(p) => Cow::Owned(p),

@@ -276,6 +276,9 @@ fn non_finite_activation_names_the_tensor() {
     assert!(err.to_string().contains("negative_root") && err.to_string().contains("NaN"), "{err}");
 }
 
+/// `--max-drift`: the most sensitive layers step up (a convolution to 16-bit weights or float,
+/// whichever saves more drift per millisecond here; any other layer to float) until the bound
+/// holds, and the written model measures what the scan said.
 #[test]
 fn max_drift_keeps_the_most_sensitive_layers_float_until_the_target_is_met() {
     let dir = tempfile::tempdir().unwrap();
@@ -298,6 +301,9 @@ fn max_drift_keeps_the_most_sensitive_layers_float_until_the_target_is_met() {
     // Every layer was timed in both plans on this CPU; the convolutions take measurable time.
     assert!(r.per_layer.iter().all(|l| l.int8_ms >= 0.0 && l.float_ms >= 0.0));
     assert!(r.per_layer.iter().filter(|l| l.int8_ms > 0.0 && l.float_ms > 0.0).count() > 40);
+    // Every convolution was timed with 16-bit weights too; a matrix product has no such time.
+    assert!(r.per_layer.iter().filter(|l| l.wide_ms > 0.0).count() > 40, "{r:?}");
+    assert!(r.per_layer.iter().filter(|l| l.node.ends_with("matmul")).all(|l| l.wide_ms == 0.0));
 
     let target = r.all_int8_drift / 3.0;
     let opts = CalibrationOptions {
@@ -309,28 +315,48 @@ fn max_drift_keeps_the_most_sensitive_layers_float_until_the_target_is_met() {
         .expect("calibrate");
     let s = c.manifest.sensitivity.clone().unwrap();
     eprintln!(
-        "all int8 {:.5} -> {:.5} with {} layers float (target {target:.5})",
+        "all int8 {:.5} -> {:.5} with {} layers float, {} with 16-bit weights (target {target:.5})",
         s.all_int8_drift,
         s.final_drift,
-        s.kept_float.len()
+        s.kept_float.len(),
+        s.widened_weights.len()
     );
-    assert!(s.met && s.final_drift <= target && !s.kept_float.is_empty(), "{s:?}");
-    // The first pass sends the most sensitive layers to float; those still float, with those the
-    // second pass put back to int8, are the scan's most sensitive ones.
-    let first_pass: Vec<&str> = s
-        .per_layer
+    let stepped = s.kept_float.len() + s.widened_weights.len();
+    assert!(s.met && s.final_drift <= target && stepped > 0, "{s:?}");
+    // The first pass steps the most sensitive layers up; those still float or widened, with
+    // those the last pass put back to int8, are the scan's most sensitive ones.
+    let first_pass: Vec<&str> =
+        s.per_layer.iter().take(stepped + s.restored_int8.len()).map(|l| l.node.as_str()).collect();
+    let mut sent: Vec<&str> = s
+        .kept_float
         .iter()
-        .take(s.kept_float.len() + s.restored_int8.len())
-        .map(|l| l.node.as_str())
+        .chain(&s.widened_weights)
+        .chain(&s.restored_int8)
+        .map(|n| n.as_str())
         .collect();
-    let mut sent: Vec<&str> =
-        s.kept_float.iter().chain(&s.restored_int8).map(|n| n.as_str()).collect();
     sent.sort();
     let mut want = first_pass.clone();
     want.sort();
     assert_eq!(sent, want);
     for node in &s.restored_int8 {
         assert!(c.manifest.quantized_nodes.contains(node), "{node}");
+        assert!(!c.manifest.wide_weight_nodes.contains(node), "{node}");
+    }
+    // A widened layer is quantized, with its weight as int16 codes in the written file.
+    let mut widened = s.widened_weights.clone();
+    widened.sort();
+    let mut recorded = c.manifest.wide_weight_nodes.clone();
+    recorded.sort();
+    assert_eq!(widened, recorded);
+    let written: tract_onnx::pb::ModelProto = prost::Message::decode(&c.model_bytes[..]).unwrap();
+    let g = written.graph.as_ref().unwrap();
+    for node in &s.widened_weights {
+        assert!(c.manifest.quantized_nodes.contains(node), "{node}");
+        let conv = g.node.iter().find(|n| &n.name == node).unwrap();
+        let dq = g.node.iter().find(|n| n.output.first() == conv.input.get(1)).unwrap();
+        let codes = g.initializer.iter().find(|t| t.name == dq.input[0]).unwrap();
+        assert_eq!(codes.data_type, tract_onnx::pb::tensor_proto::DataType::Int16 as i32);
+        assert_eq!(dq.domain, "com.microsoft");
     }
     for node in &s.kept_float {
         assert!(!c.manifest.quantized_nodes.contains(node));
@@ -484,4 +510,68 @@ fn the_networks_ends_take_16_bit_activations_on_the_word_kernel() {
     assert!(plain.manifest.wide_activations.is_empty());
     assert!(plain.manifest.tensors.iter().all(|t| t.dtype != "int16"));
     assert_ne!(plain.model_bytes, bytes);
+}
+
+/// `--wide-weights`: the named convolution's weight goes into the file as int16 codes (ONNX
+/// Runtime's contrib `QInt16` form), runs on the integer kernels as two int8 planes, and with
+/// only that layer quantized its drift from fp32 is below the 8-bit weight's on every frame
+/// set. A name that matches no convolution is an error.
+#[test]
+fn sixteen_bit_weights_run_on_the_integer_kernels_and_cut_a_layers_drift() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let images = calibration_folder(dir.path());
+    // Every quantizable layer but the head's 3x3 after its up-sample stays float.
+    let others = ["pretrained", "DA.", "refinenet", "conv_layer", "scratch.layer", "output_conv.0"];
+    let plan = |wide: &[&str]| cal::plan::PlanOptions {
+        exclude: others.iter().map(|s| s.to_string()).collect(),
+        wide_weights: wide.iter().map(|s| s.to_string()).collect(),
+        ..Default::default()
+    };
+    let fp32 = Session::load(&model, &SessionOptions::default()).unwrap();
+    let frames: Vec<image::RgbImage> = std::fs::read_dir(&images)
+        .unwrap()
+        .map(|e| image::open(e.unwrap().path()).unwrap().to_rgb8())
+        .collect();
+    let mut drifts = vec![];
+    for wide in [&[][..], &["scratch.output_conv.2"][..]] {
+        let out = dir.path().join(format!("tiny.w{}.onnx", 8 + 8 * wide.len()));
+        let opts = CalibrationOptions { plan: plan(wide), ..Default::default() };
+        let c = cal::calibrate(&model, images.to_str().unwrap(), &out, &opts, &mut |_, _, _| {})
+            .expect("calibrate");
+        assert_eq!(c.manifest.quantized_nodes, ["scratch.output_conv.2"]);
+        assert_eq!(c.manifest.wide_weight_nodes.len(), wide.len());
+        assert_eq!(c.manifest.weight_scheme.contains("int16"), !wide.is_empty());
+        std::fs::write(&out, &c.model_bytes).unwrap();
+        let s = Session::load(&out, &SessionOptions::default()).unwrap();
+        if s.int8_isa.is_some() {
+            assert_eq!(s.int8.convs, 1, "{:?}", s.int8);
+        }
+        let total: f64 = frames
+            .iter()
+            .map(|f| {
+                let (a, b) = (fp32.infer(f).unwrap(), s.infer(f).unwrap());
+                edge_depth_metrics::drift(&a, &b, &cal::sensitivity::scan_options())
+                    .unwrap()
+                    .abs_rel
+            })
+            .sum();
+        drifts.push(total / frames.len() as f64);
+    }
+    eprintln!(
+        "output_conv.2 alone: drift with 8-bit weights {:.6}, 16-bit {:.6}",
+        drifts[0], drifts[1]
+    );
+    assert!(drifts[1] < 0.8 * drifts[0], "{drifts:?}");
+    let opts = CalibrationOptions { plan: plan(&["no_such_conv"]), ..Default::default() };
+    let e = cal::calibrate(
+        &model,
+        images.to_str().unwrap(),
+        &dir.path().join("x.onnx"),
+        &opts,
+        &mut |_, _, _| {},
+    )
+    .err()
+    .unwrap();
+    assert!(e.to_string().contains("--wide-weights no_such_conv"), "{e}");
 }

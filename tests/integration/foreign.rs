@@ -218,6 +218,55 @@ fn peer_quantized_exports_run_on_the_integer_kernels_at_least_as_close_to_fp32()
     }
 }
 
+/// ONNX Runtime's `QInt16` weights (uint8 activations), quantized here by `quantize_static`
+/// (`models/foreign/quantize.py --weights int16`) from the committed float export: every
+/// convolution the int8 file runs on the integer kernels runs there too, its weight as two int8
+/// planes (codes up to 32767, so with the channel of ones), and the result is at least as close
+/// to fp32 as ONNX Runtime's run of the same file as written. Its int16 Gemm and MatMul weights
+/// become float constants (the int8 products take 8-bit weights).
+#[test]
+fn onnx_runtime_int16_weights_run_as_two_int8_planes() {
+    let Some(py) = parity_python() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let float = repo_root().join("tests/fixtures/foreign/micro.torchscript.sim.onnx");
+    let path = dir.path().join("micro.ort-w16.onnx");
+    let status = std::process::Command::new(&py)
+        .arg(repo_root().join("models/foreign/quantize.py"))
+        .args(["ort"])
+        .arg(&float)
+        .arg(repo_root().join("samples/street"))
+        .arg(&path)
+        .args(["--weights", "int16"])
+        .status()
+        .expect("runs the quantizer");
+    assert!(status.success(), "quantize.py --weights int16 failed");
+    let s = session::Session::load(&path, &integer()).unwrap_or_else(|e| panic!("{e}"));
+    assert!(s.int8.convs >= 57, "{:?}", s.int8);
+    assert_eq!(s.int8.matmuls, 0, "{:?}", s.int8);
+    let input = sample_input(128, 64);
+    let ours = s.run_nchw(input.clone()).unwrap().inverse;
+    let fp32 = session::Session::load(&float, &session::SessionOptions::default())
+        .unwrap()
+        .run_nchw(input.clone())
+        .unwrap()
+        .inverse;
+    let drift = onnx_runtime_parity(&py, &float, &input, &ours);
+    let theirs = edge_depth_tests::onnx_runtime_parity_as(
+        &py,
+        &path,
+        &input,
+        &fp32,
+        edge_depth_tests::Ort::AsWritten,
+    );
+    let mean = |r: &serde_json::Value| r["mean_abs_diff"].as_f64().unwrap();
+    eprintln!(
+        "int16 weights: drift from fp32, ours {}, ONNX Runtime as written {}",
+        mean(&drift),
+        mean(&theirs)
+    );
+    assert!(mean(&drift) <= mean(&theirs), "ours {drift}, theirs {theirs}");
+}
+
 /// A QDQ file none of whose products the int8 rules take (a float weight, as ONNX Runtime
 /// leaves the folded StdConv weights) still goes through our Q/DQ stages: its int32 bias is
 /// dequantized at load and its pair computed exactly, so it matches the float64 QDQ semantics

@@ -55,6 +55,10 @@ pub struct CalibrateArgs {
     /// Quantize the final head convolution too.
     #[arg(long)]
     pub quantize_head: bool,
+    /// Give convolutions whose name contains this 16-bit weights (repeatable): two int8 planes
+    /// on the integer kernels, about twice the layer's products, much less weight error.
+    #[arg(long)]
+    pub wide_weights: Vec<String>,
     #[arg(long, default_value_t = 1)]
     pub threads: usize,
     /// Keep the most drift-sensitive layers float until the drift against fp32 on held-out
@@ -75,7 +79,11 @@ pub fn calibrate(a: CalibrateArgs) -> Result<ExitCode> {
         max_frames: a.frames,
         min_frames: a.min_frames,
         threads: a.threads,
-        plan: cal::plan::PlanOptions { exclude: a.exclude.clone(), quantize_head: a.quantize_head },
+        plan: cal::plan::PlanOptions {
+            exclude: a.exclude.clone(),
+            quantize_head: a.quantize_head,
+            wide_weights: a.wide_weights.clone(),
+        },
         max_drift: a.max_drift,
         bias_correction: a.bias_correction,
         equalize: !a.no_equalize,
@@ -118,10 +126,11 @@ pub fn calibrate(a: CalibrateArgs) -> Result<ExitCode> {
     let m = &calibrated.manifest;
     if let Some(r) = &m.sensitivity {
         eprintln!(
-            "sensitivity scan on {} held-out frames: all int8 drifts {:.5}, {} layer(s) kept float -> {:.5} ({} --max-drift {})",
+            "sensitivity scan on {} held-out frames: all int8 drifts {:.5}, {} layer(s) kept float, {} with 16-bit weights -> {:.5} ({} --max-drift {})",
             r.held_out_frames.len(),
             r.all_int8_drift,
             r.kept_float.len(),
+            r.widened_weights.len(),
             r.final_drift,
             if r.met { "meets" } else { "misses" },
             r.max_drift

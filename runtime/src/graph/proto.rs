@@ -196,6 +196,15 @@ pub(crate) fn i8_tensor(dims: Vec<i64>, v: &[i8]) -> TensorProto {
     }
 }
 
+pub(crate) fn i16_tensor(dims: Vec<i64>, v: &[i16]) -> TensorProto {
+    TensorProto {
+        dims,
+        data_type: DataType::Int16 as i32,
+        raw_data: v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+        ..Default::default()
+    }
+}
+
 /// The f32 values of a tensor attribute.
 pub(crate) fn tensor_attr_f32(n: &NodeProto, name: &str) -> Option<Vec<f32>> {
     attr(n, name).and_then(|a| a.t.as_ref()).and_then(float_values)

@@ -153,6 +153,29 @@ impl Net {
         self.node_attrs("DequantizeLinear", &[&w, &s], vec![int_attr("axis", axis)])
     }
 
+    /// `DQ(W)` of an int16 weight (codes up to +-32767, as ONNX Runtime's `QInt16`) in the
+    /// contrib domain, one scale per output channel (axis `axis`).
+    pub fn int16_weight(&mut self, name: &str, dims: &[i64], axis: i64) -> String {
+        let count: i64 = dims.iter().product();
+        let codes: Vec<u8> = (0..count)
+            .map(|i| if i == 0 { 32767 } else { ((i * 9973) % 65535 - 32767) as i16 })
+            .flat_map(|v| v.to_le_bytes())
+            .collect();
+        let w = TensorProto {
+            dims: dims.to_vec(),
+            data_type: DataType::Int16 as i32,
+            raw_data: codes,
+            ..Default::default()
+        };
+        let w = self.init(w, name);
+        let channels = dims[axis as usize] as usize;
+        let s = self.f32_const(&format!("{name}_scale"), &[channels as i64], &vec![1e-5; channels]);
+        let dq = self.node_attrs("DequantizeLinear", &[&w, &s], vec![int_attr("axis", axis)]);
+        self.g.node.last_mut().expect("the node just added").domain =
+            super::proto::CONTRIB_DOMAIN.into();
+        dq
+    }
+
     /// A 2x linear `Resize` of `x` with the given coordinate mode.
     pub fn upsample(&mut self, x: &str, mode: &[u8]) -> String {
         let scales = self.f32_const(&format!("scales_{x}"), &[4], &[1.0, 1.0, 2.0, 2.0]);

@@ -7,7 +7,7 @@ use std::sync::Arc;
 
 use edge_depth_kernels::norm::LayerNorm;
 use edge_depth_kernels::quantize::FakeQuant;
-use edge_depth_kernels::{ActivationQuant, Conv2dGeometry, Isa, QConv2d, QLinear};
+use edge_depth_kernels::{ActivationQuant, Conv2dGeometry, Isa, QConv2d, QConv2dW16, QLinear};
 use tract_hir::internal::*;
 use tract_onnx::model::ParsingContext;
 use tract_onnx::pb::{AttributeProto, NodeProto};
@@ -16,8 +16,8 @@ use super::common::{eval_on_kernel, fixed_shape, OneInputKernel, OneInputOp};
 use super::resize::ResizeAttrs;
 use super::{bad_node, family, INT8_CONV, INT8_MATMUL, QUANT_DEQUANT};
 use crate::graph::proto::{
-    attr, attr_f, attr_i, attr_ints, f32_tensor, float_attr, i8_tensor, int_attr, ints_attr,
-    tensor_attr, tensor_attr_f32,
+    attr, attr_f, attr_i, attr_ints, f32_tensor, float_attr, i16_tensor, i8_tensor, int16_values,
+    int_attr, ints_attr, tensor_attr, tensor_attr_f32,
 };
 
 pub(crate) fn register(onnx: &mut tract_onnx::Onnx) {
@@ -77,20 +77,44 @@ impl ActivationAttrs {
     }
 }
 
-/// A product's symmetric int8 weight, its scales (one, or one per output channel) and bias.
+/// A weight's codes: int8, or int16 (convolutions only: two int8 planes, see `QConv2dW16`).
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) enum WeightCodes {
+    Int8(Vec<i8>),
+    Int16(Vec<i16>),
+}
+
+impl WeightCodes {
+    pub fn len(&self) -> usize {
+        match self {
+            WeightCodes::Int8(v) => v.len(),
+            WeightCodes::Int16(v) => v.len(),
+        }
+    }
+
+    pub fn is_wide(&self) -> bool {
+        matches!(self, WeightCodes::Int16(_))
+    }
+}
+
+/// A product's symmetric weight, its scales (one, or one per output channel) and bias.
 #[derive(Debug, Clone, PartialEq)]
 pub(crate) struct WeightAttrs {
     pub dims: Vec<usize>,
-    pub values: Vec<i8>,
+    pub codes: WeightCodes,
     pub scales: Vec<f32>,
     pub bias: Option<Vec<f32>>,
 }
 
 impl WeightAttrs {
     fn push(&self, attrs: &mut Vec<AttributeProto>) {
+        let dims = self.dims.iter().map(|&d| d as i64).collect();
         attrs.push(tensor_attr(
             "weight",
-            i8_tensor(self.dims.iter().map(|&d| d as i64).collect(), &self.values),
+            match &self.codes {
+                WeightCodes::Int8(v) => i8_tensor(dims, v),
+                WeightCodes::Int16(v) => i16_tensor(dims, v),
+            },
         ));
         attrs.push(tensor_attr(
             "weight_scale",
@@ -108,8 +132,11 @@ impl WeightAttrs {
             .iter()
             .map(|&d| usize::try_from(d).map_err(|_| format!("weight dim {d}")))
             .collect::<Result<_, _>>()?;
-        let values: Vec<i8> = t.raw_data.iter().map(|&b| b as i8).collect();
-        if dims.iter().try_fold(1usize, |a, &d| a.checked_mul(d)) != Some(values.len()) {
+        let codes = match int16_values(t) {
+            Some(v) => WeightCodes::Int16(v.into_iter().map(|c| c as i16).collect()),
+            None => WeightCodes::Int8(t.raw_data.iter().map(|&b| b as i8).collect()),
+        };
+        if dims.iter().try_fold(1usize, |a, &d| a.checked_mul(d)) != Some(codes.len()) {
             return Err("weight size does not match its dims".into());
         }
         let scales = tensor_attr_f32(n, "weight_scale").ok_or("no weight_scale tensor")?;
@@ -117,7 +144,7 @@ impl WeightAttrs {
             Some(_) => Some(tensor_attr_f32(n, "bias").ok_or("bias is not an f32 tensor")?),
             None => None,
         };
-        Ok(WeightAttrs { dims, values, scales, bias })
+        Ok(WeightAttrs { dims, codes, scales, bias })
     }
 }
 
@@ -489,24 +516,40 @@ impl Expansion for ConvSpec {
             c.weight.dims[1]
         );
         let (h, w) = self.convolved_hw(shape[2], shape[3]);
-        let mut kernel = QConv2d::new(
-            self.geometry(shape[1], h, w),
-            c.act,
-            c.weight.values.clone(),
-            &c.weight.scales,
-            c.weight.bias.as_deref(),
-            c.isa,
-        )
-        .map_err(|e| format_err!("{prefix}: {e}"))?
-        .with_relu(self.attrs.relu)
-        .with_input_relu(self.attrs.input_relu);
-        if let Some(resize) = &self.attrs.input_resize {
-            let bilinear = resize
-                .kernel(shape[1], shape[2], shape[3], c.isa)
-                .with_context(|| prefix.to_string())?;
-            kernel =
-                kernel.with_input_resize(bilinear).map_err(|e| format_err!("{prefix}: {e}"))?;
-        }
+        let geo = self.geometry(shape[1], h, w);
+        let (scales, bias) = (&c.weight.scales, c.weight.bias.as_deref());
+        let bilinear = match &self.attrs.input_resize {
+            Some(resize) => Some(
+                resize
+                    .kernel(shape[1], shape[2], shape[3], c.isa)
+                    .with_context(|| prefix.to_string())?,
+            ),
+            None => None,
+        };
+        let (relu, input_relu) = (self.attrs.relu, self.attrs.input_relu);
+        let at = |e: edge_depth_kernels::KernelError| format_err!("{prefix}: {e}");
+        let kernel = match &c.weight.codes {
+            WeightCodes::Int8(w) => {
+                let k = QConv2d::new(geo, c.act, w.clone(), scales, bias, c.isa)
+                    .map_err(at)?
+                    .with_relu(relu)
+                    .with_input_relu(input_relu);
+                ConvKernel::Int8(match bilinear {
+                    Some(b) => k.with_input_resize(b).map_err(at)?,
+                    None => k,
+                })
+            }
+            WeightCodes::Int16(w) => {
+                let k = QConv2dW16::new(geo, c.act, w, scales, bias, c.isa)
+                    .map_err(at)?
+                    .with_relu(relu)
+                    .with_input_relu(input_relu);
+                ConvKernel::Int16(match bilinear {
+                    Some(b) => k.with_input_resize(b).map_err(at)?,
+                    None => k,
+                })
+            }
+        };
         model.wire_node(prefix, Int8Conv { kernel: Arc::new(kernel) }, inputs)
     }
 }
@@ -554,11 +597,14 @@ impl Expansion for MatMulSpec {
         let c = &self.common;
         let (k, n) = (c.weight.dims[0], c.weight.dims[1]);
         ensure!(shape.last() == Some(&k), "{prefix}: input {shape:?} does not end in {k}");
+        let WeightCodes::Int8(codes) = &c.weight.codes else {
+            bail!("{prefix}: 16-bit weights run in convolutions only");
+        };
         let kernel = QLinear::new(
             k,
             n,
             c.act,
-            c.weight.values.clone(),
+            codes.clone(),
             &c.weight.scales,
             c.weight.bias.as_deref(),
             c.isa,
@@ -646,10 +692,53 @@ impl OneInputKernel for FakeQuant {
     }
 }
 
+/// A convolution's kernel: int8 weights, or int16 weights as two int8 planes.
+#[derive(Debug, Clone)]
+pub enum ConvKernel {
+    Int8(QConv2d),
+    Int16(QConv2dW16),
+}
+
+impl ConvKernel {
+    pub fn geometry(&self) -> &Conv2dGeometry {
+        match self {
+            ConvKernel::Int8(k) => k.geometry(),
+            ConvKernel::Int16(k) => k.geometry(),
+        }
+    }
+
+    pub fn output_hw(&self) -> (usize, usize) {
+        match self {
+            ConvKernel::Int8(k) => k.output_hw(),
+            ConvKernel::Int16(k) => k.output_hw(),
+        }
+    }
+
+    pub fn kernel_name(&self) -> String {
+        match self {
+            ConvKernel::Int8(k) => k.kernel_name(),
+            ConvKernel::Int16(k) => k.kernel_name(),
+        }
+    }
+
+    pub fn run(&self, x: &[f32], y: &mut [f32], threads: usize) -> edge_depth_kernels::Result<()> {
+        match self {
+            ConvKernel::Int8(k) => k.run(x, y, threads),
+            ConvKernel::Int16(k) => k.run(x, y, threads),
+        }
+    }
+
+    /// Multiply-adds of the int8 products (twice the layer's for 16-bit weights).
+    fn macs(&self) -> u64 {
+        let planes = if matches!(self, ConvKernel::Int16(_)) { 2 } else { 1 };
+        planes * self.geometry().macs()
+    }
+}
+
 /// The typed op: one quantized convolution on f32 in, f32 out.
 #[derive(Debug, Clone)]
 pub struct Int8Conv {
-    pub kernel: Arc<QConv2d>,
+    pub kernel: Arc<ConvKernel>,
 }
 
 impl PartialEq for Int8Conv {
@@ -690,7 +779,7 @@ impl TypedOp for Int8Conv {
     }
 
     fn cost(&self, _inputs: &[&TypedFact]) -> TractResult<TVec<(Cost, TDim)>> {
-        Ok(tvec!((Cost::FMA(i8::datum_type()), (self.kernel.geometry().macs() as usize).to_dim())))
+        Ok(tvec!((Cost::FMA(i8::datum_type()), (self.kernel.macs() as usize).to_dim())))
     }
 
     as_op!();

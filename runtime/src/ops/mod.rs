@@ -20,7 +20,7 @@ use crate::graph::proto::string_attr;
 
 pub(crate) use attention::{AttentionAttrs, Heads};
 pub(crate) use int8::{
-    ActivationAttrs, Int8ConvAttrs, Int8MatMulAttrs, QuantDequantAttrs, WeightAttrs,
+    ActivationAttrs, Int8ConvAttrs, Int8MatMulAttrs, QuantDequantAttrs, WeightAttrs, WeightCodes,
 };
 pub(crate) use norm::{GctAttrs, GroupNormAttrs, LayerNormAttrs};
 pub(crate) use pointwise::PointwiseAttrs;

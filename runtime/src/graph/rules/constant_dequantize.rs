@@ -4,8 +4,10 @@
 //! Mul's or Add's constant operand as int8 codes; the product rules and the fusions read float
 //! constants there. `(q - zero_point) * scale` per tensor or along `axis` is what the node
 //! computes, so the result is the same. An int8 weight (input 1 of Conv, ConvTranspose, MatMul,
-//! Gemm) stays quantized for the int8 rules; 16-bit codes (ONNX Runtime's `QInt16`, contrib
-//! domain) always become float constants: no integer rule and no tract op reads them.
+//! Gemm) stays quantized for the int8 rules, and so does an int16 weight of a Conv (ONNX
+//! Runtime's `QInt16`, contrib domain: two int8 planes on the int8 kernels) until the int8 stage
+//! has run; other 16-bit codes, and such a weight no integer rule took, become float constants:
+//! no tract op reads them.
 
 use tract_onnx::pb::{GraphProto, TensorProto};
 
@@ -18,6 +20,8 @@ use crate::graph::rewrite::{Claims, Outcome, Rewrite, Rule};
 pub(crate) struct ConstantDequantize {
     /// Only constants with 16-bit codes (tract's float path: the rest is tract's).
     pub only_wide: bool,
+    /// Leaves a Conv's int16 weight for the int8 conv rule (the stage before the products).
+    pub leave_wide_conv_weights: bool,
 }
 
 pub(crate) const COUNT: &str = "constant dequantized";
@@ -114,13 +118,15 @@ impl Rule for ConstantDequantize {
         if ix.outputs.contains(&out.as_str()) {
             return Outcome::No;
         }
-        let weight_of_a_product = ix.readers.get(out.as_str()).is_some_and(|rs| {
-            rs.iter().any(|&r| {
-                let reader = ix.node(r);
-                ["Conv", "ConvTranspose", "MatMul", "Gemm"].iter().any(|op| is_op(reader, op))
-                    && reader.input.get(1) == Some(out)
+        let weight_of = |ops: &[&str]| {
+            ix.readers.get(out.as_str()).is_some_and(|rs| {
+                rs.iter().any(|&r| {
+                    let reader = ix.node(r);
+                    ops.iter().any(|op| is_op(reader, op)) && reader.input.get(1) == Some(out)
+                })
             })
-        });
+        };
+        let weight_of_a_product = weight_of(&["Conv", "ConvTranspose", "MatMul", "Gemm"]);
         let (values, dims_of, wide) = match ix.init.get(n.input[0].as_str()) {
             Some(t) => match codes(t) {
                 Some(v) => (v, t.dims.clone(), is_wide(t)),
@@ -133,6 +139,9 @@ impl Rule for ConstantDequantize {
             },
         };
         if !wide && (weight_of_a_product || self.only_wide) {
+            return Outcome::No;
+        }
+        if wide && self.leave_wide_conv_weights && weight_of(&["Conv"]) {
             return Outcome::No;
         }
         let Some(scales) = ix.floats(&n.input[1]) else { return Outcome::No };

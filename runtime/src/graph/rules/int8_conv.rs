@@ -163,4 +163,41 @@ mod tests {
         assert!(report.refused.iter().any(|(_, why)| why.contains("16-bit")), "{report:?}");
         assert_eq!(Net::ops(&model), ["EdgeDepthQuantDequant", "DequantizeLinear", "Conv"]);
     }
+
+    /// ONNX Runtime's `QInt16` weights: a Conv takes them (two int8 planes on the kernels); where
+    /// no integer rule does (a grouped Conv, a MatMul) they become float constants after the
+    /// int8 stage, so that tract, which reads no 16-bit codes, runs the float op.
+    #[test]
+    fn sixteen_bit_weights_lower_in_a_conv_and_are_dequantized_where_refused() {
+        use crate::graph::pipeline::lower_int8;
+        use crate::ops::{Int8ConvAttrs, WeightCodes};
+        let mut net = Net::new(&[1, 4, 8, 8]);
+        let x = net.quantized("image");
+        let w = net.int16_weight("w", &[6, 4, 3, 3], 0);
+        let y = net.node("Conv", &[&x, &w], &[("pads", vec![1, 1, 1, 1])]);
+        let z = net.quantized(&y);
+        let grouped = net.int16_weight("g", &[6, 3, 1, 1], 0);
+        let out = net.node_with_ints("Conv", &[&z, &grouped], &[("group", 2)]);
+        let built = net.finish(&out);
+        let (model, report) = lower_int8(std::borrow::Cow::Borrowed(&built.0)).unwrap();
+        assert_eq!(report.convs, 1, "{report:?}");
+        assert!(report.left_to_tract.iter().any(|(_, why)| why.contains("grouped")), "{report:?}");
+        assert_eq!(Net::ops(&model), ["EdgeDepthInt8Conv", "EdgeDepthQuantDequant", "Conv"]);
+        let g = model.graph.unwrap();
+        let attrs = Int8ConvAttrs::from_node(&g.node[0]).unwrap();
+        assert!(
+            matches!(&attrs.weight.codes, WeightCodes::Int16(v) if v.iter().any(|&c| c > 32639))
+        );
+        let grouped_weight = g.initializer.iter().find(|t| t.name == g.node[2].input[1]).unwrap();
+        assert_eq!(grouped_weight.data_type, tract_onnx::pb::tensor_proto::DataType::Float as i32);
+
+        let mut net = Net::new(&[1, 5, 8]);
+        let x = net.quantized("image");
+        let w = net.int16_weight("w", &[8, 3], 1);
+        let y = net.node("MatMul", &[&x, &w], &[]);
+        let built = net.finish(&y);
+        let (model, report) = lower_int8(std::borrow::Cow::Borrowed(&built.0)).unwrap();
+        assert_eq!((report.matmuls, report.dequantized_constants), (0, 1), "{report:?}");
+        assert_eq!(Net::ops(&model), ["EdgeDepthQuantDequant", "MatMul"]);
+    }
 }

@@ -38,6 +38,9 @@ fn lower(g: &GraphProto, ix: &GraphIndex, at: usize) -> Result<Rewrite, String> 
         return Err(format!("{}-bit activations (the int8 products take 8)", act.bits));
     }
     let mut w = weight(ix, n.input.get(1).ok_or("no weight")?, 1)?;
+    if w.codes.is_wide() {
+        return Err("16-bit weights (the int8 products take 8; convolutions take 16)".into());
+    }
     if w.dims.len() != 2 {
         return Err("weight is not a matrix".into());
     }

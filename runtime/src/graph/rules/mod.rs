@@ -33,19 +33,22 @@ pub(crate) const ABSORBED: &str = "quantize-dequantize inside a fused float op";
 /// Before the products: constants stored as codes that no product reads as its weight.
 /// And a pair before a product's flattening Reshape moved after it.
 pub(crate) const CONSTANTS: &[&dyn Rule] = &[
-    &constant_dequantize::ConstantDequantize { only_wide: false },
+    &constant_dequantize::ConstantDequantize { only_wide: false, leave_wide_conv_weights: true },
     &qdq_before_reshape::QdqBeforeReshape,
 ];
 
 /// The int8 stage: QDQ products onto the integer kernels.
 pub(crate) const INT8: &[&dyn Rule] = &[&int8_conv::ALL, &int8_matmul::Int8MatMul];
 
-/// After the products: the Q/DQ pairs left, exact.
-pub(crate) const EXACT_QDQ: &[&dyn Rule] = &[&quant_dequant::QuantDequant { only_wide: false }];
+/// After the products: the 16-bit weights no product took, and the Q/DQ pairs left, exact.
+pub(crate) const EXACT_QDQ: &[&dyn Rule] = &[
+    &constant_dequantize::ConstantDequantize { only_wide: true, leave_wide_conv_weights: false },
+    &quant_dequant::QuantDequant { only_wide: false },
+];
 
 /// For tract's float path: only the 16-bit constants and pairs, which tract cannot read.
 pub(crate) const WIDE_QDQ: &[&dyn Rule] = &[
-    &constant_dequantize::ConstantDequantize { only_wide: true },
+    &constant_dequantize::ConstantDequantize { only_wide: true, leave_wide_conv_weights: false },
     &quant_dequant::QuantDequant { only_wide: true },
 ];
 

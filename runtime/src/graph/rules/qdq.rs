@@ -3,7 +3,7 @@
 
 use crate::graph::index::GraphIndex;
 use crate::graph::proto::{attr_i, byte_values, int16_values, is_qdq_op};
-use crate::ops::{ActivationAttrs, WeightAttrs};
+use crate::ops::{ActivationAttrs, WeightAttrs, WeightCodes};
 use tract_onnx::pb::NodeProto;
 
 /// The node making `value` if it is a `QuantizeLinear` or `DequantizeLinear` (`op`) of the
@@ -57,8 +57,9 @@ pub(crate) fn activation(
     Ok((q.input[0].clone(), ActivationAttrs { scale: s, zero_point: z, unsigned: u, bits }))
 }
 
-/// The weight side, `DQ(W_int8)` ending in `value`: symmetric, scales per tensor or along
-/// `channel_axis` (the output channels). The bias is left unset.
+/// The weight side, `DQ(W)` ending in `value`, W int8 or int16 (ONNX Runtime's `QInt16`):
+/// symmetric, scales per tensor or along `channel_axis` (the output channels). The bias is
+/// left unset.
 pub(crate) fn weight(
     ix: &GraphIndex,
     value: &str,
@@ -66,19 +67,29 @@ pub(crate) fn weight(
 ) -> Result<WeightAttrs, String> {
     let dq = qdq_producer(ix, value, "DequantizeLinear").ok_or("weight is not dequantized")?;
     let w = ix.init.get(dq.input[0].as_str()).ok_or("weight is not a constant")?;
-    let (values, unsigned) = byte_values(w).ok_or("weight is not int8")?;
+    let (values, unsigned) = match (byte_values(w), int16_values(w)) {
+        (Some(bytes), _) => bytes,
+        (None, Some(v)) => {
+            if v.iter().any(|&c| i16::try_from(c).is_err()) {
+                return Err("int16 weight has codes outside 16 bits".into());
+            }
+            (v, false)
+        }
+        _ => return Err("weight is not int8 or int16".into()),
+    };
     if unsigned {
         return Err(
             "weight is uint8 (only symmetric int8 weights run on the integer kernels)".into()
         );
     }
+    let wide = w.data_type == tract_onnx::pb::tensor_proto::DataType::Int16 as i32;
     let scales =
         dq.input.get(1).and_then(|s| ix.floats(s)).ok_or("weight scale is not a float constant")?;
     if let Some(zn) = dq.input.get(2).filter(|s| !s.is_empty()) {
-        let (z, _) = ix
+        let z = ix
             .init
             .get(zn.as_str())
-            .and_then(|t| byte_values(t))
+            .and_then(|t| byte_values(t).map(|(z, _)| z).or_else(|| int16_values(t)))
             .ok_or("weight zero point is not a constant")?;
         if z.iter().any(|&v| v != 0) {
             return Err("weight zero point is not 0".into());
@@ -103,12 +114,12 @@ pub(crate) fn weight(
     if dims.iter().product::<usize>() != values.len() {
         return Err("weight size does not match its dims".into());
     }
-    Ok(WeightAttrs {
-        dims,
-        values: values.into_iter().map(|v| v as i8).collect(),
-        scales,
-        bias: None,
-    })
+    let codes = if wide {
+        WeightCodes::Int16(values.into_iter().map(|v| v as i16).collect())
+    } else {
+        WeightCodes::Int8(values.into_iter().map(|v| v as i8).collect())
+    };
+    Ok(WeightAttrs { dims, codes, scales, bias: None })
 }
 
 /// True when node `n`'s first input is dequantized: the start of a QDQ product.
