@@ -1,20 +1,24 @@
 //! Mixed precision by measurement (`--max-drift`): each quantizable layer is quantized alone and
-//! its drift against fp32 measured on held-out frames, and each layer's time is measured on this
-//! CPU in the all-int8 and the fp32 plan. Then, starting from everything int8, the most sensitive
-//! layers step up one at a time until the whole model's drift is at most the target: a
-//! convolution first to 16-bit weights (two int8 planes on the integer kernels: twice its
-//! products, its fusions kept, where float costs tract's convolution plus whatever no longer
-//! fuses around it), any other layer to float; if every layer has stepped and the bound still
-//! fails, the widened convolutions go float, most sensitive first. Drifts do not add up, so that
-//! overshoots, and a last pass steps layers back down, the costliest first (the float ones, a
-//! float convolution to int8 or else to 16-bit weights, then the widened ones), while the bound
-//! holds. The scan runs the candidates on the same integer path the session uses, and scores
-//! drift as `eval` does.
+//! its drift against fp32 measured on held-out frames, and each layer is timed on this CPU in the
+//! all-int8 plan, the fp32 plan (charged with the ops the int8 plan fused into it: an up-sample
+//! or Relu before a convolution, an activation or residual after a product) and, for the
+//! convolutions, with 16-bit weights (two int8 planes on the integer kernels: twice its
+//! products, its fusions kept). Then, starting from everything int8, layers step up one at a
+//! time until the whole model's drift is at most the target: of the next CANDIDATES layers by
+//! drift alone, each step (a convolution to 16-bit weights or to float, any other layer to
+//! float) is measured in the whole model and the one that saves the most drift per millisecond
+//! is taken. Drifts do not add up, so that overshoots, and a last pass steps layers back down,
+//! the costliest first (the float ones, a float convolution to int8 or else to 16-bit weights,
+//! then the widened ones), while the bound holds. The scan runs the candidates on the same
+//! integer path the session uses, and scores drift as `eval` does.
 //!
-//! Ordering the first pass by drift per millisecond instead was measured worse (tiny 320x96,
-//! Zen 3: 1.20x the default int8 latency against 1.13x): a layer timed alone misses what going
-//! float costs around it (a layer norm, GELU or residual no longer fused into its product), and
-//! the sub-0.1 ms layers it favours are timed within noise.
+//! Measured on the trained tiny model at 320x96 (Zen 3, BENCHMARKS.md): taking the most
+//! sensitive layer alone each step, its float plan timed alone, kept the head's `output_conv.2`
+//! float (the most sensitive alone, yet in the whole model float saved it 0.0004 of 0.0086 for
+//! 3.2 ms); ordering all layers by drift alone per millisecond was worse still (1.20x the default
+//! int8 latency against 1.13x). The scan's choice is only as good as its held-out frames: with 6
+//! it fit them and drifted more than the default on other frames; with 12 it drifted less on
+//! every set.
 
 use std::collections::{BTreeMap, HashMap};
 
@@ -33,6 +37,18 @@ const PROFILE_RUNS: usize = 5;
 
 /// A layer whose float plan is not at least this much slower stays float in the second pass.
 const MIN_COST_MS: f64 = 0.01;
+
+/// Layers whose steps up each step of the first pass measures in the whole model.
+const CANDIDATES: usize = 4;
+
+/// One step of the scan's first passes: a layer up to float or 16-bit weights, and the whole
+/// model's drift after it.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct ScanStep {
+    pub node: String,
+    pub to: String,
+    pub drift: f64,
+}
 
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct LayerDrift {
@@ -64,6 +80,9 @@ pub struct SensitivityReport {
     /// Convolutions the scan gave 16-bit weights, in the order it lifted them.
     #[serde(default)]
     pub widened_weights: Vec<String>,
+    /// The first passes' steps, in order.
+    #[serde(default)]
+    pub steps: Vec<ScanStep>,
     /// Layers the first passes stepped up that went back to int8 with the bound still met
     /// (the costliest first).
     #[serde(default)]
@@ -77,6 +96,17 @@ pub struct SensitivityReport {
 /// The drift measure of the scan: `eval`'s (the reference depth as truth, median scaling, depths
 /// clamped to [1e-3, 80] m), on the whole frame, as the latency budgets score photos. Unclamped,
 /// a pixel the fp32 head puts at zero inverse depth (sky: 10^6 m) outweighs the whole frame.
+/// The owner of tract node `node`: the longest name in `owners` it is, or extends by `.`.
+fn owner_of<'a>(node: &str, owners: &'a HashMap<String, String>) -> Option<&'a str> {
+    let mut name = node;
+    loop {
+        if let Some(t) = owners.get(name) {
+            return Some(t.as_str());
+        }
+        name = &name[..name.rfind('.')?];
+    }
+}
+
 /// What float costs over int8 for a layer, on this CPU (ms).
 fn float_cost(l: &LayerDrift) -> f64 {
     l.float_ms - l.int8_ms
@@ -111,25 +141,14 @@ impl Scan<'_> {
         Ok(Session::new(&loaded, &SessionOptions { threads: self.threads, ..Default::default() })?)
     }
 
-    /// Each target's time in `session` (ms): tract's pieces of one ONNX node (`name.*`) count
-    /// under the longest target name they extend.
-    fn layer_times(&self, session: &Session, targets: &[Target]) -> Result<HashMap<String, f64>> {
+    /// Every tract node's time in `session` (ms, the median of the profiled runs).
+    fn node_times(&self, session: &Session) -> Result<HashMap<String, f64>> {
         let Some((_, x)) = self.held_out.first() else { return Ok(HashMap::new()) };
         let mut samples: HashMap<String, Vec<f64>> = HashMap::new();
         for _ in 0..PROFILE_RUNS {
             let mut run: HashMap<String, f64> = HashMap::new();
             for t in session.profile(x.clone())? {
-                let owner = targets
-                    .iter()
-                    .map(|t| t.node.as_str())
-                    .filter(|name| {
-                        t.node == *name
-                            || t.node.strip_prefix(name).is_some_and(|rest| rest.starts_with('.'))
-                    })
-                    .max_by_key(|name| name.len());
-                if let Some(name) = owner {
-                    *run.entry(name.to_string()).or_default() += t.time.as_secs_f64() * 1e3;
-                }
+                *run.entry(t.node).or_default() += t.time.as_secs_f64() * 1e3;
             }
             for (name, ms) in run {
                 samples.entry(name).or_default().push(ms);
@@ -142,6 +161,84 @@ impl Scan<'_> {
                 (name, v[v.len() / 2])
             })
             .collect())
+    }
+
+    /// Each target's time in `session` (ms): tract's pieces of one ONNX node (`name.*`) count
+    /// under the longest owner name they extend; `owners` maps ONNX node names to the target
+    /// charged with them.
+    fn layer_times(
+        &self,
+        session: &Session,
+        owners: &HashMap<String, String>,
+    ) -> Result<HashMap<String, f64>> {
+        let mut times: HashMap<String, f64> = HashMap::new();
+        for (node, ms) in self.node_times(session)? {
+            if let Some(target) = owner_of(&node, owners) {
+                *times.entry(target.to_string()).or_default() += ms;
+            }
+        }
+        Ok(times)
+    }
+
+    /// The float plan's times, each target charged also with the ONNX nodes next to it that
+    /// the int8 plan fused into it (an up-sample or Relu before a convolution, a Relu, GELU or
+    /// residual Add after a product): what going float costs around the layer.
+    fn float_times(
+        &self,
+        targets: &[Target],
+        int8_nodes: &std::collections::HashSet<String>,
+    ) -> Result<HashMap<String, f64>> {
+        let mut owners: HashMap<String, String> =
+            targets.iter().map(|t| (t.node.clone(), t.node.clone())).collect();
+        if let Some(g) = self.float_model.graph.as_ref() {
+            let target_of: HashMap<&str, &str> =
+                targets.iter().map(|t| (t.node.as_str(), t.node.as_str())).collect();
+            let mut readers: HashMap<&str, Vec<&str>> = HashMap::new();
+            let mut producer: HashMap<&str, &str> = HashMap::new();
+            for n in &g.node {
+                for i in &n.input {
+                    readers.entry(i.as_str()).or_default().push(n.name.as_str());
+                }
+                for o in &n.output {
+                    producer.insert(o.as_str(), n.name.as_str());
+                }
+            }
+            // The ONNX names the int8 plan still runs: its nodes and their `.` prefixes.
+            let mut in_int8: std::collections::HashSet<&str> = std::collections::HashSet::new();
+            for node in int8_nodes {
+                let mut name = node.as_str();
+                loop {
+                    in_int8.insert(name);
+                    match name.rfind('.') {
+                        Some(i) => name = &name[..i],
+                        None => break,
+                    }
+                }
+            }
+            for n in &g.node {
+                if target_of.contains_key(n.name.as_str()) || in_int8.contains(n.name.as_str()) {
+                    continue;
+                }
+                // Read by one target only, or reading a target's output.
+                let read_by: Vec<&str> = n
+                    .output
+                    .iter()
+                    .flat_map(|o| readers.get(o.as_str()).into_iter().flatten().copied())
+                    .collect();
+                let next = match read_by[..] {
+                    [one] => target_of.get(one).copied(),
+                    _ => None,
+                };
+                let previous = n
+                    .input
+                    .iter()
+                    .find_map(|i| producer.get(i.as_str()).and_then(|p| target_of.get(p)));
+                if let Some(t) = next.or(previous.copied()) {
+                    owners.insert(n.name.clone(), t.to_string());
+                }
+            }
+        }
+        self.layer_times(&self.candidate(&[])?, &owners)
     }
 
     /// Drift of the model with exactly `targets` quantized.
@@ -168,8 +265,19 @@ impl Scan<'_> {
         progress: &mut dyn FnMut(usize, usize),
     ) -> Result<(Vec<Target>, SensitivityReport)> {
         let total_steps = targets.len() + 1;
-        let float_times = self.layer_times(&self.candidate(&[])?, targets)?;
-        let int8_times = self.layer_times(&self.candidate(targets)?, targets)?;
+        let own: HashMap<String, String> =
+            targets.iter().map(|t| (t.node.clone(), t.node.clone())).collect();
+        let int8_nodes = self.node_times(&self.candidate(targets)?)?;
+        let int8_times: HashMap<String, f64> = {
+            let mut times: HashMap<String, f64> = HashMap::new();
+            for (node, ms) in &int8_nodes {
+                if let Some(t) = owner_of(node, &own) {
+                    *times.entry(t.to_string()).or_default() += ms;
+                }
+            }
+            times
+        };
+        let float_times = self.float_times(targets, &int8_nodes.keys().cloned().collect())?;
         let all_wide: Vec<Target> = targets
             .iter()
             .map(|t| Target {
@@ -177,7 +285,7 @@ impl Scan<'_> {
                 ..t.clone()
             })
             .collect();
-        let wide_times = self.layer_times(&self.candidate(&all_wide)?, targets)?;
+        let wide_times = self.layer_times(&self.candidate(&all_wide)?, &own)?;
         progress(1, total_steps);
         let mut per_layer = Vec::with_capacity(targets.len());
         for (i, t) in targets.iter().enumerate() {
@@ -194,40 +302,78 @@ impl Scan<'_> {
         let mut kept: Vec<Target> = targets.to_vec();
         let (mut kept_float, mut widened) = (vec![], vec![]);
         let mut drift = all_int8_drift;
-        // Round 0: a convolution to 16-bit weights, anything else to float. Round 1: the
-        // widened convolutions to float.
-        for round in 0..2 {
-            for layer in &per_layer {
-                if drift <= max_drift {
-                    break;
-                }
-                let Some(i) = kept.iter().position(|t| t.node == layer.node) else { continue };
-                let wide = kept[i].weight_bits == 16;
-                if round == 0 && kept[i].can_widen() {
-                    // Both steps measured; the one that saves more drift per millisecond.
+        let mut steps = vec![];
+        // First pass, while above the bound: the next CANDIDATES layers not yet stepped (most
+        // sensitive alone first), each step measured in the whole model (a convolution to 16-bit
+        // weights or to float, any other layer to float); the one that saves the most drift per
+        // millisecond is taken. When none saves any, the most sensitive goes float, so that
+        // every step moves on.
+        let mut stepped: std::collections::HashSet<&str> = std::collections::HashSet::new();
+        while drift > max_drift {
+            let candidates: Vec<(usize, &LayerDrift)> = per_layer
+                .iter()
+                .filter(|l| !stepped.contains(l.node.as_str()))
+                .filter_map(|l| kept.iter().position(|t| t.node == l.node).map(|i| (i, l)))
+                .take(CANDIDATES)
+                .collect();
+            let Some(&(first, first_layer)) = candidates.first() else { break };
+            let mut best: Option<(f64, Vec<Target>, f64, &LayerDrift, bool)> = None;
+            for &(i, layer) in &candidates {
+                let mut options = vec![];
+                if kept[i].can_widen() {
                     let mut widen = kept.clone();
                     widen[i].weight_bits = 16;
-                    let mut float = kept.clone();
-                    float.remove(i);
-                    let (d16, d32) = (self.drift(&widen)?, self.drift(&float)?);
-                    let per_ms = |d: f64, ms: f64| (drift - d) / ms.max(MIN_COST_MS);
-                    if per_ms(d16, widened_cost(layer)) > per_ms(d32, float_cost(layer)) {
-                        (kept, drift) = (widen, d16);
-                        widened.push(layer.node.clone());
-                    } else {
-                        (kept, drift) = (float, d32);
-                        kept_float.push(layer.node.clone());
-                    }
-                    continue;
-                } else if (round == 0) != wide {
-                    kept.remove(i);
-                    widened.retain(|n| n != &layer.node);
-                    kept_float.push(layer.node.clone());
-                } else {
-                    continue;
+                    options.push((widen, true, widened_cost(layer)));
                 }
-                drift = self.drift(&kept)?;
+                let mut float = kept.clone();
+                float.remove(i);
+                options.push((float, false, float_cost(layer)));
+                for (trial, wide, ms) in options {
+                    let d = self.drift(&trial)?;
+                    let score = (drift - d) / ms.max(MIN_COST_MS);
+                    if best.as_ref().is_none_or(|b| score > b.0) {
+                        best = Some((score, trial, d, layer, wide));
+                    }
+                }
             }
+            let (layer, wide) = match best {
+                Some((score, trial, d, layer, wide)) if score > 0.0 => {
+                    (kept, drift) = (trial, d);
+                    (layer, wide)
+                }
+                _ => {
+                    kept.remove(first);
+                    drift = self.drift(&kept)?;
+                    (first_layer, false)
+                }
+            };
+            stepped.insert(layer.node.as_str());
+            if wide {
+                widened.push(layer.node.clone());
+            } else {
+                kept_float.push(layer.node.clone());
+            }
+            steps.push(ScanStep {
+                node: layer.node.clone(),
+                to: if wide { "int16 weights" } else { "float" }.into(),
+                drift,
+            });
+        }
+        // Every layer stepped and still above: the widened convolutions to float, the most
+        // sensitive first.
+        for layer in &per_layer {
+            if drift <= max_drift {
+                break;
+            }
+            let Some(i) = kept.iter().position(|t| t.node == layer.node && t.weight_bits == 16)
+            else {
+                continue;
+            };
+            kept.remove(i);
+            widened.retain(|n| n != &layer.node);
+            kept_float.push(layer.node.clone());
+            drift = self.drift(&kept)?;
+            steps.push(ScanStep { node: layer.node.clone(), to: "float".into(), drift });
         }
         // Drifts do not add up, so the first passes overshoot: each layer that stepped up is
         // tried a step down, the costliest first, and stays there while the bound holds: float
@@ -292,6 +438,7 @@ impl Scan<'_> {
             all_int8_drift,
             kept_float,
             widened_weights: widened,
+            steps,
             restored_int8: restored,
             final_drift: drift,
             met: drift <= max_drift,

@@ -276,9 +276,10 @@ fn non_finite_activation_names_the_tensor() {
     assert!(err.to_string().contains("negative_root") && err.to_string().contains("NaN"), "{err}");
 }
 
-/// `--max-drift`: the most sensitive layers step up (a convolution to 16-bit weights or float,
-/// whichever saves more drift per millisecond here; any other layer to float) until the bound
-/// holds, and the written model measures what the scan said.
+/// `--max-drift`: layers step up, the most sensitive first (a convolution to 16-bit weights or
+/// float, any other layer to float; of the next few candidates the step that saves the most
+/// drift per millisecond here), until the bound holds, and the written model measures what the
+/// scan said.
 #[test]
 fn max_drift_keeps_the_most_sensitive_layers_float_until_the_target_is_met() {
     let dir = tempfile::tempdir().unwrap();
@@ -323,10 +324,14 @@ fn max_drift_keeps_the_most_sensitive_layers_float_until_the_target_is_met() {
     );
     let stepped = s.kept_float.len() + s.widened_weights.len();
     assert!(s.met && s.final_drift <= target && stepped > 0, "{s:?}");
-    // The first pass steps the most sensitive layers up; those still float or widened, with
-    // those the last pass put back to int8, are the scan's most sensitive ones.
-    let first_pass: Vec<&str> =
-        s.per_layer.iter().take(stepped + s.restored_int8.len()).map(|l| l.node.as_str()).collect();
+    // The first pass steps layers up, each among the few most sensitive not yet stepped; those
+    // still float or widened, with those the last pass put back to int8, are its steps.
+    let rank = |node: &str| s.per_layer.iter().position(|l| l.node == node).unwrap();
+    for (k, step) in s.steps.iter().enumerate() {
+        assert!(rank(&step.node) < k + 4, "step {k} {step:?} is not among the candidates");
+        assert!(step.to == "float" || step.to == "int16 weights", "{step:?}");
+    }
+    assert!(s.steps.last().unwrap().drift <= target, "{:?}", s.steps);
     let mut sent: Vec<&str> = s
         .kept_float
         .iter()
@@ -335,8 +340,9 @@ fn max_drift_keeps_the_most_sensitive_layers_float_until_the_target_is_met() {
         .map(|n| n.as_str())
         .collect();
     sent.sort();
-    let mut want = first_pass.clone();
+    let mut want: Vec<&str> = s.steps.iter().map(|st| st.node.as_str()).collect();
     want.sort();
+    want.dedup();
     assert_eq!(sent, want);
     for node in &s.restored_int8 {
         assert!(c.manifest.quantized_nodes.contains(node), "{node}");

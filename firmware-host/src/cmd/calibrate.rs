@@ -125,6 +125,12 @@ pub fn calibrate(a: CalibrateArgs) -> Result<ExitCode> {
     )?;
     let m = &calibrated.manifest;
     if let Some(r) = &m.sensitivity {
+        if r.held_out_frames.len() < 12 {
+            eprintln!(
+                "edge-depth: warning: the sensitivity scan held out only {} frames (a quarter of the images): its choice of layers may fit them and not other frames; 48 or more images make it dependable",
+                r.held_out_frames.len()
+            );
+        }
         eprintln!(
             "sensitivity scan on {} held-out frames: all int8 drifts {:.5}, {} layer(s) kept float, {} with 16-bit weights -> {:.5} ({} --max-drift {})",
             r.held_out_frames.len(),
