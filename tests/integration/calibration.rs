@@ -551,7 +551,7 @@ fn sixteen_bit_weights_run_on_the_integer_kernels_and_cut_a_layers_drift() {
         std::fs::write(&out, &c.model_bytes).unwrap();
         let s = Session::load(&out, &SessionOptions::default()).unwrap();
         if s.int8_isa.is_some() {
-            assert_eq!(s.int8.convs, 1, "{:?}", s.int8);
+            assert_eq!((s.int8.convs, s.int8.wide_weight_convs), (1, wide.len()), "{:?}", s.int8);
         }
         let total: f64 = frames
             .iter()

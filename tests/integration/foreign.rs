@@ -242,6 +242,7 @@ fn onnx_runtime_int16_weights_run_as_two_int8_planes() {
     assert!(status.success(), "quantize.py --weights int16 failed");
     let s = session::Session::load(&path, &integer()).unwrap_or_else(|e| panic!("{e}"));
     assert!(s.int8.convs >= 57, "{:?}", s.int8);
+    assert_eq!(s.int8.wide_weight_convs, s.int8.convs, "{:?}", s.int8);
     assert_eq!(s.int8.matmuls, 0, "{:?}", s.int8);
     let input = sample_input(128, 64);
     let ours = s.run_nchw(input.clone()).unwrap().inverse;

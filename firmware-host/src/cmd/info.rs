@@ -135,8 +135,12 @@ pub fn info(a: InfoArgs) -> Result<ExitCode> {
         match s.int8_isa {
             Some(isa) => writeln!(
                 out,
-                "int8 path:  {} Conv + {} MatMul on integer kernels ({}), {} bias Adds and {} Relus fused, {} Q/DQ pairs around float ops computed exactly",
+                "int8 path:  {} Conv{} + {} MatMul on integer kernels ({}), {} bias Adds and {} Relus fused, {} Q/DQ pairs around float ops computed exactly",
                 s.int8.convs,
+                match s.int8.wide_weight_convs {
+                    0 => String::new(),
+                    n => format!(" ({n} with 16-bit weights, as two int8 planes)"),
+                },
                 s.int8.matmuls,
                 isa.name(),
                 s.int8.fused_bias_adds,

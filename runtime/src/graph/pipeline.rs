@@ -22,6 +22,7 @@ pub(crate) fn lower_int8(model: Cow<'_, ModelProto>) -> Result<(ModelProto, Lowe
     let (lowered, pairs) = run_stage(Cow::Owned(lowered), rules::EXACT_QDQ)?;
     let report = LowerReport {
         convs: products.count(int8_conv::COUNT),
+        wide_weight_convs: products.count(int8_conv::WIDE_WEIGHTS),
         matmuls: products.count(int8_matmul::COUNT),
         fused_bias_adds: products.count(int8_matmul::BIAS),
         fused_relus: products.count(int8_conv::RELU),

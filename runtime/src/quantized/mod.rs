@@ -10,6 +10,9 @@ pub use edge_depth_kernels::Isa;
 #[derive(Debug, Clone, Default, serde::Serialize)]
 pub struct LowerReport {
     pub convs: usize,
+    /// Of `convs`, those with 16-bit weights (two int8 planes).
+    #[serde(default)]
+    pub wide_weight_convs: usize,
     pub matmuls: usize,
     /// Bias `Add`s folded into a MatMul's epilogue.
     pub fused_bias_adds: usize,

@@ -19,6 +19,7 @@ pub(crate) const ALL: Int8Conv = Int8Conv;
 
 pub(crate) const COUNT: &str = "int8 conv";
 pub(crate) const RELU: &str = "relu into int8 conv epilogue";
+pub(crate) const WIDE_WEIGHTS: &str = "int8 conv with 16-bit weights";
 
 impl Rule for Int8Conv {
     fn name(&self) -> &'static str {
@@ -94,12 +95,14 @@ fn lower(g: &GraphProto, ix: &GraphIndex, at: usize) -> Result<Rewrite, String> 
         input_relu: false,
         input_resize: None,
     };
+    let wide = attrs.weight.codes.is_wide();
     let node = attrs.to_node(&n.name, x, output);
-    Ok(match relu {
+    let rewrite = match relu {
         // At the Relu's place: after everything the conv reads.
         Some((ri, _)) => Rewrite::one(node, ri, vec![at, ri], COUNT).counting(RELU),
         None => Rewrite::one(node, at, vec![at], COUNT),
-    })
+    };
+    Ok(if wide { rewrite.counting(WIDE_WEIGHTS) } else { rewrite })
 }
 
 #[cfg(test)]
@@ -180,7 +183,7 @@ mod tests {
         let out = net.node_with_ints("Conv", &[&z, &grouped], &[("group", 2)]);
         let built = net.finish(&out);
         let (model, report) = lower_int8(std::borrow::Cow::Borrowed(&built.0)).unwrap();
-        assert_eq!(report.convs, 1, "{report:?}");
+        assert_eq!((report.convs, report.wide_weight_convs), (1, 1), "{report:?}");
         assert!(report.left_to_tract.iter().any(|(_, why)| why.contains("grouped")), "{report:?}");
         assert_eq!(Net::ops(&model), ["EdgeDepthInt8Conv", "EdgeDepthQuantDequant", "Conv"]);
         let g = model.graph.unwrap();
