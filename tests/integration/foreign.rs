@@ -193,29 +193,43 @@ fn peer_quantized_exports_run_on_the_integer_kernels_at_least_as_close_to_fp32()
             assert!(diff < 1e-3, "{file}: float path vs integer kernels differ by {diff}");
         }
         let Some(py) = parity_python() else { continue };
-        // ours against fp32 (ONNX Runtime on the float export)
-        let drift = onnx_runtime_parity(&py, &float, &input, &ours);
-        // ONNX Runtime's run of the file as written against fp32 (ours, 6e-7 from its own)
-        let theirs = edge_depth_tests::onnx_runtime_parity_as(
-            &py,
-            &path,
-            &input,
-            &fp32,
-            edge_depth_tests::Ort::AsWritten,
-        );
-        let mean = |r: &serde_json::Value| r["mean_abs_diff"].as_f64().unwrap();
-        eprintln!(
-            "{file}: drift from fp32, ours {} (max {}), ONNX Runtime as written {} (max {})",
-            mean(&drift),
-            drift["max_abs_diff"],
-            mean(&theirs),
-            theirs["max_abs_diff"]
-        );
         // With 16-bit pairs both runs are the float model within rounding (ours 0.000461 and
         // ONNX Runtime's 0.000461 on Zen 3): the same within 2% there.
         let slack = if file.contains(".ort16.") { 1.02 } else { 1.0 };
-        assert!(mean(&drift) <= slack * mean(&theirs), "{file}: ours {drift}, theirs {theirs}");
+        assert_at_least_as_close_as_onnx_runtime(&py, &float, &path, &input, &ours, &fp32, slack);
     }
+}
+
+/// Ours (the integer run of `path`, `ours`) against fp32 (ONNX Runtime on the float export),
+/// and ONNX Runtime's run of `path` as written against fp32 (our fp32 run, `fp32`: 6e-7 from
+/// its own): ours is at least as close, within `slack`.
+fn assert_at_least_as_close_as_onnx_runtime(
+    py: &std::path::Path,
+    float: &std::path::Path,
+    path: &std::path::Path,
+    input: &[f32],
+    ours: &[f32],
+    fp32: &[f32],
+    slack: f64,
+) {
+    let drift = onnx_runtime_parity(py, float, input, ours);
+    let theirs = edge_depth_tests::onnx_runtime_parity_as(
+        py,
+        path,
+        input,
+        fp32,
+        edge_depth_tests::Ort::AsWritten,
+    );
+    let mean = |r: &serde_json::Value| r["mean_abs_diff"].as_f64().unwrap();
+    let file = path.display();
+    eprintln!(
+        "{file}: drift from fp32, ours {} (max {}), ONNX Runtime as written {} (max {})",
+        mean(&drift),
+        drift["max_abs_diff"],
+        mean(&theirs),
+        theirs["max_abs_diff"]
+    );
+    assert!(mean(&drift) <= slack * mean(&theirs), "{file}: ours {drift}, theirs {theirs}");
 }
 
 /// ONNX Runtime's `QInt16` weights (uint8 activations), quantized here by `quantize_static`
@@ -251,21 +265,7 @@ fn onnx_runtime_int16_weights_run_as_two_int8_planes() {
         .run_nchw(input.clone())
         .unwrap()
         .inverse;
-    let drift = onnx_runtime_parity(&py, &float, &input, &ours);
-    let theirs = edge_depth_tests::onnx_runtime_parity_as(
-        &py,
-        &path,
-        &input,
-        &fp32,
-        edge_depth_tests::Ort::AsWritten,
-    );
-    let mean = |r: &serde_json::Value| r["mean_abs_diff"].as_f64().unwrap();
-    eprintln!(
-        "int16 weights: drift from fp32, ours {}, ONNX Runtime as written {}",
-        mean(&drift),
-        mean(&theirs)
-    );
-    assert!(mean(&drift) <= mean(&theirs), "ours {drift}, theirs {theirs}");
+    assert_at_least_as_close_as_onnx_runtime(&py, &float, &path, &input, &ours, &fp32, 1.0);
 }
 
 /// A QDQ file none of whose products the int8 rules take (a float weight, as ONNX Runtime
