@@ -58,7 +58,7 @@ pub(crate) const AVX2_VNNI_ROWS: usize = 4;
 /// i32 lanes per vector of the kernel that runs for `isa` (the reference uses the AVX-512 plan).
 fn pixel_lanes(isa: Isa) -> usize {
     match isa {
-        Isa::NeonDotprod => 4,
+        Isa::NeonDotprod | Isa::Neon => 4,
         Isa::Avx2Vnni | Isa::Avx2 => 8,
         Isa::Amx | Isa::Avx512Vnni | Isa::Portable => 16,
     }
@@ -208,6 +208,9 @@ pub struct QConv2d {
     pub(crate) stores: Vec<(u16, u32)>,
     /// max(0, y) in the epilogue (a fused Relu).
     pub(crate) relu: bool,
+    /// No weight code is -128, so two products of signed codes fit one i16 lane: what the `neon`
+    /// family's widening products need to pair k-groups (see `neon::widening`).
+    pub(crate) pairs_fit_i16: bool,
     /// The blocked input of the last call, reused by the next one.
     pub(crate) blocked: SharedScratch,
     /// A bilinear up-sample that produced the input, done row by row while blocking it (the
@@ -252,6 +255,7 @@ impl QConv2d {
             .map(|w| w.iter().map(|&v| v as i32).sum::<i32>() * act.kernel_zero_point(isa))
             .collect();
         let packing = pack_weights(&geo, &weights, isa);
+        let pairs_fit_i16 = !weights.contains(&i8::MIN);
         if isa == Isa::Amx {
             // The epilogue loads 16 channels at a time.
             let padded = co.div_ceil(AMX_TILE) * AMX_TILE;
@@ -286,6 +290,7 @@ impl QConv2d {
             act,
             isa,
             relu: false,
+            pairs_fit_i16,
             blocked: SharedScratch::default(),
             input_resize: None,
         })
@@ -370,6 +375,10 @@ impl QConv2d {
                 self.tile
             ),
             Isa::NeonDotprod => format!("neon_dotprod_i8_conv_{MR}x{}_{path}{suffix}", self.tile),
+            Isa::Neon => {
+                let unpaired = if self.pairs_fit_i16 { "" } else { "_unpaired" };
+                format!("neon_i8_conv_{MR}x{}_{path}{suffix}{unpaired}", self.tile)
+            }
             Isa::Portable => format!("portable_i8_conv{suffix}"),
         }
     }
@@ -422,7 +431,7 @@ impl QConv2d {
     /// code (the sums combine as 256 x high + low; the 128 x weight sum is in the correction,
     /// as for 8-bit codes). One plane otherwise.
     pub(crate) fn byte_planes(&self) -> usize {
-        if self.isa == Isa::NeonDotprod && self.act.is_wide() {
+        if self.isa.is_neon() && self.act.is_wide() {
             2
         } else {
             1
@@ -459,7 +468,11 @@ impl QConv2d {
             }),
             #[cfg(target_arch = "aarch64")]
             Isa::NeonDotprod => self.split_tiles(output, threads, (8, 1), |t, out| unsafe {
-                self.tiles_neon(blocked, t, out)
+                self.tiles_neon_dotprod(blocked, t, out)
+            }),
+            #[cfg(target_arch = "aarch64")]
+            Isa::Neon => self.split_tiles(output, threads, (8, 1), |t, out| unsafe {
+                self.tiles_neon_widening(blocked, t, out)
             }),
             _ => self.run_reference(input, output),
         }
@@ -664,7 +677,7 @@ impl QConv2d {
                     continue;
                 }
                 #[cfg(target_arch = "aarch64")]
-                if self.isa == Isa::NeonDotprod && self.act.is_wide() {
+                if self.isa.is_neon() && self.act.is_wide() {
                     // SAFETY: as above, in both planes (the low one `plane_bytes` further).
                     unsafe {
                         crate::neon::quantize_interleave4_planes(
@@ -677,7 +690,7 @@ impl QConv2d {
                     continue;
                 }
                 #[cfg(target_arch = "aarch64")]
-                if self.isa == Isa::NeonDotprod {
+                if self.isa.is_neon() {
                     // SAFETY: as above; NEON is baseline on aarch64.
                     unsafe {
                         crate::neon::quantize_interleave4_signed(
@@ -811,10 +824,10 @@ fn check_geometry(geo: &Conv2dGeometry, weight_len: usize) -> Result<(usize, usi
 fn family_for(isa: Isa, geo: &Conv2dGeometry, act: &ActivationQuant) -> Isa {
     if act.is_wide() {
         // 16-bit codes: the word kernel of AVX2 (present on every x86 family) multiplies them
-        // as it does widened bytes; NEON dotprod as two byte planes; elsewhere the reference.
+        // as it does widened bytes; NEON as two byte planes; elsewhere the reference.
         return if isa.is_fast() && cfg!(target_arch = "x86_64") && Isa::Avx2.is_supported() {
             Isa::Avx2
-        } else if isa == Isa::NeonDotprod {
+        } else if isa.is_neon() {
             isa
         } else {
             Isa::Portable

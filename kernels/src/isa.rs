@@ -21,6 +21,10 @@ pub enum Isa {
     Avx2,
     /// aarch64 NEON with FEAT_DotProd: `sdot` on 128-bit registers (Cortex-A55/A75 and later).
     NeonDotprod,
+    /// aarch64 NEON without FEAT_DotProd (Cortex-A53/A72/A73: Raspberry Pi 3 and 4): the dotprod
+    /// family's layouts with each `sdot` done exactly by widening multiplies (`smull`/`smlal`,
+    /// `sadalp`), 32 multiply-adds per 6 instructions.
+    Neon,
     /// Scalar Rust: exact, slow; the reference and the fallback on other CPUs.
     Portable,
 }
@@ -54,8 +58,15 @@ pub const KERNELS_VAR: &str = "EDGE_DEPTH_KERNELS";
 
 impl Isa {
     /// Every family, fastest first.
-    pub const ALL: [Isa; 6] =
-        [Isa::Amx, Isa::Avx512Vnni, Isa::Avx2Vnni, Isa::Avx2, Isa::NeonDotprod, Isa::Portable];
+    pub const ALL: [Isa; 7] = [
+        Isa::Amx,
+        Isa::Avx512Vnni,
+        Isa::Avx2Vnni,
+        Isa::Avx2,
+        Isa::NeonDotprod,
+        Isa::Neon,
+        Isa::Portable,
+    ];
 
     /// The best family this CPU supports, whatever the environment says.
     pub fn best() -> Isa {
@@ -116,6 +127,9 @@ impl Isa {
             }
             #[cfg(target_arch = "aarch64")]
             Isa::NeonDotprod => std::arch::is_aarch64_feature_detected!("dotprod"),
+            // Baseline on aarch64.
+            #[cfg(target_arch = "aarch64")]
+            Isa::Neon => true,
             #[allow(unreachable_patterns)]
             _ => false,
         }
@@ -124,6 +138,12 @@ impl Isa {
     /// True when the integer path is faster than running the QDQ graph in float.
     pub fn is_fast(self) -> bool {
         self != Isa::Portable
+    }
+
+    /// One of the two aarch64 NEON families: the same layouts (signed codes, 4-lane vectors),
+    /// different products.
+    pub(crate) fn is_neon(self) -> bool {
+        matches!(self, Isa::NeonDotprod | Isa::Neon)
     }
 
     /// The float kernels' vector width in this family.
@@ -147,7 +167,7 @@ impl Isa {
             #[cfg(target_arch = "x86_64")]
             Isa::Avx2Vnni | Isa::Avx2 => crate::avx2::MATMUL_EPILOGUE,
             #[cfg(target_arch = "aarch64")]
-            Isa::NeonDotprod => crate::neon::MATMUL_EPILOGUE,
+            Isa::NeonDotprod | Isa::Neon => crate::neon::MATMUL_EPILOGUE,
             _ => crate::portable::MATMUL_EPILOGUE,
         }
     }
@@ -159,6 +179,7 @@ impl Isa {
             Isa::Avx2Vnni => "avx2-vnni",
             Isa::Avx2 => "avx2",
             Isa::NeonDotprod => "neon-dotprod",
+            Isa::Neon => "neon",
             Isa::Portable => "portable",
         }
     }

@@ -14,11 +14,12 @@
 //! `amx::attention`), bilinear resize, group and layer norm ([`norm`]), the exact GELU of an
 //! MLP's epilogue ([`gelu`]) and a few-output 1x1 convolution ([`pointwise`]).
 //!
-//! Five families share one data layout plan, each in its own folder with its primitives, its
+//! Five folders of kernels share one data layout plan, each with its primitives, its
 //! convolution tiles, its matrix-product panels and its attention block: `amx` (`tdpbusd`),
 //! `avx512` (`vpdpbusd`, u8 x s8 -> i32, 64 multiply-adds per instruction), `avx2` (`vpdpbusd`
 //! on ymm with AVX-VNNI; without it 16-bit words and `vpmaddwd`, exact), `neon` (FEAT_DotProd
-//! `sdot`, s8 x s8 -> i32) and `portable` (scalar, the oracle of the tests). The blocking,
+//! `sdot`, s8 x s8 -> i32; without it the same layouts on widening multiplies, exact) and
+//! `portable` (scalar, the oracle of the tests). The blocking,
 //! packing and epilogue plans they share are written once in [`conv`] and [`linear`]; what each
 //! family's epilogue fuses is data ([`isa::Epilogue`]). All produce bit-identical results: the
 //! same i32 accumulators, the same fused epilogue. The family is chosen once per session

@@ -49,7 +49,7 @@ pub const AMX_BLOCK: usize = 32;
 fn packing(isa: Isa) -> (usize, usize) {
     match isa {
         #[cfg(target_arch = "aarch64")]
-        Isa::NeonDotprod => (crate::neon::LINEAR_NR, crate::neon::LINEAR_K_ALIGN),
+        Isa::NeonDotprod | Isa::Neon => (crate::neon::LINEAR_NR, crate::neon::LINEAR_K_ALIGN),
         // Two 16-column B tiles; K in whole 64-byte tile rows.
         Isa::Amx => (AMX_BLOCK, crate::amx::ROW_BYTES),
         Isa::Avx2Vnni => (AVX2_NR, 4),
@@ -103,6 +103,8 @@ pub struct QLinear {
     pub(crate) gelu: bool,
     /// The quantized rows of the last call, reused by the next one.
     pub(crate) rows: SharedScratch,
+    /// No weight code is -128 (see `QConv2d::pairs_fit_i16`).
+    pub(crate) pairs_fit_i16: bool,
     /// A layer norm of each input row, done while the row is quantized (a transformer's
     /// `fc1(norm2(x))`: the normalised tensor is never written).
     pub(crate) input_norm: Option<LayerNorm>,
@@ -206,6 +208,7 @@ impl QLinear {
                 }
             }
         }
+        let pairs_fit_i16 = !weights.contains(&i8::MIN);
         let zero_point = act.kernel_zero_point(isa);
         for c in corrections.iter_mut() {
             *c *= zero_point;
@@ -231,6 +234,7 @@ impl QLinear {
             bias,
             gelu: false,
             rows: SharedScratch::default(),
+            pairs_fit_i16,
             input_norm: None,
         })
     }
@@ -265,6 +269,10 @@ impl QLinear {
             Isa::Avx2Vnni => format!("avx2vnni_i8_matmul_{AVX2_VNNI_MR}x{AVX2_NR}"),
             Isa::Avx2 => format!("avx2_i8_matmul_{AVX2_WORDS_MR}x{AVX2_WORDS_NR}"),
             Isa::NeonDotprod => format!("neon_dotprod_i8_matmul_4x{}", self.nr),
+            Isa::Neon => {
+                let unpaired = if self.pairs_fit_i16 { "" } else { "_unpaired" };
+                format!("neon_i8_matmul_4x{}{unpaired}", self.nr)
+            }
             Isa::Portable => "portable_i8_matmul".into(),
         }
     }
@@ -347,9 +355,13 @@ impl QLinear {
             #[cfg(target_arch = "aarch64")]
             Isa::NeonDotprod => {
                 self.for_each_item(m, crate::neon::LINEAR_MR, threads, |p, b| unsafe {
-                    self.panel_neon(rows, m, p, b, dst)
+                    self.panel_neon_dotprod(rows, m, p, b, dst)
                 })
             }
+            #[cfg(target_arch = "aarch64")]
+            Isa::Neon => self.for_each_item(m, crate::neon::LINEAR_MR, threads, |p, b| unsafe {
+                self.panel_neon_widening(rows, m, p, b, dst)
+            }),
             _ => {
                 self.run_reference(x, m, out);
                 add_in_place(out, residual);

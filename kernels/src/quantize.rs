@@ -123,7 +123,7 @@ impl ActivationQuant {
 /// signed x signed `sdot`, 0 for `vpdpbusd` and the reference.
 fn code_offset(isa: crate::Isa) -> u8 {
     match isa {
-        crate::Isa::NeonDotprod => 0x80,
+        crate::Isa::NeonDotprod | crate::Isa::Neon => 0x80,
         _ => 0,
     }
 }
@@ -145,7 +145,7 @@ pub fn quantize_slice(q: &ActivationQuant, src: &[f32], dst: &mut [u8], isa: cra
         return;
     }
     #[cfg(target_arch = "aarch64")]
-    if isa == crate::Isa::NeonDotprod {
+    if isa.is_neon() {
         // SAFETY: NEON is baseline on aarch64.
         unsafe { crate::neon::quantize_slice_signed(q, src, dst) };
         return;
@@ -185,7 +185,7 @@ impl FakeQuant {
         }
         // Codes in the reference domain: the vector quantizers of x86 write plain u8 codes, and
         // the scalar one is used elsewhere (NEON's are offset for sdot).
-        let isa = if self.isa == crate::Isa::NeonDotprod { crate::Isa::Portable } else { self.isa };
+        let isa = if self.isa.is_neon() { crate::Isa::Portable } else { self.isa };
         let (q, n) = (self.quant, x.len());
         let dst = crate::parallel::SharedMut(y.as_mut_ptr());
         if q.is_wide() {

@@ -1,9 +1,9 @@
 //! The vector kernels against the scalar reference (bit-exact: both accumulate exactly in i32
 //! and end in one fused multiply-add), and the reference against the float definition of QDQ.
 //! Every vector family this CPU has is checked: AMX-INT8, AVX-512 VNNI, AVX2 with AVX-VNNI and
-//! AVX2 with the emulated dot step (both run on a VNNI CPU) on x86_64, NEON
-//! dotprod on aarch64 (scripts/cross-check runs these tests under qemu with and without
-//! dotprod). Set `EDGE_DEPTH_EXPECT_ISA=<name>` to make a run fail when another kernel would be
+//! AVX2 with the emulated dot step (both run on a VNNI CPU) on x86_64, NEON with dotprod and
+//! without it (widening multiplies; both run on a dotprod CPU) on aarch64 (scripts/cross-check
+//! runs these tests under qemu with and without dotprod). Set `EDGE_DEPTH_EXPECT_ISA=<name>` to make a run fail when another kernel would be
 //! the detected one.
 
 use edge_depth_kernels::{ActivationQuant, Conv2dGeometry, Isa, QConv2d, QLinear};
@@ -174,7 +174,7 @@ fn the_detected_kernel_is_the_expected_one() {
     #[cfg(target_arch = "aarch64")]
     if std::env::var_os("EDGE_DEPTH_KERNELS").is_none() {
         let dotprod = std::arch::is_aarch64_feature_detected!("dotprod");
-        assert_eq!(isa, if dotprod { Isa::NeonDotprod } else { Isa::Portable });
+        assert_eq!(isa, if dotprod { Isa::NeonDotprod } else { Isa::Neon });
     }
 }
 
@@ -253,7 +253,7 @@ fn vector_quantization_gives_the_codes_of_the_definition() {
             ]);
             let mut codes = vec![0u8; src.len()];
             edge_depth_kernels::quantize::quantize_slice(&q, &src, &mut codes, isa);
-            let flip = if isa == Isa::NeonDotprod { 0x80 } else { 0 };
+            let flip = if matches!(isa, Isa::NeonDotprod | Isa::Neon) { 0x80 } else { 0 };
             for (x, &c) in src.iter().zip(&codes) {
                 assert_eq!(
                     c ^ flip,
@@ -349,7 +349,7 @@ fn sixteen_bit_convolutions_match_the_reference() {
             let conv = QConv2d::new(g.clone(), q, vec![1; n], &[0.1], None, isa).unwrap();
             let name = conv.kernel_name();
             // x86: AVX2's word kernel under every family; aarch64: NEON's byte planes.
-            let family = if cfg!(target_arch = "x86_64") { "avx2_i8_conv" } else { "neon_dotprod" };
+            let family = if cfg!(target_arch = "x86_64") { "avx2_i8_conv" } else { "neon" };
             assert!(name.starts_with(family) && name.contains("_a16"), "{isa:?}: {name}");
         }
     }
@@ -705,6 +705,75 @@ fn matrix_products_with_gelu_match_the_reference() {
     }
 }
 
+/// The products' extremes: weights at -128 (the high byte plane of 16-bit weights reaches it,
+/// and foreign files may) or at -127, against activations saturated at both ends. Two
+/// (-128) x (-128) products overflow an i16 lane, so NEON without dotprod must not pair
+/// k-groups there (`_unpaired`), while -127 lets it; every family gives the reference's
+/// result, and the reference the definition's.
+#[test]
+fn extreme_codes_give_the_reference_on_every_family() {
+    let mut rng = ChaCha8Rng::seed_from_u64(23);
+    let q = ActivationQuant::int8(0.05, 0);
+    for lowest in [i8::MIN, -127] {
+        let weights_near = |rng: &mut ChaCha8Rng, n: usize| -> Vec<i8> {
+            (0..n).map(|i| if i % 5 == 4 { rng.gen_range(-128..=127) } else { lowest }).collect()
+        };
+        let saturated = |rng: &mut ChaCha8Rng, n: usize| -> Vec<f32> {
+            (0..n)
+                .map(|i| match i % 7 {
+                    0..=3 => -1e6,
+                    4 => 1e6,
+                    5 => 0.0,
+                    _ => rng.gen_range(-8.0..8.0),
+                })
+                .collect()
+        };
+        let paired = if lowest == i8::MIN { "_unpaired" } else { "" };
+        // 3 x 3 over 12 channels: 27 k-groups, pairs across channel groups and one left over.
+        let g = geo(12, 9, 7, 15, [3, 3], [1, 1], [1, 1], [1; 4]);
+        let (ho, wo) = g.output().unwrap();
+        let x = saturated(&mut rng, 12 * 7 * 15);
+        let w = weights_near(&mut rng, 9 * 12 * 9);
+        let ws = [0.001f32];
+        let b: Vec<f32> = (0..9).map(|i| i as f32 * 0.5).collect();
+        let reference =
+            QConv2d::new(g.clone(), q, w.clone(), &ws, Some(&b), Isa::Portable).unwrap();
+        let mut expected = vec![0f32; 9 * ho * wo];
+        reference.run(&x, &mut expected, 1).unwrap();
+        let exact = conv_qdq_f64(&g, &q, &x, &w, &[0.001; 9], &b);
+        for (&e, &d) in expected.iter().zip(&exact) {
+            assert!((e as f64 - d).abs() <= 1e-4 * d.abs().max(1.0), "reference {e} vs {d}");
+        }
+        for isa in fast_isas() {
+            let conv = QConv2d::new(g.clone(), q, w.clone(), &ws, Some(&b), isa).unwrap();
+            let mut got = vec![f32::NAN; expected.len()];
+            conv.run(&x, &mut got, 1).unwrap();
+            let name = conv.kernel_name();
+            assert!(got.iter().zip(&expected).all(|(a, e)| a.to_bits() == e.to_bits()), "{name}");
+            if isa == Isa::Neon {
+                assert!(name.starts_with("neon_i8_conv") && name.ends_with(paired), "{name}");
+            }
+        }
+        // A matrix product: K 48 (12 k-groups of 4), 20 columns (a partial second panel).
+        let (m, k, n) = (5, 48, 20);
+        let x = saturated(&mut rng, m * k);
+        let w = weights_near(&mut rng, k * n);
+        let reference = QLinear::new(k, n, q, w.clone(), &ws, None, Isa::Portable).unwrap();
+        let mut expected = vec![0f32; m * n];
+        reference.run(&x, m, &mut expected, 1).unwrap();
+        for isa in fast_isas() {
+            let linear = QLinear::new(k, n, q, w.clone(), &ws, None, isa).unwrap();
+            let mut got = vec![f32::NAN; m * n];
+            linear.run(&x, m, &mut got, 1).unwrap();
+            let name = linear.kernel_name();
+            assert!(got.iter().zip(&expected).all(|(a, e)| a.to_bits() == e.to_bits()), "{name}");
+            if isa == Isa::Neon {
+                assert!(name.starts_with("neon_i8_matmul") && name.ends_with(paired), "{name}");
+            }
+        }
+    }
+}
+
 /// Which fusions each family's matrix-product epilogue does itself is stated as data, shown in
 /// the kernel's name (`_gelu` in the epilogue, `_then_gelu` as a pass), and the same result
 /// either way: GELU and the residual, fused or not, against the reference's passes.
@@ -715,7 +784,7 @@ fn each_familys_epilogue_is_stated_named_and_gives_the_reference() {
         Isa::Amx | Isa::Avx512Vnni | Isa::Avx2Vnni | Isa::Avx2 => {
             Epilogue { gelu: true, residual: true }
         }
-        Isa::NeonDotprod | Isa::Portable => Epilogue { gelu: false, residual: false },
+        Isa::NeonDotprod | Isa::Neon | Isa::Portable => Epilogue { gelu: false, residual: false },
     };
     let mut rng = ChaCha8Rng::seed_from_u64(41);
     let q = ActivationQuant::uint8(0.03, 100);

@@ -1,24 +1,50 @@
-//! The NEON dotprod convolution tiles: 8 channels x 12 pixels, `sdot` on signed codes, tiles
-//! in groups of 4 per block of weights.
+//! The NEON convolution tiles: 8 channels x 12 pixels on signed codes, by `sdot` (`neon-dotprod`)
+//! or widening multiplies (`neon`), tiles in groups of 4 per block of weights.
+
+use std::arch::aarch64::*;
 
 use crate::conv::{Panels, QConv2d, MR, NEON_TILE_GROUP, NV};
+use crate::neon::{
+    conv_accumulate, conv_accumulate_planes, dequantize, relu, store_selected, KGroups, Products,
+    Sdot, Widening,
+};
 use crate::parallel::SharedMut;
 
 impl QConv2d {
     /// A group of tiles at a time: every block of output channels runs over the whole group
     /// before the next block, so its weights stay in L1 across the group.
-    #[cfg(target_arch = "aarch64")]
     #[target_feature(enable = "neon,dotprod")]
-    pub(crate) unsafe fn tiles_neon(
+    pub(crate) unsafe fn tiles_neon_dotprod(
         &self,
         blocked: &[u8],
         tiles: std::ops::Range<usize>,
         out: SharedMut,
     ) {
-        use crate::neon::{
-            conv_accumulate, conv_accumulate_planes, dequantize, relu, store_selected,
-        };
-        use std::arch::aarch64::*;
+        self.tiles_neon::<Sdot>(blocked, tiles, out)
+    }
+
+    /// The same tiles without FEAT_DotProd.
+    #[target_feature(enable = "neon")]
+    pub(crate) unsafe fn tiles_neon_widening(
+        &self,
+        blocked: &[u8],
+        tiles: std::ops::Range<usize>,
+        out: SharedMut,
+    ) {
+        if self.pairs_fit_i16 {
+            self.tiles_neon::<Widening<true>>(blocked, tiles, out)
+        } else {
+            self.tiles_neon::<Widening<false>>(blocked, tiles, out)
+        }
+    }
+
+    #[inline(always)]
+    unsafe fn tiles_neon<P: Products>(
+        &self,
+        blocked: &[u8],
+        tiles: std::ops::Range<usize>,
+        out: SharedMut,
+    ) {
         let co = self.geo.out_channels;
         let (ho, wo) = self.out_hw;
         let out_plane = ho * wo;
@@ -33,6 +59,19 @@ impl QConv2d {
         };
         let gathered = NEON_TILE_GROUP * panel_words;
         let gather_tap_zero = [0usize];
+        // The k-groups as byte offsets from a panel, for products that walk them in pairs.
+        let mut offsets = Vec::new();
+        if P::WALKS_OFFSETS {
+            match self.panels {
+                Panels::Direct => {
+                    let stride = self.plane_words * 4;
+                    for g in 0..self.channel_groups {
+                        offsets.extend(self.tap_bytes.iter().map(|&t| g * stride + t));
+                    }
+                }
+                Panels::Gather { .. } => offsets.extend((0..kgroups).map(|kg| kg * self.tile * 4)),
+            }
+        }
         let (corrections, scales, biases) =
             (&self.corrections[..co], &self.scales[..co], &self.bias[..co]);
         let mut start = tiles.start;
@@ -72,11 +111,14 @@ impl QConv2d {
                             4 * gathered,
                         ),
                     };
+                    let channels = (co - block * MR).min(MR);
+                    let kg =
+                        KGroups { groups, group_stride: stride, taps, offsets: &offsets, channels };
                     let acc = if planes == 2 {
                         let both = [panel, panel.add(next_plane)];
-                        conv_accumulate_planes(groups, stride, taps, both, weights)
+                        conv_accumulate_planes::<P>(&kg, both, weights)
                     } else {
-                        conv_accumulate(groups, stride, taps, panel, weights)
+                        conv_accumulate::<P>(&kg, panel, weights)
                     };
                     // Sliced once per tile: the loops below then carry no bounds checks.
                     let stores = &self.stores[tile * NV..][..NV];

@@ -1,14 +1,17 @@
-//! The NEON dotprod matrix-product panels: 4 rows x 16 columns.
+//! The NEON matrix-product panels: 4 rows x 16 columns, by `sdot` (`neon-dotprod`) or widening
+//! multiplies (`neon`).
+
+use std::arch::aarch64::*;
 
 use crate::linear::QLinear;
+use crate::neon::{dequantize, store_selected, Products, Sdot, Widening, LANES, LINEAR_MR};
 use crate::parallel::SharedMut;
 
 impl QLinear {
     /// One panel of 16 columns over a run of 4-row blocks; the panel's weights (K x 16 bytes)
     /// stay in cache across the blocks.
-    #[cfg(target_arch = "aarch64")]
     #[target_feature(enable = "neon,dotprod")]
-    pub(crate) unsafe fn panel_neon(
+    pub(crate) unsafe fn panel_neon_dotprod(
         &self,
         rows: &[u8],
         m: usize,
@@ -16,8 +19,35 @@ impl QLinear {
         blocks: std::ops::Range<usize>,
         out: SharedMut,
     ) {
-        use crate::neon::{dequantize, linear_accumulate, store_selected, LANES, LINEAR_MR};
-        use std::arch::aarch64::*;
+        self.panel_neon::<Sdot>(rows, m, panel, blocks, out)
+    }
+
+    /// The same panel without FEAT_DotProd.
+    #[target_feature(enable = "neon")]
+    pub(crate) unsafe fn panel_neon_widening(
+        &self,
+        rows: &[u8],
+        m: usize,
+        panel: usize,
+        blocks: std::ops::Range<usize>,
+        out: SharedMut,
+    ) {
+        if self.pairs_fit_i16 {
+            self.panel_neon::<Widening<true>>(rows, m, panel, blocks, out)
+        } else {
+            self.panel_neon::<Widening<false>>(rows, m, panel, blocks, out)
+        }
+    }
+
+    #[inline(always)]
+    unsafe fn panel_neon<P: Products>(
+        &self,
+        rows: &[u8],
+        m: usize,
+        panel: usize,
+        blocks: std::ops::Range<usize>,
+        out: SharedMut,
+    ) {
         let kgroups = self.kp / 4;
         let weights = self.packed.as_ptr().add(panel * kgroups * self.nr * 4);
         let col0 = panel * self.nr;
@@ -28,7 +58,7 @@ impl QLinear {
             // Rows past the end re-read the last row; their results are not stored.
             let row_ptrs: [*const u8; LINEAR_MR] =
                 std::array::from_fn(|r| rows.as_ptr().add((m0 + r.min(valid_rows - 1)) * self.kp));
-            let acc = linear_accumulate(kgroups, weights, &row_ptrs);
+            let acc = P::linear(kgroups, weights, &row_ptrs);
             for (r, acc_row) in acc.iter().enumerate().take(valid_rows) {
                 let dst = out.0.add((m0 + r) * self.n + col0);
                 for (v, &a) in acc_row.iter().enumerate() {

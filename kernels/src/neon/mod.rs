@@ -1,7 +1,8 @@
-//! aarch64 NEON + FEAT_DotProd primitives: the register-blocked `sdot` accumulations of the
-//! convolution (8 channels x 12 pixels) and of the matrix product (4 rows x 16 columns), the
-//! fused dequantising epilogue and activation quantization to signed codes. Callers check the
-//! ISA first.
+//! aarch64 NEON primitives of two families, `neon-dotprod` and `neon` (without FEAT_DotProd):
+//! the register-blocked accumulations of the convolution (8 channels x 12 pixels) and of the
+//! matrix product (4 rows x 16 columns), by `sdot` or by widening multiplies (`widening`), the
+//! fused dequantising epilogue and activation quantization to signed codes, shared by both.
+//! Callers check the ISA first.
 //!
 //! `sdot vd.4s, vn.16b, vm.4b[l]` adds to i32 lane i of vd the dot product of bytes 4i..4i+3 of
 //! vn with bytes 4l..4l+3 of vm: vn carries four 4-byte groups of one operand, vm[l] broadcasts
@@ -16,6 +17,7 @@ pub(crate) const MATMUL_EPILOGUE: crate::isa::Epilogue =
 pub(crate) mod attention;
 mod conv;
 mod linear;
+mod widening;
 
 use std::arch::aarch64::*;
 use std::arch::asm;
@@ -54,46 +56,133 @@ unsafe fn sdot_lane<const L: i32>(acc: int32x4_t, a: int8x16_t, b: int8x16_t) ->
     acc
 }
 
-/// `acc[m][v] += dot4(channel m's weights, pixel vector v)` over every k-group.
-///
-/// k-groups are (group g, tap t) in that order. The activation operand of (g, t) is the three
-/// 16-byte vectors at `panel + g * group_stride + taps[t]` (4 pixels x 4 channels each); the
-/// weights are 32 bytes per k-group (8 channels x 4 bytes), consecutive from `weights`.
-#[inline]
-#[target_feature(enable = "neon,dotprod")]
-pub unsafe fn conv_accumulate(
-    groups: usize,
-    group_stride: usize,
-    taps: &[usize],
+/// How a NEON kernel forms its exact i32 sums: [`Sdot`] (FEAT_DotProd) or [`Widening`]
+/// multiplies without it. The tiles and panels are generic over it; each entry point enables
+/// the target features of its choice.
+pub(crate) trait Products {
+    /// Whether `conv_onto` walks [`KGroups::offsets`] (built per call only then).
+    const WALKS_OFFSETS: bool;
+
+    /// `acc[m][v] += dot4(channel m's weights, pixel vector v)` over every k-group, for the
+    /// channels m below `kgroups.channels` at least.
+    ///
+    /// k-groups are (group g, tap t) in that order. The activation operand of (g, t) is the
+    /// three 16-byte vectors at `panel + g * group_stride + taps[t]` (4 pixels x 4 channels
+    /// each); the weights are 32 bytes per k-group (8 channels x 4 bytes), consecutive from
+    /// `weights`.
+    unsafe fn conv_onto(
+        acc: [[int32x4_t; CONV_NV]; CONV_MR],
+        kgroups: &KGroups,
+        panel: *const u8,
+        weights: *const u8,
+    ) -> [[int32x4_t; CONV_NV]; CONV_MR];
+
+    /// `acc[r][v] = dot4(row r's k-group, columns 4v..4v+3)` summed over `kgroups` k-groups (a
+    /// multiple of 4). Each row's 16-byte load holds 4 consecutive k-groups; the weights are
+    /// 64 bytes per k-group (16 columns x 4 bytes), consecutive from `weights`.
+    unsafe fn linear(
+        kgroups: usize,
+        weights: *const u8,
+        rows: &[*const u8; LINEAR_MR],
+    ) -> [[int32x4_t; LINEAR_NV]; LINEAR_MR];
+}
+
+/// Where a convolution tile's k-groups are, and which of its block's channels exist.
+pub(crate) struct KGroups<'a> {
+    pub groups: usize,
+    pub group_stride: usize,
+    pub taps: &'a [usize],
+    /// The same k-groups as byte offsets from the panel, in order (`groups x taps` of them;
+    /// empty unless the products walk them).
+    pub offsets: &'a [usize],
+    /// Output channels of the block that exist: the last block may have fewer than 8.
+    pub channels: usize,
+}
+
+/// `sdot`: 16 multiply-adds per instruction (needs `dotprod` enabled in the caller).
+pub(crate) struct Sdot;
+
+/// `smull`/`smlal` + `sadalp` on baseline NEON; `PAIRS` when no weight code is -128 (see
+/// `widening`).
+pub(crate) struct Widening<const PAIRS: bool>;
+
+impl Products for Sdot {
+    const WALKS_OFFSETS: bool = false;
+
+    #[inline(always)]
+    unsafe fn conv_onto(
+        acc: [[int32x4_t; CONV_NV]; CONV_MR],
+        kgroups: &KGroups,
+        panel: *const u8,
+        weights: *const u8,
+    ) -> [[int32x4_t; CONV_NV]; CONV_MR] {
+        let KGroups { groups, group_stride, taps, .. } = *kgroups;
+        conv_accumulate_onto(acc, groups, group_stride, taps, panel, weights)
+    }
+
+    #[inline(always)]
+    unsafe fn linear(
+        kgroups: usize,
+        weights: *const u8,
+        rows: &[*const u8; LINEAR_MR],
+    ) -> [[int32x4_t; LINEAR_NV]; LINEAR_MR] {
+        linear_accumulate(kgroups, weights, rows)
+    }
+}
+
+impl<const PAIRS: bool> Products for Widening<PAIRS> {
+    const WALKS_OFFSETS: bool = true;
+
+    #[inline(always)]
+    unsafe fn conv_onto(
+        acc: [[int32x4_t; CONV_NV]; CONV_MR],
+        kgroups: &KGroups,
+        panel: *const u8,
+        weights: *const u8,
+    ) -> [[int32x4_t; CONV_NV]; CONV_MR] {
+        widening::conv_accumulate_onto::<PAIRS>(acc, kgroups, panel, weights)
+    }
+
+    #[inline(always)]
+    unsafe fn linear(
+        kgroups: usize,
+        weights: *const u8,
+        rows: &[*const u8; LINEAR_MR],
+    ) -> [[int32x4_t; LINEAR_NV]; LINEAR_MR] {
+        widening::linear_accumulate::<PAIRS>(kgroups, weights, rows)
+    }
+}
+
+/// The convolution's sums over one panel (see [`Products::conv_onto`]).
+#[inline(always)]
+pub(crate) unsafe fn conv_accumulate<P: Products>(
+    kgroups: &KGroups,
     panel: *const u8,
     weights: *const u8,
 ) -> [[int32x4_t; CONV_NV]; CONV_MR] {
     let zero = [[vdupq_n_s32(0); CONV_NV]; CONV_MR];
-    conv_accumulate_onto(zero, groups, group_stride, taps, panel, weights)
+    P::conv_onto(zero, kgroups, panel, weights)
 }
 
 /// A 16-bit input's two byte planes (see `QConv2d::byte_planes`): 256 x the sums over the high
 /// bytes plus those over the low bytes, in wrapping i32 arithmetic (exact once the correction
 /// is subtracted: the true sum is within the bound checked at construction).
-#[inline]
-#[target_feature(enable = "neon,dotprod")]
-pub unsafe fn conv_accumulate_planes(
-    groups: usize,
-    group_stride: usize,
-    taps: &[usize],
+#[inline(always)]
+pub(crate) unsafe fn conv_accumulate_planes<P: Products>(
+    kgroups: &KGroups,
     [high, low]: [*const u8; 2],
     weights: *const u8,
 ) -> [[int32x4_t; CONV_NV]; CONV_MR] {
-    let mut acc = conv_accumulate(groups, group_stride, taps, high, weights);
+    let mut acc = conv_accumulate::<P>(kgroups, high, weights);
     for row in acc.iter_mut() {
         for a in row.iter_mut() {
             *a = vshlq_n_s32::<8>(*a);
         }
     }
-    conv_accumulate_onto(acc, groups, group_stride, taps, low, weights)
+    P::conv_onto(acc, kgroups, low, weights)
 }
 
-/// `conv_accumulate` added to the sums `acc`.
+/// `sdot` sums added to `acc` (see [`Products::conv_onto`]).
 #[inline(always)]
 unsafe fn conv_accumulate_onto(
     mut acc: [[int32x4_t; CONV_NV]; CONV_MR],
@@ -126,12 +215,10 @@ unsafe fn conv_accumulate_onto(
     acc
 }
 
-/// `acc[r][v] += dot4(row r's k-group, columns 4v..4v+3)` over `kgroups` k-groups (a multiple
-/// of 4). Each row's 16-byte load holds 4 consecutive k-groups, used lane by lane; the weights
-/// are 64 bytes per k-group (16 columns x 4 bytes), consecutive from `weights`.
-#[inline]
-#[target_feature(enable = "neon,dotprod")]
-pub unsafe fn linear_accumulate(
+/// `sdot` sums of the matrix product (see [`Products::linear`]); each row register's 4
+/// k-groups are used lane by lane.
+#[inline(always)]
+unsafe fn linear_accumulate(
     kgroups: usize,
     weights: *const u8,
     rows: &[*const u8; LINEAR_MR],
