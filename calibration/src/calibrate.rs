@@ -375,14 +375,32 @@ pub fn calibrate(
             .into_iter()
             .map(|(tensor, nodes)| crate::manifest::WideActivation { tensor, nodes })
             .collect(),
-        weight_scheme: match the_plan.targets.iter().filter(|t| t.weight_bits == 16).count() {
-            0 => "int8, symmetric, per output channel".into(),
-            n => format!(
-                "int8, symmetric, per output channel; int16 symmetric per output channel over \
-                 +-{} for {n} convolutions (`wide_weight_nodes`: --wide-weights, or the --max-drift scan)",
-                crate::qdq::WEIGHT16_LEVELS
-            ),
+        weight_scheme: {
+            let count = |bits| the_plan.targets.iter().filter(|t| t.weight_bits == bits).count();
+            let base = match count(6) {
+                0 => "int8, symmetric, per output channel".to_string(),
+                n => format!(
+                    "int8 codes within +-{} (6 bits: --weight-bits 6, for AVX2's vpmaddubsw step), \
+                     symmetric, per output channel, for {n} products (`six_bit_weight_nodes`); \
+                     int8 over +-127 for the others",
+                    crate::qdq::WEIGHT6_LEVELS
+                ),
+            };
+            match count(16) {
+                0 => base,
+                n => format!(
+                    "{base}; int16 symmetric per output channel over +-{} for {n} convolutions \
+                     (`wide_weight_nodes`: --wide-weights, or the --max-drift scan)",
+                    crate::qdq::WEIGHT16_LEVELS
+                ),
+            }
         },
+        six_bit_weight_nodes: the_plan
+            .targets
+            .iter()
+            .filter(|t| t.weight_bits == 6)
+            .map(|t| t.node.clone())
+            .collect(),
         wide_weight_nodes: the_plan
             .targets
             .iter()

@@ -87,6 +87,10 @@ pub struct Manifest {
     /// Convolutions with 16-bit weights (two int8 planes on the kernels; `--max-drift`).
     #[serde(default)]
     pub wide_weight_nodes: Vec<String>,
+    /// Products with 6-bit weights (int8 codes within +-32; `--weight-bits 6`): AVX2's faster
+    /// exact step, a quarter of the weight resolution.
+    #[serde(default)]
+    pub six_bit_weight_nodes: Vec<String>,
     pub quantized_nodes: Vec<String>,
     pub excluded_nodes: Vec<Exclusion>,
     pub float_ops: BTreeMap<String, usize>,

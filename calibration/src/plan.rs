@@ -27,7 +27,8 @@ pub struct Target {
     pub weight: String,
     /// Axis of the weight's output channels (0 for Conv [O, I, kh, kw], 1 for MatMul [in, out]).
     pub weight_axis: usize,
-    /// 8, or 16 for a Conv that `--max-drift` lifted (int16 codes, run as two int8 planes).
+    /// 8; 6 with `--weight-bits 6` (int8 codes within +-32: AVX2's faster exact step); or 16
+    /// for a Conv that `--wide-weights` or `--max-drift` lifted (int16 codes, two int8 planes).
     #[serde(default = "eight_bits")]
     pub weight_bits: u8,
 }
@@ -37,9 +38,9 @@ fn eight_bits() -> u8 {
 }
 
 impl Target {
-    /// True for a Conv, which can take 16-bit weights.
+    /// True for a Conv with 8- or 6-bit weights, which can take 16-bit weights.
     pub fn can_widen(&self) -> bool {
-        self.op == "Conv" && self.weight_bits == 8
+        self.op == "Conv" && self.weight_bits <= 8
     }
 }
 
@@ -58,6 +59,10 @@ pub struct PlanOptions {
     pub quantize_head: bool,
     /// Node-name substrings of convolutions to give 16-bit weights.
     pub wide_weights: Vec<String>,
+    /// Every other quantized weight within +-32 (6 bits) instead of +-127: the weights that
+    /// AVX2 CPUs without VNNI multiply with `vpmaddubsw` exactly, 1.3-1.6x faster (BENCHMARKS.md),
+    /// at a quarter of the weight resolution.
+    pub six_bit_weights: bool,
 }
 
 #[derive(Debug, Clone)]
@@ -160,6 +165,8 @@ pub fn plan(model: &ModelProto, opts: &PlanOptions) -> Result<Plan> {
                 && opts.wide_weights.iter().any(|w| n.name.contains(w.as_str()))
             {
                 16
+            } else if opts.six_bit_weights {
+                6
             } else {
                 8
             },

@@ -79,6 +79,17 @@ pub fn quantize_weight(values: &[f32], dims: &[i64], axis: usize) -> (Vec<i8>, V
     (q.into_iter().map(|v| v as i8).collect(), s)
 }
 
+/// Codes of 6-bit weights (`--weight-bits 6`): symmetric over +-32, the range within which
+/// AVX2's `vpmaddubsw` step cannot saturate (`edge_depth_kernels::conv::AVX2_BYTE_STEP_MAX_WEIGHT`).
+pub const WEIGHT6_LEVELS: u8 = edge_depth_kernels::conv::AVX2_BYTE_STEP_MAX_WEIGHT;
+
+/// Symmetric per-channel quantization of a weight along `axis` to int8 codes within
+/// +-`WEIGHT6_LEVELS`: (values, scales).
+pub fn quantize_weight6(values: &[f32], dims: &[i64], axis: usize) -> (Vec<i8>, Vec<f32>) {
+    let (q, s) = quantize_weight_levels(values, dims, axis, WEIGHT6_LEVELS as f32);
+    (q.into_iter().map(|v| v as i8).collect(), s)
+}
+
 /// Codes of 16-bit weights: symmetric over +-32639, the largest code that splits into two int8
 /// planes without the kernels' extra channel of ones (`edge_depth_kernels::conv_w16`).
 pub const WEIGHT16_LEVELS: i16 = edge_depth_kernels::conv_w16::BALANCED_MAX;
@@ -205,7 +216,11 @@ pub fn insert_qdq(
                     let w = weights.get(&t.weight).ok_or_else(|| {
                         Error::Invalid(format!("weight {} is not an initializer", t.weight))
                     })?;
-                    let suffix = if wide_weight { "_16" } else { "" };
+                    let suffix = match t.weight_bits {
+                        16 => "_16",
+                        6 => "_6",
+                        _ => "",
+                    };
                     let (qn, sn, zn) = (
                         format!("{}_quantized{suffix}", t.weight),
                         format!("{}_scale{suffix}", t.weight),
@@ -217,7 +232,11 @@ pub fn insert_qdq(
                         new_inits.push(int16_tensor(qn.clone(), w.dims.clone(), &q));
                         s
                     } else {
-                        let (q, s) = quantize_weight(&values, &w.dims, t.weight_axis);
+                        let (q, s) = if t.weight_bits == 6 {
+                            quantize_weight6(&values, &w.dims, t.weight_axis)
+                        } else {
+                            quantize_weight(&values, &w.dims, t.weight_axis)
+                        };
                         new_inits.push(int8_tensor(qn.clone(), w.dims.clone(), &q));
                         s
                     };
@@ -252,8 +271,8 @@ pub fn insert_qdq(
             };
             n.input[0] = act_dq;
             n.input[1] = w_dq;
-            // (Bias corrections are measured for 8-bit weights: a lifted layer keeps its bias.)
-            if let Some(corr) = bias_corrections.get(&n.name).filter(|_| !wide_weight) {
+            // (Bias corrections are measured for 8-bit weights: other layers keep their bias.)
+            if let Some(corr) = bias_corrections.get(&n.name).filter(|_| t.weight_bits == 8) {
                 let bias = match n.input.get(2).filter(|b| !b.is_empty()) {
                     Some(b) => f32_values(weights.get(b).ok_or_else(|| {
                         Error::Invalid(format!("bias {b} of {} is not an initializer", n.name))

@@ -12,6 +12,10 @@
 //! then the widened ones), while the bound holds. The scan runs the candidates on the same
 //! integer path the session uses, and scores drift as `eval` does.
 //!
+//! With `--weight-bits 6` the layers start at 6-bit weights and a layer's first step is to
+//! 8-bit weights (timed in an all-8-bit plan), then to 16-bit or float; the last pass tries the
+//! 8-bit ones back at 6 bits, the costliest first.
+//!
 //! Measured on the trained tiny model at 320x96 (Zen 3, BENCHMARKS.md): taking the most
 //! sensitive layer alone each step, its float plan timed alone, kept the head's `output_conv.2`
 //! float (the most sensitive alone, yet in the whole model float saved it 0.0004 of 0.0086 for
@@ -64,6 +68,9 @@ pub struct LayerDrift {
     /// A convolution's time with 16-bit weights on this CPU (0 for other layers).
     #[serde(default)]
     pub wide_ms: f64,
+    /// With `--weight-bits 6`: the layer's time with 8-bit weights (0 otherwise).
+    #[serde(default)]
+    pub eight_bit_ms: f64,
 }
 
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
@@ -80,6 +87,10 @@ pub struct SensitivityReport {
     /// Convolutions the scan gave 16-bit weights, in the order it lifted them.
     #[serde(default)]
     pub widened_weights: Vec<String>,
+    /// With `--weight-bits 6`: the layers the scan gave 8-bit weights, in the order it lifted
+    /// them.
+    #[serde(default)]
+    pub eight_bit_weights: Vec<String>,
     /// The first passes' steps, in order.
     #[serde(default)]
     pub steps: Vec<ScanStep>,
@@ -115,6 +126,11 @@ fn float_cost(l: &LayerDrift) -> f64 {
 /// What 16-bit weights cost over int8, on this CPU (ms).
 fn widened_cost(l: &LayerDrift) -> f64 {
     l.wide_ms - l.int8_ms
+}
+
+/// What 8-bit weights cost over 6-bit ones, on this CPU (ms).
+fn eight_bit_cost(l: &LayerDrift) -> f64 {
+    l.eight_bit_ms - l.int8_ms
 }
 
 pub fn scan_options() -> EvalOptions {
@@ -286,6 +302,16 @@ impl Scan<'_> {
             })
             .collect();
         let wide_times = self.layer_times(&self.candidate(&all_wide)?, &own)?;
+        let six_bit = targets.iter().any(|t| t.weight_bits == 6);
+        let eight_bit_times = if six_bit {
+            let all_eight: Vec<Target> = targets
+                .iter()
+                .map(|t| Target { weight_bits: t.weight_bits.max(8), ..t.clone() })
+                .collect();
+            self.layer_times(&self.candidate(&all_eight)?, &own)?
+        } else {
+            HashMap::new()
+        };
         progress(1, total_steps);
         let mut per_layer = Vec::with_capacity(targets.len());
         for (i, t) in targets.iter().enumerate() {
@@ -294,13 +320,25 @@ impl Scan<'_> {
             let float_ms = float_times.get(&t.node).copied().unwrap_or(0.0);
             let wide_ms =
                 if t.can_widen() { wide_times.get(&t.node).copied().unwrap_or(0.0) } else { 0.0 };
-            per_layer.push(LayerDrift { node: t.node.clone(), drift, int8_ms, float_ms, wide_ms });
+            let eight_bit_ms = if t.weight_bits == 6 {
+                eight_bit_times.get(&t.node).copied().unwrap_or(0.0)
+            } else {
+                0.0
+            };
+            per_layer.push(LayerDrift {
+                node: t.node.clone(),
+                drift,
+                int8_ms,
+                float_ms,
+                wide_ms,
+                eight_bit_ms,
+            });
             progress(i + 2, total_steps);
         }
         per_layer.sort_by(|a, b| b.drift.total_cmp(&a.drift).then(a.node.cmp(&b.node)));
         let all_int8_drift = self.drift(targets)?;
         let mut kept: Vec<Target> = targets.to_vec();
-        let (mut kept_float, mut widened) = (vec![], vec![]);
+        let (mut kept_float, mut widened, mut eight_bit) = (vec![], vec![], vec![]);
         let mut drift = all_int8_drift;
         let mut steps = vec![];
         // First pass, while above the bound: the next CANDIDATES layers not yet stepped (most
@@ -317,47 +355,63 @@ impl Scan<'_> {
                 .take(CANDIDATES)
                 .collect();
             let Some(&(first, first_layer)) = candidates.first() else { break };
-            let mut best: Option<(f64, Vec<Target>, f64, &LayerDrift, bool)> = None;
+            // Each option: the trial targets, the step's weight bits (0: float), its cost.
+            let mut best: Option<(f64, Vec<Target>, f64, &LayerDrift, u8)> = None;
             for &(i, layer) in &candidates {
                 let mut options = vec![];
+                if kept[i].weight_bits == 6 {
+                    let mut eight = kept.clone();
+                    eight[i].weight_bits = 8;
+                    options.push((eight, 8, eight_bit_cost(layer)));
+                }
                 if kept[i].can_widen() {
                     let mut widen = kept.clone();
                     widen[i].weight_bits = 16;
-                    options.push((widen, true, widened_cost(layer)));
+                    options.push((widen, 16, widened_cost(layer)));
                 }
                 let mut float = kept.clone();
                 float.remove(i);
-                options.push((float, false, float_cost(layer)));
-                for (trial, wide, ms) in options {
+                options.push((float, 0, float_cost(layer)));
+                for (trial, bits, ms) in options {
                     let d = self.drift(&trial)?;
                     let score = (drift - d) / ms.max(MIN_COST_MS);
                     if best.as_ref().is_none_or(|b| score > b.0) {
-                        best = Some((score, trial, d, layer, wide));
+                        best = Some((score, trial, d, layer, bits));
                     }
                 }
             }
-            let (layer, wide) = match best {
-                Some((score, trial, d, layer, wide)) if score > 0.0 => {
+            let (layer, bits) = match best {
+                Some((score, trial, d, layer, bits)) if score > 0.0 => {
                     (kept, drift) = (trial, d);
-                    (layer, wide)
+                    (layer, bits)
                 }
                 _ => {
                     kept.remove(first);
                     drift = self.drift(&kept)?;
-                    (first_layer, false)
+                    (first_layer, 0)
                 }
             };
-            stepped.insert(layer.node.as_str());
-            if wide {
-                widened.push(layer.node.clone());
-            } else {
-                kept_float.push(layer.node.clone());
+            // A layer lifted to 8 bits may step again (to 16-bit weights or float).
+            if bits != 8 {
+                stepped.insert(layer.node.as_str());
             }
-            steps.push(ScanStep {
-                node: layer.node.clone(),
-                to: if wide { "int16 weights" } else { "float" }.into(),
-                drift,
-            });
+            let to = match bits {
+                8 => {
+                    eight_bit.push(layer.node.clone());
+                    "8-bit weights"
+                }
+                16 => {
+                    eight_bit.retain(|n| n != &layer.node);
+                    widened.push(layer.node.clone());
+                    "int16 weights"
+                }
+                _ => {
+                    eight_bit.retain(|n| n != &layer.node);
+                    kept_float.push(layer.node.clone());
+                    "float"
+                }
+            };
+            steps.push(ScanStep { node: layer.node.clone(), to: to.into(), drift });
         }
         // Every layer stepped and still above: the widened convolutions to float, the most
         // sensitive first.
@@ -395,6 +449,9 @@ impl Scan<'_> {
             for layer in by_cost {
                 let Some(t) = targets.iter().find(|t| t.node == layer.node) else { continue };
                 let mut steps = vec![t.clone()];
+                if t.weight_bits == 6 {
+                    steps.push(Target { weight_bits: 8, ..t.clone() });
+                }
                 if t.can_widen() {
                     steps.push(Target { weight_bits: 16, ..t.clone() });
                 }
@@ -407,6 +464,8 @@ impl Scan<'_> {
                         kept_float.retain(|n| n != &layer.node);
                         if step.weight_bits == 16 {
                             widened.push(layer.node.clone());
+                        } else if step.weight_bits > t.weight_bits {
+                            eight_bit.push(layer.node.clone());
                         } else {
                             restored.push(layer.node.clone());
                         }
@@ -421,12 +480,34 @@ impl Scan<'_> {
                     continue;
                 }
                 let mut trial = kept.clone();
-                trial[i].weight_bits = 8;
+                // Back to the layer's own width (8, or 6 with --weight-bits 6).
+                trial[i].weight_bits =
+                    targets.iter().find(|t| t.node == layer.node).map_or(8, |t| t.weight_bits);
                 let d = self.drift(&trial)?;
                 if d <= max_drift {
                     kept = trial;
                     widened.retain(|n| n != &layer.node);
                     restored.push(layer.node.clone());
+                    drift = d;
+                }
+            }
+            // The layers lifted to 8-bit weights back to 6 bits, the costliest first.
+            let mut by_eight: Vec<&LayerDrift> =
+                per_layer.iter().filter(|l| eight_bit.contains(&l.node)).collect();
+            by_eight.sort_by(|a, b| {
+                eight_bit_cost(b).total_cmp(&eight_bit_cost(a)).then(a.node.cmp(&b.node))
+            });
+            for layer in by_eight {
+                let Some(i) = kept.iter().position(|t| t.node == layer.node) else { continue };
+                if kept[i].weight_bits != 8 {
+                    continue;
+                }
+                let mut trial = kept.clone();
+                trial[i].weight_bits = 6;
+                let d = self.drift(&trial)?;
+                if d <= max_drift {
+                    kept = trial;
+                    eight_bit.retain(|n| n != &layer.node);
                     drift = d;
                 }
             }
@@ -438,6 +519,7 @@ impl Scan<'_> {
             all_int8_drift,
             kept_float,
             widened_weights: widened,
+            eight_bit_weights: eight_bit,
             steps,
             restored_int8: restored,
             final_drift: drift,

@@ -20,7 +20,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         use edge_depth_kernels::{ActivationQuant, QLinear};
         let a = numbers()?;
         let [m, k, n] = a[..] else { return Err("probe matmul M K N: three numbers".into()) };
-        let w: Vec<i8> = (0..k * n).map(|i| (i * 31 % 255) as i8).collect();
+        // PROBE_WEIGHT_BITS=6: weight codes within +-32 (the AVX2 byte-pair step).
+        let levels: i64 =
+            if std::env::var("PROBE_WEIGHT_BITS").as_deref() == Ok("6") { 65 } else { 255 };
+        let w: Vec<i8> =
+            (0..k * n).map(|i| ((i as i64 * 31) % levels - levels / 2) as i8).collect();
         let lin = QLinear::new(k, n, ActivationQuant::int8(0.05, 0), w, &[0.01], None, isa)?;
         // PROBE_LN=1: a layer norm of the rows inside the product's quantization.
         let lin = if std::env::var_os("PROBE_LN").is_some() {
@@ -131,7 +135,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         dilation: [1, 1],
         pads: [kk / 2; 4],
     };
-    let w: Vec<i8> = (0..co * ci * kk * kk).map(|i| (i * 31 % 255) as i8).collect();
+    // PROBE_WEIGHT_BITS=6: weight codes within +-32 (the AVX2 byte-pair step).
+    let levels: i64 =
+        if std::env::var("PROBE_WEIGHT_BITS").as_deref() == Ok("6") { 65 } else { 255 };
+    let w: Vec<i8> =
+        (0..co * ci * kk * kk).map(|i| ((i as i64 * 31) % levels - levels / 2) as i8).collect();
     let k = QConv2d::new(geo.clone(), ActivationQuant::int8(0.05, 0), w, &[0.01], None, isa)?;
     // PROBE_RESIZE=1: the input is a 2x bilinear up-sample (align corners) made inside the conv.
     let k = if std::env::var_os("PROBE_RESIZE").is_some() {
@@ -285,6 +293,69 @@ mod peak {
             acc.iter().fold(_mm256_setzero_si256(), |s, &x| _mm256_add_epi32(s, x)),
         )
     }
+
+    /// The words step as the convolution runs it, from an L1-resident buffer: per step 3 panel
+    /// vectors of 16-bit pairs, 4 broadcast words, 12 `vpmaddwd` + `vpaddd` (192 multiply-adds).
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn words_l1(steps: usize, buf: &[u8]) -> i32 {
+        let mut acc = [[_mm256_setzero_si256(); 3]; 4];
+        let (p, n) = (buf.as_ptr(), buf.len() - 128);
+        let mut off = 0usize;
+        for _ in 0..steps {
+            let b: [__m256i; 3] =
+                std::array::from_fn(|v| _mm256_loadu_si256(p.add(off + 32 * v) as *const _));
+            for (m, row) in acc.iter_mut().enumerate() {
+                let a =
+                    _mm256_set1_epi32(std::ptr::read_unaligned(p.add(off + 4 * m) as *const i32));
+                for v in 0..3 {
+                    row[v] = _mm256_add_epi32(row[v], _mm256_madd_epi16(b[v], a));
+                }
+            }
+            off = if off + 96 >= n { 0 } else { off + 96 };
+        }
+        let acc = std::hint::black_box(acc);
+        _mm256_extract_epi32::<0>(
+            acc.iter().flatten().fold(_mm256_setzero_si256(), |s, &x| _mm256_add_epi32(s, x)),
+        )
+    }
+
+    /// The byte step for weights of at most 6 bits (|w| <= 32): two k-groups of u8 x s8 byte
+    /// pairs by `vpmaddubsw` (each pair sum at most 2 x 255 x 32), added in 16 bits (at most
+    /// 32640: no saturation), widened by one `vpmaddwd` with ones. Per step 2 x 2 panel vectors,
+    /// 2 x 4 broadcasts, 8 x (2 `vpmaddubsw` + `vpaddw` + `vpmaddwd` + `vpaddd`): 512
+    /// multiply-adds.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn maddubs_l1(steps: usize, buf: &[u8]) -> i32 {
+        let mut acc = [[_mm256_setzero_si256(); 2]; 4];
+        let ones = _mm256_set1_epi16(1);
+        let (p, n) = (buf.as_ptr(), buf.len() - 160);
+        let mut off = 0usize;
+        for _ in 0..steps {
+            let b0: [__m256i; 2] =
+                std::array::from_fn(|v| _mm256_loadu_si256(p.add(off + 32 * v) as *const _));
+            let b1: [__m256i; 2] =
+                std::array::from_fn(|v| _mm256_loadu_si256(p.add(off + 64 + 32 * v) as *const _));
+            for (m, row) in acc.iter_mut().enumerate() {
+                let a0 =
+                    _mm256_set1_epi32(std::ptr::read_unaligned(p.add(off + 4 * m) as *const i32));
+                let a1 = _mm256_set1_epi32(std::ptr::read_unaligned(
+                    p.add(off + 16 + 4 * m) as *const i32
+                ));
+                for v in 0..2 {
+                    let s = _mm256_add_epi16(
+                        _mm256_maddubs_epi16(a0, b0[v]),
+                        _mm256_maddubs_epi16(a1, b1[v]),
+                    );
+                    row[v] = _mm256_add_epi32(row[v], _mm256_madd_epi16(s, ones));
+                }
+            }
+            off = if off + 128 >= n { 0 } else { off + 128 };
+        }
+        let acc = std::hint::black_box(acc);
+        _mm256_extract_epi32::<0>(
+            acc.iter().flatten().fold(_mm256_setzero_si256(), |s, &x| _mm256_add_epi32(s, x)),
+        )
+    }
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -310,5 +381,21 @@ pub fn peak_report() {
     println!(
         "int8 exact dot step (vpmaddwd + vpaddd, ymm): {:.1} GMAC/s per core",
         (iters * 12 * 16) as f64 / t / 1e9
+    );
+    let buf: Vec<u8> = (0..8192u32).map(|i| (i * 37 % 61) as u8).collect();
+    let steps = iters / 2;
+    let t = time(&|| {
+        std::hint::black_box(unsafe { peak::words_l1(steps, &buf) });
+    });
+    println!(
+        "int8 words step with loads (4 x 3 tile, L1): {:.1} GMAC/s per core",
+        (steps * 192) as f64 / t / 1e9
+    );
+    let t = time(&|| {
+        std::hint::black_box(unsafe { peak::maddubs_l1(steps, &buf) });
+    });
+    println!(
+        "6-bit weights byte step (2 vpmaddubsw + vpaddw + vpmaddwd, 4 x 2 tile, L1): {:.1} GMAC/s per core",
+        (steps * 512) as f64 / t / 1e9
     );
 }

@@ -81,6 +81,17 @@ fn word_channels(isa: Isa) -> usize {
 pub(crate) const AVX2_WORDS_BLOCK: usize = 6;
 pub(crate) const AVX2_WORDS_NV: usize = 2;
 
+/// Weights within +-this on AVX2 without VNNI take the byte layout of AVX-VNNI with the paired
+/// `vpmaddubsw` step (`avx2::accumulate_byte_pairs`): four u8 x s8 products sum to at most
+/// 4 x 255 x 32 = 32640, inside the i16 lanes, so the step is exact for them. `calibrate
+/// --weight-bits 6` writes such weights.
+pub const AVX2_BYTE_STEP_MAX_WEIGHT: u8 = 32;
+
+/// True when every weight code is within +-`AVX2_BYTE_STEP_MAX_WEIGHT`.
+pub fn fits_byte_step(weights: &[i8]) -> bool {
+    weights.iter().all(|w| w.unsigned_abs() <= AVX2_BYTE_STEP_MAX_WEIGHT)
+}
+
 /// Output channels per block of packed weights for `isa`.
 fn block_channels(isa: Isa, geo: &Conv2dGeometry) -> usize {
     match isa {
@@ -211,6 +222,9 @@ pub struct QConv2d {
     /// No weight code is -128, so two products of signed codes fit one i16 lane: what the `neon`
     /// family's widening products need to pair k-groups (see `neon::widening`).
     pub(crate) pairs_fit_i16: bool,
+    /// AVX2 without VNNI, 8-bit activations and weights that `fits_byte_step`: the layer runs
+    /// on AVX-VNNI's byte layout (`layout`) with the paired `vpmaddubsw` step.
+    pub(crate) byte_step: bool,
     /// The blocked input of the last call, reused by the next one.
     pub(crate) blocked: SharedScratch,
     /// A bilinear up-sample that produced the input, done row by row while blocking it (the
@@ -241,6 +255,8 @@ impl QConv2d {
             check_wide_sum(&geo, &act)?;
         }
         let isa = family_for(isa, &geo, &act);
+        let byte_step = isa == Isa::Avx2 && !act.is_wide() && fits_byte_step(&weights);
+        let layout = if byte_step { Isa::Avx2Vnni } else { isa };
         let co = geo.out_channels;
         let mut scales = expand_scales(weight_scales, co, act.scale, "weight scale")?;
         let mut bias = match bias {
@@ -252,9 +268,9 @@ impl QConv2d {
         let per_channel = geo.in_channels * taps;
         let mut corrections: Vec<i32> = weights
             .chunks_exact(per_channel)
-            .map(|w| w.iter().map(|&v| v as i32).sum::<i32>() * act.kernel_zero_point(isa))
+            .map(|w| w.iter().map(|&v| v as i32).sum::<i32>() * act.kernel_zero_point(layout))
             .collect();
-        let packing = pack_weights(&geo, &weights, isa);
+        let packing = pack_weights(&geo, &weights, layout);
         let pairs_fit_i16 = !weights.contains(&i8::MIN);
         if isa == Isa::Amx {
             // The epilogue loads 16 channels at a time.
@@ -263,7 +279,7 @@ impl QConv2d {
             scales.resize(padded, 0.0);
             bias.resize(padded, 0.0);
         }
-        let plan = plan_tiles(&geo, (ho, wo), isa);
+        let plan = plan_tiles(&geo, (ho, wo), layout);
         // One copy of the weights stays: packed for a vector family, plain for the reference.
         let (weights, packed) = if isa.is_fast() {
             (Vec::new(), Aligned64::from(&packing.packed[..]))
@@ -291,6 +307,7 @@ impl QConv2d {
             isa,
             relu: false,
             pairs_fit_i16,
+            byte_step,
             blocked: SharedScratch::default(),
             input_resize: None,
         })
@@ -349,6 +366,16 @@ impl QConv2d {
         self.isa
     }
 
+    /// The family whose operand layout the layer uses: its own, or for the AVX2 byte step
+    /// AVX-VNNI's (the same blocked input, packing and tiles; only the dot step differs).
+    pub(crate) fn layout(&self) -> Isa {
+        if self.byte_step {
+            Isa::Avx2Vnni
+        } else {
+            self.isa
+        }
+    }
+
     /// A short description of the code path, for `info` and profiles.
     pub fn kernel_name(&self) -> String {
         let path = match self.panels {
@@ -369,6 +396,9 @@ impl QConv2d {
             Isa::Amx => format!("amx_i8_conv_{AMX_TILE}x{AMX_TILE}_{path}{suffix}"),
             Isa::Avx512Vnni => format!("avx512vnni_i8_conv_{MR}x{}_{path}{suffix}", self.tile),
             Isa::Avx2Vnni => format!("avx2vnni_i8_conv_{MR}x{}_{path}{suffix}", self.tile),
+            Isa::Avx2 if self.byte_step => {
+                format!("avx2_i8_conv_{MR}x{}_bytes_{path}{suffix}", self.tile)
+            }
             Isa::Avx2 => format!(
                 "avx2_i8_conv_{}x{}_{path}{suffix}",
                 block_channels(self.isa, &self.geo),
@@ -411,10 +441,10 @@ impl QConv2d {
         // code's high and low byte planes.
         let zero = self.act.zero_code() as i16;
         let [lo, hi] = zero.to_le_bytes();
-        let patterns = match word_channels(self.isa) {
+        let patterns = match word_channels(self.layout()) {
             2 => vec![[lo, hi, lo, hi]],
             _ if self.byte_planes() == 2 => vec![[hi; 4], [lo ^ 0x80; 4]],
-            _ => vec![[self.act.kernel_zero(self.isa); 4]],
+            _ => vec![[self.act.kernel_zero(self.layout()); 4]],
         };
         self.blocked
             .with(len, &patterns, |reused| self.run_blocked(input, output, threads, reused));
@@ -462,6 +492,12 @@ impl QConv2d {
             Isa::Avx2Vnni => self.split_tiles(output, threads, (8, 1), |t, out| unsafe {
                 self.tiles_avx2_vnni(blocked, t, out)
             }),
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 if self.byte_step => {
+                self.split_tiles(output, threads, (8, 1), |t, out| unsafe {
+                    self.tiles_avx2_byte_step(blocked, t, out)
+                })
+            }
             #[cfg(target_arch = "x86_64")]
             Isa::Avx2 => self.split_tiles(output, threads, (8, TILE_RUN / 2), |t, out| unsafe {
                 self.tiles_avx2_emulated(blocked, t, out)
@@ -558,8 +594,8 @@ impl QConv2d {
         let g = &self.geo;
         let (_, wp) = g.padded();
         let plane = g.height * g.width;
-        let flip = self.act.kernel_zero(self.isa) ^ self.act.zero();
-        let wc = word_channels(self.isa);
+        let flip = self.act.kernel_zero(self.layout()) ^ self.act.zero();
+        let wc = word_channels(self.layout());
         let first_channel = r * run * wc;
         let channels = first_channel..((r + 1) * run * wc).min(g.in_channels);
         let rows_base: *const f32 = match &self.input_resize {
@@ -628,7 +664,7 @@ impl QConv2d {
                     )
                 };
                 #[cfg(target_arch = "x86_64")]
-                if self.isa == Isa::Avx2 {
+                if self.layout() == Isa::Avx2 {
                     let pair: [Option<*const f32>; 2] = std::array::from_fn(|c| {
                         let ch = cg * 2 + c;
                         (ch < g.in_channels).then(|| row(ch))
@@ -663,7 +699,7 @@ impl QConv2d {
                     continue;
                 }
                 #[cfg(target_arch = "x86_64")]
-                if self.isa == Isa::Avx2Vnni {
+                if self.layout() == Isa::Avx2Vnni {
                     // SAFETY: each row has g.width values; the destination row has g.width words
                     // (pixel_words is 1 outside AMX).
                     unsafe {

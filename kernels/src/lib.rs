@@ -17,7 +17,9 @@
 //! Five folders of kernels share one data layout plan, each with its primitives, its
 //! convolution tiles, its matrix-product panels and its attention block: `amx` (`tdpbusd`),
 //! `avx512` (`vpdpbusd`, u8 x s8 -> i32, 64 multiply-adds per instruction), `avx2` (`vpdpbusd`
-//! on ymm with AVX-VNNI; without it 16-bit words and `vpmaddwd`, exact), `neon` (FEAT_DotProd
+//! on ymm with AVX-VNNI; without it 16-bit words and `vpmaddwd`, exact, and for layers whose
+//! weights are all within +-32, `calibrate --weight-bits 6`, the VNNI layout's bytes with paired
+//! `vpmaddubsw`, exact for those codes), `neon` (FEAT_DotProd
 //! `sdot`, s8 x s8 -> i32; without it the same layouts on widening multiplies, exact) and
 //! `portable` (scalar, the oracle of the tests). The blocking,
 //! packing and epilogue plans they share are written once in [`conv`] and [`linear`]; what each

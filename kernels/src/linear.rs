@@ -105,6 +105,9 @@ pub struct QLinear {
     pub(crate) rows: SharedScratch,
     /// No weight code is -128 (see `QConv2d::pairs_fit_i16`).
     pub(crate) pairs_fit_i16: bool,
+    /// AVX2 without VNNI and weights within +-32: AVX-VNNI's byte layout with the paired
+    /// `vpmaddubsw` step (see `QConv2d::byte_step`).
+    pub(crate) byte_step: bool,
     /// A layer norm of each input row, done while the row is quantized (a transformer's
     /// `fc1(norm2(x))`: the normalised tensor is never written).
     pub(crate) input_norm: Option<LayerNorm>,
@@ -172,7 +175,9 @@ impl QLinear {
         // dominated by the tile store and epilogue).
         let isa =
             if isa == Isa::Amx && k < 2 * crate::amx::ROW_BYTES { Isa::Avx512Vnni } else { isa };
-        let (nr, k_align) = packing(isa);
+        let byte_step = isa == Isa::Avx2 && crate::conv::fits_byte_step(&weights);
+        let layout = if byte_step { Isa::Avx2Vnni } else { isa };
+        let (nr, k_align) = packing(layout);
         let kp = k.div_ceil(k_align) * k_align;
         let panels = n.div_ceil(nr);
         let mut scales = crate::conv::expand_scales(weight_scales, n, act.scale, "weight scale")?;
@@ -183,9 +188,9 @@ impl QLinear {
             None => vec![0.0; n],
         };
         bias.resize(panels * nr, 0.0);
-        let group_k = code_layout(isa).1;
+        let group_k = code_layout(layout).1;
         let kgroups = kp / group_k;
-        let word_bytes = weight_word_bytes(isa);
+        let word_bytes = weight_word_bytes(layout);
         let mut packed = vec![0u8; panels * kgroups * nr * word_bytes];
         let mut corrections = vec![0i32; panels * nr];
         for kk in 0..k {
@@ -209,7 +214,7 @@ impl QLinear {
             }
         }
         let pairs_fit_i16 = !weights.contains(&i8::MIN);
-        let zero_point = act.kernel_zero_point(isa);
+        let zero_point = act.kernel_zero_point(layout);
         for c in corrections.iter_mut() {
             *c *= zero_point;
         }
@@ -235,6 +240,7 @@ impl QLinear {
             gelu: false,
             rows: SharedScratch::default(),
             pairs_fit_i16,
+            byte_step,
             input_norm: None,
         })
     }
@@ -267,6 +273,9 @@ impl QLinear {
             Isa::Amx => format!("amx_i8_matmul_{AMX_BLOCK}x{AMX_BLOCK}"),
             Isa::Avx512Vnni => format!("avx512vnni_i8_matmul_{MR}x{NR}"),
             Isa::Avx2Vnni => format!("avx2vnni_i8_matmul_{AVX2_VNNI_MR}x{AVX2_NR}"),
+            Isa::Avx2 if self.byte_step => {
+                format!("avx2_i8_matmul_{AVX2_VNNI_MR}x{AVX2_NR}_bytes")
+            }
             Isa::Avx2 => format!("avx2_i8_matmul_{AVX2_WORDS_MR}x{AVX2_WORDS_NR}"),
             Isa::NeonDotprod => format!("neon_dotprod_i8_matmul_4x{}", self.nr),
             Isa::Neon => {
@@ -349,6 +358,12 @@ impl QLinear {
                 self.panel_avx2_vnni(rows, m, p, b, res, dst)
             }),
             #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 if self.byte_step => {
+                self.for_each_item(m, AVX2_VNNI_MR, threads, |p, b| unsafe {
+                    self.panel_avx2_byte_step(rows, m, p, b, res, dst)
+                })
+            }
+            #[cfg(target_arch = "x86_64")]
             Isa::Avx2 => self.for_each_item(m, AVX2_WORDS_MR, threads, |p, b| unsafe {
                 self.panel_avx2_words(rows, m, p, b, res, dst)
             }),
@@ -409,7 +424,7 @@ impl QLinear {
                     None => src,
                 };
                 #[cfg(target_arch = "x86_64")]
-                if self.isa == Isa::Avx2 {
+                if self.layout() == Isa::Avx2 {
                     // SAFETY: row r owns 16-bit codes [r kp, r kp + k) of the buffer, sized above;
                     // AVX2 + FMA were checked at construction.
                     unsafe {
@@ -424,7 +439,7 @@ impl QLinear {
                 // SAFETY: row r owns bytes [r kp, r kp + k) of the buffer, sized above.
                 let row =
                     unsafe { std::slice::from_raw_parts_mut(dst.ptr().add(r * row_bytes), self.k) };
-                quantize_slice(&self.act, src, row, self.isa);
+                quantize_slice(&self.act, src, row, self.layout());
             }
         });
         reused
@@ -453,6 +468,15 @@ impl QLinear {
 
     /// Bytes per quantized activation row: K padded, in bytes or 16-bit codes.
     pub(crate) fn row_bytes(&self) -> usize {
-        self.kp * code_layout(self.isa).0
+        self.kp * code_layout(self.layout()).0
+    }
+
+    /// The family whose operand layout the product uses (see `QConv2d::layout`).
+    pub(crate) fn layout(&self) -> Isa {
+        if self.byte_step {
+            Isa::Avx2Vnni
+        } else {
+            self.isa
+        }
     }
 }

@@ -120,6 +120,18 @@ fn conv_codes_f64(
 }
 
 fn conv_case(rng: &mut ChaCha8Rng, geo: Conv2dGeometry, q: ActivationQuant) {
+    conv_case_weights(rng, geo, q, weights, "");
+}
+
+/// `conv_case` with the weights of `weights`; on AVX2 the kernel's name must contain
+/// `avx2_name` (the path those weights take).
+fn conv_case_weights(
+    rng: &mut ChaCha8Rng,
+    geo: Conv2dGeometry,
+    q: ActivationQuant,
+    weights: fn(&mut ChaCha8Rng, usize) -> Vec<i8>,
+    avx2_name: &str,
+) {
     let (ho, wo) = geo.output().unwrap();
     let [kh, kw] = geo.kernel;
     let x = activations(rng, geo.in_channels * geo.height * geo.width, &q);
@@ -147,6 +159,9 @@ fn conv_case(rng: &mut ChaCha8Rng, geo: Conv2dGeometry, q: ActivationQuant) {
     for isa in [Isa::Portable].into_iter().chain(fast_isas()) {
         let kernel =
             QConv2d::new(geo.clone(), q, w.clone(), &ws, Some(&b), isa).unwrap().with_relu(relu);
+        if isa == Isa::Avx2 {
+            assert!(kernel.kernel_name().contains(avx2_name), "{}", kernel.kernel_name());
+        }
         let after_relu = kernel.clone().with_input_relu(true);
         for threads in [1, 2] {
             for (k, expected) in [(&kernel, &expected), (&after_relu, &expected_after_relu)] {
@@ -290,9 +305,9 @@ fn geo(
     }
 }
 
-#[test]
-fn convolutions_match_the_reference() {
-    let mut rng = ChaCha8Rng::seed_from_u64(7);
+/// Layer shapes that reach every path of every family: direct and gathered panels, 1x1, wide
+/// and narrow blocks, AMX k-steps, AVX2 reduction chunks.
+fn conv_cases() -> Vec<(Conv2dGeometry, ActivationQuant)> {
     let int8 = ActivationQuant::int8(0.05, 0);
     let shifted = ActivationQuant::int8(0.02, -7);
     let uint8 = ActivationQuant::uint8(0.03, 131);
@@ -319,9 +334,65 @@ fn convolutions_match_the_reference() {
         (geo(80, 13, 20, 30, [3, 3], [1, 1], [1, 1], [1; 4]), uint8), // AVX2: 2 reduction chunks, 3 runs of tiles
         (geo(80, 24, 20, 30, [3, 3], [1, 1], [1, 1], [1; 4]), shifted), // AVX2 8-channel blocks in 2 parts, 2 chunks
         (geo(5, 8, 9, 33, [3, 3], [2, 2], [1, 1], [1; 4]), int8), // AVX2 8-channel blocks, gathered
+        (geo(260, 16, 6, 30, [3, 3], [1, 1], [1, 1], [1; 4]), uint8), // AVX2 bytes: 65 groups, 7 chunks
     ];
-    for (g, q) in cases {
+    cases.to_vec()
+}
+
+#[test]
+fn convolutions_match_the_reference() {
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    for (g, q) in conv_cases() {
         conv_case(&mut rng, g, q);
+    }
+}
+
+/// Weights within +-32 (`calibrate --weight-bits 6`): on AVX2 without VNNI they take the byte
+/// layout with paired `vpmaddubsw`, whose i16 sums of four products cannot saturate there; the
+/// extremes (+-32 against codes 0 and 255) come often. Every family gives the reference's bits.
+#[test]
+fn six_bit_weights_take_the_byte_step_and_match_the_reference() {
+    fn six_bit(rng: &mut ChaCha8Rng, n: usize) -> Vec<i8> {
+        (0..n)
+            .map(|i| match i % 4 {
+                0 => -32,
+                1 => 32,
+                _ => rng.gen_range(-32..=32),
+            })
+            .collect()
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(71);
+    for (g, q) in conv_cases() {
+        conv_case_weights(&mut rng, g, q, six_bit, "_bytes_");
+    }
+    // The largest i16 sums: four products of 255 (saturated codes) and +-32 in every lane.
+    let g = geo(16, 8, 5, 11, [3, 3], [1, 1], [1, 1], [0; 4]);
+    let q = ActivationQuant::int8(0.05, 0);
+    let x = vec![1e6f32; 16 * 5 * 11];
+    for extreme in [-32i8, 32] {
+        let w = vec![extreme; 8 * 16 * 9];
+        let run = |isa| {
+            let conv = QConv2d::new(g.clone(), q, w.clone(), &[0.01], None, isa).unwrap();
+            let mut y = vec![f32::NAN; 8 * 3 * 9];
+            conv.run(&x, &mut y, 1).unwrap();
+            (y, conv.kernel_name())
+        };
+        let (expected, _) = run(Isa::Portable);
+        let sum = 127.0 * 144.0 * extreme as f64 * (0.05f32 * 0.01f32) as f64;
+        assert!((expected[0] as f64 - sum).abs() <= 1e-6 * sum.abs(), "{} vs {sum}", expected[0]);
+        for isa in fast_isas() {
+            let (got, name) = run(isa);
+            assert!(got.iter().zip(&expected).all(|(a, e)| a.to_bits() == e.to_bits()), "{name}");
+        }
+    }
+    // One code past +-32 anywhere keeps the layer on the words step.
+    let g = geo(8, 8, 5, 9, [3, 3], [1, 1], [1, 1], [1; 4]);
+    let mut w = six_bit(&mut rng, 8 * 8 * 9);
+    w[100] = -33;
+    if Isa::Avx2.is_supported() {
+        let conv =
+            QConv2d::new(g, ActivationQuant::int8(0.05, 0), w, &[0.01], None, Isa::Avx2).unwrap();
+        assert!(!conv.kernel_name().contains("_bytes_"), "{}", conv.kernel_name());
     }
 }
 
@@ -542,7 +613,29 @@ fn convolutions_on_a_resized_input_match_resize_then_convolve() {
 
 #[test]
 fn matrix_products_match_the_reference() {
-    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    matrix_products_case(11, weights, "");
+}
+
+/// Matrix products with weights within +-32: the byte-pair step on AVX2 (see the convolution
+/// test above), the reference's bits everywhere.
+#[test]
+fn six_bit_weights_take_the_byte_step_in_matrix_products() {
+    fn six_bit(rng: &mut ChaCha8Rng, n: usize) -> Vec<i8> {
+        (0..n)
+            .map(|i| if i % 3 == 0 { [-32, 32][i % 2] } else { rng.gen_range(-32..=32) })
+            .collect()
+    }
+    matrix_products_case(12, six_bit, "_bytes");
+}
+
+/// Every shape and quantization of the matrix-product tests with the weights of `weights`;
+/// on AVX2 the kernel's name contains `avx2_name`.
+fn matrix_products_case(
+    seed: u64,
+    weights: fn(&mut ChaCha8Rng, usize) -> Vec<i8>,
+    avx2_name: &str,
+) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let quants = [
         ActivationQuant::int8(0.04, 0),
         ActivationQuant::int8(0.01, 5),
@@ -598,6 +691,9 @@ fn matrix_products_match_the_reference() {
             expected.iter().zip(&residual).map(|(&e, &r)| e + r).collect();
         for isa in [Isa::Portable].into_iter().chain(fast_isas()) {
             let kernel = QLinear::new(k, n, q, w.clone(), &ws, Some(&b), isa).unwrap();
+            if isa == Isa::Avx2 {
+                assert!(kernel.kernel_name().contains(avx2_name), "{}", kernel.kernel_name());
+            }
             for threads in [1, 2] {
                 let mut got = vec![f32::NAN; m * n];
                 pool(threads).install(|| kernel.run(&x, m, &mut got, threads)).unwrap();

@@ -539,7 +539,10 @@ impl Session {
     pub fn arithmetic(&self) -> String {
         let mut parts = Vec::new();
         if let Some(isa) = self.int8_isa {
-            parts.push(format!("int8 layers on {}", isa.name()));
+            parts.push(match self.int8.six_bit_weight_products {
+                0 => format!("int8 layers on {}", isa.name()),
+                n => format!("int8 layers on {} ({n} with 6-bit weights)", isa.name()),
+            });
         }
         if self.f16 {
             parts.push("f16 compute".into());

@@ -581,3 +581,82 @@ fn sixteen_bit_weights_run_on_the_integer_kernels_and_cut_a_layers_drift() {
     .unwrap();
     assert!(e.to_string().contains("--wide-weights no_such_conv"), "{e}");
 }
+
+/// `--weight-bits 6`: every quantized weight becomes int8 codes within +-32 (a standard QDQ
+/// file), each channel reaching +-32; the manifest names the layers; the session runs every
+/// product as a 6-bit one, on AVX2 without VNNI on the byte-pair step, with the same bits as
+/// the scalar reference; and the coarser weights drift more from fp32 than 8-bit ones.
+#[test]
+fn six_bit_weights_are_standard_int8_codes_and_run_exactly_on_the_byte_step() {
+    use edge_depth_runtime::quantized::Isa;
+    use tract_onnx::pb::tensor_proto::DataType;
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let images = calibration_folder(dir.path());
+    let calibrate = |six_bit_weights: bool, out: &Path| {
+        let plan = cal::plan::PlanOptions { six_bit_weights, ..Default::default() };
+        let opts = CalibrationOptions { plan, ..Default::default() };
+        let c = cal::calibrate(&model, images.to_str().unwrap(), out, &opts, &mut |_, _, _| {})
+            .expect("calibrate");
+        std::fs::write(out, &c.model_bytes).unwrap();
+        c.manifest
+    };
+    let (six, eight) = (dir.path().join("tiny.w6.onnx"), dir.path().join("tiny.w8.onnx"));
+    let m = calibrate(true, &six);
+    calibrate(false, &eight);
+    assert_eq!(m.six_bit_weight_nodes, m.quantized_nodes);
+    assert!(m.weight_scheme.contains("6 bits"), "{}", m.weight_scheme);
+
+    // In the file: every int8 weight (the inputs of a DequantizeLinear with an axis) within
+    // +-32, and the largest code of each channel at 32.
+    let file: tract_onnx::pb::ModelProto =
+        prost::Message::decode(&std::fs::read(&six).unwrap()[..]).unwrap();
+    let g = file.graph.as_ref().unwrap();
+    let mut weights = 0;
+    for n in g.node.iter().filter(|n| n.op_type == "DequantizeLinear" && n.input[0].ends_with("_6"))
+    {
+        let t = g.initializer.iter().find(|t| t.name == n.input[0]).unwrap();
+        assert_eq!(t.data_type, DataType::Int8 as i32, "{}", t.name);
+        let codes: Vec<i8> = t.raw_data.iter().map(|&b| b as i8).collect();
+        assert!(codes.iter().all(|c| c.unsigned_abs() <= 32), "{}", t.name);
+        assert!(codes.iter().any(|c| c.unsigned_abs() == 32), "{}", t.name);
+        weights += 1;
+    }
+    assert!(weights >= m.quantized_nodes.len() - 1, "{weights} weights");
+
+    let load = |path: &Path, kernels: Option<Isa>| {
+        Session::load(
+            path,
+            &SessionOptions { int8: Int8Path::Integer, kernels, ..Default::default() },
+        )
+        .unwrap()
+    };
+    let s = load(&six, None);
+    assert_eq!(s.int8.six_bit_weight_products, s.int8.lowered(), "{:?}", s.int8);
+    assert!(s.arithmetic().contains("with 6-bit weights"), "{}", s.arithmetic());
+    if s.isa == Isa::Avx2 {
+        for k in s.kernels().iter().filter(|k| k.op.starts_with("EdgeDepthInt8")) {
+            assert!(k.kernel.contains("_bytes") || k.kernel.contains("_a16"), "{k:?}");
+        }
+    }
+    let reference = load(&six, Some(Isa::Portable));
+    let fp32 = Session::load(&model, &SessionOptions::default()).unwrap();
+    let eight = load(&eight, None);
+    let (mut d6, mut d8) = (0.0, 0.0);
+    for e in std::fs::read_dir(&images).unwrap() {
+        let frame = image::open(e.unwrap().path()).unwrap().to_rgb8();
+        let got = s.infer(&frame).unwrap();
+        let want = reference.infer(&frame).unwrap();
+        assert!(
+            got.inverse.iter().zip(&want.inverse).all(|(a, b)| a.to_bits() == b.to_bits()),
+            "{} against the reference kernels",
+            s.isa
+        );
+        let f = fp32.infer(&frame).unwrap();
+        let opts = cal::sensitivity::scan_options();
+        d6 += edge_depth_metrics::drift(&f, &got, &opts).unwrap().abs_rel;
+        d8 += edge_depth_metrics::drift(&f, &eight.infer(&frame).unwrap(), &opts).unwrap().abs_rel;
+    }
+    eprintln!("drift from fp32 (sum over the frames): 6-bit weights {d6:.5}, 8-bit {d8:.5}");
+    assert!(d6 > d8, "6-bit {d6} vs 8-bit {d8}");
+}

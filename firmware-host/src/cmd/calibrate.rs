@@ -59,6 +59,12 @@ pub struct CalibrateArgs {
     /// on the integer kernels, about twice the layer's products, much less weight error.
     #[arg(long)]
     pub wide_weights: Vec<String>,
+    /// 8, or 6: weights within +-32 instead of +-127 (still int8 codes in a standard QDQ file).
+    /// AVX2 CPUs without VNNI (Zen 1-3, Haswell to Comet Lake) multiply such weights with
+    /// `vpmaddubsw` exactly, 1.3-1.6x faster per layer; a quarter of the weight resolution, so
+    /// more drift (measure it with `eval`). Opt-in; the manifest records it.
+    #[arg(long, default_value_t = 8)]
+    pub weight_bits: u8,
     #[arg(long, default_value_t = 1)]
     pub threads: usize,
     /// Keep the most drift-sensitive layers float until the drift against fp32 on held-out
@@ -83,12 +89,16 @@ pub fn calibrate(a: CalibrateArgs) -> Result<ExitCode> {
             exclude: a.exclude.clone(),
             quantize_head: a.quantize_head,
             wide_weights: a.wide_weights.clone(),
+            six_bit_weights: a.weight_bits == 6,
         },
         max_drift: a.max_drift,
         bias_correction: a.bias_correction,
         equalize: !a.no_equalize,
         wide_ends: !a.no_wide_ends,
     };
+    if a.weight_bits != 8 && a.weight_bits != 6 {
+        bail!("--weight-bits {}: 8 or 6", a.weight_bits);
+    }
     if !(0.0..=100.0).contains(&a.percentile) {
         bail!("--percentile {} is not within 0..100", a.percentile);
     }
@@ -132,11 +142,15 @@ pub fn calibrate(a: CalibrateArgs) -> Result<ExitCode> {
             );
         }
         eprintln!(
-            "sensitivity scan on {} held-out frames: all int8 drifts {:.5}, {} layer(s) kept float, {} with 16-bit weights -> {:.5} ({} --max-drift {})",
+            "sensitivity scan on {} held-out frames: all int8 drifts {:.5}, {} layer(s) kept float, {} with 16-bit weights{} -> {:.5} ({} --max-drift {})",
             r.held_out_frames.len(),
             r.all_int8_drift,
             r.kept_float.len(),
             r.widened_weights.len(),
+            match r.eight_bit_weights.len() {
+                0 => String::new(),
+                n => format!(", {n} back to 8-bit weights"),
+            },
             r.final_drift,
             if r.met { "meets" } else { "misses" },
             r.max_drift

@@ -135,7 +135,7 @@ pub fn info(a: InfoArgs) -> Result<ExitCode> {
         match s.int8_isa {
             Some(isa) => writeln!(
                 out,
-                "int8 path:  {} Conv{} + {} MatMul on integer kernels ({}), {} bias Adds and {} Relus fused, {} Q/DQ pairs around float ops computed exactly",
+                "int8 path:  {} Conv{} + {} MatMul on integer kernels ({}{}), {} bias Adds and {} Relus fused, {} Q/DQ pairs around float ops computed exactly",
                 s.int8.convs,
                 match s.int8.wide_weight_convs {
                     0 => String::new(),
@@ -143,6 +143,10 @@ pub fn info(a: InfoArgs) -> Result<ExitCode> {
                 },
                 s.int8.matmuls,
                 isa.name(),
+                match s.int8.six_bit_weight_products {
+                    0 => String::new(),
+                    n => format!("; {n} with 6-bit weights"),
+                },
                 s.int8.fused_bias_adds,
                 s.int8.fused_relus,
                 s.int8.quant_dequants

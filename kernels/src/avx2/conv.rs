@@ -1,12 +1,23 @@
 //! The AVX2 convolution tiles: bytes and `vpdpbusd` with AVX-VNNI (8 channels x 24 pixels in
 //! halves of 4 rows), 16-bit words and `vpmaddwd` without (6 channels x 16 pixels; for 8-32
-//! channels 8 in halves of 4, see `avx2_narrow`).
+//! channels 8 in halves of 4, see `avx2_narrow`), and for weights within +-32 without VNNI the
+//! VNNI path's bytes with paired `vpmaddubsw` (`AVX2_BYTE_STEP_MAX_WEIGHT`).
 
 use crate::conv::{
     avx2_narrow, Panels, QConv2d, AVX2_NARROW_BLOCK, AVX2_NARROW_ROWS, AVX2_VNNI_ROWS,
     AVX2_WORDS_BLOCK, AVX2_WORDS_NV, MR, NV, TILE_RUN,
 };
 use crate::parallel::SharedMut;
+
+/// The dot step of a tile loop: `vpdpbusd` on bytes, `vpmaddwd` on 16-bit words, or paired
+/// `vpmaddubsw` on bytes (weights within +-32).
+const STEP_VNNI: u8 = 0;
+const STEP_WORDS: u8 = 1;
+const STEP_BYTE_PAIRS: u8 = 2;
+
+/// Rows of a register block of the byte-pair step: 2 channels x 3 vectors of 8 pixels (6
+/// accumulators, the two k-groups' 6 panel vectors, the broadcasts and ones in 16 registers).
+const BYTE_PAIR_ROWS: usize = 2;
 
 /// Weight bytes per reduction chunk of the words path with several taps: a fifth of a 32 KiB
 /// L1, so that the chunk's weights and its panel lines (re-read by every tap) both stay there
@@ -24,7 +35,20 @@ impl QConv2d {
         tiles: std::ops::Range<usize>,
         out: SharedMut,
     ) {
-        self.tiles_avx2::<AVX2_VNNI_ROWS, MR, NV, true>(blocked, tiles, out)
+        self.tiles_avx2::<AVX2_VNNI_ROWS, MR, NV, STEP_VNNI>(blocked, tiles, out)
+    }
+
+    /// The AVX2 tiles on AVX-VNNI's byte layout with paired `vpmaddubsw`, for weights within
+    /// +-32; built without `avxvnni` on purpose.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    pub(crate) unsafe fn tiles_avx2_byte_step(
+        &self,
+        blocked: &[u8],
+        tiles: std::ops::Range<usize>,
+        out: SharedMut,
+    ) {
+        self.tiles_avx2::<BYTE_PAIR_ROWS, MR, NV, STEP_BYTE_PAIRS>(blocked, tiles, out)
     }
 
     /// The AVX2 tiles on 16-bit words (`vpmaddwd`); built without `avxvnni` on purpose.
@@ -37,11 +61,11 @@ impl QConv2d {
         out: SharedMut,
     ) {
         if avx2_narrow(&self.geo) {
-            self.tiles_avx2::<AVX2_NARROW_ROWS, AVX2_NARROW_BLOCK, AVX2_WORDS_NV, false>(
+            self.tiles_avx2::<AVX2_NARROW_ROWS, AVX2_NARROW_BLOCK, AVX2_WORDS_NV, STEP_WORDS>(
                 blocked, tiles, out,
             )
         } else {
-            self.tiles_avx2::<AVX2_WORDS_BLOCK, AVX2_WORDS_BLOCK, AVX2_WORDS_NV, false>(
+            self.tiles_avx2::<AVX2_WORDS_BLOCK, AVX2_WORDS_BLOCK, AVX2_WORDS_NV, STEP_WORDS>(
                 blocked, tiles, out,
             )
         }
@@ -55,14 +79,17 @@ impl QConv2d {
         const ROWS: usize,
         const BLOCK: usize,
         const NVEC: usize,
-        const VNNI: bool,
+        const STEP: u8,
     >(
         &self,
         blocked: &[u8],
         tiles: std::ops::Range<usize>,
         out: SharedMut,
     ) {
-        use crate::avx2::{accumulate, accumulate_words_onto, dequantize, store_selected};
+        use crate::avx2::{
+            accumulate, accumulate_byte_pairs_onto, accumulate_words_onto, dequantize,
+            store_selected,
+        };
         use std::arch::x86_64::*;
         let co = self.geo.out_channels;
         let (ho, wo) = self.out_hw;
@@ -79,7 +106,7 @@ impl QConv2d {
         // panels in place; one partial sum per tile of the run and part of the block).
         let parts = BLOCK / ROWS;
         let chunk_groups = match self.panels {
-            Panels::Direct if !VNNI && taps > 1 => {
+            Panels::Direct if STEP != STEP_VNNI && taps > 1 => {
                 (L1_WEIGHT_BYTES / (taps * BLOCK * 4)).clamp(1, self.channel_groups)
             }
             _ => self.channel_groups,
@@ -87,6 +114,17 @@ impl QConv2d {
         let chunks = self.channel_groups.div_ceil(chunk_groups);
         let zero = [[_mm256_setzero_si256(); NVEC]; ROWS];
         let mut partial = vec![zero; if chunks > 1 { TILE_RUN * parts } else { 0 }];
+        // The byte-pair step walks the k-groups as panel byte offsets, in the packed weights'
+        // order (channel group, then tap): made once, for panels in place or gathered.
+        let kgroup_offsets: Vec<usize> = match (STEP, &self.panels) {
+            (STEP_BYTE_PAIRS, Panels::Direct) => (0..self.channel_groups)
+                .flat_map(|g| self.tap_bytes.iter().map(move |&t| g * group_bytes + t))
+                .collect(),
+            (STEP_BYTE_PAIRS, Panels::Gather { .. }) => {
+                (0..kgroups).map(|i| i * self.tile * 4).collect()
+            }
+            _ => Vec::new(),
+        };
         self.tile_block_chunk_order(
             tiles,
             co.div_ceil(BLOCK),
@@ -125,7 +163,16 @@ impl QConv2d {
                     }
                     let rows: [*const u8; ROWS] =
                         std::array::from_fn(|m| weights.add(4 * (part * ROWS + m)));
-                    let acc = if VNNI {
+                    let start = if chunk == 0 { zero } else { partial[slot * parts + part] };
+                    let acc = if STEP == STEP_BYTE_PAIRS {
+                        accumulate_byte_pairs_onto::<ROWS, NVEC, true>(
+                            start,
+                            &kgroup_offsets[..groups * tap_list.len()],
+                            panel,
+                            &rows,
+                            BLOCK * 4,
+                        )
+                    } else if STEP == STEP_VNNI {
                         accumulate::<ROWS, NVEC, true, true>(
                             groups,
                             group_stride,
@@ -135,7 +182,6 @@ impl QConv2d {
                             BLOCK * 4,
                         )
                     } else {
-                        let start = if chunk == 0 { zero } else { partial[slot * parts + part] };
                         accumulate_words_onto::<ROWS, NVEC, false>(
                             start,
                             groups,

@@ -1,9 +1,14 @@
 //! The AVX2 matrix-product panels: bytes and `vpdpbusd` with AVX-VNNI (2 rows x 32 columns),
-//! 16-bit words and `vpmaddwd` without (6 rows x 16 columns); GELU and the residual in the
-//! epilogue.
+//! 16-bit words and `vpmaddwd` without (6 rows x 16 columns), and for weights within +-32 the
+//! VNNI path's bytes with paired `vpmaddubsw`; GELU and the residual in the epilogue.
 
 use crate::linear::{code_layout, QLinear, AVX2_NV, AVX2_VNNI_MR, AVX2_WORDS_MR, AVX2_WORDS_NV};
 use crate::parallel::{Shared, SharedMut};
+
+/// The dot step of a panel loop (as in the convolution tiles).
+const STEP_VNNI: u8 = 0;
+const STEP_WORDS: u8 = 1;
+const STEP_BYTE_PAIRS: u8 = 2;
 
 impl QLinear {
     #[cfg(target_arch = "x86_64")]
@@ -17,7 +22,25 @@ impl QLinear {
         residual: Shared,
         out: SharedMut,
     ) {
-        self.panel_avx2::<AVX2_VNNI_MR, AVX2_NV, true>(rows, m, panel, blocks, residual, out)
+        self.panel_avx2::<AVX2_VNNI_MR, AVX2_NV, STEP_VNNI>(rows, m, panel, blocks, residual, out)
+    }
+
+    /// AVX-VNNI's byte layout with paired `vpmaddubsw` (weights within +-32); built without
+    /// `avxvnni` on purpose.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    pub(crate) unsafe fn panel_avx2_byte_step(
+        &self,
+        rows: &[u8],
+        m: usize,
+        panel: usize,
+        blocks: std::ops::Range<usize>,
+        residual: Shared,
+        out: SharedMut,
+    ) {
+        self.panel_avx2::<AVX2_VNNI_MR, AVX2_NV, STEP_BYTE_PAIRS>(
+            rows, m, panel, blocks, residual, out,
+        )
     }
 
     /// Built without `avxvnni` on purpose: the word products must not turn into `vpdpbusd`.
@@ -32,7 +55,7 @@ impl QLinear {
         residual: Shared,
         out: SharedMut,
     ) {
-        self.panel_avx2::<AVX2_WORDS_MR, AVX2_WORDS_NV, false>(
+        self.panel_avx2::<AVX2_WORDS_MR, AVX2_WORDS_NV, STEP_WORDS>(
             rows, m, panel, blocks, residual, out,
         )
     }
@@ -43,7 +66,7 @@ impl QLinear {
     #[cfg(target_arch = "x86_64")]
     #[inline(always)]
     #[allow(clippy::too_many_arguments)]
-    unsafe fn panel_avx2<const ROWS: usize, const NVEC: usize, const VNNI: bool>(
+    unsafe fn panel_avx2<const ROWS: usize, const NVEC: usize, const STEP: u8>(
         &self,
         rows: &[u8],
         m: usize,
@@ -52,14 +75,22 @@ impl QLinear {
         residual: Shared,
         out: SharedMut,
     ) {
-        use crate::avx2::{accumulate, accumulate_words, dequantize, store_prefix, LANES};
+        use crate::avx2::{
+            accumulate, accumulate_byte_pairs_onto, accumulate_words, dequantize, store_prefix,
+            LANES,
+        };
         use std::arch::x86_64::*;
         let nr = NVEC * LANES;
-        let kgroups = self.kp / code_layout(self.isa).1;
+        let kgroups = self.kp / code_layout(self.layout()).1;
         let weights = self
             .packed
             .as_ptr()
-            .add(panel * kgroups * nr * crate::linear::weight_word_bytes(self.isa));
+            .add(panel * kgroups * nr * crate::linear::weight_word_bytes(self.layout()));
+        let kgroup_offsets: Vec<usize> = if STEP == STEP_BYTE_PAIRS {
+            (0..kgroups).map(|g| g * nr * 4).collect()
+        } else {
+            Vec::new()
+        };
         let col0 = panel * nr;
         let valid_cols = (self.n - col0).min(nr);
         let row_bytes = self.row_bytes();
@@ -70,7 +101,16 @@ impl QLinear {
             let row_ptrs: [*const u8; ROWS] = std::array::from_fn(|r| {
                 rows.as_ptr().add((m0 + r.min(valid_rows - 1)) * row_bytes)
             });
-            let acc = if VNNI {
+            let acc = if STEP == STEP_BYTE_PAIRS {
+                let zero = [[_mm256_setzero_si256(); NVEC]; ROWS];
+                accumulate_byte_pairs_onto::<ROWS, NVEC, false>(
+                    zero,
+                    &kgroup_offsets,
+                    weights,
+                    &row_ptrs,
+                    4,
+                )
+            } else if STEP == STEP_VNNI {
                 accumulate::<ROWS, NVEC, false, true>(kgroups, nr * 4, &[0], weights, &row_ptrs, 4)
             } else {
                 accumulate_words::<ROWS, NVEC, true>(kgroups, nr * 2, &[0], weights, &row_ptrs, 4)

@@ -4,8 +4,9 @@
 //! The dot step is AVX-VNNI `vpdpbusd` (VEX, ymm) when `VNNI` is true, otherwise an exact
 //! emulation: the bytes of each 4-byte group are split into even and odd 16-bit lanes (zero-
 //! or sign-extended), and two `vpmaddwd` give `b0*a0 + b2*a2` and `b1*a1 + b3*a3` per 32-bit
-//! lane, exactly (at most 2 x 255 x 128 in magnitude). `vpmaddubsw` would be one instruction
-//! fewer but saturates its i16 pair sums, so it is not used.
+//! lane, exactly (at most 2 x 255 x 128 in magnitude). `vpmaddubsw` saturates its i16 pair sums
+//! for 8-bit weights, so it is used only for weights within +-32, where it cannot
+//! (`accumulate_byte_pairs`: `calibrate --weight-bits 6`).
 //!
 //! Without VNNI the family does better still by widening once instead of splitting at every
 //! step: the activations are quantized straight to 16-bit codes, two channels (or two k) per
@@ -177,6 +178,71 @@ pub unsafe fn accumulate_words_onto<const MR: usize, const NV: usize, const WEIG
             }
             p = p.add(group_stride);
             w += weight_stride;
+        }
+    }
+    acc
+}
+
+/// `acc[m][v] += dot4(panel vector v, row m)` over the k-groups at the panel byte offsets
+/// `kgroups` (row m's 4 bytes of k-group i at `rows[m] + i * row_step`; `PANEL_UNSIGNED` says
+/// which operand holds the u8 activations) for weights within
+/// +-`crate::conv::AVX2_BYTE_STEP_MAX_WEIGHT`, in the byte layout of the VNNI path: `vpmaddubsw` multiplies the u8
+/// panel by the s8 weights and sums byte pairs into i16 lanes, the lanes of two k-groups are
+/// added in i16 (at most 32640: no saturation, so exact), and one `vpmaddwd` with ones widens
+/// them into the i32 sums. Three multiplier instructions per 64 multiply-adds, where the words
+/// step needs four (`probe peak`).
+#[inline(always)]
+pub unsafe fn accumulate_byte_pairs_onto<
+    const MR: usize,
+    const NV: usize,
+    const PANEL_UNSIGNED: bool,
+>(
+    mut acc: [[__m256i; NV]; MR],
+    kgroups: &[usize],
+    panel: *const u8,
+    rows: &[*const u8; MR],
+    row_step: usize,
+) -> [[__m256i; NV]; MR] {
+    let ones = _mm256_set1_epi16(1);
+    let broadcast = |m: usize, w: usize| {
+        _mm256_set1_epi32(std::ptr::read_unaligned(rows[m].add(w) as *const i32))
+    };
+    // `vpmaddubsw` takes the u8 operand first.
+    let product = |panel: __m256i, row: __m256i| {
+        if PANEL_UNSIGNED {
+            _mm256_maddubs_epi16(panel, row)
+        } else {
+            _mm256_maddubs_epi16(row, panel)
+        }
+    };
+    let pairs = kgroups.chunks_exact(2);
+    let rest = pairs.remainder();
+    let mut w = 0usize;
+    for pair in pairs {
+        let (p0, p1) = (panel.add(pair[0]), panel.add(pair[1]));
+        let b0: [__m256i; NV] =
+            std::array::from_fn(|v| _mm256_loadu_si256(p0.add(32 * v) as *const _));
+        let b1: [__m256i; NV] =
+            std::array::from_fn(|v| _mm256_loadu_si256(p1.add(32 * v) as *const _));
+        for (m, acc_row) in acc.iter_mut().enumerate() {
+            let (a0, a1) = (broadcast(m, w), broadcast(m, w + row_step));
+            for v in 0..NV {
+                let s = _mm256_add_epi16(product(b0[v], a0), product(b1[v], a1));
+                acc_row[v] = _mm256_add_epi32(acc_row[v], _mm256_madd_epi16(s, ones));
+            }
+        }
+        w += 2 * row_step;
+    }
+    if let [last] = rest {
+        let p = panel.add(*last);
+        let b: [__m256i; NV] =
+            std::array::from_fn(|v| _mm256_loadu_si256(p.add(32 * v) as *const _));
+        for (m, acc_row) in acc.iter_mut().enumerate() {
+            let a = broadcast(m, w);
+            for v in 0..NV {
+                let s = product(b[v], a);
+                acc_row[v] = _mm256_add_epi32(acc_row[v], _mm256_madd_epi16(s, ones));
+            }
         }
     }
     acc

@@ -24,6 +24,7 @@ pub(crate) fn lower_int8(model: Cow<'_, ModelProto>) -> Result<(ModelProto, Lowe
         convs: products.count(int8_conv::COUNT),
         wide_weight_convs: products.count(int8_conv::WIDE_WEIGHTS),
         matmuls: products.count(int8_matmul::COUNT),
+        six_bit_weight_products: products.count(int8_conv::SIX_BIT_WEIGHTS),
         fused_bias_adds: products.count(int8_matmul::BIAS),
         fused_relus: products.count(int8_conv::RELU),
         quant_dequants: pairs.count(quant_dequant::COUNT),

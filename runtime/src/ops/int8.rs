@@ -95,6 +95,11 @@ impl WeightCodes {
     pub fn is_wide(&self) -> bool {
         matches!(self, WeightCodes::Int16(_))
     }
+
+    /// Int8 codes all within +-32 (`calibrate --weight-bits 6`): AVX2's byte step.
+    pub fn is_six_bit(&self) -> bool {
+        matches!(self, WeightCodes::Int8(c) if edge_depth_kernels::conv::fits_byte_step(c))
+    }
 }
 
 /// A product's symmetric weight, its scales (one, or one per output channel) and bias.

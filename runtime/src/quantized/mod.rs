@@ -14,6 +14,10 @@ pub struct LowerReport {
     #[serde(default)]
     pub wide_weight_convs: usize,
     pub matmuls: usize,
+    /// Of `convs` and `matmuls`, those whose weights are all within +-32 (`calibrate
+    /// --weight-bits 6`): on AVX2 without VNNI they run the byte-pair step.
+    #[serde(default)]
+    pub six_bit_weight_products: usize,
     /// Bias `Add`s folded into a MatMul's epilogue.
     pub fused_bias_adds: usize,
     /// `Relu`s folded into a convolution's epilogue.

@@ -20,6 +20,8 @@ pub(crate) const ALL: Int8Conv = Int8Conv;
 pub(crate) const COUNT: &str = "int8 conv";
 pub(crate) const RELU: &str = "relu into int8 conv epilogue";
 pub(crate) const WIDE_WEIGHTS: &str = "int8 conv with 16-bit weights";
+/// Convolutions and matrix products whose int8 weights are all within +-32.
+pub(crate) const SIX_BIT_WEIGHTS: &str = "int8 product with 6-bit weights";
 
 impl Rule for Int8Conv {
     fn name(&self) -> &'static str {
@@ -95,13 +97,14 @@ fn lower(g: &GraphProto, ix: &GraphIndex, at: usize) -> Result<Rewrite, String> 
         input_relu: false,
         input_resize: None,
     };
-    let wide = attrs.weight.codes.is_wide();
+    let (wide, six_bit) = (attrs.weight.codes.is_wide(), attrs.weight.codes.is_six_bit());
     let node = attrs.to_node(&n.name, x, output);
     let rewrite = match relu {
         // At the Relu's place: after everything the conv reads.
         Some((ri, _)) => Rewrite::one(node, ri, vec![at, ri], COUNT).counting(RELU),
         None => Rewrite::one(node, at, vec![at], COUNT),
     };
+    let rewrite = if six_bit { rewrite.counting(SIX_BIT_WEIGHTS) } else { rewrite };
     Ok(if wide { rewrite.counting(WIDE_WEIGHTS) } else { rewrite })
 }
 

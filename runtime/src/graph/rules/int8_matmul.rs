@@ -55,12 +55,14 @@ fn lower(g: &GraphProto, ix: &GraphIndex, at: usize) -> Result<Rewrite, String> 
     let output = bias.as_ref().map_or(n.output[0].clone(), |(_, o, _)| o.clone());
     let add_at = bias.as_ref().map(|(ai, _, _)| *ai);
     w.bias = bias.map(|(_, _, b)| b);
+    let six_bit = w.codes.is_six_bit();
     let attrs = Int8MatMulAttrs { act, weight: w, gelu: false, residual: false, input_norm: None };
     let node = attrs.to_node(&n.name, vec![x], output);
-    Ok(match add_at {
+    let rewrite = match add_at {
         Some(ai) => Rewrite::one(node, ai, vec![at, ai], COUNT).counting(BIAS),
         None => Rewrite::one(node, at, vec![at], COUNT),
-    })
+    };
+    Ok(if six_bit { rewrite.counting(super::int8_conv::SIX_BIT_WEIGHTS) } else { rewrite })
 }
 
 #[cfg(test)]
