@@ -233,6 +233,15 @@ pub fn calibrate(
 
     let wide =
         if opts.wide_ends { crate::wide::choose(&model.proto, &the_plan.targets) } else { vec![] };
+    // 6-bit weights only where they buy speed: a layer reading 16-bit activations runs the
+    // words step whatever its weights, so it keeps 8-bit ones at no cost (and these are the
+    // most drift-sensitive layers).
+    let mut the_plan = the_plan;
+    for t in the_plan.targets.iter_mut().filter(|t| t.weight_bits == 6) {
+        if wide.iter().any(|(tensor, _)| tensor == &t.activation) {
+            t.weight_bits = 8;
+        }
+    }
     let mut quantizers = BTreeMap::new();
     let mut tensors = vec![];
     for (i, name) in taps.iter().enumerate() {
@@ -283,7 +292,6 @@ pub fn calibrate(
         bias_corrections = crate::bias::corrections(&model.proto, &convs, &means)?;
     }
 
-    let mut the_plan = the_plan;
     let mut sensitivity = None;
     if let Some(max_drift) = opts.max_drift {
         let reference = std::mem::take(&mut reference);
