@@ -84,10 +84,49 @@ pub fn quantize_weight(values: &[f32], dims: &[i64], axis: usize) -> (Vec<i8>, V
 pub const WEIGHT6_LEVELS: u8 = edge_depth_kernels::conv::AVX2_BYTE_STEP_MAX_WEIGHT;
 
 /// Symmetric per-channel quantization of a weight along `axis` to int8 codes within
-/// +-`WEIGHT6_LEVELS`: (values, scales).
+/// +-`WEIGHT6_LEVELS`: (values, scales). With so few levels each channel's range is clipped
+/// where the squared rounding error is least (`CLIP_RATIOS` of its absolute maximum).
 pub fn quantize_weight6(values: &[f32], dims: &[i64], axis: usize) -> (Vec<i8>, Vec<f32>) {
-    let (q, s) = quantize_weight_levels(values, dims, axis, WEIGHT6_LEVELS as f32);
+    let (q, s) = quantize_weight_clipped(values, dims, axis, WEIGHT6_LEVELS as f32);
     (q.into_iter().map(|v| v as i8).collect(), s)
+}
+
+/// The clipping ratios the 6-bit weights try per channel, in fiftieths: 0.50, 0.52, .., 1.00.
+const CLIP_RATIOS: std::ops::RangeInclusive<u32> = 25..=50;
+
+/// As `quantize_weight_levels`, each channel's scale the one of `CLIP_RATIOS` x its absolute
+/// maximum / levels with the least squared error over the channel's values.
+fn quantize_weight_clipped(
+    values: &[f32],
+    dims: &[i64],
+    axis: usize,
+    levels: f32,
+) -> (Vec<i32>, Vec<f32>) {
+    let (_, max_scales) = quantize_weight_levels(values, dims, axis, levels);
+    let dims: Vec<usize> = dims.iter().map(|&d| d as usize).collect();
+    let channels = dims[axis];
+    let inner: usize = dims[axis + 1..].iter().product();
+    let channel_of = |i: usize| (i / inner) % channels;
+    let rounded = |v: f32, s: f32| (v / s).round().clamp(-levels, levels);
+    let mut errors = vec![vec![0f64; CLIP_RATIOS.count()]; channels];
+    for (i, &v) in values.iter().enumerate() {
+        let c = channel_of(i);
+        for (e, r) in errors[c].iter_mut().zip(CLIP_RATIOS) {
+            let s = max_scales[c] * r as f32 / 50.0;
+            *e += ((v - rounded(v, s) * s) as f64).powi(2);
+        }
+    }
+    let scales: Vec<f32> = errors
+        .iter()
+        .zip(&max_scales)
+        .map(|(e, &s)| {
+            let best = (0..e.len()).min_by(|&a, &b| e[a].total_cmp(&e[b])).unwrap_or(e.len() - 1);
+            s * (*CLIP_RATIOS.start() + best as u32) as f32 / 50.0
+        })
+        .collect();
+    let q =
+        values.iter().enumerate().map(|(i, &v)| rounded(v, scales[channel_of(i)]) as i32).collect();
+    (q, scales)
 }
 
 /// Codes of 16-bit weights: symmetric over +-32639, the largest code that splits into two int8
@@ -342,5 +381,35 @@ mod tests {
         // An all-zero channel keeps a valid (positive) scale.
         let (_, s) = quantize_weight(&[0.0, 0.0], &[2, 1, 1, 1], 0);
         assert!(s.iter().all(|&x| x > 0.0));
+    }
+
+    #[test]
+    fn six_bit_weights_clip_where_the_error_is_least() {
+        // Two channels of 2001 values: a uniform spread over +-0.5 with one outlier at 1.0
+        // (clipping it costs less than coarse steps for the other 2000), and the same spread
+        // without it (which clips little).
+        let n = 2001;
+        let spread = |i: usize| (i * 7919 % 2000) as f32 / 2000.0 - 0.5;
+        let w: Vec<f32> = (0..n)
+            .map(|i| if i == 0 { 1.0 } else { spread(i) })
+            .chain((0..n).map(|i| if i == 0 { 0.5 } else { spread(i) }))
+            .collect();
+        let dims = [2, n as i64, 1, 1];
+        let (q, s) = quantize_weight6(&w, &dims, 0);
+        let (_, unclipped) = quantize_weight_levels(&w, &dims, 0, 32.0);
+        assert!(q.iter().all(|c| c.unsigned_abs() <= 32));
+        for c in 0..2 {
+            let channel = &w[c * n..(c + 1) * n];
+            assert!(q[c * n..(c + 1) * n].iter().any(|v| v.unsigned_abs() == 32), "channel {c}");
+            let err = |scale: f32| -> f64 {
+                channel
+                    .iter()
+                    .map(|&v| ((v - (v / scale).round().clamp(-32.0, 32.0) * scale) as f64).powi(2))
+                    .sum()
+            };
+            assert!(err(s[c]) <= err(unclipped[c]), "channel {c}");
+        }
+        assert!(s[0] < 0.9 * unclipped[0], "{} vs {}", s[0], unclipped[0]);
+        assert!(s[1] >= 0.9 * unclipped[1], "{} vs {}", s[1], unclipped[1]);
     }
 }
