@@ -676,3 +676,69 @@ fn six_bit_weights_are_standard_int8_codes_and_run_exactly_on_the_byte_step() {
     eprintln!("drift from fp32 (sum over the frames): 6-bit weights {d6:.5}, 8-bit {d8:.5}");
     assert!(d6 > d8, "6-bit {d6} vs 8-bit {d8}");
 }
+
+/// `--weight-bits 6 --max-drift`: the scan starts from 6-bit weights and can step a layer back
+/// to 8 bits (timed in an all-8-bit plan) before 16-bit weights or float; the written file's
+/// 6-bit layers are the manifest's, the 8-bit ones the scan's, and it meets the bound it
+/// reports on the held-out frames.
+#[test]
+fn max_drift_on_six_bit_weights_steps_layers_back_to_eight_bits_first() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let images = calibration_folder(dir.path());
+    let out = dir.path().join("tiny.w6.mixed.onnx");
+    let opts = |max_drift| CalibrationOptions {
+        method: Method::Percentile,
+        max_drift: Some(max_drift),
+        plan: cal::plan::PlanOptions { six_bit_weights: true, ..Default::default() },
+        ..Default::default()
+    };
+    let probe = cal::calibrate(
+        &model,
+        images.to_str().unwrap(),
+        &out,
+        &opts(f64::INFINITY),
+        &mut |_, _, _| {},
+    )
+    .expect("calibrate");
+    let r = probe.manifest.sensitivity.unwrap();
+    let six: Vec<&String> = probe.manifest.six_bit_weight_nodes.iter().collect();
+    assert!(!six.is_empty());
+    // Every 6-bit layer was timed with 8-bit weights; the others have no such time.
+    for l in &r.per_layer {
+        assert_eq!(l.eight_bit_ms > 0.0, six.contains(&&l.node), "{l:?}");
+    }
+    let target = r.all_int8_drift / 2.0;
+    let c =
+        cal::calibrate(&model, images.to_str().unwrap(), &out, &opts(target), &mut |_, _, _| {})
+            .expect("calibrate");
+    let s = c.manifest.sensitivity.clone().unwrap();
+    eprintln!(
+        "6-bit all {:.5} -> {:.5}: {} back to 8 bits, {} to 16-bit weights, {} float; steps {:?}",
+        s.all_int8_drift,
+        s.final_drift,
+        s.eight_bit_weights.len(),
+        s.widened_weights.len(),
+        s.kept_float.len(),
+        s.steps
+    );
+    assert!(s.met && s.final_drift <= target, "{s:?}");
+    assert!(s.steps.iter().any(|st| st.to == "8-bit weights"), "{:?}", s.steps);
+    // In the file: the layers at 8 bits are exactly the scan's (codes past +-32), the 6-bit
+    // ones the manifest's.
+    let written: tract_onnx::pb::ModelProto = prost::Message::decode(&c.model_bytes[..]).unwrap();
+    let g = written.graph.as_ref().unwrap();
+    for node in &c.manifest.quantized_nodes {
+        let n = g.node.iter().find(|n| &n.name == node).unwrap();
+        let dq = g.node.iter().find(|d| d.output.first() == n.input.get(1)).unwrap();
+        let codes = g.initializer.iter().find(|t| t.name == dq.input[0]).unwrap();
+        let widest = codes.raw_data.iter().map(|&b| (b as i8).unsigned_abs()).max().unwrap();
+        let six_bit = c.manifest.six_bit_weight_nodes.contains(node);
+        if codes.data_type == tract_onnx::pb::tensor_proto::DataType::Int8 as i32 {
+            assert_eq!(widest <= 32, six_bit, "{node}: widest code {widest}");
+        }
+        if s.eight_bit_weights.contains(node) {
+            assert!(!six_bit && widest > 32, "{node}");
+        }
+    }
+}
