@@ -225,6 +225,9 @@ pub struct QConv2d {
     /// AVX2 without VNNI, 8-bit activations and weights that `fits_byte_step`: the layer runs
     /// on AVX-VNNI's byte layout (`layout`) with the paired `vpmaddubsw` step.
     pub(crate) byte_step: bool,
+    /// Every weight code within +-32 (`fits_byte_step`): the `neon` family's widening products
+    /// keep four k-groups per 16-bit lane (see `neon::widening`).
+    pub(crate) six_bit_weights: bool,
     /// The blocked input of the last call, reused by the next one.
     pub(crate) blocked: SharedScratch,
     /// A bilinear up-sample that produced the input, done row by row while blocking it (the
@@ -255,7 +258,8 @@ impl QConv2d {
             check_wide_sum(&geo, &act)?;
         }
         let isa = family_for(isa, &geo, &act);
-        let byte_step = isa == Isa::Avx2 && !act.is_wide() && fits_byte_step(&weights);
+        let six_bit_weights = fits_byte_step(&weights);
+        let byte_step = isa == Isa::Avx2 && !act.is_wide() && six_bit_weights;
         let layout = if byte_step { Isa::Avx2Vnni } else { isa };
         let co = geo.out_channels;
         let mut scales = expand_scales(weight_scales, co, act.scale, "weight scale")?;
@@ -308,6 +312,7 @@ impl QConv2d {
             relu: false,
             pairs_fit_i16,
             byte_step,
+            six_bit_weights,
             blocked: SharedScratch::default(),
             input_resize: None,
         })
@@ -406,8 +411,12 @@ impl QConv2d {
             ),
             Isa::NeonDotprod => format!("neon_dotprod_i8_conv_{MR}x{}_{path}{suffix}", self.tile),
             Isa::Neon => {
-                let unpaired = if self.pairs_fit_i16 { "" } else { "_unpaired" };
-                format!("neon_i8_conv_{MR}x{}_{path}{suffix}{unpaired}", self.tile)
+                let run = match (self.six_bit_weights, self.pairs_fit_i16) {
+                    (true, _) => "_w6",
+                    (false, true) => "",
+                    (false, false) => "_unpaired",
+                };
+                format!("neon_i8_conv_{MR}x{}_{path}{suffix}{run}", self.tile)
             }
             Isa::Portable => format!("portable_i8_conv{suffix}"),
         }

@@ -108,6 +108,8 @@ pub struct QLinear {
     /// AVX2 without VNNI and weights within +-32: AVX-VNNI's byte layout with the paired
     /// `vpmaddubsw` step (see `QConv2d::byte_step`).
     pub(crate) byte_step: bool,
+    /// Every weight code within +-32 (see `QConv2d::six_bit_weights`).
+    pub(crate) six_bit_weights: bool,
     /// A layer norm of each input row, done while the row is quantized (a transformer's
     /// `fc1(norm2(x))`: the normalised tensor is never written).
     pub(crate) input_norm: Option<LayerNorm>,
@@ -175,7 +177,8 @@ impl QLinear {
         // dominated by the tile store and epilogue).
         let isa =
             if isa == Isa::Amx && k < 2 * crate::amx::ROW_BYTES { Isa::Avx512Vnni } else { isa };
-        let byte_step = isa == Isa::Avx2 && crate::conv::fits_byte_step(&weights);
+        let six_bit_weights = crate::conv::fits_byte_step(&weights);
+        let byte_step = isa == Isa::Avx2 && six_bit_weights;
         let layout = if byte_step { Isa::Avx2Vnni } else { isa };
         let (nr, k_align) = packing(layout);
         let kp = k.div_ceil(k_align) * k_align;
@@ -241,6 +244,7 @@ impl QLinear {
             rows: SharedScratch::default(),
             pairs_fit_i16,
             byte_step,
+            six_bit_weights,
             input_norm: None,
         })
     }
@@ -279,8 +283,12 @@ impl QLinear {
             Isa::Avx2 => format!("avx2_i8_matmul_{AVX2_WORDS_MR}x{AVX2_WORDS_NR}"),
             Isa::NeonDotprod => format!("neon_dotprod_i8_matmul_4x{}", self.nr),
             Isa::Neon => {
-                let unpaired = if self.pairs_fit_i16 { "" } else { "_unpaired" };
-                format!("neon_i8_matmul_4x{}{unpaired}", self.nr)
+                let run = match (self.six_bit_weights, self.pairs_fit_i16) {
+                    (true, _) => "_w6",
+                    (false, true) => "",
+                    (false, false) => "_unpaired",
+                };
+                format!("neon_i8_matmul_4x{}{run}", self.nr)
             }
             Isa::Portable => "portable_i8_matmul".into(),
         }

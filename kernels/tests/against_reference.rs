@@ -120,17 +120,17 @@ fn conv_codes_f64(
 }
 
 fn conv_case(rng: &mut ChaCha8Rng, geo: Conv2dGeometry, q: ActivationQuant) {
-    conv_case_weights(rng, geo, q, weights, "");
+    conv_case_weights(rng, geo, q, weights, &[]);
 }
 
-/// `conv_case` with the weights of `weights`; on AVX2 the kernel's name must contain
-/// `avx2_name` (the path those weights take).
+/// `conv_case` with the weights of `weights`; on each family of `names` the kernel's name must
+/// contain its string (the path those weights take there).
 fn conv_case_weights(
     rng: &mut ChaCha8Rng,
     geo: Conv2dGeometry,
     q: ActivationQuant,
     weights: fn(&mut ChaCha8Rng, usize) -> Vec<i8>,
-    avx2_name: &str,
+    names: &[(Isa, &str)],
 ) {
     let (ho, wo) = geo.output().unwrap();
     let [kh, kw] = geo.kernel;
@@ -159,8 +159,8 @@ fn conv_case_weights(
     for isa in [Isa::Portable].into_iter().chain(fast_isas()) {
         let kernel =
             QConv2d::new(geo.clone(), q, w.clone(), &ws, Some(&b), isa).unwrap().with_relu(relu);
-        if isa == Isa::Avx2 {
-            assert!(kernel.kernel_name().contains(avx2_name), "{}", kernel.kernel_name());
+        for (family, name) in names.iter().filter(|(f, _)| *f == isa) {
+            assert!(kernel.kernel_name().contains(name), "{family}: {}", kernel.kernel_name());
         }
         let after_relu = kernel.clone().with_input_relu(true);
         for threads in [1, 2] {
@@ -348,8 +348,9 @@ fn convolutions_match_the_reference() {
 }
 
 /// Weights within +-32 (`calibrate --weight-bits 6`): on AVX2 without VNNI they take the byte
-/// layout with paired `vpmaddubsw`, whose i16 sums of four products cannot saturate there; the
-/// extremes (+-32 against codes 0 and 255) come often. Every family gives the reference's bits.
+/// layout with paired `vpmaddubsw`, whose i16 sums of four products cannot saturate there, and
+/// on NEON without dotprod four k-groups per 16-bit lane; the extremes (+-32 against codes 0
+/// and 255) come often. Every family gives the reference's bits.
 #[test]
 fn six_bit_weights_take_the_byte_step_and_match_the_reference() {
     fn six_bit(rng: &mut ChaCha8Rng, n: usize) -> Vec<i8> {
@@ -363,7 +364,7 @@ fn six_bit_weights_take_the_byte_step_and_match_the_reference() {
     }
     let mut rng = ChaCha8Rng::seed_from_u64(71);
     for (g, q) in conv_cases() {
-        conv_case_weights(&mut rng, g, q, six_bit, "_bytes_");
+        conv_case_weights(&mut rng, g, q, six_bit, &[(Isa::Avx2, "_bytes_"), (Isa::Neon, "_w6")]);
     }
     // The largest i16 sums: four products of 255 (saturated codes) and +-32 in every lane.
     let g = geo(16, 8, 5, 11, [3, 3], [1, 1], [1, 1], [0; 4]);
@@ -613,7 +614,7 @@ fn convolutions_on_a_resized_input_match_resize_then_convolve() {
 
 #[test]
 fn matrix_products_match_the_reference() {
-    matrix_products_case(11, weights, "");
+    matrix_products_case(11, weights, &[]);
 }
 
 /// Matrix products with weights within +-32: the byte-pair step on AVX2 (see the convolution
@@ -625,15 +626,15 @@ fn six_bit_weights_take_the_byte_step_in_matrix_products() {
             .map(|i| if i % 3 == 0 { [-32, 32][i % 2] } else { rng.gen_range(-32..=32) })
             .collect()
     }
-    matrix_products_case(12, six_bit, "_bytes");
+    matrix_products_case(12, six_bit, &[(Isa::Avx2, "_bytes"), (Isa::Neon, "_w6")]);
 }
 
 /// Every shape and quantization of the matrix-product tests with the weights of `weights`;
-/// on AVX2 the kernel's name contains `avx2_name`.
+/// on each family of `names` the kernel's name contains its string.
 fn matrix_products_case(
     seed: u64,
     weights: fn(&mut ChaCha8Rng, usize) -> Vec<i8>,
-    avx2_name: &str,
+    names: &[(Isa, &str)],
 ) {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let quants = [
@@ -691,8 +692,8 @@ fn matrix_products_case(
             expected.iter().zip(&residual).map(|(&e, &r)| e + r).collect();
         for isa in [Isa::Portable].into_iter().chain(fast_isas()) {
             let kernel = QLinear::new(k, n, q, w.clone(), &ws, Some(&b), isa).unwrap();
-            if isa == Isa::Avx2 {
-                assert!(kernel.kernel_name().contains(avx2_name), "{}", kernel.kernel_name());
+            for (family, name) in names.iter().filter(|(f, _)| *f == isa) {
+                assert!(kernel.kernel_name().contains(name), "{family}: {}", kernel.kernel_name());
             }
             for threads in [1, 2] {
                 let mut got = vec![f32::NAN; m * n];

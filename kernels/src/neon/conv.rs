@@ -31,10 +31,12 @@ impl QConv2d {
         tiles: std::ops::Range<usize>,
         out: SharedMut,
     ) {
-        if self.pairs_fit_i16 {
-            self.tiles_neon::<Widening<true>>(blocked, tiles, out)
+        if self.six_bit_weights {
+            self.tiles_neon::<Widening<4>>(blocked, tiles, out)
+        } else if self.pairs_fit_i16 {
+            self.tiles_neon::<Widening<2>>(blocked, tiles, out)
         } else {
-            self.tiles_neon::<Widening<false>>(blocked, tiles, out)
+            self.tiles_neon::<Widening<1>>(blocked, tiles, out)
         }
     }
 

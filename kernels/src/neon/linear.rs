@@ -32,10 +32,12 @@ impl QLinear {
         blocks: std::ops::Range<usize>,
         out: SharedMut,
     ) {
-        if self.pairs_fit_i16 {
-            self.panel_neon::<Widening<true>>(rows, m, panel, blocks, out)
+        if self.six_bit_weights {
+            self.panel_neon::<Widening<4>>(rows, m, panel, blocks, out)
+        } else if self.pairs_fit_i16 {
+            self.panel_neon::<Widening<2>>(rows, m, panel, blocks, out)
         } else {
-            self.panel_neon::<Widening<false>>(rows, m, panel, blocks, out)
+            self.panel_neon::<Widening<1>>(rows, m, panel, blocks, out)
         }
     }
 

@@ -102,9 +102,9 @@ pub(crate) struct KGroups<'a> {
 /// `sdot`: 16 multiply-adds per instruction (needs `dotprod` enabled in the caller).
 pub(crate) struct Sdot;
 
-/// `smull`/`smlal` + `sadalp` on baseline NEON; `PAIRS` when no weight code is -128 (see
-/// `widening`).
-pub(crate) struct Widening<const PAIRS: bool>;
+/// `smull`/`smlal` + `sadalp` on baseline NEON, `RUN` k-groups' products per 16-bit lane: 2
+/// when no weight code is -128, 4 when all are within +-32, else 1 (see `widening`).
+pub(crate) struct Widening<const RUN: usize>;
 
 impl Products for Sdot {
     const WALKS_OFFSETS: bool = false;
@@ -130,7 +130,7 @@ impl Products for Sdot {
     }
 }
 
-impl<const PAIRS: bool> Products for Widening<PAIRS> {
+impl<const RUN: usize> Products for Widening<RUN> {
     const WALKS_OFFSETS: bool = true;
 
     #[inline(always)]
@@ -140,7 +140,7 @@ impl<const PAIRS: bool> Products for Widening<PAIRS> {
         panel: *const u8,
         weights: *const u8,
     ) -> [[int32x4_t; CONV_NV]; CONV_MR] {
-        widening::conv_accumulate_onto::<PAIRS>(acc, kgroups, panel, weights)
+        widening::conv_accumulate_onto::<RUN>(acc, kgroups, panel, weights)
     }
 
     #[inline(always)]
@@ -149,7 +149,7 @@ impl<const PAIRS: bool> Products for Widening<PAIRS> {
         weights: *const u8,
         rows: &[*const u8; LINEAR_MR],
     ) -> [[int32x4_t; LINEAR_NV]; LINEAR_MR] {
-        widening::linear_accumulate::<PAIRS>(kgroups, weights, rows)
+        widening::linear_accumulate::<RUN>(kgroups, weights, rows)
     }
 }
 

@@ -9,7 +9,9 @@
 //! them fit an i16 lane unless both are (-128) x (-128) = +16384. Symmetric weights stop at
 //! -127, so that never happens; a layer with a -128 weight code (the high byte plane of 16-bit
 //! weights reaches it, and so may a foreign file) takes one k-group per 16-bit lane instead
-//! (`PAIRS` false: 8 instructions per 32).
+//! (`RUN` 1: 8 instructions per 32). Weights within +-32 (`calibrate --weight-bits 6`) keep
+//! four k-groups in the same lanes (at most 4 x 128 x 32 = 16384) before `sadalp` (`RUN` 4:
+//! 10 instructions per 64).
 //!
 //! The sums come out as two half vectors per 4 outputs, [o0 (k0+k1), o0 (k2+k3), o1 .., o1 ..]
 //! and the same for o2, o3; one `addp` at the end gives [o0, o1, o2, o3], the `sdot` layout.
@@ -42,14 +44,15 @@ unsafe fn single(acc: &mut Halves, a: int8x16_t, b: int8x16_t) {
     acc[1] = vpadalq_s16(acc[1], vmull_high_s8(a, b));
 }
 
-/// `acc += a0 . b0 + a1 . b1` for two k-groups: with `PAIRS`, both products in one 16-bit lane.
+/// `acc += a0 . b0 + a1 . b1` for two k-groups: with `RUN` >= 2, both products in one 16-bit
+/// lane.
 #[inline(always)]
-unsafe fn pair<const PAIRS: bool>(
+unsafe fn pair<const RUN: usize>(
     acc: &mut Halves,
     (a0, b0): (int8x16_t, int8x16_t),
     (a1, b1): (int8x16_t, int8x16_t),
 ) {
-    if PAIRS {
+    if RUN >= 2 {
         let low = vmull_s8(vget_low_s8(a0), vget_low_s8(b0));
         let low = vmlal_s8(low, vget_low_s8(a1), vget_low_s8(b1));
         let high = vmlal_high_s8(vmull_high_s8(a0, b0), a1, b1);
@@ -59,6 +62,20 @@ unsafe fn pair<const PAIRS: bool>(
         single(acc, a0, b0);
         single(acc, a1, b1);
     }
+}
+
+/// `acc += sum_j a[j] . b[j]` for four k-groups, all products in one 16-bit lane (weights
+/// within +-32).
+#[inline(always)]
+unsafe fn quad(acc: &mut Halves, a: &[int8x16_t; 4], b: &[int8x16_t; 4]) {
+    let mut low = vmull_s8(vget_low_s8(a[0]), vget_low_s8(b[0]));
+    let mut high = vmull_high_s8(a[0], b[0]);
+    for j in 1..4 {
+        low = vmlal_s8(low, vget_low_s8(a[j]), vget_low_s8(b[j]));
+        high = vmlal_high_s8(high, a[j], b[j]);
+    }
+    acc[0] = vpadalq_s16(acc[0], low);
+    acc[1] = vpadalq_s16(acc[1], high);
 }
 
 /// [o0, o1, o2, o3] from the two half accumulators.
@@ -72,7 +89,7 @@ unsafe fn reduce(h: &Halves) -> int32x4_t {
 /// k-group from `weights`. Passes whose two channels do not exist (a last block narrower than
 /// 8) are skipped.
 #[inline(always)]
-pub(super) unsafe fn conv_accumulate_onto<const PAIRS: bool>(
+pub(super) unsafe fn conv_accumulate_onto<const RUN: usize>(
     mut acc: [[int32x4_t; CONV_NV]; CONV_MR],
     kgroups: &KGroups,
     panel: *const u8,
@@ -81,22 +98,22 @@ pub(super) unsafe fn conv_accumulate_onto<const PAIRS: bool>(
     // Channels (0, 1) and (2, 3) are lanes of the k-group's first weight register, (4, 5) and
     // (6, 7) of its second.
     let (offsets, channels) = (kgroups.offsets, kgroups.channels);
-    conv_channel_pair::<PAIRS, 0, 0, 1>(&mut acc, offsets, panel, weights);
+    conv_channel_pair::<RUN, 0, 0, 1>(&mut acc, offsets, panel, weights);
     if channels > 2 {
-        conv_channel_pair::<PAIRS, 0, 2, 3>(&mut acc, offsets, panel, weights);
+        conv_channel_pair::<RUN, 0, 2, 3>(&mut acc, offsets, panel, weights);
     }
     if channels > 4 {
-        conv_channel_pair::<PAIRS, 1, 0, 1>(&mut acc, offsets, panel, weights);
+        conv_channel_pair::<RUN, 1, 0, 1>(&mut acc, offsets, panel, weights);
     }
     if channels > 6 {
-        conv_channel_pair::<PAIRS, 1, 2, 3>(&mut acc, offsets, panel, weights);
+        conv_channel_pair::<RUN, 1, 2, 3>(&mut acc, offsets, panel, weights);
     }
     acc
 }
 
 /// One pass: output channels 4R + L0 and 4R + L1 over every k-group, two k-groups per step.
 #[inline(always)]
-unsafe fn conv_channel_pair<const PAIRS: bool, const R: usize, const L0: i32, const L1: i32>(
+unsafe fn conv_channel_pair<const RUN: usize, const R: usize, const L0: i32, const L1: i32>(
     acc: &mut [[int32x4_t; CONV_NV]; CONV_MR],
     offsets: &[usize],
     panel: *const u8,
@@ -109,6 +126,26 @@ unsafe fn conv_channel_pair<const PAIRS: bool, const R: usize, const L0: i32, co
     };
     let mut w = weights.add(16 * R) as *const i8;
     let kg_bytes = 4 * CONV_MR;
+    // Weights within +-32: four k-groups per 16-bit lane, one vector of pixels at a time (4
+    // activation registers, 8 broadcasts, 12 half accumulators).
+    let offsets = if RUN == 4 {
+        let mut quads = offsets.chunks_exact(4);
+        for q in &mut quads {
+            let wq: [int8x16_t; 4] = std::array::from_fn(|j| vld1q_s8(w.add(j * kg_bytes)));
+            let b0: [int8x16_t; 4] = std::array::from_fn(|j| broadcast::<L0>(wq[j]));
+            let b1: [int8x16_t; 4] = std::array::from_fn(|j| broadcast::<L1>(wq[j]));
+            for v in 0..CONV_NV {
+                let a: [int8x16_t; 4] =
+                    std::array::from_fn(|j| vld1q_s8(panel.add(q[j] + 16 * v) as *const i8));
+                quad(&mut halves[0][v], &a, &b0);
+                quad(&mut halves[1][v], &a, &b1);
+            }
+            w = w.add(4 * kg_bytes);
+        }
+        quads.remainder()
+    } else {
+        offsets
+    };
     let mut pairs = offsets.chunks_exact(2);
     for pair_offsets in &mut pairs {
         let (a0, a1) = (load(pair_offsets[0]), load(pair_offsets[1]));
@@ -117,11 +154,11 @@ unsafe fn conv_channel_pair<const PAIRS: bool, const R: usize, const L0: i32, co
         let (w0, w1) = (vld1q_s8(w), vld1q_s8(w.add(kg_bytes)));
         let (b0, b1) = (broadcast::<L0>(w0), broadcast::<L0>(w1));
         for v in 0..CONV_NV {
-            pair::<PAIRS>(&mut halves[0][v], (a0[v], b0), (a1[v], b1));
+            pair::<RUN>(&mut halves[0][v], (a0[v], b0), (a1[v], b1));
         }
         let (b0, b1) = (broadcast::<L1>(w0), broadcast::<L1>(w1));
         for v in 0..CONV_NV {
-            pair::<PAIRS>(&mut halves[1][v], (a0[v], b0), (a1[v], b1));
+            pair::<RUN>(&mut halves[1][v], (a0[v], b0), (a1[v], b1));
         }
         w = w.add(2 * kg_bytes);
     }
@@ -146,7 +183,7 @@ unsafe fn conv_channel_pair<const PAIRS: bool, const R: usize, const L0: i32, co
 /// k-groups of 16 columns x 4 bytes each from `weights`, rows of 16-byte loads holding 4
 /// k-groups. One row at a time (8 half accumulators), re-reading the panel's weights from L1.
 #[inline(always)]
-pub(super) unsafe fn linear_accumulate<const PAIRS: bool>(
+pub(super) unsafe fn linear_accumulate<const RUN: usize>(
     kgroups: usize,
     weights: *const u8,
     rows: &[*const u8; LINEAR_MR],
@@ -158,8 +195,19 @@ pub(super) unsafe fn linear_accumulate<const PAIRS: bool>(
         let mut w = weights as *const i8;
         for i in 0..kgroups / 4 {
             let a = vld1q_s8(row.add(16 * i) as *const i8);
-            linear_pair::<PAIRS, 0, 1>(&mut halves, a, w, kg_bytes);
-            linear_pair::<PAIRS, 2, 3>(&mut halves, a, w.add(2 * kg_bytes), kg_bytes);
+            if RUN == 4 {
+                // Weights within +-32: the row register's four k-groups in one 16-bit lane.
+                let b =
+                    [broadcast::<0>(a), broadcast::<1>(a), broadcast::<2>(a), broadcast::<3>(a)];
+                for (v, h) in halves.iter_mut().enumerate() {
+                    let wv: [int8x16_t; 4] =
+                        std::array::from_fn(|j| vld1q_s8(w.add(j * kg_bytes + 16 * v)));
+                    quad(h, &wv, &b);
+                }
+            } else {
+                linear_pair::<RUN, 0, 1>(&mut halves, a, w, kg_bytes);
+                linear_pair::<RUN, 2, 3>(&mut halves, a, w.add(2 * kg_bytes), kg_bytes);
+            }
             w = w.add(4 * kg_bytes);
         }
         out[r] = std::array::from_fn(|v| reduce(&halves[v]));
@@ -170,7 +218,7 @@ pub(super) unsafe fn linear_accumulate<const PAIRS: bool>(
 /// k-groups L0 and L1 of the row register `a` against their 16 columns at `w` and
 /// `w + kg_bytes`.
 #[inline(always)]
-unsafe fn linear_pair<const PAIRS: bool, const L0: i32, const L1: i32>(
+unsafe fn linear_pair<const RUN: usize, const L0: i32, const L1: i32>(
     halves: &mut [Halves; LINEAR_NV],
     a: int8x16_t,
     w: *const i8,
@@ -179,6 +227,6 @@ unsafe fn linear_pair<const PAIRS: bool, const L0: i32, const L1: i32>(
     let (a0, a1) = (broadcast::<L0>(a), broadcast::<L1>(a));
     for (v, h) in halves.iter_mut().enumerate() {
         let (b0, b1) = (vld1q_s8(w.add(16 * v)), vld1q_s8(w.add(kg_bytes + 16 * v)));
-        pair::<PAIRS>(h, (b0, a0), (b1, a1));
+        pair::<RUN>(h, (b0, a0), (b1, a1));
     }
 }
