@@ -273,6 +273,35 @@ impl Scan<'_> {
         Ok(total / self.held_out.len().max(1) as f64)
     }
 
+    /// Each of `layers` (in order) whose weights in `kept` are `from` bits, tried at `to(node)`
+    /// bits and left there while the whole model's drift stays within `max_drift`; returns the
+    /// nodes that moved.
+    fn step_down(
+        &self,
+        kept: &mut Vec<Target>,
+        drift: &mut f64,
+        max_drift: f64,
+        layers: &[&LayerDrift],
+        from: u8,
+        to: &dyn Fn(&str) -> u8,
+    ) -> Result<Vec<String>> {
+        let mut moved = vec![];
+        for layer in layers {
+            let Some(i) = kept.iter().position(|t| t.node == layer.node) else { continue };
+            if kept[i].weight_bits != from {
+                continue;
+            }
+            let mut trial = kept.clone();
+            trial[i].weight_bits = to(&layer.node);
+            let d = self.drift(&trial)?;
+            if d <= max_drift {
+                (*kept, *drift) = (trial, d);
+                moved.push(layer.node.clone());
+            }
+        }
+        Ok(moved)
+    }
+
     /// Runs the scan; returns the targets to quantize and the report.
     pub fn run(
         &self,
@@ -474,43 +503,22 @@ impl Scan<'_> {
                     }
                 }
             }
-            for layer in by_int8 {
-                let Some(i) = kept.iter().position(|t| t.node == layer.node) else { continue };
-                if kept[i].weight_bits != 16 {
-                    continue;
-                }
-                let mut trial = kept.clone();
-                // Back to the layer's own width (8, or 6 with --weight-bits 6).
-                trial[i].weight_bits =
-                    targets.iter().find(|t| t.node == layer.node).map_or(8, |t| t.weight_bits);
-                let d = self.drift(&trial)?;
-                if d <= max_drift {
-                    kept = trial;
-                    widened.retain(|n| n != &layer.node);
-                    restored.push(layer.node.clone());
-                    drift = d;
-                }
-            }
+            // Back to the layer's own width (8, or 6 with --weight-bits 6).
+            let own_bits =
+                |node: &str| targets.iter().find(|t| t.node == node).map_or(8, |t| t.weight_bits);
+            let narrowed =
+                self.step_down(&mut kept, &mut drift, max_drift, &by_int8, 16, &own_bits)?;
+            widened.retain(|n| !narrowed.contains(n));
+            restored.extend(narrowed);
             // The layers lifted to 8-bit weights back to 6 bits, the costliest first.
             let mut by_eight: Vec<&LayerDrift> =
                 per_layer.iter().filter(|l| eight_bit.contains(&l.node)).collect();
             by_eight.sort_by(|a, b| {
                 eight_bit_cost(b).total_cmp(&eight_bit_cost(a)).then(a.node.cmp(&b.node))
             });
-            for layer in by_eight {
-                let Some(i) = kept.iter().position(|t| t.node == layer.node) else { continue };
-                if kept[i].weight_bits != 8 {
-                    continue;
-                }
-                let mut trial = kept.clone();
-                trial[i].weight_bits = 6;
-                let d = self.drift(&trial)?;
-                if d <= max_drift {
-                    kept = trial;
-                    eight_bit.retain(|n| n != &layer.node);
-                    drift = d;
-                }
-            }
+            let narrowed =
+                self.step_down(&mut kept, &mut drift, max_drift, &by_eight, 8, &|_| 6)?;
+            eight_bit.retain(|n| !narrowed.contains(n));
         }
         let report = SensitivityReport {
             max_drift,
