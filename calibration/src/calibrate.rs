@@ -403,18 +403,8 @@ pub fn calibrate(
                 ),
             }
         },
-        six_bit_weight_nodes: the_plan
-            .targets
-            .iter()
-            .filter(|t| t.weight_bits == 6)
-            .map(|t| t.node.clone())
-            .collect(),
-        wide_weight_nodes: the_plan
-            .targets
-            .iter()
-            .filter(|t| t.weight_bits == 16)
-            .map(|t| t.node.clone())
-            .collect(),
+        six_bit_weight_nodes: nodes_with_weight_bits(&the_plan.targets, 6),
+        wide_weight_nodes: nodes_with_weight_bits(&the_plan.targets, 16),
         bias_corrected_nodes: the_plan
             .targets
             .iter()
@@ -442,4 +432,9 @@ fn with_taps(model: &LoadedModel, taps: &[String]) -> LoadedModel {
         }
     }
     LoadedModel { proto: tapped, ..model.clone() }
+}
+
+/// The quantized nodes whose weights have `bits` bits, in plan order.
+fn nodes_with_weight_bits(targets: &[crate::plan::Target], bits: u8) -> Vec<String> {
+    targets.iter().filter(|t| t.weight_bits == bits).map(|t| t.node.clone()).collect()
 }

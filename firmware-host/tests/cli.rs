@@ -2082,3 +2082,28 @@ fn row_11_a_model_with_external_data_loads_and_runs_like_the_inline_one() {
         "{err}"
     );
 }
+
+/// `calibrate --weight-bits` takes 8 or 6; anything else is refused before any work, naming
+/// the flag, and writes nothing.
+#[test]
+fn calibrate_refuses_a_weight_width_it_has_no_kernels_for() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let out = dir.path().join("q.onnx");
+    for bits in ["7", "16", "0"] {
+        let o = edge_depth(&[
+            "calibrate",
+            "--model",
+            model.to_str().unwrap(),
+            "--images",
+            samples().to_str().unwrap(),
+            "--weight-bits",
+            bits,
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert_eq!(o.status.code(), Some(2), "{bits}: {}", stderr(&o));
+        assert!(stderr(&o).contains(&format!("--weight-bits {bits}: 8 or 6")), "{}", stderr(&o));
+        assert!(!out.exists());
+    }
+}
