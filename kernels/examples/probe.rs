@@ -48,6 +48,36 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         );
         return Ok(());
     }
+    if std::env::args().nth(1).as_deref() == Some("fconv") {
+        // `probe fconv CI CO H W K`: one float "same" convolution (stride 1), best of 20.
+        let threads = probe_threads();
+        let a = numbers()?;
+        let [ci, co, h, w, k] = a[..] else {
+            return Err("probe fconv CI CO H W K: five numbers".into());
+        };
+        let geo = edge_depth_kernels::Conv2dGeometry {
+            in_channels: ci,
+            out_channels: co,
+            height: h,
+            width: w,
+            kernel: [k, k],
+            stride: [1, 1],
+            dilation: [1, 1],
+            pads: [k / 2; 4],
+        };
+        let wts: Vec<f32> =
+            (0..co * ci * k * k).map(|i| ((i * 31) % 17) as f32 * 0.01 - 0.08).collect();
+        let conv = edge_depth_kernels::FloatConv::new(geo.clone(), &wts, None, true, isa)?;
+        let x: Vec<f32> = (0..ci * h * w).map(|i| ((i * 7919) % 255) as f32 * 0.01 - 1.0).collect();
+        let mut y = vec![0f32; co * h * w];
+        let best = best_ms(20, || conv.run(&x, 1, &mut y, threads))?;
+        println!(
+            "fconv {}: min {best:.2} ms, {:.1} GMAC/s",
+            conv.kernel_name(),
+            geo.macs() as f64 / best / 1e6
+        );
+        return Ok(());
+    }
     if std::env::args().nth(1).as_deref() == Some("attention") {
         // `probe attention`: MonoFormer's attentions in f32 and in bf16, best of 10 (PROBE_THREADS).
         let threads = probe_threads();

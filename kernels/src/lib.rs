@@ -45,6 +45,7 @@ mod avx2;
 mod avx512;
 pub mod conv;
 pub mod conv_w16;
+pub mod float_conv;
 pub mod gelu;
 pub mod isa;
 pub mod linear;
@@ -60,6 +61,7 @@ pub mod resize;
 
 pub use conv::{Conv2dGeometry, QConv2d};
 pub use conv_w16::QConv2dW16;
+pub use float_conv::FloatConv;
 pub use isa::Isa;
 pub use linear::QLinear;
 pub use quantize::ActivationQuant;

@@ -270,6 +270,7 @@ impl Session {
             _ => (None, LowerReport::default(), None),
         };
         let mut f16 = opts.f16.computes_in_f16(precision);
+        let f16_asked = f16;
         // Takes the graph by value where it can. An int8 plan drops it as soon as tract has its
         // own tensors, before optimisation packs the weights again (int8 hybrid peak 646 ->
         // 501 MB). A float plan keeps it until tract has optimised: released earlier, tract's
@@ -333,7 +334,10 @@ impl Session {
                 Some(p) => Cow::Owned(p),
                 None => graph.take()?,
             };
-            let (mut proto, report) = crate::graph::pipeline::fuse(base, precision)?;
+            // Our float convolutions where the family has FMA tiles (x86); tract's on ARM,
+            // where its kernels are the better ones, and in f16 plans.
+            let float_convs = edge_depth_kernels::float_conv::accelerated(isa) && !f16_asked;
+            let (mut proto, report) = crate::graph::pipeline::fuse(base, precision, float_convs)?;
             crate::memory::trace("fused");
             fused = report;
             if fused.fused() > 0 {

@@ -331,7 +331,13 @@ fn a_qdq_file_with_no_integer_product_still_runs_its_pairs_exactly() {
     assert_eq!(s.int8.lowered(), 0, "{:?}", s.int8);
     let graph = ModelProto::decode(&std::fs::read(&handed).unwrap()[..]).unwrap().graph.unwrap();
     let ops: Vec<&str> = graph.node.iter().map(|n| n.op_type.as_str()).collect();
-    assert_eq!(ops, ["EdgeDepthQuantDequant", "Conv"], "the graph tract runs");
+    // The float 3x3 conv is ours where the family has FMA tiles (x86), tract's elsewhere.
+    let conv = if edge_depth_runtime::fused::float_convs_on(s.isa) {
+        "EdgeDepthFloatConv"
+    } else {
+        "Conv"
+    };
+    assert_eq!(ops, ["EdgeDepthQuantDequant", conv], "the graph tract runs");
     assert_eq!((s.int8.quant_dequants, s.int8.dequantized_constants), (1, 1), "{:?}", s.int8);
     let input = sample_input(10, 8);
     let got = s.run_all_outputs(input.clone()).unwrap().remove(0);

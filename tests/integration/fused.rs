@@ -31,6 +31,17 @@ fn fused_attention_and_resize_agree_with_tract_and_onnx_runtime() {
         "{:?}",
         fused.kernels()
     );
+    // On x86 the 3x3 convolutions (stride 1) run on our FMA tiles, elsewhere on tract's.
+    if edge_depth_runtime::fused::float_convs_on(fused.isa) {
+        assert!(f.float_convs >= 10, "{f:?}");
+        assert!(
+            fused.kernels().iter().any(|k| k.kernel.starts_with("fma_f32_conv_4x24_3x3")),
+            "{:?}",
+            fused.kernels()
+        );
+    } else {
+        assert_eq!(f.float_convs, 0, "{f:?}");
+    }
     assert_eq!(plain.fused.fused(), 0);
     assert!(fused.kernels().iter().any(|k| k.op == "EdgeDepthAttention"));
     let x = edge_depth_tests::sample_input(160, 64);

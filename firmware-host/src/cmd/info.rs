@@ -180,8 +180,8 @@ pub fn info(a: InfoArgs) -> Result<ExitCode> {
             Some(why) => writeln!(out, "fused ops:  none: tract refused the fused graph ({why})")?,
             None => writeln!(
                 out,
-                "fused ops:  {} attentions, {} resizes ({} inside an int8 conv), {} group norms, {} layer norms ({} inside an int8 product), {} gated channel transforms, {} max pools; into int8 ops: {} GELUs, {} residual Adds, {} input Relus",
-                f.attentions, f.resizes, f.resizes_into_conv, f.group_norms, f.layer_norms, f.layer_norms_into_matmul, f.gcts, f.max_pools, f.gelus_in_matmul, f.residuals_in_matmul, f.relus_into_conv
+                "fused ops:  {} attentions, {} resizes ({} inside an int8 conv), {} group norms, {} layer norms ({} inside an int8 product), {} gated channel transforms, {} max pools, {} float convolutions; into int8 ops: {} GELUs, {} residual Adds, {} input Relus",
+                f.attentions, f.resizes, f.resizes_into_conv, f.group_norms, f.layer_norms, f.layer_norms_into_matmul, f.gcts, f.max_pools, f.float_convs, f.gelus_in_matmul, f.residuals_in_matmul, f.relus_into_conv
             )?,
         }
         if f.absorbed_quant_dequants > 0 {

@@ -25,6 +25,7 @@ pub(crate) const MATMUL_EPILOGUE: crate::isa::Epilogue =
 
 pub(crate) mod attention;
 mod conv;
+pub(crate) mod float_conv;
 mod linear;
 
 use std::arch::x86_64::*;

@@ -5,6 +5,8 @@
 //! user sets (the attention's arithmetic) and what the session reports.
 
 pub use edge_depth_kernels::attention::AttentionPrecision;
+/// Whether a family runs float convolutions on our FMA tiles (else they stay tract's).
+pub use edge_depth_kernels::float_conv::accelerated as float_convs_on;
 use edge_depth_kernels::Isa;
 
 /// The arithmetic of the fused attentions, as asked for.
@@ -105,6 +107,8 @@ pub struct FuseReport {
     pub relus_into_conv: usize,
     /// Residual Adds done in the epilogue of the int8 matrix product they read.
     pub residuals_in_matmul: usize,
+    /// Float convolutions with stride 1 and a kernel larger than 1x1 on our FMA tiles (x86).
+    pub float_convs: usize,
     /// A peer tool's quantize-dequantize pairs inside a fused float op, which computes without
     /// their rounding.
     pub absorbed_quant_dequants: usize,
@@ -122,5 +126,6 @@ impl FuseReport {
             + self.layer_norms
             + self.gcts
             + self.max_pools
+            + self.float_convs
     }
 }

@@ -54,14 +54,16 @@ pub(crate) fn lower_wide_pairs(model: &ModelProto) -> Result<Option<(ModelProto,
     Ok(Some((lowered, done.count(quant_dequant::COUNT) + done.count(constant_dequantize::COUNT))))
 }
 
-/// The fuse and fold stages, attentions computing in `attention` (an owned model is rewritten
-/// in place, a borrowed one copied once).
+/// The fuse and fold stages, attentions computing in `attention`, float convolutions on our
+/// kernels when `float_convs` (an owned model is rewritten in place, a borrowed one copied
+/// once).
 pub(crate) fn fuse(
     model: Cow<'_, ModelProto>,
     attention: AttentionPrecision,
+    float_convs: bool,
 ) -> Result<(ModelProto, FuseReport)> {
     let attention_rule = rules::attention_rule(attention);
-    let (fused, f) = run_stage(model, &rules::fusions(&attention_rule))?;
+    let (fused, f) = run_stage(model, &rules::fusions(&attention_rule, float_convs))?;
     let (fused, folded) = run_stage(Cow::Owned(fused), rules::FOLD)?;
     Ok((fused, fuse_report(&f, &folded, attention)))
 }
@@ -82,6 +84,7 @@ fn fuse_report(f: &StageReport, folded: &StageReport, attention: AttentionPrecis
         layer_norms_into_matmul: folded.count(layer_norm_into_matmul::COUNT),
         relus_into_conv: f.count(relu_into_int8_conv::COUNT),
         residuals_in_matmul: f.count(residual_into_matmul::COUNT),
+        float_convs: f.count(float_conv::COUNT),
         absorbed_quant_dequants: f.count(rules::ABSORBED),
         bf16_attention: attention == AttentionPrecision::Bf16,
         fallback: None,

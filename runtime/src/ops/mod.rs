@@ -6,6 +6,7 @@
 
 mod attention;
 pub(crate) mod common;
+mod float_conv;
 pub(crate) mod int8;
 mod norm;
 mod pointwise;
@@ -19,6 +20,7 @@ use tract_onnx::pb::{ModelProto, NodeProto};
 use crate::graph::proto::string_attr;
 
 pub(crate) use attention::{AttentionAttrs, Heads};
+pub(crate) use float_conv::FloatConvAttrs;
 pub(crate) use int8::{
     ActivationAttrs, Int8ConvAttrs, Int8MatMulAttrs, QuantDequantAttrs, WeightAttrs, WeightCodes,
 };
@@ -39,6 +41,7 @@ pub const RESIZE: &str = "EdgeDepthResizeBilinear";
 pub const GROUP_NORM: &str = "EdgeDepthGroupNorm";
 pub const LAYER_NORM: &str = "EdgeDepthLayerNorm";
 pub const POINTWISE: &str = "EdgeDepthPointwiseConv";
+pub const FLOAT_CONV: &str = "EdgeDepthFloatConv";
 pub const GCT: &str = "EdgeDepthGct";
 pub const MAX_POOL: &str = "EdgeDepthMaxPool";
 
@@ -50,6 +53,7 @@ pub fn register(onnx: &mut tract_onnx::Onnx) {
     norm::register(onnx);
     pool::register(onnx);
     pointwise::register(onnx);
+    float_conv::register(onnx);
 }
 
 /// A node of ours, of type `op`.

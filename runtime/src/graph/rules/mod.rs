@@ -5,6 +5,7 @@
 pub(crate) mod attention;
 pub(crate) mod bilinear_resize;
 pub(crate) mod constant_dequantize;
+pub(crate) mod float_conv;
 pub(crate) mod gct;
 pub(crate) mod gelu_into_matmul;
 pub(crate) mod group_norm;
@@ -54,9 +55,10 @@ pub(crate) const WIDE_QDQ: &[&dyn Rule] = &[
 
 /// The fusion stage, in claiming order. A resize goes before a 1x1 conv after it, else into an
 /// int8 conv after it, else becomes our op; a group norm takes its Relu before a following
-/// int8 conv could.
-pub(crate) fn fusions(attention: &attention::Attention) -> Vec<&dyn Rule> {
-    vec![
+/// int8 conv could. Float convolutions become ours only where `float_convs` (the family has
+/// FMA tiles).
+pub(crate) fn fusions(attention: &attention::Attention, float_convs: bool) -> Vec<&dyn Rule> {
+    let mut rules: Vec<&dyn Rule> = vec![
         attention,
         &pointwise_before_resize::PointwiseBeforeResize,
         &resize_into_int8_conv::ResizeIntoInt8Conv,
@@ -69,7 +71,11 @@ pub(crate) fn fusions(attention: &attention::Attention) -> Vec<&dyn Rule> {
         &relu_into_int8_conv::ReluIntoInt8Conv,
         &gct::Gct,
         &residual_into_matmul::ResidualIntoMatMul,
-    ]
+    ];
+    if float_convs {
+        rules.push(&float_conv::FloatConv);
+    }
+    rules
 }
 
 /// After the fusions: what folds into a fused node.

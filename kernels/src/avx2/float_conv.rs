@@ -1,0 +1,176 @@
+//! The FMA tile of the float convolution (`crate::float_conv`): 6 output channels x NV vectors
+//! of 8 pixels in 6 x NV accumulators. Each tap loads NV input vectors once and multiplies them
+//! by the 6 channels' broadcast weights (also run by the AVX-512 families: the tile is bound by
+//! loads and FMAs, not by the register width).
+
+use std::arch::x86_64::*;
+
+use crate::float_conv::{Tile, CO_BLOCK, LANES};
+
+/// The lanes below `valid` of a vector, as a maskload/maskstore mask.
+#[inline(always)]
+unsafe fn lane_mask(valid: usize) -> __m256i {
+    let lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    _mm256_cmpgt_epi32(_mm256_set1_epi32(valid as i32), lanes)
+}
+
+/// # Safety
+/// The tile's pointers cover what it reads and writes (see `FloatConv::task`); AVX2 and FMA.
+#[target_feature(enable = "avx2,fma")]
+pub(crate) unsafe fn tile<const NV: usize>(t: &Tile<'_>) {
+    let mut acc = [[_mm256_setzero_ps(); NV]; CO_BLOCK];
+    // The last vector's valid lanes (all 8 for the others).
+    let tail = t.valid_pixels - (NV - 1) * LANES;
+    let tail_mask = lane_mask(tail);
+    for (o, acc) in acc.iter_mut().enumerate() {
+        match t.bias {
+            Some(b) => *acc = [_mm256_set1_ps(b[o]); NV],
+            None if o < t.valid_channels => {
+                let row = t.out.add(o * t.out_plane);
+                for (v, a) in acc.iter_mut().enumerate() {
+                    *a = if v + 1 < NV || tail == LANES {
+                        _mm256_loadu_ps(row.add(v * LANES))
+                    } else {
+                        _mm256_maskload_ps(row.add(v * LANES), tail_mask)
+                    };
+                }
+            }
+            None => {}
+        }
+    }
+    let taps = t.taps.len();
+    for c in 0..t.channels {
+        let base = t.band.add(c * t.channel_stride);
+        let w = t.weights.add(c * taps * CO_BLOCK);
+        for (k, &tap) in t.taps.iter().enumerate() {
+            let row = base.add(tap);
+            let mut x = [_mm256_setzero_ps(); NV];
+            for (v, x) in x.iter_mut().enumerate() {
+                *x = _mm256_loadu_ps(row.add(v * LANES));
+            }
+            let wk = w.add(k * CO_BLOCK);
+            for (o, acc) in acc.iter_mut().enumerate() {
+                let wo = _mm256_broadcast_ss(&*wk.add(o));
+                for v in 0..NV {
+                    acc[v] = _mm256_fmadd_ps(wo, x[v], acc[v]);
+                }
+            }
+        }
+    }
+    let zero = _mm256_setzero_ps();
+    for (o, acc) in acc.iter().enumerate().take(t.valid_channels) {
+        let row = t.out.add(o * t.out_plane);
+        for (v, &a) in acc.iter().enumerate() {
+            let a = if t.relu { _mm256_max_ps(a, zero) } else { a };
+            if v + 1 < NV || tail == LANES {
+                _mm256_storeu_ps(row.add(v * LANES), a);
+            } else {
+                _mm256_maskstore_ps(row.add(v * LANES), tail_mask, a);
+            }
+        }
+    }
+}
+
+/// The 4 x 3 tile (12 accumulators, 3 input vectors, 1 broadcast weight: all 16 registers),
+/// written out so that no accumulator is spilled in the loop; the same sums as `tile::<3>`.
+///
+/// # Safety
+/// As `tile`.
+#[target_feature(enable = "avx2,fma")]
+pub(crate) unsafe fn tile_4x3(t: &Tile<'_>) {
+    const NV: usize = 3;
+    let mut acc = [[_mm256_setzero_ps(); NV]; CO_BLOCK];
+    let tail = t.valid_pixels - (NV - 1) * LANES;
+    let tail_mask = lane_mask(tail);
+    for (o, acc) in acc.iter_mut().enumerate() {
+        match t.bias {
+            Some(b) => *acc = [_mm256_set1_ps(b[o]); NV],
+            None if o < t.valid_channels => {
+                let row = t.out.add(o * t.out_plane);
+                for (v, a) in acc.iter_mut().enumerate() {
+                    *a = if v + 1 < NV || tail == LANES {
+                        _mm256_loadu_ps(row.add(v * LANES))
+                    } else {
+                        _mm256_maskload_ps(row.add(v * LANES), tail_mask)
+                    };
+                }
+            }
+            None => {}
+        }
+    }
+    let [[mut a0, mut a1, mut a2], [mut a3, mut a4, mut a5], [mut a6, mut a7, mut a8], [mut a9, mut a10, mut a11]] =
+        acc;
+    debug_assert!(t.channels > 0 && !t.taps.is_empty());
+    // Per channel, per tap: the 3 input vectors at the tap's offset (in floats, from the
+    // channel's base), then channel o's weight broadcast into 3 FMAs, for o = 0..4.
+    std::arch::asm!(
+        "2:",
+        "xor {k:e}, {k:e}",
+        "3:",
+        "mov {off}, qword ptr [{taps} + 8*{k}]",
+        "vmovups ymm12, ymmword ptr [{base} + 4*{off}]",
+        "vmovups ymm13, ymmword ptr [{base} + 4*{off} + 32]",
+        "vmovups ymm14, ymmword ptr [{base} + 4*{off} + 64]",
+        "vbroadcastss ymm15, dword ptr [{w}]",
+        "vfmadd231ps ymm0, ymm15, ymm12",
+        "vfmadd231ps ymm1, ymm15, ymm13",
+        "vfmadd231ps ymm2, ymm15, ymm14",
+        "vbroadcastss ymm15, dword ptr [{w} + 4]",
+        "vfmadd231ps ymm3, ymm15, ymm12",
+        "vfmadd231ps ymm4, ymm15, ymm13",
+        "vfmadd231ps ymm5, ymm15, ymm14",
+        "vbroadcastss ymm15, dword ptr [{w} + 8]",
+        "vfmadd231ps ymm6, ymm15, ymm12",
+        "vfmadd231ps ymm7, ymm15, ymm13",
+        "vfmadd231ps ymm8, ymm15, ymm14",
+        "vbroadcastss ymm15, dword ptr [{w} + 12]",
+        "vfmadd231ps ymm9, ymm15, ymm12",
+        "vfmadd231ps ymm10, ymm15, ymm13",
+        "vfmadd231ps ymm11, ymm15, ymm14",
+        "add {w}, 16",
+        "inc {k}",
+        "cmp {k}, {ntaps}",
+        "jne 3b",
+        "add {base}, {cstride}",
+        "dec {c}",
+        "jnz 2b",
+        base = inout(reg) t.band => _,
+        w = inout(reg) t.weights => _,
+        c = inout(reg) t.channels => _,
+        k = out(reg) _,
+        off = out(reg) _,
+        taps = in(reg) t.taps.as_ptr(),
+        ntaps = in(reg) t.taps.len(),
+        cstride = in(reg) t.channel_stride * 4,
+        inout("ymm0") a0,
+        inout("ymm1") a1,
+        inout("ymm2") a2,
+        inout("ymm3") a3,
+        inout("ymm4") a4,
+        inout("ymm5") a5,
+        inout("ymm6") a6,
+        inout("ymm7") a7,
+        inout("ymm8") a8,
+        inout("ymm9") a9,
+        inout("ymm10") a10,
+        inout("ymm11") a11,
+        out("ymm12") _,
+        out("ymm13") _,
+        out("ymm14") _,
+        out("ymm15") _,
+        options(nostack, readonly),
+    );
+    let acc = [[a0, a1, a2], [a3, a4, a5], [a6, a7, a8], [a9, a10, a11]];
+    let zero = _mm256_setzero_ps();
+    for (o, acc) in acc.iter().enumerate().take(t.valid_channels) {
+        let row = t.out.add(o * t.out_plane);
+        for (v, &a) in acc.iter().enumerate() {
+            let a = if t.relu { _mm256_max_ps(a, zero) } else { a };
+            if v + 1 < NV || tail == LANES {
+                _mm256_storeu_ps(row.add(v * LANES), a);
+            } else {
+                _mm256_maskstore_ps(row.add(v * LANES), tail_mask, a);
+            }
+        }
+    }
+}
