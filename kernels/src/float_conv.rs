@@ -342,7 +342,13 @@ impl FloatConv {
         match self.isa.width() {
             #[cfg(target_arch = "x86_64")]
             Width::Avx512 | Width::Avx2 => match nv {
+                3 if self.geometry.kernel == [3, 3] => {
+                    crate::avx2::float_conv::tile_4x3_k3(t, self.plan.row_len)
+                }
                 3 => crate::avx2::float_conv::tile_4x3(t),
+                2 if self.geometry.kernel == [3, 3] => {
+                    crate::avx2::float_conv::tile_4x2_k3(t, self.plan.row_len)
+                }
                 2 => crate::avx2::float_conv::tile::<2>(t),
                 _ => crate::avx2::float_conv::tile::<1>(t),
             },
