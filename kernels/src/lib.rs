@@ -12,7 +12,9 @@
 //!
 //! Float kernels for the ops around them: fused attention ([`attention`]; on AMX-BF16 tiles in
 //! `amx::attention`), bilinear resize, group and layer norm ([`norm`]), the exact GELU of an
-//! MLP's epilogue ([`gelu`]) and a few-output 1x1 convolution ([`pointwise`]).
+//! MLP's epilogue ([`gelu`]), a few-output 1x1 convolution ([`pointwise`]) and, on the x86
+//! families, float convolutions with stride 1 in FMA tiles ([`float_conv`], the tiles in
+//! `avx2::float_conv`).
 //!
 //! Five folders of kernels share one data layout plan, each with its primitives, its
 //! convolution tiles, its matrix-product panels and its attention block: `amx` (`tdpbusd`),
