@@ -30,9 +30,9 @@ const MAX_CHUNK: usize = 16;
 /// The bytes a task's band of padded input rows may take (a quarter of Zen 3's L2, leaving room
 /// for the weights it streams; 256 and 512 KB ran 1-5% slower).
 const BAND_BYTES: usize = 128 * 1024;
-/// Output channels per task at most: the weights a task streams (64 x 256 x 9 x 4 B = 590 KB for
-/// a 256-channel input).
-const MAX_GROUP: usize = 64;
+/// Output channels per task at most: the weights a task streams (128 x 256 x 9 x 4 B = 1.2 MB for
+/// a 256-channel input; 2 threads ran 2-4% faster than with 64, as fast as with 32).
+const MAX_GROUP: usize = 128;
 
 thread_local! {
     /// Each thread's band of padded input rows.
@@ -315,6 +315,44 @@ impl FloatConv {
                 bias[..valid_channels].copy_from_slice(&self.bias[co..co + valid_channels]);
                 let weights =
                     self.packed.as_ptr().add((block * per_out + c0 * taps.len()) * CO_BLOCK);
+                let tile_at = |r: usize, ow: usize, nv: usize| Tile {
+                    band: band.as_ptr().add(r * p.row_len + ow),
+                    channel_stride,
+                    taps: &taps,
+                    channels: cs,
+                    weights,
+                    out: out.add((co * oh_total + rows.start + r) * ow_total + ow),
+                    out_plane: oh_total * ow_total,
+                    valid_channels,
+                    valid_pixels: (nv * LANES).min(ow_total - ow),
+                    bias: first.then_some(&bias),
+                    relu: last && self.relu,
+                };
+                #[cfg(target_arch = "x86_64")]
+                if self.spread_tiles() {
+                    // Every vector of every row in turn, three at a time across row ends; the
+                    // one or two left over as one-vector tiles.
+                    let all: Vec<(usize, usize)> = (0..rows.len())
+                        .flat_map(|r| (0..vectors).map(move |v| (r, v * LANES)))
+                        .collect();
+                    let mut triples = all.chunks_exact(3);
+                    for three in &mut triples {
+                        let three: [(usize, usize); 3] = [three[0], three[1], three[2]];
+                        let t = tile_at(three[0].0, three[0].1, 1);
+                        let s = crate::avx2::float_conv::Spread3 {
+                            band: three.map(|(r, ow)| band.as_ptr().add(r * p.row_len + ow)),
+                            out: three.map(|(r, ow)| {
+                                out.add((co * oh_total + rows.start + r) * ow_total + ow)
+                            }),
+                            valid: three.map(|(_, ow)| LANES.min(ow_total - ow)),
+                        };
+                        crate::avx2::float_conv::tile_4x3_k3_spread(&t, &s, p.row_len);
+                    }
+                    for &(r, ow) in triples.remainder() {
+                        self.run_tile(&tile_at(r, ow, 1), 1);
+                    }
+                    continue;
+                }
                 for (r, oh) in rows.clone().enumerate() {
                     for (v0, nv) in row_tiles(vectors) {
                         let ow = v0 * LANES;
@@ -338,17 +376,18 @@ impl FloatConv {
         }
     }
 
+    /// 3x3 kernels on the x86 vector families take every vector of a task's rows in tiles of
+    /// three (`tile_4x3_k3_spread`).
+    #[cfg(target_arch = "x86_64")]
+    fn spread_tiles(&self) -> bool {
+        self.geometry.kernel == [3, 3] && !matches!(self.isa.width(), Width::Baseline)
+    }
+
     unsafe fn run_tile(&self, t: &Tile<'_>, nv: usize) {
         match self.isa.width() {
             #[cfg(target_arch = "x86_64")]
             Width::Avx512 | Width::Avx2 => match nv {
-                3 if self.geometry.kernel == [3, 3] => {
-                    crate::avx2::float_conv::tile_4x3_k3(t, self.plan.row_len)
-                }
                 3 => crate::avx2::float_conv::tile_4x3(t),
-                2 if self.geometry.kernel == [3, 3] => {
-                    crate::avx2::float_conv::tile_4x2_k3(t, self.plan.row_len)
-                }
                 2 => crate::avx2::float_conv::tile::<2>(t),
                 _ => crate::avx2::float_conv::tile::<1>(t),
             },

@@ -175,20 +175,19 @@ pub(crate) unsafe fn tile_4x3(t: &Tile<'_>) {
     }
 }
 
-/// One tap of the 3x3 tile: the 3 input vectors at `$at`, then the 4 channels' weights at
-/// `$w` bytes into the channel's weights, each broadcast into 3 FMAs.
-macro_rules! tap_4x3 {
-    ($at:literal, $w:literal) => {
+/// One tap of the spread 4 x 3 tile: vector v's input at `{bv}` plus the tap's offset.
+macro_rules! tap_4x3_spread {
+    ($off:literal, $w:literal) => {
         concat!(
-            "vmovups ymm12, ymmword ptr [",
-            $at,
+            "vmovups ymm12, ymmword ptr [{b0}",
+            $off,
             "]\n",
-            "vmovups ymm13, ymmword ptr [",
-            $at,
-            " + 32]\n",
-            "vmovups ymm14, ymmword ptr [",
-            $at,
-            " + 64]\n",
+            "vmovups ymm13, ymmword ptr [{b1}",
+            $off,
+            "]\n",
+            "vmovups ymm14, ymmword ptr [{b2}",
+            $off,
+            "]\n",
             "vbroadcastss ymm15, dword ptr [{w} + ",
             $w,
             "]\n",
@@ -217,38 +216,69 @@ macro_rules! tap_4x3 {
     };
 }
 
-/// The 4 x 3 tile of a 3x3 kernel with its nine taps unrolled: rows at `{base}`, `+ {row}` and
-/// `+ 2 * {row}` bytes, columns 0, 4 and 8 bytes in, so no tap table and no tap loop (108 FMAs
-/// per channel between two branches). The same sums in the same order as `tile_4x3`.
+/// Three vectors of 8 output pixels anywhere in a task's band (the next three of its rows'
+/// vectors, taken in order across row ends), for `tile_4x3_k3_spread`.
+pub(crate) struct Spread3 {
+    /// Each vector's input in the band, as `Tile::band` for a one-vector tile.
+    pub band: [*const f32; 3],
+    /// Each vector's output (first channel of the block).
+    pub out: [*mut f32; 3],
+    /// Each vector's pixels that exist (1-8).
+    pub valid: [usize; 3],
+}
+
+/// The 4 x 3 tile of a 3x3 kernel on three vectors that need not be adjacent, with its nine
+/// taps unrolled (rows at `+ {row}` and `+ 2 * {row}` bytes, columns 0, 4 and 8 bytes in: no
+/// tap table, 108 FMAs per channel between two branches). Every tile of a task is a full
+/// 4 x 3 one whatever the row width (40- and 80-pixel rows had 2 of every 5 or 10 vectors in
+/// 4 x 2 tiles, 7% slower per multiply-add). The same sums in the same order as `tile_4x3`.
 ///
 /// # Safety
-/// As `tile`; the tile's taps are those of a 3x3 kernel over rows `row_len` floats apart.
+/// As `tile`, for each of the three vectors; `t.band`, `t.out` and `t.valid_pixels` are unused;
+/// the taps are those of a 3x3 kernel over rows `row_len` floats apart.
 #[target_feature(enable = "avx2,fma")]
-pub(crate) unsafe fn tile_4x3_k3(t: &Tile<'_>, row_len: usize) {
-    const NV: usize = 3;
+pub(crate) unsafe fn tile_4x3_k3_spread(t: &Tile<'_>, s: &Spread3, row_len: usize) {
     debug_assert_eq!(t.taps.len(), 9);
-    let mut acc = [[_mm256_setzero_ps(); NV]; CO_BLOCK];
-    let tail = t.valid_pixels - (NV - 1) * LANES;
-    let tail_mask = lane_mask(tail);
-    load_accumulators(t, &mut acc, tail, tail_mask);
+    let masks = s.valid.map(|v| lane_mask(v));
+    let mut acc = [[_mm256_setzero_ps(); 3]; CO_BLOCK];
+    for (o, acc) in acc.iter_mut().enumerate() {
+        match t.bias {
+            Some(b) => *acc = [_mm256_set1_ps(b[o]); 3],
+            None if o < t.valid_channels => {
+                for (v, a) in acc.iter_mut().enumerate() {
+                    let at = s.out[v].add(o * t.out_plane);
+                    *a = if s.valid[v] == LANES {
+                        _mm256_loadu_ps(at)
+                    } else {
+                        _mm256_maskload_ps(at, masks[v])
+                    };
+                }
+            }
+            None => {}
+        }
+    }
     let [[mut a0, mut a1, mut a2], [mut a3, mut a4, mut a5], [mut a6, mut a7, mut a8], [mut a9, mut a10, mut a11]] =
         acc;
     std::arch::asm!(
         "2:",
-        tap_4x3!("{base}", "0"),
-        tap_4x3!("{base} + 4", "16"),
-        tap_4x3!("{base} + 8", "32"),
-        tap_4x3!("{base} + {row}", "48"),
-        tap_4x3!("{base} + {row} + 4", "64"),
-        tap_4x3!("{base} + {row} + 8", "80"),
-        tap_4x3!("{base} + 2*{row}", "96"),
-        tap_4x3!("{base} + 2*{row} + 4", "112"),
-        tap_4x3!("{base} + 2*{row} + 8", "128"),
+        tap_4x3_spread!("", "0"),
+        tap_4x3_spread!(" + 4", "16"),
+        tap_4x3_spread!(" + 8", "32"),
+        tap_4x3_spread!(" + {row}", "48"),
+        tap_4x3_spread!(" + {row} + 4", "64"),
+        tap_4x3_spread!(" + {row} + 8", "80"),
+        tap_4x3_spread!(" + 2*{row}", "96"),
+        tap_4x3_spread!(" + 2*{row} + 4", "112"),
+        tap_4x3_spread!(" + 2*{row} + 8", "128"),
         "add {w}, 144",
-        "add {base}, {cstride}",
+        "add {b0}, {cstride}",
+        "add {b1}, {cstride}",
+        "add {b2}, {cstride}",
         "dec {c}",
         "jnz 2b",
-        base = inout(reg) t.band => _,
+        b0 = inout(reg) s.band[0] => _,
+        b1 = inout(reg) s.band[1] => _,
+        b2 = inout(reg) s.band[2] => _,
         w = inout(reg) t.weights => _,
         c = inout(reg) t.channels => _,
         row = in(reg) row_len * 4,
@@ -271,144 +301,17 @@ pub(crate) unsafe fn tile_4x3_k3(t: &Tile<'_>, row_len: usize) {
         out("ymm15") _,
         options(nostack, readonly),
     );
-    store_accumulators(
-        t,
-        &[[a0, a1, a2], [a3, a4, a5], [a6, a7, a8], [a9, a10, a11]],
-        tail,
-        tail_mask,
-    );
-}
-
-/// The tile's starting sums: the bias (first chunk), or the partial sums in the output.
-#[inline(always)]
-unsafe fn load_accumulators<const NV: usize>(
-    t: &Tile<'_>,
-    acc: &mut [[__m256; NV]; CO_BLOCK],
-    tail: usize,
-    tail_mask: __m256i,
-) {
-    for (o, acc) in acc.iter_mut().enumerate() {
-        match t.bias {
-            Some(b) => *acc = [_mm256_set1_ps(b[o]); NV],
-            None if o < t.valid_channels => {
-                let row = t.out.add(o * t.out_plane);
-                for (v, a) in acc.iter_mut().enumerate() {
-                    *a = if v + 1 < NV || tail == LANES {
-                        _mm256_loadu_ps(row.add(v * LANES))
-                    } else {
-                        _mm256_maskload_ps(row.add(v * LANES), tail_mask)
-                    };
-                }
-            }
-            None => {}
-        }
-    }
-}
-
-/// The tile's sums into the output (max(0, .) on the last chunk of a conv with a Relu).
-#[inline(always)]
-unsafe fn store_accumulators<const NV: usize>(
-    t: &Tile<'_>,
-    acc: &[[__m256; NV]; CO_BLOCK],
-    tail: usize,
-    tail_mask: __m256i,
-) {
+    let acc = [[a0, a1, a2], [a3, a4, a5], [a6, a7, a8], [a9, a10, a11]];
     let zero = _mm256_setzero_ps();
     for (o, acc) in acc.iter().enumerate().take(t.valid_channels) {
-        let row = t.out.add(o * t.out_plane);
         for (v, &a) in acc.iter().enumerate() {
             let a = if t.relu { _mm256_max_ps(a, zero) } else { a };
-            if v + 1 < NV || tail == LANES {
-                _mm256_storeu_ps(row.add(v * LANES), a);
+            let at = s.out[v].add(o * t.out_plane);
+            if s.valid[v] == LANES {
+                _mm256_storeu_ps(at, a);
             } else {
-                _mm256_maskstore_ps(row.add(v * LANES), tail_mask, a);
+                _mm256_maskstore_ps(at, masks[v], a);
             }
         }
     }
-}
-
-/// One tap of the 4 x 2 tile (`tap_4x3` with two input vectors).
-macro_rules! tap_4x2 {
-    ($at:literal, $w:literal) => {
-        concat!(
-            "vmovups ymm12, ymmword ptr [",
-            $at,
-            "]\n",
-            "vmovups ymm13, ymmword ptr [",
-            $at,
-            " + 32]\n",
-            "vbroadcastss ymm15, dword ptr [{w} + ",
-            $w,
-            "]\n",
-            "vfmadd231ps ymm0, ymm15, ymm12\n",
-            "vfmadd231ps ymm1, ymm15, ymm13\n",
-            "vbroadcastss ymm14, dword ptr [{w} + ",
-            $w,
-            " + 4]\n",
-            "vfmadd231ps ymm2, ymm14, ymm12\n",
-            "vfmadd231ps ymm3, ymm14, ymm13\n",
-            "vbroadcastss ymm15, dword ptr [{w} + ",
-            $w,
-            " + 8]\n",
-            "vfmadd231ps ymm4, ymm15, ymm12\n",
-            "vfmadd231ps ymm5, ymm15, ymm13\n",
-            "vbroadcastss ymm14, dword ptr [{w} + ",
-            $w,
-            " + 12]\n",
-            "vfmadd231ps ymm6, ymm14, ymm12\n",
-            "vfmadd231ps ymm7, ymm14, ymm13\n",
-        )
-    };
-}
-
-/// The 4 x 2 tile of a 3x3 kernel, taps unrolled as in `tile_4x3_k3` (a row's last 16 pixels
-/// when its vectors are not a multiple of 3: 80-pixel rows spent 40% of their time here, 7%
-/// slower per multiply-add through the tap-table loop).
-///
-/// # Safety
-/// As `tile_4x3_k3`.
-#[target_feature(enable = "avx2,fma")]
-pub(crate) unsafe fn tile_4x2_k3(t: &Tile<'_>, row_len: usize) {
-    const NV: usize = 2;
-    debug_assert_eq!(t.taps.len(), 9);
-    let mut acc = [[_mm256_setzero_ps(); NV]; CO_BLOCK];
-    let tail = t.valid_pixels - (NV - 1) * LANES;
-    let tail_mask = lane_mask(tail);
-    load_accumulators(t, &mut acc, tail, tail_mask);
-    let [[mut a0, mut a1], [mut a2, mut a3], [mut a4, mut a5], [mut a6, mut a7]] = acc;
-    std::arch::asm!(
-        "2:",
-        tap_4x2!("{base}", "0"),
-        tap_4x2!("{base} + 4", "16"),
-        tap_4x2!("{base} + 8", "32"),
-        tap_4x2!("{base} + {row}", "48"),
-        tap_4x2!("{base} + {row} + 4", "64"),
-        tap_4x2!("{base} + {row} + 8", "80"),
-        tap_4x2!("{base} + 2*{row}", "96"),
-        tap_4x2!("{base} + 2*{row} + 4", "112"),
-        tap_4x2!("{base} + 2*{row} + 8", "128"),
-        "add {w}, 144",
-        "add {base}, {cstride}",
-        "dec {c}",
-        "jnz 2b",
-        base = inout(reg) t.band => _,
-        w = inout(reg) t.weights => _,
-        c = inout(reg) t.channels => _,
-        row = in(reg) row_len * 4,
-        cstride = in(reg) t.channel_stride * 4,
-        inout("ymm0") a0,
-        inout("ymm1") a1,
-        inout("ymm2") a2,
-        inout("ymm3") a3,
-        inout("ymm4") a4,
-        inout("ymm5") a5,
-        inout("ymm6") a6,
-        inout("ymm7") a7,
-        out("ymm12") _,
-        out("ymm13") _,
-        out("ymm14") _,
-        out("ymm15") _,
-        options(nostack, readonly),
-    );
-    store_accumulators(t, &[[a0, a1], [a2, a3], [a4, a5], [a6, a7]], tail, tail_mask);
 }
