@@ -292,6 +292,10 @@ impl FloatConv {
             .collect();
         let per_out = g.in_channels * taps.len();
         let vectors = ow_total.div_ceil(LANES);
+        // (band row, first pixel) of every output vector of the task, row by row.
+        #[cfg(target_arch = "x86_64")]
+        let all: Vec<(usize, usize)> =
+            (0..rows.len()).flat_map(|r| (0..vectors).map(move |v| (r, v * LANES))).collect();
         for c0 in (0..g.in_channels).step_by(p.chunk) {
             let cs = p.chunk.min(g.in_channels - c0);
             // Band row r holds input row rows.start + r - pad_top.
@@ -331,10 +335,7 @@ impl FloatConv {
                 #[cfg(target_arch = "x86_64")]
                 if self.spread_tiles() {
                     // Every vector of every row in turn, three at a time across row ends; the
-                    // one or two left over as one-vector tiles.
-                    let all: Vec<(usize, usize)> = (0..rows.len())
-                        .flat_map(|r| (0..vectors).map(move |v| (r, v * LANES)))
-                        .collect();
+                    // one or two left over as one tile (they end the last row).
                     let mut triples = all.chunks_exact(3);
                     for three in &mut triples {
                         let three: [(usize, usize); 3] = [three[0], three[1], three[2]];
@@ -348,8 +349,14 @@ impl FloatConv {
                         };
                         crate::avx2::float_conv::tile_4x3_k3_spread(&t, &s, p.row_len);
                     }
-                    for &(r, ow) in triples.remainder() {
-                        self.run_tile(&tile_at(r, ow, 1), 1);
+                    match *triples.remainder() {
+                        // The last row's last two vectors.
+                        [(r, ow), (r2, _)] if r2 == r => self.run_tile(&tile_at(r, ow, 2), 2),
+                        ref rest => {
+                            for &(r, ow) in rest {
+                                self.run_tile(&tile_at(r, ow, 1), 1);
+                            }
+                        }
                     }
                     continue;
                 }

@@ -116,6 +116,9 @@ fn float_convolutions_match_the_definition_on_every_family() {
     let cases = [
         // 3x3 "same" at widths that take every tile (3, 2 and 1 vectors, partial vectors).
         (geo(3, 4, 5, 1, [3, 3], [1, 1, 1, 1]), 1),
+        // One vector per row: three rows per spread tile, two rows' vectors left over.
+        (geo(4, 5, 5, 6, [3, 3], [1, 1, 1, 1]), 1),
+        (geo(4, 5, 4, 6, [3, 3], [1, 1, 1, 1]), 1),
         (geo(5, 7, 6, 8, [3, 3], [1, 1, 1, 1]), 1),
         (geo(8, 9, 4, 13, [3, 3], [1, 1, 1, 1]), 2),
         (geo(16, 4, 3, 24, [3, 3], [1, 1, 1, 1]), 1),
