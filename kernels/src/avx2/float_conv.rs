@@ -1,6 +1,6 @@
-//! The FMA tile of the float convolution (`crate::float_conv`): 6 output channels x NV vectors
-//! of 8 pixels in 6 x NV accumulators. Each tap loads NV input vectors once and multiplies them
-//! by the 6 channels' broadcast weights (also run by the AVX-512 families: the tile is bound by
+//! The FMA tiles of the float convolution (`crate::float_conv`): 4 output channels x NV vectors
+//! of 8 pixels in 4 x NV accumulators. Each tap loads NV input vectors once and multiplies them
+//! by the 4 channels' broadcast weights (also run by the AVX-512 families: the tile is bound by
 //! loads and FMAs, not by the register width).
 
 use std::arch::x86_64::*;
@@ -14,30 +14,85 @@ unsafe fn lane_mask(valid: usize) -> __m256i {
     _mm256_cmpgt_epi32(_mm256_set1_epi32(valid as i32), lanes)
 }
 
+/// Where each of a tile's NV vectors is: its output (first channel of the block) and its pixels
+/// that exist (1-8), with their mask.
+struct Vectors<const NV: usize> {
+    out: [*mut f32; NV],
+    valid: [usize; NV],
+    mask: [__m256i; NV],
+}
+
+impl<const NV: usize> Vectors<NV> {
+    /// NV adjacent vectors from `t.out`, the last one holding what is left of `t.valid_pixels`.
+    // Loops, not closures: a closure here is compiled without the caller's AVX2 and its
+    // intrinsics become calls (12% slower tiles).
+    #[inline(always)]
+    unsafe fn adjacent(t: &Tile<'_>) -> Self {
+        let mut out = [t.out; NV];
+        let mut valid = [LANES; NV];
+        for v in 0..NV {
+            out[v] = t.out.add(v * LANES);
+            valid[v] = LANES.min(t.valid_pixels.saturating_sub(v * LANES));
+        }
+        Self::at(out, valid)
+    }
+
+    #[inline(always)]
+    unsafe fn at(out: [*mut f32; NV], valid: [usize; NV]) -> Self {
+        let mut mask = [_mm256_setzero_si256(); NV];
+        for v in 0..NV {
+            mask[v] = lane_mask(valid[v]);
+        }
+        Vectors { out, valid, mask }
+    }
+
+    /// The tile's starting sums: the bias (first chunk), or the partial sums in the output.
+    #[inline(always)]
+    unsafe fn start(&self, t: &Tile<'_>) -> [[__m256; NV]; CO_BLOCK] {
+        let mut acc = [[_mm256_setzero_ps(); NV]; CO_BLOCK];
+        for (o, acc) in acc.iter_mut().enumerate() {
+            match t.bias {
+                Some(b) => *acc = [_mm256_set1_ps(b[o]); NV],
+                None if o < t.valid_channels => {
+                    for (v, a) in acc.iter_mut().enumerate() {
+                        let at = self.out[v].add(o * t.out_plane);
+                        *a = if self.valid[v] == LANES {
+                            _mm256_loadu_ps(at)
+                        } else {
+                            _mm256_maskload_ps(at, self.mask[v])
+                        };
+                    }
+                }
+                None => {}
+            }
+        }
+        acc
+    }
+
+    /// The tile's sums into the output (max(0, .) on the last chunk of a conv with a Relu).
+    #[inline(always)]
+    unsafe fn store(&self, t: &Tile<'_>, acc: &[[__m256; NV]; CO_BLOCK]) {
+        let zero = _mm256_setzero_ps();
+        for (o, acc) in acc.iter().enumerate().take(t.valid_channels) {
+            for (v, &a) in acc.iter().enumerate() {
+                let a = if t.relu { _mm256_max_ps(a, zero) } else { a };
+                let at = self.out[v].add(o * t.out_plane);
+                if self.valid[v] == LANES {
+                    _mm256_storeu_ps(at, a);
+                } else {
+                    _mm256_maskstore_ps(at, self.mask[v], a);
+                }
+            }
+        }
+    }
+}
+
 /// # Safety
 /// The tile's pointers cover what it reads and writes (see `FloatConv::task`); AVX2 and FMA.
 #[target_feature(enable = "avx2,fma")]
 pub(crate) unsafe fn tile<const NV: usize>(t: &Tile<'_>) {
-    let mut acc = [[_mm256_setzero_ps(); NV]; CO_BLOCK];
-    // The last vector's valid lanes (all 8 for the others).
-    let tail = t.valid_pixels - (NV - 1) * LANES;
-    let tail_mask = lane_mask(tail);
-    for (o, acc) in acc.iter_mut().enumerate() {
-        match t.bias {
-            Some(b) => *acc = [_mm256_set1_ps(b[o]); NV],
-            None if o < t.valid_channels => {
-                let row = t.out.add(o * t.out_plane);
-                for (v, a) in acc.iter_mut().enumerate() {
-                    *a = if v + 1 < NV || tail == LANES {
-                        _mm256_loadu_ps(row.add(v * LANES))
-                    } else {
-                        _mm256_maskload_ps(row.add(v * LANES), tail_mask)
-                    };
-                }
-            }
-            None => {}
-        }
-    }
+    let vectors = Vectors::<NV>::adjacent(t);
+    let mut acc = vectors.start(t);
     let taps = t.taps.len();
     for c in 0..t.channels {
         let base = t.band.add(c * t.channel_stride);
@@ -57,18 +112,7 @@ pub(crate) unsafe fn tile<const NV: usize>(t: &Tile<'_>) {
             }
         }
     }
-    let zero = _mm256_setzero_ps();
-    for (o, acc) in acc.iter().enumerate().take(t.valid_channels) {
-        let row = t.out.add(o * t.out_plane);
-        for (v, &a) in acc.iter().enumerate() {
-            let a = if t.relu { _mm256_max_ps(a, zero) } else { a };
-            if v + 1 < NV || tail == LANES {
-                _mm256_storeu_ps(row.add(v * LANES), a);
-            } else {
-                _mm256_maskstore_ps(row.add(v * LANES), tail_mask, a);
-            }
-        }
-    }
+    vectors.store(t, &acc);
 }
 
 /// The 4 x 3 tile (12 accumulators, 3 input vectors, 1 broadcast weight: all 16 registers),
@@ -78,26 +122,8 @@ pub(crate) unsafe fn tile<const NV: usize>(t: &Tile<'_>) {
 /// As `tile`.
 #[target_feature(enable = "avx2,fma")]
 pub(crate) unsafe fn tile_4x3(t: &Tile<'_>) {
-    const NV: usize = 3;
-    let mut acc = [[_mm256_setzero_ps(); NV]; CO_BLOCK];
-    let tail = t.valid_pixels - (NV - 1) * LANES;
-    let tail_mask = lane_mask(tail);
-    for (o, acc) in acc.iter_mut().enumerate() {
-        match t.bias {
-            Some(b) => *acc = [_mm256_set1_ps(b[o]); NV],
-            None if o < t.valid_channels => {
-                let row = t.out.add(o * t.out_plane);
-                for (v, a) in acc.iter_mut().enumerate() {
-                    *a = if v + 1 < NV || tail == LANES {
-                        _mm256_loadu_ps(row.add(v * LANES))
-                    } else {
-                        _mm256_maskload_ps(row.add(v * LANES), tail_mask)
-                    };
-                }
-            }
-            None => {}
-        }
-    }
+    let vectors = Vectors::<3>::adjacent(t);
+    let acc = vectors.start(t);
     let [[mut a0, mut a1, mut a2], [mut a3, mut a4, mut a5], [mut a6, mut a7, mut a8], [mut a9, mut a10, mut a11]] =
         acc;
     debug_assert!(t.channels > 0 && !t.taps.is_empty());
@@ -160,19 +186,7 @@ pub(crate) unsafe fn tile_4x3(t: &Tile<'_>) {
         out("ymm15") _,
         options(nostack, readonly),
     );
-    let acc = [[a0, a1, a2], [a3, a4, a5], [a6, a7, a8], [a9, a10, a11]];
-    let zero = _mm256_setzero_ps();
-    for (o, acc) in acc.iter().enumerate().take(t.valid_channels) {
-        let row = t.out.add(o * t.out_plane);
-        for (v, &a) in acc.iter().enumerate() {
-            let a = if t.relu { _mm256_max_ps(a, zero) } else { a };
-            if v + 1 < NV || tail == LANES {
-                _mm256_storeu_ps(row.add(v * LANES), a);
-            } else {
-                _mm256_maskstore_ps(row.add(v * LANES), tail_mask, a);
-            }
-        }
-    }
+    vectors.store(t, &[[a0, a1, a2], [a3, a4, a5], [a6, a7, a8], [a9, a10, a11]]);
 }
 
 /// One tap of the spread 4 x 3 tile: vector v's input at `{bv}` plus the tap's offset.
@@ -239,24 +253,8 @@ pub(crate) struct Spread3 {
 #[target_feature(enable = "avx2,fma")]
 pub(crate) unsafe fn tile_4x3_k3_spread(t: &Tile<'_>, s: &Spread3, row_len: usize) {
     debug_assert_eq!(t.taps.len(), 9);
-    let masks = s.valid.map(|v| lane_mask(v));
-    let mut acc = [[_mm256_setzero_ps(); 3]; CO_BLOCK];
-    for (o, acc) in acc.iter_mut().enumerate() {
-        match t.bias {
-            Some(b) => *acc = [_mm256_set1_ps(b[o]); 3],
-            None if o < t.valid_channels => {
-                for (v, a) in acc.iter_mut().enumerate() {
-                    let at = s.out[v].add(o * t.out_plane);
-                    *a = if s.valid[v] == LANES {
-                        _mm256_loadu_ps(at)
-                    } else {
-                        _mm256_maskload_ps(at, masks[v])
-                    };
-                }
-            }
-            None => {}
-        }
-    }
+    let vectors = Vectors::<3>::at(s.out, s.valid);
+    let acc = vectors.start(t);
     let [[mut a0, mut a1, mut a2], [mut a3, mut a4, mut a5], [mut a6, mut a7, mut a8], [mut a9, mut a10, mut a11]] =
         acc;
     std::arch::asm!(
@@ -301,17 +299,5 @@ pub(crate) unsafe fn tile_4x3_k3_spread(t: &Tile<'_>, s: &Spread3, row_len: usiz
         out("ymm15") _,
         options(nostack, readonly),
     );
-    let acc = [[a0, a1, a2], [a3, a4, a5], [a6, a7, a8], [a9, a10, a11]];
-    let zero = _mm256_setzero_ps();
-    for (o, acc) in acc.iter().enumerate().take(t.valid_channels) {
-        for (v, &a) in acc.iter().enumerate() {
-            let a = if t.relu { _mm256_max_ps(a, zero) } else { a };
-            let at = s.out[v].add(o * t.out_plane);
-            if s.valid[v] == LANES {
-                _mm256_storeu_ps(at, a);
-            } else {
-                _mm256_maskstore_ps(at, masks[v], a);
-            }
-        }
-    }
+    vectors.store(t, &[[a0, a1, a2], [a3, a4, a5], [a6, a7, a8], [a9, a10, a11]]);
 }
