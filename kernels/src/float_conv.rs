@@ -360,23 +360,9 @@ impl FloatConv {
                     }
                     continue;
                 }
-                for (r, oh) in rows.clone().enumerate() {
+                for r in 0..rows.len() {
                     for (v0, nv) in row_tiles(vectors) {
-                        let ow = v0 * LANES;
-                        let tile = Tile {
-                            band: band.as_ptr().add(r * p.row_len + ow),
-                            channel_stride,
-                            taps: &taps,
-                            channels: cs,
-                            weights,
-                            out: out.add((co * oh_total + oh) * ow_total + ow),
-                            out_plane: oh_total * ow_total,
-                            valid_channels,
-                            valid_pixels: (nv * LANES).min(ow_total - ow),
-                            bias: first.then_some(&bias),
-                            relu: last && self.relu,
-                        };
-                        self.run_tile(&tile, nv);
+                        self.run_tile(&tile_at(r, v0 * LANES, nv), nv);
                     }
                 }
             }
