@@ -9,7 +9,7 @@ use tract_onnx::pb::GraphProto;
 
 use crate::graph::index::GraphIndex;
 use crate::graph::proto::{attr_i, attr_ints, explicit_pads, is_op};
-use crate::graph::rewrite::{Claims, Outcome, Rewrite, Rule};
+use crate::graph::rewrite::{Claims, Outcome, Rule};
 use crate::ops::FloatConvAttrs;
 
 pub(crate) struct FloatConv;
@@ -64,20 +64,12 @@ impl Rule for FloatConv {
         {
             return Outcome::No;
         }
-        let relu = ix.sole_reader_of(&n.output[0], "Relu");
-        let output = relu.map_or(n.output[0].clone(), |(_, r)| r.output[0].clone());
         let u = |v: i64| v as usize;
-        let node =
-            FloatConvAttrs { pads: [u(p[0]), u(p[1]), u(p[2]), u(p[3])], relu: relu.is_some() }
-                .to_node(
-                    &n.name,
-                    n.input.iter().filter(|i| !i.is_empty()).cloned().collect(),
-                    output,
-                );
-        Outcome::Rewrite(match relu {
-            Some((ri, _)) => Rewrite::one(node, ri, vec![at, ri], COUNT),
-            None => Rewrite::one(node, at, vec![at], COUNT),
-        })
+        let pads = [u(p[0]), u(p[1]), u(p[2]), u(p[3])];
+        let inputs = n.input.iter().filter(|i| !i.is_empty()).cloned().collect();
+        Outcome::Rewrite(super::with_sole_relu(ix, n, at, COUNT, |relu, output| {
+            FloatConvAttrs { pads, relu }.to_node(&n.name, inputs, output)
+        }))
     }
 }
 

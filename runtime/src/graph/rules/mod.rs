@@ -25,7 +25,29 @@ pub(crate) mod resize_into_int8_conv;
 
 use edge_depth_kernels::attention::AttentionPrecision;
 
-use super::rewrite::Rule;
+use tract_onnx::pb::NodeProto;
+
+use super::index::GraphIndex;
+use super::rewrite::{Rewrite, Rule};
+
+/// Node `at` (the op `n`) as one new node that also takes the Relu reading only it, if there
+/// is one: `build(relu, output)` makes the node, placed where the Relu was (after everything
+/// the op reads) or at `at`.
+pub(crate) fn with_sole_relu(
+    ix: &GraphIndex,
+    n: &NodeProto,
+    at: usize,
+    count: &'static str,
+    build: impl FnOnce(bool, String) -> NodeProto,
+) -> Rewrite {
+    let relu = ix.sole_reader_of(&n.output[0], "Relu");
+    let output = relu.map_or(n.output[0].clone(), |(_, r)| r.output[0].clone());
+    let node = build(relu.is_some(), output);
+    match relu {
+        Some((ri, _)) => Rewrite::one(node, ri, vec![at, ri], count),
+        None => Rewrite::one(node, at, vec![at], count),
+    }
+}
 
 /// Counted by the fusions that take a peer tool's quantize-dequantize pairs inside the float
 /// subgraph they replace (computed in f32 by the fused op).

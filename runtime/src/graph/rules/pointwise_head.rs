@@ -7,7 +7,7 @@ use tract_onnx::pb::GraphProto;
 
 use crate::graph::index::GraphIndex;
 use crate::graph::proto::{attr_i, attr_ints, explicit_pads, is_op};
-use crate::graph::rewrite::{Claims, Outcome, Rewrite, Rule};
+use crate::graph::rewrite::{Claims, Outcome, Rule};
 use crate::ops::PointwiseAttrs;
 
 pub(crate) struct PointwiseHead;
@@ -51,17 +51,10 @@ impl Rule for PointwiseHead {
         {
             return Outcome::No;
         }
-        let relu = ix.sole_reader_of(&n.output[0], "Relu");
-        let output = relu.map_or(n.output[0].clone(), |(_, r)| r.output[0].clone());
-        let node = PointwiseAttrs { relu: relu.is_some() }.to_node(
-            &n.name,
-            n.input.iter().filter(|i| !i.is_empty()).cloned().collect(),
-            output,
-        );
-        Outcome::Rewrite(match relu {
-            Some((ri, _)) => Rewrite::one(node, ri, vec![at, ri], COUNT),
-            None => Rewrite::one(node, at, vec![at], COUNT),
-        })
+        let inputs = n.input.iter().filter(|i| !i.is_empty()).cloned().collect();
+        Outcome::Rewrite(super::with_sole_relu(ix, n, at, COUNT, |relu, output| {
+            PointwiseAttrs { relu }.to_node(&n.name, inputs, output)
+        }))
     }
 }
 
