@@ -15,7 +15,7 @@ use std::collections::BTreeMap;
 use tract_onnx::pb::{ModelProto, NodeProto};
 
 use crate::plan::Target;
-use crate::qdq::{f32_values, quantize_weight};
+use crate::qdq::{f32_values, quantize_weight, RoundedWeights};
 use crate::range::ActivationQuantizer;
 use crate::{Error, Result};
 
@@ -88,6 +88,7 @@ pub fn corrections(
     model: &ModelProto,
     targets: &[(&Target, usize)],
     means: &BTreeMap<String, ChannelMeans>,
+    rounded: &RoundedWeights,
 ) -> Result<BTreeMap<String, Vec<f32>>> {
     let g = model.graph.as_ref().ok_or_else(|| Error::Invalid("model has no graph".into()))?;
     let mut out = BTreeMap::new();
@@ -95,7 +96,10 @@ pub fn corrections(
         let Some(m) = means.get(&t.activation) else { continue };
         let Some(w) = g.initializer.iter().find(|i| i.name == t.weight) else { continue };
         let values = f32_values(w)?;
-        let (codes, scales) = quantize_weight(&values, &w.dims, 0);
+        let (codes, scales) = match rounded.get(&(t.weight.clone(), 8)) {
+            Some((q, s)) => (q.clone(), s.clone()),
+            None => quantize_weight(&values, &w.dims, 0),
+        };
         let (o, c) = (w.dims[0] as usize, w.dims[1] as usize);
         if c != m.channels || m.count == 0 {
             continue;
@@ -186,7 +190,8 @@ mod tests {
         let mut m = ChannelMeans::new(2);
         m.update("x", &x, &q).unwrap();
         let means = BTreeMap::from([("x".to_string(), m)]);
-        let corr = corrections(&model, &convs, &means).unwrap()["conv"].clone();
+        let corr =
+            corrections(&model, &convs, &means, &RoundedWeights::new()).unwrap()["conv"].clone();
 
         let (codes, scales) = quantize_weight(&w, &[2, 2, 1, 1], 0);
         for (o, &got) in corr.iter().enumerate() {

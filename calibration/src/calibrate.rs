@@ -43,6 +43,36 @@ pub struct CalibrationOptions {
     /// Mixed precision by measurement: keep the most sensitive layers float until the drift
     /// against fp32 on held-out frames is at most this (mean depth AbsRel). See [`crate::sensitivity`].
     pub max_drift: Option<f64>,
+    /// How 6- and 8-bit weight codes are chosen: by each layer's output error on the calibration
+    /// frames (see [`crate::gptq`]; the default: on the trained tiny model 8-17% less drift with
+    /// 8-bit weights, 25-35% less with 6-bit ones, BENCHMARKS.md), or to nearest.
+    pub weight_rounding: WeightRounding,
+}
+
+/// How weight codes are chosen (`--weight-rounding`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum WeightRounding {
+    /// Each weight to its nearest code.
+    Nearest,
+    /// By the layer's output error (GPTQ, [`crate::gptq`]).
+    Gptq,
+}
+
+impl WeightRounding {
+    pub fn name(self) -> &'static str {
+        match self {
+            WeightRounding::Nearest => "nearest",
+            WeightRounding::Gptq => "gptq",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "nearest" => Some(WeightRounding::Nearest),
+            "gptq" => Some(WeightRounding::Gptq),
+            _ => None,
+        }
+    }
 }
 
 impl Default for CalibrationOptions {
@@ -59,6 +89,7 @@ impl Default for CalibrationOptions {
             bias_correction: false,
             equalize: true,
             wide_ends: true,
+            weight_rounding: WeightRounding::Gptq,
         }
     }
 }
@@ -198,11 +229,23 @@ pub fn calibrate(
         session = Session::new(&with_taps(&model, &taps), &session_options)?;
     }
 
+    // Pass 1: every tap's statistics, and with GPTQ the Gram matrices of the layers' inputs.
+    let mut grams = match opts.weight_rounding {
+        WeightRounding::Gptq => {
+            Some(crate::gptq::Grams::new(&model.proto, &the_plan.targets, frames.len())?)
+        }
+        WeightRounding::Nearest => None,
+    };
     let mut stats = vec![TensorStats::new(); taps.len()];
     for (k, (name, x)) in frames.iter().enumerate() {
-        let outs = session.run_all_outputs(x.clone())?;
+        let outs = session.run_all_outputs_shaped(x.clone())?;
+        if let Some(grams) = grams.as_mut() {
+            let tensor =
+                |t: &str| taps.iter().position(|n| n == t).and_then(|i| outs.get(tap_index(i)));
+            grams.update(k, tensor, opts.threads)?;
+        }
         for (i, s) in stats.iter_mut().enumerate() {
-            let values = outs.get(tap_index(i)).ok_or_else(|| {
+            let (_, values) = outs.get(tap_index(i)).ok_or_else(|| {
                 Error::Invalid(format!("tap {} missing from the outputs", taps[i]))
             })?;
             if let Some(bad) = s.update(values) {
@@ -268,6 +311,19 @@ pub fn calibrate(
         });
     }
 
+    // Weight codes by output error, for the bits each layer has and, where the scan may give
+    // a 6-bit layer 8-bit weights, those too.
+    let mut rounding = vec![];
+    let mut rounded = crate::qdq::RoundedWeights::new();
+    if let Some(grams) = grams.take() {
+        let scan = opts.max_drift.is_some();
+        let bits = |t: &crate::plan::Target| match t.weight_bits {
+            6 if scan => vec![6, 8],
+            b => vec![b],
+        };
+        (rounded, rounding) = grams.round(&model.proto, &the_plan.targets, bits, opts.threads)?;
+    }
+
     // Pass 3: per input channel, the mean of each corrected convolution's input and of its
     // quantization error, now that the quantizers are known.
     let mut bias_corrections = BTreeMap::new();
@@ -289,7 +345,7 @@ pub fn calibrate(
             }
             progress(4, k + 1, n);
         }
-        bias_corrections = crate::bias::corrections(&model.proto, &convs, &means)?;
+        bias_corrections = crate::bias::corrections(&model.proto, &convs, &means, &rounded)?;
     }
 
     let mut sensitivity = None;
@@ -299,6 +355,7 @@ pub fn calibrate(
             float_model: &model.proto,
             quantizers: &quantizers,
             bias_corrections: &bias_corrections,
+            rounded: &rounded,
             held_out: &held_out,
             reference,
             threads: opts.threads,
@@ -330,7 +387,7 @@ pub fn calibrate(
         sensitivity = Some(report);
     }
     let mut quantized = model.proto.clone();
-    insert_qdq(&mut quantized, &the_plan.targets, &quantizers, &bias_corrections)?;
+    insert_qdq(&mut quantized, &the_plan.targets, &quantizers, &bias_corrections, &rounded)?;
     let model_bytes = prost::Message::encode_to_vec(&quantized);
 
     // Frame hashes: files when the frames came from files, otherwise the names only.
@@ -403,6 +460,8 @@ pub fn calibrate(
                 ),
             }
         },
+        weight_rounding: opts.weight_rounding.name().into(),
+        rounded_weights: rounding,
         six_bit_weight_nodes: nodes_with_weight_bits(&the_plan.targets, 6),
         wide_weight_nodes: nodes_with_weight_bits(&the_plan.targets, 16),
         bias_corrected_nodes: the_plan

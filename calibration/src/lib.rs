@@ -13,6 +13,7 @@ pub mod calibrate;
 pub mod equalize;
 pub mod error;
 pub mod fp16;
+pub mod gptq;
 pub mod histogram;
 pub mod manifest;
 pub mod plan;
@@ -21,6 +22,6 @@ pub mod range;
 pub mod sensitivity;
 pub mod wide;
 
-pub use calibrate::{calibrate, Calibrated, CalibrationOptions};
+pub use calibrate::{calibrate, Calibrated, CalibrationOptions, WeightRounding};
 pub use error::{Error, Result};
 pub use range::Method;

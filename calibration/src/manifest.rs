@@ -28,6 +28,10 @@ pub struct FileHash {
     pub sha256: String,
 }
 
+fn nearest_name() -> String {
+    "nearest".into()
+}
+
 fn int8_name() -> String {
     "int8".into()
 }
@@ -91,6 +95,12 @@ pub struct Manifest {
     /// exact step, a quarter of the weight resolution.
     #[serde(default)]
     pub six_bit_weight_nodes: Vec<String>,
+    /// How the weight codes were chosen: "nearest", or "gptq" (by each layer's output error on
+    /// the calibration frames; `rounded_weights` per layer).
+    #[serde(default = "nearest_name")]
+    pub weight_rounding: String,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub rounded_weights: Vec<crate::gptq::LayerRounding>,
     pub quantized_nodes: Vec<String>,
     pub excluded_nodes: Vec<Exclusion>,
     pub float_ops: BTreeMap<String, usize>,

@@ -79,6 +79,33 @@ pub fn quantize_weight(values: &[f32], dims: &[i64], axis: usize) -> (Vec<i8>, V
     (q.into_iter().map(|v| v as i8).collect(), s)
 }
 
+/// Weight codes and per-channel scales chosen by the calibration (`crate::gptq`) rather than by
+/// rounding to nearest, by (weight name, bits).
+pub type RoundedWeights = BTreeMap<(String, u8), (Vec<i8>, Vec<f32>)>;
+
+/// The largest code of `bits`-bit weights (6 or 8).
+pub fn weight_levels(bits: u8) -> f32 {
+    if bits == 6 {
+        WEIGHT6_LEVELS as f32
+    } else {
+        LEVELS as f32
+    }
+}
+
+/// Round-to-nearest codes and scales of 6- or 8-bit weights.
+pub fn quantize_weight_bits(
+    values: &[f32],
+    dims: &[i64],
+    axis: usize,
+    bits: u8,
+) -> (Vec<i8>, Vec<f32>) {
+    if bits == 6 {
+        quantize_weight6(values, dims, axis)
+    } else {
+        quantize_weight(values, dims, axis)
+    }
+}
+
 /// Codes of 6-bit weights (`--weight-bits 6`): symmetric over +-32, the range within which
 /// AVX2's `vpmaddubsw` step cannot saturate (`edge_depth_kernels::conv::AVX2_BYTE_STEP_MAX_WEIGHT`).
 pub const WEIGHT6_LEVELS: u8 = edge_depth_kernels::conv::AVX2_BYTE_STEP_MAX_WEIGHT;
@@ -192,12 +219,14 @@ fn node(
 }
 
 /// Rewrites `model` in place: `quantizers` maps activation names to their quantization,
-/// `bias_corrections` Conv nodes to the amount taken off each output channel's bias (see `bias`).
+/// `bias_corrections` Conv nodes to the amount taken off each output channel's bias (see `bias`),
+/// `rounded` the weights whose codes the calibration chose (see `gptq`; the others round to nearest).
 pub fn insert_qdq(
     model: &mut ModelProto,
     targets: &[Target],
     quantizers: &BTreeMap<String, ActivationQuantizer>,
     bias_corrections: &BTreeMap<String, Vec<f32>>,
+    rounded: &RoundedWeights,
 ) -> Result<()> {
     let g = model.graph.as_mut().ok_or_else(|| Error::Invalid("model has no graph".into()))?;
     let by_node: HashMap<&str, &Target> = targets.iter().map(|t| (t.node.as_str(), t)).collect();
@@ -271,10 +300,11 @@ pub fn insert_qdq(
                         new_inits.push(int16_tensor(qn.clone(), w.dims.clone(), &q));
                         s
                     } else {
-                        let (q, s) = if t.weight_bits == 6 {
-                            quantize_weight6(&values, &w.dims, t.weight_axis)
-                        } else {
-                            quantize_weight(&values, &w.dims, t.weight_axis)
+                        let (q, s) = match rounded.get(&(t.weight.clone(), t.weight_bits)) {
+                            Some((q, s)) => (q.clone(), s.clone()),
+                            None => {
+                                quantize_weight_bits(&values, &w.dims, t.weight_axis, t.weight_bits)
+                            }
                         };
                         new_inits.push(int8_tensor(qn.clone(), w.dims.clone(), &q));
                         s

@@ -141,6 +141,7 @@ pub(crate) struct Scan<'a> {
     pub float_model: &'a ModelProto,
     pub quantizers: &'a BTreeMap<String, crate::range::ActivationQuantizer>,
     pub bias_corrections: &'a BTreeMap<String, Vec<f32>>,
+    pub rounded: &'a crate::qdq::RoundedWeights,
     pub held_out: &'a [(String, Vec<f32>)],
     /// fp32 depth on the held-out frames.
     pub reference: Vec<DepthMap>,
@@ -151,7 +152,7 @@ impl Scan<'_> {
     /// A session of the model with exactly `targets` quantized.
     fn candidate(&self, targets: &[Target]) -> Result<Session> {
         let mut m = self.float_model.clone();
-        insert_qdq(&mut m, targets, self.quantizers, self.bias_corrections)?;
+        insert_qdq(&mut m, targets, self.quantizers, self.bias_corrections, self.rounded)?;
         let bytes = prost::Message::encode_to_vec(&m);
         let loaded = load_model_bytes(std::path::Path::new("<sensitivity candidate>"), &bytes)?;
         Ok(Session::new(&loaded, &SessionOptions { threads: self.threads, ..Default::default() })?)

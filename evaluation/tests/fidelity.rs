@@ -203,7 +203,7 @@ fn unsigned_codes_for_non_negative_tensors_cut_the_trained_models_drift() {
     assert!(de.abs_rel < 3.0 * da.abs_rel && de.a1 >= 0.99, "{de:?}");
 
     // The default: the convolutions at the two ends on 16-bit activations. On the sets
-    // they cut drift by 20-35% (BENCHMARKS.md); on this small set 0.00543 -> 0.00460 (Zen 3),
+    // they cut drift by 20-35% (BENCHMARKS.md); on this small set 0.00498 -> 0.00380 (Zen 3),
     // and the test asks for more than 8%.
     let wide = dir.path().join("wide-ends.onnx");
     let opts = cal::CalibrationOptions { threads: 2, ..Default::default() };
@@ -212,4 +212,42 @@ fn unsigned_codes_for_non_negative_tensors_cut_the_trained_models_drift() {
     let dw = drift(&wide, &fp32, &root);
     eprintln!("drift abs_rel: 16-bit ends {:.5}", dw.abs_rel);
     assert!(dw.abs_rel < 0.92 * da.abs_rel && dw.a1 >= 0.99, "{dw:?} vs {da:?}");
+
+    // Weight codes by each layer's output error (GPTQ, the default) against each weight to its
+    // nearest code: less drift on the held-out drives (the sets: 8-17% with 8-bit
+    // weights, 25-35% with 6-bit ones; here 0.00460 -> 0.00380 and 0.00695 -> 0.00567 on Zen 3),
+    // every layer with enough samples rounded so, its output error on the calibration frames
+    // at most nearest's.
+    assert_eq!(w.weight_rounding, "gptq");
+    let by_gptq: Vec<_> = w.rounded_weights.iter().filter(|l| l.rounding == "gptq").collect();
+    assert!(by_gptq.len() * 2 > w.quantized_nodes.len(), "{:?}", w.rounded_weights);
+    // (Nearest is kept where it does better, so no layer is worse; some come out level.)
+    assert!(by_gptq.iter().all(|l| l.output_error_vs_nearest <= 1.0), "{by_gptq:?}");
+    let better = by_gptq.iter().filter(|l| l.output_error_vs_nearest < 0.5).count();
+    assert!(better * 3 > by_gptq.len() * 2, "{by_gptq:?}");
+    let nearest = |six_bit_weights: bool, out: &Path| {
+        let opts = cal::CalibrationOptions {
+            threads: 2,
+            weight_rounding: cal::WeightRounding::Nearest,
+            plan: cal::plan::PlanOptions { six_bit_weights, ..Default::default() },
+            ..Default::default()
+        };
+        let m = calibrate_with(&fp32, &images, out, &opts).manifest;
+        assert_eq!(m.weight_rounding, "nearest");
+        assert!(m.rounded_weights.is_empty());
+        drift(out, &fp32, &root)
+    };
+    let dn = nearest(false, &dir.path().join("nearest.onnx"));
+    eprintln!("drift abs_rel: 8-bit weights, nearest {:.5}, gptq {:.5}", dn.abs_rel, dw.abs_rel);
+    assert!(dw.abs_rel < dn.abs_rel, "gptq {dw:?} vs nearest {dn:?}");
+    let six = dir.path().join("six-bit.onnx");
+    let opts = cal::CalibrationOptions {
+        threads: 2,
+        plan: cal::plan::PlanOptions { six_bit_weights: true, ..Default::default() },
+        ..Default::default()
+    };
+    calibrate_with(&fp32, &images, &six, &opts);
+    let (d6, d6n) = (drift(&six, &fp32, &root), nearest(true, &dir.path().join("six-near.onnx")));
+    eprintln!("drift abs_rel: 6-bit weights, nearest {:.5}, gptq {:.5}", d6n.abs_rel, d6.abs_rel);
+    assert!(d6.abs_rel < 0.9 * d6n.abs_rel && d6.a1 >= 0.99, "gptq {d6:?} vs nearest {d6n:?}");
 }

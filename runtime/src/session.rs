@@ -493,11 +493,16 @@ impl Session {
     /// Runs one input and returns every output of the graph, flattened, in graph order. The
     /// calibrator uses this on a graph whose tapped activations were made outputs.
     pub fn run_all_outputs(&self, input: Vec<f32>) -> Result<Vec<Vec<f32>>> {
+        Ok(self.run_all_outputs_shaped(input)?.into_iter().map(|(_, v)| v).collect())
+    }
+
+    /// As [`Session::run_all_outputs`], each output with its shape.
+    pub fn run_all_outputs_shaped(&self, input: Vec<f32>) -> Result<Vec<(Vec<usize>, Vec<f32>)>> {
         self.run_plan(input)?
             .iter()
             .map(|o| {
                 o.to_plain_array_view::<f32>()
-                    .map(|v| v.iter().copied().collect())
+                    .map(|v| (v.shape().to_vec(), v.iter().copied().collect()))
                     .map_err(|e| Error::tract(format!("{}: reading an output", self.model_name), e))
             })
             .collect()

@@ -65,6 +65,11 @@ pub struct CalibrateArgs {
     /// more drift (measure it with `eval`). Opt-in; the manifest records it.
     #[arg(long, default_value_t = 8)]
     pub weight_bits: u8,
+    /// How weight codes are chosen: gptq (the default: each layer's weights rounded by its
+    /// output error on the calibration frames, the error of each rounding spread over the
+    /// weights not yet rounded; no run-time cost) or nearest (each weight to its nearest code).
+    #[arg(long, default_value = "gptq")]
+    pub weight_rounding: String,
     #[arg(long, default_value_t = 1)]
     pub threads: usize,
     /// Keep the most drift-sensitive layers float until the drift against fp32 on held-out
@@ -95,6 +100,9 @@ pub fn calibrate(a: CalibrateArgs) -> Result<ExitCode> {
         bias_correction: a.bias_correction,
         equalize: !a.no_equalize,
         wide_ends: !a.no_wide_ends,
+        weight_rounding: cal::WeightRounding::parse(&a.weight_rounding).ok_or_else(|| {
+            anyhow::anyhow!("--weight-rounding {}: gptq or nearest", a.weight_rounding)
+        })?,
     };
     if a.weight_bits != 8 && a.weight_bits != 6 {
         bail!("--weight-bits {}: 8 or 6", a.weight_bits);
