@@ -47,7 +47,14 @@ pub struct CalibrationOptions {
     /// frames (see [`crate::gptq`]; the default: on the trained tiny model 8-17% less drift with
     /// 8-bit weights, 25-35% less with 6-bit ones, BENCHMARKS.md), or to nearest.
     pub weight_rounding: WeightRounding,
+    /// With 6-bit weights and GPTQ rounding: a layer whose 6-bit output error on the calibration
+    /// frames is above this fraction of its output energy keeps 8-bit weights (on the trained
+    /// tiny model 17 of 89 layers at 1e-4, most of them cheap; BENCHMARKS.md).
+    pub six_bit_max_error: f64,
 }
+
+/// The default of [`CalibrationOptions::six_bit_max_error`].
+pub const SIX_BIT_MAX_ERROR: f64 = 1e-4;
 
 /// How weight codes are chosen (`--weight-rounding`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -90,6 +97,7 @@ impl Default for CalibrationOptions {
             equalize: true,
             wide_ends: true,
             weight_rounding: WeightRounding::Gptq,
+            six_bit_max_error: SIX_BIT_MAX_ERROR,
         }
     }
 }
@@ -311,17 +319,29 @@ pub fn calibrate(
         });
     }
 
-    // Weight codes by output error, for the bits each layer has and, where the scan may give
-    // a 6-bit layer 8-bit weights, those too.
+    // Weight codes by output error, for the bits each layer has and, for a 6-bit layer, 8-bit
+    // codes too: it takes them when its 6-bit output error is above the bound (and the scan
+    // may step it there).
     let mut rounding = vec![];
     let mut rounded = crate::qdq::RoundedWeights::new();
+    let mut six_bit_by_error = vec![];
     if let Some(grams) = grams.take() {
-        let scan = opts.max_drift.is_some();
         let bits = |t: &crate::plan::Target| match t.weight_bits {
-            6 if scan => vec![6, 8],
+            6 => vec![6, 8],
             b => vec![b],
         };
         (rounded, rounding) = grams.round(&model.proto, &the_plan.targets, bits, opts.threads)?;
+        for t in the_plan.targets.iter_mut().filter(|t| t.weight_bits == 6) {
+            let error = rounding
+                .iter()
+                .find(|l| l.node == t.node && l.weight_bits == 6)
+                .map(|l| l.relative_output_error)
+                .unwrap_or(0.0);
+            if error > opts.six_bit_max_error {
+                t.weight_bits = 8;
+                six_bit_by_error.push(t.node.clone());
+            }
+        }
     }
 
     // Pass 3: per input channel, the mean of each corrected convolution's input and of its
@@ -447,8 +467,16 @@ pub fn calibrate(
                 n => format!(
                     "int8 codes within +-{} (6 bits: --weight-bits 6, for AVX2's vpmaddubsw step), \
                      symmetric, per output channel, for {n} products (`six_bit_weight_nodes`); \
-                     int8 over +-127 for the others",
-                    crate::qdq::WEIGHT6_LEVELS
+                     int8 over +-127 for the others{}",
+                    crate::qdq::WEIGHT6_LEVELS,
+                    match six_bit_by_error.len() {
+                        0 => String::new(),
+                        k => format!(
+                            " ({k} of them, `eight_bit_by_error`, because their 6-bit output \
+                             error on the calibration frames was above {} of their output energy)",
+                            opts.six_bit_max_error
+                        ),
+                    }
                 ),
             };
             match count(16) {
@@ -463,6 +491,7 @@ pub fn calibrate(
         weight_rounding: opts.weight_rounding.name().into(),
         rounded_weights: rounding,
         six_bit_weight_nodes: nodes_with_weight_bits(&the_plan.targets, 6),
+        eight_bit_by_error: six_bit_by_error,
         wide_weight_nodes: nodes_with_weight_bits(&the_plan.targets, 16),
         bias_corrected_nodes: the_plan
             .targets

@@ -89,8 +89,11 @@ impl InputLayout {
 pub struct Gram {
     layout: InputLayout,
     dim: usize,
-    /// Samples to take from each frame (at most).
+    /// Samples to take from each frame (at most), and the frames there will be.
     per_frame: usize,
+    frames: usize,
+    /// Empty until the first fold: a layer the frames cannot give enough samples never
+    /// allocates it.
     upper: Vec<f64>,
     samples: u64,
 }
@@ -109,11 +112,25 @@ impl Gram {
             )));
         }
         let per_frame = (SAMPLES_PER_DIM * dim).div_ceil(frames.max(1)).max(SAMPLES_PER_FRAME);
-        Ok(Gram { layout, dim, per_frame, upper: vec![0.0; dim * dim], samples: 0 })
+        Ok(Gram { layout, dim, per_frame, frames, upper: vec![], samples: 0 })
     }
 
     pub fn samples(&self) -> u64 {
         self.samples
+    }
+
+    /// True, with the samples counted and nothing folded, when the frames cannot give this
+    /// layer enough samples (`available` per frame): GPTQ would not run on it anyway.
+    fn starved(&mut self, available: usize) -> bool {
+        let take = available.min(self.per_frame) as u64;
+        if take * (self.frames as u64) < MIN_SAMPLES_PER_DIM * self.dim as u64 {
+            self.samples += take;
+            return true;
+        }
+        if self.upper.is_empty() {
+            self.upper = vec![0.0; self.dim * self.dim];
+        }
+        false
     }
 
     /// Folds one tapped input tensor in (`shape` as tract gives it); `frame` staggers which
@@ -138,6 +155,9 @@ impl Gram {
                     return Err(bad(format!("shape {shape:?} does not end in {k}")));
                 }
                 let rows = values.len() / k;
+                if self.starved(rows) {
+                    return Ok(());
+                }
                 for r in spread(rows, self.per_frame, frame) {
                     for (i, &v) in values[r * k..(r + 1) * k].iter().enumerate() {
                         block[i * BLOCK + filled] = v;
@@ -158,6 +178,9 @@ impl Gram {
                 }
                 let [oh, ow] =
                     g.output_size([h, w]).ok_or_else(|| bad("smaller than the kernel".into()))?;
+                if self.starved(oh * ow) {
+                    return Ok(());
+                }
                 let [kh, kw] = g.kernel;
                 for p in spread(oh * ow, self.per_frame, frame) {
                     let (oy, ox) = (p / ow, p % ow);
@@ -216,6 +239,9 @@ impl Gram {
         let d = self.dim;
         let n = self.samples.max(1) as f64;
         let mut h = vec![0.0; d * d];
+        if self.upper.is_empty() {
+            return h;
+        }
         for i in 0..d {
             for j in i..d {
                 let v = self.upper[i * d + j] / n;
@@ -269,6 +295,8 @@ pub struct Rounded {
     pub codes: Vec<i32>,
     pub output_error: f64,
     pub nearest_output_error: f64,
+    /// `trace(W H W^T)`: the energy of the layer's float outputs on the same frames.
+    pub output_energy: f64,
     /// False when round-to-nearest came out better and was kept.
     pub gptq: bool,
 }
@@ -290,10 +318,20 @@ pub fn round(
             scales.len()
         )));
     }
-    let h = gram.mean();
-    let too_few = gram.samples < MIN_SAMPLES_PER_DIM * d as u64;
     let nearest: Vec<i32> =
         (0..rows * d).map(|i| code(weights[i] as f64, scales[i / d] as f64, levels)).collect();
+    if gram.samples < MIN_SAMPLES_PER_DIM * d as u64 || gram.upper.is_empty() {
+        // Too few samples for an `H` worth fitting (no output error is measured).
+        return Ok(Rounded {
+            codes: nearest,
+            output_error: 0.0,
+            nearest_output_error: 0.0,
+            output_energy: 0.0,
+            gptq: false,
+        });
+    }
+    let h = gram.mean();
+    let output_energy = output_error(weights, &vec![0; rows * d], scales, &h, d);
     let nearest_output_error = output_error(weights, &nearest, scales, &h, d);
 
     // Act order: the inputs with the largest second moment first.
@@ -306,11 +344,12 @@ pub fn round(
         }
     }
     let mean_diag = (0..d).map(|i| hp[i * d + i]).sum::<f64>() / d as f64;
-    if too_few || !mean_diag.is_finite() || mean_diag <= 0.0 {
+    if !mean_diag.is_finite() || mean_diag <= 0.0 {
         return Ok(Rounded {
             codes: nearest,
             output_error: nearest_output_error,
             nearest_output_error,
+            output_energy,
             gptq: false,
         });
     }
@@ -325,6 +364,7 @@ pub fn round(
             codes: nearest,
             output_error: nearest_output_error,
             nearest_output_error,
+            output_energy,
             gptq: false,
         });
     };
@@ -348,12 +388,13 @@ pub fn round(
     }
     let error = output_error(weights, &codes, scales, &h, d);
     Ok(if error <= nearest_output_error {
-        Rounded { codes, output_error: error, nearest_output_error, gptq: true }
+        Rounded { codes, output_error: error, nearest_output_error, output_energy, gptq: true }
     } else {
         Rounded {
             codes: nearest,
             output_error: nearest_output_error,
             nearest_output_error,
+            output_energy,
             gptq: false,
         }
     })
@@ -544,6 +585,10 @@ pub struct LayerRounding {
     /// The layer's output error on the calibration frames relative to round-to-nearest's
     /// (`trace((W - W_q) H (W - W_q)^T)`; 1 where nearest was kept).
     pub output_error_vs_nearest: f64,
+    /// The rounded layer's output error against the energy of its float outputs on the
+    /// calibration frames (0 where no `H` was measured).
+    #[serde(default)]
+    pub relative_output_error: f64,
 }
 
 /// The Gram matrices of a plan's layers, shared between the layers that read one activation
@@ -632,6 +677,7 @@ impl Grams {
                         weight_bits: b,
                         rounding: format!("nearest: {why}"),
                         output_error_vs_nearest: 1.0,
+                        relative_output_error: 0.0,
                     }),
                 }
             }
@@ -674,6 +720,11 @@ impl Grams {
                             } else {
                                 1.0
                             },
+                            relative_output_error: if out.output_energy > 0.0 {
+                                out.output_error / out.output_energy
+                            } else {
+                                0.0
+                            },
                         };
                         let codes = from_rows(&out.codes, &w.dims, t.weight_axis);
                         Ok(((t.weight.clone(), b), (codes, scales), layer))
@@ -696,7 +747,8 @@ mod tests {
     use rand::{Rng, SeedableRng};
 
     fn rows_gram(k: usize, x: &[f32]) -> Gram {
-        let mut g = Gram::new(InputLayout::Rows { k }, 1).unwrap();
+        // As many frames to come as make these rows enough for GPTQ.
+        let mut g = Gram::new(InputLayout::Rows { k }, 100).unwrap();
         g.update("x", &[x.len() / k, k], x, 0).unwrap();
         g
     }
@@ -727,7 +779,7 @@ mod tests {
             pads_begin: [1, 1],
             pads_end: [1, 1],
         };
-        let mut g = Gram::new(InputLayout::Conv(geometry), 1).unwrap();
+        let mut g = Gram::new(InputLayout::Conv(geometry), 100).unwrap();
         g.update("x", &[1, 1, 2, 2], &[1.0, 2.0, 3.0, 4.0], 0).unwrap();
         assert_eq!(g.samples(), 4);
         let h = g.mean();
@@ -736,6 +788,12 @@ mod tests {
         assert!((h[0] - 1.0 / 4.0).abs() < 1e-12);
         // Up-left x centre: only output (1, 1), 1 x 4.
         assert!((h[4] - 4.0 / 4.0).abs() < 1e-12);
+        // A layer whose frames cannot reach 8 samples per input folds nothing and keeps nearest.
+        let mut few = Gram::new(InputLayout::Conv(geometry), 2).unwrap();
+        few.update("x", &[1, 1, 2, 2], &[1.0, 2.0, 3.0, 4.0], 0).unwrap();
+        assert!(few.upper.is_empty() && few.samples() == 4);
+        let out = round(&[0.3; 9], 1, &[0.1], 8.0, &few).unwrap();
+        assert!(!out.gptq && out.codes == vec![3; 9]);
         // A tensor of the wrong channel count is an error naming it.
         let err = g.update("x7", &[1, 2, 2, 2], &[0.0; 8], 1).unwrap_err().to_string();
         assert!(err.contains("x7") && err.contains("2 channels"), "{err}");

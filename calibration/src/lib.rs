@@ -22,6 +22,6 @@ pub mod range;
 pub mod sensitivity;
 pub mod wide;
 
-pub use calibrate::{calibrate, Calibrated, CalibrationOptions, WeightRounding};
+pub use calibrate::{calibrate, Calibrated, CalibrationOptions, WeightRounding, SIX_BIT_MAX_ERROR};
 pub use error::{Error, Result};
 pub use range::Method;

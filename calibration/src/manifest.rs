@@ -95,6 +95,10 @@ pub struct Manifest {
     /// exact step, a quarter of the weight resolution.
     #[serde(default)]
     pub six_bit_weight_nodes: Vec<String>,
+    /// With 6-bit weights: the products kept at 8 bits because their 6-bit output error was
+    /// above `six_bit_max_error` of their output energy (GPTQ rounding measures it).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub eight_bit_by_error: Vec<String>,
     /// How the weight codes were chosen: "nearest", or "gptq" (by each layer's output error on
     /// the calibration frames; `rounded_weights` per layer).
     #[serde(default = "nearest_name")]

@@ -246,8 +246,24 @@ fn unsigned_codes_for_non_negative_tensors_cut_the_trained_models_drift() {
         plan: cal::plan::PlanOptions { six_bit_weights: true, ..Default::default() },
         ..Default::default()
     };
-    calibrate_with(&fp32, &images, &six, &opts);
+    let m6 = calibrate_with(&fp32, &images, &six, &opts).manifest;
     let (d6, d6n) = (drift(&six, &fp32, &root), nearest(true, &dir.path().join("six-near.onnx")));
     eprintln!("drift abs_rel: 6-bit weights, nearest {:.5}, gptq {:.5}", d6n.abs_rel, d6.abs_rel);
     assert!(d6.abs_rel < 0.9 * d6n.abs_rel && d6.a1 >= 0.99, "gptq {d6:?} vs nearest {d6n:?}");
+    // The layers whose 6-bit output error is above the bound took 8-bit weights: the manifest
+    // names them, each with its measured error, and the rest stayed 6-bit.
+    let error_of = |node: &String, bits| {
+        m6.rounded_weights
+            .iter()
+            .find(|l| &l.node == node && l.weight_bits == bits)
+            .map(|l| l.relative_output_error)
+    };
+    assert!(!m6.eight_bit_by_error.is_empty() && !m6.six_bit_weight_nodes.is_empty());
+    for node in &m6.eight_bit_by_error {
+        assert!(error_of(node, 6).unwrap() > cal::SIX_BIT_MAX_ERROR, "{node}");
+        assert!(!m6.six_bit_weight_nodes.contains(node), "{node}");
+    }
+    for node in &m6.six_bit_weight_nodes {
+        assert!(error_of(node, 6).unwrap_or(0.0) <= cal::SIX_BIT_MAX_ERROR, "{node}");
+    }
 }

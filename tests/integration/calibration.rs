@@ -596,7 +596,9 @@ fn six_bit_weights_are_standard_int8_codes_and_run_exactly_on_the_byte_step() {
     let images = calibration_folder(dir.path());
     let calibrate = |six_bit_weights: bool, out: &Path| {
         let plan = cal::plan::PlanOptions { six_bit_weights, ..Default::default() };
-        let opts = CalibrationOptions { plan, ..Default::default() };
+        // Every layer 6-bit (no layer back to 8 bits by its output error): the kernels' test.
+        let opts =
+            CalibrationOptions { plan, six_bit_max_error: f64::INFINITY, ..Default::default() };
         let c = cal::calibrate(&model, images.to_str().unwrap(), out, &opts, &mut |_, _, _| {})
             .expect("calibrate");
         std::fs::write(out, &c.model_bytes).unwrap();
@@ -691,6 +693,7 @@ fn max_drift_on_six_bit_weights_steps_layers_back_to_eight_bits_first() {
         method: Method::Percentile,
         max_drift: Some(max_drift),
         plan: cal::plan::PlanOptions { six_bit_weights: true, ..Default::default() },
+        six_bit_max_error: f64::INFINITY,
         ..Default::default()
     };
     let probe = cal::calibrate(

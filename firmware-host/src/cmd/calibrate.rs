@@ -70,6 +70,11 @@ pub struct CalibrateArgs {
     /// weights not yet rounded; no run-time cost) or nearest (each weight to its nearest code).
     #[arg(long, default_value = "gptq")]
     pub weight_rounding: String,
+    /// With --weight-bits 6 and gptq rounding: a layer whose 6-bit output error on the
+    /// calibration frames is above this fraction of its output energy keeps 8-bit weights
+    /// (`inf`: every layer 6-bit, as with nearest rounding).
+    #[arg(long, default_value_t = edge_depth_calibration::SIX_BIT_MAX_ERROR)]
+    pub six_bit_max_error: f64,
     #[arg(long, default_value_t = 1)]
     pub threads: usize,
     /// Keep the most drift-sensitive layers float until the drift against fp32 on held-out
@@ -100,12 +105,16 @@ pub fn calibrate(a: CalibrateArgs) -> Result<ExitCode> {
         bias_correction: a.bias_correction,
         equalize: !a.no_equalize,
         wide_ends: !a.no_wide_ends,
+        six_bit_max_error: a.six_bit_max_error,
         weight_rounding: cal::WeightRounding::parse(&a.weight_rounding).ok_or_else(|| {
             anyhow::anyhow!("--weight-rounding {}: gptq or nearest", a.weight_rounding)
         })?,
     };
     if a.weight_bits != 8 && a.weight_bits != 6 {
         bail!("--weight-bits {}: 8 or 6", a.weight_bits);
+    }
+    if a.six_bit_max_error.is_nan() || a.six_bit_max_error < 0.0 {
+        bail!("--six-bit-max-error {}: a fraction >= 0 (inf for none)", a.six_bit_max_error);
     }
     if !(0.0..=100.0).contains(&a.percentile) {
         bail!("--percentile {} is not within 0..100", a.percentile);
