@@ -183,5 +183,15 @@ pub fn calibrate(a: CalibrateArgs) -> Result<ExitCode> {
         m.equalized.len(),
         manifest_path.display()
     );
+    // The families whose kernels run 6-bit weights on a faster exact step (AVX2 without VNNI,
+    // NEON without dotprod): say so where the file was made for 8 bits on such a CPU.
+    use edge_depth_kernels::isa::Isa;
+    let best = Isa::best();
+    if a.weight_bits == 8 && matches!(best, Isa::Avx2 | Isa::Neon) {
+        eprintln!(
+            "note: this CPU's int8 kernels ({}) run --weight-bits 6 files faster (AMD Zen 3: 1.3x on the hybrid, 1.08x on the tiny model; BENCHMARKS.md), and with the default rounding their drift from fp32 stayed within 0.01 abs_rel on every set measured",
+            best.name()
+        );
+    }
     Ok(ExitCode::SUCCESS)
 }
