@@ -301,6 +301,19 @@ pub struct Rounded {
     pub gptq: bool,
 }
 
+impl Rounded {
+    /// Round-to-nearest kept: its codes, with its output error and the layer's output energy.
+    fn nearest(codes: Vec<i32>, output_error: f64, output_energy: f64) -> Self {
+        Rounded {
+            codes,
+            output_error,
+            nearest_output_error: output_error,
+            output_energy,
+            gptq: false,
+        }
+    }
+}
+
 /// Rounds `weights` (`rows` output channels x `dim` inputs, row-major, one scale per row) to
 /// codes within +-`levels`, by the layer's output error on `gram`.
 pub fn round(
@@ -322,13 +335,7 @@ pub fn round(
         (0..rows * d).map(|i| code(weights[i] as f64, scales[i / d] as f64, levels)).collect();
     if gram.samples < MIN_SAMPLES_PER_DIM * d as u64 || gram.upper.is_empty() {
         // Too few samples for an `H` worth fitting (no output error is measured).
-        return Ok(Rounded {
-            codes: nearest,
-            output_error: 0.0,
-            nearest_output_error: 0.0,
-            output_energy: 0.0,
-            gptq: false,
-        });
+        return Ok(Rounded::nearest(nearest, 0.0, 0.0));
     }
     let h = gram.mean();
     let output_energy = output_error(weights, &vec![0; rows * d], scales, &h, d);
@@ -345,13 +352,7 @@ pub fn round(
     }
     let mean_diag = (0..d).map(|i| hp[i * d + i]).sum::<f64>() / d as f64;
     if !mean_diag.is_finite() || mean_diag <= 0.0 {
-        return Ok(Rounded {
-            codes: nearest,
-            output_error: nearest_output_error,
-            nearest_output_error,
-            output_energy,
-            gptq: false,
-        });
+        return Ok(Rounded::nearest(nearest, nearest_output_error, output_energy));
     }
     for i in 0..d {
         if hp[i * d + i] == 0.0 {
@@ -360,13 +361,7 @@ pub fn round(
         hp[i * d + i] += 0.01 * mean_diag;
     }
     let Some(u) = inverse_upper_factor(hp, d) else {
-        return Ok(Rounded {
-            codes: nearest,
-            output_error: nearest_output_error,
-            nearest_output_error,
-            output_energy,
-            gptq: false,
-        });
+        return Ok(Rounded::nearest(nearest, nearest_output_error, output_energy));
     };
 
     let mut codes = vec![0i32; rows * d];
@@ -390,13 +385,7 @@ pub fn round(
     Ok(if error <= nearest_output_error {
         Rounded { codes, output_error: error, nearest_output_error, output_energy, gptq: true }
     } else {
-        Rounded {
-            codes: nearest,
-            output_error: nearest_output_error,
-            nearest_output_error,
-            output_energy,
-            gptq: false,
-        }
+        Rounded::nearest(nearest, nearest_output_error, output_energy)
     })
 }
 
