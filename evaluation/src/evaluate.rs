@@ -101,9 +101,12 @@ pub fn evaluate(cfg: &EvalConfig, progress: &mut dyn FnMut(usize, usize)) -> Res
         data.samples.truncate(n);
     }
     let model = open_model(&cfg.model, cfg, cfg.attention)?;
-    // The model evaluated against itself when it is its own reference (drift must be zero).
+    // The model evaluated against itself when it is its own reference (drift must be zero),
+    // unless its attention arithmetic differs from the reference's.
     let reference = match &cfg.reference {
-        Some(r) if !same_file(r, &cfg.model) => Some(open_model(r, cfg, AttentionPath::Auto)?),
+        Some(r) if !same_file(r, &cfg.model) || cfg.attention != AttentionPath::Auto => {
+            Some(open_model(r, cfg, AttentionPath::Auto)?)
+        }
         _ => None,
     };
     if let Some(r) = &reference {

@@ -14,6 +14,8 @@ use crate::parallel::{self, SharedMut};
 use crate::{avx2::attention as avx2, avx512::attention as avx512};
 use crate::{err, Result};
 
+pub mod binned;
+
 /// Query rows per block.
 const ROWS: usize = 8;
 
@@ -501,6 +503,9 @@ pub enum AttentionPrecision {
     /// Q, K, probabilities and V rounded to bf16, products summed in f32 on AMX-BF16 tiles, the
     /// softmax in f32 (see `attention_bf16`); only where [`AttentionPrecision::bf16_supported`].
     Bf16,
+    /// f32, but attentions with one key dimension and many keys run over their keys binned to
+    /// 256 levels (`binned`): at most 256 exponentials per query. Not exact; for int8 plans.
+    BinnedKeys,
 }
 
 impl AttentionPrecision {
@@ -537,25 +542,31 @@ impl Attention {
 
     /// The kernel's name as `info` and the profile show it.
     pub fn kernel_name(&self, s: &AttentionShape) -> String {
+        if self.precision == AttentionPrecision::BinnedKeys {
+            let exact = Attention { precision: AttentionPrecision::F32, ..*self };
+            if binned::takes(s, 1.0) {
+                let bins = AttentionShape { dk: 2, m: binned::KEY_BINS, ..*s };
+                return format!("binned_keys {}, over bins: {}", s.m, exact.kernel_name(&bins));
+            }
+            return exact.kernel_name(s);
+        }
         let kernel = match (self.precision, self.isa.width()) {
             (AttentionPrecision::Bf16, _) => "amx_bf16_softmax_attention_16x64",
             #[cfg(target_arch = "x86_64")]
-            (AttentionPrecision::F32, Width::Avx512) => "avx512_softmax_attention_f32",
+            (_, Width::Avx512) => "avx512_softmax_attention_f32",
             #[cfg(target_arch = "x86_64")]
-            (AttentionPrecision::F32, Width::Avx2) if avx2::takes_query_lanes(s) => {
+            (_, Width::Avx2) if avx2::takes_query_lanes(s) => {
                 "avx2_softmax_attention_f32_query_lanes"
             }
             #[cfg(target_arch = "x86_64")]
-            (AttentionPrecision::F32, Width::Avx2) => "avx2_softmax_attention_f32",
+            (_, Width::Avx2) => "avx2_softmax_attention_f32",
             #[cfg(target_arch = "aarch64")]
-            (AttentionPrecision::F32, Width::Baseline) if neon::takes_query_lanes(s) => {
+            (_, Width::Baseline) if neon::takes_query_lanes(s) => {
                 "neon_softmax_attention_f32_query_lanes"
             }
             #[cfg(target_arch = "aarch64")]
-            (AttentionPrecision::F32, Width::Baseline) if neon::takes(s) => {
-                "neon_softmax_attention_f32"
-            }
-            (AttentionPrecision::F32, Width::Baseline) => "fused_softmax_attention_f32",
+            (_, Width::Baseline) if neon::takes(s) => "neon_softmax_attention_f32",
+            (_, Width::Baseline) => "fused_softmax_attention_f32",
         };
         format!("{kernel} {}x({}x{} . {}x{}) . {}x{}", s.batch, s.n, s.dk, s.dk, s.m, s.m, s.dv)
     }
@@ -587,6 +598,10 @@ impl Attention {
         }
         if m == 0 {
             return err("attention over zero keys");
+        }
+        if self.precision == AttentionPrecision::BinnedKeys && binned::takes(&shape, scale) {
+            let exact = Attention { precision: AttentionPrecision::F32, ..*self };
+            return binned::run(&exact, shape, scale, a, b, v, out, threads);
         }
         if self.precision == AttentionPrecision::Bf16 {
             #[cfg(target_arch = "x86_64")]

@@ -325,7 +325,7 @@ impl Session {
         let fused_proto = if opts.fuse {
             let precision = opts
                 .attention
-                .resolve(int8_isa)
+                .resolve(int8_isa, f16_asked)
                 .map_err(|reason| Error::UnsupportedModel { path: path.clone(), reason })?;
             // The int8 copy goes in by value (rewritten in place, not copied again); it comes
             // back as the int8 graph when nothing fused.
@@ -557,10 +557,11 @@ impl Session {
             parts.push("f16 compute".into());
         }
         if self.fused.attentions > 0 {
-            parts.push(format!(
-                "attention in {}",
-                if self.fused.bf16_attention { "bf16" } else { "f32" }
-            ));
+            parts.push(match (self.fused.bf16_attention, self.fused.binned_key_attention) {
+                (true, _) => "attention in bf16".to_string(),
+                (_, true) => "attention in f32 (one-dimensional keys in 256 bins)".to_string(),
+                _ => "attention in f32".to_string(),
+            });
         }
         if parts.is_empty() {
             "f32".into()

@@ -294,3 +294,35 @@ fn fused_max_pool_agrees_with_tract_and_a_malformed_one_is_an_error() {
         .to_string();
     assert!(e.contains("stem.pool") && e.contains("strides"), "{e}");
 }
+
+/// Binned keys (the int8 plans' default off AMX) asked for in an fp32 plan: only the
+/// one-dimensional-key attention takes them, and its result moves far less than int8 would.
+#[test]
+fn binned_keys_change_only_the_one_dimensional_attention_and_stay_close() {
+    use edge_depth_runtime::fused::AttentionPath;
+    let dir = tempfile::tempdir().unwrap();
+    let model = crate::calibration::tiny_model(dir.path());
+    let exact = Session::load(&model, &SessionOptions::default()).unwrap();
+    assert!(!exact.fused.binned_key_attention, "{}", exact.arithmetic());
+    let binned = Session::load(
+        &model,
+        &SessionOptions { attention: AttentionPath::Binned, ..Default::default() },
+    )
+    .unwrap();
+    assert!(binned.arithmetic().contains("keys in 256 bins"), "{}", binned.arithmetic());
+    let names = |s: &Session| -> Vec<String> {
+        s.kernels().into_iter().filter(|k| k.op == "EdgeDepthAttention").map(|k| k.kernel).collect()
+    };
+    let (plain, over_bins) = (names(&exact), names(&binned));
+    assert_eq!(plain.len(), over_bins.len());
+    let changed: Vec<&String> = over_bins.iter().filter(|k| !plain.contains(k)).collect();
+    assert_eq!(changed.len(), 1, "{over_bins:?}");
+    assert!(changed[0].starts_with("binned_keys 640, over bins:"), "{changed:?}");
+    let x = edge_depth_tests::sample_input(160, 64);
+    let a = exact.run_nchw(x.clone()).unwrap().inverse;
+    let b = binned.run_nchw(x).unwrap().inverse;
+    let scale = a.iter().map(|v| v.abs()).fold(0f32, f32::max);
+    let worst = a.iter().zip(&b).map(|(p, q)| (p - q).abs()).fold(0f32, f32::max) / scale;
+    eprintln!("binned vs exact keys: worst {worst:.2e} of the output range");
+    assert!(worst < 1e-3, "binned keys move the output by {worst} of its range");
+}

@@ -57,6 +57,10 @@ fn every_quantized_layer_of_a_calibrated_model_runs_on_the_integer_kernels() {
     let amx = session.int8_isa == Some(edge_depth_runtime::quantized::Isa::Amx)
         && edge_depth_runtime::fused::AttentionPrecision::bf16_supported();
     assert_eq!(session.fused.bf16_attention, amx, "{}", session.arithmetic());
+    // Elsewhere its position attention (dk 1, 640 keys at 160x64) runs over 256 key bins.
+    assert_eq!(session.fused.binned_key_attention, !amx, "{}", session.arithmetic());
+    let binned = kernels.iter().filter(|k| k.kernel.starts_with("binned_keys 640,")).count();
+    assert_eq!(binned, usize::from(!amx), "{kernels:?}");
     // The ViT MLPs' GELU runs in fc1's epilogue.
     assert!(session.fused.gelus_in_matmul >= 4, "{:?}", session.fused);
     assert!(

@@ -55,7 +55,7 @@ pub struct EvalArgs {
     pub report: PathBuf,
     #[arg(long)]
     pub quiet: bool,
-    /// The model's fused attention arithmetic: auto (bf16 in int8 plans on AMX), f32 or bf16.
+    /// The model's fused attention arithmetic: auto (int8 plans: bf16 on AMX, binned one-dimensional keys elsewhere and in f16-compute plans), f32 (exact), binned or bf16.
     #[arg(long, default_value = "auto")]
     pub attention: edge_depth_runtime::fused::AttentionPath,
     /// With --reference: write drift pictures (input | reference depth | model depth |

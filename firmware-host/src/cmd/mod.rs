@@ -26,7 +26,7 @@ pub struct KernelArgs {
     /// fp16 files: auto (f16 compute on aarch64 cores with FEAT_FP16, else f32), f16, or f32.
     #[arg(long, default_value = "auto")]
     pub fp16: edge_depth_runtime::half::F16Path,
-    /// Fused attention arithmetic: auto (bf16 products on AMX-BF16 in int8 plans running on AMX, else f32), f32, or bf16.
+    /// Fused attention arithmetic: auto (int8 plans: bf16 products on AMX-BF16; other int8 plans and f16-compute plans: one-dimensional keys in 256 bins, at most 256 exponentials per query; f32 plans: f32), f32 (every key, exact), binned, or bf16.
     #[arg(long, default_value = "auto")]
     pub attention: edge_depth_runtime::fused::AttentionPath,
 }

@@ -14,22 +14,31 @@ use edge_depth_kernels::Isa;
 pub enum AttentionPath {
     /// bf16 products on AMX-BF16 in int8 plans that run on AMX (their inputs were quantized to
     /// 8 bits already; the drift this adds is measured in BENCHMARKS.md), f32 everywhere else.
+    /// In the other int8 plans and in f16-compute plans, attentions with one key dimension and
+    /// many keys (the tiny model's position attention) over 256 bins of their keys: at most 256
+    /// exponentials per query, an error below that of the keys' own 8-bit codes or f16
+    /// rounding (BENCHMARKS.md). f32 in the f32 plans, the reference.
     #[default]
     Auto,
-    /// Always f32.
+    /// Always f32, every key.
     F32,
+    /// Binned keys wherever an attention has one key dimension and many keys, in any plan.
+    Binned,
     /// bf16 wherever the plan has fused attentions (an error on CPUs without AMX-BF16).
     Bf16,
 }
 
 impl AttentionPath {
-    /// The precision for a plan whose quantized layers run on `int8_isa` (None: no int8 layers).
-    pub fn resolve(self, int8_isa: Option<Isa>) -> Result<AttentionPrecision, String> {
+    /// The precision for a plan whose quantized layers run on `int8_isa` (None: no int8 layers)
+    /// and that computes in f16 or not.
+    pub fn resolve(self, int8_isa: Option<Isa>, f16: bool) -> Result<AttentionPrecision, String> {
         let bf16 = AttentionPrecision::bf16_supported();
         match self {
             AttentionPath::Auto if bf16 && int8_isa == Some(Isa::Amx) => {
                 Ok(AttentionPrecision::Bf16)
             }
+            AttentionPath::Auto if int8_isa.is_some() || f16 => Ok(AttentionPrecision::BinnedKeys),
+            AttentionPath::Binned => Ok(AttentionPrecision::BinnedKeys),
             AttentionPath::Auto | AttentionPath::F32 => Ok(AttentionPrecision::F32),
             AttentionPath::Bf16 if bf16 => Ok(AttentionPrecision::Bf16),
             AttentionPath::Bf16 => {
@@ -46,7 +55,8 @@ impl std::str::FromStr for AttentionPath {
             "auto" => Ok(AttentionPath::Auto),
             "f32" | "fp32" => Ok(AttentionPath::F32),
             "bf16" => Ok(AttentionPath::Bf16),
-            _ => Err(format!("{s:?}: expected auto, f32 or bf16")),
+            "binned" => Ok(AttentionPath::Binned),
+            _ => Err(format!("{s:?}: expected auto, f32, binned or bf16")),
         }
     }
 }
@@ -60,21 +70,30 @@ mod tests {
         assert_eq!("auto".parse::<AttentionPath>(), Ok(AttentionPath::Auto));
         assert_eq!("fp32".parse::<AttentionPath>(), Ok(AttentionPath::F32));
         assert_eq!("bf16".parse::<AttentionPath>(), Ok(AttentionPath::Bf16));
+        assert_eq!("binned".parse::<AttentionPath>(), Ok(AttentionPath::Binned));
         assert!("half"
             .parse::<AttentionPath>()
             .unwrap_err()
-            .contains("expected auto, f32 or bf16"));
-        // f32 is always available; plans without int8 layers, or int8 off AMX, stay f32 on auto.
-        assert_eq!(AttentionPath::F32.resolve(Some(Isa::Amx)), Ok(AttentionPrecision::F32));
-        assert_eq!(AttentionPath::Auto.resolve(None), Ok(AttentionPrecision::F32));
-        assert_eq!(AttentionPath::Auto.resolve(Some(Isa::Avx512Vnni)), Ok(AttentionPrecision::F32));
+            .contains("expected auto, f32, binned or bf16"));
+        // f32 is always available; plans without int8 layers stay f32 on auto, int8 plans off
+        // AMX bin one-dimensional keys.
+        assert_eq!(AttentionPath::F32.resolve(Some(Isa::Amx), false), Ok(AttentionPrecision::F32));
+        assert_eq!(AttentionPath::F32.resolve(Some(Isa::Avx2), false), Ok(AttentionPrecision::F32));
+        assert_eq!(AttentionPath::Auto.resolve(None, false), Ok(AttentionPrecision::F32));
+        assert_eq!(
+            AttentionPath::Auto.resolve(Some(Isa::Avx512Vnni), false),
+            Ok(AttentionPrecision::BinnedKeys)
+        );
+        assert_eq!(AttentionPath::Binned.resolve(None, false), Ok(AttentionPrecision::BinnedKeys));
+        assert_eq!(AttentionPath::Auto.resolve(None, true), Ok(AttentionPrecision::BinnedKeys));
+        assert_eq!(AttentionPath::F32.resolve(None, true), Ok(AttentionPrecision::F32));
         let bf16 = AttentionPrecision::bf16_supported();
-        let auto_amx = AttentionPath::Auto.resolve(Some(Isa::Amx));
+        let auto_amx = AttentionPath::Auto.resolve(Some(Isa::Amx), false);
         assert_eq!(
             auto_amx,
-            Ok(if bf16 { AttentionPrecision::Bf16 } else { AttentionPrecision::F32 })
+            Ok(if bf16 { AttentionPrecision::Bf16 } else { AttentionPrecision::BinnedKeys })
         );
-        match AttentionPath::Bf16.resolve(None) {
+        match AttentionPath::Bf16.resolve(None, false) {
             Ok(p) => assert!(bf16 && p == AttentionPrecision::Bf16),
             Err(e) => assert!(!bf16 && e.contains("AMX-BF16"), "{e}"),
         }
@@ -114,6 +133,8 @@ pub struct FuseReport {
     pub absorbed_quant_dequants: usize,
     /// The attentions compute their products in bf16 (AMX-BF16) rather than f32.
     pub bf16_attention: bool,
+    /// Attentions with one key dimension and many keys run over 256 bins of their keys.
+    pub binned_key_attention: bool,
     /// Set when the fused graph did not load and the session fell back to the original.
     pub fallback: Option<String>,
 }

@@ -87,6 +87,7 @@ fn fuse_report(f: &StageReport, folded: &StageReport, attention: AttentionPrecis
         float_convs: f.count(float_conv::COUNT),
         absorbed_quant_dequants: f.count(rules::ABSORBED),
         bf16_attention: attention == AttentionPrecision::Bf16,
+        binned_key_attention: attention == AttentionPrecision::BinnedKeys,
         fallback: None,
     }
 }

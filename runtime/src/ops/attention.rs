@@ -39,8 +39,10 @@ pub(crate) struct AttentionAttrs {
 impl AttentionAttrs {
     pub fn to_node(self, name: &str, inputs: Vec<String>, output: String) -> NodeProto {
         let mut attrs = vec![float_attr("scale", self.scale)];
-        if self.precision == AttentionPrecision::Bf16 {
-            attrs.push(string_attr("precision", b"bf16"));
+        match self.precision {
+            AttentionPrecision::F32 => {}
+            AttentionPrecision::Bf16 => attrs.push(string_attr("precision", b"bf16")),
+            AttentionPrecision::BinnedKeys => attrs.push(string_attr("precision", b"binned_keys")),
         }
         if let Some(h) = self.heads {
             attrs.push(int_attr("heads", h.heads as i64));
@@ -55,6 +57,7 @@ impl AttentionAttrs {
         let precision = match attr_s(n, "precision") {
             None | Some(b"f32") => AttentionPrecision::F32,
             Some(b"bf16") => AttentionPrecision::Bf16,
+            Some(b"binned_keys") => AttentionPrecision::BinnedKeys,
             Some(other) => {
                 return Err(format!(
                     "unknown attention precision {:?}",
