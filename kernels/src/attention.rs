@@ -504,7 +504,8 @@ pub enum AttentionPrecision {
     /// softmax in f32 (see `attention_bf16`); only where [`AttentionPrecision::bf16_supported`].
     Bf16,
     /// f32, but attentions with one key dimension and many keys run over their keys binned to
-    /// 256 levels (`binned`): at most 256 exponentials per query. Not exact; for int8 plans.
+    /// 128 levels, two moment-keeping keys each (`binned`): at most 256 exponentials per query.
+    /// Not exact; for int8 and f16 plans.
     BinnedKeys,
 }
 
@@ -545,8 +546,9 @@ impl Attention {
         if self.precision == AttentionPrecision::BinnedKeys {
             let exact = Attention { precision: AttentionPrecision::F32, ..*self };
             if binned::takes(s, 1.0) {
-                let bins = AttentionShape { dk: 2, m: binned::KEY_BINS, ..*s };
-                return format!("binned_keys {}, over bins: {}", s.m, exact.kernel_name(&bins));
+                let bins = AttentionShape { dk: 2, m: 2 * binned::KEY_BINS, ..*s };
+                let over = exact.kernel_name(&bins);
+                return format!("binned_keys {}, over at most {}: {over}", s.m, bins.m);
             }
             return exact.kernel_name(s);
         }

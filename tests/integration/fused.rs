@@ -317,7 +317,7 @@ fn binned_keys_change_only_the_one_dimensional_attention_and_stay_close() {
     assert_eq!(plain.len(), over_bins.len());
     let changed: Vec<&String> = over_bins.iter().filter(|k| !plain.contains(k)).collect();
     assert_eq!(changed.len(), 1, "{over_bins:?}");
-    assert!(changed[0].starts_with("binned_keys 640, over bins:"), "{changed:?}");
+    assert!(changed[0].starts_with("binned_keys 640, over at most 256:"), "{changed:?}");
     let x = edge_depth_tests::sample_input(160, 64);
     let a = exact.run_nchw(x.clone()).unwrap().inverse;
     let b = binned.run_nchw(x).unwrap().inverse;
