@@ -93,8 +93,57 @@ pub unsafe fn gelu8(x: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256 {
     _mm256_mul_ps(_mm256_mul_ps(_mm256_set1_ps(0.5), x), one_plus)
 }
 
-/// GELU over `y` in place, spread over `threads` (the families without a fused epilogue).
-pub fn gelu_in_place(y: &mut [f32], threads: usize) {
+/// GELU on 4 lanes (NEON), the same formula as `gelu8`, with the NEON attention's exponential.
+///
+/// # Safety
+/// NEON is baseline on aarch64; `k` from `ExpConstants::new`.
+#[cfg(target_arch = "aarch64")]
+#[inline(always)]
+unsafe fn gelu4(
+    x: std::arch::aarch64::float32x4_t,
+    k: &crate::neon::attention::ExpConstants,
+) -> std::arch::aarch64::float32x4_t {
+    use std::arch::aarch64::*;
+    let one = vdupq_n_f32(1.0);
+    let z = vmulq_n_f32(x, std::f32::consts::FRAC_1_SQRT_2);
+    let a = vabsq_f32(z);
+    let t = vdivq_f32(one, vfmaq_f32(one, vdupq_n_f32(P), a));
+    let mut poly = vdupq_n_f32(A[4]);
+    for c in [A[3], A[2], A[1], A[0]] {
+        poly = vfmaq_f32(vdupq_n_f32(c), poly, t);
+    }
+    poly = vmulq_f32(poly, t);
+    let e = crate::neon::attention::exp4(vnegq_f32(vmulq_f32(a, a)), k);
+    // vfmsq_f32(a, b, c) = a - b * c.
+    let erf_abs = vfmsq_f32(one, poly, e);
+    // erf(z) has the sign of z: 1 + erf = 1 + erf_abs or 1 - erf_abs.
+    let negative = vcltq_f32(z, vdupq_n_f32(0.0));
+    let one_plus = vbslq_f32(negative, vsubq_f32(one, erf_abs), vaddq_f32(one, erf_abs));
+    vmulq_f32(vmulq_n_f32(x, 0.5), one_plus)
+}
+
+/// GELU over `part` on NEON, 4 lanes at a time (a libm `expf` per element cost ~35
+/// instructions per value on the A76, counted under qemu).
+#[cfg(target_arch = "aarch64")]
+fn gelu_neon(part: &mut [f32]) {
+    use std::arch::aarch64::*;
+    let whole = part.len() - part.len() % 4;
+    let (vectors, rest) = part.split_at_mut(whole);
+    // SAFETY: NEON is baseline on aarch64; every access is within `vectors`.
+    unsafe {
+        let k = crate::neon::attention::ExpConstants::new();
+        for chunk in vectors.chunks_exact_mut(4) {
+            vst1q_f32(chunk.as_mut_ptr(), gelu4(vld1q_f32(chunk.as_ptr()), &k));
+        }
+    }
+    for v in rest {
+        *v = gelu(*v);
+    }
+}
+
+/// GELU over `y` in place, spread over `threads` (the families without a fused epilogue):
+/// NEON's vector form for the NEON families, the scalar reference for `portable`.
+pub fn gelu_in_place(y: &mut [f32], threads: usize, isa: crate::Isa) {
     const CHUNK: usize = 1 << 14;
     let len = y.len();
     let dst = SharedMut(y.as_mut_ptr());
@@ -103,6 +152,11 @@ pub fn gelu_in_place(y: &mut [f32], threads: usize) {
         // SAFETY: each chunk is written by one task.
         let part =
             unsafe { std::slice::from_raw_parts_mut(dst.ptr().add(range.start), range.len()) };
+        #[cfg(target_arch = "aarch64")]
+        if isa != crate::Isa::Portable {
+            return gelu_neon(part);
+        }
+        let _ = isa;
         for v in part {
             *v = gelu(*v);
         }
@@ -112,6 +166,22 @@ pub fn gelu_in_place(y: &mut [f32], threads: usize) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_vector_pass_matches_the_scalar_gelu() {
+        let x: Vec<f32> = (0..4003).map(|i| (i as f32 - 2001.0) * 0.004 + 0.0013).collect();
+        for isa in crate::Isa::supported() {
+            let mut y = x.clone();
+            gelu_in_place(&mut y, 2, isa);
+            for (&v, &g) in x.iter().zip(&y) {
+                let want = gelu(v);
+                assert!(
+                    (g - want).abs() <= 2e-6 * (1.0 + want.abs()),
+                    "{isa}: gelu({v}) {g} vs {want}"
+                );
+            }
+        }
+    }
 
     #[test]
     fn erf_and_gelu_are_accurate() {

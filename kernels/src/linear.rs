@@ -398,7 +398,7 @@ impl QLinear {
         )]
         let fused = self.epilogue();
         if self.gelu && !fused.gelu {
-            crate::gelu::gelu_in_place(out, threads);
+            crate::gelu::gelu_in_place(out, threads, self.isa);
         }
         if !fused.residual {
             add_in_place(out, residual);

@@ -28,7 +28,7 @@ pub(crate) fn takes(shape: &AttentionShape) -> bool {
 /// The exponential's constants, made once per block. Each passes through an empty `asm!` so
 /// the compiler cannot see its value: otherwise it rebuilds every constant with a `dup` inside
 /// the loop (measured: 39 instructions per 4 exponentials, 15 of them `dup`s).
-struct ExpConstants {
+pub(crate) struct ExpConstants {
     lower: float32x4_t,
     flush: float32x4_t,
     round: float32x4_t,
@@ -48,7 +48,7 @@ unsafe fn opaque(x: float32x4_t) -> float32x4_t {
 
 impl ExpConstants {
     #[inline(always)]
-    unsafe fn new() -> Self {
+    pub(crate) unsafe fn new() -> Self {
         const ROUND: f32 = 12_582_912.0;
         let c = |x: f32| opaque(vdupq_n_f32(x));
         ExpConstants {
@@ -75,7 +75,7 @@ impl ExpConstants {
 
 /// e^x for x <= 0 on 4 lanes, the range reduction and polynomial of `exp_nonpositive`.
 #[inline(always)]
-unsafe fn exp4(x: float32x4_t, k: &ExpConstants) -> float32x4_t {
+pub(crate) unsafe fn exp4(x: float32x4_t, k: &ExpConstants) -> float32x4_t {
     let x = vmaxq_f32(x, k.lower);
     let shifted = vfmaq_f32(k.round, x, k.log2_e);
     let n = vsubq_f32(shifted, k.round);
