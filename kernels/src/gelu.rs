@@ -93,33 +93,69 @@ pub unsafe fn gelu8(x: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256 {
     _mm256_mul_ps(_mm256_mul_ps(_mm256_set1_ps(0.5), x), one_plus)
 }
 
-/// GELU on 4 lanes (NEON), the same formula as `gelu8`, with the NEON attention's exponential.
+/// The NEON GELU's constants, hidden from the optimiser as the exponential's are
+/// (`Exp2Constants`): seen, LLVM rebuilt five of them with `mov`/`movk`/`dup` in every step.
+#[cfg(target_arch = "aarch64")]
+struct GeluConstants {
+    exp2: crate::neon::attention::Exp2Constants,
+    log2_e: std::arch::aarch64::float32x4_t,
+    one: std::arch::aarch64::float32x4_t,
+    half: std::arch::aarch64::float32x4_t,
+    inv_sqrt2: std::arch::aarch64::float32x4_t,
+    p: std::arch::aarch64::float32x4_t,
+    a: [std::arch::aarch64::float32x4_t; 5],
+}
+
+#[cfg(target_arch = "aarch64")]
+impl GeluConstants {
+    #[inline(always)]
+    unsafe fn new() -> Self {
+        use crate::neon::attention::{opaque, Exp2Constants};
+        use std::arch::aarch64::vdupq_n_f32;
+        let c = |x: f32| opaque(vdupq_n_f32(x));
+        GeluConstants {
+            exp2: Exp2Constants::new(),
+            log2_e: c(std::f32::consts::LOG2_E),
+            one: c(1.0),
+            half: c(0.5),
+            inv_sqrt2: c(std::f32::consts::FRAC_1_SQRT_2),
+            p: c(P),
+            a: A.map(c),
+        }
+    }
+}
+
+/// GELU on 4 lanes (NEON), the same formula as `gelu8`, with the NEON attention's exponential
+/// (in base 2).
 ///
 /// # Safety
-/// NEON is baseline on aarch64; `k` from `ExpConstants::new`.
+/// NEON is baseline on aarch64.
 #[cfg(target_arch = "aarch64")]
 #[inline(always)]
 unsafe fn gelu4(
     x: std::arch::aarch64::float32x4_t,
-    k: &crate::neon::attention::ExpConstants,
+    k: &GeluConstants,
 ) -> std::arch::aarch64::float32x4_t {
     use std::arch::aarch64::*;
-    let one = vdupq_n_f32(1.0);
-    let z = vmulq_n_f32(x, std::f32::consts::FRAC_1_SQRT_2);
+    let z = vmulq_f32(x, k.inv_sqrt2);
     let a = vabsq_f32(z);
-    let t = vdivq_f32(one, vfmaq_f32(one, vdupq_n_f32(P), a));
-    let mut poly = vdupq_n_f32(A[4]);
-    for c in [A[3], A[2], A[1], A[0]] {
-        poly = vfmaq_f32(vdupq_n_f32(c), poly, t);
+    let t = vdivq_f32(k.one, vfmaq_f32(k.one, k.p, a));
+    let mut poly = k.a[4];
+    for &c in k.a[..4].iter().rev() {
+        poly = vfmaq_f32(c, poly, t);
     }
     poly = vmulq_f32(poly, t);
-    let e = crate::neon::attention::exp4(vnegq_f32(vmulq_f32(a, a)), k);
+    // e^(-a^2) as 2^(-a^2 log2 e), the query-lane attention's exponential.
+    let e = crate::neon::attention::exp2_nonpositive4(
+        vnegq_f32(vmulq_f32(vmulq_f32(a, a), k.log2_e)),
+        &k.exp2,
+    );
     // vfmsq_f32(a, b, c) = a - b * c.
-    let erf_abs = vfmsq_f32(one, poly, e);
+    let erf_abs = vfmsq_f32(k.one, poly, e);
     // erf(z) has the sign of z: 1 + erf = 1 + erf_abs or 1 - erf_abs.
-    let negative = vcltq_f32(z, vdupq_n_f32(0.0));
-    let one_plus = vbslq_f32(negative, vsubq_f32(one, erf_abs), vaddq_f32(one, erf_abs));
-    vmulq_f32(vmulq_n_f32(x, 0.5), one_plus)
+    let negative = vcltzq_f32(z);
+    let one_plus = vbslq_f32(negative, vsubq_f32(k.one, erf_abs), vaddq_f32(k.one, erf_abs));
+    vmulq_f32(vmulq_f32(x, k.half), one_plus)
 }
 
 /// GELU over `part` on NEON, 4 lanes at a time (a libm `expf` per element cost ~35
@@ -131,7 +167,7 @@ fn gelu_neon(part: &mut [f32]) {
     let (vectors, rest) = part.split_at_mut(whole);
     // SAFETY: NEON is baseline on aarch64; every access is within `vectors`.
     unsafe {
-        let k = crate::neon::attention::ExpConstants::new();
+        let k = GeluConstants::new();
         for chunk in vectors.chunks_exact_mut(4) {
             vst1q_f32(chunk.as_mut_ptr(), gelu4(vld1q_f32(chunk.as_ptr()), &k));
         }

@@ -9,7 +9,7 @@ use std::arch::aarch64::*;
 
 use crate::attention::{
     finish_block, max_rescale, query_lane_dispatch, query_lanes, start_block, write_lane_rows,
-    AttentionShape, EXP2_FLUSH, EXP2_POLY, EXP_FLUSH,
+    AttentionShape, EXP2_FLUSH, EXP2_POLY,
 };
 
 /// Query rows per block (six register blocks of `NEON_RB` rows).
@@ -25,70 +25,14 @@ pub(crate) fn takes(shape: &AttentionShape) -> bool {
     shape.dv.is_multiple_of(4)
 }
 
-/// The exponential's constants, made once per block. Each passes through an empty `asm!` so
-/// the compiler cannot see its value: otherwise it rebuilds every constant with a `dup` inside
-/// the loop (measured: 39 instructions per 4 exponentials, 15 of them `dup`s).
-pub(crate) struct ExpConstants {
-    lower: float32x4_t,
-    flush: float32x4_t,
-    round: float32x4_t,
-    round_bits: int32x4_t,
-    log2_e: float32x4_t,
-    ln2_hi: float32x4_t,
-    ln2_lo: float32x4_t,
-    poly: [float32x4_t; 8],
-}
-
+/// `x`, through an empty `asm!` so the compiler cannot see its value: a constant made once per
+/// block and passed through this stays in a register, where otherwise LLVM rebuilds it with a
+/// `dup` inside the loop (measured: 39 instructions per 4 exponentials, 15 of them `dup`s).
 #[inline(always)]
-unsafe fn opaque(x: float32x4_t) -> float32x4_t {
+pub(crate) unsafe fn opaque(x: float32x4_t) -> float32x4_t {
     let mut x = x;
     std::arch::asm!("/* {x:v} */", x = inout(vreg) x, options(pure, nomem, nostack, preserves_flags));
     x
-}
-
-impl ExpConstants {
-    #[inline(always)]
-    pub(crate) unsafe fn new() -> Self {
-        const ROUND: f32 = 12_582_912.0;
-        let c = |x: f32| opaque(vdupq_n_f32(x));
-        ExpConstants {
-            lower: c(-87.0),
-            flush: c(EXP_FLUSH),
-            round: c(ROUND),
-            round_bits: vreinterpretq_s32_f32(c(ROUND)),
-            log2_e: c(std::f32::consts::LOG2_E),
-            ln2_hi: c(0.693_145_75),
-            ln2_lo: c(1.428_606_8e-6),
-            poly: [
-                c(1.0 / 5040.0),
-                c(1.0 / 720.0),
-                c(1.0 / 120.0),
-                c(1.0 / 24.0),
-                c(1.0 / 6.0),
-                c(0.5),
-                c(1.0),
-                c(1.0),
-            ],
-        }
-    }
-}
-
-/// e^x for x <= 0 on 4 lanes, the range reduction and polynomial of `exp_nonpositive`.
-#[inline(always)]
-pub(crate) unsafe fn exp4(x: float32x4_t, k: &ExpConstants) -> float32x4_t {
-    let x = vmaxq_f32(x, k.lower);
-    let shifted = vfmaq_f32(k.round, x, k.log2_e);
-    let n = vsubq_f32(shifted, k.round);
-    let n_bits = vsubq_s32(vreinterpretq_s32_f32(shifted), k.round_bits);
-    // vfmsq_f32(a, b, c) = a - b * c.
-    let r = vfmsq_f32(vfmsq_f32(x, n, k.ln2_hi), n, k.ln2_lo);
-    let mut p = k.poly[0];
-    for &c in &k.poly[1..] {
-        p = vfmaq_f32(c, p, r);
-    }
-    let e = vreinterpretq_f32_s32(vaddq_s32(vreinterpretq_s32_f32(p), vshlq_n_s32::<23>(n_bits)));
-    // Below the flush bound (and for a NaN) the result is 0, as in the scalar form.
-    vreinterpretq_f32_u32(vandq_u32(vreinterpretq_u32_f32(e), vcgeq_f32(x, k.flush)))
 }
 
 /// 16 floats from `src`, of which only the first `left` are read (the rest are 0).
@@ -234,11 +178,14 @@ unsafe fn softmax_chunk(
         }
         *row_max = max;
     }
-    let k = ExpConstants::new();
-    let vm = vdupq_n_f32(max);
+    // e^(s - max) as 2^((s - max) log2 e): the query-lane block's exponential, as accurate as
+    // a natural one (3e-7) and half its instructions.
+    let k = Exp2Constants::new();
+    let (vm, log2_e) = (vdupq_n_f32(max), vdupq_n_f32(std::f32::consts::LOG2_E));
     let mut vsum = vdupq_n_f32(0.0);
     for q in 0..vectors {
-        let p = exp4(vsubq_f32(vld1q_f32(srow.add(4 * q)), vm), &k);
+        let t = vmulq_f32(vsubq_f32(vld1q_f32(srow.add(4 * q)), vm), log2_e);
+        let p = exp2_nonpositive4(t, &k);
         vst1q_f32(srow.add(4 * q), p);
         vsum = vaddq_f32(vsum, p);
     }
@@ -326,14 +273,14 @@ pub(crate) fn takes_query_lanes(shape: &AttentionShape) -> bool {
 }
 
 /// The constants of `exp2_nonpositive4`, hidden from the optimiser as in `ExpConstants`.
-struct Exp2Constants {
+pub(crate) struct Exp2Constants {
     flush: float32x4_t,
     poly: [float32x4_t; 6],
 }
 
 impl Exp2Constants {
     #[inline(always)]
-    unsafe fn new() -> Self {
+    pub(crate) unsafe fn new() -> Self {
         let c = |x: f32| opaque(vdupq_n_f32(x));
         Exp2Constants { flush: c(EXP2_FLUSH), poly: EXP2_POLY.map(c) }
     }
@@ -343,7 +290,7 @@ impl Exp2Constants {
 /// round(t), 2^(t - n) in Estrin's order, 2^n into the exponent bits; 0 below `EXP2_FLUSH`
 /// (and for a NaN). No clamp: lanes whose 2^n is not a normal float are below the flush bound.
 #[inline(always)]
-unsafe fn exp2_nonpositive4(t: float32x4_t, k: &Exp2Constants) -> float32x4_t {
+pub(crate) unsafe fn exp2_nonpositive4(t: float32x4_t, k: &Exp2Constants) -> float32x4_t {
     let n = vrndnq_f32(t);
     let r = vsubq_f32(t, n);
     let r2 = vmulq_f32(r, r);
