@@ -92,6 +92,14 @@ fn kitti_fixture_fp32_has_no_drift_from_itself_and_int8_drifts_a_little() {
         "{d:?}"
     );
     assert!(d.gt_change.unwrap().to_array().iter().all(|v| *v == 0.0));
+    // Its own reference, but another attention arithmetic: the reference runs and drift is
+    // measured (binned keys: far below int8's).
+    let mut binned = config(&fp32, Some(&fp32), spec.clone(), "none");
+    binned.attention = edge_depth_runtime::fused::AttentionPath::Binned;
+    let other = evaluate(&binned, &mut |_, _| {}).unwrap();
+    assert_eq!(other.rows.len(), 2, "the reference row and the model's");
+    let d = other.rows[1].drift.expect("drift against the reference");
+    assert!(d.vs_reference.abs_rel < 1e-4, "{d:?}");
 
     let mut progress = Vec::new();
     let pictures = dir.path().join("pictures");

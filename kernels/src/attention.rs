@@ -495,6 +495,19 @@ thread_local! {
     static DENSE: std::cell::RefCell<DenseCopies> = std::cell::RefCell::new(DenseCopies::default());
 }
 
+/// Runs `f` on this thread's kept buffers in `key`, or on fresh ones when the thread is already
+/// inside a call holding them (rayon can run another attention on it while one waits for its
+/// tasks).
+pub(crate) fn with_kept<T: Default + 'static, R>(
+    key: &'static std::thread::LocalKey<std::cell::RefCell<T>>,
+    f: impl FnOnce(&mut T) -> R,
+) -> R {
+    key.with(|cell| match cell.try_borrow_mut() {
+        Ok(mut kept) => f(&mut kept),
+        Err(_) => f(&mut T::default()),
+    })
+}
+
 /// The arithmetic of the two products.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum AttentionPrecision {
@@ -755,15 +768,7 @@ impl Attention {
             crate::amx::attention::attention(shape, layout, scale, a, b, v, out, threads);
             return Ok(());
         }
-        // A thread already inside a strided attention (rayon can run another one while this
-        // one waits for its tasks) takes fresh buffers.
-        DENSE.with(|cell| {
-            let mut fresh = DenseCopies::default();
-            let mut kept = cell.try_borrow_mut();
-            let copies = match kept.as_deref_mut() {
-                Ok(c) => c,
-                Err(_) => &mut fresh,
-            };
+        with_kept(&DENSE, |copies| {
             let DenseCopies { a: ad, b: bd, v: vd, out: od } = copies;
             for (buf, len) in [(&mut *ad, batch * n * dk), (&mut *bd, batch * dk * m)]
                 .into_iter()

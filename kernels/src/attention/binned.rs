@@ -46,6 +46,8 @@ struct Binned {
     key_sums: Vec<[f64; 2]>,
     /// Per bin and value column: sum of v, sum of k v.
     value_sums: Vec<[f64; 2]>,
+    /// Per non-empty bin: (count, mean, deviation).
+    moments: Vec<(f64, f64, f64)>,
 }
 
 impl Binned {
@@ -92,12 +94,9 @@ impl Binned {
             }
         }
         // Per bin: (count, mean, deviation); two keys where the deviation is not 0.
-        let moments: Vec<(f64, f64, f64)> = self
-            .counts
-            .iter()
-            .zip(&self.key_sums)
-            .filter(|(&c, _)| c > 0)
-            .map(|(&c, &[sum, squares])| {
+        self.moments.clear();
+        self.moments.extend(self.counts.iter().zip(&self.key_sums).filter(|(&c, _)| c > 0).map(
+            |(&c, &[sum, squares])| {
                 let (c, mean) = (c as f64, sum / c as f64);
                 let variance = (squares / c - mean * mean).max(0.0);
                 // Deviations below f32 resolution of the mean stand in as one key.
@@ -105,16 +104,16 @@ impl Binned {
                 let deviation =
                     if deviation > 1e-6 * mean.abs().max(step) { deviation } else { 0.0 };
                 (c, mean, deviation)
-            })
-            .collect();
-        let keys: usize = moments.iter().map(|&(_, _, d)| if d > 0.0 { 2 } else { 1 }).sum();
+            },
+        ));
+        let keys: usize = self.moments.iter().map(|&(_, _, d)| if d > 0.0 { 2 } else { 1 }).sum();
         self.keys.clear();
         self.keys.resize(2 * keys, 0.0);
         self.values.clear();
         self.values.resize(keys * dv, 0.0);
         let filled = self.counts.iter().enumerate().filter(|(_, &c)| c > 0).map(|(b, _)| b);
         let mut t = 0;
-        for (bin, &(c, mean, deviation)) in filled.zip(&moments) {
+        for (bin, &(c, mean, deviation)) in filled.zip(&self.moments) {
             let sums = &self.value_sums[bin * dv..(bin + 1) * dv];
             if deviation == 0.0 {
                 self.keys[t] = mean as f32;
@@ -164,15 +163,7 @@ pub(super) fn run(
     debug_assert!(takes(&shape, scale) && exact.precision == AttentionPrecision::F32);
     let AttentionShape { batch, n, m, dv, .. } = shape;
     let one = AttentionShape { batch: 1, ..shape };
-    BINNED.with(|cell| {
-        // A thread already inside a binned attention (rayon can run another one while this
-        // one waits for its tasks) takes fresh buffers.
-        let mut fresh = Binned::default();
-        let mut kept = cell.try_borrow_mut();
-        let binned = match kept.as_deref_mut() {
-            Ok(x) => x,
-            Err(_) => &mut fresh,
-        };
+    super::with_kept(&BINNED, |binned| {
         for bi in 0..batch {
             let (a, b, v) = (
                 &a[bi * n..(bi + 1) * n],
