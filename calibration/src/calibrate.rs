@@ -51,6 +51,9 @@ pub struct CalibrationOptions {
     /// frames is above this fraction of its output energy keeps 8-bit weights (on the trained
     /// tiny model 17 of 89 layers at 1e-4, most of them cheap; BENCHMARKS.md).
     pub six_bit_max_error: f64,
+    /// With `max_drift`: charge the scan's steps with these per-layer times (another scan's, e.g.
+    /// one run on the deployment board) instead of timing the layers on this CPU.
+    pub layer_times: Option<crate::sensitivity::GivenTimes>,
 }
 
 /// The default of [`CalibrationOptions::six_bit_max_error`].
@@ -98,6 +101,7 @@ impl Default for CalibrationOptions {
             wide_ends: true,
             weight_rounding: WeightRounding::Gptq,
             six_bit_max_error: SIX_BIT_MAX_ERROR,
+            layer_times: None,
         }
     }
 }
@@ -122,6 +126,12 @@ pub fn calibrate(
     opts: &CalibrationOptions,
     progress: Progress<'_>,
 ) -> Result<Calibrated> {
+    if let (Some(given), None) = (&opts.layer_times, opts.max_drift) {
+        return Err(Error::Invalid(format!(
+            "layer times from {}: they price the --max-drift scan, and none was asked for",
+            given.source
+        )));
+    }
     let source_bytes =
         std::fs::read(model_path).map_err(|e| Error::Io { path: model_path.into(), source: e })?;
     let model = load_model_bytes(model_path, &source_bytes)?;
@@ -379,6 +389,7 @@ pub fn calibrate(
             held_out: &held_out,
             reference,
             threads: opts.threads,
+            given_times: opts.layer_times.as_ref(),
         };
         let (kept, report) =
             scan.run(&the_plan.targets, max_drift, &mut |done, total| progress(3, done, total))?;

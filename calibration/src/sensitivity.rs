@@ -12,6 +12,11 @@
 //! then the widened ones), while the bound holds. The scan runs the candidates on the same
 //! integer path the session uses, and scores drift as `eval` does.
 //!
+//! `--layer-times MANIFEST` charges the steps with the per-layer times of another scan instead
+//! (its manifest's `sensitivity.per_layer`): a scan run on the deployment board prices the
+//! layers for that board while calibrating on a host, and a fixed set of times makes the scan's
+//! choices repeatable on a loaded machine.
+//!
 //! With `--weight-bits 6` the layers start at 6-bit weights and a layer's first step is to
 //! 8-bit weights (timed in an all-8-bit plan), then to 16-bit or float; the last pass tries the
 //! 8-bit ones back at 6 bits, the costliest first.
@@ -75,6 +80,8 @@ pub struct LayerDrift {
 
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct SensitivityReport {
+    /// The bound asked for; JSON has no infinity, so `--max-drift inf` is written as null.
+    #[serde(deserialize_with = "null_as_infinity")]
     pub max_drift: f64,
     /// Frames held out of the range statistics and used for the drift measurements.
     pub held_out_frames: Vec<String>,
@@ -100,6 +107,9 @@ pub struct SensitivityReport {
     pub restored_int8: Vec<String>,
     /// Drift of the model as written.
     pub final_drift: f64,
+    /// Where the per-layer times came from when not measured on this CPU (`--layer-times`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub times_from: Option<String>,
     /// False when even the last step stayed above the target (then every layer is float).
     pub met: bool,
 }
@@ -133,6 +143,81 @@ fn eight_bit_cost(l: &LayerDrift) -> f64 {
     l.eight_bit_ms - l.int8_ms
 }
 
+/// A number that JSON wrote as null for an infinity (serde_json writes non-finite floats so).
+fn null_as_infinity<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<f64, D::Error> {
+    let v: Option<f64> = serde::Deserialize::deserialize(d)?;
+    Ok(v.unwrap_or(f64::INFINITY))
+}
+
+/// One layer's times, as a scan measured them (ms; see [`LayerDrift`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LayerTimes {
+    pub int8_ms: f64,
+    pub float_ms: f64,
+    pub wide_ms: f64,
+    pub eight_bit_ms: f64,
+}
+
+/// Per-layer times given to the scan instead of measured (`--layer-times`).
+#[derive(Debug, Clone)]
+pub struct GivenTimes {
+    /// Where they came from (a manifest's path), for the report and errors.
+    pub source: String,
+    pub layers: HashMap<String, LayerTimes>,
+}
+
+impl GivenTimes {
+    /// The times of the scan recorded in the calibration manifest at `path`.
+    pub fn from_manifest(path: &std::path::Path) -> Result<Self> {
+        let manifest = crate::manifest::Manifest::read(path)?;
+        let Some(report) = manifest.sensitivity else {
+            return Err(crate::Error::ManifestMismatch {
+                manifest: path.into(),
+                reason: "no per-layer times: it was calibrated without --max-drift".into(),
+            });
+        };
+        let mut layers = HashMap::new();
+        for l in &report.per_layer {
+            let t = LayerTimes {
+                int8_ms: l.int8_ms,
+                float_ms: l.float_ms,
+                wide_ms: l.wide_ms,
+                eight_bit_ms: l.eight_bit_ms,
+            };
+            if ![t.int8_ms, t.float_ms, t.wide_ms, t.eight_bit_ms]
+                .iter()
+                .all(|v| v.is_finite() && *v >= 0.0)
+            {
+                return Err(crate::Error::ManifestMismatch {
+                    manifest: path.into(),
+                    reason: format!("layer {:?}: times must be finite and >= 0: {t:?}", l.node),
+                });
+            }
+            layers.insert(l.node.clone(), t);
+        }
+        Ok(GivenTimes { source: path.display().to_string(), layers })
+    }
+
+    /// The times of `t`, or an error naming the source when it has none that fit.
+    fn of(&self, t: &Target) -> Result<LayerTimes> {
+        let missing = |what: &str| {
+            crate::Error::Invalid(format!(
+                "layer times from {}: {what} for layer {:?} (a manifest of another model or \
+                 --weight-bits?)",
+                self.source, t.node
+            ))
+        };
+        let times = *self.layers.get(&t.node).ok_or_else(|| missing("no times"))?;
+        if t.weight_bits == 6 && times.eight_bit_ms <= 0.0 {
+            return Err(missing("no 8-bit weight time"));
+        }
+        if t.can_widen() && times.wide_ms <= 0.0 {
+            return Err(missing("no 16-bit weight time"));
+        }
+        Ok(times)
+    }
+}
+
 pub fn scan_options() -> EvalOptions {
     EvalOptions { garg_crop: false, ..EvalOptions::default() }
 }
@@ -146,6 +231,8 @@ pub(crate) struct Scan<'a> {
     /// fp32 depth on the held-out frames.
     pub reference: Vec<DepthMap>,
     pub threads: usize,
+    /// Per-layer times to charge instead of timing the layers here.
+    pub given_times: Option<&'a GivenTimes>,
 }
 
 impl Scan<'_> {
@@ -303,14 +390,9 @@ impl Scan<'_> {
         Ok(moved)
     }
 
-    /// Runs the scan; returns the targets to quantize and the report.
-    pub fn run(
-        &self,
-        targets: &[Target],
-        max_drift: f64,
-        progress: &mut dyn FnMut(usize, usize),
-    ) -> Result<(Vec<Target>, SensitivityReport)> {
-        let total_steps = targets.len() + 1;
+    /// Each target's times measured on this CPU: the all-int8 plan, the float plan (with what
+    /// the int8 plan fused around the layer), 16-bit weights and, for 6-bit layers, 8-bit ones.
+    fn measured_times(&self, targets: &[Target]) -> Result<HashMap<String, LayerTimes>> {
         let own: HashMap<String, String> =
             targets.iter().map(|t| (t.node.clone(), t.node.clone())).collect();
         let int8_nodes = self.node_times(&self.candidate(targets)?)?;
@@ -342,26 +424,58 @@ impl Scan<'_> {
         } else {
             HashMap::new()
         };
+        Ok(targets
+            .iter()
+            .map(|t| {
+                let get = |m: &HashMap<String, f64>| m.get(&t.node).copied().unwrap_or(0.0);
+                let times = LayerTimes {
+                    int8_ms: get(&int8_times),
+                    float_ms: get(&float_times),
+                    wide_ms: if t.can_widen() { get(&wide_times) } else { 0.0 },
+                    eight_bit_ms: if t.weight_bits == 6 { get(&eight_bit_times) } else { 0.0 },
+                };
+                (t.node.clone(), times)
+            })
+            .collect())
+    }
+
+    /// Runs the scan; returns the targets to quantize and the report.
+    pub fn run(
+        &self,
+        targets: &[Target],
+        max_drift: f64,
+        progress: &mut dyn FnMut(usize, usize),
+    ) -> Result<(Vec<Target>, SensitivityReport)> {
+        let total_steps = targets.len() + 1;
+        let times: HashMap<String, LayerTimes> = match self.given_times {
+            Some(given) => targets
+                .iter()
+                .map(|t| {
+                    let mut times = given.of(t)?;
+                    // Only the steps this layer can take.
+                    if !t.can_widen() {
+                        times.wide_ms = 0.0;
+                    }
+                    if t.weight_bits != 6 {
+                        times.eight_bit_ms = 0.0;
+                    }
+                    Ok((t.node.clone(), times))
+                })
+                .collect::<Result<_>>()?,
+            None => self.measured_times(targets)?,
+        };
         progress(1, total_steps);
         let mut per_layer = Vec::with_capacity(targets.len());
         for (i, t) in targets.iter().enumerate() {
             let drift = self.drift(std::slice::from_ref(t))?;
-            let int8_ms = int8_times.get(&t.node).copied().unwrap_or(0.0);
-            let float_ms = float_times.get(&t.node).copied().unwrap_or(0.0);
-            let wide_ms =
-                if t.can_widen() { wide_times.get(&t.node).copied().unwrap_or(0.0) } else { 0.0 };
-            let eight_bit_ms = if t.weight_bits == 6 {
-                eight_bit_times.get(&t.node).copied().unwrap_or(0.0)
-            } else {
-                0.0
-            };
+            let l = times[&t.node];
             per_layer.push(LayerDrift {
                 node: t.node.clone(),
                 drift,
-                int8_ms,
-                float_ms,
-                wide_ms,
-                eight_bit_ms,
+                int8_ms: l.int8_ms,
+                float_ms: l.float_ms,
+                wide_ms: l.wide_ms,
+                eight_bit_ms: l.eight_bit_ms,
             });
             progress(i + 2, total_steps);
         }
@@ -533,6 +647,7 @@ impl Scan<'_> {
             restored_int8: restored,
             final_drift: drift,
             met: drift <= max_drift,
+            times_from: self.given_times.map(|g| g.source.clone()),
         };
         Ok((kept, report))
     }

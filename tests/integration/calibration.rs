@@ -704,18 +704,41 @@ fn max_drift_on_six_bit_weights_steps_layers_back_to_eight_bits_first() {
         &mut |_, _, _| {},
     )
     .expect("calibrate");
-    let r = probe.manifest.sensitivity.unwrap();
+    let r = probe.manifest.sensitivity.clone().unwrap();
     let six: Vec<&String> = probe.manifest.six_bit_weight_nodes.iter().collect();
     assert!(!six.is_empty());
     // Every 6-bit layer was timed with 8-bit weights; the others have no such time.
     for l in &r.per_layer {
         assert_eq!(l.eight_bit_ms > 0.0, six.contains(&&l.node), "{l:?}");
     }
+    // The steps are priced with fixed times (`--layer-times`), so that the choice does not
+    // depend on how loaded this machine is: 8-bit weights cost a twentieth of float.
+    let mut priced = probe.manifest.clone();
+    for l in &mut priced.sensitivity.as_mut().unwrap().per_layer {
+        l.int8_ms = 1.0;
+        l.eight_bit_ms = if six.contains(&&l.node) { 1.05 } else { 0.0 };
+        l.wide_ms = if l.wide_ms > 0.0 { 1.5 } else { 0.0 };
+        l.float_ms = 2.0;
+    }
+    let times_path = dir.path().join("priced.manifest.json");
+    std::fs::write(&times_path, serde_json::to_vec(&priced).unwrap()).unwrap();
+    let given = cal::sensitivity::GivenTimes::from_manifest(&times_path).unwrap();
     let target = r.all_int8_drift / 2.0;
-    let c =
-        cal::calibrate(&model, images.to_str().unwrap(), &out, &opts(target), &mut |_, _, _| {})
-            .expect("calibrate");
+    let priced_opts =
+        |max_drift| CalibrationOptions { layer_times: Some(given.clone()), ..opts(max_drift) };
+    let c = cal::calibrate(
+        &model,
+        images.to_str().unwrap(),
+        &out,
+        &priced_opts(target),
+        &mut |_, _, _| {},
+    )
+    .expect("calibrate");
     let s = c.manifest.sensitivity.clone().unwrap();
+    assert_eq!(s.times_from.as_deref(), Some(times_path.to_str().unwrap()));
+    for l in &s.per_layer {
+        assert_eq!((l.int8_ms, l.float_ms), (1.0, 2.0), "{l:?}");
+    }
     eprintln!(
         "6-bit all {:.5} -> {:.5}: {} back to 8 bits, {} to 16-bit weights, {} float; steps {:?}",
         s.all_int8_drift,
@@ -744,4 +767,56 @@ fn max_drift_on_six_bit_weights_steps_layers_back_to_eight_bits_first() {
             assert!(!six_bit && widest > 32, "{node}");
         }
     }
+}
+
+/// `--layer-times` from a manifest that cannot price the scan: one without a scan, one of
+/// another model (a layer missing), or without `--max-drift`: each a clear error naming the file.
+#[test]
+fn layer_times_that_cannot_price_the_scan_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let images = calibration_folder(dir.path());
+    let out = dir.path().join("tiny.int8.onnx");
+    let plain = cal::calibrate(
+        &model,
+        images.to_str().unwrap(),
+        &out,
+        &CalibrationOptions::default(),
+        &mut |_, _, _| {},
+    )
+    .unwrap();
+    let no_scan = dir.path().join("no-scan.manifest.json");
+    std::fs::write(&no_scan, serde_json::to_vec(&plain.manifest).unwrap()).unwrap();
+    let e = cal::sensitivity::GivenTimes::from_manifest(&no_scan).unwrap_err().to_string();
+    assert!(e.contains("no-scan.manifest.json") && e.contains("--max-drift"), "{e}");
+
+    let probe_opts = CalibrationOptions { max_drift: Some(f64::INFINITY), ..Default::default() };
+    let probe =
+        cal::calibrate(&model, images.to_str().unwrap(), &out, &probe_opts, &mut |_, _, _| {})
+            .unwrap();
+    let mut other = probe.manifest.clone();
+    let dropped = other.sensitivity.as_mut().unwrap().per_layer.remove(0).node;
+    let other_path = dir.path().join("other.manifest.json");
+    std::fs::write(&other_path, serde_json::to_vec(&other).unwrap()).unwrap();
+    let given = cal::sensitivity::GivenTimes::from_manifest(&other_path).unwrap();
+    let opts = CalibrationOptions { layer_times: Some(given.clone()), ..probe_opts.clone() };
+    let e = cal::calibrate(&model, images.to_str().unwrap(), &out, &opts, &mut |_, _, _| {})
+        .err()
+        .expect("a layer without times")
+        .to_string();
+    assert!(e.contains("other.manifest.json") && e.contains(&dropped), "{e}");
+
+    let opts = CalibrationOptions { layer_times: Some(given), ..Default::default() };
+    let e = cal::calibrate(&model, images.to_str().unwrap(), &out, &opts, &mut |_, _, _| {})
+        .err()
+        .expect("times without a scan")
+        .to_string();
+    assert!(e.contains("other.manifest.json") && e.contains("--max-drift"), "{e}");
+
+    let mut negative = probe.manifest.clone();
+    negative.sensitivity.as_mut().unwrap().per_layer[0].float_ms = -1.0;
+    let negative_path = dir.path().join("negative.manifest.json");
+    std::fs::write(&negative_path, serde_json::to_vec(&negative).unwrap()).unwrap();
+    let e = cal::sensitivity::GivenTimes::from_manifest(&negative_path).unwrap_err().to_string();
+    assert!(e.contains("negative.manifest.json") && e.contains(">= 0"), "{e}");
 }

@@ -395,13 +395,14 @@ fn soak_with_faults(total: usize, sample_every: u64) {
         "resident memory grew from {first} to {peak} bytes over {total} buffers"
     );
     // No thread may be left behind: the count ends at its lowest and never climbs. One more at
-    // a single sampling instant, the first included (seen in CI: 10, 10, 11, 10, ... and 11,
-    // 10, 10, ...), is a short-lived thread caught alive, not a leak; a leak stays and grows
-    // with every outage.
+    // a single sampling instant (seen in CI: 10, 10, 11, 10, ...) is a short-lived thread
+    // caught alive, not a leak; a leak stays and grows with every outage. The first sample is
+    // the warm-up, as for memory: on a loaded machine start-up threads were still exiting
+    // there (12, 11, 10, 10, ...).
     let threads: Vec<usize> = samples.iter().map(|s| s.1).collect();
     let least = threads.iter().copied().min().unwrap_or(0);
     assert!(
-        threads.last() == Some(&least) && threads.iter().all(|&t| t <= least + 1),
+        threads.last() == Some(&least) && threads[1..].iter().all(|&t| t <= least + 1),
         "edge-depth threads changed during the run: {threads:?}"
     );
     assert_eq!(

@@ -81,6 +81,11 @@ pub struct CalibrateArgs {
     /// frames (the last quarter of the images) is at most this mean depth AbsRel, e.g. 0.01.
     #[arg(long)]
     pub max_drift: Option<f64>,
+    /// With --max-drift: price the scan's steps with the per-layer times recorded in another
+    /// calibration's manifest (say, one run with --max-drift on the deployment board) instead of
+    /// timing the layers on this CPU.
+    #[arg(long, value_name = "MANIFEST")]
+    pub layer_times: Option<PathBuf>,
     /// The QDQ model; its manifest goes beside it as <out>.manifest.json.
     #[arg(long)]
     pub out: PathBuf,
@@ -106,6 +111,13 @@ pub fn calibrate(a: CalibrateArgs) -> Result<ExitCode> {
         equalize: !a.no_equalize,
         wide_ends: !a.no_wide_ends,
         six_bit_max_error: a.six_bit_max_error,
+        layer_times: match (&a.layer_times, a.max_drift) {
+            (None, _) => None,
+            (Some(p), Some(_)) => Some(cal::sensitivity::GivenTimes::from_manifest(p)?),
+            (Some(_), None) => {
+                bail!("--layer-times prices the --max-drift scan: give --max-drift too")
+            }
+        },
         weight_rounding: cal::WeightRounding::parse(&a.weight_rounding).ok_or_else(|| {
             anyhow::anyhow!("--weight-rounding {}: gptq or nearest", a.weight_rounding)
         })?,
@@ -172,6 +184,9 @@ pub fn calibrate(a: CalibrateArgs) -> Result<ExitCode> {
             if r.met { "meets" } else { "misses" },
             r.max_drift
         );
+        if let Some(source) = &r.times_from {
+            eprintln!("sensitivity scan: layers priced by the times in {source}, not timed here");
+        }
     }
     eprintln!(
         "wrote {} ({} method, {} frames, {} nodes int8, {} kept float, {} convolution pairs equalised) and {}",
