@@ -4,12 +4,13 @@
 //! An fp16 file stores half weights behind `Cast` nodes. By default tract folds the casts and
 //! computes in f32, which is what x86 must do (tract's f16 kernels there are portable Rust, ~300x
 //! slower). On a FEAT_FP16 core the session can instead translate the decluttered graph to f16
-//! (tract's float-precision translator) so that tract's half kernels run. Ops that take f32 only
-//! stay in f32 with casts around them: this project's fused attention, resize and int8 ops, and
-//! tract's `Resize`.
+//! (tract's float-precision translator) so that tract's half kernels run its products; the rest
+//! of the graph computes in f32 as the fp32 plan does (see `f16_nodes`).
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::floats::FloatPrecisionTranslator;
+use tract_onnx::tract_core::ops::binary::TypedBinOp;
+use tract_onnx::tract_core::ops::konst::Const;
 use tract_onnx::tract_core::transform::ModelTransform;
 
 /// How a session computes an fp16 file.
@@ -63,16 +64,53 @@ pub fn cpu_has_fp16() -> bool {
     }
 }
 
-/// The ops that take f32 only.
-fn keeps_f32(node: &TypedNode) -> bool {
-    let op = node.op.name();
-    op.starts_with("EdgeDepth") || op == "Resize"
+/// Whether f16 plans run their 3x3 (and larger, stride-1) convolutions on our f16 tiles
+/// (`edge_depth_kernels::FloatConv::with_f16`: aarch64 with FEAT_FP16) instead of tract's.
+pub fn f16_conv_tiles() -> bool {
+    edge_depth_kernels::float_conv::f16_accelerated()
 }
 
-/// Translates a typed, decluttered model to f16 (its input and output become f16 too).
+/// The nodes an f16 plan computes in f16: the products (tract's convolutions and matrix
+/// products, where half-precision `fmla` does twice the multiply-adds of f32 per instruction)
+/// and the element-wise ops with a constant that tract fuses into their epilogue (a bias, scale
+/// or Relu reading a product's only output). Everything else computes in f32 as in the fp32 plan, with
+/// casts where the two meet: tract's f16 element-wise and norm ops run one scalar half
+/// operation per value on aarch64 (on the tiny model 30 M of the f16 frame's 200 M
+/// instructions, more than its casts), and our fused ops take f32 only.
+fn f16_nodes(model: &TypedModel) -> TractResult<std::collections::HashSet<usize>> {
+    let mut half = std::collections::HashSet::new();
+    let float_out = |node: &TypedNode| {
+        node.outputs.len() == 1 && node.outputs[0].fact.datum_type == f32::datum_type()
+    };
+    for &id in &model.eval_order()? {
+        let node = model.node(id);
+        if !float_out(node) {
+            continue;
+        }
+        let op = node.op.name();
+        let product = op == "Conv" || op == "EinSum";
+        // A product's only reader, its other operand a constant (a residual of two
+        // activations is not fused by tract: in f16 it would be one more scalar pass).
+        let from_product = |i: &OutletId| {
+            half.contains(&i.node) && model.node(i.node).outputs[i.slot].successors.len() == 1
+        };
+        let is_const = |i: &OutletId| model.node(i.node).op_is::<Const>();
+        let epilogue = node.op_is::<TypedBinOp>()
+            && node.inputs.iter().filter(|i| from_product(i)).count() == 1
+            && node.inputs.iter().all(|i| from_product(i) || is_const(i));
+        if product || epilogue {
+            half.insert(id);
+        }
+    }
+    Ok(half)
+}
+
+/// Translates a typed, decluttered model's products to f16 (see `f16_nodes`; its input and
+/// output become f16 too).
 pub fn to_f16(model: TypedModel) -> TractResult<TypedModel> {
-    FloatPrecisionTranslator::with_filter(f32::datum_type(), f16::datum_type(), |node| {
-        !keeps_f32(node)
+    let half = f16_nodes(&model)?;
+    FloatPrecisionTranslator::with_filter(f32::datum_type(), f16::datum_type(), move |node| {
+        half.contains(&node.id)
     })
     .transform_into(model)
 }

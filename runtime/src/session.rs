@@ -334,9 +334,16 @@ impl Session {
                 Some(p) => Cow::Owned(p),
                 None => graph.take()?,
             };
-            // Our float convolutions where the family has FMA tiles (x86); tract's on ARM,
-            // where its kernels are the better ones, and in f16 plans.
-            let float_convs = edge_depth_kernels::float_conv::accelerated(isa) && !f16_asked;
+            // Our float convolutions where the family has FMA tiles (x86), and in f16 plans on
+            // the f16 tiles (FEAT_FP16): tract's f16 path gathers an im2col first. Tract's for
+            // f32 on ARM, where its kernels are the better ones.
+            use crate::graph::rules::float_conv::FloatConvs;
+            use edge_depth_kernels::float_conv::{accelerated, f16_accelerated};
+            let float_convs = match f16_asked {
+                true if f16_accelerated() => FloatConvs::F16,
+                false if accelerated(isa) => FloatConvs::F32,
+                _ => FloatConvs::Tract,
+            };
             let (mut proto, report) = crate::graph::pipeline::fuse(base, precision, float_convs)?;
             crate::memory::trace("fused");
             fused = report;

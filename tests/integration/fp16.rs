@@ -4,7 +4,7 @@
 
 use edge_depth_calibration::fp16::to_fp16_storage;
 use edge_depth_models::{self as models, Config, Weights};
-use edge_depth_runtime::half::F16Path;
+use edge_depth_runtime::half::{f16_conv_tiles, F16Path};
 use edge_depth_runtime::session::{Session, SessionOptions};
 
 #[test]
@@ -34,6 +34,10 @@ fn fp16_storage_halves_the_file_and_keeps_the_network() {
     let kernels = s16.kernels();
     assert!(kernels.iter().all(|k| !k.kernel.contains("f16")), "{kernels:?}");
     let s32 = Session::load(&fp32_path, &SessionOptions::default()).unwrap();
+    // The weights' casts fold before the fusions, so the fp16 file gets the fp32 file's plan.
+    assert!(s16.fused.constant_casts > 100, "{:?}", s16.fused);
+    assert_eq!(fusions(&s16), fusions(&s32));
+    assert_eq!(s16.fused.float_convs, s32.fused.float_convs);
     let x = edge_depth_tests::sample_input(160, 64);
     let y32 = s32.run_nchw(x.clone()).unwrap().inverse;
     let y16 = s16.run_nchw(x.clone()).unwrap().inverse;
@@ -68,9 +72,31 @@ fn fp16_files_compute_in_f16_close_to_f32() {
     assert!(!single.f16);
     let kernels = half.kernels();
     assert!(kernels.iter().any(|k| k.op == "OptMatMul" && k.kernel.contains("f16")), "{kernels:?}");
-    // The fused ops stay f32 inside the f16 graph.
+    // Where the CPU has FEAT_FP16, the 3x3 convolutions on our f16 tiles (no im2col).
+    if f16_conv_tiles() {
+        assert!(kernels.iter().any(|k| k.kernel.starts_with("neon_f16_conv")), "{kernels:?}");
+        assert!(half.fused.float_convs > 0);
+    }
+    // The fused ops stay f32 inside the f16 graph, the same as in the f32 plan.
     assert!(kernels.iter().any(|k| k.op.starts_with("EdgeDepth")), "{kernels:?}");
+    assert_eq!(fusions(&half), fusions(&single));
+    if !f16_conv_tiles() {
+        assert_eq!(half.fused.float_convs, 0);
+    }
+    // Only the products and what tract fuses into them compute in f16: no op of the f16 plan
+    // is missing from the f32 plan but its casts (before, tract's element-wise ops and norms
+    // ran in f16, one scalar half operation per value on aarch64).
     let x = edge_depth_tests::sample_input(64, 32);
+    let ops = |s: &Session| -> std::collections::BTreeSet<String> {
+        s.profile(x.clone()).unwrap().into_iter().map(|t| t.op).collect()
+    };
+    let (ops16, ops32) = (ops(&half), ops(&single));
+    // (On aarch64 the f32 plan's 3x3 convolutions are tract's, the f16 plan's our f16 tiles.)
+    let extra: Vec<&String> = ops16
+        .difference(&ops32)
+        .filter(|op| *op != "Cast" && !(*op == "EdgeDepthFloatConv" && f16_conv_tiles()))
+        .collect();
+    assert!(extra.is_empty(), "ops of the f16 plan only: {extra:?}");
     let y32 = single.run_nchw(x.clone()).unwrap().inverse;
     let y16 = half.run_nchw(x).unwrap().inverse;
     assert!(y16.iter().all(|v| v.is_finite()));
@@ -80,4 +106,11 @@ fn fp16_files_compute_in_f16_close_to_f32() {
         y32.iter().zip(&y16).map(|(p, q)| ((p - q) / p).abs()).sum::<f32>() / y32.len() as f32;
     eprintln!("f16 compute vs f32 compute: max diff {worst:.2e} of the output range, mean relative {mean:.2e}");
     assert!(worst > 0.0 && worst < 0.02, "f16 compute drift {worst}");
+}
+
+/// What the fusion passes did to a session's graph (but the float convolutions, which f16 plans
+/// leave to tract).
+fn fusions(s: &Session) -> [usize; 7] {
+    let f = &s.fused;
+    [f.attentions, f.resizes, f.group_norms, f.layer_norms, f.gcts, f.max_pools, f.pointwise_heads]
 }

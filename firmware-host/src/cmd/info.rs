@@ -155,7 +155,12 @@ pub fn info(a: InfoArgs) -> Result<ExitCode> {
             None => {}
         }
         if s.f16 {
-            writeln!(out, "fp16 path:  f16 compute on tract's half kernels (kernels: below), fused attention and resize in f32")?;
+            let convs = if s.fused.float_convs > 0 && rt::half::f16_conv_tiles() {
+                "stride-1 convolutions on our f16 tiles, the other products on tract's half kernels"
+            } else {
+                "on tract's half kernels"
+            };
+            writeln!(out, "fp16 path:  f16 products ({convs}; kernels: below); norms, attention, resize and element-wise ops in f32")?;
         } else if info.precision == "fp16" {
             writeln!(out, "fp16 path:  weights stored as half, widened to f32 at load (f32 kernels; f16 compute needs an aarch64 core with FEAT_FP16)")?;
         }

@@ -16,6 +16,7 @@ pub(crate) const MATMUL_EPILOGUE: crate::isa::Epilogue =
 
 pub(crate) mod attention;
 mod conv;
+pub(crate) mod float_conv_f16;
 mod linear;
 mod widening;
 

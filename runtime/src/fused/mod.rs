@@ -135,6 +135,9 @@ pub struct FuseReport {
     pub bf16_attention: bool,
     /// Attentions with one key dimension and many keys run over 256 bins of their keys.
     pub binned_key_attention: bool,
+    /// Casts of constants to float (an fp16 file's weights) folded before the fusions, so that
+    /// they see float constants.
+    pub constant_casts: usize,
     /// Set when the fused graph did not load and the session fell back to the original.
     pub fallback: Option<String>,
 }

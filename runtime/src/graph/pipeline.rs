@@ -60,12 +60,15 @@ pub(crate) fn lower_wide_pairs(model: &ModelProto) -> Result<Option<(ModelProto,
 pub(crate) fn fuse(
     model: Cow<'_, ModelProto>,
     attention: AttentionPrecision,
-    float_convs: bool,
+    float_convs: float_conv::FloatConvs,
 ) -> Result<(ModelProto, FuseReport)> {
     let attention_rule = rules::attention_rule(attention);
-    let (fused, f) = run_stage(model, &rules::fusions(&attention_rule, float_convs))?;
+    let (model, casts) = run_stage(model, rules::CASTS)?;
+    let (fused, f) = run_stage(Cow::Owned(model), &rules::fusions(&attention_rule, float_convs))?;
     let (fused, folded) = run_stage(Cow::Owned(fused), rules::FOLD)?;
-    Ok((fused, fuse_report(&f, &folded, attention)))
+    let mut report = fuse_report(&f, &folded, attention);
+    report.constant_casts = casts.count(constant_cast::COUNT);
+    Ok((fused, report))
 }
 
 fn fuse_report(f: &StageReport, folded: &StageReport, attention: AttentionPrecision) -> FuseReport {
@@ -88,6 +91,7 @@ fn fuse_report(f: &StageReport, folded: &StageReport, attention: AttentionPrecis
         absorbed_quant_dequants: f.count(rules::ABSORBED),
         bf16_attention: attention == AttentionPrecision::Bf16,
         binned_key_attention: attention == AttentionPrecision::BinnedKeys,
+        constant_casts: 0,
         fallback: None,
     }
 }

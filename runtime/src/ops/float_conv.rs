@@ -19,13 +19,18 @@ pub(crate) struct FloatConvAttrs {
     /// top, left, bottom, right.
     pub pads: [usize; 4],
     pub relu: bool,
+    /// Products in f16 (`FloatConv::with_f16`).
+    pub half: bool,
 }
 
 impl FloatConvAttrs {
     /// Inputs x, weight[, bias].
     pub fn to_node(self, name: &str, inputs: Vec<String>, output: String) -> NodeProto {
         let pads = self.pads.iter().map(|&p| p as i64).collect();
-        let attrs = vec![ints_attr("pads", pads), int_attr("relu", self.relu as i64)];
+        let mut attrs = vec![ints_attr("pads", pads), int_attr("relu", self.relu as i64)];
+        if self.half {
+            attrs.push(int_attr("f16", 1));
+        }
         super::node(FLOAT_CONV, name, inputs, output, attrs)
     }
 
@@ -38,6 +43,7 @@ impl FloatConvAttrs {
         Ok(FloatConvAttrs {
             pads: [u(p[0]), u(p[1]), u(p[2]), u(p[3])],
             relu: attr_i(n, "relu").is_some_and(|r| r != 0),
+            half: attr_i(n, "f16").is_some_and(|r| r != 0),
         })
     }
 }
@@ -119,6 +125,7 @@ impl Expansion for FloatConvSpec {
             pads: self.attrs.pads,
         };
         let kernel = FloatConv::new(geometry, &weights, bias.as_deref(), self.attrs.relu, self.isa)
+            .and_then(|k| if self.attrs.half { k.with_f16() } else { Ok(k) })
             .map_err(|e| format_err!("{prefix}: {e}"))?;
         let (oh, ow) = kernel.output_hw();
         let out_shape = vec![n, wshape[0], oh, ow];

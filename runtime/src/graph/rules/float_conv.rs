@@ -12,9 +12,20 @@ use crate::graph::proto::{attr_i, attr_ints, explicit_pads, is_op};
 use crate::graph::rewrite::{Claims, Outcome, Rule};
 use crate::ops::FloatConvAttrs;
 
-pub(crate) struct FloatConv;
+pub(crate) struct FloatConv {
+    /// Products in f16 (f16 plans on cores with FEAT_FP16, `FloatConv::with_f16`).
+    pub half: bool,
+}
 
 pub(crate) const COUNT: &str = "float conv";
+
+/// Which float convolutions become ours: none (tract's), on f32 tiles, or on f16 tiles.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum FloatConvs {
+    Tract,
+    F32,
+    F16,
+}
 
 impl Rule for FloatConv {
     fn name(&self) -> &'static str {
@@ -68,7 +79,7 @@ impl Rule for FloatConv {
         let pads = [u(p[0]), u(p[1]), u(p[2]), u(p[3])];
         let inputs = n.input.iter().filter(|i| !i.is_empty()).cloned().collect();
         Outcome::Rewrite(super::with_sole_relu(ix, n, at, COUNT, |relu, output| {
-            FloatConvAttrs { pads, relu }.to_node(&n.name, inputs, output)
+            FloatConvAttrs { pads, relu, half: self.half }.to_node(&n.name, inputs, output)
         }))
     }
 }
@@ -83,14 +94,19 @@ mod tests {
         let mut net = Net::new(&[1, 8, 6, 6]);
         let y = net.f32_conv("image", "w", &[4, 8, 3, 3]);
         let r = net.node("Relu", &[&y], &[]);
-        let (model, report) = net.finish(&r).run(&[&FloatConv]);
+        let net = net.finish(&r);
+        let (model, report) = net.run(&[&FloatConv { half: false }]);
         assert_eq!(report.count(COUNT), 1);
         assert_eq!(Net::ops(&model), ["EdgeDepthFloatConv"]);
-        assert!(FloatConvAttrs::from_node(&model.graph.as_ref().unwrap().node[0]).unwrap().relu);
+        let attrs = FloatConvAttrs::from_node(&model.graph.as_ref().unwrap().node[0]).unwrap();
+        assert!(attrs.relu && !attrs.half);
+        // The f16 rule marks its node so.
+        let (model, _) = net.run(&[&FloatConv { half: true }]);
+        assert!(FloatConvAttrs::from_node(&model.graph.as_ref().unwrap().node[0]).unwrap().half);
 
         let mut net = Net::new(&[1, 8, 6, 6]);
         let y = net.f32_conv("image", "w", &[4, 8, 1, 1]);
-        let (_, report) = net.finish(&y).run(&[&FloatConv]);
+        let (_, report) = net.finish(&y).run(&[&FloatConv { half: false }]);
         assert_eq!(report.count(COUNT), 0);
     }
 }

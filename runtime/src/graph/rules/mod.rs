@@ -4,6 +4,7 @@
 
 pub(crate) mod attention;
 pub(crate) mod bilinear_resize;
+pub(crate) mod constant_cast;
 pub(crate) mod constant_dequantize;
 pub(crate) mod float_conv;
 pub(crate) mod gct;
@@ -60,6 +61,9 @@ pub(crate) const CONSTANTS: &[&dyn Rule] = &[
     &qdq_before_reshape::QdqBeforeReshape,
 ];
 
+/// Before the fusions: an fp16 file's constants behind casts become float constants.
+pub(crate) const CASTS: &[&dyn Rule] = &[&constant_cast::ConstantCast];
+
 /// The int8 stage: QDQ products onto the integer kernels.
 pub(crate) const INT8: &[&dyn Rule] = &[&int8_conv::ALL, &int8_matmul::Int8MatMul];
 
@@ -79,7 +83,10 @@ pub(crate) const WIDE_QDQ: &[&dyn Rule] = &[
 /// int8 conv after it, else becomes our op; a group norm takes its Relu before a following
 /// int8 conv could. Float convolutions become ours only where `float_convs` (the family has
 /// FMA tiles).
-pub(crate) fn fusions(attention: &attention::Attention, float_convs: bool) -> Vec<&dyn Rule> {
+pub(crate) fn fusions(
+    attention: &attention::Attention,
+    float_convs: float_conv::FloatConvs,
+) -> Vec<&dyn Rule> {
     let mut rules: Vec<&dyn Rule> = vec![
         attention,
         &pointwise_before_resize::PointwiseBeforeResize,
@@ -94,8 +101,10 @@ pub(crate) fn fusions(attention: &attention::Attention, float_convs: bool) -> Ve
         &gct::Gct,
         &residual_into_matmul::ResidualIntoMatMul,
     ];
-    if float_convs {
-        rules.push(&float_conv::FloatConv);
+    match float_convs {
+        float_conv::FloatConvs::Tract => {}
+        float_conv::FloatConvs::F32 => rules.push(&float_conv::FloatConv { half: false }),
+        float_conv::FloatConvs::F16 => rules.push(&float_conv::FloatConv { half: true }),
     }
     rules
 }
