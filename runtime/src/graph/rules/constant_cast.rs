@@ -5,9 +5,9 @@
 //! than its fp32 one on Zen 3, BENCHMARKS.md). The values are exactly the ones tract's own cast
 //! folding gives, so the graph computes what it did; only earlier.
 
+use half::f16;
 use tract_onnx::pb::tensor_proto::DataType;
 use tract_onnx::pb::{GraphProto, TensorProto};
-use tract_onnx::prelude::f16;
 
 use crate::graph::index::GraphIndex;
 use crate::graph::proto::{attr_i, f32_tensor, float_values, is_op};
@@ -35,7 +35,12 @@ fn half_values(t: &TensorProto) -> Option<Vec<f32>> {
         }
         t.raw_data.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).collect()
     };
-    Some(bits.into_iter().map(|b| f16::from_bits(b).to_f32()).collect())
+    // The slice conversion: 8 values per instruction where the CPU converts (F16C, NEON),
+    // where one `to_f32` per value took the hybrid's fp16 file 3.0 s to load.
+    use half::slice::{HalfBitsSliceExt, HalfFloatSliceExt};
+    let mut values = vec![0f32; bits.len()];
+    bits.reinterpret_cast::<f16>().convert_to_f32_slice(&mut values);
+    Some(values)
 }
 
 impl Rule for ConstantCast {
