@@ -49,7 +49,123 @@ pub struct Bilinear {
     /// MonoFormer's decoder does): inside the row, output 2i blends inputs i-1 and i by w_even
     /// and 2i+1 blends i and i+1 by w_odd, a pattern that vectorises where the gather does not.
     doubled: Option<(f32, f32)>,
+    /// The column blend as in-register table lookups, where the family has them and the taps
+    /// allow (every other resize: align_corners upsampling, shrinking by up to ~2).
+    windows: Option<Windows>,
     pub isa: Isa,
+}
+
+/// Input columns per window: one 8-float load (two NEON registers, one AVX2 register).
+const WINDOW: usize = 8;
+
+/// The output columns in runs of `lanes` whose taps all fall in the `WINDOW` input columns
+/// from the run's `base`: a run is then one window load and two lookups in registers (NEON
+/// `tbl`, AVX2 `vpermps`) instead of 2 x `lanes` indexed loads. The same floats as the taps:
+/// the lookups only move values, and the blend is the scalar one, lane for lane.
+#[derive(Debug, Clone)]
+struct Windows {
+    base: Vec<u32>,
+    /// Per output column, where its low and high taps are in its run's window: lane indices
+    /// (AVX2) or the 4 byte indices of the lane (NEON `tbl`).
+    lo: Vec<u32>,
+    hi: Vec<u32>,
+}
+
+impl Windows {
+    /// Lanes per run on `isa`, where it has the lookups the windows need.
+    fn lanes(isa: Isa) -> Option<usize> {
+        match isa.width() {
+            #[cfg(target_arch = "x86_64")]
+            Width::Avx2 => Some(8),
+            #[cfg(target_arch = "aarch64")]
+            Width::Baseline if isa != Isa::Portable => Some(4),
+            _ => None,
+        }
+    }
+
+    fn new(iw: usize, lo: &[u32], hi: &[u32], isa: Isa) -> Option<Windows> {
+        let lanes = Self::lanes(isa)?;
+        if iw < WINDOW {
+            return None;
+        }
+        let index = |r: u32| if lanes == 4 { 0x0302_0100 + r * 0x0404_0404 } else { r };
+        let runs = lo.len() / lanes;
+        let mut w = Windows { base: Vec::with_capacity(runs), lo: Vec::new(), hi: Vec::new() };
+        for run in 0..runs {
+            let cols = run * lanes..(run + 1) * lanes;
+            // Clamped so that the window stays inside the row.
+            let base = (*lo[cols.clone()].iter().min()?).min((iw - WINDOW) as u32);
+            for c in cols {
+                let (l, h) = (lo[c] - base, hi[c].checked_sub(base)?);
+                if l as usize >= WINDOW || h as usize >= WINDOW {
+                    return None;
+                }
+                w.lo.push(index(l));
+                w.hi.push(index(h));
+            }
+            w.base.push(base);
+        }
+        Some(w)
+    }
+
+    /// The column blend of one row (`vertical`: iw floats; `out`: ow).
+    ///
+    /// # Safety
+    /// Built for this family (`Windows::lanes`) and this row's width.
+    #[inline(always)]
+    unsafe fn blend(&self, k: &Bilinear, vertical: &[f32], out: &mut [f32]) {
+        assert!(vertical.len() >= k.input.1 && out.len() >= k.output.1);
+        #[cfg(target_arch = "x86_64")]
+        let done = self.blend_avx2(vertical, &k.col_w, out);
+        #[cfg(target_arch = "aarch64")]
+        let done = self.blend_neon(vertical, &k.col_w, out);
+        #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
+        let done = 0;
+        for j in done..k.output.1 {
+            let (a, b) = (vertical[k.col_lo[j] as usize], vertical[k.col_hi[j] as usize]);
+            out[j] = a + k.col_w[j] * (b - a);
+        }
+    }
+
+    /// The whole runs; returns the columns done.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn blend_avx2(&self, vertical: &[f32], w: &[f32], out: &mut [f32]) -> usize {
+        use std::arch::x86_64::*;
+        let v = vertical.as_ptr();
+        for (run, &base) in self.base.iter().enumerate() {
+            let c = 8 * run;
+            let window = _mm256_loadu_ps(v.add(base as usize));
+            let lo = _mm256_loadu_si256(self.lo.as_ptr().add(c) as *const __m256i);
+            let hi = _mm256_loadu_si256(self.hi.as_ptr().add(c) as *const __m256i);
+            let a = _mm256_permutevar8x32_ps(window, lo);
+            let b = _mm256_permutevar8x32_ps(window, hi);
+            let y = _mm256_add_ps(
+                a,
+                _mm256_mul_ps(_mm256_loadu_ps(w.as_ptr().add(c)), _mm256_sub_ps(b, a)),
+            );
+            _mm256_storeu_ps(out.as_mut_ptr().add(c), y);
+        }
+        8 * self.base.len()
+    }
+
+    #[cfg(target_arch = "aarch64")]
+    #[target_feature(enable = "neon")]
+    unsafe fn blend_neon(&self, vertical: &[f32], w: &[f32], out: &mut [f32]) -> usize {
+        use std::arch::aarch64::*;
+        let v = vertical.as_ptr();
+        for (run, &base) in self.base.iter().enumerate() {
+            let c = 4 * run;
+            let window = vld1q_u8_x2(v.add(base as usize) as *const u8);
+            let lo = vld1q_u8(self.lo.as_ptr().add(c) as *const u8);
+            let hi = vld1q_u8(self.hi.as_ptr().add(c) as *const u8);
+            let a = vreinterpretq_f32_u8(vqtbl2q_u8(window, lo));
+            let b = vreinterpretq_f32_u8(vqtbl2q_u8(window, hi));
+            let y = vaddq_f32(a, vmulq_f32(vld1q_f32(w.as_ptr().add(c)), vsubq_f32(b, a)));
+            vst1q_f32(out.as_mut_ptr().add(c), y);
+        }
+        4 * self.base.len()
+    }
 }
 
 /// The doubling pattern of `Bilinear::doubled`, read off the column taps themselves (so the
@@ -104,6 +220,10 @@ fn row<const GATHER: bool>(
     }
     if let Some((we, wo)) = k.doubled {
         return blend_doubled(k, vertical, out, we, wo);
+    }
+    if let Some(windows) = &k.windows {
+        // SAFETY: built only for this family and width (`Bilinear::new`).
+        return unsafe { windows.blend(k, vertical, out) };
     }
     #[cfg(target_arch = "x86_64")]
     if GATHER {
@@ -206,17 +326,32 @@ impl Bilinear {
         let col_lo: Vec<u32> = cols.iter().map(|c| c.0 as u32).collect();
         let col_hi: Vec<u32> = cols.iter().map(|c| c.1 as u32).collect();
         let col_w: Vec<f32> = cols.iter().map(|c| c.2).collect();
+        let doubled = doubling(input.1, &col_lo, &col_hi, &col_w);
+        let windows = match doubled {
+            Some(_) => None,
+            None => Windows::new(input.1, &col_lo, &col_hi, isa),
+        };
         Ok(Bilinear {
             channels,
             input,
             output,
             rows: taps(input.0, output.0, mode),
-            doubled: doubling(input.1, &col_lo, &col_hi, &col_w),
+            doubled,
+            windows,
             col_lo,
             col_hi,
             col_w,
             isa,
         })
+    }
+
+    /// The kernel's name, with the column blend it takes.
+    pub fn name(&self) -> &'static str {
+        match (&self.doubled, &self.windows) {
+            (Some(_), _) => "separable_bilinear_f32_doubling",
+            (None, Some(_)) => "separable_bilinear_f32_windows",
+            (None, None) => "separable_bilinear_f32",
+        }
     }
 
     pub fn run(&self, x: &[f32], out: &mut [f32], threads: usize) -> Result<()> {
@@ -241,11 +376,12 @@ impl Bilinear {
 
     /// The whole resize on the scalar path, into a new buffer (for reference paths).
     pub fn reference(&self, x: &[f32]) -> Vec<f32> {
+        let scalar = Bilinear { windows: None, ..self.clone() };
         let ((ih, iw), (oh, ow)) = (self.input, self.output);
         let mut out = vec![0f32; self.channels * oh * ow];
         let mut vertical = vec![0f32; iw];
         for (c, o) in out.chunks_exact_mut(oh * ow).enumerate() {
-            rows::<false>(self, &x[c * ih * iw..(c + 1) * ih * iw], 0..oh, &mut vertical, o);
+            rows::<false>(&scalar, &x[c * ih * iw..(c + 1) * ih * iw], 0..oh, &mut vertical, o);
         }
         out
     }
@@ -302,6 +438,45 @@ mod tests {
             fast.run(&x, &mut a, 1).unwrap();
             gather.run(&x, &mut b, 1).unwrap();
             assert!(a.iter().zip(&b).all(|(p, q)| p.to_bits() == q.to_bits()), "width {iw}");
+        }
+    }
+
+    /// The windowed column blend gives the taps' results to the bit, on every family of this
+    /// CPU, and is taken for MonoFormer's align_corners upsamplings where the family has it.
+    #[test]
+    fn windowed_columns_match_the_taps_bit_for_bit() {
+        use CoordinateMode::*;
+        let cases = [
+            ((5, 40), (10, 80), AlignCorners),
+            ((6, 160), (12, 320), AlignCorners),
+            ((3, 17), (7, 43), AlignCorners),
+            ((3, 9), (3, 9), AlignCorners),
+            ((4, 64), (4, 37), HalfPixel),
+            ((4, 64), (4, 31), AlignCorners),
+            ((2, 30), (2, 101), HalfPixel),
+            ((2, 64), (2, 9), HalfPixel),
+        ];
+        for isa in Isa::supported() {
+            for (input, output, mode) in cases {
+                let c = 2;
+                let fast = Bilinear::new(c, input, output, mode, isa).unwrap();
+                if mode == AlignCorners && output.1 == 2 * input.1 {
+                    assert_eq!(
+                        fast.windows.is_some(),
+                        Windows::lanes(isa).is_some(),
+                        "{isa} {input:?} -> {output:?}"
+                    );
+                }
+                let scalar = Bilinear { windows: None, ..fast.clone() };
+                let n = c * input.0 * input.1;
+                let x: Vec<f32> = (0..n).map(|i| ((i * 7919) % 103) as f32 * 0.31 - 11.0).collect();
+                let len = c * output.0 * output.1;
+                let (mut a, mut b) = (vec![0f32; len], vec![0f32; len]);
+                fast.run(&x, &mut a, 2).unwrap();
+                scalar.run(&x, &mut b, 1).unwrap();
+                let same = a.iter().zip(&b).all(|(p, q)| p.to_bits() == q.to_bits());
+                assert!(same, "{isa} {input:?} -> {output:?} {mode:?}");
+            }
         }
     }
 }

@@ -5,8 +5,8 @@ use std::arch::aarch64::*;
 
 use crate::conv::{Panels, QConv2d, MR, NEON_TILE_GROUP, NV};
 use crate::neon::{
-    conv_accumulate, conv_accumulate_planes, dequantize, relu, store_selected, KGroups, Products,
-    Sdot, Widening,
+    conv_accumulate, conv_accumulate_planes, dequantize, relu, store_selected, FullBlock, KGroups,
+    Products, Sdot, Widening,
 };
 use crate::parallel::SharedMut;
 
@@ -60,7 +60,12 @@ impl QConv2d {
             Panels::Direct => Vec::new(),
         };
         let gathered = NEON_TILE_GROUP * panel_words;
-        let gather_tap_zero = [0usize];
+        // A gathered panel's k-groups follow one another: walked as the taps of one group, so
+        // that the tight inner loop of the accumulation runs over all of them.
+        let gathered_taps: Vec<usize> = match self.panels {
+            Panels::Gather { .. } => (0..kgroups).map(|kg| kg * self.tile * 4).collect(),
+            Panels::Direct => Vec::new(),
+        };
         // The k-groups as byte offsets from a panel, for products that walk them in pairs.
         let mut offsets = Vec::new();
         if P::WALKS_OFFSETS {
@@ -106,9 +111,9 @@ impl QConv2d {
                             plane_bytes,
                         ),
                         Panels::Gather { .. } => (
-                            kgroups,
-                            self.tile * 4,
-                            &gather_tap_zero[..],
+                            1,
+                            0,
+                            &gathered_taps[..],
                             scratch.as_ptr().add(i * panel_words) as *const u8,
                             4 * gathered,
                         ),
@@ -124,6 +129,22 @@ impl QConv2d {
                     };
                     // Sliced once per tile: the loops below then carry no bounds checks.
                     let stores = &self.stores[tile * NV..][..NV];
+                    if channels == MR && stores.iter().all(|&(mask, _)| mask == 0xf) {
+                        let first = block * MR;
+                        let offsets = std::array::from_fn(|v| stores[v].1 as usize);
+                        let epilogue = FullBlock {
+                            corrections: corrections[first..][..MR].try_into().unwrap(),
+                            scales: scales[first..][..MR].try_into().unwrap(),
+                            biases: biases[first..][..MR].try_into().unwrap(),
+                        };
+                        let dst = out.0.add(first * out_plane);
+                        if self.relu {
+                            epilogue.store::<true>(&acc, dst, out_plane, offsets);
+                        } else {
+                            epilogue.store::<false>(&acc, dst, out_plane, offsets);
+                        }
+                        continue;
+                    }
                     for (m, acc_row) in acc.iter().enumerate() {
                         let o = block * MR + m;
                         if o >= co {

@@ -266,6 +266,38 @@ pub unsafe fn dequantize(
     vfmaq_f32(bias, vcvtq_f32_s32(vsubq_s32(acc, correction)), scale)
 }
 
+/// The epilogue of a block of all 8 channels on a tile whose every vector stores its 4 lanes
+/// (most tiles): straight-line code, so that the 24 accumulators stay in registers instead of
+/// going through the stack, and no lane mask is tested.
+pub(crate) struct FullBlock<'a> {
+    pub corrections: &'a [i32; CONV_MR],
+    pub scales: &'a [f32; CONV_MR],
+    pub biases: &'a [f32; CONV_MR],
+}
+
+impl FullBlock<'_> {
+    /// Channel m's vector v goes to `dst + m * plane + offsets[v]`.
+    #[inline(always)]
+    pub unsafe fn store<const RELU: bool>(
+        &self,
+        acc: &[[int32x4_t; CONV_NV]; CONV_MR],
+        dst: *mut f32,
+        plane: usize,
+        offsets: [usize; CONV_NV],
+    ) {
+        for (m, row) in acc.iter().enumerate() {
+            let corr = vdupq_n_s32(self.corrections[m]);
+            let scale = vdupq_n_f32(self.scales[m]);
+            let bias = vdupq_n_f32(self.biases[m]);
+            let channel = dst.add(m * plane);
+            for (&a, &off) in row.iter().zip(&offsets) {
+                let y = dequantize(a, corr, scale, bias);
+                vst1q_f32(channel.add(off), if RELU { relu(y) } else { y });
+            }
+        }
+    }
+}
+
 /// max(0, y) with the reference's `f32::max` semantics (a NaN gives 0), as `vpmaxps` does on x86.
 #[inline(always)]
 pub unsafe fn relu(y: float32x4_t) -> float32x4_t {

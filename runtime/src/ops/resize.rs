@@ -160,7 +160,7 @@ impl Expansion for ResizeSpec {
 impl OneInputKernel for Bilinear {
     const OP: &'static str = RESIZE;
     fn label(&self) -> String {
-        "separable_bilinear_f32".into()
+        self.name().into()
     }
     fn run_into(
         &self,
