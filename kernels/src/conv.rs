@@ -832,6 +832,10 @@ impl QConv2d {
         // SAFETY: every index below is at most `max_word`, checked above.
         let word =
             |i: usize| unsafe { (blocked.as_ptr().add(4 * i) as *const u32).read_unaligned() };
+        #[cfg(target_arch = "aarch64")]
+        if self.geo.stride[1] == 2 && inside.len() == self.tile && self.tile % 4 == 0 {
+            return self.gather_quads(blocked, inside, dst);
+        }
         for cg in 0..self.channel_groups {
             let plane = cg * self.plane_words;
             for t in 0..taps {
@@ -842,6 +846,44 @@ impl QConv2d {
                     *d = word(offset + base as usize);
                 }
                 run_past.fill(word(offset + last));
+            }
+        }
+    }
+
+    /// `gather_panel` of a whole tile of a layer with column stride 2: 4 pixels in a row are
+    /// every other word, one `ld2` (which deinterleaves) per quad instead of 4 indexed loads.
+    /// A tile with a quad that crosses a row, or a run whose loads would pass the input, takes
+    /// the words one by one.
+    /// (MonoFormer's stride-2 rows are multiples of 4 pixels: its quads never cross.)
+    #[cfg(target_arch = "aarch64")]
+    fn gather_quads(&self, blocked: &[u8], inside: &[u32], dst: &mut [u32]) {
+        use std::arch::aarch64::*;
+        let taps = self.tap_bytes.len();
+        let words = blocked.len() / 4;
+        let regular = inside.chunks_exact(4).all(|p| (1..4).all(|i| p[i] == p[0] + 2 * i as u32));
+        // Where the last quad's load ends (its base is the last pixel's less 6), past `offset`.
+        let reach = *inside.last().expect("a whole tile") as usize + 2;
+        for cg in 0..self.channel_groups {
+            let plane = cg * self.plane_words;
+            for t in 0..taps {
+                let offset = plane + self.tap_bytes[t] / 4;
+                let run = &mut dst[(cg * taps + t) * self.tile..][..self.tile];
+                if regular && offset + reach <= words {
+                    for (d, p) in run.chunks_exact_mut(4).zip(inside.chunks_exact(4)) {
+                        // SAFETY: the load reads the 8 words from this quad's first, inside
+                        // `blocked` (checked for the last quad, whose bases are the largest);
+                        // `d` holds 4 words.
+                        unsafe {
+                            let src = blocked.as_ptr().add(4 * (offset + p[0] as usize));
+                            vst1q_u32(d.as_mut_ptr(), vld2q_u32(src as *const u32).0);
+                        }
+                    }
+                } else {
+                    for (d, &base) in run.iter_mut().zip(inside) {
+                        let i = 4 * (offset + base as usize);
+                        *d = u32::from_ne_bytes(blocked[i..i + 4].try_into().unwrap());
+                    }
+                }
             }
         }
     }

@@ -335,6 +335,7 @@ fn conv_cases() -> Vec<(Conv2dGeometry, ActivationQuant)> {
         (geo(80, 24, 20, 30, [3, 3], [1, 1], [1, 1], [1; 4]), shifted), // AVX2 8-channel blocks in 2 parts, 2 chunks
         (geo(5, 8, 9, 33, [3, 3], [2, 2], [1, 1], [1; 4]), int8), // AVX2 8-channel blocks, gathered
         (geo(260, 16, 6, 30, [3, 3], [1, 1], [1, 1], [1; 4]), uint8), // AVX2 bytes: 65 groups, 7 chunks
+        (geo(16, 16, 24, 80, [3, 3], [2, 2], [1, 1], [1; 4]), shifted), // NEON: stride-2 quads in rows of 40
     ];
     cases.to_vec()
 }
