@@ -247,7 +247,11 @@ fn vector_quantization_gives_the_codes_of_the_definition() {
     for isa in fast_isas() {
         for _ in 0..200 {
             let scale = f32::from_bits(rng.gen_range(0x3a00_0000u32..0x4100_0000));
-            let q = ActivationQuant::int8(scale, rng.gen_range(-20..20));
+            let q = if rng.gen_bool(0.25) {
+                ActivationQuant::uint8(scale, rng.gen_range(0..=255))
+            } else {
+                ActivationQuant::int8(scale, rng.gen_range(-20..20))
+            };
             let q = if rng.gen_bool(0.5) { q.after_relu() } else { q };
             let mut src: Vec<f32> = (0..1000)
                 .map(|i| match i % 7 {

@@ -323,32 +323,44 @@ pub unsafe fn store_selected(dst: *mut f32, mask: u16, v: float32x4_t) {
     }
 }
 
-/// 4 floats -> 4 u8 codes in u32 lanes, the reference's steps in the same order: x / scale,
-/// round half to even, + zero point, clamp to floor..=255 (`vmaxnm`: a NaN becomes the floor,
-/// as in the reference).
-#[inline(always)]
-unsafe fn quantize4(
-    x: float32x4_t,
+/// The constants of [`quantize16_signed`] for an 8-bit quantization (ceiling 255).
+#[derive(Clone, Copy)]
+struct Codes8 {
     scale: float32x4_t,
-    zero_point: float32x4_t,
-    floor: float32x4_t,
-) -> uint32x4_t {
-    let f = vaddq_f32(vrndnq_f32(vdivq_f32(x, scale)), zero_point);
-    vcvtq_u32_f32(vminq_f32(vmaxnmq_f32(f, floor), vdupq_n_f32(255.0)))
+    /// floor - zero point, where x / scale is clamped before rounding.
+    low: float32x4_t,
+    zero_point: int16x8_t,
+    floor: uint8x16_t,
 }
 
-/// 16 floats at `src` -> 16 signed codes (u8 code - 128, as bytes).
+impl Codes8 {
+    #[inline(always)]
+    unsafe fn new(q: &ActivationQuant) -> Self {
+        debug_assert!(q.ceiling == 255 && (0..=255).contains(&q.floor));
+        Codes8 {
+            scale: vdupq_n_f32(q.scale),
+            low: vdupq_n_f32((q.floor - q.zero_point) as f32),
+            zero_point: vdupq_n_s16(q.zero_point as i16),
+            floor: vdupq_n_u8(q.floor as u8),
+        }
+    }
+}
+
+/// 16 floats at `src` -> 16 signed codes (u8 code - 128, as bytes): the reference's
+/// clamp(round_half_even(x / scale) + zero point, floor, 255) with the rounding and the
+/// conversion in one `fcvtns` and the clamp in saturating narrows. The same codes: the floor
+/// applied before rounding (floor - zero point is an integer, and rounding is monotone) is the
+/// floor after, and a NaN becomes the floor as in the reference (`vmaxnm`); the saturations
+/// only clip values far outside 0..=255.
 #[inline(always)]
-unsafe fn quantize16_signed(
-    src: *const f32,
-    scale: float32x4_t,
-    zero_point: float32x4_t,
-    floor: float32x4_t,
-) -> uint8x16_t {
-    let q = |i: usize| vmovn_u32(quantize4(vld1q_f32(src.add(4 * i)), scale, zero_point, floor));
-    let low = vmovn_u16(vcombine_u16(q(0), q(1)));
-    let high = vmovn_u16(vcombine_u16(q(2), q(3)));
-    veorq_u8(vcombine_u8(low, high), vdupq_n_u8(0x80))
+unsafe fn quantize16_signed(src: *const f32, c: Codes8) -> uint8x16_t {
+    let q = |i: usize| {
+        vcvtnq_s32_f32(vmaxnmq_f32(vdivq_f32(vld1q_f32(src.add(4 * i)), c.scale), c.low))
+    };
+    let low = vqaddq_s16(vqmovn_high_s32(vqmovn_s32(q(0)), q(1)), c.zero_point);
+    let high = vqaddq_s16(vqmovn_high_s32(vqmovn_s32(q(2)), q(3)), c.zero_point);
+    let codes = vmaxq_u8(vqmovun_high_s16(vqmovun_s16(low), high), c.floor);
+    veorq_u8(codes, vdupq_n_u8(0x80))
 }
 
 /// Quantizes 4 channel rows of `len` pixels into 16-bit codes and writes them as two byte
@@ -407,14 +419,10 @@ pub unsafe fn quantize_interleave4_planes(
 #[target_feature(enable = "neon")]
 pub unsafe fn quantize_slice_signed(q: &ActivationQuant, src: &[f32], dst: &mut [u8]) {
     let n = src.len().min(dst.len());
-    let scale = vdupq_n_f32(q.scale);
-    let (zero_point, floor) = (vdupq_n_f32(q.zero_point as f32), vdupq_n_f32(q.floor as f32));
+    let c = Codes8::new(q);
     let whole = n - n % 16;
     for i in (0..whole).step_by(16) {
-        vst1q_u8(
-            dst.as_mut_ptr().add(i),
-            quantize16_signed(src.as_ptr().add(i), scale, zero_point, floor),
-        );
+        vst1q_u8(dst.as_mut_ptr().add(i), quantize16_signed(src.as_ptr().add(i), c));
     }
     for i in whole..n {
         dst[i] = q.quantize(src[i]) ^ 0x80;
@@ -431,13 +439,12 @@ pub unsafe fn quantize_interleave4_signed(
     len: usize,
     dst: *mut u8,
 ) {
-    let scale = vdupq_n_f32(q.scale);
-    let (zero_point, floor) = (vdupq_n_f32(q.zero_point as f32), vdupq_n_f32(q.floor as f32));
+    let codes = Codes8::new(q);
     let zero_code = q.zero() ^ 0x80;
     let whole = len - len % 16;
     for i in (0..whole).step_by(16) {
         let channel = |c: usize| match rows[c] {
-            Some(p) => quantize16_signed(p.add(i), scale, zero_point, floor),
+            Some(p) => quantize16_signed(p.add(i), codes),
             None => vdupq_n_u8(zero_code),
         };
         // vst4q interleaves the four registers byte by byte: pixel j's 4 channels are adjacent.
