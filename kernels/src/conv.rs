@@ -217,6 +217,10 @@ pub struct QConv2d {
     pub(crate) tiles: usize,
     /// Per tile and vector: the lanes stored and the output offset of the first one.
     pub(crate) stores: Vec<(u16, u32)>,
+    /// Every k-group (channel group, tap) as a byte offset from a tile's panel, in order: the
+    /// blocked input's planes for direct panels, the gathered panel's runs otherwise (NEON).
+    #[cfg_attr(not(target_arch = "aarch64"), allow(dead_code))]
+    pub(crate) kgroup_bytes: Vec<usize>,
     /// max(0, y) in the epilogue (a fused Relu).
     pub(crate) relu: bool,
     /// No weight code is -128, so two products of signed codes fit one i16 lane: what the `neon`
@@ -290,8 +294,17 @@ impl QConv2d {
         } else {
             (weights, Aligned64::default())
         };
+        let kgroup_bytes = match plan.panels {
+            Panels::Direct => (0..packing.groups)
+                .flat_map(|g| plan.tap_bytes.iter().map(move |&t| g * plan.plane_words * 4 + t))
+                .collect(),
+            Panels::Gather { .. } => {
+                (0..packing.groups * plan.tap_bytes.len()).map(|kg| kg * plan.tile * 4).collect()
+            }
+        };
         Ok(QConv2d {
             out_hw: (ho, wo),
+            kgroup_bytes,
             weights,
             packed,
             corrections,

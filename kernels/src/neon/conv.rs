@@ -60,25 +60,10 @@ impl QConv2d {
             Panels::Direct => Vec::new(),
         };
         let gathered = NEON_TILE_GROUP * panel_words;
-        // A gathered panel's k-groups follow one another: walked as the taps of one group, so
-        // that the tight inner loop of the accumulation runs over all of them.
-        let gathered_taps: Vec<usize> = match self.panels {
-            Panels::Gather { .. } => (0..kgroups).map(|kg| kg * self.tile * 4).collect(),
-            Panels::Direct => Vec::new(),
-        };
-        // The k-groups as byte offsets from a panel, for products that walk them in pairs.
-        let mut offsets = Vec::new();
-        if P::WALKS_OFFSETS {
-            match self.panels {
-                Panels::Direct => {
-                    let stride = self.plane_words * 4;
-                    for g in 0..self.channel_groups {
-                        offsets.extend(self.tap_bytes.iter().map(|&t| g * stride + t));
-                    }
-                }
-                Panels::Gather { .. } => offsets.extend((0..kgroups).map(|kg| kg * self.tile * 4)),
-            }
-        }
+        // The products walk every k-group in one loop (`sdot` as the taps of a single group,
+        // so that its tight inner loop runs over all of them, not per channel group: 1x1 layers
+        // had one tap per group; the widening products in pairs).
+        let offsets = &self.kgroup_bytes[..];
         let (corrections, scales, biases) =
             (&self.corrections[..co], &self.scales[..co], &self.bias[..co]);
         let mut start = tiles.start;
@@ -101,26 +86,16 @@ impl QConv2d {
             for block in 0..co.div_ceil(MR) {
                 let weights = self.packed.as_ptr().add(block * kgroups * MR * 4);
                 for (i, tile) in group.clone().enumerate() {
-                    // (groups, group stride, taps, the panel in plane 0, plane 1 that far on)
-                    let (groups, stride, taps, panel, next_plane) = match &self.panels {
-                        Panels::Direct => (
-                            self.channel_groups,
-                            self.plane_words * 4,
-                            &self.tap_bytes[..],
-                            blocked.as_ptr().add(tile * self.tile * 4),
-                            plane_bytes,
-                        ),
-                        Panels::Gather { .. } => (
-                            1,
-                            0,
-                            &gathered_taps[..],
-                            scratch.as_ptr().add(i * panel_words) as *const u8,
-                            4 * gathered,
-                        ),
+                    // (the panel in plane 0, plane 1 that far on)
+                    let (panel, next_plane) = match &self.panels {
+                        Panels::Direct => (blocked.as_ptr().add(tile * self.tile * 4), plane_bytes),
+                        Panels::Gather { .. } => {
+                            (scratch.as_ptr().add(i * panel_words) as *const u8, 4 * gathered)
+                        }
                     };
                     let channels = (co - block * MR).min(MR);
                     let kg =
-                        KGroups { groups, group_stride: stride, taps, offsets: &offsets, channels };
+                        KGroups { groups: 1, group_stride: 0, taps: offsets, offsets, channels };
                     let acc = if planes == 2 {
                         let both = [panel, panel.add(next_plane)];
                         conv_accumulate_planes::<P>(&kg, both, weights)

@@ -61,9 +61,6 @@ unsafe fn sdot_lane<const L: i32>(acc: int32x4_t, a: int8x16_t, b: int8x16_t) ->
 /// multiplies without it. The tiles and panels are generic over it; each entry point enables
 /// the target features of its choice.
 pub(crate) trait Products {
-    /// Whether `conv_onto` walks [`KGroups::offsets`] (built per call only then).
-    const WALKS_OFFSETS: bool;
-
     /// `acc[m][v] += dot4(channel m's weights, pixel vector v)` over every k-group, for the
     /// channels m below `kgroups.channels` at least.
     ///
@@ -93,8 +90,7 @@ pub(crate) struct KGroups<'a> {
     pub groups: usize,
     pub group_stride: usize,
     pub taps: &'a [usize],
-    /// The same k-groups as byte offsets from the panel, in order (`groups x taps` of them;
-    /// empty unless the products walk them).
+    /// The same k-groups as byte offsets from the panel, in order (`groups x taps` of them).
     pub offsets: &'a [usize],
     /// Output channels of the block that exist: the last block may have fewer than 8.
     pub channels: usize,
@@ -108,8 +104,6 @@ pub(crate) struct Sdot;
 pub(crate) struct Widening<const RUN: usize>;
 
 impl Products for Sdot {
-    const WALKS_OFFSETS: bool = false;
-
     #[inline(always)]
     unsafe fn conv_onto(
         acc: [[int32x4_t; CONV_NV]; CONV_MR],
@@ -132,8 +126,6 @@ impl Products for Sdot {
 }
 
 impl<const RUN: usize> Products for Widening<RUN> {
-    const WALKS_OFFSETS: bool = true;
-
     #[inline(always)]
     unsafe fn conv_onto(
         acc: [[int32x4_t; CONV_NV]; CONV_MR],
