@@ -61,13 +61,24 @@ impl Aligned64 {
         let part = len / patterns.len().max(1);
         for (i, pattern) in patterns.iter().enumerate() {
             let end = if i + 1 == patterns.len() { len } else { (i + 1) * part };
-            let mut words = self[i * part..end].chunks_exact_mut(4);
-            for w in &mut words {
-                w.copy_from_slice(pattern);
+            let region = &mut self[i * part..end];
+            // A memset where the 4 bytes are one, else a word fill (both vectorise; 4-byte
+            // slices copied one by one did not, and every op sharing the scratch refills it).
+            if pattern.iter().all(|&b| b == pattern[0]) {
+                region.fill(pattern[0]);
+                continue;
             }
-            let tail = words.into_remainder();
-            let n = tail.len();
-            tail.copy_from_slice(&pattern[..n]);
+            // SAFETY: any bytes are a valid u32.
+            let (head, words, _) = unsafe { region.align_to_mut::<u32>() };
+            let whole = if head.is_empty() {
+                words.fill(u32::from_ne_bytes(*pattern));
+                4 * words.len()
+            } else {
+                0
+            };
+            for (j, b) in region[whole..].iter_mut().enumerate() {
+                *b = pattern[(whole + j) % 4];
+            }
         }
     }
 }

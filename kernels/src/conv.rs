@@ -873,6 +873,40 @@ impl QConv2d {
         use std::arch::aarch64::*;
         let taps = self.tap_bytes.len();
         let words = blocked.len() / 4;
+        // A tile of 12 pixels in one row (most of them): every run is the 24 words from the
+        // first pixel's, every other one: three `ld2` and one store per k-group, no per-quad
+        // bases (the stem's 7 x 7 / 2 gathers 49 runs per channel group and tile).
+        const ROW_TILE: usize = crate::neon::CONV_NV * crate::neon::LANES;
+        if inside.len() == ROW_TILE && inside.windows(2).all(|p| p[1] == p[0] + 2) {
+            let max_tap = self.tap_bytes.iter().max().map_or(0, |&b| b / 4);
+            let max_offset = (self.channel_groups - 1) * self.plane_words + max_tap;
+            let first = inside[0] as usize;
+            if max_offset + first + 2 * ROW_TILE <= words
+                && dst.len() >= self.channel_groups * taps * ROW_TILE
+            {
+                // SAFETY: every run reads the words offset + first .. + 24 with offset at most
+                // `max_offset` (checked: inside `blocked`) and writes its 12 words of `dst`
+                // (checked).
+                unsafe {
+                    let from = (blocked.as_ptr() as *const u32).add(first);
+                    let mut to = dst.as_mut_ptr();
+                    for cg in 0..self.channel_groups {
+                        let plane = from.add(cg * self.plane_words);
+                        for &tap in &self.tap_bytes {
+                            let src = plane.add(tap / 4);
+                            let quads = uint32x4x3_t(
+                                vld2q_u32(src).0,
+                                vld2q_u32(src.add(8)).0,
+                                vld2q_u32(src.add(16)).0,
+                            );
+                            vst1q_u32_x3(to, quads);
+                            to = to.add(ROW_TILE);
+                        }
+                    }
+                }
+                return;
+            }
+        }
         let regular = inside.chunks_exact(4).all(|p| (1..4).all(|i| p[i] == p[0] + 2 * i as u32));
         // Where the last quad's load ends (its base is the last pixel's less 6), past `offset`.
         let reach = *inside.last().expect("a whole tile") as usize + 2;

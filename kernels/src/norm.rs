@@ -17,6 +17,7 @@ use crate::{err, Result};
 
 /// Sum of `x` in 16 independent lanes (a single accumulator is a serial chain the compiler
 /// must not reorder, which would keep the loop scalar).
+#[cfg(not(target_arch = "aarch64"))]
 #[inline(always)]
 fn sum(x: &[f32]) -> f32 {
     let mut lanes = [0f32; 16];
@@ -27,6 +28,29 @@ fn sum(x: &[f32]) -> f32 {
         }
     }
     chunks.remainder().iter().sum::<f32>() + lanes.iter().sum::<f32>()
+}
+
+/// The same 16 lanes as four NEON registers, summed in the same order (bit-identical): LLVM
+/// left the plain loop scalar on aarch64 (16 `fadd s` per 16 values).
+#[cfg(target_arch = "aarch64")]
+#[inline(always)]
+fn sum(x: &[f32]) -> f32 {
+    use std::arch::aarch64::*;
+    let mut chunks = x.chunks_exact(16);
+    // SAFETY: NEON is baseline on aarch64; each chunk has 16 values.
+    unsafe {
+        let mut acc = [vdupq_n_f32(0.0); 4];
+        for c in &mut chunks {
+            for (j, a) in acc.iter_mut().enumerate() {
+                *a = vaddq_f32(*a, vld1q_f32(c.as_ptr().add(4 * j)));
+            }
+        }
+        let mut lanes = [0f32; 16];
+        for (j, a) in acc.iter().enumerate() {
+            vst1q_f32(lanes.as_mut_ptr().add(4 * j), *a);
+        }
+        chunks.remainder().iter().sum::<f32>() + lanes.iter().sum::<f32>()
+    }
 }
 
 /// Sum of (x - mean)^2 in 16 lanes: the two-pass variance, exact enough where E[x^2] - E[x]^2

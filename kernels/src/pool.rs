@@ -47,10 +47,54 @@ fn plane(p: &MaxPool2d, x: &[f32], y: &mut [f32], rows: &mut [f32]) {
                 *m = m.max(v);
             }
         }
-        for (ox, out) in y[oy * ow..(oy + 1) * ow].iter_mut().enumerate() {
+        let out_row = &mut y[oy * ow..(oy + 1) * ow];
+        let inside = inside_columns(p);
+        for ox in (0..inside.start).chain(inside.end..ow) {
             let xs = window(ox, p.stride[1], p.pads[1], p.kernel[1], w);
-            *out = rows[xs].iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            out_row[ox] = rows[xs].iter().copied().fold(f32::NEG_INFINITY, f32::max);
         }
+        let out_inside = &mut out_row[inside.clone()];
+        if out_inside.is_empty() {
+            continue;
+        }
+        let taps = &rows[inside.start * p.stride[1] - p.pads[1]..];
+        match (p.kernel[1], p.stride[1]) {
+            (3, 2) => columns::<3, 2>(taps, out_inside),
+            (2, 2) => columns::<2, 2>(taps, out_inside),
+            (3, 1) => columns::<3, 1>(taps, out_inside),
+            _ => {
+                for (i, out) in out_inside.iter_mut().enumerate() {
+                    let b = i * p.stride[1];
+                    *out =
+                        taps[b..b + p.kernel[1]].iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                }
+            }
+        }
+    }
+}
+
+/// The output columns whose whole window is inside the row (no padding under it).
+fn inside_columns(p: &MaxPool2d) -> std::ops::Range<usize> {
+    let (w, ow) = (p.input.1, p.output.1);
+    let (k, s, pad) = (p.kernel[1], p.stride[1], p.pads[1]);
+    let start = pad.div_ceil(s).min(ow);
+    let end = if w + pad >= k { ((w + pad - k) / s + 1).min(ow) } else { 0 };
+    start..end.max(start)
+}
+
+/// out[i] = max of taps[i * S..i * S + K]: fixed window and stride so that the loop vectorises
+/// (the stem's 3 x 3 / 2 pool went column by column, 69 instructions per output on NEON).
+#[inline(always)]
+fn columns<const K: usize, const S: usize>(taps: &[f32], out: &mut [f32]) {
+    assert!(out.is_empty() || (out.len() - 1) * S + K <= taps.len());
+    for (i, o) in out.iter_mut().enumerate() {
+        // From -inf as the edges fold (a window of NaNs gives -inf on both paths).
+        let mut m = f32::NEG_INFINITY;
+        for k in 0..K {
+            // SAFETY: i * S + k < (out.len() - 1) * S + K <= taps.len(), asserted above.
+            m = m.max(unsafe { *taps.get_unchecked(i * S + k) });
+        }
+        *o = m;
     }
 }
 

@@ -1441,6 +1441,12 @@ fn max_pool_matches_its_definition() {
         (2, 8, 8, [3, 3], [2, 2], [1, 1, 1, 1]),
         (4, 7, 5, [2, 2], [1, 1], [0; 4]),
         (1, 6, 11, [3, 1], [1, 2], [1, 0, 1, 0]),
+        // Rows wide enough for the vector loops of the windows inside the row, and their ends.
+        (2, 7, 70, [3, 3], [2, 2], [0, 0, 1, 1]),
+        (1, 5, 67, [3, 3], [2, 2], [1, 1, 1, 1]),
+        (1, 4, 45, [3, 3], [1, 1], [1, 1, 1, 1]),
+        (1, 4, 64, [2, 2], [2, 2], [0; 4]),
+        (1, 3, 50, [1, 5], [1, 3], [0, 2, 0, 2]),
     ] {
         let x: Vec<f32> = (0..planes * h * w).map(|_| rng.gen_range(-5.0..5.0)).collect();
         let (oh, ow) = MaxPool2d::new(planes, (h, w), k, s, pads, Isa::Portable).unwrap().output;

@@ -4,7 +4,9 @@
 use std::arch::aarch64::*;
 
 use crate::linear::QLinear;
-use crate::neon::{dequantize, store_selected, Products, Sdot, Widening, LANES, LINEAR_MR};
+use crate::neon::{
+    dequantize, store_selected, Products, Sdot, Widening, LANES, LINEAR_MR, LINEAR_NR, LINEAR_NV,
+};
 use crate::parallel::SharedMut;
 
 impl QLinear {
@@ -61,6 +63,25 @@ impl QLinear {
             let row_ptrs: [*const u8; LINEAR_MR] =
                 std::array::from_fn(|r| rows.as_ptr().add((m0 + r.min(valid_rows - 1)) * self.kp));
             let acc = P::linear(kgroups, weights, &row_ptrs);
+            if valid_rows == LINEAR_MR && valid_cols == LINEAR_NR {
+                // A whole block (most of them): straight-line on the accumulators' registers, the
+                // 16 columns' constants loaded once, no lane masks.
+                let at = |v: usize| col0 + LANES * v;
+                let corrections: [int32x4_t; LINEAR_NV] =
+                    std::array::from_fn(|v| vld1q_s32(self.corrections.as_ptr().add(at(v))));
+                let scales: [float32x4_t; LINEAR_NV] =
+                    std::array::from_fn(|v| vld1q_f32(self.scales.as_ptr().add(at(v))));
+                let biases: [float32x4_t; LINEAR_NV] =
+                    std::array::from_fn(|v| vld1q_f32(self.bias.as_ptr().add(at(v))));
+                for (r, acc_row) in acc.iter().enumerate() {
+                    let dst = out.0.add((m0 + r) * self.n + col0);
+                    for (v, &a) in acc_row.iter().enumerate() {
+                        let y = dequantize(a, corrections[v], scales[v], biases[v]);
+                        vst1q_f32(dst.add(LANES * v), y);
+                    }
+                }
+                continue;
+            }
             for (r, acc_row) in acc.iter().enumerate().take(valid_rows) {
                 let dst = out.0.add((m0 + r) * self.n + col0);
                 for (v, &a) in acc_row.iter().enumerate() {

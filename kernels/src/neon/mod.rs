@@ -188,7 +188,7 @@ unsafe fn conv_accumulate_onto(
     let mut w = weights as *const i8;
     for g in 0..groups {
         let base = panel.add(g * group_stride) as *const i8;
-        for &t in taps {
+        let mut step = |t: usize| {
             let p = base.add(t);
             let a = [vld1q_s8(p), vld1q_s8(p.add(16)), vld1q_s8(p.add(32))];
             let (w0, w1) = (vld1q_s8(w), vld1q_s8(w.add(16)));
@@ -203,6 +203,17 @@ unsafe fn conv_accumulate_onto(
                 acc[7][v] = sdot_lane::<3>(acc[7][v], a[v], w1);
             }
             w = w.add(4 * CONV_MR);
+        };
+        // Two k-groups per trip: one load of both offsets and one loop test per 48 `sdot`s
+        // (the loop's bookkeeping was 4 of its 7 non-`sdot` instructions per 24).
+        let pairs = taps.chunks_exact(2);
+        let odd = pairs.remainder();
+        for pair in pairs {
+            step(pair[0]);
+            step(pair[1]);
+        }
+        for &t in odd {
+            step(t);
         }
     }
     acc
@@ -365,44 +376,60 @@ pub unsafe fn quantize_interleave4_planes(
     len: usize,
     dst: [*mut u8; 2],
 ) {
-    let scale = vdupq_n_f32(q.scale);
-    let zero_point = vdupq_n_f32(q.zero_point as f32);
-    let (floor, ceiling) = (vdupq_n_f32(q.floor as f32), vdupq_n_f32(q.ceiling as f32));
-    let zero = q.zero_code();
-    let split = |code: i32| [(code >> 8) as u8, code as u8 ^ 0x80];
-    let zero_bytes = split(zero);
-    // 8 floats -> 8 codes as i16 lanes, the reference's steps in its order (`code`).
-    let codes8 = |p: *const f32| {
-        let code4 = |p: *const f32| {
-            let f = vaddq_f32(vrndnq_f32(vdivq_f32(vld1q_f32(p), scale)), zero_point);
-            vmovn_s32(vcvtq_s32_f32(vminq_f32(vmaxnmq_f32(f, floor), ceiling)))
-        };
-        vcombine_s16(code4(p), code4(p.add(4)))
+    let zero_bytes = Planes16::split(q.zero_code());
+    let codes = Planes16 {
+        scale: vdupq_n_f32(q.scale),
+        zero_point: vdupq_n_s32(q.zero_point),
+        low: vdupq_n_f32((q.floor - q.zero_point) as f32),
+        high: vdupq_n_f32((q.ceiling - q.zero_point) as f32),
+        zero_bytes: zero_bytes.map(|b| vdupq_n_u8(b)),
     };
-    let whole = len - len % 16;
-    for i in (0..whole).step_by(16) {
+    in_chunks_of_16(&codes, rows, len, dst);
+}
+
+/// The constants of a 16-bit quantization into byte planes (see `quantize_interleave4_planes`).
+struct Planes16 {
+    scale: float32x4_t,
+    zero_point: int32x4_t,
+    /// The clamp before the rounding, relative to the zero point (integers, so the same codes:
+    /// see `quantize16_signed`); a NaN becomes the floor (`vmaxnm`).
+    low: float32x4_t,
+    high: float32x4_t,
+    zero_bytes: [uint8x16_t; 2],
+}
+
+impl Planes16 {
+    fn split(code: i32) -> [u8; 2] {
+        [(code >> 8) as u8, code as u8 ^ 0x80]
+    }
+
+    /// 8 floats -> 8 codes as i16 lanes (the codes are within the int16 range).
+    #[inline(always)]
+    unsafe fn codes8(&self, p: *const f32) -> int16x8_t {
+        let code4 = |p: *const f32| {
+            let x = vdivq_f32(vld1q_f32(p), self.scale);
+            let clamped = vminq_f32(vmaxnmq_f32(x, self.low), self.high);
+            vaddq_s32(vcvtnq_s32_f32(clamped), self.zero_point)
+        };
+        vmovn_high_s32(vmovn_s32(code4(p)), code4(p.add(4)))
+    }
+}
+
+impl Chunk16<2> for Planes16 {
+    #[inline(always)]
+    unsafe fn store(&self, rows: [Option<*const f32>; 4], i: usize, dst: [*mut u8; 2]) {
         let planes = |c: usize| match rows[c] {
             Some(p) => {
-                let (a, b) = (codes8(p.add(i)), codes8(p.add(i + 8)));
+                let (a, b) = (self.codes8(p.add(i)), self.codes8(p.add(i + 8)));
                 let high = vcombine_s8(vshrn_n_s16::<8>(a), vshrn_n_s16::<8>(b));
                 let low = vcombine_s8(vmovn_s16(a), vmovn_s16(b));
                 [vreinterpretq_u8_s8(high), veorq_u8(vreinterpretq_u8_s8(low), vdupq_n_u8(0x80))]
             }
-            None => zero_bytes.map(|b| vdupq_n_u8(b)),
+            None => self.zero_bytes,
         };
         let [c0, c1, c2, c3] = [planes(0), planes(1), planes(2), planes(3)];
         for (k, d) in dst.iter().enumerate() {
             vst4q_u8(d.add(4 * i), uint8x16x4_t(c0[k], c1[k], c2[k], c3[k]));
-        }
-    }
-    for x in whole..len {
-        for (c, row) in rows.iter().enumerate() {
-            let bytes = match row {
-                Some(p) => split(q.code(*p.add(x))),
-                None => zero_bytes,
-            };
-            *dst[0].add(4 * x + c) = bytes[0];
-            *dst[1].add(4 * x + c) = bytes[1];
         }
     }
 }
@@ -431,23 +458,88 @@ pub unsafe fn quantize_interleave4_signed(
     len: usize,
     dst: *mut u8,
 ) {
-    let codes = Codes8::new(q);
-    let zero_code = q.zero() ^ 0x80;
-    let whole = len - len % 16;
-    for i in (0..whole).step_by(16) {
+    let codes = Signed8 { codes: Codes8::new(q), zero_code: vdupq_n_u8(q.zero() ^ 0x80) };
+    in_chunks_of_16(&codes, rows, len, [dst]);
+}
+
+/// The constants of an 8-bit quantization to signed codes.
+struct Signed8 {
+    codes: Codes8,
+    zero_code: uint8x16_t,
+}
+
+impl Chunk16<1> for Signed8 {
+    #[inline(always)]
+    unsafe fn store(&self, rows: [Option<*const f32>; 4], i: usize, [dst]: [*mut u8; 1]) {
         let channel = |c: usize| match rows[c] {
-            Some(p) => quantize16_signed(p.add(i), codes),
-            None => vdupq_n_u8(zero_code),
+            Some(p) => quantize16_signed(p.add(i), self.codes),
+            None => self.zero_code,
         };
         // vst4q interleaves the four registers byte by byte: pixel j's 4 channels are adjacent.
         vst4q_u8(dst.add(4 * i), uint8x16x4_t(channel(0), channel(1), channel(2), channel(3)));
     }
-    for x in whole..len {
-        for (c, row) in rows.iter().enumerate() {
-            *dst.add(4 * x + c) = match row {
-                Some(p) => q.quantize(*p.add(x)) ^ 0x80,
-                None => zero_code,
-            };
+}
+
+/// 16 pixels from pixel i on of 4 channel rows, quantized into `P` destinations of 4 bytes per
+/// pixel. A trait with an always-inlined method rather than a closure: called from several
+/// places, a closure was left out of line (one call per chunk).
+trait Chunk16<const P: usize> {
+    unsafe fn store(&self, rows: [Option<*const f32>; 4], i: usize, dst: [*mut u8; P]);
+}
+
+/// All `len` pixels of 4 channel rows by chunks of 16: a row that is not a multiple of 16 ends
+/// with a chunk that overlaps the one before (its pixels get the same codes twice), a row
+/// shorter than 16 goes through zero-padded copies. MonoFormer's rows of 10, 20 and 40 pixels
+/// went pixel by pixel past their last whole 16 (up to all of them). Rows whose 4 channels all
+/// exist take a loop without the per-channel test.
+#[inline(always)]
+unsafe fn in_chunks_of_16<const P: usize, C: Chunk16<P>>(
+    chunk: &C,
+    rows: [Option<*const f32>; 4],
+    len: usize,
+    dst: [*mut u8; P],
+) {
+    if len >= 16 {
+        if rows.iter().all(Option::is_some) {
+            // Known `Some` here: the per-channel match folds away.
+            chunks_of_row(chunk, rows.map(|r| Some(r.unwrap_unchecked())), len, dst);
+        } else {
+            chunks_of_row(chunk, rows, len, dst);
         }
+        return;
+    }
+    if len == 0 {
+        return;
+    }
+    let mut copies = [[0f32; 16]; 4];
+    let mut padded = [None; 4];
+    for (c, row) in rows.iter().enumerate() {
+        if let Some(p) = row {
+            std::ptr::copy_nonoverlapping(*p, copies[c].as_mut_ptr(), len);
+            padded[c] = Some(copies[c].as_ptr());
+        }
+    }
+    let mut out = [[0u8; 64]; P];
+    chunk.store(padded, 0, std::array::from_fn(|k| out[k].as_mut_ptr()));
+    for (bytes, d) in out.iter().zip(dst) {
+        std::ptr::copy_nonoverlapping(bytes.as_ptr(), d, 4 * len);
+    }
+}
+
+/// The chunks of a row of at least 16 pixels (see `in_chunks_of_16`).
+#[inline(always)]
+unsafe fn chunks_of_row<const P: usize, C: Chunk16<P>>(
+    chunk: &C,
+    rows: [Option<*const f32>; 4],
+    len: usize,
+    dst: [*mut u8; P],
+) {
+    let mut i = 0;
+    while i + 16 <= len {
+        chunk.store(rows, i, dst);
+        i += 16;
+    }
+    if i < len {
+        chunk.store(rows, len - 16, dst);
     }
 }
