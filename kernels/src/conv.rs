@@ -584,25 +584,65 @@ impl QConv2d {
             (1, 1)
         };
         let runs = self.channel_groups.div_ceil(run);
-        parallel::for_each(runs * g.height, threads, |task| {
+        // Tasks of several rows where there are tasks enough (8 per thread): one call per row
+        // was ~100 instructions of dispatch and thread-local lookup per row of 10 to 320 pixels.
+        let per_task = (runs * g.height / (8 * threads.max(1))).clamp(1, g.height);
+        let chunks = g.height.div_ceil(per_task);
+        parallel::for_each(runs * chunks, threads, |task| {
+            let (r, chunk) = (task / chunks, task % chunks);
             RESIZED_ROWS.with(|scratch| {
-                self.block_row(
-                    input,
-                    task / g.height,
-                    task % g.height,
-                    run,
-                    pixel_words,
-                    dst,
-                    &mut scratch.borrow_mut(),
-                )
+                let scratch = &mut scratch.borrow_mut();
+                let ys = chunk * per_task..((chunk + 1) * per_task).min(g.height);
+                #[cfg(target_arch = "aarch64")]
+                if self.isa.is_neon() && self.input_resize.is_none() {
+                    return self.block_rows_neon(input, r, ys, dst);
+                }
+                for y in ys {
+                    self.block_row(input, r, y, run, pixel_words, dst, scratch);
+                }
             });
         });
         reused
     }
 
+    /// Rows `ys` of channel group r (runs are single groups on NEON), into the blocked input at
+    /// `dst`: one quantization call per group and task, not per row (`RowSpan`).
+    #[cfg(target_arch = "aarch64")]
+    fn block_rows_neon(
+        &self,
+        input: &[f32],
+        r: usize,
+        ys: std::ops::Range<usize>,
+        dst: SharedMut<u8>,
+    ) {
+        use crate::neon::RowSpan;
+        let g = &self.geo;
+        let (_, wp) = g.padded();
+        let plane = g.height * g.width;
+        let dst_word = r * self.plane_words + (ys.start + g.pads[0]) * wp + g.pads[1];
+        let span = RowSpan { count: ys.len(), src_stride: g.width, dst_stride: 4 * wp };
+        // SAFETY: channel ch's rows ys are in the input (ys within the height); group r's rows
+        // ys of the padded grid are this task's own words of `dst` (g.width pixels each); NEON is
+        // baseline on aarch64.
+        unsafe {
+            let ptrs: [Option<*const f32>; 4] = std::array::from_fn(|c| {
+                let ch = r * 4 + c;
+                (ch < g.in_channels).then(|| input.as_ptr().add(ch * plane + ys.start * g.width))
+            });
+            let out = dst.ptr().add(4 * dst_word);
+            if self.act.is_wide() {
+                let both = [out, out.add(self.plane_bytes())];
+                crate::neon::quantize_interleave4_planes(&self.act, ptrs, g.width, span, both);
+            } else {
+                crate::neon::quantize_interleave4_signed(&self.act, ptrs, g.width, span, out);
+            }
+        }
+    }
+
     /// Row y of the channel groups of run r, into the blocked input at `dst`. The rows come
     /// from the input, or for a resized input are made in `scratch` first.
     #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
     fn block_row(
         &self,
         input: &[f32],
@@ -742,6 +782,7 @@ impl QConv2d {
                             &self.act,
                             ptrs,
                             g.width,
+                            crate::neon::RowSpan::ONE,
                             [row_out.as_mut_ptr(), row_out.as_mut_ptr().add(self.plane_bytes())],
                         )
                     };
@@ -755,6 +796,7 @@ impl QConv2d {
                             &self.act,
                             ptrs,
                             g.width,
+                            crate::neon::RowSpan::ONE,
                             row_out.as_mut_ptr(),
                         )
                     };

@@ -204,15 +204,17 @@ unsafe fn conv_accumulate_onto(
             }
             w = w.add(4 * CONV_MR);
         };
-        // Two k-groups per trip: one load of both offsets and one loop test per 48 `sdot`s
-        // (the loop's bookkeeping was 4 of its 7 non-`sdot` instructions per 24).
-        let pairs = taps.chunks_exact(2);
-        let odd = pairs.remainder();
-        for pair in pairs {
-            step(pair[0]);
-            step(pair[1]);
+        // Four k-groups per trip: two loads of offsets and one loop test per 96 `sdot`s (one
+        // k-group per trip, the loop's bookkeeping was 4 of its 7 non-`sdot` instructions).
+        let quads = taps.chunks_exact(4);
+        let rest = quads.remainder();
+        for quad in quads {
+            step(quad[0]);
+            step(quad[1]);
+            step(quad[2]);
+            step(quad[3]);
         }
-        for &t in odd {
+        for &t in rest {
             step(t);
         }
     }
@@ -368,12 +370,14 @@ unsafe fn quantize16_signed(src: *const f32, c: Codes8) -> uint8x16_t {
 
 /// Quantizes 4 channel rows of `len` pixels into 16-bit codes and writes them as two byte
 /// planes, 4 bytes per pixel (channel c at byte c) in each: the codes' high bytes (signed) at
-/// `dst[0]`, their low bytes minus 128 at `dst[1]`. Missing channels get the zero code.
+/// `dst[0]`, their low bytes minus 128 at `dst[1]`. Missing channels get the zero code. The
+/// same for each row of `span`.
 #[target_feature(enable = "neon")]
 pub unsafe fn quantize_interleave4_planes(
     q: &ActivationQuant,
     rows: [Option<*const f32>; 4],
     len: usize,
+    span: RowSpan,
     dst: [*mut u8; 2],
 ) {
     let zero_bytes = Planes16::split(q.zero_code());
@@ -384,7 +388,39 @@ pub unsafe fn quantize_interleave4_planes(
         high: vdupq_n_f32((q.ceiling - q.zero_point) as f32),
         zero_bytes: zero_bytes.map(|b| vdupq_n_u8(b)),
     };
-    in_chunks_of_16(&codes, rows, len, dst);
+    for i in 0..span.count {
+        let (rows, dst) = span.row(rows, dst, i);
+        in_chunks_of_16(&codes, rows, len, dst);
+    }
+}
+
+/// Consecutive rows for one call of the quantizations below: `count` rows, the source's
+/// `src_stride` floats apart, the destination's `dst_stride` bytes apart (a channel group's
+/// rows of the padded grid). One call per row cost ~150 instructions of dispatch and set-up,
+/// 1.5 M a frame of the tiny model (9360 rows of 10 to 320 pixels).
+#[derive(Clone, Copy)]
+pub struct RowSpan {
+    pub count: usize,
+    pub src_stride: usize,
+    pub dst_stride: usize,
+}
+
+impl RowSpan {
+    pub const ONE: RowSpan = RowSpan { count: 1, src_stride: 0, dst_stride: 0 };
+
+    /// Row i's sources and destinations.
+    #[inline(always)]
+    unsafe fn row<const P: usize>(
+        &self,
+        rows: [Option<*const f32>; 4],
+        dst: [*mut u8; P],
+        i: usize,
+    ) -> ([Option<*const f32>; 4], [*mut u8; P]) {
+        (
+            rows.map(|r| r.map(|p| p.add(i * self.src_stride))),
+            dst.map(|d| d.add(i * self.dst_stride)),
+        )
+    }
 }
 
 /// The constants of a 16-bit quantization into byte planes (see `quantize_interleave4_planes`).
@@ -450,16 +486,20 @@ pub unsafe fn quantize_slice_signed(q: &ActivationQuant, src: &[f32], dst: &mut 
 
 /// Quantizes up to 4 channel rows of `len` pixels to signed codes and writes them interleaved
 /// (4 bytes per pixel, channel c at byte c) to `dst`. Missing channels (`None`) get the code of
-/// a float 0.
+/// a float 0. The same for each row of `span`.
 #[target_feature(enable = "neon")]
 pub unsafe fn quantize_interleave4_signed(
     q: &ActivationQuant,
     rows: [Option<*const f32>; 4],
     len: usize,
+    span: RowSpan,
     dst: *mut u8,
 ) {
     let codes = Signed8 { codes: Codes8::new(q), zero_code: vdupq_n_u8(q.zero() ^ 0x80) };
-    in_chunks_of_16(&codes, rows, len, [dst]);
+    for i in 0..span.count {
+        let (rows, dst) = span.row(rows, [dst], i);
+        in_chunks_of_16(&codes, rows, len, dst);
+    }
 }
 
 /// The constants of an 8-bit quantization to signed codes.
