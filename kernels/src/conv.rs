@@ -597,6 +597,10 @@ impl QConv2d {
                 if self.isa.is_neon() && self.input_resize.is_none() {
                     return self.block_rows_neon(input, r, ys, dst);
                 }
+                #[cfg(target_arch = "x86_64")]
+                if self.isa == Isa::Avx2 && self.input_resize.is_none() {
+                    return self.block_rows_avx2(input, r, ys, dst);
+                }
                 for y in ys {
                     self.block_row(input, r, y, run, pixel_words, dst, scratch);
                 }
@@ -635,6 +639,43 @@ impl QConv2d {
                 crate::neon::quantize_interleave4_planes(&self.act, ptrs, g.width, span, both);
             } else {
                 crate::neon::quantize_interleave4_signed(&self.act, ptrs, g.width, span, out);
+            }
+        }
+    }
+
+    /// Rows `ys` of channel group r (runs are single groups off AMX) on the AVX2 family, in
+    /// both of its layouts, into the blocked input at `dst`: `block_row`'s calls without its
+    /// per-row dispatch (~150 instructions a row, as counted on NEON).
+    #[cfg(target_arch = "x86_64")]
+    fn block_rows_avx2(
+        &self,
+        input: &[f32],
+        r: usize,
+        ys: std::ops::Range<usize>,
+        dst: SharedMut<u8>,
+    ) {
+        let g = &self.geo;
+        let (_, wp) = g.padded();
+        let plane = g.height * g.width;
+        let wc = word_channels(self.layout());
+        let source = |c: usize, y: usize| {
+            let ch = r * wc + c;
+            // SAFETY: channel ch < in_channels has rows 0..height of g.width floats.
+            (ch < g.in_channels).then(|| unsafe { input.as_ptr().add(ch * plane + y * g.width) })
+        };
+        for y in ys {
+            let dst_word = r * self.plane_words + (y + g.pads[0]) * wp + g.pads[1];
+            // SAFETY: group r's row y of the padded grid (g.width words) is this task's own; the
+            // AVX2 family was detected when the kernel was built.
+            unsafe {
+                let out = dst.ptr().add(4 * dst_word);
+                if wc == 2 {
+                    let pair = std::array::from_fn(|c| source(c, y));
+                    crate::avx2::quantize_interleave2_words(&self.act, pair, g.width, out);
+                } else {
+                    let quad = std::array::from_fn(|c| source(c, y));
+                    crate::avx2::quantize_interleave4(&self.act, quad, g.width, out);
+                }
             }
         }
     }
@@ -889,7 +930,7 @@ impl QConv2d {
             |i: usize| unsafe { (blocked.as_ptr().add(4 * i) as *const u32).read_unaligned() };
         #[cfg(target_arch = "aarch64")]
         if self.geo.stride[1] == 2 && inside.len() == self.tile && self.tile % 4 == 0 {
-            return self.gather_quads(blocked, inside, dst);
+            return self.gather_quads(blocked, inside, max_tap, dst);
         }
         for cg in 0..self.channel_groups {
             let plane = cg * self.plane_words;
@@ -911,7 +952,7 @@ impl QConv2d {
     /// the words one by one.
     /// (MonoFormer's stride-2 rows are multiples of 4 pixels: its quads never cross.)
     #[cfg(target_arch = "aarch64")]
-    fn gather_quads(&self, blocked: &[u8], inside: &[u32], dst: &mut [u32]) {
+    fn gather_quads(&self, blocked: &[u8], inside: &[u32], max_tap: usize, dst: &mut [u32]) {
         use std::arch::aarch64::*;
         let taps = self.tap_bytes.len();
         let words = blocked.len() / 4;
@@ -920,7 +961,6 @@ impl QConv2d {
         // bases (the stem's 7 x 7 / 2 gathers 49 runs per channel group and tile).
         const ROW_TILE: usize = crate::neon::CONV_NV * crate::neon::LANES;
         if inside.len() == ROW_TILE && inside.windows(2).all(|p| p[1] == p[0] + 2) {
-            let max_tap = self.tap_bytes.iter().max().map_or(0, |&b| b / 4);
             let max_offset = (self.channel_groups - 1) * self.plane_words + max_tap;
             let first = inside[0] as usize;
             if max_offset + first + 2 * ROW_TILE <= words
